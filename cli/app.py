@@ -10,7 +10,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # plain click help: rich's help formatter costs ~0.2 s of imports
 )
 
-bench_app = typer.Typer(help="Benchmarks: print tables, write CSV and PNG plots.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks: print tables, write CSV and PNG plots.", no_args_is_help=True,
+                        rich_markup_mode=None)
 app.add_typer(bench_app, name="bench")

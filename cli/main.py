@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-import click
+import typer
 
 from .app import app
 # Each module registers its commands on import; none imports numpy or cv2 at module level.
@@ -13,25 +13,33 @@ from . import cmd_solve, cmd_bench, cmd_detect, cmd_images, cmd_poses, cmd_calib
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The console command. With `argv` given (tests, scripts) returns the exit code instead of exiting."""
+    code = run(app, argv)
+    if argv is None:
+        sys.exit(code)
+    return code
+
+
+def run(application: typer.Typer, argv: list[str] | None) -> int:
+    """Run a Typer application behind the error boundary and return its exit code."""
     from pipeline.errors import HandEyeError
 
     try:
-        rv = app(args=argv, standalone_mode=False, prog_name="handeye")
+        rv = application(args=argv, standalone_mode=False, prog_name="handeye")
     except HandEyeError as exc:
         print(f"handeye: error: {exc}", file=sys.stderr)
         code = exc.exit_code
-    except click.exceptions.Abort:
+    except (typer.Abort, KeyboardInterrupt):
         print("handeye: aborted", file=sys.stderr)
         code = 130
-    except click.exceptions.ClickException as exc:
-        exc.show()
-        code = 2
-    except click.exceptions.Exit as exc:
+    except typer.Exit as exc:
         code = exc.exit_code
+    except typer.TyperException as exc:  # usage errors: unknown command, bad option value
+        show = getattr(exc, "show", None)
+        show() if show else print(f"handeye: error: {exc}", file=sys.stderr)
+        code = 2
     else:
         code = rv if isinstance(rv, int) else 0
-    if argv is None:
-        sys.exit(code)
     return code
 
 
