@@ -1,3 +1,244 @@
-"""Commands of this module are registered on `cli.app.app` at import."""
+"""`handeye bench paper|association|speed`: run a benchmark, print its tables, write CSV + PNG.
+
+Wiring only: the benchmarks live in pipeline/bench/ (pure cores + file shells). numpy, matplotlib
+and OpenCV are imported inside the command bodies so `handeye --help` stays instant.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
 
 from .app import app, bench_app  # noqa: F401
+
+OutOpt = Annotated[Optional[Path], typer.Option("-o", "--out", help="Output folder "
+                                                "[default: bench-out/<name>].")]
+QuickOpt = Annotated[bool, typer.Option("--quick", help="A small run of a few seconds.")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Base seed of all random data.")]
+PlainOpt = Annotated[bool, typer.Option("--plain", help="Plain-text tables instead of rich.")]
+MethodsOpt = Annotated[Optional[str], typer.Option(
+    "--methods", help="Comma-separated solver labels; 'new-mean:<variant>' picks the mean variant "
+                      "(second-order, first-order, exact-log).")]
+
+
+def _list(text: str | None, kind, field: str):
+    """'a,b,c' -> tuple of kind; InputError naming the option on bad input."""
+    from pipeline.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        vals = tuple(kind(x.strip()) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise InputError(f"expected a comma-separated list of {kind.__name__}, got {text!r}",
+                         field=field) from None
+    if not vals:
+        raise InputError(f"expected at least one value, got {text!r}", field=field)
+    return vals
+
+
+def _methods(text: str | None):
+    from pipeline.bench import NEW_MEAN_VARIANTS, available_methods
+    from pipeline.errors import InputError
+
+    ms = _list(text, str, "--methods")
+    if ms is None:
+        return None
+    have = available_methods()
+    for m in ms:
+        base, _, variant = m.partition(":")
+        if base not in have or (variant and (base != "new-mean" or variant not in NEW_MEAN_VARIANTS)):
+            raise InputError(f"expected solver labels among {', '.join(have)} (new-mean:"
+                             f"{'|'.join(NEW_MEAN_VARIANTS)}), got {m!r}", field="--methods")
+    return ms
+
+
+def _config(factory, **kw):
+    """Build a frozen config; its validation errors become InputError (exit 2)."""
+    from pipeline.errors import InputError
+
+    try:
+        return factory(**kw)
+    except (ValueError, TypeError) as exc:
+        raise InputError(str(exc), field="options") from None
+
+
+def _print_tables(tables, plain: bool) -> None:
+    if plain:
+        for t in tables:
+            typer.echo(t.plain())
+            typer.echo("")
+        return
+    from rich.console import Console
+    from rich.table import Table as RichTable
+
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=200)
+    for t in tables:
+        rt = RichTable(title=t.title, title_justify="left", caption_justify="left",
+                       caption="\n".join(t.notes) if t.notes else None)
+        for i, h in enumerate(t.headers):
+            rt.add_column(h, justify="left" if i == 0 else "right")
+        for r in t.rows:
+            rt.add_row(*[_style(c) for c in r])
+        console.print(rt)
+        console.print()
+
+
+def _style(cell: str) -> str:
+    if cell == "PASS":
+        return "[green]PASS[/green]"
+    if cell == "FAIL":
+        return "[red]FAIL[/red]"
+    return cell.replace("[", r"\[")
+
+
+def _written(w) -> None:
+    for p in (*w.csv, *w.png):
+        typer.echo(f"wrote {p}")
+
+
+def _progress(label: str):
+    """A one-line counter on stderr when it is a terminal (silent in pipes and tests)."""
+    import sys
+
+    if not sys.stderr.isatty():
+        return None
+
+    def report(done, total):
+        print(f"\r{label}: {done}/{total}", end="" if done < total else "\n", file=sys.stderr,
+              flush=True)
+    return report
+
+
+def _data_kw(samples, noise_rot_deg, noise_trans_mm, base):
+    import math
+    from dataclasses import replace
+
+    kw = {}
+    if samples is not None:
+        kw["n_samples"] = samples
+    if noise_rot_deg is not None:
+        kw["noise_rot_rad"] = math.radians(noise_rot_deg)
+    if noise_trans_mm is not None:
+        kw["noise_trans_m"] = noise_trans_mm / 1000.0
+    try:
+        return replace(base, **kw)
+    except ValueError as exc:
+        from pipeline.errors import InputError
+        raise InputError(str(exc), field="options") from None
+
+
+@bench_app.command("paper")
+def bench_paper(
+    trials: Annotated[Optional[int], typer.Option(
+        help="Trials per distribution [30; quick 3].")] = None,
+    samples: Annotated[Optional[int], typer.Option(
+        help="Samples per data set [1000; quick 200].")] = None,
+    fractions: Annotated[Optional[str], typer.Option(
+        help="Comma-separated shares of the samples [0.01,0.1,...,1].")] = None,
+    noise_rot_deg: Annotated[Optional[float], typer.Option(
+        help="Sensor noise on B, rotation std per axis, deg [0.1].")] = None,
+    noise_trans_mm: Annotated[Optional[float], typer.Option(
+        help="Sensor noise on B, translation std per axis, mm [1].")] = None,
+    methods: MethodsOpt = None,
+    seed: SeedOpt = 0,
+    out: OutOpt = None,
+    quick: QuickOpt = False,
+    plain: PlainOpt = False,
+):
+    """The paper's experiment: normal and uniform clouds, 1%..100% of the samples, errors and times,
+    the paper's figures printed beside ours."""
+    from pipeline.bench.paper import PaperConfig, paper_tables, run_paper, write_paper
+
+    base = PaperConfig.quick() if quick else PaperConfig()
+    kw = dict(data=_data_kw(samples, noise_rot_deg, noise_trans_mm, base.data), seed=seed,
+              trials=trials if trials is not None else base.trials,
+              fractions=_list(fractions, float, "--fractions") or base.fractions,
+              methods=_methods(methods) or base.methods)
+    cfg = _config(PaperConfig, **kw)
+    res = run_paper(cfg, progress=_progress("bench paper: data sets"))
+    w = write_paper(res, out or Path("bench-out") / "paper")
+    _print_tables(paper_tables(res), plain)
+    _written(w)
+
+
+@bench_app.command("association")
+def bench_association(
+    trials: Annotated[Optional[int], typer.Option(help="Base data sets [5; quick 2].")] = None,
+    samples: Annotated[Optional[int], typer.Option(
+        help="Samples per data set [1000; quick 200].")] = None,
+    noise_rot_deg: Annotated[Optional[float], typer.Option(
+        help="Sensor noise on B, rotation std per axis, deg [0.1].")] = None,
+    noise_trans_mm: Annotated[Optional[float], typer.Option(
+        help="Sensor noise on B, translation std per axis, mm [1].")] = None,
+    shuffle: Annotated[Optional[str], typer.Option(
+        help="Comma-separated shares of B permuted [0,0.1,0.25,0.5,0.75,1].")] = None,
+    shift: Annotated[Optional[str], typer.Option(
+        help="Comma-separated shifts of B in samples [0,1,2,5,10,20,50].")] = None,
+    drop: Annotated[Optional[str], typer.Option(
+        help="Comma-separated shares dropped from each side [0,0.01,0.05,0.1,0.2,0.5].")] = None,
+    no_async: Annotated[bool, typer.Option(
+        "--no-async", help="Leave out the asynchronous-stream (time offset) section.")] = False,
+    methods: MethodsOpt = None,
+    seed: SeedOpt = 0,
+    out: OutOpt = None,
+    quick: QuickOpt = False,
+    plain: PlainOpt = False,
+):
+    """Shuffled, shifted and dropped pairs: where the correspondence-free solvers keep working and the
+    pairwise ones fail; plus time offsets of simulated asynchronous streams."""
+    from pipeline.bench.association import (AssociationConfig, association_tables,
+                                            run_association, write_association)
+
+    base = AssociationConfig.quick() if quick else AssociationConfig()
+    kw = dict(data=_data_kw(samples, noise_rot_deg, noise_trans_mm, base.data), seed=seed,
+              trials=trials if trials is not None else base.trials,
+              shuffle_levels=_list(shuffle, float, "--shuffle") or base.shuffle_levels,
+              shift_levels=_list(shift, int, "--shift") or base.shift_levels,
+              drop_levels=_list(drop, float, "--drop") or base.drop_levels,
+              methods=_methods(methods) or base.methods, run_async=not no_async,
+              async_cfg=base.async_cfg)
+    cfg = _config(AssociationConfig, **kw)
+    res = run_association(cfg, progress=_progress("bench association: data sets"))
+    w = write_association(res, out or Path("bench-out") / "association")
+    _print_tables(association_tables(res), plain)
+    _written(w)
+
+
+@bench_app.command("speed")
+def bench_speed(
+    ns: Annotated[Optional[str], typer.Option(
+        help="Comma-separated motion counts [100,1000,10000,100000; quick up to 10000].")] = None,
+    repeats: Annotated[Optional[int], typer.Option(help="Timed calls per cell [5; quick 2].")] = None,
+    opencv_cap: Annotated[Optional[int], typer.Option(
+        help="Largest n for OpenCV's methods (O(n^2) pairs inside) [100].")] = None,
+    batch_cap: Annotated[Optional[int], typer.Option(
+        help="Largest n for the Batch method [none; quick 10000].")] = None,
+    methods: MethodsOpt = None,
+    seed: SeedOpt = 0,
+    out: OutOpt = None,
+    quick: QuickOpt = False,
+    plain: PlainOpt = False,
+):
+    """Time per solve vs the number of motions for every method, and the speed targets PASS/FAIL."""
+    from pipeline.bench.speed import OPENCV_METHODS, SpeedConfig, run_speed, speed_tables, write_speed
+
+    base = SpeedConfig.quick() if quick else SpeedConfig()
+    caps = dict(base.caps)
+    if opencv_cap is not None:
+        caps.update({m: opencv_cap for m in OPENCV_METHODS})
+    if batch_cap is not None:
+        caps["batch"] = batch_cap
+    kw = dict(ns=_list(ns, int, "--ns") or base.ns, seed=seed, caps=caps,
+              repeats=repeats if repeats is not None else base.repeats,
+              methods=_methods(methods) or base.methods, target_repeats=base.target_repeats,
+              budget_s=base.budget_s)
+    cfg = _config(SpeedConfig, **kw)
+    res = run_speed(cfg, progress=_progress("bench speed: sizes"))
+    w = write_speed(res, out or Path("bench-out") / "speed")
+    _print_tables(speed_tables(res), plain)
+    _written(w)

@@ -1,3 +1,60 @@
-"""Commands of this module are registered on `cli.app.app` at import."""
+"""`handeye capture`: live recording from a UR robot (RTDE) and a camera into a session folder.
+Heavy imports (numpy, cv2, ur_rtde) happen inside the command only."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
 
 from .app import app, bench_app  # noqa: F401
+
+
+@app.command("capture")
+def capture(
+    robot: str = typer.Option(..., "--robot", help="controller address (RTDE port 30004)"),
+    camera: Optional[str] = typer.Option(
+        None, "--camera",
+        help="device index, stream URL, video file, image-sequence pattern (img_%03d.png), or a folder "
+             "another program writes images into; omit to record the robot only"),
+    out: Path = typer.Option(..., "-o", "--out", help="session folder"),
+    trigger: str = typer.Option("still", "--trigger", help="still | interval | key (Enter)"),
+    interval_s: float = typer.Option(1.0, "--interval-s", help="seconds between frames (interval)"),
+    still_s: float = typer.Option(1.0, "--still-s", help="rest time before a frame (still)"),
+    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="stop after this long"),
+    board: Optional[Path] = typer.Option(None, "--board", help="board YAML, copied into the session"),
+    resume: bool = typer.Option(False, "--resume", help="append to an existing session"),
+    setup: str = typer.Option("eye-in-hand", "--setup", help="eye-in-hand | eye-to-hand"),
+    frequency: float = typer.Option(-1.0, "--frequency", help="RTDE rate, Hz (-1: controller default)"),
+    connect_timeout_s: float = typer.Option(5.0, "--connect-timeout-s"),
+    quiet: bool = typer.Option(False, "--quiet", help="no live status line"),
+):
+    """Record robot poses (every controller sample) and camera frames; Ctrl-C ends it cleanly.
+    The folder then runs with `handeye calibrate SESSION_DIR/config.yaml`."""
+    from pipeline.capture import format_status, run_capture
+
+    tty = sys.stderr.isatty()
+
+    def status(s):
+        line = format_status(s)
+        if tty:
+            sys.stderr.write("\r" + line[:200] + "\033[K")
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    summary = run_capture(robot, camera, out, trigger=trigger, interval_s=interval_s, still_s=still_s,
+                          duration_s=duration_s, board=board, resume=resume, setup=setup,
+                          frequency=frequency, connect_timeout_s=connect_timeout_s,
+                          on_status=None if quiet else status,
+                          status_every_s=0.5 if tty else 5.0)
+    if not quiet and tty:
+        sys.stderr.write("\n")
+    gaps = ", ".join(f"{g['kind']} {g['gap_s']:.2f}s" for g in summary.gaps) or "none"
+    typer.echo(f"session {summary.session}: {summary.samples} samples at {summary.rate_hz:.0f} Hz "
+               f"({summary.fraction_present * 100:.1f} % of controller ticks), {summary.frames} frames, "
+               f"{summary.segments} segment(s), gaps: {gaps}, safety stops: {summary.safety_stops}; "
+               f"ended by {summary.ended_by}")
+    return 0

@@ -1,3 +1,118 @@
-"""Commands of this module are registered on `cli.app.app` at import."""
+"""`handeye detect`, `handeye board` and `handeye bench detect` (registered on import).
 
-from .app import app, bench_app  # noqa: F401
+Heavy modules (numpy, cv2, the pipeline) are imported inside the commands so `--help` stays instant.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .app import app, bench_app
+
+
+@app.command("detect")
+def detect_cmd(
+    images_dir: Path = typer.Argument(..., help="Folder of board photos (png, jpg, tif, bmp)."),
+    board: Path = typer.Option(..., "--board", "-b", help="Board YAML."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Detections JSON to write."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Processes (default: all cores)."),
+    overlays: Optional[Path] = typer.Option(None, "--overlays", help="Write an overlay image per view here."),
+    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Detection cache folder."),
+    no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the cache."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Summary only, no per-image table."),
+) -> int:
+    """Detect the board in every image: per-image status, a summary, and the detections file."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from pipeline.board import describe_board, load_board
+    from pipeline.detect import (FolderStats, detect_folder, draw_overlay, decode_image, require_usable,
+                                 summarize_reasons, write_detections)
+    from pipeline.errors import InputError
+
+    if workers is not None and workers < 1:
+        raise InputError("expected a positive number of worker processes", field="--workers")
+    spec = load_board(board)
+    stats = FolderStats()
+    dets = detect_folder(images_dir, spec, workers=workers, cache_dir=False if no_cache else cache_dir,
+                         progress=True, stats=stats)
+    con = Console()
+    if not quiet and dets:
+        t = Table(title=f"{images_dir} — {describe_board(spec)}", show_lines=False)
+        for col in ("image", "size", "corners", "status"):
+            t.add_column(col)
+        for d in dets:
+            size = f"{d.image_size[0]}x{d.image_size[1]}" if d.image_size != (0, 0) else "-"
+            t.add_row(d.image, size, str(d.count), "[green]ok[/green]" if d.ok else f"[red]{d.reason}[/red]")
+        con.print(t)
+    usable = [d for d in dets if d.ok]
+    con.print(f"{len(usable)}/{len(dets)} images usable; {stats.from_cache} from cache, {stats.computed} "
+              f"detected with {stats.workers} worker(s)")
+    reasons = summarize_reasons(dets)
+    if reasons:
+        con.print("failures: " + ", ".join(f"{k} x{v}" for k, v in reasons.items()))
+    if stats.others:
+        con.print(f"skipped {len(stats.others)} non-image file(s): " + ", ".join(stats.others[:6])
+                  + (" ..." if len(stats.others) > 6 else ""))
+    if output is not None:
+        write_detections(output, dets, spec, source=str(images_dir))
+        con.print(f"wrote {output}")
+    if overlays is not None:
+        import cv2
+
+        overlays.mkdir(parents=True, exist_ok=True)
+        for d in dets:
+            try:
+                img, _ = decode_image((Path(images_dir) / d.image).read_bytes())
+            except OSError:
+                img = None
+            if img is not None:
+                cv2.imwrite(str(overlays / (Path(d.image).stem + ".overlay.png")), draw_overlay(img, d))
+        con.print(f"overlays in {overlays}")
+    require_usable(dets, spec, images_dir)  # DetectionError (exit 2) only when nothing is usable
+    return 0
+
+
+@app.command("board")
+def board_cmd(
+    board: Path = typer.Argument(..., help="Board YAML."),
+    output: Path = typer.Option(Path("board.png"), "-o", "--output", help="Image to write (PNG)."),
+    dpi: float = typer.Option(300.0, "--dpi", help="Print resolution, dots per inch."),
+    margin_mm: float = typer.Option(10.0, "--margin-mm", help="White margin around the pattern, mm."),
+) -> int:
+    """Write a printable board image; its physical size is printed and stored in the PNG."""
+    from pipeline.board import load_board, write_board_image
+
+    spec = load_board(board)
+    info = write_board_image(output, spec, dpi=dpi, margin_m=margin_mm / 1000.0)
+    w, h = info["pattern_size_m"]
+    pw, ph = info["page_size_m"]
+    print(f"wrote {output}: {info['page_size_px'][0]}x{info['page_size_px'][1]} px at {info['dpi']:.1f} dpi")
+    print(f"{info['board']}")
+    print(f"pattern {w * 1e3:.1f} x {h * 1e3:.1f} mm, page {pw * 1e3:.1f} x {ph * 1e3:.1f} mm "
+          f"(print at 100 % scale, then measure a square and put the measured size in the board file)")
+    return 0
+
+
+@bench_app.command("detect")
+def bench_detect_cmd(
+    images_dir: Optional[Path] = typer.Argument(None, help="Images (default: doosan intrinsics photos "
+                                                           "if present, else a generated set)."),
+    board: Optional[Path] = typer.Option(None, "--board", "-b", help="Board YAML (with IMAGES_DIR)."),
+    repeats: int = typer.Option(3, "--repeats", "-r", help="Timed repetitions (medians are reported)."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Default-run processes."),
+) -> int:
+    """Detection speed, side by side: vs bare OpenCV, pool vs one thread, warm vs cold cache."""
+    from pipeline.detect_bench import format_bench, run_detect_bench
+    from pipeline.errors import InputError
+
+    if (images_dir is None) != (board is None):
+        raise InputError("give both IMAGES_DIR and --board, or neither (default image set)", field="--board")
+    if repeats < 1:
+        raise InputError("expected at least 1", field="--repeats")
+    res = run_detect_bench(images_dir, board, repeats=repeats, workers=workers)
+    print(format_bench(res))
+    return 0

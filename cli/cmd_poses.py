@@ -1,3 +1,38 @@
-"""Commands of this module are registered on `cli.app.app` at import."""
+"""`handeye poses FILE`: what a pose file holds as this tool reads it (form, count, assumptions)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
 
 from .app import app, bench_app  # noqa: F401
+
+
+@app.command("poses")
+def poses(
+    file: Path = typer.Argument(..., help="Pose file or folder of one-pose files."),
+    kind: str = typer.Option("robot", "--kind", help="robot (T_base_tcp) or camera (T_cam_board)."),
+    units: Optional[str] = typer.Option(None, "--units", help="m or mm (default: from magnitudes)."),
+    rotation: Optional[str] = typer.Option(
+        None, "--rotation", help="rotvec | quat-xyzw | quat-wxyz | euler-<order>-deg|rad | matrix."),
+    inverted: Optional[bool] = typer.Option(
+        None, "--inverted/--not-inverted", help="The file holds T_tcp_base (robot) / T_board_cam."),
+    time_column: Optional[str] = typer.Option(None, "--time-column", help="e.g. host_time."),
+    show: int = typer.Option(1, "--show", help="How many poses to print (4x4, metres)."),
+) -> None:
+    """Read a pose file and say what was read: format, count, units, rotation form, direction,
+    times, names, and what was assumed."""
+    import numpy as np
+
+    from pipeline import se3
+    from pipeline.poses_io import describe, read_poses
+
+    s = read_poses(file, kind=kind, units=units, rotation=rotation, inverted=inverted,
+                   time_column=time_column)
+    typer.echo(describe(s))
+    with np.printoptions(precision=6, suppress=True):
+        for i in range(min(max(show, 0), len(s))):
+            label = s.names[i] if s.names else str(i)
+            typer.echo(f"  {s.name}[{label}] = {se3.ur_pose_string_from_T(s.T[i])}")

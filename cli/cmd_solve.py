@@ -1,3 +1,137 @@
-"""Commands of this module are registered on `cli.app.app` at import."""
+"""`handeye solve`: hand-eye from pose pairs only (robot poses + camera/board poses, no images).
+
+Read both files, pair them, check which conventions make the data consistent, solve, write the
+result YAML and print a short summary.  Wiring only: every step is a pipeline function.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
 
 from .app import app, bench_app  # noqa: F401
+
+
+def _echo_err(msg: str) -> None:
+    typer.echo(msg, err=True)
+
+
+@app.command("solve")
+def solve(
+    robot_poses: Path = typer.Option(..., "--robot-poses", help="Robot pose file (T_base_tcp)."),
+    camera_poses: Optional[Path] = typer.Option(
+        None, "--camera-poses", help="Camera/board pose file (T_cam_board); may be omitted for a "
+                                     "file of [robot, camera] pairs."),
+    setup: Optional[str] = typer.Option(
+        None, "--setup", help="eye-in-hand | eye-to-hand (default: from the data, assuming the "
+                              "robot file holds T_base_tcp)."),
+    method: str = typer.Option("new-mean", "--method", help="Solver name, or 'all'."),
+    pair_by: Optional[str] = typer.Option(None, "--pair-by", help="index | name | time."),
+    units: Optional[str] = typer.Option(None, "--units", help="Robot file units: m | mm."),
+    rotation: Optional[str] = typer.Option(None, "--rotation", help="Robot file rotation form."),
+    inverted: Optional[bool] = typer.Option(None, "--inverted/--not-inverted",
+                                            help="The robot file holds T_tcp_base."),
+    time_column: Optional[str] = typer.Option(None, "--time-column", help="Robot time column."),
+    camera_units: Optional[str] = typer.Option(None, "--camera-units", help="m | mm."),
+    camera_rotation: Optional[str] = typer.Option(None, "--camera-rotation"),
+    camera_inverted: Optional[bool] = typer.Option(None, "--camera-inverted/--camera-not-inverted",
+                                                   help="The camera file holds T_board_cam."),
+    image_times: Optional[Path] = typer.Option(None, "--image-times",
+                                               help="Sidecar CSV image,host_time."),
+    offset_s: float = typer.Option(0.0, "--offset-s", help="t_robot = t_cam + offset_s."),
+    max_gap_s: Optional[float] = typer.Option(None, "--max-gap-s"),
+    check: bool = typer.Option(True, "--check/--no-check",
+                               help="Check the conventions against the data (default on)."),
+    output: Path = typer.Option(Path("handeye.yaml"), "-o", "--output", help="Result YAML."),
+) -> None:
+    """Solve the hand-eye transform from pose pairs and write RESULT.yaml."""
+    import numpy as np
+
+    from pipeline import se3
+    from pipeline.convention_check import check_series
+    from pipeline.errors import InputError
+    from pipeline.pairing import pair, read_image_times
+    from pipeline.poses_io import read_poses
+    from pipeline.result import sha256_file, write_result
+
+    if setup is not None and setup not in ("eye-in-hand", "eye-to-hand"):
+        raise InputError(f"expected --setup eye-in-hand or eye-to-hand, got '{setup}'",
+                         field="setup")
+    robot = read_poses(robot_poses, "robot", units=units, rotation=rotation, inverted=inverted,
+                       time_column=time_column)
+    cam_path = camera_poses if camera_poses is not None else robot_poses
+    if camera_poses is None and not robot.form["format"].endswith("-pairs"):
+        raise InputError("expected --camera-poses (the robot file holds no [robot, camera] pairs)",
+                         path=str(robot_poses), field="camera-poses")
+    camera = read_poses(cam_path, "camera", units=camera_units, rotation=camera_rotation,
+                        inverted=camera_inverted)
+    cam_t = times_src = None
+    if image_times is not None:
+        cam_t, times_src = read_image_times(image_times, camera.names)
+    p = pair(robot, camera, pair_by=pair_by, camera_t_s=cam_t, times_source=times_src,
+             offset_s=offset_s, max_gap_s=max_gap_s)
+    if len(p) < 3:
+        raise InputError(f"expected at least 3 robot/camera pairs after pairing, got {len(p)} "
+                         f"({p.source})", path=str(cam_path))
+    typer.echo(f"read {len(robot)} robot poses ({robot.form['format']}), {len(camera)} camera poses "
+               f"({camera.form['format']}); {len(p)} pairs by {p.by} ({p.source})")
+    for k, why in list(p.reasons.items())[:5]:
+        typer.echo(f"  dropped {k}: {why}")
+
+    explicit = {"units": units, "rotation": rotation, "inverted": inverted,
+                "camera_units": camera_units, "camera_rotation": camera_rotation,
+                "camera_inverted": camera_inverted, "setup": setup}
+    conventions = None
+    if check:
+        rep = check_series(robot, camera, p, setup=setup, explicit=explicit)
+        for w in rep.warnings:
+            _echo_err(f"handeye: {w}")
+        typer.echo(rep.describe())
+        for note in rep.notes:
+            typer.echo(f"  {note}")
+        T_base_tcp, T_cam_board, final_setup = rep.T_base_tcp, rep.T_cam_board, rep.setup
+        conventions = rep.summary()
+    else:
+        T_base_tcp, T_cam_board = p.T_base_tcp, p.T_cam_board
+        final_setup = setup or "eye-in-hand"
+
+    from pipeline.motions import solve_poses
+
+    sol = solve_poses(T_base_tcp, T_cam_board, setup=final_setup, method=method, others=True)
+
+    inputs = {"robot_poses": {"path": str(robot_poses), "form": robot.form},
+              "camera_poses": {"path": str(cam_path), "form": camera.form}}
+    for key, path in (("robot_poses", robot_poses), ("camera_poses", cam_path)):
+        if Path(path).is_file():
+            inputs[key]["sha256"] = sha256_file(path)
+    samples = {"used": len(p), "dropped": [{"sample": str(k), "reason": v}
+                                           for k, v in p.reasons.items()]}
+    ctx = dict(inputs=inputs, samples=samples, pairing=p.summary(),
+               time_offset_s=p.offset_s if p.by == "time" else None)
+    if conventions is not None:
+        ctx["conventions"] = conventions
+    written = write_result(output, sol, **ctx)
+
+    X = np.asarray(sol.X, dtype=float)
+    typer.echo(f"{sol.name} ({final_setup}, method {sol.method}):")
+    with np.printoptions(precision=6, suppress=True):
+        for row in X:
+            typer.echo("  " + "  ".join(f"{v: .6f}" for v in row))
+    t_mm = 1000.0 * X[:3, 3]
+    typer.echo(f"  translation_mm = [{t_mm[0]:.2f}, {t_mm[1]:.2f}, {t_mm[2]:.2f}]; "
+               f"ur_pose = {se3.ur_pose_string_from_T(X)}")
+    rr = np.asarray([] if sol.residual_rot_deg is None else sol.residual_rot_deg, float)
+    rt = np.asarray([] if sol.residual_trans_mm is None else sol.residual_trans_mm, float)
+    if np.size(rr):
+        typer.echo(f"  AX=XB residuals: rotation median {np.median(rr):.3f} deg, translation "
+                   f"median {np.median(rt):.2f} mm over {np.size(rr)} motions")
+    dists = getattr(sol, "distances", None) or {}
+    spread = [(m, d) for m, d in dists.items() if d and "rotation_deg" in d]
+    if spread:
+        worst_r = max(spread, key=lambda md: md[1]["rotation_deg"])
+        worst_t = max(spread, key=lambda md: md[1]["translation_mm"])
+        typer.echo(f"  solver spread ({len(spread)} others): up to {worst_r[1]['rotation_deg']:.3f} "
+                   f"deg ({worst_r[0]}), {worst_t[1]['translation_mm']:.2f} mm ({worst_t[0]})")
+    typer.echo(f"wrote {written}")

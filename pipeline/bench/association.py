@@ -1,0 +1,479 @@
+"""`handeye bench association`: what happens to each solver when the pairing of A and B is wrong.
+
+Three perturbations of the paper's data (pipeline.bench.data), each from the same base data set per
+trial so the levels compare like with like:
+  shuffle  a share p of the B_i are permuted among themselves (0 .. 100 %);
+  shift    the B sequence is shifted by k samples: A_i is paired with B_{i+k} (both ends trimmed);
+           the data here are an AR(1) sequence (`shift_rho`) so a shift is a gradual, not total,
+           loss of pairing, as in a stream sampled densely in time;
+  drop     each side independently loses a random share d of its samples; the survivors are paired
+           by position (what a solver fed two lists does); correspondence-free solvers get the two
+           sets as they are.
+The correspondence-free methods (new mean, Batch) never use the order of B; the pairwise ones
+(Kronecker, OpenCV's) need it. "Breakdown" is the first level at which a method's median error
+exceeds `ok_rot_deg` or `ok_trans_mm`.
+
+A fourth section runs simulated asynchronous robot/camera streams (pipeline.streams when present,
+else pipeline.bench.data.make_async_streams) through `pipeline.timesync.estimate_offset` and reports
+the offset error (ms) and the hand-eye error of its X against the same data paired with the true
+offset (`pipeline.timesync.solve_at_offset`): the acceptance of issue 4 (median offset error <= 1 ms,
+hand-eye within 1.2x). When pipeline.timesync is missing the section is left out with a note.
+
+Units: rotation deg, translation mm, time ms, offsets ms in tables (s in configs).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from . import (SolveFn, Table, Written, available_methods, call_solver, default_solver, errors_of,
+               fmt, is_correspondence_free, nanmedian, pyplot, save_figure, write_csv)
+from .data import PaperDataConfig, StreamConfig, make_async_streams, make_paper_data, trial_rng
+
+PERTURBATIONS = ("shuffle", "shift", "drop")
+CSV_COLUMNS = ("perturbation", "level", "trial", "method", "correspondence_free", "n_A", "n_B",
+               "rotation_deg", "translation_mm", "time_ms", "status")
+ASYNC_COLUMNS = ("robot_hz", "camera_hz", "offset_true_ms", "jitter_ms", "drop_fraction", "trial",
+                 "n_robot", "n_cam", "offset_est_ms", "offset_err_ms", "coarse_offset_ms", "ci_low_ms",
+                 "ci_high_ms", "rotation_deg", "translation_mm", "rotation_deg_true_offset",
+                 "translation_mm_true_offset", "time_ms", "status")
+NO_TIMESYNC_NOTE = "time-offset section: pipeline.timesync not available"
+
+
+def _default_methods() -> tuple[str, ...]:
+    have = set(available_methods())
+    # OpenCV's methods are left out by default: on chained poses they take seconds per solve at
+    # n = 1000 (O(n^2) pairs); add them with methods=... / --methods.
+    want = ("new-mean:second-order", "batch", "kronecker", "kronecker-2step")
+    return tuple(m for m in want if m.split(":")[0] in have)
+
+
+@dataclass(frozen=True)
+class AsyncConfig:
+    """The asynchronous-stream section (issue 4's acceptance). Defaults in brackets.
+
+    robot_hz      robot log rates [(125, 500)]
+    camera_hz     camera rates [(10, 30, 60)]
+    offsets_s     true offsets t_robot = t_cam + offset [(0, 0.05, 0.1, 0.2)]
+    jitters_s     camera stamp jitter std [(0.002, 0.005)]
+    drop_fraction camera frames dropped [0.10]
+    duration_s    length of each recording [12 s]
+    trials        recordings per combination [1]
+    search_s      offset search window given to estimate_offset [(-0.5, 0.5)]
+    max_offset_err_ms, max_ratio   the acceptance bounds checked [1.0 ms, 1.2]
+    """
+
+    robot_hz: tuple[float, ...] = (125.0, 500.0)
+    camera_hz: tuple[float, ...] = (10.0, 30.0, 60.0)
+    offsets_s: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2)
+    jitters_s: tuple[float, ...] = (0.002, 0.005)
+    drop_fraction: float = 0.10
+    duration_s: float = 12.0
+    trials: int = 1
+    search_s: tuple[float, float] = (-0.5, 0.5)
+    max_offset_err_ms: float = 1.0
+    max_ratio: float = 1.2
+
+    def combos(self):
+        for rh in self.robot_hz:
+            for ch in self.camera_hz:
+                for off in self.offsets_s:
+                    for jit in self.jitters_s:
+                        yield rh, ch, off, jit
+
+
+@dataclass(frozen=True)
+class AssociationConfig:
+    """Settings of the association benchmark. Defaults in brackets.
+
+    data              base data set [PaperDataConfig(): 1000 samples, normal]
+    shuffle_levels    shares of B permuted [0, 10, 25, 50, 75, 100 %]
+    shift_levels      shifts in samples [0, 1, 2, 5, 10, 20, 50]
+    shift_rho         AR(1) correlation of the shift data set [0.9]
+    drop_levels       share dropped from each side independently [0, 1, 5, 10, 20, 50 %]
+    trials            independent base data sets [5]
+    seed              base seed [0]
+    methods           solver labels [new mean, batch, kronecker, kronecker-2step]
+    ok_rot_deg, ok_trans_mm   "still working" bounds for the breakdown summary [1 deg, 10 mm]
+    run_async         run the asynchronous-stream section [True]
+    async_cfg         its settings
+    """
+
+    data: PaperDataConfig = field(default_factory=PaperDataConfig)
+    shuffle_levels: tuple[float, ...] = (0.0, 0.1, 0.25, 0.5, 0.75, 1.0)
+    shift_levels: tuple[int, ...] = (0, 1, 2, 5, 10, 20, 50)
+    shift_rho: float = 0.9
+    drop_levels: tuple[float, ...] = (0.0, 0.01, 0.05, 0.1, 0.2, 0.5)
+    trials: int = 5
+    seed: int = 0
+    methods: tuple[str, ...] = field(default_factory=_default_methods)
+    ok_rot_deg: float = 1.0
+    ok_trans_mm: float = 10.0
+    run_async: bool = True
+    async_cfg: AsyncConfig = field(default_factory=AsyncConfig)
+
+    def __post_init__(self):
+        if self.trials < 1:
+            raise ValueError(f"trials must be >= 1, got {self.trials}")
+        if not all(0 <= p <= 1 for p in self.shuffle_levels + self.drop_levels):
+            raise ValueError("shuffle and drop levels are shares in [0, 1]")
+        if any(k < 0 or k >= self.data.n_samples - 3 for k in self.shift_levels):
+            raise ValueError(f"shift levels must be in [0, n_samples - 3), got {self.shift_levels}")
+        if max(self.drop_levels, default=0) > 0.9:
+            raise ValueError("drop levels above 90 % leave too few samples")
+        if not self.methods:
+            raise ValueError("no methods to run")
+
+    @staticmethod
+    def quick(**kw) -> "AssociationConfig":
+        """A run of a few seconds."""
+        base = dict(data=PaperDataConfig(n_samples=200), shuffle_levels=(0.0, 0.5, 1.0),
+                    shift_levels=(0, 1, 10), drop_levels=(0.0, 0.1), trials=2,
+                    async_cfg=AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,),
+                                          offsets_s=(0.0, 0.1), jitters_s=(0.002,)))
+        base.update(kw)
+        return AssociationConfig(**base)
+
+
+@dataclass(frozen=True)
+class AssociationResult:
+    config: AssociationConfig
+    rows: tuple[dict, ...]
+    async_rows: tuple[dict, ...] | None    # None: the section did not run (see notes)
+    notes: tuple[str, ...] = ()
+
+    def median(self, perturbation: str, level: float, method: str, key: str) -> float:
+        return nanmedian(r[key] for r in self.rows if r["perturbation"] == perturbation
+                         and math.isclose(r["level"], level) and r["method"] == method)
+
+    def failed(self, perturbation: str, level: float, method: str) -> int:
+        return sum(1 for r in self.rows if r["perturbation"] == perturbation
+                   and math.isclose(r["level"], level) and r["method"] == method
+                   and r["status"] != "ok")
+
+    def levels(self, perturbation: str) -> tuple:
+        c = self.config
+        return {"shuffle": c.shuffle_levels, "shift": c.shift_levels,
+                "drop": c.drop_levels}[perturbation]
+
+    def breakdown(self, perturbation: str, method: str):
+        """First level whose median error is out of bounds (or all failed); None if never."""
+        c = self.config
+        for lv in self.levels(perturbation):
+            rot = self.median(perturbation, lv, method, "rotation_deg")
+            tra = self.median(perturbation, lv, method, "translation_mm")
+            if not (rot <= c.ok_rot_deg and tra <= c.ok_trans_mm):
+                return lv
+        return None
+
+    def async_summary(self) -> dict | None:
+        if self.async_rows is None:
+            return None
+        rs = [r for r in self.async_rows if r["status"] == "ok"]
+        err = np.abs([r["offset_err_ms"] for r in rs])
+        rot = nanmedian(r["rotation_deg"] for r in rs)
+        tra = nanmedian(r["translation_mm"] for r in rs)
+        rot0 = nanmedian(r["rotation_deg_true_offset"] for r in rs)
+        tra0 = nanmedian(r["translation_mm_true_offset"] for r in rs)
+        return dict(runs=len(self.async_rows), failed=len(self.async_rows) - len(rs),
+                    offset_err_median_ms=float(np.median(err)) if len(rs) else math.nan,
+                    offset_err_p90_ms=float(np.percentile(err, 90)) if len(rs) else math.nan,
+                    offset_err_max_ms=float(np.max(err)) if len(rs) else math.nan,
+                    rotation_deg=rot, translation_mm=tra, rotation_deg_true_offset=rot0,
+                    translation_mm_true_offset=tra0,
+                    rot_ratio=rot / rot0 if rot0 > 0 else math.nan,
+                    trans_ratio=tra / tra0 if tra0 > 0 else math.nan)
+
+
+# ---------------------------------------------------------------------------- perturbations
+
+def shuffle_B(B: np.ndarray, share: float, rng: np.random.Generator) -> np.ndarray:
+    """Permute a random share of the B_i among themselves (the rest keep their partner)."""
+    n = len(B)
+    k = int(round(share * n))
+    out = B.copy()
+    if k >= 2:
+        idx = rng.choice(n, size=k, replace=False)
+        out[idx] = B[rng.permutation(idx)]
+    return out
+
+
+def shift_pairs(A: np.ndarray, B: np.ndarray, k: int):
+    """A_i paired with B_{i+k}: (A[:n-k], B[k:])."""
+    n = len(A)
+    return A[:n - k], B[k:]
+
+
+def drop_each(A: np.ndarray, B: np.ndarray, share: float, rng: np.random.Generator):
+    """Each side independently keeps a random subset (order preserved) of n - round(share n)."""
+    n = len(A)
+    keep = n - int(round(share * n))
+    ia = np.sort(rng.choice(n, size=keep, replace=False))
+    ib = np.sort(rng.choice(n, size=keep, replace=False))
+    return A[ia], B[ib]
+
+
+def run_association(cfg: AssociationConfig = AssociationConfig(), solve: SolveFn | None = None,
+                    progress=None) -> AssociationResult:
+    solve = solve or default_solver()
+    warm = make_paper_data(replace(cfg.data, n_samples=min(50, cfg.data.n_samples)),
+                           trial_rng(cfg.seed, 99, 99))
+    for m in cfg.methods:
+        call_solver(solve, m, warm.A, warm.B)
+    rows = []
+
+    def run(pert, level, trial, A, B, X):
+        for m in cfg.methods:
+            Xe, ms, status = call_solver(solve, m, A, B)
+            rot, tra = errors_of(X, Xe)
+            rows.append(dict(perturbation=pert, level=float(level), trial=trial, method=m,
+                             correspondence_free=is_correspondence_free(m), n_A=len(A), n_B=len(B),
+                             rotation_deg=rot, translation_mm=tra, time_ms=ms, status=status))
+
+    total = 3 * cfg.trials
+    for trial in range(cfg.trials):
+        d = make_paper_data(cfg.data, trial_rng(cfg.seed, 10, trial))
+        for i, p in enumerate(cfg.shuffle_levels):
+            run("shuffle", p, trial, d.A, shuffle_B(d.B, p, trial_rng(cfg.seed, 11, trial, i)), d.X)
+        if progress:
+            progress(3 * trial + 1, total)
+        ds = make_paper_data(replace(cfg.data, sequence_rho=cfg.shift_rho),
+                             trial_rng(cfg.seed, 12, trial))
+        for k in cfg.shift_levels:
+            A, B = shift_pairs(ds.A, ds.B, int(k))
+            run("shift", k, trial, A, B, ds.X)
+        if progress:
+            progress(3 * trial + 2, total)
+        for i, q in enumerate(cfg.drop_levels):
+            A, B = drop_each(d.A, d.B, q, trial_rng(cfg.seed, 13, trial, i))
+            run("drop", q, trial, A, B, d.X)
+        if progress:
+            progress(3 * trial + 3, total)
+
+    notes = []
+    async_rows = None
+    if not cfg.run_async:
+        notes.append("time-offset section: not run (run_async=False / --no-async)")
+    else:
+        async_rows, note = run_async(cfg.async_cfg, cfg.seed)
+        if note:
+            notes.append(note)
+    return AssociationResult(config=cfg, rows=tuple(rows), async_rows=async_rows,
+                             notes=tuple(notes))
+
+
+# ---------------------------------------------------------------------- asynchronous streams
+
+def _simulate(rh, ch, off, jit, acfg: AsyncConfig, seed: int):
+    """(robot_T, robot_t, cam_T, cam_t, X, source) from pipeline.streams, else our own model."""
+    try:
+        from pipeline.streams import simulate_streams
+    except ImportError:
+        s = make_async_streams(StreamConfig(robot_hz=rh, camera_hz=ch, offset_s=off, jitter_s=jit,
+                                            drop_fraction=acfg.drop_fraction,
+                                            duration_s=acfg.duration_s),
+                               np.random.default_rng(seed))
+        keep = np.r_[True, np.diff(s.t_cam_s) > 0]
+        return (s.T_base_tcp, s.t_robot_s, s.T_cam_board[keep], s.t_cam_s[keep], s.X,
+                "pipeline.bench.data")
+    s = simulate_streams(seed, robot_hz=rh, cam_hz=ch, offset_s=off, jitter_s=jit,
+                         drop_fraction=acfg.drop_fraction, duration_s=acfg.duration_s)
+    return s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s, s.X, "pipeline.streams"
+
+
+def run_async(acfg: AsyncConfig, seed: int = 0):
+    """Rows of the asynchronous-stream section, or (None, note) when pipeline.timesync is absent."""
+    import time
+
+    try:
+        from pipeline.timesync import estimate_offset, solve_at_offset
+    except ImportError:
+        return None, NO_TIMESYNC_NOTE
+    from pipeline.errors import HandEyeError
+
+    rows = []
+    source = None
+    for ci, (rh, ch, off, jit) in enumerate(acfg.combos()):
+        for trial in range(acfg.trials):
+            s_seed = int(np.random.SeedSequence([seed, 20, ci, trial]).generate_state(1)[0])
+            robot_T, robot_t, cam_T, cam_t, X, source = _simulate(rh, ch, off, jit, acfg, s_seed)
+            row = dict(robot_hz=rh, camera_hz=ch, offset_true_ms=1e3 * off, jitter_ms=1e3 * jit,
+                       drop_fraction=acfg.drop_fraction, trial=trial, n_robot=len(robot_t),
+                       n_cam=len(cam_t), status="ok")
+            try:
+                X0, _ = solve_at_offset(robot_T, robot_t, cam_T, cam_t, off)
+                r0, t0 = errors_of(X, X0)
+            except HandEyeError as exc:
+                r0 = t0 = math.nan
+                row["status"] = f"true-offset solve refused: {exc}"
+            t_start = time.perf_counter()
+            try:
+                est = estimate_offset(robot_T, robot_t, cam_T, cam_t, search_s=acfg.search_s,
+                                      seed=s_seed % (2 ** 31))
+            except HandEyeError as exc:
+                est = None
+                row["status"] = f"refused: {exc}"
+            ms = (time.perf_counter() - t_start) * 1e3
+            if est is not None:
+                rot, tra = errors_of(X, est.X)
+                row.update(offset_est_ms=1e3 * est.offset_s,
+                           offset_err_ms=1e3 * (est.offset_s - off),
+                           coarse_offset_ms=1e3 * est.coarse_offset_s,
+                           ci_low_ms=1e3 * est.ci_s[0], ci_high_ms=1e3 * est.ci_s[1],
+                           rotation_deg=rot, translation_mm=tra)
+            else:
+                row.update(offset_est_ms=math.nan, offset_err_ms=math.nan,
+                           coarse_offset_ms=math.nan, ci_low_ms=math.nan, ci_high_ms=math.nan,
+                           rotation_deg=math.nan, translation_mm=math.nan)
+            row.update(rotation_deg_true_offset=r0, translation_mm_true_offset=t0, time_ms=ms)
+            rows.append(row)
+    note = f"streams simulated by {source}" if source else None
+    return rows, note
+
+
+# ------------------------------------------------------------------------------------ report
+
+def association_tables(res: AssociationResult) -> list[Table]:
+    cfg = res.config
+    tables = []
+    titles = {
+        "shuffle": "shuffled pairs: share of B permuted",
+        "shift": f"B sequence shifted by k samples (AR(1) rho {cfg.shift_rho:g} data)",
+        "drop": "samples dropped from each side independently, survivors paired by position",
+    }
+    for pert in PERTURBATIONS:
+        rows = []
+        for lv in res.levels(pert):
+            cells = []
+            for m in cfg.methods:
+                c = (f"{fmt(res.median(pert, lv, m, 'rotation_deg'))} / "
+                     f"{fmt(res.median(pert, lv, m, 'translation_mm'))}")
+                f = res.failed(pert, lv, m)
+                cells.append(c + (f" ({f} refused)" if f else ""))
+            label = f"{100 * lv:g}%" if pert != "shift" else f"k={int(lv)}"
+            rows.append((label, *cells))
+        tables.append(Table(title=titles[pert] + " - median rotation deg / translation mm over "
+                            f"{cfg.trials} trials", headers=("level", *cfg.methods),
+                            rows=tuple(rows)))
+    # breakdown summary
+    brows = []
+    for m in cfg.methods:
+        cells = []
+        for pert in PERTURBATIONS:
+            b = res.breakdown(pert, m)
+            if b is None:
+                cells.append("never (all levels ok)")
+            else:
+                cells.append(f"k={int(b)}" if pert == "shift" else f"{100 * b:g}%")
+        brows.append((m, "yes" if is_correspondence_free(m) else "no", *cells))
+    tables.append(Table(
+        title=f"breakdown: first level with median error > {fmt(cfg.ok_rot_deg)} deg or "
+              f"> {fmt(cfg.ok_trans_mm)} mm",
+        headers=("method", "corr.-free", *PERTURBATIONS), rows=tuple(brows),
+        notes=("data: " + cfg.data.describe(),)))
+
+    if res.async_rows is None:
+        tables.append(Table(title="asynchronous streams (pipeline.timesync.estimate_offset)",
+                            headers=("section",), rows=(), notes=res.notes))
+        return tables
+    a = cfg.async_cfg
+    rows = []
+    groups: dict[tuple, list[dict]] = {}
+    for r in res.async_rows:
+        groups.setdefault((r["robot_hz"], r["camera_hz"], r["jitter_ms"]), []).append(r)
+    for (rh, ch, jit), rs in groups.items():
+        ok = [r for r in rs if r["status"] == "ok"]
+        err = [abs(r["offset_err_ms"]) for r in ok]
+        rows.append((f"{rh:g}", f"{ch:g}", f"{jit:g}", f"{len(ok)}/{len(rs)}",
+                     fmt(nanmedian(err)), fmt(max(err) if err else math.nan),
+                     f"{fmt(nanmedian(r['rotation_deg'] for r in ok))} / "
+                     f"{fmt(nanmedian(r['translation_mm'] for r in ok))}",
+                     f"{fmt(nanmedian(r['rotation_deg_true_offset'] for r in ok))} / "
+                     f"{fmt(nanmedian(r['translation_mm_true_offset'] for r in ok))}"))
+    s = res.async_summary()
+    verdict_off = "PASS" if s["offset_err_median_ms"] <= a.max_offset_err_ms else "FAIL"
+    ratio = max(s["rot_ratio"], s["trans_ratio"])
+    verdict_he = "PASS" if ratio <= a.max_ratio else "FAIL"
+    rows.append(("all", "", "", f"{s['runs'] - s['failed']}/{s['runs']}",
+                 fmt(s["offset_err_median_ms"]), fmt(s["offset_err_max_ms"]),
+                 f"{fmt(s['rotation_deg'])} / {fmt(s['translation_mm'])}",
+                 f"{fmt(s['rotation_deg_true_offset'])} / {fmt(s['translation_mm_true_offset'])}"))
+    notes = list(res.notes) + [
+        f"offsets {', '.join(f'{1e3 * o:g}' for o in a.offsets_s)} ms, {100 * a.drop_fraction:g}% "
+        f"frames dropped, {a.duration_s:g} s recordings, {a.trials} per combination; "
+        "hand-eye error at the estimate vs the same data paired with the true offset",
+        f"{verdict_off}: median offset error {fmt(s['offset_err_median_ms'])} ms "
+        f"(target <= {fmt(a.max_offset_err_ms)} ms; 90th pct {fmt(s['offset_err_p90_ms'])} ms)",
+        f"{verdict_he}: hand-eye error vs true offset {fmt(s['rot_ratio'])}x rotation, "
+        f"{fmt(s['trans_ratio'])}x translation (ratio of medians; target <= {fmt(a.max_ratio)}x)",
+    ]
+    tables.append(Table(
+        title="asynchronous streams: pipeline.timesync.estimate_offset",
+        headers=("robot Hz", "camera Hz", "jitter ms", "ok", "|offset err| med ms",
+                 "max ms", "hand-eye deg / mm", "at true offset"),
+        rows=tuple(rows), notes=tuple(notes)))
+    return tables
+
+
+def plot_association(res: AssociationResult):
+    plt = pyplot()
+    cfg = res.config
+    fig, axes = plt.subplots(3, 2, figsize=(12, 12), layout="constrained")
+    for i, pert in enumerate(PERTURBATIONS):
+        lv = res.levels(pert)
+        x = [float(v) if pert == "shift" else 100 * v for v in lv]
+        for j, (key, label) in enumerate((("rotation_deg", "rotation error (deg)"),
+                                          ("translation_mm", "translation error (mm)"))):
+            ax = axes[i, j]
+            for m in cfg.methods:
+                y = [res.median(pert, v, m, key) for v in lv]
+                ax.plot(x, y, marker="o", ms=3, label=m,
+                        ls="-" if is_correspondence_free(m) else "--")
+            ax.set_yscale("log")
+            ax.set_xlabel("shift (samples)" if pert == "shift" else f"{pert} (%)")
+            ax.set_ylabel(label)
+            ax.set_title(pert)
+            ax.grid(True, which="both", alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("association: solid = correspondence-free, dashed = pairwise")
+    return fig
+
+
+def plot_async(res: AssociationResult):
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), layout="constrained")
+    rs = [r for r in res.async_rows if r["status"] == "ok"]
+    for ch in sorted({r["camera_hz"] for r in rs}):
+        sub = [r for r in rs if r["camera_hz"] == ch]
+        axes[0].scatter([r["offset_true_ms"] for r in sub], [r["offset_err_ms"] for r in sub],
+                        s=14, label=f"camera {ch:g} Hz")
+        axes[1].scatter([r["translation_mm_true_offset"] for r in sub],
+                        [r["translation_mm"] for r in sub], s=14, label=f"camera {ch:g} Hz")
+    axes[0].axhline(0, color="k", lw=0.5)
+    axes[0].set_xlabel("true offset (ms)")
+    axes[0].set_ylabel("offset error (ms)")
+    axes[0].legend(fontsize=8)
+    lim = [0, max([r["translation_mm"] for r in rs] + [r["translation_mm_true_offset"] for r in rs]
+                  + [1e-3])]
+    axes[1].plot(lim, lim, "k-", lw=0.5)
+    axes[1].plot(lim, [1.2 * v for v in lim], "k:", lw=0.5)
+    axes[1].set_xlabel("translation error at the true offset (mm)")
+    axes[1].set_ylabel("translation error at the estimate (mm)")
+    fig.suptitle("asynchronous streams: pipeline.timesync.estimate_offset")
+    return fig
+
+
+def write_association(res: AssociationResult, out_dir) -> Written:
+    from pathlib import Path
+
+    out = Path(out_dir)
+    csvs = [write_csv(out / "association.csv", res.rows, CSV_COLUMNS)]
+    pngs = [save_figure(plot_association(res), out / "association.png")]
+    if res.async_rows is not None:
+        csvs.append(write_csv(out / "association_async.csv", res.async_rows, ASYNC_COLUMNS))
+        if any(r["status"] == "ok" for r in res.async_rows):
+            pngs.append(save_figure(plot_async(res), out / "association_async.png"))
+    return Written(csv=tuple(csvs), png=tuple(pngs))

@@ -1,0 +1,284 @@
+"""`handeye bench speed`: time per solve vs the number of motions, for every method, in one run.
+
+Wall time by `time.perf_counter`, median of `repeats` timed calls after `warmup` untimed ones, on the
+paper's data (pipeline.bench.data, normal). Slow methods can be capped at a smaller n (the cap is
+printed; OpenCV's methods by default, as they build absolute poses per motion). Ratios are measured
+side by side in the same process, so a loaded machine slows both sides alike.
+
+Targets (issue 2), checked and printed PASS/FAIL with the measured figure:
+  new-mean solve of 100,000 motions within 150 ms;
+  at 10,000 motions the new-mean solve at least 5x faster than the converged Batch solve;
+  `new_mean` alone on 100,000 poses within 20 ms.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import (SolveFn, Table, Written, available_methods, call_solver, default_solver, fmt,
+               pyplot, save_figure, write_csv)
+from .data import PaperDataConfig, make_paper_data, trial_rng
+
+OPENCV_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
+CSV_COLUMNS = ("kind", "method", "n", "repeat", "time_ms", "status")
+SUMMARY_COLUMNS = ("kind", "method", "n", "repeats", "time_ms_median", "time_ms_min", "status")
+TARGET_COLUMNS = ("target", "measured", "limit", "unit", "passed")
+
+
+def _default_methods() -> tuple[str, ...]:
+    out = []
+    for m in available_methods():
+        if m == "new-mean":
+            out += ["new-mean:second-order", "new-mean:first-order", "new-mean:exact-log"]
+        else:
+            out.append(m)
+    return tuple(out)
+
+
+def _default_caps() -> dict:
+    # OpenCV's methods get poses chained from the motions and form all O(n^2) pairs of them:
+    # seconds at n = 1000 (pipeline.solve refuses more than OPENCV_MAX_MOTIONS).
+    return {m: 100 for m in OPENCV_METHODS}
+
+
+@dataclass(frozen=True)
+class SpeedConfig:
+    """Settings of the speed benchmark. Defaults in brackets.
+
+    ns             motion counts [(100, 1000, 10000, 100000)]
+    methods        solver labels [every method of pipeline.solve.METHODS, the new mean in its 3
+                   variants]
+    caps           {method: largest n run} [OpenCV's five methods: 100]
+    repeats        timed calls per (method, n), the median is reported [5]
+    warmup         untimed calls first [1]
+    budget_s       stop repeating a (method, n) once its timed calls took this long (>= 1 call) [5 s]
+    seed           data seed [0]
+    target_repeats timed calls for each target check [7]
+    """
+
+    ns: tuple[int, ...] = (100, 1_000, 10_000, 100_000)
+    methods: tuple[str, ...] = field(default_factory=_default_methods)
+    caps: dict = field(default_factory=_default_caps)
+    repeats: int = 5
+    warmup: int = 1
+    budget_s: float = 5.0
+    seed: int = 0
+    target_repeats: int = 7
+
+    def __post_init__(self):
+        if not self.ns or min(self.ns) < 3:
+            raise ValueError(f"ns must be motion counts >= 3, got {self.ns}")
+        if self.repeats < 1 or self.target_repeats < 1:
+            raise ValueError("repeats must be >= 1")
+
+    @staticmethod
+    def quick(**kw) -> "SpeedConfig":
+        """Seconds: up to 10,000 motions, 2 repeats; the targets still measured at their n."""
+        base = dict(ns=(100, 1_000, 10_000), repeats=2, target_repeats=3, budget_s=1.0,
+                    caps={**_default_caps(), "batch": 10_000})
+        base.update(kw)
+        return SpeedConfig(**base)
+
+
+@dataclass(frozen=True)
+class SpeedResult:
+    config: SpeedConfig
+    rows: tuple[dict, ...]          # raw: one per timed call (or one per skipped/refused cell)
+    targets: tuple[dict, ...]
+
+    def summary(self) -> list[dict]:
+        out = {}
+        for r in self.rows:
+            key = (r["kind"], r["method"], r["n"])
+            out.setdefault(key, []).append(r)
+        res = []
+        for (kind, m, n), rs in out.items():
+            t = [r["time_ms"] for r in rs if r["status"] == "ok"]
+            res.append(dict(kind=kind, method=m, n=n, repeats=len(t),
+                            time_ms_median=float(np.median(t)) if t else math.nan,
+                            time_ms_min=float(np.min(t)) if t else math.nan,
+                            status="ok" if t else rs[0]["status"]))
+        return res
+
+    def median(self, method: str, n: int, kind: str = "solve") -> float:
+        for s in self.summary():
+            if s["kind"] == kind and s["method"] == method and s["n"] == n:
+                return s["time_ms_median"]
+        return math.nan
+
+
+def _time_solver(solve, label, A, B, repeats, warmup, budget_s):
+    """Timed calls of one solver: list of (time_ms, status)."""
+    for _ in range(warmup):
+        X, _, status = call_solver(solve, label, A, B)
+        if status != "ok":
+            return [(math.nan, status)]
+    out, spent = [], 0.0
+    for _ in range(repeats):
+        _, ms, status = call_solver(solve, label, A, B)
+        if status != "ok":
+            return [(math.nan, status)]
+        out.append((ms, "ok"))
+        spent += ms / 1e3
+        if spent >= budget_s:
+            break
+    return out
+
+
+def _time_fn(fn, repeats, warmup):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return ts
+
+
+def _data(n: int, seed: int):
+    return make_paper_data(PaperDataConfig(n_samples=n), trial_rng(seed, 30, n))
+
+
+def run_speed(cfg: SpeedConfig = SpeedConfig(), solve: SolveFn | None = None,
+              means: dict | None = None, progress=None) -> SpeedResult:
+    """`means`: {"new_mean": fn(T, variant=...), "batch_mean": fn(T)}; default pipeline.solve's."""
+    solve = solve or default_solver()
+    if means is None:
+        from pipeline.solve import batch_mean, new_mean
+        means = {"new_mean": new_mean, "batch_mean": batch_mean}
+    rows = []
+    for i, n in enumerate(cfg.ns):
+        d = _data(n, cfg.seed)
+        for m in cfg.methods:
+            cap = cfg.caps.get(m, cfg.caps.get(m.split(":")[0]))
+            if cap is not None and n > cap:
+                rows.append(dict(kind="solve", method=m, n=n, repeat=0, time_ms=math.nan,
+                                 status=f"capped at n={cap}"))
+                continue
+            for k, (ms, status) in enumerate(_time_solver(solve, m, d.A, d.B, cfg.repeats,
+                                                          cfg.warmup, cfg.budget_s)):
+                rows.append(dict(kind="solve", method=m, n=n, repeat=k, time_ms=ms, status=status))
+        # The means alone, on the n camera motions as poses.
+        for v in ("second-order", "first-order", "exact-log"):
+            for k, ms in enumerate(_time_fn(lambda: means["new_mean"](d.B, variant=v),
+                                            cfg.repeats, cfg.warmup)):
+                rows.append(dict(kind="mean", method=f"new_mean:{v}", n=n, repeat=k, time_ms=ms,
+                                 status="ok"))
+        cap = cfg.caps.get("batch")
+        if cap is None or n <= cap:
+            for k, ms in enumerate(_time_fn(lambda: means["batch_mean"](d.B),
+                                            min(cfg.repeats, 3), cfg.warmup)):
+                rows.append(dict(kind="mean", method="batch_mean", n=n, repeat=k, time_ms=ms,
+                                 status="ok"))
+        if progress:
+            progress(i + 1, len(cfg.ns) + 1)
+    targets = check_targets(cfg, solve, means)
+    if progress:
+        progress(len(cfg.ns) + 1, len(cfg.ns) + 1)
+    return SpeedResult(config=cfg, rows=tuple(rows), targets=tuple(targets))
+
+
+def check_targets(cfg: SpeedConfig, solve: SolveFn, means: dict) -> list[dict]:
+    """The three targets, each measured on its own data in this run."""
+    reps, out = cfg.target_repeats, []
+    d100k = _data(100_000, cfg.seed)
+    t = _time_solver(solve, "new-mean:second-order", d100k.A, d100k.B, reps, 1, 1e9)
+    ms = float(np.median([x for x, _ in t]))
+    out.append(dict(target="new-mean solve, 100,000 motions", measured=ms, limit=150.0,
+                    unit="ms", passed=bool(ms <= 150.0)))
+    d10k = _data(10_000, cfg.seed)
+    # Interleaved calls, so a load change on the shared machine hits both sides of the ratio.
+    tn, tb = [], []
+    for k in range(reps + 1):
+        a = call_solver(solve, "new-mean:second-order", d10k.A, d10k.B)[1]
+        b = call_solver(solve, "batch", d10k.A, d10k.B)[1]
+        if k:                                  # the first round is the warm-up
+            tn.append(a)
+            tb.append(b)
+    ratio = float(np.median(tb) / np.median(tn))
+    out.append(dict(target="batch / new-mean solve time, 10,000 motions", measured=ratio,
+                    limit=5.0, unit="x (at least)", passed=bool(ratio >= 5.0)))
+    tm = _time_fn(lambda: means["new_mean"](d100k.B, variant="second-order"), reps, 1)
+    ms = float(np.median(tm))
+    out.append(dict(target="new_mean alone, 100,000 poses", measured=ms, limit=20.0, unit="ms",
+                    passed=bool(ms <= 20.0)))
+    return out
+
+
+def speed_tables(res: SpeedResult) -> list[Table]:
+    cfg = res.config
+    summ = {(s["kind"], s["method"], s["n"]): s for s in res.summary()}
+    nm = "new-mean:second-order"
+
+    def cell(kind, m, n):
+        s = summ.get((kind, m, n))
+        if s is None:
+            return "-"
+        if s["status"] != "ok":
+            return s["status"].split(":")[0] if s["status"].startswith("refused") else s["status"]
+        return fmt(s["time_ms_median"])
+
+    rows = []
+    ref_n = 10_000 if 10_000 in cfg.ns else max(cfg.ns)
+    for m in cfg.methods:
+        r = res.median(m, ref_n) / res.median(nm, ref_n) if m != nm else 1.0
+        rows.append((m, *[cell("solve", m, n) for n in cfg.ns], fmt(r)))
+    caps = [f"{m} capped at n={c}" for m, c in cfg.caps.items()
+            if any(n > c for n in cfg.ns) and any(x.split(":")[0] == m or x == m
+                                                   for x in cfg.methods)]
+    t1 = Table(title=f"solve time (ms, median of up to {cfg.repeats} after {cfg.warmup} warm-up) "
+                     "vs number of motions",
+               headers=("method", *[f"n={n:,}" for n in cfg.ns], f"x new-mean @{ref_n:,}"),
+               rows=tuple(rows), notes=tuple(caps))
+    mrows = []
+    for m in ("new_mean:second-order", "new_mean:first-order", "new_mean:exact-log", "batch_mean"):
+        mrows.append((m, *[cell("mean", m, n) for n in cfg.ns]))
+    t2 = Table(title="the means alone (ms) on n poses", headers=("function", *[f"n={n:,}"
+                                                                              for n in cfg.ns]),
+               rows=tuple(mrows))
+    trows = tuple((t["target"], fmt(t["measured"]), f"{'>=' if 'least' in t['unit'] else '<='} "
+                   f"{fmt(t['limit'])} {t['unit'].split(' ')[0]}", "PASS" if t["passed"] else "FAIL")
+                  for t in res.targets)
+    t3 = Table(title="targets (issue 2), measured in this run", headers=("target", "measured",
+                                                                        "limit", "result"),
+               rows=trows, notes=("wall time on a shared, loaded 2-core machine",))
+    return [t1, t2, t3]
+
+
+def plot_speed(res: SpeedResult):
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5), layout="constrained")
+    for kind, ax, title in (("solve", axes[0], "solve_axxb"), ("mean", axes[1], "means alone")):
+        methods = sorted({s["method"] for s in res.summary() if s["kind"] == kind},
+                         key=lambda m: (not m.startswith("new"), m))
+        for m in methods:
+            pts = sorted((s["n"], s["time_ms_median"]) for s in res.summary()
+                         if s["kind"] == kind and s["method"] == m and s["status"] == "ok")
+            if pts:
+                ax.plot(*zip(*pts), marker="o", ms=3, label=m)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("number of motions / poses")
+        ax.set_ylabel("time (ms, median)")
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].axhline(150, color="r", ls=":", lw=0.8)
+    axes[1].axhline(20, color="r", ls=":", lw=0.8)
+    return fig
+
+
+def write_speed(res: SpeedResult, out_dir) -> Written:
+    from pathlib import Path
+
+    out = Path(out_dir)
+    c1 = write_csv(out / "speed.csv", res.rows, CSV_COLUMNS)
+    c2 = write_csv(out / "speed_summary.csv", res.summary(), SUMMARY_COLUMNS)
+    c3 = write_csv(out / "speed_targets.csv", res.targets, TARGET_COLUMNS)
+    p = save_figure(plot_speed(res), out / "speed.png")
+    return Written(csv=(c1, c2, c3), png=(p,))

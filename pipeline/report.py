@@ -1,0 +1,457 @@
+"""`report.html`: one self-contained page a person reads, rebuilt from the result file alone.
+
+Everything comes from `handeye.yaml` (its fixed keys, the self-describing blocks and `report_data`);
+the photos themselves are looked for beside the result (`report_data.images_dir`) to draw
+thumbnails, and where they are gone the detected corners are drawn on a blank frame instead.  Plots
+are matplotlib PNGs (thumbnails JPEG) embedded as base64, so the file can be mailed or archived.
+
+Frames and units as in the result file: transforms `T_a_b` in metres, errors in mm and degrees,
+reprojection in pixels.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import se3
+from .result import load_result, write_text_atomic
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0 auto;max-width:1100px;
+padding:1em 2em;color:#222;line-height:1.4}
+h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
+table{border-collapse:collapse;margin:.5em 0;font-size:.92em} td,th{border:1px solid #ddd;padding:3px 8px;text-align:left}
+th{background:#f4f4f4} td.num{text-align:right;font-variant-numeric:tabular-nums}
+.verdict{display:inline-block;padding:.3em .8em;border-radius:4px;font-weight:bold;color:#fff}
+.good{background:#2a8a3a}.usable{background:#c48a00}.unreliable{background:#b3261e}
+.thumbs{display:flex;flex-wrap:wrap;gap:8px}.thumb{width:230px;font-size:.8em}
+.thumb img{width:230px;border:1px solid #ccc}.dropped img{opacity:.55;border-color:#b3261e}
+.dropped .cap{color:#b3261e} pre{background:#f7f7f7;padding:.6em;overflow-x:auto;font-size:.85em}
+img.plot{max-width:100%} .muted{color:#777}
+"""
+
+
+def _e(x) -> str:
+    return html.escape("" if x is None else str(x))
+
+
+def _fmt(v, digits=4) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return _e(v)
+    if not np.isfinite(f):
+        return "–"
+    return f"{f:.{digits}g}"
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _img(src: str, alt: str, cls: str = "plot") -> str:
+    return f'<img class="{cls}" alt="{_e(alt)}" src="{src}">'
+
+
+def _table(head: list[str], rows: list[list], num_cols=()) -> str:
+    out = ["<table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
+    for r in rows:
+        cells = []
+        for j, c in enumerate(r):
+            cls = ' class="num"' if j in num_cols else ""
+            cells.append(f"<td{cls}>{c}</td>")
+        out.append("<tr>" + "".join(cells) + "</tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+# ------------------------------------------------------------------------------------ thumbnails
+
+def _find_images_dir(rd: dict, result_path: Path) -> Path | None:
+    d = (rd or {}).get("images_dir") or {}
+    for cand in (d.get("relative_to_result") and result_path.parent / d["relative_to_result"],
+                 d.get("absolute")):
+        if cand and Path(cand).is_dir():
+            return Path(cand)
+    return None
+
+
+def _thumbnail(row: dict, folder: Path | None, width: int = 230) -> str | None:
+    """JPEG data URI of the photo with its detected corners, or corners on a blank frame."""
+    import cv2
+
+    img = None
+    if folder is not None:
+        p = folder / row["image"]
+        if p.is_file():
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    size = row.get("image_size")
+    if img is None:
+        if not size:
+            return None
+        img = np.full((int(size[1]), int(size[0]), 3), 235, np.uint8)
+    h, w = img.shape[:2]
+    s = width / float(w)
+    small = cv2.resize(img, (width, max(1, int(round(h * s)))), interpolation=cv2.INTER_AREA)
+    corners = row.get("corners_px")
+    if corners:
+        colour = (40, 170, 40) if row.get("used") else (30, 30, 200)
+        for u, v in np.asarray(corners, float) * s:
+            cv2.circle(small, (int(round(u)), int(round(v))), 2, colour, -1, lineType=cv2.LINE_AA)
+    ok, buf = cv2.imencode(".jpg", small, [int(cv2.IMWRITE_JPEG_QUALITY), 80])
+    if not ok:
+        return None
+    return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+# ------------------------------------------------------------------------------------ plots
+
+def _plot_3d(res, rows) -> str | None:
+    import matplotlib.pyplot as plt
+
+    T_r = [np.asarray(r["T_base_tcp"], float) for r in rows if r.get("used") and r.get("T_base_tcp")]
+    T_c = [np.asarray(r["T_cam_board"], float) for r in rows if r.get("used") and r.get("T_cam_board")]
+    if not T_r:
+        return None
+    T_r = np.asarray(T_r)
+    X = res.X
+    fig = plt.figure(figsize=(6.5, 5.5))
+    ax = fig.add_subplot(111, projection="3d")
+    span = max(float(np.ptp(T_r[:, :3, 3], axis=0).max()), 0.05)
+    L = 0.12 * span
+
+    def frame(T, label=None, alpha=1.0):
+        o = T[:3, 3]
+        for k, c in enumerate("rgb"):
+            e = o + L * T[:3, k]
+            ax.plot([o[0], e[0]], [o[1], e[1]], [o[2], e[2]], c, alpha=alpha, lw=1.2)
+        if label:
+            ax.text(*o, label, fontsize=7)
+
+    frame(np.eye(4), "base")
+    for T in T_r:
+        frame(T, alpha=0.6)
+    ax.plot(*T_r[:, :3, 3].T, "k.", ms=3, label="TCP")
+    if res.setup == "eye-in-hand":
+        cams = T_r @ X
+        ax.plot(*cams[:, :3, 3].T, "m^", ms=4, label="camera (T_base_tcp X)")
+        if len(T_c) == len(T_r):
+            B = cams @ np.asarray(T_c)
+            frame(B.mean(axis=0) if False else B[0], "board")
+    else:
+        frame(X, "camera")
+        ax.plot(*X[:3, 3], "m^", ms=8, label="camera X = T_base_cam")
+        if len(T_c) == len(T_r):
+            boards = X @ np.asarray(T_c)
+            ax.plot(*boards[:, :3, 3].T, "cs", ms=3, label="board (X T_cam_board)")
+    ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+    ax.set_title("robot base frame: TCP poses (axes r,g,b = x,y,z) and the camera")
+    ax.legend(fontsize=7, loc="upper left")
+    try:
+        ax.set_box_aspect(np.ptp(np.vstack([T_r[:, :3, 3], [[0, 0, 0]]]), axis=0) + 1e-3)
+    except Exception:  # older matplotlib: leave the default aspect
+        pass
+    return _png(fig)
+
+
+def _plot_bars(names, values, ylabel, title, limit=None, color="#4472c4") -> str | None:
+    import matplotlib.pyplot as plt
+
+    v = np.array([np.nan if x is None else float(x) for x in values])
+    if not np.any(np.isfinite(v)):
+        return None
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.22 * len(v) + 2), 2.6))
+    ax.bar(np.arange(len(v)), np.nan_to_num(v), color=color)
+    if limit is not None:
+        ax.axhline(limit, color="#b3261e", ls="--", lw=1)
+    ax.set_xticks(np.arange(len(v)))
+    ax.set_xticklabels([Path(str(n)).stem for n in names], rotation=90, fontsize=6)
+    ax.set_ylabel(ylabel), ax.set_title(title, fontsize=9)
+    return _png(fig)
+
+
+def _plot_hist2(a, b, la, lb, title, marks=None) -> str | None:
+    import matplotlib.pyplot as plt
+
+    a = np.asarray([x for x in (a or []) if x is not None], float)
+    b = np.asarray([x for x in (b or []) if x is not None], float)
+    if a.size == 0 and b.size == 0:
+        return None
+    fig, axs = plt.subplots(1, 2, figsize=(8, 2.6))
+    for ax, v, lab, m in zip(axs, (a, b), (la, lb), (marks or (None, None))):
+        if v.size:
+            ax.hist(v, bins=min(30, max(5, v.size // 3)), color="#4472c4")
+        if m is not None:
+            ax.axvline(m, color="#b3261e", ls="--", lw=1)
+        ax.set_xlabel(lab)
+    fig.suptitle(title, fontsize=9)
+    return _png(fig)
+
+
+def _plot_coverage(rows, size) -> str | None:
+    import matplotlib.pyplot as plt
+
+    pts = [np.asarray(r["corners_px"], float) for r in rows if r.get("corners_px")]
+    if not pts or not size:
+        return None
+    fig, ax = plt.subplots(figsize=(4.5, 4.5 * size[1] / size[0]))
+    for r in rows:
+        if r.get("corners_px"):
+            c = np.asarray(r["corners_px"], float)
+            ax.plot(c[:, 0], c[:, 1], ".", ms=2, color="#2a8a3a" if r.get("used") else "#b3261e")
+    ax.set_xlim(0, size[0]), ax.set_ylim(size[1], 0), ax.set_aspect("equal")
+    ax.set_title("corner coverage over all images (green used, red dropped)", fontsize=9)
+    return _png(fig)
+
+
+def _plot_times(rows) -> str | None:
+    import matplotlib.pyplot as plt
+
+    t = [(r["image"], r["t_s"], r.get("used")) for r in rows if r.get("t_s") is not None]
+    if not t:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 2.2))
+    t0 = min(x[1] for x in t)
+    for name, ts, used in t:
+        ax.axvline(ts - t0, color="#2a8a3a" if used else "#b3261e", lw=1)
+    ax.set_yticks([])
+    ax.set_xlabel(f"image time - {t0:.3f} s (green used, red dropped)")
+    return _png(fig)
+
+
+# ------------------------------------------------------------------------------------ the page
+
+def build_report(result_path: str | os.PathLike) -> str:
+    """The HTML text of the report for a result file."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    result_path = Path(result_path)
+    res = load_result(result_path)
+    d = res.raw
+    rd = res.report_data or {}
+    rows = rd.get("images") or []
+    v = res.verdict or {}
+    level = v.get("level", "unknown")
+    tr = d["transform"]
+    u = res.uncertainty or {}
+    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+             f"<title>handeye report: {_e(d.get('calibration_name', res.name))}</title>"
+             f"<style>{_CSS}</style></head><body>"]
+    # ---- summary
+    parts.append(f"<h1>Hand-eye calibration: {_e(d.get('calibration_name', ''))}</h1>")
+    parts.append(f"<p>{_e(res.setup)}, unknown <b>{_e(res.name)}</b>, method <b>{_e(res.method)}</b>. "
+                 f"<span class='muted'>{_e(d.get('created_utc'))}</span></p>")
+    parts.append("<h2 id='summary'>Summary and verdict</h2>")
+    parts.append(f"<p><span class='verdict {_e(level)}'>{_e(str(level).upper())}</span></p>")
+    if v.get("reasons"):
+        parts.append("<ul>" + "".join(f"<li>{_e(r)}</li>" for r in v["reasons"]) + "</ul>")
+    if v.get("checks"):
+        parts.append(_table(["check", "level", "figures"],
+                            [[_e(c["check"]), _e(c["level"]), _e(c["text"])] for c in v["checks"]]))
+    parts.append(f"<p>{_e(d.get('meaning'))}</p>")
+    M = np.asarray(tr["matrix"])
+    parts.append("<pre>" + _e(f"{res.name} =\n" + "\n".join(
+        "  [" + ", ".join(f"{x:+.6f}" for x in row) + "]" for row in M)) + "</pre>")
+    parts.append(_table(["form", "value"], [
+        ["translation_m", _e(", ".join(f"{x:.6f}" for x in tr["translation_m"]))],
+        ["quat_xyzw", _e(", ".join(f"{x:.6f}" for x in tr["quat_xyzw"]))],
+        ["rotvec_rad", _e(", ".join(f"{x:.6f}" for x in tr["rotvec_rad"]))],
+        ["ur_pose", _e(tr["ur_pose"])],
+        [f"inverse {_e((d.get('inverse') or {}).get('name'))} ur_pose",
+         _e((d.get("inverse") or {}).get("ur_pose"))],
+        ["uncertainty", _e(f"{_fmt(u.get('rotation_deg'))} deg, {_fmt(u.get('translation_mm'))} mm")],
+        ["uncertainty method", _e(u.get("method"))],
+        ["time_offset_s", _fmt(res.time_offset_s)],
+        ["working distance", _e(f"{_fmt(d.get('working_distance_m'))} m")],
+    ]))
+    gt = d.get("ground_truth")
+    if gt:
+        parts.append(f"<p><b>Against ground truth</b> ({_e(gt.get('path'))}): "
+                     f"{_fmt(gt['rotation_deg'])} deg, {_fmt(gt['translation_mm'])} mm; covered by the "
+                     f"stated uncertainty: {_fmt(gt.get('covered_by_uncertainty'))}.</p>")
+    # ---- solver consensus
+    parts.append("<h2 id='solvers'>Solver consensus</h2>")
+    srows = []
+    for m, T in res.answers.items():
+        dist = res.distances.get(m) or {}
+        gt_cols = ["", ""]
+        if gt and T is not None:
+            Tg = np.asarray(gt["matrix"])
+            gt_cols = [_fmt(se3.rotation_error_deg(Tg, T)), _fmt(se3.translation_error_mm(Tg, T))]
+        srows.append([("<b>" + _e(m) + "</b>") if m == res.method else _e(m),
+                      _fmt(dist.get("rotation_deg")) if T is not None else _e(dist.get("error", "failed")),
+                      _fmt(dist.get("translation_mm")) if T is not None else "",
+                      _e(", ".join(f"{x:.5f}" for x in T[:3, 3])) if T is not None else ""] + gt_cols)
+    ref = d.get("refinement")
+    if ref:
+        Tr = np.asarray(ref["matrix"])
+        gt_cols = ["", ""]
+        if gt:
+            gt_cols = [_fmt(gt.get("refined_rotation_deg")), _fmt(gt.get("refined_translation_mm"))]
+        srows.append([_e("reprojection refinement"), _fmt(ref.get("rotation_deg_from_chosen")),
+                      _fmt(ref.get("translation_mm_from_chosen")),
+                      _e(", ".join(f"{x:.5f}" for x in Tr[:3, 3]))] + gt_cols)
+    head = ["method", "rotation from chosen [deg]", "translation from chosen [mm]", "translation_m"]
+    if gt:
+        head += ["vs truth [deg]", "vs truth [mm]"]
+    else:
+        srows = [r[:4] for r in srows]
+    parts.append(_table(head, srows, num_cols=(1, 2, 4, 5)))
+    if ref:
+        parts.append(f"<p>{_e(ref.get('what'))}: RMS {_fmt(ref.get('rms_before_px'))} px before, "
+                     f"{_fmt(ref.get('rms_after_px'))} px after.</p>")
+    # ---- residuals
+    parts.append("<h2 id='residuals'>Residuals</h2>")
+    resid = res.residuals or {}
+
+    def stats_row(label, st):
+        st = st or {}
+        return [_e(label), _fmt(st.get("rms")), _fmt(st.get("median")), _fmt(st.get("max")),
+                _fmt(st.get("count"))]
+
+    bc = resid.get("board_constancy") or {}
+    parts.append(_table(["residual", "rms", "median", "max", "count"], [
+        stats_row("AX = XB rotation [deg]", resid.get("axxb_rotation_deg")),
+        stats_row("AX = XB translation [mm]", resid.get("axxb_translation_mm")),
+        stats_row(f"{bc.get('name', 'board')} constancy rotation [deg]", bc.get("rotation_deg")),
+        stats_row(f"{bc.get('name', 'board')} constancy translation [mm]", bc.get("translation_mm")),
+        stats_row("reprojection through the chain [px]", resid.get("reprojection_px")),
+    ], num_cols=(1, 2, 3, 4)))
+    h = _plot_hist2(rd.get("residual_rot_deg"), rd.get("residual_trans_mm"), "rotation [deg]",
+                    "translation [mm]", "AX = XB residual per motion")
+    if h:
+        parts.append(_img(h, "AX=XB residuals"))
+    used_rows = [r for r in rows if r.get("used")]
+    b = _plot_bars([r["image"] for r in used_rows], [r.get("chain_rms_px") for r in used_rows],
+                   "RMS [px]", "board corners reprojected through robot pose, X and the board pose")
+    if b:
+        parts.append(_img(b, "chain reprojection per image"))
+    b = _plot_bars([r["image"] for r in used_rows], [r.get("board_trans_mm") for r in used_rows],
+                   "[mm]", f"{bc.get('name', 'board')}: distance of each image's board pose from the mean",
+                   color="#7f6000")
+    if b:
+        parts.append(_img(b, "board constancy per image"))
+    # ---- uncertainty
+    parts.append("<h2 id='uncertainty'>Uncertainty and influence</h2>")
+    parts.append(f"<p>{_e(u.get('method'))}. Count {_fmt(u.get('count'))}, failed re-solves "
+                 f"{_fmt(u.get('failed'))}, seed {_fmt(u.get('seed'))}. Sample noise only: errors "
+                 f"common to every image (intrinsics, robot calibration) are not in these figures.</p>")
+    h = _plot_hist2(rd.get("bootstrap_rotation_deg"), rd.get("bootstrap_translation_mm"),
+                    "rotation deviation [deg]", "translation deviation [mm]",
+                    "bootstrap: deviation of re-solved X from the chosen one (dashed: stated figure)",
+                    marks=(u.get("rotation_deg"), u.get("translation_mm")))
+    if h:
+        parts.append(_img(h, "bootstrap histograms"))
+    inf = d.get("influence") or []
+    if inf:
+        top = sorted(inf, key=lambda r: -(r.get("translation_mm") or 0))[:10]
+        parts.append("<p>Leave-one-out: the images that move X most when left out.</p>")
+        parts.append(_table(["image", "rotation shift [deg]", "translation shift [mm]"],
+                            [[_e(r["image"]), _fmt(r.get("rotation_deg")), _fmt(r.get("translation_mm"))]
+                             for r in top], num_cols=(1, 2)))
+    # ---- 3D
+    parts.append("<h2 id='poses'>Camera and robot poses</h2>")
+    p3 = _plot_3d(res, rows)
+    parts.append(_img(p3, "3D view of poses") if p3 else "<p class='muted'>no poses to draw</p>")
+    # ---- images
+    parts.append("<h2 id='images'>Images</h2>")
+    samples = d.get("samples") or {}
+    parts.append(f"<p>{_fmt(samples.get('count_used'))} used, {_fmt(samples.get('count_dropped'))} "
+                 f"dropped" + (": " + _e(", ".join(f"{k} {n}" for k, n in (samples.get("reasons") or {}).items()))
+                               if samples.get("reasons") else "") + ".</p>")
+    folder = _find_images_dir(rd, result_path)
+    if rows and rd.get("images_dir") and folder is None:
+        parts.append("<p class='muted'>The photos are not beside the result any more: detected "
+                     "corners are drawn on blank frames.</p>")
+    thumbs = []
+    for r in rows:
+        src = _thumbnail(r, folder) if (r.get("image_size") or folder) else None
+        cap = (f"{_e(r['image'])}<br>" + ("used" if r.get("used") else f"dropped: {_e(r.get('reason'))}")
+               + (f"<br>PnP {_fmt(r.get('rms_px'), 3)} px, chain {_fmt(r.get('chain_rms_px'), 3)} px"
+                  if r.get("used") else ""))
+        cls = "thumb" if r.get("used") else "thumb dropped"
+        thumbs.append(f"<div class='{cls}'>" + (_img(src, r["image"], "") if src else "")
+                      + f"<div class='cap'>{cap}</div></div>")
+    if thumbs:
+        parts.append("<div class='thumbs'>" + "\n".join(thumbs) + "</div>")
+    parts.append(_table(["image", "status", "PnP RMS [px]", "chain RMS [px]", "board [mm]", "t_s"],
+                        [[_e(r["image"]), "used" if r.get("used") else _e(f"dropped: {r.get('reason')}"),
+                          _fmt(r.get("rms_px")), _fmt(r.get("chain_rms_px")),
+                          _fmt(r.get("board_trans_mm")), _fmt(r.get("t_s"), 12)] for r in rows],
+                        num_cols=(2, 3, 4, 5)))
+    # ---- intrinsics
+    intr = res.intrinsics
+    parts.append("<h2 id='intrinsics'>Intrinsics</h2>")
+    if intr:
+        parts.append(_table(["fx", "fy", "cx", "cy", "dist", "size", "model", "RMS [px]", "coverage", "source"], [[
+            _fmt(intr.get("fx"), 7), _fmt(intr.get("fy"), 7), _fmt(intr.get("cx"), 7), _fmt(intr.get("cy"), 7),
+            _e(", ".join(f"{x:.4g}" for x in intr.get("dist") or [])),
+            _e(f"{intr.get('width')}x{intr.get('height')}"), _e(intr.get("model")),
+            _fmt(intr.get("rms_px")), _fmt(intr.get("coverage")), _e(intr.get("source"))]]))
+        pv = intr.get("per_view_rms_px") or {}
+        if pv:
+            b = _plot_bars(list(pv), list(pv.values()), "RMS [px]", "intrinsics: per-view reprojection RMS")
+            if b:
+                parts.append(_img(b, "per-view RMS"))
+        if intr.get("rejected"):
+            parts.append(_table(["view left out of intrinsics", "reason"],
+                                [[_e(k), _e(x)] for k, x in intr["rejected"].items()]))
+        size = (intr.get("width"), intr.get("height"))
+        c = _plot_coverage(rows, size if all(size) else None)
+        if c:
+            parts.append(_img(c, "corner coverage"))
+    else:
+        parts.append("<p class='muted'>No images: pose pairs only.</p>")
+    # ---- time alignment
+    parts.append("<h2 id='time'>Pairing and time alignment</h2>")
+    pairing = d.get("pairing") or {}
+    parts.append(_table(["key", "value"], [[_e(k), _e(x)] for k, x in pairing.items()
+                                            if k not in ("robot_form", "dropped")]))
+    parts.append(f"<p>time_offset_s = {_fmt(res.time_offset_s)} "
+                 f"({_e(d.get('time_offset_meaning'))}).</p>")
+    pt = _plot_times(rows)
+    if pt:
+        parts.append(_img(pt, "image times"))
+    # ---- inputs
+    parts.append("<h2 id='inputs'>Inputs</h2>")
+    irows = []
+    for role, item in (res.inputs or {}).items():
+        if isinstance(item, dict):
+            sha = item.get("sha256")
+            sha_txt = (f"{len(sha)} files" if isinstance(sha, dict) else _e(sha))
+            irows.append([_e(role), _e(item.get("path")), sha_txt])
+        else:
+            irows.append([_e(role), "", _e(item)])
+    parts.append(_table(["input", "path", "sha256"], irows))
+    if res.board:
+        parts.append("<p>Board: " + _e(", ".join(f"{k}={x}" for k, x in res.board.items())) + "</p>")
+    sw = d.get("software") or {}
+    parts.append("<p class='muted'>Software: " + _e(", ".join(f"{k} {x}" for k, x in sw.items()))
+                 + f". Result file: {_e(result_path.name)}.</p>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report(result_path: str | os.PathLike, out_path: str | os.PathLike | None = None) -> Path:
+    """Build the report of `result_path` into `out_path` (default: report.html beside it)."""
+    result_path = Path(result_path)
+    out = Path(out_path) if out_path is not None else result_path.with_name("report.html")
+    return write_text_atomic(out, build_report(result_path))

@@ -1,0 +1,657 @@
+"""Hand-eye solvers for A X = X B: the new mean, the Batch method, Kronecker and OpenCV's methods.
+
+Frames and units: `A[k]` are robot motions and `B[k]` camera motions with `A X = X B`
+(conventions.md: eye-in-hand `A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`,
+`B_ij = T_cam_board[j] @ inv(T_cam_board[i])`, `X = T_tcp_cam`).  Poses are float64 4x4; the
+solvers are unit-agnostic (metres in, metres out; millimetres in, millimetres out) except where a
+figure is labelled `_mm`, which assumes metres.  Twists are `[omega; v]` (rotation first).
+
+The mathematics is ../shared/spec/new-mean.md:
+- `new_mean`: closed-form mean on SE(3) (the SVD rotation mean plus a second-order translation, Eq. 13).
+- `batch_mean`: the converged fixed point of `sum_i log(inv(M) X_i) = 0` (Ackerman-Chirikjian).
+- `se3_covariance`: `sum_i w_i xi_i xi_i^T`, `xi_i = vee(log(inv(M) X_i))`.
+- `solve_axxb`: the Batch family (`new-mean`, `batch`) works on the two sets as distributions and
+  never uses the order of B (A and B may differ in length); the pairwise methods (`kronecker`,
+  `kronecker-2step` and OpenCV's five) need A[k] and B[k] to correspond.
+
+Everything is vectorised over the samples: per-sample work is a handful of BLAS products and
+closed-form logs, never a Python loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import se3
+from .errors import InputError, SolveError
+
+METHODS = ("new-mean", "batch", "kronecker", "kronecker-2step",
+           "tsai", "park", "horaud", "andreff", "daniilidis")
+BATCH_FAMILY = ("new-mean", "batch")
+OPENCV_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
+MEAN_VARIANTS = ("second-order", "first-order", "exact-log")
+TX_MODES = ("least-squares", "three-equations")
+
+# Degeneracy thresholds (defaults of solve_axxb's keywords).
+MIN_MOTIONS = 3
+MIN_EIG_GAP = 1e-2          # relative gap between eigenvalues of S11 (gap / largest eigenvalue)
+MIN_AXIS_SPREAD_DEG = 0.5   # spread of the motions' rotation axes about their main direction
+MIN_ROTATION_RAD = 1e-6     # motions turning less than this carry no axis
+GUARD_RATIO = 5.0           # the candidate guard overrides the axis rule when it is this much better
+_RATIO_CAP = 1e12           # cost ratios are capped so diagnostics stay finite plain floats
+OPENCV_MAX_MOTIONS = 1000   # cv2.calibrateHandEye forms all pairs of the chained poses: O(n^2)
+
+
+@dataclass(frozen=True)
+class AXXBResult:
+    """One solve of A X = X B: `X` (4x4, the inputs' units), the method, and plain-number diagnostics."""
+
+    X: np.ndarray
+    method: str
+    diagnostics: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        X = np.asarray(self.X, dtype=float)
+        if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+            raise ValueError(f"AXXBResult.X: expected a finite 4x4 matrix, got shape {X.shape}")
+        err = np.abs(X[:3, :3].T @ X[:3, :3] - np.eye(3)).max()
+        if err > 1e-6 or np.linalg.det(X[:3, :3]) <= 0:
+            raise ValueError(f"AXXBResult.X: expected a rotation block, got |R^T R - I| = {err:.3g}")
+        object.__setattr__(self, "X", X)
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+def _find_blas_thread_control():
+    """numpy's bundled OpenBLAS set/get-threads functions, or None (other builds: no-op).
+
+    Why: the per-sample work here is tall-skinny products ((n x 16)(16 x 7)); multithreaded OpenBLAS
+    splits them across threads that spin-wait, and on this shared 2-core machine that measured 1.7 ms
+    single-threaded vs 17-88 ms threaded under load.  The solvers therefore run BLAS on one thread
+    and restore the previous setting afterwards.
+    """
+    try:
+        import ctypes
+        import glob
+        import os
+
+        libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
+        for path in glob.glob(os.path.join(libdir, "*openblas*")):
+            lib = ctypes.CDLL(path)
+            for suffix in ("64_", "_64_", ""):
+                get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
+                put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    put.argtypes = [ctypes.c_int]
+                    return get, put
+    except Exception:  # pragma: no cover - any other BLAS build: leave threading alone
+        return None
+    return None
+
+
+_BLAS_THREADS = _find_blas_thread_control()
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    if _BLAS_THREADS is None:
+        yield
+        return
+    get, put = _BLAS_THREADS
+    before = get()
+    if before == 1:
+        yield
+        return
+    put(1)
+    try:
+        yield
+    finally:
+        put(before)
+
+
+def _single_blas_thread(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with _one_blas_thread():
+            return fn(*args, **kwargs)
+    return wrapper
+
+
+def _as_stack(T, name: str) -> np.ndarray:
+    """Light validation only (shape and finiteness): a full check_transform projects every rotation
+    by SVD, which would cost more than the whole solve at 100,000 samples."""
+    try:
+        T = np.ascontiguousarray(T, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: expected numbers, got {exc}") from None
+    if T.ndim == 2:
+        T = T[None]
+    if T.ndim != 3 or T.shape[-2:] != (4, 4):
+        raise InputError(f"{name}: expected an (n, 4, 4) stack of poses, got shape {T.shape}")
+    if len(T) == 0:
+        raise SolveError(f"{name}: no samples", {"n": 0})
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{name}: expected finite numbers, got NaN or infinity")
+    return T
+
+
+def _weights(weights, n: int):
+    """None (uniform, the fast path) or a normalised (n,) array."""
+    if weights is None:
+        return None
+    w = np.asarray(weights, dtype=float).reshape(-1)
+    if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise InputError(f"weights: expected {n} finite non-negative numbers with a positive sum")
+    return w / w.sum()
+
+
+def _wsum(F: np.ndarray, w) -> np.ndarray:
+    """Weighted sum over the first axis of a 2-D array (BLAS)."""
+    return F.sum(axis=0) / len(F) if w is None else w @ F
+
+
+def _wsum_cols(Z: np.ndarray, w) -> np.ndarray:
+    """Weighted sum over the last axis of a component-major (k, n) array."""
+    return Z.sum(axis=1) / Z.shape[1] if w is None else Z @ w
+
+
+def _nearest_rotation(M: np.ndarray):
+    U, s, Vt = np.linalg.svd(M)
+    d = 1.0 if np.linalg.det(U @ Vt) >= 0 else -1.0
+    return (U * [1.0, 1.0, d]) @ Vt
+
+
+def _jinv_coeff(theta2: np.ndarray) -> np.ndarray:
+    """c(theta) of J_l^-1 = I - K/2 + c K^2 (pipeline.se3.left_jacobian_inv), with its series near 0."""
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    return np.where(small, 1.0 / 12.0 + theta2 / 720.0 + theta2**2 / 30240.0,
+                    1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
+
+
+def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
+    """Twists vee(log(inv(M) @ T_i)) of a stack, component-major: (n,4,4) -> (6, n) [omega; v].
+
+    The closed form of pipeline.se3.se3_log, evaluated without forming the n products: the seven
+    numbers it needs per sample (trace and antisymmetric part of the rotation, the translation) are
+    linear in the entries of T_i, so one (n x 16)(16 x 7) product gives them all.  The angle comes
+    from atan2(|antisym| / 2, (trace - 1) / 2), accurate at every angle; samples within 1e-3 rad of
+    pi take se3.so3_log's symmetric-part branch.  J_l^-1 is applied as vectors,
+    `v = t - w x t / 2 + c (w (w.t) - |w|^2 t)`.
+    """
+    n = len(T)
+    Minv = np.eye(4) if M is None else se3.inv(np.asarray(M, dtype=float))
+    # vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c]
+    L = np.einsum("ac,bd->cbad", Minv, np.eye(4)).reshape(16, 16)
+    pick = np.zeros((16, 7))
+    for k, (a, b, s) in enumerate([(0, 0, 1), (1, 1, 1), (2, 2, 1)]):
+        pick[4 * a + b, 0] = s                       # trace
+    for k, ((a1, b1), (a2, b2)) in enumerate([((2, 1), (1, 2)), ((0, 2), (2, 0)), ((1, 0), (0, 1))]):
+        pick[4 * a1 + b1, 1 + k], pick[4 * a2 + b2, 1 + k] = 1.0, -1.0   # 2 sin(theta) n
+    for k in range(3):
+        pick[4 * k + 3, 4 + k] = 1.0                 # translation
+    Z = np.ascontiguousarray((T.reshape(n, 16) @ (L @ pick)).T)
+    tr, anti, t = Z[0], Z[1:4], Z[4:7]
+    s2 = np.sqrt(np.einsum("in,in->n", anti, anti))       # 2 sin(theta)
+    theta = np.arctan2(0.5 * s2, 0.5 * (tr - 1.0))
+    theta2 = theta * theta
+    small = theta < 1e-4
+    near_pi = theta > np.pi - 1e-3
+    safe_sin = np.where(small | near_pi, 1.0, 0.5 * s2)
+    scale = np.where(small, 0.5 + theta2 / 12.0 + 7.0 * theta2**2 / 720.0,
+                     theta / (2.0 * safe_sin))
+    omega = anti * scale
+    if np.any(near_pi):
+        Y = Minv @ T[near_pi]
+        omega[:, near_pi] = se3.so3_log(Y[:, :3, :3]).T
+    c = _jinv_coeff(theta2)
+    wt = np.einsum("in,in->n", omega, t)
+    wx, wy, wz = omega
+    tx_, ty, tz = t
+    cross = np.stack([wy * tz - wz * ty, wz * tx_ - wx * tz, wx * ty - wy * tx_])
+    v = t - 0.5 * cross + c * (omega * wt - theta2 * t)
+    return np.concatenate([omega, v], axis=0)
+
+
+def _angle_from_frobenius(D: np.ndarray) -> np.ndarray:
+    """Angle between rotations P, Q from ||P - Q||_F = 2 sqrt(2) sin(theta / 2): exact near 0."""
+    return 2.0 * np.arcsin(np.clip(D / (2.0 * np.sqrt(2.0)), 0.0, 1.0))
+
+
+# ------------------------------------------------------------------------------------- means
+
+@_single_blas_thread
+def new_mean(T, weights=None, variant: str = "second-order") -> np.ndarray:
+    """The new mean of poses T (n,4,4) -> (4,4) (new-mean.md section 1). Closed form, O(n), no log
+    (except `exact-log`).
+
+    Rotation: the nearest rotation R_M to R_hat = sum w_i R_i.  Translation by `variant`:
+    - "second-order" (the paper's Eq. 13): `t_M = (3I - R_hat R_M^T)^-1 (3 t_bar - sum w_i R_i R_M^T t_i)`;
+    - "first-order": `t_M = t_bar`;
+    - "exact-log": the exact translation condition of the Batch mean with R_M fixed,
+      `t_M = R_M (sum w_i Jinv_i)^-1 sum w_i Jinv_i R_M^T t_i`, `Jinv_i = J_l^-1(log(R_M^T R_i))`.
+    """
+    if variant not in MEAN_VARIANTS:
+        raise InputError(f"mean variant: expected one of {', '.join(MEAN_VARIANTS)}, got '{variant}'")
+    T = _as_stack(T, "T")
+    n = len(T)
+    w = _weights(weights, n)
+    F = T.reshape(n, 16)
+    Mhat = _wsum(F, w).reshape(4, 4)
+    R_hat, t_bar = Mhat[:3, :3], Mhat[:3, 3]
+    R_M = _nearest_rotation(R_hat)
+    if variant == "first-order":
+        t_M = t_bar
+    elif variant == "second-order":
+        # sum_i w_i R_i R_M^T t_i = sum_bc R_M[c, b] G[a, b, c] with G = sum_i w_i R_i[a, b] t_i[c]:
+        # one (16 x n)(n x 4) product instead of n small ones.
+        Ft = F[:, 3:12:4]
+        G = (F.T @ Ft if w is None else F.T @ (Ft * w[:, None]))
+        if w is None:
+            G = G / n
+        G = G.reshape(4, 4, 3)[:3, :3, :]
+        S = np.einsum("abc,cb->a", G, R_M)
+        t_M = np.linalg.solve(3.0 * np.eye(3) - R_hat @ R_M.T, 3.0 * t_bar - S)
+    else:
+        xi = _log_relative(T, se3.make_T(R_M, np.zeros(3)))    # [log(R_M^T R_i); Jinv_i R_M^T t_i]
+        omega = xi[:3]
+        theta2 = np.einsum("in,in->n", omega, omega)
+        ww = np.full(n, 1.0 / n) if w is None else w
+        # sum w_i Jinv_i = I - skew(sum w omega) / 2 + sum w c (omega omega^T - theta^2 I)
+        cw = ww * _jinv_coeff(theta2)
+        Jsum = (np.eye(3) * (1.0 - cw @ theta2) - 0.5 * se3.skew(omega @ ww)
+                + (omega * cw) @ omega.T)
+        t_M = R_M @ np.linalg.solve(Jsum, xi[3:] @ ww)
+    return se3.make_T(R_M, t_M)
+
+
+@_single_blas_thread
+def batch_mean(T, weights=None, max_iter: int = 100) -> np.ndarray:
+    """The Batch mean (new-mean.md section 2): M with sum_i w_i log(inv(M) X_i) = 0, (n,4,4) -> (4,4).
+
+    Starts from exp(mean log X_i) and iterates M <- M exp(mean log(inv(M) X_i)) until the step is
+    below 1e-12 (rotation, rad; translation relative to the data's scale so millimetre input
+    converges alike) or stalls at the floating-point floor below 1e-9.  Raises SolveError when it does
+    not converge.
+    """
+    T = _as_stack(T, "T")
+    n = len(T)
+    w = _weights(weights, n)
+    scale = max(1.0, float(np.abs(T[:, :3, 3]).max()))
+    M = se3.se3_exp(_wsum_cols(_log_relative(T), w))
+    prev = np.inf
+    for it in range(max_iter):
+        step = _wsum_cols(_log_relative(T, M), w)
+        size = max(float(np.linalg.norm(step[:3])), float(np.linalg.norm(step[3:])) / scale)
+        M = M @ se3.se3_exp(step)
+        if size < 1e-12 or (size < 1e-9 and size >= prev):
+            return M
+        prev = size
+    raise SolveError("Batch mean did not converge", {"iterations": max_iter, "last_step": size})
+
+
+@_single_blas_thread
+def se3_covariance(T, M, weights=None) -> np.ndarray:
+    """Sigma = sum_i w_i xi_i xi_i^T with xi_i = vee(log(inv(M) X_i)), 6x6 in twist order [omega; v]
+    (weights default 1/n).  Blocks: S11 rotation (rad^2), S12 (rad * length), S22 (length^2)."""
+    T = _as_stack(T, "T")
+    M = np.asarray(M, dtype=float)
+    w = _weights(weights, len(T))
+    xi = _log_relative(T, M)
+    return xi @ xi.T / len(T) if w is None else (xi * w) @ xi.T
+
+
+# --------------------------------------------------------------------------- degeneracy checks
+
+def rotation_axis_scatter(A) -> dict:
+    """Figures of how the motions' rotation axes spread (for the "all about one axis" check).
+
+    `axis_scatter_eigenvalues`: ascending eigenvalues of mean(n n^T) over the unit axes of the motions
+    that turn more than MIN_ROTATION_RAD (they sum to 1; a single axis gives [0, 0, 1]);
+    `axis_spread_deg` = atan(sqrt(l2 / l3)), about the RMS angle of the axes from their main direction
+    in the best second direction; `rotation_deg_min/median/max`; `n_rotating`; `n`.
+    """
+    A = _as_stack(A, "A")
+    omega = se3.so3_log(A[:, :3, :3])
+    theta = np.linalg.norm(omega, axis=1)
+    turning = theta > MIN_ROTATION_RAD
+    out = {"n": int(len(A)), "n_rotating": int(turning.sum()),
+           "rotation_deg_min": float(np.degrees(theta.min())),
+           "rotation_deg_median": float(np.degrees(np.median(theta))),
+           "rotation_deg_max": float(np.degrees(theta.max()))}
+    if turning.sum() == 0:
+        out.update(axis_scatter_eigenvalues=[0.0, 0.0, 0.0], axis_spread_deg=0.0)
+        return out
+    axes = omega[turning] / theta[turning, None]
+    lam = np.clip(np.linalg.eigvalsh(axes.T @ axes / len(axes)), 0.0, None)
+    out["axis_scatter_eigenvalues"] = [float(x) for x in lam]
+    out["axis_spread_deg"] = float(np.degrees(np.arctan(np.sqrt(lam[1] / lam[2]))))
+    return out
+
+
+def _check_motions(A, B, min_axis_spread_deg: float):
+    for name, S in (("A", A), ("B", B)):
+        if len(S) < MIN_MOTIONS:
+            raise SolveError(f"fewer than {MIN_MOTIONS} motions in {name}: AX=XB needs at least "
+                             f"{MIN_MOTIONS} (and rotations about two different axes)",
+                             {"n": int(len(S)), "min": MIN_MOTIONS})
+
+
+def _check_axes(A, min_axis_spread_deg: float, extra: dict | None = None):
+    sc = rotation_axis_scatter(A)
+    figures = {"n_rotating": sc["n_rotating"], "rotation_deg_max": sc["rotation_deg_max"],
+               "axis_spread_deg": sc["axis_spread_deg"],
+               "axis_scatter_eigenvalues": sc["axis_scatter_eigenvalues"], **(extra or {})}
+    if sc["n_rotating"] < 2:
+        raise SolveError("the motions contain (almost) no rotation: fewer than 2 motions turn "
+                         f"more than {MIN_ROTATION_RAD:g} rad, X is undetermined", figures)
+    if sc["axis_spread_deg"] < min_axis_spread_deg:
+        raise SolveError(f"all rotations about one axis: the rotation axes spread "
+                         f"{sc['axis_spread_deg']:.3g} deg < {min_axis_spread_deg:g} deg, so the "
+                         f"rotation of X about that axis (and its translation along it) is "
+                         f"undetermined", figures)
+    return sc
+
+
+# ------------------------------------------------------------------------------ Batch family
+
+def _eig_figures(S11: np.ndarray):
+    lam, Q = np.linalg.eigh(S11)
+    top = max(float(lam[2]), 1e-300)
+    gaps = [float((lam[1] - lam[0]) / top), float((lam[2] - lam[1]) / top)]
+    return lam, Q, gaps
+
+
+def _tx_solve(R, S_A, S_B, tx: str):
+    """Translation of X from (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R, t_X = R y.
+
+    Returns t_X and the relative residual of the 9 equations (0 for a consistent candidate)."""
+    C = R.T @ S_A[:3, :3] @ R
+    D = S_B[:3, 3:] - R.T @ S_A[:3, 3:] @ R
+    if tx == "least-squares":
+        E = np.stack([(C @ se3.skew(e)).reshape(9) for e in np.eye(3)], axis=1)   # 9x3
+        y = np.linalg.lstsq(E, D.reshape(9), rcond=None)[0]
+    else:
+        Mt = np.linalg.solve(C, D)
+        y = np.array([Mt[2, 1], -Mt[2, 0], Mt[1, 0]])
+    res = C @ se3.skew(y) - D
+    norm = np.linalg.norm(D) + np.linalg.norm(C) * np.linalg.norm(y) + 1e-300
+    return R @ y, float(np.linalg.norm(res) / norm)
+
+
+def _covariance_cost(X, S_A, S_B, R_MA, R_MB):
+    """Dimensionless inconsistency of candidate X with M_A X = X M_B (rotation) and
+    Sigma_A = Ad(X) Sigma_B Ad(X)^T (blocks 12 and 22, each scaled by its natural size so the cost
+    does not depend on the length unit)."""
+    Ad = se3.adjoint(X)
+    D = S_A - Ad @ S_B @ Ad.T
+    n11 = np.linalg.norm(S_A[:3, :3]) + 1e-300
+    n22 = np.linalg.norm(S_A[3:, 3:]) + 1e-300
+    R = X[:3, :3]
+    e_mean = np.linalg.norm(R_MA @ R - R @ R_MB) ** 2 / 8.0
+    e12 = np.linalg.norm(D[:3, 3:]) ** 2 / (n11 * n22)
+    e22 = np.linalg.norm(D[3:, 3:]) ** 2 / n22 ** 2
+    return float(e_mean + e12 + e22)
+
+
+def _paired_rotation_cost(R, H4, n):
+    """mean_i ||R_Ai R - R R_Bi||_F^2 from the moment H4[j,l,m,k] = sum_i R_Ai[j,l] R_Bi[m,k]:
+    = 6 - 2/n sum R[l,k] R[j,m] H4[j,l,m,k], O(1) per candidate."""
+    return float(max(6.0 - 2.0 / n * np.einsum("lk,jm,jlmk->", R, R, H4), 0.0))
+
+
+def _kron_moment(A, B):
+    """H4[j,l,m,k] = sum_i R_Ai[j,l] R_Bi[m,k] from one (16 x n)(n x 16) BLAS product."""
+    n = len(A)
+    P = (A.reshape(n, 16).T @ B.reshape(n, 16)).reshape(4, 4, 4, 4)
+    return P[:3, :3, :3, :3]
+
+
+def _axis(R):
+    w = se3.so3_log(R)
+    th = np.linalg.norm(w)
+    return w / th if th > 0 else w, float(np.degrees(th))
+
+
+def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min_axis_spread_deg,
+                        guard_ratio):
+    if method == "new-mean":
+        M_A, M_B = new_mean(A, variant=mean_variant), new_mean(B, variant=mean_variant)
+    else:
+        M_A, M_B = batch_mean(A), batch_mean(B)
+    S_A, S_B = se3_covariance(A, M_A), se3_covariance(B, M_B)
+    lam_A, Q_A, gaps_A = _eig_figures(S_A[:3, :3])
+    lam_B, Q_B, gaps_B = _eig_figures(S_B[:3, :3])
+    diag = {"n_A": int(len(A)), "n_B": int(len(B)), "tx": tx, "paired": bool(paired),
+            "eigenvalues_A": [float(x) for x in lam_A], "eigenvalues_B": [float(x) for x in lam_B],
+            "eig_rel_gaps_A": gaps_A, "eig_rel_gaps_B": gaps_B}
+    if method == "new-mean":
+        diag["mean_variant"] = mean_variant
+    min_gap = min(gaps_A + gaps_B)
+    diag["eig_min_rel_gap"] = float(min_gap)
+    if not min_gap >= min_eig_gap:
+        figures = {"relative_gap": float(min_gap), "min_gap": min_eig_gap,
+                   "eigenvalues_A": diag["eigenvalues_A"], "eigenvalues_B": diag["eigenvalues_B"]}
+        # A one-dimensional rotation cloud is usually all rotations about one axis: name it so.
+        _check_axes(A, min_axis_spread_deg, figures)
+        raise SolveError(f"nearly equal eigenvalues of the rotation covariance S11 (relative gap "
+                         f"{min_gap:.3g} < {min_eig_gap:g}): the rotation cloud is nearly isotropic "
+                         f"or symmetric about an axis, so its principal axes, and with them the "
+                         f"rotation of X, are undetermined", figures)
+
+    R_MA, R_MB = M_A[:3, :3], M_B[:3, :3]
+    n_A, ang_A = _axis(R_MA)
+    n_B, ang_B = _axis(R_MB)
+    sdet = np.sign(np.linalg.det(Q_A) * np.linalg.det(Q_B))
+    flips = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float) * sdet
+    cands, lsq_res = [], []
+    for d in flips:
+        R = (Q_A * d) @ Q_B.T
+        t, r = _tx_solve(R, S_A, S_B, tx)
+        cands.append(se3.make_T(R, t))
+        lsq_res.append(r)
+    axis_dist = [float(np.linalg.norm(n_A - X[:3, :3] @ n_B)) for X in cands]
+    rule = int(np.argmin(axis_dist))
+    if paired:
+        H4 = _kron_moment(A, B)
+        costs = [_paired_rotation_cost(X[:3, :3], H4, len(A)) for X in cands]
+        kind = "pairs: mean ||R_A R - R R_B||_F^2"
+    else:
+        costs = [_covariance_cost(X, S_A, S_B, R_MA, R_MB) for X in cands]
+        kind = "covariance: M_A X = X M_B rotation + Sigma_A = Ad(X) Sigma_B Ad(X)^T"
+    order = np.argsort(costs)
+    best = int(order[0])
+    floor = max(costs[best], 1e-300)
+    rule_ratio = min(costs[rule] / floor, _RATIO_CAP)
+    chosen = best if (best != rule and rule_ratio > guard_ratio) else rule
+    diag.update({
+        "mean_rotation_deg_A": ang_A, "mean_rotation_deg_B": ang_B,
+        "rule_axis_distances": axis_dist, "rule_index": rule,
+        "candidate_costs": [float(c) for c in costs], "candidate_cost_kind": kind,
+        "chosen_index": int(chosen), "guard_overridden": bool(chosen != rule),
+        "cost_gap_ratio": float(min(costs[int(order[1])] / floor, _RATIO_CAP)),
+        "rule_cost_ratio": float(rule_ratio),
+        "tx_relative_residual": lsq_res[chosen],
+        "covariance_cost": _covariance_cost(cands[chosen], S_A, S_B, R_MA, R_MB),
+    })
+    return cands[chosen], diag
+
+
+# ---------------------------------------------------------------------------- pairwise methods
+
+def _kronecker_one_step(A, B):
+    """Andreff et al. 2001: least squares over [vec(R_X); t_X] (column-major vec), R_X projected."""
+    n = len(A)
+    RA, RB, tA, tB = A[:, :3, :3], B[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
+    I3 = np.eye(3)
+    # Column-major vec: vec(R_A R R_B^T) = (R_B kron R_A) vec(R).
+    K = np.einsum("nik,njl->nijkl", RB, RA).reshape(n, 9, 9)
+    top = np.concatenate([np.eye(9)[None] - K, np.zeros((n, 9, 3))], axis=2)
+    # (t_B^T kron I3) vec(R) = R t_B
+    TB = np.einsum("nk,ij->nikj", tB, I3).reshape(n, 3, 9)
+    bot = np.concatenate([TB, I3[None] - RA], axis=2)
+    L = np.concatenate([top, bot], axis=1).reshape(n * 12, 12)
+    rhs = np.concatenate([np.zeros((n, 9)), tA], axis=1).reshape(n * 12)
+    sol = np.linalg.lstsq(L, rhs, rcond=None)[0]
+    R = _nearest_rotation(sol[:9].reshape(3, 3, order="F"))
+    return se3.make_T(R, sol[9:])
+
+
+def _translation_given_rotation(A, B, R):
+    """(I - R_A) t_X = t_A - R_X t_B by least squares over all motions."""
+    n = len(A)
+    L = (np.eye(3)[None] - A[:, :3, :3]).reshape(3 * n, 3)
+    rhs = (A[:, :3, 3] - B[:, :3, 3] @ R.T).reshape(3 * n)
+    return np.linalg.lstsq(L, rhs, rcond=None)[0]
+
+
+def _kronecker_two_step(A, B):
+    """Rotation: null vector of sum (I9 - R_A kron R_B)^T (I9 - R_A kron R_B) (row-major vec); as the
+    Kronecker products are orthogonal this is the top eigenvector of S + S^T, S = sum R_A kron R_B."""
+    n = len(A)
+    H4 = _kron_moment(A, B)          # H4[j,l,m,k] = sum RA[j,l] RB[m,k]
+    S = H4.transpose(0, 2, 1, 3).reshape(9, 9)              # (R_A kron R_B)[(j,m),(l,k)]
+    lam, V = np.linalg.eigh(S + S.T)
+    Rv = V[:, -1].reshape(3, 3)
+    if np.linalg.det(Rv) < 0:
+        Rv = -Rv
+    R = _nearest_rotation(Rv)
+    return se3.make_T(R, _translation_given_rotation(A, B, R)), {"kron_eigengap": float(
+        (lam[-1] - lam[-2]) / (2.0 * n))}
+
+
+def chain_poses_from_motions(A, B):
+    """Absolute poses whose consecutive motions are A, B (the OpenCV adapter's input).
+
+    T_base_tcp[0] = I, T_base_tcp[k+1] = T_base_tcp[k] @ A_k and T_cam_board[0] = I,
+    T_cam_board[k+1] = inv(B_k) @ T_cam_board[k], so that inv(T_base_tcp[k]) @ T_base_tcp[k+1] = A_k
+    and T_cam_board[k] @ inv(T_cam_board[k+1]) = B_k (conventions.md with i = k+1, j = k).
+    """
+    n = len(A)
+    P = np.empty((n + 1, 4, 4))
+    C = np.empty((n + 1, 4, 4))
+    P[0] = C[0] = np.eye(4)
+    Binv = se3.inv(B)
+    # A running product has no vectorised form in numpy; n is capped (OPENCV_MAX_MOTIONS).
+    for k in range(n):
+        P[k + 1] = P[k] @ A[k]
+        C[k + 1] = Binv[k] @ C[k]
+    return P, C
+
+
+def opencv_hand_eye(T_base_tcp, T_cam_board, method: str) -> np.ndarray:
+    """cv2.calibrateHandEye on absolute poses -> X = T_tcp_cam (eye-in-hand meaning; pass
+    inv(T_base_tcp) for eye-to-hand).  OpenCV forms every pair i < j itself."""
+    import cv2
+
+    flags = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
+             "horaud": cv2.CALIB_HAND_EYE_HORAUD, "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+             "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+    # OpenCV's names, only here: gripper2base = T_base_tcp, target2cam = T_cam_board,
+    # cam2gripper = T_tcp_cam.
+    gripper2base = np.asarray(T_base_tcp, dtype=float)
+    target2cam = np.asarray(T_cam_board, dtype=float)
+    R_cam2gripper, t_cam2gripper = cv2.calibrateHandEye(
+        list(gripper2base[:, :3, :3]), list(gripper2base[:, :3, 3:4]),
+        list(target2cam[:, :3, :3]), list(target2cam[:, :3, 3:4]), method=flags[method])
+    R = np.asarray(R_cam2gripper, dtype=float)
+    t = np.asarray(t_cam2gripper, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise SolveError(f"OpenCV {method} returned no finite answer", {"n_poses": len(gripper2base)})
+    return se3.make_T(_nearest_rotation(R), t)
+
+
+def pair_residuals(A, B, X):
+    """Per-motion AX = XB residuals: rotation angle (deg) between R_A R and R R_B, and the norm of
+    the translation of A X - X B (x1000: mm for metre input).  BLAS on the flattened stacks."""
+    A = np.ascontiguousarray(A, dtype=float)
+    B = np.ascontiguousarray(B, dtype=float)
+    n = len(A)
+    R, t = X[:3, :3], X[:3, 3]
+    # ||R_A R - R R_B||^2 = 6 - 2 vec(R_A)^T W vec(R_B), W[4j+l, 4m+k] = R[l,k] R[j,m]
+    W = np.zeros((4, 4, 4, 4))
+    W[:3, :3, :3, :3] = np.einsum("lk,jm->jlmk", R, R)
+    q = np.einsum("ni,ni->n", A.reshape(n, 16) @ W.reshape(16, 16), B.reshape(n, 16))
+    rot = np.degrees(_angle_from_frobenius(np.sqrt(np.clip(6.0 - 2.0 * q, 0.0, None))))
+    lhs = (A.reshape(4 * n, 4) @ np.append(t, 1.0)).reshape(n, 4)[:, :3]      # R_A t + t_A
+    rhs = (B.reshape(4 * n, 4) @ np.append(np.zeros(3), 1.0)).reshape(n, 4)[:, :3] @ R.T + t
+    return rot, 1000.0 * np.linalg.norm(lhs - rhs, axis=1)
+
+
+def _residual_summary(A, B, X) -> dict:
+    rot, tr = pair_residuals(A, B, X)
+    return {"residual_rot_deg_rms": float(np.sqrt(np.mean(rot**2))),
+            "residual_rot_deg_max": float(rot.max()),
+            "residual_trans_mm_rms": float(np.sqrt(np.mean(tr**2))),
+            "residual_trans_mm_max": float(tr.max())}
+
+
+# --------------------------------------------------------------------------------- entry point
+
+@_single_blas_thread
+def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
+               mean_variant: str = "second-order", *, paired: bool | None = None,
+               min_eig_gap: float = MIN_EIG_GAP, min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG,
+               guard_ratio: float = GUARD_RATIO,
+               opencv_max_motions: int = OPENCV_MAX_MOTIONS) -> AXXBResult:
+    """Solve A X = X B.  A (n,4,4) robot motions, B (m,4,4) camera motions -> AXXBResult.
+
+    `method` is one of METHODS.  The Batch family (`new-mean`, `batch`) uses only the two sets' means
+    and covariances (m may differ from n; the order of B is not used for the answer), `tx` chooses
+    the translation equations ("least-squares" over all 9, or the original "three-equations"), and the
+    candidate rotation is chosen by the mean-axis rule, guarded: all four candidates are scored by a
+    consistency cost (the AX = XB rotation residual of the pairs when `paired`, which defaults to
+    len(A) == len(B); otherwise the covariance relation) and the best replaces the rule's pick when
+    the rule's cost is more than `guard_ratio` times larger.  The diagnostics keep every candidate's
+    cost, the rule's and the chosen index, `cost_gap_ratio` (second-best / best cost: small means an
+    ambiguous answer) and the eigenvalues of S_A11, S_B11 with their relative gaps.
+
+    Pairwise methods need len(A) == len(B) with A[k] corresponding to B[k].  OpenCV's methods get the
+    absolute poses chained from the motions (chain_poses_from_motions) and form all O(n^2) pairs of
+    them, so they refuse more than `opencv_max_motions` motions.
+
+    Raises SolveError (with figures) for fewer than 3 motions, all rotations about one axis, and
+    (Batch family) nearly equal eigenvalues of the rotation covariance S11.
+    """
+    if method not in METHODS:
+        raise InputError(f"method: expected one of {', '.join(METHODS)}, got '{method}'")
+    if tx not in TX_MODES:
+        raise InputError(f"tx: expected one of {', '.join(TX_MODES)}, got '{tx}'")
+    if mean_variant not in MEAN_VARIANTS:
+        raise InputError(f"mean_variant: expected one of {', '.join(MEAN_VARIANTS)}, "
+                         f"got '{mean_variant}'")
+    A = _as_stack(A, "A")
+    B = _as_stack(B, "B")
+    _check_motions(A, B, min_axis_spread_deg)
+    same = len(A) == len(B)
+    if paired is None:
+        paired = same
+    if (paired or method not in BATCH_FAMILY) and not same:
+        raise InputError(f"method {method}{' (paired)' if paired else ''}: expected as many camera "
+                         f"motions as robot motions, got {len(A)} and {len(B)}")
+    if method in BATCH_FAMILY:
+        X, diag = _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap,
+                                      min_axis_spread_deg, guard_ratio)
+    else:
+        _check_axes(A, min_axis_spread_deg)
+        diag = {"n_A": int(len(A)), "n_B": int(len(B)), "paired": True}
+        if method == "kronecker":
+            X = _kronecker_one_step(A, B)
+        elif method == "kronecker-2step":
+            X, extra = _kronecker_two_step(A, B)
+            diag.update(extra)
+        else:
+            if len(A) > opencv_max_motions:
+                raise InputError(f"method {method}: OpenCV forms all pairs of the {len(A) + 1} "
+                                 f"chained poses ({(len(A) + 1) * len(A) // 2} motions); expected at "
+                                 f"most {opencv_max_motions} motions (opencv_max_motions)")
+            P, C = chain_poses_from_motions(A, B)
+            X = opencv_hand_eye(P, C, method)
+    if paired:
+        diag.update(_residual_summary(A, B, X))
+    return AXXBResult(X=X, method=method, diagnostics=diag)

@@ -1,0 +1,158 @@
+"""Board poses: rendered views against their true T_cam_board, the planar ambiguity flag, and the
+drop reasons."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from pipeline import se3
+from pipeline.board_pose import (AMBIGUITY_RATIO, BoardPose, estimate_board_pose, estimate_board_poses,
+                                 keep_mask)
+from pipeline.intrinsics import CameraModel
+
+BOARD = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
+         "square_length_m": 0.03, "marker_length_m": 0.022}
+
+
+@dataclass(frozen=True)
+class FakeDetection:
+    """Only the fields the pose stage reads (the real Detection has more)."""
+    image: str
+    ok: bool
+    reason: str | None
+    corners_px: np.ndarray
+    object_points_m: np.ndarray
+    image_size: tuple = (800, 500)
+
+
+def _camera():
+    return CameraModel.from_params(640.0, 639.0, 402.1, 247.3, [-0.1, 0.08, 0.0005, -0.0004, -0.02],
+                                   800, 500)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """8 rendered views at 0.45-0.55 m, detected by the project's detector."""
+    from pipeline.board import load_board
+    from pipeline.detect import detect_image
+    from pipeline.simulate import render_views, sample_views
+
+    cam = _camera()
+    spec = load_board(BOARD)
+    rng = np.random.default_rng(11)
+    T = sample_views(rng, 8, spec, cam, distance_m=(0.45, 0.55))
+    dets = [detect_image(img, spec, name=f"v{i}.png")
+            for i, img in enumerate(render_views(T, spec, cam, rng, supersample=2))]
+    return cam, spec, T, dets
+
+
+def test_rendered_board_poses_within_1mm_at_half_a_metre(rendered):
+    cam, _, T, dets = rendered
+    poses = estimate_board_poses(dets, cam)
+    assert [p.image for p in poses] == [d.image for d in dets]
+    assert all(p.ok and p.reason is None for p in poses)
+    centre = np.array([0.12, 0.09, 0.0, 1.0])  # of the 8x6 x 30 mm pattern
+    dist_m = np.linalg.norm((T @ centre)[:, :3], axis=1)
+    assert 0.44 < dist_m.min() and dist_m.max() < 0.56
+    t_err = np.array([se3.translation_error_mm(Ti, p.T_cam_board) for Ti, p in zip(T, poses)])
+    r_err = np.array([se3.rotation_error_deg(Ti, p.T_cam_board) for Ti, p in zip(T, poses)])
+    assert t_err.max() < 1.0
+    assert r_err.max() < 0.1
+    assert all(p.rms_px < 0.3 for p in poses)
+    assert not any(p.ambiguous for p in poses)  # tilted, board filling half the image
+
+
+def test_noise_free_points_give_the_exact_pose():
+    cam = _camera()
+    from pipeline.board import load_board
+    _, obj = load_board(BOARD).object_points()
+    T = se3.T_from_rotvec([-0.1, -0.05, 0.5], [0.3, -0.2, 0.1])
+    uv = cam.project(obj @ T[:3, :3].T + T[:3, 3])
+    p = estimate_board_pose(FakeDetection("a", True, None, uv, obj), cam)
+    assert p.ok and p.rms_px < 1e-6
+    assert se3.translation_error_mm(T, p.T_cam_board) < 1e-6
+    assert se3.rotation_error_deg(T, p.T_cam_board) < 1e-6
+    assert p.ambiguity_ratio > 100 and not p.ambiguous
+
+
+def _small_board_points():
+    # A 3x3-square ChArUco's 4 inner corners, 2 cm squares: a 4 cm target.
+    s = 0.02
+    return np.array([[s, s, 0], [2 * s, s, 0], [s, 2 * s, 0], [2 * s, 2 * s, 0]], float)
+
+
+def test_ambiguity_flag_small_fronto_parallel_board_far_away():
+    cam = _camera()
+    obj = _small_board_points()
+    rng = np.random.default_rng(5)
+    flagged = 0
+    for k in range(20):
+        T = se3.T_from_rotvec([-0.03, -0.03, 1.5], rng.normal(0, np.deg2rad(2.0), 3))
+        uv = cam.project(obj @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.3, (4, 2))
+        p = estimate_board_pose(FakeDetection(f"far{k}", True, None, uv, obj), cam)
+        assert p.ok and p.T_cam_board_alt is not None
+        flagged += p.ambiguous
+        if p.ambiguous:
+            # A real two-fold ambiguity: the other solution is a different orientation.
+            assert se3.rotation_error_deg(p.T_cam_board, p.T_cam_board_alt) > 1.0
+    assert flagged >= 15
+    # The same board close and tilted is not ambiguous.
+    T = se3.T_from_rotvec([-0.03, -0.03, 0.25], [0.6, 0.3, 0.0])
+    uv = cam.project(obj @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.3, (4, 2))
+    p = estimate_board_pose(FakeDetection("near", True, None, uv, obj), cam)
+    assert p.ok and not p.ambiguous and p.ambiguity_ratio > AMBIGUITY_RATIO
+
+
+def test_drop_reasons(rendered):
+    cam, _, _, dets = rendered
+    d = dets[0]
+    failed = FakeDetection("failed.png", False, "no board", np.zeros((0, 2)), np.zeros((0, 3)))
+    few = replace(d, image="few.png", corners_px=d.corners_px[:3], object_points_m=d.object_points_m[:3],
+                  ids=d.ids[:3], count=3)
+    rng = np.random.default_rng(0)
+    noisy = replace(d, image="noisy.png", corners_px=d.corners_px + rng.normal(0, 5.0, d.corners_px.shape))
+    line = FakeDetection("line.png", True, None, np.array([[10.0, 10], [20, 10], [30, 10], [40, 10]]),
+                         np.array([[0.03, 0.03, 0], [0.06, 0.03, 0], [0.09, 0.03, 0], [0.12, 0.03, 0]]))
+    poses = estimate_board_poses([failed, few, noisy, line, d], cam, max_rms_px=1.0)
+    keep, reasons = keep_mask(poses)
+    assert keep.tolist() == [False, False, False, False, True]
+    assert reasons["failed.png"] == "detection failed: no board"
+    assert reasons["few.png"].startswith("too few corners: 3")
+    assert reasons["noisy.png"].startswith("reprojection RMS") and "> 1 px" in reasons["noisy.png"]
+    assert reasons["line.png"] == "corners are collinear"
+    assert poses[2].rms_px > 1.0 and poses[2].T_cam_board is None
+
+
+def test_drop_ambiguous_option():
+    cam = _camera()
+    obj = _small_board_points()
+    T = se3.T_from_rotvec([0.0, 0.0, 1.5], [0.0, 0.0, 0.0])
+    uv = cam.project(obj @ T[:3, :3].T + T[:3, 3]) + np.random.default_rng(1).normal(0, 0.3, (4, 2))
+    det = FakeDetection("far", True, None, uv, obj)
+    kept = estimate_board_poses([det], cam)[0]
+    assert kept.ok and kept.ambiguous
+    dropped = estimate_board_poses([det], cam, drop_ambiguous=True)[0]
+    assert not dropped.ok and dropped.reason.startswith("ambiguous planar pose")
+
+
+def test_board_pose_invariants():
+    with pytest.raises(ValueError):
+        BoardPose("x", None, 0.1, False, True, None)
+    with pytest.raises(ValueError):
+        BoardPose("x", None, None, False, False, None)
+    p = BoardPose("x", np.eye(4), 0.1, False, True, None)
+    assert p.T_cam_board.flags.writeable is False
+
+
+def test_fisheye_camera_pose():
+    cam = CameraModel.from_params(400.0, 400.0, 399.5, 249.5, [0.05, -0.01, 0.002, -0.0005], 800, 500,
+                                  model="fisheye")
+    from pipeline.board import load_board
+    _, obj = load_board(BOARD).object_points()
+    T = se3.T_from_rotvec([-0.1, -0.07, 0.4], [0.2, 0.3, -0.1])
+    uv = cam.project(obj @ T[:3, :3].T + T[:3, 3])
+    p = estimate_board_pose(FakeDetection("fe", True, None, uv, obj), cam)
+    assert p.ok and p.rms_px < 1e-4 and se3.translation_error_mm(T, p.T_cam_board) < 1e-3

@@ -1,0 +1,453 @@
+"""Capture: the pure parts against synthetic ground truth, and the recorder driving the real ur_rtde
+client against the simulated controller (a child process on its own 127.0.0.N:30004)."""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline import se3
+from pipeline.capture import (ROBOT_HEADER, ClockMapper, DiskFullError, SampleFilter, SessionWriter,
+                              StillDetector, Trigger, fraction_present, pose_diversity,
+                              read_robot_csv, run_capture, safety_state)
+from pipeline.errors import InputError, RobotLinkError
+from pipeline.rtde_sim import Fault, Script, SimProcess
+
+ROOT = Path(__file__).resolve().parents[1]
+UPTIME = 1000.0      # the simulated controller's clock reads UPTIME at clock_start + UPTIME
+
+
+# ----------------------------------------------------------------------------- pure parts
+
+def test_sample_filter_drops_duplicates_and_opens_a_segment_on_clock_restart():
+    f = SampleFilter()
+    assert f.accept(10.0) == (True, None)
+    assert f.accept(10.0) == (False, "duplicate")
+    assert f.accept(10.002) == (True, None)
+    assert f.accept(0.5) == (True, "clock_restart") and f.segment == 1
+    assert f.accept(0.502) == (True, None) and f.segment == 1
+
+
+def test_clock_mapper_recovers_offset_and_drift_from_the_latency_envelope():
+    rng = np.random.default_rng(7)
+    offset, drift = 1.7e9 + 0.123456, 40e-6
+    ts = 500.0 + np.arange(0, 30.0, 0.002)
+    lat = rng.exponential(0.0004, ts.size) + 0.00005
+    lat[(ts > 510) & (ts < 511.5)] += 0.030          # a window where every package was delayed
+    recv = ts + offset + drift * (ts - ts[0]) + lat
+    m = ClockMapper()
+    for t, r in zip(ts, recv):
+        m.add(0, t, r)
+    mapped = np.array([m.host_from_controller(0, t) for t in ts[::97]])
+    truth = ts[::97] + offset + drift * (ts[::97] - ts[0])
+    assert np.max(np.abs(mapped - truth)) < 0.1e-3          # 0.1 ms
+    fit = m.fit(0)
+    assert abs(fit.drift - drift) < 3e-6 and fit.n_samples == ts.size
+    assert 0.2 < fit.latency_median_ms < 0.5
+
+
+def test_clock_mapper_is_usable_from_the_first_sample():
+    m = ClockMapper()
+    m.add(3, 100.0, 1.5e9 + 0.010)
+    assert abs(m.host_from_controller(3, 100.5) - (1.5e9 + 0.510)) < 1e-6
+
+
+def _script_samples(script, t0, t1, rate=500.0):
+    ts = np.arange(round(t0 * rate), round(t1 * rate)) / rate
+    return ts, [script.state_at(t) for t in ts]
+
+
+def test_still_trigger_fires_once_per_rest_and_never_while_moving_or_stopped():
+    script = Script(dwell_s=1.0, move_s=0.8, faults=(Fault("protective_stop", 5.5, 1.0),))
+    trig, still = Trigger("still", still_s=0.5), StillDetector()
+    takes = []
+    for t, st in zip(*_script_samples(script, 0.0, 9.0, rate=100.0)):
+        s_for = still.update(t, st.pose)
+        if trig.decide(t, s_for, paused=st.safety != "normal"):
+            takes.append(t)
+    takes = np.array(takes)
+    assert len(takes) >= 4
+    for t in takes:
+        st = script.state_at(t)
+        assert st.speed == (0.0,) * 6 and st.safety == "normal"
+        assert not (5.5 <= t < 6.5)
+    # One take per rest: consecutive takes are at least one move apart.
+    assert np.all(np.diff(takes) > script.move_s)
+
+
+def test_interval_and_key_triggers():
+    trig = Trigger("interval", interval_s=0.5)
+    times = [t for t in np.arange(0, 3, 0.01) if trig.decide(t, 0.0, paused=1.0 <= t < 1.6)]
+    assert all(not (1.0 <= t < 1.6) for t in times)
+    assert np.all(np.diff(times) >= 0.5 - 1e-9) and len(times) >= 4
+    k = Trigger("key")
+    assert not k.decide(0.0, 0.0, False)
+    k.key()
+    assert not k.decide(0.1, 0.0, True)          # paused keeps the press pending
+    assert k.decide(0.2, 0.0, False) and not k.decide(0.3, 0.0, False)
+    with pytest.raises(InputError):
+        Trigger("sometimes")
+
+
+def test_pose_diversity_points_at_the_missing_rotation_axis():
+    T0 = se3.T_from_ur_pose(np.array([0.4, 0.0, 0.4, 3.0, 0.0, 0.0]))
+    one_axis = np.array([T0 @ se3.make_T(se3.so3_exp([0, 0, a]), [0.01 * a, 0, 0])
+                         for a in np.radians([0, 20, 40, 60])])
+    d = pose_diversity(one_axis)
+    assert d["n"] == 4 and abs(d["rot_span_deg"] - 60) < 1e-6
+    assert "share one axis" in d["suggestion"] and "tool z" not in d["suggestion"]
+    rng = np.random.default_rng(3)
+    varied = np.array([T0 @ se3.make_T(se3.so3_exp(rng.normal(0, 0.4, 3)), rng.normal(0, 0.05, 3))
+                       for _ in range(12)])
+    d = pose_diversity(varied)
+    assert d["suggestion"] == "enough poses for a calibration"
+    assert min(d["axis_strength_deg"]) > 5
+    assert "first" in pose_diversity(np.zeros((0, 4, 4)))["suggestion"]
+
+
+def test_safety_state_and_fraction_present():
+    assert safety_state(1) == "normal"
+    assert safety_state((1 << 2) | (1 << 10)) == "protective_stop"
+    assert safety_state((1 << 6) | (1 << 7)) == "emergency_stop"
+    assert fraction_present([1.0, 1.002, 1.006, 1.008], 500.0) == pytest.approx(0.8)
+
+
+class _FullAfter:
+    """An opener whose robot.csv accepts `n` lines, then fails like a full disk (mid-line)."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def __call__(self, path, mode, **kw):
+        fh = open(path, mode, **kw)
+        if Path(path).name != "robot.csv":
+            return fh
+        budget = self
+
+        class F:
+            def write(self, text):
+                if budget.n <= 0:
+                    fh.write(text[: len(text) // 2])     # a short write, then the error
+                    fh.flush()
+                    raise OSError(errno.ENOSPC, "No space left on device")
+                budget.n -= 1
+                return fh.write(text)
+
+            def __getattr__(self, name):
+                return getattr(fh, name)
+        return F()
+
+
+def test_full_disk_keeps_earlier_lines_and_resume_repairs_the_cut_line(tmp_path):
+    w = SessionWriter(tmp_path / "s", opener=_FullAfter(4))      # header + 3 lines
+    for k in range(3):
+        w.robot_row(1.0 + k * 0.002, 5.0 + k, [0.1] * 6, [0.0] * 6, 1, False, 5.0 + k, 0)
+    with pytest.raises(DiskFullError):
+        w.robot_row(1.006, 8.0, [0.1] * 6, [0.0] * 6, 1, False, 8.0, 0)
+    w.close()
+    text = (tmp_path / "s" / "robot.csv").read_text()
+    lines = text.split("\n")
+    assert lines[0].split(",") == ROBOT_HEADER and len(lines) == 5 and lines[4] != ""   # cut line
+    with pytest.raises(InputError, match="--resume"):
+        SessionWriter(tmp_path / "s")
+    w2 = SessionWriter(tmp_path / "s", resume=True)
+    assert w2.resume_info["lines_before"] == 3 and w2.last_segment == 0
+    w2.robot_row(2.0, 9.0, [0.2] * 6, [0.0] * 6, 1, False, 9.0, 1)
+    w2.close()
+    d = read_robot_csv(tmp_path / "s" / "robot.csv")
+    assert list(d["timestamp"]) == [1.0, 1.002, 1.004, 2.0] and list(d["segment"]) == [0, 0, 0, 1]
+    assert (tmp_path / "s" / "robot.csv").read_text().startswith("\n".join(lines[:4]) + "\n")
+
+
+# ----------------------------------------------------------------------------- against the simulator
+
+def _images(folder: Path, n: int):
+    import cv2
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        img = np.zeros((60, 80, 3), np.uint8)
+        cv2.circle(img, (10 + 6 * i, 30), 8, (255, 255, 255), -1)
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), img)
+    return str(folder / "img_%03d.png")
+
+
+def _script_file(tmp_path, **kw) -> Path:
+    """A script whose motion (and faults) start relative to the controller time UPTIME."""
+    faults = [dict(kind=k, at_s=UPTIME + a, duration_s=d) for k, a, d in kw.pop("faults", [])]
+    data = {"dwell_s": kw.get("dwell_s", 0.6), "move_s": kw.get("move_s", 0.5),
+            "start_s": UPTIME, "faults": faults}
+    p = tmp_path / "script.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+class _Capture:
+    """run_capture in a thread (the RTDE client lives in a child process, so the GIL is free)."""
+
+    def __init__(self, **kw):
+        self.kw, self.stop, self.result, self.error = kw, threading.Event(), None, None
+        self.th = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        try:
+            self.result = run_capture(stop_event=self.stop, **self.kw)
+        except BaseException as exc:   # noqa: BLE001
+            self.error = exc
+
+    def __enter__(self):
+        self.th.start()
+        return self
+
+    def wait_rows(self, path: Path, n: int, timeout_s: float = 10.0):
+        deadline = time.time() + timeout_s
+        while time.time() < deadline:
+            if path.exists() and path.read_text().count("\n") > n:
+                return
+            if self.error:
+                raise self.error
+            time.sleep(0.05)
+        raise AssertionError(f"fewer than {n} rows in {path}")
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.th.join(timeout=15)
+        assert not self.th.is_alive()
+
+
+def _events(session: Path) -> list[list[str]]:
+    return [line.split(",", 3) for line in (session / "events.csv").read_text().splitlines()[1:]]
+
+
+def _check_rows_follow_script(d: dict, script: Script):
+    ts = d["timestamp"]
+    assert np.all(np.diff(ts) > 0), "timestamps strictly increasing, no duplicates"
+    for i in range(0, len(ts), max(1, len(ts) // 300)):
+        st = script.state_at(ts[i])
+        pose = [d[f"actual_TCP_pose_{j}"][i] for j in range(6)]
+        speed = [d[f"actual_TCP_speed_{j}"][i] for j in range(6)]
+        assert np.allclose(pose, st.pose, atol=1e-12) and np.allclose(speed, st.speed, atol=1e-12)
+        assert d["safety_status_bits"][i] == st.safety_status_bits
+
+
+def test_recording_follows_the_script_and_still_frames_are_at_rest(tmp_path):
+    clock_start = time.time() - UPTIME
+    script_path = _script_file(tmp_path)
+    script = Script.load(str(script_path))
+    pattern = _images(tmp_path / "cam", 20)
+    board = tmp_path / "board.yaml"
+    board.write_text("type: charuco\ndictionary: DICT_5X5_100\nsquares_x: 5\nsquares_y: 7\n"
+                     "square_length_m: 0.03\nmarker_length_m: 0.022\n")
+    with SimProcess("127.0.0.31", script=str(script_path), clock_start=clock_start):
+        s = run_capture("127.0.0.31", pattern, tmp_path / "sess", trigger="still", still_s=0.25,
+                        duration_s=3.0, board=board)
+    sess = tmp_path / "sess"
+    d = read_robot_csv(sess / "robot.csv")
+    _check_rows_follow_script(d, script)
+    assert s.samples == len(d["timestamp"]) and s.rate_hz == pytest.approx(500.0)
+    frac = fraction_present(d["timestamp"], 500.0)
+    assert frac >= 0.90, frac             # 95 % is asserted over 10 s in the slow test
+    # host_time: the controller clock mapped onto the receive times' lower envelope.
+    lag = d["recv_time"] - d["host_time"]
+    assert lag.min() >= -1e-6 and np.median(lag) < 0.005
+    assert np.all(np.diff(d["host_time"]) > 0)
+    # Frames were taken at rest: the robot pose at each frame's host time is a dwell pose.
+    imgs = [line.split(",") for line in (sess / "images.csv").read_text().splitlines()[1:]]
+    assert 2 <= len(imgs) == s.frames
+    for name, ht in imgs:
+        assert (sess / "images" / name).is_file()
+        i = int(np.argmin(np.abs(d["host_time"] - float(ht))))
+        assert script.state_at(d["timestamp"][i]).speed == (0.0,) * 6
+    cfg = yaml.safe_load((sess / "config.yaml").read_text())
+    assert cfg["robot_poses"] == {"path": "robot.csv", "time_column": "host_time"}
+    assert cfg["image_times"] == "images.csv" and cfg["pair_by"] == "time"
+    assert cfg["board"] == "board.yaml" and (sess / "board.yaml").is_file()
+    clock = yaml.safe_load((sess / "clock.yaml").read_text())
+    seg = clock["segments"][0]
+    assert abs(seg["offset_s"] - clock_start) < 0.005
+
+
+def test_watched_folder_frames_are_copied_with_their_times(tmp_path):
+    import cv2
+    drop = tmp_path / "drop"
+    drop.mkdir()
+    cv2.imwrite(str(drop / "old.png"), np.zeros((8, 8, 3), np.uint8))     # present before: not taken
+    with SimProcess("127.0.0.32"):
+        with _Capture(robot="127.0.0.32", camera=str(drop), out_dir=tmp_path / "sess") as cap:
+            cap.wait_rows(tmp_path / "sess" / "robot.csv", 50)
+            for i in range(3):
+                cv2.imwrite(str(drop / f"shot_{i}.png"), np.full((8, 8, 3), 40 * i, np.uint8))
+                time.sleep(0.3)
+            time.sleep(0.6)
+    names = [line.split(",")[0] for line in (tmp_path / "sess" / "images.csv").read_text().splitlines()[1:]]
+    assert names == ["shot_0.png", "shot_1.png", "shot_2.png"]
+    assert all((tmp_path / "sess" / "images" / n).is_file() for n in names)
+
+
+def test_kill_and_restart_of_the_controller_is_survived(tmp_path):
+    clock_start = time.time() - UPTIME
+    sess = tmp_path / "sess"
+    robot_csv = sess / "robot.csv"
+    sim = SimProcess("127.0.0.33", clock_start=clock_start).start()
+    try:
+        with _Capture(robot="127.0.0.33", camera=None, out_dir=sess) as cap:
+            cap.wait_rows(robot_csv, 300)
+            sim.kill()
+            time.sleep(0.8)
+            before = robot_csv.read_bytes()
+            sim = SimProcess("127.0.0.33", clock_start=clock_start).start()
+            restarted = sim.started_at
+            cap.wait_rows(robot_csv, before.count(b"\n") + 300)
+    finally:
+        sim.kill()
+    after = robot_csv.read_bytes()
+    assert after.startswith(before) and before.endswith(b"\n")     # nothing earlier lost or altered
+    d = read_robot_csv(robot_csv)
+    assert np.all(np.diff(d["timestamp"]) > 0)
+    new = d["segment"] > d["segment"][0]
+    assert new.any() and not new[: before.count(b"\n") - 1].any()
+    delay = d["recv_time"][new][0] - restarted
+    assert delay < 2.0, delay
+    kinds = [e[1] for e in _events(sess)]
+    assert "link_lost" in kinds and "reconnected" in kinds and "resumed" in kinds
+    _check_rows_follow_script(d, Script())
+    assert len(cap.result.gaps) == 1 and cap.result.gaps[0]["kind"] == "link"
+
+
+def test_stall_and_protective_stop_are_detected_and_pause_captures(tmp_path):
+    clock_start = time.time() - UPTIME
+    # Controller times relative to UPTIME: a 1 s stall, then a 1.2 s protective stop.
+    script_path = _script_file(tmp_path, faults=[("stall", 1.2, 1.0), ("protective_stop", 2.8, 1.2)])
+    script = Script.load(str(script_path))
+    pattern = _images(tmp_path / "cam", 200)
+    with SimProcess("127.0.0.34", script=str(script_path), clock_start=clock_start):
+        s = run_capture("127.0.0.34", pattern, tmp_path / "sess", trigger="interval", interval_s=0.1,
+                        duration_s=4.6)
+    sess = tmp_path / "sess"
+    d = read_robot_csv(sess / "robot.csv")
+    ts = d["timestamp"]
+    _check_rows_follow_script(d, script)
+    assert not np.any((ts > UPTIME + 1.2 + 0.002) & (ts < UPTIME + 2.2))       # nothing sent
+    stopped = (ts >= UPTIME + 2.8) & (ts < UPTIME + 4.0)
+    assert np.all(d["stopped"][stopped] == 1) and np.all(d["stopped"][~stopped] == 0)
+    assert stopped.sum() > 300
+    ev = _events(sess)
+    kinds = [e[1] for e in ev]
+    assert "stall" in kinds and "resumed" in kinds
+    assert any(e[1] == "safety" and "protective_stop" in e[3] for e in ev)
+    assert s.stalls == 1 and s.safety_stops == 1
+    stall_gap = [g for g in s.gaps if g["kind"] == "stall"][0]
+    assert 0.8 < stall_gap["gap_s"] < 1.6
+    # No frame while stopped or stalled (host times of the stop, mapped from controller times).
+    t_img = np.array([float(line.split(",")[1]) for line in
+                      (sess / "images.csv").read_text().splitlines()[1:]])
+    assert len(t_img) >= 10
+    off = clock_start
+    stop_host = (UPTIME + 2.8 + off, UPTIME + 4.0 + off)
+    assert not np.any((t_img > stop_host[0] + 0.05) & (t_img < stop_host[1] - 0.05))
+    stall_host = (UPTIME + 1.2 + off, UPTIME + 2.2 + off)
+    assert not np.any((t_img > stall_host[0] + 0.6) & (t_img < stall_host[1] - 0.05))
+
+
+def _handeye(*args, timeout=30, **kw):
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True,
+                       timeout=timeout, cwd=ROOT, **kw)
+    return p, time.monotonic() - t0
+
+
+def test_unreachable_host_fails_fast_with_exit_2(tmp_path):
+    p, dt = _handeye("capture", "--robot", "127.0.0.250", "-o", str(tmp_path / "s"))
+    assert p.returncode == 2 and dt < 10, (p.stderr, dt)
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "127.0.0.250" in lines[0] and "Traceback" not in p.stderr
+    assert not (tmp_path / "s" / "robot.csv").exists()
+
+
+def test_silent_listener_fails_within_the_connect_timeout(tmp_path):
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.35", 30004))
+    srv.listen(4)               # the kernel accepts; nobody ever answers
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(RobotLinkError, match="does not reply"):
+            run_capture("127.0.0.35", None, tmp_path / "s", connect_timeout_s=2.5)
+        assert time.monotonic() - t0 < 8
+    finally:
+        srv.close()
+
+
+def test_ctrl_c_ends_cleanly_and_resume_appends(tmp_path):
+    sess = tmp_path / "sess"
+    with SimProcess("127.0.0.36"):
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-m", "cli.main", "capture", "--robot", "127.0.0.36",
+                                 "-o", str(sess), "--quiet"], cwd=ROOT, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 10
+        while time.time() < deadline and not (sess / "robot.csv").exists():
+            time.sleep(0.05)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, err
+        assert "ended by ctrl-c" in out
+        first = (sess / "robot.csv").read_bytes()
+        assert first.endswith(b"\n") and first.count(b"\n") > 200
+        assert (sess / "clock.yaml").is_file() and _events(sess)[-1][1] == "end"
+        p, _ = _handeye("capture", "--robot", "127.0.0.36", "-o", str(sess), "--duration-s", "0.5")
+        assert p.returncode == 2 and "--resume" in p.stderr
+        p, _ = _handeye("capture", "--robot", "127.0.0.36", "-o", str(sess), "--duration-s", "0.7",
+                        "--resume", "--quiet")
+        assert p.returncode == 0, p.stderr
+    second = (sess / "robot.csv").read_bytes()
+    assert second.startswith(first) and second.count(b"timestamp") == 1
+    d = read_robot_csv(sess / "robot.csv")
+    n1 = first.count(b"\n") - 1
+    assert np.all(d["segment"][:n1] == 0) and np.all(d["segment"][n1:] == 1)
+    assert len(yaml.safe_load((sess / "clock.yaml").read_text())["segments"]) == 2
+    assert [e[1] for e in _events(sess)].count("resume") == 1
+
+
+def test_cb3_controller_records_at_125_hz(tmp_path):
+    with SimProcess("127.0.0.37", version="cb3"):
+        s = run_capture("127.0.0.37", None, tmp_path / "s", duration_s=1.0)
+    d = read_robot_csv(tmp_path / "s" / "robot.csv")
+    assert np.median(np.diff(d["timestamp"])) == pytest.approx(0.008)
+    assert s.rate_hz == pytest.approx(125.0) and s.fraction_present > 0.9
+
+
+def test_full_disk_during_capture_is_one_clear_error(tmp_path):
+    with SimProcess("127.0.0.38"):
+        with pytest.raises(InputError, match="disk full") as ei:
+            run_capture("127.0.0.38", None, tmp_path / "s", duration_s=5.0, opener=_FullAfter(101))
+    assert "100 robot lines" in str(ei.value)
+    text = (tmp_path / "s" / "robot.csv").read_text().split("\n")
+    d = np.array([line.split(",") for line in text[1:101]], dtype=float)
+    assert np.all(np.diff(d[:, 0]) > 0)
+
+
+@pytest.mark.slow
+def test_ten_seconds_at_500_hz(tmp_path):
+    clock_start = time.time() - UPTIME
+    with SimProcess("127.0.0.39", clock_start=clock_start):
+        s = run_capture("127.0.0.39", None, tmp_path / "s", duration_s=10.0)
+    d = read_robot_csv(tmp_path / "s" / "robot.csv")
+    ts = d["timestamp"]
+    assert np.all(np.diff(ts) > 0) and len(np.unique(ts)) == len(ts)
+    frac = fraction_present(ts, 500.0)
+    print(f"fraction of controller timestamps present at 500 Hz over 10 s: {frac:.4f}")
+    assert frac >= 0.95, frac
+    assert ts[-1] - ts[0] > 9.5 and s.fraction_present == pytest.approx(frac)
+    _check_rows_follow_script(d, Script())

@@ -1,0 +1,117 @@
+"""Wrong image-pose correspondence is detected from conjugation invariants, never solved silently."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import se3
+from pipeline.errors import SyncError
+from pipeline.pair_check import check_pairing, screw_invariants
+from pipeline.streams import simulate_streams
+from pipeline.timesync import pair_at_offset
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+
+
+def _pairs(seed, setup="eye-in-hand", n=30, rot_noise_deg=0.1, trans_noise_m=0.001):
+    """n image-pose pairs spread over a simulated recording, paired at the true offset."""
+    s = simulate_streams(seed, setup=setup, cam_hz=10, cam_rot_noise_deg=rot_noise_deg,
+                         cam_trans_noise_m=trans_noise_m)
+    T_r, valid = pair_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_t_true_s, s.offset_s)
+    idx = np.flatnonzero(valid)[::3][:n]
+    return T_r[idx], s.cam_T_cam_board[idx], s
+
+
+def test_invariants_agree_for_conjugate_motions():
+    rng = np.random.default_rng(1)
+    X = se3.T_from_rotvec([0.05, -0.02, 0.1], [0.3, -0.2, 1.4])
+    B = se3.T_from_rotvec(rng.normal(0, 0.2, (50, 3)), rng.normal(0, 0.5, (50, 3)))
+    A = X @ B @ se3.inv(X)
+    for a, b in zip(screw_invariants(A)[::2], screw_invariants(B)[::2]):   # angle, pitch
+        np.testing.assert_allclose(a, b, atol=1e-10)
+
+
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_correct_pairs_pass(setup):
+    T_r, T_c, _ = _pairs(2, setup)
+    r = check_pairing(T_r, T_c, setup)
+    assert r.verdict == "ok" and r.ok
+    assert r.bad_fraction <= 0.02
+    assert r.suspects == () and r.suspicion.max() < 0.2
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5])
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_half_the_pairs_shuffled_is_detected_and_refused(seed, setup):
+    T_r, T_c, _ = _pairs(seed, setup)
+    rng = np.random.default_rng(seed)
+    n = len(T_c)
+    half = rng.choice(n, n // 2, replace=False)
+    shuffled = T_c.copy()
+    shuffled[half] = T_c[np.roll(half, 1)]      # a derangement of that half
+    with pytest.raises(SyncError, match="correspondence looks wrong") as exc:
+        check_pairing(T_r, shuffled, setup)
+    assert exc.value.exit_code == 3
+    assert exc.value.figures["bad_fraction"] > 0.5
+    r = check_pairing(T_r, shuffled, setup, on_fail="return")
+    assert r.verdict == "wrong" and not r.ok
+    # The shuffled samples are the most suspicious ones.
+    moved = np.zeros(n, bool)
+    moved[half] = True
+    assert r.suspicion[moved].min() > r.suspicion[~moved].max()
+
+
+def test_a_few_swapped_samples_are_named():
+    T_r, T_c, _ = _pairs(6, n=30)
+    bad = T_c.copy()
+    bad[[4, 17]] = T_c[[17, 4]]
+    r = check_pairing(T_r, bad, on_fail="raise")      # "suspect" does not raise
+    assert r.verdict == "suspect" and r.suspects == (4, 17)
+    keep, reasons = r.keep_mask()
+    assert np.flatnonzero(~keep).tolist() == [4, 17]
+    assert reasons[4].startswith("pairing-suspect:") and reasons[0] is None
+
+
+def test_shifted_pairs_and_mm_units_are_wrong():
+    T_r, T_c, _ = _pairs(7, n=30)
+    with pytest.raises(SyncError):
+        check_pairing(T_r[1:], T_c[:-1])               # off by one sample
+    T_mm = T_r.copy()
+    T_mm[:, :3, 3] *= 1000.0
+    r = check_pairing(T_mm, T_c, on_fail="return")
+    assert r.verdict == "wrong"
+
+
+def test_noisier_but_correct_pairs_still_pass():
+    T_r, T_c, _ = _pairs(8, rot_noise_deg=0.25, trans_noise_m=0.002)
+    r = check_pairing(T_r, T_c, on_fail="return")
+    assert r.verdict == "ok", r.figures
+
+
+def test_real_moveit_pairs_pass_and_their_shuffle_fails():
+    path = DATASETS / "moveit-calibration" / "pose_samples.json"
+    if not path.exists():
+        pytest.skip(f"dataset not present: {path}")
+    items = json.loads(path.read_text())
+    T_base_tcp = np.array([it[0] for it in items], dtype=float)
+    T_cam_board = np.array([it[1] for it in items], dtype=float)
+    r = check_pairing(T_base_tcp, T_cam_board, "eye-to-hand")
+    assert r.verdict == "ok" and r.bad_fraction < 0.05
+    rng = np.random.default_rng(0)
+    half = rng.choice(len(items), len(items) // 2, replace=False)
+    shuffled = T_cam_board.copy()
+    shuffled[half] = T_cam_board[np.roll(half, 1)]
+    with pytest.raises(SyncError):
+        check_pairing(T_base_tcp, shuffled, "eye-to-hand")
+
+
+def test_bad_arguments():
+    T_r, T_c, _ = _pairs(9, n=5)
+    with pytest.raises(ValueError):
+        check_pairing(T_r, T_c[:4])
+    with pytest.raises(ValueError):
+        check_pairing(T_r, T_c, on_fail="warn")
+    with pytest.raises(SyncError):
+        check_pairing(T_r[:2], T_c[:2])

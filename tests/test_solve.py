@@ -1,0 +1,374 @@
+"""Ground-truth tests of pipeline.solve: the new mean (Eq. 13 properties), the Batch mean, the
+covariance, and every AX = XB method, noise-free and with seeded noise, plus the degenerate cases
+and the candidate guard.  All data are synthetic with a known X (metres, radians)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline import se3
+from pipeline.errors import SolveError
+from pipeline.solve import (METHODS, OPENCV_METHODS, AXXBResult, batch_mean,
+                            chain_poses_from_motions, new_mean, se3_covariance, solve_axxb)
+
+X_TRUE = se3.se3_exp(np.array([0.3, -0.5, 1.2, 0.05, -0.02, 0.1]))
+B0 = se3.se3_exp(np.array([0.2, 0.1, 0.3, 0.05, 0.0, 0.02]))
+# Anisotropic cloud (rad, m) as in the paper's experiment: B_i = B0 exp(xi_i).
+CLOUD_STD = np.array([0.4, 0.25, 0.12, 0.06, 0.04, 0.03])
+
+# Bounds, measured then given margin (noise-free, float64):
+EXACT_DEG = 1e-8         # every method: measured <= 4e-13 deg
+EXACT_MM = 1e-8          # every exact method: measured <= 2e-12 mm (OpenCV's included)
+
+
+def cloud(n=200, seed=0, std=CLOUD_STD):
+    rng = np.random.default_rng(seed)
+    B = B0 @ se3.se3_exp(rng.normal(size=(n, 6)) * std)
+    return X_TRUE @ B @ se3.inv(X_TRUE), B
+
+
+def rot_err(Xe, X=X_TRUE):
+    return float(se3.rotation_error_deg(X, Xe))
+
+
+def trans_err(Xe, X=X_TRUE):
+    return float(se3.translation_error_mm(X, Xe))
+
+
+def random_pose(rng, rot=1.0, trans=0.5):
+    return se3.se3_exp(np.concatenate([rng.normal(size=3) * rot, rng.normal(size=3) * trans]))
+
+
+# ------------------------------------------------------------------------------- noise-free
+
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "new-mean"])
+def test_noise_free_every_method_recovers_X(method):
+    A, B = cloud()
+    res = solve_axxb(A, B, method)
+    assert isinstance(res, AXXBResult) and res.method == method
+    assert rot_err(res.X) < EXACT_DEG
+    assert trans_err(res.X) < EXACT_MM
+
+
+@pytest.mark.parametrize("variant,bias_mm", [("second-order", 3.0), ("first-order", 12.0),
+                                             ("exact-log", 0.5)])
+def test_noise_free_new_mean_rotation_exact_translation_biased(variant, bias_mm):
+    A, B = cloud()
+    res = solve_axxb(A, B, "new-mean", mean_variant=variant)
+    assert rot_err(res.X) < EXACT_DEG
+    # The translation part of the new mean is not conjugation-equivariant: a deterministic bias
+    # (measured 1.09 / 4.8 / 0.12 mm on this cloud), ordered first > second > exact-log.
+    assert trans_err(res.X) < bias_mm
+
+
+def test_new_mean_bias_ordering():
+    A, B = cloud()
+    errs = {v: trans_err(solve_axxb(A, B, mean_variant=v).X)
+            for v in ("first-order", "second-order", "exact-log")}
+    assert errs["first-order"] > 2 * errs["second-order"] > 2 * errs["exact-log"]
+
+
+@pytest.mark.parametrize("tx", ["least-squares", "three-equations"])
+def test_batch_both_translation_modes_exact(tx):
+    A, B = cloud()
+    res = solve_axxb(A, B, "batch", tx=tx)
+    assert rot_err(res.X) < EXACT_DEG and trans_err(res.X) < EXACT_MM
+    assert res.diagnostics["tx"] == tx
+
+
+def test_chain_for_opencv_reproduces_motions():
+    A, B = cloud(30)
+    P, C = chain_poses_from_motions(A, B)
+    np.testing.assert_allclose(se3.inv(P[:-1]) @ P[1:], A, atol=1e-12)
+    np.testing.assert_allclose(C[:-1] @ se3.inv(C[1:]), B, atol=1e-12)
+
+
+# ---------------------------------------------------------------- correspondence and units
+
+@pytest.mark.parametrize("method", ["new-mean", "batch"])
+def test_shuffling_B_changes_nothing_for_batch_family(method):
+    A, B = cloud(300, seed=4)
+    rng = np.random.default_rng(1)
+    Bs = B[rng.permutation(len(B))]
+    ref = solve_axxb(A, B, method, paired=False).X
+    np.testing.assert_allclose(solve_axxb(A, Bs, method, paired=False).X, ref, atol=1e-10)
+    # With the default (paired, equal lengths) the guard sees meaningless pairs and keeps the rule.
+    np.testing.assert_allclose(solve_axxb(A, Bs, method).X, ref, atol=1e-10)
+    # Different lengths: every camera motion twice, shuffled, is the same distribution.
+    B2 = np.concatenate([B, B])[rng.permutation(2 * len(B))]
+    res = solve_axxb(A, B2, method)
+    assert res.diagnostics["n_A"] == 300 and res.diagnostics["n_B"] == 600
+    assert not res.diagnostics["paired"]
+    assert rot_err(res.X, ref) < 1e-9 and trans_err(res.X, ref) < 1e-9
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_metres_vs_millimetres_noise_free(method):
+    A, B = cloud(60, seed=2)
+    S = np.diag([1.0, 1.0, 1.0, 1000.0])
+    X_m = solve_axxb(A, B, method).X
+    X_mm = solve_axxb(S @ A @ np.linalg.inv(S), S @ B @ np.linalg.inv(S), method).X
+    np.testing.assert_allclose(X_mm[:3, :3], X_m[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(X_mm[:3, 3], 1000.0 * X_m[:3, 3], rtol=1e-8, atol=1e-8)
+
+
+@pytest.mark.parametrize("method", ["new-mean", "batch", "kronecker-2step"])
+def test_metres_vs_millimetres_with_noise(method):
+    """These methods are exactly scale-equivariant, noise or not."""
+    A, B = cloud(200, seed=3)
+    rng = np.random.default_rng(5)
+    B = B @ se3.se3_exp(rng.normal(size=(len(B), 6)) * 1e-3)
+    S = np.diag([1.0, 1.0, 1.0, 1000.0])
+    X_m = solve_axxb(A, B, method).X
+    X_mm = solve_axxb(S @ A @ np.linalg.inv(S), S @ B @ np.linalg.inv(S), method).X
+    np.testing.assert_allclose(X_mm[:3, :3], X_m[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(X_mm[:3, 3], 1000.0 * X_m[:3, 3], rtol=1e-7, atol=1e-7)
+
+
+# ------------------------------------------------------------------------------ with noise
+
+# Measured on 5 seeds, n = 500, motion noise 1e-3 rad / 0.5 mm on B (max deg, max mm):
+# new-mean 0.037 / 1.20, batch 0.037 / 0.21, kronecker 0.015 / 0.21, kronecker-2step 0.015 / 0.18,
+# OpenCV's (fed the chained poses, whose noise accumulates) up to 0.36 / 4.9.
+NOISE_BOUNDS = {"new-mean": (0.1, 2.0), "batch": (0.1, 0.5), "kronecker": (0.05, 0.5),
+                "kronecker-2step": (0.05, 0.5)}
+NOISE_BOUNDS.update({m: (1.0, 10.0) for m in OPENCV_METHODS})
+
+
+def test_with_noise_errors_within_bounds():
+    A, B = cloud(500, seed=0)
+    rng = np.random.default_rng(100)
+    Bn = B @ se3.se3_exp(rng.normal(size=(len(B), 6)) * np.array([1e-3] * 3 + [5e-4] * 3))
+    for method, (deg, mm) in NOISE_BOUNDS.items():
+        res = solve_axxb(A, Bn, method)
+        assert rot_err(res.X) < deg, method
+        assert trans_err(res.X) < mm, method
+        assert res.diagnostics["residual_rot_deg_rms"] > 0.01  # the noise shows in the residuals
+
+
+# ------------------------------------------------------------------- the new mean (Eq. 13)
+
+rotvecs = st.lists(st.tuples(*[st.floats(-1.2, 1.2)] * 6), min_size=2, max_size=12)
+
+
+def _poses(rows):
+    xi = np.array(rows, dtype=float)
+    xi[:, 3:] *= 0.5
+    return se3.se3_exp(xi)
+
+
+@settings(max_examples=60, deadline=None)
+@given(rotvecs)
+def test_eq13_matrix_eigenvalues_in_2_4(rows):
+    T = _poses(rows)
+    R_hat = T[:, :3, :3].mean(axis=0)
+    R_M = new_mean(T)[:3, :3]
+    lam = np.linalg.eigvals(3 * np.eye(3) - R_hat @ R_M.T)
+    assert np.all(np.abs(lam.imag) < 1e-9)
+    assert np.all(lam.real >= 2 - 1e-9) and np.all(lam.real <= 4 + 1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rotvecs, st.integers(0, 2**31 - 1))
+def test_eq13_order_invariance_and_identical_samples(rows, seed):
+    T = _poses(rows)
+    perm = np.random.default_rng(seed).permutation(len(T))
+    for variant in ("second-order", "first-order", "exact-log"):
+        np.testing.assert_allclose(new_mean(T[perm], variant=variant), new_mean(T, variant=variant),
+                                   atol=1e-10)
+        np.testing.assert_allclose(new_mean(np.repeat(T[:1], 5, axis=0), variant=variant), T[0],
+                                   atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rotvecs, st.tuples(*[st.floats(-2, 2)] * 3))
+def test_eq13_equal_rotations_give_the_mean_translation(rows, rv):
+    T = _poses(rows)
+    T[:, :3, :3] = se3.so3_exp(np.array(rv))
+    np.testing.assert_allclose(new_mean(T)[:3, 3], T[:, :3, 3].mean(axis=0), atol=1e-12)
+    np.testing.assert_allclose(new_mean(T)[:3, :3], T[0, :3, :3], atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rotvecs, st.tuples(*[st.floats(-3, 3)] * 6))
+def test_eq13_rotation_conjugation_equivariant(rows, xv):
+    T = _poses(rows)
+    X = se3.se3_exp(np.array(xv))
+    if np.linalg.svd(T[:, :3, :3].mean(axis=0), compute_uv=False)[1] < 1e-6:
+        return  # the rotation mean itself is not unique
+    M = new_mean(T)
+    MX = new_mean(X @ T @ se3.inv(X))
+    np.testing.assert_allclose(MX[:3, :3], X[:3, :3] @ M[:3, :3] @ X[:3, :3].T, atol=1e-9)
+
+
+def test_new_mean_weights():
+    rng = np.random.default_rng(7)
+    T = np.stack([random_pose(rng) for _ in range(6)])
+    w = rng.uniform(0.1, 1.0, size=6)
+    # integer weights == repeating samples
+    k = np.array([1, 2, 3, 1, 2, 1])
+    for variant in ("second-order", "first-order", "exact-log"):
+        np.testing.assert_allclose(new_mean(T, weights=k, variant=variant),
+                                   new_mean(np.repeat(T, k, axis=0), variant=variant), atol=1e-12)
+    assert np.allclose(new_mean(T, weights=w), new_mean(T, weights=3 * w))
+
+
+def test_new_mean_matches_spec_formula():
+    rng = np.random.default_rng(8)
+    T = np.stack([random_pose(rng, 0.6) for _ in range(20)])
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    R_hat, t_bar = R.mean(0), t.mean(0)
+    U, _, Vt = np.linalg.svd(R_hat)
+    R_M = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    S = np.mean([R[i] @ R_M.T @ t[i] for i in range(len(T))], axis=0)
+    t_M = np.linalg.solve(3 * np.eye(3) - R_hat @ R_M.T, 3 * t_bar - S)
+    M = new_mean(T)
+    np.testing.assert_allclose(M[:3, :3], R_M, atol=1e-12)
+    np.testing.assert_allclose(M[:3, 3], t_M, atol=1e-12)
+    # exact-log: translation condition of the Batch mean holds with R_M fixed
+    Me = new_mean(T, variant="exact-log")
+    xi = se3.se3_log(se3.inv(Me) @ T)
+    assert np.abs(xi[:, 3:].mean(0)).max() < 1e-12
+
+
+# --------------------------------------------------------------------- Batch and covariance
+
+def test_batch_mean_is_the_fixed_point():
+    A, _ = cloud(300, seed=9)
+    M = batch_mean(A)
+    xi = se3.se3_log(se3.inv(M) @ A)
+    assert np.abs(xi.mean(axis=0)).max() < 1e-10
+    # millimetres converge the same way
+    S = np.diag([1.0, 1.0, 1.0, 1000.0])
+    Mmm = batch_mean(S @ A @ np.linalg.inv(S))
+    np.testing.assert_allclose(Mmm, S @ M @ np.linalg.inv(S), rtol=1e-9, atol=1e-9)
+
+
+def test_batch_mean_conjugation_equivariant():
+    A, B = cloud(100, seed=10)
+    np.testing.assert_allclose(batch_mean(A), X_TRUE @ batch_mean(B) @ se3.inv(X_TRUE), atol=1e-10)
+
+
+def test_se3_covariance_definition_and_adjoint_relation():
+    A, B = cloud(150, seed=11)
+    M_A, M_B = batch_mean(A), batch_mean(B)
+    xi = se3.se3_log(se3.inv(M_B) @ B)
+    np.testing.assert_allclose(se3_covariance(B, M_B), xi.T @ xi / len(B), atol=1e-12)
+    w = np.linspace(1, 2, len(B))
+    np.testing.assert_allclose(se3_covariance(B, M_B, weights=w),
+                               (xi * (w / w.sum())[:, None]).T @ xi, atol=1e-12)
+    Ad = se3.adjoint(X_TRUE)
+    np.testing.assert_allclose(se3_covariance(A, M_A), Ad @ se3_covariance(B, M_B) @ Ad.T,
+                               atol=1e-10)
+
+
+def test_covariance_log_accurate_near_pi_and_zero():
+    rng = np.random.default_rng(12)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    ang = np.concatenate([np.full(10, np.pi - 1e-6), np.full(10, 1e-9), rng.uniform(0, np.pi, 20)])
+    xi = np.concatenate([axes * ang[:, None], rng.normal(size=(40, 3))], axis=1)
+    T = se3.se3_exp(xi)
+    cov = se3_covariance(T, np.eye(4))
+    ref = se3.se3_log(T)
+    np.testing.assert_allclose(cov, ref.T @ ref / len(T), atol=1e-7)
+
+
+# ----------------------------------------------------------------------------- degenerate
+
+@pytest.mark.parametrize("method", METHODS)
+def test_fewer_than_three_motions(method):
+    A, B = cloud(2)
+    with pytest.raises(SolveError, match="fewer than 3 motions") as exc:
+        solve_axxb(A, B, method)
+    assert exc.value.figures["n"] == 2
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_all_rotations_about_one_axis(method):
+    rng = np.random.default_rng(13)
+    n = 40
+    xi = np.zeros((n, 6))
+    xi[:, 2] = rng.uniform(-1.0, 1.0, n)          # all about z
+    xi[:, 3:] = rng.normal(size=(n, 3)) * 0.1
+    B = se3.se3_exp(xi)
+    A = X_TRUE @ B @ se3.inv(X_TRUE)
+    with pytest.raises(SolveError, match="all rotations about one axis") as exc:
+        solve_axxb(A, B, method)
+    assert exc.value.figures["axis_spread_deg"] < 0.5
+
+
+@pytest.mark.parametrize("method", ["new-mean", "batch"])
+def test_nearly_equal_eigenvalues_of_S11(method):
+    # Rotations of +-0.4 rad about each coordinate axis: an exactly isotropic rotation cloud.
+    xi = np.zeros((6, 6))
+    for k in range(3):
+        xi[2 * k, k], xi[2 * k + 1, k] = 0.4, -0.4
+    xi[:, 3:] = np.random.default_rng(14).normal(size=(6, 3)) * 0.05
+    B = se3.se3_exp(xi)
+    A = X_TRUE @ B @ se3.inv(X_TRUE)
+    with pytest.raises(SolveError, match="nearly equal eigenvalues") as exc:
+        solve_axxb(A, B, method)
+    assert exc.value.figures["relative_gap"] < 1e-2
+    assert "relative gap" in str(exc.value)
+    # the pairwise methods are not troubled by it
+    assert rot_err(solve_axxb(A, B, "kronecker").X) < EXACT_DEG
+
+
+# -------------------------------------------------------------------------- candidate guard
+
+def _symmetric_cloud(seed):
+    """B and inv(B) for every sample: the rotation mean is exactly the identity, so the mean-axis
+    rule has no axis to go by and picks a candidate arbitrarily."""
+    rng = np.random.default_rng(seed)
+    B = se3.se3_exp(rng.normal(size=(60, 6)) * CLOUD_STD)
+    B = np.concatenate([B, se3.inv(B)])
+    X = random_pose(rng)
+    return X @ B @ se3.inv(X), B, X
+
+
+@pytest.mark.parametrize("paired", [True, False])
+def test_guard_fixes_a_flipped_candidate(paired):
+    hits = 0
+    for seed in range(6):
+        A, B, X = _symmetric_cloud(seed)
+        res = solve_axxb(A, B, "batch", paired=paired)
+        d = res.diagnostics
+        assert rot_err(res.X, X) < 1e-6, seed
+        assert d["cost_gap_ratio"] > 10
+        if d["rule_index"] != d["chosen_index"]:
+            assert d["guard_overridden"] and d["rule_cost_ratio"] > 10
+            hits += 1
+    assert hits >= 1  # the construction did make the rule pick a flipped candidate
+
+
+def test_guard_does_not_override_a_sound_rule():
+    A, B = cloud(300)
+    d = solve_axxb(A, B).diagnostics
+    assert d["rule_index"] == d["chosen_index"] and not d["guard_overridden"]
+    assert d["cost_gap_ratio"] > 100
+    assert len(d["candidate_costs"]) == 4
+
+
+def test_diagnostics_are_plain_numbers():
+    A, B = cloud(50)
+    for method in METHODS:
+        d = solve_axxb(A, B, method).diagnostics
+        json.dumps(d)  # plain floats, ints, bools, strings and lists only
+    d = solve_axxb(A, B).diagnostics
+    assert len(d["eigenvalues_A"]) == 3 and len(d["eig_rel_gaps_B"]) == 2
+    assert d["residual_trans_mm_rms"] >= 0
+
+
+def test_result_is_frozen_and_checked():
+    A, B = cloud(20)
+    res = solve_axxb(A, B, "kronecker")
+    with pytest.raises(Exception):
+        res.X = np.eye(4)
+    with pytest.raises(ValueError):
+        AXXBResult(X=np.zeros((4, 4)), method="x")

@@ -1,0 +1,185 @@
+"""Clock offset estimation on seeded asynchronous streams with ground truth (issue 4 acceptance)."""
+
+import numpy as np
+import pytest
+
+from pipeline import se3
+from pipeline.errors import SyncError
+from pipeline.streams import simulate_streams
+from pipeline.timesync import (OffsetEstimate, angular_speed, estimate_offset, interpolate_poses,
+                               lag_pairs, motion_residuals, pair_at_offset, solve_at_offset)
+
+# The acceptance set: (seed, robot_hz, cam_hz, offset_s, jitter_s, setup, trajectory).  Rates,
+# offsets 0-200 ms, jitter up to 5 ms and 10 % dropped frames as issue 4 asks.
+CASES = [
+    (11, 125, 10, 0.000, 0.005, "eye-in-hand", "joint"),
+    (12, 500, 10, 0.200, 0.002, "eye-in-hand", "joint"),
+    (13, 125, 15, 0.045, 0.003, "eye-to-hand", "joint"),
+    (14, 500, 30, 0.120, 0.005, "eye-in-hand", "se3"),
+    (15, 125, 30, 0.180, 0.001, "eye-to-hand", "se3"),
+    (16, 500, 60, 0.075, 0.003, "eye-in-hand", "joint"),
+    (17, 125, 60, 0.010, 0.002, "eye-to-hand", "joint"),
+    (18, 500, 15, 0.160, 0.004, "eye-to-hand", "se3"),
+    (19, 125, 30, 0.095, 0.005, "eye-in-hand", "se3"),
+    (20, 500, 10, 0.030, 0.000, "eye-to-hand", "joint"),
+]
+
+
+def _streams(case):
+    seed, rhz, chz, off, jit, setup, traj = case
+    return simulate_streams(seed, setup=setup, robot_hz=rhz, cam_hz=chz, offset_s=off,
+                            jitter_s=jit, drop_fraction=0.1, trajectory=traj)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    out = []
+    for case in CASES:
+        s = _streams(case)
+        est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                              setup=s.setup, search_s=(-0.5, 0.5))
+        X_true_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board,
+                                        s.cam_t_s, s.offset_s, s.setup)
+        X_est_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board,
+                                       s.cam_t_s, est.offset_s, s.setup)
+        out.append((s, est, X_true_off, X_est_off))
+    return out
+
+
+# ------------------------------------------------------------------------- building blocks
+
+def test_interpolation_is_slerp_plus_linear_and_never_extrapolates():
+    T = np.stack([se3.make_T(np.eye(3), [0, 0, 0]),
+                  se3.T_from_rotvec([1.0, 2.0, 0.0], [0, 0, np.pi / 2]),
+                  se3.T_from_rotvec([1.0, 2.0, 0.0], [0, 0, np.pi / 2])])
+    t = np.array([0.0, 1.0, 10.0])
+    Tq, valid = interpolate_poses(T, t, np.array([0.0, 0.25, 1.0, 5.0, -0.1, 10.5]), max_gap_s=2.0)
+    np.testing.assert_allclose(Tq[0], T[0], atol=1e-12)
+    np.testing.assert_allclose(Tq[2], T[1], atol=1e-12)
+    np.testing.assert_allclose(Tq[1][:3, 3], [0.25, 0.5, 0.0], atol=1e-12)
+    assert abs(np.degrees(se3.rotation_angle_rad(Tq[1][:3, :3])) - 22.5) < 1e-9
+    # 5.0 s lies in a 9 s gap (> max_gap_s); -0.1 and 10.5 lie outside the log.
+    assert valid.tolist() == [True, True, True, False, False, False]
+
+
+def test_local_interpolation_agrees_with_pairing_module():
+    pairing = pytest.importorskip("pipeline.pairing")
+    s = simulate_streams(1, duration_s=4.0)
+    tq = np.linspace(-0.1, 4.1, 57)
+    Tq, valid = interpolate_poses(s.robot_T_base_tcp, s.robot_t_s, tq)
+    ref = pairing.interpolate_poses((s.robot_T_base_tcp, s.robot_t_s), tq)
+    assert valid.tolist() == ref.keep.tolist()
+    np.testing.assert_allclose(Tq[valid], ref.T[valid], atol=1e-12)
+
+
+def test_lag_pairs_are_about_the_lag_apart():
+    t = np.r_[np.arange(0, 3, 0.1), np.arange(3.35, 6, 0.1)]     # a 0.35 s hole of dropped frames
+    pairs = lag_pairs(t, (0.5, 1.0))
+    d = t[pairs[:, 1]] - t[pairs[:, 0]]
+    assert np.all((np.abs(d - 0.5) <= 0.06) | (np.abs(d - 1.0) <= 0.06))
+    assert len(pairs) > 80
+
+
+def test_angular_speed_is_the_same_seen_from_the_camera():
+    s = simulate_streams(2, robot_hz=500, cam_hz=30, offset_s=0.0, jitter_s=0.0,
+                         cam_rot_noise_deg=0, robot_rot_noise_deg=0)
+    tr, wr = angular_speed(s.robot_T_base_tcp, s.robot_t_s, stride=17)
+    tc, wc = angular_speed(s.cam_T_cam_board, s.cam_t_s, 1, max_dt_s=0.04)
+    np.testing.assert_allclose(np.interp(tc, tr, wr), wc, atol=np.radians(0.3))
+
+
+def test_motion_residuals_vanish_at_the_truth():
+    s = simulate_streams(3, robot_hz=500, offset_s=0.05, jitter_s=0.0, cam_rot_noise_deg=0,
+                         cam_trans_noise_m=0, robot_rot_noise_deg=0, robot_trans_noise_m=0)
+    T_r, valid = pair_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_t_true_s, s.offset_s)
+    pairs = lag_pairs(s.cam_t_s, (0.5,), mask=valid)
+    A = se3.inv(T_r[pairs[:, 1]]) @ T_r[pairs[:, 0]]
+    B = s.cam_T_cam_board[pairs[:, 1]] @ se3.inv(s.cam_T_cam_board[pairs[:, 0]])
+    rot, trans = motion_residuals(s.X, A, B)
+    assert np.abs(rot).max() < 1e-4 and np.abs(trans).max() < 1e-5
+
+
+# ------------------------------------------------------------------------------ acceptance
+
+def test_median_offset_error_at_most_1_ms(runs):
+    err_ms = np.array([abs(est.offset_s - s.offset_s) * 1000 for s, est, _, _ in runs])
+    assert np.median(err_ms) <= 1.0, err_ms
+    assert np.max(err_ms) < 3.0, err_ms
+
+
+def test_hand_eye_error_within_1_2x_of_true_offset_pairing(runs):
+    rot_est = np.array([se3.rotation_error_deg(s.X, Xe) for s, _, _, Xe in runs])
+    rot_true = np.array([se3.rotation_error_deg(s.X, Xt) for s, _, Xt, _ in runs])
+    tr_est = np.array([se3.translation_error_mm(s.X, Xe) for s, _, _, Xe in runs])
+    tr_true = np.array([se3.translation_error_mm(s.X, Xt) for s, _, Xt, _ in runs])
+    assert np.mean(rot_est) <= 1.2 * np.mean(rot_true), (rot_est, rot_true)
+    assert np.mean(tr_est) <= 1.2 * np.mean(tr_true), (tr_est, tr_true)
+    # And the X refined jointly with the offset is as good.
+    rot_joint = np.array([se3.rotation_error_deg(s.X, est.X) for s, est, _, _ in runs])
+    tr_joint = np.array([se3.translation_error_mm(s.X, est.X) for s, est, _, _ in runs])
+    assert np.mean(rot_joint) <= 1.2 * np.mean(rot_true)
+    assert np.mean(tr_joint) <= 1.2 * np.mean(tr_true)
+    assert rot_joint.max() < 0.2 and tr_joint.max() < 2.0
+
+
+def test_estimate_reports_interval_gap_and_figures(runs):
+    inside = 0
+    for s, est, _, _ in runs:
+        assert isinstance(est, OffsetEstimate)
+        assert est.offset_s == est.refined_offset_s
+        assert est.gap_s == pytest.approx(est.refined_offset_s - est.coarse_offset_s)
+        lo, hi = est.ci_s
+        assert lo < est.offset_s < hi and 0 < est.std_s < 0.005
+        inside += lo <= s.offset_s <= hi
+        d = est.diagnostics
+        assert d["xcorr_peak_corr"] > 0.8 and d["lag_pairs"] > 50
+        # The X-free coarse value is already within a few ms.
+        assert abs(est.coarse_offset_s - s.offset_s) < 0.006
+        assert abs(d["xcorr_offset_s"] - s.offset_s) < 0.05
+    assert inside >= 0.7 * len(runs)
+
+
+def test_new_mean_cross_check_is_reported(runs):
+    s, est, _, _ = runs[0]
+    d = est.diagnostics
+    keys = [k for k in d if k.startswith("new_mean_prior")]
+    assert keys, d.keys()
+    if "new_mean_prior_rot_deg" in d:       # the solver may refuse a degenerate cloud, with reason
+        assert d["new_mean_prior_rot_deg"] < 5.0
+
+
+def test_negative_offset_and_a_shifted_search_window():
+    s = simulate_streams(21, robot_hz=125, cam_hz=30, offset_s=-0.23, jitter_s=0.002)
+    est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                          search_s=(-0.5, 0.2))
+    assert abs(est.offset_s - s.offset_s) < 0.002
+    # Clocks an epoch apart: the camera counts from 1000 s; the caller says where to look.
+    est2 = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s + 1000.0,
+                           search_s=(-1000.5, -999.5), cross_check=False, bootstrap=0)
+    assert abs(est2.offset_s - (s.offset_s - 1000.0)) < 0.002
+
+
+# ---------------------------------------------------------------------------------- refusals
+
+def test_streams_that_do_not_overlap_raise_sync_error_with_figures():
+    s = simulate_streams(22, duration_s=6.0)
+    with pytest.raises(SyncError, match="do not overlap") as exc:
+        estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s + 100.0)
+    assert "overlap_s" in exc.value.figures
+    assert exc.value.exit_code == 3
+
+
+def test_too_little_motion_raises_sync_error():
+    s = simulate_streams(23, joint_amplitude_rad=0.002, duration_s=8.0)
+    with pytest.raises(SyncError, match="too small|do not correlate") as exc:
+        estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s)
+    assert exc.value.figures
+
+
+def test_camera_unrelated_to_robot_raises_sync_error():
+    a = simulate_streams(24, duration_s=8.0)
+    b = simulate_streams(25, duration_s=8.0)
+    with pytest.raises(SyncError, match="do not correlate") as exc:
+        estimate_offset(a.robot_T_base_tcp, a.robot_t_s, b.cam_T_cam_board, b.cam_t_s,
+                        min_corr=0.6)
+    assert exc.value.figures["peak_corr"] < 0.6
