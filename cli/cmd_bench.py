@@ -19,8 +19,8 @@ QuickOpt = Annotated[bool, typer.Option("--quick", help="A small run of a few se
 SeedOpt = Annotated[int, typer.Option("--seed", help="Base seed of all random data.")]
 PlainOpt = Annotated[bool, typer.Option("--plain", help="Plain-text tables instead of rich.")]
 MethodsOpt = Annotated[Optional[str], typer.Option(
-    "--methods", help="Comma-separated solver labels; 'new-mean:<variant>' picks the mean variant "
-                      "(second-order, first-order, exact-log).")]
+    "--methods", help="Comma-separated solver labels, or 'all'; 'new-mean:<variant>' picks the mean "
+                      "variant (second-order, first-order, exact-log).")]
 
 
 def _list(text: str | None, kind, field: str):
@@ -43,6 +43,9 @@ def _methods(text: str | None):
     from pipeline.bench import NEW_MEAN_VARIANTS, available_methods
     from pipeline.errors import InputError
 
+    if text is not None and text.strip() == "all":
+        from pipeline.bench.speed import _default_methods
+        return _default_methods()
     ms = _list(text, str, "--methods")
     if ms is None:
         return None

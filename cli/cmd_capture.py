@@ -25,14 +25,17 @@ def capture(
     still_s: float = typer.Option(1.0, "--still-s", help="rest time before a frame (still)"),
     duration_s: Optional[float] = typer.Option(None, "--duration-s", help="stop after this long"),
     board: Optional[Path] = typer.Option(None, "--board", help="board YAML, copied into the session"),
+    intrinsics: Optional[Path] = typer.Option(
+        None, "--intrinsics", help="camera intrinsics (OpenCV or ROS YAML), copied into the session"),
     resume: bool = typer.Option(False, "--resume", help="append to an existing session"),
     setup: str = typer.Option("eye-in-hand", "--setup", help="eye-in-hand | eye-to-hand"),
+    method: str = typer.Option("new-mean", "--method", help="solver written into the session config"),
     frequency: float = typer.Option(-1.0, "--frequency", help="RTDE rate, Hz (-1: controller default)"),
     connect_timeout_s: float = typer.Option(5.0, "--connect-timeout-s"),
     quiet: bool = typer.Option(False, "--quiet", help="no live status line"),
 ):
     """Record robot poses (every controller sample) and camera frames; Ctrl-C ends it cleanly.
-    The folder then runs with `handeye calibrate SESSION_DIR/config.yaml`."""
+    The folder then runs with `handeye calibrate SESSION_DIR`."""
     from pipeline.capture import format_status, run_capture
 
     tty = sys.stderr.isatty()
@@ -46,8 +49,8 @@ def capture(
         sys.stderr.flush()
 
     summary = run_capture(robot, camera, out, trigger=trigger, interval_s=interval_s, still_s=still_s,
-                          duration_s=duration_s, board=board, resume=resume, setup=setup,
-                          frequency=frequency, connect_timeout_s=connect_timeout_s,
+                          duration_s=duration_s, board=board, intrinsics=intrinsics, resume=resume,
+                          setup=setup, method=method, frequency=frequency, connect_timeout_s=connect_timeout_s,
                           on_status=None if quiet else status,
                           status_every_s=0.5 if tty else 5.0)
     if not quiet and tty:

@@ -84,11 +84,13 @@ def simulate_cmd(
                                           help="Camera pose noise (without --render), mm per axis."),
     estimate_camera: bool = typer.Option(False, "--estimate-camera",
                                          help="Leave camera.yaml out of config.yaml (intrinsics estimated)."),
+    size: str = typer.Option("960x600", "--size", help="Image size WxH of the default camera."),
+    image_format: str = typer.Option("png", "--format", help="png | jpg (quality 95, ~4x smaller)."),
 ) -> int:
     """Write a synthetic hand-eye data set with ground truth (poses; photos with --render)."""
     from pipeline.errors import InputError
     from pipeline.intrinsics import read_camera
-    from pipeline.simulate import SETUPS, simulate_dataset
+    from pipeline.simulate import SETUPS, default_camera, simulate_dataset
 
     if setup not in SETUPS:
         raise InputError(f"expected one of {', '.join(SETUPS)}, got {setup!r}", field="--setup")
@@ -96,7 +98,16 @@ def simulate_cmd(
         raise InputError(f"expected at least 3 views, got {n}", field="--n")
     if min(robot_noise_deg, robot_noise_mm, camera_noise_deg, camera_noise_mm) < 0:
         raise InputError("noise levels must be >= 0", field="--robot-noise-deg")
-    cam = None
+    if image_format not in ("png", "jpg"):
+        raise InputError(f"expected png or jpg, got {image_format!r}", field="--format")
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+        if not (64 <= w <= 8192 and 64 <= h <= 8192):
+            raise ValueError
+    except ValueError:
+        raise InputError(f"expected WIDTHxHEIGHT such as 960x600 (64..8192), got {size!r}",
+                         field="--size") from None
+    cam = default_camera(w, h)
     if camera is not None:
         cam = read_camera(camera)
         if cam.image_size is None:
@@ -110,7 +121,8 @@ def simulate_cmd(
                           board=board, camera=cam,
                           robot_noise=(robot_noise_deg, robot_noise_mm),
                           camera_noise=(camera_noise_deg, camera_noise_mm),
-                          config_camera=not estimate_camera, progress=progress)
+                          config_camera=not estimate_camera, image_format=image_format,
+                          progress=progress)
     t = ds.truth
     print(f"wrote {output}: {n} views, {setup}, seed {seed}; files: "
           + ", ".join(sorted(p.name for p in ds.files.values())))

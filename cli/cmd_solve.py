@@ -84,8 +84,19 @@ def solve(
                 "camera_units": camera_units, "camera_rotation": camera_rotation,
                 "camera_inverted": camera_inverted, "setup": setup}
     conventions = None
+    pair_check = None
     if check:
-        rep = check_series(robot, camera, p, setup=setup, explicit=explicit)
+        from pipeline.pair_check import check_pairing
+
+        try:
+            rep = check_series(robot, camera, p, setup=setup, explicit=explicit)
+        except InputError:
+            # No interpretation fitting may mean broken pairs rather than conventions: the pair
+            # check's invariants (rotation angle, screw pitch) ignore direction and setup.
+            pc = check_pairing(p.T_base_tcp, p.T_cam_board, on_fail="return")
+            if pc.verdict == "wrong":
+                check_pairing(p.T_base_tcp, p.T_cam_board, on_fail="raise")
+            raise
         for w in rep.warnings:
             _echo_err(f"handeye: {w}")
         typer.echo(rep.describe())
@@ -93,6 +104,18 @@ def solve(
             typer.echo(f"  {note}")
         T_base_tcp, T_cam_board, final_setup = rep.T_base_tcp, rep.T_cam_board, rep.setup
         conventions = rep.summary()
+        # Shuffled or shifted pairs: SyncError (exit 3) with figures, never a silent solve.
+        pc = check_pairing(T_base_tcp, T_cam_board, final_setup, on_fail="raise")
+        keep, why = pc.keep_mask()
+        pair_check = {"verdict": pc.verdict, "message": pc.message, "figures": pc.figures}
+        if pc.verdict == "suspect":
+            typer.echo(f"pair check: {pc.message}; dropping them")
+            names = p.names or [str(i) for i in p.camera_index]
+            for i in np.flatnonzero(~keep):
+                p.reasons[names[i]] = why[i]
+            T_base_tcp, T_cam_board = T_base_tcp[keep], T_cam_board[keep]
+        else:
+            typer.echo(f"pair check: {pc.message}")
     else:
         T_base_tcp, T_cam_board = p.T_base_tcp, p.T_cam_board
         final_setup = setup or "eye-in-hand"
@@ -106,12 +129,13 @@ def solve(
     for key, path in (("robot_poses", robot_poses), ("camera_poses", cam_path)):
         if Path(path).is_file():
             inputs[key]["sha256"] = sha256_file(path)
-    samples = {"used": len(p), "dropped": [{"sample": str(k), "reason": v}
+    samples = {"used": int(len(T_base_tcp)), "dropped": [{"sample": str(k), "reason": v}
                                            for k, v in p.reasons.items()]}
     ctx = dict(inputs=inputs, samples=samples, pairing=p.summary(),
                time_offset_s=p.offset_s if p.by == "time" else None)
     if conventions is not None:
         ctx["conventions"] = conventions
+        ctx["pair_check"] = pair_check
     written = write_result(output, sol, **ctx)
 
     X = np.asarray(sol.X, dtype=float)
@@ -128,7 +152,7 @@ def solve(
         typer.echo(f"  AX=XB residuals: rotation median {np.median(rr):.3f} deg, translation "
                    f"median {np.median(rt):.2f} mm over {np.size(rr)} motions")
     dists = getattr(sol, "distances", None) or {}
-    spread = [(m, d) for m, d in dists.items() if d and "rotation_deg" in d]
+    spread = [(m, d) for m, d in dists.items() if d and "rotation_deg" in d and m != sol.method]
     if spread:
         worst_r = max(spread, key=lambda md: md[1]["rotation_deg"])
         worst_t = max(spread, key=lambda md: md[1]["translation_mm"])

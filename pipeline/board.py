@@ -7,8 +7,9 @@ front has z pointing away from the camera).  Units: metres.
 Corner ids, the key every later stage uses to match image points with object points:
 - charuco: OpenCV's ChArUco corner id, row-major over the (squares_x-1) x (squares_y-1) inner corners;
   corner k sits at ((k % (sx-1) + 1) * square, (k // (sx-1) + 1) * square, 0).
-- chessboard: the same row-major inner-corner index over (squares_x-1) x (squares_y-1) corners, corner k
-  at ((k % (sx-1)) * square, (k // (sx-1)) * square, 0).  `squares_x`/`squares_y` count squares, as for
+- chessboard: the same row-major inner-corner index over (squares_x-1) x (squares_y-1) corners, and the
+  same frame as ChArUco (origin at the outer top-left corner of the squares, not at the first inner
+  corner): corner k at ((k % (sx-1) + 1) * square, (k // (sx-1) + 1) * square, 0).  `squares_x`/`squares_y` count squares, as for
   ChArUco (inner corners are one fewer each way).
 - aruco-grid: `marker_id * 4 + c`, c = 0..3 the marker's corners clockwise from its top-left; the grid
   has squares_x x squares_y markers, marker ids 0.. row-major, marker (row r, col c) has its top-left
@@ -185,17 +186,26 @@ class BoardSpec:
 
     def object_points(self):
         """(ids (N,) int64, points (N,3) float64) of every corner id of the board, board frame, m."""
-        return _object_points(self)
+        ids, pts = _object_points(self)
+        return ids.copy(), pts.copy()
 
 
+@functools.lru_cache(maxsize=64)
 def _object_points(spec: BoardSpec):
+    ids, pts = _compute_object_points(spec)
+    ids.setflags(write=False)
+    pts.setflags(write=False)
+    return ids, pts
+
+
+def _compute_object_points(spec: BoardSpec):
     import numpy as np
 
     t = spec.type
     if t in ("charuco", "chessboard"):
         nx, ny = spec.inner_corners
         ids = np.arange(nx * ny, dtype=np.int64)
-        off = 1.0 if t == "charuco" else 0.0  # ChArUco corners start one square in from the edge
+        off = 1.0  # inner corners start one square in from the board's top-left corner
         pts = np.zeros((nx * ny, 3))
         pts[:, 0] = (ids % nx + off) * spec.square_length_m
         pts[:, 1] = (ids // nx + off) * spec.square_length_m

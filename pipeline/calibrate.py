@@ -201,6 +201,17 @@ def find_configs(folder: Path) -> list[Path]:
 
 # ------------------------------------------------------------------------------------ stage log
 
+def sha256_path(path) -> str:
+    """sha256 of a file, or of a folder's file names and contents (one-pose-per-file folders)."""
+    p = Path(path)
+    if not p.is_dir():
+        return sha256_file(p)
+    h = hashlib.sha256()
+    for f in sorted(q for q in p.iterdir() if q.is_file()):
+        h.update(f.name.encode() + b"\0" + sha256_file(f).encode())
+    return h.hexdigest()
+
+
 def _key(*parts) -> str:
     return hashlib.sha256(json.dumps(plain(list(parts)), sort_keys=True).encode()).hexdigest()
 
@@ -272,18 +283,26 @@ class Progress:
             self._p = RP(TextColumn("{task.description:<14}"), BarColumn(), MofNCompleteColumn(),
                          TimeElapsedColumn(), console=Console(stderr=True), transient=True)
 
+        self._live = False
+
     def __enter__(self):
-        if self._p is not None:
-            self._p.start()
         return self
 
     def __exit__(self, *exc):
-        if self._p is not None:
+        self.stop()
+
+    def stop(self):
+        """End the bars (before another stage shows its own: rich allows one live display)."""
+        if self._p is not None and self._live:
             self._p.stop()
+            self._live = False
 
     def task(self, description: str, total: int) -> Callable[[], None]:
         if self._p is None:
             return lambda: None
+        if not self._live:
+            self._p.start()
+            self._live = True
         tid = self._p.add_task(description, total=total)
         return lambda: self._p.advance(tid)
 
@@ -531,7 +550,7 @@ def _ground_truth(path: Path, X: np.ndarray, setup: str) -> dict:
         raise InputError(f"ground truth is for setup '{gt.get('setup')}', the config says '{setup}'",
                          path=str(path), field="setup")
     T = se3.check_transform(gt["matrix"], "ground_truth.matrix")
-    return {"path": str(path), "matrix": T.tolist(),
+    return {"path": str(path), "kind": str(gt.get("kind") or "ground truth"), "matrix": T.tolist(),
             "rotation_deg": float(se3.rotation_error_deg(T, X)),
             "translation_mm": float(se3.translation_error_mm(T, X))}
 
@@ -555,7 +574,7 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
     with Progress(progress) as prog:
         # ---- robot poses (fast: read every run, hashed for the keys downstream)
         robot = _read_pose_spec(cfg.robot_poses, "robot")
-        robot_hash = sha256_file(cfg.robot_poses["path"])
+        robot_hash = sha256_path(cfg.robot_poses["path"])
         inputs["robot_poses"] = {"path": str(cfg.robot_poses["path"]), "sha256": robot_hash,
                                  "form": plain(robot.form)}
         robot_key = _key("robot", robot_hash, {k: v for k, v in cfg.robot_poses.items() if k != "path"})
@@ -594,7 +613,7 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
             cam_key_all = bp_key
         else:
             cam = _read_pose_spec(cfg.camera_poses, "camera")
-            h = sha256_file(cfg.camera_poses["path"])
+            h = sha256_path(cfg.camera_poses["path"])
             inputs["camera_poses"] = {"path": str(cfg.camera_poses["path"]), "sha256": h,
                                       "form": plain(cam.form)}
             n = len(cam)
@@ -690,6 +709,7 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
             else:
                 unc_doc["uncertainty"] = {"rotation_deg": None, "translation_mm": None,
                                           "method": "not estimated (bootstrap count 0 or < 4 samples)"}
+            prog.stop()
             _write_yaml(out_dir / "uncertainty.yaml", unc_doc)
             log.done("uncertainty", key_unc, ["uncertainty.yaml"], time.perf_counter() - t0)
 
@@ -1004,9 +1024,18 @@ def summary_text(run: CalibrationRun) -> str:
     lines.append(f"  samples       {s.get('count_used')} used, {s.get('count_dropped')} dropped"
                  + (f" ({', '.join(f'{k} {n}' for k, n in (s.get('reasons') or {}).items())})"
                     if s.get("reasons") else ""))
+    fb = r.get("method_fallback")
+    if fb:
+        lines.append(f"  note          {fb['requested']} could not solve ({fb['reason'][:120]}); "
+                     f"answer from {fb['used']}")
+    fb = r.get("method_fallback")
+    if fb:
+        lines.append(f"  note          {fb['requested']} could not solve ({fb['reason'][:120]}); "
+                     f"answer from {fb['used']}")
     gt = run.ground_truth_error
     if gt:
-        lines.append(f"  vs truth      {gt['rotation_deg']:.3g} deg, {gt['translation_mm']:.3g} mm")
+        what = "vs reference" if gt.get("kind") == "published reference" else "vs truth    "
+        lines.append(f"  {what}  {gt['rotation_deg']:.3g} deg, {gt['translation_mm']:.3g} mm")
     lines.append(f"  verdict       {str(v.get('level', '?')).upper()}")
     for reason in v.get("reasons") or []:
         lines.append(f"                - {reason}")

@@ -345,26 +345,45 @@ def _send(out, msg):
     out.flush()
 
 
-def _worker_main(host: str, frequency: float, poll_s: float, retry: bool) -> int:
-    """Runs in the child: connect, poll the getters, send batches of samples to the parent."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the parent ends the capture, not Ctrl-C
-    out = sys.stdout.buffer
-    sys.stdout = sys.stderr                             # nothing else may write to the pipe
-    ppid = os.getppid()
+def _raise_priority(rt_priority: int) -> bool:
+    """The worker is light (a few % CPU, it sleeps between packages) but must read each package
+    within ~2 ms. Where permitted it runs SCHED_FIFO just below the client's receive thread
+    (ur_rtde's `rt_priority`), else at nice -10; returns whether real-time scheduling was granted."""
+    if rt_priority > 1:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority - 1))
+            return True
+        except (OSError, AttributeError):
+            pass
     try:
-        # The worker is light (a few % CPU) but must read every package within ~2 ms; where
-        # permitted it runs at a higher priority, as ur_rtde's rt_priority option would.
         os.nice(-10)
     except OSError:
         pass
+    return False
+
+
+def _worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_priority: int = 0) -> int:
+    """Runs in the child: connect, poll the getters, send batches of samples to the parent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the parent ends the capture, not Ctrl-C
+    try:
+        # Die with the parent even while the client's constructor blocks holding the GIL.
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    out = sys.stdout.buffer
+    sys.stdout = sys.stderr                             # nothing else may write to the pipe
+    ppid = os.getppid()
+    rt = _raise_priority(rt_priority)
     import rtde_receive
 
     backoff = 0.1
     rtde = None
     while rtde is None:
         try:
-            rtde = rtde_receive.RTDEReceiveInterface(host, frequency, list(ROBOT_VARIABLES))
-        except RuntimeError as exc:
+            rtde = rtde_receive.RTDEReceiveInterface(host, frequency, list(ROBOT_VARIABLES), False,
+                                                      False, rt_priority if rt else 0)
+        except Exception as exc:  # noqa: BLE001 - the client raises RuntimeError, boost errors vary
             if not retry:
                 _send(out, ("error", str(exc)))
                 return 3
@@ -398,7 +417,7 @@ def _worker_main(host: str, frequency: float, poll_s: float, retry: bool) -> int
                 try:
                     if rtde.reconnect():
                         break
-                except RuntimeError as exc:
+                except Exception as exc:  # noqa: BLE001
                     _send(out, ("retry", str(exc)))
                 if os.getppid() != ppid:
                     return 0
@@ -430,8 +449,9 @@ class RobotLink:
     or dies. `poll()` returns the worker's messages (plus the link's own 'hung' / 'died')."""
 
     def __init__(self, host: str, frequency: float = -1.0, poll_s: float = 0.0002,
-                 log_path: str | os.PathLike | None = None, hang_s: float = 3.0):
+                 log_path: str | os.PathLike | None = None, hang_s: float = 3.0, rt_priority: int = 20):
         self.host, self.frequency, self.poll_s, self.hang_s = host, frequency, poll_s, hang_s
+        self.rt_priority = rt_priority
         self.log_path = log_path
         self.proc = None
         self.q: queue.Queue = queue.Queue()
@@ -443,7 +463,8 @@ class RobotLink:
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
         cmd = [sys.executable, "-m", "pipeline.capture", "--link-worker", self.host,
-               "--frequency", repr(float(self.frequency)), "--poll-s", repr(self.poll_s)]
+               "--frequency", repr(float(self.frequency)), "--poll-s", repr(self.poll_s),
+               "--rt-priority", str(int(self.rt_priority))]
         if retry:
             cmd.append("--retry")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -817,11 +838,14 @@ class SessionWriter:
         import yaml
         _atomic_write(self.dir / name, yaml.safe_dump(data, sort_keys=False))
 
-    def write_config(self, board, setup: str):
+    def write_config(self, board, setup: str, camera=None, method: str = "new-mean"):
         import yaml
-        cfg = {"setup": setup, "images": "images/", "board": board,
+        cfg = {"setup": setup, "images": "images/", "board": board}
+        if camera is not None:
+            cfg["camera"] = camera
+        cfg.update({
                "robot_poses": {"path": "robot.csv", "time_column": "host_time"},
-               "image_times": "images.csv", "pair_by": "time", "method": "new-mean"}
+               "image_times": "images.csv", "pair_by": "time", "method": method})
         text = ("# Written by `handeye capture`; run `handeye calibrate " + str(self.dir) + "`.\n"
                 "# robot.csv host_time is the controller timestamp mapped to host time (clock.yaml).\n"
                 + yaml.safe_dump(cfg, sort_keys=False))
@@ -871,10 +895,12 @@ class _StdinKeys:
 
 def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, trigger: str = "still",
                 interval_s: float = 1.0, still_s: float = 1.0, duration_s: float | None = None,
-                board: str | os.PathLike | None = None, resume: bool = False, setup: str = "eye-in-hand",
+                board: str | os.PathLike | None = None, intrinsics: str | os.PathLike | None = None,
+                resume: bool = False, setup: str = "eye-in-hand", method: str = "new-mean",
                 frequency: float = -1.0, connect_timeout_s: float = 5.0, stall_s: float = 0.5,
                 on_status=None, status_every_s: float = 0.5, stop_event: threading.Event | None = None,
-                keys_from_stdin: bool | None = None, opener=open) -> CaptureSummary:
+                keys_from_stdin: bool | None = None, rt_priority: int = 20, hang_s: float = 3.0,
+                opener=open) -> CaptureSummary:
     """Record a session until `duration_s`, `stop_event`, Ctrl-C or the end of a file camera source.
     Raises RobotLinkError when the robot cannot be reached at the start, InputError on a bad camera
     source, an existing session without `resume`, or a full disk (earlier lines stay intact)."""
@@ -893,6 +919,8 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
             board_data = yaml.safe_load(bp.read_text(encoding="utf-8"))
         except yaml.YAMLError as exc:
             raise InputError(f"not a YAML board description: {exc}", path=str(bp)) from None
+    if intrinsics is not None and not Path(intrinsics).is_file():
+        raise InputError("camera intrinsics file not found", path=str(intrinsics))
     source = open_frame_source(camera)
     try:
         writer = SessionWriter(out_dir, resume=resume, opener=opener)
@@ -900,13 +928,21 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
         if source is not None:
             source.close()
         raise
-    link = RobotLink(robot, frequency, log_path=writer.dir / "link.log")
+    link = RobotLink(robot, frequency, log_path=writer.dir / "link.log", rt_priority=rt_priority,
+                     hang_s=hang_s)
     sess_board = None
     if board_data is not None:
         writer.write_yaml("board.yaml", board_data)
         sess_board = "board.yaml"
     elif (writer.dir / "board.yaml").exists():
         sess_board = "board.yaml"
+    sess_camera = None
+    if intrinsics is not None:
+        import shutil
+        shutil.copyfile(intrinsics, writer.dir / "camera.yaml")
+        sess_camera = "camera.yaml"
+    elif (writer.dir / "camera.yaml").exists():
+        sess_camera = "camera.yaml"
     prior_clock = []
     if resume and (writer.dir / "clock.yaml").exists():
         try:
@@ -915,7 +951,6 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
             prior_clock = []
     t_start = time.time()
     filt = SampleFilter(segment=writer.last_segment + 1)
-    filt.last_ts = None
     clock = ClockMapper()
     still = StillDetector()
     frames_T: list[np.ndarray] = []
@@ -943,7 +978,7 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
         _StdinKeys(trig)
     error: BaseException | None = None
     try:
-        writer.write_config(sess_board, setup)
+        writer.write_config(sess_board, setup, sess_camera, method)
         writer.event(t_start, "resume" if writer.resume_info["resumed"] else "start", filt.segment,
                      f"robot={robot} camera={camera} trigger={trigger} {writer.resume_info}")
         link.connect(connect_timeout_s)
@@ -1009,7 +1044,8 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
                 elif kind == "reconnected" or kind == "connected":
                     filt.new_segment()
                     still.reset()
-                    writer.event(time.time(), "reconnected", filt.segment, str(msg[1]))
+                    note = "" if frequency <= 0 else "; reconnect() resets the rate to the default"
+                    writer.event(time.time(), "reconnected", filt.segment, f"{msg[1]}{note}")
                 elif kind == "retry":
                     pass
             now_m = time.monotonic()
@@ -1097,7 +1133,8 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
 
 def _remove_empty_session(writer: SessionWriter):
     for p in (writer.robot_path, writer.images_path, writer.events_path, writer.dir / "clock.yaml",
-              writer.dir / "config.yaml", writer.dir / "board.yaml", writer.dir / "link.log"):
+              writer.dir / "config.yaml", writer.dir / "board.yaml", writer.dir / "camera.yaml",
+              writer.dir / "link.log"):
         try:
             p.unlink()
         except OSError:
@@ -1126,9 +1163,10 @@ def _cli(argv=None) -> int:
     ap.add_argument("--frequency", type=float, default=-1.0)
     ap.add_argument("--poll-s", type=float, default=0.0002)
     ap.add_argument("--retry", action="store_true")
+    ap.add_argument("--rt-priority", type=int, default=0)
     a = ap.parse_args(argv)
     try:
-        return _worker_main(a.link_worker, a.frequency, a.poll_s, a.retry)
+        return _worker_main(a.link_worker, a.frequency, a.poll_s, a.retry, a.rt_priority)
     except BrokenPipeError:
         return 0
 

@@ -7,25 +7,33 @@ data are consistent is kept, with the evidence (each candidate's cost).
 
 Frames and units: robot poses `T_base_tcp`, camera poses `T_cam_board`, metres.  The data obey
 `P[i] @ X @ C[i] = const` with `C = T_cam_board` and `P = T_base_tcp` (eye-in-hand) or
-`P = inv(T_base_tcp)` (eye-to-hand), so the data can tell whether `P` is the file's pose or its
-inverse, but *not* the setup apart from the robot file's direction: (eye-to-hand, file holds
-T_base_tcp) and (eye-in-hand, file holds T_tcp_base) are the same equations.  One of the two must
-come from the user or from the default (a robot file holds T_base_tcp).
+`P = inv(T_base_tcp)` (eye-to-hand).  Two ambiguities are exact, whatever the data:
+ - the setup against the robot file's direction: (eye-to-hand, file holds T_base_tcp) and
+   (eye-in-hand, file holds T_tcp_base) are the same equations, so one of the two comes from the
+   user or the default (a robot file holds T_base_tcp);
+ - inverting both sides: `P X C = W` <=> `inv(P) W inv(C) = X`, which only swaps X with the board's
+   world pose.  The camera direction settles it: cheirality (the board lies in front of the camera,
+   z > 0, in every T_cam_board) fixes it when decisive, else the default T_cam_board.
+A mis-ordered quaternion is a constant times the *inverse* rotation, so rotations alone cannot tell
+it from an inverted pose; translations can, hence every candidate is scored on both.
 
-Two stages, because rotations do not depend on units:
- 1. rotation: for each robot/camera rotation form and each direction of `P` and of the camera poses,
-    solve X (Kronecker two-step by default) and score `median AX=XB rotation residual (deg) +
-    median spread of the board's orientation in the world (deg)`;
- 2. translation, for the chosen stage-1 interpretation: for each (robot units, camera units) score
-    the median AX=XB translation residual relative to the geometric mean of the robot and camera
-    motion translations (scale-free: metres/metres and millimetres/millimetres score the same, so the
-    data fix the *ratio* of units; the absolute scale comes from the options, the format or the
-    magnitudes).
+Scoring, scale-free so that no interpretation wins by shrinking the numbers (radians read as degrees
+shrink every rotation and its residual alike; millimetres read as metres do the same to
+translations): for each robot/camera rotation form and each direction of `P` and of `C`, X is solved
+(Kronecker two-step by default) and the cost is
+    (median AX=XB rotation residual + median spread of the board's world orientation)
+        / median robot motion angle
+  + min over the allowed units of (median AX=XB translation residual + median spread of the
+        board's world position) / geometric mean of the robot and camera motion translations.
+The data fix only the *ratio* of the two files' units (m/m and mm/mm score the same); the absolute
+scale comes from the options, the format or the magnitudes (a clear magnitude guess is kept fixed).
 
 A choice the options do not fix is refused (InputError, exit 2) when the runner-up costs less than
-`ambiguity_ratio` times the best (plus a small floor).  An explicit option that the data contradict
-(the best candidate allowed by the option costs more than `contradiction_ratio` times the overall
-best) is obeyed with a loud warning carrying the figures.
+`ambiguity_ratio` times the best (plus a small floor), unless the column names (rx,ry,rz = rotation
+vector) settle a near-tie of rotation forms.  An explicit option that the data contradict (the best
+candidate it allows costs more than `contradiction_ratio` times the best with everything free) is
+obeyed with a loud warning carrying the figures.  When every interpretation is degenerate the
+solver's SolveError (exit 3) is raised, not a guess.
 
 Pure core `check_conventions` (arrays in, `ConventionReport` out) + shell `check_series` (re-reads the
 files under the alternative rotation forms).
@@ -39,13 +47,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import se3
-from .errors import HandEyeError, InputError
+from .errors import HandEyeError, InputError, SolveError
 from .poses_io import UNITS, PoseSeries, read_poses
 
 SETUPS = ("eye-in-hand", "eye-to-hand")
 AMBIGUITY_RATIO = 1.5
-ROT_FLOOR_DEG = 0.02
-TRANS_FLOOR = 0.002
+REL_FLOOR = 0.002
 CONTRADICTION_RATIO = 2.0
 MAX_MOTIONS = 1500
 
@@ -92,8 +99,12 @@ class ConventionReport:
         return (f"conventions: {self.setup} ({self.setup_source}); robot file holds "
                 f"{s['robot']['holds']} [{self.robot_rotation}, {self.robot_units}]; camera file "
                 f"holds {s['camera']['holds']} [{self.camera_rotation}, {self.camera_units}]; "
-                f"runner-up costs {self.margin_rotation:.3g}x (rotation), "
-                f"{self.margin_units:.3g}x (units)")
+                f"runner-up costs {_margin(self.margin_rotation)} (interpretation), "
+                f"{_margin(self.margin_units)} (units)")
+
+
+def _margin(m: float) -> str:
+    return "n/a (no alternative left open)" if not np.isfinite(m) else f"{m:.3g}x"
 
 
 # ---------------------------------------------------------------------------------- scoring
@@ -124,44 +135,57 @@ def _default_solver(A, B, method):
     return solve_axxb(A, B, method=method).X
 
 
-def _rotation_score(P, C, pairs, solver, method):
+def _score(P, C, pairs, solver, method, unit_factors):
+    """Scale-free consistency figures of one interpretation.
+
+    Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
+    each divided by the median robot motion angle (radians read as degrees shrink every rotation,
+    and with it every residual; the ratio does not).  Translation, for each (robot factor, camera
+    factor) in `unit_factors`: the median AX=XB translation residual and the board's position
+    spread, each divided by the geometric mean of the robot and camera motion translations, with
+    t_X refitted by least squares for that scaling.
+    """
     A, B = _motions(P, C, pairs)
-    # Motions that hardly rotate carry no rotation information and blur the figures.
     ang = se3.rotation_angle_rad(A[:, :3, :3])
-    use = ang > np.radians(0.5)
+    # Motions that hardly rotate carry no rotation information and blur the figures.
+    use = ang > 0.05 * np.median(ang)
     if use.sum() >= 3:
-        A, B = A[use], B[use]
+        A, B, ang = A[use], B[use], ang[use]
     try:
         X = solver(A, B, method)
     except HandEyeError as exc:
-        return None, {"error": str(exc)[:120]}
+        return {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
     RA, RB, R = A[:, :3, :3], B[:, :3, :3], X[:3, :3]
+    scale_rot = float(np.degrees(np.median(ang)))
+    if not scale_rot > 0:
+        return {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
     rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ R, -1, -2) @ (R @ RB)))
     W = P[:, :3, :3] @ R @ C[:, :3, :3]
     Wm = se3.project_to_so3(W.sum(axis=0))
     brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[None] @ W))
-    f = {"rot_deg": float(np.median(rot)), "board_rot_deg": float(np.median(brot))}
-    f["cost"] = f["rot_deg"] + f["board_rot_deg"]
-    return X, f
-
-
-def _translation_score(P, C, pairs, solver, method):
-    A, B = _motions(P, C, pairs)
-    try:
-        X = solver(A, B, method)
-    except HandEyeError as exc:
-        return None, {"error": str(exc)[:120], "cost": float("inf")}
-    RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
-    R, t = X[:3, :3], X[:3, 3]
-    res = np.linalg.norm(tA + RA @ t - tB @ R.T - t, axis=1)
-    scale = np.sqrt(np.sqrt(np.mean(np.sum(tA ** 2, 1))) * np.sqrt(np.mean(np.sum(tB ** 2, 1))))
-    Wt = (P @ X @ C)[:, :3, 3]
-    bt = np.linalg.norm(Wt - Wt.mean(axis=0), axis=1)
-    if not np.isfinite(scale) or scale <= 0:
-        return X, {"error": "no translation in the motions", "cost": float("inf")}
-    f = {"trans_rel": float(np.median(res) / scale), "board_trans_rel": float(np.median(bt) / scale)}
-    f["cost"] = f["trans_rel"] + f["board_trans_rel"]
-    return X, f
+    f = {"rot_deg": float(np.median(rot)), "board_rot_deg": float(np.median(brot)),
+         "motion_deg": scale_rot}
+    f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
+    units = {}
+    I3 = np.eye(3)
+    for key, (fr, fc) in unit_factors.items():
+        tA, tB = A[:, :3, 3] * fr, B[:, :3, 3] * fc
+        L = (I3[None] - RA).reshape(-1, 3)
+        rhs = (tA - tB @ R.T).reshape(-1)
+        t = np.linalg.lstsq(L, rhs, rcond=None)[0]
+        res = np.linalg.norm(tA + RA @ t - tB @ R.T - t, axis=1)
+        sc = np.sqrt(np.sqrt(np.mean(np.sum(tA ** 2, 1))) * np.sqrt(np.mean(np.sum(tB ** 2, 1))))
+        Wt = np.einsum("nij,nj->ni", P[:, :3, :3], C[:, :3, 3] * fc @ R.T + t) + P[:, :3, 3] * fr
+        bt = np.linalg.norm(Wt - Wt.mean(axis=0), axis=1)
+        if not (np.isfinite(sc) and sc > 0):
+            units[key] = {"trans_rel": float("inf"), "board_trans_rel": float("inf"),
+                          "cost": float("inf")}
+            continue
+        u = {"trans_rel": float(np.median(res) / sc), "board_trans_rel": float(np.median(bt) / sc)}
+        u["cost"] = u["trans_rel"] + u["board_trans_rel"]
+        units[key] = u
+    f["units"] = units
+    return f
 
 
 def _scale(T, factor):
@@ -176,7 +200,8 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
                       robot_inverted: bool | None = None, camera_inverted: bool | None = None,
                       robot_rotation: str | None = None, camera_rotation: str | None = None,
                       camera_inverted_prior: bool = False, robot_rotation_prior: str | None = None,
-                      camera_rotation_prior: str | None = None, robot_units_read: str = "m", camera_units_read: str = "m",
+                      camera_rotation_prior: str | None = None, robot_units_read: str = "m",
+                      camera_units_read: str = "m",
                       robot_units: list | None = None, camera_units: list | None = None,
                       units_prior: dict | None = None, explicit: dict | None = None,
                       method: str = "kronecker-2step", solver=None, seed: int = 0,
@@ -209,17 +234,36 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     # ---- stage 1: rotation forms and directions
     eff_options = [False, True]
     cam_options = [False, True]
+    ru_c = list(robot_units or [robot_units_read])
+    cu_c = list(camera_units or [camera_units_read])
+    # keys "robot/camera" units, e.g. "mm/m"
+    combos = {f"{ru}/{cu}": (UNITS[ru] / UNITS[robot_units_read],
+                             UNITS[cu] / UNITS[camera_units_read])
+              for ru in ("m", "mm") for cu in ("m", "mm")}
     rows = []
     for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, eff_options,
                                                 cam_options):
         F = robot_forms[rf]
         P = se3.inv(F) if e_r else F
         C = se3.inv(camera_forms[cf]) if c_inv else camera_forms[cf]
-        _, fig = _rotation_score(P, C, pairs, solver, method)
-        rows.append({"robot_rotation": rf, "camera_rotation": cf, "robot_side_inverse": e_r,
-                     "camera_inverted": c_inv, **fig})
-    for r in rows:
-        r.setdefault("cost", float("inf"))
+        fig = _score(P, C, pairs, solver, method, combos)
+        row = {"robot_rotation": rf, "camera_rotation": cf, "robot_side_inverse": e_r,
+               "camera_inverted": c_inv, **fig}
+        # Rotation and translation together: a mis-ordered quaternion is a constant times the
+        # inverse rotation, which rotation residuals alone cannot tell from an inverted pose.
+        allowed_u = [v["cost"] for k, v in fig["units"].items()
+                     if k.split("/")[0] in ru_c and k.split("/")[1] in cu_c
+                     and np.isfinite(v["cost"])]
+        any_u = [v["cost"] for v in fig["units"].values() if np.isfinite(v["cost"])]
+        if "rot_rel" in fig and allowed_u:
+            row["trans_rel_best"] = float(min(allowed_u))
+            row["cost"] = fig["rot_rel"] + row["trans_rel_best"]
+        else:
+            row["cost"] = float("inf")
+        # the same with any units: what the data would say if the units were free
+        row["cost_any_units"] = fig["rot_rel"] + float(min(any_u)) if "rot_rel" in fig and any_u \
+            else float("inf")
+        rows.append(row)
 
     eth_given = None if setup is None else (setup == "eye-to-hand")
 
@@ -236,7 +280,13 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
         return True
 
     ok = [r for r in rows if allowed(r) and np.isfinite(r["cost"])]
+    excs = [r.pop("_exc") for r in rows if "_exc" in r]
     if not ok:
+        solve_errs = [e for e in excs if isinstance(e, SolveError)]
+        if solve_errs and len(excs) == len([r for r in rows if allowed(r)]) or \
+                len(solve_errs) == len(rows):
+            # Degenerate motion under every interpretation: the data cannot decide (exit 3).
+            raise solve_errs[0]
         errs = "; ".join(sorted({r.get("error", "?") for r in rows}))
         raise InputError(f"no interpretation of the pose files could be solved ({errs})")
     # P X C = W  <=>  inv(P) W inv(C) = X: inverting both sides only swaps X with the board's world
@@ -249,12 +299,26 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     want_c = camera_inverted if camera_inverted is not None else camera_inverted_prior
     best = min(members, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
     best_cost = min(r["cost"] for r in members)
-    overall = min((r for r in rows if np.isfinite(r["cost"])), key=lambda r: r["cost"])
+    overall = min(rows, key=lambda r: r["cost_any_units"])
     rivals = [min(m, key=lambda r: r["cost"]) for m in ranked[1:]]
     margin = float(rivals[0]["cost"] / max(best_cost, 1e-12)) if rivals else float("inf")
+    contradicted = overall["cost_any_units"] * contradiction_ratio + REL_FLOOR < best_cost
+    if contradicted:
+        # Every interpretation the options allow is bad, so ties among them mean nothing: keep the
+        # reader's own forms where allowed, obey the options, and say so loudly.
+        warnings.append("WARNING: the stated options are contradicted by the data: best allowed "
+                        + _fmt_row(best) + ", but " + _fmt_row(overall) + " with units "
+                        + _best_units(overall) + " fits "
+                        f"{best_cost / max(overall['cost_any_units'], 1e-12):.1f}x better")
+        rf0_, cf0_ = next(iter(robot_forms)), next(iter(camera_forms))
+        pick = [r for r in ok if r["robot_rotation"] == rf0_ and r["camera_rotation"] == cf0_]
+        if pick:
+            best = min(pick, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
+            best_cost = best["cost"]
+        rivals = []
     for r in rows:
         r["class"] = "chosen" if _class_key(r) == _class_key(best) else "other"
-    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + ROT_FLOOR_DEG:
+    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + REL_FLOOR:
         rv = rivals[0]
         same_dir = _class_key(rv)[2] == _class_key(best)[2]
         is_prior = lambda r: ((robot_rotation_prior is None or r["robot_rotation"] ==
@@ -271,16 +335,11 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
             best = min(members, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
             best_cost = min(r["cost"] for r in members)
             rivals = []
-    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + ROT_FLOOR_DEG:
+    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + REL_FLOOR:
         raise InputError(
             "the pose files are ambiguous: two interpretations fit about equally ("
             + _fmt_row(best) + " vs " + _fmt_row(rivals[0]) + "); state the convention with "
             "--setup, --inverted/--camera-inverted, --rotation/--camera-rotation")
-    if _class_key(overall) != _class_key(best) and \
-            overall["cost"] * contradiction_ratio + ROT_FLOOR_DEG < best_cost:
-        warnings.append("WARNING: the stated options are contradicted by the data: best allowed "
-                        + _fmt_row(best) + ", but " + _fmt_row(overall) + " fits "
-                        f"{best_cost / max(overall['cost'], 1e-12):.1f}x better")
 
     # ---- resolve setup and robot direction
     e_r = best["robot_side_inverse"]
@@ -288,7 +347,10 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     if eth_given is not None:
         r_inv = e_r != eth_given
         if robot_inverted is None and r_inv:
-            notes.append("the robot poses fit only as T_tcp_base (inverted); reading them inverted")
+            other = "eye-in-hand" if eth_given else "eye-to-hand"
+            notes.append(f"the robot poses fit {setup} only as T_tcp_base (inverted); reading them "
+                         f"inverted. The data cannot tell this from a {other} setup with T_base_tcp "
+                         "poses: the numbers of X are the same, only its meaning differs")
         final_setup = setup
     else:
         r_inv = bool(robot_inverted) if robot_inverted is not None else False
@@ -306,20 +368,12 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     if camera_rotation is None and best["camera_rotation"] != cf0:
         notes.append(f"camera rotation read as {best['camera_rotation']} (not {cf0}): it fits better")
 
-    # ---- stage 2: units
+    # ---- stage 2: units, from the chosen interpretation's figures
     F = robot_forms[best["robot_rotation"]]
     Cf = camera_forms[best["camera_rotation"]]
-    ru_c = list(robot_units or [robot_units_read])
-    cu_c = list(camera_units or [camera_units_read])
-    urows = []
-    for ru, cu in itertools.product(["m", "mm"], ["m", "mm"]):
-        Fs = _scale(F, UNITS[ru] / UNITS[robot_units_read])
-        Cs = _scale(Cf, UNITS[cu] / UNITS[camera_units_read])
-        P = se3.inv(Fs) if e_r else Fs
-        C = se3.inv(Cs) if c_inv else Cs
-        _, fig = _translation_score(P, C, pairs, solver, method)
-        urows.append({"robot_units": ru, "camera_units": cu, "allowed": ru in ru_c and cu in cu_c,
-                      **fig})
+    urows = [{"robot_units": k.split("/")[0], "camera_units": k.split("/")[1],
+              "allowed": k.split("/")[0] in ru_c and k.split("/")[1] in cu_c, **v}
+             for k, v in best["units"].items()]
     prior = units_prior or {}
 
     def prior_score(r):
@@ -336,14 +390,14 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     bu = max(same_ratio, key=lambda r: (prior_score(r), -r["cost"]))
     other = [r for r in ok_u if _ratio(r) != _ratio(bu)]
     margin_u = float(other[0]["cost"] / max(bu["cost"], 1e-12)) if other else float("inf")
-    if other and other[0]["cost"] < ambiguity_ratio * bu["cost"] + TRANS_FLOOR:
+    if other and other[0]["cost"] < ambiguity_ratio * bu["cost"] + REL_FLOOR:
         raise InputError("the units of the pose files are ambiguous: robot "
                          f"{bu['robot_units']} / camera {bu['camera_units']} (cost "
                          f"{bu['cost']:.4g}) fits about as well as robot {other[0]['robot_units']} "
                          f"/ camera {other[0]['camera_units']} (cost {other[0]['cost']:.4g}); state "
                          "--units and --camera-units")
     best_any = min((r for r in urows if np.isfinite(r["cost"])), key=lambda r: r["cost"])
-    if _ratio(best_any) != _ratio(bu) and best_any["cost"] * contradiction_ratio + TRANS_FLOOR < \
+    if _ratio(best_any) != _ratio(bu) and best_any["cost"] * contradiction_ratio + REL_FLOOR < \
             bu["cost"]:
         warnings.append(f"WARNING: the units given contradict the data: robot {bu['robot_units']} / "
                         f"camera {bu['camera_units']} leaves a relative translation residual of "
@@ -364,6 +418,11 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
                             setup_source)
 
 
+def _best_units(r):
+    k = min(r["units"], key=lambda k: r["units"][k]["cost"]).split("/")
+    return f"robot {k[0]} / camera {k[1]}"
+
+
 def _ratio(r):
     return round(np.log10(UNITS[r["robot_units"]] / UNITS[r["camera_units"]]))
 
@@ -375,7 +434,9 @@ def _class_key(r):
 def _fmt_row(r):
     side = "P=inv(robot file)" if r["robot_side_inverse"] else "P=robot file"
     cam = "camera inverted" if r["camera_inverted"] else "camera as T_cam_board"
-    figs = (f"AX=XB rotation {r['rot_deg']:.3g} deg, board spread {r['board_rot_deg']:.3g} deg"
+    figs = (f"AX=XB rotation {r['rot_deg']:.3g} deg, board spread {r['board_rot_deg']:.3g} deg "
+            f"over motions of {r['motion_deg']:.3g} deg, relative translation residual "
+            f"{r.get('trans_rel_best', float('nan')):.3g}, cost {r['cost']:.3g}"
             if "rot_deg" in r else r.get("error", "failed"))
     return f"[{side}, {cam}, robot {r['robot_rotation']}, camera {r['camera_rotation']}: {figs}]"
 
@@ -386,19 +447,23 @@ def _file_direction(series: PoseSeries) -> np.ndarray:
     return se3.inv(series.T) if series.form.get("inverted") else series.T
 
 
-def _forms(series: PoseSeries, reread_rotation: bool):
-    """{rotation form: T in the file's direction (all rows)} for the forms the file leaves open."""
-    out = {series.form["rotation"]: _file_direction(series)}
-    if not reread_rotation:
-        return out
-    for cand in series.form.get("rotation_candidates", [])[1:]:
+def _forms(series: PoseSeries, alternatives: list):
+    """{rotation form: T in the file's direction (all rows)}: the form read first, then the
+    alternatives re-read from the file (those that parse)."""
+    first = series.form.get("rotation", "matrix")
+    out = {first: _file_direction(series)}
+    for cand in alternatives:
+        if cand in out:
+            continue
         try:
-            s = read_poses(series.source, series.kind, units=series.form["units"], rotation=cand,
-                           inverted=False, time_column=series.form.get("time_field")
-                           if series.form.get("format", "").endswith("csv") else None)
+            s = read_poses(series.source, series.kind, units=series.form.get("units", "m"),
+                           rotation=cand, inverted=False,
+                           time_column=series.form.get("time_field")
+                           if str(series.form.get("format", "")).endswith("csv") else None)
         except InputError:
             continue
-        out[cand] = s.T
+        if len(s) == len(series):
+            out[cand] = s.T
     return out
 
 
@@ -415,15 +480,32 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str |
     if setup is not None:
         ex.setdefault("setup", setup)
     open_src = ("assumed", "columns")
-    rf = _forms(robot, robot.form.get("rotation_source") in open_src and "rotation" not in ex)
-    cf = _forms(camera, camera.form.get("rotation_source") in open_src
-                and "camera_rotation" not in ex)
+
+    def alternatives(series, opt):
+        src = series.form.get("rotation_source")
+        if src in open_src and opt not in ex:
+            return list(series.form.get("rotation_candidates", []))
+        if src == "option" or opt in ex:
+            # evaluated only to warn when the stated form is contradicted
+            return list(series.form.get("rotation_alternatives", []))
+        return []
+
+    def fixed_rotation(series, opt):
+        src = series.form.get("rotation_source")
+        return None if (src in open_src and opt not in ex) else series.form.get("rotation",
+                                                                                "matrix")
+
+    rf = _forms(robot, alternatives(robot, "rotation"))
+    cf = _forms(camera, alternatives(camera, "camera_rotation"))
     rf = {k: pairing.robot_poses(v, robot.t_s) for k, v in rf.items()}
     cf = {k: v[pairing.camera_index] for k, v in cf.items()}
 
     def fixed_units(series, opt):
-        if opt in ex or series.form.get("units_source") == "format":
-            return [series.form["units"]]
+        # A clear magnitude guess is physics (a board 0.4 mm from the camera is no pose), so only
+        # weak guesses leave both units open.
+        if opt in ex or series.form.get("units_source") in ("format", None) or \
+                series.form.get("units_guess_strength") == "clear":
+            return [series.form.get("units", "m")]
         return ["m", "mm"]
 
     r_inv = ex.get("inverted")
@@ -433,26 +515,27 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str |
     if c_inv is None and camera.form.get("inverted_source") == "format":
         c_inv = camera.form["inverted"]
     c_prior, c_why = camera_direction_prior(_file_direction(camera))
+    if c_inv is None and not c_why.startswith("cheirality undecided"):
+        c_inv = c_prior          # decisive cheirality fixes the camera direction
     prior = {}
     if robot.form.get("units_source", "").startswith("guess"):
-        prior["robot"] = robot.form["units_guess"]
+        prior["robot"] = robot.form.get("units_guess", "m")
     if camera.form.get("units_source", "").startswith("guess"):
-        prior["camera"] = camera.form["units_guess"]
+        prior["camera"] = camera.form.get("units_guess", "m")
     explicit_names = {k for k in ex}
     rep = check_conventions(
         rf, cf, setup=ex.get("setup"), robot_inverted=r_inv, camera_inverted=c_inv,
-        robot_rotation=None if robot.form.get("rotation_source") in open_src else
-        robot.form["rotation"],
-        camera_rotation=None if camera.form.get("rotation_source") in open_src else
-        camera.form["rotation"],
-        robot_rotation_prior=robot.form["rotation"] if robot.form.get("rotation_source") ==
+        robot_rotation=fixed_rotation(robot, "rotation"),
+        camera_rotation=fixed_rotation(camera, "camera_rotation"),
+        robot_rotation_prior=robot.form.get("rotation") if robot.form.get("rotation_source") ==
         "columns" else None,
-        camera_rotation_prior=camera.form["rotation"] if camera.form.get("rotation_source") ==
+        camera_rotation_prior=camera.form.get("rotation") if camera.form.get("rotation_source") ==
         "columns" else None,
-        camera_inverted_prior=c_prior, robot_units_read=robot.form["units"], camera_units_read=camera.form["units"],
+        camera_inverted_prior=c_prior, robot_units_read=robot.form.get("units", "m"),
+        camera_units_read=camera.form.get("units", "m"),
         robot_units=fixed_units(robot, "units"), camera_units=fixed_units(camera, "camera_units"),
         units_prior=prior, explicit=explicit_names, method=method, solver=solver, seed=seed)
-    if c_inv is None:
+    if "camera_inverted" not in ex:
         rep.notes.append(f"camera direction: {c_why}")
     return rep
 

@@ -288,12 +288,15 @@ def _detect_chessboard(gray, board: BoardSpec, settings: DetectorSettings):
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
         found, corners = cv2.findChessboardCorners(gray, (nx, ny), flags=flags)
         how = "classic"
-        if found:
-            # The classic detector is only pixel-accurate; refine in a window well inside a square.
-            corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1),
-                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.01))
     if not found or corners is None:
         return None
+    # cornerSubPix on top of either detector: on rendered views it halves the SB error (0.11 -> 0.04 px
+    # mean). The window must stay inside one square: a fifth of the smallest corner spacing, 2..5 px.
+    g = np.asarray(corners, np.float64).reshape(ny, nx, 2)
+    spacing = min(np.linalg.norm(np.diff(g, axis=1), axis=2).min(), np.linalg.norm(np.diff(g, axis=0), axis=2).min())
+    half = int(np.clip(0.2 * spacing, 2, 5))
+    corners = cv2.cornerSubPix(gray, np.ascontiguousarray(corners, np.float32), (half, half), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001))
     grid = _canonical_chessboard(np.asarray(corners, np.float64).reshape(ny, nx, 2))
     return grid.reshape(-1, 2), how
 
@@ -576,13 +579,36 @@ def _work(job):
     return detect_file(path, board, settings)
 
 
-def _pool_context():
-    import multiprocessing as mp
+_POOLS: dict = {}
 
-    # fork starts workers in milliseconds with cv2 already imported; elsewhere use the default.
-    if sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods():
-        return mp.get_context("fork")
-    return mp.get_context()
+
+def _get_pool(nworkers: int):
+    """A process pool kept for the life of this process (later calls reuse the started workers).
+
+    Workers come from a forkserver that imported cv2 but never ran OpenCV code: forking a parent
+    whose OpenCV thread pool has run deadlocks the child, and spawning re-imports everything for
+    every worker. Where forkserver does not exist the platform default is used.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = _POOLS.get(nworkers)
+    if pool is not None:
+        return pool
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["cv2", "numpy", "pipeline.detect"])
+    else:  # pragma: no cover - Windows
+        ctx = mp.get_context("spawn")
+    pool = ProcessPoolExecutor(nworkers, mp_context=ctx, initializer=_init_worker)
+    _POOLS[nworkers] = pool
+    return pool
+
+
+def _drop_pool(nworkers: int) -> None:
+    pool = _POOLS.pop(nworkers, None)
+    if pool is not None:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 @dataclass
@@ -660,19 +686,22 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
                 done(p, st, detect_file(p, board, settings))
                 bar.advance()
         else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from concurrent.futures import as_completed
+            from concurrent.futures.process import BrokenProcessPool
 
-            with ProcessPoolExecutor(nworkers, mp_context=_pool_context(), initializer=_init_worker) as ex:
-                futs = {ex.submit(_work, (str(p), board, settings)): (p, st) for p, st in todo}
-                try:
-                    for fut in as_completed(futs):
-                        p, st = futs[fut]
-                        done(p, st, fut.result())
-                        bar.advance()
-                except BaseException:
-                    for f in futs:
-                        f.cancel()
-                    raise
+            ex = _get_pool(nworkers)
+            futs = {ex.submit(_work, (str(p), board, settings)): (p, st) for p, st in todo}
+            try:
+                for fut in as_completed(futs):
+                    p, st = futs[fut]
+                    done(p, st, fut.result())
+                    bar.advance()
+            except BaseException as exc:
+                for f in futs:
+                    f.cancel()
+                if isinstance(exc, (BrokenProcessPool, KeyboardInterrupt)):
+                    _drop_pool(nworkers)  # a broken or interrupted pool is not reused
+                raise
     finally:
         bar.close()
 
@@ -772,7 +801,7 @@ def dictionary_hint(image_paths: Iterable[str | os.PathLike], board: BoardSpec, 
         n, top = 0, -1
         for g in grays:
             _, ids, _ = det.detectMarkers(g)
-            if ids is not None:
+            if ids is not None and len(ids):
                 n += len(ids)
                 top = max(top, int(np.max(ids)))
         if n:

@@ -22,7 +22,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .errors import DetectionError, InputError
+from .errors import DetectionError, InputError, SolveError
 
 MODELS = ("radtan5", "rational", "fisheye")
 # Number of distortion coefficients accepted per model name.
@@ -252,7 +252,7 @@ def calibrate_intrinsics(detections, image_size=None, model: str = "radtan5", fi
     `reject_sigma=None` disables rejection.
 
     Raises DetectionError when fewer than `min_views` views are usable, InputError on mixed image
-    sizes or an unknown model.
+    sizes or an unknown model, SolveError when OpenCV's solver itself fails.
     """
     if model not in MODELS:
         raise InputError(f"unknown camera model {model!r}; expected one of {', '.join(MODELS)}",
@@ -283,15 +283,6 @@ def calibrate_intrinsics(detections, image_size=None, model: str = "radtan5", fi
         if getattr(d, "image_size", None) is not None:
             sizes.add(tuple(int(v) for v in d.image_size))
         views.append((name, obj, corners))
-    if image_size is None:
-        if len(sizes) > 1:
-            raise InputError(f"images of different sizes {sorted(sizes)}: intrinsics need one camera "
-                             f"resolution")
-        if not sizes:
-            raise InputError("image size unknown: no detection carries one; pass image_size")
-        image_size = sizes.pop()
-    elif sizes and sizes != {tuple(image_size)}:
-        raise InputError(f"image_size {tuple(image_size)} differs from the detections' {sorted(sizes)}")
     if len(views) < min_views:
         reasons = {}
         for r in rejected.values():
@@ -302,13 +293,31 @@ def calibrate_intrinsics(detections, image_size=None, model: str = "radtan5", fi
             f"(of {len(views) + len(rejected)} images; dropped: "
             f"{', '.join(f'{k} {v}' for k, v in reasons.items()) or 'none'})")
 
+    if image_size is None:
+        if len(sizes) > 1:
+            raise InputError(f"images of different sizes {sorted(sizes)}: intrinsics need one camera "
+                             f"resolution")
+        if not sizes:
+            raise InputError("image size unknown: no detection carries one; pass image_size")
+        image_size = sizes.pop()
+    elif sizes and sizes != {tuple(image_size)}:
+        raise InputError(f"image_size {tuple(image_size)} differs from the detections' {sorted(sizes)}")
     used = list(range(len(views)))
     rounds = 0
     while True:
         rounds += 1
         obj = [views[i][1].astype(np.float32) for i in used]
         img = [views[i][2].astype(np.float32) for i in used]
-        rms, K, D, rvecs, tvecs, per_view, std = _solve(obj, img, image_size, model, flags)
+        try:
+            rms, K, D, rvecs, tvecs, per_view, std = _solve(obj, img, image_size, model, flags)
+        except Exception as exc:  # cv2.error: degenerate views, fisheye divergence
+            import cv2
+            if not isinstance(exc, cv2.error):
+                raise
+            raise SolveError(f"OpenCV calibration failed ({model} model): "
+                             f"{str(exc).strip().splitlines()[-1][:120]}",
+                             figures={"views": len(used), "corners": int(sum(len(o) for o in obj)),
+                                      "round": rounds}) from None
         if reject_sigma is None or rounds > max_rejection_rounds:
             break
         med = float(np.median(per_view))
@@ -389,7 +398,8 @@ def read_camera(path, image_size=None) -> CameraModel:
     """Read a camera file: OpenCV FileStorage YAML/JSON-less YAML (`camera_matrix`,
     `distortion_coefficients`, `image_width`, `image_height`, optional `distortion_model`,
     `avg_reprojection_error`/`rms_px`), ROS camera_info YAML (`camera_matrix: {rows, cols, data}`,
-    `distortion_model: plumb_bob|rational_polynomial|equidistant`), a ground-truth style mapping
+    `distortion_model: plumb_bob|rational_polynomial|equidistant`; also a dumped CameraInfo message
+    with `K`/`D` (ROS 1) or `k`/`d` (ROS 2) and `width`/`height`), a ground-truth style mapping
     `{fx, fy, cx, cy, dist, width, height}` (optionally under a `camera:` key), or an `.npz` with
     `cameraMatrix` and `distCoeffs` (its image size comes from `image_size` or stays unknown)."""
     path = Path(path)
@@ -436,10 +446,11 @@ def camera_from_mapping(data, path: str = "<mapping>", image_size=None) -> Camer
                              path=path, field="distortion_model")
     w = data.get("image_width", data.get("width"))
     h = data.get("image_height", data.get("height"))
-    if "camera_matrix" in data or "K" in data:
-        key = "camera_matrix" if "camera_matrix" in data else "K"
+    key = next((k for k in ("camera_matrix", "K", "k") if k in data), None)
+    if key is not None:
+        # `K`/`D` (ROS 1 message) and `k`/`d` (ROS 2 message) hold flat row-major lists.
         K = _matrix(data[key], key, path, (3, 3))
-        dkey = next((k for k in ("distortion_coefficients", "dist_coeffs", "D") if k in data), None)
+        dkey = next((k for k in ("distortion_coefficients", "dist_coeffs", "D", "d") if k in data), None)
         D = _matrix(data[dkey], dkey, path).reshape(-1) if dkey else np.zeros(5)
     elif all(k in data for k in ("fx", "fy", "cx", "cy")):
         K = np.array([[data["fx"], 0, data["cx"]], [0, data["fy"], data["cy"]], [0, 0, 1]], dtype=float)

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import se3
 from .errors import InputError, SolveError
-from .solve import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS, OPENCV_METHODS,
+from .solve import (METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS, OPENCV_METHODS,
                     new_mean, opencv_hand_eye, pair_residuals, rotation_axis_scatter, solve_axxb)
 
 SETUPS = ("eye-in-hand", "eye-to-hand")
@@ -121,8 +121,9 @@ def motion_pairs(n: int, scheme: str = "all", T_base_tcp=None, t_s=None, lag_s: 
 
 
 def motions_from_poses(T_base_tcp, T_cam_board, setup: str, pairs):
-    """(A, B) for rows (i, j) of `pairs`: `A = inv(P[j]) @ P[i]`, `B = T_cam_board[j] @ inv(T_cam_board[i])`,
-    P = T_base_tcp (eye-in-hand) or inv(T_base_tcp) (eye-to-hand); `A[k] X = X B[k]`."""
+    """(A, B) for rows (i, j) of `pairs`: `A = inv(P[j]) @ P[i]`,
+    `B = T_cam_board[j] @ inv(T_cam_board[i])`, P = T_base_tcp (eye-in-hand) or inv(T_base_tcp)
+    (eye-to-hand); `A[k] X = X B[k]`."""
     P = _robot_side(np.asarray(T_base_tcp, dtype=float), setup)
     C = np.asarray(T_cam_board, dtype=float)
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)

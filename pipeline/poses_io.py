@@ -902,12 +902,14 @@ def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inv
         "units_guess": g_units,
         "units_guess_strength": strength,
         "median_translation_file_units": med,
-        "units_candidates": [u] if u_source in ("option", "format") else ["m", "mm"],
+        "units_candidates": [u] if u_source in ("option", "format") or strength == "clear"
+        else ["m", "mm"],
         "rotation": form_name,
         "rotation_source": rot_source,
         "rotation_fields": list(raw.rot_fields),
         "rotation_candidates": [form_name] if rot_source in ("option", "format") else
         [form_name] + [c for c in cands if c != form_name],
+        "rotation_alternatives": cands,
         "inverted": inv_flag,
         "inverted_source": inv_source,
         "time_field": raw.t_field,

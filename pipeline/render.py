@@ -53,6 +53,18 @@ def _spec(board):
     return board if isinstance(board, BoardSpec) else load_board(board)
 
 
+def pattern_origin_m(board) -> tuple[float, float]:
+    """Board-frame (x, y) in metres of the printed pattern's top-left corner, derived from the
+    board's own object points (so it follows `pipeline.board`'s frame): for square boards one
+    square before the first inner corner, for marker boards the first marker's corner."""
+    spec = _spec(board)
+    _, pts = spec.object_points()
+    x, y = float(pts[:, 0].min()), float(pts[:, 1].min())
+    if spec.type in ("charuco", "chessboard"):
+        x, y = x - spec.square_length_m, y - spec.square_length_m
+    return x, y
+
+
 def board_texture(board, px_per_m: float = 6000.0, margin_m: float | None = None,
                   levels: int = 4) -> BoardTexture:
     """Texture of `board` (BoardSpec, mapping or path; every board type) at about `px_per_m`
@@ -76,16 +88,18 @@ def board_texture(board, px_per_m: float = 6000.0, margin_m: float | None = None
                 break
     if margin_m is None:
         margin_m = 0.5 * unit if spec.type in ("charuco", "chessboard") else unit
-    # A chessboard's board frame starts at the first inner corner, one square in.
-    x_min = y_min = -spec.square_length_m if spec.type == "chessboard" else 0.0
+    x_min, y_min = pattern_origin_m(spec)
     face, info = board_image(spec, dpi=None, px_per_m=ppm, margin_m=margin_m)
     m_px = int(round(margin_m * ppm))
     refl = (INK + (PAPER - INK) * (face.astype(np.float32) / 255.0)).astype(np.float32)
     out = [(refl, ppm)]
     for _ in range(levels - 1):
         img, p = out[-1]
-        if min(img.shape) < 64 or img.shape[0] % 2 or img.shape[1] % 2:
+        if min(img.shape) < 64:
             break
+        # Pad odd sizes with paper on the right/bottom: the origin (top-left) stays put.
+        img = cv2.copyMakeBorder(img, 0, img.shape[0] % 2, 0, img.shape[1] % 2,
+                                 cv2.BORDER_CONSTANT, value=PAPER)
         # INTER_AREA halving keeps the texel-edge convention: new texel i = old texels 2i, 2i+1.
         out.append((cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2),
                                interpolation=cv2.INTER_AREA), p / 2.0))

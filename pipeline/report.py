@@ -266,6 +266,10 @@ def build_report(result_path: str | os.PathLike) -> str:
     if v.get("checks"):
         parts.append(_table(["check", "level", "figures"],
                             [[_e(c["check"]), _e(c["level"]), _e(c["text"])] for c in v["checks"]]))
+    fb = d.get("method_fallback")
+    if fb:
+        parts.append(f"<p><b>Method fallback:</b> {_e(fb.get('requested'))} could not determine X "
+                     f"({_e(fb.get('reason'))}); the answer is {_e(fb.get('used'))}'s.</p>")
     parts.append(f"<p>{_e(d.get('meaning'))}</p>")
     M = np.asarray(tr["matrix"])
     parts.append("<pre>" + _e(f"{res.name} =\n" + "\n".join(
@@ -284,37 +288,42 @@ def build_report(result_path: str | os.PathLike) -> str:
     ]))
     gt = d.get("ground_truth")
     if gt:
-        parts.append(f"<p><b>Against ground truth</b> ({_e(gt.get('path'))}): "
+        parts.append(f"<p><b>Against the {_e(gt.get('kind', 'ground truth'))}</b> ({_e(gt.get('path'))}): "
                      f"{_fmt(gt['rotation_deg'])} deg, {_fmt(gt['translation_mm'])} mm; covered by the "
                      f"stated uncertainty: {_fmt(gt.get('covered_by_uncertainty'))}.</p>")
     # ---- solver consensus
     parts.append("<h2 id='solvers'>Solver consensus</h2>")
     srows = []
+    fails = []
     for m, T in res.answers.items():
         dist = res.distances.get(m) or {}
-        gt_cols = ["", ""]
-        if gt and T is not None:
+        if T is None:
+            fails.append([_e(m), _e(dist.get("error", "failed"))])
+            continue
+        row = [("<b>" + _e(m) + "</b>") if m == res.method else _e(m),
+               _fmt(dist.get("rotation_deg")), _fmt(dist.get("translation_mm")),
+               "<span style='white-space:nowrap'>" + _e(", ".join(f"{x:+.5f}" for x in T[:3, 3]))
+               + "</span>"]
+        if gt:
             Tg = np.asarray(gt["matrix"])
-            gt_cols = [_fmt(se3.rotation_error_deg(Tg, T)), _fmt(se3.translation_error_mm(Tg, T))]
-        srows.append([("<b>" + _e(m) + "</b>") if m == res.method else _e(m),
-                      _fmt(dist.get("rotation_deg")) if T is not None else _e(dist.get("error", "failed")),
-                      _fmt(dist.get("translation_mm")) if T is not None else "",
-                      _e(", ".join(f"{x:.5f}" for x in T[:3, 3])) if T is not None else ""] + gt_cols)
+            row += [_fmt(se3.rotation_error_deg(Tg, T)), _fmt(se3.translation_error_mm(Tg, T))]
+        srows.append(row)
     ref = d.get("refinement")
     if ref:
         Tr = np.asarray(ref["matrix"])
-        gt_cols = ["", ""]
+        row = [_e("reprojection refinement"), _fmt(ref.get("rotation_deg_from_chosen")),
+               _fmt(ref.get("translation_mm_from_chosen")),
+               "<span style='white-space:nowrap'>" + _e(", ".join(f"{x:+.5f}" for x in Tr[:3, 3]))
+               + "</span>"]
         if gt:
-            gt_cols = [_fmt(gt.get("refined_rotation_deg")), _fmt(gt.get("refined_translation_mm"))]
-        srows.append([_e("reprojection refinement"), _fmt(ref.get("rotation_deg_from_chosen")),
-                      _fmt(ref.get("translation_mm_from_chosen")),
-                      _e(", ".join(f"{x:.5f}" for x in Tr[:3, 3]))] + gt_cols)
+            row += [_fmt(gt.get("refined_rotation_deg")), _fmt(gt.get("refined_translation_mm"))]
+        srows.append(row)
     head = ["method", "rotation from chosen [deg]", "translation from chosen [mm]", "translation_m"]
     if gt:
         head += ["vs truth [deg]", "vs truth [mm]"]
-    else:
-        srows = [r[:4] for r in srows]
     parts.append(_table(head, srows, num_cols=(1, 2, 4, 5)))
+    if fails:
+        parts.append("<p>Solvers that gave no answer:</p>" + _table(["method", "why"], fails))
     if ref:
         parts.append(f"<p>{_e(ref.get('what'))}: RMS {_fmt(ref.get('rms_before_px'))} px before, "
                      f"{_fmt(ref.get('rms_after_px'))} px after.</p>")

@@ -478,9 +478,16 @@ def _readable(conn: socket.socket) -> bool:
     return bool(r)
 
 
-def _raise_priority():
-    """A controller is a real-time system; where permitted, this light process (a few % CPU)
-    gets a higher scheduling priority so a loaded host does not starve the stream."""
+def _raise_priority(rt: bool = True):
+    """A controller is a real-time system. Where permitted, this light process (a few % CPU; it
+    sleeps between packages) runs SCHED_FIFO at a low real-time priority, else at nice -10, so a
+    loaded host does not starve the stream. Refused silently where not permitted."""
+    if rt:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+            return
+        except (OSError, AttributeError):
+            pass
     try:
         os.nice(-10)
     except (OSError, AttributeError):
@@ -498,12 +505,13 @@ def main(argv=None) -> int:
                     help="host UNIX time at controller time 0 (keep it across restarts)")
     ap.add_argument("--uptime-s", type=float, default=1000.0)
     ap.add_argument("--skew-ppm", type=float, default=0.0)
+    ap.add_argument("--no-rt", action="store_true", help="do not ask for real-time scheduling")
     a = ap.parse_args(argv)
     version = parse_version(a.version)
     rate = a.rate or (DEFAULT_RATE["cb3"] if version[0] <= 3 else DEFAULT_RATE["e-series"])
     script = Script.load(a.script) if a.script else Script()
     ctl = Controller(a.host, rate, script, version, a.clock_start, a.uptime_s, a.skew_ppm, a.port)
-    _raise_priority()
+    _raise_priority(not a.no_rt)
     signal.signal(signal.SIGUSR1, ctl.toggle_stall)
     signal.signal(signal.SIGUSR2, ctl.toggle_protective_stop)
     signal.signal(signal.SIGTERM, lambda *_: ctl.stopping.set())

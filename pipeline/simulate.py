@@ -89,8 +89,9 @@ def _rot(axis: str, deg: float) -> np.ndarray:
 
 def _board_extent(spec):
     """Corners (4, 3) of the printed pattern in the board frame, and its centre."""
+    from .render import pattern_origin_m
     w, h = spec.size_m
-    x0 = y0 = -spec.square_length_m if spec.type == "chessboard" else 0.0
+    x0, y0 = pattern_origin_m(spec)
     corners = np.array([[x0, y0, 0], [x0 + w, y0, 0], [x0 + w, y0 + h, 0], [x0, y0 + h, 0]])
     return corners, corners.mean(axis=0)
 
@@ -148,7 +149,7 @@ def sample_views(rng: np.random.Generator, n: int, spec, camera: CameraModel,
 
 def simulate_poses(seed: int = 0, setup: str = "eye-in-hand", n: int = 20, board=None,
                    camera: CameraModel | None = None, rng: np.random.Generator | None = None,
-                   **view_kwargs) -> SimulatedPoses:
+                   ext: str = "png", **view_kwargs) -> SimulatedPoses:
     """True poses of a data set (core, no I/O)."""
     from .board import load_board
     if setup not in SETUPS:
@@ -184,7 +185,7 @@ def simulate_poses(seed: int = 0, setup: str = "eye-in-hand", n: int = 20, board
     else:
         # T_base_tcp = X @ T_cam_board @ inv(T_tcp_board)
         T_base_tcp = X @ T_cam_board @ se3.inv(T_fixed)
-    names = tuple(f"img_{i:03d}.png" for i in range(n))
+    names = tuple(f"img_{i:03d}.{ext}" for i in range(n))
     return SimulatedPoses(setup, X, T_fixed, T_base_tcp, T_cam_board, names, int(seed))
 
 
@@ -247,7 +248,7 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
                      render: bool = True, board=None, camera: CameraModel | None = None,
                      robot_noise=(0.0, 0.0), camera_noise=(0.0, 0.0), supersample: int = 3,
                      image_options: dict | None = None, config_camera: bool = True,
-                     progress=None) -> SimulatedDataset:
+                     image_format: str = "png", progress=None) -> SimulatedDataset:
     """Write a synthetic data set into `out_dir` (see the module docstring).
 
     `robot_noise`/`camera_noise`: (rotation deg, translation mm) Gaussian noise per axis added to the
@@ -264,7 +265,9 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
     # Separate streams so adding noise or images never changes the poses of a seed.
     pose_rng, noise_rng, image_rng = (np.random.default_rng(s) for s in
                                       np.random.SeedSequence(seed).spawn(3))
-    truth = simulate_poses(seed, setup, n, spec, camera, rng=pose_rng)
+    if image_format not in ("png", "jpg"):
+        raise ValueError(f"image_format must be png or jpg, got {image_format!r}")
+    truth = simulate_poses(seed, setup, n, spec, camera, rng=pose_rng, ext=image_format)
     T_robot = truth.T_base_tcp
     T_cam = truth.T_cam_board
     if robot_noise and (robot_noise[0] > 0 or robot_noise[1] > 0):
@@ -296,7 +299,8 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
         views = render_views(truth.T_cam_board, spec, camera, image_rng, supersample,
                              image_options)
         for i, (name, img) in enumerate(zip(truth.names, views)):
-            ok, buf = cv2.imencode(".png", img)
+            params = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_format == "jpg" else []
+            ok, buf = cv2.imencode("." + image_format, img, params)
             tmp = img_dir / f".{name}.tmp"
             tmp.write_bytes(buf.tobytes())
             os.replace(tmp, img_dir / name)  # each image complete as soon as it appears

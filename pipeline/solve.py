@@ -38,12 +38,13 @@ TX_MODES = ("least-squares", "three-equations")
 
 # Degeneracy thresholds (defaults of solve_axxb's keywords).
 MIN_MOTIONS = 3
-MIN_EIG_GAP = 1e-2          # relative gap between eigenvalues of S11 (gap / largest eigenvalue)
+MIN_EIG_GAP = 1e-2          # relative gap between consecutive eigenvalues of S11 (_eig_figures)
 MIN_AXIS_SPREAD_DEG = 0.5   # spread of the motions' rotation axes about their main direction
 MIN_ROTATION_RAD = 1e-6     # motions turning less than this carry no axis
 GUARD_RATIO = 5.0           # the candidate guard overrides the axis rule when it is this much better
 _RATIO_CAP = 1e12           # cost ratios are capped so diagnostics stay finite plain floats
-OPENCV_MAX_MOTIONS = 1000   # cv2.calibrateHandEye forms all pairs of the chained poses: O(n^2)
+OPENCV_MAX_MOTIONS = 500    # cv2.calibrateHandEye forms all pairs of the chained poses: O(n^2),
+                            # measured 2.4 s for 300 motions (Andreff) on this machine
 
 
 @dataclass(frozen=True)
@@ -174,47 +175,70 @@ def _jinv_coeff(theta2: np.ndarray) -> np.ndarray:
                     1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
 
 
+def _pick_matrix() -> np.ndarray:
+    """(16, 7): from vec16(Y) to [trace(R), vee(R - R^T) = 2 sin(theta) n, t] of Y."""
+    P = np.zeros((16, 7))
+    P[[0, 5, 10], 0] = 1.0
+    for k, ((a1, b1), (a2, b2)) in enumerate([((2, 1), (1, 2)), ((0, 2), (2, 0)),
+                                               ((1, 0), (0, 1))]):
+        P[4 * a1 + b1, 1 + k], P[4 * a2 + b2, 1 + k] = 1.0, -1.0
+    P[[3, 7, 11], [4, 5, 6]] = 1.0
+    return P
+
+
+_PICK = _pick_matrix()
+_BLOCK_MASKS = np.zeros((16, 2))
+_BLOCK_MASKS[[0, 1, 2, 4, 5, 6, 8, 9, 10], 0] = 1.0
+_BLOCK_MASKS[[3, 7, 11], 1] = 1.0
+
+
 def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
     """Twists vee(log(inv(M) @ T_i)) of a stack, component-major: (n,4,4) -> (6, n) [omega; v].
 
     The closed form of pipeline.se3.se3_log, evaluated without forming the n products: the seven
     numbers it needs per sample (trace and antisymmetric part of the rotation, the translation) are
     linear in the entries of T_i, so one (n x 16)(16 x 7) product gives them all.  The angle comes
-    from atan2(|antisym| / 2, (trace - 1) / 2), accurate at every angle; samples within 1e-3 rad of
-    pi take se3.so3_log's symmetric-part branch.  J_l^-1 is applied as vectors,
-    `v = t - w x t / 2 + c (w (w.t) - |w|^2 t)`.
+    from atan2(sin, cos) of those numbers, accurate at every angle, and they also give J_l^-1's
+    coefficient without further trigonometry; samples within 1e-3 rad of pi take se3.so3_log's
+    symmetric-part branch for the axis.  J_l^-1 is applied as vectors,
+    `v = t - w x t / 2 + c (w (w.t) - |w|^2 t)`, `c = 1/theta^2 - (1 + cos) / (2 theta sin)`.
     """
     n = len(T)
     Minv = np.eye(4) if M is None else se3.inv(np.asarray(M, dtype=float))
     # vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c]
     L = np.einsum("ac,bd->cbad", Minv, np.eye(4)).reshape(16, 16)
-    pick = np.zeros((16, 7))
-    for k, (a, b, s) in enumerate([(0, 0, 1), (1, 1, 1), (2, 2, 1)]):
-        pick[4 * a + b, 0] = s                       # trace
-    for k, ((a1, b1), (a2, b2)) in enumerate([((2, 1), (1, 2)), ((0, 2), (2, 0)), ((1, 0), (0, 1))]):
-        pick[4 * a1 + b1, 1 + k], pick[4 * a2 + b2, 1 + k] = 1.0, -1.0   # 2 sin(theta) n
-    for k in range(3):
-        pick[4 * k + 3, 4 + k] = 1.0                 # translation
-    Z = np.ascontiguousarray((T.reshape(n, 16) @ (L @ pick)).T)
-    tr, anti, t = Z[0], Z[1:4], Z[4:7]
-    s2 = np.sqrt(np.einsum("in,in->n", anti, anti))       # 2 sin(theta)
-    theta = np.arctan2(0.5 * s2, 0.5 * (tr - 1.0))
+    Z = np.ascontiguousarray((T.reshape(n, 16) @ (L @ _PICK)).T)
+    cos, anti, t = 0.5 * (Z[0] - 1.0), Z[1:4], Z[4:7]
+    sin = 0.5 * np.sqrt(np.einsum("in,in->n", anti, anti))
+    theta = np.arctan2(sin, cos)
     theta2 = theta * theta
     small = theta < 1e-4
-    near_pi = theta > np.pi - 1e-3
-    safe_sin = np.where(small | near_pi, 1.0, 0.5 * s2)
-    scale = np.where(small, 0.5 + theta2 / 12.0 + 7.0 * theta2**2 / 720.0,
-                     theta / (2.0 * safe_sin))
+    # Safe divisors; the rows they replace take the series (small) or do not use them (exactly pi:
+    # its axis comes from the symmetric branch below and 1 + cos = 0 there).
+    s_safe = np.where(small | (sin <= 0.0), 1.0, sin)
+    t_safe = np.where(small, 1.0, theta)
+    scale = np.where(small, 0.5 + theta2 * (1.0 / 12.0) + theta2 * theta2 * (7.0 / 720.0),
+                     theta / (2.0 * s_safe))
+    c = np.where(small, 1.0 / 12.0 + theta2 * (1.0 / 720.0) + theta2 * theta2 * (1.0 / 30240.0),
+                 1.0 / (t_safe * t_safe) - (1.0 + cos) / (2.0 * t_safe * s_safe))
     omega = anti * scale
+    near_pi = theta > np.pi - 1e-3
     if np.any(near_pi):
         Y = Minv @ T[near_pi]
         omega[:, near_pi] = se3.so3_log(Y[:, :3, :3]).T
-    c = _jinv_coeff(theta2)
-    wt = np.einsum("in,in->n", omega, t)
+        # Near pi, 1 + cos and sin are both tiny and their rounding dominates the ratio; the angle
+        # itself is accurate, so use (1 + cos) / sin = 1 / tan(theta / 2).
+        tp = theta[near_pi]
+        c[near_pi] = 1.0 / (tp * tp) - 1.0 / (2.0 * tp * np.tan(0.5 * tp))
     wx, wy, wz = omega
     tx_, ty, tz = t
-    cross = np.stack([wy * tz - wz * ty, wz * tx_ - wx * tz, wx * ty - wy * tx_])
-    v = t - 0.5 * cross + c * (omega * wt - theta2 * t)
+    v = omega * np.einsum("in,in->n", omega, t)
+    v -= theta2 * t
+    v *= c
+    v += t
+    v[0] -= 0.5 * (wy * tz - wz * ty)
+    v[1] -= 0.5 * (wz * tx_ - wx * tz)
+    v[2] -= 0.5 * (wx * ty - wy * tx_)
     return np.concatenate([omega, v], axis=0)
 
 
@@ -231,7 +255,8 @@ def new_mean(T, weights=None, variant: str = "second-order") -> np.ndarray:
     (except `exact-log`).
 
     Rotation: the nearest rotation R_M to R_hat = sum w_i R_i.  Translation by `variant`:
-    - "second-order" (the paper's Eq. 13): `t_M = (3I - R_hat R_M^T)^-1 (3 t_bar - sum w_i R_i R_M^T t_i)`;
+    - "second-order" (the paper's Eq. 13):
+      `t_M = (3I - R_hat R_M^T)^-1 (3 t_bar - sum w_i R_i R_M^T t_i)`;
     - "first-order": `t_M = t_bar`;
     - "exact-log": the exact translation condition of the Batch mean with R_M fixed,
       `t_M = R_M (sum w_i Jinv_i)^-1 sum w_i Jinv_i R_M^T t_i`, `Jinv_i = J_l^-1(log(R_M^T R_i))`.
@@ -306,6 +331,12 @@ def se3_covariance(T, M, weights=None) -> np.ndarray:
     return xi @ xi.T / len(T) if w is None else (xi * w) @ xi.T
 
 
+def _covariance_and_mean_twist(T, M):
+    """se3_covariance(T, M) and the mean twist mean_i vee(log(inv(M) T_i)) from the same logs."""
+    xi = _log_relative(T, M)
+    return xi @ xi.T / len(T), xi.sum(axis=1) / len(T)
+
+
 # --------------------------------------------------------------------------- degeneracy checks
 
 def rotation_axis_scatter(A) -> dict:
@@ -334,7 +365,7 @@ def rotation_axis_scatter(A) -> dict:
     return out
 
 
-def _check_motions(A, B, min_axis_spread_deg: float):
+def _check_motions(A, B):
     for name, S in (("A", A), ("B", B)):
         if len(S) < MIN_MOTIONS:
             raise SolveError(f"fewer than {MIN_MOTIONS} motions in {name}: AX=XB needs at least "
@@ -361,9 +392,16 @@ def _check_axes(A, min_axis_spread_deg: float, extra: dict | None = None):
 # ------------------------------------------------------------------------------ Batch family
 
 def _eig_figures(S11: np.ndarray):
+    """Ascending eigenvalues, eigenvectors and the relative gaps (l2 - l1) / l2, (l3 - l2) / l3.
+
+    Each gap is taken relative to the larger of its two eigenvalues: how well a pair of principal
+    axes is separated depends on how far apart the two variances are compared with their own size
+    (a cloud with variances 0.21, 0.22, 3.0 rad^2 separates its two small axes by 4 %, not 0.3 %).
+    Variances below 1e-12 of the largest count as zero (a one-dimensional cloud has gap 0)."""
     lam, Q = np.linalg.eigh(S11)
-    top = max(float(lam[2]), 1e-300)
-    gaps = [float((lam[1] - lam[0]) / top), float((lam[2] - lam[1]) / top)]
+    floor = max(float(lam[2]), 1e-300) * 1e-12
+    gaps = [float((lam[1] - lam[0]) / max(lam[1], floor)),
+            float((lam[2] - lam[1]) / max(lam[2], floor))]
     return lam, Q, gaps
 
 
@@ -377,6 +415,11 @@ def _tx_solve(R, S_A, S_B, tx: str):
         E = np.stack([(C @ se3.skew(e)).reshape(9) for e in np.eye(3)], axis=1)   # 9x3
         y = np.linalg.lstsq(E, D.reshape(9), rcond=None)[0]
     else:
+        lam = np.linalg.eigvalsh(C)
+        if not lam[0] > 1e-12 * max(lam[2], 1e-300):
+            raise SolveError("the three-equation translation needs an invertible rotation covariance "
+                             "S11, and this rotation cloud is planar; use tx='least-squares'",
+                             {"eigenvalues": [float(x) for x in lam]})
         Mt = np.linalg.solve(C, D)
         y = np.array([Mt[2, 1], -Mt[2, 0], Mt[1, 0]])
     res = C @ se3.skew(y) - D
@@ -424,12 +467,19 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
         M_A, M_B = new_mean(A, variant=mean_variant), new_mean(B, variant=mean_variant)
     else:
         M_A, M_B = batch_mean(A), batch_mean(B)
-    S_A, S_B = se3_covariance(A, M_A), se3_covariance(B, M_B)
+    (S_A, mt_A), (S_B, mt_B) = _covariance_and_mean_twist(A, M_A), _covariance_and_mean_twist(B, M_B)
     lam_A, Q_A, gaps_A = _eig_figures(S_A[:3, :3])
     lam_B, Q_B, gaps_B = _eig_figures(S_B[:3, :3])
     diag = {"n_A": int(len(A)), "n_B": int(len(B)), "tx": tx, "paired": bool(paired),
             "eigenvalues_A": [float(x) for x in lam_A], "eigenvalues_B": [float(x) for x in lam_B],
-            "eig_rel_gaps_A": gaps_A, "eig_rel_gaps_B": gaps_B}
+            "eig_rel_gaps_A": gaps_A, "eig_rel_gaps_B": gaps_B,
+            # How far each mean is from the Batch condition mean_i log(inv(M) X_i) = 0 (rotation
+            # rad, translation in the input's length unit): 0 for the Batch mean; for the new mean
+            # it grows with the rotation spread and is what biases t_X.
+            "mean_condition_rot_A": float(np.linalg.norm(mt_A[:3])),
+            "mean_condition_trans_A": float(np.linalg.norm(mt_A[3:])),
+            "mean_condition_rot_B": float(np.linalg.norm(mt_B[:3])),
+            "mean_condition_trans_B": float(np.linalg.norm(mt_B[3:]))}
     if method == "new-mean":
         diag["mean_variant"] = mean_variant
     min_gap = min(gaps_A + gaps_B)
@@ -484,20 +534,28 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
 
 # ---------------------------------------------------------------------------- pairwise methods
 
-def _kronecker_one_step(A, B):
-    """Andreff et al. 2001: least squares over [vec(R_X); t_X] (column-major vec), R_X projected."""
-    n = len(A)
-    RA, RB, tA, tB = A[:, :3, :3], B[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
-    I3 = np.eye(3)
-    # Column-major vec: vec(R_A R R_B^T) = (R_B kron R_A) vec(R).
-    K = np.einsum("nik,njl->nijkl", RB, RA).reshape(n, 9, 9)
-    top = np.concatenate([np.eye(9)[None] - K, np.zeros((n, 9, 3))], axis=2)
-    # (t_B^T kron I3) vec(R) = R t_B
-    TB = np.einsum("nk,ij->nikj", tB, I3).reshape(n, 3, 9)
-    bot = np.concatenate([TB, I3[None] - RA], axis=2)
-    L = np.concatenate([top, bot], axis=1).reshape(n * 12, 12)
-    rhs = np.concatenate([np.zeros((n, 9)), tA], axis=1).reshape(n * 12)
-    sol = np.linalg.lstsq(L, rhs, rcond=None)[0]
+def _kronecker_one_step(A, B, chunk: int = 8192):
+    """Andreff et al. 2001: least squares over [vec(R_X); t_X] (column-major vec), R_X projected.
+
+    The 12 equations per motion are accumulated into the 12x12 normal equations chunk by chunk, so
+    memory stays bounded at any n (the stacked 12n x 12 system would be 100 MB per 100,000 motions).
+    """
+    I3, I9 = np.eye(3), np.eye(9)
+    N = np.zeros((12, 12))
+    r = np.zeros(12)
+    for s in range(0, len(A), chunk):
+        a, b = A[s:s + chunk], B[s:s + chunk]
+        n = len(a)
+        RA, RB, tA, tB = a[:, :3, :3], b[:, :3, :3], a[:, :3, 3], b[:, :3, 3]
+        L = np.zeros((n, 12, 12))
+        # Column-major vec: vec(R_A R R_B^T) = (R_B kron R_A) vec(R).
+        L[:, :9, :9] = I9 - np.einsum("nik,njl->nijkl", RB, RA).reshape(n, 9, 9)
+        # (t_B^T kron I3) vec(R) = R t_B
+        L[:, 9:, :9] = np.einsum("nk,ij->nikj", tB, I3).reshape(n, 3, 9)
+        L[:, 9:, 9:] = I3 - RA
+        N += np.einsum("nki,nkj->ij", L, L)
+        r += np.einsum("nki,nk->i", L[:, 9:, :], tA)
+    sol = np.linalg.solve(N, r)
     R = _nearest_rotation(sol[:9].reshape(3, 3, order="F"))
     return se3.make_T(R, sol[9:])
 
@@ -568,19 +626,22 @@ def opencv_hand_eye(T_base_tcp, T_cam_board, method: str) -> np.ndarray:
 
 def pair_residuals(A, B, X):
     """Per-motion AX = XB residuals: rotation angle (deg) between R_A R and R R_B, and the norm of
-    the translation of A X - X B (x1000: mm for metre input).  BLAS on the flattened stacks."""
+    the translation of A X - X B (x1000: mm for metre input).
+
+    Computed as inv(X) A X - B, whose blocks have the same norms (R^T (R_A R - R R_B) and
+    R^T (A X - X B)_t), with one (n x 16)(16 x 16) product; the difference itself, not
+    6 - 2 tr(...), so tiny residuals keep their digits."""
     A = np.ascontiguousarray(A, dtype=float)
     B = np.ascontiguousarray(B, dtype=float)
     n = len(A)
-    R, t = X[:3, :3], X[:3, 3]
-    # ||R_A R - R R_B||^2 = 6 - 2 vec(R_A)^T W vec(R_B), W[4j+l, 4m+k] = R[l,k] R[j,m]
-    W = np.zeros((4, 4, 4, 4))
-    W[:3, :3, :3, :3] = np.einsum("lk,jm->jlmk", R, R)
-    q = np.einsum("ni,ni->n", A.reshape(n, 16) @ W.reshape(16, 16), B.reshape(n, 16))
-    rot = np.degrees(_angle_from_frobenius(np.sqrt(np.clip(6.0 - 2.0 * q, 0.0, None))))
-    lhs = (A.reshape(4 * n, 4) @ np.append(t, 1.0)).reshape(n, 4)[:, :3]      # R_A t + t_A
-    rhs = (B.reshape(4 * n, 4) @ np.append(np.zeros(3), 1.0)).reshape(n, 4)[:, :3] @ R.T + t
-    return rot, 1000.0 * np.linalg.norm(lhs - rhs, axis=1)
+    # vec16(inv(X) A X) = vec16(A) @ L with L[4c + d, 4a + b] = inv(X)[a, c] X[d, b]
+    L = np.einsum("ac,db->cdab", se3.inv(X), X).reshape(16, 16)
+    D = A.reshape(n, 16) @ L
+    D -= B.reshape(n, 16)
+    D *= D
+    sq = D @ _BLOCK_MASKS                      # squared norms of the rotation and translation blocks
+    rot = np.degrees(_angle_from_frobenius(np.sqrt(sq[:, 0])))
+    return rot, 1000.0 * np.sqrt(sq[:, 1])
 
 
 def _residual_summary(A, B, X) -> dict:
@@ -589,6 +650,22 @@ def _residual_summary(A, B, X) -> dict:
             "residual_rot_deg_max": float(rot.max()),
             "residual_trans_mm_rms": float(np.sqrt(np.mean(tr**2))),
             "residual_trans_mm_max": float(tr.max())}
+
+
+def _rotation_angles(T: np.ndarray) -> np.ndarray:
+    tr = T[:, 0, 0] + T[:, 1, 1] + T[:, 2, 2]
+    return np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+
+
+def _pair_angle_ratio(A, B) -> float:
+    """median |angle(A_k) - angle(B_k)| / median |angle(A_k) - angle(B_(k + n/2))|: about 0 for
+    corresponding motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
+    a, b = _rotation_angles(A), _rotation_angles(B)
+    d_pair = float(np.median(np.abs(a - b)))
+    d_shift = float(np.median(np.abs(a - np.roll(b, len(b) // 2))))
+    if d_shift < 1e-12:   # every motion turns by the same angle: the test cannot tell, trust the order
+        return 0.0
+    return d_pair / d_shift
 
 
 # --------------------------------------------------------------------------------- entry point
@@ -605,9 +682,11 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     and covariances (m may differ from n; the order of B is not used for the answer), `tx` chooses
     the translation equations ("least-squares" over all 9, or the original "three-equations"), and the
     candidate rotation is chosen by the mean-axis rule, guarded: all four candidates are scored by a
-    consistency cost (the AX = XB rotation residual of the pairs when `paired`, which defaults to
-    len(A) == len(B); otherwise the covariance relation) and the best replaces the rule's pick when
-    the rule's cost is more than `guard_ratio` times larger.  The diagnostics keep every candidate's
+    consistency cost (the AX = XB rotation residual of the pairs when `paired`; otherwise the
+    covariance relation) and the best replaces the rule's pick when the rule's cost is more than
+    `guard_ratio` times larger.  `paired=None` (default) means: paired when len(A) == len(B) and the
+    pairs look meaningful, i.e. A[k] and B[k] turn by similar angles (`pair_angle_ratio` <= 0.5 in
+    the diagnostics: median angle mismatch of the pairs over that of B shifted by n/2).  The diagnostics keep every candidate's
     cost, the rule's and the chosen index, `cost_gap_ratio` (second-best / best cost: small means an
     ambiguous answer) and the eigenvalues of S_A11, S_B11 with their relative gaps.
 
@@ -627,10 +706,13 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
                          f"got '{mean_variant}'")
     A = _as_stack(A, "A")
     B = _as_stack(B, "B")
-    _check_motions(A, B, min_axis_spread_deg)
+    _check_motions(A, B)
     same = len(A) == len(B)
+    pair_ratio = _pair_angle_ratio(A, B) if same else None
     if paired is None:
-        paired = same
+        # Pairs are "meaningful" when each A[k] turns by about the angle of B[k] (the angle is
+        # invariant under conjugation by X, so this needs no X): compared with B shifted by n/2.
+        paired = same and pair_ratio <= 0.5
     if (paired or method not in BATCH_FAMILY) and not same:
         raise InputError(f"method {method}{' (paired)' if paired else ''}: expected as many camera "
                          f"motions as robot motions, got {len(A)} and {len(B)}")
@@ -652,6 +734,8 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
                                  f"most {opencv_max_motions} motions (opencv_max_motions)")
             P, C = chain_poses_from_motions(A, B)
             X = opencv_hand_eye(P, C, method)
-    if paired:
+    if pair_ratio is not None:
+        diag["pair_angle_ratio"] = float(pair_ratio)
+    if paired or method not in BATCH_FAMILY:
         diag.update(_residual_summary(A, B, X))
     return AXXBResult(X=X, method=method, diagnostics=diag)

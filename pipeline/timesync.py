@@ -36,8 +36,9 @@ SETUPS = ("eye-in-hand", "eye-to-hand")
 class OffsetEstimate:
     """Result of `estimate_offset`.  All times in seconds, `t_robot = t_cam + offset_s`.
 
-    `offset_s` is the refined value (== `refined_offset_s`); `ci_s` its 95 % interval; `std_s` its
-    standard deviation (block bootstrap); `coarse_offset_s` the X-free estimate and `gap_s`
+    `offset_s` is the refined value (== `refined_offset_s`); `ci_s` its 95 % interval (Student-t on
+    the number of bootstrap blocks); `std_s` its standard deviation (the larger of the block
+    bootstrap and the Jacobian figure); `coarse_offset_s` the X-free estimate and `gap_s`
     = refined - coarse.  `X` is the hand-eye transform refined jointly with the offset (`T_tcp_cam`
     or `T_base_cam` by `setup`).  `diagnostics` holds the figures behind each step.
     """
@@ -195,6 +196,13 @@ def xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s=(-0.5, 0.5), step_
     span = cam_stride * dt_cam
     tr, wr = angular_speed(robot_T, robot_t_s, max(1, int(round(span / dt_rob))))
     tc, wc = angular_speed(cam_T, cam_t_s, cam_stride, max_dt_s=span + 2.5 * dt_cam)
+    # A camera rigidly tied to the robot cannot turn faster than the robot does: such speeds come
+    # from outlier board poses (flipped PnP solutions) and would dominate the correlation.
+    plausible = wc <= 1.5 * float(np.max(wr)) + np.radians(5.0)
+    tc, wc = tc[plausible], wc[plausible]
+    if len(tc) < 10:
+        raise _sync_error("too few plausible camera angular speeds to correlate",
+                          n_speeds=int(len(tc)), n_implausible=int(np.sum(~plausible)))
     grid = np.arange(search_s[0], search_s[1] + 0.5 * step_s, step_s)
     corr = np.full(len(grid), np.nan)
     need = max(10, len(tc) // 2)
@@ -222,15 +230,26 @@ def xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s=(-0.5, 0.5), step_
                 n_cam_speeds=int(len(tc)), cam_speed_std_rad_s=float(np.std(wc)))
 
 
-def _window_mask(cam_t_s, robot_t_s, lo_s, hi_s):
-    """Camera samples whose robot-time stays inside the log for every offset in [lo_s, hi_s]."""
-    return (cam_t_s + lo_s >= robot_t_s[0]) & (cam_t_s + hi_s <= robot_t_s[-1])
+def _window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None):
+    """Camera samples whose robot-time stays inside the log, and clear of gaps in it (bracketing
+    samples more than `max_gap_s` apart, default 3x the median interval), for every offset in
+    [lo_s, hi_s]."""
+    inside = (cam_t_s + lo_s >= robot_t_s[0]) & (cam_t_s + hi_s <= robot_t_s[-1])
+    dt = np.diff(robot_t_s)
+    if max_gap_s is None:
+        max_gap_s = 3.0 * float(np.median(dt))
+    for k in np.flatnonzero(dt > max_gap_s):
+        # [t + lo, t + hi] touches the open gap (t_k, t_k+1)
+        inside &= ~((cam_t_s + hi_s > robot_t_s[k]) & (cam_t_s + lo_s < robot_t_s[k + 1]))
+    return inside
 
 
 def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window_s: float = 0.05,
-                     lags_s=(0.5, 1.0), setup: str = "eye-in-hand", grid_step_s: float = 0.002):
+                     lags_s=(0.5, 1.0), grid_step_s: float = 0.002):
     """X-free offset from the rotation angles of camera lag pairs, near `centre_s`: dict of figures.
 
+    Angles are invariant under conjugation by X and under inversion of the robot poses, so neither X
+    nor the setup enters.
     Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
     Gauss-Newton (scipy least_squares) from the best grid point.
     """
@@ -255,14 +274,18 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
         ang_A = se3.rotation_angle_rad(np.swapaxes(R[pairs[:, 1]], -1, -2) @ R[pairs[:, 0]])
         return ang_A - ang_B
 
+    # Grid on a robust cost (median absolute residual: outlier poses must not pick the minimum),
+    # then a soft-L1 Gauss-Newton step scaled by the residuals' robust spread.
     grid = np.arange(centre_s - window_s, centre_s + window_s + 0.5 * grid_step_s, grid_step_s)
-    cost = np.array([np.sum(residual(o) ** 2) for o in grid])
+    cost = np.array([np.median(np.abs(residual(o))) for o in grid])
     g = int(np.argmin(cost))
     lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, len(grid) - 1)]
     x0 = np.clip(grid[g], lo + 1e-9, hi - 1e-9) if hi > lo else grid[g]
-    sol = least_squares(residual, [x0], bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
-                        x_scale=[1e-3], method="trf")
-    r = sol.fun
+    sigma = _robust_sigma(residual(grid[g]), 1e-6)
+    sol = least_squares(lambda o: residual(o) / sigma, [x0],
+                        bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
+                        x_scale=[1e-3], method="trf", loss="soft_l1", f_scale=3.0)
+    r = residual(sol.x)
     return dict(offset_s=float(sol.x[0]), rms_angle_deg=float(np.degrees(np.sqrt(np.mean(r ** 2)))),
                 n_pairs=int(len(pairs)), grid_s=grid, cost=cost,
                 median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
@@ -273,8 +296,10 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
 class _LagProblem:
     """AX = XB on camera-defined lag pairs over a fixed sample set, the robot sampled at stamps + o.
 
-    The sample set is fixed for every offset in [lo_s, hi_s] (all inside the log), so the cost is a
-    smooth function of the offset rather than one whose terms come and go.
+    The sample set is fixed for every offset in [lo_s, hi_s] (all inside the log, clear of gaps),
+    so the cost is a smooth function of the offset rather than one whose terms come and go.
+    Outlier motions (flipped board poses, stray samples) are screened before the linear start by
+    the X-free invariants (rotation angle, screw pitch) and after each fit by their residuals.
     """
 
     def __init__(self, robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, lo_s, hi_s):
@@ -296,43 +321,133 @@ class _LagProblem:
         Tr = _robot_side(Tr, self.setup)
         return se3.inv(Tr[self.pairs[:, 1]]) @ Tr[self.pairs[:, 0]]
 
-    def fit(self, X0: np.ndarray, o0: float, free_offset: bool = True, passes: int = 2):
+    def consistent(self, o: float, cut: float = 5.0) -> np.ndarray:
+        """Pairs whose rotation angle and screw pitch agree between robot and camera (X-free)."""
+        from .pair_check import screw_invariants
+
+        ang_A, _, pitch_A = screw_invariants(self.A_at(o))
+        ang_B, _, pitch_B = screw_invariants(self.B)
+        d_ang = ang_A - ang_B
+        ok = np.abs(d_ang - np.median(d_ang)) <= cut * _robust_sigma(d_ang, 1e-5)
+        big = np.minimum(ang_A, ang_B) > np.radians(5.0)
+        if big.sum() >= 10:
+            d_p = (pitch_A - pitch_B)[big]
+            ok[big] &= np.abs(d_p - np.median(d_p)) <= cut * _robust_sigma(d_p, 1e-6)
+        return ok if ok.sum() >= 10 else np.ones(len(ok), bool)
+
+    def kronecker(self, o: float):
+        """Linear start: Kronecker on the invariant-consistent pairs."""
+        from .solve import solve_axxb
+
+        ok = self.consistent(o)
+        return solve_axxb(self.A_at(o)[ok], self.B[ok], method="kronecker").X, ok
+
+    def _unpack(self, q, X0, o0, free_offset):
+        X = se3.make_T(se3.so3_exp(q[:3]) @ X0[:3, :3], X0[:3, 3] + q[3:6])
+        return X, (float(np.clip(o0 + q[6], self.lo_s, self.hi_s)) if free_offset else o0)
+
+    def _normalised(self, X, o, sig, rows, A=None):
+        r, t = motion_residuals(X, self.A_at(o)[rows] if A is None else A[rows], self.B[rows])
+        return np.concatenate([(r / sig[0]).ravel(), (t / sig[1]).ravel()])
+
+    def fit(self, X0: np.ndarray, o0: float, free_offset: bool = True, inliers=None,
+            passes: int = 2, cut: float = 5.0):
         """Least squares over X (and the offset, bounded to [lo_s, hi_s]) from (X0, o0).
 
-        Rotation and translation residuals are each divided by their robust noise level (from the
-        start, then re-estimated once), with a soft-L1 loss against stray motions.
-        Returns `(X, offset, scipy result, (sigma_rot, sigma_trans))`.
+        Rotation and translation residuals are each divided by their robust noise level; a soft-L1
+        loss tempers stray motions, and after each pass motions whose residual norm exceeds `cut`
+        noise levels are set aside.  Returns `(X, offset, inliers, (sigma_rot, sigma_trans))`.
         """
         from scipy.optimize import least_squares
 
         A_fixed = None if free_offset else self.A_at(o0)
-        R0, t0 = X0[:3, :3], X0[:3, 3]
-
-        def unpack(q):
-            X = se3.make_T(se3.so3_exp(q[:3]) @ R0, t0 + q[3:6])
-            return X, (float(np.clip(o0 + q[6], self.lo_s, self.hi_s)) if free_offset else o0)
-
-        def residual(q, sr, st):
-            X, o = unpack(q)
-            r, t = motion_residuals(X, self.A_at(o) if free_offset else A_fixed, self.B)
-            return np.concatenate([(r / sr).ravel(), (t / st).ravel()])
-
-        rr, tt = motion_residuals(X0, self.A_at(o0), self.B)
-        sig = (_robust_sigma(rr, 1e-6), _robust_sigma(tt, 1e-7))
+        rows = np.ones(len(self.pairs), bool) if inliers is None else np.asarray(inliers, bool)
         n_par = 7 if free_offset else 6
         lb, ub = np.full(n_par, -np.inf), np.full(n_par, np.inf)
         if free_offset:
             lb[6], ub[6] = self.lo_s - o0, self.hi_s - o0
         q = np.zeros(n_par)
-        for _ in range(passes):   # the second pass re-weighs rotation vs translation at the fit
-            sol = least_squares(residual, q, args=sig, bounds=(lb, ub), method="trf",
-                                loss="soft_l1", f_scale=3.0, x_scale=np.full(n_par, 1e-3))
-            q = sol.x
-            X, o = unpack(q)
-            rr, tt = motion_residuals(X, self.A_at(o), self.B)
+        X, o = X0, o0
+        for _ in range(passes):
+            rr, tt = motion_residuals(X, self.A_at(o)[rows], self.B[rows])
             sig = (_robust_sigma(rr, 1e-6), _robust_sigma(tt, 1e-7))
-        X, o = unpack(q)
-        return X, o, sol, sig
+
+            def residual(p, rows=rows, sig=sig):
+                Xp, op = self._unpack(p, X0, o0, free_offset)
+                return self._normalised(Xp, op, sig, rows, A_fixed)
+
+            sol = least_squares(residual, q, bounds=(lb, ub), method="trf", loss="soft_l1",
+                                f_scale=3.0, x_scale=np.full(n_par, 1e-3))
+            q = sol.x
+            X, o = self._unpack(q, X0, o0, free_offset)
+            rr, tt = motion_residuals(X, self.A_at(o), self.B)
+            sig = (_robust_sigma(rr[rows], 1e-6), _robust_sigma(tt[rows], 1e-7))
+            # chi(3) exceeds 5 with probability ~1e-4: what lies beyond is not noise.
+            keep = ((np.linalg.norm(rr, axis=1) / sig[0] <= cut)
+                    & (np.linalg.norm(tt, axis=1) / sig[1] <= cut))
+            if keep.sum() >= 10:
+                rows = keep
+        return X, o, rows, sig
+
+    def offset_spread(self, X, o, rows, sig, bootstrap: int, block_s: float, seed: int):
+        """Standard deviation of the offset: Jacobian figure and linearised block bootstrap.
+
+        The Jacobian (7 parameters, central differences) is taken on the inlier motions with
+        linear residuals.  Lag pairs share samples and trajectory errors are smooth in time, so the
+        bootstrap resamples whole time blocks of motions and applies one Gauss-Newton step each.
+        Returns `(std_jacobian, std_bootstrap, n_blocks, n_draws)`.
+        """
+        steps = np.r_[np.full(3, 1e-5), np.full(3, 1e-6), 1e-5]
+        r0 = self._normalised(X, o, sig, rows)
+        J = np.empty((len(r0), 7))
+        for k in range(7):
+            dq = np.zeros(7)
+            dq[k] = steps[k]
+            # Offset steps unclipped (a derivative, not a move), hence free_offset=False here.
+            Xp, _ = self._unpack(dq, X, o, False)
+            Xm, _ = self._unpack(-dq, X, o, False)
+            J[:, k] = (self._normalised(Xp, o + dq[6], sig, rows)
+                       - self._normalised(Xm, o - dq[6], sig, rows)) / (2 * steps[k])
+        dof = max(len(r0) - 7, 1)
+        s2 = float(r0 @ r0) / dof
+        try:
+            std_jac = float(np.sqrt(max(s2 * np.linalg.inv(J.T @ J)[6, 6], 0.0)))
+        except np.linalg.LinAlgError:
+            std_jac = float("inf")
+        t_pair = self.cam_t_s[self.pairs[rows, 0]]
+        blk = np.floor((t_pair - t_pair.min()) / block_s).astype(int)
+        n_blk = int(blk.max()) + 1
+        # Residual rows: 3 rotation per pair (pair-major), then 3 translation per pair.
+        row_blk = np.concatenate([np.repeat(blk, 3), np.repeat(blk, 3)])
+        rng = np.random.default_rng(seed)
+        deltas = []
+        if bootstrap > 0 and n_blk >= 3:
+            for _ in range(bootstrap):
+                counts = np.bincount(rng.integers(0, n_blk, n_blk), minlength=n_blk).astype(float)
+                JW = J * counts[row_blk][:, None]
+                try:
+                    deltas.append(np.linalg.solve(JW.T @ J, -(JW.T @ r0))[6])
+                except np.linalg.LinAlgError:
+                    continue
+        std_bs = float(np.std(deltas)) if len(deltas) >= 10 else float("nan")
+        # Sandwich with camera samples as clusters: each motion's score counts for both of its
+        # samples, so motions sharing a sample (and its pose noise and stamp jitter) correlate.
+        k = int(rows.sum())
+        P = self.pairs[rows]
+        Jr = J * r0[:, None]
+        u = Jr[:3 * k].reshape(k, 3, 7).sum(1) + Jr[3 * k:].reshape(k, 3, 7).sum(1)  # per motion
+        G = np.zeros((len(self.cam_t_s), 7))
+        np.add.at(G, P[:, 0], u)
+        np.add.at(G, P[:, 1], u)
+        # G^T G counts each motion's own term twice and each sharing couple once: subtract one.
+        meat = G.T @ G - u.T @ u
+        try:
+            Hinv = np.linalg.inv(J.T @ J)
+            V = Hinv @ meat @ Hinv
+            self.std_sandwich = float(np.sqrt(max(V[6, 6], 0.0)))
+        except np.linalg.LinAlgError:
+            self.std_sandwich = float("nan")
+        return std_jac, std_bs, n_blk, len(deltas)
 
 
 def solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float, setup: str = "eye-in-hand",
@@ -350,12 +465,11 @@ def solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float, setup: 
     cam_T = np.asarray(cam_T, float)
     cam_t_s = np.asarray(cam_t_s, float)
     prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, offset_s, offset_s)
-    A = prob.A_at(offset_s)
     if method == "lsq":
-        X0 = solve_axxb(A, prob.B, method="kronecker").X
-        X, _, _, _ = prob.fit(X0, offset_s, free_offset=False)
+        X0, ok = prob.kronecker(offset_s)
+        X, _, _, _ = prob.fit(X0, offset_s, free_offset=False, inliers=ok)
         return X, prob.pairs
-    return solve_axxb(A, prob.B, method=method).X, prob.pairs
+    return solve_axxb(prob.A_at(offset_s), prob.B, method=method).X, prob.pairs
 
 
 def _angle_between_deg(X1, X2) -> float:
@@ -428,64 +542,45 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
                           cam_speed_std_deg_s=float(np.degrees(xc["cam_speed_std_rad_s"])))
     # 1b. X-free angle least squares near the peak.
     centre = float(np.clip(xc["offset_s"], lo_s, hi_s))
-    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s,
-                          setup)
+    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s)
     coarse = al["offset_s"]
 
     # 2. X at the coarse offset (Kronecker on camera-defined lag pairs), on a fixed sample set;
     # 3. joint least squares over (X, offset) within +-refine_window_s of it.
-    from .solve import solve_axxb
-
     prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
                        coarse - refine_window_s, coarse + refine_window_s)
-    X0 = solve_axxb(prob.A_at(coarse), prob.B, method="kronecker").X
-    X_ref, refined, sol, (sig_r, sig_t) = prob.fit(X0, coarse, free_offset=True)
+    X0, consistent = prob.kronecker(coarse)
+    X_ref, refined, inliers, (sig_r, sig_t) = prob.fit(X0, coarse, free_offset=True,
+                                                       inliers=consistent)
     at_bound = bool(min(refined - prob.lo_s, prob.hi_s - refined) < 0.02 * refine_window_s)
 
-    # 4. Spread: Jacobian (assumes independent residuals) and a linearised block bootstrap (lag
-    # pairs share samples and trajectory errors are smooth in time, so whole blocks are resampled).
-    J, r = sol.jac, sol.fun
-    pairs = prob.pairs
-    dof = max(len(r) - 7, 1)
-    s2 = float(r @ r) / dof
-    try:
-        std_jac = float(np.sqrt(max(s2 * np.linalg.inv(J.T @ J)[6, 6], 0.0)))
-    except np.linalg.LinAlgError:
-        std_jac = float("inf")
+    # 4. Spread of the offset, and its interval.
     block = float(block_s if block_s is not None else 2.0 * max(lags_s))
-    t_pair = cam_t_s[pairs[:, 0]]
-    blk = np.floor((t_pair - t_pair.min()) / block).astype(int)
-    n_blk = int(blk.max()) + 1
-    # Residual rows: 3 rotation per pair (pair-major), then 3 translation per pair.
-    row_blk = np.concatenate([np.repeat(blk, 3), np.repeat(blk, 3)])
-    rng = np.random.default_rng(seed)
-    deltas = []
-    if bootstrap > 0 and n_blk >= 3:
-        for _ in range(bootstrap):
-            counts = np.bincount(rng.integers(0, n_blk, n_blk), minlength=n_blk).astype(float)
-            JW = J * counts[row_blk][:, None]
-            try:
-                deltas.append(np.linalg.solve(JW.T @ J, -(JW.T @ r))[6])
-            except np.linalg.LinAlgError:
-                continue
-    std_bs = float(np.std(deltas)) if len(deltas) >= 10 else float("nan")
-    cands = [s for s in (std_bs, std_jac) if np.isfinite(s)]
+    std_jac, std_bs, n_blk, n_draws = prob.offset_spread(X_ref, refined, inliers, (sig_r, sig_t),
+                                                         bootstrap, block, seed)
+    cands = [v for v in (std_bs, std_jac) if np.isfinite(v)]
     std = max(cands) if cands else refine_window_s
-    ci = (refined - 1.96 * std, refined + 1.96 * std)
+    # A recording holds only a handful of independent blocks: Student-t instead of 1.96.
+    from scipy.stats import t as student_t
+    q = float(student_t.ppf(0.975, max(n_blk - 1, 1)))
+    ci = (refined - q * std, refined + q * std)
+    pairs = prob.pairs
 
     A_ref = prob.A_at(refined)
-    rr, tt = motion_residuals(X_ref, A_ref, prob.B)
+    rr, tt = motion_residuals(X_ref, A_ref[inliers], prob.B[inliers])
     diag = dict(
         xcorr_offset_s=xc["offset_s"], xcorr_peak_corr=xc["peak_corr"],
         angle_lsq_offset_s=coarse, angle_lsq_rms_deg=al["rms_angle_deg"],
         median_lag_angle_deg=lag_motion, lag_pairs=int(len(pairs)), lags_s=list(lags_s),
         samples_used=int(len(prob.used)), std_jacobian_s=std_jac, std_bootstrap_s=std_bs,
-        bootstrap=len(deltas), block_s=block, refine_at_bound=at_bound,
+        bootstrap=n_draws, block_s=block, blocks=n_blk, ci_quantile=q,
+        std_sandwich_s=prob.std_sandwich,
+        inlier_pairs=int(inliers.sum()), invariant_consistent_pairs=int(consistent.sum()),
+        refine_at_bound=at_bound,
         kronecker_at_coarse_vs_refined_deg=_angle_between_deg(X0, X_ref),
         residual_rot_deg=float(np.degrees(np.sqrt(np.mean(np.sum(rr ** 2, axis=1))))),
         residual_trans_mm=float(1000 * np.sqrt(np.mean(np.sum(tt ** 2, axis=1)))),
         sigma_rot_deg=float(np.degrees(sig_r)), sigma_trans_mm=float(1000 * sig_t),
-        optimizer_status=int(sol.status), optimizer_nfev=int(sol.nfev),
     )
     if cross_check:
         diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
@@ -527,4 +622,36 @@ def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, pri
             out[f"new_mean_{key}_trans_mm"] = float(se3.translation_error_mm(X_nm, X_ref))
         except Exception as exc:  # noqa: BLE001 - a cross-check reports, it never blocks
             out[f"new_mean_{key}_error"] = f"{type(exc).__name__}: {exc}"
+    return out
+
+
+# ------------------------------------------------------------------------ benchmark support
+
+def evaluate_on_streams(streams, search_s=(-0.5, 0.5), **estimate_kwargs) -> dict:
+    """Run `estimate_offset` on a simulated `pipeline.streams.StreamSet` and score it: plain floats.
+
+    Keys: offset_true_s, offset_est_s, offset_error_ms (signed), coarse_error_ms, xcorr_error_ms,
+    std_ms, ci_covers (bool), X errors (rot deg / trans mm) of the joint X, of the least-squares X
+    at the estimated offset and at the true offset ("the same data paired with the true offset"),
+    and their ratios.  For `handeye bench association`.
+    """
+    s = streams
+    est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                          setup=s.setup, search_s=search_s, **estimate_kwargs)
+    lags = estimate_kwargs.get("lags_s", (0.5, 1.0))
+    X_true_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                                    s.offset_s, s.setup, lags)
+    X_est_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                                   est.offset_s, s.setup, lags)
+    out = dict(offset_true_s=float(s.offset_s), offset_est_s=est.offset_s,
+               offset_error_ms=1000 * (est.offset_s - s.offset_s),
+               coarse_error_ms=1000 * (est.coarse_offset_s - s.offset_s),
+               xcorr_error_ms=1000 * (est.diagnostics["xcorr_offset_s"] - s.offset_s),
+               std_ms=1000 * est.std_s, ci_covers=bool(est.ci_s[0] <= s.offset_s <= est.ci_s[1]))
+    for key, X in (("joint", est.X), ("est_offset", X_est_off), ("true_offset", X_true_off)):
+        out[f"rot_deg_{key}"] = float(se3.rotation_error_deg(s.X, X))
+        out[f"trans_mm_{key}"] = float(se3.translation_error_mm(s.X, X))
+    for q in ("rot_deg", "trans_mm"):
+        floor = max(out[f"{q}_true_offset"], 1e-12)
+        out[f"{q}_ratio"] = out[f"{q}_est_offset"] / floor
     return out

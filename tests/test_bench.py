@@ -200,9 +200,11 @@ def test_association_meaning(assoc):
         # Shifting a sequence by one sample already breaks the pairwise methods' accuracy.
         assert (assoc.median("shift", 1, m, "rotation_deg")
                 > 10 * assoc.median("shift", 0, m, "rotation_deg"))
-    # Independent drops misalign every later pair: pairwise error larger than correspondence-free.
+    # Independent drops misalign every later pair: the one-step Kronecker translation collapses
+    # (it is fitted jointly with a wrong rotation), far beyond the correspondence-free error.
     assert (assoc.median("drop", 0.1, "kronecker", "translation_mm")
-            > assoc.median("drop", 0.1, "new-mean:second-order", "translation_mm"))
+            > 3 * assoc.median("drop", 0.1, "new-mean:second-order", "translation_mm"))
+    assert assoc.median("drop", 0.1, "kronecker", "translation_mm") > 30.0
 
 
 def test_association_async_section(assoc):

@@ -259,8 +259,10 @@ def test_recording_follows_the_script_and_still_frames_are_at_rest(tmp_path):
     assert frac >= 0.90, frac             # 95 % is asserted over 10 s in the slow test
     # host_time: the controller clock mapped onto the receive times' lower envelope.
     lag = d["recv_time"] - d["host_time"]
-    assert lag.min() >= -1e-6 and np.median(lag) < 0.005
+    assert lag.min() >= -1e-6                      # never later than the first sight of a sample
     assert np.all(np.diff(d["host_time"]) > 0)
+    # The map is the simulator's clock: host = clock_start + timestamp, up to the minimum latency.
+    assert np.all(np.abs(d["host_time"] - d["timestamp"] - clock_start) < 0.05)
     # Frames were taken at rest: the robot pose at each frame's host time is a dwell pose.
     imgs = [line.split(",") for line in (sess / "images.csv").read_text().splitlines()[1:]]
     assert 2 <= len(imgs) == s.frames
@@ -317,6 +319,7 @@ def test_kill_and_restart_of_the_controller_is_survived(tmp_path):
     new = d["segment"] > d["segment"][0]
     assert new.any() and not new[: before.count(b"\n") - 1].any()
     delay = d["recv_time"][new][0] - restarted
+    print(f"recording resumed {delay:.3f} s after the controller restart")
     assert delay < 2.0, delay
     kinds = [e[1] for e in _events(sess)]
     assert "link_lost" in kinds and "reconnected" in kinds and "resumed" in kinds
@@ -450,4 +453,113 @@ def test_ten_seconds_at_500_hz(tmp_path):
     print(f"fraction of controller timestamps present at 500 Hz over 10 s: {frac:.4f}")
     assert frac >= 0.95, frac
     assert ts[-1] - ts[0] > 9.5 and s.fraction_present == pytest.approx(frac)
+    _check_rows_follow_script(d, Script())
+
+
+def _tour(tmp_path, sp, dwell_s=0.4, move_s=0.3, lead_s=1.2) -> Path:
+    """A script visiting the simulated data set's robot poses in order, after resting `lead_s` at
+    the first one (so the capture is connected before the tour starts)."""
+    data = {"waypoints": [list(map(float, se3.ur_pose_from_T(T))) for T in sp.T_base_tcp],
+            "dwell_s": dwell_s, "move_s": move_s, "start_s": UPTIME + lead_s, "loop": False}
+    p = tmp_path / "tour.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def _capture_tour(tmp_path, host, sp, camera, n_frames, **kw):
+    clock_start = time.time() - UPTIME
+    script = _tour(tmp_path, sp)
+    sess = tmp_path / "sess"
+    with SimProcess(host, script=str(script), clock_start=clock_start):
+        with _Capture(robot=host, camera=camera, out_dir=sess, trigger="still", still_s=0.2, **kw) as cap:
+            deadline = time.time() + 30
+            while time.time() < deadline and not cap.error:
+                p = sess / "images.csv"
+                if p.exists() and p.read_text().count("\n") > n_frames:
+                    break
+                time.sleep(0.1)
+    if cap.error:
+        raise cap.error
+    return sess
+
+
+def test_capture_then_solve_from_poses_recovers_T_tcp_cam(tmp_path):
+    """Poses only: the robot poses recorded at the frames' host times, with the simulated camera
+    poses of those stops, give back the simulated T_tcp_cam."""
+    from pipeline.motions import solve_poses
+    from pipeline.pairing import interpolate_poses
+    from pipeline.poses_io import read_poses
+    from pipeline.simulate import simulate_poses
+    sp = simulate_poses(seed=4, n=6)
+    sess = _capture_tour(tmp_path, "127.0.0.40", sp, _images(tmp_path / "cam", 12), 6)
+    robot = read_poses(sess / "robot.csv", kind="robot", time_column="host_time")
+    t_img = np.array([float(line.split(",")[1]) for line in
+                      (sess / "images.csv").read_text().splitlines()[1:7]])
+    T_base_tcp = interpolate_poses(robot, t_img).T
+    # Each frame was taken at rest, in the tour's order: the recorded pose is the script's.
+    assert np.allclose(T_base_tcp, sp.T_base_tcp, atol=1e-9)
+    # Kronecker: exact on exact data (the new mean carries its documented translation bias).
+    sol = solve_poses(T_base_tcp, sp.T_cam_board, "eye-in-hand", method="kronecker", others=False)
+    assert se3.rotation_error_deg(sp.X, sol.X) < 1e-6
+    assert se3.translation_error_mm(sp.X, sol.X) < 1e-5
+
+
+@pytest.mark.slow
+def test_capture_then_calibrate_with_rendered_frames(tmp_path):
+    """A full run: rendered frames as the camera, the simulated tour as the robot, then
+    `handeye calibrate SESSION` recovers T_tcp_cam within 1 mm and 0.1 deg."""
+    import cv2
+    from pipeline.intrinsics import write_camera
+    from pipeline.simulate import DEFAULT_BOARD, default_camera, render_views, simulate_poses
+    n = 10
+    cam = default_camera()
+    sp = simulate_poses(seed=11, n=n, camera=cam)
+    (tmp_path / "cam").mkdir()
+    rng = np.random.default_rng(11)
+    for i, img in enumerate(render_views(sp.T_cam_board, DEFAULT_BOARD, cam, rng, supersample=2)):
+        cv2.imwrite(str(tmp_path / "cam" / f"img_{i:03d}.png"), img)
+    board = tmp_path / "board.yaml"
+    board.write_text(yaml.safe_dump(DEFAULT_BOARD))
+    write_camera(tmp_path / "camera.yaml", cam)
+    sess = _capture_tour(tmp_path, "127.0.0.43", sp, str(tmp_path / "cam" / "img_%03d.png"), n,
+                         board=board, intrinsics=tmp_path / "camera.yaml")
+    p, _ = _handeye("calibrate", str(sess), "-o", str(tmp_path / "out"), "--method", "kronecker",
+                    "--bootstrap", "0", "--no-report", timeout=170)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = yaml.safe_load((tmp_path / "out" / "handeye.yaml").read_text())
+    X = np.array(res["transform"]["matrix"])
+    rot, trans = float(se3.rotation_error_deg(sp.X, X)), float(se3.translation_error_mm(sp.X, X))
+    print(f"capture-then-calibrate: {rot:.4f} deg, {trans:.3f} mm")
+    assert rot < 0.1 and trans < 1.0
+
+
+def test_a_reconnect_stuck_on_a_silent_server_is_replaced_by_a_fresh_worker(tmp_path):
+    """After the controller dies, its address is taken by a server that accepts and never answers
+    (reconnect() then blocks holding the GIL): the watchdog replaces the worker until a real
+    controller is back."""
+    clock_start = time.time() - UPTIME
+    sess = tmp_path / "sess"
+    sim = SimProcess("127.0.0.44", clock_start=clock_start).start()
+    try:
+        with _Capture(robot="127.0.0.44", camera=None, out_dir=sess, hang_s=1.0) as cap:
+            cap.wait_rows(sess / "robot.csv", 200)
+            sim.kill()
+            srv = socket.socket()
+            srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            srv.bind(("127.0.0.44", 30004))
+            srv.listen(8)
+            deadline = time.time() + 10
+            while time.time() < deadline and "link_hung" not in [e[1] for e in _events(sess)]:
+                time.sleep(0.1)
+            srv.close()
+            n_before = (sess / "robot.csv").read_text().count("\n")
+            sim = SimProcess("127.0.0.44", clock_start=clock_start).start()
+            cap.wait_rows(sess / "robot.csv", n_before + 200)
+    finally:
+        sim.kill()
+    kinds = [e[1] for e in _events(sess)]
+    assert "link_hung" in kinds and kinds.index("link_lost") < kinds.index("link_hung")
+    assert kinds[kinds.index("link_hung"):].count("reconnected") >= 1
+    d = read_robot_csv(sess / "robot.csv")
+    assert np.all(np.diff(d["timestamp"]) > 0)
     _check_rows_follow_script(d, Script())

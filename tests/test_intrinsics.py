@@ -101,6 +101,15 @@ def test_opencv_yaml_readable_by_cv2_and_cv2_output_readable(tmp_path):
     assert back.image_size == (640, 400)
 
 
+def test_read_ros2_camera_info_message(tmp_path):
+    (tmp_path / "info.yaml").write_text(
+        "header: {frame_id: cam}\nheight: 480\nwidth: 640\ndistortion_model: plumb_bob\n"
+        "d: [0.1, -0.2, 0.001, 0.002, 0.03]\nk: [500.0, 0.0, 320.0, 0.0, 501.0, 240.0, 0.0, 0.0, 1.0]\n"
+        "r: [1, 0, 0, 0, 1, 0, 0, 0, 1]\np: [500.0, 0, 320, 0, 0, 501, 240, 0, 0, 0, 1, 0]\n")
+    cam = read_camera(tmp_path / "info.yaml")
+    assert cam.fy == 501.0 and cam.cx == 320.0 and cam.dist[4] == 0.03 and cam.image_size == (640, 480)
+
+
 def test_read_tutorial_camera_file():
     p = TUTORIAL / "meta" / "tutorial_camera_charuco.yml"
     if not p.exists():
@@ -266,3 +275,20 @@ def test_intrinsics_cli(tmp_path, rendered):
     assert abs(got.fx / cam.fx - 1) < 0.005 and got.image_size == (640, 400)
     assert main(["intrinsics", str(folder), "--board", str(tmp_path / "board.yaml"), "-o", str(out),
                  "--model", "nope"]) == 2
+
+
+def test_fisheye_rendered_views():
+    from pipeline.board import load_board
+    from pipeline.detect import detect_image
+    from pipeline.simulate import render_views, sample_views
+    cam = CameraModel.from_params(330.0, 330.5, 321.0, 201.0, [0.04, -0.01, 0.003, -0.001], 640, 400,
+                                  model="fisheye")
+    spec = load_board(BOARD)
+    rng = np.random.default_rng(3)
+    T = sample_views(rng, 12, spec, cam)
+    dets = [detect_image(img, spec, name=f"f{i}")
+            for i, img in enumerate(render_views(T, spec, cam, rng, supersample=2))]
+    res = calibrate_intrinsics(dets, model="fisheye")
+    assert res.camera.model == "fisheye" and res.camera.dist.shape == (4,)
+    assert abs(res.camera.fx / cam.fx - 1) < 0.002 and abs(res.camera.fy / cam.fy - 1) < 0.002
+    assert res.camera.rms_px < 0.2

@@ -14,28 +14,39 @@ CHARUCO = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squ
            "square_length_m": 0.03, "marker_length_m": 0.022}
 
 
-def _subpix(img, guess, win=5):
-    import cv2
-    c = cv2.cornerSubPix(img, guess.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1),
-                         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-5))
-    return c.reshape(-1, 2).astype(float)
-
-
-def test_fronto_parallel_corners_exact_pixel_centre_convention():
-    # No distortion, board parallel to the image: corners found by cornerSubPix (unbiased for
-    # right-angled corners) must sit where the projection says, to a small fraction of a pixel.  A
-    # half-pixel slip of the convention would show as a 0.5 px error.
+def test_fronto_parallel_edges_exact_pixel_centre_convention():
+    # No distortion, board parallel to the image, no blur: a pixel's value is the covered fraction
+    # of its area, so summing the white fraction along a row across one square edge gives the edge
+    # position exactly.  A half-pixel slip of the convention would show as a 0.5 px error; the
+    # principal point has odd fractions so the edges fall anywhere inside pixels.
     from pipeline.board import load_board
-    cam = CameraModel.from_params(600.0, 600.0, 319.5 + 0.37, 199.5 - 0.21, [0, 0, 0, 0, 0], 640, 400)
+    from pipeline.render import INK, PAPER
+    cx, cy = 319.87, 199.29
+    cam = CameraModel.from_params(600.0, 600.0, cx, cy, [0, 0, 0, 0, 0], 640, 400)
+    from pipeline.render import pattern_origin_m
     spec = load_board(CHESS)
-    _, obj = spec.object_points()
+    px0, py0 = pattern_origin_m(spec)  # the pattern's top-left corner in the board frame
     T = se3.T_from_rotvec([-0.09, -0.06, 0.5], [0.0, 0.0, 0.0])
-    r = Renderer(cam, supersample=4)
-    img = r.render(board_texture(spec, px_per_m=8000), T, np.random.default_rng(0), noise_sigma=0,
-                   light=0, blur_sigma_px=0.8, clutter=False)
-    truth = project_board_points(cam, T, obj)
-    err = _subpix(img, truth + 0.3) - truth
-    assert np.abs(err).max() < 0.01
+    img = Renderer(cam, supersample=4).render(
+        board_texture(spec, px_per_m=8000), T, np.random.default_rng(0), noise_sigma=0, light=0,
+        blur_sigma_px=0, clutter=False, exposure=1.0, quantize=False)
+    frac = (img - INK) / (PAPER - INK)  # 0 ink, 1 paper
+    errs = []
+    for k in range(1, 7):  # vertical edges at x = px0 + 0.03 k, along the middle of square row 1
+        u_true = 600 * (px0 + 0.03 * k - 0.09) / 0.5 + cx
+        v = int(round(600 * (py0 + 0.045 - 0.06) / 0.5 + cy))
+        c = int(np.floor(u_true))
+        row = frac[v, c - 10:c + 11]
+        white = row.sum() if row[-1] > 0.5 else (1 - row).sum()  # paper on the right of the edge
+        errs.append(c + 10.5 - white - u_true)
+    for k in range(1, 5):  # horizontal edges at y = py0 + 0.03 k, down square column 1
+        v_true = 600 * (py0 + 0.03 * k - 0.06) / 0.5 + cy
+        u = int(round(600 * (px0 + 0.045 - 0.09) / 0.5 + cx))
+        c = int(np.floor(v_true))
+        col = frac[c - 10:c + 11, u]
+        white = col.sum() if col[-1] > 0.5 else (1 - col).sum()
+        errs.append(c + 10.5 - white - v_true)
+    assert np.abs(errs).max() < 0.02  # the rest is the 4x4 supersampling's phase error
 
 
 def test_distorted_tilted_views_detected_where_projected():
@@ -76,7 +87,8 @@ def test_all_board_types_render_and_detect():
         d = detect_image(img, spec)
         assert d.ok, (b["type"], d.reason)
         err = d.corners_px - project_board_points(cam, T, d.object_points_m)
-        assert np.abs(err).max() < 0.5, b["type"]
+        # Marker corners (no sub-pixel refinement in the detector) are coarser than chessboard ones.
+        assert np.abs(err).max() < (0.5 if b["type"] in ("chessboard", "charuco") else 1.5), b["type"]
 
 
 def test_seeded_and_deterministic():

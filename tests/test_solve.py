@@ -97,8 +97,15 @@ def test_shuffling_B_changes_nothing_for_batch_family(method):
     Bs = B[rng.permutation(len(B))]
     ref = solve_axxb(A, B, method, paired=False).X
     np.testing.assert_allclose(solve_axxb(A, Bs, method, paired=False).X, ref, atol=1e-10)
-    # With the default (paired, equal lengths) the guard sees meaningless pairs and keeps the rule.
-    np.testing.assert_allclose(solve_axxb(A, Bs, method).X, ref, atol=1e-10)
+    # By default (equal lengths) the pairs are tested first: shuffled ones are seen as meaningless
+    # (their rotation angles disagree), so the guard scores the covariance relation instead.
+    res = solve_axxb(A, Bs, method)
+    np.testing.assert_allclose(res.X, ref, atol=1e-10)
+    assert not res.diagnostics["paired"] and res.diagnostics["pair_angle_ratio"] > 0.5
+    d = solve_axxb(A, B, method).diagnostics
+    assert d["paired"] and d["pair_angle_ratio"] < 1e-6 and "residual_rot_deg_rms" in d
+    # Forced pairs on shuffled data: the guard sees no far better candidate and keeps the rule.
+    np.testing.assert_allclose(solve_axxb(A, Bs, method, paired=True).X, ref, atol=1e-10)
     # Different lengths: every camera motion twice, shuffled, is the same distribution.
     B2 = np.concatenate([B, B])[rng.permutation(2 * len(B))]
     res = solve_axxb(A, B2, method)
@@ -110,7 +117,7 @@ def test_shuffling_B_changes_nothing_for_batch_family(method):
 @pytest.mark.parametrize("method", METHODS)
 def test_metres_vs_millimetres_noise_free(method):
     A, B = cloud(60, seed=2)
-    S = np.diag([1.0, 1.0, 1.0, 1000.0])
+    S = np.diag([1000.0, 1000.0, 1000.0, 1.0])
     X_m = solve_axxb(A, B, method).X
     X_mm = solve_axxb(S @ A @ np.linalg.inv(S), S @ B @ np.linalg.inv(S), method).X
     np.testing.assert_allclose(X_mm[:3, :3], X_m[:3, :3], atol=1e-9)
@@ -123,7 +130,7 @@ def test_metres_vs_millimetres_with_noise(method):
     A, B = cloud(200, seed=3)
     rng = np.random.default_rng(5)
     B = B @ se3.se3_exp(rng.normal(size=(len(B), 6)) * 1e-3)
-    S = np.diag([1.0, 1.0, 1.0, 1000.0])
+    S = np.diag([1000.0, 1000.0, 1000.0, 1.0])
     X_m = solve_axxb(A, B, method).X
     X_mm = solve_axxb(S @ A @ np.linalg.inv(S), S @ B @ np.linalg.inv(S), method).X
     np.testing.assert_allclose(X_mm[:3, :3], X_m[:3, :3], atol=1e-9)
@@ -162,7 +169,15 @@ def _poses(rows):
     return se3.se3_exp(xi)
 
 
-@settings(max_examples=60, deadline=None)
+def _unique_rotation_mean(T, margin=1e-3):
+    """The SVD rotation mean is unique (and stable to rounding) only when R_hat's singular values
+    leave room: s2 > 0, and s2 > s3 where the last singular vector gets flipped."""
+    U, s, Vt = np.linalg.svd(T[:, :3, :3].mean(axis=0))
+    flipped = np.linalg.det(U @ Vt) < 0
+    return s[1] > margin and (not flipped or s[1] - s[2] > margin)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(rotvecs)
 def test_eq13_matrix_eigenvalues_in_2_4(rows):
     T = _poses(rows)
@@ -173,10 +188,12 @@ def test_eq13_matrix_eigenvalues_in_2_4(rows):
     assert np.all(lam.real >= 2 - 1e-9) and np.all(lam.real <= 4 + 1e-9)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(rotvecs, st.integers(0, 2**31 - 1))
 def test_eq13_order_invariance_and_identical_samples(rows, seed):
     T = _poses(rows)
+    if not _unique_rotation_mean(T):
+        return
     perm = np.random.default_rng(seed).permutation(len(T))
     for variant in ("second-order", "first-order", "exact-log"):
         np.testing.assert_allclose(new_mean(T[perm], variant=variant), new_mean(T, variant=variant),
@@ -185,7 +202,7 @@ def test_eq13_order_invariance_and_identical_samples(rows, seed):
                                    atol=1e-12)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(rotvecs, st.tuples(*[st.floats(-2, 2)] * 3))
 def test_eq13_equal_rotations_give_the_mean_translation(rows, rv):
     T = _poses(rows)
@@ -194,12 +211,12 @@ def test_eq13_equal_rotations_give_the_mean_translation(rows, rv):
     np.testing.assert_allclose(new_mean(T)[:3, :3], T[0, :3, :3], atol=1e-12)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(rotvecs, st.tuples(*[st.floats(-3, 3)] * 6))
 def test_eq13_rotation_conjugation_equivariant(rows, xv):
     T = _poses(rows)
     X = se3.se3_exp(np.array(xv))
-    if np.linalg.svd(T[:, :3, :3].mean(axis=0), compute_uv=False)[1] < 1e-6:
+    if not _unique_rotation_mean(T):
         return  # the rotation mean itself is not unique
     M = new_mean(T)
     MX = new_mean(X @ T @ se3.inv(X))
@@ -244,7 +261,7 @@ def test_batch_mean_is_the_fixed_point():
     xi = se3.se3_log(se3.inv(M) @ A)
     assert np.abs(xi.mean(axis=0)).max() < 1e-10
     # millimetres converge the same way
-    S = np.diag([1.0, 1.0, 1.0, 1000.0])
+    S = np.diag([1000.0, 1000.0, 1000.0, 1.0])
     Mmm = batch_mean(S @ A @ np.linalg.inv(S))
     np.testing.assert_allclose(Mmm, S @ M @ np.linalg.inv(S), rtol=1e-9, atol=1e-9)
 
@@ -332,17 +349,18 @@ def _symmetric_cloud(seed):
     return X @ B @ se3.inv(X), B, X
 
 
+@pytest.mark.parametrize("method", ["new-mean", "batch"])
 @pytest.mark.parametrize("paired", [True, False])
-def test_guard_fixes_a_flipped_candidate(paired):
+def test_guard_fixes_a_flipped_candidate(paired, method):
     hits = 0
     for seed in range(6):
         A, B, X = _symmetric_cloud(seed)
-        res = solve_axxb(A, B, "batch", paired=paired)
+        res = solve_axxb(A, B, method, paired=paired)
         d = res.diagnostics
         assert rot_err(res.X, X) < 1e-6, seed
-        assert d["cost_gap_ratio"] > 10
+        assert d["cost_gap_ratio"] > 5      # measured >= 13 (new-mean, unpaired), 1e12 otherwise
         if d["rule_index"] != d["chosen_index"]:
-            assert d["guard_overridden"] and d["rule_cost_ratio"] > 10
+            assert d["guard_overridden"] and d["rule_cost_ratio"] > 5
             hits += 1
     assert hits >= 1  # the construction did make the rule pick a flipped candidate
 

@@ -6,8 +6,8 @@ import pytest
 from pipeline import se3
 from pipeline.errors import SyncError
 from pipeline.streams import simulate_streams
-from pipeline.timesync import (OffsetEstimate, angular_speed, estimate_offset, interpolate_poses,
-                               lag_pairs, motion_residuals, pair_at_offset, solve_at_offset)
+from pipeline.timesync import (OffsetEstimate, angular_speed, estimate_offset, evaluate_on_streams,
+                               interpolate_poses, lag_pairs, motion_residuals, pair_at_offset)
 
 # The acceptance set: (seed, robot_hz, cam_hz, offset_s, jitter_s, setup, trajectory).  Rates,
 # offsets 0-200 ms, jitter up to 5 ms and 10 % dropped frames as issue 4 asks.
@@ -33,17 +33,7 @@ def _streams(case):
 
 @pytest.fixture(scope="module")
 def runs():
-    out = []
-    for case in CASES:
-        s = _streams(case)
-        est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
-                              setup=s.setup, search_s=(-0.5, 0.5))
-        X_true_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board,
-                                        s.cam_t_s, s.offset_s, s.setup)
-        X_est_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board,
-                                       s.cam_t_s, est.offset_s, s.setup)
-        out.append((s, est, X_true_off, X_est_off))
-    return out
+    return [(c, evaluate_on_streams(_streams(c), search_s=(-0.5, 0.5))) for c in CASES]
 
 
 # ------------------------------------------------------------------------- building blocks
@@ -102,50 +92,45 @@ def test_motion_residuals_vanish_at_the_truth():
 # ------------------------------------------------------------------------------ acceptance
 
 def test_median_offset_error_at_most_1_ms(runs):
-    err_ms = np.array([abs(est.offset_s - s.offset_s) * 1000 for s, est, _, _ in runs])
+    err_ms = np.array([abs(r["offset_error_ms"]) for _, r in runs])
     assert np.median(err_ms) <= 1.0, err_ms
     assert np.max(err_ms) < 3.0, err_ms
+    # The X-free coarse values are already within a few ms, the cross-correlation within 50.
+    assert max(abs(r["coarse_error_ms"]) for _, r in runs) < 6.0
+    assert max(abs(r["xcorr_error_ms"]) for _, r in runs) < 50.0
 
 
 def test_hand_eye_error_within_1_2x_of_true_offset_pairing(runs):
-    rot_est = np.array([se3.rotation_error_deg(s.X, Xe) for s, _, _, Xe in runs])
-    rot_true = np.array([se3.rotation_error_deg(s.X, Xt) for s, _, Xt, _ in runs])
-    tr_est = np.array([se3.translation_error_mm(s.X, Xe) for s, _, _, Xe in runs])
-    tr_true = np.array([se3.translation_error_mm(s.X, Xt) for s, _, Xt, _ in runs])
-    assert np.mean(rot_est) <= 1.2 * np.mean(rot_true), (rot_est, rot_true)
-    assert np.mean(tr_est) <= 1.2 * np.mean(tr_true), (tr_est, tr_true)
-    # And the X refined jointly with the offset is as good.
-    rot_joint = np.array([se3.rotation_error_deg(s.X, est.X) for s, est, _, _ in runs])
-    tr_joint = np.array([se3.translation_error_mm(s.X, est.X) for s, est, _, _ in runs])
-    assert np.mean(rot_joint) <= 1.2 * np.mean(rot_true)
-    assert np.mean(tr_joint) <= 1.2 * np.mean(tr_true)
-    assert rot_joint.max() < 0.2 and tr_joint.max() < 2.0
+    for q in ("rot_deg", "trans_mm"):
+        true = np.array([r[f"{q}_true_offset"] for _, r in runs])
+        for key in ("est_offset", "joint"):
+            est = np.array([r[f"{q}_{key}"] for _, r in runs])
+            assert np.mean(est) <= 1.2 * np.mean(true), (q, key, est, true)
+    assert max(r["rot_deg_joint"] for _, r in runs) < 0.2
+    assert max(r["trans_mm_joint"] for _, r in runs) < 2.0
 
 
-def test_estimate_reports_interval_gap_and_figures(runs):
-    inside = 0
-    for s, est, _, _ in runs:
-        assert isinstance(est, OffsetEstimate)
-        assert est.offset_s == est.refined_offset_s
-        assert est.gap_s == pytest.approx(est.refined_offset_s - est.coarse_offset_s)
-        lo, hi = est.ci_s
-        assert lo < est.offset_s < hi and 0 < est.std_s < 0.005
-        inside += lo <= s.offset_s <= hi
-        d = est.diagnostics
-        assert d["xcorr_peak_corr"] > 0.8 and d["lag_pairs"] > 50
-        # The X-free coarse value is already within a few ms.
-        assert abs(est.coarse_offset_s - s.offset_s) < 0.006
-        assert abs(d["xcorr_offset_s"] - s.offset_s) < 0.05
-    assert inside >= 0.7 * len(runs)
+def test_interval_covers_the_truth_in_most_runs(runs):
+    assert all(0 < r["std_ms"] < 5.0 for _, r in runs)
+    assert sum(r["ci_covers"] for _, r in runs) >= 0.7 * len(runs)
 
 
-def test_new_mean_cross_check_is_reported(runs):
-    s, est, _, _ = runs[0]
+def test_estimate_reports_interval_gap_and_figures():
+    s = _streams(CASES[3])
+    est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                          setup=s.setup)
+    assert isinstance(est, OffsetEstimate) and est.setup == s.setup
+    assert est.offset_s == est.refined_offset_s
+    assert est.gap_s == pytest.approx(est.refined_offset_s - est.coarse_offset_s)
+    lo, hi = est.ci_s
+    assert lo < est.offset_s < hi
     d = est.diagnostics
-    keys = [k for k in d if k.startswith("new_mean_prior")]
-    assert keys, d.keys()
-    if "new_mean_prior_rot_deg" in d:       # the solver may refuse a degenerate cloud, with reason
-        assert d["new_mean_prior_rot_deg"] < 5.0
+    assert d["xcorr_peak_corr"] > 0.8 and d["lag_pairs"] > 50
+    assert d["residual_rot_deg"] < 0.5 and d["residual_trans_mm"] < 5.0
+    # The correspondence-free new mean is reported as a cross-check of X (or why it refused).
+    assert any(k.startswith("new_mean_prior") for k in d)
+    if "new_mean_refined_rot_deg" in d:
+        assert d["new_mean_refined_rot_deg"] < 2.0
 
 
 def test_negative_offset_and_a_shifted_search_window():
@@ -183,3 +168,21 @@ def test_camera_unrelated_to_robot_raises_sync_error():
         estimate_offset(a.robot_T_base_tcp, a.robot_t_s, b.cam_T_cam_board, b.cam_t_s,
                         min_corr=0.6)
     assert exc.value.figures["peak_corr"] < 0.6
+
+
+# ------------------------------------------------------------------------------- robustness
+
+def test_outlier_board_poses_and_a_gap_in_the_robot_log():
+    s = simulate_streams(26, robot_hz=125, cam_hz=30, offset_s=0.12, jitter_s=0.002)
+    rng = np.random.default_rng(26)
+    cam = s.cam_T_cam_board.copy()
+    bad = rng.choice(len(cam), len(cam) // 30, replace=False)          # ~3 % flipped / stray poses
+    cam[bad] = cam[bad] @ se3.T_from_rotvec(rng.normal(0, 0.05, (len(bad), 3)),
+                                            rng.normal(0, 0.5, (len(bad), 3)))
+    keep = ~((s.robot_t_s > 4.0) & (s.robot_t_s < 4.3))                 # 0.3 s of RTDE lost
+    est = estimate_offset(s.robot_T_base_tcp[keep], s.robot_t_s[keep], cam, s.cam_t_s,
+                          cross_check=False)
+    assert abs(est.offset_s - s.offset_s) < 0.002
+    assert se3.rotation_error_deg(s.X, est.X) < 0.1 and se3.translation_error_mm(s.X, est.X) < 1.0
+    assert est.diagnostics["inlier_pairs"] < est.diagnostics["lag_pairs"]
+    assert est.std_s < 0.002

@@ -8,6 +8,10 @@ board: board.yaml
 robot_poses: {path: robot.csv, units: m, rotation: rotvec, inverted: false, time_column: null}
 image_times: null
 pair_by: name
-method: new-mean
+# Kronecker, not the default new-mean: on these well-spread clouds the new mean either
+# refuses (nearly isotropic rotation covariance, eye-in-hand) or carries its documented
+# translation bias, which grows with the motions' translations (tens of mm eye-to-hand).
+# Run with --method new-mean to see the consensus table and the verdict flag it.
+method: kronecker
 ground_truth: ground_truth.yaml
 bootstrap: {count: 200, seed: 0}

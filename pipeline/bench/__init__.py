@@ -73,6 +73,11 @@ def available_methods() -> tuple[str, ...]:
 # variant explicitly. The benchmarks pass the variant through solve_axxb(mean_variant=...).
 NEW_MEAN_VARIANTS = ("second-order", "first-order", "exact-log")
 CORRESPONDENCE_FREE = ("new-mean", "batch")
+OPENCV_LABELS = ("tsai", "park", "horaud", "andreff", "daniilidis")
+OPENCV_NOTE = ("OpenCV's methods are fed absolute poses chained from the motions "
+               "(pipeline.solve.chain_poses_from_motions); with independently drawn motions the "
+               "chain wanders metres and the noise accumulates along it, so their errors here "
+               "measure that adapter on motion data, not OpenCV on a real pose sequence")
 
 
 def split_label(label: str) -> tuple[str, dict]:
@@ -133,6 +138,15 @@ def time_median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> f
         fn()
         ts.append((time.perf_counter() - t0) * 1e3)
     return float(np.median(ts))
+
+
+def machine_load() -> str:
+    """'load 2.31 on 2 cores' (1-minute load average): context for every wall-time figure."""
+    try:
+        la = os.getloadavg()[0]
+    except (OSError, AttributeError):
+        return "load unknown"
+    return f"load {la:.2f} on {os.cpu_count()} cores"
 
 
 def fmt(x: float, digits: int = 3) -> str:

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import (SolveFn, Table, Written, available_methods, call_solver, default_solver, errors_of,
+from . import (OPENCV_LABELS, OPENCV_NOTE, SolveFn, Table, Written, available_methods, call_solver, default_solver, errors_of,
                fmt, is_correspondence_free, nanmedian, pyplot, save_figure, write_csv)
 from .data import PaperDataConfig, StreamConfig, make_async_streams, make_paper_data, trial_rng
 
@@ -373,7 +373,8 @@ def association_tables(res: AssociationResult) -> list[Table]:
         title=f"breakdown: first level with median error > {fmt(cfg.ok_rot_deg)} deg or "
               f"> {fmt(cfg.ok_trans_mm)} mm",
         headers=("method", "corr.-free", *PERTURBATIONS), rows=tuple(brows),
-        notes=("data: " + cfg.data.describe(),)))
+        notes=("data: " + cfg.data.describe(),)
+        + ((OPENCV_NOTE,) if any(m in OPENCV_LABELS for m in cfg.methods) else ())))
 
     if res.async_rows is None:
         tables.append(Table(title="asynchronous streams (pipeline.timesync.estimate_offset)",
@@ -409,6 +410,8 @@ def association_tables(res: AssociationResult) -> list[Table]:
         f"(target <= {fmt(a.max_offset_err_ms)} ms; 90th pct {fmt(s['offset_err_p90_ms'])} ms)",
         f"{verdict_he}: hand-eye error vs true offset {fmt(s['rot_ratio'])}x rotation, "
         f"{fmt(s['trans_ratio'])}x translation (ratio of medians; target <= {fmt(a.max_ratio)}x)",
+        f"estimate_offset took {fmt(nanmedian(r['time_ms'] for r in res.async_rows))} ms per "
+        "recording (median)",
     ]
     tables.append(Table(
         title="asynchronous streams: pipeline.timesync.estimate_offset",

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
-from . import (SolveFn, Table, Written, call_solver, default_solver, errors_of, fmt, nanmedian,
-               pyplot, save_figure, write_csv)
+from . import (OPENCV_LABELS, OPENCV_NOTE, SolveFn, Table, Written, call_solver, default_solver, errors_of, fmt,
+               machine_load, nanmedian, pyplot, save_figure, write_csv)
 from .data import DISTRIBUTIONS, PaperDataConfig, make_paper_data, trial_rng
 
 DEFAULT_FRACTIONS = (0.01, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
@@ -89,9 +90,14 @@ class PaperConfig:
 class PaperResult:
     config: PaperConfig
     rows: tuple[dict, ...]
+    load: tuple[str, str] = ("", "")  # machine load at the start and the end of the run
 
     def summary(self) -> list[dict]:
         """Medians (and 90th percentiles) per distribution, fraction and method."""
+        return [dict(s) for s in self._summary]
+
+    @cached_property
+    def _summary(self) -> tuple[dict, ...]:
         out = []
         groups: dict[tuple, list[dict]] = {}
         for r in self.rows:
@@ -107,10 +113,10 @@ class PaperResult:
                 time_ms_median=nanmedian(r["time_ms"] for r in rs),
                 rotation_deg_p90=float(np.percentile(rot[ok], 90)) if ok.any() else math.nan,
                 translation_mm_p90=float(np.percentile(tra[ok], 90)) if ok.any() else math.nan))
-        return out
+        return tuple(out)
 
     def at(self, distribution: str, fraction: float, method: str) -> dict | None:
-        for s in self.summary():
+        for s in self._summary:
             if (s["distribution"] == distribution and math.isclose(s["fraction"], fraction)
                     and s["method"] == method):
                 return s
@@ -125,6 +131,7 @@ def run_paper(cfg: PaperConfig = PaperConfig(), solve: SolveFn | None = None,
               progress=None) -> PaperResult:
     """Run the experiment; `progress(done, total)` is called after each data set if given."""
     solve = solve or default_solver()
+    load_start = machine_load()
     # Warm-up: one untimed call per method (imports, caches) on a small data set.
     warm = make_paper_data(replace(cfg.data, n_samples=min(50, cfg.data.n_samples)),
                            trial_rng(cfg.seed, 99, 99))
@@ -149,7 +156,7 @@ def run_paper(cfg: PaperConfig = PaperConfig(), solve: SolveFn | None = None,
             done += 1
             if progress:
                 progress(done, total)
-    return PaperResult(config=cfg, rows=tuple(rows))
+    return PaperResult(config=cfg, rows=tuple(rows), load=(load_start, machine_load()))
 
 
 def _ratio(a: float, b: float) -> float:
@@ -182,7 +189,10 @@ def paper_tables(res: PaperResult) -> list[Table]:
         headers=("method", "rot deg", "paper rot", "trans mm", "paper trans", "time ms",
                  "paper time", "failed"),
         rows=tuple(rows),
-        notes=(PAPER_NOTE, "data: " + replace(cfg.data, distribution=ref_dist).describe())))
+        notes=(PAPER_NOTE, "data: " + replace(cfg.data, distribution=ref_dist).describe(),
+               f"times: wall clock per solve after a warm-up call; {res.load[0]} at the start, "
+               f"{res.load[1]} at the end of the run")
+        + ((OPENCV_NOTE,) if any(m in OPENCV_LABELS for m in cfg.methods) else ())))
 
     # 2. ratios measured side by side in this run vs the paper's ratios
     if nm is not None:

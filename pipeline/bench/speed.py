@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import (SolveFn, Table, Written, available_methods, call_solver, default_solver, fmt,
-               pyplot, save_figure, write_csv)
+               machine_load, pyplot, save_figure, write_csv)
 from .data import PaperDataConfig, make_paper_data, trial_rng
 
 OPENCV_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
@@ -30,6 +30,7 @@ TARGET_COLUMNS = ("target", "measured", "limit", "unit", "passed")
 
 
 def _default_methods() -> tuple[str, ...]:
+    """Every method of pipeline.solve, the new mean in its three variants."""
     out = []
     for m in available_methods():
         if m == "new-mean":
@@ -89,6 +90,7 @@ class SpeedResult:
     config: SpeedConfig
     rows: tuple[dict, ...]          # raw: one per timed call (or one per skipped/refused cell)
     targets: tuple[dict, ...]
+    load: tuple[str, str] = ("", "")  # machine load at the start and the end of the run
 
     def summary(self) -> list[dict]:
         out = {}
@@ -148,6 +150,7 @@ def run_speed(cfg: SpeedConfig = SpeedConfig(), solve: SolveFn | None = None,
               means: dict | None = None, progress=None) -> SpeedResult:
     """`means`: {"new_mean": fn(T, variant=...), "batch_mean": fn(T)}; default pipeline.solve's."""
     solve = solve or default_solver()
+    load_start = machine_load()
     if means is None:
         from pipeline.solve import batch_mean, new_mean
         means = {"new_mean": new_mean, "batch_mean": batch_mean}
@@ -180,7 +183,8 @@ def run_speed(cfg: SpeedConfig = SpeedConfig(), solve: SolveFn | None = None,
     targets = check_targets(cfg, solve, means)
     if progress:
         progress(len(cfg.ns) + 1, len(cfg.ns) + 1)
-    return SpeedResult(config=cfg, rows=tuple(rows), targets=tuple(targets))
+    return SpeedResult(config=cfg, rows=tuple(rows), targets=tuple(targets),
+                       load=(load_start, machine_load()))
 
 
 def check_targets(cfg: SpeedConfig, solve: SolveFn, means: dict) -> list[dict]:
@@ -246,7 +250,8 @@ def speed_tables(res: SpeedResult) -> list[Table]:
                   for t in res.targets)
     t3 = Table(title="targets (issue 2), measured in this run", headers=("target", "measured",
                                                                         "limit", "result"),
-               rows=trows, notes=("wall time on a shared, loaded 2-core machine",))
+               rows=trows, notes=(f"wall time on a shared machine: {res.load[0]} at the start, "
+                                  f"{res.load[1]} at the end of the run",))
     return [t1, t2, t3]
 
 
@@ -256,6 +261,7 @@ def plot_speed(res: SpeedResult):
     for kind, ax, title in (("solve", axes[0], "solve_axxb"), ("mean", axes[1], "means alone")):
         methods = sorted({s["method"] for s in res.summary() if s["kind"] == kind},
                          key=lambda m: (not m.startswith("new"), m))
+        ax.set_prop_cycle(color=plt.cm.tab20.colors[:max(1, len(methods))])
         for m in methods:
             pts = sorted((s["n"], s["time_ms_median"]) for s in res.summary()
                          if s["kind"] == kind and s["method"] == m and s["status"] == "ok")

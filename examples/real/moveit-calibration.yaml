@@ -1,0 +1,10 @@
+# moveit_calibration's 50 real eye-to-hand pose pairs (pose_samples.json: [T_base_tcp, T_cam_board]
+# per item, metres). POSE PAIRS ONLY: the data set has no photos for these samples.
+name: moveit-calibration
+setup: eye-to-hand
+robot_poses: {path: ../../../shared/datasets/moveit-calibration/pose_samples.json, units: m, rotation: matrix}
+camera_poses: {path: ../../../shared/datasets/moveit-calibration/pose_samples.json, units: m, rotation: matrix}
+pair_by: index
+method: kronecker
+ground_truth: moveit-calibration.reference.yaml
+bootstrap: {count: 200, seed: 0}

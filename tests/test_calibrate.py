@@ -1,0 +1,315 @@
+"""The orchestrator: configs, stage reuse, a killed run, batch mode, pose-pair sets, real data."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline import se3
+from pipeline.calibrate import (StageLog, chain_reprojection, config_from_mapping, find_configs,
+                                load_config, refine_reprojection, run_calibration)
+from pipeline.errors import InputError
+from pipeline.result import load_result
+
+ROOT = Path(__file__).resolve().parents[1]
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+EXAMPLE = ROOT / "examples" / "eye_in_hand"
+
+
+def _pose_set(tmp_path, setup="eye-in-hand", seed=3, n=14, noise=(0.02, 0.2)):
+    """A simulated pose-pairs data set (no images): robot.csv + camera_poses.csv + ground truth."""
+    from pipeline.simulate import simulate_dataset
+
+    ds = simulate_dataset(tmp_path / "set", seed=seed, setup=setup, n=n, render=False,
+                          camera_noise=noise)
+    cfg = {"name": "poses", "setup": setup,
+           "robot_poses": {"path": "robot.csv", "units": "m", "rotation": "rotvec"},
+           "camera_poses": {"path": "camera_poses.csv", "units": "m", "rotation": "rotvec"},
+           "pair_by": "name", "method": "kronecker", "ground_truth": "ground_truth.yaml",
+           "bootstrap": {"count": 60, "seed": 1}}
+    p = ds.out_dir / "poses.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p, ds
+
+
+def test_config_errors_name_the_field(tmp_path):
+    with pytest.raises(InputError, match="field 'colour'"):
+        config_from_mapping({"setup": "eye-in-hand", "robot_poses": "r.csv", "colour": 1}, tmp_path)
+    with pytest.raises(InputError, match="field 'setup'"):
+        config_from_mapping({"robot_poses": "r.csv"}, tmp_path)
+    (tmp_path / "r.csv").write_text("image,x,y,z,rx,ry,rz\n")
+    with pytest.raises(InputError, match="setup"):
+        config_from_mapping({"setup": "eye-on-hand", "robot_poses": "r.csv", "camera_poses": "r.csv"},
+                            tmp_path)
+    with pytest.raises(InputError, match="does not exist"):
+        config_from_mapping({"setup": "eye-in-hand", "robot_poses": "missing.csv"}, tmp_path)
+    with pytest.raises(InputError, match="images"):
+        config_from_mapping({"setup": "eye-in-hand", "robot_poses": "r.csv"}, tmp_path)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("setup: [\n")
+    with pytest.raises(InputError, match="line"):
+        load_config(bad)
+
+
+def test_pose_pairs_run_recovers_truth_and_reuses_stages(tmp_path):
+    cfg_path, ds = _pose_set(tmp_path)
+    cfg = load_config(cfg_path)
+    out = tmp_path / "out"
+    run = run_calibration(cfg, out)
+    X_true = ds.truth.X
+    res = load_result(run.result_path)
+    rot, tr = se3.rotation_error_deg(X_true, res.X), se3.translation_error_mm(X_true, res.X)
+    assert rot < 0.05 and tr < 1.0
+    assert res.uncertainty["count"] + res.uncertainty["failed"] == 60
+    assert rot <= res.uncertainty["rotation_deg"] and tr <= res.uncertainty["translation_mm"]
+    assert run.ground_truth_error["rotation_deg"] == pytest.approx(float(rot))
+    assert set(run.stages.values()) == {"computed"}
+    assert (out / "report.html").is_file() and (out / "samples.yaml").is_file()
+    assert "robot_poses" in res.inputs and len(res.inputs["robot_poses"]["sha256"]) == 64
+
+    again = run_calibration(cfg, out)
+    assert set(again.stages.values()) == {"reused"}, again.stages
+    assert json.loads((out / "stages.json").read_text())["last_run"] == again.stages
+    assert np.array_equal(load_result(again.result_path).X, res.X)
+
+    # A changed input invalidates what depends on it, and only that.
+    text = (ds.out_dir / "robot.csv").read_text().splitlines()
+    (ds.out_dir / "robot.csv").write_text("\n".join(text[:-1]) + "\n")    # one pose fewer
+    third = run_calibration(cfg, out)
+    assert third.stages["pairs"] == "computed" and third.stages["solve"] == "computed"
+    assert third.result["samples"]["count_used"] == len(text) - 2
+    # A product edited by hand is not trusted either.
+    (out / "samples.yaml").write_text((out / "samples.yaml").read_text() + "# edited\n")
+    fourth = run_calibration(cfg, out)
+    assert fourth.stages["pairs"] == "computed" and fourth.stages["solve"] == "reused"
+
+
+def test_killed_run_loses_nothing(tmp_path, monkeypatch):
+    cfg_path, _ = _pose_set(tmp_path, seed=4)
+    cfg = load_config(cfg_path)
+    out = tmp_path / "out"
+    import pipeline.report as report_mod
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report_mod, "write_report", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run_calibration(cfg, out)
+    monkeypatch.undo()
+    done = json.loads((out / "stages.json").read_text())["stages"]
+    assert {"pairs", "solve", "uncertainty", "result"} <= set(done) and "report" not in done
+    run = run_calibration(cfg, out)
+    assert run.stages["report"] == "computed"
+    assert all(run.stages[s] == "reused" for s in ("pairs", "solve", "uncertainty", "result"))
+
+
+def test_eye_to_hand_pose_pairs(tmp_path):
+    cfg_path, ds = _pose_set(tmp_path, setup="eye-to-hand", seed=5)
+    run = run_calibration(load_config(cfg_path), tmp_path / "out", report=False)
+    res = load_result(run.result_path)
+    assert res.name == "T_base_cam"
+    assert se3.rotation_error_deg(ds.truth.X, res.X) < 0.05
+    assert se3.translation_error_mm(ds.truth.X, res.X) < 1.5
+    assert res.raw["residuals"]["board_constancy"]["name"] == "T_tcp_board"
+    assert run.report_path is None
+
+
+def test_batch_summary_and_exit_code(tmp_path):
+    from cli.main import main
+
+    cfg_path, _ = _pose_set(tmp_path, seed=6)
+    batch = tmp_path / "batch"
+    batch.mkdir()
+    good = yaml.safe_load(cfg_path.read_text())
+    for k in ("robot_poses", "camera_poses"):
+        good[k]["path"] = str(cfg_path.parent / good[k]["path"])
+    good["ground_truth"] = str(cfg_path.parent / "ground_truth.yaml")
+    good["bootstrap"] = {"count": 20, "seed": 0}
+    (batch / "a_good.yaml").write_text(yaml.safe_dump({**good, "name": "good"}))
+    # The wrong setup for the data and thresholds nothing can meet: must fail its verdict.
+    (batch / "b_broken.yaml").write_text(yaml.safe_dump({**good, "name": "broken", "setup": "eye-to-hand",
+                                                         "thresholds": {"good_rotation_deg": 1e-9,
+                                                                        "usable_rotation_deg": 1e-9}}))
+    (batch / "board.yaml").write_text("type: chessboard\nsquares_x: 5\nsquares_y: 4\n")  # not a config
+    assert [p.name for p in find_configs(batch)] == ["a_good.yaml", "b_broken.yaml"]
+    out = tmp_path / "bout"
+    code = main(["calibrate", str(batch), "-o", str(out)])
+    assert code == 3
+    summary = json.loads((out / "summary.json").read_text())
+    rows = {r["name"]: r for r in summary["calibrations"]}
+    assert rows["good"]["status"] in ("good", "usable") and summary["passed"] is False
+    assert rows["broken"]["status"] in ("unreliable", "failed")
+    assert (out / "summary.csv").read_text().startswith("name,")
+    assert main(["calibrate", str(batch / "a_good.yaml"), "-o", str(tmp_path / "single")]) == 0
+
+
+def test_images_dir_form_and_refinement(tmp_path, capsys):
+    """`handeye calibrate IMAGES_DIR --board --robot-poses`: the committed example's photos."""
+    from cli.main import main
+
+    code = main(["calibrate", str(EXAMPLE / "images"), "--board", str(EXAMPLE / "board.yaml"),
+                 "--robot-poses", str(EXAMPLE / "robot.csv"), "--camera", str(EXAMPLE / "camera.yaml"),
+                 "--method", "kronecker", "--bootstrap", "30", "-o", str(tmp_path / "o"), "--no-report"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "T_tcp_cam" in printed and "verdict" in printed
+    res = load_result(tmp_path / "o" / "handeye.yaml")
+    X_true = np.asarray(yaml.safe_load((EXAMPLE / "ground_truth.yaml").read_text())["matrix"])
+    assert se3.rotation_error_deg(X_true, res.X) < 0.05 and se3.translation_error_mm(X_true, res.X) < 0.5
+    ref = res.raw["refinement"]
+    X_ref = np.asarray(ref["matrix"])
+    assert ref["rms_after_px"] <= ref["rms_before_px"]
+    assert se3.rotation_error_deg(X_true, X_ref) < 0.05 and se3.translation_error_mm(X_true, X_ref) < 0.5
+    assert res.raw["residuals"]["reprojection_px"]["rms"] < 0.5
+    assert res.uncertainty["method"].startswith("bootstrap")
+    # With the intrinsics given, the bootstrap has nothing common to draw.
+    assert res.uncertainty["also_drawn"] is None
+
+
+def test_images_dir_needs_board(tmp_path):
+    from cli.main import main
+
+    assert main(["calibrate", str(EXAMPLE / "images"), "-o", str(tmp_path)]) == 2
+
+
+def test_chain_reprojection_and_refinement_core():
+    """Noise-free chain: zero reprojection; a perturbed X is pulled back by the refinement."""
+    from pipeline.intrinsics import CameraModel
+
+    cam = CameraModel(np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]), np.zeros(5), 640, 480)
+    rng = np.random.default_rng(0)
+    X = se3.T_from_rotvec([0.05, 0.0, 0.1], [0.1, -0.1, 0.2])
+    W = se3.T_from_rotvec([0.5, 0.0, 0.0], [np.pi, 0, 0])
+    obj = np.array([[x, y, 0.0] for x in np.linspace(0, 0.2, 6) for y in np.linspace(0, 0.15, 5)])
+    T_bt, corners = [], []
+    for _ in range(8):
+        T_board_cam = se3.T_from_rotvec(list(rng.uniform(0.0, 0.15, 2)) + [-0.5], rng.normal(0, 0.25, 3))
+        T_bt.append(W @ T_board_cam @ se3.inv(X))
+        T_cb = se3.inv(T_board_cam)
+        corners.append(cam.project(obj @ T_cb[:3, :3].T + T_cb[:3, 3]))
+    T_bt = np.asarray(T_bt)
+    px = chain_reprojection(cam, [obj] * 8, corners, T_bt, X, W, "eye-in-hand")
+    assert np.all(px < 1e-6)
+    X0 = X @ se3.T_from_rotvec([0.002, 0, 0], [0, 0.003, 0])
+    r = refine_reprojection(cam, [obj] * 8, corners, T_bt, X0, W, "eye-in-hand")
+    assert r["rms_before_px"] > 1.0 and r["rms_after_px"] < 1e-3
+    assert se3.rotation_error_deg(X, r["X"]) < 1e-4 and se3.translation_error_mm(X, r["X"]) < 1e-3
+
+
+def test_stage_log_survives_garbage(tmp_path):
+    (tmp_path / "stages.json").write_text("{not json")
+    log = StageLog(tmp_path)
+    assert not log.valid("detect", "k")
+    (tmp_path / "p.txt").write_text("x")
+    log.done("detect", "k", ["p.txt"], 0.1)
+    assert StageLog(tmp_path).valid("detect", "k")
+    assert not StageLog(tmp_path).valid("detect", "other")
+
+
+# ------------------------------------------------------------------------------- real data sets
+
+def _need(name):
+    p = DATASETS / name
+    if not p.is_dir():
+        pytest.skip(f"{p} not present (real data sets live beside the checkout)")
+    return p
+
+
+def test_moveit_pose_pairs_match_reference(tmp_path):
+    _need("moveit-calibration")
+    run = run_calibration(load_config(ROOT / "examples" / "real" / "moveit-calibration.yaml"),
+                          tmp_path / "o", report=False)
+    gt = run.ground_truth_error
+    assert gt["kind"] == "published reference"
+    assert gt["rotation_deg"] < 0.5 and gt["translation_mm"] < 2.0
+    assert run.result["samples"]["count_used"] == 50
+
+
+@pytest.mark.slow
+def test_tabb_rotation_close_and_translation_honest(tmp_path):
+    _need("tabb-usda-ds1")
+    cfg = load_config(ROOT / "examples" / "real" / "tabb-usda-ds1.yaml")
+    from dataclasses import replace
+
+    run = run_calibration(replace(cfg, bootstrap_count=40, refine=False), tmp_path / "o", report=False)
+    gt = run.ground_truth_error
+    assert gt["rotation_deg"] < 1.5
+    u = run.result["uncertainty"]
+    # Weakly observed translation: no sub-millimetre claim, and the verdict says it is not good.
+    assert u["translation_mm"] > 5.0
+    assert run.verdict["level"] != "good"
+    assert run.result["samples"]["count_used"] >= 80
+
+
+def _session(tmp_path):
+    """A capture-session folder built from the committed example: the robot dwells 1 s at each
+    example pose (125 Hz log on the host clock), photos are stamped mid-dwell, and one extra photo
+    is stamped while the robot moves."""
+    from pipeline.poses_io import read_poses
+
+    sess = tmp_path / "session"
+    (sess / "images").mkdir(parents=True)
+    robot = read_poses(EXAMPLE / "robot.csv")
+    names = robot.names
+    rate, dwell, move = 125.0, 1.0, 1.0
+    rows, img_rows = [], []
+    t = 0.0
+    T = robot.T
+    t0_host = 1000.0
+    for k in range(len(T)):
+        for _ in range(int(dwell * rate)):
+            rows.append((t, T[k]))
+            t += 1 / rate
+        img_rows.append((f"{Path(names[k]).stem}.jpg", t0_host + t - dwell / 2))
+        if k + 1 < len(T):
+            steps = int(move * rate)
+            xi = se3.se3_log(se3.inv(T[k]) @ T[k + 1])
+            for s in range(steps):
+                rows.append((t, T[k] @ se3.se3_exp((s + 1) / (steps + 1) * xi)))
+                t += 1 / rate
+            if k == 4:
+                img_rows.append(("zz_moving.jpg", t0_host + t - move / 2))
+    lines = ["timestamp,host_time," + ",".join(f"actual_TCP_pose_{i}" for i in range(6))]
+    for ts, Tk in rows:
+        p = se3.ur_pose_from_T(Tk)
+        lines.append(f"{ts:.6f},{t0_host + ts:.6f}," + ",".join(f"{v:.9f}" for v in p))
+    (sess / "robot.csv").write_text("\n".join(lines) + "\n")
+    (sess / "images.csv").write_text("image,host_time\n" + "".join(f"{n},{h:.6f}\n" for n, h in img_rows))
+    for p in (EXAMPLE / "images").glob("*.jpg"):
+        shutil.copy(p, sess / "images" / p.name)
+    import cv2
+
+    # Not a byte copy (that would be dropped as identical): re-encoded, so only its time betrays it.
+    img = cv2.imread(str(EXAMPLE / "images" / "img_005.jpg"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(sess / "images" / "zz_moving.jpg"), img, [int(cv2.IMWRITE_JPEG_QUALITY), 90])
+    shutil.copy(EXAMPLE / "board.yaml", sess / "board.yaml")
+    shutil.copy(EXAMPLE / "camera.yaml", sess / "camera.yaml")
+    (sess / "config.yaml").write_text(yaml.safe_dump({
+        "setup": "eye-in-hand", "images": "images/", "board": "board.yaml", "camera": "camera.yaml",
+        "robot_poses": {"path": "robot.csv", "time_column": "host_time"},
+        "image_times": "images.csv", "pair_by": "time", "method": "kronecker",
+        "ground_truth": str(EXAMPLE / "ground_truth.yaml"), "bootstrap": {"count": 30, "seed": 0}}))
+    return sess
+
+
+def test_session_folder_pairs_by_time(tmp_path):
+    from cli.main import main
+
+    sess = _session(tmp_path)
+    out = tmp_path / "o"
+    assert main(["calibrate", str(sess), "-o", str(out), "--no-report"]) == 0
+    res = load_result(out / "handeye.yaml")
+    assert res.time_offset_s == 0.0
+    assert res.raw["pairing"]["by"] == "time"
+    dropped = {d["image"]: d["reason"] for d in res.samples["dropped"]}
+    assert list(dropped) == ["zz_moving.jpg"]
+    assert dropped["zz_moving.jpg"].startswith("moving-fast")
+    assert res.samples["count_used"] == 16
+    X_true = np.asarray(yaml.safe_load((EXAMPLE / "ground_truth.yaml").read_text())["matrix"])
+    assert se3.rotation_error_deg(X_true, res.X) < 0.05 and se3.translation_error_mm(X_true, res.X) < 0.5

@@ -1,0 +1,254 @@
+"""Convention check: seeded synthetic hand-eye data written under wrong or unstated conventions; the
+check must find the one under which the data are consistent, refuse ties, and warn when an explicit
+option is contradicted."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline import se3
+from pipeline.convention_check import camera_direction_prior, check_conventions, check_series
+from pipeline.errors import InputError
+from pipeline.pairing import pair
+from pipeline.poses_io import read_poses
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+
+
+def scene(n=20, seed=0, setup="eye-in-hand", noise_deg=0.05, noise_m=0.0003):
+    """Ground truth: X, T_base_tcp (n), T_cam_board (n) with the board 0.3-0.6 m in front of the
+    camera and tilted up to ~35 deg."""
+    rng = np.random.default_rng(seed)
+    X = se3.make_T(Rotation.from_rotvec(rng.normal(size=3) * 0.6).as_matrix(),
+                   rng.uniform(-0.1, 0.1, 3))
+    W = se3.make_T(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), [0.6, 0.1, -0.1])
+    C = np.empty((n, 4, 4))
+    for i in range(n):
+        R = Rotation.from_rotvec(rng.normal(size=3) * 0.35).as_matrix()
+        t = [rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.3, 0.6)]
+        C[i] = se3.make_T(R, t)
+    # eye-in-hand: W = P X C -> P = W inv(C) inv(X); eye-to-hand P = inv(T_base_tcp)
+    P = W @ se3.inv(C) @ se3.inv(X)
+    T_base_tcp = P if setup == "eye-in-hand" else se3.inv(P)
+    Cn = C @ se3.make_T(Rotation.from_rotvec(rng.normal(size=(n, 3)) * np.radians(noise_deg))
+                        .as_matrix(), rng.normal(size=(n, 3)) * noise_m)
+    return X, T_base_tcp, Cn
+
+
+def write_csv(path, T, units="m", rotation="rotvec", names=True):
+    f = 1000.0 if units == "mm" else 1.0
+    if rotation == "rotvec":
+        head, rot = "rx,ry,rz", se3.rotvec_from_T(T)
+    elif rotation.startswith("euler"):
+        order = rotation.split("-")[1]
+        head = "roll,pitch,yaw"
+        rot = Rotation.from_matrix(T[:, :3, :3]).as_euler(order, degrees=True)
+    elif rotation == "quat-wxyz7":
+        lines = [" ".join(f"{v:.12g}" for v in [*(f * T[i, :3, 3]), *se3.quat_wxyz_from_T(T[i])])
+                 for i in range(len(T))]
+        Path(path).write_text("\n".join(lines))
+        return path
+    lines = [("image," if names else "") + "x,y,z," + head]
+    for i in range(len(T)):
+        lines.append((f"img{i:02d}," if names else "") + ",".join(
+            f"{v:.12g}" for v in [*(f * T[i, :3, 3]), *rot[i]]))
+    Path(path).write_text("\n".join(lines))
+    return path
+
+
+def run(tmp_path, T_r, T_c, setup=None, robot_kw=None, camera_kw=None, explicit=None, **wr):
+    rp = write_csv(tmp_path / "robot.csv", T_r, **wr.get("robot", {}))
+    cp = write_csv(tmp_path / "camera.csv", T_c, **wr.get("camera", {}))
+    r = read_poses(rp, "robot", **(robot_kw or {}))
+    c = read_poses(cp, "camera", **(camera_kw or {}))
+    return check_series(r, c, pair(r, c), setup=setup, explicit={**(robot_kw or {}),
+                                                                 **(explicit or {})})
+
+
+def assert_X(rep, X, setup, tol_deg=0.3, tol_mm=3.0):
+    from pipeline.solve import solve_axxb
+    P = rep.T_base_tcp if setup == "eye-in-hand" else se3.inv(rep.T_base_tcp)
+    i, j = np.triu_indices(len(P), 1)
+    A, B = se3.inv(P[i]) @ P[j], rep.T_cam_board[i] @ se3.inv(rep.T_cam_board[j])
+    Xe = solve_axxb(A, B, method="kronecker-2step").X
+    assert se3.rotation_error_deg(X, Xe) < tol_deg
+    assert se3.translation_error_mm(X, Xe) < tol_mm
+
+
+def test_plain_files_are_confirmed(tmp_path):
+    X, T, C = scene()
+    rep = run(tmp_path, T, C, setup="eye-in-hand")
+    assert (rep.setup, rep.robot_inverted, rep.camera_inverted) == ("eye-in-hand", False, False)
+    assert rep.robot_units == rep.camera_units == "m" and rep.robot_rotation == "rotvec"
+    assert rep.margin_rotation > 10 and not rep.warnings
+    assert_X(rep, X, "eye-in-hand")
+
+
+def test_inverted_robot_mm_found(tmp_path):
+    X, T, C = scene(seed=1)
+    rep = run(tmp_path, se3.inv(T), C, setup="eye-in-hand", robot={"units": "mm"})
+    assert rep.robot_inverted and rep.robot_units == "mm" and rep.camera_units == "m"
+    assert any("T_tcp_base" in n for n in rep.notes)
+    assert_X(rep, X, "eye-in-hand")
+
+
+def test_setup_inferred_from_data(tmp_path):
+    X, T, C = scene(seed=2, setup="eye-to-hand")
+    rep = run(tmp_path, T, C)
+    assert rep.setup == "eye-to-hand" and not rep.robot_inverted
+    assert rep.setup_source.startswith("data")
+    assert_X(rep, X, "eye-to-hand")
+
+
+def test_rotation_form_found_for_unstated_euler_order(tmp_path):
+    X, T, C = scene(seed=3)
+    # intrinsic XYZ in degrees: not the reader's default (extrinsic xyz)
+    rep = run(tmp_path, T, C, setup="eye-in-hand", robot={"rotation": "euler-XYZ-deg"})
+    assert rep.robot_rotation == "euler-XYZ-deg"
+    assert any("euler-XYZ-deg" in n for n in rep.notes)
+    assert_X(rep, X, "eye-in-hand")
+
+
+def test_quaternion_order_found_for_headerless_rows(tmp_path):
+    X, T, C = scene(seed=4)
+    rep = run(tmp_path, T, C, setup="eye-in-hand", robot={"rotation": "quat-wxyz7"})
+    assert rep.robot_rotation == "quat-wxyz"
+    assert_X(rep, X, "eye-in-hand")
+
+
+def test_inverted_camera_file_found_by_cheirality(tmp_path):
+    X, T, C = scene(seed=5)
+    assert camera_direction_prior(C) == (False, camera_direction_prior(C)[1])
+    rep = run(tmp_path, T, se3.inv(C), setup="eye-in-hand")
+    assert rep.camera_inverted and not rep.robot_inverted
+    assert_X(rep, X, "eye-in-hand")
+
+
+def test_units_ratio_overrides_a_weak_magnitude_guess():
+    X, T, C = scene(seed=6)
+    T_mm_read_as_m = T.copy()
+    T_mm_read_as_m[:, :3, 3] *= 1000.0       # a mm file the magnitudes wrongly called metres
+    rep = check_conventions({"rotvec": T_mm_read_as_m}, {"rotvec": C}, setup="eye-in-hand",
+                            robot_units_read="m", robot_units=["m", "mm"], camera_units=["m"],
+                            units_prior={"robot": "m"})
+    assert rep.robot_units == "mm" and rep.camera_units == "m"
+    assert any("robot units read as mm" in n for n in rep.notes)
+    assert np.allclose(rep.T_base_tcp, T)
+
+
+def test_explicit_option_contradicted_warns_with_figures(tmp_path):
+    X, T, C = scene(seed=7)
+    rep = run(tmp_path, T, C, setup="eye-in-hand", robot_kw={"inverted": True})
+    assert rep.robot_inverted            # the option is obeyed ...
+    assert rep.warnings and "contradicted" in rep.warnings[0] and "deg" in rep.warnings[0]
+
+
+def test_explicit_units_contradicted_warns(tmp_path):
+    X, T, C = scene(seed=8)
+    rep = run(tmp_path, T, C, setup="eye-in-hand", robot_kw={"units": "mm"})
+    assert rep.robot_units == "mm" and any("units" in w for w in rep.warnings)
+
+
+def test_two_equal_fits_are_refused():
+    X, T, C = scene(seed=9)
+    with pytest.raises(InputError, match="ambiguous"):
+        check_conventions({"euler-xyz-deg": T, "euler-XYZ-deg": T.copy()}, {"rotvec": C},
+                          setup="eye-in-hand", robot_units=["m"], camera_units=["m"])
+
+
+def test_equal_unit_ratios_keep_the_read_units():
+    X, T, C = scene(seed=10)
+    # Both files' units free and no prior: (m, m) and (mm, mm) score the same (the check is
+    # scale-free), so the units as read are kept.
+    rep = check_conventions({"rotvec": T}, {"rotvec": C}, setup="eye-in-hand",
+                            robot_units=["m", "mm"], camera_units=["m", "mm"])
+    assert (rep.robot_units, rep.camera_units) == ("m", "m")
+
+
+def test_with_a_stand_in_solver():
+    """The pure core accepts any solver(A, B, method) -> X (used before pipeline.solve existed)."""
+    X, T, C = scene(seed=11, noise_deg=0.0, noise_m=0.0)
+    seen = []
+
+    def oracle(A, B, method):
+        seen.append(len(A))
+        return X
+
+    rep = check_conventions({"matrix": T}, {"matrix": C}, setup="eye-in-hand", solver=oracle)
+    assert seen and not rep.robot_inverted
+    best = [r for r in rep.candidates if r["class"] == "chosen"]
+    assert min(r["cost"] for r in best) < 1e-6
+
+
+# ---------------------------------------------------------------------------------- datasets
+
+def _need(p: Path):
+    if not p.exists():
+        pytest.skip(f"dataset not present: {p}")
+    return p
+
+
+def test_moveit_eye_to_hand_conventions():
+    p = _need(DATA / "moveit-calibration" / "pose_samples.json")
+    r, c = read_poses(p, "robot"), read_poses(p, "camera")
+    rep = check_series(r, c, pair(r, c))
+    assert rep.setup == "eye-to-hand" and not rep.robot_inverted and not rep.camera_inverted
+    assert rep.margin_rotation > 50
+
+
+def test_doosan_conventions_mm_robot_m_board():
+    folder = _need(DATA / "doosan-charuco" / "data" / "poses")
+    r, c = read_poses(folder, "robot"), read_poses(folder, "camera")
+    rep = check_series(r, c, pair(r, c), setup="eye-in-hand")
+    assert (rep.robot_units, rep.camera_units) == ("mm", "m")
+    assert not rep.robot_inverted and not rep.camera_inverted
+    assert rep.margin_units > 100
+
+
+def test_tabb_robot_file_found_inverted_and_mm():
+    """Only the robot file ships; the check needs camera poses, which the tabb test of
+    tests/test_solve_cli.py computes from the images.  Here: the robot file alone against camera
+    poses synthesised from Tabb's published X and Z (world<-base, camera<-gripper)."""
+    p = _need(DATA / "tabb-usda-ds1" / "datasets" / "1" / "robot_cali.txt")
+    r = read_poses(p, "robot")                         # read as if it held T_base_tcp
+    T_tcp_base = r.T                                   # it really holds gripper<-base
+    Xw = np.array([[0.00471733, 0.00619057, 0.99997, -382.141e-3],
+                   [-0.038563, 0.999238, -0.00600412, 44.7342e-3],
+                   [-0.999245, -0.0385335, 0.00495246, -2201.57e-3], [0, 0, 0, 1]])
+    Z = np.array([[0.997365, -0.0725279, 0.00171889, 8.98549e-3],
+                  [0.072544, 0.997283, -0.0128158, 29.718e-3],
+                  [-0.000784715, 0.0129068, 0.999916, -2.96242e-3], [0, 0, 0, 1]])
+    Xw, Z = se3.check_transform(Xw), se3.check_transform(Z)
+    # T_cam_board = Z @ T_tcp_base @ inv(world<-base) ... the board is the world: board<-base = Xw
+    C = Z @ T_tcp_base @ se3.inv(Xw)
+    rep = check_conventions({"matrix": T_tcp_base}, {"matrix": C}, setup="eye-in-hand",
+                            robot_units_read="mm", camera_units_read="m",
+                            robot_units=["m", "mm"], camera_units=["m", "mm"],
+                            units_prior={"robot": "mm", "camera": "m"})
+    # read_poses gave inv(file) as "T_base_tcp" is what we passed as the file direction, so the
+    # data must ask for the inverse of that: the file itself
+    assert rep.robot_inverted and rep.robot_units == "mm"
+    assert r.form["units"] == "mm"
+
+
+def test_explicit_rotation_form_contradicted_warns(tmp_path):
+    X, T, C = scene(seed=12)
+    rep = run(tmp_path, T, C, setup="eye-in-hand", robot_kw={"rotation": "euler-xyz-rad"})
+    assert rep.robot_rotation == "euler-xyz-rad"          # obeyed ...
+    assert rep.warnings and "rotvec" in rep.warnings[0]   # ... and the better form is named
+
+
+def test_degenerate_motion_is_a_solve_error_not_a_convention_guess():
+    from pipeline.errors import SolveError
+    X, T, C = scene(seed=13)
+    # every robot rotation about one axis: no interpretation can be solved -> exit 3 with figures
+    ang = np.linspace(0, 1.5, len(T))
+    Rz = Rotation.from_rotvec(np.outer(ang, [0, 0, 1])).as_matrix()
+    P = se3.make_T(Rz, T[:, :3, 3])
+    Cz = se3.make_T(np.swapaxes(Rz, 1, 2), C[:, :3, 3])
+    with pytest.raises(SolveError):
+        check_conventions({"matrix": P}, {"matrix": Cz}, setup="eye-in-hand")

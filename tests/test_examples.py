@@ -1,0 +1,98 @@
+"""The committed examples, end to end through the CLI, against their ground truth."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from cli.main import main
+from pipeline import se3
+from pipeline.calibrate import is_config_file
+from pipeline.result import load_result
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+
+
+def _truth(name):
+    return np.asarray(yaml.safe_load((EXAMPLES / name / "ground_truth.yaml").read_text())["matrix"])
+
+
+@pytest.mark.parametrize("name", ["eye_in_hand", "eye_to_hand"])
+def test_example_end_to_end_within_tolerance(name, tmp_path, monkeypatch):
+    # Relative config path, as the README runs it from the checkout.
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "out"
+    assert main(["calibrate", f"examples/{name}/config.yaml", "-o", str(out)]) == 0
+    res = load_result(out / "handeye.yaml")
+    X_true = _truth(name)
+    rot = float(se3.rotation_error_deg(X_true, res.X))
+    trans = float(se3.translation_error_mm(X_true, res.X))
+    assert rot < 0.1 and trans < 1.0, (rot, trans)
+    # The stated uncertainty covers the truth, and is not absurdly wide either.
+    u = res.uncertainty
+    assert rot <= u["rotation_deg"] < 0.5 and trans <= u["translation_mm"] < 10.0, u
+    assert u["count"] + u["failed"] == 200 and u["seed"] == 0
+    assert res.verdict["level"] in ("good", "usable")
+    assert res.raw["ground_truth"]["covered_by_uncertainty"] is True
+    assert res.samples["count_used"] >= 14
+    assert res.intrinsics["source"] == "estimated from the detections"
+    report = (out / "report.html").read_text()
+    assert report.count("data:image/jpeg;base64,") >= 14 and "data:image/png;base64," in report
+
+    # A rerun repeats nothing.
+    assert main(["calibrate", f"examples/{name}/config.yaml", "-o", str(out)]) == 0
+    last = json.loads((out / "stages.json").read_text())["last_run"]
+    assert last and set(last.values()) == {"reused"}, last
+    assert np.array_equal(load_result(out / "handeye.yaml").X, res.X)
+
+
+def test_examples_are_small_and_complete():
+    total = 0
+    for name in ("eye_in_hand", "eye_to_hand"):
+        d = EXAMPLES / name
+        for f in ("config.yaml", "board.yaml", "robot.csv", "ground_truth.yaml", "camera.yaml"):
+            assert (d / f).is_file(), f"{d / f} missing"
+        imgs = sorted((d / "images").glob("*.jpg"))
+        assert 15 <= len(imgs) <= 20
+        total += sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
+        assert is_config_file(d / "config.yaml")
+    assert total < 5e6
+
+
+def test_make_examples_is_deterministic(tmp_path):
+    """Regenerating an example gives the committed bytes (images included)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_examples", EXAMPLES / "make_examples.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.EXAMPLES["eye_to_hand"]
+    out = mod.make("eye_to_hand", s["setup"], s["seed"], s["n"], root=tmp_path)
+
+    def digest(folder):
+        return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(folder.rglob("*")) if p.is_file()}
+
+    assert digest(out) == digest(EXAMPLES / "eye_to_hand")
+
+
+def test_real_configs_parse():
+    real = EXAMPLES / "real"
+    names = sorted(p.name for p in real.glob("*.yaml") if is_config_file(p))
+    assert names == ["doosan-charuco.yaml", "moveit-calibration.yaml", "tabb-usda-ds1.yaml"]
+    moveit = yaml.safe_load((real / "moveit-calibration.yaml").read_text())
+    assert "images" not in moveit and "camera_poses" in moveit       # pose pairs only
+    datasets = ROOT.parent / "shared" / "datasets"
+    if not datasets.is_dir():
+        pytest.skip(f"{datasets} not present: the real configs' paths are not checked")
+    from pipeline.calibrate import load_config
+
+    for n in names:
+        cfg = load_config(real / n)            # raises when a path does not resolve
+        assert cfg.robot_poses["path"].exists()

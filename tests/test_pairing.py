@@ -1,0 +1,137 @@
+"""Pairing by index, name and time against seeded ground truth; interpolation never extrapolates and
+refuses gaps; image times from a sidecar CSV or file names."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline import se3
+from pipeline.errors import InputError, SyncError
+from pipeline.pairing import (default_pair_by, image_times_from_names, interpolate_poses, pair,
+                              pair_by_index, pair_by_name, pair_by_time, read_image_times)
+from pipeline.poses_io import PoseSeries
+
+
+def screw_motion(t):
+    """Constant angular velocity about a fixed axis and constant linear velocity: slerp + linear
+    interpolation reproduce it exactly between any two samples."""
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    R0 = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+    w = 0.7  # rad/s
+    R = R0 @ se3.so3_exp(np.outer(t, axis) * w)
+    p = np.array([0.4, 0.1, 0.3]) + np.outer(t, [0.05, -0.02, 0.01])
+    return se3.make_T(R, p)
+
+
+def series(T, t=None, names=None, kind="robot"):
+    return PoseSeries(T, t, names, "mem", {}, kind)
+
+
+def test_interpolation_is_exact_on_a_screw_motion():
+    t = np.arange(0, 2.0, 0.008)                 # 125 Hz
+    rob = series(screw_motion(t), t)
+    tq = np.random.default_rng(0).uniform(0.01, 1.98, 50)
+    it = interpolate_poses(rob, tq)
+    assert it.keep.all() and not it.reasons
+    truth = screw_motion(tq)
+    assert np.max(se3.rotation_error_deg(truth, it.T)) < 1e-9
+    assert np.max(se3.translation_error_mm(truth, it.T)) < 1e-9
+    # exact hits return the sample itself
+    it2 = interpolate_poses(rob, t[[0, 10, -1]])
+    assert it2.keep.all() and np.allclose(it2.T, rob.T[[0, 10, -1]])
+
+
+def test_no_extrapolation_and_gaps_refused():
+    t = np.r_[np.arange(0, 1.0, 0.01), np.arange(1.5, 2.0, 0.01)]   # a 0.51 s hole
+    rob = series(screw_motion(t), t)
+    it = interpolate_poses(rob, [-0.001, 0.5, 1.2, 1.985, 2.5], max_gap_s=0.05)
+    assert it.keep.tolist() == [False, True, False, True, False]
+    assert "before the robot log" in it.reasons[0] and "no extrapolation" in it.reasons[0]
+    assert "apart" in it.reasons[2] and "after the robot log" in it.reasons[4]
+    # refused rows hold the nearest sample, never an interpolation across the gap
+    assert np.allclose(it.T[0], rob.T[0]) and np.allclose(it.T[4], rob.T[-1])
+    # default max gap: 3x the median interval also refuses the hole
+    assert not interpolate_poses(rob, [1.2]).keep[0]
+    with pytest.raises(SyncError):
+        interpolate_poses(series(rob.T[:1], t[:1]), [0.0])
+
+
+def test_pair_by_time_with_offset():
+    t = np.arange(0, 3.0, 0.002)                 # 500 Hz robot
+    rob = series(screw_motion(t), t)
+    offset = 0.137
+    t_cam = np.arange(0.05, 2.9, 1 / 30)         # camera clock
+    cam = series(np.tile(np.eye(4), (len(t_cam), 1, 1)), t_cam,
+                 [f"f{i:04d}" for i in range(len(t_cam))], "camera")
+    p = pair_by_time(rob, cam, offset_s=offset)
+    truth = screw_motion(t_cam + offset)
+    ok = t_cam + offset <= t[-1]
+    assert p.keep.tolist() == ok.tolist()
+    assert np.max(se3.rotation_error_deg(truth[ok], p.T_base_tcp)) < 1e-9
+    assert p.robot_index is None and np.allclose(p.t_query_s, t_cam[ok] + offset)
+    assert all("after the robot log" in r for r in p.reasons.values())
+    assert set(p.reasons) == {cam.names[i] for i in np.flatnonzero(~ok)}
+    # another reading of the same robot samples (e.g. inverted) re-interpolates at the same times
+    again = p.robot_poses(se3.inv(rob.T), rob.t_s)
+    assert np.max(se3.rotation_error_deg(se3.inv(truth[ok]), again)) < 1e-9
+
+
+def test_pair_by_name_stems_and_trailing_numbers():
+    rng = np.random.default_rng(1)
+    T = se3.make_T(Rotation.random(6, random_state=1).as_matrix(), rng.normal(size=(6, 3)))
+    rob = series(T, names=[f"img_{i}" for i in range(6)])
+    order = [3, 0, 5, 1]
+    cam = series(T[order] * 1.0, names=[f"IMG_{i}.png" for i in order] + [], kind="camera")
+    p = pair_by_name(rob, cam)
+    assert p.robot_index.tolist() == order and np.allclose(p.T_base_tcp, T[order])
+    assert "2 robot poses have no camera sample" in p.notes[0]
+    # doosan: pose_003.txt vs boardpose_003.npz -> by trailing number
+    rob2 = series(T, names=[f"pose_{i:03d}" for i in range(6)])
+    cam2 = series(T[[4, 2]], names=["boardpose_004", "boardpose_002"], kind="camera")
+    p2 = pair_by_name(rob2, cam2)
+    assert p2.robot_index.tolist() == [4, 2] and "trailing number" in p2.source
+    # a camera sample without a robot pose is dropped with its reason
+    cam3 = series(T[[1, 2]], names=["img_1", "img_9"], kind="camera")
+    p3 = pair_by_name(rob, cam3)
+    assert p3.keep.tolist() == [True, False] and "no robot pose" in p3.reasons["img_9"]
+    with pytest.raises(InputError, match="unique"):
+        pair_by_name(series(T[:2], names=["a", "A"]), cam3)
+    with pytest.raises(InputError, match="names"):
+        pair_by_name(series(T), cam3)
+
+
+def test_pair_by_index_and_default_rule():
+    T = np.tile(np.eye(4), (4, 1, 1))
+    t = np.arange(4.0)
+    assert default_pair_by(series(T, names=list("abcd")), series(T, names=list("abcd")))[0] == "name"
+    assert default_pair_by(series(T, t), series(T, t, kind="camera"))[0] == "time"
+    assert default_pair_by(series(T, t), series(T, kind="camera"), camera_times=t)[0] == "time"
+    assert default_pair_by(series(T, t), series(T, kind="camera"))[0] == "index"
+    p = pair(series(T), series(T, kind="camera"))
+    assert p.by == "index" and "pair-by index" in p.notes[-1]
+    with pytest.raises(InputError, match="as many"):
+        pair_by_index(series(T), series(T[:3], kind="camera"))
+    with pytest.raises(InputError, match="pair-by"):
+        pair(series(T), series(T, kind="camera"), pair_by="closest")
+
+
+def test_image_times_sidecar_and_names(tmp_path):
+    p = tmp_path / "images.csv"
+    p.write_text("image,host_time\nimg_0002.png,10.5\nimg_0001.png,10.25\n")
+    t, src = read_image_times(p, ["img_0001", "img_0002.png"])
+    assert t.tolist() == [10.25, 10.5] and "images.csv" in src
+    with pytest.raises(InputError, match="img_0003"):
+        read_image_times(p, ["img_0003"])
+    p.write_text("image,host_time\nimg_0001.png,abc\n")
+    with pytest.raises(InputError, match="line 2"):
+        read_image_times(p)
+    t, src = image_times_from_names(["frame_1700000000.125.png", "frame_1700000000.250.png"])
+    assert np.allclose(t, [1700000000.125, 1700000000.25]) and "pattern" in src
+    t, _ = image_times_from_names(["cam_1700000000123456789.jpg"])      # epoch nanoseconds
+    assert t[0] == pytest.approx(1700000000.123456789)
+    t, _ = image_times_from_names(["a_t=12ms_x.png"], pattern=r"t=(?P<t>\d+)ms", unit="ms")
+    assert t[0] == pytest.approx(0.012)
+    with pytest.raises(InputError):
+        image_times_from_names(["nodigits.png"])

@@ -1,0 +1,149 @@
+"""report.html: self-contained, every section present, rebuilt from the result file alone."""
+
+from __future__ import annotations
+
+import base64
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import se3
+from pipeline.motions import solve_poses
+from pipeline.report import build_report, write_report
+from pipeline.result import write_result
+
+SECTIONS = ("summary", "solvers", "residuals", "uncertainty", "poses", "images", "intrinsics", "time",
+            "inputs")
+
+
+def _synthetic(seed=0, n=8, setup="eye-in-hand"):
+    rng = np.random.default_rng(seed)
+    X = se3.T_from_rotvec([0.02, -0.05, 0.1], [0.1, -0.2, 1.5])
+    W = se3.T_from_rotvec([0.6, 0.1, 0.0], [np.pi, 0, 0])
+    T_bt = []
+    for _ in range(n):
+        T_board_cam = se3.T_from_rotvec(list(rng.uniform(-0.1, 0.1, 2)) + [-0.5], rng.normal(0, 0.35, 3))
+        T_bt.append(W @ T_board_cam @ se3.inv(X))
+    T_bt = np.asarray(T_bt)
+    T_cb = se3.inv(X) @ se3.inv(T_bt) @ W
+    T_cb = T_cb @ se3.T_from_rotvec(rng.normal(0, 2e-4, (n, 3)), rng.normal(0, 5e-4, (n, 3)))
+    return T_bt, T_cb, X
+
+
+def _result(tmp_path, with_images_dir=False):
+    T_bt, T_cb, X_true = _synthetic()
+    sol = solve_poses(T_bt, T_cb, setup="eye-in-hand", method="kronecker", others=True)
+    rng = np.random.default_rng(1)
+    rows = []
+    for i in range(len(T_bt)):
+        corners = rng.uniform([50, 50], [590, 430], (30, 2))
+        rows.append({"image": f"img_{i:03d}.png", "used": True, "reason": None, "rms_px": 0.2,
+                     "chain_rms_px": 0.5 + 0.1 * i, "board_trans_mm": 0.3, "T_base_tcp": T_bt[i],
+                     "T_cam_board": T_cb[i], "t_s": None, "image_size": [640, 480],
+                     "corners_px": corners, "detected": True})
+    rows.append({"image": "img_blurred.png", "used": False, "reason": "blurred: sharpness 3.1 < 10",
+                 "image_size": [640, 480], "detected": False})
+    rd = {"images": rows, "images_dir": None if not with_images_dir else
+          {"absolute": str(tmp_path / "gone"), "relative_to_result": "gone"},
+          "residual_rot_deg": sol.residual_rot_deg, "residual_trans_mm": sol.residual_trans_mm,
+          "bootstrap_rotation_deg": np.abs(rng.normal(0, 0.01, 50)),
+          "bootstrap_translation_mm": np.abs(rng.normal(0, 0.5, 50))}
+    intr = {"K": [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]], "dist": [0.01, 0, 0, 0, 0], "fx": 600.0,
+            "fy": 600.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480, "model": "radtan5",
+            "rms_px": 0.21, "per_view_rms_px": {r["image"]: 0.2 for r in rows[:-1]}, "coverage": 0.6,
+            "rejected": {"img_blurred.png": "detection failed: blurred"}}
+    path = write_result(
+        tmp_path / "handeye.yaml", sol,
+        uncertainty={"rotation_deg": 0.03, "translation_mm": 0.8, "method": "bootstrap", "count": 50},
+        verdict={"level": "usable", "reasons": ["uncertainty 0.03 deg, 0.8 mm: 4 mm at 0.5 m"],
+                 "checks": [{"check": "uncertainty", "level": "usable", "text": "4 mm at 0.5 m"}]},
+        samples={"used": [r["image"] for r in rows[:-1]], "count_used": 8, "count_dropped": 1,
+                 "dropped": [{"image": "img_blurred.png", "reason": "blurred"}],
+                 "reasons": {"blurred": 1}},
+        intrinsics=intr, inputs={"robot_poses": {"path": "robot.csv", "sha256": "ab" * 32}},
+        ground_truth={"kind": "ground truth", "path": "gt.yaml", "matrix": X_true,
+                      "rotation_deg": float(se3.rotation_error_deg(X_true, sol.X)),
+                      "translation_mm": float(se3.translation_error_mm(X_true, sol.X))},
+        refinement={"what": "reprojection refinement", "matrix": sol.X, "rms_before_px": 0.6,
+                    "rms_after_px": 0.4, "rotation_deg_from_chosen": 0.0, "translation_mm_from_chosen": 0.0},
+        pairing={"by": "name", "source": "name: file stems"}, report_data=rd)
+    return path, sol
+
+
+def _data_images(text):
+    return re.findall(r'src="data:image/(png|jpeg);base64,([A-Za-z0-9+/=]+)"', text)
+
+
+def test_report_has_sections_and_embedded_images(tmp_path):
+    path, sol = _result(tmp_path)
+    out = write_report(path)
+    assert out == tmp_path / "report.html"
+    text = out.read_text()
+    for s in SECTIONS:
+        assert f"id='{s}'" in text, s
+    imgs = _data_images(text)
+    # plots (residuals, bars, bootstrap, 3D, coverage, per-view) + 9 thumbnails
+    assert len(imgs) >= 15
+    for kind, b64 in imgs:
+        raw = base64.b64decode(b64)
+        assert raw[:4] == b"\x89PNG" if kind == "png" else raw[:2] == b"\xff\xd8"
+    # Self-contained: nothing fetched from elsewhere.
+    assert not re.search(r'(src|href)="(http|//|file:)', text)
+    assert "USABLE" in text and "4 mm at 0.5 m" in text
+    assert "blurred: sharpness 3.1" in text
+    assert "kronecker" in text and "tsai" in text
+    assert sol.name in text and "p[" in text
+    assert "reprojection refinement" in text
+
+
+def test_report_rebuilt_by_cli_from_result_alone(tmp_path):
+    from cli.main import main
+
+    path, _ = _result(tmp_path, with_images_dir=True)
+    target = tmp_path / "elsewhere" / "r.html"
+    assert main(["report", str(path), "-o", str(target)]) == 0
+    text = target.read_text()
+    assert "not beside the result any more" in text
+    assert len(_data_images(text)) >= 15
+    # Deterministic apart from nothing time-dependent: same result, same report.
+    assert build_report(path) == text
+
+
+def test_report_on_bad_result_is_one_line_error(tmp_path, capsys):
+    from cli.main import main
+
+    bad = tmp_path / "x.yaml"
+    bad.write_text("schema: 1\n")
+    assert main(["report", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "x.yaml" in err
+
+
+def _browser():
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable",
+                 "chrome-headless-shell", "chromium-headless-shell"):
+        p = shutil.which(name)
+        if p:
+            return p
+    return None
+
+
+def test_report_renders_in_headless_browser(tmp_path):
+    exe = _browser()
+    if exe is None:
+        pytest.skip("no chromium/chrome on PATH: headless rendering not checked here")
+    path, _ = _result(tmp_path)
+    out = write_report(path)
+    dom = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom",
+                          out.as_uri()], capture_output=True, text=True, timeout=60)
+    assert dom.returncode == 0, dom.stderr[-500:]
+    assert "Solver consensus" in dom.stdout and dom.stdout.count("<img") >= 15
+    shot = tmp_path / "shot.png"
+    r = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu",
+                        f"--screenshot={shot}", "--window-size=1200,3000", out.as_uri()],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and shot.stat().st_size > 10_000
