@@ -20,7 +20,8 @@ def _say(msg: str) -> None:
 
 @app.command("calibrate")
 def calibrate_cmd(
-    inputs: List[Path] = typer.Argument(..., help="CONFIG.yaml, IMAGES_DIR, SESSION_DIR (with "
+    inputs: List[Path] = typer.Argument(..., metavar="CONFIG.yaml|IMAGES_DIR|SESSION_DIR|FOLDER...",
+                                        help="CONFIG.yaml, IMAGES_DIR, SESSION_DIR (with "
                                         "config.yaml), or a folder of configs / several configs "
                                         "(batch)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output folder (default "

@@ -50,8 +50,8 @@ def capture(
 
     summary = run_capture(robot, camera, out, trigger=trigger, interval_s=interval_s, still_s=still_s,
                           duration_s=duration_s, board=board, intrinsics=intrinsics, resume=resume,
-                          setup=setup, method=method, frequency=frequency, connect_timeout_s=connect_timeout_s,
-                          on_status=None if quiet else status,
+                          setup=setup, method=method, frequency=frequency,
+                          connect_timeout_s=connect_timeout_s, on_status=None if quiet else status,
                           status_every_s=0.5 if tty else 5.0)
     if not quiet and tty:
         sys.stderr.write("\n")
@@ -60,4 +60,7 @@ def capture(
                f"({summary.fraction_present * 100:.1f} % of controller ticks), {summary.frames} frames, "
                f"{summary.segments} segment(s), gaps: {gaps}, safety stops: {summary.safety_stops}; "
                f"ended by {summary.ended_by}")
+    if not (out / "board.yaml").is_file():
+        typer.echo("handeye: note: no --board given; add `board:` to the session's config.yaml "
+                   "before `handeye calibrate`", err=True)
     return 0

@@ -23,22 +23,26 @@ def detect_cmd(
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Detection cache folder."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the cache."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Summary only, no per-image table."),
+    inpaint_overlays: bool = typer.Option(False, "--inpaint-overlays",
+                                          help="Retry failed colour views with burned-in drawings removed."),
+    min_corners: Optional[int] = typer.Option(None, "--min-corners", help="Least corners for a usable view."),
 ) -> int:
     """Detect the board in every image: per-image status, a summary, and the detections file."""
     from rich.console import Console
     from rich.table import Table
 
     from pipeline.board import describe_board, load_board
-    from pipeline.detect import (FolderStats, detect_folder, draw_overlay, decode_image, require_usable,
-                                 summarize_reasons, write_detections)
+    from pipeline.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, decode_image,
+                                 require_usable, summarize_reasons, write_detections)
     from pipeline.errors import InputError
 
     if workers is not None and workers < 1:
         raise InputError("expected a positive number of worker processes", field="--workers")
     spec = load_board(board)
+    settings = DetectorSettings(min_corners=min_corners, inpaint_overlays=inpaint_overlays)
     stats = FolderStats()
     dets = detect_folder(images_dir, spec, workers=workers, cache_dir=False if no_cache else cache_dir,
-                         progress=True, stats=stats)
+                         progress=True, stats=stats, settings=settings)
     con = Console()
     if not quiet and dets:
         t = Table(title=f"{images_dir} — {describe_board(spec)}", show_lines=False)
@@ -58,7 +62,7 @@ def detect_cmd(
         con.print(f"skipped {len(stats.others)} non-image file(s): " + ", ".join(stats.others[:6])
                   + (" ..." if len(stats.others) > 6 else ""))
     if output is not None:
-        write_detections(output, dets, spec, source=str(images_dir))
+        write_detections(output, dets, spec, settings=settings, source=str(images_dir))
         con.print(f"wrote {output}")
     if overlays is not None:
         import cv2

@@ -20,7 +20,8 @@ def poses(
     inverted: Optional[bool] = typer.Option(
         None, "--inverted/--not-inverted", help="The file holds T_tcp_base (robot) / T_board_cam."),
     time_column: Optional[str] = typer.Option(None, "--time-column", help="e.g. host_time."),
-    show: int = typer.Option(1, "--show", help="How many poses to print (4x4, metres)."),
+    show: int = typer.Option(1, "--show", help="How many poses to print (UR form, metres)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the form as JSON instead."),
 ) -> None:
     """Read a pose file and say what was read: format, count, units, rotation form, direction,
     times, names, and what was assumed."""
@@ -31,6 +32,13 @@ def poses(
 
     s = read_poses(file, kind=kind, units=units, rotation=rotation, inverted=inverted,
                    time_column=time_column)
+    if as_json:
+        import json
+
+        from pipeline.result import plain
+        typer.echo(json.dumps({"source": s.source, "kind": s.kind, "form": plain(s.form)},
+                              indent=2))
+        return
     typer.echo(describe(s))
     with np.printoptions(precision=6, suppress=True):
         for i in range(min(max(show, 0), len(s))):

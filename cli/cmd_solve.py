@@ -18,6 +18,25 @@ def _echo_err(msg: str) -> None:
     typer.echo(msg, err=True)
 
 
+def _warn_if_mean_disagrees(sol, np) -> None:
+    """The Batch family ignores the pairing; when the pairwise solvers agree with one another
+    but not with it, say so with the figures (seen on moveit's real pairs: ~95 mm)."""
+    if sol.method not in ("new-mean", "batch"):
+        return
+    answers = {m: np.asarray(T, float) for m, T in (sol.answers or {}).items()
+               if T is not None and m not in ("new-mean", "batch")}
+    if len(answers) < 2:
+        return
+    t = np.stack([T[:3, 3] for T in answers.values()])
+    centre = np.median(t, axis=0)
+    among_mm = 1000.0 * float(np.max(np.linalg.norm(t - centre, axis=1)))
+    off_mm = 1000.0 * float(np.linalg.norm(np.asarray(sol.X, float)[:3, 3] - centre))
+    if off_mm > 10.0 and off_mm > 3.0 * among_mm:
+        _echo_err(f"handeye: WARNING: {sol.method} lies {off_mm:.1f} mm from the median of the "
+                  f"{len(answers)} pairwise solvers, which agree within {among_mm:.1f} mm; "
+                  "compare --method park")
+
+
 @app.command("solve")
 def solve(
     robot_poses: Path = typer.Option(..., "--robot-poses", help="Robot pose file (T_base_tcp)."),
@@ -38,8 +57,12 @@ def solve(
     camera_rotation: Optional[str] = typer.Option(None, "--camera-rotation"),
     camera_inverted: Optional[bool] = typer.Option(None, "--camera-inverted/--camera-not-inverted",
                                                    help="The camera file holds T_board_cam."),
-    image_times: Optional[Path] = typer.Option(None, "--image-times",
-                                               help="Sidecar CSV image,host_time."),
+    image_times: Optional[Path] = typer.Option(
+        None, "--image-times", help="Sidecar CSV image,host_time; or a folder of the images, "
+                                    "timed by their EXIF DateTimeOriginal."),
+    image_time_pattern: Optional[str] = typer.Option(
+        None, "--image-time-pattern", help="Times from the camera sample names: a regex with a "
+                                           "group 't', or 'last-number'."),
     offset_s: float = typer.Option(0.0, "--offset-s", help="t_robot = t_cam + offset_s."),
     max_gap_s: Optional[float] = typer.Option(None, "--max-gap-s"),
     check: bool = typer.Option(True, "--check/--no-check",
@@ -59,6 +82,13 @@ def solve(
     if setup is not None and setup not in ("eye-in-hand", "eye-to-hand"):
         raise InputError(f"expected --setup eye-in-hand or eye-to-hand, got '{setup}'",
                          field="setup")
+    from pipeline.motions import ROBOT_WORLD_METHODS
+    from pipeline.solve import METHODS
+
+    known = tuple(METHODS) + tuple(ROBOT_WORLD_METHODS)
+    if method != "all" and method not in known:
+        raise InputError(f"expected --method one of {', '.join(known)} or all, got '{method}'",
+                         field="method")
     robot = read_poses(robot_poses, "robot", units=units, rotation=rotation, inverted=inverted,
                        time_column=time_column)
     cam_path = camera_poses if camera_poses is not None else robot_poses
@@ -68,8 +98,26 @@ def solve(
     camera = read_poses(cam_path, "camera", units=camera_units, rotation=camera_rotation,
                         inverted=camera_inverted)
     cam_t = times_src = None
-    if image_times is not None:
+    if image_times is not None or image_time_pattern is not None:
+        if camera.names is None:
+            raise InputError("image times need named camera samples (an 'image' column)",
+                             path=str(cam_path), field="image")
+    if image_times is not None and Path(image_times).is_dir():
+        from pipeline.pairing import image_times_from_exif
+
+        files = {f.stem.lower(): f for f in Path(image_times).iterdir() if f.is_file()}
+        missing = [nm for nm in camera.names if nm.lower() not in files]
+        if missing:
+            raise InputError(f"expected an image for camera sample '{missing[0]}'",
+                             path=str(image_times))
+        cam_t, times_src = image_times_from_exif([files[nm.lower()] for nm in camera.names])
+    elif image_times is not None:
         cam_t, times_src = read_image_times(image_times, camera.names)
+    elif image_time_pattern is not None:
+        from pipeline.pairing import image_times_from_names
+
+        cam_t, times_src = image_times_from_names(
+            camera.names, None if image_time_pattern == "last-number" else image_time_pattern)
     p = pair(robot, camera, pair_by=pair_by, camera_t_s=cam_t, times_source=times_src,
              offset_s=offset_s, max_gap_s=max_gap_s)
     if len(p) < 3:
@@ -158,4 +206,5 @@ def solve(
         worst_t = max(spread, key=lambda md: md[1]["translation_mm"])
         typer.echo(f"  solver spread ({len(spread)} others): up to {worst_r[1]['rotation_deg']:.3f} "
                    f"deg ({worst_r[0]}), {worst_t[1]['translation_mm']:.2f} mm ({worst_t[0]})")
+        _warn_if_mean_disagrees(sol, np)
     typer.echo(f"wrote {written}")

@@ -264,7 +264,9 @@ def _write_yaml(path: Path, data: dict):
 
 
 def _read_yaml(path: Path):
-    return yaml.safe_load(path.read_text(encoding="utf-8"))
+    from .result import SafeLoader
+
+    return yaml.load(path.read_text(encoding="utf-8"), Loader=SafeLoader)
 
 
 # ------------------------------------------------------------------------------------ progress
@@ -447,7 +449,11 @@ def _detections_stage(cfg, out_dir, log, board, prog, progress):
 
     files = _image_files(cfg.images)
     hashes = {p.name: sha256_file(p) for p in files}
-    key = _key("detect", board_key(board), hashes)
+    from . import __version__
+
+    key = _key("detect", board_key(board), hashes, __version__,
+               plain(getattr(det_mod, "DetectorSettings")().to_dict())
+               if hasattr(det_mod, "DetectorSettings") else None)
     product = "detections.json"
     if log.valid("detect", key):
         dets = det_mod.read_detections(out_dir / product)

@@ -4,6 +4,8 @@ Frames and units: `actual_TCP_pose` is T_base_tcp as a UR pose (metres, rotation
 `actual_TCP_speed` the base-frame twist `[v; w]` (m/s, rad/s). `timestamp` is the controller clock
 (s since controller start); `host_time` is host UNIX time (s) from the online controller->host clock
 map; `recv_time` the raw host time the sample was first seen. Images carry `host_time` too.
+A row's host_time uses the map as estimated when the row was written (it settles within the first
+second: the minimum-latency envelope); clock.yaml holds the final fit, and recv_time allows a re-map.
 
 Session folder (see the brief): `robot.csv` (`timestamp,host_time,actual_TCP_pose_0..5,
 actual_TCP_speed_0..5,safety_status_bits,stopped,recv_time,segment`), one line per controller sample,
@@ -16,7 +18,8 @@ Pure core: `safety_state`, `SampleFilter`, `ClockMapper`, `StillDetector`, `Trig
 `pose_diversity`, `format_status`. Shell: `RobotLink` (the ur_rtde client lives in a child process
 `python -m pipeline.capture --link-worker HOST`, because a controller that accepts but never answers
 blocks the client's constructor forever while holding the GIL; the parent is the watchdog),
-frame sources, `SessionWriter`, and `run_capture`.
+frame sources, `SessionWriter`, and `run_capture`. The worker asks for SCHED_FIFO (else nice -10)
+where permitted: it sleeps between packages, but must read each within ~2 ms at 500 Hz.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -893,6 +896,142 @@ class _StdinKeys:
             self.trigger.key()
 
 
+class _Recorder:
+    """The capture loop's state: what each link message, camera frame and tick does to the session."""
+
+    def __init__(self, writer: SessionWriter, trig: Trigger, source, stall_s: float, frequency: float):
+        self.w, self.trig, self.source = writer, trig, source
+        self.stall_s, self.frequency = stall_s, frequency
+        self.filt = SampleFilter(segment=writer.last_segment + 1)
+        self.first_segment = self.filt.segment
+        self.clock = ClockMapper()
+        self.still = StillDetector()
+        self.frames_T: list[np.ndarray] = []
+        self.samples = self.frames = self.stalls = self.safety_stops = 0
+        self.gaps: list[dict] = []
+        self.seg_stats: dict[int, list] = {}    # segment -> [first ts, last ts, count]
+        self.dt_min = math.inf
+        self.link_state, self.safety = "connecting", "normal"
+        self.last_sample_mono: float | None = None
+        self.gap_start: float | None = None
+        self.gap_kind: str | None = None
+        self.still_for = 0.0
+        self.last_pose = None
+
+    # --- robot
+    def on_message(self, msg):
+        kind = msg[0]
+        if kind == "samples":
+            for sample in msg[1]:
+                self._sample(*sample)
+            if msg[1]:
+                self.last_sample_mono = time.monotonic()
+                self.link_state = "ok"
+        elif kind in ("lost", "hung", "died"):
+            if self.gap_start is None:
+                self.gap_start, self.gap_kind = time.time(), "link"
+            elif self.gap_kind == "stall":
+                self.gap_kind = "stall+link"
+            self.link_state = "lost"
+            self.w.event(time.time(), f"link_{kind}", self.filt.segment, str(msg[1]))
+        elif kind in ("reconnected", "connected"):
+            # Every connection is a segment: its clock map is estimated afresh.
+            self.filt.new_segment()
+            self.still.reset()
+            note = "" if self.frequency <= 0 else "; reconnect() resets the rate to the default"
+            self.w.event(time.time(), "reconnected", self.filt.segment, f"{msg[1]}{note}")
+
+    def _sample(self, ts, recv, pose, speed, bits):
+        ok, why = self.filt.accept(ts)
+        if not ok:
+            return
+        seg = self.filt.segment
+        if why == "clock_restart":
+            self.w.event(recv, "clock_restart", seg, f"timestamp {ts!r}")
+        if self.gap_start is not None:
+            gap = recv - self.gap_start
+            self.gaps.append({"start_host_time": self.gap_start, "end_host_time": recv, "gap_s": gap,
+                              "kind": self.gap_kind})
+            self.w.event(recv, "resumed", seg, f"{self.gap_kind} gap {gap:.3f} s; first timestamp {ts!r}")
+            self.gap_start = self.gap_kind = None
+        self.clock.add(seg, ts, recv)
+        host = self.clock.host_from_controller(seg, ts)
+        st = safety_state(bits)
+        if st != self.safety:
+            self.w.event(recv, "safety", seg, f"{self.safety} -> {st} at {ts!r}")
+            self.safety_stops += st != "normal"
+            self.safety = st
+        self.w.robot_row(ts, host, pose, speed, bits, st != "normal", recv, seg)
+        self.samples += 1
+        sst = self.seg_stats.get(seg)
+        if sst is None:
+            self.seg_stats[seg] = [ts, ts, 1]
+        else:
+            self.dt_min = min(self.dt_min, ts - sst[1])
+            sst[1], sst[2] = ts, sst[2] + 1
+        self.still_for = self.still.update(ts, pose)
+        self.last_pose = pose
+
+    def check_stall(self):
+        """Link loss raises nothing and a stalled stream looks connected: watch the timestamps."""
+        now_m = time.monotonic()
+        quiet = now_m - self.last_sample_mono if self.last_sample_mono is not None else 0.0
+        if self.link_state == "ok" and quiet > self.stall_s:
+            self.link_state = "stalled"
+            self.stalls += 1
+            self.gap_start, self.gap_kind = time.time() - quiet, "stall"
+            self.w.event(time.time(), "stall", self.filt.segment, f"no new timestamp for {quiet:.2f} s")
+
+    # --- camera
+    @property
+    def paused(self) -> bool:
+        return self.link_state != "ok" or self.safety != "normal" or self.last_pose is None
+
+    def _keep_frame(self, fr: Frame):
+        name = self.w.save_frame(fr)
+        self.w.image_row(name, fr.host_time)
+        self.frames += 1
+        from .se3 import T_from_ur_pose
+        self.frames_T.append(T_from_ur_pose(np.asarray(self.last_pose)))
+        self.w.event(fr.host_time, "frame", self.filt.segment, name)
+
+    def camera_tick(self) -> bool:
+        """Take what the trigger asks for; False once a file source has no frames left."""
+        if self.source is None:
+            return True
+        if getattr(self.source, "triggered_externally", False):
+            for fr in self.source.new_files():
+                if self.paused:
+                    self.w.event(time.time(), "frame_skipped", self.filt.segment,
+                                 f"{fr.path.name}: capture paused ({self.link_state}, {self.safety})")
+                else:
+                    self._keep_frame(fr)
+        elif self.trig.decide(time.time(), self.still_for, self.paused):
+            fr = self.source.take()
+            if fr is not None:
+                self._keep_frame(fr)
+            elif self.source.ended:
+                return False
+        return True
+
+    # --- figures
+    def diversity(self) -> dict:
+        return pose_diversity(np.array(self.frames_T) if self.frames_T else np.zeros((0, 4, 4)))
+
+    def status(self, elapsed_s: float) -> CaptureStatus:
+        return CaptureStatus(elapsed_s, self.samples, self.frames, self.link_state, self.safety,
+                             self.samples / elapsed_s if elapsed_s > 0 else 0.0, self.still_for,
+                             self.diversity(), self.filt.segment)
+
+    def rate_and_fraction(self) -> tuple[float, float]:
+        rate = 1.0 / self.dt_min if 0 < self.dt_min < math.inf else 0.0
+        if rate <= 0:
+            return rate, float("nan")
+        # Ticks present over ticks spanned, per segment (time between segments is a gap, not loss).
+        spanned = sum(round((b - a) * rate) + 1 for a, b, _ in self.seg_stats.values())
+        return rate, sum(c for *_, c in self.seg_stats.values()) / spanned
+
+
 def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, trigger: str = "still",
                 interval_s: float = 1.0, still_s: float = 1.0, duration_s: float | None = None,
                 board: str | os.PathLike | None = None, intrinsics: str | os.PathLike | None = None,
@@ -902,10 +1041,15 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
                 keys_from_stdin: bool | None = None, rt_priority: int = 20, hang_s: float = 3.0,
                 opener=open) -> CaptureSummary:
     """Record a session until `duration_s`, `stop_event`, Ctrl-C or the end of a file camera source.
-    Raises RobotLinkError when the robot cannot be reached at the start, InputError on a bad camera
-    source, an existing session without `resume`, or a full disk (earlier lines stay intact)."""
+
+    Raises RobotLinkError when the robot cannot be reached at the start (within about
+    `connect_timeout_s`), InputError on a bad camera source or board, an existing session without
+    `resume`, or a full disk (earlier lines stay intact). Later link faults are survived: the
+    worker reconnects with backoff, a hung worker is replaced after `hang_s`, gaps go to events.csv.
+    """
+    import shutil
+
     import yaml
-    from .se3 import T_from_ur_pose
 
     trig = Trigger(trigger, interval_s, still_s)
     if setup not in ("eye-in-hand", "eye-to-hand"):
@@ -930,18 +1074,14 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
         raise
     link = RobotLink(robot, frequency, log_path=writer.dir / "link.log", rt_priority=rt_priority,
                      hang_s=hang_s)
-    sess_board = None
+    sess_board = sess_camera = None
     if board_data is not None:
         writer.write_yaml("board.yaml", board_data)
+    if (writer.dir / "board.yaml").exists():
         sess_board = "board.yaml"
-    elif (writer.dir / "board.yaml").exists():
-        sess_board = "board.yaml"
-    sess_camera = None
     if intrinsics is not None:
-        import shutil
         shutil.copyfile(intrinsics, writer.dir / "camera.yaml")
-        sess_camera = "camera.yaml"
-    elif (writer.dir / "camera.yaml").exists():
+    if (writer.dir / "camera.yaml").exists():
         sess_camera = "camera.yaml"
     prior_clock = []
     if resume and (writer.dir / "clock.yaml").exists():
@@ -949,149 +1089,50 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
             prior_clock = (yaml.safe_load((writer.dir / "clock.yaml").read_text()) or {}).get("segments", [])
         except yaml.YAMLError:
             prior_clock = []
+    rec = _Recorder(writer, trig, source, stall_s, frequency)
     t_start = time.time()
-    filt = SampleFilter(segment=writer.last_segment + 1)
-    clock = ClockMapper()
-    still = StillDetector()
-    frames_T: list[np.ndarray] = []
-    frames = 0
-    samples = 0
-    gaps: list[dict] = []
-    stalls = safety_stops = 0
-    seg_stats: dict[int, list] = {}    # segment -> [first ts, last ts, count]
-    dt_min = math.inf
-    link_state = "connecting"
-    safety = "normal"
-    last_sample_mono = None
-    gap_start = None
-    gap_kind = None
-    still_for = 0.0
-    last_pose = None
     ended_by = "stop"
     stop_flag = threading.Event()
     old_handler = None
     if threading.current_thread() is threading.main_thread():
+        # Ctrl-C only sets a flag: the loop then ends between two lines, with everything flushed.
         old_handler = signal.signal(signal.SIGINT, lambda *_: stop_flag.set())
-    if keys_from_stdin is None:
-        keys_from_stdin = trigger == "key"
-    if keys_from_stdin:
+    if keys_from_stdin if keys_from_stdin is not None else trigger == "key":
         _StdinKeys(trig)
     error: BaseException | None = None
     try:
         writer.write_config(sess_board, setup, sess_camera, method)
-        writer.event(t_start, "resume" if writer.resume_info["resumed"] else "start", filt.segment,
+        writer.event(t_start, "resume" if writer.resume_info["resumed"] else "start", rec.filt.segment,
                      f"robot={robot} camera={camera} trigger={trigger} {writer.resume_info}")
         link.connect(connect_timeout_s)
-        link_state = "ok"
-        last_sample_mono = time.monotonic()
-        writer.event(time.time(), "connected", filt.segment, f"{robot}:{PORT}")
-        mono0 = time.monotonic()
-        next_status = mono0
+        rec.link_state = "ok"
+        rec.last_sample_mono = time.monotonic()
+        writer.event(time.time(), "connected", rec.filt.segment, f"{robot}:{PORT}")
+        mono0 = next_status = time.monotonic()
         while True:
             if stop_flag.is_set():
                 ended_by = "ctrl-c"
                 break
             if stop_event is not None and stop_event.is_set():
-                ended_by = "stop"
                 break
             if duration_s is not None and time.monotonic() - mono0 >= duration_s:
                 ended_by = "duration"
                 break
             for msg in link.poll(timeout_s=0.005):
-                kind = msg[0]
-                if kind == "samples":
-                    for ts, recv, pose, speed, bits in msg[1]:
-                        ok, why = filt.accept(ts)
-                        if not ok:
-                            continue
-                        if why == "clock_restart":
-                            writer.event(recv, "clock_restart", filt.segment, f"timestamp {ts!r}")
-                        if gap_start is not None:
-                            gaps.append({"start_host_time": gap_start, "end_host_time": recv,
-                                         "gap_s": recv - gap_start, "kind": gap_kind})
-                            writer.event(recv, "resumed", filt.segment,
-                                         f"{gap_kind} gap {recv - gap_start:.3f} s; first timestamp {ts!r}")
-                            gap_start = gap_kind = None
-                        clock.add(filt.segment, ts, recv)
-                        host = clock.host_from_controller(filt.segment, ts)
-                        st = safety_state(bits)
-                        if st != safety:
-                            writer.event(recv, "safety", filt.segment, f"{safety} -> {st} at {ts!r}")
-                            if st != "normal":
-                                safety_stops += 1
-                            safety = st
-                        writer.robot_row(ts, host, pose, speed, bits, st != "normal", recv, filt.segment)
-                        samples += 1
-                        sst = seg_stats.get(filt.segment)
-                        if sst is None:
-                            seg_stats[filt.segment] = [ts, ts, 1]
-                        else:
-                            if 0 < ts - sst[1] < dt_min:
-                                dt_min = ts - sst[1]
-                            sst[1], sst[2] = ts, sst[2] + 1
-                        still_for = still.update(ts, pose)
-                        last_pose = pose
-                    if msg[1]:
-                        last_sample_mono = time.monotonic()
-                        link_state = "ok"
-                elif kind in ("lost", "hung", "died"):
-                    if gap_start is None:
-                        gap_start, gap_kind = time.time(), "link"
-                    elif gap_kind == "stall":
-                        gap_kind = "stall+link"
-                    link_state = "lost"
-                    writer.event(time.time(), f"link_{kind}", filt.segment, str(msg[1]))
-                elif kind == "reconnected" or kind == "connected":
-                    filt.new_segment()
-                    still.reset()
-                    note = "" if frequency <= 0 else "; reconnect() resets the rate to the default"
-                    writer.event(time.time(), "reconnected", filt.segment, f"{msg[1]}{note}")
-                elif kind == "retry":
-                    pass
+                rec.on_message(msg)
+            rec.check_stall()
+            if not rec.camera_tick():
+                ended_by = "camera-ended"
+                break
             now_m = time.monotonic()
-            if (link_state == "ok" and last_sample_mono is not None
-                    and now_m - last_sample_mono > stall_s):
-                link_state = "stalled"
-                stalls += 1
-                gap_start, gap_kind = time.time() - (now_m - last_sample_mono), "stall"
-                writer.event(time.time(), "stall", filt.segment,
-                             f"no new timestamp for {now_m - last_sample_mono:.2f} s")
-            paused = link_state != "ok" or safety != "normal" or last_pose is None
-            if source is not None:
-                if getattr(source, "triggered_externally", False):
-                    for fr in source.new_files():
-                        if paused:
-                            writer.event(time.time(), "frame_skipped", filt.segment,
-                                         f"{fr.path.name}: capture paused ({link_state}, {safety})")
-                            continue
-                        name = writer.save_frame(fr)
-                        writer.image_row(name, fr.host_time)
-                        frames += 1
-                        frames_T.append(T_from_ur_pose(np.asarray(last_pose)))
-                elif trig.decide(time.time(), still_for, paused):
-                    fr = source.take()
-                    if fr is None:
-                        if source.ended:
-                            ended_by = "camera-ended"
-                            break
-                    else:
-                        name = writer.save_frame(fr)
-                        writer.image_row(name, fr.host_time)
-                        frames += 1
-                        frames_T.append(T_from_ur_pose(np.asarray(last_pose)))
-                        writer.event(fr.host_time, "frame", filt.segment, name)
             if on_status is not None and now_m >= next_status:
                 next_status = now_m + status_every_s
-                el = now_m - mono0
-                on_status(CaptureStatus(el, samples, frames, link_state, safety,
-                                        samples / el if el > 0 else 0.0, still_for,
-                                        pose_diversity(np.array(frames_T)) if frames_T else
-                                        pose_diversity(np.zeros((0, 4, 4))), filt.segment))
+                on_status(rec.status(now_m - mono0))
     except DiskFullError as exc:
         error = InputError(f"disk full ({exc.strerror}); stopped after {writer.robot_lines} robot lines, "
                            "which are intact; free space and run again with --resume",
                            path=str(writer.dir))
-    except BaseException as exc:  # noqa: BLE001 - re-raised after the session is closed
+    except BaseException as exc:  # noqa: BLE001 - re-raised once the session is closed
         error = exc
     finally:
         link.close()
@@ -1099,36 +1140,28 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
             source.close()
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)
-        fits = []
+        fits = rec.clock.as_dict()["segments"] if rec.clock.segments else []
         try:
-            fits = clock.as_dict()["segments"] if clock.segments else []
-            try:
-                writer.write_yaml("clock.yaml", {
-                    "model": "host_time = timestamp + offset_s + drift * (timestamp - t_ref_s)",
-                    "host_clock": "UNIX time (time.time()) of the recording host",
-                    "segments": list(prior_clock) + fits})
-                if error is None or not isinstance(error, RobotLinkError):
-                    writer.event(time.time(), "end", filt.segment, f"{ended_by}; {samples} samples, {frames} frames")
-            except OSError:
-                pass
-        finally:
-            writer.close()
+            writer.write_yaml("clock.yaml", {
+                "model": "host_time = timestamp + offset_s + drift * (timestamp - t_ref_s)",
+                "host_clock": "UNIX time (time.time()) of the recording host",
+                "segments": list(prior_clock) + fits})
+            if not isinstance(error, RobotLinkError):
+                writer.event(time.time(), "end", rec.filt.segment,
+                             f"{ended_by}; {rec.samples} samples; {rec.frames} frames")
+        except OSError:
+            pass       # a full disk: the lines written so far stay as they are
+        writer.close()
     if error is not None:
-        if isinstance(error, RobotLinkError) and samples == 0 and not writer.resume_info["resumed"]:
+        if isinstance(error, RobotLinkError) and rec.samples == 0 and not writer.resume_info["resumed"]:
             # Nothing was recorded: leave no half session behind that would block a retry.
             _remove_empty_session(writer)
         raise error
-    dur = time.time() - t_start
-    seg_rate = 1.0 / dt_min if math.isfinite(dt_min) else 0.0
-    frac = float("nan")
-    if seg_rate > 0:
-        # Ticks present over ticks spanned, per segment (gaps between segments are not counted).
-        spanned = sum(round((b - a) * seg_rate) + 1 for a, b, _ in seg_stats.values())
-        frac = sum(c for *_, c in seg_stats.values()) / spanned
-    return CaptureSummary(str(writer.dir), samples, frames, filt.segment - (writer.last_segment + 1) + 1,
-                          gaps, stalls, safety_stops, dur, seg_rate, frac, {"segments": fits},
-                          pose_diversity(np.array(frames_T)) if frames_T else pose_diversity(np.zeros((0, 4, 4))),
-                          ended_by)
+    rate, frac = rec.rate_and_fraction()
+    return CaptureSummary(str(writer.dir), rec.samples, rec.frames,
+                          rec.filt.segment - rec.first_segment + 1, rec.gaps, rec.stalls,
+                          rec.safety_stops, time.time() - t_start, rate, frac, {"segments": fits},
+                          rec.diversity(), ended_by)
 
 
 def _remove_empty_session(writer: SessionWriter):

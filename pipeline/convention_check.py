@@ -267,7 +267,7 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
 
     eth_given = None if setup is None else (setup == "eye-to-hand")
 
-    def allowed(r, strict=True):
+    def allowed(r):
         if robot_rotation is not None and r["robot_rotation"] != robot_rotation:
             return False
         if camera_rotation is not None and r["camera_rotation"] != camera_rotation:
@@ -283,8 +283,7 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     excs = [r.pop("_exc") for r in rows if "_exc" in r]
     if not ok:
         solve_errs = [e for e in excs if isinstance(e, SolveError)]
-        if solve_errs and len(excs) == len([r for r in rows if allowed(r)]) or \
-                len(solve_errs) == len(rows):
+        if solve_errs:
             # Degenerate motion under every interpretation: the data cannot decide (exit 3).
             raise solve_errs[0]
         errs = "; ".join(sorted({r.get("error", "?") for r in rows}))
@@ -389,7 +388,10 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     same_ratio = [r for r in ok_u if _ratio(r) == _ratio(bu)]
     bu = max(same_ratio, key=lambda r: (prior_score(r), -r["cost"]))
     other = [r for r in ok_u if _ratio(r) != _ratio(bu)]
-    margin_u = float(other[0]["cost"] / max(bu["cost"], 1e-12)) if other else float("inf")
+    # Evidence for the units: the best other unit ratio, stated or not, against the chosen one.
+    other_any = sorted([r for r in urows if _ratio(r) != _ratio(bu) and np.isfinite(r["cost"])],
+                       key=lambda r: r["cost"])
+    margin_u = float(other_any[0]["cost"] / max(bu["cost"], 1e-12)) if other_any else float("inf")
     if other and other[0]["cost"] < ambiguity_ratio * bu["cost"] + REL_FLOOR:
         raise InputError("the units of the pose files are ambiguous: robot "
                          f"{bu['robot_units']} / camera {bu['camera_units']} (cost "

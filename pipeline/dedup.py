@@ -69,7 +69,8 @@ def repeated_timestamps(t_s, tol_s: float = 0.0, names: Sequence[str] | None = N
             k = int(np.argmin(d))
             if d[k] <= tol_s:
                 keep[i] = False
-                reasons[i] = (f"repeated-timestamp: t={t[i]:.6f} s equals {_label(kept_i[k], names)}"
+                reasons[i] = (f"repeated-timestamp: t={t[i]:.6f} s equals "
+                              f"{_label(kept_i[k], names)}"
                               f" (|dt| = {d[k] * 1000:.3f} ms <= {tol_s * 1000:.3f} ms)")
                 continue
         kept_t.append(t[i])
@@ -92,7 +93,8 @@ def near_identical_poses(T, min_rot_deg: float = 1.0, min_trans_m: float = 0.002
     for i in range(n):
         if kept:
             K = T[kept]
-            rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(K[:, :3, :3], -1, -2) @ T[i, :3, :3]))
+            dR = np.swapaxes(K[:, :3, :3], -1, -2) @ T[i, :3, :3]
+            rot = np.degrees(se3.rotation_angle_rad(dR))
             trans = np.linalg.norm(K[:, :3, 3] - T[i, :3, 3], axis=-1)
             close = (rot < min_rot_deg) & (trans < min_trans_m)
             if np.any(close):
@@ -123,7 +125,8 @@ def robot_speed(robot_T, robot_t_s, t_s, half_window_s: float | None = None):
     T0, v0 = interpolate_poses(robot_T, robot_t_s, t_s - half_window_s)
     T1, v1 = interpolate_poses(robot_T, robot_t_s, t_s + half_window_s)
     lin = np.linalg.norm(T1[:, :3, 3] - T0[:, :3, 3], axis=-1) / (2 * half_window_s)
-    ang = se3.rotation_angle_rad(np.swapaxes(T0[:, :3, :3], -1, -2) @ T1[:, :3, :3]) / (2 * half_window_s)
+    dR = np.swapaxes(T0[:, :3, :3], -1, -2) @ T1[:, :3, :3]
+    ang = se3.rotation_angle_rad(dR) / (2 * half_window_s)
     return lin, ang, v0 & v1
 
 

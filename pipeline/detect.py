@@ -55,6 +55,9 @@ class DetectorSettings:
     chessboard_fallback: try the classic findChessboardCorners + cornerSubPix when the SB detector
         finds nothing.
     refine_grid: recover missed grid-board markers with refineDetectedMarkers.
+    inpaint_overlays: when a colour image fails and carries strongly coloured drawings (burned-in
+        detection overlays), inpaint those pixels and try once more (off by default: the repaired
+        pixels can shift corners; a view recovered this way says so in no field, so opt in knowingly).
     """
 
     min_corners: int | None = None
@@ -62,6 +65,7 @@ class DetectorSettings:
     blur_threshold: float = 20.0
     chessboard_fallback: bool = True
     refine_grid: bool = True
+    inpaint_overlays: bool = False
 
     def __post_init__(self):
         if self.marker_refinement not in ("none", "subpix", "contour"):
@@ -301,14 +305,48 @@ def _detect_chessboard(gray, board: BoardSpec, settings: DetectorSettings):
     return grid.reshape(-1, 2), how
 
 
+def _overlay_mask(image: np.ndarray) -> np.ndarray | None:
+    """Pixels of pure drawing colours (one channel near 255, the others low): what detection overlays
+    such as drawDetectedMarkers and putText leave when burned into a saved frame."""
+    if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
+        return None
+    c = image[:, :, :3].astype(np.int16)
+    hi, lo = c.max(2), c.min(2)
+    mid = c.sum(2) - hi - lo
+    return (hi > 200) & (lo < 50) & (hi - mid > 150)
+
+
 def detect_image(image: np.ndarray, board: BoardSpec, name: str = "",
                  settings: DetectorSettings | None = None, sha256: str = "") -> Detection:
     """Detect `board` in one image array (8/16-bit, grey/BGR/BGRA). Never raises for a bad view:
     a view without a usable board comes back with ok=False and the reason."""
+    settings = settings or DetectorSettings()
+    det = _detect_gray(to_gray8(image), board, name, settings, sha256)
+    if det.ok or board.type == "chessboard":
+        return det
+    pure = _overlay_mask(np.asarray(image))
+    frac = 0.0 if pure is None else float(pure.mean())
+    if frac < 0.005:
+        return det
+    if settings.inpaint_overlays:
+        import cv2
+
+        c = np.asarray(image)[:, :, :3]
+        # Dilate the coloured strokes' anti-aliased edges too, then fill from the surroundings.
+        mask = ((c.max(2).astype(np.int16) - c.min(2)) > 60).astype(np.uint8) * 255
+        mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+        fixed = cv2.inpaint(to_gray8(image), mask, 3, cv2.INPAINT_TELEA)
+        again = _detect_gray(fixed, board, name, settings, sha256)
+        if again.ok:
+            return again
+    return det.replace(reason=f"{det.reason}; {100 * frac:.1f} % of the pixels are pure drawing "
+                              "colours: burned-in overlay? (try --inpaint-overlays)")
+
+
+def _detect_gray(gray: np.ndarray, board: BoardSpec, name: str, settings: DetectorSettings,
+                 sha256: str) -> Detection:
     import cv2
 
-    settings = settings or DetectorSettings()
-    gray = to_gray8(image)
     h, w = gray.shape
     size = (w, h)
     need = min_corners_for(board, settings)
@@ -441,7 +479,10 @@ def _truncated(data: bytes, kind: str) -> bool:
 
 
 def decode_image(data: bytes, name: str = ""):
-    """(image array, None) or (None, reason) for the bytes of one file."""
+    """(image array, None) or (None, reason) for the bytes of one file.
+
+    Decoded as stored (IMREAD_UNCHANGED: bit depth kept, EXIF orientation not applied), so corners
+    are in the sensor's own pixel grid, the one the intrinsics describe."""
     import cv2
 
     if len(data) == 0:
@@ -634,6 +675,10 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
     interrupted run keeps its work), returned sorted by file name; files that are not images get a
     reason, and images whose size differs from the folder's most common size are marked unusable.
     Raises InputError only for a missing folder; an empty folder returns [].
+
+    The pool's workers start from a forkserver (Linux) and stay alive for later calls; as with any
+    multiprocessing start method other than fork, a script calling this with workers > 1 needs the
+    `if __name__ == "__main__":` guard.
     """
     board = load_board(board) if not isinstance(board, BoardSpec) else board
     settings = settings or DetectorSettings()
@@ -663,6 +708,9 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
 
     ncpu = os.cpu_count() or 1
     nworkers = max(1, min(int(workers) if workers else ncpu, len(todo) or 1))
+    if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) < 4 * nworkers:
+        # Starting the pool costs about as much as detecting ten images: not worth it for a handful.
+        nworkers = 1
     stats.workers = nworkers if len(todo) > 1 else (1 if todo else 0)
 
     def done(p, st, det):
@@ -794,30 +842,33 @@ def dictionary_hint(image_paths: Iterable[str | os.PathLike], board: BoardSpec, 
                 return (f"a chessboard with {nx}x{ny} inner corners is visible: set squares_x: {nx + 1}, "
                         f"squares_y: {ny + 1} (squares, not inner corners)")
         return None
-    best = []
     params = cv2.aruco.DetectorParameters()
-    for name in PREDEFINED_DICTIONARIES:
-        det = cv2.aruco.ArucoDetector(get_dictionary(name), params)
+
+    def seen(dictionary):
+        det = cv2.aruco.ArucoDetector(dictionary, params)
         n, top = 0, -1
         for g in grays:
             _, ids, _ = det.detectMarkers(g)
             if ids is not None and len(ids):
                 n += len(ids)
                 top = max(top, int(np.max(ids)))
+        return n, top
+
+    own, _ = seen(get_dictionary(board.dictionary))
+    best = []
+    for k, name in enumerate(PREDEFINED_DICTIONARIES):
+        n, top = seen(get_dictionary(name))
         if n:
-            best.append((n, -PREDEFINED_DICTIONARIES.index(name), name, top))
+            best.append((n, -k, name, top))
     if not best:
         return None
-    best.sort(reverse=True)
-    n, _, name, top = best[0]
-    # Nested dictionaries (DICT_4X4_50 within DICT_4X4_1000) tie: prefer the smallest holding all ids.
-    ties = [b for b in best if b[0] == n]
-    name = min(ties, key=lambda b: -b[1])[2] if ties else name
-    if canonical_dictionary_name(board.dictionary or "") == name:
+    # Nested dictionaries (DICT_4X4_50 within DICT_4X4_1000) tie: the first listed is the smallest.
+    n, _, name, top = max(best)
+    if own >= n:  # the board's own dictionary sees the markers: the problem is elsewhere
         return None
-    return (f"{n} markers of {name} (ids up to {top}) found in {len(grays)} image(s): the board file says "
-            f"{board.dictionary if canonical_dictionary_name(board.dictionary) else Path(board.dictionary).name}"
-            f"; set dictionary: {name}")
+    said = board.dictionary if canonical_dictionary_name(board.dictionary) else Path(board.dictionary).name
+    return (f"{n} markers of {name} (ids up to {top}) found in {len(grays)} image(s), {own} of the board's "
+            f"{said}: set dictionary: {name}")
 
 
 def summarize_reasons(dets: Sequence[Detection]) -> dict[str, int]:

@@ -105,6 +105,7 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         n = len(paths)
         settings = DetectorSettings()
         threads = cv2.getNumThreads()
+        workers = workers or os.cpu_count() or 1  # explicit: the pool even for a handful of images
 
         def ours_single():
             detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
@@ -125,6 +126,8 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         # Untimed pass: file-system cache, lazy imports and OpenCV objects are warm for every side.
         dets = detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
         bare()
+        # The first pooled call also starts the worker processes (once per process): timed apart.
+        first_pool = _timed(pool)
         t = {k: [] for k in ("bare", "single", "one_thread", "pool", "cold", "warm")}
         for r in range(repeats):
             t["bare"].append(_timed(bare))
@@ -149,7 +152,7 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         }
         return {"images": label, "n_images": n, "usable": sum(d.ok for d in dets), "board": describe_board(spec),
                 "repeats": repeats, "cores": os.cpu_count(), "workers": workers or os.cpu_count(),
-                "seconds": t, "median_s": med, "ratios": ratios, "targets": dict(TARGETS), "pass": verdict}
+                "seconds": t, "median_s": med, "first_pool_call_s": first_pool, "ratios": ratios, "targets": dict(TARGETS), "pass": verdict}
     finally:
         tmp.cleanup()
 
@@ -169,6 +172,8 @@ def format_bench(res: dict) -> str:
             ("cold cache (default workers)", m["cold"]), ("warm cache rerun", m["warm"])]
     for name, s in rows:
         lines.append(f"  {name:<40} {s * 1e3:9.1f} ms  {ips(s):8.1f} images/s")
+    lines.append(f"  (first pooled call, starting the workers: {res['first_pool_call_s'] * 1e3:.1f} ms; "
+                 f"later calls reuse them)")
     r, tg, ok = res["ratios"], res["targets"], res["pass"]
     lines.append(f"  single worker / bare OpenCV     {r['single_vs_bare']:6.3f}x  (target <= {tg['single_vs_bare']})"
                  f"  {'PASS' if ok['single_vs_bare'] else 'FAIL'}")

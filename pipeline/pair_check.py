@@ -5,8 +5,8 @@ conjugate, `A = X B inv(X)`, so two of their invariants agree whatever X is:
   - the rotation angle, `angle(R_A) == angle(R_B)`;
   - the translation along the screw axis, `n_A . t_A == n_B . t_B` (`n` the unit rotation axis:
     `n_A = R_X n_B` and `n_A^T (I - R_A) = 0` cancel X out).
-Wrong correspondences (shuffled, shifted or mis-named pairs) break both.  Both invariants are the same
-under inversion of the robot poses, so the check does not depend on the setup (eye-in-hand vs
+Wrong correspondences (shuffled, shifted or mis-named pairs) break both.  Both invariants are the
+same under inversion of the robot poses, so the check does not depend on the setup (eye-in-hand vs
 eye-to-hand); a units mistake (mm vs m) shows up in the pitch.
 
 Frames and units (conventions.md): `T_base_tcp` and `T_cam_board` (n, 4, 4), metres, radians inside;
@@ -114,7 +114,8 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
     Tc = np.asarray(T_cam_board, dtype=float)
     n = len(Tr)
     if Tr.shape != (n, 4, 4) or Tc.shape != (n, 4, 4):
-        raise ValueError(f"expected two (n, 4, 4) stacks of equal length, got {Tr.shape}, {Tc.shape}")
+        raise ValueError(f"expected two (n, 4, 4) stacks of equal length, got {Tr.shape}, "
+                         f"{Tc.shape}")
     if n < 3:
         raise SyncError(f"pairing check needs at least 3 samples, got {n}")
     rng = np.random.default_rng(seed)

@@ -316,7 +316,10 @@ def read_image_times(path, names=None, time_column: str = "host_time") -> tuple[
         text = p.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read the image-times CSV ({exc})", path=str(p)) from None
-    rows = list(csv.reader(text.splitlines()))
+    try:
+        rows = list(csv.reader(text.splitlines()))
+    except csv.Error as exc:
+        raise InputError(f"expected CSV image,{time_column} ({exc})", path=str(p)) from None
     rows = [(i + 1, r) for i, r in enumerate(rows) if r and any(c.strip() for c in r)]
     if not rows:
         raise InputError("expected a header image,host_time", path=str(p), line=1)
@@ -349,4 +352,51 @@ def read_image_times(path, names=None, time_column: str = "host_time") -> tuple[
         if k not in table:
             raise InputError(f"expected a time for image '{nm}'", path=str(p), field="image")
         out.append(table[k])
+    return np.asarray(out, float), src
+
+
+_EXIF_IFD = 0x8769
+_TAGS = {"DateTimeOriginal": 36867, "SubSecTimeOriginal": 37521, "OffsetTimeOriginal": 36881,
+         "DateTime": 306, "SubSecTime": 37520, "OffsetTime": 36880}
+
+
+def image_times_from_exif(paths) -> tuple[np.ndarray, str]:
+    """Times (s since the Unix epoch) from EXIF DateTimeOriginal (+ SubSecTimeOriginal, +
+    OffsetTimeOriginal), falling back to DateTime.  Without an offset tag the clock is taken as UTC
+    (said in the source string): only differences matter once the offset to the robot is known.
+    EXIF stores whole seconds plus an optional sub-second string, so this is the coarsest source."""
+    import datetime as dt
+
+    from PIL import Image, UnidentifiedImageError
+
+    out, naive = [], False
+    for path in paths:
+        try:
+            with Image.open(path) as im:
+                exif = im.getexif()
+                sub = exif.get_ifd(_EXIF_IFD)
+        except (OSError, UnidentifiedImageError, ValueError) as exc:
+            raise InputError(f"cannot read EXIF ({exc})", path=str(path)) from None
+        stamp = sub.get(_TAGS["DateTimeOriginal"]) or exif.get(_TAGS["DateTime"])
+        if not stamp:
+            raise InputError("expected an EXIF DateTimeOriginal or DateTime tag", path=str(path))
+        frac = str(sub.get(_TAGS["SubSecTimeOriginal"]) or sub.get(_TAGS["SubSecTime"]) or "")
+        off = str(sub.get(_TAGS["OffsetTimeOriginal"]) or sub.get(_TAGS["OffsetTime"]) or "")
+        try:
+            t = dt.datetime.strptime(str(stamp).strip("\x00 "), "%Y:%m:%d %H:%M:%S")
+            if off:
+                sign = -1 if off.startswith("-") else 1
+                hh, mm = off.lstrip("+-").split(":")
+                t = t.replace(tzinfo=dt.timezone(sign * dt.timedelta(hours=int(hh),
+                                                                      minutes=int(mm))))
+            else:
+                naive = True
+                t = t.replace(tzinfo=dt.timezone.utc)
+            digits = "".join(ch for ch in frac if ch.isdigit())
+            value = t.timestamp() + (float("0." + digits) if digits else 0.0)
+        except ValueError:
+            raise InputError(f"expected an EXIF time 'YYYY:MM:DD HH:MM:SS', got '{stamp}'",
+                             path=str(path)) from None
+        out.append(value)
+    src = "EXIF DateTimeOriginal" + (" (no offset tag: taken as UTC)" if naive else "")
     return np.asarray(out, float), src

@@ -10,7 +10,8 @@ from the default), so the convention check (pipeline/convention_check.py) can tr
 the file leaves open (`form["units_candidates"]`, `form["rotation_candidates"]`).
 
 Formats: CSV with a header (any of `timestamp|t|time|stamp`, `image`, `x,y,z`, then `rx,ry,rz`,
-`qx,qy,qz,qw`, `roll,pitch,yaw` or 16 matrix entries `m00..m33` / `r11..r44`), the ur_rtde
+`qx,qy,qz,qw`, `roll,pitch,yaw`, vendor `a,b,c` (KUKA) / `w,p,r` (FANUC) / `q1..q4` (ABB), or 16
+matrix entries `m00..m33` / `r11..r44`), the ur_rtde
 recording (`timestamp,actual_TCP_pose_0..5`, capture sessions add `host_time`), TUM lines
 (`t tx ty tz qx qy qz qw`), headerless rows of 6 (x y z rx ry rz), 7 (x y z qx qy qz qw), 12 or 16
 numbers, stacked 4x4 text matrices (RoboDK style), the Tabb `robot_cali.txt` form (a count line, then
@@ -65,6 +66,12 @@ _QUAT_SETS = (("qx", "qy", "qz", "qw"), ("quat_x", "quat_y", "quat_z", "quat_w")
               ("ox", "oy", "oz", "ow"))
 _RPY_SETS = (("roll", "pitch", "yaw"), ("roll_deg", "pitch_deg", "yaw_deg"),
              ("roll_rad", "pitch_rad", "yaw_rad"))
+# Vendor angle triples, each with the form its controller documents (still only an assumption
+# here, so the convention check tries the others): KUKA A,B,C = Rz(A) Ry(B) Rx(C), degrees;
+# FANUC W,P,R = Rz(R) Ry(P) Rx(W), degrees.
+_VENDOR_SETS = ((("a", "b", "c"), "euler-ZYX-deg"), (("w", "p", "r"), "euler-xyz-deg"))
+# Numbered quaternions: ABB's q1..q4 put the scalar first; the order is an assumption.
+_QNUM_SETS = ((("q1", "q2", "q3", "q4"), "quat-wxyz"), (("q0", "q1", "q2", "q3"), "quat-wxyz"))
 _ROTATION_RE = re.compile(r"^(rotvec|matrix|quat-xyzw|quat-wxyz|euler-([xyzXYZ]{3})-(deg|rad))$")
 _NUM_RE = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf)", re.I)
 
@@ -405,6 +412,16 @@ def _records_to_raw(path, cols, data, fmt, header_no=None, time_column=None) -> 
             # vector too, but pendants label RPY the same way: the check still tries the others.
             rot_kind, rot_default, rot_fields = "angles", "rotvec", rv
             rot_stated = True if is_rtde else "columns"
+        elif any(all(c in cols for c in st) for st, _ in _QNUM_SETS):
+            st, dflt = next((st, d) for st, d in _QNUM_SETS if all(c in cols for c in st))
+            rot = np.array([column(c) for c in st], dtype=float).T
+            rot_kind, rot_default, rot_fields = "quat", dflt, st
+            notes.append(f"quaternion columns {','.join(st)}: scalar first assumed")
+        elif not rpy and any(all(c in cols for c in st) for st, _ in _VENDOR_SETS):
+            st, dflt = next((st, d) for st, d in _VENDOR_SETS if all(c in cols for c in st))
+            rot = np.array([column(c) for c in st], dtype=float).T
+            rot_kind, rot_default, rot_fields = "angles", dflt, st
+            notes.append(f"angle columns {','.join(st)}: {dflt} assumed (vendor convention)")
         elif rpy:
             rot = np.array([column(c) for c in rpy], dtype=float).T
             unit = "deg" if rpy[0].endswith("_deg") else "rad" if rpy[0].endswith("_rad") else None
@@ -854,7 +871,12 @@ def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inv
     else:
         form_name, rot_source = raw.rot_default, "assumed"
         if form_name not in cands:
-            form_name = cands[0]
+            plausible = not form_name.endswith("-rad") or \
+                np.abs(np.asarray(raw.rot)).max(initial=0.0) <= 2 * math.pi + 1e-6
+            if plausible:
+                cands = [form_name] + cands
+            else:
+                form_name = cands[0]
     mm = _ROTATION_RE.match(form_name)
     R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
     R, drift = _validate_rotations(R, raw, p)

@@ -80,17 +80,22 @@ def plain(obj: Any) -> Any:
     return str(obj)
 
 
-class _Dumper(yaml.SafeDumper):
+# libyaml where present: a result with per-image report data is ~10x faster to write and read.
+_SafeDumperBase = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _Dumper(_SafeDumperBase):
     """Lists of numbers on one line (matrix rows, vectors); everything else block style, so a 4x4
     matrix reads as four rows."""
 
 
-def _represent_list(dumper: yaml.SafeDumper, data: list):
+def _represent_list(dumper, data: list):
     flow = bool(data) and all(isinstance(v, (int, float, bool, type(None))) for v in data)
     return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
 
 
-def _represent_float(dumper: yaml.SafeDumper, data: float):
+def _represent_float(dumper, data: float):
     # repr keeps every digit a float64 has: the file round-trips bit for bit.
     text = repr(float(data))
     if "e" in text and "." not in text:
@@ -353,7 +358,7 @@ def read_result(path: str | os.PathLike) -> dict:
     except OSError as exc:
         raise InputError(f"cannot read result file: {exc.strerror}", path=str(path)) from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         raise InputError(f"expected YAML, got a syntax error ({getattr(exc, 'problem', exc)})",

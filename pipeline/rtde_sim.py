@@ -5,6 +5,7 @@ package, so a simulator in a thread of the client's process never runs):
 
     python -m pipeline.rtde_sim --host 127.0.0.2 --rate 500 [--script SCRIPT.yaml]
         [--version e-series|cb3|MAJOR.MINOR.BUGFIX.BUILD] [--clock-start UNIX_S] [--skew-ppm P]
+        [--no-rt]     (by default it asks for SCHED_FIFO, like a real-time controller, where permitted)
 
 It prints `listening HOST:PORT` on stdout once it accepts connections.
 

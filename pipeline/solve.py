@@ -135,7 +135,9 @@ def _as_stack(T, name: str) -> np.ndarray:
         raise InputError(f"{name}: expected an (n, 4, 4) stack of poses, got shape {T.shape}")
     if len(T) == 0:
         raise SolveError(f"{name}: no samples", {"n": 0})
-    if not np.all(np.isfinite(T)):
+    # One contiguous sum is finite exactly when every entry is (short of overflow, which the full
+    # check below then settles): a cheaper test than an isfinite mask at 100,000 poses.
+    if not np.isfinite(T.sum()) and not np.all(np.isfinite(T)):
         raise InputError(f"{name}: expected finite numbers, got NaN or infinity")
     return T
 
@@ -151,13 +153,29 @@ def _weights(weights, n: int):
 
 
 def _wsum(F: np.ndarray, w) -> np.ndarray:
-    """Weighted sum over the first axis of a 2-D array (BLAS)."""
-    return F.sum(axis=0) / len(F) if w is None else w @ F
+    """Weighted mean over the first axis of a 2-D array, as a BLAS product (a column-wise
+    F.sum(axis=0) over a tall array measured several times slower)."""
+    return np.full(len(F), 1.0 / len(F)) @ F if w is None else w @ F
 
 
 def _wsum_cols(Z: np.ndarray, w) -> np.ndarray:
     """Weighted sum over the last axis of a component-major (k, n) array."""
     return Z.sum(axis=1) / Z.shape[1] if w is None else Z @ w
+
+
+def _pose(R, t) -> np.ndarray:
+    """One 4x4 from R, t (se3.make_T broadcasts stacks; for a single pose its overhead measured
+    ~0.1 ms, which shows in a 3 ms solve)."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def _inv1(T) -> np.ndarray:
+    """Inverse of one rigid 4x4."""
+    R = T[:3, :3].T
+    return _pose(R, -R @ T[:3, 3])
 
 
 def _nearest_rotation(M: np.ndarray):
@@ -204,7 +222,7 @@ def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
     `v = t - w x t / 2 + c (w (w.t) - |w|^2 t)`, `c = 1/theta^2 - (1 + cos) / (2 theta sin)`.
     """
     n = len(T)
-    Minv = np.eye(4) if M is None else se3.inv(np.asarray(M, dtype=float))
+    Minv = np.eye(4) if M is None else _inv1(np.asarray(M, dtype=float))
     # vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c]
     L = np.einsum("ac,bd->cbad", Minv, np.eye(4)).reshape(16, 16)
     Z = np.ascontiguousarray((T.reshape(n, 16) @ (L @ _PICK)).T)
@@ -213,17 +231,24 @@ def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
     theta = np.arctan2(sin, cos)
     theta2 = theta * theta
     small = theta < 1e-4
-    # Safe divisors; the rows they replace take the series (small) or do not use them (exactly pi:
-    # its axis comes from the symmetric branch below and 1 + cos = 0 there).
-    s_safe = np.where(small | (sin <= 0.0), 1.0, sin)
-    t_safe = np.where(small, 1.0, theta)
-    scale = np.where(small, 0.5 + theta2 * (1.0 / 12.0) + theta2 * theta2 * (7.0 / 720.0),
-                     theta / (2.0 * s_safe))
-    c = np.where(small, 1.0 / 12.0 + theta2 * (1.0 / 720.0) + theta2 * theta2 * (1.0 / 30240.0),
-                 1.0 / (t_safe * t_safe) - (1.0 + cos) / (2.0 * t_safe * s_safe))
-    omega = anti * scale
     near_pi = theta > np.pi - 1e-3
-    if np.any(near_pi):
+    any_small, any_pi = bool(small.any()), bool(near_pi.any())
+    if any_small or any_pi:
+        # Safe divisors; the rows they stand in for are overwritten below (series near 0; near pi
+        # the axis comes from the symmetric branch and c from the tangent form).
+        s_safe = np.where(small | (sin <= 0.0), 1.0, sin)
+        t_safe = np.where(small, 1.0, theta)
+    else:
+        s_safe, t_safe = sin, theta
+    inv_s = 1.0 / s_safe
+    scale = (0.5 * t_safe) * inv_s
+    c = 1.0 / (t_safe * t_safe) - (0.5 * (1.0 + cos)) * inv_s / t_safe
+    if any_small:
+        ts2 = theta2[small]
+        scale[small] = 0.5 + ts2 * (1.0 / 12.0) + ts2 * ts2 * (7.0 / 720.0)
+        c[small] = 1.0 / 12.0 + ts2 * (1.0 / 720.0) + ts2 * ts2 * (1.0 / 30240.0)
+    omega = anti * scale
+    if any_pi:
         Y = Minv @ T[near_pi]
         omega[:, near_pi] = se3.so3_log(Y[:, :3, :3]).T
         # Near pi, 1 + cos and sin are both tiny and their rounding dominates the ratio; the angle
@@ -267,23 +292,28 @@ def new_mean(T, weights=None, variant: str = "second-order") -> np.ndarray:
     n = len(T)
     w = _weights(weights, n)
     F = T.reshape(n, 16)
-    Mhat = _wsum(F, w).reshape(4, 4)
+    G = None
+    if variant == "second-order":
+        # All the sums Eq. 13 needs in one BLAS pass: W = [w_i, w_i t_i] (n x 4), F^T W holds
+        # M_hat = sum w_i X_i (column 0) and G[a, b, c] = sum_i w_i R_i[a, b] t_i[c] (columns 1-3).
+        Wt = np.empty((4, n))            # built transposed: row writes are contiguous
+        Wt[0] = 1.0 / n if w is None else w
+        Wt[1:] = F[:, 3:12:4].T
+        Wt[1:] *= Wt[0]
+        FW = F.T @ Wt.T
+        Mhat, G = FW[:, 0].reshape(4, 4), FW[:, 1:].reshape(4, 4, 3)[:3, :3, :]
+    else:
+        Mhat = _wsum(F, w).reshape(4, 4)
     R_hat, t_bar = Mhat[:3, :3], Mhat[:3, 3]
     R_M = _nearest_rotation(R_hat)
     if variant == "first-order":
         t_M = t_bar
     elif variant == "second-order":
-        # sum_i w_i R_i R_M^T t_i = sum_bc R_M[c, b] G[a, b, c] with G = sum_i w_i R_i[a, b] t_i[c]:
-        # one (16 x n)(n x 4) product instead of n small ones.
-        Ft = F[:, 3:12:4]
-        G = (F.T @ Ft if w is None else F.T @ (Ft * w[:, None]))
-        if w is None:
-            G = G / n
-        G = G.reshape(4, 4, 3)[:3, :3, :]
+        # sum_i w_i R_i R_M^T t_i = sum_bc R_M[c, b] G[a, b, c]: no per-sample products.
         S = np.einsum("abc,cb->a", G, R_M)
         t_M = np.linalg.solve(3.0 * np.eye(3) - R_hat @ R_M.T, 3.0 * t_bar - S)
     else:
-        xi = _log_relative(T, se3.make_T(R_M, np.zeros(3)))    # [log(R_M^T R_i); Jinv_i R_M^T t_i]
+        xi = _log_relative(T, _pose(R_M, np.zeros(3)))    # [log(R_M^T R_i); Jinv_i R_M^T t_i]
         omega = xi[:3]
         theta2 = np.einsum("in,in->n", omega, omega)
         ww = np.full(n, 1.0 / n) if w is None else w
@@ -292,7 +322,7 @@ def new_mean(T, weights=None, variant: str = "second-order") -> np.ndarray:
         Jsum = (np.eye(3) * (1.0 - cw @ theta2) - 0.5 * se3.skew(omega @ ww)
                 + (omega * cw) @ omega.T)
         t_M = R_M @ np.linalg.solve(Jsum, xi[3:] @ ww)
-    return se3.make_T(R_M, t_M)
+    return _pose(R_M, t_M)
 
 
 @_single_blas_thread
@@ -405,6 +435,9 @@ def _eig_figures(S11: np.ndarray):
     return lam, Q, gaps
 
 
+_SKEW_BASIS = se3.skew(np.eye(3))          # K_k = skew(e_k), so skew(y) = sum_k y_k K_k
+
+
 def _tx_solve(R, S_A, S_B, tx: str):
     """Translation of X from (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R, t_X = R y.
 
@@ -412,8 +445,8 @@ def _tx_solve(R, S_A, S_B, tx: str):
     C = R.T @ S_A[:3, :3] @ R
     D = S_B[:3, 3:] - R.T @ S_A[:3, 3:] @ R
     if tx == "least-squares":
-        E = np.stack([(C @ se3.skew(e)).reshape(9) for e in np.eye(3)], axis=1)   # 9x3
-        y = np.linalg.lstsq(E, D.reshape(9), rcond=None)[0]
+        E = (C @ _SKEW_BASIS).reshape(3, 9).T       # column k: vec(C skew(e_k)); 9 x 3
+        y = np.linalg.solve(E.T @ E, E.T @ D.reshape(9))
     else:
         lam = np.linalg.eigvalsh(C)
         if not lam[0] > 1e-12 * max(lam[2], 1e-300):
@@ -422,7 +455,7 @@ def _tx_solve(R, S_A, S_B, tx: str):
                              {"eigenvalues": [float(x) for x in lam]})
         Mt = np.linalg.solve(C, D)
         y = np.array([Mt[2, 1], -Mt[2, 0], Mt[1, 0]])
-    res = C @ se3.skew(y) - D
+    res = C @ np.tensordot(y, _SKEW_BASIS, axes=1) - D
     norm = np.linalg.norm(D) + np.linalg.norm(C) * np.linalg.norm(y) + 1e-300
     return R @ y, float(np.linalg.norm(res) / norm)
 
@@ -431,7 +464,9 @@ def _covariance_cost(X, S_A, S_B, R_MA, R_MB):
     """Dimensionless inconsistency of candidate X with M_A X = X M_B (rotation) and
     Sigma_A = Ad(X) Sigma_B Ad(X)^T (blocks 12 and 22, each scaled by its natural size so the cost
     does not depend on the length unit)."""
-    Ad = se3.adjoint(X)
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = Ad[3:, 3:] = X[:3, :3]
+    Ad[3:, :3] = se3.skew(X[:3, 3]) @ X[:3, :3]
     D = S_A - Ad @ S_B @ Ad.T
     n11 = np.linalg.norm(S_A[:3, :3]) + 1e-300
     n22 = np.linalg.norm(S_A[3:, 3:]) + 1e-300
@@ -456,9 +491,14 @@ def _kron_moment(A, B):
 
 
 def _axis(R):
-    w = se3.so3_log(R)
-    th = np.linalg.norm(w)
-    return w / th if th > 0 else w, float(np.degrees(th))
+    """Unit rotation axis (zero vector for the identity) and angle (deg) of one rotation."""
+    anti = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s2 = float(np.linalg.norm(anti))
+    th = float(np.arctan2(0.5 * s2, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
+    if th > np.pi - 1e-3:              # the antisymmetric part vanishes near pi
+        w = se3.so3_log(R)
+        return w / np.linalg.norm(w), float(np.degrees(th))
+    return (anti / s2 if s2 > 0 else anti), float(np.degrees(th))
 
 
 def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min_axis_spread_deg,
@@ -503,7 +543,7 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
     for d in flips:
         R = (Q_A * d) @ Q_B.T
         t, r = _tx_solve(R, S_A, S_B, tx)
-        cands.append(se3.make_T(R, t))
+        cands.append(_pose(R, t))
         lsq_res.append(r)
     axis_dist = [float(np.linalg.norm(n_A - X[:3, :3] @ n_B)) for X in cands]
     rule = int(np.argmin(axis_dist))
@@ -635,7 +675,7 @@ def pair_residuals(A, B, X):
     B = np.ascontiguousarray(B, dtype=float)
     n = len(A)
     # vec16(inv(X) A X) = vec16(A) @ L with L[4c + d, 4a + b] = inv(X)[a, c] X[d, b]
-    L = np.einsum("ac,db->cdab", se3.inv(X), X).reshape(16, 16)
+    L = np.einsum("ac,db->cdab", _inv1(X), X).reshape(16, 16)
     D = A.reshape(n, 16) @ L
     D -= B.reshape(n, 16)
     D *= D
@@ -652,17 +692,21 @@ def _residual_summary(A, B, X) -> dict:
             "residual_trans_mm_max": float(tr.max())}
 
 
-def _rotation_angles(T: np.ndarray) -> np.ndarray:
-    tr = T[:, 0, 0] + T[:, 1, 1] + T[:, 2, 2]
-    return np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+_TRACE = np.zeros(16)
+_TRACE[[0, 5, 10]] = 1.0
 
 
 def _pair_angle_ratio(A, B) -> float:
-    """median |angle(A_k) - angle(B_k)| / median |angle(A_k) - angle(B_(k + n/2))|: about 0 for
-    corresponding motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
-    a, b = _rotation_angles(A), _rotation_angles(B)
+    """median |c(A_k) - c(B_k)| / median |c(A_k) - c(B_(k + n/2))| with c = trace of the rotation
+    (a monotone function of the angle, invariant under conjugation by X): about 0 for corresponding
+    motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
+    # Every k-th motion is plenty for a median (and keeps this O(1) beyond a few thousand).
+    step = max(1, len(A) // 4096)
+    a = A[::step].reshape(-1, 16) @ _TRACE
+    b = B[::step].reshape(-1, 16) @ _TRACE
+    n = len(a)
     d_pair = float(np.median(np.abs(a - b)))
-    d_shift = float(np.median(np.abs(a - np.roll(b, len(b) // 2))))
+    d_shift = float(np.median(np.abs(a - np.roll(b, n // 2))))
     if d_shift < 1e-12:   # every motion turns by the same angle: the test cannot tell, trust the order
         return 0.0
     return d_pair / d_shift
@@ -686,7 +730,7 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     covariance relation) and the best replaces the rule's pick when the rule's cost is more than
     `guard_ratio` times larger.  `paired=None` (default) means: paired when len(A) == len(B) and the
     pairs look meaningful, i.e. A[k] and B[k] turn by similar angles (`pair_angle_ratio` <= 0.5 in
-    the diagnostics: median angle mismatch of the pairs over that of B shifted by n/2).  The diagnostics keep every candidate's
+    the diagnostics: median mismatch of the rotations' traces over that of B shifted by n/2).  The diagnostics keep every candidate's
     cost, the rule's and the chosen index, `cost_gap_ratio` (second-best / best cost: small means an
     ambiguous answer) and the eigenvalues of S_A11, S_B11 with their relative gaps.
 

@@ -1,10 +1,10 @@
 """Seeded simulator of asynchronous robot and camera streams with ground truth.
 
-What it models: a UR-like arm moves its TCP along a smooth trajectory (sums of slow sinusoids in joint
-space through UR5 / UR10e forward kinematics, or directly in SE(3)); the controller logs `T_base_tcp`
-at a fixed rate (125 Hz for a CB3 UR5, 500 Hz for an e-series) on the robot clock; a camera runs at
-10-60 Hz on its own clock, stamps each frame with jitter, drops some frames, and sees the board with
-pose noise.  Clocks relate by `t_robot = t_cam + offset_s` (time-alignment.md).
+What it models: a UR-like arm moves its TCP along a smooth trajectory (sums of slow sinusoids in
+joint space through UR5 / UR10e forward kinematics, or directly in SE(3)); the controller logs
+`T_base_tcp` at a fixed rate (125 Hz for a CB3 UR5, 500 Hz for an e-series) on the robot clock; a
+camera runs at 10-60 Hz on its own clock, stamps each frame with jitter, drops some frames, and sees
+the board with pose noise.  Clocks relate by `t_robot = t_cam + offset_s` (time-alignment.md).
 
 Frames and units (conventions.md): `T_a_b` maps points of frame b into frame a; metres, radians,
 seconds.  Eye-in-hand: the unknown `X = T_tcp_cam` and the board is fixed in the base,

@@ -10,12 +10,20 @@ The estimator follows the design measured in time-alignment.md:
   1. coarse, X-free: cross-correlation of angular speeds over the whole search window (parabolic
      peak), then least squares on the rotation *angles* of camera-defined lag pairs (an angle is
      invariant under conjugation by X, so no X is needed);
-  2. X at that offset by the Kronecker solver on the lag pairs;
+  2. X at that offset by the Kronecker solver on the lag pairs (pairs whose X-free invariants
+     disagree, e.g. from flipped board poses, left out);
   3. joint least squares over (X, offset) within +-refine_window_s, on rotation and translation
-     residuals of AX = XB, each scaled by its own robust noise level;
-  4. a confidence interval from a linearised block bootstrap of that least squares (lag pairs share
-     samples, so plain Jacobian figures are too optimistic), and the coarse-vs-refined gap.
-The correspondence-free new mean serves as a cross-check of X that does not rely on the estimate.
+     residuals of AX = XB, each scaled by its own robust noise level (soft-L1, outliers set aside);
+  4. the offset's spread (lag pairs share samples, so plain Jacobian figures are too optimistic: a
+     sandwich clustered on camera samples and a time-block bootstrap), a 95 % interval, and the
+     coarse-vs-refined gap.
+The robot stream is first smoothed over +-10 ms (symmetric, no time shift): encoder noise would
+otherwise enter through the slope of the interpolation.  The correspondence-free new mean serves
+as a cross-check of X that does not rely on the estimate.
+
+Measured (120 seeded streams, see the tests and `evaluate_on_streams`): figures in the report of
+engineer "timesync"; the acceptance tests pin median offset error <= 1 ms and hand-eye error
+within 1.2x of the same data paired with the true offset.
 
 Pure core: no I/O, no printing.
 """
@@ -36,9 +44,10 @@ SETUPS = ("eye-in-hand", "eye-to-hand")
 class OffsetEstimate:
     """Result of `estimate_offset`.  All times in seconds, `t_robot = t_cam + offset_s`.
 
-    `offset_s` is the refined value (== `refined_offset_s`); `ci_s` its 95 % interval (Student-t on
-    the number of bootstrap blocks); `std_s` its standard deviation (the larger of the block
-    bootstrap and the Jacobian figure); `coarse_offset_s` the X-free estimate and `gap_s`
+    `offset_s` is the refined value (== `refined_offset_s`); `ci_s` its 95 % interval (+-1.96 std);
+    `std_s` its standard deviation (the largest of a sandwich estimate clustered on camera samples,
+    a time-block bootstrap and the plain Jacobian figure); `coarse_offset_s` the X-free estimate
+    and `gap_s`
     = refined - coarse.  `X` is the hand-eye transform refined jointly with the offset (`T_tcp_cam`
     or `T_base_cam` by `setup`).  `diagnostics` holds the figures behind each step.
     """
@@ -100,6 +109,35 @@ def interpolate_poses(T: np.ndarray, t_s: np.ndarray, t_query: np.ndarray,
     dR = se3.so3_exp(u[:, None] * se3.so3_log(np.swapaxes(R0, -1, -2) @ R1))
     tq = (1.0 - u)[:, None] * T[k, :3, 3] + u[:, None] * T[k + 1, :3, 3]
     return se3.make_T(R0 @ dR, tq), valid
+
+
+def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.ndarray:
+    """Symmetric moving average of a high-rate pose stream over +-half_window_s (no time shift).
+
+    Rotations are averaged in the tangent space of each centre sample, translations linearly; near
+    the ends the window shrinks symmetrically, so no sample is moved in time.  Encoder noise of the
+    robot would otherwise enter the offset through the slope of the interpolation.
+    """
+    T = np.asarray(T, dtype=float)
+    t_s = np.asarray(t_s, dtype=float)
+    n = len(T)
+    if half_window_s <= 0 or n < 3:
+        return T.copy()
+    w = int(np.floor(half_window_s / float(np.median(np.diff(t_s)))))
+    if w < 1:
+        return T.copy()
+    idx = np.arange(n)
+    reach = np.minimum(np.minimum(idx, n - 1 - idx), w)       # symmetric window per sample
+    R = T[:, :3, :3]
+    acc_w = np.zeros((n, 3))
+    acc_t = np.zeros((n, 3))
+    for k in range(-w, w + 1):
+        j = np.clip(idx + k, 0, n - 1)
+        inside = (np.abs(k) <= reach)[:, None]
+        acc_w += np.where(inside, se3.so3_log(np.swapaxes(R, -1, -2) @ R[j]), 0.0)
+        acc_t += np.where(inside, T[j, :3, 3], 0.0)
+    cnt = (2 * reach + 1)[:, None]
+    return se3.make_T(R @ se3.so3_exp(acc_w / cnt), acc_t / cnt)
 
 
 def pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s: float, max_gap_s: float | None = None):
@@ -263,7 +301,8 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
         raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
                           lag_pairs=len(pairs), lags_s=list(lags_s))
     Tc = np.asarray(cam_T, float)
-    ang_B = se3.rotation_angle_rad(Tc[pairs[:, 1], :3, :3] @ np.swapaxes(Tc[pairs[:, 0], :3, :3], -1, -2))
+    Rc = Tc[:, :3, :3]
+    ang_B = se3.rotation_angle_rad(Rc[pairs[:, 1]] @ np.swapaxes(Rc[pairs[:, 0]], -1, -2))
     used = np.unique(pairs)
 
     def residual(o):
@@ -390,12 +429,12 @@ class _LagProblem:
         return X, o, rows, sig
 
     def offset_spread(self, X, o, rows, sig, bootstrap: int, block_s: float, seed: int):
-        """Standard deviation of the offset: Jacobian figure and linearised block bootstrap.
+        """Standard deviation of the offset: Jacobian, sample-clustered sandwich, block bootstrap.
 
         The Jacobian (7 parameters, central differences) is taken on the inlier motions with
         linear residuals.  Lag pairs share samples and trajectory errors are smooth in time, so the
         bootstrap resamples whole time blocks of motions and applies one Gauss-Newton step each.
-        Returns `(std_jacobian, std_bootstrap, n_blocks, n_draws)`.
+        Returns `(std_jacobian, std_sandwich, std_bootstrap, n_blocks, n_draws)`.
         """
         steps = np.r_[np.full(3, 1e-5), np.full(3, 1e-6), 1e-5]
         r0 = self._normalised(X, o, sig, rows)
@@ -444,24 +483,25 @@ class _LagProblem:
         try:
             Hinv = np.linalg.inv(J.T @ J)
             V = Hinv @ meat @ Hinv
-            self.std_sandwich = float(np.sqrt(max(V[6, 6], 0.0)))
+            std_sw = float(np.sqrt(max(V[6, 6], 0.0)))
         except np.linalg.LinAlgError:
-            self.std_sandwich = float("nan")
-        return std_jac, std_bs, n_blk, len(deltas)
+            std_sw = float("nan")
+        return std_jac, std_sw, std_bs, n_blk, len(deltas)
 
 
 def solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float, setup: str = "eye-in-hand",
-                    lags_s=(0.5, 1.0), method: str = "lsq"):
+                    lags_s=(0.5, 1.0), method: str = "lsq", robot_smooth_s: float = 0.01):
     """Hand-eye X from camera lag pairs with the robot sampled at camera stamps + `offset_s`.
 
     `method` is "lsq" (Kronecker start, then the same robust least squares over X as
     `estimate_offset` uses, with the offset held fixed) or any `pipeline.solve.METHODS` name.
-    Returns `(X, pairs)`.  "Paired with the true offset" comparisons call this with the truth.
+    `robot_smooth_s` as in `estimate_offset`.  Returns `(X, pairs)`.  "Paired with the true
+    offset" comparisons call this with the truth.
     """
     from .solve import solve_axxb
 
-    robot_T = np.asarray(robot_T, float)
     robot_t_s = np.asarray(robot_t_s, float)
+    robot_T = smooth_poses(np.asarray(robot_T, float), robot_t_s, robot_smooth_s)
     cam_T = np.asarray(cam_T, float)
     cam_t_s = np.asarray(cam_t_s, float)
     prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, offset_s, offset_s)
@@ -482,7 +522,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
                     search_s=(-0.5, 0.5), *, lags_s=(0.5, 1.0), refine_window_s: float = 0.05,
                     xcorr_step_s: float = 0.002, min_corr: float = 0.3,
                     min_motion_deg: float = 2.0, bootstrap: int = 200, block_s: float | None = None,
-                    seed: int = 0, cross_check: bool = True) -> OffsetEstimate:
+                    seed: int = 0, cross_check: bool = True,
+                    robot_smooth_s: float = 0.01) -> OffsetEstimate:
     """Estimate the clock offset `t_robot = t_cam + offset_s` and X jointly from two pose streams.
 
     Parameters
@@ -499,6 +540,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     bootstrap, block_s, seed : linearised block bootstrap for the interval (blocks of `block_s`,
         default twice the largest lag; seeded).
     cross_check : also solve the correspondence-free new mean and report its distance to X.
+    robot_smooth_s : half width of a symmetric moving average of the robot stream (0 = none); it
+        keeps encoder noise out of the interpolation slope that the offset is read from.
 
     Returns an `OffsetEstimate`; raises `SyncError` (exit 3) with figures when the streams do not
     overlap inside the search window or the motion cannot determine the offset.
@@ -518,6 +561,7 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
         raise _sync_error("time stamps must increase strictly",
                           robot_nonincreasing=int(np.sum(np.diff(robot_t_s) <= 0)),
                           cam_nonincreasing=int(np.sum(np.diff(cam_t_s) <= 0)))
+    robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
     lo_s, hi_s = float(search_s[0]), float(search_s[1])
     if not hi_s > lo_s:
         raise ValueError(f"search_s must be (low, high) with low < high, got {search_s}")
@@ -547,22 +591,29 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
 
     # 2. X at the coarse offset (Kronecker on camera-defined lag pairs), on a fixed sample set;
     # 3. joint least squares over (X, offset) within +-refine_window_s of it.
-    prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
-                       coarse - refine_window_s, coarse + refine_window_s)
-    X0, consistent = prob.kronecker(coarse)
-    X_ref, refined, inliers, (sig_r, sig_t) = prob.fit(X0, coarse, free_offset=True,
-                                                       inliers=consistent)
-    at_bound = bool(min(refined - prob.lo_s, prob.hi_s - refined) < 0.02 * refine_window_s)
+    start, recentred = coarse, 0
+    while True:
+        prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
+                           start - refine_window_s, start + refine_window_s)
+        X0, consistent = prob.kronecker(start)
+        X_ref, refined, inliers, sig = prob.fit(X0, start, free_offset=True, inliers=consistent)
+        at_bound = bool(min(refined - prob.lo_s, prob.hi_s - refined) < 0.02 * refine_window_s)
+        # A minimum on the edge of the window means the coarse value was off: look once more
+        # around the edge rather than report a clipped answer.
+        if not at_bound or recentred >= 2:
+            break
+        start, recentred = refined, recentred + 1
+    sig_r, sig_t = sig
 
     # 4. Spread of the offset, and its interval.
     block = float(block_s if block_s is not None else 2.0 * max(lags_s))
-    std_jac, std_bs, n_blk, n_draws = prob.offset_spread(X_ref, refined, inliers, (sig_r, sig_t),
-                                                         bootstrap, block, seed)
-    cands = [v for v in (std_bs, std_jac) if np.isfinite(v)]
+    std_jac, std_sw, std_bs, n_blk, n_draws = prob.offset_spread(
+        X_ref, refined, inliers, sig, bootstrap, block, seed)
+    # The sandwich tracks Monte-Carlo spreads best (pose noise and stamp jitter are per sample);
+    # the block bootstrap also catches slower, trajectory-long errors.  Report the larger.
+    cands = [v for v in (std_sw, std_bs, std_jac) if np.isfinite(v)]
     std = max(cands) if cands else refine_window_s
-    # A recording holds only a handful of independent blocks: Student-t instead of 1.96.
-    from scipy.stats import t as student_t
-    q = float(student_t.ppf(0.975, max(n_blk - 1, 1)))
+    q = 1.96
     ci = (refined - q * std, refined + q * std)
     pairs = prob.pairs
 
@@ -573,10 +624,10 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
         angle_lsq_offset_s=coarse, angle_lsq_rms_deg=al["rms_angle_deg"],
         median_lag_angle_deg=lag_motion, lag_pairs=int(len(pairs)), lags_s=list(lags_s),
         samples_used=int(len(prob.used)), std_jacobian_s=std_jac, std_bootstrap_s=std_bs,
-        bootstrap=n_draws, block_s=block, blocks=n_blk, ci_quantile=q,
-        std_sandwich_s=prob.std_sandwich,
+        bootstrap=n_draws, block_s=block, blocks=n_blk,
+        std_sandwich_s=std_sw,
         inlier_pairs=int(inliers.sum()), invariant_consistent_pairs=int(consistent.sum()),
-        refine_at_bound=at_bound,
+        refine_at_bound=at_bound, refine_recentred=recentred,
         kronecker_at_coarse_vs_refined_deg=_angle_between_deg(X0, X_ref),
         residual_rot_deg=float(np.degrees(np.sqrt(np.mean(np.sum(rr ** 2, axis=1))))),
         residual_trans_mm=float(1000 * np.sqrt(np.mean(np.sum(tt ** 2, axis=1)))),
@@ -617,7 +668,7 @@ def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, pri
     for key, o in (("prior", prior_s), ("refined", refined_s)):
         try:
             X_nm, _ = solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, o, setup, lags_s,
-                                      method="new-mean")
+                                      method="new-mean", robot_smooth_s=0.0)
             out[f"new_mean_{key}_rot_deg"] = _angle_between_deg(X_nm, X_ref)
             out[f"new_mean_{key}_trans_mm"] = float(se3.translation_error_mm(X_nm, X_ref))
         except Exception as exc:  # noqa: BLE001 - a cross-check reports, it never blocks
@@ -639,10 +690,11 @@ def evaluate_on_streams(streams, search_s=(-0.5, 0.5), **estimate_kwargs) -> dic
     est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
                           setup=s.setup, search_s=search_s, **estimate_kwargs)
     lags = estimate_kwargs.get("lags_s", (0.5, 1.0))
+    smooth = estimate_kwargs.get("robot_smooth_s", 0.01)
     X_true_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
-                                    s.offset_s, s.setup, lags)
+                                    s.offset_s, s.setup, lags, robot_smooth_s=smooth)
     X_est_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
-                                   est.offset_s, s.setup, lags)
+                                   est.offset_s, s.setup, lags, robot_smooth_s=smooth)
     out = dict(offset_true_s=float(s.offset_s), offset_est_s=est.offset_s,
                offset_error_ms=1000 * (est.offset_s - s.offset_s),
                coarse_error_ms=1000 * (est.coarse_offset_s - s.offset_s),

@@ -11,8 +11,12 @@ digest.  Drawing m of n samples without replacement and scaling the deviations b
 gives the same first-order spread as the full-sample estimator (for m = n/2 the scale is 1), the
 classic "half-sampling" estimate of variance.  The reported figures are the `level` quantile (95 %
 by default) of the deviation norms, so "rotation_deg: 0.05" reads "X is within 0.05 deg of the
-truth with 95 % confidence, as far as sample noise goes" (systematic errors such as wrong intrinsics
-are not in it, and the report says so).
+truth with 95 % confidence".  Resampling images cannot see an error every image shares; the one
+that matters most, the intrinsics (a principal-point error tilts every ray alike and goes straight
+into the rotation of X), enters through the optional `camera_poses` hook, which re-estimates the
+subset's board poses under intrinsics drawn from their standard deviations in each re-solve.  Other
+shared errors (robot kinematics, board print scale) are not in the figure, and the method string
+says what was drawn.
 
 Randomness is seeded and passed in (`rng`); the pure core takes a `solve(T_base_tcp, T_cam_board) ->
 X` callable so any solver can be used.

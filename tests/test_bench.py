@@ -265,7 +265,7 @@ def test_speed_core(tmp_path):
                                       speed_tables, write_speed)
 
     cfg = SpeedConfig(ns=(50, 200), methods=("new-mean:second-order", "batch", "kronecker", "tsai"),
-                      caps={"tsai": 50}, repeats=1, target_repeats=1)
+                      caps={"tsai": 50}, repeats=1, target_repeats=1, target_sizes=(20_000, 2_000))
     res = run_speed(cfg)
     summ = {(s["kind"], s["method"], s["n"]): s for s in res.summary()}
     assert summ[("solve", "tsai", 200)]["status"] == "capped at n=50"
@@ -275,8 +275,8 @@ def test_speed_core(tmp_path):
             assert summ[("solve", m, n)]["time_ms_median"] > 0
     assert ("mean", "new_mean:exact-log", 200) in summ
     assert [t["target"] for t in res.targets] == [
-        "new-mean solve, 100,000 motions", "batch / new-mean solve time, 10,000 motions",
-        "new_mean alone, 100,000 poses"]
+        "new-mean solve, 20,000 motions", "batch / new-mean solve time, 2,000 motions",
+        "new_mean alone, 20,000 poses"]
     for t in res.targets:
         assert math.isfinite(t["measured"]) and t["measured"] > 0
         assert t["passed"] == (t["measured"] >= t["limit"] if "least" in t["unit"]

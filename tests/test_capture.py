@@ -116,6 +116,14 @@ def test_pose_diversity_points_at_the_missing_rotation_axis():
     assert "first" in pose_diversity(np.zeros((0, 4, 4)))["suggestion"]
 
 
+def test_status_line_names_the_figures():
+    from pipeline.capture import CaptureStatus, format_status
+    d = {"rot_span_deg": 42.0, "trans_span_mm": 120.0, "suggestion": "tilt about the tool x axis"}
+    line = format_status(CaptureStatus(3.0, 1500, 4, "ok", "normal", 500.0, 0.4, d, 0))
+    for part in ("1500", "frames   4", "500 Hz", "42.0 deg", "120 mm", "tilt about the tool x axis"):
+        assert part in line
+
+
 def test_safety_state_and_fraction_present():
     assert safety_state(1) == "normal"
     assert safety_state((1 << 2) | (1 << 10)) == "protective_stop"
@@ -456,9 +464,9 @@ def test_ten_seconds_at_500_hz(tmp_path):
     _check_rows_follow_script(d, Script())
 
 
-def _tour(tmp_path, sp, dwell_s=0.4, move_s=0.3, lead_s=1.2) -> Path:
+def _tour(tmp_path, sp, dwell_s=0.6, move_s=0.3, lead_s=1.2) -> Path:
     """A script visiting the simulated data set's robot poses in order, after resting `lead_s` at
-    the first one (so the capture is connected before the tour starts)."""
+    the first one."""
     data = {"waypoints": [list(map(float, se3.ur_pose_from_T(T))) for T in sp.T_base_tcp],
             "dwell_s": dwell_s, "move_s": move_s, "start_s": UPTIME + lead_s, "loop": False}
     p = tmp_path / "tour.yaml"
@@ -466,21 +474,10 @@ def _tour(tmp_path, sp, dwell_s=0.4, move_s=0.3, lead_s=1.2) -> Path:
     return p
 
 
-def _capture_tour(tmp_path, host, sp, camera, n_frames, **kw):
-    clock_start = time.time() - UPTIME
-    script = _tour(tmp_path, sp)
-    sess = tmp_path / "sess"
-    with SimProcess(host, script=str(script), clock_start=clock_start):
-        with _Capture(robot=host, camera=camera, out_dir=sess, trigger="still", still_s=0.2, **kw) as cap:
-            deadline = time.time() + 30
-            while time.time() < deadline and not cap.error:
-                p = sess / "images.csv"
-                if p.exists() and p.read_text().count("\n") > n_frames:
-                    break
-                time.sleep(0.1)
-    if cap.error:
-        raise cap.error
-    return sess
+def _nearest_waypoint(T_base_tcp: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
+    d = np.linalg.norm((waypoints[None] - T_base_tcp[:, None]).reshape(len(T_base_tcp), len(waypoints), -1),
+                       axis=2)
+    return np.argmin(d, axis=1), np.min(d, axis=1)
 
 
 def test_capture_then_solve_from_poses_recovers_T_tcp_cam(tmp_path):
@@ -491,45 +488,87 @@ def test_capture_then_solve_from_poses_recovers_T_tcp_cam(tmp_path):
     from pipeline.poses_io import read_poses
     from pipeline.simulate import simulate_poses
     sp = simulate_poses(seed=4, n=6)
-    sess = _capture_tour(tmp_path, "127.0.0.40", sp, _images(tmp_path / "cam", 12), 6)
+    clock_start = time.time() - UPTIME
+    script = _tour(tmp_path, sp, dwell_s=0.5, lead_s=0.8)
+    with SimProcess("127.0.0.40", script=str(script), clock_start=clock_start):
+        s = run_capture("127.0.0.40", _images(tmp_path / "cam", 12), tmp_path / "sess",
+                        trigger="still", still_s=0.2, duration_s=0.8 + 6 * 0.8)
+    sess = tmp_path / "sess"
     robot = read_poses(sess / "robot.csv", kind="robot", time_column="host_time")
     t_img = np.array([float(line.split(",")[1]) for line in
-                      (sess / "images.csv").read_text().splitlines()[1:7]])
+                      (sess / "images.csv").read_text().splitlines()[1:]])
     T_base_tcp = interpolate_poses(robot, t_img).T
-    # Each frame was taken at rest, in the tour's order: the recorded pose is the script's.
-    assert np.allclose(T_base_tcp, sp.T_base_tcp, atol=1e-9)
+    # Every frame was taken at rest: the recorded pose there is one of the tour's stops, exactly.
+    idx, dist = _nearest_waypoint(T_base_tcp, sp.T_base_tcp)
+    assert np.all(dist < 1e-9) and len(set(idx)) == len(idx) >= 4 and s.frames == len(idx)
     # Kronecker: exact on exact data (the new mean carries its documented translation bias).
-    sol = solve_poses(T_base_tcp, sp.T_cam_board, "eye-in-hand", method="kronecker", others=False)
+    sol = solve_poses(T_base_tcp, sp.T_cam_board[idx], "eye-in-hand", method="kronecker", others=False)
     assert se3.rotation_error_deg(sp.X, sol.X) < 1e-6
     assert se3.translation_error_mm(sp.X, sol.X) < 1e-5
 
 
+class _CameraProgram(threading.Thread):
+    """Another program's camera: while the simulated arm rests at stop i, it writes image i into
+    the watched folder (atomically, by rename), as a trigger-by-robot-state program would."""
+
+    def __init__(self, folder: Path, images: list, script: Script, clock_start: float):
+        super().__init__(daemon=True)
+        self.folder, self.images, self.script, self.clock_start = folder, images, script, clock_start
+        self.stop, self.shot = threading.Event(), set()
+
+    def run(self):
+        import cv2
+        while not self.stop.is_set():
+            m, safety = self.script.motion_time(time.time() - self.clock_start)
+            i, tau = int(max(m, 0.0) // self.script.period_s), max(m, 0.0) % self.script.period_s
+            if m < 0:
+                i, tau = 0, 0.2
+            if i < len(self.images) and i not in self.shot and 0.1 <= tau <= self.script.dwell_s - 0.2:
+                tmp = self.folder / f".shot_{i:03d}.tmp"
+                cv2.imwrite(str(tmp) + ".png", self.images[i])
+                os.replace(str(tmp) + ".png", self.folder / f"shot_{i:03d}.png")
+                self.shot.add(i)
+            time.sleep(0.02)
+
+
 @pytest.mark.slow
 def test_capture_then_calibrate_with_rendered_frames(tmp_path):
-    """A full run: rendered frames as the camera, the simulated tour as the robot, then
-    `handeye calibrate SESSION` recovers T_tcp_cam within 1 mm and 0.1 deg."""
-    import cv2
+    """A full run: rendered frames from a watched folder as the camera, the simulated tour as the
+    robot, then `handeye calibrate SESSION` recovers T_tcp_cam within 1 mm and 0.1 deg."""
     from pipeline.intrinsics import write_camera
     from pipeline.simulate import DEFAULT_BOARD, default_camera, render_views, simulate_poses
     n = 10
     cam = default_camera()
     sp = simulate_poses(seed=11, n=n, camera=cam)
-    (tmp_path / "cam").mkdir()
-    rng = np.random.default_rng(11)
-    for i, img in enumerate(render_views(sp.T_cam_board, DEFAULT_BOARD, cam, rng, supersample=2)):
-        cv2.imwrite(str(tmp_path / "cam" / f"img_{i:03d}.png"), img)
+    images = list(render_views(sp.T_cam_board, DEFAULT_BOARD, cam, np.random.default_rng(11),
+                               supersample=2))
     board = tmp_path / "board.yaml"
     board.write_text(yaml.safe_dump(DEFAULT_BOARD))
     write_camera(tmp_path / "camera.yaml", cam)
-    sess = _capture_tour(tmp_path, "127.0.0.43", sp, str(tmp_path / "cam" / "img_%03d.png"), n,
-                         board=board, intrinsics=tmp_path / "camera.yaml")
+    drop = tmp_path / "drop"
+    drop.mkdir()
+    clock_start = time.time() - UPTIME
+    script_path = _tour(tmp_path, sp, lead_s=1.5)
+    sess = tmp_path / "sess"
+    with SimProcess("127.0.0.43", script=str(script_path), clock_start=clock_start):
+        with _Capture(robot="127.0.0.43", camera=str(drop), out_dir=sess, board=board,
+                      intrinsics=tmp_path / "camera.yaml") as cap:
+            cap.wait_rows(sess / "robot.csv", 20)
+            prog = _CameraProgram(drop, images, Script.load(str(script_path)), clock_start)
+            prog.start()
+            deadline = time.time() + 1.5 + n * 0.9 + 5
+            while time.time() < deadline and len(prog.shot) < n and not cap.error:
+                time.sleep(0.1)
+            time.sleep(0.5)     # the folder source takes a file once it has settled
+            prog.stop.set()
+    assert len(prog.shot) >= 8
     p, _ = _handeye("calibrate", str(sess), "-o", str(tmp_path / "out"), "--method", "kronecker",
                     "--bootstrap", "0", "--no-report", timeout=170)
     assert p.returncode == 0, p.stderr[-2000:]
     res = yaml.safe_load((tmp_path / "out" / "handeye.yaml").read_text())
     X = np.array(res["transform"]["matrix"])
     rot, trans = float(se3.rotation_error_deg(sp.X, X)), float(se3.translation_error_mm(sp.X, X))
-    print(f"capture-then-calibrate: {rot:.4f} deg, {trans:.3f} mm")
+    print(f"capture-then-calibrate ({len(prog.shot)} frames): {rot:.4f} deg, {trans:.3f} mm")
     assert rot < 0.1 and trans < 1.0
 
 

@@ -244,9 +244,13 @@ def test_doosan_intrinsics_and_overlay_photos(tmp_path):
     assert all(d.image_size == (1280, 720) for d in dets)
     hard = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False, progress=False)
     assert len(hard) == 4
-    for d in hard:  # burned-in overlays: reported, never a crash
-        assert d.ok or d.reason
-    print("doosan overlay photos:", [(d.image, d.count, d.reason) for d in hard])
+    for d in hard:  # burned-in overlays: reported with the reason, never a crash
+        assert not d.ok and "pure drawing colours" in d.reason, d.reason
+    repaired = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False, progress=False,
+                             settings=DetectorSettings(inpaint_overlays=True))
+    # OpenCV 5.1: inpainting the drawings recovers img_000 (12 corners) and img_015 (9 corners).
+    assert sum(d.ok for d in repaired) >= 1 and all(d.ok or d.reason for d in repaired)
+    print("doosan overlay photos:", [(d.image, d.count, d.reason) for d in repaired])
 
 
 @pytest.mark.slow
@@ -337,7 +341,9 @@ def test_cache_second_run_identical_and_from_cache(tmp_path):
     s3 = FolderStats()
     third = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False, stats=s3)
     assert s3.from_cache == len(cached) - 1
-    assert next(x for x in third if x.image == "good_0.png").sha256 != first[1].sha256 or True
+    old = next(x for x in first if x.image == "good_0.png")
+    new = next(x for x in third if x.image == "good_0.png")
+    assert new.sha256 != old.sha256 and not new.from_cache and new.ok
     s4 = FolderStats()
     detect_folder(d, spec, workers=1, cache_dir=cache, progress=False, stats=s4,
                   settings=DetectorSettings(min_corners=10))
@@ -413,3 +419,32 @@ def test_detect_command_exit_codes(tmp_path, capsys):
     assert main(["detect", str(tmp_path / "missing"), "--board", str(b)]) == 2
     assert main(["detect", str(d), "--board", str(tmp_path / "nob.yaml")]) == 2
     assert main(["detect", str(d), "--board", str(b), "--workers", "0"]) == 2
+
+
+@pytest.mark.slow
+def test_thousand_images_without_board(tmp_path, capsys):
+    d = tmp_path / "many"
+    d.mkdir()
+    rng = np.random.default_rng(15)
+    for k in range(1000):
+        cv2.imwrite(str(d / f"n{k:04d}.png"), rng.integers(0, 255, (40, 40), dtype=np.uint8))
+    b = board_yaml(tmp_path, CHARUCO)
+    rc = main(["detect", str(d), "--board", str(b), "--cache-dir", str(tmp_path / "c"), "-q",
+               "-o", str(tmp_path / "d.json")])
+    cap = capsys.readouterr()
+    assert rc == 2 and "0/1000 images usable" in cap.out and "no board x1000" in cap.err
+    dets = read_detections(tmp_path / "d.json")
+    assert len(dets) == 1000 and all(x.reason == "no board" for x in dets)
+
+
+def test_bench_core_runs_on_generated_views(tmp_path):
+    from pipeline.detect_bench import format_bench, generate_images, run_detect_bench
+
+    folder, spec = generate_images(tmp_path / "g", n=4, seed=3, size=(640, 400))
+    b = board_yaml(tmp_path, CHARUCO)
+    res = run_detect_bench(folder, b, repeats=1, workers=2)
+    assert res["n_images"] == 4 and res["usable"] == 4  # every generated view holds the whole board
+    assert set(res["pass"]) == {"single_vs_bare", "pool_vs_one_thread", "cold_vs_warm"}
+    assert all(v > 0 for v in res["ratios"].values())
+    text = format_bench(res)
+    assert "single worker / bare OpenCV" in text and ("PASS" in text or "FAIL" in text)

@@ -135,3 +135,32 @@ def test_image_times_sidecar_and_names(tmp_path):
     assert t[0] == pytest.approx(0.012)
     with pytest.raises(InputError):
         image_times_from_names(["nodigits.png"])
+
+
+def test_image_times_from_exif(tmp_path):
+    from PIL import Image
+
+    from pipeline.pairing import image_times_from_exif
+    paths = []
+    for k, (stamp, sub) in enumerate([("2026:12:12 08:00:01", "250"), ("2026:12:12 08:00:02", "5")]):
+        im = Image.new("RGB", (8, 8))
+        exif = Image.Exif()
+        ifd = exif.get_ifd(0x8769)
+        ifd[36867] = stamp
+        ifd[37521] = sub
+        ifd[36881] = "+01:00"
+        p = tmp_path / f"img{k}.jpg"
+        im.save(p, exif=exif)
+        paths.append(p)
+    t, src = image_times_from_exif(paths)
+    assert t[1] - t[0] == pytest.approx(1.25)
+    import datetime as dt
+    assert t[0] == pytest.approx(dt.datetime(2026, 12, 12, 7, 0, 1, 250000,
+                                             tzinfo=dt.timezone.utc).timestamp())
+    assert "EXIF" in src
+    Image.new("RGB", (8, 8)).save(tmp_path / "plain.jpg")
+    with pytest.raises(InputError, match="EXIF"):
+        image_times_from_exif([tmp_path / "plain.jpg"])
+    (tmp_path / "junk.jpg").write_bytes(b"not an image")
+    with pytest.raises(InputError):
+        image_times_from_exif([tmp_path / "junk.jpg"])

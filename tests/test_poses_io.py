@@ -372,3 +372,24 @@ def test_tabb_robot_cali():
     assert len(s) == 88 and s.form["format"] == "tabb-count-4x4" and s.form["units"] == "mm"
     F = se3.inv(s.T[0])
     assert np.allclose(F[:3, 3], [-0.525397105, 0.907647285, -0.011588263])
+
+
+def test_vendor_angle_and_numbered_quaternion_columns(tmp_path):
+    T = _truth(seed=12)
+    abc = Rotation.from_matrix(T[:, :3, :3]).as_euler("ZYX", degrees=True)      # KUKA A,B,C
+    lines = ["x,y,z,a,b,c"] + [",".join(f"{v:.17g}" for v in [*(1000 * T[i, :3, 3]), *abc[i]])
+                               for i in range(len(T))]
+    s = read_poses(_write(tmp_path, "kuka.csv", "\n".join(lines)))
+    _close(s.T, T)
+    assert s.form["rotation"] == "euler-ZYX-deg" and s.form["rotation_source"] == "assumed"
+    assert len(s.form["rotation_candidates"]) > 1
+    wpr = Rotation.from_matrix(T[:, :3, :3]).as_euler("xyz", degrees=True)      # FANUC W,P,R
+    lines = ["x,y,z,w,p,r"] + [",".join(f"{v:.17g}" for v in [*(1000 * T[i, :3, 3]), *wpr[i]])
+                               for i in range(len(T))]
+    _close(read_poses(_write(tmp_path, "fanuc.csv", "\n".join(lines))).T, T)
+    q = se3.quat_wxyz_from_T(T)                                                 # ABB q1..q4
+    lines = ["x,y,z,q1,q2,q3,q4"] + [",".join(f"{v:.17g}" for v in [*(1000 * T[i, :3, 3]), *q[i]])
+                                     for i in range(len(T))]
+    s = read_poses(_write(tmp_path, "abb.csv", "\n".join(lines)))
+    _close(s.T, T)
+    assert s.form["rotation_candidates"] == ["quat-wxyz", "quat-xyzw"]

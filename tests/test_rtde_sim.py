@@ -9,7 +9,6 @@ import struct
 import time
 
 import numpy as np
-import pytest
 
 from pipeline import se3
 from pipeline.rtde_sim import (OUTPUT_TYPES, SAFETY_PROTECTIVE_STOP, TYPE_FORMATS, Fault, Recipe,
@@ -78,7 +77,9 @@ def test_wire_handshake_and_data_packages_follow_the_script():
             s.sendall(pack(ord("v")))
             cmd, body = _read_pkg(s)
             assert cmd == ord("v") and struct.unpack(">IIII", body)[0] == 5
-            s.sendall(pack(ord("O"), struct.pack(">d", 500.0) + b"timestamp,actual_TCP_pose,safety_status_bits,"))
+            # The client's form: frequency, then the names with a trailing comma.
+            names = b"timestamp,actual_TCP_pose,safety_status_bits,"
+            s.sendall(pack(ord("O"), struct.pack(">d", 500.0) + names))
             cmd, body = _read_pkg(s)
             assert body[0] == 1 and body[1:].decode() == "DOUBLE,VECTOR6D,UINT32"
             s.sendall(pack(ord("S")))

@@ -73,6 +73,12 @@ def test_doosan_auto_conventions_match_hand_given(tmp_path, capsys):
     assert np.linalg.norm(1000 * X_auto[:3, 3] - [-17.7, 32.1, -12.0]) < 1.0
     assert doc["conventions"]["robot"]["units"] == "mm"
     assert doc["conventions"]["camera"]["units"] == "m"
+    # nothing stated at all: the setup too comes from the data (robot file taken as T_base_tcp)
+    X_free, doc = _solve(["--robot-poses", folder, "--camera-poses", folder, "--method", "park"],
+                         tmp_path / "free.yaml", capsys)
+    assert doc["setup"] == "eye-in-hand" and doc["conventions"]["setup_source"].startswith("data")
+    assert se3.translation_error_mm(X_hand, X_free) < 2.0
+    assert se3.rotation_error_deg(X_hand, X_free) < 0.5
 
 
 # ------------------------------------------------------------------------------ tabb (real)
@@ -195,6 +201,10 @@ def test_malformed_file_is_one_line_exit_2(tmp_path, capsys):
     rc = main(["solve", "--robot-poses", str(good), "--camera-poses", str(good), "--setup",
                "eye-on-hand", "-o", str(tmp_path / "r.yaml")])
     assert rc == 2 and "setup" in capsys.readouterr().err
+    rc = main(["solve", "--robot-poses", str(good), "--camera-poses", str(good), "--method",
+               "bogus", "-o", str(tmp_path / "r.yaml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "method" in err[0]
 
 
 def test_poses_command_reports_form(tmp_path, capsys):
@@ -276,3 +286,50 @@ def test_two_swapped_pairs_are_dropped_with_reasons(tmp_path, capsys):
     dropped = {d["sample"] for d in doc["samples"]["dropped"]}
     assert dropped == {"3", "17"} and doc["samples"]["used"] == 23
     assert se3.rotation_error_deg(X, Xe) < 0.05 and se3.translation_error_mm(X, Xe) < 0.5
+
+
+def test_image_times_from_name_pattern(tmp_path, capsys):
+    """Camera samples named frame_<seconds>.png, robot stream with timestamps: by time."""
+    X, T_base_tcp, C = _scene(n=12, seed=6)
+    t = np.arange(12) * 1.0
+    # a robot log sampled at the image times and 0.5 s around them (held still: exact pairs)
+    tr = np.sort(np.r_[t, t + 0.25])
+    Tr = T_base_tcp[np.searchsorted(t, tr, side="right") - 1]
+    ur = se3.ur_pose_from_T(Tr)
+    (tmp_path / "robot.csv").write_text("timestamp,x,y,z,rx,ry,rz\n" + "\n".join(
+        f"{ti:.3f}," + ",".join(f"{v:.12g}" for v in u) for ti, u in zip(tr, ur)))
+    rv = se3.rotvec_from_T(C)
+    (tmp_path / "camera.csv").write_text("image,x,y,z,rx,ry,rz\n" + "\n".join(
+        f"frame_{ti:.3f}.png," + ",".join(f"{v:.12g}" for v in [*C[i, :3, 3], *rv[i]])
+        for i, ti in enumerate(t)))
+    Xe, doc = _solve(["--robot-poses", tmp_path / "robot.csv", "--camera-poses",
+                      tmp_path / "camera.csv", "--image-time-pattern", "last-number",
+                      "--pair-by", "time", "--max-gap-s", "1.0", "--setup", "eye-in-hand",
+                      "--method", "park"], tmp_path / "r.yaml", capsys)
+    assert doc["pairing"]["by"] == "time" and "pattern" in doc["pairing"]["source"]
+    assert se3.rotation_error_deg(X, Xe) < 0.05 and se3.translation_error_mm(X, Xe) < 0.5
+
+
+def test_poses_command_json(tmp_path, capsys):
+    import json
+    p = tmp_path / "robot.json"
+    p.write_text(json.dumps([np.eye(4).tolist()] * 3))
+    assert main(["poses", str(p), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["form"]["count"] == 3 and doc["form"]["format"] == "json-matrices"
+
+
+def test_warning_when_the_mean_disagrees_with_pairwise_solvers(capsys):
+    from types import SimpleNamespace
+
+    from cli.cmd_solve import _warn_if_mean_disagrees
+    X = np.eye(4)
+    near = [se3.make_T(np.eye(3), [0.1 + 1e-4 * k, 0, 0]) for k in range(3)]
+    sol = SimpleNamespace(method="new-mean", X=X, answers={"new-mean": X, "park": near[0],
+                                                           "tsai": near[1], "horaud": near[2]})
+    _warn_if_mean_disagrees(sol, np)
+    err = capsys.readouterr().err
+    assert "WARNING" in err and "100.1 mm" in err
+    sol.X = near[1]
+    _warn_if_mean_disagrees(sol, np)
+    assert capsys.readouterr().err == ""

@@ -59,6 +59,8 @@ class SpeedConfig:
     budget_s       stop repeating a (method, n) once its timed calls took this long (>= 1 call) [5 s]
     seed           data seed [0]
     target_repeats timed calls for each target check [7]
+    target_sizes   (large n, ratio n) of the target checks [(100000, 10000): the issue's figures;
+                   other sizes are for tests of the harness and are labelled as such]
     """
 
     ns: tuple[int, ...] = (100, 1_000, 10_000, 100_000)
@@ -69,6 +71,7 @@ class SpeedConfig:
     budget_s: float = 5.0
     seed: int = 0
     target_repeats: int = 7
+    target_sizes: tuple[int, int] = (100_000, 10_000)
 
     def __post_init__(self):
         if not self.ns or min(self.ns) < 3:
@@ -190,27 +193,28 @@ def run_speed(cfg: SpeedConfig = SpeedConfig(), solve: SolveFn | None = None,
 def check_targets(cfg: SpeedConfig, solve: SolveFn, means: dict) -> list[dict]:
     """The three targets, each measured on its own data in this run."""
     reps, out = cfg.target_repeats, []
-    d100k = _data(100_000, cfg.seed)
-    t = _time_solver(solve, "new-mean:second-order", d100k.A, d100k.B, reps, 1, 1e9)
+    n_big, n_ratio = cfg.target_sizes
+    d_big = _data(n_big, cfg.seed)
+    t = _time_solver(solve, "new-mean:second-order", d_big.A, d_big.B, reps, 1, 1e9)
     ms = float(np.median([x for x, _ in t]))
-    out.append(dict(target="new-mean solve, 100,000 motions", measured=ms, limit=150.0,
+    out.append(dict(target=f"new-mean solve, {n_big:,} motions", measured=ms, limit=150.0,
                     unit="ms", passed=bool(ms <= 150.0)))
-    d10k = _data(10_000, cfg.seed)
+    d_ratio = _data(n_ratio, cfg.seed)
     # Interleaved calls, so a load change on the shared machine hits both sides of the ratio.
     tn, tb = [], []
     for k in range(reps + 1):
-        a = call_solver(solve, "new-mean:second-order", d10k.A, d10k.B)[1]
-        b = call_solver(solve, "batch", d10k.A, d10k.B)[1]
+        a = call_solver(solve, "new-mean:second-order", d_ratio.A, d_ratio.B)[1]
+        b = call_solver(solve, "batch", d_ratio.A, d_ratio.B)[1]
         if k:                                  # the first round is the warm-up
             tn.append(a)
             tb.append(b)
     ratio = float(np.median(tb) / np.median(tn))
-    out.append(dict(target="batch / new-mean solve time, 10,000 motions", measured=ratio,
+    out.append(dict(target=f"batch / new-mean solve time, {n_ratio:,} motions", measured=ratio,
                     limit=5.0, unit="x (at least)", passed=bool(ratio >= 5.0)))
-    tm = _time_fn(lambda: means["new_mean"](d100k.B, variant="second-order"), reps, 1)
+    tm = _time_fn(lambda: means["new_mean"](d_big.B, variant="second-order"), reps, 1)
     ms = float(np.median(tm))
-    out.append(dict(target="new_mean alone, 100,000 poses", measured=ms, limit=20.0, unit="ms",
-                    passed=bool(ms <= 20.0)))
+    out.append(dict(target=f"new_mean alone, {n_big:,} poses", measured=ms, limit=20.0,
+                    unit="ms", passed=bool(ms <= 20.0)))
     return out
 
 
@@ -251,7 +255,9 @@ def speed_tables(res: SpeedResult) -> list[Table]:
     t3 = Table(title="targets (issue 2), measured in this run", headers=("target", "measured",
                                                                         "limit", "result"),
                rows=trows, notes=(f"wall time on a shared machine: {res.load[0]} at the start, "
-                                  f"{res.load[1]} at the end of the run",))
+                                  f"{res.load[1]} at the end of the run",)
+               + (() if cfg.target_sizes == (100_000, 10_000) else
+                  ("target sizes differ from the issue's (100,000 / 10,000): a harness check only",)))
     return [t1, t2, t3]
 
 
