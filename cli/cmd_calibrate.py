@@ -25,7 +25,7 @@ def calibrate_cmd(
                                         "config.yaml), or a folder of configs / several configs "
                                         "(batch)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output folder (default "
-                                       "./handeye-out/<name>; batch: ./handeye-out)."),
+                                       "./out/<name>; batch: ./out)."),
     board: Optional[Path] = typer.Option(None, "--board", help="Board YAML (with IMAGES_DIR)."),
     robot_poses: Optional[Path] = typer.Option(None, "--robot-poses", help="Robot pose file."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="Camera intrinsics YAML (else "
@@ -108,7 +108,7 @@ def calibrate_cmd(
                                  "the folder; found none", path=str(p))
 
     if single is not None:
-        out_dir = out if out is not None else Path.cwd() / "handeye-out" / single.name
+        out_dir = out if out is not None else Path.cwd() / "out" / single.name
         run = run_calibration(single, out_dir, progress=progress, echo=_say if progress else None,
                               report=not no_report)
         typer.echo(summary_text(run))
@@ -116,7 +116,7 @@ def calibrate_cmd(
             return 3
         return 0
 
-    out_dir = out if out is not None else Path.cwd() / "handeye-out"
+    out_dir = out if out is not None else Path.cwd() / "out"
     if overrides or bootstrap is not None or seed is not None or camera is not None:
         _say("handeye: note: --setup/--method/--pair-by/--camera/--bootstrap/--seed apply to "
              "single runs only; batch uses each config as written")

@@ -20,7 +20,8 @@ def detect_cmd(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Detections JSON to write."),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Processes (default: all cores)."),
     overlays: Optional[Path] = typer.Option(None, "--overlays", help="Write an overlay image per view here."),
-    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Detection cache folder."),
+    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Detection cache folder (default: $XDG_CACHE_HOME or ~/.cache, "
+                                                    "then handeye/detect)."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the cache."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Summary only, no per-image table."),
     inpaint_overlays: bool = typer.Option(False, "--inpaint-overlays",
@@ -29,6 +30,7 @@ def detect_cmd(
 ) -> int:
     """Detect the board in every image: per-image status, a summary, and the detections file."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from pipeline.board import describe_board, load_board
@@ -45,25 +47,26 @@ def detect_cmd(
                          progress=True, stats=stats, settings=settings)
     con = Console()
     if not quiet and dets:
-        t = Table(title=f"{images_dir} — {describe_board(spec)}", show_lines=False)
+        t = Table(title=escape(f"{images_dir} — {describe_board(spec)}"), show_lines=False)
         for col in ("image", "size", "corners", "status"):
             t.add_column(col)
         for d in dets:
             size = f"{d.image_size[0]}x{d.image_size[1]}" if d.image_size != (0, 0) else "-"
-            t.add_row(d.image, size, str(d.count), "[green]ok[/green]" if d.ok else f"[red]{d.reason}[/red]")
+            t.add_row(escape(d.image), size, str(d.count),
+                      "[green]ok[/green]" if d.ok else f"[red]{escape(d.reason)}[/red]")
         con.print(t)
     usable = [d for d in dets if d.ok]
     con.print(f"{len(usable)}/{len(dets)} images usable; {stats.from_cache} from cache, {stats.computed} "
               f"detected with {stats.workers} worker(s)")
     reasons = summarize_reasons(dets)
     if reasons:
-        con.print("failures: " + ", ".join(f"{k} x{v}" for k, v in reasons.items()))
+        con.print(escape("failures: " + ", ".join(f"{k} x{v}" for k, v in reasons.items())))
     if stats.others:
-        con.print(f"skipped {len(stats.others)} non-image file(s): " + ", ".join(stats.others[:6])
-                  + (" ..." if len(stats.others) > 6 else ""))
+        con.print(escape(f"skipped {len(stats.others)} non-image file(s): " + ", ".join(stats.others[:6])
+                         + (" ..." if len(stats.others) > 6 else "")))
     if output is not None:
         write_detections(output, dets, spec, settings=settings, source=str(images_dir))
-        con.print(f"wrote {output}")
+        con.print(escape(f"wrote {output}"))
     if overlays is not None:
         import cv2
 
@@ -75,7 +78,7 @@ def detect_cmd(
                 img = None
             if img is not None:
                 cv2.imwrite(str(overlays / (Path(d.image).stem + ".overlay.png")), draw_overlay(img, d))
-        con.print(f"overlays in {overlays}")
+        con.print(escape(f"overlays in {overlays}"))
     require_usable(dets, spec, images_dir)  # DetectionError (exit 2) only when nothing is usable
     return 0
 
@@ -97,7 +100,7 @@ def board_cmd(
     print(f"wrote {output}: {info['page_size_px'][0]}x{info['page_size_px'][1]} px at {info['dpi']:.1f} dpi")
     print(f"{info['board']}")
     print(f"pattern {w * 1e3:.1f} x {h * 1e3:.1f} mm, page {pw * 1e3:.1f} x {ph * 1e3:.1f} mm "
-          f"(print at 100 % scale, then measure a square and put the measured size in the board file)")
+          f"(print at 100 % scale, then measure a square or marker and put the measured size in the board file)")
     return 0
 
 

@@ -46,7 +46,12 @@ def solve(
     setup: Optional[str] = typer.Option(
         None, "--setup", help="eye-in-hand | eye-to-hand (default: from the data, assuming the "
                               "robot file holds T_base_tcp)."),
-    method: str = typer.Option("new-mean", "--method", help="Solver name, or 'all'."),
+    method: Optional[str] = typer.Option(
+        None, "--method", help="Solver name, or 'all' (default: new-mean, polished on the pairs)."),
+    refine: Optional[bool] = typer.Option(
+        None, "--refine/--no-refine",
+        help="Polish the closed-form answer by least squares over all samples' chains (default: on "
+             "when --method is not given, so a named method gives exactly that method's answer)."),
     pair_by: Optional[str] = typer.Option(None, "--pair-by", help="index | name | time."),
     units: Optional[str] = typer.Option(None, "--units", help="Robot file units: m | mm."),
     rotation: Optional[str] = typer.Option(None, "--rotation", help="Robot file rotation form."),
@@ -86,6 +91,9 @@ def solve(
     from pipeline.solve import METHODS
 
     known = tuple(METHODS) + tuple(ROBOT_WORLD_METHODS)
+    if refine is None:
+        refine = method is None
+    method = method or "new-mean"
     if method != "all" and method not in known:
         raise InputError(f"expected --method one of {', '.join(known)} or all, got '{method}'",
                          field="method")
@@ -170,7 +178,8 @@ def solve(
 
     from pipeline.motions import solve_poses
 
-    sol = solve_poses(T_base_tcp, T_cam_board, setup=final_setup, method=method, others=True)
+    sol = solve_poses(T_base_tcp, T_cam_board, setup=final_setup, method=method, others=True,
+                      refine=refine)
 
     inputs = {"robot_poses": {"path": str(robot_poses), "form": robot.form},
               "camera_poses": {"path": str(cam_path), "form": camera.form}}
@@ -187,7 +196,9 @@ def solve(
     written = write_result(output, sol, **ctx)
 
     X = np.asarray(sol.X, dtype=float)
-    typer.echo(f"{sol.name} ({final_setup}, method {sol.method}):")
+    refined = "refined" in (sol.answers or {})
+    typer.echo(f"{sol.name} ({final_setup}, method {sol.method}"
+               f"{', polished on the pose chains' if refined else ''}):")
     with np.printoptions(precision=6, suppress=True):
         for row in X:
             typer.echo("  " + "  ".join(f"{v: .6f}" for v in row))
@@ -200,7 +211,8 @@ def solve(
         typer.echo(f"  AX=XB residuals: rotation median {np.median(rr):.3f} deg, translation "
                    f"median {np.median(rt):.2f} mm over {np.size(rr)} motions")
     dists = getattr(sol, "distances", None) or {}
-    spread = [(m, d) for m, d in dists.items() if d and "rotation_deg" in d and m != sol.method]
+    chosen = "refined" if refined else sol.method
+    spread = [(m, d) for m, d in dists.items() if d and "rotation_deg" in d and m != chosen]
     if spread:
         worst_r = max(spread, key=lambda md: md[1]["rotation_deg"])
         worst_t = max(spread, key=lambda md: md[1]["translation_mm"])

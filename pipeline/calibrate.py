@@ -24,7 +24,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Callable
@@ -189,13 +189,15 @@ def has_images(folder: Path) -> bool:
 
 
 def find_configs(folder: Path) -> list[Path]:
-    """Configs of a batch folder: its config-like YAML files, and subfolders holding config.yaml."""
+    """Configs of a batch folder: its config-like YAML files, and per subfolder its config.yaml or,
+    lacking one, the subfolder's own config-like YAML files (one level down, e.g. examples/real)."""
     out = [p for p in sorted(folder.iterdir()) if is_config_file(p)]
-    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-        for name in ("config.yaml", "config.yml"):
-            if is_config_file(sub / name):
-                out.append(sub / name)
-                break
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        main = next((sub / n for n in ("config.yaml", "config.yml") if is_config_file(sub / n)), None)
+        if main is not None:
+            out.append(main)
+        else:
+            out.extend(p for p in sorted(sub.iterdir()) if is_config_file(p))
     return out
 
 
@@ -310,6 +312,21 @@ class Progress:
 
 
 # ------------------------------------------------------------------------------------ pure cores
+
+def reason_category(reason: str) -> str:
+    """"blurred (variance 3.1 < 20): no board" -> "blurred": the words before any figures."""
+    head = str(reason).split(":", 1)[0]
+    return head.split(" (", 1)[0].strip() or "dropped"
+
+
+def count_categories(reasons) -> dict:
+    out: dict[str, int] = {}
+    for r in reasons:
+        if r is not None:
+            k = reason_category(r)
+            out[k] = out.get(k, 0) + 1
+    return out
+
 
 def world_board(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, setup: str):
     """Per-sample `T_base_board` (eye-in-hand) or `T_tcp_board` (eye-to-hand) implied by X."""
@@ -600,10 +617,7 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
             inputs["images"] = {"path": str(cfg.images), "count": len(hashes), "sha256": hashes}
             det_by_name = {d.image: d for d in dets}
             if not any(d.ok for d in dets):
-                reasons = {}
-                for d in dets:
-                    k = str(d.reason).split(":")[0]
-                    reasons[k] = reasons.get(k, 0) + 1
+                reasons = count_categories([d.reason for d in dets])
                 raise DetectionError(f"{cfg.images}: the board was found in none of {len(dets)} "
                                      f"images ({', '.join(f'{k}: {v}' for k, v in reasons.items())})")
             camera, intr_block, cam_key = _intrinsics_stage(cfg, out_dir, log, dets, det_key)
@@ -613,21 +627,30 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
             cam_names = [r["image"] for r in bp_rows]
             cam_T = [r["T_cam_board"] for r in bp_rows]
             cam_ok = [bool(r["ok"]) for r in bp_rows]
-            cam_reason = [None if r["ok"] else f"board pose: {r['reason']}" for r in bp_rows]
+            # A failed detection keeps the detector's own reason (its category counts in the
+            # report); a detection whose pose failed says it was the pose.
+            cam_reason = [None if r["ok"] else (
+                det_by_name[r["image"]].reason if r["image"] in det_by_name and
+                not det_by_name[r["image"]].ok else f"board-pose: {r['reason']}") for r in bp_rows]
             cam_rms = [r.get("rms_px") for r in bp_rows]
             cam_amb = [bool(r.get("ambiguous")) for r in bp_rows]
             cam_key_all = bp_key
+            cam_has_names = True
         else:
             cam = _read_pose_spec(cfg.camera_poses, "camera")
             h = sha256_path(cfg.camera_poses["path"])
             inputs["camera_poses"] = {"path": str(cfg.camera_poses["path"]), "sha256": h,
                                       "form": plain(cam.form)}
             n = len(cam)
-            cam_names = cam.names if cam.names is not None else [f"{i:04d}" for i in range(n)]
+            cam_names = cam.names if cam.names is not None else [f"sample_{i:04d}" for i in range(n)]
+            cam_has_names = cam.names is not None
             cam_T = list(cam.T)
             cam_ok, cam_reason, cam_rms, cam_amb = [True] * n, [None] * n, [None] * n, [False] * n
             cam_key_all = _key("camera_poses", h, cfg.camera_poses)
             cam_series = cam
+
+        if cfg.image_times is not None:
+            inputs["image_times"] = {"path": str(cfg.image_times), "sha256": sha256_file(cfg.image_times)}
 
         # ---- pair and deduplicate
         key_pairs = _key("pairs", cam_key_all, robot_key, cfg.pair_by, cfg.dedup,
@@ -639,7 +662,8 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
             t0 = time.perf_counter()
             pairs_doc = _pair_and_dedup(cfg, robot, cam_names, cam_T, cam_ok, cam_reason, cam_rms,
                                         cam_amb, det_by_name,
-                                        cam_series.t_s if cfg.images is None else None)
+                                        cam_series.t_s if cfg.images is None else None,
+                                        cam_has_names)
             _write_yaml(out_dir / "samples.yaml", pairs_doc)
             log.done("pairs", key_pairs, ["samples.yaml"], time.perf_counter() - t0)
         used = [s for s in pairs_doc["samples"] if s["used"]]
@@ -826,7 +850,7 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
 
 
 def _pair_and_dedup(cfg, robot, cam_names, cam_T, cam_ok, cam_reason, cam_rms, cam_amb,
-                    det_by_name, cam_t_s=None) -> dict:
+                    det_by_name, cam_t_s=None, cam_has_names=True) -> dict:
     """Match camera samples to robot poses (pipeline.pairing), then drop duplicates
     (pipeline.dedup); every dropped sample keeps its reason."""
     from . import dedup
@@ -842,8 +866,8 @@ def _pair_and_dedup(cfg, robot, cam_names, cam_T, cam_ok, cam_reason, cam_rms, c
         image_t, times_source = read_image_times(cfg.image_times, names=cam_names)
     elif cam_t_s is not None:
         image_t, times_source = np.asarray(cam_t_s, float), "camera pose file times"
-    camera = PoseSeries(T_all, image_t, list(cam_names), str(cfg.images or cfg.camera_poses["path"]),
-                        {}, "camera")
+    camera = PoseSeries(T_all, image_t, list(cam_names) if cam_has_names else None,
+                        str(cfg.images or cfg.camera_poses["path"]), {}, "camera")
     # pair_by None: product.md's rule (name, else time, else index), decided by pipeline.pairing.
     p = pair(robot, camera, pair_by=cfg.pair_by, camera_t_s=image_t, times_source=times_source)
     T_robot = np.full((n, 4, 4), np.nan)
@@ -869,6 +893,12 @@ def _pair_and_dedup(cfg, robot, cam_names, cam_T, cam_ok, cam_reason, cam_rms, c
     time_offset = p.offset_s if p.by == "time" else None
     pairing = {**plain(p.summary()), "robot_samples": len(robot), "camera_samples": n,
                "robot_form": plain(robot.form)}
+    if p.by == "time":
+        # Stills stamped by the host that also stamps the robot log: one clock, and the robot is
+        # at rest when the frame is taken, so the offset is neither needed nor observable here.
+        pairing["time_offset_method"] = ("camera and robot times taken as one clock "
+                                         f"({times_source or 'camera file times'}); offset "
+                                         f"{time_offset} s given, not estimated")
     # Deduplicate among the survivors only, so a failed image never shadows a good one.
     live = np.flatnonzero(keep)
     if len(live):
@@ -892,6 +922,26 @@ def _pair_and_dedup(cfg, robot, cam_names, cam_T, cam_ok, cam_reason, cam_rms, c
             if not k2[j]:
                 keep[i] = False
                 why[i] = r2[j]
+    # Are the pairs right?  Conjugation invariants of robot and camera motions, X-free: shuffled or
+    # shifted pairs stop the run (SyncError, exit 3); a few bad samples are dropped with a reason.
+    live = np.flatnonzero(keep)
+    if len(live) >= 3:
+        from .pair_check import check_pairing
+        from .errors import SyncError
+
+        pc = check_pairing(T_robot[live], np.asarray([cam_T[i] for i in live], float), cfg.setup,
+                           on_fail="return")
+        pairing["pair_check"] = {"verdict": pc.verdict, "message": pc.message,
+                                 "figures": plain(pc.figures)}
+        if pc.verdict == "wrong":
+            raise SyncError(f"the image/robot pairs do not fit together ({pc.message}); check "
+                            f"pair_by and the order or names of the robot poses", )
+        if pc.verdict == "suspect":
+            k3, r3 = pc.keep_mask()
+            for j, i in enumerate(live):
+                if not k3[j]:
+                    keep[i] = False
+                    why[i] = r3[j]
     samples = []
     for i in range(n):
         samples.append({
@@ -901,10 +951,17 @@ def _pair_and_dedup(cfg, robot, cam_names, cam_T, cam_ok, cam_reason, cam_rms, c
             "t_s": None if image_t is None else float(image_t[i]),
             "T_base_tcp": None if not np.all(np.isfinite(T_robot[i])) else T_robot[i],
             "T_cam_board": None if cam_T[i] is None else np.asarray(cam_T[i])})
-    reasons_count = dedup.count_reasons([s["reason"] for s in samples])
+    reasons_count = count_categories([s["reason"] for s in samples])
+    trace = None
+    if p.by == "time" and robot.t_s is not None and len(robot) > 10:
+        # The robot's speed over the log, thinned for the report's time-alignment plot.
+        t_grid = np.linspace(robot.t_s[0], robot.t_s[-1], min(1500, len(robot)))
+        lin, ang, ok = dedup.robot_speed(robot.T, robot.t_s, t_grid)
+        trace = {"t_s": t_grid[ok], "linear_m_s": lin[ok], "angular_deg_s": np.degrees(ang[ok]),
+                 "image_t_robot_s": t_robot_at, "images": list(cam_names)}
     return plain({"frames": "T_base_tcp: TCP into robot base; T_cam_board: board into camera; metres",
                   "pairing": pairing, "time_offset_s": time_offset, "samples": samples,
-                  "reasons": reasons_count})
+                  "reasons": reasons_count, "speed_trace": trace})
 
 
 def _report_data(cfg, pairs_doc, used_names, T_base_tcp, T_cam_board, X, T_wb, b_rot, b_trans,
@@ -942,6 +999,7 @@ def _report_data(cfg, pairs_doc, used_names, T_base_tcp, T_cam_board, X, T_wb, b
         "bootstrap_translation_mm": unc_doc.get("bootstrap_translation_mm"),
         "T_world_board": T_wb,
         "pairing": pairs_doc.get("pairing"),
+        "speed_trace": pairs_doc.get("speed_trace"),
     })
 
 

@@ -397,6 +397,7 @@ def _worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_pri
                 return 0
     _send(out, ("connected", {"host": host}))
     last_ts = None
+    torn = 0
     batch: list = []
     t_sent = time.monotonic()
     get_ts, get_pose = rtde.getTimestamp, rtde.getActualTCPPose
@@ -430,7 +431,7 @@ def _worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_pri
             t_sent = time.monotonic()
             continue
         ts = get_ts()
-        if ts == last_ts:
+        if ts == last_ts or ts != ts:          # no new package (or not a number yet)
             time.sleep(poll_s)
             continue
         recv = time.time()
@@ -440,7 +441,11 @@ def _worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_pri
         # Only the newest buffered package is applied: a second read shows whether the values
         # above all belong to the same package.
         if get_ts() != ts:
+            torn += 1
+            if torn > 100:                      # never spin at real-time priority
+                time.sleep(poll_s)
             continue
+        torn = 0
         last_ts = ts
         batch.append((ts, recv, tuple(pose), tuple(speed), int(bits)))
 
@@ -648,7 +653,9 @@ class FolderSource:
 
     def _list(self):
         try:
-            return [p.name for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS]
+            # Hidden files are another program's files in the making (write, then rename).
+            return [p.name for p in self.folder.iterdir()
+                    if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")]
         except OSError:
             return []
 
@@ -917,6 +924,8 @@ class _Recorder:
         self.gap_kind: str | None = None
         self.still_for = 0.0
         self.last_pose = None
+        self.last_host = -math.inf
+        self.max_lag_s = 0.1
 
     # --- robot
     def on_message(self, msg):
@@ -971,6 +980,7 @@ class _Recorder:
             sst[1], sst[2] = ts, sst[2] + 1
         self.still_for = self.still.update(ts, pose)
         self.last_pose = pose
+        self.last_host = host
 
     def check_stall(self):
         """Link loss raises nothing and a stalled stream looks connected: watch the timestamps."""
@@ -986,6 +996,12 @@ class _Recorder:
     @property
     def paused(self) -> bool:
         return self.link_state != "ok" or self.safety != "normal" or self.last_pose is None
+
+    @property
+    def lagging(self) -> bool:
+        """The newest robot state is older than `max_lag_s` (a loaded host): a frame taken now
+        would be judged on where the arm was, not where it is."""
+        return time.time() - self.last_host > self.max_lag_s
 
     def _keep_frame(self, fr: Frame):
         name = self.w.save_frame(fr)
@@ -1006,7 +1022,7 @@ class _Recorder:
                                  f"{fr.path.name}: capture paused ({self.link_state}, {self.safety})")
                 else:
                     self._keep_frame(fr)
-        elif self.trig.decide(time.time(), self.still_for, self.paused):
+        elif self.trig.decide(time.time(), self.still_for, self.paused or self.lagging):
             fr = self.source.take()
             if fr is not None:
                 self._keep_frame(fr)

@@ -36,13 +36,18 @@ def _check_names(names, n):
 
 
 def identical_images(sha256: Sequence[str], names: Sequence[str] | None = None):
-    """Drop every image whose content hash equals an earlier one's (the first copy stays)."""
+    """Drop every image whose content hash equals an earlier one's (the first copy stays).
+
+    Empty or missing hashes (`None`, "") are never taken as equal.
+    """
     n = len(sha256)
     _check_names(names, n)
     keep = np.ones(n, dtype=bool)
     reasons: list = [None] * n
     first: dict = {}
     for i, h in enumerate(sha256):
+        if not h:           # no hash (unreadable file): nothing to compare, another filter's job
+            continue
         if h in first:
             keep[i] = False
             reasons[i] = f"identical-image: same sha256 as {_label(first[h], names)}"

@@ -25,7 +25,7 @@ import functools
 import hashlib
 import json
 import os
-import sys
+import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -219,9 +219,10 @@ def to_gray8(image: np.ndarray) -> np.ndarray:
     if img.dtype == np.uint16:
         # Machine-vision cameras put 10-12 bit data in 16-bit files: shift by what the data uses,
         # not by 8, so a 12-bit image keeps its contrast (a linear scale, so corners do not move).
-        top = int(img.max()) if img.size else 0
+        # A high percentile rather than the maximum, so a few hot pixels do not darken the image.
+        top = int(np.percentile(img[::4, ::4], 99.9)) if img.size else 0
         shift = max(0, top.bit_length() - 8)
-        return (img >> shift).astype(np.uint8)
+        return np.minimum(img >> shift, 255).astype(np.uint8)
     if np.issubdtype(img.dtype, np.floating):
         finite = img[np.isfinite(img)]
         top = float(finite.max()) if finite.size else 1.0
@@ -321,6 +322,8 @@ def detect_image(image: np.ndarray, board: BoardSpec, name: str = "",
     """Detect `board` in one image array (8/16-bit, grey/BGR/BGRA). Never raises for a bad view:
     a view without a usable board comes back with ok=False and the reason."""
     settings = settings or DetectorSettings()
+    if np.asarray(image).size == 0:
+        raise InputError(f"empty image array (shape {np.asarray(image).shape})", field="image")
     det = _detect_gray(to_gray8(image), board, name, settings, sha256)
     if det.ok or board.type == "chessboard":
         return det
@@ -439,7 +442,7 @@ def _charuco_hint(gray, board: BoardSpec, settings: DetectorSettings, marker_ids
     import cv2
 
     base = f"no board ({marker_ids.size} marker(s) but no ChArUco corners)"
-    if marker_ids.size < 2:
+    if marker_ids.size < 4:  # too few markers to interpolate any corner: nothing to suspect yet
         return base
     if marker_ids.max() >= board.n_markers:
         return base[:-1] + f"; marker ids up to {int(marker_ids.max())}, the board has {board.n_markers}: " \
@@ -514,11 +517,16 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     img, why = decode_image(data, p.name)
     if img is None:
         return Detection.failure(p.name, why, sha256=sha)
+    import cv2
+
+    h, w = img.shape[:2]
     try:
         return detect_image(img, board, name=p.name, settings=settings, sha256=sha)
     except InputError as exc:
-        h, w = img.shape[:2]
         return Detection.failure(p.name, f"unusable image ({exc})", sha256=sha, image_size=(w, h))
+    except cv2.error as exc:  # one odd image must not end a run over a thousand
+        msg = str(exc).strip().splitlines()[-1][:160]
+        return Detection.failure(p.name, f"OpenCV failed on this image ({msg})", sha256=sha, image_size=(w, h))
 
 
 def list_images(folder: str | os.PathLike) -> tuple[list[Path], list[Path]]:
@@ -621,6 +629,7 @@ def _work(job):
 
 
 _POOLS: dict = {}
+POOL_START_S = 0.6  # typical cost of starting the forkserver and its workers on 2 loaded cores
 
 
 def _get_pool(nworkers: int):
@@ -650,6 +659,14 @@ def _drop_pool(nworkers: int) -> None:
     pool = _POOLS.pop(nworkers, None)
     if pool is not None:
         pool.shutdown(wait=False, cancel_futures=True)
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (the affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 @dataclass
@@ -706,12 +723,7 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
             todo.append((p, st))
     stats.from_cache = cache.hits
 
-    ncpu = os.cpu_count() or 1
-    nworkers = max(1, min(int(workers) if workers else ncpu, len(todo) or 1))
-    if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) < 4 * nworkers:
-        # Starting the pool costs about as much as detecting ten images: not worth it for a handful.
-        nworkers = 1
-    stats.workers = nworkers if len(todo) > 1 else (1 if todo else 0)
+    nworkers = max(1, int(workers) if workers else usable_cores())
 
     def done(p, st, det):
         # A file that changed while it was read would poison the cache: only store a stable one.
@@ -729,6 +741,17 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
 
     bar = _progress_bar(progress, len(todo))
     try:
+        if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) > 1:
+            # Automatic choice: starting the workers costs ~POOL_START_S once per process. Time the
+            # first image here and start the pool only when the rest would finish sooner with it.
+            p, st = todo.pop(0)
+            t0 = time.perf_counter()
+            done(p, st, detect_file(p, board, settings))
+            bar.advance()
+            per_image = time.perf_counter() - t0
+            if len(todo) * per_image * (1.0 - 1.0 / nworkers) < POOL_START_S:
+                nworkers = 1
+        stats.workers = (min(nworkers, len(todo)) if len(todo) > 1 else 1) if stats.computed + len(todo) else 0
         if nworkers == 1 or len(todo) < 2:
             for p, st in todo:
                 done(p, st, detect_file(p, board, settings))

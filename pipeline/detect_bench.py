@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from .board import BoardSpec, build_board, describe_board, load_board
-from .detect import DetectorSettings, detect_folder, list_images
+from .detect import DetectorSettings, detect_folder, list_images, usable_cores
 
 DOOSAN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "doosan-charuco" / "data" / "intrinsics_images"
 DOOSAN_BOARD = {"type": "charuco", "dictionary": "DICT_4X4_50", "squares_x": 7, "squares_y": 5,
@@ -105,7 +105,7 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         n = len(paths)
         settings = DetectorSettings()
         threads = cv2.getNumThreads()
-        workers = workers or os.cpu_count() or 1  # explicit: the pool even for a handful of images
+        workers = workers or usable_cores()  # explicit: the pool even for a handful of images
 
         def ours_single():
             detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
@@ -129,17 +129,27 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         # The first pooled call also starts the worker processes (once per process): timed apart.
         first_pool = _timed(pool)
         t = {k: [] for k in ("bare", "single", "one_thread", "pool", "cold", "warm")}
-        for r in range(repeats):
-            t["bare"].append(_timed(bare))
-            t["single"].append(_timed(ours_single))
-            t["one_thread"].append(_timed(one_thread))
-            t["pool"].append(_timed(pool))
+
+        def cold_warm(r):
             cache = Path(tmp.name) / f"cache{r}"
-            t["cold"].append(_timed(lambda: detect_folder(folder, spec, workers=workers, cache_dir=cache,
-                                                          progress=False, settings=settings)))
-            t["warm"].append(_timed(lambda: detect_folder(folder, spec, workers=workers, cache_dir=cache,
-                                                          progress=False, settings=settings)))
+            run = lambda: detect_folder(folder, spec, workers=workers, cache_dir=cache, progress=False,  # noqa: E731
+                                        settings=settings)
+            t["cold"].append(_timed(run))
+            t["warm"].append(_timed(run))
+
+        for r in range(repeats):
+            steps = [lambda: t["bare"].append(_timed(bare)),
+                     lambda: t["single"].append(_timed(ours_single)),
+                     lambda: t["one_thread"].append(_timed(one_thread)),
+                     lambda: t["pool"].append(_timed(pool)),
+                     lambda: cold_warm(r)]
+            # Alternate the order between repeats: load from other processes drifts over seconds,
+            # and a fixed order would hand that drift to one side of each comparison.
+            for step in (steps if r % 2 == 0 else steps[::-1]):
+                step()
         med = {k: statistics.median(v) for k, v in t.items()}
+        best = {k: min(v) for k, v in t.items()}
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
         ratios = {
             "single_vs_bare": med["single"] / med["bare"],
             "pool_vs_one_thread": med["one_thread"] / med["pool"],
@@ -151,8 +161,8 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
             "cold_vs_warm": ratios["cold_vs_warm"] >= TARGETS["cold_vs_warm"],
         }
         return {"images": label, "n_images": n, "usable": sum(d.ok for d in dets), "board": describe_board(spec),
-                "repeats": repeats, "cores": os.cpu_count(), "workers": workers or os.cpu_count(),
-                "seconds": t, "median_s": med, "first_pool_call_s": first_pool, "ratios": ratios, "targets": dict(TARGETS), "pass": verdict}
+                "repeats": repeats, "cores": usable_cores(), "load_avg_1min": load, "workers": workers,
+                "seconds": t, "median_s": med, "min_s": best, "first_pool_call_s": first_pool, "ratios": ratios, "targets": dict(TARGETS), "pass": verdict}
     finally:
         tmp.cleanup()
 
@@ -162,6 +172,10 @@ def format_bench(res: dict) -> str:
     m = res["median_s"]
     lines = [f"detect bench: {res['images']} ({n} images, {res['usable']} usable; {res['board']}), "
              f"{res['cores']} cores, medians of {res['repeats']}"]
+    load = res.get("load_avg_1min")
+    if load is not None:
+        busy = "  (other processes compete for the cores: the pool ratio is capped)" if load > res["cores"] + 1 else ""
+        lines.append(f"  load average {load:.2f} at the end of the run{busy}")
 
     def ips(s):
         return n / s if s > 0 else float("inf")
@@ -170,8 +184,10 @@ def format_bench(res: dict) -> str:
             ("1 process, cv2.setNumThreads(1)", m["one_thread"]),
             (f"detect_folder, default ({res['workers']} workers)", m["pool"]),
             ("cold cache (default workers)", m["cold"]), ("warm cache rerun", m["warm"])]
-    for name, s in rows:
-        lines.append(f"  {name:<40} {s * 1e3:9.1f} ms  {ips(s):8.1f} images/s")
+    keys = ("bare", "single", "one_thread", "pool", "cold", "warm")
+    lines.append(f"  {'':<40} {'median':>9}     {'images/s':>8}   {'best':>9}")
+    for (name, s), k in zip(rows, keys):
+        lines.append(f"  {name:<40} {s * 1e3:9.1f} ms  {ips(s):8.1f}      {res['min_s'][k] * 1e3:9.1f} ms")
     lines.append(f"  (first pooled call, starting the workers: {res['first_pool_call_s'] * 1e3:.1f} ms; "
                  f"later calls reuse them)")
     r, tg, ok = res["ratios"], res["targets"], res["pass"]

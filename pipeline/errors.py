@@ -38,16 +38,13 @@ class DetectionError(HandEyeError):
     exit_code = 2
 
 
-class SyncError(HandEyeError):
-    """Camera and robot samples cannot be paired or time-aligned (exit 3)."""
-
-    exit_code = 3
 
 
 class SolveError(HandEyeError):
     """The data cannot determine the answer: degenerate motion, too few samples (exit 3).
 
-    `figures` carries the numbers that show why (eigenvalues, angles, counts).
+    `figures` carries the numbers that show why (eigenvalues, angles, counts); they are appended to
+    the message so the CLI's one line shows them.
     """
 
     exit_code = 3
@@ -57,6 +54,10 @@ class SolveError(HandEyeError):
         if self.figures:
             message = f"{message} ({format_figures(self.figures)})"
         super().__init__(message)
+
+
+class SyncError(SolveError):
+    """Camera and robot samples cannot be paired or time-aligned (exit 3), with the figures."""
 
 
 def format_figures(figures: dict) -> str:

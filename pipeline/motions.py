@@ -226,7 +226,8 @@ def _subsample_for_opencv(n: int, limit: int) -> np.ndarray:
 def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str = "new-mean",
                 pair_scheme: str = "all", others: bool = True, *, t_s=None, lag_s: float = 1.0,
                 min_rot_deg: float = 5.0, max_pairs: int | None = None, rng=None,
-                opencv_max_poses: int = OPENCV_MAX_POSES, **kw) -> HandEyeSolution:
+                opencv_max_poses: int = OPENCV_MAX_POSES, refine: bool = True,
+                **kw) -> HandEyeSolution:
     """Hand-eye from paired poses: T_base_tcp (n,4,4), T_cam_board (n,4,4) sample by sample.
 
     Motions come from `motion_pairs(n, pair_scheme, ...)` (t_s, lag_s, min_rot_deg, max_pairs, rng
@@ -237,6 +238,13 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     (solve_robot_world).  With `others`, every other method runs too; their failures are kept in
     `diagnostics["failures"]`, the chosen method's failure raises.  Raises SolveError for unobservable
     motions (check_observable).
+
+    With `refine` (the default) the chosen method's closed-form X is the starting point of a joint
+    least-squares polish over (X, T_world_board) on every sample's chain (`refine_chain`): the
+    pairs are known at this level, and the correspondence-free means pay for their robustness with a
+    translation bias that grows with the rotation spread (new-mean.md; tens of mm on real wide
+    clouds).  `X` is then the polished answer, `answers[method]` keeps the closed form unchanged and
+    `answers["refined"]` repeats X, so the consensus table shows how far the closed form was.
     """
     P0 = se3.check_transform(T_base_tcp, "T_base_tcp")
     C = se3.check_transform(T_cam_board, "T_cam_board")
@@ -272,7 +280,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
                 res = solve_axxb(A, B, m, **kw)
                 answers[m] = res.X
                 diagnostics[m] = res.diagnostics
-        except (SolveError, InputError) as exc:
+        except (SolveError, InputError, np.linalg.LinAlgError) as exc:
             if m == method:
                 raise
             failures[m] = str(exc)
@@ -282,6 +290,11 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     diagnostics["n_motions"] = int(len(pairs))
 
     X = answers[method]
+    if refine:
+        W0 = new_mean(P @ X @ C)
+        X, _, diagnostics["refinement"] = refine_chain(P, C, X, W0)
+        diagnostics["refinement"]["start_method"] = method
+        answers["refined"] = X
     distances = {m: {"rotation_deg": float(se3.rotation_error_deg(X, Xm)),
                      "translation_mm": float(se3.translation_error_mm(X, Xm))}
                  for m, Xm in answers.items()}
@@ -294,6 +307,53 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
         T_world_board=W, board_rot_deg=se3.rotation_error_deg(W, chains),
         board_trans_mm=se3.translation_error_mm(W, chains), observability=obs,
         diagnostics=diagnostics)
+
+
+# ------------------------------------------------------------------------------------ refinement
+
+REFINE_MAX_SAMPLES = 2000
+
+
+def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
+    """Least-squares polish of (X, W) so that `P[i] @ X @ C[i] == W` for every sample.
+
+    P: (n,4,4) robot side (T_base_tcp eye-in-hand, T_tcp_base eye-to-hand); C: (n,4,4) T_cam_board;
+    X0, W0 the starting X and T_world_board.  The residual of sample i is the twist of
+    `inv(W) @ P[i] @ X @ C[i]` as [L * omega (m), t (m)], with L the median camera-board distance: a
+    rotation error counts as the displacement it causes at the working distance.  Absolute chains,
+    not motion pairs, so no sample enters twice.  Returns (X, W, figures).
+    """
+    from scipy.optimize import least_squares
+
+    n = len(P)
+    keep = np.arange(n) if n <= max_samples else np.unique(
+        np.linspace(0, n - 1, max_samples).round().astype(int))
+    Pk, Ck = P[keep], C[keep]
+    L = float(max(np.median(np.linalg.norm(Ck[:, :3, 3], axis=-1)), 1e-3))
+
+    def residual(params):
+        X = X0 @ se3.se3_exp(params[:6])
+        W = W0 @ se3.se3_exp(params[6:])
+        E = se3.inv(W) @ Pk @ X @ Ck
+        return np.concatenate([L * se3.so3_log(E[:, :3, :3]), E[:, :3, 3]], axis=1).ravel()
+
+    r0 = residual(np.zeros(12))
+    sol = least_squares(residual, np.zeros(12), method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15,
+                        gtol=1e-15, max_nfev=200)
+    X = X0 @ se3.se3_exp(sol.x[:6])
+    W = W0 @ se3.se3_exp(sol.x[6:])
+    X[:3, :3] = se3.project_to_so3(X[:3, :3])
+    figures = {
+        "applied": True,
+        "n_samples": int(len(keep)),
+        "length_scale_m": L,
+        "rms_before_mm": float(1000 * np.sqrt(np.mean(r0**2))),
+        "rms_after_mm": float(1000 * np.sqrt(np.mean(sol.fun**2))),
+        "moved_rotation_deg": float(se3.rotation_error_deg(X0, X)),
+        "moved_translation_mm": float(se3.translation_error_mm(X0, X)),
+        "evaluations": int(sol.nfev),
+    }
+    return X, W, figures
 
 
 # -------------------------------------------------------------------------- robot-world (AX = ZB)
@@ -346,9 +406,13 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
     flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
     world2cam = C
     base2gripper = se3.inv(P)
-    R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
-        list(world2cam[:, :3, :3]), list(world2cam[:, :3, 3:4]),
-        list(base2gripper[:, :3, :3]), list(base2gripper[:, :3, 3:4]), method=flag[method])
+    try:
+        R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
+            list(world2cam[:, :3, :3]), list(world2cam[:, :3, 3:4]),
+            list(base2gripper[:, :3, :3]), list(base2gripper[:, :3, 3:4]), method=flag[method])
+    except cv2.error as exc:
+        raise SolveError(f"OpenCV {method} failed: {str(exc).strip().splitlines()[-1]}",
+                         {"n": int(len(P))}) from None
     base2world = se3.make_T(se3.project_to_so3(np.asarray(R_b2w, dtype=float)),
                             np.asarray(t_b2w, dtype=float).reshape(3))
     gripper2cam = se3.make_T(se3.project_to_so3(np.asarray(R_g2c, dtype=float)),

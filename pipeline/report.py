@@ -103,9 +103,9 @@ def _thumbnail(row: dict, folder: Path | None, width: int = 230) -> str | None:
         if p.is_file():
             img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     size = row.get("image_size")
-    if img is None:
-        if not size:
-            return None
+    if img is None or img.size == 0:
+        if not size or min(int(size[0]), int(size[1])) <= 0:
+            return None   # unreadable file of unknown size: the caption says why
         img = np.full((int(size[1]), int(size[0]), 3), 235, np.uint8)
     h, w = img.shape[:2]
     s = width / float(w)
@@ -153,8 +153,10 @@ def _plot_3d(res, rows) -> str | None:
         cams = T_r @ X
         ax.plot(*cams[:, :3, 3].T, "m^", ms=4, label="camera (T_base_tcp X)")
         if len(T_c) == len(T_r):
+            # Every image's board pose in the base frame: a tight cluster when X is right.
             B = cams @ np.asarray(T_c)
-            frame(B.mean(axis=0) if False else B[0], "board")
+            ax.plot(*B[:, :3, 3].T, "cs", ms=3, label="board (T_base_tcp X T_cam_board)")
+            frame(B[0], "board")
     else:
         frame(X, "camera")
         ax.plot(*X[:3, 3], "m^", ms=8, label="camera X = T_base_cam")
@@ -221,16 +223,33 @@ def _plot_coverage(rows, size) -> str | None:
     return _png(fig)
 
 
-def _plot_times(rows) -> str | None:
+def _plot_times(rows, trace=None, offset_s=None) -> str | None:
+    """Image times (green used, red dropped) over the robot's speed when the log was paired by time."""
     import matplotlib.pyplot as plt
 
+    used = {r["image"]: r.get("used") for r in rows}
+    if trace and trace.get("t_s"):
+        ts = np.asarray(trace["t_s"], float)
+        t0 = float(ts[0])
+        fig, ax = plt.subplots(figsize=(8, 2.8))
+        ax.plot(ts - t0, np.asarray(trace["angular_deg_s"], float), color="#4472c4", lw=0.8)
+        ax.set_ylabel("TCP angular speed [deg/s]", color="#4472c4")
+        ax2 = ax.twinx()
+        ax2.plot(ts - t0, 1000 * np.asarray(trace["linear_m_s"], float), color="#7f6000", lw=0.8)
+        ax2.set_ylabel("linear speed [mm/s]", color="#7f6000")
+        for name, t in zip(trace.get("images") or [], trace.get("image_t_robot_s") or []):
+            if t is not None and np.isfinite(t):
+                ax.axvline(t - t0, color="#2a8a3a" if used.get(name) else "#b3261e", lw=0.8, alpha=0.8)
+        ax.set_xlabel(f"robot clock - {t0:.3f} s; images at t_cam + {offset_s if offset_s is not None else 0:g} s "
+                      f"(green used, red dropped)")
+        return _png(fig)
     t = [(r["image"], r["t_s"], r.get("used")) for r in rows if r.get("t_s") is not None]
     if not t:
         return None
     fig, ax = plt.subplots(figsize=(7, 2.2))
     t0 = min(x[1] for x in t)
-    for name, ts, used in t:
-        ax.axvline(ts - t0, color="#2a8a3a" if used else "#b3261e", lw=1)
+    for name, ts_, u in t:
+        ax.axvline(ts_ - t0, color="#2a8a3a" if u else "#b3261e", lw=1)
     ax.set_yticks([])
     ax.set_xlabel(f"image time - {t0:.3f} s (green used, red dropped)")
     return _png(fig)
@@ -360,9 +379,12 @@ def build_report(result_path: str | os.PathLike) -> str:
         parts.append(_img(b, "board constancy per image"))
     # ---- uncertainty
     parts.append("<h2 id='uncertainty'>Uncertainty and influence</h2>")
+    shared = ("Errors common to every image other than the intrinsics (robot kinematics, board "
+              "print scale) are not in these figures." if u.get("also_drawn") else
+              "Sample noise only: errors common to every image (intrinsics, robot kinematics) are "
+              "not in these figures.")
     parts.append(f"<p>{_e(u.get('method'))}. Count {_fmt(u.get('count'))}, failed re-solves "
-                 f"{_fmt(u.get('failed'))}, seed {_fmt(u.get('seed'))}. Sample noise only: errors "
-                 f"common to every image (intrinsics, robot calibration) are not in these figures.</p>")
+                 f"{_fmt(u.get('failed'))}, seed {_fmt(u.get('seed'))}. {shared}</p>")
     h = _plot_hist2(rd.get("bootstrap_rotation_deg"), rd.get("bootstrap_translation_mm"),
                     "rotation deviation [deg]", "translation deviation [mm]",
                     "bootstrap: deviation of re-solved X from the chosen one (dashed: stated figure)",
@@ -432,11 +454,18 @@ def build_report(result_path: str | os.PathLike) -> str:
     # ---- time alignment
     parts.append("<h2 id='time'>Pairing and time alignment</h2>")
     pairing = d.get("pairing") or {}
-    parts.append(_table(["key", "value"], [[_e(k), _e(x)] for k, x in pairing.items()
-                                            if k not in ("robot_form", "dropped")]))
+    prow = []
+    for k, x in pairing.items():
+        if k in ("robot_form", "dropped"):
+            continue
+        if isinstance(x, dict):
+            x = x.get("message") or ", ".join(f"{a}={_fmt(b) if not isinstance(b, (list, dict)) else b}"
+                                              for a, b in x.items())
+        prow.append([_e(k), _e(x)])
+    parts.append(_table(["key", "value"], prow))
     parts.append(f"<p>time_offset_s = {_fmt(res.time_offset_s)} "
                  f"({_e(d.get('time_offset_meaning'))}).</p>")
-    pt = _plot_times(rows)
+    pt = _plot_times(rows, rd.get("speed_trace"), res.time_offset_s)
     if pt:
         parts.append(_img(pt, "image times"))
     # ---- inputs

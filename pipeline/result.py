@@ -282,6 +282,14 @@ def build_result(solution, **context) -> dict:
     out["observability"] = _get(solution, "observability")
     out["diagnostics"] = _get(solution, "diagnostics")
 
+    smp = ctx.get("samples")
+    if isinstance(smp, dict):
+        # Counts always present, whether the caller listed the samples or only counted them.
+        smp = dict(smp)
+        used = smp.get("used")
+        smp.setdefault("count_used", used if isinstance(used, int) else len(used or []))
+        smp.setdefault("count_dropped", len(smp.get("dropped") or []))
+        ctx["samples"] = smp
     for key in ("samples", "pairing", "influence"):
         if key in ctx:
             out[key] = ctx.pop(key)

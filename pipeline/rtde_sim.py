@@ -18,6 +18,17 @@ Frames and units: `actual_TCP_pose` is T_base_tcp as a UR pose `[x, y, z, rx, ry
 rotation vector, radians); `actual_TCP_speed` is `[vx, vy, vz, wx, wy, wz]` in the base frame (m/s,
 rad/s). `timestamp` is the controller clock: seconds since controller start, exactly `k / rate`.
 
+A script (YAML; all times are controller seconds, all keys optional):
+
+    waypoints: [[x, y, z, rx, ry, rz], ...]     # UR poses of T_base_tcp; default: a varied tour
+    dwell_s: 0.6          # rest at each waypoint
+    move_s: 0.8           # then move to the next
+    start_s: 1000.0       # motion time 0 (before it the arm rests at the first waypoint)
+    loop: true            # false: stay at the last waypoint
+    faults: [{kind: stall, at_s: 1002.0, duration_s: 1.0},
+             {kind: protective_stop, at_s: 1004.0, duration_s: 1.5},   # or emergency_stop
+             {kind: exit, at_s: 1010.0}]
+
 The trajectory is scripted (stop-and-go between waypoints, a smooth quintic blend for each move);
 `Script.state_at(t)` is the pure function the simulator streams, so tests can compare a recording
 with the script at its own timestamps. Faults: scripted (`faults:` in the script, controller time)

@@ -42,6 +42,7 @@ MIN_EIG_GAP = 1e-2          # relative gap between consecutive eigenvalues of S1
 MIN_AXIS_SPREAD_DEG = 0.5   # spread of the motions' rotation axes about their main direction
 MIN_ROTATION_RAD = 1e-6     # motions turning less than this carry no axis
 GUARD_RATIO = 5.0           # the candidate guard overrides the axis rule when it is this much better
+GUARD_SAMPLE = 4096         # paired guard costs use at most this many (evenly strided) pairs
 _RATIO_CAP = 1e12           # cost ratios are capped so diagnostics stay finite plain floats
 OPENCV_MAX_MOTIONS = 500    # cv2.calibrateHandEye forms all pairs of the chained poses: O(n^2),
                             # measured 2.4 s for 300 motions (Andreff) on this machine
@@ -225,7 +226,9 @@ def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
     Minv = np.eye(4) if M is None else _inv1(np.asarray(M, dtype=float))
     # vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c]
     L = np.einsum("ac,bd->cbad", Minv, np.eye(4)).reshape(16, 16)
-    Z = np.ascontiguousarray((T.reshape(n, 16) @ (L @ _PICK)).T)
+    # (7 x 16)(16 x n) lands component-major directly; transposing an (n x 7) result measured 4x
+    # slower than the product itself.
+    Z = (L @ _PICK).T @ T.reshape(n, 16).T
     cos, anti, t = 0.5 * (Z[0] - 1.0), Z[1:4], Z[4:7]
     sin = 0.5 * np.sqrt(np.einsum("in,in->n", anti, anti))
     theta = np.arctan2(sin, cos)
@@ -289,8 +292,12 @@ def new_mean(T, weights=None, variant: str = "second-order") -> np.ndarray:
     if variant not in MEAN_VARIANTS:
         raise InputError(f"mean variant: expected one of {', '.join(MEAN_VARIANTS)}, got '{variant}'")
     T = _as_stack(T, "T")
+    return _new_mean(T, _weights(weights, len(T)), variant)
+
+
+def _new_mean(T: np.ndarray, w, variant: str) -> np.ndarray:
+    """new_mean on a validated stack (w: None or normalised weights)."""
     n = len(T)
-    w = _weights(weights, n)
     F = T.reshape(n, 16)
     G = None
     if variant == "second-order":
@@ -335,12 +342,14 @@ def batch_mean(T, weights=None, max_iter: int = 100) -> np.ndarray:
     not converge.
     """
     T = _as_stack(T, "T")
-    n = len(T)
-    w = _weights(weights, n)
+    return _batch_mean(T, _weights(weights, len(T)), max_iter)
+
+
+def _batch_mean(T: np.ndarray, w, max_iter: int = 100) -> np.ndarray:
     scale = max(1.0, float(np.abs(T[:, :3, 3]).max()))
     M = se3.se3_exp(_wsum_cols(_log_relative(T), w))
     prev = np.inf
-    for it in range(max_iter):
+    for _ in range(max_iter):
         step = _wsum_cols(_log_relative(T, M), w)
         size = max(float(np.linalg.norm(step[:3])), float(np.linalg.norm(step[3:])) / scale)
         M = M @ se3.se3_exp(step)
@@ -455,9 +464,10 @@ def _tx_solve(R, S_A, S_B, tx: str):
                              {"eigenvalues": [float(x) for x in lam]})
         Mt = np.linalg.solve(C, D)
         y = np.array([Mt[2, 1], -Mt[2, 0], Mt[1, 0]])
-    res = C @ np.tensordot(y, _SKEW_BASIS, axes=1) - D
-    norm = np.linalg.norm(D) + np.linalg.norm(C) * np.linalg.norm(y) + 1e-300
-    return R @ y, float(np.linalg.norm(res) / norm)
+    Ky = np.array([[0.0, -y[2], y[1]], [y[2], 0.0, -y[0]], [-y[1], y[0], 0.0]])
+    res = C @ Ky - D
+    norm = np.sqrt((D * D).sum()) + np.sqrt((C * C).sum() * (y @ y)) + 1e-300
+    return R @ y, float(np.sqrt((res * res).sum()) / norm)
 
 
 def _covariance_cost(X, S_A, S_B, R_MA, R_MB):
@@ -504,9 +514,9 @@ def _axis(R):
 def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min_axis_spread_deg,
                         guard_ratio):
     if method == "new-mean":
-        M_A, M_B = new_mean(A, variant=mean_variant), new_mean(B, variant=mean_variant)
+        M_A, M_B = _new_mean(A, None, mean_variant), _new_mean(B, None, mean_variant)
     else:
-        M_A, M_B = batch_mean(A), batch_mean(B)
+        M_A, M_B = _batch_mean(A, None), _batch_mean(B, None)
     (S_A, mt_A), (S_B, mt_B) = _covariance_and_mean_twist(A, M_A), _covariance_and_mean_twist(B, M_B)
     lam_A, Q_A, gaps_A = _eig_figures(S_A[:3, :3])
     lam_B, Q_B, gaps_B = _eig_figures(S_B[:3, :3])
@@ -548,8 +558,11 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
     axis_dist = [float(np.linalg.norm(n_A - X[:3, :3] @ n_B)) for X in cands]
     rule = int(np.argmin(axis_dist))
     if paired:
-        H4 = _kron_moment(A, B)
-        costs = [_paired_rotation_cost(X[:3, :3], H4, len(A)) for X in cands]
+        # The four candidates differ by 180-degree turns, so their pair costs differ by orders of
+        # magnitude: an evenly strided sample of at most GUARD_SAMPLE pairs decides as well as all.
+        step = max(1, -(-len(A) // GUARD_SAMPLE))
+        H4 = _kron_moment(A[::step], B[::step])
+        costs = [_paired_rotation_cost(X[:3, :3], H4, len(A[::step])) for X in cands]
         kind = "pairs: mean ||R_A R - R R_B||_F^2"
     else:
         costs = [_covariance_cost(X, S_A, S_B, R_MA, R_MB) for X in cands]
@@ -654,9 +667,13 @@ def opencv_hand_eye(T_base_tcp, T_cam_board, method: str) -> np.ndarray:
     # cam2gripper = T_tcp_cam.
     gripper2base = np.asarray(T_base_tcp, dtype=float)
     target2cam = np.asarray(T_cam_board, dtype=float)
-    R_cam2gripper, t_cam2gripper = cv2.calibrateHandEye(
-        list(gripper2base[:, :3, :3]), list(gripper2base[:, :3, 3:4]),
-        list(target2cam[:, :3, :3]), list(target2cam[:, :3, 3:4]), method=flags[method])
+    try:
+        R_cam2gripper, t_cam2gripper = cv2.calibrateHandEye(
+            list(gripper2base[:, :3, :3]), list(gripper2base[:, :3, 3:4]),
+            list(target2cam[:, :3, :3]), list(target2cam[:, :3, 3:4]), method=flags[method])
+    except cv2.error as exc:
+        raise SolveError(f"OpenCV {method} failed: {str(exc).strip().splitlines()[-1]}",
+                         {"n_poses": len(gripper2base)}) from None
     R = np.asarray(R_cam2gripper, dtype=float)
     t = np.asarray(t_cam2gripper, dtype=float).reshape(3)
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
@@ -684,9 +701,18 @@ def pair_residuals(A, B, X):
     return rot, 1000.0 * np.sqrt(sq[:, 1])
 
 
+RESIDUAL_SAMPLE = 2048   # solve_axxb's residual figures use at most this many motions
+
+
 def _residual_summary(A, B, X) -> dict:
-    rot, tr = pair_residuals(A, B, X)
-    return {"residual_rot_deg_rms": float(np.sqrt(np.mean(rot**2))),
+    """RMS and max AX = XB residuals over every motion, or over an evenly strided sample of at most
+    RESIDUAL_SAMPLE of them (`residual_n` says how many): these are diagnostics, and at 10,000
+    motions and more the full pass cost as much as the new mean itself.  Per-motion residuals of all
+    motions: pair_residuals (solve_poses reports them)."""
+    step = max(1, -(-len(A) // RESIDUAL_SAMPLE))
+    rot, tr = pair_residuals(A[::step], B[::step], X)
+    return {"residual_n": int(len(rot)),
+            "residual_rot_deg_rms": float(np.sqrt(np.mean(rot**2))),
             "residual_rot_deg_max": float(rot.max()),
             "residual_trans_mm_rms": float(np.sqrt(np.mean(tr**2))),
             "residual_trans_mm_max": float(tr.max())}
@@ -701,7 +727,7 @@ def _pair_angle_ratio(A, B) -> float:
     (a monotone function of the angle, invariant under conjugation by X): about 0 for corresponding
     motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
     # Every k-th motion is plenty for a median (and keeps this O(1) beyond a few thousand).
-    step = max(1, len(A) // 4096)
+    step = max(1, len(A) // 1024)
     a = A[::step].reshape(-1, 16) @ _TRACE
     b = B[::step].reshape(-1, 16) @ _TRACE
     n = len(a)
@@ -710,6 +736,21 @@ def _pair_angle_ratio(A, B) -> float:
     if d_shift < 1e-12:   # every motion turns by the same angle: the test cannot tell, trust the order
         return 0.0
     return d_pair / d_shift
+
+
+def _solve_pairwise(A, B, method, diag, opencv_max_motions):
+    if method == "kronecker":
+        return _kronecker_one_step(A, B)
+    if method == "kronecker-2step":
+        X, extra = _kronecker_two_step(A, B)
+        diag.update(extra)
+        return X
+    if len(A) > opencv_max_motions:
+        raise InputError(f"method {method}: OpenCV forms all pairs of the {len(A) + 1} chained "
+                         f"poses ({(len(A) + 1) * len(A) // 2} motions); expected at most "
+                         f"{opencv_max_motions} motions (opencv_max_motions)")
+    P, C = chain_poses_from_motions(A, B)
+    return opencv_hand_eye(P, C, method)
 
 
 # --------------------------------------------------------------------------------- entry point
@@ -730,9 +771,11 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     covariance relation) and the best replaces the rule's pick when the rule's cost is more than
     `guard_ratio` times larger.  `paired=None` (default) means: paired when len(A) == len(B) and the
     pairs look meaningful, i.e. A[k] and B[k] turn by similar angles (`pair_angle_ratio` <= 0.5 in
-    the diagnostics: median mismatch of the rotations' traces over that of B shifted by n/2).  The diagnostics keep every candidate's
-    cost, the rule's and the chosen index, `cost_gap_ratio` (second-best / best cost: small means an
-    ambiguous answer) and the eigenvalues of S_A11, S_B11 with their relative gaps.
+    the diagnostics: median mismatch of the rotations' traces over that of B shifted by n/2).
+    The diagnostics keep every candidate's cost, the rule's and the chosen index, `cost_gap_ratio`
+    (second-best / best cost: small means an ambiguous answer), the eigenvalues of S_A11, S_B11 with
+    their relative gaps, how far each mean is from the Batch condition (`mean_condition_*`), and
+    (paired) AX = XB residual RMS / max (`residual_*`, over at most RESIDUAL_SAMPLE motions).
 
     Pairwise methods need len(A) == len(B) with A[k] corresponding to B[k].  OpenCV's methods get the
     absolute poses chained from the motions (chain_poses_from_motions) and form all O(n^2) pairs of
@@ -766,18 +809,11 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     else:
         _check_axes(A, min_axis_spread_deg)
         diag = {"n_A": int(len(A)), "n_B": int(len(B)), "paired": True}
-        if method == "kronecker":
-            X = _kronecker_one_step(A, B)
-        elif method == "kronecker-2step":
-            X, extra = _kronecker_two_step(A, B)
-            diag.update(extra)
-        else:
-            if len(A) > opencv_max_motions:
-                raise InputError(f"method {method}: OpenCV forms all pairs of the {len(A) + 1} "
-                                 f"chained poses ({(len(A) + 1) * len(A) // 2} motions); expected at "
-                                 f"most {opencv_max_motions} motions (opencv_max_motions)")
-            P, C = chain_poses_from_motions(A, B)
-            X = opencv_hand_eye(P, C, method)
+        try:
+            X = _solve_pairwise(A, B, method, diag, opencv_max_motions)
+        except np.linalg.LinAlgError as exc:
+            raise SolveError(f"method {method}: the linear system is singular ({exc})",
+                             {"n": int(len(A))}) from None
     if pair_ratio is not None:
         diag["pair_angle_ratio"] = float(pair_ratio)
     if paired or method not in BATCH_FAMILY:

@@ -29,6 +29,7 @@ _UR_DH = {
     "ur10e": ((0.1807, 0.0, 0.0, 0.17415, 0.11985, 0.11655),
               (0.0, -0.6127, -0.57155, 0.0, 0.0, 0.0)),
 }
+TRAJECTORIES = ("joint", "stop-and-go", "se3")
 _UR_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
 # A pose with the tool pointing down over the table, in front of the base.
 _Q_HOME = np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0])
@@ -116,13 +117,15 @@ def simulate_streams(seed: int = 0, *, setup: str = "eye-in-hand", robot_hz: flo
     The robot log spans `[0, duration_s]` on the robot clock; the camera records over the robot-time
     window `[margin_s, duration_s - margin_s]` (so a search window of about +-margin_s stays inside
     the log).  `jitter_s` is the std of the Gaussian stamp jitter, `drop_fraction` the chance that a
-    frame is lost.  `trajectory="joint"` drives a UR forward model (`robot` "ur5" or "ur10e"; default
-    ur5 at <= 250 Hz, ur10e above), `"se3"` a smooth twist path around a home pose.
+    frame is lost.  `trajectory="joint"` drives a UR forward model (`robot` "ur5" or "ur10e";
+    default ur5 at <= 250 Hz, ur10e above) along slow sinusoids, `"stop-and-go"` the same arm
+    through random joint waypoints with minimum-jerk moves (1.2-2.5 s) and dwells (0.4-1.2 s), as a
+    capture session does, and `"se3"` a smooth twist path around a home pose.
     """
     if setup not in ("eye-in-hand", "eye-to-hand"):
         raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
-    if trajectory not in ("joint", "se3"):
-        raise ValueError(f"trajectory must be joint or se3, got {trajectory!r}")
+    if trajectory not in TRAJECTORIES:
+        raise ValueError(f"trajectory must be one of {TRAJECTORIES}, got {trajectory!r}")
     if duration_s <= 2 * margin_s + 1.0:
         raise ValueError("duration_s must exceed 2 * margin_s + 1 s")
     rng = np.random.default_rng(seed)
@@ -137,6 +140,12 @@ def simulate_streams(seed: int = 0, *, setup: str = "eye-in-hand", robot_hz: flo
 
         def T_at(t):
             return ur_forward(_Q_HOME + _eval_params(params_q, t), robot)
+    elif trajectory == "stop-and-go":
+        amp = joint_amplitude_rad * np.array([0.6, 0.5, 0.5, 1.0, 1.0, 1.2])
+        knots_t, knots_q = _waypoints(traj_rng, duration_s, amp)
+
+        def T_at(t):
+            return ur_forward(_Q_HOME + _eval_waypoints(knots_t, knots_q, t), robot)
     else:
         T_start = ur_forward(_Q_HOME, robot)
         amp = np.r_[np.full(3, rot_amplitude_rad), np.full(3, trans_amplitude_m)]
@@ -185,6 +194,28 @@ def simulate_streams(seed: int = 0, *, setup: str = "eye-in-hand", robot_hz: flo
                      cam_T_cam_board=T_cam_board[ok], cam_t_s=stamps[ok],
                      cam_t_true_s=cam_t_true[ok], X=X, T_fixed=T_fixed, offset_s=float(offset_s),
                      params=params)
+
+
+def _waypoints(rng, duration_s: float, amplitude: np.ndarray):
+    """Move/dwell schedule: knot times and joint offsets; moves occupy odd intervals."""
+    times, qs = [0.0], [np.zeros(6)]
+    t = 0.0
+    while t < duration_s + 3.0:
+        t += rng.uniform(0.4, 1.2)                       # dwell
+        times.append(t)
+        qs.append(qs[-1])
+        t += rng.uniform(1.2, 2.5)                       # move
+        times.append(t)
+        qs.append(rng.uniform(-1.0, 1.0, 6) * amplitude)
+    return np.array(times), np.array(qs)
+
+
+def _eval_waypoints(knots_t, knots_q, t) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    k = np.clip(np.searchsorted(knots_t, t, side="right") - 1, 0, len(knots_t) - 2)
+    tau = np.clip((t - knots_t[k]) / (knots_t[k + 1] - knots_t[k]), 0.0, 1.0)
+    s = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)   # minimum jerk: zero speed and acceleration
+    return knots_q[k] + s[:, None] * (knots_q[k + 1] - knots_q[k])
 
 
 def _trajectory_params(rng, dims: int, amplitude: np.ndarray, n_terms: int = 3,

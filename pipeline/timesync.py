@@ -127,17 +127,23 @@ def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.nda
     if w < 1:
         return T.copy()
     idx = np.arange(n)
-    reach = np.minimum(np.minimum(idx, n - 1 - idx), w)       # symmetric window per sample
     R = T[:, :3, :3]
     acc_w = np.zeros((n, 3))
-    acc_t = np.zeros((n, 3))
-    for k in range(-w, w + 1):
-        j = np.clip(idx + k, 0, n - 1)
-        inside = (np.abs(k) <= reach)[:, None]
-        acc_w += np.where(inside, se3.so3_log(np.swapaxes(R, -1, -2) @ R[j]), 0.0)
-        acc_t += np.where(inside, T[j, :3, 3], 0.0)
-    cnt = (2 * reach + 1)[:, None]
-    return se3.make_T(R @ se3.so3_exp(acc_w / cnt), acc_t / cnt)
+    acc_t = T[:, :3, 3].copy()
+    cnt = np.ones(n)
+    alive = np.ones(n, dtype=bool)
+    tol = 1.01 * half_window_s
+    for k in range(1, w + 1):
+        # Samples k before and k after enter together, and only while both lie within the time
+        # window (a gap in the log stops the window on both sides), so the average stays centred.
+        lo, hi = np.clip(idx - k, 0, n - 1), np.clip(idx + k, 0, n - 1)
+        alive &= (idx - k >= 0) & (idx + k <= n - 1) & (t_s[hi] - t_s <= tol) & (t_s - t_s[lo] <= tol)
+        a = alive[:, None]
+        Rt = np.swapaxes(R, -1, -2)
+        acc_w += np.where(a, se3.so3_log(Rt @ R[lo]) + se3.so3_log(Rt @ R[hi]), 0.0)
+        acc_t += np.where(a, T[lo, :3, 3] + T[hi, :3, 3], 0.0)
+        cnt += 2.0 * alive
+    return se3.make_T(R @ se3.so3_exp(acc_w / cnt[:, None]), acc_t / cnt[:, None])
 
 
 def pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s: float, max_gap_s: float | None = None):

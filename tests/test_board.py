@@ -12,8 +12,7 @@ import pytest
 import yaml
 
 from cli.main import main
-from pipeline.board import (BoardSpec, board_image, board_key, board_to_dict, build_board, load_board,
-                            write_board_image)
+from pipeline.board import BoardSpec, board_image, board_key, board_to_dict, build_board, load_board
 from pipeline.detect import detect_image
 from pipeline.errors import InputError
 

@@ -313,3 +313,45 @@ def test_session_folder_pairs_by_time(tmp_path):
     assert res.samples["count_used"] == 16
     X_true = np.asarray(yaml.safe_load((EXAMPLE / "ground_truth.yaml").read_text())["matrix"])
     assert se3.rotation_error_deg(X_true, res.X) < 0.05 and se3.translation_error_mm(X_true, res.X) < 0.5
+
+
+def test_bad_images_are_dropped_with_reasons(tmp_path):
+    import cv2
+
+    d = tmp_path / "ex"
+    shutil.copytree(EXAMPLE, d)
+    cv2.imwrite(str(d / "images" / "zz_blank.jpg"), np.full((500, 800), 128, np.uint8))
+    (d / "images" / "zz_corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    cfg = load_config(d / "config.yaml")
+    from dataclasses import replace
+
+    run = run_calibration(replace(cfg, camera=d / "camera.yaml", bootstrap_count=20), tmp_path / "o")
+    dropped = {x["image"]: x["reason"] for x in run.result["samples"]["dropped"]}
+    assert set(dropped) == {"zz_blank.jpg", "zz_corrupt.jpg"}
+    assert all(r and not r.startswith("unpaired") for r in dropped.values()), dropped
+    assert run.result["samples"]["count_used"] == 16
+    import html as html_mod
+
+    page = run.report_path.read_text()
+    for name, reason in dropped.items():
+        assert name in page and html_mod.escape(reason) in page
+
+
+def test_shuffled_pairs_stop_the_run(tmp_path):
+    """Half the image names shuffled in the camera file: detected, not silently solved (exit 3)."""
+    from cli.main import main
+    from pipeline.errors import SyncError
+
+    cfg_path, ds = _pose_set(tmp_path, seed=8, n=16)
+    cam = ds.out_dir / "camera_poses.csv"
+    lines = cam.read_text().splitlines()
+    head, rows = lines[0], lines[1:]
+    names = [r.split(",", 1)[0] for r in rows]
+    rest = [r.split(",", 1)[1] for r in rows]
+    perm = list(range(len(rows)))
+    half = perm[: len(rows) // 2]
+    perm[: len(half)] = half[1:] + half[:1]          # rotate the first half's names by one
+    cam.write_text("\n".join([head] + [f"{names[perm[i]]},{rest[i]}" for i in range(len(rows))]) + "\n")
+    with pytest.raises(SyncError, match="pairs do not fit"):
+        run_calibration(load_config(cfg_path), tmp_path / "o", report=False)
+    assert main(["calibrate", str(cfg_path), "-o", str(tmp_path / "o2")]) == 3

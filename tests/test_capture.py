@@ -337,37 +337,39 @@ def test_kill_and_restart_of_the_controller_is_survived(tmp_path):
 
 def test_stall_and_protective_stop_are_detected_and_pause_captures(tmp_path):
     clock_start = time.time() - UPTIME
-    # Controller times relative to UPTIME: a 1 s stall, then a 1.2 s protective stop.
-    script_path = _script_file(tmp_path, faults=[("stall", 1.2, 1.0), ("protective_stop", 2.8, 1.2)])
+    # Controller times relative to UPTIME: a 2.8 s stall (the client gives up after ~2.5 s, so the
+    # link is lost and re-made inside the stall), then a 1 s protective stop.
+    st0, st1, ps0, ps1 = 1.2, 4.0, 4.6, 5.6
+    script_path = _script_file(tmp_path, faults=[("stall", st0, st1 - st0),
+                                                 ("protective_stop", ps0, ps1 - ps0)])
     script = Script.load(str(script_path))
     pattern = _images(tmp_path / "cam", 200)
     with SimProcess("127.0.0.34", script=str(script_path), clock_start=clock_start):
         s = run_capture("127.0.0.34", pattern, tmp_path / "sess", trigger="interval", interval_s=0.1,
-                        duration_s=4.6)
+                        duration_s=6.2)
     sess = tmp_path / "sess"
     d = read_robot_csv(sess / "robot.csv")
     ts = d["timestamp"]
     _check_rows_follow_script(d, script)
-    assert not np.any((ts > UPTIME + 1.2 + 0.002) & (ts < UPTIME + 2.2))       # nothing sent
-    stopped = (ts >= UPTIME + 2.8) & (ts < UPTIME + 4.0)
+    assert np.all(np.diff(ts) > 0)
+    assert not np.any((ts > UPTIME + st0 + 0.002) & (ts < UPTIME + st1))       # nothing sent
+    stopped = (ts >= UPTIME + ps0) & (ts < UPTIME + ps1)
     assert np.all(d["stopped"][stopped] == 1) and np.all(d["stopped"][~stopped] == 0)
     assert stopped.sum() > 300
     ev = _events(sess)
     kinds = [e[1] for e in ev]
-    assert "stall" in kinds and "resumed" in kinds
+    order = [kinds.index(k) for k in ("stall", "link_lost", "reconnected", "resumed")]
+    assert order == sorted(order)
     assert any(e[1] == "safety" and "protective_stop" in e[3] for e in ev)
-    assert s.stalls == 1 and s.safety_stops == 1
-    stall_gap = [g for g in s.gaps if g["kind"] == "stall"][0]
-    assert 0.8 < stall_gap["gap_s"] < 1.6
+    assert s.stalls == 1 and s.safety_stops == 1 and s.segments == 2
+    (gap,) = s.gaps
+    assert gap["kind"] == "stall+link" and st1 - st0 - 0.3 < gap["gap_s"] < st1 - st0 + 0.6
     # No frame while stopped or stalled (host times of the stop, mapped from controller times).
     t_img = np.array([float(line.split(",")[1]) for line in
                       (sess / "images.csv").read_text().splitlines()[1:]])
     assert len(t_img) >= 10
-    off = clock_start
-    stop_host = (UPTIME + 2.8 + off, UPTIME + 4.0 + off)
-    assert not np.any((t_img > stop_host[0] + 0.05) & (t_img < stop_host[1] - 0.05))
-    stall_host = (UPTIME + 1.2 + off, UPTIME + 2.2 + off)
-    assert not np.any((t_img > stall_host[0] + 0.6) & (t_img < stall_host[1] - 0.05))
+    for a, b in ((st0 + 0.3, st1 - 0.05), (ps0 + 0.05, ps1 - 0.05)):
+        assert not np.any((t_img > clock_start + UPTIME + a) & (t_img < clock_start + UPTIME + b))
 
 
 def _handeye(*args, timeout=30, **kw):
@@ -385,18 +387,22 @@ def test_unreachable_host_fails_fast_with_exit_2(tmp_path):
     assert not (tmp_path / "s" / "robot.csv").exists()
 
 
-def test_silent_listener_fails_within_the_connect_timeout(tmp_path):
+def test_silent_listener_fails_within_the_connect_timeout(tmp_path, capsys):
+    from cli.main import main
     srv = socket.socket()
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     srv.bind(("127.0.0.35", 30004))
     srv.listen(4)               # the kernel accepts; nobody ever answers
     try:
         t0 = time.monotonic()
-        with pytest.raises(RobotLinkError, match="does not reply"):
-            run_capture("127.0.0.35", None, tmp_path / "s", connect_timeout_s=2.5)
+        code = main(["capture", "--robot", "127.0.0.35", "-o", str(tmp_path / "s"),
+                     "--connect-timeout-s", "2.5", "--quiet"])
         assert time.monotonic() - t0 < 8
     finally:
         srv.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "does not reply" in err[0], err
+    assert not (tmp_path / "s").exists()
 
 
 def test_ctrl_c_ends_cleanly_and_resume_appends(tmp_path):
@@ -474,9 +480,10 @@ def _tour(tmp_path, sp, dwell_s=0.6, move_s=0.3, lead_s=1.2) -> Path:
     return p
 
 
-def _nearest_waypoint(T_base_tcp: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
-    d = np.linalg.norm((waypoints[None] - T_base_tcp[:, None]).reshape(len(T_base_tcp), len(waypoints), -1),
-                       axis=2)
+def _nearest_waypoint(T_base_tcp: np.ndarray, waypoints: np.ndarray):
+    """(index of the nearest stop, its distance) per pose, by the 4x4 entries."""
+    diff = (waypoints[None] - T_base_tcp[:, None]).reshape(len(T_base_tcp), len(waypoints), -1)
+    d = np.linalg.norm(diff, axis=2)
     return np.argmin(d, axis=1), np.min(d, axis=1)
 
 
@@ -524,6 +531,7 @@ class _CameraProgram(threading.Thread):
             if m < 0:
                 i, tau = 0, 0.2
             if i < len(self.images) and i not in self.shot and 0.1 <= tau <= self.script.dwell_s - 0.2:
+                # Written under a hidden name, then renamed: no half-written file is ever taken.
                 tmp = self.folder / f".shot_{i:03d}.tmp"
                 cv2.imwrite(str(tmp) + ".png", self.images[i])
                 os.replace(str(tmp) + ".png", self.folder / f"shot_{i:03d}.png")
@@ -602,3 +610,13 @@ def test_a_reconnect_stuck_on_a_silent_server_is_replaced_by_a_fresh_worker(tmp_
     d = read_robot_csv(sess / "robot.csv")
     assert np.all(np.diff(d["timestamp"]) > 0)
     _check_rows_follow_script(d, Script())
+
+
+def test_bad_inputs_fail_before_connecting(tmp_path):
+    with pytest.raises(InputError, match="camera source"):
+        run_capture("127.0.0.250", str(tmp_path / "none_%03d.png"), tmp_path / "s")
+    with pytest.raises(InputError, match="board file"):
+        run_capture("127.0.0.250", None, tmp_path / "s", board=tmp_path / "nope.yaml")
+    with pytest.raises(InputError, match="trigger"):
+        run_capture("127.0.0.250", None, tmp_path / "s", trigger="sometimes")
+    assert not (tmp_path / "s").exists()

@@ -15,6 +15,8 @@ def test_identical_images_keep_the_first_copy():
     assert reasons[0] is None and reasons[1] is None and reasons[3] is None
     assert reasons[2] == "identical-image: same sha256 as 'a.png'"
     assert reasons[4] == "identical-image: same sha256 as 'b.png'"
+    keep, _ = identical_images([None, None, "", ""])
+    assert keep.all()
 
 
 def test_repeated_timestamps_with_tolerance():

@@ -93,8 +93,14 @@ def test_input_forms_give_the_same_corners():
         det = detect_image(other, spec)
         assert det.ok and np.array_equal(det.ids, ref.ids)
         np.testing.assert_allclose(det.corners_px, ref.corners_px, atol=1e-3)
+    hot = img.astype(np.uint16) << 4  # 12-bit data in a 16-bit file, plus a few hot pixels
+    hot[::97, ::89] = 65535
+    det = detect_image(hot, spec)
+    assert det.ok and np.array_equal(det.ids, ref.ids)
     with pytest.raises(InputError):
         detect_image(np.zeros((4, 4, 2), np.uint8), spec)
+    with pytest.raises(InputError):
+        detect_image(np.zeros((0, 4), np.uint8), spec)
 
 
 def _x_axis(det, nx):
@@ -139,12 +145,12 @@ def test_failure_reasons_pure_core():
     assert detect_image(noise, spec).reason == "no board"
     img, _ = render(spec, np.random.default_rng(6))
     crop = img.copy()
-    crop[:, 330:] = 128  # keep part of the board: a few corners only
+    crop[:, 300:] = 128  # keep a strip of the board: 4 corners survive in this view
     det = detect_image(crop, spec)
-    if det.count:  # the half that survives has fewer than min corners or is usable
-        assert det.ok == (det.count >= 6)
-        if not det.ok:
-            assert det.reason.startswith("too few corners")
+    assert not det.ok and det.reason == "too few corners (4 < 6)" and det.count == 4
+    crop[:, 250:] = 128  # two markers, no corner
+    det = detect_image(crop, spec)
+    assert not det.ok and det.reason == "no board (2 marker(s) but no ChArUco corners)"
     heavy = cv2.GaussianBlur(img, (0, 0), 12)
     det = detect_image(heavy, spec)
     assert not det.ok and "blurred (variance of Laplacian" in det.reason
@@ -231,6 +237,20 @@ def test_tutorial_charuco_photos():
     for k in range(4):
         det = detect_image(cv2.imread(str(imgs / f"img_0{k}.jpg")), spec)
         assert det.ok and det.count == 24
+
+
+def test_moveit_photos_match_spec_counts():
+    m = DATASETS / "moveit-calibration"
+    if not (m / "test_charuco_board_detection.jpg").is_file():
+        pytest.skip(f"dataset absent: {m}")
+    ch = load_board({"type": "charuco", "dictionary": "DICT_5X5_250", "squares_x": 5, "squares_y": 7,
+                     "square_length_m": 0.028157, "marker_length_m": 0.0176})
+    det = detect_image(cv2.imread(str(m / "test_charuco_board_detection.jpg")), ch)
+    assert det.ok and det.count == 22 and det.marker_ids.size == 16  # SPEC.md: 16 markers, 22 of 24 corners
+    grid = load_board({"type": "aruco-grid", "dictionary": "DICT_4X4_250", "squares_x": 3, "squares_y": 4,
+                       "marker_length_m": 0.0256, "marker_separation_m": 0.0066})
+    det = detect_image(cv2.imread(str(m / "test_aruco_marker_detection.png")), grid)
+    assert det.ok and det.marker_ids.tolist() == list(range(12)) and det.count == 48
 
 
 def test_doosan_intrinsics_and_overlay_photos(tmp_path):

@@ -79,7 +79,11 @@ def test_make_examples_is_deterministic(tmp_path):
         return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
                 for p in sorted(folder.rglob("*")) if p.is_file()}
 
-    assert digest(out) == digest(EXAMPLES / "eye_to_hand")
+    new, committed = digest(out), digest(EXAMPLES / "eye_to_hand")
+    changed = sorted(k for k in set(new) | set(committed) if new.get(k) != committed.get(k))
+    assert not changed, (f"examples/eye_to_hand differs from what make_examples.py makes now "
+                         f"({len(changed)} files, e.g. {changed[:3]}): the renderer changed; "
+                         f"regenerate with `python examples/make_examples.py` and recheck")
 
 
 def test_real_configs_parse():

@@ -157,14 +157,16 @@ def test_solve_poses_noise_free_both_setups(setup):
     assert isinstance(sol, HandEyeSolution)
     assert sol.name == unknown_name(setup) and sol.setup == setup and sol.method == "batch"
     assert sol.diagnostics["failures"] == {}
-    assert set(sol.answers) == set(METHODS) | {"shah", "li"}
+    assert set(sol.answers) == set(METHODS) | {"shah", "li", "refined"}
     for m, Xm in sol.answers.items():
         assert rot_err(X_TRUE, Xm) < 1e-8, m
         if m != "new-mean":
             assert trans_err(X_TRUE, Xm) < 1e-8, m
     # the new mean: rotation exact, translation biased (this cloud turns up to 140 deg; ~10 mm)
     assert trans_err(X_TRUE, sol.answers["new-mean"]) < 20.0
-    assert sol.distances["batch"] == {"rotation_deg": 0.0, "translation_mm": 0.0}
+    assert sol.distances["refined"] == {"rotation_deg": 0.0, "translation_mm": 0.0}
+    assert sol.distances["batch"]["translation_mm"] < 1e-8
+    assert sol.diagnostics["refinement"]["start_method"] == "batch"
     assert sol.distances["new-mean"]["translation_mm"] > 0
     assert rot_err(W_TRUE, sol.T_world_board) < 1e-8 and trans_err(W_TRUE, sol.T_world_board) < 1e-8
     assert sol.pairs.shape == (190, 2)
@@ -177,7 +179,7 @@ def test_solve_poses_noise_free_both_setups(setup):
 def test_solve_poses_default_new_mean_recovers_X(setup):
     T_base_tcp, T_cam_board = scene(setup, n=12)
     sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, pair_scheme="consecutive",
-                      others=False, mean_variant="exact-log")
+                      others=False, mean_variant="exact-log", refine=False)
     assert set(sol.answers) == {"new-mean"}
     assert rot_err(X_TRUE, sol.X) < 1e-8
     assert trans_err(X_TRUE, sol.X) < 5.0
@@ -195,7 +197,7 @@ POSE_NOISE_BOUNDS.update({"batch": (0.6, 4.0), "new-mean": (0.6, 12.0)})
 @pytest.mark.parametrize("setup", SETUPS)
 def test_solve_poses_with_noise(setup):
     T_base_tcp, T_cam_board = scene(setup, n=25, seed=8, noise=(np.radians(0.05), 5e-4))
-    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, method="kronecker")
+    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, method="kronecker", refine=False)
     assert sol.method == "kronecker" and sol.distances["kronecker"]["rotation_deg"] == 0.0
     for m, (deg, mm) in POSE_NOISE_BOUNDS.items():
         assert rot_err(X_TRUE, sol.answers[m]) < deg, m
@@ -269,7 +271,8 @@ def test_doosan_eye_in_hand_reproduces_published_park():
         T_base_tcp.append(T)
         z = np.load(d / f"boardpose_{k:03d}.npz")
         T_cam_board.append(se3.T_from_rotvec(z["tvec"].ravel(), z["rvec"].ravel()))
-    sol = solve_poses(np.array(T_base_tcp), np.array(T_cam_board), "eye-in-hand", method="park")
+    sol = solve_poses(np.array(T_base_tcp), np.array(T_cam_board), "eye-in-hand", method="park",
+                      refine=False)
     np.testing.assert_allclose(sol.X[:3, 3] * 1000.0, [-17.7, 32.1, -12.0], atol=0.1)
     assert sol.board_trans_mm.mean() < 1.6 and sol.board_trans_mm.max() < 3.1
     assert sol.board_rot_deg.mean() < 0.45
@@ -307,3 +310,54 @@ def test_moveit_eye_to_hand_matches_expected_camera_pose():
         assert rot_err(expected, sol.answers[m]) < 0.5, m
         assert trans_err(expected, sol.answers[m]) < 2.5, m
     assert rot_err(expected, sol.answers["new-mean"]) < 0.5
+
+
+def test_solve_poses_lag_pairs_on_a_stream():
+    """A 10 Hz stream of 60 samples: lag pairs 1 s apart (50 motions), every method exact where it
+    can be; OpenCV's get an evenly spaced subset of at most opencv_max_poses poses."""
+    T_base_tcp, T_cam_board = scene("eye-in-hand", n=60, seed=21)
+    t_s = 1000.0 + 0.1 * np.arange(60)
+    sol = solve_poses(T_base_tcp, T_cam_board, method="kronecker-2step", pair_scheme="lag",
+                      t_s=t_s, lag_s=1.0, opencv_max_poses=20)
+    assert sol.pairs.shape == (50, 2)
+    np.testing.assert_allclose(t_s[sol.pairs[:, 0]] - t_s[sol.pairs[:, 1]], 1.0, atol=1e-9)
+    assert rot_err(X_TRUE, sol.X) < 1e-8 and trans_err(X_TRUE, sol.X) < 1e-8
+    assert sol.diagnostics["tsai"] == {"n_poses": 20, "subsampled": True}
+    assert rot_err(X_TRUE, sol.answers["tsai"]) < 1e-8
+    assert sol.diagnostics["n_motions"] == 50 and sol.diagnostics["pair_scheme"] == "lag"
+
+
+@pytest.mark.parametrize("setup", SETUPS)
+def test_refinement_removes_the_new_mean_translation_bias(setup):
+    """The default pose-level solve starts from the closed-form new mean and polishes it on the
+    chains: noise-free it lands on X exactly although the closed form is millimetres off."""
+    T_base_tcp, T_cam_board = scene(setup, n=20)
+    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False)
+    assert sol.method == "new-mean"
+    assert trans_err(X_TRUE, sol.answers["new-mean"]) > 0.1  # the closed form's bias, kept visible
+    assert rot_err(X_TRUE, sol.X) < 1e-8 and trans_err(X_TRUE, sol.X) < 1e-8
+    assert sol.distances["new-mean"]["translation_mm"] > 0.1
+    ref = sol.diagnostics["refinement"]
+    assert ref["rms_after_mm"] < 1e-8 < ref["rms_before_mm"]
+
+
+@pytest.mark.parametrize("setup", SETUPS)
+def test_refinement_with_pose_noise_beats_the_closed_form(setup):
+    T_base_tcp, T_cam_board = scene(setup, n=25, seed=8, noise=(np.radians(0.05), 5e-4))
+    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False)
+    assert rot_err(X_TRUE, sol.X) < 0.1 and trans_err(X_TRUE, sol.X) < 1.5
+    assert trans_err(X_TRUE, sol.X) < trans_err(X_TRUE, sol.answers["new-mean"])
+
+
+def test_doosan_refined_default_agrees_with_park_and_fits_better():
+    d = _need(DATASETS / "doosan-charuco" / "data" / "poses")
+    T_base_tcp = np.array([np.loadtxt(d / f"pose_{k:03d}.txt") for k in range(31)])
+    T_base_tcp[:, :3, 3] /= 1000.0
+    T_cam_board = []
+    for k in range(31):
+        z = np.load(d / f"boardpose_{k:03d}.npz")
+        T_cam_board.append(se3.T_from_rotvec(z["tvec"].ravel(), z["rvec"].ravel()))
+    sol = solve_poses(T_base_tcp, np.array(T_cam_board), "eye-in-hand")
+    assert sol.distances["park"]["translation_mm"] < 2.0 and sol.distances["park"]["rotation_deg"] < 0.5
+    # it minimises the chain's spread, so base<-board is at least as constant as under Park's X
+    assert sol.board_trans_mm.mean() <= 1.5

@@ -147,3 +147,14 @@ def test_report_renders_in_headless_browser(tmp_path):
                         f"--screenshot={shot}", "--window-size=1200,3000", out.as_uri()],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and shot.stat().st_size > 10_000
+
+
+def test_report_of_a_bare_result(tmp_path):
+    """A result with no report data (e.g. from `handeye solve`) still gives a complete page."""
+    T_bt, T_cb, _ = _synthetic(seed=2)
+    sol = solve_poses(T_bt, T_cb, setup="eye-in-hand", method="park", others=False)
+    path = write_result(tmp_path / "h.yaml", sol)
+    text = write_report(path).read_text()
+    for s in SECTIONS:
+        assert f"id='{s}'" in text, s
+    assert "park" in text and "No images" in text

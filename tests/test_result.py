@@ -107,6 +107,7 @@ def test_round_trip_bit_exact(tmp_path):
     assert res.answers["broken"] is None
     assert res.distances["tsai"]["rotation_deg"] == pytest.approx(sol.distances["tsai"]["rotation_deg"])
     assert res.samples["dropped"][0]["reason"] == "blurred"
+    assert res.samples["count_used"] == 1 and res.samples["count_dropped"] == 1
     assert res.report_data["samples"][0]["T_base_tcp"] == np.eye(4).tolist()
     assert res.verdict["level"] == "good"
     assert res.residuals["board_constancy"]["name"] == "T_tcp_board"

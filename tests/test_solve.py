@@ -380,7 +380,7 @@ def test_diagnostics_are_plain_numbers():
         json.dumps(d)  # plain floats, ints, bools, strings and lists only
     d = solve_axxb(A, B).diagnostics
     assert len(d["eigenvalues_A"]) == 3 and len(d["eig_rel_gaps_B"]) == 2
-    assert d["residual_trans_mm_rms"] >= 0
+    assert d["residual_trans_mm_rms"] >= 0 and d["residual_n"] == 50
 
 
 def test_result_is_frozen_and_checked():

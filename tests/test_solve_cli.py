@@ -37,11 +37,13 @@ MOVEIT_EXPECTED = se3.make_T(Rotation.from_euler("XYZ", [0.230, -2.540, 1.950]).
                              [0.659, -0.249, 0.830])
 
 
-@pytest.mark.parametrize("method", ["park", "tsai", "kronecker-2step"])
+@pytest.mark.parametrize("method", [None, "park", "tsai", "kronecker-2step"])
 def test_moveit_eye_to_hand_through_solve(tmp_path, capsys, method):
+    """None: the default, the new mean polished on the pairs (its closed form alone is ~95 mm off
+    on these 50 real pairs: the translation bias of a wide rotation cloud, new-mean.md)."""
     p = _need(DATA / "moveit-calibration" / "pose_samples.json")
     X, doc = _solve(["--robot-poses", p, "--camera-poses", p, "--setup", "eye-to-hand",
-                     "--method", method], tmp_path / "r.yaml", capsys)
+                     *(["--method", method] if method else [])], tmp_path / "r.yaml", capsys)
     assert doc["setup"] == "eye-to-hand" and doc["name"] == "T_base_cam"
     assert se3.translation_error_mm(MOVEIT_EXPECTED, X) < 2.0
     assert se3.rotation_error_deg(MOVEIT_EXPECTED, X) < 0.5

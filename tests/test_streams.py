@@ -40,7 +40,7 @@ def test_rates_drops_and_jitter(robot_hz, cam_hz):
 
 
 @pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
-@pytest.mark.parametrize("trajectory", ["joint", "se3"])
+@pytest.mark.parametrize("trajectory", ["joint", "stop-and-go", "se3"])
 def test_ground_truth_chain_is_constant_without_noise(setup, trajectory):
     offset = 0.137
     s = simulate_streams(3, setup=setup, trajectory=trajectory, robot_hz=500, offset_s=offset,
@@ -71,6 +71,16 @@ def test_motion_is_ur_like_and_board_in_front_of_camera():
     assert 0.005 < v.mean() < 0.5
     z = s.cam_T_cam_board[:, 2, 3]
     assert np.all(z > 0.1) and np.all(z < 1.5)
+
+
+def test_stop_and_go_dwells_and_moves():
+    s = simulate_streams(5, trajectory="stop-and-go", robot_hz=125, duration_s=20.0,
+                         robot_rot_noise_deg=0, robot_trans_noise_m=0)
+    R = s.robot_T_base_tcp[:, :3, :3]
+    w = np.degrees(se3.rotation_angle_rad(np.swapaxes(R[:-1], -1, -2) @ R[1:])) * 125
+    still = w < 0.01
+    assert 0.1 < still.mean() < 0.6            # dwells take a good share of the time
+    assert np.percentile(w, 95) > 10.0         # and the moves are real motions
 
 
 def test_noise_levels_match_parameters():

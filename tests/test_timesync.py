@@ -7,7 +7,8 @@ from pipeline import se3
 from pipeline.errors import SyncError
 from pipeline.streams import simulate_streams
 from pipeline.timesync import (OffsetEstimate, angular_speed, estimate_offset, evaluate_on_streams,
-                               interpolate_poses, lag_pairs, motion_residuals, pair_at_offset)
+                               interpolate_poses, lag_pairs, motion_residuals, pair_at_offset,
+                               smooth_poses)
 
 # The acceptance set: (seed, robot_hz, cam_hz, offset_s, jitter_s, setup, trajectory).  Rates,
 # offsets 0-200 ms, jitter up to 5 ms and 10 % dropped frames as issue 4 asks.
@@ -22,6 +23,8 @@ CASES = [
     (18, 500, 15, 0.160, 0.004, "eye-to-hand", "se3"),
     (19, 125, 30, 0.095, 0.005, "eye-in-hand", "se3"),
     (20, 500, 10, 0.030, 0.000, "eye-to-hand", "joint"),
+    (27, 125, 30, 0.140, 0.003, "eye-in-hand", "stop-and-go"),
+    (28, 500, 60, 0.060, 0.002, "eye-to-hand", "stop-and-go"),
 ]
 
 
@@ -60,6 +63,19 @@ def test_local_interpolation_agrees_with_pairing_module():
     ref = pairing.interpolate_poses((s.robot_T_base_tcp, s.robot_t_s), tq)
     assert valid.tolist() == ref.keep.tolist()
     np.testing.assert_allclose(Tq[valid], ref.T[valid], atol=1e-12)
+
+
+def test_robot_smoothing_keeps_time_and_removes_noise():
+    # Uniform screw motion is left exactly as it is, also beside a gap in the log: no time shift.
+    t = np.r_[np.arange(0, 1, 0.002), np.arange(1.3, 2, 0.002)]
+    T = se3.T_from_rotvec(np.stack([0.1 * t, 0 * t, 0 * t], 1), np.stack([0 * t, 0 * t, 0.5 * t], 1))
+    np.testing.assert_allclose(smooth_poses(T, t, 0.01), T, atol=1e-12)
+    noisy = simulate_streams(1, robot_hz=500)
+    clean = simulate_streams(1, robot_hz=500, robot_rot_noise_deg=0, robot_trans_noise_m=0)
+    S = smooth_poses(noisy.robot_T_base_tcp, noisy.robot_t_s, 0.01)
+    before = se3.rotation_error_deg(clean.robot_T_base_tcp, noisy.robot_T_base_tcp)
+    after = se3.rotation_error_deg(clean.robot_T_base_tcp, S)
+    assert np.sqrt(np.mean(after ** 2)) < 0.5 * np.sqrt(np.mean(before ** 2))
 
 
 def test_lag_pairs_are_about_the_lag_apart():
@@ -131,6 +147,13 @@ def test_estimate_reports_interval_gap_and_figures():
     assert any(k.startswith("new_mean_prior") for k in d)
     if "new_mean_refined_rot_deg" in d:
         assert d["new_mean_refined_rot_deg"] < 2.0
+    # Observability figures come from pipeline.motions (engineer "solvers") when it is there.
+    try:
+        import pipeline.motions  # noqa: F401
+    except ImportError:
+        return
+    obs = d["observability"]
+    assert obs["n"] == d["lag_pairs"] and obs["axis_spread_deg"] > 5.0
 
 
 def test_negative_offset_and_a_shifted_search_window():

@@ -156,3 +156,26 @@ def test_thresholds_from_config():
         Thresholds.from_mapping({"good_mm": 1.0})
     with pytest.raises(ValueError):
         Thresholds(good_rotation_deg=5.0)
+
+
+def test_shared_error_enters_through_the_camera_hook():
+    """A tilt common to every board pose (what a principal-point error does) biases X; resampling
+    alone cannot see it, the camera_poses hook drawing that tilt from its spread does."""
+    Tb, Tc, X_true = _dataset(6, rot_noise_deg=0.01, trans_noise_mm=0.05)
+    sigma_rad = np.radians(0.05)
+    tilt = se3.T_from_rotvec([0, 0, 0], [sigma_rad, -sigma_rad, 0])     # ~1.4 sigma, fixed
+    Tc_biased = tilt @ Tc
+    X = _park(Tb, Tc_biased)
+    err = se3.rotation_error_deg(X_true, X)
+    assert err > 0.05
+    plain_u = bootstrap(Tb, Tc_biased, X, _park, count=60, seed=0)
+    assert plain_u.rotation_deg < err                       # blind to the shared error
+
+    def redraw(rng, idx):
+        w = rng.normal(0, sigma_rad, 3) * [1, 1, 0]
+        return se3.T_from_rotvec([0, 0, 0], w) @ Tc_biased[idx]
+
+    u = bootstrap(Tb, Tc_biased, X, _park, count=60, seed=0, camera_poses=redraw,
+                  camera_note="a common camera tilt")
+    assert u.rotation_deg >= err and u.rotation_deg < 10 * err
+    assert "common camera tilt" in u.as_dict()["method"] and u.as_dict()["also_drawn"]

@@ -246,8 +246,12 @@ def verdicts(res: PaperResult, dist: str, frac: float, nm: str) -> list[str]:
             a, b = s[key], base[key]
             if not (math.isfinite(a) and math.isfinite(b)):
                 continue
+            if abs(a - b) <= 0.02 * max(a, b):
+                out.append(f"{name}: {m} and {nm} about equal ({fmt(a)} vs {fmt(b)} {unit})")
+                continue
             who = m if a < b else nm
-            out.append(f"{name}: {who} is more accurate ({m} {fmt(a)} vs {nm} {fmt(b)} {unit})")
+            out.append(f"{name}: {who} is more accurate ({m} {fmt(a)} vs {nm} {fmt(b)} {unit}, "
+                       f"{fmt(max(a, b) / min(a, b))}x)")
         ta, tb = s["time_ms_median"], base["time_ms_median"]
         if math.isfinite(ta) and math.isfinite(tb) and tb > 0:
             out.append(f"time: {m} takes {fmt(ta / tb)}x the time of {nm} "
