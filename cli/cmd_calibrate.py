@@ -43,6 +43,8 @@ def calibrate_cmd(
     strict: bool = typer.Option(False, "--strict", help="Exit 3 when the verdict is unreliable "
                                 "(always so in batch mode)."),
     no_report: bool = typer.Option(False, "--no-report", help="Skip report.html."),
+    no_refine: bool = typer.Option(False, "--no-refine", help="Skip the final reprojection "
+                                   "refinement over X and the board pose."),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="Progress bars (default: when stderr is a terminal)."),
 ):
@@ -67,6 +69,8 @@ def calibrate_cmd(
             kw["seed"] = int(seed)
         if camera is not None:
             kw["camera"] = camera.resolve()
+        if no_refine:
+            kw["refine"] = False
         return replace(cfg, **kw) if kw else cfg
 
     configs: list[Path] = []

@@ -109,7 +109,7 @@ def bench_detect_cmd(
     images_dir: Optional[Path] = typer.Argument(None, help="Images (default: doosan intrinsics photos "
                                                            "if present, else a generated set)."),
     board: Optional[Path] = typer.Option(None, "--board", "-b", help="Board YAML (with IMAGES_DIR)."),
-    repeats: int = typer.Option(3, "--repeats", "-r", help="Timed repetitions (medians are reported)."),
+    repeats: int = typer.Option(5, "--repeats", "-r", help="Timed repetitions (medians are reported)."),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Default-run processes."),
 ) -> int:
     """Detection speed, side by side: vs bare OpenCV, pool vs one thread, warm vs cold cache."""

@@ -51,11 +51,9 @@ def _config_text(setup: str, title: str) -> str:
             f"time_column: null}}\n"
             f"image_times: null\n"
             f"pair_by: name\n"
-            f"# Kronecker, not the default new-mean: on these well-spread clouds the new mean either\n"
-            f"# refuses (nearly isotropic rotation covariance, eye-in-hand) or carries its documented\n"
-            f"# translation bias, which grows with the motions' translations (tens of mm eye-to-hand).\n"
-            f"# Run with --method new-mean to see the consensus table and the verdict flag it.\n"
-            f"method: kronecker\n"
+            f"# The default solver. Where its closed form cannot determine X (a nearly isotropic\n"
+            f"# rotation cloud, as in the eye-in-hand set) the run falls back to kronecker and says so.\n"
+            f"method: new-mean\n"
             f"ground_truth: ground_truth.yaml\n"
             f"bootstrap: {{count: 200, seed: 0}}\n")
 

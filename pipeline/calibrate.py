@@ -1090,12 +1090,9 @@ def summary_text(run: CalibrationRun) -> str:
                     if s.get("reasons") else ""))
     fb = r.get("method_fallback")
     if fb:
-        lines.append(f"  note          {fb['requested']} could not solve ({fb['reason'][:120]}); "
-                     f"answer from {fb['used']}")
-    fb = r.get("method_fallback")
-    if fb:
-        lines.append(f"  note          {fb['requested']} could not solve ({fb['reason'][:120]}); "
-                     f"answer from {fb['used']}")
+        why = fb["reason"] if len(fb["reason"]) <= 140 else fb["reason"][:140].rsplit(" ", 1)[0] + " ..."
+        lines.append(f"  note          {fb['requested']} could not solve ({why}); answer from "
+                     f"{fb['used']}")
     gt = run.ground_truth_error
     if gt:
         what = "vs reference" if gt.get("kind") == "published reference" else "vs truth    "

@@ -15,6 +15,12 @@ along (1, 0), i.e. to the right).  For a board held roughly upright this puts co
 top-left (x to the right) or bottom-left (x up); the rule only becomes ambiguous when the board's
 first row runs diagonally down-right / up-left in the image, a pose calibration sets rarely cross.
 
+ArUco marker corners are left unrefined by default (OpenCV's default): that reproduces OpenCV's
+tutorial gold corners (max 1.0 px) and gave the lowest homography residual of none/subpix on the
+tutorial grid photo (0.79 vs 0.94 px; contour 0.50), while subpix is better on clean rendered views
+(0.19 vs 0.66 px mean): `DetectorSettings(marker_refinement=...)` chooses.  ChArUco and chessboard
+corners are always sub-pixel refined (CharucoDetector, cornerSubPix).
+
 Core (`detect_image`) is pure: an array in, a `Detection` out.  The shell (`detect_folder`) reads
 files, runs a process pool, caches results by image content and writes detections files.
 """
@@ -504,6 +510,26 @@ def decode_image(data: bytes, name: str = ""):
     return img, None
 
 
+def _sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+_HASHER: dict = {}
+
+
+def _hasher():
+    """One hashing thread per process (keyed by pid: a forked child must not reuse its parent's
+    executor, whose thread does not exist in the child)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pid = os.getpid()
+    ex = _HASHER.get(pid)
+    if ex is None:
+        _HASHER.clear()
+        ex = _HASHER[pid] = ThreadPoolExecutor(1, thread_name_prefix="handeye-sha256")
+    return ex
+
+
 def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSettings | None = None,
                 data: bytes | None = None) -> Detection:
     """Read, hash, decode and detect one file; failures come back as reasons, never exceptions."""
@@ -513,8 +539,13 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
             data = p.read_bytes()
         except OSError as exc:
             return Detection.failure(p.name, f"unreadable file ({exc.strerror or exc})")
-    sha = hashlib.sha256(data).hexdigest()
+    # Hash on a helper thread while the image decodes: both release the GIL, so the hash costs no
+    # wall time when a core is free (it is ~5 % of the per-image work on 1 MB PNGs otherwise).
+    pending = _hasher().submit(_sha256_hex, data) if len(data) > (1 << 16) else None
+    sha = _sha256_hex(data) if pending is None else None
     img, why = decode_image(data, p.name)
+    if pending is not None:
+        sha = pending.result()
     if img is None:
         return Detection.failure(p.name, why, sha256=sha)
     import cv2

@@ -2,11 +2,16 @@
 
 Three comparisons measured side by side in one run on the same images, each repeated and reported
 as medians:
-1. our single-worker `detect_folder` (no cache) against the bare OpenCV calls it wraps (imread +
-   detectBoard / findChessboardCornersSB / detectMarkers): ratio of times, target <= 1.1;
+1. our single-worker detection against the bare OpenCV calls it wraps (imread + detectBoard /
+   findChessboardCornersSB / detectMarkers): ratio of times, target <= 1.1. The verdict uses
+   per-image pairs (our `detect_file` and the bare calls on the same image back to back, order
+   alternating) because on a shared machine the load drifts between whole-folder runs; the
+   whole-folder `detect_folder(workers=1)` ratio is printed beside it;
 2. the default settings (a process per core) against one process with OpenCV limited to one
    thread: ratio of images per second, target >= 1.6 (the ceiling on 2 cores is 2);
 3. a warm-cache rerun against a cold one: ratio of times, target >= 20.
+Rounds alternate their order; medians decide, the best times are printed too, and so is the load
+average (other processes on the cores cap the pool's gain whatever the code does).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import time
 from pathlib import Path
 
 from .board import BoardSpec, build_board, describe_board, load_board
-from .detect import DetectorSettings, detect_folder, list_images, usable_cores
+from .detect import DetectorSettings, detect_file, detect_folder, list_images, usable_cores
 
 DOOSAN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "doosan-charuco" / "data" / "intrinsics_images"
 DOOSAN_BOARD = {"type": "charuco", "dictionary": "DICT_4X4_50", "squares_x": 7, "squares_y": 5,
@@ -54,32 +59,56 @@ def generate_images(out_dir: str | os.PathLike, n: int = 16, seed: int = 0,
     return out, spec
 
 
-def bare_opencv(paths, spec: BoardSpec) -> int:
-    """The plain OpenCV calls a user would write; returns how many views found something."""
+def make_bare(spec: BoardSpec):
+    """The plain OpenCV calls a user would write for one image path (detector built once)."""
     import cv2
 
     aruco = cv2.aruco
-    found = 0
     if spec.type == "chessboard":
         size = spec.inner_corners
-        for p in paths:
+
+        def one(p):
             g = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2GRAY)
-            ok, _ = cv2.findChessboardCornersSB(g, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
-            found += bool(ok)
-        return found
+            return bool(cv2.findChessboardCornersSB(g, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)[0])
+        return one
     ob = build_board(spec)
     if spec.type == "charuco":
         det = aruco.CharucoDetector(ob)
-        for p in paths:
-            _, ids, _, _ = det.detectBoard(cv2.imread(str(p)))
-            found += ids is not None and len(ids) > 0
-        return found
+
+        def one(p):
+            ids = det.detectBoard(cv2.imread(str(p)))[1]
+            return ids is not None and len(ids) > 0
+        return one
     d = ob if spec.type == "aruco" else ob.getDictionary()
-    det = aruco.ArucoDetector(d, aruco.DetectorParameters())
-    for p in paths:
-        _, ids, _ = det.detectMarkers(cv2.imread(str(p)))
-        found += ids is not None and len(ids) > 0
-    return found
+    mdet = aruco.ArucoDetector(d, aruco.DetectorParameters())
+
+    def one(p):
+        ids = mdet.detectMarkers(cv2.imread(str(p)))[1]
+        return ids is not None and len(ids) > 0
+    return one
+
+
+def bare_opencv(paths, spec: BoardSpec) -> int:
+    """Bare OpenCV over all paths; returns how many views found something."""
+    one = make_bare(spec)
+    return sum(one(p) for p in paths)
+
+
+def paired_single_vs_bare(paths, spec: BoardSpec, settings: DetectorSettings) -> tuple[float, float]:
+    """(our seconds, bare seconds) summed over images timed in pairs, alternating which goes first:
+    both sides of each pair see the same machine load, which drifts between whole-folder runs."""
+    one = make_bare(spec)
+    ours = bare = 0.0
+    for i, p in enumerate(paths):
+        a = lambda: detect_file(p, spec, settings)  # noqa: E731
+        b = lambda: one(p)  # noqa: E731
+        if i % 2:
+            bare += _timed(b)
+            ours += _timed(a)
+        else:
+            ours += _timed(a)
+            bare += _timed(b)
+    return ours, bare
 
 
 def _timed(fn):
@@ -128,7 +157,12 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         bare()
         # The first pooled call also starts the worker processes (once per process): timed apart.
         first_pool = _timed(pool)
-        t = {k: [] for k in ("bare", "single", "one_thread", "pool", "cold", "warm")}
+        t = {k: [] for k in ("bare", "single", "one_thread", "pool", "cold", "warm", "paired_ours", "paired_bare")}
+
+        def paired():
+            o, b = paired_single_vs_bare(paths, spec, settings)
+            t["paired_ours"].append(o)
+            t["paired_bare"].append(b)
 
         def cold_warm(r):
             cache = Path(tmp.name) / f"cache{r}"
@@ -142,7 +176,8 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
                      lambda: t["single"].append(_timed(ours_single)),
                      lambda: t["one_thread"].append(_timed(one_thread)),
                      lambda: t["pool"].append(_timed(pool)),
-                     lambda: cold_warm(r)]
+                     lambda: cold_warm(r),
+                     paired]
             # Alternate the order between repeats: load from other processes drifts over seconds,
             # and a fixed order would hand that drift to one side of each comparison.
             for step in (steps if r % 2 == 0 else steps[::-1]):
@@ -151,7 +186,9 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         best = {k: min(v) for k, v in t.items()}
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
         ratios = {
-            "single_vs_bare": med["single"] / med["bare"],
+            # Verdict on the per-image pairs (robust to load drift); the whole-folder ratio is shown too.
+            "single_vs_bare": sum(t["paired_ours"]) / sum(t["paired_bare"]),
+            "single_vs_bare_folder": med["single"] / med["bare"],
             "pool_vs_one_thread": med["one_thread"] / med["pool"],
             "cold_vs_warm": med["cold"] / max(med["warm"], 1e-9),
         }
@@ -192,7 +229,8 @@ def format_bench(res: dict) -> str:
                  f"later calls reuse them)")
     r, tg, ok = res["ratios"], res["targets"], res["pass"]
     lines.append(f"  single worker / bare OpenCV     {r['single_vs_bare']:6.3f}x  (target <= {tg['single_vs_bare']})"
-                 f"  {'PASS' if ok['single_vs_bare'] else 'FAIL'}")
+                 f"  {'PASS' if ok['single_vs_bare'] else 'FAIL'}   [per-image pairs; whole-folder medians: "
+                 f"{r['single_vs_bare_folder']:.3f}x]")
     lines.append(f"  default / one thread, images/s  {r['pool_vs_one_thread']:6.3f}x  (target >= "
                  f"{tg['pool_vs_one_thread']})  {'PASS' if ok['pool_vs_one_thread'] else 'FAIL'}")
     lines.append(f"  cold / warm cache               {r['cold_vs_warm']:6.1f}x  (target >= {tg['cold_vs_warm']:g})"

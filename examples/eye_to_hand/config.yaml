@@ -8,10 +8,8 @@ board: board.yaml
 robot_poses: {path: robot.csv, units: m, rotation: rotvec, inverted: false, time_column: null}
 image_times: null
 pair_by: name
-# Kronecker, not the default new-mean: on these well-spread clouds the new mean either
-# refuses (nearly isotropic rotation covariance, eye-in-hand) or carries its documented
-# translation bias, which grows with the motions' translations (tens of mm eye-to-hand).
-# Run with --method new-mean to see the consensus table and the verdict flag it.
-method: kronecker
+# The default solver. Where its closed form cannot determine X (a nearly isotropic
+# rotation cloud, as in the eye-in-hand set) the run falls back to kronecker and says so.
+method: new-mean
 ground_truth: ground_truth.yaml
 bootstrap: {count: 200, seed: 0}
