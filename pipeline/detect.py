@@ -327,24 +327,32 @@ def detect_image(image: np.ndarray, board: BoardSpec, name: str = "",
                  settings: DetectorSettings | None = None, sha256: str = "") -> Detection:
     """Detect `board` in one image array (8/16-bit, grey/BGR/BGRA). Never raises for a bad view:
     a view without a usable board comes back with ok=False and the reason."""
-    settings = settings or DetectorSettings()
-    if np.asarray(image).size == 0:
-        raise InputError(f"empty image array (shape {np.asarray(image).shape})", field="image")
-    det = _detect_gray(to_gray8(image), board, name, settings, sha256)
+    arr = np.asarray(image)
+    if arr.size == 0:
+        raise InputError(f"empty image array (shape {arr.shape})", field="image")
+    return _detect(to_gray8(arr), lambda: arr, board, name, settings or DetectorSettings(), sha256)
+
+
+def _detect(gray: np.ndarray, colour: Callable[[], np.ndarray | None], board: BoardSpec, name: str,
+            settings: DetectorSettings, sha256: str) -> Detection:
+    """Detection on the grey image; the colour image (fetched only for a failed view) serves the
+    burned-in-overlay diagnosis and repair."""
+    det = _detect_gray(gray, board, name, settings, sha256)
     if det.ok or board.type == "chessboard":
         return det
-    pure = _overlay_mask(np.asarray(image))
+    image = colour()
+    pure = None if image is None else _overlay_mask(image)
     frac = 0.0 if pure is None else float(pure.mean())
     if frac < 0.005:
         return det
     if settings.inpaint_overlays:
         import cv2
 
-        c = np.asarray(image)[:, :, :3]
+        c = image[:, :, :3]
         # Dilate the coloured strokes' anti-aliased edges too, then fill from the surroundings.
         mask = ((c.max(2).astype(np.int16) - c.min(2)) > 60).astype(np.uint8) * 255
         mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-        fixed = cv2.inpaint(to_gray8(image), mask, 3, cv2.INPAINT_TELEA)
+        fixed = cv2.inpaint(gray, mask, 3, cv2.INPAINT_TELEA)
         again = _detect_gray(fixed, board, name, settings, sha256)
         if again.ok:
             return again
@@ -487,11 +495,12 @@ def _truncated(data: bytes, kind: str) -> bool:
     return False
 
 
-def decode_image(data: bytes, name: str = ""):
+def decode_image(data: bytes, name: str = "", grey: bool = False):
     """(image array, None) or (None, reason) for the bytes of one file.
 
-    Decoded as stored (IMREAD_UNCHANGED: bit depth kept, EXIF orientation not applied), so corners
-    are in the sensor's own pixel grid, the one the intrinsics describe."""
+    Decoded as stored (bit depth kept, EXIF orientation not applied), so corners are in the
+    sensor's own pixel grid, the one the intrinsics describe. `grey=True` lets the decoder produce
+    the grey image directly (cheaper than decoding colour and converting)."""
     import cv2
 
     if len(data) == 0:
@@ -501,8 +510,10 @@ def decode_image(data: bytes, name: str = ""):
         return None, "not an image (no PNG/JPEG/TIFF/BMP signature)"
     if _truncated(data, kind):
         return None, f"truncated {kind.upper()} file (no end marker; {len(data)} bytes)"
+    flags = (cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION) if grey \
+        else cv2.IMREAD_UNCHANGED
     try:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     except cv2.error:
         img = None
     if img is None or img.size == 0:
@@ -543,6 +554,8 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     # wall time when a core is free (it is ~5 % of the per-image work on 1 MB PNGs otherwise).
     pending = _hasher().submit(_sha256_hex, data) if len(data) > (1 << 16) else None
     sha = _sha256_hex(data) if pending is None else None
+    # Colour decode + cvtColor, as a user's own OpenCV code would do: the decoder's direct grey
+    # output differs by one grey level in a third of the pixels and moves marginal corners.
     img, why = decode_image(data, p.name)
     if pending is not None:
         sha = pending.result()
@@ -551,8 +564,9 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     import cv2
 
     h, w = img.shape[:2]
+
     try:
-        return detect_image(img, board, name=p.name, settings=settings, sha256=sha)
+        return _detect(to_gray8(img), lambda: img, board, p.name, settings or DetectorSettings(), sha)
     except InputError as exc:
         return Detection.failure(p.name, f"unusable image ({exc})", sha256=sha, image_size=(w, h))
     except cv2.error as exc:  # one odd image must not end a run over a thousand

@@ -226,6 +226,20 @@ def test_association_without_timesync_prints_the_note(monkeypatch):
     assert rows is None and note == NO_TIMESYNC_NOTE
 
 
+def test_async_section_on_our_own_stream_model(monkeypatch):
+    pytest.importorskip("pipeline.timesync", reason="pipeline.timesync not present")
+    from pipeline.bench.association import AsyncConfig, run_async
+
+    monkeypatch.setitem(sys.modules, "pipeline.streams", None)    # fall back to bench.data
+    rows, note = run_async(AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,), offsets_s=(0.08,),
+                                       jitters_s=(0.002,)), seed=3)
+    assert note == "streams simulated by pipeline.bench.data"
+    (r,) = rows
+    assert r["status"] == "ok" and r["offset_true_ms"] == pytest.approx(80.0)
+    assert abs(r["offset_err_ms"]) < 5.0
+    assert r["rotation_deg"] < 0.5 and r["rotation_deg_true_offset"] < 0.5
+
+
 def test_association_files(assoc, tmp_path):
     from pipeline.bench.association import ASYNC_COLUMNS, CSV_COLUMNS, association_tables, \
         write_association
