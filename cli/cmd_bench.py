@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .app import app, bench_app  # noqa: F401
+from .app import bench_app
 
 OutOpt = Annotated[Optional[Path], typer.Option("-o", "--out", help="Output folder "
                                                 "[default: bench-out/<name>].")]

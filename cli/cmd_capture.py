@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from .app import app, bench_app  # noqa: F401
+from .app import app
 
 
 @app.command("capture")

@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from .app import app, bench_app  # noqa: F401
+from .app import app
 
 
 def _echo_err(msg: str) -> None:

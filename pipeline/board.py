@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Mapping
 
 from .errors import InputError
+from .fileio import write_bytes_atomic
 
 BOARD_TYPES = ("charuco", "aruco-grid", "chessboard", "aruco")
 
@@ -510,16 +511,10 @@ def write_board_image(path: str | os.PathLike, spec: BoardSpec, dpi: float | Non
         if not ok:
             raise InputError("cannot encode an image with this extension (use .png)", path=str(p))
         data = buf.tobytes()
-    _atomic_write(p, data)
+    write_bytes_atomic(p, data)
     info["description"] = text["Description"]
-    _atomic_write(Path(str(p) + ".json"), (json.dumps({"board": board_to_dict(spec), **info},
+    write_bytes_atomic(Path(str(p) + ".json"), (json.dumps({"board": board_to_dict(spec), **info},
                                                       indent=2) + "\n").encode())
     return info
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError, RobotLinkError
+from .fileio import write_text_atomic
 
 PORT = 30004
 ROBOT_VARIABLES = ("timestamp", "actual_TCP_pose", "actual_TCP_speed", "safety_status_bits")
@@ -698,13 +699,6 @@ class DiskFullError(OSError):
     pass
 
 
-def _atomic_write(path: Path, text: str):
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def _fmt(v: float) -> str:
@@ -846,7 +840,7 @@ class SessionWriter:
 
     def write_yaml(self, name: str, data: dict):
         import yaml
-        _atomic_write(self.dir / name, yaml.safe_dump(data, sort_keys=False))
+        write_text_atomic(self.dir / name, yaml.safe_dump(data, sort_keys=False))
 
     def write_config(self, board, setup: str, camera=None, method: str = "new-mean"):
         import yaml
@@ -859,7 +853,7 @@ class SessionWriter:
         text = ("# Written by `handeye capture`; run `handeye calibrate " + str(self.dir) + "`.\n"
                 "# robot.csv host_time is the controller timestamp mapped to host time (clock.yaml).\n"
                 + yaml.safe_dump(cfg, sort_keys=False))
-        _atomic_write(self.dir / "config.yaml", text)
+        write_text_atomic(self.dir / "config.yaml", text)
 
     def close(self):
         for fh in (self.robot, self.images, self.events):

@@ -42,6 +42,7 @@ from .board import (BoardSpec, PREDEFINED_DICTIONARIES, board_key, board_to_dict
                     canonical_dictionary_name, describe_board, get_dictionary, load_board,
                     marker_object_points)
 from .errors import DetectionError, InputError
+from .fileio import write_text_atomic
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 SCHEMA = 1
@@ -644,19 +645,14 @@ class _Cache:
         try:
             d = det.to_dict()
             d["image"] = ""  # content-addressed: the name comes from the file being looked up
-            _atomic_write_text(self._entry_path(det.sha256), json.dumps(d))
-            _atomic_write_text(self._idx_path(path), json.dumps(
+            write_text_atomic(self._entry_path(det.sha256), json.dumps(d), fsync=False)
+            write_text_atomic(self._idx_path(path), fsync=False, text=json.dumps(
                 {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
                  "sha256": det.sha256}))
         except OSError:  # a read-only or full cache must not stop detection
             pass
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 # --- pool ------------------------------------------------------------------------------------
@@ -696,8 +692,19 @@ def _get_pool(nworkers: int):
     else:  # pragma: no cover - Windows
         ctx = mp.get_context("spawn")
     pool = ProcessPoolExecutor(nworkers, mp_context=ctx, initializer=_init_worker)
+    if not _POOLS:
+        import atexit
+
+        # Shut the kept pools down before the interpreter tears its modules down; left to the
+        # executor's own weakref callback they die noisily ("Exception ignored in ...").
+        atexit.register(_drop_all_pools)
     _POOLS[nworkers] = pool
     return pool
+
+
+def _drop_all_pools() -> None:
+    for n in list(_POOLS):
+        _drop_pool(n)
 
 
 def _drop_pool(nworkers: int) -> None:
@@ -984,7 +991,7 @@ def write_detections(path: str | os.PathLike, detections: Sequence[Detection], b
     lines += ",\n".join("  " + json.dumps(d.to_dict()) for d in detections)
     lines += "\n ]\n}\n"
     p = Path(path)
-    _atomic_write_text(p, lines)
+    write_text_atomic(p, lines)
 
 
 def read_detections(path: str | os.PathLike, with_board: bool = False):

@@ -14,8 +14,6 @@ camera, form="opencv"|"ros")` written atomically.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -23,6 +21,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .errors import DetectionError, InputError, SolveError
+from .fileio import write_text_atomic
 
 MODELS = ("radtan5", "rational", "fisheye")
 # Number of distortion coefficients accepted per model name.
@@ -479,17 +478,6 @@ def _make(K, D, w, h, model, rms, path):
         raise InputError(str(exc), path=path) from None
 
 
-def _atomic_write_text(path: Path, text: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _fmt(v: float) -> str:
@@ -543,5 +531,5 @@ def camera_text(camera: CameraModel, form: str = "opencv", extra: Mapping | None
 
 def write_camera(path, camera: CameraModel, form: str = "opencv", extra: Mapping | None = None):
     """Write `camera` atomically as OpenCV FileStorage YAML (`form="opencv"`) or ROS camera_info."""
-    _atomic_write_text(Path(path), camera_text(camera, form, extra))
+    write_text_atomic(Path(path), camera_text(camera, form, extra))
     return Path(path)

@@ -22,7 +22,6 @@ import math
 import os
 import platform
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +31,7 @@ import yaml
 
 from . import se3
 from .errors import InputError
+from .fileio import write_text_atomic  # noqa: F401  (re-exported: calibrate, report)
 
 SCHEMA = 1
 
@@ -110,34 +110,6 @@ _Dumper.add_representer(float, _represent_float)
 
 def dump_yaml(data: dict) -> str:
     return yaml.dump(plain(data), Dumper=_Dumper, sort_keys=False, allow_unicode=True, width=140)
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    """Write `text` to a temporary file beside `path`, fsync, then rename over `path`.
-
-    A reader sees the old file or the new one, never half of one; on any error the temporary file is
-    removed and `path` is left as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        # mkstemp creates 0600; a result is an ordinary file, so honour the umask like open() does.
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:

@@ -20,14 +20,13 @@ rendering), ground_truth.yaml and config.yaml (calibration config, `pair_by: nam
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import se3
+from .fileio import write_bytes_atomic, write_text_atomic
 from .intrinsics import CameraModel, write_camera
 
 SETUPS = ("eye-in-hand", "eye-to-hand")
@@ -201,17 +200,6 @@ def perturb(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_mm: f
 
 # ------------------------------------------------------------------------------------ shell
 
-def _atomic_write(path: Path, text: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def pose_csv_text(names, T) -> str:
@@ -277,12 +265,12 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
     board_doc = board_to_dict(spec)
     files = {}
     files["board"] = out / "board.yaml"
-    _atomic_write(files["board"], _yaml(board_doc))
+    write_text_atomic(files["board"], _yaml(board_doc))
     files["camera"] = write_camera(out / "camera.yaml", camera)
     files["robot"] = out / "robot.csv"
-    _atomic_write(files["robot"], pose_csv_text(truth.names, T_robot))
+    write_text_atomic(files["robot"], pose_csv_text(truth.names, T_robot))
     files["camera_poses"] = out / "camera_poses.csv"
-    _atomic_write(files["camera_poses"], pose_csv_text(truth.names, T_cam))
+    write_text_atomic(files["camera_poses"], pose_csv_text(truth.names, T_cam))
     gt = {"setup": setup, "name": truth.name, "matrix": _mat(truth.X),
           truth.fixed_name: _mat(truth.T_fixed), "camera": camera.to_dict(), "seed": int(seed),
           "n": int(n), "board": board_doc,
@@ -291,7 +279,7 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
                     "camera_trans_mm": 0.0 if render else float(camera_noise[1])},
           "rendered": bool(render)}
     files["ground_truth"] = out / "ground_truth.yaml"
-    _atomic_write(files["ground_truth"], _yaml(gt))
+    write_text_atomic(files["ground_truth"], _yaml(gt))
     if render:
         import cv2
         img_dir = out / "images"
@@ -301,9 +289,7 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
         for i, (name, img) in enumerate(zip(truth.names, views)):
             params = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_format == "jpg" else []
             ok, buf = cv2.imencode("." + image_format, img, params)
-            tmp = img_dir / f".{name}.tmp"
-            tmp.write_bytes(buf.tobytes())
-            os.replace(tmp, img_dir / name)  # each image complete as soon as it appears
+            write_bytes_atomic(img_dir / name, buf.tobytes())  # each image complete as it appears
             if progress is not None:
                 progress(i + 1, n)
         files["images"] = img_dir
@@ -316,7 +302,7 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
         if not config_camera:
             del cfg["camera"]
         files["config"] = out / "config.yaml"
-        _atomic_write(files["config"], _yaml(cfg))
+        write_text_atomic(files["config"], _yaml(cfg))
     return SimulatedDataset(out, truth, camera, board_doc, files, T_robot, T_cam)
 
 

@@ -66,21 +66,35 @@ def test_examples_are_small_and_complete():
 
 
 def test_make_examples_is_deterministic(tmp_path):
-    """Regenerating an example gives the committed bytes (images included)."""
+    """Regenerating an example gives the committed files: text files byte for byte, images pixel
+    for pixel up to what another JPEG codec build may round differently (a changed renderer moves
+    edges by whole grey levels over many pixels and fails this)."""
     import importlib.util
+
+    import cv2
 
     spec = importlib.util.spec_from_file_location("make_examples", EXAMPLES / "make_examples.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     s = mod.EXAMPLES["eye_to_hand"]
     out = mod.make("eye_to_hand", s["setup"], s["seed"], s["n"], root=tmp_path)
+    committed = EXAMPLES / "eye_to_hand"
 
-    def digest(folder):
-        return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(folder.rglob("*")) if p.is_file()}
+    def files(folder):
+        return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
 
-    new, committed = digest(out), digest(EXAMPLES / "eye_to_hand")
-    changed = sorted(k for k in set(new) | set(committed) if new.get(k) != committed.get(k))
+    assert files(out) == files(committed)
+    changed = []
+    for rel in files(committed):
+        a, b = (out / rel).read_bytes(), (committed / rel).read_bytes()
+        if a == b:
+            continue
+        if rel.endswith((".jpg", ".png")):
+            ia = cv2.imdecode(np.frombuffer(a, np.uint8), cv2.IMREAD_UNCHANGED).astype(int)
+            ib = cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED).astype(int)
+            if ia.shape == ib.shape and np.abs(ia - ib).mean() < 0.05 and np.abs(ia - ib).max() <= 8:
+                continue
+        changed.append(rel)
     assert not changed, (f"examples/eye_to_hand differs from what make_examples.py makes now "
                          f"({len(changed)} files, e.g. {changed[:3]}): the renderer changed; "
                          f"regenerate with `python examples/make_examples.py` and recheck")
