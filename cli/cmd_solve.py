@@ -91,8 +91,11 @@ def solve(
     from pipeline.solve import METHODS
 
     known = tuple(METHODS) + tuple(ROBOT_WORLD_METHODS)
+    # The default path is the new mean polished on the pairs, falling back to Kronecker where the
+    # closed form cannot determine X; a named method gives exactly that method's answer or exit 3.
+    default_path = method is None
     if refine is None:
-        refine = method is None
+        refine = default_path
     method = method or "new-mean"
     if method != "all" and method not in known:
         raise InputError(f"expected --method one of {', '.join(known)} or all, got '{method}'",
@@ -179,7 +182,11 @@ def solve(
     from pipeline.motions import solve_poses
 
     sol = solve_poses(T_base_tcp, T_cam_board, setup=final_setup, method=method, others=True,
-                      refine=refine)
+                      refine=refine, fallback="kronecker" if default_path else None)
+    fb = sol.diagnostics.get("method_fallback")
+    if fb:
+        _echo_err(f"handeye: note: {fb['requested']} could not determine X ({fb['reason']}); "
+                  f"started from {fb['used']} instead")
 
     inputs = {"robot_poses": {"path": str(robot_poses), "form": robot.form},
               "camera_poses": {"path": str(cam_path), "form": camera.form}}

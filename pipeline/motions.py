@@ -227,7 +227,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
                 pair_scheme: str = "all", others: bool = True, *, t_s=None, lag_s: float = 1.0,
                 min_rot_deg: float = 5.0, max_pairs: int | None = None, rng=None,
                 opencv_max_poses: int = OPENCV_MAX_POSES, refine: bool = True,
-                **kw) -> HandEyeSolution:
+                fallback: str | None = None, **kw) -> HandEyeSolution:
     """Hand-eye from paired poses: T_base_tcp (n,4,4), T_cam_board (n,4,4) sample by sample.
 
     Motions come from `motion_pairs(n, pair_scheme, ...)` (t_s, lag_s, min_rot_deg, max_pairs, rng
@@ -245,6 +245,10 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     translation bias that grows with the rotation spread (new-mean.md; tens of mm on real wide
     clouds).  `X` is then the polished answer, `answers[method]` keeps the closed form unchanged and
     `answers["refined"]` repeats X, so the consensus table shows how far the closed form was.
+
+    `fallback` (a method name, or None to raise): where the chosen method cannot determine X
+    (SolveError, e.g. a nearly isotropic rotation cloud for the Batch family), the fallback's answer
+    is used instead and `diagnostics["method_fallback"]` says what was asked, what was used and why.
     """
     P0 = se3.check_transform(T_base_tcp, "T_base_tcp")
     C = se3.check_transform(T_cam_board, "T_cam_board")
@@ -265,7 +269,10 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     P = _robot_side(P0, setup)
 
     answers, diagnostics, failures = {}, {}, {}
-    todo = [method] + ([m for m in known if m != method] if others else [])
+    if fallback is not None and fallback not in known:
+        raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
+    todo = [method] + ([m for m in known if m != method] if others else
+                       [fallback] if fallback not in (None, method) else [])
     for m in todo:
         try:
             if m in OPENCV_METHODS:
@@ -281,7 +288,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
                 answers[m] = res.X
                 diagnostics[m] = res.diagnostics
         except (SolveError, InputError, np.linalg.LinAlgError) as exc:
-            if m == method:
+            if m == method and not (fallback and fallback != method and isinstance(exc, SolveError)):
                 raise
             failures[m] = str(exc)
     diagnostics["failures"] = failures
@@ -289,6 +296,13 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     diagnostics["n_samples"] = n
     diagnostics["n_motions"] = int(len(pairs))
 
+    if method not in answers:  # the chosen method failed and a fallback was asked for
+        if fallback not in answers:
+            raise SolveError(f"{method} could not determine X and neither could the fallback "
+                             f"{fallback}: {failures.get(fallback, 'not run')}")
+        diagnostics["method_fallback"] = {"requested": method, "used": fallback,
+                                          "reason": failures[method]}
+        method = fallback
     X = answers[method]
     if refine:
         W0 = new_mean(P @ X @ C)

@@ -361,3 +361,26 @@ def test_doosan_refined_default_agrees_with_park_and_fits_better():
     assert sol.distances["park"]["translation_mm"] < 2.0 and sol.distances["park"]["rotation_deg"] < 0.5
     # it minimises the chain's spread, so base<-board is at least as constant as under Park's X
     assert sol.board_trans_mm.mean() <= 1.5
+
+
+def test_fallback_takes_over_where_the_closed_form_cannot_determine_X():
+    """A nearly isotropic rotation cloud: the Batch family refuses, the fallback answers and the
+    solution says so; without a fallback the refusal stands."""
+    import yaml
+
+    from pipeline.poses_io import read_poses
+
+    ex = Path(__file__).resolve().parents[1] / "examples" / "eye_in_hand"  # the committed example
+    P = read_poses(ex / "robot.csv", kind="robot").T
+    C = read_poses(ex / "camera_poses.csv", kind="camera").T
+    X = np.array(yaml.safe_load((ex / "ground_truth.yaml").read_text())["matrix"], dtype=float)
+    with pytest.raises(SolveError, match="nearly equal eigenvalues"):
+        solve_poses(P, C, others=False)
+    sol = solve_poses(P, C, others=False, fallback="kronecker")
+    fb = sol.diagnostics["method_fallback"]
+    assert fb["requested"] == "new-mean" and fb["used"] == "kronecker" == sol.method
+    assert "nearly equal eigenvalues" in fb["reason"]
+    # the files hold the true poses to 1e-5 mm / 1e-9 rad (written with 9 decimals)
+    assert trans_err(X, sol.X) < 1e-3 and rot_err(X, sol.X) < 1e-4
+    with pytest.raises(InputError, match="fallback"):
+        solve_poses(P, C, fallback="nonsense")
