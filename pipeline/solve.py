@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,7 +43,11 @@ MIN_EIG_GAP = 1e-2          # relative gap between consecutive eigenvalues of S1
 MIN_AXIS_SPREAD_DEG = 0.5   # spread of the motions' rotation axes about their main direction
 MIN_ROTATION_RAD = 1e-6     # motions turning less than this carry no axis
 GUARD_RATIO = 5.0           # the candidate guard overrides the axis rule when it is this much better
-GUARD_SAMPLE = 4096         # paired guard costs use at most this many (evenly strided) pairs
+PAIR_SAMPLE = 1024          # the pair test, the paired guard costs and the residual figures use
+                            # at most this many (evenly strided) pairs, the same ones for all three:
+                            # candidates' costs differ by orders of magnitude, and RMS residuals
+                            # over 1024 pairs are within a few % of those over all
+GUARD_SAMPLE = PAIR_SAMPLE
 _RATIO_CAP = 1e12           # cost ratios are capped so diagnostics stay finite plain floats
 OPENCV_MAX_MOTIONS = 500    # cv2.calibrateHandEye forms all pairs of the chained poses: O(n^2),
                             # measured 2.4 s for 300 motions (Andreff) on this machine
@@ -61,7 +66,7 @@ class AXXBResult:
         if X.shape != (4, 4) or not np.all(np.isfinite(X)):
             raise ValueError(f"AXXBResult.X: expected a finite 4x4 matrix, got shape {X.shape}")
         err = np.abs(X[:3, :3].T @ X[:3, :3] - np.eye(3)).max()
-        if err > 1e-6 or np.linalg.det(X[:3, :3]) <= 0:
+        if err > 1e-6 or _det3(X[:3, :3]) <= 0:
             raise ValueError(f"AXXBResult.X: expected a rotation block, got |R^T R - I| = {err:.3g}")
         object.__setattr__(self, "X", X)
 
@@ -123,9 +128,11 @@ def _single_blas_thread(fn):
     return wrapper
 
 
-def _as_stack(T, name: str) -> np.ndarray:
+def _as_stack(T, name: str, finite: bool = True) -> np.ndarray:
     """Light validation only (shape and finiteness): a full check_transform projects every rotation
-    by SVD, which would cost more than the whole solve at 100,000 samples."""
+    by SVD, which would cost more than the whole solve at 100,000 samples.  `finite=False` leaves
+    the finiteness test to the caller (_new_mean with `name`: its weighted sum reads every entry
+    anyway, so the test costs nothing there)."""
     try:
         T = np.ascontiguousarray(T, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -138,9 +145,15 @@ def _as_stack(T, name: str) -> np.ndarray:
         raise SolveError(f"{name}: no samples", {"n": 0})
     # One contiguous sum is finite exactly when every entry is (short of overflow, which the full
     # check below then settles): a cheaper test than an isfinite mask at 100,000 poses.
-    if not np.isfinite(T.sum()) and not np.all(np.isfinite(T)):
-        raise InputError(f"{name}: expected finite numbers, got NaN or infinity")
+    if finite and not np.isfinite(T.sum()):
+        _require_finite(T, name)
     return T
+
+
+def _require_finite(T: np.ndarray, name: str):
+    """The full finiteness test, once a cheap sum of the entries came out non-finite."""
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{name}: expected finite numbers, got NaN or infinity")
 
 
 def _weights(weights, n: int):
@@ -180,9 +193,36 @@ def _inv1(T) -> np.ndarray:
 
 
 def _nearest_rotation(M: np.ndarray):
+    """U diag(1, 1, det(U V^T)) V^T from one SVD; the sign from the closed-form determinant."""
     U, s, Vt = np.linalg.svd(M)
-    d = 1.0 if np.linalg.det(U @ Vt) >= 0 else -1.0
-    return (U * [1.0, 1.0, d]) @ Vt
+    if _det3(U) * _det3(Vt) < 0:
+        U[:, 2] = -U[:, 2]
+    return U @ Vt
+
+
+# Closed-form 3x3 helpers.  Why: numpy.linalg's det/solve/inv cost microseconds of Python-level
+# dispatch on a 3x3 (type checks, LAPACK call setup), which adds up in a ~1.5 ms solve; plain
+# float arithmetic on the nine entries does it in a fraction of that.
+
+def _det3(M) -> float:
+    """Determinant of one 3x3 (cofactor expansion)."""
+    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
+def _solve3(M, y) -> np.ndarray:
+    """x with M x = y for one well-conditioned 3x3 M (adjugate / determinant); raises
+    LinAlgError for an exactly singular M, as numpy.linalg.solve does."""
+    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
+    y0, y1, y2 = y.tolist()
+    A0, A1, A2 = e * i - f * h, f * g - d * i, d * h - e * g      # cofactors of the first row
+    det = a * A0 + b * A1 + c * A2
+    if det == 0.0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    r = 1.0 / det
+    return np.array([(A0 * y0 + (c * h - b * i) * y1 + (b * f - c * e) * y2) * r,
+                     (A1 * y0 + (a * i - c * g) * y1 + (c * d - a * f) * y2) * r,
+                     (A2 * y0 + (b * g - a * h) * y1 + (a * e - b * d) * y2) * r])
 
 
 def _jinv_coeff(theta2: np.ndarray) -> np.ndarray:
@@ -211,8 +251,10 @@ _BLOCK_MASKS[[0, 1, 2, 4, 5, 6, 8, 9, 10], 0] = 1.0
 _BLOCK_MASKS[[3, 7, 11], 1] = 1.0
 
 
-def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
+def _log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | None = None
+                  ) -> np.ndarray:
     """Twists vee(log(inv(M) @ T_i)) of a stack, component-major: (n,4,4) -> (6, n) [omega; v].
+    With `out` ((k >= 6, n)), rows 0-5 of it receive the twists and `out` is returned (no copy).
 
     The closed form of pipeline.se3.se3_log, evaluated without forming the n products: the seven
     numbers it needs per sample (trace and antisymmetric part of the rotation, the translation) are
@@ -250,7 +292,9 @@ def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
         ts2 = theta2[small]
         scale[small] = 0.5 + ts2 * (1.0 / 12.0) + ts2 * ts2 * (7.0 / 720.0)
         c[small] = 1.0 / 12.0 + ts2 * (1.0 / 720.0) + ts2 * ts2 * (1.0 / 30240.0)
-    omega = anti * scale
+    if out is None:
+        out = np.empty((6, n))
+    omega = np.multiply(anti, scale, out=out[:3])
     if any_pi:
         Y = Minv @ T[near_pi]
         omega[:, near_pi] = se3.so3_log(Y[:, :3, :3]).T
@@ -260,14 +304,14 @@ def _log_relative(T: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
         c[near_pi] = 1.0 / (tp * tp) - 1.0 / (2.0 * tp * np.tan(0.5 * tp))
     wx, wy, wz = omega
     tx_, ty, tz = t
-    v = omega * np.einsum("in,in->n", omega, t)
+    v = np.multiply(omega, np.einsum("in,in->n", omega, t), out=out[3:6])
     v -= theta2 * t
     v *= c
     v += t
     v[0] -= 0.5 * (wy * tz - wz * ty)
     v[1] -= 0.5 * (wz * tx_ - wx * tz)
     v[2] -= 0.5 * (wx * ty - wy * tx_)
-    return np.concatenate([omega, v], axis=0)
+    return out
 
 
 def _angle_from_frobenius(D: np.ndarray) -> np.ndarray:
@@ -291,26 +335,41 @@ def new_mean(T, weights=None, variant: str = "second-order") -> np.ndarray:
     """
     if variant not in MEAN_VARIANTS:
         raise InputError(f"mean variant: expected one of {', '.join(MEAN_VARIANTS)}, got '{variant}'")
-    T = _as_stack(T, "T")
-    return _new_mean(T, _weights(weights, len(T)), variant)
+    # Uniform weights: the mean's own sum tests finiteness (see _new_mean); given weights may be 0,
+    # and a BLAS may skip zero factors, so those inputs get the separate test.
+    T = _as_stack(T, "T", finite=weights is not None)
+    return _new_mean(T, _weights(weights, len(T)), variant, name="T" if weights is None else None)
 
 
-def _new_mean(T: np.ndarray, w, variant: str) -> np.ndarray:
-    """new_mean on a validated stack (w: None or normalised weights)."""
+def _new_mean(T: np.ndarray, w, variant: str, name: str | None = None) -> np.ndarray:
+    """new_mean on a shape-checked stack (w: None or normalised weights).  With `name` (uniform
+    weights only), also the finiteness test of _as_stack, from M_hat: every entry of every sample
+    enters that sum with the non-zero factor 1/n, so it is finite exactly when the samples are,
+    short of overflow, which the full test then settles."""
     n = len(T)
     F = T.reshape(n, 16)
     G = None
-    if variant == "second-order":
-        # All the sums Eq. 13 needs in one BLAS pass: W = [w_i, w_i t_i] (n x 4), F^T W holds
-        # M_hat = sum w_i X_i (column 0) and G[a, b, c] = sum_i w_i R_i[a, b] t_i[c] (columns 1-3).
-        Wt = np.empty((4, n))            # built transposed: row writes are contiguous
-        Wt[0] = 1.0 / n if w is None else w
-        Wt[1:] = F[:, 3:12:4].T
-        Wt[1:] *= Wt[0]
-        FW = F.T @ Wt.T
-        Mhat, G = FW[:, 0].reshape(4, 4), FW[:, 1:].reshape(4, 4, 3)[:3, :3, :]
-    else:
-        Mhat = _wsum(F, w).reshape(4, 4)
+    # Non-finite samples make these sums NaN or inf (the test below); numpy's floating-point
+    # warnings about it would only precede the InputError.
+    with np.errstate(invalid="ignore", over="ignore"):
+        if variant == "second-order":
+            # All the sums Eq. 13 needs in one BLAS pass: W = [w_i, w_i t_i] (n x 4), F^T W holds
+            # M_hat = sum w_i X_i (column 0) and G[a, b, c] = sum_i w_i R_i[a, b] t_i[c]
+            # (columns 1-3).
+            Wt = np.empty((4, n))            # built transposed: row writes are contiguous
+            if w is None:
+                Wt[0] = 1.0 / n
+                np.multiply(F[:, 3:12:4].T, 1.0 / n, out=Wt[1:])
+            else:
+                Wt[0] = w
+                np.multiply(F[:, 3:12:4].T, w, out=Wt[1:])
+            FW = F.T @ Wt.T
+            Mhat, G = FW[:, 0].reshape(4, 4), FW[:, 1:].reshape(4, 4, 3)[:3, :3, :]
+        else:
+            Mhat = _wsum(F, w).reshape(4, 4)
+        finite = np.isfinite(Mhat.sum())
+    if name is not None and not finite:
+        _require_finite(T, name)
     R_hat, t_bar = Mhat[:3, :3], Mhat[:3, 3]
     R_M = _nearest_rotation(R_hat)
     if variant == "first-order":
@@ -318,7 +377,8 @@ def _new_mean(T: np.ndarray, w, variant: str) -> np.ndarray:
     elif variant == "second-order":
         # sum_i w_i R_i R_M^T t_i = sum_bc R_M[c, b] G[a, b, c]: no per-sample products.
         S = np.einsum("abc,cb->a", G, R_M)
-        t_M = np.linalg.solve(3.0 * np.eye(3) - R_hat @ R_M.T, 3.0 * t_bar - S)
+        # 3I - R_hat R_M^T has eigenvalues in [2, 4] (new-mean.md): the closed form is safe.
+        t_M = _solve3(3.0 * np.eye(3) - R_hat @ R_M.T, 3.0 * t_bar - S)
     else:
         xi = _log_relative(T, _pose(R_M, np.zeros(3)))    # [log(R_M^T R_i); Jinv_i R_M^T t_i]
         omega = xi[:3]
@@ -372,8 +432,17 @@ def se3_covariance(T, M, weights=None) -> np.ndarray:
 
 def _covariance_and_mean_twist(T, M):
     """se3_covariance(T, M) and the mean twist mean_i vee(log(inv(M) T_i)) from the same logs."""
-    xi = _log_relative(T, M)
-    return xi @ xi.T / len(T), xi.sum(axis=1) / len(T)
+    n = len(T)
+    # A row of ones under the twists: one Gram product gives the covariance and the mean twist.
+    xi = np.empty((7, n))
+    xi[6] = 1.0
+    _log_relative(T, M, out=xi)
+    # xi[:6] @ xi.T, not xi @ xi.T: numpy sends a square X @ X.T to BLAS syrk, which measured
+    # 5x slower than this (6 x n)(n x 7) gemm on a 7-row X (138 vs 26 us at n = 10,000).
+    P = xi[:6] @ xi.T
+    P /= n
+    S = P[:, :6]
+    return 0.5 * (S + S.T), P[:, 6]      # exactly symmetric, as the syrk product was
 
 
 # --------------------------------------------------------------------------- degeneracy checks
@@ -445,91 +514,168 @@ def _eig_figures(S11: np.ndarray):
 
 
 _SKEW_BASIS = se3.skew(np.eye(3))          # K_k = skew(e_k), so skew(y) = sum_k y_k K_k
+# The four sign patterns D_k of the candidates R_k = Q_A D_k Q_B^T (times sign(det Q_A det Q_B)).
+_FLIPS = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float)
 
 
-def _tx_solve(R, S_A, S_B, tx: str):
-    """Translation of X from (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R, t_X = R y.
+def _skew_stack(y: np.ndarray) -> np.ndarray:
+    """skew of each row of y: (k, 3) -> (k, 3, 3)."""
+    K = np.zeros((len(y), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -y[:, 2], y[:, 1], -y[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = y[:, 2], -y[:, 1], y[:, 0]
+    return K
 
-    Returns t_X and the relative residual of the 9 equations (0 for a consistent candidate)."""
-    C = R.T @ S_A[:3, :3] @ R
-    D = S_B[:3, 3:] - R.T @ S_A[:3, 3:] @ R
+
+def _tx_solve(Rs, S_A, S_B, tx: str):
+    """Translations of candidates Rs (k, 3, 3) from (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R,
+    t_X = R y, all k in one batched pass (per-candidate calls cost more in numpy dispatch than in
+    arithmetic).
+
+    Returns t_X (k, 3) and the relative residuals (k,) of the 9 equations (0 for a consistent
+    candidate)."""
+    Rt = Rs.transpose(0, 2, 1)
+    C = Rt @ S_A[:3, :3] @ Rs
+    D = S_B[:3, 3:] - Rt @ S_A[:3, 3:] @ Rs
     if tx == "least-squares":
-        E = (C @ _SKEW_BASIS).reshape(3, 9).T       # column k: vec(C skew(e_k)); 9 x 3
-        y = np.linalg.solve(E.T @ E, E.T @ D.reshape(9))
+        # Normal equations of the 9 x 3 system E y = vec(D), E's column j = vec(C skew(e_j)), in
+        # closed form: <C skew(a), C skew(b)> = a^T (tr(G) I - G) b with G = C^T C, and
+        # <C skew(e_j), D> = vee(H - H^T)_j with H = C^T D (tests check them against E itself).
+        Ct = C.transpose(0, 2, 1)
+        G = Ct @ C
+        H = Ct @ D
+        N = -G
+        N[:, [0, 1, 2], [0, 1, 2]] += np.trace(G, axis1=1, axis2=2)[:, None]
+        rhs = np.stack([H[:, 2, 1] - H[:, 1, 2], H[:, 0, 2] - H[:, 2, 0], H[:, 1, 0] - H[:, 0, 1]],
+                       axis=1)
+        y = np.linalg.solve(N, rhs[:, :, None])[..., 0]
     else:
         lam = np.linalg.eigvalsh(C)
-        if not lam[0] > 1e-12 * max(lam[2], 1e-300):
+        bad = ~(lam[:, 0] > 1e-12 * np.maximum(lam[:, 2], 1e-300))
+        if bad.any():
             raise SolveError("the three-equation translation needs an invertible rotation covariance "
                              "S11, and this rotation cloud is planar; use tx='least-squares'",
-                             {"eigenvalues": [float(x) for x in lam]})
+                             {"eigenvalues": [float(x) for x in lam[int(np.argmax(bad))]]})
         Mt = np.linalg.solve(C, D)
-        y = np.array([Mt[2, 1], -Mt[2, 0], Mt[1, 0]])
-    Ky = np.array([[0.0, -y[2], y[1]], [y[2], 0.0, -y[0]], [-y[1], y[0], 0.0]])
-    res = C @ Ky - D
-    norm = np.sqrt((D * D).sum()) + np.sqrt((C * C).sum() * (y @ y)) + 1e-300
-    return R @ y, float(np.sqrt((res * res).sum()) / norm)
+        y = np.stack([Mt[:, 2, 1], -Mt[:, 2, 0], Mt[:, 1, 0]], axis=1)
+    res = C @ _skew_stack(y) - D
+    norm = (np.sqrt((D * D).sum(axis=(1, 2)))
+            + np.sqrt((C * C).sum(axis=(1, 2)) * (y * y).sum(axis=1)) + 1e-300)
+    return (Rs @ y[:, :, None])[..., 0], np.sqrt((res * res).sum(axis=(1, 2))) / norm
 
 
-def _covariance_cost(X, S_A, S_B, R_MA, R_MB):
-    """Dimensionless inconsistency of candidate X with M_A X = X M_B (rotation) and
-    Sigma_A = Ad(X) Sigma_B Ad(X)^T (blocks 12 and 22, each scaled by its natural size so the cost
-    does not depend on the length unit)."""
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = Ad[3:, 3:] = X[:3, :3]
-    Ad[3:, :3] = se3.skew(X[:3, 3]) @ X[:3, :3]
-    D = S_A - Ad @ S_B @ Ad.T
-    n11 = np.linalg.norm(S_A[:3, :3]) + 1e-300
-    n22 = np.linalg.norm(S_A[3:, 3:]) + 1e-300
-    R = X[:3, :3]
-    e_mean = np.linalg.norm(R_MA @ R - R @ R_MB) ** 2 / 8.0
-    e12 = np.linalg.norm(D[:3, 3:]) ** 2 / (n11 * n22)
-    e22 = np.linalg.norm(D[3:, 3:]) ** 2 / n22 ** 2
-    return float(e_mean + e12 + e22)
+def _covariance_costs(Rs, ts, S_A, S_B, R_MA, R_MB) -> np.ndarray:
+    """Dimensionless inconsistency of each candidate X = (Rs[k], ts[k]) with M_A X = X M_B
+    (rotation) and Sigma_A = Ad(X) Sigma_B Ad(X)^T (blocks 12 and 22, each scaled by its natural
+    size so the cost does not depend on the length unit): (k,)."""
+    Ad = np.zeros((len(Rs), 6, 6))
+    Ad[:, :3, :3] = Ad[:, 3:, 3:] = Rs
+    Ad[:, 3:, :3] = _skew_stack(ts) @ Rs
+    D = S_A - Ad @ S_B @ Ad.transpose(0, 2, 1)
+    n11 = math.sqrt(float((S_A[:3, :3] ** 2).sum())) + 1e-300
+    n22 = math.sqrt(float((S_A[3:, 3:] ** 2).sum())) + 1e-300
+    E = R_MA @ Rs - Rs @ R_MB
+    e_mean = (E * E).sum(axis=(1, 2)) / 8.0
+    D12, D22 = D[:, :3, 3:], D[:, 3:, 3:]
+    e12 = (D12 * D12).sum(axis=(1, 2)) / (n11 * n22)
+    e22 = (D22 * D22).sum(axis=(1, 2)) / n22 ** 2
+    return e_mean + e12 + e22
 
 
-def _paired_rotation_cost(R, H4, n):
-    """mean_i ||R_Ai R - R R_Bi||_F^2 from the moment H4[j,l,m,k] = sum_i R_Ai[j,l] R_Bi[m,k]:
-    = 6 - 2/n sum R[l,k] R[j,m] H4[j,l,m,k], O(1) per candidate."""
-    return float(max(6.0 - 2.0 / n * np.einsum("lk,jm,jlmk->", R, R, H4), 0.0))
+def _paired_rotation_costs(Rs, H4, n) -> np.ndarray:
+    """mean_i ||R_Ai R - R R_Bi||_F^2 of each candidate R (k, 3, 3) from the moment
+    H4[j,l,m,k] = sum_i R_Ai[j,l] R_Bi[m,k]: = 6 - 2/n sum R[l,k] R[j,m] H4[j,l,m,k], O(1) each."""
+    RR = np.einsum("cjm,clk->cjlmk", Rs, Rs).reshape(len(Rs), 81)
+    return np.maximum(6.0 - 2.0 / n * (RR @ H4.reshape(81)), 0.0)
 
 
 def _kron_moment(A, B):
     """H4[j,l,m,k] = sum_i R_Ai[j,l] R_Bi[m,k] from one (16 x n)(n x 16) BLAS product."""
-    n = len(A)
-    P = (A.reshape(n, 16).T @ B.reshape(n, 16)).reshape(4, 4, 4, 4)
-    return P[:3, :3, :3, :3]
+    return _kron_moment_flat(A.reshape(len(A), 16), B.reshape(len(B), 16))
+
+
+def _kron_moment_flat(FA, FB):
+    """_kron_moment on (k, 16) row views (strided samples need no copy)."""
+    return (FA.T @ FB).reshape(4, 4, 4, 4)[:3, :3, :3, :3]
+
+
+def _pair_sample(A, B):
+    """Every step-th pair as (k, 16) rows, k <= PAIR_SAMPLE: the paired guard scores its
+    candidates on them and the residual figures are taken over the same pairs."""
+    return _stack_samples(A)[1], _stack_samples(B)[1]
+
+
+def _stack_samples(T):
+    """What the pair test, the paired guard and the residual figures read of one stack, taken in
+    one go while the stack is in cache (solve_axxb calls this right after its pass over the stack;
+    read later, the strided rows came from memory and measured 0.05-0.1 ms more per solve at 10,000
+    motions): every `ceil(len / PAIR_SAMPLE)`-th motion as (k, 16) contiguous rows, and their
+    rotation traces (_pair_angle_ratio)."""
+    n = len(T)
+    F = T.reshape(n, 16)
+    step = -(-n // PAIR_SAMPLE)
+    rows = F if step == 1 else F[::step].copy()
+    return rows @ _TRACE, rows
 
 
 def _axis(R):
     """Unit rotation axis (zero vector for the identity) and angle (deg) of one rotation."""
-    anti = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s2 = float(np.linalg.norm(anti))
-    th = float(np.arctan2(0.5 * s2, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
-    if th > np.pi - 1e-3:              # the antisymmetric part vanishes near pi
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    ax, ay, az = r21 - r12, r02 - r20, r10 - r01
+    s2 = math.sqrt(ax * ax + ay * ay + az * az)
+    th = math.atan2(0.5 * s2, 0.5 * (r00 + r11 + r22 - 1.0))
+    if th > math.pi - 1e-3:            # the antisymmetric part vanishes near pi
         w = se3.so3_log(R)
-        return w / np.linalg.norm(w), float(np.degrees(th))
-    return (anti / s2 if s2 > 0 else anti), float(np.degrees(th))
+        return w / np.linalg.norm(w), math.degrees(th)
+    anti = np.array([ax, ay, az])
+    return (anti / s2 if s2 > 0 else anti), math.degrees(th)
+
+
+def _norm(v) -> float:
+    return math.sqrt(float(v @ v))
+
+
+def _stack_statistics(T, method, mean_variant, name=None):
+    """(M, Sigma, mean twist) of one stack: its mean (new mean or Batch mean), then at once its
+    covariance about M, while the stack is still in cache (measured ~0.1 ms per 10,000 motions
+    against the mean of the other stack in between).  `name`: the new mean's finiteness test."""
+    M = (_new_mean(T, None, mean_variant, name=name) if method == "new-mean"
+         else _batch_mean(T, None))
+    S, mt = _covariance_and_mean_twist(T, M)
+    return M, S, mt
+
+
+def _stack_pass(T, name, new_mean_stats: bool, mean_variant):
+    """solve_axxb's reads of one stack, in the order that finds it in cache: the new mean (first:
+    it also tests finiteness; or _as_stack's sum did), the samples of _stack_samples, then the
+    covariance pass (its temporaries would evict the stack).  -> (stats or None, samples)."""
+    if not new_mean_stats:
+        return None, _stack_samples(T)
+    M = _new_mean(T, None, mean_variant, name=name)
+    samples = _stack_samples(T)
+    return (M, *_covariance_and_mean_twist(T, M)), samples
 
 
 def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min_axis_spread_deg,
-                        guard_ratio):
-    if method == "new-mean":
-        M_A, M_B = _new_mean(A, None, mean_variant), _new_mean(B, None, mean_variant)
-    else:
-        M_A, M_B = _batch_mean(A, None), _batch_mean(B, None)
-    (S_A, mt_A), (S_B, mt_B) = _covariance_and_mean_twist(A, M_A), _covariance_and_mean_twist(B, M_B)
+                        guard_ratio, stats=None, sample=None):
+    """`stats`: (_stack_statistics of A, of B) when already computed (solve_axxb computes the new
+    mean's first: they also test the inputs' finiteness).  `sample`: the pairs of _pair_sample
+    (paired only)."""
+    if stats is None:
+        stats = (_stack_statistics(A, method, mean_variant),
+                 _stack_statistics(B, method, mean_variant))
+    (M_A, S_A, mt_A), (M_B, S_B, mt_B) = stats
     lam_A, Q_A, gaps_A = _eig_figures(S_A[:3, :3])
     lam_B, Q_B, gaps_B = _eig_figures(S_B[:3, :3])
     diag = {"n_A": int(len(A)), "n_B": int(len(B)), "tx": tx, "paired": bool(paired),
-            "eigenvalues_A": [float(x) for x in lam_A], "eigenvalues_B": [float(x) for x in lam_B],
+            "eigenvalues_A": lam_A.tolist(), "eigenvalues_B": lam_B.tolist(),
             "eig_rel_gaps_A": gaps_A, "eig_rel_gaps_B": gaps_B,
             # How far each mean is from the Batch condition mean_i log(inv(M) X_i) = 0 (rotation
             # rad, translation in the input's length unit): 0 for the Batch mean; for the new mean
             # it grows with the rotation spread and is what biases t_X.
-            "mean_condition_rot_A": float(np.linalg.norm(mt_A[:3])),
-            "mean_condition_trans_A": float(np.linalg.norm(mt_A[3:])),
-            "mean_condition_rot_B": float(np.linalg.norm(mt_B[:3])),
-            "mean_condition_trans_B": float(np.linalg.norm(mt_B[3:]))}
+            "mean_condition_rot_A": _norm(mt_A[:3]),
+            "mean_condition_trans_A": _norm(mt_A[3:]),
+            "mean_condition_rot_B": _norm(mt_B[:3]),
+            "mean_condition_trans_B": _norm(mt_B[3:])}
     if method == "new-mean":
         diag["mean_variant"] = mean_variant
     min_gap = min(gaps_A + gaps_B)
@@ -547,25 +693,22 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
     R_MA, R_MB = M_A[:3, :3], M_B[:3, :3]
     n_A, ang_A = _axis(R_MA)
     n_B, ang_B = _axis(R_MB)
-    sdet = np.sign(np.linalg.det(Q_A) * np.linalg.det(Q_B))
-    flips = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float) * sdet
-    cands, lsq_res = [], []
-    for d in flips:
-        R = (Q_A * d) @ Q_B.T
-        t, r = _tx_solve(R, S_A, S_B, tx)
-        cands.append(_pose(R, t))
-        lsq_res.append(r)
-    axis_dist = [float(np.linalg.norm(n_A - X[:3, :3] @ n_B)) for X in cands]
+    sdet = 1.0 if _det3(Q_A) * _det3(Q_B) >= 0 else -1.0
+    # All four candidates at once: R_k = Q_A D_k Q_B^T, their translations, residuals and costs.
+    Rs = (Q_A * (_FLIPS * sdet)[:, None, :]) @ Q_B.T
+    ts, lsq_res = _tx_solve(Rs, S_A, S_B, tx)
+    axis_dist = np.sqrt(((n_A - Rs @ n_B) ** 2).sum(axis=1)).tolist()
     rule = int(np.argmin(axis_dist))
+    cov_costs = _covariance_costs(Rs, ts, S_A, S_B, R_MA, R_MB)
     if paired:
         # The four candidates differ by 180-degree turns, so their pair costs differ by orders of
         # magnitude: an evenly strided sample of at most GUARD_SAMPLE pairs decides as well as all.
-        step = max(1, -(-len(A) // GUARD_SAMPLE))
-        H4 = _kron_moment(A[::step], B[::step])
-        costs = [_paired_rotation_cost(X[:3, :3], H4, len(A[::step])) for X in cands]
+        # One moment H4 of the sample scores every candidate.
+        FA, FB = _pair_sample(A, B) if sample is None else sample
+        costs = _paired_rotation_costs(Rs, _kron_moment_flat(FA, FB), len(FA)).tolist()
         kind = "pairs: mean ||R_A R - R R_B||_F^2"
     else:
-        costs = [_covariance_cost(X, S_A, S_B, R_MA, R_MB) for X in cands]
+        costs = cov_costs.tolist()
         kind = "covariance: M_A X = X M_B rotation + Sigma_A = Ad(X) Sigma_B Ad(X)^T"
     order = np.argsort(costs)
     best = int(order[0])
@@ -575,14 +718,14 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
     diag.update({
         "mean_rotation_deg_A": ang_A, "mean_rotation_deg_B": ang_B,
         "rule_axis_distances": axis_dist, "rule_index": rule,
-        "candidate_costs": [float(c) for c in costs], "candidate_cost_kind": kind,
+        "candidate_costs": costs, "candidate_cost_kind": kind,
         "chosen_index": int(chosen), "guard_overridden": bool(chosen != rule),
         "cost_gap_ratio": float(min(costs[int(order[1])] / floor, _RATIO_CAP)),
         "rule_cost_ratio": float(rule_ratio),
-        "tx_relative_residual": lsq_res[chosen],
-        "covariance_cost": _covariance_cost(cands[chosen], S_A, S_B, R_MA, R_MB),
+        "tx_relative_residual": float(lsq_res[chosen]),
+        "covariance_cost": float(cov_costs[chosen]),
     })
-    return cands[chosen], diag
+    return _pose(Rs[chosen], ts[chosen]), diag
 
 
 # ---------------------------------------------------------------------------- pairwise methods
@@ -690,31 +833,35 @@ def pair_residuals(A, B, X):
     6 - 2 tr(...), so tiny residuals keep their digits."""
     A = np.ascontiguousarray(A, dtype=float)
     B = np.ascontiguousarray(B, dtype=float)
-    n = len(A)
+    return _pair_residuals_flat(A.reshape(len(A), 16), B.reshape(len(B), 16), X)
+
+
+def _pair_residuals_flat(FA, FB, X):
+    """pair_residuals on (k, 16) row views (strided subsamples need no copy)."""
     # vec16(inv(X) A X) = vec16(A) @ L with L[4c + d, 4a + b] = inv(X)[a, c] X[d, b]
     L = np.einsum("ac,db->cdab", _inv1(X), X).reshape(16, 16)
-    D = A.reshape(n, 16) @ L
-    D -= B.reshape(n, 16)
+    D = FA @ L
+    D -= FB
     D *= D
     sq = D @ _BLOCK_MASKS                      # squared norms of the rotation and translation blocks
     rot = np.degrees(_angle_from_frobenius(np.sqrt(sq[:, 0])))
     return rot, 1000.0 * np.sqrt(sq[:, 1])
 
 
-RESIDUAL_SAMPLE = 2048   # solve_axxb's residual figures use at most this many motions
+RESIDUAL_SAMPLE = PAIR_SAMPLE   # solve_axxb's residual figures use at most this many motions
 
 
-def _residual_summary(A, B, X) -> dict:
-    """RMS and max AX = XB residuals over every motion, or over an evenly strided sample of at most
-    RESIDUAL_SAMPLE of them (`residual_n` says how many): these are diagnostics, and at 10,000
-    motions and more the full pass cost as much as the new mean itself.  Per-motion residuals of all
-    motions: pair_residuals (solve_poses reports them)."""
-    step = max(1, -(-len(A) // RESIDUAL_SAMPLE))
-    rot, tr = pair_residuals(A[::step], B[::step], X)
-    return {"residual_n": int(len(rot)),
-            "residual_rot_deg_rms": float(np.sqrt(np.mean(rot**2))),
+def _residual_summary(sample, X) -> dict:
+    """RMS and max AX = XB residuals over every motion, or over the evenly strided sample of at most
+    RESIDUAL_SAMPLE of them from _pair_sample (`residual_n` says how many): these are diagnostics,
+    and at 10,000 motions and more the full pass cost as much as the new mean itself.  Per-motion
+    residuals of all motions: pair_residuals (solve_poses reports them)."""
+    rot, tr = _pair_residuals_flat(*sample, X)
+    k = len(rot)
+    return {"residual_n": int(k),
+            "residual_rot_deg_rms": math.sqrt(float(rot @ rot) / k),
             "residual_rot_deg_max": float(rot.max()),
-            "residual_trans_mm_rms": float(np.sqrt(np.mean(tr**2))),
+            "residual_trans_mm_rms": math.sqrt(float(tr @ tr) / k),
             "residual_trans_mm_max": float(tr.max())}
 
 
@@ -726,16 +873,33 @@ def _pair_angle_ratio(A, B) -> float:
     """median |c(A_k) - c(B_k)| / median |c(A_k) - c(B_(k + n/2))| with c = trace of the rotation
     (a monotone function of the angle, invariant under conjugation by X): about 0 for corresponding
     motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
-    # Every k-th motion is plenty for a median (and keeps this O(1) beyond a few thousand).
-    step = max(1, len(A) // 1024)
-    a = A[::step].reshape(-1, 16) @ _TRACE
-    b = B[::step].reshape(-1, 16) @ _TRACE
+    # Every k-th motion (at most PAIR_SAMPLE) is plenty for a median (and keeps this O(1)).
+    return _pair_angle_ratio_traces(_stack_samples(A)[0], _stack_samples(B)[0])
+
+
+def _pair_angle_ratio_traces(a, b) -> float:
+    """_pair_angle_ratio from the traces of equally strided samples of A and B."""
     n = len(a)
-    d_pair = float(np.median(np.abs(a - b)))
-    d_shift = float(np.median(np.abs(a - np.roll(b, n // 2))))
+    d_pair = _median(np.abs(a - b))
+    # a - roll(b, n // 2), without the rolled copy
+    h = n // 2
+    d = np.empty(n)
+    np.subtract(a[:h], b[n - h:], out=d[:h])
+    np.subtract(a[h:], b[:n - h], out=d[h:])
+    d_shift = _median(np.abs(d, out=d))
     if d_shift < 1e-12:   # every motion turns by the same angle: the test cannot tell, trust the order
         return 0.0
     return d_pair / d_shift
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a finite 1-D array (the same value) by one partition, without its overhead."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    p = np.partition(x, (k - 1, k))
+    return float(0.5 * (p[k - 1] + p[k]))
 
 
 def _solve_pairwise(A, B, method, diag, opencv_max_motions):
@@ -791,11 +955,16 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     if mean_variant not in MEAN_VARIANTS:
         raise InputError(f"mean_variant: expected one of {', '.join(MEAN_VARIANTS)}, "
                          f"got '{mean_variant}'")
-    A = _as_stack(A, "A")
-    B = _as_stack(B, "B")
+    # The new mean's weighted sums read every entry, so they test finiteness for free (and they
+    # come first, so a NaN is reported as before, ahead of any other check).
+    nm = method == "new-mean"
+    A = _as_stack(A, "A", finite=not nm)
+    stats_A, samples_A = _stack_pass(A, "A", nm, mean_variant)
+    B = _as_stack(B, "B", finite=not nm)
+    stats_B, samples_B = _stack_pass(B, "B", nm, mean_variant)
     _check_motions(A, B)
     same = len(A) == len(B)
-    pair_ratio = _pair_angle_ratio(A, B) if same else None
+    pair_ratio = _pair_angle_ratio_traces(samples_A[0], samples_B[0]) if same else None
     if paired is None:
         # Pairs are "meaningful" when each A[k] turns by about the angle of B[k] (the angle is
         # invariant under conjugation by X, so this needs no X): compared with B shifted by n/2.
@@ -803,9 +972,11 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     if (paired or method not in BATCH_FAMILY) and not same:
         raise InputError(f"method {method}{' (paired)' if paired else ''}: expected as many camera "
                          f"motions as robot motions, got {len(A)} and {len(B)}")
+    sample = (samples_A[1], samples_B[1]) if (paired or method not in BATCH_FAMILY) else None
     if method in BATCH_FAMILY:
         X, diag = _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap,
-                                      min_axis_spread_deg, guard_ratio)
+                                      min_axis_spread_deg, guard_ratio,
+                                      stats=(stats_A, stats_B) if nm else None, sample=sample)
     else:
         _check_axes(A, min_axis_spread_deg)
         diag = {"n_A": int(len(A)), "n_B": int(len(B)), "paired": True}
@@ -816,6 +987,6 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
                              {"n": int(len(A))}) from None
     if pair_ratio is not None:
         diag["pair_angle_ratio"] = float(pair_ratio)
-    if paired or method not in BATCH_FAMILY:
-        diag.update(_residual_summary(A, B, X))
+    if sample is not None:
+        diag.update(_residual_summary(sample, X))
     return AXXBResult(X=X, method=method, diagnostics=diag)

@@ -390,3 +390,146 @@ def test_result_is_frozen_and_checked():
         res.X = np.eye(4)
     with pytest.raises(ValueError):
         AXXBResult(X=np.zeros((4, 4)), method="x")
+
+
+# ------------------------------------------------- fast-path helpers against their references
+
+def test_closed_form_3x3_helpers_equal_numpy():
+    from pipeline.solve import _det3, _solve3
+    rng = np.random.default_rng(20)
+    for _ in range(200):
+        M = rng.normal(size=(3, 3))
+        y = rng.normal(size=3)
+        assert _det3(M) == pytest.approx(np.linalg.det(M), rel=1e-12, abs=1e-12)
+        np.testing.assert_allclose(_solve3(M, y), np.linalg.solve(M, y),
+                                   rtol=1e-9, atol=1e-9 * np.linalg.cond(M))
+    # the new mean's matrix 3I - R_hat R_M^T (eigenvalues in [2, 4]): agreement to rounding
+    T = _poses(rng.uniform(-1.2, 1.2, size=(10, 6)))
+    R_hat = T[:, :3, :3].mean(axis=0)
+    Mm = 3 * np.eye(3) - R_hat @ new_mean(T)[:3, :3].T
+    np.testing.assert_allclose(_solve3(Mm, y), np.linalg.solve(Mm, y), rtol=1e-13, atol=1e-15)
+    with pytest.raises(np.linalg.LinAlgError):
+        _solve3(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]]), y)
+
+
+def test_nearest_rotation_one_svd_matches_spec_formula():
+    from pipeline.solve import _nearest_rotation
+    rng = np.random.default_rng(21)
+    flipped = 0
+    for _ in range(100):
+        M = rng.normal(size=(3, 3))
+        U, _, Vt = np.linalg.svd(M)
+        d = np.linalg.det(U @ Vt)
+        flipped += d < 0
+        ref = U @ np.diag([1.0, 1.0, d]) @ Vt
+        R = _nearest_rotation(M)
+        np.testing.assert_allclose(R, ref, atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    assert 10 < flipped < 90  # both branches were exercised
+
+
+def test_tx_normal_equations_equal_the_9_equation_least_squares():
+    """_tx_solve's closed-form normal equations against numpy's lstsq on the explicit 9 x 3 system
+    (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R, for four candidates at once."""
+    from pipeline.solve import _SKEW_BASIS, _tx_solve
+    rng = np.random.default_rng(22)
+    L = rng.normal(size=(6, 6))
+    S_A, S_B = L @ L.T, rng.normal(size=(6, 6))
+    Rs = se3.so3_exp(rng.normal(size=(4, 3)))
+    ts, res = _tx_solve(Rs, S_A, S_B, "least-squares")
+    for R, t, r in zip(Rs, ts, res):
+        C = R.T @ S_A[:3, :3] @ R
+        D = S_B[:3, 3:] - R.T @ S_A[:3, 3:] @ R
+        E = (C @ _SKEW_BASIS).reshape(3, 9).T
+        y = np.linalg.lstsq(E, D.reshape(9), rcond=None)[0]
+        np.testing.assert_allclose(t, R @ y, rtol=1e-10, atol=1e-12)
+        rel = np.linalg.norm(C @ se3.skew(y) - D) / (np.linalg.norm(D)
+                                                      + np.linalg.norm(C) * np.linalg.norm(y))
+        assert r == pytest.approx(rel, rel=1e-9)
+
+
+def test_vectorised_candidate_costs_equal_their_definitions():
+    from pipeline.solve import _covariance_costs, _kron_moment, _paired_rotation_costs
+    A, B = cloud(80, seed=23)
+    rng = np.random.default_rng(23)
+    Bn = B @ se3.se3_exp(rng.normal(size=(len(B), 6)) * 1e-2)
+    Rs = se3.so3_exp(rng.normal(size=(4, 3)))
+    ts = rng.normal(size=(4, 3))
+    # paired: mean_i ||R_Ai R - R R_Bi||_F^2
+    got = _paired_rotation_costs(Rs, _kron_moment(A, Bn), len(A))
+    ref = [np.mean(np.sum((A[:, :3, :3] @ R - R @ Bn[:, :3, :3]) ** 2, axis=(1, 2))) for R in Rs]
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12)
+    # covariance relation, term by term
+    M_A, M_B = batch_mean(A), batch_mean(Bn)
+    S_A, S_B = se3_covariance(A, M_A), se3_covariance(Bn, M_B)
+    got = _covariance_costs(Rs, ts, S_A, S_B, M_A[:3, :3], M_B[:3, :3])
+    for R, t, c in zip(Rs, ts, got):
+        X = se3.make_T(R, t)
+        D = S_A - se3.adjoint(X) @ S_B @ se3.adjoint(X).T
+        n11, n22 = np.linalg.norm(S_A[:3, :3]), np.linalg.norm(S_A[3:, 3:])
+        ref = (np.linalg.norm(M_A[:3, :3] @ R - R @ M_B[:3, :3]) ** 2 / 8
+               + np.linalg.norm(D[:3, 3:]) ** 2 / (n11 * n22)
+               + np.linalg.norm(D[3:, 3:]) ** 2 / n22 ** 2)
+        assert c == pytest.approx(ref, rel=1e-9)
+
+
+def test_fused_covariance_pass_equals_se3_covariance():
+    from pipeline.solve import _covariance_and_mean_twist
+    A, _ = cloud(300, seed=24)
+    M = new_mean(A)
+    S, mt = _covariance_and_mean_twist(A, M)
+    np.testing.assert_allclose(S, se3_covariance(A, M), atol=1e-13)
+    assert np.array_equal(S, S.T)
+    np.testing.assert_allclose(mt, se3.se3_log(se3.inv(M) @ A).mean(axis=0), atol=1e-13)
+
+
+def test_median_helper_equals_numpy():
+    from pipeline.solve import _median
+    rng = np.random.default_rng(25)
+    for n in (1, 2, 3, 10, 11, 1024, 1025):
+        x = rng.normal(size=n)
+        assert _median(x) == np.median(x)
+
+
+@pytest.mark.parametrize("method", ["new-mean", "batch", "kronecker"])
+@pytest.mark.parametrize("where", ["A", "B"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_input_is_an_input_error_naming_the_stack(method, where, bad):
+    """The new mean tests finiteness from its own weighted sum instead of a separate pass: every
+    entry counts, the bottom row too."""
+    from pipeline.errors import InputError
+    A, B = cloud(40, seed=26)
+    S = A if where == "A" else B
+    S[7, 3, 1] = bad                       # bottom row: not read by the logs, still caught
+    with pytest.raises(InputError, match=f"^{where}: expected finite"):
+        solve_axxb(A, B, method)
+
+
+def test_new_mean_non_finite_input_even_with_zero_weight():
+    from pipeline.errors import InputError
+    rng = np.random.default_rng(27)
+    T = np.stack([random_pose(rng) for _ in range(6)])
+    T[2, 0, 3] = np.inf
+    for variant in ("second-order", "first-order", "exact-log"):
+        with pytest.raises(InputError, match="finite"):
+            new_mean(T, weights=[1, 1, 0, 1, 1, 1], variant=variant)
+
+
+def test_residual_figures_over_the_strided_pair_sample():
+    """Beyond PAIR_SAMPLE motions the residual figures come from an evenly strided sample, and
+    residual_n says how many; they equal pair_residuals over exactly those motions."""
+    from pipeline.solve import PAIR_SAMPLE, pair_residuals
+    n = PAIR_SAMPLE + 500
+    A, B = cloud(n, seed=28)
+    rng = np.random.default_rng(28)
+    B = B @ se3.se3_exp(rng.normal(size=(n, 6)) * 1e-3)
+    res = solve_axxb(A, B)
+    d = res.diagnostics
+    step = -(-n // PAIR_SAMPLE)
+    assert d["paired"] and d["residual_n"] == len(range(0, n, step)) <= PAIR_SAMPLE
+    rot, tr = pair_residuals(A[::step], B[::step], res.X)
+    assert d["residual_rot_deg_rms"] == pytest.approx(np.sqrt(np.mean(rot ** 2)), rel=1e-12)
+    assert d["residual_trans_mm_max"] == pytest.approx(tr.max(), rel=1e-12)
+    # ... and are close to the figures over all motions (a diagnostic, not an estimate)
+    rot_all, _ = pair_residuals(A, B, res.X)
+    assert d["residual_rot_deg_rms"] == pytest.approx(np.sqrt(np.mean(rot_all ** 2)), rel=0.05)
