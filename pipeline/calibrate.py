@@ -258,11 +258,14 @@ class StageLog:
 
     def _save(self):
         self.data["last_run"] = dict(self.events)
-        write_text_atomic(self.path, json.dumps(self.data, indent=1, sort_keys=True))
+        # No fsync for the log and the stage products (only for the result and the report): a
+        # killed process loses nothing once os.replace has run, and after a power cut a product
+        # that did not reach the disk fails its sha256 here and is recomputed.
+        write_text_atomic(self.path, json.dumps(self.data, indent=1, sort_keys=True), fsync=False)
 
 
 def _write_yaml(path: Path, data: dict):
-    write_text_atomic(path, dump_yaml(data))
+    write_text_atomic(path, dump_yaml(data), fsync=False)
 
 
 def _read_yaml(path: Path):
@@ -369,11 +372,18 @@ def chain_reprojection(camera, object_points, corners_px, T_base_tcp, X, T_world
 
 def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarray):
     """A `camera_poses(rng, idx)` hook for the bootstrap: board poses of the images `idx`
-    re-estimated by PnP under intrinsics drawn from their standard deviations (fx, fy, cx, cy,
+    re-estimated under intrinsics drawn from their standard deviations (fx, fy, cx, cy,
     independent normal; distortion held, its coefficients being strongly correlated).
 
     An error in the principal point tilts every ray alike and goes straight into the rotation of
     X; resampling images cannot see it, this can.  Returns None when no spread is known.
+
+    The re-estimate is the first-order update of each view's PnP minimum (the implicit-function
+    theorem on the reprojection least squares): d(rvec, tvec) = -(J_p^T J_p)^-1 J_p^T J_k dk with
+    J_p, J_k the reprojection Jacobians in the pose and in (fx, fy, cx, cy) from cv2.projectPoints,
+    computed once per view.  The draws are a few pixels on a focal length of hundreds, where the
+    update agrees with a full re-run of PnP to second order in dk/f.  Fisheye models, whose
+    projection OpenCV differentiates elsewhere, re-run PnP per draw.
     """
     from dataclasses import replace as dc_replace
     from .board_pose import estimate_board_pose
@@ -382,6 +392,27 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
     if not np.any(sig > 0):
         return None
     K0 = np.asarray(camera.K, float)
+    T_cam_board = np.asarray(T_cam_board, float)
+
+    if getattr(camera, "model", None) != "fisheye":
+        import cv2
+
+        rv0 = se3.rotvec_from_T(T_cam_board)                 # (n, 3)
+        tv0 = T_cam_board[:, :3, 3]
+        S = np.zeros((len(detections), 6, 4))
+        dist = np.asarray(camera.dist, float)
+        for i, d in enumerate(detections):
+            obj = np.asarray(d.object_points_m, float).reshape(-1, 3)
+            _, J = cv2.projectPoints(obj, rv0[i], tv0[i], K0, dist)
+            Jp, Jk = J[:, :6], J[:, 6:10]                    # rvec, tvec | fx, fy, cx, cy
+            S[i] = -np.linalg.lstsq(Jp, Jk, rcond=None)[0]
+
+        def draw(rng, idx):
+            dk = rng.normal(0.0, 1.0, 4) * sig
+            dp = S[idx] @ dk                                 # (m, 6)
+            return se3.T_from_rotvec(tv0[idx] + dp[:, 3:], rv0[idx] + dp[:, :3])
+
+        return draw
 
     def draw(rng, idx):
         d = rng.normal(0.0, 1.0, 4) * sig
@@ -411,19 +442,20 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
 
     T_r = T_base_tcp if setup == "eye-in-hand" else se3.inv(T_base_tcp)
     T_r_inv = se3.inv(T_r)
-    obj = [np.asarray(o, float) for o in object_points]
-    uv = [np.asarray(c, float) for c in corners_px]
+    obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
+    # Every image's corners in one array (with the image each came from), projected in one call
+    # per evaluation: the same residual, image by image, as a loop over the images would give.
+    which = np.concatenate([np.full(len(o), i) for i, o in enumerate(obj)]).astype(int)
+    obj_all = np.concatenate(obj)
+    uv_all = np.concatenate([np.asarray(c, float).reshape(-1, 2) for c in corners_px])
 
     def residual(p):
         X = X0 @ se3.se3_exp(p[:6])
         W = T_world_board0 @ se3.se3_exp(p[6:])
         T_pred = se3.inv(X) @ T_r_inv @ W
-        res = []
-        for i in range(len(obj)):
-            pc = obj[i] @ T_pred[i, :3, :3].T + T_pred[i, :3, 3]
-            pc[:, 2] = np.maximum(pc[:, 2], 1e-6)
-            res.append((camera.project(pc) - uv[i]).ravel())
-        return np.concatenate(res)
+        pc = np.einsum("nij,nj->ni", T_pred[which, :3, :3], obj_all) + T_pred[which, :3, 3]
+        pc[:, 2] = np.maximum(pc[:, 2], 1e-6)
+        return (camera.project(pc) - uv_all).ravel()
 
     r0 = residual(np.zeros(12))
     sol = least_squares(residual, np.zeros(12), loss="soft_l1", f_scale=f_scale_px, x_scale="jac",
@@ -465,20 +497,30 @@ def _detections_stage(cfg, out_dir, log, board, prog, progress):
     from .board import board_key
 
     files = _image_files(cfg.images)
-    hashes = {p.name: sha256_file(p) for p in files}
     from . import __version__
 
-    key = _key("detect", board_key(board), hashes, __version__,
-               plain(getattr(det_mod, "DetectorSettings")().to_dict())
-               if hasattr(det_mod, "DetectorSettings") else None)
+    settings = (plain(getattr(det_mod, "DetectorSettings")().to_dict())
+                if hasattr(det_mod, "DetectorSettings") else None)
     product = "detections.json"
-    if log.valid("detect", key):
-        dets = det_mod.read_detections(out_dir / product)
-        log.reused("detect")
-        return list(dets), key, hashes
     t0 = time.perf_counter()
+    hashes = None
+    if log.data["stages"].get("detect") is not None:
+        # Something to reuse: the images' hashes decide whether it still fits.
+        hashes = {p.name: sha256_file(p) for p in files}
+        key = _key("detect", board_key(board), hashes, __version__, settings)
+        if log.valid("detect", key):
+            dets = det_mod.read_detections(out_dir / product)
+            log.reused("detect")
+            return list(dets), key, hashes
     dets = det_mod.detect_folder(cfg.images, board, cache_dir=out_dir / "cache",
                                  progress=progress)
+    if hashes is None:
+        # Cold run: the detector hashed every file it read (sha256 of the bytes), so the key
+        # needs no second pass over the images; any image it did not report is hashed here.
+        got = {d.image: d.sha256 for d in dets if isinstance(getattr(d, "sha256", None), str)
+               and len(d.sha256) == 64}
+        hashes = {p.name: got.get(p.name) or sha256_file(p) for p in files}
+        key = _key("detect", board_key(board), hashes, __version__, settings)
     det_mod.write_detections(out_dir / product, dets, board)
     log.done("detect", key, [product], time.perf_counter() - t0)
     return list(dets), key, hashes
@@ -712,6 +754,11 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
         else:
             t0 = time.perf_counter()
             solve_fn = unc_mod.default_solver(cfg.setup, sol.method)
+            # X is solve_poses' chain least squares (its closed form polished); re-solve that same
+            # estimator on every resample at once, started at the full-sample answer.
+            solve_many = None
+            if ((sol.diagnostics or {}).get("refinement") or {}).get("applied"):
+                solve_many = unc_mod.chain_solver_many(cfg.setup, X, np.asarray(sol.T_world_board, float))
             unc_doc = {}
             if cfg.bootstrap_count > 0 and len(used) >= 4:
                 tick = prog.task("bootstrap", cfg.bootstrap_count)
@@ -720,11 +767,13 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
                     draws = intrinsics_draws(camera, (intr_block or {}).get("std") or {},
                                              [det_by_name[nm] for nm in used_names], T_cam_board)
                 note = ("intrinsics (fx, fy, cx, cy) drawn from their standard deviations, board "
-                        "poses re-estimated" if draws is not None else None)
+                        "poses re-estimated (first-order update of each view's PnP minimum)"
+                        if draws is not None else None)
                 try:
                     u = unc_mod.bootstrap(T_base_tcp, T_cam_board, X, solve_fn,
                                           count=cfg.bootstrap_count, seed=cfg.seed, progress=tick,
-                                          camera_poses=draws, camera_note=note)
+                                          camera_poses=draws, camera_note=note,
+                                          solve_many=solve_many)
                     unc_doc["uncertainty"] = u.as_dict()
                     unc_doc["bootstrap_rotation_deg"] = u.rotation_samples_deg.tolist()
                     unc_doc["bootstrap_translation_mm"] = u.translation_samples_mm.tolist()
@@ -733,7 +782,7 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
                                               "method": f"bootstrap failed: {exc}"}
                 tick = prog.task("leave-one-out", len(used))
                 inf = unc_mod.leave_one_out(T_base_tcp, T_cam_board, X, solve_fn, names=used_names,
-                                            progress=tick)
+                                            progress=tick, solve_many=solve_many)
                 unc_doc["influence"] = inf.as_list()
                 unc_doc["influence_order"] = [used_names[i] for i in inf.order]
             else:

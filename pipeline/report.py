@@ -3,7 +3,7 @@
 Everything comes from `handeye.yaml` (its fixed keys, the self-describing blocks and `report_data`);
 the photos themselves are looked for beside the result (`report_data.images_dir`) to draw
 thumbnails, and where they are gone the detected corners are drawn on a blank frame instead.  Plots
-are matplotlib PNGs (thumbnails JPEG) embedded as base64, so the file can be mailed or archived.
+are PNGs drawn with OpenCV (thumbnails JPEG) embedded as base64, so the file can be mailed or archived.
 
 Frames and units as in the result file: transforms `T_a_b` in metres, errors in mm and degrees,
 reprojection in pixels.
@@ -57,15 +57,6 @@ def _fmt(v, digits=4) -> str:
     return f"{f:.{digits}g}"
 
 
-def _png(fig) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
-
-
 def _img(src: str, alt: str, cls: str = "plot") -> str:
     return f'<img class="{cls}" alt="{_e(alt)}" src="{src}">'
 
@@ -93,23 +84,53 @@ def _find_images_dir(rd: dict, result_path: Path) -> Path | None:
     return None
 
 
-def _thumbnail(row: dict, folder: Path | None, width: int = 230) -> str | None:
-    """JPEG data URI of the photo with its detected corners, or corners on a blank frame."""
+THUMB_WIDTH = 230
+
+
+def _read_photo(path: Path):
+    """The photo as 8-bit (grey stays one channel: decoding it as colour costs half again as
+    much), or None when it cannot be read."""
     import cv2
 
-    img = None
-    if folder is not None:
-        p = folder / row["image"]
-        if p.is_file():
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    size = row.get("image_size")
+    if not path.is_file():
+        return None
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
-        if not size or min(int(size[0]), int(size[1])) <= 0:
-            return None   # unreadable file of unknown size: the caption says why
-        img = np.full((int(size[1]), int(size[0]), 3), 235, np.uint8)
+        return None
+    if img.dtype != np.uint8:
+        img = cv2.convertScaleAbs(img, alpha=255.0 / max(float(img.max()), 1.0))
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    return img
+
+
+def _shrink(img: np.ndarray, width: int = THUMB_WIDTH):
+    """(small BGR copy `width` wide, scale factor)."""
+    import cv2
+
     h, w = img.shape[:2]
     s = width / float(w)
     small = cv2.resize(img, (width, max(1, int(round(h * s)))), interpolation=cv2.INTER_AREA)
+    if small.ndim == 2:
+        small = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
+    return small, s
+
+
+def _thumbnail(row: dict, folder: Path | None, width: int = THUMB_WIDTH) -> str | None:
+    """JPEG data URI of the photo with its detected corners, or corners on a blank frame."""
+    import cv2
+
+    small = None
+    if folder is not None:
+        img = _read_photo(folder / row["image"])
+        if img is not None:
+            small = _shrink(img, width)
+    if small is None:
+        size = row.get("image_size")
+        if not size or min(int(size[0]), int(size[1])) <= 0:
+            return None   # unreadable file of unknown size: the caption says why
+        small = _shrink(np.full((int(size[1]), int(size[0]), 3), 235, np.uint8), width)
+    small, s = small[0].copy(), small[1]
     corners = row.get("corners_px")
     if corners:
         colour = (40, 170, 40) if row.get("used") else (30, 30, 200)
@@ -122,9 +143,106 @@ def _thumbnail(row: dict, folder: Path | None, width: int = 230) -> str | None:
 
 
 # ------------------------------------------------------------------------------------ plots
+# Drawn with OpenCV straight into PNGs: matplotlib's import and rendering cost seconds per report
+# (longer than everything else a calibration run does after detection); these small line, bar and
+# point plots need none of it.  Colours are BGR.
+
+_BLUE, _RED, _GREEN, _BROWN, _GREY = (196, 114, 68), (30, 38, 179), (58, 138, 42), (0, 96, 127), (120, 120, 120)
+_FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
+
+
+def _nice_ticks(lo: float, hi: float, k: int = 5) -> np.ndarray:
+    if not np.isfinite(lo) or not np.isfinite(hi) or hi <= lo:
+        return np.array([lo])
+    raw = (hi - lo) / k
+    mag = 10.0 ** np.floor(np.log10(raw))
+    step = mag * min((m for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=10)
+    return np.arange(np.ceil(lo / step) * step, hi + 1e-9 * step, step)
+
+
+def _tick_label(v: float) -> str:
+    return f"{v:.4g}" if abs(v) >= 1e-12 else "0"
+
+
+class _Plot:
+    """One axes box on a white canvas, data coordinates mapped to pixels."""
+
+    def __init__(self, w, h, xlim, ylim, title="", xlabel="", ylabel="", xticks=True, yflip=False):
+        self.img = np.full((int(h), int(w), 3), 255, np.uint8)
+        self.l, self.r, self.t, self.b = 58, int(w) - 12, 22 if title else 10, int(h) - (34 if xlabel else 22)
+        x0, x1 = (float(xlim[0]), float(xlim[1]))
+        y0, y1 = (float(ylim[0]), float(ylim[1]))
+        self.xlim = (x0, x1 if x1 > x0 else x0 + 1.0)
+        self.ylim = (y0, y1 if y1 > y0 else y0 + 1.0)
+        self.yflip = yflip
+        import cv2
+
+        self.cv2 = cv2
+        cv2.rectangle(self.img, (self.l, self.t), (self.r, self.b), (0, 0, 0), 1)
+        if title:
+            self.text(title, (self.l, 14), 0.4)
+        if xlabel:
+            self.text(xlabel, (self.l, int(h) - 6), 0.36)
+        if ylabel:
+            self.text(ylabel, (2, self.t - 4 if not title else self.t + 10), 0.33, _GREY)
+        for v in _nice_ticks(*self.ylim):
+            y = self.Y(v)
+            cv2.line(self.img, (self.l - 3, y), (self.l, y), (0, 0, 0), 1)
+            self.text(_tick_label(v), (4, y + 4), 0.33)
+        if xticks:
+            for v in _nice_ticks(*self.xlim):
+                x = self.X(v)
+                cv2.line(self.img, (x, self.b), (x, self.b + 3), (0, 0, 0), 1)
+                self.text(_tick_label(v), (x - 8, self.b + 14), 0.33)
+
+    def X(self, x):
+        x0, x1 = self.xlim
+        return int(round(self.l + (float(x) - x0) / (x1 - x0) * (self.r - self.l)))
+
+    def Y(self, y):
+        y0, y1 = self.ylim
+        f = (float(y) - y0) / (y1 - y0)
+        return int(round(self.t + f * (self.b - self.t) if self.yflip else self.b - f * (self.b - self.t)))
+
+    def text(self, s, org, scale=0.38, colour=(0, 0, 0)):
+        self.cv2.putText(self.img, str(s), (int(org[0]), int(org[1])), _FONT, scale, colour, 1,
+                         self.cv2.LINE_AA)
+
+    def bar(self, x0, x1, y, colour):
+        self.cv2.rectangle(self.img, (self.X(x0), self.Y(max(y, self.ylim[0]))),
+                           (max(self.X(x1) - 1, self.X(x0)), self.Y(max(self.ylim[0], 0.0))), colour, -1)
+
+    def hline(self, y, colour=_RED):
+        yy = self.Y(y)
+        for x in range(self.l, self.r, 8):
+            self.cv2.line(self.img, (x, yy), (min(x + 4, self.r), yy), colour, 1)
+
+    def vline(self, x, colour=_RED, dashed=True):
+        xx = self.X(x)
+        step = 8 if dashed else self.b - self.t
+        for y in range(self.t, self.b, step):
+            self.cv2.line(self.img, (xx, y), (xx, min(y + (4 if dashed else step), self.b)), colour, 1)
+
+    def polyline(self, xs, ys, colour, thick=1):
+        pts = np.array([[self.X(x), self.Y(y)] for x, y in zip(xs, ys)], np.int32)
+        if len(pts) > 1:
+            self.cv2.polylines(self.img, [pts], False, colour, thick, self.cv2.LINE_AA)
+
+    def points(self, xs, ys, colour, radius=1):
+        for x, y in zip(xs, ys):
+            self.cv2.circle(self.img, (self.X(x), self.Y(y)), radius, colour, -1)
+
+
+def _png_of(img: np.ndarray) -> str:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img, [int(cv2.IMWRITE_PNG_COMPRESSION), 3])
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
 
 def _plot_3d(res, rows) -> str | None:
-    import matplotlib.pyplot as plt
+    """An oblique orthographic view of the base frame: TCP frames, cameras, board poses."""
+    import cv2
 
     T_r = [np.asarray(r["T_base_tcp"], float) for r in rows if r.get("used") and r.get("T_base_tcp")]
     T_c = [np.asarray(r["T_cam_board"], float) for r in rows if r.get("used") and r.get("T_cam_board")]
@@ -132,136 +250,157 @@ def _plot_3d(res, rows) -> str | None:
         return None
     T_r = np.asarray(T_r)
     X = res.X
-    fig = plt.figure(figsize=(6.5, 5.5))
-    ax = fig.add_subplot(111, projection="3d")
+    layers = []                    # (points (k,3), colour, marker)
     span = max(float(np.ptp(T_r[:, :3, 3], axis=0).max()), 0.05)
     L = 0.12 * span
-
-    def frame(T, label=None, alpha=1.0):
-        o = T[:3, 3]
-        for k, c in enumerate("rgb"):
-            e = o + L * T[:3, k]
-            ax.plot([o[0], e[0]], [o[1], e[1]], [o[2], e[2]], c, alpha=alpha, lw=1.2)
-        if label:
-            ax.text(*o, label, fontsize=7)
-
-    frame(np.eye(4), "base")
-    for T in T_r:
-        frame(T, alpha=0.6)
-    ax.plot(*T_r[:, :3, 3].T, "k.", ms=3, label="TCP")
+    frames = [np.eye(4)] + list(T_r)
     if res.setup == "eye-in-hand":
         cams = T_r @ X
-        ax.plot(*cams[:, :3, 3].T, "m^", ms=4, label="camera (T_base_tcp X)")
+        layers.append((cams[:, :3, 3], (180, 0, 180), "camera (T_base_tcp X)"))
         if len(T_c) == len(T_r):
-            # Every image's board pose in the base frame: a tight cluster when X is right.
             B = cams @ np.asarray(T_c)
-            ax.plot(*B[:, :3, 3].T, "cs", ms=3, label="board (T_base_tcp X T_cam_board)")
-            frame(B[0], "board")
+            layers.append((B[:, :3, 3], (180, 180, 0), "board (T_base_tcp X T_cam_board)"))
+            frames.append(B[0])
     else:
-        frame(X, "camera")
-        ax.plot(*X[:3, 3], "m^", ms=8, label="camera X = T_base_cam")
+        frames.append(X)
+        layers.append((X[None, :3, 3], (180, 0, 180), "camera X = T_base_cam"))
         if len(T_c) == len(T_r):
-            boards = X @ np.asarray(T_c)
-            ax.plot(*boards[:, :3, 3].T, "cs", ms=3, label="board (X T_cam_board)")
-    ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
-    ax.set_title("robot base frame: TCP poses (axes r,g,b = x,y,z) and the camera")
-    ax.legend(fontsize=7, loc="upper left")
-    try:
-        ax.set_box_aspect(np.ptp(np.vstack([T_r[:, :3, 3], [[0, 0, 0]]]), axis=0) + 1e-3)
-    except Exception:  # older matplotlib: leave the default aspect
-        pass
-    return _png(fig)
+            layers.append(((X @ np.asarray(T_c))[:, :3, 3], (180, 180, 0), "board (X T_cam_board)"))
+    layers.insert(0, (T_r[:, :3, 3], (0, 0, 0), "TCP"))
+    az, el = np.radians(-60.0), np.radians(25.0)
+    Rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    Rx = np.array([[1, 0, 0], [0, np.cos(el - np.pi / 2), -np.sin(el - np.pi / 2)],
+                   [0, np.sin(el - np.pi / 2), np.cos(el - np.pi / 2)]])
+    V = Rx @ Rz
+    allp = np.vstack([l[0] for l in layers] + [np.zeros((1, 3))])
+    q = allp @ V.T
+    lo, hi = q[:, :2].min(axis=0) - L, q[:, :2].max(axis=0) + L
+    W_px, H_px = 560, 440
+    s = min((W_px - 40) / max(hi[0] - lo[0], 1e-6), (H_px - 80) / max(hi[1] - lo[1], 1e-6))
+    img = np.full((H_px, W_px, 3), 255, np.uint8)
+
+    def px(p):
+        v = V @ p
+        return (int(round(20 + (v[0] - lo[0]) * s)), int(round(H_px - 40 - (v[1] - lo[1]) * s)))
+
+    for T in frames:
+        o = T[:3, 3]
+        for k, c in enumerate(((0, 0, 220), (0, 160, 0), (220, 0, 0))):
+            cv2.line(img, px(o), px(o + L * T[:3, k]), c, 1, cv2.LINE_AA)
+    cv2.putText(img, "base", px(np.zeros(3)), _FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, (pts, colour, label) in enumerate(layers):
+        for p in pts:
+            cv2.circle(img, px(p), 3 if i else 2, colour, -1, cv2.LINE_AA)
+        cv2.circle(img, (12, 30 + 14 * i), 3, colour, -1)
+        cv2.putText(img, label, (20, 34 + 14 * i), _FONT, 0.36, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "robot base frame, oblique view: TCP poses (axes r,g,b = x,y,z) and the camera",
+                (8, 14), _FONT, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    return _png_of(img)
 
 
-def _plot_bars(names, values, ylabel, title, limit=None, color="#4472c4") -> str | None:
-    import matplotlib.pyplot as plt
-
+def _plot_bars(names, values, ylabel, title, limit=None, color=_BLUE) -> str | None:
     v = np.array([np.nan if x is None else float(x) for x in values])
     if not np.any(np.isfinite(v)):
         return None
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.22 * len(v) + 2), 2.6))
-    ax.bar(np.arange(len(v)), np.nan_to_num(v), color=color)
+    w = int(max(450, 16 * len(v) + 90))
+    top = float(np.nanmax(np.r_[v, [limit if limit is not None else 0.0]]))
+    p = _Plot(w, 230, (-0.5, len(v) - 0.5), (min(0.0, float(np.nanmin(v))), top * 1.08 or 1.0),
+              title=title, ylabel=ylabel, xticks=False)
+    vv = np.nan_to_num(v)
+    for i, y in enumerate(vv):
+        p.bar(i - 0.4, i + 0.4, y, color)
     if limit is not None:
-        ax.axhline(limit, color="#b3261e", ls="--", lw=1)
-    ax.set_xticks(np.arange(len(v)))
-    ax.set_xticklabels([Path(str(n)).stem for n in names], rotation=90, fontsize=6)
-    ax.set_ylabel(ylabel), ax.set_title(title, fontsize=9)
-    return _png(fig)
+        p.hline(limit)
+    if len(v) <= 60:   # image names under the bars, every one while they fit
+        every = max(1, int(np.ceil(len(v) * 40 / max(p.r - p.l, 1))))
+        for i in range(0, len(v), every):
+            p.text(Path(str(names[i])).stem[-6:], (p.X(i) - 12, p.b + 14), 0.3)
+    return _png_of(p.img)
 
 
 def _plot_hist2(a, b, la, lb, title, marks=None) -> str | None:
-    import matplotlib.pyplot as plt
-
     a = np.asarray([x for x in (a or []) if x is not None], float)
     b = np.asarray([x for x in (b or []) if x is not None], float)
     if a.size == 0 and b.size == 0:
         return None
-    fig, axs = plt.subplots(1, 2, figsize=(8, 2.6))
-    for ax, v, lab, m in zip(axs, (a, b), (la, lb), (marks or (None, None))):
+    panels = []
+    for i, (v, lab, m) in enumerate(zip((a, b), (la, lb), (marks or (None, None)))):
+        v = v[np.isfinite(v)]
         if v.size:
-            ax.hist(v, bins=min(30, max(5, v.size // 3)), color="#4472c4")
-        if m is not None:
-            ax.axvline(m, color="#b3261e", ls="--", lw=1)
-        ax.set_xlabel(lab)
-    fig.suptitle(title, fontsize=9)
-    return _png(fig)
+            lo, hi = float(v.min()), float(v.max())
+            if m is not None:
+                hi = max(hi, float(m))
+            if hi <= lo:
+                hi = lo + 1e-9 + abs(lo) * 1e-3
+            counts, edges = np.histogram(v, bins=min(30, max(5, v.size // 3)), range=(lo, hi))
+        else:
+            counts, edges = np.zeros(1), np.array([0.0, 1.0])
+        p = _Plot(380, 210, (edges[0], edges[-1]), (0, max(1.0, counts.max() * 1.08)),
+                  xlabel=lab + "  (bars: count)")
+        for c, e0, e1 in zip(counts, edges[:-1], edges[1:]):
+            p.bar(e0, e1, c, _BLUE)
+        if m is not None and np.isfinite(float(m)):
+            p.vline(float(m))
+        panels.append(p.img)
+    import cv2
+
+    img = np.vstack([np.full((20, 760, 3), 255, np.uint8), np.hstack(panels)])
+    cv2.putText(img, title, (8, 14), _FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return _png_of(img)
 
 
 def _plot_coverage(rows, size) -> str | None:
-    import matplotlib.pyplot as plt
-
     pts = [np.asarray(r["corners_px"], float) for r in rows if r.get("corners_px")]
     if not pts or not size:
         return None
-    fig, ax = plt.subplots(figsize=(4.5, 4.5 * size[1] / size[0]))
+    w = 420
+    h = int(round(w * size[1] / size[0])) + 40
+    p = _Plot(w + 60, h, (0, size[0]), (0, size[1]),
+              title="corner coverage over all images (green used, red dropped)", yflip=True)
     for r in rows:
         if r.get("corners_px"):
             c = np.asarray(r["corners_px"], float)
-            ax.plot(c[:, 0], c[:, 1], ".", ms=2, color="#2a8a3a" if r.get("used") else "#b3261e")
-    ax.set_xlim(0, size[0]), ax.set_ylim(size[1], 0), ax.set_aspect("equal")
-    ax.set_title("corner coverage over all images (green used, red dropped)", fontsize=9)
-    return _png(fig)
+            p.points(c[:, 0], c[:, 1], _GREEN if r.get("used") else _RED)
+    return _png_of(p.img)
 
 
 def _plot_times(rows, trace=None, offset_s=None) -> str | None:
     """Image times (green used, red dropped) over the robot's speed when the log was paired by time."""
-    import matplotlib.pyplot as plt
-
     used = {r["image"]: r.get("used") for r in rows}
     if trace and trace.get("t_s"):
         ts = np.asarray(trace["t_s"], float)
         t0 = float(ts[0])
-        fig, ax = plt.subplots(figsize=(8, 2.8))
-        ax.plot(ts - t0, np.asarray(trace["angular_deg_s"], float), color="#4472c4", lw=0.8)
-        ax.set_ylabel("TCP angular speed [deg/s]", color="#4472c4")
-        ax2 = ax.twinx()
-        ax2.plot(ts - t0, 1000 * np.asarray(trace["linear_m_s"], float), color="#7f6000", lw=0.8)
-        ax2.set_ylabel("linear speed [mm/s]", color="#7f6000")
+        ang = np.asarray(trace["angular_deg_s"], float)
+        lin = 1000 * np.asarray(trace["linear_m_s"], float)
+        p = _Plot(720, 250, (0, max(float(ts[-1] - t0), 1e-6)),
+                  (0, max(float(np.nanmax(ang)) if ang.size else 1.0, 1e-6) * 1.05),
+                  title="TCP angular speed [deg/s] (blue), linear speed scaled to fit (brown)",
+                  xlabel=f"robot clock - {t0:.3f} s; images at t_cam + "
+                         f"{offset_s if offset_s is not None else 0:g} s (green used, red dropped)")
         for name, t in zip(trace.get("images") or [], trace.get("image_t_robot_s") or []):
             if t is not None and np.isfinite(t):
-                ax.axvline(t - t0, color="#2a8a3a" if used.get(name) else "#b3261e", lw=0.8, alpha=0.8)
-        ax.set_xlabel(f"robot clock - {t0:.3f} s; images at t_cam + {offset_s if offset_s is not None else 0:g} s "
-                      f"(green used, red dropped)")
-        return _png(fig)
+                p.vline(t - t0, _GREEN if used.get(name) else _RED, dashed=False)
+        p.polyline(ts - t0, ang, _BLUE)
+        if lin.size and np.nanmax(lin) > 0:
+            p.polyline(ts - t0, lin * (p.ylim[1] / np.nanmax(lin)), _BROWN)
+            p.text(f"linear max {np.nanmax(lin):.3g} mm/s", (p.r - 170, p.t + 14), 0.35, _BROWN)
+        return _png_of(p.img)
     t = [(r["image"], r["t_s"], r.get("used")) for r in rows if r.get("t_s") is not None]
     if not t:
         return None
-    fig, ax = plt.subplots(figsize=(7, 2.2))
     t0 = min(x[1] for x in t)
+    t1 = max(x[1] for x in t)
+    p = _Plot(640, 150, (0, max(t1 - t0, 1e-6)), (0, 1),
+              xlabel=f"image time - {t0:.3f} s (green used, red dropped)")
     for name, ts_, u in t:
-        ax.axvline(ts_ - t0, color="#2a8a3a" if u else "#b3261e", lw=1)
-    ax.set_yticks([])
-    ax.set_xlabel(f"image time - {t0:.3f} s (green used, red dropped)")
-    return _png(fig)
+        p.vline(ts_ - t0, _GREEN if u else _RED, dashed=False)
+    return _png_of(p.img)
 
 
 # ------------------------------------------------------------------------------------ the page
 
 def build_report(result_path: str | os.PathLike) -> str:
     """The HTML text of the report for a result file."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     result_path = Path(result_path)
     res = load_result(result_path)
     d = res.raw
@@ -374,7 +513,7 @@ def build_report(result_path: str | os.PathLike) -> str:
         parts.append(_img(b, "chain reprojection per image"))
     b = _plot_bars([r["image"] for r in used_rows], [r.get("board_trans_mm") for r in used_rows],
                    "[mm]", f"{bc.get('name', 'board')}: distance of each image's board pose from the mean",
-                   color="#7f6000")
+                   color=_BROWN)
     if b:
         parts.append(_img(b, "board constancy per image"))
     # ---- uncertainty
@@ -413,8 +552,13 @@ def build_report(result_path: str | os.PathLike) -> str:
         parts.append("<p class='muted'>The photos are not beside the result any more: detected "
                      "corners are drawn on blank frames.</p>")
     thumbs = []
-    for r in rows:
-        src = _thumbnail(r, folder) if (r.get("image_size") or folder) else None
+    # Decoding the photos is most of the report's time; OpenCV releases the GIL, so threads share it.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
+        srcs = list(ex.map(lambda r: _thumbnail(r, folder) if (r.get("image_size") or folder)
+                           else None, rows))
+    for r, src in zip(rows, srcs):
         cap = (f"{_e(r['image'])}<br>" + ("used" if r.get("used") else f"dropped: {_e(r.get('reason'))}")
                + (f"<br>PnP {_fmt(r.get('rms_px'), 3)} px, chain {_fmt(r.get('chain_rms_px'), 3)} px"
                   if r.get("used") else ""))

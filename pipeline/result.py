@@ -109,7 +109,12 @@ _Dumper.add_representer(float, _represent_float)
 
 
 def dump_yaml(data: dict) -> str:
-    return yaml.dump(plain(data), Dumper=_Dumper, sort_keys=False, allow_unicode=True, width=140)
+    return _dump_plain(plain(data))
+
+
+def _dump_plain(data: dict) -> str:
+    """dump_yaml of data that is already plain (skips a second walk over a large document)."""
+    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, allow_unicode=True, width=140)
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -323,9 +328,40 @@ def write_result(path: str | os.PathLike, solution, **context) -> Path:
     The whole document is serialised before the file is opened, so a failure while building it
     leaves the previous file (or no file) untouched.  Returns the path written.
     """
+    doc = plain(build_result(solution, **context))
     text = ("# handeye result: see 'meaning'. Fixed keys: schema, setup, name, transform, uncertainty,"
-            " time_offset_s.\n") + dump_yaml(build_result(solution, **context))
-    return write_text_atomic(path, text)
+            " time_offset_s.\n") + _dump_plain(doc)
+    out = write_text_atomic(path, text)
+    _remember(text, doc)
+    return out
+
+
+# Parsed result files by the sha256 of their text.  A run writes its result and then reads it
+# back twice (the run's summary, the report); parsing the YAML of a result with per-image report
+# data is most of that.  The dump is exact (floats by repr, plain builtins, strings quoted where
+# they would read as another type), so the document written is what parsing the text gives; a
+# file changed on disk has another hash and is parsed as usual.
+_PARSED: dict = {}
+_PARSED_MAX = 4
+
+
+def _text_key(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _remember(text: str, doc: dict) -> None:
+    import json
+
+    _PARSED[_text_key(text)] = json.dumps(doc)
+    while len(_PARSED) > _PARSED_MAX:
+        _PARSED.pop(next(iter(_PARSED)))
+
+
+def _recall(text: str):
+    import json
+
+    hit = _PARSED.get(_text_key(text))
+    return None if hit is None else json.loads(hit)   # a fresh copy every time
 
 
 # ------------------------------------------------------------------------------------ reading back
@@ -338,7 +374,9 @@ def read_result(path: str | os.PathLike) -> dict:
     except OSError as exc:
         raise InputError(f"cannot read result file: {exc.strerror}", path=str(path)) from None
     try:
-        data = yaml.load(text, Loader=SafeLoader)
+        data = _recall(text)
+        if data is None:
+            data = yaml.load(text, Loader=SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         raise InputError(f"expected YAML, got a syntax error ({getattr(exc, 'problem', exc)})",

@@ -1,0 +1,47 @@
+"""`handeye bench pipeline`: the whole `handeye calibrate` against the bare OpenCV calls it needs.
+
+Wiring and formatting only: the benchmark is pipeline.pipeline_bench.  No numpy/cv2 at import time
+(`handeye --help` stays instant).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .app import bench_app
+
+
+@bench_app.command("pipeline")
+def bench_pipeline_cmd(
+    n: int = typer.Option(30, "--n", help="Images in the rendered eye-in-hand set."),
+    size: str = typer.Option("1280x720", "--size", help="Image size WIDTHxHEIGHT."),
+    repeats: int = typer.Option(3, "--repeats", help="Rounds; medians are reported."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the rendered set."),
+    help_repeats: int = typer.Option(5, "--help-repeats", help="Runs of `handeye --help` timed."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output folder (keeps the "
+                                       "rendered set) [default: bench-out/pipeline]."),
+):
+    """End-to-end time of `handeye calibrate` vs bare OpenCV (detection, calibrateCamera, PnP),
+    per stage, warm rerun, and `handeye --help` wall time."""
+    from pipeline.errors import InputError
+
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+        if w < 64 or h < 64:
+            raise ValueError
+    except ValueError:
+        raise InputError(f"expected WIDTHxHEIGHT of at least 64x64, got {size!r}", field="--size") from None
+    if n < 5:
+        raise InputError(f"expected at least 5 images, got {n}", field="--n")
+    if repeats < 1:
+        raise InputError(f"expected at least 1 repeat, got {repeats}", field="--repeats")
+    from pipeline.pipeline_bench import format_report, run_bench
+
+    out = out or Path("bench-out") / "pipeline"
+    s = run_bench(out, n=n, size=(w, h), repeats=repeats, seed=seed, help_repeats=help_repeats,
+                  echo=lambda m: typer.echo(m, err=True))
+    typer.echo(format_report(s))
+    typer.echo(f"\nwritten: {out / 'bench_pipeline.json'}, {out / 'bench_pipeline.csv'}")
