@@ -326,6 +326,9 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
 # ------------------------------------------------------------------------------------ refinement
 
 REFINE_MAX_SAMPLES = 2000
+# Gauss-Newton steps for one polish; it stops early once a step is below 1e-12 (typically 4-6 from
+# a closed form tens of millimetres off).
+REFINE_ITERATIONS = 50
 
 
 def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
@@ -335,39 +338,89 @@ def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
     X0, W0 the starting X and T_world_board.  The residual of sample i is the twist of
     `inv(W) @ P[i] @ X @ C[i]` as [L * omega (m), t (m)], with L the median camera-board distance: a
     rotation error counts as the displacement it causes at the working distance.  Absolute chains,
-    not motion pairs, so no sample enters twice.  Returns (X, W, figures).
+    not motion pairs, so no sample enters twice.  Gauss-Newton with the exact Jacobian
+    (`refine_chain_many` on one problem).  Returns (X, W, figures).
     """
-    from scipy.optimize import least_squares
-
     n = len(P)
     keep = np.arange(n) if n <= max_samples else np.unique(
         np.linspace(0, n - 1, max_samples).round().astype(int))
-    Pk, Ck = P[keep], C[keep]
-    L = float(max(np.median(np.linalg.norm(Ck[:, :3, 3], axis=-1)), 1e-3))
-
-    def residual(params):
-        X = X0 @ se3.se3_exp(params[:6])
-        W = W0 @ se3.se3_exp(params[6:])
-        E = se3.inv(W) @ Pk @ X @ Ck
-        return np.concatenate([L * se3.so3_log(E[:, :3, :3]), E[:, :3, 3]], axis=1).ravel()
-
-    r0 = residual(np.zeros(12))
-    sol = least_squares(residual, np.zeros(12), method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15,
-                        gtol=1e-15, max_nfev=200)
-    X = X0 @ se3.se3_exp(sol.x[:6])
-    W = W0 @ se3.se3_exp(sol.x[6:])
-    X[:3, :3] = se3.project_to_so3(X[:3, :3])
+    Pk, Ck = np.asarray(P, float)[keep][None], np.asarray(C, float)[keep][None]
+    L = float(max(np.median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
+    r0, _ = _chain_residual_jacobian(Pk, Ck, np.asarray(X0, float)[None], np.asarray(W0, float)[None],
+                                     np.array([L]))
+    X, W, ok = refine_chain_many(Pk, Ck, X0, W0, iterations=REFINE_ITERATIONS)
+    if not ok[0]:
+        raise SolveError("the least-squares polish of X on the pose chains did not converge",
+                         {"n_samples": int(len(keep))})
+    r1, _ = _chain_residual_jacobian(Pk, Ck, X, W, np.array([L]))
+    X, W = X[0], W[0]
     figures = {
         "applied": True,
         "n_samples": int(len(keep)),
         "length_scale_m": L,
         "rms_before_mm": float(1000 * np.sqrt(np.mean(r0**2))),
-        "rms_after_mm": float(1000 * np.sqrt(np.mean(sol.fun**2))),
+        "rms_after_mm": float(1000 * np.sqrt(np.mean(r1**2))),
         "moved_rotation_deg": float(se3.rotation_error_deg(X0, X)),
         "moved_translation_mm": float(se3.translation_error_mm(X0, X)),
-        "evaluations": int(sol.nfev),
     }
     return X, W, figures
+
+
+def _chain_residual_jacobian(P, C, X, W, L):
+    """Residual (B, m, 6) of refine_chain for B problems at once (P, C (B,m,4,4);
+    X, W (B,4,4)): per sample the error of E = inv(W) P X C as [L * log(R_E), t_E] (metres), and
+    its exact Jacobian (B, m, 6, 12) in the right perturbations X exp(dx), W exp(dw).
+
+    X exp(dx) gives E exp(Ad(inv C) dx), W exp(dw) gives E exp(-Ad(inv E) dw);
+    for E exp(xi), xi = [phi; rho], the rotation part L * log(R_E) moves by L * J_r^-1(log R_E) phi
+    and the translation t_E by R_E rho (J_r(w) = J_l(-w))."""
+    E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
+    w = se3.so3_log(E[..., :3, :3])
+    r = np.concatenate([L[:, None, None] * w, E[..., :3, 3]], axis=-1)
+    D = np.zeros(E.shape[:-2] + (6, 6))
+    D[..., :3, :3] = L[:, None, None, None] * se3.left_jacobian_inv(-w)
+    D[..., 3:, 3:] = E[..., :3, :3]
+    J = np.concatenate([D @ se3.adjoint(se3.inv(C)), -(D @ se3.adjoint(se3.inv(E)))], axis=-1)
+    return r, J
+
+
+def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
+    """Least squares of (X, W) with `P[b,i] @ X_b @ C[b,i] == W_b` for B problems at once.
+
+    The objective of refine_chain (the polish solve_poses applies to its chosen closed form, so
+    the answer the pipeline reports), minimised by Gauss-Newton from a common start (X0, W0; for
+    the bootstrap the full-sample answer, which is near every subset's minimum) with the exact
+    Jacobian (`_chain_residual_jacobian`), all B problems vectorised.  Returns (X (B,4,4),
+    W (B,4,4), ok (B,) bool: finite).
+    """
+    P = np.asarray(P, float)
+    C = np.asarray(C, float)
+    B, m = P.shape[:2]
+    L = np.maximum(np.median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
+    X = np.broadcast_to(np.asarray(X0, float), (B, 4, 4)).copy()
+    W = np.broadcast_to(np.asarray(W0, float), (B, 4, 4)).copy()
+    done = np.zeros(B, dtype=bool)
+    for _ in range(iterations):
+        r, J = _chain_residual_jacobian(P, C, X, W, L)
+        H = np.einsum("bmki,bmkj->bij", J, J)
+        g = np.einsum("bmki,bmk->bi", J, r)
+        # Tiny Levenberg damping keeps a near-singular subset finite; scaled to H so it never
+        # moves a well-posed minimum.
+        lam = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(12)
+        try:
+            delta = -np.linalg.solve(H + lam, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            delta = np.full((B, 12), np.nan)
+        delta[done] = 0.0
+        X = X @ se3.se3_exp(delta[:, :6])
+        W = W @ se3.se3_exp(delta[:, 6:])
+        done |= np.max(np.abs(delta), axis=1) < tol
+        if np.all(done | ~np.all(np.isfinite(delta), axis=1)):
+            break
+    X[:, :3, :3] = se3.project_to_so3(X[:, :3, :3])
+    ok = np.all(np.isfinite(X.reshape(B, -1)), axis=1)
+    return X, W, ok
+
 
 
 # -------------------------------------------------------------------------- robot-world (AX = ZB)

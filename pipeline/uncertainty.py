@@ -35,6 +35,7 @@ import numpy as np
 
 from . import se3
 from .errors import HandEyeError, SolveError
+from .motions import refine_chain_many  # noqa: F401  (the one chain least squares; re-exported)
 
 Solve = Callable[[np.ndarray, np.ndarray], np.ndarray]
 # solve_many(T_base_tcp (B,m,4,4), T_cam_board (B,m,4,4)) -> X (B,4,4), NaN where a re-solve failed:
@@ -253,62 +254,6 @@ def default_solver(setup: str, method: str = "new-mean", pair_scheme: str | None
 
 
 # ------------------------------------------------------------------- the chain estimator, batched
-
-def _chain_residual_jacobian(P, C, X, W, L):
-    """Residual (B, m, 6) of pipeline.motions.refine_chain for B problems at once (P, C (B,m,4,4);
-    X, W (B,4,4)): per sample the error of E = inv(W) P X C as [L * log(R_E), t_E] (metres), and
-    its exact Jacobian (B, m, 6, 12) in the right perturbations X exp(dx), W exp(dw).
-
-    X exp(dx) gives E exp(Ad(inv C) dx), W exp(dw) gives E exp(-Ad(inv E) dw);
-    for E exp(xi), xi = [phi; rho], the rotation part L * log(R_E) moves by L * J_r^-1(log R_E) phi
-    and the translation t_E by R_E rho (J_r(w) = J_l(-w))."""
-    E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
-    w = se3.so3_log(E[..., :3, :3])
-    r = np.concatenate([L[:, None, None] * w, E[..., :3, 3]], axis=-1)
-    D = np.zeros(E.shape[:-2] + (6, 6))
-    D[..., :3, :3] = L[:, None, None, None] * se3.left_jacobian_inv(-w)
-    D[..., 3:, 3:] = E[..., :3, :3]
-    J = np.concatenate([D @ se3.adjoint(se3.inv(C)), -(D @ se3.adjoint(se3.inv(E)))], axis=-1)
-    return r, J
-
-
-def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
-    """Least squares of (X, W) with `P[b,i] @ X_b @ C[b,i] == W_b` for B problems at once.
-
-    The objective of pipeline.motions.refine_chain (the polish solve_poses applies to its chosen
-    closed form, so the answer the pipeline reports), minimised by Gauss-Newton from a common start
-    (X0, W0: the full-sample answer, which is near every subset's minimum) with the exact
-    Jacobian (`_chain_residual_jacobian`), all B problems vectorised.  Returns (X (B,4,4),
-    W (B,4,4), ok (B,) bool: finite).
-    """
-    P = np.asarray(P, float)
-    C = np.asarray(C, float)
-    B, m = P.shape[:2]
-    L = np.maximum(np.median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
-    X = np.broadcast_to(np.asarray(X0, float), (B, 4, 4)).copy()
-    W = np.broadcast_to(np.asarray(W0, float), (B, 4, 4)).copy()
-    done = np.zeros(B, dtype=bool)
-    for _ in range(iterations):
-        r, J = _chain_residual_jacobian(P, C, X, W, L)
-        H = np.einsum("bmki,bmkj->bij", J, J)
-        g = np.einsum("bmki,bmk->bi", J, r)
-        # Tiny Levenberg damping keeps a near-singular subset finite; scaled to H so it never
-        # moves a well-posed minimum.
-        lam = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(12)
-        try:
-            delta = -np.linalg.solve(H + lam, g[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            delta = np.full((B, 12), np.nan)
-        delta[done] = 0.0
-        X = X @ se3.se3_exp(delta[:, :6])
-        W = W @ se3.se3_exp(delta[:, 6:])
-        done |= np.max(np.abs(delta), axis=1) < tol
-        if np.all(done | ~np.all(np.isfinite(delta), axis=1)):
-            break
-    X[:, :3, :3] = se3.project_to_so3(X[:, :3, :3])
-    ok = np.all(np.isfinite(X.reshape(B, -1)), axis=1)
-    return X, W, ok
-
 
 def chain_solver_many(setup: str, X0: np.ndarray, W0: np.ndarray) -> SolveMany:
     """solve_many(T_base_tcp (B,m,4,4), T_cam_board (B,m,4,4)) -> X (B,4,4) by the chain least
