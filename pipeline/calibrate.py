@@ -727,19 +727,14 @@ def run_calibration(cfg: CalibrationConfig, out_dir: str | os.PathLike, progress
         else:
             t0 = time.perf_counter()
             method = "new-mean" if cfg.method == "all" else cfg.method
-            fallback = None
-            try:
-                sol = solve_poses(T_base_tcp, T_cam_board, setup=cfg.setup, method=method, others=True)
-            except SolveError as exc:
-                # The batch-family means need an anisotropic motion cloud; where it is nearly
-                # isotropic (often a well-spread data set!) another closed form still determines X.
-                # Fall back, loudly, rather than refuse an answer the data do determine.
-                if method == FALLBACK_METHOD:
-                    raise
-                fallback = {"requested": method, "used": FALLBACK_METHOD, "reason": str(exc)}
-                say(f"{method} failed ({exc}); using {FALLBACK_METHOD}")
-                sol = solve_poses(T_base_tcp, T_cam_board, setup=cfg.setup, method=FALLBACK_METHOD,
-                                  others=True)
+            # The batch-family means need an anisotropic motion cloud; where it is nearly
+            # isotropic (often a well-spread data set!) another closed form still determines X:
+            # solve_poses falls back, and the result, the summary and the report say so.
+            sol = solve_poses(T_base_tcp, T_cam_board, setup=cfg.setup, method=method, others=True,
+                              fallback=FALLBACK_METHOD)
+            fallback = sol.diagnostics.get("method_fallback")
+            if fallback:
+                say(f"{fallback['requested']} failed ({fallback['reason']}); using {fallback['used']}")
             sol_doc = {**_solution_to_plain(sol), "method_fallback": plain(fallback)}
             _write_yaml(out_dir / "solution.yaml", sol_doc)
             log.done("solve", key_solve, ["solution.yaml"], time.perf_counter() - t0)
@@ -1124,7 +1119,8 @@ def summary_text(run: CalibrationRun) -> str:
     tr = r["transform"]
     u = r.get("uncertainty") or {}
     v = run.verdict or {}
-    lines = [f"{r['name']} ({r['setup']}, {r.get('method')}):",
+    polished = ", polished on the pose chains" if r.get("method_detail") else ""
+    lines = [f"{r['name']} ({r['setup']}, {r.get('method')}{polished}):",
              "  translation_m " + ", ".join(f"{x:+.5f}" for x in tr["translation_m"]),
              "  quat_xyzw     " + ", ".join(f"{x:+.6f}" for x in tr["quat_xyzw"]),
              f"  ur_pose       {tr['ur_pose']}"]

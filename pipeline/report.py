@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import base64
 import html
-import io
 import os
 from pathlib import Path
 
@@ -399,6 +398,12 @@ def _plot_times(rows, trace=None, offset_s=None) -> str | None:
 
 # ------------------------------------------------------------------------------------ the page
 
+def _polished(res) -> str:
+    """', polished on the pose chains' where X is the chosen closed form refined (result method_detail)."""
+    raw = getattr(res, "raw", None) or {}
+    return ", polished on the pose chains" if raw.get("method_detail") else ""
+
+
 def build_report(result_path: str | os.PathLike) -> str:
     """The HTML text of the report for a result file."""
     result_path = Path(result_path)
@@ -415,7 +420,7 @@ def build_report(result_path: str | os.PathLike) -> str:
              f"<style>{_CSS}</style></head><body>"]
     # ---- summary
     parts.append(f"<h1>Hand-eye calibration: {_e(d.get('calibration_name', ''))}</h1>")
-    parts.append(f"<p>{_e(res.setup)}, unknown <b>{_e(res.name)}</b>, method <b>{_e(res.method)}</b>. "
+    parts.append(f"<p>{_e(res.setup)}, unknown <b>{_e(res.name)}</b>, method <b>{_e(res.method)}</b>{_e(_polished(res))}. "
                  f"<span class='muted'>{_e(d.get('created_utc'))}</span></p>")
     parts.append("<h2 id='summary'>Summary and verdict</h2>")
     parts.append(f"<p><span class='verdict {_e(level)}'>{_e(str(level).upper())}</span></p>")

@@ -218,6 +218,10 @@ def build_result(solution, **context) -> dict:
     out["time_offset_meaning"] = ("t_robot = t_cam + time_offset_s; null where pairing used no times")
     out["inverse"] = {"name": inv_name, **transform_block(se3.inv(X))}
     out["method"] = _get(solution, "method")
+    if "refined" in (_get(solution, "answers") or {}):
+        out["method_detail"] = (f"{out['method']} closed form, polished by least squares over every "
+                                f"sample's pose chain (solvers.{out['method']} keeps the closed form, "
+                                f"solvers.refined is this answer)")
     if "verdict" in ctx:
         out["verdict"] = ctx.pop("verdict")
 
