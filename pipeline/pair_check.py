@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import se3
-from .errors import SyncError, format_figures
+from .errors import SyncError
 
 VERDICTS = ("ok", "suspect", "wrong")
 
@@ -170,8 +170,7 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
                        motion_bad=bad, suspicion=suspicion, suspects=suspects, message=message,
                        figures=figures)
     if verdict == "wrong" and on_fail == "raise":
-        err = SyncError(f"{message} ({format_figures(figures)})")
-        err.figures = figures
+        err = SyncError(message, figures)
         err.check = result
         raise err
     return result

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import se3
-from .errors import SyncError, format_figures
+from .errors import SyncError
 
 SETUPS = ("eye-in-hand", "eye-to-hand")
 
@@ -76,10 +76,8 @@ class OffsetEstimate:
 
 
 def _sync_error(message: str, **figures) -> SyncError:
-    """SyncError carrying the figures that show why (printed like SolveError's)."""
-    err = SyncError(f"{message} ({format_figures(figures)})" if figures else message)
-    err.figures = figures
-    return err
+    """SyncError carrying the figures that show why (appended to its one line)."""
+    return SyncError(message, figures)
 
 
 # ------------------------------------------------------------------------------- interpolation
