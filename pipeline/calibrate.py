@@ -40,6 +40,7 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 PAIR_BY = ("index", "name", "time")
 # Used when the requested solver cannot determine X but the motions do (see the solve stage).
 FALLBACK_METHOD = "kronecker"
+THUMBNAILS = "thumbnails.json"   # in OUT_DIR, beside the result: the report's photo thumbnails
 
 
 # ------------------------------------------------------------------------------------- config
@@ -162,8 +163,10 @@ def load_config(path: str | os.PathLike) -> CalibrationConfig:
     path = Path(path)
     if path.is_dir():
         path = path / "config.yaml"
+    from .result import SafeLoader    # libyaml's safe loader where present
+
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=SafeLoader)
     except OSError as exc:
         raise InputError(f"cannot read config: {exc.strerror}", path=str(path)) from None
     except yaml.YAMLError as exc:
@@ -522,7 +525,10 @@ def _detections_stage(cfg, out_dir, log, board, prog, progress):
         hashes = {p.name: got.get(p.name) or sha256_file(p) for p in files}
         key = _key("detect", board_key(board), hashes, __version__, settings)
     det_mod.write_detections(out_dir / product, dets, board)
-    log.done("detect", key, [product], time.perf_counter() - t0)
+    # The report's thumbnails, made by the detector from the pixels it decoded (the report falls
+    # back to decoding the photos where this file or an image's entry is missing).
+    det_mod.write_thumbnails(out_dir / THUMBNAILS, dets)
+    log.done("detect", key, [product, THUMBNAILS], time.perf_counter() - t0)
     return list(dets), key, hashes
 
 
@@ -1033,8 +1039,12 @@ def _report_data(cfg, pairs_doc, used_names, T_base_tcp, T_cam_board, X, T_wb, b
     if cfg.images is not None:
         images_dir = {"absolute": str(cfg.images),
                       "relative_to_result": os.path.relpath(cfg.images, out_dir)}
+    thumbs = None
+    if cfg.images is not None and (out_dir / THUMBNAILS).is_file():
+        thumbs = {"absolute": str(out_dir / THUMBNAILS), "relative_to_result": THUMBNAILS}
     return plain({
         "images_dir": images_dir,
+        "thumbnails": thumbs,
         "images": images,
         "working_distance_m": wd,
         "residual_rot_deg": getattr(sol, "residual_rot_deg", None),

@@ -113,7 +113,10 @@ class Detection:
     (N,3) float64 board frame; count = N.  Extra: marker_ids (M,) / marker_corners_px (M,4,2) for
     marker boards (every marker of the board's dictionary seen, on the board or not);
     sharpness: variance of the Laplacian when it was computed (failures) else None;
-    from_cache: whether this came from the cache (not part of equality).
+    from_cache: whether this came from the cache (not part of equality);
+    thumbnail_jpeg: a JPEG of the photo THUMB_WIDTH px wide, made by `detect_file` from the image it
+    had decoded anyway (the report draws it instead of decoding the photo again; not part of
+    equality, not in `to_dict`; None for arrays and undecodable files).
     """
 
     image: str
@@ -129,6 +132,7 @@ class Detection:
     marker_corners_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))
     sharpness: float | None = None
     from_cache: bool = False
+    thumbnail_jpeg: bytes | None = field(default=None, repr=False)
 
     def __post_init__(self):
         s = object.__setattr__
@@ -200,10 +204,64 @@ class Detection:
                    count=int(d.get("count", len(d.get("ids", [])))),
                    marker_ids=np.asarray(d.get("marker_ids", []), np.int64).reshape(-1),
                    marker_corners_px=np.asarray(d.get("marker_corners_px", []), np.float64).reshape(-1, 4, 2),
-                   sharpness=d.get("sharpness"), from_cache=from_cache)
+                   sharpness=d.get("sharpness"), from_cache=from_cache,
+                   thumbnail_jpeg=_b64_bytes(d.get("thumbnail_jpeg_b64")))
+
+
+def _b64_bytes(text) -> bytes | None:
+    import base64
+    import binascii
+
+    if not isinstance(text, str) or not text:
+        return None
+    try:
+        return base64.b64decode(text.encode("ascii"), validate=True)
+    except (binascii.Error, ValueError):
+        return None
 
 
 # --- pure core -------------------------------------------------------------------------------
+
+THUMB_WIDTH = 230       # px, the report's thumbnail width
+THUMB_QUALITY = 90      # JPEG quality: the report re-encodes it after drawing the corners
+
+
+def thumbnail_of(image: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray | None:
+    """The photo `width` px wide as 8-bit grey or BGR (area-averaged), as the report shows it:
+    16-bit and float images scaled by their maximum, BGRA without its alpha. None for an empty
+    or degenerate image."""
+    import cv2
+
+    img = image
+    if img is None or img.size == 0 or img.ndim not in (2, 3):
+        return None
+    if img.dtype != np.uint8:
+        img = cv2.convertScaleAbs(img, alpha=255.0 / max(float(img.max()), 1.0))
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    elif img.ndim == 3 and img.shape[2] != 3:
+        return None
+    h, w = img.shape[:2]
+    s = width / float(w)
+    return cv2.resize(img, (int(width), max(1, int(round(h * s)))), interpolation=cv2.INTER_AREA)
+
+
+def thumbnail_jpeg_of(image: np.ndarray, width: int = THUMB_WIDTH) -> bytes | None:
+    """JPEG bytes of `thumbnail_of(image, width)`, or None."""
+    import cv2
+
+    try:
+        small = thumbnail_of(image, width)
+        if small is None:
+            return None
+        ok, buf = cv2.imencode(".jpg", small, [int(cv2.IMWRITE_JPEG_QUALITY), THUMB_QUALITY])
+    except (cv2.error, ValueError, TypeError, OverflowError):
+        return None   # a picture for the report must never cost an image its detection
+    return buf.tobytes() if ok else None
+
+
 
 def to_gray8(image: np.ndarray) -> np.ndarray:
     """8-bit single-channel view of an 8/16-bit (or float) grey, BGR or BGRA image."""
@@ -567,12 +625,16 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     h, w = img.shape[:2]
 
     try:
-        return _detect(to_gray8(img), lambda: img, board, p.name, settings or DetectorSettings(), sha)
+        det = _detect(to_gray8(img), lambda: img, board, p.name, settings or DetectorSettings(), sha)
     except InputError as exc:
-        return Detection.failure(p.name, f"unusable image ({exc})", sha256=sha, image_size=(w, h))
+        det = Detection.failure(p.name, f"unusable image ({exc})", sha256=sha, image_size=(w, h))
     except cv2.error as exc:  # one odd image must not end a run over a thousand
         msg = str(exc).strip().splitlines()[-1][:160]
-        return Detection.failure(p.name, f"OpenCV failed on this image ({msg})", sha256=sha, image_size=(w, h))
+        det = Detection.failure(p.name, f"OpenCV failed on this image ({msg})", sha256=sha, image_size=(w, h))
+    # The report's thumbnail from the pixels decoded here: decoding every photo a second time
+    # for a 230 px picture was most of the report's time.
+    thumb = thumbnail_jpeg_of(img)
+    return det if thumb is None else det.replace(thumbnail_jpeg=thumb)
 
 
 def list_images(folder: str | os.PathLike) -> tuple[list[Path], list[Path]]:
@@ -645,6 +707,10 @@ class _Cache:
         try:
             d = det.to_dict()
             d["image"] = ""  # content-addressed: the name comes from the file being looked up
+            if det.thumbnail_jpeg:
+                import base64
+
+                d["thumbnail_jpeg_b64"] = base64.b64encode(det.thumbnail_jpeg).decode("ascii")
             write_text_atomic(self._entry_path(det.sha256), json.dumps(d), fsync=False)
             write_text_atomic(self._idx_path(path), fsync=False, text=json.dumps(
                 {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
@@ -671,6 +737,22 @@ def _work(job):
 
 _POOLS: dict = {}
 POOL_START_S = 0.6  # typical cost of starting the forkserver and its workers on 2 loaded cores
+POOL_RESTART_S = 0.15  # workers forked from a forkserver this process already runs (~0.06-0.1 s)
+
+
+def _pool_start_estimate() -> float:
+    """Seconds a new pool is expected to take to start: less when this process's forkserver (which
+    outlives a dropped pool) is already running, so only the workers are forked."""
+    try:
+        from multiprocessing import forkserver
+
+        pid = getattr(getattr(forkserver, "_forkserver", None), "_forkserver_pid", None)
+        if pid is not None:
+            os.kill(pid, 0)      # still there
+            return POOL_RESTART_S
+    except (ImportError, OSError):
+        pass
+    return POOL_START_S
 
 
 def _get_pool(nworkers: int):
@@ -785,23 +867,34 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
         except OSError:
             stable = False
         if stable:
-            cache.store(p, st, det)
+            if writer is None:
+                cache.store(p, st, det)
+            else:
+                stores.append(writer.submit(cache.store, p, st, det))
         results[p.name] = det
         stats.computed += 1
         if on_result is not None:
             on_result(det)
 
+    # Cache entries are written on a helper thread while detection goes on (file writes release
+    # the GIL); every one has been written when this returns.
+    writer, stores = None, []
+    if cache.root is not None and len(todo) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        writer = ThreadPoolExecutor(1, thread_name_prefix="handeye-cache")
     bar = _progress_bar(progress, len(todo))
     try:
         if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) > 1:
-            # Automatic choice: starting the workers costs ~POOL_START_S once per process. Time the
+            # Automatic choice: starting the workers costs ~POOL_START_S once per process (less
+            # from a forkserver already running: `_pool_start_estimate`). Time the
             # first image here and start the pool only when the rest would finish sooner with it.
             p, st = todo.pop(0)
             t0 = time.perf_counter()
             done(p, st, detect_file(p, board, settings))
             bar.advance()
             per_image = time.perf_counter() - t0
-            if len(todo) * per_image * (1.0 - 1.0 / nworkers) < POOL_START_S:
+            if len(todo) * per_image * (1.0 - 1.0 / nworkers) < _pool_start_estimate():
                 nworkers = 1
         stats.workers = (min(nworkers, len(todo)) if len(todo) > 1 else 1) if stats.computed + len(todo) else 0
         if nworkers == 1 or len(todo) < 2:
@@ -827,6 +920,10 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
                 raise
     finally:
         bar.close()
+        if writer is not None:
+            writer.shutdown(wait=True)
+    for f in stores:
+        f.result()   # store swallows OSError; anything else is a bug to see
 
     # Files without an image extension (pose logs, notes) are listed in stats.others, not here.
     out = [results[p.name] for p in images if p.name in results]
@@ -992,6 +1089,22 @@ def write_detections(path: str | os.PathLike, detections: Sequence[Detection], b
     lines += "\n ]\n}\n"
     p = Path(path)
     write_text_atomic(p, lines)
+
+
+THUMBNAILS_KIND = "handeye-thumbnails"
+
+
+def write_thumbnails(path: str | os.PathLike, detections: Sequence[Detection]) -> int:
+    """Write the detections' thumbnails (JPEG, base64, by image name) as one JSON file atomically;
+    returns how many were written (the file is written even when none were)."""
+    import base64
+
+    images = {d.image: base64.b64encode(d.thumbnail_jpeg).decode("ascii")
+              for d in detections if d.thumbnail_jpeg}
+    doc = {"kind": THUMBNAILS_KIND, "schema": SCHEMA, "width_px": THUMB_WIDTH, "format": "jpeg",
+           "images": images}
+    write_text_atomic(Path(path), json.dumps(doc), fsync=False)
+    return len(images)
 
 
 def read_detections(path: str | os.PathLike, with_board: bool = False):

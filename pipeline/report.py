@@ -1,8 +1,10 @@
 """`report.html`: one self-contained page a person reads, rebuilt from the result file alone.
 
 Everything comes from `handeye.yaml` (its fixed keys, the self-describing blocks and `report_data`);
-the photos themselves are looked for beside the result (`report_data.images_dir`) to draw
-thumbnails, and where they are gone the detected corners are drawn on a blank frame instead.  Plots
+the thumbnails are the detector's (`thumbnails.json` beside the result, `report_data.thumbnails`:
+made from the pixels detection decoded), else the photos are looked for beside the result
+(`report_data.images_dir`) and shrunk, and where both are gone the detected corners are drawn on a
+blank frame instead.  Plots
 are PNGs drawn with OpenCV (thumbnails JPEG) embedded as base64, so the file can be mailed or archived.
 
 Frames and units as in the result file: transforms `T_a_b` in metres, errors in mm and degrees,
@@ -115,12 +117,54 @@ def _shrink(img: np.ndarray, width: int = THUMB_WIDTH):
     return small, s
 
 
-def _thumbnail(row: dict, folder: Path | None, width: int = THUMB_WIDTH) -> str | None:
-    """JPEG data URI of the photo with its detected corners, or corners on a blank frame."""
+def _load_thumbnails(rd: dict, result_path: Path) -> dict:
+    """{image name: JPEG bytes} of the thumbnails the detector made (`report_data.thumbnails`,
+    looked for beside the result first), or {} when there are none to be found."""
+    import json
+
+    d = (rd or {}).get("thumbnails") or {}
+    for cand in (d.get("relative_to_result") and result_path.parent / d["relative_to_result"],
+                 d.get("absolute")):
+        if not cand or not Path(cand).is_file():
+            continue
+        try:
+            doc = json.loads(Path(cand).read_text(encoding="utf-8"))
+        except (OSError, ValueError, UnicodeError):
+            continue
+        if not isinstance(doc, dict) or int(doc.get("width_px") or 0) != THUMB_WIDTH:
+            continue
+        out = {}
+        for name, b64 in (doc.get("images") or {}).items():
+            try:
+                out[str(name)] = base64.b64decode(str(b64).encode("ascii"), validate=True)
+            except (ValueError, TypeError):
+                continue
+        return out
+    return {}
+
+
+def _from_jpeg(data: bytes | None, row: dict, width: int):
+    """(BGR thumbnail, scale from full-resolution pixels) decoded from the detector's JPEG, or
+    None when there is none, it does not decode, or it does not fit the row's image size."""
     import cv2
 
-    small = None
-    if folder is not None:
+    size = row.get("image_size")
+    if not data or not size or int(size[0]) <= 0:
+        return None
+    small = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if small is None or small.shape[1] != width:
+        return None
+    return small, width / float(size[0])
+
+
+def _thumbnail(row: dict, folder: Path | None, width: int = THUMB_WIDTH,
+               jpeg: bytes | None = None) -> str | None:
+    """JPEG data URI of the photo with its detected corners, or corners on a blank frame.
+    The picture is the detector's thumbnail `jpeg` where given, else the photo in `folder`."""
+    import cv2
+
+    small = _from_jpeg(jpeg, row, width)
+    if small is None and folder is not None:
         img = _read_photo(folder / row["image"])
         if img is not None:
             small = _shrink(img, width)
@@ -553,16 +597,22 @@ def build_report(result_path: str | os.PathLike) -> str:
                  f"dropped" + (": " + _e(", ".join(f"{k} {n}" for k, n in (samples.get("reasons") or {}).items()))
                                if samples.get("reasons") else "") + ".</p>")
     folder = _find_images_dir(rd, result_path)
-    if rows and rd.get("images_dir") and folder is None:
+    made = _load_thumbnails(rd, result_path)
+    if rows and rd.get("images_dir") and folder is None and not all(r["image"] in made for r in rows):
         parts.append("<p class='muted'>The photos are not beside the result any more: detected "
                      "corners are drawn on blank frames.</p>")
     thumbs = []
     # Decoding the photos is most of the report's time; OpenCV releases the GIL, so threads share it.
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
-        srcs = list(ex.map(lambda r: _thumbnail(r, folder) if (r.get("image_size") or folder)
-                           else None, rows))
+    if all(r["image"] in made for r in rows):
+        # The detector's thumbnails: small decodes, no pool needed.
+        srcs = [_thumbnail(r, folder, jpeg=made[r["image"]]) for r in rows]
+    else:
+        with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
+            srcs = list(ex.map(lambda r: _thumbnail(r, folder, jpeg=made.get(r["image"]))
+                               if (r.get("image_size") or folder or r["image"] in made)
+                               else None, rows))
     for r, src in zip(rows, srcs):
         cap = (f"{_e(r['image'])}<br>" + ("used" if r.get("used") else f"dropped: {_e(r.get('reason'))}")
                + (f"<br>PnP {_fmt(r.get('rms_px'), 3)} px, chain {_fmt(r.get('chain_rms_px'), 3)} px"

@@ -55,6 +55,20 @@ _MEANING = {
 
 def plain(obj: Any) -> Any:
     """Numpy arrays/scalars, tuples, paths and dataclasses -> YAML-safe builtins, recursively."""
+    # Exact builtin types first (most of a result's values): the same answers as the general
+    # checks below, without their isinstance chain.
+    t = type(obj)
+    if t is float:
+        return obj if math.isfinite(obj) else None
+    if t is str or t is bool or t is int or obj is None:
+        return obj
+    if t is list or t is tuple:
+        return [plain(v) for v in obj]
+    if t is dict:
+        return {str(k): plain(v) for k, v in obj.items()}
+    if t is np.ndarray and obj.dtype.kind in "iub" or (
+            t is np.ndarray and obj.dtype.kind == "f" and bool(np.isfinite(obj).all())):
+        return obj.tolist()     # builtins all the way down (no NaN or inf to turn into null)
     if obj is None or isinstance(obj, (bool, str)):
         return obj
     if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
@@ -332,7 +346,7 @@ def write_result(path: str | os.PathLike, solution, **context) -> Path:
     The whole document is serialised before the file is opened, so a failure while building it
     leaves the previous file (or no file) untouched.  Returns the path written.
     """
-    doc = plain(build_result(solution, **context))
+    doc = build_result(solution, **context)     # plain already
     text = ("# handeye result: see 'meaning'. Fixed keys: schema, setup, name, transform, uncertainty,"
             " time_offset_s.\n") + _dump_plain(doc)
     out = write_text_atomic(path, text)
