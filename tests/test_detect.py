@@ -468,3 +468,25 @@ def test_bench_core_runs_on_generated_views(tmp_path):
     assert all(v > 0 for v in res["ratios"].values())
     text = format_bench(res)
     assert "single worker / bare OpenCV" in text and ("PASS" in text or "FAIL" in text)
+
+
+def test_thumbnails_are_made_at_detection_and_come_back_from_the_cache(tmp_path):
+    """The report's thumbnails come from the decoded image the detector already holds; a cache hit
+    returns them too, and write_thumbnails writes one per image that has one."""
+    import json
+
+    from pipeline.detect import THUMB_WIDTH, write_thumbnails
+
+    spec = load_board(CHARUCO)
+    d = _mixed_folder(tmp_path, spec, n_good=2)
+    cache = tmp_path / "cache"
+    first = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False)
+    good = [x for x in first if x.ok]
+    assert good and all(x.thumbnail_jpeg for x in good)
+    thumb = cv2.imdecode(np.frombuffer(good[0].thumbnail_jpeg, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert thumb.shape[1] == THUMB_WIDTH
+    second = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False)
+    assert {x.image: x.thumbnail_jpeg for x in second if x.ok} == {x.image: x.thumbnail_jpeg for x in good}
+    n = write_thumbnails(tmp_path / "thumbnails.json", first)
+    doc = json.loads((tmp_path / "thumbnails.json").read_text())
+    assert n >= len(good) and all(x.image in json.dumps(doc) for x in good)
