@@ -201,21 +201,31 @@ class ClockMapper:
 
 
 class StillDetector:
-    """How long the TCP has stayed within `tol_m` / `tol_deg` of where it came to rest."""
+    """How long the TCP has stayed within `tol_m` / `tol_deg` of where it came to rest and, where the
+    controller reports its speed, below `max_speed_m_s` / `max_speed_deg_s`: an arm that has just
+    begun to accelerate has not yet left the position tolerance, but its speed already shows it."""
 
-    def __init__(self, tol_m: float = 0.5e-3, tol_deg: float = 0.1):
+    def __init__(self, tol_m: float = 0.5e-3, tol_deg: float = 0.1, max_speed_m_s: float = 1e-3,
+                 max_speed_deg_s: float = 0.5):
         self.tol_m, self.tol_rad = tol_m, math.radians(tol_deg)
+        self.max_v, self.max_w = max_speed_m_s, math.radians(max_speed_deg_s)
         self.anchor = None
         self.t_anchor = None
 
     def reset(self):
         self.anchor = None
 
-    def update(self, t: float, pose) -> float:
+    def update(self, t: float, pose, speed=None) -> float:
         p = np.asarray(pose, dtype=float)
-        if self.anchor is None or self._moved(p):
+        if self.anchor is None or self._moved(p) or self._moving(speed):
             self.anchor, self.t_anchor = p, t
         return t - self.t_anchor
+
+    def _moving(self, speed) -> bool:
+        if speed is None:
+            return False
+        v = np.asarray(speed, dtype=float)
+        return bool(np.linalg.norm(v[:3]) > self.max_v or np.linalg.norm(v[3:6]) > self.max_w)
 
     def _moved(self, p: np.ndarray) -> bool:
         if np.linalg.norm(p[:3] - self.anchor[:3]) > self.tol_m:
@@ -972,7 +982,7 @@ class _Recorder:
         else:
             self.dt_min = min(self.dt_min, ts - sst[1])
             sst[1], sst[2] = ts, sst[2] + 1
-        self.still_for = self.still.update(ts, pose)
+        self.still_for = self.still.update(ts, pose, speed)
         self.last_pose = pose
         self.last_host = host
 
@@ -1018,7 +1028,12 @@ class _Recorder:
                     self._keep_frame(fr)
         elif self.trig.decide(time.time(), self.still_for, self.paused or self.lagging):
             fr = self.source.take()
-            if fr is not None:
+            if fr is not None and self.trig.mode == "still" and self.still_for < self.trig.still_s:
+                # The arm started moving while the frame was being grabbed: not a frame at rest.
+                self.w.event(fr.host_time, "frame_skipped", self.filt.segment,
+                             "robot started moving during the grab")
+                self.trig.armed = True
+            elif fr is not None:
                 self._keep_frame(fr)
             elif self.source.ended:
                 return False

@@ -86,6 +86,20 @@ def test_still_trigger_fires_once_per_rest_and_never_while_moving_or_stopped():
     assert np.all(np.diff(takes) > script.move_s)
 
 
+def test_still_detector_sees_an_accelerating_arm_by_its_reported_speed():
+    """At the start of a move the pose is still within the tolerance, but the controller's speed
+    already shows the motion: with the speed given, the rest ends at once."""
+    still = StillDetector()
+    pose = [0.4, 0.1, 0.3, 0.0, 3.1, 0.0]
+    for k in range(100):
+        rest = still.update(k * 0.01, pose, [0.0] * 6)
+    assert rest == pytest.approx(0.99)
+    creeping = [0.4 + 1e-5, 0.1, 0.3, 0.0, 3.1, 0.0]   # 0.01 mm: inside the position tolerance
+    assert still.update(1.0, creeping) == pytest.approx(1.0)                    # pose alone: rest
+    assert still.update(1.01, creeping, [0.004, 0, 0, 0, 0, 0]) == 0.0          # speed: moving
+    assert still.update(1.02, creeping, [0, 0, 0, 0, 0, 0.05]) == 0.0           # ~2.9 deg/s
+
+
 def test_interval_and_key_triggers():
     trig = Trigger("interval", interval_s=0.5)
     times = [t for t in np.arange(0, 3, 0.01) if trig.decide(t, 0.0, paused=1.0 <= t < 1.6)]
