@@ -291,7 +291,10 @@ def test_recording_follows_the_script_and_still_frames_are_at_rest(tmp_path):
     for name, ht in imgs:
         assert (sess / "images" / name).is_file()
         i = int(np.argmin(np.abs(d["host_time"] - float(ht))))
-        assert script.state_at(d["timestamp"][i]).speed == (0.0,) * 6
+        # at rest as the still detector defines it: below 1 mm/s and 0.5 deg/s (a grab that
+        # coincides with the first millisecond of a move is within that; one later is skipped)
+        v = np.asarray(script.state_at(d["timestamp"][i]).speed)
+        assert np.linalg.norm(v[:3]) <= 1e-3 and np.degrees(np.linalg.norm(v[3:])) <= 0.5
     cfg = yaml.safe_load((sess / "config.yaml").read_text())
     assert cfg["robot_poses"] == {"path": "robot.csv", "time_column": "host_time"}
     assert cfg["image_times"] == "images.csv" and cfg["pair_by"] == "time"
@@ -453,7 +456,8 @@ def test_ctrl_c_ends_cleanly_and_resume_appends(tmp_path):
 
 def test_cb3_controller_records_at_125_hz(tmp_path):
     with SimProcess("127.0.0.37", version="cb3"):
-        s = run_capture("127.0.0.37", None, tmp_path / "s", duration_s=1.0)
+        # 2 s: a 1 s window at 125 Hz moves by 8 % with each missed burst of 2-5 packages
+        s = run_capture("127.0.0.37", None, tmp_path / "s", duration_s=2.0)
     d = read_robot_csv(tmp_path / "s" / "robot.csv")
     assert np.median(np.diff(d["timestamp"])) == pytest.approx(0.008)
     assert s.rate_hz == pytest.approx(125.0) and s.fraction_present > 0.9
