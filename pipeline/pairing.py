@@ -39,6 +39,24 @@ class Interpolated:
     gap_s: np.ndarray
 
 
+def slerp_poses(T: np.ndarray, t_s: np.ndarray, t_query: np.ndarray):
+    """The interpolation core: for each query the bracketing samples k, k+1 of the sorted times
+    `t_s` (an exact hit uses the sample as the left end), slerp on rotation and linear on
+    translation with the fraction clipped to [0, 1] (a zero-length bracket takes its left sample).
+    Returns `(T_q (m,4,4), span_s (m,))`, span the bracket's length; no validity judged here."""
+    n = len(t_s)
+    k = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, n - 2)
+    t0, t1 = t_s[k], t_s[k + 1]
+    span = t1 - t0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(span > 0, (t_query - t0) / np.where(span > 0, span, 1.0), 0.0)
+    u = np.clip(np.nan_to_num(u), 0.0, 1.0)
+    R0, R1 = T[k, :3, :3], T[k + 1, :3, :3]
+    dR = se3.so3_exp(u[:, None] * se3.so3_log(np.swapaxes(R0, -1, -2) @ R1))
+    p = (1.0 - u)[:, None] * T[k, :3, 3] + u[:, None] * T[k + 1, :3, 3]
+    return se3.make_T(R0 @ dR, p), span
+
+
 def interpolate_poses(series: PoseSeries | tuple, t_query, max_gap_s: float | None = None
                       ) -> Interpolated:
     """Poses of a timed series at `t_query` (same clock as `series.t_s`).
@@ -65,37 +83,29 @@ def interpolate_poses(series: PoseSeries | tuple, t_query, max_gap_s: float | No
     if max_gap_s is None:
         pos = dt[dt > 0]
         max_gap_s = 3.0 * float(np.median(pos)) if pos.size else 0.0
-    # right bracket: first sample strictly after the query; an exact hit uses it as the left end.
-    k = np.clip(np.searchsorted(t_s, tq, side="right") - 1, 0, n - 2)
-    t0, t1 = t_s[k], t_s[k + 1]
-    span = t1 - t0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(span > 0, (tq - t0) / np.where(span > 0, span, 1.0), 0.0)
-    u = np.clip(u, 0.0, 1.0)
-    R0, R1 = T[k, :3, :3], T[k + 1, :3, :3]
-    dR = se3.so3_exp(u[:, None] * se3.so3_log(np.swapaxes(R0, -1, -2) @ R1))
-    p = (1.0 - u)[:, None] * T[k, :3, 3] + u[:, None] * T[k + 1, :3, 3]
-    Tq = se3.make_T(R0 @ dR, p)
-    keep = np.ones(len(tq), dtype=bool)
-    reasons = {}
+    Tq, span = slerp_poses(T, t_s, tq)
     finite = np.isfinite(tq)
-    for i in range(len(tq)):
+    before = finite & (tq < t_s[0])
+    after = finite & (tq > t_s[-1])
+    gap = finite & ~before & ~after & (span > max_gap_s)
+    reasons = {}
+    for i in np.flatnonzero(~finite | before | after | gap):
         if not finite[i]:
             reasons[i] = "query time is not a finite number"
-        elif tq[i] < t_s[0]:
+        elif before[i]:
             reasons[i] = (f"before the robot log ({t_s[0] - tq[i]:.4f} s before its first sample); "
                           "no extrapolation")
-        elif tq[i] > t_s[-1]:
+        elif after[i]:
             reasons[i] = (f"after the robot log ({tq[i] - t_s[-1]:.4f} s after its last sample); "
                           "no extrapolation")
-        elif span[i] > max_gap_s:
+        else:
             reasons[i] = (f"robot samples around it are {span[i]:.4f} s apart (max gap "
                           f"{max_gap_s:.4f} s)")
-    for i in reasons:
-        keep[i] = False
         # Hold the nearest sample rather than an interpolation across the gap.
         j = int(np.clip(np.argmin(np.abs(t_s - tq[i])) if finite[i] else 0, 0, n - 1))
         Tq[i] = T[j]
+    keep = np.ones(len(tq), dtype=bool)
+    keep[list(reasons)] = False
     return Interpolated(Tq, keep, reasons, span)
 
 

@@ -36,6 +36,7 @@ import numpy as np
 
 from . import se3
 from .errors import SyncError
+from .pairing import slerp_poses
 
 SETUPS = ("eye-in-hand", "eye-to-hand")
 
@@ -97,16 +98,12 @@ def interpolate_poses(T: np.ndarray, t_s: np.ndarray, t_query: np.ndarray,
         raise _sync_error("a stream needs at least 2 samples to interpolate", n=len(t_s))
     if max_gap_s is None:
         max_gap_s = 3.0 * float(np.median(np.diff(t_s)))
+    T_q, span = slerp_poses(T, t_s, t_query)
     k = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, len(t_s) - 2)
-    t0, t1 = t_s[k], t_s[k + 1]
-    u = np.clip((t_query - t0) / (t1 - t0), 0.0, 1.0)
     # An exact hit on a sample is valid whatever the gap next to it.
     valid = ((t_query >= t_s[0]) & (t_query <= t_s[-1])
-             & (((t1 - t0) <= max_gap_s) | (t_query == t0) | (t_query == t1)))
-    R0, R1 = T[k, :3, :3], T[k + 1, :3, :3]
-    dR = se3.so3_exp(u[:, None] * se3.so3_log(np.swapaxes(R0, -1, -2) @ R1))
-    tq = (1.0 - u)[:, None] * T[k, :3, 3] + u[:, None] * T[k + 1, :3, 3]
-    return se3.make_T(R0 @ dR, tq), valid
+             & ((span <= max_gap_s) | (t_query == t_s[k]) | (t_query == t_s[k + 1])))
+    return T_q, valid
 
 
 def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.ndarray:
