@@ -83,6 +83,11 @@ def _worse(a: str, b: str) -> str:
     return LEVELS[max(LEVELS.index(a), LEVELS.index(b))]
 
 
+def _grade(good: bool, usable: bool) -> str:
+    """The three levels every check uses: good, else usable, else unreliable."""
+    return "good" if good else "usable" if usable else "unreliable"
+
+
 def _finite(v) -> float | None:
     try:
         v = float(v)
@@ -119,19 +124,15 @@ def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, sa
         text = (f"uncertainty {rot:.3g} deg, {trans:.3g} mm: {at:.3g} mm{where} "
                 f"(good <= {th.good_rotation_deg} deg and {th.good_at_distance_mm} mm, usable <= "
                 f"{th.usable_rotation_deg} deg and {th.usable_at_distance_mm} mm)")
-        if rot <= th.good_rotation_deg and at <= th.good_at_distance_mm:
-            add("uncertainty", "good", text)
-        elif rot <= th.usable_rotation_deg and at <= th.usable_at_distance_mm:
-            add("uncertainty", "usable", text)
-        else:
-            add("uncertainty", "unreliable", text)
+        add("uncertainty", _grade(rot <= th.good_rotation_deg and at <= th.good_at_distance_mm,
+                                  rot <= th.usable_rotation_deg and at <= th.usable_at_distance_mm),
+            text)
 
     if samples_used is not None:
         n = int(samples_used)
         figures["samples_used"] = n
         text = f"{n} samples used (good >= {th.min_samples_good}, usable >= {th.min_samples_usable})"
-        add("samples", "good" if n >= th.min_samples_good else
-            "usable" if n >= th.min_samples_usable else "unreliable", text)
+        add("samples", _grade(n >= th.min_samples_good, n >= th.min_samples_usable), text)
 
     if solver_distances:
         rs = [_finite((v or {}).get("rotation_deg")) for v in solver_distances.values()]
@@ -145,12 +146,10 @@ def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, sa
             figures.update(solver_spread_rotation_deg=r_med, solver_spread_translation_mm=t_med)
             text = (f"solvers agree within {r_med:.3g} deg, {t_med:.3g} mm (median distance from the "
                     f"chosen answer; farthest: {worst[2]} at {worst[0]:.3g} deg, {worst[1]:.3g} mm)")
-            if r_med <= th.good_solver_spread_deg and t_med <= th.good_solver_spread_mm:
-                add("solver consensus", "good", text)
-            elif r_med <= th.usable_solver_spread_deg and t_med <= th.usable_solver_spread_mm:
-                add("solver consensus", "usable", text)
-            else:
-                add("solver consensus", "unreliable", text)
+            add("solver consensus",
+                _grade(r_med <= th.good_solver_spread_deg and t_med <= th.good_solver_spread_mm,
+                       r_med <= th.usable_solver_spread_deg and t_med <= th.usable_solver_spread_mm),
+                text)
 
     obs = observability or {}
     if obs.get("degenerate"):
@@ -159,8 +158,7 @@ def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, sa
         v = _finite(obs.get(key))
         if v is not None:
             figures[key] = v
-            lvl = "good" if v >= th.min_rotation_spread_deg else (
-                "usable" if v >= th.min_rotation_spread_deg / 3 else "unreliable")
+            lvl = _grade(v >= th.min_rotation_spread_deg, v >= th.min_rotation_spread_deg / 3)
             add("observability", lvl, f"rotation axes spread {v:.3g} deg "
                 f"(good >= {th.min_rotation_spread_deg} deg)")
             break
@@ -170,8 +168,8 @@ def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, sa
         figures["reprojection_px"] = rp
         text = (f"board corners reprojected through the whole chain: {rp:.3g} px RMS "
                 f"(good <= {th.good_reprojection_px}, usable <= {th.usable_reprojection_px})")
-        add("reprojection", "good" if rp <= th.good_reprojection_px else
-            "usable" if rp <= th.usable_reprojection_px else "unreliable", text)
+        add("reprojection", _grade(rp <= th.good_reprojection_px, rp <= th.usable_reprojection_px),
+            text)
 
     level = "good"
     for c in checks:

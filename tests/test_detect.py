@@ -4,7 +4,6 @@ the cache and the command's exit codes."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -17,17 +16,11 @@ from pipeline.detect import (Detection, DetectorSettings, FolderStats, detect_fo
                              dictionary_hint, read_detections, require_usable, write_detections)
 from pipeline.errors import DetectionError, InputError
 
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from boards import CHARUCO, CHESS, DATASETS, GRID, SINGLE  # noqa: E402
 TUTORIAL = DATASETS / "opencv-aruco-tutorial"
 DOOSAN = DATASETS / "doosan-charuco" / "data"
 TABB = DATASETS / "tabb-usda-ds1" / "datasets" / "1"
 
-CHARUCO = {"type": "charuco", "dictionary": "DICT_4X4_50", "squares_x": 7, "squares_y": 5,
-           "square_length_m": 0.03, "marker_length_m": 0.022}
-CHESS = {"type": "chessboard", "squares_x": 9, "squares_y": 7, "square_length_m": 0.0285}
-GRID = {"type": "aruco-grid", "dictionary": "DICT_5X5_100", "squares_x": 4, "squares_y": 3,
-        "marker_length_m": 0.04, "marker_separation_m": 0.01}
-SINGLE = {"type": "aruco", "dictionary": "DICT_6X6_250", "marker_length_m": 0.05, "marker_id": 7}
 PPM, MARGIN = 2000.0, 0.01
 
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,28 +12,9 @@ import yaml
 
 from pipeline import se3
 from pipeline.errors import InputError
+from pipeline.motions import HandEyeSolution
 from pipeline.result import (FIXED_KEYS, TRANSFORM_KEYS, check_consistency, load_result,
                              read_result, write_result)
-
-
-@dataclasses.dataclass(frozen=True)
-class _Solution:
-    """Stand-in with the fields of pipeline.motions.HandEyeSolution."""
-
-    setup: str
-    name: str
-    X: np.ndarray
-    method: str
-    answers: dict
-    distances: dict
-    pairs: np.ndarray
-    residual_rot_deg: np.ndarray
-    residual_trans_mm: np.ndarray
-    T_world_board: np.ndarray
-    board_rot_deg: np.ndarray
-    board_trans_mm: np.ndarray
-    observability: dict
-    diagnostics: dict
 
 
 def _solution(setup="eye-in-hand", seed=3):
@@ -41,7 +22,7 @@ def _solution(setup="eye-in-hand", seed=3):
     X = se3.T_from_rotvec(rng.normal(0, 0.1, 3), rng.normal(0, 1.0, 3))
     other = X @ se3.T_from_rotvec([1e-3, 0, 0], [0, 1e-3, 0])
     name = "T_tcp_cam" if setup == "eye-in-hand" else "T_base_cam"
-    return _Solution(
+    return HandEyeSolution(
         setup=setup, name=name, X=X, method="new-mean",
         answers={"new-mean": X, "tsai": other, "broken": None},
         distances={"new-mean": {"rotation_deg": 0.0, "translation_mm": 0.0},
@@ -182,7 +163,11 @@ def test_read_rejects_bad_files(tmp_path):
 
 
 def test_wrong_setup_name_rejected(tmp_path):
-    sol = dataclasses.replace(_solution(), name="T_base_cam")
+    # HandEyeSolution refuses this itself; the writer also takes plain records (a solution read
+    # back from solution.yaml), so it checks again.
+    good = _solution()
+    sol = SimpleNamespace(**{f.name: getattr(good, f.name) for f in dataclasses.fields(good)})
+    sol.name = "T_base_cam"
     with pytest.raises(InputError):
         write_result(tmp_path / "r.yaml", sol)
     assert not (tmp_path / "r.yaml").exists()
