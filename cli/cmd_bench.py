@@ -25,7 +25,7 @@ MethodsOpt = Annotated[Optional[str], typer.Option(
 
 def _list(text: str | None, kind, field: str):
     """'a,b,c' -> tuple of kind; InputError naming the option on bad input."""
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     if text is None:
         return None
@@ -41,7 +41,7 @@ def _list(text: str | None, kind, field: str):
 
 def _methods(text: str | None):
     from pipeline.bench import NEW_MEAN_VARIANTS, available_methods
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     if text is not None and text.strip() == "all":
         from pipeline.bench.speed import _default_methods
@@ -60,7 +60,7 @@ def _methods(text: str | None):
 
 def _config(factory, **kw):
     """Build a frozen config; its validation errors become InputError (exit 2)."""
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     try:
         return factory(**kw)
@@ -131,7 +131,7 @@ def _data_kw(samples, noise_rot_deg, noise_trans_mm, base):
     try:
         return replace(base, **kw)
     except ValueError as exc:
-        from pipeline.errors import InputError
+        from pipeline.core.errors import InputError
         raise InputError(str(exc), field="options") from None
 
 

@@ -26,7 +26,7 @@ def bench_pipeline_cmd(
 ):
     """End-to-end time of `handeye calibrate` vs bare OpenCV (detection, calibrateCamera, PnP),
     per stage, warm rerun, and `handeye --help` wall time."""
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     try:
         w, h = (int(v) for v in size.lower().split("x"))
@@ -38,7 +38,7 @@ def bench_pipeline_cmd(
         raise InputError(f"expected at least 5 images, got {n}", field="--n")
     if repeats < 1:
         raise InputError(f"expected at least 1 repeat, got {repeats}", field="--repeats")
-    from pipeline.pipeline_bench import format_report, run_bench
+    from pipeline.bench.pipeline import format_report, run_bench
 
     out = out or Path("bench-out") / "pipeline"
     s = run_bench(out, n=n, size=(w, h), repeats=repeats, seed=seed, help_repeats=help_repeats,

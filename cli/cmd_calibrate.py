@@ -52,9 +52,9 @@ def calibrate_cmd(
     import sys
     from dataclasses import replace
 
-    from pipeline.calibrate import (config_from_mapping, find_configs, has_images, is_config_file,
+    from pipeline.run.calibrate import (config_from_mapping, find_configs, has_images, is_config_file,
                                     load_config, run_batch, run_calibration, summary_text)
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     if progress is None:
         progress = sys.stderr.isatty()
@@ -148,7 +148,7 @@ def report_cmd(
                                        "beside the result)."),
 ):
     """Rebuild report.html from a result file alone."""
-    from pipeline.report import write_report
+    from pipeline.output.report import write_report
 
     path = write_report(result, out)
     typer.echo(str(path))

@@ -36,7 +36,7 @@ def capture(
 ):
     """Record robot poses (every controller sample) and camera frames; Ctrl-C ends it cleanly.
     The folder then runs with `handeye calibrate SESSION_DIR`."""
-    from pipeline.capture import format_status, run_capture
+    from pipeline.capture.record import format_status, run_capture
 
     tty = sys.stderr.isatty()
 

@@ -33,10 +33,10 @@ def detect_cmd(
     from rich.markup import escape
     from rich.table import Table
 
-    from pipeline.board import describe_board, load_board
-    from pipeline.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, decode_image,
+    from pipeline.images.board import describe_board, load_board
+    from pipeline.images.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, decode_image,
                                  require_usable, summarize_reasons, write_detections)
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     if workers is not None and workers < 1:
         raise InputError("expected a positive number of worker processes", field="--workers")
@@ -91,7 +91,7 @@ def board_cmd(
     margin_mm: float = typer.Option(10.0, "--margin-mm", help="White margin around the pattern, mm."),
 ) -> int:
     """Write a printable board image; its physical size is printed and stored in the PNG."""
-    from pipeline.board import load_board, write_board_image
+    from pipeline.images.board import load_board, write_board_image
 
     spec = load_board(board)
     info = write_board_image(output, spec, dpi=dpi, margin_m=margin_mm / 1000.0)
@@ -113,8 +113,8 @@ def bench_detect_cmd(
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Default-run processes."),
 ) -> int:
     """Detection speed, side by side: vs bare OpenCV, pool vs one thread, warm vs cold cache."""
-    from pipeline.detect_bench import format_bench, run_detect_bench
-    from pipeline.errors import InputError
+    from pipeline.bench.detect import format_bench, run_detect_bench
+    from pipeline.core.errors import InputError
 
     if (images_dir is None) != (board is None):
         raise InputError("give both IMAGES_DIR and --board, or neither (default image set)", field="--board")

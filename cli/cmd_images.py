@@ -29,10 +29,10 @@ def intrinsics_cmd(
     no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the detection cache."),
 ) -> int:
     """Estimate the camera intrinsics from board photos; per-view RMS, rejected views, coverage."""
-    from pipeline.board import load_board
-    from pipeline.detect import detect_folder
-    from pipeline.errors import InputError
-    from pipeline.intrinsics import MODELS, calibrate_intrinsics, write_camera
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_folder
+    from pipeline.core.errors import InputError
+    from pipeline.images.intrinsics import MODELS, calibrate_intrinsics, write_camera
 
     if model not in MODELS:
         raise InputError(f"expected one of {', '.join(MODELS)}, got {model!r}", field="--model")
@@ -88,9 +88,9 @@ def simulate_cmd(
     image_format: str = typer.Option("png", "--format", help="png | jpg (quality 95, ~4x smaller)."),
 ) -> int:
     """Write a synthetic hand-eye data set with ground truth (poses; photos with --render)."""
-    from pipeline.errors import InputError
-    from pipeline.intrinsics import read_camera
-    from pipeline.simulate import SETUPS, default_camera, simulate_dataset
+    from pipeline.core.errors import InputError
+    from pipeline.images.intrinsics import read_camera
+    from pipeline.sim.simulate import SETUPS, default_camera, simulate_dataset
 
     if setup not in SETUPS:
         raise InputError(f"expected one of {', '.join(SETUPS)}, got {setup!r}", field="--setup")

@@ -27,15 +27,15 @@ def poses(
     times, names, and what was assumed."""
     import numpy as np
 
-    from pipeline import se3
-    from pipeline.poses_io import describe, read_poses
+    from pipeline.core import se3
+    from pipeline.poses.readers import describe, read_poses
 
     s = read_poses(file, kind=kind, units=units, rotation=rotation, inverted=inverted,
                    time_column=time_column)
     if as_json:
         import json
 
-        from pipeline.result import plain
+        from pipeline.output.result import plain
         typer.echo(json.dumps({"source": s.source, "kind": s.kind, "form": plain(s.form)},
                               indent=2))
         return

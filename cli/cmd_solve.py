@@ -77,18 +77,18 @@ def solve(
     """Solve the hand-eye transform from pose pairs and write RESULT.yaml."""
     import numpy as np
 
-    from pipeline import se3
-    from pipeline.convention_check import check_series
-    from pipeline.errors import InputError
-    from pipeline.pairing import pair, read_image_times
-    from pipeline.poses_io import read_poses
-    from pipeline.result import sha256_file, write_result
+    from pipeline.core import se3
+    from pipeline.poses.conventions import check_series
+    from pipeline.core.errors import InputError
+    from pipeline.associate.pairing import pair, read_image_times
+    from pipeline.poses.readers import read_poses
+    from pipeline.output.result import sha256_file, write_result
 
     if setup is not None and setup not in ("eye-in-hand", "eye-to-hand"):
         raise InputError(f"expected --setup eye-in-hand or eye-to-hand, got '{setup}'",
                          field="setup")
-    from pipeline.motions import ROBOT_WORLD_METHODS
-    from pipeline.solve import METHODS
+    from pipeline.solve.motions import ROBOT_WORLD_METHODS
+    from pipeline.solve.axxb import METHODS
 
     known = tuple(METHODS) + tuple(ROBOT_WORLD_METHODS)
     # The default path is the new mean polished on the pairs, falling back to Kronecker where the
@@ -114,7 +114,7 @@ def solve(
             raise InputError("image times need named camera samples (an 'image' column)",
                              path=str(cam_path), field="image")
     if image_times is not None and Path(image_times).is_dir():
-        from pipeline.pairing import image_times_from_exif
+        from pipeline.associate.pairing import image_times_from_exif
 
         files = {f.stem.lower(): f for f in Path(image_times).iterdir() if f.is_file()}
         missing = [nm for nm in camera.names if nm.lower() not in files]
@@ -125,7 +125,7 @@ def solve(
     elif image_times is not None:
         cam_t, times_src = read_image_times(image_times, camera.names)
     elif image_time_pattern is not None:
-        from pipeline.pairing import image_times_from_names
+        from pipeline.associate.pairing import image_times_from_names
 
         cam_t, times_src = image_times_from_names(
             camera.names, None if image_time_pattern == "last-number" else image_time_pattern)
@@ -145,7 +145,7 @@ def solve(
     conventions = None
     pair_check = None
     if check:
-        from pipeline.pair_check import check_pairing
+        from pipeline.associate.pair_check import check_pairing
 
         try:
             rep = check_series(robot, camera, p, setup=setup, explicit=explicit)
@@ -179,7 +179,7 @@ def solve(
         T_base_tcp, T_cam_board = p.T_base_tcp, p.T_cam_board
         final_setup = setup or "eye-in-hand"
 
-    from pipeline.motions import solve_poses
+    from pipeline.solve.motions import solve_poses
 
     sol = solve_poses(T_base_tcp, T_cam_board, setup=final_setup, method=method, others=True,
                       refine=refine, fallback="kronecker" if default_path else None)

@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(application: typer.Typer, argv: list[str] | None) -> int:
     """Run a Typer application behind the error boundary and return its exit code."""
-    from pipeline.errors import HandEyeError
+    from pipeline.core.errors import HandEyeError
 
     try:
         rv = application(args=argv, standalone_mode=False, prog_name="handeye")

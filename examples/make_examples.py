@@ -59,7 +59,7 @@ def _config_text(setup: str, title: str) -> str:
 
 
 def make(name: str, setup: str, seed: int, n: int, root: Path = HERE) -> Path:
-    from pipeline.simulate import default_camera, simulate_dataset
+    from pipeline.sim.simulate import default_camera, simulate_dataset
 
     out = root / name
     if out.exists():

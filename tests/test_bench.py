@@ -16,9 +16,9 @@ import pytest
 from pipeline.bench import Table, call_solver, errors_of, split_label
 from pipeline.bench.data import (PaperDataConfig, StreamConfig, make_async_streams,
                                  make_paper_data, sample_twists, trial_rng)
-from pipeline.se3 import rotation_error_deg, translation_error_mm
+from pipeline.core.se3 import rotation_error_deg, translation_error_mm
 
-solve_mod = pytest.importorskip("pipeline.solve", reason="pipeline.solve (solvers) not present")
+solve_mod = pytest.importorskip("pipeline.solve.axxb", reason="pipeline.solve.axxb (solvers) not present")
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -97,7 +97,7 @@ def test_own_async_streams_model():
 # ------------------------------------------------------------------------------------ harness
 
 def test_call_solver_records_refusals_and_passes_the_variant():
-    from pipeline.errors import SolveError
+    from pipeline.core.errors import SolveError
 
     seen = {}
 
@@ -209,8 +209,8 @@ def test_association_meaning(assoc):
 
 def test_association_async_section(assoc):
     if assoc.async_rows is None:
-        assert any("pipeline.timesync not available" in n for n in assoc.notes)
-        pytest.skip("pipeline.timesync not present")
+        assert any("pipeline.associate.timesync not available" in n for n in assoc.notes)
+        pytest.skip("pipeline.associate.timesync not present")
     s = assoc.async_summary()
     assert s["failed"] == 0
     assert s["offset_err_median_ms"] < 5.0        # loose: two recordings only
@@ -220,17 +220,17 @@ def test_association_async_section(assoc):
 def test_association_without_timesync_prints_the_note(monkeypatch):
     from pipeline.bench.association import AsyncConfig, NO_TIMESYNC_NOTE, run_async
 
-    monkeypatch.setitem(sys.modules, "pipeline.timesync", None)   # import now raises ImportError
+    monkeypatch.setitem(sys.modules, "pipeline.associate.timesync", None)   # import now raises ImportError
     rows, note = run_async(AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,), offsets_s=(0.0,),
                                        jitters_s=(0.0,)))
     assert rows is None and note == NO_TIMESYNC_NOTE
 
 
 def test_async_section_on_our_own_stream_model(monkeypatch):
-    pytest.importorskip("pipeline.timesync", reason="pipeline.timesync not present")
+    pytest.importorskip("pipeline.associate.timesync", reason="pipeline.associate.timesync not present")
     from pipeline.bench.association import AsyncConfig, run_async
 
-    monkeypatch.setitem(sys.modules, "pipeline.streams", None)    # fall back to bench.data
+    monkeypatch.setitem(sys.modules, "pipeline.sim.streams", None)    # fall back to bench.data
     rows, note = run_async(AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,), offsets_s=(0.08,),
                                        jitters_s=(0.002,)), seed=3)
     assert note == "streams simulated by pipeline.bench.data"

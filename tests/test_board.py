@@ -12,9 +12,9 @@ import pytest
 import yaml
 
 from cli.main import main
-from pipeline.board import BoardSpec, board_image, board_key, board_to_dict, build_board, load_board
-from pipeline.detect import detect_image
-from pipeline.errors import InputError
+from pipeline.images.board import BoardSpec, board_image, board_key, board_to_dict, build_board, load_board
+from pipeline.images.detect import detect_image
+from pipeline.core.errors import InputError
 
 from boards import CHARUCO, CHESS, DATASETS, GRID, SINGLE  # noqa: E402
 TUTORIAL_DICT = DATASETS / "opencv-aruco-tutorial" / "meta" / "tutorial_dict.yml"

@@ -8,10 +8,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.board_pose import (AMBIGUITY_RATIO, BoardPose, estimate_board_pose, estimate_board_poses,
+from pipeline.core import se3
+from pipeline.images.board_pose import (AMBIGUITY_RATIO, BoardPose, estimate_board_pose, estimate_board_poses,
                                  keep_mask)
-from pipeline.intrinsics import CameraModel
+from pipeline.images.intrinsics import CameraModel
 
 BOARD = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
          "square_length_m": 0.03, "marker_length_m": 0.022}
@@ -36,9 +36,9 @@ def _camera():
 @pytest.fixture(scope="module")
 def rendered():
     """8 rendered views at 0.45-0.55 m, detected by the project's detector."""
-    from pipeline.board import load_board
-    from pipeline.detect import detect_image
-    from pipeline.simulate import render_views, sample_views
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_image
+    from pipeline.sim.simulate import render_views, sample_views
 
     cam = _camera()
     spec = load_board(BOARD)
@@ -67,7 +67,7 @@ def test_rendered_board_poses_within_1mm_at_half_a_metre(rendered):
 
 def test_noise_free_points_give_the_exact_pose():
     cam = _camera()
-    from pipeline.board import load_board
+    from pipeline.images.board import load_board
     _, obj = load_board(BOARD).object_points()
     T = se3.T_from_rotvec([-0.1, -0.05, 0.5], [0.3, -0.2, 0.1])
     uv = cam.project(obj @ T[:3, :3].T + T[:3, 3])
@@ -150,7 +150,7 @@ def test_board_pose_invariants():
 def test_fisheye_camera_pose():
     cam = CameraModel.from_params(400.0, 400.0, 399.5, 249.5, [0.05, -0.01, 0.002, -0.0005], 800, 500,
                                   model="fisheye")
-    from pipeline.board import load_board
+    from pipeline.images.board import load_board
     _, obj = load_board(BOARD).object_points()
     T = se3.T_from_rotvec([-0.1, -0.07, 0.4], [0.2, 0.3, -0.1])
     uv = cam.project(obj @ T[:3, :3].T + T[:3, 3])

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import se3
-from pipeline.calibrate import (StageLog, chain_reprojection, config_from_mapping, find_configs,
+from pipeline.core import se3
+from pipeline.run.calibrate import (StageLog, chain_reprojection, config_from_mapping, find_configs,
                                 load_config, refine_reprojection, run_calibration)
-from pipeline.errors import InputError
-from pipeline.result import load_result
+from pipeline.core.errors import InputError
+from pipeline.output.result import load_result
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -23,7 +23,7 @@ EXAMPLE = ROOT / "examples" / "eye_in_hand"
 
 def _pose_set(tmp_path, setup="eye-in-hand", seed=3, n=14, noise=(0.02, 0.2)):
     """A simulated pose-pairs data set (no images): robot.csv + camera_poses.csv + ground truth."""
-    from pipeline.simulate import simulate_dataset
+    from pipeline.sim.simulate import simulate_dataset
 
     ds = simulate_dataset(tmp_path / "set", seed=seed, setup=setup, n=n, render=False,
                           camera_noise=noise)
@@ -93,7 +93,7 @@ def test_killed_run_loses_nothing(tmp_path, monkeypatch):
     cfg_path, _ = _pose_set(tmp_path, seed=4)
     cfg = load_config(cfg_path)
     out = tmp_path / "out"
-    import pipeline.report as report_mod
+    import pipeline.output.report as report_mod
 
     def killed(*a, **k):
         raise KeyboardInterrupt
@@ -180,7 +180,7 @@ def test_images_dir_needs_board(tmp_path):
 
 def test_chain_reprojection_and_refinement_core():
     """Noise-free chain: zero reprojection; a perturbed X is pulled back by the refinement."""
-    from pipeline.intrinsics import CameraModel
+    from pipeline.images.intrinsics import CameraModel
 
     cam = CameraModel(np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]), np.zeros(5), 640, 480)
     rng = np.random.default_rng(0)
@@ -251,7 +251,7 @@ def _session(tmp_path):
     """A capture-session folder built from the committed example: the robot dwells 1 s at each
     example pose (125 Hz log on the host clock), photos are stamped mid-dwell, and one extra photo
     is stamped while the robot moves."""
-    from pipeline.poses_io import read_poses
+    from pipeline.poses.readers import read_poses
 
     sess = tmp_path / "session"
     (sess / "images").mkdir(parents=True)
@@ -340,7 +340,7 @@ def test_bad_images_are_dropped_with_reasons(tmp_path):
 def test_shuffled_pairs_stop_the_run(tmp_path):
     """Half the image names shuffled in the camera file: detected, not silently solved (exit 3)."""
     from cli.main import main
-    from pipeline.errors import SyncError
+    from pipeline.core.errors import SyncError
 
     cfg_path, ds = _pose_set(tmp_path, seed=8, n=16)
     cam = ds.out_dir / "camera_poses.csv"

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import se3
-from pipeline.capture import (ROBOT_HEADER, ClockMapper, DiskFullError, SampleFilter, SessionWriter,
+from pipeline.core import se3
+from pipeline.capture.record import (ROBOT_HEADER, ClockMapper, DiskFullError, SampleFilter, SessionWriter,
                               StillDetector, Trigger, fraction_present, pose_diversity,
                               read_robot_csv, run_capture, safety_state)
-from pipeline.errors import InputError, RobotLinkError
-from pipeline.rtde_sim import Fault, Script, SimProcess
+from pipeline.core.errors import InputError, RobotLinkError
+from fixtures.rtde_sim import Fault, Script, SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 UPTIME = 1000.0      # the simulated controller's clock reads UPTIME at clock_start + UPTIME
@@ -131,7 +131,7 @@ def test_pose_diversity_points_at_the_missing_rotation_axis():
 
 
 def test_status_line_names_the_figures():
-    from pipeline.capture import CaptureStatus, format_status
+    from pipeline.capture.record import CaptureStatus, format_status
     d = {"rot_span_deg": 42.0, "trans_span_mm": 120.0, "suggestion": "tilt about the tool x axis"}
     line = format_status(CaptureStatus(3.0, 1500, 4, "ok", "normal", 500.0, 0.4, d, 0))
     for part in ("1500", "frames   4", "500 Hz", "42.0 deg", "120 mm", "tilt about the tool x axis"):
@@ -508,10 +508,10 @@ def _nearest_waypoint(T_base_tcp: np.ndarray, waypoints: np.ndarray):
 def test_capture_then_solve_from_poses_recovers_T_tcp_cam(tmp_path):
     """Poses only: the robot poses recorded at the frames' host times, with the simulated camera
     poses of those stops, give back the simulated T_tcp_cam."""
-    from pipeline.motions import solve_poses
-    from pipeline.pairing import interpolate_poses
-    from pipeline.poses_io import read_poses
-    from pipeline.simulate import simulate_poses
+    from pipeline.solve.motions import solve_poses
+    from pipeline.associate.pairing import interpolate_poses
+    from pipeline.poses.readers import read_poses
+    from pipeline.sim.simulate import simulate_poses
     sp = simulate_poses(seed=4, n=6)
     clock_start = time.time() - UPTIME
     script = _tour(tmp_path, sp, dwell_s=0.5, lead_s=0.8)
@@ -561,8 +561,8 @@ class _CameraProgram(threading.Thread):
 def test_capture_then_calibrate_with_rendered_frames(tmp_path):
     """A full run: rendered frames from a watched folder as the camera, the simulated tour as the
     robot, then `handeye calibrate SESSION` recovers T_tcp_cam within 1 mm and 0.1 deg."""
-    from pipeline.intrinsics import write_camera
-    from pipeline.simulate import DEFAULT_BOARD, default_camera, render_views, simulate_poses
+    from pipeline.images.intrinsics import write_camera
+    from pipeline.sim.simulate import DEFAULT_BOARD, default_camera, render_views, simulate_poses
     n = 10
     cam = default_camera()
     sp = simulate_poses(seed=11, n=n, camera=cam)

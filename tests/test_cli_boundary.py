@@ -7,7 +7,7 @@ import pytest
 import typer
 
 from cli.main import main, run
-from pipeline.errors import DetectionError, InputError, RobotLinkError, SolveError, SyncError
+from pipeline.core.errors import DetectionError, InputError, RobotLinkError, SolveError, SyncError
 
 demo = typer.Typer()
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import se3
-from pipeline.convention_check import camera_direction_prior, check_conventions, check_series
-from pipeline.errors import InputError
-from pipeline.pairing import pair
-from pipeline.poses_io import read_poses
+from pipeline.core import se3
+from pipeline.poses.conventions import camera_direction_prior, check_conventions, check_series
+from pipeline.core.errors import InputError
+from pipeline.associate.pairing import pair
+from pipeline.poses.readers import read_poses
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 
@@ -70,7 +70,7 @@ def run(tmp_path, T_r, T_c, setup=None, robot_kw=None, camera_kw=None, explicit=
 
 
 def assert_X(rep, X, setup, tol_deg=0.3, tol_mm=3.0):
-    from pipeline.solve import solve_axxb
+    from pipeline.solve.axxb import solve_axxb
     P = rep.T_base_tcp if setup == "eye-in-hand" else se3.inv(rep.T_base_tcp)
     i, j = np.triu_indices(len(P), 1)
     A, B = se3.inv(P[i]) @ P[j], rep.T_cam_board[i] @ se3.inv(rep.T_cam_board[j])
@@ -243,7 +243,7 @@ def test_explicit_rotation_form_contradicted_warns(tmp_path):
 
 
 def test_degenerate_motion_is_a_solve_error_not_a_convention_guess():
-    from pipeline.errors import SolveError
+    from pipeline.core.errors import SolveError
     X, T, C = scene(seed=13)
     # every robot rotation about one axis: no interpretation can be solved -> exit 3 with figures
     ang = np.linspace(0, 1.5, len(T))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.dedup import (combine, count_reasons, identical_images, moving_fast,
+from pipeline.core import se3
+from pipeline.associate.dedup import (combine, count_reasons, identical_images, moving_fast,
                             near_identical_poses, repeated_timestamps, robot_speed)
 
 

@@ -11,10 +11,10 @@ import pytest
 import yaml
 
 from cli.main import main
-from pipeline.board import board_image, load_board
-from pipeline.detect import (Detection, DetectorSettings, FolderStats, detect_folder, detect_image,
+from pipeline.images.board import board_image, load_board
+from pipeline.images.detect import (Detection, DetectorSettings, FolderStats, detect_folder, detect_image,
                              dictionary_hint, read_detections, require_usable, write_detections)
-from pipeline.errors import DetectionError, InputError
+from pipeline.core.errors import DetectionError, InputError
 
 from boards import CHARUCO, CHESS, DATASETS, GRID, SINGLE  # noqa: E402
 TUTORIAL = DATASETS / "opencv-aruco-tutorial"
@@ -451,7 +451,7 @@ def test_thousand_images_without_board(tmp_path, capsys):
 
 
 def test_bench_core_runs_on_generated_views(tmp_path):
-    from pipeline.detect_bench import format_bench, generate_images, run_detect_bench
+    from pipeline.bench.detect import format_bench, generate_images, run_detect_bench
 
     folder, spec = generate_images(tmp_path / "g", n=4, seed=3, size=(640, 400))
     b = board_yaml(tmp_path, CHARUCO)
@@ -468,7 +468,7 @@ def test_thumbnails_are_made_at_detection_and_come_back_from_the_cache(tmp_path)
     returns them too, and write_thumbnails writes one per image that has one."""
     import json
 
-    from pipeline.detect import THUMB_WIDTH, write_thumbnails
+    from pipeline.images.detect import THUMB_WIDTH, write_thumbnails
 
     spec = load_board(CHARUCO)
     d = _mixed_folder(tmp_path, spec, n_good=2)

@@ -10,9 +10,9 @@ import pytest
 import yaml
 
 from cli.main import main
-from pipeline import se3
-from pipeline.calibrate import is_config_file
-from pipeline.result import load_result
+from pipeline.core import se3
+from pipeline.run.calibrate import is_config_file
+from pipeline.output.result import load_result
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
@@ -108,7 +108,7 @@ def test_real_configs_parse():
     datasets = ROOT.parent / "shared" / "datasets"
     if not datasets.is_dir():
         pytest.skip(f"{datasets} not present: the real configs' paths are not checked")
-    from pipeline.calibrate import load_config
+    from pipeline.run.calibrate import load_config
 
     for n in names:
         cfg = load_config(real / n)            # raises when a path does not resolve

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import DetectionError, InputError
-from pipeline.intrinsics import (CameraModel, IntrinsicsResult, calibrate_intrinsics, camera_text,
+from pipeline.core.errors import DetectionError, InputError
+from pipeline.images.intrinsics import (CameraModel, IntrinsicsResult, calibrate_intrinsics, camera_text,
                                  corner_coverage, read_camera, write_camera)
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -28,9 +28,9 @@ def _camera():
 @pytest.fixture(scope="module")
 def rendered():
     """16 rendered views through a known camera, detected by the project's detector."""
-    from pipeline.board import load_board
-    from pipeline.detect import detect_image
-    from pipeline.simulate import render_views, sample_views
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_image
+    from pipeline.sim.simulate import render_views, sample_views
 
     cam = _camera()
     spec = load_board(BOARD)
@@ -180,7 +180,7 @@ def test_rendered_views_recover_intrinsics(rendered):
     assert res.std["fx"] < 0.002 * cam.fx and abs(c.fx - cam.fx) < 5 * res.std["fx"] + 0.2
     assert 0.3 < res.coverage <= 1.0
     # The per-view poses of the solve are the true board poses.
-    from pipeline.se3 import translation_error_mm
+    from pipeline.core.se3 import translation_error_mm
     for i, d in enumerate(dets):
         assert translation_error_mm(T[i], res.T_cam_board[d.image]) < 2.0
 
@@ -222,8 +222,8 @@ def test_too_few_views(rendered):
 
 def _detect_files(paths, board):
     import cv2
-    from pipeline.board import load_board
-    from pipeline.detect import detect_image
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_image
     spec = load_board(board)
     return [detect_image(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), spec, name=p.name) for p in paths]
 
@@ -260,7 +260,7 @@ def test_doosan_intrinsics(marker_m):
 def test_intrinsics_cli(tmp_path, rendered):
     import cv2
     from cli.main import main
-    from pipeline.simulate import render_views
+    from pipeline.sim.simulate import render_views
     cam, spec, T, _ = rendered
     folder = tmp_path / "imgs"
     folder.mkdir()
@@ -278,9 +278,9 @@ def test_intrinsics_cli(tmp_path, rendered):
 
 
 def test_fisheye_rendered_views():
-    from pipeline.board import load_board
-    from pipeline.detect import detect_image
-    from pipeline.simulate import render_views, sample_views
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_image
+    from pipeline.sim.simulate import render_views, sample_views
     cam = CameraModel.from_params(330.0, 330.5, 321.0, 201.0, [0.04, -0.01, 0.003, -0.001], 640, 400,
                                   model="fisheye")
     spec = load_board(BOARD)
@@ -299,7 +299,7 @@ def test_own_spread_figures_equal_opencvs_extended_calibration(rendered):
     standard deviations itself (`_spread`); they must be OpenCV's own figures."""
     import cv2
 
-    from pipeline.intrinsics import _spread
+    from pipeline.images.intrinsics import _spread
 
     _, _, _, dets = rendered
     obj = [d.object_points_m.astype(np.float32) for d in dets]

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.errors import InputError, SolveError
-from pipeline.motions import (SETUPS, HandEyeSolution, check_observable, motion_pairs,
+from pipeline.core import se3
+from pipeline.core.errors import InputError, SolveError
+from pipeline.solve.motions import (SETUPS, HandEyeSolution, check_observable, motion_pairs,
                               motions_from_poses, observability, solve_poses, solve_robot_world,
                               unknown_name, world_name)
-from pipeline.solve import METHODS
+from pipeline.solve.axxb import METHODS
 
 X_TRUE = se3.se3_exp(np.array([0.1, -0.2, 0.3, 0.03, 0.05, 0.08]))
 W_TRUE = se3.se3_exp(np.array([0.2, 0.1, -0.3, 0.6, 0.1, 0.0]))
@@ -209,7 +209,7 @@ def test_solve_poses_with_noise(setup):
 
 
 def test_solve_poses_keeps_other_methods_failures(monkeypatch):
-    import pipeline.motions as motions
+    import pipeline.solve.motions as motions
 
     real = motions.solve_axxb
 
@@ -368,7 +368,7 @@ def test_fallback_takes_over_where_the_closed_form_cannot_determine_X():
     solution says so; without a fallback the refusal stands."""
     import yaml
 
-    from pipeline.poses_io import read_poses
+    from pipeline.poses.readers import read_poses
 
     ex = Path(__file__).resolve().parents[1] / "examples" / "eye_in_hand"  # the committed example
     P = read_poses(ex / "robot.csv", kind="robot").T

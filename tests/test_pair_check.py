@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.errors import SyncError
-from pipeline.pair_check import check_pairing, screw_invariants
-from pipeline.streams import simulate_streams
-from pipeline.timesync import pair_at_offset
+from pipeline.core import se3
+from pipeline.core.errors import SyncError
+from pipeline.associate.pair_check import check_pairing, screw_invariants
+from pipeline.sim.streams import simulate_streams
+from pipeline.associate.timesync import pair_at_offset
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 

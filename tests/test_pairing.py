@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import se3
-from pipeline.errors import InputError, SyncError
-from pipeline.pairing import (default_pair_by, image_times_from_names, interpolate_poses, pair,
+from pipeline.core import se3
+from pipeline.core.errors import InputError, SyncError
+from pipeline.associate.pairing import (default_pair_by, image_times_from_names, interpolate_poses, pair,
                               pair_by_index, pair_by_name, pair_by_time, read_image_times)
-from pipeline.poses_io import PoseSeries
+from pipeline.poses.readers import PoseSeries
 
 
 def screw_motion(t):
@@ -140,7 +140,7 @@ def test_image_times_sidecar_and_names(tmp_path):
 def test_image_times_from_exif(tmp_path):
     from PIL import Image
 
-    from pipeline.pairing import image_times_from_exif
+    from pipeline.associate.pairing import image_times_from_exif
     paths = []
     for k, (stamp, sub) in enumerate([("2026:12:12 08:00:01", "250"), ("2026:12:12 08:00:02", "5")]):
         im = Image.new("RGB", (8, 8))

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 
-from pipeline import pipeline_bench as pb
+from pipeline.bench import pipeline as pb
 
 
 def test_bench_core_reports_every_part(tmp_path):
@@ -79,10 +79,10 @@ import pytest  # noqa: E402
 def test_batched_chain_resolve_equals_solve_poses(tmp_path, setup):
     """The bootstrap's batched re-solve is the estimator solve_poses reports (closed form polished
     by refine_chain), subset by subset, to solver tolerance."""
-    from pipeline import se3
-    from pipeline.motions import solve_poses
-    from pipeline.simulate import simulate_dataset
-    from pipeline.uncertainty import chain_solver_many, default_solver
+    from pipeline.core import se3
+    from pipeline.solve.motions import solve_poses
+    from pipeline.sim.simulate import simulate_dataset
+    from pipeline.assess.uncertainty import chain_solver_many, default_solver
 
     ds = simulate_dataset(tmp_path, seed=5, setup=setup, n=16, render=False, camera_noise=(0.05, 0.3))
     Tb, Tc = ds.T_base_tcp_written, ds.T_cam_board_written
@@ -105,10 +105,10 @@ def test_first_order_board_poses_match_pnp():
     (the rest is second order in the draw)."""
     from dataclasses import replace
 
-    from pipeline import se3
-    from pipeline.board_pose import estimate_board_pose
-    from pipeline.calibrate import intrinsics_draws
-    from pipeline.intrinsics import CameraModel
+    from pipeline.core import se3
+    from pipeline.images.board_pose import estimate_board_pose
+    from pipeline.run.calibrate import intrinsics_draws
+    from pipeline.images.intrinsics import CameraModel
 
     cam = CameraModel(np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]),
                       np.array([-0.1, 0.08, 0.0005, -0.0004, -0.02]), 1280, 720)

@@ -15,9 +15,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from pipeline import se3
-from pipeline.errors import InputError
-from pipeline.poses_io import PoseSeries, describe, guess_units, read_poses
+from pipeline.core import se3
+from pipeline.core.errors import InputError
+from pipeline.poses.readers import PoseSeries, describe, guess_units, read_poses
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.intrinsics import CameraModel
-from pipeline.render import BoardTexture, Renderer, board_texture, project_board_points
+from pipeline.core import se3
+from pipeline.images.intrinsics import CameraModel
+from pipeline.sim.render import BoardTexture, Renderer, board_texture, project_board_points
 
 CHESS = {"type": "chessboard", "squares_x": 8, "squares_y": 6, "square_length_m": 0.03}
 CHARUCO = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
@@ -19,11 +19,11 @@ def test_fronto_parallel_edges_exact_pixel_centre_convention():
     # of its area, so summing the white fraction along a row across one square edge gives the edge
     # position exactly.  A half-pixel slip of the convention would show as a 0.5 px error; the
     # principal point has odd fractions so the edges fall anywhere inside pixels.
-    from pipeline.board import load_board
-    from pipeline.render import INK, PAPER
+    from pipeline.images.board import load_board
+    from pipeline.sim.render import INK, PAPER
     cx, cy = 319.87, 199.29
     cam = CameraModel.from_params(600.0, 600.0, cx, cy, [0, 0, 0, 0, 0], 640, 400)
-    from pipeline.render import pattern_origin_m
+    from pipeline.sim.render import pattern_origin_m
     spec = load_board(CHESS)
     px0, py0 = pattern_origin_m(spec)  # the pattern's top-left corner in the board frame
     T = se3.T_from_rotvec([-0.09, -0.06, 0.5], [0.0, 0.0, 0.0])
@@ -50,8 +50,8 @@ def test_fronto_parallel_edges_exact_pixel_centre_convention():
 
 
 def test_distorted_tilted_views_detected_where_projected():
-    from pipeline.board import load_board
-    from pipeline.detect import detect_image
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_image
     cam = CameraModel.from_params(520.0, 518.0, 323.4, 197.1, [-0.12, 0.09, 0.0007, -0.0005, -0.02],
                                   640, 400)
     spec = load_board(CHARUCO)
@@ -71,8 +71,8 @@ def test_distorted_tilted_views_detected_where_projected():
 
 
 def test_all_board_types_render_and_detect():
-    from pipeline.board import load_board
-    from pipeline.detect import detect_image
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_image
     cam = CameraModel.from_params(600.0, 600.0, 320.0, 200.0, [-0.05, 0.02, 0, 0, 0], 640, 400)
     r = Renderer(cam, supersample=2)
     rng = np.random.default_rng(4)

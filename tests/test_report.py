@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.motions import solve_poses
-from pipeline.report import build_report, write_report
-from pipeline.result import write_result
+from pipeline.core import se3
+from pipeline.solve.motions import solve_poses
+from pipeline.output.report import build_report, write_report
+from pipeline.output.result import write_result
 
 SECTIONS = ("summary", "solvers", "residuals", "uncertainty", "poses", "images", "intrinsics", "time",
             "inputs")

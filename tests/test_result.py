@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import se3
-from pipeline.errors import InputError
-from pipeline.motions import HandEyeSolution
-from pipeline.result import (FIXED_KEYS, TRANSFORM_KEYS, check_consistency, load_result,
+from pipeline.core import se3
+from pipeline.core.errors import InputError
+from pipeline.solve.motions import HandEyeSolution
+from pipeline.output.result import (FIXED_KEYS, TRANSFORM_KEYS, check_consistency, load_result,
                              read_result, write_result)
 
 

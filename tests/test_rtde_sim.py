@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
-from pipeline import se3
-from pipeline.rtde_sim import (OUTPUT_TYPES, SAFETY_PROTECTIVE_STOP, TYPE_FORMATS, Fault, Recipe,
+from pipeline.core import se3
+from fixtures.rtde_sim import (OUTPUT_TYPES, SAFETY_PROTECTIVE_STOP, TYPE_FORMATS, Fault, Recipe,
                                Script, SimProcess, pack)
 
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import se3
-from pipeline.intrinsics import CameraModel, read_camera
-from pipeline.simulate import SETUPS, default_camera, simulate_dataset, simulate_poses
+from pipeline.core import se3
+from pipeline.images.intrinsics import CameraModel, read_camera
+from pipeline.sim.simulate import SETUPS, default_camera, simulate_dataset, simulate_poses
 
 SMALL_CAMERA = CameraModel.from_params(400.0, 399.0, 241.2, 148.7, [-0.1, 0.07, 0.0004, -0.0003, 0.0],
                                        480, 300)
@@ -93,8 +93,8 @@ def test_pose_noise_levels(tmp_path):
 
 @pytest.mark.parametrize("setup", SETUPS)
 def test_views_diverse_and_board_in_image(setup):
-    from pipeline.board import load_board
-    from pipeline.simulate import DEFAULT_BOARD
+    from pipeline.images.board import load_board
+    from pipeline.sim.simulate import DEFAULT_BOARD
     cam = default_camera()
     t = simulate_poses(seed=2, setup=setup, n=20, camera=cam)
     T = t.T_base_tcp
@@ -119,9 +119,9 @@ def test_views_diverse_and_board_in_image(setup):
 
 
 def test_rendered_set_detects_and_is_deterministic(tmp_path):
-    from pipeline.board import load_board
-    from pipeline.detect import detect_folder
-    from pipeline.board_pose import estimate_board_poses
+    from pipeline.images.board import load_board
+    from pipeline.images.detect import detect_folder
+    from pipeline.images.board_pose import estimate_board_poses
     a = simulate_dataset(tmp_path / "a", seed=4, n=4, render=True, camera=SMALL_CAMERA, supersample=2)
     simulate_dataset(tmp_path / "b", seed=4, n=4, render=True, camera=SMALL_CAMERA, supersample=2)
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import se3
-from pipeline.errors import SolveError
-from pipeline.solve import (METHODS, OPENCV_METHODS, AXXBResult, batch_mean,
+from pipeline.core import se3
+from pipeline.core.errors import SolveError
+from pipeline.solve.axxb import (METHODS, OPENCV_METHODS, AXXBResult, batch_mean,
                             chain_poses_from_motions, new_mean, se3_covariance, solve_axxb)
 
 X_TRUE = se3.se3_exp(np.array([0.3, -0.5, 1.2, 0.05, -0.02, 0.1]))
@@ -395,7 +395,7 @@ def test_result_is_frozen_and_checked():
 # ------------------------------------------------- fast-path helpers against their references
 
 def test_closed_form_3x3_helpers_equal_numpy():
-    from pipeline.solve import _det3, _solve3
+    from pipeline.solve.axxb import _det3, _solve3
     rng = np.random.default_rng(20)
     for _ in range(200):
         M = rng.normal(size=(3, 3))
@@ -413,7 +413,7 @@ def test_closed_form_3x3_helpers_equal_numpy():
 
 
 def test_nearest_rotation_one_svd_matches_spec_formula():
-    from pipeline.solve import _nearest_rotation
+    from pipeline.solve.axxb import _nearest_rotation
     rng = np.random.default_rng(21)
     flipped = 0
     for _ in range(100):
@@ -431,7 +431,7 @@ def test_nearest_rotation_one_svd_matches_spec_formula():
 def test_tx_normal_equations_equal_the_9_equation_least_squares():
     """_tx_solve's closed-form normal equations against numpy's lstsq on the explicit 9 x 3 system
     (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R, for four candidates at once."""
-    from pipeline.solve import _SKEW_BASIS, _tx_solve
+    from pipeline.solve.axxb import _SKEW_BASIS, _tx_solve
     rng = np.random.default_rng(22)
     L = rng.normal(size=(6, 6))
     S_A, S_B = L @ L.T, rng.normal(size=(6, 6))
@@ -449,7 +449,7 @@ def test_tx_normal_equations_equal_the_9_equation_least_squares():
 
 
 def test_vectorised_candidate_costs_equal_their_definitions():
-    from pipeline.solve import _covariance_costs, _kron_moment, _paired_rotation_costs
+    from pipeline.solve.axxb import _covariance_costs, _kron_moment, _paired_rotation_costs
     A, B = cloud(80, seed=23)
     rng = np.random.default_rng(23)
     Bn = B @ se3.se3_exp(rng.normal(size=(len(B), 6)) * 1e-2)
@@ -474,7 +474,7 @@ def test_vectorised_candidate_costs_equal_their_definitions():
 
 
 def test_fused_covariance_pass_equals_se3_covariance():
-    from pipeline.solve import _covariance_and_mean_twist
+    from pipeline.solve.axxb import _covariance_and_mean_twist
     A, _ = cloud(300, seed=24)
     M = new_mean(A)
     S, mt = _covariance_and_mean_twist(A, M)
@@ -484,7 +484,7 @@ def test_fused_covariance_pass_equals_se3_covariance():
 
 
 def test_median_helper_equals_numpy():
-    from pipeline.solve import _median
+    from pipeline.solve.axxb import _median
     rng = np.random.default_rng(25)
     for n in (1, 2, 3, 10, 11, 1024, 1025):
         x = rng.normal(size=n)
@@ -497,7 +497,7 @@ def test_median_helper_equals_numpy():
 def test_non_finite_input_is_an_input_error_naming_the_stack(method, where, bad):
     """The new mean tests finiteness from its own weighted sum instead of a separate pass: every
     entry counts, the bottom row too."""
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
     A, B = cloud(40, seed=26)
     S = A if where == "A" else B
     S[7, 3, 1] = bad                       # bottom row: not read by the logs, still caught
@@ -506,7 +506,7 @@ def test_non_finite_input_is_an_input_error_naming_the_stack(method, where, bad)
 
 
 def test_new_mean_non_finite_input_even_with_zero_weight():
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
     rng = np.random.default_rng(27)
     T = np.stack([random_pose(rng) for _ in range(6)])
     T[2, 0, 3] = np.inf
@@ -518,7 +518,7 @@ def test_new_mean_non_finite_input_even_with_zero_weight():
 def test_residual_figures_over_the_strided_pair_sample():
     """Beyond PAIR_SAMPLE motions the residual figures come from an evenly strided sample, and
     residual_n says how many; they equal pair_residuals over exactly those motions."""
-    from pipeline.solve import PAIR_SAMPLE, pair_residuals
+    from pipeline.solve.axxb import PAIR_SAMPLE, pair_residuals
     n = PAIR_SAMPLE + 500
     A, B = cloud(n, seed=28)
     rng = np.random.default_rng(28)

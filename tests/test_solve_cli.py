@@ -11,7 +11,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from cli.main import main
-from pipeline import se3
+from pipeline.core import se3
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 

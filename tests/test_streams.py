@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.streams import StreamSet, simulate_streams, ur_forward
-from pipeline.timesync import pair_at_offset
+from pipeline.core import se3
+from pipeline.sim.streams import StreamSet, simulate_streams, ur_forward
+from pipeline.associate.timesync import pair_at_offset
 
 
 def test_ur5_zero_configuration_matches_published_kinematics():

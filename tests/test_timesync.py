@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.errors import SyncError
-from pipeline.streams import simulate_streams
-from pipeline.timesync import (OffsetEstimate, angular_speed, estimate_offset, evaluate_on_streams,
+from pipeline.core import se3
+from pipeline.core.errors import SyncError
+from pipeline.sim.streams import simulate_streams
+from pipeline.associate.timesync import (OffsetEstimate, angular_speed, estimate_offset, evaluate_on_streams,
                                interpolate_poses, lag_pairs, motion_residuals, pair_at_offset,
                                smooth_poses)
 
@@ -56,7 +56,7 @@ def test_interpolation_is_slerp_plus_linear_and_never_extrapolates():
 
 
 def test_local_interpolation_agrees_with_pairing_module():
-    pairing = pytest.importorskip("pipeline.pairing")
+    pairing = pytest.importorskip("pipeline.associate.pairing")
     s = simulate_streams(1, duration_s=4.0)
     tq = np.linspace(-0.1, 4.1, 57)
     Tq, valid = interpolate_poses(s.robot_T_base_tcp, s.robot_t_s, tq)
@@ -147,9 +147,9 @@ def test_estimate_reports_interval_gap_and_figures():
     assert any(k.startswith("new_mean_prior") for k in d)
     if "new_mean_refined_rot_deg" in d:
         assert d["new_mean_refined_rot_deg"] < 2.0
-    # Observability figures come from pipeline.motions (engineer "solvers") when it is there.
+    # Observability figures come from pipeline.solve.motions (engineer "solvers") when it is there.
     try:
-        import pipeline.motions  # noqa: F401
+        import pipeline.solve.motions  # noqa: F401
     except ImportError:
         return
     obs = d["observability"]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline import se3
-from pipeline.errors import SolveError
-from pipeline.uncertainty import (bootstrap, deviation, error_at_distance_mm, leave_one_out,
+from pipeline.core import se3
+from pipeline.core.errors import SolveError
+from pipeline.assess.uncertainty import (bootstrap, deviation, error_at_distance_mm, leave_one_out,
                                   working_distance_m)
 
 
@@ -123,7 +123,7 @@ def test_working_distance():
 
 # ----------------------------------------------------------------------------------- the verdict
 
-from pipeline.verdict import Thresholds, judge  # noqa: E402
+from pipeline.assess.verdict import Thresholds, judge  # noqa: E402
 
 
 def test_verdict_levels_and_reasons():
@@ -151,7 +151,7 @@ def test_verdict_levels_and_reasons():
 def test_thresholds_from_config():
     th = Thresholds.from_mapping({"good_at_distance_mm": 1.0})
     assert judge(rotation_deg=0.01, translation_mm=2.0, thresholds=th).level == "usable"
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
     with pytest.raises(InputError, match="unknown verdict threshold"):
         Thresholds.from_mapping({"good_mm": 1.0})
     with pytest.raises(ValueError):

@@ -55,14 +55,14 @@ class Table:
 
 def default_solver() -> SolveFn:
     """The project's `pipeline.solve.solve_axxb` (imported late: it pulls in OpenCV)."""
-    from pipeline.solve import solve_axxb
+    from pipeline.solve.axxb import solve_axxb
     return solve_axxb
 
 
 def available_methods() -> tuple[str, ...]:
     """`pipeline.solve.METHODS`, or the documented list when the module cannot be imported."""
     try:
-        from pipeline.solve import METHODS
+        from pipeline.solve.axxb import METHODS
         return tuple(METHODS)
     except ImportError:
         return ("new-mean", "batch", "kronecker", "kronecker-2step", "tsai", "park", "horaud",
@@ -98,7 +98,7 @@ def call_solver(solve: SolveFn, label: str, A: np.ndarray, B: np.ndarray):
     A solver that refuses the data (any HandEyeError, e.g. a degenerate cloud) is a result, not a
     crash: status carries its message and X is None. Bugs (other exceptions) propagate.
     """
-    from pipeline.errors import HandEyeError
+    from pipeline.core.errors import HandEyeError
 
     method, opts = split_label(label)
     t0 = time.perf_counter()
@@ -115,7 +115,7 @@ def call_solver(solve: SolveFn, label: str, A: np.ndarray, B: np.ndarray):
 
 def errors_of(X_true: np.ndarray, X_est: np.ndarray | None) -> tuple[float, float]:
     """(rotation error deg, translation error mm); NaN when there is no answer."""
-    from pipeline.se3 import rotation_error_deg, translation_error_mm
+    from pipeline.core.se3 import rotation_error_deg, translation_error_mm
 
     if X_est is None:
         return math.nan, math.nan

@@ -40,7 +40,7 @@ ASYNC_COLUMNS = ("robot_hz", "camera_hz", "offset_true_ms", "jitter_ms", "drop_f
                  "n_robot", "n_cam", "offset_est_ms", "offset_err_ms", "coarse_offset_ms", "ci_low_ms",
                  "ci_high_ms", "rotation_deg", "translation_mm", "rotation_deg_true_offset",
                  "translation_mm_true_offset", "time_ms", "status")
-NO_TIMESYNC_NOTE = "time-offset section: pipeline.timesync not available"
+NO_TIMESYNC_NOTE = "time-offset section: pipeline.associate.timesync not available"
 
 
 def _default_methods() -> tuple[str, ...]:
@@ -268,9 +268,9 @@ def run_association(cfg: AssociationConfig = AssociationConfig(), solve: SolveFn
 # ---------------------------------------------------------------------- asynchronous streams
 
 def _simulate(rh, ch, off, jit, acfg: AsyncConfig, seed: int):
-    """(robot_T, robot_t, cam_T, cam_t, X, source) from pipeline.streams, else our own model."""
+    """(robot_T, robot_t, cam_T, cam_t, X, source) from pipeline.sim.streams, else our own model."""
     try:
-        from pipeline.streams import simulate_streams
+        from pipeline.sim.streams import simulate_streams
     except ImportError:
         s = make_async_streams(StreamConfig(robot_hz=rh, camera_hz=ch, offset_s=off, jitter_s=jit,
                                             drop_fraction=acfg.drop_fraction,
@@ -281,7 +281,7 @@ def _simulate(rh, ch, off, jit, acfg: AsyncConfig, seed: int):
                 "pipeline.bench.data")
     s = simulate_streams(seed, robot_hz=rh, cam_hz=ch, offset_s=off, jitter_s=jit,
                          drop_fraction=acfg.drop_fraction, duration_s=acfg.duration_s)
-    return s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s, s.X, "pipeline.streams"
+    return s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s, s.X, "pipeline.sim.streams"
 
 
 def run_async(acfg: AsyncConfig, seed: int = 0):
@@ -289,10 +289,10 @@ def run_async(acfg: AsyncConfig, seed: int = 0):
     import time
 
     try:
-        from pipeline.timesync import estimate_offset, solve_at_offset
+        from pipeline.associate.timesync import estimate_offset, solve_at_offset
     except ImportError:
         return None, NO_TIMESYNC_NOTE
-    from pipeline.errors import HandEyeError
+    from pipeline.core.errors import HandEyeError
 
     rows = []
     source = None

@@ -1,7 +1,7 @@
 """Seeded synthetic data for the benchmarks: the paper's motion clouds and asynchronous streams.
 
 Frames and units: metres, radians, seconds. `X` is the eye-in-hand unknown `T_tcp_cam`; motions obey
-`A_i X = X B_i` exactly before noise. Twists are `[omega; v]` (pipeline.se3).
+`A_i X = X B_i` exactly before noise. Twists are `[omega; v]` (pipeline.core.se3).
 
 The paper's experiment (spec new-mean.md section 6) does not state units, sample counts or noise
 levels, so every setting below is a parameter with a documented default; the defaults are a typical
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.se3 import inv, make_T, se3_exp, so3_exp
+from pipeline.core.se3 import inv, make_T, se3_exp, so3_exp
 
 DISTRIBUTIONS = ("normal", "uniform")
 

@@ -1,0 +1,1 @@
+"""How far to trust X: bootstrap uncertainty, per-sample influence and the verdict."""

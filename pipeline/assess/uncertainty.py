@@ -1,0 +1,277 @@
+"""How far to trust X: bootstrap over samples and leave-one-out influence per sample.
+
+Frames and units: `T_base_tcp` (n,4,4) and `T_cam_board` (n,4,4) are the paired samples (metres);
+`X` is the unknown of the setup (`T_tcp_cam` or `T_base_cam`).  Deviations of a re-solved `X_b` from
+the chosen `X` are taken in X's own frame: rotation `log(R_X^T R_b)` in degrees, translation
+`t_b - t_X` in millimetres.
+
+Why half-samples without replacement rather than the classic resample-with-replacement: a repeated
+sample yields an identity motion pair, which several closed-form solvers (axis-angle based ones) cannot
+digest.  Drawing m of n samples without replacement and scaling the deviations by sqrt(m / (n - m))
+gives the same first-order spread as the full-sample estimator (for m = n/2 the scale is 1), the
+classic "half-sampling" estimate of variance.  The reported figures are the `level` quantile (95 %
+by default) of the deviation norms, so "rotation_deg: 0.05" reads "X is within 0.05 deg of the
+truth with 95 % confidence".  Resampling images cannot see an error every image shares; the one
+that matters most, the intrinsics (a principal-point error tilts every ray alike and goes straight
+into the rotation of X), enters through the optional `camera_poses` hook, which re-estimates the
+subset's board poses under intrinsics drawn from their standard deviations in each re-solve.  Other
+shared errors (robot kinematics, board print scale) are not in the figure, and the method string
+says what was drawn.
+
+Randomness is seeded and passed in (`rng`); the pure core takes a `solve(T_base_tcp, T_cam_board) ->
+X` callable so any solver can be used, or a `solve_many` that re-solves every resample at once.
+`chain_solver_many` is the one the pipeline uses: the answer solve_poses reports is its closed form
+polished by the chain least squares (pipeline.motions.refine_chain), and that least squares, whose
+minimum does not depend on where it starts, is re-solved here for all resamples together by
+Gauss-Newton with its exact Jacobian (agreeing with refine_chain to ~1e-8 deg and ~1e-7 mm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import HandEyeError, SolveError
+from pipeline.solve.motions import refine_chain_many  # noqa: F401  (the one chain least squares; re-exported)
+
+Solve = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# solve_many(T_base_tcp (B,m,4,4), T_cam_board (B,m,4,4)) -> X (B,4,4), NaN where a re-solve failed:
+# the same estimator as `solve`, run over every resample at once.
+SolveMany = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Bootstrap spread of X. Figures in degrees and millimetres at `level` confidence."""
+
+    rotation_deg: float
+    translation_mm: float
+    level: float
+    count: int               # re-solves that succeeded
+    failed: int              # re-solves that raised (too few or degenerate samples)
+    subsample: int           # samples per re-solve
+    seed: int | None
+    scale: float             # sqrt(m / (n - m)) applied to every deviation
+    rotation_std_deg: tuple  # per axis of X's frame
+    translation_std_mm: tuple
+    covariance: np.ndarray   # 6x6 of [rot_deg(3), trans_mm(3)]
+    rotation_samples_deg: np.ndarray = field(repr=False)     # scaled deviation norms
+    translation_samples_mm: np.ndarray = field(repr=False)
+    common: str | None = None   # what was drawn per re-solve beyond the samples (e.g. intrinsics)
+
+    def __post_init__(self):
+        if not (0.0 < self.level < 1.0):
+            raise ValueError(f"level must be in (0, 1), got {self.level}")
+        if self.count < 2:
+            raise ValueError(f"need at least 2 successful re-solves, got {self.count}")
+
+    def as_dict(self) -> dict:
+        """The `uncertainty` block of the result file."""
+        return {
+            "rotation_deg": float(self.rotation_deg),
+            "translation_mm": float(self.translation_mm),
+            "method": (f"bootstrap: {self.count} re-solves on half-samples without replacement "
+                       f"({self.subsample} of each data set), deviations scaled by "
+                       f"{self.scale:.3f}, {100 * self.level:.0f}% quantile of the deviation norm; "
+                       + (f"sample noise and {self.common}" if self.common else "sample noise only")),
+            "level": float(self.level),
+            "count": int(self.count),
+            "failed": int(self.failed),
+            "subsample": int(self.subsample),
+            "seed": self.seed,
+            "also_drawn": self.common,
+            "rotation_std_deg": [float(v) for v in self.rotation_std_deg],
+            "translation_std_mm": [float(v) for v in self.translation_std_mm],
+            "covariance_rot_deg_trans_mm": np.asarray(self.covariance).tolist(),
+        }
+
+
+def deviation(X: np.ndarray, X_b: np.ndarray) -> np.ndarray:
+    """(..., 6): rotation log(R_X^T R_b) in degrees, then t_b - t_X in mm, in X's frame."""
+    R = np.asarray(X)[..., :3, :3]
+    Rb = np.asarray(X_b)[..., :3, :3]
+    rot = np.degrees(se3.so3_log(np.swapaxes(R, -1, -2) @ Rb))
+    trans = 1000.0 * (np.asarray(X_b)[..., :3, 3] - np.asarray(X)[..., :3, 3])
+    return np.concatenate([rot, trans], axis=-1)
+
+
+def bootstrap(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, solve: Solve,
+              count: int = 200, rng: np.random.Generator | None = None, seed: int | None = None,
+              level: float = 0.95, subsample: int | None = None, progress=None,
+              camera_poses: Callable[[np.random.Generator, np.ndarray], np.ndarray] | None = None,
+              camera_note: str | None = None, solve_many: SolveMany | None = None) -> Uncertainty:
+    """Re-solve on `count` random subsets of the samples; spread of the answers around `X`.
+
+    `camera_poses(rng, idx) -> (m, 4, 4)`, when given, supplies the board poses of the subset `idx`
+    re-estimated under a random draw of whatever is common to every image (the intrinsics), so
+    that error shared by all samples, which resampling alone cannot see, enters the spread;
+    `camera_note` says in words what it draws.  `progress`, when given, is called with no argument
+    after each re-solve (a progress bar hook).  `solve_many`, when given, replaces `solve`: the
+    subsets (and their redrawn board poses) are drawn exactly as for `solve`, in the same order from
+    the same `rng`, and then re-solved all at once.
+    """
+    T_base_tcp = np.asarray(T_base_tcp, dtype=float)
+    T_cam_board = np.asarray(T_cam_board, dtype=float)
+    n = len(T_base_tcp)
+    if n != len(T_cam_board):
+        raise ValueError(f"{n} robot poses but {len(T_cam_board)} board poses")
+    if n < 4:
+        raise SolveError("too few samples for a bootstrap", {"samples": n, "needed": 4})
+    if rng is None:
+        rng = np.random.default_rng(seed)
+    m = subsample if subsample is not None else max(3, (n + 1) // 2)
+    if not (3 <= m < n):
+        raise ValueError(f"subsample must be in [3, n) = [3, {n}), got {m}")
+    scale = float(np.sqrt(m / (n - m)))
+    devs, failed = [], 0
+    if solve_many is not None:
+        idxs, Cs = [], []
+        for _ in range(int(count)):
+            idx = np.sort(rng.choice(n, size=m, replace=False))
+            idxs.append(idx)
+            Cs.append(T_cam_board[idx] if camera_poses is None else camera_poses(rng, idx))
+        if idxs:
+            Xs = np.asarray(solve_many(T_base_tcp[np.asarray(idxs)], np.asarray(Cs, float)))
+            for X_b in Xs:
+                if np.all(np.isfinite(X_b)):
+                    devs.append(deviation(X, X_b))
+                else:
+                    failed += 1
+                if progress is not None:
+                    progress()
+    for _ in range(int(count) if solve_many is None else 0):
+        idx = np.sort(rng.choice(n, size=m, replace=False))
+        try:
+            C_b = T_cam_board[idx] if camera_poses is None else camera_poses(rng, idx)
+            X_b = solve(T_base_tcp[idx], C_b)
+            if X_b is None or not np.all(np.isfinite(X_b)):
+                raise SolveError("non-finite answer")
+            devs.append(deviation(X, X_b))
+        except (HandEyeError, np.linalg.LinAlgError, ValueError):
+            # A subset can be degenerate where the whole set is not: count it, do not stop.
+            failed += 1
+        if progress is not None:
+            progress()
+    if len(devs) < 2:
+        raise SolveError("bootstrap re-solves failed", {"succeeded": len(devs), "failed": failed})
+    D = scale * np.asarray(devs)
+    rot_norm = np.linalg.norm(D[:, :3], axis=1)
+    trans_norm = np.linalg.norm(D[:, 3:], axis=1)
+    # Spread about zero (the chosen X), not about the bootstrap mean: a subset bias counts too.
+    cov = D.T @ D / len(D)
+    return Uncertainty(
+        rotation_deg=float(np.quantile(rot_norm, level)),
+        translation_mm=float(np.quantile(trans_norm, level)),
+        level=level, count=len(devs), failed=failed, subsample=m, seed=seed, scale=scale,
+        rotation_std_deg=tuple(np.sqrt(np.diag(cov)[:3])),
+        translation_std_mm=tuple(np.sqrt(np.diag(cov)[3:])),
+        covariance=cov, rotation_samples_deg=rot_norm, translation_samples_mm=trans_norm,
+        common=camera_note)
+
+
+@dataclass(frozen=True)
+class Influence:
+    """Leave-one-out: how far X moves when sample i is left out (deg, mm); NaN where it failed."""
+
+    rotation_deg: np.ndarray     # (n,)
+    translation_mm: np.ndarray   # (n,)
+    names: tuple
+    order: np.ndarray            # indices, most influential first (by a combined score)
+
+    def __post_init__(self):
+        if len(self.rotation_deg) != len(self.translation_mm) or len(self.names) != len(self.rotation_deg):
+            raise ValueError("influence arrays must have one entry per sample")
+
+    def as_list(self) -> list[dict]:
+        return [{"image": self.names[i], "rotation_deg": _f(self.rotation_deg[i]),
+                 "translation_mm": _f(self.translation_mm[i])} for i in range(len(self.names))]
+
+
+def _f(v):
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, solve: Solve,
+                  names=None, progress=None, solve_many: SolveMany | None = None) -> Influence:
+    """Re-solve without each sample in turn; the shift of X says which samples matter most
+    (`solve_many`, when given, re-solves all n leave-one-out sets at once)."""
+    n = len(T_base_tcp)
+    names = tuple(names) if names is not None else tuple(str(i) for i in range(n))
+    rot = np.full(n, np.nan)
+    trans = np.full(n, np.nan)
+    keep = np.ones(n, dtype=bool)
+    if solve_many is not None and n >= 2:
+        idx = np.asarray([np.delete(np.arange(n), i) for i in range(n)])
+        Xs = np.asarray(solve_many(np.asarray(T_base_tcp, float)[idx], np.asarray(T_cam_board, float)[idx]))
+        for i in range(n):
+            if np.all(np.isfinite(Xs[i])):
+                d = deviation(X, Xs[i])
+                rot[i], trans[i] = np.linalg.norm(d[:3]), np.linalg.norm(d[3:])
+            if progress is not None:
+                progress()
+    for i in range(n if solve_many is None or n < 2 else 0):
+        keep[:] = True
+        keep[i] = False
+        try:
+            d = deviation(X, solve(np.asarray(T_base_tcp)[keep], np.asarray(T_cam_board)[keep]))
+            rot[i], trans[i] = np.linalg.norm(d[:3]), np.linalg.norm(d[3:])
+        except (HandEyeError, np.linalg.LinAlgError, ValueError):
+            pass
+        if progress is not None:
+            progress()
+    # Combine the two units by their own medians so neither dominates by its unit alone.
+    r_s = rot / (np.nanmedian(rot) if np.any(np.isfinite(rot)) and np.nanmedian(rot) > 0 else 1.0)
+    t_s = trans / (np.nanmedian(trans) if np.any(np.isfinite(trans)) and np.nanmedian(trans) > 0 else 1.0)
+    score = np.nan_to_num(np.maximum(r_s, t_s), nan=np.inf)
+    return Influence(rotation_deg=rot, translation_mm=trans, names=names,
+                     order=np.argsort(-score, kind="stable"))
+
+
+def working_distance_m(T_cam_board: np.ndarray) -> float:
+    """Median camera-to-board distance: where a rotation error turns into millimetres."""
+    return float(np.median(np.linalg.norm(np.asarray(T_cam_board)[:, :3, 3], axis=1)))
+
+
+def error_at_distance_mm(rotation_deg: float, translation_mm: float, distance_m: float) -> float:
+    """Bound on the position error of a point `distance_m` in front of the camera."""
+    return float(translation_mm + 1000.0 * distance_m * np.radians(rotation_deg))
+
+
+def default_solver(setup: str, method: str = "new-mean", pair_scheme: str | None = None) -> Solve:
+    """solve(T_base_tcp, T_cam_board) -> X through pipeline.motions.solve_poses, one method only."""
+    from pipeline.solve.motions import solve_poses
+
+    def solve(T_base_tcp, T_cam_board):
+        kw = {} if pair_scheme is None else {"pair_scheme": pair_scheme}
+        return solve_poses(T_base_tcp, T_cam_board, setup=setup, method=method, others=False,
+                           **kw).X
+
+    return solve
+
+
+# ------------------------------------------------------------------- the chain estimator, batched
+
+def chain_solver_many(setup: str, X0: np.ndarray, W0: np.ndarray) -> SolveMany:
+    """solve_many(T_base_tcp (B,m,4,4), T_cam_board (B,m,4,4)) -> X (B,4,4) by the chain least
+    squares (`refine_chain_many`) started at the full-sample (X0, W0); NaN where it did not converge.
+
+    This is the estimator solve_poses reports (its closed form refined by the same objective), so
+    re-solving with it spreads exactly what the reported X is; the closed-form start of each subset
+    changes only where the iteration starts, not the minimum it reaches.
+    """
+    if setup not in ("eye-in-hand", "eye-to-hand"):
+        raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
+
+    def solve_many(T_base_tcp, T_cam_board):
+        P = np.asarray(T_base_tcp, float)
+        if setup == "eye-to-hand":
+            P = se3.inv(P)
+        X, _, ok = refine_chain_many(P, T_cam_board, X0, W0)
+        X[~ok] = np.nan
+        return X
+
+    return solve_many

@@ -1,0 +1,179 @@
+"""The verdict: good / usable / unreliable, with the reasons and the thresholds that decided it.
+
+Units: degrees and millimetres.  The position figure that matters to a user is the error of a point
+at the working distance (the median camera-to-board distance, metres): translation uncertainty plus
+the rotation uncertainty times that distance.  Each check yields the worst level it allows and a
+reason in words with its figures; the verdict is the worst over all checks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+LEVELS = ("good", "usable", "unreliable")
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Limits for "good" and for "usable" (beyond usable: unreliable)."""
+
+    good_rotation_deg: float = 0.2
+    good_at_distance_mm: float = 3.0
+    usable_rotation_deg: float = 1.0
+    usable_at_distance_mm: float = 10.0
+    good_solver_spread_deg: float = 0.5       # largest distance of a classic solver from the choice
+    good_solver_spread_mm: float = 5.0
+    usable_solver_spread_deg: float = 2.0
+    usable_solver_spread_mm: float = 20.0
+    min_samples_good: int = 8
+    min_samples_usable: int = 5
+    good_reprojection_px: float = 1.0
+    usable_reprojection_px: float = 3.0
+    min_rotation_spread_deg: float = 10.0     # motions should span rotation axes this much
+
+    def __post_init__(self):
+        for a, b in (("good_rotation_deg", "usable_rotation_deg"),
+                     ("good_at_distance_mm", "usable_at_distance_mm"),
+                     ("good_solver_spread_deg", "usable_solver_spread_deg"),
+                     ("good_solver_spread_mm", "usable_solver_spread_mm"),
+                     ("good_reprojection_px", "usable_reprojection_px")):
+            if getattr(self, a) > getattr(self, b):
+                raise ValueError(f"{a} must not exceed {b}")
+        if self.min_samples_usable > self.min_samples_good:
+            raise ValueError("min_samples_usable must not exceed min_samples_good")
+
+    @classmethod
+    def from_mapping(cls, data: dict | None) -> "Thresholds":
+        from pipeline.core.errors import InputError
+
+        data = dict(data or {})
+        known = set(cls.__dataclass_fields__)
+        bad = sorted(set(data) - known)
+        if bad:
+            raise InputError(f"unknown verdict threshold '{bad[0]}'; expected one of "
+                             f"{', '.join(sorted(known))}", field="thresholds")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    level: str
+    reasons: tuple            # every check that lowered the level, in words with figures
+    checks: tuple             # every check: {check, level, text}
+    figures: dict
+    thresholds: Thresholds = field(default_factory=Thresholds)
+
+    def __post_init__(self):
+        if self.level not in LEVELS:
+            raise ValueError(f"level must be one of {LEVELS}, got {self.level!r}")
+
+    @property
+    def passed(self) -> bool:
+        """What batch mode and CI test: anything but unreliable."""
+        return self.level != "unreliable"
+
+    def as_dict(self) -> dict:
+        return {"level": self.level, "reasons": list(self.reasons), "checks": list(self.checks),
+                "figures": dict(self.figures), "thresholds": asdict(self.thresholds)}
+
+
+def _worse(a: str, b: str) -> str:
+    return LEVELS[max(LEVELS.index(a), LEVELS.index(b))]
+
+
+def _grade(good: bool, usable: bool) -> str:
+    """The three levels every check uses: good, else usable, else unreliable."""
+    return "good" if good else "usable" if usable else "unreliable"
+
+
+def _finite(v) -> float | None:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if np.isfinite(v) else None
+
+
+def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, samples_used=None,
+          solver_distances: dict | None = None, observability: dict | None = None,
+          reprojection_px=None, thresholds: Thresholds | None = None) -> Verdict:
+    """Combine the trust figures into a verdict.
+
+    `solver_distances`: {method: {rotation_deg, translation_mm}} from the chosen answer (failed
+    solvers may carry None).  `observability`: the solver's dict; a truthy `degenerate` key, or a
+    `rotation_spread_deg` / `min_axis_angle_deg` below the threshold, lowers the verdict.
+    `reprojection_px`: RMS of board corners reprojected through the whole chain.
+    """
+    th = thresholds or Thresholds()
+    checks, figures = [], {}
+
+    def add(check, level, text):
+        checks.append({"check": check, "level": level, "text": text})
+
+    rot, trans = _finite(rotation_deg), _finite(translation_mm)
+    d = _finite(working_distance_m)
+    if rot is None or trans is None:
+        add("uncertainty", "unreliable", "uncertainty could not be estimated")
+    else:
+        at = trans + (1000.0 * d * np.radians(rot) if d is not None else 0.0)
+        figures.update(rotation_deg=rot, translation_mm=trans, at_distance_mm=at,
+                       working_distance_m=d)
+        where = f" at {d:.2f} m" if d is not None else ""
+        text = (f"uncertainty {rot:.3g} deg, {trans:.3g} mm: {at:.3g} mm{where} "
+                f"(good <= {th.good_rotation_deg} deg and {th.good_at_distance_mm} mm, usable <= "
+                f"{th.usable_rotation_deg} deg and {th.usable_at_distance_mm} mm)")
+        add("uncertainty", _grade(rot <= th.good_rotation_deg and at <= th.good_at_distance_mm,
+                                  rot <= th.usable_rotation_deg and at <= th.usable_at_distance_mm),
+            text)
+
+    if samples_used is not None:
+        n = int(samples_used)
+        figures["samples_used"] = n
+        text = f"{n} samples used (good >= {th.min_samples_good}, usable >= {th.min_samples_usable})"
+        add("samples", _grade(n >= th.min_samples_good, n >= th.min_samples_usable), text)
+
+    if solver_distances:
+        rs = [_finite((v or {}).get("rotation_deg")) for v in solver_distances.values()]
+        ts = [_finite((v or {}).get("translation_mm")) for v in solver_distances.values()]
+        pairs = [(r, t, m) for (r, t, m) in zip(rs, ts, solver_distances) if r is not None and t is not None]
+        if pairs:
+            # The median solver, not the worst: one known-fragile method must not condemn a good set.
+            r_med = float(np.median([p[0] for p in pairs]))
+            t_med = float(np.median([p[1] for p in pairs]))
+            worst = max(pairs, key=lambda p: p[0] / th.good_solver_spread_deg + p[1] / th.good_solver_spread_mm)
+            figures.update(solver_spread_rotation_deg=r_med, solver_spread_translation_mm=t_med)
+            text = (f"solvers agree within {r_med:.3g} deg, {t_med:.3g} mm (median distance from the "
+                    f"chosen answer; farthest: {worst[2]} at {worst[0]:.3g} deg, {worst[1]:.3g} mm)")
+            add("solver consensus",
+                _grade(r_med <= th.good_solver_spread_deg and t_med <= th.good_solver_spread_mm,
+                       r_med <= th.usable_solver_spread_deg and t_med <= th.usable_solver_spread_mm),
+                text)
+
+    obs = observability or {}
+    if obs.get("degenerate"):
+        add("observability", "unreliable", f"motions are degenerate: {obs.get('reason', obs.get('message', 'see observability'))}")
+    for key in ("rotation_spread_deg", "min_axis_angle_deg", "axis_spread_deg"):
+        v = _finite(obs.get(key))
+        if v is not None:
+            figures[key] = v
+            lvl = _grade(v >= th.min_rotation_spread_deg, v >= th.min_rotation_spread_deg / 3)
+            add("observability", lvl, f"rotation axes spread {v:.3g} deg "
+                f"(good >= {th.min_rotation_spread_deg} deg)")
+            break
+
+    rp = _finite(reprojection_px)
+    if rp is not None:
+        figures["reprojection_px"] = rp
+        text = (f"board corners reprojected through the whole chain: {rp:.3g} px RMS "
+                f"(good <= {th.good_reprojection_px}, usable <= {th.usable_reprojection_px})")
+        add("reprojection", _grade(rp <= th.good_reprojection_px, rp <= th.usable_reprojection_px),
+            text)
+
+    level = "good"
+    for c in checks:
+        level = _worse(level, c["level"])
+    reasons = tuple(c["text"] for c in checks if c["level"] != "good")
+    return Verdict(level=level, reasons=reasons, checks=tuple(checks), figures=figures,
+                   thresholds=th)

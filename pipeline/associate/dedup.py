@@ -1,0 +1,186 @@
+"""Deduplication filters for image-pose samples: identical images, repeated time stamps,
+near-identical poses, and images taken while the robot moved fast (motion blur).
+
+Every filter returns `(keep, reasons)`: `keep` a bool array (n,), `reasons` a list of n entries,
+`None` for a kept sample and a string `"<category>: <figures>"` for a dropped one, so a report can
+count reasons by category (`count_reasons`).  `combine` merges filters and keeps the first reason.
+Filters never shorten arrays; callers index with the mask.
+
+Frames and units (conventions.md): poses `T_a_b` 4x4, metres, radians inside (degrees only in
+thresholds named `_deg`); times in seconds.  Robot speed comes from the robot stream `T_base_tcp`:
+linear speed of the TCP origin in the base frame and the angular speed of the TCP.
+
+Pure core: no I/O.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Sequence
+
+import numpy as np
+
+from pipeline.core import se3
+
+CATEGORIES = ("identical-image", "repeated-timestamp", "near-identical-pose", "moving-fast",
+              "outside-robot-log")
+
+
+def _label(i: int, names: Sequence[str] | None) -> str:
+    return f"'{names[i]}'" if names is not None else f"sample {i}"
+
+
+def _check_names(names, n):
+    if names is not None and len(names) != n:
+        raise ValueError(f"names has {len(names)} entries, expected {n}")
+
+
+def identical_images(sha256: Sequence[str], names: Sequence[str] | None = None):
+    """Drop every image whose content hash equals an earlier one's (the first copy stays).
+
+    Empty or missing hashes (`None`, "") are never taken as equal.
+    """
+    n = len(sha256)
+    _check_names(names, n)
+    keep = np.ones(n, dtype=bool)
+    reasons: list = [None] * n
+    first: dict = {}
+    for i, h in enumerate(sha256):
+        if not h:           # no hash (unreadable file): nothing to compare, another filter's job
+            continue
+        if h in first:
+            keep[i] = False
+            reasons[i] = f"identical-image: same sha256 as {_label(first[h], names)}"
+        else:
+            first[h] = i
+    return keep, reasons
+
+
+def repeated_timestamps(t_s, tol_s: float = 0.0, names: Sequence[str] | None = None):
+    """Drop samples whose time stamp repeats a kept one's (within `tol_s`; first one stays).
+
+    Stamps need not be sorted: each is compared with every kept stamp.
+    """
+    t = np.asarray(t_s, dtype=float)
+    n = len(t)
+    _check_names(names, n)
+    keep = np.ones(n, dtype=bool)
+    reasons: list = [None] * n
+    kept_t: list = []
+    kept_i: list = []
+    for i in range(n):
+        if kept_t:
+            d = np.abs(np.asarray(kept_t) - t[i])
+            k = int(np.argmin(d))
+            if d[k] <= tol_s:
+                keep[i] = False
+                reasons[i] = (f"repeated-timestamp: t={t[i]:.6f} s equals "
+                              f"{_label(kept_i[k], names)}"
+                              f" (|dt| = {d[k] * 1000:.3f} ms <= {tol_s * 1000:.3f} ms)")
+                continue
+        kept_t.append(t[i])
+        kept_i.append(i)
+    return keep, reasons
+
+
+def near_identical_poses(T, min_rot_deg: float = 1.0, min_trans_m: float = 0.002,
+                         names: Sequence[str] | None = None):
+    """Drop a pose that is within BOTH `min_rot_deg` and `min_trans_m` of a previously kept pose.
+
+    Such a sample adds no motion, only weight on one configuration.  `T` (n, 4, 4), e.g. T_base_tcp.
+    """
+    T = np.asarray(T, dtype=float)
+    n = len(T)
+    _check_names(names, n)
+    keep = np.ones(n, dtype=bool)
+    reasons: list = [None] * n
+    kept: list = []
+    for i in range(n):
+        if kept:
+            K = T[kept]
+            dR = np.swapaxes(K[:, :3, :3], -1, -2) @ T[i, :3, :3]
+            rot = np.degrees(se3.rotation_angle_rad(dR))
+            trans = np.linalg.norm(K[:, :3, 3] - T[i, :3, 3], axis=-1)
+            close = (rot < min_rot_deg) & (trans < min_trans_m)
+            if np.any(close):
+                k = int(np.flatnonzero(close)[np.argmin(rot[close])])
+                keep[i] = False
+                reasons[i] = (f"near-identical-pose: {rot[k]:.3f} deg and {trans[k] * 1000:.3f} mm "
+                              f"from kept {_label(kept[k], names)} (< {min_rot_deg:g} deg and "
+                              f"< {min_trans_m * 1000:g} mm)")
+                continue
+        kept.append(i)
+    return keep, reasons
+
+
+def robot_speed(robot_T, robot_t_s, t_s, half_window_s: float | None = None):
+    """Linear (m/s) and angular (rad/s) TCP speed at times `t_s` on the robot clock.
+
+    Central difference of the interpolated stream over `t +- half_window_s` (default one robot
+    interval, at least 5 ms).  Returns `(linear (m,), angular (m,), valid (m,))`; `valid` is False
+    where the window leaves the log (never extrapolated).
+    """
+    from pipeline.associate.timesync import interpolate_poses
+
+    robot_T = np.asarray(robot_T, dtype=float)
+    robot_t_s = np.asarray(robot_t_s, dtype=float)
+    t_s = np.asarray(t_s, dtype=float)
+    if half_window_s is None:
+        half_window_s = max(float(np.median(np.diff(robot_t_s))), 0.005)
+    T0, v0 = interpolate_poses(robot_T, robot_t_s, t_s - half_window_s)
+    T1, v1 = interpolate_poses(robot_T, robot_t_s, t_s + half_window_s)
+    lin = np.linalg.norm(T1[:, :3, 3] - T0[:, :3, 3], axis=-1) / (2 * half_window_s)
+    dR = np.swapaxes(T0[:, :3, :3], -1, -2) @ T1[:, :3, :3]
+    ang = se3.rotation_angle_rad(dR) / (2 * half_window_s)
+    return lin, ang, v0 & v1
+
+
+def moving_fast(robot_T, robot_t_s, sample_t_s, max_linear_m_s: float = 0.05,
+                max_angular_deg_s: float = 5.0, half_window_s: float | None = None,
+                names: Sequence[str] | None = None):
+    """Drop samples taken while the robot moved faster than either threshold (motion blur).
+
+    `sample_t_s` are the image times ON THE ROBOT CLOCK (camera stamps + offset_s).  Samples whose
+    speed cannot be measured because the time is outside the robot log are dropped as
+    `outside-robot-log`.
+    """
+    t = np.asarray(sample_t_s, dtype=float)
+    n = len(t)
+    _check_names(names, n)
+    lin, ang, valid = robot_speed(robot_T, robot_t_s, t, half_window_s)
+    ang_deg = np.degrees(ang)
+    keep = np.ones(n, dtype=bool)
+    reasons: list = [None] * n
+    for i in range(n):
+        if not valid[i]:
+            keep[i] = False
+            reasons[i] = (f"outside-robot-log: t={t[i]:.6f} s is not inside the robot log "
+                          f"[{float(robot_t_s[0]):.6f}, {float(robot_t_s[-1]):.6f}] s")
+        elif lin[i] > max_linear_m_s or ang_deg[i] > max_angular_deg_s:
+            keep[i] = False
+            reasons[i] = (f"moving-fast: {lin[i]:.4f} m/s, {ang_deg[i]:.3f} deg/s (limits "
+                          f"{max_linear_m_s:g} m/s, {max_angular_deg_s:g} deg/s)")
+    return keep, reasons
+
+
+def combine(*results):
+    """Merge `(keep, reasons)` results of equal length: dropped if any drops, first reason kept."""
+    if not results:
+        raise ValueError("combine needs at least one (keep, reasons) result")
+    n = len(results[0][0])
+    keep = np.ones(n, dtype=bool)
+    reasons: list = [None] * n
+    for k, (m, r) in enumerate(results):
+        m = np.asarray(m, dtype=bool)
+        if len(m) != n or len(r) != n:
+            raise ValueError(f"result {k} has length {len(m)}, expected {n}")
+        for i in np.flatnonzero(~m):
+            if reasons[i] is None:
+                reasons[i] = r[i] if r[i] is not None else "dropped: no reason given"
+        keep &= m
+    return keep, reasons
+
+
+def count_reasons(reasons) -> dict:
+    """Number of dropped samples per reason category (the text before the first colon)."""
+    return dict(Counter(r.split(":", 1)[0] for r in reasons if r is not None))

@@ -1,0 +1,710 @@
+"""Clock offset between a robot pose stream and a camera board-pose stream, and X with it.
+
+Convention (time-alignment.md): `t_robot = t_cam + offset_s`; the robot stream is sampled at camera
+stamps plus the offset.  Frames and units (conventions.md): `robot_T` holds `T_base_tcp`, `cam_T`
+holds `T_cam_board`, metres, radians, seconds.  Eye-in-hand `X = T_tcp_cam`,
+`A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`, `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`,
+`A X = X B`; eye-to-hand `X = T_base_cam`, the same with `T_base_tcp` replaced by its inverse.
+
+The estimator follows the design measured in time-alignment.md:
+  1. coarse, X-free: cross-correlation of angular speeds over the whole search window (parabolic
+     peak), then least squares on the rotation *angles* of camera-defined lag pairs (an angle is
+     invariant under conjugation by X, so no X is needed);
+  2. X at that offset by the Kronecker solver on the lag pairs (pairs whose X-free invariants
+     disagree, e.g. from flipped board poses, left out);
+  3. joint least squares over (X, offset) within +-refine_window_s, on rotation and translation
+     residuals of AX = XB, each scaled by its own robust noise level (soft-L1, outliers set aside);
+  4. the offset's spread (lag pairs share samples, so plain Jacobian figures are too optimistic: a
+     sandwich clustered on camera samples and a time-block bootstrap), a 95 % interval, and the
+     coarse-vs-refined gap.
+The robot stream is first smoothed over +-10 ms (symmetric, no time shift): encoder noise would
+otherwise enter through the slope of the interpolation.  The correspondence-free new mean serves
+as a cross-check of X that does not rely on the estimate.
+
+Measured (120 seeded streams, see the tests and `evaluate_on_streams`): figures in the report of
+engineer "timesync"; the acceptance tests pin median offset error <= 1 ms and hand-eye error
+within 1.2x of the same data paired with the true offset.
+
+Pure core: no I/O, no printing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import SyncError
+from pipeline.associate.pairing import slerp_poses
+
+SETUPS = ("eye-in-hand", "eye-to-hand")
+
+
+@dataclass(frozen=True)
+class OffsetEstimate:
+    """Result of `estimate_offset`.  All times in seconds, `t_robot = t_cam + offset_s`.
+
+    `offset_s` is the refined value (== `refined_offset_s`); `ci_s` its 95 % interval (+-1.96 std);
+    `std_s` its standard deviation (the largest of a sandwich estimate clustered on camera samples,
+    a time-block bootstrap and the plain Jacobian figure); `coarse_offset_s` the X-free estimate
+    and `gap_s`
+    = refined - coarse.  `X` is the hand-eye transform refined jointly with the offset (`T_tcp_cam`
+    or `T_base_cam` by `setup`).  `diagnostics` holds the figures behind each step.
+    """
+
+    offset_s: float
+    ci_s: tuple
+    std_s: float
+    coarse_offset_s: float
+    refined_offset_s: float
+    gap_s: float
+    X: np.ndarray
+    setup: str
+    method: str
+    diagnostics: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.setup not in SETUPS:
+            raise ValueError(f"setup must be one of {SETUPS}, got {self.setup!r}")
+        if not np.isfinite(self.offset_s) or not np.isfinite(self.coarse_offset_s):
+            raise ValueError("offsets must be finite")
+        lo, hi = self.ci_s
+        if not lo <= self.offset_s <= hi:
+            raise ValueError(f"ci_s {self.ci_s} must contain offset_s {self.offset_s}")
+        if np.asarray(self.X).shape != (4, 4):
+            raise ValueError("X must be 4x4")
+
+
+def _sync_error(message: str, **figures) -> SyncError:
+    """SyncError carrying the figures that show why (appended to its one line)."""
+    return SyncError(message, figures)
+
+
+# ------------------------------------------------------------------------------- interpolation
+
+def interpolate_poses(T: np.ndarray, t_s: np.ndarray, t_query: np.ndarray,
+                      max_gap_s: float | None = None):
+    """Poses of a stream at query times: slerp on rotation, linear on translation.
+
+    Returns `(T_q (m, 4, 4), valid (m,))`.  Never extrapolates: queries outside `[t_s[0], t_s[-1]]`
+    are invalid, as are those whose bracketing samples lie more than `max_gap_s` apart (default
+    3x the median sample interval).  Invalid rows hold the nearest sample, never garbage.
+    """
+    T = np.asarray(T, dtype=float)
+    t_s = np.asarray(t_s, dtype=float)
+    t_query = np.asarray(t_query, dtype=float)
+    if len(t_s) < 2:
+        raise _sync_error("a stream needs at least 2 samples to interpolate", n=len(t_s))
+    if max_gap_s is None:
+        max_gap_s = 3.0 * float(np.median(np.diff(t_s)))
+    T_q, span = slerp_poses(T, t_s, t_query)
+    k = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, len(t_s) - 2)
+    # An exact hit on a sample is valid whatever the gap next to it.
+    valid = ((t_query >= t_s[0]) & (t_query <= t_s[-1])
+             & ((span <= max_gap_s) | (t_query == t_s[k]) | (t_query == t_s[k + 1])))
+    return T_q, valid
+
+
+def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.ndarray:
+    """Symmetric moving average of a high-rate pose stream over +-half_window_s (no time shift).
+
+    Rotations are averaged in the tangent space of each centre sample, translations linearly; near
+    the ends the window shrinks symmetrically, so no sample is moved in time.  Encoder noise of the
+    robot would otherwise enter the offset through the slope of the interpolation.
+    """
+    T = np.asarray(T, dtype=float)
+    t_s = np.asarray(t_s, dtype=float)
+    n = len(T)
+    if half_window_s <= 0 or n < 3:
+        return T.copy()
+    w = int(np.floor(half_window_s / float(np.median(np.diff(t_s)))))
+    if w < 1:
+        return T.copy()
+    idx = np.arange(n)
+    R = T[:, :3, :3]
+    acc_w = np.zeros((n, 3))
+    acc_t = T[:, :3, 3].copy()
+    cnt = np.ones(n)
+    alive = np.ones(n, dtype=bool)
+    tol = 1.01 * half_window_s
+    for k in range(1, w + 1):
+        # Samples k before and k after enter together, and only while both lie within the time
+        # window (a gap in the log stops the window on both sides), so the average stays centred.
+        lo, hi = np.clip(idx - k, 0, n - 1), np.clip(idx + k, 0, n - 1)
+        alive &= (idx - k >= 0) & (idx + k <= n - 1) & (t_s[hi] - t_s <= tol) & (t_s - t_s[lo] <= tol)
+        a = alive[:, None]
+        Rt = np.swapaxes(R, -1, -2)
+        acc_w += np.where(a, se3.so3_log(Rt @ R[lo]) + se3.so3_log(Rt @ R[hi]), 0.0)
+        acc_t += np.where(a, T[lo, :3, 3] + T[hi, :3, 3], 0.0)
+        cnt += 2.0 * alive
+    return se3.make_T(R @ se3.so3_exp(acc_w / cnt[:, None]), acc_t / cnt[:, None])
+
+
+def pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s: float, max_gap_s: float | None = None):
+    """Robot poses `T_base_tcp` at camera stamps + offset: `(T (m, 4, 4), valid (m,))`."""
+    return interpolate_poses(robot_T, robot_t_s, np.asarray(cam_t_s, float) + offset_s, max_gap_s)
+
+
+# ---------------------------------------------------------------------------------- motions
+
+def lag_pairs(t_s: np.ndarray, lags_s=(0.5, 1.0), tol_s: float | None = None,
+              mask: np.ndarray | None = None) -> np.ndarray:
+    """Index pairs (i, j) of samples about `lag` apart, for each lag: (k, 2) int.
+
+    `j` is the sample nearest `t_i + lag`; pairs are kept when it lies within `tol_s` (default 0.6
+    of the median interval) of that time.  `mask` restricts both ends to allowed samples.
+    """
+    t_s = np.asarray(t_s, dtype=float)
+    idx = np.arange(len(t_s)) if mask is None else np.flatnonzero(mask)
+    if len(idx) < 2:
+        return np.zeros((0, 2), dtype=int)
+    t = t_s[idx]
+    if tol_s is None:
+        tol_s = 0.6 * float(np.median(np.diff(t)))
+    out = []
+    for lag in lags_s:
+        target = t + lag
+        j = np.clip(np.searchsorted(t, target), 1, len(t) - 1)
+        j = np.where(np.abs(t[j - 1] - target) < np.abs(t[j] - target), j - 1, j)
+        ok = (np.abs(t[j] - target) <= tol_s) & (j > np.arange(len(t)))
+        out.append(np.stack([idx[np.flatnonzero(ok)], idx[j[ok]]], axis=1))
+    return np.concatenate(out, axis=0) if out else np.zeros((0, 2), dtype=int)
+
+
+def _robot_side(T_base_tcp: np.ndarray, setup: str) -> np.ndarray:
+    """The robot poses entering A: T_base_tcp (eye-in-hand) or its inverse T_tcp_base."""
+    return T_base_tcp if setup == "eye-in-hand" else se3.inv(T_base_tcp)
+
+
+def _motions(T_r: np.ndarray, T_c: np.ndarray, pairs: np.ndarray):
+    i, j = pairs[:, 0], pairs[:, 1]
+    A = se3.inv(T_r[j]) @ T_r[i]
+    B = T_c[j] @ se3.inv(T_c[i])
+    return A, B
+
+
+def motion_residuals(X: np.ndarray, A: np.ndarray, B: np.ndarray):
+    """AX = XB residuals per motion: rotation `log(R_A R_X R_B^T R_X^T)` (rad) and translation
+    `R_A t_X + t_A - R_X t_B - t_X` (m), each (k, 3)."""
+    RX, tX = X[:3, :3], X[:3, 3]
+    RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, :3], B[:, :3, 3]
+    rot = se3.so3_log(RA @ RX @ np.swapaxes(RB, -1, -2) @ RX.T)
+    trans = RA @ tX + tA - tB @ RX.T - tX
+    return rot, trans
+
+
+def _robust_sigma(x: np.ndarray, floor: float) -> float:
+    x = np.asarray(x, dtype=float).ravel()
+    return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), floor)
+
+
+# ---------------------------------------------------------------------------- coarse offsets
+
+def angular_speed(T: np.ndarray, t_s: np.ndarray, stride: int = 1, max_dt_s: float | None = None):
+    """Angular speed (rad/s) between samples `stride` apart, at their mid times: `(t_mid, speed)`.
+
+    The angle of a relative rotation is the same in every frame rigidly attached to the moving
+    body, so the robot's and the camera's speeds agree without knowing X.
+    """
+    T = np.asarray(T, dtype=float)
+    t_s = np.asarray(t_s, dtype=float)
+    R = T[:, :3, :3]
+    dt = t_s[stride:] - t_s[:-stride]
+    ang = se3.rotation_angle_rad(np.swapaxes(R[:-stride], -1, -2) @ R[stride:])
+    ok = dt > 0
+    if max_dt_s is not None:
+        ok &= dt <= max_dt_s
+    return 0.5 * (t_s[stride:] + t_s[:-stride])[ok], ang[ok] / dt[ok]
+
+
+def xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s=(-0.5, 0.5), step_s: float = 0.002,
+                 speed_window_s: float = 0.1):
+    """Offset maximising the correlation of angular speeds, with a parabolic peak: dict of figures.
+
+    Speeds are taken over about `speed_window_s` (at least one camera interval): pose noise divided
+    by a 17 ms frame interval would otherwise swamp the signal at 60 Hz.  The robot's speed is
+    averaged over the same span, as the camera's is.
+    Keys: offset_s, peak_corr, grid_s, corr (the curve), n_cam_speeds, cam_speed_std_rad_s.
+    """
+    cam_t_s = np.asarray(cam_t_s, float)
+    robot_t_s = np.asarray(robot_t_s, float)
+    dt_cam = float(np.median(np.diff(cam_t_s)))
+    dt_rob = float(np.median(np.diff(robot_t_s)))
+    cam_stride = max(1, int(round(speed_window_s / dt_cam)))
+    span = cam_stride * dt_cam
+    tr, wr = angular_speed(robot_T, robot_t_s, max(1, int(round(span / dt_rob))))
+    tc, wc = angular_speed(cam_T, cam_t_s, cam_stride, max_dt_s=span + 2.5 * dt_cam)
+    # A camera rigidly tied to the robot cannot turn faster than the robot does: such speeds come
+    # from outlier board poses (flipped PnP solutions) and would dominate the correlation.
+    plausible = wc <= 1.5 * float(np.max(wr)) + np.radians(5.0)
+    tc, wc = tc[plausible], wc[plausible]
+    if len(tc) < 10:
+        raise _sync_error("too few plausible camera angular speeds to correlate",
+                          n_speeds=int(len(tc)), n_implausible=int(np.sum(~plausible)))
+    grid = np.arange(search_s[0], search_s[1] + 0.5 * step_s, step_s)
+    corr = np.full(len(grid), np.nan)
+    need = max(10, len(tc) // 2)
+    for g, o in enumerate(grid):
+        w = np.interp(tc + o, tr, wr, left=np.nan, right=np.nan)
+        ok = np.isfinite(w)
+        if ok.sum() < need:
+            continue
+        a, b = w[ok] - w[ok].mean(), wc[ok] - wc[ok].mean()
+        den = np.sqrt((a @ a) * (b @ b))
+        corr[g] = (a @ b) / den if den > 0 else np.nan
+    if not np.any(np.isfinite(corr)):
+        raise _sync_error("camera and robot streams do not overlap within the offset search window",
+                          robot_t_s=[float(robot_t_s[0]), float(robot_t_s[-1])],
+                          cam_t_s=[float(cam_t_s[0]), float(cam_t_s[-1])],
+                          search_s=list(search_s))
+    g = int(np.nanargmax(corr))
+    off = float(grid[g])
+    if 0 < g < len(grid) - 1 and np.isfinite(corr[g - 1]) and np.isfinite(corr[g + 1]):
+        c0, c1, c2 = corr[g - 1], corr[g], corr[g + 1]
+        den = c0 - 2 * c1 + c2
+        if den < 0:
+            off += step_s * float(np.clip(0.5 * (c0 - c2) / den, -0.5, 0.5))
+    return dict(offset_s=off, peak_corr=float(corr[g]), grid_s=grid, corr=corr,
+                n_cam_speeds=int(len(tc)), cam_speed_std_rad_s=float(np.std(wc)))
+
+
+def _window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None):
+    """Camera samples whose robot-time stays inside the log, and clear of gaps in it (bracketing
+    samples more than `max_gap_s` apart, default 3x the median interval), for every offset in
+    [lo_s, hi_s]."""
+    inside = (cam_t_s + lo_s >= robot_t_s[0]) & (cam_t_s + hi_s <= robot_t_s[-1])
+    dt = np.diff(robot_t_s)
+    if max_gap_s is None:
+        max_gap_s = 3.0 * float(np.median(dt))
+    for k in np.flatnonzero(dt > max_gap_s):
+        # [t + lo, t + hi] touches the open gap (t_k, t_k+1)
+        inside &= ~((cam_t_s + hi_s > robot_t_s[k]) & (cam_t_s + lo_s < robot_t_s[k + 1]))
+    return inside
+
+
+def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window_s: float = 0.05,
+                     lags_s=(0.5, 1.0), grid_step_s: float = 0.002):
+    """X-free offset from the rotation angles of camera lag pairs, near `centre_s`: dict of figures.
+
+    Angles are invariant under conjugation by X and under inversion of the robot poses, so neither X
+    nor the setup enters.
+    Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
+    Gauss-Newton (scipy least_squares) from the best grid point.
+    """
+    from scipy.optimize import least_squares
+
+    cam_t_s = np.asarray(cam_t_s, float)
+    robot_t_s = np.asarray(robot_t_s, float)
+    mask = _window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
+    pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
+    if len(pairs) < 10:
+        raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
+                          lag_pairs=len(pairs), lags_s=list(lags_s))
+    Tc = np.asarray(cam_T, float)
+    Rc = Tc[:, :3, :3]
+    ang_B = se3.rotation_angle_rad(Rc[pairs[:, 1]] @ np.swapaxes(Rc[pairs[:, 0]], -1, -2))
+    used = np.unique(pairs)
+
+    def residual(o):
+        o = float(np.atleast_1d(o)[0])
+        Tr = np.broadcast_to(np.eye(4), (len(cam_t_s), 4, 4)).copy()
+        Tr[used], _ = pair_at_offset(robot_T, robot_t_s, cam_t_s[used], o)
+        R = Tr[:, :3, :3]
+        ang_A = se3.rotation_angle_rad(np.swapaxes(R[pairs[:, 1]], -1, -2) @ R[pairs[:, 0]])
+        return ang_A - ang_B
+
+    # Grid on a robust cost (median absolute residual: outlier poses must not pick the minimum),
+    # then a soft-L1 Gauss-Newton step scaled by the residuals' robust spread.
+    grid = np.arange(centre_s - window_s, centre_s + window_s + 0.5 * grid_step_s, grid_step_s)
+    cost = np.array([np.median(np.abs(residual(o))) for o in grid])
+    g = int(np.argmin(cost))
+    lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, len(grid) - 1)]
+    x0 = np.clip(grid[g], lo + 1e-9, hi - 1e-9) if hi > lo else grid[g]
+    sigma = _robust_sigma(residual(grid[g]), 1e-6)
+    sol = least_squares(lambda o: residual(o) / sigma, [x0],
+                        bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
+                        x_scale=[1e-3], method="trf", loss="soft_l1", f_scale=3.0)
+    r = residual(sol.x)
+    return dict(offset_s=float(sol.x[0]), rms_angle_deg=float(np.degrees(np.sqrt(np.mean(r ** 2)))),
+                n_pairs=int(len(pairs)), grid_s=grid, cost=cost,
+                median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
+
+
+# ------------------------------------------------------------------------------- solve helpers
+
+class _LagProblem:
+    """AX = XB on camera-defined lag pairs over a fixed sample set, the robot sampled at stamps + o.
+
+    The sample set is fixed for every offset in [lo_s, hi_s] (all inside the log, clear of gaps),
+    so the cost is a smooth function of the offset rather than one whose terms come and go.
+    Outlier motions (flipped board poses, stray samples) are screened before the linear start by
+    the X-free invariants (rotation angle, screw pitch) and after each fit by their residuals.
+    """
+
+    def __init__(self, robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, lo_s, hi_s):
+        self.robot_T, self.robot_t_s = robot_T, robot_t_s
+        self.cam_t_s, self.setup = cam_t_s, setup
+        mask = _window_mask(cam_t_s, robot_t_s, lo_s, hi_s)
+        self.pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
+        if len(self.pairs) < 10:
+            raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
+                              lag_pairs=len(self.pairs), lags_s=list(lags_s),
+                              samples_inside_log=int(mask.sum()))
+        self.used = np.unique(self.pairs)
+        self.B = cam_T[self.pairs[:, 1]] @ se3.inv(cam_T[self.pairs[:, 0]])
+        self.lo_s, self.hi_s = lo_s, hi_s
+
+    def A_at(self, o: float) -> np.ndarray:
+        Tr = np.broadcast_to(np.eye(4), (len(self.cam_t_s), 4, 4)).copy()
+        Tr[self.used], _ = pair_at_offset(self.robot_T, self.robot_t_s, self.cam_t_s[self.used], o)
+        Tr = _robot_side(Tr, self.setup)
+        return se3.inv(Tr[self.pairs[:, 1]]) @ Tr[self.pairs[:, 0]]
+
+    def consistent(self, o: float, cut: float = 5.0) -> np.ndarray:
+        """Pairs whose rotation angle and screw pitch agree between robot and camera (X-free)."""
+        from pipeline.associate.pair_check import screw_invariants
+
+        ang_A, _, pitch_A = screw_invariants(self.A_at(o))
+        ang_B, _, pitch_B = screw_invariants(self.B)
+        d_ang = ang_A - ang_B
+        ok = np.abs(d_ang - np.median(d_ang)) <= cut * _robust_sigma(d_ang, 1e-5)
+        big = np.minimum(ang_A, ang_B) > np.radians(5.0)
+        if big.sum() >= 10:
+            d_p = (pitch_A - pitch_B)[big]
+            ok[big] &= np.abs(d_p - np.median(d_p)) <= cut * _robust_sigma(d_p, 1e-6)
+        return ok if ok.sum() >= 10 else np.ones(len(ok), bool)
+
+    def kronecker(self, o: float):
+        """Linear start: Kronecker on the invariant-consistent pairs."""
+        from pipeline.solve.axxb import solve_axxb
+
+        ok = self.consistent(o)
+        return solve_axxb(self.A_at(o)[ok], self.B[ok], method="kronecker").X, ok
+
+    def _unpack(self, q, X0, o0, free_offset):
+        X = se3.make_T(se3.so3_exp(q[:3]) @ X0[:3, :3], X0[:3, 3] + q[3:6])
+        return X, (float(np.clip(o0 + q[6], self.lo_s, self.hi_s)) if free_offset else o0)
+
+    def _normalised(self, X, o, sig, rows, A=None):
+        r, t = motion_residuals(X, self.A_at(o)[rows] if A is None else A[rows], self.B[rows])
+        return np.concatenate([(r / sig[0]).ravel(), (t / sig[1]).ravel()])
+
+    def fit(self, X0: np.ndarray, o0: float, free_offset: bool = True, inliers=None,
+            passes: int = 2, cut: float = 5.0):
+        """Least squares over X (and the offset, bounded to [lo_s, hi_s]) from (X0, o0).
+
+        Rotation and translation residuals are each divided by their robust noise level; a soft-L1
+        loss tempers stray motions, and after each pass motions whose residual norm exceeds `cut`
+        noise levels are set aside.  Returns `(X, offset, inliers, (sigma_rot, sigma_trans))`.
+        """
+        from scipy.optimize import least_squares
+
+        A_fixed = None if free_offset else self.A_at(o0)
+        rows = np.ones(len(self.pairs), bool) if inliers is None else np.asarray(inliers, bool)
+        n_par = 7 if free_offset else 6
+        lb, ub = np.full(n_par, -np.inf), np.full(n_par, np.inf)
+        if free_offset:
+            lb[6], ub[6] = self.lo_s - o0, self.hi_s - o0
+        q = np.zeros(n_par)
+        X, o = X0, o0
+        for _ in range(passes):
+            rr, tt = motion_residuals(X, self.A_at(o)[rows], self.B[rows])
+            sig = (_robust_sigma(rr, 1e-6), _robust_sigma(tt, 1e-7))
+
+            def residual(p, rows=rows, sig=sig):
+                Xp, op = self._unpack(p, X0, o0, free_offset)
+                return self._normalised(Xp, op, sig, rows, A_fixed)
+
+            sol = least_squares(residual, q, bounds=(lb, ub), method="trf", loss="soft_l1",
+                                f_scale=3.0, x_scale=np.full(n_par, 1e-3))
+            q = sol.x
+            X, o = self._unpack(q, X0, o0, free_offset)
+            rr, tt = motion_residuals(X, self.A_at(o), self.B)
+            sig = (_robust_sigma(rr[rows], 1e-6), _robust_sigma(tt[rows], 1e-7))
+            # chi(3) exceeds 5 with probability ~1e-4: what lies beyond is not noise.
+            keep = ((np.linalg.norm(rr, axis=1) / sig[0] <= cut)
+                    & (np.linalg.norm(tt, axis=1) / sig[1] <= cut))
+            if keep.sum() >= 10:
+                rows = keep
+        return X, o, rows, sig
+
+    def offset_spread(self, X, o, rows, sig, bootstrap: int, block_s: float, seed: int):
+        """Standard deviation of the offset: Jacobian, sample-clustered sandwich, block bootstrap.
+
+        The Jacobian (7 parameters, central differences) is taken on the inlier motions with
+        linear residuals.  Lag pairs share samples and trajectory errors are smooth in time, so the
+        bootstrap resamples whole time blocks of motions and applies one Gauss-Newton step each.
+        Returns `(std_jacobian, std_sandwich, std_bootstrap, n_blocks, n_draws)`.
+        """
+        steps = np.r_[np.full(3, 1e-5), np.full(3, 1e-6), 1e-5]
+        r0 = self._normalised(X, o, sig, rows)
+        J = np.empty((len(r0), 7))
+        for k in range(7):
+            dq = np.zeros(7)
+            dq[k] = steps[k]
+            # Offset steps unclipped (a derivative, not a move), hence free_offset=False here.
+            Xp, _ = self._unpack(dq, X, o, False)
+            Xm, _ = self._unpack(-dq, X, o, False)
+            J[:, k] = (self._normalised(Xp, o + dq[6], sig, rows)
+                       - self._normalised(Xm, o - dq[6], sig, rows)) / (2 * steps[k])
+        dof = max(len(r0) - 7, 1)
+        s2 = float(r0 @ r0) / dof
+        try:
+            std_jac = float(np.sqrt(max(s2 * np.linalg.inv(J.T @ J)[6, 6], 0.0)))
+        except np.linalg.LinAlgError:
+            std_jac = float("inf")
+        t_pair = self.cam_t_s[self.pairs[rows, 0]]
+        blk = np.floor((t_pair - t_pair.min()) / block_s).astype(int)
+        n_blk = int(blk.max()) + 1
+        # Residual rows: 3 rotation per pair (pair-major), then 3 translation per pair.
+        row_blk = np.concatenate([np.repeat(blk, 3), np.repeat(blk, 3)])
+        rng = np.random.default_rng(seed)
+        deltas = []
+        if bootstrap > 0 and n_blk >= 3:
+            for _ in range(bootstrap):
+                counts = np.bincount(rng.integers(0, n_blk, n_blk), minlength=n_blk).astype(float)
+                JW = J * counts[row_blk][:, None]
+                try:
+                    deltas.append(np.linalg.solve(JW.T @ J, -(JW.T @ r0))[6])
+                except np.linalg.LinAlgError:
+                    continue
+        std_bs = float(np.std(deltas)) if len(deltas) >= 10 else float("nan")
+        # Sandwich with camera samples as clusters: each motion's score counts for both of its
+        # samples, so motions sharing a sample (and its pose noise and stamp jitter) correlate.
+        k = int(rows.sum())
+        P = self.pairs[rows]
+        Jr = J * r0[:, None]
+        u = Jr[:3 * k].reshape(k, 3, 7).sum(1) + Jr[3 * k:].reshape(k, 3, 7).sum(1)  # per motion
+        G = np.zeros((len(self.cam_t_s), 7))
+        np.add.at(G, P[:, 0], u)
+        np.add.at(G, P[:, 1], u)
+        # G^T G counts each motion's own term twice and each sharing couple once: subtract one.
+        meat = G.T @ G - u.T @ u
+        try:
+            Hinv = np.linalg.inv(J.T @ J)
+            V = Hinv @ meat @ Hinv
+            std_sw = float(np.sqrt(max(V[6, 6], 0.0)))
+        except np.linalg.LinAlgError:
+            std_sw = float("nan")
+        return std_jac, std_sw, std_bs, n_blk, len(deltas)
+
+
+def solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float, setup: str = "eye-in-hand",
+                    lags_s=(0.5, 1.0), method: str = "lsq", robot_smooth_s: float = 0.01):
+    """Hand-eye X from camera lag pairs with the robot sampled at camera stamps + `offset_s`.
+
+    `method` is "lsq" (Kronecker start, then the same robust least squares over X as
+    `estimate_offset` uses, with the offset held fixed) or any `pipeline.solve.METHODS` name.
+    `robot_smooth_s` as in `estimate_offset`.  Returns `(X, pairs)`.  "Paired with the true
+    offset" comparisons call this with the truth.
+    """
+    from pipeline.solve.axxb import solve_axxb
+
+    robot_t_s = np.asarray(robot_t_s, float)
+    robot_T = smooth_poses(np.asarray(robot_T, float), robot_t_s, robot_smooth_s)
+    cam_T = np.asarray(cam_T, float)
+    cam_t_s = np.asarray(cam_t_s, float)
+    prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, offset_s, offset_s)
+    if method == "lsq":
+        X0, ok = prob.kronecker(offset_s)
+        X, _, _, _ = prob.fit(X0, offset_s, free_offset=False, inliers=ok)
+        return X, prob.pairs
+    return solve_axxb(prob.A_at(offset_s), prob.B, method=method).X, prob.pairs
+
+
+def _angle_between_deg(X1, X2) -> float:
+    return float(se3.rotation_error_deg(X1, X2))
+
+
+# ------------------------------------------------------------------------------ the estimator
+
+def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "eye-in-hand",
+                    search_s=(-0.5, 0.5), *, lags_s=(0.5, 1.0), refine_window_s: float = 0.05,
+                    xcorr_step_s: float = 0.002, min_corr: float = 0.3,
+                    min_motion_deg: float = 2.0, bootstrap: int = 200, block_s: float | None = None,
+                    seed: int = 0, cross_check: bool = True,
+                    robot_smooth_s: float = 0.01) -> OffsetEstimate:
+    """Estimate the clock offset `t_robot = t_cam + offset_s` and X jointly from two pose streams.
+
+    Parameters
+    ----------
+    robot_T : (n, 4, 4) `T_base_tcp` on the robot clock, at `robot_t_s` (n,) increasing seconds.
+    cam_T_cam_board : (m, 4, 4) board poses in the camera, at `cam_t_s` (m,) on the camera clock.
+    setup : "eye-in-hand" (X = T_tcp_cam) or "eye-to-hand" (X = T_base_cam).
+    search_s : (low, high) range of offsets searched by the coarse cross-correlation.
+    lags_s : time lags (s) of the camera-defined motion pairs (0.5-2 s measured best).
+    refine_window_s : half width of the angle and joint least-squares searches around the coarse
+        cross-correlation peak.
+    min_corr : below this peak correlation of angular speeds the offset is not determined.
+    min_motion_deg : below this median lag-pair rotation the motion is too small.
+    bootstrap, block_s, seed : linearised block bootstrap for the interval (blocks of `block_s`,
+        default twice the largest lag; seeded).
+    cross_check : also solve the correspondence-free new mean and report its distance to X.
+    robot_smooth_s : half width of a symmetric moving average of the robot stream (0 = none); it
+        keeps encoder noise out of the interpolation slope that the offset is read from.
+
+    Returns an `OffsetEstimate`; raises `SyncError` (exit 3) with figures when the streams do not
+    overlap inside the search window or the motion cannot determine the offset.
+    """
+    if setup not in SETUPS:
+        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
+    robot_T = np.asarray(robot_T, float)
+    robot_t_s = np.asarray(robot_t_s, float)
+    cam_T = np.asarray(cam_T_cam_board, float)
+    cam_t_s = np.asarray(cam_t_s, float)
+    if robot_T.shape != (len(robot_t_s), 4, 4) or cam_T.shape != (len(cam_t_s), 4, 4):
+        raise ValueError("pose stacks must be (n, 4, 4) and match their time stamps")
+    if len(robot_t_s) < 2 or len(cam_t_s) < 2:
+        raise _sync_error("each stream needs at least 2 samples", robot_samples=len(robot_t_s),
+                          cam_samples=len(cam_t_s))
+    if np.any(np.diff(robot_t_s) <= 0) or np.any(np.diff(cam_t_s) <= 0):
+        raise _sync_error("time stamps must increase strictly",
+                          robot_nonincreasing=int(np.sum(np.diff(robot_t_s) <= 0)),
+                          cam_nonincreasing=int(np.sum(np.diff(cam_t_s) <= 0)))
+    robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
+    lo_s, hi_s = float(search_s[0]), float(search_s[1])
+    if not hi_s > lo_s:
+        raise ValueError(f"search_s must be (low, high) with low < high, got {search_s}")
+    overlap = min(robot_t_s[-1], cam_t_s[-1] + hi_s) - max(robot_t_s[0], cam_t_s[0] + lo_s)
+    if overlap < 2.0 * max(lags_s):
+        raise _sync_error("camera and robot streams do not overlap within the offset search window",
+                          overlap_s=float(overlap),
+                          robot_t_s=[float(robot_t_s[0]), float(robot_t_s[-1])],
+                          cam_t_s=[float(cam_t_s[0]), float(cam_t_s[-1])], search_s=[lo_s, hi_s])
+    lag_motion = _lag_angles_deg(cam_T, cam_t_s, lags_s)
+    if lag_motion < min_motion_deg:
+        raise _sync_error("the camera barely rotates: the motion is too small to determine the "
+                          "clock offset", median_lag_angle_deg=lag_motion,
+                          min_motion_deg=min_motion_deg, lags_s=list(lags_s))
+
+    # 1a. Coarse, X-free: angular-speed cross-correlation over the whole window.
+    xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+    if not xc["peak_corr"] >= min_corr:
+        raise _sync_error("angular speeds of the robot and the camera do not correlate at any "
+                          "offset in the search window", peak_corr=xc["peak_corr"],
+                          min_corr=min_corr, search_s=[lo_s, hi_s],
+                          cam_speed_std_deg_s=float(np.degrees(xc["cam_speed_std_rad_s"])))
+    # 1b. X-free angle least squares near the peak.
+    centre = float(np.clip(xc["offset_s"], lo_s, hi_s))
+    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s)
+    coarse = al["offset_s"]
+
+    # 2. X at the coarse offset (Kronecker on camera-defined lag pairs), on a fixed sample set;
+    # 3. joint least squares over (X, offset) within +-refine_window_s of it.
+    start, recentred = coarse, 0
+    while True:
+        prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
+                           start - refine_window_s, start + refine_window_s)
+        X0, consistent = prob.kronecker(start)
+        X_ref, refined, inliers, sig = prob.fit(X0, start, free_offset=True, inliers=consistent)
+        at_bound = bool(min(refined - prob.lo_s, prob.hi_s - refined) < 0.02 * refine_window_s)
+        # A minimum on the edge of the window means the coarse value was off: look once more
+        # around the edge rather than report a clipped answer.
+        if not at_bound or recentred >= 2:
+            break
+        start, recentred = refined, recentred + 1
+    sig_r, sig_t = sig
+
+    # 4. Spread of the offset, and its interval.
+    block = float(block_s if block_s is not None else 2.0 * max(lags_s))
+    std_jac, std_sw, std_bs, n_blk, n_draws = prob.offset_spread(
+        X_ref, refined, inliers, sig, bootstrap, block, seed)
+    # The sandwich tracks Monte-Carlo spreads best (pose noise and stamp jitter are per sample);
+    # the block bootstrap also catches slower, trajectory-long errors.  Report the larger.
+    cands = [v for v in (std_sw, std_bs, std_jac) if np.isfinite(v)]
+    std = max(cands) if cands else refine_window_s
+    q = 1.96
+    ci = (refined - q * std, refined + q * std)
+    pairs = prob.pairs
+
+    A_ref = prob.A_at(refined)
+    rr, tt = motion_residuals(X_ref, A_ref[inliers], prob.B[inliers])
+    diag = dict(
+        xcorr_offset_s=xc["offset_s"], xcorr_peak_corr=xc["peak_corr"],
+        angle_lsq_offset_s=coarse, angle_lsq_rms_deg=al["rms_angle_deg"],
+        median_lag_angle_deg=lag_motion, lag_pairs=int(len(pairs)), lags_s=list(lags_s),
+        samples_used=int(len(prob.used)), std_jacobian_s=std_jac, std_bootstrap_s=std_bs,
+        bootstrap=n_draws, block_s=block, blocks=n_blk,
+        std_sandwich_s=std_sw,
+        inlier_pairs=int(inliers.sum()), invariant_consistent_pairs=int(consistent.sum()),
+        refine_at_bound=at_bound, refine_recentred=recentred,
+        kronecker_at_coarse_vs_refined_deg=_angle_between_deg(X0, X_ref),
+        residual_rot_deg=float(np.degrees(np.sqrt(np.mean(np.sum(rr ** 2, axis=1))))),
+        residual_trans_mm=float(1000 * np.sqrt(np.mean(np.sum(tt ** 2, axis=1)))),
+        sigma_rot_deg=float(np.degrees(sig_r)), sigma_trans_mm=float(1000 * sig_t),
+    )
+    if cross_check:
+        diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
+                                          0.5 * (lo_s + hi_s), refined, X_ref))
+    try:   # observability figures belong to engineer "solvers"; report them when available
+        from pipeline.solve.motions import observability
+        diag["observability"] = observability(A_ref)
+    except Exception:  # noqa: BLE001 - optional figure, never a reason to fail the estimate
+        pass
+    return OffsetEstimate(offset_s=float(refined), ci_s=(float(ci[0]), float(ci[1])),
+                          std_s=float(std), coarse_offset_s=float(coarse),
+                          refined_offset_s=float(refined), gap_s=float(refined - coarse),
+                          X=X_ref, setup=setup, method="xcorr+angle-lsq+joint-lsq",
+                          diagnostics=diag)
+
+
+def _lag_angles_deg(cam_T, cam_t_s, lags_s) -> float:
+    pairs = lag_pairs(cam_t_s, lags_s)
+    if len(pairs) == 0:
+        return 0.0
+    R = cam_T[:, :3, :3]
+    ang = se3.rotation_angle_rad(R[pairs[:, 1]] @ np.swapaxes(R[pairs[:, 0]], -1, -2))
+    return float(np.degrees(np.median(ang)))
+
+
+def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, prior_s, refined_s,
+                          X_ref) -> dict:
+    """Correspondence-free new-mean X from lag-pair motion sets; its distance to the refined X.
+
+    At the prior offset (the centre of the search window) it is independent of the estimate; at the
+    refined offset it checks the joint solution's X.
+    """
+    out = {}
+    for key, o in (("prior", prior_s), ("refined", refined_s)):
+        try:
+            X_nm, _ = solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, o, setup, lags_s,
+                                      method="new-mean", robot_smooth_s=0.0)
+            out[f"new_mean_{key}_rot_deg"] = _angle_between_deg(X_nm, X_ref)
+            out[f"new_mean_{key}_trans_mm"] = float(se3.translation_error_mm(X_nm, X_ref))
+        except Exception as exc:  # noqa: BLE001 - a cross-check reports, it never blocks
+            out[f"new_mean_{key}_error"] = f"{type(exc).__name__}: {exc}"
+    return out
+
+
+# ------------------------------------------------------------------------ benchmark support
+
+def evaluate_on_streams(streams, search_s=(-0.5, 0.5), **estimate_kwargs) -> dict:
+    """Run `estimate_offset` on a simulated `pipeline.streams.StreamSet` and score it: plain floats.
+
+    Keys: offset_true_s, offset_est_s, offset_error_ms (signed), coarse_error_ms, xcorr_error_ms,
+    std_ms, ci_covers (bool), X errors (rot deg / trans mm) of the joint X, of the least-squares X
+    at the estimated offset and at the true offset ("the same data paired with the true offset"),
+    and their ratios.  For `handeye bench association`.
+    """
+    s = streams
+    est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                          setup=s.setup, search_s=search_s, **estimate_kwargs)
+    lags = estimate_kwargs.get("lags_s", (0.5, 1.0))
+    smooth = estimate_kwargs.get("robot_smooth_s", 0.01)
+    X_true_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                                    s.offset_s, s.setup, lags, robot_smooth_s=smooth)
+    X_est_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                                   est.offset_s, s.setup, lags, robot_smooth_s=smooth)
+    out = dict(offset_true_s=float(s.offset_s), offset_est_s=est.offset_s,
+               offset_error_ms=1000 * (est.offset_s - s.offset_s),
+               coarse_error_ms=1000 * (est.coarse_offset_s - s.offset_s),
+               xcorr_error_ms=1000 * (est.diagnostics["xcorr_offset_s"] - s.offset_s),
+               std_ms=1000 * est.std_s, ci_covers=bool(est.ci_s[0] <= s.offset_s <= est.ci_s[1]))
+    for key, X in (("joint", est.X), ("est_offset", X_est_off), ("true_offset", X_true_off)):
+        out[f"rot_deg_{key}"] = float(se3.rotation_error_deg(s.X, X))
+        out[f"trans_mm_{key}"] = float(se3.translation_error_mm(s.X, X))
+    for q in ("rot_deg", "trans_mm"):
+        floor = max(out[f"{q}_true_offset"], 1e-12)
+        out[f"{q}_ratio"] = out[f"{q}_est_offset"] / floor
+    return out

@@ -1,0 +1,1 @@
+"""Live recording from a Universal Robots arm (RTDE) and a camera into a session folder."""

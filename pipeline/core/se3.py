@@ -1,0 +1,343 @@
+"""SE(3) and SO(3) core: exp/log, Jacobians, adjoint, inverse, projection, edge conversions.
+
+Frames: `T_a_b` maps a point in frame b into frame a (`p_a = T_a_b @ p_b`).  Units: metres and
+radians.  Twists are ordered rotation first, `xi = [omega; v]`, and `vee(log(T)) = [omega;
+J_l(omega)^-1 t]`.  Every function works on a single pose `(4, 4)` or a stack `(..., 4, 4)`; vectors
+likewise `(3,)` or `(..., 3)`.
+
+Conversions at the edges are named `<to>_from_<from>`; quaternions always carry their order
+(`quat_xyzw`, `quat_wxyz`), Euler angles are input-only and always carry their order.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from pipeline.core.errors import InputError
+
+# Below this angle (rad) the closed forms switch to their Taylor series.
+_SMALL = 1e-4
+# Above pi minus this angle the rotation log switches to the symmetric-part formula.
+_NEAR_PI = 1e-3
+
+
+# ----------------------------------------------------------------------------------------- SO(3)
+
+def skew(w: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) with skew(w) @ v == cross(w, v)."""
+    w = np.asarray(w, dtype=float)
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2] = -w[..., 2], w[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = w[..., 2], -w[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -w[..., 1], w[..., 0]
+    return K
+
+
+def vee_so3(K: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) antisymmetric -> (..., 3)."""
+    K = np.asarray(K, dtype=float)
+    return np.stack([K[..., 2, 1], K[..., 0, 2], K[..., 1, 0]], axis=-1)
+
+
+def _angle_and_axis_terms(omega: np.ndarray):
+    theta2 = np.einsum("...i,...i->...", omega, omega)
+    theta = np.sqrt(theta2)
+    small = theta < _SMALL
+    safe = np.where(small, 1.0, theta)
+    return theta, theta2, small, safe
+
+
+def so3_exp(omega: np.ndarray) -> np.ndarray:
+    """Rotation vector (..., 3) -> rotation matrix (..., 3, 3) (Rodrigues)."""
+    omega = np.asarray(omega, dtype=float)
+    theta, theta2, small, safe = _angle_and_axis_terms(omega)
+    a = np.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - np.cos(safe)) / safe**2)
+    K = skew(omega)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix (..., 3, 3) -> rotation vector (..., 3), angle in [0, pi].
+
+    Near zero the series `theta / (2 sin theta) ~ 1/2 + theta^2/12`; near pi the axis is read from the
+    symmetric part `(R + R^T)/2 - cos(theta) I = (1 - cos(theta)) n n^T`, the sign from the
+    antisymmetric part.
+    """
+    R = np.asarray(R, dtype=float)
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    anti = vee_so3(R - np.swapaxes(R, -1, -2))  # = 2 sin(theta) n
+    # atan2 of sine and cosine, not arccos: near pi arccos loses half the digits (its slope is
+    # infinite there), while |anti| / 2 carries sin(theta) to full absolute precision.
+    theta = np.arctan2(0.5 * np.linalg.norm(anti, axis=-1), cos)
+    small = theta < _SMALL
+    near_pi = theta > np.pi - _NEAR_PI
+    sin = np.sin(theta)
+    scale = np.where(small, 0.5 + theta**2 / 12.0 + 7.0 * theta**4 / 720.0,
+                     theta / (2.0 * np.where(small | near_pi, 1.0, sin)))
+    out = anti * scale[..., None]
+    if np.any(near_pi):
+        Rp = R[near_pi]
+        cp = cos[near_pi]
+        sym = 0.5 * (Rp + np.swapaxes(Rp, -1, -2)) - cp[:, None, None] * np.eye(3)
+        sym = sym / (1.0 - cp)[:, None, None]  # n n^T
+        diag = np.diagonal(sym, axis1=-2, axis2=-1)
+        k = np.argmax(diag, axis=-1)
+        col = sym[np.arange(len(k)), :, k]
+        n = col / np.sqrt(np.maximum(diag[np.arange(len(k)), k], 1e-300))[:, None]
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        sign = np.sign(np.einsum("ij,ij->i", n, anti[near_pi]))
+        sign = np.where(sign == 0, 1.0, sign)
+        out[near_pi] = n * (sign * theta[near_pi])[:, None]
+    return out
+
+
+def left_jacobian(omega: np.ndarray) -> np.ndarray:
+    """J_l(omega) = I + (1 - cos t)/t^2 K + (t - sin t)/t^3 K^2, (..., 3) -> (..., 3, 3)."""
+    omega = np.asarray(omega, dtype=float)
+    theta, theta2, small, safe = _angle_and_axis_terms(omega)
+    b = np.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - np.cos(safe)) / safe**2)
+    c = np.where(small, 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0,
+                 (safe - np.sin(safe)) / safe**3)
+    K = skew(omega)
+    return np.eye(3) + b[..., None, None] * K + c[..., None, None] * (K @ K)
+
+
+def left_jacobian_inv(omega: np.ndarray) -> np.ndarray:
+    """J_l(omega)^-1 = I - K/2 + (1/t^2 - (1 + cos t)/(2 t sin t)) K^2; singular at t = 2 pi."""
+    omega = np.asarray(omega, dtype=float)
+    theta, theta2, small, safe = _angle_and_axis_terms(omega)
+    c = np.where(small, 1.0 / 12.0 + theta2 / 720.0 + theta2**2 / 30240.0,
+                 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
+    K = skew(omega)
+    return np.eye(3) - 0.5 * K + c[..., None, None] * (K @ K)
+
+
+def project_to_so3(M: np.ndarray) -> np.ndarray:
+    """Nearest rotation (Frobenius) to each (..., 3, 3) matrix: U diag(1, 1, det(U V^T)) V^T."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = d
+    return (U * D[..., None, :]) @ Vt
+
+
+# ----------------------------------------------------------------------------------------- SE(3)
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Rotation (..., 3, 3) and translation (..., 3) -> (..., 4, 4)."""
+    R = np.asarray(R, dtype=float)
+    t = np.asarray(t, dtype=float)
+    shape = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = np.zeros(shape + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms (..., 4, 4): [R^T, -R^T t]."""
+    T = np.asarray(T, dtype=float)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    return make_T(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
+
+
+def compose(*Ts: np.ndarray) -> np.ndarray:
+    """Left-to-right chain: compose(T_a_b, T_b_c) == T_a_c; stacks broadcast."""
+    out = np.asarray(Ts[0], dtype=float)
+    for T in Ts[1:]:
+        out = out @ np.asarray(T, dtype=float)
+    return out
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Twist (..., 6) ordered [omega; v] -> (..., 4, 4)."""
+    xi = np.asarray(xi, dtype=float)
+    omega, v = xi[..., :3], xi[..., 3:]
+    return make_T(so3_exp(omega), np.einsum("...ij,...j->...i", left_jacobian(omega), v))
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) -> twist (..., 6) [omega; J_l(omega)^-1 t]."""
+    T = np.asarray(T, dtype=float)
+    omega = so3_log(T[..., :3, :3])
+    v = np.einsum("...ij,...j->...i", left_jacobian_inv(omega), T[..., :3, 3])
+    return np.concatenate([omega, v], axis=-1)
+
+
+def hat_se3(xi: np.ndarray) -> np.ndarray:
+    """Twist (..., 6) -> its 4x4 Lie-algebra matrix."""
+    xi = np.asarray(xi, dtype=float)
+    H = np.zeros(xi.shape[:-1] + (4, 4))
+    H[..., :3, :3] = skew(xi[..., :3])
+    H[..., :3, 3] = xi[..., 3:]
+    return H
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """Ad(T) = [R 0; skew(t) R  R] (..., 6, 6) for [omega; v], so T hat(xi) T^-1 = hat(Ad(T) xi)."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    A = np.zeros(T.shape[:-2] + (6, 6))
+    A[..., :3, :3] = R
+    A[..., 3:, 3:] = R
+    A[..., 3:, :3] = skew(t) @ R
+    return A
+
+
+# ---------------------------------------------------------------------------------- error metrics
+
+def rotation_angle_rad(R: np.ndarray) -> np.ndarray:
+    """Geodesic angle of rotation matrices (..., 3, 3), robust near 0 and pi."""
+    return np.linalg.norm(so3_log(R), axis=-1)
+
+
+def rotation_error_deg(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:
+    """Angle of R_true^T R_est in degrees (conventions.md)."""
+    Rt = np.asarray(T_true, dtype=float)[..., :3, :3]
+    Re = np.asarray(T_est, dtype=float)[..., :3, :3]
+    return np.degrees(rotation_angle_rad(np.swapaxes(Rt, -1, -2) @ Re))
+
+
+def translation_error_mm(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:
+    """|| t_true - t_est || in millimetres (inputs in metres)."""
+    d = np.asarray(T_true, dtype=float)[..., :3, 3] - np.asarray(T_est, dtype=float)[..., :3, 3]
+    return 1000.0 * np.linalg.norm(d, axis=-1)
+
+
+# ------------------------------------------------------------------------------------ validation
+
+def check_transform(T, name: str = "transform", tol: float = 1e-6, repair_tol: float = 1e-3):
+    """Validate (..., 4, 4) rigid transforms; returns float64 copies with rotations re-orthonormalised.
+
+    Drift up to `repair_tol` (Frobenius distance of R^T R from I) is repaired silently by projection;
+    beyond it the input is rejected with the offending index and figure.
+    """
+    try:
+        T = np.array(T, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: expected numbers, got {exc}") from None
+    if T.shape[-2:] != (4, 4):
+        raise InputError(f"{name}: expected 4x4 matrices, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{name}: expected finite numbers, got NaN or infinity")
+    flat = T.reshape(-1, 4, 4)
+    bottom = np.abs(flat[:, 3, :] - [0, 0, 0, 1]).max(axis=-1)
+    if np.any(bottom > tol):
+        i = int(np.argmax(bottom))
+        raise InputError(f"{name}[{i}]: expected last row [0, 0, 0, 1], got {flat[i, 3].tolist()}")
+    R = flat[:, :3, :3]
+    ortho = np.linalg.norm(np.swapaxes(R, -1, -2) @ R - np.eye(3), axis=(-2, -1))
+    det = np.linalg.det(R)
+    bad = (ortho > repair_tol) | (det <= 0)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise InputError(f"{name}[{i}]: expected a rotation matrix, got |R^T R - I| = {ortho[i]:.3g}, "
+                         f"det R = {det[i]:.4g}")
+    flat = flat.copy()
+    flat[:, :3, :3] = project_to_so3(R)
+    flat[:, 3, :] = [0, 0, 0, 1]
+    return flat.reshape(T.shape)
+
+
+# ------------------------------------------------------------------------------ edge conversions
+
+def T_from_rotvec(t, rotvec) -> np.ndarray:
+    """Translation (..., 3) m and rotation vector (..., 3) rad -> (..., 4, 4)."""
+    return make_T(so3_exp(rotvec), t)
+
+
+def rotvec_from_T(T) -> np.ndarray:
+    """(..., 4, 4) -> rotation vector (..., 3), rad."""
+    return so3_log(np.asarray(T, dtype=float)[..., :3, :3])
+
+
+def T_from_quat_xyzw(t, quat_xyzw) -> np.ndarray:
+    """Translation and unit quaternion [qx, qy, qz, qw] -> (..., 4, 4). Rejects non-unit input."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(quat_xyzw, dtype=float)
+    norm = np.linalg.norm(q, axis=-1)
+    if np.any(np.abs(norm - 1.0) > 1e-3):
+        raise InputError(f"expected unit quaternions, got norm {float(np.max(np.abs(norm - 1))) + 1:.6g}")
+    R = Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    return make_T(R, t)
+
+
+def T_from_quat_wxyz(t, quat_wxyz) -> np.ndarray:
+    """Translation and unit quaternion [qw, qx, qy, qz] -> (..., 4, 4)."""
+    q = np.asarray(quat_wxyz, dtype=float)
+    return T_from_quat_xyzw(t, np.concatenate([q[..., 1:], q[..., :1]], axis=-1))
+
+
+def quat_xyzw_from_T(T) -> np.ndarray:
+    """(..., 4, 4) -> unit quaternion [qx, qy, qz, qw] with qw >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T, dtype=float)
+    q = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat()
+    q *= np.where(q[:, 3:] < 0, -1.0, 1.0)
+    return q.reshape(T.shape[:-2] + (4,))
+
+
+def quat_wxyz_from_T(T) -> np.ndarray:
+    """(..., 4, 4) -> unit quaternion [qw, qx, qy, qz] with qw >= 0."""
+    q = quat_xyzw_from_T(T)
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+_EULER_ORDER = re.compile(r"^[xyzXYZ]{3}$")
+
+
+def T_from_euler_deg(t, angles_deg, order: str) -> np.ndarray:
+    """Input only: translation and Euler angles in degrees with an explicit SciPy order.
+
+    Lower case (`"xyz"`) is extrinsic (fixed axes), upper case (`"ZYX"`) intrinsic, as in SciPy;
+    UR/ROS roll-pitch-yaw is extrinsic `"xyz"` (= intrinsic `"ZYX"` applied yaw, pitch, roll).
+    """
+    from scipy.spatial.transform import Rotation
+
+    if not _EULER_ORDER.match(order or "") or (order.islower() == order.isupper()):
+        raise InputError(f"expected an Euler order of three axes all lower (extrinsic) or all upper "
+                         f"(intrinsic) case such as 'xyz' or 'ZYX', got '{order}'")
+    a = np.asarray(angles_deg, dtype=float)
+    R = Rotation.from_euler(order, a.reshape(-1, 3), degrees=True).as_matrix()
+    return make_T(R.reshape(a.shape[:-1] + (3, 3)), t)
+
+
+def T_from_ur_pose(p) -> np.ndarray:
+    """UR pose [x, y, z, rx, ry, rz] (m, rotation vector rad) (..., 6) -> (..., 4, 4)."""
+    p = np.asarray(p, dtype=float)
+    if p.shape[-1] != 6:
+        raise InputError(f"expected a UR pose of 6 numbers [x, y, z, rx, ry, rz], got shape {p.shape}")
+    return T_from_rotvec(p[..., :3], p[..., 3:])
+
+
+def ur_pose_from_T(T) -> np.ndarray:
+    """(..., 4, 4) -> UR pose [x, y, z, rx, ry, rz] (m, rad)."""
+    T = np.asarray(T, dtype=float)
+    return np.concatenate([T[..., :3, 3], rotvec_from_T(T)], axis=-1)
+
+
+def ur_pose_string_from_T(T, digits: int = 6) -> str:
+    """A single (4, 4) -> URScript literal "p[x, y, z, rx, ry, rz]"."""
+    return "p[" + ", ".join(f"{v:.{digits}f}" for v in ur_pose_from_T(T)) + "]"
+
+
+_UR_LITERAL = re.compile(r"^\s*p?\s*\[(.*)\]\s*$")
+
+
+def T_from_ur_pose_string(text: str) -> np.ndarray:
+    """URScript literal "p[x, y, z, rx, ry, rz]" -> (4, 4)."""
+    m = _UR_LITERAL.match(text)
+    try:
+        values = [float(v) for v in m.group(1).split(",")] if m else []
+    except ValueError:
+        values = []
+    if len(values) != 6:
+        raise InputError(f"expected a UR pose 'p[x, y, z, rx, ry, rz]', got '{text}'")
+    return T_from_ur_pose(values)

@@ -1,0 +1,162 @@
+"""Board poses `T_cam_board` from detections: planar PnP (IPPE, both solutions) refined by
+Levenberg-Marquardt, with reprojection RMS and the planar two-fold ambiguity flagged.
+
+Frames and units: `T_cam_board` maps board-frame points (metres; board frame as in conventions.md)
+into the camera's OpenCV optical frame; reprojection errors in pixels (OpenCV pixel convention).
+
+Ambiguity: IPPE returns the two poses a planar target admits (a reflection of the board normal about
+the line of sight).  When the board is small in the image or seen nearly fronto-parallel both
+explain the corners almost equally well, and which one wins is decided by noise.  A pose is flagged
+`ambiguous` when the second solution's RMS is less than `AMBIGUITY_RATIO` times the first's (the
+ratio is that of the RMS values after choosing the better solution, before refinement) and it is
+below `max_rms_px`.  With a well-conditioned view the ratio is typically 5-100; below 2 a few tenths
+of a pixel of noise can swap the solutions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.images.intrinsics import CameraModel
+
+AMBIGUITY_RATIO = 2.0
+DEFAULT_MAX_RMS_PX = 2.0
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """One view's board pose.  `T_cam_board` is None when not `ok`; `rms_px` the refined
+    reprojection RMS; `rms_alt_px` the RMS of IPPE's other solution (None if there was one only);
+    `ambiguous` set per the module docstring; `reason` why the view was dropped (None when ok)."""
+
+    image: str
+    T_cam_board: np.ndarray | None
+    rms_px: float | None
+    ambiguous: bool
+    ok: bool
+    reason: str | None
+    rms_alt_px: float | None = None
+    n_points: int = 0
+    T_cam_board_alt: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.ok:
+            if self.T_cam_board is None or np.asarray(self.T_cam_board).shape != (4, 4):
+                raise ValueError("an ok BoardPose needs a 4x4 T_cam_board")
+            if self.reason is not None:
+                raise ValueError("an ok BoardPose has no drop reason")
+        elif not self.reason:
+            raise ValueError("a dropped BoardPose needs a reason")
+        for name in ("T_cam_board", "T_cam_board_alt"):
+            T = getattr(self, name)
+            if T is not None:
+                T = np.array(T, dtype=float)
+                T.setflags(write=False)
+                object.__setattr__(self, name, T)
+
+    @property
+    def ambiguity_ratio(self) -> float | None:
+        if self.rms_alt_px is None or self.rms_px is None:
+            return None
+        return float(self.rms_alt_px / max(self.rms_px, 1e-12))
+
+
+def _rms(obj, img, rvec, tvec, camera: CameraModel) -> float:
+    import cv2
+    if camera.model == "fisheye":
+        p, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, camera.K, camera.dist)
+    else:
+        p, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
+    return float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - img) ** 2, axis=1))))
+
+
+def _T(rvec, tvec):
+    from pipeline.core.se3 import T_from_rotvec
+    return T_from_rotvec(np.asarray(tvec, float).reshape(3), np.asarray(rvec, float).reshape(3))
+
+
+def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFAULT_MAX_RMS_PX,
+                        min_points: int = 4) -> BoardPose:
+    """`T_cam_board` of one detection (fields `image`, `ok`, `reason`, `corners_px`,
+    `object_points_m`).  The board must be planar (z = 0 in the board frame)."""
+    import cv2
+    name = getattr(detection, "image", "") or ""
+    if not getattr(detection, "ok", True):
+        return BoardPose(name, None, None, False, False,
+                         f"detection failed: {getattr(detection, 'reason', None) or 'no board'}")
+    img = np.asarray(detection.corners_px, dtype=np.float64).reshape(-1, 2)
+    obj = np.asarray(detection.object_points_m, dtype=np.float64).reshape(-1, 3)
+    n = img.shape[0]
+    if n < min_points:
+        return BoardPose(name, None, None, False, False, f"too few corners: {n} < {min_points}",
+                         n_points=n)
+    if np.abs(obj[:, 2]).max() > 1e-9:
+        return BoardPose(name, None, None, False, False, "board points are not planar (z != 0)",
+                         n_points=n)
+    sv = np.linalg.svd(obj[:, :2] - obj[:, :2].mean(axis=0), compute_uv=False)
+    if sv[1] < 1e-6 * max(sv[0], 1e-12):
+        return BoardPose(name, None, None, False, False, "corners are collinear", n_points=n)
+
+    if camera.model == "fisheye":
+        # PnP on ideal (undistorted) pixels; errors are still measured in the real image.
+        ideal = cv2.fisheye.undistortPoints(img.reshape(-1, 1, 2), camera.K, camera.dist, P=camera.K)
+        pts, K, D = ideal.reshape(-1, 2), camera.K, None
+    else:
+        pts, K, D = img, camera.K, camera.dist
+    try:
+        nsol, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, pts, K, D, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error as exc:
+        return BoardPose(name, None, None, False, False, f"PnP failed: {str(exc).strip()[:80]}",
+                         n_points=n)
+    if not nsol:
+        return BoardPose(name, None, None, False, False, "PnP found no solution", n_points=n)
+    sols = []
+    for r, t in zip(rvecs, tvecs):
+        if float(np.asarray(t).reshape(3)[2]) <= 0:
+            continue  # board behind the camera: not a physical solution
+        sols.append((_rms(obj, img, r, t, camera), r, t))
+    if not sols:
+        return BoardPose(name, None, None, False, False, "PnP put the board behind the camera",
+                         n_points=n)
+    sols.sort(key=lambda s: s[0])
+    _, r0, t0 = sols[0]
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    r, t = cv2.solvePnPRefineLM(obj, pts, K, D, r0.copy(), t0.copy(), criteria=crit)
+    rms = _rms(obj, img, r, t, camera)
+    if rms > sols[0][0]:  # LM never should worsen; keep IPPE's if it does
+        r, t, rms = r0, t0, sols[0][0]
+    rms_alt = T_alt = None
+    ambiguous = False
+    if len(sols) > 1:
+        rms_alt = sols[1][0]
+        T_alt = _T(sols[1][1], sols[1][2])
+        ambiguous = rms_alt < AMBIGUITY_RATIO * max(sols[0][0], 1e-12) and rms_alt <= max_rms_px
+    T = _T(r, t)
+    if rms > max_rms_px:
+        return BoardPose(name, None, rms, ambiguous, False,
+                         f"reprojection RMS {rms:.3f} px > {max_rms_px:g} px", rms_alt, n, T_alt)
+    return BoardPose(name, T, rms, ambiguous, True, None, rms_alt, n, T_alt)
+
+
+def estimate_board_poses(detections, camera: CameraModel, max_rms_px: float = DEFAULT_MAX_RMS_PX,
+                         drop_ambiguous: bool = False, min_points: int = 4) -> list[BoardPose]:
+    """One BoardPose per detection, in order.  Kept views have `ok`; each dropped one says why
+    (failed detection, too few corners, RMS above `max_rms_px`, or ambiguity when
+    `drop_ambiguous`)."""
+    out = []
+    for d in detections:
+        p = estimate_board_pose(d, camera, max_rms_px=max_rms_px, min_points=min_points)
+        if p.ok and drop_ambiguous and p.ambiguous:
+            p = BoardPose(p.image, None, p.rms_px, True, False,
+                          f"ambiguous planar pose: other solution RMS {p.rms_alt_px:.3f} px vs "
+                          f"{p.rms_px:.3f} px", p.rms_alt_px, p.n_points, p.T_cam_board_alt)
+        out.append(p)
+    return out
+
+
+def keep_mask(poses) -> tuple[np.ndarray, dict]:
+    """(keep mask, {image: reason}) of a list of BoardPose: the filter form of style.md."""
+    keep = np.array([p.ok for p in poses], dtype=bool)
+    return keep, {p.image: p.reason for p in poses if not p.ok}

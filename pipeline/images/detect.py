@@ -1,0 +1,1154 @@
+"""Board detection: image -> corner ids, pixel positions and board-frame object points.
+
+Units and frames: `corners_px` in pixels of the full-resolution image (OpenCV convention: the centre
+of the top-left pixel is (0, 0), x right, y down); `object_points_m` in metres in the board frame of
+`pipeline.board` (origin top-left, x along the first row, y down, z into the board).  Corner ids are
+the board's ids (see `pipeline.board`): ChArUco corner ids, `marker_id * 4 + corner` for ArUco, and
+the row-major inner-corner index for a chessboard.
+
+Chessboard orientation.  A chessboard's corner grid is symmetric under a 180-degree turn (and under
+90-degree turns when it is square), so the detector alone cannot tell corner 0 from the last corner;
+OpenCV may return either order.  We enforce one canonical order per image: among the symmetric
+relabelings, the one whose board x axis (corner 0 -> corner 1, averaged over the grid) points most
+along the image direction (1, -1)/sqrt(2), i.e. right and/or up in the image (for a square grid:
+along (1, 0), i.e. to the right).  For a board held roughly upright this puts corner 0 at the
+top-left (x to the right) or bottom-left (x up); the rule only becomes ambiguous when the board's
+first row runs diagonally down-right / up-left in the image, a pose calibration sets rarely cross.
+
+ArUco marker corners are left unrefined by default (OpenCV's default): that reproduces OpenCV's
+tutorial gold corners (max 1.0 px) and gave the lowest homography residual of none/subpix on the
+tutorial grid photo (0.79 vs 0.94 px; contour 0.50), while subpix is better on clean rendered views
+(0.19 vs 0.66 px mean): `DetectorSettings(marker_refinement=...)` chooses.  ChArUco and chessboard
+corners are always sub-pixel refined (CharucoDetector, cornerSubPix).
+
+Core (`detect_image`) is pure: an array in, a `Detection` out.  The shell (`detect_folder`) reads
+files, runs a process pool, caches results by image content and writes detections files.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from pipeline.images.board import (BoardSpec, PREDEFINED_DICTIONARIES, board_key, board_to_dict, build_board,
+                    canonical_dictionary_name, describe_board, get_dictionary, load_board,
+                    marker_object_points)
+from pipeline.core.errors import DetectionError, InputError
+from pipeline.core.fileio import write_text_atomic
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+SCHEMA = 1
+CACHE_VERSION = 1
+
+
+# --- data ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    """Everything besides the board that changes a detection (part of the cache key).
+
+    min_corners: least corners for a usable view (None: per board type, see `min_corners_for`).
+    marker_refinement: ArUco marker corner refinement: none (OpenCV default) | subpix | contour.
+    blur_threshold: variance of the Laplacian of the 8-bit grey image below which a failed image is
+        reported as blurred.
+    chessboard_fallback: try the classic findChessboardCorners + cornerSubPix when the SB detector
+        finds nothing.
+    refine_grid: recover missed grid-board markers with refineDetectedMarkers.
+    inpaint_overlays: when a colour image fails and carries strongly coloured drawings (burned-in
+        detection overlays), inpaint those pixels and try once more (off by default: the repaired
+        pixels can shift corners; a view recovered this way says so in no field, so opt in knowingly).
+    """
+
+    min_corners: int | None = None
+    marker_refinement: str = "none"
+    blur_threshold: float = 20.0
+    chessboard_fallback: bool = True
+    refine_grid: bool = True
+    inpaint_overlays: bool = False
+
+    def __post_init__(self):
+        if self.marker_refinement not in ("none", "subpix", "contour"):
+            raise InputError("expected none, subpix or contour", field="marker_refinement")
+        if self.min_corners is not None and (not isinstance(self.min_corners, int) or self.min_corners < 1):
+            raise InputError("expected a positive integer", field="min_corners")
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def min_corners_for(board: BoardSpec, settings: DetectorSettings) -> int:
+    """Corners a view needs: ChArUco 6 (a homography plus slack), ArUco 4 (one marker), chessboard all."""
+    if settings.min_corners is not None:
+        return settings.min_corners
+    if board.type == "charuco":
+        return 6
+    if board.type == "chessboard":
+        return board.max_points
+    return 4
+
+
+def _frozen_array(a, dtype, shape_tail) -> np.ndarray:
+    arr = np.array(a, dtype=dtype, copy=True)
+    if arr.size == 0:
+        arr = arr.reshape((0,) + shape_tail)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One image's board observation.
+
+    image: file name (or the name passed to detect_image); sha256: of the file bytes ("" for arrays);
+    ok: usable view; reason: why not (None when ok); image_size: (width, height) px ((0, 0) when not
+    decoded); corners_px (N,2) float64; ids (N,) int64 board corner ids, ascending; object_points_m
+    (N,3) float64 board frame; count = N.  Extra: marker_ids (M,) / marker_corners_px (M,4,2) for
+    marker boards (every marker of the board's dictionary seen, on the board or not);
+    sharpness: variance of the Laplacian when it was computed (failures) else None;
+    from_cache: whether this came from the cache (not part of equality);
+    thumbnail_jpeg: a JPEG of the photo THUMB_WIDTH px wide, made by `detect_file` from the image it
+    had decoded anyway (the report draws it instead of decoding the photo again; not part of
+    equality, not in `to_dict`; None for arrays and undecodable files).
+    """
+
+    image: str
+    sha256: str
+    ok: bool
+    reason: str | None
+    image_size: tuple[int, int]
+    corners_px: np.ndarray
+    ids: np.ndarray
+    object_points_m: np.ndarray
+    count: int
+    marker_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    marker_corners_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))
+    sharpness: float | None = None
+    from_cache: bool = False
+    thumbnail_jpeg: bytes | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        s = object.__setattr__
+        s(self, "corners_px", _frozen_array(self.corners_px, np.float64, (2,)))
+        s(self, "ids", _frozen_array(self.ids, np.int64, ()))
+        s(self, "object_points_m", _frozen_array(self.object_points_m, np.float64, (3,)))
+        s(self, "marker_ids", _frozen_array(self.marker_ids, np.int64, ()))
+        s(self, "marker_corners_px", _frozen_array(self.marker_corners_px, np.float64, (4, 2)))
+        s(self, "image_size", (int(self.image_size[0]), int(self.image_size[1])))
+        n = self.corners_px.shape[0]
+        if self.corners_px.shape != (n, 2) or self.ids.shape != (n,) or self.object_points_m.shape != (n, 3):
+            raise ValueError(f"Detection {self.image}: corners {self.corners_px.shape}, ids {self.ids.shape}, "
+                             f"object points {self.object_points_m.shape} must be (N,2), (N,), (N,3)")
+        if self.count != n:
+            raise ValueError(f"Detection {self.image}: count {self.count} != {n} corners")
+        if self.marker_corners_px.shape != (self.marker_ids.shape[0], 4, 2):
+            raise ValueError(f"Detection {self.image}: marker corners {self.marker_corners_px.shape}")
+        if self.ok and self.reason is not None:
+            raise ValueError(f"Detection {self.image}: ok but reason {self.reason!r}")
+        if not self.ok and not self.reason:
+            raise ValueError(f"Detection {self.image}: not ok needs a reason")
+        if n > 1 and np.any(np.diff(self.ids) <= 0):
+            raise ValueError(f"Detection {self.image}: ids must be unique and ascending")
+
+    def __eq__(self, other):
+        if not isinstance(other, Detection):
+            return NotImplemented
+        return (self.image == other.image and self.sha256 == other.sha256 and self.ok == other.ok
+                and self.reason == other.reason and self.image_size == other.image_size
+                and self.count == other.count and np.array_equal(self.ids, other.ids)
+                and np.array_equal(self.corners_px, other.corners_px)
+                and np.array_equal(self.object_points_m, other.object_points_m)
+                and np.array_equal(self.marker_ids, other.marker_ids)
+                and np.array_equal(self.marker_corners_px, other.marker_corners_px)
+                and self.sharpness == other.sharpness)
+
+    __hash__ = None
+
+    def replace(self, **kw) -> "Detection":
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d.update(kw)
+        return Detection(**d)
+
+    @classmethod
+    def failure(cls, image: str, reason: str, sha256: str = "", image_size=(0, 0), **kw) -> "Detection":
+        return cls(image=image, sha256=sha256, ok=False, reason=reason, image_size=image_size,
+                   corners_px=np.zeros((0, 2)), ids=np.zeros(0, np.int64),
+                   object_points_m=np.zeros((0, 3)), count=0, **kw)
+
+    def to_dict(self) -> dict:
+        def r(a, nd=4):
+            return np.round(a, nd).tolist()
+        return {
+            "image": self.image, "sha256": self.sha256, "ok": self.ok, "reason": self.reason,
+            "image_size": list(self.image_size), "count": self.count,
+            "ids": self.ids.tolist(), "corners_px": self.corners_px.tolist(),
+            "object_points_m": r(self.object_points_m, 9),
+            "marker_ids": self.marker_ids.tolist(), "marker_corners_px": self.marker_corners_px.tolist(),
+            "sharpness": self.sharpness,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, from_cache: bool = False) -> "Detection":
+        return cls(image=d["image"], sha256=d.get("sha256", ""), ok=bool(d["ok"]), reason=d.get("reason"),
+                   image_size=tuple(d.get("image_size", (0, 0))),
+                   corners_px=np.asarray(d.get("corners_px", []), np.float64).reshape(-1, 2),
+                   ids=np.asarray(d.get("ids", []), np.int64).reshape(-1),
+                   object_points_m=np.asarray(d.get("object_points_m", []), np.float64).reshape(-1, 3),
+                   count=int(d.get("count", len(d.get("ids", [])))),
+                   marker_ids=np.asarray(d.get("marker_ids", []), np.int64).reshape(-1),
+                   marker_corners_px=np.asarray(d.get("marker_corners_px", []), np.float64).reshape(-1, 4, 2),
+                   sharpness=d.get("sharpness"), from_cache=from_cache,
+                   thumbnail_jpeg=_b64_bytes(d.get("thumbnail_jpeg_b64")))
+
+
+def _b64_bytes(text) -> bytes | None:
+    import base64
+    import binascii
+
+    if not isinstance(text, str) or not text:
+        return None
+    try:
+        return base64.b64decode(text.encode("ascii"), validate=True)
+    except (binascii.Error, ValueError):
+        return None
+
+
+# --- pure core -------------------------------------------------------------------------------
+
+THUMB_WIDTH = 230       # px, the report's thumbnail width
+THUMB_QUALITY = 90      # JPEG quality: the report re-encodes it after drawing the corners
+
+
+def thumbnail_of(image: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray | None:
+    """The photo `width` px wide as 8-bit grey or BGR (area-averaged), as the report shows it:
+    16-bit and float images scaled by their maximum, BGRA without its alpha. None for an empty
+    or degenerate image."""
+    import cv2
+
+    img = image
+    if img is None or img.size == 0 or img.ndim not in (2, 3):
+        return None
+    if img.dtype != np.uint8:
+        img = cv2.convertScaleAbs(img, alpha=255.0 / max(float(img.max()), 1.0))
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    elif img.ndim == 3 and img.shape[2] != 3:
+        return None
+    h, w = img.shape[:2]
+    s = width / float(w)
+    return cv2.resize(img, (int(width), max(1, int(round(h * s)))), interpolation=cv2.INTER_AREA)
+
+
+def thumbnail_jpeg_of(image: np.ndarray, width: int = THUMB_WIDTH) -> bytes | None:
+    """JPEG bytes of `thumbnail_of(image, width)`, or None."""
+    import cv2
+
+    try:
+        small = thumbnail_of(image, width)
+        if small is None:
+            return None
+        ok, buf = cv2.imencode(".jpg", small, [int(cv2.IMWRITE_JPEG_QUALITY), THUMB_QUALITY])
+    except (cv2.error, ValueError, TypeError, OverflowError):
+        return None   # a picture for the report must never cost an image its detection
+    return buf.tobytes() if ok else None
+
+
+
+def to_gray8(image: np.ndarray) -> np.ndarray:
+    """8-bit single-channel view of an 8/16-bit (or float) grey, BGR or BGRA image."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim == 3:
+        if img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+        else:
+            raise InputError(f"expected 1, 3 or 4 channels, got {img.shape[2]}", field="image")
+    elif img.ndim != 2:
+        raise InputError(f"expected a 2-D or 3-D image array, got shape {img.shape}", field="image")
+    if img.dtype == np.uint8:
+        return img
+    if img.dtype == np.uint16:
+        # Machine-vision cameras put 10-12 bit data in 16-bit files: shift by what the data uses,
+        # not by 8, so a 12-bit image keeps its contrast (a linear scale, so corners do not move).
+        # A high percentile rather than the maximum, so a few hot pixels do not darken the image.
+        top = int(np.percentile(img[::4, ::4], 99.9)) if img.size else 0
+        shift = max(0, top.bit_length() - 8)
+        return np.minimum(img >> shift, 255).astype(np.uint8)
+    if np.issubdtype(img.dtype, np.floating):
+        finite = img[np.isfinite(img)]
+        top = float(finite.max()) if finite.size else 1.0
+        scale = 255.0 if top <= 1.0 else 255.0 / top
+        return np.clip(np.nan_to_num(img) * scale, 0, 255).astype(np.uint8)
+    if np.issubdtype(img.dtype, np.integer):
+        return np.clip(img, 0, 255).astype(np.uint8)
+    raise InputError(f"unsupported pixel type {img.dtype}", field="image")
+
+
+def sharpness(gray: np.ndarray) -> float:
+    """Variance of the Laplacian (a standard focus measure; low means blurred or featureless)."""
+    import cv2
+
+    return float(cv2.Laplacian(gray, cv2.CV_64F).var())
+
+
+@functools.lru_cache(maxsize=32)
+def _detectors(board: BoardSpec, settings: DetectorSettings):
+    """Build OpenCV detector objects once per process (they are reused for every image)."""
+    import cv2
+
+    aruco = cv2.aruco
+    if board.type == "chessboard":
+        return None
+    params = aruco.DetectorParameters()
+    params.cornerRefinementMethod = {"none": aruco.CORNER_REFINE_NONE, "subpix": aruco.CORNER_REFINE_SUBPIX,
+                                     "contour": aruco.CORNER_REFINE_CONTOUR}[settings.marker_refinement]
+    ob = build_board(board)
+    if board.type == "charuco":
+        return aruco.CharucoDetector(ob, aruco.CharucoParameters(), params, aruco.RefineParameters())
+    d = ob if board.type == "aruco" else ob.getDictionary()
+    return aruco.ArucoDetector(d, params, aruco.RefineParameters())
+
+
+def _markers(mc, mi):
+    if mi is None or len(mi) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 4, 2))
+    ids = np.asarray(mi, np.int64).reshape(-1)
+    corners = np.asarray(mc, np.float64).reshape(-1, 4, 2)
+    order = np.argsort(ids, kind="stable")
+    return ids[order], corners[order]
+
+
+def _canonical_chessboard(grid: np.ndarray) -> np.ndarray:
+    """Relabel a (rows, cols, 2) corner grid into the canonical order (module docstring)."""
+    rows, cols = grid.shape[:2]
+    cands = [grid, grid[::-1, ::-1]]
+    d = np.array([1.0, -1.0]) / np.sqrt(2.0)
+    if rows == cols:
+        cands += [np.rot90(grid, 1, axes=(0, 1)), np.rot90(grid, 3, axes=(0, 1))]
+        d = np.array([1.0, 0.0])
+
+    def score(g):
+        x = (g[:, 1:] - g[:, :-1]).reshape(-1, 2).mean(0)
+        return float(x @ d) / (np.linalg.norm(x) + 1e-12)
+
+    return max(cands, key=score)
+
+
+def _detect_chessboard(gray, board: BoardSpec, settings: DetectorSettings):
+    import cv2
+
+    nx, ny = board.inner_corners
+    found, corners = cv2.findChessboardCornersSB(gray, (nx, ny), flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    how = "sb"
+    if not found and settings.chessboard_fallback:
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+        found, corners = cv2.findChessboardCorners(gray, (nx, ny), flags=flags)
+        how = "classic"
+    if not found or corners is None:
+        return None
+    # cornerSubPix on top of either detector: on rendered views it halves the SB error (0.11 -> 0.04 px
+    # mean). The window must stay inside one square: a fifth of the smallest corner spacing, 2..5 px.
+    g = np.asarray(corners, np.float64).reshape(ny, nx, 2)
+    spacing = min(np.linalg.norm(np.diff(g, axis=1), axis=2).min(), np.linalg.norm(np.diff(g, axis=0), axis=2).min())
+    half = int(np.clip(0.2 * spacing, 2, 5))
+    corners = cv2.cornerSubPix(gray, np.ascontiguousarray(corners, np.float32), (half, half), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001))
+    grid = _canonical_chessboard(np.asarray(corners, np.float64).reshape(ny, nx, 2))
+    return grid.reshape(-1, 2), how
+
+
+def _overlay_mask(image: np.ndarray) -> np.ndarray | None:
+    """Pixels of pure drawing colours (one channel near 255, the others low): what detection overlays
+    such as drawDetectedMarkers and putText leave when burned into a saved frame."""
+    if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
+        return None
+    c = image[:, :, :3].astype(np.int16)
+    hi, lo = c.max(2), c.min(2)
+    mid = c.sum(2) - hi - lo
+    return (hi > 200) & (lo < 50) & (hi - mid > 150)
+
+
+def detect_image(image: np.ndarray, board: BoardSpec, name: str = "",
+                 settings: DetectorSettings | None = None, sha256: str = "") -> Detection:
+    """Detect `board` in one image array (8/16-bit, grey/BGR/BGRA). Never raises for a bad view:
+    a view without a usable board comes back with ok=False and the reason."""
+    arr = np.asarray(image)
+    if arr.size == 0:
+        raise InputError(f"empty image array (shape {arr.shape})", field="image")
+    return _detect(to_gray8(arr), lambda: arr, board, name, settings or DetectorSettings(), sha256)
+
+
+def _detect(gray: np.ndarray, colour: Callable[[], np.ndarray | None], board: BoardSpec, name: str,
+            settings: DetectorSettings, sha256: str) -> Detection:
+    """Detection on the grey image; the colour image (fetched only for a failed view) serves the
+    burned-in-overlay diagnosis and repair."""
+    det = _detect_gray(gray, board, name, settings, sha256)
+    if det.ok or board.type == "chessboard":
+        return det
+    image = colour()
+    pure = None if image is None else _overlay_mask(image)
+    frac = 0.0 if pure is None else float(pure.mean())
+    if frac < 0.005:
+        return det
+    if settings.inpaint_overlays:
+        import cv2
+
+        c = image[:, :, :3]
+        # Dilate the coloured strokes' anti-aliased edges too, then fill from the surroundings.
+        mask = ((c.max(2).astype(np.int16) - c.min(2)) > 60).astype(np.uint8) * 255
+        mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+        fixed = cv2.inpaint(gray, mask, 3, cv2.INPAINT_TELEA)
+        again = _detect_gray(fixed, board, name, settings, sha256)
+        if again.ok:
+            return again
+    return det.replace(reason=f"{det.reason}; {100 * frac:.1f} % of the pixels are pure drawing "
+                              "colours: burned-in overlay? (try --inpaint-overlays)")
+
+
+def _detect_gray(gray: np.ndarray, board: BoardSpec, name: str, settings: DetectorSettings,
+                 sha256: str) -> Detection:
+    import cv2
+
+    h, w = gray.shape
+    size = (w, h)
+    need = min_corners_for(board, settings)
+    all_ids, all_pts = board.object_points()
+    markers = (np.zeros(0, np.int64), np.zeros((0, 4, 2)))
+    corners = np.zeros((0, 2))
+    ids = np.zeros(0, np.int64)
+    note = None
+
+    if board.type == "chessboard":
+        res = _detect_chessboard(gray, board, settings)
+        if res is not None:
+            corners, _ = res
+            ids = all_ids.copy()
+    elif board.type == "charuco":
+        det = _detectors(board, settings)
+        cc, ci, mc, mi = det.detectBoard(gray)
+        markers = _markers(mc, mi)
+        if ci is not None and len(ci) > 0:
+            ids = np.asarray(ci, np.int64).reshape(-1)
+            corners = np.asarray(cc, np.float64).reshape(-1, 2)
+        elif markers[0].size:
+            note = _charuco_hint(gray, board, settings, markers[0])
+    else:
+        det = _detectors(board, settings)
+        mc, mi, rejected = det.detectMarkers(gray)
+        if board.type == "aruco-grid" and settings.refine_grid and mi is not None and len(mi) > 0:
+            mc, mi, rejected, _ = det.refineDetectedMarkers(gray, build_board(board), mc, mi, rejected)
+        markers = _markers(mc, mi)
+        mids, mcs = markers
+        if board.type == "aruco-grid":
+            keep = mids < board.n_markers
+        elif board.marker_id is not None:
+            keep = mids == board.marker_id
+        else:
+            keep = np.ones(mids.shape, bool)
+        # A marker id seen twice cannot be on a rigid board once: drop every copy of it.
+        uniq, counts = np.unique(mids[keep], return_counts=True)
+        keep &= ~np.isin(mids, uniq[counts > 1])
+        if np.any(keep):
+            ids = (mids[keep][:, None] * 4 + np.arange(4)[None]).reshape(-1)
+            corners = mcs[keep].reshape(-1, 2)
+            if board.type == "aruco" and board.marker_id is None:
+                obj = np.concatenate([marker_object_points(board, int(m)) for m in mids[keep]])
+        elif mids.size:
+            what = f"id {board.marker_id}" if board.type == "aruco" else f"ids 0..{board.n_markers - 1}"
+            note = f"{mids.size} marker(s) seen but none with {what} (ids {_short(mids)})"
+
+    if ids.size:
+        order = np.argsort(ids, kind="stable")
+        ids, corners = ids[order], corners[order]
+        if board.type == "aruco" and board.marker_id is None:
+            obj = obj[order]
+        else:
+            obj = all_pts[np.searchsorted(all_ids, ids)]
+    else:
+        obj = np.zeros((0, 3))
+
+    n = int(ids.size)
+    reason = None
+    sharp = None
+    if n < need:
+        sharp = sharpness(gray)
+        if n == 0:
+            reason = note or "no board"
+        else:
+            reason = f"too few corners ({n} < {need})"
+        if sharp < settings.blur_threshold:
+            reason = f"blurred (variance of Laplacian {sharp:.1f} < {settings.blur_threshold:g}): {reason}"
+    elif board.type == "charuco" and n >= 3 and _collinear(obj):
+        reason = f"corners collinear ({n} corners on one line): no pose"
+    return Detection(image=name, sha256=sha256, ok=reason is None, reason=reason, image_size=size,
+                     corners_px=corners, ids=ids, object_points_m=obj, count=n,
+                     marker_ids=markers[0], marker_corners_px=markers[1], sharpness=sharp)
+
+
+def _collinear(obj: np.ndarray) -> bool:
+    c = obj[:, :2] - obj[:, :2].mean(0)
+    s = np.linalg.svd(c, compute_uv=False)
+    return bool(s.size < 2 or s[1] < 1e-9)
+
+
+def _short(ids, k=8) -> str:
+    ids = [int(i) for i in ids]
+    return ", ".join(map(str, ids[:k])) + (", ..." if len(ids) > k else "")
+
+
+def _charuco_hint(gray, board: BoardSpec, settings: DetectorSettings, marker_ids) -> str:
+    """Markers but no ChArUco corners: say whether the other pattern convention would match."""
+    import cv2
+
+    base = f"no board ({marker_ids.size} marker(s) but no ChArUco corners)"
+    if marker_ids.size < 4:  # too few markers to interpolate any corner: nothing to suspect yet
+        return base
+    if marker_ids.max() >= board.n_markers:
+        return base[:-1] + f"; marker ids up to {int(marker_ids.max())}, the board has {board.n_markers}: " \
+                           "check squares_x/squares_y)"
+    try:
+        other = BoardSpec(**{**board.__dict__, "legacy_pattern": not board.legacy_pattern})
+        cc, ci, _, _ = _detectors(other, settings).detectBoard(gray)
+    except Exception:  # pragma: no cover - the hint must never break detection
+        return base
+    if ci is not None and len(ci) >= min_corners_for(board, settings):
+        return base[:-1] + f"; with legacy_pattern: {str(other.legacy_pattern).lower()} {len(ci)} corners " \
+                           "are found: set it in the board file)"
+    return base[:-1] + "; check squares_x/squares_y and legacy_pattern)"
+
+
+# --- files -----------------------------------------------------------------------------------
+
+_SIGNATURES = {
+    b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpeg", b"II*\x00": "tiff", b"MM\x00*": "tiff",
+    b"BM": "bmp",
+}
+
+
+def _sniff(data: bytes) -> str | None:
+    for sig, kind in _SIGNATURES.items():
+        if data.startswith(sig):
+            return kind
+    return None
+
+
+def _truncated(data: bytes, kind: str) -> bool:
+    if kind == "png":
+        return b"IEND" not in data[-64:]
+    if kind == "jpeg":
+        return b"\xff\xd9" not in data[-64:]
+    return False
+
+
+def decode_image(data: bytes, name: str = "", grey: bool = False):
+    """(image array, None) or (None, reason) for the bytes of one file.
+
+    Decoded as stored (bit depth kept, EXIF orientation not applied), so corners are in the
+    sensor's own pixel grid, the one the intrinsics describe. `grey=True` lets the decoder produce
+    the grey image directly (cheaper than decoding colour and converting)."""
+    import cv2
+
+    if len(data) == 0:
+        return None, "empty file (0 bytes)"
+    kind = _sniff(data)
+    if kind is None:
+        return None, "not an image (no PNG/JPEG/TIFF/BMP signature)"
+    if _truncated(data, kind):
+        return None, f"truncated {kind.upper()} file (no end marker; {len(data)} bytes)"
+    flags = (cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION) if grey \
+        else cv2.IMREAD_UNCHANGED
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error:
+        img = None
+    if img is None or img.size == 0:
+        return None, f"unreadable {kind.upper()} file (corrupt; OpenCV cannot decode it)"
+    return img, None
+
+
+def _sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+_HASHER: dict = {}
+
+
+def _hasher():
+    """One hashing thread per process (keyed by pid: a forked child must not reuse its parent's
+    executor, whose thread does not exist in the child)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pid = os.getpid()
+    ex = _HASHER.get(pid)
+    if ex is None:
+        _HASHER.clear()
+        ex = _HASHER[pid] = ThreadPoolExecutor(1, thread_name_prefix="handeye-sha256")
+    return ex
+
+
+def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSettings | None = None,
+                data: bytes | None = None) -> Detection:
+    """Read, hash, decode and detect one file; failures come back as reasons, never exceptions."""
+    p = Path(path)
+    if data is None:
+        try:
+            data = p.read_bytes()
+        except OSError as exc:
+            return Detection.failure(p.name, f"unreadable file ({exc.strerror or exc})")
+    # Hash on a helper thread while the image decodes: both release the GIL, so the hash costs no
+    # wall time when a core is free (it is ~5 % of the per-image work on 1 MB PNGs otherwise).
+    pending = _hasher().submit(_sha256_hex, data) if len(data) > (1 << 16) else None
+    sha = _sha256_hex(data) if pending is None else None
+    # Colour decode + cvtColor, as a user's own OpenCV code would do: the decoder's direct grey
+    # output differs by one grey level in a third of the pixels and moves marginal corners.
+    img, why = decode_image(data, p.name)
+    if pending is not None:
+        sha = pending.result()
+    if img is None:
+        return Detection.failure(p.name, why, sha256=sha)
+    import cv2
+
+    h, w = img.shape[:2]
+
+    try:
+        det = _detect(to_gray8(img), lambda: img, board, p.name, settings or DetectorSettings(), sha)
+    except InputError as exc:
+        det = Detection.failure(p.name, f"unusable image ({exc})", sha256=sha, image_size=(w, h))
+    except cv2.error as exc:  # one odd image must not end a run over a thousand
+        msg = str(exc).strip().splitlines()[-1][:160]
+        det = Detection.failure(p.name, f"OpenCV failed on this image ({msg})", sha256=sha, image_size=(w, h))
+    # The report's thumbnail from the pixels decoded here: decoding every photo a second time
+    # for a 230 px picture was most of the report's time.
+    thumb = thumbnail_jpeg_of(img)
+    return det if thumb is None else det.replace(thumbnail_jpeg=thumb)
+
+
+def list_images(folder: str | os.PathLike) -> tuple[list[Path], list[Path]]:
+    """(image files by extension, other non-hidden files), each sorted by name."""
+    f = Path(folder)
+    if not f.exists():
+        raise InputError("folder not found (expected a folder of images)", path=str(f))
+    if not f.is_dir():
+        raise InputError("not a folder (expected a folder of images)", path=str(f))
+    images, others = [], []
+    for p in sorted(f.iterdir(), key=lambda q: q.name):
+        if p.name.startswith(".") or not p.is_file():
+            continue
+        (images if p.suffix.lower() in IMAGE_EXTENSIONS else others).append(p)
+    return images, others
+
+
+# --- cache -----------------------------------------------------------------------------------
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "handeye" / "detect"
+
+
+def _settings_key(board: BoardSpec, settings: DetectorSettings) -> str:
+    import cv2
+
+    blob = json.dumps({"board": board_key(board), "settings": settings.to_dict(), "cv2": cv2.__version__,
+                       "cache": CACHE_VERSION}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+class _Cache:
+    """Content-addressed detection cache plus a stat index (path, size, mtime) -> sha256, so a rerun
+    neither decodes nor re-hashes unchanged files. Entries are written as results arrive."""
+
+    def __init__(self, root: Path | None, board: BoardSpec, settings: DetectorSettings):
+        self.root = root
+        self.key = _settings_key(board, settings) if root is not None else ""
+        self.hits = 0
+
+    def _idx_path(self, path: Path) -> Path:
+        h = hashlib.sha1(str(path.resolve()).encode()).hexdigest()
+        return self.root / "paths" / h[:2] / f"{h}.json"
+
+    def _entry_path(self, sha: str) -> Path:
+        return self.root / "entries" / self.key / sha[:2] / f"{sha}.json"
+
+    def lookup(self, path: Path, st: os.stat_result) -> Detection | None:
+        if self.root is None:
+            return None
+        try:
+            idx = json.loads(self._idx_path(path).read_text())
+            if idx["size"] != st.st_size or idx["mtime_ns"] != st.st_mtime_ns:
+                return None
+            d = json.loads(self._entry_path(idx["sha256"]).read_text())
+        except (OSError, ValueError, KeyError):
+            return None
+        d["image"] = path.name
+        try:
+            det = Detection.from_dict(d, from_cache=True)
+        except (ValueError, KeyError, TypeError):
+            return None
+        self.hits += 1
+        return det
+
+    def store(self, path: Path, st: os.stat_result | None, det: Detection) -> None:
+        if self.root is None or not det.sha256 or st is None:
+            return
+        try:
+            d = det.to_dict()
+            d["image"] = ""  # content-addressed: the name comes from the file being looked up
+            if det.thumbnail_jpeg:
+                import base64
+
+                d["thumbnail_jpeg_b64"] = base64.b64encode(det.thumbnail_jpeg).decode("ascii")
+            write_text_atomic(self._entry_path(det.sha256), json.dumps(d), fsync=False)
+            write_text_atomic(self._idx_path(path), fsync=False, text=json.dumps(
+                {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                 "sha256": det.sha256}))
+        except OSError:  # a read-only or full cache must not stop detection
+            pass
+
+
+
+
+# --- pool ------------------------------------------------------------------------------------
+
+def _init_worker():
+    import cv2
+
+    # One OpenCV thread per process: the pool already fills the cores, nested threads only contend.
+    cv2.setNumThreads(1)
+
+
+def _work(job):
+    path, board, settings = job
+    return detect_file(path, board, settings)
+
+
+_POOLS: dict = {}
+POOL_START_S = 0.6  # typical cost of starting the forkserver and its workers on 2 loaded cores
+POOL_RESTART_S = 0.15  # workers forked from a forkserver this process already runs (~0.06-0.1 s)
+
+
+def _pool_start_estimate() -> float:
+    """Seconds a new pool is expected to take to start: less when this process's forkserver (which
+    outlives a dropped pool) is already running, so only the workers are forked."""
+    try:
+        from multiprocessing import forkserver
+
+        pid = getattr(getattr(forkserver, "_forkserver", None), "_forkserver_pid", None)
+        if pid is not None:
+            os.kill(pid, 0)      # still there
+            return POOL_RESTART_S
+    except (ImportError, OSError):
+        pass
+    return POOL_START_S
+
+
+def _get_pool(nworkers: int):
+    """A process pool kept for the life of this process (later calls reuse the started workers).
+
+    Workers come from a forkserver that imported cv2 but never ran OpenCV code: forking a parent
+    whose OpenCV thread pool has run deadlocks the child, and spawning re-imports everything for
+    every worker. Where forkserver does not exist the platform default is used.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = _POOLS.get(nworkers)
+    if pool is not None:
+        return pool
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["cv2", "numpy", "pipeline.images.detect"])
+    else:  # pragma: no cover - Windows
+        ctx = mp.get_context("spawn")
+    pool = ProcessPoolExecutor(nworkers, mp_context=ctx, initializer=_init_worker)
+    if not _POOLS:
+        import atexit
+
+        # Shut the kept pools down before the interpreter tears its modules down; left to the
+        # executor's own weakref callback they die noisily ("Exception ignored in ...").
+        atexit.register(_drop_all_pools)
+    _POOLS[nworkers] = pool
+    return pool
+
+
+def _drop_all_pools() -> None:
+    for n in list(_POOLS):
+        _drop_pool(n)
+
+
+def _drop_pool(nworkers: int) -> None:
+    pool = _POOLS.pop(nworkers, None)
+    if pool is not None:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (the affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+@dataclass
+class FolderStats:
+    """What detect_folder did (filled in when passed as `stats=`)."""
+
+    images: int = 0
+    from_cache: int = 0
+    computed: int = 0
+    workers: int = 0
+    others: list = field(default_factory=list)
+
+
+def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | None = None,
+                  cache_dir: str | os.PathLike | None | bool = None, progress: bool = True,
+                  settings: DetectorSettings | None = None,
+                  on_result: Callable[[Detection], None] | None = None,
+                  stats: FolderStats | None = None) -> list[Detection]:
+    """Detect the board in every image of `folder` (png, jpg, jpeg, tif, tiff, bmp; not recursive).
+
+    workers: processes (None: all cores; 1: in this process). cache_dir: None -> the user cache
+    (`$XDG_CACHE_HOME/handeye/detect`), False -> no cache. Results are cached as they arrive (an
+    interrupted run keeps its work), returned sorted by file name; files that are not images get a
+    reason, and images whose size differs from the folder's most common size are marked unusable.
+    Raises InputError only for a missing folder; an empty folder returns [].
+
+    The pool's workers start from a forkserver (Linux) and stay alive for later calls; as with any
+    multiprocessing start method other than fork, a script calling this with workers > 1 needs the
+    `if __name__ == "__main__":` guard.
+    """
+    board = load_board(board) if not isinstance(board, BoardSpec) else board
+    settings = settings or DetectorSettings()
+    stats = stats if stats is not None else FolderStats()
+    images, others = list_images(folder)
+    stats.images, stats.others = len(images), [p.name for p in others]
+    if cache_dir is False:
+        root = None
+    else:
+        root = Path(cache_dir) if cache_dir not in (None, True) else default_cache_dir()
+    cache = _Cache(root, board, settings)
+
+    results: dict[str, Detection] = {}
+    todo: list[tuple[Path, os.stat_result | None]] = []
+    for p in images:
+        try:
+            st = p.stat()
+        except OSError as exc:
+            results[p.name] = Detection.failure(p.name, f"unreadable file ({exc.strerror or exc})")
+            continue
+        hit = cache.lookup(p, st)
+        if hit is not None:
+            results[p.name] = hit
+        else:
+            todo.append((p, st))
+    stats.from_cache = cache.hits
+
+    nworkers = max(1, int(workers) if workers else usable_cores())
+
+    def done(p, st, det):
+        # A file that changed while it was read would poison the cache: only store a stable one.
+        try:
+            st2 = p.stat()
+            stable = st is not None and st2.st_size == st.st_size and st2.st_mtime_ns == st.st_mtime_ns
+        except OSError:
+            stable = False
+        if stable:
+            if writer is None:
+                cache.store(p, st, det)
+            else:
+                stores.append(writer.submit(cache.store, p, st, det))
+        results[p.name] = det
+        stats.computed += 1
+        if on_result is not None:
+            on_result(det)
+
+    # Cache entries are written on a helper thread while detection goes on (file writes release
+    # the GIL); every one has been written when this returns.
+    writer, stores = None, []
+    if cache.root is not None and len(todo) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        writer = ThreadPoolExecutor(1, thread_name_prefix="handeye-cache")
+    bar = _progress_bar(progress, len(todo))
+    try:
+        if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) > 1:
+            # Automatic choice: starting the workers costs ~POOL_START_S once per process (less
+            # from a forkserver already running: `_pool_start_estimate`). Time the
+            # first image here and start the pool only when the rest would finish sooner with it.
+            p, st = todo.pop(0)
+            t0 = time.perf_counter()
+            done(p, st, detect_file(p, board, settings))
+            bar.advance()
+            per_image = time.perf_counter() - t0
+            if len(todo) * per_image * (1.0 - 1.0 / nworkers) < _pool_start_estimate():
+                nworkers = 1
+        stats.workers = (min(nworkers, len(todo)) if len(todo) > 1 else 1) if stats.computed + len(todo) else 0
+        if nworkers == 1 or len(todo) < 2:
+            for p, st in todo:
+                done(p, st, detect_file(p, board, settings))
+                bar.advance()
+        else:
+            from concurrent.futures import as_completed
+            from concurrent.futures.process import BrokenProcessPool
+
+            ex = _get_pool(nworkers)
+            futs = {ex.submit(_work, (str(p), board, settings)): (p, st) for p, st in todo}
+            try:
+                for fut in as_completed(futs):
+                    p, st = futs[fut]
+                    done(p, st, fut.result())
+                    bar.advance()
+            except BaseException as exc:
+                for f in futs:
+                    f.cancel()
+                if isinstance(exc, (BrokenProcessPool, KeyboardInterrupt)):
+                    _drop_pool(nworkers)  # a broken or interrupted pool is not reused
+                raise
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.shutdown(wait=True)
+    for f in stores:
+        f.result()   # store swallows OSError; anything else is a bug to see
+
+    # Files without an image extension (pose logs, notes) are listed in stats.others, not here.
+    out = [results[p.name] for p in images if p.name in results]
+    out = mark_mixed_resolutions(out)
+    return sorted(out, key=lambda d: d.image)
+
+
+class _NoBar:
+    def advance(self):
+        pass
+
+    def close(self):
+        pass
+
+
+class _RichBar:
+    def __init__(self, total):
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+        self.p = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                          TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+        self.p.start()
+        self.t = self.p.add_task("detecting", total=total)
+
+    def advance(self):
+        self.p.advance(self.t)
+
+    def close(self):
+        self.p.stop()
+
+
+def _progress_bar(progress: bool, total: int):
+    if not progress or total == 0:
+        return _NoBar()
+    return _RichBar(total)
+
+
+def mark_mixed_resolutions(dets: Sequence[Detection]) -> list[Detection]:
+    """Views whose size differs from the most common decoded size become unusable (one camera, one
+    resolution: intrinsics cannot mix them)."""
+    from collections import Counter
+
+    sizes = Counter(d.image_size for d in dets if d.image_size != (0, 0))
+    if len(sizes) <= 1:
+        return list(dets)
+    (major, _), = sizes.most_common(1)
+    out = []
+    for d in dets:
+        if d.image_size not in ((0, 0), major):
+            why = f"mixed resolutions: {d.image_size[0]}x{d.image_size[1]}, most images are {major[0]}x{major[1]}"
+            d = d.replace(ok=False, reason=why if d.ok else f"{why}; {d.reason}")
+        out.append(d)
+    return out
+
+
+# --- when nothing is found -------------------------------------------------------------------
+
+def dictionary_hint(image_paths: Iterable[str | os.PathLike], board: BoardSpec, max_images: int = 3) -> str | None:
+    """Try every predefined dictionary on a few readable images; say which one the markers are from.
+
+    For a chessboard, try the neighbouring square counts instead (inner corners given as squares is
+    the usual slip). None when nothing else matches either.
+    """
+    import cv2
+
+    grays = []
+    for p in image_paths:
+        try:
+            img, why = decode_image(Path(p).read_bytes())
+        except OSError:
+            continue
+        if img is not None:
+            try:
+                grays.append(to_gray8(img))
+            except InputError:
+                continue
+        if len(grays) >= max_images:
+            break
+    if not grays:
+        return None
+    if board.type == "chessboard":
+        for dx, dy in ((1, 1), (-1, -1), (1, 0), (0, 1), (-1, 0), (0, -1)):
+            nx, ny = board.squares_x + dx - 1, board.squares_y + dy - 1
+            if min(nx, ny) < 2:
+                continue
+            if any(cv2.findChessboardCornersSB(g, (nx, ny))[0] for g in grays[:2]):
+                return (f"a chessboard with {nx}x{ny} inner corners is visible: set squares_x: {nx + 1}, "
+                        f"squares_y: {ny + 1} (squares, not inner corners)")
+        return None
+    params = cv2.aruco.DetectorParameters()
+
+    def seen(dictionary):
+        det = cv2.aruco.ArucoDetector(dictionary, params)
+        n, top = 0, -1
+        for g in grays:
+            _, ids, _ = det.detectMarkers(g)
+            if ids is not None and len(ids):
+                n += len(ids)
+                top = max(top, int(np.max(ids)))
+        return n, top
+
+    own, _ = seen(get_dictionary(board.dictionary))
+    best = []
+    for k, name in enumerate(PREDEFINED_DICTIONARIES):
+        n, top = seen(get_dictionary(name))
+        if n:
+            best.append((n, -k, name, top))
+    if not best:
+        return None
+    # Nested dictionaries (DICT_4X4_50 within DICT_4X4_1000) tie: the first listed is the smallest.
+    n, _, name, top = max(best)
+    if own >= n:  # the board's own dictionary sees the markers: the problem is elsewhere
+        return None
+    said = board.dictionary if canonical_dictionary_name(board.dictionary) else Path(board.dictionary).name
+    return (f"{n} markers of {name} (ids up to {top}) found in {len(grays)} image(s), {own} of the board's "
+            f"{said}: set dictionary: {name}")
+
+
+def summarize_reasons(dets: Sequence[Detection]) -> dict[str, int]:
+    from collections import Counter
+
+    def head(r):
+        return r.split(" (")[0].split(":")[0]
+    return dict(Counter(head(d.reason) for d in dets if not d.ok).most_common())
+
+
+def require_usable(dets: Sequence[Detection], board: BoardSpec, folder: str | os.PathLike | None = None) -> list[Detection]:
+    """The usable detections, or DetectionError saying why there are none (with a dictionary hint)."""
+    good = [d for d in dets if d.ok]
+    if good:
+        return good
+    where = f"{folder}: " if folder is not None else ""
+    if not dets:
+        raise DetectionError(f"{where}no image files (expected {', '.join(e[1:] for e in IMAGE_EXTENSIONS)})")
+    reasons = "; ".join(f"{k} x{v}" for k, v in summarize_reasons(dets).items())
+    msg = f"{where}no usable board view in {len(dets)} file(s) ({describe_board(board)}): {reasons}"
+    if folder is not None:
+        paths = [Path(folder) / d.image for d in dets if d.image_size != (0, 0)]
+        hint = dictionary_hint(paths, board)
+        if hint:
+            msg += f". Hint: {hint}"
+    raise DetectionError(msg)
+
+
+# --- detections file -------------------------------------------------------------------------
+
+def write_detections(path: str | os.PathLike, detections: Sequence[Detection], board: BoardSpec,
+                     settings: DetectorSettings | None = None, source: str | None = None) -> None:
+    """Write a readable JSON detections file atomically (one image per line inside `images`)."""
+    import cv2
+
+    settings = settings or DetectorSettings()
+    head = {"schema": SCHEMA, "kind": "handeye-detections", "board": board_to_dict(board),
+            "detector": settings.to_dict(), "opencv": cv2.__version__, "source": source,
+            "units": {"corners_px": "pixels (origin: centre of the top-left pixel)",
+                      "object_points_m": "metres, board frame (origin top-left, x along the first row, "
+                                         "y down, z into the board)"},
+            "summary": {"images": len(detections), "usable": sum(d.ok for d in detections),
+                        "reasons": summarize_reasons(detections)}}
+    lines = json.dumps(head, indent=1)[:-2] + ',\n "images": [\n'
+    lines += ",\n".join("  " + json.dumps(d.to_dict()) for d in detections)
+    lines += "\n ]\n}\n"
+    p = Path(path)
+    write_text_atomic(p, lines)
+
+
+THUMBNAILS_KIND = "handeye-thumbnails"
+
+
+def write_thumbnails(path: str | os.PathLike, detections: Sequence[Detection]) -> int:
+    """Write the detections' thumbnails (JPEG, base64, by image name) as one JSON file atomically;
+    returns how many were written (the file is written even when none were)."""
+    import base64
+
+    images = {d.image: base64.b64encode(d.thumbnail_jpeg).decode("ascii")
+              for d in detections if d.thumbnail_jpeg}
+    doc = {"kind": THUMBNAILS_KIND, "schema": SCHEMA, "width_px": THUMB_WIDTH, "format": "jpeg",
+           "images": images}
+    write_text_atomic(Path(path), json.dumps(doc), fsync=False)
+    return len(images)
+
+
+def read_detections(path: str | os.PathLike, with_board: bool = False):
+    """The detections of a file written by write_detections (and the BoardSpec when with_board)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError("detections file not found", path=str(p)) from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InputError(f"not a JSON detections file ({exc})", path=str(p)) from None
+    if not isinstance(data, dict) or data.get("kind") != "handeye-detections" or "images" not in data:
+        raise InputError("not a handeye detections file (expected kind: handeye-detections)", path=str(p))
+    if data.get("schema") != SCHEMA:
+        raise InputError(f"schema {data.get('schema')!r} (expected {SCHEMA})", path=str(p), field="schema")
+    dets = []
+    for i, d in enumerate(data["images"]):
+        try:
+            dets.append(Detection.from_dict(d))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise InputError(f"image entry {i} is malformed ({exc})", path=str(p), field="images") from None
+    if with_board:
+        return dets, load_board(data["board"], base_dir=p.parent)
+    return dets
+
+
+# --- overlays --------------------------------------------------------------------------------
+
+def draw_overlay(image: np.ndarray, det: Detection) -> np.ndarray:
+    """A BGR copy of the image with the markers, the corners (id labels) and the verdict drawn."""
+    import cv2
+
+    g = to_gray8(image)
+    out = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+    scale = max(1.0, max(out.shape[:2]) / 1000.0)
+    for mid, mc in zip(det.marker_ids, det.marker_corners_px):
+        cv2.polylines(out, [np.round(mc).astype(np.int32)], True, (255, 128, 0), max(1, int(scale)))
+    for k, (i, c) in enumerate(zip(det.ids, det.corners_px)):
+        col = (0, 0, 255) if k == 0 else (0, 200, 0)
+        cv2.circle(out, (int(round(c[0])), int(round(c[1]))), int(3 * scale), col, -1)
+        if det.count <= 60 or k % 4 == 0:
+            cv2.putText(out, str(int(i)), (int(c[0]) + 4, int(c[1]) - 4), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.35 * scale, (0, 0, 255), 1, cv2.LINE_AA)
+    text = f"{det.count} corners" if det.ok else (det.reason or "")[:90]
+    cv2.putText(out, text, (10, int(24 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale,
+                (0, 200, 0) if det.ok else (0, 0, 255), max(1, int(scale)), cv2.LINE_AA)
+    return out

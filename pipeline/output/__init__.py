@@ -1,0 +1,1 @@
+"""The result file handeye.yaml and the HTML report."""

@@ -1,0 +1,499 @@
+"""The result file `handeye.yaml`: written atomically, read back, rebuilt into typed objects.
+
+Frames and units: `X` is `T_tcp_cam` (eye-in-hand) or `T_base_cam` (eye-to-hand), a float64 4x4 in
+metres and radians; every other transform in the file is named `T_a_b` (maps points of frame b into
+frame a).  Translations in the fixed `transform` block are metres, errors and uncertainties are given
+in millimetres and degrees, as their key names say.
+
+The keys `schema`, `setup`, `name`, `transform`, `uncertainty` and `time_offset_s` are a contract
+(../shared/spec/product.md): outside checks read them.  Everything else describes the answer so a
+reader needs nothing else: what X means in words, its inverse, every solver's answer and its distance
+from the chosen one, residuals, samples used and dropped with their reasons, the intrinsics and the
+board, the inputs with their hashes, software versions, and `report_data` from which `handeye report`
+rebuilds the HTML report without the original run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import hashlib
+import math
+import os
+import platform
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from pipeline.core import se3
+from pipeline.core.errors import InputError
+from pipeline.core.fileio import write_text_atomic  # noqa: F401  (re-exported: calibrate, report)
+
+SCHEMA = 1
+
+FIXED_KEYS = ("schema", "setup", "name", "transform", "uncertainty", "time_offset_s")
+TRANSFORM_KEYS = ("matrix", "translation_m", "quat_xyzw", "rotvec_rad", "ur_pose")
+
+_MEANING = {
+    "eye-in-hand": ("T_tcp_cam", "T_cam_tcp",
+                    "X = T_tcp_cam: the camera optical frame (OpenCV: x right, y down, z forward) "
+                    "expressed in the robot's TCP frame; p_tcp = X @ p_cam. The camera rides on the "
+                    "robot: T_base_board = T_base_tcp[i] @ X @ T_cam_board[i] for every image i."),
+    "eye-to-hand": ("T_base_cam", "T_cam_base",
+                    "X = T_base_cam: the fixed camera's optical frame (OpenCV: x right, y down, z "
+                    "forward) expressed in the robot base frame; p_base = X @ p_cam. The board rides "
+                    "on the robot: T_tcp_board = inv(T_base_tcp[i]) @ X @ T_cam_board[i] for every "
+                    "image i."),
+}
+
+
+# ------------------------------------------------------------------------------------ plain data
+
+def plain(obj: Any) -> Any:
+    """Numpy arrays/scalars, tuples, paths and dataclasses -> YAML-safe builtins, recursively."""
+    # Exact builtin types first (most of a result's values): the same answers as the general
+    # checks below, without their isinstance chain.
+    t = type(obj)
+    if t is float:
+        return obj if math.isfinite(obj) else None
+    if t is str or t is bool or t is int or obj is None:
+        return obj
+    if t is list or t is tuple:
+        return [plain(v) for v in obj]
+    if t is dict:
+        return {str(k): plain(v) for k, v in obj.items()}
+    if t is np.ndarray and obj.dtype.kind in "iub" or (
+            t is np.ndarray and obj.dtype.kind == "f" and bool(np.isfinite(obj).all())):
+        return obj.tolist()     # builtins all the way down (no NaN or inf to turn into null)
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        # YAML has .nan/.inf but many readers choke on them; null says "not available" plainly.
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.ndarray):
+        return plain(obj.tolist())
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set)):
+        return [plain(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return plain(obj.tolist())
+    return str(obj)
+
+
+# libyaml where present: a result with per-image report data is ~10x faster to write and read.
+_SafeDumperBase = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _Dumper(_SafeDumperBase):
+    """Lists of numbers on one line (matrix rows, vectors); everything else block style, so a 4x4
+    matrix reads as four rows."""
+
+
+def _represent_list(dumper, data: list):
+    flow = bool(data) and all(isinstance(v, (int, float, bool, type(None))) for v in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
+
+
+def _represent_float(dumper, data: float):
+    # repr keeps every digit a float64 has: the file round-trips bit for bit.
+    text = repr(float(data))
+    if "e" in text and "." not in text:
+        mant, exp = text.split("e")
+        text = f"{mant}.0e{exp}"
+    return dumper.represent_scalar("tag:yaml.org,2002:float", text)
+
+
+_Dumper.add_representer(list, _represent_list)
+_Dumper.add_representer(float, _represent_float)
+
+
+def dump_yaml(data: dict) -> str:
+    return _dump_plain(plain(data))
+
+
+def _dump_plain(data: dict) -> str:
+    """dump_yaml of data that is already plain (skips a second walk over a large document)."""
+    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, allow_unicode=True, width=140)
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def software_versions() -> dict:
+    """Versions of what computed the answer, so a result can be replayed with the same tools."""
+    from pipeline import __version__
+
+    out = {"handeye": __version__, "python": platform.python_version(), "numpy": np.__version__}
+    for mod in ("scipy", "cv2", "yaml", "matplotlib"):
+        m = sys.modules.get(mod)
+        if m is None and mod in ("scipy", "cv2"):
+            try:
+                m = __import__(mod)
+            except ImportError:  # pragma: no cover
+                m = None
+        if m is not None:
+            out["opencv" if mod == "cv2" else ("pyyaml" if mod == "yaml" else mod)] = \
+                getattr(m, "__version__", "unknown")
+    return out
+
+
+# ------------------------------------------------------------------------------------ the blocks
+
+def transform_block(T: np.ndarray) -> dict:
+    """The five equivalent forms of one transform (the fixed `transform` layout)."""
+    T = np.array(T, dtype=float)
+    se3.check_transform(T, "transform")   # validate only: the solver's digits are written as given
+    return {
+        "matrix": T.tolist(),
+        "translation_m": T[:3, 3].tolist(),
+        "quat_xyzw": se3.quat_xyzw_from_T(T).tolist(),
+        "rotvec_rad": se3.rotvec_from_T(T).tolist(),
+        "ur_pose": se3.ur_pose_string_from_T(T, digits=9),
+    }
+
+
+def meaning_of(setup: str) -> tuple[str, str, str]:
+    """setup -> (name of X, name of its inverse, X described in words)."""
+    if setup not in _MEANING:
+        raise InputError(f"expected setup 'eye-in-hand' or 'eye-to-hand', got '{setup}'",
+                         field="setup")
+    return _MEANING[setup]
+
+
+def _stats(values) -> dict | None:
+    v = np.asarray(values if values is not None else [], dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return None
+    return {"rms": float(np.sqrt(np.mean(v ** 2))), "median": float(np.median(v)),
+            "max": float(v.max()), "count": int(v.size)}
+
+
+def _get(obj, name, default=None):
+    if isinstance(obj, dict):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+def build_result(solution, **context) -> dict:
+    """The result as a plain mapping: fixed keys first, then the self-describing rest.
+
+    `solution` is a `pipeline.motions.HandEyeSolution` (or any object with its fields).  `context`
+    keys understood: uncertainty (dict with rotation_deg, translation_mm, method, ...), time_offset_s,
+    samples (dict: used, dropped [{image, reason}], ...), intrinsics (CameraModel or dict), board
+    (BoardSpec or dict), inputs ({path: sha256} or {role: {path, sha256}}), pairing, refinement,
+    verdict, report_data, config, created_utc, influence.  Unknown keys are kept under their own name.
+    """
+    ctx = dict(context)
+    setup = _get(solution, "setup")
+    name, inv_name, words = meaning_of(setup)
+    sol_name = _get(solution, "name") or name
+    if sol_name != name:
+        raise InputError(f"solution names its unknown '{sol_name}' but setup '{setup}' means {name}")
+    X = np.array(_get(solution, "X"), dtype=float)
+    se3.check_transform(X, name)
+
+    unc = dict(ctx.pop("uncertainty", None) or {})
+    uncertainty = {"rotation_deg": unc.pop("rotation_deg", None),
+                   "translation_mm": unc.pop("translation_mm", None),
+                   "method": unc.pop("method", "not estimated")}
+    uncertainty.update(unc)
+    t_off = ctx.pop("time_offset_s", None)
+
+    out: dict[str, Any] = {
+        "schema": SCHEMA,
+        "setup": setup,
+        "name": name,
+        "transform": transform_block(X),
+        "uncertainty": uncertainty,
+        "time_offset_s": None if t_off is None else float(t_off),
+    }
+    out["meaning"] = words
+    out["time_offset_meaning"] = ("t_robot = t_cam + time_offset_s; null where pairing used no times")
+    out["inverse"] = {"name": inv_name, **transform_block(se3.inv(X))}
+    out["method"] = _get(solution, "method")
+    if "refined" in (_get(solution, "answers") or {}):
+        out["method_detail"] = (f"{out['method']} closed form, polished by least squares over every "
+                                f"sample's pose chain (solvers.{out['method']} keeps the closed form, "
+                                f"solvers.refined is this answer)")
+    if "verdict" in ctx:
+        out["verdict"] = ctx.pop("verdict")
+
+    answers = _get(solution, "answers") or {}
+    distances = _get(solution, "distances") or {}
+    solvers = {}
+    for m, T in answers.items():
+        if T is None:
+            solvers[m] = {"matrix": None, "error": str((distances.get(m) or {}).get("error", "failed"))}
+            continue
+        T = np.asarray(T, dtype=float)
+        d = distances.get(m) or {"rotation_deg": float(se3.rotation_error_deg(X, T)),
+                                 "translation_mm": float(se3.translation_error_mm(X, T))}
+        solvers[m] = {"matrix": T.tolist(), "rotation_deg_from_chosen": d.get("rotation_deg"),
+                      "translation_mm_from_chosen": d.get("translation_mm")}
+    diag = _get(solution, "diagnostics") or {}
+    for m, msg in ((diag.get("failures") if isinstance(diag, dict) else None) or {}).items():
+        solvers.setdefault(m, {"matrix": None, "error": str(msg)})
+    out["solvers"] = solvers
+    if "refinement" in ctx:
+        out["refinement"] = ctx.pop("refinement")
+
+    T_wb = _get(solution, "T_world_board")
+    board_name = "T_base_board" if setup == "eye-in-hand" else "T_tcp_board"
+    out["residuals"] = {
+        "axxb_rotation_deg": _stats(_get(solution, "residual_rot_deg")),
+        "axxb_translation_mm": _stats(_get(solution, "residual_trans_mm")),
+        "board_constancy": {
+            "name": board_name,
+            "matrix": None if T_wb is None else np.asarray(T_wb, dtype=float).tolist(),
+            "rotation_deg": _stats(_get(solution, "board_rot_deg")),
+            "translation_mm": _stats(_get(solution, "board_trans_mm")),
+        },
+    }
+    if "reprojection_px" in ctx:
+        out["residuals"]["reprojection_px"] = ctx.pop("reprojection_px")
+    pairs = _get(solution, "pairs")
+    out["motions"] = {"count": 0 if pairs is None else int(len(pairs))}
+    out["observability"] = _get(solution, "observability")
+    out["diagnostics"] = _get(solution, "diagnostics")
+
+    smp = ctx.get("samples")
+    if isinstance(smp, dict):
+        # Counts always present, whether the caller listed the samples or only counted them.
+        smp = dict(smp)
+        used = smp.get("used")
+        smp.setdefault("count_used", used if isinstance(used, int) else len(used or []))
+        smp.setdefault("count_dropped", len(smp.get("dropped") or []))
+        ctx["samples"] = smp
+    for key in ("samples", "pairing", "influence"):
+        if key in ctx:
+            out[key] = ctx.pop(key)
+    intr = ctx.pop("intrinsics", None)
+    if intr is not None:
+        out["intrinsics"] = intrinsics_block(intr)
+    board = ctx.pop("board", None)
+    if board is not None:
+        out["board"] = board_block(board)
+    out["inputs"] = ctx.pop("inputs", {})
+    out["software"] = ctx.pop("software", None) or software_versions()
+    out["created_utc"] = ctx.pop("created_utc", None) or \
+        _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    report_data = ctx.pop("report_data", None)
+    out.update(ctx)
+    if report_data is not None:
+        out["report_data"] = report_data
+    return plain(out)
+
+
+def intrinsics_block(cam) -> dict:
+    """CameraModel / IntrinsicsResult / dict -> {K, dist, width, height, model, rms_px, source}."""
+    if isinstance(cam, dict):
+        return plain(cam)
+    inner = getattr(cam, "camera", None)
+    extra = {}
+    if inner is not None and getattr(cam, "K", None) is None:
+        extra = {k: plain(getattr(cam, k)) for k in ("per_view_rms_px", "rejected", "std", "coverage", "coverage_grid", "iterations")
+                 if hasattr(cam, k)}
+        cam = inner
+    K = np.asarray(_get(cam, "K"), dtype=float)
+    blk = {"K": K.tolist(), "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
+           "cy": float(K[1, 2]), "dist": np.asarray(_get(cam, "dist"), dtype=float).ravel().tolist(),
+           "width": _get(cam, "width"), "height": _get(cam, "height"),
+           "model": _get(cam, "model", None) or _get(cam, "model_name", None),
+           "rms_px": _get(cam, "rms_px")}
+    blk.update(extra)
+    return plain(blk)
+
+
+def board_block(board) -> dict:
+    if isinstance(board, dict):
+        return plain(board)
+    if dataclasses.is_dataclass(board):
+        d = {}
+        for f in dataclasses.fields(board):
+            v = getattr(board, f.name)
+            # A BoardSpec may hold OpenCV objects (dictionary, board); those are not data.
+            if isinstance(v, (str, int, float, bool, type(None), list, tuple, dict, np.ndarray,
+                              np.generic, Path)):
+                d[f.name] = plain(v)
+        return d
+    return {"description": str(board)}
+
+
+def write_result(path: str | os.PathLike, solution, **context) -> Path:
+    """Write `handeye.yaml` atomically (temp file in the same folder, then os.replace).
+
+    The whole document is serialised before the file is opened, so a failure while building it
+    leaves the previous file (or no file) untouched.  Returns the path written.
+    """
+    doc = build_result(solution, **context)     # plain already
+    text = ("# handeye result: see 'meaning'. Fixed keys: schema, setup, name, transform, uncertainty,"
+            " time_offset_s.\n") + _dump_plain(doc)
+    out = write_text_atomic(path, text)
+    _remember(text, doc)
+    return out
+
+
+# Parsed result files by the sha256 of their text.  A run writes its result and then reads it
+# back twice (the run's summary, the report); parsing the YAML of a result with per-image report
+# data is most of that.  The dump is exact (floats by repr, plain builtins, strings quoted where
+# they would read as another type), so the document written is what parsing the text gives; a
+# file changed on disk has another hash and is parsed as usual.
+_PARSED: dict = {}
+_PARSED_MAX = 4
+
+
+def _text_key(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _remember(text: str, doc: dict) -> None:
+    import json
+
+    _PARSED[_text_key(text)] = json.dumps(doc)
+    while len(_PARSED) > _PARSED_MAX:
+        _PARSED.pop(next(iter(_PARSED)))
+
+
+def _recall(text: str):
+    import json
+
+    hit = _PARSED.get(_text_key(text))
+    return None if hit is None else json.loads(hit)   # a fresh copy every time
+
+
+# ------------------------------------------------------------------------------------ reading back
+
+def read_result(path: str | os.PathLike) -> dict:
+    """The result file as a mapping, after checking its schema and fixed keys."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot read result file: {exc.strerror}", path=str(path)) from None
+    try:
+        data = _recall(text)
+        if data is None:
+            data = yaml.load(text, Loader=SafeLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise InputError(f"expected YAML, got a syntax error ({getattr(exc, 'problem', exc)})",
+                         path=str(path), line=None if mark is None else mark.line + 1) from None
+    if not isinstance(data, dict):
+        raise InputError("expected a mapping with the handeye result keys", path=str(path))
+    for k in FIXED_KEYS:
+        if k not in data:
+            raise InputError("expected a handeye result key", path=str(path), field=k)
+    if data["schema"] != SCHEMA:
+        raise InputError(f"expected schema {SCHEMA}, got {data['schema']!r}", path=str(path),
+                         field="schema")
+    tr = data["transform"]
+    for k in TRANSFORM_KEYS:
+        if not isinstance(tr, dict) or k not in tr:
+            raise InputError("expected a transform form", path=str(path), field=f"transform.{k}")
+    return data
+
+
+@dataclass(frozen=True)
+class HandEyeResult:
+    """What a result file says, typed: enough to print a summary and rebuild the report."""
+
+    setup: str
+    name: str
+    X: np.ndarray
+    method: str | None
+    uncertainty: dict
+    time_offset_s: float | None
+    answers: dict = field(default_factory=dict)         # method -> 4x4 (None when it failed)
+    distances: dict = field(default_factory=dict)       # method -> {rotation_deg, translation_mm}
+    residuals: dict = field(default_factory=dict)
+    verdict: dict | None = None
+    samples: dict | None = None
+    intrinsics: dict | None = None
+    board: dict | None = None
+    inputs: dict = field(default_factory=dict)
+    report_data: dict | None = None
+    raw: dict = field(default_factory=dict)
+    source: str | None = None
+
+    def __post_init__(self):
+        X = np.array(self.X, dtype=float)
+        se3.check_transform(X, self.name)   # validates; the stored digits are kept as written
+        object.__setattr__(self, "X", X)
+
+    @property
+    def X_inv(self) -> np.ndarray:
+        return se3.inv(self.X)
+
+
+def check_consistency(data: dict, tol_m: float = 1e-8, tol_rad: float = 1e-7) -> None:
+    """Every form in `transform` (and `inverse`) describes the same transform; raises InputError."""
+    def one(block, where, T_expect=None):
+        T = se3.check_transform(block["matrix"], f"{where}.matrix")
+        if T_expect is not None and (se3.translation_error_mm(T_expect, T) > tol_m * 1e3 or
+                                     np.radians(se3.rotation_error_deg(T_expect, T)) > tol_rad):
+            raise InputError("expected the inverse of transform.matrix", field=f"{where}.matrix")
+        forms = {
+            "translation_m": se3.make_T(T[:3, :3], np.asarray(block["translation_m"], float)),
+            "quat_xyzw": se3.T_from_quat_xyzw(T[:3, 3], block["quat_xyzw"]),
+            "rotvec_rad": se3.T_from_rotvec(T[:3, 3], block["rotvec_rad"]),
+            "ur_pose": se3.T_from_ur_pose_string(block["ur_pose"]),
+        }
+        for k, Tk in forms.items():
+            # ur_pose is printed with 9 decimals: compare it at that resolution.
+            tm, tr = (1e-8, 2e-8) if k == "ur_pose" else (tol_m, tol_rad)
+            if (se3.translation_error_mm(T, Tk) > tm * 1e3 * 1.01 or
+                    np.radians(se3.rotation_error_deg(T, Tk)) > max(tr, 1e-7)):
+                raise InputError(f"{where}.{k} disagrees with {where}.matrix", field=f"{where}.{k}")
+        return T
+
+    T = one(data["transform"], "transform")
+    if "inverse" in data:
+        one(data["inverse"], "inverse", se3.inv(T))
+
+
+def load_result(path: str | os.PathLike, check: bool = True) -> HandEyeResult:
+    """Read `handeye.yaml` back into a `HandEyeResult` (matrix forms cross-checked when `check`)."""
+    data = read_result(path)
+    if check:
+        check_consistency(data)
+    return result_from_dict(data, source=str(path))
+
+
+def result_from_dict(data: dict, source: str | None = None) -> HandEyeResult:
+    answers, distances = {}, {}
+    for m, s in (data.get("solvers") or {}).items():
+        answers[m] = None if s.get("matrix") is None else np.asarray(s["matrix"], dtype=float)
+        distances[m] = {"rotation_deg": s.get("rotation_deg_from_chosen"),
+                        "translation_mm": s.get("translation_mm_from_chosen")}
+        if s.get("error"):
+            distances[m]["error"] = s["error"]
+    return HandEyeResult(
+        setup=data["setup"], name=data["name"],
+        X=np.asarray(data["transform"]["matrix"], dtype=float),
+        method=data.get("method"), uncertainty=dict(data.get("uncertainty") or {}),
+        time_offset_s=data.get("time_offset_s"), answers=answers, distances=distances,
+        residuals=data.get("residuals") or {}, verdict=data.get("verdict"),
+        samples=data.get("samples"), intrinsics=data.get("intrinsics"), board=data.get("board"),
+        inputs=data.get("inputs") or {}, report_data=data.get("report_data"), raw=data,
+        source=source)

@@ -1,0 +1,557 @@
+"""Which interpretation of the pose files makes the data consistent?
+
+The classic hand-eye failures are conventions: inverted robot poses, eye-in-hand vs eye-to-hand,
+rotation vector vs Euler vs quaternion order, millimetres vs metres.  Where the files or the
+options leave room, every candidate interpretation is solved and scored, and the one under which the
+data are consistent is kept, with the evidence (each candidate's cost).
+
+Frames and units: robot poses `T_base_tcp`, camera poses `T_cam_board`, metres.  The data obey
+`P[i] @ X @ C[i] = const` with `C = T_cam_board` and `P = T_base_tcp` (eye-in-hand) or
+`P = inv(T_base_tcp)` (eye-to-hand).  Two ambiguities are exact, whatever the data:
+ - the setup against the robot file's direction: (eye-to-hand, file holds T_base_tcp) and
+   (eye-in-hand, file holds T_tcp_base) are the same equations, so one of the two comes from the
+   user or the default (a robot file holds T_base_tcp);
+ - inverting both sides: `P X C = W` <=> `inv(P) W inv(C) = X`, which only swaps X with the board's
+   world pose.  The camera direction settles it: cheirality (the board lies in front of the camera,
+   z > 0, in every T_cam_board) fixes it when decisive, else the default T_cam_board.
+A mis-ordered quaternion is a constant times the *inverse* rotation, so rotations alone cannot tell
+it from an inverted pose; translations can, hence every candidate is scored on both.
+
+Scoring, scale-free so that no interpretation wins by shrinking the numbers (radians read as degrees
+shrink every rotation and its residual alike; millimetres read as metres do the same to
+translations): for each robot/camera rotation form and each direction of `P` and of `C`, X is solved
+(Kronecker two-step by default) and the cost is
+    (median AX=XB rotation residual + median spread of the board's world orientation)
+        / median robot motion angle
+  + min over the allowed units of (median AX=XB translation residual + median spread of the
+        board's world position) / geometric mean of the robot and camera motion translations.
+The data fix only the *ratio* of the two files' units (m/m and mm/mm score the same); the absolute
+scale comes from the options, the format or the magnitudes (a clear magnitude guess is kept fixed).
+
+A choice the options do not fix is refused (InputError, exit 2) when the runner-up costs less than
+`ambiguity_ratio` times the best (plus a small floor), unless the column names (rx,ry,rz = rotation
+vector) settle a near-tie of rotation forms.  An explicit option that the data contradict (the best
+candidate it allows costs more than `contradiction_ratio` times the best with everything free) is
+obeyed with a loud warning carrying the figures.  When every interpretation is degenerate the
+solver's SolveError (exit 3) is raised, not a guess.
+
+Pure core `check_conventions` (arrays in, `ConventionReport` out) + shell `check_series` (re-reads the
+files under the alternative rotation forms).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import HandEyeError, InputError, SolveError
+from pipeline.poses.readers import UNITS, PoseSeries, read_poses
+
+SETUPS = ("eye-in-hand", "eye-to-hand")
+AMBIGUITY_RATIO = 1.5
+REL_FLOOR = 0.002
+CONTRADICTION_RATIO = 2.0
+MAX_MOTIONS = 1500
+
+
+@dataclass(frozen=True)
+class ConventionReport:
+    """The interpretation kept, the paired poses under it, and the evidence.
+
+    `T_base_tcp`, `T_cam_board` (m, 4, 4) metres in canonical direction; `candidates` one dict per
+    stage-1 candidate (forms, directions, `rot_deg`, `board_rot_deg`, `cost`), `units_candidates`
+    one per stage-2 candidate (`trans_rel`, `cost`); `warnings` loud (an explicit option is
+    contradicted), `notes` informative (an assumption was overruled or confirmed by the data).
+    """
+
+    setup: str
+    robot_inverted: bool
+    camera_inverted: bool
+    robot_rotation: str
+    camera_rotation: str
+    robot_units: str
+    camera_units: str
+    T_base_tcp: np.ndarray
+    T_cam_board: np.ndarray
+    candidates: list
+    units_candidates: list
+    margin_rotation: float
+    margin_units: float
+    warnings: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+    setup_source: str = "option"
+
+    def summary(self) -> dict:
+        return {"setup": self.setup, "setup_source": self.setup_source,
+                "robot": {"holds": "T_tcp_base" if self.robot_inverted else "T_base_tcp",
+                          "rotation": self.robot_rotation, "units": self.robot_units},
+                "camera": {"holds": "T_board_cam" if self.camera_inverted else "T_cam_board",
+                           "rotation": self.camera_rotation, "units": self.camera_units},
+                "margin_rotation": self.margin_rotation, "margin_units": self.margin_units,
+                "candidates": self.candidates, "units_candidates": self.units_candidates,
+                "warnings": list(self.warnings), "notes": list(self.notes)}
+
+    def describe(self) -> str:
+        s = self.summary()
+        return (f"conventions: {self.setup} ({self.setup_source}); robot file holds "
+                f"{s['robot']['holds']} [{self.robot_rotation}, {self.robot_units}]; camera file "
+                f"holds {s['camera']['holds']} [{self.camera_rotation}, {self.camera_units}]; "
+                f"runner-up costs {_margin(self.margin_rotation)} (interpretation), "
+                f"{_margin(self.margin_units)} (units)")
+
+
+def _margin(m: float) -> str:
+    return "n/a (no alternative left open)" if not np.isfinite(m) else f"{m:.3g}x"
+
+
+# ---------------------------------------------------------------------------------- scoring
+
+def _pairs(n: int, rng) -> np.ndarray:
+    if n * (n - 1) // 2 <= MAX_MOTIONS:
+        i, j = np.triu_indices(n, k=1)
+        return np.stack([j, i], axis=1)
+    cons = np.stack([np.arange(1, n), np.arange(n - 1)], axis=1)
+    k = max(0, MAX_MOTIONS - len(cons))
+    a = rng.integers(0, n, size=(k, 2))
+    a = a[a[:, 0] != a[:, 1]]
+    return np.concatenate([cons, a])
+
+
+def _motions(P, C, pairs):
+    """A_ij = inv(P_j) P_i, B_ij = C_j inv(C_i) (conventions.md, eye-in-hand form)."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    try:
+        from pipeline.solve.motions import motions_from_poses
+        return motions_from_poses(P, C, "eye-in-hand", pairs)
+    except ImportError:
+        return se3.inv(P[j]) @ P[i], C[j] @ se3.inv(C[i])
+
+
+def _default_solver(A, B, method):
+    from pipeline.solve.axxb import solve_axxb
+    return solve_axxb(A, B, method=method).X
+
+
+def _score(P, C, pairs, solver, method, unit_factors):
+    """Scale-free consistency figures of one interpretation.
+
+    Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
+    each divided by the median robot motion angle (radians read as degrees shrink every rotation,
+    and with it every residual; the ratio does not).  Translation, for each (robot factor, camera
+    factor) in `unit_factors`: the median AX=XB translation residual and the board's position
+    spread, each divided by the geometric mean of the robot and camera motion translations, with
+    t_X refitted by least squares for that scaling.
+    """
+    A, B = _motions(P, C, pairs)
+    ang = se3.rotation_angle_rad(A[:, :3, :3])
+    # Motions that hardly rotate carry no rotation information and blur the figures.
+    use = ang > 0.05 * np.median(ang)
+    if use.sum() >= 3:
+        A, B, ang = A[use], B[use], ang[use]
+    try:
+        X = solver(A, B, method)
+    except HandEyeError as exc:
+        return {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
+    RA, RB, R = A[:, :3, :3], B[:, :3, :3], X[:3, :3]
+    scale_rot = float(np.degrees(np.median(ang)))
+    if not scale_rot > 0:
+        return {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
+    rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ R, -1, -2) @ (R @ RB)))
+    W = P[:, :3, :3] @ R @ C[:, :3, :3]
+    Wm = se3.project_to_so3(W.sum(axis=0))
+    brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[None] @ W))
+    f = {"rot_deg": float(np.median(rot)), "board_rot_deg": float(np.median(brot)),
+         "motion_deg": scale_rot}
+    f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
+    units = {}
+    I3 = np.eye(3)
+    for key, (fr, fc) in unit_factors.items():
+        tA, tB = A[:, :3, 3] * fr, B[:, :3, 3] * fc
+        L = (I3[None] - RA).reshape(-1, 3)
+        rhs = (tA - tB @ R.T).reshape(-1)
+        t = np.linalg.lstsq(L, rhs, rcond=None)[0]
+        res = np.linalg.norm(tA + RA @ t - tB @ R.T - t, axis=1)
+        sc = np.sqrt(np.sqrt(np.mean(np.sum(tA ** 2, 1))) * np.sqrt(np.mean(np.sum(tB ** 2, 1))))
+        Wt = np.einsum("nij,nj->ni", P[:, :3, :3], C[:, :3, 3] * fc @ R.T + t) + P[:, :3, 3] * fr
+        bt = np.linalg.norm(Wt - Wt.mean(axis=0), axis=1)
+        if not (np.isfinite(sc) and sc > 0):
+            units[key] = {"trans_rel": float("inf"), "board_trans_rel": float("inf"),
+                          "cost": float("inf")}
+            continue
+        u = {"trans_rel": float(np.median(res) / sc), "board_trans_rel": float(np.median(bt) / sc)}
+        u["cost"] = u["trans_rel"] + u["board_trans_rel"]
+        units[key] = u
+    f["units"] = units
+    return f
+
+
+def _scale(T, factor):
+    T = np.array(T, dtype=float, copy=True)
+    T[..., :3, 3] *= factor
+    return T
+
+
+# -------------------------------------------------------------------------------- pure core
+
+def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | None = None,
+                      robot_inverted: bool | None = None, camera_inverted: bool | None = None,
+                      robot_rotation: str | None = None, camera_rotation: str | None = None,
+                      camera_inverted_prior: bool = False, robot_rotation_prior: str | None = None,
+                      camera_rotation_prior: str | None = None, robot_units_read: str = "m",
+                      camera_units_read: str = "m",
+                      robot_units: list | None = None, camera_units: list | None = None,
+                      units_prior: dict | None = None, explicit: dict | None = None,
+                      method: str = "kronecker-2step", solver=None, seed: int = 0,
+                      ambiguity_ratio: float = AMBIGUITY_RATIO,
+                      contradiction_ratio: float = CONTRADICTION_RATIO) -> ConventionReport:
+    """Score the interpretations and keep the consistent one.
+
+    `robot_forms` / `camera_forms`: {rotation form: (m, 4, 4) paired poses in the *file's* direction,
+    metres as read with `*_units_read`}; the first key is the reader's own choice.  `setup`,
+    `*_inverted`, `*_rotation` fix a dimension when not None (the user or the format said so);
+    `robot_inverted=None` means the default (False) unless the data and a given setup say otherwise.
+    `camera_inverted_prior` picks between the two members of a class the data cannot tell apart
+    (see the module docstring) when `camera_inverted` is None (cheirality: the board in front).
+    `*_rotation_prior` (the form the column names suggest) settles near-ties of rotation forms.
+    `robot_units` / `camera_units` are the unit candidates (a single entry = fixed); `units_prior`
+    {"robot": "mm", "camera": "m"} the magnitude guesses used to fix the absolute scale.
+    `explicit` names the dimensions the user stated by option ({"setup", "robot_inverted", ...}:
+    contradicting them warns instead of silently overruling).  `solver(A, B, method) -> X`.
+    """
+    solver = solver or _default_solver
+    explicit = set(explicit or ())
+    rng = np.random.default_rng(seed)
+    rf0 = next(iter(robot_forms))
+    n = len(robot_forms[rf0])
+    if n < 3:
+        raise InputError(f"the convention check needs at least 3 pose pairs, got {n}")
+    pairs = _pairs(n, rng)
+    warnings, notes = [], []
+
+    # ---- stage 1: rotation forms and directions
+    eff_options = [False, True]
+    cam_options = [False, True]
+    ru_c = list(robot_units or [robot_units_read])
+    cu_c = list(camera_units or [camera_units_read])
+    # keys "robot/camera" units, e.g. "mm/m"
+    combos = {f"{ru}/{cu}": (UNITS[ru] / UNITS[robot_units_read],
+                             UNITS[cu] / UNITS[camera_units_read])
+              for ru in ("m", "mm") for cu in ("m", "mm")}
+    rows = []
+    for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, eff_options,
+                                                cam_options):
+        F = robot_forms[rf]
+        P = se3.inv(F) if e_r else F
+        C = se3.inv(camera_forms[cf]) if c_inv else camera_forms[cf]
+        fig = _score(P, C, pairs, solver, method, combos)
+        row = {"robot_rotation": rf, "camera_rotation": cf, "robot_side_inverse": e_r,
+               "camera_inverted": c_inv, **fig}
+        # Rotation and translation together: a mis-ordered quaternion is a constant times the
+        # inverse rotation, which rotation residuals alone cannot tell from an inverted pose.
+        allowed_u = [v["cost"] for k, v in fig["units"].items()
+                     if k.split("/")[0] in ru_c and k.split("/")[1] in cu_c
+                     and np.isfinite(v["cost"])]
+        any_u = [v["cost"] for v in fig["units"].values() if np.isfinite(v["cost"])]
+        if "rot_rel" in fig and allowed_u:
+            row["trans_rel_best"] = float(min(allowed_u))
+            row["cost"] = fig["rot_rel"] + row["trans_rel_best"]
+        else:
+            row["cost"] = float("inf")
+        # the same with any units: what the data would say if the units were free
+        row["cost_any_units"] = fig["rot_rel"] + float(min(any_u)) if "rot_rel" in fig and any_u \
+            else float("inf")
+        rows.append(row)
+
+    eth_given = None if setup is None else (setup == "eye-to-hand")
+
+    def allowed(r):
+        if robot_rotation is not None and r["robot_rotation"] != robot_rotation:
+            return False
+        if camera_rotation is not None and r["camera_rotation"] != camera_rotation:
+            return False
+        if camera_inverted is not None and r["camera_inverted"] != camera_inverted:
+            return False
+        if eth_given is not None and robot_inverted is not None:
+            if r["robot_side_inverse"] != (robot_inverted != eth_given):
+                return False
+        return True
+
+    ok = [r for r in rows if allowed(r) and np.isfinite(r["cost"])]
+    excs = [r.pop("_exc") for r in rows if "_exc" in r]
+    if not ok:
+        solve_errs = [e for e in excs if isinstance(e, SolveError)]
+        if solve_errs:
+            # Degenerate motion under every interpretation: the data cannot decide (exit 3).
+            raise solve_errs[0]
+        errs = "; ".join(sorted({r.get("error", "?") for r in rows}))
+        raise InputError(f"no interpretation of the pose files could be solved ({errs})")
+    # P X C = W  <=>  inv(P) W inv(C) = X: inverting both sides only swaps X with the board's world
+    # pose, so the data see classes {(P, C), (inv P, inv C)}; the camera prior picks the member.
+    classes = {}
+    for r in ok:
+        classes.setdefault(_class_key(r), []).append(r)
+    ranked = sorted(classes.values(), key=lambda m: min(r["cost"] for r in m))
+    members = ranked[0]
+    want_c = camera_inverted if camera_inverted is not None else camera_inverted_prior
+    best = min(members, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
+    best_cost = min(r["cost"] for r in members)
+    overall = min(rows, key=lambda r: r["cost_any_units"])
+    rivals = [min(m, key=lambda r: r["cost"]) for m in ranked[1:]]
+    margin = float(rivals[0]["cost"] / max(best_cost, 1e-12)) if rivals else float("inf")
+    contradicted = overall["cost_any_units"] * contradiction_ratio + REL_FLOOR < best_cost
+    if contradicted:
+        # Every interpretation the options allow is bad, so ties among them mean nothing: keep the
+        # reader's own forms where allowed, obey the options, and say so loudly.
+        warnings.append("WARNING: the stated options are contradicted by the data: best allowed "
+                        + _fmt_row(best) + ", but " + _fmt_row(overall) + " with units "
+                        + _best_units(overall) + " fits "
+                        f"{best_cost / max(overall['cost_any_units'], 1e-12):.1f}x better")
+        rf0_, cf0_ = next(iter(robot_forms)), next(iter(camera_forms))
+        pick = [r for r in ok if r["robot_rotation"] == rf0_ and r["camera_rotation"] == cf0_]
+        if pick:
+            best = min(pick, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
+            best_cost = best["cost"]
+        rivals = []
+    for r in rows:
+        r["class"] = "chosen" if _class_key(r) == _class_key(best) else "other"
+    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + REL_FLOOR:
+        rv = rivals[0]
+        same_dir = _class_key(rv)[2] == _class_key(best)[2]
+        is_prior = lambda r: ((robot_rotation_prior is None or r["robot_rotation"] ==
+                               robot_rotation_prior) and (camera_rotation_prior is None or
+                               r["camera_rotation"] == camera_rotation_prior))
+        if same_dir and is_prior(best) and not is_prior(rv):
+            notes.append("rotation form kept from the column names: the data barely tell it from "
+                         + _fmt_row(rv))
+            rivals = []
+        elif same_dir and is_prior(rv) and not is_prior(best):
+            notes.append("rotation form kept from the column names: " + _fmt_row(best) +
+                         " fits only slightly better")
+            members = classes[_class_key(rv)]
+            best = min(members, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
+            best_cost = min(r["cost"] for r in members)
+            rivals = []
+    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + REL_FLOOR:
+        raise InputError(
+            "the pose files are ambiguous: two interpretations fit about equally ("
+            + _fmt_row(best) + " vs " + _fmt_row(rivals[0]) + "); state the convention with "
+            "--setup, --inverted/--camera-inverted, --rotation/--camera-rotation")
+
+    # ---- resolve setup and robot direction
+    e_r = best["robot_side_inverse"]
+    setup_source = "option"
+    if eth_given is not None:
+        r_inv = e_r != eth_given
+        if robot_inverted is None and r_inv:
+            other = "eye-in-hand" if eth_given else "eye-to-hand"
+            notes.append(f"the robot poses fit {setup} only as T_tcp_base (inverted); reading them "
+                         f"inverted. The data cannot tell this from a {other} setup with T_base_tcp "
+                         "poses: the numbers of X are the same, only its meaning differs")
+        final_setup = setup
+    else:
+        r_inv = bool(robot_inverted) if robot_inverted is not None else False
+        final_setup = "eye-to-hand" if (e_r != r_inv) else "eye-in-hand"
+        setup_source = ("data (given the robot file holds "
+                        f"{'T_tcp_base' if r_inv else 'T_base_tcp'})")
+        notes.append(f"setup {final_setup} inferred from the data, assuming the robot file holds "
+                     f"{'T_tcp_base' if r_inv else 'T_base_tcp'}")
+    c_inv = best["camera_inverted"]
+    if camera_inverted is None and c_inv:
+        notes.append("the camera poses fit only as T_board_cam (inverted); reading them inverted")
+    if robot_rotation is None and best["robot_rotation"] != rf0:
+        notes.append(f"robot rotation read as {best['robot_rotation']} (not {rf0}): it fits better")
+    cf0 = next(iter(camera_forms))
+    if camera_rotation is None and best["camera_rotation"] != cf0:
+        notes.append(f"camera rotation read as {best['camera_rotation']} (not {cf0}): it fits better")
+
+    # ---- stage 2: units, from the chosen interpretation's figures
+    F = robot_forms[best["robot_rotation"]]
+    Cf = camera_forms[best["camera_rotation"]]
+    urows = [{"robot_units": k.split("/")[0], "camera_units": k.split("/")[1],
+              "allowed": k.split("/")[0] in ru_c and k.split("/")[1] in cu_c, **v}
+             for k, v in best["units"].items()]
+    prior = units_prior or {}
+
+    def prior_score(r):
+        return (r["robot_units"] == prior.get("robot", robot_units_read)) + \
+               (r["camera_units"] == prior.get("camera", camera_units_read))
+
+    ok_u = sorted([r for r in urows if r["allowed"] and np.isfinite(r["cost"])],
+                  key=lambda r: r["cost"])
+    if not ok_u:
+        raise InputError("no unit interpretation of the pose files could be solved")
+    bu = ok_u[0]
+    # (m, m) and (mm, mm) score the same: among equal ratios the magnitudes decide.
+    same_ratio = [r for r in ok_u if _ratio(r) == _ratio(bu)]
+    bu = max(same_ratio, key=lambda r: (prior_score(r), -r["cost"]))
+    other = [r for r in ok_u if _ratio(r) != _ratio(bu)]
+    # Evidence for the units: the best other unit ratio, stated or not, against the chosen one.
+    other_any = sorted([r for r in urows if _ratio(r) != _ratio(bu) and np.isfinite(r["cost"])],
+                       key=lambda r: r["cost"])
+    margin_u = float(other_any[0]["cost"] / max(bu["cost"], 1e-12)) if other_any else float("inf")
+    if other and other[0]["cost"] < ambiguity_ratio * bu["cost"] + REL_FLOOR:
+        raise InputError("the units of the pose files are ambiguous: robot "
+                         f"{bu['robot_units']} / camera {bu['camera_units']} (cost "
+                         f"{bu['cost']:.4g}) fits about as well as robot {other[0]['robot_units']} "
+                         f"/ camera {other[0]['camera_units']} (cost {other[0]['cost']:.4g}); state "
+                         "--units and --camera-units")
+    best_any = min((r for r in urows if np.isfinite(r["cost"])), key=lambda r: r["cost"])
+    if _ratio(best_any) != _ratio(bu) and best_any["cost"] * contradiction_ratio + REL_FLOOR < \
+            bu["cost"]:
+        warnings.append(f"WARNING: the units given contradict the data: robot {bu['robot_units']} / "
+                        f"camera {bu['camera_units']} leaves a relative translation residual of "
+                        f"{bu['cost']:.3g}, robot {best_any['robot_units']} / camera "
+                        f"{best_any['camera_units']} only {best_any['cost']:.3g}")
+    for side, key in (("robot", "robot_units"), ("camera", "camera_units")):
+        if side in prior and bu[key] != prior[side]:
+            notes.append(f"{side} units read as {bu[key]}, not the {prior[side]} their magnitudes "
+                         "suggest: only that fits the other file")
+
+    Fs = _scale(F, UNITS[bu["robot_units"]] / UNITS[robot_units_read])
+    Cs = _scale(Cf, UNITS[bu["camera_units"]] / UNITS[camera_units_read])
+    T_base_tcp = se3.inv(Fs) if r_inv else Fs
+    T_cam_board = se3.inv(Cs) if c_inv else Cs
+    return ConventionReport(final_setup, bool(r_inv), bool(c_inv), best["robot_rotation"],
+                            best["camera_rotation"], bu["robot_units"], bu["camera_units"],
+                            T_base_tcp, T_cam_board, rows, urows, margin, margin_u, warnings, notes,
+                            setup_source)
+
+
+def _best_units(r):
+    k = min(r["units"], key=lambda k: r["units"][k]["cost"]).split("/")
+    return f"robot {k[0]} / camera {k[1]}"
+
+
+def _ratio(r):
+    return round(np.log10(UNITS[r["robot_units"]] / UNITS[r["camera_units"]]))
+
+
+def _class_key(r):
+    return (r["robot_rotation"], r["camera_rotation"], r["robot_side_inverse"] != r["camera_inverted"])
+
+
+def _fmt_row(r):
+    side = "P=inv(robot file)" if r["robot_side_inverse"] else "P=robot file"
+    cam = "camera inverted" if r["camera_inverted"] else "camera as T_cam_board"
+    figs = (f"AX=XB rotation {r['rot_deg']:.3g} deg, board spread {r['board_rot_deg']:.3g} deg "
+            f"over motions of {r['motion_deg']:.3g} deg, relative translation residual "
+            f"{r.get('trans_rel_best', float('nan')):.3g}, cost {r['cost']:.3g}"
+            if "rot_deg" in r else r.get("error", "failed"))
+    return f"[{side}, {cam}, robot {r['robot_rotation']}, camera {r['camera_rotation']}: {figs}]"
+
+
+# -------------------------------------------------------------------------------------- shell
+
+def _file_direction(series: PoseSeries) -> np.ndarray:
+    return se3.inv(series.T) if series.form.get("inverted") else series.T
+
+
+def _forms(series: PoseSeries, alternatives: list):
+    """{rotation form: T in the file's direction (all rows)}: the form read first, then the
+    alternatives re-read from the file (those that parse)."""
+    first = series.form.get("rotation", "matrix")
+    out = {first: _file_direction(series)}
+    for cand in alternatives:
+        if cand in out:
+            continue
+        try:
+            s = read_poses(series.source, series.kind, units=series.form.get("units", "m"),
+                           rotation=cand, inverted=False,
+                           time_column=series.form.get("time_field")
+                           if str(series.form.get("format", "")).endswith("csv") else None)
+        except InputError:
+            continue
+        if len(s) == len(series):
+            out[cand] = s.T
+    return out
+
+
+def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str | None = None,
+                 explicit: dict | None = None, method: str = "kronecker-2step", solver=None,
+                 seed: int = 0) -> ConventionReport:
+    """The check on two read files and their pairing (pipeline.pairing.Pairing).
+
+    `explicit`: the options the user stated, e.g. {"units": "mm", "rotation": None, "inverted":
+    None, "camera_units": ..., "camera_rotation": ..., "camera_inverted": ..., "setup": ...}; None
+    values are free.  What the format fixes (form["*_source"] == "format") is fixed too.
+    """
+    ex = {k: v for k, v in (explicit or {}).items() if v is not None}
+    if setup is not None:
+        ex.setdefault("setup", setup)
+    open_src = ("assumed", "columns")
+
+    def alternatives(series, opt):
+        src = series.form.get("rotation_source")
+        if src in open_src and opt not in ex:
+            return list(series.form.get("rotation_candidates", []))
+        if src == "option" or opt in ex:
+            # evaluated only to warn when the stated form is contradicted
+            return list(series.form.get("rotation_alternatives", []))
+        return []
+
+    def fixed_rotation(series, opt):
+        src = series.form.get("rotation_source")
+        return None if (src in open_src and opt not in ex) else series.form.get("rotation",
+                                                                                "matrix")
+
+    rf = _forms(robot, alternatives(robot, "rotation"))
+    cf = _forms(camera, alternatives(camera, "camera_rotation"))
+    rf = {k: pairing.robot_poses(v, robot.t_s) for k, v in rf.items()}
+    cf = {k: v[pairing.camera_index] for k, v in cf.items()}
+
+    def fixed_units(series, opt):
+        # A clear magnitude guess is physics (a board 0.4 mm from the camera is no pose), so only
+        # weak guesses leave both units open.
+        if opt in ex or series.form.get("units_source") in ("format", None) or \
+                series.form.get("units_guess_strength") == "clear":
+            return [series.form.get("units", "m")]
+        return ["m", "mm"]
+
+    r_inv = ex.get("inverted")
+    if r_inv is None and robot.form.get("inverted_source") == "format":
+        r_inv = robot.form["inverted"]
+    c_inv = ex.get("camera_inverted")
+    if c_inv is None and camera.form.get("inverted_source") == "format":
+        c_inv = camera.form["inverted"]
+    c_prior, c_why = camera_direction_prior(_file_direction(camera))
+    if c_inv is None and not c_why.startswith("cheirality undecided"):
+        c_inv = c_prior          # decisive cheirality fixes the camera direction
+    prior = {}
+    if robot.form.get("units_source", "").startswith("guess"):
+        prior["robot"] = robot.form.get("units_guess", "m")
+    if camera.form.get("units_source", "").startswith("guess"):
+        prior["camera"] = camera.form.get("units_guess", "m")
+    explicit_names = {k for k in ex}
+    rep = check_conventions(
+        rf, cf, setup=ex.get("setup"), robot_inverted=r_inv, camera_inverted=c_inv,
+        robot_rotation=fixed_rotation(robot, "rotation"),
+        camera_rotation=fixed_rotation(camera, "camera_rotation"),
+        robot_rotation_prior=robot.form.get("rotation") if robot.form.get("rotation_source") ==
+        "columns" else None,
+        camera_rotation_prior=camera.form.get("rotation") if camera.form.get("rotation_source") ==
+        "columns" else None,
+        camera_inverted_prior=c_prior, robot_units_read=robot.form.get("units", "m"),
+        camera_units_read=camera.form.get("units", "m"),
+        robot_units=fixed_units(robot, "units"), camera_units=fixed_units(camera, "camera_units"),
+        units_prior=prior, explicit=explicit_names, method=method, solver=solver, seed=seed)
+    if "camera_inverted" not in ex:
+        rep.notes.append(f"camera direction: {c_why}")
+    return rep
+
+
+def camera_direction_prior(T_file: np.ndarray) -> tuple[bool, str]:
+    """(file holds T_board_cam?, why) from cheirality: in T_cam_board the board origin lies in front
+    of the camera (z > 0, OpenCV optical frame) for every sample."""
+    z = T_file[:, 2, 3]
+    zi = se3.inv(T_file)[:, 2, 3]
+    f, fi = float(np.mean(z > 0)), float(np.mean(zi > 0))
+    if f == 1.0 and fi < 1.0:
+        return False, f"the board is in front of the camera in all samples as T_cam_board"
+    if fi == 1.0 and f < 1.0:
+        return True, (f"the board is in front of the camera only if the file holds T_board_cam "
+                      f"({fi:.0%} vs {f:.0%} of samples)")
+    return False, (f"cheirality undecided ({f:.0%} / {fi:.0%} of samples with the board in front); "
+                   "default T_cam_board")

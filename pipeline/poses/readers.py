@@ -1,0 +1,966 @@
+"""Pose files in, `PoseSeries` out: robot `T_base_tcp` and camera `T_cam_board` samples.
+
+Frames and units: a robot series holds `T_base_tcp` (maps TCP coordinates into the base frame), a
+camera series `T_cam_board` (the board's pose in the camera, as PnP gives it); float64 (n, 4, 4),
+metres, radians.  Times `t_s` are seconds on the file's own clock.  Every other form (millimetres,
+rotation vectors, labelled quaternions, Euler angles with a stated order, inverted poses) exists only
+in the files and is converted once here; `PoseSeries.form` records what was read and what was
+*assumed* (units guessed from magnitudes, rotation form taken from column names, direction taken
+from the default), so the convention check (pipeline/convention_check.py) can try the alternatives
+the file leaves open (`form["units_candidates"]`, `form["rotation_candidates"]`).
+
+Formats: CSV with a header (any of `timestamp|t|time|stamp`, `image`, `x,y,z`, then `rx,ry,rz`,
+`qx,qy,qz,qw`, `roll,pitch,yaw`, vendor `a,b,c` (KUKA) / `w,p,r` (FANUC) / `q1..q4` (ABB), or 16
+matrix entries `m00..m33` / `r11..r44`), the ur_rtde
+recording (`timestamp,actual_TCP_pose_0..5`, capture sessions add `host_time`), TUM lines
+(`t tx ty tz qx qy qz qw`), headerless rows of 6 (x y z rx ry rz), 7 (x y z qx qy qz qw), 12 or 16
+numbers, stacked 4x4 text matrices (RoboDK style), the Tabb `robot_cali.txt` form (a count line, then
+N 4x4 matrices), `p[x, y, z, rx, ry, rz]` lines, JSON/YAML lists of 4x4 matrices, of records, or of
+[robot, camera] pairs (moveit_calibration's pose_samples.json), `.npz` with rvec/tvec or 4x4 arrays,
+and a folder of one-pose files (pose_000.txt ..., boardpose_000.npz ...).
+
+Every malformed input ends in `InputError` naming the file, the line or field, and what was expected;
+no other exception escapes a reader (fuzzed in tests/test_poses_io.py).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import InputError
+
+KINDS = ("robot", "camera")
+CANONICAL = {"robot": "T_base_tcp", "camera": "T_cam_board"}
+INVERSE_NAME = {"robot": "T_tcp_base", "camera": "T_board_cam"}
+UNITS = {"m": 1.0, "mm": 1e-3}
+
+# Median translation norm (file units) above which a file is taken to be in millimetres: a robot's
+# reach and a board's distance are 0.05-5 m, i.e. 50-5000 mm.  Between the two limits the guess is
+# weak and says so.
+_MM_ABOVE = 20.0
+_M_BELOW = 5.0
+# Rotation drift (Frobenius |R^T R - I|) repaired silently below the first figure (files with six
+# decimals sit near 1e-6), repaired with a warning below the second, rejected above it.
+_DRIFT_SILENT = 1e-4
+_DRIFT_REPAIR = 5e-2
+_QUAT_SILENT = 1e-4
+_QUAT_REPAIR = 1e-2
+
+_TIME_NAMES = ("timestamp", "t", "time", "stamp", "t_s", "time_s", "sec", "secs", "seconds")
+_IMAGE_NAMES = ("image", "image_name", "img", "filename", "file", "frame", "name")
+_POS_SETS = (("x", "y", "z"), ("tx", "ty", "tz"), ("px", "py", "pz"), ("pos_x", "pos_y", "pos_z"),
+             ("x_m", "y_m", "z_m"), ("x_mm", "y_mm", "z_mm"),
+             ("actual_tcp_pose_0", "actual_tcp_pose_1", "actual_tcp_pose_2"))
+_ROTVEC_SETS = (("rx", "ry", "rz"), ("rvec_x", "rvec_y", "rvec_z"), ("rvec0", "rvec1", "rvec2"),
+                ("actual_tcp_pose_3", "actual_tcp_pose_4", "actual_tcp_pose_5"))
+_QUAT_SETS = (("qx", "qy", "qz", "qw"), ("quat_x", "quat_y", "quat_z", "quat_w"),
+              ("ox", "oy", "oz", "ow"))
+_RPY_SETS = (("roll", "pitch", "yaw"), ("roll_deg", "pitch_deg", "yaw_deg"),
+             ("roll_rad", "pitch_rad", "yaw_rad"))
+# Vendor angle triples, each with the form its controller documents (still only an assumption
+# here, so the convention check tries the others): KUKA A,B,C = Rz(A) Ry(B) Rx(C), degrees;
+# FANUC W,P,R = Rz(R) Ry(P) Rx(W), degrees.
+_VENDOR_SETS = ((("a", "b", "c"), "euler-ZYX-deg"), (("w", "p", "r"), "euler-xyz-deg"))
+# Numbered quaternions: ABB's q1..q4 put the scalar first; the order is an assumption.
+_QNUM_SETS = ((("q1", "q2", "q3", "q4"), "quat-wxyz"), (("q0", "q1", "q2", "q3"), "quat-wxyz"))
+_ROTATION_RE = re.compile(r"^(rotvec|matrix|quat-xyzw|quat-wxyz|euler-([xyzXYZ]{3})-(deg|rad))$")
+_NUM_RE = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf)", re.I)
+
+
+@dataclass(frozen=True)
+class PoseSeries:
+    """Poses of one kind in their canonical direction (robot `T_base_tcp`, camera `T_cam_board`).
+
+    `T` (n, 4, 4) metres; `t_s` (n,) seconds or None; `names` (image/file stems) or None; `source`
+    the path read; `form` what was read and assumed (format, units and their source, rotation form,
+    direction, time column, candidates the file leaves open, warnings).
+    """
+
+    T: np.ndarray
+    t_s: np.ndarray | None
+    names: list[str] | None
+    source: str
+    form: dict = field(default_factory=dict)
+    kind: str = "robot"
+
+    def __post_init__(self):
+        T = np.asarray(self.T, dtype=float)
+        if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 1:
+            raise InputError(f"expected (n, 4, 4) poses, got shape {T.shape}", path=self.source)
+        if not np.all(np.isfinite(T)):
+            raise InputError("expected finite poses", path=self.source)
+        object.__setattr__(self, "T", T)
+        if self.t_s is not None:
+            t = np.asarray(self.t_s, dtype=float)
+            if t.shape != (T.shape[0],):
+                raise InputError(f"expected {T.shape[0]} times, got shape {t.shape}", path=self.source)
+            object.__setattr__(self, "t_s", t)
+        if self.names is not None:
+            if len(self.names) != T.shape[0]:
+                raise InputError(f"expected {T.shape[0]} names, got {len(self.names)}",
+                                 path=self.source)
+            object.__setattr__(self, "names", [str(n) for n in self.names])
+        if self.kind not in KINDS:
+            raise InputError(f"expected kind robot or camera, got '{self.kind}'", path=self.source)
+
+    def __len__(self) -> int:
+        return int(self.T.shape[0])
+
+    @property
+    def name(self) -> str:
+        return CANONICAL[self.kind]
+
+    def subset(self, index) -> "PoseSeries":
+        idx = np.asarray(index)
+        names = None if self.names is None else [self.names[i] for i in np.arange(len(self))[idx]]
+        return PoseSeries(self.T[idx], None if self.t_s is None else self.t_s[idx], names,
+                          self.source, dict(self.form), self.kind)
+
+
+# ---------------------------------------------------------------------------------- raw samples
+
+@dataclass
+class _Raw:
+    """What a format parser found, still in file units and file direction."""
+
+    fmt: str
+    pos: np.ndarray                       # (n, 3) file units
+    rot: np.ndarray                       # (n, 3) angles, (n, 4) quaternion, or (n, 3, 3) matrix
+    rot_kind: str                         # 'matrix' | 'angles' | 'quat'
+    lines: list[int]                      # file line of each sample (for messages)
+    rot_fields: tuple = ()                # column names holding the rotation
+    rot_default: str | None = None        # form taken when no option says otherwise
+    rot_stated: bool | str = False        # True: the format fixes it; "columns": names suggest it
+    t: np.ndarray | None = None
+    t_field: str | None = None
+    names: list[str] | None = None
+    units: str | None = None              # set when the format fixes the units
+    inverted: bool | None = None          # set when the format fixes the direction
+    notes: list[str] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+
+def _fail(msg, path, line=None, fld=None):
+    raise InputError(msg, path=str(path), line=line, field=fld)
+
+
+def _to_float(text, path, line, fld):
+    try:
+        v = float(str(text).strip())
+    except (TypeError, ValueError, OverflowError):
+        _fail(f"expected a number, got '{str(text)[:40]}'", path, line, fld)
+    if not math.isfinite(v):
+        _fail(f"expected a finite number, got '{str(text)[:40]}'", path, line, fld)
+    return v
+
+
+def _finite_array(values, path, lines, what):
+    try:
+        a = np.array(values, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        _fail(f"expected numbers for {what}", path)
+    if a.size and not np.all(np.isfinite(a)):
+        bad = np.argwhere(~np.isfinite(a.reshape(a.shape[0], -1)))[0][0] if a.ndim else 0
+        _fail(f"expected finite numbers for {what}, got NaN or infinity", path,
+              lines[int(bad)] if lines and bad < len(lines) else None)
+    return a
+
+
+# ------------------------------------------------------------------------------------ text forms
+
+def _read_text(path: Path) -> str:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        _fail(f"cannot read the file ({exc.strerror or exc})", path)
+    if b"\x00" in data:
+        _fail("expected a text file, found binary data (NUL bytes)", path)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        _fail(f"expected UTF-8 text, got an undecodable byte at offset {exc.start}", path)
+
+
+def _is_number(tok: str) -> bool:
+    try:
+        float(tok)
+        return True
+    except ValueError:
+        return False
+
+
+def _content_lines(text: str):
+    """(line_no, stripped) of non-empty, non-comment lines."""
+    out = []
+    for i, raw in enumerate(text.splitlines(), start=1):
+        s = raw.strip()
+        if not s or s.startswith("#") or s.startswith("%") or s.startswith("//"):
+            continue
+        out.append((i, s))
+    return out
+
+
+def _split_numbers(s: str):
+    return [tok for tok in re.split(r"[,;\s]+", s.strip().strip("[]")) if tok]
+
+
+def _parse_text(path: Path, text: str) -> _Raw:
+    lines = _content_lines(text)
+    if not lines:
+        _fail("expected pose data, found an empty file", path)
+    first_no, first = lines[0]
+    toks = _split_numbers(first)
+    if first.lower().lstrip().startswith("p["):
+        return _parse_ur_literals(path, lines)
+    if not all(_is_number(t) for t in toks):
+        return _parse_csv(path, text)
+    rows = []
+    for no, s in lines:
+        vals = _split_numbers(s)
+        rows.append((no, [_to_float(v, path, no, f"column {k + 1}") for k, v in enumerate(vals)]))
+    widths = {len(r) for _, r in rows}
+    # Tabb: a count line, then that many 4x4 matrices.
+    if len(rows[0][1]) == 1 and len(rows) > 1 and all(len(r) == 4 for _, r in rows[1:]):
+        n = rows[0][1][0]
+        if n != int(n) or n < 1:
+            _fail(f"expected a positive pose count on the first line, got {n}", path, rows[0][0])
+        n = int(n)
+        if len(rows) - 1 != 4 * n:
+            _fail(f"the first line announces {n} matrices (expected {4 * n} rows of 4 numbers), "
+                  f"found {len(rows) - 1} rows", path, rows[-1][0])
+        return _matrices_from_rows(path, rows[1:], "tabb-count-4x4")
+    if widths == {4}:
+        if len(rows) % 4:
+            _fail(f"expected 4x4 matrices (a multiple of 4 rows of 4 numbers), found {len(rows)} rows",
+                  path, rows[-1][0])
+        return _matrices_from_rows(path, rows, "matrix-4x4-text")
+    if len(widths) != 1:
+        for no, r in rows:
+            if len(r) != len(rows[0][1]):
+                _fail(f"expected {len(rows[0][1])} numbers as on the first data line, got {len(r)}",
+                      path, no)
+    w = widths.pop()
+    A = np.array([r for _, r in rows], dtype=float)
+    nos = [no for no, _ in rows]
+    if w == 8:      # TUM: t tx ty tz qx qy qz qw
+        return _Raw("tum", A[:, 1:4], A[:, 4:8], "quat", nos, ("qx", "qy", "qz", "qw"),
+                    "quat-xyzw", True, t=A[:, 0], t_field="column 1 (TUM time)")
+    if w == 7:      # x y z + quaternion of unstated order
+        return _Raw("rows-7", A[:, :3], A[:, 3:7], "quat", nos, ("q0", "q1", "q2", "q3"),
+                    "quat-xyzw", False)
+    if w == 6:      # x y z + three angles (UR style by default)
+        return _Raw("rows-6", A[:, :3], A[:, 3:6], "angles", nos, ("a0", "a1", "a2"), "rotvec", False)
+    if w in (12, 16):
+        M = np.zeros((len(A), 4, 4))
+        M[:, :3, :] = A[:, :12].reshape(-1, 3, 4)
+        M[:, 3, :] = A[:, 12:16] if w == 16 else [0, 0, 0, 1]
+        _check_last_row(path, M, nos)
+        return _Raw(f"rows-{w}", M[:, :3, 3], M[:, :3, :3], "matrix", nos, ("matrix",), "matrix",
+                    True)
+    _fail(f"expected rows of 4 (matrix), 6 (x y z rx ry rz), 7 (x y z + quaternion), 8 (TUM), 12 "
+          f"or 16 numbers, or a header line, got {w} numbers", path, first_no)
+
+
+def _check_last_row(path, M, nos):
+    dev = np.abs(M[:, 3, :] - [0, 0, 0, 1]).max(axis=1)
+    if np.any(dev > 1e-6):
+        i = int(np.argmax(dev > 1e-6))
+        _fail(f"expected the last matrix row 0 0 0 1, got {M[i, 3].tolist()}", path, nos[i])
+
+
+def _matrices_from_rows(path, rows, fmt) -> _Raw:
+    M = np.array([r for _, r in rows], dtype=float).reshape(-1, 4, 4)
+    nos = [rows[4 * k][0] for k in range(len(M))]
+    bottom_nos = [rows[4 * k + 3][0] for k in range(len(M))]
+    _check_last_row(path, M, bottom_nos)
+    return _Raw(fmt, M[:, :3, 3], M[:, :3, :3], "matrix", nos, ("matrix",), "matrix", True)
+
+
+def _parse_ur_literals(path, lines) -> _Raw:
+    vals, nos = [], []
+    for no, s in lines:
+        m = re.match(r"^\s*p?\s*\[(.*)\]\s*$", s)
+        parts = m.group(1).split(",") if m else []
+        if len(parts) != 6:
+            _fail(f"expected a UR pose 'p[x, y, z, rx, ry, rz]', got '{s[:60]}'", path, no)
+        vals.append([_to_float(p, path, no, f"element {k + 1}") for k, p in enumerate(parts)])
+        nos.append(no)
+    A = np.array(vals)
+    return _Raw("ur-literal", A[:, :3], A[:, 3:], "angles", nos, ("rx", "ry", "rz"), "rotvec", True,
+                units="m")
+
+
+def _norm_header(h: str) -> str:
+    return re.sub(r"[\s\-]+", "_", str(h).strip().strip('"').strip("'").lower())
+
+
+def _sniff_delimiter(header_line: str) -> str:
+    for d in (",", ";", "\t"):
+        if d in header_line:
+            return d
+    return " "
+
+
+def _parse_csv(path: Path, text: str) -> _Raw:
+    # Comment lines before the header (TUM-style '# timestamp tx ...') are skipped.
+    body_lines = text.splitlines()
+    start = 0
+    while start < len(body_lines) and (not body_lines[start].strip()
+                                       or body_lines[start].lstrip().startswith(("#", "%", "//"))):
+        start += 1
+    delim = _sniff_delimiter(body_lines[start])
+    sub = "\n".join(body_lines[start:])
+    try:
+        if delim == " ":
+            rows = [(start + i + 1, [c for c in re.split(r"\s+", ln.strip()) if c])
+                    for i, ln in enumerate(body_lines[start:])]
+        else:
+            reader = csv.reader(io.StringIO(sub), delimiter=delim)
+            rows = []
+            for rec in reader:
+                rows.append((start + reader.line_num, rec))
+    except csv.Error as exc:
+        _fail(f"expected CSV, got a malformed line ({exc})", path)
+    rows = [(no, [c.strip() for c in r]) for no, r in rows
+            if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
+    header_no, header = rows[0]
+    cols = [_norm_header(h) for h in header]
+    if len(set(cols)) != len(cols):
+        dup = next(c for c in cols if cols.count(c) > 1)
+        _fail(f"expected unique column names, '{dup}' appears twice", path, header_no, dup)
+    data = rows[1:]
+    if not data:
+        _fail("expected data lines after the header, found none", path, header_no)
+    return _records_to_raw(path, cols, data, "csv", header_no)
+
+
+def _find_set(cols, sets):
+    for s in sets:
+        if all(c in cols for c in s):
+            return s
+    return None
+
+
+def _records_to_raw(path, cols, data, fmt, header_no=None, time_column=None) -> _Raw:
+    """Column names + rows of strings/numbers -> _Raw (CSV, and JSON/YAML flat records)."""
+    idx = {c: k for k, c in enumerate(cols)}
+    notes = []
+
+    def column(name, conv_float=True):
+        k = idx[name]
+        out = []
+        for no, r in data:
+            if k >= len(r) or (isinstance(r[k], str) and r[k] == ""):
+                _fail(f"expected a value (the row has {len(r)} of {len(cols)} columns)", path, no,
+                      name)
+            out.append(_to_float(r[k], path, no, name) if conv_float else str(r[k]))
+        return out
+
+    nos = [no for no, _ in data]
+    for no, r in data:
+        if len(r) > len(cols):
+            _fail(f"expected {len(cols)} values as in the header, got {len(r)}", path, no)
+    is_rtde = "actual_tcp_pose_0" in cols
+    if is_rtde:
+        fmt = "ur_rtde-csv"
+    pos_set = _find_set(cols, _POS_SETS)
+    mat16 = [f"m{i}{j}" for i in range(4) for j in range(4)]
+    r16 = [f"r{i}{j}" for i in range(1, 5) for j in range(1, 5)]
+    r9 = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
+    units = "m" if is_rtde else None
+    if pos_set and pos_set[0].endswith("_mm"):
+        units = "mm"
+    elif pos_set and pos_set[0].endswith("_m"):
+        units = "m"
+    rot_kind = rot_default = None
+    rot_stated = False
+    rot_fields = ()
+    if all(c in cols for c in mat16) or all(c in cols for c in r16):
+        names = mat16 if all(c in cols for c in mat16) else r16
+        M = np.array([column(c) for c in names], dtype=float).T.reshape(-1, 4, 4)
+        _check_last_row(path, M, nos)
+        pos, rot, rot_kind, rot_default, rot_stated, rot_fields = (
+            M[:, :3, 3], M[:, :3, :3], "matrix", "matrix", True, ("matrix",))
+    else:
+        if pos_set is None:
+            _fail("expected position columns x,y,z (or tx,ty,tz, actual_TCP_pose_0..2, or 16 matrix "
+                  f"entries m00..m33), found columns {cols}", path, header_no)
+        pos = np.array([column(c) for c in pos_set], dtype=float).T
+        q = _find_set(cols, _QUAT_SETS)
+        qw_first = _find_set(cols, (("qw", "qx", "qy", "qz"),))
+        rv = _find_set(cols, _ROTVEC_SETS)
+        rpy = _find_set(cols, _RPY_SETS)
+        if all(c in cols for c in r9):
+            rot = np.array([column(c) for c in r9], dtype=float).T.reshape(-1, 3, 3)
+            rot_kind, rot_default, rot_stated, rot_fields = "matrix", "matrix", True, ("r11..r33",)
+        elif q or qw_first:
+            s = q or ("qx", "qy", "qz", "qw")
+            rot = np.array([column(c) for c in s], dtype=float).T
+            rot_kind, rot_default, rot_stated, rot_fields = "quat", "quat-xyzw", True, s
+        elif rv:
+            rot = np.array([column(c) for c in rv], dtype=float).T
+            # UR's recording is a rotation vector by definition; product.md names rx,ry,rz a rotation
+            # vector too, but pendants label RPY the same way: the check still tries the others.
+            rot_kind, rot_default, rot_fields = "angles", "rotvec", rv
+            rot_stated = True if is_rtde else "columns"
+        elif any(all(c in cols for c in st) for st, _ in _QNUM_SETS):
+            st, dflt = next((st, d) for st, d in _QNUM_SETS if all(c in cols for c in st))
+            rot = np.array([column(c) for c in st], dtype=float).T
+            rot_kind, rot_default, rot_fields = "quat", dflt, st
+            notes.append(f"quaternion columns {','.join(st)}: scalar first assumed")
+        elif not rpy and any(all(c in cols for c in st) for st, _ in _VENDOR_SETS):
+            st, dflt = next((st, d) for st, d in _VENDOR_SETS if all(c in cols for c in st))
+            rot = np.array([column(c) for c in st], dtype=float).T
+            rot_kind, rot_default, rot_fields = "angles", dflt, st
+            notes.append(f"angle columns {','.join(st)}: {dflt} assumed (vendor convention)")
+        elif rpy:
+            rot = np.array([column(c) for c in rpy], dtype=float).T
+            unit = "deg" if rpy[0].endswith("_deg") else "rad" if rpy[0].endswith("_rad") else None
+            if unit is None:
+                unit = "rad" if np.abs(rot).max(initial=0) <= 2 * math.pi + 1e-9 else "deg"
+            rot_kind, rot_default, rot_fields = "angles", f"euler-xyz-{unit}", rpy
+            notes.append("roll,pitch,yaw without a stated order: extrinsic xyz (ROS/UR RPY) assumed")
+        else:
+            _fail("expected rotation columns rx,ry,rz (rotation vector), qx,qy,qz,qw, roll,pitch,yaw "
+                  f"or matrix entries, found columns {cols}", path, header_no)
+    # time
+    t = t_field = None
+    tcol = _norm_header(time_column) if time_column else None
+    if tcol:
+        if tcol not in idx:
+            _fail(f"expected the time column '{time_column}' named by the option, found columns "
+                  f"{cols}", path, header_no, time_column)
+        t_field = tcol
+    else:
+        t_field = next((c for c in _TIME_NAMES if c in idx), None)
+    if t_field:
+        t = np.array(column(t_field), dtype=float)
+    names = None
+    img = next((c for c in _IMAGE_NAMES if c in idx), None)
+    if img:
+        names = [Path(v.replace("\\", "/")).stem if v else v for v in column(img, conv_float=False)]
+        for no, nm in zip(nos, names):
+            if not nm:
+                _fail("expected an image name", path, no, img)
+    raw = _Raw(fmt, pos, rot, rot_kind, nos, rot_fields, rot_default, rot_stated, t=t,
+               t_field=t_field, names=names, units=units, notes=notes)
+    raw.extra["columns"] = cols
+    if "host_time" in idx:
+        raw.extra["time_columns_available"] = [c for c in ("timestamp", "host_time") if c in idx]
+    return raw
+
+
+# ------------------------------------------------------------------------------ JSON / YAML forms
+
+_ROBOT_KEYS = ("t_base_tcp", "robot", "robot_pose", "base_tcp", "gripper2base", "t_base_eef",
+               "eef", "tcp", "hand")
+_CAMERA_KEYS = ("t_cam_board", "camera", "camera_pose", "target2cam", "board", "t_cam_target",
+                "cam", "eye", "object", "obj")
+_GENERIC_KEYS = ("t", "matrix", "pose", "transform", "m")
+_LIST_KEYS = ("poses", "samples", "data", "transforms", "matrices", "items", "records")
+
+
+def _is_matrix(v) -> bool:
+    return (isinstance(v, list) and len(v) == 4 and all(isinstance(r, list) and len(r) == 4
+                                                        for r in v)) or \
+           (isinstance(v, list) and len(v) == 16 and all(_scalar(x) for x in v))
+
+
+def _scalar(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _parse_structured(path: Path, text: str, kind: str, loader: str, time_column) -> _Raw:
+    try:
+        if loader == "json":
+            doc = json.loads(text)
+        else:
+            import yaml
+            doc = yaml.safe_load(text)
+    except RecursionError:
+        _fail(f"expected {loader.upper()}, the document nests too deeply", path)
+    except Exception as exc:  # the parsers raise their own error families
+        mark = getattr(exc, "problem_mark", None)
+        line = getattr(exc, "lineno", None) or (mark.line + 1 if mark is not None else None)
+        _fail(f"expected valid {loader.upper()} ({str(exc).splitlines()[0][:80]})", path, line)
+    fmt = loader
+    pair_index = 0 if kind == "robot" else 1
+    if isinstance(doc, dict):
+        sided = _CAMERA_KEYS if kind == "camera" else _ROBOT_KEYS
+        key = next((k for k in doc if str(k).lower() in sided + tuple(
+            s + "_poses" for s in sided) and isinstance(doc[k], list)), None)
+        key = key or next((k for k in doc if str(k).lower() in _LIST_KEYS
+                           and isinstance(doc[k], list)), None)
+        if key is None:
+            _fail(f"expected a list of poses, or a mapping with one of the keys {list(_LIST_KEYS)}, "
+                  f"got keys {[str(k) for k in list(doc)[:8]]}", path)
+        doc = doc[key]
+        fmt = f"{loader}:{key}"
+    if not isinstance(doc, list) or not doc:
+        _fail(f"expected a non-empty list of poses, got {type(doc).__name__}", path)
+    first = doc[0]
+    # moveit_calibration pose_samples.json: [[T_eef_wrt_world, T_obj_wrt_sensor], ...]
+    if isinstance(first, list) and len(first) == 2 and all(_is_matrix(m) for m in first):
+        mats = []
+        for i, item in enumerate(doc):
+            if not (isinstance(item, list) and len(item) == 2 and _is_matrix(item[pair_index])):
+                _fail("expected a [robot 4x4, camera 4x4] pair like item 0", path, None, f"item {i}")
+            mats.append(item[pair_index])
+        M = _matrix_stack(path, mats)
+        raw = _Raw(f"{fmt}-pairs", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
+                   ("matrix",), "matrix", True)
+        raw.notes.append(f"pair file: {kind} poses are element {pair_index} of each item")
+        return raw
+    if _is_matrix(first):
+        for i, item in enumerate(doc):
+            if not _is_matrix(item):
+                _fail("expected a 4x4 matrix like item 0", path, None, f"item {i}")
+        M = _matrix_stack(path, doc)
+        return _Raw(f"{fmt}-matrices", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
+                    ("matrix",), "matrix", True)
+    if isinstance(first, dict):
+        return _records(path, doc, kind, fmt, time_column)
+    if isinstance(first, list) and all(_scalar(x) for x in first) and len(first) in (6, 7):
+        for i, item in enumerate(doc):
+            if not (isinstance(item, list) and len(item) == len(first)
+                    and all(_scalar(x) for x in item)):
+                _fail(f"expected {len(first)} numbers like item 0", path, None, f"item {i}")
+        A = _finite_array(doc, path, None, "poses")
+        if len(first) == 6:
+            return _Raw(f"{fmt}-6", A[:, :3], A[:, 3:], "angles", list(range(len(A))),
+                        ("a0", "a1", "a2"), "rotvec", False)
+        return _Raw(f"{fmt}-7", A[:, :3], A[:, 3:], "quat", list(range(len(A))),
+                    ("q0", "q1", "q2", "q3"), "quat-xyzw", False)
+    _fail("expected items that are 4x4 matrices, [robot, camera] pairs, records, or 6/7-number "
+          "poses", path, None, "item 0")
+
+
+def _matrix_stack(path, mats):
+    out = []
+    for i, m in enumerate(mats):
+        if len(m) == 16:
+            m = [m[0:4], m[4:8], m[8:12], m[12:16]]
+        for r in m:
+            for x in r:
+                if not _scalar(x):
+                    _fail(f"expected a number, got {str(x)[:30]!r}", path, None, f"item {i}")
+        out.append(m)
+    M = _finite_array(out, path, None, "matrices")
+    _check_last_row(path, M, list(range(len(M))))
+    return M
+
+
+def _records(path, doc, kind, fmt, time_column) -> _Raw:
+    keys0 = {str(k).lower(): k for k in doc[0]}
+    sided = (_CAMERA_KEYS if kind == "camera" else _ROBOT_KEYS) + _GENERIC_KEYS
+    mkey = next((keys0[k] for k in sided if k in keys0), None)
+    if mkey is not None and (_is_matrix(doc[0][mkey]) or (isinstance(doc[0][mkey], list)
+                                                          and len(doc[0][mkey]) == 6)):
+        items, times, names = [], [], []
+        tkey = next((keys0[k] for k in ((str(time_column).lower(),) if time_column else _TIME_NAMES)
+                     if k in keys0), None)
+        if time_column and tkey is None:
+            _fail(f"expected the time key '{time_column}' named by the option", path, None,
+                  time_column)
+        ikey = next((keys0[k] for k in _IMAGE_NAMES if k in keys0), None)
+        for i, rec in enumerate(doc):
+            if not isinstance(rec, dict) or mkey not in rec:
+                _fail(f"expected a record with key '{mkey}' like item 0", path, None, f"item {i}")
+            items.append(rec[mkey])
+            if tkey is not None:
+                times.append(_to_float(rec.get(tkey), path, None, f"item {i}.{tkey}"))
+            if ikey is not None:
+                names.append(Path(str(rec.get(ikey, "")).replace("\\", "/")).stem)
+        if all(_is_matrix(m) for m in items):
+            M = _matrix_stack(path, items)
+            raw = _Raw(f"{fmt}-records", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
+                       ("matrix",), "matrix", True)
+        elif all(isinstance(m, list) and len(m) == 6 and all(_scalar(x) for x in m) for m in items):
+            A = _finite_array(items, path, None, str(mkey))
+            raw = _Raw(f"{fmt}-records", A[:, :3], A[:, 3:], "angles", list(range(len(A))),
+                       (str(mkey),), "rotvec", False)
+        else:
+            _fail(f"expected every '{mkey}' to be a 4x4 matrix or 6 numbers", path, None, str(mkey))
+        raw.t = np.array(times) if tkey is not None else None
+        raw.t_field = str(tkey) if tkey is not None else None
+        raw.names = names if ikey is not None else None
+        return raw
+    # flat records: the CSV column logic on the keys
+    cols = [_norm_header(k) for k in doc[0]]
+    orig = list(doc[0])
+    data = []
+    for i, rec in enumerate(doc):
+        if not isinstance(rec, dict):
+            _fail("expected a record (mapping) like item 0", path, None, f"item {i}")
+        row = []
+        for k in orig:
+            v = rec.get(k, "")
+            if isinstance(v, (list, dict)):
+                _fail(f"expected a scalar, got a {type(v).__name__}", path, None, f"item {i}.{k}")
+            row.append("" if v is None else str(v))
+        data.append((i, row))
+    return _records_to_raw(path, cols, data, f"{fmt}-records", None, time_column)
+
+
+# ------------------------------------------------------------------------------------- npz form
+
+def _parse_npz(path: Path) -> _Raw:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k.lower(): np.asarray(z[k]) for k in z.files}
+    except Exception as exc:  # numpy/zipfile raise many types on corrupt archives
+        _fail(f"expected a NumPy .npz archive ({type(exc).__name__}: {str(exc)[:60]})", path)
+    for k in ("t", "t_cam_board", "t_base_tcp", "poses", "matrix", "matrices", "transform", "pose"):
+        if k in arrays and arrays[k].shape[-2:] == (4, 4) and arrays[k].dtype.kind in "fiu":
+            M = _finite_array(arrays[k].reshape(-1, 4, 4), path, None, k)
+            _check_last_row(path, M, list(range(len(M))))
+            return _Raw("npz-matrix", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
+                        (k,), "matrix", True)
+    rk = next((k for k in ("rvec", "rvecs", "rotvec", "r") if k in arrays), None)
+    tk = next((k for k in ("tvec", "tvecs", "t_m", "tvec_m", "t") if k in arrays), None)
+    if rk is None or tk is None:
+        _fail(f"expected arrays rvec and tvec (or a 4x4 array 'T'), found {sorted(arrays)}", path)
+    for k in (rk, tk):
+        if arrays[k].dtype.kind not in "fiu" or arrays[k].size % 3 or arrays[k].size == 0:
+            _fail(f"expected a multiple of 3 numbers, got shape {arrays[k].shape}", path, None, k)
+    r = _finite_array(arrays[rk].reshape(-1, 3), path, None, rk)
+    t = _finite_array(arrays[tk].reshape(-1, 3), path, None, tk)
+    if len(r) != len(t):
+        _fail(f"expected as many rvecs as tvecs, got {len(r)} and {len(t)}", path)
+    # OpenCV's rvec is a rotation vector by definition.
+    return _Raw("npz-rvec-tvec", t, r, "angles", list(range(len(r))), (rk,), "rotvec", True)
+
+
+# ---------------------------------------------------------------------------------- folder form
+
+def _natural_key(s: str):
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)]
+
+
+_BOARD_PREFIX = ("board", "target", "camera", "cam", "marker", "object")
+
+
+def _folder_files(path: Path, kind: str) -> list[Path]:
+    files = [p for p in path.iterdir() if p.is_file() and not p.name.startswith(".")]
+    npz = [p for p in files if p.suffix.lower() == ".npz"]
+    txt = [p for p in files if p.suffix.lower() in (".txt", ".csv", ".json", ".yaml", ".yml")
+           and p.name.lower() not in ("readme.txt", "notes.txt")]
+    board_txt = [p for p in txt if p.stem.lower().startswith(_BOARD_PREFIX)]
+    robot_txt = [p for p in txt if p not in board_txt]
+    if kind == "camera":
+        chosen = npz or board_txt
+    else:
+        chosen = robot_txt or ([] if npz else txt)
+    return sorted(chosen, key=lambda p: _natural_key(p.name))
+
+
+def _parse_folder(path: Path, kind: str, time_column) -> _Raw:
+    files = _folder_files(path, kind)
+    if not files:
+        _fail(f"expected {kind} pose files in the folder (pose_*.txt for robot poses, *.npz or "
+              f"board*.txt for camera poses), found none", path)
+    parts = []
+    for f in files:
+        raw = _parse_file(f, kind, time_column)
+        if len(raw.pos) != 1:
+            _fail(f"expected one pose per file in a pose folder, got {len(raw.pos)}", f)
+        parts.append(raw)
+    kinds = {p.rot_kind for p in parts}
+    if len(kinds) != 1:
+        _fail(f"expected every file in the folder in one form, found {sorted(kinds)}", path)
+    p0 = parts[0]
+    raw = _Raw(f"folder[{p0.fmt}]", np.concatenate([p.pos for p in parts]),
+               np.concatenate([p.rot for p in parts]), p0.rot_kind, list(range(1, len(parts) + 1)),
+               p0.rot_fields, p0.rot_default, p0.rot_stated, units=p0.units,
+               names=[f.stem for f in files])
+    raw.extra["files"] = [f.name for f in files]
+    return raw
+
+
+# -------------------------------------------------------------------------------- dispatch, build
+
+def _parse_file(path: Path, kind: str, time_column) -> _Raw:
+    suf = path.suffix.lower()
+    if suf == ".npz":
+        return _parse_npz(path)
+    text = _read_text(path)
+    head = re.sub(r"\s+", "", text[:64])
+    if suf == ".json" or (suf not in (".yaml", ".yml") and head.startswith(("{", "[[", "[{"))):
+        return _parse_structured(path, text, kind, "json", time_column)
+    if suf in (".yaml", ".yml"):
+        return _parse_structured(path, text, kind, "yaml", time_column)
+    raw = _parse_text(path, text)
+    if time_column and raw.t_field != _norm_header(time_column):
+        if raw.fmt in ("csv", "ur_rtde-csv"):
+            raw = _reparse_csv_time(path, text, time_column)
+        else:
+            _fail(f"the option names the time column '{time_column}' but this {raw.fmt} file has "
+                  "no named columns", path, None, time_column)
+    return raw
+
+
+def _reparse_csv_time(path, text, time_column) -> _Raw:
+    lines = text.splitlines()
+    start = 0
+    while start < len(lines) and (not lines[start].strip()
+                                  or lines[start].lstrip().startswith(("#", "%", "//"))):
+        start += 1
+    delim = _sniff_delimiter(lines[start])
+    if delim == " ":
+        rows = [(start + i + 1, [c for c in re.split(r"\s+", ln.strip()) if c])
+                for i, ln in enumerate(lines[start:])]
+    else:
+        reader = csv.reader(io.StringIO("\n".join(lines[start:])), delimiter=delim)
+        rows = [(start + reader.line_num, rec) for rec in reader]
+    rows = [(no, [c.strip() for c in r]) for no, r in rows if r and any(c.strip() for c in r)]
+    cols = [_norm_header(h) for h in rows[0][1]]
+    return _records_to_raw(path, cols, rows[1:], "csv", rows[0][0], time_column)
+
+
+def _parse_rotation_option(rotation: str | None, path) -> tuple[str, str | None, str | None]:
+    if rotation is None:
+        return None, None, None
+    m = _ROTATION_RE.match(str(rotation).strip())
+    if not m:
+        _fail(f"expected --rotation rotvec, quat-xyzw, quat-wxyz, euler-<order>-deg|rad (e.g. "
+              f"euler-xyz-deg, euler-ZYX-rad) or matrix, got '{rotation}'", path, None, "rotation")
+    order = m.group(2)
+    if order and order.islower() == order.isupper():
+        _fail(f"expected an Euler order all lower (extrinsic) or all upper (intrinsic) case, got "
+              f"'{order}'", path, None, "rotation")
+    return m.group(1), order, m.group(3)
+
+
+def rotation_candidates(raw_kind: str, values: np.ndarray) -> list[str]:
+    """Rotation forms a file with this rotation field could plausibly hold, most likely first."""
+    if raw_kind == "matrix":
+        return ["matrix"]
+    if raw_kind == "quat":
+        return ["quat-xyzw", "quat-wxyz"]
+    mx = float(np.abs(values).max(initial=0.0))
+    norm = float(np.linalg.norm(values, axis=-1).max(initial=0.0))
+    out = []
+    if norm <= 2 * math.pi + 1e-6:
+        out.append("rotvec")
+    if mx <= 2 * math.pi + 1e-6:
+        out += ["euler-xyz-rad", "euler-XYZ-rad"]
+    # Degrees stay candidates even when radians fit: the convention check decides from the data.
+    out += ["euler-xyz-deg", "euler-XYZ-deg"]
+    return out
+
+
+def _rotations(raw: _Raw, form: str, order, unit, path) -> np.ndarray:
+    """(n, 3, 3) rotation matrices from the raw field under `form`, validated."""
+    n = len(raw.pos)
+    if raw.rot_kind == "matrix":
+        if form not in ("matrix", None):
+            _fail(f"the file holds rotation matrices, the option says '{form}'", path, None,
+                  "rotation")
+        return np.asarray(raw.rot, dtype=float).reshape(n, 3, 3)
+    if raw.rot_kind == "quat":
+        if form not in ("quat-xyzw", "quat-wxyz"):
+            _fail(f"the file holds quaternions, expected --rotation quat-xyzw or quat-wxyz, got "
+                  f"'{form}'", path, None, "rotation")
+        q = np.asarray(raw.rot, dtype=float)
+        if form == "quat-wxyz":
+            q = np.concatenate([q[:, 1:], q[:, :1]], axis=1)
+        nrm = np.linalg.norm(q, axis=1)
+        dev = np.abs(nrm - 1.0)
+        if np.any(dev > _QUAT_REPAIR):
+            i = int(np.argmax(dev > _QUAT_REPAIR))
+            _fail(f"expected a unit quaternion, got norm {nrm[i]:.6g}", path, raw.lines[i],
+                  ",".join(raw.rot_fields))
+        if np.any(dev > _QUAT_SILENT):
+            raw.notes.append(f"{int(np.sum(dev > _QUAT_SILENT))} quaternions renormalised (largest "
+                             f"norm error {dev.max():.2g})")
+        from scipy.spatial.transform import Rotation
+        return Rotation.from_quat(q / nrm[:, None]).as_matrix()
+    # three angles
+    if form == "rotvec":
+        return se3.so3_exp(np.asarray(raw.rot, dtype=float))
+    if form == "euler":
+        from scipy.spatial.transform import Rotation
+        a = np.asarray(raw.rot, dtype=float)
+        return Rotation.from_euler(order, a, degrees=(unit == "deg")).as_matrix()
+    _fail(f"the file holds three rotation angles, expected --rotation rotvec or "
+          f"euler-<order>-deg|rad, got '{form}'", path, None, "rotation")
+
+
+def _validate_rotations(R, raw: _Raw, path):
+    ortho = np.linalg.norm(np.swapaxes(R, -1, -2) @ R - np.eye(3), axis=(-2, -1))
+    det = np.linalg.det(R)
+    bad = (ortho > _DRIFT_REPAIR) | (det <= 0)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        _fail(f"expected a rotation matrix (orthonormal, det +1), got |R^T R - I| = {ortho[i]:.3g}, "
+              f"det = {det[i]:.4g}", path, raw.lines[i] if raw.lines else None,
+              ",".join(raw.rot_fields) or None)
+    if np.any(ortho > _DRIFT_SILENT):
+        raw.notes.append(f"{int(np.sum(ortho > _DRIFT_SILENT))} rotation matrices re-orthonormalised "
+                         f"(largest |R^T R - I| = {ortho.max():.2g})")
+    return se3.project_to_so3(R), float(ortho.max(initial=0.0))
+
+
+def guess_units(pos: np.ndarray) -> tuple[str, float, str]:
+    """(units, median translation norm, strength 'clear'|'weak') from translation magnitudes."""
+    med = float(np.median(np.linalg.norm(pos, axis=1))) if len(pos) else 0.0
+    if med > _MM_ABOVE:
+        return "mm", med, "clear"
+    if med < _M_BELOW:
+        return "m", med, "clear"
+    return ("mm" if med > math.sqrt(_MM_ABOVE * _M_BELOW) else "m"), med, "weak"
+
+
+def read_poses(path, kind: str = "robot", units: str | None = None, rotation: str | None = None,
+               inverted: bool | None = None, time_column: str | None = None) -> PoseSeries:
+    """Read a pose file (or folder of one-pose files) into a `PoseSeries` of the kind's canonical
+    poses (robot `T_base_tcp`, camera `T_cam_board`), metres.
+
+    Options state what the file does not: `units` ('m'|'mm'), `rotation` ('rotvec', 'quat-xyzw',
+    'quat-wxyz', 'euler-<order>-deg|rad', 'matrix'), `inverted` (the file holds `T_tcp_base` /
+    `T_board_cam`), `time_column` (e.g. 'host_time').  What was read and what was assumed is in
+    `form`.  Raises InputError (file, line, field, expectation) on anything malformed.
+    """
+    if kind not in KINDS:
+        raise InputError(f"expected kind 'robot' or 'camera', got '{kind}'")
+    if units is not None and units not in UNITS:
+        raise InputError(f"expected units 'm' or 'mm', got '{units}'", path=str(path), field="units")
+    p = Path(path)
+    rot_form, order, unit = _parse_rotation_option(rotation, p)
+    try:
+        if p.is_dir():
+            raw = _parse_folder(p, kind, time_column)
+        elif p.is_file():
+            raw = _parse_file(p, kind, time_column)
+        else:
+            raise InputError("expected an existing pose file or folder, found nothing", path=str(p))
+        return _build(raw, p, kind, units, rot_form, order, unit, rotation, inverted)
+    except InputError:
+        raise
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError, UnicodeError, AttributeError,
+            RecursionError, csv.Error) as exc:
+        # A safety net: every path above validates, but the CLI promises one line for bad input.
+        raise InputError(f"expected a pose file, could not parse it ({type(exc).__name__}: "
+                         f"{str(exc)[:80]})", path=str(p)) from None
+
+
+def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inverted) -> PoseSeries:
+    n = len(raw.pos)
+    if n == 0:
+        _fail("expected at least one pose, found none", p)
+    pos = _finite_array(raw.pos, p, raw.lines, "position")
+    if raw.rot_kind != "matrix":
+        _finite_array(raw.rot, p, raw.lines, "rotation")
+    # rotation form
+    cands = rotation_candidates(raw.rot_kind, np.asarray(raw.rot).reshape(n, -1))
+    if rot_form is not None:
+        form_name, rot_source = rotation, "option"
+    elif raw.rot_stated == "columns":
+        form_name, rot_source = raw.rot_default, "columns"
+    elif raw.rot_stated:
+        form_name, rot_source = raw.rot_default, "format"
+    else:
+        form_name, rot_source = raw.rot_default, "assumed"
+        if form_name not in cands:
+            plausible = not form_name.endswith("-rad") or \
+                np.abs(np.asarray(raw.rot)).max(initial=0.0) <= 2 * math.pi + 1e-6
+            if plausible:
+                cands = [form_name] + cands
+            else:
+                form_name = cands[0]
+    mm = _ROTATION_RE.match(form_name)
+    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
+    R, drift = _validate_rotations(R, raw, p)
+    # units
+    g_units, med, strength = guess_units(pos)
+    if units is not None:
+        u, u_source = units, "option"
+    elif raw.units is not None:
+        u, u_source = raw.units, "format"
+    else:
+        u, u_source = g_units, f"guess ({strength}: median |t| = {med:.4g} in file units)"
+    T = np.zeros((n, 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = pos * UNITS[u]
+    T[:, 3, 3] = 1.0
+    # direction
+    if inverted is not None:
+        inv_flag, inv_source = bool(inverted), "option"
+    elif raw.inverted is not None:
+        inv_flag, inv_source = raw.inverted, "format"
+    else:
+        inv_flag, inv_source = False, "default"
+    if inv_flag:
+        T = se3.inv(T)
+    # times
+    t = None
+    n_repeat = 0
+    if raw.t is not None:
+        t = _finite_array(raw.t, p, raw.lines, "time")
+        d = np.diff(t)
+        if np.any(d < 0):
+            i = int(np.argmax(d < 0)) + 1
+            _fail(f"expected increasing timestamps, got {t[i]:.9g} after {t[i - 1]:.9g}", p,
+                  raw.lines[i] if raw.lines else None, raw.t_field)
+        n_repeat = int(np.sum(d == 0))
+        if n_repeat:
+            raw.notes.append(f"{n_repeat} repeated timestamps (left for deduplication)")
+    form = {
+        "format": raw.fmt,
+        "kind": kind,
+        "holds": INVERSE_NAME[kind] if inv_flag else CANONICAL[kind],
+        "count": n,
+        "units": u,
+        "units_source": u_source,
+        "units_guess": g_units,
+        "units_guess_strength": strength,
+        "median_translation_file_units": med,
+        "units_candidates": [u] if u_source in ("option", "format") or strength == "clear"
+        else ["m", "mm"],
+        "rotation": form_name,
+        "rotation_source": rot_source,
+        "rotation_fields": list(raw.rot_fields),
+        "rotation_candidates": [form_name] if rot_source in ("option", "format") else
+        [form_name] + [c for c in cands if c != form_name],
+        "rotation_alternatives": cands,
+        "inverted": inv_flag,
+        "inverted_source": inv_source,
+        "time_field": raw.t_field,
+        "times": t is not None,
+        "repeated_timestamps": n_repeat,
+        "names": raw.names is not None,
+        "max_rotation_drift": drift,
+        "notes": list(raw.notes),
+    }
+    form.update(raw.extra)
+    return PoseSeries(T, t, raw.names, str(p), form, kind)
+
+
+def describe(series: PoseSeries) -> str:
+    """A few human lines: what was read and what was assumed."""
+    f = series.form
+    lines = [f"{series.source}: {f['count']} {series.kind} poses, format {f['format']}",
+             f"  file holds {f['holds']} -> read as {series.name} (direction: {f['inverted_source']})",
+             f"  units {f['units']} ({f['units_source']}); rotation {f['rotation']} "
+             f"({f['rotation_source']})"]
+    if f["times"]:
+        t = series.t_s
+        lines.append(f"  times from '{f['time_field']}': {t[0]:.6f} .. {t[-1]:.6f} s "
+                     f"({len(t)} samples)")
+    if series.names:
+        lines.append(f"  names: {series.names[0]} .. {series.names[-1]}")
+    alt_r = [c for c in f["rotation_candidates"] if c != f["rotation"]]
+    if alt_r:
+        lines.append(f"  rotation form is an assumption; alternatives: {', '.join(alt_r)}")
+    for note in f["notes"]:
+        lines.append(f"  note: {note}")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""The staged pipeline every command runs: config, stages, stage cache, batch."""

@@ -1,0 +1,494 @@
+"""From pose pairs to motions and to the hand-eye answer: the pose-level entry point of the solve stage.
+
+Frames (conventions.md): `T_base_tcp[i]` is the robot's pose (tcp in base), `T_cam_board[i]` the
+board's pose in the camera, sample i of both taken at the same instant.  Units: metres and radians
+inside; residuals are reported in degrees and millimetres.
+
+- Eye-in-hand, unknown `X = T_tcp_cam`: `T_base_board = T_base_tcp[i] @ X @ T_cam_board[i]`.
+- Eye-to-hand, unknown `X = T_base_cam`: `T_tcp_board = inv(T_base_tcp[i]) @ X @ T_cam_board[i]`,
+  the eye-in-hand form with T_base_tcp replaced by its inverse.
+
+Motions for a pair `(i, j)`: `A_ij = inv(P[j]) @ P[i]`, `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`
+with `P = T_base_tcp` (eye-in-hand) or `inv(T_base_tcp)` (eye-to-hand), so `A_ij X = X B_ij`.
+
+The constant pose the chain closes on, `T_world_board` (T_base_board eye-in-hand, T_tcp_board
+eye-to-hand), is the new mean of the per-sample chains `P[i] @ X @ T_cam_board[i]`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import InputError, SolveError
+from pipeline.solve.axxb import (METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS, OPENCV_METHODS,
+                    new_mean, opencv_hand_eye, pair_residuals, rotation_axis_scatter, solve_axxb)
+
+SETUPS = ("eye-in-hand", "eye-to-hand")
+PAIR_SCHEMES = ("all", "consecutive", "min-rotation", "lag")
+ROBOT_WORLD_METHODS = ("shah", "li")
+# cv2.calibrateHandEye forms all pairs of the poses it is given (O(n^2) in C++ with a matrix
+# allocation per pair); beyond this many poses solve_poses feeds it an evenly spaced subset.
+OPENCV_MAX_POSES = 200
+
+
+def unknown_name(setup: str) -> str:
+    """"T_tcp_cam" (eye-in-hand) or "T_base_cam" (eye-to-hand)."""
+    _check_setup(setup)
+    return "T_tcp_cam" if setup == "eye-in-hand" else "T_base_cam"
+
+
+def world_name(setup: str) -> str:
+    """The constant pose the chain closes on: "T_base_board" or "T_tcp_board"."""
+    _check_setup(setup)
+    return "T_base_board" if setup == "eye-in-hand" else "T_tcp_board"
+
+
+def _check_setup(setup: str):
+    if setup not in SETUPS:
+        raise InputError(f"setup: expected one of {', '.join(SETUPS)}, got '{setup}'")
+
+
+def _robot_side(T_base_tcp: np.ndarray, setup: str) -> np.ndarray:
+    """P with P[i] @ X @ T_cam_board[i] constant: T_base_tcp, or its inverse for eye-to-hand."""
+    _check_setup(setup)
+    return T_base_tcp if setup == "eye-in-hand" else se3.inv(T_base_tcp)
+
+
+# --------------------------------------------------------------------------------------- pairs
+
+def motion_pairs(n: int, scheme: str = "all", T_base_tcp=None, t_s=None, lag_s: float = 1.0,
+                 min_rot_deg: float = 5.0, max_pairs: int | None = None, rng=None) -> np.ndarray:
+    """Which sample pairs become motions: (k, 2) int array of rows (i, j), the motion from sample j
+    to sample i (`A_ij = inv(P[j]) @ P[i]`), i > j.
+
+    Schemes (the documented choice):
+    - "all" (default): every pair i > j, n(n-1)/2 motions.  For a set of distinct still poses this uses
+      all the information and is what OpenCV's methods do internally.
+    - "consecutive": (k+1, k).  Cheap, but consecutive samples of a stream turn little.
+    - "min-rotation": every pair i > j whose robot rotation is at least `min_rot_deg` (needs
+      T_base_tcp); small rotations carry little axis information and amplify noise in t_X.
+    - "lag": for each sample i, the sample j whose time `t_s[j]` is closest to `t_s[i] - lag_s`
+      (needs increasing `t_s`), kept when within half the median sample spacing of it.  On continuous
+      streams pairs 0.5-2 s apart measured about 3x more accurate than consecutive keyframes
+      (time-alignment.md).
+    `max_pairs`: keep at most this many, a uniform random subset drawn with `rng` (default seed 0),
+    in their original order.
+    """
+    if scheme not in PAIR_SCHEMES:
+        raise InputError(f"pair scheme: expected one of {', '.join(PAIR_SCHEMES)}, got '{scheme}'")
+    n = int(n)
+    if scheme == "all":
+        i, j = np.tril_indices(n, -1)
+        pairs = np.stack([i, j], axis=1)
+    elif scheme == "consecutive":
+        k = np.arange(n - 1)
+        pairs = np.stack([k + 1, k], axis=1)
+    elif scheme == "min-rotation":
+        if T_base_tcp is None:
+            raise InputError("pair scheme 'min-rotation': expected T_base_tcp (the robot poses)")
+        R = np.asarray(T_base_tcp, dtype=float)[:, :3, :3].reshape(n, 9)
+        # trace(R_j^T R_i) for every pair from one Gram matrix; the angle of A_ij is the same for
+        # T_base_tcp and its inverse, so this serves both setups.
+        cos = np.clip((R @ R.T - 1.0) / 2.0, -1.0, 1.0)
+        i, j = np.tril_indices(n, -1)
+        keep = np.degrees(np.arccos(cos[i, j])) >= min_rot_deg
+        pairs = np.stack([i[keep], j[keep]], axis=1)
+    else:
+        if t_s is None:
+            raise InputError("pair scheme 'lag': expected sample times t_s")
+        t = np.asarray(t_s, dtype=float).reshape(-1)
+        if len(t) != n or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise InputError(f"t_s: expected {n} finite, strictly increasing times")
+        if not lag_s > 0:
+            raise InputError(f"lag_s: expected a positive lag, got {lag_s}")
+        target = t - lag_s
+        k = np.clip(np.searchsorted(t, target), 1, max(n - 1, 1))
+        j = np.where(np.abs(t[k - 1] - target) <= np.abs(t[np.minimum(k, n - 1)] - target),
+                     k - 1, np.minimum(k, n - 1))
+        tol = 0.5 * float(np.median(np.diff(t))) if n > 1 else 0.0
+        i = np.arange(n)
+        keep = (j < i) & (np.abs(t[j] - target) <= tol)
+        pairs = np.stack([i[keep], j[keep]], axis=1)
+    pairs = pairs.astype(np.int64).reshape(-1, 2)
+    if max_pairs is not None and len(pairs) > max_pairs:
+        rng = np.random.default_rng(0) if rng is None else rng
+        pick = np.sort(rng.choice(len(pairs), size=int(max_pairs), replace=False))
+        pairs = pairs[pick]
+    return pairs
+
+
+def motions_from_poses(T_base_tcp, T_cam_board, setup: str, pairs):
+    """(A, B) for rows (i, j) of `pairs`: `A = inv(P[j]) @ P[i]`,
+    `B = T_cam_board[j] @ inv(T_cam_board[i])`, P = T_base_tcp (eye-in-hand) or inv(T_base_tcp)
+    (eye-to-hand); `A[k] X = X B[k]`."""
+    P = _robot_side(np.asarray(T_base_tcp, dtype=float), setup)
+    C = np.asarray(T_cam_board, dtype=float)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    i, j = pairs[:, 0], pairs[:, 1]
+    return se3.inv(P[j]) @ P[i], C[j] @ se3.inv(C[i])
+
+
+# ------------------------------------------------------------------------------- observability
+
+def observability(A) -> dict:
+    """How well motions A determine X: rotation-axis scatter eigenvalues (ascending, sum 1) and the
+    axes' spread in degrees, min/median/max motion angle (deg), the condition number of the
+    translation equations `(I - R_A) t_X = ...` stacked over all motions (sqrt of the eigenvalue ratio
+    of sum (I - R_A)^T (I - R_A)), and n."""
+    A = np.asarray(A, dtype=float)
+    out = rotation_axis_scatter(A)
+    D = np.eye(3)[None] - A[:, :3, :3]
+    N = np.einsum("nki,nkj->ij", D, D)
+    lam = np.linalg.eigvalsh(N)
+    out["condition_number"] = float(np.sqrt(lam[-1] / lam[0])) if lam[0] > 0 else float("inf")
+    return out
+
+
+def check_observable(A, min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG) -> dict:
+    """observability(A), raising SolveError with its figures for fewer than 3 motions, motions without
+    rotation, or all rotations about one axis."""
+    A = np.asarray(A, dtype=float)
+    if len(A) < MIN_MOTIONS:
+        raise SolveError(f"fewer than {MIN_MOTIONS} motions: AX=XB needs at least {MIN_MOTIONS} "
+                         f"(and rotations about two different axes)", {"n": int(len(A))})
+    obs = observability(A)
+    figures = {k: obs[k] for k in ("n", "n_rotating", "rotation_deg_max", "axis_spread_deg",
+                                   "axis_scatter_eigenvalues", "condition_number")}
+    if obs["n_rotating"] < 2:
+        raise SolveError("the motions contain (almost) no rotation: X is undetermined", figures)
+    if obs["axis_spread_deg"] < min_axis_spread_deg:
+        raise SolveError(f"all rotations about one axis: the rotation axes spread "
+                         f"{obs['axis_spread_deg']:.3g} deg < {min_axis_spread_deg:g} deg, so the "
+                         f"rotation of X about that axis is undetermined", figures)
+    return obs
+
+
+# ------------------------------------------------------------------------------------ solution
+
+@dataclass(frozen=True)
+class HandEyeSolution:
+    """The solve stage's answer.
+
+    `X` is `name` (T_tcp_cam eye-in-hand, T_base_cam eye-to-hand), metres; `answers` every method's X
+    and `distances` each one's distance from `X` ({rotation_deg, translation_mm}); `pairs` (k, 2) the
+    (i, j) rows the motions came from, with `residual_rot_deg`, `residual_trans_mm` (k,) of A X = X B
+    per motion; `T_world_board` the constant T_base_board (eye-in-hand) / T_tcp_board (eye-to-hand)
+    and `board_rot_deg`, `board_trans_mm` (n,) each sample's deviation from it; `observability`
+    (see observability()); `diagnostics` {method: its diagnostics, "failures": {method: message},
+    ...}.
+    """
+
+    setup: str
+    name: str
+    X: np.ndarray
+    method: str
+    answers: dict
+    distances: dict
+    pairs: np.ndarray
+    residual_rot_deg: np.ndarray
+    residual_trans_mm: np.ndarray
+    T_world_board: np.ndarray
+    board_rot_deg: np.ndarray
+    board_trans_mm: np.ndarray
+    observability: dict
+    diagnostics: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        _check_setup(self.setup)
+        if self.name != unknown_name(self.setup):
+            raise ValueError(f"HandEyeSolution.name: expected {unknown_name(self.setup)} for "
+                             f"{self.setup}, got {self.name}")
+        for f in ("X", "T_world_board"):
+            v = np.asarray(getattr(self, f), dtype=float)
+            if v.shape != (4, 4) or not np.all(np.isfinite(v)):
+                raise ValueError(f"HandEyeSolution.{f}: expected a finite 4x4 matrix")
+            object.__setattr__(self, f, v)
+        k = len(self.pairs)
+        if len(self.residual_rot_deg) != k or len(self.residual_trans_mm) != k:
+            raise ValueError("HandEyeSolution: expected one residual per motion pair")
+        if len(self.board_rot_deg) != len(self.board_trans_mm):
+            raise ValueError("HandEyeSolution: expected one board deviation per sample")
+        if self.method not in self.answers:
+            raise ValueError(f"HandEyeSolution: the chosen method {self.method} has no answer")
+
+    @property
+    def world_name(self) -> str:
+        return world_name(self.setup)
+
+
+def _subsample_for_opencv(n: int, limit: int) -> np.ndarray:
+    return np.arange(n) if n <= limit else np.unique(np.linspace(0, n - 1, limit).round().astype(int))
+
+
+def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str = "new-mean",
+                pair_scheme: str = "all", others: bool = True, *, t_s=None, lag_s: float = 1.0,
+                min_rot_deg: float = 5.0, max_pairs: int | None = None, rng=None,
+                opencv_max_poses: int = OPENCV_MAX_POSES, refine: bool = True,
+                fallback: str | None = None, **kw) -> HandEyeSolution:
+    """Hand-eye from paired poses: T_base_tcp (n,4,4), T_cam_board (n,4,4) sample by sample.
+
+    Motions come from `motion_pairs(n, pair_scheme, ...)` (t_s, lag_s, min_rot_deg, max_pairs, rng
+    are passed there) and `motions_from_poses`; `method` (one of METHODS, "shah"/"li", or "all" =
+    new-mean with every other method) is solved by `solve_axxb(A, B, method, **kw)`, except OpenCV's
+    calibrateHandEye methods, which get the absolute poses themselves (they form all pairs; above
+    `opencv_max_poses` poses an evenly spaced subset, noted in the diagnostics), and Shah/Li
+    (solve_robot_world).  With `others`, every other method runs too; their failures are kept in
+    `diagnostics["failures"]`, the chosen method's failure raises.  Raises SolveError for unobservable
+    motions (check_observable).
+
+    With `refine` (the default) the chosen method's closed-form X is the starting point of a joint
+    least-squares polish over (X, T_world_board) on every sample's chain (`refine_chain`): the
+    pairs are known at this level, and the correspondence-free means pay for their robustness with a
+    translation bias that grows with the rotation spread (new-mean.md; tens of mm on real wide
+    clouds).  `X` is then the polished answer, `answers[method]` keeps the closed form unchanged and
+    `answers["refined"]` repeats X, so the consensus table shows how far the closed form was.
+
+    `fallback` (a method name, or None to raise): where the chosen method cannot determine X
+    (SolveError, e.g. a nearly isotropic rotation cloud for the Batch family), the fallback's answer
+    is used instead and `diagnostics["method_fallback"]` says what was asked, what was used and why.
+    """
+    P0 = se3.check_transform(T_base_tcp, "T_base_tcp")
+    C = se3.check_transform(T_cam_board, "T_cam_board")
+    P0, C = P0.reshape(-1, 4, 4), C.reshape(-1, 4, 4)
+    if len(P0) != len(C):
+        raise InputError(f"expected as many camera poses as robot poses, got {len(C)} and {len(P0)}")
+    _check_setup(setup)
+    if method == "all":
+        method, others = "new-mean", True
+    known = METHODS + ROBOT_WORLD_METHODS
+    if method not in known:
+        raise InputError(f"method: expected one of {', '.join(known)} or all, got '{method}'")
+    n = len(P0)
+    pairs = motion_pairs(n, pair_scheme, T_base_tcp=P0, t_s=t_s, lag_s=lag_s,
+                         min_rot_deg=min_rot_deg, max_pairs=max_pairs, rng=rng)
+    A, B = motions_from_poses(P0, C, setup, pairs)
+    obs = check_observable(A)
+    P = _robot_side(P0, setup)
+
+    answers, diagnostics, failures = {}, {}, {}
+    if fallback is not None and fallback not in known:
+        raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
+    todo = [method] + ([m for m in known if m != method] if others else
+                       [fallback] if fallback not in (None, method) else [])
+    for m in todo:
+        try:
+            if m in OPENCV_METHODS:
+                keep = _subsample_for_opencv(n, opencv_max_poses)
+                answers[m] = opencv_hand_eye(P[keep], C[keep], m)
+                diagnostics[m] = {"n_poses": int(len(keep)), "subsampled": bool(len(keep) < n)}
+            elif m in ROBOT_WORLD_METHODS:
+                rw = solve_robot_world(P0, C, method=m, setup=setup)
+                answers[m] = rw.X
+                diagnostics[m] = {"n_poses": n, "T_world_board": rw.T_world_board.tolist()}
+            else:
+                res = solve_axxb(A, B, m, **kw)
+                answers[m] = res.X
+                diagnostics[m] = res.diagnostics
+        except (SolveError, InputError, np.linalg.LinAlgError) as exc:
+            if m == method and not (fallback and fallback != method and isinstance(exc, SolveError)):
+                raise
+            failures[m] = str(exc)
+    diagnostics["failures"] = failures
+    diagnostics["pair_scheme"] = pair_scheme
+    diagnostics["n_samples"] = n
+    diagnostics["n_motions"] = int(len(pairs))
+
+    if method not in answers:  # the chosen method failed and a fallback was asked for
+        if fallback not in answers:
+            raise SolveError(f"{method} could not determine X and neither could the fallback "
+                             f"{fallback}: {failures.get(fallback, 'not run')}")
+        diagnostics["method_fallback"] = {"requested": method, "used": fallback,
+                                          "reason": failures[method]}
+        method = fallback
+    X = answers[method]
+    if refine:
+        W0 = new_mean(P @ X @ C)
+        X, _, diagnostics["refinement"] = refine_chain(P, C, X, W0)
+        diagnostics["refinement"]["start_method"] = method
+        answers["refined"] = X
+    distances = {m: {"rotation_deg": float(se3.rotation_error_deg(X, Xm)),
+                     "translation_mm": float(se3.translation_error_mm(X, Xm))}
+                 for m, Xm in answers.items()}
+    rot, tr = pair_residuals(A, B, X)
+    chains = P @ X @ C
+    W = new_mean(chains)
+    return HandEyeSolution(
+        setup=setup, name=unknown_name(setup), X=X, method=method, answers=answers,
+        distances=distances, pairs=pairs, residual_rot_deg=rot, residual_trans_mm=tr,
+        T_world_board=W, board_rot_deg=se3.rotation_error_deg(W, chains),
+        board_trans_mm=se3.translation_error_mm(W, chains), observability=obs,
+        diagnostics=diagnostics)
+
+
+# ------------------------------------------------------------------------------------ refinement
+
+REFINE_MAX_SAMPLES = 2000
+# Gauss-Newton steps for one polish; it stops early once a step is below 1e-12 (typically 4-6 from
+# a closed form tens of millimetres off).
+REFINE_ITERATIONS = 50
+
+
+def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
+    """Least-squares polish of (X, W) so that `P[i] @ X @ C[i] == W` for every sample.
+
+    P: (n,4,4) robot side (T_base_tcp eye-in-hand, T_tcp_base eye-to-hand); C: (n,4,4) T_cam_board;
+    X0, W0 the starting X and T_world_board.  The residual of sample i is the twist of
+    `inv(W) @ P[i] @ X @ C[i]` as [L * omega (m), t (m)], with L the median camera-board distance: a
+    rotation error counts as the displacement it causes at the working distance.  Absolute chains,
+    not motion pairs, so no sample enters twice.  Gauss-Newton with the exact Jacobian
+    (`refine_chain_many` on one problem).  Returns (X, W, figures).
+    """
+    n = len(P)
+    keep = np.arange(n) if n <= max_samples else np.unique(
+        np.linspace(0, n - 1, max_samples).round().astype(int))
+    Pk, Ck = np.asarray(P, float)[keep][None], np.asarray(C, float)[keep][None]
+    L = float(max(np.median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
+    r0, _ = _chain_residual_jacobian(Pk, Ck, np.asarray(X0, float)[None], np.asarray(W0, float)[None],
+                                     np.array([L]))
+    X, W, ok = refine_chain_many(Pk, Ck, X0, W0, iterations=REFINE_ITERATIONS)
+    if not ok[0]:
+        raise SolveError("the least-squares polish of X on the pose chains did not converge",
+                         {"n_samples": int(len(keep))})
+    r1, _ = _chain_residual_jacobian(Pk, Ck, X, W, np.array([L]))
+    X, W = X[0], W[0]
+    figures = {
+        "applied": True,
+        "n_samples": int(len(keep)),
+        "length_scale_m": L,
+        "rms_before_mm": float(1000 * np.sqrt(np.mean(r0**2))),
+        "rms_after_mm": float(1000 * np.sqrt(np.mean(r1**2))),
+        "moved_rotation_deg": float(se3.rotation_error_deg(X0, X)),
+        "moved_translation_mm": float(se3.translation_error_mm(X0, X)),
+    }
+    return X, W, figures
+
+
+def _chain_residual_jacobian(P, C, X, W, L):
+    """Residual (B, m, 6) of refine_chain for B problems at once (P, C (B,m,4,4);
+    X, W (B,4,4)): per sample the error of E = inv(W) P X C as [L * log(R_E), t_E] (metres), and
+    its exact Jacobian (B, m, 6, 12) in the right perturbations X exp(dx), W exp(dw).
+
+    X exp(dx) gives E exp(Ad(inv C) dx), W exp(dw) gives E exp(-Ad(inv E) dw);
+    for E exp(xi), xi = [phi; rho], the rotation part L * log(R_E) moves by L * J_r^-1(log R_E) phi
+    and the translation t_E by R_E rho (J_r(w) = J_l(-w))."""
+    E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
+    w = se3.so3_log(E[..., :3, :3])
+    r = np.concatenate([L[:, None, None] * w, E[..., :3, 3]], axis=-1)
+    D = np.zeros(E.shape[:-2] + (6, 6))
+    D[..., :3, :3] = L[:, None, None, None] * se3.left_jacobian_inv(-w)
+    D[..., 3:, 3:] = E[..., :3, :3]
+    J = np.concatenate([D @ se3.adjoint(se3.inv(C)), -(D @ se3.adjoint(se3.inv(E)))], axis=-1)
+    return r, J
+
+
+def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
+    """Least squares of (X, W) with `P[b,i] @ X_b @ C[b,i] == W_b` for B problems at once.
+
+    The objective of refine_chain (the polish solve_poses applies to its chosen closed form, so
+    the answer the pipeline reports), minimised by Gauss-Newton from a common start (X0, W0; for
+    the bootstrap the full-sample answer, which is near every subset's minimum) with the exact
+    Jacobian (`_chain_residual_jacobian`), all B problems vectorised.  Returns (X (B,4,4),
+    W (B,4,4), ok (B,) bool: finite).
+    """
+    P = np.asarray(P, float)
+    C = np.asarray(C, float)
+    B, m = P.shape[:2]
+    L = np.maximum(np.median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
+    X = np.broadcast_to(np.asarray(X0, float), (B, 4, 4)).copy()
+    W = np.broadcast_to(np.asarray(W0, float), (B, 4, 4)).copy()
+    done = np.zeros(B, dtype=bool)
+    for _ in range(iterations):
+        r, J = _chain_residual_jacobian(P, C, X, W, L)
+        H = np.einsum("bmki,bmkj->bij", J, J)
+        g = np.einsum("bmki,bmk->bi", J, r)
+        # Tiny Levenberg damping keeps a near-singular subset finite; scaled to H so it never
+        # moves a well-posed minimum.
+        lam = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(12)
+        try:
+            delta = -np.linalg.solve(H + lam, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            delta = np.full((B, 12), np.nan)
+        delta[done] = 0.0
+        X = X @ se3.se3_exp(delta[:, :6])
+        W = W @ se3.se3_exp(delta[:, 6:])
+        done |= np.max(np.abs(delta), axis=1) < tol
+        if np.all(done | ~np.all(np.isfinite(delta), axis=1)):
+            break
+    X[:, :3, :3] = se3.project_to_so3(X[:, :3, :3])
+    ok = np.all(np.isfinite(X.reshape(B, -1)), axis=1)
+    return X, W, ok
+
+
+
+# -------------------------------------------------------------------------- robot-world (AX = ZB)
+
+@dataclass(frozen=True)
+class RobotWorldResult:
+    """cv2.calibrateRobotWorldHandEye's answer in this project's names.
+
+    `X` = T_tcp_cam (eye-in-hand) / T_base_cam (eye-to-hand), the same meaning as solve_poses;
+    `T_world_board` = T_base_board (eye-in-hand) / T_tcp_board (eye-to-hand); `board_rot_deg`,
+    `board_trans_mm` (n,) each sample's deviation of P[i] @ X @ T_cam_board[i] from T_world_board.
+    Unpacks as `X, T_world_board = solve_robot_world(...)`.
+    """
+
+    X: np.ndarray
+    T_world_board: np.ndarray
+    method: str
+    setup: str
+    name: str
+    board_rot_deg: np.ndarray
+    board_trans_mm: np.ndarray
+
+    def __iter__(self):
+        return iter((self.X, self.T_world_board))
+
+
+def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
+                      setup: str = "eye-in-hand") -> RobotWorldResult:
+    """Hand-eye X and the constant board pose together, by cv2.calibrateRobotWorldHandEye (Shah, Li).
+
+    OpenCV solves T_cam_world[i] = T_cam_gripper @ T_gripper_base[i] @ T_base_world in its a2b names
+    ("world2cam" = T_cam_world, "base2gripper" = T_gripper_base, and it returns "base2world" =
+    T_world_base and "gripper2cam" = T_cam_gripper).  Here world = board and, for eye-to-hand, the
+    roles of base and tcp swap (P = inv(T_base_tcp)), so X = inv(gripper2cam) and
+    T_world_board = inv(base2world).
+    """
+    import cv2
+
+    if method not in ROBOT_WORLD_METHODS:
+        raise InputError(f"robot-world method: expected one of {', '.join(ROBOT_WORLD_METHODS)}, "
+                         f"got '{method}'")
+    P0 = se3.check_transform(T_base_tcp, "T_base_tcp").reshape(-1, 4, 4)
+    C = se3.check_transform(T_cam_board, "T_cam_board").reshape(-1, 4, 4)
+    if len(P0) != len(C):
+        raise InputError(f"expected as many camera poses as robot poses, got {len(C)} and {len(P0)}")
+    if len(P0) < MIN_MOTIONS:
+        raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
+                         {"n": int(len(P0))})
+    P = _robot_side(P0, setup)
+    flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
+    world2cam = C
+    base2gripper = se3.inv(P)
+    try:
+        R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
+            list(world2cam[:, :3, :3]), list(world2cam[:, :3, 3:4]),
+            list(base2gripper[:, :3, :3]), list(base2gripper[:, :3, 3:4]), method=flag[method])
+    except cv2.error as exc:
+        raise SolveError(f"OpenCV {method} failed: {str(exc).strip().splitlines()[-1]}",
+                         {"n": int(len(P))}) from None
+    base2world = se3.make_T(se3.project_to_so3(np.asarray(R_b2w, dtype=float)),
+                            np.asarray(t_b2w, dtype=float).reshape(3))
+    gripper2cam = se3.make_T(se3.project_to_so3(np.asarray(R_g2c, dtype=float)),
+                             np.asarray(t_g2c, dtype=float).reshape(3))
+    if not (np.all(np.isfinite(base2world)) and np.all(np.isfinite(gripper2cam))):
+        raise SolveError(f"OpenCV {method} returned no finite answer", {"n": int(len(P))})
+    X = se3.inv(gripper2cam)
+    W = se3.inv(base2world)
+    chains = P @ X @ C
+    return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,
+                            name=unknown_name(setup), board_rot_deg=se3.rotation_error_deg(W, chains),
+                            board_trans_mm=se3.translation_error_mm(W, chains))
