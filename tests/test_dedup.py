@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from pipeline.core import se3
+from pipeline.core.reasons import Reason
 from pipeline.associate.dedup import (combine, count_reasons, identical_images, moving_fast,
                             near_identical_poses, repeated_timestamps, robot_speed)
 
@@ -13,8 +14,8 @@ def test_identical_images_keep_the_first_copy():
     keep, reasons = identical_images(["h1", "h2", "h1", "h3", "h2"], names)
     assert keep.tolist() == [True, True, False, True, False]
     assert reasons[0] is None and reasons[1] is None and reasons[3] is None
-    assert reasons[2] == "identical-image: same sha256 as 'a.png'"
-    assert reasons[4] == "identical-image: same sha256 as 'b.png'"
+    assert str(reasons[2]) == "identical-image: same sha256 as 'a.png'"
+    assert str(reasons[4]) == "identical-image: same sha256 as 'b.png'"
     keep, _ = identical_images([None, None, "", ""])
     assert keep.all()
 
@@ -23,10 +24,10 @@ def test_repeated_timestamps_with_tolerance():
     t = [0.0, 0.1, 0.1, 0.2, 0.2000004, 0.35]
     keep, reasons = repeated_timestamps(t)
     assert keep.tolist() == [True, True, False, True, True, True]
-    assert reasons[2].startswith("repeated-timestamp:") and "sample 1" in reasons[2]
+    assert str(reasons[2]).startswith("repeated-timestamp:") and "sample 1" in str(reasons[2])
     keep, reasons = repeated_timestamps(t, tol_s=1e-6)
     assert keep.tolist() == [True, True, False, True, False, True]
-    assert "sample 3" in reasons[4]
+    assert "sample 3" in str(reasons[4])
 
 
 def _pose(deg_about_z, x_m):
@@ -42,8 +43,8 @@ def test_near_identical_poses_need_both_rotation_and_translation_close():
                   _pose(0.2, 0.0005)])   # close to 0 again after others: dropped
     keep, reasons = near_identical_poses(T, min_rot_deg=1.0, min_trans_m=0.002)
     assert keep.tolist() == [True, False, True, True, True, False]
-    assert reasons[1].startswith("near-identical-pose: 0.500 deg and 1.000 mm from kept sample 0")
-    assert "from kept sample 0" in reasons[5]
+    assert str(reasons[1]).startswith("near-identical-pose: 0.500 deg and 1.000 mm from kept sample 0")
+    assert "from kept sample 0" in str(reasons[5])
 
 
 def test_near_identical_compares_with_kept_not_dropped_samples():
@@ -78,20 +79,25 @@ def test_moving_fast_drops_blurred_samples_with_reason():
     keep, reasons = moving_fast(T, t, ts, max_linear_m_s=0.05, max_angular_deg_s=5.0,
                                 names=["s0", "s1", "s2", "s3", "s4"])
     assert keep.tolist() == [True, False, False, True, False]
-    assert reasons[1].startswith("moving-fast: 0.2000 m/s")
-    assert reasons[2].startswith("moving-fast: 0.0000 m/s, 30.000 deg/s")
-    assert reasons[4].startswith("outside-robot-log:")
+    assert str(reasons[1]).startswith("moving-fast: 0.2000 m/s")
+    assert str(reasons[2]).startswith("moving-fast: 0.0000 m/s, 30.000 deg/s")
+    assert str(reasons[4]).startswith("outside-robot-log:")
 
 
 def test_combine_keeps_the_first_reason_and_counts():
-    r1 = (np.array([True, False, True, False]), [None, "identical-image: x", None, "identical-image: y"])
-    r2 = (np.array([True, False, False, True]), [None, "moving-fast: z", "moving-fast: w", None])
+    R = Reason
+    r1 = (np.array([True, False, True, False]),
+          [None, R("identical-image", "x"), None, R("identical-image", "y")])
+    r2 = (np.array([True, False, False, True]), [None, R("moving-fast", "z"), R("moving-fast", "w"), None])
     keep, reasons = combine(r1, r2)
     assert keep.tolist() == [True, False, False, False]
-    assert reasons == [None, "identical-image: x", "moving-fast: w", "identical-image: y"]
+    assert [None if r is None else str(r) for r in reasons] == [
+        None, "identical-image: x", "moving-fast: w", "identical-image: y"]
     assert count_reasons(reasons) == {"identical-image": 2, "moving-fast": 1}
     with pytest.raises(ValueError):
         combine(r1, (np.ones(3, bool), [None] * 3))
+    with pytest.raises(ValueError, match="without a Reason"):
+        combine((np.array([False]), ["free text"]))
 
 
 def test_filters_never_shorten_and_reasons_align():

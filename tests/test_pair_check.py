@@ -71,7 +71,7 @@ def test_a_few_swapped_samples_are_named():
     assert r.verdict == "suspect" and r.suspects == (4, 17)
     keep, reasons = r.keep_mask()
     assert np.flatnonzero(~keep).tolist() == [4, 17]
-    assert reasons[4].startswith("pairing-suspect:") and reasons[0] is None
+    assert str(reasons[4]).startswith("pairing-suspect:") and reasons[0] is None
 
 
 def test_shifted_pairs_and_mm_units_are_wrong():

@@ -46,23 +46,14 @@ def test_interpolation_is_slerp_plus_linear_and_never_extrapolates():
                   se3.T_from_rotvec([1.0, 2.0, 0.0], [0, 0, np.pi / 2]),
                   se3.T_from_rotvec([1.0, 2.0, 0.0], [0, 0, np.pi / 2])])
     t = np.array([0.0, 1.0, 10.0])
-    Tq, valid = interpolate_poses(T, t, np.array([0.0, 0.25, 1.0, 5.0, -0.1, 10.5]), max_gap_s=2.0)
+    it = interpolate_poses(T, t, np.array([0.0, 0.25, 1.0, 5.0, -0.1, 10.5]), max_gap_s=2.0)
+    Tq, valid = it.T, it.keep
     np.testing.assert_allclose(Tq[0], T[0], atol=1e-12)
     np.testing.assert_allclose(Tq[2], T[1], atol=1e-12)
     np.testing.assert_allclose(Tq[1][:3, 3], [0.25, 0.5, 0.0], atol=1e-12)
     assert abs(np.degrees(se3.rotation_angle_rad(Tq[1][:3, :3])) - 22.5) < 1e-9
     # 5.0 s lies in a 9 s gap (> max_gap_s); -0.1 and 10.5 lie outside the log.
     assert valid.tolist() == [True, True, True, False, False, False]
-
-
-def test_local_interpolation_agrees_with_pairing_module():
-    pairing = pytest.importorskip("pipeline.associate.pairing")
-    s = simulate_streams(1, duration_s=4.0)
-    tq = np.linspace(-0.1, 4.1, 57)
-    Tq, valid = interpolate_poses(s.robot_T_base_tcp, s.robot_t_s, tq)
-    ref = pairing.interpolate_poses((s.robot_T_base_tcp, s.robot_t_s), tq)
-    assert valid.tolist() == ref.keep.tolist()
-    np.testing.assert_allclose(Tq[valid], ref.T[valid], atol=1e-12)
 
 
 def test_robot_smoothing_keeps_time_and_removes_noise():

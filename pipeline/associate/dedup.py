@@ -2,11 +2,11 @@
 near-identical poses, and images taken while the robot moved fast (motion blur).
 
 Every filter returns `(keep, reasons)`: `keep` a bool array (n,), `reasons` a list of n entries,
-`None` for a kept sample and a string `"<category>: <figures>"` for a dropped one, so a report can
-count reasons by category (`count_reasons`).  `combine` merges filters and keeps the first reason.
-Filters never shorten arrays; callers index with the mask.
+`None` for a kept sample and a `Reason(code, detail)` (pipeline.core.reasons) for a dropped one.
+`combine` merges filters and keeps the first reason.  Filters never shorten arrays; callers index
+with the mask.
 
-Frames and units (conventions.md): poses `T_a_b` 4x4, metres, radians inside (degrees only in
+Frames and units (docs/conventions.md): poses `T_a_b` 4x4, metres, radians inside (degrees only in
 thresholds named `_deg`); times in seconds.  Robot speed comes from the robot stream `T_base_tcp`:
 linear speed of the TCP origin in the base frame and the angular speed of the TCP.
 
@@ -15,12 +15,12 @@ Pure core: no I/O.
 
 from __future__ import annotations
 
-from collections import Counter
 from typing import Sequence
 
 import numpy as np
 
 from pipeline.core import se3
+from pipeline.core.reasons import Reason, count_reasons  # noqa: F401  (re-exported)
 
 CATEGORIES = ("identical-image", "repeated-timestamp", "near-identical-pose", "moving-fast",
               "outside-robot-log")
@@ -50,7 +50,7 @@ def identical_images(sha256: Sequence[str], names: Sequence[str] | None = None):
             continue
         if h in first:
             keep[i] = False
-            reasons[i] = f"identical-image: same sha256 as {_label(first[h], names)}"
+            reasons[i] = Reason("identical-image", f"same sha256 as {_label(first[h], names)}")
         else:
             first[h] = i
     return keep, reasons
@@ -74,7 +74,7 @@ def repeated_timestamps(t_s, tol_s: float = 0.0, names: Sequence[str] | None = N
             k = int(np.argmin(d))
             if d[k] <= tol_s:
                 keep[i] = False
-                reasons[i] = (f"repeated-timestamp: t={t[i]:.6f} s equals "
+                reasons[i] = Reason("repeated-timestamp", f"t={t[i]:.6f} s equals "
                               f"{_label(kept_i[k], names)}"
                               f" (|dt| = {d[k] * 1000:.3f} ms <= {tol_s * 1000:.3f} ms)")
                 continue
@@ -105,7 +105,7 @@ def near_identical_poses(T, min_rot_deg: float = 1.0, min_trans_m: float = 0.002
             if np.any(close):
                 k = int(np.flatnonzero(close)[np.argmin(rot[close])])
                 keep[i] = False
-                reasons[i] = (f"near-identical-pose: {rot[k]:.3f} deg and {trans[k] * 1000:.3f} mm "
+                reasons[i] = Reason("near-identical-pose", f"{rot[k]:.3f} deg and {trans[k] * 1000:.3f} mm "
                               f"from kept {_label(kept[k], names)} (< {min_rot_deg:g} deg and "
                               f"< {min_trans_m * 1000:g} mm)")
                 continue
@@ -120,15 +120,17 @@ def robot_speed(robot_T, robot_t_s, t_s, half_window_s: float | None = None):
     interval, at least 5 ms).  Returns `(linear (m,), angular (m,), valid (m,))`; `valid` is False
     where the window leaves the log (never extrapolated).
     """
-    from pipeline.associate.timesync import interpolate_poses
+    from pipeline.associate.interpolate import interpolate_poses
 
     robot_T = np.asarray(robot_T, dtype=float)
     robot_t_s = np.asarray(robot_t_s, dtype=float)
     t_s = np.asarray(t_s, dtype=float)
     if half_window_s is None:
         half_window_s = max(float(np.median(np.diff(robot_t_s))), 0.005)
-    T0, v0 = interpolate_poses(robot_T, robot_t_s, t_s - half_window_s)
-    T1, v1 = interpolate_poses(robot_T, robot_t_s, t_s + half_window_s)
+    i0 = interpolate_poses(robot_T, robot_t_s, t_s - half_window_s)
+    T0, v0 = i0.T, i0.keep
+    i1 = interpolate_poses(robot_T, robot_t_s, t_s + half_window_s)
+    T1, v1 = i1.T, i1.keep
     lin = np.linalg.norm(T1[:, :3, 3] - T0[:, :3, 3], axis=-1) / (2 * half_window_s)
     dR = np.swapaxes(T0[:, :3, :3], -1, -2) @ T1[:, :3, :3]
     ang = se3.rotation_angle_rad(dR) / (2 * half_window_s)
@@ -154,11 +156,11 @@ def moving_fast(robot_T, robot_t_s, sample_t_s, max_linear_m_s: float = 0.05,
     for i in range(n):
         if not valid[i]:
             keep[i] = False
-            reasons[i] = (f"outside-robot-log: t={t[i]:.6f} s is not inside the robot log "
+            reasons[i] = Reason("outside-robot-log", f"t={t[i]:.6f} s is not inside the robot log "
                           f"[{float(robot_t_s[0]):.6f}, {float(robot_t_s[-1]):.6f}] s")
         elif lin[i] > max_linear_m_s or ang_deg[i] > max_angular_deg_s:
             keep[i] = False
-            reasons[i] = (f"moving-fast: {lin[i]:.4f} m/s, {ang_deg[i]:.3f} deg/s (limits "
+            reasons[i] = Reason("moving-fast", f"{lin[i]:.4f} m/s, {ang_deg[i]:.3f} deg/s (limits "
                           f"{max_linear_m_s:g} m/s, {max_angular_deg_s:g} deg/s)")
     return keep, reasons
 
@@ -176,11 +178,8 @@ def combine(*results):
             raise ValueError(f"result {k} has length {len(m)}, expected {n}")
         for i in np.flatnonzero(~m):
             if reasons[i] is None:
-                reasons[i] = r[i] if r[i] is not None else "dropped: no reason given"
+                if not isinstance(r[i], Reason):
+                    raise ValueError(f"result {k} drops sample {i} without a Reason")
+                reasons[i] = r[i]
         keep &= m
     return keep, reasons
-
-
-def count_reasons(reasons) -> dict:
-    """Number of dropped samples per reason category (the text before the first colon)."""
-    return dict(Counter(r.split(":", 1)[0] for r in reasons if r is not None))

@@ -23,6 +23,9 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
+from pipeline.core.motion import relative_motions
+from pipeline.core.reasons import Reason
+from pipeline.core.setup import SETUPS
 
 VERDICTS = ("ok", "suspect", "wrong")
 
@@ -69,8 +72,8 @@ class PairCheck:
         reasons: list = [None] * self.n_samples
         for i in self.suspects:
             keep[i] = False
-            reasons[i] = (f"pairing-suspect: {100 * self.suspicion[i]:.0f} % of its motions break "
-                          f"the rotation-angle / screw-pitch invariants")
+            reasons[i] = Reason("pairing-suspect", f"{100 * self.suspicion[i]:.0f} % of its motions "
+                                "break the rotation-angle / screw-pitch invariants")
         return keep, reasons
 
 
@@ -108,7 +111,7 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
     """
     if on_fail not in ("raise", "return"):
         raise ValueError(f"on_fail must be 'raise' or 'return', got {on_fail!r}")
-    if setup not in ("eye-in-hand", "eye-to-hand"):
+    if setup not in SETUPS:
         raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
     Tr = np.asarray(T_base_tcp, dtype=float)
     Tc = np.asarray(T_cam_board, dtype=float)
@@ -120,9 +123,7 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
         raise SyncError(f"pairing check needs at least 3 samples, got {n}")
     rng = np.random.default_rng(seed)
     pairs = _default_pairs(n, max_pairs, rng) if pairs is None else np.asarray(pairs, dtype=int)
-    i, j = pairs[:, 0], pairs[:, 1]
-    A = se3.inv(Tr[j]) @ Tr[i]
-    B = Tc[j] @ se3.inv(Tc[i])
+    A, B = relative_motions(Tr, Tc, pairs)
     ang_A, _, pitch_A = screw_invariants(A)
     ang_B, _, pitch_B = screw_invariants(B)
     d_ang = np.abs(ang_A - ang_B)

@@ -22,91 +22,23 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core import se3
+from pipeline.associate.interpolate import Interpolated, default_max_gap_s
+from pipeline.associate.interpolate import interpolate_poses as _interpolate
 from pipeline.core.errors import InputError, SyncError
 from pipeline.poses.readers import PoseSeries
 
 PAIR_BY = ("index", "name", "time")
 
 
-@dataclass(frozen=True)
-class Interpolated:
-    """Robot poses at query times: `T` (m, 4, 4) (rows with keep False hold the nearest sample),
-    `keep` (m,) bool, `reasons` {query index: why it was refused}, `gap_s` (m,) bracketing gap."""
-
-    T: np.ndarray
-    keep: np.ndarray
-    reasons: dict
-    gap_s: np.ndarray
-
-
-def slerp_poses(T: np.ndarray, t_s: np.ndarray, t_query: np.ndarray):
-    """The interpolation core: for each query the bracketing samples k, k+1 of the sorted times
-    `t_s` (an exact hit uses the sample as the left end), slerp on rotation and linear on
-    translation with the fraction clipped to [0, 1] (a zero-length bracket takes its left sample).
-    Returns `(T_q (m,4,4), span_s (m,))`, span the bracket's length; no validity judged here."""
-    n = len(t_s)
-    k = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, n - 2)
-    t0, t1 = t_s[k], t_s[k + 1]
-    span = t1 - t0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(span > 0, (t_query - t0) / np.where(span > 0, span, 1.0), 0.0)
-    u = np.clip(np.nan_to_num(u), 0.0, 1.0)
-    R0, R1 = T[k, :3, :3], T[k + 1, :3, :3]
-    dR = se3.so3_exp(u[:, None] * se3.so3_log(np.swapaxes(R0, -1, -2) @ R1))
-    p = (1.0 - u)[:, None] * T[k, :3, 3] + u[:, None] * T[k + 1, :3, 3]
-    return se3.make_T(R0 @ dR, p), span
-
-
 def interpolate_poses(series: PoseSeries | tuple, t_query, max_gap_s: float | None = None
                       ) -> Interpolated:
-    """Poses of a timed series at `t_query` (same clock as `series.t_s`).
-
-    `series` is a `PoseSeries` with times, or a tuple `(T (n,4,4), t_s (n,))`.  `max_gap_s`
-    defaults to 3x the median sample interval.  Queries before the first or after the last sample
-    are refused (no extrapolation), as are those whose bracketing samples are too far apart.
-    """
-    if isinstance(series, PoseSeries):
-        T, t_s = series.T, series.t_s
-    else:
-        T, t_s = series
+    """Poses of a timed series at `t_query` (same clock as `series.t_s`): `series` is a
+    `PoseSeries` with times or a tuple `(T (n,4,4), t_s (n,))`; see
+    pipeline.associate.interpolate for the rules."""
+    T, t_s = (series.T, series.t_s) if isinstance(series, PoseSeries) else series
     if t_s is None:
         raise SyncError("cannot interpolate a pose series without times")
-    T = np.asarray(T, dtype=float)
-    t_s = np.asarray(t_s, dtype=float)
-    tq = np.atleast_1d(np.asarray(t_query, dtype=float))
-    n = len(t_s)
-    if n < 2:
-        raise SyncError(f"interpolation needs at least 2 timed samples, got {n}")
-    dt = np.diff(t_s)
-    if np.any(dt < 0):
-        raise SyncError("interpolation needs non-decreasing sample times")
-    if max_gap_s is None:
-        pos = dt[dt > 0]
-        max_gap_s = 3.0 * float(np.median(pos)) if pos.size else 0.0
-    Tq, span = slerp_poses(T, t_s, tq)
-    finite = np.isfinite(tq)
-    before = finite & (tq < t_s[0])
-    after = finite & (tq > t_s[-1])
-    gap = finite & ~before & ~after & (span > max_gap_s)
-    reasons = {}
-    for i in np.flatnonzero(~finite | before | after | gap):
-        if not finite[i]:
-            reasons[i] = "query time is not a finite number"
-        elif before[i]:
-            reasons[i] = (f"before the robot log ({t_s[0] - tq[i]:.4f} s before its first sample); "
-                          "no extrapolation")
-        elif after[i]:
-            reasons[i] = (f"after the robot log ({tq[i] - t_s[-1]:.4f} s after its last sample); "
-                          "no extrapolation")
-        else:
-            reasons[i] = (f"robot samples around it are {span[i]:.4f} s apart (max gap "
-                          f"{max_gap_s:.4f} s)")
-        # Hold the nearest sample rather than an interpolation across the gap.
-        j = int(np.clip(np.argmin(np.abs(t_s - tq[i])) if finite[i] else 0, 0, n - 1))
-        Tq[i] = T[j]
-    keep = np.ones(len(tq), dtype=bool)
-    keep[list(reasons)] = False
-    return Interpolated(Tq, keep, reasons, span)
+    return _interpolate(T, t_s, t_query, max_gap_s)
 
 
 @dataclass(frozen=True)
@@ -256,11 +188,7 @@ def pair_by_time(robot: PoseSeries, camera: PoseSeries, camera_t_s=None, offset_
     keep = it.keep.copy()
     reasons = {(camera.names[i] if camera.names else i): r for i, r in it.reasons.items()}
     cidx = np.flatnonzero(keep)
-    gap = max_gap_s
-    if gap is None:
-        d = np.diff(robot.t_s)
-        d = d[d > 0]
-        gap = 3.0 * float(np.median(d)) if d.size else 0.0
+    gap = it.max_gap_s
     return Pairing("time", cidx, None, tq[cidx], it.T[cidx], camera.T[cidx],
                    None if camera.names is None else [camera.names[i] for i in cidx], keep, reasons,
                    source or "time", float(offset_s), gap)

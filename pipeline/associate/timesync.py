@@ -36,9 +36,10 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
-from pipeline.associate.pairing import slerp_poses
+from pipeline.associate.interpolate import interpolate_poses
+from pipeline.core.motion import camera_motions, lag_pairs, relative_motions, robot_motions
+from pipeline.core.setup import SETUPS, robot_side
 
-SETUPS = ("eye-in-hand", "eye-to-hand")
 
 
 @dataclass(frozen=True)
@@ -83,29 +84,6 @@ def _sync_error(message: str, **figures) -> SyncError:
 
 # ------------------------------------------------------------------------------- interpolation
 
-def interpolate_poses(T: np.ndarray, t_s: np.ndarray, t_query: np.ndarray,
-                      max_gap_s: float | None = None):
-    """Poses of a stream at query times: slerp on rotation, linear on translation.
-
-    Returns `(T_q (m, 4, 4), valid (m,))`.  Never extrapolates: queries outside `[t_s[0], t_s[-1]]`
-    are invalid, as are those whose bracketing samples lie more than `max_gap_s` apart (default
-    3x the median sample interval).  Invalid rows hold the nearest sample, never garbage.
-    """
-    T = np.asarray(T, dtype=float)
-    t_s = np.asarray(t_s, dtype=float)
-    t_query = np.asarray(t_query, dtype=float)
-    if len(t_s) < 2:
-        raise _sync_error("a stream needs at least 2 samples to interpolate", n=len(t_s))
-    if max_gap_s is None:
-        max_gap_s = 3.0 * float(np.median(np.diff(t_s)))
-    T_q, span = slerp_poses(T, t_s, t_query)
-    k = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, len(t_s) - 2)
-    # An exact hit on a sample is valid whatever the gap next to it.
-    valid = ((t_query >= t_s[0]) & (t_query <= t_s[-1])
-             & ((span <= max_gap_s) | (t_query == t_s[k]) | (t_query == t_s[k + 1])))
-    return T_q, valid
-
-
 def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.ndarray:
     """Symmetric moving average of a high-rate pose stream over +-half_window_s (no time shift).
 
@@ -143,46 +121,11 @@ def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.nda
 
 def pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s: float, max_gap_s: float | None = None):
     """Robot poses `T_base_tcp` at camera stamps + offset: `(T (m, 4, 4), valid (m,))`."""
-    return interpolate_poses(robot_T, robot_t_s, np.asarray(cam_t_s, float) + offset_s, max_gap_s)
+    it = interpolate_poses(robot_T, robot_t_s, np.asarray(cam_t_s, float) + offset_s, max_gap_s)
+    return it.T, it.keep
 
 
 # ---------------------------------------------------------------------------------- motions
-
-def lag_pairs(t_s: np.ndarray, lags_s=(0.5, 1.0), tol_s: float | None = None,
-              mask: np.ndarray | None = None) -> np.ndarray:
-    """Index pairs (i, j) of samples about `lag` apart, for each lag: (k, 2) int.
-
-    `j` is the sample nearest `t_i + lag`; pairs are kept when it lies within `tol_s` (default 0.6
-    of the median interval) of that time.  `mask` restricts both ends to allowed samples.
-    """
-    t_s = np.asarray(t_s, dtype=float)
-    idx = np.arange(len(t_s)) if mask is None else np.flatnonzero(mask)
-    if len(idx) < 2:
-        return np.zeros((0, 2), dtype=int)
-    t = t_s[idx]
-    if tol_s is None:
-        tol_s = 0.6 * float(np.median(np.diff(t)))
-    out = []
-    for lag in lags_s:
-        target = t + lag
-        j = np.clip(np.searchsorted(t, target), 1, len(t) - 1)
-        j = np.where(np.abs(t[j - 1] - target) < np.abs(t[j] - target), j - 1, j)
-        ok = (np.abs(t[j] - target) <= tol_s) & (j > np.arange(len(t)))
-        out.append(np.stack([idx[np.flatnonzero(ok)], idx[j[ok]]], axis=1))
-    return np.concatenate(out, axis=0) if out else np.zeros((0, 2), dtype=int)
-
-
-def _robot_side(T_base_tcp: np.ndarray, setup: str) -> np.ndarray:
-    """The robot poses entering A: T_base_tcp (eye-in-hand) or its inverse T_tcp_base."""
-    return T_base_tcp if setup == "eye-in-hand" else se3.inv(T_base_tcp)
-
-
-def _motions(T_r: np.ndarray, T_c: np.ndarray, pairs: np.ndarray):
-    i, j = pairs[:, 0], pairs[:, 1]
-    A = se3.inv(T_r[j]) @ T_r[i]
-    B = T_c[j] @ se3.inv(T_c[i])
-    return A, B
-
 
 def motion_residuals(X: np.ndarray, A: np.ndarray, B: np.ndarray):
     """AX = XB residuals per motion: rotation `log(R_A R_X R_B^T R_X^T)` (rad) and translation
@@ -352,14 +295,13 @@ class _LagProblem:
                               lag_pairs=len(self.pairs), lags_s=list(lags_s),
                               samples_inside_log=int(mask.sum()))
         self.used = np.unique(self.pairs)
-        self.B = cam_T[self.pairs[:, 1]] @ se3.inv(cam_T[self.pairs[:, 0]])
+        self.B = camera_motions(cam_T, self.pairs)
         self.lo_s, self.hi_s = lo_s, hi_s
 
     def A_at(self, o: float) -> np.ndarray:
         Tr = np.broadcast_to(np.eye(4), (len(self.cam_t_s), 4, 4)).copy()
         Tr[self.used], _ = pair_at_offset(self.robot_T, self.robot_t_s, self.cam_t_s[self.used], o)
-        Tr = _robot_side(Tr, self.setup)
-        return se3.inv(Tr[self.pairs[:, 1]]) @ Tr[self.pairs[:, 0]]
+        return robot_motions(robot_side(Tr, self.setup), self.pairs)
 
     def consistent(self, o: float, cut: float = 5.0) -> np.ndarray:
         """Pairs whose rotation angle and screw pitch agree between robot and camera (X-free)."""

@@ -1,15 +1,26 @@
-"""Atomic file writes: a reader sees the old file or the new one, never half of one.
+"""Files in and out: atomic writes, the YAML form of every product, content hashes.
 
-Every result, configuration, cache entry and image the project writes goes through here: the
-bytes go to a temporary file beside the target, are flushed (and fsynced where asked), and are
-renamed over the target; on any error the temporary file is removed and the target left as it was.
+Every result, configuration, cache entry and image the project writes goes through
+`write_bytes_atomic`: the bytes go to a temporary file beside the target, are flushed (and fsynced
+where asked), and are renamed over the target; on any error the temporary file is removed and the
+target left as it was.  `plain` turns numpy values, dataclasses, enums and paths into YAML-safe
+builtins; `dump_yaml` / `read_yaml` write and read them (libyaml where present, floats by repr so
+a file round-trips bit for bit).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+import hashlib
+import math
 import os
 import tempfile
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = True) -> Path:
@@ -41,3 +52,114 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = Tr
 def write_text_atomic(path: str | os.PathLike, text: str, *, fsync: bool = True) -> Path:
     """UTF-8 text with "\\n" line ends, written atomically (see write_bytes_atomic)."""
     return write_bytes_atomic(path, text.encode("utf-8"), fsync=fsync)
+
+
+def plain(obj: Any) -> Any:
+    """Numpy arrays/scalars, tuples, paths and dataclasses -> YAML-safe builtins, recursively."""
+    # Exact builtin types first (most of a result's values): the same answers as the general
+    # checks below, without their isinstance chain.
+    t = type(obj)
+    if t is float:
+        return obj if math.isfinite(obj) else None
+    if t is str or t is bool or t is int or obj is None:
+        return obj
+    if t is list or t is tuple:
+        return [plain(v) for v in obj]
+    if t is dict:
+        return {str(k): plain(v) for k, v in obj.items()}
+    if t is np.ndarray and obj.dtype.kind in "iub" or (
+            t is np.ndarray and obj.dtype.kind == "f" and bool(np.isfinite(obj).all())):
+        return obj.tolist()     # builtins all the way down (no NaN or inf to turn into null)
+    if isinstance(obj, enum.Enum):
+        return plain(obj.value)
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        # YAML has .nan/.inf but many readers choke on them; null says "not available" plainly.
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.ndarray):
+        return plain(obj.tolist())
+    if isinstance(obj, enum.Enum):
+        return plain(obj.value)
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set)):
+        return [plain(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return plain(obj.tolist())
+    return str(obj)
+
+
+# libyaml where present: a result with per-image report data is ~10x faster to write and read.
+_SafeDumperBase = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _Dumper(_SafeDumperBase):
+    """Lists of numbers on one line (matrix rows, vectors); everything else block style, so a 4x4
+    matrix reads as four rows."""
+
+
+def _represent_list(dumper, data: list):
+    flow = bool(data) and all(isinstance(v, (int, float, bool, type(None))) for v in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
+
+
+def _represent_float(dumper, data: float):
+    # repr keeps every digit a float64 has: the file round-trips bit for bit.
+    text = repr(float(data))
+    if "e" in text and "." not in text:
+        mant, exp = text.split("e")
+        text = f"{mant}.0e{exp}"
+    return dumper.represent_scalar("tag:yaml.org,2002:float", text)
+
+
+_Dumper.add_representer(list, _represent_list)
+_Dumper.add_representer(float, _represent_float)
+
+
+def dump_yaml(data: dict) -> str:
+    return _dump_plain(plain(data))
+
+
+def _dump_plain(data: dict) -> str:
+    """dump_yaml of data that is already plain (skips a second walk over a large document)."""
+    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, allow_unicode=True, width=140)
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def sha256_path(path) -> str:
+    """sha256 of a file, or of a folder's file names and contents (one-pose-per-file folders)."""
+    p = Path(path)
+    if not p.is_dir():
+        return sha256_file(p)
+    h = hashlib.sha256()
+    for f in sorted(q for q in p.iterdir() if q.is_file()):
+        h.update(f.name.encode() + b"\0" + sha256_file(f).encode())
+    return h.hexdigest()
+
+
+def read_yaml(path: str | os.PathLike):
+    """A YAML file read with the safe loader (libyaml where present)."""
+    return yaml.load(Path(path).read_text(encoding="utf-8"), Loader=SafeLoader)
+
+
+def write_yaml(path: str | os.PathLike, data, *, fsync: bool = False) -> Path:
+    """`dump_yaml(data)` written atomically (no fsync by default: stage products and caches)."""
+    return write_text_atomic(path, dump_yaml(data), fsync=fsync)

@@ -48,9 +48,10 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, InputError, SolveError
+from pipeline.core.motion import relative_motions
+from pipeline.core.setup import SETUPS
 from pipeline.poses.readers import UNITS, PoseSeries, read_poses
 
-SETUPS = ("eye-in-hand", "eye-to-hand")
 AMBIGUITY_RATIO = 1.5
 REL_FLOOR = 0.002
 CONTRADICTION_RATIO = 2.0
@@ -120,16 +121,6 @@ def _pairs(n: int, rng) -> np.ndarray:
     return np.concatenate([cons, a])
 
 
-def _motions(P, C, pairs):
-    """A_ij = inv(P_j) P_i, B_ij = C_j inv(C_i) (conventions.md, eye-in-hand form)."""
-    i, j = pairs[:, 0], pairs[:, 1]
-    try:
-        from pipeline.solve.motions import motions_from_poses
-        return motions_from_poses(P, C, "eye-in-hand", pairs)
-    except ImportError:
-        return se3.inv(P[j]) @ P[i], C[j] @ se3.inv(C[i])
-
-
 def _default_solver(A, B, method):
     from pipeline.solve.axxb import solve_axxb
     return solve_axxb(A, B, method=method).X
@@ -145,7 +136,7 @@ def _score(P, C, pairs, solver, method, unit_factors):
     spread, each divided by the geometric mean of the robot and camera motion translations, with
     t_X refitted by least squares for that scaling.
     """
-    A, B = _motions(P, C, pairs)
+    A, B = relative_motions(P, C, pairs)
     ang = se3.rotation_angle_rad(A[:, :3, :3])
     # Motions that hardly rotate carry no rotation information and blur the figures.
     use = ang > 0.05 * np.median(ang)

@@ -1,1 +1,9 @@
-"""AX = XB: the new mean, the Batch family, Kronecker and OpenCV's methods, on motions or on pose pairs."""
+"""AX = XB: the new mean, the Batch family, Kronecker and OpenCV's methods, on motions or on pose pairs.
+
+`axxb` solves from motions (robot `A`, camera `B`); `motions` from paired poses (`T_base_tcp`,
+`T_cam_board`), with the chain polish and the observability figures.  The common names are
+re-exported here: `from pipeline.solve import new_mean, solve_axxb, solve_poses`.
+"""
+
+from pipeline.solve.axxb import BATCH_FAMILY, METHODS, OPENCV_METHODS, batch_mean, new_mean, solve_axxb  # noqa: F401
+from pipeline.solve.motions import ROBOT_WORLD_METHODS, HandEyeSolution, solve_poses  # noqa: F401

@@ -23,11 +23,11 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
+from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
+from pipeline.core.setup import SETUPS, Setup, robot_side
 from pipeline.solve.axxb import (METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS, OPENCV_METHODS,
                     new_mean, opencv_hand_eye, pair_residuals, rotation_axis_scatter, solve_axxb)
 
-SETUPS = ("eye-in-hand", "eye-to-hand")
-PAIR_SCHEMES = ("all", "consecutive", "min-rotation", "lag")
 ROBOT_WORLD_METHODS = ("shah", "li")
 # cv2.calibrateHandEye forms all pairs of the poses it is given (O(n^2) in C++ with a matrix
 # allocation per pair); beyond this many poses solve_poses feeds it an evenly spaced subset.
@@ -36,99 +36,16 @@ OPENCV_MAX_POSES = 200
 
 def unknown_name(setup: str) -> str:
     """"T_tcp_cam" (eye-in-hand) or "T_base_cam" (eye-to-hand)."""
-    _check_setup(setup)
-    return "T_tcp_cam" if setup == "eye-in-hand" else "T_base_cam"
+    return Setup.parse(setup).unknown_name
 
 
 def world_name(setup: str) -> str:
     """The constant pose the chain closes on: "T_base_board" or "T_tcp_board"."""
-    _check_setup(setup)
-    return "T_base_board" if setup == "eye-in-hand" else "T_tcp_board"
+    return Setup.parse(setup).world_name
 
 
 def _check_setup(setup: str):
-    if setup not in SETUPS:
-        raise InputError(f"setup: expected one of {', '.join(SETUPS)}, got '{setup}'")
-
-
-def _robot_side(T_base_tcp: np.ndarray, setup: str) -> np.ndarray:
-    """P with P[i] @ X @ T_cam_board[i] constant: T_base_tcp, or its inverse for eye-to-hand."""
-    _check_setup(setup)
-    return T_base_tcp if setup == "eye-in-hand" else se3.inv(T_base_tcp)
-
-
-# --------------------------------------------------------------------------------------- pairs
-
-def motion_pairs(n: int, scheme: str = "all", T_base_tcp=None, t_s=None, lag_s: float = 1.0,
-                 min_rot_deg: float = 5.0, max_pairs: int | None = None, rng=None) -> np.ndarray:
-    """Which sample pairs become motions: (k, 2) int array of rows (i, j), the motion from sample j
-    to sample i (`A_ij = inv(P[j]) @ P[i]`), i > j.
-
-    Schemes (the documented choice):
-    - "all" (default): every pair i > j, n(n-1)/2 motions.  For a set of distinct still poses this uses
-      all the information and is what OpenCV's methods do internally.
-    - "consecutive": (k+1, k).  Cheap, but consecutive samples of a stream turn little.
-    - "min-rotation": every pair i > j whose robot rotation is at least `min_rot_deg` (needs
-      T_base_tcp); small rotations carry little axis information and amplify noise in t_X.
-    - "lag": for each sample i, the sample j whose time `t_s[j]` is closest to `t_s[i] - lag_s`
-      (needs increasing `t_s`), kept when within half the median sample spacing of it.  On continuous
-      streams pairs 0.5-2 s apart measured about 3x more accurate than consecutive keyframes
-      (time-alignment.md).
-    `max_pairs`: keep at most this many, a uniform random subset drawn with `rng` (default seed 0),
-    in their original order.
-    """
-    if scheme not in PAIR_SCHEMES:
-        raise InputError(f"pair scheme: expected one of {', '.join(PAIR_SCHEMES)}, got '{scheme}'")
-    n = int(n)
-    if scheme == "all":
-        i, j = np.tril_indices(n, -1)
-        pairs = np.stack([i, j], axis=1)
-    elif scheme == "consecutive":
-        k = np.arange(n - 1)
-        pairs = np.stack([k + 1, k], axis=1)
-    elif scheme == "min-rotation":
-        if T_base_tcp is None:
-            raise InputError("pair scheme 'min-rotation': expected T_base_tcp (the robot poses)")
-        R = np.asarray(T_base_tcp, dtype=float)[:, :3, :3].reshape(n, 9)
-        # trace(R_j^T R_i) for every pair from one Gram matrix; the angle of A_ij is the same for
-        # T_base_tcp and its inverse, so this serves both setups.
-        cos = np.clip((R @ R.T - 1.0) / 2.0, -1.0, 1.0)
-        i, j = np.tril_indices(n, -1)
-        keep = np.degrees(np.arccos(cos[i, j])) >= min_rot_deg
-        pairs = np.stack([i[keep], j[keep]], axis=1)
-    else:
-        if t_s is None:
-            raise InputError("pair scheme 'lag': expected sample times t_s")
-        t = np.asarray(t_s, dtype=float).reshape(-1)
-        if len(t) != n or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-            raise InputError(f"t_s: expected {n} finite, strictly increasing times")
-        if not lag_s > 0:
-            raise InputError(f"lag_s: expected a positive lag, got {lag_s}")
-        target = t - lag_s
-        k = np.clip(np.searchsorted(t, target), 1, max(n - 1, 1))
-        j = np.where(np.abs(t[k - 1] - target) <= np.abs(t[np.minimum(k, n - 1)] - target),
-                     k - 1, np.minimum(k, n - 1))
-        tol = 0.5 * float(np.median(np.diff(t))) if n > 1 else 0.0
-        i = np.arange(n)
-        keep = (j < i) & (np.abs(t[j] - target) <= tol)
-        pairs = np.stack([i[keep], j[keep]], axis=1)
-    pairs = pairs.astype(np.int64).reshape(-1, 2)
-    if max_pairs is not None and len(pairs) > max_pairs:
-        rng = np.random.default_rng(0) if rng is None else rng
-        pick = np.sort(rng.choice(len(pairs), size=int(max_pairs), replace=False))
-        pairs = pairs[pick]
-    return pairs
-
-
-def motions_from_poses(T_base_tcp, T_cam_board, setup: str, pairs):
-    """(A, B) for rows (i, j) of `pairs`: `A = inv(P[j]) @ P[i]`,
-    `B = T_cam_board[j] @ inv(T_cam_board[i])`, P = T_base_tcp (eye-in-hand) or inv(T_base_tcp)
-    (eye-to-hand); `A[k] X = X B[k]`."""
-    P = _robot_side(np.asarray(T_base_tcp, dtype=float), setup)
-    C = np.asarray(T_cam_board, dtype=float)
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    i, j = pairs[:, 0], pairs[:, 1]
-    return se3.inv(P[j]) @ P[i], C[j] @ se3.inv(C[i])
+    Setup.parse(setup)
 
 
 # ------------------------------------------------------------------------------- observability
@@ -218,6 +135,32 @@ class HandEyeSolution:
     def world_name(self) -> str:
         return world_name(self.setup)
 
+    def as_dict(self) -> dict:
+        """Plain builtins (the solve stage's stored product); `from_dict` reads it back."""
+        from pipeline.core.fileio import plain
+
+        return {f: plain(getattr(self, f)) for f in _SOLUTION_FIELDS}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HandEyeSolution":
+        arr = np.asarray
+        return cls(setup=str(d["setup"]), name=d["name"], X=arr(d["X"], float), method=d["method"],
+                   answers={m: arr(T, float) for m, T in (d.get("answers") or {}).items()},
+                   distances=dict(d.get("distances") or {}),
+                   pairs=arr(d["pairs"], np.int64).reshape(-1, 2),
+                   residual_rot_deg=arr(d["residual_rot_deg"], float),
+                   residual_trans_mm=arr(d["residual_trans_mm"], float),
+                   T_world_board=arr(d["T_world_board"], float),
+                   board_rot_deg=arr(d["board_rot_deg"], float),
+                   board_trans_mm=arr(d["board_trans_mm"], float),
+                   observability=dict(d.get("observability") or {}),
+                   diagnostics=dict(d.get("diagnostics") or {}))
+
+
+_SOLUTION_FIELDS = ("setup", "name", "X", "method", "answers", "distances", "pairs",
+                    "residual_rot_deg", "residual_trans_mm", "T_world_board", "board_rot_deg",
+                    "board_trans_mm", "observability", "diagnostics")
+
 
 def _subsample_for_opencv(n: int, limit: int) -> np.ndarray:
     return np.arange(n) if n <= limit else np.unique(np.linspace(0, n - 1, limit).round().astype(int))
@@ -266,7 +209,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
                          min_rot_deg=min_rot_deg, max_pairs=max_pairs, rng=rng)
     A, B = motions_from_poses(P0, C, setup, pairs)
     obs = check_observable(A)
-    P = _robot_side(P0, setup)
+    P = robot_side(P0, setup)
 
     answers, diagnostics, failures = {}, {}, {}
     if fallback is not None and fallback not in known:
@@ -469,7 +412,7 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
     if len(P0) < MIN_MOTIONS:
         raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
                          {"n": int(len(P0))})
-    P = _robot_side(P0, setup)
+    P = robot_side(P0, setup)
     flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
     world2cam = C
     base2gripper = se3.inv(P)

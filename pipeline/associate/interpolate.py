@@ -1,0 +1,94 @@
+"""Poses of a timed stream at other times: the one interpolation every stage uses.
+
+Frames and units: any stack of poses `T` (n, 4, 4) (robot `T_base_tcp` as a rule), metres; times in
+seconds on the stream's own clock.  Rotation by slerp between the bracketing samples, translation
+linearly.  Never extrapolates: a query before the first or after the last sample is refused, and so
+is one whose bracketing samples lie more than `max_gap_s` apart (a hole in the log), unless it hits
+a sample exactly.  Refused rows hold the nearest sample, never an interpolation across the gap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import SyncError
+
+
+@dataclass(frozen=True)
+class Interpolated:
+    """Poses at query times: `T` (m, 4, 4), `keep` (m,) bool, `reasons` {query index: why it was
+    refused}, `gap_s` (m,) the length of each query's bracket, `max_gap_s` the limit applied."""
+
+    T: np.ndarray
+    keep: np.ndarray
+    reasons: dict
+    gap_s: np.ndarray
+    max_gap_s: float
+
+
+def slerp_poses(T: np.ndarray, t_s: np.ndarray, t_query: np.ndarray):
+    """The interpolation core: for each query the bracketing samples k, k+1 of the sorted times
+    `t_s` (an exact hit uses the sample as the left end), slerp on rotation and linear on
+    translation with the fraction clipped to [0, 1] (a zero-length bracket takes its left sample).
+    Returns `(T_q (m,4,4), span_s (m,))`, span the bracket's length; no validity judged here."""
+    n = len(t_s)
+    k = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, n - 2)
+    t0, t1 = t_s[k], t_s[k + 1]
+    span = t1 - t0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(span > 0, (t_query - t0) / np.where(span > 0, span, 1.0), 0.0)
+    u = np.clip(np.nan_to_num(u), 0.0, 1.0)
+    R0, R1 = T[k, :3, :3], T[k + 1, :3, :3]
+    dR = se3.so3_exp(u[:, None] * se3.so3_log(np.swapaxes(R0, -1, -2) @ R1))
+    p = (1.0 - u)[:, None] * T[k, :3, 3] + u[:, None] * T[k + 1, :3, 3]
+    return se3.make_T(R0 @ dR, p), span
+
+
+def default_max_gap_s(t_s: np.ndarray) -> float:
+    """3x the median positive sample interval: the largest bracket taken as continuous log."""
+    d = np.diff(np.asarray(t_s, dtype=float))
+    d = d[d > 0]
+    return 3.0 * float(np.median(d)) if d.size else 0.0
+
+
+def interpolate_poses(T, t_s, t_query, max_gap_s: float | None = None) -> Interpolated:
+    """Poses of the stream `(T, t_s)` at `t_query` (the same clock as `t_s`); see the module
+    docstring for what is refused.  `max_gap_s` defaults to `default_max_gap_s(t_s)`."""
+    T = np.asarray(T, dtype=float)
+    t_s = np.asarray(t_s, dtype=float)
+    tq = np.atleast_1d(np.asarray(t_query, dtype=float))
+    n = len(t_s)
+    if n < 2:
+        raise SyncError(f"interpolation needs at least 2 timed samples, got {n}", {"n": n})
+    if np.any(np.diff(t_s) < 0):
+        raise SyncError("interpolation needs non-decreasing sample times")
+    if max_gap_s is None:
+        max_gap_s = default_max_gap_s(t_s)
+    Tq, span = slerp_poses(T, t_s, tq)
+    k = np.clip(np.searchsorted(t_s, tq, side="right") - 1, 0, n - 2)
+    finite = np.isfinite(tq)
+    before = finite & (tq < t_s[0])
+    after = finite & (tq > t_s[-1])
+    hit = finite & ((tq == t_s[k]) | (tq == t_s[k + 1]))
+    gap = finite & ~before & ~after & ~hit & (span > max_gap_s)
+    reasons = {}
+    for i in np.flatnonzero(~finite | before | after | gap):
+        if not finite[i]:
+            reasons[int(i)] = "query time is not a finite number"
+        elif before[i]:
+            reasons[int(i)] = (f"before the robot log ({t_s[0] - tq[i]:.4f} s before its first "
+                               "sample); no extrapolation")
+        elif after[i]:
+            reasons[int(i)] = (f"after the robot log ({tq[i] - t_s[-1]:.4f} s after its last "
+                               "sample); no extrapolation")
+        else:
+            reasons[int(i)] = (f"robot samples around it are {span[i]:.4f} s apart (max gap "
+                               f"{max_gap_s:.4f} s)")
+        j = int(np.clip(np.argmin(np.abs(t_s - tq[i])) if finite[i] else 0, 0, n - 1))
+        Tq[i] = T[j]
+    keep = np.ones(len(tq), dtype=bool)
+    keep[list(reasons)] = False
+    return Interpolated(Tq, keep, reasons, span, float(max_gap_s))
