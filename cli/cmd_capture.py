@@ -29,14 +29,17 @@ def capture(
         None, "--intrinsics", help="camera intrinsics (OpenCV or ROS YAML), copied into the session"),
     resume: bool = typer.Option(False, "--resume", help="append to an existing session"),
     setup: str = typer.Option("eye-in-hand", "--setup", help="eye-in-hand | eye-to-hand"),
-    method: str = typer.Option("new-mean", "--method", help="solver written into the session config"),
+    method: Optional[str] = typer.Option(
+        None, "--method", help="solver written into the session config; default: none named, so "
+                               "calibrate takes its default solver path"),
     frequency: float = typer.Option(-1.0, "--frequency", help="RTDE rate, Hz (-1: controller default)"),
     connect_timeout_s: float = typer.Option(5.0, "--connect-timeout-s"),
     quiet: bool = typer.Option(False, "--quiet", help="no live status line"),
 ):
     """Record robot poses (every controller sample) and camera frames; Ctrl-C ends it cleanly.
     The folder then runs with `handeye calibrate SESSION_DIR`."""
-    from pipeline.capture.record import format_status, run_capture
+    from pipeline.capture.recorder import run_capture
+    from pipeline.capture.status import format_status
 
     tty = sys.stderr.isatty()
 

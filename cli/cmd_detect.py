@@ -53,7 +53,7 @@ def detect_cmd(
         for d in dets:
             size = f"{d.image_size[0]}x{d.image_size[1]}" if d.image_size != (0, 0) else "-"
             t.add_row(escape(d.image), size, str(d.count),
-                      "[green]ok[/green]" if d.ok else f"[red]{escape(d.reason)}[/red]")
+                      "[green]ok[/green]" if d.ok else f"[red]{escape(str(d.reason))}[/red]")
         con.print(t)
     usable = [d for d in dets if d.ok]
     con.print(f"{len(usable)}/{len(dets)} images usable; {stats.from_cache} from cache, {stats.computed} "

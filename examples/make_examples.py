@@ -51,9 +51,9 @@ def _config_text(setup: str, title: str) -> str:
             f"time_column: null}}\n"
             f"image_times: null\n"
             f"pair_by: name\n"
-            f"# The default solver. Where its closed form cannot determine X (a nearly isotropic\n"
-            f"# rotation cloud, as in the eye-in-hand set) the run falls back to kronecker and says so.\n"
-            f"method: new-mean\n"
+            f"# No `method:` key: the default solver path, the new mean polished on the pose chains; where its\n"
+            f"# closed form cannot determine X (a nearly isotropic rotation cloud, as in the eye-in-hand set)\n"
+            f"# the polish starts from Kronecker instead and the result says so.\n"
             f"ground_truth: ground_truth.yaml\n"
             f"bootstrap: {{count: 200, seed: 0}}\n")
 

@@ -11,13 +11,15 @@ import pytest
 import yaml
 
 from pipeline.core import se3
-from pipeline.run.calibrate import (StageLog, chain_reprojection, config_from_mapping, find_configs,
-                                load_config, refine_reprojection, run_calibration)
+from pipeline.assess.chain import chain_reprojection, refine_reprojection
+from pipeline.run.cache import StageRunner, yaml_product
+from pipeline.run.calibration import run_calibration
+from pipeline.run.config import config_from_mapping, find_configs, load_config
 from pipeline.core.errors import InputError
 from pipeline.output.result import load_result
 
 ROOT = Path(__file__).resolve().parents[1]
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from fixtures.datasets import DATASETS
 EXAMPLE = ROOT / "examples" / "eye_in_hand"
 
 
@@ -38,22 +40,67 @@ def _pose_set(tmp_path, setup="eye-in-hand", seed=3, n=14, noise=(0.02, 0.2)):
 
 
 def test_config_errors_name_the_field(tmp_path):
-    with pytest.raises(InputError, match="field 'colour'"):
-        config_from_mapping({"setup": "eye-in-hand", "robot_poses": "r.csv", "colour": 1}, tmp_path)
-    with pytest.raises(InputError, match="field 'setup'"):
-        config_from_mapping({"robot_poses": "r.csv"}, tmp_path)
     (tmp_path / "r.csv").write_text("image,x,y,z,rx,ry,rz\n")
+    ok = {"robot_poses": "r.csv", "camera_poses": "r.csv"}
+    with pytest.raises(InputError, match="field 'colour'"):
+        config_from_mapping({**ok, "colour": 1}, tmp_path)
+    with pytest.raises(InputError, match="field 'robot_poses'"):
+        config_from_mapping({"camera_poses": "r.csv"}, tmp_path)
     with pytest.raises(InputError, match="setup"):
-        config_from_mapping({"setup": "eye-on-hand", "robot_poses": "r.csv", "camera_poses": "r.csv"},
-                            tmp_path)
+        config_from_mapping({**ok, "setup": "eye-on-hand"}, tmp_path)
     with pytest.raises(InputError, match="does not exist"):
-        config_from_mapping({"setup": "eye-in-hand", "robot_poses": "missing.csv"}, tmp_path)
+        config_from_mapping({"robot_poses": "missing.csv", "camera_poses": "r.csv"}, tmp_path)
     with pytest.raises(InputError, match="images"):
-        config_from_mapping({"setup": "eye-in-hand", "robot_poses": "r.csv"}, tmp_path)
+        config_from_mapping({"robot_poses": "r.csv"}, tmp_path)
     bad = tmp_path / "bad.yaml"
     bad.write_text("setup: [\n")
     with pytest.raises(InputError, match="line"):
         load_config(bad)
+    # No setup: inferred from the data later.
+    assert config_from_mapping(ok, tmp_path).setup is None
+
+
+@pytest.mark.parametrize("extra, field, expected", [
+    ({"bootstrap": {"cnt": 5}}, "bootstrap.cnt", "unknown key"),
+    ({"bootstrap": {"count": "many"}}, "bootstrap.count", "an integer"),
+    ({"bootstrap": {"count": 1e12}}, "bootstrap.count", "<= 100000"),
+    ({"bootstrap": {"seed": -1}}, "bootstrap.seed", ">= 0"),
+    ({"thresholds": [1]}, "thresholds", "a mapping"),
+    ({"thresholds": {"good_rotation_deg": "x"}}, "thresholds.good_rotation_deg", "a number"),
+    ({"board": 7}, "board", "a path"),
+    ({"robot_poses": {"path": "r.csv", "inverted": "no"}}, "robot_poses.inverted", "true or false"),
+    ({"robot_poses": {"path": "r.csv", "units": "cm"}}, "robot_poses.units", "m, mm"),
+    ({"refine": "yes"}, "refine", "true or false"),
+    ({"dedup": {"min_rot_deg": -1}}, "dedup.min_rot_deg", ">= 0"),
+    ({"dedup": {"min_rot": 1}}, "dedup.min_rot", "unknown key"),
+    ({"method": "tsai2"}, "method", "one of"),
+    ({"name": "../x"}, "name", "plain name"),
+    ({"name": "/tmp/elsewhere"}, "name", "plain name"),
+    ({"offset_s": "0.1"}, "offset_s", "a number"),
+    ({"pair_by": "order"}, "pair_by", "one of index, name, time"),
+])
+def test_config_schema_refuses_bad_values_naming_the_key(tmp_path, extra, field, expected):
+    """Unknown keys at any depth, wrong types, strings where booleans belong and out-of-range
+    numbers: one InputError (exit 2) naming the file, the dotted key and what was expected."""
+    (tmp_path / "r.csv").write_text("image,x,y,z,rx,ry,rz\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"robot_poses": "r.csv", "camera_poses": "r.csv", **extra}))
+    with pytest.raises(InputError) as e:
+        load_config(cfg)
+    msg = str(e.value)
+    assert str(cfg) in msg and f"field '{field}'" in msg and expected in msg, msg
+    assert e.value.exit_code == 2
+
+
+def test_config_overrides_are_validated_too(tmp_path):
+    (tmp_path / "r.csv").write_text("image,x,y,z,rx,ry,rz\n")
+    base = {"robot_poses": "r.csv", "camera_poses": "r.csv", "bootstrap": {"count": 7, "seed": 3}}
+    cfg = config_from_mapping(base, tmp_path, overrides={"bootstrap": {"count": 9}, "setup": None})
+    assert (cfg.bootstrap_count, cfg.seed) == (9, 3)
+    with pytest.raises(InputError, match="field 'setup'"):
+        config_from_mapping(base, tmp_path, overrides={"setup": "eye-on-hand"})
+    cfg = config_from_mapping(base, tmp_path, overrides={"robot_poses": {"units": "mm"}})
+    assert cfg.robot_poses.units == "mm" and cfg.robot_poses.path == (tmp_path / "r.csv").resolve()
 
 
 def test_pose_pairs_run_recovers_truth_and_reuses_stages(tmp_path):
@@ -202,14 +249,25 @@ def test_chain_reprojection_and_refinement_core():
     assert se3.rotation_error_deg(X, r["X"]) < 1e-4 and se3.translation_error_mm(X, r["X"]) < 1e-3
 
 
-def test_stage_log_survives_garbage(tmp_path):
+def test_stage_runner_survives_garbage_and_distrusts_edited_products(tmp_path):
     (tmp_path / "stages.json").write_text("{not json")
-    log = StageLog(tmp_path)
-    assert not log.valid("detect", "k")
-    (tmp_path / "p.txt").write_text("x")
-    log.done("detect", "k", ["p.txt"], 0.1)
-    assert StageLog(tmp_path).valid("detect", "k")
-    assert not StageLog(tmp_path).valid("detect", "other")
+    calls = []
+    prod = yaml_product("p.yaml", lambda d: d, lambda d: d)
+
+    def compute():
+        calls.append(1)
+        return {"x": len(calls)}
+
+    assert StageRunner(tmp_path).run("s", ("k",), compute, prod) == {"x": 1}
+    r = StageRunner(tmp_path)
+    assert r.run("s", ("k",), compute, prod) == {"x": 1} and r.events == {"s": "reused"}
+    assert StageRunner(tmp_path).run("s", ("other",), compute, prod) == {"x": 2}
+    (tmp_path / "p.yaml").write_text("x: 99\n")                 # edited by hand: recomputed
+    r = StageRunner(tmp_path)
+    assert r.run("s", ("other",), compute, prod) == {"x": 3} and r.events == {"s": "computed"}
+    # Without a work folder every stage is computed and nothing is written.
+    r = StageRunner(None)
+    assert r.run("s", ("other",), compute, prod) == {"x": 4} and r.events == {"s": "computed"}
 
 
 # ------------------------------------------------------------------------------- real data sets
@@ -307,9 +365,8 @@ def test_session_folder_pairs_by_time(tmp_path):
     res = load_result(out / "handeye.yaml")
     assert res.time_offset_s == 0.0
     assert res.raw["pairing"]["by"] == "time"
-    dropped = {d["image"]: d["reason"] for d in res.samples["dropped"]}
-    assert list(dropped) == ["zz_moving.jpg"]
-    assert dropped["zz_moving.jpg"].startswith("moving-fast")
+    dropped = {d["name"]: d["code"] for d in res.samples["dropped"]}
+    assert dropped == {"zz_moving.jpg": "moving-fast"}
     assert res.samples["count_used"] == 16
     X_true = np.asarray(yaml.safe_load((EXAMPLE / "ground_truth.yaml").read_text())["matrix"])
     assert se3.rotation_error_deg(X_true, res.X) < 0.05 and se3.translation_error_mm(X_true, res.X) < 0.5
@@ -326,7 +383,7 @@ def test_bad_images_are_dropped_with_reasons(tmp_path):
     from dataclasses import replace
 
     run = run_calibration(replace(cfg, camera=d / "camera.yaml", bootstrap_count=20), tmp_path / "o")
-    dropped = {x["image"]: x["reason"] for x in run.result["samples"]["dropped"]}
+    dropped = {x["name"]: f"{x['code']}: {x['detail']}" for x in run.result["samples"]["dropped"]}
     assert set(dropped) == {"zz_blank.jpg", "zz_corrupt.jpg"}
     assert all(r and not r.startswith("unpaired") for r in dropped.values()), dropped
     assert run.result["samples"]["count_used"] == 16

@@ -11,7 +11,7 @@ import yaml
 
 from cli.main import main
 from pipeline.core import se3
-from pipeline.run.calibrate import is_config_file
+from pipeline.run.config import is_config_file
 from pipeline.output.result import load_result
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,8 +108,8 @@ def test_real_configs_parse():
     datasets = ROOT.parent / "shared" / "datasets"
     if not datasets.is_dir():
         pytest.skip(f"{datasets} not present: the real configs' paths are not checked")
-    from pipeline.run.calibrate import load_config
+    from pipeline.run.config import load_config
 
     for n in names:
         cfg = load_config(real / n)            # raises when a path does not resolve
-        assert cfg.robot_poses["path"].exists()
+        assert cfg.robot_poses.path.exists()

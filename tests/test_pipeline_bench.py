@@ -107,7 +107,7 @@ def test_first_order_board_poses_match_pnp():
 
     from pipeline.core import se3
     from pipeline.images.board_pose import estimate_board_pose
-    from pipeline.run.calibrate import intrinsics_draws
+    from pipeline.assess.chain import intrinsics_draws
     from pipeline.images.intrinsics import CameraModel
 
     cam = CameraModel(np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]),

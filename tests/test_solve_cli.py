@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from cli.main import main
 from pipeline.core import se3
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from fixtures.datasets import DATASETS as DATA
 
 
 def _need(p: Path) -> Path:
@@ -285,8 +285,9 @@ def test_two_swapped_pairs_are_dropped_with_reasons(tmp_path, capsys):
                       tmp_path / "camera.json", "--setup", "eye-in-hand", "--method", "park"],
                      tmp_path / "r.yaml", capsys)
     assert doc["pair_check"]["verdict"] == "suspect"
-    dropped = {d["sample"] for d in doc["samples"]["dropped"]}
-    assert dropped == {"3", "17"} and doc["samples"]["used"] == 23
+    dropped = {d["name"]: d["code"] for d in doc["samples"]["dropped"]}
+    assert dropped == {"sample_0003": "pairing-suspect", "sample_0017": "pairing-suspect"}
+    assert doc["samples"]["count_used"] == 23
     assert se3.rotation_error_deg(X, Xe) < 0.05 and se3.translation_error_mm(X, Xe) < 0.5
 
 
@@ -321,20 +322,21 @@ def test_poses_command_json(tmp_path, capsys):
     assert doc["form"]["count"] == 3 and doc["form"]["format"] == "json-matrices"
 
 
-def test_warning_when_the_mean_disagrees_with_pairwise_solvers(capsys):
-    from types import SimpleNamespace
+def test_warning_when_the_mean_disagrees_with_pairwise_solvers():
+    from cli.summary import mean_disagreement
 
-    from cli.cmd_solve import _warn_if_mean_disagrees
     X = np.eye(4)
     near = [se3.make_T(np.eye(3), [0.1 + 1e-4 * k, 0, 0]) for k in range(3)]
-    sol = SimpleNamespace(method="new-mean", X=X, answers={"new-mean": X, "park": near[0],
-                                                           "tsai": near[1], "horaud": near[2]})
-    _warn_if_mean_disagrees(sol, np)
-    err = capsys.readouterr().err
-    assert "WARNING" in err and "100.1 mm" in err
-    sol.X = near[1]
-    _warn_if_mean_disagrees(sol, np)
-    assert capsys.readouterr().err == ""
+
+    def result(X_chosen):
+        return {"method": "new-mean", "transform": {"translation_m": X_chosen[:3, 3].tolist()},
+                "solvers": {m: {"matrix": T.tolist()} for m, T in
+                            (("new-mean", X), ("park", near[0]), ("tsai", near[1]),
+                             ("horaud", near[2]))}}
+
+    msg = mean_disagreement(result(X))
+    assert "WARNING" in msg and "100.1 mm" in msg
+    assert mean_disagreement(result(near[1])) is None
 
 
 def test_default_falls_back_where_the_new_mean_cannot_determine_X_but_a_named_method_does_not(

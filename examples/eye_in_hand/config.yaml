@@ -8,8 +8,8 @@ board: board.yaml
 robot_poses: {path: robot.csv, units: m, rotation: rotvec, inverted: false, time_column: null}
 image_times: null
 pair_by: name
-# The default solver. Where its closed form cannot determine X (a nearly isotropic
-# rotation cloud, as in the eye-in-hand set) the run falls back to kronecker and says so.
-method: new-mean
+# No `method:` key: the default solver path, the new mean polished on the pose chains; where its
+# closed form cannot determine X (a nearly isotropic rotation cloud, as in the eye-in-hand set)
+# the polish starts from Kronecker instead and the result says so.
 ground_truth: ground_truth.yaml
 bootstrap: {count: 200, seed: 0}

@@ -8,5 +8,4 @@ setup: eye-in-hand
 robot_poses: {path: ../../../shared/datasets/doosan-charuco/data/poses, units: mm, rotation: matrix}
 camera_poses: {path: ../../../shared/datasets/doosan-charuco/data/poses, units: m}
 pair_by: name
-method: kronecker
 bootstrap: {count: 200, seed: 0}

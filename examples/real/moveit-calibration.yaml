@@ -5,6 +5,5 @@ setup: eye-to-hand
 robot_poses: {path: ../../../shared/datasets/moveit-calibration/pose_samples.json, units: m, rotation: matrix}
 camera_poses: {path: ../../../shared/datasets/moveit-calibration/pose_samples.json, units: m, rotation: matrix}
 pair_by: index
-method: kronecker
 ground_truth: moveit-calibration.reference.yaml
 bootstrap: {count: 200, seed: 0}

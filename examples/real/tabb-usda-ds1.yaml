@@ -9,6 +9,5 @@ images: ../../../shared/datasets/tabb-usda-ds1/datasets/1/
 board: {type: chessboard, squares_x: 9, squares_y: 7, square_length_m: 0.0285}
 robot_poses: {path: ../../../shared/datasets/tabb-usda-ds1/datasets/1/robot_cali.txt, units: mm, rotation: matrix, inverted: true}
 pair_by: index
-method: kronecker
 ground_truth: tabb-usda-ds1.reference.yaml
 bootstrap: {count: 200, seed: 0}

@@ -83,6 +83,20 @@ class Pairing:
             return np.asarray(T_robot, dtype=float)[self.robot_index]
         return interpolate_poses((T_robot, t_s), self.t_query_s, self.max_gap_s).T
 
+    def subset(self, keep_pairs) -> "Pairing":
+        """The pairs where `keep_pairs` (len(self),) is True; camera samples whose pair is left
+        out are no longer marked kept (their reason belongs to whoever left them out)."""
+        m = np.asarray(keep_pairs, dtype=bool)
+        keep = np.zeros_like(self.keep)
+        keep[self.camera_index[m]] = True
+        return Pairing(self.by, self.camera_index[m],
+                       None if self.robot_index is None else self.robot_index[m],
+                       None if self.t_query_s is None else self.t_query_s[m], self.T_base_tcp[m],
+                       self.T_cam_board[m],
+                       None if self.names is None else [n for n, k in zip(self.names, m) if k],
+                       keep, dict(self.reasons), self.source, self.offset_s, self.max_gap_s,
+                       list(self.notes))
+
     def summary(self) -> dict:
         return {"by": self.by, "source": self.source, "pairs": len(self),
                 "dropped": {str(k): v for k, v in self.reasons.items()},

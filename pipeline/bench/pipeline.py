@@ -6,7 +6,7 @@ side, in one process, each repeated and reported as medians:
 
 (a) the bare OpenCV calls the pipeline needs: per image `cv2.imread` + `CharucoDetector.detectBoard`,
     then one `cv2.calibrateCamera` on those detections, then `cv2.solvePnP` per image;
-(b) the full `handeye calibrate` (pipeline.calibrate.run_calibration) on the same data, cold: a fresh
+(b) the full `handeye calibrate` (pipeline.run.calibration.run_calibration) on the same data, cold: a fresh
     OUT_DIR, so no detection cache and no stage to reuse, and the detection pool stopped first so
     every repeat pays its start-up (measured on its own too and printed separately);
 
@@ -132,7 +132,8 @@ def pipeline_run(dataset: Path, run_dir: Path, bootstrap: int | None = None,
     seconds, seconds per stage (computed stages only) and what each stage did."""
     from dataclasses import replace
 
-    from pipeline.run.calibrate import load_config, run_calibration
+    from pipeline.run.calibration import run_calibration
+    from pipeline.run.config import load_config
 
     if fresh and run_dir.exists():
         shutil.rmtree(run_dir)

@@ -5,7 +5,8 @@ gives it), `T_base_tcp` the robot's TCP pose in its base frame, both float64 4x4
 `t_s` the camera time and `t_robot_s` the robot-clock time the robot pose was taken at
 (`t_robot = t_cam + offset_s`), seconds; `rms_px` pixels.
 
-A sample is used while its `reason` is None. Filters never delete: they return a keep mask and a
+A sample is used while its `reason` is None; a used sample has its board pose, and from pairing
+on its robot pose too (pairing drops, as `unpaired`, every sample it cannot give one). Filters never delete: they return a keep mask and a
 Reason per dropped item, and `Samples.drop` marks them, so every count of what was dropped and why
 comes from the same records (`Samples.reason_counts`).
 """
@@ -60,9 +61,8 @@ class Sample:
         object.__setattr__(self, "ambiguous", bool(self.ambiguous))
         if self.reason is not None and not isinstance(self.reason, Reason):
             raise ValueError(f"Sample {self.name}: reason must be a Reason, got {self.reason!r}")
-        if self.reason is None and (self.T_cam_board is None or self.T_base_tcp is None):
-            raise ValueError(f"Sample {self.name}: a used sample needs both T_cam_board and "
-                             "T_base_tcp")
+        if self.reason is None and self.T_cam_board is None:
+            raise ValueError(f"Sample {self.name}: a used sample needs a T_cam_board")
 
     @property
     def used(self) -> bool:
@@ -125,8 +125,11 @@ class Samples:
 
     @property
     def T_base_tcp(self) -> np.ndarray:
-        """(m, 4, 4) robot poses of the used samples."""
-        return _stack([s.T_base_tcp for s in self.used])
+        """(m, 4, 4) robot poses of the used samples (after pairing: every one has its pose)."""
+        used = self.used
+        if any(s.T_base_tcp is None for s in used):
+            raise ValueError("Samples.T_base_tcp: a used sample has no robot pose (not paired yet)")
+        return _stack([s.T_base_tcp for s in used])
 
     @property
     def T_cam_board(self) -> np.ndarray:

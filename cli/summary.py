@@ -1,0 +1,110 @@
+"""What `handeye calibrate` and `handeye solve` print at the end of a run: formatting only, from the
+run's result document and association record (pipeline.run.calibration.CalibrationRun)."""
+
+from __future__ import annotations
+
+
+def _solver_spread(r: dict) -> str | None:
+    chosen = "refined" if "refined" in (r.get("solvers") or {}) else r.get("method")
+    rows = [(m, s) for m, s in (r.get("solvers") or {}).items()
+            if m != chosen and s.get("rotation_deg_from_chosen") is not None]
+    if not rows:
+        return None
+    worst_r = max(rows, key=lambda ms: ms[1]["rotation_deg_from_chosen"])
+    worst_t = max(rows, key=lambda ms: ms[1]["translation_mm_from_chosen"])
+    return (f"  solver spread {len(rows)} others, up to {worst_r[1]['rotation_deg_from_chosen']:.3f} "
+            f"deg ({worst_r[0]}), {worst_t[1]['translation_mm_from_chosen']:.2f} mm ({worst_t[0]})")
+
+
+def _pairing_line(run) -> str:
+    p = run.association.pairing
+    line = (f"  pairing       {p.get('pairs')} pairs by {p.get('by')} ({p.get('source')}); "
+            f"{p.get('robot_samples')} robot, {p.get('camera_samples')} camera samples")
+    off = run.association.time_offset
+    if off is not None:
+        std = off.get("std_s")
+        line += (f"; clock offset {1000 * off['offset_s']:.1f} ms"
+                 + (f" +- {1000 * 1.96 * std:.1f} ms (95 %)" if std is not None else "")
+                 + f" [{off.get('method')}]")
+    return line
+
+
+def summary_text(run) -> str:
+    """The short plain summary printed at the end of a run."""
+    r = run.result
+    tr = r["transform"]
+    u = r.get("uncertainty") or {}
+    v = run.verdict or {}
+    polished = ", polished on the pose chains" if r.get("method_detail") else ""
+    lines = [f"{r['name']} ({r['setup']}, {r.get('method')}{polished}):",
+             "  translation_m " + ", ".join(f"{x:+.5f}" for x in tr["translation_m"]),
+             "  quat_xyzw     " + ", ".join(f"{x:+.6f}" for x in tr["quat_xyzw"]),
+             f"  ur_pose       {tr['ur_pose']}"]
+    if u.get("rotation_deg") is not None:
+        lines.append(f"  uncertainty   {u['rotation_deg']:.3g} deg, {u['translation_mm']:.3g} mm "
+                     f"({100 * float(u.get('level', 0.95)):.0f}%, bootstrap x{u.get('count')})")
+    else:
+        lines.append(f"  uncertainty   not estimated: {u.get('method')}")
+    s = r.get("samples") or {}
+    lines.append(f"  samples       {s.get('count_used')} used, {s.get('count_dropped')} dropped"
+                 + (f" ({', '.join(f'{k} {n}' for k, n in (s.get('reasons') or {}).items())})"
+                    if s.get("reasons") else ""))
+    lines.append(_pairing_line(run))
+    for k, note in enumerate(run.association.notes):
+        lines.append(f"  {note}" if k == 0 else f"    {note}")
+    pc = run.association.pair_check
+    if pc:
+        lines.append(f"  pair check    {pc['message']}")
+    fb = r.get("method_fallback")
+    if fb:
+        why = fb["reason"] if len(fb["reason"]) <= 140 else fb["reason"][:140].rsplit(" ", 1)[0] + " ..."
+        lines.append(f"  note          {fb['requested']} could not determine X ({why}); answer "
+                     f"from {fb['used']}")
+    spread = _solver_spread(r)
+    if spread:
+        lines.append(spread)
+    gt = run.ground_truth_error
+    if gt:
+        what = "vs reference" if gt.get("kind") == "published reference" else "vs truth    "
+        lines.append(f"  {what}  {gt['rotation_deg']:.3g} deg, {gt['translation_mm']:.3g} mm")
+    lines.append(f"  verdict       {str(v.get('level', '?')).upper()}")
+    for reason in v.get("reasons") or []:
+        lines.append(f"                - {reason}")
+    lines.append(f"  result        {run.result_path}")
+    if run.report_path is not None:
+        lines.append(f"  report        {run.report_path}")
+    reused = [k for k, e in run.stages.items() if e == "reused"]
+    lines.append(f"  time          {run.seconds:.1f} s" + (f" (reused: {', '.join(reused)})" if reused else ""))
+    return "\n".join(lines)
+
+
+def warnings_of(run) -> list[str]:
+    """Lines for stderr: contradicted options, a solver fallback, and a correspondence-free mean
+    far from the pairwise solvers when those agree with one another."""
+    out = [f"handeye: WARNING: {w}" for w in run.association.warnings]
+    fb = run.result.get("method_fallback")
+    if fb:
+        out.append(f"handeye: note: {fb['requested']} could not determine X ({fb['reason']}); "
+                   f"started from {fb['used']} instead")
+    far = mean_disagreement(run.result)
+    return out + ([far] if far else [])
+
+
+def mean_disagreement(r: dict) -> str | None:
+    """The warning for an unpolished new mean / Batch answer that lies far from the pairwise
+    solvers while they agree with one another (seen on real pairs: ~95 mm)."""
+    if r.get("method") not in ("new-mean", "batch") or "refined" in (r.get("solvers") or {}):
+        return None
+    import numpy as np
+
+    t = [np.asarray(s["matrix"], float)[:3, 3] for m, s in (r.get("solvers") or {}).items()
+         if s.get("matrix") is not None and m not in ("new-mean", "batch")]
+    if len(t) < 2:
+        return None
+    centre = np.median(t, axis=0)
+    among = 1000.0 * float(np.max(np.linalg.norm(np.asarray(t) - centre, axis=1)))
+    off = 1000.0 * float(np.linalg.norm(np.asarray(r["transform"]["translation_m"]) - centre))
+    if off > 10.0 and off > 3.0 * among:
+        return (f"handeye: WARNING: {r['method']} lies {off:.1f} mm from the median of the {len(t)} "
+                f"pairwise solvers, which agree within {among:.1f} mm; compare --method park")
+    return None

@@ -1,0 +1,135 @@
+"""The whole chain in pixels: board corners reprojected through robot pose, X and the board's
+world pose, the refinement of X on that reprojection, and intrinsics draws for the bootstrap.
+
+Frames and units (docs/conventions.md): `T_base_tcp` robot poses, `X` the setup's unknown
+(`T_tcp_cam` or `T_base_cam`), `T_world_board` the constant pose the chain closes on
+(`T_base_board` eye-in-hand, `T_tcp_board` eye-to-hand); the chain predicts
+`T_cam_board = inv(X) @ inv(P) @ T_world_board` with `P = robot_side(T_base_tcp, setup)`.  Board
+corners in metres (board frame), image points in pixels.
+
+Pure cores: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.setup import robot_side
+
+
+def predicted_T_cam_board(T_base_tcp, X, T_world_board, setup):
+    """`T_cam_board` the chain predicts: inv(X) @ inv(T_r) @ T_world_board, T_r = robot_side(T_base_tcp, setup)."""
+    return se3.inv(X) @ se3.inv(robot_side(T_base_tcp, setup)) @ T_world_board
+
+
+def chain_reprojection(camera, object_points, corners_px, T_base_tcp, X, T_world_board, setup):
+    """Per-sample RMS (px) of board corners reprojected through robot pose, X and the board pose."""
+    T_pred = predicted_T_cam_board(T_base_tcp, X, T_world_board, setup)
+    out = np.full(len(T_pred), np.nan)
+    for i, (obj, uv) in enumerate(zip(object_points, corners_px)):
+        if obj is None or len(obj) == 0:
+            continue
+        pc = obj @ T_pred[i, :3, :3].T + T_pred[i, :3, 3]
+        if np.any(pc[:, 2] <= 0):
+            continue
+        d = camera.project(pc) - uv
+        out[i] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+    return out
+
+
+def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarray):
+    """A `camera_poses(rng, idx)` hook for the bootstrap: board poses of the images `idx`
+    re-estimated under intrinsics drawn from their standard deviations (fx, fy, cx, cy,
+    independent normal; distortion held, its coefficients being strongly correlated).
+
+    An error in the principal point tilts every ray alike and goes straight into the rotation of
+    X; resampling images cannot see it, this can.  Returns None when no spread is known.
+
+    The re-estimate is the first-order update of each view's PnP minimum (the implicit-function
+    theorem on the reprojection least squares): d(rvec, tvec) = -(J_p^T J_p)^-1 J_p^T J_k dk with
+    J_p, J_k the reprojection Jacobians in the pose and in (fx, fy, cx, cy) from cv2.projectPoints,
+    computed once per view.  The draws are a few pixels on a focal length of hundreds, where the
+    update agrees with a full re-run of PnP to second order in dk/f.  Fisheye models, whose
+    projection OpenCV differentiates elsewhere, re-run PnP per draw.
+    """
+    from dataclasses import replace as dc_replace
+    from pipeline.images.board_pose import estimate_board_pose
+
+    sig = np.array([float((std or {}).get(k) or 0.0) for k in ("fx", "fy", "cx", "cy")])
+    if not np.any(sig > 0):
+        return None
+    K0 = np.asarray(camera.K, float)
+    T_cam_board = np.asarray(T_cam_board, float)
+
+    if getattr(camera, "model", None) != "fisheye":
+        import cv2
+
+        rv0 = se3.rotvec_from_T(T_cam_board)                 # (n, 3)
+        tv0 = T_cam_board[:, :3, 3]
+        S = np.zeros((len(detections), 6, 4))
+        dist = np.asarray(camera.dist, float)
+        for i, d in enumerate(detections):
+            obj = np.asarray(d.object_points_m, float).reshape(-1, 3)
+            _, J = cv2.projectPoints(obj, rv0[i], tv0[i], K0, dist)
+            Jp, Jk = J[:, :6], J[:, 6:10]                    # rvec, tvec | fx, fy, cx, cy
+            S[i] = -np.linalg.lstsq(Jp, Jk, rcond=None)[0]
+
+        def draw(rng, idx):
+            dk = rng.normal(0.0, 1.0, 4) * sig
+            dp = S[idx] @ dk                                 # (m, 6)
+            return se3.T_from_rotvec(tv0[idx] + dp[:, 3:], rv0[idx] + dp[:, :3])
+
+        return draw
+
+    def draw(rng, idx):
+        d = rng.normal(0.0, 1.0, 4) * sig
+        K = K0.copy()
+        K[0, 0] += d[0]
+        K[1, 1] += d[1]
+        K[0, 2] += d[2]
+        K[1, 2] += d[3]
+        cam = dc_replace(camera, K=K)
+        out = np.empty((len(idx), 4, 4))
+        for j, i in enumerate(idx):
+            p = estimate_board_pose(detections[i], cam)
+            out[j] = p.T_cam_board if p.ok and p.T_cam_board is not None else T_cam_board[i]
+        return out
+
+    return draw
+
+
+def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_world_board0, setup,
+                        f_scale_px: float = 1.0):
+    """Least squares over X and the board pose minimising corner reprojection error (robust).
+
+    Robot poses and intrinsics are held fixed.  Returns a dict with X, T_world_board, RMS before and
+    after (px), and the cost evaluations.
+    """
+    from scipy.optimize import least_squares
+
+    T_r_inv = se3.inv(robot_side(T_base_tcp, setup))
+    obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
+    # Every image's corners in one array (with the image each came from), projected in one call
+    # per evaluation: the same residual, image by image, as a loop over the images would give.
+    which = np.concatenate([np.full(len(o), i) for i, o in enumerate(obj)]).astype(int)
+    obj_all = np.concatenate(obj)
+    uv_all = np.concatenate([np.asarray(c, float).reshape(-1, 2) for c in corners_px])
+
+    def residual(p):
+        X = X0 @ se3.se3_exp(p[:6])
+        W = T_world_board0 @ se3.se3_exp(p[6:])
+        T_pred = se3.inv(X) @ T_r_inv @ W
+        pc = np.einsum("nij,nj->ni", T_pred[which, :3, :3], obj_all) + T_pred[which, :3, 3]
+        pc[:, 2] = np.maximum(pc[:, 2], 1e-6)
+        return (camera.project(pc) - uv_all).ravel()
+
+    r0 = residual(np.zeros(12))
+    sol = least_squares(residual, np.zeros(12), loss="soft_l1", f_scale=f_scale_px, x_scale="jac",
+                        method="trf", max_nfev=200)
+    r1 = sol.fun
+    X = X0 @ se3.se3_exp(sol.x[:6])
+    return {"X": X, "T_world_board": T_world_board0 @ se3.se3_exp(sol.x[6:]),
+            "rms_before_px": float(np.sqrt(np.mean(r0 ** 2) * 2)),
+            "rms_after_px": float(np.sqrt(np.mean(r1 ** 2) * 2)),
+            "evaluations": int(sol.nfev), "status": int(sol.status), "message": str(sol.message)}

@@ -1,0 +1,356 @@
+"""What one calibration is asked to do: the config file, validated into one frozen object.
+
+Every command builds a `CalibrationConfig` the same way, from a mapping checked against one schema
+(`config_schema`, documented key by key in docs/config.md): `handeye calibrate CONFIG.yaml` reads
+the file, `handeye calibrate IMAGES_DIR ...` and `handeye solve ...` turn their options into the same
+mapping, and command-line overrides are merged into it *before* validation, so a bad value is
+refused (exit 2, naming the key and what was expected) whichever way it came, before any work.
+
+Paths in a file are relative to the file's folder and must exist.  Units: metres, seconds, degrees
+only where a key's name says `_deg`.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from pipeline.core.errors import InputError
+from pipeline.core.setup import SETUPS, Setup
+from pipeline.run.schema import Bool, Either, Field, Map, Number, Optional_, Spec, Str
+
+PAIR_BY = ("index", "name", "time")
+MAX_CONFIG_BYTES = 1 << 20            # a config is a page of settings, not data
+NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}"
+
+
+class _AnyMapping(Spec):
+    """A mapping checked later by its own reader (the board spec: pipeline.images.board)."""
+
+    what = "a mapping"
+
+    def check(self, value, key, src):
+        if not isinstance(value, dict):
+            self.fail(value, key, src)
+        return dict(value)
+
+
+_PATH = Str(pattern_what="a path (relative to the config file)")
+
+
+def _pose_file_spec(kind: str) -> Either:
+    holds = "T_tcp_base" if kind == "robot" else "T_board_cam"
+    inner = Map({
+        "path": Field(_PATH, required=True, doc=f"the {kind} pose file or folder"),
+        "units": Field(Optional_(Str(("m", "mm"))), None, "m or mm; null: from the file or its "
+                       "magnitudes (docs/pose-formats.md)"),
+        "rotation": Field(Optional_(Str(pattern=r"rotvec|matrix|quat-xyzw|quat-wxyz|"
+                                                r"euler-[xyzXYZ]{3}-(deg|rad)",
+                                        pattern_what="rotvec, matrix, quat-xyzw, quat-wxyz or "
+                                                     "euler-<order>-deg|rad")), None,
+                          "rotation form; null: from the columns or the format"),
+        "inverted": Field(Optional_(Bool()), None, f"true: the file holds {holds}; null: decided "
+                          "by the format, the data or the default"),
+        "time_column": Field(Optional_(Str()), None, "the column holding times (e.g. host_time)"),
+    }, what_text=f"a path or a mapping {{path, units, rotation, inverted, time_column}}")
+    return Either((_PATH, inner), (str, dict))
+
+
+@functools.lru_cache(maxsize=1)
+def config_schema() -> Map:
+    """The schema of a calibration config (docs/config.md is checked against it)."""
+    from pipeline.assess.verdict import Thresholds
+    from pipeline.images.intrinsics import MODELS
+    from pipeline.solve.axxb import METHODS
+    from pipeline.solve.motions import ROBOT_WORLD_METHODS
+
+    base = Thresholds()
+    thresholds = Map({f.name: Field(Number(integer=isinstance(getattr(base, f.name), int), low=0.0),
+                                    getattr(base, f.name)) for f in fields(Thresholds)})
+    dedup = Map({
+        "min_rot_deg": Field(Number(low=0.0), 0.5, "a sample turning less than this from a kept "
+                             "one, and moving less than min_trans_m, is a duplicate"),
+        "min_trans_m": Field(Number(low=0.0), 0.001, "see min_rot_deg"),
+        "max_linear_m_s": Field(Number(low=0.0, low_open=True), 0.05,
+                                "images taken while the TCP moved faster are dropped (blur)"),
+        "max_angular_deg_s": Field(Number(low=0.0, low_open=True), 5.0, "see max_linear_m_s"),
+    })
+    bootstrap = Map({
+        "count": Field(Number(integer=True, low=0, high=100000), 200,
+                       "re-solves for the uncertainty; 0: none"),
+        "seed": Field(Number(integer=True, low=0, high=2 ** 63 - 1), 0, "random seed"),
+    })
+    return Map({
+        "name": Field(Optional_(Str(pattern=NAME_PATTERN, pattern_what="a plain name (letters, "
+                                    "digits, . _ -; no path separators)")), None,
+                      "the calibration's name; null: the config's folder or file name"),
+        "description": Field(Optional_(Str()), None, "free text, kept in the result"),
+        "notes": Field(Optional_(Str()), None, "free text, ignored"),
+        "setup": Field(Optional_(Str(SETUPS)), None, "null: inferred from the data"),
+        "robot_poses": Field(_pose_file_spec("robot"), required=True,
+                             doc="robot poses, T_base_tcp unless `inverted`"),
+        "camera_poses": Field(Optional_(_pose_file_spec("camera")), None,
+                              "board poses T_cam_board, instead of images (pose pairs only)"),
+        "images": Field(Optional_(_PATH), None, "folder of board photos"),
+        "board": Field(Optional_(Either((_PATH, _AnyMapping()), (str, dict))), None,
+                       "board YAML file or inline mapping (docs/boards.md); needed with images"),
+        "camera": Field(Optional_(_PATH), None, "intrinsics file (OpenCV or ROS YAML); null: "
+                        "estimated from the images"),
+        "intrinsics_model": Field(Str(MODELS), "radtan5", "lens model when estimating"),
+        "image_times": Field(Optional_(_PATH), None, "CSV image,host_time for pairing by time"),
+        "image_time_pattern": Field(Optional_(Str()), None, "times from the sample names: a regex "
+                                    "with a group 't', or 'last-number'"),
+        "pair_by": Field(Optional_(Str(PAIR_BY)), None, "null: by name where both sides have "
+                         "names, else by time where both have times, else by index"),
+        "offset_s": Field(Optional_(Number()), None, "t_robot = t_cam + offset_s; null: estimated "
+                          "where pairing is by time"),
+        "max_gap_s": Field(Optional_(Number(low=0.0, low_open=True)), None,
+                           "largest robot-log gap to interpolate across; null: 3x its median step"),
+        "check_conventions": Field(Bool(), True, "test which reading of the files makes the data "
+                                   "consistent (direction, units, rotation form, setup)"),
+        "pair_check": Field(Bool(), True, "test the robot/camera pairs against motion invariants"),
+        "dedup": Field(dedup, dedup.check({}, "dedup", None), "duplicate and motion filters"),
+        "method": Field(Optional_(Str(tuple(METHODS) + tuple(ROBOT_WORLD_METHODS) + ("all",))),
+                        None, "null: the new mean polished on the pose chains, Kronecker where "
+                        "the new mean cannot determine X; a name: exactly that method"),
+        "polish": Field(Optional_(Bool()), None, "polish the closed form by least squares over "
+                        "every sample's chain; null: on for the default method only"),
+        "refine": Field(Bool(), True, "with images: also refine X on the corner reprojection "
+                        "(reported beside the answer)"),
+        "ground_truth": Field(Optional_(_PATH), None, "YAML with `matrix` (and `setup`) to compare "
+                              "the answer with"),
+        "bootstrap": Field(bootstrap, bootstrap.check({}, "bootstrap", None), "uncertainty"),
+        "thresholds": Field(thresholds, thresholds.check({}, "thresholds", None),
+                            "verdict limits (docs/result.md)"),
+    }, extra_check=_cross_check)
+
+
+def _cross_check(d: dict, key, src):
+    if d["images"] is None and d["camera_poses"] is None:
+        raise InputError("expected 'images' (a folder of photos) or 'camera_poses' (a pose file)",
+                         path=src, field="images")
+    if d["images"] is not None and d["camera_poses"] is not None:
+        raise InputError("expected 'images' or 'camera_poses', not both", path=src,
+                         field="camera_poses")
+    if d["images"] is not None and d["board"] is None:
+        raise InputError("expected a board (a board YAML path or mapping) to detect in the images",
+                         path=src, field="board")
+
+
+# ------------------------------------------------------------------------------------ the object
+
+@dataclass(frozen=True)
+class PoseFile:
+    """A pose file and what it does not say (None: decided by the format, the data or a default)."""
+
+    path: Path
+    units: str | None = None
+    rotation: str | None = None
+    inverted: bool | None = None
+    time_column: str | None = None
+
+    def read_options(self) -> dict:
+        return {"units": self.units, "rotation": self.rotation, "inverted": self.inverted,
+                "time_column": self.time_column}
+
+
+@dataclass(frozen=True)
+class Dedup:
+    min_rot_deg: float = 0.5
+    min_trans_m: float = 0.001
+    max_linear_m_s: float = 0.05
+    max_angular_deg_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """One calibration, validated, paths absolute (see config_schema for each key's meaning)."""
+
+    name: str
+    robot_poses: PoseFile
+    setup: Setup | None = None
+    camera_poses: PoseFile | None = None
+    images: Path | None = None
+    board: Path | dict | None = None
+    camera: Path | None = None
+    intrinsics_model: str = "radtan5"
+    image_times: Path | None = None
+    image_time_pattern: str | None = None
+    pair_by: str | None = None
+    offset_s: float | None = None
+    max_gap_s: float | None = None
+    check_conventions: bool = True
+    pair_check: bool = True
+    dedup: Dedup = field(default_factory=Dedup)
+    method: str | None = None
+    polish: bool | None = None
+    refine: bool = True
+    ground_truth: Path | None = None
+    bootstrap_count: int = 200
+    seed: int = 0
+    thresholds: dict = field(default_factory=dict)
+    description: str | None = None
+    source: Path | None = None
+
+    @property
+    def base_dir(self) -> Path | None:
+        return None if self.source is None else self.source.parent
+
+    @property
+    def default_method_path(self) -> bool:
+        """No method named: the new mean, polished, with Kronecker where it cannot answer."""
+        return self.method is None
+
+    @property
+    def solve_method(self) -> str:
+        return "new-mean" if self.method in (None, "all") else self.method
+
+    @property
+    def polish_closed_form(self) -> bool:
+        return self.default_method_path if self.polish is None else self.polish
+
+
+def _resolve(value, base: Path, src, key, *, kind: str = "any") -> Path | None:
+    if value is None:
+        return None
+    p = (base / os.path.expanduser(str(value))).resolve()
+    if not p.exists():
+        raise InputError(f"expected an existing path, '{p}' does not exist", path=src, field=key)
+    if kind == "file" and not p.is_file():
+        raise InputError(f"expected a file, '{p}' is a folder", path=src, field=key)
+    if kind == "dir" and not p.is_dir():
+        raise InputError(f"expected a folder, '{p}' is not one", path=src, field=key)
+    return p
+
+
+def _pose_file(value, base: Path, src, key) -> PoseFile | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        value = {"path": value, "units": None, "rotation": None, "inverted": None,
+                 "time_column": None}
+    return PoseFile(path=_resolve(value["path"], base, src, f"{key}.path"), units=value["units"],
+                    rotation=value["rotation"], inverted=value["inverted"],
+                    time_column=value["time_column"])
+
+
+def plain_name(text: str) -> str:
+    """`text` made a valid `name` (letters, digits, . _ -), e.g. from a folder or file name."""
+    import re
+
+    return (re.sub(r"[^A-Za-z0-9._-]+", "-", str(text)).strip("-._") or "calibration")[:100]
+
+
+def _default_name(source: Path | None) -> str:
+    if source is None:
+        return "calibration"
+    return plain_name(source.parent.name if source.name in ("config.yaml", "config.yml")
+                      else source.stem)
+
+
+def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.PathLike | None = None,
+                        overrides: dict | None = None) -> CalibrationConfig:
+    """A parsed config mapping (paths relative to `base_dir`), with `overrides` (command-line
+    values, same keys; None values ignored) merged in, validated -> CalibrationConfig."""
+    src = None if source is None else str(source)
+    if not isinstance(data, dict):
+        raise InputError("expected a mapping of calibration settings", path=src)
+    merged = dict(data)
+    for k, v in (overrides or {}).items():
+        if v is not None:
+            merged[k] = _merge(merged.get(k), v)
+    d = config_schema().check(merged, "", src)
+    base = Path(base_dir)
+    board = d["board"]
+    if isinstance(board, str):
+        board = _resolve(board, base, src, "board", kind="file")
+    from pipeline.assess.verdict import Thresholds
+
+    try:
+        Thresholds(**d["thresholds"])
+    except ValueError as exc:
+        raise InputError(str(exc), path=src, field="thresholds") from None
+    return CalibrationConfig(
+        name=d["name"] or _default_name(None if source is None else Path(source)),
+        robot_poses=_pose_file(d["robot_poses"], base, src, "robot_poses"),
+        setup=None if d["setup"] is None else Setup(d["setup"]),
+        camera_poses=_pose_file(d["camera_poses"], base, src, "camera_poses"),
+        images=_resolve(d["images"], base, src, "images", kind="dir"), board=board,
+        camera=_resolve(d["camera"], base, src, "camera", kind="file"),
+        intrinsics_model=d["intrinsics_model"],
+        image_times=_resolve(d["image_times"], base, src, "image_times"),
+        image_time_pattern=d["image_time_pattern"], pair_by=d["pair_by"], offset_s=d["offset_s"],
+        max_gap_s=d["max_gap_s"], check_conventions=d["check_conventions"],
+        pair_check=d["pair_check"], dedup=Dedup(**d["dedup"]), method=d["method"],
+        polish=d["polish"], refine=d["refine"],
+        ground_truth=_resolve(d["ground_truth"], base, src, "ground_truth", kind="file"),
+        bootstrap_count=d["bootstrap"]["count"], seed=d["bootstrap"]["seed"],
+        thresholds=dict(d["thresholds"]), description=d["description"],
+        source=None if source is None else Path(source).resolve())
+
+
+def _merge(old, new):
+    """Overrides of nested mappings merge key by key (`bootstrap: {count}` keeps the seed)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return {**old, **{k: v for k, v in new.items() if v is not None}}
+    if isinstance(old, str) and isinstance(new, dict) and "path" not in new:
+        return {"path": old, **{k: v for k, v in new.items() if v is not None}}
+    return new
+
+
+def read_config_mapping(path: Path):
+    """The config file's mapping (bounded in size), or InputError naming the file and line."""
+    import yaml
+
+    from pipeline.core.fileio import SafeLoader
+
+    try:
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise InputError(f"expected a config file of at most {MAX_CONFIG_BYTES} bytes, got "
+                             f"{size}", path=str(path))
+        return yaml.load(path.read_text(encoding="utf-8"), Loader=SafeLoader)
+    except OSError as exc:
+        raise InputError(f"cannot read config: {exc.strerror}", path=str(path)) from None
+    except UnicodeDecodeError:
+        raise InputError("expected a UTF-8 text file", path=str(path)) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise InputError(f"expected YAML ({getattr(exc, 'problem', exc)})", path=str(path),
+                         line=None if mark is None else mark.line + 1) from None
+
+
+def load_config(path: str | os.PathLike, overrides: dict | None = None) -> CalibrationConfig:
+    """Read a calibration config YAML (or a session folder holding `config.yaml`)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "config.yaml"
+    data = read_config_mapping(path)
+    return config_from_mapping(data, path.parent.resolve(), source=path, overrides=overrides)
+
+
+def is_config_file(path: Path) -> bool:
+    """A YAML file that looks like a calibration config (not a board, camera or result file)."""
+    if path.suffix.lower() not in (".yaml", ".yml") or not path.is_file():
+        return False
+    try:
+        data = read_config_mapping(path)
+    except InputError:
+        return False
+    return isinstance(data, dict) and "robot_poses" in data and (
+        "images" in data or "camera_poses" in data)
+
+
+def find_configs(folder: Path) -> list[Path]:
+    """Configs of a batch folder: its config-like YAML files, and per subfolder its config.yaml or,
+    lacking one, the subfolder's own config-like YAML files (one level down, e.g. examples/real)."""
+    out = [p for p in sorted(folder.iterdir()) if is_config_file(p)]
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        main = next((sub / n for n in ("config.yaml", "config.yml") if is_config_file(sub / n)), None)
+        if main is not None:
+            out.append(main)
+        else:
+            out.extend(p for p in sorted(sub.iterdir()) if is_config_file(p))
+    return out

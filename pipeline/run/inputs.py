@@ -1,0 +1,274 @@
+"""The first stages of a run: the robot poses, and the camera side (images, or a camera pose file).
+
+Frames and units (docs/conventions.md): robot poses `T_base_tcp`, board poses `T_cam_board`, both
+as the files say until the conventions stage decides how to read them (camera poses from images
+are PnP's `T_cam_board` and need no decision); metres, seconds, pixels in `_px` figures.
+
+With images the camera side is three cached stages: detect -> intrinsics (unless a camera file is
+given) -> board poses.  Every image stays a sample, the failed ones with their Reason, so that
+pairing by index still lines the i-th image up with the i-th robot row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.core.errors import DetectionError, InputError
+from pipeline.core.fileio import read_yaml, sha256_file, sha256_path, write_yaml
+from pipeline.core.reasons import Reason, count_reasons, describe_counts
+from pipeline.core.samples import Sample, Samples
+from pipeline.poses.readers import PoseSeries, read_poses
+from pipeline.run.cache import Product, StageRunner, stage_key, yaml_product
+from pipeline.run.config import CalibrationConfig
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+THUMBNAILS = "thumbnails.json"   # in the work folder, beside the result: the report's thumbnails
+
+# How a camera series built from board poses reads to the convention check: fixed by the format.
+_PNP_FORM = {"format": "board poses (PnP)", "kind": "camera", "holds": "T_cam_board",
+             "units": "m", "units_source": "format", "units_guess_strength": "clear",
+             "units_candidates": ["m"], "rotation": "matrix", "rotation_source": "format",
+             "rotation_candidates": ["matrix"], "rotation_alternatives": [], "inverted": False,
+             "inverted_source": "format", "names": True, "notes": []}
+
+
+@dataclass(frozen=True)
+class RobotSide:
+    series: PoseSeries
+    key: str
+    inputs: dict
+
+
+@dataclass(frozen=True)
+class CameraSide:
+    """The camera samples before pairing (`samples`, T_base_tcp not yet set; failed views carry
+    their Reason), the same as a PoseSeries for pairing and the convention check (`series`:
+    every sample, an identity placeholder where no board pose exists), and what produced them."""
+
+    samples: Samples
+    series: PoseSeries
+    key: str
+    inputs: dict
+    times_source: str | None = None
+    has_names: bool = True
+    detections: dict | None = None      # image name -> Detection
+    camera: object = None               # CameraModel used for the board poses
+    intrinsics: dict | None = None      # the result's intrinsics block
+    board: object = None                # BoardSpec
+    notes: list = field(default_factory=list)
+
+    @property
+    def from_images(self) -> bool:
+        return self.detections is not None
+
+
+def read_robot(cfg: CalibrationConfig) -> RobotSide:
+    spec = cfg.robot_poses
+    series = read_poses(spec.path, "robot", **spec.read_options())
+    h = sha256_path(spec.path)
+    return RobotSide(series, stage_key("robot", h, spec.read_options()),
+                     {"robot_poses": {"path": str(spec.path), "sha256": h, "form": series.form}})
+
+
+# ------------------------------------------------------------------------------ camera times
+
+def camera_times(cfg: CalibrationConfig, names: list[str] | None, own_t_s) -> tuple:
+    """(times on the camera clock or None, where they came from): the image-times sidecar CSV (or
+    a folder of images timed by EXIF), a pattern over the sample names, or the pose file's own."""
+    from pipeline.associate import pairing
+
+    if cfg.image_times is None and cfg.image_time_pattern is None:
+        return (None, None) if own_t_s is None else (np.asarray(own_t_s, float), "camera file times")
+    if names is None:
+        raise InputError("image times need named camera samples (an 'image' column)",
+                         field="image_times" if cfg.image_times else "image_time_pattern")
+    if cfg.image_times is not None and cfg.image_times.is_dir():
+        files = {f.stem.lower(): f for f in cfg.image_times.iterdir() if f.is_file()}
+        missing = [nm for nm in names if Path(nm).stem.lower() not in files]
+        if missing:
+            raise InputError(f"expected an image for camera sample '{missing[0]}'",
+                             path=str(cfg.image_times))
+        return pairing.image_times_from_exif([files[Path(nm).stem.lower()] for nm in names])
+    if cfg.image_times is not None:
+        return pairing.read_image_times(cfg.image_times, names)
+    pattern = None if cfg.image_time_pattern == "last-number" else cfg.image_time_pattern
+    return pairing.image_times_from_names(names, pattern)
+
+
+def _with_times(samples: list[Sample], t_s) -> list[Sample]:
+    if t_s is None:
+        return samples
+    from dataclasses import replace
+
+    return [replace(s, t_s=float(t)) for s, t in zip(samples, t_s)]
+
+
+def _series(samples: list[Sample], t_s, names, source: str, form: dict) -> PoseSeries:
+    T = np.asarray([np.eye(4) if s.T_cam_board is None else s.T_cam_board for s in samples], float)
+    return PoseSeries(T, None if t_s is None else np.asarray(t_s, float), names, source, form,
+                      "camera")
+
+
+# ------------------------------------------------------------------------- camera pose file
+
+def camera_from_pose_file(cfg: CalibrationConfig) -> CameraSide:
+    spec = cfg.camera_poses
+    cam = read_poses(spec.path, "camera", **spec.read_options())
+    if spec.path == cfg.robot_poses.path and spec.path.is_file() and \
+            not str(cam.form.get("format", "")).endswith("-pairs"):
+        raise InputError("expected a camera pose file (camera_poses, --camera-poses): the robot "
+                         "file holds no [robot, camera] pairs", path=str(spec.path),
+                         field="camera_poses")
+    h = sha256_path(spec.path)
+    names = cam.names if cam.names is not None else [f"sample_{i:04d}" for i in range(len(cam))]
+    t_s, src = camera_times(cfg, cam.names, cam.t_s)
+    samples = _with_times([Sample(n, T_cam_board=T) for n, T in zip(names, cam.T)], t_s)
+    series = PoseSeries(cam.T, t_s, cam.names, cam.source, cam.form, "camera")
+    key = stage_key("camera_poses", h, spec.read_options(), cfg.image_time_pattern,
+                    None if cfg.image_times is None else sha256_path(cfg.image_times))
+    return CameraSide(Samples(samples), series, key,
+                      {"camera_poses": {"path": str(spec.path), "sha256": h, "form": cam.form}},
+                      times_source=src, has_names=cam.names is not None)
+
+
+# ------------------------------------------------------------------------------------ images
+
+def image_files(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise InputError("expected a folder of images", path=str(folder))
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise DetectionError(f"{folder}: no images ({', '.join(IMAGE_EXTS)}) in the folder")
+    return files
+
+
+def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
+    from pipeline import __version__
+    from pipeline.images import detect as det
+    from pipeline.images.board import board_key
+
+    files = image_files(cfg.images)
+    hashes = {p.name: sha256_file(p) for p in files}
+    settings = det.DetectorSettings().to_dict()
+
+    def compute():
+        cache = None if runner.work_dir is None else runner.work_dir / "cache"
+        return list(det.detect_folder(cfg.images, board, cache_dir=cache if cache else False,
+                                      progress=progress))
+
+    def save(dets, folder):
+        det.write_detections(folder / "detections.json", dets, board)
+        # The report's thumbnails, made by the detector from the pixels it decoded.
+        det.write_thumbnails(folder / THUMBNAILS, dets)
+        return ["detections.json", THUMBNAILS]
+
+    dets = runner.run("detect", (board_key(board), hashes, __version__, settings), compute,
+                      Product(save, lambda folder: list(det.read_detections(folder / "detections.json"))))
+    return dets, hashes
+
+
+def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
+    from pipeline.images.intrinsics import CameraModel, calibrate_intrinsics, read_camera, write_camera
+    from pipeline.output.result import intrinsics_block
+
+    if cfg.camera is not None:
+        cam = read_camera(cfg.camera)
+        return cam, {**intrinsics_block(cam), "source": str(cfg.camera)}
+
+    def compute():
+        res = calibrate_intrinsics(dets, model=cfg.intrinsics_model)
+        return res.camera, {**intrinsics_block(res), "source": "estimated from the detections"}
+
+    def save(product, folder):
+        write_yaml(folder / "intrinsics.yaml", product[1])
+        write_camera(folder / "camera.yaml", product[0])
+        return ["intrinsics.yaml", "camera.yaml"]
+
+    def load(folder):
+        b = read_yaml(folder / "intrinsics.yaml")
+        return CameraModel(np.asarray(b["K"], float), np.asarray(b["dist"], float), b.get("width"),
+                           b.get("height"), b.get("model") or "radtan5", b.get("rms_px")), b
+
+    return runner.run("intrinsics", (runner.keys["detect"], cfg.intrinsics_model), compute,
+                      Product(save, load))
+
+
+def _board_poses(runner: StageRunner, dets, camera, camera_key):
+    from pipeline.images.board_pose import estimate_board_poses
+
+    def to_doc(poses):
+        return {"frames": "T_cam_board: board frame into camera optical frame, metres",
+                "poses": [board_pose_as_dict(p) for p in poses]}
+
+    return runner.run("board_poses", (runner.keys["detect"], camera_key),
+                      lambda: estimate_board_poses(dets, camera),
+                      yaml_product("board_poses.yaml", to_doc,
+                                   lambda doc: [board_pose_from_dict(d) for d in doc["poses"]]))
+
+
+def board_pose_as_dict(p) -> dict:
+    from pipeline.core.fileio import plain
+
+    d = {f: plain(getattr(p, f)) for f in ("image", "T_cam_board", "rms_px", "ambiguous", "ok",
+                                           "rms_alt_px", "n_points", "T_cam_board_alt")}
+    d["reason"] = None if p.reason is None else Reason.from_dict(p.reason).as_dict() \
+        if isinstance(p.reason, (Reason, dict)) else str(p.reason)
+    return d
+
+
+def board_pose_from_dict(d: dict):
+    from pipeline.images.board_pose import BoardPose
+
+    r = d.get("reason")
+    return BoardPose(image=d["image"], T_cam_board=d.get("T_cam_board"), rms_px=d.get("rms_px"),
+                     ambiguous=bool(d.get("ambiguous")), ok=bool(d["ok"]),
+                     reason=Reason.from_dict(r) if isinstance(r, dict) else r,
+                     rms_alt_px=d.get("rms_alt_px"), n_points=int(d.get("n_points") or 0),
+                     T_cam_board_alt=d.get("T_cam_board_alt"))
+
+
+def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+    """Detect -> intrinsics -> board poses, each a cached stage; one Sample per image."""
+    from pipeline.images.board import board_to_dict, load_board
+
+    board = load_board(cfg.board, base_dir=cfg.base_dir) if isinstance(cfg.board, dict) \
+        else load_board(cfg.board)
+    inputs = {} if isinstance(cfg.board, dict) else {
+        "board": {"path": str(cfg.board), "sha256": sha256_file(cfg.board)}}
+    dets, hashes = _detect(cfg, runner, board, progress)
+    inputs["images"] = {"path": str(cfg.images), "count": len(hashes), "sha256": hashes}
+    if not any(d.ok for d in dets):
+        raise DetectionError(f"{cfg.images}: the board was found in none of {len(dets)} images "
+                             f"({describe_counts(count_reasons(d.reason for d in dets))})")
+    camera, intr = _intrinsics(cfg, runner, dets)
+    cam_key = stage_key("camera", sha256_file(cfg.camera)) if cfg.camera else runner.keys["intrinsics"]
+    if cfg.camera is not None:
+        inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
+    poses = _board_poses(runner, dets, camera, cam_key)
+    by_name = {d.image: d for d in dets}
+    samples = []
+    for p in poses:
+        d = by_name.get(p.image)
+        # A failed detection keeps the detector's own reason; a good one whose pose failed, the pose's.
+        reason = None if p.ok else (d.reason if d is not None and not d.ok else p.reason)
+        samples.append(Sample(p.image, T_cam_board=p.T_cam_board if p.ok else None, rms_px=p.rms_px,
+                              ambiguous=p.ambiguous, sha256=getattr(d, "sha256", None) or None,
+                              reason=reason))
+    names = [s.name for s in samples]
+    t_s, src = camera_times(cfg, names, None)
+    samples = _with_times(samples, t_s)
+    if cfg.image_times is not None and cfg.image_times.is_file():
+        inputs["image_times"] = {"path": str(cfg.image_times), "sha256": sha256_file(cfg.image_times)}
+    key = stage_key("camera", runner.keys["board_poses"], cfg.image_time_pattern,
+                    inputs.get("image_times", {}).get("sha256"))
+    return CameraSide(Samples(samples), _series(samples, t_s, names, str(cfg.images), _PNP_FORM),
+                      key, inputs, times_source=src, has_names=True, detections=by_name,
+                      camera=camera, intrinsics=intr, board=board_to_dict(board))
+
+
+def read_camera_side(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+    return camera_from_images(cfg, runner, progress) if cfg.images is not None else \
+        camera_from_pose_file(cfg)

@@ -1,0 +1,94 @@
+"""The last stages: the result file and the report, from what the earlier stages produced.
+
+The result's fixed keys and layout are pipeline.output.result's (docs/result.md); this module only
+gathers the context every command passes it, so `handeye solve` and `handeye calibrate` write the
+same blocks: samples used and dropped with their reasons, the pairing and time offset, the
+conventions decided, the uncertainty, the verdict, and the data the report is rebuilt from.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.core.fileio import plain
+from pipeline.run.inputs import THUMBNAILS
+
+
+def samples_block(samples) -> dict:
+    return {"count_used": len(samples.used), "count_dropped": len(samples.dropped),
+            "used": samples.names,
+            "dropped": [{"name": s.name, "code": s.reason.code, "detail": s.reason.detail}
+                        for s in samples.dropped],
+            "reasons": samples.reason_counts()}
+
+
+def _image_rows(assoc, sol, trust, camera_side) -> list:
+    used = {n: i for i, n in enumerate(assoc.samples.names)}
+    chain = trust.chain_px
+    rows = []
+    for s in assoc.samples:
+        i = used.get(s.name)
+        row = {"image": s.name, "used": s.used, "reason": None if s.used else str(s.reason),
+               "rms_px": s.rms_px, "chain_rms_px": None if chain is None or i is None else chain[i],
+               "board_rot_deg": None if i is None else float(sol.board_rot_deg[i]),
+               "board_trans_mm": None if i is None else float(sol.board_trans_mm[i]),
+               "T_base_tcp": s.T_base_tcp, "T_cam_board": s.T_cam_board, "t_s": s.t_s}
+        d = (camera_side.detections or {}).get(s.name)
+        if d is not None:
+            row["detected"] = bool(d.ok)
+            row["detection_reason"] = None if d.reason is None else str(d.reason)
+            row["image_size"] = None if d.image_size is None else list(d.image_size)
+            if d.ok and d.corners_px is not None:
+                row["corners_px"] = np.round(np.asarray(d.corners_px, float), 2)
+        rows.append(row)
+    return rows
+
+
+def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
+    """What `handeye report` needs beyond the result's own blocks."""
+    images_dir = thumbs = None
+    if cfg.images is not None:
+        images_dir = {"absolute": str(cfg.images),
+                      "relative_to_result": os.path.relpath(cfg.images, result_dir)}
+        if (result_dir / THUMBNAILS).is_file():
+            thumbs = {"absolute": str(result_dir / THUMBNAILS), "relative_to_result": THUMBNAILS}
+    return plain({
+        "images_dir": images_dir, "thumbnails": thumbs,
+        "images": _image_rows(assoc, sol, trust, camera_side),
+        "working_distance_m": trust.working_distance_m,
+        "residual_rot_deg": sol.residual_rot_deg, "residual_trans_mm": sol.residual_trans_mm,
+        "bootstrap_rotation_deg": trust.spread.get("bootstrap_rotation_deg"),
+        "bootstrap_translation_mm": trust.spread.get("bootstrap_translation_mm"),
+        "T_world_board": sol.T_world_board, "pairing": assoc.pairing,
+        "speed_trace": assoc.speed_trace})
+
+
+def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path) -> dict:
+    """Everything `pipeline.output.result.write_result` is given besides the solution."""
+    inputs = {**robot.inputs, **camera_side.inputs}
+    if cfg.source is not None:
+        from pipeline.core.fileio import sha256_file
+
+        inputs["config"] = {"path": str(cfg.source), "sha256": sha256_file(cfg.source)}
+    if cfg.ground_truth is not None:
+        from pipeline.core.fileio import sha256_file
+
+        inputs["ground_truth"] = {"path": str(cfg.ground_truth), "sha256": sha256_file(cfg.ground_truth)}
+    ctx = dict(uncertainty=trust.uncertainty, time_offset_s=assoc.time_offset_s,
+               verdict=trust.verdict, samples=samples_block(assoc.samples),
+               pairing=assoc.pairing, time_offset=assoc.time_offset,
+               conventions=assoc.conventions, pair_check=assoc.pair_check,
+               influence=trust.influence, refinement=trust.refinement,
+               intrinsics=camera_side.intrinsics, board=camera_side.board, inputs=inputs,
+               ground_truth=trust.ground_truth, working_distance_m=trust.working_distance_m,
+               calibration_name=cfg.name,
+               method_fallback=(sol.diagnostics or {}).get("method_fallback"),
+               report_data=report_data(cfg, assoc, sol, trust, camera_side, result_dir))
+    if trust.reprojection is not None:
+        ctx["reprojection_px"] = trust.reprojection
+    if cfg.description:
+        ctx["description"] = cfg.description
+    return {k: v for k, v in ctx.items() if v is not None or k in ("time_offset_s",)}

@@ -1,0 +1,191 @@
+"""The assessment stages: how far to trust X, the same for every command.
+
+Uncertainty by bootstrap over the samples (with images whose intrinsics were estimated, the
+intrinsics are drawn too), per-sample influence by leave-one-out, and with images the whole chain
+in pixels (corner reprojection through robot pose, X and the board pose) and a refinement of X on
+it, reported beside the answer.  The verdict (pipeline.assess.verdict) combines them.
+
+Units: degrees and millimetres in figures, metres in poses, pixels in `_px` figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import SolveError
+from pipeline.core.fileio import plain
+from pipeline.run.cache import Progress, StageRunner, yaml_product
+from pipeline.run.config import CalibrationConfig
+
+MAX_SLOW_INFLUENCE = 200     # leave-one-out one re-solve at a time only up to this many samples
+
+
+@dataclass(frozen=True)
+class Assessment:
+    uncertainty: dict             # the result's uncertainty block
+    spread: dict                  # bootstrap samples and influence, for the report
+    influence: list | None
+    refinement: dict | None
+    reprojection: dict | None     # chain reprojection summary (RMS, median, max px)
+    chain_px: list | None         # per used sample
+    working_distance_m: float
+    verdict: dict
+    ground_truth: dict | None
+
+
+def _solvers(cfg: CalibrationConfig, setup, sol):
+    """(solve, solve_many): the estimator that produced X, one resample at a time and batched."""
+    from pipeline.assess import uncertainty as unc
+
+    solve = unc.default_solver(setup.value, sol.method)
+    many = None
+    if (sol.diagnostics or {}).get("refinement", {}).get("applied"):
+        # X is the chain least squares (the closed form polished): re-solve that same estimator on
+        # every resample at once, started at the full-sample answer.
+        many = unc.chain_solver_many(setup.value, sol.X, np.asarray(sol.T_world_board, float))
+    return solve, many
+
+
+def _draws(camera_side, samples):
+    from pipeline.assess.chain import intrinsics_draws
+
+    # Only intrinsics estimated here have a known spread; a camera file's are taken as exact.
+    if not camera_side.from_images or camera_side.intrinsics is None or \
+            not str(camera_side.intrinsics.get("source", "")).startswith("estimated"):
+        return None, None
+    dets = [camera_side.detections[n] for n in samples.names]
+    draw = intrinsics_draws(camera_side.camera, camera_side.intrinsics.get("std") or {}, dets,
+                            samples.T_cam_board)
+    note = ("intrinsics (fx, fy, cx, cy) drawn from their standard deviations, board poses "
+            "re-estimated (first-order update of each view's PnP minimum)") if draw else None
+    return draw, note
+
+
+def estimate_uncertainty(cfg: CalibrationConfig, assoc, sol, camera_side, prog: Progress) -> dict:
+    """Bootstrap and leave-one-out; the `uncertainty` block says how (or why not)."""
+    from pipeline.assess import uncertainty as unc
+
+    samples = assoc.samples
+    names = samples.names
+    P, C = samples.T_base_tcp, samples.T_cam_board
+    if cfg.bootstrap_count == 0 or len(names) < 4:
+        return {"uncertainty": {"rotation_deg": None, "translation_mm": None,
+                                "method": "not estimated (bootstrap count 0 or fewer than 4 samples)"}}
+    solve, many = _solvers(cfg, assoc.setup, sol)
+    draw, note = _draws(camera_side, samples)
+    out = {}
+    try:
+        u = unc.bootstrap(P, C, sol.X, solve, count=cfg.bootstrap_count, seed=cfg.seed,
+                          progress=prog.task("bootstrap", cfg.bootstrap_count), camera_poses=draw,
+                          camera_note=note, solve_many=many)
+        out["uncertainty"] = u.as_dict()
+        out["bootstrap_rotation_deg"] = u.rotation_samples_deg.tolist()
+        out["bootstrap_translation_mm"] = u.translation_samples_mm.tolist()
+    except SolveError as exc:
+        out["uncertainty"] = {"rotation_deg": None, "translation_mm": None,
+                              "method": f"bootstrap failed: {exc}"}
+    if many is not None or len(names) <= MAX_SLOW_INFLUENCE:
+        inf = unc.leave_one_out(P, C, sol.X, solve, names=names,
+                                progress=prog.task("leave-one-out", len(names)), solve_many=many)
+        out["influence"] = inf.as_list()
+        out["influence_order"] = [names[i] for i in inf.order]
+    prog.stop()
+    return plain(out)
+
+
+def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side):
+    """(per-sample chain RMS px, summary, refinement block) with images; (None, None, None) without."""
+    from pipeline.assess.chain import chain_reprojection, refine_reprojection
+
+    if not camera_side.from_images:
+        return None, None, None
+    names = assoc.samples.names
+    dets = camera_side.detections
+    obj = [np.asarray(dets[n].object_points_m, float) for n in names]
+    uv = [np.asarray(dets[n].corners_px, float) for n in names]
+    P = assoc.samples.T_base_tcp
+    W = np.asarray(sol.T_world_board, float)
+    chain = chain_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup.value)
+    summary = None
+    if np.any(np.isfinite(chain)):
+        summary = {"what": "board corners reprojected through robot pose, X and the board's world "
+                           "pose, per used image (RMS px)",
+                   "rms": float(np.sqrt(np.nanmean(chain ** 2))),
+                   "median": float(np.nanmedian(chain)), "max": float(np.nanmax(chain))}
+    refinement = None
+    if cfg.refine:
+        def compute():
+            r = refine_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup.value)
+            return plain({
+                "what": "least squares over X and the board pose minimising corner reprojection "
+                        "error through the whole chain (robot poses and intrinsics fixed, soft-L1 "
+                        "loss at 1 px); reported beside the answer, not chosen over it",
+                "matrix": r["X"], "T_world_board": r["T_world_board"],
+                "rms_before_px": r["rms_before_px"], "rms_after_px": r["rms_after_px"],
+                "rotation_deg_from_chosen": float(se3.rotation_error_deg(sol.X, r["X"])),
+                "translation_mm_from_chosen": float(se3.translation_error_mm(sol.X, r["X"])),
+                "evaluations": r["evaluations"], "message": r["message"]})
+        refinement = runner.run("refine", (runner.keys["solve"], camera_side.key), compute,
+                                yaml_product("refinement.yaml", lambda d: d, lambda d: d))
+    return chain, summary, refinement
+
+
+def ground_truth(cfg: CalibrationConfig, X: np.ndarray, setup, uncertainty: dict,
+                 refinement: dict | None) -> dict | None:
+    """The answer's distance from the config's ground truth (or published reference)."""
+    from pipeline.core.errors import InputError
+    from pipeline.core.fileio import read_yaml
+
+    if cfg.ground_truth is None:
+        return None
+    gt = read_yaml(cfg.ground_truth)
+    if not isinstance(gt, dict) or "matrix" not in gt:
+        raise InputError("expected a ground-truth mapping with 'matrix'", path=str(cfg.ground_truth),
+                         field="matrix")
+    if gt.get("setup") not in (None, setup.value):
+        raise InputError(f"ground truth is for setup '{gt.get('setup')}', the data say "
+                         f"'{setup.value}'", path=str(cfg.ground_truth), field="setup")
+    T = se3.check_transform(gt["matrix"], "ground_truth.matrix")
+    out = {"path": str(cfg.ground_truth), "kind": str(gt.get("kind") or "ground truth"),
+           "matrix": T.tolist(), "rotation_deg": float(se3.rotation_error_deg(T, X)),
+           "translation_mm": float(se3.translation_error_mm(T, X))}
+    u_rot, u_tr = uncertainty.get("rotation_deg"), uncertainty.get("translation_mm")
+    out["covered_by_uncertainty"] = bool(u_rot is not None and out["rotation_deg"] <= u_rot and
+                                         out["translation_mm"] <= u_tr)
+    if refinement is not None:
+        R = np.asarray(refinement["matrix"], float)
+        out["refined_rotation_deg"] = float(se3.rotation_error_deg(T, R))
+        out["refined_translation_mm"] = float(se3.translation_error_mm(T, R))
+    return out
+
+
+def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
+           prog: Progress) -> Assessment:
+    """Uncertainty (a cached stage), the chain in pixels, the verdict and the ground truth."""
+    from pipeline.assess.uncertainty import working_distance_m
+    from pipeline.assess.verdict import Thresholds, judge
+
+    unc_doc = runner.run("uncertainty", (runner.keys["solve"], cfg.bootstrap_count, cfg.seed,
+                                         camera_side.key),
+                         lambda: estimate_uncertainty(cfg, assoc, sol, camera_side, prog),
+                         yaml_product("uncertainty.yaml", lambda d: d, lambda d: d))
+    chain, summary, refinement = reprojection(cfg, runner, assoc, sol, camera_side)
+    u = dict(unc_doc["uncertainty"])
+    wd = working_distance_m(assoc.samples.T_cam_board)
+    distances = {m: d for m, d in (sol.distances or {}).items() if m != sol.method}
+    verdict = judge(rotation_deg=u.get("rotation_deg"), translation_mm=u.get("translation_mm"),
+                    working_distance_m=wd, samples_used=len(assoc.samples.used),
+                    solver_distances=distances, observability=sol.observability,
+                    reprojection_px=None if summary is None else summary["rms"],
+                    thresholds=Thresholds(**cfg.thresholds))
+    return Assessment(
+        uncertainty=u,
+        spread={k: unc_doc.get(k) for k in ("bootstrap_rotation_deg", "bootstrap_translation_mm",
+                                            "influence_order")},
+        influence=unc_doc.get("influence"), refinement=refinement, reprojection=summary,
+        chain_px=None if chain is None else plain(chain), working_distance_m=wd,
+        verdict=verdict.as_dict(),
+        ground_truth=ground_truth(cfg, sol.X, assoc.setup, u, refinement))
