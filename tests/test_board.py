@@ -16,7 +16,8 @@ from pipeline.images.board import BoardSpec, board_image, board_key, board_to_di
 from pipeline.images.detect import detect_image
 from pipeline.core.errors import InputError
 
-from boards import CHARUCO, CHESS, DATASETS, GRID, SINGLE  # noqa: E402
+from fixtures.boards import CHARUCO, CHESS, GRID, SINGLE
+from fixtures.datasets import DATASETS
 TUTORIAL_DICT = DATASETS / "opencv-aruco-tutorial" / "meta" / "tutorial_dict.yml"
 
 

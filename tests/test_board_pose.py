@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.core import se3
+from pipeline.core.reasons import Reason
 from pipeline.images.board_pose import (AMBIGUITY_RATIO, BoardPose, estimate_board_pose, estimate_board_poses,
                                  keep_mask)
 from pipeline.images.intrinsics import CameraModel
@@ -22,7 +23,7 @@ class FakeDetection:
     """Only the fields the pose stage reads (the real Detection has more)."""
     image: str
     ok: bool
-    reason: str | None
+    reason: Reason | None
     corners_px: np.ndarray
     object_points_m: np.ndarray
     image_size: tuple = (800, 500)
@@ -109,7 +110,8 @@ def test_ambiguity_flag_small_fronto_parallel_board_far_away():
 def test_drop_reasons(rendered):
     cam, _, _, dets = rendered
     d = dets[0]
-    failed = FakeDetection("failed.png", False, "no board", np.zeros((0, 2)), np.zeros((0, 3)))
+    failed = FakeDetection("failed.png", False, Reason("no-board", "no board"), np.zeros((0, 2)),
+                           np.zeros((0, 3)))
     few = replace(d, image="few.png", corners_px=d.corners_px[:3], object_points_m=d.object_points_m[:3],
                   ids=d.ids[:3], count=3)
     rng = np.random.default_rng(0)
@@ -119,10 +121,11 @@ def test_drop_reasons(rendered):
     poses = estimate_board_poses([failed, few, noisy, line, d], cam, max_rms_px=1.0)
     keep, reasons = keep_mask(poses)
     assert keep.tolist() == [False, False, False, False, True]
-    assert reasons["failed.png"] == "detection failed: no board"
-    assert reasons["few.png"].startswith("too few corners: 3")
-    assert reasons["noisy.png"].startswith("reprojection RMS") and "> 1 px" in reasons["noisy.png"]
-    assert reasons["line.png"] == "corners are collinear"
+    assert reasons["failed.png"] == Reason("no-board", "no board")   # the detector's own reason
+    assert {reasons[n].code for n in ("few.png", "noisy.png", "line.png")} == {"board-pose"}
+    assert reasons["few.png"].detail.startswith("too few corners: 3")
+    assert reasons["noisy.png"].detail.startswith("reprojection RMS") and "> 1 px" in reasons["noisy.png"].detail
+    assert reasons["line.png"] == Reason("board-pose", "corners are collinear")
     assert poses[2].rms_px > 1.0 and poses[2].T_cam_board is None
 
 
@@ -135,7 +138,8 @@ def test_drop_ambiguous_option():
     kept = estimate_board_poses([det], cam)[0]
     assert kept.ok and kept.ambiguous
     dropped = estimate_board_poses([det], cam, drop_ambiguous=True)[0]
-    assert not dropped.ok and dropped.reason.startswith("ambiguous planar pose")
+    assert not dropped.ok and dropped.reason.code == "board-pose"
+    assert dropped.reason.detail.startswith("ambiguous planar pose")
 
 
 def test_board_pose_invariants():
@@ -143,6 +147,8 @@ def test_board_pose_invariants():
         BoardPose("x", None, 0.1, False, True, None)
     with pytest.raises(ValueError):
         BoardPose("x", None, None, False, False, None)
+    with pytest.raises(ValueError, match="must be a Reason"):
+        BoardPose("x", None, None, False, False, "no board")
     p = BoardPose("x", np.eye(4), 0.1, False, True, None)
     assert p.T_cam_board.flags.writeable is False
 

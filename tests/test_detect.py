@@ -15,8 +15,10 @@ from pipeline.images.board import board_image, load_board
 from pipeline.images.detect import (Detection, DetectorSettings, FolderStats, detect_folder, detect_image,
                              dictionary_hint, read_detections, require_usable, write_detections)
 from pipeline.core.errors import DetectionError, InputError
+from pipeline.core.reasons import Reason
 
-from boards import CHARUCO, CHESS, DATASETS, GRID, SINGLE  # noqa: E402
+from fixtures.boards import CHARUCO, CHESS, GRID, SINGLE
+from fixtures.datasets import DATASETS
 TUTORIAL = DATASETS / "opencv-aruco-tutorial"
 DOOSAN = DATASETS / "doosan-charuco" / "data"
 TABB = DATASETS / "tabb-usda-ds1" / "datasets" / "1"
@@ -133,22 +135,24 @@ def test_failure_reasons_pure_core():
     spec = load_board(CHARUCO)
     blank = np.full((480, 640), 128, np.uint8)
     det = detect_image(blank, spec, "blank")
-    assert not det.ok and det.reason.startswith("blurred") and "no board" in det.reason
+    assert not det.ok and det.reason.code == "blurred"
+    assert det.reason.detail.startswith("blurred") and "no board" in det.reason.detail
     noise = np.random.default_rng(5).integers(0, 255, (480, 640)).astype(np.uint8)
-    assert detect_image(noise, spec).reason == "no board"
+    assert detect_image(noise, spec).reason == Reason("no-board", "no board")
     img, _ = render(spec, np.random.default_rng(6))
     crop = img.copy()
     crop[:, 300:] = 128  # keep a strip of the board: 4 corners survive in this view
     det = detect_image(crop, spec)
-    assert not det.ok and det.reason == "too few corners (4 < 6)" and det.count == 4
+    assert not det.ok and det.reason == Reason("too-few-corners", "too few corners (4 < 6)") and det.count == 4
     crop[:, 250:] = 128  # two markers, no corner
     det = detect_image(crop, spec)
-    assert not det.ok and det.reason == "no board (2 marker(s) but no ChArUco corners)"
+    assert not det.ok and det.reason == Reason("no-board", "no board (2 marker(s) but no ChArUco corners)")
     heavy = cv2.GaussianBlur(img, (0, 0), 12)
     det = detect_image(heavy, spec)
-    assert not det.ok and "blurred (variance of Laplacian" in det.reason
+    assert not det.ok and det.reason.code == "blurred" and "blurred (variance of Laplacian" in det.reason.detail
     strict = detect_image(img, spec, settings=DetectorSettings(min_corners=25))
-    assert not strict.ok and strict.reason == "too few corners (24 < 25)"
+    assert not strict.ok and strict.reason == Reason("too-few-corners", "too few corners (24 < 25)")
+    assert str(strict.reason) == "too-few-corners: too few corners (24 < 25)"
 
 
 def test_single_marker_wrong_id_is_explained():
@@ -156,7 +160,8 @@ def test_single_marker_wrong_id_is_explained():
     img, _ = render(spec, np.random.default_rng(7))
     other = load_board({**SINGLE, "marker_id": 8})
     det = detect_image(img, other)
-    assert not det.ok and "none with id 8" in det.reason and det.marker_ids.tolist() == [7]
+    assert not det.ok and det.reason.code == "no-board" and "none with id 8" in det.reason.detail
+    assert det.marker_ids.tolist() == [7]
 
 
 def test_legacy_pattern_mismatch_is_explained():
@@ -164,7 +169,7 @@ def test_legacy_pattern_mismatch_is_explained():
     img, _ = render(legacy, np.random.default_rng(8))
     assert detect_image(img, legacy).ok
     det = detect_image(img, load_board({**CHARUCO, "squares_y": 6}))
-    assert not det.ok and "legacy_pattern: true" in det.reason
+    assert not det.ok and det.reason.code == "no-board" and "legacy_pattern: true" in det.reason.detail
 
 
 def test_detection_invariants():
@@ -174,7 +179,9 @@ def test_detection_invariants():
         Detection("a", "", False, None, (1, 1), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 3)), 0)
     with pytest.raises(ValueError):
         Detection("a", "", True, None, (1, 1), np.zeros((2, 2)), [1, 1], np.zeros((2, 3)), 2)
-    d = Detection.failure("x.png", "no board")
+    with pytest.raises(ValueError, match="must be a Reason"):
+        Detection.failure("x.png", "no board")   # free text is not a reason
+    d = Detection.failure("x.png", Reason("no-board", "no board"))
     with pytest.raises(Exception):
         d.corners_px[:] = 1
 
@@ -258,7 +265,7 @@ def test_doosan_intrinsics_and_overlay_photos(tmp_path):
     hard = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False, progress=False)
     assert len(hard) == 4
     for d in hard:  # burned-in overlays: reported with the reason, never a crash
-        assert not d.ok and "pure drawing colours" in d.reason, d.reason
+        assert not d.ok and d.reason.code == "overlay" and "pure drawing colours" in d.reason.detail, d.reason
     repaired = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False, progress=False,
                              settings=DetectorSettings(inpaint_overlays=True))
     # OpenCV 5.1: inpainting the drawings recovers img_000 (12 corners) and img_015 (9 corners).
@@ -316,11 +323,12 @@ def test_folder_bad_files_have_reasons(tmp_path):
     assert [x.image for x in dets] == sorted(by)
     assert stats.others == ["notes.txt"] and "notes.txt" not in by
     assert by["good_0.png"].ok and by["good_1.png"].ok
-    assert by["empty.png"].reason == "empty file (0 bytes)"
-    assert by["truncated.jpg"].reason.startswith("truncated JPEG")
-    assert by["text.jpg"].reason.startswith("not an image")
-    assert by["corrupt.png"].reason.startswith("unreadable PNG")
-    assert by["blank.tif"].reason.startswith("blurred") and by["blank.tif"].image_size == (800, 600)
+    assert by["empty.png"].reason == Reason("unreadable", "empty file (0 bytes)")
+    assert by["truncated.jpg"].reason.detail.startswith("truncated JPEG")
+    assert by["text.jpg"].reason.detail.startswith("not an image")
+    assert by["corrupt.png"].reason.detail.startswith("unreadable PNG")
+    assert {by[n].reason.code for n in ("truncated.jpg", "text.jpg", "corrupt.png")} == {"unreadable"}
+    assert by["blank.tif"].reason.code == "blurred" and by["blank.tif"].image_size == (800, 600)
 
 
 def test_mixed_resolutions_are_flagged(tmp_path):
@@ -333,7 +341,8 @@ def test_mixed_resolutions_are_flagged(tmp_path):
     cv2.imwrite(str(d / "b.png"), render(spec, rng, size=(640, 480))[0])
     dets = {x.image: x for x in detect_folder(d, spec, workers=1, cache_dir=False, progress=False)}
     assert all(dets[f"a{k}.png"].ok for k in range(3))
-    assert not dets["b.png"].ok and dets["b.png"].reason.startswith("mixed resolutions: 640x480")
+    assert not dets["b.png"].ok and dets["b.png"].reason.code == "mixed-resolution"
+    assert dets["b.png"].reason.detail.startswith("mixed resolutions: 640x480")
     assert dets["b.png"].count == 24  # the corners are kept, the view is not used
 
 
@@ -373,11 +382,51 @@ def test_detections_file_round_trip(tmp_path):
     assert back == dets and board == spec
     data = json.loads(out.read_text())
     assert data["summary"]["usable"] == 2 and data["kind"] == "handeye-detections"
+    assert data["summary"]["reasons"] == {"unreadable": 4, "blurred": 1}
+    row = next(r for r in data["images"] if r["image"] == "empty.png")
+    assert row["reason"] == {"code": "unreadable", "detail": "empty file (0 bytes)"}
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(InputError, match="not a handeye detections file"):
         read_detections(tmp_path / "bad.json")
     with pytest.raises(InputError, match="not found"):
         read_detections(tmp_path / "nope.json")
+
+
+def test_schema_1_detections_file_reads_its_text_reasons_as_codes(tmp_path):
+    """A detections file written before reasons had codes: each free-text reason becomes the
+    Reason this detector gives today, its text kept as the detail."""
+    spec = load_board(CHARUCO)
+    dets = detect_folder(_mixed_folder(tmp_path, spec), spec, workers=1, cache_dir=False, progress=False)
+    out = tmp_path / "det.json"
+    write_detections(out, dets, spec)
+    data = json.loads(out.read_text())
+    data["schema"] = 1
+    old_text = {"empty.png": "empty file (0 bytes)",
+                "blank.tif": "blurred (variance of Laplacian 0.0 < 20): no board"}
+    for row in data["images"]:
+        if row["reason"] is not None:
+            row["reason"] = old_text.get(row["image"], row["reason"]["detail"])
+    data["images"].append({**data["images"][0], "image": "z.png", "ok": False,
+                           "reason": "mixed resolutions: 640x480, most images are 800x600; no board"})
+    out.write_text(json.dumps(data))
+    back = {d.image: d.reason for d in read_detections(out)}
+    assert back["empty.png"] == Reason("unreadable", "empty file (0 bytes)")
+    assert back["blank.tif"].code == "blurred" and back["z.png"].code == "mixed-resolution"
+    assert back["good_0.png"] is None
+
+
+def test_cache_entries_of_another_cache_version_are_recomputed(tmp_path, monkeypatch):
+    import pipeline.images.detect as detect_mod
+
+    spec = load_board(CHARUCO)
+    d = _mixed_folder(tmp_path, spec)
+    cache = tmp_path / "cache"
+    monkeypatch.setattr(detect_mod, "CACHE_VERSION", detect_mod.CACHE_VERSION - 1)
+    detect_folder(d, spec, workers=1, cache_dir=cache, progress=False)
+    monkeypatch.undo()
+    s = FolderStats()
+    dets = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False, stats=s)
+    assert s.from_cache == 0 and all(x.reason is None or isinstance(x.reason, Reason) for x in dets)
 
 
 def test_wrong_dictionary_is_named(tmp_path):
@@ -445,9 +494,9 @@ def test_thousand_images_without_board(tmp_path, capsys):
     rc = main(["detect", str(d), "--board", str(b), "--cache-dir", str(tmp_path / "c"), "-q",
                "-o", str(tmp_path / "d.json")])
     cap = capsys.readouterr()
-    assert rc == 2 and "0/1000 images usable" in cap.out and "no board x1000" in cap.err
+    assert rc == 2 and "0/1000 images usable" in cap.out and "no-board x1000" in cap.err
     dets = read_detections(tmp_path / "d.json")
-    assert len(dets) == 1000 and all(x.reason == "no board" for x in dets)
+    assert len(dets) == 1000 and all(x.reason == Reason("no-board", "no board") for x in dets)
 
 
 def test_bench_core_runs_on_generated_views(tmp_path):

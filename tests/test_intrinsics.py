@@ -3,8 +3,6 @@ truth, and from real photos against the datasets' published references."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -12,7 +10,7 @@ from pipeline.core.errors import DetectionError, InputError
 from pipeline.images.intrinsics import (CameraModel, IntrinsicsResult, calibrate_intrinsics, camera_text,
                                  corner_coverage, read_camera, write_camera)
 
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from fixtures.datasets import DATASETS
 TUTORIAL = DATASETS / "opencv-aruco-tutorial"
 DOOSAN = DATASETS / "doosan-charuco" / "data"
 
@@ -211,7 +209,8 @@ def test_outlier_view_rejected_with_reason(rendered):
 def test_too_few_views(rendered):
     from dataclasses import replace
     _, _, _, dets = rendered
-    failed = replace(dets[0], ok=False, reason="no board")
+    from pipeline.core.reasons import Reason
+    failed = replace(dets[0], ok=False, reason=Reason("no-board", "no board"))
     with pytest.raises(DetectionError, match=r"only 2 usable .* at least 4.*detection failed 1"):
         calibrate_intrinsics([failed, dets[1], dets[2]])
     with pytest.raises(InputError, match="different sizes"):

@@ -34,7 +34,7 @@ def _synthetic(seed=0, n=8, setup="eye-in-hand"):
     return T_bt, T_cb, X
 
 
-def _result(tmp_path, with_images_dir=False):
+def _result(tmp_path, with_images_dir=False, samples=None, dropped_reason="blurred: sharpness 3.1 < 10"):
     T_bt, T_cb, X_true = _synthetic()
     sol = solve_poses(T_bt, T_cb, setup="eye-in-hand", method="kronecker", others=True)
     rng = np.random.default_rng(1)
@@ -45,7 +45,7 @@ def _result(tmp_path, with_images_dir=False):
                      "chain_rms_px": 0.5 + 0.1 * i, "board_trans_mm": 0.3, "T_base_tcp": T_bt[i],
                      "T_cam_board": T_cb[i], "t_s": None, "image_size": [640, 480],
                      "corners_px": corners, "detected": True})
-    rows.append({"image": "img_blurred.png", "used": False, "reason": "blurred: sharpness 3.1 < 10",
+    rows.append({"image": "img_blurred.png", "used": False, "reason": dropped_reason,
                  "image_size": [640, 480], "detected": False})
     rd = {"images": rows, "images_dir": None if not with_images_dir else
           {"absolute": str(tmp_path / "gone"), "relative_to_result": "gone"},
@@ -61,9 +61,9 @@ def _result(tmp_path, with_images_dir=False):
         uncertainty={"rotation_deg": 0.03, "translation_mm": 0.8, "method": "bootstrap", "count": 50},
         verdict={"level": "usable", "reasons": ["uncertainty 0.03 deg, 0.8 mm: 4 mm at 0.5 m"],
                  "checks": [{"check": "uncertainty", "level": "usable", "text": "4 mm at 0.5 m"}]},
-        samples={"used": [r["image"] for r in rows[:-1]], "count_used": 8, "count_dropped": 1,
-                 "dropped": [{"image": "img_blurred.png", "reason": "blurred"}],
-                 "reasons": {"blurred": 1}},
+        samples=samples or {"used": [r["image"] for r in rows[:-1]], "count_used": 8, "count_dropped": 1,
+                            "dropped": [{"image": "img_blurred.png", "reason": "blurred"}],
+                            "reasons": {"blurred": 1}},
         intrinsics=intr, inputs={"robot_poses": {"path": "robot.csv", "sha256": "ab" * 32}},
         ground_truth={"kind": "ground truth", "path": "gt.yaml", "matrix": X_true,
                       "rotation_deg": float(se3.rotation_error_deg(X_true, sol.X)),
@@ -98,6 +98,26 @@ def test_report_has_sections_and_embedded_images(tmp_path):
     assert "kronecker" in text and "tsai" in text
     assert sol.name in text and "p[" in text
     assert "reprojection refinement" in text
+
+
+def test_report_reads_reason_codes(tmp_path):
+    """The result's reasons in their coded forms: samples.dropped as {name, code, detail} (the
+    counts by code derived from it when the result gives none), an image row's reason as the
+    display string "code: detail", and a {code, detail} mapping shown the same way."""
+    names = [f"img_{i:03d}.png" for i in range(8)]
+    dropped = [{"name": "img_blurred.png", "code": "blurred",
+                "detail": "blurred (variance of Laplacian 0.0 below 20): no board"}]
+    path, _ = _result(tmp_path, samples={"used": names, "dropped": dropped},
+                      dropped_reason="blurred: blurred (variance of Laplacian 0.0 below 20): no board")
+    text = build_report(path)
+    assert "8 used, 1 dropped: blurred 1." in text
+    assert "dropped: blurred: blurred (variance of Laplacian 0.0 below 20): no board" in text
+
+    path, _ = _result(tmp_path / "m", samples={"used": names, "count_used": 8, "count_dropped": 1,
+                                               "dropped": dropped, "reasons": {"blurred": 1}},
+                      dropped_reason={"code": "blurred", "detail": "variance 0.0"})
+    text = build_report(path)
+    assert "8 used, 1 dropped: blurred 1." in text and "dropped: blurred: variance 0.0" in text
 
 
 def test_report_rebuilt_by_cli_from_result_alone(tmp_path):

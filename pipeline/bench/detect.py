@@ -119,72 +119,20 @@ def _timed(fn):
 
 def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int | None = None) -> dict:
     """Run the three comparisons; returns figures (seconds, ratios) and PASS/FAIL per target."""
-    import cv2
-
     tmp = tempfile.TemporaryDirectory(prefix="handeye-bench-detect-")
     try:
-        if images_dir is not None:
-            folder, spec, label = Path(images_dir), load_board(board), str(images_dir)
-        elif DOOSAN.is_dir():
-            folder, spec, label = DOOSAN, load_board(DOOSAN_BOARD), "doosan-charuco intrinsics images"
-        else:
-            folder, spec = generate_images(Path(tmp.name) / "images")
-            label = "generated ChArUco views"
+        folder, spec, label = _bench_images(images_dir, board, Path(tmp.name))
         paths, _ = list_images(folder)
-        n = len(paths)
         settings = DetectorSettings()
-        threads = cv2.getNumThreads()
         workers = workers or usable_cores()  # explicit: the pool even for a handful of images
-
-        def ours_single():
-            detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
-
-        def bare():
-            bare_opencv(paths, spec)
-
-        def one_thread():
-            cv2.setNumThreads(1)
-            try:
-                ours_single()
-            finally:
-                cv2.setNumThreads(threads)
-
-        def pool():
-            detect_folder(folder, spec, workers=workers, cache_dir=False, progress=False, settings=settings)
-
         # Untimed pass: file-system cache, lazy imports and OpenCV objects are warm for every side.
         dets = detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
-        bare()
+        bare_opencv(paths, spec)
         # The first pooled call also starts the worker processes (once per process): timed apart.
-        first_pool = _timed(pool)
-        t = {k: [] for k in ("bare", "single", "one_thread", "pool", "cold", "warm", "paired_ours", "paired_bare")}
-
-        def paired():
-            o, b = paired_single_vs_bare(paths, spec, settings)
-            t["paired_ours"].append(o)
-            t["paired_bare"].append(b)
-
-        def cold_warm(r):
-            cache = Path(tmp.name) / f"cache{r}"
-            run = lambda: detect_folder(folder, spec, workers=workers, cache_dir=cache, progress=False,  # noqa: E731
-                                        settings=settings)
-            t["cold"].append(_timed(run))
-            t["warm"].append(_timed(run))
-
-        for r in range(repeats):
-            steps = [lambda: t["bare"].append(_timed(bare)),
-                     lambda: t["single"].append(_timed(ours_single)),
-                     lambda: t["one_thread"].append(_timed(one_thread)),
-                     lambda: t["pool"].append(_timed(pool)),
-                     lambda: cold_warm(r),
-                     paired]
-            # Alternate the order between repeats: load from other processes drifts over seconds,
-            # and a fixed order would hand that drift to one side of each comparison.
-            for step in (steps if r % 2 == 0 else steps[::-1]):
-                step()
+        first_pool = _timed(lambda: detect_folder(folder, spec, workers=workers, cache_dir=False,
+                                                  progress=False, settings=settings))
+        t = _timed_rounds(folder, paths, spec, settings, workers, repeats, Path(tmp.name))
         med = {k: statistics.median(v) for k, v in t.items()}
-        best = {k: min(v) for k, v in t.items()}
-        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
         ratios = {
             # Verdict on the per-image pairs (robust to load drift); the whole-folder ratio is shown too.
             "single_vs_bare": sum(t["paired_ours"]) / sum(t["paired_bare"]),
@@ -197,11 +145,74 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
             "pool_vs_one_thread": ratios["pool_vs_one_thread"] >= TARGETS["pool_vs_one_thread"],
             "cold_vs_warm": ratios["cold_vs_warm"] >= TARGETS["cold_vs_warm"],
         }
-        return {"images": label, "n_images": n, "usable": sum(d.ok for d in dets), "board": describe_board(spec),
-                "repeats": repeats, "cores": usable_cores(), "load_avg_1min": load, "workers": workers,
-                "seconds": t, "median_s": med, "min_s": best, "first_pool_call_s": first_pool, "ratios": ratios, "targets": dict(TARGETS), "pass": verdict}
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+        return {"images": label, "n_images": len(paths), "usable": sum(d.ok for d in dets),
+                "board": describe_board(spec), "repeats": repeats, "cores": usable_cores(),
+                "load_avg_1min": load, "workers": workers, "seconds": t, "median_s": med,
+                "min_s": {k: min(v) for k, v in t.items()}, "first_pool_call_s": first_pool,
+                "ratios": ratios, "targets": dict(TARGETS), "pass": verdict}
     finally:
         tmp.cleanup()
+
+
+def _bench_images(images_dir, board, tmp: Path):
+    """(folder, board, label): the given images, else the doosan photos, else generated views."""
+    if images_dir is not None:
+        return Path(images_dir), load_board(board), str(images_dir)
+    if DOOSAN.is_dir():
+        return DOOSAN, load_board(DOOSAN_BOARD), "doosan-charuco intrinsics images"
+    folder, spec = generate_images(tmp / "images")
+    return folder, spec, "generated ChArUco views"
+
+
+def _timed_rounds(folder, paths, spec, settings, workers: int, repeats: int, tmp: Path) -> dict:
+    """{measure: [seconds per repeat]} of every side of the three comparisons."""
+    import cv2
+
+    threads = cv2.getNumThreads()
+
+    def ours_single():
+        detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
+
+    def bare():
+        bare_opencv(paths, spec)
+
+    def one_thread():
+        cv2.setNumThreads(1)
+        try:
+            ours_single()
+        finally:
+            cv2.setNumThreads(threads)
+
+    def pool():
+        detect_folder(folder, spec, workers=workers, cache_dir=False, progress=False, settings=settings)
+
+    t = {k: [] for k in ("bare", "single", "one_thread", "pool", "cold", "warm", "paired_ours", "paired_bare")}
+
+    def paired():
+        o, b = paired_single_vs_bare(paths, spec, settings)
+        t["paired_ours"].append(o)
+        t["paired_bare"].append(b)
+
+    def cold_warm(r):
+        cache = tmp / f"cache{r}"
+        run = lambda: detect_folder(folder, spec, workers=workers, cache_dir=cache, progress=False,  # noqa: E731
+                                    settings=settings)
+        t["cold"].append(_timed(run))
+        t["warm"].append(_timed(run))
+
+    for r in range(repeats):
+        steps = [lambda: t["bare"].append(_timed(bare)),
+                 lambda: t["single"].append(_timed(ours_single)),
+                 lambda: t["one_thread"].append(_timed(one_thread)),
+                 lambda: t["pool"].append(_timed(pool)),
+                 lambda: cold_warm(r),
+                 paired]
+        # Alternate the order between repeats: load from other processes drifts over seconds,
+        # and a fixed order would hand that drift to one side of each comparison.
+        for step in (steps if r % 2 == 0 else steps[::-1]):
+            step()
+    return t
 
 
 def format_bench(res: dict) -> str:

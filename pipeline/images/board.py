@@ -1,8 +1,9 @@
 """Calibration boards: the YAML spec, the OpenCV board object, object points and a printable image.
 
-Frame (OpenCV >= 4.6 board frame, the project's `board` frame): origin at the top-left corner of the
-board's pattern, x along the first row, y down the board, z into the board (so a board seen from the
-front has z pointing away from the camera).  Units: metres.
+Frame (OpenCV >= 4.6 board frame, the project's `board` frame, docs/conventions.md): origin at the
+top-left corner of the board's pattern, x along the first row, y down the board, z into the board
+(so a board seen from the front has z pointing away from the camera).  Units: metres.  The board
+YAML keys are described in docs/boards.md.
 
 Corner ids, the key every later stage uses to match image points with object points:
 - charuco: OpenCV's ChArUco corner id, row-major over the (squares_x-1) x (squares_y-1) inner corners;
@@ -55,6 +56,10 @@ _FIELDS = ("type", "dictionary", "squares_x", "squares_y", "square_length_m", "m
            "marker_separation_m", "legacy_pattern", "marker_id")
 
 
+def _bad(field: str, expected: str, got):
+    raise InputError(f"expected {expected}, got {got!r}", field=field)
+
+
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -90,67 +95,74 @@ class BoardSpec:
     marker_id: int | None = None
 
     def __post_init__(self):
-        def bad(field, expected, got):
-            raise InputError(f"expected {expected}, got {got!r}", field=field)
-
         if self.type not in BOARD_TYPES:
-            bad("type", "one of " + ", ".join(BOARD_TYPES), self.type)
-        t = self.type
-        if t == "chessboard":
-            if self.dictionary is not None:
-                bad("dictionary", "no dictionary for a plain chessboard", self.dictionary)
-        else:
-            if not isinstance(self.dictionary, str) or not self.dictionary.strip():
-                bad("dictionary", "an OpenCV dictionary name such as DICT_6X6_250, or the path of "
-                    "a custom dictionary YAML", self.dictionary)
-            canon = canonical_dictionary_name(self.dictionary)
-            if canon is not None:
-                object.__setattr__(self, "dictionary", canon)
-            elif not self.dictionary.lower().endswith((".yml", ".yaml", ".json", ".xml")):
-                bad("dictionary", "a predefined name (" + ", ".join(PREDEFINED_DICTIONARIES[:4])
-                    + ", ...) or a .yml/.yaml custom dictionary file", self.dictionary)
+            _bad("type", "one of " + ", ".join(BOARD_TYPES), self.type)
+        self._check_dictionary()
+        self._check_counts()
+        self._check_lengths()
+        if not isinstance(self.legacy_pattern, bool):
+            _bad("legacy_pattern", "true or false", self.legacy_pattern)
+        if self.marker_id is not None:
+            if self.type != "aruco":
+                _bad("marker_id", "no marker_id except for a single 'aruco' marker", self.marker_id)
+            if not _is_int(self.marker_id) or self.marker_id < 0:
+                _bad("marker_id", "a non-negative integer", self.marker_id)
 
+    def _check_dictionary(self):
+        """None for a chessboard; else a predefined name (stored canonically) or a dictionary file."""
+        if self.type == "chessboard":
+            if self.dictionary is not None:
+                _bad("dictionary", "no dictionary for a plain chessboard", self.dictionary)
+            return
+        if not isinstance(self.dictionary, str) or not self.dictionary.strip():
+            _bad("dictionary", "an OpenCV dictionary name such as DICT_6X6_250, or the path of "
+                 "a custom dictionary YAML", self.dictionary)
+        canon = canonical_dictionary_name(self.dictionary)
+        if canon is not None:
+            object.__setattr__(self, "dictionary", canon)
+        elif not self.dictionary.lower().endswith((".yml", ".yaml", ".json", ".xml")):
+            _bad("dictionary", "a predefined name (" + ", ".join(PREDEFINED_DICTIONARIES[:4])
+                 + ", ...) or a .yml/.yaml custom dictionary file", self.dictionary)
+
+    def _check_counts(self):
+        t = self.type
         for f in ("squares_x", "squares_y"):
             v = getattr(self, f)
             if not _is_int(v):
-                bad(f, "an integer", v)
+                _bad(f, "an integer", v)
             least = {"charuco": 2, "chessboard": 3, "aruco-grid": 1, "aruco": 1}[t]
             if v < least:
                 what = "markers" if t == "aruco-grid" else "squares"
-                bad(f, f"at least {least} {what} (for a {t} board, squares count squares, inner "
-                    "corners are one fewer)" if t in ("chessboard", "charuco") else
-                    f"at least {least} {what}", v)
+                _bad(f, f"at least {least} {what} (for a {t} board, squares count squares, inner "
+                     "corners are one fewer)" if t in ("chessboard", "charuco") else
+                     f"at least {least} {what}", v)
         if t in ("charuco", "chessboard") and self.squares_x * self.squares_y < (6 if t == "charuco" else 9):
-            bad("squares_x", "a board with more squares", self.squares_x)
+            _bad("squares_x", "a board with more squares", self.squares_x)
 
-        def length(f, required):
-            v = getattr(self, f)
-            if v is None:
-                if required:
-                    bad(f, f"a length in metres for a {t} board", v)
-                return
-            if not _is_num(v) or v <= 0:
-                bad(f, "a positive length in metres", v)
-            if v > 2.0:
-                bad(f, "a length in metres (this looks like millimetres: divide by 1000)", v)
-            object.__setattr__(self, f, float(v))
-
-        length("square_length_m", t in ("charuco", "chessboard"))
-        length("marker_length_m", t in ("charuco", "aruco-grid", "aruco"))
+    def _check_lengths(self):
+        """Positive lengths in metres where the type needs them (stored as float)."""
+        t = self.type
+        self._length("square_length_m", t in ("charuco", "chessboard"))
+        self._length("marker_length_m", t in ("charuco", "aruco-grid", "aruco"))
         if self.marker_separation_m is not None and _is_num(self.marker_separation_m) \
                 and self.marker_separation_m == 0 and t == "aruco-grid":
-            bad("marker_separation_m", "a positive separation in metres", 0)
-        length("marker_separation_m", t == "aruco-grid")
+            _bad("marker_separation_m", "a positive separation in metres", 0)
+        self._length("marker_separation_m", t == "aruco-grid")
         if t == "charuco" and self.marker_length_m >= self.square_length_m:
-            bad("marker_length_m", f"less than square_length_m = {self.square_length_m}",
-                self.marker_length_m)
-        if not isinstance(self.legacy_pattern, bool):
-            bad("legacy_pattern", "true or false", self.legacy_pattern)
-        if self.marker_id is not None:
-            if t != "aruco":
-                bad("marker_id", "no marker_id except for a single 'aruco' marker", self.marker_id)
-            if not _is_int(self.marker_id) or self.marker_id < 0:
-                bad("marker_id", "a non-negative integer", self.marker_id)
+            _bad("marker_length_m", f"less than square_length_m = {self.square_length_m}",
+                 self.marker_length_m)
+
+    def _length(self, f: str, required: bool):
+        v = getattr(self, f)
+        if v is None:
+            if required:
+                _bad(f, f"a length in metres for a {self.type} board", v)
+            return
+        if not _is_num(v) or v <= 0:
+            _bad(f, "a positive length in metres", v)
+        if v > 2.0:
+            _bad(f, "a length in metres (this looks like millimetres: divide by 1000)", v)
+        object.__setattr__(self, f, float(v))
 
     # --- derived geometry -------------------------------------------------------------------
     @property
@@ -240,7 +252,8 @@ def marker_object_points(spec: BoardSpec, marker_id: int):
 # --- YAML / mapping ---------------------------------------------------------------------------
 
 def load_board(path_or_mapping, *, base_dir: str | os.PathLike | None = None) -> BoardSpec:
-    """Read a board YAML file or an already-parsed mapping into a validated `BoardSpec`.
+    """Read a board YAML file or an already-parsed mapping into a validated `BoardSpec` (the keys
+    are described in docs/boards.md).
 
     A custom dictionary path is resolved against the board file's folder (or `base_dir` for a
     mapping) and must exist and parse; a predefined name must be one OpenCV knows.

@@ -1,8 +1,13 @@
 """Board poses `T_cam_board` from detections: planar PnP (IPPE, both solutions) refined by
 Levenberg-Marquardt, with reprojection RMS and the planar two-fold ambiguity flagged.
 
-Frames and units: `T_cam_board` maps board-frame points (metres; board frame as in conventions.md)
-into the camera's OpenCV optical frame; reprojection errors in pixels (OpenCV pixel convention).
+Frames and units: `T_cam_board` maps board-frame points (metres; board frame as in
+docs/conventions.md) into the camera's OpenCV optical frame; reprojection errors in pixels (OpenCV
+pixel convention).
+
+Drop reasons: a view whose detection failed keeps the detector's `Reason`; a view detected well
+whose pose fails (too few corners for PnP, collinear, no solution, RMS too large, ambiguous when
+asked to drop those) gets code `board-pose` with the figures in the detail.
 
 Ambiguity: IPPE returns the two poses a planar target admits (a reflection of the board normal about
 the line of sight).  When the board is small in the image or seen nearly fronto-parallel both
@@ -19,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.core.reasons import Reason
 from pipeline.images.intrinsics import CameraModel
 
 AMBIGUITY_RATIO = 2.0
@@ -29,14 +35,15 @@ DEFAULT_MAX_RMS_PX = 2.0
 class BoardPose:
     """One view's board pose.  `T_cam_board` is None when not `ok`; `rms_px` the refined
     reprojection RMS; `rms_alt_px` the RMS of IPPE's other solution (None if there was one only);
-    `ambiguous` set per the module docstring; `reason` why the view was dropped (None when ok)."""
+    `ambiguous` set per the module docstring; `reason` why the view was dropped, a `Reason`
+    (None when ok)."""
 
     image: str
     T_cam_board: np.ndarray | None
     rms_px: float | None
     ambiguous: bool
     ok: bool
-    reason: str | None
+    reason: Reason | None
     rms_alt_px: float | None = None
     n_points: int = 0
     T_cam_board_alt: np.ndarray | None = None
@@ -47,8 +54,10 @@ class BoardPose:
                 raise ValueError("an ok BoardPose needs a 4x4 T_cam_board")
             if self.reason is not None:
                 raise ValueError("an ok BoardPose has no drop reason")
-        elif not self.reason:
+        elif self.reason is None:
             raise ValueError("a dropped BoardPose needs a reason")
+        if self.reason is not None and not isinstance(self.reason, Reason):
+            raise ValueError(f"BoardPose {self.image}: reason must be a Reason, got {self.reason!r}")
         for name in ("T_cam_board", "T_cam_board_alt"):
             T = getattr(self, name)
             if T is not None:
@@ -77,6 +86,20 @@ def _T(rvec, tvec):
     return T_from_rotvec(np.asarray(tvec, float).reshape(3), np.asarray(rvec, float).reshape(3))
 
 
+def _detector_reason(detection) -> Reason:
+    """The failed detection's own Reason (a stored {code, detail} read back; bare text, from an
+    object that is not a Detection, as the detail of `no-board`)."""
+    r = getattr(detection, "reason", None)
+    if isinstance(r, (Reason, dict)):
+        return Reason.from_dict(r)
+    return Reason("no-board", str(r) if r else "no board")
+
+
+def _dropped(name: str, detail: str, n: int, rms=None, ambiguous=False, rms_alt=None,
+             T_alt=None) -> BoardPose:
+    return BoardPose(name, None, rms, ambiguous, False, Reason("board-pose", detail), rms_alt, n, T_alt)
+
+
 def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFAULT_MAX_RMS_PX,
                         min_points: int = 4) -> BoardPose:
     """`T_cam_board` of one detection (fields `image`, `ok`, `reason`, `corners_px`,
@@ -84,20 +107,17 @@ def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFA
     import cv2
     name = getattr(detection, "image", "") or ""
     if not getattr(detection, "ok", True):
-        return BoardPose(name, None, None, False, False,
-                         f"detection failed: {getattr(detection, 'reason', None) or 'no board'}")
+        return BoardPose(name, None, None, False, False, _detector_reason(detection))
     img = np.asarray(detection.corners_px, dtype=np.float64).reshape(-1, 2)
     obj = np.asarray(detection.object_points_m, dtype=np.float64).reshape(-1, 3)
     n = img.shape[0]
     if n < min_points:
-        return BoardPose(name, None, None, False, False, f"too few corners: {n} < {min_points}",
-                         n_points=n)
+        return _dropped(name, f"too few corners: {n} < {min_points}", n)
     if np.abs(obj[:, 2]).max() > 1e-9:
-        return BoardPose(name, None, None, False, False, "board points are not planar (z != 0)",
-                         n_points=n)
+        return _dropped(name, "board points are not planar (z != 0)", n)
     sv = np.linalg.svd(obj[:, :2] - obj[:, :2].mean(axis=0), compute_uv=False)
     if sv[1] < 1e-6 * max(sv[0], 1e-12):
-        return BoardPose(name, None, None, False, False, "corners are collinear", n_points=n)
+        return _dropped(name, "corners are collinear", n)
 
     if camera.model == "fisheye":
         # PnP on ideal (undistorted) pixels; errors are still measured in the real image.
@@ -108,18 +128,16 @@ def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFA
     try:
         nsol, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, pts, K, D, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error as exc:
-        return BoardPose(name, None, None, False, False, f"PnP failed: {str(exc).strip()[:80]}",
-                         n_points=n)
+        return _dropped(name, f"PnP failed: {str(exc).strip()[:80]}", n)
     if not nsol:
-        return BoardPose(name, None, None, False, False, "PnP found no solution", n_points=n)
+        return _dropped(name, "PnP found no solution", n)
     sols = []
     for r, t in zip(rvecs, tvecs):
         if float(np.asarray(t).reshape(3)[2]) <= 0:
             continue  # board behind the camera: not a physical solution
         sols.append((_rms(obj, img, r, t, camera), r, t))
     if not sols:
-        return BoardPose(name, None, None, False, False, "PnP put the board behind the camera",
-                         n_points=n)
+        return _dropped(name, "PnP put the board behind the camera", n)
     sols.sort(key=lambda s: s[0])
     _, r0, t0 = sols[0]
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
@@ -135,28 +153,29 @@ def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFA
         ambiguous = rms_alt < AMBIGUITY_RATIO * max(sols[0][0], 1e-12) and rms_alt <= max_rms_px
     T = _T(r, t)
     if rms > max_rms_px:
-        return BoardPose(name, None, rms, ambiguous, False,
-                         f"reprojection RMS {rms:.3f} px > {max_rms_px:g} px", rms_alt, n, T_alt)
+        return _dropped(name, f"reprojection RMS {rms:.3f} px > {max_rms_px:g} px", n, rms, ambiguous,
+                        rms_alt, T_alt)
     return BoardPose(name, T, rms, ambiguous, True, None, rms_alt, n, T_alt)
 
 
 def estimate_board_poses(detections, camera: CameraModel, max_rms_px: float = DEFAULT_MAX_RMS_PX,
                          drop_ambiguous: bool = False, min_points: int = 4) -> list[BoardPose]:
     """One BoardPose per detection, in order.  Kept views have `ok`; each dropped one says why
-    (failed detection, too few corners, RMS above `max_rms_px`, or ambiguity when
-    `drop_ambiguous`)."""
+    (the detector's reason for a failed detection; else `board-pose`: too few corners, RMS above
+    `max_rms_px`, or ambiguity when `drop_ambiguous`)."""
     out = []
     for d in detections:
         p = estimate_board_pose(d, camera, max_rms_px=max_rms_px, min_points=min_points)
         if p.ok and drop_ambiguous and p.ambiguous:
-            p = BoardPose(p.image, None, p.rms_px, True, False,
-                          f"ambiguous planar pose: other solution RMS {p.rms_alt_px:.3f} px vs "
-                          f"{p.rms_px:.3f} px", p.rms_alt_px, p.n_points, p.T_cam_board_alt)
+            p = _dropped(p.image, f"ambiguous planar pose: other solution RMS {p.rms_alt_px:.3f} px vs "
+                                  f"{p.rms_px:.3f} px", p.n_points, p.rms_px, True, p.rms_alt_px,
+                         p.T_cam_board_alt)
         out.append(p)
     return out
 
 
 def keep_mask(poses) -> tuple[np.ndarray, dict]:
-    """(keep mask, {image: reason}) of a list of BoardPose: the filter form of style.md."""
+    """(keep mask, {image: Reason}) of a list of BoardPose: a keep-mask plus a reason per
+    dropped view, the form every filter returns."""
     keep = np.array([p.ok for p in poses], dtype=bool)
     return keep, {p.image: p.reason for p in poses if not p.ok}

@@ -2,9 +2,12 @@
 
 Units and frames: `corners_px` in pixels of the full-resolution image (OpenCV convention: the centre
 of the top-left pixel is (0, 0), x right, y down); `object_points_m` in metres in the board frame of
-`pipeline.board` (origin top-left, x along the first row, y down, z into the board).  Corner ids are
-the board's ids (see `pipeline.board`): ChArUco corner ids, `marker_id * 4 + corner` for ArUco, and
-the row-major inner-corner index for a chessboard.
+`pipeline.images.board` (origin top-left, x along the first row, y down, z into the board; see
+docs/conventions.md).  Corner ids are the board's ids (see docs/boards.md): ChArUco corner ids,
+`marker_id * 4 + corner` for ArUco, and the row-major inner-corner index for a chessboard.
+
+Every unusable view carries a `Reason` (pipeline.core.reasons): one code, and the whole sentence
+with its figures as the detail.
 
 Chessboard orientation.  A chessboard's corner grid is symmetric under a 180-degree turn (and under
 90-degree turns when it is square), so the detector alone cannot tell corner 0 from the last corner;
@@ -34,7 +37,7 @@ import os
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -43,10 +46,13 @@ from pipeline.images.board import (BoardSpec, PREDEFINED_DICTIONARIES, board_key
                     marker_object_points)
 from pipeline.core.errors import DetectionError, InputError
 from pipeline.core.fileio import write_text_atomic
+from pipeline.core.reasons import Reason, count_reasons
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-SCHEMA = 1
-CACHE_VERSION = 1
+# 2: `reason` is {code, detail} (schema-1 files, free text, are still read).
+SCHEMA = 2
+# Part of the cache key: entries of an older version are recomputed, never read (2: Reason form).
+CACHE_VERSION = 2
 
 
 # --- data ------------------------------------------------------------------------------------
@@ -108,7 +114,7 @@ class Detection:
     """One image's board observation.
 
     image: file name (or the name passed to detect_image); sha256: of the file bytes ("" for arrays);
-    ok: usable view; reason: why not (None when ok); image_size: (width, height) px ((0, 0) when not
+    ok: usable view; reason: why not, a `Reason` (None when ok); image_size: (width, height) px ((0, 0) when not
     decoded); corners_px (N,2) float64; ids (N,) int64 board corner ids, ascending; object_points_m
     (N,3) float64 board frame; count = N.  Extra: marker_ids (M,) / marker_corners_px (M,4,2) for
     marker boards (every marker of the board's dictionary seen, on the board or not);
@@ -122,7 +128,7 @@ class Detection:
     image: str
     sha256: str
     ok: bool
-    reason: str | None
+    reason: Reason | None
     image_size: tuple[int, int]
     corners_px: np.ndarray
     ids: np.ndarray
@@ -152,8 +158,10 @@ class Detection:
             raise ValueError(f"Detection {self.image}: marker corners {self.marker_corners_px.shape}")
         if self.ok and self.reason is not None:
             raise ValueError(f"Detection {self.image}: ok but reason {self.reason!r}")
-        if not self.ok and not self.reason:
+        if not self.ok and self.reason is None:
             raise ValueError(f"Detection {self.image}: not ok needs a reason")
+        if self.reason is not None and not isinstance(self.reason, Reason):
+            raise ValueError(f"Detection {self.image}: reason must be a Reason, got {self.reason!r}")
         if n > 1 and np.any(np.diff(self.ids) <= 0):
             raise ValueError(f"Detection {self.image}: ids must be unique and ascending")
 
@@ -177,7 +185,7 @@ class Detection:
         return Detection(**d)
 
     @classmethod
-    def failure(cls, image: str, reason: str, sha256: str = "", image_size=(0, 0), **kw) -> "Detection":
+    def failure(cls, image: str, reason: Reason, sha256: str = "", image_size=(0, 0), **kw) -> "Detection":
         return cls(image=image, sha256=sha256, ok=False, reason=reason, image_size=image_size,
                    corners_px=np.zeros((0, 2)), ids=np.zeros(0, np.int64),
                    object_points_m=np.zeros((0, 3)), count=0, **kw)
@@ -186,7 +194,8 @@ class Detection:
         def r(a, nd=4):
             return np.round(a, nd).tolist()
         return {
-            "image": self.image, "sha256": self.sha256, "ok": self.ok, "reason": self.reason,
+            "image": self.image, "sha256": self.sha256, "ok": self.ok,
+            "reason": None if self.reason is None else self.reason.as_dict(),
             "image_size": list(self.image_size), "count": self.count,
             "ids": self.ids.tolist(), "corners_px": self.corners_px.tolist(),
             "object_points_m": r(self.object_points_m, 9),
@@ -196,7 +205,8 @@ class Detection:
 
     @classmethod
     def from_dict(cls, d: dict, from_cache: bool = False) -> "Detection":
-        return cls(image=d["image"], sha256=d.get("sha256", ""), ok=bool(d["ok"]), reason=d.get("reason"),
+        return cls(image=d["image"], sha256=d.get("sha256", ""), ok=bool(d["ok"]),
+                   reason=_reason_of(d.get("reason")),
                    image_size=tuple(d.get("image_size", (0, 0))),
                    corners_px=np.asarray(d.get("corners_px", []), np.float64).reshape(-1, 2),
                    ids=np.asarray(d.get("ids", []), np.int64).reshape(-1),
@@ -206,6 +216,31 @@ class Detection:
                    marker_corners_px=np.asarray(d.get("marker_corners_px", []), np.float64).reshape(-1, 4, 2),
                    sharpness=d.get("sharpness"), from_cache=from_cache,
                    thumbnail_jpeg=_b64_bytes(d.get("thumbnail_jpeg_b64")))
+
+
+def _reason_of(stored) -> Reason | None:
+    """A stored reason: {code, detail}, or the free text of a schema-1 detections file."""
+    if stored is None or isinstance(stored, (dict, Reason)):
+        return Reason.from_dict(stored)
+    return _legacy_reason(str(stored))
+
+
+# Schema-1 texts by the words they begin with (what `summarize_reasons` used to count).
+_LEGACY_HEADS = (("blurred", "blurred"), ("too few corners", "too-few-corners"),
+                 ("corners collinear", "collinear"), ("empty file", "unreadable"),
+                 ("not an image", "unreadable"), ("truncated", "unreadable"),
+                 ("unreadable", "unreadable"), ("unusable image", "unreadable"))
+
+
+def _legacy_reason(text: str) -> Reason:
+    """The Reason this detector gives today for a schema-1 free-text reason (text kept as the
+    detail; the later checks win, as they do in `detect_folder`: resolution, then overlay)."""
+    if text.startswith("mixed resolutions"):
+        return Reason("mixed-resolution", text)
+    if "pure drawing colours" in text:
+        return Reason("overlay", text)
+    code = next((c for head, c in _LEGACY_HEADS if text.startswith(head)), "no-board")
+    return Reason(code, text)
 
 
 def _b64_bytes(text) -> bytes | None:
@@ -415,88 +450,120 @@ def _detect(gray: np.ndarray, colour: Callable[[], np.ndarray | None], board: Bo
         again = _detect_gray(fixed, board, name, settings, sha256)
         if again.ok:
             return again
-    return det.replace(reason=f"{det.reason}; {100 * frac:.1f} % of the pixels are pure drawing "
-                              "colours: burned-in overlay? (try --inpaint-overlays)")
+    return det.replace(reason=Reason("overlay", det.reason.detail).also(
+        f"{100 * frac:.1f} % of the pixels are pure drawing colours: burned-in overlay? "
+        "(try --inpaint-overlays)"))
 
 
 def _detect_gray(gray: np.ndarray, board: BoardSpec, name: str, settings: DetectorSettings,
                  sha256: str) -> Detection:
-    import cv2
-
+    see = {"chessboard": _see_chessboard, "charuco": _see_charuco}.get(board.type, _see_markers)
+    seen = see(gray, board, settings)
+    ids, corners, obj = _in_id_order(seen, board)
+    reason, sharp = _judge(gray, board, settings, obj, seen.note)
     h, w = gray.shape
-    size = (w, h)
-    need = min_corners_for(board, settings)
-    all_ids, all_pts = board.object_points()
-    markers = (np.zeros(0, np.int64), np.zeros((0, 4, 2)))
-    corners = np.zeros((0, 2))
-    ids = np.zeros(0, np.int64)
-    note = None
+    return Detection(image=name, sha256=sha256, ok=reason is None, reason=reason, image_size=(w, h),
+                     corners_px=corners, ids=ids, object_points_m=obj, count=int(ids.size),
+                     marker_ids=seen.markers[0], marker_corners_px=seen.markers[1], sharpness=sharp)
 
-    if board.type == "chessboard":
-        res = _detect_chessboard(gray, board, settings)
-        if res is not None:
-            corners, _ = res
-            ids = all_ids.copy()
-    elif board.type == "charuco":
-        det = _detectors(board, settings)
-        cc, ci, mc, mi = det.detectBoard(gray)
-        markers = _markers(mc, mi)
-        if ci is not None and len(ci) > 0:
-            ids = np.asarray(ci, np.int64).reshape(-1)
-            corners = np.asarray(cc, np.float64).reshape(-1, 2)
-        elif markers[0].size:
-            note = _charuco_hint(gray, board, settings, markers[0])
-    else:
-        det = _detectors(board, settings)
-        mc, mi, rejected = det.detectMarkers(gray)
-        if board.type == "aruco-grid" and settings.refine_grid and mi is not None and len(mi) > 0:
-            mc, mi, rejected, _ = det.refineDetectedMarkers(gray, build_board(board), mc, mi, rejected)
-        markers = _markers(mc, mi)
-        mids, mcs = markers
-        if board.type == "aruco-grid":
-            keep = mids < board.n_markers
-        elif board.marker_id is not None:
-            keep = mids == board.marker_id
-        else:
-            keep = np.ones(mids.shape, bool)
-        # A marker id seen twice cannot be on a rigid board once: drop every copy of it.
-        uniq, counts = np.unique(mids[keep], return_counts=True)
-        keep &= ~np.isin(mids, uniq[counts > 1])
-        if np.any(keep):
-            ids = (mids[keep][:, None] * 4 + np.arange(4)[None]).reshape(-1)
-            corners = mcs[keep].reshape(-1, 2)
-            if board.type == "aruco" and board.marker_id is None:
-                obj = np.concatenate([marker_object_points(board, int(m)) for m in mids[keep]])
-        elif mids.size:
-            what = f"id {board.marker_id}" if board.type == "aruco" else f"ids 0..{board.n_markers - 1}"
-            note = f"{mids.size} marker(s) seen but none with {what} (ids {_short(mids)})"
 
-    if ids.size:
-        order = np.argsort(ids, kind="stable")
-        ids, corners = ids[order], corners[order]
+class _Seen(NamedTuple):
+    """What one board detector returned, before ordering: corner ids and pixels; the markers
+    (ids, corners); object points where only the detection knows them (a single marker of any
+    id), else None for the board's own table; and a note saying why nothing matched."""
+
+    ids: np.ndarray
+    corners: np.ndarray
+    markers: tuple[np.ndarray, np.ndarray]
+    obj: np.ndarray | None = None
+    note: str | None = None
+
+
+def _nothing(markers=None, note: str | None = None) -> _Seen:
+    markers = markers if markers is not None else (np.zeros(0, np.int64), np.zeros((0, 4, 2)))
+    return _Seen(np.zeros(0, np.int64), np.zeros((0, 2)), markers, note=note)
+
+
+def _see_chessboard(gray, board: BoardSpec, settings: DetectorSettings) -> _Seen:
+    res = _detect_chessboard(gray, board, settings)
+    if res is None:
+        return _nothing()
+    return _Seen(board.object_points()[0], res[0], _nothing().markers)
+
+
+def _see_charuco(gray, board: BoardSpec, settings: DetectorSettings) -> _Seen:
+    cc, ci, mc, mi = _detectors(board, settings).detectBoard(gray)
+    markers = _markers(mc, mi)
+    if ci is not None and len(ci) > 0:
+        return _Seen(np.asarray(ci, np.int64).reshape(-1), np.asarray(cc, np.float64).reshape(-1, 2),
+                     markers)
+    return _nothing(markers, _charuco_hint(gray, board, settings, markers[0]) if markers[0].size else None)
+
+
+def _see_markers(gray, board: BoardSpec, settings: DetectorSettings) -> _Seen:
+    """ArUco grid or single marker: the four corners of every board marker seen."""
+    det = _detectors(board, settings)
+    mc, mi, rejected = det.detectMarkers(gray)
+    if board.type == "aruco-grid" and settings.refine_grid and mi is not None and len(mi) > 0:
+        mc, mi, rejected, _ = det.refineDetectedMarkers(gray, build_board(board), mc, mi, rejected)
+    markers = _markers(mc, mi)
+    mids, mcs = markers
+    keep = _board_markers(board, mids)
+    if np.any(keep):
+        ids = (mids[keep][:, None] * 4 + np.arange(4)[None]).reshape(-1)
+        obj = None
         if board.type == "aruco" and board.marker_id is None:
-            obj = obj[order]
-        else:
-            obj = all_pts[np.searchsorted(all_ids, ids)]
-    else:
-        obj = np.zeros((0, 3))
+            obj = np.concatenate([marker_object_points(board, int(m)) for m in mids[keep]])
+        return _Seen(ids, mcs[keep].reshape(-1, 2), markers, obj)
+    if not mids.size:
+        return _nothing(markers)
+    what = f"id {board.marker_id}" if board.type == "aruco" else f"ids 0..{board.n_markers - 1}"
+    return _nothing(markers, f"{mids.size} marker(s) seen but none with {what} (ids {_short(mids)})")
 
-    n = int(ids.size)
-    reason = None
-    sharp = None
+
+def _board_markers(board: BoardSpec, mids: np.ndarray) -> np.ndarray:
+    """Keep-mask of the seen marker ids that belong to the board."""
+    if board.type == "aruco-grid":
+        keep = mids < board.n_markers
+    elif board.marker_id is not None:
+        keep = mids == board.marker_id
+    else:
+        keep = np.ones(mids.shape, bool)
+    # A marker id seen twice cannot be on a rigid board once: drop every copy of it.
+    uniq, counts = np.unique(mids[keep], return_counts=True)
+    return keep & ~np.isin(mids, uniq[counts > 1])
+
+
+def _in_id_order(seen: _Seen, board: BoardSpec):
+    """(ids ascending, their pixels, their board-frame object points)."""
+    if not seen.ids.size:
+        return seen.ids, seen.corners, np.zeros((0, 3))
+    order = np.argsort(seen.ids, kind="stable")
+    ids, corners = seen.ids[order], seen.corners[order]
+    if seen.obj is not None:
+        return ids, corners, seen.obj[order]
+    all_ids, all_pts = board.object_points()
+    return ids, corners, all_pts[np.searchsorted(all_ids, ids)]
+
+
+def _judge(gray, board: BoardSpec, settings: DetectorSettings, obj: np.ndarray,
+           note: str | None) -> tuple[Reason | None, float | None]:
+    """(why the view is unusable or None, the sharpness where it was measured: failures only)."""
+    n, need = obj.shape[0], min_corners_for(board, settings)
     if n < need:
         sharp = sharpness(gray)
         if n == 0:
-            reason = note or "no board"
+            reason = Reason("no-board", note or "no board")
         else:
-            reason = f"too few corners ({n} < {need})"
+            reason = Reason("too-few-corners", f"too few corners ({n} < {need})")
         if sharp < settings.blur_threshold:
-            reason = f"blurred (variance of Laplacian {sharp:.1f} < {settings.blur_threshold:g}): {reason}"
-    elif board.type == "charuco" and n >= 3 and _collinear(obj):
-        reason = f"corners collinear ({n} corners on one line): no pose"
-    return Detection(image=name, sha256=sha256, ok=reason is None, reason=reason, image_size=size,
-                     corners_px=corners, ids=ids, object_points_m=obj, count=n,
-                     marker_ids=markers[0], marker_corners_px=markers[1], sharpness=sharp)
+            # One code, the whole sentence: blur is the cause the user can act on first.
+            reason = Reason("blurred", f"blurred (variance of Laplacian {sharp:.1f} < "
+                                       f"{settings.blur_threshold:g}): {reason.detail}")
+        return reason, sharp
+    if board.type == "charuco" and n >= 3 and _collinear(obj):
+        return Reason("collinear", f"corners collinear ({n} corners on one line): no pose"), None
+    return None, None
 
 
 def _collinear(obj: np.ndarray) -> bool:
@@ -555,7 +622,7 @@ def _truncated(data: bytes, kind: str) -> bool:
 
 
 def decode_image(data: bytes, name: str = "", grey: bool = False):
-    """(image array, None) or (None, reason) for the bytes of one file.
+    """(image array, None) or (None, Reason with code `unreadable`) for the bytes of one file.
 
     Decoded as stored (bit depth kept, EXIF orientation not applied), so corners are in the
     sensor's own pixel grid, the one the intrinsics describe. `grey=True` lets the decoder produce
@@ -563,12 +630,12 @@ def decode_image(data: bytes, name: str = "", grey: bool = False):
     import cv2
 
     if len(data) == 0:
-        return None, "empty file (0 bytes)"
+        return None, Reason("unreadable", "empty file (0 bytes)")
     kind = _sniff(data)
     if kind is None:
-        return None, "not an image (no PNG/JPEG/TIFF/BMP signature)"
+        return None, Reason("unreadable", "not an image (no PNG/JPEG/TIFF/BMP signature)")
     if _truncated(data, kind):
-        return None, f"truncated {kind.upper()} file (no end marker; {len(data)} bytes)"
+        return None, Reason("unreadable", f"truncated {kind.upper()} file (no end marker; {len(data)} bytes)")
     flags = (cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION) if grey \
         else cv2.IMREAD_UNCHANGED
     try:
@@ -576,7 +643,7 @@ def decode_image(data: bytes, name: str = "", grey: bool = False):
     except cv2.error:
         img = None
     if img is None or img.size == 0:
-        return None, f"unreadable {kind.upper()} file (corrupt; OpenCV cannot decode it)"
+        return None, Reason("unreadable", f"unreadable {kind.upper()} file (corrupt; OpenCV cannot decode it)")
     return img, None
 
 
@@ -608,7 +675,7 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
         try:
             data = p.read_bytes()
         except OSError as exc:
-            return Detection.failure(p.name, f"unreadable file ({exc.strerror or exc})")
+            return Detection.failure(p.name, _unreadable(exc))
     # Hash on a helper thread while the image decodes: both release the GIL, so the hash costs no
     # wall time when a core is free (it is ~5 % of the per-image work on 1 MB PNGs otherwise).
     pending = _hasher().submit(_sha256_hex, data) if len(data) > (1 << 16) else None
@@ -627,14 +694,20 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     try:
         det = _detect(to_gray8(img), lambda: img, board, p.name, settings or DetectorSettings(), sha)
     except InputError as exc:
-        det = Detection.failure(p.name, f"unusable image ({exc})", sha256=sha, image_size=(w, h))
+        det = Detection.failure(p.name, Reason("unreadable", f"unusable image ({exc})"), sha256=sha,
+                                image_size=(w, h))
     except cv2.error as exc:  # one odd image must not end a run over a thousand
         msg = str(exc).strip().splitlines()[-1][:160]
-        det = Detection.failure(p.name, f"OpenCV failed on this image ({msg})", sha256=sha, image_size=(w, h))
+        det = Detection.failure(p.name, Reason("no-board", f"OpenCV failed on this image ({msg})"),
+                                sha256=sha, image_size=(w, h))
     # The report's thumbnail from the pixels decoded here: decoding every photo a second time
     # for a 230 px picture was most of the report's time.
     thumb = thumbnail_jpeg_of(img)
     return det if thumb is None else det.replace(thumbnail_jpeg=thumb)
+
+
+def _unreadable(exc: OSError) -> Reason:
+    return Reason("unreadable", f"unreadable file ({exc.strerror or exc})")
 
 
 def list_images(folder: str | os.PathLike) -> tuple[list[Path], list[Path]]:
@@ -836,30 +909,73 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
     stats = stats if stats is not None else FolderStats()
     images, others = list_images(folder)
     stats.images, stats.others = len(images), [p.name for p in others]
-    if cache_dir is False:
-        root = None
-    else:
-        root = Path(cache_dir) if cache_dir not in (None, True) else default_cache_dir()
-    cache = _Cache(root, board, settings)
+    cache = _Cache(_cache_root(cache_dir), board, settings)
+    results, todo = _from_cache(images, cache)
+    stats.from_cache = cache.hits
 
+    nworkers = max(1, int(workers) if workers else usable_cores())
+    sink = _Collector(cache, results, stats, on_result, _progress_bar(progress, len(todo)),
+                      threaded=cache.root is not None and len(todo) > 1)
+    try:
+        if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) > 1:
+            nworkers, todo = _first_then_choose(todo, board, settings, sink, nworkers)
+        stats.workers = (min(nworkers, len(todo)) if len(todo) > 1 else 1) if stats.computed + len(todo) else 0
+        if nworkers == 1 or len(todo) < 2:
+            for p, st in todo:
+                sink.done(p, st, detect_file(p, board, settings))
+        else:
+            _run_pool(todo, board, settings, sink, nworkers)
+    finally:
+        sink.close()
+    sink.check()
+
+    # Files without an image extension (pose logs, notes) are listed in stats.others, not here.
+    out = [results[p.name] for p in images if p.name in results]
+    out = mark_mixed_resolutions(out)
+    return sorted(out, key=lambda d: d.image)
+
+
+def _cache_root(cache_dir) -> Path | None:
+    """detect_folder's `cache_dir` as a folder: False -> None (no cache), None/True -> the user cache."""
+    if cache_dir is False:
+        return None
+    return Path(cache_dir) if cache_dir not in (None, True) else default_cache_dir()
+
+
+def _from_cache(images: Sequence[Path], cache: "_Cache"):
+    """({name: Detection} of the cache hits and the files that cannot be stat'ed, [(path, stat)]
+    of the files still to detect)."""
     results: dict[str, Detection] = {}
     todo: list[tuple[Path, os.stat_result | None]] = []
     for p in images:
         try:
             st = p.stat()
         except OSError as exc:
-            results[p.name] = Detection.failure(p.name, f"unreadable file ({exc.strerror or exc})")
+            results[p.name] = Detection.failure(p.name, _unreadable(exc))
             continue
         hit = cache.lookup(p, st)
         if hit is not None:
             results[p.name] = hit
         else:
             todo.append((p, st))
-    stats.from_cache = cache.hits
+    return results, todo
 
-    nworkers = max(1, int(workers) if workers else usable_cores())
 
-    def done(p, st, det):
+class _Collector:
+    """Where every computed detection goes: the cache, the results, the counts, the caller's
+    callback and the progress bar.  Cache entries are written on a helper thread while detection
+    goes on when `threaded` (file writes release the GIL); `close` waits for every one."""
+
+    def __init__(self, cache: "_Cache", results: dict, stats: FolderStats, on_result, bar,
+                 threaded: bool):
+        self.cache, self.results, self.stats, self.on_result, self.bar = cache, results, stats, on_result, bar
+        self.writer, self.stores = None, []
+        if threaded:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.writer = ThreadPoolExecutor(1, thread_name_prefix="handeye-cache")
+
+    def done(self, p: Path, st, det: Detection) -> None:
         # A file that changed while it was read would poison the cache: only store a stable one.
         try:
             st2 = p.stat()
@@ -867,68 +983,57 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
         except OSError:
             stable = False
         if stable:
-            if writer is None:
-                cache.store(p, st, det)
+            if self.writer is None:
+                self.cache.store(p, st, det)
             else:
-                stores.append(writer.submit(cache.store, p, st, det))
-        results[p.name] = det
-        stats.computed += 1
-        if on_result is not None:
-            on_result(det)
+                self.stores.append(self.writer.submit(self.cache.store, p, st, det))
+        self.results[p.name] = det
+        self.stats.computed += 1
+        if self.on_result is not None:
+            self.on_result(det)
+        self.bar.advance()
 
-    # Cache entries are written on a helper thread while detection goes on (file writes release
-    # the GIL); every one has been written when this returns.
-    writer, stores = None, []
-    if cache.root is not None and len(todo) > 1:
-        from concurrent.futures import ThreadPoolExecutor
+    def close(self) -> None:
+        self.bar.close()
+        if self.writer is not None:
+            self.writer.shutdown(wait=True)
 
-        writer = ThreadPoolExecutor(1, thread_name_prefix="handeye-cache")
-    bar = _progress_bar(progress, len(todo))
+    def check(self) -> None:
+        for f in self.stores:
+            f.result()   # store swallows OSError; anything else is a bug to see
+
+
+def _first_then_choose(todo, board: BoardSpec, settings: DetectorSettings, sink: _Collector,
+                       nworkers: int):
+    """Automatic choice of workers: (workers, the files still to do).  Starting the workers costs
+    ~POOL_START_S once per process (less from a forkserver already running:
+    `_pool_start_estimate`); the first image is timed here and the pool started only when the rest
+    would finish sooner with it."""
+    (p, st), rest = todo[0], todo[1:]
+    t0 = time.perf_counter()
+    sink.done(p, st, detect_file(p, board, settings))
+    per_image = time.perf_counter() - t0
+    if len(rest) * per_image * (1.0 - 1.0 / nworkers) < _pool_start_estimate():
+        nworkers = 1
+    return nworkers, rest
+
+
+def _run_pool(todo, board: BoardSpec, settings: DetectorSettings, sink: _Collector, nworkers: int):
+    from concurrent.futures import as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    ex = _get_pool(nworkers)
+    futs = {ex.submit(_work, (str(p), board, settings)): (p, st) for p, st in todo}
     try:
-        if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) > 1:
-            # Automatic choice: starting the workers costs ~POOL_START_S once per process (less
-            # from a forkserver already running: `_pool_start_estimate`). Time the
-            # first image here and start the pool only when the rest would finish sooner with it.
-            p, st = todo.pop(0)
-            t0 = time.perf_counter()
-            done(p, st, detect_file(p, board, settings))
-            bar.advance()
-            per_image = time.perf_counter() - t0
-            if len(todo) * per_image * (1.0 - 1.0 / nworkers) < _pool_start_estimate():
-                nworkers = 1
-        stats.workers = (min(nworkers, len(todo)) if len(todo) > 1 else 1) if stats.computed + len(todo) else 0
-        if nworkers == 1 or len(todo) < 2:
-            for p, st in todo:
-                done(p, st, detect_file(p, board, settings))
-                bar.advance()
-        else:
-            from concurrent.futures import as_completed
-            from concurrent.futures.process import BrokenProcessPool
-
-            ex = _get_pool(nworkers)
-            futs = {ex.submit(_work, (str(p), board, settings)): (p, st) for p, st in todo}
-            try:
-                for fut in as_completed(futs):
-                    p, st = futs[fut]
-                    done(p, st, fut.result())
-                    bar.advance()
-            except BaseException as exc:
-                for f in futs:
-                    f.cancel()
-                if isinstance(exc, (BrokenProcessPool, KeyboardInterrupt)):
-                    _drop_pool(nworkers)  # a broken or interrupted pool is not reused
-                raise
-    finally:
-        bar.close()
-        if writer is not None:
-            writer.shutdown(wait=True)
-    for f in stores:
-        f.result()   # store swallows OSError; anything else is a bug to see
-
-    # Files without an image extension (pose logs, notes) are listed in stats.others, not here.
-    out = [results[p.name] for p in images if p.name in results]
-    out = mark_mixed_resolutions(out)
-    return sorted(out, key=lambda d: d.image)
+        for fut in as_completed(futs):
+            p, st = futs[fut]
+            sink.done(p, st, fut.result())
+    except BaseException as exc:
+        for f in futs:
+            f.cancel()
+        if isinstance(exc, (BrokenProcessPool, KeyboardInterrupt)):
+            _drop_pool(nworkers)  # a broken or interrupted pool is not reused
+        raise
 
 
 class _NoBar:
@@ -974,8 +1079,9 @@ def mark_mixed_resolutions(dets: Sequence[Detection]) -> list[Detection]:
     out = []
     for d in dets:
         if d.image_size not in ((0, 0), major):
-            why = f"mixed resolutions: {d.image_size[0]}x{d.image_size[1]}, most images are {major[0]}x{major[1]}"
-            d = d.replace(ok=False, reason=why if d.ok else f"{why}; {d.reason}")
+            why = Reason("mixed-resolution", f"mixed resolutions: {d.image_size[0]}x{d.image_size[1]}, "
+                                             f"most images are {major[0]}x{major[1]}")
+            d = d.replace(ok=False, reason=why if d.ok else why.also(d.reason.detail))
         out.append(d)
     return out
 
@@ -1044,11 +1150,8 @@ def dictionary_hint(image_paths: Iterable[str | os.PathLike], board: BoardSpec, 
 
 
 def summarize_reasons(dets: Sequence[Detection]) -> dict[str, int]:
-    from collections import Counter
-
-    def head(r):
-        return r.split(" (")[0].split(":")[0]
-    return dict(Counter(head(d.reason) for d in dets if not d.ok).most_common())
+    """{reason code: how many views}, most frequent first (the usable views are not counted)."""
+    return count_reasons(d.reason for d in dets)
 
 
 def require_usable(dets: Sequence[Detection], board: BoardSpec, folder: str | os.PathLike | None = None) -> list[Detection]:
@@ -1059,7 +1162,12 @@ def require_usable(dets: Sequence[Detection], board: BoardSpec, folder: str | os
     where = f"{folder}: " if folder is not None else ""
     if not dets:
         raise DetectionError(f"{where}no image files (expected {', '.join(e[1:] for e in IMAGE_EXTENSIONS)})")
-    reasons = "; ".join(f"{k} x{v}" for k, v in summarize_reasons(dets).items())
+    # Counted by code; the first view of each code says it in words.
+    first = {}
+    for d in dets:
+        first.setdefault(d.reason.code, d)
+    reasons = "; ".join(f"{k} x{v} (e.g. {first[k].image}: {first[k].reason.detail})"
+                        for k, v in summarize_reasons(dets).items())
     msg = f"{where}no usable board view in {len(dets)} file(s) ({describe_board(board)}): {reasons}"
     if folder is not None:
         paths = [Path(folder) / d.image for d in dets if d.image_size != (0, 0)]
@@ -1118,7 +1226,7 @@ def read_detections(path: str | os.PathLike, with_board: bool = False):
         raise InputError(f"not a JSON detections file ({exc})", path=str(p)) from None
     if not isinstance(data, dict) or data.get("kind") != "handeye-detections" or "images" not in data:
         raise InputError("not a handeye detections file (expected kind: handeye-detections)", path=str(p))
-    if data.get("schema") != SCHEMA:
+    if data.get("schema") not in (1, SCHEMA):   # 1: reasons as free text, read into Reasons
         raise InputError(f"schema {data.get('schema')!r} (expected {SCHEMA})", path=str(p), field="schema")
     dets = []
     for i, d in enumerate(data["images"]):
@@ -1148,7 +1256,7 @@ def draw_overlay(image: np.ndarray, det: Detection) -> np.ndarray:
         if det.count <= 60 or k % 4 == 0:
             cv2.putText(out, str(int(i)), (int(c[0]) + 4, int(c[1]) - 4), cv2.FONT_HERSHEY_SIMPLEX,
                         0.35 * scale, (0, 0, 255), 1, cv2.LINE_AA)
-    text = f"{det.count} corners" if det.ok else (det.reason or "")[:90]
+    text = f"{det.count} corners" if det.ok else str(det.reason)[:90]
     cv2.putText(out, text, (10, int(24 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale,
                 (0, 200, 0) if det.ok else (0, 0, 255), max(1, int(scale)), cv2.LINE_AA)
     return out

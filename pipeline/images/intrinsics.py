@@ -3,7 +3,8 @@
 Units: pixels for K, image sizes and reprojection errors; OpenCV pixel convention (the centre of the
 top-left pixel is (0, 0)).  Distortion coefficients follow OpenCV's order
 `(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4[, taux, tauy]]]])`, or `(k1..k4)` for the fisheye model.
-Board poses found during calibration are `T_cam_board` (metres), board frame as in conventions.md.
+Board poses found during calibration are `T_cam_board` (metres), board frame as in
+docs/conventions.md.
 
 Core: `CameraModel`, `calibrate_intrinsics(detections, ...) -> IntrinsicsResult` (no I/O).
 Shell: `read_camera(path)` (OpenCV FileStorage YAML in both the tutorial's and cv2.FileStorage's
@@ -305,13 +306,42 @@ def calibrate_intrinsics(detections, image_size=None, model: str = "radtan5", fi
         raise InputError(f"unknown camera model {model!r}; expected one of {', '.join(MODELS)}",
                          field="model")
     flags = _flags(model, fix_aspect, zero_tangential)
+    views, rejected, sizes = _usable_views(detections, min_corners)
+    if len(views) < min_views:
+        raise _too_few_views(len(views), rejected, min_views)
+    image_size = _one_image_size(image_size, sizes)
+    used, rounds, outliers, (rms, K, D, rvecs, tvecs, per_view, std) = _solve_rejecting(
+        views, image_size, model, flags, reject_sigma, max_rejection_rounds, min_views, reject_floor_px)
+    rejected.update(outliers)
+
+    from pipeline.core.se3 import T_from_rotvec
+    camera = CameraModel(K, D, int(image_size[0]), int(image_size[1]), model, rms)
+    names = [views[i][0] for i in used]
+    poses = {n: T_from_rotvec(np.asarray(t).reshape(3), np.asarray(r).reshape(3))
+             for n, r, t in zip(names, rvecs, tvecs)}
+    cov, grid = corner_coverage([views[i][2] for i in used], image_size)
+    return IntrinsicsResult(camera=camera,
+                            per_view_rms_px={n: float(e) for n, e in zip(names, per_view)},
+                            rejected=rejected, std=std, coverage=cov, coverage_grid=grid,
+                            T_cam_board=poses, flags=int(flags), iterations=rounds)
+
+
+def _reason_text(reason) -> str:
+    """The words of a detection's reason: a Reason's detail, or the text itself."""
+    return getattr(reason, "detail", None) or str(reason)
+
+
+def _usable_views(detections, min_corners: int):
+    """([(name, object points (N,3), pixels (N,2))] of the views calibration can use,
+    {name: why} of the others, the set of image sizes the used views give)."""
     rejected: dict[str, str] = {}
-    views = []  # (name, obj (N,3) float32/64, img (N,2))
+    views = []
     sizes = set()
     for i, d in enumerate(detections):
         name = getattr(d, "image", None) or f"view_{i:03d}"
         if not getattr(d, "ok", True):
-            rejected[name] = f"detection failed: {getattr(d, 'reason', None) or 'no board'}"
+            r = getattr(d, "reason", None)
+            rejected[name] = f"detection failed: {_reason_text(r) if r else 'no board'}"
             continue
         corners = np.asarray(d.corners_px, dtype=np.float64).reshape(-1, 2)
         obj = np.asarray(d.object_points_m, dtype=np.float64).reshape(-1, 3)
@@ -330,64 +360,76 @@ def calibrate_intrinsics(detections, image_size=None, model: str = "radtan5", fi
         if getattr(d, "image_size", None) is not None:
             sizes.add(tuple(int(v) for v in d.image_size))
         views.append((name, obj, corners))
-    if len(views) < min_views:
-        reasons = {}
-        for r in rejected.values():
-            key = r.split(":")[0]
-            reasons[key] = reasons.get(key, 0) + 1
-        raise DetectionError(
-            f"only {len(views)} usable board views for intrinsics, need at least {min_views} "
-            f"(of {len(views) + len(rejected)} images; dropped: "
-            f"{', '.join(f'{k} {v}' for k, v in reasons.items()) or 'none'})")
+    return views, rejected, sizes
 
+
+def _too_few_views(n_views: int, rejected: dict, min_views: int) -> DetectionError:
+    reasons = {}
+    for r in rejected.values():
+        key = r.split(":")[0]
+        reasons[key] = reasons.get(key, 0) + 1
+    return DetectionError(
+        f"only {n_views} usable board views for intrinsics, need at least {min_views} "
+        f"(of {n_views + len(rejected)} images; dropped: "
+        f"{', '.join(f'{k} {v}' for k, v in reasons.items()) or 'none'})")
+
+
+def _one_image_size(image_size, sizes: set) -> tuple:
+    """The image size the calibration is for: the given one (which the views must match) or the
+    views' one size."""
     if image_size is None:
         if len(sizes) > 1:
             raise InputError(f"images of different sizes {sorted(sizes)}: intrinsics need one camera "
                              f"resolution")
         if not sizes:
             raise InputError("image size unknown: no detection carries one; pass image_size")
-        image_size = sizes.pop()
-    elif sizes and sizes != {tuple(image_size)}:
+        return sizes.pop()
+    if sizes and sizes != {tuple(image_size)}:
         raise InputError(f"image_size {tuple(image_size)} differs from the detections' {sorted(sizes)}")
+    return image_size
+
+
+def _solve_rejecting(views, image_size, model: str, flags: int, reject_sigma, max_rounds: int,
+                     min_views: int, floor_px: float):
+    """Solve, drop the outlier views (see calibrate_intrinsics), solve again, while any are found
+    and enough views remain.  Returns (indices of the views used, rounds, {name: why} of the
+    outliers in the order found, the last `_solve` output)."""
     used = list(range(len(views)))
+    outliers: dict[str, str] = {}
     rounds = 0
     while True:
         rounds += 1
-        obj = [views[i][1].astype(np.float32) for i in used]
-        img = [views[i][2].astype(np.float32) for i in used]
-        try:
-            rms, K, D, rvecs, tvecs, per_view, std = _solve(obj, img, image_size, model, flags)
-        except Exception as exc:  # cv2.error: degenerate views, fisheye divergence
-            import cv2
-            if not isinstance(exc, cv2.error):
-                raise
-            raise SolveError(f"OpenCV calibration failed ({model} model): "
-                             f"{str(exc).strip().splitlines()[-1][:120]}",
-                             figures={"views": len(used), "corners": int(sum(len(o) for o in obj)),
-                                      "round": rounds}) from None
-        if reject_sigma is None or rounds > max_rejection_rounds:
+        solved = _solve_round(views, used, image_size, model, flags, rounds)
+        if reject_sigma is None or rounds > max_rounds:
             break
+        per_view = solved[5]
         med = float(np.median(per_view))
         mad = float(np.median(np.abs(per_view - med))) * 1.4826
-        thr = max(med + reject_sigma * mad, 2.0 * med, reject_floor_px)
+        thr = max(med + reject_sigma * mad, 2.0 * med, floor_px)
         bad = [k for k, e in enumerate(per_view) if e > thr]
         if not bad or len(used) - len(bad) < min_views:
             break
         for k in bad:
-            rejected[views[used[k]][0]] = (f"outlier view: RMS {per_view[k]:.3f} px > threshold "
-                                          f"{thr:.3f} px (median {med:.3f} px, round {rounds})")
+            outliers[views[used[k]][0]] = (f"outlier view: RMS {per_view[k]:.3f} px > threshold "
+                                           f"{thr:.3f} px (median {med:.3f} px, round {rounds})")
         used = [u for k, u in enumerate(used) if k not in set(bad)]
+    return used, rounds, outliers, solved
 
-    from pipeline.core.se3 import T_from_rotvec
-    camera = CameraModel(K, D, int(image_size[0]), int(image_size[1]), model, rms)
-    names = [views[i][0] for i in used]
-    poses = {n: T_from_rotvec(np.asarray(t).reshape(3), np.asarray(r).reshape(3))
-             for n, r, t in zip(names, rvecs, tvecs)}
-    cov, grid = corner_coverage([views[i][2] for i in used], image_size)
-    return IntrinsicsResult(camera=camera,
-                            per_view_rms_px={n: float(e) for n, e in zip(names, per_view)},
-                            rejected=rejected, std=std, coverage=cov, coverage_grid=grid,
-                            T_cam_board=poses, flags=int(flags), iterations=rounds)
+
+def _solve_round(views, used, image_size, model: str, flags: int, rounds: int):
+    """`_solve` on the views `used`; OpenCV's failure as a SolveError with the figures."""
+    obj = [views[i][1].astype(np.float32) for i in used]
+    img = [views[i][2].astype(np.float32) for i in used]
+    try:
+        return _solve(obj, img, image_size, model, flags)
+    except Exception as exc:  # cv2.error: degenerate views, fisheye divergence
+        import cv2
+        if not isinstance(exc, cv2.error):
+            raise
+        raise SolveError(f"OpenCV calibration failed ({model} model): "
+                         f"{str(exc).strip().splitlines()[-1][:120]}",
+                         figures={"views": len(used), "corners": int(sum(len(o) for o in obj)),
+                                  "round": rounds}) from None
 
 
 # ------------------------------------------------------------------------------------ files

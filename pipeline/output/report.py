@@ -452,18 +452,58 @@ def build_report(result_path: str | os.PathLike) -> str:
     """The HTML text of the report for a result file."""
     result_path = Path(result_path)
     res = load_result(result_path)
-    d = res.raw
     rd = res.report_data or {}
     rows = rd.get("images") or []
+    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+             f"<title>handeye report: {_e(res.raw.get('calibration_name', res.name))}</title>"
+             f"<style>{_CSS}</style></head><body>"]
+    parts += _summary_section(res)
+    parts += _solvers_section(res)
+    parts += _residuals_section(res, rd, rows)
+    parts += _uncertainty_section(res, rd)
+    parts += _poses_section(res, rows)
+    parts += _images_section(res, rd, rows, result_path)
+    parts += _intrinsics_section(res, rows)
+    parts += _time_section(res, rd, rows)
+    parts += _inputs_section(res, result_path)
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def _shown(reason):
+    """A reason as the report prints it: a {code, detail} mapping as "code: detail"; the display
+    string the result already holds (or None) as it is."""
+    if isinstance(reason, dict) and "code" in reason:
+        detail = reason.get("detail")
+        return f"{reason['code']}: {detail}" if detail else str(reason["code"])
+    return reason
+
+
+def _sample_counts(samples: dict) -> tuple:
+    """(used, dropped, {code: count}) of the result's `samples` block.  The counts where the
+    result gives them, else from the `dropped` list ({name, code, detail} per sample)."""
+    dropped = samples.get("dropped")
+    listed = dropped if isinstance(dropped, list) else []
+    n_dropped = samples.get("count_dropped")
+    if n_dropped is None and isinstance(dropped, list):
+        n_dropped = len(dropped)
+    reasons = samples.get("reasons")
+    if not reasons and any(isinstance(x, dict) and x.get("code") for x in listed):
+        reasons = {}
+        for x in listed:
+            if isinstance(x, dict) and x.get("code"):
+                reasons[x["code"]] = reasons.get(x["code"], 0) + 1
+        reasons = dict(sorted(reasons.items(), key=lambda kv: -kv[1]))
+    return samples.get("count_used"), n_dropped, reasons or {}
+
+
+def _summary_section(res) -> list[str]:
+    d = res.raw
     v = res.verdict or {}
     level = v.get("level", "unknown")
     tr = d["transform"]
     u = res.uncertainty or {}
-    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
-             f"<title>handeye report: {_e(d.get('calibration_name', res.name))}</title>"
-             f"<style>{_CSS}</style></head><body>"]
-    # ---- summary
-    parts.append(f"<h1>Hand-eye calibration: {_e(d.get('calibration_name', ''))}</h1>")
+    parts = [f"<h1>Hand-eye calibration: {_e(d.get('calibration_name', ''))}</h1>"]
     parts.append(f"<p>{_e(res.setup)}, unknown <b>{_e(res.name)}</b>, method <b>{_e(res.method)}</b>{_e(_polished(res))}. "
                  f"<span class='muted'>{_e(d.get('created_utc'))}</span></p>")
     parts.append("<h2 id='summary'>Summary and verdict</h2>")
@@ -498,8 +538,13 @@ def build_report(result_path: str | os.PathLike) -> str:
         parts.append(f"<p><b>Against the {_e(gt.get('kind', 'ground truth'))}</b> ({_e(gt.get('path'))}): "
                      f"{_fmt(gt['rotation_deg'])} deg, {_fmt(gt['translation_mm'])} mm; covered by the "
                      f"stated uncertainty: {_fmt(gt.get('covered_by_uncertainty'))}.</p>")
-    # ---- solver consensus
-    parts.append("<h2 id='solvers'>Solver consensus</h2>")
+    return parts
+
+
+def _solvers_section(res) -> list[str]:
+    d = res.raw
+    gt = d.get("ground_truth")
+    parts = ["<h2 id='solvers'>Solver consensus</h2>"]
     srows = []
     fails = []
     for m, T in res.answers.items():
@@ -534,8 +579,11 @@ def build_report(result_path: str | os.PathLike) -> str:
     if ref:
         parts.append(f"<p>{_e(ref.get('what'))}: RMS {_fmt(ref.get('rms_before_px'))} px before, "
                      f"{_fmt(ref.get('rms_after_px'))} px after.</p>")
-    # ---- residuals
-    parts.append("<h2 id='residuals'>Residuals</h2>")
+    return parts
+
+
+def _residuals_section(res, rd: dict, rows: list) -> list[str]:
+    parts = ["<h2 id='residuals'>Residuals</h2>"]
     resid = res.residuals or {}
 
     def stats_row(label, st):
@@ -565,8 +613,12 @@ def build_report(result_path: str | os.PathLike) -> str:
                    color=_BROWN)
     if b:
         parts.append(_img(b, "board constancy per image"))
-    # ---- uncertainty
-    parts.append("<h2 id='uncertainty'>Uncertainty and influence</h2>")
+    return parts
+
+
+def _uncertainty_section(res, rd: dict) -> list[str]:
+    u = res.uncertainty or {}
+    parts = ["<h2 id='uncertainty'>Uncertainty and influence</h2>"]
     shared = ("Errors common to every image other than the intrinsics (robot kinematics, board "
               "print scale) are not in these figures." if u.get("also_drawn") else
               "Sample noise only: errors common to every image (intrinsics, robot kinematics) are "
@@ -579,42 +631,36 @@ def build_report(result_path: str | os.PathLike) -> str:
                     marks=(u.get("rotation_deg"), u.get("translation_mm")))
     if h:
         parts.append(_img(h, "bootstrap histograms"))
-    inf = d.get("influence") or []
+    inf = res.raw.get("influence") or []
     if inf:
         top = sorted(inf, key=lambda r: -(r.get("translation_mm") or 0))[:10]
         parts.append("<p>Leave-one-out: the images that move X most when left out.</p>")
         parts.append(_table(["image", "rotation shift [deg]", "translation shift [mm]"],
                             [[_e(r["image"]), _fmt(r.get("rotation_deg")), _fmt(r.get("translation_mm"))]
                              for r in top], num_cols=(1, 2)))
-    # ---- 3D
-    parts.append("<h2 id='poses'>Camera and robot poses</h2>")
+    return parts
+
+
+def _poses_section(res, rows: list) -> list[str]:
     p3 = _plot_3d(res, rows)
-    parts.append(_img(p3, "3D view of poses") if p3 else "<p class='muted'>no poses to draw</p>")
-    # ---- images
-    parts.append("<h2 id='images'>Images</h2>")
-    samples = d.get("samples") or {}
-    parts.append(f"<p>{_fmt(samples.get('count_used'))} used, {_fmt(samples.get('count_dropped'))} "
-                 f"dropped" + (": " + _e(", ".join(f"{k} {n}" for k, n in (samples.get("reasons") or {}).items()))
-                               if samples.get("reasons") else "") + ".</p>")
+    return ["<h2 id='poses'>Camera and robot poses</h2>",
+            _img(p3, "3D view of poses") if p3 else "<p class='muted'>no poses to draw</p>"]
+
+
+def _images_section(res, rd: dict, rows: list, result_path: Path) -> list[str]:
+    parts = ["<h2 id='images'>Images</h2>"]
+    used, dropped, reasons = _sample_counts(res.raw.get("samples") or {})
+    parts.append(f"<p>{_fmt(used)} used, {_fmt(dropped)} "
+                 f"dropped" + (": " + _e(", ".join(f"{k} {n}" for k, n in reasons.items()))
+                               if reasons else "") + ".</p>")
     folder = _find_images_dir(rd, result_path)
     made = _load_thumbnails(rd, result_path)
     if rows and rd.get("images_dir") and folder is None and not all(r["image"] in made for r in rows):
         parts.append("<p class='muted'>The photos are not beside the result any more: detected "
                      "corners are drawn on blank frames.</p>")
     thumbs = []
-    # Decoding the photos is most of the report's time; OpenCV releases the GIL, so threads share it.
-    from concurrent.futures import ThreadPoolExecutor
-
-    if all(r["image"] in made for r in rows):
-        # The detector's thumbnails: small decodes, no pool needed.
-        srcs = [_thumbnail(r, folder, jpeg=made[r["image"]]) for r in rows]
-    else:
-        with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
-            srcs = list(ex.map(lambda r: _thumbnail(r, folder, jpeg=made.get(r["image"]))
-                               if (r.get("image_size") or folder or r["image"] in made)
-                               else None, rows))
-    for r, src in zip(rows, srcs):
-        cap = (f"{_e(r['image'])}<br>" + ("used" if r.get("used") else f"dropped: {_e(r.get('reason'))}")
+    for r, src in zip(rows, _thumbnails(rows, folder, made)):
+        cap = (f"{_e(r['image'])}<br>" + ("used" if r.get("used") else f"dropped: {_e(_shown(r.get('reason')))}")
                + (f"<br>PnP {_fmt(r.get('rms_px'), 3)} px, chain {_fmt(r.get('chain_rms_px'), 3)} px"
                   if r.get("used") else ""))
         cls = "thumb" if r.get("used") else "thumb dropped"
@@ -623,35 +669,56 @@ def build_report(result_path: str | os.PathLike) -> str:
     if thumbs:
         parts.append("<div class='thumbs'>" + "\n".join(thumbs) + "</div>")
     parts.append(_table(["image", "status", "PnP RMS [px]", "chain RMS [px]", "board [mm]", "t_s"],
-                        [[_e(r["image"]), "used" if r.get("used") else _e(f"dropped: {r.get('reason')}"),
+                        [[_e(r["image"]), "used" if r.get("used") else _e(f"dropped: {_shown(r.get('reason'))}"),
                           _fmt(r.get("rms_px")), _fmt(r.get("chain_rms_px")),
                           _fmt(r.get("board_trans_mm")), _fmt(r.get("t_s"), 12)] for r in rows],
                         num_cols=(2, 3, 4, 5)))
-    # ---- intrinsics
+    return parts
+
+
+def _thumbnails(rows: list, folder: Path | None, made: dict) -> list:
+    """One data URI (or None) per row, in order."""
+    if all(r["image"] in made for r in rows):
+        # The detector's thumbnails: small decodes, no pool needed.
+        return [_thumbnail(r, folder, jpeg=made[r["image"]]) for r in rows]
+    # Decoding the photos is most of the report's time; OpenCV releases the GIL, so threads share it.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
+        return list(ex.map(lambda r: _thumbnail(r, folder, jpeg=made.get(r["image"]))
+                           if (r.get("image_size") or folder or r["image"] in made)
+                           else None, rows))
+
+
+def _intrinsics_section(res, rows: list) -> list[str]:
     intr = res.intrinsics
-    parts.append("<h2 id='intrinsics'>Intrinsics</h2>")
-    if intr:
-        parts.append(_table(["fx", "fy", "cx", "cy", "dist", "size", "model", "RMS [px]", "coverage", "source"], [[
-            _fmt(intr.get("fx"), 7), _fmt(intr.get("fy"), 7), _fmt(intr.get("cx"), 7), _fmt(intr.get("cy"), 7),
-            _e(", ".join(f"{x:.4g}" for x in intr.get("dist") or [])),
-            _e(f"{intr.get('width')}x{intr.get('height')}"), _e(intr.get("model")),
-            _fmt(intr.get("rms_px")), _fmt(intr.get("coverage")), _e(intr.get("source"))]]))
-        pv = intr.get("per_view_rms_px") or {}
-        if pv:
-            b = _plot_bars(list(pv), list(pv.values()), "RMS [px]", "intrinsics: per-view reprojection RMS")
-            if b:
-                parts.append(_img(b, "per-view RMS"))
-        if intr.get("rejected"):
-            parts.append(_table(["view left out of intrinsics", "reason"],
-                                [[_e(k), _e(x)] for k, x in intr["rejected"].items()]))
-        size = (intr.get("width"), intr.get("height"))
-        c = _plot_coverage(rows, size if all(size) else None)
-        if c:
-            parts.append(_img(c, "corner coverage"))
-    else:
+    parts = ["<h2 id='intrinsics'>Intrinsics</h2>"]
+    if not intr:
         parts.append("<p class='muted'>No images: pose pairs only.</p>")
-    # ---- time alignment
-    parts.append("<h2 id='time'>Pairing and time alignment</h2>")
+        return parts
+    parts.append(_table(["fx", "fy", "cx", "cy", "dist", "size", "model", "RMS [px]", "coverage", "source"], [[
+        _fmt(intr.get("fx"), 7), _fmt(intr.get("fy"), 7), _fmt(intr.get("cx"), 7), _fmt(intr.get("cy"), 7),
+        _e(", ".join(f"{x:.4g}" for x in intr.get("dist") or [])),
+        _e(f"{intr.get('width')}x{intr.get('height')}"), _e(intr.get("model")),
+        _fmt(intr.get("rms_px")), _fmt(intr.get("coverage")), _e(intr.get("source"))]]))
+    pv = intr.get("per_view_rms_px") or {}
+    if pv:
+        b = _plot_bars(list(pv), list(pv.values()), "RMS [px]", "intrinsics: per-view reprojection RMS")
+        if b:
+            parts.append(_img(b, "per-view RMS"))
+    if intr.get("rejected"):
+        parts.append(_table(["view left out of intrinsics", "reason"],
+                            [[_e(k), _e(_shown(x))] for k, x in intr["rejected"].items()]))
+    size = (intr.get("width"), intr.get("height"))
+    c = _plot_coverage(rows, size if all(size) else None)
+    if c:
+        parts.append(_img(c, "corner coverage"))
+    return parts
+
+
+def _time_section(res, rd: dict, rows: list) -> list[str]:
+    d = res.raw
+    parts = ["<h2 id='time'>Pairing and time alignment</h2>"]
     pairing = d.get("pairing") or {}
     prow = []
     for k, x in pairing.items():
@@ -667,8 +734,12 @@ def build_report(result_path: str | os.PathLike) -> str:
     pt = _plot_times(rows, rd.get("speed_trace"), res.time_offset_s)
     if pt:
         parts.append(_img(pt, "image times"))
-    # ---- inputs
-    parts.append("<h2 id='inputs'>Inputs</h2>")
+    return parts
+
+
+def _inputs_section(res, result_path: Path) -> list[str]:
+    d = res.raw
+    parts = ["<h2 id='inputs'>Inputs</h2>"]
     irows = []
     for role, item in (res.inputs or {}).items():
         if isinstance(item, dict):
@@ -683,8 +754,7 @@ def build_report(result_path: str | os.PathLike) -> str:
     sw = d.get("software") or {}
     parts.append("<p class='muted'>Software: " + _e(", ".join(f"{k} {x}" for k, x in sw.items()))
                  + f". Result file: {_e(result_path.name)}.</p>")
-    parts.append("</body></html>")
-    return "\n".join(parts)
+    return parts
 
 
 def write_report(result_path: str | os.PathLike, out_path: str | os.PathLike | None = None) -> Path:
