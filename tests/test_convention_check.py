@@ -10,33 +10,21 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from fixtures.scenes import make_scene
 from pipeline.core import se3
 from pipeline.poses.conventions import camera_direction_prior, check_conventions, check_series
 from pipeline.core.errors import InputError
 from pipeline.associate.pairing import pair
 from pipeline.poses.readers import read_poses
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from fixtures.datasets import DATASETS as DATA
 
 
 def scene(n=20, seed=0, setup="eye-in-hand", noise_deg=0.05, noise_m=0.0003):
-    """Ground truth: X, T_base_tcp (n), T_cam_board (n) with the board 0.3-0.6 m in front of the
-    camera and tilted up to ~35 deg."""
-    rng = np.random.default_rng(seed)
-    X = se3.make_T(Rotation.from_rotvec(rng.normal(size=3) * 0.6).as_matrix(),
-                   rng.uniform(-0.1, 0.1, 3))
-    W = se3.make_T(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), [0.6, 0.1, -0.1])
-    C = np.empty((n, 4, 4))
-    for i in range(n):
-        R = Rotation.from_rotvec(rng.normal(size=3) * 0.35).as_matrix()
-        t = [rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.3, 0.6)]
-        C[i] = se3.make_T(R, t)
-    # eye-in-hand: W = P X C -> P = W inv(C) inv(X); eye-to-hand P = inv(T_base_tcp)
-    P = W @ se3.inv(C) @ se3.inv(X)
-    T_base_tcp = P if setup == "eye-in-hand" else se3.inv(P)
-    Cn = C @ se3.make_T(Rotation.from_rotvec(rng.normal(size=(n, 3)) * np.radians(noise_deg))
-                        .as_matrix(), rng.normal(size=(n, 3)) * noise_m)
-    return X, T_base_tcp, Cn
+    """Ground truth (fixtures.scenes): X, T_base_tcp (n), T_cam_board (n) with the board 0.3-0.6 m
+    in front of the camera; per-axis board-pose noise noise_deg, noise_m."""
+    s = make_scene(n, seed, setup, camera_noise_deg=noise_deg, camera_noise_mm=noise_m * 1e3)
+    return s.X, s.T_base_tcp, s.T_cam_board
 
 
 def write_csv(path, T, units="m", rotation="rotvec", names=True):

@@ -100,7 +100,7 @@ def test_motions_satisfy_AX_XB(setup):
     T_base_tcp, T_cam_board = scene(setup)
     A, B = motions_from_poses(T_base_tcp, T_cam_board, setup, motion_pairs(20))
     np.testing.assert_allclose(A @ X_TRUE, X_TRUE @ B, atol=1e-12)
-    # The formula of conventions.md, written out for one pair.
+    # The formula of docs/conventions.md, written out for one pair.
     i, j = 7, 2
     P = T_base_tcp if setup == "eye-in-hand" else se3.inv(T_base_tcp)
     Aij, Bij = motions_from_poses(T_base_tcp, T_cam_board, setup, [[i, j]])
@@ -251,7 +251,7 @@ def test_solve_robot_world_recovers_X_and_board(setup, method):
 
 # --------------------------------------------------------------------------------- real data
 
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from fixtures.datasets import DATASETS  # noqa: E402
 
 
 def _need(path: Path) -> Path:

@@ -1,7 +1,6 @@
 """Wrong image-pose correspondence is detected from conjugation invariants, never solved silently."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ from pipeline.associate.pair_check import check_pairing, screw_invariants
 from pipeline.sim.streams import simulate_streams
 from pipeline.associate.timesync import pair_at_offset
 
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from fixtures.datasets import DATASETS
 
 
 def _pairs(seed, setup="eye-in-hand", n=30, rot_noise_deg=0.1, trans_noise_m=0.001):

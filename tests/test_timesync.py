@@ -6,9 +6,10 @@ import pytest
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
 from pipeline.sim.streams import simulate_streams
-from pipeline.associate.timesync import (OffsetEstimate, angular_speed, estimate_offset, evaluate_on_streams,
-                               interpolate_poses, lag_pairs, motion_residuals, pair_at_offset,
-                               smooth_poses)
+from pipeline.associate.timesync import (OffsetEstimate, angular_speed, coarse_offset,
+                                         estimate_offset, evaluate_on_streams, interpolate_poses,
+                                         lag_pairs, motion_residuals, pair_at_offset,
+                                         robot_at_rest, smooth_poses)
 
 # The acceptance set: (seed, robot_hz, cam_hz, offset_s, jitter_s, setup, trajectory).  Rates,
 # offsets 0-200 ms, jitter up to 5 ms and 10 % dropped frames as issue 4 asks.
@@ -138,11 +139,7 @@ def test_estimate_reports_interval_gap_and_figures():
     assert any(k.startswith("new_mean_prior") for k in d)
     if "new_mean_refined_rot_deg" in d:
         assert d["new_mean_refined_rot_deg"] < 2.0
-    # Observability figures come from pipeline.solve.motions (engineer "solvers") when it is there.
-    try:
-        import pipeline.solve.motions  # noqa: F401
-    except ImportError:
-        return
+    # Observability figures of the robot motions at the refined offset (pipeline.solve.motions).
     obs = d["observability"]
     assert obs["n"] == d["lag_pairs"] and obs["axis_spread_deg"] > 5.0
 
@@ -156,6 +153,92 @@ def test_negative_offset_and_a_shifted_search_window():
     est2 = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s + 1000.0,
                            search_s=(-1000.5, -999.5), cross_check=False, bootstrap=0)
     assert abs(est2.offset_s - (s.offset_s - 1000.0)) < 0.002
+
+
+# ------------------------------------------------------------------- the X-free coarse step
+
+COARSE_KEYS = ("offset_s", "xcorr_offset_s", "xcorr_peak_corr", "angle_lsq_offset_s",
+               "angle_lsq_rms_deg", "median_lag_angle_deg")
+
+
+def test_coarse_offset_is_the_first_step_of_estimate_offset():
+    s = _streams(CASES[4])                                   # eye-to-hand, 180 ms
+    c = coarse_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s)
+    assert all(isinstance(c[k], float) for k in COARSE_KEYS)
+    assert c["offset_s"] == c["angle_lsq_offset_s"]
+    assert abs(c["offset_s"] - s.offset_s) < 0.003 and c["xcorr_peak_corr"] > 0.8
+    est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                          setup=s.setup, bootstrap=0, cross_check=False)
+    assert est.coarse_offset_s == pytest.approx(c["offset_s"], abs=1e-9)
+    for k in COARSE_KEYS[1:]:
+        assert est.diagnostics[k] == pytest.approx(c[k], abs=1e-9), k
+
+
+def test_coarse_offset_needs_neither_the_setup_nor_the_robot_file_direction():
+    """Only rotation angles enter, and they are the same for T_base_tcp and T_tcp_base: the
+    pipeline runs this step before the convention check has decided either."""
+    s = _streams(CASES[1])                                   # eye-in-hand, 200 ms
+    c = coarse_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s)
+    ci = coarse_offset(se3.inv(s.robot_T_base_tcp), s.robot_t_s, s.cam_T_cam_board, s.cam_t_s)
+    for k in ("offset_s", "xcorr_offset_s", "angle_lsq_offset_s"):
+        assert ci[k] == pytest.approx(c[k], abs=1e-6), k      # seconds: 1 us
+    assert ci["xcorr_peak_corr"] == pytest.approx(c["xcorr_peak_corr"], abs=1e-6)
+    assert abs(c["offset_s"] - s.offset_s) < 0.003
+
+
+def test_coarse_offset_refuses_what_estimate_offset_refuses():
+    apart = simulate_streams(22, duration_s=6.0)
+    still = simulate_streams(23, joint_amplitude_rad=0.002, duration_s=8.0)
+    a, b = simulate_streams(24, duration_s=8.0), simulate_streams(25, duration_s=8.0)
+    cases = [((apart.robot_T_base_tcp, apart.robot_t_s, apart.cam_T_cam_board,
+               apart.cam_t_s + 100.0), {}, "do not overlap"),
+             ((still.robot_T_base_tcp, still.robot_t_s, still.cam_T_cam_board, still.cam_t_s),
+              {}, "too small|do not correlate"),
+             ((a.robot_T_base_tcp, a.robot_t_s, b.cam_T_cam_board, b.cam_t_s), {"min_corr": 0.6},
+              "do not correlate")]
+    for args, kw, match in cases:
+        with pytest.raises(SyncError, match=match) as coarse:
+            coarse_offset(*args, **kw)
+        with pytest.raises(SyncError) as full:
+            estimate_offset(*args, **kw)
+        assert coarse.value.exit_code == 3 and coarse.value.figures
+        assert str(coarse.value) == str(full.value)
+        assert set(coarse.value.figures) == set(full.value.figures)
+
+
+# --------------------------------------------------------------------------- stills: at rest
+
+def _move_stand_move_stand(noise=0.0, seed=0):
+    """125 Hz robot log: turns and slides (0-1 s), stands (1-2 s), again (2-3 s), stands (3-4 s)."""
+    t = np.arange(0.0, 4.0, 0.008)
+
+    def step(u):
+        u = np.clip(u, 0.0, 1.0)
+        return 3 * u ** 2 - 2 * u ** 3
+
+    s = 0.5 * step(t) + 0.5 * step(t - 2.0)                  # 0 -> 1, peak rate 0.75 / s
+    rng = np.random.default_rng(seed)
+    zero = np.zeros_like(t)
+    position = np.stack([0.2 * s, zero, 0.4 + zero], 1) + rng.normal(0, noise, (len(t), 3))
+    rotvec = np.stack([zero, 0.8 * s, zero], 1) + rng.normal(0, noise, (len(t), 3))
+    T = se3.T_from_rotvec(position, rotvec)
+    return T, t
+
+
+def test_robot_at_rest_marks_the_standing_times_only():
+    T, t = _move_stand_move_stand(noise=1e-5)                # encoder-like noise: 10 um, 10 urad
+    q = np.array([0.5, 1.3, 1.5, 1.7, 2.5, 3.3, 3.5, 3.7])
+    rest = robot_at_rest(T, t, q)
+    assert rest.dtype == bool and rest.shape == q.shape
+    assert rest.tolist() == [False, True, True, True, False, True, True, True]
+    # The limits are the caller's: a generous one calls the moving robot at rest too.
+    generous = robot_at_rest(T, t, [0.5], max_linear_m_s=1.0, max_angular_deg_s=100.0)
+    assert generous.tolist() == [True]
+
+
+def test_robot_at_rest_is_false_where_the_robot_log_does_not_reach():
+    T, t = _move_stand_move_stand()
+    assert robot_at_rest(T, t, [-0.5, 1.5, 4.5]).tolist() == [False, True, False]
 
 
 # ---------------------------------------------------------------------------------- refusals

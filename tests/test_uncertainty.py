@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fixtures.scenes import make_scene
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
 from pipeline.assess.uncertainty import (bootstrap, deviation, error_at_distance_mm, leave_one_out,
@@ -22,20 +23,12 @@ def _park(T_base_tcp, T_cam_board):
 
 
 def _dataset(seed, n=15, rot_noise_deg=0.05, trans_noise_mm=0.3, outlier=None):
-    rng = np.random.default_rng(seed)
-    X = se3.T_from_rotvec([0.03, -0.05, 0.08], rng.normal(0, 0.3, 3))
-    T_base_board = se3.T_from_rotvec([0.6, 0.0, 0.0], [np.pi, 0, 0])
-    T_base_tcp = []
-    for _ in range(n):
-        # Camera 0.4-0.6 m above the board looking down, tilted by up to ~30 deg.
-        T_board_cam = se3.T_from_rotvec(rng.uniform(-0.1, 0.1, 2).tolist() + [-rng.uniform(0.4, 0.6)],
-                                        rng.normal(0, 0.3, 3))
-        T_base_tcp.append(T_base_board @ T_board_cam @ se3.inv(X))
-    T_base_tcp = np.asarray(T_base_tcp)
-    T_cam_board = se3.inv(X) @ se3.inv(T_base_tcp) @ T_base_board
-    noise = se3.T_from_rotvec(rng.normal(0, trans_noise_mm / 1000 / np.sqrt(3), (n, 3)),
-                              rng.normal(0, np.radians(rot_noise_deg) / np.sqrt(3), (n, 3)))
-    T_cam_board = T_cam_board @ noise
+    """Eye-in-hand scene (fixtures.scenes), board-pose noise of RMS size rot_noise_deg and
+    trans_noise_mm (per axis: those over sqrt(3))."""
+    s = make_scene(n, seed, "eye-in-hand", depth_m=(0.4, 0.6),
+                   camera_noise_deg=rot_noise_deg / np.sqrt(3),
+                   camera_noise_mm=trans_noise_mm / np.sqrt(3))
+    T_base_tcp, T_cam_board, X = s.T_base_tcp, s.T_cam_board.copy(), s.X
     if outlier is not None:
         T_cam_board[outlier] = T_cam_board[outlier] @ se3.T_from_rotvec([0.02, 0, 0], [0, 0.03, 0])
     return T_base_tcp, T_cam_board, X

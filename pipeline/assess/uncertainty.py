@@ -21,9 +21,10 @@ says what was drawn.
 Randomness is seeded and passed in (`rng`); the pure core takes a `solve(T_base_tcp, T_cam_board) ->
 X` callable so any solver can be used, or a `solve_many` that re-solves every resample at once.
 `chain_solver_many` is the one the pipeline uses: the answer solve_poses reports is its closed form
-polished by the chain least squares (pipeline.motions.refine_chain), and that least squares, whose
-minimum does not depend on where it starts, is re-solved here for all resamples together by
-Gauss-Newton with its exact Jacobian (agreeing with refine_chain to ~1e-8 deg and ~1e-7 mm).
+polished by the chain least squares (pipeline.solve.motions.refine_chain), and that least
+squares, whose minimum does not depend on where it starts, is re-solved here for all resamples
+together by Gauss-Newton with its exact Jacobian (agreeing with refine_chain to ~1e-8 deg and
+~1e-7 mm).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, SolveError
+from pipeline.core.setup import SETUPS, robot_side
 from pipeline.solve.motions import refine_chain_many  # noqa: F401  (the one chain least squares; re-exported)
 
 Solve = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -126,35 +128,11 @@ def bootstrap(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, so
     if not (3 <= m < n):
         raise ValueError(f"subsample must be in [3, n) = [3, {n}), got {m}")
     scale = float(np.sqrt(m / (n - m)))
-    devs, failed = [], 0
+    draws = _Subsets(T_cam_board, n, m, rng, camera_poses)
     if solve_many is not None:
-        idxs, Cs = [], []
-        for _ in range(int(count)):
-            idx = np.sort(rng.choice(n, size=m, replace=False))
-            idxs.append(idx)
-            Cs.append(T_cam_board[idx] if camera_poses is None else camera_poses(rng, idx))
-        if idxs:
-            Xs = np.asarray(solve_many(T_base_tcp[np.asarray(idxs)], np.asarray(Cs, float)))
-            for X_b in Xs:
-                if np.all(np.isfinite(X_b)):
-                    devs.append(deviation(X, X_b))
-                else:
-                    failed += 1
-                if progress is not None:
-                    progress()
-    for _ in range(int(count) if solve_many is None else 0):
-        idx = np.sort(rng.choice(n, size=m, replace=False))
-        try:
-            C_b = T_cam_board[idx] if camera_poses is None else camera_poses(rng, idx)
-            X_b = solve(T_base_tcp[idx], C_b)
-            if X_b is None or not np.all(np.isfinite(X_b)):
-                raise SolveError("non-finite answer")
-            devs.append(deviation(X, X_b))
-        except (HandEyeError, np.linalg.LinAlgError, ValueError):
-            # A subset can be degenerate where the whole set is not: count it, do not stop.
-            failed += 1
-        if progress is not None:
-            progress()
+        devs, failed = _resolve_together(T_base_tcp, X, draws, int(count), solve_many, progress)
+    else:
+        devs, failed = _resolve_each(T_base_tcp, X, draws, int(count), solve, progress)
     if len(devs) < 2:
         raise SolveError("bootstrap re-solves failed", {"succeeded": len(devs), "failed": failed})
     D = scale * np.asarray(devs)
@@ -170,6 +148,66 @@ def bootstrap(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, so
         translation_std_mm=tuple(np.sqrt(np.diag(cov)[3:])),
         covariance=cov, rotation_samples_deg=rot_norm, translation_samples_mm=trans_norm,
         common=camera_note)
+
+
+@dataclass(frozen=True)
+class _Subsets:
+    """The bootstrap's draws: m of the n samples without replacement from `rng`, and their board
+    poses (T_cam_board[idx], or the camera hook's redraw of them from the same `rng`)."""
+
+    T_cam_board: np.ndarray
+    n: int
+    m: int
+    rng: np.random.Generator
+    camera_poses: Callable | None
+
+    def draw(self) -> np.ndarray:
+        return np.sort(self.rng.choice(self.n, size=self.m, replace=False))
+
+    def board_poses(self, idx: np.ndarray) -> np.ndarray:
+        if self.camera_poses is None:
+            return self.T_cam_board[idx]
+        return self.camera_poses(self.rng, idx)
+
+
+def _resolve_together(T_base_tcp, X, draws: _Subsets, count: int, solve_many: SolveMany,
+                      progress):
+    """Every subset drawn first, then one `solve_many` over all: (deviations, failures)."""
+    idxs, Cs = [], []
+    for _ in range(count):
+        idx = draws.draw()
+        idxs.append(idx)
+        Cs.append(draws.board_poses(idx))
+    devs, failed = [], 0
+    if idxs:
+        Xs = np.asarray(solve_many(T_base_tcp[np.asarray(idxs)], np.asarray(Cs, float)))
+        for X_b in Xs:
+            if np.all(np.isfinite(X_b)):
+                devs.append(deviation(X, X_b))
+            else:
+                failed += 1
+            if progress is not None:
+                progress()
+    return devs, failed
+
+
+def _resolve_each(T_base_tcp, X, draws: _Subsets, count: int, solve: Solve, progress):
+    """One `solve` per subset; a subset that raises or gives no finite answer counts as failed:
+    (deviations, failures)."""
+    devs, failed = [], 0
+    for _ in range(count):
+        idx = draws.draw()
+        try:
+            X_b = solve(T_base_tcp[idx], draws.board_poses(idx))
+            if X_b is None or not np.all(np.isfinite(X_b)):
+                raise SolveError("non-finite answer")
+            devs.append(deviation(X, X_b))
+        except (HandEyeError, np.linalg.LinAlgError, ValueError):
+            # A subset can be degenerate where the whole set is not: count it, do not stop.
+            failed += 1
+        if progress is not None:
+            progress()
+    return devs, failed
 
 
 @dataclass(frozen=True)
@@ -242,7 +280,8 @@ def error_at_distance_mm(rotation_deg: float, translation_mm: float, distance_m:
 
 
 def default_solver(setup: str, method: str = "new-mean", pair_scheme: str | None = None) -> Solve:
-    """solve(T_base_tcp, T_cam_board) -> X through pipeline.motions.solve_poses, one method only."""
+    """solve(T_base_tcp, T_cam_board) -> X through pipeline.solve.motions.solve_poses, one method
+    only."""
     from pipeline.solve.motions import solve_poses
 
     def solve(T_base_tcp, T_cam_board):
@@ -263,13 +302,11 @@ def chain_solver_many(setup: str, X0: np.ndarray, W0: np.ndarray) -> SolveMany:
     re-solving with it spreads exactly what the reported X is; the closed-form start of each subset
     changes only where the iteration starts, not the minimum it reaches.
     """
-    if setup not in ("eye-in-hand", "eye-to-hand"):
+    if setup not in SETUPS:
         raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
 
     def solve_many(T_base_tcp, T_cam_board):
-        P = np.asarray(T_base_tcp, float)
-        if setup == "eye-to-hand":
-            P = se3.inv(P)
+        P = robot_side(np.asarray(T_base_tcp, float), setup)
         X, _, ok = refine_chain_many(P, T_cam_board, X0, W0)
         X[~ok] = np.nan
         return X

@@ -107,73 +107,101 @@ def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, sa
     `reprojection_px`: RMS of board corners reprojected through the whole chain.
     """
     th = thresholds or Thresholds()
+    # Each check: (its entries {check, level, text}, the figures it read); absent figures, no entry.
+    parts = (_uncertainty_check(rotation_deg, translation_mm, working_distance_m, th),
+             _samples_check(samples_used, th),
+             _consensus_check(solver_distances, th),
+             _observability_check(observability or {}, th),
+             _reprojection_check(reprojection_px, th))
     checks, figures = [], {}
-
-    def add(check, level, text):
-        checks.append({"check": check, "level": level, "text": text})
-
-    rot, trans = _finite(rotation_deg), _finite(translation_mm)
-    d = _finite(working_distance_m)
-    if rot is None or trans is None:
-        add("uncertainty", "unreliable", "uncertainty could not be estimated")
-    else:
-        at = trans + (1000.0 * d * np.radians(rot) if d is not None else 0.0)
-        figures.update(rotation_deg=rot, translation_mm=trans, at_distance_mm=at,
-                       working_distance_m=d)
-        where = f" at {d:.2f} m" if d is not None else ""
-        text = (f"uncertainty {rot:.3g} deg, {trans:.3g} mm: {at:.3g} mm{where} "
-                f"(good <= {th.good_rotation_deg} deg and {th.good_at_distance_mm} mm, usable <= "
-                f"{th.usable_rotation_deg} deg and {th.usable_at_distance_mm} mm)")
-        add("uncertainty", _grade(rot <= th.good_rotation_deg and at <= th.good_at_distance_mm,
-                                  rot <= th.usable_rotation_deg and at <= th.usable_at_distance_mm),
-            text)
-
-    if samples_used is not None:
-        n = int(samples_used)
-        figures["samples_used"] = n
-        text = f"{n} samples used (good >= {th.min_samples_good}, usable >= {th.min_samples_usable})"
-        add("samples", _grade(n >= th.min_samples_good, n >= th.min_samples_usable), text)
-
-    if solver_distances:
-        rs = [_finite((v or {}).get("rotation_deg")) for v in solver_distances.values()]
-        ts = [_finite((v or {}).get("translation_mm")) for v in solver_distances.values()]
-        pairs = [(r, t, m) for (r, t, m) in zip(rs, ts, solver_distances) if r is not None and t is not None]
-        if pairs:
-            # The median solver, not the worst: one known-fragile method must not condemn a good set.
-            r_med = float(np.median([p[0] for p in pairs]))
-            t_med = float(np.median([p[1] for p in pairs]))
-            worst = max(pairs, key=lambda p: p[0] / th.good_solver_spread_deg + p[1] / th.good_solver_spread_mm)
-            figures.update(solver_spread_rotation_deg=r_med, solver_spread_translation_mm=t_med)
-            text = (f"solvers agree within {r_med:.3g} deg, {t_med:.3g} mm (median distance from the "
-                    f"chosen answer; farthest: {worst[2]} at {worst[0]:.3g} deg, {worst[1]:.3g} mm)")
-            add("solver consensus",
-                _grade(r_med <= th.good_solver_spread_deg and t_med <= th.good_solver_spread_mm,
-                       r_med <= th.usable_solver_spread_deg and t_med <= th.usable_solver_spread_mm),
-                text)
-
-    obs = observability or {}
-    if obs.get("degenerate"):
-        add("observability", "unreliable", f"motions are degenerate: {obs.get('reason', obs.get('message', 'see observability'))}")
-    for key in ("rotation_spread_deg", "min_axis_angle_deg", "axis_spread_deg"):
-        v = _finite(obs.get(key))
-        if v is not None:
-            figures[key] = v
-            lvl = _grade(v >= th.min_rotation_spread_deg, v >= th.min_rotation_spread_deg / 3)
-            add("observability", lvl, f"rotation axes spread {v:.3g} deg "
-                f"(good >= {th.min_rotation_spread_deg} deg)")
-            break
-
-    rp = _finite(reprojection_px)
-    if rp is not None:
-        figures["reprojection_px"] = rp
-        text = (f"board corners reprojected through the whole chain: {rp:.3g} px RMS "
-                f"(good <= {th.good_reprojection_px}, usable <= {th.usable_reprojection_px})")
-        add("reprojection", _grade(rp <= th.good_reprojection_px, rp <= th.usable_reprojection_px),
-            text)
-
+    for entries, figs in parts:
+        checks += entries
+        figures.update(figs)
     level = "good"
     for c in checks:
         level = _worse(level, c["level"])
     reasons = tuple(c["text"] for c in checks if c["level"] != "good")
     return Verdict(level=level, reasons=reasons, checks=tuple(checks), figures=figures,
                    thresholds=th)
+
+
+def _entry(check: str, level: str, text: str) -> dict:
+    return {"check": check, "level": level, "text": text}
+
+
+def _uncertainty_check(rotation_deg, translation_mm, working_distance_m, th: Thresholds):
+    """The uncertainty of X as the error of a point at the working distance (always an entry:
+    no estimate is unreliable)."""
+    rot, trans = _finite(rotation_deg), _finite(translation_mm)
+    d = _finite(working_distance_m)
+    if rot is None or trans is None:
+        return [_entry("uncertainty", "unreliable", "uncertainty could not be estimated")], {}
+    at = trans + (1000.0 * d * np.radians(rot) if d is not None else 0.0)
+    figures = dict(rotation_deg=rot, translation_mm=trans, at_distance_mm=at,
+                   working_distance_m=d)
+    where = f" at {d:.2f} m" if d is not None else ""
+    text = (f"uncertainty {rot:.3g} deg, {trans:.3g} mm: {at:.3g} mm{where} "
+            f"(good <= {th.good_rotation_deg} deg and {th.good_at_distance_mm} mm, usable <= "
+            f"{th.usable_rotation_deg} deg and {th.usable_at_distance_mm} mm)")
+    level = _grade(rot <= th.good_rotation_deg and at <= th.good_at_distance_mm,
+                   rot <= th.usable_rotation_deg and at <= th.usable_at_distance_mm)
+    return [_entry("uncertainty", level, text)], figures
+
+
+def _samples_check(samples_used, th: Thresholds):
+    if samples_used is None:
+        return [], {}
+    n = int(samples_used)
+    text = f"{n} samples used (good >= {th.min_samples_good}, usable >= {th.min_samples_usable})"
+    level = _grade(n >= th.min_samples_good, n >= th.min_samples_usable)
+    return [_entry("samples", level, text)], {"samples_used": n}
+
+
+def _consensus_check(solver_distances, th: Thresholds):
+    """How far the other solvers' answers lie from the chosen one (the median solver)."""
+    if not solver_distances:
+        return [], {}
+    rs = [_finite((v or {}).get("rotation_deg")) for v in solver_distances.values()]
+    ts = [_finite((v or {}).get("translation_mm")) for v in solver_distances.values()]
+    pairs = [(r, t, m) for (r, t, m) in zip(rs, ts, solver_distances)
+             if r is not None and t is not None]
+    if not pairs:
+        return [], {}
+    # The median solver, not the worst: one known-fragile method must not condemn a good set.
+    r_med = float(np.median([p[0] for p in pairs]))
+    t_med = float(np.median([p[1] for p in pairs]))
+    worst = max(pairs, key=lambda p: p[0] / th.good_solver_spread_deg
+                + p[1] / th.good_solver_spread_mm)
+    text = (f"solvers agree within {r_med:.3g} deg, {t_med:.3g} mm (median distance from the "
+            f"chosen answer; farthest: {worst[2]} at {worst[0]:.3g} deg, {worst[1]:.3g} mm)")
+    level = _grade(r_med <= th.good_solver_spread_deg and t_med <= th.good_solver_spread_mm,
+                   r_med <= th.usable_solver_spread_deg and t_med <= th.usable_solver_spread_mm)
+    return ([_entry("solver consensus", level, text)],
+            dict(solver_spread_rotation_deg=r_med, solver_spread_translation_mm=t_med))
+
+
+def _observability_check(obs: dict, th: Thresholds):
+    """Degenerate motions, and the spread of the rotation axes (the first spread figure given)."""
+    entries, figures = [], {}
+    if obs.get("degenerate"):
+        why = obs.get("reason", obs.get("message", "see observability"))
+        entries.append(_entry("observability", "unreliable", f"motions are degenerate: {why}"))
+    for key in ("rotation_spread_deg", "min_axis_angle_deg", "axis_spread_deg"):
+        v = _finite(obs.get(key))
+        if v is not None:
+            figures[key] = v
+            level = _grade(v >= th.min_rotation_spread_deg, v >= th.min_rotation_spread_deg / 3)
+            entries.append(_entry("observability", level, f"rotation axes spread {v:.3g} deg "
+                                  f"(good >= {th.min_rotation_spread_deg} deg)"))
+            break
+    return entries, figures
+
+
+def _reprojection_check(reprojection_px, th: Thresholds):
+    rp = _finite(reprojection_px)
+    if rp is None:
+        return [], {}
+    text = (f"board corners reprojected through the whole chain: {rp:.3g} px RMS "
+            f"(good <= {th.good_reprojection_px}, usable <= {th.usable_reprojection_px})")
+    level = _grade(rp <= th.good_reprojection_px, rp <= th.usable_reprojection_px)
+    return [_entry("reprojection", level, text)], {"reprojection_px": rp}

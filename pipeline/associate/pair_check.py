@@ -9,8 +9,8 @@ Wrong correspondences (shuffled, shifted or mis-named pairs) break both.  Both i
 same under inversion of the robot poses, so the check does not depend on the setup (eye-in-hand vs
 eye-to-hand); a units mistake (mm vs m) shows up in the pitch.
 
-Frames and units (conventions.md): `T_base_tcp` and `T_cam_board` (n, 4, 4), metres, radians inside;
-`A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`, `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`.
+Frames and units (docs/conventions.md): `T_base_tcp` and `T_cam_board` (n, 4, 4), metres, radians
+inside; `A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`, `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`.
 
 Pure core: no I/O.
 """
@@ -113,58 +113,25 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
         raise ValueError(f"on_fail must be 'raise' or 'return', got {on_fail!r}")
     if setup not in SETUPS:
         raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
-    Tr = np.asarray(T_base_tcp, dtype=float)
-    Tc = np.asarray(T_cam_board, dtype=float)
+    Tr, Tc = _paired_stacks(T_base_tcp, T_cam_board)
     n = len(Tr)
-    if Tr.shape != (n, 4, 4) or Tc.shape != (n, 4, 4):
-        raise ValueError(f"expected two (n, 4, 4) stacks of equal length, got {Tr.shape}, "
-                         f"{Tc.shape}")
-    if n < 3:
-        raise SyncError(f"pairing check needs at least 3 samples, got {n}")
     rng = np.random.default_rng(seed)
     pairs = _default_pairs(n, max_pairs, rng) if pairs is None else np.asarray(pairs, dtype=int)
-    A, B = relative_motions(Tr, Tc, pairs)
-    ang_A, _, pitch_A = screw_invariants(A)
-    ang_B, _, pitch_B = screw_invariants(B)
-    d_ang = np.abs(ang_A - ang_B)
-    tol_rot = np.radians(rot_tol_deg)
-    big = np.minimum(ang_A, ang_B) >= np.radians(min_angle_deg)
-    tnorm = np.maximum(np.linalg.norm(A[:, :3, 3], axis=-1), np.linalg.norm(B[:, :3, 3], axis=-1))
-    pitch_tol = trans_tol_m + tnorm * tol_rot / np.maximum(np.minimum(ang_A, ang_B), 1e-9)
-    d_pitch = np.where(big, np.abs(pitch_A - pitch_B), np.nan)
-    bad = (d_ang > tol_rot) | (big & (d_pitch > pitch_tol))
-
+    d_ang, d_pitch, big, bad = _inconsistent_motions(Tr, Tc, pairs, rot_tol_deg, trans_tol_m,
+                                                     min_angle_deg)
     per_sample_n = np.bincount(pairs.ravel(), minlength=n).astype(float)
     per_sample_bad = np.bincount(pairs[bad].ravel(), minlength=n).astype(float)
     suspicion = np.where(per_sample_n > 0, per_sample_bad / np.maximum(per_sample_n, 1), 0.0)
     bad_fraction = float(bad.mean()) if len(bad) else 0.0
-
-    suspects: tuple = ()
-    if bad_fraction <= max_bad_fraction:
-        verdict = "ok"
-    else:
-        cand = np.flatnonzero(suspicion > suspect_threshold)
-        clean = ~np.isin(pairs, cand).any(axis=1)
-        rest_bad = float(bad[clean].mean()) if clean.any() else 1.0
-        if 0 < len(cand) <= max_suspect_fraction * n and rest_bad <= max_bad_fraction:
-            verdict, suspects = "suspect", tuple(int(c) for c in cand)
-        else:
-            verdict = "wrong"
+    verdict, suspects = _verdict(pairs, bad, bad_fraction, suspicion, max_bad_fraction,
+                                 suspect_threshold, max_suspect_fraction)
     figures = dict(n_samples=n, n_motions=int(len(pairs)), bad_fraction=bad_fraction,
                    median_angle_diff_deg=float(np.degrees(np.median(d_ang))),
-                   median_pitch_diff_mm=float(1000 * np.nanmedian(d_pitch)) if big.any() else None,
+                   median_pitch_diff_mm=(float(1000 * np.nanmedian(d_pitch)) if big.any()
+                                         else None),
                    rot_tol_deg=rot_tol_deg, trans_tol_mm=1000 * trans_tol_m,
                    samples_over_half_suspect=int(np.sum(suspicion > suspect_threshold)))
-    if verdict == "ok":
-        message = (f"pairing consistent: {100 * bad_fraction:.1f} % of {len(pairs)} motions break "
-                   f"the invariants")
-    elif verdict == "suspect":
-        message = (f"{len(suspects)} of {n} samples look mis-paired (their motions break the "
-                   f"invariants); the rest is consistent")
-    else:
-        message = (f"image-pose correspondence looks wrong: {100 * bad_fraction:.0f} % of "
-                   f"{len(pairs)} motions have robot and camera rotation angles or screw pitches "
-                   f"that disagree (shuffled or shifted pairs, wrong time offset, or mm vs m)")
+    message = _message(verdict, bad_fraction, len(pairs), len(suspects), n)
     result = PairCheck(verdict=verdict, n_samples=n, n_motions=int(len(pairs)),
                        bad_fraction=bad_fraction, pairs=pairs,
                        angle_diff_deg=np.degrees(d_ang), pitch_diff_mm=1000 * d_pitch,
@@ -175,3 +142,60 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
         err.check = result
         raise err
     return result
+
+
+def _paired_stacks(T_base_tcp, T_cam_board):
+    """Both stacks as (n, 4, 4) float arrays of equal length n >= 3."""
+    Tr = np.asarray(T_base_tcp, dtype=float)
+    Tc = np.asarray(T_cam_board, dtype=float)
+    n = len(Tr)
+    if Tr.shape != (n, 4, 4) or Tc.shape != (n, 4, 4):
+        raise ValueError(f"expected two (n, 4, 4) stacks of equal length, got {Tr.shape}, "
+                         f"{Tc.shape}")
+    if n < 3:
+        raise SyncError(f"pairing check needs at least 3 samples, got {n}")
+    return Tr, Tc
+
+
+def _inconsistent_motions(Tr, Tc, pairs, rot_tol_deg, trans_tol_m, min_angle_deg):
+    """Per motion: |angle difference| (rad), |pitch difference| (m; NaN where either angle is
+    below `min_angle_deg`), whether both angles reach it (`big`), and whether the motion breaks
+    either invariant beyond its tolerance."""
+    A, B = relative_motions(Tr, Tc, pairs)
+    ang_A, _, pitch_A = screw_invariants(A)
+    ang_B, _, pitch_B = screw_invariants(B)
+    d_ang = np.abs(ang_A - ang_B)
+    tol_rot = np.radians(rot_tol_deg)
+    big = np.minimum(ang_A, ang_B) >= np.radians(min_angle_deg)
+    tnorm = np.maximum(np.linalg.norm(A[:, :3, 3], axis=-1), np.linalg.norm(B[:, :3, 3], axis=-1))
+    pitch_tol = trans_tol_m + tnorm * tol_rot / np.maximum(np.minimum(ang_A, ang_B), 1e-9)
+    d_pitch = np.where(big, np.abs(pitch_A - pitch_B), np.nan)
+    bad = (d_ang > tol_rot) | (big & (d_pitch > pitch_tol))
+    return d_ang, d_pitch, big, bad
+
+
+def _verdict(pairs, bad, bad_fraction, suspicion, max_bad_fraction, suspect_threshold,
+             max_suspect_fraction):
+    """("ok" | "suspect" | "wrong", suspects): suspects are the few samples (at most
+    `max_suspect_fraction` of them) whose removal leaves a consistent rest."""
+    if bad_fraction <= max_bad_fraction:
+        return "ok", ()
+    n = len(suspicion)
+    cand = np.flatnonzero(suspicion > suspect_threshold)
+    clean = ~np.isin(pairs, cand).any(axis=1)
+    rest_bad = float(bad[clean].mean()) if clean.any() else 1.0
+    if 0 < len(cand) <= max_suspect_fraction * n and rest_bad <= max_bad_fraction:
+        return "suspect", tuple(int(c) for c in cand)
+    return "wrong", ()
+
+
+def _message(verdict: str, bad_fraction: float, n_motions: int, n_suspects: int, n: int) -> str:
+    if verdict == "ok":
+        return (f"pairing consistent: {100 * bad_fraction:.1f} % of {n_motions} motions break "
+                f"the invariants")
+    if verdict == "suspect":
+        return (f"{n_suspects} of {n} samples look mis-paired (their motions break the "
+                f"invariants); the rest is consistent")
+    return (f"image-pose correspondence looks wrong: {100 * bad_fraction:.0f} % of "
+            f"{n_motions} motions have robot and camera rotation angles or screw pitches "
+            f"that disagree (shuffled or shifted pairs, wrong time offset, or mm vs m)")

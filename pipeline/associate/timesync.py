@@ -1,15 +1,15 @@
 """Clock offset between a robot pose stream and a camera board-pose stream, and X with it.
 
-Convention (time-alignment.md): `t_robot = t_cam + offset_s`; the robot stream is sampled at camera
-stamps plus the offset.  Frames and units (conventions.md): `robot_T` holds `T_base_tcp`, `cam_T`
-holds `T_cam_board`, metres, radians, seconds.  Eye-in-hand `X = T_tcp_cam`,
+Convention (docs/solvers.md, section 9): `t_robot = t_cam + offset_s`; the robot stream is sampled
+at camera stamps plus the offset.  Frames and units (docs/conventions.md): `robot_T` holds
+`T_base_tcp`, `cam_T` holds `T_cam_board`, metres, radians, seconds.  Eye-in-hand `X = T_tcp_cam`,
 `A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`, `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`,
 `A X = X B`; eye-to-hand `X = T_base_cam`, the same with `T_base_tcp` replaced by its inverse.
 
-The estimator follows the design measured in time-alignment.md:
-  1. coarse, X-free: cross-correlation of angular speeds over the whole search window (parabolic
-     peak), then least squares on the rotation *angles* of camera-defined lag pairs (an angle is
-     invariant under conjugation by X, so no X is needed);
+The estimator follows the design measured on simulated streams (docs/solvers.md, section 9):
+  1. coarse, X-free (`coarse_offset`): cross-correlation of angular speeds over the whole search
+     window (parabolic peak), then least squares on the rotation *angles* of camera-defined lag
+     pairs (an angle is invariant under conjugation by X, so no X is needed, nor the setup);
   2. X at that offset by the Kronecker solver on the lag pairs (pairs whose X-free invariants
      disagree, e.g. from flipped board poses, left out);
   3. joint least squares over (X, offset) within +-refine_window_s, on rotation and translation
@@ -19,10 +19,11 @@ The estimator follows the design measured in time-alignment.md:
      coarse-vs-refined gap.
 The robot stream is first smoothed over +-10 ms (symmetric, no time shift): encoder noise would
 otherwise enter through the slope of the interpolation.  The correspondence-free new mean serves
-as a cross-check of X that does not rely on the estimate.
+as a cross-check of X that does not rely on the estimate.  Images taken while the robot stands
+still need no offset at all (`robot_at_rest`).
 
-Measured (120 seeded streams, see the tests and `evaluate_on_streams`): figures in the report of
-engineer "timesync"; the acceptance tests pin median offset error <= 1 ms and hand-eye error
+Measured on seeded streams (see the tests and `evaluate_on_streams`, which `handeye bench
+association` runs): the acceptance tests pin median offset error <= 1 ms and hand-eye error
 within 1.2x of the same data paired with the true offset.
 
 Pure core: no I/O, no printing.
@@ -34,12 +35,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.associate.dedup import robot_speed
+from pipeline.associate.interpolate import interpolate_poses
+from pipeline.associate.pair_check import screw_invariants
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
-from pipeline.associate.interpolate import interpolate_poses
-from pipeline.core.motion import camera_motions, lag_pairs, relative_motions, robot_motions
+from pipeline.core.motion import camera_motions, lag_pairs, robot_motions
 from pipeline.core.setup import SETUPS, robot_side
-
+from pipeline.solve.axxb import solve_axxb
+from pipeline.solve.motions import observability
 
 
 @dataclass(frozen=True)
@@ -244,17 +248,15 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
     if len(pairs) < 10:
         raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
                           lag_pairs=len(pairs), lags_s=list(lags_s))
-    Tc = np.asarray(cam_T, float)
-    Rc = Tc[:, :3, :3]
-    ang_B = se3.rotation_angle_rad(Rc[pairs[:, 1]] @ np.swapaxes(Rc[pairs[:, 0]], -1, -2))
+    ang_B = se3.rotation_angle_rad(camera_motions(cam_T, pairs)[:, :3, :3])
     used = np.unique(pairs)
 
     def residual(o):
         o = float(np.atleast_1d(o)[0])
         Tr = np.broadcast_to(np.eye(4), (len(cam_t_s), 4, 4)).copy()
         Tr[used], _ = pair_at_offset(robot_T, robot_t_s, cam_t_s[used], o)
-        R = Tr[:, :3, :3]
-        ang_A = se3.rotation_angle_rad(np.swapaxes(R[pairs[:, 1]], -1, -2) @ R[pairs[:, 0]])
+        # T_base_tcp as it is, no robot side: the angle is the same under either setup.
+        ang_A = se3.rotation_angle_rad(robot_motions(Tr, pairs)[:, :3, :3])
         return ang_A - ang_B
 
     # Grid on a robust cost (median absolute residual: outlier poses must not pick the minimum),
@@ -305,8 +307,6 @@ class _LagProblem:
 
     def consistent(self, o: float, cut: float = 5.0) -> np.ndarray:
         """Pairs whose rotation angle and screw pitch agree between robot and camera (X-free)."""
-        from pipeline.associate.pair_check import screw_invariants
-
         ang_A, _, pitch_A = screw_invariants(self.A_at(o))
         ang_B, _, pitch_B = screw_invariants(self.B)
         d_ang = ang_A - ang_B
@@ -319,8 +319,6 @@ class _LagProblem:
 
     def kronecker(self, o: float):
         """Linear start: Kronecker on the invariant-consistent pairs."""
-        from pipeline.solve.axxb import solve_axxb
-
         ok = self.consistent(o)
         return solve_axxb(self.A_at(o)[ok], self.B[ok], method="kronecker").X, ok
 
@@ -441,8 +439,6 @@ def solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float, setup: 
     `robot_smooth_s` as in `estimate_offset`.  Returns `(X, pairs)`.  "Paired with the true
     offset" comparisons call this with the truth.
     """
-    from pipeline.solve.axxb import solve_axxb
-
     robot_t_s = np.asarray(robot_t_s, float)
     robot_T = smooth_poses(np.asarray(robot_T, float), robot_t_s, robot_smooth_s)
     cam_T = np.asarray(cam_T, float)
@@ -460,6 +456,101 @@ def _angle_between_deg(X1, X2) -> float:
 
 
 # ------------------------------------------------------------------------------ the estimator
+
+def _checked_streams(robot_T, robot_t_s, cam_T_cam_board, cam_t_s):
+    """The two streams as float arrays, refused when they cannot be aligned at all: ValueError for
+    mismatched shapes, SyncError (with figures) for fewer than 2 samples or stamps that do not
+    increase strictly."""
+    robot_T = np.asarray(robot_T, float)
+    robot_t_s = np.asarray(robot_t_s, float)
+    cam_T = np.asarray(cam_T_cam_board, float)
+    cam_t_s = np.asarray(cam_t_s, float)
+    if robot_T.shape != (len(robot_t_s), 4, 4) or cam_T.shape != (len(cam_t_s), 4, 4):
+        raise ValueError("pose stacks must be (n, 4, 4) and match their time stamps")
+    if len(robot_t_s) < 2 or len(cam_t_s) < 2:
+        raise _sync_error("each stream needs at least 2 samples", robot_samples=len(robot_t_s),
+                          cam_samples=len(cam_t_s))
+    if np.any(np.diff(robot_t_s) <= 0) or np.any(np.diff(cam_t_s) <= 0):
+        raise _sync_error("time stamps must increase strictly",
+                          robot_nonincreasing=int(np.sum(np.diff(robot_t_s) <= 0)),
+                          cam_nonincreasing=int(np.sum(np.diff(cam_t_s) <= 0)))
+    return robot_T, robot_t_s, cam_T, cam_t_s
+
+
+def _search_window(search_s) -> tuple:
+    lo_s, hi_s = float(search_s[0]), float(search_s[1])
+    if not hi_s > lo_s:
+        raise ValueError(f"search_s must be (low, high) with low < high, got {search_s}")
+    return lo_s, hi_s
+
+
+def _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
+                              min_motion_deg) -> float:
+    """SyncError unless the streams overlap for two lags within the window and the camera turns
+    at least `min_motion_deg` over a lag (median); returns that median lag angle (deg)."""
+    overlap = min(robot_t_s[-1], cam_t_s[-1] + hi_s) - max(robot_t_s[0], cam_t_s[0] + lo_s)
+    if overlap < 2.0 * max(lags_s):
+        raise _sync_error("camera and robot streams do not overlap within the offset search window",
+                          overlap_s=float(overlap),
+                          robot_t_s=[float(robot_t_s[0]), float(robot_t_s[-1])],
+                          cam_t_s=[float(cam_t_s[0]), float(cam_t_s[-1])], search_s=[lo_s, hi_s])
+    lag_motion = _lag_angles_deg(cam_T, cam_t_s, lags_s)
+    if lag_motion < min_motion_deg:
+        raise _sync_error("the camera barely rotates: the motion is too small to determine the "
+                          "clock offset", median_lag_angle_deg=lag_motion,
+                          min_motion_deg=min_motion_deg, lags_s=list(lags_s))
+    return lag_motion
+
+
+def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
+            xcorr_step_s, min_corr, min_motion_deg) -> dict:
+    """`coarse_offset` on checked streams, the robot stream already smoothed."""
+    lag_motion = _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
+                                           min_motion_deg)
+    # 1a. Angular-speed cross-correlation over the whole window.
+    xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+    if not xc["peak_corr"] >= min_corr:
+        raise _sync_error("angular speeds of the robot and the camera do not correlate at any "
+                          "offset in the search window", peak_corr=xc["peak_corr"],
+                          min_corr=min_corr, search_s=[lo_s, hi_s],
+                          cam_speed_std_deg_s=float(np.degrees(xc["cam_speed_std_rad_s"])))
+    # 1b. Angle least squares near the peak.
+    centre = float(np.clip(xc["offset_s"], lo_s, hi_s))
+    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s)
+    return dict(offset_s=al["offset_s"], xcorr_offset_s=xc["offset_s"],
+                xcorr_peak_corr=xc["peak_corr"], xcorr_cam_speeds=xc["n_cam_speeds"],
+                angle_lsq_offset_s=al["offset_s"], angle_lsq_rms_deg=al["rms_angle_deg"],
+                angle_lsq_pairs=al["n_pairs"], median_lag_angle_deg=lag_motion,
+                search_s=[lo_s, hi_s], lags_s=list(lags_s))
+
+
+def coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s=(-0.5, 0.5), *,
+                  lags_s=(0.5, 1.0), refine_window_s: float = 0.05, xcorr_step_s: float = 0.002,
+                  min_corr: float = 0.3, min_motion_deg: float = 2.0,
+                  robot_smooth_s: float = 0.01) -> dict:
+    """The X-free clock offset `t_robot = t_cam + offset_s` (step 1 of `estimate_offset`).
+
+    Cross-correlation of angular speeds over the whole `search_s` window (parabolic peak), then
+    least squares on the rotation angles of camera lag pairs within +-`refine_window_s` of the
+    peak.  Only rotation angles enter, and an angle is the same under conjugation by X and under
+    inversion of the robot poses: the figures do not depend on the setup nor on whether the robot
+    file holds T_base_tcp or T_tcp_base, so this can run before either is known.  Arguments as in
+    `estimate_offset`.
+
+    Returns plain figures: `offset_s` (the angle least-squares value, what `estimate_offset` calls
+    its coarse offset), `xcorr_offset_s`, `xcorr_peak_corr`, `xcorr_cam_speeds`,
+    `angle_lsq_offset_s`, `angle_lsq_rms_deg`, `angle_lsq_pairs`, `median_lag_angle_deg`,
+    `search_s`, `lags_s`.  Raises `SyncError` (exit 3) with figures when the streams do not overlap
+    inside the search window, the camera turns too little, or the angular speeds do not correlate
+    (peak below `min_corr`); ValueError for malformed arguments.
+    """
+    robot_T, robot_t_s, cam_T, cam_t_s = _checked_streams(robot_T, robot_t_s, cam_T_cam_board,
+                                                          cam_t_s)
+    robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
+    lo_s, hi_s = _search_window(search_s)
+    return _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
+                   xcorr_step_s, min_corr, min_motion_deg)
+
 
 def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "eye-in-hand",
                     search_s=(-0.5, 0.5), *, lags_s=(0.5, 1.0), refine_window_s: float = 0.05,
@@ -486,55 +577,64 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     robot_smooth_s : half width of a symmetric moving average of the robot stream (0 = none); it
         keeps encoder noise out of the interpolation slope that the offset is read from.
 
-    Returns an `OffsetEstimate`; raises `SyncError` (exit 3) with figures when the streams do not
-    overlap inside the search window or the motion cannot determine the offset.
+    Step 1 is `coarse_offset` (X-free, the same figures); steps 2-4 need the setup.  Returns an
+    `OffsetEstimate`; raises `SyncError` (exit 3) with figures when the streams do not overlap
+    inside the search window or the motion cannot determine the offset.
     """
     if setup not in SETUPS:
         raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
-    robot_T = np.asarray(robot_T, float)
-    robot_t_s = np.asarray(robot_t_s, float)
-    cam_T = np.asarray(cam_T_cam_board, float)
-    cam_t_s = np.asarray(cam_t_s, float)
-    if robot_T.shape != (len(robot_t_s), 4, 4) or cam_T.shape != (len(cam_t_s), 4, 4):
-        raise ValueError("pose stacks must be (n, 4, 4) and match their time stamps")
-    if len(robot_t_s) < 2 or len(cam_t_s) < 2:
-        raise _sync_error("each stream needs at least 2 samples", robot_samples=len(robot_t_s),
-                          cam_samples=len(cam_t_s))
-    if np.any(np.diff(robot_t_s) <= 0) or np.any(np.diff(cam_t_s) <= 0):
-        raise _sync_error("time stamps must increase strictly",
-                          robot_nonincreasing=int(np.sum(np.diff(robot_t_s) <= 0)),
-                          cam_nonincreasing=int(np.sum(np.diff(cam_t_s) <= 0)))
+    coarse = coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s,
+                           lags_s=lags_s, refine_window_s=refine_window_s,
+                           xcorr_step_s=xcorr_step_s, min_corr=min_corr,
+                           min_motion_deg=min_motion_deg, robot_smooth_s=robot_smooth_s)
+    robot_T, robot_t_s, cam_T, cam_t_s = _checked_streams(robot_T, robot_t_s, cam_T_cam_board,
+                                                          cam_t_s)
     robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
-    lo_s, hi_s = float(search_s[0]), float(search_s[1])
-    if not hi_s > lo_s:
-        raise ValueError(f"search_s must be (low, high) with low < high, got {search_s}")
-    overlap = min(robot_t_s[-1], cam_t_s[-1] + hi_s) - max(robot_t_s[0], cam_t_s[0] + lo_s)
-    if overlap < 2.0 * max(lags_s):
-        raise _sync_error("camera and robot streams do not overlap within the offset search window",
-                          overlap_s=float(overlap),
-                          robot_t_s=[float(robot_t_s[0]), float(robot_t_s[-1])],
-                          cam_t_s=[float(cam_t_s[0]), float(cam_t_s[-1])], search_s=[lo_s, hi_s])
-    lag_motion = _lag_angles_deg(cam_T, cam_t_s, lags_s)
-    if lag_motion < min_motion_deg:
-        raise _sync_error("the camera barely rotates: the motion is too small to determine the "
-                          "clock offset", median_lag_angle_deg=lag_motion,
-                          min_motion_deg=min_motion_deg, lags_s=list(lags_s))
+    # 2. X at the coarse offset, 3. joint least squares over (X, offset) near it.
+    fit = _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse["offset_s"],
+                     refine_window_s)
+    # 4. Spread of the offset, and its interval.
+    block = float(block_s if block_s is not None else 2.0 * max(lags_s))
+    spread = _offset_spread(fit, bootstrap, block, seed, refine_window_s)
+    diag = _diagnostics(coarse, fit, spread, lags_s)
+    if cross_check:
+        lo_s, hi_s = coarse["search_s"]
+        diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
+                                          0.5 * (lo_s + hi_s), fit.offset_s, fit.X))
+    diag["observability"] = observability(fit.A)
+    refined, std, ci = fit.offset_s, spread["std_s"], spread["ci_s"]
+    return OffsetEstimate(offset_s=float(refined), ci_s=(float(ci[0]), float(ci[1])),
+                          std_s=float(std), coarse_offset_s=float(coarse["offset_s"]),
+                          refined_offset_s=float(refined),
+                          gap_s=float(refined - coarse["offset_s"]),
+                          X=fit.X, setup=setup, method="xcorr+angle-lsq+joint-lsq",
+                          diagnostics=diag)
 
-    # 1a. Coarse, X-free: angular-speed cross-correlation over the whole window.
-    xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
-    if not xc["peak_corr"] >= min_corr:
-        raise _sync_error("angular speeds of the robot and the camera do not correlate at any "
-                          "offset in the search window", peak_corr=xc["peak_corr"],
-                          min_corr=min_corr, search_s=[lo_s, hi_s],
-                          cam_speed_std_deg_s=float(np.degrees(xc["cam_speed_std_rad_s"])))
-    # 1b. X-free angle least squares near the peak.
-    centre = float(np.clip(xc["offset_s"], lo_s, hi_s))
-    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s)
-    coarse = al["offset_s"]
 
-    # 2. X at the coarse offset (Kronecker on camera-defined lag pairs), on a fixed sample set;
-    # 3. joint least squares over (X, offset) within +-refine_window_s of it.
-    start, recentred = coarse, 0
+@dataclass(frozen=True)
+class _JointFit:
+    """Steps 2-3 of `estimate_offset`: the lag problem of the last window, the Kronecker start X0
+    at its centre with the invariant-consistent pairs, the joint answer (X, offset_s) with its
+    inlier motions and noise levels, the robot motions A at that offset, and whether the window
+    had to be moved."""
+
+    prob: _LagProblem
+    X0: np.ndarray
+    consistent: np.ndarray
+    X: np.ndarray
+    offset_s: float
+    inliers: np.ndarray
+    sigma: tuple
+    A: np.ndarray
+    at_bound: bool
+    recentred: int
+
+
+def _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse_s,
+               refine_window_s) -> _JointFit:
+    """X at the coarse offset (Kronecker on camera-defined lag pairs, a fixed sample set), then
+    joint least squares over (X, offset) within +-refine_window_s of it."""
+    start, recentred = coarse_s, 0
     while True:
         prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
                            start - refine_window_s, start + refine_window_s)
@@ -546,58 +646,73 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
         if not at_bound or recentred >= 2:
             break
         start, recentred = refined, recentred + 1
-    sig_r, sig_t = sig
+    return _JointFit(prob, X0, consistent, X_ref, refined, inliers, sig, prob.A_at(refined),
+                     at_bound, recentred)
 
-    # 4. Spread of the offset, and its interval.
-    block = float(block_s if block_s is not None else 2.0 * max(lags_s))
-    std_jac, std_sw, std_bs, n_blk, n_draws = prob.offset_spread(
-        X_ref, refined, inliers, sig, bootstrap, block, seed)
+
+def _offset_spread(fit: _JointFit, bootstrap: int, block: float, seed: int,
+                   refine_window_s: float) -> dict:
+    """Standard deviation of the refined offset and its 95 % interval, with the figures behind."""
+    std_jac, std_sw, std_bs, n_blk, n_draws = fit.prob.offset_spread(
+        fit.X, fit.offset_s, fit.inliers, fit.sigma, bootstrap, block, seed)
     # The sandwich tracks Monte-Carlo spreads best (pose noise and stamp jitter are per sample);
     # the block bootstrap also catches slower, trajectory-long errors.  Report the larger.
     cands = [v for v in (std_sw, std_bs, std_jac) if np.isfinite(v)]
     std = max(cands) if cands else refine_window_s
     q = 1.96
-    ci = (refined - q * std, refined + q * std)
-    pairs = prob.pairs
+    return dict(std_s=std, ci_s=(fit.offset_s - q * std, fit.offset_s + q * std),
+                std_jacobian_s=std_jac, std_bootstrap_s=std_bs, std_sandwich_s=std_sw,
+                bootstrap=n_draws, block_s=block, blocks=n_blk)
 
-    A_ref = prob.A_at(refined)
-    rr, tt = motion_residuals(X_ref, A_ref[inliers], prob.B[inliers])
-    diag = dict(
-        xcorr_offset_s=xc["offset_s"], xcorr_peak_corr=xc["peak_corr"],
-        angle_lsq_offset_s=coarse, angle_lsq_rms_deg=al["rms_angle_deg"],
-        median_lag_angle_deg=lag_motion, lag_pairs=int(len(pairs)), lags_s=list(lags_s),
-        samples_used=int(len(prob.used)), std_jacobian_s=std_jac, std_bootstrap_s=std_bs,
-        bootstrap=n_draws, block_s=block, blocks=n_blk,
-        std_sandwich_s=std_sw,
-        inlier_pairs=int(inliers.sum()), invariant_consistent_pairs=int(consistent.sum()),
-        refine_at_bound=at_bound, refine_recentred=recentred,
-        kronecker_at_coarse_vs_refined_deg=_angle_between_deg(X0, X_ref),
+
+def _diagnostics(coarse: dict, fit: _JointFit, spread: dict, lags_s) -> dict:
+    """The figures behind each step of `estimate_offset` (plain numbers)."""
+    rr, tt = motion_residuals(fit.X, fit.A[fit.inliers], fit.prob.B[fit.inliers])
+    sig_r, sig_t = fit.sigma
+    return dict(
+        xcorr_offset_s=coarse["xcorr_offset_s"], xcorr_peak_corr=coarse["xcorr_peak_corr"],
+        angle_lsq_offset_s=coarse["angle_lsq_offset_s"],
+        angle_lsq_rms_deg=coarse["angle_lsq_rms_deg"],
+        median_lag_angle_deg=coarse["median_lag_angle_deg"], lag_pairs=int(len(fit.prob.pairs)),
+        lags_s=list(lags_s), samples_used=int(len(fit.prob.used)),
+        std_jacobian_s=spread["std_jacobian_s"], std_bootstrap_s=spread["std_bootstrap_s"],
+        bootstrap=spread["bootstrap"], block_s=spread["block_s"], blocks=spread["blocks"],
+        std_sandwich_s=spread["std_sandwich_s"],
+        inlier_pairs=int(fit.inliers.sum()),
+        invariant_consistent_pairs=int(fit.consistent.sum()),
+        refine_at_bound=fit.at_bound, refine_recentred=fit.recentred,
+        kronecker_at_coarse_vs_refined_deg=_angle_between_deg(fit.X0, fit.X),
         residual_rot_deg=float(np.degrees(np.sqrt(np.mean(np.sum(rr ** 2, axis=1))))),
         residual_trans_mm=float(1000 * np.sqrt(np.mean(np.sum(tt ** 2, axis=1)))),
         sigma_rot_deg=float(np.degrees(sig_r)), sigma_trans_mm=float(1000 * sig_t),
     )
-    if cross_check:
-        diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
-                                          0.5 * (lo_s + hi_s), refined, X_ref))
-    try:   # observability figures belong to engineer "solvers"; report them when available
-        from pipeline.solve.motions import observability
-        diag["observability"] = observability(A_ref)
-    except Exception:  # noqa: BLE001 - optional figure, never a reason to fail the estimate
-        pass
-    return OffsetEstimate(offset_s=float(refined), ci_s=(float(ci[0]), float(ci[1])),
-                          std_s=float(std), coarse_offset_s=float(coarse),
-                          refined_offset_s=float(refined), gap_s=float(refined - coarse),
-                          X=X_ref, setup=setup, method="xcorr+angle-lsq+joint-lsq",
-                          diagnostics=diag)
 
 
 def _lag_angles_deg(cam_T, cam_t_s, lags_s) -> float:
     pairs = lag_pairs(cam_t_s, lags_s)
     if len(pairs) == 0:
         return 0.0
-    R = cam_T[:, :3, :3]
-    ang = se3.rotation_angle_rad(R[pairs[:, 1]] @ np.swapaxes(R[pairs[:, 0]], -1, -2))
+    ang = se3.rotation_angle_rad(camera_motions(cam_T, pairs)[:, :3, :3])
     return float(np.degrees(np.median(ang)))
+
+
+# ------------------------------------------------------------------------------ stills
+
+def robot_at_rest(robot_T, robot_t_s, t_s, max_linear_m_s: float = 0.005,
+                  max_angular_deg_s: float = 0.5, *,
+                  half_window_s: float | None = None) -> np.ndarray:
+    """Is the robot at rest at the robot-clock times `t_s`?  (m,) bool.
+
+    At rest: TCP speed at most `max_linear_m_s` and `max_angular_deg_s`, measured by
+    `pipeline.associate.dedup.robot_speed` (central difference over +-`half_window_s`, default
+    one robot interval and at least 5 ms).  A time whose window leaves the robot log is not at
+    rest (its speed is unknown).  For images taken while the robot stands still the clock offset
+    is irrelevant (the pose is the same a little earlier or later) and unobservable (no motion to
+    correlate), so such samples need no `coarse_offset` / `estimate_offset`.
+    """
+    lin, ang, valid = robot_speed(robot_T, robot_t_s, np.atleast_1d(np.asarray(t_s, float)),
+                                  half_window_s)
+    return valid & (lin <= max_linear_m_s) & (np.degrees(ang) <= max_angular_deg_s)
 
 
 def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, prior_s, refined_s,
@@ -622,7 +737,8 @@ def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, pri
 # ------------------------------------------------------------------------ benchmark support
 
 def evaluate_on_streams(streams, search_s=(-0.5, 0.5), **estimate_kwargs) -> dict:
-    """Run `estimate_offset` on a simulated `pipeline.streams.StreamSet` and score it: plain floats.
+    """Run `estimate_offset` on a simulated `pipeline.sim.streams.StreamSet` and score it: plain
+    floats.
 
     Keys: offset_true_s, offset_est_s, offset_error_ms (signed), coarse_error_ms, xcorr_error_ms,
     std_ms, ci_covers (bool), X errors (rot deg / trans mm) of the joint X, of the least-squares X

@@ -49,7 +49,6 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, InputError, SolveError
 from pipeline.core.motion import relative_motions
-from pipeline.core.setup import SETUPS
 from pipeline.poses.readers import UNITS, PoseSeries, read_poses
 
 AMBIGUITY_RATIO = 1.5
@@ -187,6 +186,66 @@ def _scale(T, factor):
 
 # -------------------------------------------------------------------------------- pure core
 
+@dataclass(frozen=True)
+class _Options:
+    """What the caller of `check_conventions` fixed (not None) or suggested, for its steps."""
+
+    setup: str | None
+    robot_inverted: bool | None
+    camera_inverted: bool | None
+    robot_rotation: str | None
+    camera_rotation: str | None
+    camera_inverted_prior: bool
+    robot_rotation_prior: str | None
+    camera_rotation_prior: str | None
+    robot_units_read: str
+    camera_units_read: str
+    robot_units: tuple          # the unit candidates (one entry = fixed)
+    camera_units: tuple
+    units_prior: dict
+    ambiguity_ratio: float
+    contradiction_ratio: float
+
+    @property
+    def eye_to_hand(self) -> bool | None:
+        return None if self.setup is None else (self.setup == "eye-to-hand")
+
+    @property
+    def want_camera_inverted(self) -> bool:
+        return self.camera_inverted if self.camera_inverted is not None else \
+            self.camera_inverted_prior
+
+    def allowed(self, r) -> bool:
+        """Does stage-1 row `r` agree with every dimension the caller fixed?"""
+        if self.robot_rotation is not None and r["robot_rotation"] != self.robot_rotation:
+            return False
+        if self.camera_rotation is not None and r["camera_rotation"] != self.camera_rotation:
+            return False
+        if self.camera_inverted is not None and r["camera_inverted"] != self.camera_inverted:
+            return False
+        if self.eye_to_hand is not None and self.robot_inverted is not None:
+            if r["robot_side_inverse"] != (self.robot_inverted != self.eye_to_hand):
+                return False
+        return True
+
+    def units_allowed(self, key: str) -> bool:
+        """Is the "robot/camera" units key (e.g. "mm/m") among the candidates?"""
+        ru, cu = key.split("/")
+        return ru in self.robot_units and cu in self.camera_units
+
+    def is_prior(self, r) -> bool:
+        """Does row `r` use the rotation forms the column names suggest (where they suggest one)?"""
+        robot_ok = (self.robot_rotation_prior is None
+                    or r["robot_rotation"] == self.robot_rotation_prior)
+        camera_ok = (self.camera_rotation_prior is None
+                     or r["camera_rotation"] == self.camera_rotation_prior)
+        return robot_ok and camera_ok
+
+    def close_call(self, rival_cost: float, best_cost: float) -> bool:
+        """Is a rival within the ambiguity margin of the best?"""
+        return rival_cost < self.ambiguity_ratio * best_cost + REL_FLOOR
+
+
 def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | None = None,
                       robot_inverted: bool | None = None, camera_inverted: bool | None = None,
                       robot_rotation: str | None = None, camera_rotation: str | None = None,
@@ -214,63 +273,89 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     """
     solver = solver or _default_solver
     explicit = set(explicit or ())
+    opts = _Options(setup, robot_inverted, camera_inverted, robot_rotation, camera_rotation,
+                    camera_inverted_prior, robot_rotation_prior, camera_rotation_prior,
+                    robot_units_read, camera_units_read,
+                    tuple(robot_units or [robot_units_read]),
+                    tuple(camera_units or [camera_units_read]), dict(units_prior or {}),
+                    ambiguity_ratio, contradiction_ratio)
     rng = np.random.default_rng(seed)
-    rf0 = next(iter(robot_forms))
-    n = len(robot_forms[rf0])
+    n = len(robot_forms[next(iter(robot_forms))])
     if n < 3:
         raise InputError(f"the convention check needs at least 3 pose pairs, got {n}")
     pairs = _pairs(n, rng)
     warnings, notes = [], []
 
-    # ---- stage 1: rotation forms and directions
-    eff_options = [False, True]
-    cam_options = [False, True]
-    ru_c = list(robot_units or [robot_units_read])
-    cu_c = list(camera_units or [camera_units_read])
-    # keys "robot/camera" units, e.g. "mm/m"
-    combos = {f"{ru}/{cu}": (UNITS[ru] / UNITS[robot_units_read],
-                             UNITS[cu] / UNITS[camera_units_read])
-              for ru in ("m", "mm") for cu in ("m", "mm")}
+    # stage 1: rotation forms and directions; then what they mean for the setup
+    rows = _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts)
+    ok = _solvable(rows, opts)
+    best, margin = _choose_interpretation(rows, ok, robot_forms, camera_forms, opts, warnings,
+                                          notes)
+    final_setup, r_inv, setup_source = _resolve_setup(best, opts, notes)
+    _reading_notes(best, robot_forms, camera_forms, opts, notes)
+    # stage 2: units, from the chosen interpretation's figures
+    bu, urows, margin_u = _choose_units(best, opts, warnings, notes)
+
+    c_inv = best["camera_inverted"]
+    Fs = _scale(robot_forms[best["robot_rotation"]],
+                UNITS[bu["robot_units"]] / UNITS[robot_units_read])
+    Cs = _scale(camera_forms[best["camera_rotation"]],
+                UNITS[bu["camera_units"]] / UNITS[camera_units_read])
+    T_base_tcp = se3.inv(Fs) if r_inv else Fs
+    T_cam_board = se3.inv(Cs) if c_inv else Cs
+    return ConventionReport(final_setup, bool(r_inv), bool(c_inv), best["robot_rotation"],
+                            best["camera_rotation"], bu["robot_units"], bu["camera_units"],
+                            T_base_tcp, T_cam_board, rows, urows, margin, margin_u, warnings, notes,
+                            setup_source)
+
+
+# ------------------------------------------------------------- stage 1: forms and directions
+
+def _unit_combos(opts: _Options) -> dict:
+    """{"robot/camera" units, e.g. "mm/m": (robot factor, camera factor) from the units read}."""
+    return {f"{ru}/{cu}": (UNITS[ru] / UNITS[opts.robot_units_read],
+                           UNITS[cu] / UNITS[opts.camera_units_read])
+            for ru in ("m", "mm") for cu in ("m", "mm")}
+
+
+def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Options) -> list:
+    """One scored row per (robot form, camera form, robot-side direction, camera direction)."""
+    combos = _unit_combos(opts)
     rows = []
-    for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, eff_options,
-                                                cam_options):
+    for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
+                                                [False, True]):
         F = robot_forms[rf]
         P = se3.inv(F) if e_r else F
         C = se3.inv(camera_forms[cf]) if c_inv else camera_forms[cf]
         fig = _score(P, C, pairs, solver, method, combos)
-        row = {"robot_rotation": rf, "camera_rotation": cf, "robot_side_inverse": e_r,
-               "camera_inverted": c_inv, **fig}
-        # Rotation and translation together: a mis-ordered quaternion is a constant times the
-        # inverse rotation, which rotation residuals alone cannot tell from an inverted pose.
-        allowed_u = [v["cost"] for k, v in fig["units"].items()
-                     if k.split("/")[0] in ru_c and k.split("/")[1] in cu_c
-                     and np.isfinite(v["cost"])]
-        any_u = [v["cost"] for v in fig["units"].values() if np.isfinite(v["cost"])]
-        if "rot_rel" in fig and allowed_u:
-            row["trans_rel_best"] = float(min(allowed_u))
-            row["cost"] = fig["rot_rel"] + row["trans_rel_best"]
-        else:
-            row["cost"] = float("inf")
-        # the same with any units: what the data would say if the units were free
-        row["cost_any_units"] = fig["rot_rel"] + float(min(any_u)) if "rot_rel" in fig and any_u \
-            else float("inf")
-        rows.append(row)
+        rows.append(_candidate_row(rf, cf, e_r, c_inv, fig, opts))
+    return rows
 
-    eth_given = None if setup is None else (setup == "eye-to-hand")
 
-    def allowed(r):
-        if robot_rotation is not None and r["robot_rotation"] != robot_rotation:
-            return False
-        if camera_rotation is not None and r["camera_rotation"] != camera_rotation:
-            return False
-        if camera_inverted is not None and r["camera_inverted"] != camera_inverted:
-            return False
-        if eth_given is not None and robot_inverted is not None:
-            if r["robot_side_inverse"] != (robot_inverted != eth_given):
-                return False
-        return True
+def _candidate_row(rf, cf, e_r, c_inv, fig, opts: _Options) -> dict:
+    """The row of one candidate: its figures, `cost` (allowed units) and `cost_any_units`."""
+    row = {"robot_rotation": rf, "camera_rotation": cf, "robot_side_inverse": e_r,
+           "camera_inverted": c_inv, **fig}
+    # Rotation and translation together: a mis-ordered quaternion is a constant times the
+    # inverse rotation, which rotation residuals alone cannot tell from an inverted pose.
+    allowed_u = [v["cost"] for k, v in fig["units"].items()
+                 if opts.units_allowed(k) and np.isfinite(v["cost"])]
+    any_u = [v["cost"] for v in fig["units"].values() if np.isfinite(v["cost"])]
+    if "rot_rel" in fig and allowed_u:
+        row["trans_rel_best"] = float(min(allowed_u))
+        row["cost"] = fig["rot_rel"] + row["trans_rel_best"]
+    else:
+        row["cost"] = float("inf")
+    # the same with any units: what the data would say if the units were free
+    row["cost_any_units"] = fig["rot_rel"] + float(min(any_u)) if "rot_rel" in fig and any_u \
+        else float("inf")
+    return row
 
-    ok = [r for r in rows if allowed(r) and np.isfinite(r["cost"])]
+
+def _solvable(rows, opts: _Options) -> list:
+    """The allowed rows with a finite cost; the solver's SolveError (degenerate motion under every
+    interpretation, exit 3) or an InputError when there is none."""
+    ok = [r for r in rows if opts.allowed(r) and np.isfinite(r["cost"])]
     excs = [r.pop("_exc") for r in rows if "_exc" in r]
     if not ok:
         solve_errs = [e for e in excs if isinstance(e, SolveError)]
@@ -279,97 +364,130 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
             raise solve_errs[0]
         errs = "; ".join(sorted({r.get("error", "?") for r in rows}))
         raise InputError(f"no interpretation of the pose files could be solved ({errs})")
+    return ok
+
+
+def _member(members, opts: _Options) -> dict:
+    """The member of a class the camera prior picks (cheapest among equals)."""
+    return min(members, key=lambda r: (r["camera_inverted"] != opts.want_camera_inverted,
+                                       r["cost"]))
+
+
+def _choose_interpretation(rows, ok, robot_forms, camera_forms, opts: _Options, warnings,
+                           notes):
+    """Stage 1's pick among the solvable rows `ok` and its margin over the runner-up class.
+
+    Marks every row's "class" (chosen / other); warns when the options are contradicted, settles
+    a near-tie of rotation forms by the column names, and refuses (InputError) what stays a tie.
+    """
     # P X C = W  <=>  inv(P) W inv(C) = X: inverting both sides only swaps X with the board's world
     # pose, so the data see classes {(P, C), (inv P, inv C)}; the camera prior picks the member.
     classes = {}
     for r in ok:
         classes.setdefault(_class_key(r), []).append(r)
     ranked = sorted(classes.values(), key=lambda m: min(r["cost"] for r in m))
-    members = ranked[0]
-    want_c = camera_inverted if camera_inverted is not None else camera_inverted_prior
-    best = min(members, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
-    best_cost = min(r["cost"] for r in members)
+    best = _member(ranked[0], opts)
+    best_cost = min(r["cost"] for r in ranked[0])
     overall = min(rows, key=lambda r: r["cost_any_units"])
     rivals = [min(m, key=lambda r: r["cost"]) for m in ranked[1:]]
     margin = float(rivals[0]["cost"] / max(best_cost, 1e-12)) if rivals else float("inf")
-    contradicted = overall["cost_any_units"] * contradiction_ratio + REL_FLOOR < best_cost
-    if contradicted:
-        # Every interpretation the options allow is bad, so ties among them mean nothing: keep the
-        # reader's own forms where allowed, obey the options, and say so loudly.
-        warnings.append("WARNING: the stated options are contradicted by the data: best allowed "
-                        + _fmt_row(best) + ", but " + _fmt_row(overall) + " with units "
-                        + _best_units(overall) + " fits "
-                        f"{best_cost / max(overall['cost_any_units'], 1e-12):.1f}x better")
-        rf0_, cf0_ = next(iter(robot_forms)), next(iter(camera_forms))
-        pick = [r for r in ok if r["robot_rotation"] == rf0_ and r["camera_rotation"] == cf0_]
-        if pick:
-            best = min(pick, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
-            best_cost = best["cost"]
+    if overall["cost_any_units"] * opts.contradiction_ratio + REL_FLOOR < best_cost:
+        best, best_cost = _obey_contradicted_options(ok, best, best_cost, overall, robot_forms,
+                                                     camera_forms, opts, warnings)
         rivals = []
     for r in rows:
         r["class"] = "chosen" if _class_key(r) == _class_key(best) else "other"
-    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + REL_FLOOR:
-        rv = rivals[0]
-        same_dir = _class_key(rv)[2] == _class_key(best)[2]
-        is_prior = lambda r: ((robot_rotation_prior is None or r["robot_rotation"] ==
-                               robot_rotation_prior) and (camera_rotation_prior is None or
-                               r["camera_rotation"] == camera_rotation_prior))
-        if same_dir and is_prior(best) and not is_prior(rv):
-            notes.append("rotation form kept from the column names: the data barely tell it from "
-                         + _fmt_row(rv))
-            rivals = []
-        elif same_dir and is_prior(rv) and not is_prior(best):
-            notes.append("rotation form kept from the column names: " + _fmt_row(best) +
-                         " fits only slightly better")
-            members = classes[_class_key(rv)]
-            best = min(members, key=lambda r: (r["camera_inverted"] != want_c, r["cost"]))
-            best_cost = min(r["cost"] for r in members)
-            rivals = []
-    if rivals and rivals[0]["cost"] < ambiguity_ratio * best_cost + REL_FLOOR:
+    if rivals and opts.close_call(rivals[0]["cost"], best_cost):
+        best, best_cost, rivals = _settle_by_column_names(best, best_cost, rivals, classes, opts,
+                                                          notes)
+    if rivals and opts.close_call(rivals[0]["cost"], best_cost):
         raise InputError(
             "the pose files are ambiguous: two interpretations fit about equally ("
             + _fmt_row(best) + " vs " + _fmt_row(rivals[0]) + "); state the convention with "
             "--setup, --inverted/--camera-inverted, --rotation/--camera-rotation")
+    return best, margin
 
-    # ---- resolve setup and robot direction
+
+def _obey_contradicted_options(ok, best, best_cost, overall, robot_forms, camera_forms,
+                               opts: _Options, warnings):
+    """Every interpretation the options allow is bad, so ties among them mean nothing: keep the
+    reader's own forms where allowed, obey the options, and say so loudly.  -> (best, its cost)."""
+    warnings.append("WARNING: the stated options are contradicted by the data: best allowed "
+                    + _fmt_row(best) + ", but " + _fmt_row(overall) + " with units "
+                    + _best_units(overall) + " fits "
+                    f"{best_cost / max(overall['cost_any_units'], 1e-12):.1f}x better")
+    rf0, cf0 = next(iter(robot_forms)), next(iter(camera_forms))
+    pick = [r for r in ok if r["robot_rotation"] == rf0 and r["camera_rotation"] == cf0]
+    if pick:
+        best = _member(pick, opts)
+        best_cost = best["cost"]
+    return best, best_cost
+
+
+def _settle_by_column_names(best, best_cost, rivals, classes, opts: _Options, notes):
+    """A near-tie of rotation forms (same direction class) that the column names settle: the
+    form they suggest is kept, with a note.  -> (best, best cost, rivals left open)."""
+    rv = rivals[0]
+    same_dir = _class_key(rv)[2] == _class_key(best)[2]
+    if same_dir and opts.is_prior(best) and not opts.is_prior(rv):
+        notes.append("rotation form kept from the column names: the data barely tell it from "
+                     + _fmt_row(rv))
+        return best, best_cost, []
+    if same_dir and opts.is_prior(rv) and not opts.is_prior(best):
+        notes.append("rotation form kept from the column names: " + _fmt_row(best) +
+                     " fits only slightly better")
+        members = classes[_class_key(rv)]
+        return _member(members, opts), min(r["cost"] for r in members), []
+    return best, best_cost, rivals
+
+
+def _resolve_setup(best, opts: _Options, notes):
+    """(setup, robot file inverted?, where the setup came from) for the chosen row: the data fix
+    only whether P is the robot file or its inverse; the stated setup, or else the default robot
+    direction (T_base_tcp), fixes the rest."""
     e_r = best["robot_side_inverse"]
-    setup_source = "option"
+    eth_given = opts.eye_to_hand
     if eth_given is not None:
         r_inv = e_r != eth_given
-        if robot_inverted is None and r_inv:
+        if opts.robot_inverted is None and r_inv:
             other = "eye-in-hand" if eth_given else "eye-to-hand"
-            notes.append(f"the robot poses fit {setup} only as T_tcp_base (inverted); reading them "
-                         f"inverted. The data cannot tell this from a {other} setup with T_base_tcp "
-                         "poses: the numbers of X are the same, only its meaning differs")
-        final_setup = setup
-    else:
-        r_inv = bool(robot_inverted) if robot_inverted is not None else False
-        final_setup = "eye-to-hand" if (e_r != r_inv) else "eye-in-hand"
-        setup_source = ("data (given the robot file holds "
-                        f"{'T_tcp_base' if r_inv else 'T_base_tcp'})")
-        notes.append(f"setup {final_setup} inferred from the data, assuming the robot file holds "
-                     f"{'T_tcp_base' if r_inv else 'T_base_tcp'}")
-    c_inv = best["camera_inverted"]
-    if camera_inverted is None and c_inv:
+            notes.append(f"the robot poses fit {opts.setup} only as T_tcp_base (inverted); reading "
+                         f"them inverted. The data cannot tell this from a {other} setup with "
+                         "T_base_tcp poses: the numbers of X are the same, only its meaning "
+                         "differs")
+        return opts.setup, r_inv, "option"
+    r_inv = bool(opts.robot_inverted) if opts.robot_inverted is not None else False
+    final_setup = "eye-to-hand" if (e_r != r_inv) else "eye-in-hand"
+    holds = "T_tcp_base" if r_inv else "T_base_tcp"
+    notes.append(f"setup {final_setup} inferred from the data, assuming the robot file holds "
+                 f"{holds}")
+    return final_setup, r_inv, f"data (given the robot file holds {holds})"
+
+
+def _reading_notes(best, robot_forms, camera_forms, opts: _Options, notes):
+    """Notes for each free reading the data changed: camera direction, rotation forms."""
+    if opts.camera_inverted is None and best["camera_inverted"]:
         notes.append("the camera poses fit only as T_board_cam (inverted); reading them inverted")
-    if robot_rotation is None and best["robot_rotation"] != rf0:
+    rf0 = next(iter(robot_forms))
+    if opts.robot_rotation is None and best["robot_rotation"] != rf0:
         notes.append(f"robot rotation read as {best['robot_rotation']} (not {rf0}): it fits better")
     cf0 = next(iter(camera_forms))
-    if camera_rotation is None and best["camera_rotation"] != cf0:
-        notes.append(f"camera rotation read as {best['camera_rotation']} (not {cf0}): it fits better")
+    if opts.camera_rotation is None and best["camera_rotation"] != cf0:
+        notes.append(f"camera rotation read as {best['camera_rotation']} (not {cf0}): it fits "
+                     "better")
 
-    # ---- stage 2: units, from the chosen interpretation's figures
-    F = robot_forms[best["robot_rotation"]]
-    Cf = camera_forms[best["camera_rotation"]]
+
+# ------------------------------------------------------------------------------ stage 2: units
+
+def _choose_units(best, opts: _Options, warnings, notes):
+    """Stage 2 on the chosen row's unit figures: (chosen unit row, every unit row, margin).
+
+    The data fix only the ratio of the two files' units; among equal ratios the magnitude guesses
+    decide.  Refuses (InputError) a near-tie of ratios; warns when the allowed units are
+    contradicted."""
     urows = [{"robot_units": k.split("/")[0], "camera_units": k.split("/")[1],
-              "allowed": k.split("/")[0] in ru_c and k.split("/")[1] in cu_c, **v}
+              "allowed": opts.units_allowed(k), **v}
              for k, v in best["units"].items()]
-    prior = units_prior or {}
-
-    def prior_score(r):
-        return (r["robot_units"] == prior.get("robot", robot_units_read)) + \
-               (r["camera_units"] == prior.get("camera", camera_units_read))
-
     ok_u = sorted([r for r in urows if r["allowed"] and np.isfinite(r["cost"])],
                   key=lambda r: r["cost"])
     if not ok_u:
@@ -377,39 +495,46 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     bu = ok_u[0]
     # (m, m) and (mm, mm) score the same: among equal ratios the magnitudes decide.
     same_ratio = [r for r in ok_u if _ratio(r) == _ratio(bu)]
-    bu = max(same_ratio, key=lambda r: (prior_score(r), -r["cost"]))
+    bu = max(same_ratio, key=lambda r: (_units_prior_score(r, opts), -r["cost"]))
     other = [r for r in ok_u if _ratio(r) != _ratio(bu)]
     # Evidence for the units: the best other unit ratio, stated or not, against the chosen one.
     other_any = sorted([r for r in urows if _ratio(r) != _ratio(bu) and np.isfinite(r["cost"])],
                        key=lambda r: r["cost"])
     margin_u = float(other_any[0]["cost"] / max(bu["cost"], 1e-12)) if other_any else float("inf")
-    if other and other[0]["cost"] < ambiguity_ratio * bu["cost"] + REL_FLOOR:
+    if other and opts.close_call(other[0]["cost"], bu["cost"]):
         raise InputError("the units of the pose files are ambiguous: robot "
                          f"{bu['robot_units']} / camera {bu['camera_units']} (cost "
                          f"{bu['cost']:.4g}) fits about as well as robot {other[0]['robot_units']} "
-                         f"/ camera {other[0]['camera_units']} (cost {other[0]['cost']:.4g}); state "
-                         "--units and --camera-units")
+                         f"/ camera {other[0]['camera_units']} (cost {other[0]['cost']:.4g}); "
+                         "state --units and --camera-units")
+    _units_warnings_and_notes(bu, urows, opts, warnings, notes)
+    return bu, urows, margin_u
+
+
+def _units_prior_score(r, opts: _Options) -> int:
+    """How many of the two files' units in row `r` match their magnitude guess (or as read)."""
+    prior = opts.units_prior
+    return (r["robot_units"] == prior.get("robot", opts.robot_units_read)) + \
+           (r["camera_units"] == prior.get("camera", opts.camera_units_read))
+
+
+def _units_warnings_and_notes(bu, urows, opts: _Options, warnings, notes):
+    """Warn when free units would fit far better than the chosen ones; note overruled guesses."""
     best_any = min((r for r in urows if np.isfinite(r["cost"])), key=lambda r: r["cost"])
-    if _ratio(best_any) != _ratio(bu) and best_any["cost"] * contradiction_ratio + REL_FLOOR < \
-            bu["cost"]:
-        warnings.append(f"WARNING: the units given contradict the data: robot {bu['robot_units']} / "
-                        f"camera {bu['camera_units']} leaves a relative translation residual of "
-                        f"{bu['cost']:.3g}, robot {best_any['robot_units']} / camera "
+    if _ratio(best_any) != _ratio(bu) and \
+            best_any["cost"] * opts.contradiction_ratio + REL_FLOOR < bu["cost"]:
+        warnings.append("WARNING: the units given contradict the data: robot "
+                        f"{bu['robot_units']} / camera {bu['camera_units']} leaves a relative "
+                        f"translation residual of {bu['cost']:.3g}, robot {best_any['robot_units']} / camera "
                         f"{best_any['camera_units']} only {best_any['cost']:.3g}")
+    prior = opts.units_prior
     for side, key in (("robot", "robot_units"), ("camera", "camera_units")):
         if side in prior and bu[key] != prior[side]:
             notes.append(f"{side} units read as {bu[key]}, not the {prior[side]} their magnitudes "
                          "suggest: only that fits the other file")
 
-    Fs = _scale(F, UNITS[bu["robot_units"]] / UNITS[robot_units_read])
-    Cs = _scale(Cf, UNITS[bu["camera_units"]] / UNITS[camera_units_read])
-    T_base_tcp = se3.inv(Fs) if r_inv else Fs
-    T_cam_board = se3.inv(Cs) if c_inv else Cs
-    return ConventionReport(final_setup, bool(r_inv), bool(c_inv), best["robot_rotation"],
-                            best["camera_rotation"], bu["robot_units"], bu["camera_units"],
-                            T_base_tcp, T_cam_board, rows, urows, margin, margin_u, warnings, notes,
-                            setup_source)
 
+# ------------------------------------------------------------------------------- row helpers
 
 def _best_units(r):
     k = min(r["units"], key=lambda k: r["units"][k]["cost"]).split("/")
@@ -463,7 +588,7 @@ def _forms(series: PoseSeries, alternatives: list):
 def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str | None = None,
                  explicit: dict | None = None, method: str = "kronecker-2step", solver=None,
                  seed: int = 0) -> ConventionReport:
-    """The check on two read files and their pairing (pipeline.pairing.Pairing).
+    """The check on two read files and their pairing (pipeline.associate.pairing.Pairing).
 
     `explicit`: the options the user stated, e.g. {"units": "mm", "rotation": None, "inverted":
     None, "camera_units": ..., "camera_rotation": ..., "camera_inverted": ..., "setup": ...}; None
@@ -472,35 +597,79 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str |
     ex = {k: v for k, v in (explicit or {}).items() if v is not None}
     if setup is not None:
         ex.setdefault("setup", setup)
-    open_src = ("assumed", "columns")
-
-    def alternatives(series, opt):
-        src = series.form.get("rotation_source")
-        if src in open_src and opt not in ex:
-            return list(series.form.get("rotation_candidates", []))
-        if src == "option" or opt in ex:
-            # evaluated only to warn when the stated form is contradicted
-            return list(series.form.get("rotation_alternatives", []))
-        return []
-
-    def fixed_rotation(series, opt):
-        src = series.form.get("rotation_source")
-        return None if (src in open_src and opt not in ex) else series.form.get("rotation",
-                                                                                "matrix")
-
-    rf = _forms(robot, alternatives(robot, "rotation"))
-    cf = _forms(camera, alternatives(camera, "camera_rotation"))
+    rf = _forms(robot, _rotation_alternatives(robot, "rotation", ex))
+    cf = _forms(camera, _rotation_alternatives(camera, "camera_rotation", ex))
     rf = {k: pairing.robot_poses(v, robot.t_s) for k, v in rf.items()}
     cf = {k: v[pairing.camera_index] for k, v in cf.items()}
+    r_inv, c_inv, c_prior, c_why = _fixed_directions(robot, camera, ex)
+    rep = check_conventions(
+        rf, cf, setup=ex.get("setup"), robot_inverted=r_inv, camera_inverted=c_inv,
+        robot_rotation=_fixed_rotation(robot, "rotation", ex),
+        camera_rotation=_fixed_rotation(camera, "camera_rotation", ex),
+        robot_rotation_prior=_column_rotation(robot),
+        camera_rotation_prior=_column_rotation(camera),
+        camera_inverted_prior=c_prior, robot_units_read=robot.form.get("units", "m"),
+        camera_units_read=camera.form.get("units", "m"),
+        robot_units=_unit_candidates(robot, "units", ex),
+        camera_units=_unit_candidates(camera, "camera_units", ex),
+        units_prior=_units_guesses(robot, camera), explicit={k for k in ex}, method=method,
+        solver=solver, seed=seed)
+    if "camera_inverted" not in ex:
+        rep.notes.append(f"camera direction: {c_why}")
+    return rep
 
-    def fixed_units(series, opt):
-        # A clear magnitude guess is physics (a board 0.4 mm from the camera is no pose), so only
-        # weak guesses leave both units open.
-        if opt in ex or series.form.get("units_source") in ("format", None) or \
-                series.form.get("units_guess_strength") == "clear":
-            return [series.form.get("units", "m")]
-        return ["m", "mm"]
 
+# Rotation sources that leave the form open to the data (the reader assumed it, or read it off
+# the column names) unless the user stated it.
+_OPEN_ROTATION_SOURCES = ("assumed", "columns")
+
+
+def _rotation_alternatives(series: PoseSeries, opt: str, ex: dict) -> list:
+    """The rotation forms to re-read the file under, besides the one read first."""
+    src = series.form.get("rotation_source")
+    if src in _OPEN_ROTATION_SOURCES and opt not in ex:
+        return list(series.form.get("rotation_candidates", []))
+    if src == "option" or opt in ex:
+        # evaluated only to warn when the stated form is contradicted
+        return list(series.form.get("rotation_alternatives", []))
+    return []
+
+
+def _fixed_rotation(series: PoseSeries, opt: str, ex: dict) -> str | None:
+    """The rotation form the options or the format fix, None where the data may choose."""
+    src = series.form.get("rotation_source")
+    return None if (src in _OPEN_ROTATION_SOURCES and opt not in ex) else \
+        series.form.get("rotation", "matrix")
+
+
+def _column_rotation(series: PoseSeries) -> str | None:
+    """The rotation form the column names suggest (settles near-ties), else None."""
+    return series.form.get("rotation") if series.form.get("rotation_source") == "columns" else None
+
+
+def _unit_candidates(series: PoseSeries, opt: str, ex: dict) -> list:
+    """The units the data may choose among for one file."""
+    # A clear magnitude guess is physics (a board 0.4 mm from the camera is no pose), so only
+    # weak guesses leave both units open.
+    if opt in ex or series.form.get("units_source") in ("format", None) or \
+            series.form.get("units_guess_strength") == "clear":
+        return [series.form.get("units", "m")]
+    return ["m", "mm"]
+
+
+def _units_guesses(robot: PoseSeries, camera: PoseSeries) -> dict:
+    """{"robot": ..., "camera": ...} the magnitude guesses of the files whose units were guessed."""
+    prior = {}
+    if robot.form.get("units_source", "").startswith("guess"):
+        prior["robot"] = robot.form.get("units_guess", "m")
+    if camera.form.get("units_source", "").startswith("guess"):
+        prior["camera"] = camera.form.get("units_guess", "m")
+    return prior
+
+
+def _fixed_directions(robot: PoseSeries, camera: PoseSeries, ex: dict):
+    """(robot inverted, camera inverted, camera prior, why): each direction fixed by the options
+    or the format (else None), the camera's also by decisive cheirality."""
     r_inv = ex.get("inverted")
     if r_inv is None and robot.form.get("inverted_source") == "format":
         r_inv = robot.form["inverted"]
@@ -510,27 +679,7 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str |
     c_prior, c_why = camera_direction_prior(_file_direction(camera))
     if c_inv is None and not c_why.startswith("cheirality undecided"):
         c_inv = c_prior          # decisive cheirality fixes the camera direction
-    prior = {}
-    if robot.form.get("units_source", "").startswith("guess"):
-        prior["robot"] = robot.form.get("units_guess", "m")
-    if camera.form.get("units_source", "").startswith("guess"):
-        prior["camera"] = camera.form.get("units_guess", "m")
-    explicit_names = {k for k in ex}
-    rep = check_conventions(
-        rf, cf, setup=ex.get("setup"), robot_inverted=r_inv, camera_inverted=c_inv,
-        robot_rotation=fixed_rotation(robot, "rotation"),
-        camera_rotation=fixed_rotation(camera, "camera_rotation"),
-        robot_rotation_prior=robot.form.get("rotation") if robot.form.get("rotation_source") ==
-        "columns" else None,
-        camera_rotation_prior=camera.form.get("rotation") if camera.form.get("rotation_source") ==
-        "columns" else None,
-        camera_inverted_prior=c_prior, robot_units_read=robot.form.get("units", "m"),
-        camera_units_read=camera.form.get("units", "m"),
-        robot_units=fixed_units(robot, "units"), camera_units=fixed_units(camera, "camera_units"),
-        units_prior=prior, explicit=explicit_names, method=method, solver=solver, seed=seed)
-    if "camera_inverted" not in ex:
-        rep.notes.append(f"camera direction: {c_why}")
-    return rep
+    return r_inv, c_inv, c_prior, c_why
 
 
 def camera_direction_prior(T_file: np.ndarray) -> tuple[bool, str]:

@@ -1,12 +1,12 @@
 """Hand-eye solvers for A X = X B: the new mean, the Batch method, Kronecker and OpenCV's methods.
 
 Frames and units: `A[k]` are robot motions and `B[k]` camera motions with `A X = X B`
-(conventions.md: eye-in-hand `A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`,
+(docs/conventions.md: eye-in-hand `A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`,
 `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`, `X = T_tcp_cam`).  Poses are float64 4x4; the
 solvers are unit-agnostic (metres in, metres out; millimetres in, millimetres out) except where a
 figure is labelled `_mm`, which assumes metres.  Twists are `[omega; v]` (rotation first).
 
-The mathematics is ../shared/spec/new-mean.md:
+The mathematics is in docs/solvers.md:
 - `new_mean`: closed-form mean on SE(3) (the SVD rotation mean plus a second-order translation, Eq. 13).
 - `batch_mean`: the converged fixed point of `sum_i log(inv(M) X_i) = 0` (Ackerman-Chirikjian).
 - `se3_covariance`: `sum_i w_i xi_i xi_i^T`, `xi_i = vee(log(inv(M) X_i))`.
@@ -323,8 +323,8 @@ def _angle_from_frobenius(D: np.ndarray) -> np.ndarray:
 
 @_single_blas_thread
 def new_mean(T, weights=None, variant: str = "second-order") -> np.ndarray:
-    """The new mean of poses T (n,4,4) -> (4,4) (new-mean.md section 1). Closed form, O(n), no log
-    (except `exact-log`).
+    """The new mean of poses T (n,4,4) -> (4,4) (docs/solvers.md, section 1). Closed form, O(n),
+    no log (except `exact-log`).
 
     Rotation: the nearest rotation R_M to R_hat = sum w_i R_i.  Translation by `variant`:
     - "second-order" (the paper's Eq. 13):
@@ -377,7 +377,7 @@ def _new_mean(T: np.ndarray, w, variant: str, name: str | None = None) -> np.nda
     elif variant == "second-order":
         # sum_i w_i R_i R_M^T t_i = sum_bc R_M[c, b] G[a, b, c]: no per-sample products.
         S = np.einsum("abc,cb->a", G, R_M)
-        # 3I - R_hat R_M^T has eigenvalues in [2, 4] (new-mean.md): the closed form is safe.
+        # 3I - R_hat R_M^T has eigenvalues in [2, 4] (docs/solvers.md): the closed form is safe.
         t_M = _solve3(3.0 * np.eye(3) - R_hat @ R_M.T, 3.0 * t_bar - S)
     else:
         xi = _log_relative(T, _pose(R_M, np.zeros(3)))    # [log(R_M^T R_i); Jinv_i R_M^T t_i]
@@ -394,7 +394,8 @@ def _new_mean(T: np.ndarray, w, variant: str, name: str | None = None) -> np.nda
 
 @_single_blas_thread
 def batch_mean(T, weights=None, max_iter: int = 100) -> np.ndarray:
-    """The Batch mean (new-mean.md section 2): M with sum_i w_i log(inv(M) X_i) = 0, (n,4,4) -> (4,4).
+    """The Batch mean (docs/solvers.md, section 2): M with sum_i w_i log(inv(M) X_i) = 0,
+    (n,4,4) -> (4,4).
 
     Starts from exp(mean log X_i) and iterates M <- M exp(mean log(inv(M) X_i)) until the step is
     below 1e-12 (rotation, rad; translation relative to the data's scale so millimetre input
@@ -663,7 +664,19 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
     if stats is None:
         stats = (_stack_statistics(A, method, mean_variant),
                  _stack_statistics(B, method, mean_variant))
-    (M_A, S_A, mt_A), (M_B, S_B, mt_B) = stats
+    (M_A, S_A, _), (M_B, S_B, _) = stats
+    diag, Q_A, Q_B = _batch_figures(A, B, method, tx, mean_variant, paired, stats)
+    _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg)
+    X, choice = _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_ratio,
+                                   sample)
+    diag.update(choice)
+    return X, diag
+
+
+def _batch_figures(A, B, method, tx, mean_variant, paired, stats):
+    """(diagnostics, Q_A, Q_B): the eigenvectors of S_A11, S_B11 (ascending eigenvalues) and the
+    figures every Batch-family solve reports before choosing a candidate."""
+    (_, S_A, mt_A), (_, S_B, mt_B) = stats
     lam_A, Q_A, gaps_A = _eig_figures(S_A[:3, :3])
     lam_B, Q_B, gaps_B = _eig_figures(S_B[:3, :3])
     diag = {"n_A": int(len(A)), "n_B": int(len(B)), "tx": tx, "paired": bool(paired),
@@ -678,8 +691,13 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
             "mean_condition_trans_B": _norm(mt_B[3:])}
     if method == "new-mean":
         diag["mean_variant"] = mean_variant
-    min_gap = min(gaps_A + gaps_B)
-    diag["eig_min_rel_gap"] = float(min_gap)
+    diag["eig_min_rel_gap"] = float(min(gaps_A + gaps_B))
+    return diag, Q_A, Q_B
+
+
+def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg):
+    """SolveError unless the eigenvalues of both S11 are distinct enough to fix principal axes."""
+    min_gap = diag["eig_min_rel_gap"]
     if not min_gap >= min_eig_gap:
         figures = {"relative_gap": float(min_gap), "min_gap": min_eig_gap,
                    "eigenvalues_A": diag["eigenvalues_A"], "eigenvalues_B": diag["eigenvalues_B"]}
@@ -690,6 +708,11 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
                          f"or symmetric about an axis, so its principal axes, and with them the "
                          f"rotation of X, are undetermined", figures)
 
+
+def _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_ratio, sample):
+    """The four candidates R_k = Q_A D_k Q_B^T with their translations; the mean-axis rule's pick
+    unless the guard's consistency cost says another is `guard_ratio` times better.
+    -> (X, figures of the choice)."""
     R_MA, R_MB = M_A[:3, :3], M_B[:3, :3]
     n_A, ang_A = _axis(R_MA)
     n_B, ang_B = _axis(R_MB)
@@ -700,22 +723,13 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
     axis_dist = np.sqrt(((n_A - Rs @ n_B) ** 2).sum(axis=1)).tolist()
     rule = int(np.argmin(axis_dist))
     cov_costs = _covariance_costs(Rs, ts, S_A, S_B, R_MA, R_MB)
-    if paired:
-        # The four candidates differ by 180-degree turns, so their pair costs differ by orders of
-        # magnitude: an evenly strided sample of at most GUARD_SAMPLE pairs decides as well as all.
-        # One moment H4 of the sample scores every candidate.
-        FA, FB = _pair_sample(A, B) if sample is None else sample
-        costs = _paired_rotation_costs(Rs, _kron_moment_flat(FA, FB), len(FA)).tolist()
-        kind = "pairs: mean ||R_A R - R R_B||_F^2"
-    else:
-        costs = cov_costs.tolist()
-        kind = "covariance: M_A X = X M_B rotation + Sigma_A = Ad(X) Sigma_B Ad(X)^T"
+    costs, kind = _guard_costs(A, B, Rs, cov_costs, paired, sample)
     order = np.argsort(costs)
     best = int(order[0])
     floor = max(costs[best], 1e-300)
     rule_ratio = min(costs[rule] / floor, _RATIO_CAP)
     chosen = best if (best != rule and rule_ratio > guard_ratio) else rule
-    diag.update({
+    return _pose(Rs[chosen], ts[chosen]), {
         "mean_rotation_deg_A": ang_A, "mean_rotation_deg_B": ang_B,
         "rule_axis_distances": axis_dist, "rule_index": rule,
         "candidate_costs": costs, "candidate_cost_kind": kind,
@@ -724,8 +738,21 @@ def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min
         "rule_cost_ratio": float(rule_ratio),
         "tx_relative_residual": float(lsq_res[chosen]),
         "covariance_cost": float(cov_costs[chosen]),
-    })
-    return _pose(Rs[chosen], ts[chosen]), diag
+    }
+
+
+def _guard_costs(A, B, Rs, cov_costs, paired, sample):
+    """(cost of each candidate as a list, what the cost is): AX = XB rotation residuals of the
+    pairs when `paired`, else the covariance relation."""
+    if not paired:
+        return cov_costs.tolist(), ("covariance: M_A X = X M_B rotation + "
+                                    "Sigma_A = Ad(X) Sigma_B Ad(X)^T")
+    # The four candidates differ by 180-degree turns, so their pair costs differ by orders of
+    # magnitude: an evenly strided sample of at most GUARD_SAMPLE pairs decides as well as all.
+    # One moment H4 of the sample scores every candidate.
+    FA, FB = _pair_sample(A, B) if sample is None else sample
+    costs = _paired_rotation_costs(Rs, _kron_moment_flat(FA, FB), len(FA)).tolist()
+    return costs, "pairs: mean ||R_A R - R R_B||_F^2"
 
 
 # ---------------------------------------------------------------------------- pairwise methods
@@ -784,7 +811,7 @@ def chain_poses_from_motions(A, B):
 
     T_base_tcp[0] = I, T_base_tcp[k+1] = T_base_tcp[k] @ A_k and T_cam_board[0] = I,
     T_cam_board[k+1] = inv(B_k) @ T_cam_board[k], so that inv(T_base_tcp[k]) @ T_base_tcp[k+1] = A_k
-    and T_cam_board[k] @ inv(T_cam_board[k+1]) = B_k (conventions.md with i = k+1, j = k).
+    and T_cam_board[k] @ inv(T_cam_board[k+1]) = B_k (docs/conventions.md with i = k+1, j = k).
     """
     n = len(A)
     P = np.empty((n + 1, 4, 4))

@@ -185,7 +185,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     With `refine` (the default) the chosen method's closed-form X is the starting point of a joint
     least-squares polish over (X, T_world_board) on every sample's chain (`refine_chain`): the
     pairs are known at this level, and the correspondence-free means pay for their robustness with a
-    translation bias that grows with the rotation spread (new-mean.md; tens of mm on real wide
+    translation bias that grows with the rotation spread (docs/solvers.md; tens of mm on real wide
     clouds).  `X` is then the polished answer, `answers[method]` keeps the closed form unchanged and
     `answers["refined"]` repeats X, so the consensus table shows how far the closed form was.
 
@@ -210,48 +210,59 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     A, B = motions_from_poses(P0, C, setup, pairs)
     obs = check_observable(A)
     P = robot_side(P0, setup)
-
-    answers, diagnostics, failures = {}, {}, {}
     if fallback is not None and fallback not in known:
         raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
     todo = [method] + ([m for m in known if m != method] if others else
                        [fallback] if fallback not in (None, method) else [])
+    answers, diagnostics, failures = {}, {}, {}
     for m in todo:
         try:
-            if m in OPENCV_METHODS:
-                keep = _subsample_for_opencv(n, opencv_max_poses)
-                answers[m] = opencv_hand_eye(P[keep], C[keep], m)
-                diagnostics[m] = {"n_poses": int(len(keep)), "subsampled": bool(len(keep) < n)}
-            elif m in ROBOT_WORLD_METHODS:
-                rw = solve_robot_world(P0, C, method=m, setup=setup)
-                answers[m] = rw.X
-                diagnostics[m] = {"n_poses": n, "T_world_board": rw.T_world_board.tolist()}
-            else:
-                res = solve_axxb(A, B, m, **kw)
-                answers[m] = res.X
-                diagnostics[m] = res.diagnostics
+            answers[m], diagnostics[m] = _solve_with(m, P0, P, C, A, B, setup, opencv_max_poses, kw)
         except (SolveError, InputError, np.linalg.LinAlgError) as exc:
             if m == method and not (fallback and fallback != method and isinstance(exc, SolveError)):
                 raise
             failures[m] = str(exc)
-    diagnostics["failures"] = failures
-    diagnostics["pair_scheme"] = pair_scheme
-    diagnostics["n_samples"] = n
-    diagnostics["n_motions"] = int(len(pairs))
-
-    if method not in answers:  # the chosen method failed and a fallback was asked for
-        if fallback not in answers:
-            raise SolveError(f"{method} could not determine X and neither could the fallback "
-                             f"{fallback}: {failures.get(fallback, 'not run')}")
-        diagnostics["method_fallback"] = {"requested": method, "used": fallback,
-                                          "reason": failures[method]}
-        method = fallback
+    diagnostics.update(failures=failures, pair_scheme=pair_scheme, n_samples=n,
+                       n_motions=int(len(pairs)))
+    method = _method_or_fallback(method, fallback, answers, failures, diagnostics)
     X = answers[method]
     if refine:
-        W0 = new_mean(P @ X @ C)
-        X, _, diagnostics["refinement"] = refine_chain(P, C, X, W0)
-        diagnostics["refinement"]["start_method"] = method
+        X, diagnostics["refinement"] = _refined(P, C, X, method)
         answers["refined"] = X
+    return _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics)
+
+
+def _solve_with(m, P0, P, C, A, B, setup, opencv_max_poses, kw):
+    """(X, diagnostics) of one method: OpenCV's hand-eye on the absolute poses (an evenly spaced
+    subset above `opencv_max_poses`), Shah/Li on the poses, every other on the motions (A, B)."""
+    n = len(P0)
+    if m in OPENCV_METHODS:
+        keep = _subsample_for_opencv(n, opencv_max_poses)
+        X = opencv_hand_eye(P[keep], C[keep], m)
+        return X, {"n_poses": int(len(keep)), "subsampled": bool(len(keep) < n)}
+    if m in ROBOT_WORLD_METHODS:
+        rw = solve_robot_world(P0, C, method=m, setup=setup)
+        return rw.X, {"n_poses": n, "T_world_board": rw.T_world_board.tolist()}
+    res = solve_axxb(A, B, m, **kw)
+    return res.X, res.diagnostics
+
+
+def _method_or_fallback(method, fallback, answers, failures, diagnostics) -> str:
+    """The method whose answer is used: `method`, or the fallback where `method` failed (noted in
+    `diagnostics["method_fallback"]`); SolveError when neither has an answer."""
+    if method in answers:
+        return method
+    if fallback not in answers:
+        raise SolveError(f"{method} could not determine X and neither could the fallback "
+                         f"{fallback}: {failures.get(fallback, 'not run')}")
+    diagnostics["method_fallback"] = {"requested": method, "used": fallback,
+                                      "reason": failures[method]}
+    return fallback
+
+
+def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) -> HandEyeSolution:
+    """The HandEyeSolution of X: every answer's distance from it, the AX = XB residuals of the
+    motions, and the constant board pose with each sample's deviation from it."""
     distances = {m: {"rotation_deg": float(se3.rotation_error_deg(X, Xm)),
                      "translation_mm": float(se3.translation_error_mm(X, Xm))}
                  for m, Xm in answers.items()}
@@ -307,6 +318,14 @@ def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
         "moved_translation_mm": float(se3.translation_error_mm(X0, X)),
     }
     return X, W, figures
+
+
+def _refined(P, C, X, method):
+    """solve_poses' polish of the closed form X of `method`: (X refined, the refinement figures)."""
+    W0 = new_mean(P @ X @ C)
+    X, _, figures = refine_chain(P, C, X, W0)
+    figures["start_method"] = method
+    return X, figures
 
 
 def _chain_residual_jacobian(P, C, X, W, L):
