@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import math
-import sys
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -14,11 +13,8 @@ import numpy as np
 import pytest
 
 from pipeline.bench import Table, call_solver, errors_of, split_label
-from pipeline.bench.data import (PaperDataConfig, StreamConfig, make_async_streams,
-                                 make_paper_data, sample_twists, trial_rng)
+from pipeline.bench.data import PaperDataConfig, make_paper_data, sample_twists, trial_rng
 from pipeline.core.se3 import rotation_error_deg, translation_error_mm
-
-solve_mod = pytest.importorskip("pipeline.solve.axxb", reason="pipeline.solve.axxb (solvers) not present")
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -81,17 +77,6 @@ def test_ar1_sequence_is_correlated_with_the_same_variance():
     assert np.allclose(z.var(axis=0), 1.0, atol=0.1)
     lag1 = np.mean([np.corrcoef(z[:-1, k], z[1:, k])[0, 1] for k in range(6)])
     assert abs(lag1 - 0.9) < 0.03
-
-
-def test_own_async_streams_model():
-    cfg = StreamConfig(robot_hz=125, camera_hz=30, offset_s=0.1, jitter_s=0.0, drop_fraction=0.2)
-    s = make_async_streams(cfg, np.random.default_rng(4))
-    # Camera stamps + offset land on the true times; the board stays fixed in the base.
-    assert np.allclose(s.t_cam_s + s.offset_s, s.true_cam_time_s)
-    assert s.t_cam_s[0] + s.offset_s >= s.t_robot_s[0]
-    assert s.t_cam_s[-1] + s.offset_s <= s.t_robot_s[-1]
-    assert 0.6 < len(s.t_cam_s) / (30 * (cfg.duration_s - 2 * cfg.margin_s - 0.1)) < 0.95
-    assert np.all(np.diff(s.t_robot_s) > 0)
 
 
 # ------------------------------------------------------------------------------------ harness
@@ -208,32 +193,20 @@ def test_association_meaning(assoc):
 
 
 def test_association_async_section(assoc):
-    if assoc.async_rows is None:
-        assert any("pipeline.associate.timesync not available" in n for n in assoc.notes)
-        pytest.skip("pipeline.associate.timesync not present")
+    assert assoc.async_rows is not None
+    assert "streams simulated by pipeline.sim.streams" in assoc.notes
     s = assoc.async_summary()
     assert s["failed"] == 0
     assert s["offset_err_median_ms"] < 5.0        # loose: two recordings only
     assert s["rot_ratio"] < 3 and s["trans_ratio"] < 3
 
 
-def test_association_without_timesync_prints_the_note(monkeypatch):
-    from pipeline.bench.association import AsyncConfig, NO_TIMESYNC_NOTE, run_async
-
-    monkeypatch.setitem(sys.modules, "pipeline.associate.timesync", None)   # import now raises ImportError
-    rows, note = run_async(AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,), offsets_s=(0.0,),
-                                       jitters_s=(0.0,)))
-    assert rows is None and note == NO_TIMESYNC_NOTE
-
-
-def test_async_section_on_our_own_stream_model(monkeypatch):
-    pytest.importorskip("pipeline.associate.timesync", reason="pipeline.associate.timesync not present")
+def test_async_section_recovers_a_known_offset():
     from pipeline.bench.association import AsyncConfig, run_async
 
-    monkeypatch.setitem(sys.modules, "pipeline.sim.streams", None)    # fall back to bench.data
     rows, note = run_async(AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,), offsets_s=(0.08,),
                                        jitters_s=(0.002,)), seed=3)
-    assert note == "streams simulated by pipeline.bench.data"
+    assert note == "streams simulated by pipeline.sim.streams"
     (r,) = rows
     assert r["status"] == "ok" and r["offset_true_ms"] == pytest.approx(80.0)
     assert abs(r["offset_err_ms"]) < 5.0
@@ -247,8 +220,7 @@ def test_association_files(assoc, tmp_path):
     w = write_association(assoc, tmp_path)
     assert _csv_header(tmp_path / "association.csv") == list(CSV_COLUMNS)
     assert len(_csv_rows(tmp_path / "association.csv")) == len(assoc.rows)
-    if assoc.async_rows is not None:
-        assert _csv_header(tmp_path / "association_async.csv") == list(ASYNC_COLUMNS)
+    assert _csv_header(tmp_path / "association_async.csv") == list(ASYNC_COLUMNS)
     for p in w.png:
         assert p.read_bytes()[:8] == PNG_MAGIC
     text = "\n".join(t.plain() for t in association_tables(assoc))

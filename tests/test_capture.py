@@ -18,9 +18,11 @@ import pytest
 import yaml
 
 from pipeline.core import se3
-from pipeline.capture.record import (ROBOT_HEADER, ClockMapper, DiskFullError, SampleFilter, SessionWriter,
-                              StillDetector, Trigger, fraction_present, pose_diversity,
-                              read_robot_csv, run_capture, safety_state)
+from pipeline.capture.clock import ClockMapper, SampleFilter
+from pipeline.capture.recorder import run_capture
+from pipeline.capture.session import ROBOT_HEADER, DiskFullError, SessionWriter, read_robot_csv
+from pipeline.capture.status import fraction_present, pose_diversity, safety_state
+from pipeline.capture.triggers import StillDetector, Trigger
 from pipeline.core.errors import InputError, RobotLinkError
 from fixtures.rtde_sim import Fault, Script, SimProcess
 
@@ -131,7 +133,7 @@ def test_pose_diversity_points_at_the_missing_rotation_axis():
 
 
 def test_status_line_names_the_figures():
-    from pipeline.capture.record import CaptureStatus, format_status
+    from pipeline.capture.status import CaptureStatus, format_status
     d = {"rot_span_deg": 42.0, "trans_span_mm": 120.0, "suggestion": "tilt about the tool x axis"}
     line = format_status(CaptureStatus(3.0, 1500, 4, "ok", "normal", 500.0, 0.4, d, 0))
     for part in ("1500", "frames   4", "500 Hz", "42.0 deg", "120 mm", "tilt about the tool x axis"):
@@ -143,6 +145,36 @@ def test_safety_state_and_fraction_present():
     assert safety_state((1 << 2) | (1 << 10)) == "protective_stop"
     assert safety_state((1 << 6) | (1 << 7)) == "emergency_stop"
     assert fraction_present([1.0, 1.002, 1.006, 1.008], 500.0) == pytest.approx(0.8)
+
+
+def test_session_config_names_only_what_was_given():
+    from pipeline.capture.session import session_config
+    from pipeline.core.setup import Setup
+    bare = session_config(None, "eye-to-hand")
+    assert bare == {"setup": "eye-to-hand", "images": "images/",
+                    "robot_poses": {"path": "robot.csv", "time_column": "host_time"},
+                    "image_times": "images.csv", "pair_by": "time"}
+    full = session_config("board.yaml", Setup.EYE_IN_HAND, "camera.yaml", "kronecker")
+    assert full["setup"] == "eye-in-hand" and type(full["setup"]) is str
+    assert (full["board"], full["camera"], full["method"]) == ("board.yaml", "camera.yaml", "kronecker")
+    with pytest.raises(InputError, match="setup"):
+        session_config(None, "eye-on-hand")
+
+
+def test_session_config_file_is_a_calibration_config(tmp_path):
+    """What capture writes loads as a calibration config, with the paths inside the session."""
+    from pipeline.run.config import load_config
+    w = SessionWriter(tmp_path / "s")
+    w.write_yaml("board.yaml", {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 5,
+                                "squares_y": 7, "square_length_m": 0.03, "marker_length_m": 0.022})
+    w.write_config("board.yaml", "eye-in-hand")
+    w.close()
+    cfg = load_config(tmp_path / "s" / "config.yaml")
+    assert cfg.setup == "eye-in-hand" and cfg.pair_by == "time" and cfg.method is None
+    assert cfg.images == tmp_path / "s" / "images" and cfg.board == tmp_path / "s" / "board.yaml"
+    assert cfg.robot_poses.path == tmp_path / "s" / "robot.csv"
+    assert cfg.robot_poses.time_column == "host_time"
+    assert cfg.image_times == tmp_path / "s" / "images.csv" and cfg.camera is None
 
 
 class _FullAfter:
@@ -299,6 +331,7 @@ def test_recording_follows_the_script_and_still_frames_are_at_rest(tmp_path):
     assert cfg["robot_poses"] == {"path": "robot.csv", "time_column": "host_time"}
     assert cfg["image_times"] == "images.csv" and cfg["pair_by"] == "time"
     assert cfg["board"] == "board.yaml" and (sess / "board.yaml").is_file()
+    assert "method" not in cfg and "camera" not in cfg     # none named: calibrate's defaults
     clock = yaml.safe_load((sess / "clock.yaml").read_text())
     seg = clock["segments"][0]
     assert abs(seg["offset_s"] - clock_start) < 0.005

@@ -12,7 +12,8 @@ import yaml
 
 from pipeline.core import se3
 from pipeline.images.intrinsics import CameraModel, read_camera
-from pipeline.sim.simulate import SETUPS, default_camera, simulate_dataset, simulate_poses
+from pipeline.core.setup import SETUPS
+from pipeline.sim.simulate import default_camera, simulate_dataset, simulate_poses
 
 SMALL_CAMERA = CameraModel.from_params(400.0, 399.0, 241.2, 148.7, [-0.1, 0.07, 0.0004, -0.0003, 0.0],
                                        480, 300)

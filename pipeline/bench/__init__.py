@@ -54,19 +54,15 @@ class Table:
 
 
 def default_solver() -> SolveFn:
-    """The project's `pipeline.solve.solve_axxb` (imported late: it pulls in OpenCV)."""
+    """The project's `pipeline.solve.axxb.solve_axxb` (imported late: it pulls in OpenCV)."""
     from pipeline.solve.axxb import solve_axxb
     return solve_axxb
 
 
 def available_methods() -> tuple[str, ...]:
-    """`pipeline.solve.METHODS`, or the documented list when the module cannot be imported."""
-    try:
-        from pipeline.solve.axxb import METHODS
-        return tuple(METHODS)
-    except ImportError:
-        return ("new-mean", "batch", "kronecker", "kronecker-2step", "tsai", "park", "horaud",
-                "andreff", "daniilidis")
+    """The solver names of `pipeline.solve.axxb.METHODS`."""
+    from pipeline.solve.axxb import METHODS
+    return tuple(METHODS)
 
 
 # Method labels: "new-mean" alone means variant second-order; "new-mean:first-order" etc. name the

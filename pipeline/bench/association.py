@@ -13,11 +13,11 @@ The correspondence-free methods (new mean, Batch) never use the order of B; the 
 (Kronecker, OpenCV's) need it. "Breakdown" is the first level at which a method's median error
 exceeds `ok_rot_deg` or `ok_trans_mm`.
 
-A fourth section runs simulated asynchronous robot/camera streams (pipeline.streams when present,
-else pipeline.bench.data.make_async_streams) through `pipeline.timesync.estimate_offset` and reports
-the offset error (ms) and the hand-eye error of its X against the same data paired with the true
-offset (`pipeline.timesync.solve_at_offset`): the acceptance of issue 4 (median offset error <= 1 ms,
-hand-eye within 1.2x). When pipeline.timesync is missing the section is left out with a note.
+A fourth section runs asynchronous robot/camera streams simulated by pipeline.sim.streams through
+`pipeline.associate.timesync.estimate_offset` and reports the offset error (ms) and the hand-eye
+error of its X against the same data paired with the true offset
+(`pipeline.associate.timesync.solve_at_offset`): the acceptance of issue 4 (median offset error
+<= 1 ms, hand-eye within 1.2x). `run_async=False` leaves the section out, with a note saying so.
 
 Units: rotation deg, translation mm, time ms, offsets ms in tables (s in configs).
 """
@@ -31,7 +31,7 @@ import numpy as np
 
 from . import (OPENCV_LABELS, OPENCV_NOTE, SolveFn, Table, Written, available_methods, call_solver, default_solver, errors_of,
                fmt, is_correspondence_free, nanmedian, pyplot, save_figure, write_csv)
-from .data import PaperDataConfig, StreamConfig, make_async_streams, make_paper_data, trial_rng
+from .data import PaperDataConfig, make_paper_data, trial_rng
 
 PERTURBATIONS = ("shuffle", "shift", "drop")
 CSV_COLUMNS = ("perturbation", "level", "trial", "method", "correspondence_free", "n_A", "n_B",
@@ -40,7 +40,7 @@ ASYNC_COLUMNS = ("robot_hz", "camera_hz", "offset_true_ms", "jitter_ms", "drop_f
                  "n_robot", "n_cam", "offset_est_ms", "offset_err_ms", "coarse_offset_ms", "ci_low_ms",
                  "ci_high_ms", "rotation_deg", "translation_mm", "rotation_deg_true_offset",
                  "translation_mm_true_offset", "time_ms", "status")
-NO_TIMESYNC_NOTE = "time-offset section: pipeline.associate.timesync not available"
+STREAMS_NOTE = "streams simulated by pipeline.sim.streams"
 
 
 def _default_methods() -> tuple[str, ...]:
@@ -268,38 +268,27 @@ def run_association(cfg: AssociationConfig = AssociationConfig(), solve: SolveFn
 # ---------------------------------------------------------------------- asynchronous streams
 
 def _simulate(rh, ch, off, jit, acfg: AsyncConfig, seed: int):
-    """(robot_T, robot_t, cam_T, cam_t, X, source) from pipeline.sim.streams, else our own model."""
-    try:
-        from pipeline.sim.streams import simulate_streams
-    except ImportError:
-        s = make_async_streams(StreamConfig(robot_hz=rh, camera_hz=ch, offset_s=off, jitter_s=jit,
-                                            drop_fraction=acfg.drop_fraction,
-                                            duration_s=acfg.duration_s),
-                               np.random.default_rng(seed))
-        keep = np.r_[True, np.diff(s.t_cam_s) > 0]
-        return (s.T_base_tcp, s.t_robot_s, s.T_cam_board[keep], s.t_cam_s[keep], s.X,
-                "pipeline.bench.data")
+    """(robot_T, robot_t, cam_T, cam_t, X) of one recording simulated by pipeline.sim.streams."""
+    from pipeline.sim.streams import simulate_streams
+
     s = simulate_streams(seed, robot_hz=rh, cam_hz=ch, offset_s=off, jitter_s=jit,
                          drop_fraction=acfg.drop_fraction, duration_s=acfg.duration_s)
-    return s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s, s.X, "pipeline.sim.streams"
+    return s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s, s.X
 
 
 def run_async(acfg: AsyncConfig, seed: int = 0):
-    """Rows of the asynchronous-stream section, or (None, note) when pipeline.timesync is absent."""
+    """(rows, note) of the asynchronous-stream section; the note names the stream simulator (None
+    when no combination ran)."""
     import time
 
-    try:
-        from pipeline.associate.timesync import estimate_offset, solve_at_offset
-    except ImportError:
-        return None, NO_TIMESYNC_NOTE
+    from pipeline.associate.timesync import estimate_offset, solve_at_offset
     from pipeline.core.errors import HandEyeError
 
     rows = []
-    source = None
     for ci, (rh, ch, off, jit) in enumerate(acfg.combos()):
         for trial in range(acfg.trials):
             s_seed = int(np.random.SeedSequence([seed, 20, ci, trial]).generate_state(1)[0])
-            robot_T, robot_t, cam_T, cam_t, X, source = _simulate(rh, ch, off, jit, acfg, s_seed)
+            robot_T, robot_t, cam_T, cam_t, X = _simulate(rh, ch, off, jit, acfg, s_seed)
             row = dict(robot_hz=rh, camera_hz=ch, offset_true_ms=1e3 * off, jitter_ms=1e3 * jit,
                        drop_fraction=acfg.drop_fraction, trial=trial, n_robot=len(robot_t),
                        n_cam=len(cam_t), status="ok")
@@ -330,13 +319,17 @@ def run_async(acfg: AsyncConfig, seed: int = 0):
                            rotation_deg=math.nan, translation_mm=math.nan)
             row.update(rotation_deg_true_offset=r0, translation_mm_true_offset=t0, time_ms=ms)
             rows.append(row)
-    note = f"streams simulated by {source}" if source else None
-    return rows, note
+    return rows, (STREAMS_NOTE if rows else None)
 
 
 # ------------------------------------------------------------------------------------ report
 
 def association_tables(res: AssociationResult) -> list[Table]:
+    """One table per perturbation, the breakdown summary, and the asynchronous-stream section."""
+    return [*_perturbation_tables(res), _breakdown_table(res), _async_table(res)]
+
+
+def _perturbation_tables(res: AssociationResult) -> list[Table]:
     cfg = res.config
     tables = []
     titles = {
@@ -358,7 +351,11 @@ def association_tables(res: AssociationResult) -> list[Table]:
         tables.append(Table(title=titles[pert] + " - median rotation deg / translation mm over "
                             f"{cfg.trials} trials", headers=("level", *cfg.methods),
                             rows=tuple(rows)))
-    # breakdown summary
+    return tables
+
+
+def _breakdown_table(res: AssociationResult) -> Table:
+    cfg = res.config
     brows = []
     for m in cfg.methods:
         cells = []
@@ -369,18 +366,18 @@ def association_tables(res: AssociationResult) -> list[Table]:
             else:
                 cells.append(f"k={int(b)}" if pert == "shift" else f"{100 * b:g}%")
         brows.append((m, "yes" if is_correspondence_free(m) else "no", *cells))
-    tables.append(Table(
+    return Table(
         title=f"breakdown: first level with median error > {fmt(cfg.ok_rot_deg)} deg or "
               f"> {fmt(cfg.ok_trans_mm)} mm",
         headers=("method", "corr.-free", *PERTURBATIONS), rows=tuple(brows),
         notes=("data: " + cfg.data.describe(),)
-        + ((OPENCV_NOTE,) if any(m in OPENCV_LABELS for m in cfg.methods) else ())))
+        + ((OPENCV_NOTE,) if any(m in OPENCV_LABELS for m in cfg.methods) else ()))
 
+
+def _async_table(res: AssociationResult) -> Table:
     if res.async_rows is None:
-        tables.append(Table(title="asynchronous streams (pipeline.timesync.estimate_offset)",
-                            headers=("section",), rows=(), notes=res.notes))
-        return tables
-    a = cfg.async_cfg
+        return Table(title="asynchronous streams (pipeline.timesync.estimate_offset)",
+                     headers=("section",), rows=(), notes=res.notes)
     rows = []
     groups: dict[tuple, list[dict]] = {}
     for r in res.async_rows:
@@ -395,14 +392,24 @@ def association_tables(res: AssociationResult) -> list[Table]:
                      f"{fmt(nanmedian(r['rotation_deg_true_offset'] for r in ok))} / "
                      f"{fmt(nanmedian(r['translation_mm_true_offset'] for r in ok))}"))
     s = res.async_summary()
-    verdict_off = "PASS" if s["offset_err_median_ms"] <= a.max_offset_err_ms else "FAIL"
-    ratio = max(s["rot_ratio"], s["trans_ratio"])
-    verdict_he = "PASS" if ratio <= a.max_ratio else "FAIL"
     rows.append(("all", "", "", f"{s['runs'] - s['failed']}/{s['runs']}",
                  fmt(s["offset_err_median_ms"]), fmt(s["offset_err_max_ms"]),
                  f"{fmt(s['rotation_deg'])} / {fmt(s['translation_mm'])}",
                  f"{fmt(s['rotation_deg_true_offset'])} / {fmt(s['translation_mm_true_offset'])}"))
-    notes = list(res.notes) + [
+    return Table(
+        title="asynchronous streams: pipeline.timesync.estimate_offset",
+        headers=("robot Hz", "camera Hz", "jitter ms", "ok", "|offset err| med ms",
+                 "max ms", "hand-eye deg / mm", "at true offset"),
+        rows=tuple(rows), notes=tuple(_async_notes(res, s)))
+
+
+def _async_notes(res: AssociationResult, s: dict) -> list[str]:
+    """The section's settings and its two acceptance verdicts, from the summary `s`."""
+    a = res.config.async_cfg
+    verdict_off = "PASS" if s["offset_err_median_ms"] <= a.max_offset_err_ms else "FAIL"
+    ratio = max(s["rot_ratio"], s["trans_ratio"])
+    verdict_he = "PASS" if ratio <= a.max_ratio else "FAIL"
+    return list(res.notes) + [
         f"offsets {', '.join(f'{1e3 * o:g}' for o in a.offsets_s)} ms, {100 * a.drop_fraction:g}% "
         f"frames dropped, {a.duration_s:g} s recordings, {a.trials} per combination; "
         "hand-eye error at the estimate vs the same data paired with the true offset",
@@ -413,12 +420,6 @@ def association_tables(res: AssociationResult) -> list[Table]:
         f"estimate_offset took {fmt(nanmedian(r['time_ms'] for r in res.async_rows))} ms per "
         "recording (median)",
     ]
-    tables.append(Table(
-        title="asynchronous streams: pipeline.timesync.estimate_offset",
-        headers=("robot Hz", "camera Hz", "jitter ms", "ok", "|offset err| med ms",
-                 "max ms", "hand-eye deg / mm", "at true offset"),
-        rows=tuple(rows), notes=tuple(notes)))
-    return tables
 
 
 def plot_association(res: AssociationResult):

@@ -1,12 +1,12 @@
-"""Seeded synthetic data for the benchmarks: the paper's motion clouds and asynchronous streams.
+"""Seeded synthetic data for the benchmarks: the paper's motion clouds.
 
-Frames and units: metres, radians, seconds. `X` is the eye-in-hand unknown `T_tcp_cam`; motions obey
+Frames and units: metres, radians. `X` is the eye-in-hand unknown `T_tcp_cam`; motions obey
 `A_i X = X B_i` exactly before noise. Twists are `[omega; v]` (pipeline.core.se3).
 
-The paper's experiment (spec new-mean.md section 6) does not state units, sample counts or noise
-levels, so every setting below is a parameter with a documented default; the defaults are a typical
-calibration cloud (tens of degrees of rotation spread, a decimetre of translation spread) with
-camera-grade sensor noise.
+The paper's experiment (the new mean's paper, see docs/solvers.md) does not state units, sample
+counts or noise levels, so every setting below is a parameter with a documented default; the
+defaults are a typical calibration cloud (tens of degrees of rotation spread, a decimetre of
+translation spread) with camera-grade sensor noise.
 
 Paper cloud (`PaperDataConfig`, `make_paper_data`):
   B_i = B_0 exp(xi_i),  xi_i = L z_i,  L = blockdiag(Q diag(rot_sigma_rad), Q diag(trans_sigma_m))
@@ -18,17 +18,14 @@ Paper cloud (`PaperDataConfig`, `make_paper_data`):
   A_i = X B_i inv(X) (exact), then sensor noise on B: B_i <- B_i exp(eta_i), eta_i ~ N(0,
   diag(noise_rot_rad^2 I3, noise_trans_m^2 I3)).
 
-Asynchronous streams (`StreamConfig`, `make_async_streams`): a smooth robot trajectory
-T_base_tcp(t) sampled at the robot rate on the robot clock (true time), camera frames at the camera
-rate observing T_cam_board = inv(X) inv(T_base_tcp(tau)) T_base_board at true time tau and stamped on
-the camera clock t_cam = tau - offset_s + jitter, so that `t_robot = t_cam + offset_s`
-(time-alignment.md); a fraction of camera frames dropped at random.
+Asynchronous robot/camera streams come from pipeline.sim.streams (the association benchmark's
+time-offset section).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -179,110 +176,3 @@ def trial_rng(seed: int, *keys: int) -> np.random.Generator:
     """An independent, reproducible generator for one (seed, key...) combination."""
     return np.random.default_rng([int(seed)] + [int(k) for k in keys])
 
-
-# ------------------------------------------------------------------------ asynchronous streams
-
-@dataclass(frozen=True)
-class StreamConfig:
-    """One simulated capture: robot log + camera frames on two clocks. Defaults in brackets.
-
-    robot_hz           robot sample rate, on the robot clock [125 Hz; UR e-series / Panda: 500]
-    camera_hz          camera frame rate [30 Hz]
-    offset_s           clock offset, t_robot = t_cam + offset_s [0.05 s]
-    jitter_s           std of Gaussian jitter of the camera stamps [0.002 s]
-    drop_fraction      fraction of camera frames dropped at random [0.10]
-    duration_s         length of the robot log [20 s]; camera frames cover it minus `margin_s`
-    margin_s           camera frames start/stop this far inside the robot log [0.5 s]
-    rot_amp_rad        amplitudes of the rotation sinusoids per axis [(0.45, 0.35, 0.5) rad]
-    trans_amp_m        amplitudes of the translation sinusoids per axis [(0.12, 0.10, 0.08) m]
-    freqs_hz           base frequencies of the 6 components [(0.11, 0.07, 0.13, 0.05, 0.09, 0.06)]
-    noise_rot_rad      camera pose noise, rotation std per axis [0.05 deg]
-    noise_trans_m      camera pose noise, translation std per axis [0.0005 m]
-    X_rotvec, X_t_m    ground-truth X = T_tcp_cam (as PaperDataConfig)
-    """
-
-    robot_hz: float = 125.0
-    camera_hz: float = 30.0
-    offset_s: float = 0.05
-    jitter_s: float = 0.002
-    drop_fraction: float = 0.10
-    duration_s: float = 20.0
-    margin_s: float = 0.5
-    rot_amp_rad: tuple[float, float, float] = (0.45, 0.35, 0.5)
-    trans_amp_m: tuple[float, float, float] = (0.12, 0.10, 0.08)
-    freqs_hz: tuple[float, ...] = (0.11, 0.07, 0.13, 0.05, 0.09, 0.06)
-    noise_rot_rad: float = math.radians(0.05)
-    noise_trans_m: float = 0.0005
-    X_rotvec: tuple[float, float, float] = (0.10, -0.20, 1.50)
-    X_t_m: tuple[float, float, float] = (0.03, -0.05, 0.10)
-
-    def __post_init__(self):
-        if self.robot_hz <= 0 or self.camera_hz <= 0:
-            raise ValueError("rates must be > 0")
-        if not 0 <= self.drop_fraction < 1:
-            raise ValueError(f"drop_fraction must be in [0, 1), got {self.drop_fraction}")
-        if self.duration_s <= 2 * self.margin_s + abs(self.offset_s):
-            raise ValueError("duration_s too short for the margins and the offset")
-        if len(self.freqs_hz) != 6:
-            raise ValueError("freqs_hz needs 6 numbers")
-
-    @property
-    def X(self) -> np.ndarray:
-        return T_from_twist_pose(self.X_rotvec, self.X_t_m)
-
-
-@dataclass(frozen=True)
-class AsyncStreams:
-    """Robot samples (t_robot_s on the robot clock, T_base_tcp) and camera frames (t_cam_s on the
-    camera clock, T_cam_board), with the ground truth X, T_base_board and offset_s."""
-
-    t_robot_s: np.ndarray
-    T_base_tcp: np.ndarray
-    t_cam_s: np.ndarray
-    T_cam_board: np.ndarray
-    X: np.ndarray
-    T_base_board: np.ndarray
-    offset_s: float
-    true_cam_time_s: np.ndarray = field(repr=False, default=None)
-    config: StreamConfig | None = None
-
-    def __post_init__(self):
-        if len(self.t_robot_s) != len(self.T_base_tcp) or len(self.t_cam_s) != len(self.T_cam_board):
-            raise ValueError("stamps and poses must have equal lengths")
-
-
-def trajectory(cfg: StreamConfig, phases: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Smooth T_base_tcp(t): a centre pose times exp of a sum of two sinusoids per twist component,
-    so the angular speed varies (what cross-correlation of speeds needs)."""
-    amp = np.r_[cfg.rot_amp_rad, cfg.trans_amp_m]
-    f = np.asarray(cfg.freqs_hz, float)
-    t = np.asarray(t, float)[:, None]
-    xi = amp * (0.7 * np.sin(2 * np.pi * f * t + phases[:6])
-                + 0.3 * np.sin(2 * np.pi * 2.7 * f * t + phases[6:]))
-    centre = T_from_twist_pose((math.pi, 0.0, 0.0), (0.45, 0.10, 0.55))  # tool pointing down
-    return centre @ se3_exp(xi)
-
-
-def make_async_streams(cfg: StreamConfig, rng: np.random.Generator) -> AsyncStreams:
-    X = cfg.X
-    phases = rng.uniform(0, 2 * np.pi, 12)
-    t_robot = np.arange(0.0, cfg.duration_s, 1.0 / cfg.robot_hz)
-    T_base_tcp = trajectory(cfg, phases, t_robot)
-    # Camera frames at true times tau inside the log, with an offset-sized safety margin.
-    lo = cfg.margin_s + max(0.0, cfg.offset_s)
-    hi = cfg.duration_s - cfg.margin_s + min(0.0, cfg.offset_s)
-    tau = np.arange(lo, hi, 1.0 / cfg.camera_hz) + rng.uniform(0, 1.0 / cfg.camera_hz)
-    tau = tau[tau < hi]
-    keep = rng.random(len(tau)) >= cfg.drop_fraction
-    tau = tau[keep]
-    # Board half a metre below the centre tool pose, seen by the camera.
-    T_cam_board0 = T_from_twist_pose((0.0, 0.0, 0.0), (0.0, 0.0, 0.5))
-    T_base_board = trajectory(cfg, phases, np.array([0.0]))[0] @ X @ T_cam_board0
-    T_cam_board = inv(X) @ inv(trajectory(cfg, phases, tau)) @ T_base_board
-    T_cam_board = sensor_noise(T_cam_board, cfg.noise_rot_rad, cfg.noise_trans_m, rng)
-    # Camera clock: t_robot = t_cam + offset  ->  t_cam = tau - offset; jitter on the stamps only.
-    t_cam = tau - cfg.offset_s + rng.standard_normal(len(tau)) * cfg.jitter_s
-    order = np.argsort(t_cam, kind="stable")  # jitter can swap neighbours at high rates
-    return AsyncStreams(t_robot_s=t_robot, T_base_tcp=T_base_tcp, t_cam_s=t_cam[order],
-                        T_cam_board=T_cam_board[order], X=X, T_base_board=T_base_board,
-                        offset_s=cfg.offset_s, true_cam_time_s=tau[order], config=cfg)

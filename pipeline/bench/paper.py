@@ -1,4 +1,5 @@
-"""`handeye bench paper`: the paper's experiment (new-mean.md section 6), measured side by side.
+"""`handeye bench paper`: the paper's experiment (the new mean's paper, see docs/solvers.md),
+measured side by side.
 
 Normal and uniform data sets of equal covariance (pipeline.bench.data), each method run on 1%, 10%,
 ..., 100% of the samples of every trial; per solve: rotation error (deg), translation error (mm)
@@ -164,16 +165,24 @@ def _ratio(a: float, b: float) -> float:
 
 
 def paper_tables(res: PaperResult) -> list[Table]:
+    """Ours beside the paper at the full share, the ratios to the new mean, and the error against
+    the share of the samples per distribution."""
     cfg = res.config
-    tables = []
     full = max(cfg.fractions)
     ref_dist = "normal" if "normal" in cfg.distributions else cfg.distributions[0]
     nm = next((m for m in cfg.methods if m.startswith("new-mean")), None)
     for preferred in ("new-mean", "new-mean:second-order"):
         if preferred in cfg.methods:
             nm = preferred
+    tables = [_beside_the_paper(res, ref_dist, full)]
+    if nm is not None:
+        tables.append(_ratio_table(res, ref_dist, full, nm))
+    return tables + [_share_table(res, dist) for dist in cfg.distributions]
 
-    # 1. ours vs the paper at 100% (normal)
+
+def _beside_the_paper(res: PaperResult, ref_dist: str, full: float) -> Table:
+    """1. ours vs the paper at 100% (normal)."""
+    cfg = res.config
     rows = []
     for m in cfg.methods:
         s = res.at(ref_dist, full, m)
@@ -183,7 +192,7 @@ def paper_tables(res: PaperResult) -> list[Table]:
                      fmt(s["time_ms_median"]), fmt(p.get("time", math.nan)),
                      f"{s['failed']}/{s['trials']}"))
     n_full = n_used(cfg.data.n_samples, full)
-    tables.append(Table(
+    return Table(
         title=f"paper experiment: {int(round(100 * full))}% of the samples (n={n_full}), "
               f"{ref_dist} data, medians over {cfg.trials} trials - ours beside the paper's",
         headers=("method", "rot deg", "paper rot", "trans mm", "paper trans", "time ms",
@@ -192,45 +201,47 @@ def paper_tables(res: PaperResult) -> list[Table]:
         notes=(PAPER_NOTE, "data: " + replace(cfg.data, distribution=ref_dist).describe(),
                f"times: wall clock per solve after a warm-up call; {res.load[0]} at the start, "
                f"{res.load[1]} at the end of the run")
-        + ((OPENCV_NOTE,) if any(m in OPENCV_LABELS for m in cfg.methods) else ())))
+        + ((OPENCV_NOTE,) if any(m in OPENCV_LABELS for m in cfg.methods) else ()))
 
-    # 2. ratios measured side by side in this run vs the paper's ratios
-    if nm is not None:
-        base = res.at(ref_dist, full, nm)
-        rrows = []
+
+def _ratio_table(res: PaperResult, ref_dist: str, full: float, nm: str) -> Table:
+    """2. ratios measured side by side in this run vs the paper's ratios."""
+    base = res.at(ref_dist, full, nm)
+    rrows = []
+    for m in res.config.methods:
+        if m == nm:
+            continue
+        s = res.at(ref_dist, full, m)
+        p, pn = paper_figures(m), PAPER_FIGURES["new-mean:second-order"]
+        rrows.append((f"{m} / {nm}",
+                      fmt(_ratio(s["rotation_deg_median"], base["rotation_deg_median"])),
+                      fmt(_ratio(p["rotation"], pn["rotation"])) if p else "-",
+                      fmt(_ratio(s["translation_mm_median"], base["translation_mm_median"])),
+                      fmt(_ratio(p["translation"], pn["translation"])) if p else "-",
+                      fmt(_ratio(s["time_ms_median"], base["time_ms_median"])),
+                      fmt(_ratio(p["time"], pn["time"])) if p else "-"))
+    return Table(
+        title="ratios to the new mean (>1: the other method has the larger error / takes longer)",
+        headers=("ratio", "rot", "paper rot", "trans", "paper trans", "time", "paper time"),
+        rows=tuple(rrows), notes=tuple(verdicts(res, ref_dist, full, nm)))
+
+
+def _share_table(res: PaperResult, dist: str) -> Table:
+    """3. error vs share of the samples, for one distribution."""
+    cfg = res.config
+    rows = []
+    for frac in cfg.fractions:
+        cells = []
         for m in cfg.methods:
-            if m == nm:
-                continue
-            s = res.at(ref_dist, full, m)
-            p, pn = paper_figures(m), PAPER_FIGURES["new-mean:second-order"]
-            rrows.append((f"{m} / {nm}",
-                          fmt(_ratio(s["rotation_deg_median"], base["rotation_deg_median"])),
-                          fmt(_ratio(p["rotation"], pn["rotation"])) if p else "-",
-                          fmt(_ratio(s["translation_mm_median"], base["translation_mm_median"])),
-                          fmt(_ratio(p["translation"], pn["translation"])) if p else "-",
-                          fmt(_ratio(s["time_ms_median"], base["time_ms_median"])),
-                          fmt(_ratio(p["time"], pn["time"])) if p else "-"))
-        tables.append(Table(
-            title="ratios to the new mean (>1: the other method has the larger error / takes longer)",
-            headers=("ratio", "rot", "paper rot", "trans", "paper trans", "time", "paper time"),
-            rows=tuple(rrows), notes=tuple(verdicts(res, ref_dist, full, nm))))
-
-    # 3. error vs share of the samples, per distribution
-    for dist in cfg.distributions:
-        rows = []
-        for frac in cfg.fractions:
-            cells = []
-            for m in cfg.methods:
-                s = res.at(dist, frac, m)
-                cell = f"{fmt(s['rotation_deg_median'])} / {fmt(s['translation_mm_median'])}"
-                if s["failed"]:
-                    cell += f" ({s['failed']} failed)"
-                cells.append(cell)
-            rows.append((f"{100 * frac:g}%", str(n_used(cfg.data.n_samples, frac)), *cells))
-        tables.append(Table(
-            title=f"{dist} data: median rotation deg / translation mm vs share of the samples",
-            headers=("share", "n", *cfg.methods), rows=tuple(rows)))
-    return tables
+            s = res.at(dist, frac, m)
+            cell = f"{fmt(s['rotation_deg_median'])} / {fmt(s['translation_mm_median'])}"
+            if s["failed"]:
+                cell += f" ({s['failed']} failed)"
+            cells.append(cell)
+        rows.append((f"{100 * frac:g}%", str(n_used(cfg.data.n_samples, frac)), *cells))
+    return Table(
+        title=f"{dist} data: median rotation deg / translation mm vs share of the samples",
+        headers=("share", "n", *cfg.methods), rows=tuple(rows))
 
 
 def verdicts(res: PaperResult, dist: str, frac: float, nm: str) -> list[str]:

@@ -51,7 +51,7 @@ class SpeedConfig:
     """Settings of the speed benchmark. Defaults in brackets.
 
     ns             motion counts [(100, 1000, 10000, 100000)]
-    methods        solver labels [every method of pipeline.solve.METHODS, the new mean in its 3
+    methods        solver labels [every method of pipeline.solve.axxb.METHODS, the new mean in its 3
                    variants]
     caps           {method: largest n run} [OpenCV's five methods: 100]
     repeats        timed calls per (method, n), the median is reported [5]

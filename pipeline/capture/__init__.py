@@ -1,1 +1,22 @@
-"""Live recording from a Universal Robots arm (RTDE) and a camera into a session folder."""
+"""Live recording from a Universal Robots arm (RTDE) and a camera into a session folder.
+
+`handeye capture` (cli/cmd_capture.py) calls `recorder.run_capture`; the folder it writes then runs
+with `handeye calibrate SESSION_DIR`. The modules, from the wire to the folder:
+
+- `link_worker`: the child process holding the ur_rtde client (`python -m
+  pipeline.capture.link_worker`); it polls the getters, keeps untorn samples, reconnects, and sends
+  batches to the parent over a pipe.
+- `link`: `RobotLink`, the parent's side: spawns the worker, reads its messages, and is the
+  watchdog that replaces a hung or dead worker.
+- `clock`: `SampleFilter` (new samples only, segments on clock restarts) and `ClockMapper` (the
+  controller->host clock map per segment).
+- `triggers`: `StillDetector` (how long the arm has rested) and `Trigger` (still, interval, key).
+- `frames`: the camera sources (`VideoSource`, `FolderSource`, `open_frame_source`).
+- `session`: the session folder's layout and `SessionWriter`, its only writer (robot.csv,
+  images.csv, events.csv, clock.yaml, config.yaml).
+- `status`: `safety_state`, `pose_diversity`, the status line, `fraction_present`.
+- `recorder`: the loop's state (`_Recorder`) and `run_capture`.
+
+Pure cores (clock, triggers, status) do no I/O; numpy is the only heavy import at module level
+(cv2 and rtde_receive are imported where used).
+"""

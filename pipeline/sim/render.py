@@ -1,9 +1,9 @@
 """Render a planar calibration board as seen by a distorting pinhole camera: the ground truth the
 project's tests and examples are built on.
 
-Frames and units: `T_cam_board` maps board points (metres, board frame of conventions.md: origin at
-the board's top-left corner, x along the first row, y down the board, z into it) into the camera's
-OpenCV optical frame.  Pixels follow OpenCV: the centre of pixel (col, row) is at (col, row), so
+Frames and units: `T_cam_board` maps board points (metres, board frame of docs/conventions.md:
+origin at the board's top-left corner, x along the first row, y down the board, z into it) into the
+camera's OpenCV optical frame.  Pixels follow OpenCV: the centre of pixel (col, row) is at (col, row), so
 pixel (0, 0) covers [-0.5, 0.5)^2.  The board texture uses the same convention: texel i of a
 texture with `px_per_m` texels per metre covers board x in [i, i + 1) / px_per_m (plus its offset).
 

@@ -1,10 +1,12 @@
 """Synthetic hand-eye data sets with known ground truth: robot poses, board poses, rendered photos.
 
-Frames and units (conventions.md): metres, radians; `T_a_b` maps frame-b points into frame a.
+Frames and units (docs/conventions.md): metres, radians; `T_a_b` maps frame-b points into frame a.
 Eye-in-hand: unknown `X = T_tcp_cam`, fixed `T_base_board`, and for every view
 `T_base_board == T_base_tcp[i] @ X @ T_cam_board[i]` exactly (up to float rounding).
 Eye-to-hand: unknown `X = T_base_cam`, fixed `T_tcp_board`, and
 `T_tcp_board == inv(T_base_tcp[i]) @ X @ T_cam_board[i]`.
+Both are `P[i] @ X @ T_cam_board[i] == T_fixed` with `P = robot_side(T_base_tcp)`
+(pipeline.core.setup), which is how the robot poses are made from the drawn views.
 
 Views are drawn around the board: the camera looks at a point near the board centre from 0.3-0.7 m
 (scaled with the board), tilted 10-40 degrees off the board normal in spread-out azimuths, rolled
@@ -27,9 +29,8 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.fileio import write_bytes_atomic, write_text_atomic
+from pipeline.core.setup import SETUPS, Setup, robot_side  # noqa: F401 - SETUPS: for callers
 from pipeline.images.intrinsics import CameraModel, write_camera
-
-SETUPS = ("eye-in-hand", "eye-to-hand")
 
 DEFAULT_BOARD = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
                  "square_length_m": 0.03, "marker_length_m": 0.022}
@@ -58,25 +59,24 @@ class SimulatedPoses:
     seed: int
 
     def __post_init__(self):
-        if self.setup not in SETUPS:
-            raise ValueError(f"setup must be one of {SETUPS}, got {self.setup!r}")
+        # Stored as the plain string, so the ground truth reads and writes as before.
+        object.__setattr__(self, "setup", Setup.parse(self.setup).value)
         n = len(self.names)
         if self.T_base_tcp.shape != (n, 4, 4) or self.T_cam_board.shape != (n, 4, 4):
             raise ValueError("T_base_tcp and T_cam_board must be (n, 4, 4) with n = len(names)")
 
     @property
     def name(self) -> str:
-        return "T_tcp_cam" if self.setup == "eye-in-hand" else "T_base_cam"
+        return Setup(self.setup).unknown_name
 
     @property
     def fixed_name(self) -> str:
-        return "T_base_board" if self.setup == "eye-in-hand" else "T_tcp_board"
+        return Setup(self.setup).world_name
 
     def chain_residual(self) -> tuple[float, float]:
         """Largest (rotation deg, translation mm) departure of the per-view fixed transform from
         `T_fixed`: zero up to rounding for the true poses."""
-        T_robot = self.T_base_tcp if self.setup == "eye-in-hand" else se3.inv(self.T_base_tcp)
-        fixed = T_robot @ self.X @ self.T_cam_board
+        fixed = robot_side(self.T_base_tcp, self.setup) @ self.X @ self.T_cam_board
         return (float(np.max(se3.rotation_error_deg(self.T_fixed, fixed))),
                 float(np.max(se3.translation_error_mm(self.T_fixed, fixed))))
 
@@ -146,46 +146,51 @@ def sample_views(rng: np.random.Generator, n: int, spec, camera: CameraModel,
     return np.stack(out)
 
 
+def _eye_in_hand_rig(rng: np.random.Generator, centre: np.ndarray):
+    """(X = T_tcp_cam, T_fixed = T_base_board): a camera offset by 5-12 cm from the flange with an
+    arbitrary yaw and a few degrees of tilt; the board flat on the table, its z into the table."""
+    R = _rot("z", rng.uniform(-180, 180)) @ _rot("x", rng.uniform(-8, 8)) @ _rot("y", rng.uniform(-8, 8))
+    t = rng.uniform(-1, 1, 3) * np.array([0.06, 0.06, 0.03]) + np.array([0.0, 0.0, 0.06])
+    R_base_board = _rot("z", rng.uniform(-40, 40)) @ _rot("x", 180.0)
+    T_base_board = se3.make_T(R_base_board, np.array([0.5, 0.05, 0.01]) - R_base_board @ centre)
+    return se3.make_T(R, t), T_base_board
+
+
+def _eye_to_hand_rig(rng: np.random.Generator, centre: np.ndarray):
+    """(X = T_base_cam, T_fixed = T_tcp_board): a camera on a stand looking at the workspace; the
+    board on the flange, facing out along the tool z axis (board z = -tool z)."""
+    eye = np.array([0.3, -0.7, 0.6]) + rng.uniform(-0.05, 0.05, 3)
+    target = np.array([0.45, 0.0, 0.25])
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    X = se3.make_T(np.stack([x, y, z], axis=1) @ _rot("z", rng.uniform(-5, 5)), eye)
+    R_tcp_board = _rot("x", 180.0) @ _rot("z", rng.uniform(-30, 30))
+    return X, se3.make_T(R_tcp_board, np.array([0.0, 0.0, 0.02]) - R_tcp_board @ centre)
+
+
+# Where the camera and the board sit: the one thing that differs in geometry between the setups.
+_RIGS = {Setup.EYE_IN_HAND: _eye_in_hand_rig, Setup.EYE_TO_HAND: _eye_to_hand_rig}
+
+
 def simulate_poses(seed: int = 0, setup: str = "eye-in-hand", n: int = 20, board=None,
                    camera: CameraModel | None = None, rng: np.random.Generator | None = None,
                    ext: str = "png", **view_kwargs) -> SimulatedPoses:
     """True poses of a data set (core, no I/O)."""
     from pipeline.images.board import load_board
-    if setup not in SETUPS:
-        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
+    setup = Setup.parse(setup)
     spec = load_board(board if board is not None else DEFAULT_BOARD)
     camera = camera or default_camera()
     rng = rng if rng is not None else np.random.default_rng(seed)
     _, centre = _board_extent(spec)
-    # The unknown, drawn per seed: a camera offset by 5-12 cm with an arbitrary yaw and a few
-    # degrees of tilt (eye-in-hand), or a camera on a stand looking at the workspace (eye-to-hand).
-    if setup == "eye-in-hand":
-        R = _rot("z", rng.uniform(-180, 180)) @ _rot("x", rng.uniform(-8, 8)) @ _rot("y", rng.uniform(-8, 8))
-        t = rng.uniform(-1, 1, 3) * np.array([0.06, 0.06, 0.03]) + np.array([0.0, 0.0, 0.06])
-        X = se3.make_T(R, t)
-        # Board flat on the table, its z into the table.
-        R_base_board = _rot("z", rng.uniform(-40, 40)) @ _rot("x", 180.0)
-        T_fixed = se3.make_T(R_base_board, np.array([0.5, 0.05, 0.01]) - R_base_board @ centre)
-    else:
-        eye = np.array([0.3, -0.7, 0.6]) + rng.uniform(-0.05, 0.05, 3)
-        target = np.array([0.45, 0.0, 0.25])
-        z = (target - eye) / np.linalg.norm(target - eye)
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        X = se3.make_T(np.stack([x, y, z], axis=1) @ _rot("z", rng.uniform(-5, 5)), eye)
-        # Board on the flange, facing out along the tool z axis (board z = -tool z).
-        R_tcp_board = _rot("x", 180.0) @ _rot("z", rng.uniform(-30, 30))
-        T_fixed = se3.make_T(R_tcp_board, np.array([0.0, 0.0, 0.02]) - R_tcp_board @ centre)
+    # The unknown and the fixed transform, drawn per seed.
+    X, T_fixed = _RIGS[setup](rng, centre)
     T_cam_board = sample_views(rng, n, spec, camera, **view_kwargs)
-    if setup == "eye-in-hand":
-        # T_base_tcp = T_base_board @ inv(T_cam_board) @ inv(X)
-        T_base_tcp = T_fixed @ se3.inv(T_cam_board) @ se3.inv(X)
-    else:
-        # T_base_tcp = X @ T_cam_board @ inv(T_tcp_board)
-        T_base_tcp = X @ T_cam_board @ se3.inv(T_fixed)
+    # P @ X @ T_cam_board = T_fixed gives the robot side P; robot_side is its own inverse.
+    T_base_tcp = setup.robot_side(T_fixed @ se3.inv(T_cam_board) @ se3.inv(X))
     names = tuple(f"img_{i:03d}.{ext}" for i in range(n))
-    return SimulatedPoses(setup, X, T_fixed, T_base_tcp, T_cam_board, names, int(seed))
+    return SimulatedPoses(setup.value, X, T_fixed, T_base_tcp, T_cam_board, names, int(seed))
 
 
 def perturb(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_mm: float) -> np.ndarray:
@@ -263,47 +268,61 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
     if not render and camera_noise and (camera_noise[0] > 0 or camera_noise[1] > 0):
         T_cam = perturb(T_cam, noise_rng, *camera_noise)
     board_doc = board_to_dict(spec)
-    files = {}
-    files["board"] = out / "board.yaml"
-    write_text_atomic(files["board"], _yaml(board_doc))
-    files["camera"] = write_camera(out / "camera.yaml", camera)
-    files["robot"] = out / "robot.csv"
-    write_text_atomic(files["robot"], pose_csv_text(truth.names, T_robot))
-    files["camera_poses"] = out / "camera_poses.csv"
-    write_text_atomic(files["camera_poses"], pose_csv_text(truth.names, T_cam))
-    gt = {"setup": setup, "name": truth.name, "matrix": _mat(truth.X),
-          truth.fixed_name: _mat(truth.T_fixed), "camera": camera.to_dict(), "seed": int(seed),
-          "n": int(n), "board": board_doc,
-          "noise": {"robot_rot_deg": float(robot_noise[0]), "robot_trans_mm": float(robot_noise[1]),
-                    "camera_rot_deg": 0.0 if render else float(camera_noise[0]),
-                    "camera_trans_mm": 0.0 if render else float(camera_noise[1])},
-          "rendered": bool(render)}
-    files["ground_truth"] = out / "ground_truth.yaml"
-    write_text_atomic(files["ground_truth"], _yaml(gt))
+    files = {"board": write_text_atomic(out / "board.yaml", _yaml(board_doc)),
+             "camera": write_camera(out / "camera.yaml", camera),
+             "robot": write_text_atomic(out / "robot.csv", pose_csv_text(truth.names, T_robot)),
+             "camera_poses": write_text_atomic(out / "camera_poses.csv",
+                                               pose_csv_text(truth.names, T_cam))}
+    gt = _ground_truth_doc(truth, camera, board_doc, robot_noise, camera_noise, render)
+    files["ground_truth"] = write_text_atomic(out / "ground_truth.yaml", _yaml(gt))
     if render:
-        import cv2
-        img_dir = out / "images"
-        img_dir.mkdir(exist_ok=True)
-        views = render_views(truth.T_cam_board, spec, camera, image_rng, supersample,
-                             image_options)
-        for i, (name, img) in enumerate(zip(truth.names, views)):
-            params = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_format == "jpg" else []
-            ok, buf = cv2.imencode("." + image_format, img, params)
-            write_bytes_atomic(img_dir / name, buf.tobytes())  # each image complete as it appears
-            if progress is not None:
-                progress(i + 1, n)
-        files["images"] = img_dir
-        cfg = {"setup": setup, "images": "images/", "board": "board.yaml",
-               "camera": "camera.yaml" if config_camera else None,
-               "robot_poses": {"path": "robot.csv", "units": "m", "rotation": "rotvec",
-                               "inverted": False, "time_column": None},
-               "image_times": None, "pair_by": "name", "method": "new-mean",
-               "ground_truth": "ground_truth.yaml"}
-        if not config_camera:
-            del cfg["camera"]
-        files["config"] = out / "config.yaml"
-        write_text_atomic(files["config"], _yaml(cfg))
+        files["images"] = _write_images(out / "images", truth, spec, camera, image_rng, supersample,
+                                        image_options, image_format, progress)
+        files["config"] = write_text_atomic(out / "config.yaml",
+                                            _yaml(_config_doc(truth.setup, config_camera)))
     return SimulatedDataset(out, truth, camera, board_doc, files, T_robot, T_cam)
+
+
+def _ground_truth_doc(truth: SimulatedPoses, camera: CameraModel, board_doc: dict, robot_noise,
+                      camera_noise, render: bool) -> dict:
+    """ground_truth.yaml: X and the fixed transform by name, the true camera and board, the seed
+    and the noise written into the pose files (none on the camera poses when rendering)."""
+    return {"setup": truth.setup, "name": truth.name, "matrix": _mat(truth.X),
+            truth.fixed_name: _mat(truth.T_fixed), "camera": camera.to_dict(),
+            "seed": int(truth.seed), "n": len(truth.names), "board": board_doc,
+            "noise": {"robot_rot_deg": float(robot_noise[0]), "robot_trans_mm": float(robot_noise[1]),
+                      "camera_rot_deg": 0.0 if render else float(camera_noise[0]),
+                      "camera_trans_mm": 0.0 if render else float(camera_noise[1])},
+            "rendered": bool(render)}
+
+
+def _write_images(img_dir: Path, truth: SimulatedPoses, spec, camera: CameraModel,
+                  rng: np.random.Generator, supersample: int, image_options: dict | None,
+                  image_format: str, progress) -> Path:
+    """Render every view into `img_dir`, each file complete as it appears; returns the folder."""
+    import cv2
+    img_dir.mkdir(exist_ok=True)
+    views = render_views(truth.T_cam_board, spec, camera, rng, supersample, image_options)
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_format == "jpg" else []
+    for i, (name, img) in enumerate(zip(truth.names, views)):
+        _, buf = cv2.imencode("." + image_format, img, params)
+        write_bytes_atomic(img_dir / name, buf.tobytes())
+        if progress is not None:
+            progress(i + 1, len(truth.names))
+    return img_dir
+
+
+def _config_doc(setup: str, config_camera: bool) -> dict:
+    """config.yaml of a rendered set: images and robot.csv paired by name, the ground truth named
+    so the result is compared with it; camera.yaml only when `config_camera`."""
+    cfg = {"setup": setup, "images": "images/", "board": "board.yaml"}
+    if config_camera:
+        cfg["camera"] = "camera.yaml"
+    cfg.update({"robot_poses": {"path": "robot.csv", "units": "m", "rotation": "rotvec",
+                                "inverted": False, "time_column": None},
+                "image_times": None, "pair_by": "name", "method": "new-mean",
+                "ground_truth": "ground_truth.yaml"})
+    return cfg
 
 
 def render_views(T_cam_board, board, camera: CameraModel, rng: np.random.Generator,

@@ -4,12 +4,14 @@ What it models: a UR-like arm moves its TCP along a smooth trajectory (sums of s
 joint space through UR5 / UR10e forward kinematics, or directly in SE(3)); the controller logs
 `T_base_tcp` at a fixed rate (125 Hz for a CB3 UR5, 500 Hz for an e-series) on the robot clock; a
 camera runs at 10-60 Hz on its own clock, stamps each frame with jitter, drops some frames, and sees
-the board with pose noise.  Clocks relate by `t_robot = t_cam + offset_s` (time-alignment.md).
+the board with pose noise.  Clocks relate by `t_robot = t_cam + offset_s` (the sign convention of
+`offset_s` everywhere, docs/config.md).
 
-Frames and units (conventions.md): `T_a_b` maps points of frame b into frame a; metres, radians,
+Frames and units (docs/conventions.md): `T_a_b` maps points of frame b into frame a; metres, radians,
 seconds.  Eye-in-hand: the unknown `X = T_tcp_cam` and the board is fixed in the base,
 `T_base_board = T_base_tcp(t) @ X @ T_cam_board(t)`.  Eye-to-hand: `X = T_base_cam` and the board is
-fixed on the tool, `T_tcp_board = inv(T_base_tcp(t)) @ X @ T_cam_board(t)`.
+fixed on the tool, `T_tcp_board = inv(T_base_tcp(t)) @ X @ T_cam_board(t)`.  Both read
+`P(t) @ X @ T_cam_board(t) = T_fixed` with `P = robot_side(T_base_tcp)` (pipeline.core.setup).
 
 Pure core: no I/O.  All randomness comes from `np.random.default_rng(seed)`.
 """
@@ -21,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.core import se3
+from pipeline.core.setup import Setup
 
 # Standard DH parameters (d, a, alpha) of two UR arms, from the vendor's published kinematics.
 _UR_DH = {
@@ -58,8 +61,8 @@ class StreamSet:
     params: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.setup not in ("eye-in-hand", "eye-to-hand"):
-            raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {self.setup!r}")
+        # Stored as the plain string, as it always was.
+        object.__setattr__(self, "setup", Setup.parse(self.setup).value)
         n, m = len(self.robot_t_s), len(self.cam_t_s)
         if self.robot_T_base_tcp.shape != (n, 4, 4) or self.cam_T_cam_board.shape != (m, 4, 4):
             raise ValueError("pose stacks and time stamps disagree in length")
@@ -70,7 +73,7 @@ class StreamSet:
 
     @property
     def name(self) -> str:
-        return "T_tcp_cam" if self.setup == "eye-in-hand" else "T_base_cam"
+        return Setup(self.setup).unknown_name
 
 
 def ur_forward(q: np.ndarray, robot: str = "ur5") -> np.ndarray:
@@ -92,7 +95,7 @@ def ur_forward(q: np.ndarray, robot: str = "ur5") -> np.ndarray:
 
 def default_X(setup: str, rng) -> np.ndarray:
     """A plausible unknown: a camera a few cm off the flange (eye-in-hand) or 1 m from the base."""
-    if setup == "eye-in-hand":
+    if Setup.parse(setup) is Setup.EYE_IN_HAND:
         t = np.array([0.04, -0.06, 0.09]) + rng.normal(0, 0.01, 3)
         r = np.array([0.0, 0.0, np.pi / 2]) + rng.normal(0, 0.08, 3)
         return se3.T_from_rotvec(t, se3.so3_log(se3.so3_exp(r)))
@@ -122,66 +125,29 @@ def simulate_streams(seed: int = 0, *, setup: str = "eye-in-hand", robot_hz: flo
     through random joint waypoints with minimum-jerk moves (1.2-2.5 s) and dwells (0.4-1.2 s), as a
     capture session does, and `"se3"` a smooth twist path around a home pose.
     """
-    if setup not in ("eye-in-hand", "eye-to-hand"):
-        raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
+    setup = Setup.parse(setup)
     if trajectory not in TRAJECTORIES:
         raise ValueError(f"trajectory must be one of {TRAJECTORIES}, got {trajectory!r}")
     if duration_s <= 2 * margin_s + 1.0:
         raise ValueError("duration_s must exceed 2 * margin_s + 1 s")
+    # The draws happen in this order (X, trajectory seed, board, frames, camera noise, stamps,
+    # robot noise); changing it changes the streams of every seed.
     rng = np.random.default_rng(seed)
     robot = robot or ("ur5" if robot_hz <= 250 else "ur10e")
     X = default_X(setup, rng) if X is None else se3.check_transform(X, "X")
-
-    # Continuous truth as a function of robot time.
-    traj_rng = np.random.default_rng(rng.integers(2**63))
-    if trajectory == "joint":
-        amp = joint_amplitude_rad * np.array([0.6, 0.5, 0.5, 1.0, 1.0, 1.2])
-        params_q = _trajectory_params(traj_rng, 6, amp)
-
-        def T_at(t):
-            return ur_forward(_Q_HOME + _eval_params(params_q, t), robot)
-    elif trajectory == "stop-and-go":
-        amp = joint_amplitude_rad * np.array([0.6, 0.5, 0.5, 1.0, 1.0, 1.2])
-        knots_t, knots_q = _waypoints(traj_rng, duration_s, amp)
-
-        def T_at(t):
-            return ur_forward(_Q_HOME + _eval_waypoints(knots_t, knots_q, t), robot)
-    else:
-        T_start = ur_forward(_Q_HOME, robot)
-        amp = np.r_[np.full(3, rot_amplitude_rad), np.full(3, trans_amplitude_m)]
-        params_x = _trajectory_params(traj_rng, 6, amp)
-
-        def T_at(t):
-            return T_start @ se3.se3_exp(_eval_params(params_x, t))
-
+    T_at = _truth_path(trajectory, np.random.default_rng(rng.integers(2**63)), duration_s, robot,
+                       joint_amplitude_rad, rot_amplitude_rad, trans_amplitude_m)
     n_robot = int(np.floor(duration_s * robot_hz)) + 1
     robot_t = np.arange(n_robot) / robot_hz
     T_robot_true = T_at(robot_t)
-
-    # The fixed transform: the board 0.45 m in front of the camera at the home pose.
+    # The fixed transform: the board 0.45 m in front of the camera at the mid-recording pose.
     T_mid = T_at(np.array([0.5 * duration_s]))[0]
     T_cam_board0 = se3.T_from_rotvec([-0.1, -0.08, 0.45], rng.normal(0, 0.1, 3))
-    if setup == "eye-in-hand":
-        T_fixed = T_mid @ X @ T_cam_board0                        # T_base_board
-    else:
-        T_fixed = se3.inv(T_mid) @ X @ T_cam_board0               # T_tcp_board
-
-    # Camera frames: exposure instants on the camera clock, mapped to robot time by the offset.
-    t_first_robot = margin_s + rng.uniform(0, 1.0 / cam_hz)
-    n_cam = int(np.floor((duration_s - margin_s - t_first_robot) * cam_hz)) + 1
-    t_robot_frames = t_first_robot + np.arange(n_cam) / cam_hz
-    keep = rng.random(n_cam) >= drop_fraction
-    t_robot_frames = t_robot_frames[keep]
-    cam_t_true = t_robot_frames - offset_s
-    T_at_frames = T_at(t_robot_frames)
-    if setup == "eye-in-hand":
-        T_cam_board = se3.inv(T_at_frames @ X) @ T_fixed
-    else:
-        T_cam_board = se3.inv(X) @ T_at_frames @ T_fixed
-    T_cam_board = _perturb(rng, T_cam_board, cam_rot_noise_deg, cam_trans_noise_m)
-    stamps = cam_t_true + rng.normal(0.0, jitter_s, len(cam_t_true)) if jitter_s > 0 else cam_t_true
-    order = np.argsort(stamps, kind="stable")
-    stamps, cam_t_true, T_cam_board = stamps[order], cam_t_true[order], T_cam_board[order]
+    T_fixed = setup.robot_side(T_mid) @ X @ T_cam_board0        # T_base_board or T_tcp_board
+    stamps, cam_t_true, T_cam_board = _camera_frames(
+        rng, T_at, setup, X, T_fixed, cam_hz=cam_hz, offset_s=offset_s, duration_s=duration_s,
+        margin_s=margin_s, drop_fraction=drop_fraction, jitter_s=jitter_s,
+        rot_noise_deg=cam_rot_noise_deg, trans_noise_m=cam_trans_noise_m)
     ok = np.r_[True, np.diff(stamps) > 0]    # a (rare) exact tie would break monotonic time
     T_robot = _perturb(rng, T_robot_true, robot_rot_noise_deg, robot_trans_noise_m)
 
@@ -190,10 +156,54 @@ def simulate_streams(seed: int = 0, *, setup: str = "eye-in-hand", robot_hz: flo
                   robot=robot, cam_rot_noise_deg=cam_rot_noise_deg,
                   cam_trans_noise_m=cam_trans_noise_m, robot_rot_noise_deg=robot_rot_noise_deg,
                   robot_trans_noise_m=robot_trans_noise_m, margin_s=margin_s)
-    return StreamSet(setup=setup, robot_T_base_tcp=T_robot, robot_t_s=robot_t,
+    return StreamSet(setup=setup.value, robot_T_base_tcp=T_robot, robot_t_s=robot_t,
                      cam_T_cam_board=T_cam_board[ok], cam_t_s=stamps[ok],
                      cam_t_true_s=cam_t_true[ok], X=X, T_fixed=T_fixed, offset_s=float(offset_s),
                      params=params)
+
+
+def _truth_path(trajectory: str, rng, duration_s: float, robot: str, joint_amplitude_rad: float,
+                rot_amplitude_rad: float, trans_amplitude_m: float):
+    """The continuous truth: a function robot time (k,) s -> T_base_tcp (k, 4, 4)."""
+    if trajectory == "joint":
+        amp = joint_amplitude_rad * np.array([0.6, 0.5, 0.5, 1.0, 1.0, 1.2])
+        params_q = _trajectory_params(rng, 6, amp)
+
+        def T_at(t):
+            return ur_forward(_Q_HOME + _eval_params(params_q, t), robot)
+    elif trajectory == "stop-and-go":
+        amp = joint_amplitude_rad * np.array([0.6, 0.5, 0.5, 1.0, 1.0, 1.2])
+        knots_t, knots_q = _waypoints(rng, duration_s, amp)
+
+        def T_at(t):
+            return ur_forward(_Q_HOME + _eval_waypoints(knots_t, knots_q, t), robot)
+    else:
+        T_start = ur_forward(_Q_HOME, robot)
+        amp = np.r_[np.full(3, rot_amplitude_rad), np.full(3, trans_amplitude_m)]
+        params_x = _trajectory_params(rng, 6, amp)
+
+        def T_at(t):
+            return T_start @ se3.se3_exp(_eval_params(params_x, t))
+    return T_at
+
+
+def _camera_frames(rng, T_at, setup: Setup, X, T_fixed, *, cam_hz, offset_s, duration_s, margin_s,
+                   drop_fraction, jitter_s, rot_noise_deg, trans_noise_m):
+    """Camera frames: exposure instants on the camera's grid (mapped to robot time by the offset),
+    some dropped, the board pose seen there with noise, the stamps jittered. Returns (stamps,
+    true exposure times, T_cam_board), all sorted by stamp."""
+    t_first_robot = margin_s + rng.uniform(0, 1.0 / cam_hz)
+    n_cam = int(np.floor((duration_s - margin_s - t_first_robot) * cam_hz)) + 1
+    t_robot_frames = t_first_robot + np.arange(n_cam) / cam_hz
+    keep = rng.random(n_cam) >= drop_fraction
+    t_robot_frames = t_robot_frames[keep]
+    cam_t_true = t_robot_frames - offset_s
+    # P @ X @ T_cam_board = T_fixed, P the robot side of the setup at each exposure.
+    T_cam_board = se3.inv(setup.robot_side(T_at(t_robot_frames)) @ X) @ T_fixed
+    T_cam_board = _perturb(rng, T_cam_board, rot_noise_deg, trans_noise_m)
+    stamps = cam_t_true + rng.normal(0.0, jitter_s, len(cam_t_true)) if jitter_s > 0 else cam_t_true
+    order = np.argsort(stamps, kind="stable")
+    return stamps[order], cam_t_true[order], T_cam_board[order]
 
 
 def _waypoints(rng, duration_s: float, amplitude: np.ndarray):
