@@ -19,12 +19,14 @@ def _say(msg: str) -> None:
     typer.echo(msg, err=True)
 
 
-def _overrides(setup, method, pair_by, camera, bootstrap, seed, no_refine, offset_s, units,
-               rotation, inverted) -> dict:
-    robot = {k: v for k, v in (("units", units), ("rotation", rotation), ("inverted", inverted))
+def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed, no_refine,
+               offset_s, units, rotation, inverted) -> dict:
+    robot = {k: v for k, v in (("units", units), ("rotation", rotation), ("inverted", inverted),
+                               ("path", None if robot_poses is None else str(robot_poses.resolve())))
              if v is not None}
     return {"setup": setup, "method": method, "pair_by": pair_by,
             "camera": None if camera is None else str(camera.resolve()),
+            "board": None if board is None else str(board.resolve()),
             "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None} or None,
             "refine": False if no_refine else None, "offset_s": offset_s,
             "robot_poses": robot or None}
@@ -65,8 +67,8 @@ def _single_config(p: Path, board, robot_poses, overrides: dict):
     if not p.exists():
         raise InputError("expected a config YAML, an images folder, a session folder or a folder "
                          "of configs; nothing is there", path=str(p))
-    if p.is_file() or ((p / "config.yaml").is_file() and robot_poses is None):
-        return load_config(p, overrides=overrides)
+    if p.is_file() or (p / "config.yaml").is_file():
+        return load_config(p, overrides=overrides)      # a config file or a capture session
     has_images = any(q.suffix.lower() in IMAGE_EXTS for q in p.iterdir() if q.is_file())
     if has_images or robot_poses is not None or board is not None:
         if board is None or robot_poses is None:
@@ -85,8 +87,10 @@ def calibrate_cmd(
                                         "(batch)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output folder (default "
                                        "./out/<name>; batch: ./out)."),
-    board: Optional[Path] = typer.Option(None, "--board", help="Board YAML (with IMAGES_DIR)."),
-    robot_poses: Optional[Path] = typer.Option(None, "--robot-poses", help="Robot pose file."),
+    board: Optional[Path] = typer.Option(None, "--board", help="Board YAML (needed with IMAGES_DIR; "
+                                         "replaces a config's `board`)."),
+    robot_poses: Optional[Path] = typer.Option(None, "--robot-poses", help="Robot pose file (needed "
+                                               "with IMAGES_DIR; replaces a config's)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="Camera intrinsics YAML (else "
                                           "estimated from the images)."),
     setup: Optional[str] = typer.Option(None, "--setup", help="eye-in-hand | eye-to-hand "
@@ -120,8 +124,8 @@ def calibrate_cmd(
 
     if progress is None:
         progress = sys.stderr.isatty()
-    overrides = _overrides(setup, method, pair_by, camera, bootstrap, seed, no_refine, offset_s,
-                           units, rotation, inverted)
+    overrides = _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed,
+                           no_refine, offset_s, units, rotation, inverted)
     single = _single_config(inputs[0], board, robot_poses, overrides) if len(inputs) == 1 else None
     if single is not None:
         out_dir = out if out is not None else Path.cwd() / "out" / single.name
@@ -132,13 +136,13 @@ def calibrate_cmd(
         typer.echo(summary_text(run))
         return 3 if strict and run.verdict.get("level") == "unreliable" else 0
     return _batch(_configs_of(inputs), out if out is not None else Path.cwd() / "out", overrides,
-                  progress)
+                  progress, not no_report)
 
 
-def _batch(configs, out_dir: Path, overrides: dict, progress: bool) -> int:
+def _batch(configs, out_dir: Path, overrides: dict, progress: bool, report: bool) -> int:
     from pipeline.run.batch import run_batch
 
-    rows = run_batch(configs, out_dir, progress=progress, overrides=overrides)
+    rows = run_batch(configs, out_dir, progress=progress, overrides=overrides, report=report)
     w = max([len(r.name) for r in rows] + [4])
     typer.echo(f"{'name':<{w}}  {'verdict':<10}  {'rot_deg':>8}  {'trans_mm':>9}  {'samples':>7}  "
                f"{'vs truth':>16}  note")

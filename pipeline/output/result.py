@@ -6,7 +6,7 @@ frame a).  Translations in the fixed `transform` block are metres, errors and un
 in millimetres and degrees, as their key names say.
 
 The keys `schema`, `setup`, `name`, `transform`, `uncertainty` and `time_offset_s` are a contract
-(../shared/spec/product.md): outside checks read them.  Everything else describes the answer so a
+(docs/result.md): outside checks read them.  Everything else describes the answer so a
 reader needs nothing else: what X means in words, its inverse, every solver's answer and its distance
 from the chosen one, residuals, samples used and dropped with their reasons, the intrinsics and the
 board, the inputs with their hashes, software versions, and `report_data` from which `handeye report`
@@ -31,6 +31,7 @@ import yaml
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError
+from pipeline.core.setup import Setup
 from pipeline.core.fileio import (SafeLoader, _dump_plain, dump_yaml, plain, sha256_file,  # noqa: F401
                                   write_text_atomic)
 
@@ -113,11 +114,12 @@ def _get(obj, name, default=None):
 def build_result(solution, **context) -> dict:
     """The result as a plain mapping: fixed keys first, then the self-describing rest.
 
-    `solution` is a `pipeline.motions.HandEyeSolution` (or any object with its fields).  `context`
-    keys understood: uncertainty (dict with rotation_deg, translation_mm, method, ...), time_offset_s,
-    samples (dict: used, dropped [{image, reason}], ...), intrinsics (CameraModel or dict), board
-    (BoardSpec or dict), inputs ({path: sha256} or {role: {path, sha256}}), pairing, refinement,
-    verdict, report_data, config, created_utc, influence.  Unknown keys are kept under their own name.
+    `solution` is a `pipeline.solve.motions.HandEyeSolution` (or any object with its fields).
+    `context` keys understood: uncertainty (dict with rotation_deg, translation_mm, method, ...),
+    time_offset_s, samples (dict: count_used, count_dropped, used, dropped [{name, code, detail}],
+    reasons), intrinsics (CameraModel or dict), board (BoardSpec or dict), inputs ({role: {path,
+    sha256}}), pairing, refinement, reprojection_px, verdict, report_data, created_utc, influence.
+    Unknown keys are kept under their own name.
     """
     ctx = dict(context)
     setup = _get(solution, "setup")
@@ -127,22 +129,7 @@ def build_result(solution, **context) -> dict:
         raise InputError(f"solution names its unknown '{sol_name}' but setup '{setup}' means {name}")
     X = np.array(_get(solution, "X"), dtype=float)
     se3.check_transform(X, name)
-
-    unc = dict(ctx.pop("uncertainty", None) or {})
-    uncertainty = {"rotation_deg": unc.pop("rotation_deg", None),
-                   "translation_mm": unc.pop("translation_mm", None),
-                   "method": unc.pop("method", "not estimated")}
-    uncertainty.update(unc)
-    t_off = ctx.pop("time_offset_s", None)
-
-    out: dict[str, Any] = {
-        "schema": SCHEMA,
-        "setup": setup,
-        "name": name,
-        "transform": transform_block(X),
-        "uncertainty": uncertainty,
-        "time_offset_s": None if t_off is None else float(t_off),
-    }
+    out = _fixed_keys(setup, name, X, ctx)
     out["meaning"] = words
     out["time_offset_meaning"] = ("t_robot = t_cam + time_offset_s; null where pairing used no times")
     out["inverse"] = {"name": inv_name, **transform_block(se3.inv(X))}
@@ -153,7 +140,36 @@ def build_result(solution, **context) -> dict:
                                 f"solvers.refined is this answer)")
     if "verdict" in ctx:
         out["verdict"] = ctx.pop("verdict")
+    out["solvers"] = _solvers_block(solution, X)
+    if "refinement" in ctx:
+        out["refinement"] = ctx.pop("refinement")
+    out["residuals"] = _residuals_block(solution, setup, ctx.pop("reprojection_px", None))
+    pairs = _get(solution, "pairs")
+    out["motions"] = {"count": 0 if pairs is None else int(len(pairs))}
+    out["observability"] = _get(solution, "observability")
+    out["diagnostics"] = _get(solution, "diagnostics")
+    _context_blocks(out, ctx)
+    report_data = ctx.pop("report_data", None)
+    out.update(ctx)
+    if report_data is not None:
+        out["report_data"] = report_data
+    return plain(out)
 
+
+def _fixed_keys(setup, name: str, X: np.ndarray, ctx: dict) -> dict:
+    """The contract keys, in their order; pops `uncertainty` and `time_offset_s` from `ctx`."""
+    unc = dict(ctx.pop("uncertainty", None) or {})
+    uncertainty = {"rotation_deg": unc.pop("rotation_deg", None),
+                   "translation_mm": unc.pop("translation_mm", None),
+                   "method": unc.pop("method", "not estimated")}
+    uncertainty.update(unc)
+    t_off = ctx.pop("time_offset_s", None)
+    return {"schema": SCHEMA, "setup": setup, "name": name, "transform": transform_block(X),
+            "uncertainty": uncertainty, "time_offset_s": None if t_off is None else float(t_off)}
+
+
+def _solvers_block(solution, X: np.ndarray) -> dict:
+    """Every solver's answer and its distance from the chosen X; failures with their message."""
     answers = _get(solution, "answers") or {}
     distances = _get(solution, "distances") or {}
     solvers = {}
@@ -169,32 +185,31 @@ def build_result(solution, **context) -> dict:
     diag = _get(solution, "diagnostics") or {}
     for m, msg in ((diag.get("failures") if isinstance(diag, dict) else None) or {}).items():
         solvers.setdefault(m, {"matrix": None, "error": str(msg)})
-    out["solvers"] = solvers
-    if "refinement" in ctx:
-        out["refinement"] = ctx.pop("refinement")
+    return solvers
 
+
+def _residuals_block(solution, setup, reprojection_px) -> dict:
     T_wb = _get(solution, "T_world_board")
-    board_name = "T_base_board" if setup == "eye-in-hand" else "T_tcp_board"
-    out["residuals"] = {
+    out = {
         "axxb_rotation_deg": _stats(_get(solution, "residual_rot_deg")),
         "axxb_translation_mm": _stats(_get(solution, "residual_trans_mm")),
         "board_constancy": {
-            "name": board_name,
+            "name": Setup.parse(setup).world_name,
             "matrix": None if T_wb is None else np.asarray(T_wb, dtype=float).tolist(),
             "rotation_deg": _stats(_get(solution, "board_rot_deg")),
             "translation_mm": _stats(_get(solution, "board_trans_mm")),
         },
     }
-    if "reprojection_px" in ctx:
-        out["residuals"]["reprojection_px"] = ctx.pop("reprojection_px")
-    pairs = _get(solution, "pairs")
-    out["motions"] = {"count": 0 if pairs is None else int(len(pairs))}
-    out["observability"] = _get(solution, "observability")
-    out["diagnostics"] = _get(solution, "diagnostics")
+    if reprojection_px is not None:
+        out["reprojection_px"] = reprojection_px
+    return out
 
+
+def _context_blocks(out: dict, ctx: dict) -> None:
+    """samples (counts always present), pairing, influence, intrinsics, board, inputs, software,
+    created_utc: moved from `ctx` into `out`."""
     smp = ctx.get("samples")
     if isinstance(smp, dict):
-        # Counts always present, whether the caller listed the samples or only counted them.
         smp = dict(smp)
         used = smp.get("used")
         smp.setdefault("count_used", used if isinstance(used, int) else len(used or []))
@@ -213,11 +228,6 @@ def build_result(solution, **context) -> dict:
     out["software"] = ctx.pop("software", None) or software_versions()
     out["created_utc"] = ctx.pop("created_utc", None) or \
         _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-    report_data = ctx.pop("report_data", None)
-    out.update(ctx)
-    if report_data is not None:
-        out["report_data"] = report_data
-    return plain(out)
 
 
 def intrinsics_block(cam) -> dict:

@@ -53,7 +53,7 @@ def _row(name: str, cpath: Path, run) -> BatchRow:
 
 
 def run_batch(configs: list[Path], out_dir: Path, progress: bool = False, echo=None,
-              overrides: dict | None = None) -> list[BatchRow]:
+              overrides: dict | None = None, report: bool = True) -> list[BatchRow]:
     """Every config into its own subfolder of `out_dir` (named after the config's `name`, made
     unique); one row each, failures included.  `overrides` apply to every config."""
     rows = []
@@ -69,7 +69,7 @@ def run_batch(configs: list[Path], out_dir: Path, progress: bool = False, echo=N
         sub = cfg.name if seen[cfg.name] == 1 else f"{cfg.name}-{seen[cfg.name]}"
         try:
             rows.append(_row(cfg.name, cpath, run_calibration(cfg, out_dir / sub, progress=progress,
-                                                              echo=echo)))
+                                                              echo=echo, report=report)))
         except HandEyeError as exc:
             rows.append(BatchRow(name=cfg.name, config=str(cpath), status="failed", error=str(exc),
                                  exit_code=exc.exit_code))

@@ -54,35 +54,12 @@ def _pose_file_spec(kind: str) -> Either:
         "inverted": Field(Optional_(Bool()), None, f"true: the file holds {holds}; null: decided "
                           "by the format, the data or the default"),
         "time_column": Field(Optional_(Str()), None, "the column holding times (e.g. host_time)"),
-    }, what_text=f"a path or a mapping {{path, units, rotation, inverted, time_column}}")
+    }, what_text="a mapping {path, units, rotation, inverted, time_column}")
     return Either((_PATH, inner), (str, dict))
 
 
-@functools.lru_cache(maxsize=1)
-def config_schema() -> Map:
-    """The schema of a calibration config (docs/config.md is checked against it)."""
-    from pipeline.assess.verdict import Thresholds
-    from pipeline.images.intrinsics import MODELS
-    from pipeline.solve.axxb import METHODS
-    from pipeline.solve.motions import ROBOT_WORLD_METHODS
-
-    base = Thresholds()
-    thresholds = Map({f.name: Field(Number(integer=isinstance(getattr(base, f.name), int), low=0.0),
-                                    getattr(base, f.name)) for f in fields(Thresholds)})
-    dedup = Map({
-        "min_rot_deg": Field(Number(low=0.0), 0.5, "a sample turning less than this from a kept "
-                             "one, and moving less than min_trans_m, is a duplicate"),
-        "min_trans_m": Field(Number(low=0.0), 0.001, "see min_rot_deg"),
-        "max_linear_m_s": Field(Number(low=0.0, low_open=True), 0.05,
-                                "images taken while the TCP moved faster are dropped (blur)"),
-        "max_angular_deg_s": Field(Number(low=0.0, low_open=True), 5.0, "see max_linear_m_s"),
-    })
-    bootstrap = Map({
-        "count": Field(Number(integer=True, low=0, high=100000), 200,
-                       "re-solves for the uncertainty; 0: none"),
-        "seed": Field(Number(integer=True, low=0, high=2 ** 63 - 1), 0, "random seed"),
-    })
-    return Map({
+def _input_fields() -> dict:
+    return {
         "name": Field(Optional_(Str(pattern=NAME_PATTERN, pattern_what="a plain name (letters, "
                                     "digits, . _ -; no path separators)")), None,
                       "the calibration's name; null: the config's folder or file name"),
@@ -98,8 +75,21 @@ def config_schema() -> Map:
                        "board YAML file or inline mapping (docs/boards.md); needed with images"),
         "camera": Field(Optional_(_PATH), None, "intrinsics file (OpenCV or ROS YAML); null: "
                         "estimated from the images"),
-        "intrinsics_model": Field(Str(MODELS), "radtan5", "lens model when estimating"),
-        "image_times": Field(Optional_(_PATH), None, "CSV image,host_time for pairing by time"),
+    }
+
+
+def _pairing_fields() -> dict:
+    dedup = Map({
+        "min_rot_deg": Field(Number(low=0.0), 0.5, "a sample turning less than this from a kept "
+                             "one, and moving less than min_trans_m, is a duplicate"),
+        "min_trans_m": Field(Number(low=0.0), 0.001, "see min_rot_deg"),
+        "max_linear_m_s": Field(Number(low=0.0, low_open=True), 0.05,
+                                "images taken while the TCP moved faster are dropped (blur)"),
+        "max_angular_deg_s": Field(Number(low=0.0, low_open=True), 5.0, "see max_linear_m_s"),
+    })
+    return {
+        "image_times": Field(Optional_(_PATH), None, "CSV image,host_time for pairing by time, "
+                             "or a folder of the images (times from their EXIF tags)"),
         "image_time_pattern": Field(Optional_(Str()), None, "times from the sample names: a regex "
                                     "with a group 't', or 'last-number'"),
         "pair_by": Field(Optional_(Str(PAIR_BY)), None, "null: by name where both sides have "
@@ -112,6 +102,16 @@ def config_schema() -> Map:
                                    "consistent (direction, units, rotation form, setup)"),
         "pair_check": Field(Bool(), True, "test the robot/camera pairs against motion invariants"),
         "dedup": Field(dedup, dedup.check({}, "dedup", None), "duplicate and motion filters"),
+    }
+
+
+def _solve_fields() -> dict:
+    from pipeline.images.intrinsics import MODELS
+    from pipeline.solve.axxb import METHODS
+    from pipeline.solve.motions import ROBOT_WORLD_METHODS
+
+    return {
+        "intrinsics_model": Field(Str(MODELS), "radtan5", "lens model when estimating"),
         "method": Field(Optional_(Str(tuple(METHODS) + tuple(ROBOT_WORLD_METHODS) + ("all",))),
                         None, "null: the new mean polished on the pose chains, Kronecker where "
                         "the new mean cannot determine X; a name: exactly that method"),
@@ -119,12 +119,53 @@ def config_schema() -> Map:
                         "every sample's chain; null: on for the default method only"),
         "refine": Field(Bool(), True, "with images: also refine X on the corner reprojection "
                         "(reported beside the answer)"),
+    }
+
+
+def _assess_fields() -> dict:
+    from pipeline.assess.verdict import Thresholds
+
+    base = Thresholds()
+    thresholds = Map({f.name: Field(Number(integer=isinstance(getattr(base, f.name), int), low=0.0),
+                                    getattr(base, f.name), THRESHOLD_DOCS.get(f.name, ""))
+                      for f in fields(Thresholds)})
+    bootstrap = Map({
+        "count": Field(Number(integer=True, low=0, high=100000), 200,
+                       "re-solves for the uncertainty; 0: none"),
+        "seed": Field(Number(integer=True, low=0, high=2 ** 63 - 1), 0, "random seed"),
+    })
+    return {
         "ground_truth": Field(Optional_(_PATH), None, "YAML with `matrix` (and `setup`) to compare "
                               "the answer with"),
         "bootstrap": Field(bootstrap, bootstrap.check({}, "bootstrap", None), "uncertainty"),
         "thresholds": Field(thresholds, thresholds.check({}, "thresholds", None),
                             "verdict limits (docs/result.md)"),
-    }, extra_check=_cross_check)
+    }
+
+
+@functools.lru_cache(maxsize=1)
+def config_schema() -> Map:
+    """The schema of a calibration config, its keys grouped by the stage that reads them
+    (docs/config.md is checked against it)."""
+    return Map({**_input_fields(), **_pairing_fields(), **_solve_fields(), **_assess_fields()},
+               extra_check=_cross_check)
+
+
+THRESHOLD_DOCS = {
+    "good_rotation_deg": "uncertainty of the rotation for a good verdict",
+    "good_at_distance_mm": "uncertainty of a point at the working distance for a good verdict",
+    "usable_rotation_deg": "the same for usable",
+    "usable_at_distance_mm": "the same for usable",
+    "good_solver_spread_deg": "median distance of the other solvers from the answer, good",
+    "good_solver_spread_mm": "the same in translation",
+    "usable_solver_spread_deg": "the same for usable",
+    "usable_solver_spread_mm": "the same for usable, in translation",
+    "min_samples_good": "samples used for a good verdict",
+    "min_samples_usable": "samples used for a usable verdict",
+    "good_reprojection_px": "corners reprojected through the whole chain (RMS), good",
+    "usable_reprojection_px": "the same for usable",
+    "min_rotation_spread_deg": "spread of the motions' rotation axes for a good verdict",
+}
 
 
 def _cross_check(d: dict, key, src):
@@ -134,6 +175,9 @@ def _cross_check(d: dict, key, src):
     if d["images"] is not None and d["camera_poses"] is not None:
         raise InputError("expected 'images' or 'camera_poses', not both", path=src,
                          field="camera_poses")
+    if d["setup"] is None and not d["check_conventions"]:
+        raise InputError("expected a setup: with check_conventions off nothing infers it",
+                         path=src, field="setup")
     if d["images"] is not None and d["board"] is None:
         raise InputError("expected a board (a board YAML path or mapping) to detect in the images",
                          path=src, field="board")
@@ -258,10 +302,16 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
     if not isinstance(data, dict):
         raise InputError("expected a mapping of calibration settings", path=src)
     merged = dict(data)
-    for k, v in (overrides or {}).items():
-        if v is not None:
-            merged[k] = _merge(merged.get(k), v)
-    d = config_schema().check(merged, "", src)
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    for k, v in given.items():
+        merged[k] = _merge(merged.get(k), v)
+    try:
+        d = config_schema().check(merged, "", src)
+    except InputError as exc:
+        if exc.field is not None and exc.field.split(".")[0] in given:
+            # The value came from the command line: say so rather than blame the file.
+            raise InputError(f"{exc.message} (from the command line)", field=exc.field) from None
+        raise
     base = Path(base_dir)
     board = d["board"]
     if isinstance(board, str):

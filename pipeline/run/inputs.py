@@ -129,9 +129,11 @@ def camera_from_pose_file(cfg: CalibrationConfig) -> CameraSide:
     series = PoseSeries(cam.T, t_s, cam.names, cam.source, cam.form, "camera")
     key = stage_key("camera_poses", h, spec.read_options(), cfg.image_time_pattern,
                     None if cfg.image_times is None else sha256_path(cfg.image_times))
-    return CameraSide(Samples(samples), series, key,
-                      {"camera_poses": {"path": str(spec.path), "sha256": h, "form": cam.form}},
-                      times_source=src, has_names=cam.names is not None)
+    inputs = {"camera_poses": {"path": str(spec.path), "sha256": h, "form": cam.form}}
+    if cfg.image_times is not None:
+        inputs["image_times"] = {"path": str(cfg.image_times), "sha256": sha256_path(cfg.image_times)}
+    return CameraSide(Samples(samples), series, key, inputs, times_source=src,
+                      has_names=cam.names is not None)
 
 
 # ------------------------------------------------------------------------------------ images
@@ -165,7 +167,8 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
         det.write_thumbnails(folder / THUMBNAILS, dets)
         return ["detections.json", THUMBNAILS]
 
-    dets = runner.run("detect", (board_key(board), hashes, __version__, settings), compute,
+    dets = runner.run("detect", (board_key(board), hashes, __version__, settings, det.SCHEMA,
+                                 det.CACHE_VERSION), compute,
                       Product(save, lambda folder: list(det.read_detections(folder / "detections.json"))))
     return dets, hashes
 

@@ -175,7 +175,8 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
     chain, summary, refinement = reprojection(cfg, runner, assoc, sol, camera_side)
     u = dict(unc_doc["uncertainty"])
     wd = working_distance_m(assoc.samples.T_cam_board)
-    distances = {m: d for m, d in (sol.distances or {}).items() if m != sol.method}
+    chosen = "refined" if "refined" in (sol.answers or {}) else sol.method
+    distances = {m: d for m, d in (sol.distances or {}).items() if m != chosen}
     verdict = judge(rotation_deg=u.get("rotation_deg"), translation_mm=u.get("translation_mm"),
                     working_distance_m=wd, samples_used=len(assoc.samples.used),
                     solver_distances=distances, observability=sol.observability,

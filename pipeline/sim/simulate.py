@@ -314,14 +314,14 @@ def _write_images(img_dir: Path, truth: SimulatedPoses, spec, camera: CameraMode
 
 def _config_doc(setup: str, config_camera: bool) -> dict:
     """config.yaml of a rendered set: images and robot.csv paired by name, the ground truth named
-    so the result is compared with it; camera.yaml only when `config_camera`."""
+    so the result is compared with it; camera.yaml only when `config_camera`; no method named (the
+    default solver path)."""
     cfg = {"setup": setup, "images": "images/", "board": "board.yaml"}
     if config_camera:
         cfg["camera"] = "camera.yaml"
     cfg.update({"robot_poses": {"path": "robot.csv", "units": "m", "rotation": "rotvec",
                                 "inverted": False, "time_column": None},
-                "image_times": None, "pair_by": "name", "method": "new-mean",
-                "ground_truth": "ground_truth.yaml"})
+                "pair_by": "name", "ground_truth": "ground_truth.yaml"})
     return cfg
 
 

@@ -1,6 +1,6 @@
 """From pose pairs to motions and to the hand-eye answer: the pose-level entry point of the solve stage.
 
-Frames (conventions.md): `T_base_tcp[i]` is the robot's pose (tcp in base), `T_cam_board[i]` the
+Frames (docs/conventions.md): `T_base_tcp[i]` is the robot's pose (tcp in base), `T_cam_board[i]` the
 board's pose in the camera, sample i of both taken at the same instant.  Units: metres and radians
 inside; residuals are reported in degrees and millimetres.
 
