@@ -1,4 +1,7 @@
-"""`handeye poses FILE`: what a pose file holds as this tool reads it (form, count, assumptions)."""
+"""`handeye poses FILE`: what a pose file holds as this tool reads it (form, count, assumptions).
+
+The formats and options are described in docs/pose-formats.md; fixtures/poses/ holds an example of
+each, and fixtures/bad/poses.yaml the one-line error each malformed file gives (exit 2)."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError
 from pipeline.poses.readers import PoseSeries, describe, guess_units, read_poses
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+from fixtures.datasets import need_dataset
 
 
 def _truth(n=6, seed=0, scale=0.5):
@@ -340,14 +340,8 @@ def test_fuzz_npz_variants(tmp_path):
 
 # ------------------------------------------------------------------------------- datasets
 
-def _need(path: Path):
-    if not path.exists():
-        pytest.skip(f"dataset not present: {path}")
-    return path
-
-
 def test_moveit_pose_samples():
-    p = _need(DATA / "moveit-calibration" / "pose_samples.json")
+    p = need_dataset("moveit-calibration", "pose_samples.json")
     r, c = read_poses(p, "robot"), read_poses(p, "camera")
     assert len(r) == len(c) == 50
     assert r.T[0, 0, 3] == pytest.approx(0.263275187959874)
@@ -356,7 +350,7 @@ def test_moveit_pose_samples():
 
 
 def test_doosan_folder_mm_robot_m_board():
-    folder = _need(DATA / "doosan-charuco" / "data" / "poses")
+    folder = need_dataset("doosan-charuco", "data", "poses")
     r, c = read_poses(folder, "robot"), read_poses(folder, "camera")
     assert len(r) == len(c) == 31
     assert r.form["units"] == "mm" and c.form["units"] == "m"
@@ -367,7 +361,7 @@ def test_doosan_folder_mm_robot_m_board():
 
 
 def test_tabb_robot_cali():
-    p = _need(DATA / "tabb-usda-ds1" / "datasets" / "1" / "robot_cali.txt")
+    p = need_dataset("tabb-usda-ds1", "datasets", "1", "robot_cali.txt")
     s = read_poses(p, "robot", inverted=True)
     assert len(s) == 88 and s.form["format"] == "tabb-count-4x4" and s.form["units"] == "mm"
     F = se3.inv(s.T[0])

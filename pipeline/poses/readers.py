@@ -1,26 +1,29 @@
 """Pose files in, `PoseSeries` out: robot `T_base_tcp` and camera `T_cam_board` samples.
 
-Frames and units: a robot series holds `T_base_tcp` (maps TCP coordinates into the base frame), a
-camera series `T_cam_board` (the board's pose in the camera, as PnP gives it); float64 (n, 4, 4),
-metres, radians.  Times `t_s` are seconds on the file's own clock.  Every other form (millimetres,
-rotation vectors, labelled quaternions, Euler angles with a stated order, inverted poses) exists only
-in the files and is converted once here; `PoseSeries.form` records what was read and what was
-*assumed* (units guessed from magnitudes, rotation form taken from column names, direction taken
-from the default), so the convention check (pipeline/convention_check.py) can try the alternatives
-the file leaves open (`form["units_candidates"]`, `form["rotation_candidates"]`).
+Frames and units (docs/conventions.md): a robot series holds `T_base_tcp` (maps TCP coordinates
+into the base frame), a camera series `T_cam_board` (the board's pose in the camera, as PnP gives
+it); float64 (n, 4, 4), metres, radians.  Times `t_s` are seconds on the file's own clock.  Every
+other form (millimetres, rotation vectors, labelled quaternions, Euler angles with a stated order,
+inverted poses) exists only in the files and is converted once here; `PoseSeries.form` records what
+was read and what was *assumed* (units guessed from magnitudes, rotation form taken from column
+names, direction taken from the default), so the convention check (pipeline/poses/conventions.py)
+can try the alternatives the file leaves open (`form["units_candidates"]`,
+`form["rotation_candidates"]`).
 
-Formats: CSV with a header (any of `timestamp|t|time|stamp`, `image`, `x,y,z`, then `rx,ry,rz`,
-`qx,qy,qz,qw`, `roll,pitch,yaw`, vendor `a,b,c` (KUKA) / `w,p,r` (FANUC) / `q1..q4` (ABB), or 16
-matrix entries `m00..m33` / `r11..r44`), the ur_rtde
-recording (`timestamp,actual_TCP_pose_0..5`, capture sessions add `host_time`), TUM lines
-(`t tx ty tz qx qy qz qw`), headerless rows of 6 (x y z rx ry rz), 7 (x y z qx qy qz qw), 12 or 16
-numbers, stacked 4x4 text matrices (RoboDK style), the Tabb `robot_cali.txt` form (a count line, then
-N 4x4 matrices), `p[x, y, z, rx, ry, rz]` lines, JSON/YAML lists of 4x4 matrices, of records, or of
-[robot, camera] pairs (moveit_calibration's pose_samples.json), `.npz` with rvec/tvec or 4x4 arrays,
-and a folder of one-pose files (pose_000.txt ..., boardpose_000.npz ...).
+Formats (docs/pose-formats.md; an example of each in fixtures/poses/): CSV with a header (any of
+`timestamp|t|time|stamp`, `image`, `x,y,z`, then `rx,ry,rz`, `qx,qy,qz,qw`, `roll,pitch,yaw`,
+vendor `a,b,c` (KUKA) / `w,p,r` (FANUC) / `q1..q4` (ABB), or 16 matrix entries `m00..m33` /
+`r11..r44`), the ur_rtde recording (`timestamp,actual_TCP_pose_0..5`, capture sessions add
+`host_time`), TUM lines (`t tx ty tz qx qy qz qw`), headerless rows of 6 (x y z rx ry rz), 7
+(x y z qx qy qz qw), 12 or 16 numbers, stacked 4x4 text matrices (RoboDK style), the Tabb
+`robot_cali.txt` form (a count line, then N 4x4 matrices), `p[x, y, z, rx, ry, rz]` lines,
+JSON/YAML lists of 4x4 matrices, of records, or of [robot, camera] pairs (moveit_calibration's
+pose_samples.json), `.npz` with rvec/tvec or 4x4 arrays, and a folder of one-pose files
+(pose_000.txt ..., boardpose_000.npz ...).
 
-Every malformed input ends in `InputError` naming the file, the line or field, and what was expected;
-no other exception escapes a reader (fuzzed in tests/test_poses_io.py).
+Every malformed input ends in `InputError` naming the file, the line or field, and what was
+expected; no other exception escapes a reader (fuzzed in tests/test_poses_io.py; the bad files in
+fixtures/bad/ each list the message they give).
 """
 
 from __future__ import annotations
@@ -54,6 +57,11 @@ _DRIFT_SILENT = 1e-4
 _DRIFT_REPAIR = 5e-2
 _QUAT_SILENT = 1e-4
 _QUAT_REPAIR = 1e-2
+# Magnitudes no pose file means (file units): a translation beyond a kilometre in millimetres, or a
+# rotation angle beyond 1e4 (degrees or radians) is a corrupt field, and float precision would turn
+# it into an arbitrary pose without an error.
+_POS_LIMIT = 1e6
+_ANGLE_LIMIT = 1e4
 
 _TIME_NAMES = ("timestamp", "t", "time", "stamp", "t_s", "time_s", "sec", "secs", "seconds")
 _IMAGE_NAMES = ("image", "image_name", "img", "filename", "file", "frame", "name")
@@ -136,7 +144,7 @@ class _Raw:
     pos: np.ndarray                       # (n, 3) file units
     rot: np.ndarray                       # (n, 3) angles, (n, 4) quaternion, or (n, 3, 3) matrix
     rot_kind: str                         # 'matrix' | 'angles' | 'quat'
-    lines: list[int]                      # file line of each sample (for messages)
+    lines: list                           # each sample's file line, or "item k" (for messages)
     rot_fields: tuple = ()                # column names holding the rotation
     rot_default: str | None = None        # form taken when no option says otherwise
     rot_stated: bool | str = False        # True: the format fixes it; "columns": names suggest it
@@ -150,7 +158,16 @@ class _Raw:
 
 
 def _fail(msg, path, line=None, fld=None):
+    """Raise InputError.  `line` is a file line (int) or, for forms without lines, a sample's
+    place (str: "item 3", a folder's file name), which is then named as (part of) the field."""
+    if isinstance(line, str):
+        line, fld = None, line if fld is None else f"{line}.{fld}"
     raise InputError(msg, path=str(path), line=line, field=fld)
+
+
+def _items(n: int) -> list[str]:
+    """Where the samples of a form without lines are (JSON, YAML, npz): "item 0", "item 1", ..."""
+    return [f"item {i}" for i in range(n)]
 
 
 def _to_float(text, path, line, fld):
@@ -292,7 +309,8 @@ def _parse_ur_literals(path, lines) -> _Raw:
         parts = m.group(1).split(",") if m else []
         if len(parts) != 6:
             _fail(f"expected a UR pose 'p[x, y, z, rx, ry, rz]', got '{s[:60]}'", path, no)
-        vals.append([_to_float(p, path, no, f"element {k + 1}") for k, p in enumerate(parts)])
+        vals.append([_to_float(p.strip(), path, no, f"element {k + 1}")
+                     for k, p in enumerate(parts)])
         nos.append(no)
     A = np.array(vals)
     return _Raw("ur-literal", A[:, :3], A[:, 3:], "angles", nos, ("rx", "ry", "rz"), "rotvec", True,
@@ -350,22 +368,136 @@ def _find_set(cols, sets):
     return None
 
 
-def _records_to_raw(path, cols, data, fmt, header_no=None, time_column=None) -> _Raw:
-    """Column names + rows of strings/numbers -> _Raw (CSV, and JSON/YAML flat records)."""
-    idx = {c: k for k, c in enumerate(cols)}
-    notes = []
+class _Columns:
+    """Named columns over data rows (strings or numbers), read with the row's line in messages."""
 
-    def column(name, conv_float=True):
-        k = idx[name]
+    def __init__(self, path, cols, data):
+        self.path, self.cols, self.data = path, cols, data
+        self.idx = {c: k for k, c in enumerate(cols)}
+        self.nos = [no for no, _ in data]
+
+    def has(self, names) -> bool:
+        return all(c in self.idx for c in names)
+
+    def values(self, name, conv_float=True) -> list:
+        k = self.idx[name]
         out = []
-        for no, r in data:
-            if k >= len(r) or (isinstance(r[k], str) and r[k] == ""):
-                _fail(f"expected a value (the row has {len(r)} of {len(cols)} columns)", path, no,
-                      name)
-            out.append(_to_float(r[k], path, no, name) if conv_float else str(r[k]))
+        for no, r in self.data:
+            if k >= len(r):
+                _fail(f"expected a value (the row has {len(r)} of {len(self.cols)} columns)",
+                      self.path, no, name)
+            if isinstance(r[k], str) and r[k] == "":
+                _fail("expected a value, found an empty field", self.path, no, name)
+            out.append(_to_float(r[k], self.path, no, name) if conv_float else str(r[k]))
         return out
 
-    nos = [no for no, _ in data]
+    def floats(self, names) -> np.ndarray:
+        """(n, len(names)) float array of the named columns."""
+        return np.array([self.values(c) for c in names], dtype=float).T
+
+
+@dataclass(frozen=True)
+class _RotField:
+    """The rotation a parser found: values, their kind, the form taken by default, and whether the
+    format fixes it (True), the column names suggest it ("columns") or it is assumed (False)."""
+
+    rot: np.ndarray
+    kind: str
+    default: str
+    stated: bool | str
+    fields: tuple
+
+
+def _units_from_columns(pos_set, is_rtde: bool) -> str | None:
+    """Units the column names fix (`x_mm`, `x_m`, the ur_rtde recording), else None."""
+    if pos_set and pos_set[0].endswith("_mm"):
+        return "mm"
+    if pos_set and pos_set[0].endswith("_m"):
+        return "m"
+    return "m" if is_rtde else None
+
+
+def _matrix_from_columns(c: _Columns):
+    """(positions, _RotField) from 16 matrix entries `m00..m33` / `r11..r44`, or None."""
+    mat16 = [f"m{i}{j}" for i in range(4) for j in range(4)]
+    r16 = [f"r{i}{j}" for i in range(1, 5) for j in range(1, 5)]
+    if not (c.has(mat16) or c.has(r16)):
+        return None
+    M = c.floats(mat16 if c.has(mat16) else r16).reshape(-1, 4, 4)
+    _check_last_row(c.path, M, c.nos)
+    return M[:, :3, 3], _RotField(M[:, :3, :3], "matrix", "matrix", True, ("matrix",))
+
+
+def _rotation_from_columns(c: _Columns, is_rtde: bool, header_no, notes: list) -> _RotField:
+    """The rotation columns, tried in order: 3x3 entries, quaternion, rotation vector, numbered
+    quaternion (ABB), vendor angles (KUKA, FANUC), roll/pitch/yaw.  Assumptions go to `notes`."""
+    cols = c.cols
+    q = _find_set(cols, _QUAT_SETS)
+    qw_first = _find_set(cols, (("qw", "qx", "qy", "qz"),))
+    rv = _find_set(cols, _ROTVEC_SETS)
+    rpy = _find_set(cols, _RPY_SETS)
+    r9 = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
+    if c.has(r9):
+        return _RotField(c.floats(r9).reshape(-1, 3, 3), "matrix", "matrix", True, ("r11..r33",))
+    if q or qw_first:
+        s = q or ("qx", "qy", "qz", "qw")
+        return _RotField(c.floats(s), "quat", "quat-xyzw", True, s)
+    if rv:
+        # UR's recording is a rotation vector by definition; docs/pose-formats.md names rx,ry,rz
+        # a rotation vector too, but pendants label RPY the same way: the check tries the others.
+        return _RotField(c.floats(rv), "angles", "rotvec", True if is_rtde else "columns", rv)
+    qnum = next(((st, d) for st, d in _QNUM_SETS if c.has(st)), None)
+    if qnum:
+        st, dflt = qnum
+        notes.append(f"quaternion columns {','.join(st)}: scalar first assumed")
+        return _RotField(c.floats(st), "quat", dflt, False, st)
+    vendor = next(((st, d) for st, d in _VENDOR_SETS if c.has(st)), None)
+    if not rpy and vendor:
+        st, dflt = vendor
+        notes.append(f"angle columns {','.join(st)}: {dflt} assumed (vendor convention)")
+        return _RotField(c.floats(st), "angles", dflt, False, st)
+    if rpy:
+        rot = c.floats(rpy)
+        unit = "deg" if rpy[0].endswith("_deg") else "rad" if rpy[0].endswith("_rad") else None
+        if unit is None:
+            unit = "rad" if np.abs(rot).max(initial=0) <= 2 * math.pi + 1e-9 else "deg"
+        notes.append("roll,pitch,yaw without a stated order: extrinsic xyz (ROS/UR RPY) assumed")
+        return _RotField(rot, "angles", f"euler-xyz-{unit}", False, rpy)
+    _fail("expected rotation columns rx,ry,rz (rotation vector), qx,qy,qz,qw, roll,pitch,yaw "
+          f"or matrix entries, found columns {cols}", c.path, header_no)
+
+
+def _time_from_columns(c: _Columns, time_column, header_no):
+    """(times or None, the column they came from): the option's column, else the first of
+    `_TIME_NAMES` present."""
+    tcol = _norm_header(time_column) if time_column else None
+    if tcol:
+        if tcol not in c.idx:
+            _fail(f"expected the time column '{time_column}' named by the option, found columns "
+                  f"{c.cols}", c.path, header_no, time_column)
+        t_field = tcol
+    else:
+        t_field = next((n for n in _TIME_NAMES if n in c.idx), None)
+    if not t_field:
+        return None, None
+    return np.array(c.values(t_field), dtype=float), t_field
+
+
+def _names_from_columns(c: _Columns):
+    """Image stems from the first of `_IMAGE_NAMES` present, or None."""
+    img = next((n for n in _IMAGE_NAMES if n in c.idx), None)
+    if not img:
+        return None
+    names = [Path(v.replace("\\", "/")).stem if v else v for v in c.values(img, conv_float=False)]
+    for no, nm in zip(c.nos, names):
+        if not nm:
+            _fail("expected an image name", c.path, no, img)
+    return names
+
+
+def _records_to_raw(path, cols, data, fmt, header_no=None, time_column=None) -> _Raw:
+    """Column names + rows of strings/numbers -> _Raw (CSV, and JSON/YAML flat records)."""
+    c = _Columns(path, cols, data)
     for no, r in data:
         if len(r) > len(cols):
             _fail(f"expected {len(cols)} values as in the header, got {len(r)}", path, no)
@@ -373,89 +505,21 @@ def _records_to_raw(path, cols, data, fmt, header_no=None, time_column=None) -> 
     if is_rtde:
         fmt = "ur_rtde-csv"
     pos_set = _find_set(cols, _POS_SETS)
-    mat16 = [f"m{i}{j}" for i in range(4) for j in range(4)]
-    r16 = [f"r{i}{j}" for i in range(1, 5) for j in range(1, 5)]
-    r9 = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
-    units = "m" if is_rtde else None
-    if pos_set and pos_set[0].endswith("_mm"):
-        units = "mm"
-    elif pos_set and pos_set[0].endswith("_m"):
-        units = "m"
-    rot_kind = rot_default = None
-    rot_stated = False
-    rot_fields = ()
-    if all(c in cols for c in mat16) or all(c in cols for c in r16):
-        names = mat16 if all(c in cols for c in mat16) else r16
-        M = np.array([column(c) for c in names], dtype=float).T.reshape(-1, 4, 4)
-        _check_last_row(path, M, nos)
-        pos, rot, rot_kind, rot_default, rot_stated, rot_fields = (
-            M[:, :3, 3], M[:, :3, :3], "matrix", "matrix", True, ("matrix",))
-    else:
+    notes = []
+    found = _matrix_from_columns(c)
+    if found is None:
         if pos_set is None:
             _fail("expected position columns x,y,z (or tx,ty,tz, actual_TCP_pose_0..2, or 16 matrix "
                   f"entries m00..m33), found columns {cols}", path, header_no)
-        pos = np.array([column(c) for c in pos_set], dtype=float).T
-        q = _find_set(cols, _QUAT_SETS)
-        qw_first = _find_set(cols, (("qw", "qx", "qy", "qz"),))
-        rv = _find_set(cols, _ROTVEC_SETS)
-        rpy = _find_set(cols, _RPY_SETS)
-        if all(c in cols for c in r9):
-            rot = np.array([column(c) for c in r9], dtype=float).T.reshape(-1, 3, 3)
-            rot_kind, rot_default, rot_stated, rot_fields = "matrix", "matrix", True, ("r11..r33",)
-        elif q or qw_first:
-            s = q or ("qx", "qy", "qz", "qw")
-            rot = np.array([column(c) for c in s], dtype=float).T
-            rot_kind, rot_default, rot_stated, rot_fields = "quat", "quat-xyzw", True, s
-        elif rv:
-            rot = np.array([column(c) for c in rv], dtype=float).T
-            # UR's recording is a rotation vector by definition; product.md names rx,ry,rz a rotation
-            # vector too, but pendants label RPY the same way: the check still tries the others.
-            rot_kind, rot_default, rot_fields = "angles", "rotvec", rv
-            rot_stated = True if is_rtde else "columns"
-        elif any(all(c in cols for c in st) for st, _ in _QNUM_SETS):
-            st, dflt = next((st, d) for st, d in _QNUM_SETS if all(c in cols for c in st))
-            rot = np.array([column(c) for c in st], dtype=float).T
-            rot_kind, rot_default, rot_fields = "quat", dflt, st
-            notes.append(f"quaternion columns {','.join(st)}: scalar first assumed")
-        elif not rpy and any(all(c in cols for c in st) for st, _ in _VENDOR_SETS):
-            st, dflt = next((st, d) for st, d in _VENDOR_SETS if all(c in cols for c in st))
-            rot = np.array([column(c) for c in st], dtype=float).T
-            rot_kind, rot_default, rot_fields = "angles", dflt, st
-            notes.append(f"angle columns {','.join(st)}: {dflt} assumed (vendor convention)")
-        elif rpy:
-            rot = np.array([column(c) for c in rpy], dtype=float).T
-            unit = "deg" if rpy[0].endswith("_deg") else "rad" if rpy[0].endswith("_rad") else None
-            if unit is None:
-                unit = "rad" if np.abs(rot).max(initial=0) <= 2 * math.pi + 1e-9 else "deg"
-            rot_kind, rot_default, rot_fields = "angles", f"euler-xyz-{unit}", rpy
-            notes.append("roll,pitch,yaw without a stated order: extrinsic xyz (ROS/UR RPY) assumed")
-        else:
-            _fail("expected rotation columns rx,ry,rz (rotation vector), qx,qy,qz,qw, roll,pitch,yaw "
-                  f"or matrix entries, found columns {cols}", path, header_no)
-    # time
-    t = t_field = None
-    tcol = _norm_header(time_column) if time_column else None
-    if tcol:
-        if tcol not in idx:
-            _fail(f"expected the time column '{time_column}' named by the option, found columns "
-                  f"{cols}", path, header_no, time_column)
-        t_field = tcol
-    else:
-        t_field = next((c for c in _TIME_NAMES if c in idx), None)
-    if t_field:
-        t = np.array(column(t_field), dtype=float)
-    names = None
-    img = next((c for c in _IMAGE_NAMES if c in idx), None)
-    if img:
-        names = [Path(v.replace("\\", "/")).stem if v else v for v in column(img, conv_float=False)]
-        for no, nm in zip(nos, names):
-            if not nm:
-                _fail("expected an image name", path, no, img)
-    raw = _Raw(fmt, pos, rot, rot_kind, nos, rot_fields, rot_default, rot_stated, t=t,
-               t_field=t_field, names=names, units=units, notes=notes)
+        found = c.floats(pos_set), _rotation_from_columns(c, is_rtde, header_no, notes)
+    pos, rf = found
+    t, t_field = _time_from_columns(c, time_column, header_no)
+    raw = _Raw(fmt, pos, rf.rot, rf.kind, c.nos, rf.fields, rf.default, rf.stated, t=t,
+               t_field=t_field, names=_names_from_columns(c),
+               units=_units_from_columns(pos_set, is_rtde), notes=notes)
     raw.extra["columns"] = cols
-    if "host_time" in idx:
-        raw.extra["time_columns_available"] = [c for c in ("timestamp", "host_time") if c in idx]
+    if "host_time" in c.idx:
+        raw.extra["time_columns_available"] = [n for n in ("timestamp", "host_time") if n in c.idx]
     return raw
 
 
@@ -479,21 +543,25 @@ def _scalar(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _parse_structured(path: Path, text: str, kind: str, loader: str, time_column) -> _Raw:
+def _load_document(path: Path, text: str, loader: str):
+    """The parsed JSON or YAML document; a parser error becomes InputError with its line."""
     try:
         if loader == "json":
-            doc = json.loads(text)
-        else:
-            import yaml
-            doc = yaml.safe_load(text)
+            return json.loads(text)
+        import yaml
+        return yaml.safe_load(text)
     except RecursionError:
         _fail(f"expected {loader.upper()}, the document nests too deeply", path)
     except Exception as exc:  # the parsers raise their own error families
         mark = getattr(exc, "problem_mark", None)
         line = getattr(exc, "lineno", None) or (mark.line + 1 if mark is not None else None)
         _fail(f"expected valid {loader.upper()} ({str(exc).splitlines()[0][:80]})", path, line)
+
+
+def _pose_list(path: Path, doc, kind: str, loader: str):
+    """(the list of pose items, format name): the document itself, or the list under a key naming
+    the kind's poses (`T_base_tcp`, `camera_poses`, ...) or a generic one (`poses`, `samples`)."""
     fmt = loader
-    pair_index = 0 if kind == "robot" else 1
     if isinstance(doc, dict):
         sided = _CAMERA_KEYS if kind == "camera" else _ROBOT_KEYS
         key = next((k for k in doc if str(k).lower() in sided + tuple(
@@ -507,39 +575,60 @@ def _parse_structured(path: Path, text: str, kind: str, loader: str, time_column
         fmt = f"{loader}:{key}"
     if not isinstance(doc, list) or not doc:
         _fail(f"expected a non-empty list of poses, got {type(doc).__name__}", path)
+    return doc, fmt
+
+
+def _structured_pairs(path: Path, doc: list, kind: str, fmt: str) -> _Raw:
+    """moveit_calibration's pose_samples.json: [[T_eef_wrt_world, T_obj_wrt_sensor], ...]; robot
+    poses are element 0 of each item, camera poses element 1."""
+    pair_index = 0 if kind == "robot" else 1
+    mats = []
+    for i, item in enumerate(doc):
+        if not (isinstance(item, list) and len(item) == 2 and _is_matrix(item[pair_index])):
+            _fail("expected a [robot 4x4, camera 4x4] pair like item 0", path, None, f"item {i}")
+        mats.append(item[pair_index])
+    M = _matrix_stack(path, mats)
+    raw = _Raw(f"{fmt}-pairs", M[:, :3, 3], M[:, :3, :3], "matrix", _items(len(M)),
+               ("matrix",), "matrix", True)
+    raw.notes.append(f"pair file: {kind} poses are element {pair_index} of each item")
+    return raw
+
+
+def _structured_matrices(path: Path, doc: list, fmt: str) -> _Raw:
+    for i, item in enumerate(doc):
+        if not _is_matrix(item):
+            _fail("expected a 4x4 matrix like item 0", path, None, f"item {i}")
+    M = _matrix_stack(path, doc)
+    return _Raw(f"{fmt}-matrices", M[:, :3, 3], M[:, :3, :3], "matrix", _items(len(M)),
+                ("matrix",), "matrix", True)
+
+
+def _structured_numbers(path: Path, doc: list, fmt: str) -> _Raw:
+    """Items of 6 (x y z + three angles, rotation vector assumed) or 7 numbers (x y z + a
+    quaternion, xyzw assumed)."""
+    width = len(doc[0])
+    for i, item in enumerate(doc):
+        if not (isinstance(item, list) and len(item) == width and all(_scalar(x) for x in item)):
+            _fail(f"expected {width} numbers like item 0", path, None, f"item {i}")
+    A = _finite_array(doc, path, None, "poses")
+    if width == 6:
+        return _Raw(f"{fmt}-6", A[:, :3], A[:, 3:], "angles", _items(len(A)),
+                    ("a0", "a1", "a2"), "rotvec", False)
+    return _Raw(f"{fmt}-7", A[:, :3], A[:, 3:], "quat", _items(len(A)),
+                ("q0", "q1", "q2", "q3"), "quat-xyzw", False)
+
+
+def _parse_structured(path: Path, text: str, kind: str, loader: str, time_column) -> _Raw:
+    doc, fmt = _pose_list(path, _load_document(path, text, loader), kind, loader)
     first = doc[0]
-    # moveit_calibration pose_samples.json: [[T_eef_wrt_world, T_obj_wrt_sensor], ...]
     if isinstance(first, list) and len(first) == 2 and all(_is_matrix(m) for m in first):
-        mats = []
-        for i, item in enumerate(doc):
-            if not (isinstance(item, list) and len(item) == 2 and _is_matrix(item[pair_index])):
-                _fail("expected a [robot 4x4, camera 4x4] pair like item 0", path, None, f"item {i}")
-            mats.append(item[pair_index])
-        M = _matrix_stack(path, mats)
-        raw = _Raw(f"{fmt}-pairs", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
-                   ("matrix",), "matrix", True)
-        raw.notes.append(f"pair file: {kind} poses are element {pair_index} of each item")
-        return raw
+        return _structured_pairs(path, doc, kind, fmt)
     if _is_matrix(first):
-        for i, item in enumerate(doc):
-            if not _is_matrix(item):
-                _fail("expected a 4x4 matrix like item 0", path, None, f"item {i}")
-        M = _matrix_stack(path, doc)
-        return _Raw(f"{fmt}-matrices", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
-                    ("matrix",), "matrix", True)
+        return _structured_matrices(path, doc, fmt)
     if isinstance(first, dict):
         return _records(path, doc, kind, fmt, time_column)
     if isinstance(first, list) and all(_scalar(x) for x in first) and len(first) in (6, 7):
-        for i, item in enumerate(doc):
-            if not (isinstance(item, list) and len(item) == len(first)
-                    and all(_scalar(x) for x in item)):
-                _fail(f"expected {len(first)} numbers like item 0", path, None, f"item {i}")
-        A = _finite_array(doc, path, None, "poses")
-        if len(first) == 6:
-            return _Raw(f"{fmt}-6", A[:, :3], A[:, 3:], "angles", list(range(len(A))),
-                        ("a0", "a1", "a2"), "rotvec", False)
-        return _Raw(f"{fmt}-7", A[:, :3], A[:, 3:], "quat", list(range(len(A))),
-                    ("q0", "q1", "q2", "q3"), "quat-xyzw", False)
+        return _structured_numbers(path, doc, fmt)
     _fail("expected items that are 4x4 matrices, [robot, camera] pairs, records, or 6/7-number "
           "poses", path, None, "item 0")
 
@@ -552,10 +641,11 @@ def _matrix_stack(path, mats):
         for r in m:
             for x in r:
                 if not _scalar(x):
-                    _fail(f"expected a number, got {str(x)[:30]!r}", path, None, f"item {i}")
+                    _fail(f"expected a number, got {type(x).__name__} {str(x)[:30]!r}", path, None,
+                          f"item {i}")
         out.append(m)
     M = _finite_array(out, path, None, "matrices")
-    _check_last_row(path, M, list(range(len(M))))
+    _check_last_row(path, M, _items(len(M)))
     return M
 
 
@@ -582,11 +672,11 @@ def _records(path, doc, kind, fmt, time_column) -> _Raw:
                 names.append(Path(str(rec.get(ikey, "")).replace("\\", "/")).stem)
         if all(_is_matrix(m) for m in items):
             M = _matrix_stack(path, items)
-            raw = _Raw(f"{fmt}-records", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
+            raw = _Raw(f"{fmt}-records", M[:, :3, 3], M[:, :3, :3], "matrix", _items(len(M)),
                        ("matrix",), "matrix", True)
         elif all(isinstance(m, list) and len(m) == 6 and all(_scalar(x) for x in m) for m in items):
             A = _finite_array(items, path, None, str(mkey))
-            raw = _Raw(f"{fmt}-records", A[:, :3], A[:, 3:], "angles", list(range(len(A))),
+            raw = _Raw(f"{fmt}-records", A[:, :3], A[:, 3:], "angles", _items(len(A)),
                        (str(mkey),), "rotvec", False)
         else:
             _fail(f"expected every '{mkey}' to be a 4x4 matrix or 6 numbers", path, None, str(mkey))
@@ -607,7 +697,7 @@ def _records(path, doc, kind, fmt, time_column) -> _Raw:
             if isinstance(v, (list, dict)):
                 _fail(f"expected a scalar, got a {type(v).__name__}", path, None, f"item {i}.{k}")
             row.append("" if v is None else str(v))
-        data.append((i, row))
+        data.append((f"item {i}", row))
     return _records_to_raw(path, cols, data, f"{fmt}-records", None, time_column)
 
 
@@ -622,8 +712,8 @@ def _parse_npz(path: Path) -> _Raw:
     for k in ("t", "t_cam_board", "t_base_tcp", "poses", "matrix", "matrices", "transform", "pose"):
         if k in arrays and arrays[k].shape[-2:] == (4, 4) and arrays[k].dtype.kind in "fiu":
             M = _finite_array(arrays[k].reshape(-1, 4, 4), path, None, k)
-            _check_last_row(path, M, list(range(len(M))))
-            return _Raw("npz-matrix", M[:, :3, 3], M[:, :3, :3], "matrix", list(range(len(M))),
+            _check_last_row(path, M, _items(len(M)))
+            return _Raw("npz-matrix", M[:, :3, 3], M[:, :3, :3], "matrix", _items(len(M)),
                         (k,), "matrix", True)
     rk = next((k for k in ("rvec", "rvecs", "rotvec", "r") if k in arrays), None)
     tk = next((k for k in ("tvec", "tvecs", "t_m", "tvec_m", "t") if k in arrays), None)
@@ -637,7 +727,7 @@ def _parse_npz(path: Path) -> _Raw:
     if len(r) != len(t):
         _fail(f"expected as many rvecs as tvecs, got {len(r)} and {len(t)}", path)
     # OpenCV's rvec is a rotation vector by definition.
-    return _Raw("npz-rvec-tvec", t, r, "angles", list(range(len(r))), (rk,), "rotvec", True)
+    return _Raw("npz-rvec-tvec", t, r, "angles", _items(len(r)), (rk,), "rotvec", True)
 
 
 # ---------------------------------------------------------------------------------- folder form
@@ -679,7 +769,7 @@ def _parse_folder(path: Path, kind: str, time_column) -> _Raw:
         _fail(f"expected every file in the folder in one form, found {sorted(kinds)}", path)
     p0 = parts[0]
     raw = _Raw(f"folder[{p0.fmt}]", np.concatenate([p.pos for p in parts]),
-               np.concatenate([p.rot for p in parts]), p0.rot_kind, list(range(1, len(parts) + 1)),
+               np.concatenate([p.rot for p in parts]), p0.rot_kind, [f.name for f in files],
                p0.rot_fields, p0.rot_default, p0.rot_stated, units=p0.units,
                names=[f.stem for f in files])
     raw.extra["files"] = [f.name for f in files]
@@ -853,67 +943,70 @@ def read_poses(path, kind: str = "robot", units: str | None = None, rotation: st
                          f"{str(exc)[:80]})", path=str(p)) from None
 
 
-def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inverted) -> PoseSeries:
-    n = len(raw.pos)
-    if n == 0:
-        _fail("expected at least one pose, found none", p)
-    pos = _finite_array(raw.pos, p, raw.lines, "position")
-    if raw.rot_kind != "matrix":
-        _finite_array(raw.rot, p, raw.lines, "rotation")
-    # rotation form
+def _rotation_choice(raw: _Raw, n: int, rot_form, rotation):
+    """(form name, its source, candidates): the option's form, else the format's, the columns' or
+    the assumed default (replaced by the first candidate where the values rule it out)."""
     cands = rotation_candidates(raw.rot_kind, np.asarray(raw.rot).reshape(n, -1))
     if rot_form is not None:
-        form_name, rot_source = rotation, "option"
-    elif raw.rot_stated == "columns":
-        form_name, rot_source = raw.rot_default, "columns"
-    elif raw.rot_stated:
-        form_name, rot_source = raw.rot_default, "format"
-    else:
-        form_name, rot_source = raw.rot_default, "assumed"
-        if form_name not in cands:
-            plausible = not form_name.endswith("-rad") or \
-                np.abs(np.asarray(raw.rot)).max(initial=0.0) <= 2 * math.pi + 1e-6
-            if plausible:
-                cands = [form_name] + cands
-            else:
-                form_name = cands[0]
-    mm = _ROTATION_RE.match(form_name)
-    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
-    R, drift = _validate_rotations(R, raw, p)
-    # units
-    g_units, med, strength = guess_units(pos)
+        return rotation, "option", cands
+    if raw.rot_stated == "columns":
+        return raw.rot_default, "columns", cands
+    if raw.rot_stated:
+        return raw.rot_default, "format", cands
+    form_name = raw.rot_default
+    if form_name not in cands:
+        plausible = not form_name.endswith("-rad") or \
+            np.abs(np.asarray(raw.rot)).max(initial=0.0) <= 2 * math.pi + 1e-6
+        if plausible:
+            cands = [form_name] + cands
+        else:
+            form_name = cands[0]
+    return form_name, "assumed", cands
+
+
+def _units_choice(pos: np.ndarray, units, raw: _Raw):
+    """(units, source, (guessed units, median |t| in file units, guess strength))."""
+    guess = guess_units(pos)
+    g_units, med, strength = guess
     if units is not None:
-        u, u_source = units, "option"
-    elif raw.units is not None:
-        u, u_source = raw.units, "format"
-    else:
-        u, u_source = g_units, f"guess ({strength}: median |t| = {med:.4g} in file units)"
-    T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = pos * UNITS[u]
-    T[:, 3, 3] = 1.0
-    # direction
+        return units, "option", guess
+    if raw.units is not None:
+        return raw.units, "format", guess
+    return g_units, f"guess ({strength}: median |t| = {med:.4g} in file units)", guess
+
+
+def _direction_choice(inverted, raw: _Raw):
+    """(the file holds the inverse, source): the option, else the format, else not inverted."""
     if inverted is not None:
-        inv_flag, inv_source = bool(inverted), "option"
-    elif raw.inverted is not None:
-        inv_flag, inv_source = raw.inverted, "format"
-    else:
-        inv_flag, inv_source = False, "default"
-    if inv_flag:
-        T = se3.inv(T)
-    # times
-    t = None
-    n_repeat = 0
-    if raw.t is not None:
-        t = _finite_array(raw.t, p, raw.lines, "time")
-        d = np.diff(t)
-        if np.any(d < 0):
-            i = int(np.argmax(d < 0)) + 1
-            _fail(f"expected increasing timestamps, got {t[i]:.9g} after {t[i - 1]:.9g}", p,
-                  raw.lines[i] if raw.lines else None, raw.t_field)
-        n_repeat = int(np.sum(d == 0))
-        if n_repeat:
-            raw.notes.append(f"{n_repeat} repeated timestamps (left for deduplication)")
+        return bool(inverted), "option"
+    if raw.inverted is not None:
+        return raw.inverted, "format"
+    return False, "default"
+
+
+def _checked_times(raw: _Raw, p: Path):
+    """(times or None, count of repeated times); decreasing times are an InputError."""
+    if raw.t is None:
+        return None, 0
+    t = _finite_array(raw.t, p, raw.lines, "time")
+    d = np.diff(t)
+    if np.any(d < 0):
+        i = int(np.argmax(d < 0)) + 1
+        _fail(f"expected increasing timestamps, got {t[i]:.9g} after {t[i - 1]:.9g}", p,
+              raw.lines[i] if raw.lines else None, raw.t_field)
+    n_repeat = int(np.sum(d == 0))
+    if n_repeat:
+        raw.notes.append(f"{n_repeat} repeated timestamps (left for deduplication)")
+    return t, n_repeat
+
+
+def _form_record(raw: _Raw, kind: str, n: int, units, rotation, direction, t, n_repeat,
+                 drift) -> dict:
+    """`PoseSeries.form`: what was read, what was assumed, and the candidates the file leaves
+    open.  `units`, `rotation`, `direction` are what the `_*_choice` helpers returned."""
+    u, u_source, (g_units, med, strength) = units
+    form_name, rot_source, cands = rotation
+    inv_flag, inv_source = direction
     form = {
         "format": raw.fmt,
         "kind": kind,
@@ -942,6 +1035,47 @@ def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inv
         "notes": list(raw.notes),
     }
     form.update(raw.extra)
+    return form
+
+
+def _check_magnitudes(pos: np.ndarray, raw: _Raw, p: Path):
+    """Finite but absurd numbers (1e300 in a position, 1e30 as an angle) are InputError, naming the
+    sample's line."""
+    big = np.abs(pos).max(axis=1) > _POS_LIMIT
+    if np.any(big):
+        i = int(np.argmax(big))
+        _fail(f"expected a translation within +-{_POS_LIMIT:g} (file units), got "
+              f"{np.abs(pos[i]).max():.4g}", p, raw.lines[i] if raw.lines else None)
+    if raw.rot_kind == "angles":
+        rot = np.abs(np.asarray(raw.rot, dtype=float)).reshape(len(pos), -1).max(axis=1)
+        if np.any(rot > _ANGLE_LIMIT):
+            i = int(np.argmax(rot > _ANGLE_LIMIT))
+            _fail(f"expected rotation angles within +-{_ANGLE_LIMIT:g}, got {rot[i]:.4g}", p,
+                  raw.lines[i] if raw.lines else None, ",".join(raw.rot_fields) or None)
+
+
+def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inverted) -> PoseSeries:
+    n = len(raw.pos)
+    if n == 0:
+        _fail("expected at least one pose, found none", p)
+    pos = _finite_array(raw.pos, p, raw.lines, "position")
+    if raw.rot_kind != "matrix":
+        _finite_array(raw.rot, p, raw.lines, "rotation")
+    _check_magnitudes(pos, raw, p)
+    rot_choice = _rotation_choice(raw, n, rot_form, rotation)
+    mm = _ROTATION_RE.match(rot_choice[0])
+    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
+    R, drift = _validate_rotations(R, raw, p)
+    unit_choice = _units_choice(pos, units, raw)
+    T = np.zeros((n, 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = pos * UNITS[unit_choice[0]]
+    T[:, 3, 3] = 1.0
+    direction = _direction_choice(inverted, raw)
+    if direction[0]:
+        T = se3.inv(T)
+    t, n_repeat = _checked_times(raw, p)
+    form = _form_record(raw, kind, n, unit_choice, rot_choice, direction, t, n_repeat, drift)
     return PoseSeries(T, t, raw.names, str(p), form, kind)
 
 

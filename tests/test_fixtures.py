@@ -1,0 +1,278 @@
+"""The shared fixtures keep their promises: every pose file in fixtures/poses/ reads back as the
+ground truth within its precision and with the form its manifest states; every bad input in
+fixtures/bad/ is refused with the message, line and field its manifest states; the generator still
+writes what is committed; the synthetic scenes close their chains; the data-set helper skips with a
+reason."""
+
+from __future__ import annotations
+
+import importlib
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from fixtures import make_fixtures
+from fixtures.datasets import DATASETS, need_dataset
+from fixtures.scenes import Scene, look_at, make_scene
+from pipeline.core import errors, se3
+from pipeline.poses.readers import read_poses
+
+FIXTURES = Path(make_fixtures.__file__).resolve().parent
+POSES = FIXTURES / "poses"
+BAD = FIXTURES / "bad"
+MANIFEST = yaml.safe_load((POSES / "manifest.yaml").read_text())
+TRUTH = yaml.safe_load((POSES / MANIFEST["truth"]).read_text())
+
+READS = [(e["file"], k, r) for e in MANIFEST["files"] for k, r in enumerate(e["reads"])]
+
+
+def _form_matches(expected, actual) -> bool:
+    """Manifest form entries: equal, or (a string ending in '*') a prefix of the actual value."""
+    if isinstance(expected, str) and expected.endswith("*"):
+        return isinstance(actual, str) and actual.startswith(expected[:-1])
+    return actual == expected
+
+
+# ------------------------------------------------------------------------------- pose fixtures
+
+@pytest.mark.parametrize("name, k, spec", READS, ids=[f"{f}-{k}" for f, k, _ in READS])
+def test_pose_fixture_reads_back_as_the_truth(name, k, spec):
+    s = read_poses(POSES / name, spec["kind"], **spec["options"])
+    T = np.array(TRUTH[spec["truth"]])
+    assert s.T.shape == T.shape
+    assert np.max(se3.rotation_error_deg(T, s.T)) <= spec["tol_deg"]
+    assert np.max(se3.translation_error_mm(T, s.T)) <= spec["tol_mm"]
+    if spec["times"]:
+        np.testing.assert_allclose(s.t_s, TRUTH[spec["times"]], rtol=0, atol=1e-6)
+    else:
+        assert s.t_s is None
+    assert (s.names is not None) == spec["names"]
+    if spec["names"] and s.names[0].startswith("img_"):
+        assert s.names == TRUTH["names"]
+    wrong = {key: (want, s.form.get(key)) for key, want in spec["form"].items()
+             if not _form_matches(want, s.form.get(key))}
+    assert not wrong, f"form entries (expected, got): {wrong}"
+    for cand in spec.get("rotation_candidates_include", []):
+        assert cand in s.form["rotation_candidates"], s.form["rotation_candidates"]
+
+
+def test_what_the_file_leaves_open_is_left_to_the_convention_check():
+    """An assumed rotation form keeps its alternatives; a stated one (format or option) does not."""
+    assumed = read_poses(POSES / "rows6_ur.txt")
+    assert assumed.form["rotation_source"] == "assumed"
+    assert len(assumed.form["rotation_candidates"]) > 1
+    stated = read_poses(POSES / "ur_rtde_recording.csv")
+    assert stated.form["rotation_candidates"] == ["rotvec"]
+    assert stated.form["units_candidates"] == ["m"]
+
+
+def test_manifest_lists_every_file_and_every_format():
+    on_disk = {p.name for p in POSES.iterdir()} - {"manifest.yaml", MANIFEST["truth"]}
+    assert on_disk == {e["file"] for e in MANIFEST["files"]}
+    formats = {read_poses(POSES / f, r["kind"], **r["options"]).form["format"] for f, _, r in READS}
+    must = {"csv", "ur_rtde-csv", "tum", "rows-6", "rows-7", "rows-12", "rows-16",
+            "matrix-4x4-text", "tabb-count-4x4", "ur-literal", "json-matrices",
+            "yaml:poses-matrices", "json-records", "yaml-records", "json-pairs", "yaml-pairs",
+            "npz-rvec-tvec", "npz-matrix", "folder[matrix-4x4-text]", "folder[npz-rvec-tvec]"}
+    assert must <= formats, must - formats
+    units = {r["form"].get("units") for _, _, r in READS}
+    assert {"m", "mm"} <= units
+    assert any(r["options"].get("inverted") for _, _, r in READS)
+
+
+def test_truth_closes_the_eye_in_hand_chain():
+    T_base_tcp, T_cam_board = np.array(TRUTH["T_base_tcp"]), np.array(TRUTH["T_cam_board"])
+    W = T_base_tcp @ np.array(TRUTH["T_tcp_cam"]) @ T_cam_board
+    assert np.max(se3.rotation_error_deg(np.array(TRUTH["T_base_board"]), W)) < 1e-7
+    assert np.max(se3.translation_error_mm(np.array(TRUTH["T_base_board"]), W)) < 1e-6
+    assert len(TRUTH["t_s"]) == TRUTH["count"] == len(T_base_tcp)
+    assert np.all(np.diff(TRUTH["t_s"]) > 0)
+
+
+# ---------------------------------------------------------------------------- the generator
+
+_NUM = re.compile(r"[-+]?\d+\.?\d*(?:[eE][-+]?\d+)?")
+
+
+def _same_text(a: str, b: str) -> bool:
+    """Equal up to each number's last written digit (a platform's libm may round differently)."""
+    if _NUM.sub("#", a).split() != _NUM.sub("#", b).split():     # YAML may wrap elsewhere
+        return False
+    for x, y in zip(_NUM.findall(a), _NUM.findall(b)):
+        dec = len(x.split(".")[1].split("e")[0].split("E")[0]) if "." in x else 0
+        if abs(float(x) - float(y)) > 1.01 * 10.0 ** -dec + 1e-12 * abs(float(x)):
+            return False
+    return True
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.read_bytes() == b.read_bytes():
+        return True
+    if a.suffix == ".npz":
+        with np.load(a) as za, np.load(b) as zb:
+            return sorted(za.files) == sorted(zb.files) and all(
+                np.allclose(za[k], zb[k], rtol=0, atol=1e-11) for k in za.files)
+    try:
+        ta, tb = a.read_text(encoding="utf-8"), b.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        return a.read_bytes() == b.read_bytes()
+    return ta == tb or _same_text(ta, tb)
+
+
+def test_generator_writes_what_is_committed(tmp_path):
+    make_fixtures.write_all(tmp_path)
+    for sub in ("poses", "bad"):
+        fresh = sorted(p.relative_to(tmp_path / sub) for p in (tmp_path / sub).rglob("*"))
+        kept = sorted(p.relative_to(FIXTURES / sub) for p in (FIXTURES / sub).rglob("*"))
+        new_kinds = [p for p in kept if p.parts[0] not in ("poses", "poses.yaml")] if sub == "bad" \
+            else []
+        assert sorted(set(kept) - set(new_kinds)) == fresh, "run python fixtures/make_fixtures.py"
+        stale = [str(p) for p in fresh if (tmp_path / sub / p).is_file()
+                 and not _same_file(tmp_path / sub / p, FIXTURES / sub / p)]
+        assert not stale, f"committed fixtures differ from the generator's output: {stale}"
+
+
+# -------------------------------------------------------------------------------- bad inputs
+
+def _read_pose_case(path: Path, options: dict):
+    return read_poses(path, **options)
+
+
+# What each kind of bad input goes through; bad configs, boards, cameras join here.
+READERS = {"poses": _read_pose_case}
+BAD_MANIFESTS = sorted(BAD.glob("*.yaml"))
+BAD_CASES = [(m, yaml.safe_load(m.read_text())) for m in BAD_MANIFESTS]
+CASES = [(m, doc, c) for m, doc in BAD_CASES for c in doc["cases"]]
+
+
+@pytest.mark.parametrize("manifest, doc, case", CASES,
+                         ids=[f"{m.stem}/{c['file']}" for m, _, c in CASES])
+def test_bad_input_is_refused_naming_file_line_and_field(manifest, doc, case):
+    assert doc["kind"] in READERS, f"no reader for bad inputs of kind {doc['kind']!r}"
+    folder = manifest.parent / doc["folder"]
+    path = folder / case["file"]
+    assert path.exists(), path
+    err_class = getattr(errors, case.get("error", doc["error"]))
+    with pytest.raises(err_class) as exc:
+        READERS[doc["kind"]](path, case.get("options", {}))
+    msg = str(exc.value)
+    assert "\n" not in msg
+    assert str(folder / case.get("in_file", case["file"])) in msg
+    assert case["expect"] in msg
+    if "line" in case:
+        assert exc.value.line == case["line"], msg
+        assert (f"line {case['line']}" in msg) == (case["line"] is not None), msg
+    if "field" in case:
+        assert exc.value.field == case["field"], msg
+    assert exc.value.exit_code == doc["exit_code"]
+
+
+@pytest.mark.parametrize("manifest, doc", BAD_CASES, ids=[m.stem for m, _ in BAD_CASES])
+def test_bad_manifest_lists_every_file(manifest, doc):
+    folder = manifest.parent / doc["folder"]
+    assert {p.name for p in folder.iterdir()} == {c["file"] for c in doc["cases"]}
+    reader = doc["reader"].rsplit(".", 1)
+    assert callable(getattr(importlib.import_module(reader[0]), reader[1]))
+
+
+def test_the_bad_corpus_covers_what_it_promises():
+    """Empty, binary, truncated, non-numeric, NaN/inf, wrong width, decreasing times, a
+    non-rotation, a zero quaternion, a bad last row, a huge number, a folder."""
+    files = {c["file"] for _, doc, c in CASES if doc["kind"] == "poses"}
+    for needed in ("empty.csv", "binary_garbage.csv", "truncated_row.csv", "non_numeric.csv",
+                   "nan_field.csv", "inf_rows.txt", "wrong_width.txt", "decreasing_time.csv",
+                   "not_rotation.txt", "zero_quaternion.csv", "bad_last_row.txt",
+                   "huge_translation.csv", "folder.csv"):
+        assert needed in files
+
+
+# ------------------------------------------------------------------------------------ scenes
+
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+@pytest.mark.parametrize("units", ["m", "mm"])
+def test_scene_chain_closes_and_motions_commute(setup, units):
+    s = make_scene(9, seed=4, setup=setup, units=units)
+    assert isinstance(s, Scene) and len(s) == 9 and s.units == units
+    W = s.setup.robot_side(s.T_base_tcp) @ s.X @ s.T_cam_board
+    scale = 1e3 if units == "mm" else 1.0
+    assert np.max(np.abs(W[:, :3, :3] - s.W[:3, :3])) < 1e-12
+    assert np.max(np.abs(W[:, :3, 3] - s.W[:3, 3])) < 1e-12 * scale
+    A, B = s.motions()
+    assert len(A) == 36
+    assert np.max(np.abs(A @ s.X - s.X @ B)[:, :3, :3]) < 1e-12
+    assert s.unknown_name == ("T_tcp_cam" if setup == "eye-in-hand" else "T_base_cam")
+
+
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_scene_views_look_at_the_board(setup):
+    s = make_scene(40, seed=1, setup=setup)
+    t = s.T_cam_board[:, :3, 3]
+    assert np.all((t[:, 2] >= 0.3) & (t[:, 2] <= 0.6))
+    assert np.all(np.abs(t[:, :2]) <= 0.08)
+    # Board z (into the board) points away from the camera: within the tilt of the optical axis.
+    cos = s.T_cam_board[:, 2, 2]
+    assert np.all(cos > np.cos(np.radians(45)))
+    if setup == "eye-in-hand":
+        # Camera above the table-top board, looking down.
+        T_base_cam = s.T_base_tcp @ s.X
+        assert np.all(T_base_cam[:, 2, 3] > 0.2) and np.all(T_base_cam[:, 2, 2] < -0.5)
+
+
+def test_scene_noise_is_seeded_sized_and_leaves_the_truth_alone():
+    clean = make_scene(400, seed=2)
+    noisy = make_scene(400, seed=2, robot_noise_deg=0.1, robot_noise_mm=0.5,
+                       camera_noise_deg=0.2, camera_noise_mm=1.0)
+    again = make_scene(400, seed=2, robot_noise_deg=0.1, robot_noise_mm=0.5,
+                       camera_noise_deg=0.2, camera_noise_mm=1.0)
+    np.testing.assert_array_equal(clean.T_base_tcp, noisy.T_base_tcp_true)
+    np.testing.assert_array_equal(clean.T_cam_board, noisy.T_cam_board_true)
+    np.testing.assert_array_equal(noisy.T_cam_board, again.T_cam_board)
+    assert not np.allclose(make_scene(5, seed=3).T_base_tcp, clean.T_base_tcp[:5])
+    # Per-axis sigma s: the RMS angle and distance are s * sqrt(3).
+    for meas, true, deg, mm in ((noisy.T_base_tcp, noisy.T_base_tcp_true, 0.1, 0.5),
+                                (noisy.T_cam_board, noisy.T_cam_board_true, 0.2, 1.0)):
+        rms_deg = np.sqrt(np.mean(se3.rotation_error_deg(true, meas) ** 2))
+        assert rms_deg == pytest.approx(deg * np.sqrt(3), rel=0.15)
+        d = se3.inv(true) @ meas        # noise in the child frame
+        rms_mm = np.sqrt(np.mean(np.sum((d[:, :3, 3] * 1e3) ** 2, axis=1)))
+        assert rms_mm == pytest.approx(mm * np.sqrt(3), rel=0.15)
+
+
+def test_scene_units_and_given_truth():
+    X = se3.T_from_rotvec([0.01, 0.02, 0.05], [0.1, 0.0, 0.2])
+    s = make_scene(6, seed=5, X=X)
+    np.testing.assert_array_equal(s.X, X)
+    mm = s.in_units("mm")
+    np.testing.assert_allclose(mm.T_base_tcp[:, :3, 3], 1e3 * s.T_base_tcp[:, :3, 3], rtol=1e-15)
+    np.testing.assert_array_equal(mm.T_base_tcp[:, :3, :3], s.T_base_tcp[:, :3, :3])
+    back = mm.in_units("m")
+    np.testing.assert_allclose(back.X, s.X, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="units"):
+        make_scene(3, units="cm")
+
+
+def test_look_at_axes():
+    T = look_at([1.0, 0.0, 0.5], [0.0, 0.0, 0.5])
+    np.testing.assert_allclose(T[:3, 2], [-1, 0, 0], atol=1e-15)     # optical axis at the target
+    np.testing.assert_allclose(T[:3, 1], [0, 0, -1], atol=1e-15)     # image y down = world down
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    down = look_at([0, 0, 1.0], [0, 0, 0])                            # along `up`: still a rotation
+    assert np.linalg.det(down[:3, :3]) == pytest.approx(1.0)
+
+
+# ---------------------------------------------------------------------------------- datasets
+
+def test_missing_dataset_skips_naming_the_folder():
+    with pytest.raises(pytest.skip.Exception) as exc:
+        need_dataset("no-such-data-set", "sub", "file.txt")
+    assert str(DATASETS / "no-such-data-set") in str(exc.value)
+
+
+def test_datasets_fixture_gives_paths_under_the_shared_location(datasets):
+    assert datasets is need_dataset
+    if DATASETS.is_dir() and any(DATASETS.iterdir()):
+        first = sorted(p.name for p in DATASETS.iterdir() if p.is_dir())[0]
+        assert datasets(first) == DATASETS / first
