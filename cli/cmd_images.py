@@ -90,7 +90,8 @@ def simulate_cmd(
     """Write a synthetic hand-eye data set with ground truth (poses; photos with --render)."""
     from pipeline.core.errors import InputError
     from pipeline.images.intrinsics import read_camera
-    from pipeline.sim.simulate import SETUPS, default_camera, simulate_dataset
+    from pipeline.core.setup import SETUPS
+    from pipeline.sim.simulate import default_camera, simulate_dataset
 
     if setup not in SETUPS:
         raise InputError(f"expected one of {', '.join(SETUPS)}, got {setup!r}", field="--setup")

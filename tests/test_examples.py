@@ -105,7 +105,8 @@ def test_real_configs_parse():
     assert names == ["doosan-charuco.yaml", "moveit-calibration.yaml", "tabb-usda-ds1.yaml"]
     moveit = yaml.safe_load((real / "moveit-calibration.yaml").read_text())
     assert "images" not in moveit and "camera_poses" in moveit       # pose pairs only
-    datasets = ROOT.parent / "shared" / "datasets"
+    from fixtures.datasets import DATASETS as datasets
+
     if not datasets.is_dir():
         pytest.skip(f"{datasets} not present: the real configs' paths are not checked")
     from pipeline.run.config import load_config

@@ -127,9 +127,7 @@ def test_generator_writes_what_is_committed(tmp_path):
     for sub in ("poses", "bad"):
         fresh = sorted(p.relative_to(tmp_path / sub) for p in (tmp_path / sub).rglob("*"))
         kept = sorted(p.relative_to(FIXTURES / sub) for p in (FIXTURES / sub).rglob("*"))
-        new_kinds = [p for p in kept if p.parts[0] not in ("poses", "poses.yaml")] if sub == "bad" \
-            else []
-        assert sorted(set(kept) - set(new_kinds)) == fresh, "run python fixtures/make_fixtures.py"
+        assert kept == fresh, "run python fixtures/make_fixtures.py"
         stale = [str(p) for p in fresh if (tmp_path / sub / p).is_file()
                  and not _same_file(tmp_path / sub / p, FIXTURES / sub / p)]
         assert not stale, f"committed fixtures differ from the generator's output: {stale}"
@@ -141,8 +139,14 @@ def _read_pose_case(path: Path, options: dict):
     return read_poses(path, **options)
 
 
-# What each kind of bad input goes through; bad configs, boards, cameras join here.
-READERS = {"poses": _read_pose_case}
+def _read_config_case(path: Path, options: dict):
+    from pipeline.run.config import load_config
+
+    return load_config(path, **options)
+
+
+# What each kind of bad input goes through; bad boards and camera files join here.
+READERS = {"poses": _read_pose_case, "configs": _read_config_case}
 BAD_MANIFESTS = sorted(BAD.glob("*.yaml"))
 BAD_CASES = [(m, yaml.safe_load(m.read_text())) for m in BAD_MANIFESTS]
 CASES = [(m, doc, c) for m, doc in BAD_CASES for c in doc["cases"]]
@@ -168,6 +172,35 @@ def test_bad_input_is_refused_naming_file_line_and_field(manifest, doc, case):
     if "field" in case:
         assert exc.value.field == case["field"], msg
     assert exc.value.exit_code == doc["exit_code"]
+
+
+def _cli_args(doc: dict, case: dict, path: Path, out: Path) -> list[str]:
+    args = [a.format(file=path, out=out) for a in doc["cli"]]
+    for k, v in (case.get("options") or {}).items():
+        args += [f"--{k.replace('_', '-')}", str(v)]
+    return args
+
+
+@pytest.mark.parametrize("manifest, doc, case", CASES,
+                         ids=[f"{m.stem}/{c['file']}" for m, _, c in CASES])
+def test_bad_input_through_the_cli_is_one_line_and_its_exit_code(manifest, doc, case, tmp_path,
+                                                                 capsys):
+    """As a user meets it: the command exits 2 (never 1, no traceback) with one line naming the
+    file and what was expected, and writes nothing, inside or outside its output folder."""
+    from cli.main import main
+
+    path = manifest.parent / doc["folder"] / case["file"]
+    before = sorted(p.name for p in manifest.parent.rglob("*"))
+    out = tmp_path / "out"
+    code = main(_cli_args(doc, case, path, out))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == doc["exit_code"], err
+    assert len(err) == 1 and err[0].startswith("handeye: error: "), err
+    assert str(manifest.parent / doc["folder"] / case.get("in_file", case["file"])) in err[0]
+    assert case["expect"] in err[0]
+    if case.get("field"):
+        assert f"field '{case['field']}'" in err[0]
+    assert not out.exists() and sorted(p.name for p in manifest.parent.rglob("*")) == before
 
 
 @pytest.mark.parametrize("manifest, doc", BAD_CASES, ids=[m.stem for m, _ in BAD_CASES])

@@ -15,23 +15,15 @@ from pipeline.core import se3
 from pipeline.solve.motions import solve_poses
 from pipeline.output.report import build_report, write_report
 from pipeline.output.result import write_result
+from fixtures.scenes import make_scene
 
 SECTIONS = ("summary", "solvers", "residuals", "uncertainty", "poses", "images", "intrinsics", "time",
             "inputs")
 
 
 def _synthetic(seed=0, n=8, setup="eye-in-hand"):
-    rng = np.random.default_rng(seed)
-    X = se3.T_from_rotvec([0.02, -0.05, 0.1], [0.1, -0.2, 1.5])
-    W = se3.T_from_rotvec([0.6, 0.1, 0.0], [np.pi, 0, 0])
-    T_bt = []
-    for _ in range(n):
-        T_board_cam = se3.T_from_rotvec(list(rng.uniform(-0.1, 0.1, 2)) + [-0.5], rng.normal(0, 0.35, 3))
-        T_bt.append(W @ T_board_cam @ se3.inv(X))
-    T_bt = np.asarray(T_bt)
-    T_cb = se3.inv(X) @ se3.inv(T_bt) @ W
-    T_cb = T_cb @ se3.T_from_rotvec(rng.normal(0, 2e-4, (n, 3)), rng.normal(0, 5e-4, (n, 3)))
-    return T_bt, T_cb, X
+    s = make_scene(n=n, seed=seed, setup=setup, camera_noise_deg=0.01, camera_noise_mm=0.5)
+    return s.T_base_tcp, s.T_cam_board, s.X
 
 
 def _result(tmp_path, with_images_dir=False, samples=None, dropped_reason="blurred: sharpness 3.1 < 10"):

@@ -376,7 +376,7 @@ def _breakdown_table(res: AssociationResult) -> Table:
 
 def _async_table(res: AssociationResult) -> Table:
     if res.async_rows is None:
-        return Table(title="asynchronous streams (pipeline.timesync.estimate_offset)",
+        return Table(title="asynchronous streams (pipeline.associate.timesync.estimate_offset)",
                      headers=("section",), rows=(), notes=res.notes)
     rows = []
     groups: dict[tuple, list[dict]] = {}
@@ -397,7 +397,7 @@ def _async_table(res: AssociationResult) -> Table:
                  f"{fmt(s['rotation_deg'])} / {fmt(s['translation_mm'])}",
                  f"{fmt(s['rotation_deg_true_offset'])} / {fmt(s['translation_mm_true_offset'])}"))
     return Table(
-        title="asynchronous streams: pipeline.timesync.estimate_offset",
+        title="asynchronous streams: pipeline.associate.timesync.estimate_offset",
         headers=("robot Hz", "camera Hz", "jitter ms", "ok", "|offset err| med ms",
                  "max ms", "hand-eye deg / mm", "at true offset"),
         rows=tuple(rows), notes=tuple(_async_notes(res, s)))
@@ -466,7 +466,7 @@ def plot_async(res: AssociationResult):
     axes[1].plot(lim, [1.2 * v for v in lim], "k:", lw=0.5)
     axes[1].set_xlabel("translation error at the true offset (mm)")
     axes[1].set_ylabel("translation error at the estimate (mm)")
-    fig.suptitle("asynchronous streams: pipeline.timesync.estimate_offset")
+    fig.suptitle("asynchronous streams: pipeline.associate.timesync.estimate_offset")
     return fig
 
 

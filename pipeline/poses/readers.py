@@ -649,12 +649,16 @@ def _matrix_stack(path, mats):
     return M
 
 
+def _is_pose_value(v) -> bool:
+    return _is_matrix(v) or (isinstance(v, list) and len(v) == 6)
+
+
 def _records(path, doc, kind, fmt, time_column) -> _Raw:
     keys0 = {str(k).lower(): k for k in doc[0]}
     sided = (_CAMERA_KEYS if kind == "camera" else _ROBOT_KEYS) + _GENERIC_KEYS
-    mkey = next((keys0[k] for k in sided if k in keys0), None)
-    if mkey is not None and (_is_matrix(doc[0][mkey]) or (isinstance(doc[0][mkey], list)
-                                                          and len(doc[0][mkey]) == 6)):
+    # The first pose-like key holding a pose: `t` is a generic pose key, but also a time.
+    mkey = next((keys0[k] for k in sided if k in keys0 and _is_pose_value(doc[0][keys0[k]])), None)
+    if mkey is not None:
         items, times, names = [], [], []
         tkey = next((keys0[k] for k in ((str(time_column).lower(),) if time_column else _TIME_NAMES)
                      if k in keys0), None)

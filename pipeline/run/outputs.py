@@ -17,6 +17,19 @@ from pipeline.core.fileio import plain
 from pipeline.run.inputs import THUMBNAILS
 
 
+RESULT_CANDIDATES = 6     # convention candidates kept in the result (all of them in samples.yaml)
+
+
+def conventions_block(conventions: dict | None) -> dict | None:
+    """The convention check's evidence, with its cheapest candidates (a CSV that leaves the
+    rotation form open has a hundred; the full list stays in the work folder's samples.yaml)."""
+    if conventions is None:
+        return None
+    cands = sorted(conventions.get("candidates") or [],
+                   key=lambda r: r.get("cost") if isinstance(r.get("cost"), (int, float)) else float("inf"))
+    return {**conventions, "candidates": cands[:RESULT_CANDIDATES], "candidates_total": len(cands)}
+
+
 def samples_block(samples) -> dict:
     return {"count_used": len(samples.used), "count_dropped": len(samples.dropped),
             "used": samples.names,
@@ -80,7 +93,7 @@ def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path)
     ctx = dict(uncertainty=trust.uncertainty, time_offset_s=assoc.time_offset_s,
                verdict=trust.verdict, samples=samples_block(assoc.samples),
                pairing=assoc.pairing, time_offset=assoc.time_offset,
-               conventions=assoc.conventions, pair_check=assoc.pair_check,
+               conventions=conventions_block(assoc.conventions), pair_check=assoc.pair_check,
                influence=trust.influence, refinement=trust.refinement,
                intrinsics=camera_side.intrinsics, board=camera_side.board, inputs=inputs,
                ground_truth=trust.ground_truth, working_distance_m=trust.working_distance_m,

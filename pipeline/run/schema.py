@@ -21,6 +21,13 @@ _MISSING = object()
 
 
 def _got(value) -> str:
+    """A short description of a value: containers by kind and size (never expanded: a YAML anchor
+    bomb's repr would not end), scalars by their repr, cut to 60 characters."""
+    if isinstance(value, (list, tuple)):
+        return f"a list of {len(value)} items"
+    if isinstance(value, Mapping):
+        return f"a mapping with keys {', '.join(map(str, list(value)[:5]))}" + (
+            ", ..." if len(value) > 5 else "")
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
 
