@@ -64,7 +64,8 @@ def test_no_reference_points_outside_the_repository(folder):
     and benchmarks may read the shared data sets in place; that is data, not a reference.)"""
     bad = []
     for f in sorted((ROOT / folder).rglob("*")):
-        if f.suffix not in (".py", ".md", ".yaml", ".yml") or not f.is_file():
+        if f.suffix not in (".py", ".md", ".yaml", ".yml") or not f.is_file() or \
+                "bad" in f.relative_to(ROOT).parts:      # the deliberately broken inputs
             continue
         for no, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1):
             if "spec/" in line and _OUTSIDE.search(line):
