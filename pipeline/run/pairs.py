@@ -314,14 +314,14 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     if offset is not None and offset["estimated"]:
         offset = refine_offset(robot_c, camera, cam_c, setup, offset)
-    p_all, p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
-                          series=cam_c)
+    _, p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
+                      series=cam_c)
     samples = paired_samples(camera, p_used)
     samples = filter_duplicates(cfg, samples, camera, robot_c, by, offset)
     samples, pc = check_pairs(cfg, samples, setup)
     if len(samples.used) < MIN_SAMPLES:
         raise too_few(samples, "(after the filters)")
-    pairing = {**plain(p_all.summary()), "by": by, "why": why, "robot_samples": len(robot),
+    pairing = {**plain(p_used.summary()), "by": by, "why": why, "robot_samples": len(robot),
                "camera_samples": len(camera.samples), "robot_form": plain(robot_c.form)}
     pairing["notes"] = [f"pair-by {by} ({why})"] + [n for n in pairing.get("notes", [])
                                                      if not n.startswith("pair-by ")]
