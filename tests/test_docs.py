@@ -310,7 +310,6 @@ def test_docs_config_session_example_is_what_capture_writes():
 
 
 def test_docs_config_maps_every_option_of_calibrate_and_solve():
-    import click
     import typer
 
     from cli.main import app
@@ -320,7 +319,7 @@ def test_docs_config_maps_every_option_of_calibrate_and_solve():
     missing = []
     for name in ("calibrate", "solve"):
         for p in group.commands[name].params:
-            if isinstance(p, click.Option):
+            if getattr(p, "param_type_name", None) == "option":   # typer bundles its own click
                 missing += [f"{name} {o}" for o in (*p.opts, *p.secondary_opts)
                             if o.startswith("--") and f"`{o}" not in text]
     assert not missing, missing
