@@ -294,6 +294,7 @@ def _check_rows_follow_script(d: dict, script: Script):
         assert d["safety_status_bits"][i] == st.safety_status_bits
 
 
+@pytest.mark.realtime
 def test_recording_follows_the_script_and_still_frames_are_at_rest(tmp_path):
     clock_start = time.time() - UPTIME
     script_path = _script_file(tmp_path)
@@ -385,6 +386,7 @@ def test_kill_and_restart_of_the_controller_is_survived(tmp_path):
     assert len(cap.result.gaps) == 1 and cap.result.gaps[0]["kind"] == "link"
 
 
+@pytest.mark.realtime
 def test_stall_and_protective_stop_are_detected_and_pause_captures(tmp_path):
     clock_start = time.time() - UPTIME
     # Controller times relative to UPTIME: a 2.8 s stall (the client gives up after ~2.5 s, so the
@@ -487,6 +489,7 @@ def test_ctrl_c_ends_cleanly_and_resume_appends(tmp_path):
     assert [e[1] for e in _events(sess)].count("resume") == 1
 
 
+@pytest.mark.realtime
 def test_cb3_controller_records_at_125_hz(tmp_path):
     with SimProcess("127.0.0.37", version="cb3"):
         # 2 s: a 1 s window at 125 Hz moves by 8 % with each missed burst of 2-5 packages
@@ -506,7 +509,7 @@ def test_full_disk_during_capture_is_one_clear_error(tmp_path):
     assert np.all(np.diff(d[:, 0]) > 0)
 
 
-@pytest.mark.slow
+@pytest.mark.realtime
 def test_ten_seconds_at_500_hz(tmp_path):
     clock_start = time.time() - UPTIME
     with SimProcess("127.0.0.39", clock_start=clock_start):
@@ -538,6 +541,7 @@ def _nearest_waypoint(T_base_tcp: np.ndarray, waypoints: np.ndarray):
     return np.argmin(d, axis=1), np.min(d, axis=1)
 
 
+@pytest.mark.realtime
 def test_capture_then_solve_from_poses_recovers_T_tcp_cam(tmp_path):
     """Poses only: the robot poses recorded at the frames' host times, with the simulated camera
     poses of those stops, give back the simulated T_tcp_cam."""
