@@ -23,7 +23,7 @@ from pipeline.capture.recorder import run_capture
 from pipeline.capture.session import ROBOT_HEADER, DiskFullError, SessionWriter, read_robot_csv
 from pipeline.capture.status import fraction_present, pose_diversity, safety_state
 from pipeline.capture.triggers import StillDetector, Trigger
-from pipeline.core.errors import InputError, RobotLinkError
+from pipeline.core.errors import InputError
 from fixtures.rtde_sim import Fault, Script, SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -11,7 +11,8 @@ import pytest
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
-from pipeline.solve.motions import (SETUPS, HandEyeSolution, check_observable, motion_pairs,
+from pipeline.core.setup import SETUPS
+from pipeline.solve.motions import (HandEyeSolution, check_observable, motion_pairs,
                               motions_from_poses, observability, solve_poses, solve_robot_world,
                               unknown_name, world_name)
 from pipeline.solve.axxb import METHODS

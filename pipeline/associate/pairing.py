@@ -21,8 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core import se3
-from pipeline.associate.interpolate import Interpolated, default_max_gap_s
+from pipeline.associate.interpolate import Interpolated
 from pipeline.associate.interpolate import interpolate_poses as _interpolate
 from pipeline.core.errors import InputError, SyncError
 from pipeline.poses.readers import PoseSeries

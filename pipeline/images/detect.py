@@ -579,8 +579,6 @@ def _short(ids, k=8) -> str:
 
 def _charuco_hint(gray, board: BoardSpec, settings: DetectorSettings, marker_ids) -> str:
     """Markers but no ChArUco corners: say whether the other pattern convention would match."""
-    import cv2
-
     base = f"no board ({marker_ids.size} marker(s) but no ChArUco corners)"
     if marker_ids.size < 4:  # too few markers to interpolate any corner: nothing to suspect yet
         return base

@@ -18,13 +18,11 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import hashlib
-import math
 import os
 import platform
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import yaml

@@ -689,7 +689,7 @@ def camera_direction_prior(T_file: np.ndarray) -> tuple[bool, str]:
     zi = se3.inv(T_file)[:, 2, 3]
     f, fi = float(np.mean(z > 0)), float(np.mean(zi > 0))
     if f == 1.0 and fi < 1.0:
-        return False, f"the board is in front of the camera in all samples as T_cam_board"
+        return False, "the board is in front of the camera in all samples as T_cam_board"
     if fi == 1.0 and f < 1.0:
         return True, (f"the board is in front of the camera only if the file holds T_board_cam "
                       f"({fi:.0%} vs {f:.0%} of samples)")

@@ -25,8 +25,8 @@ import numpy as np
 
 from pipeline.core.errors import InputError, SolveError, SyncError
 from pipeline.core.fileio import plain
-from pipeline.core.reasons import Reason, describe_counts
-from pipeline.core.samples import Sample, Samples
+from pipeline.core.reasons import Reason
+from pipeline.core.samples import Samples
 from pipeline.core.setup import Setup
 from pipeline.poses.readers import PoseSeries, read_poses
 from pipeline.run.config import CalibrationConfig
@@ -81,14 +81,13 @@ def _usable(camera: CameraSide) -> np.ndarray:
 
 def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: CalibrationConfig,
           series: PoseSeries | None = None):
-    """pipeline.associate.pairing.pair over every camera sample (failed views keep their place),
-    restricted afterwards to the usable ones."""
+    """pipeline.associate.pairing.pair over every camera sample (failed views keep their place, so
+    that pairing by index lines up), restricted afterwards to the usable ones."""
     from pipeline.associate.pairing import pair
 
     p = pair(robot, series or camera.series, pair_by=by, camera_t_s=camera.series.t_s,
              times_source=camera.times_source, offset_s=offset_s, max_gap_s=cfg.max_gap_s)
-    usable = _usable(camera)
-    return p, p.subset(usable[p.camera_index])
+    return p.subset(_usable(camera)[p.camera_index])
 
 
 def choose_pair_by(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
@@ -203,8 +202,8 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
 
 # --------------------------------------------------------------------------------- 3. time
 
-def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries, setup: Setup,
-                  first: dict) -> dict:
+def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
+                  setup: Setup) -> dict:
     """The offset refined jointly with X under the decided reading (pipeline.associate.timesync)."""
     from pipeline.associate.timesync import estimate_offset
 
@@ -306,16 +305,16 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     robot = robot_side.series
     by, why = choose_pair_by(cfg, robot, camera)
     offset = first_offset(cfg, robot, camera) if by == "time" else None
-    _, p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
+    p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     if len(p_used) < MIN_SAMPLES:
         raise too_few(paired_samples(camera, p_used), "(after pairing)")
     rep = decide_conventions(cfg, robot, camera, p_used)
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     if offset is not None and offset["estimated"]:
-        offset = refine_offset(robot_c, camera, cam_c, setup, offset)
-    _, p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
-                      series=cam_c)
+        offset = refine_offset(robot_c, camera, cam_c, setup)
+    p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
+                    series=cam_c)
     samples = paired_samples(camera, p_used)
     samples = filter_duplicates(cfg, samples, camera, robot_c, by, offset)
     samples, pc = check_pairs(cfg, samples, setup)
@@ -332,6 +331,3 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
         notes=[] if rep is None else [rep.describe(), *rep.notes],
         warnings=[] if rep is None else list(rep.warnings))
 
-
-def describe_drops(samples: Samples) -> str:
-    return describe_counts(samples.reason_counts())

@@ -24,7 +24,7 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
-from pipeline.core.setup import SETUPS, Setup, robot_side
+from pipeline.core.setup import Setup, robot_side
 from pipeline.solve.axxb import (METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS, OPENCV_METHODS,
                     new_mean, opencv_hand_eye, pair_residuals, rotation_axis_scatter, solve_axxb)
 
