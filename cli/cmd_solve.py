@@ -80,7 +80,7 @@ def solve(
         "check_conventions": check,
         "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None},
     }
-    cfg = config_from_mapping({k: v for k, v in data.items() if v is not None}, Path.cwd())
+    cfg = config_from_mapping({}, Path.cwd(), overrides=data)     # every value from the command line
     run = run_calibration(cfg, Outputs(result=output.resolve()))
     for w in warnings_of(run):
         typer.echo(w, err=True)
