@@ -154,20 +154,6 @@ class Samples:
                 items[i] = items[i].drop(reasons[k])
         return Samples(items)
 
-    def with_poses(self, T_base_tcp=None, T_cam_board=None) -> "Samples":
-        """The used samples with new poses (m, 4, 4) on either side (for example the robot poses
-        re-read under the conventions the data chose); dropped samples unchanged."""
-        idx = self.used_index
-        items = list(self.items)
-        for k, i in enumerate(idx):
-            ch = {}
-            if T_base_tcp is not None:
-                ch["T_base_tcp"] = T_base_tcp[k]
-            if T_cam_board is not None:
-                ch["T_cam_board"] = T_cam_board[k]
-            items[i] = replace(items[i], **ch)
-        return Samples(items)
-
     def as_doc(self) -> dict:
         return {"frames": "T_base_tcp: TCP into robot base; T_cam_board: board into camera; metres; "
                           "t_s camera clock, t_robot_s robot clock, seconds",

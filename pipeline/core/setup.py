@@ -46,19 +46,9 @@ class Setup(str, Enum):
         return "T_tcp_cam" if self is Setup.EYE_IN_HAND else "T_base_cam"
 
     @property
-    def inverse_name(self) -> str:
-        """The inverse of X: "T_cam_tcp" or "T_cam_base"."""
-        return "T_cam_tcp" if self is Setup.EYE_IN_HAND else "T_cam_base"
-
-    @property
     def world_name(self) -> str:
         """The constant pose the chain closes on: "T_base_board" or "T_tcp_board"."""
         return "T_base_board" if self is Setup.EYE_IN_HAND else "T_tcp_board"
-
-    @property
-    def robot_side_name(self) -> str:
-        """What `robot_side` returns: "T_base_tcp" or "T_tcp_base"."""
-        return "T_base_tcp" if self is Setup.EYE_IN_HAND else "T_tcp_base"
 
     def robot_side(self, T_base_tcp: np.ndarray) -> np.ndarray:
         """P with `P[i] @ X @ T_cam_board[i]` constant: T_base_tcp, or its inverse (eye-to-hand)."""
