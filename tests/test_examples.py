@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -64,9 +65,33 @@ def test_examples_are_small_and_complete():
     assert total < 5e6
 
 
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def _same_text_up_to_rounding(a: str, b: str, rel: float = 1e-9, abs_: float = 1e-12) -> bool:
+    """The same words in the same places and the same numbers up to the last digits another CPU or
+    numpy build rounds differently (`-0.18901847868839103` vs `...106`); a changed generator moves
+    numbers by far more than `rel`."""
+    words_a, words_b = _NUMBER.split(a), _NUMBER.split(b)
+    if words_a != words_b:
+        return False
+    xa = np.array([float(x) for x in _NUMBER.findall(a)])
+    xb = np.array([float(x) for x in _NUMBER.findall(b)])
+    return xa.shape == xb.shape and bool(np.all(np.abs(xa - xb) <= abs_ + rel * np.abs(xb)))
+
+
+def test_text_comparison_tolerates_only_the_last_digits():
+    a = "matrix: [[-0.18901847868839103, 1.0], [2, 3e-05]]\nname: x1\n"
+    assert _same_text_up_to_rounding(a, a.replace("103", "106"))
+    assert not _same_text_up_to_rounding(a, a.replace("0.189018", "0.189019"))
+    assert not _same_text_up_to_rounding(a, a.replace("name", "nome"))
+    assert not _same_text_up_to_rounding(a, a + "4\n")
+
+
 def test_make_examples_is_deterministic(tmp_path):
-    """Regenerating an example gives the committed files: text files byte for byte, images pixel
-    for pixel up to what another JPEG codec build may round differently (a changed renderer moves
+    """Regenerating an example gives the committed files: text files with the same words and the
+    same numbers up to rounding in the last digits (another CPU or numpy build), images pixel for
+    pixel up to what another JPEG codec build may round differently (a changed renderer moves
     edges by whole grey levels over many pixels and fails this)."""
     import importlib.util
 
@@ -87,6 +112,8 @@ def test_make_examples_is_deterministic(tmp_path):
     for rel in files(committed):
         a, b = (out / rel).read_bytes(), (committed / rel).read_bytes()
         if a == b:
+            continue
+        if rel.endswith((".csv", ".yaml", ".txt")) and _same_text_up_to_rounding(a.decode(), b.decode()):
             continue
         if rel.endswith((".jpg", ".png")):
             ia = cv2.imdecode(np.frombuffer(a, np.uint8), cv2.IMREAD_UNCHANGED).astype(int)

@@ -44,6 +44,20 @@ def test_small_angle_limits_match_the_closed_forms(angle):
     assert np.allclose(se3.left_jacobian(omega) @ se3.left_jacobian_inv(omega), np.eye(3), atol=1e-12)
 
 
+@pytest.mark.parametrize("axis", [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 1, 1],
+                                  [-1, 1, -1], [1, 1e-9, 0], [1e-7, 1, 1e-7], [0.3, -0.5, 0.8],
+                                  [-0.59373225, -0.25445668, -0.76337004]])
+def test_so3_log_at_exactly_pi_is_accurate(axis):
+    """At the float closest to pi the log is the rotation's own axis (either sign) times pi, to the
+    last digits: no 1e-8 lost on the axis nor on the angle."""
+    n = np.asarray(axis, float) / np.linalg.norm(axis)
+    R = se3.so3_exp(n * np.pi)
+    back = se3.so3_log(R)
+    assert abs(np.linalg.norm(back) - np.pi) < 1e-12
+    assert min(np.abs(back - n * np.pi).max(), np.abs(back + n * np.pi).max()) < 1e-12
+    assert np.abs(se3.so3_exp(back) - R).max() < 1e-12
+
+
 @pytest.mark.parametrize("eps", [0.0, 1e-12, 1e-9, 1e-6, 1e-4, 2e-3])
 def test_near_pi_log_recovers_the_rotation(eps):
     rng = np.random.default_rng(3)
