@@ -1,5 +1,7 @@
-"""Capture: the pure parts against synthetic ground truth, and the recorder driving the real ur_rtde
-client against the simulated controller (a child process on its own 127.0.0.N:30004)."""
+"""Capture: the pure parts against synthetic ground truth; the recorder, link watchdog and link
+worker in lock-step with the simulated controller on a virtual clock (exact counts, independent of
+load); and a few runs of the real ur_rtde client against the simulator as a child process that
+assert only what the files and exit codes say."""
 
 from __future__ import annotations
 
@@ -23,8 +25,8 @@ from pipeline.capture.recorder import run_capture
 from pipeline.capture.session import ROBOT_HEADER, DiskFullError, SessionWriter, read_robot_csv
 from pipeline.capture.status import fraction_present, pose_diversity, safety_state
 from pipeline.capture.triggers import StillDetector, Trigger
-from pipeline.core.errors import InputError
-from fixtures.rtde_sim import Fault, Script, SimProcess
+from pipeline.core.errors import InputError, RobotLinkError
+from fixtures.rtde_sim import Fault, LockstepTransport, Script, SimController, SimProcess, VirtualClock
 
 ROOT = Path(__file__).resolve().parents[1]
 UPTIME = 1000.0      # the simulated controller's clock reads UPTIME at clock_start + UPTIME
@@ -224,7 +226,12 @@ def test_full_disk_keeps_earlier_lines_and_resume_repairs_the_cut_line(tmp_path)
     assert (tmp_path / "s" / "robot.csv").read_text().startswith("\n".join(lines[:4]) + "\n")
 
 
-# ----------------------------------------------------------------------------- against the simulator
+# ----------------------------------------------------------------------------- lock-step capture
+#
+# The recorder, the link watchdog (RobotLink) and the link worker's loop (Streamer) run against
+# the simulated controller and client in one process, stepped by a virtual clock
+# (fixtures/rtde_sim.py: VirtualClock, SimController, LockstepTransport): every count below is
+# exact and the same on any machine under any load.
 
 def _images(folder: Path, n: int):
     import cv2
@@ -236,51 +243,39 @@ def _images(folder: Path, n: int):
     return str(folder / "img_%03d.png")
 
 
-def _script_file(tmp_path, **kw) -> Path:
-    """A script whose motion (and faults) start relative to the controller time UPTIME."""
-    faults = [dict(kind=k, at_s=UPTIME + a, duration_s=d) for k, a, d in kw.pop("faults", [])]
-    data = {"dwell_s": kw.get("dwell_s", 0.6), "move_s": kw.get("move_s", 0.5),
-            "start_s": UPTIME, "faults": faults}
-    p = tmp_path / "script.yaml"
-    p.write_text(yaml.safe_dump(data))
-    return p
+def _script(**kw) -> Script:
+    """A script whose motion (and faults, given relative to it) start at controller time UPTIME."""
+    faults = tuple(Fault(k, UPTIME + a, d) for k, a, d in kw.pop("faults", []))
+    kw.setdefault("dwell_s", 0.6)
+    kw.setdefault("move_s", 0.5)
+    return Script(start_s=UPTIME + kw.pop("lead_s", 0.0), faults=faults, **kw)
 
 
-class _Capture:
-    """run_capture in a thread (the RTDE client lives in a child process, so the GIL is free)."""
+class Rig:
+    """A virtual clock, the simulated controller on it and the link transport over them."""
 
-    def __init__(self, **kw):
-        self.kw, self.stop, self.result, self.error = kw, threading.Event(), None, None
-        self.th = threading.Thread(target=self._run, daemon=True)
+    def __init__(self, script: Script | None = None, rate: float = 500.0, **kw):
+        self.clock = VirtualClock()
+        # The capture starts 0.5 ms after a tick, so no tick sits on the window's edges.
+        self.sim = SimController(self.clock, script or _script(), rate=rate, uptime_s=UPTIME + 0.0005,
+                                 **kw)
+        self.transport = LockstepTransport(self.sim)
+        self.clock_start = self.sim.clock_start      # host time of controller time 0
 
-    def _run(self):
-        try:
-            self.result = run_capture(stop_event=self.stop, **self.kw)
-        except BaseException as exc:   # noqa: BLE001
-            self.error = exc
+    def capture(self, out: Path, camera=None, **kw):
+        kw.setdefault("duration_s", 3.0)
+        return run_capture("sim", camera, out, clock=self.clock, transport=self.transport, **kw)
 
-    def __enter__(self):
-        self.th.start()
-        return self
-
-    def wait_rows(self, path: Path, n: int, timeout_s: float = 10.0):
-        deadline = time.time() + timeout_s
-        while time.time() < deadline:
-            if path.exists() and path.read_text().count("\n") > n:
-                return
-            if self.error:
-                raise self.error
-            time.sleep(0.05)
-        raise AssertionError(f"fewer than {n} rows in {path}")
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.th.join(timeout=15)
-        assert not self.th.is_alive()
+    def host(self, controller_s: float) -> float:
+        return self.clock_start + controller_s
 
 
 def _events(session: Path) -> list[list[str]]:
     return [line.split(",", 3) for line in (session / "events.csv").read_text().splitlines()[1:]]
+
+
+def _image_rows(session: Path) -> list[list[str]]:
+    return [line.split(",") for line in (session / "images.csv").read_text().splitlines()[1:]]
 
 
 def _check_rows_follow_script(d: dict, script: Script):
@@ -294,120 +289,146 @@ def _check_rows_follow_script(d: dict, script: Script):
         assert d["safety_status_bits"][i] == st.safety_status_bits
 
 
-@pytest.mark.realtime
-def test_recording_follows_the_script_and_still_frames_are_at_rest(tmp_path):
-    clock_start = time.time() - UPTIME
-    script_path = _script_file(tmp_path)
-    script = Script.load(str(script_path))
-    pattern = _images(tmp_path / "cam", 20)
+def _check_summary_matches_files(s, sess: Path, lines_before: int = 0):
+    """The summary and the end event count exactly what the files hold."""
+    d = read_robot_csv(sess / "robot.csv")
+    assert s.samples == len(d["timestamp"]) - lines_before
+    assert s.frames == len(_image_rows(sess)) == len(list((sess / "images").glob("[!.]*")))
+    end = _events(sess)[-1]
+    assert end[1] == "end" and end[3].startswith(f"{s.ended_by}; {s.samples} samples; {s.frames} frames")
+    if s.expected_ticks:
+        assert s.fraction_present == pytest.approx(s.samples / s.expected_ticks, abs=1e-12)
+    clock = yaml.safe_load((sess / "clock.yaml").read_text())
+    per_seg = {int(k): int(v) for k, v in zip(*np.unique(d["segment"], return_counts=True))}
+    assert {c["segment"]: c["n_samples"] for c in clock["segments"]} == per_seg
+    return d
+
+
+def test_lockstep_recording_is_exact_and_follows_the_script(tmp_path):
+    rig = Rig()
+    s = rig.capture(tmp_path / "s", duration_s=4.0)
+    d = _check_summary_matches_files(s, tmp_path / "s")
+    _check_rows_follow_script(d, rig.sim.script)
+    # Every tick of the 4 s window, and nothing after it.
+    assert s.rate_hz == pytest.approx(500.0) and s.expected_ticks == 2000
+    assert s.samples == 2000 and s.fraction_present == 1.0 and s.gaps == [] and s.ended_by == "duration"
+    assert np.allclose(np.diff(d["timestamp"]), 0.002, atol=1e-9)
+    assert d["host_time"][-1] <= rig.clock.start + 4.0
+    # host_time: the controller clock mapped onto the lower envelope of the receive times.
+    lag = d["recv_time"] - d["host_time"]
+    assert lag.min() >= -1e-6 and lag.max() < 0.002
+    assert np.all(np.abs(d["host_time"] - d["timestamp"] - rig.clock_start) < 0.0015)
+    seg = yaml.safe_load((tmp_path / "s" / "clock.yaml").read_text())["segments"][0]
+    assert abs(seg["offset_s"] - rig.clock_start) < 0.0005
+
+
+def test_the_summary_counts_a_short_stream_against_the_requested_duration(tmp_path):
+    """The reported case: asked for 5 s, rows for only 2.64 s were written (here the controller
+    stops sending 2.64 s in); the summary says 52.8 % of the ticks and names the 2.36 s gap,
+    instead of '100.0 % of controller ticks ... gaps: none'."""
+    from cli.cmd_capture import summary_line
+    rig = Rig(_script(faults=[("stall", 2.6405, 10.0)]))
+    s = rig.capture(tmp_path / "s", duration_s=5.0)
+    _check_summary_matches_files(s, tmp_path / "s")
+    assert s.expected_ticks == 2500 and s.samples == 1320
+    assert s.fraction_present == pytest.approx(1320 / 2500) and s.span_s == pytest.approx(2.64)
+    (gap,) = s.gaps
+    assert gap["kind"] == "stall" and gap["gap_s"] == pytest.approx(2.36, abs=0.003)
+    line = summary_line(s)
+    assert "1320 samples written" in line and "52.8 % of the 2500 controller ticks" in line
+    assert "stall 2.36s" in line and "gaps: none" not in line
+
+
+def test_torn_reads_are_dropped_and_counted_against_the_ticks(tmp_path):
+    """Getter calls slow enough that packages land between them: the worker keeps only untorn
+    samples (each one the script's state at its own timestamp) and the summary counts the loss."""
+    rig = Rig(getter_cost_s=0.0003)
+    s = rig.capture(tmp_path / "s", duration_s=2.0)
+    d = _check_summary_matches_files(s, tmp_path / "s")
+    _check_rows_follow_script(d, rig.sim.script)
+    assert 0.1 < s.fraction_present < 0.9 and s.samples < s.expected_ticks == 1000
+
+
+def test_still_frames_are_at_rest_and_the_session_config_is_written(tmp_path):
+    rig = Rig()
     board = tmp_path / "board.yaml"
     board.write_text("type: charuco\ndictionary: DICT_5X5_100\nsquares_x: 5\nsquares_y: 7\n"
                      "square_length_m: 0.03\nmarker_length_m: 0.022\n")
-    with SimProcess("127.0.0.31", script=str(script_path), clock_start=clock_start):
-        s = run_capture("127.0.0.31", pattern, tmp_path / "sess", trigger="still", still_s=0.25,
-                        duration_s=3.0, board=board)
+    s = rig.capture(tmp_path / "sess", _images(tmp_path / "cam", 20), trigger="still", still_s=0.25,
+                    duration_s=3.0, board=board)
     sess = tmp_path / "sess"
-    d = read_robot_csv(sess / "robot.csv")
-    _check_rows_follow_script(d, script)
-    assert s.samples == len(d["timestamp"]) and s.rate_hz == pytest.approx(500.0)
-    frac = fraction_present(d["timestamp"], 500.0)
-    assert frac >= 0.90, frac             # 95 % is asserted over 10 s in the slow test
-    # host_time: the controller clock mapped onto the receive times' lower envelope.
-    lag = d["recv_time"] - d["host_time"]
-    assert lag.min() >= -1e-6                      # never later than the first sight of a sample
-    assert np.all(np.diff(d["host_time"]) > 0)
-    # The map is the simulator's clock: host = clock_start + timestamp, up to the minimum latency.
-    assert np.all(np.abs(d["host_time"] - d["timestamp"] - clock_start) < 0.05)
-    # Frames were taken at rest: the robot pose at each frame's host time is a dwell pose.
-    imgs = [line.split(",") for line in (sess / "images.csv").read_text().splitlines()[1:]]
-    assert 2 <= len(imgs) == s.frames
+    d = _check_summary_matches_files(s, sess)
+    imgs = _image_rows(sess)
+    # dwell 0.6 s, still after 0.25 s: one frame per stop, 3 s = stops at 0, 1.1, 2.2 s
+    assert len(imgs) == s.frames == 3
     for name, ht in imgs:
         assert (sess / "images" / name).is_file()
         i = int(np.argmin(np.abs(d["host_time"] - float(ht))))
-        # at rest as the still detector defines it: below 1 mm/s and 0.5 deg/s (a grab that
-        # coincides with the first millisecond of a move is within that; one later is skipped)
-        v = np.asarray(script.state_at(d["timestamp"][i]).speed)
-        assert np.linalg.norm(v[:3]) <= 1e-3 and np.degrees(np.linalg.norm(v[3:])) <= 0.5
+        v = np.asarray(rig.sim.script.state_at(d["timestamp"][i]).speed)
+        assert np.linalg.norm(v) == 0.0
     cfg = yaml.safe_load((sess / "config.yaml").read_text())
     assert cfg["robot_poses"] == {"path": "robot.csv", "time_column": "host_time"}
     assert cfg["image_times"] == "images.csv" and cfg["pair_by"] == "time"
     assert cfg["board"] == "board.yaml" and (sess / "board.yaml").is_file()
     assert "method" not in cfg and "camera" not in cfg     # none named: calibrate's defaults
-    clock = yaml.safe_load((sess / "clock.yaml").read_text())
-    seg = clock["segments"][0]
-    assert abs(seg["offset_s"] - clock_start) < 0.005
 
 
 def test_watched_folder_frames_are_copied_with_their_times(tmp_path):
     import cv2
+    rig = Rig()
     drop = tmp_path / "drop"
     drop.mkdir()
     cv2.imwrite(str(drop / "old.png"), np.zeros((8, 8, 3), np.uint8))     # present before: not taken
-    with SimProcess("127.0.0.32"):
-        with _Capture(robot="127.0.0.32", camera=str(drop), out_dir=tmp_path / "sess") as cap:
-            cap.wait_rows(tmp_path / "sess" / "robot.csv", 50)
-            for i in range(3):
-                cv2.imwrite(str(drop / f"shot_{i}.png"), np.full((8, 8, 3), 40 * i, np.uint8))
-                time.sleep(0.3)
-            time.sleep(0.6)
-    names = [line.split(",")[0] for line in (tmp_path / "sess" / "images.csv").read_text().splitlines()[1:]]
-    assert names == ["shot_0.png", "shot_1.png", "shot_2.png"]
-    assert all((tmp_path / "sess" / "images" / n).is_file() for n in names)
+
+    def shoot(i):
+        def fn():
+            p = drop / f"shot_{i}.png"
+            cv2.imwrite(str(p), np.full((8, 8, 3), 40 * i, np.uint8))
+            os.utime(p, (rig.clock.time(), rig.clock.time()))    # written now, in virtual time
+        return fn
+    for i in range(3):
+        rig.clock.at(rig.clock.start + 0.5 + 0.3 * i, shoot(i))
+    s = rig.capture(tmp_path / "sess", str(drop), duration_s=2.0)
+    rows = _image_rows(tmp_path / "sess")
+    assert [r[0] for r in rows] == ["shot_0.png", "shot_1.png", "shot_2.png"] and s.frames == 3
+    assert [float(r[1]) for r in rows] == pytest.approx([rig.clock.start + 0.5 + 0.3 * i for i in range(3)],
+                                                       abs=1e-5)
+    assert all((tmp_path / "sess" / "images" / r[0]).is_file() for r in rows)
 
 
-def test_kill_and_restart_of_the_controller_is_survived(tmp_path):
-    clock_start = time.time() - UPTIME
+def test_a_controller_restart_is_survived_in_a_new_segment(tmp_path):
+    """The server goes away for 0.8 s (the clock runs on): the link is lost at once, the worker
+    retries with backoff and the recording resumes in a new segment."""
+    rig = Rig(_script(faults=[("down", 1.0, 0.8)]))
+    s = rig.capture(tmp_path / "sess", duration_s=3.0)
     sess = tmp_path / "sess"
-    robot_csv = sess / "robot.csv"
-    sim = SimProcess("127.0.0.33", clock_start=clock_start).start()
-    try:
-        with _Capture(robot="127.0.0.33", camera=None, out_dir=sess) as cap:
-            cap.wait_rows(robot_csv, 300)
-            sim.kill()
-            time.sleep(0.8)
-            before = robot_csv.read_bytes()
-            sim = SimProcess("127.0.0.33", clock_start=clock_start).start()
-            restarted = sim.started_at
-            cap.wait_rows(robot_csv, before.count(b"\n") + 300)
-    finally:
-        sim.kill()
-    after = robot_csv.read_bytes()
-    assert after.startswith(before) and before.endswith(b"\n")     # nothing earlier lost or altered
-    d = read_robot_csv(robot_csv)
-    assert np.all(np.diff(d["timestamp"]) > 0)
-    new = d["segment"] > d["segment"][0]
-    assert new.any() and not new[: before.count(b"\n") - 1].any()
-    delay = d["recv_time"][new][0] - restarted
-    print(f"recording resumed {delay:.3f} s after the controller restart")
-    assert delay < 2.0, delay
+    d = _check_summary_matches_files(s, sess)
+    _check_rows_follow_script(d, rig.sim.script)
+    ts, seg = d["timestamp"], d["segment"]
+    assert set(seg) == {0, 1} and np.all(ts[seg == 0] < UPTIME + 1.0) and np.all(ts[seg == 1] >= UPTIME + 1.8)
+    # Back within one backoff step (<= 0.5 s) of the server's return.
+    assert UPTIME + 1.8 <= ts[seg == 1][0] < UPTIME + 2.3
     kinds = [e[1] for e in _events(sess)]
-    assert "link_lost" in kinds and "reconnected" in kinds and "resumed" in kinds
-    _check_rows_follow_script(d, Script())
-    assert len(cap.result.gaps) == 1 and cap.result.gaps[0]["kind"] == "link"
+    assert kinds.index("link_lost") < kinds.index("reconnected") < kinds.index("resumed")
+    (gap,) = s.gaps
+    assert gap["kind"] == "link" and 0.8 <= gap["gap_s"] < 1.3 and s.segments == 2
 
 
-@pytest.mark.realtime
 def test_stall_and_protective_stop_are_detected_and_pause_captures(tmp_path):
-    clock_start = time.time() - UPTIME
-    # Controller times relative to UPTIME: a 2.8 s stall (the client gives up after ~2.5 s, so the
+    # Controller times relative to UPTIME: a 2.8 s stall (the client gives up after 2.5 s, so the
     # link is lost and re-made inside the stall), then a 1 s protective stop.
     st0, st1, ps0, ps1 = 1.2, 4.0, 4.6, 5.6
-    script_path = _script_file(tmp_path, faults=[("stall", st0, st1 - st0),
-                                                 ("protective_stop", ps0, ps1 - ps0)])
-    script = Script.load(str(script_path))
-    pattern = _images(tmp_path / "cam", 200)
-    with SimProcess("127.0.0.34", script=str(script_path), clock_start=clock_start):
-        s = run_capture("127.0.0.34", pattern, tmp_path / "sess", trigger="interval", interval_s=0.1,
-                        duration_s=6.2)
+    rig = Rig(_script(faults=[("stall", st0, st1 - st0), ("protective_stop", ps0, ps1 - ps0)]))
+    s = rig.capture(tmp_path / "sess", _images(tmp_path / "cam", 200), trigger="interval",
+                    interval_s=0.1, duration_s=6.2)
     sess = tmp_path / "sess"
-    d = read_robot_csv(sess / "robot.csv")
+    d = _check_summary_matches_files(s, sess)
     ts = d["timestamp"]
-    _check_rows_follow_script(d, script)
-    assert np.all(np.diff(ts) > 0)
-    assert not np.any((ts > UPTIME + st0 + 0.002) & (ts < UPTIME + st1))       # nothing sent
+    _check_rows_follow_script(d, rig.sim.script)
+    assert not np.any((ts > UPTIME + st0) & (ts < UPTIME + st1))       # nothing sent
     stopped = (ts >= UPTIME + ps0) & (ts < UPTIME + ps1)
     assert np.all(d["stopped"][stopped] == 1) and np.all(d["stopped"][~stopped] == 0)
-    assert stopped.sum() > 300
+    assert stopped.sum() == 500
     ev = _events(sess)
     kinds = [e[1] for e in ev]
     order = [kinds.index(k) for k in ("stall", "link_lost", "reconnected", "resumed")]
@@ -415,123 +436,203 @@ def test_stall_and_protective_stop_are_detected_and_pause_captures(tmp_path):
     assert any(e[1] == "safety" and "protective_stop" in e[3] for e in ev)
     assert s.stalls == 1 and s.safety_stops == 1 and s.segments == 2
     (gap,) = s.gaps
-    assert gap["kind"] == "stall+link" and st1 - st0 - 0.3 < gap["gap_s"] < st1 - st0 + 0.6
-    # No frame while stopped or stalled (host times of the stop, mapped from controller times).
-    t_img = np.array([float(line.split(",")[1]) for line in
-                      (sess / "images.csv").read_text().splitlines()[1:]])
-    assert len(t_img) >= 10
-    for a, b in ((st0 + 0.3, st1 - 0.05), (ps0 + 0.05, ps1 - 0.05)):
-        assert not np.any((t_img > clock_start + UPTIME + a) & (t_img < clock_start + UPTIME + b))
+    assert gap["kind"] == "stall+link" and gap["gap_s"] == pytest.approx(st1 - st0, abs=0.005)
+    # No frame while stopped or stalled.
+    t_img = np.array([float(r[1]) for r in _image_rows(sess)])
+    assert len(t_img) >= 20
+    for a, b in ((st0 + stall_s_margin(), st1), (ps0 + 0.005, ps1)):
+        assert not np.any((t_img > rig.host(UPTIME + a)) & (t_img < rig.host(UPTIME + b)))
 
 
-def _handeye(*args, timeout=30, **kw):
-    t0 = time.monotonic()
-    p = subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT, **kw)
-    return p, time.monotonic() - t0
+def stall_s_margin() -> float:
+    """A stall is noticed after stall_s (0.5 s) without a timestamp: frames until then are taken."""
+    return 0.5 + 0.01
 
 
-def test_unreachable_host_fails_fast_with_exit_2(tmp_path):
-    p, dt = _handeye("capture", "--robot", "127.0.0.250", "-o", str(tmp_path / "s"))
-    assert p.returncode == 2 and dt < 10, (p.stderr, dt)
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "127.0.0.250" in lines[0] and "Traceback" not in p.stderr
-    assert not (tmp_path / "s" / "robot.csv").exists()
+def test_cb3_controller_records_at_125_hz(tmp_path):
+    rig = Rig(rate=125.0, version=(3, 15, 7, 0))
+    s = rig.capture(tmp_path / "s", duration_s=2.0)
+    d = _check_summary_matches_files(s, tmp_path / "s")
+    assert np.allclose(np.diff(d["timestamp"]), 0.008)
+    assert s.rate_hz == pytest.approx(125.0) and s.samples == s.expected_ticks == 250
 
 
-def test_silent_listener_fails_within_the_connect_timeout(tmp_path, capsys):
-    from cli.main import main
-    srv = socket.socket()
-    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    srv.bind(("127.0.0.35", 30004))
-    srv.listen(4)               # the kernel accepts; nobody ever answers
-    try:
-        t0 = time.monotonic()
-        code = main(["capture", "--robot", "127.0.0.35", "-o", str(tmp_path / "s"),
-                     "--connect-timeout-s", "2.5", "--quiet"])
-        assert time.monotonic() - t0 < 8
-    finally:
-        srv.close()
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "does not reply" in err[0], err
+def test_a_reconnect_stuck_on_a_silent_server_is_replaced_by_a_fresh_worker(tmp_path):
+    """The controller goes and a server that accepts but never answers takes its address: the
+    worker's reconnect() blocks for good; the watchdog replaces it (again and again) until a real
+    controller is back."""
+    rig = Rig(_script(faults=[("silent", 1.0, 2.5)]))
+    s = rig.capture(tmp_path / "sess", duration_s=5.0, hang_s=1.0)
+    sess = tmp_path / "sess"
+    d = _check_summary_matches_files(s, sess)
+    kinds = [e[1] for e in _events(sess)]
+    assert "link_hung" in kinds and kinds.index("link_lost") < kinds.index("link_hung")
+    assert kinds[kinds.index("link_hung"):].count("reconnected") >= 1
+    _check_rows_follow_script(d, rig.sim.script)
+    assert d["timestamp"][d["segment"] == d["segment"].max()][0] >= UPTIME + 3.5
+
+
+def test_a_dead_worker_is_replaced(tmp_path):
+    rig = Rig()
+    rig.clock.at(rig.clock.start + 1.0, rig.transport.crash)
+    s = rig.capture(tmp_path / "sess", duration_s=2.0)
+    kinds = [e[1] for e in _events(tmp_path / "sess")]
+    assert "link_died" in kinds and "reconnected" in kinds and s.segments == 2
+    _check_summary_matches_files(s, tmp_path / "sess")
+
+
+@pytest.mark.parametrize("how", ["duration", "stop", "ctrl-c", "sigterm", "link-lost", "camera-ended"])
+def test_every_stop_writes_the_end_event_and_the_clock_fit(tmp_path, how):
+    faults = [("down", 1.0, 100.0)] if how == "link-lost" else []
+    rig = Rig(_script(faults=faults))
+    stop = threading.Event()
+    at = rig.clock.start + 1.5
+    if how == "stop":
+        rig.clock.at(at, stop.set)
+    elif how in ("ctrl-c", "sigterm"):
+        sig = signal.SIGINT if how == "ctrl-c" else signal.SIGTERM
+        rig.clock.at(at, lambda: os.kill(os.getpid(), sig))
+    camera = _images(tmp_path / "cam", 3) if how == "camera-ended" else None
+    s = rig.capture(tmp_path / "s", camera, trigger="interval", interval_s=0.4,
+                    duration_s=2.0 if how == "duration" else 30.0, stop_event=stop,
+                    link_timeout_s=0.5 if how == "link-lost" else None)
+    assert s.ended_by == how
+    _check_summary_matches_files(s, tmp_path / "s")
+    assert 0.9 < s.duration_s <= 2.0
+
+
+def test_ctrl_c_while_connecting_is_honoured_at_once(tmp_path):
+    """A server that accepts and never answers: Ctrl-C 0.3 s into the connect ends it then, not
+    after the connect timeout; the new, empty session is removed."""
+    rig = Rig(_script(faults=[("silent", -10.0, 100.0)]))
+    rig.clock.after(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
+    t0 = rig.clock.time()
+    with pytest.raises(KeyboardInterrupt):
+        rig.capture(tmp_path / "s", connect_timeout_s=8.0)
+    assert rig.clock.time() - t0 < 0.4
     assert not (tmp_path / "s").exists()
 
 
-def test_ctrl_c_ends_cleanly_and_resume_appends(tmp_path):
+def test_silent_listener_fails_within_the_connect_timeout(tmp_path):
+    rig = Rig(_script(faults=[("silent", -10.0, 100.0)]))
+    t0 = rig.clock.time()
+    with pytest.raises(RobotLinkError, match="does not reply"):
+        rig.capture(tmp_path / "s", connect_timeout_s=2.5)
+    assert 2.5 <= rig.clock.time() - t0 < 2.6 and not (tmp_path / "s").exists()
+
+
+def test_clock_fits_are_kept_per_segment_across_resumes(tmp_path):
+    """Three runs into one session; the second is killed before it writes its map (clock.yaml
+    removed): the third run's clock.yaml has every segment, the lost one refitted from robot.csv."""
+    sess = tmp_path / "s"
+    s1 = Rig().capture(sess, duration_s=1.0)
+    fit0 = yaml.safe_load((sess / "clock.yaml").read_text())["segments"]
+    s2 = Rig(skew_ppm=0.0).capture(sess, duration_s=1.0, resume=True)
+    fit01 = yaml.safe_load((sess / "clock.yaml").read_text())["segments"]
+    assert [f["segment"] for f in fit01] == [0, 1] and fit01[0] == fit0[0]
+    (sess / "clock.yaml").unlink()
+    s3 = Rig().capture(sess, duration_s=1.0, resume=True)
+    d = _check_summary_matches_files(s3, sess, lines_before=s1.samples + s2.samples)
+    segs = yaml.safe_load((sess / "clock.yaml").read_text())["segments"]
+    assert [f["segment"] for f in segs] == [0, 1, 2] and list(np.unique(d["segment"])) == [0, 1, 2]
+    for a, b in zip(segs[:2], fit01):
+        assert a["n_samples"] == b["n_samples"] and a["offset_s"] == pytest.approx(b["offset_s"], abs=1e-6)
+    assert [e[1] for e in _events(sess)].count("resume") == 2
+
+
+class _Snapshots:
+    """An opener that copies the session folder before every event / image line and every 250th
+    robot line: each copy is what a SIGKILL at that moment would leave."""
+
+    def __init__(self, sess: Path, root: Path):
+        self.sess, self.root, self.n, self.robot = sess, root, 0, 0
+
+    def snap(self):
+        import shutil
+        self.n += 1
+        shutil.copytree(self.sess, self.root / f"{self.n:04d}")
+
+    def __call__(self, path, mode, **kw):
+        fh = open(path, mode, **kw)
+        snaps, name = self, Path(path).name
+
+        class F:
+            def write(self, text):
+                if name != "robot.csv" or snaps.robot % 250 == 0:
+                    snaps.snap()
+                snaps.robot += name == "robot.csv"
+                n = fh.write(text)
+                if name != "robot.csv":
+                    fh.flush()
+                    snaps.snap()
+                return n
+
+            def __getattr__(self, attr):
+                return getattr(fh, attr)
+        return F()
+
+
+def _board(tmp_path) -> Path:
+    board = tmp_path / "board.yaml"
+    board.write_text("type: charuco\ndictionary: DICT_5X5_100\nsquares_x: 5\nsquares_y: 7\n"
+                     "square_length_m: 0.03\nmarker_length_m: 0.022\n")
+    return board
+
+
+def test_a_capture_killed_at_any_moment_leaves_readable_files(tmp_path):
+    from pipeline.associate.pairing import read_image_times
+    from pipeline.poses.readers import read_poses
+    from pipeline.run.config import load_config
+    rig = Rig()
     sess = tmp_path / "sess"
-    with SimProcess("127.0.0.36"):
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([sys.executable, "-m", "cli.main", "capture", "--robot", "127.0.0.36",
-                                 "-o", str(sess), "--quiet"], cwd=ROOT, env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.time() + 10
-        while time.time() < deadline and not (sess / "robot.csv").exists():
-            time.sleep(0.05)
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=10)
-        assert proc.returncode == 0, err
-        assert "ended by ctrl-c" in out
-        first = (sess / "robot.csv").read_bytes()
-        assert first.endswith(b"\n") and first.count(b"\n") > 200
-        assert (sess / "clock.yaml").is_file() and _events(sess)[-1][1] == "end"
-        p, _ = _handeye("capture", "--robot", "127.0.0.36", "-o", str(sess), "--duration-s", "0.5")
-        assert p.returncode == 2 and "--resume" in p.stderr
-        p, _ = _handeye("capture", "--robot", "127.0.0.36", "-o", str(sess), "--duration-s", "0.7",
-                        "--resume", "--quiet")
-        assert p.returncode == 0, p.stderr
-    second = (sess / "robot.csv").read_bytes()
-    assert second.startswith(first) and second.count(b"timestamp") == 1
-    d = read_robot_csv(sess / "robot.csv")
-    n1 = first.count(b"\n") - 1
-    assert np.all(d["segment"][:n1] == 0) and np.all(d["segment"][n1:] == 1)
-    assert len(yaml.safe_load((sess / "clock.yaml").read_text())["segments"]) == 2
-    assert [e[1] for e in _events(sess)].count("resume") == 1
-
-
-@pytest.mark.realtime
-def test_cb3_controller_records_at_125_hz(tmp_path):
-    with SimProcess("127.0.0.37", version="cb3"):
-        # 2 s: a 1 s window at 125 Hz moves by 8 % with each missed burst of 2-5 packages
-        s = run_capture("127.0.0.37", None, tmp_path / "s", duration_s=2.0)
-    d = read_robot_csv(tmp_path / "s" / "robot.csv")
-    assert np.median(np.diff(d["timestamp"])) == pytest.approx(0.008)
-    assert s.rate_hz == pytest.approx(125.0) and s.fraction_present > 0.9
+    snaps = _Snapshots(sess, tmp_path / "snaps")
+    rig.capture(sess, _images(tmp_path / "cam", 20), trigger="interval", interval_s=0.3,
+                duration_s=1.5, opener=snaps, board=_board(tmp_path))
+    states = sorted((tmp_path / "snaps").iterdir())
+    assert len(states) > 20
+    for st in states:
+        if not (st / "config.yaml").exists():      # not a session yet: nothing recorded
+            assert _rows(st / "robot.csv") <= 0
+            continue
+        cfg = load_config(st / "config.yaml")
+        assert cfg.robot_poses.path.exists()
+        rows = (st / "robot.csv").read_text().split("\n")
+        assert rows[-1] == "" and rows[0].split(",") == ROBOT_HEADER
+        if len(rows) > 2:
+            robot = read_poses(st / "robot.csv", kind="robot", time_column="host_time")
+            assert len(robot.T) == len(rows) - 2
+        names = sorted(p.name for p in (st / "images").iterdir() if not p.name.startswith("."))
+        times, _ = read_image_times(st / "images.csv", names)
+        assert len(times) == len(names)
 
 
 def test_full_disk_during_capture_is_one_clear_error(tmp_path):
-    with SimProcess("127.0.0.38"):
-        with pytest.raises(InputError, match="disk full") as ei:
-            run_capture("127.0.0.38", None, tmp_path / "s", duration_s=5.0, opener=_FullAfter(101))
+    with pytest.raises(InputError, match="disk full") as ei:
+        Rig().capture(tmp_path / "s", duration_s=5.0, opener=_FullAfter(101))
     assert "100 robot lines" in str(ei.value)
     text = (tmp_path / "s" / "robot.csv").read_text().split("\n")
     d = np.array([line.split(",") for line in text[1:101]], dtype=float)
     assert np.all(np.diff(d[:, 0]) > 0)
 
 
-@pytest.mark.realtime
-def test_ten_seconds_at_500_hz(tmp_path):
-    clock_start = time.time() - UPTIME
-    with SimProcess("127.0.0.39", clock_start=clock_start):
-        s = run_capture("127.0.0.39", None, tmp_path / "s", duration_s=10.0)
-    d = read_robot_csv(tmp_path / "s" / "robot.csv")
+def test_twelve_seconds_at_500_hz_with_a_skewed_controller_clock(tmp_path):
+    rig = Rig(skew_ppm=80.0)
+    s = rig.capture(tmp_path / "s", duration_s=12.0)
+    d = _check_summary_matches_files(s, tmp_path / "s")
     ts = d["timestamp"]
-    assert np.all(np.diff(ts) > 0) and len(np.unique(ts)) == len(ts)
-    frac = fraction_present(ts, 500.0)
-    print(f"fraction of controller timestamps present at 500 Hz over 10 s: {frac:.4f}")
-    assert frac >= 0.95, frac
-    assert ts[-1] - ts[0] > 9.5 and s.fraction_present == pytest.approx(frac)
-    _check_rows_follow_script(d, Script())
+    assert s.samples == s.expected_ticks and s.fraction_present == 1.0
+    assert s.samples == pytest.approx(6000 * (1 + 80e-6), abs=1.0)
+    assert ts[-1] - ts[0] == pytest.approx(12.0 * (1 + 80e-6) - 0.002, abs=0.0021)
+    fit = yaml.safe_load((tmp_path / "s" / "clock.yaml").read_text())["segments"][0]
+    assert fit["drift"] == pytest.approx(1 / (1 + 80e-6) - 1, abs=5e-6)
+    _check_rows_follow_script(d, rig.sim.script)
 
 
-def _tour(tmp_path, sp, dwell_s=0.6, move_s=0.3, lead_s=1.2) -> Path:
+def _tour(sp, dwell_s=0.6, move_s=0.3, lead_s=1.2) -> Script:
     """A script visiting the simulated data set's robot poses in order, after resting `lead_s` at
     the first one."""
-    data = {"waypoints": [list(map(float, se3.ur_pose_from_T(T))) for T in sp.T_base_tcp],
-            "dwell_s": dwell_s, "move_s": move_s, "start_s": UPTIME + lead_s, "loop": False}
-    p = tmp_path / "tour.yaml"
-    p.write_text(yaml.safe_dump(data))
-    return p
+    return Script(waypoints=tuple(tuple(map(float, se3.ur_pose_from_T(T))) for T in sp.T_base_tcp),
+                  dwell_s=dwell_s, move_s=move_s, start_s=UPTIME + lead_s, loop=False)
 
 
 def _nearest_waypoint(T_base_tcp: np.ndarray, waypoints: np.ndarray):
@@ -541,7 +642,6 @@ def _nearest_waypoint(T_base_tcp: np.ndarray, waypoints: np.ndarray):
     return np.argmin(d, axis=1), np.min(d, axis=1)
 
 
-@pytest.mark.realtime
 def test_capture_then_solve_from_poses_recovers_T_tcp_cam(tmp_path):
     """Poses only: the robot poses recorded at the frames' host times, with the simulated camera
     poses of those stops, give back the simulated T_tcp_cam."""
@@ -550,54 +650,29 @@ def test_capture_then_solve_from_poses_recovers_T_tcp_cam(tmp_path):
     from pipeline.poses.readers import read_poses
     from pipeline.sim.simulate import simulate_poses
     sp = simulate_poses(seed=4, n=6)
-    clock_start = time.time() - UPTIME
-    script = _tour(tmp_path, sp, dwell_s=0.5, lead_s=0.8)
-    with SimProcess("127.0.0.40", script=str(script), clock_start=clock_start):
-        s = run_capture("127.0.0.40", _images(tmp_path / "cam", 12), tmp_path / "sess",
-                        trigger="still", still_s=0.2, duration_s=0.8 + 6 * 0.8)
+    rig = Rig(_tour(sp, dwell_s=0.5, lead_s=0.8))
+    s = rig.capture(tmp_path / "sess", _images(tmp_path / "cam", 12), trigger="still", still_s=0.2,
+                    duration_s=0.8 + 6 * 0.8)
     sess = tmp_path / "sess"
     robot = read_poses(sess / "robot.csv", kind="robot", time_column="host_time")
-    t_img = np.array([float(line.split(",")[1]) for line in
-                      (sess / "images.csv").read_text().splitlines()[1:]])
+    t_img = np.array([float(r[1]) for r in _image_rows(sess)])
     T_base_tcp = interpolate_poses(robot, t_img).T
     # Every frame was taken at rest: the recorded pose there is one of the tour's stops, exactly.
     idx, dist = _nearest_waypoint(T_base_tcp, sp.T_base_tcp)
-    assert np.all(dist < 1e-9) and len(set(idx)) == len(idx) >= 4 and s.frames == len(idx)
+    assert np.all(dist < 1e-9) and list(idx) == list(range(6)) and s.frames == 6
     # Kronecker: exact on exact data (the new mean carries its documented translation bias).
     sol = solve_poses(T_base_tcp, sp.T_cam_board[idx], "eye-in-hand", method="kronecker", others=False)
     assert se3.rotation_error_deg(sp.X, sol.X) < 1e-6
     assert se3.translation_error_mm(sp.X, sol.X) < 1e-5
 
 
-class _CameraProgram(threading.Thread):
-    """Another program's camera: while the simulated arm rests at stop i, it writes image i into
-    the watched folder (atomically, by rename), as a trigger-by-robot-state program would."""
-
-    def __init__(self, folder: Path, images: list, script: Script, clock_start: float):
-        super().__init__(daemon=True)
-        self.folder, self.images, self.script, self.clock_start = folder, images, script, clock_start
-        self.stop, self.shot = threading.Event(), set()
-
-    def run(self):
-        import cv2
-        while not self.stop.is_set():
-            m, safety = self.script.motion_time(time.time() - self.clock_start)
-            i, tau = int(max(m, 0.0) // self.script.period_s), max(m, 0.0) % self.script.period_s
-            if m < 0:
-                i, tau = 0, 0.2
-            if i < len(self.images) and i not in self.shot and 0.1 <= tau <= self.script.dwell_s - 0.2:
-                # Written under a hidden name, then renamed: no half-written file is ever taken.
-                tmp = self.folder / f".shot_{i:03d}.tmp"
-                cv2.imwrite(str(tmp) + ".png", self.images[i])
-                os.replace(str(tmp) + ".png", self.folder / f"shot_{i:03d}.png")
-                self.shot.add(i)
-            time.sleep(0.02)
-
-
 @pytest.mark.slow
 def test_capture_then_calibrate_with_rendered_frames(tmp_path):
-    """A full run: rendered frames from a watched folder as the camera, the simulated tour as the
-    robot, then `handeye calibrate SESSION` recovers T_tcp_cam within 1 mm and 0.1 deg."""
+    """A full run: rendered frames appear in a watched folder while the arm rests at each stop
+    (another program's camera), the simulated tour is the robot, then `handeye calibrate SESSION`
+    recovers T_tcp_cam within 1 mm and 0.1 deg."""
+    import cv2
+
     from pipeline.images.intrinsics import write_camera
     from pipeline.sim.simulate import DEFAULT_BOARD, default_camera, render_views, simulate_poses
     n = 10
@@ -610,61 +685,29 @@ def test_capture_then_calibrate_with_rendered_frames(tmp_path):
     write_camera(tmp_path / "camera.yaml", cam)
     drop = tmp_path / "drop"
     drop.mkdir()
-    clock_start = time.time() - UPTIME
-    script_path = _tour(tmp_path, sp, lead_s=1.5)
+    script = _tour(sp, lead_s=1.5)
+    rig = Rig(script)
+
+    def shot(i):
+        def fn():
+            tmp, p = drop / f".shot_{i:03d}.png", drop / f"shot_{i:03d}.png"
+            cv2.imwrite(str(tmp), images[i])
+            os.utime(tmp, (rig.clock.time(), rig.clock.time()))
+            os.replace(tmp, p)
+        return fn
+    for i in range(n):          # 0.2 s into the rest at stop i (controller time -> host time)
+        rig.clock.at(rig.host(script.start_s + i * script.period_s + 0.2), shot(i))
     sess = tmp_path / "sess"
-    with SimProcess("127.0.0.43", script=str(script_path), clock_start=clock_start):
-        with _Capture(robot="127.0.0.43", camera=str(drop), out_dir=sess, board=board,
-                      intrinsics=tmp_path / "camera.yaml") as cap:
-            cap.wait_rows(sess / "robot.csv", 20)
-            prog = _CameraProgram(drop, images, Script.load(str(script_path)), clock_start)
-            prog.start()
-            deadline = time.time() + 1.5 + n * 0.9 + 5
-            while time.time() < deadline and len(prog.shot) < n and not cap.error:
-                time.sleep(0.1)
-            time.sleep(0.5)     # the folder source takes a file once it has settled
-            prog.stop.set()
-    assert len(prog.shot) >= 8
-    p, _ = _handeye("calibrate", str(sess), "-o", str(tmp_path / "out"), "--method", "kronecker",
-                    "--bootstrap", "0", "--no-report", timeout=170)
+    s = rig.capture(sess, str(drop), board=board, intrinsics=tmp_path / "camera.yaml",
+                    duration_s=1.5 + n * script.period_s)
+    assert s.frames == n
+    p = _handeye("calibrate", str(sess), "-o", str(tmp_path / "out"), "--method", "kronecker",
+                 "--bootstrap", "0", "--no-report")
     assert p.returncode == 0, p.stderr[-2000:]
     res = yaml.safe_load((tmp_path / "out" / "handeye.yaml").read_text())
     X = np.array(res["transform"]["matrix"])
     rot, trans = float(se3.rotation_error_deg(sp.X, X)), float(se3.translation_error_mm(sp.X, X))
-    print(f"capture-then-calibrate ({len(prog.shot)} frames): {rot:.4f} deg, {trans:.3f} mm")
-    assert rot < 0.1 and trans < 1.0
-
-
-def test_a_reconnect_stuck_on_a_silent_server_is_replaced_by_a_fresh_worker(tmp_path):
-    """After the controller dies, its address is taken by a server that accepts and never answers
-    (reconnect() then blocks holding the GIL): the watchdog replaces the worker until a real
-    controller is back."""
-    clock_start = time.time() - UPTIME
-    sess = tmp_path / "sess"
-    sim = SimProcess("127.0.0.44", clock_start=clock_start).start()
-    try:
-        with _Capture(robot="127.0.0.44", camera=None, out_dir=sess, hang_s=1.0) as cap:
-            cap.wait_rows(sess / "robot.csv", 200)
-            sim.kill()
-            srv = socket.socket()
-            srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            srv.bind(("127.0.0.44", 30004))
-            srv.listen(8)
-            deadline = time.time() + 10
-            while time.time() < deadline and "link_hung" not in [e[1] for e in _events(sess)]:
-                time.sleep(0.1)
-            srv.close()
-            n_before = (sess / "robot.csv").read_text().count("\n")
-            sim = SimProcess("127.0.0.44", clock_start=clock_start).start()
-            cap.wait_rows(sess / "robot.csv", n_before + 200)
-    finally:
-        sim.kill()
-    kinds = [e[1] for e in _events(sess)]
-    assert "link_hung" in kinds and kinds.index("link_lost") < kinds.index("link_hung")
-    assert kinds[kinds.index("link_hung"):].count("reconnected") >= 1
-    d = read_robot_csv(sess / "robot.csv")
-    assert np.all(np.diff(d["timestamp"]) > 0)
-    _check_rows_follow_script(d, Script())
+    assert rot < 0.1 and trans < 1.0, (rot, trans)
 
 
 def test_bad_inputs_fail_before_connecting(tmp_path):
@@ -675,3 +718,105 @@ def test_bad_inputs_fail_before_connecting(tmp_path):
     with pytest.raises(InputError, match="trigger"):
         run_capture("127.0.0.250", None, tmp_path / "s", trigger="sometimes")
     assert not (tmp_path / "s").exists()
+
+
+# ----------------------------------------------------------------------------- real processes
+#
+# The real ur_rtde client in the real link worker against the simulator as a child process: these
+# assert what the files and exit codes say, never how many samples arrived in how much wall time
+# (waits are generous guards against a hang, not measurements). The 500 Hz soak with its kept-tick
+# ratio is a benchmark: `handeye bench capture`.
+
+def _handeye(*args, timeout=300, **kw):
+    return subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, **kw)
+
+
+def _wait_for(pred, timeout_s: float = 60.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _rows(path: Path) -> int:
+    return path.read_bytes().count(b"\n") - 1 if path.exists() else -1
+
+
+def test_unreachable_host_fails_with_exit_2(tmp_path):
+    p = _handeye("capture", "--robot", "127.0.0.250", "-o", str(tmp_path / "s"))
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "127.0.0.250" in lines[0] and "Traceback" not in p.stderr
+    assert not (tmp_path / "s" / "robot.csv").exists()
+
+
+def _start_capture(sess: Path, host: str, *extra):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "cli.main", "capture", "--robot", host, "-o", str(sess),
+                             "--quiet", *extra], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_ends_a_real_capture_cleanly_and_resume_appends(tmp_path, sig):
+    sess, host = tmp_path / "sess", "127.0.0.36" if sig == signal.SIGINT else "127.0.0.37"
+    with SimProcess(host):
+        proc = _start_capture(sess, host)
+        _wait_for(lambda: _rows(sess / "robot.csv") >= 100 or proc.poll() is not None, what="rows")
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        name = "ctrl-c" if sig == signal.SIGINT else "sigterm"
+        assert f"ended by {name}" in out
+        first = (sess / "robot.csv").read_bytes()
+        n1 = first.count(b"\n") - 1
+        assert first.endswith(b"\n") and f" {n1} samples written" in out
+        end = _events(sess)[-1]
+        assert end[1] == "end" and end[3].startswith(f"{name}; {n1} samples")
+        assert len(yaml.safe_load((sess / "clock.yaml").read_text())["segments"]) == 1
+        p = _handeye("capture", "--robot", host, "-o", str(sess), "--duration-s", "0.5")
+        assert p.returncode == 2 and "--resume" in p.stderr
+        p = _handeye("capture", "--robot", host, "-o", str(sess), "--duration-s", "0.7",
+                     "--resume", "--quiet")
+        assert p.returncode == 0, p.stderr
+    second = (sess / "robot.csv").read_bytes()
+    assert second.startswith(first) and second.count(b"timestamp") == 1
+    d = read_robot_csv(sess / "robot.csv")
+    assert np.all(d["segment"][:n1] == 0) and np.all(d["segment"][n1:] == 1)
+    assert len(yaml.safe_load((sess / "clock.yaml").read_text())["segments"]) == 2
+    assert [e[1] for e in _events(sess)].count("resume") == 1
+    _check_rows_follow_script(d, Script())
+
+
+def test_a_real_capture_killed_with_sigkill_leaves_a_session_calibrate_reads(tmp_path):
+    """SIGKILL (no handler runs): every line written is whole, every image has its time, and
+    `handeye calibrate SESSION` reads the files (it answers or says why the data cannot, exit 0,
+    2 or 3 about the content, never a parse error or a traceback); --resume then refits the lost
+    clock map from robot.csv."""
+    sess, host = tmp_path / "sess", "127.0.0.38"
+    board = tmp_path / "board.yaml"
+    board.write_text("type: charuco\ndictionary: DICT_5X5_100\nsquares_x: 5\nsquares_y: 7\n"
+                     "square_length_m: 0.03\nmarker_length_m: 0.022\n")
+    with SimProcess(host):
+        proc = _start_capture(sess, host, "--camera", _images(tmp_path / "cam", 50), "--trigger",
+                              "interval", "--interval-s", "0.05", "--board", str(board))
+        _wait_for(lambda: _rows(sess / "images.csv") >= 3 or proc.poll() is not None, what="frames")
+        proc.kill()
+        proc.communicate(timeout=60)
+        robot = (sess / "robot.csv").read_text()
+        assert robot.endswith("\n") and all(len(r.split(",")) == len(ROBOT_HEADER)
+                                            for r in robot.splitlines())
+        names = {p.name for p in (sess / "images").iterdir() if not p.name.startswith(".")}
+        assert names <= {r[0] for r in _image_rows(sess)}
+        p = _handeye("calibrate", str(sess), "-o", str(tmp_path / "out"), "--bootstrap", "0",
+                     "--no-report")
+        assert p.returncode in (0, 2, 3) and "Traceback" not in p.stderr, p.stderr[-2000:]
+        assert "robot.csv" not in p.stderr and "images.csv" not in p.stderr, p.stderr
+        p = _handeye("capture", "--robot", host, "-o", str(sess), "--duration-s", "0.3",
+                     "--resume", "--quiet")
+        assert p.returncode == 0, p.stderr
+    segs = yaml.safe_load((sess / "clock.yaml").read_text())["segments"]
+    assert [s["segment"] for s in segs] == [0, 1]

@@ -7,17 +7,33 @@ continuous controller clock: every (re)connection and every clock restart opens 
 segment gets its own map.
 
 Pure core, no I/O: `SampleFilter` (new samples only; a clock going backwards opens a segment),
-`ClockMapper` (online fit of the zero-latency envelope), `ClockFit` (one segment's map).
+`ClockMapper` (online fit of the zero-latency envelope), `ClockFit` (one segment's map), and
+`SystemClock`, the host clocks every capture module reads through an injected `clock` (tests drive
+a virtual one in lock-step with the simulated controller, fixtures/rtde_sim.py).
 """
 
 from __future__ import annotations
 
 import math
+import time as _time
 from dataclasses import dataclass
 
 import numpy as np
 
 CLOCK_MODEL = "host_time = timestamp + offset_s + drift * (timestamp - t_ref_s)"
+
+
+class SystemClock:
+    """The host's clocks: `time()` (UNIX seconds, what files record), `monotonic()` (seconds, for
+    deadlines and intervals) and `sleep(s)`. The capture modules take one as `clock`, so the same
+    code runs against the real clock or a virtual one stepped by a test."""
+
+    time = staticmethod(_time.time)
+    monotonic = staticmethod(_time.monotonic)
+    sleep = staticmethod(_time.sleep)
+
+
+SYSTEM_CLOCK = SystemClock()
 
 
 class SampleFilter:
@@ -60,6 +76,9 @@ class ClockFit:
 
     def host_from_controller(self, ts):
         return ts + self.offset_s + self.drift * (np.asarray(ts) - self.t_ref_s)
+
+    def controller_from_host(self, host):
+        return (np.asarray(host) - self.offset_s + self.drift * self.t_ref_s) / (1.0 + self.drift)
 
     def as_dict(self) -> dict:
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v)

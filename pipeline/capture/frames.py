@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.capture.clock import SYSTEM_CLOCK
 from pipeline.core.errors import InputError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -34,11 +35,11 @@ class Frame:
 class VideoSource:
     """cv2.VideoCapture source. Live sources (device index, stream URL) are read continuously in a
     thread so a take returns the newest frame; files and image-sequence patterns are read one
-    frame per take."""
+    frame per take. `clock` (pipeline.capture.clock) stamps the frames."""
 
-    def __init__(self, spec: str):
+    def __init__(self, spec: str, clock=SYSTEM_CLOCK):
         import cv2
-        self.spec = spec
+        self.spec, self.clock = spec, clock
         self.live = spec.isdigit() or "://" in spec
         self.cap = cv2.VideoCapture(int(spec) if spec.isdigit() else spec)
         if not self.cap.isOpened():
@@ -54,7 +55,7 @@ class VideoSource:
     def _grab_loop(self):
         while not self._stop.is_set():
             ok, img = self.cap.read()
-            t = time.time()
+            t = self.clock.time()
             if not ok:
                 time.sleep(0.01)
                 continue
@@ -70,7 +71,7 @@ class VideoSource:
         if not ok:
             self.ended = True
             return None
-        return Frame(time.time(), img)
+        return Frame(self.clock.time(), img)
 
     def new_files(self) -> list[Frame]:
         return []
@@ -82,12 +83,13 @@ class VideoSource:
 
 class FolderSource:
     """A folder another program writes images into: every new, complete image file is a frame,
-    timed by its modification time. Files present when the capture starts are not taken."""
+    timed by its modification time. Files present when the capture starts are not taken. `clock`
+    (pipeline.capture.clock) is the host clock the modification times are compared with."""
 
     triggered_externally = True
 
-    def __init__(self, folder: str | os.PathLike, settle_s: float = 0.2):
-        self.folder = Path(folder)
+    def __init__(self, folder: str | os.PathLike, settle_s: float = 0.2, clock=SYSTEM_CLOCK):
+        self.folder, self.clock = Path(folder), clock
         self.settle_s = settle_s
         self.seen = set(self._list())
         self.sizes: dict[str, int] = {}
@@ -103,7 +105,7 @@ class FolderSource:
 
     def new_files(self) -> list[Frame]:
         out = []
-        now = time.time()
+        now = self.clock.time()
         for name in sorted(set(self._list()) - self.seen):
             p = self.folder / name
             try:
@@ -126,11 +128,11 @@ class FolderSource:
         pass
 
 
-def open_frame_source(spec: str | None):
+def open_frame_source(spec: str | None, clock=SYSTEM_CLOCK):
     """None (no camera), a FolderSource for a folder, else a VideoSource (InputError if it cannot
     be opened)."""
     if spec is None or spec == "" or spec.lower() == "none":
         return None
     if Path(spec).is_dir():
-        return FolderSource(spec)
-    return VideoSource(spec)
+        return FolderSource(spec, clock=clock)
+    return VideoSource(spec, clock)

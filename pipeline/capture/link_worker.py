@@ -34,8 +34,8 @@ import pickle
 import signal
 import struct
 import sys
-import time
 
+from pipeline.capture.clock import SYSTEM_CLOCK
 from pipeline.capture.link import ROBOT_VARIABLES
 
 BATCH_S = 0.01           # a non-empty batch is sent after this long
@@ -89,7 +89,7 @@ def _detach():
     return out
 
 
-def _connect(out, ppid: int, make, retry: bool):
+def _connect(send, make, retry: bool, clock=SYSTEM_CLOCK, check_parent=lambda: None):
     """`make()` until it returns a client; None when it fails and `retry` is off (the error is
     sent). Retries back off from 0.1 s to 0.5 s."""
     backoff = 0.1
@@ -98,71 +98,80 @@ def _connect(out, ppid: int, make, retry: bool):
             return make()
         except Exception as exc:  # noqa: BLE001 - the client raises RuntimeError, boost errors vary
             if not retry:
-                _send(out, ("error", str(exc)))
+                send(("error", str(exc)))
                 return None
-            _send(out, ("retry", str(exc)))
-            time.sleep(backoff)
+            send(("retry", str(exc)))
+            clock.sleep(backoff)
             backoff = min(backoff * 1.5, 0.5)
-            _check_parent(ppid)
+            check_parent()
 
 
-def _reconnect(rtde, out, ppid: int):
-    """After `isConnected()` turned False: `reconnect()` with backoff until it succeeds."""
-    _send(out, ("lost", "isConnected() is False"))
-    backoff = 0.1
-    attempts = 0
-    while True:
-        attempts += 1
-        try:
-            if rtde.reconnect():
-                break
-        except Exception as exc:  # noqa: BLE001
-            _send(out, ("retry", str(exc)))
-        _check_parent(ppid)
-        time.sleep(backoff)
-        backoff = min(backoff * 1.5, 0.5)
-    _send(out, ("reconnected", {"attempts": attempts}))
+class Streamer:
+    """The worker's loop, one step at a time: poll the getters, keep untorn new samples, send
+    them in batches (an empty one as a heartbeat), and after `isConnected()` turned False call
+    `reconnect()` with backoff. `send(msg)` delivers a message; `clock` is the host clock
+    (pipeline.capture.clock.SystemClock, or a virtual one in lock-step tests). The child process
+    runs `step()` forever; a test steps it against a simulated client."""
 
+    def __init__(self, rtde, send, poll_s: float, clock=SYSTEM_CLOCK, check_parent=lambda: None):
+        self.rtde, self.send, self.poll_s, self.clock = rtde, send, poll_s, clock
+        self.check_parent = check_parent
+        self.last_ts = None
+        self.torn = 0
+        self.batch: list = []
+        self.t_sent = clock.monotonic()
+        self.lost = False
+        self.backoff, self.attempts = 0.1, 0
 
-def _stream(rtde, out, ppid: int, poll_s: float):
-    """Poll the getters and send the samples in batches, forever (until the parent goes)."""
-    last_ts = None
-    torn = 0
-    batch: list = []
-    t_sent = time.monotonic()
-    get_ts, get_pose = rtde.getTimestamp, rtde.getActualTCPPose
-    get_speed, get_bits, connected = rtde.getActualTCPSpeed, rtde.getSafetyStatusBits, rtde.isConnected
-    while True:
-        now_m = time.monotonic()
-        if batch and now_m - t_sent >= BATCH_S or now_m - t_sent >= HEARTBEAT_S:
-            _send(out, ("samples", batch))
-            batch, t_sent = [], now_m
-            _check_parent(ppid)
-        if not connected():
-            if batch:
-                _send(out, ("samples", batch))
-                batch = []
-            _reconnect(rtde, out, ppid)
-            t_sent = time.monotonic()
-            continue
-        ts = get_ts()
-        if ts == last_ts or ts != ts:          # no new package (or not a number yet)
-            time.sleep(poll_s)
-            continue
-        recv = time.time()
-        pose = get_pose()
-        speed = get_speed()
-        bits = get_bits()
+    def step(self):
+        if self.lost:
+            self._try_reconnect()
+            return
+        rtde, clock = self.rtde, self.clock
+        now_m = clock.monotonic()
+        if self.batch and now_m - self.t_sent >= BATCH_S or now_m - self.t_sent >= HEARTBEAT_S:
+            self.send(("samples", self.batch))
+            self.batch, self.t_sent = [], now_m
+        if not rtde.isConnected():
+            if self.batch:
+                self.send(("samples", self.batch))
+                self.batch = []
+            self.send(("lost", "isConnected() is False"))
+            self.lost, self.backoff, self.attempts = True, 0.1, 0
+            return
+        ts = rtde.getTimestamp()
+        if ts == self.last_ts or ts != ts:          # no new package (or not a number yet)
+            clock.sleep(self.poll_s)
+            return
+        recv = clock.time()
+        pose = rtde.getActualTCPPose()
+        speed = rtde.getActualTCPSpeed()
+        bits = rtde.getSafetyStatusBits()
         # Only the newest buffered package is applied: a second read shows whether the values
         # above all belong to the same package.
-        if get_ts() != ts:
-            torn += 1
-            if torn > TORN_SPIN_LIMIT:
-                time.sleep(poll_s)
-            continue
-        torn = 0
-        last_ts = ts
-        batch.append((ts, recv, tuple(pose), tuple(speed), int(bits)))
+        if rtde.getTimestamp() != ts:
+            self.torn += 1
+            if self.torn > TORN_SPIN_LIMIT:
+                clock.sleep(self.poll_s)
+            return
+        self.torn = 0
+        self.last_ts = ts
+        self.batch.append((ts, recv, tuple(pose), tuple(speed), int(bits)))
+
+    def _try_reconnect(self):
+        self.attempts += 1
+        try:
+            ok = self.rtde.reconnect()
+        except Exception as exc:  # noqa: BLE001
+            self.send(("retry", str(exc)))
+            ok = False
+        if ok:
+            self.send(("reconnected", {"attempts": self.attempts}))
+            self.lost, self.t_sent = False, self.clock.monotonic()
+            return
+        self.check_parent()
+        self.clock.sleep(self.backoff)
+        self.backoff = min(self.backoff * 1.5, 0.5)
 
 
 def worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_priority: int = 0) -> int:
@@ -174,18 +183,23 @@ def worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_prio
     rt = _raise_priority(rt_priority)
     import rtde_receive
 
+    def send(msg):
+        _send(out, msg)
+        _check_parent(ppid)
+
     def make():
         return rtde_receive.RTDEReceiveInterface(host, frequency, list(ROBOT_VARIABLES), False,
                                                  False, rt_priority if rt else 0)
     try:
-        rtde = _connect(out, ppid, make, retry)
+        rtde = _connect(send, make, retry, check_parent=lambda: _check_parent(ppid))
         if rtde is None:
             return 3
-        _send(out, ("connected", {"host": host}))
-        _stream(rtde, out, ppid, poll_s)
+        send(("connected", {"host": host}))
+        streamer = Streamer(rtde, send, poll_s)
+        while True:
+            streamer.step()
     except _ParentGone:
         return 0
-    return 0       # pragma: no cover - _stream only ends by an exception
 
 
 def main(argv=None) -> int:

@@ -13,19 +13,24 @@ Layout (units: metres and radians for poses, seconds for times):
   board and intrinsics given), `link.log` (what the RTDE client printed).
 - `config.yaml`: a calibration config (docs/config.md) pairing images and robot poses by time.
 
-Every line is flushed as written and robot.csv is fsynced about once a second; a full disk raises
-`DiskFullError` with the lines so far intact, and `--resume` first removes a line cut short.
+Every line is flushed as written (one write per line) and robot.csv is fsynced about once a
+second; a full disk raises `DiskFullError` with the lines so far intact, and `--resume` first
+removes a line cut short. The files are readable by `handeye calibrate` at every moment, so a
+capture killed at any point (even SIGKILL) leaves a session: board.yaml and camera.yaml, then
+the CSV files with their headers, then config.yaml (atomically, naming only files that exist) are
+written before any sample, and a frame is written under a hidden temporary name, then its
+images.csv line, then renamed into place (an image never lacks its time).
 """
 
 from __future__ import annotations
 
 import errno
 import os
-import time
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.capture.clock import SYSTEM_CLOCK
 from pipeline.capture.frames import Frame
 from pipeline.core.errors import InputError
 from pipeline.core.fileio import dump_yaml, write_text_atomic
@@ -73,15 +78,19 @@ def _truncate_partial_line(path: Path) -> int:
 
 class SessionWriter:
     """Owns the session folder: appends lines (flushed one by one) and writes the YAML files
-    atomically. `opener` is injectable so tests can simulate a full disk."""
+    atomically. `opener` is injectable so tests can simulate a full disk, `clock`
+    (pipeline.capture.clock) times the fsyncs. With `defer_open` the CSV files are created only by
+    `open_files()` (after the board and intrinsics copies are in place)."""
 
-    def __init__(self, folder: str | os.PathLike, resume: bool = False, opener=open):
+    def __init__(self, folder: str | os.PathLike, resume: bool = False, opener=open,
+                 clock=SYSTEM_CLOCK, defer_open: bool = False):
         self.dir = Path(folder)
         self.robot_path = self.dir / "robot.csv"
         self.images_path = self.dir / "images.csv"
         self.events_path = self.dir / "events.csv"
         self.images_dir = self.dir / "images"
-        self.opener = opener
+        self.opener, self.clock = opener, clock
+        self.robot = self.images = self.events = None
         self.resume_info: dict = {"resumed": False}
         if self.robot_path.exists() and not resume:
             raise InputError("a capture session is already here; pass --resume to append to it or "
@@ -93,12 +102,17 @@ class SessionWriter:
         self.robot_lines = 0
         if resume and self.robot_path.exists():
             self._check_resume()
+        self.next_image = 1 + max([int(p.stem.split("_")[-1]) for p in self.images_dir.glob("frame_*")
+                                   if p.stem.split("_")[-1].isdigit()] or [0])
+        self._last_sync = clock.monotonic()
+        if not defer_open:
+            self.open_files()
+
+    def open_files(self):
+        """Create (or append to) robot.csv, images.csv and events.csv."""
         self.robot = self._open(self.robot_path, ROBOT_HEADER)
         self.images = self._open(self.images_path, IMAGES_HEADER)
         self.events = self._open(self.events_path, EVENTS_HEADER)
-        self.next_image = 1 + max([int(p.stem.split("_")[-1]) for p in self.images_dir.glob("frame_*")
-                                   if p.stem.split("_")[-1].isdigit()] or [0])
-        self._last_sync = time.monotonic()
 
     def _check_resume(self):
         removed = {}
@@ -147,7 +161,7 @@ class SessionWriter:
                          str(int(bits)), "1" if stopped else "0", f"{recv:.6f}", str(segment)])
         self._write(self.robot, line + "\n", self.robot_path)
         self.robot_lines += 1
-        now = time.monotonic()
+        now = self.clock.monotonic()
         if now - self._last_sync > 1.0:
             self._last_sync = now
             try:
@@ -162,7 +176,9 @@ class SessionWriter:
         detail = detail.replace(",", ";").replace("\n", " ")
         self._write(self.events, f"{host_time:.6f},{kind},{segment},{detail}\n", self.events_path)
 
-    def save_frame(self, frame: Frame) -> str:
+    def save_frame(self, frame: Frame, host_time: float) -> str:
+        """The frame's file (under a hidden name), then its images.csv line, then the rename into
+        images/: killed at any point, no image lacks its time. Returns the image's name."""
         import shutil
         if frame.path is not None:
             name = frame.path.name
@@ -176,6 +192,7 @@ class SessionWriter:
             tmp = self.images_dir / f".{name}.tmp.png"
             if not cv2.imwrite(str(tmp), frame.image):
                 raise DiskFullError(errno.ENOSPC, f"could not write {tmp}")
+        self.image_row(name, host_time)
         os.replace(tmp, self.images_dir / name)
         self.next_image += 1
         return name
@@ -196,6 +213,8 @@ class SessionWriter:
 
     def close(self):
         for fh in (self.robot, self.images, self.events):
+            if fh is None:
+                continue
             try:
                 fh.flush()
                 os.fsync(fh.fileno())
