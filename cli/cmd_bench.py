@@ -1,4 +1,4 @@
-"""`handeye bench paper|association|speed`: run a benchmark, print its tables, write CSV + PNG.
+"""`handeye bench paper|association|speed|capture`: run a benchmark, print its tables, write CSV + PNG.
 
 Wiring only: the benchmarks live in pipeline/bench/ (pure cores + file shells). numpy, matplotlib
 and OpenCV are imported inside the command bodies so `handeye --help` stays instant.
@@ -244,4 +244,30 @@ def bench_speed(
     res = run_speed(cfg, progress=_progress("bench speed: sizes"))
     w = write_speed(res, out or Path("bench-out") / "speed")
     _print_tables(speed_tables(res), plain)
+    _written(w)
+
+
+@bench_app.command("capture")
+def bench_capture(
+    duration_s: Annotated[Optional[float], typer.Option(
+        "--duration-s", help="Seconds recorded [10; quick 3].")] = None,
+    version: Annotated[str, typer.Option(
+        help="Simulated controller: e-series (500 Hz) or cb3 (125 Hz).")] = "e-series",
+    host: Annotated[str, typer.Option(
+        help="Loopback address the simulator listens on (port 30004).")] = "127.0.0.61",
+    out: OutOpt = None,
+    quick: QuickOpt = False,
+    plain: PlainOpt = False,
+):
+    """The real-time capture soak: `handeye capture` against the simulated controller at its real
+    rate; prints the kept-tick ratio (PASS/FAIL against 0.95), the lost-tick runs and the gaps."""
+    from pipeline.bench.capture import (CaptureBenchConfig, capture_tables, run_capture_bench,
+                                        write_capture)
+
+    base = CaptureBenchConfig.quick() if quick else CaptureBenchConfig()
+    cfg = _config(CaptureBenchConfig, duration_s=duration_s if duration_s is not None else base.duration_s,
+                  version=version, host=host, target_ratio=base.target_ratio)
+    res = run_capture_bench(cfg)
+    w = write_capture(res, out or Path("bench-out") / "capture")
+    _print_tables(capture_tables(res), plain)
     _written(w)

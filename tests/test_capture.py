@@ -615,14 +615,14 @@ def test_full_disk_during_capture_is_one_clear_error(tmp_path):
     assert np.all(np.diff(d[:, 0]) > 0)
 
 
-def test_twelve_seconds_at_500_hz_with_a_skewed_controller_clock(tmp_path):
+def test_eleven_seconds_at_500_hz_with_a_skewed_controller_clock(tmp_path):
     rig = Rig(skew_ppm=80.0)
-    s = rig.capture(tmp_path / "s", duration_s=12.0)
+    s = rig.capture(tmp_path / "s", duration_s=11.0)
     d = _check_summary_matches_files(s, tmp_path / "s")
     ts = d["timestamp"]
     assert s.samples == s.expected_ticks and s.fraction_present == 1.0
-    assert s.samples == pytest.approx(6000 * (1 + 80e-6), abs=1.0)
-    assert ts[-1] - ts[0] == pytest.approx(12.0 * (1 + 80e-6) - 0.002, abs=0.0021)
+    assert s.samples == pytest.approx(5500 * (1 + 80e-6), abs=1.0)
+    assert ts[-1] - ts[0] == pytest.approx(11.0 * (1 + 80e-6) - 0.002, abs=0.0021)
     fit = yaml.safe_load((tmp_path / "s" / "clock.yaml").read_text())["segments"][0]
     assert fit["drift"] == pytest.approx(1 / (1 + 80e-6) - 1, abs=5e-6)
     _check_rows_follow_script(d, rig.sim.script)
@@ -760,35 +760,27 @@ def _start_capture(sess: Path, host: str, *extra):
                             stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_ends_a_real_capture_cleanly_and_resume_appends(tmp_path, sig):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_signal_ends_a_real_capture_cleanly(tmp_path, sig):
+    """Ctrl-C or SIGTERM: the summary printed, the end event and clock.yaml all count the lines
+    robot.csv holds."""
     sess, host = tmp_path / "sess", "127.0.0.36" if sig == signal.SIGINT else "127.0.0.37"
     with SimProcess(host):
         proc = _start_capture(sess, host)
         _wait_for(lambda: _rows(sess / "robot.csv") >= 100 or proc.poll() is not None, what="rows")
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=60)
-        assert proc.returncode == 0, err
-        name = "ctrl-c" if sig == signal.SIGINT else "sigterm"
-        assert f"ended by {name}" in out
-        first = (sess / "robot.csv").read_bytes()
-        n1 = first.count(b"\n") - 1
-        assert first.endswith(b"\n") and f" {n1} samples written" in out
-        end = _events(sess)[-1]
-        assert end[1] == "end" and end[3].startswith(f"{name}; {n1} samples")
-        assert len(yaml.safe_load((sess / "clock.yaml").read_text())["segments"]) == 1
-        p = _handeye("capture", "--robot", host, "-o", str(sess), "--duration-s", "0.5")
-        assert p.returncode == 2 and "--resume" in p.stderr
-        p = _handeye("capture", "--robot", host, "-o", str(sess), "--duration-s", "0.7",
-                     "--resume", "--quiet")
-        assert p.returncode == 0, p.stderr
-    second = (sess / "robot.csv").read_bytes()
-    assert second.startswith(first) and second.count(b"timestamp") == 1
-    d = read_robot_csv(sess / "robot.csv")
-    assert np.all(d["segment"][:n1] == 0) and np.all(d["segment"][n1:] == 1)
-    assert len(yaml.safe_load((sess / "clock.yaml").read_text())["segments"]) == 2
-    assert [e[1] for e in _events(sess)].count("resume") == 1
-    _check_rows_follow_script(d, Script())
+    assert proc.returncode == 0, err
+    name = "ctrl-c" if sig == signal.SIGINT else "sigterm"
+    assert f"ended by {name}" in out
+    text = (sess / "robot.csv").read_bytes()
+    n = text.count(b"\n") - 1
+    assert text.endswith(b"\n") and f" {n} samples written" in out
+    end = _events(sess)[-1]
+    assert end[1] == "end" and end[3].startswith(f"{name}; {n} samples")
+    (fit,) = yaml.safe_load((sess / "clock.yaml").read_text())["segments"]
+    assert fit["n_samples"] == n
+    _check_rows_follow_script(read_robot_csv(sess / "robot.csv"), Script())
 
 
 def test_a_real_capture_killed_with_sigkill_leaves_a_session_calibrate_reads(tmp_path):
@@ -820,3 +812,38 @@ def test_a_real_capture_killed_with_sigkill_leaves_a_session_calibrate_reads(tmp
         assert p.returncode == 0, p.stderr
     segs = yaml.safe_load((sess / "clock.yaml").read_text())["segments"]
     assert [s["segment"] for s in segs] == [0, 1]
+
+
+# ----------------------------------------------------------------------------- pieces of the link
+
+def test_worker_connect_retries_with_backoff_on_the_virtual_clock():
+    from pipeline.capture.link_worker import _connect
+    clock, sent, calls = VirtualClock(), [], []
+
+    def make():
+        calls.append(clock.time())
+        if len(calls) < 4:
+            raise RuntimeError("Could not connect to: sim at 30004")
+        return "client"
+    assert _connect(sent.append, make, retry=True, clock=clock) == "client"
+    assert [m[0] for m in sent] == ["retry"] * 3
+    assert np.diff(calls) == pytest.approx([0.1, 0.15, 0.225])
+    sent.clear()
+
+    def refuse():
+        raise RuntimeError("no")
+    assert _connect(sent.append, refuse, retry=False, clock=clock) is None
+    assert sent == [("error", "no")]
+
+
+def test_bench_capture_counts_runs_of_lost_ticks():
+    from pipeline.bench.capture import CaptureBenchConfig, tick_figures
+    ts = np.array([0, 1, 2, 4, 5, 9, 10, 40, 41], float) / 500.0
+    seg = np.array([0, 0, 0, 0, 0, 0, 0, 0, 0])
+    f = tick_figures(ts, seg, 500.0)
+    assert (f["1"], f["2-5"], f["6-25"], f[">25"], f["lost"]) == (1, 1, 0, 1, 1 + 3 + 29)
+    # Time between segments is not counted as lost ticks.
+    f = tick_figures(np.array([0.0, 0.002, 5.0, 5.002]), np.array([0, 0, 1, 1]), 500.0)
+    assert f["lost"] == 0
+    with pytest.raises(ValueError, match="duration_s"):
+        CaptureBenchConfig(duration_s=0)

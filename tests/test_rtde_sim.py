@@ -1,5 +1,8 @@
-"""The simulated UR controller: the script as a pure function, the wire format against a raw socket,
-and the real ur_rtde client against the simulator running as a child process (127.0.0.2x:30004)."""
+"""The simulated UR controller: the script as a pure function, the lock-step client model on a
+virtual clock, the wire format against a raw socket, and the real ur_rtde client against the
+simulator running as a child process (127.0.0.2x:30004). The process tests wait for what they
+observe (generous deadlines guard against a hang); none asserts how much happened in how much wall
+time."""
 
 from __future__ import annotations
 
@@ -11,8 +14,11 @@ import time
 import numpy as np
 
 from pipeline.core import se3
+import pytest
+
 from fixtures.rtde_sim import (OUTPUT_TYPES, SAFETY_PROTECTIVE_STOP, TYPE_FORMATS, Fault, Recipe,
-                               Script, SimProcess, pack)
+                               Script, SimClient, SimController, SimProcess, VirtualClock, pack)
+from fixtures.rtde_sim import _Blocked
 
 
 def test_script_dwells_on_waypoints_and_moves_smoothly():
@@ -92,8 +98,9 @@ def test_wire_handshake_and_data_packages_follow_the_script():
                 got.append((ts, rest[:6], rest[6]))
     script = Script()
     ts = np.array([g[0] for g in got])
-    assert np.all(np.diff(ts) > 0)
-    assert np.allclose(np.diff(ts), 0.002, atol=1e-9)
+    # On the 500 Hz grid, increasing (a starved simulator may skip ahead, never repeat or go back).
+    steps = np.diff(ts) / 0.002
+    assert np.all(steps >= 1 - 1e-6) and np.allclose(steps, np.round(steps), atol=1e-6)
     for t, pose, bits in got:
         assert np.allclose(pose, script.state_at(t).pose, atol=1e-12) and bits == 1
 
@@ -105,7 +112,7 @@ def test_real_client_reads_every_variable_of_both_versions():
             r = rtde_receive.RTDEReceiveInterface(host, -1.0, [])
             try:
                 t0 = r.getTimestamp()
-                time.sleep(0.3)
+                _wait(lambda: r.getTimestamp() > t0, "a newer timestamp")
                 t1 = r.getTimestamp()
                 # Timestamps sit on the controller's tick grid of the version's default rate.
                 assert abs(t1 * rate - round(t1 * rate)) < 1e-6 and t1 > t0
@@ -119,6 +126,15 @@ def test_real_client_reads_every_variable_of_both_versions():
                 r.disconnect()
 
 
+def _wait(pred, what: str, timeout_s: float = 30.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 def test_live_protective_stop_and_stall_by_signal():
     import rtde_receive
     with SimProcess("127.0.0.24") as sim:
@@ -126,22 +142,76 @@ def test_live_protective_stop_and_stall_by_signal():
                                               ["timestamp", "actual_TCP_pose", "safety_status_bits"])
         try:
             sim.signal(signal.SIGUSR2)
-            deadline = time.time() + 3
-            while r.getSafetyStatusBits() != SAFETY_PROTECTIVE_STOP and time.time() < deadline:
-                time.sleep(0.01)
+            _wait(lambda: r.getSafetyStatusBits() == SAFETY_PROTECTIVE_STOP, "the protective stop")
+            t0, p0 = r.getTimestamp(), r.getActualTCPPose()
+            _wait(lambda: r.getTimestamp() > t0 + 0.1, "0.1 s of controller time")
             assert r.getSafetyStatusBits() == SAFETY_PROTECTIVE_STOP
-            p0 = r.getActualTCPPose()
-            time.sleep(0.2)
             assert r.getActualTCPPose() == p0           # the arm is halted
             sim.signal(signal.SIGUSR2)
+            _wait(lambda: r.getSafetyStatusBits() == 1, "the end of the stop")
             sim.signal(signal.SIGUSR1)                  # stall: connected, nothing sent
-            time.sleep(0.2)
+
+            def stalled():
+                t_a = r.getTimestamp()
+                time.sleep(0.3)
+                return r.getTimestamp() == t_a
+            _wait(stalled, "the stream to stop")
+            assert r.isConnected()
             t_a = r.getTimestamp()
-            time.sleep(0.3)
-            assert r.getTimestamp() == t_a and r.isConnected()
             sim.signal(signal.SIGUSR1)
-            time.sleep(0.2)
-            assert r.getTimestamp() > t_a
-            assert r.getSafetyStatusBits() == 1
+            _wait(lambda: r.getTimestamp() > t_a, "the stream to resume")
         finally:
             r.disconnect()
+
+
+# ----------------------------------------------------------------------------- lock-step model
+
+def _client(script=None, **kw):
+    clock = VirtualClock()
+    sim = SimController(clock, script or Script(start_s=1000.0), uptime_s=1000.0005, **kw)
+    return clock, sim, SimClient(sim)
+
+
+def test_lockstep_client_sees_each_package_after_its_latency_and_keeps_the_newest():
+    clock, sim, c = _client(jitter_s=0.0)
+    assert np.isnan(c.getTimestamp())                              # before the first package
+    clock.advance(0.0015 + 0.0002)          # tick 500001 left at +1.5 ms, applied 0.2 ms later
+    assert c.getTimestamp() == 500001 / 500.0
+    clock.advance(0.0060)                   # three more ticks arrived: only the newest is seen
+    assert c.getTimestamp() == 500004 / 500.0
+    ts, pose = c.getTimestamp(), c.getActualTCPPose()
+    assert np.allclose(pose, sim.script.state_at(ts).pose, atol=1e-12) and c.isConnected()
+
+
+def test_lockstep_client_disconnects_after_2_5_s_of_silence_and_reconnects_after_the_stall():
+    clock, sim, c = _client(Script(start_s=1000.0, faults=(Fault("stall", 1001.0, 4.0),)))
+    clock.advance(1.0)
+    last = c.getTimestamp()
+    assert last == pytest.approx(1001.0 - 0.002) and c.isConnected()
+    clock.advance(2.49)
+    assert c.isConnected() and c.getTimestamp() == last           # stale, still connected
+    clock.advance(0.02)
+    assert not c.isConnected() and c.getTimestamp() == last        # lost: the last values stay
+    with pytest.raises(_Blocked) as b:                              # waits for the first package
+        c.reconnect()
+    assert b.value.until == pytest.approx(sim.clock_start + 1005.0)
+    clock.advance(b.value.until - clock.time())
+    assert c.reconnect() and c.isConnected()
+    clock.advance(0.01)
+    assert c.getTimestamp() > 1005.0
+
+
+def test_lockstep_server_down_refuses_and_silent_blocks_forever():
+    clock, sim, c = _client(Script(start_s=1000.0, faults=(Fault("down", 1000.5, 1.0),
+                                                           Fault("silent", 1002.0, 1.0))))
+    clock.advance(0.6)
+    assert not c.isConnected()
+    with pytest.raises(RuntimeError, match="Could not connect"):
+        c.reconnect()
+    clock.advance(1.0)
+    assert c.reconnect() and c.isConnected()
+    clock.advance(0.6)
+    assert not c.isConnected()
+    with pytest.raises(_Blocked) as b:
+        c.reconnect()
+    assert b.value.until == float("inf")

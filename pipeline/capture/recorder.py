@@ -75,6 +75,7 @@ class CaptureSummary:
     expected_ticks: int = 0
     span_s: float = 0.0
     requested_s: float | None = None
+    window_start: float | None = None     # host time the window opened
 
 
 class _StopRequest:
@@ -197,7 +198,11 @@ class _Recorder:
         self.last_pose = pose
 
     def _count(self, seg: int, ts: float, host: float):
-        """Per-segment tick statistics and the stretches without rows (from the rows written)."""
+        """Per-segment tick statistics and the stretches without rows (from the rows written).
+        A first row read before the connection was reported (the worker was already streaming)
+        moves the window's start back to half a tick before it."""
+        if self.samples == 1 and self.t_begin is not None and host < self.t_begin:
+            self.t_begin = host - 0.5 * (self.dt_min if self.dt_min < math.inf else 0.002)
         prev = self.last_host if self.samples > 1 else self.t_begin
         if prev is not None and host - prev > GAP_MIN_S:
             self.data_gaps.append([prev, host])
@@ -336,7 +341,7 @@ class _Recorder:
         return CaptureSummary(str(self.w.dir), self.samples, self.frames,
                               len(self.seg_stats), self.gaps(t_end) if self.t_begin is not None else [],
                               self.stalls, self.safety_stops, window, rate, frac, {"segments": fits},
-                              self.diversity(), ended_by, expected, span, requested_s)
+                              self.diversity(), ended_by, expected, span, requested_s, self.t_begin)
 
 
 def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, trigger: str = "still",
@@ -402,9 +407,9 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
         link.close()
         if source is not None:
             source.close()
-        _signals_restore(old_handlers)
         t_end = _window_end(rec, clock)
         fits = _close_session(writer, rec, prior_clock, ended_by, error, t_end)
+        _signals_restore(old_handlers)     # after the close: a second Ctrl-C cannot cut it short
     if error is not None:
         if isinstance(error, (RobotLinkError, KeyboardInterrupt)) and not writer.resume_info["resumed"] \
                 and (rec is None or rec.samples == 0):
