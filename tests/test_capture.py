@@ -783,6 +783,25 @@ def test_a_signal_ends_a_real_capture_cleanly(tmp_path, sig):
     _check_rows_follow_script(read_robot_csv(sess / "robot.csv"), Script())
 
 
+def test_ctrl_c_while_a_real_capture_connects_ends_it_and_leaves_nothing(tmp_path):
+    """A listener that accepts and never answers, a 120 s connect timeout: Ctrl-C ends the capture
+    (exit 130) long before that, and the empty session is gone."""
+    sess = tmp_path / "s"
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.35", 30004))
+    srv.listen(4)               # the kernel accepts; nobody ever answers
+    try:
+        proc = _start_capture(sess, "127.0.0.35", "--connect-timeout-s", "120")
+        _wait_for(lambda: (sess / "events.csv").exists() or proc.poll() is not None, what="the start")
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        srv.close()
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert not sess.exists()
+
+
 def test_a_real_capture_killed_with_sigkill_leaves_a_session_calibrate_reads(tmp_path):
     """SIGKILL (no handler runs): every line written is whole, every image has its time, and
     `handeye calibrate SESSION` reads the files (it answers or says why the data cannot, exit 0,

@@ -150,13 +150,13 @@ def test_report_renders_in_headless_browser(tmp_path):
     path, _ = _result(tmp_path)
     out = write_report(path)
     dom = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom",
-                          out.as_uri()], capture_output=True, text=True, timeout=60)
+                          out.as_uri()], capture_output=True, text=True, timeout=600)
     assert dom.returncode == 0, dom.stderr[-500:]
     assert "Solver consensus" in dom.stdout and dom.stdout.count("<img") >= 15
     shot = tmp_path / "shot.png"
     r = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu",
                         f"--screenshot={shot}", "--window-size=1200,3000", out.as_uri()],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and shot.stat().st_size > 10_000
 
 

@@ -15,11 +15,17 @@ vec6 = arrays(np.float64, 6, elements=finite)
 angles = st.floats(0.0, np.pi, allow_nan=False)
 
 
+# No deadline (a loaded machine must not fail a correct example for being slow) and a fixed
+# sequence of examples, so every run of the suite checks the same cases.
+steady = settings(deadline=None, derandomize=True)
+
+
 def unit(v):
     n = np.linalg.norm(v)
     return v / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
 
 
+@steady
 @given(vec3, angles)
 def test_so3_log_inverts_exp_over_the_whole_angle_range(axis, angle):
     omega = unit(axis) * angle
@@ -69,6 +75,7 @@ def test_near_pi_log_recovers_the_rotation(eps):
         assert np.allclose(se3.so3_exp(back), R, atol=1e-8)
 
 
+@steady
 @given(vec6)
 def test_se3_exp_log_round_trip(xi):
     xi = xi.copy()
@@ -98,7 +105,7 @@ def test_stacks_equal_loops():
 
 
 @given(vec6, vec6)
-@settings(max_examples=50)
+@settings(max_examples=50, deadline=None, derandomize=True)
 def test_adjoint_conjugates_twists(a, b):
     T = se3.se3_exp(a)
     lhs = T @ se3.hat_se3(b) @ se3.inv(T)

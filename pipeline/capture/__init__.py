@@ -4,8 +4,8 @@
 with `handeye calibrate SESSION_DIR`. The modules, from the wire to the folder:
 
 - `link_worker`: the child process holding the ur_rtde client (`python -m
-  pipeline.capture.link_worker`); it polls the getters, keeps untorn samples, reconnects, and sends
-  batches to the parent over a pipe.
+  pipeline.capture.link_worker`); its `Streamer` polls the getters, keeps untorn samples,
+  reconnects, and sends batches to the parent over a pipe.
 - `link`: `RobotLink`, the parent's side: spawns the worker, reads its messages, and is the
   watchdog that replaces a hung or dead worker.
 - `clock`: `SampleFilter` (new samples only, segments on clock restarts) and `ClockMapper` (the
@@ -19,4 +19,10 @@ with `handeye calibrate SESSION_DIR`. The modules, from the wire to the folder:
 
 Pure cores (clock, triggers, status) do no I/O; numpy is the only heavy import at module level
 (cv2 and rtde_receive are imported where used).
+
+Every module reads the time through an injected `clock` (`clock.SystemClock` by default) and
+`RobotLink` runs its workers through an injected transport (child processes by default): the tests
+run the recorder, the watchdog and the worker's loop in lock-step with a simulated controller on a
+virtual clock (fixtures/rtde_sim.py), so their counts are exact on any machine; the real-time soak
+is `handeye bench capture` (pipeline/bench/capture.py).
 """
