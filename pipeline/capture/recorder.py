@@ -114,7 +114,6 @@ class _Recorder:
         self.w, self.trig, self.source, self.clock = writer, trig, source, clock
         self.stall_s, self.frequency = stall_s, frequency
         self.filt = SampleFilter(segment=writer.last_segment + 1)
-        self.first_segment = self.filt.segment
         self.clock_map = ClockMapper()
         self.still = StillDetector()
         self.frames_T: list[np.ndarray] = []
@@ -562,7 +561,10 @@ def _record(link: RobotLink, rec: _Recorder, duration_s, stop: _StopRequest, on_
             on_status(rec.status(now_m - mono0))
         if now_m >= next_checkpoint:
             next_checkpoint = now_m + CLOCK_CHECKPOINT_S
-            rec.w.write_yaml("clock.yaml", _clock_doc(prior_clock, rec)[0])
+            try:
+                rec.w.write_yaml("clock.yaml", _clock_doc(prior_clock, rec)[0])
+            except OSError:
+                pass     # best effort: the rows matter, and the close writes the map again
     rec.close_window(rec.t_begin + duration_s if why == "duration" else clock.time())
     _drain(link, rec)
     return why
