@@ -615,6 +615,7 @@ def test_full_disk_during_capture_is_one_clear_error(tmp_path):
     assert np.all(np.diff(d[:, 0]) > 0)
 
 
+@pytest.mark.slow
 def test_eleven_seconds_at_500_hz_with_a_skewed_controller_clock(tmp_path):
     rig = Rig(skew_ppm=80.0)
     s = rig.capture(tmp_path / "s", duration_s=11.0)
@@ -802,6 +803,7 @@ def test_ctrl_c_while_a_real_capture_connects_ends_it_and_leaves_nothing(tmp_pat
     assert not sess.exists()
 
 
+@pytest.mark.slow
 def test_a_real_capture_killed_with_sigkill_leaves_a_session_calibrate_reads(tmp_path):
     """SIGKILL (no handler runs): every line written is whole, every image has its time, and
     `handeye calibrate SESSION` reads the files (it answers or says why the data cannot, exit 0,

@@ -88,6 +88,7 @@ def test_text_comparison_tolerates_only_the_last_digits():
     assert not _same_text_up_to_rounding(a, a + "4\n")
 
 
+@pytest.mark.slow
 def test_make_examples_is_deterministic(tmp_path):
     """Regenerating an example gives the committed files: text files with the same words and the
     same numbers up to rounding in the last digits (another CPU or numpy build), images pixel for

@@ -147,6 +147,7 @@ NOISE_BOUNDS = {"new-mean": (0.1, 2.0), "batch": (0.1, 0.5), "kronecker": (0.05,
 NOISE_BOUNDS.update({m: (1.0, 10.0) for m in OPENCV_METHODS})
 
 
+@pytest.mark.slow
 def test_with_noise_errors_within_bounds():
     A, B = cloud(500, seed=0)
     rng = np.random.default_rng(100)

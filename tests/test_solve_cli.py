@@ -61,6 +61,7 @@ def test_moveit_setup_inferred_when_not_given(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------- doosan (real)
 
+@pytest.mark.slow
 def test_doosan_auto_conventions_match_hand_given(tmp_path, capsys):
     folder = _need(DATA / "doosan-charuco" / "data" / "poses")
     common = ["--robot-poses", folder, "--camera-poses", folder, "--setup", "eye-in-hand",
@@ -109,6 +110,7 @@ def _tabb_camera_poses(folder: Path, out_csv: Path) -> Path:
     return out_csv
 
 
+@pytest.mark.slow
 def test_tabb_inverted_mm_robot_found_automatically(tmp_path, capsys):
     folder = _need(DATA / "tabb-usda-ds1" / "datasets" / "1")
     robot = folder / "robot_cali.txt"
@@ -171,6 +173,7 @@ def test_synthetic_inverted_mm_robot_shuffled_names(tmp_path, capsys):
     assert "T_tcp_cam" in out and "solver spread" in out
 
 
+@pytest.mark.slow
 def test_explicit_option_contradicted_warns_loudly(tmp_path, capsys):
     X, T_base_tcp, C = _scene(seed=4)
     ur = se3.ur_pose_from_T(T_base_tcp)
