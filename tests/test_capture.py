@@ -322,6 +322,25 @@ def test_lockstep_recording_is_exact_and_follows_the_script(tmp_path):
     assert abs(seg["offset_s"] - rig.clock_start) < 0.0005
 
 
+def test_lockstep_runs_are_identical(tmp_path):
+    """Nothing of the machine enters a lock-step run: two runs write the same robot.csv, byte for
+    byte, whatever else the machine was doing."""
+    script = _script(faults=[("stall", 0.7, 0.6), ("protective_stop", 1.5, 0.3)])
+    for name in ("a", "b"):
+        Rig(script, getter_cost_s=0.0002).capture(tmp_path / name, duration_s=2.5)
+    assert (tmp_path / "a" / "robot.csv").read_bytes() == (tmp_path / "b" / "robot.csv").read_bytes()
+
+
+def test_summary_line_without_ticks_says_so():
+    from cli.cmd_capture import summary_line
+    from pipeline.capture.recorder import CaptureSummary
+    s = CaptureSummary("S", 0, 0, 0, [], 0, 0, 0.0, 0.0, float("nan"), {"segments": []}, {}, "ctrl-c",
+                       0, 0.0, None, None)
+    line = summary_line(s)
+    assert "0 samples written" in line and "n/a of the 0 controller ticks" in line
+    assert "ended by ctrl-c" in line and "nan" not in line
+
+
 def test_the_summary_counts_a_short_stream_against_the_requested_duration(tmp_path):
     """The reported case: asked for 5 s, rows for only 2.64 s were written (here the controller
     stops sending 2.64 s in); the summary says 52.8 % of the ticks and names the 2.36 s gap,
@@ -615,7 +634,6 @@ def test_full_disk_during_capture_is_one_clear_error(tmp_path):
     assert np.all(np.diff(d[:, 0]) > 0)
 
 
-@pytest.mark.slow
 def test_eleven_seconds_at_500_hz_with_a_skewed_controller_clock(tmp_path):
     rig = Rig(skew_ppm=80.0)
     s = rig.capture(tmp_path / "s", duration_s=11.0)

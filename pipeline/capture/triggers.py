@@ -27,6 +27,7 @@ class StillDetector:
         self.tol_m, self.tol_rad = tol_m, math.radians(tol_deg)
         self.max_v, self.max_w = max_speed_m_s, math.radians(max_speed_deg_s)
         self.anchor = None
+        self.R_anchor_T = None
         self.t_anchor = None
 
     def reset(self):
@@ -34,8 +35,10 @@ class StillDetector:
 
     def update(self, t: float, pose, speed=None) -> float:
         p = np.asarray(pose, dtype=float)
-        if self.anchor is None or self._moved(p) or self._moving(speed):
+        if self.anchor is None or self._moving(speed) or self._moved(p):
+            from pipeline.core.se3 import so3_exp
             self.anchor, self.t_anchor = p, t
+            self.R_anchor_T = so3_exp(p[3:]).T
         return t - self.t_anchor
 
     def _moving(self, speed) -> bool:
@@ -47,8 +50,10 @@ class StillDetector:
     def _moved(self, p: np.ndarray) -> bool:
         if np.linalg.norm(p[:3] - self.anchor[:3]) > self.tol_m:
             return True
+        if np.array_equal(p[3:], self.anchor[3:]):
+            return False                      # at rest the controller repeats the same pose
         from pipeline.core.se3 import so3_exp, so3_log
-        R = so3_exp(self.anchor[3:]).T @ so3_exp(p[3:])
+        R = self.R_anchor_T @ so3_exp(p[3:])
         return float(np.linalg.norm(so3_log(R))) > self.tol_rad
 
 
