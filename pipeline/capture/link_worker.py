@@ -22,6 +22,9 @@ What it sends on stdout: length-prefixed pickles (`>I` size, then the message) o
 ~10 ms, `("lost", why)`, `("retry", why)`, `("reconnected", info)` and `("error", why)`; `recv` is
 host UNIX time (s) at first sight of the sample. Nothing else may write to stdout.
 
+The loop itself is `Streamer` (one `step()` at a time, on an injected clock), which the lock-step
+tests run in-process against a simulated client (fixtures/rtde_sim.py).
+
 Scheduling: the worker is light (it sleeps between packages) but must read each package within
 ~2 ms at 500 Hz, so it asks for SCHED_FIFO just below the client's receive thread where permitted,
 else nice -10.
@@ -195,7 +198,7 @@ def worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_prio
         if rtde is None:
             return 3
         send(("connected", {"host": host}))
-        streamer = Streamer(rtde, send, poll_s)
+        streamer = Streamer(rtde, send, poll_s, check_parent=lambda: _check_parent(ppid))
         while True:
             streamer.step()
     except _ParentGone:
