@@ -37,6 +37,7 @@ def detect_cmd(
     from pipeline.images.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, decode_image,
                                  require_usable, summarize_reasons, write_detections)
     from pipeline.core.errors import InputError
+    from pipeline.core.fileio import make_dirs
 
     if workers is not None and workers < 1:
         raise InputError("expected a positive number of worker processes", field="--workers")
@@ -70,7 +71,7 @@ def detect_cmd(
     if overlays is not None:
         import cv2
 
-        overlays.mkdir(parents=True, exist_ok=True)
+        make_dirs(overlays)
         for d in dets:
             try:
                 img, _ = decode_image((Path(images_dir) / d.image).read_bytes())

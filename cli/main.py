@@ -1,5 +1,6 @@
 """Entry point and the one error boundary: a `HandEyeError` becomes one line on stderr and its exit
-code (2 bad input, 3 undetermined answer); anything else is a bug and keeps its traceback (exit 1)."""
+code (2 bad input, 3 undetermined answer); so does an OSError no stage caught (exit 2, naming the
+path: the file system refused, not a bug); anything else is a bug and keeps its traceback (exit 1)."""
 
 from __future__ import annotations
 
@@ -29,6 +30,9 @@ def run(application: typer.Typer, argv: list[str] | None) -> int:
     except HandEyeError as exc:
         print(f"handeye: error: {exc}", file=sys.stderr)
         code = exc.exit_code
+    except OSError as exc:  # an OS error no stage turned into a HandEyeError: still one line, exit 2
+        print(f"handeye: error: {os_error_line(exc)}", file=sys.stderr)
+        code = 2
     except (typer.Abort, KeyboardInterrupt):
         print("handeye: aborted", file=sys.stderr)
         code = 130
@@ -41,6 +45,13 @@ def run(application: typer.Typer, argv: list[str] | None) -> int:
     else:
         code = rv if isinstance(rv, int) else 0
     return code
+
+
+def os_error_line(exc: OSError) -> str:
+    """`path: why` of an OSError (both paths of a rename), on one line."""
+    where = [str(f) for f in (exc.filename, getattr(exc, "filename2", None)) if f is not None]
+    why = exc.strerror or str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return f"{' -> '.join(where)}: {why}" if where else f"{why} ({type(exc).__name__})"
 
 
 if __name__ == "__main__":  # pragma: no cover

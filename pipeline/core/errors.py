@@ -32,12 +32,23 @@ class InputError(HandEyeError, ValueError):
         super().__init__(f"{': '.join([', '.join(where), message]) if where else message}")
 
 
+class OutputError(InputError, OSError):
+    """An output path that cannot be written (exit 2): a folder where a file is meant, a file where
+    a folder is meant, no permission, a full disk.  Also an OSError, so code that tolerates a
+    failed optional write (a cache) still catches it."""
+
+    def __init__(self, message: str, *, path: str | None = None, errno: int | None = None):
+        super().__init__(message, path=path)
+        self.errno, self.filename = errno, path
+
+    def __str__(self) -> str:           # the one line, not OSError's "[Errno n] ..." form
+        return str(self.args[0])
+
+
 class DetectionError(HandEyeError):
     """No usable board observation could be made from the images (exit 2)."""
 
     exit_code = 2
-
-
 
 
 class SolveError(HandEyeError):

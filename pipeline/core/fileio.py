@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import errno
 import hashlib
 import math
 import os
@@ -22,12 +23,26 @@ from typing import Any
 import numpy as np
 import yaml
 
+from pipeline.core.errors import OutputError
+
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = True) -> Path:
     """Write `data` to `path` atomically; returns the path.  `fsync=False` for caches, where a
-    lost entry after a power cut only costs a recomputation."""
+    lost entry after a power cut only costs a recomputation.  Any OS error (a folder in the way,
+    no permission, a full disk) is an OutputError naming the path (exit 2); the target is left as
+    it was and no temporary file stays behind."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write_replace(path, data, fsync)
+    except OutputError:
+        raise
+    except OSError as exc:
+        raise output_error(exc, path) from None
+    return path
+
+
+def _write_replace(path: Path, data: bytes, fsync: bool) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -46,6 +61,64 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = Tr
         except FileNotFoundError:
             pass
         raise
+
+
+# errno -> why an output cannot be written, in words.
+_WHY = {errno.EISDIR: "it is a folder, expected a file",
+        errno.EACCES: "permission denied", errno.EPERM: "permission denied",
+        errno.EROFS: "the file system is read-only", errno.ENOSPC: "no space left on the device",
+        errno.EDQUOT: "the disk quota is exceeded", errno.ENAMETOOLONG: "the name is too long"}
+
+
+def _blocker(path: Path) -> Path | None:
+    """The nearest of `path` and its ancestors that exists and is not a folder (a file in the way)."""
+    for p in (path, *path.parents):
+        if os.path.lexists(p):
+            return None if p.is_dir() else p
+    return None
+
+
+def _file_in_the_way(block: Path, path: Path) -> str:
+    return "expected a folder, found a file" + ("" if block == path else f" (to write {path})")
+
+
+def output_error(exc: OSError, path: str | os.PathLike) -> OutputError:
+    """The OSError met writing `path` as one line naming the path and why (exit 2)."""
+    path = Path(path)
+    code = exc.errno
+    if code in (errno.EEXIST, errno.ENOTDIR) or (code is None and _blocker(path.parent)):
+        block = _blocker(path.parent) or _blocker(path)
+        if block is not None:
+            return OutputError(_file_in_the_way(block, path), path=str(block), errno=code)
+    why = _WHY.get(code) or (exc.strerror or str(exc))
+    return OutputError(f"cannot write the output: {why}", path=str(path), errno=code)
+
+
+def make_dirs(folder: str | os.PathLike) -> Path:
+    """`folder` and its parents made where missing; a file in the way, or no permission, is an
+    OutputError naming the path (exit 2)."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(exc, folder) from None
+    return folder
+
+
+def check_output_file(path: str | os.PathLike) -> Path:
+    """Before the work starts: `path` can be a file (not a folder, no file among its parents, the
+    nearest existing folder writable).  OutputError naming the path otherwise (exit 2)."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"cannot write the output: {_WHY[errno.EISDIR]}", path=str(path),
+                          errno=errno.EISDIR)
+    block = _blocker(path.parent)
+    if block is not None:
+        raise OutputError(_file_in_the_way(block, path), path=str(block), errno=errno.ENOTDIR)
+    near = next((p for p in path.parents if p.is_dir()), None)
+    if near is not None and not os.access(near, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write the output: {_WHY[errno.EACCES]} in {near}",
+                          path=str(path), errno=errno.EACCES)
     return path
 
 

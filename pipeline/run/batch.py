@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from pipeline.core.errors import HandEyeError
-from pipeline.core.fileio import plain, write_text_atomic
+from pipeline.core.fileio import make_dirs, plain, write_text_atomic
 from pipeline.run.calibration import run_calibration
 from pipeline.run.config import load_config
 
@@ -78,7 +78,7 @@ def run_batch(configs: list[Path], out_dir: Path, progress: bool = False, echo=N
 
 
 def write_batch_summary(rows: list[BatchRow], out_dir: Path):
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_dirs(out_dir)
     doc = {"calibrations": [asdict(r) for r in rows], "passed": all(r.passed for r in rows)}
     write_text_atomic(out_dir / "summary.json", json.dumps(plain(doc), indent=1))
     fields = list(BatchRow.__dataclass_fields__)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TypeVar
 
-from pipeline.core.fileio import plain, read_yaml, sha256_file, write_text_atomic, write_yaml
+from pipeline.core.fileio import make_dirs, plain, read_yaml, sha256_file, write_text_atomic, write_yaml
 
 T = TypeVar("T")
 
@@ -56,7 +56,7 @@ class StageRunner:
         self.keys: dict[str, str] = {}
         self._log = {"stages": {}}
         if self.work_dir is not None:
-            self.work_dir.mkdir(parents=True, exist_ok=True)
+            make_dirs(self.work_dir)
             try:
                 data = json.loads((self.work_dir / "stages.json").read_text())
                 if isinstance(data.get("stages"), dict):

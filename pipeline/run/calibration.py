@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from pipeline.core.fileio import check_output_file
 from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
 from pipeline.run.config import CalibrationConfig
 from pipeline.run.inputs import read_camera_side, read_robot
@@ -114,6 +115,7 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
     t_start = time.perf_counter()
     if not isinstance(outputs, Outputs):
         outputs = Outputs.folder(outputs, report=report)
+    check_output_file(outputs.result)       # a folder or file in the way: exit 2 before the work
     runner = StageRunner(outputs.work_dir)
     say = echo or (lambda s: None)
     with Progress(progress) as prog:
