@@ -34,7 +34,7 @@ def detect_cmd(
     from rich.table import Table
 
     from pipeline.images.board import describe_board, load_board
-    from pipeline.images.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, decode_image,
+    from pipeline.images.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, read_image,
                                  require_usable, summarize_reasons, write_detections)
     from pipeline.core.errors import InputError
     from pipeline.core.fileio import make_dirs
@@ -73,10 +73,7 @@ def detect_cmd(
 
         make_dirs(overlays)
         for d in dets:
-            try:
-                img, _ = decode_image((Path(images_dir) / d.image).read_bytes())
-            except OSError:
-                img = None
+            img, _ = read_image(Path(images_dir) / d.image)
             if img is not None:
                 cv2.imwrite(str(overlays / (Path(d.image).stem + ".overlay.png")), draw_overlay(img, d))
         con.print(escape(f"overlays in {overlays}"))

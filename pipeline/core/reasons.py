@@ -16,6 +16,8 @@ from typing import Iterable, Mapping
 CODES: Mapping[str, str] = {
     # reading and decoding an image (images.detect)
     "unreadable": "the file cannot be read or decoded as an image",
+    "not-a-file": "named like an image, but a folder, FIFO, device, or a dangling or looping link",
+    "too-large": "the image file or the pixel count its header declares is over the limit",
     "mixed-resolution": "the image size differs from the folder's most common size",
     # finding the board (images.detect)
     "no-board": "the board was not found in the image",
@@ -34,6 +36,8 @@ CODES: Mapping[str, str] = {
     "moving-fast": "the robot was moving too fast when the image was taken",
     "outside-robot-log": "the sample time lies outside the robot log",
     "pairing-suspect": "its motions break the invariants every correct robot/camera pair keeps",
+    # before the convention check (associate.outliers)
+    "gross-outlier": "a robot or camera pose far outside the others, or breaking every motion's invariants",
 }
 
 

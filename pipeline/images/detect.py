@@ -30,10 +30,12 @@ files, runs a process pool, caches results by image content and writes detection
 
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import json
 import os
+import stat
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -49,6 +51,13 @@ from pipeline.core.fileio import write_text_atomic
 from pipeline.core.reasons import Reason, count_reasons
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+# Bounds on one photo, checked before it is read (file size) and before it is decoded (the pixel
+# count its header declares): 2^28 pixels is a 16k x 16k sensor, beyond any calibration camera,
+# and under 1 GB decoded as 8-bit colour.
+MAX_IMAGE_PIXELS = 1 << 28
+MAX_IMAGE_BYTES = 1 << 30
+# OpenCV's own decoder limit, the same bound (read when cv2 is first imported in this process).
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_IMAGE_PIXELS))
 # 2: `reason` is {code, detail} (schema-1 files, free text, are still read).
 SCHEMA = 2
 # Part of the cache key: entries of an older version are recomputed, never read (2: Reason form).
@@ -619,6 +628,65 @@ def _truncated(data: bytes, kind: str) -> bool:
     return False
 
 
+def _jpeg_size(data: bytes):
+    """(width, height) from the first JPEG start-of-frame marker, or None."""
+    i = 2
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        i += 2 + seg
+    return None
+
+
+def _tiff_size(data: bytes):
+    """(width, height) from tags 256/257 of the first TIFF directory, or None."""
+    end = "little" if data[:2] == b"II" else "big"
+    u = lambda a, n: int.from_bytes(data[a:a + n], end)  # noqa: E731
+    ifd = u(4, 4)
+    if ifd + 2 > len(data):
+        return None
+    got = {}
+    for k in range(min(u(ifd, 2), 4096)):
+        e = ifd + 2 + 12 * k
+        if e + 12 > len(data):
+            break
+        tag, typ = u(e, 2), u(e + 2, 2)
+        if tag in (256, 257):
+            got[tag] = u(e + 8, 2) if typ == 3 else u(e + 8, 4)
+    return (got[256], got[257]) if len(got) == 2 else None
+
+
+def header_size(data: bytes, kind: str):
+    """(width, height) the file's header declares, read without decoding, or None if it says none."""
+    if kind == "png":
+        ok = len(data) >= 24 and data[12:16] == b"IHDR"
+        return (int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")) if ok else None
+    if kind == "bmp":
+        if len(data) < 26:
+            return None
+        return (abs(int.from_bytes(data[18:22], "little", signed=True)),
+                abs(int.from_bytes(data[22:26], "little", signed=True)))
+    return _jpeg_size(data) if kind == "jpeg" else _tiff_size(data)
+
+
+def _too_large(data: bytes, kind: str) -> Reason | None:
+    """Reason `too-large` when the header declares more than MAX_IMAGE_PIXELS (before decoding:
+    a 100000 x 100000 header in a 100-byte file would otherwise ask for 30 GB)."""
+    size = header_size(data, kind)
+    if size is None or size[0] * size[1] <= MAX_IMAGE_PIXELS:
+        return None
+    w, h = size
+    return Reason("too-large", f"the {kind.upper()} header declares {w}x{h} pixels "
+                               f"({w * h / 1e6:.0f} MP), over the limit of {MAX_IMAGE_PIXELS / 1e6:.0f} MP")
+
+
 def decode_image(data: bytes, name: str = "", grey: bool = False):
     """(image array, None) or (None, Reason with code `unreadable`) for the bytes of one file.
 
@@ -634,11 +702,14 @@ def decode_image(data: bytes, name: str = "", grey: bool = False):
         return None, Reason("unreadable", "not an image (no PNG/JPEG/TIFF/BMP signature)")
     if _truncated(data, kind):
         return None, Reason("unreadable", f"truncated {kind.upper()} file (no end marker; {len(data)} bytes)")
+    big = _too_large(data, kind)
+    if big is not None:
+        return None, big
     flags = (cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION) if grey \
         else cv2.IMREAD_UNCHANGED
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    except cv2.error:
+    except (cv2.error, MemoryError):
         img = None
     if img is None or img.size == 0:
         return None, Reason("unreadable", f"unreadable {kind.upper()} file (corrupt; OpenCV cannot decode it)")
@@ -670,10 +741,9 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     """Read, hash, decode and detect one file; failures come back as reasons, never exceptions."""
     p = Path(path)
     if data is None:
-        try:
-            data = p.read_bytes()
-        except OSError as exc:
-            return Detection.failure(p.name, _unreadable(exc))
+        data, why = read_file_bytes(p)
+        if data is None:
+            return Detection.failure(p.name, why)
     # Hash on a helper thread while the image decodes: both release the GIL, so the hash costs no
     # wall time when a core is free (it is ~5 % of the per-image work on 1 MB PNGs otherwise).
     pending = _hasher().submit(_sha256_hex, data) if len(data) > (1 << 16) else None
@@ -708,18 +778,98 @@ def _unreadable(exc: OSError) -> Reason:
     return Reason("unreadable", f"unreadable file ({exc.strerror or exc})")
 
 
+_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a named pipe (FIFO)"),
+          (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"))
+
+
+def _not_a_file(mode: int) -> Reason | None:
+    if stat.S_ISREG(mode):
+        return None
+    what = next((w for test, w in _KINDS if test(mode)), "not a regular file")
+    return Reason("not-a-file", f"{what}, not an image file")
+
+
+def entry_reason(path: str | os.PathLike) -> Reason | None:
+    """Why a folder entry with an image's name cannot be read as one (a dangling or looping link,
+    a folder, a FIFO, a device, a file over MAX_IMAGE_BYTES), or None for a regular file.  Only
+    stat calls: never opens the entry (a FIFO would block)."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError as exc:
+        if p.is_symlink():
+            if exc.errno == errno.ELOOP:
+                return Reason("not-a-file", "a symbolic link loop")
+            try:
+                target = os.readlink(p)
+            except OSError:
+                target = "?"
+            return Reason("not-a-file", f"a dangling symbolic link (to '{target}')")
+        return _unreadable(exc)
+    return _not_a_file(st.st_mode) or _over_size(st.st_size)
+
+
+def _over_size(size: int) -> Reason | None:
+    if size <= MAX_IMAGE_BYTES:
+        return None
+    return Reason("too-large", f"{size / 2**20:.0f} MiB, over the limit of "
+                               f"{MAX_IMAGE_BYTES / 2**20:.0f} MiB for one image file")
+
+
+def read_file_bytes(path: str | os.PathLike) -> tuple[bytes | None, Reason | None]:
+    """(the bytes of one image file, None), or (None, Reason) for an entry that is no regular file
+    or is too large, or an OS error.  Opened without blocking (a FIFO is refused, not waited on)."""
+    p = Path(path)
+    why = entry_reason(p)
+    if why is not None:
+        return None, why
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        return None, entry_reason(p) or _unreadable(exc)
+    try:
+        st = os.fstat(fd)           # the entry may have been swapped since the stat above
+        why = _not_a_file(st.st_mode) or _over_size(st.st_size)
+        if why is not None:
+            return None, why
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            return fh.read(), None
+    except OSError as exc:
+        return None, _unreadable(exc)
+    finally:
+        os.close(fd)
+
+
+def read_image(path: str | os.PathLike, grey: bool = False):
+    """(image array, None) or (None, Reason) for one file: read_file_bytes, then decode_image."""
+    data, why = read_file_bytes(path)
+    return (None, why) if data is None else decode_image(data, Path(path).name, grey=grey)
+
+
 def list_images(folder: str | os.PathLike) -> tuple[list[Path], list[Path]]:
-    """(image files by extension, other non-hidden files), each sorted by name."""
+    """(entries with an image's extension, other non-hidden files), each sorted by name.
+
+    The first list holds every entry named like an image, also those that are no regular file (a
+    folder `x.png`, a FIFO, a dangling or looping link): detection gives each its Reason
+    (`entry_reason`) instead of letting it vanish.  Only names and stat calls: nothing is opened."""
     f = Path(folder)
     if not f.exists():
         raise InputError("folder not found (expected a folder of images)", path=str(f))
     if not f.is_dir():
         raise InputError("not a folder (expected a folder of images)", path=str(f))
     images, others = [], []
-    for p in sorted(f.iterdir(), key=lambda q: q.name):
-        if p.name.startswith(".") or not p.is_file():
+    try:
+        entries = sorted(f.iterdir(), key=lambda q: q.name)
+    except OSError as exc:
+        raise InputError(f"cannot list the folder ({exc.strerror or exc})", path=str(f)) from None
+    for p in entries:
+        if p.name.startswith("."):
             continue
-        (images if p.suffix.lower() in IMAGE_EXTENSIONS else others).append(p)
+        if p.suffix.lower() in IMAGE_EXTENSIONS:
+            images.append(p)
+        elif p.is_file():
+            others.append(p)
     return images, others
 
 
@@ -946,10 +1096,13 @@ def _from_cache(images: Sequence[Path], cache: "_Cache"):
     results: dict[str, Detection] = {}
     todo: list[tuple[Path, os.stat_result | None]] = []
     for p in images:
+        why = entry_reason(p)
         try:
-            st = p.stat()
+            st = None if why is not None else p.stat()
         except OSError as exc:
-            results[p.name] = Detection.failure(p.name, _unreadable(exc))
+            why = _unreadable(exc)
+        if why is not None:
+            results[p.name] = Detection.failure(p.name, why)
             continue
         hit = cache.lookup(p, st)
         if hit is not None:
@@ -1096,10 +1249,7 @@ def dictionary_hint(image_paths: Iterable[str | os.PathLike], board: BoardSpec, 
 
     grays = []
     for p in image_paths:
-        try:
-            img, why = decode_image(Path(p).read_bytes())
-        except OSError:
-            continue
+        img, why = read_image(p)
         if img is not None:
             try:
                 grays.append(to_gray8(img))

@@ -90,12 +90,13 @@ THUMB_WIDTH = 230
 
 def _read_photo(path: Path):
     """The photo as 8-bit (grey stays one channel: decoding it as colour costs half again as
-    much), or None when it cannot be read."""
+    much), or None when it cannot be read (not a file, too large, undecodable)."""
     import cv2
 
-    if not path.is_file():
-        return None
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    from pipeline.images.detect import read_image
+
+    # The detector's reader: no FIFO waited on, no header of 100000 x 100000 pixels decoded.
+    img, _ = read_image(path)
     if img is None or img.size == 0:
         return None
     if img.dtype != np.uint8:

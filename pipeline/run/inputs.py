@@ -139,12 +139,30 @@ def camera_from_pose_file(cfg: CalibrationConfig) -> CameraSide:
 # ------------------------------------------------------------------------------------ images
 
 def image_files(folder: Path) -> list[Path]:
+    """Every entry of the folder named like an image (pipeline.images.detect.list_images: also
+    those that are no regular file, which detection lists with their Reason)."""
+    from pipeline.images.detect import list_images
+
     if not folder.is_dir():
         raise InputError("expected a folder of images", path=str(folder))
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    files = list_images(folder)[0]
     if not files:
         raise DetectionError(f"{folder}: no images ({', '.join(IMAGE_EXTS)}) in the folder")
     return files
+
+
+def image_hash(path: Path) -> str:
+    """sha256 of an image file; for an entry that is no readable regular file (never opened: a
+    FIFO would block), the reason it is not, so the stage key still changes with it."""
+    from pipeline.images.detect import entry_reason
+
+    why = entry_reason(path)
+    if why is None:
+        try:
+            return sha256_file(path)
+        except OSError as exc:
+            return f"unreadable: {exc.strerror or exc}"
+    return str(why)
 
 
 def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
@@ -153,7 +171,7 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     from pipeline.images.board import board_key
 
     files = image_files(cfg.images)
-    hashes = {p.name: sha256_file(p) for p in files}
+    hashes = {p.name: image_hash(p) for p in files}
     settings = det.DetectorSettings().to_dict()
 
     def compute():
