@@ -228,6 +228,67 @@ def sha256_path(path) -> str:
     return h.hexdigest()
 
 
+MAX_YAML_DEPTH = 64
+
+
+def _yaml_children(node) -> list:
+    if isinstance(node, yaml.MappingNode):
+        return [x for kv in node.value for x in kv]
+    return list(node.value) if isinstance(node, yaml.SequenceNode) else []
+
+
+def yaml_expanded_size(node, limit: int) -> tuple[int, int]:
+    """(nodes the document has with every alias expanded, its nesting depth), counted over the
+    composed graph without expanding it; the count stops once past `limit`.  A recursive alias
+    counts as past the limit."""
+    sizes: dict[int, int] = {}
+    started: set[int] = set()
+    stack = [(node, False, 1)]
+    depth = 0
+    while stack:
+        n, done, d = stack.pop()
+        if done:
+            sizes[id(n)] = 1 + sum(sizes[id(k)] for k in _yaml_children(n))
+            if sizes[id(n)] > limit:
+                return sizes[id(n)], depth
+            continue
+        if id(n) in sizes:
+            continue
+        if id(n) in started:            # an ancestor of itself: `&a [*a]`
+            return limit + 1, depth
+        started.add(id(n))
+        depth = max(depth, d)
+        if depth > MAX_YAML_DEPTH:
+            return len(sizes), depth
+        stack.append((n, True, d))
+        stack.extend((k, False, d + 1) for k in _yaml_children(n) if id(k) not in sizes)
+    return sizes[id(node)], depth
+
+
+def load_yaml_bounded(text: str, path: str | os.PathLike | None = None):
+    """`text` parsed with the safe loader, refusing (InputError naming `path`) a document whose
+    aliases would expand it far beyond its own size (an anchor bomb: nine lines can stand for 9^9
+    values) or that nests deeper than MAX_YAML_DEPTH.  Parser errors propagate as yaml.YAMLError."""
+    from pipeline.core.errors import InputError
+
+    loader = SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        limit = 2 * len(text) + 100_000
+        n, depth = yaml_expanded_size(node, limit)
+        where = None if path is None else str(path)
+        if depth > MAX_YAML_DEPTH:
+            raise InputError(f"expected YAML nested at most {MAX_YAML_DEPTH} levels deep", path=where)
+        if n > limit:
+            raise InputError(f"expected YAML whose aliases (*name) expand to at most {limit} values, "
+                             "found more (an anchor bomb, or a recursive alias)", path=where)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
 def read_yaml(path: str | os.PathLike):
     """A YAML file read with the safe loader (libyaml where present)."""
     return yaml.load(Path(path).read_text(encoding="utf-8"), Loader=SafeLoader)

@@ -61,6 +61,11 @@ _QUAT_REPAIR = 1e-2
 # rotation angle beyond 1e4 (degrees or radians) is a corrupt field, and float precision would turn
 # it into an arbitrary pose without an error.
 _POS_LIMIT = 1e6
+# Resource bounds, checked before parsing: a text pose log of 512 MiB is about 3 hours of a 500 Hz
+# controller at 100 bytes a row; a JSON or YAML pose list (a document held whole in memory, about
+# 50 times its size) of 64 MiB is some 300000 poses; an .npz's arrays, unpacked, as large as a log.
+MAX_POSE_FILE_BYTES = 512 << 20
+MAX_DOCUMENT_BYTES = 64 << 20
 _ANGLE_LIMIT = 1e4
 
 _TIME_NAMES = ("timestamp", "t", "time", "stamp", "t_s", "time_s", "sec", "secs", "seconds")
@@ -194,8 +199,14 @@ def _finite_array(values, path, lines, what):
 
 # ------------------------------------------------------------------------------------ text forms
 
+def _check_size(path: Path, size: int, limit: int, what: str = "a pose file") -> None:
+    if size > limit:
+        _fail(f"expected {what} of at most {limit >> 20} MiB, got {size / 2**20:.0f} MiB", path)
+
+
 def _read_text(path: Path) -> str:
     try:
+        _check_size(path, path.stat().st_size, MAX_POSE_FILE_BYTES)
         data = path.read_bytes()
     except OSError as exc:
         _fail(f"cannot read the file ({exc.strerror or exc})", path)
@@ -545,11 +556,14 @@ def _scalar(x) -> bool:
 
 def _load_document(path: Path, text: str, loader: str):
     """The parsed JSON or YAML document; a parser error becomes InputError with its line."""
+    _check_size(path, len(text.encode("utf-8")), MAX_DOCUMENT_BYTES, f"a {loader.upper()} pose file")
     try:
         if loader == "json":
             return json.loads(text)
-        import yaml
-        return yaml.safe_load(text)
+        from pipeline.core.fileio import load_yaml_bounded
+        return load_yaml_bounded(text, path)
+    except InputError:
+        raise
     except RecursionError:
         _fail(f"expected {loader.upper()}, the document nests too deeply", path)
     except Exception as exc:  # the parsers raise their own error families
@@ -707,7 +721,23 @@ def _records(path, doc, kind, fmt, time_column) -> _Raw:
 
 # ------------------------------------------------------------------------------------- npz form
 
+def _npz_unpacked_bytes(path: Path) -> int:
+    """The archive's members' sizes unpacked, from its directory (0 if it is no zip: np.load says)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return sum(i.file_size for i in z.infolist())
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError):
+        return 0
+
+
 def _parse_npz(path: Path) -> _Raw:
+    try:
+        _check_size(path, path.stat().st_size, MAX_POSE_FILE_BYTES, "an .npz archive")
+    except OSError as exc:
+        _fail(f"cannot read the file ({exc.strerror or exc})", path)
+    _check_size(path, _npz_unpacked_bytes(path), MAX_POSE_FILE_BYTES, "an .npz archive unpacked")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k.lower(): np.asarray(z[k]) for k in z.files}
@@ -941,7 +971,7 @@ def read_poses(path, kind: str = "robot", units: str | None = None, rotation: st
     except InputError:
         raise
     except (ValueError, TypeError, KeyError, IndexError, OverflowError, UnicodeError, AttributeError,
-            RecursionError, csv.Error) as exc:
+            RecursionError, MemoryError, csv.Error) as exc:
         # A safety net: every path above validates, but the CLI promises one line for bad input.
         raise InputError(f"expected a pose file, could not parse it ({type(exc).__name__}: "
                          f"{str(exc)[:80]})", path=str(p)) from None

@@ -354,14 +354,14 @@ def read_config_mapping(path: Path):
     """The config file's mapping (bounded in size), or InputError naming the file and line."""
     import yaml
 
-    from pipeline.core.fileio import SafeLoader
+    from pipeline.core.fileio import load_yaml_bounded
 
     try:
         size = path.stat().st_size
         if size > MAX_CONFIG_BYTES:
             raise InputError(f"expected a config file of at most {MAX_CONFIG_BYTES} bytes, got "
                              f"{size}", path=str(path))
-        return yaml.load(path.read_text(encoding="utf-8"), Loader=SafeLoader)
+        return load_yaml_bounded(path.read_text(encoding="utf-8"), path)
     except OSError as exc:
         raise InputError(f"cannot read config: {exc.strerror}", path=str(path)) from None
     except UnicodeDecodeError:
