@@ -9,6 +9,8 @@ Order, and why:
 1. pair by index, name or time.  By time the clock offset is taken as given, or as irrelevant
    where the robot is at rest at every camera time (stills), or else estimated X-free first
    (angular speeds and motion angles do not depend on the setup or on the files' directions);
+   then the gross outliers go (pipeline.associate.outliers: a row kilometres away, a rigid jump),
+   before they can outvote the good pairs in the conventions' vote;
 2. the conventions: which reading of the files (robot direction, units, rotation form, and the
    setup when not stated) makes the pairs consistent (pipeline.poses.conventions);
 3. with an estimated offset, the offset refined jointly with X under that reading, and the
@@ -23,6 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipeline.associate.outliers import drop_gross_outliers
 from pipeline.core.errors import InputError, SolveError, SyncError
 from pipeline.core.fileio import plain
 from pipeline.core.reasons import Reason
@@ -308,6 +311,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     if len(p_used) < MIN_SAMPLES:
         raise too_few(paired_samples(camera, p_used), "(after pairing)")
+    camera, p_used = drop_gross_outliers(camera, p_used)     # before anything votes on the reading
     rep = decide_conventions(cfg, robot, camera, p_used)
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
