@@ -6,14 +6,19 @@ reason."""
 
 from __future__ import annotations
 
+import errno
 import importlib
+import os
 import re
+import shutil
+import stat
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
+from cli.main import main
 from fixtures import make_fixtures
 from fixtures.datasets import DATASETS, need_dataset
 from fixtures.scenes import Scene, look_at, make_scene
@@ -148,8 +153,32 @@ def _read_config_case(path: Path, options: dict):
 # What each kind of bad input goes through; bad boards and camera files join here.
 READERS = {"poses": _read_pose_case, "configs": _read_config_case}
 BAD_MANIFESTS = sorted(BAD.glob("*.yaml"))
-BAD_CASES = [(m, yaml.safe_load(m.read_text())) for m in BAD_MANIFESTS]
+MANIFESTS = [(m, yaml.safe_load(m.read_text())) for m in BAD_MANIFESTS]
+# Files refused with an error (the images get per-file reasons, the probes are situations).
+BAD_CASES = [(m, doc) for m, doc in MANIFESTS if doc.get("error")]
 CASES = [(m, doc, c) for m, doc in BAD_CASES for c in doc["cases"]]
+REPO = FIXTURES.parent
+_NOT_OURS = {".git", "__pycache__", ".pytest_cache", ".hypothesis"}
+
+
+def tree(root: Path, skip: Path | None = None) -> dict:
+    """{path: (mode, size, mtime_ns)} of every file, folder and link under `root` (links not
+    followed; `skip` and caches left out): what "nothing changed" is compared on."""
+    out = {}
+    for top, dirs, files in os.walk(root):
+        dirs[:] = [d for d in dirs if d not in _NOT_OURS and Path(top, d) != skip]
+        for name in dirs + files:
+            q = Path(top, name)
+            if q == skip:
+                continue
+            st = q.lstat()
+            out[str(q)] = (st.st_mode, 0, 0) if stat.S_ISDIR(st.st_mode) else \
+                (st.st_mode, st.st_size, st.st_mtime_ns)
+    return out
+
+
+def _changed(before: dict, after: dict) -> list:
+    return sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k))
 
 
 @pytest.mark.parametrize("manifest, doc, case", CASES,
@@ -190,8 +219,8 @@ def test_bad_input_through_the_cli_is_one_line_and_its_exit_code(manifest, doc, 
     from cli.main import main
 
     path = manifest.parent / doc["folder"] / case["file"]
-    before = sorted(p.name for p in manifest.parent.rglob("*"))
     out = tmp_path / "out"
+    before = tree(REPO), tree(tmp_path), Path("/tmp/elsewhere").exists()
     code = main(_cli_args(doc, case, path, out))
     err = capsys.readouterr().err.strip().splitlines()
     assert code == doc["exit_code"], err
@@ -200,10 +229,15 @@ def test_bad_input_through_the_cli_is_one_line_and_its_exit_code(manifest, doc, 
     assert case["expect"] in err[0]
     if case.get("field"):
         assert f"field '{case['field']}'" in err[0]
-    assert not out.exists() and sorted(p.name for p in manifest.parent.rglob("*")) == before
+    assert not out.exists()
+    assert not _changed(before[0], tree(REPO)) and not _changed(before[1], tree(tmp_path))
+    assert Path("/tmp/elsewhere").exists() == before[2]
 
 
-@pytest.mark.parametrize("manifest, doc", BAD_CASES, ids=[m.stem for m, _ in BAD_CASES])
+FILE_KINDS = [(m, doc) for m, doc in MANIFESTS if doc.get("folder")]
+
+
+@pytest.mark.parametrize("manifest, doc", FILE_KINDS, ids=[m.stem for m, _ in FILE_KINDS])
 def test_bad_manifest_lists_every_file(manifest, doc):
     folder = manifest.parent / doc["folder"]
     assert {p.name for p in folder.iterdir()} == {c["file"] for c in doc["cases"]}
@@ -309,3 +343,194 @@ def test_datasets_fixture_gives_paths_under_the_shared_location(datasets):
     if DATASETS.is_dir() and any(DATASETS.iterdir()):
         first = sorted(p.name for p in DATASETS.iterdir() if p.is_dir())[0]
         assert datasets(first) == DATASETS / first
+
+
+# ------------------------------------------------------------------- bad images and probes
+
+IMAGES = yaml.safe_load((BAD / "images.yaml").read_text())
+PROBES = yaml.safe_load((BAD / "probes.yaml").read_text())["probes"]
+EXAMPLE = REPO / "examples" / "eye_in_hand"
+
+
+@pytest.mark.parametrize("case", IMAGES["cases"], ids=[c["file"] for c in IMAGES["cases"]])
+def test_bad_image_gets_its_reason_without_decoding(case):
+    from pipeline.images.detect import read_image
+
+    img, why = read_image(BAD / IMAGES["folder"] / case["file"])
+    assert img is None and why.code == case["reason"] and case["expect"] in why.detail, why
+
+
+def _make(tmp: Path, steps: list) -> None:
+    """The probe's situation in `tmp` (bad_inputs.PROBES says what each step is)."""
+    from fixtures.bad_inputs import POSE_CONFIG
+
+    for kind, rel, *arg in steps:
+        p = tmp / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if kind == "dir":
+            p.mkdir(parents=True)
+        elif kind == "file":
+            p.write_text(arg[0])
+        elif kind == "fifo":
+            os.mkfifo(p)
+        elif kind == "symlink":
+            os.symlink(arg[0], p)
+        elif kind == "sparse":
+            with open(p, "wb") as fh:
+                fh.truncate(arg[0])
+        elif kind == "copy":
+            src = REPO / rel
+            p = tmp / arg[0]
+            shutil.copytree(src, p) if src.is_dir() else shutil.copyfile(src, p)
+        elif kind == "pose_config":
+            p.write_text(POSE_CONFIG.format(repo=REPO) + arg[0].format(tmp=tmp))
+        else:
+            raise AssertionError(f"unknown probe step {kind}")
+
+
+@pytest.mark.parametrize("probe", PROBES, ids=[p["name"] for p in PROBES])
+def test_probe_exits_0_2_or_3_naming_the_file_and_writes_only_inside_out(probe, tmp_path, capsys):
+    """Every bad situation: the exit code promised (never 1), the message naming the path, and
+    nothing changed outside the output folder, in the test's folder or in the repository."""
+    if not hasattr(os, "mkfifo") and any(s[0] == "fifo" for s in probe["make"]):
+        pytest.skip("no FIFOs on this system")
+    fmt = {"tmp": tmp_path, "repo": REPO}
+    _make(tmp_path, probe["make"])
+    out = Path(probe["out"].format(**fmt))
+    before = tree(REPO), tree(tmp_path, skip=out)
+    code = main([a.format(**fmt) for a in probe["cli"]])
+    io = capsys.readouterr()
+    text = io.err if probe["stream"] == "stderr" else io.out
+    assert code == probe["exit_code"], io.err
+    if code:
+        err = io.err.strip().splitlines()
+        assert "Traceback" not in io.err and (len(err) == 1 or probe["stream"] == "stdout"), err
+    assert probe["names"].format(**fmt) in text and probe["expect"] in text, text
+    assert not _changed(before[0], tree(REPO)), "the repository changed"
+    assert not _changed(before[1], tree(tmp_path, skip=out)), "written outside the output folder"
+
+
+def _with_bad_images(tmp_path: Path) -> Path:
+    """The eye-in-hand example with every bad image of the corpus and the special entries added
+    to its images folder; the config's robot file gets no rows for them (they never pair)."""
+    ex = tmp_path / "ex"
+    shutil.copytree(EXAMPLE, ex)
+    im = ex / "images"
+    for c in IMAGES["cases"]:
+        src = BAD / IMAGES["folder"] / c["file"]
+        shutil.copytree(src, im / c["file"]) if src.is_dir() else shutil.copyfile(src, im / c["file"])
+    os.mkfifo(im / "fifo.png")
+    os.symlink("loop_b.png", im / "loop_a.png")
+    os.symlink("loop_a.png", im / "loop_b.png")
+    os.symlink("nowhere.png", im / "dangling.png")
+    cfg = ex / "config.yaml"
+    cfg.write_text(cfg.read_text().replace("count: 200", "count: 0"))
+    return cfg
+
+
+SPECIAL = {"fifo.png": "not-a-file", "loop_a.png": "not-a-file", "loop_b.png": "not-a-file",
+           "dangling.png": "not-a-file"}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on this system")
+def test_bad_images_are_listed_with_reasons_in_detection_result_and_report(tmp_path, capsys):
+    """detect and calibrate over a folder of good photos, every bad image and the special
+    entries: exit 0, each bad one listed with its reason (none vanishes), the answer still
+    right, the report written (its photo reader meets the same files)."""
+    cfg = _with_bad_images(tmp_path)
+    want = {**{c["file"]: c["reason"] for c in IMAGES["cases"]}, **SPECIAL}
+    out = tmp_path / "out"
+    before = tree(REPO), tree(tmp_path, skip=out)
+    assert main(["detect", str(cfg.parent / "images"), "--board", str(cfg.parent / "board.yaml"),
+                 "--no-cache", "-o", str(out / "d.json")]) == 0
+    listed = capsys.readouterr().out
+    assert all(name in listed for name in want)
+    assert main(["calibrate", str(cfg), "-o", str(out / "cal")]) == 0
+    doc = yaml.safe_load((out / "cal" / "handeye.yaml").read_text())
+    got = {d["name"]: d["code"] for d in doc["samples"]["dropped"]}
+    assert {k: got.get(k) for k in want} == want
+    truth = np.array(yaml.safe_load((EXAMPLE / "ground_truth.yaml").read_text())["matrix"])
+    X = np.array(doc["transform"]["matrix"], float)
+    assert se3.rotation_error_deg(truth, X) < 0.2 and se3.translation_error_mm(truth, X) < 2.0
+    assert (out / "cal" / "report.html").stat().st_size > 0
+    assert not _changed(before[0], tree(REPO))
+    assert not _changed(before[1], tree(tmp_path, skip=out))
+
+
+def _solve_args(out: Path) -> list[str]:
+    return ["solve", "--robot-poses", str(EXAMPLE / "robot.csv"), "--camera-poses",
+            str(EXAMPLE / "camera_poses.csv"), "--bootstrap", "0", "-o", str(out)]
+
+
+def test_a_full_disk_is_exit_2_naming_the_result_and_leaves_no_partial_file(tmp_path, capsys,
+                                                                            monkeypatch):
+    from pipeline.core import fileio
+
+    def full(fh, data, fsync):
+        fh.write(data[:10])
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(fileio, "_write_all", full)
+    (tmp_path / "r.yaml").write_text("the previous result\n")
+    code = main(_solve_args(tmp_path / "r.yaml"))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert str(tmp_path / "r.yaml") in err[0] and "no space left on the device" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.yaml"]       # no temporary left
+    assert (tmp_path / "r.yaml").read_text() == "the previous result\n"   # the old one kept
+
+
+def test_a_read_only_folder_is_exit_2_naming_the_path(tmp_path, capsys, monkeypatch):
+    """As the file system says it (root is not refused by permissions, so it is stood in for where
+    the test runs as root)."""
+    from pipeline.core import fileio
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    if os.access(ro, os.W_OK):
+        def refuse(*a, dir=None, **k):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(dir))
+
+        monkeypatch.setattr(fileio, "mkstemp", refuse)
+        monkeypatch.setattr(fileio.os, "access", lambda *a, **k: True)
+    try:
+        code = main(_solve_args(ro / "r.yaml"))
+    finally:
+        ro.chmod(0o755)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert str(ro / "r.yaml") in err[0] and "permission denied" in err[0]
+    assert list(ro.iterdir()) == []
+
+
+def test_an_os_error_no_stage_caught_is_one_line_exit_2(monkeypatch, capsys):
+    """The boundary's last resort: an OSError escaping a command still names its path."""
+    import typer
+
+    from cli.main import run
+
+    app = typer.Typer()
+
+    @app.command()
+    def boom():
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/no/such/thing")
+
+    assert run(app, []) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["handeye: error: /no/such/thing: No such file or directory"]
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on this system")
+def test_the_reports_photo_reader_returns_none_for_every_bad_image(tmp_path):
+    """report._read_photo meets the same files when it falls back to the photos: None, no raise,
+    no wait on a FIFO, no 30 GB allocation for a 100000 x 100000 header."""
+    from pipeline.output.report import _read_photo
+
+    os.mkfifo(tmp_path / "fifo.png")
+    os.symlink("loop.png", tmp_path / "loop.png")
+    paths = [BAD / IMAGES["folder"] / c["file"] for c in IMAGES["cases"]]
+    for p in paths + [tmp_path / "fifo.png", tmp_path / "loop.png", tmp_path / "absent.png"]:
+        assert _read_photo(p) is None, p
+    assert _read_photo(EXAMPLE / "images" / "img_000.jpg").shape[:2] == (500, 800)

@@ -16,8 +16,8 @@ import errno
 import hashlib
 import math
 import os
-import tempfile
 from pathlib import Path
+from tempfile import mkstemp
 from typing import Any
 
 import numpy as np
@@ -43,13 +43,10 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = Tr
 
 
 def _write_replace(path: Path, data: bytes, fsync: bool) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            if fsync:
-                os.fsync(fh.fileno())
+            _write_all(fh, data, fsync)
         # mkstemp creates 0600; these are ordinary files, so honour the umask as open() does.
         mask = os.umask(0)
         os.umask(mask)
@@ -61,6 +58,14 @@ def _write_replace(path: Path, data: bytes, fsync: bool) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def _write_all(fh, data: bytes, fsync: bool) -> None:
+    """The bytes onto the disk (where a full disk says ENOSPC: tests stand in for it here)."""
+    fh.write(data)
+    fh.flush()
+    if fsync:
+        os.fsync(fh.fileno())
 
 
 # errno -> why an output cannot be written, in words.

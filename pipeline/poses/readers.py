@@ -737,7 +737,7 @@ def _parse_npz(path: Path) -> _Raw:
         _check_size(path, path.stat().st_size, MAX_POSE_FILE_BYTES, "an .npz archive")
     except OSError as exc:
         _fail(f"cannot read the file ({exc.strerror or exc})", path)
-    _check_size(path, _npz_unpacked_bytes(path), MAX_POSE_FILE_BYTES, "an .npz archive unpacked")
+    _check_size(path, _npz_unpacked_bytes(path), MAX_POSE_FILE_BYTES, "an .npz archive (unpacked)")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k.lower(): np.asarray(z[k]) for k in z.files}
