@@ -67,7 +67,7 @@ def _single_config(p: Path, board, robot_poses, overrides: dict):
     if not p.exists():
         raise InputError("expected a config YAML, an images folder, a session folder or a folder "
                          "of configs; nothing is there", path=str(p))
-    if p.is_file() or (p / "config.yaml").is_file():
+    if not p.is_dir() or (p / "config.yaml").is_file():     # a file (a FIFO is refused unread)
         return load_config(p, overrides=overrides)      # a config file or a capture session
     has_images = any(q.suffix.lower() in IMAGE_EXTS for q in p.iterdir() if q.is_file())
     if has_images or robot_poses is not None or board is not None:

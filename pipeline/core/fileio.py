@@ -270,22 +270,41 @@ def yaml_expanded_size(node, limit: int) -> tuple[int, int]:
     return sizes[id(node)], depth
 
 
+def _flow_depth(text: str) -> int:
+    """The deepest nesting of [ and { in `text` (quotes not parsed: an upper bound), cheaply."""
+    import re
+
+    depth = top = 0
+    for c in re.sub(r"[^\[\]{}]+", "", text):
+        depth = depth + 1 if c in "[{" else max(depth - 1, 0)
+        top = max(top, depth)
+    return top
+
+
 def load_yaml_bounded(text: str, path: str | os.PathLike | None = None):
     """`text` parsed with the safe loader, refusing (InputError naming `path`) a document whose
     aliases would expand it far beyond its own size (an anchor bomb: nine lines can stand for 9^9
     values) or that nests deeper than MAX_YAML_DEPTH.  Parser errors propagate as yaml.YAMLError."""
     from pipeline.core.errors import InputError
 
-    loader = SafeLoader(text)
+    where = None if path is None else str(path)
+    deep = InputError(f"expected YAML nested at most {MAX_YAML_DEPTH} levels deep", path=where)
+    if _flow_depth(text) > MAX_YAML_DEPTH:
+        raise deep
+    # The pure-Python loader: libyaml's composer recurses in C and crashes the process on a
+    # document nested some 10^5 deep; this one raises RecursionError.
+    loader = yaml.SafeLoader(text)
     try:
-        node = loader.get_single_node()
+        try:
+            node = loader.get_single_node()
+        except RecursionError:
+            raise deep from None
         if node is None:
             return None
         limit = 2 * len(text) + 100_000
         n, depth = yaml_expanded_size(node, limit)
-        where = None if path is None else str(path)
         if depth > MAX_YAML_DEPTH:
-            raise InputError(f"expected YAML nested at most {MAX_YAML_DEPTH} levels deep", path=where)
+            raise deep
         if n > limit:
             raise InputError(f"expected YAML whose aliases (*name) expand to at most {limit} values, "
                              "found more (an anchor bomb, or a recursive alias)", path=where)

@@ -91,9 +91,9 @@ THUMB_WIDTH = 230
 def _read_photo(path: Path):
     """The photo as 8-bit (grey stays one channel: decoding it as colour costs half again as
     much), or None when it cannot be read (not a file, too large, undecodable)."""
-    import cv2
+    from pipeline.images.detect import read_image   # first: it sets OpenCV's pixel limit
 
-    from pipeline.images.detect import read_image
+    import cv2
 
     # The detector's reader: no FIFO waited on, no header of 100000 x 100000 pixels decoded.
     img, _ = read_image(path)

@@ -61,11 +61,13 @@ _QUAT_REPAIR = 1e-2
 # rotation angle beyond 1e4 (degrees or radians) is a corrupt field, and float precision would turn
 # it into an arbitrary pose without an error.
 _POS_LIMIT = 1e6
-# Resource bounds, checked before parsing: a text pose log of 512 MiB is about 3 hours of a 500 Hz
-# controller at 100 bytes a row; a JSON or YAML pose list (a document held whole in memory, about
-# 50 times its size) of 64 MiB is some 300000 poses; an .npz's arrays, unpacked, as large as a log.
-MAX_POSE_FILE_BYTES = 512 << 20
-MAX_DOCUMENT_BYTES = 64 << 20
+# Resource bounds, checked before parsing.  A text pose log of 128 MiB is about 45 minutes of a
+# 500 Hz controller at 100 bytes a row, and takes minutes to read (about 1 MB/s on one loaded
+# core); a JSON or YAML pose list (held whole in memory, about 50 times its size; YAML parsed by
+# the pure-Python loader, whose depth limit is an error and not a crash) of 16 MiB is some 80000
+# poses; an .npz's arrays, unpacked, as large as a log.
+MAX_POSE_FILE_BYTES = 128 << 20
+MAX_DOCUMENT_BYTES = 16 << 20
 _ANGLE_LIMIT = 1e4
 
 _TIME_NAMES = ("timestamp", "t", "time", "stamp", "t_s", "time_s", "sec", "secs", "seconds")
@@ -965,6 +967,9 @@ def read_poses(path, kind: str = "robot", units: str | None = None, rotation: st
             raw = _parse_folder(p, kind, time_column)
         elif p.is_file():
             raw = _parse_file(p, kind, time_column)
+        elif p.exists():        # never opened: a FIFO would block the read
+            raise InputError("expected a regular pose file or folder, found a FIFO, socket or "
+                             "device", path=str(p))
         else:
             raise InputError("expected an existing pose file or folder, found nothing", path=str(p))
         return _build(raw, p, kind, units, rot_form, order, unit, rotation, inverted)

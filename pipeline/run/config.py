@@ -262,6 +262,9 @@ def _resolve(value, base: Path, src, key, *, kind: str = "any") -> Path | None:
     p = (base / os.path.expanduser(str(value))).resolve()
     if not p.exists():
         raise InputError(f"expected an existing path, '{p}' does not exist", path=src, field=key)
+    if not p.is_file() and not p.is_dir():      # a FIFO would block the first read of it
+        raise InputError(f"expected a file or folder, '{p}' is neither (a FIFO, socket or device)",
+                         path=src, field=key)
     if kind == "file" and not p.is_file():
         raise InputError(f"expected a file, '{p}' is a folder", path=src, field=key)
     if kind == "dir" and not p.is_dir():
@@ -352,12 +355,18 @@ def _merge(old, new):
 
 def read_config_mapping(path: Path):
     """The config file's mapping (bounded in size), or InputError naming the file and line."""
+    import stat
+
     import yaml
 
     from pipeline.core.fileio import load_yaml_bounded
 
     try:
-        size = path.stat().st_size
+        st = path.stat()
+        size = st.st_size
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError("expected a config file, found a FIFO, socket or device",
+                             path=str(path))
         if size > MAX_CONFIG_BYTES:
             raise InputError(f"expected a config file of at most {MAX_CONFIG_BYTES} bytes, got "
                              f"{size}", path=str(path))
