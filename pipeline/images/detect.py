@@ -688,7 +688,8 @@ def _too_large(data: bytes, kind: str) -> Reason | None:
 
 
 def decode_image(data: bytes, name: str = "", grey: bool = False):
-    """(image array, None) or (None, Reason with code `unreadable`) for the bytes of one file.
+    """(image array, None) or (None, Reason with code `unreadable`, or `too-large` when the header
+    declares more than MAX_IMAGE_PIXELS) for the bytes of one file.
 
     Decoded as stored (bit depth kept, EXIF orientation not applied), so corners are in the
     sensor's own pixel grid, the one the intrinsics describe. `grey=True` lets the decoder produce
