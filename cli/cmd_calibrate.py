@@ -20,7 +20,7 @@ def _say(msg: str) -> None:
 
 
 def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed, no_refine,
-               offset_s, units, rotation, inverted) -> dict:
+               offset_s, units, rotation, inverted, frames=None) -> dict:
     robot = {k: v for k, v in (("units", units), ("rotation", rotation), ("inverted", inverted),
                                ("path", None if robot_poses is None else str(robot_poses.resolve())))
              if v is not None}
@@ -29,7 +29,13 @@ def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, se
             "board": None if board is None else str(board.resolve()),
             "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None} or None,
             "refine": False if no_refine else None, "offset_s": offset_s,
-            "robot_poses": robot or None}
+            "robot_poses": robot or None, "frames": frames_option(*(frames or (None,) * 3))}
+
+
+def frames_option(base, tool, camera) -> dict | None:
+    """The --frame-* options as the `frames` override (None: none given)."""
+    d = {k: v for k, v in (("base", base), ("tool", tool), ("camera", camera)) if v is not None}
+    return d or None
 
 
 def _images_dir_mapping(p: Path, board: Path, robot_poses: Path) -> dict:
@@ -114,6 +120,12 @@ def calibrate_cmd(
                                    "over X and the board pose (reported beside the answer)."),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="Progress bars (default: when stderr is a terminal)."),
+    frame_base: Optional[str] = typer.Option(None, "--frame-base", help="Robot base frame name in "
+                                             "the ROS/MoveIt outputs (default base_link)."),
+    frame_tool: Optional[str] = typer.Option(None, "--frame-tool", help="Robot tool frame name "
+                                             "(default tool0)."),
+    frame_camera: Optional[str] = typer.Option(None, "--frame-camera", help="Camera optical frame "
+                                               "name (default camera_color_optical_frame)."),
 ):
     """Run the whole pipeline: detect -> intrinsics -> board poses -> pair -> solve -> result+report."""
     import sys
@@ -125,7 +137,8 @@ def calibrate_cmd(
     if progress is None:
         progress = sys.stderr.isatty()
     overrides = _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed,
-                           no_refine, offset_s, units, rotation, inverted)
+                           no_refine, offset_s, units, rotation, inverted,
+                           (frame_base, frame_tool, frame_camera))
     single = _single_config(inputs[0], board, robot_poses, overrides) if len(inputs) == 1 else None
     if single is not None:
         out_dir = out if out is not None else Path.cwd() / "out" / single.name

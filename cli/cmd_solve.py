@@ -62,11 +62,18 @@ def solve(
     seed: Optional[int] = typer.Option(None, "--seed", help="Bootstrap seed."),
     strict: bool = typer.Option(False, "--strict", help="Exit 3 when the verdict is unreliable."),
     output: Path = typer.Option(Path("handeye.yaml"), "-o", "--output", help="Result YAML."),
+    frame_base: Optional[str] = typer.Option(None, "--frame-base", help="Robot base frame name in "
+                                             "the ROS/MoveIt outputs (default base_link)."),
+    frame_tool: Optional[str] = typer.Option(None, "--frame-tool", help="Robot tool frame name "
+                                             "(default tool0)."),
+    frame_camera: Optional[str] = typer.Option(None, "--frame-camera", help="Camera optical frame "
+                                               "name (default camera_color_optical_frame)."),
 ) -> int:
     """Solve the hand-eye transform from pose pairs and write RESULT.yaml."""
     from pipeline.run.calibration import Outputs, run_calibration
     from pipeline.run.config import config_from_mapping, plain_name
 
+    from .cmd_calibrate import frames_option
     from .summary import summary_text, warnings_of
 
     data = {
@@ -79,6 +86,7 @@ def solve(
         "image_time_pattern": image_time_pattern, "offset_s": offset_s, "max_gap_s": max_gap_s,
         "check_conventions": check,
         "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None},
+        "frames": frames_option(frame_base, frame_tool, frame_camera),
     }
     cfg = config_from_mapping({}, Path.cwd(), overrides=data)     # every value from the command line
     run = run_calibration(cfg, Outputs(result=output.resolve()))

@@ -209,7 +209,7 @@ def test_images_dir_form_and_refinement(tmp_path, capsys):
     res = load_result(tmp_path / "o" / "handeye.yaml")
     X_true = np.asarray(yaml.safe_load((EXAMPLE / "ground_truth.yaml").read_text())["matrix"])
     assert se3.rotation_error_deg(X_true, res.X) < 0.05 and se3.translation_error_mm(X_true, res.X) < 0.5
-    ref = res.raw["refinement"]
+    ref = res.raw["reprojection_refinement"]
     X_ref = np.asarray(ref["matrix"])
     assert ref["rms_after_px"] <= ref["rms_before_px"]
     assert se3.rotation_error_deg(X_true, X_ref) < 0.05 and se3.translation_error_mm(X_true, X_ref) < 0.5

@@ -9,8 +9,9 @@ The keys `schema`, `setup`, `name`, `transform`, `uncertainty` and `time_offset_
 (docs/result.md): outside checks read them.  Everything else describes the answer so a
 reader needs nothing else: what X means in words, its inverse, every solver's answer and its distance
 from the chosen one, residuals, samples used and dropped with their reasons, the intrinsics and the
-board, the inputs with their hashes, software versions, and `report_data` from which `handeye report`
-rebuilds the HTML report without the original run.
+board, the inputs with their hashes, software versions, and `report_data`: a reference to the file
+beside it (`<stem>.report_data.json`) from which `handeye report` rebuilds the HTML report without
+the original run.
 """
 
 from __future__ import annotations
@@ -135,12 +136,16 @@ def build_result(solution, **context) -> dict:
     if "refined" in (_get(solution, "answers") or {}):
         out["method_detail"] = (f"{out['method']} closed form, polished by least squares over every "
                                 f"sample's pose chain (solvers.{out['method']} keeps the closed form, "
-                                f"solvers.refined is this answer)")
+                                f"solvers.refined is this answer, diagnostics.refinement how the "
+                                f"polish went)")
     if "verdict" in ctx:
         out["verdict"] = ctx.pop("verdict")
+    for key in ("advice", "integration"):
+        if key in ctx:
+            out[key] = ctx.pop(key)
     out["solvers"] = _solvers_block(solution, X)
     if "refinement" in ctx:
-        out["refinement"] = ctx.pop("refinement")
+        out["reprojection_refinement"] = ctx.pop("refinement")
     out["residuals"] = _residuals_block(solution, setup, ctx.pop("reprojection_px", None))
     pairs = _get(solution, "pairs")
     out["motions"] = {"count": 0 if pairs is None else int(len(pairs))}
@@ -270,11 +275,51 @@ def write_result(path: str | os.PathLike, solution, **context) -> Path:
     leaves the previous file (or no file) untouched.  Returns the path written.
     """
     doc = build_result(solution, **context)     # plain already
+    rd = doc.pop("report_data", None)
+    if rd is not None:
+        doc["report_data"] = _write_report_data(Path(path), rd)
     text = ("# handeye result: see 'meaning'. Fixed keys: schema, setup, name, transform, uncertainty,"
             " time_offset_s.\n") + _dump_plain(doc)
     out = write_text_atomic(path, text)
     _remember(text, doc)
     return out
+
+
+REPORT_DATA_SUFFIX = ".report_data.json"
+
+
+def report_data_path(result_path: Path) -> Path:
+    """`<result stem>.report_data.json` beside the result."""
+    return Path(result_path).with_name(Path(result_path).stem + REPORT_DATA_SUFFIX)
+
+
+def _write_report_data(result_path: Path, rd: dict) -> dict:
+    """The report's bulk data into its own file beside the result; the reference the result keeps."""
+    import json
+
+    text = json.dumps(rd, separators=(",", ":"), allow_nan=False, default=str)
+    target = report_data_path(result_path)
+    write_text_atomic(target, text)
+    return {"file": target.name, "sha256": hashlib.sha256(text.encode("utf-8")).hexdigest(),
+            "what": "per-sample rows, residuals and bootstrap samples the report draws; "
+                    "rebuilt by the run, not a contract"}
+
+
+def load_report_data(data: dict, result_path: Path | None) -> dict | None:
+    """The result's report data: read from the file its `report_data` names (beside the result),
+    or given inline (results written before the split); None when there is none to be found."""
+    import json
+
+    rd = data.get("report_data")
+    if not isinstance(rd, dict) or "file" not in rd:
+        return rd
+    if result_path is None:
+        return None
+    target = Path(result_path).with_name(str(rd["file"]))
+    try:
+        return json.loads(target.read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeError):
+        return None
 
 
 # Parsed result files by the sha256 of their text.  A run writes its result and then reads it
@@ -418,5 +463,5 @@ def result_from_dict(data: dict, source: str | None = None) -> HandEyeResult:
         time_offset_s=data.get("time_offset_s"), answers=answers, distances=distances,
         residuals=data.get("residuals") or {}, verdict=data.get("verdict"),
         samples=data.get("samples"), intrinsics=data.get("intrinsics"), board=data.get("board"),
-        inputs=data.get("inputs") or {}, report_data=data.get("report_data"), raw=data,
+        inputs=data.get("inputs") or {}, report_data=load_report_data(data, source), raw=data,
         source=source)

@@ -135,10 +135,11 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
             say(f"{fb['requested']} could not determine X ({fb['reason']}); using {fb['used']}")
         trust = assess(cfg, runner, assoc, sol, camera, prog)
         result_dir = outputs.result.parent
-        ctx = result_context(cfg, robot, camera, assoc, sol, trust, result_dir)
+        ctx = result_context(cfg, robot, camera, assoc, sol, trust, result_dir, outputs.result)
         doc = runner.run("result", (runner.keys["uncertainty"], runner.keys.get("refine"),
-                                    cfg.thresholds, cfg.name, str(cfg.ground_truth), ctx["inputs"]),
-                         lambda: _write(outputs.result, sol, ctx),
+                                    cfg.thresholds, cfg.name, str(cfg.ground_truth), ctx["inputs"],
+                                    cfg.frames),
+                         lambda: _write(outputs.result, sol, ctx, cfg),
                          _result_product(outputs.result) if outputs.work_dir else None)
         if outputs.report is not None:
             _report(runner, outputs)
@@ -146,10 +147,11 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
                           stages=dict(runner.events), seconds=time.perf_counter() - t_start)
 
 
-def _write(path: Path, sol, ctx: dict) -> dict:
-    from pipeline.output.result import read_result, write_result
+def _write(path: Path, sol, ctx: dict, cfg: CalibrationConfig) -> dict:
+    from pipeline.output.result import read_result
+    from pipeline.run.outputs import write_outputs
 
-    write_result(path, sol, **ctx)
+    write_outputs(path, sol, ctx, cfg)
     return read_result(path)
 
 

@@ -143,11 +143,29 @@ def _assess_fields() -> dict:
     }
 
 
+def _output_fields() -> dict:
+    from pipeline.output.integration import FRAME_PATTERN, Frames
+
+    base = Frames()
+    what = "a frame name (letters, digits, _ and /)"
+    frames = Map({
+        "base": Field(Str(pattern=FRAME_PATTERN, pattern_what=what), base.base,
+                      "the robot base frame: the parent of X eye-to-hand"),
+        "tool": Field(Str(pattern=FRAME_PATTERN, pattern_what=what), base.tool,
+                      "the robot tool frame the poses were logged in: the parent of X eye-in-hand"),
+        "camera": Field(Str(pattern=FRAME_PATTERN, pattern_what=what), base.camera,
+                        "the camera optical frame: the child of X"),
+    })
+    return {"frames": Field(frames, frames.check({}, "frames", None),
+                            "frame names in the ready-to-use outputs (ROS, MoveIt, easy_handeye)")}
+
+
 @functools.lru_cache(maxsize=1)
 def config_schema() -> Map:
     """The schema of a calibration config, its keys grouped by the stage that reads them
     (docs/config.md is checked against it)."""
-    return Map({**_input_fields(), **_pairing_fields(), **_solve_fields(), **_assess_fields()},
+    return Map({**_input_fields(), **_pairing_fields(), **_solve_fields(), **_assess_fields(),
+                **_output_fields()},
                extra_check=_cross_check)
 
 
@@ -237,6 +255,7 @@ class CalibrationConfig:
     thresholds: dict = field(default_factory=dict)
     description: str | None = None
     source: Path | None = None
+    frames: dict = field(default_factory=dict)      # {base, tool, camera}: names in the outputs
 
     @property
     def base_dir(self) -> Path | None:
@@ -338,7 +357,7 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
         ground_truth=_resolve(d["ground_truth"], base, src, "ground_truth", kind="file"),
         bootstrap_count=d["bootstrap"]["count"], seed=d["bootstrap"]["seed"],
         thresholds=dict(d["thresholds"]), description=d["description"],
-        source=None if source is None else Path(source).resolve())
+        source=None if source is None else Path(source).resolve(), frames=dict(d["frames"]))
 
 
 def _merge(old, new):

@@ -79,8 +79,26 @@ def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
         "speed_trace": assoc.speed_trace})
 
 
-def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path) -> dict:
+def integration_of(cfg, sol, assoc, result_path: Path) -> dict:
+    """The result's `integration` block (pipeline.output.integration) for the config's frames."""
+    from pipeline.output.integration import Frames, integration_block
+
+    return integration_block(sol.X, assoc.setup.value, Frames.from_mapping(cfg.frames), result_path)
+
+
+def write_outputs(path: Path, sol, ctx: dict, cfg) -> None:
+    """The result file (with its report data beside it) and the ready-to-use integration files."""
+    from pipeline.output.integration import Frames, write_integration
+    from pipeline.output.result import write_result
+
+    write_result(path, sol, **ctx)
+    write_integration(sol.X, sol.setup, Frames.from_mapping(cfg.frames), cfg.name, path)
+
+
+def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path,
+                   result_path: Path | None = None) -> dict:
     """Everything `pipeline.output.result.write_result` is given besides the solution."""
+    result_path = result_path if result_path is not None else result_dir / "handeye.yaml"
     inputs = {**robot.inputs, **camera_side.inputs}
     if cfg.source is not None:
         from pipeline.core.fileio import sha256_file
@@ -99,6 +117,7 @@ def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path)
                ground_truth=trust.ground_truth, working_distance_m=trust.working_distance_m,
                calibration_name=cfg.name,
                method_fallback=(sol.diagnostics or {}).get("method_fallback"),
+               advice=trust.advice, integration=integration_of(cfg, sol, assoc, result_path),
                report_data=report_data(cfg, assoc, sol, trust, camera_side, result_dir))
     if trust.reprojection is not None:
         ctx["reprojection_px"] = trust.reprojection

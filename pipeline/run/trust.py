@@ -34,6 +34,7 @@ class Assessment:
     working_distance_m: float
     verdict: dict
     ground_truth: dict | None
+    advice: dict | None = None    # next steps computed from the data (pipeline.assess.advice)
 
 
 def _solvers(cfg: CalibrationConfig, setup, sol):
@@ -183,6 +184,8 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
                     reprojection_px=None if summary is None else summary["rms"],
                     thresholds=Thresholds(**cfg.thresholds))
     return Assessment(
+        advice=advise(assoc, sol, u, wd, verdict, unc_doc.get("influence"),
+                      None if chain is None else plain(chain), summary),
         uncertainty=u,
         spread={k: unc_doc.get(k) for k in ("bootstrap_rotation_deg", "bootstrap_translation_mm",
                                             "influence_order")},
@@ -190,3 +193,21 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
         chain_px=None if chain is None else plain(chain), working_distance_m=wd,
         verdict=verdict.as_dict(),
         ground_truth=ground_truth(cfg, sol.X, assoc.setup, u, refinement))
+
+
+def advise(assoc, sol, uncertainty: dict, working_distance_m, verdict, influence, chain_px,
+           reprojection) -> dict | None:
+    """The next steps (pipeline.assess.advice) for this run's samples and figures; None where the
+    samples cannot carry the model (fewer than 3)."""
+    from pipeline.assess.advice import next_steps
+
+    s = assoc.samples
+    if len(s.names) < 3:
+        return None
+    return plain(next_steps(
+        s.T_base_tcp, s.T_cam_board, sol.X, assoc.setup.value, uncertainty=uncertainty,
+        working_distance_m=working_distance_m, thresholds=dict(vars(verdict.thresholds)),
+        level=verdict.level,
+        names=s.names, influence=influence, chain_px=chain_px,
+        reprojection_px=None if reprojection is None else reprojection.get("rms"),
+        samples_used=len(s.names), setup_source=(assoc.conventions or {}).get("setup_source")))
