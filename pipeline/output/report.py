@@ -4,8 +4,13 @@ Everything comes from `handeye.yaml` (its fixed keys, the self-describing blocks
 the thumbnails are the detector's (`thumbnails.json` beside the result, `report_data.thumbnails`:
 made from the pixels detection decoded), else the photos are looked for beside the result
 (`report_data.images_dir`) and shrunk, and where both are gone the detected corners are drawn on a
-blank frame instead.  Plots
-are PNGs drawn with OpenCV (thumbnails JPEG) embedded as base64, so the file can be mailed or archived.
+blank frame instead.  Plots are inline SVG drawn by hand (pipeline.output.svg) and thumbnails
+JPEG embedded as base64, so the file is one offline page that can be mailed or archived.
+
+The first screen is what an integrator acts on: the verdict with its reasons, the next steps the
+result's `advice` block computed when the verdict is not good, and the answer in the forms people
+paste (ROS 2 command, URScript line, quaternion, matrix); the launch files and YAML follow under
+"Files to use".
 
 Frames and units as in the result file: transforms `T_a_b` in metres, errors in mm and degrees,
 reprojection in pixels.
@@ -21,20 +26,36 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core import se3
+from pipeline.output import svg
 from pipeline.output.result import load_result, write_text_atomic
 
 _CSS = """
+*{box-sizing:border-box}
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0 auto;max-width:1100px;
-padding:1em 2em;color:#222;line-height:1.4}
+padding:1em 2em;color:#222;line-height:1.4;overflow-wrap:break-word}
 h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
-table{border-collapse:collapse;margin:.5em 0;font-size:.92em} td,th{border:1px solid #ddd;padding:3px 8px;text-align:left}
-th{background:#f4f4f4} td.num{text-align:right;font-variant-numeric:tabular-nums}
-.verdict{display:inline-block;padding:.3em .8em;border-radius:4px;font-weight:bold;color:#fff}
-.good{background:#2a8a3a}.usable{background:#c48a00}.unreliable{background:#b3261e}
+h3{font-size:1em;margin:1em 0 .3em}
+nav{margin:.8em 0;font-size:.92em} nav a{color:#1f5fd6;text-decoration:none}
+table{border-collapse:collapse;margin:.5em 0;font-size:.92em;max-width:100%}
+td,th{border:1px solid #ddd;padding:3px 8px;text-align:left;vertical-align:top}
+table.inputs td,table.answer td{overflow-wrap:anywhere} td.nw{white-space:nowrap}
+th{background:#f4f4f4} td.num{text-align:right;font-variant-numeric:tabular-nums;white-space:nowrap}
+table.inputs,table.answer{width:100%;table-layout:fixed} table.inputs td:first-child,table.inputs th:first-child{width:9em}
+table.inputs td:last-child,table.inputs th:last-child{width:36%} table.answer td:first-child,table.answer th:first-child{width:11em}
+code{font-size:.92em} code.hash,code.path{word-break:break-all}
+.verdict{display:inline-block;padding:.3em .8em;border-radius:4px;font-weight:bold;color:#fff;margin-right:.4em}
+.good{background:#2a8a3a}.usable{background:#c48a00}.unreliable{background:#b3261e}.not{background:#777}
+.lvl{display:inline-block;padding:0 .4em;border-radius:3px;color:#fff;white-space:nowrap}
+.box{border:1px solid #ddd;border-radius:6px;padding:.4em 1em;margin:.8em 0;background:#fafafa}
+.good-box{border-left:6px solid #2a8a3a}.usable-box{border-left:6px solid #c48a00}.unreliable-box{border-left:6px solid #b3261e}
+#next{border-left:6px solid #1f5fd6;background:#f3f7ff} #next h2{border:0;margin-top:.3em}
 .thumbs{display:flex;flex-wrap:wrap;gap:8px}.thumb{width:230px;font-size:.8em}
 .thumb img{width:230px;border:1px solid #ccc}.dropped img{opacity:.55;border-color:#b3261e}
-.dropped .cap{color:#b3261e} pre{background:#f7f7f7;padding:.6em;overflow-x:auto;font-size:.85em}
-img.plot{max-width:100%} .muted{color:#777}
+.dropped .cap{color:#b3261e}
+pre{background:#f7f7f7;padding:.6em;font-size:.85em;white-space:pre-wrap;overflow-wrap:anywhere;margin:.3em 0}
+pre.paste{user-select:all}
+.plots{display:flex;flex-wrap:wrap;gap:12px} svg.plot{max-width:100%;height:auto;display:block;margin:.4em 0}
+.muted{color:#777}
 """
 
 
@@ -62,8 +83,8 @@ def _img(src: str, alt: str, cls: str = "plot") -> str:
     return f'<img class="{cls}" alt="{_e(alt)}" src="{src}">'
 
 
-def _table(head: list[str], rows: list[list], num_cols=()) -> str:
-    out = ["<table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
+def _table(head: list[str], rows: list[list], num_cols=(), cls: str | None = None) -> str:
+    out = [(f"<table class='{cls}'>" if cls else "<table>") + "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
     for r in rows:
         cells = []
         for j, c in enumerate(r):
@@ -185,260 +206,6 @@ def _thumbnail(row: dict, folder: Path | None, width: int = THUMB_WIDTH,
     return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-# ------------------------------------------------------------------------------------ plots
-# Drawn with OpenCV straight into PNGs: matplotlib's import and rendering cost seconds per report
-# (longer than everything else a calibration run does after detection); these small line, bar and
-# point plots need none of it.  Colours are BGR.
-
-_BLUE, _RED, _GREEN, _BROWN, _GREY = (196, 114, 68), (30, 38, 179), (58, 138, 42), (0, 96, 127), (120, 120, 120)
-_FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
-
-
-def _nice_ticks(lo: float, hi: float, k: int = 5) -> np.ndarray:
-    if not np.isfinite(lo) or not np.isfinite(hi) or hi <= lo:
-        return np.array([lo])
-    raw = (hi - lo) / k
-    mag = 10.0 ** np.floor(np.log10(raw))
-    step = mag * min((m for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=10)
-    return np.arange(np.ceil(lo / step) * step, hi + 1e-9 * step, step)
-
-
-def _tick_label(v: float) -> str:
-    return f"{v:.4g}" if abs(v) >= 1e-12 else "0"
-
-
-class _Plot:
-    """One axes box on a white canvas, data coordinates mapped to pixels."""
-
-    def __init__(self, w, h, xlim, ylim, title="", xlabel="", ylabel="", xticks=True, yflip=False):
-        self.img = np.full((int(h), int(w), 3), 255, np.uint8)
-        self.l, self.r, self.t, self.b = 58, int(w) - 12, 22 if title else 10, int(h) - (34 if xlabel else 22)
-        x0, x1 = (float(xlim[0]), float(xlim[1]))
-        y0, y1 = (float(ylim[0]), float(ylim[1]))
-        self.xlim = (x0, x1 if x1 > x0 else x0 + 1.0)
-        self.ylim = (y0, y1 if y1 > y0 else y0 + 1.0)
-        self.yflip = yflip
-        import cv2
-
-        self.cv2 = cv2
-        cv2.rectangle(self.img, (self.l, self.t), (self.r, self.b), (0, 0, 0), 1)
-        if title:
-            self.text(title, (self.l, 14), 0.4)
-        if xlabel:
-            self.text(xlabel, (self.l, int(h) - 6), 0.36)
-        if ylabel:
-            self.text(ylabel, (2, self.t - 4 if not title else self.t + 10), 0.33, _GREY)
-        for v in _nice_ticks(*self.ylim):
-            y = self.Y(v)
-            cv2.line(self.img, (self.l - 3, y), (self.l, y), (0, 0, 0), 1)
-            self.text(_tick_label(v), (4, y + 4), 0.33)
-        if xticks:
-            for v in _nice_ticks(*self.xlim):
-                x = self.X(v)
-                cv2.line(self.img, (x, self.b), (x, self.b + 3), (0, 0, 0), 1)
-                self.text(_tick_label(v), (x - 8, self.b + 14), 0.33)
-
-    def X(self, x):
-        x0, x1 = self.xlim
-        return int(round(self.l + (float(x) - x0) / (x1 - x0) * (self.r - self.l)))
-
-    def Y(self, y):
-        y0, y1 = self.ylim
-        f = (float(y) - y0) / (y1 - y0)
-        return int(round(self.t + f * (self.b - self.t) if self.yflip else self.b - f * (self.b - self.t)))
-
-    def text(self, s, org, scale=0.38, colour=(0, 0, 0)):
-        self.cv2.putText(self.img, str(s), (int(org[0]), int(org[1])), _FONT, scale, colour, 1,
-                         self.cv2.LINE_AA)
-
-    def bar(self, x0, x1, y, colour):
-        self.cv2.rectangle(self.img, (self.X(x0), self.Y(max(y, self.ylim[0]))),
-                           (max(self.X(x1) - 1, self.X(x0)), self.Y(max(self.ylim[0], 0.0))), colour, -1)
-
-    def hline(self, y, colour=_RED):
-        yy = self.Y(y)
-        for x in range(self.l, self.r, 8):
-            self.cv2.line(self.img, (x, yy), (min(x + 4, self.r), yy), colour, 1)
-
-    def vline(self, x, colour=_RED, dashed=True):
-        xx = self.X(x)
-        step = 8 if dashed else self.b - self.t
-        for y in range(self.t, self.b, step):
-            self.cv2.line(self.img, (xx, y), (xx, min(y + (4 if dashed else step), self.b)), colour, 1)
-
-    def polyline(self, xs, ys, colour, thick=1):
-        pts = np.array([[self.X(x), self.Y(y)] for x, y in zip(xs, ys)], np.int32)
-        if len(pts) > 1:
-            self.cv2.polylines(self.img, [pts], False, colour, thick, self.cv2.LINE_AA)
-
-    def points(self, xs, ys, colour, radius=1):
-        for x, y in zip(xs, ys):
-            self.cv2.circle(self.img, (self.X(x), self.Y(y)), radius, colour, -1)
-
-
-def _png_of(img: np.ndarray) -> str:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", img, [int(cv2.IMWRITE_PNG_COMPRESSION), 3])
-    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
-
-
-def _plot_3d(res, rows) -> str | None:
-    """An oblique orthographic view of the base frame: TCP frames, cameras, board poses."""
-    import cv2
-
-    T_r = [np.asarray(r["T_base_tcp"], float) for r in rows if r.get("used") and r.get("T_base_tcp")]
-    T_c = [np.asarray(r["T_cam_board"], float) for r in rows if r.get("used") and r.get("T_cam_board")]
-    if not T_r:
-        return None
-    T_r = np.asarray(T_r)
-    X = res.X
-    layers = []                    # (points (k,3), colour, marker)
-    span = max(float(np.ptp(T_r[:, :3, 3], axis=0).max()), 0.05)
-    L = 0.12 * span
-    frames = [np.eye(4)] + list(T_r)
-    if res.setup == "eye-in-hand":
-        cams = T_r @ X
-        layers.append((cams[:, :3, 3], (180, 0, 180), "camera (T_base_tcp X)"))
-        if len(T_c) == len(T_r):
-            B = cams @ np.asarray(T_c)
-            layers.append((B[:, :3, 3], (180, 180, 0), "board (T_base_tcp X T_cam_board)"))
-            frames.append(B[0])
-    else:
-        frames.append(X)
-        layers.append((X[None, :3, 3], (180, 0, 180), "camera X = T_base_cam"))
-        if len(T_c) == len(T_r):
-            layers.append(((X @ np.asarray(T_c))[:, :3, 3], (180, 180, 0), "board (X T_cam_board)"))
-    layers.insert(0, (T_r[:, :3, 3], (0, 0, 0), "TCP"))
-    az, el = np.radians(-60.0), np.radians(25.0)
-    Rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
-    Rx = np.array([[1, 0, 0], [0, np.cos(el - np.pi / 2), -np.sin(el - np.pi / 2)],
-                   [0, np.sin(el - np.pi / 2), np.cos(el - np.pi / 2)]])
-    V = Rx @ Rz
-    allp = np.vstack([l[0] for l in layers] + [np.zeros((1, 3))])
-    q = allp @ V.T
-    lo, hi = q[:, :2].min(axis=0) - L, q[:, :2].max(axis=0) + L
-    W_px, H_px = 560, 440
-    s = min((W_px - 40) / max(hi[0] - lo[0], 1e-6), (H_px - 80) / max(hi[1] - lo[1], 1e-6))
-    img = np.full((H_px, W_px, 3), 255, np.uint8)
-
-    def px(p):
-        v = V @ p
-        return (int(round(20 + (v[0] - lo[0]) * s)), int(round(H_px - 40 - (v[1] - lo[1]) * s)))
-
-    for T in frames:
-        o = T[:3, 3]
-        for k, c in enumerate(((0, 0, 220), (0, 160, 0), (220, 0, 0))):
-            cv2.line(img, px(o), px(o + L * T[:3, k]), c, 1, cv2.LINE_AA)
-    cv2.putText(img, "base", px(np.zeros(3)), _FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    for i, (pts, colour, label) in enumerate(layers):
-        for p in pts:
-            cv2.circle(img, px(p), 3 if i else 2, colour, -1, cv2.LINE_AA)
-        cv2.circle(img, (12, 30 + 14 * i), 3, colour, -1)
-        cv2.putText(img, label, (20, 34 + 14 * i), _FONT, 0.36, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "robot base frame, oblique view: TCP poses (axes r,g,b = x,y,z) and the camera",
-                (8, 14), _FONT, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
-    return _png_of(img)
-
-
-def _plot_bars(names, values, ylabel, title, limit=None, color=_BLUE) -> str | None:
-    v = np.array([np.nan if x is None else float(x) for x in values])
-    if not np.any(np.isfinite(v)):
-        return None
-    w = int(max(450, 16 * len(v) + 90))
-    top = float(np.nanmax(np.r_[v, [limit if limit is not None else 0.0]]))
-    p = _Plot(w, 230, (-0.5, len(v) - 0.5), (min(0.0, float(np.nanmin(v))), top * 1.08 or 1.0),
-              title=title, ylabel=ylabel, xticks=False)
-    vv = np.nan_to_num(v)
-    for i, y in enumerate(vv):
-        p.bar(i - 0.4, i + 0.4, y, color)
-    if limit is not None:
-        p.hline(limit)
-    if len(v) <= 60:   # image names under the bars, every one while they fit
-        every = max(1, int(np.ceil(len(v) * 40 / max(p.r - p.l, 1))))
-        for i in range(0, len(v), every):
-            p.text(Path(str(names[i])).stem[-6:], (p.X(i) - 12, p.b + 14), 0.3)
-    return _png_of(p.img)
-
-
-def _plot_hist2(a, b, la, lb, title, marks=None) -> str | None:
-    a = np.asarray([x for x in (a or []) if x is not None], float)
-    b = np.asarray([x for x in (b or []) if x is not None], float)
-    if a.size == 0 and b.size == 0:
-        return None
-    panels = []
-    for i, (v, lab, m) in enumerate(zip((a, b), (la, lb), (marks or (None, None)))):
-        v = v[np.isfinite(v)]
-        if v.size:
-            lo, hi = float(v.min()), float(v.max())
-            if m is not None:
-                hi = max(hi, float(m))
-            if hi <= lo:
-                hi = lo + 1e-9 + abs(lo) * 1e-3
-            counts, edges = np.histogram(v, bins=min(30, max(5, v.size // 3)), range=(lo, hi))
-        else:
-            counts, edges = np.zeros(1), np.array([0.0, 1.0])
-        p = _Plot(380, 210, (edges[0], edges[-1]), (0, max(1.0, counts.max() * 1.08)),
-                  xlabel=lab + "  (bars: count)")
-        for c, e0, e1 in zip(counts, edges[:-1], edges[1:]):
-            p.bar(e0, e1, c, _BLUE)
-        if m is not None and np.isfinite(float(m)):
-            p.vline(float(m))
-        panels.append(p.img)
-    import cv2
-
-    img = np.vstack([np.full((20, 760, 3), 255, np.uint8), np.hstack(panels)])
-    cv2.putText(img, title, (8, 14), _FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    return _png_of(img)
-
-
-def _plot_coverage(rows, size) -> str | None:
-    pts = [np.asarray(r["corners_px"], float) for r in rows if r.get("corners_px")]
-    if not pts or not size:
-        return None
-    w = 420
-    h = int(round(w * size[1] / size[0])) + 40
-    p = _Plot(w + 60, h, (0, size[0]), (0, size[1]),
-              title="corner coverage over all images (green used, red dropped)", yflip=True)
-    for r in rows:
-        if r.get("corners_px"):
-            c = np.asarray(r["corners_px"], float)
-            p.points(c[:, 0], c[:, 1], _GREEN if r.get("used") else _RED)
-    return _png_of(p.img)
-
-
-def _plot_times(rows, trace=None, offset_s=None) -> str | None:
-    """Image times (green used, red dropped) over the robot's speed when the log was paired by time."""
-    used = {r["image"]: r.get("used") for r in rows}
-    if trace and trace.get("t_s"):
-        ts = np.asarray(trace["t_s"], float)
-        t0 = float(ts[0])
-        ang = np.asarray(trace["angular_deg_s"], float)
-        lin = 1000 * np.asarray(trace["linear_m_s"], float)
-        p = _Plot(720, 250, (0, max(float(ts[-1] - t0), 1e-6)),
-                  (0, max(float(np.nanmax(ang)) if ang.size else 1.0, 1e-6) * 1.05),
-                  title="TCP angular speed [deg/s] (blue), linear speed scaled to fit (brown)",
-                  xlabel=f"robot clock - {t0:.3f} s; images at t_cam + "
-                         f"{offset_s if offset_s is not None else 0:g} s (green used, red dropped)")
-        for name, t in zip(trace.get("images") or [], trace.get("image_t_robot_s") or []):
-            if t is not None and np.isfinite(t):
-                p.vline(t - t0, _GREEN if used.get(name) else _RED, dashed=False)
-        p.polyline(ts - t0, ang, _BLUE)
-        if lin.size and np.nanmax(lin) > 0:
-            p.polyline(ts - t0, lin * (p.ylim[1] / np.nanmax(lin)), _BROWN)
-            p.text(f"linear max {np.nanmax(lin):.3g} mm/s", (p.r - 170, p.t + 14), 0.35, _BROWN)
-        return _png_of(p.img)
-    t = [(r["image"], r["t_s"], r.get("used")) for r in rows if r.get("t_s") is not None]
-    if not t:
-        return None
-    t0 = min(x[1] for x in t)
-    t1 = max(x[1] for x in t)
-    p = _Plot(640, 150, (0, max(t1 - t0, 1e-6)), (0, 1),
-              xlabel=f"image time - {t0:.3f} s (green used, red dropped)")
-    for name, ts_, u in t:
-        p.vline(ts_ - t0, _GREEN if u else _RED, dashed=False)
-    return _png_of(p.img)
-
 
 # ------------------------------------------------------------------------------------ the page
 
@@ -448,26 +215,50 @@ def _polished(res) -> str:
     return ", polished on the pose chains" if raw.get("method_detail") else ""
 
 
+def _with_images(rows: list) -> bool:
+    """Whether the samples came from photos (rows carry detections), not from a pose file."""
+    return any("detected" in r or r.get("image_size") for r in rows)
+
+
 def build_report(result_path: str | os.PathLike) -> str:
     """The HTML text of the report for a result file."""
     result_path = Path(result_path)
     res = load_result(result_path)
     rd = res.report_data or {}
     rows = rd.get("images") or []
+    title = res.raw.get("calibration_name") or result_path.stem
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
-             f"<title>handeye report: {_e(res.raw.get('calibration_name', res.name))}</title>"
-             f"<style>{_CSS}</style></head><body>"]
-    parts += _summary_section(res)
+             f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
+             f"<title>handeye report: {_e(title)}</title><style>{_CSS}</style></head><body>"]
+    parts += _first_screen(res, rd, title)
+    parts += _nav(rows)
+    parts += _checks_section(res)
     parts += _solvers_section(res)
     parts += _residuals_section(res, rd, rows)
     parts += _uncertainty_section(res, rd)
     parts += _poses_section(res, rows)
     parts += _images_section(res, rd, rows, result_path)
-    parts += _intrinsics_section(res, rows)
+    if _with_images(rows) or res.intrinsics:
+        parts += _intrinsics_section(res, rows)
     parts += _time_section(res, rd, rows)
+    parts += _integration_section(res, title)
     parts += _inputs_section(res, result_path)
+    if res.report_data is None and res.raw.get("report_data"):
+        parts.append("<p class='muted'>The report data file named in the result "
+                     f"({_e((res.raw.get('report_data') or {}).get('file'))}) is not beside it: "
+                     "per-sample plots are left out.</p>")
     parts.append("</body></html>")
     return "\n".join(parts)
+
+
+def _nav(rows) -> list[str]:
+    items = [("checks", "Checks"), ("solvers", "Solvers"), ("residuals", "Residuals"),
+             ("uncertainty", "Uncertainty"), ("poses", "Rig"),
+             ("images", "Images" if _with_images(rows) else "Samples")]
+    if _with_images(rows):
+        items.append(("intrinsics", "Intrinsics"))
+    items += [("time", "Pairing"), ("integration", "Files to use"), ("inputs", "Inputs")]
+    return ["<nav>" + " · ".join(f"<a href='#{k}'>{_e(v)}</a>" for k, v in items) + "</nav>"]
 
 
 def _shown(reason):
@@ -497,43 +288,117 @@ def _sample_counts(samples: dict) -> tuple:
     return samples.get("count_used"), n_dropped, reasons or {}
 
 
-def _summary_section(res) -> list[str]:
+def _headline(res) -> str:
+    """'X is within r deg and t mm (95 %): e mm at d m' from the uncertainty and the verdict."""
+    u = res.uncertainty or {}
+    fig = (res.verdict or {}).get("figures") or {}
+    if u.get("rotation_deg") is None:
+        return f"Uncertainty not estimated: {u.get('method') or 'no bootstrap'}."
+    lvl = float(u.get("level") or 0.95)
+    text = (f"{res.name} is within {_fmt(u['rotation_deg'], 3)} deg and "
+            f"{_fmt(u['translation_mm'], 3)} mm of the truth ({100 * lvl:.0f} % confidence)")
+    at, d = fig.get("at_distance_mm"), fig.get("working_distance_m")
+    if at is not None and d is not None:
+        text += f": a point {_fmt(d, 3)} m from the camera is off by up to {_fmt(at, 3)} mm"
+    return text + "."
+
+
+def _first_screen(res, rd: dict, title: str) -> list[str]:
+    """Title, verdict with its reasons, next steps when not good, and the answer to paste."""
     d = res.raw
     v = res.verdict or {}
-    level = v.get("level", "unknown")
-    tr = d["transform"]
-    u = res.uncertainty or {}
-    parts = [f"<h1>Hand-eye calibration: {_e(d.get('calibration_name', ''))}</h1>"]
-    parts.append(f"<p>{_e(res.setup)}, unknown <b>{_e(res.name)}</b>, method <b>{_e(res.method)}</b>{_e(_polished(res))}. "
-                 f"<span class='muted'>{_e(d.get('created_utc'))}</span></p>")
-    parts.append("<h2 id='summary'>Summary and verdict</h2>")
-    parts.append(f"<p><span class='verdict {_e(level)}'>{_e(str(level).upper())}</span></p>")
+    level = v.get("level") or "not assessed"
+    parts = [f"<h1>Hand-eye calibration: {_e(title)}</h1>",
+             f"<p>{_e(res.setup)}, unknown <b>{_e(res.name)}</b>, method <b>{_e(res.method)}</b>"
+             f"{_e(_polished(res))}. <span class='muted'>{_e(d.get('created_utc'))}</span></p>",
+             f"<section id='summary' class='box {_e(level.split()[0])}-box'>",
+             f"<p><span class='verdict {_e(level.split()[0])}'>{_e(str(level).upper())}</span> "
+             f"{_e(_headline(res))}</p>"]
     if v.get("reasons"):
         parts.append("<ul>" + "".join(f"<li>{_e(r)}</li>" for r in v["reasons"]) + "</ul>")
-    if v.get("checks"):
-        parts.append(_table(["check", "level", "figures"],
-                            [[_e(c["check"]), _e(c["level"]), _e(c["text"])] for c in v["checks"]]))
+    elif not v:
+        parts.append("<p class='muted'>This result carries no verdict.</p>")
     fb = d.get("method_fallback")
     if fb:
-        parts.append(f"<p><b>Method fallback:</b> {_e(fb.get('requested'))} could not determine X "
-                     f"({_e(fb.get('reason'))}); the answer is {_e(fb.get('used'))}'s.</p>")
-    parts.append(f"<p>{_e(d.get('meaning'))}</p>")
+        parts.append(f"<p><b>Method fallback:</b> {_e(fb.get('requested'))} could not determine X; "
+                     f"the polish started from {_e(fb.get('used'))}.</p>")
+    parts.append("</section>")
+    parts += _next_steps(res)
+    parts += _answer(res)
+    return parts
+
+
+def _next_steps(res) -> list[str]:
+    adv = res.raw.get("advice") or {}
+    steps = adv.get("steps") or []
+    if not steps or (res.verdict or {}).get("level") == "good":
+        return []
+    items = []
+    for s in steps:
+        fig = ""
+        if s.get("now") is not None:
+            unit = f" {s.get('unit')}" if s.get("unit") else ""
+            fig = f"{_e(s.get('figure'))}: {_fmt(s['now'], 3)}{_e(unit)}"
+            if s.get("predicted") is not None:
+                fig += f" &rarr; <b>{_fmt(s['predicted'], 3)}{_e(unit)}</b>"
+        why = f" <span class='muted'>({_e(s.get('why'))})</span>" if s.get("why") else ""
+        items.append(f"<li>{_e(s.get('action'))}.<br>{fig}{why}</li>")
+    return ["<section id='next' class='box'><h2>What to do next</h2><ol>" + "".join(items) + "</ol>",
+            f"<p class='muted'>Predictions: {_e(adv.get('model'))}.</p></section>"]
+
+
+def _frames_of(res):
+    from pipeline.output.integration import Frames
+
+    fr = ((res.raw.get("integration") or {}).get("frames")) or {}
+    return Frames.from_mapping({k: fr.get(k) for k in ("base", "tool", "camera")})
+
+
+def _answer(res) -> list[str]:
+    """The answer in the forms people paste, frame names stated."""
+    from pipeline.output.integration import ros2_static_transform, urscript_line
+
+    tr = res.raw["transform"]
+    frames = _frames_of(res)
+    parent, child = frames.parent_child(res.setup)
+    integ = res.raw.get("integration") or {}
+    ros = integ.get("ros2_static_transform") or ros2_static_transform(res.X, res.setup, frames)
+    ur = integ.get("urscript") or urscript_line(res.X, res.setup)
     M = np.asarray(tr["matrix"])
-    parts.append("<pre>" + _e(f"{res.name} =\n" + "\n".join(
-        "  [" + ", ".join(f"{x:+.6f}" for x in row) + "]" for row in M)) + "</pre>")
-    parts.append(_table(["form", "value"], [
-        ["translation_m", _e(", ".join(f"{x:.6f}" for x in tr["translation_m"]))],
-        ["quat_xyzw", _e(", ".join(f"{x:.6f}" for x in tr["quat_xyzw"]))],
-        ["rotvec_rad", _e(", ".join(f"{x:.6f}" for x in tr["rotvec_rad"]))],
-        ["ur_pose", _e(tr["ur_pose"])],
-        [f"inverse {_e((d.get('inverse') or {}).get('name'))} ur_pose",
-         _e((d.get("inverse") or {}).get("ur_pose"))],
-        ["uncertainty", _e(f"{_fmt(u.get('rotation_deg'))} deg, {_fmt(u.get('translation_mm'))} mm")],
-        ["uncertainty method", _e(u.get("method"))],
-        ["time_offset_s", _fmt(res.time_offset_s)],
-        ["working distance", _e(f"{_fmt(d.get('working_distance_m'))} m")],
-    ]))
-    gt = d.get("ground_truth")
+    rows = [["ROS 2 (tf2)", f"<pre class='paste'>{_e(ros)}</pre>"],
+            ["URScript", f"<pre class='paste'>{_e(ur)}</pre>"],
+            ["translation_m", f"<code>{_e(', '.join(f'{x:.6f}' for x in tr['translation_m']))}</code>"],
+            ["quat_xyzw", f"<code>{_e(', '.join(f'{x:.6f}' for x in tr['quat_xyzw']))}</code>"],
+            ["rotvec_rad", f"<code>{_e(', '.join(f'{x:.6f}' for x in tr['rotvec_rad']))}</code>"],
+            ["matrix", "<pre class='paste'>" + _e("\n".join(
+                "[" + ", ".join(f"{x:+.6f}" for x in row) + "]" for row in M)) + "</pre>"],
+            [f"inverse {_e((res.raw.get('inverse') or {}).get('name'))}",
+             f"<code>{_e((res.raw.get('inverse') or {}).get('ur_pose'))}</code>"]]
+    return ["<section id='answer'><h2>The answer</h2>",
+            f"<p>{_e(res.raw.get('meaning'))}</p>",
+            f"<p>Published as <code>{_e(parent)}</code> &rarr; <code>{_e(child)}</code> "
+            "(frame names from the config's <code>frames</code> or <code>--frame-*</code>; defaults "
+            "<code>base_link</code>, <code>tool0</code>, <code>camera_color_optical_frame</code>). "
+            "The launch files and easy_handeye YAML are under <a href='#integration'>Files to "
+            "use</a>.</p>", _table(["form", "value"], rows, cls="answer"), "</section>"]
+
+
+def _checks_section(res) -> list[str]:
+    v = res.verdict or {}
+    parts = ["<h2 id='checks'>Checks behind the verdict</h2>"]
+    if v.get("checks"):
+        parts.append(_table(["check", "level", "figures and limits"],
+                            [[_e(c["check"]), f"<span class='lvl {_e(c['level'])}'>{_e(c['level'])}"
+                              "</span>", _e(c["text"])] for c in v["checks"]]))
+    else:
+        parts.append("<p class='muted'>No checks in this result.</p>")
+    u = res.uncertainty or {}
+    rows = [["uncertainty method", _e(u.get("method"))],
+            ["working distance", _e(f"{_fmt(res.raw.get('working_distance_m'))} m")],
+            ["time_offset_s", _e(_fmt(res.time_offset_s)) if res.time_offset_s is not None else
+             "not used (no times in the pairing)"]]
+    parts.append(_table(["figure", "value"], rows))
+    gt = res.raw.get("ground_truth")
     if gt:
         parts.append(f"<p><b>Against the {_e(gt.get('kind', 'ground truth'))}</b> ({_e(gt.get('path'))}): "
                      f"{_fmt(gt['rotation_deg'])} deg, {_fmt(gt['translation_mm'])} mm; covered by the "
@@ -545,35 +410,33 @@ def _solvers_section(res) -> list[str]:
     d = res.raw
     gt = d.get("ground_truth")
     parts = ["<h2 id='solvers'>Solver consensus</h2>"]
-    srows = []
-    fails = []
+    srows, fails = [], []
     for m, T in res.answers.items():
         dist = res.distances.get(m) or {}
         if T is None:
             fails.append([_e(m), _e(dist.get("error", "failed"))])
             continue
-        row = [("<b>" + _e(m) + "</b>") if m == res.method else _e(m),
+        label = "refined (the answer: closed form polished on the pose chains)" if m == "refined" else m
+        row = [("<b>" + _e(label) + "</b>") if m in (res.method, "refined") else _e(label),
                _fmt(dist.get("rotation_deg")), _fmt(dist.get("translation_mm")),
-               "<span style='white-space:nowrap'>" + _e(", ".join(f"{x:+.5f}" for x in T[:3, 3]))
-               + "</span>"]
+               _e(", ".join(f"{x:+.5f}" for x in T[:3, 3]))]
         if gt:
             Tg = np.asarray(gt["matrix"])
             row += [_fmt(se3.rotation_error_deg(Tg, T)), _fmt(se3.translation_error_mm(Tg, T))]
         srows.append(row)
-    ref = d.get("refinement")
+    ref = d.get("reprojection_refinement") or d.get("refinement")
     if ref:
         Tr = np.asarray(ref["matrix"])
-        row = [_e("reprojection refinement"), _fmt(ref.get("rotation_deg_from_chosen")),
-               _fmt(ref.get("translation_mm_from_chosen")),
-               "<span style='white-space:nowrap'>" + _e(", ".join(f"{x:+.5f}" for x in Tr[:3, 3]))
-               + "</span>"]
+        row = [_e("reprojection refinement (beside the answer, not chosen)"),
+               _fmt(ref.get("rotation_deg_from_chosen")), _fmt(ref.get("translation_mm_from_chosen")),
+               _e(", ".join(f"{x:+.5f}" for x in Tr[:3, 3]))]
         if gt:
             row += [_fmt(gt.get("refined_rotation_deg")), _fmt(gt.get("refined_translation_mm"))]
         srows.append(row)
-    head = ["method", "rotation from chosen [deg]", "translation from chosen [mm]", "translation_m"]
+    head = ["method", "rotation from answer [deg]", "translation from answer [mm]", "translation_m"]
     if gt:
         head += ["vs truth [deg]", "vs truth [mm]"]
-    parts.append(_table(head, srows, num_cols=(1, 2, 4, 5)))
+    parts.append(_table(head, srows, num_cols=(1, 2, 3, 4, 5)))
     if fails:
         parts.append("<p>Solvers that gave no answer:</p>" + _table(["method", "why"], fails))
     if ref:
@@ -592,70 +455,111 @@ def _residuals_section(res, rd: dict, rows: list) -> list[str]:
                 _fmt(st.get("count"))]
 
     bc = resid.get("board_constancy") or {}
-    parts.append(_table(["residual", "rms", "median", "max", "count"], [
-        stats_row("AX = XB rotation [deg]", resid.get("axxb_rotation_deg")),
-        stats_row("AX = XB translation [mm]", resid.get("axxb_translation_mm")),
-        stats_row(f"{bc.get('name', 'board')} constancy rotation [deg]", bc.get("rotation_deg")),
-        stats_row(f"{bc.get('name', 'board')} constancy translation [mm]", bc.get("translation_mm")),
-        stats_row("reprojection through the chain [px]", resid.get("reprojection_px")),
-    ], num_cols=(1, 2, 3, 4)))
-    h = _plot_hist2(rd.get("residual_rot_deg"), rd.get("residual_trans_mm"), "rotation [deg]",
-                    "translation [mm]", "AX = XB residual per motion")
-    if h:
-        parts.append(_img(h, "AX=XB residuals"))
-    used_rows = [r for r in rows if r.get("used")]
-    b = _plot_bars([r["image"] for r in used_rows], [r.get("chain_rms_px") for r in used_rows],
-                   "RMS [px]", "board corners reprojected through robot pose, X and the board pose")
+    srows = [stats_row("AX = XB rotation [deg]", resid.get("axxb_rotation_deg")),
+             stats_row("AX = XB translation [mm]", resid.get("axxb_translation_mm")),
+             stats_row(f"{bc.get('name', 'board')} constancy rotation [deg]", bc.get("rotation_deg")),
+             stats_row(f"{bc.get('name', 'board')} constancy translation [mm]", bc.get("translation_mm"))]
+    if resid.get("reprojection_px"):
+        srows.append(stats_row("reprojection through the chain [px]", resid.get("reprojection_px")))
+    parts.append(_table(["residual", "rms", "median", "max", "count"], srows, num_cols=(1, 2, 3, 4)))
+    plots = [svg.histogram(rd.get("residual_rot_deg"), "rotation residual [deg]",
+                           "AX = XB residual per motion: rotation"),
+             svg.histogram(rd.get("residual_trans_mm"), "translation residual [mm]",
+                           "AX = XB residual per motion: translation")]
+    parts.append(_row_of(plots))
+    used = [r for r in rows if r.get("used")]
+    th = ((res.verdict or {}).get("thresholds") or {})
+    b = svg.bars([r["image"] for r in used], [r.get("chain_rms_px") for r in used], "RMS [px]",
+                 "Board corners reprojected through robot pose, X and the board pose, per image",
+                 limit=th.get("good_reprojection_px"), limit_label="good limit")
     if b:
-        parts.append(_img(b, "chain reprojection per image"))
-    b = _plot_bars([r["image"] for r in used_rows], [r.get("board_trans_mm") for r in used_rows],
-                   "[mm]", f"{bc.get('name', 'board')}: distance of each image's board pose from the mean",
-                   color=_BROWN)
+        parts.append(b)
+    b = svg.bars([r["image"] for r in used], [r.get("board_trans_mm") for r in used], "distance [mm]",
+                 f"{bc.get('name', 'board')}: each sample's board pose from the mean", colour=svg.BROWN)
     if b:
-        parts.append(_img(b, "board constancy per image"))
+        parts.append(b)
     return parts
+
+
+def _row_of(plots) -> str:
+    return "<div class='plots'>" + "".join(p for p in plots if p) + "</div>"
 
 
 def _uncertainty_section(res, rd: dict) -> list[str]:
     u = res.uncertainty or {}
     parts = ["<h2 id='uncertainty'>Uncertainty and influence</h2>"]
+    if u.get("rotation_deg") is None:
+        parts.append(f"<p>Not estimated: {_e(u.get('method'))}.</p>")
+        return parts
     shared = ("Errors common to every image other than the intrinsics (robot kinematics, board "
               "print scale) are not in these figures." if u.get("also_drawn") else
-              "Sample noise only: errors common to every image (intrinsics, robot kinematics) are "
+              "Sample noise only: errors common to every sample (intrinsics, robot kinematics) are "
               "not in these figures.")
     parts.append(f"<p>{_e(u.get('method'))}. Count {_fmt(u.get('count'))}, failed re-solves "
                  f"{_fmt(u.get('failed'))}, seed {_fmt(u.get('seed'))}. {shared}</p>")
-    h = _plot_hist2(rd.get("bootstrap_rotation_deg"), rd.get("bootstrap_translation_mm"),
-                    "rotation deviation [deg]", "translation deviation [mm]",
-                    "bootstrap: deviation of re-solved X from the chosen one (dashed: stated figure)",
-                    marks=(u.get("rotation_deg"), u.get("translation_mm")))
-    if h:
-        parts.append(_img(h, "bootstrap histograms"))
+    lvl = f"{100 * float(u.get('level') or 0.95):.0f} %"
+    parts.append(_row_of([
+        svg.histogram(rd.get("bootstrap_rotation_deg"), "deviation of re-solved X: rotation [deg]",
+                      "Bootstrap: rotation", mark=u.get("rotation_deg"),
+                      mark_label=f"stated {lvl}: {_fmt(u.get('rotation_deg'), 3)} deg"),
+        svg.histogram(rd.get("bootstrap_translation_mm"), "deviation of re-solved X: translation [mm]",
+                      "Bootstrap: translation", mark=u.get("translation_mm"),
+                      mark_label=f"stated {lvl}: {_fmt(u.get('translation_mm'), 3)} mm")]))
     inf = res.raw.get("influence") or []
     if inf:
         top = sorted(inf, key=lambda r: -(r.get("translation_mm") or 0))[:10]
-        parts.append("<p>Leave-one-out: the images that move X most when left out.</p>")
-        parts.append(_table(["image", "rotation shift [deg]", "translation shift [mm]"],
+        parts.append("<p>Leave-one-out: the samples that move X most when left out.</p>")
+        parts.append(_table(["sample", "rotation shift [deg]", "translation shift [mm]"],
                             [[_e(r["image"]), _fmt(r.get("rotation_deg")), _fmt(r.get("translation_mm"))]
                              for r in top], num_cols=(1, 2)))
     return parts
 
 
 def _poses_section(res, rows: list) -> list[str]:
-    p3 = _plot_3d(res, rows)
-    return ["<h2 id='poses'>Camera and robot poses</h2>",
-            _img(p3, "3D view of poses") if p3 else "<p class='muted'>no poses to draw</p>"]
+    used = [r for r in rows if r.get("used") and r.get("T_base_tcp")]
+    parts = ["<h2 id='poses'>The rig: robot, camera and board poses</h2>"]
+    if not used:
+        parts.append("<p class='muted'>The result holds no per-sample poses to draw.</p>")
+        return parts
+    P = np.asarray([r["T_base_tcp"] for r in used], float)
+    C = [r.get("T_cam_board") for r in used]
+    C = np.asarray(C, float) if all(c is not None for c in C) else None
+    fr = _frames_of(res).as_dict()
+    parts.append(f"<p>In the robot base frame <code>{_e(fr['base'])}</code>, metres: every used "
+                 f"TCP pose (<code>{_e(fr['tool'])}</code>), the camera "
+                 f"(<code>{_e(fr['camera'])}</code>) through X, and the board.</p>")
+    parts.append(_row_of([svg.rig_oblique(res.setup, P, C, res.X, fr),
+                          svg.rig_top(res.setup, P, C, res.X, fr)]))
+    cov = (res.raw.get("advice") or {}).get("rotation_coverage")
+    if cov:
+        lam = ", ".join(f"{x:.0%}" for x in cov.get("eigenvalues") or [])
+        parts.append(f"<p>Rotation axes of the robot motions ({_e(cov.get('frame'))} frame): share "
+                     f"per principal direction {lam}; least covered: "
+                     f"{_e(cov.get('missing_axis_name'))}. Motion angles median "
+                     f"{_fmt(cov.get('rotation_deg_median'), 3)} deg, max "
+                     f"{_fmt(cov.get('rotation_deg_max'), 3)} deg.</p>")
+    return parts
 
 
 def _images_section(res, rd: dict, rows: list, result_path: Path) -> list[str]:
-    parts = ["<h2 id='images'>Images</h2>"]
+    images = _with_images(rows)
+    parts = [f"<h2 id='images'>{'Images' if images else 'Samples'}</h2>"]
     used, dropped, reasons = _sample_counts(res.raw.get("samples") or {})
     parts.append(f"<p>{_fmt(used)} used, {_fmt(dropped)} "
                  f"dropped" + (": " + _e(", ".join(f"{k} {n}" for k, n in reasons.items()))
                                if reasons else "") + ".</p>")
+    if not rows:
+        return parts
+    if not images:
+        parts.append(_table(["sample", "status", "board pose from mean [mm]", "[deg]", "t_s"],
+                            [[_e(r["image"]), "used" if r.get("used") else
+                              _e(f"dropped: {_shown(r.get('reason'))}"), _fmt(r.get("board_trans_mm")),
+                              _fmt(r.get("board_rot_deg")), _fmt(r.get("t_s"), 12)] for r in rows],
+                            num_cols=(2, 3, 4)))
+        return parts
     folder = _find_images_dir(rd, result_path)
     made = _load_thumbnails(rd, result_path)
-    if rows and rd.get("images_dir") and folder is None and not all(r["image"] in made for r in rows):
+    if rd.get("images_dir") and folder is None and not all(r["image"] in made for r in rows):
         parts.append("<p class='muted'>The photos are not beside the result any more: detected "
                      "corners are drawn on blank frames.</p>")
     thumbs = []
@@ -666,16 +570,13 @@ def _images_section(res, rd: dict, rows: list, result_path: Path) -> list[str]:
         cls = "thumb" if r.get("used") else "thumb dropped"
         thumbs.append(f"<div class='{cls}'>" + (_img(src, r["image"], "") if src else "")
                       + f"<div class='cap'>{cap}</div></div>")
-    if thumbs:
-        parts.append("<div class='thumbs'>" + "\n".join(thumbs) + "</div>")
+    parts.append("<div class='thumbs'>" + "\n".join(thumbs) + "</div>")
     parts.append(_table(["image", "status", "PnP RMS [px]", "chain RMS [px]", "board [mm]", "t_s"],
                         [[_e(r["image"]), "used" if r.get("used") else _e(f"dropped: {_shown(r.get('reason'))}"),
                           _fmt(r.get("rms_px")), _fmt(r.get("chain_rms_px")),
                           _fmt(r.get("board_trans_mm")), _fmt(r.get("t_s"), 12)] for r in rows],
                         num_cols=(2, 3, 4, 5)))
     return parts
-
-
 def _thumbnails(rows: list, folder: Path | None, made: dict) -> list:
     """One data URI (or None) per row, in order."""
     if all(r["image"] in made for r in rows):
@@ -690,11 +591,13 @@ def _thumbnails(rows: list, folder: Path | None, made: dict) -> list:
                            else None, rows))
 
 
+
+
 def _intrinsics_section(res, rows: list) -> list[str]:
     intr = res.intrinsics
     parts = ["<h2 id='intrinsics'>Intrinsics</h2>"]
     if not intr:
-        parts.append("<p class='muted'>No images: pose pairs only.</p>")
+        parts.append("<p class='muted'>The result holds no intrinsics.</p>")
         return parts
     parts.append(_table(["fx", "fy", "cx", "cy", "dist", "size", "model", "RMS [px]", "coverage", "source"], [[
         _fmt(intr.get("fx"), 7), _fmt(intr.get("fy"), 7), _fmt(intr.get("cx"), 7), _fmt(intr.get("cy"), 7),
@@ -703,37 +606,66 @@ def _intrinsics_section(res, rows: list) -> list[str]:
         _fmt(intr.get("rms_px")), _fmt(intr.get("coverage")), _e(intr.get("source"))]]))
     pv = intr.get("per_view_rms_px") or {}
     if pv:
-        b = _plot_bars(list(pv), list(pv.values()), "RMS [px]", "intrinsics: per-view reprojection RMS")
+        b = svg.bars(list(pv), list(pv.values()), "RMS [px]", "Intrinsics: reprojection RMS per view")
         if b:
-            parts.append(_img(b, "per-view RMS"))
+            parts.append(b)
     if intr.get("rejected"):
         parts.append(_table(["view left out of intrinsics", "reason"],
                             [[_e(k), _e(_shown(x))] for k, x in intr["rejected"].items()]))
     size = (intr.get("width"), intr.get("height"))
-    c = _plot_coverage(rows, size if all(size) else None)
+    c = svg.coverage(rows, size if all(size) else None)
     if c:
-        parts.append(_img(c, "corner coverage"))
+        parts.append(c)
     return parts
+
+
+def _pairing_value(k, x) -> str:
+    """One pairing entry as words: lists joined, mappings as key = value, absent values explained."""
+    if x is None:
+        return {"offset_s": "not used (no times in the pairing)",
+                "max_gap_s": "not used (no times in the pairing)"}.get(k, "–")
+    if isinstance(x, list):
+        return "; ".join(str(_shown(i)) for i in x) or "none"
+    if isinstance(x, dict):
+        if "message" in x:
+            return str(x["message"])
+        return "; ".join(f"{a} = {_fmt(b) if not isinstance(b, (list, dict)) else b}"
+                         for a, b in x.items()) or "none"
+    return _fmt(x) if isinstance(x, (int, float)) else str(x)
 
 
 def _time_section(res, rd: dict, rows: list) -> list[str]:
     d = res.raw
-    parts = ["<h2 id='time'>Pairing and time alignment</h2>"]
+    timed = res.time_offset_s is not None or any(r.get("t_s") is not None for r in rows)
+    parts = [f"<h2 id='time'>{'Pairing and time alignment' if timed else 'Pairing'}</h2>"]
     pairing = d.get("pairing") or {}
-    prow = []
-    for k, x in pairing.items():
-        if k in ("robot_form", "dropped"):
-            continue
-        if isinstance(x, dict):
-            x = x.get("message") or ", ".join(f"{a}={_fmt(b) if not isinstance(b, (list, dict)) else b}"
-                                              for a, b in x.items())
-        prow.append([_e(k), _e(x)])
+    prow = [[_e(k), _e(_pairing_value(k, x))] for k, x in pairing.items() if k != "robot_form"]
     parts.append(_table(["key", "value"], prow))
-    parts.append(f"<p>time_offset_s = {_fmt(res.time_offset_s)} "
-                 f"({_e(d.get('time_offset_meaning'))}).</p>")
-    pt = _plot_times(rows, rd.get("speed_trace"), res.time_offset_s)
-    if pt:
-        parts.append(_img(pt, "image times"))
+    if timed:
+        parts.append(f"<p>time_offset_s = {_fmt(res.time_offset_s)} "
+                     f"({_e(d.get('time_offset_meaning'))}).</p>")
+        pt = svg.times(rows, rd.get("speed_trace"), res.time_offset_s)
+        if pt:
+            parts.append(pt)
+    return parts
+
+
+def _integration_section(res, title: str) -> list[str]:
+    from pipeline.output.integration import FILES, integration_texts
+
+    integ = res.raw.get("integration") or {}
+    files = integ.get("files") or {}
+    texts = integration_texts(res.X, res.setup, _frames_of(res), title)
+    heads = {"ros2_static_transform": "ROS 2 static_transform_publisher command",
+             "ros2_launch": "ROS 2 launch file (Python)", "moveit_launch": "MoveIt-style launch file",
+             "easy_handeye": "easy_handeye calibration YAML", "urscript": "URScript"}
+    parts = ["<h2 id='integration'>Files to use</h2>",
+             "<p>Each is written beside the result and states the same X"
+             + ("" if files else " (this result names no files: shown here only)") + ".</p>"]
+    for form in FILES:
+        name = files.get(form)
+        parts.append(f"<h3>{_e(heads[form])}" + (f" <code>{_e(name)}</code>" if name else "") + "</h3>"
+                     f"<pre class='paste'>{_e(texts[form])}</pre>")
     return parts
 
 
@@ -744,11 +676,12 @@ def _inputs_section(res, result_path: Path) -> list[str]:
     for role, item in (res.inputs or {}).items():
         if isinstance(item, dict):
             sha = item.get("sha256")
-            sha_txt = (f"{len(sha)} files" if isinstance(sha, dict) else _e(sha))
-            irows.append([_e(role), _e(item.get("path")), sha_txt])
+            sha_txt = (f"{len(sha)} files" if isinstance(sha, dict) else
+                       f"<code class='hash'>{_e(sha)}</code>")
+            irows.append([_e(role), f"<code class='path'>{_e(item.get('path'))}</code>", sha_txt])
         else:
             irows.append([_e(role), "", _e(item)])
-    parts.append(_table(["input", "path", "sha256"], irows))
+    parts.append(_table(["input", "path", "sha256"], irows, cls="inputs"))
     if res.board:
         parts.append("<p>Board: " + _e(", ".join(f"{k}={x}" for k, x in res.board.items())) + "</p>")
     sw = d.get("software") or {}
