@@ -161,12 +161,12 @@ def distance_for_target(J, sigma_r, sigma_t, rotation_deg, translation_mm, dista
         if at <= target_mm:
             best = (float(d), rot, tr, at)
             break
-    half = predict(max(low_m, distance_m / 2))
+    close = predict(low_m)
     return {"distance_m": None if best is None else best[0],
             "predicted_rotation_deg": None if best is None else best[1],
             "predicted_translation_mm": None if best is None else best[2],
             "predicted_at_distance_mm": None if best is None else best[3],
-            "half_distance_m": max(low_m, distance_m / 2), "half_distance_at_mm": half[2]}
+            "closest_m": low_m, "closest_at_mm": close[2]}
 
 
 # ------------------------------------------------------------------------------------ the steps
@@ -198,21 +198,28 @@ def axis_steps(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, 
         out.append(_step(
             "rotation-axis",
             f"add {len(Pn)} views tilted +-{TILT_DEG:g} deg about {name}, turning about the board so "
-            f"it stays in view ({share:.0%} of the motions' rotation is about this axis now)",
+            f"it stays in view ({100 * share:.2g} % of the motions' rotation is about this axis now)",
             "error at the working distance", now, at_distance_mm(rot, tr, distance_m), "mm",
             f"model: rotation uncertainty {rotation_deg:.3g} -> {rot:.3g} deg, translation "
             f"{translation_mm:.3g} -> {tr:.3g} mm"))
     return sorted(out, key=lambda s: s["predicted"])
 
 
+def min_view_distance_m(board_extent_m: float, fx_px: float, width_px: float,
+                        fill: float = 0.8) -> float:
+    """The closest distance at which the board's longest side spans at most `fill` of the image
+    width (pinhole: extent * fx / d pixels)."""
+    return float(board_extent_m) * float(fx_px) / (fill * float(width_px))
+
+
 def distance_step(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, distance_m,
-                  target_mm) -> dict:
+                  target_mm, low_m: float = 0.1) -> dict:
     P, C, X = np.asarray(T_base_tcp, float), np.asarray(T_cam_board, float), np.asarray(X, float)
     Q = robot_side(P, setup)
     W = _world(Q, X, C)
     sr, st = noise_of(Q, X, C, W)
     d = distance_for_target(_jacobian(Q, X, C, W), sr, st, rotation_deg, translation_mm, distance_m,
-                            target_mm)
+                            target_mm, low_m=low_m)
     now = at_distance_mm(rotation_deg, translation_mm, distance_m)
     if d["distance_m"] is not None:
         return _step("distance", f"bring the board to about {d['distance_m']:.2f} m from the camera "
@@ -220,10 +227,10 @@ def distance_step(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_m
                      "error at the working distance", now, d["predicted_at_distance_mm"], "mm",
                      f"board poses are more precise closer (model: rotation noise ~ d, depth noise ~ "
                      f"d^2); target {target_mm:g} mm")
-    return _step("distance", f"halving the working distance to {d['half_distance_m']:.2f} m would "
-                 f"not meet the {target_mm:g} mm target alone: change the motions as well",
-                 "error at the working distance", now, d["half_distance_at_mm"], "mm",
-                 "model: rotation noise ~ d, depth noise ~ d^2")
+    return _step("distance", f"bringing the board to {d['closest_m']:.2f} m (now {distance_m:.2f} m; "
+                 f"closer, it would no longer fit the view) would not meet the {target_mm:g} mm "
+                 "target alone: change the motions as well", "error at the working distance", now,
+                 d["closest_at_mm"], "mm", "model: rotation noise ~ d, depth noise ~ d^2")
 
 
 def sample_steps(names, influence, chain_px, reprojection_px, good_reprojection_px) -> list[dict]:
@@ -250,11 +257,13 @@ def sample_steps(names, influence, chain_px, reprojection_px, good_reprojection_
 
 def next_steps(T_base_tcp, T_cam_board, X, setup: str, *, uncertainty: dict, working_distance_m,
                thresholds: dict, level: str, names=None, influence=None, chain_px=None,
-               reprojection_px=None, samples_used=None, setup_source: str | None = None) -> dict:
+               reprojection_px=None, samples_used=None, setup_source: str | None = None,
+               min_distance_m: float | None = None) -> dict:
     """Long because it gathers every kind of step: the advice block of the result.
 
     {rotation_coverage, steps: [{kind, action, figure, now, predicted, unit, why}], model}; steps
-    only when the verdict is not good (the coverage always)."""
+    only when the verdict is not good (the coverage always).  `min_distance_m`: the closest
+    working distance at which the board still fits the view (min_view_distance_m)."""
     P = np.asarray(T_base_tcp, float)
     out = {"rotation_coverage": rotation_coverage(P, setup), "steps": [], "model": MODEL_NOTE}
     if level == "good":
@@ -266,7 +275,8 @@ def next_steps(T_base_tcp, T_cam_board, X, setup: str, *, uncertainty: dict, wor
     if rot is not None and tr is not None and len(P) >= 3:
         axes = axis_steps(P, T_cam_board, X, setup, rot, tr, d, out["rotation_coverage"])
         steps.append(axes[0])
-        steps.append(distance_step(P, T_cam_board, X, setup, rot, tr, d, target))
+        steps.append(distance_step(P, T_cam_board, X, setup, rot, tr, d, target,
+                                   low_m=max(0.1, float(min_distance_m or 0.0))))
     n_good = int(thresholds.get("min_samples_good", 8))
     if samples_used is not None and samples_used < n_good:
         steps.append(_step("samples", f"add at least {n_good - samples_used} views (now "

@@ -185,7 +185,7 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
                     thresholds=Thresholds(**cfg.thresholds))
     return Assessment(
         advice=advise(assoc, sol, u, wd, verdict, unc_doc.get("influence"),
-                      None if chain is None else plain(chain), summary),
+                      None if chain is None else plain(chain), summary, camera_side),
         uncertainty=u,
         spread={k: unc_doc.get(k) for k in ("bootstrap_rotation_deg", "bootstrap_translation_mm",
                                             "influence_order")},
@@ -195,8 +195,26 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
         ground_truth=ground_truth(cfg, sol.X, assoc.setup, u, refinement))
 
 
+def _closest_view_m(camera_side, names) -> float | None:
+    """With photos: the distance at which the board would just fill the view (pinhole)."""
+    from pipeline.assess.advice import min_view_distance_m
+
+    if not camera_side.from_images or camera_side.camera is None:
+        return None
+    det = next((camera_side.detections[n] for n in names
+                if getattr(camera_side.detections.get(n), "object_points_m", None) is not None), None)
+    if det is None:
+        return None
+    obj = np.asarray(det.object_points_m, float)
+    K = np.asarray(camera_side.camera.K, float)
+    width = getattr(camera_side.camera, "width", None)
+    if not width:
+        return None
+    return min_view_distance_m(float(np.ptp(obj[:, :2], axis=0).max()), K[0, 0], float(width))
+
+
 def advise(assoc, sol, uncertainty: dict, working_distance_m, verdict, influence, chain_px,
-           reprojection) -> dict | None:
+           reprojection, camera_side=None) -> dict | None:
     """The next steps (pipeline.assess.advice) for this run's samples and figures; None where the
     samples cannot carry the model (fewer than 3)."""
     from pipeline.assess.advice import next_steps
@@ -210,4 +228,5 @@ def advise(assoc, sol, uncertainty: dict, working_distance_m, verdict, influence
         level=verdict.level,
         names=s.names, influence=influence, chain_px=chain_px,
         reprojection_px=None if reprojection is None else reprojection.get("rms"),
-        samples_used=len(s.names), setup_source=(assoc.conventions or {}).get("setup_source")))
+        samples_used=len(s.names), setup_source=(assoc.conventions or {}).get("setup_source"),
+        min_distance_m=None if camera_side is None else _closest_view_m(camera_side, s.names)))
