@@ -155,20 +155,11 @@ def calibrate_cmd(
 def _batch(configs, out_dir: Path, overrides: dict, progress: bool, report: bool) -> int:
     from pipeline.run.batch import run_batch
 
+    from .summary import batch_text
+
     rows = run_batch(configs, out_dir, progress=progress, overrides=overrides, report=report)
-    w = max([len(r.name) for r in rows] + [4])
-    typer.echo(f"{'name':<{w}}  {'verdict':<10}  {'rot_deg':>8}  {'trans_mm':>9}  {'samples':>7}  "
-               f"{'vs truth':>16}  note")
-    for r in rows:
-        truth = (f"{r.gt_rotation_deg:.3f}d {r.gt_translation_mm:.2f}mm"
-                 if r.gt_rotation_deg is not None else "")
-        rot = f"{r.rotation_deg:.3g}" if r.rotation_deg is not None else "-"
-        tr = f"{r.translation_mm:.3g}" if r.translation_mm is not None else "-"
-        typer.echo(f"{r.name:<{w}}  {r.status:<10}  {rot:>8}  {tr:>9}  {str(r.samples_used or '-'):>7}  "
-                   f"{truth:>16}  {r.error or r.note or ''}")
+    typer.echo(batch_text(rows, out_dir))
     n_bad = sum(not r.passed for r in rows)
-    typer.echo(f"{len(rows)} calibrations, {len(rows) - n_bad} passed, {n_bad} failed; summary: "
-               f"{out_dir / 'summary.json'}, {out_dir / 'summary.csv'}")
     return 3 if n_bad else 0
 
 

@@ -29,6 +29,20 @@ def _pairing_line(run) -> str:
     return line
 
 
+def _next_lines(r: dict, v: dict) -> list[str]:
+    """The first two next steps (the result's advice) when the verdict is not good."""
+    steps = (r.get("advice") or {}).get("steps") or []
+    if not steps or v.get("level") == "good":
+        return []
+    out = ["  next steps    (the report has them all, with the model behind the predictions)"]
+    for s in steps[:2]:
+        fig = ""
+        if s.get("now") is not None and s.get("predicted") is not None:
+            fig = f" [{s['figure']}: {s['now']:.3g} -> {s['predicted']:.3g} {s['unit']}]"
+        out.append(f"                - {s['action']}{fig}")
+    return out
+
+
 def summary_text(run) -> str:
     """The short plain summary printed at the end of a run."""
     r = run.result
@@ -70,6 +84,11 @@ def summary_text(run) -> str:
     lines.append(f"  verdict       {str(v.get('level', '?')).upper()}")
     for reason in v.get("reasons") or []:
         lines.append(f"                - {reason}")
+    lines += _next_lines(r, v)
+    integ = r.get("integration") or {}
+    if integ.get("ros2_static_transform"):
+        lines.append(f"  ROS 2         {integ['ros2_static_transform']}")
+        lines.append(f"  URScript      {integ['urscript']}")
     lines.append(f"  result        {run.result_path}")
     if run.report_path is not None:
         lines.append(f"  report        {run.report_path}")
@@ -108,3 +127,26 @@ def mean_disagreement(r: dict) -> str | None:
         return (f"handeye: WARNING: {r['method']} lies {off:.1f} mm from the median of the {len(t)} "
                 f"pairwise solvers, which agree within {among:.1f} mm; compare --method park")
     return None
+
+
+def batch_text(rows, out_dir) -> str:
+    """The batch table: one line per calibration (verdict, uncertainty, samples, the method that
+    gave X, marked where the new mean fell back, the distance from the truth, the note or error),
+    then the count."""
+    w = max([len(r.name) for r in rows] + [4])
+    methods = [("-" if r.method is None else r.method + (" (fallback)" if r.note else ""))
+               for r in rows]
+    mw = max([len(m) for m in methods] + [6])
+    lines = [f"{'name':<{w}}  {'verdict':<10}  {'rot_deg':>8}  {'trans_mm':>9}  {'samples':>7}  "
+             f"{'method':<{mw}}  {'vs truth':>16}  note"]
+    for r, m in zip(rows, methods):
+        truth = (f"{r.gt_rotation_deg:.3f}d {r.gt_translation_mm:.2f}mm"
+                 if r.gt_rotation_deg is not None else "")
+        rot = f"{r.rotation_deg:.3g}" if r.rotation_deg is not None else "-"
+        tr = f"{r.translation_mm:.3g}" if r.translation_mm is not None else "-"
+        lines.append(f"{r.name:<{w}}  {r.status:<10}  {rot:>8}  {tr:>9}  "
+                     f"{str(r.samples_used or '-'):>7}  {m:<{mw}}  {truth:>16}  {r.error or r.note or ''}")
+    n_bad = sum(not r.passed for r in rows)
+    lines.append(f"{len(rows)} calibrations, {len(rows) - n_bad} passed, {n_bad} failed; summary: "
+                 f"{out_dir / 'summary.json'}, {out_dir / 'summary.csv'}")
+    return "\n".join(lines)

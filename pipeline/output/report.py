@@ -551,11 +551,13 @@ def _images_section(res, rd: dict, rows: list, result_path: Path) -> list[str]:
     if not rows:
         return parts
     if not images:
-        parts.append(_table(["sample", "status", "board pose from mean [mm]", "[deg]", "t_s"],
+        timed = any(r.get("t_s") is not None for r in rows)
+        parts.append(_table(["sample", "status", "board pose from the mean [mm]", "[deg]"]
+                            + (["t_s"] if timed else []),
                             [[_e(r["image"]), "used" if r.get("used") else
                               _e(f"dropped: {_shown(r.get('reason'))}"), _fmt(r.get("board_trans_mm")),
-                              _fmt(r.get("board_rot_deg")), _fmt(r.get("t_s"), 12)] for r in rows],
-                            num_cols=(2, 3, 4)))
+                              _fmt(r.get("board_rot_deg"))] + ([_fmt(r.get("t_s"), 12)] if timed else [])
+                             for r in rows], num_cols=(2, 3, 4)))
         return parts
     folder = _find_images_dir(rd, result_path)
     made = _load_thumbnails(rd, result_path)
@@ -571,11 +573,13 @@ def _images_section(res, rd: dict, rows: list, result_path: Path) -> list[str]:
         thumbs.append(f"<div class='{cls}'>" + (_img(src, r["image"], "") if src else "")
                       + f"<div class='cap'>{cap}</div></div>")
     parts.append("<div class='thumbs'>" + "\n".join(thumbs) + "</div>")
-    parts.append(_table(["image", "status", "PnP RMS [px]", "chain RMS [px]", "board [mm]", "t_s"],
+    timed = any(r.get("t_s") is not None for r in rows)
+    parts.append(_table(["image", "status", "PnP RMS [px]", "chain RMS [px]", "board [mm]"]
+                        + (["t_s"] if timed else []),
                         [[_e(r["image"]), "used" if r.get("used") else _e(f"dropped: {_shown(r.get('reason'))}"),
                           _fmt(r.get("rms_px")), _fmt(r.get("chain_rms_px")),
-                          _fmt(r.get("board_trans_mm")), _fmt(r.get("t_s"), 12)] for r in rows],
-                        num_cols=(2, 3, 4, 5)))
+                          _fmt(r.get("board_trans_mm"))] + ([_fmt(r.get("t_s"), 12)] if timed else [])
+                         for r in rows], num_cols=(2, 3, 4, 5)))
     return parts
 def _thumbnails(rows: list, folder: Path | None, made: dict) -> list:
     """One data URI (or None) per row, in order."""

@@ -269,7 +269,7 @@ def _view(az_deg=-55.0, el_deg=28.0) -> np.ndarray:
     return np.vstack([right, up])
 
 
-def _triad(c, proj, T, L, width, label=None, letters=False):
+def _triad(c, proj, T, L, width, label=None, letters=False, above=False):
     o = proj(T[:3, 3])
     for k in range(3):
         e = proj(T[:3, 3] + L * T[:3, k])
@@ -278,8 +278,8 @@ def _triad(c, proj, T, L, width, label=None, letters=False):
             c.text(e[0] + 3, e[1] - 2, "xyz"[k], size=11, colour=AXIS_COLOURS[k], weight="600")
     if label:
         fits = o[0] + 6 + text_width(label, 11) <= c.w - 4
-        c.text(o[0] + 6 if fits else o[0] - 6, o[1] + 14, label, size=11, weight="600",
-               anchor="start" if fits else "end")
+        c.text(o[0] + 6 if fits else o[0] - 6, o[1] - 8 if above else o[1] + 14, label, size=11,
+               weight="600", anchor="start" if fits else "end")
 
 
 def rig_oblique(setup: str, P, C, X, frames: dict, width: int = 500, height: int = 430) -> str:
@@ -332,7 +332,7 @@ def _rig_frames(c, proj, g, setup, frames, L, legend=True):
         a, b = proj(g["tcp"][0][:3, 3]), proj(g["camera"][0][:3, 3])
         c.line(a[0], a[1], b[0], b[1], "#a0a", 1.2, "3 2")
         _triad(c, proj, g["camera"][0], 0.8 * L, 1.8, frames.get("camera", "camera"))
-        _triad(c, proj, g["tcp"][0], 0.8 * L, 1.8, frames.get("tool", "tcp"))
+        _triad(c, proj, g["tcp"][0], 0.8 * L, 1.8, frames.get("tool", "tcp"), above=True)
         for T in g.get("board", []):
             _triad(c, proj, T, L, 1.8, "board (mean T_base_board)")
     else:
