@@ -42,7 +42,7 @@ def test_example_end_to_end_within_tolerance(name, tmp_path, monkeypatch):
     assert res.samples["count_used"] >= 14
     assert res.intrinsics["source"] == "estimated from the detections"
     report = (out / "report.html").read_text()
-    assert report.count("data:image/jpeg;base64,") >= 14 and "data:image/png;base64," in report
+    assert report.count("data:image/jpeg;base64,") >= 14 and "<svg class=\"plot\"" in report
 
     # A rerun repeats nothing.
     assert main(["calibrate", f"examples/{name}/config.yaml", "-o", str(out)]) == 0

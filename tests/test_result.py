@@ -171,3 +171,24 @@ def test_wrong_setup_name_rejected(tmp_path):
     with pytest.raises(InputError):
         write_result(tmp_path / "r.yaml", sol)
     assert not (tmp_path / "r.yaml").exists()
+
+
+def test_pinned_blocks_sit_after_the_verdict_and_the_refinements_are_named_apart(tmp_path):
+    """`integration` (and `advice`) follow the verdict as product.md pins them; the reprojection
+    refinement is `reprojection_refinement`, never a second `refinement` beside `solvers.refined`;
+    the report's bulk data is a reference to the file beside the result."""
+    sol = _solution(seed=4)
+    integ = {"ros2_static_transform": "ros2 run tf2_ros static_transform_publisher --x 0 ...",
+             "urscript": "set_tcp(p[0, 0, 0, 0, 0, 0])"}
+    p = write_result(tmp_path / "handeye.yaml", sol, verdict={"level": "good", "reasons": []},
+                     integration=integ, advice={"steps": []},
+                     refinement={"what": "reprojection", "matrix": sol.X},
+                     report_data={"images": [{"image": "a.png"}]})
+    doc = read_result(p)
+    keys = list(doc)
+    assert keys.index("verdict") < keys.index("advice") < keys.index("integration") < keys.index("solvers")
+    assert doc["integration"] == integ
+    assert "refinement" not in doc and doc["reprojection_refinement"]["what"] == "reprojection"
+    assert doc["report_data"]["file"] == "handeye.report_data.json"
+    assert load_result(p).report_data == {"images": [{"image": "a.png"}]}
+    assert (tmp_path / "handeye.report_data.json").is_file()
