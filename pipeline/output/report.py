@@ -471,7 +471,7 @@ def _residuals_section(res, rd: dict, rows: list) -> list[str]:
     th = ((res.verdict or {}).get("thresholds") or {})
     b = svg.bars([r["image"] for r in used], [r.get("chain_rms_px") for r in used], "RMS [px]",
                  "Board corners reprojected through robot pose, X and the board pose, per image",
-                 limit=th.get("good_reprojection_px"), limit_label="good limit")
+                 limit=th.get("good_reprojection_px"), limit_label="good <=")
     if b:
         parts.append(b)
     b = svg.bars([r["image"] for r in used], [r.get("board_trans_mm") for r in used], "distance [mm]",
@@ -532,7 +532,7 @@ def _poses_section(res, rows: list) -> list[str]:
                           svg.rig_top(res.setup, P, C, res.X, fr)]))
     cov = (res.raw.get("advice") or {}).get("rotation_coverage")
     if cov:
-        lam = ", ".join(f"{x:.0%}" for x in cov.get("eigenvalues") or [])
+        lam = ", ".join(f"{100 * x:.2g} %" for x in cov.get("eigenvalues") or [])
         parts.append(f"<p>Rotation axes of the robot motions ({_e(cov.get('frame'))} frame): share "
                      f"per principal direction {lam}; least covered: "
                      f"{_e(cov.get('missing_axis_name'))}. Motion angles median "

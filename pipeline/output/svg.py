@@ -150,7 +150,8 @@ def bars(names, values, ylabel: str, title: str, limit=None, limit_label="", col
     if limit is not None:
         y = ax.Y(limit)
         c.line(ax.l, y, ax.r, y, RED, 1.2, "6 4")
-        c.text(ax.r - 4, y - 4, limit_label or f"limit {tick_label(limit)}", anchor="end", colour=RED)
+        c.text(ax.r, ax.t - 5, f"dashed: {limit_label or 'limit'} {tick_label(limit)}", anchor="end",
+               colour=RED, size=11)
     return c.render()
 
 
@@ -269,14 +270,14 @@ def _view(az_deg=-55.0, el_deg=28.0) -> np.ndarray:
     return np.vstack([right, up])
 
 
-def _triad(c, proj, T, L, width, label=None, letters=False, above=False):
+def _triad(c, proj, T, L, width, label=None, letters=False, above=False, names=True):
     o = proj(T[:3, 3])
     for k in range(3):
         e = proj(T[:3, 3] + L * T[:3, k])
         c.line(o[0], o[1], e[0], e[1], AXIS_COLOURS[k], width)
         if letters:
             c.text(e[0] + 3, e[1] - 2, "xyz"[k], size=11, colour=AXIS_COLOURS[k], weight="600")
-    if label:
+    if label and names:
         fits = o[0] + 6 + text_width(label, 11) <= c.w - 4
         c.text(o[0] + 6 if fits else o[0] - 6, o[1] - 8 if above else o[1] + 14, label, size=11,
                weight="600", anchor="start" if fits else "end")
@@ -320,7 +321,7 @@ def rig_oblique(setup: str, P, C, X, frames: dict, width: int = 500, height: int
     return c.render()
 
 
-def _rig_frames(c, proj, g, setup, frames, L, legend=True):
+def _rig_frames(c, proj, g, setup, frames, L, legend=True, names=True):
     for T in g["tcp"]:
         _triad(c, proj, T, 0.45 * L, 0.8)
         o = proj(T[:3, 3])
@@ -331,12 +332,14 @@ def _rig_frames(c, proj, g, setup, frames, L, legend=True):
     if setup == "eye-in-hand":
         a, b = proj(g["tcp"][0][:3, 3]), proj(g["camera"][0][:3, 3])
         c.line(a[0], a[1], b[0], b[1], "#a0a", 1.2, "3 2")
-        _triad(c, proj, g["camera"][0], 0.8 * L, 1.8, frames.get("camera", "camera"))
-        _triad(c, proj, g["tcp"][0], 0.8 * L, 1.8, frames.get("tool", "tcp"), above=True)
+        _triad(c, proj, g["camera"][0], 0.8 * L, 1.8, frames.get("camera", "camera"), names=names)
+        _triad(c, proj, g["tcp"][0], 0.8 * L, 1.8, frames.get("tool", "tcp"), above=True,
+               names=names)
         for T in g.get("board", []):
-            _triad(c, proj, T, L, 1.8, "board (mean T_base_board)")
+            _triad(c, proj, T, L, 1.8, "board (mean T_base_board)", names=names)
     else:
-        _triad(c, proj, g["camera"][0], 1.2 * L, 2.2, frames.get("camera", "camera") + " (X)", True)
+        _triad(c, proj, g["camera"][0], 1.2 * L, 2.2, frames.get("camera", "camera") + " (X)", True,
+               names=names)
         for T in g.get("board", []):
             o = proj(T[:3, 3])
             c.circle(o[0], o[1], 2.2, "#b8860b")
@@ -362,12 +365,23 @@ def rig_top(setup: str, P, C, X, frames: dict, width: int = 500, height: int = 4
     side = min(width - left - _right_margin(xlim), height - 70)
     c = Canvas(width, height, "top view of the rig")
     c.text(left, 15, "Top view: base x [m] right, y [m] up", weight="600")
-    ax = Axes(c, (left, 26, left + side, 26 + side), xlim, ylim, xlabel="base x [m]",
+    x = left
+    for colour, what in ((BLACK, "TCP"), ("#a0a", "camera"),
+                         ("#b8860b" if setup != "eye-in-hand" else None, "board")):
+        if colour:
+            c.circle(x + 3, 27, 3, colour)
+            c.text(x + 10, 31, what, size=11)
+            x += 22 + text_width(what, 11)
+    c.text(x, 31, "thick triads: " + ("tool and camera of the first sample, the board"
+                                       if setup == "eye-in-hand" else "the camera (X)"),
+           size=11, colour=GREY)
+    side = min(side, height - 90)
+    ax = Axes(c, (left, 40, left + side, 40 + side), xlim, ylim, xlabel="base x [m]",
               ylabel="base y [m]")
 
     def proj(p):
         return ax.X(p[0]), ax.Y(p[1])
 
     L = 0.12 * g["span"]
-    _rig_frames(c, proj, g, setup, frames, L, legend=False)
+    _rig_frames(c, proj, g, setup, frames, L, legend=False, names=False)
     return c.render()
