@@ -98,7 +98,10 @@ def _result_product(path: Path) -> Product:
     from pipeline.output.result import read_result
 
     def save(doc, folder):
-        return [os.path.relpath(path, folder)]      # written by write_result already
+        from pipeline.run.outputs import side_files
+
+        # written by write_outputs already: the result and the files beside it
+        return [os.path.relpath(p, folder) for p in [path] + side_files(path)]
 
     return Product(save, lambda folder: read_result(path))
 

@@ -95,6 +95,15 @@ def write_outputs(path: Path, sol, ctx: dict, cfg) -> None:
     write_integration(sol.X, sol.setup, Frames.from_mapping(cfg.frames), cfg.name, path)
 
 
+def side_files(path: Path) -> list[Path]:
+    """The files written beside the result (report data, integration outputs) that exist."""
+    from pipeline.output.integration import FILES, file_name
+    from pipeline.output.result import report_data_path
+
+    cands = [report_data_path(path)] + [path.parent / file_name(path, f) for f in FILES]
+    return [c for c in cands if c.is_file()]
+
+
 def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path,
                    result_path: Path | None = None) -> dict:
     """Everything `pipeline.output.result.write_result` is given besides the solution."""
