@@ -217,11 +217,21 @@ def advise(assoc, sol, uncertainty: dict, working_distance_m, verdict, influence
            reprojection, camera_side=None) -> dict | None:
     """The next steps (pipeline.assess.advice) for this run's samples and figures; None where the
     samples cannot carry the model (fewer than 3)."""
-    from pipeline.assess.advice import next_steps
-
     s = assoc.samples
     if len(s.names) < 3:
         return None
+    try:
+        return _next_steps(assoc, sol, uncertainty, working_distance_m, verdict, influence,
+                           chain_px, reprojection, camera_side)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return None      # advice is a help, never a reason for a run to fail
+
+
+def _next_steps(assoc, sol, uncertainty, working_distance_m, verdict, influence, chain_px,
+                reprojection, camera_side):
+    from pipeline.assess.advice import next_steps
+
+    s = assoc.samples
     return plain(next_steps(
         s.T_base_tcp, s.T_cam_board, sol.X, assoc.setup.value, uncertainty=uncertainty,
         working_distance_m=working_distance_m, thresholds=dict(vars(verdict.thresholds)),
