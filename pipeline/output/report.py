@@ -33,7 +33,7 @@ _CSS = """
 *{box-sizing:border-box}
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0 auto;max-width:1100px;
 padding:1em 2em;color:#222;line-height:1.4;overflow-wrap:break-word}
-h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
+h1{font-size:1.6em;margin:.3em 0 .2em} h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
 h3{font-size:1em;margin:1em 0 .3em}
 nav{margin:.8em 0;font-size:.92em} nav a{color:#1f5fd6;text-decoration:none}
 table{border-collapse:collapse;margin:.5em 0;font-size:.92em;max-width:100%}
@@ -48,12 +48,15 @@ code{font-size:.92em} code.hash,code.path{word-break:break-all}
 .lvl{display:inline-block;padding:0 .4em;border-radius:3px;color:#fff;white-space:nowrap}
 .box{border:1px solid #ddd;border-radius:6px;padding:.4em 1em;margin:.8em 0;background:#fafafa}
 .good-box{border-left:6px solid #2a8a3a}.usable-box{border-left:6px solid #c48a00}.unreliable-box{border-left:6px solid #b3261e}
-#next{border-left:6px solid #1f5fd6;background:#f3f7ff} #next h2{border:0;margin-top:.3em}
+#next{border-left:6px solid #1f5fd6;background:#f3f7ff;font-size:.93em} #next h2{border:0;margin:.3em 0 .2em;font-size:1.2em} #next ol{margin:.2em 0;padding-left:1.6em} #next li{margin:.25em 0} #next p{margin:.3em 0}
+#summary p{margin:.4em 0} #summary ul{margin:.3em 0}
 .thumbs{display:flex;flex-wrap:wrap;gap:8px}.thumb{width:230px;font-size:.8em}
 .thumb img{width:230px;border:1px solid #ccc}.dropped img{opacity:.55;border-color:#b3261e}
 .dropped .cap{color:#b3261e}
 pre{background:#f7f7f7;padding:.6em;font-size:.85em;white-space:pre-wrap;overflow-wrap:anywhere;margin:.3em 0}
 pre.paste{user-select:all}
+.paste-head{margin:.5em 0 .2em} .paste-row{display:flex;gap:.6em;align-items:baseline}
+.paste-row span{flex:0 0 5.5em;font-size:.9em;color:#555} .paste-row pre{flex:1 1 auto;min-width:0;background:#fff;border:1px solid #e3e3e3}
 .plots{display:flex;flex-wrap:wrap;gap:12px} svg.plot{max-width:100%;height:auto;display:block;margin:.4em 0}
 .muted{color:#777}
 """
@@ -322,6 +325,7 @@ def _first_screen(res, rd: dict, title: str) -> list[str]:
     if fb:
         parts.append(f"<p><b>Method fallback:</b> {_e(fb.get('requested'))} could not determine X; "
                      f"the polish started from {_e(fb.get('used'))}.</p>")
+    parts += _paste(res, level)
     parts.append("</section>")
     parts += _next_steps(res)
     parts += _answer(res)
@@ -354,20 +358,30 @@ def _frames_of(res):
     return Frames.from_mapping({k: fr.get(k) for k in ("base", "tool", "camera")})
 
 
-def _answer(res) -> list[str]:
-    """The answer in the forms people paste, frame names stated."""
+def _paste(res, level: str) -> list[str]:
+    """The two lines people paste (the result's pinned `integration`), on the first screen."""
     from pipeline.output.integration import ros2_static_transform, urscript_line
 
-    tr = res.raw["transform"]
     frames = _frames_of(res)
     parent, child = frames.parent_child(res.setup)
     integ = res.raw.get("integration") or {}
     ros = integ.get("ros2_static_transform") or ros2_static_transform(res.X, res.setup, frames)
     ur = integ.get("urscript") or urscript_line(res.X, res.setup)
+    warn = (" <b>The verdict says not to rely on it without the steps below.</b>"
+            if level == "unreliable" else "")
+    return [f"<p class='paste-head'>To use it ({_e(parent)} &rarr; {_e(child)}; more forms under "
+            f"<a href='#answer'>The answer</a>):{warn}</p>",
+            f"<div class='paste-row'><span>ROS 2</span><pre class='paste'>{_e(ros)}</pre></div>",
+            f"<div class='paste-row'><span>URScript</span><pre class='paste'>{_e(ur)}</pre></div>"]
+
+
+def _answer(res) -> list[str]:
+    """The answer in every form, frame names stated."""
+    tr = res.raw["transform"]
+    frames = _frames_of(res)
+    parent, child = frames.parent_child(res.setup)
     M = np.asarray(tr["matrix"])
-    rows = [["ROS 2 (tf2)", f"<pre class='paste'>{_e(ros)}</pre>"],
-            ["URScript", f"<pre class='paste'>{_e(ur)}</pre>"],
-            ["translation_m", f"<code>{_e(', '.join(f'{x:.6f}' for x in tr['translation_m']))}</code>"],
+    rows = [["translation_m", f"<code>{_e(', '.join(f'{x:.6f}' for x in tr['translation_m']))}</code>"],
             ["quat_xyzw", f"<code>{_e(', '.join(f'{x:.6f}' for x in tr['quat_xyzw']))}</code>"],
             ["rotvec_rad", f"<code>{_e(', '.join(f'{x:.6f}' for x in tr['rotvec_rad']))}</code>"],
             ["matrix", "<pre class='paste'>" + _e("\n".join(
