@@ -20,7 +20,7 @@ def _say(msg: str) -> None:
 
 
 def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed, no_refine,
-               offset_s, units, rotation, inverted) -> dict:
+               offset_s, units, rotation, inverted, bag_options=None) -> dict:
     robot = {k: v for k, v in (("units", units), ("rotation", rotation), ("inverted", inverted),
                                ("path", None if robot_poses is None else str(robot_poses.resolve())))
              if v is not None}
@@ -29,7 +29,21 @@ def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, se
             "board": None if board is None else str(board.resolve()),
             "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None} or None,
             "refine": False if no_refine else None, "offset_s": offset_s,
-            "robot_poses": robot or None}
+            "robot_poses": robot or None, **(bag_options or {})}
+
+
+def _is_bag(p: Path) -> bool:
+    return (p.is_file() and p.suffix == ".bag") or (p.is_dir() and (p / "metadata.yaml").is_file())
+
+
+def _bag_mapping(p: Path, board) -> dict:
+    from pipeline.core.errors import InputError
+    from pipeline.run.config import plain_name
+
+    if board is None:
+        raise InputError("a bag needs --board BOARD.yaml", path=str(p))
+    return {"bag": str(p.resolve()), "board": str(board.resolve()),
+            "name": plain_name(p.resolve().stem)}
 
 
 def _images_dir_mapping(p: Path, board: Path, robot_poses: Path) -> dict:
@@ -67,6 +81,8 @@ def _single_config(p: Path, board, robot_poses, overrides: dict):
     if not p.exists():
         raise InputError("expected a config YAML, an images folder, a session folder or a folder "
                          "of configs; nothing is there", path=str(p))
+    if _is_bag(p):
+        return config_from_mapping(_bag_mapping(p, board), Path.cwd(), overrides=overrides)
     if p.is_file() or (p / "config.yaml").is_file():
         return load_config(p, overrides=overrides)      # a config file or a capture session
     has_images = any(q.suffix.lower() in IMAGE_EXTS for q in p.iterdir() if q.is_file())
@@ -81,10 +97,10 @@ def _single_config(p: Path, board, robot_poses, overrides: dict):
 
 @app.command("calibrate")
 def calibrate_cmd(
-    inputs: List[Path] = typer.Argument(..., metavar="CONFIG.yaml|IMAGES_DIR|SESSION_DIR|FOLDER...",
+    inputs: List[Path] = typer.Argument(..., metavar="CONFIG.yaml|IMAGES_DIR|SESSION_DIR|BAG|FOLDER...",
                                         help="CONFIG.yaml, IMAGES_DIR, SESSION_DIR (with "
-                                        "config.yaml), or a folder of configs / several configs "
-                                        "(batch)."),
+                                        "config.yaml), a ROS bag (.bag file or ROS 2 bag folder), "
+                                        "or a folder of configs / several configs (batch)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output folder (default "
                                        "./out/<name>; batch: ./out)."),
     board: Optional[Path] = typer.Option(None, "--board", help="Board YAML (needed with IMAGES_DIR; "
@@ -114,6 +130,14 @@ def calibrate_cmd(
                                    "over X and the board pose (reported beside the answer)."),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="Progress bars (default: when stderr is a terminal)."),
+    image_topic: Optional[str] = typer.Option(None, "--image-topic", help="Bag: the image topic "
+                                              "(default: the only one)."),
+    robot_frames: Optional[str] = typer.Option(None, "--robot-frames", help="Bag: tf frames "
+                                               "BASE:TOOL of the robot pose (default: the only pair "
+                                               "the tf tree suggests)."),
+    robot_pose_topic: Optional[str] = typer.Option(None, "--robot-pose-topic", help="Bag: a "
+                                                   "PoseStamped/TransformStamped topic of T_base_tcp "
+                                                   "instead of tf."),
 ):
     """Run the whole pipeline: detect -> intrinsics -> board poses -> pair -> solve -> result+report."""
     import sys
@@ -125,7 +149,9 @@ def calibrate_cmd(
     if progress is None:
         progress = sys.stderr.isatty()
     overrides = _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed,
-                           no_refine, offset_s, units, rotation, inverted)
+                           no_refine, offset_s, units, rotation, inverted,
+                           {"image_topic": image_topic, "robot_frames": robot_frames,
+                            "robot_pose_topic": robot_pose_topic})
     single = _single_config(inputs[0], board, robot_poses, overrides) if len(inputs) == 1 else None
     if single is not None:
         out_dir = out if out is not None else Path.cwd() / "out" / single.name

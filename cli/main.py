@@ -9,7 +9,7 @@ import typer
 
 from .app import app
 # Each module registers its commands on import; none imports numpy or cv2 at module level.
-from . import cmd_solve, cmd_bench, cmd_detect, cmd_images, cmd_poses, cmd_calibrate, cmd_capture, cmd_bench_pipeline  # noqa: F401,E402
+from . import cmd_solve, cmd_bench, cmd_detect, cmd_images, cmd_poses, cmd_calibrate, cmd_capture, cmd_bench_pipeline, cmd_bag  # noqa: F401,E402
 
 
 def main(argv: list[str] | None = None) -> int:

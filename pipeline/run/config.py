@@ -66,8 +66,8 @@ def _input_fields() -> dict:
         "description": Field(Optional_(Str()), None, "free text, kept in the result"),
         "notes": Field(Optional_(Str()), None, "free text, ignored"),
         "setup": Field(Optional_(Str(SETUPS)), None, "null: inferred from the data"),
-        "robot_poses": Field(_pose_file_spec("robot"), required=True,
-                             doc="robot poses, T_base_tcp unless `inverted`"),
+        "robot_poses": Field(Optional_(_pose_file_spec("robot")), None,
+                             "robot poses, T_base_tcp unless `inverted`; needed unless `bag`"),
         "camera_poses": Field(Optional_(_pose_file_spec("camera")), None,
                               "board poses T_cam_board, instead of images (pose pairs only)"),
         "images": Field(Optional_(_PATH), None, "folder of board photos"),
@@ -75,6 +75,25 @@ def _input_fields() -> dict:
                        "board YAML file or inline mapping (docs/boards.md); needed with images"),
         "camera": Field(Optional_(_PATH), None, "intrinsics file (OpenCV or ROS YAML); null: "
                         "estimated from the images"),
+        **_bag_fields(),
+    }
+
+
+def _bag_fields() -> dict:
+    """A ROS bag as the whole input: images, camera_info and robot poses (docs/bags.md)."""
+    topic = Optional_(Str(pattern=r"/\S+", pattern_what="a topic name (/camera/image_raw)"))
+    return {
+        "bag": Field(Optional_(_PATH), None, "a ROS 1 .bag file or a ROS 2 bag folder holding the "
+                     "images and the robot poses (instead of images and robot_poses)"),
+        "image_topic": Field(topic, None, "the bag's image topic; null: the only one"),
+        "robot_frames": Field(Optional_(Str(pattern=r"[^:\s]+:[^:\s]+",
+                                            pattern_what="BASE:TOOL (two tf frame names)")),
+                              None, "tf frames BASE:TOOL whose chain is T_base_tcp; null: the only "
+                              "pair the tf tree suggests"),
+        "robot_pose_topic": Field(topic, None, "a PoseStamped/TransformStamped topic holding "
+                                  "T_base_tcp, instead of tf"),
+        "use_camera_info": Field(Bool(), True, "with a bag: the image topic's camera_info are the "
+                                 "intrinsics (unless `camera`); false: estimated from the images"),
     }
 
 
@@ -169,6 +188,11 @@ THRESHOLD_DOCS = {
 
 
 def _cross_check(d: dict, key, src):
+    if d["robot_poses"] is None and d["bag"] is None:
+        raise InputError("expected this key (a robot pose file or mapping), or a `bag`", path=src,
+                         field="robot_poses")
+    if d["bag"] is not None:
+        return _bag_check(d, src)
     if d["images"] is None and d["camera_poses"] is None:
         raise InputError("expected 'images' (a folder of photos) or 'camera_poses' (a pose file)",
                          path=src, field="images")
@@ -181,6 +205,22 @@ def _cross_check(d: dict, key, src):
     if d["images"] is not None and d["board"] is None:
         raise InputError("expected a board (a board YAML path or mapping) to detect in the images",
                          path=src, field="board")
+
+
+def _bag_check(d: dict, src):
+    for k in ("images", "camera_poses", "robot_poses", "image_times", "image_time_pattern"):
+        if d[k] is not None:
+            raise InputError(f"expected a bag or '{k}', not both (the bag holds the images, their "
+                             "times and the robot poses)", path=src, field=k)
+    if d["robot_frames"] is not None and d["robot_pose_topic"] is not None:
+        raise InputError("expected robot_frames or robot_pose_topic, not both", path=src,
+                         field="robot_pose_topic")
+    if d["board"] is None:
+        raise InputError("expected a board (a board YAML path or mapping) to detect in the bag's "
+                         "images", path=src, field="board")
+    if d["setup"] is None and not d["check_conventions"]:
+        raise InputError("expected a setup: with check_conventions off nothing infers it",
+                         path=src, field="setup")
 
 
 # ------------------------------------------------------------------------------------ the object
@@ -237,6 +277,11 @@ class CalibrationConfig:
     thresholds: dict = field(default_factory=dict)
     description: str | None = None
     source: Path | None = None
+    bag: Path | None = None
+    image_topic: str | None = None
+    robot_frames: str | None = None
+    robot_pose_topic: str | None = None
+    use_camera_info: bool = True
 
     @property
     def base_dir(self) -> Path | None:
@@ -322,9 +367,11 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
         Thresholds(**d["thresholds"])
     except ValueError as exc:
         raise InputError(str(exc), path=src, field="thresholds") from None
+    bag = _resolve(d["bag"], base, src, "bag")
     return CalibrationConfig(
         name=d["name"] or _default_name(None if source is None else Path(source)),
-        robot_poses=_pose_file(d["robot_poses"], base, src, "robot_poses"),
+        # With a bag the robot poses come from it; the placeholder keeps every reader's options null.
+        robot_poses=_pose_file(d["robot_poses"], base, src, "robot_poses") or PoseFile(bag),
         setup=None if d["setup"] is None else Setup(d["setup"]),
         camera_poses=_pose_file(d["camera_poses"], base, src, "camera_poses"),
         images=_resolve(d["images"], base, src, "images", kind="dir"), board=board,
@@ -338,7 +385,9 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
         ground_truth=_resolve(d["ground_truth"], base, src, "ground_truth", kind="file"),
         bootstrap_count=d["bootstrap"]["count"], seed=d["bootstrap"]["seed"],
         thresholds=dict(d["thresholds"]), description=d["description"],
-        source=None if source is None else Path(source).resolve())
+        source=None if source is None else Path(source).resolve(), bag=bag,
+        image_topic=d["image_topic"], robot_frames=d["robot_frames"],
+        robot_pose_topic=d["robot_pose_topic"], use_camera_info=d["use_camera_info"])
 
 
 def _merge(old, new):
@@ -389,8 +438,8 @@ def is_config_file(path: Path) -> bool:
         data = read_config_mapping(path)
     except InputError:
         return False
-    return isinstance(data, dict) and "robot_poses" in data and (
-        "images" in data or "camera_poses" in data)
+    return isinstance(data, dict) and (("robot_poses" in data and (
+        "images" in data or "camera_poses" in data)) or "bag" in data)
 
 
 def find_configs(folder: Path) -> list[Path]:

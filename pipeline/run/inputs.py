@@ -66,6 +66,10 @@ class CameraSide:
 
 
 def read_robot(cfg: CalibrationConfig) -> RobotSide:
+    if cfg.bag is not None:
+        from pipeline.bags.source import robot_side
+
+        return robot_side(cfg)      # tf chain or pose topic (pipeline.bags)
     spec = cfg.robot_poses
     series = read_poses(spec.path, "robot", **spec.read_options())
     h = sha256_path(spec.path)
@@ -252,14 +256,7 @@ def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bo
         inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
     poses = _board_poses(runner, dets, camera, cam_key)
     by_name = {d.image: d for d in dets}
-    samples = []
-    for p in poses:
-        d = by_name.get(p.image)
-        # A failed detection keeps the detector's own reason; a good one whose pose failed, the pose's.
-        reason = None if p.ok else (d.reason if d is not None and not d.ok else p.reason)
-        samples.append(Sample(p.image, T_cam_board=p.T_cam_board if p.ok else None, rms_px=p.rms_px,
-                              ambiguous=p.ambiguous, sha256=getattr(d, "sha256", None) or None,
-                              reason=reason))
+    samples = _view_samples(poses, by_name)
     names = [s.name for s in samples]
     t_s, src = camera_times(cfg, names, None)
     samples = _with_times(samples, t_s)
@@ -272,6 +269,83 @@ def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bo
                       camera=camera, intrinsics=intr, board=board_to_dict(board))
 
 
+def _view_samples(poses, by_name: dict) -> list[Sample]:
+    samples = []
+    for p in poses:
+        d = by_name.get(p.image)
+        # A failed detection keeps the detector's own reason; a good one whose pose failed, the pose's.
+        reason = None if p.ok else (d.reason if d is not None and not d.ok else p.reason)
+        samples.append(Sample(p.image, T_cam_board=p.T_cam_board if p.ok else None, rms_px=p.rms_px,
+                              ambiguous=p.ambiguous, sha256=getattr(d, "sha256", None) or None,
+                              reason=reason))
+    return samples
+
+
+# -------------------------------------------------------------------------------------- bags
+
+def _detect_bag(runner: StageRunner, scan, board, progress: bool):
+    """The detect stage over a bag's image topic: [(Detection, header stamp s)], frames decoded
+    and detected as they stream (pipeline.bags.source.detect_frames); kept like a folder's."""
+    from pipeline import __version__
+    from pipeline.bags.source import detect_frames
+    from pipeline.images import detect as det
+    from pipeline.images.board import board_key
+
+    def save(items, folder):
+        det.write_detections(folder / "detections.json", [d for d, _ in items], board)
+        det.write_thumbnails(folder / THUMBNAILS, [d for d, _ in items])
+        write_yaml(folder / "frame_times.yaml", {"t_s": [float(t) for _, t in items]})
+        return ["detections.json", THUMBNAILS, "frame_times.yaml"]
+
+    def load(folder):
+        dets = list(det.read_detections(folder / "detections.json"))
+        return list(zip(dets, read_yaml(folder / "frame_times.yaml")["t_s"]))
+
+    return runner.run("detect", (board_key(board), scan.key, __version__,
+                                 det.DetectorSettings().to_dict(), det.SCHEMA, det.CACHE_VERSION),
+                      lambda: detect_frames(scan, board, progress), Product(save, load))
+
+
+def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+    """A bag's image topic as the camera side: detect (streamed) -> intrinsics (the topic's
+    camera_info, a camera file, or estimated) -> board poses; one Sample per frame, timed by its
+    header stamp."""
+    from pipeline.bags.source import scan as scan_bag
+    from pipeline.images.board import board_to_dict, load_board
+    from pipeline.output.result import intrinsics_block
+
+    board = load_board(cfg.board, base_dir=cfg.base_dir) if isinstance(cfg.board, dict) \
+        else load_board(cfg.board)
+    inputs = {} if isinstance(cfg.board, dict) else {
+        "board": {"path": str(cfg.board), "sha256": sha256_file(cfg.board)}}
+    scan = scan_bag(cfg)
+    items = _detect_bag(runner, scan, board, progress)
+    dets = [d for d, _ in items]
+    if not any(d.ok for d in dets):
+        raise DetectionError(f"{scan.path}: the board was found in none of {len(dets)} frames on "
+                             f"{scan.image_topic} ({describe_counts(count_reasons(d.reason for d in dets))})")
+    if cfg.camera is None and cfg.use_camera_info:
+        camera = scan.camera
+        intr = {**intrinsics_block(camera), "source": f"camera_info on {scan.info_topic} ({scan.path})"}
+        cam_key = stage_key("camera_info", intr)
+    else:
+        camera, intr = _intrinsics(cfg, runner, dets)
+        cam_key = stage_key("camera", sha256_file(cfg.camera)) if cfg.camera else runner.keys["intrinsics"]
+        if cfg.camera is not None:
+            inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
+    poses = _board_poses(runner, dets, camera, cam_key)
+    samples = _with_times(_view_samples(poses, {d.image: d for d in dets}), [t for _, t in items])
+    names = [s.name for s in samples]
+    t_s = np.asarray([t for _, t in items], float)
+    return CameraSide(Samples(samples), _series(samples, t_s, names, str(scan.path), _PNP_FORM),
+                      stage_key("camera", runner.keys["board_poses"]), inputs,
+                      times_source=f"header stamps of {scan.image_topic}", has_names=True,
+                      detections={d.image: d for d in dets}, camera=camera, intrinsics=intr,
+                      board=board_to_dict(board), notes=list(scan.notes))
+
+
 def read_camera_side(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+    if cfg.bag is not None:
+        return camera_from_bag(cfg, runner, progress)
     return camera_from_images(cfg, runner, progress) if cfg.images is not None else \
         camera_from_pose_file(cfg)

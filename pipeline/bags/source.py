@@ -1,0 +1,273 @@
+"""What a calibration reads from a bag: the topics and frames, the robot side, the camera frames.
+
+Choices (config keys `image_topic`, `robot_frames`, `robot_pose_topic`; docs/bags.md): each is
+taken as given, else chosen where the bag leaves one sensible candidate, else refused (exit 2)
+with the candidates listed.  The image topic: the only Image/CompressedImage topic.  The robot:
+the only (base, tool) pair the tf tree suggests (pipeline.bags.tf.TfBuffer.robot_candidates) or
+the only PoseStamped/TransformStamped topic.  The intrinsics: the CameraInfo topic beside the image
+topic (`.../camera_info` in its namespace or one above) unless a camera file is given or
+`use_camera_info: false` asks for estimation.
+
+Frames and units (docs/conventions.md): the robot side is `T_base_tcp` = the tf chain base ->
+tool (or the pose topic's pose of its child/tool frame in its header frame), metres; times are
+header stamps in seconds, the robot's on the tf clock, the images' on the camera driver's.
+Frames are read one at a time (`detect_frames`): never all in memory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.bags import reader as rd
+from pipeline.core.errors import InputError
+
+# How a robot series read from a bag reads to the convention check: fixed by the format.
+def _robot_form(what: str) -> dict:
+    return {"format": f"ROS bag ({what})", "kind": "robot", "holds": "T_base_tcp", "units": "m",
+            "units_source": "format", "units_guess_strength": "clear", "units_candidates": ["m"],
+            "rotation": "matrix", "rotation_source": "format", "rotation_candidates": ["matrix"],
+            "rotation_alternatives": [], "inverted": False, "inverted_source": "format",
+            "names": False, "notes": []}
+
+
+@dataclass
+class BagScan:
+    """One bag's small topics read and the choices made: `tf` (TfBuffer), the image topic and
+    its message count, the CameraInfo (topic and CameraModel, or None), the robot source
+    (`robot_frames` or `robot_pose_topic`), `key` (the bag's sha256 and the choices)."""
+
+    path: Path
+    sha256: str
+    image_topic: str
+    image_count: int
+    tf: object
+    info_topic: str | None = None
+    camera: object = None
+    robot_frames: tuple | None = None
+    robot_pose_topic: str | None = None
+    robot_pose: tuple | None = None           # (T (n,4,4), t_s (n,)) of the pose topic
+    notes: list = field(default_factory=list)
+
+    @property
+    def key(self) -> list:
+        return [self.sha256, self.image_topic, self.robot_frames, self.robot_pose_topic]
+
+    @property
+    def robot_what(self) -> str:
+        if self.robot_frames is not None:
+            return f"tf {self.robot_frames[0]} -> {self.robot_frames[1]}"
+        return f"pose topic {self.robot_pose_topic}"
+
+
+def _choose(kind: str, field_: str, candidates: list, given=None, option: str = ""):
+    if given is not None:
+        return given
+    if len(candidates) == 1:
+        return candidates[0]
+    listed = ", ".join(map(str, candidates)) or "none"
+    raise InputError(f"expected one {kind} in the bag, found {len(candidates)} ({listed}); "
+                     f"name it with {option} (config key {field_})", field=field_)
+
+
+def info_topic_for(image_topic: str, info_topics: list[str]) -> str | None:
+    """The CameraInfo topic beside an image topic: `<ns>/camera_info` for the image topic's
+    namespace or one above it (/cam/image_raw/compressed -> /cam/camera_info)."""
+    parts = image_topic.strip("/").split("/")
+    for k in range(len(parts) - 1, -1, -1):
+        cand = "/" + "/".join(parts[:k] + ["camera_info"])
+        if cand in info_topics:
+            return cand
+    return None
+
+
+_SCANS: dict = {}
+
+
+def scan(cfg) -> BagScan:
+    """The bag's choices and small topics (memoised per bag file state and options: the robot
+    and camera sides of one run share one pass)."""
+    from pipeline.core.fileio import sha256_path
+
+    path = rd.bag_path(cfg.bag)
+    stat = [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in
+            ([path] if path.is_file() else sorted(path.iterdir()))]
+    memo = (str(path), tuple(stat), cfg.image_topic, cfg.robot_frames, cfg.robot_pose_topic,
+            cfg.camera is None and cfg.use_camera_info)
+    if memo not in _SCANS:
+        _SCANS.clear()
+        _SCANS[memo] = _scan(path, sha256_path(path), cfg)
+    return _SCANS[memo]
+
+
+def _scan(path: Path, sha: str, cfg) -> BagScan:
+    from pipeline.bags.tf import TfBuffer
+
+    with rd.Bag(path) as bag:
+        topics = bag.topics
+        image_topic = _choose("image topic", "image_topic", bag.topics_of(*rd.IMAGE_TYPES),
+                              cfg.image_topic, "--image-topic")
+        image = bag.require(image_topic, rd.IMAGE_TYPES, "image_topic")
+        tf = TfBuffer()
+        for name, mtype, _, msg in bag.messages([t for t in rd.TF_TOPICS if t in topics]):
+            if mtype != rd.TF:
+                raise InputError(f"topic '{name}' holds {mtype}, expected {rd.TF}",
+                                 path=str(path), field="tf")
+            tf.add(msg, name == "/tf_static")
+        tf.finish()
+        s = BagScan(path, sha, image_topic, image.count, tf)
+        if image.count == 0:
+            raise InputError(f"image topic '{image_topic}' holds no messages", path=str(path),
+                             field="image_topic")
+        _choose_robot(bag, s, cfg)
+        if cfg.camera is None and cfg.use_camera_info:
+            _read_camera_info(bag, s)
+    return s
+
+
+def _choose_robot(bag, s: BagScan, cfg):
+    if cfg.robot_frames is not None and cfg.robot_pose_topic is not None:
+        raise InputError("expected robot_frames or robot_pose_topic, not both", field="robot_pose_topic")
+    if cfg.robot_pose_topic is not None:
+        s.robot_pose_topic = bag.require(cfg.robot_pose_topic, rd.POSE_TYPES, "robot_pose_topic").name
+    elif cfg.robot_frames is not None:
+        base, tool = cfg.robot_frames.split(":")
+        s.tf.path(base, tool)                       # both frames present and connected
+        s.robot_frames = (base, tool)
+    else:
+        cands = [f"{b}:{t}" for b, t in s.tf.robot_candidates()] + bag.topics_of(*rd.POSE_TYPES)
+        pick = _choose("robot pose source (tf BASE:TOOL or a pose topic)", "robot_frames", cands,
+                       None, "--robot-frames BASE:TOOL or --robot-pose-topic")
+        if pick.startswith("/"):
+            s.robot_pose_topic = pick
+        else:
+            s.robot_frames = tuple(pick.split(":"))
+        s.notes.append(f"robot poses: {pick} (the only candidate in the bag)")
+    if s.robot_pose_topic is not None:
+        s.robot_pose = _read_pose_topic(bag, s.robot_pose_topic)
+
+
+def _read_pose_topic(bag, topic: str):
+    from pipeline.bags.tf import pose_row, rows_to_T, transform_row
+
+    t, rows = [], []
+    for _, mtype, _, msg in bag.messages([topic]):
+        t.append(rd.stamp_ns(msg) * 1e-9)
+        rows.append(pose_row(msg.pose) if mtype == rd.POSE_STAMPED else transform_row(msg.transform))
+    if len(t) < 2:
+        raise InputError(f"pose topic '{topic}' holds {len(t)} messages; expected a stream",
+                         path=str(bag.path), field="robot_pose_topic")
+    t = np.asarray(t)
+    order = np.argsort(t, kind="stable")
+    keep = np.r_[True, np.diff(t[order]) > 0]
+    return rows_to_T(np.asarray(rows)[order][keep], f"topic '{topic}'"), t[order][keep]
+
+
+def _read_camera_info(bag, s: BagScan):
+    from pipeline.bags.images import camera_model
+
+    infos = bag.topics_of(rd.CAMERA_INFO)
+    topic = info_topic_for(s.image_topic, infos)
+    if topic is None:
+        raise InputError(f"image topic '{s.image_topic}' has no camera_info beside it (CameraInfo "
+                         f"topics in the bag: {', '.join(infos) or 'none'}); give --camera "
+                         "CAMERA.yaml or set use_camera_info: false to estimate the intrinsics",
+                         path=str(bag.path), field="image_topic")
+    for _, _, _, msg in bag.messages([topic]):
+        s.camera = camera_model(msg, topic)
+        break
+    if s.camera is None:
+        raise InputError(f"camera_info topic '{topic}' holds no messages", path=str(bag.path),
+                         field="image_topic")
+    s.info_topic = topic
+
+
+# -------------------------------------------------------------------------------- robot side
+
+def robot_series(s: BagScan):
+    """The robot poses T_base_tcp as a PoseSeries: the tf chain evaluated at its own stamps
+    (every stamp of a dynamic edge on it), or the pose topic's poses."""
+    from pipeline.poses.readers import PoseSeries
+
+    if s.robot_pose is not None:
+        T, t = s.robot_pose
+    else:
+        base, tool = s.robot_frames
+        t = s.tf.stamps(base, tool)
+        if len(t) < 2:
+            raise InputError(f"the tf chain {base} -> {tool} has no moving (dynamic /tf) edge with "
+                             "two transforms or more; expected the robot's base and tool frames",
+                             path=str(s.path), field="robot_frames")
+        T, keep, _ = s.tf.lookup(base, tool, t)
+        T, t = T[keep], t[keep]
+    return PoseSeries(T, t, None, str(s.path), _robot_form(s.robot_what), "robot")
+
+
+def robot_side(cfg):
+    """pipeline.run.inputs.RobotSide of a bag's robot poses."""
+    from pipeline.run.cache import stage_key
+    from pipeline.run.inputs import RobotSide
+
+    s = scan(cfg)
+    series = robot_series(s)
+    return RobotSide(series, stage_key("robot-bag", s.key),
+                     {"bag": {"path": str(s.path), "sha256": s.sha256, "robot": s.robot_what,
+                              "image_topic": s.image_topic, "camera_info_topic": s.info_topic,
+                              "notes": list(s.notes)}})
+
+
+# ------------------------------------------------------------------------------- camera frames
+
+def frame_name(topic: str, t_ns: int) -> str:
+    """A stable name for one frame: the topic and its stamp (camera_image_raw_12.033333333)."""
+    return f"{topic.strip('/').replace('/', '_')}_{t_ns // 1_000_000_000}.{t_ns % 1_000_000_000:09d}"
+
+
+def _detect_one(arr, why, board, name: str, sha: str, settings):
+    import cv2
+
+    from pipeline.core.reasons import Reason
+    from pipeline.images import detect as det
+
+    if arr is None:
+        return det.Detection.failure(name, why, sha256=sha)
+    h, w = arr.shape[:2]
+    try:
+        d = det.detect_image(arr, board, name, settings, sha)
+    except InputError as exc:
+        return det.Detection.failure(name, Reason("unreadable", f"unusable image ({exc.message})"),
+                                     sha256=sha, image_size=(w, h))
+    except cv2.error as exc:
+        msg = str(exc).strip().splitlines()[-1][:160]
+        return det.Detection.failure(name, Reason("no-board", f"OpenCV failed on this image ({msg})"),
+                                     sha256=sha, image_size=(w, h))
+    thumb = det.thumbnail_jpeg_of(arr)
+    return d if thumb is None else d.replace(thumbnail_jpeg=thumb)
+
+
+def detect_frames(s: BagScan, board, progress: bool = False):
+    """[(Detection, t_s)] of every frame on the image topic, in bag order: each frame decoded,
+    hashed and detected as it is read, then let go (pipeline.images.detect on the array)."""
+    from pipeline.bags.images import image_array
+    from pipeline.images.detect import DetectorSettings
+    from pipeline.run.cache import Progress
+
+    settings = DetectorSettings()
+    out, seen = [], {}
+    with Progress(progress) as prog, rd.Bag(s.path) as bag:
+        tick = prog.task("reading bag", s.image_count)
+        for topic, mtype, t_ns, msg in bag.messages([s.image_topic]):
+            stamp = rd.stamp_ns(msg) or t_ns          # an unstamped frame: its receive time
+            name = frame_name(topic, stamp)
+            seen[name] = seen.get(name, 0) + 1
+            if seen[name] > 1:
+                name = f"{name}_{seen[name]}"
+            sha = hashlib.sha256(np.asarray(msg.data, np.uint8).tobytes()).hexdigest()
+            arr, why = image_array(msg, mtype, topic)
+            out.append((_detect_one(arr, why, board, name, sha, settings), stamp * 1e-9))
+            del arr, msg
+            tick()
+    return out
