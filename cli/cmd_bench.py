@@ -245,3 +245,29 @@ def bench_speed(
     w = write_speed(res, out or Path("bench-out") / "speed")
     _print_tables(speed_tables(res), plain)
     _written(w)
+
+
+@bench_app.command("bag")
+def bench_bag(
+    size_mb: Annotated[float, typer.Option("--size-mb", help="Bag size in MB (10^6 bytes) [2000].")] = 2000.0,
+    kind: Annotated[str, typer.Option("--kind", help="ros1 | sqlite3 | mcap [mcap].")] = "mcap",
+    width: Annotated[int, typer.Option("--width", help="Image width, px [1920].")] = 1920,
+    height: Annotated[int, typer.Option("--height", help="Image height, px [1200].")] = 1200,
+    tmp: Annotated[Optional[Path], typer.Option("--tmp", help="Folder for the temporary bags "
+                                                "[the system's temporary folder].")] = None,
+    seed: SeedOpt = 0,
+    out: OutOpt = None,
+):
+    """Peak memory of `handeye calibrate BAG` on a large bag (and on one an eighth of its size)."""
+    import json
+
+    from pipeline.bench.bag import BagBenchConfig, format_report, run_bag_bench
+
+    cfg = _config(BagBenchConfig, size_bytes=int(size_mb * 1e6), kind=kind, width=width,
+                  height=height, seed=seed)
+    res = run_bag_bench(cfg, tmp, echo=lambda m: typer.echo(m, err=True))
+    typer.echo(format_report(res))
+    folder = out or Path("bench-out") / "bag"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "bench_bag.json").write_text(json.dumps(res, indent=1))
+    typer.echo(f"wrote {folder / 'bench_bag.json'}")
