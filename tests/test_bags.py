@@ -224,16 +224,17 @@ def bad(made):
         data = src.read_bytes()
         (d / name).write_bytes(data[:len(data) // 2])
         out["trunc_ros1"] = d / name
-    tmcap = d / "trunc_mcap"
-    tmcap.mkdir()
-    for f in made["bags"]["mcap"].iterdir():
-        data = f.read_bytes()
-        (tmcap / f.name).write_bytes(data if f.suffix == ".yaml" else data[:len(data) // 2])
-    out["trunc_mcap"] = tmcap
+    for kind in ("mcap", "sqlite3"):
+        cut = d / f"trunc_{kind}"
+        cut.mkdir()
+        for f in made["bags"][kind].iterdir():
+            data = f.read_bytes()
+            (cut / f.name).write_bytes(data if f.suffix == ".yaml" else data[:len(data) // 2])
+        out[f"trunc_{kind}"] = cut
     return out
 
 
-@pytest.mark.parametrize("which", ["trunc_ros1", "trunc_mcap"])
+@pytest.mark.parametrize("which", ["trunc_ros1", "trunc_mcap", "trunc_sqlite3"])
 def test_truncated_bag_exits_2_naming_the_bag(bad, which, capsys):
     assert _calibrate(bad[which]) == 2
     err = capsys.readouterr().err
@@ -261,6 +262,18 @@ def test_image_topic_without_camera_info_exits_2_naming_it(bad, capsys):
     # the way out it names: a camera file
     assert _calibrate(bad["no_info"], "--camera",
                       str(ROOT / "examples" / "eye_in_hand" / "camera.yaml"), *BOOT) == 0
+
+
+def test_config_file_with_a_bag_and_estimated_intrinsics(made, tmp_path, capsys):
+    cfg = tmp_path / "cell.yaml"
+    cfg.write_text(yaml.safe_dump({"bag": str(made["bags"]["ros1"]), "board": _board("eye_in_hand"),
+                                   "use_camera_info": False, "robot_frames": "base_link:tool0",
+                                   "bootstrap": {"count": 20}}))
+    assert main(["calibrate", str(cfg), "-o", str(tmp_path / "out"), "--no-report"]) == 0
+    res = _result(tmp_path / "out")
+    assert res["intrinsics"]["source"].startswith("estimated")
+    want = made["folders"]["eye_in_hand"]["transform"]["matrix"]
+    assert se3.rotation_error_deg(np.asarray(want), np.asarray(res["transform"]["matrix"])) < 0.1
 
 
 def test_bag_config_keys_are_checked(made, tmp_path):

@@ -5,8 +5,7 @@ What it does: writes a bag of about `size_bytes` in a temporary folder (stop-and
 stills from pipeline.sim.simulate: `n_poses` board views rendered once with pipeline.sim.render,
 each held for several frames with fresh sensor noise, bgr8 raw images at `width` x `height`, tf at
 500 Hz throughout, camera_info), then runs `handeye calibrate BAG` on it in a fresh process and
-reads that process's peak resident set size (`resource.getrusage(RUSAGE_SELF).ru_maxrss` at its
-end).  The same is done on a bag an eighth of the size, so the printout shows how the peak scales
+reads that process's peak resident set size at its end (/proc's VmHWM; `peak_rss_kb`).  The same is done on a bag an eighth of the size, so the printout shows how the peak scales
 with the bag: flat means streaming.  It also reports the peak of the bag stage alone (reading,
 decoding, detecting) and the bag and image sizes, so the figures can be judged.
 
@@ -120,8 +119,6 @@ def _size(path: Path) -> int:
 def _child(mode: str, bag: str, out: str) -> dict:
     """Run in a fresh process: `calibrate` (the whole command) or `stream` (the bag stage alone);
     its own peak RSS."""
-    import resource
-
     t0 = time.perf_counter()
     if mode == "calibrate":
         from pipeline.core.errors import HandEyeError
@@ -143,9 +140,23 @@ def _child(mode: str, bag: str, out: str) -> dict:
         cfg = config_from_mapping({"bag": bag, "board": str(board_path())}, ".")
         items = detect_frames(scan(cfg), load_board(board_path()))
         code = 0 if any(d.ok for d, _ in items) else 3
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"mode": mode, "exit": code, "peak_rss_mb": peak_kb * 1024 / 1e6,
+    return {"mode": mode, "exit": code, "peak_rss_mb": peak_rss_kb() * 1024 / 1e6,
             "seconds": time.perf_counter() - t0}
+
+
+def peak_rss_kb() -> int:
+    """This process's peak resident set size, KiB: /proc's VmHWM (its own memory map's high-water
+    mark), else getrusage's ru_maxrss (which Linux carries over an exec from the parent process,
+    so a child started by a large parent would report the parent's peak)."""
+    import resource
+
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def _measure(mode: str, bag: Path, out: Path) -> dict:
