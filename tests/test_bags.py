@@ -311,3 +311,8 @@ def test_moving_arm_with_late_camera_stamps_calibrates_to_the_truth(tmp_path):
     off = res["time_offset"]
     assert off["estimated"] and abs(off["offset_s"] + truth.late_s) < 0.003
     assert res["time_offset_s"] == pytest.approx(off["offset_s"])
+
+
+def test_bench_bag_refuses_a_size_too_small_to_measure(capsys):
+    assert main(["bench", "bag", "--size-mb", "5"]) == 2
+    assert "at least 20 MB" in capsys.readouterr().err
