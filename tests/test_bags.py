@@ -65,6 +65,27 @@ def test_example_bag_gives_the_folder_runs_answer(made, kind, example, extra):
     assert got["intrinsics"]["source"].startswith("camera_info on /camera/camera_info")
 
 
+def _frame_while_moving(w):
+    """A view of the board taken halfway between the first two stills (the arm moving)."""
+    import cv2
+
+    f = sorted((ROOT / "examples" / "eye_in_hand" / "images").iterdir())[0]
+    grey = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    noisy = np.clip(grey.astype(int) + np.random.default_rng(0).integers(-1, 2, grey.shape), 0, 255)
+    t = int(fb.example_stamps_ns(2)[0] + 1_000_000_000)
+    w.write(fb.IMAGE_TOPIC, "sensor_msgs/msg/Image", t, w.image(t, noisy.astype(np.uint8), "mono8"))
+
+
+def test_a_frame_taken_while_the_arm_moves_is_dropped_as_for_folders(made, tmp_path):
+    bag = fb.example_bag(tmp_path / "moving_frame.bag", extra=_frame_while_moving)
+    assert main(["calibrate", str(bag), "--board", _board("eye_in_hand"), "-o", str(tmp_path / "o"),
+                 "--no-report", *BOOT]) == 0
+    got = _result(tmp_path / "o")
+    assert [d["code"] for d in got["samples"]["dropped"]] == ["moving-fast"]
+    want = made["folders"]["eye_in_hand"]["transform"]["matrix"]
+    assert np.abs(np.asarray(got["transform"]["matrix"]) - np.asarray(want)).max() < 1e-6
+
+
 def test_rerun_reuses_the_detections(made, capsys):
     out = made["dir"] / "rerun"
     args = ["calibrate", str(made["bags"]["ros1"]), "--board", _board("eye_in_hand"), "-o",

@@ -301,7 +301,7 @@ def _detect_bag(runner: StageRunner, scan, board, progress: bool):
         dets = list(det.read_detections(folder / "detections.json"))
         return list(zip(dets, read_yaml(folder / "frame_times.yaml")["t_s"]))
 
-    return runner.run("detect", (board_key(board), scan.key, __version__,
+    return runner.run("detect", (board_key(board), scan.sha256, scan.image_topic, __version__,
                                  det.DetectorSettings().to_dict(), det.SCHEMA, det.CACHE_VERSION),
                       lambda: detect_frames(scan, board, progress), Product(save, load))
 
