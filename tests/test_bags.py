@@ -8,6 +8,7 @@ import re
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given, settings, strategies as st
 
 from cli.main import main
 from fixtures import bags as fb
@@ -130,10 +131,12 @@ def _tf_buffer(P, t_s):
     return buf.finish()
 
 
-def test_tf_chain_is_the_interpolated_edge_between_static_ones():
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2 ** 31))
+def test_tf_chain_is_the_interpolated_edge_between_static_ones(seed):
     from pipeline.associate.interpolate import interpolate_poses
 
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(seed)
     P = se3.T_from_rotvec(rng.normal(0, 0.3, (20, 3)), rng.normal(0, 0.5, (20, 3)))
     t = np.arange(20) * 0.01 + 5.0
     buf = _tf_buffer(P, t)
@@ -311,6 +314,8 @@ def test_bag_config_keys_are_checked(made, tmp_path):
         config_from_mapping({"bag": bag, "board": _board("eye_in_hand"), "images": "."}, tmp_path)
     with pytest.raises(InputError, match="field 'board'"):
         config_from_mapping({"bag": bag}, tmp_path)
+    with pytest.raises(InputError, match="field 'image_topic'.*expected a `bag`"):
+        config_from_mapping({"robot_poses": bag, "camera_poses": bag, "image_topic": "/c"}, tmp_path)
     p = tmp_path / "bag.yaml"
     p.write_text(yaml.safe_dump({"bag": bag, "board": _board("eye_in_hand")}))
     assert is_config_file(p)

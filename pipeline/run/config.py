@@ -193,6 +193,10 @@ def _cross_check(d: dict, key, src):
                          field="robot_poses")
     if d["bag"] is not None:
         return _bag_check(d, src)
+    for k in ("image_topic", "robot_frames", "robot_pose_topic"):
+        if d[k] is not None:
+            raise InputError("expected a `bag` for this key (it names a bag's topic or tf frames)",
+                             path=src, field=k)
     if d["images"] is None and d["camera_poses"] is None:
         raise InputError("expected 'images' (a folder of photos) or 'camera_poses' (a pose file)",
                          path=src, field="images")
