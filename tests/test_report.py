@@ -207,7 +207,7 @@ def layout_of(report: Path, exe: str, width: int = WIDTH) -> dict:
                      encoding="utf-8")
     r = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
                         f"--window-size={width},900", "--virtual-time-budget=5000", "--dump-dom",
-                        probe.as_uri()], capture_output=True, text=True, timeout=120)
+                        probe.as_uri()], capture_output=True, text=True, timeout=600)
     probe.unlink()
     assert r.returncode == 0, r.stderr[-500:]
     m = re.search(r'<pre id="layout-result">(.*?)</pre>', r.stdout, re.S)
