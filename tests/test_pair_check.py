@@ -8,6 +8,7 @@ import pytest
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
 from pipeline.associate.pair_check import check_pairing, screw_invariants
+from pipeline.sim.simulate import perturb, simulate_poses
 from pipeline.sim.streams import simulate_streams
 from pipeline.associate.timesync import pair_at_offset
 
@@ -43,23 +44,33 @@ def test_correct_pairs_pass(setup):
 
 @pytest.mark.parametrize("seed", [3, 4, 5])
 @pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
-def test_half_the_pairs_shuffled_is_detected_and_refused(seed, setup):
+@pytest.mark.parametrize("fraction", [0.3, 0.5])
+def test_gross_outliers_among_consistent_pairs_are_dropped_not_refused(seed, setup, fraction):
     T_r, T_c, _ = _pairs(seed, setup)
     rng = np.random.default_rng(seed)
     n = len(T_c)
-    half = rng.choice(n, n // 2, replace=False)
+    moved = rng.choice(n, int(fraction * n), replace=False)
     shuffled = T_c.copy()
-    shuffled[half] = T_c[np.roll(half, 1)]      # a derangement of that half
+    shuffled[moved] = T_c[np.roll(moved, 1)]      # a derangement of those samples
+    r = check_pairing(T_r, shuffled, setup)       # "suspect" does not raise
+    assert r.verdict == "suspect", r.message
+    assert sorted(r.suspects) == sorted(moved.tolist())
+    assert r.figures["explained_ratio"] < 0.2
+    keep, reasons = r.keep_mask()
+    assert all(reasons[i].code == "pairing-suspect" for i in moved)
+
+
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_shuffled_pairs_are_refused_with_figures(setup):
+    T_r, T_c, _ = _pairs(3, setup)
+    perm = np.random.default_rng(3).permutation(len(T_c))
     with pytest.raises(SyncError, match="correspondence looks wrong") as exc:
-        check_pairing(T_r, shuffled, setup)
+        check_pairing(T_r, T_c[perm], setup)
     assert exc.value.exit_code == 3
-    assert exc.value.figures["bad_fraction"] > 0.5
-    r = check_pairing(T_r, shuffled, setup, on_fail="return")
-    assert r.verdict == "wrong" and not r.ok
-    # The shuffled samples are the most suspicious ones.
-    moved = np.zeros(n, bool)
-    moved[half] = True
-    assert r.suspicion[moved].min() > r.suspicion[~moved].max()
+    f = exc.value.figures
+    assert f["explained_ratio"] > 0.5 and "bad_fraction" in f
+    r = check_pairing(T_r, T_c[perm], setup, on_fail="return")
+    assert r.verdict == "wrong" and not r.ok and r.suspects == ()
 
 
 def test_a_few_swapped_samples_are_named():
@@ -102,8 +113,48 @@ def test_real_moveit_pairs_pass_and_their_shuffle_fails():
     half = rng.choice(len(items), len(items) // 2, replace=False)
     shuffled = T_cam_board.copy()
     shuffled[half] = T_cam_board[np.roll(half, 1)]
+    r = check_pairing(T_base_tcp, shuffled, "eye-to-hand")
+    assert r.verdict == "suspect" and sorted(r.suspects) == sorted(half.tolist())
     with pytest.raises(SyncError):
-        check_pairing(T_base_tcp, shuffled, "eye-to-hand")
+        check_pairing(T_base_tcp, T_cam_board[rng.permutation(len(items))], "eye-to-hand")
+
+
+def _noisy_stills(n, seed, setup):
+    """n distinct still poses (pipeline.sim.simulate) with the largest noise the check must take:
+    camera 1 deg / 5 mm, robot 0.2 deg / 1 mm per axis."""
+    truth = simulate_poses(seed, setup, n, max_tries=50 * n)
+    rng = np.random.default_rng(1000 + seed)
+    return (perturb(truth.T_base_tcp, rng, 0.2, 1.0), perturb(truth.T_cam_board, rng, 1.0, 5.0))
+
+
+def _sweep(cases):
+    for n, seed, setup in cases:
+        T_r, T_c = _noisy_stills(n, seed, setup)
+        r = check_pairing(T_r, T_c, setup, seed=seed, on_fail="return")
+        assert r.verdict == "ok", (n, seed, setup, r.message, r.figures)
+        assert r.figures["explained_ratio"] < 0.25
+
+
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_noise_sweep_is_never_refused(setup):
+    _sweep([(8, 0, setup), (8, 1, setup), (30, 2, setup), (300, 3, setup)])
+
+
+@pytest.mark.slow
+def test_full_noise_sweep_8_to_2000_samples_is_never_refused():
+    _sweep([(n, seed, setup) for setup in ("eye-in-hand", "eye-to-hand")
+            for n in (8, 12, 20, 50, 200, 2000) for seed in range(4 if n < 500 else 1)])
+
+
+def test_noisy_time_paired_streams_are_not_refused():
+    """The issue's example: correctly paired streams with 1 deg / 5 mm camera and 0.2 deg / 1 mm
+    robot noise (the old absolute check refused 4 of 8: "48 % of 7140 motions disagree")."""
+    for seed in range(4):
+        s = simulate_streams(seed, cam_hz=10, cam_rot_noise_deg=1.0, cam_trans_noise_m=0.005,
+                             robot_rot_noise_deg=0.2, robot_trans_noise_m=0.001)
+        T_r, valid = pair_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_t_true_s, s.offset_s)
+        r = check_pairing(T_r[valid], s.cam_T_cam_board[valid], on_fail="return")
+        assert r.verdict == "ok", r.message
 
 
 def test_bad_arguments():

@@ -1,13 +1,33 @@
-"""Is each robot pose paired with the right camera observation?  A check before any solve.
+"""Is each robot pose paired with the right camera observation?  A check before any solve, on the
+scale of the data's own noise.
 
 For a correct pair of samples (i, j) the robot motion `A_ij` and the camera motion `B_ij` are
 conjugate, `A = X B inv(X)`, so two of their invariants agree whatever X is:
   - the rotation angle, `angle(R_A) == angle(R_B)`;
   - the translation along the screw axis, `n_A . t_A == n_B . t_B` (`n` the unit rotation axis:
     `n_A = R_X n_B` and `n_A^T (I - R_A) = 0` cancel X out).
-Wrong correspondences (shuffled, shifted or mis-named pairs) break both.  Both invariants are the
-same under inversion of the robot poses, so the check does not depend on the setup (eye-in-hand vs
-eye-to-hand); a units mistake (mm vs m) shows up in the pitch.
+Both are the same under inversion of the robot poses, so the check does not depend on the setup
+(eye-in-hand vs eye-to-hand).
+
+No absolute tolerance: noise sets the scale.
+  1. A consistent core.  Each sample's disagreement is the median over its motions (a low quantile
+     in the first pass, so that up to about 70 % gross outliers cannot hide the consistent
+     samples); the core is the samples whose disagreement with the core is within
+     `suspect_z` times the core's own median (the noise scale, a robust MAD-like figure of the
+     per-motion residuals: angle in deg, pitch in mm on motions turning at least
+     PITCH_MIN_ANGLE_DEG, where the axis and so the pitch are reliable).  Iterated a few times.
+  2. Against random pairings.  The same core figure (median angle disagreement over the core's
+     motions) is computed for `n_null` random re-pairings of the same samples; the pairing is
+     evidently wrong when it explains the angles no better than `refuse_ratio` times the random
+     figure (shuffled or shifted stills).
+  3. Against shifted pairings: on ordered samples, when pairing each robot pose with the camera
+     sample 1 or 2 later (or earlier) fits SHIFT_RATIO times better than the given pairing, the
+     given one is shifted.
+  4. Units: the screw pitches of the core's motions must agree in scale (robot over camera within
+     1/UNITS_RATIO .. UNITS_RATIO); mm read as m gives 1000.
+Samples outside the core are mis-paired: dropped with Reason `pairing-suspect` (verdict "suspect").
+With 30-50 % gross outliers among otherwise consistent pairs the core stays consistent, so the
+check drops the outliers and does not refuse.
 
 Frames and units (docs/conventions.md): `T_base_tcp` and `T_cam_board` (n, 4, 4), metres, radians
 inside; `A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`, `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`.
@@ -23,22 +43,34 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
-from pipeline.core.motion import relative_motions
+from pipeline.core.motion import camera_motions, robot_motions
 from pipeline.core.reasons import Reason
 from pipeline.core.setup import SETUPS
 
 VERDICTS = ("ok", "suspect", "wrong")
+
+REFUSE_RATIO = 0.5          # core angle disagreement / that of random pairings: above, refused
+SUSPECT_Z = 5.0             # a sample's disagreement with the core, in units of the noise scale
+SHIFT_RATIO = 3.0           # a shifted pairing fitting this much better refuses the given one
+UNITS_RATIO = 10.0          # robot / camera screw-pitch scale outside [1/10, 10]: units differ
+PITCH_MIN_ANGLE_DEG = 10.0  # motions turning less have too uncertain an axis for the pitch
+NULL_PERMUTATIONS = 8
+FIRST_QUANTILE = 0.3        # the first pass's per-sample quantile
+MIN_SCALE_RAD = np.radians(0.005)   # noise-free data: scale floors, so exact pairs are not z=inf
+MIN_SCALE_M = 5e-5
+SHIFTS = (-2, -1, 1, 2)
+SHIFT_MAX_PAIRS = 5000
 
 
 @dataclass(frozen=True)
 class PairCheck:
     """Outcome of `check_pairing`.
 
-    `verdict`: "ok" (inconsistent motions within `max_bad_fraction`), "suspect" (a few samples,
-    listed in `suspects`, explain the inconsistencies: drop them), "wrong" (the correspondence as a
-    whole is broken).  Per motion (k,): `pairs`, `angle_diff_deg`, `pitch_diff_mm` (NaN where the
-    angle is too small for a reliable axis), `motion_bad`.  Per sample (n,): `suspicion`, the
-    fraction of that sample's motions that are inconsistent.
+    `verdict`: "ok" (every sample consistent), "suspect" (the samples in `suspects` disagree with
+    the consistent core beyond the noise: drop them), "wrong" (the correspondence as a whole is
+    broken).  Per motion (k,): `pairs`, `angle_diff_deg`, `pitch_diff_mm` (NaN where the angle is
+    too small for a reliable axis), `motion_bad` (disagreement beyond `suspect_z` noise scales).
+    Per sample (n,): `suspicion`, the fraction of that sample's motions to the core that are bad.
     """
 
     verdict: str
@@ -53,6 +85,7 @@ class PairCheck:
     suspects: tuple
     message: str
     figures: dict = field(default_factory=dict)
+    sample_z: np.ndarray | None = None
 
     def __post_init__(self):
         if self.verdict not in VERDICTS:
@@ -70,10 +103,15 @@ class PairCheck:
         """`(keep, reasons)` dropping the suspects (the dedup filter convention)."""
         keep = np.ones(self.n_samples, dtype=bool)
         reasons: list = [None] * self.n_samples
+        f = self.figures
         for i in self.suspects:
             keep[i] = False
-            reasons[i] = Reason("pairing-suspect", f"{100 * self.suspicion[i]:.0f} % of its motions "
-                                "break the rotation-angle / screw-pitch invariants")
+            z = "" if self.sample_z is None else f"{self.sample_z[i]:.0f} x "
+            reasons[i] = Reason("pairing-suspect", (
+                f"its motions break the rotation-angle / screw-pitch invariants by a median "
+                f"{z}the noise of the consistent samples (noise {f.get('noise_angle_deg', 0):.2g} "
+                f"deg, {f.get('noise_pitch_mm') or 0:.2g} mm); "
+                f"{100 * self.suspicion[i]:.0f} % of its motions beyond {f.get('suspect_z')} x"))
         return keep, reasons
 
 
@@ -94,16 +132,141 @@ def _default_pairs(n: int, max_pairs: int, rng) -> np.ndarray:
     return pairs
 
 
-def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=None, *,
-                  rot_tol_deg: float = 1.0, trans_tol_m: float = 0.005,
-                  min_angle_deg: float = 5.0, max_bad_fraction: float = 0.1,
-                  suspect_threshold: float = 0.5, max_suspect_fraction: float = 0.2,
-                  max_pairs: int = 20000, seed: int = 0, on_fail: str = "raise") -> PairCheck:
-    """Compare conjugation invariants of the robot and camera motions of paired samples.
+@dataclass(frozen=True)
+class _Core:
+    """The consistent core of one pairing: `core` (n,) mask, per motion `u` (disagreement in
+    noise scales) and `bad`, per sample `z` (median u to the core) and `suspicion`, the noise
+    scales, and `angle_stat` (median angle difference over the core's motions, rad)."""
 
-    A motion is inconsistent when its rotation angles differ by more than `rot_tol_deg`, or (for
-    motions of at least `min_angle_deg`, where the axis is well defined) its screw pitches differ by
-    more than `trans_tol_m + |t| * rot_tol / angle` (the axis error grows as the angle shrinks).
+    core: np.ndarray
+    u: np.ndarray
+    bad: np.ndarray
+    z: np.ndarray
+    suspicion: np.ndarray
+    scale_ang: float
+    scale_pitch: float | None
+    angle_stat: float
+
+
+def _diffs(inv_A, Tc, pairs):
+    """|angle difference| (rad) and |pitch difference| (m; NaN where either angle is below
+    PITCH_MIN_ANGLE_DEG) of the robot invariants `inv_A` against the camera motions of `pairs`."""
+    ang_A, pitch_A = inv_A
+    ang_B, _, pitch_B = screw_invariants(camera_motions(Tc, pairs))
+    big = np.minimum(ang_A, ang_B) >= np.radians(PITCH_MIN_ANGLE_DEG)
+    return np.abs(ang_A - ang_B), np.where(big, np.abs(pitch_A - pitch_B), np.nan), pitch_B
+
+
+def _per_sample(values, pairs, n, among=None, q=50.0):
+    """Per sample, the q-th percentile of `values` over its motions (to samples in `among` when
+    given; NaN values skipped); NaN for a sample without any."""
+    ends = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    other = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    v = np.concatenate([values, values])
+    keep = np.isfinite(v) if among is None else (np.isfinite(v) & among[other])
+    ends, v = ends[keep], v[keep]
+    out = np.full(n, np.nan)
+    if not len(ends):
+        return out
+    order = np.lexsort((v, ends))            # by sample, then by value
+    ends, v = ends[order], v[order]
+    starts = np.flatnonzero(np.r_[True, np.diff(ends) > 0])
+    counts = np.diff(np.r_[starts, len(ends)])
+    pos = starts + (q / 100.0) * (counts - 1)  # numpy's default (linear) percentile
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, starts + counts - 1)
+    out[ends[starts]] = v[lo] + (pos - lo) * (v[hi] - v[lo])
+    return out
+
+
+def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> _Core:
+    """Step 1 of the module docstring."""
+    u0 = d_ang / max(float(np.median(d_ang)), MIN_SCALE_RAD)
+    m = _per_sample(u0, pairs, n, q=100 * FIRST_QUANTILE)
+    m = np.where(np.isfinite(m), m, np.inf)
+    core = m <= np.median(m[np.isfinite(m)]) if np.isfinite(m).any() else np.ones(n, bool)
+    for _ in range(iterations):
+        inner = core[pairs[:, 0]] & core[pairs[:, 1]]
+        if not inner.any():
+            inner = np.ones(len(pairs), bool)
+        s_ang = max(float(np.median(d_ang[inner])), MIN_SCALE_RAD)
+        pin = d_pitch[inner]
+        s_pitch = max(float(np.nanmedian(pin)), MIN_SCALE_M) if np.isfinite(pin).any() else None
+        u = d_ang / s_ang
+        if s_pitch is not None:
+            u = np.fmax(u, d_pitch / s_pitch)
+        z = _per_sample(u, pairs, n, among=core)
+        z = np.where(np.isfinite(z), z, np.inf)
+        new = z <= suspect_z
+        if new.sum() < min(3, n):
+            new = np.zeros(n, bool)
+            new[np.argsort(z, kind="stable")[:min(3, n)]] = True
+        if np.array_equal(new, core):
+            break
+        core = new
+    inner = core[pairs[:, 0]] & core[pairs[:, 1]]
+    bad = u > suspect_z
+    suspicion = np.nan_to_num(_per_sample(bad.astype(float), pairs, n, among=core), nan=0.0)
+    stat = float(np.median(d_ang[inner])) if inner.any() else float(np.median(d_ang))
+    return _Core(core, u, bad, z, suspicion, s_ang, s_pitch, stat)
+
+
+def _null_stat(inv_A, Tc, pairs, n, rng, n_null, suspect_z) -> float:
+    """Step 2: the core angle figure under random re-pairings (median over `n_null` of them)."""
+    stats = []
+    for _ in range(n_null):
+        perm = rng.permutation(n)
+        d_ang, d_pitch, _ = _diffs(inv_A, Tc[perm], pairs)
+        stats.append(_robust_core(d_ang, d_pitch, pairs, n, suspect_z).angle_stat)
+    return float(np.median(stats))
+
+
+def _core_of(Tr, Tc, pairs, suspect_z):
+    """(robot invariants, angle diffs, pitch diffs, camera pitches, _Core) of one pairing."""
+    ang_A, _, pitch_A = screw_invariants(robot_motions(Tr, pairs))
+    d_ang, d_pitch, pitch_B = _diffs((ang_A, pitch_A), Tc, pairs)
+    return (ang_A, pitch_A), d_ang, d_pitch, pitch_B, _robust_core(d_ang, d_pitch, pairs,
+                                                                    len(Tr), suspect_z)
+
+
+def _best_shift(Tr, Tc, given_stat, rng, suspect_z):
+    """Step 3: (shift, its core angle figure) of the best shifted pairing, or (0, None) for
+    fewer than 6 samples."""
+    n = len(Tr)
+    if n < 6:
+        return 0, None
+    best = (0, None)
+    for s in SHIFTS:
+        k = np.arange(max(0, -s), min(n, n - s))
+        if len(k) < 5:
+            continue
+        pairs = _default_pairs(len(k), SHIFT_MAX_PAIRS, rng)
+        stat = _core_of(Tr[k], Tc[k + s], pairs, suspect_z)[-1].angle_stat
+        if best[1] is None or stat < best[1]:
+            best = (s, stat)
+    return best
+
+
+def _pitch_scale_ratio(pitch_A, pitch_B, d_pitch, core: _Core, pairs) -> float | None:
+    """Step 4: median |robot pitch| / |camera pitch| over the core's reliable motions whose camera
+    pitch is at least the median (None with fewer than 5 of them)."""
+    inner = core.core[pairs[:, 0]] & core.core[pairs[:, 1]] & np.isfinite(d_pitch)
+    a, b = np.abs(pitch_A[inner]), np.abs(pitch_B[inner])
+    if len(b) < 10:
+        return None
+    big = b >= np.median(b)
+    if big.sum() < 5 or np.median(b[big]) < MIN_SCALE_M:
+        return None
+    return float(np.median(a[big] / b[big]))
+
+
+def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=None, *,
+                  refuse_ratio: float = REFUSE_RATIO, suspect_z: float = SUSPECT_Z,
+                  n_null: int = NULL_PERMUTATIONS, max_pairs: int = 20000, seed: int = 0,
+                  on_fail: str = "raise") -> PairCheck:
+    """Compare conjugation invariants of the robot and camera motions of paired samples with what
+    the data's own noise explains (module docstring: core, random pairings, shifts, units).
+
     `pairs` (k, 2) of sample indices defaults to all pairs (a seeded subset above `max_pairs`).
     `setup` is accepted for symmetry with the solvers; the invariants do not depend on it.
     `on_fail="raise"` raises SyncError (exit 3) with figures on the verdict "wrong", so a pipeline
@@ -116,32 +279,61 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
     Tr, Tc = _paired_stacks(T_base_tcp, T_cam_board)
     n = len(Tr)
     rng = np.random.default_rng(seed)
+    given_pairs = pairs is not None
     pairs = _default_pairs(n, max_pairs, rng) if pairs is None else np.asarray(pairs, dtype=int)
-    d_ang, d_pitch, big, bad = _inconsistent_motions(Tr, Tc, pairs, rot_tol_deg, trans_tol_m,
-                                                     min_angle_deg)
-    per_sample_n = np.bincount(pairs.ravel(), minlength=n).astype(float)
-    per_sample_bad = np.bincount(pairs[bad].ravel(), minlength=n).astype(float)
-    suspicion = np.where(per_sample_n > 0, per_sample_bad / np.maximum(per_sample_n, 1), 0.0)
-    bad_fraction = float(bad.mean()) if len(bad) else 0.0
-    verdict, suspects = _verdict(pairs, bad, bad_fraction, suspicion, max_bad_fraction,
-                                 suspect_threshold, max_suspect_fraction)
-    figures = dict(n_samples=n, n_motions=int(len(pairs)), bad_fraction=bad_fraction,
-                   median_angle_diff_deg=float(np.degrees(np.median(d_ang))),
-                   median_pitch_diff_mm=(float(1000 * np.nanmedian(d_pitch)) if big.any()
-                                         else None),
-                   rot_tol_deg=rot_tol_deg, trans_tol_mm=1000 * trans_tol_m,
-                   samples_over_half_suspect=int(np.sum(suspicion > suspect_threshold)))
-    message = _message(verdict, bad_fraction, len(pairs), len(suspects), n)
+    inv_A, d_ang, d_pitch, pitch_B, core = _core_of(Tr, Tc, pairs, suspect_z)
+    null = _null_stat(inv_A, Tc, pairs, n, rng, n_null, suspect_z)
+    ratio = core.angle_stat / max(null, 1e-12)
+    shift, shift_stat = (0, None) if given_pairs else _best_shift(Tr, Tc, core.angle_stat, rng,
+                                                                   suspect_z)
+    units = _pitch_scale_ratio(inv_A[1], pitch_B, d_pitch, core, pairs)
+    figures = _figures(n, pairs, d_ang, d_pitch, core, null, ratio, shift, shift_stat, units,
+                       refuse_ratio, suspect_z)
+    why = _wrong_because(ratio, refuse_ratio, core.angle_stat, shift_stat, units)
+    suspects = tuple(int(i) for i in np.flatnonzero(~core.core))
+    verdict = "wrong" if why else ("suspect" if suspects else "ok")
+    message = _message(verdict, why, figures, len(suspects), n)
     result = PairCheck(verdict=verdict, n_samples=n, n_motions=int(len(pairs)),
-                       bad_fraction=bad_fraction, pairs=pairs,
+                       bad_fraction=figures["bad_fraction"], pairs=pairs,
                        angle_diff_deg=np.degrees(d_ang), pitch_diff_mm=1000 * d_pitch,
-                       motion_bad=bad, suspicion=suspicion, suspects=suspects, message=message,
-                       figures=figures)
+                       motion_bad=core.bad, suspicion=core.suspicion,
+                       suspects=() if why else suspects, message=message, figures=figures,
+                       sample_z=core.z)
     if verdict == "wrong" and on_fail == "raise":
         err = SyncError(message, figures)
         err.check = result
         raise err
     return result
+
+
+def _figures(n, pairs, d_ang, d_pitch, core: _Core, null, ratio, shift, shift_stat, units,
+             refuse_ratio, suspect_z) -> dict:
+    big = np.isfinite(d_pitch)
+    return dict(
+        n_samples=n, n_motions=int(len(pairs)), bad_fraction=float(core.bad.mean()),
+        consistent_samples=int(core.core.sum()),
+        median_angle_diff_deg=float(np.degrees(np.median(d_ang))),
+        median_pitch_diff_mm=float(1000 * np.nanmedian(d_pitch)) if big.any() else None,
+        core_angle_diff_deg=float(np.degrees(core.angle_stat)),
+        random_pairing_angle_diff_deg=float(np.degrees(null)),
+        explained_ratio=float(ratio), refuse_ratio=float(refuse_ratio),
+        noise_angle_deg=float(np.degrees(core.scale_ang)),
+        noise_pitch_mm=None if core.scale_pitch is None else float(1000 * core.scale_pitch),
+        suspect_z=float(suspect_z),
+        best_shift=int(shift), shifted_angle_diff_deg=(None if shift_stat is None
+                                                       else float(np.degrees(shift_stat))),
+        pitch_scale_ratio=units)
+
+
+def _wrong_because(ratio, refuse_ratio, stat, shift_stat, units) -> str | None:
+    """Why the pairing as a whole is evidently wrong, or None."""
+    if ratio > refuse_ratio:
+        return "random"
+    if shift_stat is not None and SHIFT_RATIO * shift_stat < stat:
+        return "shift"
+    if units is not None and not 1.0 / UNITS_RATIO <= units <= UNITS_RATIO:
+        return "units"
+    return None
 
 
 def _paired_stacks(T_base_tcp, T_cam_board):
@@ -157,45 +349,24 @@ def _paired_stacks(T_base_tcp, T_cam_board):
     return Tr, Tc
 
 
-def _inconsistent_motions(Tr, Tc, pairs, rot_tol_deg, trans_tol_m, min_angle_deg):
-    """Per motion: |angle difference| (rad), |pitch difference| (m; NaN where either angle is
-    below `min_angle_deg`), whether both angles reach it (`big`), and whether the motion breaks
-    either invariant beyond its tolerance."""
-    A, B = relative_motions(Tr, Tc, pairs)
-    ang_A, _, pitch_A = screw_invariants(A)
-    ang_B, _, pitch_B = screw_invariants(B)
-    d_ang = np.abs(ang_A - ang_B)
-    tol_rot = np.radians(rot_tol_deg)
-    big = np.minimum(ang_A, ang_B) >= np.radians(min_angle_deg)
-    tnorm = np.maximum(np.linalg.norm(A[:, :3, 3], axis=-1), np.linalg.norm(B[:, :3, 3], axis=-1))
-    pitch_tol = trans_tol_m + tnorm * tol_rot / np.maximum(np.minimum(ang_A, ang_B), 1e-9)
-    d_pitch = np.where(big, np.abs(pitch_A - pitch_B), np.nan)
-    bad = (d_ang > tol_rot) | (big & (d_pitch > pitch_tol))
-    return d_ang, d_pitch, big, bad
-
-
-def _verdict(pairs, bad, bad_fraction, suspicion, max_bad_fraction, suspect_threshold,
-             max_suspect_fraction):
-    """("ok" | "suspect" | "wrong", suspects): suspects are the few samples (at most
-    `max_suspect_fraction` of them) whose removal leaves a consistent rest."""
-    if bad_fraction <= max_bad_fraction:
-        return "ok", ()
-    n = len(suspicion)
-    cand = np.flatnonzero(suspicion > suspect_threshold)
-    clean = ~np.isin(pairs, cand).any(axis=1)
-    rest_bad = float(bad[clean].mean()) if clean.any() else 1.0
-    if 0 < len(cand) <= max_suspect_fraction * n and rest_bad <= max_bad_fraction:
-        return "suspect", tuple(int(c) for c in cand)
-    return "wrong", ()
-
-
-def _message(verdict: str, bad_fraction: float, n_motions: int, n_suspects: int, n: int) -> str:
+def _message(verdict: str, why: str | None, f: dict, n_suspects: int, n: int) -> str:
     if verdict == "ok":
-        return (f"pairing consistent: {100 * bad_fraction:.1f} % of {n_motions} motions break "
-                f"the invariants")
+        return (f"pairing consistent: all {n} samples agree within the noise (angle "
+                f"{f['core_angle_diff_deg']:.2g} deg vs {f['random_pairing_angle_diff_deg']:.2g} "
+                "deg for random pairings)")
     if verdict == "suspect":
         return (f"{n_suspects} of {n} samples look mis-paired (their motions break the "
-                f"invariants); the rest is consistent")
-    return (f"image-pose correspondence looks wrong: {100 * bad_fraction:.0f} % of "
-            f"{n_motions} motions have robot and camera rotation angles or screw pitches "
-            f"that disagree (shuffled or shifted pairs, wrong time offset, or mm vs m)")
+                f"invariants beyond {f['suspect_z']:g} x the noise of the other "
+                f"{f['consistent_samples']}); the rest is consistent")
+    head = "image-pose correspondence looks wrong: "
+    if why == "random":
+        return head + (f"the robot and camera rotation angles of the most consistent samples' "
+                       f"motions disagree by a median {f['core_angle_diff_deg']:.2g} deg, "
+                       f"{f['explained_ratio']:.2f} x the {f['random_pairing_angle_diff_deg']:.2g} "
+                       "deg of random pairings (shuffled or shifted pairs, or a wrong time offset)")
+    if why == "shift":
+        return head + (f"pairing each robot pose with the camera sample {f['best_shift']:+d} "
+                       f"places away fits better ({f['shifted_angle_diff_deg']:.2g} vs "
+                       f"{f['core_angle_diff_deg']:.2g} deg): the pairs look shifted")
+    return head + (f"the robot motions' screw pitches are {f['pitch_scale_ratio']:.3g} x the "
+                   "camera's (mm vs m?)")
