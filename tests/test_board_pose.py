@@ -162,3 +162,71 @@ def test_fisheye_camera_pose():
     uv = cam.project(obj @ T[:3, :3].T + T[:3, 3])
     p = estimate_board_pose(FakeDetection("fe", True, None, uv, obj), cam)
     assert p.ok and p.rms_px < 1e-4 and se3.translation_error_mm(T, p.T_cam_board) < 1e-3
+
+
+CHESS = {"type": "chessboard", "squares_x": 9, "squares_y": 7, "square_length_m": 0.03}
+
+
+def _chess_detection(spec, cam, T, name="c.png"):
+    """A noise-free chessboard detection of pose T whose corner k is object point k."""
+    ids, obj = spec.object_points()
+    uv = cam.project(obj @ T[:3, :3].T + T[:3, 3])
+    return FakeDetection(name, True, None, uv, obj)
+
+
+@pytest.mark.parametrize("squares, turns", [((9, 7), [0, 180]), ((8, 8), [0, 90, 180, 270]),
+                                            ((10, 7), [0, 180])])
+def test_chessboard_candidates_are_the_board_turned_about_its_centre(squares, turns):
+    """Every candidate explains the corners equally well and is the pose of the same grid read in
+    a turned labelling: candidate k's object points, turned, are the detected ones."""
+    from pipeline.images.board import load_board
+    from pipeline.images.board_pose import board_symmetries
+
+    spec = load_board({**CHESS, "squares_x": squares[0], "squares_y": squares[1]})
+    assert [t for t, _ in board_symmetries(spec)] == turns[1:]
+    cam = _camera()
+    T = se3.T_from_rotvec([-0.1, -0.08, 0.5], [0.2, -0.1, 0.3])
+    p = estimate_board_pose(_chess_detection(spec, cam, T), cam, board=spec)
+    assert [c["turn_deg"] for c in p.candidates] == turns
+    assert all(not c["second_pnp"] for c in p.candidates)
+    np.testing.assert_allclose(p.candidates[0]["T_cam_board"], p.T_cam_board)
+    _, obj = spec.object_points()
+    uv = cam.project(obj @ T[:3, :3].T + T[:3, 3])
+    centre = obj.mean(axis=0)
+    for c in p.candidates[1:]:
+        Tc = c["T_cam_board"]
+        # The turned pose maps the grid onto the same set of image points (another labelling).
+        uv_c = cam.project(obj @ Tc[:3, :3].T + Tc[:3, 3])
+        d = np.linalg.norm(uv_c[:, None] - uv[None], axis=-1).min(axis=1)
+        assert d.max() < 1e-6
+        # ... and is the board turned by turn_deg about its normal through its centre.
+        rel = se3.inv(p.T_cam_board) @ Tc
+        assert se3.rotation_angle_rad(rel[:3, :3]) == pytest.approx(np.radians(c["turn_deg"])
+                                                                   if c["turn_deg"] <= 180 else
+                                                                   np.radians(360 - c["turn_deg"]))
+        np.testing.assert_allclose(rel[:3, :3] @ centre + rel[:3, 3], centre, atol=1e-9)
+
+
+def test_marker_boards_have_no_turn_candidates():
+    from pipeline.images.board import load_board
+    from pipeline.images.board_pose import board_symmetries
+
+    assert board_symmetries(load_board(BOARD)) == []
+    tag = load_board({"type": "aruco", "dictionary": "DICT_APRILTAG_36h11", "marker_length_m": 0.1})
+    assert board_symmetries(tag) == []
+
+
+def test_single_marker_second_pnp_solution_is_a_candidate():
+    """A small tag nearly fronto-parallel: IPPE's second solution, refined, is offered."""
+    from pipeline.images.board import load_board
+
+    tag = load_board({"type": "aruco", "dictionary": "DICT_APRILTAG_36h11", "marker_length_m": 0.05})
+    _, obj = tag.object_points()
+    cam = _camera()
+    T = se3.T_from_rotvec([-0.02, 0.01, 0.8], [0.15, 0.1, 0.4])
+    rng = np.random.default_rng(3)
+    uv = cam.project(obj @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.2, (4, 2))
+    p = estimate_board_pose(FakeDetection("t.png", True, None, uv, obj), cam, board=tag)
+    assert len(p.candidates) == 2 and p.candidates[1]["second_pnp"]
+    assert p.candidates[1]["rms_px"] <= 2.0
+    assert se3.rotation_error_deg(p.candidates[0]["T_cam_board"], p.candidates[1]["T_cam_board"]) > 1

@@ -157,7 +157,7 @@ def _diffs(inv_A, Tc, pairs):
     return np.abs(ang_A - ang_B), np.where(big, np.abs(pitch_A - pitch_B), np.nan), pitch_B
 
 
-def _per_sample(values, pairs, n, among=None, q=50.0):
+def per_sample_quantile(values, pairs, n, among=None, q=50.0):
     """Per sample, the q-th percentile of `values` over its motions (to samples in `among` when
     given; NaN values skipped); NaN for a sample without any."""
     ends = np.concatenate([pairs[:, 0], pairs[:, 1]])
@@ -182,7 +182,7 @@ def _per_sample(values, pairs, n, among=None, q=50.0):
 def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> _Core:
     """Step 1 of the module docstring."""
     u0 = d_ang / max(float(np.median(d_ang)), MIN_SCALE_RAD)
-    m = _per_sample(u0, pairs, n, q=100 * FIRST_QUANTILE)
+    m = per_sample_quantile(u0, pairs, n, q=100 * FIRST_QUANTILE)
     m = np.where(np.isfinite(m), m, np.inf)
     core = m <= np.median(m[np.isfinite(m)]) if np.isfinite(m).any() else np.ones(n, bool)
     for _ in range(iterations):
@@ -195,7 +195,7 @@ def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> _C
         u = d_ang / s_ang
         if s_pitch is not None:
             u = np.fmax(u, d_pitch / s_pitch)
-        z = _per_sample(u, pairs, n, among=core)
+        z = per_sample_quantile(u, pairs, n, among=core)
         z = np.where(np.isfinite(z), z, np.inf)
         new = z <= suspect_z
         if new.sum() < min(3, n):
@@ -206,7 +206,7 @@ def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> _C
         core = new
     inner = core[pairs[:, 0]] & core[pairs[:, 1]]
     bad = u > suspect_z
-    suspicion = np.nan_to_num(_per_sample(bad.astype(float), pairs, n, among=core), nan=0.0)
+    suspicion = np.nan_to_num(per_sample_quantile(bad.astype(float), pairs, n, among=core), nan=0.0)
     stat = float(np.median(d_ang[inner])) if inner.any() else float(np.median(d_ang))
     return _Core(core, u, bad, z, suspicion, s_ang, s_pitch, stat)
 

@@ -16,6 +16,14 @@ explain the corners almost equally well, and which one wins is decided by noise.
 ratio is that of the RMS values after choosing the better solution, before refinement) and it is
 below `max_rms_px`.  With a well-conditioned view the ratio is typically 5-100; below 2 a few tenths
 of a pixel of noise can swap the solutions.
+
+Candidates: the poses a view admits, for pipeline.associate.ambiguity to choose among from the robot
+motion (`BoardPose.candidates`, the first the pose chosen here).  A chessboard's corners carry no
+identity, so its grid is the same under a turn of the board about its centre: 180 deg (and 90 deg
+for a square grid), found from the board's own object points (`board_symmetries`).  The rotated
+labelling's pose is the pose composed with that symmetry, `T_cam_board @ S`, with the same
+reprojection error.  A planar target's second PnP solution (refined too) is a candidate when its
+RMS is at most `max_rms_px` (with a chessboard, together with its turns).
 """
 
 from __future__ import annotations
@@ -36,7 +44,10 @@ class BoardPose:
     """One view's board pose.  `T_cam_board` is None when not `ok`; `rms_px` the refined
     reprojection RMS; `rms_alt_px` the RMS of IPPE's other solution (None if there was one only);
     `ambiguous` set per the module docstring; `reason` why the view was dropped, a `Reason`
-    (None when ok)."""
+    (None when ok).  `candidates`: the poses the view admits (module docstring), each a dict
+    {"T_cam_board" (4x4), "turn_deg" (the board symmetry applied: 0, 90, 180 or 270),
+    "second_pnp" (bool), "rms_px"}, the first being `T_cam_board`; empty when the view admits
+    one pose only."""
 
     image: str
     T_cam_board: np.ndarray | None
@@ -47,6 +58,7 @@ class BoardPose:
     rms_alt_px: float | None = None
     n_points: int = 0
     T_cam_board_alt: np.ndarray | None = None
+    candidates: tuple = ()
 
     def __post_init__(self):
         if self.ok:
@@ -64,6 +76,7 @@ class BoardPose:
                 T = np.array(T, dtype=float)
                 T.setflags(write=False)
                 object.__setattr__(self, name, T)
+        object.__setattr__(self, "candidates", tuple(_candidate(c) for c in self.candidates))
 
     @property
     def ambiguity_ratio(self) -> float | None:
@@ -101,9 +114,12 @@ def _dropped(name: str, detail: str, n: int, rms=None, ambiguous=False, rms_alt=
 
 
 def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFAULT_MAX_RMS_PX,
-                        min_points: int = 4) -> BoardPose:
+                        min_points: int = 4, board=None) -> BoardPose:
     """`T_cam_board` of one detection (fields `image`, `ok`, `reason`, `corners_px`,
-    `object_points_m`).  The board must be planar (z = 0 in the board frame)."""
+    `object_points_m`).  The board must be planar (z = 0 in the board frame).  `board` (a
+    BoardSpec) adds its symmetries to the candidates (module docstring).
+
+    Long because it walks the one PnP recipe step by step (checks, IPPE, LM, candidates)."""
     import cv2
     name = getattr(detection, "image", "") or ""
     if not getattr(detection, "ok", True):
@@ -155,17 +171,88 @@ def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFA
     if rms > max_rms_px:
         return _dropped(name, f"reprojection RMS {rms:.3f} px > {max_rms_px:g} px", n, rms, ambiguous,
                         rms_alt, T_alt)
-    return BoardPose(name, T, rms, ambiguous, True, None, rms_alt, n, T_alt)
+    second = None
+    if len(sols) > 1 and rms_alt <= max_rms_px:
+        second = _refined(obj, img, pts, K, D, sols[1][1], sols[1][2], camera, crit)
+        if second is not None and (second[1] > max_rms_px or _same_pose(second[0], T)):
+            second = None
+    cands = view_candidates(T, rms, second, board_symmetries(board) if board is not None else [])
+    return BoardPose(name, T, rms, ambiguous, True, None, rms_alt, n, T_alt, cands)
+
+
+def _refined(obj, img, pts, K, D, r0, t0, camera: CameraModel, crit):
+    """(T, RMS px) of a PnP solution refined by Levenberg-Marquardt, or None if it fails."""
+    import cv2
+    try:
+        r, t = cv2.solvePnPRefineLM(obj, pts, K, D, r0.copy(), t0.copy(), criteria=crit)
+    except cv2.error:
+        return None
+    if float(np.asarray(t).reshape(3)[2]) <= 0:
+        return None
+    return _T(r, t), _rms(obj, img, r, t, camera)
+
+
+def _same_pose(T1, T2, tol_deg: float = 0.5) -> bool:
+    from pipeline.core.se3 import rotation_error_deg
+    return bool(rotation_error_deg(T1, T2) < tol_deg)
+
+
+def board_symmetries(board) -> list:
+    """[(turn_deg, S)] for the turns of the board about its centre that map its corner grid onto
+    itself where the corners carry no identity (a chessboard: 180 deg, and 90 / 270 deg for a
+    square grid); S (4x4) maps board-frame points to the turned points.  Found from the board's
+    own object points (pipeline.images.board), so it follows the board frame; [] otherwise."""
+    from pipeline.core.se3 import make_T
+    if getattr(board, "type", None) != "chessboard":
+        return []
+    _, pts = board.object_points()
+    c = pts.mean(axis=0)
+    scale = float(np.ptp(pts[:, :2], axis=0).max()) or 1.0
+    out = []
+    for turn in (90, 180, 270):
+        a = np.radians(turn)
+        R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        turned = (pts - c) @ R.T + c
+        d = np.linalg.norm(turned[:, None, :] - pts[None, :, :], axis=-1).min(axis=1)
+        if d.max() <= 1e-6 * scale:
+            out.append((turn, make_T(R, c - R @ c)))
+    return out
+
+
+def view_candidates(T, rms, second, symmetries) -> tuple:
+    """The candidate poses of a view (module docstring): `T` and, when given, the refined second
+    PnP solution `second` = (T, rms), each also composed with every board symmetry
+    [(turn_deg, S)]; () when the view admits `T` only."""
+    sols = [(T, rms, False)] + ([] if second is None else [(second[0], second[1], True)])
+    out = []
+    for T_s, rms_s, alt in sols:
+        for turn, S in [(0, None)] + list(symmetries):
+            out.append({"T_cam_board": T_s if S is None else T_s @ S, "turn_deg": int(turn),
+                        "second_pnp": alt, "rms_px": float(rms_s)})
+    return tuple(out) if len(out) > 1 else ()
+
+
+def _candidate(c) -> dict:
+    """A candidate dict with a read-only float 4x4 pose (module docstring)."""
+    T = np.array(c["T_cam_board"], dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError("a board-pose candidate needs a 4x4 T_cam_board")
+    T.setflags(write=False)
+    return {"T_cam_board": T, "turn_deg": int(c.get("turn_deg", 0)),
+            "second_pnp": bool(c.get("second_pnp", False)),
+            "rms_px": None if c.get("rms_px") is None else float(c["rms_px"])}
 
 
 def estimate_board_poses(detections, camera: CameraModel, max_rms_px: float = DEFAULT_MAX_RMS_PX,
-                         drop_ambiguous: bool = False, min_points: int = 4) -> list[BoardPose]:
+                         drop_ambiguous: bool = False, min_points: int = 4,
+                         board=None) -> list[BoardPose]:
     """One BoardPose per detection, in order.  Kept views have `ok`; each dropped one says why
     (the detector's reason for a failed detection; else `board-pose`: too few corners, RMS above
-    `max_rms_px`, or ambiguity when `drop_ambiguous`)."""
+    `max_rms_px`, or ambiguity when `drop_ambiguous`).  `board`: see `estimate_board_pose`."""
     out = []
     for d in detections:
-        p = estimate_board_pose(d, camera, max_rms_px=max_rms_px, min_points=min_points)
+        p = estimate_board_pose(d, camera, max_rms_px=max_rms_px, min_points=min_points,
+                                board=board)
         if p.ok and drop_ambiguous and p.ambiguous:
             p = _dropped(p.image, f"ambiguous planar pose: other solution RMS {p.rms_alt_px:.3f} px vs "
                                   f"{p.rms_px:.3f} px", p.n_points, p.rms_px, True, p.rms_alt_px,

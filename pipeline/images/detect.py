@@ -15,8 +15,10 @@ OpenCV may return either order.  We enforce one canonical order per image: among
 relabelings, the one whose board x axis (corner 0 -> corner 1, averaged over the grid) points most
 along the image direction (1, -1)/sqrt(2), i.e. right and/or up in the image (for a square grid:
 along (1, 0), i.e. to the right).  For a board held roughly upright this puts corner 0 at the
-top-left (x to the right) or bottom-left (x up); the rule only becomes ambiguous when the board's
-first row runs diagonally down-right / up-left in the image, a pose calibration sets rarely cross.
+top-left (x to the right) or bottom-left (x up).  The rule is only the starting guess: it cannot
+follow a camera that rolls past 90 deg between views, so pipeline.associate.ambiguity chooses each
+view's labelling from the robot motion (the board-pose stage offers every turned labelling as a
+candidate pose), and `relabel_chessboard` turns a detection's labels to the chosen one.
 
 ArUco marker corners are left unrefined by default (OpenCV's default): that reproduces OpenCV's
 tutorial gold corners (max 1.0 px) and gave the lowest homography residual of none/subpix on the
@@ -381,6 +383,20 @@ def _canonical_chessboard(grid: np.ndarray) -> np.ndarray:
         return float(x @ d) / (np.linalg.norm(x) + 1e-12)
 
     return max(cands, key=score)
+
+
+def relabel_chessboard(det: "Detection", board: BoardSpec, S: np.ndarray) -> "Detection":
+    """The detection read in the labelling turned by the board symmetry `S` (4x4, board frame;
+    pipeline.images.board_pose.board_symmetries): the corner that had object point q gets the
+    board id of `inv(S) q`, so that the pose `T_cam_board @ S` reprojects every corner onto its
+    pixel.  Ids stay ascending (corners reordered)."""
+    all_ids, all_pts = board.object_points()
+    Sinv = np.linalg.inv(np.asarray(S, float))
+    q = np.asarray(det.object_points_m, float) @ Sinv[:3, :3].T + Sinv[:3, 3]
+    k = np.argmin(np.linalg.norm(q[:, None, :] - all_pts[None, :, :], axis=-1), axis=1)
+    order = np.argsort(all_ids[k], kind="stable")
+    return det.replace(ids=all_ids[k][order], corners_px=np.asarray(det.corners_px)[order],
+                       object_points_m=all_pts[k][order])
 
 
 def _detect_chessboard(gray, board: BoardSpec, settings: DetectorSettings):

@@ -22,7 +22,7 @@ from typing import Callable
 from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
 from pipeline.run.config import CalibrationConfig
 from pipeline.run.inputs import read_camera_side, read_robot
-from pipeline.run.pairs import Association, associate
+from pipeline.run.pairs import Association, associate, relabel_detections
 
 # Used where the default solver (the new mean) cannot determine X but the motions do.
 FALLBACK_METHOD = "kronecker"
@@ -124,6 +124,7 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
         assoc = runner.run("pairs", (robot.key, camera.key, association_key(cfg)),
                            lambda: associate(cfg, robot, camera),
                            yaml_product("samples.yaml", Association.as_doc, Association.from_doc))
+        camera = relabel_detections(camera, assoc.view_ambiguities)
         for w in assoc.warnings:
             say(f"warning: {w}")
         sol = runner.run("solve", (runner.keys["pairs"], cfg.solve_method, cfg.polish_closed_form,

@@ -59,6 +59,7 @@ class CameraSide:
     intrinsics: dict | None = None      # the result's intrinsics block
     board: object = None                # BoardSpec
     notes: list = field(default_factory=list)
+    candidates: dict | None = None      # image name -> the poses its view admits (BoardPose)
 
     @property
     def from_images(self) -> bool:
@@ -199,15 +200,15 @@ def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
                       Product(save, load))
 
 
-def _board_poses(runner: StageRunner, dets, camera, camera_key):
+def _board_poses(runner: StageRunner, dets, camera, camera_key, board=None):
     from pipeline.images.board_pose import estimate_board_poses
 
     def to_doc(poses):
         return {"frames": "T_cam_board: board frame into camera optical frame, metres",
                 "poses": [board_pose_as_dict(p) for p in poses]}
 
-    return runner.run("board_poses", (runner.keys["detect"], camera_key),
-                      lambda: estimate_board_poses(dets, camera),
+    return runner.run("board_poses", (runner.keys["detect"], camera_key, "candidates-1"),
+                      lambda: estimate_board_poses(dets, camera, board=board),
                       yaml_product("board_poses.yaml", to_doc,
                                    lambda doc: [board_pose_from_dict(d) for d in doc["poses"]]))
 
@@ -216,7 +217,8 @@ def board_pose_as_dict(p) -> dict:
     from pipeline.core.fileio import plain
 
     d = {f: plain(getattr(p, f)) for f in ("image", "T_cam_board", "rms_px", "ambiguous", "ok",
-                                           "rms_alt_px", "n_points", "T_cam_board_alt")}
+                                           "rms_alt_px", "n_points", "T_cam_board_alt",
+                                           "candidates")}
     d["reason"] = None if p.reason is None else Reason.from_dict(p.reason).as_dict() \
         if isinstance(p.reason, (Reason, dict)) else str(p.reason)
     return d
@@ -230,7 +232,8 @@ def board_pose_from_dict(d: dict):
                      ambiguous=bool(d.get("ambiguous")), ok=bool(d["ok"]),
                      reason=Reason.from_dict(r) if isinstance(r, dict) else r,
                      rms_alt_px=d.get("rms_alt_px"), n_points=int(d.get("n_points") or 0),
-                     T_cam_board_alt=d.get("T_cam_board_alt"))
+                     T_cam_board_alt=d.get("T_cam_board_alt"),
+                     candidates=tuple(d.get("candidates") or ()))
 
 
 def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
@@ -250,7 +253,7 @@ def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bo
     cam_key = stage_key("camera", sha256_file(cfg.camera)) if cfg.camera else runner.keys["intrinsics"]
     if cfg.camera is not None:
         inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
-    poses = _board_poses(runner, dets, camera, cam_key)
+    poses = _board_poses(runner, dets, camera, cam_key, board)
     by_name = {d.image: d for d in dets}
     samples = []
     for p in poses:
@@ -269,7 +272,8 @@ def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bo
                     inputs.get("image_times", {}).get("sha256"))
     return CameraSide(Samples(samples), _series(samples, t_s, names, str(cfg.images), _PNP_FORM),
                       key, inputs, times_source=src, has_names=True, detections=by_name,
-                      camera=camera, intrinsics=intr, board=board_to_dict(board))
+                      camera=camera, intrinsics=intr, board=board_to_dict(board),
+                      candidates={p.image: p.candidates for p in poses if p.ok and p.candidates})
 
 
 def read_camera_side(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:

@@ -94,6 +94,7 @@ def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path)
                verdict=trust.verdict, samples=samples_block(assoc.samples),
                pairing=assoc.pairing, time_offset=assoc.time_offset,
                conventions=conventions_block(assoc.conventions), pair_check=assoc.pair_check,
+               view_ambiguities=assoc.view_ambiguities,
                influence=trust.influence, refinement=trust.refinement,
                intrinsics=camera_side.intrinsics, board=camera_side.board, inputs=inputs,
                ground_truth=trust.ground_truth, working_distance_m=trust.working_distance_m,

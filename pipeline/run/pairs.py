@@ -49,6 +49,7 @@ class Association:
     speed_trace: dict | None = None
     notes: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    view_ambiguities: dict | None = None
 
     @property
     def time_offset_s(self) -> float | None:
@@ -58,13 +59,15 @@ class Association:
         return plain({**self.samples.as_doc(), "setup": self.setup.value, "pairing": self.pairing,
                       "time_offset": self.time_offset, "conventions": self.conventions,
                       "pair_check": self.pair_check, "speed_trace": self.speed_trace,
-                      "notes": self.notes, "warnings": self.warnings})
+                      "notes": self.notes, "warnings": self.warnings,
+                      "view_ambiguities": self.view_ambiguities})
 
     @classmethod
     def from_doc(cls, doc: dict) -> "Association":
         return cls(Samples.from_doc(doc), Setup(doc["setup"]), doc["pairing"], doc.get("time_offset"),
                    doc.get("conventions"), doc.get("pair_check"), doc.get("speed_trace"),
-                   list(doc.get("notes") or []), list(doc.get("warnings") or []))
+                   list(doc.get("notes") or []), list(doc.get("warnings") or []),
+                   doc.get("view_ambiguities"))
 
 
 def too_few(samples: Samples, where: str) -> SolveError:
@@ -235,6 +238,76 @@ def paired_samples(camera: CameraSide, p) -> Samples:
     return Samples(items)
 
 
+# ------------------------------------------------------------------- symmetric targets' views
+
+def resolve_views_by_motion(camera: CameraSide, p_used):
+    """Before the conventions (pipeline.associate.ambiguity stage 1, X- and setup-free): the camera
+    side with each ambiguous view's pose chosen from the robot motion, and that Resolution
+    (None without candidates)."""
+    from pipeline.associate.ambiguity import Candidates, resolve_by_invariants
+
+    if not camera.candidates or len(p_used) < MIN_SAMPLES:
+        return camera, None
+    idx = np.asarray(p_used.camera_index, int)
+    names = [camera.samples.items[i].name for i in idx]
+    cands = Candidates.of(p_used.T_cam_board, [camera.candidates.get(n) for n in names])
+    res = resolve_by_invariants(p_used.T_base_tcp, cands)
+    if not len(res.changed()):
+        return camera, res
+    T = np.array(camera.series.T, dtype=float)
+    T[idx] = res.T_cam_board
+    items = list(camera.samples.items)
+    for k, i in enumerate(idx):
+        items[i] = replace(items[i], T_cam_board=res.T_cam_board[k])
+    return replace(camera, samples=Samples(items), series=replace(camera.series, T=T)), res
+
+
+def resolve_views_on_chain(camera: CameraSide, samples: Samples, setup: Setup, first):
+    """After the setup is decided (stage 2, on the pose chain): the samples with each ambiguous
+    view's pose chosen, and the result's `view_ambiguities` block (None without candidates)."""
+    from pipeline.associate.ambiguity import Candidates, report, resolve_by_chain
+
+    if not camera.candidates or len(samples.used) < MIN_SAMPLES:
+        return samples, None
+    used = samples.used
+    names = [s.name for s in used]
+    # Candidate 0 is the image rule's pose; stage 1's choice is where stage 2 starts.
+    cands = Candidates.of([camera.candidates[n][0]["T_cam_board"] if n in camera.candidates
+                           else s.T_cam_board for n, s in zip(names, used)],
+                          [camera.candidates.get(n) for n in names])
+    start = _labels_of(cands, samples.T_cam_board)
+    res = resolve_by_chain(samples.T_base_tcp, cands, setup, start)
+    items = list(samples.items)
+    for k, i in enumerate(samples.used_index):
+        items[i] = replace(items[i], T_cam_board=res.T_cam_board[k])
+    return Samples(items), plain(report(res, names, cands, first))
+
+
+def relabel_detections(camera: CameraSide, views: dict | None) -> CameraSide:
+    """The camera side with each view the chain re-chose as a turned chessboard labelling read in
+    that labelling (its corners reproject through the chosen pose: chain reprojection,
+    refinement, report)."""
+    from pipeline.images.board import load_board
+    from pipeline.images.board_pose import board_symmetries
+    from pipeline.images.detect import relabel_chessboard
+
+    turned = [v for v in (views or {}).get("relabelled", []) if v.get("turn_deg")]
+    if not turned or not camera.detections:
+        return camera
+    spec = load_board(camera.board)
+    S = dict(board_symmetries(spec))
+    dets = dict(camera.detections)
+    for v in turned:
+        dets[v["name"]] = relabel_chessboard(dets[v["name"]], spec, S[int(v["turn_deg"])])
+    return replace(camera, detections=dets)
+
+
+def _labels_of(cands, T_cam_board) -> np.ndarray:
+    """The candidate index of each pose (the nearest candidate)."""
+    d = np.abs(cands.T - np.asarray(T_cam_board)[:, None]).reshape(len(cands), cands.T.shape[1], -1)
+    return np.argmin(d.max(axis=-1), axis=1)
+
+
 # ------------------------------------------------------------------------------- 4. filters
 
 def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeries,
@@ -308,6 +381,9 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     if len(p_used) < MIN_SAMPLES:
         raise too_few(paired_samples(camera, p_used), "(after pairing)")
+    camera, views = resolve_views_by_motion(camera, p_used)
+    if views is not None and len(views.changed()):
+        p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     rep = decide_conventions(cfg, robot, camera, p_used)
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
@@ -316,6 +392,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
                     series=cam_c)
     samples = paired_samples(camera, p_used)
+    samples, views = resolve_views_on_chain(camera, samples, setup, views)
     samples = filter_duplicates(cfg, samples, camera, robot_c, by, offset)
     samples, pc = check_pairs(cfg, samples, setup)
     if len(samples.used) < MIN_SAMPLES:
@@ -329,5 +406,5 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
         conventions=None if rep is None else plain(rep.summary()), pair_check=pc,
         speed_trace=speed_trace(robot_c, samples) if by == "time" else None,
         notes=[] if rep is None else [rep.describe(), *rep.notes],
-        warnings=[] if rep is None else list(rep.warnings))
+        warnings=[] if rep is None else list(rep.warnings), view_ambiguities=views)
 
