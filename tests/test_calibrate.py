@@ -395,20 +395,32 @@ def test_bad_images_are_dropped_with_reasons(tmp_path):
 
 
 def test_shuffled_pairs_stop_the_run(tmp_path):
-    """Half the image names shuffled in the camera file: detected, not silently solved (exit 3)."""
+    """Every image name shuffled in the camera file: detected, not silently solved (exit 3); half
+    of them shuffled: a consistent majority, the shuffled ones dropped as pairing-suspect."""
     from cli.main import main
     from pipeline.core.errors import SyncError
 
     cfg_path, ds = _pose_set(tmp_path, seed=8, n=16)
     cam = ds.out_dir / "camera_poses.csv"
-    lines = cam.read_text().splitlines()
+    original = cam.read_text()
+    lines = original.splitlines()
     head, rows = lines[0], lines[1:]
     names = [r.split(",", 1)[0] for r in rows]
     rest = [r.split(",", 1)[1] for r in rows]
-    perm = list(range(len(rows)))
-    half = perm[: len(rows) // 2]
-    perm[: len(half)] = half[1:] + half[:1]          # rotate the first half's names by one
-    cam.write_text("\n".join([head] + [f"{names[perm[i]]},{rest[i]}" for i in range(len(rows))]) + "\n")
+
+    def shuffle(count):
+        perm = list(range(len(rows)))
+        part = perm[:count]
+        perm[:count] = part[1:] + part[:1]          # rotate the first names by one
+        cam.write_text("\n".join([head] + [f"{names[perm[i]]},{rest[i]}"
+                                           for i in range(len(rows))]) + "\n")
+
+    shuffle(len(rows) // 2)
+    run = run_calibration(load_config(cfg_path), tmp_path / "half", report=False)
+    dropped = {s.name for s in run.association.samples.dropped
+               if s.reason.code == "pairing-suspect"}
+    assert dropped == {Path(nm).stem for nm in names[: len(rows) // 2]}
+    shuffle(len(rows))
     with pytest.raises(SyncError, match="pairs do not fit"):
         run_calibration(load_config(cfg_path), tmp_path / "o", report=False)
     assert main(["calibrate", str(cfg_path), "-o", str(tmp_path / "o2")]) == 3

@@ -166,7 +166,8 @@ def _explicit(cfg: CalibrationConfig) -> dict:
 def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide, p_used):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
-    check's invariants ignore direction and setup, so they are asked first (exit 3 with figures)."""
+    check's invariants ignore direction and setup, so they are asked (exit 3 with figures when the
+    pairing is wrong as a whole; with a few mis-paired samples, decided again without them)."""
     from pipeline.associate.pair_check import check_pairing
     from pipeline.poses.conventions import check_series
 
@@ -178,7 +179,13 @@ def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
         pc = check_pairing(p_used.T_base_tcp, p_used.T_cam_board, on_fail="return")
         if pc.verdict == "wrong":
             raise wrong_pairs(pc) from None
-        raise
+        if pc.verdict != "suspect" or len(p_used) - len(pc.suspects) < MIN_SAMPLES:
+            raise
+        # Mis-paired samples can blur the interpretations: decide on the consistent ones (the
+        # pair check drops the others later).
+        keep = ~np.isin(np.arange(len(p_used)), pc.suspects)
+        return check_series(robot, camera.series, p_used.subset(keep), setup=cfg.setup,
+                            explicit=_explicit(cfg))
 
 
 def _reread(series: PoseSeries, kind: str, units, rotation, inverted, time_column) -> PoseSeries:
