@@ -13,9 +13,9 @@ and robust to outliers (every view is scored against a consensus of the others, 
   1. `resolve_by_invariants`, before the conventions are decided (X-, setup-, direction- and
      unit-free): the rotation angle of a robot motion equals that of its camera motion for the
      right choice of both views' candidates (pipeline.associate.pair_check); each view takes the
-     candidate whose angles agree best, as a median over its motions to the other views, one view
-     at a time (the worst first), from the image rule's labels and from a few reference views'
-     labellings; the lowest total wins.  So the conventions vote (setup, robot direction) sees
+     candidate whose angles agree best, as a median over its motions to the other views, a few
+     views at a time (the worst first), from the image rule's labels and from a few reference
+     views' labellings; the lowest total wins.  So the conventions vote (setup, robot direction) sees
      consistent views.  Kept only when it explains the angles no worse than before and far better
      than random choices (a misread robot file, whose angles mean nothing yet, changes nothing).
   2. `resolve_by_chain`, once the setup is known: X solved from the views kept (Kronecker), the
@@ -47,6 +47,7 @@ NULL_FRACTION = 0.3       # stage 1 is kept when its total angle cost is no more
                           # below this x the cost of random candidate choices
 OUTLIER_Z = 5.0           # views this many x the median cost from W stay out of the next X
 MAX_PAIRS = 20000
+PAIRS_PER_VIEW = 30
 REFERENCES = 4            # reference views tried by stage 1 (besides the image rule's labels)
 CHAIN_ITERATIONS = 5
 
@@ -118,7 +119,8 @@ class Resolution:
 # ------------------------------------------------------------------------- stage 1: invariants
 
 def _pairs(n: int, rng) -> np.ndarray:
-    return motion_pairs(n, "all", max_pairs=MAX_PAIRS, rng=rng)
+    """All pairs, or a seeded subset of about PAIRS_PER_VIEW per view (enough for the medians)."""
+    return motion_pairs(n, "all", max_pairs=min(MAX_PAIRS, max(1000, PAIRS_PER_VIEW * n)), rng=rng)
 
 
 def _angle_errors(T_robot, cands: Candidates, pairs) -> np.ndarray:
@@ -133,47 +135,51 @@ def _angle_errors(T_robot, cands: Candidates, pairs) -> np.ndarray:
     return np.where(ok, e, np.inf)
 
 
-def _view_costs(e, pairs, labels, n, K) -> np.ndarray:
-    """(n, K): per view and candidate, the median angle error over its motions with the other
-    views at their current labels."""
-    idx = np.arange(len(pairs))
+def _layout(pairs, n):
+    """Where each motion's value goes in a (view, slot) table: (ends, slot, counts) over both ends
+    of every pair, built once per set of pairs."""
     ends = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    order = np.argsort(ends, kind="stable")
+    counts = np.bincount(ends, minlength=n)
+    first = np.r_[0, np.cumsum(counts)[:-1]]
+    slot = np.empty(len(ends), int)
+    slot[order] = np.arange(len(ends)) - first[ends[order]]
+    return ends, slot, counts
+
+
+def _view_costs(e, pairs, labels, n, K, layout=None) -> np.ndarray:
+    """(n, K): per view and candidate, the median angle error over its motions with the other
+    views at their current labels (inf for a view without motions)."""
+    ends, slot, counts = layout if layout is not None else _layout(pairs, n)
+    idx = np.arange(len(pairs))
     both = np.concatenate([e[idx, :, labels[pairs[:, 1]]],       # view i's candidates, j fixed
                            e[idx, labels[pairs[:, 0]], :]])      # view j's candidates, i fixed
-    return np.stack([grouped_median(ends, both[:, a], n) for a in range(K)], axis=1)
+    M = np.full((n, max(1, int(counts.max())), K), np.inf)
+    M[ends, slot] = both
+    M.sort(axis=1)
+    lo, hi = np.maximum(counts - 1, 0) // 2, counts // 2
+    rows = np.arange(n)
+    med = 0.5 * (M[rows, lo] + M[rows, np.minimum(hi, M.shape[1] - 1)])
+    return np.where((counts > 0)[:, None], med, np.inf)
 
 
-def grouped_median(groups, values, n) -> np.ndarray:
-    """(n,): the median of `values` per group id 0..n-1 (inf where a group has no finite value)."""
-    keep = np.isfinite(values)
-    g, v = groups[keep], values[keep]
-    out = np.full(n, np.inf)
-    if not len(g):
-        return out
-    order = np.lexsort((v, g))
-    g, v = g[order], v[order]
-    starts = np.flatnonzero(np.r_[True, np.diff(g) > 0])
-    counts = np.diff(np.r_[starts, len(g)])
-    lo = starts + (counts - 1) // 2
-    hi = starts + counts // 2
-    out[g[starts]] = 0.5 * (v[lo] + v[hi])
-    return out
-
-
-def _greedy(e, pairs, labels, n, K, ambiguous):
-    """One view at a time, the worst first: move it to its best candidate while that is
-    SWITCH_RATIO better; returns (labels, costs)."""
+def _greedy(e, pairs, labels, n, K, ambiguous, layout=None):
+    """The worst views first (a tenth of them at a time, at least one): each moves to its best
+    candidate while that is SWITCH_RATIO better; returns (labels, costs)."""
     labels = labels.copy()
+    step = max(1, n // 10)
     for _ in range(3 * n + 3):
-        c = _view_costs(e, pairs, labels, n, K)
+        c = _view_costs(e, pairs, labels, n, K, layout)
         cur = c[np.arange(n), labels]
         best = np.argmin(c, axis=1)
-        gain = np.where(ambiguous, cur / np.maximum(c[np.arange(n), best], 1e-12), 1.0)
-        i = int(np.argmax(gain))
-        if not gain[i] > SWITCH_RATIO or best[i] == labels[i]:
+        gain = np.where(ambiguous & (best != labels),
+                        cur / np.maximum(c[np.arange(n), best], 1e-12), 1.0)
+        worst = np.argsort(-gain, kind="stable")[:step]
+        move = worst[gain[worst] > SWITCH_RATIO]
+        if not len(move):
             return labels, c
-        labels[i] = best[i]
-    return labels, _view_costs(e, pairs, labels, n, K)
+        labels[move] = best[move]
+    return labels, _view_costs(e, pairs, labels, n, K, layout)
 
 
 def _total(c, labels) -> float:
@@ -193,19 +199,20 @@ def resolve_by_invariants(T_robot, cands: Candidates, seed: int = 0) -> Resoluti
     pairs = _pairs(n, rng)
     e = _angle_errors(T_robot, cands, pairs)
     amb = cands.ambiguous
-    c0 = _view_costs(e, pairs, labels0, n, K)
+    layout = _layout(pairs, n)
+    c0 = _view_costs(e, pairs, labels0, n, K, layout)
     before = _total(c0, labels0)
     starts = [labels0] + [_from_reference(e, pairs, r, n, K) for r in
                           rng.choice(n, min(REFERENCES, n), replace=False)]
     best = None
     for start in starts:
-        labels, c = _greedy(e, pairs, start, n, K, amb)
+        labels, c = _greedy(e, pairs, start, n, K, amb, layout)
         total = _total(c, labels)
         if best is None or total < best[0]:
             best = (total, labels, c)
     total, labels, c = best
     labels = normalise_turns(cands, labels)
-    c = _view_costs(e, pairs, labels, n, K)
+    c = _view_costs(e, pairs, labels, n, K, layout)
     after = _total(c, labels)
     finite = np.isfinite(e)
     null = float(np.median(e[finite])) if finite.any() else np.inf
