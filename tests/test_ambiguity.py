@@ -216,3 +216,27 @@ def test_rendered_single_marker_eye_to_hand_solves(tmp_path, capsys):
     assert res.raw["setup"] == "eye-to-hand"
     assert rot < 0.1 and trans < 1.0
     assert res.raw.get("view_ambiguities", {}).get("relabelled", []) == []
+
+
+def _same_up_to_a_turn(cands, labels, truth, views):
+    d = (cands.turn_deg[views, labels[views]] - cands.turn_deg[views, truth[views]]) % 360
+    return bool(np.all(d == d[0]))
+
+
+@pytest.mark.parametrize("board", [CHESS, SQUARE])
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_sweep_flips_noise_and_mispaired_views(board, setup):
+    """Up to 60 % of the views on a wrong labelling, 1 deg / 5 mm camera noise, a fifth of the
+    views paired with another view's robot pose: every correctly paired view ends right."""
+    for n in (6, 10, 30):
+        for seed in range(3):
+            sc, cands, truth = _scene_with_candidates(board, n, seed, setup, 0.6, noise=(1.0, 5.0))
+            T = sc.T_base_tcp.copy()
+            bad = np.random.default_rng(seed + 99).choice(n, n // 5, replace=False)
+            if len(bad) > 1:
+                T[bad] = T[np.roll(bad, 1)]
+            good = np.setdiff1d(np.arange(n), bad)
+            first = resolve_by_invariants(T, cands)
+            assert _same_up_to_a_turn(cands, first.labels, truth, good), (n, seed)
+            res = resolve_by_chain(T, cands, setup, first.labels)
+            assert _same_up_to_a_turn(cands, res.labels, truth, good), (n, seed)

@@ -16,9 +16,11 @@ and robust to outliers (every view is scored against a consensus of the others, 
      candidate whose angles agree best, as a median over its motions to the other views, a few
      views at a time (the worst first), from the image rule's labels and from a few reference
      views' labellings; the lowest total wins.  So the conventions vote (setup, robot direction) sees
-     consistent views.  Kept only when it explains the angles no worse than before and far better
-     than random choices (a misread robot file, whose angles mean nothing yet, changes nothing).
-  2. `resolve_by_chain`, once the setup is known: X solved from the views kept (Kronecker), the
+     consistent views.  Kept only when it explains the angles no worse than before and to a small
+     fraction of the motions' own angles (a misread robot file, whose angles mean nothing yet,
+     changes nothing).
+  2. `resolve_by_chain`, once the setup is known: X solved from the views kept (at first those
+     whose motion angles agree with the others', so mis-paired views do not bend it; Kronecker), the
      consensus W of the kept views (medoid, then mean of the close ones), each view's candidate
      the one whose `P X C` is nearest W (rotation in rad plus translation over the median board
      distance); views far from W (5 x the median) are left out of the next X; iterated.
@@ -43,8 +45,8 @@ from pipeline.core.motion import motion_pairs, relative_motions, robot_motions
 from pipeline.core.setup import Setup
 
 SWITCH_RATIO = 3.0        # leave the image rule's candidate only when it costs this much more
-NULL_FRACTION = 0.3       # stage 1 is kept when its total angle cost is no more than before and
-                          # below this x the cost of random candidate choices
+MOTION_FRACTION = 0.15    # stage 1 is kept when its total angle cost is no more than before and
+                          # below this x the median robot motion angle
 OUTLIER_Z = 5.0           # views this many x the median cost from W stay out of the next X
 MAX_PAIRS = 20000
 PAIRS_PER_VIEW = 30
@@ -182,11 +184,11 @@ def _greedy(e, pairs, labels, n, K, ambiguous, layout=None):
     return labels, _view_costs(e, pairs, labels, n, K, layout)
 
 
-def _total(c, labels) -> float:
-    """A labelling's cost: the median over views of their cost at their label."""
+def _total(c, labels, how=np.median) -> float:
+    """A labelling's cost: the median (or `how`) over views of their cost at their label."""
     v = c[np.arange(len(labels)), labels]
     v = v[np.isfinite(v)]
-    return float(np.median(v)) if len(v) else np.inf
+    return float(how(v)) if len(v) else np.inf
 
 
 def resolve_by_invariants(T_robot, cands: Candidates, seed: int = 0) -> Resolution:
@@ -207,19 +209,18 @@ def resolve_by_invariants(T_robot, cands: Candidates, seed: int = 0) -> Resoluti
     best = None
     for start in starts:
         labels, c = _greedy(e, pairs, start, n, K, amb, layout)
-        total = _total(c, labels)
+        total = _total(c, labels, np.mean)       # the mean: every view's cost counts
         if best is None or total < best[0]:
             best = (total, labels, c)
     total, labels, c = best
     labels = normalise_turns(cands, labels)
     c = _view_costs(e, pairs, labels, n, K, layout)
     after = _total(c, labels)
-    finite = np.isfinite(e)
-    null = float(np.median(e[finite])) if finite.any() else np.inf
+    motion = float(np.median(se3.rotation_angle_rad(robot_motions(T_robot, pairs)[:, :3, :3])))
     figures = {"angle_cost_before_deg": float(np.degrees(before)),
                "angle_cost_after_deg": float(np.degrees(after)),
-               "angle_cost_random_deg": float(np.degrees(null))}
-    kept = after <= 1.1 * before and after <= NULL_FRACTION * null
+               "median_motion_deg": float(np.degrees(motion))}
+    kept = after <= 1.1 * before and after <= MOTION_FRACTION * motion
     if not kept or not (labels != 0).any():
         return Resolution(labels0, cands.pick(labels0), c0, "none", figures)
     return Resolution(labels, cands.pick(labels), c, "motion invariants", figures)
@@ -262,7 +263,8 @@ def normalise_turns(cands: Candidates, labels) -> np.ndarray:
         return out
 
     options = [s for s in (shifted(h) for h in turns) if s is not None]
-    return max(options, key=lambda s: int(np.sum(s == 0))) if options else labels
+    # The options are the same set for every member of the class: a deterministic choice.
+    return max(options, key=lambda s: (int(np.sum(s == 0)), tuple(-s))) if options else labels
 
 
 # ------------------------------------------------------------------------------ stage 2: chain
@@ -293,7 +295,7 @@ def resolve_by_chain(T_base_tcp, cands: Candidates, setup, labels=None,
         return Resolution(labels, cands.pick(labels), np.zeros((n, K)), "none")
     P = setup.robot_side(T_base_tcp)
     L = max(float(np.median(np.linalg.norm(cands.T[:, 0, :3, 3], axis=1))), 1e-6)
-    inliers = np.ones(n, bool)
+    inliers = _invariant_inliers(T_base_tcp, cands, labels)
     costs = np.zeros((n, K))
     figures: dict = {}
     for _ in range(CHAIN_ITERATIONS):
@@ -318,6 +320,17 @@ def resolve_by_chain(T_base_tcp, cands: Candidates, setup, labels=None,
         labels = new
     labels = normalise_turns(cands, labels)
     return Resolution(labels, cands.pick(labels), costs, "chain", figures)
+
+
+def _invariant_inliers(T_base_tcp, cands: Candidates, labels) -> np.ndarray:
+    """The views fit for the first X: those whose median motion-angle disagreement at their
+    labels is within OUTLIER_Z x the median over views (mis-paired views are not)."""
+    n, K = cands.valid.shape
+    pairs = _pairs(n, np.random.default_rng(0))
+    c = _view_costs(_angle_errors(T_base_tcp, cands, pairs), pairs, labels, n, K)
+    own = c[np.arange(n), labels]
+    keep = own <= OUTLIER_Z * max(float(np.median(own)), np.radians(0.01))
+    return keep if keep.sum() >= 3 else np.ones(n, bool)
 
 
 def _costs_from_consensus(P, X, cands: Candidates, labels, inliers, L):
