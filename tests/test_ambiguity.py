@@ -240,3 +240,33 @@ def test_sweep_flips_noise_and_mispaired_views(board, setup):
             assert _same_up_to_a_turn(cands, first.labels, truth, good), (n, seed)
             res = resolve_by_chain(T, cands, setup, first.labels)
             assert _same_up_to_a_turn(cands, res.labels, truth, good), (n, seed)
+
+
+@pytest.mark.slow
+def test_rendered_small_tag_far_away_re_chooses_the_flipped_views():
+    """A 5 cm AprilTag 0.8-1.2 m away, nearly face-on: IPPE's two solutions fit within noise and
+    the first is tens of degrees off in some views.  The chain re-chooses exactly those whose
+    second solution is far nearer the truth, and none whose second solution is farther."""
+    from pipeline.images.board import load_board
+    from pipeline.images.board_pose import estimate_board_pose
+    from pipeline.images.detect import detect_image
+    from pipeline.sim.simulate import default_camera, render_views, simulate_poses
+
+    tag = {**TAG, "marker_length_m": 0.05}
+    spec, cam = load_board(tag), default_camera()
+    pose_rng, _, image_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(11).spawn(3))
+    truth = simulate_poses(11, "eye-to-hand", 12, spec, cam, rng=pose_rng, roll_deg=35.0,
+                           distance_m=(0.8, 1.2), tilt_deg=(0.0, 25.0), max_tries=20000)
+    poses = [estimate_board_pose(detect_image(img, spec), cam, board=spec)
+             for img in render_views(truth.T_cam_board, spec, cam, image_rng, supersample=2)]
+    assert all(p.ok for p in poses)
+    cands = Candidates.of([p.T_cam_board for p in poses], [p.candidates for p in poses])
+    err = np.array([[se3.rotation_error_deg(truth.T_cam_board[i], cands.T[i, k]) for k in (0, 1)]
+                    for i in range(12)])
+    assert cands.second[:, 1].sum() >= 6                  # most views offer the second solution
+    first = resolve_by_invariants(truth.T_base_tcp, cands)
+    res = resolve_by_chain(truth.T_base_tcp, cands, "eye-to-hand", first.labels)
+    chosen = set(res.changed().tolist())
+    flipped = set(np.flatnonzero(err[:, 0] > err[:, 1] + 10.0).tolist())
+    assert flipped and flipped <= chosen
+    assert all(err[i, 1] < err[i, 0] for i in chosen)
