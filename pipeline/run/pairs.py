@@ -10,7 +10,10 @@ Order, and why:
    where the robot is at rest at every camera time (stills), or else estimated X-free first
    (angular speeds and motion angles do not depend on the setup or on the files' directions);
 2. the conventions: which reading of the files (robot direction, units, rotation form, and the
-   setup when not stated) makes the pairs consistent (pipeline.poses.conventions);
+   setup when not stated) makes the pairs consistent (pipeline.poses.conventions); before it,
+   views of symmetric targets take the board pose their motion angles agree with (X- and
+   setup-free, pipeline.associate.ambiguity), so the vote sees consistent views, and once the
+   setup is decided, the one the pose chain agrees with;
 3. with an estimated offset, the offset refined jointly with X under that reading, and the
    samples paired again at it;
 4. the filters: duplicates, motion blur, and the pair-integrity check, each dropping samples
