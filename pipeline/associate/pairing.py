@@ -26,7 +26,7 @@ from pipeline.associate.interpolate import interpolate_poses as _interpolate
 from pipeline.core.errors import InputError, SyncError
 from pipeline.poses.readers import PoseSeries
 
-PAIR_BY = ("index", "name", "time")
+PAIR_BY = ("index", "name", "time", "none")
 
 
 def interpolate_poses(series: PoseSeries | tuple, t_query, max_gap_s: float | None = None
@@ -123,6 +123,20 @@ def pair_by_index(robot: PoseSeries, camera: PoseSeries) -> Pairing:
                    np.ones(len(camera), bool), {}, "index: sample order of both files")
 
 
+def pair_unordered(robot: PoseSeries, camera: PoseSeries) -> Pairing:
+    """`pair_by: none`: the two files hold the same stations in an unknown order.  The rows are
+    kept side by side only to carry the two sets; they are not pairs (robot_index is None), and
+    only the correspondence-free solvers may read them (pipeline.solve.motions.solve_unpaired)."""
+    if len(robot) != len(camera):
+        raise InputError(f"pair-by none needs the same stations in both files, got {len(robot)} "
+                         f"robot and {len(camera)} camera poses", path=robot.source,
+                         field="pair-by")
+    idx = np.arange(len(camera))
+    return Pairing("none", idx, None, None, robot.T.copy(), camera.T.copy(), camera.names,
+                   np.ones(len(camera), bool), {},
+                   "none: the same stations in unknown order (rows are not pairs)")
+
+
 def name_key(name: str) -> str:
     return Path(str(name).replace("\\", "/")).stem.strip().lower()
 
@@ -215,9 +229,12 @@ def pair(robot: PoseSeries, camera: PoseSeries, pair_by: str | None = None, came
     if pair_by is None:
         pair_by, why = default_pair_by(robot, camera, camera_t_s)
     if pair_by not in PAIR_BY:
-        raise InputError(f"expected --pair-by index, name or time, got '{pair_by}'", field="pair-by")
+        raise InputError(f"expected --pair-by index, name, time or none, got '{pair_by}'",
+                         field="pair-by")
     if pair_by == "index":
         p = pair_by_index(robot, camera)
+    elif pair_by == "none":
+        p = pair_unordered(robot, camera)
     elif pair_by == "name":
         p = pair_by_name(robot, camera)
     else:

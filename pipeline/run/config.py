@@ -21,7 +21,7 @@ from pipeline.core.errors import InputError
 from pipeline.core.setup import SETUPS, Setup
 from pipeline.run.schema import Bool, Either, Field, Map, Number, Optional_, Spec, Str
 
-PAIR_BY = ("index", "name", "time")
+PAIR_BY = ("index", "name", "time", "none")
 MAX_CONFIG_BYTES = 1 << 20            # a config is a page of settings, not data
 NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}"
 

@@ -48,6 +48,7 @@ PAIR_SAMPLE = 1024          # the pair test, the paired guard costs and the resi
                             # candidates' costs differ by orders of magnitude, and RMS residuals
                             # over 1024 pairs are within a few % of those over all
 GUARD_SAMPLE = PAIR_SAMPLE
+CENTRED_MEAN_DEG = 1e-4     # both means turn less than this: clouds centred on their mean
 _RATIO_CAP = 1e12           # cost ratios are capped so diagnostics stay finite plain floats
 OPENCV_MAX_MOTIONS = 500    # cv2.calibrateHandEye forms all pairs of the chained poses: O(n^2),
                             # measured 2.4 s for 300 motions (Andreff) on this machine
@@ -407,17 +408,45 @@ def batch_mean(T, weights=None, max_iter: int = 100) -> np.ndarray:
 
 
 def _batch_mean(T: np.ndarray, w, max_iter: int = 100) -> np.ndarray:
+    return _iterate_mean(T, se3.se3_exp(_wsum_cols(_log_relative(T), w)), w, max_iter)[0]
+
+
+def _iterate_mean(T: np.ndarray, M: np.ndarray, w, max_iter: int = 100, what: str = "Batch mean"):
+    """The Batch iteration M <- M exp(mean_i log(inv(M) X_i)) from the start M until the step is
+    below 1e-12 (rotation rad; translation relative to the data's scale) or stalls at the
+    floating-point floor below 1e-9 -> (M, steps).  SolveError when it does not converge.
+
+    The iteration is equivariant (conjugating the data by X conjugates every iterate), so two
+    conjugate clouds started at conjugate points converge to conjugate means.  That is why the
+    new mean is a good start: its rotation is exactly equivariant, its translation nearly so, and
+    on wide real clouds (motions up to 180 deg) the Batch condition has several fixed points --
+    started from exp(mean log X_i), A's and B's iterations need not reach corresponding ones."""
     scale = max(1.0, float(np.abs(T[:, :3, 3]).max()))
-    M = se3.se3_exp(_wsum_cols(_log_relative(T), w))
     prev = np.inf
-    for _ in range(max_iter):
+    size = np.inf
+    for k in range(max_iter):
         step = _wsum_cols(_log_relative(T, M), w)
         size = max(float(np.linalg.norm(step[:3])), float(np.linalg.norm(step[3:])) / scale)
         M = M @ se3.se3_exp(step)
         if size < 1e-12 or (size < 1e-9 and size >= prev):
-            return M
+            return M, k + 1
         prev = size
-    raise SolveError("Batch mean did not converge", {"iterations": max_iter, "last_step": size})
+    raise SolveError(f"{what} did not converge", {"iterations": max_iter, "last_step": size})
+
+
+@_single_blas_thread
+def converged_mean(T, weights=None, variant: str = "second-order", max_iter: int = 100
+                   ) -> np.ndarray:
+    """The new mean as the start of the Batch iteration, run to its fixed point (_iterate_mean):
+    (n,4,4) -> (4,4).  The Batch mean's condition `sum_i w_i log(inv(M) X_i) = 0`, so it is
+    equivariant (mean(Y X_i Z) = Y mean(X_i) Z, mean(inv(X_i)) = inv(mean(X_i))), reached from
+    the closed form's start; SolveError when it does not converge."""
+    if variant not in MEAN_VARIANTS:
+        raise InputError(f"mean variant: expected one of {', '.join(MEAN_VARIANTS)}, got '{variant}'")
+    T = _as_stack(T, "T")
+    w = _weights(weights, len(T))
+    return _iterate_mean(T, _new_mean(T, w, variant), w, max_iter,
+                         what="the mean started at the new mean")[0]
 
 
 @_single_blas_thread
@@ -645,14 +674,26 @@ def _stack_statistics(T, method, mean_variant, name=None):
     return M, S, mt
 
 
-def _stack_pass(T, name, new_mean_stats: bool, mean_variant):
+def _stack_pass(T, name, new_mean_stats: bool, mean_variant, converge: bool = False,
+                info: dict | None = None):
     """solve_axxb's reads of one stack, in the order that finds it in cache: the new mean (first:
     it also tests finiteness; or _as_stack's sum did), the samples of _stack_samples, then the
-    covariance pass (its temporaries would evict the stack).  -> (stats or None, samples)."""
+    covariance pass (its temporaries would evict the stack).  -> (stats or None, samples).
+
+    `converge`: the new mean is the start of the Batch iteration (_iterate_mean), run to its
+    fixed point; `info` receives `mean_steps_<name>` and how far the closed form was from it."""
     if not new_mean_stats:
         return None, _stack_samples(T)
     M = _new_mean(T, None, mean_variant, name=name)
     samples = _stack_samples(T)
+    if converge:
+        M0 = M
+        M, steps = _iterate_mean(T, M0, None, what=f"the mean of {name} started at the new mean")
+        if info is not None:
+            info[f"mean_steps_{name}"] = int(steps)
+            info[f"mean_closed_form_moved_rot_deg_{name}"] = float(np.degrees(
+                _angle_from_frobenius(np.linalg.norm(M[:3, :3] - M0[:3, :3]))))
+            info[f"mean_closed_form_moved_trans_{name}"] = _norm(M[:3, 3] - M0[:3, 3])
     return (M, *_covariance_and_mean_twist(T, M)), samples
 
 
@@ -703,10 +744,39 @@ def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg):
                    "eigenvalues_A": diag["eigenvalues_A"], "eigenvalues_B": diag["eigenvalues_B"]}
         # A one-dimensional rotation cloud is usually all rotations about one axis: name it so.
         _check_axes(A, min_axis_spread_deg, figures)
-        raise SolveError(f"nearly equal eigenvalues of the rotation covariance S11 (relative gap "
-                         f"{min_gap:.3g} < {min_eig_gap:g}): the rotation cloud is nearly isotropic "
-                         f"or symmetric about an axis, so its principal axes, and with them the "
-                         f"rotation of X, are undetermined", figures)
+        raise SolveError(isotropy_sentence(diag["eig_rel_gaps_A"] + diag["eig_rel_gaps_B"],
+                                           min_eig_gap), figures)
+
+
+def isotropy_sentence(gaps, min_eig_gap: float = MIN_EIG_GAP) -> str:
+    """The plain sentence for a rotation cloud whose covariance eigenvalues (nearly) coincide:
+    why a correspondence-free mean cannot answer, and what motion would let it.  `gaps`: the
+    relative eigenvalue gaps (_eig_figures) of A's and then B's S11."""
+    both = min(gaps[0], gaps[2]) < min_eig_gap and min(gaps[1], gaps[3]) < min_eig_gap
+    how = "about every axis" if both else "about two of its axes"
+    return (f"the robot turned about equally much {how} (nearly equal eigenvalues of the rotation "
+            f"covariance: relative gap {min(gaps):.2g} < {min_eig_gap:g}), so a correspondence-free "
+            f"mean cannot tell which robot axis matches which camera axis; motions that turn "
+            f"clearly more about one axis than another (e.g. tilts twice as wide about one axis as "
+            f"about a second, and less again about the third) would let it")
+
+
+def third_moment_mismatch(A, B, R) -> float:
+    """How far the third moments of the rotation logs of A and of B, turned by R, disagree:
+    ||m3_A - (R x R x R) m3_B|| / (||m3_A|| + ||m3_B||), in [0, 1].  m3 = mean w (x) w (x) w,
+    w = log(R_i) (the clouds centred on their mean, as solve_unpaired forms them).
+
+    Second moments cannot tell a cloud from its inverse (log(inv(Y)) = -log(Y)); odd moments flip
+    sign.  So with unpaired clouds this figure decides what the covariance relation cannot: about
+    0 when A = X B inv(X) as sets, about 1 when A matches the inverted B (the other setup, or the
+    camera file read the other way round)."""
+    def m3(T):
+        w = _log_relative(_as_stack(T, "T"))[:3]
+        return np.einsum("in,jn,kn->ijk", w, w, w) / w.shape[1]
+
+    a, b = m3(A), m3(B)
+    b = np.einsum("ia,jb,kc,abc->ijk", R, R, R, b)
+    return float(np.linalg.norm(a - b) / (np.linalg.norm(a) + np.linalg.norm(b) + 1e-300))
 
 
 def _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_ratio, sample):
@@ -724,6 +794,11 @@ def _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_rat
     rule = int(np.argmin(axis_dist))
     cov_costs = _covariance_costs(Rs, ts, S_A, S_B, R_MA, R_MB)
     costs, kind = _guard_costs(A, B, Rs, cov_costs, paired, sample)
+    centred = max(ang_A, ang_B) < CENTRED_MEAN_DEG
+    if centred:
+        # Both means (nearly) the identity -- clouds of motions to their own mean station, as
+        # solve_unpaired forms them: the mean axes carry no direction, the consistency cost decides.
+        rule = int(np.argmin(costs))
     order = np.argsort(costs)
     best = int(order[0])
     floor = max(costs[best], 1e-300)
@@ -732,6 +807,7 @@ def _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_rat
     return _pose(Rs[chosen], ts[chosen]), {
         "mean_rotation_deg_A": ang_A, "mean_rotation_deg_B": ang_B,
         "rule_axis_distances": axis_dist, "rule_index": rule,
+        "rule": "lowest cost (centred clouds: no mean axis)" if centred else "mean axis",
         "candidate_costs": costs, "candidate_cost_kind": kind,
         "chosen_index": int(chosen), "guard_overridden": bool(chosen != rule),
         "cost_gap_ratio": float(min(costs[int(order[1])] / floor, _RATIO_CAP)),
@@ -951,11 +1027,15 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
                mean_variant: str = "second-order", *, paired: bool | None = None,
                min_eig_gap: float = MIN_EIG_GAP, min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG,
                guard_ratio: float = GUARD_RATIO,
-               opencv_max_motions: int = OPENCV_MAX_MOTIONS) -> AXXBResult:
+               opencv_max_motions: int = OPENCV_MAX_MOTIONS, converge: bool = False) -> AXXBResult:
     """Solve A X = X B.  A (n,4,4) robot motions, B (m,4,4) camera motions -> AXXBResult.
 
     `method` is one of METHODS.  The Batch family (`new-mean`, `batch`) uses only the two sets' means
-    and covariances (m may differ from n; the order of B is not used for the answer), `tx` chooses
+    and covariances (m may differ from n; the order of B is not used for the answer).  `new-mean`
+    is the paper's closed form unless `converge`: then each closed-form new mean is the start of
+    the Batch iteration, run to its fixed point (`mean_steps_A/B` in the diagnostics; typically
+    10-30 steps on real wide clouds, where the closed form's translation bias reaches tens of mm
+    and the converged means are exactly equivariant, docs/solvers.md).  `tx` chooses
     the translation equations ("least-squares" over all 9, or the original "three-equations"), and the
     candidate rotation is chosen by the mean-axis rule, guarded: all four candidates are scored by a
     consistency cost (the AX = XB rotation residual of the pairs when `paired`; otherwise the
@@ -985,10 +1065,11 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     # The new mean's weighted sums read every entry, so they test finiteness for free (and they
     # come first, so a NaN is reported as before, ahead of any other check).
     nm = method == "new-mean"
+    info = {}
     A = _as_stack(A, "A", finite=not nm)
-    stats_A, samples_A = _stack_pass(A, "A", nm, mean_variant)
+    stats_A, samples_A = _stack_pass(A, "A", nm, mean_variant, converge, info)
     B = _as_stack(B, "B", finite=not nm)
-    stats_B, samples_B = _stack_pass(B, "B", nm, mean_variant)
+    stats_B, samples_B = _stack_pass(B, "B", nm, mean_variant, converge, info)
     _check_motions(A, B)
     same = len(A) == len(B)
     pair_ratio = _pair_angle_ratio_traces(samples_A[0], samples_B[0]) if same else None
@@ -1004,6 +1085,8 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
         X, diag = _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap,
                                       min_axis_spread_deg, guard_ratio,
                                       stats=(stats_A, stats_B) if nm else None, sample=sample)
+        if nm:
+            diag.update(info, mean_converged=bool(converge))
     else:
         _check_axes(A, min_axis_spread_deg)
         diag = {"n_A": int(len(A)), "n_B": int(len(B)), "paired": True}

@@ -25,8 +25,10 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
 from pipeline.core.setup import Setup, robot_side
-from pipeline.solve.axxb import (METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS, OPENCV_METHODS,
-                    new_mean, opencv_hand_eye, pair_residuals, rotation_axis_scatter, solve_axxb)
+from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS,
+                                 OPENCV_METHODS, converged_mean, new_mean, opencv_hand_eye,
+                                 pair_residuals, rotation_axis_scatter, solve_axxb,
+                                 third_moment_mismatch)
 
 ROBOT_WORLD_METHODS = ("shah", "li")
 # cv2.calibrateHandEye forms all pairs of the poses it is given (O(n^2) in C++ with a matrix
@@ -189,6 +191,9 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     clouds).  `X` is then the polished answer, `answers[method]` keeps the closed form unchanged and
     `answers["refined"]` repeats X, so the consensus table shows how far the closed form was.
 
+    The new mean runs converged (solve_axxb's `converge=True`: the closed form is the start of the
+    Batch iteration; pass `converge=False` for the paper's closed form alone).
+
     `fallback` (a method name, or None to raise): where the chosen method cannot determine X
     (SolveError, e.g. a nearly isotropic rotation cloud for the Batch family), the fallback's answer
     is used instead and `diagnostics["method_fallback"]` says what was asked, what was used and why.
@@ -199,6 +204,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     if len(P0) != len(C):
         raise InputError(f"expected as many camera poses as robot poses, got {len(C)} and {len(P0)}")
     _check_setup(setup)
+    kw.setdefault("converge", True)
     if method == "all":
         method, others = "new-mean", True
     known = METHODS + ROBOT_WORLD_METHODS
@@ -275,6 +281,144 @@ def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) ->
         T_world_board=W, board_rot_deg=se3.rotation_error_deg(W, chains),
         board_trans_mm=se3.translation_error_mm(W, chains), observability=obs,
         diagnostics=diagnostics)
+
+
+# ------------------------------------------------------------------------ without correspondence
+
+# Setup decisions from unpaired clouds: the third-moment mismatch of the chosen reading must be
+# this many times smaller than the other's (MoveIt's 50 real stations: 0.006 vs 2.0, 320x).
+UNPAIRED_SETUP_MARGIN = 10.0
+# Length units: the median screw pitch (translation along the rotation axis, a conjugation
+# invariant) of the two clouds must agree within this factor.
+UNPAIRED_PITCH_FACTOR = 10.0
+
+
+def station_motions(P, C):
+    """(A, B, M_P, M_C) of two unordered sets of the same stations: each station's motion from the
+    mean station of its own set, `A_i = inv(M_P) @ P[i]`, `B_i = M_C @ inv(C[i])` (the motion
+    convention of pipeline.core.motion with the mean as sample j), M = converged_mean.
+
+    From `P[i] @ X @ C[i] = W` and the mean's equivariance, `M_P = W @ inv(M_C) @ inv(X)`, so
+    `A_i = X @ B_i @ inv(X)` station by station: the two sets are conjugate as sets, whatever
+    the order of either file, and the Batch family solves them without pairs."""
+    from pipeline.core.motion import camera_motions, robot_motions
+
+    def to_mean(n):          # rows (i + 1, 0): from the mean (row 0) to station i
+        return np.stack([np.arange(1, n + 1), np.zeros(n, np.int64)], axis=1)
+
+    M_P, M_C = converged_mean(P), converged_mean(C)
+    A = robot_motions(np.concatenate([M_P[None], P]), to_mean(len(P)))
+    B = camera_motions(np.concatenate([M_C[None], C]), to_mean(len(C)))
+    return A, B, M_P, M_C
+
+
+def solve_unpaired(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str = "new-mean",
+                   others: bool = True, **kw) -> HandEyeSolution:
+    """Hand-eye from two pose sets of the same stations in unknown order (`pair_by: none`).
+
+    Only the Batch family can run (every other solver needs pairs): `station_motions`, then
+    `solve_axxb(A, B, method, paired=False, converge=True)`; with `others` the other Batch-family
+    method too.  The candidate rotation is the one that fits the covariance relation
+    Sigma_A = Ad(X) Sigma_B Ad(X)^T best (the means carry no axis: both are the identity).
+    `T_world_board` = M_P @ X @ M_C.  Without pairs there are no per-motion residuals or per-sample
+    board deviations (empty arrays); the diagnostics hold `third_moment_mismatch` (about 0 when the
+    reading is right, about 1 for the other setup or a camera file read the other way round).
+    """
+    P0 = se3.check_transform(T_base_tcp, "T_base_tcp").reshape(-1, 4, 4)
+    C = se3.check_transform(T_cam_board, "T_cam_board").reshape(-1, 4, 4)
+    _check_setup(setup)
+    if method not in BATCH_FAMILY:
+        raise InputError(f"method {method} needs pairs; without correspondence (pair-by none) "
+                         f"only {' and '.join(BATCH_FAMILY)} can run", field="method")
+    P = robot_side(P0, setup)
+    A, B, M_P, M_C = station_motions(P, C)
+    obs = check_observable(A)
+    kw.update(paired=False, converge=True)
+    answers, diagnostics, failures = {}, {}, {}
+    for m in [method] + ([x for x in BATCH_FAMILY if x != method] if others else []):
+        try:
+            res = solve_axxb(A, B, m, **kw)
+            answers[m], diagnostics[m] = res.X, res.diagnostics
+        except (SolveError, InputError) as exc:
+            if m == method:
+                raise
+            failures[m] = str(exc)
+    X = answers[method]
+    distances = {m: {"rotation_deg": float(se3.rotation_error_deg(X, Xm)),
+                     "translation_mm": float(se3.translation_error_mm(X, Xm))}
+                 for m, Xm in answers.items()}
+    diagnostics.update(failures=failures, pair_scheme="station-to-mean (unpaired)", n_samples=len(P),
+                       n_motions=int(len(A)), pairing="none",
+                       third_moment_mismatch=third_moment_mismatch(A, B, X[:3, :3]),
+                       pitch_ratio=pitch_ratio(A, B))
+    empty = np.zeros(0)
+    return HandEyeSolution(
+        setup=setup, name=unknown_name(setup), X=X, method=method, answers=answers,
+        distances=distances, pairs=np.zeros((0, 2), np.int64), residual_rot_deg=empty,
+        residual_trans_mm=empty, T_world_board=M_P @ X @ M_C, board_rot_deg=empty,
+        board_trans_mm=empty, observability=obs, diagnostics=diagnostics)
+
+
+def pitch_ratio(A, B) -> float:
+    """median |pitch| of A over that of B, pitch = translation along the rotation axis (a
+    conjugation invariant, so 1 when A and B are conjugate sets in the same length unit; 1000 for
+    millimetres against metres).  Motions turning less than 1 deg carry no axis and are left out."""
+    out = []
+    for T in (A, B):
+        w = se3.so3_log(np.asarray(T, float)[:, :3, :3])
+        th = np.linalg.norm(w, axis=1)
+        ok = th > np.radians(1.0)
+        d = np.abs(np.einsum("ni,ni->n", w[ok], T[ok, :3, 3])) / th[ok]
+        out.append(float(np.median(d)) if d.size else float("nan"))
+    return out[0] / out[1] if out[1] > 0 else float("inf")
+
+
+def decide_setup_unpaired(T_base_tcp, T_cam_board, stated: str | None = None,
+                          margin: float = UNPAIRED_SETUP_MARGIN) -> tuple[str, dict]:
+    """(setup, evidence) for two unordered pose sets, by order-invariant statistics only.
+
+    Second moments cannot tell the setups apart here (the other setup's station cloud is the
+    inverted one, and a cloud and its inverse share their covariance); the third moments of the
+    rotations flip sign, so `third_moment_mismatch` of each setup's solve decides.  The files'
+    directions are taken as read (robot T_base_tcp, camera T_cam_board: the other setup with the
+    camera file inverted is the same data).  Raises SolveError (exit 3, with both figures) when no
+    setup wins by `margin` and none is stated, and when a stated setup loses by `margin`;
+    InputError (exit 2) when the two clouds' screw pitches say the length units disagree."""
+    costs, ratios, errors = {}, {}, {}
+    for setup in (s.value for s in Setup):
+        try:
+            sol = solve_unpaired(T_base_tcp, T_cam_board, setup, "new-mean", others=False)
+            costs[setup] = sol.diagnostics["third_moment_mismatch"]
+            ratios[setup] = sol.diagnostics["pitch_ratio"]
+        except SolveError as exc:
+            errors[setup] = str(exc)
+    if not costs:
+        raise SolveError(f"without correspondence no setup can be solved: "
+                         f"{'; '.join(f'{k}: {v}' for k, v in errors.items())}")
+    evidence = {"third_moment_mismatch": costs, "failures": errors, "margin": margin}
+    pr = next(iter(ratios.values()))
+    evidence["pitch_ratio"] = pr
+    if not (1.0 / UNPAIRED_PITCH_FACTOR <= pr <= UNPAIRED_PITCH_FACTOR):
+        raise InputError(f"pair-by none: the robot and camera clouds' screw pitches differ by a "
+                         f"factor {pr:.3g} (a conjugation invariant, 1 when the units agree): the "
+                         f"files' length units disagree; state units (m | mm) for both files",
+                         field="units")
+    best = min(costs, key=costs.get)
+    other = [k for k in costs if k != best]
+    ratio = (costs[other[0]] / max(costs[best], 1e-300)) if other else float("inf")
+    evidence.update(best=best, ratio=float(min(ratio, 1e12)))
+    figures = {f"third_moment_mismatch_{k}": v for k, v in costs.items()}
+    if stated is not None:
+        if best != stated and ratio > margin:
+            raise SolveError(f"the stated setup {stated} is contradicted by the unpaired clouds: "
+                             f"{best} fits {ratio:.3g}x better (the rotations' third moments)",
+                             figures)
+        return stated, {**evidence, "decided": "stated"}
+    if ratio < margin:
+        raise SolveError(f"the setup cannot be decided without correspondence: the rotations' third "
+                         f"moments fit both setups within {margin:g}x; state setup "
+                         f"(eye-in-hand | eye-to-hand)", figures)
+    return best, {**evidence, "decided": "from the clouds' third moments"}
 
 
 # ------------------------------------------------------------------------------------ refinement
