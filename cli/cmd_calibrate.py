@@ -97,7 +97,9 @@ def calibrate_cmd(
                                         "(default: from the config, else from the data)."),
     method: Optional[str] = typer.Option(None, "--method", help="Solver name, or 'all' (default: "
                                          "the new mean polished on the pose chains)."),
-    pair_by: Optional[str] = typer.Option(None, "--pair-by", help="index | name | time."),
+    pair_by: Optional[str] = typer.Option(
+        None, "--pair-by", help="index | name | time | none (none: the same stations in unknown "
+                                "order; only the correspondence-free solvers run)."),
     offset_s: Optional[float] = typer.Option(None, "--offset-s", help="t_robot = t_cam + offset_s "
                                              "(default: estimated where pairing is by time)."),
     units: Optional[str] = typer.Option(None, "--units", help="Robot file units m | mm."),

@@ -35,7 +35,9 @@ def solve(
         None, "--refine/--no-refine",
         help="Polish the closed-form answer by least squares over all samples' chains (default: on "
              "when --method is not given, so a named method gives exactly that method's answer)."),
-    pair_by: Optional[str] = typer.Option(None, "--pair-by", help="index | name | time."),
+    pair_by: Optional[str] = typer.Option(
+        None, "--pair-by", help="index | name | time | none (none: the same stations in unknown "
+                                "order; only the correspondence-free solvers run)."),
     units: Optional[str] = typer.Option(None, "--units", help="Robot file units: m | mm."),
     rotation: Optional[str] = typer.Option(None, "--rotation", help="Robot file rotation form."),
     inverted: Optional[bool] = typer.Option(None, "--inverted/--not-inverted",

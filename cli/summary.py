@@ -18,6 +18,9 @@ def _solver_spread(r: dict) -> str | None:
 
 def _pairing_line(run) -> str:
     p = run.association.pairing
+    if p.get("by") == "none":
+        return (f"  pairing       none: {p.get('robot_samples')} robot and "
+                f"{p.get('camera_samples')} camera poses as two sets in unknown order")
     line = (f"  pairing       {p.get('pairs')} pairs by {p.get('by')} ({p.get('source')}); "
             f"{p.get('robot_samples')} robot, {p.get('camera_samples')} camera samples")
     off = run.association.time_offset
@@ -57,7 +60,11 @@ def summary_text(run) -> str:
         lines.append(f"  pair check    {pc['message']}")
     fb = r.get("method_fallback")
     if fb:
-        why = fb["reason"] if len(fb["reason"]) <= 140 else fb["reason"][:140].rsplit(" ", 1)[0] + " ..."
+        # The reason's first clause is a plain sentence (e.g. why the new mean cannot answer an
+        # isotropic rotation cloud and what motion would let it): show it whole.
+        plain_part = fb["reason"].split(" (relative_gap=")[0]
+        why = (plain_part if plain_part != fb["reason"] else fb["reason"] if len(fb["reason"]) <= 140
+               else fb["reason"][:140].rsplit(" ", 1)[0] + " ...")
         lines.append(f"  note          {fb['requested']} could not determine X ({why}); answer "
                      f"from {fb['used']}")
     spread = _solver_spread(r)

@@ -330,10 +330,15 @@ def test_solve_poses_lag_pairs_on_a_stream():
 
 @pytest.mark.parametrize("setup", SETUPS)
 def test_refinement_removes_the_new_mean_translation_bias(setup):
-    """The default pose-level solve starts from the closed-form new mean and polishes it on the
-    chains: noise-free it lands on X exactly although the closed form is millimetres off."""
+    """The pose-level solve polishes its new mean on the chains: noise-free, the paper's closed
+    form alone (converge=False) is millimetres off and the polish lands on X exactly; the default
+    converged mean (the closed form as the start of the Batch iteration) is exact already."""
     T_base_tcp, T_cam_board = scene(setup, n=20)
-    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False)
+    conv = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False)
+    assert conv.diagnostics["new-mean"]["mean_converged"]
+    assert trans_err(X_TRUE, conv.answers["new-mean"]) < 1e-6
+    assert rot_err(X_TRUE, conv.X) < 1e-8 and trans_err(X_TRUE, conv.X) < 1e-8
+    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False, converge=False)
     assert sol.method == "new-mean"
     assert trans_err(X_TRUE, sol.answers["new-mean"]) > 0.1  # the closed form's bias, kept visible
     assert rot_err(X_TRUE, sol.X) < 1e-8 and trans_err(X_TRUE, sol.X) < 1e-8
@@ -345,7 +350,7 @@ def test_refinement_removes_the_new_mean_translation_bias(setup):
 @pytest.mark.parametrize("setup", SETUPS)
 def test_refinement_with_pose_noise_beats_the_closed_form(setup):
     T_base_tcp, T_cam_board = scene(setup, n=25, seed=8, noise=(np.radians(0.05), 5e-4))
-    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False)
+    sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False, converge=False)
     assert rot_err(X_TRUE, sol.X) < 0.1 and trans_err(X_TRUE, sol.X) < 1.5
     assert trans_err(X_TRUE, sol.X) < trans_err(X_TRUE, sol.answers["new-mean"])
 

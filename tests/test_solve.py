@@ -332,7 +332,10 @@ def test_nearly_equal_eigenvalues_of_S11(method):
     with pytest.raises(SolveError, match="nearly equal eigenvalues") as exc:
         solve_axxb(A, B, method)
     assert exc.value.figures["relative_gap"] < 1e-2
-    assert "relative gap" in str(exc.value)
+    # One plain sentence first: why the mean cannot answer, and what motion would let it.
+    msg = str(exc.value)
+    assert msg.startswith("the robot turned about equally much about every axis")
+    assert "without pairs" in msg and "would let it" in msg and "relative_gap=" in msg
     # the pairwise methods are not troubled by it
     assert rot_err(solve_axxb(A, B, "kronecker").X) < EXACT_DEG
 

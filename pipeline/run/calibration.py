@@ -89,6 +89,15 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
     from pipeline.solve.motions import solve_poses
 
     s = assoc.samples
+    if assoc.pairing.get("by") == "none":
+        from pipeline.core.errors import InputError
+        from pipeline.solve.motions import solve_unpaired
+
+        if cfg.polish:
+            raise InputError("pair-by none: the least-squares polish needs pairs; leave it off",
+                             field="polish")
+        return solve_unpaired(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value,
+                              method=cfg.solve_method)
     return solve_poses(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value, method=cfg.solve_method,
                        others=True, refine=cfg.polish_closed_form,
                        fallback=FALLBACK_METHOD if cfg.default_method_path else None)

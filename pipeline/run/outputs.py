@@ -39,7 +39,8 @@ def samples_block(samples) -> dict:
 
 
 def _image_rows(assoc, sol, trust, camera_side) -> list:
-    used = {n: i for i, n in enumerate(assoc.samples.names)}
+    # pair-by none has no per-sample board deviations (no pairs): those rows get None.
+    used = {n: i for i, n in enumerate(assoc.samples.names) if i < len(sol.board_rot_deg)}
     chain = trust.chain_px
     rows = []
     for s in assoc.samples:

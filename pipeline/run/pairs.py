@@ -304,6 +304,8 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     the data cannot be associated, InputError (exit 2) for contradictory or ambiguous files."""
     robot = robot_side.series
     by, why = choose_pair_by(cfg, robot, camera)
+    if by == "none":
+        return associate_unpaired(cfg, robot, camera, why)
     offset = first_offset(cfg, robot, camera) if by == "time" else None
     p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     if len(p_used) < MIN_SAMPLES:
@@ -331,3 +333,34 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
         notes=[] if rep is None else [rep.describe(), *rep.notes],
         warnings=[] if rep is None else list(rep.warnings))
 
+
+
+def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide,
+                       why: str) -> Association:
+    """`pair_by: none`: the two pose files hold the same stations in an unknown order.  Nothing
+    that needs pairs runs (the conventions check, the offset, the filters, the pair check): the
+    files are read as stated (or as their readers decide), the setup is stated or decided from
+    the rotations' third moments (pipeline.solve.motions.decide_setup_unpaired), and the samples
+    carry the two sets row by row for the correspondence-free solvers only."""
+    from pipeline.associate.pairing import pair
+    from pipeline.solve.motions import decide_setup_unpaired
+
+    if camera.from_images:
+        raise InputError("pair-by none works on two pose files (the same stations in unknown "
+                         "order); with images, pair by name or time", field="pair_by")
+    p = pair(robot, camera.series, pair_by="none")
+    if len(p) < MIN_SAMPLES:
+        raise too_few(paired_samples(camera, p), "(pair-by none)")
+    setup, evidence = decide_setup_unpaired(p.T_base_tcp, p.T_cam_board,
+                                            None if cfg.setup is None else cfg.setup.value)
+    samples = paired_samples(camera, p)
+    pairing = {**plain(p.summary()), "by": "none", "why": why, "robot_samples": len(robot),
+               "camera_samples": len(camera.samples), "robot_form": plain(robot.form),
+               "setup_evidence": plain(evidence)}
+    notes = [f"pair-by none ({why}): two sets of the same stations in unknown order; only the "
+             f"correspondence-free solvers run, the files are read as stated",
+             f"setup {setup} ({evidence['decided']}; third-moment mismatch "
+             + ", ".join(f"{k} {v:.3g}" for k, v in evidence["third_moment_mismatch"].items())
+             + ")"]
+    pairing["notes"] = notes[:1]
+    return Association(samples=samples, setup=Setup(setup), pairing=pairing, notes=notes)

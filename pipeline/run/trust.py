@@ -71,6 +71,9 @@ def estimate_uncertainty(cfg: CalibrationConfig, assoc, sol, camera_side, prog: 
     samples = assoc.samples
     names = samples.names
     P, C = samples.T_base_tcp, samples.T_cam_board
+    if assoc.pairing.get("by") == "none":
+        return {"uncertainty": {"rotation_deg": None, "translation_mm": None,
+                                "method": "pair-by none (resampling needs pairs)"}}
     if cfg.bootstrap_count == 0 or len(names) < 4:
         return {"uncertainty": {"rotation_deg": None, "translation_mm": None,
                                 "method": "not estimated (bootstrap count 0 or fewer than 4 samples)"}}

@@ -745,7 +745,7 @@ def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg):
         # A one-dimensional rotation cloud is usually all rotations about one axis: name it so.
         _check_axes(A, min_axis_spread_deg, figures)
         raise SolveError(isotropy_sentence(diag["eig_rel_gaps_A"] + diag["eig_rel_gaps_B"],
-                                           min_eig_gap), figures)
+                                           min_eig_gap), figures)   # figures: the gap and min
 
 
 def isotropy_sentence(gaps, min_eig_gap: float = MIN_EIG_GAP) -> str:
@@ -754,11 +754,10 @@ def isotropy_sentence(gaps, min_eig_gap: float = MIN_EIG_GAP) -> str:
     relative eigenvalue gaps (_eig_figures) of A's and then B's S11."""
     both = min(gaps[0], gaps[2]) < min_eig_gap and min(gaps[1], gaps[3]) < min_eig_gap
     how = "about every axis" if both else "about two of its axes"
-    return (f"the robot turned about equally much {how} (nearly equal eigenvalues of the rotation "
-            f"covariance: relative gap {min(gaps):.2g} < {min_eig_gap:g}), so a correspondence-free "
-            f"mean cannot tell which robot axis matches which camera axis; motions that turn "
-            f"clearly more about one axis than another (e.g. tilts twice as wide about one axis as "
-            f"about a second, and less again about the third) would let it")
+    return (f"the robot turned about equally much {how} (nearly equal eigenvalues of the "
+            f"rotation covariance), so a correspondence-free mean cannot match the robot's axes "
+            f"to the camera's without pairs; motions that turn clearly more about one axis than "
+            f"about the others (say twice the tilt range) would let it")
 
 
 def third_moment_mismatch(A, B, R) -> float:
@@ -794,16 +793,14 @@ def _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_rat
     rule = int(np.argmin(axis_dist))
     cov_costs = _covariance_costs(Rs, ts, S_A, S_B, R_MA, R_MB)
     costs, kind = _guard_costs(A, B, Rs, cov_costs, paired, sample)
+    # Both means (nearly) the identity -- e.g. clouds of motions to their own mean station, as
+    # solve_unpaired forms them: the mean axes carry no direction, the consistency cost decides.
     centred = max(ang_A, ang_B) < CENTRED_MEAN_DEG
-    if centred:
-        # Both means (nearly) the identity -- clouds of motions to their own mean station, as
-        # solve_unpaired forms them: the mean axes carry no direction, the consistency cost decides.
-        rule = int(np.argmin(costs))
     order = np.argsort(costs)
     best = int(order[0])
     floor = max(costs[best], 1e-300)
     rule_ratio = min(costs[rule] / floor, _RATIO_CAP)
-    chosen = best if (best != rule and rule_ratio > guard_ratio) else rule
+    chosen = best if (best != rule and (centred or rule_ratio > guard_ratio)) else rule
     return _pose(Rs[chosen], ts[chosen]), {
         "mean_rotation_deg_A": ang_A, "mean_rotation_deg_B": ang_B,
         "rule_axis_distances": axis_dist, "rule_index": rule,
