@@ -164,3 +164,55 @@ def test_image_times_from_exif(tmp_path):
     (tmp_path / "junk.jpg").write_bytes(b"not an image")
     with pytest.raises(InputError):
         image_times_from_exif([tmp_path / "junk.jpg"])
+
+
+# ------------------------------------------------------------- setup decisions in calibrate
+
+def test_calibrate_finds_eye_to_hand_without_a_setup(tmp_path):
+    """The committed eye-to-hand example, its config without `setup`: calibrate infers the setup
+    through the same association stage as solve and lands on the truth."""
+    from pathlib import Path
+
+    import yaml
+
+    from cli.main import main
+
+    ex = Path(__file__).resolve().parents[1] / "examples" / "eye_to_hand"
+    cfg = yaml.safe_load((ex / "config.yaml").read_text())
+    del cfg["setup"]
+    for k in ("images", "board", "ground_truth"):
+        cfg[k] = str(ex / cfg[k])
+    cfg["robot_poses"]["path"] = str(ex / cfg["robot_poses"]["path"])
+    cfg["bootstrap"] = {"count": 0, "seed": 0}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert main(["calibrate", str(tmp_path / "config.yaml"), "-o", str(tmp_path / "out"),
+                 "--no-report"]) == 0
+    res = yaml.safe_load((tmp_path / "out" / "handeye.yaml").read_text())
+    assert res["setup"] == "eye-to-hand" and res["name"] == "T_base_cam"
+    truth = np.array(yaml.safe_load((ex / "ground_truth.yaml").read_text())["matrix"], float)
+    X = np.array(res["transform"]["matrix"], float)
+    assert se3.rotation_error_deg(truth, X) < 0.1 and se3.translation_error_mm(truth, X) < 1.0
+
+
+def test_stated_setup_contradicted_by_a_wide_margin_exits_3_with_both_costs(tmp_path, capsys):
+    """Seeded eye-to-hand pairs stated as eye-in-hand with both file directions stated: no reading
+    rescues it, so the run stops (exit 3) naming both setups' costs; with the robot direction
+    left free the data cannot tell (reading the file inverted swaps the setups) and it solves."""
+    from cli.main import main
+    from fixtures.scenes import make_scene
+
+    s = make_scene(n=15, seed=4, setup="eye-to-hand", camera_noise_deg=0.05, camera_noise_mm=0.2)
+    rows = ["x,y,z,rx,ry,rz"]
+    for name, T in (("robot", s.T_base_tcp), ("camera", s.T_cam_board)):
+        rv = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+        text = "\n".join(rows + [",".join(f"{v:.10f}" for v in (*t, *r))
+                                 for t, r in zip(T[:, :3, 3], rv)])
+        (tmp_path / f"{name}.csv").write_text(text + "\n")
+    base = ["solve", "--robot-poses", str(tmp_path / "robot.csv"), "--camera-poses",
+            str(tmp_path / "camera.csv"), "--units", "m", "--camera-units", "m", "--rotation",
+            "rotvec", "--camera-rotation", "rotvec", "--bootstrap", "0", "--setup", "eye-in-hand"]
+    code = main(base + ["--not-inverted", "--camera-not-inverted", "-o", str(tmp_path / "a.yaml")])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "contradicted" in err and "cost_eye-in-hand=" in err and "cost_eye-to-hand=" in err
+    assert main(base + ["-o", str(tmp_path / "b.yaml")]) == 0

@@ -536,3 +536,115 @@ def test_residual_figures_over_the_strided_pair_sample():
     # ... and are close to the figures over all motions (a diagnostic, not an estimate)
     rot_all, _ = pair_residuals(A, B, res.X)
     assert d["residual_rot_deg_rms"] == pytest.approx(np.sqrt(np.mean(rot_all ** 2)), rel=0.05)
+
+
+# ------------------------------------------- the converged new mean, and no correspondence at all
+
+MOVEIT_REF = np.array([[0.3051901405578723, 0.7658671708087252, -0.5659562304487029, 0.659],
+                       [0.9522595495757515, -0.240573329787737, 0.18795271542765124, -0.249],
+                       [0.007792839537232421, -0.5962985407262706, -0.8027249354415666, 0.83],
+                       [0.0, 0.0, 0.0, 1.0]])   # examples/real/moveit-calibration.reference.yaml
+
+
+def _moveit():
+    from fixtures.datasets import need_dataset
+
+    path = need_dataset("moveit-calibration", "pose_samples.json")
+    d = np.array(json.loads(path.read_text()), dtype=float)
+    return path, d[:, 0], d[:, 1]
+
+
+def test_converged_new_mean_on_real_moveit_pairs():
+    """The closed form alone is ~95 mm off on the 50 real pairs (wide clouds: motions up to 180
+    deg); as the start of the Batch iteration it lands within 2 mm / 0.5 deg of the published
+    answer (measured 0.31 deg, 1.4 mm; Kronecker 0.32 deg, 1.05 mm)."""
+    from pipeline.core.motion import motion_pairs, motions_from_poses
+
+    _, P, C = _moveit()
+    A, B = motions_from_poses(P, C, "eye-to-hand", motion_pairs(len(P), "all"))
+    closed = solve_axxb(A, B, "new-mean")
+    assert trans_err(closed.X, MOVEIT_REF) > 20.0
+    res = solve_axxb(A, B, "new-mean", converge=True)
+    d = res.diagnostics
+    assert d["mean_converged"] and 0 < d["mean_steps_A"] < 100 and 0 < d["mean_steps_B"] < 100
+    assert rot_err(res.X, MOVEIT_REF) < 0.5 and trans_err(res.X, MOVEIT_REF) < 2.0
+
+
+def _write_camera_file(path, T):
+    path.write_text(json.dumps([np.asarray(M).tolist() for M in T]))
+
+
+def _cli_X(out):
+    import yaml
+
+    return np.array(yaml.safe_load(out.read_text())["transform"]["matrix"], dtype=float)
+
+
+def test_new_mean_and_pair_by_none_through_solve_on_moveit(tmp_path, capsys):
+    """`handeye solve --method new-mean` on the MoveIt pairs, paired and with `--pair-by none` on
+    the camera poses shuffled (seeded, written to tmp): both within 2 mm / 0.5 deg of the
+    published answer, the setup found from the unpaired clouds, and two shuffles give the same X."""
+    from cli.main import main
+
+    path, P, C = _moveit()
+    assert main(["solve", "--robot-poses", str(path), "--method", "new-mean", "--bootstrap", "0",
+                 "-o", str(tmp_path / "paired.yaml")]) == 0
+    X_paired = _cli_X(tmp_path / "paired.yaml")
+    assert rot_err(X_paired, MOVEIT_REF) < 0.5 and trans_err(X_paired, MOVEIT_REF) < 2.0
+    answers = []
+    for seed in (0, 1):
+        cam = tmp_path / f"camera_shuffled_{seed}.json"
+        _write_camera_file(cam, C[np.random.default_rng(seed).permutation(len(C))])
+        out = tmp_path / f"none_{seed}.yaml"
+        assert main(["solve", "--robot-poses", str(path), "--camera-poses", str(cam), "--pair-by",
+                     "none", "--method", "new-mean", "-o", str(out)]) == 0
+        answers.append(_cli_X(out))
+    text = capsys.readouterr().out
+    assert "eye-to-hand" in text and "third moments" in text and "pairing       none" in text
+    for X in answers:
+        assert rot_err(X, MOVEIT_REF) < 0.5 and trans_err(X, MOVEIT_REF) < 2.0
+        assert rot_err(X, X_paired) < 0.1 and trans_err(X, X_paired) < 1.0
+    assert rot_err(answers[0], answers[1]) < 1e-6 and trans_err(answers[0], answers[1]) < 1e-6
+
+
+def test_pair_by_none_refusals_on_moveit(tmp_path, capsys):
+    """Without pairs: a stated setup the third moments contradict exits 3 with both figures; a
+    pairwise method exits 2; camera poses in mm beside robot poses in m exit 2 naming units."""
+    from cli.main import main
+
+    path, P, C = _moveit()
+    cam = tmp_path / "camera.json"
+    _write_camera_file(cam, C[::-1])
+    base = ["solve", "--robot-poses", str(path), "--camera-poses", str(cam), "--pair-by", "none"]
+    assert main(base + ["--setup", "eye-in-hand", "-o", str(tmp_path / "a.yaml")]) == 3
+    err = capsys.readouterr().err
+    assert "contradicted" in err and "third_moment_mismatch_eye-in-hand" in err
+    assert "third_moment_mismatch_eye-to-hand" in err
+    assert main(base + ["--method", "kronecker", "-o", str(tmp_path / "b.yaml")]) == 2
+    assert "needs pairs" in capsys.readouterr().err
+    mm = C.copy()
+    mm[:, :3, 3] *= 1000.0
+    _write_camera_file(cam, mm)
+    assert main(base + ["--units", "m", "--camera-units", "m", "-o", str(tmp_path / "c.yaml")]) == 2
+    assert "units" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_solve_unpaired_recovers_X_and_setup_in_any_order(setup):
+    """Seeded scenes: the station-to-mean motions are conjugate sets, so noise-free the unpaired
+    solve is exact and any order of the camera file gives the same X; the setup is decided by the
+    rotations' third moments (measured ratios >= 100 with 0.1 deg / 0.5 mm camera noise)."""
+    from fixtures.scenes import make_scene
+    from pipeline.solve.motions import decide_setup_unpaired, solve_unpaired
+
+    s = make_scene(n=40, seed=2, setup=setup, roll_deg=90, tilt_deg=30)
+    sol = solve_unpaired(s.T_base_tcp, s.T_cam_board, setup)
+    assert rot_err(sol.X, s.X) < 1e-6 and trans_err(sol.X, s.X) < 1e-6
+    perm = np.random.default_rng(3).permutation(40)
+    again = solve_unpaired(s.T_base_tcp, s.T_cam_board[perm], setup)
+    assert rot_err(again.X, sol.X) < 1e-8 and trans_err(again.X, sol.X) < 1e-8
+    np.testing.assert_allclose(again.T_world_board, s.W, atol=1e-6)
+    noisy = make_scene(n=40, seed=2, setup=setup, roll_deg=90, tilt_deg=30,
+                       camera_noise_deg=0.1, camera_noise_mm=0.5)
+    found, ev = decide_setup_unpaired(noisy.T_base_tcp, noisy.T_cam_board[perm])
+    assert found == setup and ev["ratio"] > 20

@@ -170,12 +170,42 @@ def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
     if not cfg.check_conventions:
         return None
     try:
-        return check_series(robot, camera.series, p_used, setup=cfg.setup, explicit=_explicit(cfg))
+        rep = check_series(robot, camera.series, p_used, setup=cfg.setup, explicit=_explicit(cfg))
+        refuse_contradicted_setup(cfg, rep)
+        return rep
     except InputError:
         pc = check_pairing(p_used.T_base_tcp, p_used.T_cam_board, on_fail="return")
         if pc.verdict == "wrong":
             raise wrong_pairs(pc) from None
         raise
+
+
+# A stated setup (with the robot file's direction stated too) is refused when the other setup's
+# best reading fits this many times better.
+SETUP_CONTRADICTION = 10.0
+
+
+def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
+    """SolveError (exit 3, both costs) when the stated setup, with the stated robot direction (and
+    camera direction where stated), fits the pairs SETUP_CONTRADICTION times worse than the other
+    setup.  With the robot direction free nothing is contradicted: reading the robot file inverted
+    turns one setup into the other (the numbers of X are the same, only its meaning differs)."""
+    if cfg.setup is None or cfg.robot_poses.inverted is None or not rep.candidates:
+        return
+    want = bool(cfg.robot_poses.inverted) != (cfg.setup == Setup.EYE_TO_HAND)
+    cam = None if cfg.camera_poses is None else cfg.camera_poses.inverted
+    rows = [r for r in rep.candidates if cam is None or r["camera_inverted"] == cam]
+    mine = [r["cost"] for r in rows if r["robot_side_inverse"] == want]
+    other = [r["cost"] for r in rows if r["robot_side_inverse"] != want]
+    if not mine or not other:
+        return
+    c_mine, c_other = min(mine), min(other)
+    if c_mine > SETUP_CONTRADICTION * max(c_other, 1e-12):
+        alt = Setup.EYE_IN_HAND if cfg.setup == Setup.EYE_TO_HAND else Setup.EYE_TO_HAND
+        raise SolveError(f"the stated setup {cfg.setup.value} is contradicted by the data: with the "
+                         f"stated file directions it costs {c_mine:.3g}, {alt.value} costs "
+                         f"{c_other:.3g} ({c_mine / max(c_other, 1e-12):.3g}x better); check setup",
+                         {f"cost_{cfg.setup.value}": c_mine, f"cost_{alt.value}": c_other})
 
 
 def _reread(series: PoseSeries, kind: str, units, rotation, inverted, time_column) -> PoseSeries:
