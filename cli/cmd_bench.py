@@ -186,6 +186,10 @@ def bench_association(
         help="Comma-separated shares dropped from each side [0,0.01,0.05,0.1,0.2,0.5].")] = None,
     no_async: Annotated[bool, typer.Option(
         "--no-async", help="Leave out the asynchronous-stream (time offset) section.")] = False,
+    streams: Annotated[Optional[int], typer.Option(
+        help="Asynchronous recordings with drawn settings (robot 125-1000 Hz, camera 10-60 Hz, "
+             "offsets +-200 ms, jitter, dropped frames) instead of the grid [0: the grid; 200: "
+             "issue 10's acceptance].")] = None,
     methods: MethodsOpt = None,
     seed: SeedOpt = 0,
     out: OutOpt = None,
@@ -204,7 +208,7 @@ def bench_association(
               shift_levels=_list(shift, int, "--shift") or base.shift_levels,
               drop_levels=_list(drop, float, "--drop") or base.drop_levels,
               methods=_methods(methods) or base.methods, run_async=not no_async,
-              async_cfg=base.async_cfg)
+              async_cfg=base.async_cfg if not streams else replace(base.async_cfg, draws=streams))
     cfg = _config(AssociationConfig, **kw)
     res = run_association(cfg, progress=_progress("bench association: data sets"))
     w = write_association(res, out or Path("bench-out") / "association")

@@ -36,7 +36,8 @@ from .data import PaperDataConfig, make_paper_data, trial_rng
 PERTURBATIONS = ("shuffle", "shift", "drop")
 CSV_COLUMNS = ("perturbation", "level", "trial", "method", "correspondence_free", "n_A", "n_B",
                "rotation_deg", "translation_mm", "time_ms", "status")
-ASYNC_COLUMNS = ("robot_hz", "camera_hz", "offset_true_ms", "jitter_ms", "drop_fraction", "trial",
+ASYNC_COLUMNS = ("robot_hz", "camera_hz", "offset_true_ms", "jitter_ms", "drop_fraction", "setup",
+                 "trial",
                  "n_robot", "n_cam", "offset_est_ms", "offset_err_ms", "coarse_offset_ms", "ci_low_ms",
                  "ci_high_ms", "rotation_deg", "translation_mm", "rotation_deg_true_offset",
                  "translation_mm_true_offset", "time_ms", "status")
@@ -64,6 +65,11 @@ class AsyncConfig:
     trials        recordings per combination [1]
     search_s      offset search window given to estimate_offset [(-0.5, 0.5)]
     max_offset_err_ms, max_ratio   the acceptance bounds checked [1.0 ms, 1.2]
+    draws         0: the grid above; > 0: that many recordings whose settings are drawn (seeded)
+                  from the ranges below instead [0; `handeye bench association --streams 200`]
+    robot_hz_choices  [(125, 250, 500, 1000)]   camera_hz_range  uniform [(10, 60)]
+    offset_range_s    uniform [(-0.2, 0.2)]     jitter_range_s   uniform std [(0, 0.005)]
+    drop_range        uniform share [(0, 0.2)]  setups           drawn alike [both]
     """
 
     robot_hz: tuple[float, ...] = (125.0, 500.0)
@@ -76,13 +82,33 @@ class AsyncConfig:
     search_s: tuple[float, float] = (-0.5, 0.5)
     max_offset_err_ms: float = 1.0
     max_ratio: float = 1.2
+    draws: int = 0
+    robot_hz_choices: tuple[float, ...] = (125.0, 250.0, 500.0, 1000.0)
+    camera_hz_range: tuple[float, float] = (10.0, 60.0)
+    offset_range_s: tuple[float, float] = (-0.2, 0.2)
+    jitter_range_s: tuple[float, float] = (0.0, 0.005)
+    drop_range: tuple[float, float] = (0.0, 0.2)
+    setups: tuple[str, ...] = ("eye-in-hand", "eye-to-hand")
 
-    def combos(self):
+    def combos(self, seed: int = 0):
+        """One dict (robot_hz, camera_hz, offset_s, jitter_s, drop_fraction, setup) per recording:
+        the grid, or `draws` seeded draws from the ranges."""
+        if self.draws > 0:
+            rng = np.random.default_rng([seed, 21])
+            for k in range(self.draws):
+                yield dict(robot_hz=float(rng.choice(self.robot_hz_choices)),
+                           camera_hz=float(rng.uniform(*self.camera_hz_range)),
+                           offset_s=float(rng.uniform(*self.offset_range_s)),
+                           jitter_s=float(rng.uniform(*self.jitter_range_s)),
+                           drop_fraction=float(rng.uniform(*self.drop_range)),
+                           setup=self.setups[k % len(self.setups)])
+            return
         for rh in self.robot_hz:
             for ch in self.camera_hz:
                 for off in self.offsets_s:
                     for jit in self.jitters_s:
-                        yield rh, ch, off, jit
+                        yield dict(robot_hz=rh, camera_hz=ch, offset_s=off, jitter_s=jit,
+                                   drop_fraction=self.drop_fraction, setup="eye-in-hand")
 
 
 @dataclass(frozen=True)
@@ -267,12 +293,13 @@ def run_association(cfg: AssociationConfig = AssociationConfig(), solve: SolveFn
 
 # ---------------------------------------------------------------------- asynchronous streams
 
-def _simulate(rh, ch, off, jit, acfg: AsyncConfig, seed: int):
+def _simulate(c: dict, acfg: AsyncConfig, seed: int):
     """(robot_T, robot_t, cam_T, cam_t, X) of one recording simulated by pipeline.sim.streams."""
     from pipeline.sim.streams import simulate_streams
 
-    s = simulate_streams(seed, robot_hz=rh, cam_hz=ch, offset_s=off, jitter_s=jit,
-                         drop_fraction=acfg.drop_fraction, duration_s=acfg.duration_s)
+    s = simulate_streams(seed, setup=c["setup"], robot_hz=c["robot_hz"], cam_hz=c["camera_hz"],
+                         offset_s=c["offset_s"], jitter_s=c["jitter_s"],
+                         drop_fraction=c["drop_fraction"], duration_s=acfg.duration_s)
     return s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s, s.X
 
 
@@ -285,23 +312,25 @@ def run_async(acfg: AsyncConfig, seed: int = 0):
     from pipeline.core.errors import HandEyeError
 
     rows = []
-    for ci, (rh, ch, off, jit) in enumerate(acfg.combos()):
+    for ci, c in enumerate(acfg.combos(seed)):
+        off, setup = c["offset_s"], c["setup"]
         for trial in range(acfg.trials):
             s_seed = int(np.random.SeedSequence([seed, 20, ci, trial]).generate_state(1)[0])
-            robot_T, robot_t, cam_T, cam_t, X = _simulate(rh, ch, off, jit, acfg, s_seed)
-            row = dict(robot_hz=rh, camera_hz=ch, offset_true_ms=1e3 * off, jitter_ms=1e3 * jit,
-                       drop_fraction=acfg.drop_fraction, trial=trial, n_robot=len(robot_t),
-                       n_cam=len(cam_t), status="ok")
+            robot_T, robot_t, cam_T, cam_t, X = _simulate(c, acfg, s_seed)
+            row = dict(robot_hz=c["robot_hz"], camera_hz=c["camera_hz"], offset_true_ms=1e3 * off,
+                       jitter_ms=1e3 * c["jitter_s"], drop_fraction=c["drop_fraction"],
+                       setup=setup, trial=trial, n_robot=len(robot_t), n_cam=len(cam_t),
+                       status="ok")
             try:
-                X0, _ = solve_at_offset(robot_T, robot_t, cam_T, cam_t, off)
+                X0, _ = solve_at_offset(robot_T, robot_t, cam_T, cam_t, off, setup=setup)
                 r0, t0 = errors_of(X, X0)
             except HandEyeError as exc:
                 r0 = t0 = math.nan
                 row["status"] = f"true-offset solve refused: {exc}"
             t_start = time.perf_counter()
             try:
-                est = estimate_offset(robot_T, robot_t, cam_T, cam_t, search_s=acfg.search_s,
-                                      seed=s_seed % (2 ** 31))
+                est = estimate_offset(robot_T, robot_t, cam_T, cam_t, setup=setup,
+                                      search_s=acfg.search_s, seed=s_seed % (2 ** 31))
             except HandEyeError as exc:
                 est = None
                 row["status"] = f"refused: {exc}"
@@ -380,12 +409,16 @@ def _async_table(res: AssociationResult) -> Table:
                      headers=("section",), rows=(), notes=res.notes)
     rows = []
     groups: dict[tuple, list[dict]] = {}
-    for r in res.async_rows:
-        groups.setdefault((r["robot_hz"], r["camera_hz"], r["jitter_ms"]), []).append(r)
+    drawn = res.config.async_cfg.draws > 0
+    for r in sorted(res.async_rows, key=lambda r: (r["robot_hz"], r["camera_hz"])):
+        # Drawn settings: grouped by robot rate and camera band (jitter drawn within each).
+        key = ((r["robot_hz"], _band(r["camera_hz"]), "drawn") if drawn else
+               (r["robot_hz"], f"{r['camera_hz']:g}", f"{r['jitter_ms']:g}"))
+        groups.setdefault(key, []).append(r)
     for (rh, ch, jit), rs in groups.items():
         ok = [r for r in rs if r["status"] == "ok"]
         err = [abs(r["offset_err_ms"]) for r in ok]
-        rows.append((f"{rh:g}", f"{ch:g}", f"{jit:g}", f"{len(ok)}/{len(rs)}",
+        rows.append((f"{rh:g}", ch, jit, f"{len(ok)}/{len(rs)}",
                      fmt(nanmedian(err)), fmt(max(err) if err else math.nan),
                      f"{fmt(nanmedian(r['rotation_deg'] for r in ok))} / "
                      f"{fmt(nanmedian(r['translation_mm'] for r in ok))}",
@@ -403,6 +436,26 @@ def _async_table(res: AssociationResult) -> Table:
         rows=tuple(rows), notes=tuple(_async_notes(res, s)))
 
 
+def _band(hz: float) -> str:
+    return "10-20" if hz < 20 else "20-40" if hz < 40 else "40-60"
+
+
+def _async_settings(a: AsyncConfig) -> str:
+    if a.draws > 0:
+        return (f"{a.draws} recordings with drawn settings: robot "
+                f"{'/'.join(f'{h:g}' for h in a.robot_hz_choices)} Hz, camera "
+                f"U({a.camera_hz_range[0]:g}, {a.camera_hz_range[1]:g}) Hz, offsets "
+                f"U({1e3 * a.offset_range_s[0]:g}, {1e3 * a.offset_range_s[1]:g}) ms, jitter std "
+                f"U({1e3 * a.jitter_range_s[0]:g}, {1e3 * a.jitter_range_s[1]:g}) ms, frames "
+                f"dropped U({100 * a.drop_range[0]:g}, {100 * a.drop_range[1]:g}) %, setups "
+                f"{' / '.join(a.setups)} alternating, {a.duration_s:g} s continuous joint-space "
+                "motion; hand-eye error at the estimate vs the same data paired with the true "
+                "offset")
+    return (f"offsets {', '.join(f'{1e3 * o:g}' for o in a.offsets_s)} ms, {100 * a.drop_fraction:g}% "
+            f"frames dropped, {a.duration_s:g} s recordings, {a.trials} per combination; "
+            "hand-eye error at the estimate vs the same data paired with the true offset")
+
+
 def _async_notes(res: AssociationResult, s: dict) -> list[str]:
     """The section's settings and its two acceptance verdicts, from the summary `s`."""
     a = res.config.async_cfg
@@ -410,9 +463,7 @@ def _async_notes(res: AssociationResult, s: dict) -> list[str]:
     ratio = max(s["rot_ratio"], s["trans_ratio"])
     verdict_he = "PASS" if ratio <= a.max_ratio else "FAIL"
     return list(res.notes) + [
-        f"offsets {', '.join(f'{1e3 * o:g}' for o in a.offsets_s)} ms, {100 * a.drop_fraction:g}% "
-        f"frames dropped, {a.duration_s:g} s recordings, {a.trials} per combination; "
-        "hand-eye error at the estimate vs the same data paired with the true offset",
+        _async_settings(a),
         f"{verdict_off}: median offset error {fmt(s['offset_err_median_ms'])} ms "
         f"(target <= {fmt(a.max_offset_err_ms)} ms; 90th pct {fmt(s['offset_err_p90_ms'])} ms)",
         f"{verdict_he}: hand-eye error vs true offset {fmt(s['rot_ratio'])}x rotation, "
