@@ -198,6 +198,8 @@ def bench_association(
 ):
     """Shuffled, shifted and dropped pairs: where the correspondence-free solvers keep working and the
     pairwise ones fail; plus time offsets of simulated asynchronous streams."""
+    from dataclasses import replace
+
     from pipeline.bench.association import (AssociationConfig, association_tables,
                                             run_association, write_association)
 

@@ -557,7 +557,7 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
                     xcorr_step_s: float = 0.002, min_corr: float = 0.3,
                     min_motion_deg: float = 2.0, bootstrap: int = 200, block_s: float | None = None,
                     seed: int = 0, cross_check: bool = True,
-                    robot_smooth_s: float = 0.01) -> OffsetEstimate:
+                    robot_smooth_s: float = 0.01, coarse: dict | None = None) -> OffsetEstimate:
     """Estimate the clock offset `t_robot = t_cam + offset_s` and X jointly from two pose streams.
 
     Parameters
@@ -576,6 +576,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     cross_check : also solve the correspondence-free new mean and report its distance to X.
     robot_smooth_s : half width of a symmetric moving average of the robot stream (0 = none); it
         keeps encoder noise out of the interpolation slope that the offset is read from.
+    coarse : the result of `coarse_offset` on these same streams and arguments, where the caller
+        has it already (the pipeline computes it before the setup is known); not recomputed.
 
     Step 1 is `coarse_offset` (X-free, the same figures); steps 2-4 need the setup.  Returns an
     `OffsetEstimate`; raises `SyncError` (exit 3) with figures when the streams do not overlap
@@ -583,10 +585,11 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     """
     if setup not in SETUPS:
         raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
-    coarse = coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s,
-                           lags_s=lags_s, refine_window_s=refine_window_s,
-                           xcorr_step_s=xcorr_step_s, min_corr=min_corr,
-                           min_motion_deg=min_motion_deg, robot_smooth_s=robot_smooth_s)
+    if coarse is None:
+        coarse = coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s,
+                               lags_s=lags_s, refine_window_s=refine_window_s,
+                               xcorr_step_s=xcorr_step_s, min_corr=min_corr,
+                               min_motion_deg=min_motion_deg, robot_smooth_s=robot_smooth_s)
     robot_T, robot_t_s, cam_T, cam_t_s = _checked_streams(robot_T, robot_t_s, cam_T_cam_board,
                                                           cam_t_s)
     robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)

@@ -100,7 +100,31 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
                               method=cfg.solve_method)
     return solve_poses(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value, method=cfg.solve_method,
                        others=True, refine=cfg.polish_closed_form,
-                       fallback=FALLBACK_METHOD if cfg.default_method_path else None)
+                       fallback=FALLBACK_METHOD if cfg.default_method_path else None,
+                       **stream_options(assoc))
+
+
+# A continuous stream (pairing by time at an estimated offset, this many samples or more) is
+# solved on lag pairs STREAM_LAG_S apart, not on all n(n-1)/2 pairs (600 frames: 180,000 motions,
+# most of them between far-apart instants, and a per-motion residual table of megabytes);
+# OpenCV's methods, which form all pairs themselves, get STREAM_OPENCV_POSES evenly spaced poses.
+STREAM_MIN_SAMPLES = 100
+STREAM_LAG_S = 1.0
+STREAM_OPENCV_POSES = 60
+
+
+def stream_options(assoc: Association) -> dict:
+    """solve_poses' motion options for the association's samples: lag pairs on a stream, else {}."""
+    import numpy as np
+
+    used = assoc.samples.used
+    if not (assoc.time_offset or {}).get("estimated") or len(used) < STREAM_MIN_SAMPLES:
+        return {}
+    t = np.array([np.nan if u.t_robot_s is None else u.t_robot_s for u in used], dtype=float)
+    if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+        return {}
+    return {"pair_scheme": "lag", "t_s": t, "lag_s": STREAM_LAG_S,
+            "opencv_max_poses": STREAM_OPENCV_POSES}
 
 
 def _result_product(path: Path) -> Product:

@@ -160,6 +160,20 @@ def _explicit(cfg: CalibrationConfig) -> dict:
             "setup": None if cfg.setup is None else cfg.setup.value}
 
 
+# The conventions are decided on at most this many pairs, evenly spaced (a 600-frame stream's
+# readings differ by orders of magnitude in cost on any 150 of them; all of them cost seconds).
+CONVENTION_MAX_PAIRS = 150
+
+
+def _spaced(p, k: int):
+    """At most k of the pairs of Pairing p, evenly spaced in their order."""
+    if len(p) <= k:
+        return p
+    keep = np.zeros(len(p), bool)
+    keep[np.unique(np.linspace(0, len(p) - 1, k).round().astype(int))] = True
+    return p.subset(keep)
+
+
 def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide, p_used):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
@@ -233,12 +247,13 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
 # --------------------------------------------------------------------------------- 3. time
 
 def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
-                  setup: Setup) -> dict:
-    """The offset refined jointly with X under the decided reading (pipeline.associate.timesync)."""
+                  setup: Setup, coarse: dict | None = None) -> dict:
+    """The offset refined jointly with X under the decided reading (pipeline.associate.timesync).
+    `coarse`: first_offset's X-free estimate, reused where the reading left the poses unchanged."""
     from pipeline.associate.timesync import estimate_offset
 
     cam_T, cam_t = _camera_stream(camera, cam_series)
-    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup.value)
+    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup.value, coarse=coarse)
     return {"offset_s": est.offset_s, "estimated": True, "std_s": est.std_s,
             "ci_s": list(est.ci_s), "coarse_offset_s": est.coarse_offset_s, "gap_s": est.gap_s,
             "method": est.method, "diagnostics": plain(est.diagnostics)}
@@ -340,11 +355,13 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     if len(p_used) < MIN_SAMPLES:
         raise too_few(paired_samples(camera, p_used), "(after pairing)")
-    rep = decide_conventions(cfg, robot, camera, p_used)
+    rep = decide_conventions(cfg, robot, camera, _spaced(p_used, CONVENTION_MAX_PAIRS))
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     if offset is not None and offset["estimated"]:
-        offset = refine_offset(robot_c, camera, cam_c, setup)
+        same = robot_c is robot and cam_c is camera.series     # the coarse figures still hold
+        offset = refine_offset(robot_c, camera, cam_c, setup,
+                               offset.get("coarse") if same else None)
     p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
                     series=cam_c)
     samples = paired_samples(camera, p_used)
