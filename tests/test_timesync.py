@@ -283,3 +283,47 @@ def test_outlier_board_poses_and_a_gap_in_the_robot_log():
     assert se3.rotation_error_deg(s.X, est.X) < 0.1 and se3.translation_error_mm(s.X, est.X) < 1.0
     assert est.diagnostics["inlier_pairs"] < est.diagnostics["lag_pairs"]
     assert est.std_s < 0.002
+
+
+# ------------------------------------------------- the offset through `handeye solve --pair-by time`
+
+@pytest.mark.slow
+def test_solve_pair_by_time_estimates_the_offset_on_a_stream(tmp_path):
+    """A continuous asynchronous stream written as two CSV files: `handeye solve --pair-by time`
+    estimates the offset (no --offset-s), the result holds it with its uncertainty and method, and
+    the stream is solved on lag pairs; offset within 2 ms, X close to the truth."""
+    import yaml
+
+    from cli.main import main
+    from pipeline.bench.association import write_stream_csv
+
+    setup, offset_s = "eye-to-hand", -0.12     # the setup found too: --setup is not given
+    s = simulate_streams(11, setup=setup, robot_hz=250.0, cam_hz=25.0, offset_s=offset_s,
+                         duration_s=10.0, jitter_s=0.003, drop_fraction=0.1)
+    robot, camera = write_stream_csv(tmp_path, s)
+    out = tmp_path / "result.yaml"
+    assert main(["solve", "--robot-poses", str(robot), "--camera-poses", str(camera),
+                 "--pair-by", "time", "--bootstrap", "0", "-o", str(out)]) == 0
+    doc = yaml.safe_load(out.read_text())
+    assert doc["setup"] == setup
+    assert abs(doc["time_offset_s"] - offset_s) < 2e-3
+    block = doc["time_offset"]
+    assert block["estimated"] and block["std_s"] > 0 and "joint" in block["method"]
+    assert block["ci_s"][0] <= doc["time_offset_s"] <= block["ci_s"][1]
+    assert doc["diagnostics"]["pair_scheme"] == "lag"
+    X = np.array(doc["transform"]["matrix"], float)
+    assert se3.rotation_error_deg(s.X, X) < 0.1 and se3.translation_error_mm(s.X, X) < 2.0
+
+
+def test_bench_draws_cover_the_ranges_and_both_setups():
+    """`handeye bench association --streams N`: the drawn settings stay inside the ranges of
+    issue 10 (robot 125-1000 Hz, camera 10-60 Hz, offsets +-200 ms) and alternate the setups."""
+    from pipeline.bench.association import AsyncConfig
+
+    combos = list(AsyncConfig(draws=40).combos(seed=3))
+    assert len(combos) == 40 and combos == list(AsyncConfig(draws=40).combos(seed=3))
+    assert {c["setup"] for c in combos} == {"eye-in-hand", "eye-to-hand"}
+    assert all(c["robot_hz"] in (125.0, 250.0, 500.0, 1000.0) for c in combos)
+    assert all(10 <= c["camera_hz"] <= 60 and abs(c["offset_s"]) <= 0.2 for c in combos)
+    assert all(0 <= c["jitter_s"] <= 0.005 and 0 <= c["drop_fraction"] <= 0.2 for c in combos)
+    assert max(abs(c["offset_s"]) for c in combos) > 0.1

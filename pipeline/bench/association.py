@@ -70,6 +70,8 @@ class AsyncConfig:
     robot_hz_choices  [(125, 250, 500, 1000)]   camera_hz_range  uniform [(10, 60)]
     offset_range_s    uniform [(-0.2, 0.2)]     jitter_range_s   uniform std [(0, 0.005)]
     drop_range        uniform share [(0, 0.2)]  setups           drawn alike [both]
+    time_stream   also time one 10 s stream (5000 robot poses, 600 frames) through `handeye solve
+                  --pair-by time` in a fresh process (time_stream_solve) [True; quick: False]
     """
 
     robot_hz: tuple[float, ...] = (125.0, 500.0)
@@ -89,6 +91,7 @@ class AsyncConfig:
     jitter_range_s: tuple[float, float] = (0.0, 0.005)
     drop_range: tuple[float, float] = (0.0, 0.2)
     setups: tuple[str, ...] = ("eye-in-hand", "eye-to-hand")
+    time_stream: bool = True
 
     def combos(self, seed: int = 0):
         """One dict (robot_hz, camera_hz, offset_s, jitter_s, drop_fraction, setup) per recording:
@@ -159,7 +162,8 @@ class AssociationConfig:
         base = dict(data=PaperDataConfig(n_samples=200), shuffle_levels=(0.0, 0.5, 1.0),
                     shift_levels=(0, 1, 10), drop_levels=(0.0, 0.1), trials=2,
                     async_cfg=AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,),
-                                          offsets_s=(0.0, 0.1), jitters_s=(0.002,)))
+                                          offsets_s=(0.0, 0.1), jitters_s=(0.002,),
+                                          time_stream=False))
         base.update(kw)
         return AssociationConfig(**base)
 
@@ -287,6 +291,8 @@ def run_association(cfg: AssociationConfig = AssociationConfig(), solve: SolveFn
         async_rows, note = run_async(cfg.async_cfg, cfg.seed)
         if note:
             notes.append(note)
+        if cfg.async_cfg.time_stream:
+            notes.append(_stream_solve_note(time_stream_solve(cfg.seed)))
     return AssociationResult(config=cfg, rows=tuple(rows), async_rows=async_rows,
                              notes=tuple(notes))
 
@@ -349,6 +355,93 @@ def run_async(acfg: AsyncConfig, seed: int = 0):
             row.update(rotation_deg_true_offset=r0, translation_mm_true_offset=t0, time_ms=ms)
             rows.append(row)
     return rows, (STREAMS_NOTE if rows else None)
+
+
+# --------------------------------------------------------- one stream through `handeye solve`
+
+STREAM_SOLVE_LIMIT_S = 5.0
+
+
+def _stream_solve_note(r: dict) -> str:
+    head = (f"{r['n_robot']} robot poses and {r['n_cam']} frames (10 s) through `handeye solve "
+            f"--pair-by time` in a fresh process: ")
+    if r["exit_code"] != 0:
+        return f"FAIL: {head}exit {r['exit_code']} ({' '.join(r.get('error') or [])})"
+    verdict = "PASS" if r["wall_s"] < r["limit_s"] else (
+        "PASS on CPU, wall time loaded" if r["cpu_s"] < r["limit_s"] else "FAIL")
+    return (f"{verdict}: {head}{fmt(r['wall_s'])} s wall, {fmt(r['cpu_s'])} s CPU (target < "
+            f"{fmt(r['limit_s'])} s); offset error {fmt(r['offset_err_ms'])} ms (std "
+            f"{fmt(r['offset_std_ms'])} ms), hand-eye {fmt(r['rotation_deg'])} deg / "
+            f"{fmt(r['translation_mm'])} mm")
+
+
+def write_stream_csv(folder, s) -> tuple:
+    """robot.csv and camera.csv (`timestamp,x,y,z,rx,ry,rz`, metres, rotation vectors, each on its
+    own clock) of a pipeline.sim.streams StreamSet in `folder` -> (robot path, camera path)."""
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation
+
+    folder = Path(folder)
+    paths = []
+    for name, T, t in (("robot", s.robot_T_base_tcp, s.robot_t_s),
+                       ("camera", s.cam_T_cam_board, s.cam_t_s)):
+        rv = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+        table = np.column_stack([t, T[:, :3, 3], rv])
+        path = folder / f"{name}.csv"
+        np.savetxt(path, table, delimiter=",", fmt="%.9f", header="timestamp,x,y,z,rx,ry,rz",
+                   comments="")
+        paths.append(path)
+    return tuple(paths)
+
+
+def time_stream_solve(seed: int = 0, robot_hz: float = 500.0, cam_hz: float = 60.0,
+                      duration_s: float = 10.0, offset_s: float = 0.1) -> dict:
+    """Issue 10's speed target: a 10 s stream of 5000 robot poses and 600 frames solved by
+    `handeye solve --pair-by time` (offset estimated) in a fresh process.  Wall and CPU seconds of
+    that process (CPU = user + system of the child: on a loaded machine wall time includes the
+    wait for a core), the offset found and the hand-eye error against the truth."""
+    import os
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+    import time
+    from pathlib import Path
+
+    import yaml
+
+    from pipeline.core import se3
+    from pipeline.sim.streams import simulate_streams
+
+    s = simulate_streams(seed, robot_hz=robot_hz, cam_hz=cam_hz, offset_s=offset_s,
+                         duration_s=duration_s, margin_s=0.0, drop_fraction=0.0)
+    root = Path(__file__).resolve().parents[2]
+    with tempfile.TemporaryDirectory() as tmp:
+        robot, camera = write_stream_csv(tmp, s)
+        out = Path(tmp) / "result.yaml"
+        env = {**os.environ, "PYTHONPATH": str(root)}
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "cli.main", "solve", "--robot-poses",
+                               str(robot), "--camera-poses", str(camera), "--pair-by", "time",
+                               "--bootstrap", "0", "-o", str(out)], cwd=root, env=env,
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        row = dict(n_robot=len(s.robot_t_s), n_cam=len(s.cam_t_s), wall_s=wall,
+                   cpu_s=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+                   exit_code=proc.returncode, limit_s=STREAM_SOLVE_LIMIT_S)
+        if proc.returncode == 0:
+            doc = yaml.safe_load(out.read_text())
+            X = np.asarray(doc["transform"]["matrix"], float)
+            row.update(offset_err_ms=1e3 * (doc["time_offset_s"] - offset_s),
+                       offset_std_ms=1e3 * (doc.get("time_offset") or {}).get("std_s", math.nan),
+                       rotation_deg=float(se3.rotation_error_deg(s.X, X)),
+                       translation_mm=float(se3.translation_error_mm(s.X, X)))
+        else:
+            row["error"] = (proc.stderr or proc.stdout).strip().splitlines()[-1:]
+    return row
 
 
 # ------------------------------------------------------------------------------------ report
