@@ -648,3 +648,24 @@ def test_solve_unpaired_recovers_X_and_setup_in_any_order(setup):
                        camera_noise_deg=0.1, camera_noise_mm=0.5)
     found, ev = decide_setup_unpaired(noisy.T_base_tcp, noisy.T_cam_board[perm])
     assert found == setup and ev["ratio"] > 20
+
+
+def test_pair_by_none_reads_an_inverted_camera_file_by_cheirality(tmp_path, capsys):
+    """A seeded eye-to-hand scene whose camera file holds T_board_cam, shuffled (the board behind
+    the camera in every pose read as T_cam_board): pair-by none inverts it by the order-free
+    cheirality test, finds the setup and the true X.  (On MoveIt's frontal views both readings put
+    the board in front: there the test is undecided and the file is read as stated.)"""
+    from cli.main import main
+    from fixtures.scenes import make_scene
+
+    s = make_scene(n=30, seed=2, setup="eye-to-hand", roll_deg=90, tilt_deg=30)
+    robot, cam = tmp_path / "robot.json", tmp_path / "board_cam.json"
+    _write_camera_file(robot, s.T_base_tcp)
+    _write_camera_file(cam, se3.inv(s.T_cam_board)[np.random.default_rng(5).permutation(30)])
+    out = tmp_path / "r.yaml"
+    assert main(["solve", "--robot-poses", str(robot), "--camera-poses", str(cam), "--pair-by",
+                 "none", "--units", "m", "--camera-units", "m", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "read as T_board_cam" in text and "eye-to-hand" in text
+    X = _cli_X(out)
+    assert rot_err(X, s.X) < 1e-4 and trans_err(X, s.X) < 1e-3

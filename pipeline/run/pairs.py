@@ -398,6 +398,7 @@ def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
     p = pair(robot, camera.series, pair_by="none")
     if len(p) < MIN_SAMPLES:
         raise too_few(paired_samples(camera, p), "(pair-by none)")
+    p, direction = _unpaired_camera_direction(cfg, p)
     setup, evidence = decide_setup_unpaired(p.T_base_tcp, p.T_cam_board,
                                             None if cfg.setup is None else cfg.setup.value)
     samples = paired_samples(camera, p)
@@ -409,5 +410,24 @@ def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
              f"setup {setup} ({evidence['decided']}; third-moment mismatch "
              + ", ".join(f"{k} {v:.3g}" for k, v in evidence["third_moment_mismatch"].items())
              + ")"]
+    if direction:
+        notes.append(direction)
     pairing["notes"] = notes[:1]
     return Association(samples=samples, setup=Setup(setup), pairing=pairing, notes=notes)
+
+
+def _unpaired_camera_direction(cfg: CalibrationConfig, p):
+    """(pairing, note): the camera file's direction by cheirality, a per-pose (order-free) test --
+    the board must be in front of the camera.  Unstated and clearly the other way round (the
+    board behind the camera in most poses read as T_cam_board, in front in 90 % read inverted):
+    the camera poses are inverted, with a note; otherwise as read (note None)."""
+    from pipeline.core import se3
+
+    stated = None if cfg.camera_poses is None else cfg.camera_poses.inverted
+    C = p.T_cam_board
+    as_read, inverted = float(np.mean(C[:, 2, 3] > 0)), float(np.mean(se3.inv(C)[:, 2, 3] > 0))
+    if stated is not None or as_read >= 0.5 or inverted < 0.9:
+        return p, None
+    return replace(p, T_cam_board=se3.inv(C)), (
+        f"camera file read as T_board_cam: the board is in front of the camera in "
+        f"{100 * inverted:.0f} % of the poses that way, {100 * as_read:.0f} % as T_cam_board")
