@@ -1,4 +1,5 @@
-"""Pair camera observations with robot poses: by index, by image name, or by time.
+"""Pair camera observations with robot poses: by index, by image name, or by time (or `none`: two
+sets of the same stations in unknown order, carried side by side but not paired).
 
 Frames and units: robot poses `T_base_tcp`, camera poses `T_cam_board` (float64 4x4, metres); times
 in seconds.  Clocks relate by `t_robot = t_cam + offset_s` (time-alignment.md); by-time pairing

@@ -93,7 +93,8 @@ def _pairing_fields() -> dict:
         "image_time_pattern": Field(Optional_(Str()), None, "times from the sample names: a regex "
                                     "with a group 't', or 'last-number'"),
         "pair_by": Field(Optional_(Str(PAIR_BY)), None, "null: by name where both sides have "
-                         "names, else by time where both have times, else by index"),
+                         "names, else by time where both have times, else by index; none: the "
+                         "same stations in unknown order (correspondence-free solvers only)"),
         "offset_s": Field(Optional_(Number()), None, "t_robot = t_cam + offset_s; null: estimated "
                           "where pairing is by time"),
         "max_gap_s": Field(Optional_(Number(low=0.0, low_open=True)), None,
