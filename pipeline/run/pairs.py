@@ -359,7 +359,8 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     if offset is not None and offset["estimated"]:
-        same = robot_c is robot and cam_c is camera.series     # the coarse figures still hold
+        # The coarse figures still hold where the decided reading left the poses as read.
+        same = np.array_equal(robot_c.T, robot.T) and np.array_equal(cam_c.T, camera.series.T)
         offset = refine_offset(robot_c, camera, cam_c, setup,
                                offset.get("coarse") if same else None)
     p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
