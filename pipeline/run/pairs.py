@@ -217,8 +217,8 @@ def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
     if c_mine > SETUP_CONTRADICTION * max(c_other, 1e-12):
         alt = Setup.EYE_IN_HAND if cfg.setup == Setup.EYE_TO_HAND else Setup.EYE_TO_HAND
         raise SolveError(f"the stated setup {cfg.setup.value} is contradicted by the data: with the "
-                         f"stated file directions it costs {c_mine:.3g}, {alt.value} costs "
-                         f"{c_other:.3g} ({c_mine / max(c_other, 1e-12):.3g}x better); check setup",
+                         f"stated file directions it costs {c_mine:.3g} and {alt.value} "
+                         f"{c_other:.3g}, {c_mine / max(c_other, 1e-12):.3g}x less; check setup",
                          {f"cost_{cfg.setup.value}": c_mine, f"cost_{alt.value}": c_other})
 
 

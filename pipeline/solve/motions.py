@@ -286,7 +286,7 @@ def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) ->
 # ------------------------------------------------------------------------ without correspondence
 
 # Setup decisions from unpaired clouds: the third-moment mismatch of the chosen reading must be
-# this many times smaller than the other's (MoveIt's 50 real stations: 0.006 vs 2.0, 320x).
+# this many times smaller than the other's (MoveIt's 50 real stations: 0.003 vs 1.0, 320x).
 UNPAIRED_SETUP_MARGIN = 10.0
 # Length units: the median screw pitch (translation along the rotation axis, a conjugation
 # invariant) of the two clouds must agree within this factor.
