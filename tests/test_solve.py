@@ -669,3 +669,20 @@ def test_pair_by_none_reads_an_inverted_camera_file_by_cheirality(tmp_path, caps
     assert "read as T_board_cam" in text and "eye-to-hand" in text
     X = _cli_X(out)
     assert rot_err(X, s.X) < 1e-4 and trans_err(X, s.X) < 1e-3
+
+
+@settings(max_examples=20, deadline=None, derandomize=True)
+@given(st.permutations(list(range(24))), st.permutations(list(range(24))))
+def test_unpaired_answer_is_invariant_to_the_order_of_both_files(perm_robot, perm_camera):
+    """pair-by none's motion sets (each station's motion from its own file's mean) do not depend
+    on the order of either file: any two orders give the same X and T_world_board."""
+    from fixtures.scenes import make_scene
+    from pipeline.solve.motions import solve_unpaired
+
+    s = make_scene(n=24, seed=6, setup="eye-to-hand", roll_deg=90, tilt_deg=30,
+                   camera_noise_deg=0.05, camera_noise_mm=0.3)
+    ref = solve_unpaired(s.T_base_tcp, s.T_cam_board, "eye-to-hand", others=False)
+    sol = solve_unpaired(s.T_base_tcp[list(perm_robot)], s.T_cam_board[list(perm_camera)],
+                         "eye-to-hand", others=False)
+    assert rot_err(sol.X, ref.X) < 1e-8 and trans_err(sol.X, ref.X) < 1e-8
+    np.testing.assert_allclose(sol.T_world_board, ref.T_world_board, atol=1e-9)

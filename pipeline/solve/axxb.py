@@ -745,7 +745,7 @@ def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg):
         # A one-dimensional rotation cloud is usually all rotations about one axis: name it so.
         _check_axes(A, min_axis_spread_deg, figures)
         raise SolveError(isotropy_sentence(diag["eig_rel_gaps_A"] + diag["eig_rel_gaps_B"],
-                                           min_eig_gap), figures)   # figures: the gap and min
+                                           min_eig_gap), figures)
 
 
 def isotropy_sentence(gaps, min_eig_gap: float = MIN_EIG_GAP) -> str:
