@@ -36,7 +36,8 @@ from .data import PaperDataConfig, make_paper_data, trial_rng
 PERTURBATIONS = ("shuffle", "shift", "drop")
 CSV_COLUMNS = ("perturbation", "level", "trial", "method", "correspondence_free", "n_A", "n_B",
                "rotation_deg", "translation_mm", "time_ms", "status")
-ASYNC_COLUMNS = ("robot_hz", "camera_hz", "offset_true_ms", "jitter_ms", "drop_fraction", "trial",
+ASYNC_COLUMNS = ("robot_hz", "camera_hz", "offset_true_ms", "jitter_ms", "drop_fraction", "setup",
+                 "trial",
                  "n_robot", "n_cam", "offset_est_ms", "offset_err_ms", "coarse_offset_ms", "ci_low_ms",
                  "ci_high_ms", "rotation_deg", "translation_mm", "rotation_deg_true_offset",
                  "translation_mm_true_offset", "time_ms", "status")
@@ -64,6 +65,13 @@ class AsyncConfig:
     trials        recordings per combination [1]
     search_s      offset search window given to estimate_offset [(-0.5, 0.5)]
     max_offset_err_ms, max_ratio   the acceptance bounds checked [1.0 ms, 1.2]
+    draws         0: the grid above; > 0: that many recordings whose settings are drawn (seeded)
+                  from the ranges below instead [0; `handeye bench association --streams 200`]
+    robot_hz_choices  [(125, 250, 500, 1000)]   camera_hz_range  uniform [(10, 60)]
+    offset_range_s    uniform [(-0.2, 0.2)]     jitter_range_s   uniform std [(0, 0.005)]
+    drop_range        uniform share [(0, 0.2)]  setups           drawn alike [both]
+    time_stream   also time one 10 s stream (5000 robot poses, 600 frames) through `handeye solve
+                  --pair-by time` in a fresh process (time_stream_solve) [True; quick: False]
     """
 
     robot_hz: tuple[float, ...] = (125.0, 500.0)
@@ -76,13 +84,34 @@ class AsyncConfig:
     search_s: tuple[float, float] = (-0.5, 0.5)
     max_offset_err_ms: float = 1.0
     max_ratio: float = 1.2
+    draws: int = 0
+    robot_hz_choices: tuple[float, ...] = (125.0, 250.0, 500.0, 1000.0)
+    camera_hz_range: tuple[float, float] = (10.0, 60.0)
+    offset_range_s: tuple[float, float] = (-0.2, 0.2)
+    jitter_range_s: tuple[float, float] = (0.0, 0.005)
+    drop_range: tuple[float, float] = (0.0, 0.2)
+    setups: tuple[str, ...] = ("eye-in-hand", "eye-to-hand")
+    time_stream: bool = True
 
-    def combos(self):
+    def combos(self, seed: int = 0):
+        """One dict (robot_hz, camera_hz, offset_s, jitter_s, drop_fraction, setup) per recording:
+        the grid, or `draws` seeded draws from the ranges."""
+        if self.draws > 0:
+            rng = np.random.default_rng([seed, 21])
+            for k in range(self.draws):
+                yield dict(robot_hz=float(rng.choice(self.robot_hz_choices)),
+                           camera_hz=float(rng.uniform(*self.camera_hz_range)),
+                           offset_s=float(rng.uniform(*self.offset_range_s)),
+                           jitter_s=float(rng.uniform(*self.jitter_range_s)),
+                           drop_fraction=float(rng.uniform(*self.drop_range)),
+                           setup=self.setups[k % len(self.setups)])
+            return
         for rh in self.robot_hz:
             for ch in self.camera_hz:
                 for off in self.offsets_s:
                     for jit in self.jitters_s:
-                        yield rh, ch, off, jit
+                        yield dict(robot_hz=rh, camera_hz=ch, offset_s=off, jitter_s=jit,
+                                   drop_fraction=self.drop_fraction, setup="eye-in-hand")
 
 
 @dataclass(frozen=True)
@@ -133,7 +162,8 @@ class AssociationConfig:
         base = dict(data=PaperDataConfig(n_samples=200), shuffle_levels=(0.0, 0.5, 1.0),
                     shift_levels=(0, 1, 10), drop_levels=(0.0, 0.1), trials=2,
                     async_cfg=AsyncConfig(robot_hz=(125.0,), camera_hz=(30.0,),
-                                          offsets_s=(0.0, 0.1), jitters_s=(0.002,)))
+                                          offsets_s=(0.0, 0.1), jitters_s=(0.002,),
+                                          time_stream=False))
         base.update(kw)
         return AssociationConfig(**base)
 
@@ -261,18 +291,21 @@ def run_association(cfg: AssociationConfig = AssociationConfig(), solve: SolveFn
         async_rows, note = run_async(cfg.async_cfg, cfg.seed)
         if note:
             notes.append(note)
+        if cfg.async_cfg.time_stream:
+            notes.append(_stream_solve_note(time_stream_solve(cfg.seed)))
     return AssociationResult(config=cfg, rows=tuple(rows), async_rows=async_rows,
                              notes=tuple(notes))
 
 
 # ---------------------------------------------------------------------- asynchronous streams
 
-def _simulate(rh, ch, off, jit, acfg: AsyncConfig, seed: int):
+def _simulate(c: dict, acfg: AsyncConfig, seed: int):
     """(robot_T, robot_t, cam_T, cam_t, X) of one recording simulated by pipeline.sim.streams."""
     from pipeline.sim.streams import simulate_streams
 
-    s = simulate_streams(seed, robot_hz=rh, cam_hz=ch, offset_s=off, jitter_s=jit,
-                         drop_fraction=acfg.drop_fraction, duration_s=acfg.duration_s)
+    s = simulate_streams(seed, setup=c["setup"], robot_hz=c["robot_hz"], cam_hz=c["camera_hz"],
+                         offset_s=c["offset_s"], jitter_s=c["jitter_s"],
+                         drop_fraction=c["drop_fraction"], duration_s=acfg.duration_s)
     return s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s, s.X
 
 
@@ -285,23 +318,25 @@ def run_async(acfg: AsyncConfig, seed: int = 0):
     from pipeline.core.errors import HandEyeError
 
     rows = []
-    for ci, (rh, ch, off, jit) in enumerate(acfg.combos()):
+    for ci, c in enumerate(acfg.combos(seed)):
+        off, setup = c["offset_s"], c["setup"]
         for trial in range(acfg.trials):
             s_seed = int(np.random.SeedSequence([seed, 20, ci, trial]).generate_state(1)[0])
-            robot_T, robot_t, cam_T, cam_t, X = _simulate(rh, ch, off, jit, acfg, s_seed)
-            row = dict(robot_hz=rh, camera_hz=ch, offset_true_ms=1e3 * off, jitter_ms=1e3 * jit,
-                       drop_fraction=acfg.drop_fraction, trial=trial, n_robot=len(robot_t),
-                       n_cam=len(cam_t), status="ok")
+            robot_T, robot_t, cam_T, cam_t, X = _simulate(c, acfg, s_seed)
+            row = dict(robot_hz=c["robot_hz"], camera_hz=c["camera_hz"], offset_true_ms=1e3 * off,
+                       jitter_ms=1e3 * c["jitter_s"], drop_fraction=c["drop_fraction"],
+                       setup=setup, trial=trial, n_robot=len(robot_t), n_cam=len(cam_t),
+                       status="ok")
             try:
-                X0, _ = solve_at_offset(robot_T, robot_t, cam_T, cam_t, off)
+                X0, _ = solve_at_offset(robot_T, robot_t, cam_T, cam_t, off, setup=setup)
                 r0, t0 = errors_of(X, X0)
             except HandEyeError as exc:
                 r0 = t0 = math.nan
                 row["status"] = f"true-offset solve refused: {exc}"
             t_start = time.perf_counter()
             try:
-                est = estimate_offset(robot_T, robot_t, cam_T, cam_t, search_s=acfg.search_s,
-                                      seed=s_seed % (2 ** 31))
+                est = estimate_offset(robot_T, robot_t, cam_T, cam_t, setup=setup,
+                                      search_s=acfg.search_s, seed=s_seed % (2 ** 31))
             except HandEyeError as exc:
                 est = None
                 row["status"] = f"refused: {exc}"
@@ -320,6 +355,93 @@ def run_async(acfg: AsyncConfig, seed: int = 0):
             row.update(rotation_deg_true_offset=r0, translation_mm_true_offset=t0, time_ms=ms)
             rows.append(row)
     return rows, (STREAMS_NOTE if rows else None)
+
+
+# --------------------------------------------------------- one stream through `handeye solve`
+
+STREAM_SOLVE_LIMIT_S = 5.0
+
+
+def _stream_solve_note(r: dict) -> str:
+    head = (f"{r['n_robot']} robot poses and {r['n_cam']} frames (10 s) through `handeye solve "
+            f"--pair-by time` in a fresh process: ")
+    if r["exit_code"] != 0:
+        return f"FAIL: {head}exit {r['exit_code']} ({' '.join(r.get('error') or [])})"
+    verdict = "PASS" if r["wall_s"] < r["limit_s"] else (
+        "PASS on CPU, wall time loaded" if r["cpu_s"] < r["limit_s"] else "FAIL")
+    return (f"{verdict}: {head}{fmt(r['wall_s'])} s wall, {fmt(r['cpu_s'])} s CPU (target < "
+            f"{fmt(r['limit_s'])} s); offset error {fmt(r['offset_err_ms'])} ms (std "
+            f"{fmt(r['offset_std_ms'])} ms), hand-eye {fmt(r['rotation_deg'])} deg / "
+            f"{fmt(r['translation_mm'])} mm")
+
+
+def write_stream_csv(folder, s) -> tuple:
+    """robot.csv and camera.csv (`timestamp,x,y,z,rx,ry,rz`, metres, rotation vectors, each on its
+    own clock) of a pipeline.sim.streams StreamSet in `folder` -> (robot path, camera path)."""
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation
+
+    folder = Path(folder)
+    paths = []
+    for name, T, t in (("robot", s.robot_T_base_tcp, s.robot_t_s),
+                       ("camera", s.cam_T_cam_board, s.cam_t_s)):
+        rv = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+        table = np.column_stack([t, T[:, :3, 3], rv])
+        path = folder / f"{name}.csv"
+        np.savetxt(path, table, delimiter=",", fmt="%.9f", header="timestamp,x,y,z,rx,ry,rz",
+                   comments="")
+        paths.append(path)
+    return tuple(paths)
+
+
+def time_stream_solve(seed: int = 0, robot_hz: float = 500.0, cam_hz: float = 60.0,
+                      duration_s: float = 10.0, offset_s: float = 0.1) -> dict:
+    """Issue 10's speed target: a 10 s stream of 5000 robot poses and 600 frames solved by
+    `handeye solve --pair-by time` (offset estimated) in a fresh process.  Wall and CPU seconds of
+    that process (CPU = user + system of the child: on a loaded machine wall time includes the
+    wait for a core), the offset found and the hand-eye error against the truth."""
+    import os
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+    import time
+    from pathlib import Path
+
+    import yaml
+
+    from pipeline.core import se3
+    from pipeline.sim.streams import simulate_streams
+
+    s = simulate_streams(seed, robot_hz=robot_hz, cam_hz=cam_hz, offset_s=offset_s,
+                         duration_s=duration_s, margin_s=0.0, drop_fraction=0.0)
+    root = Path(__file__).resolve().parents[2]
+    with tempfile.TemporaryDirectory() as tmp:
+        robot, camera = write_stream_csv(tmp, s)
+        out = Path(tmp) / "result.yaml"
+        env = {**os.environ, "PYTHONPATH": str(root)}
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "cli.main", "solve", "--robot-poses",
+                               str(robot), "--camera-poses", str(camera), "--pair-by", "time",
+                               "--bootstrap", "0", "-o", str(out)], cwd=root, env=env,
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        row = dict(n_robot=len(s.robot_t_s), n_cam=len(s.cam_t_s), wall_s=wall,
+                   cpu_s=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+                   exit_code=proc.returncode, limit_s=STREAM_SOLVE_LIMIT_S)
+        if proc.returncode == 0:
+            doc = yaml.safe_load(out.read_text())
+            X = np.asarray(doc["transform"]["matrix"], float)
+            row.update(offset_err_ms=1e3 * (doc["time_offset_s"] - offset_s),
+                       offset_std_ms=1e3 * (doc.get("time_offset") or {}).get("std_s", math.nan),
+                       rotation_deg=float(se3.rotation_error_deg(s.X, X)),
+                       translation_mm=float(se3.translation_error_mm(s.X, X)))
+        else:
+            row["error"] = (proc.stderr or proc.stdout).strip().splitlines()[-1:]
+    return row
 
 
 # ------------------------------------------------------------------------------------ report
@@ -380,12 +502,16 @@ def _async_table(res: AssociationResult) -> Table:
                      headers=("section",), rows=(), notes=res.notes)
     rows = []
     groups: dict[tuple, list[dict]] = {}
-    for r in res.async_rows:
-        groups.setdefault((r["robot_hz"], r["camera_hz"], r["jitter_ms"]), []).append(r)
+    drawn = res.config.async_cfg.draws > 0
+    for r in sorted(res.async_rows, key=lambda r: (r["robot_hz"], r["camera_hz"])):
+        # Drawn settings: grouped by robot rate and camera band (jitter drawn within each).
+        key = ((r["robot_hz"], _band(r["camera_hz"]), "drawn") if drawn else
+               (r["robot_hz"], f"{r['camera_hz']:g}", f"{r['jitter_ms']:g}"))
+        groups.setdefault(key, []).append(r)
     for (rh, ch, jit), rs in groups.items():
         ok = [r for r in rs if r["status"] == "ok"]
         err = [abs(r["offset_err_ms"]) for r in ok]
-        rows.append((f"{rh:g}", f"{ch:g}", f"{jit:g}", f"{len(ok)}/{len(rs)}",
+        rows.append((f"{rh:g}", ch, jit, f"{len(ok)}/{len(rs)}",
                      fmt(nanmedian(err)), fmt(max(err) if err else math.nan),
                      f"{fmt(nanmedian(r['rotation_deg'] for r in ok))} / "
                      f"{fmt(nanmedian(r['translation_mm'] for r in ok))}",
@@ -403,6 +529,26 @@ def _async_table(res: AssociationResult) -> Table:
         rows=tuple(rows), notes=tuple(_async_notes(res, s)))
 
 
+def _band(hz: float) -> str:
+    return "10-20" if hz < 20 else "20-40" if hz < 40 else "40-60"
+
+
+def _async_settings(a: AsyncConfig) -> str:
+    if a.draws > 0:
+        return (f"{a.draws} recordings with drawn settings: robot "
+                f"{'/'.join(f'{h:g}' for h in a.robot_hz_choices)} Hz, camera "
+                f"U({a.camera_hz_range[0]:g}, {a.camera_hz_range[1]:g}) Hz, offsets "
+                f"U({1e3 * a.offset_range_s[0]:g}, {1e3 * a.offset_range_s[1]:g}) ms, jitter std "
+                f"U({1e3 * a.jitter_range_s[0]:g}, {1e3 * a.jitter_range_s[1]:g}) ms, frames "
+                f"dropped U({100 * a.drop_range[0]:g}, {100 * a.drop_range[1]:g}) %, setups "
+                f"{' / '.join(a.setups)} alternating, {a.duration_s:g} s continuous joint-space "
+                "motion; hand-eye error at the estimate vs the same data paired with the true "
+                "offset")
+    return (f"offsets {', '.join(f'{1e3 * o:g}' for o in a.offsets_s)} ms, {100 * a.drop_fraction:g}% "
+            f"frames dropped, {a.duration_s:g} s recordings, {a.trials} per combination; "
+            "hand-eye error at the estimate vs the same data paired with the true offset")
+
+
 def _async_notes(res: AssociationResult, s: dict) -> list[str]:
     """The section's settings and its two acceptance verdicts, from the summary `s`."""
     a = res.config.async_cfg
@@ -410,9 +556,7 @@ def _async_notes(res: AssociationResult, s: dict) -> list[str]:
     ratio = max(s["rot_ratio"], s["trans_ratio"])
     verdict_he = "PASS" if ratio <= a.max_ratio else "FAIL"
     return list(res.notes) + [
-        f"offsets {', '.join(f'{1e3 * o:g}' for o in a.offsets_s)} ms, {100 * a.drop_fraction:g}% "
-        f"frames dropped, {a.duration_s:g} s recordings, {a.trials} per combination; "
-        "hand-eye error at the estimate vs the same data paired with the true offset",
+        _async_settings(a),
         f"{verdict_off}: median offset error {fmt(s['offset_err_median_ms'])} ms "
         f"(target <= {fmt(a.max_offset_err_ms)} ms; 90th pct {fmt(s['offset_err_p90_ms'])} ms)",
         f"{verdict_he}: hand-eye error vs true offset {fmt(s['rot_ratio'])}x rotation, "

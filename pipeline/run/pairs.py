@@ -169,6 +169,20 @@ def _explicit(cfg: CalibrationConfig) -> dict:
             "setup": None if cfg.setup is None else cfg.setup.value}
 
 
+# The conventions are decided on at most this many pairs, evenly spaced (a 600-frame stream's
+# readings differ by orders of magnitude in cost on any 150 of them; all of them cost seconds).
+CONVENTION_MAX_PAIRS = 150
+
+
+def _spaced(p, k: int):
+    """At most k of the pairs of Pairing p, evenly spaced in their order."""
+    if len(p) <= k:
+        return p
+    keep = np.zeros(len(p), bool)
+    keep[np.unique(np.linspace(0, len(p) - 1, k).round().astype(int))] = True
+    return p.subset(keep)
+
+
 def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide, p_used):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
@@ -180,7 +194,9 @@ def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
     if not cfg.check_conventions:
         return None
     try:
-        return check_series(robot, camera.series, p_used, setup=cfg.setup, explicit=_explicit(cfg))
+        rep = check_series(robot, camera.series, p_used, setup=cfg.setup, explicit=_explicit(cfg))
+        refuse_contradicted_setup(cfg, rep)
+        return rep
     except InputError:
         pc = check_pairing(p_used.T_base_tcp, p_used.T_cam_board, on_fail="return")
         if pc.verdict == "wrong":
@@ -192,6 +208,34 @@ def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
         keep = ~np.isin(np.arange(len(p_used)), pc.suspects)
         return check_series(robot, camera.series, p_used.subset(keep), setup=cfg.setup,
                             explicit=_explicit(cfg))
+
+
+# A stated setup (with the robot file's direction stated too) is refused when the other setup's
+# best reading fits this many times better.
+SETUP_CONTRADICTION = 10.0
+
+
+def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
+    """SolveError (exit 3, both costs) when the stated setup, with the stated robot direction (and
+    camera direction where stated), fits the pairs SETUP_CONTRADICTION times worse than the other
+    setup.  With the robot direction free nothing is contradicted: reading the robot file inverted
+    turns one setup into the other (the numbers of X are the same, only its meaning differs)."""
+    if cfg.setup is None or cfg.robot_poses.inverted is None or not rep.candidates:
+        return
+    want = bool(cfg.robot_poses.inverted) != (cfg.setup == Setup.EYE_TO_HAND)
+    cam = None if cfg.camera_poses is None else cfg.camera_poses.inverted
+    rows = [r for r in rep.candidates if cam is None or r["camera_inverted"] == cam]
+    mine = [r["cost"] for r in rows if r["robot_side_inverse"] == want]
+    other = [r["cost"] for r in rows if r["robot_side_inverse"] != want]
+    if not mine or not other:
+        return
+    c_mine, c_other = min(mine), min(other)
+    if c_mine > SETUP_CONTRADICTION * max(c_other, 1e-12):
+        alt = Setup.EYE_IN_HAND if cfg.setup == Setup.EYE_TO_HAND else Setup.EYE_TO_HAND
+        raise SolveError(f"the stated setup {cfg.setup.value} is contradicted by the data: with the "
+                         f"stated file directions it costs {c_mine:.3g} and {alt.value} "
+                         f"{c_other:.3g}, {c_mine / max(c_other, 1e-12):.3g}x less; check setup",
+                         {f"cost_{cfg.setup.value}": c_mine, f"cost_{alt.value}": c_other})
 
 
 def _reread(series: PoseSeries, kind: str, units, rotation, inverted, time_column) -> PoseSeries:
@@ -219,12 +263,13 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
 # --------------------------------------------------------------------------------- 3. time
 
 def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
-                  setup: Setup) -> dict:
-    """The offset refined jointly with X under the decided reading (pipeline.associate.timesync)."""
+                  setup: Setup, coarse: dict | None = None) -> dict:
+    """The offset refined jointly with X under the decided reading (pipeline.associate.timesync).
+    `coarse`: first_offset's X-free estimate, reused where the reading left the poses unchanged."""
     from pipeline.associate.timesync import estimate_offset
 
     cam_T, cam_t = _camera_stream(camera, cam_series)
-    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup.value)
+    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup.value, coarse=coarse)
     return {"offset_s": est.offset_s, "estimated": True, "std_s": est.std_s,
             "ci_s": list(est.ci_s), "coarse_offset_s": est.coarse_offset_s, "gap_s": est.gap_s,
             "method": est.method, "diagnostics": plain(est.diagnostics)}
@@ -390,6 +435,8 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     the data cannot be associated, InputError (exit 2) for contradictory or ambiguous files."""
     robot = robot_side.series
     by, why = choose_pair_by(cfg, robot, camera)
+    if by == "none":
+        return associate_unpaired(cfg, robot, camera, why)
     offset = first_offset(cfg, robot, camera) if by == "time" else None
     p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     if len(p_used) < MIN_SAMPLES:
@@ -398,11 +445,14 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     if views is not None and len(views.changed()):
         p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
     camera, p_used = drop_gross_outliers(camera, p_used)     # before anything votes on the reading
-    rep = decide_conventions(cfg, robot, camera, p_used)
+    rep = decide_conventions(cfg, robot, camera, _spaced(p_used, CONVENTION_MAX_PAIRS))
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     if offset is not None and offset["estimated"]:
-        offset = refine_offset(robot_c, camera, cam_c, setup)
+        # The coarse figures still hold where the decided reading left the poses as read.
+        same = np.array_equal(robot_c.T, robot.T) and np.array_equal(cam_c.T, camera.series.T)
+        offset = refine_offset(robot_c, camera, cam_c, setup,
+                               offset.get("coarse") if same else None)
     p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
                     series=cam_c)
     samples = paired_samples(camera, p_used)
@@ -422,3 +472,54 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
         notes=[] if rep is None else [rep.describe(), *rep.notes],
         warnings=[] if rep is None else list(rep.warnings), view_ambiguities=views)
 
+
+
+def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide,
+                       why: str) -> Association:
+    """`pair_by: none`: the two pose files hold the same stations in an unknown order.  Nothing
+    that needs pairs runs (the conventions check, the offset, the filters, the pair check): the
+    files are read as stated (or as their readers decide), the setup is stated or decided from
+    the rotations' third moments (pipeline.solve.motions.decide_setup_unpaired), and the samples
+    carry the two sets row by row for the correspondence-free solvers only."""
+    from pipeline.associate.pairing import pair
+    from pipeline.solve.motions import decide_setup_unpaired
+
+    if camera.from_images:
+        raise InputError("pair-by none works on two pose files (the same stations in unknown "
+                         "order); with images, pair by name or time", field="pair_by")
+    p = pair(robot, camera.series, pair_by="none")
+    if len(p) < MIN_SAMPLES:
+        raise too_few(paired_samples(camera, p), "(pair-by none)")
+    p, direction = _unpaired_camera_direction(cfg, p)
+    setup, evidence = decide_setup_unpaired(p.T_base_tcp, p.T_cam_board,
+                                            None if cfg.setup is None else cfg.setup.value)
+    samples = paired_samples(camera, p)
+    pairing = {**plain(p.summary()), "by": "none", "why": why, "robot_samples": len(robot),
+               "camera_samples": len(camera.samples), "robot_form": plain(robot.form),
+               "setup_evidence": plain(evidence)}
+    notes = [f"pair-by none ({why}): two sets of the same stations in unknown order; only the "
+             f"correspondence-free solvers run, the files are read as stated",
+             f"setup {setup} ({evidence['decided']}; third-moment mismatch "
+             + ", ".join(f"{k} {v:.3g}" for k, v in evidence["third_moment_mismatch"].items())
+             + ")"]
+    if direction:
+        notes.append(direction)
+    pairing["notes"] = notes[:1]
+    return Association(samples=samples, setup=Setup(setup), pairing=pairing, notes=notes)
+
+
+def _unpaired_camera_direction(cfg: CalibrationConfig, p):
+    """(pairing, note): the camera file's direction by cheirality, a per-pose (order-free) test --
+    the board must be in front of the camera.  Unstated and clearly the other way round (the
+    board behind the camera in most poses read as T_cam_board, in front in 90 % read inverted):
+    the camera poses are inverted, with a note; otherwise as read (note None)."""
+    from pipeline.core import se3
+
+    stated = None if cfg.camera_poses is None else cfg.camera_poses.inverted
+    C = p.T_cam_board
+    as_read, inverted = float(np.mean(C[:, 2, 3] > 0)), float(np.mean(se3.inv(C)[:, 2, 3] > 0))
+    if stated is not None or as_read >= 0.5 or inverted < 0.9:
+        return p, None
+    return replace(p, T_cam_board=se3.inv(C)), (
+        f"camera file read as T_board_cam: the board is in front of the camera in "
+        f"{100 * inverted:.0f} % of the poses that way, {100 * as_read:.0f} % as T_cam_board")
