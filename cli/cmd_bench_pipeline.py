@@ -23,6 +23,12 @@ def bench_pipeline_cmd(
     help_repeats: int = typer.Option(5, "--help-repeats", help="Runs of `handeye --help` timed."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output folder (keeps the "
                                        "rendered set) [default: bench-out/pipeline]."),
+    fresh_process: bool = typer.Option(False, "--fresh-process", help="Instead: whole fresh "
+                                       "processes, `handeye calibrate` with its defaults against a "
+                                       "bare-OpenCV script, interleaved pairs, CPU and wall ratios."),
+    which: str = typer.Option("both", "--set", help="With --fresh-process: example (the committed "
+                              "eye-in-hand set), rendered (--n views 1280x720) or both."),
+    pairs: int = typer.Option(5, "--pairs", help="With --fresh-process: interleaved pairs."),
 ):
     """End-to-end time of `handeye calibrate` vs bare OpenCV (detection, calibrateCamera, PnP),
     per stage, warm rerun, and `handeye --help` wall time."""
@@ -38,9 +44,21 @@ def bench_pipeline_cmd(
         raise InputError(f"expected at least 5 images, got {n}", field="--n")
     if repeats < 1:
         raise InputError(f"expected at least 1 repeat, got {repeats}", field="--repeats")
+    out = out or Path("bench-out") / "pipeline"
+    if fresh_process:
+        if which not in ("example", "rendered", "both"):
+            raise InputError(f"expected example, rendered or both, got {which!r}", field="--set")
+        if pairs < 1:
+            raise InputError(f"expected at least 1 pair, got {pairs}", field="--pairs")
+        from pipeline.bench.fresh import format_fresh, run_fresh
+
+        res = run_fresh(out, which=which, pairs=pairs, n=n, echo=lambda m: typer.echo(m, err=True))
+        for name, summary in res.items():
+            typer.echo(f"[{name}] " + format_fresh(summary))
+        typer.echo(f"\nwritten: {out / 'bench_fresh.json'}")
+        return
     from pipeline.bench.pipeline import format_report, run_bench
 
-    out = out or Path("bench-out") / "pipeline"
     s = run_bench(out, n=n, size=(w, h), repeats=repeats, seed=seed, help_repeats=help_repeats,
                   echo=lambda m: typer.echo(m, err=True))
     typer.echo(format_report(s))

@@ -99,6 +99,53 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
     return draw
 
 
+def robust_least_squares(residual, x0, f_scale: float = 1.0, max_iter: int = 50,
+                         tol: float = 1e-10) -> dict:
+    """Minimise sum(soft_l1(residual(x) / f_scale)) by Levenberg-Marquardt on iteratively
+    reweighted residuals, with a forward-difference Jacobian.
+
+    The soft-L1 loss (rho(z) = 2 (sqrt(1 + z) - 1), z = (r / f_scale)^2) weighs each residual by
+    1 / sqrt(1 + z) at every step, so a corner far off counts like its distance, not its square.
+    Written here in numpy rather than taken from scipy.optimize because importing that costs a
+    fresh `handeye calibrate` more CPU than the whole refinement.  Returns x, the residual at x,
+    the number of residual evaluations and whether the step test converged."""
+    x = np.asarray(x0, float).copy()
+    r = residual(x)
+    nfev, lam, converged = 1, 1e-3, False
+    h = 1e-7
+
+    def cost(res):
+        return float(np.sum(2.0 * (np.sqrt(1.0 + (res / f_scale) ** 2) - 1.0)))
+
+    c = cost(r)
+    for _ in range(max_iter):
+        J = np.empty((len(r), len(x)))
+        for k in range(len(x)):
+            step = np.zeros_like(x)
+            step[k] = h * max(1.0, abs(x[k]))
+            J[:, k] = (residual(x + step) - r) / step[k]
+        nfev += len(x)
+        JtW = J.T * (1.0 / np.sqrt(1.0 + (r / f_scale) ** 2))
+        A, g = JtW @ J, JtW @ r
+        for _ in range(12):              # raise the damping until the step lowers the cost
+            dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+            r_new = residual(x + dx)
+            nfev += 1
+            c_new = cost(r_new)
+            if c_new <= c:
+                break
+            lam *= 10.0
+        else:                            # no step lowers the cost: x is the minimum
+            converged = True
+            break
+        x, r, drop, c = x + dx, r_new, c - c_new, c_new
+        lam = max(lam / 10.0, 1e-12)
+        if drop <= tol * max(c, 1e-300) or np.linalg.norm(dx) < tol:
+            converged = True
+            break
+    return {"x": x, "fun": r, "nfev": nfev, "converged": converged}
+
+
 def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_world_board0, setup,
                         f_scale_px: float = 1.0):
     """Least squares over X and the board pose minimising corner reprojection error (robust).
@@ -106,8 +153,6 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     Robot poses and intrinsics are held fixed.  Returns a dict with X, T_world_board, RMS before and
     after (px), and the cost evaluations.
     """
-    from scipy.optimize import least_squares
-
     T_r_inv = se3.inv(robot_side(T_base_tcp, setup))
     obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
     # Every image's corners in one array (with the image each came from), projected in one call
@@ -125,11 +170,11 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
         return (camera.project(pc) - uv_all).ravel()
 
     r0 = residual(np.zeros(12))
-    sol = least_squares(residual, np.zeros(12), loss="soft_l1", f_scale=f_scale_px, x_scale="jac",
-                        method="trf", max_nfev=200)
-    r1 = sol.fun
-    X = X0 @ se3.se3_exp(sol.x[:6])
-    return {"X": X, "T_world_board": T_world_board0 @ se3.se3_exp(sol.x[6:]),
+    sol = robust_least_squares(residual, np.zeros(12), f_scale=f_scale_px, max_iter=100)
+    r1 = sol["fun"]
+    X = X0 @ se3.se3_exp(sol["x"][:6])
+    return {"X": X, "T_world_board": T_world_board0 @ se3.se3_exp(sol["x"][6:]),
             "rms_before_px": float(np.sqrt(np.mean(r0 ** 2) * 2)),
             "rms_after_px": float(np.sqrt(np.mean(r1 ** 2) * 2)),
-            "evaluations": int(sol.nfev), "status": int(sol.status), "message": str(sol.message)}
+            "evaluations": int(sol["nfev"]), "status": int(sol["converged"]),
+            "message": "converged" if sol["converged"] else "stopped at the iteration limit"}

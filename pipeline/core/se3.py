@@ -256,16 +256,78 @@ def rotvec_from_T(T) -> np.ndarray:
     return so3_log(np.asarray(T, dtype=float)[..., :3, :3])
 
 
+def so3_from_quat_xyzw(quat_xyzw) -> np.ndarray:
+    """Quaternion(s) [qx, qy, qz, qw] (..., 4), normalised here -> rotation matrices (..., 3, 3)."""
+    q = np.asarray(quat_xyzw, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return R
+
+
+def quat_xyzw_from_so3(R) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> unit quaternions [qx, qy, qz, qw] (..., 4) with qw >= 0.
+
+    Shepperd's method: the quaternion is built from whichever of w, x, y, z has the largest
+    magnitude, so no division by a small number happens anywhere on SO(3)."""
+    R = np.asarray(R, dtype=float)
+    m = R.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    d = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], tr], axis=1)
+    k = np.argmax(d, axis=1)
+    q = np.empty((len(m), 4))
+    for i, (a, b, c) in enumerate(((0, 1, 2), (1, 2, 0), (2, 0, 1))):
+        sel = k == i
+        r = m[sel]
+        s4 = 2.0 * np.sqrt(np.maximum(1.0 + r[:, a, a] - r[:, b, b] - r[:, c, c], 0.0))
+        q[sel, a] = 0.25 * s4
+        q[sel, b] = (r[:, b, a] + r[:, a, b]) / s4
+        q[sel, c] = (r[:, c, a] + r[:, a, c]) / s4
+        q[sel, 3] = (r[:, c, b] - r[:, b, c]) / s4
+    sel = k == 3
+    r = m[sel]
+    s4 = 2.0 * np.sqrt(np.maximum(1.0 + tr[sel], 0.0))
+    q[sel, 3] = 0.25 * s4
+    q[sel, 0] = (r[:, 2, 1] - r[:, 1, 2]) / s4
+    q[sel, 1] = (r[:, 0, 2] - r[:, 2, 0]) / s4
+    q[sel, 2] = (r[:, 1, 0] - r[:, 0, 1]) / s4
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, 3:] < 0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def _axis_rotation(axis: str, a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    i = "xyz".index(axis)
+    j, k = (i + 1) % 3, (i + 2) % 3
+    R[..., i, i] = 1.0
+    R[..., j, j], R[..., j, k], R[..., k, j], R[..., k, k] = c, -s, s, c
+    return R
+
+
+def so3_from_euler(order: str, angles_rad) -> np.ndarray:
+    """Euler angles (..., 3) in radians -> rotation matrices (..., 3, 3), SciPy's convention.
+
+    Lower case (`"xyz"`) is extrinsic (fixed axes): R = R3(c) R2(b) R1(a); upper case (`"XYZ"`)
+    intrinsic (moving axes): R = R1(a) R2(b) R3(c)."""
+    a = np.asarray(angles_rad, dtype=float)
+    Rs = [_axis_rotation(ax.lower(), a[..., i]) for i, ax in enumerate(order)]
+    if order.islower():
+        return Rs[2] @ Rs[1] @ Rs[0]
+    return Rs[0] @ Rs[1] @ Rs[2]
+
+
 def T_from_quat_xyzw(t, quat_xyzw) -> np.ndarray:
     """Translation and unit quaternion [qx, qy, qz, qw] -> (..., 4, 4). Rejects non-unit input."""
-    from scipy.spatial.transform import Rotation
-
     q = np.asarray(quat_xyzw, dtype=float)
     norm = np.linalg.norm(q, axis=-1)
     if np.any(np.abs(norm - 1.0) > 1e-3):
         raise InputError(f"expected unit quaternions, got norm {float(np.max(np.abs(norm - 1))) + 1:.6g}")
-    R = Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
-    return make_T(R, t)
+    return make_T(so3_from_quat_xyzw(q), t)
 
 
 def T_from_quat_wxyz(t, quat_wxyz) -> np.ndarray:
@@ -276,12 +338,7 @@ def T_from_quat_wxyz(t, quat_wxyz) -> np.ndarray:
 
 def quat_xyzw_from_T(T) -> np.ndarray:
     """(..., 4, 4) -> unit quaternion [qx, qy, qz, qw] with qw >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    T = np.asarray(T, dtype=float)
-    q = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat()
-    q *= np.where(q[:, 3:] < 0, -1.0, 1.0)
-    return q.reshape(T.shape[:-2] + (4,))
+    return quat_xyzw_from_so3(np.asarray(T, dtype=float)[..., :3, :3])
 
 
 def quat_wxyz_from_T(T) -> np.ndarray:
@@ -299,14 +356,11 @@ def T_from_euler_deg(t, angles_deg, order: str) -> np.ndarray:
     Lower case (`"xyz"`) is extrinsic (fixed axes), upper case (`"ZYX"`) intrinsic, as in SciPy;
     UR/ROS roll-pitch-yaw is extrinsic `"xyz"` (= intrinsic `"ZYX"` applied yaw, pitch, roll).
     """
-    from scipy.spatial.transform import Rotation
-
     if not _EULER_ORDER.match(order or "") or (order.islower() == order.isupper()):
         raise InputError(f"expected an Euler order of three axes all lower (extrinsic) or all upper "
                          f"(intrinsic) case such as 'xyz' or 'ZYX', got '{order}'")
     a = np.asarray(angles_deg, dtype=float)
-    R = Rotation.from_euler(order, a.reshape(-1, 3), degrees=True).as_matrix()
-    return make_T(R.reshape(a.shape[:-1] + (3, 3)), t)
+    return make_T(so3_from_euler(order, np.radians(a)), t)
 
 
 def T_from_ur_pose(p) -> np.ndarray:

@@ -876,15 +876,13 @@ def _rotations(raw: _Raw, form: str, order, unit, path) -> np.ndarray:
         if np.any(dev > _QUAT_SILENT):
             raw.notes.append(f"{int(np.sum(dev > _QUAT_SILENT))} quaternions renormalised (largest "
                              f"norm error {dev.max():.2g})")
-        from scipy.spatial.transform import Rotation
-        return Rotation.from_quat(q / nrm[:, None]).as_matrix()
+        return se3.so3_from_quat_xyzw(q / nrm[:, None])
     # three angles
     if form == "rotvec":
         return se3.so3_exp(np.asarray(raw.rot, dtype=float))
     if form == "euler":
-        from scipy.spatial.transform import Rotation
         a = np.asarray(raw.rot, dtype=float)
-        return Rotation.from_euler(order, a, degrees=(unit == "deg")).as_matrix()
+        return se3.so3_from_euler(order, np.radians(a) if unit == "deg" else a)
     _fail(f"the file holds three rotation angles, expected --rotation rotvec or "
           f"euler-<order>-deg|rad, got '{form}'", path, None, "rotation")
 

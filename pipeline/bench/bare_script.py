@@ -1,0 +1,75 @@
+"""The bare-OpenCV baseline of `handeye bench pipeline --fresh-process`: the calls a hand-eye job
+needs and nothing else, as a user would write them in one script.
+
+Run as `python3 -m pipeline.bench.bare_script CONFIG.yaml OUT.yaml`: it reads the config's board,
+images folder and robot pose file (CSV with a header: image, x, y, z, rx, ry, rz in metres and
+radians, as the rendered sets write them), decodes every image, detects the ChArUco board, calibrates
+the camera, solves PnP per view, runs `cv2.calibrateHandEye` (Park) and writes the answer as YAML.
+It imports only cv2, numpy and yaml (this module imports nothing else from the project), so its
+process cost is the floor that `handeye calibrate` is measured against.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+
+def _board(spec: dict):
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, spec["dictionary"]))
+    board = cv2.aruco.CharucoBoard((int(spec["squares_x"]), int(spec["squares_y"])),
+                                   float(spec["square_length_m"]), float(spec["marker_length_m"]),
+                                   dictionary)
+    board.setLegacyPattern(bool(spec.get("legacy_pattern", False)))
+    return board
+
+
+def _robot_poses(path: Path) -> dict[str, np.ndarray]:
+    rows = [line.split(",") for line in path.read_text().splitlines()[1:] if line.strip()]
+    return {Path(r[0]).stem: np.array([float(v) for v in r[1:7]]) for r in rows}
+
+
+def main(config_path: str, out_path: str) -> None:
+    """Decode, detect, calibrate, PnP, hand-eye, write: the bare job."""
+    cfg_file = Path(config_path)
+    cfg = yaml.safe_load(cfg_file.read_text())
+    base = cfg_file.parent
+    board_spec = yaml.safe_load((base / cfg["board"]).read_text())
+    board = _board(board_spec)
+    detector = cv2.aruco.CharucoDetector(board)
+    corners3d = np.asarray(board.getChessboardCorners(), np.float32)
+    robot_file = cfg["robot_poses"]["path"] if isinstance(cfg["robot_poses"], dict) else cfg["robot_poses"]
+    robot = _robot_poses(base / robot_file)
+    names, objs, imgs, size = [], [], [], None
+    for p in sorted((base / cfg["images"]).iterdir()):
+        img = cv2.imread(str(p))
+        if img is None:
+            continue
+        size = (img.shape[1], img.shape[0])
+        cc, ci = detector.detectBoard(img)[:2]
+        if ci is not None and len(ci) >= 6 and p.stem in robot:
+            names.append(p.stem)
+            objs.append(corners3d[ci.ravel()])
+            imgs.append(cc.reshape(-1, 1, 2).astype(np.float32))
+    rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None)
+    R_t2b, t_t2b, R_b2c, t_b2c = [], [], [], []
+    for name, o, i in zip(names, objs, imgs):
+        _, rvec, tvec = cv2.solvePnP(o, i, K, dist)
+        R_b2c.append(cv2.Rodrigues(rvec)[0])
+        t_b2c.append(tvec)
+        pose = robot[name]
+        R_t2b.append(cv2.Rodrigues(pose[3:6])[0])
+        t_t2b.append(pose[:3].reshape(3, 1))
+    R, t = cv2.calibrateHandEye(R_t2b, t_t2b, R_b2c, t_b2c, method=cv2.CALIB_HAND_EYE_PARK)
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = R, t.ravel()
+    Path(out_path).write_text(yaml.safe_dump({"T_tcp_cam": X.tolist(), "rms_px": float(rms),
+                                              "K": K.tolist(), "views": len(names)}))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2])

@@ -1,0 +1,185 @@
+"""`handeye bench pipeline --fresh-process`: what a user pays, in whole fresh processes.
+
+Each pair runs `handeye calibrate CONFIG` with its defaults (every solver, the bootstrap, the
+verdict, the report) and the bare-OpenCV script `pipeline/bench/bare_script.py` (decode, ChArUco
+detection, calibrateCamera, solvePnP, calibrateHandEye, write a YAML) as two new interpreters, one
+after the other, the order alternating between pairs because a shared machine's load drifts.  Both
+are timed in CPU seconds (user + system, of the process and of every process it started: this
+process becomes a child subreaper, so detection workers and their forkserver are reaped here and
+their CPU counted) and in wall seconds.  `handeye --help` is timed the same way.
+
+Before the pairs, one discarded run of each warms the page cache and writes the byte-code caches
+(with `PYTHONDONTWRITEBYTECODE` unset for the children: a pip install compiles byte code when it
+installs, so a user never pays compilation after the first run).
+
+The pure parts (`summarise_fresh`, `format_fresh`) take and return plain data; `run_fresh` is the
+shell.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BARE_SCRIPT = Path(__file__).with_name("bare_script.py")
+TARGETS = {"example": 1.5, "rendered": 1.3, "help_cpu_s": 0.15}
+
+
+def _become_subreaper() -> bool:
+    """Make orphaned descendants (pool workers, forkservers) this process's children, so their
+    CPU time is collected by `wait` and shows in RUSAGE_CHILDREN (Linux only)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(36, 1, 0, 0, 0) == 0          # PR_SET_CHILD_SUBREAPER
+    except (OSError, AttributeError):
+        return False
+
+
+def _reap_all() -> None:
+    while True:
+        try:
+            pid, _ = os.waitpid(-1, 0)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            return
+
+
+def timed(cmd: list[str], env: dict) -> dict:
+    """CPU and wall seconds of one fresh process tree running `cmd`, and its exit code."""
+    import resource
+
+    _reap_all()
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, check=False)
+    wall = time.perf_counter() - t0
+    _reap_all()
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return {"cpu_s": cpu, "wall_s": wall, "returncode": p.returncode}
+
+
+def handeye_command() -> list[str]:
+    """What the `handeye` console script runs, for the code this module belongs to (an installed
+    script may point at another checkout; a launcher shim would add its own start-up)."""
+    return [sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main())"]
+
+
+def child_env() -> dict:
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def run_pairs(config: Path, out_dir: Path, pairs: int = 5, help_runs: int = 5, echo=None) -> dict:
+    """`pairs` interleaved (handeye calibrate, bare script) runs on `config`, plus `--help` runs;
+    the raw figures."""
+    say = echo or (lambda m: None)
+    subreaper = _become_subreaper()
+    env = child_env()
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    def handeye():
+        run = out_dir / "run"
+        if run.exists():
+            shutil.rmtree(run)
+        return timed(handeye_command() + ["calibrate", str(config), "-o", str(run), "--no-progress"],
+                     env)
+
+    def bare():
+        return timed([sys.executable, str(BARE_SCRIPT), str(config), str(out_dir / "bare.yaml")], env)
+
+    handeye(), bare()                                  # warm the caches; not counted
+    runs = []
+    for k in range(pairs):
+        say(f"pair {k + 1}/{pairs}")
+        if k % 2 == 0:
+            h, b = handeye(), bare()
+        else:
+            b, h = bare(), handeye()
+        runs.append({"handeye": h, "bare": b})
+    helps = [timed(handeye_command() + ["--help"], env) for _ in range(help_runs)]
+    return {"runs": runs, "help": helps, "subreaper": subreaper, "config": str(config)}
+
+
+def _med(v):
+    return float(statistics.median(v)) if v else float("nan")
+
+
+def summarise_fresh(raw: dict, target: float) -> dict:
+    """Medians, the ratio of the medians, the spread of the per-pair ratios, and the verdicts."""
+    runs = raw["runs"]
+    ok = all(r["handeye"]["returncode"] == 0 and r["bare"]["returncode"] == 0 for r in runs)
+    out = {"pairs": len(runs), "ok": ok, "target": target, "subreaper": raw.get("subreaper"),
+           "config": raw.get("config")}
+    for what in ("cpu_s", "wall_s"):
+        h = [r["handeye"][what] for r in runs]
+        b = [r["bare"][what] for r in runs]
+        ratios = sorted(x / y for x, y in zip(h, b) if y > 0)
+        out[what] = {"handeye": _med(h), "bare": _med(b),
+                     "ratio": _med(h) / _med(b) if _med(b) > 0 else float("nan"),
+                     "pair_ratio_min": ratios[0] if ratios else float("nan"),
+                     "pair_ratio_max": ratios[-1] if ratios else float("nan")}
+    help_cpu = _med([r["cpu_s"] for r in raw["help"]])
+    out["help"] = {"cpu_s": help_cpu, "wall_s": _med([r["wall_s"] for r in raw["help"]]),
+                   "target_cpu_s": TARGETS["help_cpu_s"], "pass": bool(help_cpu < TARGETS["help_cpu_s"])}
+    out["pass"] = bool(ok and out["cpu_s"]["ratio"] <= target)
+    return out
+
+
+def format_fresh(s: dict) -> str:
+    """Plain-text report of a summary."""
+    L = [f"fresh processes, {s['pairs']} interleaved pairs (medians), {s['config']}"]
+    for what, label in (("cpu_s", "CPU seconds"), ("wall_s", "wall seconds")):
+        f = s[what]
+        L.append(f"  {label:<13} handeye calibrate {f['handeye']:.3f}  bare script {f['bare']:.3f}  "
+                 f"ratio {f['ratio']:.2f}x (pairs {f['pair_ratio_min']:.2f}-{f['pair_ratio_max']:.2f}x)")
+    L.append(f"  CPU ratio target <= {s['target']}x: {'PASS' if s['pass'] else 'FAIL'}"
+             + ("" if s["ok"] else "  [A RUN FAILED: figures not comparable]")
+             + ("" if s.get("subreaper") else "  [worker processes may be uncounted: no subreaper]"))
+    h = s["help"]
+    L.append(f"  handeye --help {h['cpu_s']:.3f} s CPU, {h['wall_s']:.3f} s wall (target < "
+             f"{h['target_cpu_s']} s CPU): {'PASS' if h['pass'] else 'FAIL'}")
+    return "\n".join(L)
+
+
+def example_config() -> Path | None:
+    """The committed eye-in-hand example's config, where the repository is at hand."""
+    p = Path(__file__).resolve().parents[2] / "examples" / "eye_in_hand" / "config.yaml"
+    return p if p.is_file() else None
+
+
+def run_fresh(out_dir: str | os.PathLike, which: str = "both", pairs: int = 5, n: int = 30,
+              echo=None) -> dict:
+    """The example set and/or the rendered set (n views 1280x720); writes bench_fresh.json."""
+    import json
+
+    from pipeline.bench.pipeline import ensure_dataset
+    from pipeline.core.errors import InputError
+    from pipeline.core.fileio import write_text_atomic
+
+    out = Path(out_dir)
+    result = {}
+    if which in ("example", "both"):
+        cfg = example_config()
+        if cfg is None:
+            raise InputError("the committed example (examples/eye_in_hand/config.yaml) is not here; "
+                             "run from a checkout or use --set rendered", field="--set")
+        result["example"] = summarise_fresh(run_pairs(cfg, out / "example", pairs, echo=echo),
+                                            TARGETS["example"])
+    if which in ("rendered", "both"):
+        ds = ensure_dataset(out, n=n)
+        result["rendered"] = summarise_fresh(run_pairs(ds / "config.yaml", out / "rendered", pairs,
+                                                       echo=echo), TARGETS["rendered"])
+    write_text_atomic(out / "bench_fresh.json", json.dumps(result, indent=1, default=float))
+    return result
