@@ -13,8 +13,10 @@ from __future__ import annotations
 import dataclasses
 import enum
 import hashlib
+import json
 import math
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -99,32 +101,8 @@ def plain(obj: Any) -> Any:
     return str(obj)
 
 
-# libyaml where present: a result with per-image report data is ~10x faster to write and read.
-_SafeDumperBase = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+# libyaml where present: a result with per-image report data is ~10x faster to read.
 SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-
-
-class _Dumper(_SafeDumperBase):
-    """Lists of numbers on one line (matrix rows, vectors); everything else block style, so a 4x4
-    matrix reads as four rows."""
-
-
-def _represent_list(dumper, data: list):
-    flow = bool(data) and all(isinstance(v, (int, float, bool, type(None))) for v in data)
-    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
-
-
-def _represent_float(dumper, data: float):
-    # repr keeps every digit a float64 has: the file round-trips bit for bit.
-    text = repr(float(data))
-    if "e" in text and "." not in text:
-        mant, exp = text.split("e")
-        text = f"{mant}.0e{exp}"
-    return dumper.represent_scalar("tag:yaml.org,2002:float", text)
-
-
-_Dumper.add_representer(list, _represent_list)
-_Dumper.add_representer(float, _represent_float)
 
 
 def dump_yaml(data: dict) -> str:
@@ -132,8 +110,105 @@ def dump_yaml(data: dict) -> str:
 
 
 def _dump_plain(data: dict) -> str:
-    """dump_yaml of data that is already plain (skips a second walk over a large document)."""
-    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, allow_unicode=True, width=140)
+    """dump_yaml of data that is already plain (skips a second walk over a large document).
+
+    Emitted here rather than through PyYAML's representer, whose per-node dispatch made writing
+    a run's files a tenth of a fresh `handeye calibrate`; the layout is PyYAML's block style with
+    number lists on one line, and `yaml.load` reads back exactly the data written (floats by their
+    repr, strings quoted wherever a plain scalar could read as something else)."""
+    lines: list[str] = []
+    if isinstance(data, dict):
+        _emit_map(data, 0, lines)
+    elif isinstance(data, list):
+        _emit_seq(data, 0, lines)
+    else:
+        lines.append(_scalar(data))
+    return "\n".join(lines) + "\n" if lines else "{}\n"
+
+
+_PLAIN_TEXT = re.compile(r"[A-Za-z_][A-Za-z0-9_.+/()-]*(?: [A-Za-z0-9_.+/()-]+)*")
+_YAML_WORDS = frozenset({"y", "n", "yes", "no", "on", "off", "true", "false", "null"})
+
+
+def _text(v: str) -> str:
+    if _PLAIN_TEXT.fullmatch(v) and v.lower() not in _YAML_WORDS:
+        return v
+    # JSON's double-quoted strings are YAML's; characters YAML may not hold raw are escaped.
+    return _UNSAFE_CHAR.sub(_escape_char, json.dumps(v, ensure_ascii=False))
+
+
+# Outside these YAML wants an escape: controls, line separators, BOM, and (for libyaml) planes
+# beyond the first.
+_UNSAFE_CHAR = re.compile("[^\x20-\x7e\u00a0-\u2027\u202a-\ud7ff\ue000-\ufefe\uff00-\ufffd]")
+
+
+def _escape_char(m) -> str:
+    c = ord(m.group())
+    return f"\\U{c:08x}" if c > 0xFFFF else f"\\u{c:04x}"
+
+
+def _scalar(v) -> str:
+    t = type(v)
+    if t is str:
+        return _text(v)
+    if t is bool:
+        return "true" if v else "false"
+    if v is None:
+        return "null"
+    if t is float:
+        text = repr(v)
+        if "e" in text and "." not in text:
+            mant, exp = text.split("e")
+            text = f"{mant}.0e{exp}"
+        return text
+    if t is int:
+        return str(v)
+    raise TypeError(f"not plain data: {t.__name__}")
+
+
+def _flow(v) -> bool:
+    return type(v) is list and bool(v) and all(type(x) in (int, float, bool) or x is None for x in v)
+
+
+def _inline(v) -> str | None:
+    """The one-line form of a value, or None where it needs a block of its own."""
+    if type(v) is dict:
+        return None if v else "{}"
+    if type(v) is list:
+        if not v:
+            return "[]"
+        return "[" + ", ".join(_scalar(x) for x in v) + "]" if _flow(v) else None
+    return _scalar(v)
+
+
+def _emit_map(d: dict, indent: int, lines: list[str]) -> None:
+    pad = " " * indent
+    for k, v in d.items():
+        key = _text(k)
+        one = _inline(v)
+        if one is not None:
+            lines.append(f"{pad}{key}: {one}")
+        elif type(v) is dict:
+            lines.append(f"{pad}{key}:")
+            _emit_map(v, indent + 2, lines)
+        else:
+            lines.append(f"{pad}{key}:")
+            _emit_seq(v, indent, lines)
+
+
+def _emit_seq(items: list, indent: int, lines: list[str]) -> None:
+    pad = " " * indent
+    for v in items:
+        one = _inline(v)
+        if one is not None:
+            lines.append(f"{pad}- {one}")
+            continue
+        start = len(lines)
+        if type(v) is dict:
+            _emit_map(v, indent + 2, lines)
+        else:
+            _emit_seq(v, indent + 2, lines)
+        lines[start] = f"{pad}- " + lines[start][indent + 2:]
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
