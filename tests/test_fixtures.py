@@ -476,7 +476,8 @@ def test_a_full_disk_is_exit_2_naming_the_result_and_leaves_no_partial_file(tmp_
     code = main(_solve_args(tmp_path / "r.yaml"))
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
-    assert str(tmp_path / "r.yaml") in err[0] and "no space left on the device" in err[0]
+    # The first file of the result to be written (its report data, then the result) is named.
+    assert str(tmp_path / "r.") in err[0] and "no space left on the device" in err[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.yaml"]       # no temporary left
     assert (tmp_path / "r.yaml").read_text() == "the previous result\n"   # the old one kept
 
@@ -501,7 +502,7 @@ def test_a_read_only_folder_is_exit_2_naming_the_path(tmp_path, capsys, monkeypa
         ro.chmod(0o755)
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
-    assert str(ro / "r.yaml") in err[0] and "permission denied" in err[0]
+    assert str(ro / "r.") in err[0] and "permission denied" in err[0]   # report data or result
     assert list(ro.iterdir()) == []
 
 
