@@ -46,3 +46,16 @@ def test_stacks_keep_their_shape():
     q = np.random.default_rng(1).normal(size=(2, 5, 4))
     assert se3.so3_from_quat_xyzw(q).shape == (2, 5, 3, 3)
     assert se3.quat_xyzw_from_so3(se3.so3_from_quat_xyzw(q)).shape == (2, 5, 4)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_quats)
+def test_rpy_matches_scipy_extrinsic_xyz(q):
+    R = Rotation.from_quat(q).as_matrix()
+    assert np.allclose(se3.so3_from_euler("xyz", se3.rpy_from_so3(R)), R, atol=1e-9)
+
+
+def test_rpy_at_gimbal_lock_still_rebuilds_the_rotation():
+    for pitch in (np.pi / 2, -np.pi / 2):
+        R = se3.so3_from_euler("xyz", np.array([0.3, pitch, -0.7]))
+        assert np.allclose(se3.so3_from_euler("xyz", se3.rpy_from_so3(R)), R, atol=1e-9)

@@ -321,6 +321,17 @@ def so3_from_euler(order: str, angles_rad) -> np.ndarray:
     return Rs[0] @ Rs[1] @ Rs[2]
 
 
+def rpy_from_so3(R) -> np.ndarray:
+    """Rotation matrix (3, 3) -> roll, pitch, yaw (rad): extrinsic x, y, z, as in a URDF
+    `<origin rpy>` (R = Rz(yaw) Ry(pitch) Rx(roll)).  At pitch +-90 deg, where only roll - yaw or
+    roll + yaw is defined, roll is 0."""
+    R = np.asarray(R, dtype=float)
+    pitch = float(np.arcsin(np.clip(-R[2, 0], -1.0, 1.0)))
+    if np.hypot(R[0, 0], R[1, 0]) > 1e-9:
+        return np.array([np.arctan2(R[2, 1], R[2, 2]), pitch, np.arctan2(R[1, 0], R[0, 0])])
+    return np.array([0.0, pitch, np.arctan2(-R[0, 1], R[1, 1])])
+
+
 def T_from_quat_xyzw(t, quat_xyzw) -> np.ndarray:
     """Translation and unit quaternion [qx, qy, qz, qw] -> (..., 4, 4). Rejects non-unit input."""
     q = np.asarray(quat_xyzw, dtype=float)

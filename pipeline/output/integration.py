@@ -107,11 +107,9 @@ def ros2_launch(X, setup: str, frames: Frames, name: str) -> str:
 def moveit_launch(X, setup: str, frames: Frames) -> str:
     """The launch file MoveIt's calibration plugin exports: one static_transform_publisher with
     `args="x y z qx qy qz qw parent child"`, and the URDF xyz / rpy in a comment."""
-    from scipy.spatial.transform import Rotation
-
     parent, child = frames.parent_child(setup)
     t, q = _xyz_q(X)
-    rpy = Rotation.from_matrix(np.asarray(X, float)[:3, :3]).as_euler("xyz")
+    rpy = se3.rpy_from_so3(np.asarray(X, float)[:3, :3])
     return "\n".join([
         "<launch>",
         f"  <!-- {_what(setup, parent, child)} -->",
