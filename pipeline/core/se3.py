@@ -326,8 +326,9 @@ def rpy_from_so3(R) -> np.ndarray:
     `<origin rpy>` (R = Rz(yaw) Ry(pitch) Rx(roll)).  At pitch +-90 deg, where only roll - yaw or
     roll + yaw is defined, roll is 0."""
     R = np.asarray(R, dtype=float)
-    pitch = float(np.arcsin(np.clip(-R[2, 0], -1.0, 1.0)))
-    if np.hypot(R[0, 0], R[1, 0]) > 1e-9:
+    c = np.hypot(R[0, 0], R[1, 0])
+    pitch = float(np.arctan2(-R[2, 0], c))           # atan2, not asin: exact near +-90 deg too
+    if c > 1e-9:
         return np.array([np.arctan2(R[2, 1], R[2, 2]), pitch, np.arctan2(R[1, 0], R[0, 0])])
     return np.array([0.0, pitch, np.arctan2(-R[0, 1], R[1, 1])])
 
