@@ -323,14 +323,14 @@ def so3_from_euler(order: str, angles_rad) -> np.ndarray:
 
 def rpy_from_so3(R) -> np.ndarray:
     """Rotation matrix (3, 3) -> roll, pitch, yaw (rad): extrinsic x, y, z, as in a URDF
-    `<origin rpy>` (R = Rz(yaw) Ry(pitch) Rx(roll)).  At pitch +-90 deg, where only roll - yaw or
-    roll + yaw is defined, roll is 0."""
+    `<origin rpy>` (R = Rz(yaw) Ry(pitch) Rx(roll)).  Yaw and pitch come from the first column;
+    roll from what is left once they are taken out, so the three rebuild R to rounding even at
+    pitch +-90 deg (where only roll - yaw or roll + yaw is defined, and yaw is then 0)."""
     R = np.asarray(R, dtype=float)
-    c = np.hypot(R[0, 0], R[1, 0])
-    pitch = float(np.arctan2(-R[2, 0], c))           # atan2, not asin: exact near +-90 deg too
-    if c > 1e-9:
-        return np.array([np.arctan2(R[2, 1], R[2, 2]), pitch, np.arctan2(R[1, 0], R[0, 0])])
-    return np.array([0.0, pitch, np.arctan2(-R[0, 1], R[1, 1])])
+    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    pitch = float(np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])))
+    rest = (_axis_rotation("z", np.array(yaw)) @ _axis_rotation("y", np.array(pitch))).T @ R
+    return np.array([np.arctan2(rest[2, 1], rest[2, 2]), pitch, yaw])
 
 
 def T_from_quat_xyzw(t, quat_xyzw) -> np.ndarray:
