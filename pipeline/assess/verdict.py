@@ -32,6 +32,8 @@ class Thresholds:
     good_reprojection_px: float = 1.0
     usable_reprojection_px: float = 3.0
     min_rotation_spread_deg: float = 10.0     # motions should span rotation axes this much
+    min_motion_rotation_deg: float = 20.0     # the larger motions (90th percentile) turn this much
+    min_second_axis_rotation_deg: float = 5.0  # RMS rotation about the second principal axis
 
     def __post_init__(self):
         for a, b in (("good_rotation_deg", "usable_rotation_deg"),
@@ -98,13 +100,18 @@ def _finite(v) -> float | None:
 
 def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, samples_used=None,
           solver_distances: dict | None = None, observability: dict | None = None,
-          reprojection_px=None, thresholds: Thresholds | None = None) -> Verdict:
+          reprojection_px=None, thresholds: Thresholds | None = None,
+          conventions: dict | None = None, consensus: dict | None = None) -> Verdict:
     """Combine the trust figures into a verdict.
 
     `solver_distances`: {method: {rotation_deg, translation_mm}} from the chosen answer (failed
     solvers may carry None).  `observability`: the solver's dict; a truthy `degenerate` key, or a
     `rotation_spread_deg` / `min_axis_angle_deg` below the threshold, lowers the verdict.
     `reprojection_px`: RMS of board corners reprojected through the whole chain.
+    `conventions`: the convention check's summary; each entry of its `ties` (a reading two
+    interpretations fit equally, settled by a default) caps the verdict at usable.
+    `consensus`: the robust solve's figures (`n_samples`, `n_outliers`); rejecting a fifth or more
+    of the samples as gross outliers caps it at usable.
     """
     th = thresholds or Thresholds()
     # Each check: (its entries {check, level, text}, the figures it read); absent figures, no entry.
@@ -112,7 +119,9 @@ def judge(*, rotation_deg=None, translation_mm=None, working_distance_m=None, sa
              _samples_check(samples_used, th),
              _consensus_check(solver_distances, th),
              _observability_check(observability or {}, th),
-             _reprojection_check(reprojection_px, th))
+             _reprojection_check(reprojection_px, th),
+             _convention_check(conventions),
+             _outlier_check(consensus))
     checks, figures = [], {}
     for entries, figs in parts:
         checks += entries
@@ -158,12 +167,14 @@ def _samples_check(samples_used, th: Thresholds):
 
 
 def _consensus_check(solver_distances, th: Thresholds):
-    """How far the other solvers' answers lie from the chosen one (the median solver)."""
+    """How far the other solvers' answers lie from the chosen one (the median solver); a solver
+    that failed (no answer, or an `error`) is left out."""
     if not solver_distances:
         return [], {}
-    rs = [_finite((v or {}).get("rotation_deg")) for v in solver_distances.values()]
-    ts = [_finite((v or {}).get("translation_mm")) for v in solver_distances.values()]
-    pairs = [(r, t, m) for (r, t, m) in zip(rs, ts, solver_distances)
+    ok = {m: v for m, v in solver_distances.items() if v and not v.get("error")}
+    rs = [_finite(v.get("rotation_deg")) for v in ok.values()]
+    ts = [_finite(v.get("translation_mm")) for v in ok.values()]
+    pairs = [(r, t, m) for (r, t, m) in zip(rs, ts, ok)
              if r is not None and t is not None]
     if not pairs:
         return [], {}
@@ -181,7 +192,9 @@ def _consensus_check(solver_distances, th: Thresholds):
 
 
 def _observability_check(obs: dict, th: Thresholds):
-    """Degenerate motions, and the spread of the rotation axes (the first spread figure given)."""
+    """Degenerate motions, the spread of the rotation axes (the first spread figure given), and
+    the rotations actually present: the larger motion angles (90th percentile) and the rotation
+    about the second principal axis (two axes with real rotation determine X's rotation)."""
     entries, figures = [], {}
     if obs.get("degenerate"):
         why = obs.get("reason", obs.get("message", "see observability"))
@@ -194,7 +207,63 @@ def _observability_check(obs: dict, th: Thresholds):
             entries.append(_entry("observability", level, f"rotation axes spread {v:.3g} deg "
                                   f"(good >= {th.min_rotation_spread_deg} deg)"))
             break
-    return entries, figures
+    e, f = _rotation_size_check(obs, th)
+    return entries + e, {**figures, **f}
+
+
+def _rotation_size_check(obs: dict, th: Thresholds):
+    """Small rotations leave X weakly determined whatever the axes' spread: grade the 90th
+    percentile of the motion angles and the rotation about the second principal axis; the figures
+    also name the axis turned least (in the frame the robot motions are expressed in)."""
+    p90 = _finite(obs.get("rotation_deg_p90"))
+    about = obs.get("rotation_about_deg")
+    if p90 is None or not about or len(about) != 3:
+        return [], {}
+    second = float(about[1])
+    figures = {"rotation_deg_p90": p90, "rotation_about_deg": [float(a) for a in about],
+               "second_axis_rotation_deg": second}
+    for k in ("rotation_deg_median", "rotation_deg_max", "weakest_rotation_axis",
+              "weakest_rotation_axis_name", "rotation_axes_frame"):
+        if obs.get(k) is not None:
+            figures[k] = obs[k]
+    g_ang, g_sec = th.min_motion_rotation_deg, th.min_second_axis_rotation_deg
+    level = _grade(p90 >= g_ang and second >= g_sec, p90 >= g_ang / 3 and second >= g_sec / 3)
+    med = _finite(obs.get("rotation_deg_median"))
+    where = obs.get("weakest_rotation_axis_name")
+    frame = obs.get("rotation_axes_frame")
+    text = (f"motion rotations {'' if med is None else f'median {med:.3g} deg, '}90th percentile "
+            f"{p90:.3g} deg, {second:.3g} deg RMS about the second axis (good >= {g_ang:g} and "
+            f"{g_sec:g} deg)")
+    if where and level != "good":
+        text += f"; least rotation about the {frame} {where}"
+    return [_entry("observability", level, text)], figures
+
+
+def _convention_check(conventions: dict | None):
+    """A reading of the pose files that the data could not decide (a tie taken by default)."""
+    ties = list((conventions or {}).get("ties") or [])
+    if not ties:
+        return [], {}
+    text = ("convention tie: " + "; ".join(str(t.get("text", t)) if isinstance(t, dict) else str(t)
+                                          for t in ties)
+            + " (state --inverted / --camera-inverted if the default is wrong)")
+    return [_entry("conventions", "usable", text)], {"convention_ties": len(ties)}
+
+
+# Rejecting this share of the samples or more as gross outliers caps the verdict at usable.
+OUTLIER_SHARE_USABLE = 0.2
+
+
+def _outlier_check(consensus: dict | None):
+    """How many samples the robust solve rejected as gross outliers."""
+    if not consensus or not consensus.get("n_samples"):
+        return [], {}
+    n, k = int(consensus["n_samples"]), int(consensus.get("n_outliers") or 0)
+    share = k / n
+    text = (f"{k} of {n} samples rejected as gross outliers by the consensus "
+            f"(good below {OUTLIER_SHARE_USABLE:.0%})")
+    level = "good" if share < OUTLIER_SHARE_USABLE else "usable"
+    return [_entry("outliers", level, text)], {"outliers_rejected": k, "outlier_share": share}
 
 
 def _reprojection_check(reprojection_px, th: Thresholds):

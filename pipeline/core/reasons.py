@@ -34,6 +34,8 @@ CODES: Mapping[str, str] = {
     "moving-fast": "the robot was moving too fast when the image was taken",
     "outside-robot-log": "the sample time lies outside the robot log",
     "pairing-suspect": "its motions break the invariants every correct robot/camera pair keeps",
+    # the robust solve (solve.robust)
+    "consensus-outlier": "its pose chain is far off the consensus of the other samples",
 }
 
 

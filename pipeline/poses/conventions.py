@@ -83,6 +83,14 @@ class ConventionReport:
     warnings: list = field(default_factory=list)
     notes: list = field(default_factory=list)
     setup_source: str = "option"
+    ties: list = field(default_factory=list)
+    camera_direction_source: str = "option"
+
+    @property
+    def margin(self) -> float:
+        """The smallest margin of any reading the data decided (1.0 for a tie taken by default)."""
+        return min([self.margin_rotation, self.margin_units] +
+                   [float(t.get("margin", 1.0)) for t in self.ties])
 
     def summary(self) -> dict:
         return {"setup": self.setup, "setup_source": self.setup_source,
@@ -91,15 +99,18 @@ class ConventionReport:
                 "camera": {"holds": "T_board_cam" if self.camera_inverted else "T_cam_board",
                            "rotation": self.camera_rotation, "units": self.camera_units},
                 "margin_rotation": self.margin_rotation, "margin_units": self.margin_units,
+                "margin": self.margin, "ties": [dict(t) for t in self.ties],
+                "camera_direction_source": self.camera_direction_source,
                 "candidates": self.candidates, "units_candidates": self.units_candidates,
                 "warnings": list(self.warnings), "notes": list(self.notes)}
 
     def describe(self) -> str:
         s = self.summary()
-        return (f"conventions: {self.setup} ({self.setup_source}); robot file holds "
+        tie = "".join(f"; TIE: {t['text']} ({_margin(t.get('margin', 1.0))})" for t in self.ties)
+        return (f"conventions: {self.setup} ({self.setup_source}){tie}; robot file holds "
                 f"{s['robot']['holds']} [{self.robot_rotation}, {self.robot_units}]; camera file "
-                f"holds {s['camera']['holds']} [{self.camera_rotation}, {self.camera_units}]; "
-                f"runner-up costs {_margin(self.margin_rotation)} (interpretation), "
+                f"holds {s['camera']['holds']} [{self.camera_rotation}, {self.camera_units}] "
+                f"(direction: {self.camera_direction_source}); runner-up costs {_margin(self.margin_rotation)} (interpretation), "
                 f"{_margin(self.margin_units)} (units)")
 
 
@@ -195,7 +206,7 @@ class _Options:
     camera_inverted: bool | None
     robot_rotation: str | None
     camera_rotation: str | None
-    camera_inverted_prior: bool
+    camera_inverted_prior: bool | None
     robot_rotation_prior: str | None
     camera_rotation_prior: str | None
     robot_units_read: str
@@ -212,8 +223,9 @@ class _Options:
 
     @property
     def want_camera_inverted(self) -> bool:
-        return self.camera_inverted if self.camera_inverted is not None else \
-            self.camera_inverted_prior
+        if self.camera_inverted is not None:
+            return self.camera_inverted
+        return bool(self.camera_inverted_prior)
 
     def allowed(self, r) -> bool:
         """Does stage-1 row `r` agree with every dimension the caller fixed?"""
@@ -249,7 +261,7 @@ class _Options:
 def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | None = None,
                       robot_inverted: bool | None = None, camera_inverted: bool | None = None,
                       robot_rotation: str | None = None, camera_rotation: str | None = None,
-                      camera_inverted_prior: bool = False, robot_rotation_prior: str | None = None,
+                      camera_inverted_prior: bool | None = None, robot_rotation_prior: str | None = None,
                       camera_rotation_prior: str | None = None, robot_units_read: str = "m",
                       camera_units_read: str = "m",
                       robot_units: list | None = None, camera_units: list | None = None,
@@ -264,7 +276,9 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     `*_inverted`, `*_rotation` fix a dimension when not None (the user or the format said so);
     `robot_inverted=None` means the default (False) unless the data and a given setup say otherwise.
     `camera_inverted_prior` picks between the two members of a class the data cannot tell apart
-    (see the module docstring) when `camera_inverted` is None (cheirality: the board in front).
+    (see the module docstring) when `camera_inverted` is None: decisive cheirality (the board in
+    front); None where there is none, and then the default T_cam_board is taken and the tie is
+    reported (`ties`, a margin of 1x).
     `*_rotation_prior` (the form the column names suggest) settles near-ties of rotation forms.
     `robot_units` / `camera_units` are the unit candidates (a single entry = fixed); `units_prior`
     {"robot": "mm", "camera": "m"} the magnitude guesses used to fix the absolute scale.
@@ -284,13 +298,14 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     if n < 3:
         raise InputError(f"the convention check needs at least 3 pose pairs, got {n}")
     pairs = _pairs(n, rng)
-    warnings, notes = [], []
+    warnings, notes, ties = [], [], []
 
     # stage 1: rotation forms and directions; then what they mean for the setup
     rows = _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts)
     ok = _solvable(rows, opts)
     best, margin = _choose_interpretation(rows, ok, robot_forms, camera_forms, opts, warnings,
-                                          notes)
+                                          notes, ties)
+    c_source = _direction_tie(best, ok, opts, explicit, warnings, ties)
     final_setup, r_inv, setup_source = _resolve_setup(best, opts, notes)
     _reading_notes(best, robot_forms, camera_forms, opts, notes)
     # stage 2: units, from the chosen interpretation's figures
@@ -306,7 +321,7 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     return ConventionReport(final_setup, bool(r_inv), bool(c_inv), best["robot_rotation"],
                             best["camera_rotation"], bu["robot_units"], bu["camera_units"],
                             T_base_tcp, T_cam_board, rows, urows, margin, margin_u, warnings, notes,
-                            setup_source)
+                            setup_source, ties, c_source)
 
 
 # ------------------------------------------------------------- stage 1: forms and directions
@@ -374,11 +389,14 @@ def _member(members, opts: _Options) -> dict:
 
 
 def _choose_interpretation(rows, ok, robot_forms, camera_forms, opts: _Options, warnings,
-                           notes):
+                           notes, ties):
     """Stage 1's pick among the solvable rows `ok` and its margin over the runner-up class.
 
-    Marks every row's "class" (chosen / other); warns when the options are contradicted, settles
-    a near-tie of rotation forms by the column names, and refuses (InputError) what stays a tie.
+    Warns when the options are contradicted; settles a near-tie of rotation forms by the column
+    names, and a near-tie of directions by the default directions (a tie, in `ties`); refuses
+    (InputError) what stays a tie.  Then marks every row's "class" (chosen / other) by the final
+    pick, and the margin is the cheapest other class over the chosen one (below 1 where a
+    default or the column names kept a reading that fits slightly worse).
     """
     # P X C = W  <=>  inv(P) W inv(C) = X: inverting both sides only swaps X with the board's world
     # pose, so the data see classes {(P, C), (inv P, inv C)}; the camera prior picks the member.
@@ -390,22 +408,98 @@ def _choose_interpretation(rows, ok, robot_forms, camera_forms, opts: _Options, 
     best_cost = min(r["cost"] for r in ranked[0])
     overall = min(rows, key=lambda r: r["cost_any_units"])
     rivals = [min(m, key=lambda r: r["cost"]) for m in ranked[1:]]
-    margin = float(rivals[0]["cost"] / max(best_cost, 1e-12)) if rivals else float("inf")
-    if overall["cost_any_units"] * opts.contradiction_ratio + REL_FLOOR < best_cost:
+    contradicted = overall["cost_any_units"] * opts.contradiction_ratio + REL_FLOOR < best_cost
+    if contradicted:
         best, best_cost = _obey_contradicted_options(ok, best, best_cost, overall, robot_forms,
                                                      camera_forms, opts, warnings)
         rivals = []
-    for r in rows:
-        r["class"] = "chosen" if _class_key(r) == _class_key(best) else "other"
     if rivals and opts.close_call(rivals[0]["cost"], best_cost):
         best, best_cost, rivals = _settle_by_column_names(best, best_cost, rivals, classes, opts,
                                                           notes)
+    if rivals and opts.close_call(rivals[0]["cost"], best_cost):
+        best, best_cost, rivals = _settle_by_default_directions(best, best_cost, rivals, classes,
+                                                                opts, ties)
     if rivals and opts.close_call(rivals[0]["cost"], best_cost):
         raise InputError(
             "the pose files are ambiguous: two interpretations fit about equally ("
             + _fmt_row(best) + " vs " + _fmt_row(rivals[0]) + "); state the convention with "
             "--setup, --inverted/--camera-inverted, --rotation/--camera-rotation")
+    for r in rows:
+        r["class"] = "chosen" if _class_key(r) == _class_key(best) else "other"
+    others = [min(r["cost"] for r in m) for k, m in classes.items() if k != _class_key(best)]
+    chosen_cost = min(r["cost"] for r in classes.get(_class_key(best), [best]))
+    margin = float(min(others) / max(chosen_cost, 1e-12)) if others and not contradicted \
+        else float("inf")
     return best, margin
+
+
+def _default_directions(r, opts: _Options) -> bool:
+    """Does row `r` read both files in the default (or stated) directions under the given setup:
+    the robot file T_base_tcp, the camera file T_cam_board?  None when no setup is given (every
+    class then holds such a row, under one setup or the other)."""
+    if opts.eye_to_hand is None:
+        return None
+    want_r = bool(opts.robot_inverted) if opts.robot_inverted is not None else False
+    want_c = bool(opts.camera_inverted) if opts.camera_inverted is not None else False
+    return (r["robot_side_inverse"] != opts.eye_to_hand) == want_r and \
+        r["camera_inverted"] == want_c
+
+
+def _settle_by_default_directions(best, best_cost, rivals, classes, opts: _Options, ties):
+    """A near-tie of two classes that differ only in direction (same rotation forms) under a
+    given setup: the class holding the default directions is kept and the tie recorded with its
+    honest margin.  -> (best, best cost, rivals left open)."""
+    rv = rivals[0]
+    if (rv["robot_rotation"], rv["camera_rotation"]) != (best["robot_rotation"],
+                                                         best["camera_rotation"]):
+        return best, best_cost, rivals
+    pick = None
+    for key in (_class_key(best), _class_key(rv)):
+        members = [r for r in classes[key] if _default_directions(r, opts)]
+        if members and pick is None:
+            pick = (key, members[0])
+    if pick is None:
+        return best, best_cost, rivals
+    key, row = pick
+    cost = min(r["cost"] for r in classes[key])
+    other = min(r["cost"] for k, m in classes.items() if k != key for r in m)
+    ties.append({"what": "directions", "margin": float(other / max(cost, 1e-12)),
+                 "text": "two readings of the file directions fit about equally ("
+                         + _fmt_row(row) + " vs the runner-up at "
+                         f"{other / max(cost, 1e-12):.2f}x); the default directions (robot "
+                         "T_base_tcp, camera T_cam_board) are kept"})
+    return row, cost, []
+
+
+def _direction_tie(best, ok, opts: _Options, explicit: set, warnings, ties) -> str:
+    """Where the camera direction of the chosen class came from: the options or the format
+    (only one member allowed), decisive cheirality, or the default T_cam_board -- a tie the
+    data cannot decide (inverting both files fits exactly as well), recorded in `ties`."""
+    members = [r for r in ok if _class_key(r) == _class_key(best)]
+    if len({r["camera_inverted"] for r in members}) < 2:
+        prior = opts.camera_inverted_prior
+        if prior is not None and best["camera_inverted"] != prior and \
+                "camera_inverted" not in explicit:
+            warnings.append("WARNING: the stated options are contradicted by the data: they make "
+                            "the camera poses fit only as "
+                            + ("T_board_cam" if best["camera_inverted"] else "T_cam_board")
+                            + ", where cheirality says the opposite; best allowed "
+                            + _fmt_row(best))
+        if "camera_inverted" in explicit:
+            return "option"
+        if {"setup", "inverted"} <= explicit:
+            return "option (setup and robot direction)"
+        return "format" if opts.camera_inverted is not None else "option"
+    if opts.camera_inverted_prior is not None:
+        return "cheirality (the two readings fit exactly alike)"
+    other = [r for r in members if r["camera_inverted"] != best["camera_inverted"]][0]
+    ties.append({"what": "camera direction", "margin": 1.0,
+                 "text": "reading both pose files inverted fits exactly as well ("
+                         + ("P=inv(robot file)" if other["robot_side_inverse"] else "P=robot file")
+                         + ", camera file T_board_cam); the board is not decisively in front of "
+                         "the camera in either reading, so the default camera T_cam_board is "
+                         "taken"})
+    return "default (tie)"
 
 
 def _obey_contradicted_options(ok, best, best_cost, overall, robot_forms, camera_forms,
@@ -669,29 +763,37 @@ def _units_guesses(robot: PoseSeries, camera: PoseSeries) -> dict:
 
 def _fixed_directions(robot: PoseSeries, camera: PoseSeries, ex: dict):
     """(robot inverted, camera inverted, camera prior, why): each direction fixed by the options
-    or the format (else None), the camera's also by decisive cheirality."""
+    or the format (else None), and the cheirality prior (None where not decisive)."""
     r_inv = ex.get("inverted")
     if r_inv is None and robot.form.get("inverted_source") == "format":
         r_inv = robot.form["inverted"]
     c_inv = ex.get("camera_inverted")
     if c_inv is None and camera.form.get("inverted_source") == "format":
         c_inv = camera.form["inverted"]
+    # Cheirality is a prior only: it picks between readings that fit exactly alike, never
+    # against the data.
     c_prior, c_why = camera_direction_prior(_file_direction(camera))
-    if c_inv is None and not c_why.startswith("cheirality undecided"):
-        c_inv = c_prior          # decisive cheirality fixes the camera direction
     return r_inv, c_inv, c_prior, c_why
 
 
-def camera_direction_prior(T_file: np.ndarray) -> tuple[bool, str]:
+# Cheirality is decisive only when nearly every sample has the board in front in one reading and
+# at most half of them in the other.
+CHEIRALITY_DECISIVE, CHEIRALITY_OTHER_MAX = 0.95, 0.5
+
+
+def camera_direction_prior(T_file: np.ndarray) -> tuple[bool | None, str]:
     """(file holds T_board_cam?, why) from cheirality: in T_cam_board the board origin lies in front
-    of the camera (z > 0, OpenCV optical frame) for every sample."""
+    of the camera (z > 0, OpenCV optical frame).  None where it is not decisive: neither reading
+    has nearly all samples (CHEIRALITY_DECISIVE) in front while the other has at most
+    CHEIRALITY_OTHER_MAX of them."""
     z = T_file[:, 2, 3]
     zi = se3.inv(T_file)[:, 2, 3]
     f, fi = float(np.mean(z > 0)), float(np.mean(zi > 0))
-    if f == 1.0 and fi < 1.0:
-        return False, "the board is in front of the camera in all samples as T_cam_board"
-    if fi == 1.0 and f < 1.0:
+    if f >= CHEIRALITY_DECISIVE and fi <= CHEIRALITY_OTHER_MAX:
+        return False, (f"the board is in front of the camera as T_cam_board ({f:.0%} of samples, "
+                       f"{fi:.0%} read inverted)")
+    if fi >= CHEIRALITY_DECISIVE and f <= CHEIRALITY_OTHER_MAX:
         return True, (f"the board is in front of the camera only if the file holds T_board_cam "
                       f"({fi:.0%} vs {f:.0%} of samples)")
-    return False, (f"cheirality undecided ({f:.0%} / {fi:.0%} of samples with the board in front); "
-                   "default T_cam_board")
+    return None, (f"cheirality undecided ({f:.0%} / {fi:.0%} of samples with the board in front); "
+                  "default T_cam_board")

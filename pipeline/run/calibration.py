@@ -89,9 +89,27 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
     from pipeline.solve.motions import solve_poses
 
     s = assoc.samples
-    return solve_poses(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value, method=cfg.solve_method,
-                       others=True, refine=cfg.polish_closed_form,
-                       fallback=FALLBACK_METHOD if cfg.default_method_path else None)
+
+    def solve(P, C):
+        return solve_poses(P, C, setup=assoc.setup.value, method=cfg.solve_method,
+                           others=True, refine=cfg.polish_closed_form,
+                           fallback=FALLBACK_METHOD if cfg.default_method_path else None)
+
+    if cfg.default_method_path:
+        # The robust solve: a consensus over samples first, gross outliers dropped (solve.robust).
+        from pipeline.solve.robust import solve_with_consensus
+        return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup.value, solve)
+    return solve(s.T_base_tcp, s.T_cam_board)
+
+
+def _without_outliers(assoc: Association, sol) -> Association:
+    """The association with the robust solve's gross outliers dropped (their Reasons kept)."""
+    from dataclasses import replace
+
+    from pipeline.solve.robust import drop_outliers
+
+    samples = drop_outliers(assoc.samples, sol)
+    return assoc if samples is assoc.samples else replace(assoc, samples=samples)
 
 
 def _result_product(path: Path) -> Product:
@@ -130,6 +148,7 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
                                    cfg.default_method_path), lambda: solve_samples(cfg, assoc),
                          yaml_product("solution.yaml", HandEyeSolution.as_dict,
                                       HandEyeSolution.from_dict))
+        assoc = _without_outliers(assoc, sol)
         fb = (sol.diagnostics or {}).get("method_fallback")
         if fb:
             say(f"{fb['requested']} could not determine X ({fb['reason']}); using {fb['used']}")

@@ -181,7 +181,8 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
                     working_distance_m=wd, samples_used=len(assoc.samples.used),
                     solver_distances=distances, observability=sol.observability,
                     reprojection_px=None if summary is None else summary["rms"],
-                    thresholds=Thresholds(**cfg.thresholds))
+                    thresholds=Thresholds(**cfg.thresholds), conventions=assoc.conventions,
+                    consensus=(sol.diagnostics or {}).get("consensus"))
     return Assessment(
         uncertainty=u,
         spread={k: unc_doc.get(k) for k in ("bootstrap_rotation_deg", "bootstrap_translation_mm",

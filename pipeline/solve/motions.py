@@ -50,28 +50,66 @@ def _check_setup(setup: str):
 
 # ------------------------------------------------------------------------------- observability
 
-def observability(A) -> dict:
+def observability(A, frame: str | None = None) -> dict:
     """How well motions A determine X: rotation-axis scatter eigenvalues (ascending, sum 1) and the
     axes' spread in degrees, min/median/max motion angle (deg), the condition number of the
     translation equations `(I - R_A) t_X = ...` stacked over all motions (sqrt of the eigenvalue ratio
-    of sum (I - R_A)^T (I - R_A)), and n."""
+    of sum (I - R_A)^T (I - R_A)), and n.
+
+    From the rotations actually present (`rotation_figures`): the 90th percentile of the motion
+    angles, the RMS rotation about each principal axis of the rotation vectors, and the axis about
+    which the motions turn least, in `frame` ("tool" eye-in-hand, "base" eye-to-hand: the frame
+    the robot motions A are expressed in)."""
     A = np.asarray(A, dtype=float)
     out = rotation_axis_scatter(A)
     D = np.eye(3)[None] - A[:, :3, :3]
     N = np.einsum("nki,nkj->ij", D, D)
     lam = np.linalg.eigvalsh(N)
     out["condition_number"] = float(np.sqrt(lam[-1] / lam[0])) if lam[0] > 0 else float("inf")
+    out.update(rotation_figures(A, frame))
     return out
 
 
-def check_observable(A, min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG) -> dict:
+_AXIS_NAMES = ("x", "y", "z")
+
+
+def rotation_figures(A, frame: str | None = None) -> dict:
+    """The rotations present in motions A (k, 4, 4): `rotation_deg_p90` (90th percentile of the
+    angles), `rotation_about_deg` (ascending: RMS rotation about each principal axis of the
+    rotation vectors, sqrt of the eigenvalues of mean(w w^T)), `weakest_rotation_axis` (unit vector
+    of the least-turned principal axis), `weakest_rotation_axis_name` (the nearest axis of `frame`,
+    e.g. "z", and the angle to it) and `rotation_axes_frame`.  Two axes with real rotation
+    determine the rotation of X; the second value of `rotation_about_deg` says how much there is
+    about the weaker of those two."""
+    w = se3.so3_log(np.asarray(A, float)[:, :3, :3])
+    ang = np.degrees(np.linalg.norm(w, axis=1))
+    S = w.T @ w / max(len(w), 1)
+    lam, vec = np.linalg.eigh(S)
+    u = vec[:, 0] * (1.0 if vec[np.argmax(np.abs(vec[:, 0])), 0] >= 0 else -1.0)
+    k = int(np.argmax(np.abs(u)))
+    off = float(np.degrees(np.arccos(min(1.0, abs(u[k])))))
+    return {"rotation_deg_p90": float(np.percentile(ang, 90)) if len(ang) else 0.0,
+            "rotation_about_deg": [float(np.degrees(np.sqrt(max(x, 0.0)))) for x in lam],
+            "weakest_rotation_axis": [float(x) for x in u],
+            "weakest_rotation_axis_name": f"{_AXIS_NAMES[k]} ({off:.0f} deg off)",
+            "rotation_axes_frame": frame or "the robot motions' frame"}
+
+
+def motion_frame(setup: str) -> str:
+    """The frame the robot motions A are expressed in: the tool (eye-in-hand), the base
+    (eye-to-hand)."""
+    return "tool" if Setup.parse(setup) is Setup.EYE_IN_HAND else "base"
+
+
+def check_observable(A, min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG,
+                     frame: str | None = None) -> dict:
     """observability(A), raising SolveError with its figures for fewer than 3 motions, motions without
     rotation, or all rotations about one axis."""
     A = np.asarray(A, dtype=float)
     if len(A) < MIN_MOTIONS:
         raise SolveError(f"fewer than {MIN_MOTIONS} motions: AX=XB needs at least {MIN_MOTIONS} "
                          f"(and rotations about two different axes)", {"n": int(len(A))})
-    obs = observability(A)
+    obs = observability(A, frame)
     figures = {k: obs[k] for k in ("n", "n_rotating", "rotation_deg_max", "axis_spread_deg",
                                    "axis_scatter_eigenvalues", "condition_number")}
     if obs["n_rotating"] < 2:
@@ -208,7 +246,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     pairs = motion_pairs(n, pair_scheme, T_base_tcp=P0, t_s=t_s, lag_s=lag_s,
                          min_rot_deg=min_rot_deg, max_pairs=max_pairs, rng=rng)
     A, B = motions_from_poses(P0, C, setup, pairs)
-    obs = check_observable(A)
+    obs = check_observable(A, frame=motion_frame(setup))
     P = robot_side(P0, setup)
     if fallback is not None and fallback not in known:
         raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
@@ -239,12 +277,22 @@ def _solve_with(m, P0, P, C, A, B, setup, opencv_max_poses, kw):
     if m in OPENCV_METHODS:
         keep = _subsample_for_opencv(n, opencv_max_poses)
         X = opencv_hand_eye(P[keep], C[keep], m)
+        _refuse_placeholder(m, X, len(keep))
         return X, {"n_poses": int(len(keep)), "subsampled": bool(len(keep) < n)}
     if m in ROBOT_WORLD_METHODS:
         rw = solve_robot_world(P0, C, method=m, setup=setup)
         return rw.X, {"n_poses": n, "T_world_board": rw.T_world_board.tolist()}
     res = solve_axxb(A, B, m, **kw)
     return res.X, res.diagnostics
+
+
+def _refuse_placeholder(m, X, n_poses):
+    """OpenCV's Tsai (and others) log "Not enough informative motions" and hand back the identity
+    instead of raising; an exact identity is never a measured answer, so it is a failure."""
+    if np.array_equal(X, np.eye(4)):
+        raise SolveError(f"OpenCV {m} failed: not enough informative motions (it returned the "
+                         "identity as a placeholder; larger rotations are needed)",
+                         {"n_poses": int(n_poses)})
 
 
 def _method_or_fallback(method, fallback, answers, failures, diagnostics) -> str:

@@ -1,0 +1,323 @@
+"""`handeye bench sweep`: many seeded simulated sequences through the solve pipeline, counting the
+confident wrong answers.
+
+Each sequence (one seed) draws: the setup (eye-in-hand / eye-to-hand); stations (12-40 still
+views, paired by name) or continuous motion (robot log at 125 Hz, camera at 10-20 Hz with a clock
+offset, paired by time); camera pose noise up to 1 deg / 5 mm per axis (log-uniform from 0.02 deg /
+0.1 mm); in some sequences part of the views see the target from behind (the camera on the board's
+back side); 0-50 % gross outliers among the camera poses (rotations 10-90 deg, translations
+50-300 mm); and in some the camera file holds T_board_cam (stated with --camera-inverted in half of
+those).  The pose files are written to a folder and solved in this process by
+`pipeline.run.calibration.run_calibration`, the spine `handeye solve` runs.
+
+Per sequence: the exit status the command would give (0, 2 for InputError, 3 for
+SolveError/SyncError), the verdict, the error against the truth, and the stated 95 % uncertainty.
+A *confident wrong answer* is an exit-0 answer more than `WRONG_FACTOR` times its stated
+uncertainty from the truth (rotation or translation; no stated uncertainty counts as zero).  On the
+same paired data (the truth's pairing: index for stations, the true exposure times for streams)
+two baselines: the Kronecker closed form on every sample, and a plain RANSAC (minimal draws, the
+Kronecker solve on the largest set whose AX = XB residuals stay within a fixed 2 deg / 20 mm).
+
+Units: degrees, millimetres; seeds from `seed` upward.  Pure core `run_sweep` (rows out) and
+`sweep_tables`; the CLI prints them and writes `sweep.csv`.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.core import se3
+
+WRONG_FACTOR = 5.0
+OUTLIER_SHARES = (0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """One simulated sequence: truth, the written files and the options a user would give."""
+
+    seed: int
+    setup: str
+    kind: str                       # "stations" | "continuous"
+    noise_deg: float
+    noise_mm: float
+    outlier_share: float
+    behind_share: float
+    camera_inverted: bool
+    stated_inverted: bool
+    X: np.ndarray
+    robot_file: Path
+    camera_file: Path
+    options: dict
+    P_true_pairs: np.ndarray        # (m, 4, 4) robot poses paired with the camera poses (truth)
+    C_pairs: np.ndarray             # (m, 4, 4) camera poses as written (T_cam_board direction)
+
+
+@dataclass
+class SweepResult:
+    rows: list = field(default_factory=list)
+
+
+def _log_uniform(rng, lo, hi):
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+
+
+def _gross(rng, C, share):
+    """C with `share` of its poses corrupted by gross errors; the indices corrupted."""
+    n = len(C)
+    k = int(round(share * n))
+    idx = rng.choice(n, k, replace=False) if k else np.zeros(0, int)
+    C = C.copy()
+    for i in idx:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        C[i] = C[i] @ se3.make_T(se3.so3_exp(axis * np.radians(rng.uniform(10, 90))),
+                                 d * rng.uniform(0.05, 0.3))
+    return C, idx
+
+
+def _noise(rng, T, deg, mm):
+    E = se3.make_T(se3.so3_exp(rng.normal(0, np.radians(deg), (len(T), 3))),
+                   rng.normal(0, mm / 1000.0, (len(T), 3)))
+    return T @ E
+
+
+def _stations(rng, seed, setup, behind):
+    """(X, T_base_tcp true, T_cam_board true) of still views; `behind` share seen from the back."""
+    from pipeline.core.setup import robot_side
+    from pipeline.sim.simulate import simulate_poses
+
+    n = int(rng.integers(12, 41))
+    sp = simulate_poses(seed=seed, setup=setup, n=n)
+    C = sp.T_cam_board.copy()
+    k = int(round(behind * n))
+    if k:
+        # Seen from behind: the board turned 180 deg about its own x axis through its centre.
+        flip = se3.make_T(se3.so3_exp(np.array([np.pi, 0.0, 0.0])), np.zeros(3))
+        for i in rng.choice(n, k, replace=False):
+            C[i] = C[i] @ flip
+        # the views change, the rig does not: the robot poses follow the chain
+        P = robot_side(sp.T_fixed @ se3.inv(C) @ se3.inv(sp.X), setup)
+    else:
+        P = sp.T_base_tcp
+    return sp.X, P, C, None, None
+
+
+def _continuous(rng, seed, setup):
+    from pipeline.sim.streams import simulate_streams
+
+    s = simulate_streams(seed, setup=setup, offset_s=float(rng.uniform(-0.1, 0.1)),
+                         duration_s=float(rng.uniform(10, 16)), cam_hz=float(rng.uniform(10, 20)),
+                         cam_rot_noise_deg=0.0, cam_trans_noise_m=0.0,
+                         trajectory=str(rng.choice(["joint", "se3", "stop-and-go"])))
+    return s
+
+
+def _write_named(path, names, T):
+    from pipeline.sim.simulate import pose_csv_text
+
+    Path(path).write_text(pose_csv_text(names, T))
+
+
+def _write_timed(path, T, t_s):
+    rows = ["timestamp,x,y,z,qx,qy,qz,qw"]
+    q = se3.quat_xyzw_from_T(np.asarray(T))
+    for t, Tk, qk in zip(t_s, T, q):
+        rows.append(f"{t:.6f}," + ",".join(f"{v:.9f}" for v in (*Tk[:3, 3], *qk)))
+    Path(path).write_text("\n".join(rows) + "\n")
+
+
+def make_sequence(seed: int, folder: Path) -> Sequence:
+    """Draw and write one sequence (module docstring) into `folder`."""
+    from pipeline.associate.interpolate import slerp_poses
+
+    rng = np.random.default_rng([seed, 15])
+    setup = str(rng.choice(["eye-in-hand", "eye-to-hand"]))
+    kind = "stations" if rng.random() < 0.5 else "continuous"
+    deg, mm = _log_uniform(rng, 0.02, 1.0), _log_uniform(rng, 0.1, 5.0)
+    share = float(rng.choice(OUTLIER_SHARES))
+    behind = float(rng.choice([0.0, 0.0, 0.2, 0.4])) if kind == "stations" else 0.0
+    inverted = bool(rng.random() < 0.25)
+    stated = bool(inverted and rng.random() < 0.5)
+    folder.mkdir(parents=True, exist_ok=True)
+    rf, cf = folder / "robot.csv", folder / "camera.csv"
+    opts = {"pair_by": "name" if kind == "stations" else "time"}
+    if kind == "stations":
+        X, P, C, _, _ = _stations(rng, seed, setup, behind)
+        C = _noise(rng, C, deg, mm)
+        C, _ = _gross(rng, C, share)
+        names = [f"v{i:03d}" for i in range(len(C))]
+        _write_named(rf, names, P)
+        _write_named(cf, names, se3.inv(C) if inverted else C)
+        P_pairs = P
+    else:
+        s = _continuous(rng, seed, setup)
+        X = s.X
+        C = _noise(rng, s.cam_T_cam_board, deg, mm)
+        C, _ = _gross(rng, C, share)
+        _write_timed(rf, s.robot_T_base_tcp, s.robot_t_s)
+        _write_timed(cf, se3.inv(C) if inverted else C, s.cam_t_s)
+        P_pairs = slerp_poses(s.robot_T_base_tcp, s.robot_t_s, s.cam_t_true_s + s.offset_s)[0]
+    if stated:
+        opts["camera_inverted"] = True
+    return Sequence(seed, setup, kind, deg, mm, share, behind, inverted, stated, X, rf, cf, opts,
+                    P_pairs, C)
+
+
+def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) -> dict:
+    """The pipeline on one sequence, in this process: exit status, verdict, error, uncertainty.
+    `pair_check` False leaves the pair check out (to measure the robust solve on its own)."""
+    from pipeline.core.errors import InputError, SolveError, SyncError
+    from pipeline.run.calibration import Outputs, run_calibration
+    from pipeline.run.config import config_from_mapping
+
+    o = seq.options
+    data = {"name": f"sweep{seq.seed}",
+            "robot_poses": {"path": str(seq.robot_file)},
+            "camera_poses": {"path": str(seq.camera_file), "inverted": o.get("camera_inverted")},
+            "pair_by": o["pair_by"], "bootstrap": {"count": bootstrap, "seed": 0},
+            "pair_check": pair_check}
+    row = {"seed": seq.seed, "setup": seq.setup, "kind": seq.kind, "noise_deg": seq.noise_deg,
+           "noise_mm": seq.noise_mm, "outliers": seq.outlier_share, "behind": seq.behind_share,
+           "camera_inverted": seq.camera_inverted, "stated": seq.stated_inverted}
+    try:
+        cfg = config_from_mapping({}, seq.robot_file.parent, overrides=data)
+        run = run_calibration(cfg, Outputs(result=seq.robot_file.parent / "r.yaml"),
+                              report=False)
+    except InputError as exc:
+        return {**row, "exit": 2, "message": str(exc)[:200]}
+    except (SolveError, SyncError) as exc:
+        return {**row, "exit": 3, "message": str(exc)[:200]}
+    doc = run.result
+    Xe = np.asarray(doc["transform"]["matrix"], float)
+    u = doc.get("uncertainty") or {}
+    setup_ok = doc.get("setup") == seq.setup
+    err_r = float(se3.rotation_error_deg(seq.X, Xe)) if setup_ok else 180.0
+    err_t = float(se3.translation_error_mm(seq.X, Xe)) if setup_ok else 1e4
+    ur, ut = u.get("rotation_deg") or 0.0, u.get("translation_mm") or 0.0
+    wrong = err_r > WRONG_FACTOR * ur or err_t > WRONG_FACTOR * ut
+    return {**row, "exit": 0, "verdict": doc["verdict"]["level"], "setup_found": doc.get("setup"),
+            "err_deg": err_r, "err_mm": err_t, "unc_deg": ur, "unc_mm": ut,
+            "confident_wrong": bool(wrong), "n_dropped": int(doc["samples"]["count_dropped"])}
+
+
+def baselines(seq: Sequence, seed: int = 0) -> dict:
+    """Kronecker on every truly paired sample, and a plain RANSAC, against the truth."""
+    from pipeline.core.motion import motion_pairs, motions_from_poses
+    from pipeline.core.errors import HandEyeError
+    from pipeline.solve.axxb import pair_residuals, solve_axxb
+
+    P, C = seq.P_true_pairs, seq.C_pairs
+    pairs = motion_pairs(len(P), "all", max_pairs=3000)
+    A, B = motions_from_poses(P, C, seq.setup, pairs)
+    out = {}
+    try:
+        Xk = solve_axxb(A, B, "kronecker").X
+        out.update(kron_err_deg=float(se3.rotation_error_deg(seq.X, Xk)),
+                   kron_err_mm=float(se3.translation_error_mm(seq.X, Xk)))
+    except HandEyeError:
+        out.update(kron_err_deg=np.nan, kron_err_mm=np.nan)
+    rng = np.random.default_rng(seed)
+    best, best_n = None, -1
+    for _ in range(100):
+        tri = rng.choice(len(P), 3, replace=False)
+        sub = motion_pairs(3, "all")
+        a, b = motions_from_poses(P[tri], C[tri], seq.setup, sub)
+        try:
+            Xh = solve_axxb(a, b, "kronecker").X
+        except (HandEyeError, np.linalg.LinAlgError):
+            continue
+        rot, tr = pair_residuals(A, B, Xh)
+        inl = (rot < 2.0) & (tr < 20.0)
+        if inl.sum() > best_n:
+            best, best_n = inl, int(inl.sum())
+    try:
+        Xr = solve_axxb(A[best], B[best], "kronecker").X
+        out.update(ransac_err_deg=float(se3.rotation_error_deg(seq.X, Xr)),
+                   ransac_err_mm=float(se3.translation_error_mm(seq.X, Xr)))
+    except (HandEyeError, TypeError, IndexError, np.linalg.LinAlgError):
+        out.update(ransac_err_deg=np.nan, ransac_err_mm=np.nan)
+    return out
+
+
+def run_sweep(count: int = 500, seed: int = 0, bootstrap: int = 50, pair_check: bool = True,
+              progress=None) -> SweepResult:
+    """`count` sequences from seed `seed` upward, each written to a temporary folder and solved."""
+    res = SweepResult()
+    with tempfile.TemporaryDirectory(prefix="handeye-sweep-") as tmp:
+        for k in range(count):
+            seq = make_sequence(seed + k, Path(tmp) / f"s{seed + k}")
+            row = solve_sequence(seq, bootstrap=bootstrap, pair_check=pair_check)
+            row.update(baselines(seq))
+            res.rows.append(row)
+            if progress:
+                progress(k + 1, count)
+    return res
+
+
+def sweep_tables(res: SweepResult):
+    """The summary: counts (confident wrong, refusals by exit status, verdicts) and median errors
+    of the pipeline, Kronecker and RANSAC on the same sequences, overall and by outlier share."""
+    from pipeline.bench import Table
+
+    rows = res.rows
+    ok = [r for r in rows if r["exit"] == 0]
+    cw = [r for r in ok if r["confident_wrong"]]
+    cw_flag = [r for r in cw if r["verdict"] != "unreliable"]
+    counts = Table("sweep: outcomes", ("figure", "count"), tuple((k, str(v)) for k, v in (
+        ("sequences", len(rows)), ("exit 0", len(ok)),
+        ("confident wrong (exit 0, > 5x the stated 95 % uncertainty)", len(cw)),
+        ("  of those not flagged unreliable", len(cw_flag)),
+        ("refused, exit 2", sum(r["exit"] == 2 for r in rows)),
+        ("refused, exit 3", sum(r["exit"] == 3 for r in rows)),
+        ("verdict good", sum(r.get("verdict") == "good" for r in ok)),
+        ("verdict usable", sum(r.get("verdict") == "usable" for r in ok)),
+        ("verdict unreliable", sum(r.get("verdict") == "unreliable" for r in ok)))),
+        notes=tuple(f"confident wrong: seed {r['seed']} {r['kind']} {r['setup']} outliers "
+                    f"{r['outliers']:.0%}: {r['err_deg']:.3g} deg / {r['err_mm']:.3g} mm vs stated "
+                    f"{r['unc_deg']:.3g} deg / {r['unc_mm']:.3g} mm ({r['verdict']})"
+                    for r in cw[:20]))
+    med = []
+    for label, sel in [("all", rows)] + [(f"outliers {s:.0%}", [r for r in rows
+                                                                if r["outliers"] == s])
+                                         for s in sorted(set(OUTLIER_SHARES))]:
+        mine = [r for r in sel if r["exit"] == 0]
+        med.append((label, str(len(sel)), str(len(mine)),
+                    _med(mine, "err_mm"), _med(mine, "err_deg"),
+                    _med(mine, "kron_err_mm"), _med(sel, "kron_err_mm"),
+                    _med(mine, "ransac_err_mm"), _med(sel, "ransac_err_mm")))
+    errors = Table("sweep: median error against the truth (pipeline where it answered; baselines "
+                   "on the answered sequences and on all)",
+                   ("sequences", "n", "answered", "pipeline mm", "pipeline deg",
+                    "kronecker mm (answered)", "kronecker mm (all)", "ransac mm (answered)",
+                    "ransac mm (all)"), tuple(med))
+    return counts, errors
+
+
+def _med(rows, key) -> str:
+    v = [r[key] for r in rows if key in r and np.isfinite(r[key])]
+    return f"{np.median(v):.3g}" if v else "-"
+
+
+def write_sweep(res: SweepResult, out: Path) -> Path:
+    """The raw rows as CSV (atomically)."""
+    import csv
+    import io
+
+    from pipeline.core.fileio import write_text_atomic
+
+    keys = sorted({k for r in res.rows for k in r})
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    for r in res.rows:
+        w.writerow(r)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "sweep.csv", buf.getvalue())
+    return out / "sweep.csv"

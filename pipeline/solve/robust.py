@@ -1,0 +1,327 @@
+"""The robust solve: a consensus over samples (RANSAC-style), then a polish with a robust loss.
+
+Gross outliers (a camera pose from a mis-detection, a robot pose from another instant, a swapped
+pair) break the least squares: one bad sample pulls X by tens of millimetres, and with a third of
+them the answer is wrong while every solver agrees with it.  Between "drop a few" (the pair check)
+and "refuse all" sits this step:
+
+1. **hypotheses**: seeded draws of 3 samples (2 independent motions and a third for the
+   translation); the pair check's conjugation invariants (`screw_invariants`: rotation angle and
+   screw pitch agree whatever X is) reject contaminated draws before any solve; X from a closed
+   form on the 3 motions (rotation by aligning the rotation vectors, translation by least
+   squares on `(R_A - I) t_X = R_X t_B - t_A`);
+2. **score**: every sample's pose chain `P[i] @ X @ C[i]` against the draw's board pose, as the
+   displacement it causes at the working distance (`L * angle + |translation|`, the metric of
+   `refine_chain`); the draw with the least 40 % quantile wins (least median of squares, tolerant
+   of up to 60 % outliers, no threshold needed in advance);
+3. **inliers**: from the winner, re-solved on its inliers by the chain least squares, a few rounds:
+   a sample is an outlier when its rotation or its translation residual exceeds `K_OUTLIER` times
+   the inliers' median (a scale estimated from the data, with small floors);
+4. **polish**: on the inliers, iteratively reweighted Gauss-Newton on the chain residuals with a
+   Huber loss at `HUBER_K` times the median residual, so moderate outliers weigh less.
+
+Only where the consensus finds outliers does the answer change: the default solve runs on the
+inliers, the Huber polish replaces the least-squares polish, and the outliers are dropped with the
+Reason `consensus-outlier`.  Where no consensus set holds at least `MIN_CONSENSUS_SHARE` of the
+samples (and `MIN_CONSENSUS` of them), the data cannot decide: SolveError (exit 3) with figures.
+
+Frames and units (docs/conventions.md): `P` the robot side (T_base_tcp eye-in-hand, T_tcp_base
+eye-to-hand), `C` = T_cam_board, (n, 4, 4), metres; figures in degrees and millimetres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.core.errors import SolveError
+from pipeline.core.reasons import Reason
+from pipeline.core.setup import robot_side
+
+HYPOTHESES = 400            # draws of 3 samples (about 50 suffice at 50 % outliers for 99.9 %)
+SCORE_SAMPLES = 600         # samples scored per hypothesis (an even subset above this)
+QUANTILE = 0.4              # hypotheses ranked by this quantile of the chain residuals
+K_OUTLIER = 4.0             # outlier: residual above this many times the inliers' median
+HUBER_K = 2.0               # Huber threshold of the polish, times the median residual norm
+FLOOR_DEG, FLOOR_MM = 0.02, 0.1   # floors of the residual scale (exact synthetic data)
+MIN_CONSENSUS_SHARE = 0.4
+MIN_CONSENSUS = 4
+INLIER_ROUNDS = 4
+POLISH_ITERATIONS = 15
+# The cheap test: a draw whose motions break the invariants by more than this many times the
+# typical (20th percentile) break over all motions, and this floor, is skipped unsolved.
+PRETEST_FACTOR, PRETEST_DEG, PRETEST_MM = 6.0, 3.0, 30.0
+
+
+@dataclass(frozen=True)
+class Consensus:
+    """What the consensus found: `inliers` (n,) bool, X and the board pose W of the inliers'
+    chain least squares, per-sample residuals against them (`rot_deg`, `trans_mm`), the scale
+    used (`scale_deg`, `scale_mm`: the inliers' medians) and the figures for the result."""
+
+    inliers: np.ndarray
+    X: np.ndarray
+    W: np.ndarray
+    rot_deg: np.ndarray
+    trans_mm: np.ndarray
+    scale_deg: float
+    scale_mm: float
+    figures: dict = field(default_factory=dict)
+
+    @property
+    def n_outliers(self) -> int:
+        return int((~self.inliers).sum())
+
+    def reasons(self) -> list:
+        """A Reason per sample (None for the inliers)."""
+        out = []
+        for i, ok in enumerate(self.inliers):
+            out.append(None if ok else Reason(
+                "consensus-outlier", f"its pose chain is off the consensus of the other samples by "
+                f"{self.rot_deg[i]:.3g} deg, {self.trans_mm[i]:.3g} mm (outlier above "
+                f"{K_OUTLIER:g}x the inliers' median {self.scale_deg:.3g} deg, "
+                f"{self.scale_mm:.3g} mm)"))
+        return out
+
+
+# ------------------------------------------------------------------------------ hypotheses
+
+def closed_form_many(A, B):
+    """X (K, 4, 4) from K small sets of motions A, B (K, m, 4, 4), m >= 2: the rotation aligning
+    the rotation vectors (w_A = R_X w_B; SVD, determinant fixed), the translation by least
+    squares on (R_A - I) t_X = R_X t_B - t_A.  Also the second singular value of the alignment
+    (K,) as a degeneracy figure (near 0: the motions turn about one axis)."""
+    wA = se3.so3_log(A[..., :3, :3])
+    wB = se3.so3_log(B[..., :3, :3])
+    H = np.einsum("kmi,kmj->kij", wA, wB)
+    U, S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.broadcast_to(np.eye(3), H.shape).copy()
+    D[:, 2, 2] = d
+    R = U @ D @ Vt
+    M = A[..., :3, :3] - np.eye(3)
+    rhs = np.einsum("kij,kmj->kmi", R, B[..., :3, 3]) - A[..., :3, 3]
+    N = np.einsum("kmai,kmaj->kij", M, M) + 1e-12 * np.eye(3)
+    g = np.einsum("kmai,kma->ki", M, rhs)
+    t = np.linalg.solve(N, g[..., None])[..., 0]
+    X = np.broadcast_to(np.eye(4), H.shape[:1] + (4, 4)).copy()
+    X[:, :3, :3], X[:, :3, 3] = R, t
+    return X, S[:, 1]
+
+
+def _draws(n: int, count: int, rng) -> np.ndarray:
+    """(count, 3) sample triples, distinct within a draw."""
+    d = np.stack([rng.choice(n, 3, replace=False) for _ in range(count)])
+    return d
+
+
+def _pretest(P, C, draws):
+    """(K,) bool: the draw's 3 motions keep the conjugation invariants within the tolerance
+    scaled from the typical break over all draws, and turn enough to fix an axis."""
+    from pipeline.associate.pair_check import screw_invariants
+
+    i, j = draws[:, [1, 2, 2]], draws[:, [0, 0, 1]]
+    A = se3.inv(P[j]) @ P[i]
+    B = C[j] @ se3.inv(C[i])
+    aA, _, pA = screw_invariants(A.reshape(-1, 4, 4))
+    aB, _, pB = screw_invariants(B.reshape(-1, 4, 4))
+    d_ang = np.degrees(np.abs(aA - aB)).reshape(-1, 3)
+    d_pit = 1000 * np.abs(pA - pB).reshape(-1, 3)
+    tol_ang = max(PRETEST_DEG, PRETEST_FACTOR * float(np.percentile(d_ang, 20)))
+    tol_pit = max(PRETEST_MM, PRETEST_FACTOR * float(np.percentile(d_pit, 20)))
+    turning = np.degrees(np.minimum(aA, aB)).reshape(-1, 3) >= 1.0
+    ok = np.all(d_ang <= tol_ang, axis=1) & np.all(d_pit <= tol_pit, axis=1) & \
+        (turning.sum(axis=1) >= 2)
+    return ok, A, B
+
+
+def chain_residuals(P, C, X, W):
+    """Per-sample (rotation deg, translation mm) of inv(W) @ P[i] @ X @ C[i] for one X, W, or
+    for K of them at once (X, W (K, 4, 4) -> (K, n))."""
+    E = se3.inv(W)[..., None, :, :] @ P @ X[..., None, :, :] @ C
+    return np.degrees(se3.rotation_angle_rad(E[..., :3, :3])), 1000 * np.linalg.norm(E[..., :3, 3], axis=-1)
+
+
+def _best_hypothesis(P, C, L, rng):
+    """(X, W, figures) of the draw with the least QUANTILE of the chain residual."""
+    n = len(P)
+    draws = _draws(n, HYPOTHESES, rng)
+    ok, A, B = _pretest(P, C, draws)
+    if ok.sum() < 5:
+        ok[:] = True            # the invariants say little here: score every draw
+    draws, A, B = draws[ok], A[ok], B[ok]
+    X, sv = closed_form_many(A, B)
+    good = sv > 1e-6 * np.maximum(np.max(sv), 1e-300)
+    draws, X = draws[good], X[good]
+    if len(X) == 0:
+        raise SolveError("the consensus found no draw of 3 samples that determines X (the motions "
+                         "turn about one axis)", {"n_samples": int(n)})
+    W = _mean_chain(P[draws] @ X[:, None] @ C[draws])
+    sub = np.arange(n) if n <= SCORE_SAMPLES else np.unique(
+        np.linspace(0, n - 1, SCORE_SAMPLES).round().astype(int))
+    rot, tr = chain_residuals(P[sub], C[sub], X, W)
+    d = L * np.radians(rot) + tr / 1000.0
+    cost = np.quantile(d, QUANTILE, axis=1)
+    k = int(np.argmin(cost))
+    return X[k], W[k], {"hypotheses": int(HYPOTHESES), "passed_pretest": int(ok.sum()),
+                        "best_quantile_mm": float(1000 * cost[k])}
+
+
+def _mean_chain(E):
+    """The mean of chains (K, m, 4, 4): rotations averaged then projected, translations averaged."""
+    M = E.mean(axis=1)
+    M[:, :3, :3] = se3.project_to_so3(M[:, :3, :3])
+    M[:, 3] = [0.0, 0.0, 0.0, 1.0]
+    return M
+
+
+def _working_distance(C) -> float:
+    return float(max(np.median(np.linalg.norm(C[:, :3, 3], axis=-1)), 1e-3))
+
+
+# ------------------------------------------------------------------------------- consensus
+
+def _classify(rot, tr):
+    """(inliers, scale_deg, scale_mm) from residuals: start from the best half by the combined
+    figure, then re-threshold at K_OUTLIER x the inliers' medians until the set holds."""
+    z = rot / max(float(np.median(rot)), 1e-12) + tr / max(float(np.median(tr)), 1e-12)
+    inl = z <= np.quantile(z, 0.5)
+    for _ in range(10):
+        s_deg = max(float(np.median(rot[inl])), FLOOR_DEG)
+        s_mm = max(float(np.median(tr[inl])), FLOOR_MM)
+        new = (rot <= K_OUTLIER * s_deg) & (tr <= K_OUTLIER * s_mm)
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    return inl, s_deg, s_mm
+
+
+def consensus(P, C, *, seed: int = 0) -> Consensus:
+    """The consensus over samples (module docstring, steps 1-3) on robot side P and camera C."""
+    from pipeline.solve.motions import refine_chain_many
+
+    P = np.asarray(P, float)
+    C = np.asarray(C, float)
+    n = len(P)
+    if n < MIN_CONSENSUS:
+        raise SolveError(f"the consensus needs at least {MIN_CONSENSUS} samples",
+                         {"n_samples": int(n)})
+    rng = np.random.default_rng(seed)
+    L = _working_distance(C)
+    X, W, figures = _best_hypothesis(P, C, L, rng)
+    rot, tr = chain_residuals(P, C, X, W)
+    inl, s_deg, s_mm = _classify(rot, tr)
+    for _ in range(INLIER_ROUNDS):
+        if inl.sum() < MIN_CONSENSUS:
+            break
+        Xr, Wr, ok = refine_chain_many(P[inl][None], C[inl][None], X, W, iterations=20)
+        if not ok[0]:
+            break
+        X, W = Xr[0], Wr[0]
+        rot, tr = chain_residuals(P, C, X, W)
+        new, s_deg, s_mm = _classify(rot, tr)
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    figures.update(n_samples=int(n), n_inliers=int(inl.sum()), n_outliers=int((~inl).sum()),
+                   scale_deg=s_deg, scale_mm=s_mm, threshold_factor=K_OUTLIER, seed=int(seed))
+    need = max(MIN_CONSENSUS, int(np.ceil(MIN_CONSENSUS_SHARE * n)))
+    if inl.sum() < need:
+        raise SolveError(f"no consensus: the largest set of samples whose pose chains agree holds "
+                         f"{int(inl.sum())} of {n} (needed {need}); the rest disagree by more "
+                         f"than {K_OUTLIER:g}x its median residual", figures)
+    return Consensus(inl, X, W, rot, tr, s_deg, s_mm, figures)
+
+
+# ---------------------------------------------------------------------------------- polish
+
+def robust_polish(P, C, X0, W0, iterations: int = POLISH_ITERATIONS):
+    """Huber-weighted least squares of (X, W) on the chains `P[i] @ X @ C[i] == W`: the residual
+    and exact Jacobian of `refine_chain`, reweighted each Gauss-Newton step with the Huber
+    threshold at HUBER_K x the median residual norm.  Returns (X, W, figures)."""
+    from pipeline.solve.motions import _chain_residual_jacobian
+
+    P = np.asarray(P, float)[None]
+    C = np.asarray(C, float)[None]
+    L = np.array([_working_distance(C[0])])
+    X, W = np.asarray(X0, float)[None].copy(), np.asarray(W0, float)[None].copy()
+    c = None
+    for it in range(iterations):
+        r, J = _chain_residual_jacobian(P, C, X, W, L)
+        norm = np.linalg.norm(r[0], axis=1)
+        c = HUBER_K * max(float(np.median(norm)), 1e-9)
+        w = np.where(norm <= c, 1.0, c / np.maximum(norm, 1e-300))
+        H = np.einsum("m,mki,mkj->ij", w, J[0], J[0])
+        g = np.einsum("m,mki,mk->i", w, J[0], r[0])
+        H += 1e-12 * np.trace(H) * np.eye(12)
+        try:
+            delta = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        if not np.all(np.isfinite(delta)):
+            break
+        X = X @ se3.se3_exp(delta[None, :6])
+        W = W @ se3.se3_exp(delta[None, 6:])
+        if np.max(np.abs(delta)) < 1e-12:
+            break
+    X[0, :3, :3] = se3.project_to_so3(X[0, :3, :3])
+    figures = {"applied": True, "loss": "huber", "huber_threshold_mm": 1000 * c,
+               "iterations": it + 1, "n_samples": int(P.shape[1]),
+               "downweighted": int((w < 1).sum()),
+               "moved_rotation_deg": float(se3.rotation_error_deg(X0, X[0])),
+               "moved_translation_mm": float(se3.translation_error_mm(X0, X[0]))}
+    return X[0], W[0], figures
+
+
+# ------------------------------------------------------------------------------- the step
+
+def solve_with_consensus(T_base_tcp, T_cam_board, setup: str, solve, *, seed: int = 0):
+    """The robust solve around `solve(T_base_tcp, T_cam_board) -> HandEyeSolution`.
+
+    The consensus runs first; without outliers `solve` runs on every sample unchanged (the
+    figures go to `diagnostics["consensus"]`).  With outliers `solve` runs on the inliers, the
+    Huber polish starts from its answer and becomes X (`answers["refined"]`), and
+    `diagnostics["consensus"]["dropped"]` lists the outliers (indices into the samples given)
+    with their Reason details, which `drop_outliers` applies to the samples."""
+    from pipeline.core.motion import motions_from_poses
+    from pipeline.solve.motions import _solution
+
+    P0 = np.asarray(T_base_tcp, float)
+    C = np.asarray(T_cam_board, float)
+    P = robot_side(P0, setup)
+    cons = consensus(P, C, seed=seed)
+    if cons.n_outliers == 0:
+        sol = solve(P0, C)
+        sol.diagnostics["consensus"] = cons.figures
+        return sol
+    keep = cons.inliers
+    sol = solve(P0[keep], C[keep])
+    X, _, pol = robust_polish(P[keep], C[keep], sol.X, sol.T_world_board)
+    answers = {**sol.answers, "refined": X}
+    diag = dict(sol.diagnostics)
+    pol["start_method"] = (diag.get("refinement") or {}).get("start_method", sol.method)
+    diag["refinement"] = pol
+    reasons = cons.reasons()
+    diag["consensus"] = {**cons.figures, "dropped": [int(i) for i in np.flatnonzero(~keep)],
+                         "details": [reasons[i].detail for i in np.flatnonzero(~keep)]}
+    A, B = motions_from_poses(P0[keep], C[keep], setup, sol.pairs)
+    return _solution(setup, X, sol.method, answers, sol.pairs, A, B, P[keep], C[keep],
+                     sol.observability, diag)
+
+
+def drop_outliers(samples, solution):
+    """The samples with the consensus outliers of `solution` (indices into the used samples the
+    solve was given) dropped with the Reason `consensus-outlier`; unchanged without any."""
+    cons = (solution.diagnostics or {}).get("consensus") or {}
+    dropped = cons.get("dropped") or []
+    if not dropped:
+        return samples
+    m = len(samples.used)
+    keep = np.ones(m, dtype=bool)
+    reasons = [None] * m
+    for i, detail in zip(dropped, cons.get("details") or [""] * len(dropped)):
+        keep[i] = False
+        reasons[i] = Reason("consensus-outlier", detail)
+    return samples.drop(keep, reasons)
