@@ -55,6 +55,10 @@ def solve(
         None, "--offset-s", help="t_robot = t_cam + offset_s (default: estimated where pairing is "
                                  "by time)."),
     max_gap_s: Optional[float] = typer.Option(None, "--max-gap-s"),
+    camera_scale: Optional[str] = typer.Option(
+        None, "--camera-scale", help="metric | free: the camera poses' translations known only up "
+                                     "to one scale factor (monocular SLAM, visual odometry); the "
+                                     "scale is estimated with X (default metric)."),
     check: bool = typer.Option(True, "--check/--no-check",
                                help="Check the conventions against the data (default on)."),
     bootstrap: Optional[int] = typer.Option(None, "--bootstrap", help="Bootstrap re-solves "
@@ -77,7 +81,7 @@ def solve(
         "setup": setup, "method": method, "polish": refine, "pair_by": pair_by,
         "image_times": None if image_times is None else str(image_times.resolve()),
         "image_time_pattern": image_time_pattern, "offset_s": offset_s, "max_gap_s": max_gap_s,
-        "check_conventions": check,
+        "check_conventions": check, "camera_scale": camera_scale,
         "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None},
     }
     cfg = config_from_mapping({}, Path.cwd(), overrides=data)     # every value from the command line

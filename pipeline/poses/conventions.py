@@ -136,7 +136,7 @@ def _default_solver(A, B, method):
     return solve_axxb(A, B, method=method).X
 
 
-def _score(P, C, pairs, solver, method, unit_factors):
+def _score(P, C, pairs, solver, method, unit_factors, scale_free: bool = False):
     """Scale-free consistency figures of one interpretation.
 
     Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
@@ -144,7 +144,8 @@ def _score(P, C, pairs, solver, method, unit_factors):
     and with it every residual; the ratio does not).  Translation, for each (robot factor, camera
     factor) in `unit_factors`: the median AX=XB translation residual and the board's position
     spread, each divided by the geometric mean of the robot and camera motion translations, with
-    t_X refitted by least squares for that scaling.
+    t_X refitted by least squares for that scaling.  With `scale_free` (the camera translations
+    known up to one factor) the camera factor is refitted with t_X.
     """
     A, B = relative_motions(P, C, pairs)
     ang = se3.rotation_angle_rad(A[:, :3, :3])
@@ -171,6 +172,9 @@ def _score(P, C, pairs, solver, method, unit_factors):
     I3 = np.eye(3)
     for key, (fr, fc) in unit_factors.items():
         tA, tB = A[:, :3, 3] * fr, B[:, :3, 3] * fc
+        if scale_free:
+            fc *= _free_scale(RA, tA, tB, R)
+            tB = B[:, :3, 3] * fc
         L = (I3[None] - RA).reshape(-1, 3)
         rhs = (tA - tB @ R.T).reshape(-1)
         t = np.linalg.lstsq(L, rhs, rcond=None)[0]
@@ -187,6 +191,14 @@ def _score(P, C, pairs, solver, method, unit_factors):
         units[key] = u
     f["units"] = units
     return f
+
+
+def _free_scale(RA, tA, tB, R) -> float:
+    """The factor s of (I - R_A) t_X + s R t_B = t_A by least squares (1 where it is not
+    positive: this reading does not fit)."""
+    L = np.concatenate([(np.eye(3)[None] - RA), (tB @ R.T)[:, :, None]], axis=2).reshape(-1, 4)
+    x = np.linalg.lstsq(L, tA.reshape(-1), rcond=None)[0]
+    return float(x[3]) if np.isfinite(x[3]) and x[3] > 0 else 1.0
 
 
 def _scale(T, factor):
@@ -216,6 +228,7 @@ class _Options:
     units_prior: dict
     ambiguity_ratio: float
     contradiction_ratio: float
+    camera_scale_free: bool = False
 
     @property
     def eye_to_hand(self) -> bool | None:
@@ -268,7 +281,8 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
                       units_prior: dict | None = None, explicit: dict | None = None,
                       method: str = "kronecker-2step", solver=None, seed: int = 0,
                       ambiguity_ratio: float = AMBIGUITY_RATIO,
-                      contradiction_ratio: float = CONTRADICTION_RATIO) -> ConventionReport:
+                      contradiction_ratio: float = CONTRADICTION_RATIO,
+                      camera_scale_free: bool = False) -> ConventionReport:
     """Score the interpretations and keep the consistent one.
 
     `robot_forms` / `camera_forms`: {rotation form: (m, 4, 4) paired poses in the *file's* direction,
@@ -284,6 +298,8 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     {"robot": "mm", "camera": "m"} the magnitude guesses used to fix the absolute scale.
     `explicit` names the dimensions the user stated by option ({"setup", "robot_inverted", ...}:
     contradicting them warns instead of silently overruling).  `solver(A, B, method) -> X`.
+    `camera_scale_free`: the camera translations are known up to one factor (refitted per
+    candidate; the units then cannot be told from the data and stay as read).
     """
     solver = solver or _default_solver
     explicit = set(explicit or ())
@@ -292,7 +308,7 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
                     robot_units_read, camera_units_read,
                     tuple(robot_units or [robot_units_read]),
                     tuple(camera_units or [camera_units_read]), dict(units_prior or {}),
-                    ambiguity_ratio, contradiction_ratio)
+                    ambiguity_ratio, contradiction_ratio, camera_scale_free)
     rng = np.random.default_rng(seed)
     n = len(robot_forms[next(iter(robot_forms))])
     if n < 3:
@@ -342,7 +358,7 @@ def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Opt
         F = robot_forms[rf]
         P = se3.inv(F) if e_r else F
         C = se3.inv(camera_forms[cf]) if c_inv else camera_forms[cf]
-        fig = _score(P, C, pairs, solver, method, combos)
+        fig = _score(P, C, pairs, solver, method, combos, opts.camera_scale_free)
         rows.append(_candidate_row(rf, cf, e_r, c_inv, fig, opts))
     return rows
 
@@ -681,7 +697,7 @@ def _forms(series: PoseSeries, alternatives: list):
 
 def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str | None = None,
                  explicit: dict | None = None, method: str = "kronecker-2step", solver=None,
-                 seed: int = 0) -> ConventionReport:
+                 seed: int = 0, camera_scale_free: bool = False) -> ConventionReport:
     """The check on two read files and their pairing (pipeline.associate.pairing.Pairing).
 
     `explicit`: the options the user stated, e.g. {"units": "mm", "rotation": None, "inverted":
@@ -704,10 +720,12 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str |
         camera_rotation_prior=_column_rotation(camera),
         camera_inverted_prior=c_prior, robot_units_read=robot.form.get("units", "m"),
         camera_units_read=camera.form.get("units", "m"),
-        robot_units=_unit_candidates(robot, "units", ex),
-        camera_units=_unit_candidates(camera, "camera_units", ex),
+        robot_units=[robot.form.get("units", "m")] if camera_scale_free else
+        _unit_candidates(robot, "units", ex),
+        camera_units=[camera.form.get("units", "m")] if camera_scale_free else
+        _unit_candidates(camera, "camera_units", ex),
         units_prior=_units_guesses(robot, camera), explicit={k for k in ex}, method=method,
-        solver=solver, seed=seed)
+        solver=solver, seed=seed, camera_scale_free=camera_scale_free)
     if "camera_inverted" not in ex:
         rep.notes.append(f"camera direction: {c_why}")
     return rep

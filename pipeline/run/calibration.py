@@ -79,7 +79,8 @@ def association_key(cfg: CalibrationConfig) -> tuple:
     """Every option the association stages read."""
     return (None if cfg.setup is None else cfg.setup.value, cfg.pair_by, cfg.offset_s, cfg.max_gap_s,
             cfg.check_conventions, cfg.pair_check, cfg.dedup, cfg.robot_poses.read_options(),
-            None if cfg.camera_poses is None else cfg.camera_poses.read_options())
+            None if cfg.camera_poses is None else cfg.camera_poses.read_options(),
+            cfg.camera_scale)
 
 
 def solve_samples(cfg: CalibrationConfig, assoc: Association):

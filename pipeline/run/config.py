@@ -119,6 +119,9 @@ def _solve_fields() -> dict:
                         "every sample's chain; null: on for the default method only"),
         "refine": Field(Bool(), True, "with images: also refine X on the corner reprojection "
                         "(reported beside the answer)"),
+        "camera_scale": Field(Str(("metric", "free")), "metric", "metric: the camera poses' "
+                              "translations are in their stated units; free: known up to one "
+                              "scale factor (monocular SLAM, visual odometry), estimated with X"),
     }
 
 
@@ -165,6 +168,8 @@ THRESHOLD_DOCS = {
     "good_reprojection_px": "corners reprojected through the whole chain (RMS), good",
     "usable_reprojection_px": "the same for usable",
     "min_rotation_spread_deg": "spread of the motions' rotation axes for a good verdict",
+    "min_motion_rotation_deg": "90th percentile of the motions' rotation angles for a good verdict",
+    "min_second_axis_rotation_deg": "RMS rotation about the motions' second principal axis, good",
 }
 
 
@@ -231,6 +236,7 @@ class CalibrationConfig:
     method: str | None = None
     polish: bool | None = None
     refine: bool = True
+    camera_scale: str = "metric"
     ground_truth: Path | None = None
     bootstrap_count: int = 200
     seed: int = 0
@@ -334,7 +340,7 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
         image_time_pattern=d["image_time_pattern"], pair_by=d["pair_by"], offset_s=d["offset_s"],
         max_gap_s=d["max_gap_s"], check_conventions=d["check_conventions"],
         pair_check=d["pair_check"], dedup=Dedup(**d["dedup"]), method=d["method"],
-        polish=d["polish"], refine=d["refine"],
+        polish=d["polish"], refine=d["refine"], camera_scale=d["camera_scale"],
         ground_truth=_resolve(d["ground_truth"], base, src, "ground_truth", kind="file"),
         bootstrap_count=d["bootstrap"]["count"], seed=d["bootstrap"]["seed"],
         thresholds=dict(d["thresholds"]), description=d["description"],

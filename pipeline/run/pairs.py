@@ -170,7 +170,8 @@ def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
     if not cfg.check_conventions:
         return None
     try:
-        return check_series(robot, camera.series, p_used, setup=cfg.setup, explicit=_explicit(cfg))
+        return check_series(robot, camera.series, p_used, setup=cfg.setup, explicit=_explicit(cfg),
+                            camera_scale_free=cfg.camera_scale == "free")
     except InputError:
         pc = check_pairing(p_used.T_base_tcp, p_used.T_cam_board, on_fail="return")
         if pc.verdict == "wrong":
@@ -198,6 +199,22 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
                    rep.camera_inverted, cfg.camera_poses.time_column)
     return robot2, PoseSeries(cam2.T, camera.series.t_s, camera.series.names, cam2.source, cam2.form,
                               "camera")
+
+
+def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSeries, by: str,
+                  offset: dict | None, setup: Setup):
+    """With `camera_scale: free`: (the camera series with its translations scaled to metres, the
+    scale's figures), the scale estimated with X on the pairs under the decided reading
+    (pipeline.solve.scale); (cam_c, None) when the camera is metric."""
+    from pipeline.solve.scale import estimate_camera_scale, scaled
+
+    if cfg.camera_scale != "free":
+        return cam_c, None
+    p = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg, series=cam_c)
+    if len(p) < MIN_SAMPLES + 1:
+        raise too_few(paired_samples(camera, p), "with a free camera scale")
+    est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup.value, seed=cfg.seed)
+    return replace(cam_c, T=scaled(cam_c.T, est["scale"])), est
 
 
 # --------------------------------------------------------------------------------- 3. time
@@ -311,6 +328,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     rep = decide_conventions(cfg, robot, camera, p_used)
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
+    cam_c, scale = metric_camera(cfg, robot_c, camera, cam_c, by, offset, setup)
     if offset is not None and offset["estimated"]:
         offset = refine_offset(robot_c, camera, cam_c, setup)
     p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
@@ -322,6 +340,8 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
         raise too_few(samples, "(after the filters)")
     pairing = {**plain(p_used.summary()), "by": by, "why": why, "robot_samples": len(robot),
                "camera_samples": len(camera.samples), "robot_form": plain(robot_c.form)}
+    if scale is not None:
+        pairing["camera_scale"] = plain(scale)
     pairing["notes"] = [f"pair-by {by} ({why})"] + [n for n in pairing.get("notes", [])
                                                      if not n.startswith("pair-by ")]
     return Association(

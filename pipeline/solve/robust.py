@@ -12,11 +12,12 @@ and "refuse all" sits this step:
    squares on `(R_A - I) t_X = R_X t_B - t_A`);
 2. **score**: every sample's pose chain `P[i] @ X @ C[i]` against the draw's board pose, as the
    displacement it causes at the working distance (`L * angle + |translation|`, the metric of
-   `refine_chain`); the draw with the least 40 % quantile wins (least median of squares, tolerant
-   of up to 60 % outliers, no threshold needed in advance);
-3. **inliers**: from the winner, re-solved on its inliers by the chain least squares, a few rounds:
-   a sample is an outlier when its rotation or its translation residual exceeds `K_OUTLIER` times
-   the inliers' median (a scale estimated from the data, with small floors);
+   `refine_chain`); the draw with the least 20 % quantile wins (a least-quantile rule: a
+   consensus of 40 % of the samples outranks any outlier, no threshold needed in advance);
+3. **inliers**: from the winner's core (its best 20 % of samples), re-solved by the chain least
+   squares on its inliers, a few rounds: a sample is an outlier when its rotation or its
+   translation residual exceeds `K_OUTLIER` times the inliers' median (a scale estimated from the
+   data, grown from the core's, with small floors);
 4. **polish**: on the inliers, iteratively reweighted Gauss-Newton on the chain residuals with a
    Huber loss at `HUBER_K` times the median residual, so moderate outliers weigh less.
 
@@ -42,13 +43,13 @@ from pipeline.core.setup import robot_side
 
 HYPOTHESES = 400            # draws of 3 samples (about 50 suffice at 50 % outliers for 99.9 %)
 SCORE_SAMPLES = 600         # samples scored per hypothesis (an even subset above this)
-QUANTILE = 0.4              # hypotheses ranked by this quantile of the chain residuals
+MIN_CONSENSUS_SHARE = 0.4
+QUANTILE = MIN_CONSENSUS_SHARE / 2   # hypotheses ranked by this quantile of the chain residuals
 K_OUTLIER = 4.0             # outlier: residual above this many times the inliers' median
 HUBER_K = 2.0               # Huber threshold of the polish, times the median residual norm
 FLOOR_DEG, FLOOR_MM = 0.02, 0.1   # floors of the residual scale (exact synthetic data)
-MIN_CONSENSUS_SHARE = 0.4
 MIN_CONSENSUS = 4
-INLIER_ROUNDS = 4
+INLIER_ROUNDS = 8
 POLISH_ITERATIONS = 15
 # The cheap test: a draw whose motions break the invariants by more than this many times the
 # typical (20th percentile) break over all motions, and this floor, is skipped unsolved.
@@ -88,11 +89,13 @@ class Consensus:
 
 # ------------------------------------------------------------------------------ hypotheses
 
-def closed_form_many(A, B):
+def closed_form_many(A, B, scale_free: bool = False):
     """X (K, 4, 4) from K small sets of motions A, B (K, m, 4, 4), m >= 2: the rotation aligning
     the rotation vectors (w_A = R_X w_B; SVD, determinant fixed), the translation by least
-    squares on (R_A - I) t_X = R_X t_B - t_A.  Also the second singular value of the alignment
-    (K,) as a degeneracy figure (near 0: the motions turn about one axis)."""
+    squares on (R_A - I) t_X = R_X t_B - t_A -- with `scale_free`, on
+    (R_A - I) t_X - s R_X t_B = -t_A for (t_X, s), the camera translations known up to s.
+    Returns (X, second singular value of the alignment (K,): near 0 where the motions turn about
+    one axis, s (K,): ones unless scale_free)."""
     wA = se3.so3_log(A[..., :3, :3])
     wB = se3.so3_log(B[..., :3, :3])
     H = np.einsum("kmi,kmj->kij", wA, wB)
@@ -101,14 +104,23 @@ def closed_form_many(A, B):
     D = np.broadcast_to(np.eye(3), H.shape).copy()
     D[:, 2, 2] = d
     R = U @ D @ Vt
-    M = A[..., :3, :3] - np.eye(3)
-    rhs = np.einsum("kij,kmj->kmi", R, B[..., :3, 3]) - A[..., :3, 3]
-    N = np.einsum("kmai,kmaj->kij", M, M) + 1e-12 * np.eye(3)
+    K, m = A.shape[:2]
+    Rt = np.einsum("kij,kmj->kmi", R, B[..., :3, 3])
+    M = np.zeros((K, m, 3, 4))
+    M[..., :3] = A[..., :3, :3] - np.eye(3)
+    if scale_free:
+        M[..., 3] = -Rt
+        rhs = -A[..., :3, 3]
+    else:
+        M = M[..., :3]
+        rhs = Rt - A[..., :3, 3]
+    q = M.shape[-1]
+    N = np.einsum("kmai,kmaj->kij", M, M) + 1e-12 * np.eye(q)
     g = np.einsum("kmai,kma->ki", M, rhs)
-    t = np.linalg.solve(N, g[..., None])[..., 0]
-    X = np.broadcast_to(np.eye(4), H.shape[:1] + (4, 4)).copy()
-    X[:, :3, :3], X[:, :3, 3] = R, t
-    return X, S[:, 1]
+    x = np.linalg.solve(N, g[..., None])[..., 0]
+    X = np.broadcast_to(np.eye(4), (K, 4, 4)).copy()
+    X[:, :3, :3], X[:, :3, 3] = R, x[:, :3]
+    return X, S[:, 1], (x[:, 3] if scale_free else np.ones(K))
 
 
 def _draws(n: int, count: int, rng) -> np.ndarray:
@@ -117,9 +129,10 @@ def _draws(n: int, count: int, rng) -> np.ndarray:
     return d
 
 
-def _pretest(P, C, draws):
+def _pretest(P, C, draws, scale_free: bool = False):
     """(K,) bool: the draw's 3 motions keep the conjugation invariants within the tolerance
-    scaled from the typical break over all draws, and turn enough to fix an axis."""
+    scaled from the typical break over all draws, and turn enough to fix an axis (the screw
+    pitch only where the camera is metric)."""
     from pipeline.associate.pair_check import screw_invariants
 
     i, j = draws[:, [1, 2, 2]], draws[:, [0, 0, 1]]
@@ -131,42 +144,60 @@ def _pretest(P, C, draws):
     d_pit = 1000 * np.abs(pA - pB).reshape(-1, 3)
     tol_ang = max(PRETEST_DEG, PRETEST_FACTOR * float(np.percentile(d_ang, 20)))
     tol_pit = max(PRETEST_MM, PRETEST_FACTOR * float(np.percentile(d_pit, 20)))
-    turning = np.degrees(np.minimum(aA, aB)).reshape(-1, 3) >= 1.0
-    ok = np.all(d_ang <= tol_ang, axis=1) & np.all(d_pit <= tol_pit, axis=1) & \
-        (turning.sum(axis=1) >= 2)
+    # Every motion of a draw must turn: three samples close together (a stretch of a continuous
+    # stream) fit their neighbours whatever X is.
+    ang = np.degrees(np.minimum(aA, aB)).reshape(-1, 3)
+    turning = ang >= max(1.0, 0.3 * float(np.median(ang)))
+    pitch_ok = np.ones(len(draws), bool) if scale_free else np.all(d_pit <= tol_pit, axis=1)
+    ok = np.all(d_ang <= tol_ang, axis=1) & pitch_ok & np.all(turning, axis=1)
     return ok, A, B
 
 
-def chain_residuals(P, C, X, W):
+def chain_residuals(P, C, X, W, s=None):
     """Per-sample (rotation deg, translation mm) of inv(W) @ P[i] @ X @ C[i] for one X, W, or
-    for K of them at once (X, W (K, 4, 4) -> (K, n))."""
+    for K of them at once (X, W (K, 4, 4) -> (K, n)); `s` (K,) scales C's translations."""
+    C = _scaled_many(C, s)
     E = se3.inv(W)[..., None, :, :] @ P @ X[..., None, :, :] @ C
-    return np.degrees(se3.rotation_angle_rad(E[..., :3, :3])), 1000 * np.linalg.norm(E[..., :3, 3], axis=-1)
+    return (np.degrees(se3.rotation_angle_rad(E[..., :3, :3])),
+            1000 * np.linalg.norm(E[..., :3, 3], axis=-1))
 
 
-def _best_hypothesis(P, C, L, rng):
-    """(X, W, figures) of the draw with the least QUANTILE of the chain residual."""
+def _scaled_many(C, s):
+    """C (n, 4, 4) with translations x s: (n, 4, 4) for a scalar, (K, n, 4, 4) for s (K,)."""
+    if s is None:
+        return C
+    s = np.asarray(s, float)
+    out = np.broadcast_to(C, s.shape + C.shape).copy()
+    out[..., :3, 3] *= s[..., None, None]
+    return out
+
+
+def _best_hypothesis(P, C, L, rng, scale_free: bool = False):
+    """(X, W, s, figures) of the draw with the least QUANTILE of the chain residual."""
     n = len(P)
     draws = _draws(n, HYPOTHESES, rng)
-    ok, A, B = _pretest(P, C, draws)
+    ok, A, B = _pretest(P, C, draws, scale_free)
     if ok.sum() < 5:
         ok[:] = True            # the invariants say little here: score every draw
     draws, A, B = draws[ok], A[ok], B[ok]
-    X, sv = closed_form_many(A, B)
-    good = sv > 1e-6 * np.maximum(np.max(sv), 1e-300)
-    draws, X = draws[good], X[good]
+    X, sv, sc = closed_form_many(A, B, scale_free)
+    good = (sv > 1e-6 * np.maximum(np.max(sv), 1e-300)) & (sc > 0)
+    draws, X, sc = draws[good], X[good], sc[good]
     if len(X) == 0:
         raise SolveError("the consensus found no draw of 3 samples that determines X (the motions "
                          "turn about one axis)", {"n_samples": int(n)})
-    W = _mean_chain(P[draws] @ X[:, None] @ C[draws])
+    Cd = C[draws].copy()
+    Cd[..., :3, 3] *= sc[:, None, None]
+    W = _mean_chain(P[draws] @ X[:, None] @ Cd)
     sub = np.arange(n) if n <= SCORE_SAMPLES else np.unique(
         np.linspace(0, n - 1, SCORE_SAMPLES).round().astype(int))
-    rot, tr = chain_residuals(P[sub], C[sub], X, W)
+    rot, tr = chain_residuals(P[sub], C[sub], X, W, sc if scale_free else None)
     d = L * np.radians(rot) + tr / 1000.0
     cost = np.quantile(d, QUANTILE, axis=1)
     k = int(np.argmin(cost))
-    return X[k], W[k], {"hypotheses": int(HYPOTHESES), "passed_pretest": int(ok.sum()),
-                        "best_quantile_mm": float(1000 * cost[k])}
+    return X[k], W[k], float(sc[k]), {"hypotheses": int(HYPOTHESES),
+                                      "passed_pretest": int(ok.sum()),
+                                      "best_quantile_mm": float(1000 * cost[k])}
 
 
 def _mean_chain(E):
@@ -183,12 +214,17 @@ def _working_distance(C) -> float:
 
 # ------------------------------------------------------------------------------- consensus
 
-def _classify(rot, tr):
-    """(inliers, scale_deg, scale_mm) from residuals: start from the best half by the combined
-    figure, then re-threshold at K_OUTLIER x the inliers' medians until the set holds."""
+def _classify(rot, tr, core_only: bool = False):
+    """(inliers, scale_deg, scale_mm) from residuals: start from a core, the best
+    MIN_CONSENSUS_SHARE / 2 of the samples by the combined figure (inliers whenever a large enough
+    consensus exists), then re-threshold at K_OUTLIER x the inliers' medians until the set holds:
+    the scale grows from the core's to the whole consensus', never from the outliers'."""
     z = rot / max(float(np.median(rot)), 1e-12) + tr / max(float(np.median(tr)), 1e-12)
-    inl = z <= np.quantile(z, 0.5)
-    for _ in range(10):
+    inl = z <= np.quantile(z, 0.5 * MIN_CONSENSUS_SHARE)
+    if core_only:
+        return inl, max(float(np.median(rot[inl])), FLOOR_DEG), \
+            max(float(np.median(tr[inl])), FLOOR_MM)
+    for _ in range(30):
         s_deg = max(float(np.median(rot[inl])), FLOOR_DEG)
         s_mm = max(float(np.median(tr[inl])), FLOOR_MM)
         new = (rot <= K_OUTLIER * s_deg) & (tr <= K_OUTLIER * s_mm)
@@ -198,10 +234,10 @@ def _classify(rot, tr):
     return inl, s_deg, s_mm
 
 
-def consensus(P, C, *, seed: int = 0) -> Consensus:
-    """The consensus over samples (module docstring, steps 1-3) on robot side P and camera C."""
-    from pipeline.solve.motions import refine_chain_many
-
+def consensus(P, C, *, seed: int = 0, scale_free: bool = False) -> Consensus:
+    """The consensus over samples (module docstring, steps 1-3) on robot side P and camera C;
+    with `scale_free` the camera translations are known up to one factor, estimated with each
+    hypothesis and refined on the inliers (solve.scale.fit_scale; `figures["scale"]`)."""
     P = np.asarray(P, float)
     C = np.asarray(C, float)
     n = len(P)
@@ -210,29 +246,46 @@ def consensus(P, C, *, seed: int = 0) -> Consensus:
                          {"n_samples": int(n)})
     rng = np.random.default_rng(seed)
     L = _working_distance(C)
-    X, W, figures = _best_hypothesis(P, C, L, rng)
-    rot, tr = chain_residuals(P, C, X, W)
-    inl, s_deg, s_mm = _classify(rot, tr)
+    X, W, sc, figures = _best_hypothesis(P, C, L, rng, scale_free)
+    rot, tr = chain_residuals(P, _scaled_many(C, sc), X, W)
+    inl, s_deg, s_mm = _classify(rot, tr, core_only=True)
     for _ in range(INLIER_ROUNDS):
         if inl.sum() < MIN_CONSENSUS:
             break
-        Xr, Wr, ok = refine_chain_many(P[inl][None], C[inl][None], X, W, iterations=20)
-        if not ok[0]:
+        try:
+            X, W, sc = _inlier_fit(P[inl], C[inl], X, W, scale_free)
+        except SolveError:
             break
-        X, W = Xr[0], Wr[0]
-        rot, tr = chain_residuals(P, C, X, W)
+        rot, tr = chain_residuals(P, _scaled_many(C, sc), X, W)
         new, s_deg, s_mm = _classify(rot, tr)
         if np.array_equal(new, inl):
             break
         inl = new
     figures.update(n_samples=int(n), n_inliers=int(inl.sum()), n_outliers=int((~inl).sum()),
                    scale_deg=s_deg, scale_mm=s_mm, threshold_factor=K_OUTLIER, seed=int(seed))
+    if scale_free:
+        figures["scale"] = float(sc)
     need = max(MIN_CONSENSUS, int(np.ceil(MIN_CONSENSUS_SHARE * n)))
     if inl.sum() < need:
         raise SolveError(f"no consensus: the largest set of samples whose pose chains agree holds "
                          f"{int(inl.sum())} of {n} (needed {need}); the rest disagree by more "
                          f"than {K_OUTLIER:g}x its median residual", figures)
     return Consensus(inl, X, W, rot, tr, s_deg, s_mm, figures)
+
+
+def _inlier_fit(P, C, X, W, scale_free):
+    """(X, W, scale) of the chain least squares on the inliers, from (X, W)."""
+    from pipeline.solve.motions import refine_chain_many
+
+    if scale_free:
+        from pipeline.solve.scale import fit_scale
+
+        X, W, sc, _ = fit_scale(P, C, X)
+        return X, W, sc
+    Xr, Wr, ok = refine_chain_many(P[None], C[None], X, W, iterations=20)
+    if not ok[0]:
+        raise SolveError("the inliers' chain least squares did not converge")
+    return Xr[0], Wr[0], 1.0
 
 
 # ---------------------------------------------------------------------------------- polish

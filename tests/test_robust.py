@@ -1,0 +1,187 @@
+"""The robust solve, failed solvers, observability from the rotations present, the free camera
+scale: seeded synthetic sets with known truth (pipeline.sim.simulate)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.assess.verdict import judge
+from pipeline.core import se3
+from pipeline.core.errors import SolveError
+from pipeline.core.setup import robot_side
+from pipeline.sim.simulate import perturb, simulate_poses, pose_csv_text
+from pipeline.solve.motions import solve_poses
+from pipeline.solve.robust import consensus, solve_with_consensus
+from pipeline.solve.scale import estimate_camera_scale, scaled
+
+
+def _noisy(seed, setup="eye-in-hand", n=30, cam=(0.2, 1.0), robot=(0.05, 0.3)):
+    rng = np.random.default_rng(seed)
+    sp = simulate_poses(seed=seed, setup=setup, n=n)
+    return (sp, perturb(sp.T_base_tcp, rng, *robot), perturb(sp.T_cam_board, rng, *cam), rng)
+
+
+def _gross(C, rng, share):
+    n = len(C)
+    idx = rng.choice(n, int(round(share * n)), replace=False)
+    C = C.copy()
+    for i in idx:
+        w = rng.normal(size=3)
+        C[i] = C[i] @ se3.make_T(se3.so3_exp(w / np.linalg.norm(w) * np.radians(rng.uniform(10, 90))),
+                                 rng.normal(size=3) * 0.1)
+    return C, np.sort(idx)
+
+
+def _default(setup):
+    return lambda P, C: solve_poses(P, C, setup=setup, others=False, fallback="kronecker")
+
+
+def _err_mm(truth, X):
+    return float(se3.translation_error_mm(truth, X))
+
+
+@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+def test_forty_percent_gross_outliers_rejected_within_1_5x_of_inlier_only(setup):
+    robust, inlier_only, plain = [], [], []
+    for seed in range(6):
+        sp, P, C, rng = _noisy(seed, setup)
+        Cg, idx = _gross(C, rng, 0.4)
+        keep = np.setdiff1d(np.arange(len(C)), idx)
+        solve = _default(setup)
+        sol = solve_with_consensus(P, Cg, setup, solve)
+        assert sol.diagnostics["consensus"]["dropped"] == idx.tolist()
+        assert len(sol.diagnostics["consensus"]["details"]) == len(idx)
+        robust.append(_err_mm(sp.X, sol.X))
+        inlier_only.append(_err_mm(sp.X, solve(P[keep], C[keep]).X))
+        plain.append(_err_mm(sp.X, solve(P, Cg).X))
+    assert np.median(robust) <= 1.5 * np.median(inlier_only)
+    assert np.median(plain) > 10 * np.median(robust)       # what the consensus is for
+
+
+def test_clean_set_keeps_every_sample_and_the_same_answer():
+    for seed in range(4):
+        sp, P, C, _ = _noisy(seed, n=25)
+        solve = _default("eye-in-hand")
+        sol = solve_with_consensus(P, C, "eye-in-hand", solve)
+        assert sol.diagnostics["consensus"]["n_outliers"] == 0
+        assert "dropped" not in sol.diagnostics["consensus"]
+        assert np.allclose(sol.X, solve(P, C).X)
+
+
+def test_no_consensus_is_refused_with_figures():
+    sp, P, C, rng = _noisy(3, n=20)
+    Cg, _ = _gross(C, rng, 0.75)
+    with pytest.raises(SolveError, match="no consensus") as e:
+        consensus(robot_side(P, "eye-in-hand"), Cg)
+    assert e.value.figures["n_samples"] == 20
+
+
+def test_outliers_dropped_with_reasons_through_the_pipeline(tmp_path):
+    from pipeline.run.calibration import Outputs, run_calibration
+    from pipeline.run.config import config_from_mapping
+
+    sp, P, C, rng = _noisy(11, n=30)
+    Cg, idx = _gross(C, rng, 0.4)
+    names = [f"v{i:02d}" for i in range(len(P))]
+    (tmp_path / "r.csv").write_text(pose_csv_text(names, P))
+    (tmp_path / "c.csv").write_text(pose_csv_text(names, Cg))
+    cfg = config_from_mapping({}, tmp_path, overrides={
+        "robot_poses": str(tmp_path / "r.csv"), "camera_poses": str(tmp_path / "c.csv"),
+        "setup": "eye-in-hand", "check_conventions": False, "pair_check": False,
+        "bootstrap": {"count": 20}})
+    run = run_calibration(cfg, Outputs(result=tmp_path / "h.yaml"), report=False)
+    doc = run.result
+    dropped = {d["name"]: d["code"] for d in doc["samples"]["dropped"]}
+    assert dropped == {names[i]: "consensus-outlier" for i in idx}
+    X = np.asarray(doc["transform"]["matrix"])
+    assert _err_mm(sp.X, X) < 5.0
+    assert any(c["check"] == "outliers" and c["level"] == "usable"
+               for c in doc["verdict"]["checks"])
+
+
+def test_failed_tsai_is_recorded_not_answered():
+    rng = np.random.default_rng(0)
+    X = se3.make_T(se3.so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 0.1, 3))
+    W = se3.make_T(se3.so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 0.5, 3))
+    P = np.stack([se3.make_T(se3.so3_exp(np.radians(1.0) * rng.normal(0, 1, 3)),
+                             rng.normal(0, 0.1, 3)) for _ in range(12)])
+    C = se3.inv(P @ X) @ W
+    sol = solve_poses(P, C, setup="eye-in-hand", others=True, fallback="kronecker")
+    assert "tsai" not in sol.answers and "tsai" not in sol.distances
+    assert "not enough informative motions" in sol.diagnostics["failures"]["tsai"]
+    # a failed entry in the distances is left out of the consensus
+    v = judge(solver_distances={"park": {"rotation_deg": 0.01, "translation_mm": 0.1},
+                                "tsai": {"rotation_deg": None, "translation_mm": None,
+                                         "error": "failed"}})
+    assert "tsai" not in v.checks[-1]["text"]
+
+
+def test_small_rotations_are_never_good_on_observability():
+    # A set like the real UR one: relative rotations of a few degrees, under 20 at most.
+    rng = np.random.default_rng(4)
+    P = np.stack([se3.make_T(se3.so3_exp(np.radians(4.0) * rng.normal(0, 1, 3)),
+                             rng.normal(0, 0.1, 3)) for _ in range(20)])
+    X = se3.make_T(se3.so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 0.1, 3))
+    C = se3.inv(P @ X) @ se3.make_T(np.eye(3), [0.5, 0, 0])
+    sol = solve_poses(P, C, setup="eye-in-hand", others=False)
+    obs = sol.observability
+    assert obs["rotation_deg_max"] < 25 and obs["axis_spread_deg"] > 10
+    v = judge(observability=obs)
+    levels = [c["level"] for c in v.checks if c["check"] == "observability"]
+    assert "good" in levels and set(levels) != {"good"}    # spread good, angles not
+    assert v.figures["rotation_deg_p90"] == pytest.approx(obs["rotation_deg_p90"])
+    assert v.figures["rotation_axes_frame"] == "tool" and len(v.figures["rotation_about_deg"]) == 3
+    # wide rotations are good
+    sp, P2, C2, _ = _noisy(1, n=20)
+    v2 = judge(observability=solve_poses(P2, C2, others=False).observability)
+    assert {c["level"] for c in v2.checks if c["check"] == "observability"} == {"good"}
+
+
+def test_weakest_rotation_axis_is_the_one_missing():
+    from pipeline.solve.motions import motion_frame, rotation_figures
+
+    rng = np.random.default_rng(2)
+    # motions turning tens of degrees about axes in the x-y plane, hardly about z
+    w = np.radians(30.0) * rng.normal(0, 1, (40, 3)) * np.array([1.0, 1.0, 0.02])
+    A = se3.make_T(se3.so3_exp(w), rng.normal(0, 0.1, (40, 3)))
+    f = rotation_figures(A, motion_frame("eye-to-hand"))
+    assert f["rotation_axes_frame"] == "base" and motion_frame("eye-in-hand") == "tool"
+    assert f["rotation_about_deg"][0] < 0.1 * f["rotation_about_deg"][1]
+    assert abs(f["weakest_rotation_axis"][2]) > 0.99
+    assert f["weakest_rotation_axis_name"].startswith("z")
+
+
+@pytest.mark.parametrize("k", [0.1, 0.35, 3.0, 10.0])
+def test_free_camera_scale_matches_the_metric_solve(k):
+    setup = "eye-in-hand" if k < 1 else "eye-to-hand"
+    sp, P, C, _ = _noisy(int(10 * k), setup, n=30, cam=(0.05, 0.2), robot=(0.02, 0.1))
+    metric = _default(setup)(P, C).X
+    est = estimate_camera_scale(P, scaled(C, k), setup)
+    assert abs(est["scale"] * k - 1) < 0.005
+    X = _default(setup)(P, scaled(C, k * est["scale"])).X
+    assert se3.rotation_error_deg(metric, X) < 0.1 and se3.translation_error_mm(metric, X) < 1.0
+
+
+def test_free_camera_scale_through_solve(tmp_path, capsys):
+    from cli.main import main
+    from pipeline.core.fileio import read_yaml
+
+    sp, P, C, _ = _noisy(5, "eye-in-hand", n=25, cam=(0.05, 0.2), robot=(0.02, 0.1))
+    names = [f"v{i:02d}" for i in range(len(P))]
+    (tmp_path / "r.csv").write_text(pose_csv_text(names, P))
+    (tmp_path / "c.csv").write_text(pose_csv_text(names, scaled(C, 4.0)))
+    args = ["solve", "--robot-poses", str(tmp_path / "r.csv"), "--camera-poses",
+            str(tmp_path / "c.csv"), "--setup", "eye-in-hand", "--bootstrap", "10"]
+    assert main(args + ["--camera-scale", "free", "-o", str(tmp_path / "free.yaml")]) == 0
+    doc = read_yaml(tmp_path / "free.yaml")
+    cs = doc["pairing"]["camera_scale"]
+    assert cs["mode"] == "free" and abs(cs["scale"] * 4.0 - 1) < 0.005
+    X = np.asarray(doc["transform"]["matrix"])
+    assert se3.rotation_error_deg(sp.X, X) < 0.1 and se3.translation_error_mm(sp.X, X) < 2.0
+    # the default stays metric: the same files are no answer (refused or far off)
+    code = main(args + ["-o", str(tmp_path / "metric.yaml")])
+    if code == 0 and (tmp_path / "metric.yaml").exists():
+        Xm = np.asarray(read_yaml(tmp_path / "metric.yaml")["transform"]["matrix"])
+        assert "camera_scale" not in read_yaml(tmp_path / "metric.yaml")["pairing"]
+        assert se3.translation_error_mm(sp.X, Xm) > 5.0
