@@ -240,3 +240,72 @@ def test_degenerate_motion_is_a_solve_error_not_a_convention_guess():
     Cz = se3.make_T(np.swapaxes(Rz, 1, 2), C[:, :3, 3])
     with pytest.raises(SolveError):
         check_conventions({"matrix": P}, {"matrix": Cz}, setup="eye-in-hand")
+
+
+# ------------------------------------------------------------------------------------ ties
+
+_FLIP = se3.make_T(Rotation.from_euler("x", 180, degrees=True).as_matrix(), np.zeros(3))
+
+
+def _facing_scene(seed):
+    """A scene whose board frame faces the camera (z towards it): the board is in front of the
+    camera in both readings of the camera file, so cheirality cannot decide."""
+    X, T, C = scene(seed=seed)
+    C = C @ _FLIP
+    assert camera_direction_prior(C)[0] is None and camera_direction_prior(se3.inv(C))[0] is None
+    return X, T, C
+
+
+def test_tie_takes_the_default_directions_and_says_so(tmp_path):
+    X, T, C = _facing_scene(21)
+    rep = run(tmp_path, T, C, setup="eye-in-hand")
+    assert not rep.camera_inverted and not rep.robot_inverted
+    assert rep.ties and rep.ties[0]["margin"] == pytest.approx(1.0)
+    assert rep.camera_direction_source == "default (tie)"
+    assert rep.margin == pytest.approx(1.0) and rep.summary()["ties"]
+    line = rep.describe()
+    assert "TIE (1x)" in line and "runner-up costs" not in line      # no wide margin printed
+    assert_X(rep, X, "eye-in-hand")
+
+
+def test_tie_default_is_wrong_for_an_inverted_file_but_lowers_the_verdict(tmp_path):
+    from pipeline.assess.verdict import judge
+
+    X, T, C = _facing_scene(22)
+    rep = run(tmp_path, T, se3.inv(C), setup="eye-in-hand")
+    assert rep.ties and not rep.camera_inverted        # the data cannot tell: the default
+    v = judge(conventions=rep.summary())
+    assert any(c["check"] == "conventions" and c["level"] == "usable" for c in v.checks)
+    assert "convention tie" in " ".join(v.reasons)
+
+
+def test_stated_camera_direction_always_wins(tmp_path):
+    X, T, C = _facing_scene(23)
+    rep = run(tmp_path, T, se3.inv(C), setup="eye-in-hand", camera_kw={"inverted": True},
+              explicit={"camera_inverted": True})
+    assert rep.camera_inverted and not rep.ties and rep.camera_direction_source == "option"
+    assert_X(rep, X, "eye-in-hand")
+    # and against decisive cheirality too: obeyed, with a loud warning
+    X, T, C = scene(seed=24)
+    rep = run(tmp_path, T, C, setup="eye-in-hand", camera_kw={"inverted": True},
+              explicit={"camera_inverted": True})
+    assert rep.camera_inverted and rep.camera_direction_source == "option"
+
+
+def test_cheirality_counts_only_where_decisive():
+    _, _, C = scene(seed=25)
+    assert camera_direction_prior(C)[0] is False
+    assert camera_direction_prior(se3.inv(C))[0] is True
+    part = C.copy()
+    part[:6, :3, 3] *= -1.0            # a third of the boards behind the camera: not decisive
+    assert camera_direction_prior(part)[0] is None
+
+
+def test_chosen_label_follows_the_column_name_tie_break():
+    X, T, C = scene(seed=9)
+    rep = check_conventions({"euler-xyz-deg": T, "euler-XYZ-deg": T.copy()}, {"rotvec": C},
+                            setup="eye-in-hand", robot_units=["m"], camera_units=["m"],
+                            robot_rotation_prior="euler-XYZ-deg")
+    assert rep.robot_rotation == "euler-XYZ-deg"
+    chosen = {r["robot_rotation"] for r in rep.candidates if r["class"] == "chosen"}
+    assert chosen == {"euler-XYZ-deg"}

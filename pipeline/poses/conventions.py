@@ -105,13 +105,18 @@ class ConventionReport:
                 "warnings": list(self.warnings), "notes": list(self.notes)}
 
     def describe(self) -> str:
+        """One line; with a tie the margin printed is the tie's (about 1x), never a wide one."""
         s = self.summary()
-        tie = "".join(f"; TIE: {t['text']} ({_margin(t.get('margin', 1.0))})" for t in self.ties)
-        return (f"conventions: {self.setup} ({self.setup_source}){tie}; robot file holds "
+        if self.ties:
+            margins = "; ".join(f"TIE ({_margin(t.get('margin', 1.0))}): {t['text']}"
+                                for t in self.ties)
+        else:
+            margins = (f"runner-up costs {_margin(self.margin_rotation)} (interpretation), "
+                       f"{_margin(self.margin_units)} (units)")
+        return (f"conventions: {self.setup} ({self.setup_source}); robot file holds "
                 f"{s['robot']['holds']} [{self.robot_rotation}, {self.robot_units}]; camera file "
                 f"holds {s['camera']['holds']} [{self.camera_rotation}, {self.camera_units}] "
-                f"(direction: {self.camera_direction_source}); runner-up costs {_margin(self.margin_rotation)} (interpretation), "
-                f"{_margin(self.margin_units)} (units)")
+                f"(direction: {self.camera_direction_source}); {margins}")
 
 
 def _margin(m: float) -> str:

@@ -14,10 +14,10 @@ and "refuse all" sits this step:
    displacement it causes at the working distance (`L * angle + |translation|`, the metric of
    `refine_chain`); the draw with the least 20 % quantile wins (a least-quantile rule: a
    consensus of 40 % of the samples outranks any outlier, no threshold needed in advance);
-3. **inliers**: from the winner's core (its best 20 % of samples), re-solved by the chain least
-   squares on its inliers, a few rounds: a sample is an outlier when its rotation or its
-   translation residual exceeds `K_OUTLIER` times the inliers' median (a scale estimated from the
-   data, grown from the core's, with small floors);
+3. **inliers**: the winner's first set (within `CORE_FACTOR` times its 20 % quantile), re-solved
+   by the chain least squares on its inliers, a few rounds: a sample is an outlier when its
+   rotation or its translation residual exceeds `K_OUTLIER` times the inliers' median (a scale
+   estimated from the data, with small floors);
 4. **polish**: on the inliers, iteratively reweighted Gauss-Newton on the chain residuals with a
    Huber loss at `HUBER_K` times the median residual, so moderate outliers weigh less.
 
@@ -46,6 +46,7 @@ SCORE_SAMPLES = 600         # samples scored per hypothesis (an even subset abov
 MIN_CONSENSUS_SHARE = 0.4
 QUANTILE = MIN_CONSENSUS_SHARE / 2   # hypotheses ranked by this quantile of the chain residuals
 K_OUTLIER = 4.0             # outlier: residual above this many times the inliers' median
+CORE_FACTOR = 6.0           # the first inlier set: within this many times the ranking quantile
 HUBER_K = 2.0               # Huber threshold of the polish, times the median residual norm
 FLOOR_DEG, FLOOR_MM = 0.02, 0.1   # floors of the residual scale (exact synthetic data)
 MIN_CONSENSUS = 4
@@ -214,17 +215,21 @@ def _working_distance(C) -> float:
 
 # ------------------------------------------------------------------------------- consensus
 
-def _classify(rot, tr, core_only: bool = False):
-    """(inliers, scale_deg, scale_mm) from residuals: start from a core, the best
-    MIN_CONSENSUS_SHARE / 2 of the samples by the combined figure (inliers whenever a large enough
-    consensus exists), then re-threshold at K_OUTLIER x the inliers' medians until the set holds:
-    the scale grows from the core's to the whole consensus', never from the outliers'."""
-    z = rot / max(float(np.median(rot)), 1e-12) + tr / max(float(np.median(tr)), 1e-12)
-    inl = z <= np.quantile(z, 0.5 * MIN_CONSENSUS_SHARE)
-    if core_only:
-        return inl, max(float(np.median(rot[inl])), FLOOR_DEG), \
-            max(float(np.median(tr[inl])), FLOOR_MM)
+def _core(rot, tr, L):
+    """The first inlier set: every sample within CORE_FACTOR x the QUANTILE of the combined
+    residual `L * angle + |t|`.  Whenever a consensus of MIN_CONSENSUS_SHARE holds, that quantile
+    is an inlier's residual (about its median or lower), so the set holds the consensus and no
+    gross outlier."""
+    d = L * np.radians(rot) + tr / 1000.0
+    return d <= CORE_FACTOR * max(float(np.quantile(d, QUANTILE)), 1e-12)
+
+
+def _classify(rot, tr, inl):
+    """(inliers, scale_deg, scale_mm): from the set `inl`, re-threshold at K_OUTLIER x the
+    inliers' medians (rotation and translation apart, with floors) until the set holds."""
     for _ in range(30):
+        if not inl.any():
+            return inl, FLOOR_DEG, FLOOR_MM
         s_deg = max(float(np.median(rot[inl])), FLOOR_DEG)
         s_mm = max(float(np.median(tr[inl])), FLOOR_MM)
         new = (rot <= K_OUTLIER * s_deg) & (tr <= K_OUTLIER * s_mm)
@@ -248,7 +253,8 @@ def consensus(P, C, *, seed: int = 0, scale_free: bool = False) -> Consensus:
     L = _working_distance(C)
     X, W, sc, figures = _best_hypothesis(P, C, L, rng, scale_free)
     rot, tr = chain_residuals(P, _scaled_many(C, sc), X, W)
-    inl, s_deg, s_mm = _classify(rot, tr, core_only=True)
+    inl = _core(rot, tr, L)
+    s_deg = s_mm = float("nan")
     for _ in range(INLIER_ROUNDS):
         if inl.sum() < MIN_CONSENSUS:
             break
@@ -257,7 +263,7 @@ def consensus(P, C, *, seed: int = 0, scale_free: bool = False) -> Consensus:
         except SolveError:
             break
         rot, tr = chain_residuals(P, _scaled_many(C, sc), X, W)
-        new, s_deg, s_mm = _classify(rot, tr)
+        new, s_deg, s_mm = _classify(rot, tr, inl)
         if np.array_equal(new, inl):
             break
         inl = new
