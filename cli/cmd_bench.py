@@ -245,3 +245,31 @@ def bench_speed(
     w = write_speed(res, out or Path("bench-out") / "speed")
     _print_tables(speed_tables(res), plain)
     _written(w)
+
+
+@bench_app.command("sweep")
+def bench_sweep(
+    count: Annotated[int, typer.Option("--count", help="Simulated sequences.")] = 500,
+    bootstrap: Annotated[int, typer.Option(
+        "--bootstrap", help="Bootstrap re-solves per sequence (the stated uncertainty).")] = 50,
+    pair_check: Annotated[bool, typer.Option(
+        "--pair-check/--no-pair-check",
+        help="Run the pair check (off: the robust solve measured on its own).")] = True,
+    seed: SeedOpt = 0,
+    out: OutOpt = None,
+    plain: PlainOpt = False,
+):
+    """Seeded simulated sequences (both setups, stations and continuous motion, noise, views from
+    behind, 0-50 % gross outliers) through the solve pipeline: confident wrong answers, refusals,
+    median errors against Kronecker and a RANSAC baseline."""
+    from pipeline.bench.sweep import run_sweep, sweep_tables, write_sweep
+    from pipeline.core.errors import InputError
+
+    if count < 1 or bootstrap < 0:
+        raise InputError(f"expected --count >= 1 and --bootstrap >= 0, got {count}, {bootstrap}",
+                         field="--count")
+    res = run_sweep(count, seed=seed, bootstrap=bootstrap, pair_check=pair_check,
+                    progress=_progress("bench sweep: sequences"))
+    path = write_sweep(res, out or Path("bench-out") / "sweep")
+    _print_tables(sweep_tables(res), plain)
+    typer.echo(f"wrote {path}")

@@ -26,6 +26,10 @@ def _pairing_line(run) -> str:
         line += (f"; clock offset {1000 * off['offset_s']:.1f} ms"
                  + (f" +- {1000 * 1.96 * std:.1f} ms (95 %)" if std is not None else "")
                  + f" [{off.get('method')}]")
+    cs = p.get("camera_scale")
+    if cs:
+        line += (f"; camera scale {cs['scale']:.6g} +- {1.96 * cs.get('scale_std', 0.0):.2g} "
+                 "(95 %, metres per camera-file unit, estimated with X)")
     return line
 
 

@@ -185,3 +185,18 @@ def test_free_camera_scale_through_solve(tmp_path, capsys):
         Xm = np.asarray(read_yaml(tmp_path / "metric.yaml")["transform"]["matrix"])
         assert "camera_scale" not in read_yaml(tmp_path / "metric.yaml")["pairing"]
         assert se3.translation_error_mm(sp.X, Xm) > 5.0
+
+
+def test_sweep_counts_and_baselines():
+    from pipeline.bench.sweep import run_sweep, sweep_tables
+
+    res = run_sweep(3, seed=2, bootstrap=10)
+    assert len(res.rows) == 3
+    for r in res.rows:
+        assert r["exit"] in (0, 2, 3) and "kron_err_mm" in r and "ransac_err_mm" in r
+        if r["exit"] == 0:
+            assert r["confident_wrong"] == (r["err_deg"] > 5 * r["unc_deg"]
+                                            or r["err_mm"] > 5 * r["unc_mm"])
+    counts, errors = sweep_tables(res)
+    assert counts.rows[0] == ("sequences", "3")
+    assert "confident wrong" in counts.plain() and "ransac" in errors.plain()

@@ -280,8 +280,13 @@ def consensus(P, C, *, seed: int = 0, scale_free: bool = False) -> Consensus:
 
 
 def _inlier_fit(P, C, X, W, scale_free):
-    """(X, W, scale) of the chain least squares on the inliers, from (X, W)."""
+    """(X, W, scale) of the chain least squares on the inliers (an even subset of SCORE_SAMPLES
+    above that many), from (X, W)."""
     from pipeline.solve.motions import refine_chain_many
+
+    if len(P) > SCORE_SAMPLES:
+        sub = np.unique(np.linspace(0, len(P) - 1, SCORE_SAMPLES).round().astype(int))
+        P, C = P[sub], C[sub]
 
     if scale_free:
         from pipeline.solve.scale import fit_scale
@@ -350,7 +355,15 @@ def solve_with_consensus(T_base_tcp, T_cam_board, setup: str, solve, *, seed: in
     P0 = np.asarray(T_base_tcp, float)
     C = np.asarray(T_cam_board, float)
     P = robot_side(P0, setup)
-    cons = consensus(P, C, seed=seed)
+    try:
+        cons = consensus(P, C, seed=seed)
+    except SolveError as exc:
+        if "n_inliers" in (exc.figures or {}):
+            raise                   # no consensus set large enough: the data cannot decide
+        # Too few samples or degenerate draws: the solve says why with its own figures.
+        sol = solve(P0, C)
+        sol.diagnostics["consensus"] = {"applied": False, "why": str(exc)}
+        return sol
     if cons.n_outliers == 0:
         sol = solve(P0, C)
         sol.diagnostics["consensus"] = cons.figures
