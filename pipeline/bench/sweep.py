@@ -16,7 +16,9 @@ A *confident wrong answer* is an exit-0 answer more than `WRONG_FACTOR` times it
 uncertainty from the truth (rotation or translation; no stated uncertainty counts as zero).  On the
 same paired data (the truth's pairing: index for stations, the true exposure times for streams)
 two baselines: the Kronecker closed form on every sample, and a plain RANSAC (minimal draws, the
-Kronecker solve on the largest set whose AX = XB residuals stay within a fixed 2 deg / 20 mm).
+Kronecker solve on the largest set whose AX = XB residuals stay within a fixed 2 deg / 20 mm);
+and the reference a perfect rejection would reach: the default solve on the samples without the
+gross outliers ("inlier-only").
 
 Units: degrees, millimetres; seeds from `seed` upward.  Pure core `run_sweep` (rows out) and
 `sweep_tables`; the CLI prints them and writes `sweep.csv`.
@@ -55,6 +57,7 @@ class Sequence:
     options: dict
     P_true_pairs: np.ndarray        # (m, 4, 4) robot poses paired with the camera poses (truth)
     C_pairs: np.ndarray             # (m, 4, 4) camera poses as written (T_cam_board direction)
+    outlier_index: np.ndarray       # which of the pairs carry a gross error
 
 
 @dataclass
@@ -151,7 +154,7 @@ def make_sequence(seed: int, folder: Path) -> Sequence:
     if kind == "stations":
         X, P, C, _, _ = _stations(rng, seed, setup, behind)
         C = _noise(rng, C, deg, mm)
-        C, _ = _gross(rng, C, share)
+        C, bad = _gross(rng, C, share)
         names = [f"v{i:03d}" for i in range(len(C))]
         _write_named(rf, names, P)
         _write_named(cf, names, se3.inv(C) if inverted else C)
@@ -160,14 +163,14 @@ def make_sequence(seed: int, folder: Path) -> Sequence:
         s = _continuous(rng, seed, setup)
         X = s.X
         C = _noise(rng, s.cam_T_cam_board, deg, mm)
-        C, _ = _gross(rng, C, share)
+        C, bad = _gross(rng, C, share)
         _write_timed(rf, s.robot_T_base_tcp, s.robot_t_s)
         _write_timed(cf, se3.inv(C) if inverted else C, s.cam_t_s)
         P_pairs = slerp_poses(s.robot_T_base_tcp, s.robot_t_s, s.cam_t_true_s + s.offset_s)[0]
     if stated:
         opts["camera_inverted"] = True
     return Sequence(seed, setup, kind, deg, mm, share, behind, inverted, stated, X, rf, cf, opts,
-                    P_pairs, C)
+                    P_pairs, C, np.sort(bad))
 
 
 def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) -> dict:
@@ -207,8 +210,25 @@ def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) 
             "confident_wrong": bool(wrong), "n_dropped": int(doc["samples"]["count_dropped"])}
 
 
+def _inlier_only(seq: Sequence) -> dict:
+    """The default solve (new mean, Kronecker fallback, chain polish) on the truly paired
+    samples without the gross outliers: what a perfect rejection would give."""
+    from pipeline.core.errors import HandEyeError
+    from pipeline.solve.motions import solve_poses
+
+    keep = np.setdiff1d(np.arange(len(seq.C_pairs)), seq.outlier_index)
+    try:
+        X = solve_poses(seq.P_true_pairs[keep], seq.C_pairs[keep], setup=seq.setup, others=False,
+                        fallback="kronecker").X
+    except (HandEyeError, np.linalg.LinAlgError):
+        return {"inlier_err_deg": np.nan, "inlier_err_mm": np.nan}
+    return {"inlier_err_deg": float(se3.rotation_error_deg(seq.X, X)),
+            "inlier_err_mm": float(se3.translation_error_mm(seq.X, X))}
+
+
 def baselines(seq: Sequence, seed: int = 0) -> dict:
-    """Kronecker on every truly paired sample, and a plain RANSAC, against the truth."""
+    """Kronecker on every truly paired sample, a plain RANSAC, and the inlier-only solve, against
+    the truth."""
     from pipeline.core.motion import motion_pairs, motions_from_poses
     from pipeline.core.errors import HandEyeError
     from pipeline.solve.axxb import pair_residuals, solve_axxb
@@ -223,6 +243,7 @@ def baselines(seq: Sequence, seed: int = 0) -> dict:
                    kron_err_mm=float(se3.translation_error_mm(seq.X, Xk)))
     except HandEyeError:
         out.update(kron_err_deg=np.nan, kron_err_mm=np.nan)
+    out.update(_inlier_only(seq))
     rng = np.random.default_rng(seed)
     best, best_n = None, -1
     for _ in range(100):
@@ -289,12 +310,13 @@ def sweep_tables(res: SweepResult):
                                          for s in sorted(set(OUTLIER_SHARES))]:
         mine = [r for r in sel if r["exit"] == 0]
         med.append((label, str(len(sel)), str(len(mine)),
-                    _med(mine, "err_mm"), _med(mine, "err_deg"),
+                    _med(mine, "err_mm"), _med(mine, "err_deg"), _med(mine, "inlier_err_mm"),
                     _med(mine, "kron_err_mm"), _med(sel, "kron_err_mm"),
                     _med(mine, "ransac_err_mm"), _med(sel, "ransac_err_mm")))
     errors = Table("sweep: median error against the truth (pipeline where it answered; baselines "
                    "on the answered sequences and on all)",
                    ("sequences", "n", "answered", "pipeline mm", "pipeline deg",
+                    "inlier-only mm (answered)",
                     "kronecker mm (answered)", "kronecker mm (all)", "ransac mm (answered)",
                     "ransac mm (all)"), tuple(med))
     return counts, errors

@@ -183,6 +183,9 @@ def _cross_check(d: dict, key, src):
     if d["setup"] is None and not d["check_conventions"]:
         raise InputError("expected a setup: with check_conventions off nothing infers it",
                          path=src, field="setup")
+    if d["images"] is not None and d["camera_scale"] == "free":
+        raise InputError("expected camera_scale: metric with images (board poses from photos are "
+                         "metric); free is for a camera pose file", path=src, field="camera_scale")
     if d["images"] is not None and d["board"] is None:
         raise InputError("expected a board (a board YAML path or mapping) to detect in the images",
                          path=src, field="board")
