@@ -309,3 +309,30 @@ def test_chosen_label_follows_the_column_name_tie_break():
     assert rep.robot_rotation == "euler-XYZ-deg"
     chosen = {r["robot_rotation"] for r in rep.candidates if r["class"] == "chosen"}
     assert chosen == {"euler-XYZ-deg"}
+
+
+def test_near_tie_of_directions_under_a_given_setup_keeps_the_defaults():
+    from pipeline.poses.conventions import _choose_interpretation, _Options
+
+    def row(e_r, c, cost):
+        return {"robot_rotation": "rotvec", "camera_rotation": "rotvec", "robot_side_inverse": e_r,
+                "camera_inverted": c, "cost": cost, "cost_any_units": cost, "rot_deg": 0.1,
+                "board_rot_deg": 0.1, "motion_deg": 30.0, "trans_rel_best": 0.01}
+
+    rows = [row(False, False, 1.1), row(True, True, 1.1), row(True, False, 1.0),
+            row(False, True, 1.0)]
+    opts = _Options("eye-in-hand", None, None, None, None, None, None, None, "m", "m", ("m",),
+                    ("m",), {}, 1.5, 2.0)
+    ties, notes, warnings = [], [], []
+    best, margin = _choose_interpretation(rows, rows, {"rotvec": None}, {"rotvec": None}, opts,
+                                          warnings, notes, ties)
+    assert (best["robot_side_inverse"], best["camera_inverted"]) == (False, False)
+    assert ties and ties[0]["margin"] == pytest.approx(1.0 / 1.1)
+    assert margin == pytest.approx(1.0 / 1.1)            # honest: below 1, not a wide margin
+    assert {r["class"] for r in rows if not r["robot_side_inverse"] and not r["camera_inverted"]} \
+        == {"chosen"}
+    # without a setup the same near-tie is a setup question: refused
+    opts2 = _Options(None, None, None, None, None, None, None, None, "m", "m", ("m",), ("m",), {},
+                     1.5, 2.0)
+    with pytest.raises(InputError, match="ambiguous"):
+        _choose_interpretation(rows, rows, {"rotvec": None}, {"rotvec": None}, opts2, [], [], [])
