@@ -167,6 +167,7 @@ def make_sequence(seed: int, folder: Path) -> Sequence:
         _write_timed(rf, s.robot_T_base_tcp, s.robot_t_s)
         _write_timed(cf, se3.inv(C) if inverted else C, s.cam_t_s)
         P_pairs = slerp_poses(s.robot_T_base_tcp, s.robot_t_s, s.cam_t_true_s + s.offset_s)[0]
+        opts["true_offset_s"] = s.offset_s
     if stated:
         opts["camera_inverted"] = True
     return Sequence(seed, setup, kind, deg, mm, share, behind, inverted, stated, X, rf, cf, opts,
@@ -205,6 +206,8 @@ def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) 
     err_t = float(se3.translation_error_mm(seq.X, Xe)) if setup_ok else 1e4
     ur, ut = u.get("rotation_deg") or 0.0, u.get("translation_mm") or 0.0
     wrong = err_r > WRONG_FACTOR * ur or err_t > WRONG_FACTOR * ut
+    if "true_offset_s" in o and doc.get("time_offset_s") is not None:
+        row["offset_err_ms"] = 1000 * abs(doc["time_offset_s"] - o["true_offset_s"])
     return {**row, "exit": 0, "verdict": doc["verdict"]["level"], "setup_found": doc.get("setup"),
             "err_deg": err_r, "err_mm": err_t, "unc_deg": ur, "unc_mm": ut,
             "confident_wrong": bool(wrong), "n_dropped": int(doc["samples"]["count_dropped"])}
@@ -303,6 +306,8 @@ def sweep_tables(res: SweepResult):
         notes=tuple(f"confident wrong: seed {r['seed']} {r['kind']} {r['setup']} outliers "
                     f"{r['outliers']:.0%}: {r['err_deg']:.3g} deg / {r['err_mm']:.3g} mm vs stated "
                     f"{r['unc_deg']:.3g} deg / {r['unc_mm']:.3g} mm ({r['verdict']})"
+                    + (f", clock offset {r['offset_err_ms']:.0f} ms off" if "offset_err_ms" in r
+                       else "")
                     for r in cw[:20]))
     med = []
     for label, sel in [("all", rows)] + [(f"outliers {s:.0%}", [r for r in rows
