@@ -38,6 +38,8 @@ CODES: Mapping[str, str] = {
     "pairing-suspect": "its motions break the invariants every correct robot/camera pair keeps",
     # before the convention check (associate.outliers)
     "gross-outlier": "a robot or camera pose far outside the others, or breaking every motion's invariants",
+    # the robust solve (solve.robust)
+    "consensus-outlier": "its pose chain is far off the consensus of the other samples",
 }
 
 

@@ -80,7 +80,8 @@ def association_key(cfg: CalibrationConfig) -> tuple:
     """Every option the association stages read."""
     return (None if cfg.setup is None else cfg.setup.value, cfg.pair_by, cfg.offset_s, cfg.max_gap_s,
             cfg.check_conventions, cfg.pair_check, cfg.dedup, cfg.robot_poses.read_options(),
-            None if cfg.camera_poses is None else cfg.camera_poses.read_options())
+            None if cfg.camera_poses is None else cfg.camera_poses.read_options(),
+            cfg.camera_scale)
 
 
 def solve_samples(cfg: CalibrationConfig, assoc: Association):
@@ -99,10 +100,29 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
                              field="polish")
         return solve_unpaired(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value,
                               method=cfg.solve_method)
-    return solve_poses(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value, method=cfg.solve_method,
-                       others=True, refine=cfg.polish_closed_form,
-                       fallback=FALLBACK_METHOD if cfg.default_method_path else None,
-                       **stream_options(assoc))
+    stream = stream_options(assoc)
+
+    def solve(P, C, keep=None):
+        opts = stream if keep is None or not stream else {**stream, "t_s": stream["t_s"][keep]}
+        return solve_poses(P, C, setup=assoc.setup.value, method=cfg.solve_method,
+                           others=True, refine=cfg.polish_closed_form,
+                           fallback=FALLBACK_METHOD if cfg.default_method_path else None, **opts)
+
+    if cfg.default_method_path:
+        # The robust solve: a consensus over samples first, gross outliers dropped (solve.robust).
+        from pipeline.solve.robust import solve_with_consensus
+        return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup.value, solve)
+    return solve(s.T_base_tcp, s.T_cam_board)
+
+
+def _without_outliers(assoc: Association, sol) -> Association:
+    """The association with the robust solve's gross outliers dropped (their Reasons kept)."""
+    from dataclasses import replace
+
+    from pipeline.solve.robust import drop_outliers
+
+    samples = drop_outliers(assoc.samples, sol)
+    return assoc if samples is assoc.samples else replace(assoc, samples=samples)
 
 
 # A continuous stream (pairing by time at an estimated offset, this many samples or more) is
@@ -169,6 +189,7 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
                                    cfg.default_method_path), lambda: solve_samples(cfg, assoc),
                          yaml_product("solution.yaml", HandEyeSolution.as_dict,
                                       HandEyeSolution.from_dict))
+        assoc = _without_outliers(assoc, sol)
         fb = (sol.diagnostics or {}).get("method_fallback")
         if fb:
             say(f"{fb['requested']} could not determine X ({fb['reason']}); using {fb['used']}")
