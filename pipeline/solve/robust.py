@@ -194,7 +194,7 @@ def _best_hypothesis(P, C, L, rng, scale_free: bool = False):
         np.linspace(0, n - 1, SCORE_SAMPLES).round().astype(int))
     rot, tr = chain_residuals(P[sub], C[sub], X, W, sc if scale_free else None)
     d = L * np.radians(rot) + tr / 1000.0
-    cost = np.quantile(d, QUANTILE, axis=1)
+    cost = np.quantile(d, _quantile(len(sub)), axis=1)
     k = int(np.argmin(cost))
     return X[k], W[k], float(sc[k]), {"hypotheses": int(HYPOTHESES),
                                       "passed_pretest": int(ok.sum()),
@@ -215,13 +215,21 @@ def _working_distance(C) -> float:
 
 # ------------------------------------------------------------------------------- consensus
 
+def _quantile(n: int) -> float:
+    """The ranking quantile for n samples: QUANTILE, but never one that the 3 samples a draw
+    fits exactly (residual 0) can reach on their own (a set of 10: the 4th smallest)."""
+    return min(max(QUANTILE, 4.0 / max(n, 1)), MIN_CONSENSUS_SHARE)
+
+
 def _core(rot, tr, L):
-    """The first inlier set: every sample within CORE_FACTOR x the QUANTILE of the combined
-    residual `L * angle + |t|`.  Whenever a consensus of MIN_CONSENSUS_SHARE holds, that quantile
-    is an inlier's residual (about its median or lower), so the set holds the consensus and no
-    gross outlier."""
+    """The first inlier set: every sample within CORE_FACTOR x the ranking quantile of the
+    combined residual `L * angle + |t|` (floored at the residual scale's floors, for data with
+    almost no noise).  Whenever a consensus of MIN_CONSENSUS_SHARE holds, that quantile is an
+    inlier's residual (about its median or lower), so the set holds the consensus and no gross
+    outlier."""
     d = L * np.radians(rot) + tr / 1000.0
-    return d <= CORE_FACTOR * max(float(np.quantile(d, QUANTILE)), 1e-12)
+    floor = L * np.radians(FLOOR_DEG) + FLOOR_MM / 1000.0
+    return d <= CORE_FACTOR * max(float(np.quantile(d, _quantile(len(d)))), floor)
 
 
 def _classify(rot, tr, inl):
