@@ -44,12 +44,11 @@ def _is_bag(p: Path) -> bool:
 
 
 def _bag_mapping(p: Path, board) -> dict:
-    from pipeline.core.errors import InputError
+    """A bag's config (the board is checked where the bag's images are read: a bag whose camera
+    side is a pose topic needs none)."""
     from pipeline.run.config import plain_name
 
-    if board is None:
-        raise InputError("a bag needs --board BOARD.yaml", path=str(p))
-    return {"bag": str(p.resolve()), "board": str(board.resolve()),
+    return {"bag": str(p.resolve()), "board": None if board is None else str(board.resolve()),
             "name": plain_name(p.resolve().stem)}
 
 
@@ -153,6 +152,9 @@ def calibrate_cmd(
     robot_pose_topic: Optional[str] = typer.Option(None, "--robot-pose-topic", help="Bag: a "
                                                    "PoseStamped/TransformStamped topic of T_base_tcp "
                                                    "instead of tf."),
+    camera_pose_topic: Optional[str] = typer.Option(None, "--camera-pose-topic", help="Bag: a "
+                                                    "PoseStamped/TransformStamped topic of "
+                                                    "T_cam_board instead of the images."),
 ):
     """Run the whole pipeline: detect -> intrinsics -> board poses -> pair -> solve -> result+report."""
     import sys
@@ -167,7 +169,8 @@ def calibrate_cmd(
                            no_refine, offset_s, units, rotation, inverted,
                            (frame_base, frame_tool, frame_camera),
                            {"image_topic": image_topic, "robot_frames": robot_frames,
-                            "robot_pose_topic": robot_pose_topic})
+                            "robot_pose_topic": robot_pose_topic,
+                            "camera_pose_topic": camera_pose_topic})
     single = _single_config(inputs[0], board, robot_poses, overrides) if len(inputs) == 1 else None
     if single is not None:
         out_dir = out if out is not None else Path.cwd() / "out" / single.name

@@ -313,7 +313,7 @@ def test_bag_config_keys_are_checked(made, tmp_path):
     with pytest.raises(InputError, match="field 'images'.*not both"):
         config_from_mapping({"bag": bag, "board": _board("eye_in_hand"), "images": "."}, tmp_path)
     with pytest.raises(InputError, match="field 'board'"):
-        config_from_mapping({"bag": bag}, tmp_path)
+        config_from_mapping({"bag": bag, "image_topic": fb.IMAGE_TOPIC}, tmp_path)
     with pytest.raises(InputError, match="field 'image_topic'.*expected a `bag`"):
         config_from_mapping({"robot_poses": bag, "camera_poses": bag, "image_topic": "/c"}, tmp_path)
     p = tmp_path / "bag.yaml"
@@ -342,3 +342,179 @@ def test_moving_arm_with_late_camera_stamps_calibrates_to_the_truth(tmp_path):
 def test_bench_bag_refuses_a_size_too_small_to_measure(capsys):
     assert main(["bench", "bag", "--size-mb", "5"]) == 2
     assert "at least 20 MB" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------- a camera pose topic
+
+def _solve(example, out):
+    """`handeye solve` on the example's robot.csv and camera_poses.csv (what the pose bags hold)."""
+    d = ROOT / "examples" / example
+    assert main(["solve", "--robot-poses", str(d / "robot.csv"), "--camera-poses",
+                 str(d / "camera_poses.csv"), "-o", str(out), *BOOT]) == 0
+    return yaml.safe_load(out.read_text())
+
+
+@pytest.fixture(scope="module")
+def pose_bags(made):
+    d = made["dir"]
+    return {
+        "ros1": fb.example_bag(d / "eih_campose.bag", "eye_in_hand", "ros1", camera="pose"),
+        "mcap": fb.example_bag(d / "eth_campose", "eye_to_hand", "mcap", camera="transform"),
+        # photos, camera_info and the pose topic: the topic is the camera only when named
+        "both": fb.example_bag(d / "eih_both", "eye_in_hand", "sqlite3", extra=lambda w:
+                               fb.write_camera_poses(w, fb.example_stamps_ns(16),
+                                                     fb.example_camera_poses("eye_in_hand"))),
+        "solve": {ex: _solve(ex, d / f"solve_{ex}.yaml") for ex in ("eye_in_hand", "eye_to_hand")},
+    }
+
+
+@pytest.mark.parametrize("kind,example,extra", [
+    ("ros1", "eye_in_hand", []),                                        # chosen: the only one
+    ("mcap", "eye_to_hand", ["--camera-pose-topic", fb.CAMERA_POSE_TOPIC]),   # TransformStamped
+    ("both", "eye_in_hand", ["--camera-pose-topic", fb.CAMERA_POSE_TOPIC]),   # beside images
+])
+def test_camera_pose_topic_gives_the_solve_runs_answer(made, pose_bags, kind, example, extra):
+    out = made["dir"] / f"out_campose_{kind}"
+    # no --board: nothing is detected
+    assert main(["calibrate", str(pose_bags[kind]), "-o", str(out), "--no-report", *BOOT,
+                 *extra]) == 0
+    got, want = _result(out), pose_bags["solve"][example]
+    err = np.abs(np.asarray(got["transform"]["matrix"]) - np.asarray(want["transform"]["matrix"]))
+    assert err.max() < 1e-6
+    assert got["verdict"]["level"] == want["verdict"]["level"]
+    assert got["samples"]["count_used"] == want["samples"]["count_used"] == 16
+    assert got["pairing"]["by"] == "time" and not got["time_offset"]["estimated"]
+    assert got["time_offset_s"] == 0.0
+    assert got["inputs"]["bag"]["camera_pose_topic"] == fb.CAMERA_POSE_TOPIC
+    assert got["inputs"]["bag"]["image_topic"] is None and "intrinsics" not in got
+    assert got["samples"]["used"][0] == "camera_board_pose_1700000001.000000000"
+
+
+def test_camera_pose_topic_holding_the_inverse_is_read_inverted_with_a_note(made, pose_bags, tmp_path):
+    C = se3.inv(fb.example_camera_poses("eye_in_hand"))            # T_board_cam on the topic
+    bag = fb.example_bag(tmp_path / "inv.bag", camera="images", images="none", camera_info=False,
+                         extra=lambda w: fb.write_camera_poses(w, fb.example_stamps_ns(16), C))
+    assert main(["calibrate", str(bag), "-o", str(tmp_path / "o"), "--no-report", *BOOT]) == 0
+    got = _result(tmp_path / "o")
+    want = pose_bags["solve"]["eye_in_hand"]["transform"]["matrix"]
+    assert np.abs(np.asarray(got["transform"]["matrix"]) - np.asarray(want)).max() < 1e-6
+    assert any("read as T_board_cam, inverted" in n for n in got["inputs"]["bag"]["notes"])
+
+
+def test_camera_pose_topic_up_to_scale_with_a_repeated_stamp(made, pose_bags, tmp_path):
+    """camera_scale: free on a topic whose translations are 2.5x too long, one message repeated:
+    the scale is found, the repeat dropped with its reason, X as from the true poses."""
+    C = fb.example_camera_poses("eye_in_hand").copy()
+    C[:, :3, 3] *= 2.5
+    t = fb.example_stamps_ns(16)
+    bag = fb.example_bag(tmp_path / "scaled.bag", images="none", camera_info=False,
+                         extra=lambda w: fb.write_camera_poses(w, np.r_[t, t[3]],
+                                                               np.concatenate([C, C[3:4]])))
+    cfg = tmp_path / "scaled.yaml"
+    cfg.write_text(yaml.safe_dump({"bag": bag.name, "camera_pose_topic": fb.CAMERA_POSE_TOPIC,
+                                   "camera_scale": "free", "bootstrap": {"count": 20}}))
+    assert main(["calibrate", str(cfg), "-o", str(tmp_path / "o"), "--no-report"]) == 0
+    got = _result(tmp_path / "o")
+    want = pose_bags["solve"]["eye_in_hand"]["transform"]["matrix"]
+    assert np.abs(np.asarray(got["transform"]["matrix"]) - np.asarray(want)).max() < 1e-6
+    assert got["pairing"]["camera_scale"]["scale"] == pytest.approx(0.4, abs=1e-6)
+    assert [d["code"] for d in got["samples"]["dropped"]] == ["repeated-timestamp"]
+
+
+def test_moving_arm_with_late_camera_pose_stamps_states_the_offset(tmp_path):
+    truth = fb.moving_bag(tmp_path / "moving.bag", kind="ros1", camera="pose")
+    out = tmp_path / "out"
+    assert main(["calibrate", str(tmp_path / "moving.bag"), "--camera-pose-topic",
+                 fb.CAMERA_POSE_TOPIC, "-o", str(out), "--no-report", *BOOT]) == 0
+    res = _result(out)
+    X = np.asarray(res["transform"]["matrix"])
+    assert se3.rotation_error_deg(truth.X, X) < 0.1
+    assert se3.translation_error_mm(truth.X, X) < 1.0
+    off = res["time_offset"]
+    assert off["estimated"] and abs(off["offset_s"] + truth.late_s) < 0.003
+    assert res["time_offset_s"] == pytest.approx(off["offset_s"])
+    assert res["pairing"]["by"] == "time"
+
+
+def test_camera_pose_topic_choices_and_bad_topics_exit_2_naming_them(made, pose_bags, tmp_path, capsys):
+    both = pose_bags["both"]
+    # one camera source
+    assert main(["calibrate", str(both), "--camera-pose-topic", fb.CAMERA_POSE_TOPIC,
+                 "--image-topic", fb.IMAGE_TOPIC, "-o", str(tmp_path / "o"), "--no-report"]) == 2
+    assert "not both (one camera source)" in capsys.readouterr().err
+    # the wrong message type on the topic
+    assert main(["calibrate", str(both), "--camera-pose-topic", fb.IMAGE_TOPIC, "-o",
+                 str(tmp_path / "o"), "--no-report"]) == 2
+    err = capsys.readouterr().err
+    assert f"topic '{fb.IMAGE_TOPIC}' holds sensor_msgs/msg/Image" in err and "camera_pose_topic" in err
+    # the camera and the robot on one topic
+    assert main(["calibrate", str(pose_bags["ros1"]), "--camera-pose-topic", fb.CAMERA_POSE_TOPIC,
+                 "--robot-pose-topic", fb.CAMERA_POSE_TOPIC, "-o", str(tmp_path / "o"),
+                 "--no-report"]) == 2
+    assert "on two topics" in capsys.readouterr().err
+    # images and no board
+    assert main(["calibrate", str(made["bags"]["ros1"]), "-o", str(tmp_path / "o"), "--no-report"]) == 2
+    assert f"expected a board (--board BOARD.yaml) to detect in the frames on {fb.IMAGE_TOPIC}" \
+        in capsys.readouterr().err
+    # an empty topic
+    empty = fb.example_bag(tmp_path / "empty", kind="mcap", extra=lambda w: w.declare(
+        fb.CAMERA_POSE_TOPIC, "geometry_msgs/msg/PoseStamped"))
+    assert main(["calibrate", str(empty), "--camera-pose-topic", fb.CAMERA_POSE_TOPIC, "-o",
+                 str(tmp_path / "o"), "--no-report"]) == 2
+    assert f"pose topic '{fb.CAMERA_POSE_TOPIC}' holds 0 messages" in capsys.readouterr().err
+
+
+def test_two_pose_topics_and_no_images_exit_2_listing_the_camera_candidates(made, tmp_path, capsys):
+    C = fb.example_camera_poses("eye_in_hand")
+    bag = fb.example_bag(tmp_path / "two.bag", robot="pose", images="none", camera_info=False,
+                         extra=lambda w: fb.write_camera_poses(w, fb.example_stamps_ns(16), C))
+    assert main(["calibrate", str(bag), "-o", str(tmp_path / "o"), "--no-report"]) == 2
+    err = capsys.readouterr().err
+    assert fb.CAMERA_POSE_TOPIC in err and fb.POSE_TOPIC in err and "--camera-pose-topic" in err
+    # naming the robot's topic leaves one for the camera
+    assert main(["calibrate", str(bag), "--robot-pose-topic", fb.POSE_TOPIC, "-o",
+                 str(tmp_path / "o"), "--no-report", *BOOT]) == 0
+    assert _result(tmp_path / "o")["inputs"]["bag"]["camera_pose_topic"] == fb.CAMERA_POSE_TOPIC
+
+
+def test_camera_pose_topic_config_keys_are_checked(made, tmp_path):
+    from pipeline.run.config import config_from_mapping
+
+    bag = str(made["bags"]["ros1"])
+    cfg = config_from_mapping({"bag": bag, "camera_pose_topic": "/c/pose"}, tmp_path)
+    assert cfg.camera_pose_topic == "/c/pose" and cfg.board is None
+    with pytest.raises(InputError, match="field 'camera_pose_topic'.*not both"):
+        config_from_mapping({"bag": bag, "camera_pose_topic": "/c/pose", "image_topic": "/c/img",
+                             "board": _board("eye_in_hand")}, tmp_path)
+    with pytest.raises(InputError, match="field 'camera_pose_topic'.*expected a `bag`"):
+        config_from_mapping({"robot_poses": bag, "camera_poses": bag, "camera_pose_topic": "/c"},
+                            tmp_path)
+    with pytest.raises(InputError, match="field 'camera_scale'"):
+        config_from_mapping({"bag": bag, "board": _board("eye_in_hand"), "camera_scale": "free"},
+                            tmp_path)
+
+
+def test_report_of_a_bag_run_shows_the_detectors_thumbnails(made, tmp_path):
+    import json
+
+    out = tmp_path / "o"
+    assert main(["calibrate", str(made["bags"]["ros1"]), "--board", _board("eye_in_hand"), "-o",
+                 str(out), *BOOT]) == 0
+    rd = json.loads((out / "handeye.report_data.json").read_text())
+    assert rd["thumbnails"]["relative_to_result"] == "thumbnails.json"
+    thumbs = json.loads((out / "thumbnails.json").read_text())["images"]
+    shown = re.findall(r"class='thumb[^']*'><img [^>]*src=\"data:image/jpeg;base64,([^\"]+)\"",
+                       (out / "report.html").read_text())
+    assert len(thumbs) == 16 and len(shown) == 16
+
+    def grey(b64):
+        import base64
+
+        import cv2
+
+        return cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_GRAYSCALE)
+
+    # the detector's thumbnails with the corners drawn on (not corners drawn on blank frames)
+    for b64, want in zip(shown, thumbs.values()):
+        a, b = grey(b64), grey(want)
+        assert a.shape == b.shape and np.median(np.abs(a.astype(int) - b)) < 5

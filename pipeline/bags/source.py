@@ -1,17 +1,20 @@
 """What a calibration reads from a bag: the topics and frames, the robot side, the camera frames.
 
-Choices (config keys `image_topic`, `robot_frames`, `robot_pose_topic`; docs/bags.md): each is
-taken as given, else chosen where the bag leaves one sensible candidate, else refused (exit 2)
-with the candidates listed.  The image topic: the only Image/CompressedImage topic.  The robot:
-the only (base, tool) pair the tf tree suggests (pipeline.bags.tf.TfBuffer.robot_candidates) or
-the only PoseStamped/TransformStamped topic.  The intrinsics: the CameraInfo topic beside the image
-topic (`.../camera_info` in its namespace or one above) unless a camera file is given or
-`use_camera_info: false` asks for estimation.
+Choices (config keys `image_topic`, `camera_pose_topic`, `robot_frames`, `robot_pose_topic`;
+docs/bags.md): each is taken as given, else chosen where the bag leaves one sensible candidate,
+else refused (exit 2) with the candidates listed.  The camera side: the only Image/CompressedImage
+topic; in a bag without image topics, the only PoseStamped/TransformStamped topic that is not the
+robot's.  The robot: the only (base, tool) pair the tf tree suggests
+(pipeline.bags.tf.TfBuffer.robot_candidates) or the only pose topic that is not the camera's.  The
+intrinsics: the CameraInfo topic beside the image topic (`.../camera_info` in its namespace or one
+above) unless a camera file is given or `use_camera_info: false` asks for estimation.
 
 Frames and units (docs/conventions.md): the robot side is `T_base_tcp` = the tf chain base ->
-tool (or the pose topic's pose of its child/tool frame in its header frame), metres; times are
-header stamps in seconds, the robot's on the tf clock, the images' on the camera driver's.
-Frames are read one at a time (`detect_frames`): never all in memory.
+tool (or the pose topic's pose of its child/tool frame in its header frame); a camera pose topic
+holds `T_cam_board` (the board's pose in the header frame, the camera's; read as `T_board_cam`
+only where cheirality says so clearly, with a note); metres; times are header stamps in seconds,
+the robot's on the tf clock, the camera's on the camera driver's.  Frames are read one at a time
+(`detect_frames`): never all in memory.
 """
 
 from __future__ import annotations
@@ -25,24 +28,29 @@ import numpy as np
 from pipeline.bags import reader as rd
 from pipeline.core.errors import InputError
 
-# How a robot series read from a bag reads to the convention check: fixed by the format.
+# How a pose series read from a bag reads to the convention check: fixed by the format.
 def _robot_form(what: str) -> dict:
-    return {"format": f"ROS bag ({what})", "kind": "robot", "holds": "T_base_tcp", "units": "m",
+    return _pose_form(what, "robot", "T_base_tcp")
+
+
+def _pose_form(what: str, kind: str, holds: str, notes=()) -> dict:
+    return {"format": f"ROS bag ({what})", "kind": kind, "holds": holds, "units": "m",
             "units_source": "format", "units_guess_strength": "clear", "units_candidates": ["m"],
             "rotation": "matrix", "rotation_source": "format", "rotation_candidates": ["matrix"],
             "rotation_alternatives": [], "inverted": False, "inverted_source": "format",
-            "names": False, "notes": []}
+            "names": False, "notes": list(notes)}
 
 
 @dataclass
 class BagScan:
-    """One bag's small topics read and the choices made: `tf` (TfBuffer), the image topic and
-    its message count, the CameraInfo (topic and CameraModel, or None), the robot source
-    (`robot_frames` or `robot_pose_topic`), `key` (the bag's sha256 and the choices)."""
+    """One bag's small topics read and the choices made: `tf` (TfBuffer), the camera source (the
+    image topic and its message count, or `camera_pose_topic` and its poses), the CameraInfo
+    (topic and CameraModel, or None), the robot source (`robot_frames` or `robot_pose_topic`),
+    `key` (the bag's sha256 and the choices)."""
 
     path: Path
     sha256: str
-    image_topic: str
+    image_topic: str | None
     image_count: int
     tf: object
     info_topic: str | None = None
@@ -50,11 +58,18 @@ class BagScan:
     robot_frames: tuple | None = None
     robot_pose_topic: str | None = None
     robot_pose: tuple | None = None           # (T (n,4,4), t_s (n,)) of the pose topic
+    camera_pose_topic: str | None = None
+    camera_pose: tuple | None = None          # (T_cam_board (n,4,4), t_s (n,), names, notes)
     notes: list = field(default_factory=list)
 
     @property
     def key(self) -> list:
-        return [self.sha256, self.image_topic, self.robot_frames, self.robot_pose_topic]
+        return [self.sha256, self.image_topic, self.robot_frames, self.robot_pose_topic,
+                self.camera_pose_topic]
+
+    @property
+    def camera_notes(self) -> list:
+        return [] if self.camera_pose is None else list(self.camera_pose[3])
 
     @property
     def robot_what(self) -> str:
@@ -96,7 +111,7 @@ def scan(cfg) -> BagScan:
     stat = [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in
             ([path] if path.is_file() else sorted(path.iterdir()))]
     memo = (str(path), tuple(stat), cfg.image_topic, cfg.robot_frames, cfg.robot_pose_topic,
-            cfg.camera is None and cfg.use_camera_info)
+            cfg.camera_pose_topic, cfg.camera is None and cfg.use_camera_info)
     if memo not in _SCANS:
         _SCANS.clear()
         _SCANS[memo] = _scan(path, sha256_path(path), cfg)
@@ -108,37 +123,65 @@ def _scan(path: Path, sha: str, cfg) -> BagScan:
 
     with rd.Bag(path) as bag:
         topics = bag.topics
-        image_topic = _choose("image topic", "image_topic", bag.topics_of(*rd.IMAGE_TYPES),
-                              cfg.image_topic, "--image-topic")
-        image = bag.require(image_topic, rd.IMAGE_TYPES, "image_topic")
+        s = BagScan(path, sha, None, 0, None)
+        _choose_camera(bag, s, cfg)
         tf = TfBuffer()
         for name, mtype, _, msg in bag.messages([t for t in rd.TF_TOPICS if t in topics]):
             if mtype != rd.TF:
                 raise InputError(f"topic '{name}' holds {mtype}, expected {rd.TF}",
                                  path=str(path), field="tf")
             tf.add(msg, name == "/tf_static")
-        tf.finish()
-        s = BagScan(path, sha, image_topic, image.count, tf)
-        if image.count == 0:
-            raise InputError(f"image topic '{image_topic}' holds no messages", path=str(path),
-                             field="image_topic")
+        s.tf = tf.finish()
         _choose_robot(bag, s, cfg)
-        if cfg.camera is None and cfg.use_camera_info:
+        if s.camera_pose_topic is not None:
+            s.camera_pose = _camera_poses(bag, s.camera_pose_topic)
+        elif cfg.camera is None and cfg.use_camera_info:
             _read_camera_info(bag, s)
     return s
+
+
+def _choose_camera(bag, s: BagScan, cfg):
+    """The camera source: the named image or camera pose topic; else the only image topic; in a
+    bag without image topics, the only pose topic that is not the robot's."""
+    if cfg.camera_pose_topic is not None and cfg.image_topic is not None:
+        raise InputError("expected image_topic or camera_pose_topic, not both (one camera source)",
+                         field="camera_pose_topic")
+    images = bag.topics_of(*rd.IMAGE_TYPES)
+    if cfg.camera_pose_topic is None and (images or cfg.image_topic is not None):
+        s.image_topic = _choose("image topic", "image_topic", images, cfg.image_topic,
+                                "--image-topic")
+        s.image_count = bag.require(s.image_topic, rd.IMAGE_TYPES, "image_topic").count
+        if s.image_count == 0:
+            raise InputError(f"image topic '{s.image_topic}' holds no messages",
+                             path=str(bag.path), field="image_topic")
+        return
+    if cfg.camera_pose_topic is not None:
+        s.camera_pose_topic = bag.require(cfg.camera_pose_topic, rd.POSE_TYPES,
+                                          "camera_pose_topic").name
+        return
+    cands = [t for t in bag.topics_of(*rd.POSE_TYPES) if t != cfg.robot_pose_topic]
+    s.camera_pose_topic = _choose("camera source (an image topic, or a pose topic that is not "
+                                  "the robot's)", "camera_pose_topic", cands, None,
+                                  "--image-topic or --camera-pose-topic")
+    s.notes.append(f"camera poses: {s.camera_pose_topic} (the bag has no image topic, and this "
+                   "is its only pose topic that is not the robot's)")
 
 
 def _choose_robot(bag, s: BagScan, cfg):
     if cfg.robot_frames is not None and cfg.robot_pose_topic is not None:
         raise InputError("expected robot_frames or robot_pose_topic, not both", field="robot_pose_topic")
     if cfg.robot_pose_topic is not None:
+        if cfg.robot_pose_topic == s.camera_pose_topic:
+            raise InputError(f"expected the camera and the robot poses on two topics, got "
+                             f"{s.camera_pose_topic} for both", field="robot_pose_topic")
         s.robot_pose_topic = bag.require(cfg.robot_pose_topic, rd.POSE_TYPES, "robot_pose_topic").name
     elif cfg.robot_frames is not None:
         base, tool = cfg.robot_frames.split(":")
         s.tf.path(base, tool)                       # both frames present and connected
         s.robot_frames = (base, tool)
     else:
-        cands = [f"{b}:{t}" for b, t in s.tf.robot_candidates()] + bag.topics_of(*rd.POSE_TYPES)
+        cands = [f"{b}:{t}" for b, t in s.tf.robot_candidates()] + \
+            [t for t in bag.topics_of(*rd.POSE_TYPES) if t != s.camera_pose_topic]
         pick = _choose("robot pose source (tf BASE:TOOL or a pose topic)", "robot_frames", cands,
                        None, "--robot-frames BASE:TOOL or --robot-pose-topic")
         if pick.startswith("/"):
@@ -147,23 +190,47 @@ def _choose_robot(bag, s: BagScan, cfg):
             s.robot_frames = tuple(pick.split(":"))
         s.notes.append(f"robot poses: {pick} (the only candidate in the bag)")
     if s.robot_pose_topic is not None:
-        s.robot_pose = _read_pose_topic(bag, s.robot_pose_topic)
+        t, T, _ = _read_pose_topic(bag, s.robot_pose_topic, "robot_pose_topic")
+        order = np.argsort(t, kind="stable")
+        keep = np.r_[True, np.diff(t[order]) > 0]
+        s.robot_pose = T[order][keep], t[order][keep]
 
 
-def _read_pose_topic(bag, topic: str):
+def _read_pose_topic(bag, topic: str, role: str):
+    """(header stamps s (n,), poses (n, 4, 4), stamps ns (n,)) of a pose topic, in bag order."""
     from pipeline.bags.tf import pose_row, rows_to_T, transform_row
 
     t, rows = [], []
     for _, mtype, _, msg in bag.messages([topic]):
-        t.append(rd.stamp_ns(msg) * 1e-9)
+        t.append(rd.stamp_ns(msg))
         rows.append(pose_row(msg.pose) if mtype == rd.POSE_STAMPED else transform_row(msg.transform))
     if len(t) < 2:
         raise InputError(f"pose topic '{topic}' holds {len(t)} messages; expected a stream",
-                         path=str(bag.path), field="robot_pose_topic")
-    t = np.asarray(t)
-    order = np.argsort(t, kind="stable")
-    keep = np.r_[True, np.diff(t[order]) > 0]
-    return rows_to_T(np.asarray(rows)[order][keep], f"topic '{topic}'"), t[order][keep]
+                         path=str(bag.path), field=role)
+    t_ns = np.asarray(t, np.int64)
+    return t_ns * 1e-9, rows_to_T(np.asarray(rows), f"topic '{topic}'"), t_ns
+
+
+def _camera_poses(bag, topic: str):
+    """(T_cam_board, t_s, names, notes) of a camera pose topic, every message in bag order (the
+    pipeline drops repeated stamps with their reason).  The pose is the board in the header's
+    (camera) frame; read inverted only where cheirality is decisive the other way round
+    (pipeline.poses.conventions.camera_direction_prior)."""
+    from pipeline.core import se3
+    from pipeline.poses.conventions import camera_direction_prior
+
+    t_s, T, t_ns = _read_pose_topic(bag, topic, "camera_pose_topic")
+    names, seen = [], {}
+    for n in t_ns:
+        name = frame_name(topic, int(n))
+        seen[name] = seen.get(name, 0) + 1
+        names.append(name if seen[name] == 1 else f"{name}_{seen[name]}")
+    inverted, why = camera_direction_prior(T)
+    notes = [f"camera pose topic {topic} read as T_cam_board ({why})"]
+    if inverted:
+        T = se3.inv(T)
+        notes = [f"camera pose topic {topic} read as T_board_cam, inverted ({why})"]
+    return T, t_s, names, notes
 
 
 def _read_camera_info(bag, s: BagScan):
@@ -206,6 +273,17 @@ def robot_series(s: BagScan):
     return PoseSeries(T, t, None, str(s.path), _robot_form(s.robot_what), "robot")
 
 
+def camera_series(s: BagScan):
+    """The camera pose topic's T_cam_board as a PoseSeries (named after topic and stamp, timed by
+    the header stamps), for pipeline.run.inputs.camera_from_series."""
+    from pipeline.poses.readers import PoseSeries
+
+    T, t, names, notes = s.camera_pose
+    return PoseSeries(T, t, names, str(s.path),
+                      _pose_form(f"pose topic {s.camera_pose_topic}", "camera", "T_cam_board", notes),
+                      "camera")
+
+
 def robot_side(cfg):
     """pipeline.run.inputs.RobotSide of a bag's robot poses."""
     from pipeline.run.cache import stage_key
@@ -216,7 +294,8 @@ def robot_side(cfg):
     return RobotSide(series, stage_key("robot-bag", s.key),
                      {"bag": {"path": str(s.path), "sha256": s.sha256, "robot": s.robot_what,
                               "image_topic": s.image_topic, "camera_info_topic": s.info_topic,
-                              "notes": list(s.notes)}})
+                              "camera_pose_topic": s.camera_pose_topic,
+                              "notes": list(s.notes) + s.camera_notes}})
 
 
 # ------------------------------------------------------------------------------- camera frames

@@ -56,9 +56,13 @@ class BagWriter:
     def __exit__(self, *exc):
         self._w.close()
 
-    def write(self, topic: str, msgtype: str, t_ns: int, msg):
+    def declare(self, topic: str, msgtype: str):
+        """The topic's connection (a topic that holds no message stays declared)."""
         if topic not in self._conns:
             self._conns[topic] = self._w.add_connection(topic, msgtype, typestore=self.ts)
+
+    def write(self, topic: str, msgtype: str, t_ns: int, msg):
+        self.declare(topic, msgtype)
         ser = self.ts.serialize_ros1 if self.ros1 else self.ts.serialize_cdr
         self._w.write(self._conns[topic], int(t_ns), ser(msg, msgtype))
 

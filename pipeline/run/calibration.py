@@ -176,7 +176,7 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
     say = echo or (lambda s: None)
     with Progress(progress) as prog:
         robot = read_robot(cfg)
-        if cfg.images is not None:
+        if cfg.images is not None or (cfg.bag is not None and cfg.camera_pose_topic is None):
             say("detecting the board in the images")
         camera = read_camera_side(cfg, runner, progress)
         assoc = runner.run("pairs", (robot.key, camera.key, association_key(cfg)),

@@ -92,6 +92,9 @@ def _bag_fields() -> dict:
                               "pair the tf tree suggests"),
         "robot_pose_topic": Field(topic, None, "a PoseStamped/TransformStamped topic holding "
                                   "T_base_tcp, instead of tf"),
+        "camera_pose_topic": Field(topic, None, "a PoseStamped/TransformStamped topic holding "
+                                   "T_cam_board, instead of the images; null: images where the "
+                                   "bag has them, else the only pose topic not the robot's"),
         "use_camera_info": Field(Bool(), True, "with a bag: the image topic's camera_info are the "
                                  "intrinsics (unless `camera`); false: estimated from the images"),
     }
@@ -217,7 +220,7 @@ def _cross_check(d: dict, key, src):
                          field="robot_poses")
     if d["bag"] is not None:
         return _bag_check(d, src)
-    for k in ("image_topic", "robot_frames", "robot_pose_topic"):
+    for k in ("image_topic", "robot_frames", "robot_pose_topic", "camera_pose_topic"):
         if d[k] is not None:
             raise InputError("expected a `bag` for this key (it names a bag's topic or tf frames)",
                              path=src, field=k)
@@ -246,9 +249,19 @@ def _bag_check(d: dict, src):
     if d["robot_frames"] is not None and d["robot_pose_topic"] is not None:
         raise InputError("expected robot_frames or robot_pose_topic, not both", path=src,
                          field="robot_pose_topic")
-    if d["board"] is None:
+    if d["camera_pose_topic"] is not None and d["image_topic"] is not None:
+        raise InputError("expected image_topic or camera_pose_topic, not both (one camera source)",
+                         path=src, field="camera_pose_topic")
+    if d["camera_pose_topic"] is not None and d["camera_pose_topic"] == d["robot_pose_topic"]:
+        raise InputError("expected the camera and the robot poses on two topics, got "
+                         f"{d['camera_pose_topic']} for both", path=src, field="camera_pose_topic")
+    if d["board"] is None and d["image_topic"] is not None:
         raise InputError("expected a board (a board YAML path or mapping) to detect in the bag's "
                          "images", path=src, field="board")
+    if d["camera_scale"] == "free" and d["camera_pose_topic"] is None:
+        raise InputError("expected camera_scale: metric with a bag's images (board poses from "
+                         "photos are metric); free is for a camera_pose_topic", path=src,
+                         field="camera_scale")
     if d["setup"] is None and not d["check_conventions"]:
         raise InputError("expected a setup: with check_conventions off nothing infers it",
                          path=src, field="setup")
@@ -315,6 +328,7 @@ class CalibrationConfig:
     robot_frames: str | None = None
     robot_pose_topic: str | None = None
     use_camera_info: bool = True
+    camera_pose_topic: str | None = None
 
     @property
     def base_dir(self) -> Path | None:
@@ -409,7 +423,9 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
         # With a bag the robot poses come from it; the placeholder keeps every reader's options null.
         robot_poses=_pose_file(d["robot_poses"], base, src, "robot_poses") or PoseFile(bag),
         setup=None if d["setup"] is None else Setup(d["setup"]),
-        camera_poses=_pose_file(d["camera_poses"], base, src, "camera_poses"),
+        # A bag's camera pose topic (named or chosen from the bag) reads with every option null.
+        camera_poses=_pose_file(d["camera_poses"], base, src, "camera_poses") or
+        (None if bag is None else PoseFile(bag)),
         images=_resolve(d["images"], base, src, "images", kind="dir"), board=board,
         camera=_resolve(d["camera"], base, src, "camera", kind="file"),
         intrinsics_model=d["intrinsics_model"],
@@ -423,7 +439,8 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
         thresholds=dict(d["thresholds"]), description=d["description"],
         source=None if source is None else Path(source).resolve(), frames=dict(d["frames"]), bag=bag,
         image_topic=d["image_topic"], robot_frames=d["robot_frames"],
-        robot_pose_topic=d["robot_pose_topic"], use_camera_info=d["use_camera_info"])
+        robot_pose_topic=d["robot_pose_topic"], use_camera_info=d["use_camera_info"],
+        camera_pose_topic=d["camera_pose_topic"])
 
 
 def _merge(old, new):

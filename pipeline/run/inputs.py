@@ -1,4 +1,5 @@
-"""The first stages of a run: the robot poses, and the camera side (images, or a camera pose file).
+"""The first stages of a run: the robot poses, and the camera side (images, or a camera pose file;
+or a ROS bag's image topic or camera pose topic, pipeline.bags.source).
 
 Frames and units (docs/conventions.md): robot poses `T_base_tcp`, board poses `T_cam_board`, both
 as the files say until the conventions stage decides how to read them (camera poses from images
@@ -128,15 +129,25 @@ def camera_from_pose_file(cfg: CalibrationConfig) -> CameraSide:
                          "file holds no [robot, camera] pairs", path=str(spec.path),
                          field="camera_poses")
     h = sha256_path(spec.path)
-    names = cam.names if cam.names is not None else [f"sample_{i:04d}" for i in range(len(cam))]
-    t_s, src = camera_times(cfg, cam.names, cam.t_s)
-    samples = _with_times([Sample(n, T_cam_board=T) for n, T in zip(names, cam.T)], t_s)
-    series = PoseSeries(cam.T, t_s, cam.names, cam.source, cam.form, "camera")
     key = stage_key("camera_poses", h, spec.read_options(), cfg.image_time_pattern,
                     None if cfg.image_times is None else sha256_path(cfg.image_times))
     inputs = {"camera_poses": {"path": str(spec.path), "sha256": h, "form": cam.form}}
     if cfg.image_times is not None:
         inputs["image_times"] = {"path": str(cfg.image_times), "sha256": sha256_path(cfg.image_times)}
+    return camera_from_series(cfg, cam, key, inputs)
+
+
+def camera_from_series(cfg: CalibrationConfig, cam: PoseSeries, key: str, inputs: dict,
+                       times_source: str | None = None) -> CameraSide:
+    """The camera side of read camera poses (a pose file, or a bag's camera pose topic): one
+    Sample per pose, timed by the image times the config names, else the series' own
+    (`times_source` then says where those came from)."""
+    names = cam.names if cam.names is not None else [f"sample_{i:04d}" for i in range(len(cam))]
+    t_s, src = camera_times(cfg, cam.names, cam.t_s)
+    samples = _with_times([Sample(n, T_cam_board=T) for n, T in zip(names, cam.T)], t_s)
+    series = PoseSeries(cam.T, t_s, cam.names, cam.source, cam.form, "camera")
+    if times_source is not None and src == "camera file times":
+        src = times_source
     return CameraSide(Samples(samples), series, key, inputs, times_source=src,
                       has_names=cam.names is not None)
 
@@ -331,16 +342,23 @@ def _detect_bag(runner: StageRunner, scan, board, progress: bool):
 def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
     """A bag's image topic as the camera side: detect (streamed) -> intrinsics (the topic's
     camera_info, a camera file, or estimated) -> board poses; one Sample per frame, timed by its
-    header stamp."""
-    from pipeline.bags.source import scan as scan_bag
+    header stamp.  A camera pose topic instead: its poses, as a camera pose file's
+    (camera_from_series)."""
+    from pipeline.bags.source import camera_series, scan as scan_bag
     from pipeline.images.board import board_to_dict, load_board
     from pipeline.output.result import intrinsics_block
 
+    scan = scan_bag(cfg)
+    if scan.camera_pose_topic is not None:       # T_cam_board from a pose topic: no images
+        return camera_from_series(cfg, camera_series(scan), stage_key("camera-bag", scan.key), {},
+                                  times_source=f"header stamps of {scan.camera_pose_topic}")
+    if cfg.board is None:
+        raise InputError(f"expected a board (--board BOARD.yaml) to detect in the frames on "
+                         f"{scan.image_topic}", path=str(scan.path), field="board")
     board = load_board(cfg.board, base_dir=cfg.base_dir) if isinstance(cfg.board, dict) \
         else load_board(cfg.board)
     inputs = {} if isinstance(cfg.board, dict) else {
         "board": {"path": str(cfg.board), "sha256": sha256_file(cfg.board)}}
-    scan = scan_bag(cfg)
     items = _detect_bag(runner, scan, board, progress)
     dets = [d for d, _ in items]
     if not any(d.ok for d in dets):

@@ -67,8 +67,9 @@ def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
     if cfg.images is not None:
         images_dir = {"absolute": str(cfg.images),
                       "relative_to_result": os.path.relpath(cfg.images, result_dir)}
-        if (result_dir / THUMBNAILS).is_file():
-            thumbs = {"absolute": str(result_dir / THUMBNAILS), "relative_to_result": THUMBNAILS}
+    # The detector's thumbnails: a folder's, or a bag's frames (which have no images_dir).
+    if (cfg.images is not None or cfg.bag is not None) and (result_dir / THUMBNAILS).is_file():
+        thumbs = {"absolute": str(result_dir / THUMBNAILS), "relative_to_result": THUMBNAILS}
     return plain({
         "images_dir": images_dir, "thumbnails": thumbs,
         "images": _image_rows(assoc, sol, trust, camera_side),
