@@ -9,7 +9,8 @@ pure-Python `rosbags` library.
   CameraInfo to the project's CameraModel.
 - source: what a calibration reads from a bag: the choice of topics and frames (automatic where
   the bag leaves one sensible choice), the robot side (tf or a pose topic) and the camera side
-  (frames decoded and detected as they are read), for pipeline.run.inputs.
+  (frames decoded and detected as they are read, or a camera pose topic of T_cam_board), for
+  pipeline.run.inputs.
 
 Frames and units (docs/conventions.md): a tf edge `parent -> child` holds `T_parent_child`;
 metres, seconds (header stamps, ns in the bag).  User docs: docs/bags.md.
