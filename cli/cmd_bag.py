@@ -26,11 +26,14 @@ def bag_cmd(
     s = summarize(bag)
     typer.echo(s.text())
     images = [t.name for t in s.topics if t.msgtype in IMAGE_TYPES]
-    robots = [f"{b}:{t}" for b, t in s.tf.robot_candidates()] + \
-        [t.name for t in s.topics if t.msgtype in POSE_TYPES]
+    poses = [t.name for t in s.topics if t.msgtype in POSE_TYPES]
+    robots = [f"{b}:{t}" for b, t in s.tf.robot_candidates()] + poses
     typer.echo("")
     typer.echo(f"image topics (--image-topic): {', '.join(images) or 'none'}")
     typer.echo(f"robot pose candidates (--robot-frames BASE:TOOL / --robot-pose-topic): "
                f"{', '.join(robots) or 'none'}")
+    # A pose topic serves the camera side only where there are no photos, or where it is named.
+    typer.echo(f"camera pose candidates (--camera-pose-topic, the board in the camera): "
+               f"{', '.join(poses) or 'none'}")
     sys.stdout.flush()
     return 0

@@ -12,7 +12,7 @@ from typing import List, Optional
 
 import typer
 
-from .app import app
+from .app import FrameBase, FrameCamera, FrameTool, app, frames_option
 
 
 def _say(msg: str) -> None:
@@ -31,12 +31,6 @@ def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, se
             "refine": False if no_refine else None, "offset_s": offset_s,
             "robot_poses": robot or None, "frames": frames_option(*(frames or (None,) * 3)),
             **(bag_options or {})}
-
-
-def frames_option(base, tool, camera) -> dict | None:
-    """The --frame-* options as the `frames` override (None: none given)."""
-    d = {k: v for k, v in (("base", base), ("tool", tool), ("camera", camera)) if v is not None}
-    return d or None
 
 
 def _is_bag(p: Path) -> bool:
@@ -138,12 +132,9 @@ def calibrate_cmd(
                                    "over X and the board pose (reported beside the answer)."),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="Progress bars (default: when stderr is a terminal)."),
-    frame_base: Optional[str] = typer.Option(None, "--frame-base", help="Robot base frame name in "
-                                             "the ROS/MoveIt outputs (default base_link)."),
-    frame_tool: Optional[str] = typer.Option(None, "--frame-tool", help="Robot tool frame name "
-                                             "(default tool0)."),
-    frame_camera: Optional[str] = typer.Option(None, "--frame-camera", help="Camera optical frame "
-                                               "name (default camera_color_optical_frame)."),
+    frame_base: FrameBase = None,
+    frame_tool: FrameTool = None,
+    frame_camera: FrameCamera = None,
     image_topic: Optional[str] = typer.Option(None, "--image-topic", help="Bag: the image topic "
                                               "(default: the only one)."),
     robot_frames: Optional[str] = typer.Option(None, "--robot-frames", help="Bag: tf frames "

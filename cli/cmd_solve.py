@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from .app import app
+from .app import FrameBase, FrameCamera, FrameTool, app, frames_option
 
 
 def _pose_file(path: Path, units, rotation, inverted, time_column=None) -> dict:
@@ -68,18 +68,14 @@ def solve(
     seed: Optional[int] = typer.Option(None, "--seed", help="Bootstrap seed."),
     strict: bool = typer.Option(False, "--strict", help="Exit 3 when the verdict is unreliable."),
     output: Path = typer.Option(Path("handeye.yaml"), "-o", "--output", help="Result YAML."),
-    frame_base: Optional[str] = typer.Option(None, "--frame-base", help="Robot base frame name in "
-                                             "the ROS/MoveIt outputs (default base_link)."),
-    frame_tool: Optional[str] = typer.Option(None, "--frame-tool", help="Robot tool frame name "
-                                             "(default tool0)."),
-    frame_camera: Optional[str] = typer.Option(None, "--frame-camera", help="Camera optical frame "
-                                               "name (default camera_color_optical_frame)."),
+    frame_base: FrameBase = None,
+    frame_tool: FrameTool = None,
+    frame_camera: FrameCamera = None,
 ) -> int:
     """Solve the hand-eye transform from pose pairs and write RESULT.yaml."""
     from pipeline.run.calibration import Outputs, run_calibration
     from pipeline.run.config import config_from_mapping, plain_name
 
-    from .cmd_calibrate import frames_option
     from .summary import summary_text, warnings_of
 
     data = {
