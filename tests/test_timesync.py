@@ -281,7 +281,8 @@ def test_outlier_board_poses_and_a_gap_in_the_robot_log():
                           cross_check=False)
     assert abs(est.offset_s - s.offset_s) < 0.002
     assert se3.rotation_error_deg(s.X, est.X) < 0.1 and se3.translation_error_mm(s.X, est.X) < 1.0
-    assert est.diagnostics["inlier_pairs"] < est.diagnostics["lag_pairs"]
+    d = est.diagnostics        # the strays set aside: screened out before the fit, or cut in it
+    assert d["screened_out"] > 0 or d["inlier_pairs"] < d["lag_pairs"]
     assert est.std_s < 0.002
 
 

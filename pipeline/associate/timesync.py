@@ -231,11 +231,11 @@ def _window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None)
 
 
 def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window_s: float = 0.05,
-                     lags_s=(0.5, 1.0), grid_step_s: float = 0.002):
+                     lags_s=(0.5, 1.0), grid_step_s: float = 0.002, keep=None):
     """X-free offset from the rotation angles of camera lag pairs, near `centre_s`: dict of figures.
 
     Angles are invariant under conjugation by X and under inversion of the robot poses, so neither X
-    nor the setup enters.
+    nor the setup enters.  `keep` (m,) bool: the camera samples to use (`screen_gross`).
     Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
     Gauss-Newton (scipy least_squares) from the best grid point.
     """
@@ -244,6 +244,8 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
     cam_t_s = np.asarray(cam_t_s, float)
     robot_t_s = np.asarray(robot_t_s, float)
     mask = _window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
+    if keep is not None:
+        mask &= np.asarray(keep, bool)
     pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
     if len(pairs) < 10:
         raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
@@ -276,6 +278,62 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
                 median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
 
 
+# ------------------------------------------------------------------------ gross outliers
+
+# Camera samples screened out before the offset is fitted: a sample whose short-lag rotation
+# angles disagree with the robot's (the angle is X-free) by more than SCREEN_FACTOR times the
+# typical disagreement of the samples (their SCREEN_QUANTILE-th percentile, a clean sample's even
+# with half the samples gross outliers), and by SCREEN_FLOOR_DEG at least.
+SCREEN_STEPS = (1, 2, 3)            # partners this many frames before and after
+SCREEN_QUANTILE = 25.0
+SCREEN_FACTOR = 5.0
+SCREEN_FLOOR_DEG = 2.0
+SCREEN_MAX_SHARE = 0.6              # screen out at most this share (more: the test says nothing)
+
+
+def screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float) -> dict:
+    """Camera samples that are gross outliers under every X and setup: `{"keep": (m,) bool,
+    "scores_deg": (m,), "threshold_deg", "screened_out"}`.
+
+    Each camera sample is compared with its neighbours up to 3 frames away on either side: the
+    rotation angle of the camera motion between them against that of the robot motion at the
+    camera stamps + `offset_s` (an angle is the same under conjugation by X and under inversion
+    of either side).  Over a few frames the robot turns little, so an offset error of tens of
+    milliseconds changes these angles by a fraction of a degree, while a gross error (a flipped
+    board pose, a pose from another instant) changes them by about its own angle.  A lag pair
+    with one gross end is off whatever the offset: with 40 % gross samples 64 % of the lag pairs
+    are, too many for a robust loss; screened per sample, the fit sees clean pairs only.  The
+    score of a sample is its smallest disagreement: a clean sample scores low as soon as one
+    of its 6 neighbours is clean (at 50 % gross samples all 6 are gross for 1.6 % of the clean
+    ones, which the fit then merely lacks), a gross one scores about its own error."""
+    cam_t_s = np.asarray(cam_t_s, float)
+    m = len(cam_t_s)
+    Tr, valid = pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s)
+    Rr, Rc = Tr[:, :3, :3], np.asarray(cam_T, float)[:, :3, :3]
+    d = np.full((m, 2 * len(SCREEN_STEPS)), np.inf)
+    for k, step in enumerate(SCREEN_STEPS):
+        i, j = np.arange(m - step), np.arange(step, m)
+        ok = valid[i] & valid[j]
+        ang_r = se3.rotation_angle_rad(np.swapaxes(Rr[i], -1, -2) @ Rr[j])
+        ang_c = se3.rotation_angle_rad(np.swapaxes(Rc[i], -1, -2) @ Rc[j])
+        dif = np.where(ok, np.degrees(np.abs(ang_r - ang_c)), np.inf)
+        d[i, 2 * k], d[j, 2 * k + 1] = dif, dif
+    score = d.min(axis=1)
+    fin = np.isfinite(score)
+    if fin.sum() < MIN_SCREEN_SAMPLES:
+        return {"keep": np.ones(m, bool), "scores_deg": score, "threshold_deg": float("nan"),
+                "screened_out": 0}
+    thr = max(SCREEN_FACTOR * float(np.percentile(score[fin], SCREEN_QUANTILE)), SCREEN_FLOOR_DEG)
+    keep = ~fin | (score <= thr)
+    if (~keep).sum() > SCREEN_MAX_SHARE * m:
+        keep = np.ones(m, bool)
+    return {"keep": keep, "scores_deg": score, "threshold_deg": thr,
+            "screened_out": int((~keep).sum())}
+
+
+MIN_SCREEN_SAMPLES = 10
+
+
 # ------------------------------------------------------------------------------- solve helpers
 
 class _LagProblem:
@@ -287,10 +345,12 @@ class _LagProblem:
     the X-free invariants (rotation angle, screw pitch) and after each fit by their residuals.
     """
 
-    def __init__(self, robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, lo_s, hi_s):
+    def __init__(self, robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, lo_s, hi_s, keep=None):
         self.robot_T, self.robot_t_s = robot_T, robot_t_s
         self.cam_t_s, self.setup = cam_t_s, setup
         mask = _window_mask(cam_t_s, robot_t_s, lo_s, hi_s)
+        if keep is not None:                # the samples left by screen_gross
+            mask &= np.asarray(keep, bool)
         self.pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
         if len(self.pairs) < 10:
             raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
@@ -514,10 +574,13 @@ def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_windo
                           "offset in the search window", peak_corr=xc["peak_corr"],
                           min_corr=min_corr, search_s=[lo_s, hi_s],
                           cam_speed_std_deg_s=float(np.degrees(xc["cam_speed_std_rad_s"])))
-    # 1b. Angle least squares near the peak.
+    # 1b. Gross outliers screened out at the peak (X-free), then angle least squares near it.
     centre = float(np.clip(xc["offset_s"], lo_s, hi_s))
-    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s)
+    sc = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, centre)
+    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s,
+                          keep=sc["keep"])
     return dict(offset_s=al["offset_s"], xcorr_offset_s=xc["offset_s"],
+                screened_out=sc["screened_out"], screen_threshold_deg=sc["threshold_deg"],
                 xcorr_peak_corr=xc["peak_corr"], xcorr_cam_speeds=xc["n_cam_speeds"],
                 angle_lsq_offset_s=al["offset_s"], angle_lsq_rms_deg=al["rms_angle_deg"],
                 angle_lsq_pairs=al["n_pairs"], median_lag_angle_deg=lag_motion,
@@ -594,12 +657,17 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
                                                           cam_t_s)
     robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
     # 2. X at the coarse offset, 3. joint least squares over (X, offset) near it.
+    # The gross outliers screened out again at the coarse offset (the caller's coarse figures
+    # may come from a stream that held more samples), then steps 2-3 on the rest.
+    screen = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, coarse["offset_s"])
+    keep = screen["keep"]
     fit = _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse["offset_s"],
-                     refine_window_s)
+                     refine_window_s, keep)
     # 4. Spread of the offset, and its interval.
     block = float(block_s if block_s is not None else 2.0 * max(lags_s))
     spread = _offset_spread(fit, bootstrap, block, seed, refine_window_s)
     diag = _diagnostics(coarse, fit, spread, lags_s)
+    diag.update(screened_out=screen["screened_out"], screen_threshold_deg=screen["threshold_deg"])
     if cross_check:
         lo_s, hi_s = coarse["search_s"]
         diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
@@ -634,13 +702,14 @@ class _JointFit:
 
 
 def _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse_s,
-               refine_window_s) -> _JointFit:
-    """X at the coarse offset (Kronecker on camera-defined lag pairs, a fixed sample set), then
-    joint least squares over (X, offset) within +-refine_window_s of it."""
+               refine_window_s, keep=None) -> _JointFit:
+    """X at the coarse offset (Kronecker on camera-defined lag pairs, a fixed sample set: the
+    samples `keep` that screen_gross left), then joint least squares over (X, offset) within
+    +-refine_window_s of it."""
     start, recentred = coarse_s, 0
     while True:
         prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
-                           start - refine_window_s, start + refine_window_s)
+                           start - refine_window_s, start + refine_window_s, keep)
         X0, consistent = prob.kronecker(start)
         X_ref, refined, inliers, sig = prob.fit(X0, start, free_offset=True, inliers=consistent)
         at_bound = bool(min(refined - prob.lo_s, prob.hi_s - refined) < 0.02 * refine_window_s)
