@@ -197,6 +197,42 @@ def test_sweep_counts_and_baselines():
         if r["exit"] == 0:
             assert r["confident_wrong"] == (r["err_deg"] > 5 * r["unc_deg"]
                                             or r["err_mm"] > 5 * r["unc_mm"])
-    counts, errors = sweep_tables(res)
+    counts, refusals, errors, by_kind = sweep_tables(res)
     assert counts.rows[0] == ("sequences", "3")
     assert "confident wrong" in counts.plain() and "ransac" in errors.plain()
+    assert sum(int(r[2]) for r in refusals.rows) == sum(r["exit"] != 0 for r in res.rows)
+    assert sum(int(r[2]) for r in by_kind.rows) == 3 and "inlier-only" in by_kind.plain()
+
+
+def test_sweep_rows_read_back(tmp_path):
+    from pipeline.bench.sweep import SweepResult, read_sweep, sweep_tables, write_sweep
+
+    rows = [{"seed": 1, "kind": "continuous", "setup": "eye-in-hand", "outliers": 0.4, "exit": 3,
+             "message": "the robot/camera pairs do not fit together (12 of 40 motions)"},
+            {"seed": 2, "kind": "stations", "setup": "eye-to-hand", "outliers": 0.0, "exit": 0,
+             "verdict": "good", "err_deg": 0.1, "err_mm": 1.0, "unc_deg": 0.2, "unc_mm": 2.0,
+             "inlier_err_mm": 0.5, "confident_wrong": False}]
+    back = read_sweep(write_sweep(SweepResult(rows), tmp_path))
+    assert back.rows[0]["exit"] == 3 and back.rows[1]["confident_wrong"] is False
+    assert back.rows[1]["err_mm"] == pytest.approx(1.0)
+    _, refusals, _, by_kind = sweep_tables(back)
+    assert refusals.rows == (("3", "the robot/camera pairs do not fit together", "1",
+                              "continuous 1", "40%"),)
+    row = [r for r in by_kind.rows if r[0] == "stations" and r[1] == "0%"][0]
+    assert row[6] == "2"             # 1.0 mm against the inlier-only 0.5 mm
+
+
+def test_cheirality_stays_decisive_with_a_few_gross_outliers_behind_the_camera():
+    """Gross outlier poses (10-90 deg, 50-300 mm) put a few boards behind the camera: 6 % of the
+    samples with 40 % outliers in the sweep; cheirality still decides the camera file's direction
+    (a tie decided by default there read an inverted file the wrong way round and the setup with
+    it), and a third of the boards behind is still undecided."""
+    from pipeline.poses.conventions import camera_direction_prior
+
+    sp, _, C, rng = _noisy(41, n=50)
+    C = C.copy()
+    C[rng.choice(50, 4, replace=False), 2, 3] *= -1.0       # 8 % behind
+    assert camera_direction_prior(C)[0] is False
+    assert camera_direction_prior(se3.inv(C))[0] is True
+    C[:17, 2, 3] = -np.abs(C[:17, 2, 3])
+    assert camera_direction_prior(C)[0] is None

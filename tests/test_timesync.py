@@ -328,3 +328,73 @@ def test_bench_draws_cover_the_ranges_and_both_setups():
     assert all(10 <= c["camera_hz"] <= 60 and abs(c["offset_s"]) <= 0.2 for c in combos)
     assert all(0 <= c["jitter_s"] <= 0.005 and 0 <= c["drop_fraction"] <= 0.2 for c in combos)
     assert max(abs(c["offset_s"]) for c in combos) > 0.1
+
+
+# ------------------------------------------- the offset with 40 % gross outliers among the frames
+
+def _with_gross(s, share, seed):
+    """The stream with `share` of its camera poses gross outliers (10-90 deg, 50-300 mm, as the
+    sweep draws them), and the same stream without those frames."""
+    from dataclasses import replace
+
+    from pipeline.bench.sweep import _gross
+
+    C, bad = _gross(np.random.default_rng(seed), s.cam_T_cam_board, share)
+    keep = ~np.isin(np.arange(len(C)), bad)
+    return (replace(s, cam_T_cam_board=C),
+            replace(s, cam_T_cam_board=s.cam_T_cam_board[keep], cam_t_s=s.cam_t_s[keep],
+                    cam_t_true_s=s.cam_t_true_s[keep]))
+
+
+GROSS_CASES = [(31, "eye-in-hand", "joint"), (32, "eye-to-hand", "se3"),
+               (33, "eye-in-hand", "stop-and-go")]
+
+
+def _noisy_stream(seed, setup, trajectory):
+    return simulate_streams(seed, setup=setup, robot_hz=125, cam_hz=15, offset_s=0.07,
+                            duration_s=12.0, trajectory=trajectory, cam_rot_noise_deg=0.1,
+                            cam_trans_noise_m=0.0005)
+
+
+@pytest.mark.parametrize("seed,setup,trajectory", GROSS_CASES)
+def test_offset_with_40_percent_gross_outliers(seed, setup, trajectory):
+    """40 % of the frames gross outliers: 64 % of the lag pairs have an outlier end, too many for a
+    robust loss; screened out per sample (X-free), the offset stays within 3 ms, and within
+    0.5 ms of the estimate on the same stream without the outlier frames."""
+    s = _noisy_stream(seed, setup, trajectory)
+    bad, clean = _with_gross(s, 0.4, seed)
+    est, ref = (estimate_offset(st.robot_T_base_tcp, st.robot_t_s, st.cam_T_cam_board, st.cam_t_s,
+                                setup=setup, cross_check=False, bootstrap=20) for st in (bad, clean))
+    assert abs(est.offset_s - s.offset_s) < 0.003
+    assert abs(est.offset_s - ref.offset_s) < 0.0005
+    assert est.ci_s[0] - 0.002 <= s.offset_s <= est.ci_s[1] + 0.002
+    n_bad = int(round(0.4 * len(s.cam_t_s)))
+    assert 0.8 * n_bad <= est.diagnostics["screened_out"] <= 1.1 * n_bad
+
+
+@pytest.mark.slow
+def test_solve_with_40_percent_gross_outliers_matches_the_inlier_only_stream(tmp_path):
+    """`handeye solve --pair-by time` on a stream with 40 % gross outlier frames: the offset within
+    3 ms, the time_offset block states it, and X within 1.5x of the same command on the stream
+    without the outlier frames (0.3 mm slack for sub-millimetre errors)."""
+    import yaml
+
+    from cli.main import main
+    from pipeline.bench.association import write_stream_csv
+
+    seed, setup, trajectory = GROSS_CASES[0]
+    s = _noisy_stream(seed, setup, trajectory)
+    errs = {}
+    for name, st in zip(("gross", "clean"), _with_gross(s, 0.4, seed)):
+        (tmp_path / name).mkdir()
+        robot, camera = write_stream_csv(tmp_path / name, st)
+        out = tmp_path / name / "result.yaml"
+        assert main(["solve", "--robot-poses", str(robot), "--camera-poses", str(camera),
+                     "--pair-by", "time", "--bootstrap", "0", "-o", str(out)]) == 0
+        doc = yaml.safe_load(out.read_text())
+        assert abs(doc["time_offset_s"] - s.offset_s) < 0.003
+        assert doc["time_offset"]["offset_s"] == pytest.approx(doc["time_offset_s"])
+        X = np.array(doc["transform"]["matrix"], float)
+        errs[name] = (se3.rotation_error_deg(s.X, X), se3.translation_error_mm(s.X, X))
+    assert errs["gross"][0] <= 1.5 * errs["clean"][0] + 0.02
+    assert errs["gross"][1] <= 1.5 * errs["clean"][1] + 0.3

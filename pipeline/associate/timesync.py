@@ -10,6 +10,9 @@ The estimator follows the design measured on simulated streams (docs/solvers.md,
   1. coarse, X-free (`coarse_offset`): cross-correlation of angular speeds over the whole search
      window (parabolic peak), then least squares on the rotation *angles* of camera-defined lag
      pairs (an angle is invariant under conjugation by X, so no X is needed, nor the setup);
+     before it, gross outlier frames are screened out one by one (`screen_gross`: their
+     short-lag rotation angles break the robot's, X-free), for a lag pair with one gross end is
+     off at every offset and with 40 % gross frames most lag pairs have one;
   2. X at that offset by the Kronecker solver on the lag pairs (pairs whose X-free invariants
      disagree, e.g. from flipped board poses, left out);
   3. joint least squares over (X, offset) within +-refine_window_s, on rotation and translation
@@ -332,6 +335,30 @@ def screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float) -> dict:
 
 
 MIN_SCREEN_SAMPLES = 10
+JUMP_FLOOR_DEG = 5.0
+
+
+def camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s) -> np.ndarray:
+    """(m,) bool: camera samples that turn away from every neighbour (up to 3 frames on either
+    side) faster than the robot ever turns -- 1.5 times its top angular speed, plus
+    JUMP_FLOOR_DEG for the pose noise.  Needs neither X nor the offset (the speed-correlation
+    step runs before either is known, and gross outliers would swamp its speeds); the finer
+    `screen_gross` follows at the correlation's peak."""
+    cam_t_s = np.asarray(cam_t_s, float)
+    m = len(cam_t_s)
+    _, wr = angular_speed(robot_T, robot_t_s, max(1, int(round(0.05 / float(
+        np.median(np.diff(robot_t_s)))))))
+    w_top = 1.5 * float(np.max(wr)) if len(wr) else np.inf
+    R = np.asarray(cam_T, float)[:, :3, :3]
+    excess = np.full(m, np.inf)
+    for step in SCREEN_STEPS:
+        i, j = np.arange(m - step), np.arange(step, m)
+        ang = np.degrees(se3.rotation_angle_rad(np.swapaxes(R[i], -1, -2) @ R[j]))
+        e = ang - np.degrees(w_top) * (cam_t_s[j] - cam_t_s[i]) - JUMP_FLOOR_DEG
+        excess[i] = np.minimum(excess[i], e)
+        excess[j] = np.minimum(excess[j], e)
+    jump = np.isfinite(excess) & (excess > 0)
+    return jump if jump.sum() <= SCREEN_MAX_SHARE * m else np.zeros(m, bool)
 
 
 # ------------------------------------------------------------------------------- solve helpers
@@ -567,8 +594,9 @@ def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_windo
     """`coarse_offset` on checked streams, the robot stream already smoothed."""
     lag_motion = _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
                                            min_motion_deg)
-    # 1a. Angular-speed cross-correlation over the whole window.
-    xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+    # 1a. Angular-speed cross-correlation over the whole window, without the camera's jumps.
+    ok = ~camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s)
+    xc = xcorr_offset(robot_T, robot_t_s, cam_T[ok], cam_t_s[ok], (lo_s, hi_s), xcorr_step_s)
     if not xc["peak_corr"] >= min_corr:
         raise _sync_error("angular speeds of the robot and the camera do not correlate at any "
                           "offset in the search window", peak_corr=xc["peak_corr"],
@@ -579,12 +607,44 @@ def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_windo
     sc = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, centre)
     al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s,
                           keep=sc["keep"])
+    moved = _angle_cost_elsewhere(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
+                                  sc["keep"], al, refine_window_s)
+    if moved is not None:
+        centre = moved
+        sc = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, centre)
+        al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s,
+                              lags_s, keep=sc["keep"])
     return dict(offset_s=al["offset_s"], xcorr_offset_s=xc["offset_s"],
                 screened_out=sc["screened_out"], screen_threshold_deg=sc["threshold_deg"],
+                camera_jumps=int((~ok).sum()), moved_from_xcorr=moved is not None,
                 xcorr_peak_corr=xc["peak_corr"], xcorr_cam_speeds=xc["n_cam_speeds"],
                 angle_lsq_offset_s=al["offset_s"], angle_lsq_rms_deg=al["rms_angle_deg"],
                 angle_lsq_pairs=al["n_pairs"], median_lag_angle_deg=lag_motion,
                 search_s=[lo_s, hi_s], lags_s=list(lags_s))
+
+
+# Where the angle cost over the whole window is this many times lower elsewhere than near the
+# speed correlation's peak, the peak was wrong (sparse or noisy camera speeds): start there.
+ELSEWHERE_FACTOR = 0.5
+
+
+def _angle_cost_elsewhere(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, keep, al,
+                          refine_window_s):
+    """The offset of the least angle cost over the whole search window (5 ms grid, the screened
+    samples), where it lies outside the local search and costs under ELSEWHERE_FACTOR times
+    the local minimum; else None.  One more grid, no loop."""
+    try:
+        full = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, 0.5 * (lo_s + hi_s),
+                                0.5 * (hi_s - lo_s), lags_s, grid_step_s=0.005, keep=keep)
+    except SyncError:
+        return None             # too few pairs stay inside the log for every offset
+    g = int(np.argmin(full["cost"]))
+    o = float(full["grid_s"][g])
+    if abs(o - al["offset_s"]) <= refine_window_s:
+        return None
+    if not full["cost"][g] < ELSEWHERE_FACTOR * float(np.min(al["cost"])):
+        return None
+    return o
 
 
 def coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s=(-0.5, 0.5), *,
@@ -644,7 +704,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
 
     Step 1 is `coarse_offset` (X-free, the same figures); steps 2-4 need the setup.  Returns an
     `OffsetEstimate`; raises `SyncError` (exit 3) with figures when the streams do not overlap
-    inside the search window or the motion cannot determine the offset.
+    inside the search window or the motion cannot determine the offset (also where the joint fit
+    still ends on its window's edge after moving the window twice).
     """
     if setup not in SETUPS:
         raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
@@ -663,6 +724,15 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     keep = screen["keep"]
     fit = _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse["offset_s"],
                      refine_window_s, keep)
+    if fit.at_bound:
+        # Still on the window's edge after moving it: the minimum was never enclosed, and an
+        # answer paired at this offset would be wrong by more than its figures say.
+        raise _sync_error("the clock offset did not settle: the joint fit with X ends on the edge "
+                          "of its search window after moving it twice (the motion determines it "
+                          "too weakly)", offset_s=float(fit.offset_s),
+                          coarse_offset_s=float(coarse["offset_s"]),
+                          window_s=[float(fit.prob.lo_s), float(fit.prob.hi_s)],
+                          screened_out=int(screen["screened_out"]))
     # 4. Spread of the offset, and its interval.
     block = float(block_s if block_s is not None else 2.0 * max(lags_s))
     spread = _offset_spread(fit, bootstrap, block, seed, refine_window_s)

@@ -286,8 +286,9 @@ def run_sweep(count: int = 500, seed: int = 0, bootstrap: int = 50, pair_check: 
 
 
 def sweep_tables(res: SweepResult):
-    """The summary: counts (confident wrong, refusals by exit status, verdicts) and median errors
-    of the pipeline, Kronecker and RANSAC on the same sequences, overall and by outlier share."""
+    """The summary: counts (confident wrong, refusals by exit status, verdicts), the refusals by
+    reason, median errors of the pipeline, Kronecker and RANSAC on the same sequences, overall
+    and by outlier share, and by kind and outlier share against the inlier-only solve."""
     from pipeline.bench import Table
 
     rows = res.rows
@@ -324,12 +325,87 @@ def sweep_tables(res: SweepResult):
                     "inlier-only mm (answered)",
                     "kronecker mm (answered)", "kronecker mm (all)", "ransac mm (answered)",
                     "ransac mm (all)"), tuple(med))
-    return counts, errors
+    return counts, refusal_table(rows), errors, inlier_ratio_table(rows)
+
+
+def _reason_key(message: str) -> str:
+    """A refusal's message without its figures: the words before the first parenthesis, colon
+    or semicolon, digits dropped (one row per kind of refusal)."""
+    import re
+
+    head = re.split(r"[(:;]", str(message), maxsplit=1)[0]
+    return re.sub(r"\s+", " ", re.sub(r"[-+]?\d[\d.e%-]*", "#", head)).strip()[:90]
+
+
+def refusal_table(rows):
+    """The refused sequences (exit 2 and 3) counted by reason, with their kinds and shares."""
+    from collections import defaultdict
+
+    from pipeline.bench import Table
+
+    groups = defaultdict(list)
+    for r in rows:
+        if r["exit"] != 0:
+            groups[(r["exit"], _reason_key(r.get("message", "")))].append(r)
+    out = []
+    for (code, key), sel in sorted(groups.items(), key=lambda kv: -len(kv[1])):
+        kinds = ", ".join(f"{k} {sum(r['kind'] == k for r in sel)}"
+                          for k in ("stations", "continuous") if any(r["kind"] == k for r in sel))
+        shares = ", ".join(sorted({f"{float(r['outliers']):.0%}" for r in sel}))
+        out.append((str(code), key, str(len(sel)), kinds, shares))
+    return Table("sweep: refusals by reason", ("exit", "reason", "count", "kinds",
+                                               "outlier shares"), tuple(out))
+
+
+def inlier_ratio_table(rows):
+    """By kind and outlier share: the pipeline's median error against the inlier-only solve's
+    on the answered sequences (ratio of the medians and median of the per-sequence ratios)."""
+    from pipeline.bench import Table
+
+    out = []
+    for kind in ("stations", "continuous"):
+        for share in sorted(set(OUTLIER_SHARES)):
+            sel = [r for r in rows if r["kind"] == kind and float(r["outliers"]) == share]
+            mine = [r for r in sel if r["exit"] == 0 and np.isfinite(r.get("inlier_err_mm", np.nan))]
+            if not sel:
+                continue
+            pm = np.median([r["err_mm"] for r in mine]) if mine else np.nan
+            im = np.median([r["inlier_err_mm"] for r in mine]) if mine else np.nan
+            per = [r["err_mm"] / max(r["inlier_err_mm"], 1e-9) for r in mine]
+            out.append((kind, f"{share:.0%}", str(len(sel)), str(len(mine)), f"{pm:.3g}",
+                        f"{im:.3g}", f"{pm / im:.3g}" if mine else "-",
+                        f"{np.median(per):.3g}" if per else "-",
+                        _med(mine, "offset_err_ms")))
+    return Table("sweep: pipeline against the inlier-only solve, by kind and outlier share "
+                 "(answered sequences; translation)",
+                 ("kind", "outliers", "n", "answered", "pipeline mm", "inlier-only mm",
+                  "ratio of medians", "median ratio", "offset err ms"), tuple(out))
 
 
 def _med(rows, key) -> str:
     v = [r[key] for r in rows if key in r and np.isfinite(r[key])]
     return f"{np.median(v):.3g}" if v else "-"
+
+
+def read_sweep(path: Path) -> SweepResult:
+    """The rows of a `sweep.csv` written by `write_sweep` (numbers and flags parsed back)."""
+    import csv
+
+    def value(k, v):
+        if v == "":
+            return None
+        if v in ("True", "False"):
+            return v == "True"
+        if k in ("message", "kind", "setup", "verdict", "setup_found"):
+            return v
+        try:
+            return int(v) if k in ("seed", "exit", "n_dropped") else float(v)
+        except ValueError:
+            return v
+
+    with open(path, newline="") as f:
+        rows = [{k: value(k, v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
+    return SweepResult(rows)
 
 
 def write_sweep(res: SweepResult, out: Path) -> Path:

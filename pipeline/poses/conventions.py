@@ -800,8 +800,9 @@ def _fixed_directions(robot: PoseSeries, camera: PoseSeries, ex: dict):
 
 
 # Cheirality is decisive only when nearly every sample has the board in front in one reading and
-# at most half of them in the other.
-CHEIRALITY_DECISIVE, CHEIRALITY_OTHER_MAX = 0.95, 0.5
+# at most half of them in the other ("nearly": gross outlier poses put a few boards behind, 6 %
+# of the samples with 40 % of them outliers).
+CHEIRALITY_DECISIVE, CHEIRALITY_OTHER_MAX = 0.9, 0.5
 
 
 def camera_direction_prior(T_file: np.ndarray) -> tuple[bool | None, str]:
