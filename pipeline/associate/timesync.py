@@ -589,14 +589,32 @@ def _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
     return lag_motion
 
 
+def _xcorr_or_none(robot_T, robot_t_s, cam_T, cam_t_s, search_s, step_s):
+    """xcorr_offset's figures, or None where it refuses."""
+    try:
+        return xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s, step_s)
+    except SyncError:
+        return None
+
+
 def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
             xcorr_step_s, min_corr, min_motion_deg) -> dict:
     """`coarse_offset` on checked streams, the robot stream already smoothed."""
     lag_motion = _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
                                            min_motion_deg)
-    # 1a. Angular-speed cross-correlation over the whole window, without the camera's jumps.
+    # 1a. Angular-speed cross-correlation over the whole window: of every frame, and of the
+    # frames without the camera's jumps, the higher peak (sparse noisy speeds can lose more
+    # than the jumps cost).
     ok = ~camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s)
-    xc = xcorr_offset(robot_T, robot_t_s, cam_T[ok], cam_t_s[ok], (lo_s, hi_s), xcorr_step_s)
+    xc = _xcorr_or_none(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+    if not ok.all():
+        xj = _xcorr_or_none(robot_T, robot_t_s, cam_T[ok], cam_t_s[ok], (lo_s, hi_s), xcorr_step_s)
+        if xj is not None and (xc is None or xj["peak_corr"] > xc["peak_corr"]):
+            xc = xj
+        else:
+            ok = np.ones(len(ok), bool)
+    if xc is None:              # the same refusal, with its figures
+        xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
     if not xc["peak_corr"] >= min_corr:
         raise _sync_error("angular speeds of the robot and the camera do not correlate at any "
                           "offset in the search window", peak_corr=xc["peak_corr"],
@@ -737,7 +755,9 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     block = float(block_s if block_s is not None else 2.0 * max(lags_s))
     spread = _offset_spread(fit, bootstrap, block, seed, refine_window_s)
     diag = _diagnostics(coarse, fit, spread, lags_s)
-    diag.update(screened_out=screen["screened_out"], screen_threshold_deg=screen["threshold_deg"])
+    diag.update(screened_out=screen["screened_out"], screen_threshold_deg=screen["threshold_deg"],
+                camera_jumps=coarse.get("camera_jumps"),
+                moved_from_xcorr=coarse.get("moved_from_xcorr"))
     if cross_check:
         lo_s, hi_s = coarse["search_s"]
         diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
