@@ -398,3 +398,20 @@ def test_solve_with_40_percent_gross_outliers_matches_the_inlier_only_stream(tmp
         errs[name] = (se3.rotation_error_deg(s.X, X), se3.translation_error_mm(s.X, X))
     assert errs["gross"][0] <= 1.5 * errs["clean"][0] + 0.02
     assert errs["gross"][1] <= 1.5 * errs["clean"][1] + 0.3
+
+
+def test_camera_jumps_and_screen_find_the_gross_frames():
+    """Both X-free tests on a stream with 40 % gross frames: the jumps (no offset needed) find
+    most of them and hardly a clean frame; the screen at the true offset finds nearly all."""
+    from pipeline.associate.timesync import camera_jumps, screen_gross
+
+    seed, setup, trajectory = GROSS_CASES[1]
+    s = _noisy_stream(seed, setup, trajectory)
+    bad_s, _ = _with_gross(s, 0.4, seed)
+    bad = np.any(np.abs(bad_s.cam_T_cam_board - s.cam_T_cam_board) > 1e-9, axis=(1, 2))
+    jumps = camera_jumps(s.robot_T_base_tcp, s.robot_t_s, bad_s.cam_T_cam_board, s.cam_t_s)
+    assert (jumps & bad).sum() >= 0.8 * bad.sum() and (jumps & ~bad).sum() <= 0.03 * len(bad)
+    sc = screen_gross(s.robot_T_base_tcp, s.robot_t_s, bad_s.cam_T_cam_board, s.cam_t_s,
+                      s.offset_s)
+    assert (~sc["keep"] & bad).sum() >= 0.95 * bad.sum()
+    assert (~sc["keep"] & ~bad).sum() <= 0.03 * len(bad)

@@ -20,8 +20,12 @@ Kronecker solve on the largest set whose AX = XB residuals stay within a fixed 2
 and the reference a perfect rejection would reach: the default solve on the samples without the
 gross outliers ("inlier-only").
 
+The tables: outcomes (confident wrong answers, refusals, verdicts), refusals by reason, median
+errors by outlier share, and by kind and outlier share the pipeline against the inlier-only solve
+(with the clock offset's median error on streams).
+
 Units: degrees, millimetres; seeds from `seed` upward.  Pure core `run_sweep` (rows out) and
-`sweep_tables`; the CLI prints them and writes `sweep.csv`.
+`sweep_tables`; the CLI prints them and writes `sweep.csv` (`read_sweep` reads it back).
 """
 
 from __future__ import annotations
