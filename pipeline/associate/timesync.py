@@ -10,6 +10,9 @@ The estimator follows the design measured on simulated streams (docs/solvers.md,
   1. coarse, X-free (`coarse_offset`): cross-correlation of angular speeds over the whole search
      window (parabolic peak), then least squares on the rotation *angles* of camera-defined lag
      pairs (an angle is invariant under conjugation by X, so no X is needed, nor the setup);
+     before it, gross outlier frames are screened out one by one (`screen_gross`: their
+     short-lag rotation angles break the robot's, X-free), for a lag pair with one gross end is
+     off at every offset and with 40 % gross frames most lag pairs have one;
   2. X at that offset by the Kronecker solver on the lag pairs (pairs whose X-free invariants
      disagree, e.g. from flipped board poses, left out);
   3. joint least squares over (X, offset) within +-refine_window_s, on rotation and translation
@@ -231,11 +234,11 @@ def _window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None)
 
 
 def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window_s: float = 0.05,
-                     lags_s=(0.5, 1.0), grid_step_s: float = 0.002):
+                     lags_s=(0.5, 1.0), grid_step_s: float = 0.002, keep=None):
     """X-free offset from the rotation angles of camera lag pairs, near `centre_s`: dict of figures.
 
     Angles are invariant under conjugation by X and under inversion of the robot poses, so neither X
-    nor the setup enters.
+    nor the setup enters.  `keep` (m,) bool: the camera samples to use (`screen_gross`).
     Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
     Gauss-Newton (scipy least_squares) from the best grid point.
     """
@@ -244,6 +247,8 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
     cam_t_s = np.asarray(cam_t_s, float)
     robot_t_s = np.asarray(robot_t_s, float)
     mask = _window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
+    if keep is not None:
+        mask &= np.asarray(keep, bool)
     pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
     if len(pairs) < 10:
         raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
@@ -276,6 +281,86 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
                 median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
 
 
+# ------------------------------------------------------------------------ gross outliers
+
+# Camera samples screened out before the offset is fitted: a sample whose short-lag rotation
+# angles disagree with the robot's (the angle is X-free) by more than SCREEN_FACTOR times the
+# typical disagreement of the samples (their SCREEN_QUANTILE-th percentile, a clean sample's even
+# with half the samples gross outliers), and by SCREEN_FLOOR_DEG at least.
+SCREEN_STEPS = (1, 2, 3)            # partners this many frames before and after
+SCREEN_QUANTILE = 25.0
+SCREEN_FACTOR = 5.0
+SCREEN_FLOOR_DEG = 2.0
+SCREEN_MAX_SHARE = 0.6              # screen out at most this share (more: the test says nothing)
+
+
+def screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float) -> dict:
+    """Camera samples that are gross outliers under every X and setup: `{"keep": (m,) bool,
+    "scores_deg": (m,), "threshold_deg", "screened_out"}`.
+
+    Each camera sample is compared with its neighbours up to 3 frames away on either side: the
+    rotation angle of the camera motion between them against that of the robot motion at the
+    camera stamps + `offset_s` (an angle is the same under conjugation by X and under inversion
+    of either side).  Over a few frames the robot turns little, so an offset error of tens of
+    milliseconds changes these angles by a fraction of a degree, while a gross error (a flipped
+    board pose, a pose from another instant) changes them by about its own angle.  A lag pair
+    with one gross end is off whatever the offset: with 40 % gross samples 64 % of the lag pairs
+    are, too many for a robust loss; screened per sample, the fit sees clean pairs only.  The
+    score of a sample is its smallest disagreement: a clean sample scores low as soon as one
+    of its 6 neighbours is clean (at 50 % gross samples all 6 are gross for 1.6 % of the clean
+    ones, which the fit then merely lacks), a gross one scores about its own error."""
+    cam_t_s = np.asarray(cam_t_s, float)
+    m = len(cam_t_s)
+    Tr, valid = pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s)
+    Rr, Rc = Tr[:, :3, :3], np.asarray(cam_T, float)[:, :3, :3]
+    d = np.full((m, 2 * len(SCREEN_STEPS)), np.inf)
+    for k, step in enumerate(SCREEN_STEPS):
+        i, j = np.arange(m - step), np.arange(step, m)
+        ok = valid[i] & valid[j]
+        ang_r = se3.rotation_angle_rad(np.swapaxes(Rr[i], -1, -2) @ Rr[j])
+        ang_c = se3.rotation_angle_rad(np.swapaxes(Rc[i], -1, -2) @ Rc[j])
+        dif = np.where(ok, np.degrees(np.abs(ang_r - ang_c)), np.inf)
+        d[i, 2 * k], d[j, 2 * k + 1] = dif, dif
+    score = d.min(axis=1)
+    fin = np.isfinite(score)
+    if fin.sum() < MIN_SCREEN_SAMPLES:
+        return {"keep": np.ones(m, bool), "scores_deg": score, "threshold_deg": float("nan"),
+                "screened_out": 0}
+    thr = max(SCREEN_FACTOR * float(np.percentile(score[fin], SCREEN_QUANTILE)), SCREEN_FLOOR_DEG)
+    keep = ~fin | (score <= thr)
+    if (~keep).sum() > SCREEN_MAX_SHARE * m:
+        keep = np.ones(m, bool)
+    return {"keep": keep, "scores_deg": score, "threshold_deg": thr,
+            "screened_out": int((~keep).sum())}
+
+
+MIN_SCREEN_SAMPLES = 10
+JUMP_FLOOR_DEG = 5.0
+
+
+def camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s) -> np.ndarray:
+    """(m,) bool: camera samples that turn away from every neighbour (up to 3 frames on either
+    side) faster than the robot ever turns -- 1.5 times its top angular speed, plus
+    JUMP_FLOOR_DEG for the pose noise.  Needs neither X nor the offset (the speed-correlation
+    step runs before either is known, and gross outliers would swamp its speeds); the finer
+    `screen_gross` follows at the correlation's peak."""
+    cam_t_s = np.asarray(cam_t_s, float)
+    m = len(cam_t_s)
+    _, wr = angular_speed(robot_T, robot_t_s, max(1, int(round(0.05 / float(
+        np.median(np.diff(robot_t_s)))))))
+    w_top = 1.5 * float(np.max(wr)) if len(wr) else np.inf
+    R = np.asarray(cam_T, float)[:, :3, :3]
+    excess = np.full(m, np.inf)
+    for step in SCREEN_STEPS:
+        i, j = np.arange(m - step), np.arange(step, m)
+        ang = np.degrees(se3.rotation_angle_rad(np.swapaxes(R[i], -1, -2) @ R[j]))
+        e = ang - np.degrees(w_top) * (cam_t_s[j] - cam_t_s[i]) - JUMP_FLOOR_DEG
+        excess[i] = np.minimum(excess[i], e)
+        excess[j] = np.minimum(excess[j], e)
+    jump = np.isfinite(excess) & (excess > 0)
+    return jump if jump.sum() <= SCREEN_MAX_SHARE * m else np.zeros(m, bool)
+
+
 # ------------------------------------------------------------------------------- solve helpers
 
 class _LagProblem:
@@ -287,10 +372,12 @@ class _LagProblem:
     the X-free invariants (rotation angle, screw pitch) and after each fit by their residuals.
     """
 
-    def __init__(self, robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, lo_s, hi_s):
+    def __init__(self, robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, lo_s, hi_s, keep=None):
         self.robot_T, self.robot_t_s = robot_T, robot_t_s
         self.cam_t_s, self.setup = cam_t_s, setup
         mask = _window_mask(cam_t_s, robot_t_s, lo_s, hi_s)
+        if keep is not None:                # the samples left by screen_gross
+            mask &= np.asarray(keep, bool)
         self.pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
         if len(self.pairs) < 10:
             raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
@@ -502,26 +589,80 @@ def _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
     return lag_motion
 
 
+def _xcorr_or_none(robot_T, robot_t_s, cam_T, cam_t_s, search_s, step_s):
+    """xcorr_offset's figures, or None where it refuses."""
+    try:
+        return xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s, step_s)
+    except SyncError:
+        return None
+
+
 def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
             xcorr_step_s, min_corr, min_motion_deg) -> dict:
     """`coarse_offset` on checked streams, the robot stream already smoothed."""
     lag_motion = _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
                                            min_motion_deg)
-    # 1a. Angular-speed cross-correlation over the whole window.
-    xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+    # 1a. Angular-speed cross-correlation over the whole window: of every frame, and of the
+    # frames without the camera's jumps, the higher peak (sparse noisy speeds can lose more
+    # than the jumps cost).
+    ok = ~camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s)
+    xc = _xcorr_or_none(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+    if not ok.all():
+        xj = _xcorr_or_none(robot_T, robot_t_s, cam_T[ok], cam_t_s[ok], (lo_s, hi_s), xcorr_step_s)
+        if xj is not None and (xc is None or xj["peak_corr"] > xc["peak_corr"]):
+            xc = xj
+        else:
+            ok = np.ones(len(ok), bool)
+    if xc is None:              # the same refusal, with its figures
+        xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
     if not xc["peak_corr"] >= min_corr:
         raise _sync_error("angular speeds of the robot and the camera do not correlate at any "
                           "offset in the search window", peak_corr=xc["peak_corr"],
                           min_corr=min_corr, search_s=[lo_s, hi_s],
                           cam_speed_std_deg_s=float(np.degrees(xc["cam_speed_std_rad_s"])))
-    # 1b. Angle least squares near the peak.
+    # 1b. Gross outliers screened out at the peak (X-free), then angle least squares near it.
     centre = float(np.clip(xc["offset_s"], lo_s, hi_s))
-    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s)
+    sc = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, centre)
+    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s,
+                          keep=sc["keep"])
+    moved = _angle_cost_elsewhere(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
+                                  sc["keep"], al, refine_window_s)
+    if moved is not None:
+        centre = moved
+        sc = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, centre)
+        al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s,
+                              lags_s, keep=sc["keep"])
     return dict(offset_s=al["offset_s"], xcorr_offset_s=xc["offset_s"],
+                screened_out=sc["screened_out"], screen_threshold_deg=sc["threshold_deg"],
+                camera_jumps=int((~ok).sum()), moved_from_xcorr=moved is not None,
                 xcorr_peak_corr=xc["peak_corr"], xcorr_cam_speeds=xc["n_cam_speeds"],
                 angle_lsq_offset_s=al["offset_s"], angle_lsq_rms_deg=al["rms_angle_deg"],
                 angle_lsq_pairs=al["n_pairs"], median_lag_angle_deg=lag_motion,
                 search_s=[lo_s, hi_s], lags_s=list(lags_s))
+
+
+# Where the angle cost over the whole window is this many times lower elsewhere than near the
+# speed correlation's peak, the peak was wrong (sparse or noisy camera speeds): start there.
+ELSEWHERE_FACTOR = 0.5
+
+
+def _angle_cost_elsewhere(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, keep, al,
+                          refine_window_s):
+    """The offset of the least angle cost over the whole search window (5 ms grid, the screened
+    samples), where it lies outside the local search and costs under ELSEWHERE_FACTOR times
+    the local minimum; else None.  One more grid, no loop."""
+    try:
+        full = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, 0.5 * (lo_s + hi_s),
+                                0.5 * (hi_s - lo_s), lags_s, grid_step_s=0.005, keep=keep)
+    except SyncError:
+        return None             # too few pairs stay inside the log for every offset
+    g = int(np.argmin(full["cost"]))
+    o = float(full["grid_s"][g])
+    if abs(o - al["offset_s"]) <= refine_window_s:
+        return None
+    if not full["cost"][g] < ELSEWHERE_FACTOR * float(np.min(al["cost"])):
+        return None
+    return o
 
 
 def coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s=(-0.5, 0.5), *,
@@ -581,7 +722,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
 
     Step 1 is `coarse_offset` (X-free, the same figures); steps 2-4 need the setup.  Returns an
     `OffsetEstimate`; raises `SyncError` (exit 3) with figures when the streams do not overlap
-    inside the search window or the motion cannot determine the offset.
+    inside the search window or the motion cannot determine the offset (also where the joint fit
+    still ends on its window's edge after moving the window twice).
     """
     if setup not in SETUPS:
         raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
@@ -594,12 +736,28 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
                                                           cam_t_s)
     robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
     # 2. X at the coarse offset, 3. joint least squares over (X, offset) near it.
+    # The gross outliers screened out again at the coarse offset (the caller's coarse figures
+    # may come from a stream that held more samples), then steps 2-3 on the rest.
+    screen = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, coarse["offset_s"])
+    keep = screen["keep"]
     fit = _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse["offset_s"],
-                     refine_window_s)
+                     refine_window_s, keep)
+    if fit.at_bound:
+        # Still on the window's edge after moving it: the minimum was never enclosed, and an
+        # answer paired at this offset would be wrong by more than its figures say.
+        raise _sync_error("the clock offset did not settle: the joint fit with X ends on the edge "
+                          "of its search window after moving it twice (the motion determines it "
+                          "too weakly)", offset_s=float(fit.offset_s),
+                          coarse_offset_s=float(coarse["offset_s"]),
+                          window_s=[float(fit.prob.lo_s), float(fit.prob.hi_s)],
+                          screened_out=int(screen["screened_out"]))
     # 4. Spread of the offset, and its interval.
     block = float(block_s if block_s is not None else 2.0 * max(lags_s))
     spread = _offset_spread(fit, bootstrap, block, seed, refine_window_s)
     diag = _diagnostics(coarse, fit, spread, lags_s)
+    diag.update(screened_out=screen["screened_out"], screen_threshold_deg=screen["threshold_deg"],
+                camera_jumps=coarse.get("camera_jumps"),
+                moved_from_xcorr=coarse.get("moved_from_xcorr"))
     if cross_check:
         lo_s, hi_s = coarse["search_s"]
         diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
@@ -634,13 +792,14 @@ class _JointFit:
 
 
 def _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse_s,
-               refine_window_s) -> _JointFit:
-    """X at the coarse offset (Kronecker on camera-defined lag pairs, a fixed sample set), then
-    joint least squares over (X, offset) within +-refine_window_s of it."""
+               refine_window_s, keep=None) -> _JointFit:
+    """X at the coarse offset (Kronecker on camera-defined lag pairs, a fixed sample set: the
+    samples `keep` that screen_gross left), then joint least squares over (X, offset) within
+    +-refine_window_s of it."""
     start, recentred = coarse_s, 0
     while True:
         prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
-                           start - refine_window_s, start + refine_window_s)
+                           start - refine_window_s, start + refine_window_s, keep)
         X0, consistent = prob.kronecker(start)
         X_ref, refined, inliers, sig = prob.fit(X0, start, free_offset=True, inliers=consistent)
         at_bound = bool(min(refined - prob.lo_s, prob.hi_s - refined) < 0.02 * refine_window_s)
