@@ -33,10 +33,6 @@ def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, se
             **(bag_options or {})}
 
 
-def _is_bag(p: Path) -> bool:
-    return (p.is_file() and p.suffix == ".bag") or (p.is_dir() and (p / "metadata.yaml").is_file())
-
-
 def _bag_mapping(p: Path, board) -> dict:
     """A bag's config (the board is checked where the bag's images are read: a bag whose camera
     side is a pose topic needs none)."""
@@ -81,8 +77,10 @@ def _single_config(p: Path, board, robot_poses, overrides: dict):
     if not p.exists():
         raise InputError("expected a config YAML, an images folder, a session folder or a folder "
                          "of configs; nothing is there", path=str(p))
-    if _is_bag(p):
-        return config_from_mapping(_bag_mapping(p, board), Path.cwd(), overrides=overrides)
+    from pipeline.bags.reader import bag_path, is_bag
+
+    if is_bag(p):
+        return config_from_mapping(_bag_mapping(bag_path(p), board), Path.cwd(), overrides=overrides)
     if not p.is_dir() or (p / "config.yaml").is_file():     # a file (a FIFO is refused unread)
         return load_config(p, overrides=overrides)      # a config file or a capture session
     has_images = any(q.suffix.lower() in IMAGE_EXTS for q in p.iterdir() if q.is_file())
@@ -146,6 +144,9 @@ def calibrate_cmd(
     camera_pose_topic: Optional[str] = typer.Option(None, "--camera-pose-topic", help="Bag: a "
                                                     "PoseStamped/TransformStamped topic of "
                                                     "T_cam_board instead of the images."),
+    camera_info: Optional[bool] = typer.Option(None, "--camera-info/--no-camera-info",
+                                               help="Bag: take the intrinsics from the bag's "
+                                               "camera_info (default), or estimate them."),
 ):
     """Run the whole pipeline: detect -> intrinsics -> board poses -> pair -> solve -> result+report."""
     import sys
@@ -161,7 +162,7 @@ def calibrate_cmd(
                            (frame_base, frame_tool, frame_camera),
                            {"image_topic": image_topic, "robot_frames": robot_frames,
                             "robot_pose_topic": robot_pose_topic,
-                            "camera_pose_topic": camera_pose_topic})
+                            "camera_pose_topic": camera_pose_topic, "use_camera_info": camera_info})
     single = _single_config(inputs[0], board, robot_poses, overrides) if len(inputs) == 1 else None
     if single is not None:
         out_dir = out if out is not None else Path.cwd() / "out" / single.name

@@ -90,7 +90,7 @@ def test_distance_model_and_view_limit():
     near = adv.distance_for_target(J, 1e-3, 1e-3, 0.5, 5.0, 1.0, target_mm=3.0, low_m=0.1)
     assert near["distance_m"] is not None and near["distance_m"] < 1.0
     assert near["predicted_at_distance_mm"] <= 3.0
-    assert adv.at_distance_mm(0.5, 5.0, 1.0) == pytest.approx(5.0 + 1000 * np.radians(0.5))
+    assert adv.error_at_distance_mm(0.5, 5.0, 1.0) == pytest.approx(5.0 + 1000 * np.radians(0.5))
     blocked = adv.distance_for_target(J, 1e-3, 1e-3, 0.5, 5.0, 1.0, target_mm=3.0, low_m=0.9)
     assert blocked["distance_m"] is None and blocked["closest_at_mm"] > 3.0
     # A 0.25 m board, fx 500 px, 640 px wide: it fills 80 % of the width at 0.244 m.

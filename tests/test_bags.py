@@ -4,6 +4,7 @@ with late camera stamps calibrates to the truth with the offset estimated, and b
 naming the topic or frame."""
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -518,3 +519,17 @@ def test_report_of_a_bag_run_shows_the_detectors_thumbnails(made, tmp_path):
     for b64, want in zip(shown, thumbs.values()):
         a, b = grey(b64), grey(want)
         assert a.shape == b.shape and np.median(np.abs(a.astype(int) - b)) < 5
+
+
+def test_no_camera_info_on_the_command_line_is_the_config_key(tmp_path):
+    """`--no-camera-info` reaches the config as `use_camera_info: false` (intrinsics estimated)."""
+    from cli.cmd_calibrate import _single_config, _overrides
+    from fixtures.bags import example_bag
+
+    bag = example_bag(tmp_path / "b.bag", kind="ros1")
+    args = [None] * 13
+    board = Path(__file__).resolve().parents[1] / "examples" / "eye_in_hand" / "board.yaml"
+    cfg = _single_config(bag, board, None, _overrides(*args, bag_options={"use_camera_info": False}))
+    assert cfg.use_camera_info is False
+    cfg = _single_config(bag, board, None, _overrides(*args, bag_options={"use_camera_info": None}))
+    assert cfg.use_camera_info is True

@@ -9,7 +9,6 @@ from __future__ import annotations
 import errno
 import importlib
 import os
-import re
 import shutil
 import stat
 from pathlib import Path
@@ -20,6 +19,7 @@ import yaml
 
 from cli.main import main
 from fixtures import make_fixtures
+from fixtures.compare import same_text
 from fixtures.datasets import DATASETS, need_dataset
 from fixtures.scenes import Scene, look_at, make_scene
 from pipeline.core import errors, se3
@@ -99,20 +99,6 @@ def test_truth_closes_the_eye_in_hand_chain():
 
 # ---------------------------------------------------------------------------- the generator
 
-_NUM = re.compile(r"[-+]?\d+\.?\d*(?:[eE][-+]?\d+)?")
-
-
-def _same_text(a: str, b: str) -> bool:
-    """Equal up to each number's last written digit (a platform's libm may round differently)."""
-    if _NUM.sub("#", a).split() != _NUM.sub("#", b).split():     # YAML may wrap elsewhere
-        return False
-    for x, y in zip(_NUM.findall(a), _NUM.findall(b)):
-        dec = len(x.split(".")[1].split("e")[0].split("E")[0]) if "." in x else 0
-        if abs(float(x) - float(y)) > 1.01 * 10.0 ** -dec + 1e-12 * abs(float(x)):
-            return False
-    return True
-
-
 def _same_file(a: Path, b: Path) -> bool:
     if a.read_bytes() == b.read_bytes():
         return True
@@ -124,7 +110,7 @@ def _same_file(a: Path, b: Path) -> bool:
         ta, tb = a.read_text(encoding="utf-8"), b.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         return a.read_bytes() == b.read_bytes()
-    return ta == tb or _same_text(ta, tb)
+    return ta == tb or same_text(ta, tb)
 
 
 def test_generator_writes_what_is_committed(tmp_path):

@@ -13,6 +13,7 @@ import yaml
 
 from cli.main import main
 from pipeline.output.result import check_consistency, read_result
+from fixtures.compare import same_text
 
 GOLDEN = Path(__file__).resolve().parents[1] / "fixtures" / "golden"
 # Keys that say when and with what a result was made, not what it says; and the solvers' own
@@ -66,7 +67,11 @@ def test_same_figures_elsewhere(fresh, golden):
                 walk(x, y, f"{where}[{i}]")
         elif isinstance(a, float) and isinstance(b, float):
             assert a == pytest.approx(b, rel=1e-6, abs=1e-9), where
-        elif not isinstance(a, str) or "/" not in a:      # paths differ between checkouts
+        elif isinstance(a, str):
+            # Paths differ between checkouts; texts holding numbers (ur_pose, the verdict's
+            # sentences) agree up to each number's last written digit.
+            assert "/" in a or same_text(a, b), where
+        else:
             assert a == b, where
 
     for k in set(fresh) - VOLATILE:

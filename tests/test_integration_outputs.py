@@ -122,3 +122,17 @@ def test_solve_writes_the_outputs_and_pins_them(tmp_path):
     T, p, c = ig.parse_moveit_launch((out.parent / "cell.moveit.launch").read_text())
     _close(T, X)
     assert (out.parent / "cell.report_data.json").is_file()
+
+
+def test_a_bags_robot_frames_name_the_outputs_unless_frames_are_given():
+    """X solved between the tf frames BASE:TOOL is published under those names by default."""
+    from types import SimpleNamespace
+
+    from pipeline.run.outputs import frames_of
+
+    cfg = SimpleNamespace(frames={}, robot_frames="world:flange")
+    assert frames_of(cfg).parent_child("eye-in-hand") == ("flange", "camera_color_optical_frame")
+    assert frames_of(cfg).parent_child("eye-to-hand")[0] == "world"
+    cfg = SimpleNamespace(frames={"tool": "tool0"}, robot_frames="world:flange")
+    assert frames_of(cfg).tool == "tool0" and frames_of(cfg).base == "world"
+    assert frames_of(SimpleNamespace(frames={}, robot_frames=None)).tool == "tool0"

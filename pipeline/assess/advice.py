@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.assess.uncertainty import error_at_distance_mm
 from pipeline.core import se3
 from pipeline.core.motion import motion_pairs, robot_motions
 from pipeline.core.setup import robot_side
@@ -137,11 +138,6 @@ def proposed_views(T_base_tcp, X, W, setup: str, axis, tilt_deg: float = TILT_DE
 
 # ------------------------------------------------------------------------------------ distance
 
-def at_distance_mm(rotation_deg: float, translation_mm: float, distance_m: float) -> float:
-    """The verdict's figure: the error of a point at `distance_m` from the camera."""
-    return float(translation_mm + 1000.0 * distance_m * np.radians(rotation_deg))
-
-
 def distance_for_target(J, sigma_r, sigma_t, rotation_deg, translation_mm, distance_m,
                         target_mm, low_m: float = 0.1) -> dict:
     """The largest working distance (between `low_m` and now) at which the at-distance error
@@ -152,7 +148,7 @@ def distance_for_target(J, sigma_r, sigma_t, rotation_deg, translation_mm, dista
         s = d / distance_m
         r1, t1 = spread(J, sigma_r * s, sigma_t * s * s)
         rot, tr = rotation_deg * r1 / r0, translation_mm * t1 / t0
-        return rot, tr, at_distance_mm(rot, tr, d)
+        return rot, tr, error_at_distance_mm(rot, tr, d)
 
     grid = np.linspace(distance_m, low_m, 60) if distance_m > low_m else np.array([distance_m])
     best = None
@@ -186,7 +182,7 @@ def axis_steps(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, 
     W = _world(Q, X, C)
     sr, st = noise_of(Q, X, C, W)
     r0, t0 = spread(_jacobian(Q, X, C, W), sr, st)
-    now = at_distance_mm(rotation_deg, translation_mm, distance_m)
+    now = error_at_distance_mm(rotation_deg, translation_mm, distance_m)
     out = []
     for k, axis in enumerate(np.asarray(coverage["directions"])):
         Pn, Cn = proposed_views(P, X, W, setup, axis)
@@ -199,7 +195,7 @@ def axis_steps(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, 
             "rotation-axis",
             f"add {len(Pn)} views tilted +-{TILT_DEG:g} deg about {name}, turning about the board so "
             f"it stays in view ({100 * share:.2g} % of the motions' rotation is about this axis now)",
-            "error at the working distance", now, at_distance_mm(rot, tr, distance_m), "mm",
+            "error at the working distance", now, error_at_distance_mm(rot, tr, distance_m), "mm",
             f"model: rotation uncertainty {rotation_deg:.3g} -> {rot:.3g} deg, translation "
             f"{translation_mm:.3g} -> {tr:.3g} mm"))
     return sorted(out, key=lambda s: s["predicted"])
@@ -220,7 +216,7 @@ def distance_step(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_m
     sr, st = noise_of(Q, X, C, W)
     d = distance_for_target(_jacobian(Q, X, C, W), sr, st, rotation_deg, translation_mm, distance_m,
                             target_mm, low_m=low_m)
-    now = at_distance_mm(rotation_deg, translation_mm, distance_m)
+    now = error_at_distance_mm(rotation_deg, translation_mm, distance_m)
     if d["distance_m"] is not None:
         return _step("distance", f"bring the board to about {d['distance_m']:.2f} m from the camera "
                      f"(now {distance_m:.2f} m), with the same kind of motions",

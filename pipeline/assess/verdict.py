@@ -12,6 +12,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from pipeline.assess.uncertainty import error_at_distance_mm
+
 LEVELS = ("good", "usable", "unreliable")
 
 
@@ -145,7 +147,7 @@ def _uncertainty_check(rotation_deg, translation_mm, working_distance_m, th: Thr
     d = _finite(working_distance_m)
     if rot is None or trans is None:
         return [_entry("uncertainty", "unreliable", "uncertainty could not be estimated")], {}
-    at = trans + (1000.0 * d * np.radians(rot) if d is not None else 0.0)
+    at = error_at_distance_mm(rot, trans, 0.0 if d is None else d)
     figures = dict(rotation_deg=rot, translation_mm=trans, at_distance_mm=at,
                    working_distance_m=d)
     where = f" at {d:.2f} m" if d is not None else ""

@@ -22,10 +22,6 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.reasons import Reason, count_reasons  # noqa: F401  (re-exported)
 
-CATEGORIES = ("identical-image", "repeated-timestamp", "near-identical-pose", "moving-fast",
-              "outside-robot-log")
-
-
 def _label(i: int, names: Sequence[str] | None) -> str:
     return f"'{names[i]}'" if names is not None else f"sample {i}"
 

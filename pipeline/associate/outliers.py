@@ -33,7 +33,7 @@ import numpy as np
 
 from pipeline.core.motion import relative_motions
 from pipeline.core.reasons import Reason
-from pipeline.associate.pair_check import screw_invariants
+from pipeline.associate.pair_check import per_sample_quantile, screw_invariants
 
 SPREAD_FACTOR = 20.0
 ANGLE_FACTOR = 10.0
@@ -88,9 +88,7 @@ def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarra
     A, B = relative_motions(T_base_tcp[idx], T_cam_board[idx], pairs)
     diff = np.degrees(np.abs(screw_invariants(A)[0] - screw_invariants(B)[0]))
     scores = np.full(len(T_base_tcp), np.nan)
-    for k, i in enumerate(idx):
-        mine = (pairs[:, 0] == k) | (pairs[:, 1] == k)
-        scores[i] = float(np.median(diff[mine])) if mine.any() else np.nan
+    scores[idx] = per_sample_quantile(diff, pairs, len(idx))
     return scores
 
 

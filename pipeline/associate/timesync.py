@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.associate.dedup import robot_speed
-from pipeline.associate.interpolate import interpolate_poses
+from pipeline.associate.interpolate import default_max_gap_s, interpolate_poses
 from pipeline.associate.pair_check import screw_invariants
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
@@ -226,7 +226,7 @@ def _window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None)
     inside = (cam_t_s + lo_s >= robot_t_s[0]) & (cam_t_s + hi_s <= robot_t_s[-1])
     dt = np.diff(robot_t_s)
     if max_gap_s is None:
-        max_gap_s = 3.0 * float(np.median(dt))
+        max_gap_s = default_max_gap_s(robot_t_s)      # the interpolation's own rule
     for k in np.flatnonzero(dt > max_gap_s):
         # [t + lo, t + hi] touches the open gap (t_k, t_k+1)
         inside &= ~((cam_t_s + hi_s > robot_t_s[k]) & (cam_t_s + lo_s < robot_t_s[k + 1]))

@@ -90,7 +90,7 @@ def camera_model(msg, topic: str):
     if K.size != 9 or K[0] <= 0 or K[4] <= 0:
         raise InputError(f"topic '{topic}': the camera_info holds no calibration (K = "
                          f"{K.tolist()}); give --camera CAMERA.yaml or let handeye estimate the "
-                         "intrinsics (use_camera_info: false)", field="camera_info")
+                         "intrinsics (--no-camera-info, use_camera_info: false)", field="camera_info")
     if model == "rational" and D.size < 8:
         D = np.r_[D, np.zeros(8 - D.size)]
     try:

@@ -29,6 +29,16 @@ POSE_TYPES = (POSE_STAMPED, TRANSFORM_STAMPED)
 TF_TOPICS = ("/tf", "/tf_static")
 
 
+def is_bag(path) -> bool:
+    """Whether `path` is a bag as `bag_path` takes it: a `.bag` file, a ROS 2 bag folder, or the
+    `.db3`/`.mcap` file inside one."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / "metadata.yaml").is_file()
+    return p.is_file() and (p.suffix == ".bag" or (p.suffix in (".db3", ".mcap")
+                                                   and (p.parent / "metadata.yaml").is_file()))
+
+
 def bag_path(path) -> Path:
     """The path rosbags opens: a `.bag` file, or a ROS 2 folder (a `.db3`/`.mcap` file inside one
     means the folder)."""
@@ -104,10 +114,6 @@ class Bag:
             with contextlib.suppress(Exception):
                 self._reader.close()
             self._reader = None
-
-    @property
-    def is_ros2(self) -> bool:
-        return bool(self._reader.is2)
 
     @property
     def topics(self) -> dict[str, Topic]:

@@ -241,7 +241,8 @@ def _read_camera_info(bag, s: BagScan):
     if topic is None:
         raise InputError(f"image topic '{s.image_topic}' has no camera_info beside it (CameraInfo "
                          f"topics in the bag: {', '.join(infos) or 'none'}); give --camera "
-                         "CAMERA.yaml or set use_camera_info: false to estimate the intrinsics",
+                         "CAMERA.yaml, or --no-camera-info (use_camera_info: false) to estimate the "
+                         "intrinsics",
                          path=str(bag.path), field="image_topic")
     for _, _, _, msg in bag.messages([topic]):
         s.camera = camera_model(msg, topic)

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core import se3
+from pipeline.sim.simulate import perturb
 
 WRONG_FACTOR = 5.0
 OUTLIER_SHARES = (0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
@@ -87,12 +88,6 @@ def _gross(rng, C, share):
         C[i] = C[i] @ se3.make_T(se3.so3_exp(axis * np.radians(rng.uniform(10, 90))),
                                  d * rng.uniform(0.05, 0.3))
     return C, idx
-
-
-def _noise(rng, T, deg, mm):
-    E = se3.make_T(se3.so3_exp(rng.normal(0, np.radians(deg), (len(T), 3))),
-                   rng.normal(0, mm / 1000.0, (len(T), 3)))
-    return T @ E
 
 
 def _stations(rng, seed, setup, behind):
@@ -157,7 +152,7 @@ def make_sequence(seed: int, folder: Path) -> Sequence:
     opts = {"pair_by": "name" if kind == "stations" else "time"}
     if kind == "stations":
         X, P, C, _, _ = _stations(rng, seed, setup, behind)
-        C = _noise(rng, C, deg, mm)
+        C = perturb(C, rng, deg, mm)
         C, bad = _gross(rng, C, share)
         names = [f"v{i:03d}" for i in range(len(C))]
         _write_named(rf, names, P)
@@ -166,7 +161,7 @@ def make_sequence(seed: int, folder: Path) -> Sequence:
     else:
         s = _continuous(rng, seed, setup)
         X = s.X
-        C = _noise(rng, s.cam_T_cam_board, deg, mm)
+        C = perturb(s.cam_T_cam_board, rng, deg, mm)
         C, bad = _gross(rng, C, share)
         _write_timed(rf, s.robot_T_base_tcp, s.robot_t_s)
         _write_timed(cf, se3.inv(C) if inverted else C, s.cam_t_s)

@@ -98,7 +98,6 @@ class SessionWriter:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.images_dir.mkdir(exist_ok=True)
         self.last_segment = -1
-        self.last_ts = None
         self.robot_lines = 0
         if resume and self.robot_path.exists():
             self._check_resume()
@@ -133,7 +132,7 @@ class SessionWriter:
             parts = last.strip().split(",")
             try:
                 self.last_segment = int(parts[ROBOT_HEADER.index("segment")])
-                self.last_ts = float(parts[0])
+                float(parts[0])                       # its time stamp must be a number
             except (ValueError, IndexError):
                 raise InputError("cannot resume: last line is not a robot sample",
                                  path=str(self.robot_path), line=self.robot_lines + 1) from None

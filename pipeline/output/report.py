@@ -27,7 +27,8 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.output import svg
-from pipeline.output.result import load_result, write_text_atomic
+from pipeline.core.fileio import write_text_atomic
+from pipeline.output.result import load_result
 
 _CSS = """
 *{box-sizing:border-box}
@@ -156,7 +157,7 @@ def _load_thumbnails(rd: dict, result_path: Path) -> dict:
             doc = json.loads(Path(cand).read_text(encoding="utf-8"))
         except (OSError, ValueError, UnicodeError):
             continue
-        if not isinstance(doc, dict) or int(doc.get("width_px") or 0) != THUMB_WIDTH:
+        if not isinstance(doc, dict) or doc.get("width_px") != THUMB_WIDTH:   # another file
             continue
         out = {}
         for name, b64 in (doc.get("images") or {}).items():

@@ -31,8 +31,7 @@ import yaml
 from pipeline.core import se3
 from pipeline.core.errors import InputError
 from pipeline.core.setup import Setup
-from pipeline.core.fileio import (SafeLoader, _dump_plain, dump_yaml, plain, sha256_file,  # noqa: F401
-                                  write_text_atomic)
+from pipeline.core.fileio import SafeLoader, _dump_plain, plain, write_text_atomic
 
 SCHEMA = 1
 
@@ -313,9 +312,10 @@ def load_report_data(data: dict, result_path: Path | None) -> dict | None:
     rd = data.get("report_data")
     if not isinstance(rd, dict) or "file" not in rd:
         return rd
-    if result_path is None:
-        return None
-    target = Path(result_path).with_name(str(rd["file"]))
+    name = str(rd["file"])
+    if result_path is None or not name or Path(name).name != name:
+        return None                  # only a plain file name beside the result is read
+    target = Path(result_path).with_name(name)
     try:
         return json.loads(target.read_text(encoding="utf-8"))
     except (OSError, ValueError, UnicodeError):
@@ -417,6 +417,14 @@ class HandEyeResult:
 def check_consistency(data: dict, tol_m: float = 1e-8, tol_rad: float = 1e-7) -> None:
     """Every form in `transform` (and `inverse`) describes the same transform; raises InputError."""
     def one(block, where, T_expect=None):
+        try:
+            return forms_agree(block, where, T_expect)
+        except (KeyError, TypeError, ValueError) as exc:   # a form missing or not numbers
+            key = exc.args[0] if isinstance(exc, KeyError) else "matrix"
+            raise InputError(f"expected the forms {', '.join(TRANSFORM_KEYS)} as numbers "
+                             f"({type(exc).__name__}: {exc})", field=f"{where}.{key}") from None
+
+    def forms_agree(block, where, T_expect):
         T = se3.check_transform(block["matrix"], f"{where}.matrix")
         if T_expect is not None and (se3.translation_error_mm(T_expect, T) > tol_m * 1e3 or
                                      np.radians(se3.rotation_error_deg(T_expect, T)) > tol_rad):

@@ -83,18 +83,30 @@ def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
 
 def integration_of(cfg, sol, assoc, result_path: Path) -> dict:
     """The result's `integration` block (pipeline.output.integration) for the config's frames."""
-    from pipeline.output.integration import Frames, integration_block
+    from pipeline.output.integration import integration_block
 
-    return integration_block(sol.X, assoc.setup.value, Frames.from_mapping(cfg.frames), result_path)
+    return integration_block(sol.X, assoc.setup.value, frames_of(cfg), result_path)
+
+
+def frames_of(cfg):
+    """The frame names of the integrator outputs: the config's `frames`; where it leaves the robot
+    frames open and the robot pose is the tf chain `robot_frames: BASE:TOOL` of a bag, those."""
+    from pipeline.output.integration import Frames
+
+    frames = {k: v for k, v in (cfg.frames or {}).items() if v is not None}
+    if getattr(cfg, "robot_frames", None) and ":" in cfg.robot_frames:
+        base, tool = cfg.robot_frames.split(":", 1)
+        frames = {"base": base, "tool": tool, **frames}
+    return Frames.from_mapping(frames)
 
 
 def write_outputs(path: Path, sol, ctx: dict, cfg) -> None:
     """The result file (with its report data beside it) and the ready-to-use integration files."""
-    from pipeline.output.integration import Frames, write_integration
+    from pipeline.output.integration import write_integration
     from pipeline.output.result import write_result
 
     write_result(path, sol, **ctx)
-    write_integration(sol.X, sol.setup, Frames.from_mapping(cfg.frames), cfg.name, path)
+    write_integration(sol.X, sol.setup, frames_of(cfg), cfg.name, path)
 
 
 def side_files(path: Path) -> list[Path]:

@@ -50,30 +50,15 @@ def _linear_step(P, C, R_X):
     return x[:3], x[3:6], float(x[6]), float(np.sqrt(max(cov[6, 6], 0.0)))
 
 
-def initial_rotation(P, C) -> np.ndarray:
-    """R_X from the rotations alone: every consecutive and a seeded subset of all motions."""
-    from pipeline.core.motion import relative_motions
-    from pipeline.solve.robust import closed_form_many
-
-    n = len(P)
-    i, j = np.tril_indices(n, -1)
-    if len(i) > 3000:
-        pick = np.random.default_rng(0).choice(len(i), 3000, replace=False)
-        i, j = i[pick], j[pick]
-    A, B = relative_motions(P, C, np.stack([i, j], axis=1))
-    X, _ = closed_form_many(A[None], B[None])
-    return X[0, :3, :3]
-
-
-def fit_scale(P, C, X0=None):
+def fit_scale(P, C, X0):
     """Joint least squares of (X, W, s) on the chains P[i] X (s C[i]) = W (module docstring).
     Returns (X, W, s, figures); SolveError where the scale is not positive (the camera barely
-    translates, or the data do not fit)."""
+    translates, or the data do not fit).  `X0` gives the rotation of X (the consensus's answer)."""
     from pipeline.solve.motions import refine_chain
 
     P = np.asarray(P, float)
     C = np.asarray(C, float)
-    R_X = initial_rotation(P, C) if X0 is None else np.asarray(X0, float)[:3, :3]
+    R_X = np.asarray(X0, float)[:3, :3]
     t_X, t_W, s, s_std = _linear_step(P, C, R_X)
     if not s > 0:
         raise SolveError("the camera scale came out non-positive: the camera translations do not "
