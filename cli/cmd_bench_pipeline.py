@@ -29,6 +29,9 @@ def bench_pipeline_cmd(
     which: str = typer.Option("both", "--set", help="With --fresh-process: example (the committed "
                               "eye-in-hand set), rendered (--n views 1280x720) or both."),
     pairs: int = typer.Option(5, "--pairs", help="With --fresh-process: interleaved pairs."),
+    stages: bool = typer.Option(False, "--stages", help="With --fresh-process: instead of the "
+                                "pairs, CPU seconds by stage (and the imports each triggers) over "
+                                "--pairs fresh `handeye calibrate` processes."),
 ):
     """End-to-end time of `handeye calibrate` vs bare OpenCV (detection, calibrateCamera, PnP),
     per stage, warm rerun, and `handeye --help` wall time."""
@@ -50,6 +53,12 @@ def bench_pipeline_cmd(
             raise InputError(f"expected example, rendered or both, got {which!r}", field="--set")
         if pairs < 1:
             raise InputError(f"expected at least 1 pair, got {pairs}", field="--pairs")
+        if stages:
+            from pipeline.bench.stages import format_stages, run_stages_sets
+
+            for name, summary in run_stages_sets(out, which=which, runs=pairs, n=n).items():
+                typer.echo(f"[{name}] " + format_stages(summary))
+            return
         from pipeline.bench.fresh import format_fresh, run_fresh
 
         res = run_fresh(out, which=which, pairs=pairs, n=n, echo=lambda m: typer.echo(m, err=True))
