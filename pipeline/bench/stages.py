@@ -9,6 +9,9 @@ would.  A stage's figure includes the imports it triggers; the `imports` column 
 it they were.  `format_stages` prints the medians over the runs, nested stages indented under
 their parent.
 
+The bare script (`pipeline/bench/bare_script.py`) is broken down the same way beside it
+(`bare_child`): its imports, each OpenCV call it makes, and detection as what is left of its main.
+
 The stage list names module attributes looked up at call time (`module:function`); a stage whose
 function is gone is reported as missing rather than failing the benchmark.
 """
@@ -147,6 +150,70 @@ def child(config: str, out: str) -> None:
                       "children_cpu": rc.ru_utime + rc.ru_stime, "missing": missing}))
 
 
+BARE_CALLS = ("imread", "calibrateCamera", "solvePnP", "calibrateHandEye")
+
+
+def bare_child(config: str, out: str) -> None:
+    """Run in a fresh interpreter: the bare script's CPU by step (its imports, each OpenCV call
+    it makes; detection is what is left of its main); print JSON on stdout."""
+    import importlib
+    import resource
+
+    t_start = time.process_time()
+    t0 = time.process_time()
+    import cv2  # noqa: F401  (the script's own imports, timed apart)
+    import numpy  # noqa: F401
+    import yaml  # noqa: F401
+    t_imports = time.process_time() - t0
+    acc = {name: 0.0 for name in BARE_CALLS}
+
+    def timed(name, fn):
+        def call(*a, **k):
+            t = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[name] += time.process_time() - t
+        return call
+
+    for name in BARE_CALLS:
+        setattr(cv2, name, timed(name, getattr(cv2, name)))
+    bare = importlib.import_module("pipeline.bench.bare_script")
+    t0 = time.process_time()
+    bare.main(config, out)
+    t_main = time.process_time() - t0
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"interpreter": t_start, "imports": t_imports, "main": t_main, "calls": acc,
+                      "detect_and_rest": t_main - sum(acc.values()),
+                      "process_cpu": ru.ru_utime + ru.ru_stime}))
+
+
+def run_bare(config: Path, out_dir: Path, runs: int = 3, env: dict | None = None) -> dict:
+    """Medians of `runs` fresh processes of `bare_child`."""
+    from pipeline.bench.fresh import child_env
+
+    env = env or child_env()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    got = []
+    for _ in range(runs):
+        p = subprocess.run([sys.executable, __file__, "--bare", str(config), str(out_dir / "bare.yaml")],
+                           capture_output=True, text=True, env=env, check=False)
+        try:
+            got.append(json.loads((p.stdout.strip().splitlines() or [""])[-1]))
+        except json.JSONDecodeError:
+            pass
+
+    def med(get):
+        v = [get(r) for r in got]
+        return float(statistics.median(v)) if v else float("nan")
+
+    out = {k: med(lambda r, k=k: r[k]) for k in ("interpreter", "imports", "main", "detect_and_rest",
+                                                 "process_cpu")}
+    out["calls"] = {n: med(lambda r, n=n: r["calls"][n]) for n in BARE_CALLS}
+    out["runs"] = len(got)
+    return out
+
+
 def run_stages(config: Path, out_dir: Path, runs: int = 3, env: dict | None = None) -> list[dict]:
     """`runs` fresh processes of `child`; their figures."""
     import shutil
@@ -185,7 +252,11 @@ def run_stages_sets(out_dir: str | Path, which: str = "both", runs: int = 3, n: 
         sets["example"] = cfg
     if which in ("rendered", "both"):
         sets["rendered"] = ensure_dataset(out, n=n) / "config.yaml"
-    return {name: summarise_stages(run_stages(cfg, out / name, runs)) for name, cfg in sets.items()}
+    res = {}
+    for name, cfg in sets.items():
+        res[name] = summarise_stages(run_stages(cfg, out / name, runs))
+        res[name]["bare"] = run_bare(cfg, out / name, runs)
+    return res
 
 
 def summarise_stages(runs: list[dict]) -> dict:
@@ -227,10 +298,21 @@ def format_stages(s: dict) -> str:
         row(label, s["stages"][label], depth)
     if s["missing"]:
         L.append(f"  (not found, so not timed: {', '.join(s['missing'])})")
+    b = s.get("bare")
+    if b and b.get("runs"):
+        c = b["calls"]
+        L.append(f"  bare script, median of {b['runs']}: {b['process_cpu']:.3f} s CPU = interpreter "
+                 f"{b['interpreter']:.3f} + imports (cv2, numpy, yaml) {b['imports']:.3f} + imread "
+                 f"{c['imread']:.3f} + detection and the rest {b['detect_and_rest']:.3f} + "
+                 f"calibrateCamera {c['calibrateCamera']:.3f} + solvePnP {c['solvePnP']:.3f} + "
+                 f"calibrateHandEye {c['calibrateHandEye']:.3f}")
     return "\n".join(L)
 
 
 if __name__ == "__main__":
     # the script's own folder holds bench/pipeline.py, which would shadow the package
     sys.path[0] = str(Path(__file__).resolve().parents[2])
-    child(sys.argv[1], sys.argv[2])
+    if sys.argv[1] == "--bare":
+        bare_child(sys.argv[2], sys.argv[3])
+    else:
+        child(sys.argv[1], sys.argv[2])
