@@ -25,8 +25,11 @@ def run(application: typer.Typer, argv: list[str] | None) -> int:
     """Run a Typer application behind the error boundary and return its exit code."""
     from pipeline.core.errors import HandEyeError
 
-    try:
-        rv = application(args=argv, standalone_mode=False, prog_name="handeye")
+    from .coercion import light_command
+
+    try:  # the click command with plain options converted without pydantic (typer 0.29+), else the app
+        rv = (light_command(application) or application)(args=argv, standalone_mode=False,
+                                                         prog_name="handeye")
     except HandEyeError as exc:
         print(f"handeye: error: {exc}", file=sys.stderr)
         code = exc.exit_code
