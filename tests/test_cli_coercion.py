@@ -120,13 +120,18 @@ def test_number_spellings_agree_with_typer_values_and_errors(text):
             assert got[1] == want[1]
 
 
+def _number(p) -> bool:
+    desc = getattr(p, "type_descriptor", None)   # typer 0.29+; before, a click type
+    return desc.annotation in (int, float) if desc is not None else p.type.name in ("int", "integer", "float")
+
+
 def _number_options():
     """(command path, option, its positional arguments as dummies) of every int/float option."""
     command = typer.main.get_command(app)
     for path, cmd in _commands(command):
         args = ["x"] * sum(isinstance(a, typer.core.TyperArgument) for a in cmd.params)
         for p in cmd.params:
-            if isinstance(p, typer.core.TyperOption) and p.type_descriptor.annotation in (int, float):
+            if isinstance(p, typer.core.TyperOption) and _number(p):
                 yield pytest.param(path, p.opts[-1], args, id=" ".join(path + (p.opts[-1],)))
 
 
