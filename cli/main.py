@@ -25,11 +25,11 @@ def run(application: typer.Typer, argv: list[str] | None) -> int:
     """Run a Typer application behind the error boundary and return its exit code."""
     from pipeline.core.errors import HandEyeError
 
-    from .coercion import light_command
+    from .light import light_command
 
-    try:  # the click command with plain options converted without pydantic (typer 0.29+), else the app
-        rv = (light_command(application) or application)(args=argv, standalone_mode=False,
-                                                         prog_name="handeye")
+    try:  # the invoked command alone, its plain options converted without pydantic (cli/light.py)
+        command = light_command(application, sys.argv[1:] if argv is None else argv)
+        rv = command(args=argv, standalone_mode=False, prog_name="handeye")
     except HandEyeError as exc:
         print(f"handeye: error: {exc}", file=sys.stderr)
         code = exc.exit_code

@@ -1,18 +1,23 @@
-"""Plain option values converted without pydantic, for typer 0.29+.
+"""The click command one `handeye` invocation runs, built light: only the command the arguments
+name, its plain option values converted without pydantic.
+
+Typer builds the click command of every registered command (their signatures and type hints)
+before it parses anything: ~20 ms CPU for our twenty commands. When the first argument names one
+command or group, `light_command` builds the group with that one alone; for anything else (no
+argument, an option first, an unknown word) it builds them all, so help and errors stay as typer
+makes them.
 
 typer 0.29 converts every parameter through `_TyperParameter.get_runtime_param()`, which builds a
 pydantic TypeAdapter per parameter (and caches it on the parameter as `_runtime_param`), even for
 an option left at None: ~0.12 s CPU of imports in every `handeye` process, for options that are
-plain str, int, float, bool and Path values. `light_command(app)` builds the click command as
-typer would and gives each plain parameter a `_runtime_param` of its own first. That converts the
-usual spellings itself (a str; digits for an int; a decimal number for a float; a str path, then
-typer's own path checks) and hands every other value to the runtime parameter typer would have
-built (built then), so odd but valid spellings ("1_000", " 3", "inf") mean what they meant and
-a bad value gets typer's own message: `Invalid value for '--bootstrap': ...`, exit 2.
-
-Where the installed typer has no such mechanism (older typer converts with click types, without
-pydantic), `light_command` returns None and the caller runs the application as it is. A parameter
-that is not plain (a parser, min/max, choices, files, dates, a path_type) keeps typer's path.
+plain str, int, float, bool and Path values. `light_command` gives each plain parameter a
+`_runtime_param` of its own first. That converts the usual spellings itself (a str; digits for an
+int; a decimal number for a float; a str path, then typer's own path checks) and hands every other
+value to the runtime parameter typer would have built (built then), so odd but valid spellings
+("1_000", " 3", "inf") mean what they meant and a bad value gets typer's own message:
+`Invalid value for '--bootstrap': ...`, exit 2. Where the installed typer has no such mechanism
+(older typer converts with click types, without pydantic), the parameters stay as they are; so
+does a parameter that is not plain (a parser, min/max, choices, files, dates, a path_type).
 """
 
 from __future__ import annotations
@@ -32,16 +37,39 @@ except ImportError:  # typer before 0.29: nothing to do
 _MISS = object()  # "not a value this module converts": typer's own runtime parameter decides
 
 
-def light_command(application):
-    """The click command of a Typer `application`, its plain parameters converted without
-    pydantic; None where the installed typer does not convert through `_runtime_param`."""
-    if _RuntimeParam is None or not hasattr(_TyperParameter, "get_runtime_param"):
-        return None
-    from typer.main import get_command
+def light_command(application, args):
+    """The click command that runs a Typer `application` on the command line `args`: only the
+    command `args` names, plain parameters converted without pydantic where typer would use it."""
+    from typer.main import get_command, get_group
 
-    command = get_command(application)
-    _lighten(command)
+    only = _invoked_only(application, args)
+    command = get_group(only) if only is not None else get_command(application)
+    if _RuntimeParam is not None and hasattr(_TyperParameter, "get_runtime_param"):
+        _lighten(command)
     return command
+
+
+def _invoked_only(application, args):
+    """A copy of `application` that holds only the command or group named by the first of `args`;
+    None when typer would not make a plain group of `application` or no one command is named."""
+    import copy
+
+    from typer.main import get_command_name
+
+    word = args[0] if args else None
+    is_group = application.registered_callback or application.info.callback or \
+        application.registered_groups or len(application.registered_commands) > 1
+    if not isinstance(word, str) or word.startswith("-") or not is_group or \
+            getattr(application, "_add_completion", True):
+        return None
+    commands = [c for c in application.registered_commands if c.callback is not None and
+                (c.name or get_command_name(c.callback.__name__)) == word]
+    groups = [g for g in application.registered_groups if g.name == word]
+    if len(commands) + len(groups) != 1 or any(g.name is None for g in application.registered_groups):
+        return None
+    only = copy.copy(application)
+    only.registered_commands, only.registered_groups = commands, groups
+    return only
 
 
 def _lighten(command) -> None:

@@ -1,5 +1,6 @@
-"""cli/coercion.py: the plain options of every command convert to what typer's own (pydantic)
-path gives them, without importing pydantic; a bad number is one usage error naming the option."""
+"""cli/light.py: the invoked command alone is built, and behaves as in the full application; the
+plain options of every command convert to what typer's own (pydantic) path gives them, without
+importing pydantic; a bad number is one usage error naming the option."""
 
 import math
 import subprocess
@@ -11,13 +12,13 @@ import typer
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cli import coercion
+from cli import light
 from cli.main import app, main
 
 ROOT = Path(__file__).resolve().parents[1]
 
 needs_mechanism = pytest.mark.skipif(
-    coercion._RuntimeParam is None, reason="this typer converts with click types (no pydantic)")
+    light._RuntimeParam is None, reason="this typer converts with click types (no pydantic)")
 
 # Representative command-line spellings of each plain kind (strings as the parser hands them).
 VALID = {
@@ -39,7 +40,7 @@ def _commands(command, path=()):
 
 
 def _light_params():
-    command = coercion.light_command(app)
+    command = light.light_command(app, [])
     return [(path, cmd, p) for path, cmd in _commands(command) for p in cmd.params]
 
 
@@ -63,7 +64,7 @@ def _ctx(cmd):
 def test_every_parameter_of_every_command_gets_the_light_path():
     params = _light_params()
     assert len(params) > 100
-    plain = [p for _, _, p in params if isinstance(p._runtime_param, coercion.LightParam)]
+    plain = [p for _, _, p in params if isinstance(p._runtime_param, light.LightParam)]
     left = [f"{' '.join(path)} {p.name}" for path, _, p in params if p not in plain]
     assert not left, f"parameters left on typer's pydantic path: {left}"
 
@@ -157,3 +158,21 @@ def test_help_of_a_command_still_works(capsys):
     assert main(["calibrate", "--help"]) == 0
     out = capsys.readouterr().out
     assert "--bootstrap" in out and "--offset-s" in out
+
+
+@pytest.mark.parametrize("args, built", [
+    (["calibrate", "x.yaml"], {"calibrate"}), (["bench", "pipeline"], {"bench"}),
+    (["--help"], None), ([], None), (["nonsense"], None), (["calibrat"], None)])
+def test_only_the_named_command_is_built(args, built):
+    names = set(light.light_command(app, args).commands)
+    assert names == (built or set(typer.main.get_command(app).commands))
+    assert len(names) > 5 or built
+
+
+@pytest.mark.parametrize("args", [["calibrate", "--help"], ["bench", "--help"],
+                                  ["bench", "pipeline", "--help"], ["report", "--help"]])
+def test_a_command_alone_helps_as_in_the_whole_application(args, capsys):
+    assert main(args) == 0
+    alone = capsys.readouterr().out
+    typer.main.get_command(app)(args=args, standalone_mode=False, prog_name="handeye")
+    assert alone == capsys.readouterr().out and "Usage: handeye " + args[0] in alone
