@@ -77,7 +77,7 @@ def _single_config(p: Path, board, robot_poses, overrides: dict):
     if not p.exists():
         raise InputError("expected a config YAML, an images folder, a session folder or a folder "
                          "of configs; nothing is there", path=str(p))
-    from pipeline.bags.reader import bag_path, is_bag
+    from pipeline.bags.paths import bag_path, is_bag
 
     if is_bag(p):
         return config_from_mapping(_bag_mapping(bag_path(p), board), Path.cwd(), overrides=overrides)

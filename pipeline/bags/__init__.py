@@ -1,6 +1,7 @@
 """ROS bags in, without ROS: ROS 1 `.bag` and ROS 2 (sqlite3, MCAP) recordings read with the
 pure-Python `rosbags` library.
 
+- paths: whether a path is a bag (`is_bag`) and the path rosbags opens (`bag_path`).
 - reader: open a bag (errors become one line naming the bag, exit 2), its topics, counts, rates and
   tf frame tree (`summarize`), and a streaming message iterator.
 - tf: the tf buffer, `/tf` and `/tf_static` chained between two named frames through any

@@ -16,6 +16,7 @@ import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline.bags.paths import bag_path, is_bag  # noqa: F401 (here for the bag's readers)
 from pipeline.core.errors import InputError
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -27,32 +28,6 @@ TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
 IMAGE_TYPES = (IMAGE, COMPRESSED)
 POSE_TYPES = (POSE_STAMPED, TRANSFORM_STAMPED)
 TF_TOPICS = ("/tf", "/tf_static")
-
-
-def is_bag(path) -> bool:
-    """Whether `path` is a bag as `bag_path` takes it: a `.bag` file, a ROS 2 bag folder, or the
-    `.db3`/`.mcap` file inside one."""
-    p = Path(path)
-    if p.is_dir():
-        return (p / "metadata.yaml").is_file()
-    return p.is_file() and (p.suffix == ".bag" or (p.suffix in (".db3", ".mcap")
-                                                   and (p.parent / "metadata.yaml").is_file()))
-
-
-def bag_path(path) -> Path:
-    """The path rosbags opens: a `.bag` file, or a ROS 2 folder (a `.db3`/`.mcap` file inside one
-    means the folder)."""
-    p = Path(path).resolve()
-    if not p.exists():
-        raise InputError("expected a ROS bag (a .bag file or a ROS 2 bag folder); nothing is there",
-                         path=str(p))
-    if p.is_file() and p.suffix in (".db3", ".mcap") and (p.parent / "metadata.yaml").is_file():
-        return p.parent
-    if p.is_dir() and not (p / "metadata.yaml").is_file():
-        raise InputError("expected a ROS 2 bag folder with a metadata.yaml", path=str(p))
-    if p.is_file() and p.suffix != ".bag":
-        raise InputError("expected a ROS 1 .bag file or a ROS 2 bag folder", path=str(p))
-    return p
 
 
 def _library_errors() -> tuple:

@@ -216,8 +216,10 @@ def _text(v: str) -> str:
 
 
 # Outside these YAML wants an escape: controls, line separators, BOM, and (for libyaml) planes
-# beyond the first.
-_UNSAFE_CHAR = re.compile("[^\x20-\x7e\u00a0-\u2027\u202a-\ud7ff\ue000-\ufefe\uff00-\ufffd]")
+# beyond the first (the allowed ranges \x20-\x7e \u00a0-\u2027 \u202a-\ud7ff \ue000-\ufefe
+# \uff00-\ufffd, written as what lies outside them: the negated class costs ~6 ms to compile).
+_UNSAFE_CHAR = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029\ud800-\udfff\ufeff\ufffe\uffff"
+                          "\U00010000-\U0010ffff]")
 
 
 def _escape_char(m) -> str:

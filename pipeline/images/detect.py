@@ -38,6 +38,7 @@ import hashlib
 import json
 import os
 import stat
+import sys
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -982,7 +983,7 @@ def _pool_start_estimate() -> float:
     """Seconds a new pool is expected to take to start: less when this process's forkserver (which
     outlives a dropped pool) is already running, so only the workers are forked."""
     try:
-        from multiprocessing import forkserver
+        forkserver = sys.modules.get("multiprocessing.forkserver")  # never imported: none started
 
         pid = getattr(getattr(forkserver, "_forkserver", None), "_forkserver_pid", None)
         if pid is not None:

@@ -62,13 +62,33 @@ def software_versions() -> dict:
         m = sys.modules.get(mod)
         if m is None and mod in ("scipy", "cv2"):
             try:
-                m = __import__(mod)
+                m = _version_file(mod) or __import__(mod)
             except ImportError:  # pragma: no cover
                 m = None
         if m is not None:
             out["opencv" if mod == "cv2" else ("pyyaml" if mod == "yaml" else mod)] = \
                 getattr(m, "__version__", "unknown")
     return out
+
+
+def _version_file(mod: str):
+    """A namespace with the `__version__` that package `mod` states in its own version.py, read
+    without importing the package (scipy's import costs ~8 ms in a run that does not use it);
+    None where it has no such file."""
+    import importlib.util
+    import types
+
+    try:
+        spec = importlib.util.find_spec(mod)
+        path = Path(spec.origin).parent / "version.py" if spec and spec.origin else None
+        if path is None or not path.is_file():
+            return None
+        names: dict = {}
+        exec(compile(path.read_text(encoding="utf-8"), str(path), "exec"), names)
+    except Exception:  # anything odd: import the package instead
+        return None
+    version = names.get("version")
+    return types.SimpleNamespace(__version__=version) if isinstance(version, str) else None
 
 
 # ------------------------------------------------------------------------------------ the blocks
