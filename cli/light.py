@@ -3,9 +3,10 @@ name, its plain option values converted without pydantic.
 
 Typer builds the click command of every registered command (their signatures and type hints)
 before it parses anything: ~20 ms CPU for our twenty commands. When the first argument names one
-command or group, `light_command` builds the group with that one alone; for anything else (no
-argument, an option first, an unknown word) it builds them all, so help and errors stay as typer
-makes them.
+command or group, `light_command` builds the group with that one alone; for `handeye` and
+`handeye --help`, which only list the commands, it builds them with stand-in callbacks of the same
+name and docstring and no parameters; for anything else (another option first, an unknown word)
+it builds them all. Help and errors read as typer makes them for the whole application.
 
 typer 0.29 converts every parameter through `_TyperParameter.get_runtime_param()`, which builds a
 pydantic TypeAdapter per parameter (and caches it on the parameter as `_runtime_param`), even for
@@ -43,9 +44,11 @@ def light_command(application, args):
     from typer.main import get_command, get_group
 
     only = _invoked_only(application, args)
+    if only is None and list(args) in ([], ["--help"]) and _plain_group(application):
+        only = _stand_ins(application)       # the help listing alone: no command's parameters
     command = get_group(only) if only is not None else get_command(application)
     if _RuntimeParam is not None and hasattr(_TyperParameter, "get_runtime_param"):
-        _lighten(command)
+        lighten(command)
     return command
 
 
@@ -57,10 +60,7 @@ def _invoked_only(application, args):
     from typer.main import get_command_name
 
     word = args[0] if args else None
-    is_group = application.registered_callback or application.info.callback or \
-        application.registered_groups or len(application.registered_commands) > 1
-    if not isinstance(word, str) or word.startswith("-") or not is_group or \
-            getattr(application, "_add_completion", True):
+    if not isinstance(word, str) or word.startswith("-") or not _plain_group(application):
         return None
     commands = [c for c in application.registered_commands if c.callback is not None and
                 (c.name or get_command_name(c.callback.__name__)) == word]
@@ -72,9 +72,46 @@ def _invoked_only(application, args):
     return only
 
 
-def _lighten(command) -> None:
+def _plain_group(application) -> bool:
+    """Whether typer makes a group of `application` without completion options (get_command)."""
+    return bool(application.registered_callback or application.info.callback or
+                application.registered_groups or len(application.registered_commands) > 1) and \
+        not getattr(application, "_add_completion", True)
+
+
+def _stand_ins(application):
+    """A copy of `application` (and of its groups) whose commands have stand-in callbacks with the
+    same name and docstring and no parameters: what `handeye --help` lists, ~20 ms cheaper."""
+    import copy
+
+    only = copy.copy(application)
+    only.registered_commands = []
+    for info in application.registered_commands:
+        info = copy.copy(info)
+        if info.callback is not None:
+            info.callback = _stand_in(info.callback)
+        only.registered_commands.append(info)
+    only.registered_groups = []
+    for group in application.registered_groups:
+        group = copy.copy(group)
+        if group.typer_instance is not None:
+            group.typer_instance = _stand_ins(group.typer_instance)
+        only.registered_groups.append(group)
+    return only
+
+
+def _stand_in(callback):
+    def stand_in():  # pragma: no cover - never invoked: the listing only reads its name and doc
+        raise RuntimeError("a help stand-in was invoked")
+
+    for name in ("__name__", "__qualname__", "__module__", "__doc__"):
+        setattr(stand_in, name, getattr(callback, name, None))
+    return stand_in
+
+
+def lighten(command) -> None:
     """Light conversion for the plain parameters of `command` and its subcommands, and for the
-    --help option click makes on first use."""
+    --help option click makes on first use (typer 0.29+; the caller checks `_RuntimeParam`)."""
     for param in command.params:
         _lighten_param(param)
     original = getattr(command, "get_help_option", None)
@@ -87,7 +124,7 @@ def _lighten(command) -> None:
 
         command.get_help_option = get_help_option
     for sub in (getattr(command, "commands", None) or {}).values():
-        _lighten(sub)
+        lighten(sub)
 
 
 def _lighten_param(param) -> None:

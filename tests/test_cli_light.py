@@ -40,7 +40,8 @@ def _commands(command, path=()):
 
 
 def _light_params():
-    command = light.light_command(app, [])
+    command = typer.main.get_command(app)
+    light.lighten(command)
     return [(path, cmd, p) for path, cmd in _commands(command) for p in cmd.params]
 
 
@@ -167,6 +168,19 @@ def test_only_the_named_command_is_built(args, built):
     names = set(light.light_command(app, args).commands)
     assert names == (built or set(typer.main.get_command(app).commands))
     assert len(names) > 5 or built
+
+
+@pytest.mark.parametrize("args", [[], ["--help"]])
+def test_the_help_listing_reads_as_the_whole_applications(args, capsys, monkeypatch):
+    listing = light.light_command(app, args)
+    assert all(not cmd.params for _, cmd in _commands(listing)), "stand-ins have no parameters"
+    code = main(args)
+    shown = capsys.readouterr()
+    monkeypatch.setattr(light, "_stand_ins", lambda application: application)  # the whole build
+    assert main(args) == code
+    whole = capsys.readouterr()
+    assert (shown.out, shown.err) == (whole.out, whole.err)
+    assert "calibrate" in shown.out + shown.err and "Commands:" in shown.out + shown.err
 
 
 @pytest.mark.parametrize("args", [["calibrate", "--help"], ["bench", "--help"],
