@@ -26,7 +26,7 @@ from __future__ import annotations
 from pathlib import Path
 
 try:
-    from dataclasses import dataclass
+    from dataclasses import dataclass, fields
 
     from typer._coercion import RuntimeParam as _RuntimeParam
     from typer._coercion import build_runtime_param as _build_runtime_param
@@ -34,6 +34,11 @@ try:
     from typer.core import _TyperParameter
 except ImportError:  # typer before 0.29: nothing to do
     _RuntimeParam = None
+else:  # the contract this module relies on, as typer 0.29 has it; anything else: typer's own way
+    if [f.name for f in fields(_RuntimeParam)] != ["parameter_info", "annotation"] or \
+            _RuntimeParam._coerce_value.__code__.co_varnames[:4] != ("self", "value", "param", "ctx") \
+            or not hasattr(_TyperParameter, "get_runtime_param"):
+        _RuntimeParam = None
 
 _MISS = object()  # "not a value this module converts": typer's own runtime parameter decides
 
@@ -47,7 +52,7 @@ def light_command(application, args):
     if only is None and list(args) in ([], ["--help"]) and _plain_group(application):
         only = _stand_ins(application)       # the help listing alone: no command's parameters
     command = get_group(only) if only is not None else get_command(application)
-    if _RuntimeParam is not None and hasattr(_TyperParameter, "get_runtime_param"):
+    if _RuntimeParam is not None:
         lighten(command)
     return command
 
