@@ -24,18 +24,51 @@ def predicted_T_cam_board(T_base_tcp, X, T_world_board, setup):
 
 
 def chain_reprojection(camera, object_points, corners_px, T_base_tcp, X, T_world_board, setup):
-    """Per-sample RMS (px) of board corners reprojected through robot pose, X and the board pose."""
+    """Per-sample RMS (px) of board corners reprojected through robot pose, X and the board pose;
+    NaN for a sample without corners or with a corner behind the camera.  Every sample's corners
+    go through one projection call."""
     T_pred = predicted_T_cam_board(T_base_tcp, X, T_world_board, setup)
     out = np.full(len(T_pred), np.nan)
-    for i, (obj, uv) in enumerate(zip(object_points, corners_px)):
-        if obj is None or len(obj) == 0:
-            continue
-        pc = obj @ T_pred[i, :3, :3].T + T_pred[i, :3, 3]
-        if np.any(pc[:, 2] <= 0):
-            continue
-        d = camera.project(pc) - uv
-        out[i] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+    use = [i for i, obj in enumerate(object_points) if obj is not None and len(obj)]
+    if not use:
+        return out
+    obj = [np.asarray(object_points[i], float).reshape(-1, 3) for i in use]
+    which = np.repeat(np.asarray(use), [len(o) for o in obj])
+    pc = _points_in_camera(T_pred, which, np.concatenate(obj))
+    uv = np.concatenate([np.asarray(corners_px[i], float).reshape(-1, 2) for i in use])
+    behind = np.bincount(which, weights=(pc[:, 2] <= 0).astype(float), minlength=len(out)) > 0
+    keep = ~behind[which]
+    if np.any(keep):
+        d2 = np.sum((camera.project(pc[keep]) - uv[keep]) ** 2, axis=1)
+        n = np.bincount(which[keep], minlength=len(out))
+        rms = np.sqrt(np.bincount(which[keep], weights=d2, minlength=len(out)) / np.maximum(n, 1))
+        out[n > 0] = rms[n > 0]
     return out
+
+
+def _points_in_camera(T_cam_board, which, obj):
+    """Board corners `obj` (N, 3) in the camera frame, corner k through T_cam_board[which[k]]."""
+    return np.einsum("nij,nj->ni", T_cam_board[which, :3, :3], obj) + T_cam_board[which, :3, 3]
+
+
+class FirstOrderPoses:
+    """The intrinsics draws' hook (see `intrinsics_draws`): `sample(rng)` draws dk = (dfx, dfy,
+    dcx, dcy) for one re-solve, `poses(idx (B, m), dk (B, 4))` the board poses of B subsets at once
+    (rvec, tvec moved by S dk per view); `hook(rng, idx)` is the two for one subset."""
+
+    def __init__(self, sig, S, rv0, tv0):
+        self.sig, self.S, self.rv0, self.tv0 = sig, S, rv0, tv0
+
+    def sample(self, rng) -> np.ndarray:
+        return rng.normal(0.0, 1.0, 4) * self.sig
+
+    def poses(self, idx, dk) -> np.ndarray:
+        idx = np.asarray(idx, dtype=int)
+        dp = (self.S[idx] @ np.asarray(dk, float)[:, None, :, None])[..., 0]     # (B, m, 6)
+        return se3.T_from_rotvec(self.tv0[idx] + dp[..., 3:], self.rv0[idx] + dp[..., :3])
+
+    def __call__(self, rng, idx) -> np.ndarray:
+        return self.poses(np.asarray(idx)[None], self.sample(rng)[None])[0]
 
 
 def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarray):
@@ -74,13 +107,7 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
             _, J = cv2.projectPoints(obj, rv0[i], tv0[i], K0, dist)
             Jp, Jk = J[:, :6], J[:, 6:10]                    # rvec, tvec | fx, fy, cx, cy
             S[i] = -np.linalg.lstsq(Jp, Jk, rcond=None)[0]
-
-        def draw(rng, idx):
-            dk = rng.normal(0.0, 1.0, 4) * sig
-            dp = S[idx] @ dk                                 # (m, 6)
-            return se3.T_from_rotvec(tv0[idx] + dp[:, 3:], rv0[idx] + dp[:, :3])
-
-        return draw
+        return FirstOrderPoses(sig, S, rv0, tv0)
 
     def draw(rng, idx):
         d = rng.normal(0.0, 1.0, 4) * sig
@@ -100,18 +127,24 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
 
 
 def robust_least_squares(residual, x0, f_scale: float = 1.0, max_iter: int = 50,
-                         tol: float = 1e-10) -> dict:
+                         tol: float = 1e-10, jacobian: bool = False) -> dict:
     """Minimise sum(soft_l1(residual(x) / f_scale)) by Levenberg-Marquardt on iteratively
-    reweighted residuals, with a forward-difference Jacobian.
+    reweighted residuals.
 
     The soft-L1 loss (rho(z) = 2 (sqrt(1 + z) - 1), z = (r / f_scale)^2) weighs each residual by
     1 / sqrt(1 + z) at every step, so a corner far off counts like its distance, not its square.
+    With `jacobian`, `residual(x)` returns (r, dr/dx) and every evaluation, a trial step's too,
+    brings its Jacobian; without, the Jacobian is taken by forward differences.
     Written here in numpy rather than taken from scipy.optimize because importing that costs a
-    fresh `handeye calibrate` more CPU than the whole refinement.  Returns x, the residual at x,
-    the number of residual evaluations and whether the step test converged."""
+    fresh `handeye calibrate` more CPU than the whole refinement.  Returns x, the residual at x
+    and at x0, the number of residual evaluations and whether the step test converged."""
     x = np.asarray(x0, float).copy()
-    r = residual(x)
-    nfev, lam, converged = 1, 1e-3, False
+
+    def evaluate(at):
+        return residual(at) if jacobian else (residual(at), None)
+
+    r, J = evaluate(x)
+    r0, nfev, lam, converged = r, 1, 1e-3, False
     h = 1e-7
 
     def cost(res):
@@ -119,17 +152,18 @@ def robust_least_squares(residual, x0, f_scale: float = 1.0, max_iter: int = 50,
 
     c = cost(r)
     for _ in range(max_iter):
-        J = np.empty((len(r), len(x)))
-        for k in range(len(x)):
-            step = np.zeros_like(x)
-            step[k] = h * max(1.0, abs(x[k]))
-            J[:, k] = (residual(x + step) - r) / step[k]
-        nfev += len(x)
+        if not jacobian:
+            J = np.empty((len(r), len(x)))
+            for k in range(len(x)):
+                step = np.zeros_like(x)
+                step[k] = h * max(1.0, abs(x[k]))
+                J[:, k] = (residual(x + step) - r) / step[k]
+            nfev += len(x)
         JtW = J.T * (1.0 / np.sqrt(1.0 + (r / f_scale) ** 2))
         A, g = JtW @ J, JtW @ r
         for _ in range(12):              # raise the damping until the step lowers the cost
             dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            r_new = residual(x + dx)
+            r_new, J_new = evaluate(x + dx)
             nfev += 1
             c_new = cost(r_new)
             if c_new <= c:
@@ -138,12 +172,12 @@ def robust_least_squares(residual, x0, f_scale: float = 1.0, max_iter: int = 50,
         else:                            # no step lowers the cost: x is the minimum
             converged = True
             break
-        x, r, drop, c = x + dx, r_new, c - c_new, c_new
+        x, r, J, drop, c = x + dx, r_new, J_new, c - c_new, c_new
         lam = max(lam / 10.0, 1e-12)
         if drop <= tol * max(c, 1e-300) or np.linalg.norm(dx) < tol:
             converged = True
             break
-    return {"x": x, "fun": r, "nfev": nfev, "converged": converged}
+    return {"x": x, "fun": r, "fun0": r0, "nfev": nfev, "converged": converged}
 
 
 def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_world_board0, setup,
@@ -151,7 +185,11 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     """Least squares over X and the board pose minimising corner reprojection error (robust).
 
     Robot poses and intrinsics are held fixed.  Returns a dict with X, T_world_board, RMS before and
-    after (px), and the cost evaluations.
+    after (px), and the cost evaluations.  The Jacobian is analytic: the projection's derivative in
+    the camera-frame point, which cv2.projectPoints returns with every projection, times the
+    point's derivative in the perturbations X exp(dx), W exp(dw) of the current X and W (first
+    order in the step: the minimum reached is the same as with an exact or finite-difference
+    Jacobian, only the steps towards it differ).
     """
     T_r_inv = se3.inv(robot_side(T_base_tcp, setup))
     obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
@@ -160,21 +198,49 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     which = np.concatenate([np.full(len(o), i) for i, o in enumerate(obj)]).astype(int)
     obj_all = np.concatenate(obj)
     uv_all = np.concatenate([np.asarray(c, float).reshape(-1, 2) for c in corners_px])
+    project = _projection_with_jacobian(camera)
+    skew_obj = se3.skew(obj_all)
 
     def residual(p):
         X = X0 @ se3.se3_exp(p[:6])
         W = T_world_board0 @ se3.se3_exp(p[6:])
         T_pred = se3.inv(X) @ T_r_inv @ W
-        pc = np.einsum("nij,nj->ni", T_pred[which, :3, :3], obj_all) + T_pred[which, :3, 3]
+        pc = _points_in_camera(T_pred, which, obj_all)
+        clamped = pc[:, 2] < 1e-6
         pc[:, 2] = np.maximum(pc[:, 2], 1e-6)
-        return (camera.project(pc) - uv_all).ravel()
+        uv, D = project(pc)                                  # D = d uv / d pc (N, 2, 3)
+        D[clamped, :, 2] = 0.0
+        DR = D @ T_pred[which, :3, :3]
+        # d pc: X exp(dx) -> skew(pc) dx_rot - dx_trans; W exp(dw) -> R_pred (dw_trans - obj x dw_rot).
+        J = np.concatenate([D @ se3.skew(pc), -D, -(DR @ skew_obj), DR], axis=-1)
+        return (uv - uv_all).ravel(), J.reshape(-1, 12)
 
-    r0 = residual(np.zeros(12))
-    sol = robust_least_squares(residual, np.zeros(12), f_scale=f_scale_px, max_iter=100)
-    r1 = sol["fun"]
+    sol = robust_least_squares(residual, np.zeros(12), f_scale=f_scale_px, max_iter=100,
+                               jacobian=True)
+    r0, r1 = sol["fun0"], sol["fun"]
     X = X0 @ se3.se3_exp(sol["x"][:6])
     return {"X": X, "T_world_board": T_world_board0 @ se3.se3_exp(sol["x"][6:]),
             "rms_before_px": float(np.sqrt(np.mean(r0 ** 2) * 2)),
             "rms_after_px": float(np.sqrt(np.mean(r1 ** 2) * 2)),
             "evaluations": int(sol["nfev"]), "status": int(sol["converged"]),
             "message": "converged" if sol["converged"] else "stopped at the iteration limit"}
+
+
+def _projection_with_jacobian(camera):
+    """project(pc (N, 3)) -> (uv (N, 2), d uv / d pc (N, 2, 3)): the camera's projection
+    (CameraModel.project's cv2 call) and the derivative it computes alongside, read from the
+    translation columns of its Jacobian (the points are given in the camera frame, so a shift of
+    the translation is a shift of the point)."""
+    import cv2
+
+    K, dist, zero = np.asarray(camera.K, float), np.asarray(camera.dist, float), np.zeros(3)
+    fisheye = getattr(camera, "model", None) == "fisheye"
+    cols = slice(11, 14) if fisheye else slice(3, 6)     # [f, c, k, rvec, tvec, alpha] | [rvec, tvec, ...]
+
+    def project(pc):
+        P = np.ascontiguousarray(pc.reshape(-1, 1, 3))
+        uv, J = (cv2.fisheye.projectPoints(P, zero, zero, K, dist) if fisheye else
+                 cv2.projectPoints(P, zero, zero, K, dist))
+        return uv.reshape(-1, 2), np.ascontiguousarray(J[:, cols]).reshape(-1, 2, 3)
+
+    return project

@@ -113,7 +113,9 @@ def bootstrap(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, so
     `camera_note` says in words what it draws.  `progress`, when given, is called with no argument
     after each re-solve (a progress bar hook).  `solve_many`, when given, replaces `solve`: the
     subsets (and their redrawn board poses) are drawn exactly as for `solve`, in the same order from
-    the same `rng`, and then re-solved all at once.
+    the same `rng`, and then re-solved all at once; a hook that also has `sample(rng)` and
+    `poses(idx (B, m), draws (B, k))` (pipeline.assess.chain.FirstOrderPoses) then has only its
+    random draw taken per subset and the board poses of every subset computed together.
     """
     T_base_tcp = np.asarray(T_base_tcp, dtype=float)
     T_cam_board = np.asarray(T_cam_board, dtype=float)
@@ -169,26 +171,41 @@ class _Subsets:
             return self.T_cam_board[idx]
         return self.camera_poses(self.rng, idx)
 
+    def draw_all(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(idx (count, m), board poses (count, m, 4, 4)): `count` draws, from `rng` in the order
+        draw-then-board-poses of one at a time.  A hook with `sample(rng)` and `poses(idx, draws)`
+        (the intrinsics draws) has only its random draw taken per subset, the poses computed for
+        all subsets at once afterwards."""
+        hook = self.camera_poses
+        batched = hook is not None and hasattr(hook, "sample") and hasattr(hook, "poses")
+        idxs, drawn = [], []
+        for _ in range(count):
+            idx = self.draw()
+            idxs.append(idx)
+            if batched:
+                drawn.append(hook.sample(self.rng))
+            elif hook is not None:
+                drawn.append(hook(self.rng, idx))
+        idx = np.asarray(idxs, dtype=int).reshape(count, self.m)
+        if hook is None:
+            return idx, self.T_cam_board[idx]
+        if batched:
+            return idx, np.asarray(hook.poses(idx, np.asarray(drawn, float)), float)
+        return idx, np.asarray(drawn, float)
+
 
 def _resolve_together(T_base_tcp, X, draws: _Subsets, count: int, solve_many: SolveMany,
                       progress):
     """Every subset drawn first, then one `solve_many` over all: (deviations, failures)."""
-    idxs, Cs = [], []
-    for _ in range(count):
-        idx = draws.draw()
-        idxs.append(idx)
-        Cs.append(draws.board_poses(idx))
-    devs, failed = [], 0
-    if idxs:
-        Xs = np.asarray(solve_many(T_base_tcp[np.asarray(idxs)], np.asarray(Cs, float)))
-        for X_b in Xs:
-            if np.all(np.isfinite(X_b)):
-                devs.append(deviation(X, X_b))
-            else:
-                failed += 1
-            if progress is not None:
-                progress()
-    return devs, failed
+    if count <= 0:
+        return [], 0
+    idx, C = draws.draw_all(count)
+    Xs = np.asarray(solve_many(T_base_tcp[idx], C))
+    ok = np.all(np.isfinite(Xs.reshape(len(Xs), -1)), axis=1)
+    if progress is not None:
+        for _ in range(count):
+            progress()
+    return deviation(X, Xs[ok]), int(np.count_nonzero(~ok))
 
 
 def _resolve_each(T_base_tcp, X, draws: _Subsets, count: int, solve: Solve, progress):
@@ -243,14 +260,13 @@ def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray
     trans = np.full(n, np.nan)
     keep = np.ones(n, dtype=bool)
     if solve_many is not None and n >= 2:
-        idx = np.asarray([np.delete(np.arange(n), i) for i in range(n)])
+        idx = np.broadcast_to(np.arange(n), (n, n))[~np.eye(n, dtype=bool)].reshape(n, n - 1)
         Xs = np.asarray(solve_many(np.asarray(T_base_tcp, float)[idx], np.asarray(T_cam_board, float)[idx]))
-        for i in range(n):
-            if np.all(np.isfinite(Xs[i])):
-                d = deviation(X, Xs[i])
-                rot[i], trans[i] = np.linalg.norm(d[:3]), np.linalg.norm(d[3:])
-            if progress is not None:
-                progress()
+        ok = np.all(np.isfinite(Xs.reshape(n, -1)), axis=1)
+        d = deviation(X, Xs[ok])
+        rot[ok], trans[ok] = np.linalg.norm(d[:, :3], axis=1), np.linalg.norm(d[:, 3:], axis=1)
+        for _ in range(n if progress is not None else 0):
+            progress()
     for i in range(n if solve_many is None or n < 2 else 0):
         keep[:] = True
         keep[i] = False

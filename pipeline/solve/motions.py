@@ -544,20 +544,21 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
     The objective of refine_chain (the polish solve_poses applies to its chosen closed form, so
     the answer the pipeline reports), minimised by Gauss-Newton from a common start (X0, W0; for
     the bootstrap the full-sample answer, which is near every subset's minimum) with the exact
-    Jacobian (`_chain_residual_jacobian`), all B problems vectorised.  Returns (X (B,4,4),
-    W (B,4,4), ok (B,) bool: finite).
+    Jacobian of `_chain_residual_jacobian`, all B problems vectorised; the normal equations come
+    from `_chain_normal_equations`, which computes C's part of the Jacobian once.  Returns
+    (X (B,4,4), W (B,4,4), ok (B,) bool: finite).
     """
     P = np.asarray(P, float)
     C = np.asarray(C, float)
     B, m = P.shape[:2]
     L = np.maximum(np.median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
+    Ad_C_inv = se3.adjoint(se3.inv(C))
     X = np.broadcast_to(np.asarray(X0, float), (B, 4, 4)).copy()
     W = np.broadcast_to(np.asarray(W0, float), (B, 4, 4)).copy()
     done = np.zeros(B, dtype=bool)
+    last = np.zeros(B)
     for _ in range(iterations):
-        r, J = _chain_residual_jacobian(P, C, X, W, L)
-        H = np.einsum("bmki,bmkj->bij", J, J)
-        g = np.einsum("bmki,bmk->bi", J, r)
+        H, g = _chain_normal_equations(P, C, X, W, L, Ad_C_inv)
         # Tiny Levenberg damping keeps a near-singular subset finite; scaled to H so it never
         # moves a well-posed minimum.
         lam = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(12)
@@ -568,13 +569,38 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
         delta[done] = 0.0
         X = X @ se3.se3_exp(delta[:, :6])
         W = W @ se3.se3_exp(delta[:, 6:])
-        done |= np.max(np.abs(delta), axis=1) < tol
+        # Converged once the step, or the next one it predicts (steps shrink by a steady ratio
+        # near the minimum, step / last), is below tol: that step would not change X.
+        step = np.max(np.abs(delta), axis=1)
+        done |= step * (step / np.maximum(last, np.maximum(step, 1e-300))) < tol
+        last = step
         if np.all(done | ~np.all(np.isfinite(delta), axis=1)):
             break
     X[:, :3, :3] = se3.project_to_so3(X[:, :3, :3])
     ok = np.all(np.isfinite(X.reshape(B, -1)), axis=1)
     return X, W, ok
 
+
+def _chain_normal_equations(P, C, X, W, L, Ad_C_inv):
+    """(J^T J (B,12,12), J^T r (B,12)) of `_chain_residual_jacobian`'s residual and Jacobian, built
+    without its per-call inverse and adjoints: `Ad_C_inv` = Ad(inv C) (B,m,6,6) is fixed while X
+    and W move, and D Ad(inv E) = [L J_r^-1 R_E^T, 0; -skew(t_E), I] in closed form."""
+    E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
+    R, t = E[..., :3, :3], E[..., :3, 3]
+    w = se3.so3_log(R)
+    B, m = E.shape[:2]
+    LJ = L[:, None, None, None] * se3.left_jacobian_inv(-w)
+    J = np.zeros((B, m, 6, 12))
+    # Rotation rows: L J_r^-1 [R_C^T (dx rotation) | -R_E^T (dw rotation)]; translation rows:
+    # R_E Ad(inv C)'s lower block (dx), skew(t_E) and -I (dw).
+    top = LJ @ np.concatenate([Ad_C_inv[..., :3, :3], -np.swapaxes(R, -1, -2)], axis=-1)
+    J[..., :3, :3], J[..., :3, 6:9] = top[..., :3], top[..., 3:]
+    J[..., 3:, :6] = R @ Ad_C_inv[..., 3:, :]
+    J[..., 3:, 6:9] = se3.skew(t)
+    J[..., 3:, 9:] = -np.eye(3)
+    r = np.concatenate([L[:, None, None] * w, t], axis=-1).reshape(B, 6 * m, 1)
+    Jt = np.swapaxes(J.reshape(B, 6 * m, 12), 1, 2)
+    return Jt @ J.reshape(B, 6 * m, 12), (Jt @ r)[..., 0]
 
 
 # -------------------------------------------------------------------------- robot-world (AX = ZB)
