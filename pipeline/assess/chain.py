@@ -52,19 +52,21 @@ def _points_in_camera(T_cam_board, which, obj):
 
 
 class FirstOrderPoses:
-    """The intrinsics draws' hook (see `intrinsics_draws`): `sample(rng)` draws dk = (dfx, dfy,
-    dcx, dcy) for one re-solve, `poses(idx (B, m), dk (B, 4))` the board poses of B subsets at once
-    (rvec, tvec moved by S dk per view); `hook(rng, idx)` is the two for one subset."""
+    """The intrinsics draws' hook (see `intrinsics_draws`): `sample(rng)` draws z ~ N(0, 1) (4,)
+    for one re-solve, `poses(idx (B, m), z (B, 4))` the board poses of B subsets at once under
+    dk = z * sig = (dfx, dfy, dcx, dcy) (rvec, tvec moved by S dk per view); `hook(rng, idx)` is
+    the two for one subset."""
 
     def __init__(self, sig, S, rv0, tv0):
         self.sig, self.S, self.rv0, self.tv0 = sig, S, rv0, tv0
 
     def sample(self, rng) -> np.ndarray:
-        return rng.normal(0.0, 1.0, 4) * self.sig
+        return rng.normal(0.0, 1.0, 4)              # in standard deviations; `poses` scales
 
-    def poses(self, idx, dk) -> np.ndarray:
+    def poses(self, idx, z) -> np.ndarray:
         idx = np.asarray(idx, dtype=int)
-        dp = (self.S[idx] @ np.asarray(dk, float)[:, None, :, None])[..., 0]     # (B, m, 6)
+        dk = np.asarray(z, float) * self.sig
+        dp = (self.S[idx] @ dk[:, None, :, None])[..., 0]                       # (B, m, 6)
         return se3.T_from_rotvec(self.tv0[idx] + dp[..., 3:], self.rv0[idx] + dp[..., :3])
 
     def __call__(self, rng, idx) -> np.ndarray:
@@ -100,14 +102,15 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
 
         rv0 = se3.rotvec_from_T(T_cam_board)                 # (n, 3)
         tv0 = T_cam_board[:, :3, 3]
-        S = np.zeros((len(detections), 6, 4))
+        JpJp, JpJk = np.zeros((len(detections), 6, 6)), np.zeros((len(detections), 6, 4))
         dist = np.asarray(camera.dist, float)
         for i, d in enumerate(detections):
             obj = np.asarray(d.object_points_m, float).reshape(-1, 3)
             _, J = cv2.projectPoints(obj, rv0[i], tv0[i], K0, dist)
             Jp, Jk = J[:, :6], J[:, 6:10]                    # rvec, tvec | fx, fy, cx, cy
-            S[i] = -np.linalg.lstsq(Jp, Jk, rcond=None)[0]
-        return FirstOrderPoses(sig, S, rv0, tv0)
+            JpJp[i], JpJk[i] = Jp.T @ Jp, Jp.T @ Jk
+        # The least squares of every view at once, by its normal equations.
+        return FirstOrderPoses(sig, -np.linalg.solve(JpJp, JpJk), rv0, tv0)
 
     def draw(rng, idx):
         d = rng.normal(0.0, 1.0, 4) * sig

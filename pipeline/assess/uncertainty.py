@@ -180,13 +180,12 @@ class _Subsets:
         batched = hook is not None and hasattr(hook, "sample") and hasattr(hook, "poses")
         idxs, drawn = [], []
         for _ in range(count):
-            idx = self.draw()
-            idxs.append(idx)
+            idxs.append(self.rng.choice(self.n, size=self.m, replace=False))    # as `draw`, sorted below
             if batched:
                 drawn.append(hook.sample(self.rng))
             elif hook is not None:
-                drawn.append(hook(self.rng, idx))
-        idx = np.asarray(idxs, dtype=int).reshape(count, self.m)
+                drawn.append(hook(self.rng, np.sort(idxs[-1])))
+        idx = np.sort(np.asarray(idxs, dtype=int).reshape(count, self.m), axis=1)
         if hook is None:
             return idx, self.T_cam_board[idx]
         if batched:

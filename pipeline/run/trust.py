@@ -86,8 +86,8 @@ def estimate_uncertainty(cfg: CalibrationConfig, assoc, sol, camera_side, prog: 
                           progress=prog.task("bootstrap", cfg.bootstrap_count), camera_poses=draw,
                           camera_note=note, solve_many=many)
         out["uncertainty"] = u.as_dict()
-        out["bootstrap_rotation_deg"] = u.rotation_samples_deg.tolist()
-        out["bootstrap_translation_mm"] = u.translation_samples_mm.tolist()
+        out["bootstrap_rotation_deg"] = u.rotation_samples_deg        # plain() lists them
+        out["bootstrap_translation_mm"] = u.translation_samples_mm
     except SolveError as exc:
         out["uncertainty"] = {"rotation_deg": None, "translation_mm": None,
                               "method": f"bootstrap failed: {exc}"}
@@ -187,14 +187,15 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
                     reprojection_px=None if summary is None else summary["rms"],
                     thresholds=Thresholds(**cfg.thresholds), conventions=assoc.conventions,
                     consensus=(sol.diagnostics or {}).get("consensus"))
+    chain_px = None if chain is None else plain(chain)
     return Assessment(
-        advice=advise(assoc, sol, u, wd, verdict, unc_doc.get("influence"),
-                      None if chain is None else plain(chain), summary, camera_side),
+        advice=advise(assoc, sol, u, wd, verdict, unc_doc.get("influence"), chain_px, summary,
+                      camera_side),
         uncertainty=u,
         spread={k: unc_doc.get(k) for k in ("bootstrap_rotation_deg", "bootstrap_translation_mm",
                                             "influence_order")},
         influence=unc_doc.get("influence"), refinement=refinement, reprojection=summary,
-        chain_px=None if chain is None else plain(chain), working_distance_m=wd,
+        chain_px=chain_px, working_distance_m=wd,
         verdict=verdict.as_dict(),
         ground_truth=ground_truth(cfg, sol.X, assoc.setup, u, refinement))
 

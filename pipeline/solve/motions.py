@@ -567,8 +567,9 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
         except np.linalg.LinAlgError:
             delta = np.full((B, 12), np.nan)
         delta[done] = 0.0
-        X = X @ se3.se3_exp(delta[:, :6])
-        W = W @ se3.se3_exp(delta[:, 6:])
+        step_XW = se3.se3_exp(delta.reshape(B, 2, 6))       # X's and W's steps in one call
+        X = X @ step_XW[:, 0]
+        W = W @ step_XW[:, 1]
         # Converged once the step, or the next one it predicts (steps shrink by a steady ratio
         # near the minimum, step / last), is below tol: that step would not change X.
         step = np.max(np.abs(delta), axis=1)
