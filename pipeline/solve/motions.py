@@ -558,24 +558,25 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
     done = np.zeros(B, dtype=bool)
     last = np.zeros(B)
     for _ in range(iterations):
-        H, g = _chain_normal_equations(P, C, X, W, L, Ad_C_inv)
+        # Only the problems still moving are iterated (a converged one would take a zero step).
+        a = slice(None) if not done.any() else np.flatnonzero(~done)
+        H, g = _chain_normal_equations(P[a], C[a], X[a], W[a], L[a], Ad_C_inv[a])
         # Tiny Levenberg damping keeps a near-singular subset finite; scaled to H so it never
         # moves a well-posed minimum.
         lam = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(12)
         try:
             delta = -np.linalg.solve(H + lam, g[..., None])[..., 0]
         except np.linalg.LinAlgError:
-            delta = np.full((B, 12), np.nan)
-        delta[done] = 0.0
-        step_XW = se3.se3_exp(delta.reshape(B, 2, 6))       # X's and W's steps in one call
-        X = X @ step_XW[:, 0]
-        W = W @ step_XW[:, 1]
+            delta = np.full(g.shape, np.nan)
+        step_XW = se3.se3_exp(delta.reshape(-1, 2, 6))      # X's and W's steps in one call
+        X[a] = X[a] @ step_XW[:, 0]
+        W[a] = W[a] @ step_XW[:, 1]
         # Converged once the step, or the next one it predicts (steps shrink by a steady ratio
         # near the minimum, step / last), is below tol: that step would not change X.
         step = np.max(np.abs(delta), axis=1)
-        done |= step * (step / np.maximum(last, np.maximum(step, 1e-300))) < tol
-        last = step
-        if np.all(done | ~np.all(np.isfinite(delta), axis=1)):
+        done[a] = step * (step / np.maximum(last[a], np.maximum(step, 1e-300))) < tol
+        last[a] = step
+        if np.all(done[a] | ~np.all(np.isfinite(delta), axis=1)):
             break
     X[:, :3, :3] = se3.project_to_so3(X[:, :3, :3])
     ok = np.all(np.isfinite(X.reshape(B, -1)), axis=1)
