@@ -205,15 +205,15 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     skew_obj = se3.skew(obj_all)
 
     def residual(p):
-        X = X0 @ se3.se3_exp(p[:6])
-        W = T_world_board0 @ se3.se3_exp(p[6:])
-        T_pred = se3.inv(X) @ T_r_inv @ W
-        pc = _points_in_camera(T_pred, which, obj_all)
+        step = se3.se3_exp(p.reshape(2, 6))                  # X's and W's in one call
+        T_pred = se3.inv(X0 @ step[0]) @ T_r_inv @ (T_world_board0 @ step[1])
+        R = T_pred[which, :3, :3]
+        pc = np.einsum("nij,nj->ni", R, obj_all) + T_pred[which, :3, 3]
         clamped = pc[:, 2] < 1e-6
         pc[:, 2] = np.maximum(pc[:, 2], 1e-6)
         uv, D = project(pc)                                  # D = d uv / d pc (N, 2, 3)
         D[clamped, :, 2] = 0.0
-        DR = D @ T_pred[which, :3, :3]
+        DR = D @ R
         # d pc: X exp(dx) -> skew(pc) dx_rot - dx_trans; W exp(dw) -> R_pred (dw_trans - obj x dw_rot).
         J = np.concatenate([D @ se3.skew(pc), -D, -(DR @ skew_obj), DR], axis=-1)
         return (uv - uv_all).ravel(), J.reshape(-1, 12)
