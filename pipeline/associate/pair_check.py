@@ -124,6 +124,66 @@ def screw_invariants(T_motion: np.ndarray):
     return ang, axis, pitch
 
 
+def median(x) -> float:
+    """np.median of a 1-D array (the same value; NaN where any value is NaN) by one sort, without
+    np.median's overhead, which dominated the check on small sets."""
+    v = np.sort(np.asarray(x, dtype=float))
+    n = len(v)
+    if n == 0 or np.isnan(v[-1]):
+        return float(np.median(x))
+    k = n // 2
+    return float(v[k]) if n % 2 else float(0.5 * (v[k - 1] + v[k]))
+
+
+def _finite_median(x) -> float:
+    """np.nanmedian of an array with at least one finite value."""
+    x = np.asarray(x, dtype=float)
+    return median(x[~np.isnan(x)])
+
+
+class _Invariants:
+    """The screw invariants (angle rad, pitch m) of the robot motions `inv(Tr[j]) @ Tr[i]` and the
+    camera motions `Tc[j] @ inv(Tc[i])` of sample pairs (i, j), for every pairing the check tries
+    (given, randomly re-paired, shifted).  Where every pair of samples is at most `max_pairs`
+    motions they are computed once for all pairs and looked up (a motion and its inverse share
+    both invariants); else computed for each pairing."""
+
+    def __init__(self, Tr, Tc, max_pairs: int):
+        self.Tr, self.Tc = Tr, Tc
+        n = len(Tr)
+        self.table = None
+        if n * (n - 1) // 2 <= max_pairs:
+            i, j = np.triu_indices(n, k=1)
+            p = np.stack([i, j], axis=1)
+            ang_A, _, pitch_A = screw_invariants(robot_motions(Tr, p))
+            ang_B, _, pitch_B = screw_invariants(camera_motions(Tc, p))
+            t = np.zeros((4, n, n))
+            t[:, i, j] = t[:, j, i] = (ang_A, pitch_A, ang_B, pitch_B)
+            self.table = t
+
+    def robot(self, pairs, index=None):
+        """(angle, pitch) of the robot motions of `pairs`, rows of `index` (the samples' indices
+        into Tr; default all)."""
+        i, j = self._ends(pairs, index)
+        if self.table is not None:
+            return self.table[0, i, j], self.table[1, i, j]
+        ang, _, pitch = screw_invariants(robot_motions(self.Tr, np.stack([i, j], axis=1)))
+        return ang, pitch
+
+    def camera(self, pairs, index=None):
+        """(angle, pitch) of the camera motions of `pairs`, rows of `index` into Tc."""
+        i, j = self._ends(pairs, index)
+        if self.table is not None:
+            return self.table[2, i, j], self.table[3, i, j]
+        ang, _, pitch = screw_invariants(camera_motions(self.Tc, np.stack([i, j], axis=1)))
+        return ang, pitch
+
+    @staticmethod
+    def _ends(pairs, index):
+        i, j = pairs[:, 0], pairs[:, 1]
+        return (i, j) if index is None else (index[i], index[j])
+
+
 def _default_pairs(n: int, max_pairs: int, rng) -> np.ndarray:
     i, j = np.triu_indices(n, k=1)
     pairs = np.stack([i, j], axis=1)
@@ -148,54 +208,108 @@ class _Core:
     angle_stat: float
 
 
-def _diffs(inv_A, Tc, pairs):
+def _diffs(inv_A, inv_B):
     """|angle difference| (rad) and |pitch difference| (m; NaN where either angle is below
-    PITCH_MIN_ANGLE_DEG) of the robot invariants `inv_A` against the camera motions of `pairs`."""
+    PITCH_MIN_ANGLE_DEG) of the robot invariants `inv_A` against the camera's `inv_B`, and the
+    camera pitches."""
     ang_A, pitch_A = inv_A
-    ang_B, _, pitch_B = screw_invariants(camera_motions(Tc, pairs))
+    ang_B, pitch_B = inv_B
     big = np.minimum(ang_A, ang_B) >= np.radians(PITCH_MIN_ANGLE_DEG)
     return np.abs(ang_A - ang_B), np.where(big, np.abs(pitch_A - pitch_B), np.nan), pitch_B
 
 
 def per_sample_quantile(values, pairs, n, among=None, q=50.0):
     """Per sample, the q-th percentile of `values` over its motions (to samples in `among` when
-    given; NaN values skipped); NaN for a sample without any."""
-    ends = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    other = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    v = np.concatenate([values, values])
-    keep = np.isfinite(v) if among is None else (np.isfinite(v) & among[other])
-    ends, v = ends[keep], v[keep]
-    out = np.full(n, np.nan)
-    if not len(ends):
+    given; non-finite values skipped); NaN for a sample without any."""
+    return _Slots(pairs, n).quantile(values, among, q)
+
+
+class _Slots:
+    """The motions of each sample as one row: (n, width) indices into the motions (`valid` where
+    a sample has fewer) and the sample at each motion's other end.  Per-sample quantiles of many
+    value arrays over the same pairs then cost one row-wise sort each.  A lopsided layout (one
+    sample in most pairs) is not built: its quantiles are taken from one sort of every motion."""
+
+    def __init__(self, pairs, n: int):
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        m = len(pairs)
+        self.pairs, self.n = pairs, n
+        ends = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        counts = np.bincount(ends, minlength=n)
+        width = int(counts.max(initial=0))
+        self.rows = 0 < width and n * width <= 8 * m + 1024
+        if not self.rows:
+            return
+        order = np.argsort(ends, kind="stable")
+        col = np.arange(2 * m) - np.repeat(np.cumsum(counts) - counts, counts)
+        row = ends[order]
+        self.motion = np.zeros((n, width), dtype=np.int64)
+        self.valid = np.zeros((n, width), dtype=bool)
+        self.other = np.zeros((n, width), dtype=np.int64)
+        self.motion[row, col] = order % m
+        self.valid[row, col] = True
+        self.other[row, col] = np.concatenate([pairs[:, 1], pairs[:, 0]])[order]
+
+    def quantile(self, values, among=None, q=50.0) -> np.ndarray:
+        """numpy's default (linear) percentile q of each sample's finite values."""
+        if not self.rows:
+            return self._sorted_quantile(values, among, q)
+        V = np.asarray(values, dtype=float)[self.motion]
+        ok = self.valid & np.isfinite(V)
+        if among is not None:
+            ok &= among[self.other]
+        V[~ok] = np.nan
+        V.sort(axis=1)                               # NaN last
+        cnt = ok.sum(axis=1)
+        pos = (q / 100.0) * (cnt - 1)
+        lo = np.floor(pos).astype(int)
+        hi = np.maximum(np.minimum(lo + 1, cnt - 1), 0)
+        lo = np.maximum(lo, 0)
+        r = np.arange(self.n)
+        out = V[r, lo] + (pos - lo) * (V[r, hi] - V[r, lo])
+        out[cnt == 0] = np.nan
         return out
-    order = np.lexsort((v, ends))            # by sample, then by value
-    ends, v = ends[order], v[order]
-    starts = np.flatnonzero(np.r_[True, np.diff(ends) > 0])
-    counts = np.diff(np.r_[starts, len(ends)])
-    pos = starts + (q / 100.0) * (counts - 1)  # numpy's default (linear) percentile
-    lo = np.floor(pos).astype(int)
-    hi = np.minimum(lo + 1, starts + counts - 1)
-    out[ends[starts]] = v[lo] + (pos - lo) * (v[hi] - v[lo])
-    return out
+
+    def _sorted_quantile(self, values, among, q) -> np.ndarray:
+        pairs, n = self.pairs, self.n
+        ends = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        other = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        v = np.concatenate([values, values])
+        keep = np.isfinite(v) if among is None else (np.isfinite(v) & among[other])
+        ends, v = ends[keep], v[keep]
+        out = np.full(n, np.nan)
+        if not len(ends):
+            return out
+        order = np.lexsort((v, ends))            # by sample, then by value
+        ends, v = ends[order], v[order]
+        starts = np.flatnonzero(np.concatenate([[True], ends[1:] != ends[:-1]]))
+        counts = np.diff(np.append(starts, len(ends)))
+        pos = starts + (q / 100.0) * (counts - 1)  # numpy's default (linear) percentile
+        lo = np.floor(pos).astype(int)
+        hi = np.minimum(lo + 1, starts + counts - 1)
+        out[ends[starts]] = v[lo] + (pos - lo) * (v[hi] - v[lo])
+        return out
 
 
-def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> _Core:
-    """Step 1 of the module docstring."""
-    u0 = d_ang / max(float(np.median(d_ang)), MIN_SCALE_RAD)
-    m = per_sample_quantile(u0, pairs, n, q=100 * FIRST_QUANTILE)
+def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3,
+                 slots: _Slots | None = None) -> _Core:
+    """Step 1 of the module docstring.  `slots`: the _Slots of `pairs`, where the caller has them."""
+    slots = slots or _Slots(pairs, n)
+    u0 = d_ang / max(median(d_ang), MIN_SCALE_RAD)
+    m = slots.quantile(u0, q=100 * FIRST_QUANTILE)
     m = np.where(np.isfinite(m), m, np.inf)
-    core = m <= np.median(m[np.isfinite(m)]) if np.isfinite(m).any() else np.ones(n, bool)
+    core = m <= median(m[np.isfinite(m)]) if np.isfinite(m).any() else np.ones(n, bool)
     for _ in range(iterations):
         inner = core[pairs[:, 0]] & core[pairs[:, 1]]
         if not inner.any():
             inner = np.ones(len(pairs), bool)
-        s_ang = max(float(np.median(d_ang[inner])), MIN_SCALE_RAD)
+        s_ang = max(median(d_ang[inner]), MIN_SCALE_RAD)
         pin = d_pitch[inner]
-        s_pitch = max(float(np.nanmedian(pin)), MIN_SCALE_M) if np.isfinite(pin).any() else None
+        s_pitch = max(_finite_median(pin), MIN_SCALE_M) if np.isfinite(pin).any() else None
         u = d_ang / s_ang
         if s_pitch is not None:
             u = np.fmax(u, d_pitch / s_pitch)
-        z = per_sample_quantile(u, pairs, n, among=core)
+        z = slots.quantile(u, among=core)
         z = np.where(np.isfinite(z), z, np.inf)
         new = z <= suspect_z
         if new.sum() < min(3, n):
@@ -206,33 +320,36 @@ def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> _C
         core = new
     inner = core[pairs[:, 0]] & core[pairs[:, 1]]
     bad = u > suspect_z
-    suspicion = np.nan_to_num(per_sample_quantile(bad.astype(float), pairs, n, among=core), nan=0.0)
-    stat = float(np.median(d_ang[inner])) if inner.any() else float(np.median(d_ang))
+    suspicion = np.nan_to_num(slots.quantile(bad.astype(float), among=core), nan=0.0)
+    stat = median(d_ang[inner]) if inner.any() else median(d_ang)
     return _Core(core, u, bad, z, suspicion, s_ang, s_pitch, stat)
 
 
-def _null_stat(inv_A, Tc, pairs, n, rng, n_null, suspect_z) -> float:
+def _null_stat(inv: _Invariants, inv_A, pairs, n, rng, n_null, suspect_z, slots) -> float:
     """Step 2: the core angle figure under random re-pairings (median over `n_null` of them)."""
     stats = []
     for _ in range(n_null):
         perm = rng.permutation(n)
-        d_ang, d_pitch, _ = _diffs(inv_A, Tc[perm], pairs)
-        stats.append(_robust_core(d_ang, d_pitch, pairs, n, suspect_z).angle_stat)
-    return float(np.median(stats))
+        d_ang, d_pitch, _ = _diffs(inv_A, inv.camera(pairs, perm))
+        stats.append(_robust_core(d_ang, d_pitch, pairs, n, suspect_z, slots=slots).angle_stat)
+    return median(stats)
 
 
-def _core_of(Tr, Tc, pairs, suspect_z):
-    """(robot invariants, angle diffs, pitch diffs, camera pitches, _Core) of one pairing."""
-    ang_A, _, pitch_A = screw_invariants(robot_motions(Tr, pairs))
-    d_ang, d_pitch, pitch_B = _diffs((ang_A, pitch_A), Tc, pairs)
-    return (ang_A, pitch_A), d_ang, d_pitch, pitch_B, _robust_core(d_ang, d_pitch, pairs,
-                                                                    len(Tr), suspect_z)
+def _core_of(inv: _Invariants, pairs, suspect_z, robot_index=None, camera_index=None,
+             slots=None):
+    """(robot invariants, angle diffs, pitch diffs, camera pitches, _Core) of one pairing: the
+    samples `robot_index` of Tr with `camera_index` of Tc (default all, in order)."""
+    inv_A = inv.robot(pairs, robot_index)
+    d_ang, d_pitch, pitch_B = _diffs(inv_A, inv.camera(pairs, camera_index))
+    n = len(inv.Tr) if robot_index is None else len(robot_index)
+    return inv_A, d_ang, d_pitch, pitch_B, _robust_core(d_ang, d_pitch, pairs, n, suspect_z,
+                                                         slots=slots)
 
 
-def _best_shift(Tr, Tc, given_stat, rng, suspect_z):
+def _best_shift(inv: _Invariants, given_stat, rng, suspect_z):
     """Step 3: (shift, its core angle figure) of the best shifted pairing, or (0, None) for
     fewer than 6 samples."""
-    n = len(Tr)
+    n = len(inv.Tr)
     if n < 6:
         return 0, None
     best = (0, None)
@@ -241,7 +358,7 @@ def _best_shift(Tr, Tc, given_stat, rng, suspect_z):
         if len(k) < 5:
             continue
         pairs = _default_pairs(len(k), SHIFT_MAX_PAIRS, rng)
-        stat = _core_of(Tr[k], Tc[k + s], pairs, suspect_z)[-1].angle_stat
+        stat = _core_of(inv, pairs, suspect_z, k, k + s)[-1].angle_stat
         if best[1] is None or stat < best[1]:
             best = (s, stat)
     return best
@@ -281,10 +398,13 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
     rng = np.random.default_rng(seed)
     given_pairs = pairs is not None
     pairs = _default_pairs(n, max_pairs, rng) if pairs is None else np.asarray(pairs, dtype=int)
-    inv_A, d_ang, d_pitch, pitch_B, core = _core_of(Tr, Tc, pairs, suspect_z)
-    null = _null_stat(inv_A, Tc, pairs, n, rng, n_null, suspect_z)
+    # the tables hold every pair only where the default pairing is every pair
+    inv = _Invariants(Tr, Tc, 0 if given_pairs else max_pairs)
+    slots = _Slots(pairs, n)            # the given pairing's and the random re-pairings'
+    inv_A, d_ang, d_pitch, pitch_B, core = _core_of(inv, pairs, suspect_z, slots=slots)
+    null = _null_stat(inv, inv_A, pairs, n, rng, n_null, suspect_z, slots)
     ratio = core.angle_stat / max(null, 1e-12)
-    shift, shift_stat = (0, None) if given_pairs else _best_shift(Tr, Tc, core.angle_stat, rng,
+    shift, shift_stat = (0, None) if given_pairs else _best_shift(inv, core.angle_stat, rng,
                                                                    suspect_z)
     units = _pitch_scale_ratio(inv_A[1], pitch_B, d_pitch, core, pairs)
     figures = _figures(n, pairs, d_ang, d_pitch, core, null, ratio, shift, shift_stat, units,

@@ -192,8 +192,13 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------- error metrics
 
 def rotation_angle_rad(R: np.ndarray) -> np.ndarray:
-    """Geodesic angle of rotation matrices (..., 3, 3), robust near 0 and pi."""
-    return np.linalg.norm(so3_log(R), axis=-1)
+    """Geodesic angle of rotation matrices (..., 3, 3), robust near 0 and pi: the angle of
+    `so3_log` (atan2 of sine and cosine), without building the axis."""
+    R = np.asarray(R, dtype=float)
+    cos = np.clip(0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0), -1.0, 1.0)
+    s2 = (R[..., 2, 1] - R[..., 1, 2]) ** 2 + (R[..., 0, 2] - R[..., 2, 0]) ** 2 + \
+        (R[..., 1, 0] - R[..., 0, 1]) ** 2
+    return np.arctan2(0.5 * np.sqrt(s2), cos)
 
 
 def rotation_error_deg(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:

@@ -141,8 +141,60 @@ def _default_solver(A, B, method):
     return solve_axxb(A, B, method=method).X
 
 
-def _score(P, C, pairs, solver, method, unit_factors, scale_free: bool = False):
-    """Scale-free consistency figures of one interpretation.
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array (the same value, NaN where any is NaN) by one sort, without
+    np.median's overhead (it dominated the scoring of small sets)."""
+    v = np.sort(x)
+    n = len(v)
+    if n == 0 or np.isnan(v[-1]):
+        return float(np.median(x))
+    k = n // 2
+    return float(v[k]) if n % 2 else float(0.5 * (v[k - 1] + v[k]))
+
+
+def _row_medians(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) of a finite 2-D array by one sort (the same values)."""
+    if not np.isfinite(x).all():
+        return np.median(x, axis=1)
+    v = np.sort(x, axis=1)
+    k = v.shape[1] // 2
+    return v[:, k] if v.shape[1] % 2 else 0.5 * (v[:, k - 1] + v[:, k])
+
+
+@dataclass(frozen=True)
+class _Side:
+    """One side of a candidate, computed once and shared by every candidate that uses it: the
+    poses in the direction tried (`T`) and their motions over the scoring pairs (`M`); for the
+    robot side also the motions' angles (rad) and which of them rotate enough to be used."""
+
+    T: np.ndarray
+    M: np.ndarray
+    ang: np.ndarray | None = None
+    use: np.ndarray | None = None
+
+
+def _robot_side(F, inverse: bool, pairs) -> _Side:
+    from pipeline.core.motion import robot_motions
+
+    P = se3.inv(F) if inverse else F
+    A = robot_motions(P, pairs)
+    ang = se3.rotation_angle_rad(A[:, :3, :3])
+    # Motions that hardly rotate carry no rotation information and blur the figures.
+    use = ang > 0.05 * _median(ang)
+    if use.sum() < 3:
+        use = np.ones(len(A), bool)
+    return _Side(P, A, ang, use)
+
+
+def _camera_side(F, inverse: bool, pairs) -> _Side:
+    from pipeline.core.motion import camera_motions
+
+    C = se3.inv(F) if inverse else F
+    return _Side(C, camera_motions(C, pairs))
+
+
+def _score(robot: _Side, camera: _Side, solver, method, unit_factors, scale_free: bool = False):
+    """Scale-free consistency figures of one interpretation (robot side P, camera side C).
 
     Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
     each divided by the median robot motion angle (radians read as degrees shrink every rotation,
@@ -152,50 +204,64 @@ def _score(P, C, pairs, solver, method, unit_factors, scale_free: bool = False):
     t_X refitted by least squares for that scaling.  With `scale_free` (the camera translations
     known up to one factor) the camera factor is refitted with t_X.
     """
-    A, B = relative_motions(P, C, pairs)
-    ang = se3.rotation_angle_rad(A[:, :3, :3])
-    # Motions that hardly rotate carry no rotation information and blur the figures.
-    use = ang > 0.05 * np.median(ang)
-    if use.sum() >= 3:
-        A, B, ang = A[use], B[use], ang[use]
+    P, C = robot.T, camera.T
+    A, B, ang = robot.M[robot.use], camera.M[robot.use], robot.ang[robot.use]
     try:
         X = solver(A, B, method)
     except HandEyeError as exc:
         return {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
     RA, RB, R = A[:, :3, :3], B[:, :3, :3], X[:3, :3]
-    scale_rot = float(np.degrees(np.median(ang)))
+    scale_rot = float(np.degrees(_median(ang)))
     if not scale_rot > 0:
         return {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
     rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ R, -1, -2) @ (R @ RB)))
     W = P[:, :3, :3] @ R @ C[:, :3, :3]
     Wm = se3.project_to_so3(W.sum(axis=0))
     brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[None] @ W))
-    f = {"rot_deg": float(np.median(rot)), "board_rot_deg": float(np.median(brot)),
-         "motion_deg": scale_rot}
+    f = {"rot_deg": _median(rot), "board_rot_deg": _median(brot), "motion_deg": scale_rot}
     f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
-    units = {}
+    f["units"] = _unit_figures(P, C, RA, A[:, :3, 3], B[:, :3, 3], R, unit_factors, scale_free)
+    return f
+
+
+def _unit_figures(P, C, RA, tA0, tB0, R, unit_factors, scale_free: bool) -> dict:
+    """_score's translation figures for every (robot factor fr, camera factor fc) at once.  The
+    least-squares t_X of (I - R_A) t = fr t_A - fc R t_B is linear in the factors, so it is
+    fr t1 - fc t2 from one solve with two right-hand sides, and so are the residuals and the
+    board's positions."""
+    keys = list(unit_factors)
+    fr = np.array([unit_factors[k][0] for k in keys], float)
+    fc = np.array([unit_factors[k][1] for k in keys], float)
+    if scale_free:
+        fc = fc * np.array([_free_scale(RA, tA0 * a, tB0 * b, R) for a, b in zip(fr, fc)])
     I3 = np.eye(3)
-    for key, (fr, fc) in unit_factors.items():
-        tA, tB = A[:, :3, 3] * fr, B[:, :3, 3] * fc
-        if scale_free:
-            fc *= _free_scale(RA, tA, tB, R)
-            tB = B[:, :3, 3] * fc
-        L = (I3[None] - RA).reshape(-1, 3)
-        rhs = (tA - tB @ R.T).reshape(-1)
-        t = np.linalg.lstsq(L, rhs, rcond=None)[0]
-        res = np.linalg.norm(tA + RA @ t - tB @ R.T - t, axis=1)
-        sc = np.sqrt(np.sqrt(np.mean(np.sum(tA ** 2, 1))) * np.sqrt(np.mean(np.sum(tB ** 2, 1))))
-        Wt = np.einsum("nij,nj->ni", P[:, :3, :3], C[:, :3, 3] * fc @ R.T + t) + P[:, :3, 3] * fr
-        bt = np.linalg.norm(Wt - Wt.mean(axis=0), axis=1)
-        if not (np.isfinite(sc) and sc > 0):
+    L = (I3[None] - RA).reshape(-1, 3)
+    tBR = tB0 @ R.T
+    t1, t2 = np.linalg.lstsq(L, np.stack([tA0.reshape(-1), tBR.reshape(-1)], axis=1),
+                             rcond=None)[0].T
+    # residual tA + RA t - R tB - t = fr a - fc b; board position Wt = fr U + fc V
+    a = tA0 + RA @ t1 - t1
+    b = tBR + RA @ t2 - t2
+    res = np.linalg.norm(fr[:, None, None] * a - fc[:, None, None] * b, axis=2)
+    PR = P[:, :3, :3]
+    U = PR @ t1 + P[:, :3, 3]
+    V = np.einsum("nij,nj->ni", PR, C[:, :3, 3] @ R.T - t2)
+    U, V = U - U.mean(axis=0), V - V.mean(axis=0)
+    bt = np.linalg.norm(fr[:, None, None] * U + fc[:, None, None] * V, axis=2)
+    sc = np.sqrt(np.sqrt(fr ** 2 * np.mean(np.sum(tA0 ** 2, 1))) *
+                 np.sqrt(fc ** 2 * np.mean(np.sum(tB0 ** 2, 1))))
+    ok = np.isfinite(sc) & (sc > 0)
+    m_res, m_bt = _row_medians(res), _row_medians(bt)
+    units = {}
+    for k, key in enumerate(keys):
+        if not ok[k]:
             units[key] = {"trans_rel": float("inf"), "board_trans_rel": float("inf"),
                           "cost": float("inf")}
             continue
-        u = {"trans_rel": float(np.median(res) / sc), "board_trans_rel": float(np.median(bt) / sc)}
+        u = {"trans_rel": float(m_res[k] / sc[k]), "board_trans_rel": float(m_bt[k] / sc[k])}
         u["cost"] = u["trans_rel"] + u["board_trans_rel"]
         units[key] = u
-    f["units"] = units
-    return f
+    return units
 
 
 def _free_scale(RA, tA, tB, R) -> float:
@@ -357,13 +423,16 @@ def _unit_combos(opts: _Options) -> dict:
 def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Options) -> list:
     """One scored row per (robot form, camera form, robot-side direction, camera direction)."""
     combos = _unit_combos(opts)
+    # Each side's poses and motions are shared by the candidates that use them.
+    robot = {(rf, e): _robot_side(F, e, pairs) for rf, F in robot_forms.items()
+             for e in (False, True)}
+    camera = {(cf, e): _camera_side(F, e, pairs) for cf, F in camera_forms.items()
+              for e in (False, True)}
     rows = []
     for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
                                                 [False, True]):
-        F = robot_forms[rf]
-        P = se3.inv(F) if e_r else F
-        C = se3.inv(camera_forms[cf]) if c_inv else camera_forms[cf]
-        fig = _score(P, C, pairs, solver, method, combos, opts.camera_scale_free)
+        fig = _score(robot[rf, e_r], camera[cf, c_inv], solver, method, combos,
+                     opts.camera_scale_free)
         rows.append(_candidate_row(rf, cf, e_r, c_inv, fig, opts))
     return rows
 
@@ -683,20 +752,20 @@ def _file_direction(series: PoseSeries) -> np.ndarray:
 def _forms(series: PoseSeries, alternatives: list):
     """{rotation form: T in the file's direction (all rows)}: the form read first, then the
     alternatives re-read from the file (those that parse)."""
+    from pipeline.poses.readers import read_rotation_forms
+
     first = series.form.get("rotation", "matrix")
     out = {first: _file_direction(series)}
-    for cand in alternatives:
-        if cand in out:
-            continue
-        try:
-            s = read_poses(series.source, series.kind, units=series.form.get("units", "m"),
-                           rotation=cand, inverted=False,
-                           time_column=series.form.get("time_field")
-                           if str(series.form.get("format", "")).endswith("csv") else None)
-        except InputError:
-            continue
-        if len(s) == len(series):
-            out[cand] = s.T
+    rest = [c for c in dict.fromkeys(alternatives) if c not in out]
+    if not rest:
+        return out
+    read = read_rotation_forms(series.source, series.kind, rest,
+                               units=series.form.get("units", "m"),
+                               time_column=series.form.get("time_field")
+                               if str(series.form.get("format", "")).endswith("csv") else None)
+    for cand in rest:
+        if cand in read and len(read[cand]) == len(series):
+            out[cand] = read[cand]
     return out
 
 

@@ -944,6 +944,11 @@ def guess_units(pos: np.ndarray) -> tuple[str, float, str]:
     return ("mm" if med > math.sqrt(_MM_ABOVE * _M_BELOW) else "m"), med, "weak"
 
 
+# What a parser may raise beyond InputError on malformed input (read_poses turns it into one line).
+_PARSE_ERRORS = (ValueError, TypeError, KeyError, IndexError, OverflowError, UnicodeError,
+                 AttributeError, RecursionError, MemoryError, csv.Error)
+
+
 def read_poses(path, kind: str = "robot", units: str | None = None, rotation: str | None = None,
                inverted: bool | None = None, time_column: str | None = None) -> PoseSeries:
     """Read a pose file (or folder of one-pose files) into a `PoseSeries` of the kind's canonical
@@ -973,11 +978,38 @@ def read_poses(path, kind: str = "robot", units: str | None = None, rotation: st
         return _build(raw, p, kind, units, rot_form, order, unit, rotation, inverted)
     except InputError:
         raise
-    except (ValueError, TypeError, KeyError, IndexError, OverflowError, UnicodeError, AttributeError,
-            RecursionError, MemoryError, csv.Error) as exc:
+    except _PARSE_ERRORS as exc:
         # A safety net: every path above validates, but the CLI promises one line for bad input.
         raise InputError(f"expected a pose file, could not parse it ({type(exc).__name__}: "
                          f"{str(exc)[:80]})", path=str(p)) from None
+
+
+def read_rotation_forms(path, kind: str, forms, units: str | None = None,
+                        time_column: str | None = None) -> dict:
+    """{rotation form: T (n, 4, 4) as the file holds them (not inverted)} for each of `forms`
+    that reads, the file parsed once: for each form what `read_poses(path, kind, units=units,
+    rotation=form, inverted=False, time_column=time_column).T` gives; a form it would refuse
+    (InputError) is left out, and so is every form when the file does not parse."""
+    from dataclasses import replace
+
+    p = Path(path)
+    if not (p.is_dir() or p.is_file()):
+        return {}
+    try:
+        raw = _parse_folder(p, kind, time_column) if p.is_dir() else \
+            _parse_file(p, kind, time_column)
+    except (InputError, *_PARSE_ERRORS):
+        return {}
+    out = {}
+    for form in forms:
+        try:
+            rot_form, order, unit = _parse_rotation_option(form, p)
+            # each build on its own copy: building appends to the raw sample's notes
+            one = replace(raw, notes=list(raw.notes))
+            out[form] = _build(one, p, kind, units, rot_form, order, unit, form, False).T
+        except (InputError, *_PARSE_ERRORS):
+            continue
+    return out
 
 
 def _rotation_choice(raw: _Raw, n: int, rot_form, rotation):
