@@ -161,39 +161,44 @@ def _row_medians(x: np.ndarray) -> np.ndarray:
     return v[:, k] if v.shape[1] % 2 else 0.5 * (v[:, k - 1] + v[:, k])
 
 
-@dataclass(frozen=True)
-class _Side:
-    """One side of a candidate, computed once and shared by every candidate that uses it: the
-    poses in the direction tried (`T`) and their motions over the scoring pairs (`M`); for the
-    robot side also the motions' angles (rad) and which of them rotate enough to be used."""
+class _RobotSide:
+    """The robot side P of the candidates, computed once for every candidate that uses it: the
+    motions A over the scoring pairs, their angles (rad) and which rotate enough to be used
+    (`use`), and the parts of the translation figures that do not depend on the camera side
+    (the least-squares t_X of (I - R_A) t = t_A - R t_B is linear in its right-hand side:
+    t = t1 - t2 with t1 from t_A alone)."""
 
-    T: np.ndarray
-    M: np.ndarray
-    ang: np.ndarray | None = None
-    use: np.ndarray | None = None
+    def __init__(self, F, inverse: bool, pairs):
+        from pipeline.core.motion import robot_motions
+
+        self.P = P = se3.inv(F) if inverse else F
+        A = robot_motions(P, pairs)
+        ang = se3.rotation_angle_rad(A[:, :3, :3])
+        # Motions that hardly rotate carry no rotation information and blur the figures.
+        self.use = use = ang > 0.05 * _median(ang)
+        if use.sum() < 3:
+            self.use = use = np.ones(len(A), bool)
+        self.A, self.ang = A[use], ang[use]
+        self.RA, self.tA = self.A[:, :3, :3], self.A[:, :3, 3]
+        L = (np.eye(3)[None] - self.RA).reshape(-1, 3)
+        # the pseudo-inverse with lstsq's default cut-off, so that L+ b is lstsq(L, b)
+        self.L_pinv = np.linalg.pinv(L, rcond=np.finfo(float).eps * max(L.shape))
+        t1 = self.L_pinv @ self.tA.reshape(-1)
+        self.a = self.tA + self.RA @ t1 - t1          # the residual's robot part
+        U = P[:, :3, :3] @ t1 + P[:, :3, 3]            # the board position's robot part
+        self.U = U - U.mean(axis=0)
+        self.msq_tA = float(np.mean(np.sum(self.tA ** 2, 1)))
 
 
-def _robot_side(F, inverse: bool, pairs) -> _Side:
-    from pipeline.core.motion import robot_motions
-
-    P = se3.inv(F) if inverse else F
-    A = robot_motions(P, pairs)
-    ang = se3.rotation_angle_rad(A[:, :3, :3])
-    # Motions that hardly rotate carry no rotation information and blur the figures.
-    use = ang > 0.05 * _median(ang)
-    if use.sum() < 3:
-        use = np.ones(len(A), bool)
-    return _Side(P, A, ang, use)
-
-
-def _camera_side(F, inverse: bool, pairs) -> _Side:
+def _camera_side(F, inverse: bool, pairs):
+    """(C, its motions B over the scoring pairs)."""
     from pipeline.core.motion import camera_motions
 
     C = se3.inv(F) if inverse else F
-    return _Side(C, camera_motions(C, pairs))
+    return C, camera_motions(C, pairs)
 
 
-def _score(robot: _Side, camera: _Side, solver, method, unit_factors, scale_free: bool = False):
+def _score(robot: _RobotSide, camera, solver, method, unit_factors, scale_free: bool = False):
     """Scale-free consistency figures of one interpretation (robot side P, camera side C).
 
     Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
@@ -204,14 +209,14 @@ def _score(robot: _Side, camera: _Side, solver, method, unit_factors, scale_free
     t_X refitted by least squares for that scaling.  With `scale_free` (the camera translations
     known up to one factor) the camera factor is refitted with t_X.
     """
-    P, C = robot.T, camera.T
-    A, B, ang = robot.M[robot.use], camera.M[robot.use], robot.ang[robot.use]
+    P, (C, B) = robot.P, camera
+    A, B = robot.A, B[robot.use]
     try:
         X = solver(A, B, method)
     except HandEyeError as exc:
         return {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
-    RA, RB, R = A[:, :3, :3], B[:, :3, :3], X[:3, :3]
-    scale_rot = float(np.degrees(_median(ang)))
+    RA, RB, R = robot.RA, B[:, :3, :3], X[:3, :3]
+    scale_rot = float(np.degrees(_median(robot.ang)))
     if not scale_rot > 0:
         return {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
     rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ R, -1, -2) @ (R @ RB)))
@@ -220,36 +225,29 @@ def _score(robot: _Side, camera: _Side, solver, method, unit_factors, scale_free
     brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[None] @ W))
     f = {"rot_deg": _median(rot), "board_rot_deg": _median(brot), "motion_deg": scale_rot}
     f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
-    f["units"] = _unit_figures(P, C, RA, A[:, :3, 3], B[:, :3, 3], R, unit_factors, scale_free)
+    f["units"] = _unit_figures(robot, C, B[:, :3, 3], R, unit_factors, scale_free)
     return f
 
 
-def _unit_figures(P, C, RA, tA0, tB0, R, unit_factors, scale_free: bool) -> dict:
+def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) -> dict:
     """_score's translation figures for every (robot factor fr, camera factor fc) at once.  The
     least-squares t_X of (I - R_A) t = fr t_A - fc R t_B is linear in the factors, so it is
-    fr t1 - fc t2 from one solve with two right-hand sides, and so are the residuals and the
-    board's positions."""
+    fr t1 - fc t2, and so are the residuals (fr a - fc b) and the board's positions
+    (fr U + fc V); the robot parts t1, a, U are the robot side's."""
     keys = list(unit_factors)
     fr = np.array([unit_factors[k][0] for k in keys], float)
     fc = np.array([unit_factors[k][1] for k in keys], float)
+    RA, P = robot.RA, robot.P
     if scale_free:
-        fc = fc * np.array([_free_scale(RA, tA0 * a, tB0 * b, R) for a, b in zip(fr, fc)])
-    I3 = np.eye(3)
-    L = (I3[None] - RA).reshape(-1, 3)
+        fc = fc * np.array([_free_scale(RA, robot.tA * a, tB0 * b, R) for a, b in zip(fr, fc)])
     tBR = tB0 @ R.T
-    t1, t2 = np.linalg.lstsq(L, np.stack([tA0.reshape(-1), tBR.reshape(-1)], axis=1),
-                             rcond=None)[0].T
-    # residual tA + RA t - R tB - t = fr a - fc b; board position Wt = fr U + fc V
-    a = tA0 + RA @ t1 - t1
+    t2 = robot.L_pinv @ tBR.reshape(-1)
     b = tBR + RA @ t2 - t2
-    res = np.linalg.norm(fr[:, None, None] * a - fc[:, None, None] * b, axis=2)
-    PR = P[:, :3, :3]
-    U = PR @ t1 + P[:, :3, 3]
-    V = np.einsum("nij,nj->ni", PR, C[:, :3, 3] @ R.T - t2)
-    U, V = U - U.mean(axis=0), V - V.mean(axis=0)
-    bt = np.linalg.norm(fr[:, None, None] * U + fc[:, None, None] * V, axis=2)
-    sc = np.sqrt(np.sqrt(fr ** 2 * np.mean(np.sum(tA0 ** 2, 1))) *
-                 np.sqrt(fc ** 2 * np.mean(np.sum(tB0 ** 2, 1))))
+    res = np.linalg.norm(fr[:, None, None] * robot.a - fc[:, None, None] * b, axis=2)
+    V = np.einsum("nij,nj->ni", P[:, :3, :3], C[:, :3, 3] @ R.T - t2)
+    V = V - V.mean(axis=0)
+    bt = np.linalg.norm(fr[:, None, None] * robot.U + fc[:, None, None] * V, axis=2)
+    sc = np.sqrt(np.sqrt(fr ** 2 * robot.msq_tA) * np.sqrt(fc ** 2 * np.mean(np.sum(tB0 ** 2, 1))))
     ok = np.isfinite(sc) & (sc > 0)
     m_res, m_bt = _row_medians(res), _row_medians(bt)
     units = {}
@@ -424,7 +422,7 @@ def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Opt
     """One scored row per (robot form, camera form, robot-side direction, camera direction)."""
     combos = _unit_combos(opts)
     # Each side's poses and motions are shared by the candidates that use them.
-    robot = {(rf, e): _robot_side(F, e, pairs) for rf, F in robot_forms.items()
+    robot = {(rf, e): _RobotSide(F, e, pairs) for rf, F in robot_forms.items()
              for e in (False, True)}
     camera = {(cf, e): _camera_side(F, e, pairs) for cf, F in camera_forms.items()
               for e in (False, True)}
