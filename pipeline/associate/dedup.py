@@ -91,12 +91,13 @@ def near_identical_poses(T, min_rot_deg: float = 1.0, min_trans_m: float = 0.002
     keep = np.ones(n, dtype=bool)
     reasons: list = [None] * n
     kept: list = []
+    table = _pose_distances(T) if n <= NEAR_TABLE_MAX else None
     for i in range(n):
         if kept:
-            K = T[kept]
-            dR = np.swapaxes(K[:, :3, :3], -1, -2) @ T[i, :3, :3]
-            rot = np.degrees(se3.rotation_angle_rad(dR))
-            trans = np.linalg.norm(K[:, :3, 3] - T[i, :3, 3], axis=-1)
+            if table is not None:
+                rot, trans = table[0][i, kept], table[1][i, kept]
+            else:
+                rot, trans = _distances_to(T[kept], T[i])
             close = (rot < min_rot_deg) & (trans < min_trans_m)
             if np.any(close):
                 k = int(np.flatnonzero(close)[np.argmin(rot[close])])
@@ -107,6 +108,26 @@ def near_identical_poses(T, min_rot_deg: float = 1.0, min_trans_m: float = 0.002
                 continue
         kept.append(i)
     return keep, reasons
+
+
+# Up to this many poses near_identical_poses takes every pair's distances at once.
+NEAR_TABLE_MAX = 400
+
+
+def _distances_to(K, Ti):
+    """(rotation angle in deg, translation distance in m) of pose Ti from each pose of K."""
+    dR = np.swapaxes(K[..., :3, :3], -1, -2) @ Ti[..., :3, :3]
+    return (np.degrees(se3.rotation_angle_rad(dR)),
+            np.linalg.norm(K[..., :3, 3] - Ti[..., :3, 3], axis=-1))
+
+
+def _pose_distances(T):
+    """_distances_to of pose i from each earlier pose k as (n, n) tables [i, k] (k < i)."""
+    n = len(T)
+    i, k = np.tril_indices(n, -1)
+    rot, trans = np.zeros((n, n)), np.zeros((n, n))
+    rot[i, k], trans[i, k] = _distances_to(T[k], T[i])
+    return rot, trans
 
 
 def robot_speed(robot_T, robot_t_s, t_s, half_window_s: float | None = None):

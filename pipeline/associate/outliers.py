@@ -58,9 +58,11 @@ class OutlierCheck:
 
 def _spread_outliers(t: np.ndarray, side: str) -> dict[int, str]:
     """{index: why} of translations far outside the spread of the others (`t` (n, 3))."""
-    centre = np.median(t, axis=0)
+    from pipeline.associate.pair_check import median
+
+    centre = np.array([median(c) for c in t.T])
     d = np.linalg.norm(t - centre, axis=1)
-    scale = max(float(np.median(d)), 0.1 * float(np.median(np.linalg.norm(t, axis=1))))
+    scale = max(median(d), 0.1 * median(np.linalg.norm(t, axis=1)))
     if not scale > 0:
         return {}
     far = np.flatnonzero(d > SPREAD_FACTOR * scale)
@@ -68,11 +70,13 @@ def _spread_outliers(t: np.ndarray, side: str) -> dict[int, str]:
                     f"{d[i] / scale:.3g} times the typical distance {scale:.3g}" for i in far}
 
 
-def _partner_pairs(n: int, rng) -> np.ndarray:
-    """(k, 2) rows (i, j), i > j: every pair, or for large n each sample with MAX_PARTNERS others."""
+def _partner_pairs(n: int, seed: int = 0) -> np.ndarray:
+    """(k, 2) rows (i, j), i > j: every pair, or for large n each sample with MAX_PARTNERS others
+    (drawn with the seeded generator)."""
     if n - 1 <= MAX_PARTNERS:
         i, j = np.tril_indices(n, -1)
         return np.stack([i, j], axis=1)
+    rng = np.random.default_rng(seed)
     rows = []
     for i in range(n):
         others = rng.choice(np.delete(np.arange(n), i), MAX_PARTNERS, replace=False)
@@ -83,10 +87,13 @@ def _partner_pairs(n: int, rng) -> np.ndarray:
 def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Per sample, the median over its motions to the other samples (those in `ok`) of
     |angle(A) - angle(B)| in degrees; NaN outside `ok`."""
+    from pipeline.core import se3
+
     idx = np.flatnonzero(ok)
-    pairs = _partner_pairs(len(idx), np.random.default_rng(0))
+    pairs = _partner_pairs(len(idx))
     A, B = relative_motions(T_base_tcp[idx], T_cam_board[idx], pairs)
-    diff = np.degrees(np.abs(screw_invariants(A)[0] - screw_invariants(B)[0]))
+    diff = np.degrees(np.abs(se3.rotation_angle_rad(A[:, :3, :3]) -
+                             se3.rotation_angle_rad(B[:, :3, :3])))
     scores = np.full(len(T_base_tcp), np.nan)
     scores[idx] = per_sample_quantile(diff, pairs, len(idx))
     return scores
@@ -94,6 +101,8 @@ def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarra
 
 def find_gross_outliers(T_base_tcp, T_cam_board) -> OutlierCheck:
     """The samples wrong under every reading of the files (module docstring), or none."""
+    from pipeline.associate.pair_check import median
+
     R = np.asarray(T_base_tcp, dtype=float)
     C = np.asarray(T_cam_board, dtype=float)
     n = len(R)
@@ -107,7 +116,7 @@ def find_gross_outliers(T_base_tcp, T_cam_board) -> OutlierCheck:
     ok = np.ones(n, dtype=bool)
     ok[list(why)] = False
     scores = _angle_scores(R, C, ok) if ok.sum() >= MIN_SAMPLES else np.full(n, np.nan)
-    typical = float(np.nanmedian(scores)) if np.isfinite(scores).any() else float("nan")
+    typical = median(scores[~np.isnan(scores)]) if np.isfinite(scores).any() else float("nan")
     limit = max(ANGLE_FACTOR * typical, MIN_ANGLE_DEG) if np.isfinite(typical) else np.inf
     for i in np.flatnonzero(np.nan_to_num(scores, nan=-1.0) > limit):
         why[int(i)] = (f"its motions to the other samples turn the robot and the camera by angles "

@@ -936,7 +936,10 @@ def _validate_rotations(R, raw: _Raw, path):
 
 def guess_units(pos: np.ndarray) -> tuple[str, float, str]:
     """(units, median translation norm, strength 'clear'|'weak') from translation magnitudes."""
-    med = float(np.median(np.linalg.norm(pos, axis=1))) if len(pos) else 0.0
+    # np.median's value by one sort: np.median itself imports numpy.ma on its first call
+    d = np.sort(np.linalg.norm(pos, axis=1))
+    k = len(d) // 2
+    med = 0.0 if not len(d) else float(d[k]) if len(d) % 2 else float(0.5 * (d[k - 1] + d[k]))
     if med > _MM_ABOVE:
         return "mm", med, "clear"
     if med < _M_BELOW:
@@ -990,25 +993,27 @@ def read_rotation_forms(path, kind: str, forms, units: str | None = None,
     that reads, the file parsed once: for each form what `read_poses(path, kind, units=units,
     rotation=form, inverted=False, time_column=time_column).T` gives; a form it would refuse
     (InputError) is left out, and so is every form when the file does not parse."""
-    from dataclasses import replace
-
     p = Path(path)
     if not (p.is_dir() or p.is_file()):
         return {}
     try:
         raw = _parse_folder(p, kind, time_column) if p.is_dir() else \
             _parse_file(p, kind, time_column)
+        # what _build refuses whatever the rotation form, checked once
+        pos = _checked_positions(raw, p)
+        _checked_times(raw, p)
+        scale = UNITS[units if units is not None else _units_choice(pos, None, raw)[0]]
     except (InputError, *_PARSE_ERRORS):
         return {}
     out = {}
     for form in forms:
         try:
-            rot_form, order, unit = _parse_rotation_option(form, p)
-            # each build on its own copy: building appends to the raw sample's notes
-            one = replace(raw, notes=list(raw.notes))
-            out[form] = _build(one, p, kind, units, rot_form, order, unit, form, False).T
+            _parse_rotation_option(form, p)
+            T = _poses(_rotation_matrices(raw, form, p)[0], pos * scale)
         except (InputError, *_PARSE_ERRORS):
             continue
+        if np.all(np.isfinite(T)):
+            out[form] = T
     return out
 
 
@@ -1125,27 +1130,43 @@ def _check_magnitudes(pos: np.ndarray, raw: _Raw, p: Path):
 
 def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inverted) -> PoseSeries:
     n = len(raw.pos)
-    if n == 0:
-        _fail("expected at least one pose, found none", p)
-    pos = _finite_array(raw.pos, p, raw.lines, "position")
-    if raw.rot_kind != "matrix":
-        _finite_array(raw.rot, p, raw.lines, "rotation")
-    _check_magnitudes(pos, raw, p)
+    pos = _checked_positions(raw, p)
     rot_choice = _rotation_choice(raw, n, rot_form, rotation)
-    mm = _ROTATION_RE.match(rot_choice[0])
-    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
-    R, drift = _validate_rotations(R, raw, p)
+    R, drift = _rotation_matrices(raw, rot_choice[0], p)
     unit_choice = _units_choice(pos, units, raw)
-    T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = pos * UNITS[unit_choice[0]]
-    T[:, 3, 3] = 1.0
+    T = _poses(R, pos * UNITS[unit_choice[0]])
     direction = _direction_choice(inverted, raw)
     if direction[0]:
         T = se3.inv(T)
     t, n_repeat = _checked_times(raw, p)
     form = _form_record(raw, kind, n, unit_choice, rot_choice, direction, t, n_repeat, drift)
     return PoseSeries(T, t, raw.names, str(p), form, kind)
+
+
+def _checked_positions(raw: _Raw, p: Path) -> np.ndarray:
+    """The positions (n, 3) in file units, once they and the rotation field are finite and sane."""
+    if len(raw.pos) == 0:
+        _fail("expected at least one pose, found none", p)
+    pos = _finite_array(raw.pos, p, raw.lines, "position")
+    if raw.rot_kind != "matrix":
+        _finite_array(raw.rot, p, raw.lines, "rotation")
+    _check_magnitudes(pos, raw, p)
+    return pos
+
+
+def _rotation_matrices(raw: _Raw, form_name: str, p: Path):
+    """(rotations (n, 3, 3), largest drift repaired) of the raw field read as `form_name`."""
+    mm = _ROTATION_RE.match(form_name)
+    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
+    return _validate_rotations(R, raw, p)
+
+
+def _poses(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.zeros((len(R), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = t
+    T[:, 3, 3] = 1.0
+    return T
 
 
 def describe(series: PoseSeries) -> str:

@@ -266,10 +266,10 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
     """With `camera_scale: free`: (the camera series with its translations scaled to metres, the
     scale's figures), the scale estimated with X on the pairs under the decided reading
     (pipeline.solve.scale); (cam_c, None) when the camera is metric."""
-    from pipeline.solve.scale import estimate_camera_scale, scaled
-
     if cfg.camera_scale != "free":
         return cam_c, None
+    from pipeline.solve.scale import estimate_camera_scale, scaled
+
     p = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg, series=cam_c)
     if len(p) < MIN_SAMPLES + 1:
         raise too_few(paired_samples(camera, p), "with a free camera scale")
