@@ -251,22 +251,27 @@ class _Slots:
         self.other[row, col] = np.concatenate([pairs[:, 1], pairs[:, 0]])[order]
 
     def quantile(self, values, among=None, q=50.0) -> np.ndarray:
-        """numpy's default (linear) percentile q of each sample's finite values."""
+        """numpy's default (linear) percentile q of each sample's finite values: (n,) for
+        values (m,) and among (n,); (K, n) for K value rows (K, m) and among (K, n)."""
+        values = np.asarray(values, dtype=float)
         if not self.rows:
-            return self._sorted_quantile(values, among, q)
-        V = np.asarray(values, dtype=float)[self.motion]
+            if values.ndim == 1:
+                return self._sorted_quantile(values, among, q)
+            return np.array([self._sorted_quantile(v, None if among is None else a, q)
+                             for v, a in zip(values, among if among is not None else values)])
+        V = values[..., self.motion]
         ok = self.valid & np.isfinite(V)
         if among is not None:
-            ok &= among[self.other]
+            ok &= among[..., self.other]
         V[~ok] = np.nan
-        V.sort(axis=1)                               # NaN last
-        cnt = ok.sum(axis=1)
+        V.sort(axis=-1)                              # NaN last
+        cnt = ok.sum(axis=-1)
         pos = (q / 100.0) * (cnt - 1)
         lo = np.floor(pos).astype(int)
-        hi = np.maximum(np.minimum(lo + 1, cnt - 1), 0)
+        hi = np.maximum(np.minimum(lo + 1, cnt - 1), 0)[..., None]
         lo = np.maximum(lo, 0)
-        r = np.arange(self.n)
-        out = V[r, lo] + (pos - lo) * (V[r, hi] - V[r, lo])
+        v_lo = np.take_along_axis(V, lo[..., None], -1)[..., 0]
+        out = v_lo + (pos - lo) * (np.take_along_axis(V, hi, -1)[..., 0] - v_lo)
         out[cnt == 0] = np.nan
         return out
 
@@ -294,45 +299,72 @@ class _Slots:
 def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3,
                  slots: _Slots | None = None) -> _Core:
     """Step 1 of the module docstring.  `slots`: the _Slots of `pairs`, where the caller has them."""
+    return _robust_cores(d_ang[None], d_pitch[None], pairs, n, suspect_z, iterations, slots)[0]
+
+
+def _masked_medians(V, mask) -> np.ndarray:
+    """Per row of V (K, m), the median of its values where `mask` (the same as median() of them;
+    NaN for a row without any)."""
+    W = np.where(mask, V, np.nan)
+    W.sort(axis=1)                                   # NaN last
+    c = mask.sum(axis=1)
+    k = c // 2
+    r = np.arange(len(W))
+    hi = W[r, np.minimum(k, W.shape[1] - 1)]
+    out = np.where(c % 2 == 1, hi, 0.5 * (W[r, np.maximum(k - 1, 0)] + hi))
+    return np.where(c > 0, out, np.nan)
+
+
+def _robust_cores(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3,
+                  slots: _Slots | None = None) -> list:
+    """_robust_core of K pairings of the same sample pairs at once, rows of d_ang, d_pitch (K, m):
+    each row iterated as _robust_core does alone (a row whose core stopped changing keeps it, and
+    its figures come out the same however often they are recomputed)."""
     slots = slots or _Slots(pairs, n)
-    u0 = d_ang / max(median(d_ang), MIN_SCALE_RAD)
+    K = len(d_ang)
+    everywhere = np.ones(d_ang.shape, bool)
+    u0 = d_ang / np.maximum(_masked_medians(d_ang, everywhere), MIN_SCALE_RAD)[:, None]
     m = slots.quantile(u0, q=100 * FIRST_QUANTILE)
-    m = np.where(np.isfinite(m), m, np.inf)
-    core = m <= median(m[np.isfinite(m)]) if np.isfinite(m).any() else np.ones(n, bool)
+    fin = np.isfinite(m)
+    m = np.where(fin, m, np.inf)
+    core = np.where(fin.any(axis=1)[:, None], m <= _masked_medians(m, fin)[:, None], True)
+    pitched = np.isfinite(d_pitch)
     for _ in range(iterations):
-        inner = core[pairs[:, 0]] & core[pairs[:, 1]]
-        if not inner.any():
-            inner = np.ones(len(pairs), bool)
-        s_ang = max(median(d_ang[inner]), MIN_SCALE_RAD)
-        pin = d_pitch[inner]
-        s_pitch = max(_finite_median(pin), MIN_SCALE_M) if np.isfinite(pin).any() else None
-        u = d_ang / s_ang
-        if s_pitch is not None:
-            u = np.fmax(u, d_pitch / s_pitch)
+        inner = core[:, pairs[:, 0]] & core[:, pairs[:, 1]]
+        inner[~inner.any(axis=1)] = True
+        s_ang = np.maximum(_masked_medians(d_ang, inner), MIN_SCALE_RAD)
+        has_pitch = (inner & pitched).any(axis=1)
+        s_pitch = np.where(has_pitch, np.maximum(_masked_medians(d_pitch, inner & pitched),
+                                                 MIN_SCALE_M), np.nan)
+        u = d_ang / s_ang[:, None]
+        u = np.where(has_pitch[:, None], np.fmax(u, d_pitch / s_pitch[:, None]), u)
         z = slots.quantile(u, among=core)
         z = np.where(np.isfinite(z), z, np.inf)
         new = z <= suspect_z
-        if new.sum() < min(3, n):
-            new = np.zeros(n, bool)
-            new[np.argsort(z, kind="stable")[:min(3, n)]] = True
-        if np.array_equal(new, core):
-            break
+        for k in np.flatnonzero(new.sum(axis=1) < min(3, n)):
+            new[k] = False
+            new[k, np.argsort(z[k], kind="stable")[:min(3, n)]] = True
+        done = (new == core).all(axis=1)
         core = new
-    inner = core[pairs[:, 0]] & core[pairs[:, 1]]
+        if done.all():
+            break
+    inner = core[:, pairs[:, 0]] & core[:, pairs[:, 1]]
     bad = u > suspect_z
     suspicion = np.nan_to_num(slots.quantile(bad.astype(float), among=core), nan=0.0)
-    stat = median(d_ang[inner]) if inner.any() else median(d_ang)
-    return _Core(core, u, bad, z, suspicion, s_ang, s_pitch, stat)
+    any_inner = inner.any(axis=1)
+    stat = np.where(any_inner, _masked_medians(d_ang, inner), _masked_medians(d_ang, everywhere))
+    return [_Core(core[k], u[k], bad[k], z[k], suspicion[k], float(s_ang[k]),
+                  float(s_pitch[k]) if has_pitch[k] else None, float(stat[k])) for k in range(K)]
 
 
 def _null_stat(inv: _Invariants, inv_A, pairs, n, rng, n_null, suspect_z, slots) -> float:
     """Step 2: the core angle figure under random re-pairings (median over `n_null` of them)."""
-    stats = []
-    for _ in range(n_null):
-        perm = rng.permutation(n)
-        d_ang, d_pitch, _ = _diffs(inv_A, inv.camera(pairs, perm))
-        stats.append(_robust_core(d_ang, d_pitch, pairs, n, suspect_z, slots=slots).angle_stat)
-    return median(stats)
+    if n_null < 1:
+        return float("nan")
+    diffs = [_diffs(inv_A, inv.camera(pairs, rng.permutation(n))) for _ in range(n_null)]
+    cores = _robust_cores(np.array([d[0] for d in diffs]), np.array([d[1] for d in diffs]),
+                          pairs, n, suspect_z, slots=slots)
+    return median([c.angle_stat for c in cores])
 
 
 def _core_of(inv: _Invariants, pairs, suspect_z, robot_index=None, camera_index=None,
