@@ -198,8 +198,11 @@ def _camera_side(F, inverse: bool, pairs):
     return C, camera_motions(C, pairs)
 
 
-def _score(robot: _RobotSide, camera, solver, method, unit_factors, scale_free: bool = False):
-    """Scale-free consistency figures of one interpretation (robot side P, camera side C).
+def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
+            scale_free: bool = False) -> list:
+    """Scale-free consistency figures of the interpretations of one robot side P with each camera
+    side (C, B) of `cameras`, one dict each (the figures of the ones X is found for computed
+    together).
 
     Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
     each divided by the median robot motion angle (radians read as degrees shrink every rotation,
@@ -209,57 +212,85 @@ def _score(robot: _RobotSide, camera, solver, method, unit_factors, scale_free: 
     t_X refitted by least squares for that scaling.  With `scale_free` (the camera translations
     known up to one factor) the camera factor is refitted with t_X.
     """
-    P, (C, B) = robot.P, camera
-    A, B = robot.A, B[robot.use]
-    try:
-        X = solver(A, B, method)
-    except HandEyeError as exc:
-        return {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
-    RA, RB, R = robot.RA, B[:, :3, :3], X[:3, :3]
+    figs, solved = [None] * len(cameras), []
+    for k, (C, B) in enumerate(cameras):
+        try:
+            solved.append((k, solver(robot.A, B[robot.use], method)))
+        except HandEyeError as exc:
+            figs[k] = {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
+    if not solved:
+        return figs
     scale_rot = float(np.degrees(_median(robot.ang)))
     if not scale_rot > 0:
-        return {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
-    rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ R, -1, -2) @ (R @ RB)))
-    W = P[:, :3, :3] @ R @ C[:, :3, :3]
-    Wm = se3.project_to_so3(W.sum(axis=0))
-    brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[None] @ W))
-    f = {"rot_deg": _median(rot), "board_rot_deg": _median(brot), "motion_deg": scale_rot}
-    f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
-    f["units"] = _unit_figures(robot, C, B[:, :3, 3], R, unit_factors, scale_free)
-    return f
+        for k, _ in solved:
+            figs[k] = {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
+        return figs
+    idx = [k for k, _ in solved]
+    R = np.array([X[:3, :3] for _, X in solved])                          # (K, 3, 3)
+    C = np.array([cameras[k][0] for k in idx])                            # (K, n, 4, 4)
+    B = np.array([cameras[k][1][robot.use] for k in idx])                 # (K, m, 4, 4)
+    RA, RB, PR = robot.RA[None], B[..., :3, :3], robot.P[None, :, :3, :3]
+    Rk = R[:, None]
+    rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ Rk, -1, -2) @ (Rk @ RB)))
+    W = PR @ Rk @ C[..., :3, :3]
+    Wm = se3.project_to_so3(W.sum(axis=1))
+    brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[:, None] @ W))
+    rot_med, brot_med = _row_medians(rot), _row_medians(brot)
+    units = _unit_figures(robot, C, B[..., :3, 3], R, unit_factors, scale_free)
+    for j, k in enumerate(idx):
+        f = {"rot_deg": float(rot_med[j]), "board_rot_deg": float(brot_med[j]),
+             "motion_deg": scale_rot}
+        f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
+        f["units"] = units[j]
+        figs[k] = f
+    return figs
 
 
-def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) -> dict:
-    """_score's translation figures for every (robot factor fr, camera factor fc) at once.  The
-    least-squares t_X of (I - R_A) t = fr t_A - fc R t_B is linear in the factors, so it is
-    fr t1 - fc t2, and so are the residuals (fr a - fc b) and the board's positions
-    (fr U + fc V); the robot parts t1, a, U are the robot side's."""
+def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) -> list:
+    """_scores' translation figures for every (robot factor fr, camera factor fc) at once, for K
+    camera sides (C (K, n, 4, 4), their motions' translations tB0 (K, m, 3), X's rotations R
+    (K, 3, 3)): one {units key: figures} per camera side.  The least-squares t_X of
+    (I - R_A) t = fr t_A - fc R t_B is linear in the factors, so it is fr t1 - fc t2, and so are
+    the residuals (fr a - fc b) and the board's positions (fr U + fc V); the robot parts t1, a, U
+    are the robot side's."""
     keys = list(unit_factors)
+    K = len(R)
     fr = np.array([unit_factors[k][0] for k in keys], float)
-    fc = np.array([unit_factors[k][1] for k in keys], float)
+    fc = np.tile(np.array([unit_factors[k][1] for k in keys], float), (K, 1))     # (K, u)
     RA, P = robot.RA, robot.P
     if scale_free:
-        fc = fc * np.array([_free_scale(RA, robot.tA * a, tB0 * b, R) for a, b in zip(fr, fc)])
-    tBR = tB0 @ R.T
-    t2 = robot.L_pinv @ tBR.reshape(-1)
-    b = tBR + RA @ t2 - t2
-    res = np.linalg.norm(fr[:, None, None] * robot.a - fc[:, None, None] * b, axis=2)
-    V = np.einsum("nij,nj->ni", P[:, :3, :3], C[:, :3, 3] @ R.T - t2)
-    V = V - V.mean(axis=0)
-    bt = np.linalg.norm(fr[:, None, None] * robot.U + fc[:, None, None] * V, axis=2)
-    sc = np.sqrt(np.sqrt(fr ** 2 * robot.msq_tA) * np.sqrt(fc ** 2 * np.mean(np.sum(tB0 ** 2, 1))))
+        fc *= np.array([[_free_scale(RA, robot.tA * a, tB0[j] * b, R[j]) for a, b in
+                         zip(fr, fc[j])] for j in range(K)])
+    tBR = tB0 @ np.swapaxes(R, -1, -2)                                    # (K, m, 3)
+    t2 = (robot.L_pinv @ tBR.reshape(K, -1).T).T                          # (K, 3)
+    b = tBR + np.einsum("mij,kj->kmi", RA, t2) - t2[:, None]
+    res = np.linalg.norm(fr[None, :, None, None] * robot.a - fc[:, :, None, None] * b[:, None],
+                         axis=-1)                                         # (K, u, m)
+    V = np.einsum("nij,knj->kni", P[:, :3, :3], C[..., :3, 3] @ np.swapaxes(R, -1, -2)
+                  - t2[:, None])
+    V = V - V.mean(axis=1, keepdims=True)
+    bt = np.linalg.norm(fr[None, :, None, None] * robot.U + fc[:, :, None, None] * V[:, None],
+                        axis=-1)                                          # (K, u, n)
+    msq_tB = np.mean(np.sum(tB0 ** 2, -1), axis=1)                        # (K,)
+    sc = np.sqrt(np.sqrt(fr[None] ** 2 * robot.msq_tA) * np.sqrt(fc ** 2 * msq_tB[:, None]))
     ok = np.isfinite(sc) & (sc > 0)
-    m_res, m_bt = _row_medians(res), _row_medians(bt)
-    units = {}
-    for k, key in enumerate(keys):
-        if not ok[k]:
-            units[key] = {"trans_rel": float("inf"), "board_trans_rel": float("inf"),
-                          "cost": float("inf")}
-            continue
-        u = {"trans_rel": float(m_res[k] / sc[k]), "board_trans_rel": float(m_bt[k] / sc[k])}
-        u["cost"] = u["trans_rel"] + u["board_trans_rel"]
-        units[key] = u
-    return units
+    u = len(keys)
+    m_res = _row_medians(res.reshape(K * u, -1)).reshape(K, u)
+    m_bt = _row_medians(bt.reshape(K * u, -1)).reshape(K, u)
+    out = []
+    for j in range(K):
+        units = {}
+        for k, key in enumerate(keys):
+            if not ok[j, k]:
+                units[key] = {"trans_rel": float("inf"), "board_trans_rel": float("inf"),
+                              "cost": float("inf")}
+                continue
+            f = {"trans_rel": float(m_res[j, k] / sc[j, k]),
+                 "board_trans_rel": float(m_bt[j, k] / sc[j, k])}
+            f["cost"] = f["trans_rel"] + f["board_trans_rel"]
+            units[key] = f
+        out.append(units)
+    return out
 
 
 def _free_scale(RA, tA, tB, R) -> float:
@@ -426,13 +457,14 @@ def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Opt
              for e in (False, True)}
     camera = {(cf, e): _camera_side(F, e, pairs) for cf, F in camera_forms.items()
               for e in (False, True)}
-    rows = []
-    for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
-                                                [False, True]):
-        fig = _score(robot[rf, e_r], camera[cf, c_inv], solver, method, combos,
-                     opts.camera_scale_free)
-        rows.append(_candidate_row(rf, cf, e_r, c_inv, fig, opts))
-    return rows
+    figs = {}
+    for key, side in robot.items():
+        for ck, fig in zip(camera, _scores(side, list(camera.values()), solver, method, combos,
+                                           opts.camera_scale_free)):
+            figs[key, ck] = fig
+    return [_candidate_row(rf, cf, e_r, c_inv, figs[(rf, e_r), (cf, c_inv)], opts)
+            for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
+                                                        [False, True])]
 
 
 def _candidate_row(rf, cf, e_r, c_inv, fig, opts: _Options) -> dict:
