@@ -1,0 +1,155 @@
+"""The shared and batched parts the association stage computes once: each must give what the
+direct computation gives (the stage's decisions and figures rest on them)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.associate import dedup, pair_check
+from pipeline.core import se3
+from pipeline.poses.readers import read_poses, read_rotation_forms
+
+
+def _poses(n, rng, spread=0.8):
+    return se3.make_T(se3.so3_exp(rng.normal(size=(n, 3)) * spread), rng.normal(size=(n, 3)) * 0.3)
+
+
+def test_rotation_angle_is_the_angle_of_the_log_near_zero_and_pi():
+    rng = np.random.default_rng(0)
+    axes = rng.normal(size=(300, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    ang = np.concatenate([rng.uniform(0, np.pi, 100), rng.uniform(0, 1e-4, 100),
+                          np.pi - rng.uniform(0, 1e-3, 100)])
+    R = se3.so3_exp(axes * ang[:, None])
+    got = se3.rotation_angle_rad(R)
+    np.testing.assert_allclose(got, np.linalg.norm(se3.so3_log(R), axis=-1), rtol=1e-12,
+                               atol=1e-15)
+    np.testing.assert_allclose(got, ang, atol=1e-9)
+    assert float(se3.rotation_angle_rad(np.eye(3))) == 0.0
+
+
+def _naive_quantile(values, pairs, n, among, q):
+    out = np.full(n, np.nan)
+    for s in range(n):
+        v = [values[k] for k, (i, j) in enumerate(pairs) if s in (i, j)
+             and (among is None or among[j if i == s else i]) and np.isfinite(values[k])]
+        if v:
+            out[s] = np.percentile(v, q)
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(3, 12), st.integers(0, 10_000), st.sampled_from([30.0, 50.0, 100.0]),
+       st.booleans(), st.booleans())
+def test_per_sample_quantile_is_numpys_percentile_per_sample(n, seed, q, with_among, lopsided):
+    rng = np.random.default_rng(seed)
+    if lopsided:     # one sample in every pair: the layout falls back to one sort of all motions
+        pairs = np.stack([np.zeros(n - 1, int), np.arange(1, n)], axis=1)
+        pairs = np.concatenate([pairs] * 200)
+    else:
+        i, j = np.triu_indices(n, 1)
+        pairs = np.stack([i, j], axis=1)
+    values = rng.normal(size=len(pairs))
+    values[rng.random(len(pairs)) < 0.2] = np.nan
+    among = rng.random(n) < 0.6 if with_among else None
+    got = pair_check.per_sample_quantile(values, pairs, n, among=among, q=q)
+    np.testing.assert_allclose(got, _naive_quantile(values, pairs, n, among, q), rtol=1e-12,
+                               atol=1e-12, equal_nan=True)
+
+
+def test_batched_quantiles_and_robust_cores_are_those_of_each_row():
+    rng = np.random.default_rng(3)
+    n = 15
+    i, j = np.triu_indices(n, 1)
+    pairs = np.stack([i, j], axis=1)
+    slots = pair_check._Slots(pairs, n)
+    d_ang = np.abs(rng.normal(size=(6, len(pairs)))) * 1e-3
+    d_ang[2, pairs[:, 0] == 4] += 0.5          # one sample mispaired in row 2
+    d_ang[5] = np.abs(rng.normal(size=len(pairs)))   # a random pairing
+    d_pitch = np.abs(rng.normal(size=d_ang.shape)) * 1e-4
+    d_pitch[rng.random(d_pitch.shape) < 0.3] = np.nan
+    among = rng.random((6, n)) < 0.7
+    batched = slots.quantile(d_ang, among=among)
+    for k in range(6):
+        np.testing.assert_array_equal(batched[k], slots.quantile(d_ang[k], among=among[k]))
+    cores = pair_check._robust_cores(d_ang, d_pitch, pairs, n, pair_check.SUSPECT_Z)
+    assert not cores[2].core[4] and cores[0].core.all()
+    for k, c in enumerate(cores):
+        alone = pair_check._robust_cores(d_ang[k:k + 1], d_pitch[k:k + 1], pairs, n,
+                                         pair_check.SUSPECT_Z)[0]
+        np.testing.assert_array_equal(c.core, alone.core)
+        np.testing.assert_array_equal(c.z, alone.z)
+        assert c.angle_stat == alone.angle_stat and c.scale_pitch == alone.scale_pitch
+
+
+def test_masked_medians_are_numpys_medians():
+    rng = np.random.default_rng(4)
+    V = rng.normal(size=(7, 20))
+    mask = rng.random(V.shape) < 0.5
+    mask[0] = True
+    mask[1, :1] = True
+    got = pair_check._masked_medians(V, mask)
+    want = [np.median(v[m]) if m.any() else np.nan for v, m in zip(V, mask)]
+    np.testing.assert_array_equal(got, want)
+    assert pair_check.median([3.0, 1.0, 2.0, 10.0]) == 2.5
+    assert np.isnan(pair_check.median([1.0, np.nan]))
+
+
+def test_invariant_tables_give_the_invariants_of_any_pairing():
+    rng = np.random.default_rng(5)
+    Tr, Tc = _poses(12, rng), _poses(12, rng)
+    i, j = np.triu_indices(12, 1)
+    pairs = np.stack([i, j], axis=1)
+    table, direct = pair_check._Invariants(Tr, Tc, 10_000), pair_check._Invariants(Tr, Tc, 0)
+    assert table.table is not None and direct.table is None
+    perm = rng.permutation(12)       # reverses some pairs: a motion's inverse, same invariants
+    for a, b in ((table.robot(pairs), direct.robot(pairs)),
+                 (table.camera(pairs, perm), direct.camera(pairs, perm))):
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(a[1], b[1], rtol=1e-9, atol=1e-12)
+
+
+def test_near_identical_poses_from_the_table_as_pose_by_pose(monkeypatch):
+    rng = np.random.default_rng(6)
+    T = se3.make_T(se3.so3_exp(rng.normal(size=(40, 3)) * 0.01), rng.normal(size=(40, 3)) * 2e-3)
+    keep, reasons = dedup.near_identical_poses(T, 0.5, 0.002)
+    monkeypatch.setattr(dedup, "NEAR_TABLE_MAX", 0)
+    keep2, reasons2 = dedup.near_identical_poses(T, 0.5, 0.002)
+    assert 0 < keep.sum() < len(T)
+    np.testing.assert_array_equal(keep, keep2)
+    assert [str(r) for r in reasons] == [str(r) for r in reasons2]
+
+
+def test_rotation_forms_from_one_parse_are_what_read_poses_gives(tmp_path):
+    rng = np.random.default_rng(7)
+    rows = np.column_stack([rng.normal(size=(8, 3)), rng.uniform(-1.5, 1.5, (8, 3))])
+    path = tmp_path / "robot.csv"
+    np.savetxt(path, rows, delimiter=",", header="x,y,z,rx,ry,rz", comments="", fmt="%.9f")
+    forms = ["rotvec", "euler-xyz-rad", "euler-ZYX-deg", "quat-xyzw", "matrix", "bogus"]
+    got = read_rotation_forms(path, "robot", forms, units="mm")
+    assert list(got) == ["rotvec", "euler-xyz-rad", "euler-ZYX-deg"]   # the others refused
+    for form, T in got.items():
+        want = read_poses(path, "robot", units="mm", rotation=form, inverted=False).T
+        np.testing.assert_array_equal(T, want)
+    assert read_rotation_forms(tmp_path / "missing.csv", "robot", ["rotvec"]) == {}
+
+
+@pytest.mark.parametrize("n", [3, 7, 40])
+def test_gross_outlier_scores_unchanged_by_the_angle_only_path(n):
+    from pipeline.associate.outliers import _angle_scores
+
+    rng = np.random.default_rng(n)
+    P, C = _poses(n, rng), _poses(n, rng)
+    ok = np.ones(n, bool)
+    idx = np.flatnonzero(ok)
+    i, j = np.tril_indices(len(idx), -1)
+    pairs = np.stack([i, j], axis=1)
+    A = se3.inv(P[pairs[:, 1]]) @ P[pairs[:, 0]]
+    B = C[pairs[:, 1]] @ se3.inv(C[pairs[:, 0]])
+    diff = np.degrees(np.abs(np.linalg.norm(se3.so3_log(A[:, :3, :3]), axis=1)
+                             - np.linalg.norm(se3.so3_log(B[:, :3, :3]), axis=1)))
+    want = _naive_quantile(diff, pairs, n, None, 50.0)
+    np.testing.assert_allclose(_angle_scores(P, C, ok), want, rtol=1e-9, atol=1e-9)
