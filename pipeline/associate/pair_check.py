@@ -384,15 +384,25 @@ def _best_shift(inv: _Invariants, given_stat, rng, suspect_z):
     n = len(inv.Tr)
     if n < 6:
         return 0, None
-    best = (0, None)
+    tried = []                       # (shift, robot samples, its pairs), the pairs drawn in order
     for s in SHIFTS:
         k = np.arange(max(0, -s), min(n, n - s))
-        if len(k) < 5:
+        if len(k) >= 5:
+            tried.append((s, k, _default_pairs(len(k), SHIFT_MAX_PAIRS, rng)))
+    stats = {}
+    for s, k, pairs in tried:        # shifts with the same pairs (+-1, +-2) in one batched pass
+        if s in stats:
             continue
-        pairs = _default_pairs(len(k), SHIFT_MAX_PAIRS, rng)
-        stat = _core_of(inv, pairs, suspect_z, k, k + s)[-1].angle_stat
-        if best[1] is None or stat < best[1]:
-            best = (s, stat)
+        group = [(s2, k2) for s2, k2, p2 in tried if s2 not in stats and len(k2) == len(k)
+                 and np.array_equal(p2, pairs)]
+        diffs = [_diffs(inv.robot(pairs, k2), inv.camera(pairs, k2 + s2)) for s2, k2 in group]
+        cores = _robust_cores(np.array([d[0] for d in diffs]), np.array([d[1] for d in diffs]),
+                              pairs, len(k), suspect_z)
+        stats.update({s2: c.angle_stat for (s2, _), c in zip(group, cores)})
+    best = (0, None)
+    for s, _, _ in tried:
+        if best[1] is None or stats[s] < best[1]:
+            best = (s, stats[s])
     return best
 
 
