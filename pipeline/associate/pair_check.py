@@ -192,20 +192,18 @@ def _default_pairs(n: int, max_pairs: int, rng) -> np.ndarray:
     return pairs
 
 
-@dataclass(frozen=True)
 class _Core:
     """The consistent core of one pairing: `core` (n,) mask, per motion `u` (disagreement in
     noise scales) and `bad`, per sample `z` (median u to the core) and `suspicion`, the noise
-    scales, and `angle_stat` (median angle difference over the core's motions, rad)."""
+    scales `scale_ang` (rad) and `scale_pitch` (m or None), and `angle_stat` (median angle
+    difference over the core's motions, rad).  A plain class: a dataclass costs a millisecond
+    to define at every start."""
 
-    core: np.ndarray
-    u: np.ndarray
-    bad: np.ndarray
-    z: np.ndarray
-    suspicion: np.ndarray
-    scale_ang: float
-    scale_pitch: float | None
-    angle_stat: float
+    __slots__ = ("core", "u", "bad", "z", "suspicion", "scale_ang", "scale_pitch", "angle_stat")
+
+    def __init__(self, core, u, bad, z, suspicion, scale_ang, scale_pitch, angle_stat):
+        self.core, self.u, self.bad, self.z, self.suspicion = core, u, bad, z, suspicion
+        self.scale_ang, self.scale_pitch, self.angle_stat = scale_ang, scale_pitch, angle_stat
 
 
 def _diffs(inv_A, inv_B):

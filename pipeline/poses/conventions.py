@@ -309,26 +309,29 @@ def _scale(T, factor):
 
 # -------------------------------------------------------------------------------- pure core
 
-@dataclass(frozen=True)
 class _Options:
-    """What the caller of `check_conventions` fixed (not None) or suggested, for its steps."""
+    """What the caller of `check_conventions` fixed (not None) or suggested, for its steps:
+    `setup`, `robot_inverted`, `camera_inverted`, `robot_rotation`, `camera_rotation` (str or
+    bool, None = free); `camera_inverted_prior`, `robot_rotation_prior`, `camera_rotation_prior`
+    (what cheirality and the column names suggest, or None); `robot_units_read`,
+    `camera_units_read` (str); `robot_units`, `camera_units` (tuples of unit candidates, one
+    entry = fixed); `units_prior` (dict); `ambiguity_ratio`, `contradiction_ratio` (float);
+    `camera_scale_free` (bool, default False).  Positional, in that order.  A plain class: a
+    dataclass of 16 fields costs a millisecond to define at every start."""
 
-    setup: str | None
-    robot_inverted: bool | None
-    camera_inverted: bool | None
-    robot_rotation: str | None
-    camera_rotation: str | None
-    camera_inverted_prior: bool | None
-    robot_rotation_prior: str | None
-    camera_rotation_prior: str | None
-    robot_units_read: str
-    camera_units_read: str
-    robot_units: tuple          # the unit candidates (one entry = fixed)
-    camera_units: tuple
-    units_prior: dict
-    ambiguity_ratio: float
-    contradiction_ratio: float
-    camera_scale_free: bool = False
+    __slots__ = ("setup", "robot_inverted", "camera_inverted", "robot_rotation",
+                 "camera_rotation", "camera_inverted_prior", "robot_rotation_prior",
+                 "camera_rotation_prior", "robot_units_read", "camera_units_read", "robot_units",
+                 "camera_units", "units_prior", "ambiguity_ratio", "contradiction_ratio",
+                 "camera_scale_free")
+
+    def __init__(self, *values):
+        if len(values) == len(self.__slots__) - 1:
+            values += (False,)
+        if len(values) != len(self.__slots__):
+            raise TypeError(f"_Options takes {len(self.__slots__)} values, got {len(values)}")
+        for name, value in zip(self.__slots__, values):
+            setattr(self, name, value)
 
     @property
     def eye_to_hand(self) -> bool | None:
