@@ -153,3 +153,13 @@ def test_gross_outlier_scores_unchanged_by_the_angle_only_path(n):
                              - np.linalg.norm(se3.so3_log(B[:, :3, :3]), axis=1)))
     want = _naive_quantile(diff, pairs, n, None, 50.0)
     np.testing.assert_allclose(_angle_scores(P, C, ok), want, rtol=1e-9, atol=1e-9)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet="ab./\\ XY_0", max_size=14))
+def test_name_key_is_the_case_folded_path_stem(name):
+    from pathlib import Path
+
+    from pipeline.associate.pairing import name_key
+
+    assert name_key(name) == Path(name.replace("\\", "/")).stem.strip().lower()

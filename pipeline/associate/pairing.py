@@ -139,7 +139,12 @@ def pair_unordered(robot: PoseSeries, camera: PoseSeries) -> Pairing:
 
 
 def name_key(name: str) -> str:
-    return Path(str(name).replace("\\", "/")).stem.strip().lower()
+    """The case-folded stem of a sample name: `Path(name).stem`, by string operations (a Path
+    per name cost more than the rest of pairing by name)."""
+    parts = [p for p in str(name).replace("\\", "/").split("/") if p and p != "."]
+    last = parts[-1] if parts else ""
+    i = last.rfind(".")
+    return (last[:i] if 0 < i < len(last) - 1 else last).strip().lower()
 
 
 _TRAILING_NUMBER = re.compile(r"(\d+)(?!.*\d)")
