@@ -77,11 +77,11 @@ def _partner_pairs(n: int, seed: int = 0) -> np.ndarray:
         i, j = np.tril_indices(n, -1)
         return np.stack([i, j], axis=1)
     rng = np.random.default_rng(seed)
-    rows = []
-    for i in range(n):
-        others = rng.choice(np.delete(np.arange(n), i), MAX_PARTNERS, replace=False)
-        rows.extend((max(i, j), min(i, j)) for j in others)
-    return np.unique(np.asarray(rows, dtype=np.int64), axis=0)
+    others = np.array([rng.choice(np.delete(np.arange(n), i), MAX_PARTNERS, replace=False)
+                       for i in range(n)], dtype=np.int64)                 # (n, MAX_PARTNERS)
+    i = np.repeat(np.arange(n, dtype=np.int64), MAX_PARTNERS)
+    j = others.reshape(-1)
+    return np.unique(np.stack([np.maximum(i, j), np.minimum(i, j)], axis=1), axis=0)
 
 
 def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarray) -> np.ndarray:
