@@ -266,10 +266,12 @@ class _Slots:
         cnt = ok.sum(axis=-1)
         pos = (q / 100.0) * (cnt - 1)
         lo = np.floor(pos).astype(int)
-        hi = np.maximum(np.minimum(lo + 1, cnt - 1), 0)[..., None]
+        hi = np.maximum(np.minimum(lo + 1, cnt - 1), 0).reshape(-1)
         lo = np.maximum(lo, 0)
-        v_lo = np.take_along_axis(V, lo[..., None], -1)[..., 0]
-        out = v_lo + (pos - lo) * (np.take_along_axis(V, hi, -1)[..., 0] - v_lo)
+        flat = V.reshape(-1, V.shape[-1])
+        r = np.arange(len(flat))
+        v_lo = flat[r, lo.reshape(-1)].reshape(lo.shape)
+        out = v_lo + (pos - lo) * (flat[r, hi].reshape(lo.shape) - v_lo)
         out[cnt == 0] = np.nan
         return out
 
@@ -294,12 +296,6 @@ class _Slots:
         return out
 
 
-def _robust_core(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3,
-                 slots: _Slots | None = None) -> _Core:
-    """Step 1 of the module docstring.  `slots`: the _Slots of `pairs`, where the caller has them."""
-    return _robust_cores(d_ang[None], d_pitch[None], pairs, n, suspect_z, iterations, slots)[0]
-
-
 def _masked_medians(V, mask) -> np.ndarray:
     """Per row of V (K, m), the median of its values where `mask` (the same as median() of them;
     NaN for a row without any)."""
@@ -313,12 +309,12 @@ def _masked_medians(V, mask) -> np.ndarray:
     return np.where(c > 0, out, np.nan)
 
 
-def _robust_cores(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3,
-                  slots: _Slots | None = None) -> list:
-    """_robust_core of K pairings of the same sample pairs at once, rows of d_ang, d_pitch (K, m):
-    each row iterated as _robust_core does alone (a row whose core stopped changing keeps it, and
-    its figures come out the same however often they are recomputed)."""
-    slots = slots or _Slots(pairs, n)
+def _robust_cores(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> list:
+    """Step 1 of the module docstring: the _Core of each of K pairings of the same sample pairs,
+    rows of d_ang, d_pitch (K, m), found together; each row as if iterated alone (a row whose
+    core stopped changing keeps it, and its figures come out the same however often they are
+    recomputed)."""
+    slots = _Slots(pairs, n)
     K = len(d_ang)
     everywhere = np.ones(d_ang.shape, bool)
     u0 = d_ang / np.maximum(_masked_medians(d_ang, everywhere), MIN_SCALE_RAD)[:, None]
@@ -355,25 +351,15 @@ def _robust_cores(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3,
                   float(s_pitch[k]) if has_pitch[k] else None, float(stat[k])) for k in range(K)]
 
 
-def _null_stat(inv: _Invariants, inv_A, pairs, n, rng, n_null, suspect_z, slots) -> float:
-    """Step 2: the core angle figure under random re-pairings (median over `n_null` of them)."""
-    if n_null < 1:
-        return float("nan")
-    diffs = [_diffs(inv_A, inv.camera(pairs, rng.permutation(n))) for _ in range(n_null)]
+def _given_and_null(inv: _Invariants, inv_A, d_ang, d_pitch, pairs, n, rng, n_null, suspect_z):
+    """Steps 1 and 2: (the given pairing's _Core, the core angle figure under random re-pairings:
+    the median over `n_null` of them), their cores found in one batched pass."""
+    diffs = [(d_ang, d_pitch)] + [_diffs(inv_A, inv.camera(pairs, rng.permutation(n)))[:2]
+                                  for _ in range(n_null)]
     cores = _robust_cores(np.array([d[0] for d in diffs]), np.array([d[1] for d in diffs]),
-                          pairs, n, suspect_z, slots=slots)
-    return median([c.angle_stat for c in cores])
-
-
-def _core_of(inv: _Invariants, pairs, suspect_z, robot_index=None, camera_index=None,
-             slots=None):
-    """(robot invariants, angle diffs, pitch diffs, camera pitches, _Core) of one pairing: the
-    samples `robot_index` of Tr with `camera_index` of Tc (default all, in order)."""
-    inv_A = inv.robot(pairs, robot_index)
-    d_ang, d_pitch, pitch_B = _diffs(inv_A, inv.camera(pairs, camera_index))
-    n = len(inv.Tr) if robot_index is None else len(robot_index)
-    return inv_A, d_ang, d_pitch, pitch_B, _robust_core(d_ang, d_pitch, pairs, n, suspect_z,
-                                                         slots=slots)
+                          pairs, n, suspect_z)
+    null = median([c.angle_stat for c in cores[1:]]) if n_null >= 1 else float("nan")
+    return cores[0], null
 
 
 def _best_shift(inv: _Invariants, given_stat, rng, suspect_z):
@@ -440,9 +426,9 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
     pairs = _default_pairs(n, max_pairs, rng) if pairs is None else np.asarray(pairs, dtype=int)
     # the tables hold every pair only where the default pairing is every pair
     inv = _Invariants(Tr, Tc, 0 if given_pairs else max_pairs)
-    slots = _Slots(pairs, n)            # the given pairing's and the random re-pairings'
-    inv_A, d_ang, d_pitch, pitch_B, core = _core_of(inv, pairs, suspect_z, slots=slots)
-    null = _null_stat(inv, inv_A, pairs, n, rng, n_null, suspect_z, slots)
+    inv_A = inv.robot(pairs)
+    d_ang, d_pitch, pitch_B = _diffs(inv_A, inv.camera(pairs))
+    core, null = _given_and_null(inv, inv_A, d_ang, d_pitch, pairs, n, rng, n_null, suspect_z)
     ratio = core.angle_stat / max(null, 1e-12)
     shift, shift_stat = (0, None) if given_pairs else _best_shift(inv, core.angle_stat, rng,
                                                                    suspect_z)
