@@ -141,8 +141,68 @@ def _default_solver(A, B, method):
     return solve_axxb(A, B, method=method).X
 
 
-def _score(P, C, pairs, solver, method, unit_factors, scale_free: bool = False):
-    """Scale-free consistency figures of one interpretation.
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array (the same value, NaN where any is NaN) by one sort, without
+    np.median's overhead (it dominated the scoring of small sets)."""
+    v = np.sort(x)
+    n = len(v)
+    if n == 0 or np.isnan(v[-1]):
+        return float(np.median(x))
+    k = n // 2
+    return float(v[k]) if n % 2 else float(0.5 * (v[k - 1] + v[k]))
+
+
+def _row_medians(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) of a finite 2-D array by one sort (the same values)."""
+    if not np.isfinite(x).all():
+        return np.median(x, axis=1)
+    v = np.sort(x, axis=1)
+    k = v.shape[1] // 2
+    return v[:, k] if v.shape[1] % 2 else 0.5 * (v[:, k - 1] + v[:, k])
+
+
+class _RobotSide:
+    """The robot side P of the candidates, computed once for every candidate that uses it: the
+    motions A over the scoring pairs, their angles (rad) and which rotate enough to be used
+    (`use`), and the parts of the translation figures that do not depend on the camera side
+    (the least-squares t_X of (I - R_A) t = t_A - R t_B is linear in its right-hand side:
+    t = t1 - t2 with t1 from t_A alone)."""
+
+    def __init__(self, F, inverse: bool, pairs):
+        from pipeline.core.motion import robot_motions
+
+        self.P = P = se3.inv(F) if inverse else F
+        A = robot_motions(P, pairs)
+        ang = se3.rotation_angle_rad(A[:, :3, :3])
+        # Motions that hardly rotate carry no rotation information and blur the figures.
+        self.use = use = ang > 0.05 * _median(ang)
+        if use.sum() < 3:
+            self.use = use = np.ones(len(A), bool)
+        self.A, self.ang = A[use], ang[use]
+        self.RA, self.tA = self.A[:, :3, :3], self.A[:, :3, 3]
+        L = (np.eye(3)[None] - self.RA).reshape(-1, 3)
+        # the pseudo-inverse with lstsq's default cut-off, so that L+ b is lstsq(L, b)
+        self.L_pinv = np.linalg.pinv(L, rcond=np.finfo(float).eps * max(L.shape))
+        t1 = self.L_pinv @ self.tA.reshape(-1)
+        self.a = self.tA + self.RA @ t1 - t1          # the residual's robot part
+        U = P[:, :3, :3] @ t1 + P[:, :3, 3]            # the board position's robot part
+        self.U = U - U.mean(axis=0)
+        self.msq_tA = float(np.mean(np.sum(self.tA ** 2, 1)))
+
+
+def _camera_side(F, inverse: bool, pairs):
+    """(C, its motions B over the scoring pairs)."""
+    from pipeline.core.motion import camera_motions
+
+    C = se3.inv(F) if inverse else F
+    return C, camera_motions(C, pairs)
+
+
+def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
+            scale_free: bool = False) -> list:
+    """Scale-free consistency figures of the interpretations of one robot side P with each camera
+    side (C, B) of `cameras`, one dict each (the figures of the ones X is found for computed
+    together).
 
     Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
     each divided by the median robot motion angle (radians read as degrees shrink every rotation,
@@ -152,50 +212,85 @@ def _score(P, C, pairs, solver, method, unit_factors, scale_free: bool = False):
     t_X refitted by least squares for that scaling.  With `scale_free` (the camera translations
     known up to one factor) the camera factor is refitted with t_X.
     """
-    A, B = relative_motions(P, C, pairs)
-    ang = se3.rotation_angle_rad(A[:, :3, :3])
-    # Motions that hardly rotate carry no rotation information and blur the figures.
-    use = ang > 0.05 * np.median(ang)
-    if use.sum() >= 3:
-        A, B, ang = A[use], B[use], ang[use]
-    try:
-        X = solver(A, B, method)
-    except HandEyeError as exc:
-        return {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
-    RA, RB, R = A[:, :3, :3], B[:, :3, :3], X[:3, :3]
-    scale_rot = float(np.degrees(np.median(ang)))
+    figs, solved = [None] * len(cameras), []
+    for k, (C, B) in enumerate(cameras):
+        try:
+            solved.append((k, solver(robot.A, B[robot.use], method)))
+        except HandEyeError as exc:
+            figs[k] = {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
+    if not solved:
+        return figs
+    scale_rot = float(np.degrees(_median(robot.ang)))
     if not scale_rot > 0:
-        return {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
-    rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ R, -1, -2) @ (R @ RB)))
-    W = P[:, :3, :3] @ R @ C[:, :3, :3]
-    Wm = se3.project_to_so3(W.sum(axis=0))
-    brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[None] @ W))
-    f = {"rot_deg": float(np.median(rot)), "board_rot_deg": float(np.median(brot)),
-         "motion_deg": scale_rot}
-    f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
-    units = {}
-    I3 = np.eye(3)
-    for key, (fr, fc) in unit_factors.items():
-        tA, tB = A[:, :3, 3] * fr, B[:, :3, 3] * fc
-        if scale_free:
-            fc *= _free_scale(RA, tA, tB, R)
-            tB = B[:, :3, 3] * fc
-        L = (I3[None] - RA).reshape(-1, 3)
-        rhs = (tA - tB @ R.T).reshape(-1)
-        t = np.linalg.lstsq(L, rhs, rcond=None)[0]
-        res = np.linalg.norm(tA + RA @ t - tB @ R.T - t, axis=1)
-        sc = np.sqrt(np.sqrt(np.mean(np.sum(tA ** 2, 1))) * np.sqrt(np.mean(np.sum(tB ** 2, 1))))
-        Wt = np.einsum("nij,nj->ni", P[:, :3, :3], C[:, :3, 3] * fc @ R.T + t) + P[:, :3, 3] * fr
-        bt = np.linalg.norm(Wt - Wt.mean(axis=0), axis=1)
-        if not (np.isfinite(sc) and sc > 0):
-            units[key] = {"trans_rel": float("inf"), "board_trans_rel": float("inf"),
-                          "cost": float("inf")}
-            continue
-        u = {"trans_rel": float(np.median(res) / sc), "board_trans_rel": float(np.median(bt) / sc)}
-        u["cost"] = u["trans_rel"] + u["board_trans_rel"]
-        units[key] = u
-    f["units"] = units
-    return f
+        for k, _ in solved:
+            figs[k] = {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
+        return figs
+    idx = [k for k, _ in solved]
+    R = np.array([X[:3, :3] for _, X in solved])                          # (K, 3, 3)
+    C = np.array([cameras[k][0] for k in idx])                            # (K, n, 4, 4)
+    B = np.array([cameras[k][1][robot.use] for k in idx])                 # (K, m, 4, 4)
+    RA, RB, PR = robot.RA[None], B[..., :3, :3], robot.P[None, :, :3, :3]
+    Rk = R[:, None]
+    rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ Rk, -1, -2) @ (Rk @ RB)))
+    W = PR @ Rk @ C[..., :3, :3]
+    Wm = se3.project_to_so3(W.sum(axis=1))
+    brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[:, None] @ W))
+    rot_med, brot_med = _row_medians(rot), _row_medians(brot)
+    units = _unit_figures(robot, C, B[..., :3, 3], R, unit_factors, scale_free)
+    for j, k in enumerate(idx):
+        f = {"rot_deg": float(rot_med[j]), "board_rot_deg": float(brot_med[j]),
+             "motion_deg": scale_rot}
+        f["rot_rel"] = (f["rot_deg"] + f["board_rot_deg"]) / scale_rot
+        f["units"] = units[j]
+        figs[k] = f
+    return figs
+
+
+def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) -> list:
+    """_scores' translation figures for every (robot factor fr, camera factor fc) at once, for K
+    camera sides (C (K, n, 4, 4), their motions' translations tB0 (K, m, 3), X's rotations R
+    (K, 3, 3)): one {units key: figures} per camera side.  The least-squares t_X of
+    (I - R_A) t = fr t_A - fc R t_B is linear in the factors, so it is fr t1 - fc t2, and so are
+    the residuals (fr a - fc b) and the board's positions (fr U + fc V); the robot parts t1, a, U
+    are the robot side's."""
+    keys = list(unit_factors)
+    K = len(R)
+    fr = np.array([unit_factors[k][0] for k in keys], float)
+    fc = np.tile(np.array([unit_factors[k][1] for k in keys], float), (K, 1))     # (K, u)
+    RA, P = robot.RA, robot.P
+    if scale_free:
+        fc *= np.array([[_free_scale(RA, robot.tA * a, tB0[j] * b, R[j]) for a, b in
+                         zip(fr, fc[j])] for j in range(K)])
+    tBR = tB0 @ np.swapaxes(R, -1, -2)                                    # (K, m, 3)
+    t2 = (robot.L_pinv @ tBR.reshape(K, -1).T).T                          # (K, 3)
+    b = tBR + np.einsum("mij,kj->kmi", RA, t2) - t2[:, None]
+    res = np.linalg.norm(fr[None, :, None, None] * robot.a - fc[:, :, None, None] * b[:, None],
+                         axis=-1)                                         # (K, u, m)
+    V = np.einsum("nij,knj->kni", P[:, :3, :3], C[..., :3, 3] @ np.swapaxes(R, -1, -2)
+                  - t2[:, None])
+    V = V - V.mean(axis=1, keepdims=True)
+    bt = np.linalg.norm(fr[None, :, None, None] * robot.U + fc[:, :, None, None] * V[:, None],
+                        axis=-1)                                          # (K, u, n)
+    msq_tB = np.mean(np.sum(tB0 ** 2, -1), axis=1)                        # (K,)
+    sc = np.sqrt(np.sqrt(fr[None] ** 2 * robot.msq_tA) * np.sqrt(fc ** 2 * msq_tB[:, None]))
+    ok = np.isfinite(sc) & (sc > 0)
+    u = len(keys)
+    m_res = _row_medians(res.reshape(K * u, -1)).reshape(K, u)
+    m_bt = _row_medians(bt.reshape(K * u, -1)).reshape(K, u)
+    out = []
+    for j in range(K):
+        units = {}
+        for k, key in enumerate(keys):
+            if not ok[j, k]:
+                units[key] = {"trans_rel": float("inf"), "board_trans_rel": float("inf"),
+                              "cost": float("inf")}
+                continue
+            f = {"trans_rel": float(m_res[j, k] / sc[j, k]),
+                 "board_trans_rel": float(m_bt[j, k] / sc[j, k])}
+            f["cost"] = f["trans_rel"] + f["board_trans_rel"]
+            units[key] = f
+        out.append(units)
+    return out
 
 
 def _free_scale(RA, tA, tB, R) -> float:
@@ -214,26 +309,29 @@ def _scale(T, factor):
 
 # -------------------------------------------------------------------------------- pure core
 
-@dataclass(frozen=True)
 class _Options:
-    """What the caller of `check_conventions` fixed (not None) or suggested, for its steps."""
+    """What the caller of `check_conventions` fixed (not None) or suggested, for its steps:
+    `setup`, `robot_inverted`, `camera_inverted`, `robot_rotation`, `camera_rotation` (str or
+    bool, None = free); `camera_inverted_prior`, `robot_rotation_prior`, `camera_rotation_prior`
+    (what cheirality and the column names suggest, or None); `robot_units_read`,
+    `camera_units_read` (str); `robot_units`, `camera_units` (tuples of unit candidates, one
+    entry = fixed); `units_prior` (dict); `ambiguity_ratio`, `contradiction_ratio` (float);
+    `camera_scale_free` (bool, default False).  Positional, in that order.  A plain class: a
+    dataclass of 16 fields costs a millisecond to define at every start."""
 
-    setup: str | None
-    robot_inverted: bool | None
-    camera_inverted: bool | None
-    robot_rotation: str | None
-    camera_rotation: str | None
-    camera_inverted_prior: bool | None
-    robot_rotation_prior: str | None
-    camera_rotation_prior: str | None
-    robot_units_read: str
-    camera_units_read: str
-    robot_units: tuple          # the unit candidates (one entry = fixed)
-    camera_units: tuple
-    units_prior: dict
-    ambiguity_ratio: float
-    contradiction_ratio: float
-    camera_scale_free: bool = False
+    __slots__ = ("setup", "robot_inverted", "camera_inverted", "robot_rotation",
+                 "camera_rotation", "camera_inverted_prior", "robot_rotation_prior",
+                 "camera_rotation_prior", "robot_units_read", "camera_units_read", "robot_units",
+                 "camera_units", "units_prior", "ambiguity_ratio", "contradiction_ratio",
+                 "camera_scale_free")
+
+    def __init__(self, *values):
+        if len(values) == len(self.__slots__) - 1:
+            values += (False,)
+        if len(values) != len(self.__slots__):
+            raise TypeError(f"_Options takes {len(self.__slots__)} values, got {len(values)}")
+        for name, value in zip(self.__slots__, values):
+            setattr(self, name, value)
 
     @property
     def eye_to_hand(self) -> bool | None:
@@ -357,15 +455,19 @@ def _unit_combos(opts: _Options) -> dict:
 def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Options) -> list:
     """One scored row per (robot form, camera form, robot-side direction, camera direction)."""
     combos = _unit_combos(opts)
-    rows = []
-    for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
-                                                [False, True]):
-        F = robot_forms[rf]
-        P = se3.inv(F) if e_r else F
-        C = se3.inv(camera_forms[cf]) if c_inv else camera_forms[cf]
-        fig = _score(P, C, pairs, solver, method, combos, opts.camera_scale_free)
-        rows.append(_candidate_row(rf, cf, e_r, c_inv, fig, opts))
-    return rows
+    # Each side's poses and motions are shared by the candidates that use them.
+    robot = {(rf, e): _RobotSide(F, e, pairs) for rf, F in robot_forms.items()
+             for e in (False, True)}
+    camera = {(cf, e): _camera_side(F, e, pairs) for cf, F in camera_forms.items()
+              for e in (False, True)}
+    figs = {}
+    for key, side in robot.items():
+        for ck, fig in zip(camera, _scores(side, list(camera.values()), solver, method, combos,
+                                           opts.camera_scale_free)):
+            figs[key, ck] = fig
+    return [_candidate_row(rf, cf, e_r, c_inv, figs[(rf, e_r), (cf, c_inv)], opts)
+            for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
+                                                        [False, True])]
 
 
 def _candidate_row(rf, cf, e_r, c_inv, fig, opts: _Options) -> dict:
@@ -683,20 +785,20 @@ def _file_direction(series: PoseSeries) -> np.ndarray:
 def _forms(series: PoseSeries, alternatives: list):
     """{rotation form: T in the file's direction (all rows)}: the form read first, then the
     alternatives re-read from the file (those that parse)."""
+    from pipeline.poses.readers import read_rotation_forms
+
     first = series.form.get("rotation", "matrix")
     out = {first: _file_direction(series)}
-    for cand in alternatives:
-        if cand in out:
-            continue
-        try:
-            s = read_poses(series.source, series.kind, units=series.form.get("units", "m"),
-                           rotation=cand, inverted=False,
-                           time_column=series.form.get("time_field")
-                           if str(series.form.get("format", "")).endswith("csv") else None)
-        except InputError:
-            continue
-        if len(s) == len(series):
-            out[cand] = s.T
+    rest = [c for c in dict.fromkeys(alternatives) if c not in out]
+    if not rest:
+        return out
+    read = read_rotation_forms(series.source, series.kind, rest,
+                               units=series.form.get("units", "m"),
+                               time_column=series.form.get("time_field")
+                               if str(series.form.get("format", "")).endswith("csv") else None)
+    for cand in rest:
+        if cand in read and len(read[cand]) == len(series):
+            out[cand] = read[cand]
     return out
 
 

@@ -394,6 +394,17 @@ class _Columns:
 
     def values(self, name, conv_float=True) -> list:
         k = self.idx[name]
+        if conv_float:
+            # Every field a plain finite number (the usual file): one pass; anything else takes
+            # the checked pass below, which names the first bad row.
+            try:
+                col = [r[k] for _, r in self.data]
+                if all(type(v) is str for v in col):
+                    out = [float(v) for v in col]
+                    if all(map(math.isfinite, out)):
+                        return out
+            except (IndexError, ValueError, OverflowError):
+                pass
         out = []
         for no, r in self.data:
             if k >= len(r):
@@ -936,12 +947,20 @@ def _validate_rotations(R, raw: _Raw, path):
 
 def guess_units(pos: np.ndarray) -> tuple[str, float, str]:
     """(units, median translation norm, strength 'clear'|'weak') from translation magnitudes."""
-    med = float(np.median(np.linalg.norm(pos, axis=1))) if len(pos) else 0.0
+    # np.median's value by one sort: np.median itself imports numpy.ma on its first call
+    d = np.sort(np.linalg.norm(pos, axis=1))
+    k = len(d) // 2
+    med = 0.0 if not len(d) else float(d[k]) if len(d) % 2 else float(0.5 * (d[k - 1] + d[k]))
     if med > _MM_ABOVE:
         return "mm", med, "clear"
     if med < _M_BELOW:
         return "m", med, "clear"
     return ("mm" if med > math.sqrt(_MM_ABOVE * _M_BELOW) else "m"), med, "weak"
+
+
+# What a parser may raise beyond InputError on malformed input (read_poses turns it into one line).
+_PARSE_ERRORS = (ValueError, TypeError, KeyError, IndexError, OverflowError, UnicodeError,
+                 AttributeError, RecursionError, MemoryError, csv.Error)
 
 
 def read_poses(path, kind: str = "robot", units: str | None = None, rotation: str | None = None,
@@ -973,11 +992,40 @@ def read_poses(path, kind: str = "robot", units: str | None = None, rotation: st
         return _build(raw, p, kind, units, rot_form, order, unit, rotation, inverted)
     except InputError:
         raise
-    except (ValueError, TypeError, KeyError, IndexError, OverflowError, UnicodeError, AttributeError,
-            RecursionError, MemoryError, csv.Error) as exc:
+    except _PARSE_ERRORS as exc:
         # A safety net: every path above validates, but the CLI promises one line for bad input.
         raise InputError(f"expected a pose file, could not parse it ({type(exc).__name__}: "
                          f"{str(exc)[:80]})", path=str(p)) from None
+
+
+def read_rotation_forms(path, kind: str, forms, units: str | None = None,
+                        time_column: str | None = None) -> dict:
+    """{rotation form: T (n, 4, 4) as the file holds them (not inverted)} for each of `forms`
+    that reads, the file parsed once: for each form what `read_poses(path, kind, units=units,
+    rotation=form, inverted=False, time_column=time_column).T` gives; a form it would refuse
+    (InputError) is left out, and so is every form when the file does not parse."""
+    p = Path(path)
+    if not (p.is_dir() or p.is_file()):
+        return {}
+    try:
+        raw = _parse_folder(p, kind, time_column) if p.is_dir() else \
+            _parse_file(p, kind, time_column)
+        # what _build refuses whatever the rotation form, checked once
+        pos = _checked_positions(raw, p)
+        _checked_times(raw, p)
+        scale = UNITS[units if units is not None else _units_choice(pos, None, raw)[0]]
+    except (InputError, *_PARSE_ERRORS):
+        return {}
+    out = {}
+    for form in forms:
+        try:
+            _parse_rotation_option(form, p)
+            T = _poses(_rotation_matrices(raw, form, p)[0], pos * scale)
+        except (InputError, *_PARSE_ERRORS):
+            continue
+        if np.all(np.isfinite(T)):
+            out[form] = T
+    return out
 
 
 def _rotation_choice(raw: _Raw, n: int, rot_form, rotation):
@@ -1093,27 +1141,43 @@ def _check_magnitudes(pos: np.ndarray, raw: _Raw, p: Path):
 
 def _build(raw: _Raw, p: Path, kind, units, rot_form, order, unit, rotation, inverted) -> PoseSeries:
     n = len(raw.pos)
-    if n == 0:
-        _fail("expected at least one pose, found none", p)
-    pos = _finite_array(raw.pos, p, raw.lines, "position")
-    if raw.rot_kind != "matrix":
-        _finite_array(raw.rot, p, raw.lines, "rotation")
-    _check_magnitudes(pos, raw, p)
+    pos = _checked_positions(raw, p)
     rot_choice = _rotation_choice(raw, n, rot_form, rotation)
-    mm = _ROTATION_RE.match(rot_choice[0])
-    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
-    R, drift = _validate_rotations(R, raw, p)
+    R, drift = _rotation_matrices(raw, rot_choice[0], p)
     unit_choice = _units_choice(pos, units, raw)
-    T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = pos * UNITS[unit_choice[0]]
-    T[:, 3, 3] = 1.0
+    T = _poses(R, pos * UNITS[unit_choice[0]])
     direction = _direction_choice(inverted, raw)
     if direction[0]:
         T = se3.inv(T)
     t, n_repeat = _checked_times(raw, p)
     form = _form_record(raw, kind, n, unit_choice, rot_choice, direction, t, n_repeat, drift)
     return PoseSeries(T, t, raw.names, str(p), form, kind)
+
+
+def _checked_positions(raw: _Raw, p: Path) -> np.ndarray:
+    """The positions (n, 3) in file units, once they and the rotation field are finite and sane."""
+    if len(raw.pos) == 0:
+        _fail("expected at least one pose, found none", p)
+    pos = _finite_array(raw.pos, p, raw.lines, "position")
+    if raw.rot_kind != "matrix":
+        _finite_array(raw.rot, p, raw.lines, "rotation")
+    _check_magnitudes(pos, raw, p)
+    return pos
+
+
+def _rotation_matrices(raw: _Raw, form_name: str, p: Path):
+    """(rotations (n, 3, 3), largest drift repaired) of the raw field read as `form_name`."""
+    mm = _ROTATION_RE.match(form_name)
+    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
+    return _validate_rotations(R, raw, p)
+
+
+def _poses(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.zeros((len(R), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = t
+    T[:, 3, 3] = 1.0
+    return T
 
 
 def describe(series: PoseSeries) -> str:
