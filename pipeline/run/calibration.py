@@ -88,6 +88,7 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
     """The solve stage: every solver on the used samples; the answer is the named method's, or on
     the default path the new mean polished on the pose chains, starting from Kronecker where the
     new mean cannot determine X (the result says so)."""
+    from pipeline.solve.axxb import one_blas_thread
     from pipeline.solve.motions import solve_poses
 
     s = assoc.samples
@@ -108,11 +109,12 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
                            others=True, refine=cfg.polish_closed_form,
                            fallback=FALLBACK_METHOD if cfg.default_method_path else None, **opts)
 
-    if cfg.default_method_path:
-        # The robust solve: a consensus over samples first, gross outliers dropped (solve.robust).
-        from pipeline.solve.robust import solve_with_consensus
-        return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup.value, solve)
-    return solve(s.T_base_tcp, s.T_cam_board)
+    with one_blas_thread():     # idle BLAS threads would spin through the stage (solve.axxb)
+        if cfg.default_method_path:
+            # The robust solve: a consensus over samples, gross outliers dropped (solve.robust).
+            from pipeline.solve.robust import solve_with_consensus
+            return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup.value, solve)
+        return solve(s.T_base_tcp, s.T_cam_board)
 
 
 def _without_outliers(assoc: Association, sol) -> Association:

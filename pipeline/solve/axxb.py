@@ -74,57 +74,84 @@ class AXXBResult:
 
 # ------------------------------------------------------------------------------------ helpers
 
-def _find_blas_thread_control():
-    """numpy's bundled OpenBLAS set/get-threads functions, or None (other builds: no-op).
+def _find_blas_thread_controls(libdirs) -> list:
+    """The (get, put) thread functions of each OpenBLAS bundled in `libdirs` (a pip wheel's
+    `<package>.libs` folders: numpy's scipy-openblas, OpenCV's own OpenBLAS); [] for any other
+    build (threading is then left alone).
 
     Why: the per-sample work here is tall-skinny products ((n x 16)(16 x 7)); multithreaded OpenBLAS
     splits them across threads that spin-wait, and on this shared 2-core machine that measured 1.7 ms
-    single-threaded vs 17-88 ms threaded under load.  The solvers therefore run BLAS on one thread
-    and restore the previous setting afterwards.
+    single-threaded vs 17-88 ms threaded under load.  OpenCV's hand-eye methods solve their stacked
+    systems through its own OpenBLAS, whose woken threads spin the same way (and keep spinning
+    while the next numpy code runs): the solve stage measured 26-30 ms CPU with both libraries on
+    one thread against 47-90 ms with both threaded, under load.  The solvers therefore run BLAS on
+    one thread and restore the previous setting afterwards.
     """
-    try:
-        import ctypes
-        import glob
-        import os
+    import ctypes
+    import glob
+    import os
 
-        libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
-        for path in glob.glob(os.path.join(libdir, "*openblas*")):
-            lib = ctypes.CDLL(path)
-            for suffix in ("64_", "_64_", ""):
-                get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
-                put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
+    out = []
+    for libdir in libdirs:
+        for path in sorted(glob.glob(os.path.join(libdir, "*openblas*"))):
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:  # pragma: no cover - not loadable here: leave it alone
+                continue
+            for name in ("scipy_openblas_{}_num_threads64_", "scipy_openblas_{}_num_threads_64_",
+                         "scipy_openblas_{}_num_threads", "openblas_{}_num_threads"):
+                get = getattr(lib, name.format("get"), None)
+                put = getattr(lib, name.format("set"), None)
                 if get is not None and put is not None:
                     put.argtypes = [ctypes.c_int]
-                    return get, put
-    except Exception:  # pragma: no cover - any other BLAS build: leave threading alone
-        return None
-    return None
+                    out.append((get, put))
+                    break
+    return out
 
 
-_BLAS_THREADS = _find_blas_thread_control()
+_BLAS = {"numpy": None, "cv2": None}     # found on first use; OpenCV's once cv2 is imported
+
+
+def _blas_thread_controls() -> list:
+    """(get, put) of numpy's OpenBLAS and, once cv2 has been imported, OpenCV's (no import here)."""
+    import glob
+    import os
+    import sys
+
+    if _BLAS["numpy"] is None:
+        _BLAS["numpy"] = _find_blas_thread_controls(
+            [os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")])
+    if _BLAS["cv2"] is None and getattr(sys.modules.get("cv2"), "__file__", None):
+        site = os.path.dirname(os.path.dirname(sys.modules["cv2"].__file__))
+        _BLAS["cv2"] = _find_blas_thread_controls(glob.glob(os.path.join(site, "opencv*.libs")))
+    return _BLAS["numpy"] + (_BLAS["cv2"] or [])
 
 
 @contextlib.contextmanager
-def _one_blas_thread():
-    if _BLAS_THREADS is None:
-        yield
-        return
-    get, put = _BLAS_THREADS
-    before = get()
-    if before == 1:
-        yield
-        return
-    put(1)
+def one_blas_thread():
+    """BLAS on one thread inside (numpy's and OpenCV's OpenBLAS), the previous setting after
+    (_find_blas_thread_controls says why); the solve stage runs inside one."""
+    try:
+        controls = _blas_thread_controls()
+    except Exception:  # pragma: no cover - any other BLAS build: leave threading alone
+        controls = []
+    changed = []
+    for get, put in controls:
+        before = get()
+        if before != 1:
+            put(1)
+            changed.append((put, before))
     try:
         yield
     finally:
-        put(before)
+        for put, before in changed:
+            put(before)
 
 
 def _single_blas_thread(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        with _one_blas_thread():
+        with one_blas_thread():
             return fn(*args, **kwargs)
     return wrapper
 

@@ -90,15 +90,17 @@ class Consensus:
 
 # ------------------------------------------------------------------------------ hypotheses
 
-def closed_form_many(A, B, scale_free: bool = False):
+def closed_form_many(A, B, scale_free: bool = False, logs=None):
     """X (K, 4, 4) from K small sets of motions A, B (K, m, 4, 4), m >= 2: the rotation aligning
     the rotation vectors (w_A = R_X w_B; SVD, determinant fixed), the translation by least
     squares on (R_A - I) t_X = R_X t_B - t_A -- with `scale_free`, on
     (R_A - I) t_X - s R_X t_B = -t_A for (t_X, s), the camera translations known up to s.
+    `logs`: the rotation vectors (w_A, w_B) (K, m, 3) where already computed.
     Returns (X, second singular value of the alignment (K,): near 0 where the motions turn about
     one axis, s (K,): ones unless scale_free)."""
-    wA = se3.so3_log(A[..., :3, :3])
-    wB = se3.so3_log(B[..., :3, :3])
+    if logs is None:
+        logs = se3.so3_log(A[..., :3, :3]), se3.so3_log(B[..., :3, :3])
+    wA, wB = logs
     H = np.einsum("kmi,kmj->kij", wA, wB)
     U, S, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(U @ Vt))
@@ -125,22 +127,55 @@ def closed_form_many(A, B, scale_free: bool = False):
 
 
 def _draws(n: int, count: int, rng) -> np.ndarray:
-    """(count, 3) sample triples, distinct within a draw."""
-    d = np.stack([rng.choice(n, 3, replace=False) for _ in range(count)])
+    """(count, 3) sample triples, distinct within a draw: the triples of `count` successive
+    `rng.choice(n, 3, replace=False)` calls, computed in one vectorised pass.
+
+    Why not the loop: 400 calls cost ~3.5 ms, the whole consensus should cost about that.
+    numpy's Generator.choice without replacement (n <= 10,000 or a sample this small: Floyd's
+    algorithm, then a Fisher-Yates shuffle of the 3) takes 5 bounded integers per draw, each
+    Lemire's multiply-shift of one 32-bit output of the generator, in the bounds n-3, n-2, n-1
+    (Floyd), 2, 1 (shuffle).  Where a multiply-shift would reject (probability ~n / 2^32 per
+    integer) the generator is rewound and the loop runs instead; tests compare with the loop."""
+    if n < 4:
+        return np.stack([rng.choice(n, 3, replace=False) for _ in range(count)])
+    state = rng.bit_generator.state
+    bound = np.array([n - 3, n - 2, n - 1, 2, 1], dtype=np.uint64)
+    m = rng.integers(0, 2**32, size=(count, 5), dtype=np.uint32).astype(np.uint64) * (bound + 1)
+    if np.any((m & np.uint64(0xFFFFFFFF)) < (np.uint64(0xFFFFFFFF) - bound) % (bound + 1)):
+        rng.bit_generator.state = state
+        return np.stack([rng.choice(n, 3, replace=False) for _ in range(count)])
+    v = (m >> np.uint64(32)).astype(np.int64)
+    d = np.empty((count, 3), dtype=np.int64)
+    d[:, 0] = v[:, 0]                                       # Floyd: a value already taken -> j
+    d[:, 1] = np.where(v[:, 1] == d[:, 0], n - 2, v[:, 1])
+    d[:, 2] = np.where((v[:, 2] == d[:, 0]) | (v[:, 2] == d[:, 1]), n - 1, v[:, 2])
+    rows = np.arange(count)
+    for pos, col in ((2, 3), (1, 4)):                       # the shuffle: swap d[pos] and d[k]
+        k = v[:, col]
+        held = d[rows, k]
+        d[rows, k] = d[:, pos]
+        d[:, pos] = held
     return d
 
 
 def _pretest(P, C, draws, scale_free: bool = False):
     """(K,) bool: the draw's 3 motions keep the conjugation invariants within the tolerance
     scaled from the typical break over all draws, and turn enough to fix an axis (the screw
-    pitch only where the camera is metric)."""
-    from pipeline.associate.pair_check import screw_invariants
+    pitch only where the camera is metric).  Also returns the draws' motions A, B (K, 3, 4, 4)
+    and their rotation vectors (K, 3, 3), for closed_form_many.
 
+    The motions are formed once per distinct (ordered) pair of samples the draws use and then
+    indexed (16 samples: at most 240 pairs instead of 1200 motions)."""
+    from pipeline.associate.pair_check import screw_invariants
+    from pipeline.core.motion import camera_motions, robot_motions
+
+    n = len(P)
     i, j = draws[:, [1, 2, 2]], draws[:, [0, 0, 1]]
-    A = se3.inv(P[j]) @ P[i]
-    B = C[j] @ se3.inv(C[i])
-    aA, _, pA = screw_invariants(A.reshape(-1, 4, 4))
-    aB, _, pB = screw_invariants(B.reshape(-1, 4, 4))
+    keys, where = np.unique((i * n + j).reshape(-1), return_inverse=True)
+    pairs = np.stack([keys // n, keys % n], axis=1)
+    A_u, B_u = robot_motions(P, pairs), camera_motions(C, pairs)
+    aA, _, pA = (x[where] for x in screw_invariants(A_u))
+    aB, _, pB = (x[where] for x in screw_invariants(B_u))
     d_ang = np.degrees(np.abs(aA - aB)).reshape(-1, 3)
     d_pit = 1000 * np.abs(pA - pB).reshape(-1, 3)
     tol_ang = max(PRETEST_DEG, PRETEST_FACTOR * float(np.percentile(d_ang, 20)))
@@ -151,7 +186,9 @@ def _pretest(P, C, draws, scale_free: bool = False):
     turning = ang >= max(1.0, 0.3 * float(np.median(ang)))
     pitch_ok = np.ones(len(draws), bool) if scale_free else np.all(d_pit <= tol_pit, axis=1)
     ok = np.all(d_ang <= tol_ang, axis=1) & pitch_ok & np.all(turning, axis=1)
-    return ok, A, B
+    where = where.reshape(-1, 3)
+    logs = (se3.so3_log(A_u[:, :3, :3])[where], se3.so3_log(B_u[:, :3, :3])[where])
+    return ok, A_u[where], B_u[where], logs
 
 
 def chain_residuals(P, C, X, W, s=None):
@@ -177,11 +214,11 @@ def _best_hypothesis(P, C, L, rng, scale_free: bool = False):
     """(X, W, s, figures) of the draw with the least QUANTILE of the chain residual."""
     n = len(P)
     draws = _draws(n, HYPOTHESES, rng)
-    ok, A, B = _pretest(P, C, draws, scale_free)
+    ok, A, B, logs = _pretest(P, C, draws, scale_free)
     if ok.sum() < 5:
         ok[:] = True            # the invariants say little here: score every draw
     draws, A, B = draws[ok], A[ok], B[ok]
-    X, sv, sc = closed_form_many(A, B, scale_free)
+    X, sv, sc = closed_form_many(A, B, scale_free, logs=(logs[0][ok], logs[1][ok]))
     good = (sv > 1e-6 * np.maximum(np.max(sv), 1e-300)) & (sc > 0)
     draws, X, sc = draws[good], X[good], sc[good]
     if len(X) == 0:
@@ -192,13 +229,45 @@ def _best_hypothesis(P, C, L, rng, scale_free: bool = False):
     W = _mean_chain(P[draws] @ X[:, None] @ Cd)
     sub = np.arange(n) if n <= SCORE_SAMPLES else np.unique(
         np.linspace(0, n - 1, SCORE_SAMPLES).round().astype(int))
-    rot, tr = chain_residuals(P[sub], C[sub], X, W, sc if scale_free else None)
-    d = L * np.radians(rot) + tr / 1000.0
+    d = _chain_costs(P[sub], C[sub], X, W, L, sc if scale_free else None)
     cost = np.quantile(d, _quantile(len(sub)), axis=1)
     k = int(np.argmin(cost))
     return X[k], W[k], float(sc[k]), {"hypotheses": int(HYPOTHESES),
                                       "passed_pretest": int(ok.sum()),
                                       "best_quantile_mm": float(1000 * cost[k])}
+
+
+def _chain_costs(P, C, X, W, L, s=None):
+    """(K, n) combined chain residual `L * angle + |translation|` (metres) of every sample under
+    each of K hypotheses (X, W (K, 4, 4); `s` (K,) scales C's translations): chain_residuals'
+    figures, computed without forming the K x n chain products.
+
+    The chain `P[i] X C[i]` is linear in y = [vec(R_X), t_X, 1, s vec(R_X)], so its rotation and
+    translation for every (k, i) come out of one (K x 22)(22 x 12n) product; the angle of
+    inv(W) P X C is read from ||R_P R_X R_C - R_W||_F = 2 sqrt(2) sin(angle / 2) (the difference
+    itself, so small angles keep their digits) and the translation's norm is that of
+    (P X C)_t - t_W (R_W^T keeps norms)."""
+    n, K = len(P), len(X)
+    RP, tP, RC, tC = P[:, :3, :3], P[:, :3, 3], C[:, :3, :3], C[:, :3, 3]
+    M = np.zeros((n, 12, 22))
+    # rotation rows (a, d): sum_bc R_P[a, b] R_X[b, c] R_C[c, d]
+    M[:, :9, :9] = np.einsum("nab,ncd->nadbc", RP, RC).reshape(n, 9, 9)
+    # translation rows a: R_P (s R_X t_C + t_X) + t_P
+    M[:, 9:, 9:12] = RP
+    M[:, 9:, 12] = tP
+    M[:, 9:, 13:] = np.einsum("nab,nc->nabc", RP, tC).reshape(n, 3, 9)
+    y = np.empty((K, 22))
+    y[:, :9] = X[:, :3, :3].reshape(K, 9)
+    y[:, 9:12] = X[:, :3, 3]
+    y[:, 12] = 1.0
+    y[:, 13:] = y[:, :9] if s is None else y[:, :9] * np.asarray(s, float)[:, None]
+    D = (y @ M.reshape(n * 12, 22).T).reshape(K, n, 12)
+    D[..., :9] -= W[:, None, :3, :3].reshape(K, 1, 9)
+    D[..., 9:] -= W[:, None, :3, 3]
+    D *= D
+    fro = np.sqrt(D[..., :9].sum(axis=-1))
+    angle = 2.0 * np.arcsin(np.minimum(fro / (2.0 * np.sqrt(2.0)), 1.0))
+    return L * angle + np.sqrt(D[..., 9:].sum(axis=-1))
 
 
 def _mean_chain(E):
