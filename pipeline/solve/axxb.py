@@ -504,16 +504,18 @@ def _covariance_and_mean_twist(T, M):
 
 # --------------------------------------------------------------------------- degeneracy checks
 
-def rotation_axis_scatter(A) -> dict:
+def rotation_axis_scatter(A, omega=None) -> dict:
     """Figures of how the motions' rotation axes spread (for the "all about one axis" check).
 
     `axis_scatter_eigenvalues`: ascending eigenvalues of mean(n n^T) over the unit axes of the motions
     that turn more than MIN_ROTATION_RAD (they sum to 1; a single axis gives [0, 0, 1]);
     `axis_spread_deg` = atan(sqrt(l2 / l3)), about the RMS angle of the axes from their main direction
     in the best second direction; `rotation_deg_min/median/max`; `n_rotating`; `n`.
+    `omega`: the rotation vectors of A where already computed.
     """
     A = _as_stack(A, "A")
-    omega = se3.so3_log(A[:, :3, :3])
+    if omega is None:
+        omega = se3.so3_log(A[:, :3, :3])
     theta = np.linalg.norm(omega, axis=1)
     turning = theta > MIN_ROTATION_RAD
     out = {"n": int(len(A)), "n_rotating": int(turning.sum()),
@@ -538,8 +540,10 @@ def _check_motions(A, B):
                              {"n": int(len(S)), "min": MIN_MOTIONS})
 
 
-def _check_axes(A, min_axis_spread_deg: float, extra: dict | None = None):
-    sc = rotation_axis_scatter(A)
+def _check_axes(A, min_axis_spread_deg: float, extra: dict | None = None, sc: dict | None = None):
+    """rotation_axis_scatter(A) (or `sc`, that of A computed already), raising SolveError where
+    fewer than 2 motions turn or the axes spread less than `min_axis_spread_deg`."""
+    sc = rotation_axis_scatter(A) if sc is None else sc
     figures = {"n_rotating": sc["n_rotating"], "rotation_deg_max": sc["rotation_deg_max"],
                "axis_spread_deg": sc["axis_spread_deg"],
                "axis_scatter_eigenvalues": sc["axis_scatter_eigenvalues"], **(extra or {})}
@@ -725,16 +729,16 @@ def _stack_pass(T, name, new_mean_stats: bool, mean_variant, converge: bool = Fa
 
 
 def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min_axis_spread_deg,
-                        guard_ratio, stats=None, sample=None):
+                        guard_ratio, stats=None, sample=None, axis_scatter=None):
     """`stats`: (_stack_statistics of A, of B) when already computed (solve_axxb computes the new
     mean's first: they also test the inputs' finiteness).  `sample`: the pairs of _pair_sample
-    (paired only)."""
+    (paired only).  `axis_scatter`: rotation_axis_scatter(A) where already computed."""
     if stats is None:
         stats = (_stack_statistics(A, method, mean_variant),
                  _stack_statistics(B, method, mean_variant))
     (M_A, S_A, _), (M_B, S_B, _) = stats
     diag, Q_A, Q_B = _batch_figures(A, B, method, tx, mean_variant, paired, stats)
-    _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg)
+    _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg, axis_scatter)
     X, choice = _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_ratio,
                                    sample)
     diag.update(choice)
@@ -763,14 +767,14 @@ def _batch_figures(A, B, method, tx, mean_variant, paired, stats):
     return diag, Q_A, Q_B
 
 
-def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg):
+def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg, axis_scatter=None):
     """SolveError unless the eigenvalues of both S11 are distinct enough to fix principal axes."""
     min_gap = diag["eig_min_rel_gap"]
     if not min_gap >= min_eig_gap:
         figures = {"relative_gap": float(min_gap), "min_gap": min_eig_gap,
                    "eigenvalues_A": diag["eigenvalues_A"], "eigenvalues_B": diag["eigenvalues_B"]}
         # A one-dimensional rotation cloud is usually all rotations about one axis: name it so.
-        _check_axes(A, min_axis_spread_deg, figures)
+        _check_axes(A, min_axis_spread_deg, figures, axis_scatter)
         raise SolveError(isotropy_sentence(diag["eig_rel_gaps_A"] + diag["eig_rel_gaps_B"],
                                            min_eig_gap), figures)
 
@@ -1051,7 +1055,8 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
                mean_variant: str = "second-order", *, paired: bool | None = None,
                min_eig_gap: float = MIN_EIG_GAP, min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG,
                guard_ratio: float = GUARD_RATIO,
-               opencv_max_motions: int = OPENCV_MAX_MOTIONS, converge: bool = False) -> AXXBResult:
+               opencv_max_motions: int = OPENCV_MAX_MOTIONS, converge: bool = False,
+               axis_scatter: dict | None = None) -> AXXBResult:
     """Solve A X = X B.  A (n,4,4) robot motions, B (m,4,4) camera motions -> AXXBResult.
 
     `method` is one of METHODS.  The Batch family (`new-mean`, `batch`) uses only the two sets' means
@@ -1074,7 +1079,8 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
 
     Pairwise methods need len(A) == len(B) with A[k] corresponding to B[k].  OpenCV's methods get the
     absolute poses chained from the motions (chain_poses_from_motions) and form all O(n^2) pairs of
-    them, so they refuse more than `opencv_max_motions` motions.
+    them, so they refuse more than `opencv_max_motions` motions.  `axis_scatter`: the
+    rotation_axis_scatter of A where the caller has it already (solve_poses: observability).
 
     Raises SolveError (with figures) for fewer than 3 motions, all rotations about one axis, and
     (Batch family) nearly equal eigenvalues of the rotation covariance S11.
@@ -1108,11 +1114,12 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     if method in BATCH_FAMILY:
         X, diag = _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap,
                                       min_axis_spread_deg, guard_ratio,
-                                      stats=(stats_A, stats_B) if nm else None, sample=sample)
+                                      stats=(stats_A, stats_B) if nm else None, sample=sample,
+                                      axis_scatter=axis_scatter)
         if nm:
             diag.update(info, mean_converged=bool(converge))
     else:
-        _check_axes(A, min_axis_spread_deg)
+        _check_axes(A, min_axis_spread_deg, sc=axis_scatter)
         diag = {"n_A": int(len(A)), "n_B": int(len(B)), "paired": True}
         try:
             X = _solve_pairwise(A, B, method, diag, opencv_max_motions)

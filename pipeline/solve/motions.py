@@ -63,27 +63,28 @@ def observability(A, frame: str | None = None) -> dict:
     which the motions turn least, in `frame` ("tool" eye-in-hand, "base" eye-to-hand: the frame
     the robot motions A are expressed in)."""
     A = np.asarray(A, dtype=float)
-    out = rotation_axis_scatter(A)
+    omega = se3.so3_log(A[:, :3, :3])           # the rotation vectors, once for both figures
+    out = rotation_axis_scatter(A, omega=omega)
     D = np.eye(3)[None] - A[:, :3, :3]
     N = np.einsum("nki,nkj->ij", D, D)
     lam = np.linalg.eigvalsh(N)
     out["condition_number"] = float(np.sqrt(lam[-1] / lam[0])) if lam[0] > 0 else float("inf")
-    out.update(rotation_figures(A, frame))
+    out.update(rotation_figures(A, frame, omega=omega))
     return out
 
 
 _AXIS_NAMES = ("x", "y", "z")
 
 
-def rotation_figures(A, frame: str | None = None) -> dict:
+def rotation_figures(A, frame: str | None = None, omega=None) -> dict:
     """The rotations present in motions A (k, 4, 4): `rotation_deg_p90` (90th percentile of the
     angles), `rotation_about_deg` (ascending: RMS rotation about each principal axis of the
     rotation vectors, sqrt of the eigenvalues of mean(w w^T)), `weakest_rotation_axis` (unit vector
     of the least-turned principal axis), `weakest_rotation_axis_name` (the nearest axis of `frame`,
     e.g. "z", and the angle to it) and `rotation_axes_frame`.  Two axes with real rotation
     determine the rotation of X; the second value of `rotation_about_deg` says how much there is
-    about the weaker of those two."""
-    w = se3.so3_log(np.asarray(A, float)[:, :3, :3])
+    about the weaker of those two.  `omega`: the rotation vectors of A where already computed."""
+    w = se3.so3_log(np.asarray(A, float)[:, :3, :3]) if omega is None else omega
     ang = np.degrees(np.linalg.norm(w, axis=1))
     S = w.T @ w / max(len(w), 1)
     lam, vec = np.linalg.eigh(S)
@@ -253,6 +254,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
                          min_rot_deg=min_rot_deg, max_pairs=max_pairs, rng=rng)
     A, B = motions_from_poses(P0, C, setup, pairs)
     obs = check_observable(A, frame=motion_frame(setup))
+    kw.setdefault("axis_scatter", obs)      # solve_axxb's axis check reads these figures of A
     P = robot_side(P0, setup)
     if fallback is not None and fallback not in known:
         raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
@@ -286,8 +288,10 @@ def _solve_with(m, P0, P, C, A, B, setup, opencv_max_poses, kw):
         _refuse_placeholder(m, X, len(keep))
         return X, {"n_poses": int(len(keep)), "subsampled": bool(len(keep) < n)}
     if m in ROBOT_WORLD_METHODS:
-        rw = solve_robot_world(P0, C, method=m, setup=setup)
-        return rw.X, {"n_poses": n, "T_world_board": rw.T_world_board.tolist()}
+        if n < MIN_MOTIONS:
+            raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve", {"n": n})
+        X, W = _robot_world(P, C, m)
+        return X, {"n_poses": n, "T_world_board": W.tolist()}
     res = solve_axxb(A, B, m, **kw)
     return res.X, res.diagnostics
 
@@ -317,9 +321,11 @@ def _method_or_fallback(method, fallback, answers, failures, diagnostics) -> str
 def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) -> HandEyeSolution:
     """The HandEyeSolution of X: every answer's distance from it, the AX = XB residuals of the
     motions, and the constant board pose with each sample's deviation from it."""
-    distances = {m: {"rotation_deg": float(se3.rotation_error_deg(X, Xm)),
-                     "translation_mm": float(se3.translation_error_mm(X, Xm))}
-                 for m, Xm in answers.items()}
+    names = list(answers)
+    Xs = np.stack([answers[m] for m in names])      # every answer's distance in one pass
+    d_rot, d_tr = se3.rotation_error_deg(X, Xs), se3.translation_error_mm(X, Xs)
+    distances = {m: {"rotation_deg": float(d_rot[k]), "translation_mm": float(d_tr[k])}
+                 for k, m in enumerate(names)}
     rot, tr = pair_residuals(A, B, X)
     chains = P @ X @ C
     W = new_mean(chains)
@@ -492,13 +498,13 @@ def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
         np.linspace(0, n - 1, max_samples).round().astype(int))
     Pk, Ck = np.asarray(P, float)[keep][None], np.asarray(C, float)[keep][None]
     L = float(max(np.median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
-    r0, _ = _chain_residual_jacobian(Pk, Ck, np.asarray(X0, float)[None], np.asarray(W0, float)[None],
-                                     np.array([L]))
+    r0 = _chain_error(Pk, Ck, np.asarray(X0, float)[None], np.asarray(W0, float)[None],
+                      np.array([L]))[2]
     X, W, ok = refine_chain_many(Pk, Ck, X0, W0, iterations=REFINE_ITERATIONS)
     if not ok[0]:
         raise SolveError("the least-squares polish of X on the pose chains did not converge",
                          {"n_samples": int(len(keep))})
-    r1, _ = _chain_residual_jacobian(Pk, Ck, X, W, np.array([L]))
+    r1 = _chain_error(Pk, Ck, X, W, np.array([L]))[2]
     X, W = X[0], W[0]
     figures = {
         "applied": True,
@@ -528,14 +534,20 @@ def _chain_residual_jacobian(P, C, X, W, L):
     X exp(dx) gives E exp(Ad(inv C) dx), W exp(dw) gives E exp(-Ad(inv E) dw);
     for E exp(xi), xi = [phi; rho], the rotation part L * log(R_E) moves by L * J_r^-1(log R_E) phi
     and the translation t_E by R_E rho (J_r(w) = J_l(-w))."""
-    E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
-    w = se3.so3_log(E[..., :3, :3])
-    r = np.concatenate([L[:, None, None] * w, E[..., :3, 3]], axis=-1)
+    E, w, r = _chain_error(P, C, X, W, L)
     D = np.zeros(E.shape[:-2] + (6, 6))
     D[..., :3, :3] = L[:, None, None, None] * se3.left_jacobian_inv(-w)
     D[..., 3:, 3:] = E[..., :3, :3]
     J = np.concatenate([D @ se3.adjoint(se3.inv(C)), -(D @ se3.adjoint(se3.inv(E)))], axis=-1)
     return r, J
+
+
+def _chain_error(P, C, X, W, L):
+    """(E, log(R_E), residual) of _chain_residual_jacobian, without the Jacobian (refine_chain's
+    RMS figures before and after need only the residual)."""
+    E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
+    w = se3.so3_log(E[..., :3, :3])
+    return E, w, np.concatenate([L[:, None, None] * w, E[..., :3, 3]], axis=-1)
 
 
 def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
@@ -611,8 +623,6 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
     roles of base and tcp swap (P = inv(T_base_tcp)), so X = inv(gripper2cam) and
     T_world_board = inv(base2world).
     """
-    import cv2
-
     if method not in ROBOT_WORLD_METHODS:
         raise InputError(f"robot-world method: expected one of {', '.join(ROBOT_WORLD_METHODS)}, "
                          f"got '{method}'")
@@ -624,6 +634,20 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
         raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
                          {"n": int(len(P0))})
     P = robot_side(P0, setup)
+    X, W = _robot_world(P, C, method)
+    chains = P @ X @ C
+    return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,
+                            name=unknown_name(setup), board_rot_deg=se3.rotation_error_deg(W, chains),
+                            board_trans_mm=se3.translation_error_mm(W, chains))
+
+
+def _robot_world(P, C, method: str):
+    """(X, T_world_board) of cv2.calibrateRobotWorldHandEye on validated poses, P the robot side:
+    OpenCV's "world2cam" = C, "base2gripper" = inv(P); X = inv(gripper2cam), W = inv(base2world)
+    (solve_robot_world's names).  solve_poses calls this directly: its poses are checked already,
+    and it reads only X and W."""
+    import cv2
+
     flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
     world2cam = C
     base2gripper = se3.inv(P)
@@ -640,9 +664,4 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
                              np.asarray(t_g2c, dtype=float).reshape(3))
     if not (np.all(np.isfinite(base2world)) and np.all(np.isfinite(gripper2cam))):
         raise SolveError(f"OpenCV {method} returned no finite answer", {"n": int(len(P))})
-    X = se3.inv(gripper2cam)
-    W = se3.inv(base2world)
-    chains = P @ X @ C
-    return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,
-                            name=unknown_name(setup), board_rot_deg=se3.rotation_error_deg(W, chains),
-                            board_trans_mm=se3.translation_error_mm(W, chains))
+    return se3.inv(gripper2cam), se3.inv(base2world)
