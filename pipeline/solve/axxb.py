@@ -453,7 +453,7 @@ def _iterate_mean(T: np.ndarray, M: np.ndarray, w, max_iter: int = 100, what: st
     size = np.inf
     for k in range(max_iter):
         step = _wsum_cols(_log_relative(T, M), w)
-        size = max(float(np.linalg.norm(step[:3])), float(np.linalg.norm(step[3:])) / scale)
+        size = max(_norm(step[:3]), _norm(step[3:]) / scale)     # _norm: np.linalg.norm's value
         M = M @ se3.se3_exp(step)
         if size < 1e-12 or (size < 1e-9 and size >= prev):
             return M, k + 1

@@ -126,6 +126,48 @@ def closed_form_many(A, B, scale_free: bool = False, logs=None):
     return X, S[:, 1], (x[:, 3] if scale_free else np.ones(K))
 
 
+def _nearest_rotations(M):
+    """se3.project_to_so3 of a stack M (K, 3, 3) of near-rotations (the means of a draw's three
+    chains): where det(M) > 0 and M is not near singular, the nearest rotation U V^T is M's
+    orthogonal polar factor, which Newton's iteration X <- (g X + X^-T / g) / 2 (g = det(X)^(-1/3),
+    X^-T from the cofactors) reaches in 3-5 vectorised steps from a near-rotation (quadratic
+    convergence, within ~1e-15 of the SVD's answer); the other rows (det <= 0, nearly singular,
+    not converged) go through se3.project_to_so3.
+
+    Why: LAPACK's SVD costs ~2.6 us per 3 x 3 matrix, 1 ms for the consensus's ~380 means; these
+    steps about half of that."""
+    K = len(M)
+    R = np.empty((K, 3, 3))
+    cof, det = _cofactors(M)
+    ok = det > POLAR_MIN_DET * np.einsum("kij,kij->k", M, M) ** 1.5
+    X, cof, det = M[ok], cof[ok], det[ok]
+    for _ in range(POLAR_STEPS):
+        g = det ** (-1.0 / 3.0)
+        Xn = 0.5 * (g[:, None, None] * X + cof / (g * det)[:, None, None])
+        step = np.abs(Xn - X).max() if len(X) else 0.0
+        X = Xn
+        if step < 1e-14:
+            break
+        cof, det = _cofactors(X)
+    idx = np.flatnonzero(ok)
+    ortho = np.abs(np.einsum("kji,kjl->kil", X, X) - np.eye(3)).max(axis=(1, 2)) < 1e-12
+    ok[idx[~ortho]] = False
+    R[idx[ortho]] = X[ortho]
+    if not ok.all():
+        R[~ok] = se3.project_to_so3(M[~ok])
+    return R
+
+
+POLAR_STEPS = 20            # Newton steps at most (converged rows stop the loop far earlier)
+POLAR_MIN_DET = 1e-9        # det(M) / ||M||_F^3 below this: the SVD decides
+
+
+def _cofactors(X):
+    """(cofactor matrices, determinants) of a stack of 3 x 3 (X^-T = cofactors / det)."""
+    cof = np.cross(X[:, [1, 2, 0]], X[:, [2, 0, 1]])
+    return cof, np.einsum("kj,kj->k", X[:, 0], cof[:, 0])
+
+
 def _draws(n: int, count: int, rng) -> np.ndarray:
     """(count, 3) sample triples, distinct within a draw: the triples of `count` successive
     `rng.choice(n, 3, replace=False)` calls, computed in one vectorised pass.
@@ -273,7 +315,7 @@ def _chain_costs(P, C, X, W, L, s=None):
 def _mean_chain(E):
     """The mean of chains (K, m, 4, 4): rotations averaged then projected, translations averaged."""
     M = E.mean(axis=1)
-    M[:, :3, :3] = se3.project_to_so3(M[:, :3, :3])
+    M[:, :3, :3] = _nearest_rotations(M[:, :3, :3])
     M[:, 3] = [0.0, 0.0, 0.0, 1.0]
     return M
 
