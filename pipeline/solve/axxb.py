@@ -88,12 +88,15 @@ def _find_blas_thread_controls(libdirs) -> list:
     one thread and restore the previous setting afterwards.
     """
     import ctypes
-    import glob
     import os
 
     out = []
     for libdir in libdirs:
-        for path in sorted(glob.glob(os.path.join(libdir, "*openblas*"))):
+        try:
+            names = sorted(f for f in os.listdir(libdir) if "openblas" in f)
+        except OSError:
+            continue
+        for path in (os.path.join(libdir, f) for f in names):
             try:
                 lib = ctypes.CDLL(path)
             except OSError:  # pragma: no cover - not loadable here: leave it alone
@@ -114,7 +117,6 @@ _BLAS = {"numpy": None, "cv2": None}     # found on first use; OpenCV's once cv2
 
 def _blas_thread_controls() -> list:
     """(get, put) of numpy's OpenBLAS and, once cv2 has been imported, OpenCV's (no import here)."""
-    import glob
     import os
     import sys
 
@@ -123,7 +125,9 @@ def _blas_thread_controls() -> list:
             [os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")])
     if _BLAS["cv2"] is None and getattr(sys.modules.get("cv2"), "__file__", None):
         site = os.path.dirname(os.path.dirname(sys.modules["cv2"].__file__))
-        _BLAS["cv2"] = _find_blas_thread_controls(glob.glob(os.path.join(site, "opencv*.libs")))
+        _BLAS["cv2"] = _find_blas_thread_controls(
+            [os.path.join(site, f) for f in os.listdir(site)
+             if f.startswith("opencv") and f.endswith(".libs")])
     return _BLAS["numpy"] + (_BLAS["cv2"] or [])
 
 
