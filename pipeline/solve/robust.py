@@ -285,31 +285,31 @@ def _chain_costs(P, C, X, W, L, s=None):
     figures, computed without forming the K x n chain products.
 
     The chain `P[i] X C[i]` is linear in y = [vec(R_X), t_X, 1, s vec(R_X)], so its rotation and
-    translation for every (k, i) come out of one (K x 22)(22 x 12n) product; the angle of
+    translation less W's for every (k, i) come out of one (K x 34)(34 x 12n) product; the angle of
     inv(W) P X C is read from ||R_P R_X R_C - R_W||_F = 2 sqrt(2) sin(angle / 2) (the difference
     itself, so small angles keep their digits) and the translation's norm is that of
     (P X C)_t - t_W (R_W^T keeps norms)."""
     n, K = len(P), len(X)
     RP, tP, RC, tC = P[:, :3, :3], P[:, :3, 3], C[:, :3, :3], C[:, :3, 3]
-    M = np.zeros((n, 12, 22))
+    M = np.zeros((n, 12, 34))
     # rotation rows (a, d): sum_bc R_P[a, b] R_X[b, c] R_C[c, d]
     M[:, :9, :9] = np.einsum("nab,ncd->nadbc", RP, RC).reshape(n, 9, 9)
     # translation rows a: R_P (s R_X t_C + t_X) + t_P
     M[:, 9:, 9:12] = RP
     M[:, 9:, 12] = tP
-    M[:, 9:, 13:] = np.einsum("nab,nc->nabc", RP, tC).reshape(n, 3, 9)
-    y = np.empty((K, 22))
+    M[:, 9:, 13:22] = np.einsum("nab,nc->nabc", RP, tC).reshape(n, 3, 9)
+    M[:, :, 22:] = -np.eye(12)          # minus the board pose [vec(R_W), t_W], in the product
+    y = np.empty((K, 34))
     y[:, :9] = X[:, :3, :3].reshape(K, 9)
     y[:, 9:12] = X[:, :3, 3]
     y[:, 12] = 1.0
-    y[:, 13:] = y[:, :9] if s is None else y[:, :9] * np.asarray(s, float)[:, None]
-    D = (y @ M.reshape(n * 12, 22).T).reshape(K, n, 12)
-    D[..., :9] -= W[:, None, :3, :3].reshape(K, 1, 9)
-    D[..., 9:] -= W[:, None, :3, 3]
-    D *= D
-    fro = np.sqrt(D[..., :9].sum(axis=-1))
+    y[:, 13:22] = y[:, :9] if s is None else y[:, :9] * np.asarray(s, float)[:, None]
+    y[:, 22:31] = W[:, :3, :3].reshape(K, 9)
+    y[:, 31:] = W[:, :3, 3]
+    D = (y @ M.reshape(n * 12, 34).T).reshape(K, n, 12)
+    fro = np.sqrt(np.einsum("kni,kni->kn", D[..., :9], D[..., :9]))
     angle = 2.0 * np.arcsin(np.minimum(fro / (2.0 * np.sqrt(2.0)), 1.0))
-    return L * angle + np.sqrt(D[..., 9:].sum(axis=-1))
+    return L * angle + np.sqrt(np.einsum("kni,kni->kn", D[..., 9:], D[..., 9:]))
 
 
 def _mean_chain(E):
