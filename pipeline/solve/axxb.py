@@ -74,57 +74,88 @@ class AXXBResult:
 
 # ------------------------------------------------------------------------------------ helpers
 
-def _find_blas_thread_control():
-    """numpy's bundled OpenBLAS set/get-threads functions, or None (other builds: no-op).
+def _find_blas_thread_controls(libdirs) -> list:
+    """The (get, put) thread functions of each OpenBLAS bundled in `libdirs` (a pip wheel's
+    `<package>.libs` folders: numpy's scipy-openblas, OpenCV's own OpenBLAS); [] for any other
+    build (threading is then left alone).
 
     Why: the per-sample work here is tall-skinny products ((n x 16)(16 x 7)); multithreaded OpenBLAS
     splits them across threads that spin-wait, and on this shared 2-core machine that measured 1.7 ms
-    single-threaded vs 17-88 ms threaded under load.  The solvers therefore run BLAS on one thread
-    and restore the previous setting afterwards.
+    single-threaded vs 17-88 ms threaded under load.  OpenCV's hand-eye methods solve their stacked
+    systems through its own OpenBLAS, whose woken threads spin the same way (and keep spinning
+    while the next numpy code runs): the solve stage measured 26-30 ms CPU with both libraries on
+    one thread against 47-90 ms with both threaded, under load.  The solvers therefore run BLAS on
+    one thread and restore the previous setting afterwards.
     """
-    try:
-        import ctypes
-        import glob
-        import os
+    import ctypes
+    import os
 
-        libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
-        for path in glob.glob(os.path.join(libdir, "*openblas*")):
-            lib = ctypes.CDLL(path)
-            for suffix in ("64_", "_64_", ""):
-                get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
-                put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
+    out = []
+    for libdir in libdirs:
+        try:
+            names = sorted(f for f in os.listdir(libdir) if "openblas" in f)
+        except OSError:
+            continue
+        for path in (os.path.join(libdir, f) for f in names):
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:  # pragma: no cover - not loadable here: leave it alone
+                continue
+            for name in ("scipy_openblas_{}_num_threads64_", "scipy_openblas_{}_num_threads_64_",
+                         "scipy_openblas_{}_num_threads", "openblas_{}_num_threads"):
+                get = getattr(lib, name.format("get"), None)
+                put = getattr(lib, name.format("set"), None)
                 if get is not None and put is not None:
                     put.argtypes = [ctypes.c_int]
-                    return get, put
-    except Exception:  # pragma: no cover - any other BLAS build: leave threading alone
-        return None
-    return None
+                    out.append((get, put))
+                    break
+    return out
 
 
-_BLAS_THREADS = _find_blas_thread_control()
+_BLAS = {"numpy": None, "cv2": None}     # found on first use; OpenCV's once cv2 is imported
+
+
+def _blas_thread_controls() -> list:
+    """(get, put) of numpy's OpenBLAS and, once cv2 has been imported, OpenCV's (no import here)."""
+    import os
+    import sys
+
+    if _BLAS["numpy"] is None:
+        _BLAS["numpy"] = _find_blas_thread_controls(
+            [os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")])
+    if _BLAS["cv2"] is None and getattr(sys.modules.get("cv2"), "__file__", None):
+        site = os.path.dirname(os.path.dirname(sys.modules["cv2"].__file__))
+        _BLAS["cv2"] = _find_blas_thread_controls(
+            [os.path.join(site, f) for f in os.listdir(site)
+             if f.startswith("opencv") and f.endswith(".libs")])
+    return _BLAS["numpy"] + (_BLAS["cv2"] or [])
 
 
 @contextlib.contextmanager
-def _one_blas_thread():
-    if _BLAS_THREADS is None:
-        yield
-        return
-    get, put = _BLAS_THREADS
-    before = get()
-    if before == 1:
-        yield
-        return
-    put(1)
+def one_blas_thread():
+    """BLAS on one thread inside (numpy's and OpenCV's OpenBLAS), the previous setting after
+    (_find_blas_thread_controls says why); the solve stage runs inside one."""
+    try:
+        controls = _blas_thread_controls()
+    except Exception:  # pragma: no cover - any other BLAS build: leave threading alone
+        controls = []
+    changed = []
+    for get, put in controls:
+        before = get()
+        if before != 1:
+            put(1)
+            changed.append((put, before))
     try:
         yield
     finally:
-        put(before)
+        for put, before in changed:
+            put(before)
 
 
 def _single_blas_thread(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        with _one_blas_thread():
+        with one_blas_thread():
             return fn(*args, **kwargs)
     return wrapper
 
@@ -426,7 +457,7 @@ def _iterate_mean(T: np.ndarray, M: np.ndarray, w, max_iter: int = 100, what: st
     size = np.inf
     for k in range(max_iter):
         step = _wsum_cols(_log_relative(T, M), w)
-        size = max(float(np.linalg.norm(step[:3])), float(np.linalg.norm(step[3:])) / scale)
+        size = max(_norm(step[:3]), _norm(step[3:]) / scale)     # _norm: np.linalg.norm's value
         M = M @ se3.se3_exp(step)
         if size < 1e-12 or (size < 1e-9 and size >= prev):
             return M, k + 1
@@ -477,16 +508,18 @@ def _covariance_and_mean_twist(T, M):
 
 # --------------------------------------------------------------------------- degeneracy checks
 
-def rotation_axis_scatter(A) -> dict:
+def rotation_axis_scatter(A, omega=None) -> dict:
     """Figures of how the motions' rotation axes spread (for the "all about one axis" check).
 
     `axis_scatter_eigenvalues`: ascending eigenvalues of mean(n n^T) over the unit axes of the motions
     that turn more than MIN_ROTATION_RAD (they sum to 1; a single axis gives [0, 0, 1]);
     `axis_spread_deg` = atan(sqrt(l2 / l3)), about the RMS angle of the axes from their main direction
     in the best second direction; `rotation_deg_min/median/max`; `n_rotating`; `n`.
+    `omega`: the rotation vectors of A where already computed.
     """
     A = _as_stack(A, "A")
-    omega = se3.so3_log(A[:, :3, :3])
+    if omega is None:
+        omega = se3.so3_log(A[:, :3, :3])
     theta = np.linalg.norm(omega, axis=1)
     turning = theta > MIN_ROTATION_RAD
     out = {"n": int(len(A)), "n_rotating": int(turning.sum()),
@@ -511,8 +544,10 @@ def _check_motions(A, B):
                              {"n": int(len(S)), "min": MIN_MOTIONS})
 
 
-def _check_axes(A, min_axis_spread_deg: float, extra: dict | None = None):
-    sc = rotation_axis_scatter(A)
+def _check_axes(A, min_axis_spread_deg: float, extra: dict | None = None, sc: dict | None = None):
+    """rotation_axis_scatter(A) (or `sc`, that of A computed already), raising SolveError where
+    fewer than 2 motions turn or the axes spread less than `min_axis_spread_deg`."""
+    sc = rotation_axis_scatter(A) if sc is None else sc
     figures = {"n_rotating": sc["n_rotating"], "rotation_deg_max": sc["rotation_deg_max"],
                "axis_spread_deg": sc["axis_spread_deg"],
                "axis_scatter_eigenvalues": sc["axis_scatter_eigenvalues"], **(extra or {})}
@@ -698,16 +733,16 @@ def _stack_pass(T, name, new_mean_stats: bool, mean_variant, converge: bool = Fa
 
 
 def _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap, min_axis_spread_deg,
-                        guard_ratio, stats=None, sample=None):
+                        guard_ratio, stats=None, sample=None, axis_scatter=None):
     """`stats`: (_stack_statistics of A, of B) when already computed (solve_axxb computes the new
     mean's first: they also test the inputs' finiteness).  `sample`: the pairs of _pair_sample
-    (paired only)."""
+    (paired only).  `axis_scatter`: rotation_axis_scatter(A) where already computed."""
     if stats is None:
         stats = (_stack_statistics(A, method, mean_variant),
                  _stack_statistics(B, method, mean_variant))
     (M_A, S_A, _), (M_B, S_B, _) = stats
     diag, Q_A, Q_B = _batch_figures(A, B, method, tx, mean_variant, paired, stats)
-    _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg)
+    _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg, axis_scatter)
     X, choice = _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_ratio,
                                    sample)
     diag.update(choice)
@@ -736,14 +771,14 @@ def _batch_figures(A, B, method, tx, mean_variant, paired, stats):
     return diag, Q_A, Q_B
 
 
-def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg):
+def _require_eig_gap(A, diag, min_eig_gap, min_axis_spread_deg, axis_scatter=None):
     """SolveError unless the eigenvalues of both S11 are distinct enough to fix principal axes."""
     min_gap = diag["eig_min_rel_gap"]
     if not min_gap >= min_eig_gap:
         figures = {"relative_gap": float(min_gap), "min_gap": min_eig_gap,
                    "eigenvalues_A": diag["eigenvalues_A"], "eigenvalues_B": diag["eigenvalues_B"]}
         # A one-dimensional rotation cloud is usually all rotations about one axis: name it so.
-        _check_axes(A, min_axis_spread_deg, figures)
+        _check_axes(A, min_axis_spread_deg, figures, axis_scatter)
         raise SolveError(isotropy_sentence(diag["eig_rel_gaps_A"] + diag["eig_rel_gaps_B"],
                                            min_eig_gap), figures)
 
@@ -849,7 +884,8 @@ def _kronecker_one_step(A, B, chunk: int = 8192):
         # (t_B^T kron I3) vec(R) = R t_B
         L[:, 9:, :9] = np.einsum("nk,ij->nikj", tB, I3).reshape(n, 3, 9)
         L[:, 9:, 9:] = I3 - RA
-        N += np.einsum("nki,nkj->ij", L, L)
+        Lf = L.reshape(-1, 12)
+        N += Lf.T @ Lf                # one BLAS product (the einsum over n measured 6x slower)
         r += np.einsum("nki,nk->i", L[:, 9:, :], tA)
     sol = np.linalg.solve(N, r)
     R = _nearest_rotation(sol[:9].reshape(3, 3, order="F"))
@@ -1024,7 +1060,8 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
                mean_variant: str = "second-order", *, paired: bool | None = None,
                min_eig_gap: float = MIN_EIG_GAP, min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG,
                guard_ratio: float = GUARD_RATIO,
-               opencv_max_motions: int = OPENCV_MAX_MOTIONS, converge: bool = False) -> AXXBResult:
+               opencv_max_motions: int = OPENCV_MAX_MOTIONS, converge: bool = False,
+               axis_scatter: dict | None = None) -> AXXBResult:
     """Solve A X = X B.  A (n,4,4) robot motions, B (m,4,4) camera motions -> AXXBResult.
 
     `method` is one of METHODS.  The Batch family (`new-mean`, `batch`) uses only the two sets' means
@@ -1047,7 +1084,8 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
 
     Pairwise methods need len(A) == len(B) with A[k] corresponding to B[k].  OpenCV's methods get the
     absolute poses chained from the motions (chain_poses_from_motions) and form all O(n^2) pairs of
-    them, so they refuse more than `opencv_max_motions` motions.
+    them, so they refuse more than `opencv_max_motions` motions.  `axis_scatter`: the
+    rotation_axis_scatter of A where the caller has it already (solve_poses: observability).
 
     Raises SolveError (with figures) for fewer than 3 motions, all rotations about one axis, and
     (Batch family) nearly equal eigenvalues of the rotation covariance S11.
@@ -1081,11 +1119,12 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     if method in BATCH_FAMILY:
         X, diag = _solve_batch_family(A, B, method, tx, mean_variant, paired, min_eig_gap,
                                       min_axis_spread_deg, guard_ratio,
-                                      stats=(stats_A, stats_B) if nm else None, sample=sample)
+                                      stats=(stats_A, stats_B) if nm else None, sample=sample,
+                                      axis_scatter=axis_scatter)
         if nm:
             diag.update(info, mean_converged=bool(converge))
     else:
-        _check_axes(A, min_axis_spread_deg)
+        _check_axes(A, min_axis_spread_deg, sc=axis_scatter)
         diag = {"n_A": int(len(A)), "n_B": int(len(B)), "paired": True}
         try:
             X = _solve_pairwise(A, B, method, diag, opencv_max_motions)
