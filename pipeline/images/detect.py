@@ -291,7 +291,13 @@ def thumbnail_of(image: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray | No
         return None
     h, w = img.shape[:2]
     s = width / float(w)
-    return cv2.resize(img, (int(width), max(1, int(round(h * s)))), interpolation=cv2.INTER_AREA)
+    size = (int(width), max(1, int(round(h * s))))
+    if w >= 2 * width and w % 2 == 0 and h % 2 == 0:
+        # A 2x2 box first (OpenCV's integer-factor area path), then the area average to the
+        # width: the same picture to within a grey level or two, at well under half the cost of
+        # one area resize by a fractional factor (a millisecond per 0.4 MP photo).
+        img = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
 def thumbnail_jpeg_of(image: np.ndarray, width: int = THUMB_WIDTH) -> bytes | None:
@@ -737,6 +743,40 @@ def _sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+class KnownHash(NamedTuple):
+    """A file's sha256 as a caller hashed it, with the size and modification time it had then
+    (`known_hash`): detection takes the hash instead of computing it again while both still hold."""
+
+    sha256: str
+    size: int
+    mtime_ns: int
+
+    def matches(self, st: os.stat_result | None) -> bool:
+        return st is not None and st.st_size == self.size and st.st_mtime_ns == self.mtime_ns
+
+
+def known_hash(path: str | os.PathLike) -> "KnownHash | Reason":
+    """The sha256 of a regular image file with the stat it was taken under, or the Reason the
+    entry is no readable image file (never opened when it is not a regular file: a FIFO would
+    block).  The stat is taken before the bytes are read and checked again after: a file that
+    changed meanwhile is hashed again."""
+    from pipeline.core.fileio import sha256_file
+
+    why = entry_reason(path)
+    if why is not None:
+        return why
+    try:
+        for _ in range(3):
+            st = os.stat(path)
+            sha = sha256_file(path)
+            again = os.stat(path)
+            if (again.st_size, again.st_mtime_ns) == (st.st_size, st.st_mtime_ns):
+                return KnownHash(sha, st.st_size, st.st_mtime_ns)
+        return KnownHash(sha, -1, -1)      # still changing: a hash that detection will not take
+    except OSError as exc:
+        return _unreadable(exc)
+
+
 _HASHER: dict = {}
 
 
@@ -754,17 +794,23 @@ def _hasher():
 
 
 def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSettings | None = None,
-                data: bytes | None = None) -> Detection:
-    """Read, hash, decode and detect one file; failures come back as reasons, never exceptions."""
+                data: bytes | None = None, known: "KnownHash | None" = None) -> Detection:
+    """Read, hash, decode and detect one file; failures come back as reasons, never exceptions.
+    `known`: the file's sha256 as the caller hashed it, taken instead of hashing again when the
+    file read here still has the size and modification time it had then."""
     p = Path(path)
+    st = None
     if data is None:
-        data, why = read_file_bytes(p)
+        data, why, st = _read_file(p)
         if data is None:
             return Detection.failure(p.name, why)
+    sha = known.sha256 if known is not None and known.matches(st) else None
     # Hash on a helper thread while the image decodes: both release the GIL, so the hash costs no
     # wall time when a core is free (it is ~5 % of the per-image work on 1 MB PNGs otherwise).
-    pending = _hasher().submit(_sha256_hex, data) if len(data) > (1 << 16) else None
-    sha = _sha256_hex(data) if pending is None else None
+    pending = None
+    if sha is None:
+        pending = _hasher().submit(_sha256_hex, data) if len(data) > (1 << 16) else None
+        sha = _sha256_hex(data) if pending is None else None
     # Colour decode + cvtColor, as a user's own OpenCV code would do: the decoder's direct grey
     # output differs by one grey level in a third of the pixels and moves marginal corners.
     img, why = decode_image(data, p.name)
@@ -837,23 +883,29 @@ def _over_size(size: int) -> Reason | None:
 def read_file_bytes(path: str | os.PathLike) -> tuple[bytes | None, Reason | None]:
     """(the bytes of one image file, None), or (None, Reason) for an entry that is no regular file
     or is too large, or an OS error.  Opened without blocking (a FIFO is refused, not waited on)."""
+    data, why, _ = _read_file(path)
+    return data, why
+
+
+def _read_file(path: str | os.PathLike):
+    """read_file_bytes, and the stat of the open file the bytes came from (None on failure)."""
     p = Path(path)
     why = entry_reason(p)
     if why is not None:
-        return None, why
+        return None, why, None
     try:
         fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
-        return None, entry_reason(p) or _unreadable(exc)
+        return None, entry_reason(p) or _unreadable(exc), None
     try:
         st = os.fstat(fd)           # the entry may have been swapped since the stat above
         why = _not_a_file(st.st_mode) or _over_size(st.st_size)
         if why is not None:
-            return None, why
+            return None, why, None
         with os.fdopen(fd, "rb", closefd=False) as fh:
-            return fh.read(), None
+            return fh.read(), None, st
     except OSError as exc:
-        return None, _unreadable(exc)
+        return None, _unreadable(exc), None
     finally:
         os.close(fd)
 
@@ -969,8 +1021,8 @@ def _init_worker():
 
 
 def _work(job):
-    path, board, settings = job
-    return detect_file(path, board, settings)
+    path, board, settings, known = job
+    return detect_file(path, board, settings, known=known)
 
 
 _POOLS: dict = {}
@@ -981,6 +1033,10 @@ POOL_RESTART_S = 0.15  # workers forked from a forkserver this process already r
 def _pool_start_estimate() -> float:
     """Seconds a new pool is expected to take to start: less when this process's forkserver (which
     outlives a dropped pool) is already running, so only the workers are forked."""
+    import sys
+
+    if "multiprocessing.forkserver" not in sys.modules:
+        return POOL_START_S         # never imported here, so never started: no import to ask
     try:
         from multiprocessing import forkserver
 
@@ -1056,14 +1112,16 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
                   cache_dir: str | os.PathLike | None | bool = None, progress: bool = True,
                   settings: DetectorSettings | None = None,
                   on_result: Callable[[Detection], None] | None = None,
-                  stats: FolderStats | None = None) -> list[Detection]:
+                  stats: FolderStats | None = None,
+                  known: dict[str, KnownHash] | None = None) -> list[Detection]:
     """Detect the board in every image of `folder` (png, jpg, jpeg, tif, tiff, bmp; not recursive).
 
     workers: processes (None: all cores; 1: in this process). cache_dir: None -> the user cache
     (`$XDG_CACHE_HOME/handeye/detect`), False -> no cache. Results are cached as they arrive (an
     interrupted run keeps its work), returned sorted by file name; files that are not images get a
     reason, and images whose size differs from the folder's most common size are marked unusable.
-    Raises InputError only for a missing folder; an empty folder returns [].
+    Raises InputError only for a missing folder; an empty folder returns [].  known: {file name:
+    KnownHash} for files the caller hashed already (`known_hash`), so they are not hashed again.
 
     The pool's workers start from a forkserver (Linux) and stay alive for later calls; as with any
     multiprocessing start method other than fork, a script calling this with workers > 1 needs the
@@ -1081,15 +1139,16 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
     nworkers = max(1, int(workers) if workers else usable_cores())
     sink = _Collector(cache, results, stats, on_result, _progress_bar(progress, len(todo)),
                       threaded=cache.root is not None and len(todo) > 1)
+    job = functools.partial(_job, board=board, settings=settings, known=known or {})
     try:
         if workers is None and nworkers > 1 and nworkers not in _POOLS and len(todo) > 1:
-            nworkers, todo = _first_then_choose(todo, board, settings, sink, nworkers)
+            nworkers, todo = _first_then_choose(todo, job, sink, nworkers)
         stats.workers = (min(nworkers, len(todo)) if len(todo) > 1 else 1) if stats.computed + len(todo) else 0
         if nworkers == 1 or len(todo) < 2:
             for p, st in todo:
-                sink.done(p, st, detect_file(p, board, settings))
+                sink.done(p, st, _work(job(p)))
         else:
-            _run_pool(todo, board, settings, sink, nworkers)
+            _run_pool(todo, job, sink, nworkers)
     finally:
         sink.close()
     sink.check()
@@ -1171,27 +1230,35 @@ class _Collector:
             f.result()   # store swallows OSError; anything else is a bug to see
 
 
-def _first_then_choose(todo, board: BoardSpec, settings: DetectorSettings, sink: _Collector,
-                       nworkers: int):
+def _job(p: Path, board: BoardSpec, settings: DetectorSettings, known: dict) -> tuple:
+    """What `_work` needs to detect one file (picklable: it goes to the pool's workers)."""
+    return str(p), board, settings, known.get(p.name)
+
+
+def _first_then_choose(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: int):
     """Automatic choice of workers: (workers, the files still to do).  Starting the workers costs
     ~POOL_START_S once per process (less from a forkserver already running:
-    `_pool_start_estimate`); the first image is timed here and the pool started only when the rest
-    would finish sooner with it."""
-    (p, st), rest = todo[0], todo[1:]
-    t0 = time.perf_counter()
-    sink.done(p, st, detect_file(p, board, settings))
-    per_image = time.perf_counter() - t0
+    `_pool_start_estimate`); the first two images are detected here, and the pool is started only
+    when the rest would finish sooner with it, at the wall time the quicker of the two took (the
+    first pays once for what every later image reuses: the detector's construction, the decoder's
+    set-up, OpenCV's thread pool; on 1280x720 PNGs about twice a later image's time)."""
+    per_image = float("inf")
+    for p, st in todo[:2]:
+        t0 = time.perf_counter()
+        sink.done(p, st, _work(job(p)))
+        per_image = min(per_image, time.perf_counter() - t0)
+    rest = todo[2:]
     if len(rest) * per_image * (1.0 - 1.0 / nworkers) < _pool_start_estimate():
         nworkers = 1
     return nworkers, rest
 
 
-def _run_pool(todo, board: BoardSpec, settings: DetectorSettings, sink: _Collector, nworkers: int):
+def _run_pool(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: int):
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
 
     ex = _get_pool(nworkers)
-    futs = {ex.submit(_work, (str(p), board, settings)): (p, st) for p, st in todo}
+    futs = {ex.submit(_work, job(p)): (p, st) for p, st in todo}
     try:
         for fut in as_completed(futs):
             p, st = futs[fut]

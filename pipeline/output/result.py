@@ -60,6 +60,13 @@ def software_versions() -> dict:
     out = {"handeye": __version__, "python": platform.python_version(), "numpy": np.__version__}
     for mod in ("scipy", "cv2", "yaml", "matplotlib"):
         m = sys.modules.get(mod)
+        if m is None and mod == "scipy":
+            # Its version file, where a run never needed scipy itself (importing the package
+            # for one string was a third of writing the result).
+            v = _scipy_version_unimported()
+            if v is not None:
+                out["scipy"] = v
+                continue
         if m is None and mod in ("scipy", "cv2"):
             try:
                 m = __import__(mod)
@@ -69,6 +76,23 @@ def software_versions() -> dict:
             out["opencv" if mod == "cv2" else ("pyyaml" if mod == "yaml" else mod)] = \
                 getattr(m, "__version__", "unknown")
     return out
+
+
+def _scipy_version_unimported() -> str | None:
+    """`scipy.__version__` read from the installed package's `version.py` without importing
+    scipy (which sets `__version__` from that file's `version`), or None where it cannot be read."""
+    import importlib.util
+    import re
+
+    try:
+        spec = importlib.util.find_spec("scipy")
+        if spec is None or not spec.origin:
+            return None
+        text = (Path(spec.origin).parent / "version.py").read_text(encoding="utf-8")
+    except (ImportError, OSError, ValueError):
+        return None
+    m = re.search(r"^version\s*=\s*['\"]([^'\"]+)['\"]\s*$", text, re.M)
+    return m.group(1) if m else None
 
 
 # ------------------------------------------------------------------------------------ the blocks

@@ -187,13 +187,18 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     from pipeline.images.board import board_key
 
     files = image_files(cfg.images)
-    hashes = {p.name: image_hash(p) for p in files}
+    # Hashed once: the stage key's hashes are the ones detection records (det.known_hash).
+    known = {p.name: det.known_hash(p) for p in files}
+    hashes = {n: k.sha256 if isinstance(k, det.KnownHash) else image_hash(cfg.images / n)
+              for n, k in known.items()}
     settings = det.DetectorSettings().to_dict()
 
     def compute():
         cache = None if runner.work_dir is None else runner.work_dir / "cache"
         return list(det.detect_folder(cfg.images, board, cache_dir=cache if cache else False,
-                                      progress=progress))
+                                      progress=progress,
+                                      known={n: k for n, k in known.items()
+                                             if isinstance(k, det.KnownHash)}))
 
     def save(dets, folder):
         det.write_detections(folder / "detections.json", dets, board)
