@@ -209,6 +209,21 @@ _YAML_WORDS = frozenset({"y", "n", "yes", "no", "on", "off", "true", "false", "n
 
 
 def _text(v: str) -> str:
+    # Keys repeat through a document and from one file to the next: each string is judged once.
+    out = _TEXTS.get(v)
+    if out is None:
+        out = _judged_text(v)
+        if len(v) <= 64:
+            if len(_TEXTS) >= 8192:
+                _TEXTS.clear()
+            _TEXTS[v] = out
+    return out
+
+
+_TEXTS: dict = {}
+
+
+def _judged_text(v: str) -> str:
     if _PLAIN_TEXT.fullmatch(v) and v.lower() not in _YAML_WORDS:
         return v
     # JSON's double-quoted strings are YAML's; characters YAML may not hold raw are escaped.

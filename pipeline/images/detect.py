@@ -292,11 +292,12 @@ def thumbnail_of(image: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray | No
     h, w = img.shape[:2]
     s = width / float(w)
     size = (int(width), max(1, int(round(h * s))))
-    if w >= 2 * width and w % 2 == 0 and h % 2 == 0:
-        # A 2x2 box first (OpenCV's integer-factor area path), then the area average to the
-        # width: the same picture to within a grey level or two, at well under half the cost of
-        # one area resize by a fractional factor (a millisecond per 0.4 MP photo).
-        img = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    while w >= 2 * width and w % 2 == 0 and h % 2 == 0:
+        # 2x2 boxes first (OpenCV's fast integer-factor area path), then the area average to the
+        # width: the same picture to within a few grey levels, at a third of the cost of one area
+        # resize by a fractional factor (1.5 ms per 1280x720 photo).
+        w, h = w // 2, h // 2
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 

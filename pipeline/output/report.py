@@ -203,8 +203,9 @@ def _thumbnail(row: dict, folder: Path | None, width: int = THUMB_WIDTH,
     corners = row.get("corners_px")
     if corners:
         colour = (40, 170, 40) if row.get("used") else (30, 30, 200)
-        for u, v in np.asarray(corners, float) * s:
-            cv2.circle(small, (int(round(u)), int(round(v))), 2, colour, -1, lineType=cv2.LINE_AA)
+        # rounded as round() does (half to even), all at once
+        for u, v in np.rint(np.asarray(corners, float).reshape(-1, 2) * s).astype(int).tolist():
+            cv2.circle(small, (u, v), 2, colour, -1, lineType=cv2.LINE_AA)
     ok, buf = cv2.imencode(".jpg", small, [int(cv2.IMWRITE_JPEG_QUALITY), 80])
     if not ok:
         return None

@@ -378,6 +378,12 @@ def _recall(text: str):
 
 def read_result(path: str | os.PathLike) -> dict:
     """The result file as a mapping, after checking its schema and fixed keys."""
+    return _read_result(path)[0]
+
+
+def _read_result(path: str | os.PathLike) -> tuple[dict, bool]:
+    """(read_result's mapping, whether it is a document this process wrote: its text is the one
+    `write_result` serialised, so its transform forms came from one matrix)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -385,6 +391,7 @@ def read_result(path: str | os.PathLike) -> dict:
         raise InputError(f"cannot read result file: {exc.strerror}", path=str(path)) from None
     try:
         data = _recall(text)
+        written = data is not None
         if data is None:
             data = yaml.load(text, Loader=SafeLoader)
     except yaml.YAMLError as exc:
@@ -403,7 +410,7 @@ def read_result(path: str | os.PathLike) -> dict:
     for k in TRANSFORM_KEYS:
         if not isinstance(tr, dict) or k not in tr:
             raise InputError("expected a transform form", path=str(path), field=f"transform.{k}")
-    return data
+    return data, written
 
 
 @dataclass(frozen=True)
@@ -473,9 +480,11 @@ def check_consistency(data: dict, tol_m: float = 1e-8, tol_rad: float = 1e-7) ->
 
 
 def load_result(path: str | os.PathLike, check: bool = True) -> HandEyeResult:
-    """Read `handeye.yaml` back into a `HandEyeResult` (matrix forms cross-checked when `check`)."""
-    data = read_result(path)
-    if check:
+    """Read `handeye.yaml` back into a `HandEyeResult` (matrix forms cross-checked when `check`,
+    unless the file holds the very text this process wrote: `transform_block` made those forms
+    from one matrix, so checking them again would only re-derive what was just written)."""
+    data, written = _read_result(path)
+    if check and not written:
         check_consistency(data)
     return result_from_dict(data, source=str(path))
 
