@@ -966,16 +966,18 @@ class _Cache:
         self.root = root
         self.key = _settings_key(board, settings) if root is not None else ""
         self.hits = 0
+        # A cache folder with no stat index yet (a new work folder) has nothing to look up.
+        self.empty = root is None or not (root / "paths").is_dir()
 
-    def _idx_path(self, path: Path) -> Path:
-        h = hashlib.sha1(str(path.resolve()).encode()).hexdigest()
+    def _idx_path(self, path: Path, resolved: str | None = None) -> Path:
+        h = hashlib.sha1((resolved or str(path.resolve())).encode()).hexdigest()
         return self.root / "paths" / h[:2] / f"{h}.json"
 
     def _entry_path(self, sha: str) -> Path:
         return self.root / "entries" / self.key / sha[:2] / f"{sha}.json"
 
     def lookup(self, path: Path, st: os.stat_result) -> Detection | None:
-        if self.root is None:
+        if self.root is None or self.empty:
             return None
         try:
             idx = json.loads(self._idx_path(path).read_text())
@@ -1003,8 +1005,9 @@ class _Cache:
 
                 d["thumbnail_jpeg_b64"] = base64.b64encode(det.thumbnail_jpeg).decode("ascii")
             write_text_atomic(self._entry_path(det.sha256), json.dumps(d), fsync=False)
-            write_text_atomic(self._idx_path(path), fsync=False, text=json.dumps(
-                {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+            resolved = str(path.resolve())
+            write_text_atomic(self._idx_path(path, resolved), fsync=False, text=json.dumps(
+                {"path": resolved, "size": st.st_size, "mtime_ns": st.st_mtime_ns,
                  "sha256": det.sha256}))
         except OSError:  # a read-only or full cache must not stop detection
             pass
