@@ -269,7 +269,7 @@ def _b64_bytes(text) -> bytes | None:
 # --- pure core -------------------------------------------------------------------------------
 
 THUMB_WIDTH = 230       # px, the report's thumbnail width
-THUMB_QUALITY = 90      # JPEG quality: the report re-encodes it after drawing the corners
+THUMB_QUALITY = 80      # JPEG quality: the report embeds it as it is (the corners drawn over it)
 
 
 def thumbnail_of(image: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray | None:

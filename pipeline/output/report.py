@@ -5,7 +5,9 @@ the thumbnails are the detector's (`thumbnails.json` beside the result, `report_
 made from the pixels detection decoded), else the photos are looked for beside the result
 (`report_data.images_dir`) and shrunk, and where both are gone the detected corners are drawn on a
 blank frame instead.  Plots are inline SVG drawn by hand (pipeline.output.svg) and thumbnails
-JPEG embedded as base64, so the file is one offline page that can be mailed or archived.
+JPEG embedded as base64 (the detector's as they are, the detected corners drawn over them as SVG
+dots; photos and blank frames with the corners drawn in), so the file is one offline page that can
+be mailed or archived.
 
 The first screen is what an integrator acts on: the verdict with its reasons, the next steps the
 result's `advice` block computed when the verdict is not good, and the answer in the forms people
@@ -53,6 +55,8 @@ code{font-size:.92em} code.hash,code.path{word-break:break-all}
 #summary p{margin:.4em 0} #summary ul{margin:.3em 0}
 .thumbs{display:flex;flex-wrap:wrap;gap:8px}.thumb{width:230px;font-size:.8em}
 .thumb img{width:230px;border:1px solid #ccc}.dropped img{opacity:.55;border-color:#b3261e}
+.thumb{position:relative} .thumb svg.dots{position:absolute;left:1px;top:1px;width:228px;height:auto;pointer-events:none}
+.dropped svg.dots{opacity:.55}
 .dropped .cap{color:#b3261e}
 pre{background:#f7f7f7;padding:.6em;font-size:.85em;white-space:pre-wrap;overflow-wrap:anywhere;margin:.3em 0}
 pre.paste{user-select:all}
@@ -181,6 +185,43 @@ def _from_jpeg(data: bytes | None, row: dict, width: int):
     if small is None or small.shape[1] != width:
         return None
     return small, width / float(size[0])
+
+
+def _overlaid(row: dict, jpeg: bytes | None, width: int = THUMB_WIDTH) -> str | None:
+    """The detector's thumbnail `jpeg` embedded as it is, with the detected corners drawn over it
+    as SVG dots (the colours and 2 px radius of `_thumbnail`'s), or None when the JPEG is not a
+    whole one `width` px wide for this row.  Decoding, drawing and re-encoding every thumbnail
+    was a third of the report's time."""
+    from pipeline.images.detect import header_size
+
+    size = row.get("image_size")
+    if not jpeg or not size or int(size[0]) <= 0 or not jpeg.startswith(b"\xff\xd8\xff") \
+            or b"\xff\xd9" not in jpeg[-64:]:
+        return None
+    wh = header_size(jpeg, "jpeg")
+    if wh is None or wh[0] != width or wh[1] <= 0:
+        return None
+    img = _img("data:image/jpeg;base64," + base64.b64encode(jpeg).decode("ascii"), row["image"], "")
+    corners = row.get("corners_px")
+    if not corners:
+        return img
+    s = width / float(size[0])
+    colour = "#28aa28" if row.get("used") else "#c81e1e"
+    # OpenCV puts pixel centres at whole coordinates, SVG at half ones.
+    d = "".join(f"M{u - 1.5:.1f} {v + 0.5:.1f}a2 2 0 1 0 4 0a2 2 0 1 0-4 0"
+                for u, v in (np.asarray(corners, float).reshape(-1, 2) * s).tolist())
+    return img + (f"<svg class='dots' viewBox='0 0 {wh[0]} {wh[1]}' aria-hidden='true'>"
+                  f"<path fill='{colour}' d='{d}'/></svg>")
+
+
+def _thumbnail_html(row: dict, folder: Path | None, jpeg: bytes | None) -> str | None:
+    """The row's thumbnail as HTML: the detector's JPEG with the corners over it where it has
+    one, else `_thumbnail`'s picture (the photo or a blank frame, corners drawn in)."""
+    html_ = _overlaid(row, jpeg)
+    if html_ is None:
+        src = _thumbnail(row, folder, jpeg=jpeg)
+        html_ = None if src is None else _img(src, row["image"], "")
+    return html_
 
 
 def _thumbnail(row: dict, folder: Path | None, width: int = THUMB_WIDTH,
@@ -587,8 +628,7 @@ def _images_section(res, rd: dict, rows: list, result_path: Path) -> list[str]:
                + (f"<br>PnP {_fmt(r.get('rms_px'), 3)} px, chain {_fmt(r.get('chain_rms_px'), 3)} px"
                   if r.get("used") else ""))
         cls = "thumb" if r.get("used") else "thumb dropped"
-        thumbs.append(f"<div class='{cls}'>" + (_img(src, r["image"], "") if src else "")
-                      + f"<div class='cap'>{cap}</div></div>")
+        thumbs.append(f"<div class='{cls}'>" + (src or "") + f"<div class='cap'>{cap}</div></div>")
     parts.append("<div class='thumbs'>" + "\n".join(thumbs) + "</div>")
     timed = any(r.get("t_s") is not None for r in rows)
     parts.append(_table(["image", "status", "PnP RMS [px]", "chain RMS [px]", "board [mm]"]
@@ -599,15 +639,15 @@ def _images_section(res, rd: dict, rows: list, result_path: Path) -> list[str]:
                          for r in rows], num_cols=(2, 3, 4, 5)))
     return parts
 def _thumbnails(rows: list, folder: Path | None, made: dict) -> list:
-    """One data URI (or None) per row, in order."""
+    """One thumbnail's HTML (or None) per row, in order."""
     if all(r["image"] in made for r in rows):
-        # The detector's thumbnails: small decodes, no pool needed.
-        return [_thumbnail(r, folder, jpeg=made[r["image"]]) for r in rows]
+        # The detector's thumbnails: embedded as they are, no pool needed.
+        return [_thumbnail_html(r, folder, made[r["image"]]) for r in rows]
     # Decoding the photos is most of the report's time; OpenCV releases the GIL, so threads share it.
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
-        return list(ex.map(lambda r: _thumbnail(r, folder, jpeg=made.get(r["image"]))
+        return list(ex.map(lambda r: _thumbnail_html(r, folder, made.get(r["image"]))
                            if (r.get("image_size") or folder or r["image"] in made)
                            else None, rows))
 
