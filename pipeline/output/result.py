@@ -60,9 +60,16 @@ def software_versions() -> dict:
     out = {"handeye": __version__, "python": platform.python_version(), "numpy": np.__version__}
     for mod in ("scipy", "cv2", "yaml", "matplotlib"):
         m = sys.modules.get(mod)
+        if m is None and mod == "scipy":
+            # Its version file, where a run never needed scipy itself (importing the package
+            # for one string was a third of writing the result).
+            v = _scipy_version_unimported()
+            if v is not None:
+                out["scipy"] = v
+                continue
         if m is None and mod in ("scipy", "cv2"):
             try:
-                m = _version_file(mod) or __import__(mod)
+                m = __import__(mod)
             except ImportError:  # pragma: no cover
                 m = None
         if m is not None:
@@ -71,24 +78,21 @@ def software_versions() -> dict:
     return out
 
 
-def _version_file(mod: str):
-    """A namespace with the `__version__` that package `mod` states in its own version.py, read
-    without importing the package (scipy's import costs ~8 ms in a run that does not use it);
-    None where it has no such file."""
+def _scipy_version_unimported() -> str | None:
+    """`scipy.__version__` read from the installed package's `version.py` without importing
+    scipy (which sets `__version__` from that file's `version`), or None where it cannot be read."""
     import importlib.util
-    import types
+    import re
 
     try:
-        spec = importlib.util.find_spec(mod)
-        path = Path(spec.origin).parent / "version.py" if spec and spec.origin else None
-        if path is None or not path.is_file():
+        spec = importlib.util.find_spec("scipy")
+        if spec is None or not spec.origin:
             return None
-        names: dict = {}
-        exec(compile(path.read_text(encoding="utf-8"), str(path), "exec"), names)
-    except Exception:  # anything odd: import the package instead
+        text = (Path(spec.origin).parent / "version.py").read_text(encoding="utf-8")
+    except (ImportError, OSError, ValueError):
         return None
-    version = names.get("version")
-    return types.SimpleNamespace(__version__=version) if isinstance(version, str) else None
+    m = re.search(r"^version\s*=\s*['\"]([^'\"]+)['\"]\s*$", text, re.M)
+    return m.group(1) if m else None
 
 
 # ------------------------------------------------------------------------------------ the blocks
@@ -374,6 +378,12 @@ def _recall(text: str):
 
 def read_result(path: str | os.PathLike) -> dict:
     """The result file as a mapping, after checking its schema and fixed keys."""
+    return _read_result(path)[0]
+
+
+def _read_result(path: str | os.PathLike) -> tuple[dict, bool]:
+    """(read_result's mapping, whether it is a document this process wrote: its text is the one
+    `write_result` serialised, so its transform forms came from one matrix)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -381,6 +391,7 @@ def read_result(path: str | os.PathLike) -> dict:
         raise InputError(f"cannot read result file: {exc.strerror}", path=str(path)) from None
     try:
         data = _recall(text)
+        written = data is not None
         if data is None:
             data = yaml.load(text, Loader=SafeLoader)
     except yaml.YAMLError as exc:
@@ -399,7 +410,7 @@ def read_result(path: str | os.PathLike) -> dict:
     for k in TRANSFORM_KEYS:
         if not isinstance(tr, dict) or k not in tr:
             raise InputError("expected a transform form", path=str(path), field=f"transform.{k}")
-    return data
+    return data, written
 
 
 @dataclass(frozen=True)
@@ -469,9 +480,11 @@ def check_consistency(data: dict, tol_m: float = 1e-8, tol_rad: float = 1e-7) ->
 
 
 def load_result(path: str | os.PathLike, check: bool = True) -> HandEyeResult:
-    """Read `handeye.yaml` back into a `HandEyeResult` (matrix forms cross-checked when `check`)."""
-    data = read_result(path)
-    if check:
+    """Read `handeye.yaml` back into a `HandEyeResult` (matrix forms cross-checked when `check`,
+    unless the file holds the very text this process wrote: `transform_block` made those forms
+    from one matrix, so checking them again would only re-derive what was just written)."""
+    data, written = _read_result(path)
+    if check and not written:
         check_consistency(data)
     return result_from_dict(data, source=str(path))
 
