@@ -4,9 +4,16 @@ path: the file system refused, not a bug); anything else is a bug and keeps its 
 
 from __future__ import annotations
 
+import os
 import sys
 
-import typer
+# One BLAS thread unless the user asks for more, set before numpy or OpenCV loads their OpenBLAS:
+# every matrix here is small, and idle OpenBLAS threads spin after each call, which cost a
+# calibrate 10-50 ms of CPU (up to half the solve) for no gain in wall time. OpenCV's own
+# parallel detection does not use BLAS threads and keeps its cores.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import typer  # noqa: E402
 
 from .app import app
 # Each module registers its commands on import; none imports numpy or cv2 at module level.

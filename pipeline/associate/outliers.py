@@ -33,7 +33,7 @@ import numpy as np
 
 from pipeline.core.motion import relative_motions
 from pipeline.core.reasons import Reason
-from pipeline.associate.pair_check import per_sample_quantile, screw_invariants
+from pipeline.associate.pair_check import per_sample_quantile
 
 SPREAD_FACTOR = 20.0
 ANGLE_FACTOR = 10.0

@@ -48,8 +48,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, InputError, SolveError
-from pipeline.core.motion import relative_motions
-from pipeline.poses.readers import UNITS, PoseSeries, read_poses
+from pipeline.poses.readers import UNITS, PoseSeries
 
 AMBIGUITY_RATIO = 1.5
 REL_FLOOR = 0.002

@@ -478,8 +478,8 @@ def decide_setup_unpaired(T_base_tcp, T_cam_board, stated: str | None = None,
 # ------------------------------------------------------------------------------------ refinement
 
 REFINE_MAX_SAMPLES = 2000
-# Gauss-Newton steps for one polish; it stops early once a step is below 1e-12 (typically 4-6 from
-# a closed form tens of millimetres off).
+# Gauss-Newton steps for one polish; it stops early once a step, or the next step it predicts, is
+# below 1e-12 (typically 4-6 from a closed form tens of millimetres off).
 REFINE_ITERATIONS = 50
 
 
