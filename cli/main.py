@@ -11,7 +11,10 @@ import sys
 # every matrix here is small, and idle OpenBLAS threads spin after each call, which cost a
 # calibrate 10-50 ms of CPU (up to half the solve) for no gain in wall time. OpenCV's own
 # parallel detection does not use BLAS threads and keeps its cores.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# The marker lets `handeye bench` run its baseline scripts in the environment a user has.
+if "OPENBLAS_NUM_THREADS" not in os.environ:
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    os.environ["HANDEYE_OPENBLAS_DEFAULTED"] = "1"
 
 import typer  # noqa: E402
 

@@ -74,8 +74,12 @@ def handeye_command() -> list[str]:
 
 
 def child_env() -> dict:
+    """The environment of the timed children: the user's own (the command line's one-BLAS-thread
+    default, which handeye sets for itself, is not handed to the bare script)."""
     env = dict(os.environ)
     env.pop("PYTHONDONTWRITEBYTECODE", None)
+    if env.pop("HANDEYE_OPENBLAS_DEFAULTED", None):
+        env.pop("OPENBLAS_NUM_THREADS", None)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
