@@ -8,6 +8,10 @@ are timed in CPU seconds (user + system, of the process and of every process it 
 process becomes a child subreaper, so detection workers and their forkserver are reaped here and
 their CPU counted) and in wall seconds.  `handeye --help` is timed the same way.
 
+Each pair also runs the bare script with OPENBLAS_NUM_THREADS=1 (the strict baseline: handeye
+runs its own OpenBLAS on one thread, which a user's plain script does not), reported beside the
+ratio; the target is judged against the bare script as a user runs it.
+
 Before the pairs, one discarded run of each warms the page cache and writes the byte-code caches
 (with `PYTHONDONTWRITEBYTECODE` unset for the children: a pip install compiles byte code when it
 installs, so a user never pays compilation after the first run).
@@ -100,18 +104,20 @@ def run_pairs(config: Path, out_dir: Path, pairs: int = 5, help_runs: int = 5, e
         return timed(handeye_command() + ["calibrate", str(config), "-o", str(run), "--no-progress"],
                      env)
 
-    def bare():
-        return timed([sys.executable, str(BARE_SCRIPT), str(config), str(out_dir / "bare.yaml")], env)
+    def bare(e=env):
+        return timed([sys.executable, str(BARE_SCRIPT), str(config), str(out_dir / "bare.yaml")], e)
 
-    handeye(), bare()                                  # warm the caches; not counted
+    # The strict baseline: the bare script on one BLAS thread too, as handeye runs itself.
+    env_one = {**env, "OPENBLAS_NUM_THREADS": "1"}
+    handeye(), bare(), bare(env_one)                   # warm the caches; not counted
     runs = []
     for k in range(pairs):
         say(f"pair {k + 1}/{pairs}")
         if k % 2 == 0:
-            h, b = handeye(), bare()
+            h, b, b1 = handeye(), bare(), bare(env_one)
         else:
-            b, h = bare(), handeye()
-        runs.append({"handeye": h, "bare": b})
+            b1, b, h = bare(env_one), bare(), handeye()
+        runs.append({"handeye": h, "bare": b, "bare_one_blas": b1})
     helps = [timed(handeye_command() + ["--help"], env) for _ in range(help_runs)]
     return {"runs": runs, "help": helps, "subreaper": subreaper, "config": str(config)}
 
@@ -130,10 +136,13 @@ def summarise_fresh(raw: dict, target: float) -> dict:
         h = [r["handeye"][what] for r in runs]
         b = [r["bare"][what] for r in runs]
         ratios = sorted(x / y for x, y in zip(h, b) if y > 0)
+        b1 = [r["bare_one_blas"][what] for r in runs if "bare_one_blas" in r]
         out[what] = {"handeye": _med(h), "bare": _med(b),
                      "ratio": _med(h) / _med(b) if _med(b) > 0 else float("nan"),
                      "pair_ratio_min": ratios[0] if ratios else float("nan"),
-                     "pair_ratio_max": ratios[-1] if ratios else float("nan")}
+                     "pair_ratio_max": ratios[-1] if ratios else float("nan"),
+                     "bare_one_blas": _med(b1),
+                     "ratio_one_blas": _med(h) / _med(b1) if b1 and _med(b1) > 0 else float("nan")}
     help_cpu = _med([r["cpu_s"] for r in raw["help"]])
     out["help"] = {"cpu_s": help_cpu, "wall_s": _med([r["wall_s"] for r in raw["help"]]),
                    "target_cpu_s": TARGETS["help_cpu_s"], "pass": bool(help_cpu < TARGETS["help_cpu_s"])}
@@ -148,6 +157,9 @@ def format_fresh(s: dict) -> str:
         f = s[what]
         L.append(f"  {label:<13} handeye calibrate {f['handeye']:.3f}  bare script {f['bare']:.3f}  "
                  f"ratio {f['ratio']:.2f}x (pairs {f['pair_ratio_min']:.2f}-{f['pair_ratio_max']:.2f}x)")
+        if f.get("bare_one_blas") == f.get("bare_one_blas"):          # not NaN
+            L.append(f"  {'':<13} bare script on one BLAS thread {f['bare_one_blas']:.3f}  "
+                     f"ratio {f['ratio_one_blas']:.2f}x")
     L.append(f"  CPU ratio target <= {s['target']}x: {'PASS' if s['pass'] else 'FAIL'}"
              + ("" if s["ok"] else "  [A RUN FAILED: figures not comparable]")
              + ("" if s.get("subreaper") else "  [worker processes may be uncounted: no subreaper]"))
