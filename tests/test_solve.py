@@ -488,7 +488,7 @@ def test_fused_covariance_pass_equals_se3_covariance():
 
 
 def test_median_helper_equals_numpy():
-    from pipeline.solve.axxb import _median
+    from pipeline.core.stats import median as _median
     rng = np.random.default_rng(25)
     for n in (1, 2, 3, 10, 11, 1024, 1025):
         x = rng.normal(size=n)

@@ -31,6 +31,7 @@ from pipeline.assess.uncertainty import error_at_distance_mm
 from pipeline.core import se3
 from pipeline.core.motion import motion_pairs, robot_motions
 from pipeline.core.setup import robot_side
+from pipeline.core.stats import median
 
 MODEL_NOTE = ("linearised chain model, noise taken from the residuals; robot-pose errors and "
               "errors common to every view are not modelled")
@@ -61,7 +62,7 @@ def rotation_coverage(T_base_tcp, setup: str) -> dict:
     return {"frame": frame, "eigenvalues": lam.tolist(), "directions": vec.T.tolist(),
             "missing_axis": missing.tolist(), "missing_axis_name": axis_name(missing, frame),
             "missing_share": float(lam[0]),
-            "rotation_deg_median": float(np.degrees(np.median(ang))) if ang.size else 0.0,
+            "rotation_deg_median": float(np.degrees(median(ang))) if ang.size else 0.0,
             "rotation_deg_max": float(np.degrees(ang.max())) if ang.size else 0.0}
 
 

@@ -37,6 +37,7 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, SolveError
 from pipeline.core.setup import SETUPS, robot_side
+from pipeline.core.stats import median, nanmedian, quantile
 from pipeline.solve.motions import refine_chain_many  # noqa: F401  (the one chain least squares; re-exported)
 
 Solve = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -143,8 +144,8 @@ def bootstrap(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, so
     # Spread about zero (the chosen X), not about the bootstrap mean: a subset bias counts too.
     cov = D.T @ D / len(D)
     return Uncertainty(
-        rotation_deg=float(np.quantile(rot_norm, level)),
-        translation_mm=float(np.quantile(trans_norm, level)),
+        rotation_deg=float(quantile(rot_norm, level)),
+        translation_mm=float(quantile(trans_norm, level)),
         level=level, count=len(devs), failed=failed, subsample=m, seed=seed, scale=scale,
         rotation_std_deg=tuple(np.sqrt(np.diag(cov)[:3])),
         translation_std_mm=tuple(np.sqrt(np.diag(cov)[3:])),
@@ -277,8 +278,8 @@ def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray
         if progress is not None:
             progress()
     # Combine the two units by their own medians so neither dominates by its unit alone.
-    r_s = rot / (np.nanmedian(rot) if np.any(np.isfinite(rot)) and np.nanmedian(rot) > 0 else 1.0)
-    t_s = trans / (np.nanmedian(trans) if np.any(np.isfinite(trans)) and np.nanmedian(trans) > 0 else 1.0)
+    r_s = rot / (nanmedian(rot) if np.any(np.isfinite(rot)) and nanmedian(rot) > 0 else 1.0)
+    t_s = trans / (nanmedian(trans) if np.any(np.isfinite(trans)) and nanmedian(trans) > 0 else 1.0)
     score = np.nan_to_num(np.maximum(r_s, t_s), nan=np.inf)
     return Influence(rotation_deg=rot, translation_mm=trans, names=names,
                      order=np.argsort(-score, kind="stable"))
@@ -286,7 +287,7 @@ def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray
 
 def working_distance_m(T_cam_board: np.ndarray) -> float:
     """Median camera-to-board distance: where a rotation error turns into millimetres."""
-    return float(np.median(np.linalg.norm(np.asarray(T_cam_board)[:, :3, 3], axis=1)))
+    return float(median(np.linalg.norm(np.asarray(T_cam_board)[:, :3, 3], axis=1)))
 
 
 def error_at_distance_mm(rotation_deg: float, translation_mm: float, distance_m: float) -> float:

@@ -58,7 +58,7 @@ class OutlierCheck:
 
 def _spread_outliers(t: np.ndarray, side: str) -> dict[int, str]:
     """{index: why} of translations far outside the spread of the others (`t` (n, 3))."""
-    from pipeline.associate.pair_check import median
+    from pipeline.core.stats import median
 
     centre = np.array([median(c) for c in t.T])
     d = np.linalg.norm(t - centre, axis=1)
@@ -101,7 +101,7 @@ def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarra
 
 def find_gross_outliers(T_base_tcp, T_cam_board) -> OutlierCheck:
     """The samples wrong under every reading of the files (module docstring), or none."""
-    from pipeline.associate.pair_check import median
+    from pipeline.core.stats import median
 
     R = np.asarray(T_base_tcp, dtype=float)
     C = np.asarray(T_cam_board, dtype=float)

@@ -46,6 +46,7 @@ from pipeline.core.errors import SyncError
 from pipeline.core.motion import camera_motions, robot_motions
 from pipeline.core.reasons import Reason
 from pipeline.core.setup import SETUPS
+from pipeline.core.stats import median, nanmedian
 
 VERDICTS = ("ok", "suspect", "wrong")
 
@@ -122,23 +123,6 @@ def screw_invariants(T_motion: np.ndarray):
     axis = w / np.maximum(ang, 1e-12)[:, None]
     pitch = np.einsum("ki,ki->k", axis, T_motion[:, :3, 3])
     return ang, axis, pitch
-
-
-def median(x) -> float:
-    """np.median of a 1-D array (the same value; NaN where any value is NaN) by one sort, without
-    np.median's overhead, which dominated the check on small sets."""
-    v = np.sort(np.asarray(x, dtype=float))
-    n = len(v)
-    if n == 0 or np.isnan(v[-1]):
-        return float(np.median(x))
-    k = n // 2
-    return float(v[k]) if n % 2 else float(0.5 * (v[k - 1] + v[k]))
-
-
-def _finite_median(x) -> float:
-    """np.nanmedian of an array with at least one finite value."""
-    x = np.asarray(x, dtype=float)
-    return median(x[~np.isnan(x)])
 
 
 class _Invariants:
@@ -397,10 +381,10 @@ def _pitch_scale_ratio(pitch_A, pitch_B, d_pitch, core: _Core, pairs) -> float |
     a, b = np.abs(pitch_A[inner]), np.abs(pitch_B[inner])
     if len(b) < 10:
         return None
-    big = b >= np.median(b)
-    if big.sum() < 5 or np.median(b[big]) < MIN_SCALE_M:
+    big = b >= median(b)
+    if big.sum() < 5 or median(b[big]) < MIN_SCALE_M:
         return None
-    return float(np.median(a[big] / b[big]))
+    return float(median(a[big] / b[big]))
 
 
 def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=None, *,
@@ -458,8 +442,8 @@ def _figures(n, pairs, d_ang, d_pitch, core: _Core, null, ratio, shift, shift_st
     return dict(
         n_samples=n, n_motions=int(len(pairs)), bad_fraction=float(core.bad.mean()),
         consistent_samples=int(core.core.sum()),
-        median_angle_diff_deg=float(np.degrees(np.median(d_ang))),
-        median_pitch_diff_mm=float(1000 * np.nanmedian(d_pitch)) if big.any() else None,
+        median_angle_diff_deg=float(np.degrees(median(d_ang))),
+        median_pitch_diff_mm=float(1000 * nanmedian(d_pitch)) if big.any() else None,
         core_angle_diff_deg=float(np.degrees(core.angle_stat)),
         random_pairing_angle_diff_deg=float(np.degrees(null)),
         explained_ratio=float(ratio), refuse_ratio=float(refuse_ratio),

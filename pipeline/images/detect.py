@@ -785,13 +785,13 @@ _HASHER: dict = {}
 def _hasher():
     """One hashing thread per process (keyed by pid: a forked child must not reuse its parent's
     executor, whose thread does not exist in the child)."""
-    from concurrent.futures import ThreadPoolExecutor
+    from pipeline.core.background import Worker
 
     pid = os.getpid()
     ex = _HASHER.get(pid)
     if ex is None:
         _HASHER.clear()
-        ex = _HASHER[pid] = ThreadPoolExecutor(1, thread_name_prefix="handeye-sha256")
+        ex = _HASHER[pid] = Worker("handeye-sha256")
     return ex
 
 
@@ -1199,9 +1199,9 @@ class _Collector:
         self.cache, self.results, self.stats, self.on_result, self.bar = cache, results, stats, on_result, bar
         self.writer, self.stores = None, []
         if threaded:
-            from concurrent.futures import ThreadPoolExecutor
+            from pipeline.core.background import Worker
 
-            self.writer = ThreadPoolExecutor(1, thread_name_prefix="handeye-cache")
+            self.writer = Worker("handeye-cache")
 
     def done(self, p: Path, st, det: Detection) -> None:
         # A file that changed while it was read would poison the cache: only store a stable one.

@@ -32,6 +32,7 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError
 from pipeline.core.setup import Setup
 from pipeline.core.fileio import SafeLoader, _dump_plain, plain, write_text_atomic
+from pipeline.core.stats import median
 
 SCHEMA = 1
 
@@ -123,7 +124,7 @@ def _stats(values) -> dict | None:
     v = v[np.isfinite(v)]
     if v.size == 0:
         return None
-    return {"rms": float(np.sqrt(np.mean(v ** 2))), "median": float(np.median(v)),
+    return {"rms": float(np.sqrt(np.mean(v ** 2))), "median": float(median(v)),
             "max": float(v.max()), "count": int(v.size)}
 
 

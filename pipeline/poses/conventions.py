@@ -48,6 +48,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, InputError, SolveError
+from pipeline.core.stats import median
 from pipeline.poses.readers import UNITS, PoseSeries
 
 AMBIGUITY_RATIO = 1.5
@@ -140,26 +141,6 @@ def _default_solver(A, B, method):
     return solve_axxb(A, B, method=method).X
 
 
-def _median(x: np.ndarray) -> float:
-    """np.median of a 1-D array (the same value, NaN where any is NaN) by one sort, without
-    np.median's overhead (it dominated the scoring of small sets)."""
-    v = np.sort(x)
-    n = len(v)
-    if n == 0 or np.isnan(v[-1]):
-        return float(np.median(x))
-    k = n // 2
-    return float(v[k]) if n % 2 else float(0.5 * (v[k - 1] + v[k]))
-
-
-def _row_medians(x: np.ndarray) -> np.ndarray:
-    """np.median(x, axis=1) of a finite 2-D array by one sort (the same values)."""
-    if not np.isfinite(x).all():
-        return np.median(x, axis=1)
-    v = np.sort(x, axis=1)
-    k = v.shape[1] // 2
-    return v[:, k] if v.shape[1] % 2 else 0.5 * (v[:, k - 1] + v[:, k])
-
-
 class _RobotSide:
     """The robot side P of the candidates, computed once for every candidate that uses it: the
     motions A over the scoring pairs, their angles (rad) and which rotate enough to be used
@@ -174,7 +155,7 @@ class _RobotSide:
         A = robot_motions(P, pairs)
         ang = se3.rotation_angle_rad(A[:, :3, :3])
         # Motions that hardly rotate carry no rotation information and blur the figures.
-        self.use = use = ang > 0.05 * _median(ang)
+        self.use = use = ang > 0.05 * median(ang)
         if use.sum() < 3:
             self.use = use = np.ones(len(A), bool)
         self.A, self.ang = A[use], ang[use]
@@ -219,7 +200,7 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
             figs[k] = {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
     if not solved:
         return figs
-    scale_rot = float(np.degrees(_median(robot.ang)))
+    scale_rot = float(np.degrees(median(robot.ang)))
     if not scale_rot > 0:
         for k, _ in solved:
             figs[k] = {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
@@ -234,7 +215,7 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
     W = PR @ Rk @ C[..., :3, :3]
     Wm = se3.project_to_so3(W.sum(axis=1))
     brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[:, None] @ W))
-    rot_med, brot_med = _row_medians(rot), _row_medians(brot)
+    rot_med, brot_med = median(rot, axis=1), median(brot, axis=1)
     units = _unit_figures(robot, C, B[..., :3, 3], R, unit_factors, scale_free)
     for j, k in enumerate(idx):
         f = {"rot_deg": float(rot_med[j]), "board_rot_deg": float(brot_med[j]),
@@ -274,8 +255,8 @@ def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) 
     sc = np.sqrt(np.sqrt(fr[None] ** 2 * robot.msq_tA) * np.sqrt(fc ** 2 * msq_tB[:, None]))
     ok = np.isfinite(sc) & (sc > 0)
     u = len(keys)
-    m_res = _row_medians(res.reshape(K * u, -1)).reshape(K, u)
-    m_bt = _row_medians(bt.reshape(K * u, -1)).reshape(K, u)
+    m_res = median(res.reshape(K * u, -1), axis=1).reshape(K, u)
+    m_bt = median(bt.reshape(K * u, -1), axis=1).reshape(K, u)
     out = []
     for j in range(K):
         units = {}

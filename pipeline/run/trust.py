@@ -17,6 +17,7 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
 from pipeline.core.fileio import plain
+from pipeline.core.stats import nanmedian
 from pipeline.run.cache import Progress, StageRunner, yaml_product
 from pipeline.run.config import CalibrationConfig
 
@@ -118,7 +119,7 @@ def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera
         summary = {"what": "board corners reprojected through robot pose, X and the board's world "
                            "pose, per used image (RMS px)",
                    "rms": float(np.sqrt(np.nanmean(chain ** 2))),
-                   "median": float(np.nanmedian(chain)), "max": float(np.nanmax(chain))}
+                   "median": float(nanmedian(chain)), "max": float(np.nanmax(chain))}
     refinement = None
     if cfg.refine:
         def compute():

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.core import se3
+from pipeline.core.stats import median
 from pipeline.core.errors import InputError, SolveError
 
 METHODS = ("new-mean", "batch", "kronecker", "kronecker-2step",
@@ -524,7 +525,7 @@ def rotation_axis_scatter(A, omega=None) -> dict:
     turning = theta > MIN_ROTATION_RAD
     out = {"n": int(len(A)), "n_rotating": int(turning.sum()),
            "rotation_deg_min": float(np.degrees(theta.min())),
-           "rotation_deg_median": float(np.degrees(np.median(theta))),
+           "rotation_deg_median": float(np.degrees(median(theta))),
            "rotation_deg_max": float(np.degrees(theta.max()))}
     if turning.sum() == 0:
         out.update(axis_scatter_eigenvalues=[0.0, 0.0, 0.0], axis_spread_deg=0.0)
@@ -1016,26 +1017,16 @@ def _pair_angle_ratio(A, B) -> float:
 def _pair_angle_ratio_traces(a, b) -> float:
     """_pair_angle_ratio from the traces of equally strided samples of A and B."""
     n = len(a)
-    d_pair = _median(np.abs(a - b))
+    d_pair = median(np.abs(a - b))
     # a - roll(b, n // 2), without the rolled copy
     h = n // 2
     d = np.empty(n)
     np.subtract(a[:h], b[n - h:], out=d[:h])
     np.subtract(a[h:], b[:n - h], out=d[h:])
-    d_shift = _median(np.abs(d, out=d))
+    d_shift = median(np.abs(d, out=d))
     if d_shift < 1e-12:   # every motion turns by the same angle: the test cannot tell, trust the order
         return 0.0
     return d_pair / d_shift
-
-
-def _median(x: np.ndarray) -> float:
-    """np.median of a finite 1-D array (the same value) by one partition, without its overhead."""
-    n = len(x)
-    k = n // 2
-    if n % 2:
-        return float(np.partition(x, k)[k])
-    p = np.partition(x, (k - 1, k))
-    return float(0.5 * (p[k - 1] + p[k]))
 
 
 def _solve_pairwise(A, B, method, diag, opencv_max_motions):

@@ -25,6 +25,7 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
 from pipeline.core.setup import Setup, robot_side
+from pipeline.core.stats import median, percentile
 from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS,
                                  OPENCV_METHODS, converged_mean, new_mean, opencv_hand_eye,
                                  pair_residuals, rotation_axis_scatter, solve_axxb,
@@ -91,7 +92,7 @@ def rotation_figures(A, frame: str | None = None, omega=None) -> dict:
     u = vec[:, 0] * (1.0 if vec[np.argmax(np.abs(vec[:, 0])), 0] >= 0 else -1.0)
     k = int(np.argmax(np.abs(u)))
     off = float(np.degrees(np.arccos(min(1.0, abs(u[k])))))
-    return {"rotation_deg_p90": float(np.percentile(ang, 90)) if len(ang) else 0.0,
+    return {"rotation_deg_p90": float(percentile(ang, 90)) if len(ang) else 0.0,
             "rotation_about_deg": [float(np.degrees(np.sqrt(max(x, 0.0)))) for x in lam],
             "weakest_rotation_axis": [float(x) for x in u],
             "weakest_rotation_axis_name": f"{_AXIS_NAMES[k]} ({off:.0f} deg off)",
@@ -497,7 +498,7 @@ def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
     keep = np.arange(n) if n <= max_samples else np.unique(
         np.linspace(0, n - 1, max_samples).round().astype(int))
     Pk, Ck = np.asarray(P, float)[keep][None], np.asarray(C, float)[keep][None]
-    L = float(max(np.median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
+    L = float(max(median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
     r0 = _chain_error(Pk, Ck, np.asarray(X0, float)[None], np.asarray(W0, float)[None],
                       np.array([L]))[2]
     X, W, ok = refine_chain_many(Pk, Ck, X0, W0, iterations=REFINE_ITERATIONS)
@@ -575,7 +576,7 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
     P = np.asarray(P, float)
     C = np.asarray(C, float)
     B, m = P.shape[:2]
-    L = np.maximum(np.median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
+    L = np.maximum(median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
     Ad_C_inv = se3.adjoint(se3.inv(C))
     X = np.broadcast_to(np.asarray(X0, float), (B, 4, 4)).copy()
     W = np.broadcast_to(np.asarray(W0, float), (B, 4, 4)).copy()

@@ -40,6 +40,7 @@ from pipeline.core import se3
 from pipeline.core.errors import SolveError
 from pipeline.core.reasons import Reason
 from pipeline.core.setup import robot_side
+from pipeline.core.stats import median, percentile, quantile
 
 HYPOTHESES = 400            # draws of 3 samples (about 50 suffice at 50 % outliers for 99.9 %)
 SCORE_SAMPLES = 600         # samples scored per hypothesis (an even subset above this)
@@ -220,12 +221,12 @@ def _pretest(P, C, draws, scale_free: bool = False):
     aB, _, pB = (x[where] for x in screw_invariants(B_u))
     d_ang = np.degrees(np.abs(aA - aB)).reshape(-1, 3)
     d_pit = 1000 * np.abs(pA - pB).reshape(-1, 3)
-    tol_ang = max(PRETEST_DEG, PRETEST_FACTOR * float(np.percentile(d_ang, 20)))
-    tol_pit = max(PRETEST_MM, PRETEST_FACTOR * float(np.percentile(d_pit, 20)))
+    tol_ang = max(PRETEST_DEG, PRETEST_FACTOR * float(percentile(d_ang, 20)))
+    tol_pit = max(PRETEST_MM, PRETEST_FACTOR * float(percentile(d_pit, 20)))
     # Every motion of a draw must turn: three samples close together (a stretch of a continuous
     # stream) fit their neighbours whatever X is.
     ang = np.degrees(np.minimum(aA, aB)).reshape(-1, 3)
-    turning = ang >= max(1.0, 0.3 * float(np.median(ang)))
+    turning = ang >= max(1.0, 0.3 * float(median(ang)))
     pitch_ok = np.ones(len(draws), bool) if scale_free else np.all(d_pit <= tol_pit, axis=1)
     ok = np.all(d_ang <= tol_ang, axis=1) & pitch_ok & np.all(turning, axis=1)
     where = where.reshape(-1, 3)
@@ -272,7 +273,7 @@ def _best_hypothesis(P, C, L, rng, scale_free: bool = False):
     sub = np.arange(n) if n <= SCORE_SAMPLES else np.unique(
         np.linspace(0, n - 1, SCORE_SAMPLES).round().astype(int))
     d = _chain_costs(P[sub], C[sub], X, W, L, sc if scale_free else None)
-    cost = np.quantile(d, _quantile(len(sub)), axis=1)
+    cost = quantile(d, _quantile(len(sub)), axis=1)
     k = int(np.argmin(cost))
     return X[k], W[k], float(sc[k]), {"hypotheses": int(HYPOTHESES),
                                       "passed_pretest": int(ok.sum()),
@@ -321,7 +322,7 @@ def _mean_chain(E):
 
 
 def _working_distance(C) -> float:
-    return float(max(np.median(np.linalg.norm(C[:, :3, 3], axis=-1)), 1e-3))
+    return float(max(median(np.linalg.norm(C[:, :3, 3], axis=-1)), 1e-3))
 
 
 # ------------------------------------------------------------------------------- consensus
@@ -340,7 +341,7 @@ def _core(rot, tr, L):
     outlier."""
     d = L * np.radians(rot) + tr / 1000.0
     floor = L * np.radians(FLOOR_DEG) + FLOOR_MM / 1000.0
-    return d <= CORE_FACTOR * max(float(np.quantile(d, _quantile(len(d)))), floor)
+    return d <= CORE_FACTOR * max(float(quantile(d, _quantile(len(d)))), floor)
 
 
 def _classify(rot, tr, inl):
@@ -349,8 +350,8 @@ def _classify(rot, tr, inl):
     for _ in range(30):
         if not inl.any():
             return inl, FLOOR_DEG, FLOOR_MM
-        s_deg = max(float(np.median(rot[inl])), FLOOR_DEG)
-        s_mm = max(float(np.median(tr[inl])), FLOOR_MM)
+        s_deg = max(float(median(rot[inl])), FLOOR_DEG)
+        s_mm = max(float(median(tr[inl])), FLOOR_MM)
         new = (rot <= K_OUTLIER * s_deg) & (tr <= K_OUTLIER * s_mm)
         if np.array_equal(new, inl):
             break
