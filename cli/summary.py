@@ -3,8 +3,6 @@ run's result document and association record (pipeline.run.calibration.Calibrati
 
 from __future__ import annotations
 
-from pipeline.associate.ambiguity import describe as describe_views
-
 
 def _solver_spread(r: dict) -> str | None:
     chosen = "refined" if "refined" in (r.get("solvers") or {}) else r.get("method")
@@ -75,7 +73,11 @@ def summary_text(run) -> str:
     lines.append(_pairing_line(run))
     for k, note in enumerate(run.association.notes):
         lines.append(f"  {note}" if k == 0 else f"    {note}")
-    views = describe_views(run.association.view_ambiguities)
+    views = None
+    if run.association.view_ambiguities:      # None without candidate views: no import then
+        from pipeline.associate.ambiguity import describe as describe_views
+
+        views = describe_views(run.association.view_ambiguities)
     if views:
         lines.append(f"  views         {views}")
     pc = run.association.pair_check

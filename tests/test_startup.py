@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "email", "multiprocessing",
                 "pipeline.bags.reader", "rosbags", "scipy", "matplotlib", "pipeline.capture", "rich",
-                "numpy.ma", "concurrent.futures", "logging")
+                "numpy.ma", "concurrent.futures", "logging", "pipeline.associate.ambiguity")
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):

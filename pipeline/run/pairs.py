@@ -319,10 +319,10 @@ def resolve_views_by_motion(camera: CameraSide, p_used):
     """Before the conventions (pipeline.associate.ambiguity stage 1, X- and setup-free): the camera
     side with each ambiguous view's pose chosen from the robot motion, and that Resolution
     (None without candidates)."""
-    from pipeline.associate.ambiguity import Candidates, resolve_by_invariants
-
     if not camera.candidates or len(p_used) < MIN_SAMPLES:
         return camera, None
+    from pipeline.associate.ambiguity import Candidates, resolve_by_invariants
+
     idx = np.asarray(p_used.camera_index, int)
     names = [camera.samples.items[i].name for i in idx]
     cands = Candidates.of(p_used.T_cam_board, [camera.candidates.get(n) for n in names])
@@ -340,10 +340,10 @@ def resolve_views_by_motion(camera: CameraSide, p_used):
 def resolve_views_on_chain(camera: CameraSide, samples: Samples, setup: Setup, first):
     """After the setup is decided (stage 2, on the pose chain): the samples with each ambiguous
     view's pose chosen, and the result's `view_ambiguities` block (None without candidates)."""
-    from pipeline.associate.ambiguity import Candidates, report, resolve_by_chain
-
     if not camera.candidates or len(samples.used) < MIN_SAMPLES:
         return samples, None
+    from pipeline.associate.ambiguity import Candidates, report, resolve_by_chain
+
     used = samples.used
     names = [s.name for s in used]
     # Candidate 0 is the image rule's pose; stage 1's choice is where stage 2 starts.
