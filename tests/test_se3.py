@@ -191,3 +191,12 @@ def test_error_metrics_are_geodesic_and_millimetres():
     U = se3.T_from_rotvec([0.003, 0.004, 0.0], [0.0, 0.0, np.radians(170.0)])
     assert np.isclose(se3.rotation_error_deg(T, U), 170.0)
     assert np.isclose(se3.translation_error_mm(T, U), 5.0)
+
+
+def test_se3_exp_of_one_twist_equals_the_stacked_path():
+    """The single-twist fast path: the stacked closed forms' values, series below 1e-4 rad too."""
+    rng = np.random.default_rng(61)
+    for scale in np.geomspace(1e-9, 3.0, 60):
+        xi = rng.normal(size=6) * scale
+        np.testing.assert_allclose(se3.se3_exp(xi), se3.se3_exp(xi[None])[0], atol=1e-14)
+    assert se3.se3_exp(np.zeros(6)).tolist() == np.eye(4).tolist()

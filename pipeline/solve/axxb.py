@@ -908,10 +908,10 @@ def _kronecker_two_step(A, B):
     S = H4.transpose(0, 2, 1, 3).reshape(9, 9)              # (R_A kron R_B)[(j,m),(l,k)]
     lam, V = np.linalg.eigh(S + S.T)
     Rv = V[:, -1].reshape(3, 3)
-    if np.linalg.det(Rv) < 0:
+    if _det3(Rv) < 0:
         Rv = -Rv
     R = _nearest_rotation(Rv)
-    return se3.make_T(R, _translation_given_rotation(A, B, R)), {"kron_eigengap": float(
+    return _pose(R, _translation_given_rotation(A, B, R)), {"kron_eigengap": float(
         (lam[-1] - lam[-2]) / (2.0 * n))}
 
 
@@ -1136,3 +1136,54 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     if sample is not None:
         diag.update(_residual_summary(sample, X))
     return AXXBResult(X=X, method=method, diagnostics=diag)
+
+
+def _axes_clearly_spread(A, min_axis_spread_deg: float) -> bool:
+    """True when the motions A pass _check_axes with a margin far above rounding (the same
+    angles and axes as rotation_axis_scatter, read from the antisymmetric parts without so3_log
+    except within 1e-3 rad of pi); False where the full check must decide (it raises or passes)."""
+    F = A.reshape(len(A), 16)
+    anti = np.stack([F[:, 9] - F[:, 6], F[:, 2] - F[:, 8], F[:, 4] - F[:, 1]], axis=1)
+    s = np.sqrt(np.einsum("ij,ij->i", anti, anti))
+    cos = np.clip(0.5 * (F[:, 0] + F[:, 5] + F[:, 10] - 1.0), -1.0, 1.0)
+    theta = np.arctan2(0.5 * s, cos)
+    if np.any((theta > 0.5 * MIN_ROTATION_RAD) & (theta < 2.0 * MIN_ROTATION_RAD)):
+        return False                        # too close to the turning threshold to call here
+    turning = theta > MIN_ROTATION_RAD
+    if turning.sum() < 2:
+        return False
+    axes = anti[turning] / s[turning, None]
+    near_pi = theta[turning] > np.pi - 1e-3
+    if near_pi.any():                       # the antisymmetric part vanishes near pi
+        w = se3.so3_log(A[turning][near_pi][:, :3, :3])
+        axes[near_pi] = w / np.linalg.norm(w, axis=1, keepdims=True)
+    lam = np.clip(np.linalg.eigvalsh(axes.T @ axes / len(axes)), 0.0, None)
+    spread = math.degrees(math.atan(math.sqrt(lam[1] / lam[2]))) if lam[2] > 0 else 0.0
+    return spread > min_axis_spread_deg * (1.0 + 1e-6) + 1e-9
+
+
+@_single_blas_thread
+def solve_axxb_x(A, B, method: str = "kronecker-2step", *,
+                 min_axis_spread_deg: float = MIN_AXIS_SPREAD_DEG,
+                 opencv_max_motions: int = OPENCV_MAX_MOTIONS) -> np.ndarray:
+    """solve_axxb(A, B, method).X for the pairwise methods, with the same input and degeneracy
+    errors but none of the diagnostics (pair-angle ratio, residual summary, the axis figures of
+    motions that clearly pass): the convention check solves 20 interpretations and reads only X.
+    The Batch family goes through solve_axxb (its checks are its answer's)."""
+    if method not in METHODS or method in BATCH_FAMILY:
+        return solve_axxb(A, B, method=method, min_axis_spread_deg=min_axis_spread_deg,
+                          opencv_max_motions=opencv_max_motions).X
+    A = _as_stack(A, "A")
+    B = _as_stack(B, "B")
+    _check_motions(A, B)
+    if len(A) != len(B):
+        raise InputError(f"method {method}: expected as many camera "
+                         f"motions as robot motions, got {len(A)} and {len(B)}")
+    if not _axes_clearly_spread(A, min_axis_spread_deg):
+        _check_axes(A, min_axis_spread_deg)
+    try:
+        X = _solve_pairwise(A, B, method, {}, opencv_max_motions)
+    except np.linalg.LinAlgError as exc:
+        raise SolveError(f"method {method}: the linear system is singular ({exc})",
+                         {"n": int(len(A))}) from None
+    return AXXBResult(X=X, method=method).X
