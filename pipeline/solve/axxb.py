@@ -278,6 +278,7 @@ def _pick_matrix() -> np.ndarray:
 
 
 _PICK = _pick_matrix()
+_PICK4 = _PICK.reshape(4, 28)          # rows a of [4a + b, k], for _log_relative's picks
 _BLOCK_MASKS = np.zeros((16, 2))
 _BLOCK_MASKS[[0, 1, 2, 4, 5, 6, 8, 9, 10], 0] = 1.0
 _BLOCK_MASKS[[3, 7, 11], 1] = 1.0
@@ -297,12 +298,13 @@ def _log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | 
     `v = t - w x t / 2 + c (w (w.t) - |w|^2 t)`, `c = 1/theta^2 - (1 + cos) / (2 theta sin)`.
     """
     n = len(T)
-    Minv = np.eye(4) if M is None else _inv1(np.asarray(M, dtype=float))
-    # vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c]
-    L = np.einsum("ac,bd->cbad", Minv, np.eye(4)).reshape(16, 16)
+    # vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c], so the picks
+    # L @ _PICK are [4c + b, k] = sum_a Minv[a, c] _PICK[4a + b, k]: one (4 x 4)(4 x 28) product.
+    LP = _PICK if M is None else \
+        (_inv1(np.asarray(M, dtype=float)).T @ _PICK4).reshape(16, 7)
     # (7 x 16)(16 x n) lands component-major directly; transposing an (n x 7) result measured 4x
     # slower than the product itself.
-    Z = (L @ _PICK).T @ T.reshape(n, 16).T
+    Z = LP.T @ T.reshape(n, 16).T
     cos, anti, t = 0.5 * (Z[0] - 1.0), Z[1:4], Z[4:7]
     sin = 0.5 * np.sqrt(np.einsum("in,in->n", anti, anti))
     theta = np.arctan2(sin, cos)
@@ -328,7 +330,7 @@ def _log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | 
         out = np.empty((6, n))
     omega = np.multiply(anti, scale, out=out[:3])
     if any_pi:
-        Y = Minv @ T[near_pi]
+        Y = (np.eye(4) if M is None else _inv1(np.asarray(M, dtype=float))) @ T[near_pi]
         omega[:, near_pi] = se3.so3_log(Y[:, :3, :3]).T
         # Near pi, 1 + cos and sin are both tiny and their rounding dominates the ratio; the angle
         # itself is accurate, so use (1 + cos) / sin = 1 / tan(theta / 2).
