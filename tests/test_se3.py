@@ -200,3 +200,10 @@ def test_se3_exp_of_one_twist_equals_the_stacked_path():
         xi = rng.normal(size=6) * scale
         np.testing.assert_allclose(se3.se3_exp(xi), se3.se3_exp(xi[None])[0], atol=1e-14)
     assert se3.se3_exp(np.zeros(6)).tolist() == np.eye(4).tolist()
+    for shape in [(1, 6), (2, 6), (1, 2, 6), (2, 1, 6), (3, 6)]:
+        xi = rng.normal(size=shape)
+        ref = np.stack([se3.se3_exp(x[None])[0] for x in xi.reshape(-1, 6)]).reshape(
+            shape[:-1] + (4, 4))
+        out = se3.se3_exp(xi)
+        assert out.shape == shape[:-1] + (4, 4)
+        np.testing.assert_allclose(out, ref, atol=1e-14)

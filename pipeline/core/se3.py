@@ -159,6 +159,10 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     xi = np.asarray(xi, dtype=float)
     if xi.shape == (6,):
         return _se3_exp_one(xi)
+    if xi.shape[-1:] == (6,) and 0 < xi.size <= 12:
+        # one or two twists (a Gauss-Newton step of X and of W): the single path, each
+        flat = xi.reshape(-1, 6)
+        return np.stack([_se3_exp_one(x) for x in flat]).reshape(xi.shape[:-1] + (4, 4))
     omega, v = xi[..., :3], xi[..., 3:]
     return make_T(so3_exp(omega), np.einsum("...ij,...j->...i", left_jacobian(omega), v))
 
