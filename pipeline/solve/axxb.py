@@ -1154,7 +1154,7 @@ def _axes_clearly_spread(A, min_axis_spread_deg: float) -> bool:
     turning = theta > MIN_ROTATION_RAD
     if turning.sum() < 2:
         return False
-    axes = anti[turning] / s[turning, None]
+    axes = anti[turning] / np.where(s > 0.0, s, 1.0)[turning, None]
     near_pi = theta[turning] > np.pi - 1e-3
     if near_pi.any():                       # the antisymmetric part vanishes near pi
         w = se3.so3_log(A[turning][near_pi][:, :3, :3])
