@@ -372,6 +372,39 @@ def test_cache_second_run_identical_and_from_cache(tmp_path):
     assert s4.from_cache == 0
 
 
+def test_kept_bytes_detect_as_a_read_file_and_stale_ones_are_not_used(tmp_path):
+    """known_hashes keeps the hashed bytes (within its budget) so detection does not read the
+    file again; the detection is the one of the file read, and a file changed after hashing is
+    read and hashed again, never detected from the old bytes."""
+    import os
+
+    from pipeline.images.detect import KnownHash, known_hashes
+
+    spec = load_board(CHARUCO)
+    d = _mixed_folder(tmp_path, spec, n_good=2)
+    files = sorted(d.iterdir())
+    kept = known_hashes(files)
+    good = kept["good_0.png"]
+    assert isinstance(good, KnownHash) and good.data == (d / "good_0.png").read_bytes()
+    assert not isinstance(kept["empty.png"], KnownHash) or kept["empty.png"].data == b""
+    assert all(k.data is None for k in known_hashes(files, keep_bytes=0).values()
+               if isinstance(k, KnownHash))
+    plain_run = detect_folder(d, spec, workers=1, cache_dir=False, progress=False)
+    with_kept = detect_folder(d, spec, workers=1, cache_dir=False, progress=False,
+                              known={n: k for n, k in kept.items() if isinstance(k, KnownHash)})
+    assert plain_run == with_kept
+    # Rewritten after hashing: the new content is detected and hashed.
+    cv2.imwrite(str(d / "good_0.png"), render(spec, np.random.default_rng(99))[0])
+    st = os.stat(d / "good_0.png")
+    os.utime(d / "good_0.png", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    again = {x.image: x for x in detect_folder(d, spec, workers=1, cache_dir=False, progress=False,
+                                               known={"good_0.png": good})}
+    import hashlib
+
+    assert again["good_0.png"].sha256 == hashlib.sha256((d / "good_0.png").read_bytes()).hexdigest()
+    assert again["good_0.png"].sha256 != good.sha256 and again["good_0.png"].ok
+
+
 def test_detections_file_round_trip(tmp_path):
     spec = load_board(CHARUCO)
     d = _mixed_folder(tmp_path, spec)

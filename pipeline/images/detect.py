@@ -747,27 +747,32 @@ def _sha256_hex(data: bytes) -> str:
 
 class KnownHash(NamedTuple):
     """A file's sha256 as a caller hashed it, with the size and modification time it had then
-    (`known_hash`): detection takes the hash instead of computing it again while both still hold."""
+    (`known_hash`): detection takes the hash instead of computing it again while both still hold.
+    `data`: the bytes that were hashed, kept by `known_hashes` within its memory budget so that
+    detection in this process does not read the file a second time (never sent to a worker)."""
 
     sha256: str
     size: int
     mtime_ns: int
+    data: bytes | None = None
 
     def matches(self, st: os.stat_result | None) -> bool:
         return st is not None and st.st_size == self.size and st.st_mtime_ns == self.mtime_ns
 
 
-def known_hash(path: str | os.PathLike) -> "KnownHash | Reason":
+def known_hash(path: str | os.PathLike, keep: bool = False) -> "KnownHash | Reason":
     """The sha256 of a regular image file with the stat it was taken under, or the Reason the
     entry is no readable image file (never opened when it is not a regular file: a FIFO would
     block).  The stat is taken before the bytes are read and checked again after: a file that
-    changed meanwhile is hashed again."""
+    changed meanwhile is hashed again.  `keep`: the bytes read are kept in the KnownHash."""
     from pipeline.core.fileio import sha256_file
 
     why = entry_reason(path)
     if why is not None:
         return why
     try:
+        if keep:
+            return _read_and_hash(path)
         for _ in range(3):
             st = os.stat(path)
             sha = sha256_file(path)
@@ -777,6 +782,37 @@ def known_hash(path: str | os.PathLike) -> "KnownHash | Reason":
         return KnownHash(sha, -1, -1)      # still changing: a hash that detection will not take
     except OSError as exc:
         return _unreadable(exc)
+
+
+# Bytes `known_hashes` keeps in memory for detection (beyond it files are read again).
+KEEP_BYTES = 128 << 20
+
+
+def known_hashes(paths: Iterable[Path], keep_bytes: int = KEEP_BYTES) -> dict:
+    """{file name: `known_hash`} of every path; the files' bytes are kept in the KnownHash while
+    their total stays within `keep_bytes`, so that `detect_file` decodes them without reading
+    the files again (it checks the size and modification time first)."""
+    out, left = {}, keep_bytes
+    for p in paths:
+        k = out[p.name] = known_hash(p, keep=left > 0)
+        if isinstance(k, KnownHash) and k.data is not None:
+            left -= len(k.data)
+            if left < 0:       # over the budget with this one: keep the hash only
+                out[p.name] = k._replace(data=None)
+    return out
+
+
+def _read_and_hash(path) -> "KnownHash | Reason":
+    """known_hash reading the whole file once: its bytes, their hash and the stat of the open
+    file, checked again after the read."""
+    for _ in range(3):
+        data, why, st = _read_file(path)
+        if data is None:
+            return why
+        again = os.stat(path)
+        if (again.st_size, again.st_mtime_ns) == (st.st_size, st.st_mtime_ns):
+            return KnownHash(_sha256_hex(data), st.st_size, st.st_mtime_ns, data)
+    return KnownHash(_sha256_hex(data), -1, -1)      # still changing: detection reads it again
 
 
 _HASHER: dict = {}
@@ -802,6 +838,15 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     file read here still has the size and modification time it had then."""
     p = Path(path)
     st = None
+    if data is None and known is not None and known.data is not None:
+        try:
+            st = os.stat(p)
+        except OSError:
+            st = None
+        if known.matches(st):           # the bytes it hashed are still the file's: not read again
+            data = known.data
+        else:
+            st = None
     if data is None:
         data, why, st = _read_file(p)
         if data is None:
@@ -1197,11 +1242,11 @@ class _Collector:
     def __init__(self, cache: "_Cache", results: dict, stats: FolderStats, on_result, bar,
                  threaded: bool):
         self.cache, self.results, self.stats, self.on_result, self.bar = cache, results, stats, on_result, bar
-        self.writer, self.stores = None, []
+        self.writer = None
         if threaded:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self.writer = ThreadPoolExecutor(1, thread_name_prefix="handeye-cache")
+            # A plain thread, not a ThreadPoolExecutor: concurrent.futures (and the logging it
+            # imports) cost ~4 ms to import in a fresh process, more than the whole writer.
+            self.writer = _Writer("handeye-cache")
 
     def done(self, p: Path, st, det: Detection) -> None:
         # A file that changed while it was read would poison the cache: only store a stable one.
@@ -1214,7 +1259,7 @@ class _Collector:
             if self.writer is None:
                 self.cache.store(p, st, det)
             else:
-                self.stores.append(self.writer.submit(self.cache.store, p, st, det))
+                self.writer.submit(self.cache.store, p, st, det)
         self.results[p.name] = det
         self.stats.computed += 1
         if self.on_result is not None:
@@ -1224,16 +1269,56 @@ class _Collector:
     def close(self) -> None:
         self.bar.close()
         if self.writer is not None:
-            self.writer.shutdown(wait=True)
+            self.writer.close()
 
     def check(self) -> None:
-        for f in self.stores:
-            f.result()   # store swallows OSError; anything else is a bug to see
+        if self.writer is not None and self.writer.errors:
+            raise self.writer.errors[0]   # store swallows OSError; anything else is a bug to see
+
+
+class _Writer:
+    """One thread running submitted calls in order; `close` waits for every one, `errors` holds
+    what they raised."""
+
+    def __init__(self, name: str):
+        import threading
+        from collections import deque
+
+        self.jobs, self.errors = deque(), []
+        self.ready = threading.Semaphore(0)
+        self.thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self.thread.start()
+
+    def submit(self, fn, *args) -> None:
+        self.jobs.append((fn, args))
+        self.ready.release()
+
+    def _loop(self) -> None:
+        while True:
+            self.ready.acquire()
+            job = self.jobs.popleft()
+            if job is None:
+                return
+            try:
+                job[0](*job[1])
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller by check()
+                self.errors.append(exc)
+
+    def close(self) -> None:
+        self.jobs.append(None)
+        self.ready.release()
+        self.thread.join()
 
 
 def _job(p: Path, board: BoardSpec, settings: DetectorSettings, known: dict) -> tuple:
     """What `_work` needs to detect one file (picklable: it goes to the pool's workers)."""
     return str(p), board, settings, known.get(p.name)
+
+
+def _for_worker(job: tuple) -> tuple:
+    """A job without the kept file bytes: a worker reads the file itself (cheaper than sending it)."""
+    known = job[3]
+    return job if known is None or known.data is None else job[:3] + (known._replace(data=None),)
 
 
 def _first_then_choose(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: int):
@@ -1259,7 +1344,7 @@ def _run_pool(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: in
     from concurrent.futures.process import BrokenProcessPool
 
     ex = _get_pool(nworkers)
-    futs = {ex.submit(_work, job(p)): (p, st) for p, st in todo}
+    futs = {ex.submit(_work, _for_worker(job(p))): (p, st) for p, st in todo}
     try:
         for fut in as_completed(futs):
             p, st = futs[fut]

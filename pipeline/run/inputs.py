@@ -188,7 +188,8 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
 
     files = image_files(cfg.images)
     # Hashed once: the stage key's hashes are the ones detection records (det.known_hash).
-    known = {p.name: det.known_hash(p) for p in files}
+    # Their bytes are kept (within det.KEEP_BYTES) so that detection does not read them again.
+    known = det.known_hashes(files)
     hashes = {n: k.sha256 if isinstance(k, det.KnownHash) else image_hash(cfg.images / n)
               for n, k in known.items()}
     settings = det.DetectorSettings().to_dict()
