@@ -881,7 +881,11 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     # The report's thumbnail from the pixels decoded here: decoding every photo a second time
     # for a 230 px picture was most of the report's time.
     thumb = thumbnail_jpeg_of(img)
-    return det if thumb is None else det.replace(thumbnail_jpeg=thumb)
+    if thumb is not None:
+        # Set on the Detection built just above (no one else holds it yet): building it a second
+        # time with `replace` would copy and check every array again for a field outside equality.
+        object.__setattr__(det, "thumbnail_jpeg", thumb)
+    return det
 
 
 def _unreadable(exc: OSError) -> Reason:
