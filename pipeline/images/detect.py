@@ -230,6 +230,18 @@ class Detection:
                    thumbnail_jpeg=_b64_bytes(d.get("thumbnail_jpeg_b64")))
 
 
+def _fields_json(det: Detection) -> str:
+    """`json.dumps(det.to_dict())` without its first key, "image": the text the cache entry and
+    the detections file share, made once per Detection (kept on it; `replace` makes a new one)."""
+    text = det.__dict__.get("_fields_json")
+    if text is None:
+        d = det.to_dict()
+        del d["image"]
+        text = json.dumps(d)
+        object.__setattr__(det, "_fields_json", text)
+    return text
+
+
 def _reason_of(stored) -> Reason | None:
     """A stored reason: {code, detail}, or the free text of a schema-1 detections file."""
     if stored is None or isinstance(stored, (dict, Reason)):
@@ -1048,13 +1060,13 @@ class _Cache:
         if self.root is None or not det.sha256 or st is None:
             return
         try:
-            d = det.to_dict()
-            d["image"] = ""  # content-addressed: the name comes from the file being looked up
+            # content-addressed: the name ("image") comes from the file being looked up
+            text = '{"image": "", ' + _fields_json(det)[1:-1]
             if det.thumbnail_jpeg:
                 import base64
 
-                d["thumbnail_jpeg_b64"] = base64.b64encode(det.thumbnail_jpeg).decode("ascii")
-            write_text_atomic(self._entry_path(det.sha256), json.dumps(d), fsync=False)
+                text += ', "thumbnail_jpeg_b64": "' + base64.b64encode(det.thumbnail_jpeg).decode("ascii") + '"'
+            write_text_atomic(self._entry_path(det.sha256), text + "}", fsync=False)
             resolved = str(path.resolve())
             write_text_atomic(self._idx_path(path, resolved), fsync=False, text=json.dumps(
                 {"path": resolved, "size": st.st_size, "mtime_ns": st.st_mtime_ns,
@@ -1515,7 +1527,8 @@ def write_detections(path: str | os.PathLike, detections: Sequence[Detection], b
             "summary": {"images": len(detections), "usable": sum(d.ok for d in detections),
                         "reasons": summarize_reasons(detections)}}
     lines = json.dumps(head, indent=1)[:-2] + ',\n "images": [\n'
-    lines += ",\n".join("  " + json.dumps(d.to_dict()) for d in detections)
+    lines += ",\n".join('  {"image": ' + json.dumps(d.image) + ", " + _fields_json(d)[1:]
+                         for d in detections)
     lines += "\n ]\n}\n"
     p = Path(path)
     write_text_atomic(p, lines)
