@@ -1514,8 +1514,11 @@ def require_usable(dets: Sequence[Detection], board: BoardSpec, folder: str | os
 # --- detections file -------------------------------------------------------------------------
 
 def write_detections(path: str | os.PathLike, detections: Sequence[Detection], board: BoardSpec,
-                     settings: DetectorSettings | None = None, source: str | None = None) -> None:
-    """Write a readable JSON detections file atomically (one image per line inside `images`)."""
+                     settings: DetectorSettings | None = None, source: str | None = None,
+                     fsync: bool = True) -> None:
+    """Write a readable JSON detections file atomically (one image per line inside `images`);
+    `fsync=False` for a stage product in the work folder (pipeline.run.cache: only the result
+    and the report are fsynced)."""
     import cv2
 
     settings = settings or DetectorSettings()
@@ -1531,7 +1534,7 @@ def write_detections(path: str | os.PathLike, detections: Sequence[Detection], b
                          for d in detections)
     lines += "\n ]\n}\n"
     p = Path(path)
-    write_text_atomic(p, lines)
+    write_text_atomic(p, lines, fsync=fsync)
 
 
 THUMBNAILS_KIND = "handeye-thumbnails"

@@ -619,7 +619,9 @@ def camera_text(camera: CameraModel, form: str = "opencv", extra: Mapping | None
     raise InputError(f"unknown camera file form {form!r}; expected opencv or ros", field="form")
 
 
-def write_camera(path, camera: CameraModel, form: str = "opencv", extra: Mapping | None = None):
-    """Write `camera` atomically as OpenCV FileStorage YAML (`form="opencv"`) or ROS camera_info."""
-    write_text_atomic(Path(path), camera_text(camera, form, extra))
+def write_camera(path, camera: CameraModel, form: str = "opencv", extra: Mapping | None = None,
+                 fsync: bool = True):
+    """Write `camera` atomically as OpenCV FileStorage YAML (`form="opencv"`) or ROS camera_info
+    (`fsync=False` for a stage product in the work folder)."""
+    write_text_atomic(Path(path), camera_text(camera, form, extra), fsync=fsync)
     return Path(path)

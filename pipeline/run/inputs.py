@@ -202,7 +202,8 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
                                              if isinstance(k, det.KnownHash)}))
 
     def save(dets, folder):
-        det.write_detections(folder / "detections.json", dets, board)
+        # Stage products: not fsynced (pipeline.run.cache; only the result and the report are).
+        det.write_detections(folder / "detections.json", dets, board, fsync=False)
         # The report's thumbnails, made by the detector from the pixels it decoded.
         det.write_thumbnails(folder / THUMBNAILS, dets)
         return ["detections.json", THUMBNAILS]
@@ -227,7 +228,7 @@ def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
 
     def save(product, folder):
         write_yaml(folder / "intrinsics.yaml", product[1])
-        write_camera(folder / "camera.yaml", product[0])
+        write_camera(folder / "camera.yaml", product[0], fsync=False)
         return ["intrinsics.yaml", "camera.yaml"]
 
     def load(folder):
@@ -331,7 +332,7 @@ def _detect_bag(runner: StageRunner, scan, board, progress: bool):
     from pipeline.images.board import board_key
 
     def save(items, folder):
-        det.write_detections(folder / "detections.json", [d for d, _ in items], board)
+        det.write_detections(folder / "detections.json", [d for d, _ in items], board, fsync=False)
         det.write_thumbnails(folder / THUMBNAILS, [d for d, _ in items])
         write_yaml(folder / "frame_times.yaml", {"t_s": [float(t) for _, t in items]})
         return ["detections.json", THUMBNAILS, "frame_times.yaml"]
