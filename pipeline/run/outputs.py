@@ -62,7 +62,8 @@ def _image_rows(assoc, sol, trust, camera_side) -> list:
 
 
 def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
-    """What `handeye report` needs beyond the result's own blocks."""
+    """What `handeye report` needs beyond the result's own blocks (numpy values still in it:
+    pipeline.output.result.build_result makes the whole result plain once)."""
     images_dir = thumbs = None
     if cfg.images is not None:
         images_dir = {"absolute": str(cfg.images),
@@ -70,7 +71,7 @@ def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
     # The detector's thumbnails: a folder's, or a bag's frames (which have no images_dir).
     if (cfg.images is not None or cfg.bag is not None) and (result_dir / THUMBNAILS).is_file():
         thumbs = {"absolute": str(result_dir / THUMBNAILS), "relative_to_result": THUMBNAILS}
-    return plain({
+    return {
         "images_dir": images_dir, "thumbnails": thumbs,
         "images": _image_rows(assoc, sol, trust, camera_side),
         "working_distance_m": trust.working_distance_m,
@@ -78,7 +79,7 @@ def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
         "bootstrap_rotation_deg": trust.spread.get("bootstrap_rotation_deg"),
         "bootstrap_translation_mm": trust.spread.get("bootstrap_translation_mm"),
         "T_world_board": sol.T_world_board, "pairing": assoc.pairing,
-        "speed_trace": assoc.speed_trace})
+        "speed_trace": assoc.speed_trace}
 
 
 def integration_of(cfg, sol, assoc, result_path: Path) -> dict:
