@@ -847,7 +847,9 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
                 data: bytes | None = None, known: "KnownHash | None" = None) -> Detection:
     """Read, hash, decode and detect one file; failures come back as reasons, never exceptions.
     `known`: the file's sha256 as the caller hashed it, taken instead of hashing again when the
-    file read here still has the size and modification time it had then."""
+    file read here still has the size and modification time it had then; with the bytes it
+    hashed (`known_hashes`), those are decoded instead of reading the file again while the file
+    still has that size and modification time."""
     p = Path(path)
     st = None
     if data is None and known is not None and known.data is not None:
