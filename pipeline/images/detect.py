@@ -230,6 +230,18 @@ class Detection:
                    thumbnail_jpeg=_b64_bytes(d.get("thumbnail_jpeg_b64")))
 
 
+def _fields_json(det: Detection) -> str:
+    """`json.dumps(det.to_dict())` without its first key, "image": the text the cache entry and
+    the detections file share, made once per Detection (kept on it; `replace` makes a new one)."""
+    text = det.__dict__.get("_fields_json")
+    if text is None:
+        d = det.to_dict()
+        del d["image"]
+        text = json.dumps(d)
+        object.__setattr__(det, "_fields_json", text)
+    return text
+
+
 def _reason_of(stored) -> Reason | None:
     """A stored reason: {code, detail}, or the free text of a schema-1 detections file."""
     if stored is None or isinstance(stored, (dict, Reason)):
@@ -747,27 +759,32 @@ def _sha256_hex(data: bytes) -> str:
 
 class KnownHash(NamedTuple):
     """A file's sha256 as a caller hashed it, with the size and modification time it had then
-    (`known_hash`): detection takes the hash instead of computing it again while both still hold."""
+    (`known_hash`): detection takes the hash instead of computing it again while both still hold.
+    `data`: the bytes that were hashed, kept by `known_hashes` within its memory budget so that
+    detection in this process does not read the file a second time (never sent to a worker)."""
 
     sha256: str
     size: int
     mtime_ns: int
+    data: bytes | None = None
 
     def matches(self, st: os.stat_result | None) -> bool:
         return st is not None and st.st_size == self.size and st.st_mtime_ns == self.mtime_ns
 
 
-def known_hash(path: str | os.PathLike) -> "KnownHash | Reason":
+def known_hash(path: str | os.PathLike, keep: bool = False) -> "KnownHash | Reason":
     """The sha256 of a regular image file with the stat it was taken under, or the Reason the
     entry is no readable image file (never opened when it is not a regular file: a FIFO would
     block).  The stat is taken before the bytes are read and checked again after: a file that
-    changed meanwhile is hashed again."""
+    changed meanwhile is hashed again.  `keep`: the bytes read are kept in the KnownHash."""
     from pipeline.core.fileio import sha256_file
 
     why = entry_reason(path)
     if why is not None:
         return why
     try:
+        if keep:
+            return _read_and_hash(path)
         for _ in range(3):
             st = os.stat(path)
             sha = sha256_file(path)
@@ -777,6 +794,37 @@ def known_hash(path: str | os.PathLike) -> "KnownHash | Reason":
         return KnownHash(sha, -1, -1)      # still changing: a hash that detection will not take
     except OSError as exc:
         return _unreadable(exc)
+
+
+# Bytes `known_hashes` keeps in memory for detection (beyond it files are read again).
+KEEP_BYTES = 128 << 20
+
+
+def known_hashes(paths: Iterable[Path], keep_bytes: int = KEEP_BYTES) -> dict:
+    """{file name: `known_hash`} of every path; the files' bytes are kept in the KnownHash while
+    their total stays within `keep_bytes`, so that `detect_file` decodes them without reading
+    the files again (it checks the size and modification time first)."""
+    out, left = {}, keep_bytes
+    for p in paths:
+        k = out[p.name] = known_hash(p, keep=left > 0)
+        if isinstance(k, KnownHash) and k.data is not None:
+            left -= len(k.data)
+            if left < 0:       # over the budget with this one: keep the hash only
+                out[p.name] = k._replace(data=None)
+    return out
+
+
+def _read_and_hash(path) -> "KnownHash | Reason":
+    """known_hash reading the whole file once: its bytes, their hash and the stat of the open
+    file, checked again after the read."""
+    for _ in range(3):
+        data, why, st = _read_file(path)
+        if data is None:
+            return why
+        again = os.stat(path)
+        if (again.st_size, again.st_mtime_ns) == (st.st_size, st.st_mtime_ns):
+            return KnownHash(_sha256_hex(data), st.st_size, st.st_mtime_ns, data)
+    return KnownHash(_sha256_hex(data), -1, -1)      # still changing: detection reads it again
 
 
 _HASHER: dict = {}
@@ -799,9 +847,20 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
                 data: bytes | None = None, known: "KnownHash | None" = None) -> Detection:
     """Read, hash, decode and detect one file; failures come back as reasons, never exceptions.
     `known`: the file's sha256 as the caller hashed it, taken instead of hashing again when the
-    file read here still has the size and modification time it had then."""
+    file read here still has the size and modification time it had then; with the bytes it
+    hashed (`known_hashes`), those are decoded instead of reading the file again while the file
+    still has that size and modification time."""
     p = Path(path)
     st = None
+    if data is None and known is not None and known.data is not None:
+        try:
+            st = os.stat(p)
+        except OSError:
+            st = None
+        if known.matches(st):           # the bytes it hashed are still the file's: not read again
+            data = known.data
+        else:
+            st = None
     if data is None:
         data, why, st = _read_file(p)
         if data is None:
@@ -836,7 +895,11 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     # The report's thumbnail from the pixels decoded here: decoding every photo a second time
     # for a 230 px picture was most of the report's time.
     thumb = thumbnail_jpeg_of(img)
-    return det if thumb is None else det.replace(thumbnail_jpeg=thumb)
+    if thumb is not None:
+        # Set on the Detection built just above (no one else holds it yet): building it a second
+        # time with `replace` would copy and check every array again for a field outside equality.
+        object.__setattr__(det, "thumbnail_jpeg", thumb)
+    return det
 
 
 def _unreadable(exc: OSError) -> Reason:
@@ -999,13 +1062,13 @@ class _Cache:
         if self.root is None or not det.sha256 or st is None:
             return
         try:
-            d = det.to_dict()
-            d["image"] = ""  # content-addressed: the name comes from the file being looked up
+            # content-addressed: the name ("image") comes from the file being looked up
+            text = '{"image": "", ' + _fields_json(det)[1:-1]
             if det.thumbnail_jpeg:
                 import base64
 
-                d["thumbnail_jpeg_b64"] = base64.b64encode(det.thumbnail_jpeg).decode("ascii")
-            write_text_atomic(self._entry_path(det.sha256), json.dumps(d), fsync=False)
+                text += ', "thumbnail_jpeg_b64": "' + base64.b64encode(det.thumbnail_jpeg).decode("ascii") + '"'
+            write_text_atomic(self._entry_path(det.sha256), text + "}", fsync=False)
             resolved = str(path.resolve())
             write_text_atomic(self._idx_path(path, resolved), fsync=False, text=json.dumps(
                 {"path": resolved, "size": st.st_size, "mtime_ns": st.st_mtime_ns,
@@ -1236,6 +1299,12 @@ def _job(p: Path, board: BoardSpec, settings: DetectorSettings, known: dict) -> 
     return str(p), board, settings, known.get(p.name)
 
 
+def _for_worker(job: tuple) -> tuple:
+    """A job without the kept file bytes: a worker reads the file itself (cheaper than sending it)."""
+    known = job[3]
+    return job if known is None or known.data is None else job[:3] + (known._replace(data=None),)
+
+
 def _first_then_choose(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: int):
     """Automatic choice of workers: (workers, the files still to do).  Starting the workers costs
     ~POOL_START_S once per process (less from a forkserver already running:
@@ -1259,7 +1328,7 @@ def _run_pool(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: in
     from concurrent.futures.process import BrokenProcessPool
 
     ex = _get_pool(nworkers)
-    futs = {ex.submit(_work, job(p)): (p, st) for p, st in todo}
+    futs = {ex.submit(_work, _for_worker(job(p))): (p, st) for p, st in todo}
     try:
         for fut in as_completed(futs):
             p, st = futs[fut]
@@ -1413,8 +1482,11 @@ def require_usable(dets: Sequence[Detection], board: BoardSpec, folder: str | os
 # --- detections file -------------------------------------------------------------------------
 
 def write_detections(path: str | os.PathLike, detections: Sequence[Detection], board: BoardSpec,
-                     settings: DetectorSettings | None = None, source: str | None = None) -> None:
-    """Write a readable JSON detections file atomically (one image per line inside `images`)."""
+                     settings: DetectorSettings | None = None, source: str | None = None,
+                     fsync: bool = True) -> None:
+    """Write a readable JSON detections file atomically (one image per line inside `images`);
+    `fsync=False` for a stage product in the work folder (pipeline.run.cache: only the result
+    and the report are fsynced)."""
     import cv2
 
     settings = settings or DetectorSettings()
@@ -1426,10 +1498,11 @@ def write_detections(path: str | os.PathLike, detections: Sequence[Detection], b
             "summary": {"images": len(detections), "usable": sum(d.ok for d in detections),
                         "reasons": summarize_reasons(detections)}}
     lines = json.dumps(head, indent=1)[:-2] + ',\n "images": [\n'
-    lines += ",\n".join("  " + json.dumps(d.to_dict()) for d in detections)
+    lines += ",\n".join('  {"image": ' + json.dumps(d.image) + ", " + _fields_json(d)[1:]
+                         for d in detections)
     lines += "\n ]\n}\n"
     p = Path(path)
-    write_text_atomic(p, lines)
+    write_text_atomic(p, lines, fsync=fsync)
 
 
 THUMBNAILS_KIND = "handeye-thumbnails"
