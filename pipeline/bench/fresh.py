@@ -175,27 +175,33 @@ def example_config() -> Path | None:
     return p if p.is_file() else None
 
 
-def run_fresh(out_dir: str | os.PathLike, which: str = "both", pairs: int = 5, n: int = 30,
-              echo=None) -> dict:
-    """The example set and/or the rendered set (n views 1280x720); writes bench_fresh.json."""
-    import json
-
+def bench_configs(out_dir: str | os.PathLike, which: str = "both", n: int = 30) -> dict:
+    """{set name: config path} of the sets `--set` chooses: the committed example and/or the
+    rendered set (n views 1280x720, rendered into out_dir once and reused)."""
     from pipeline.bench.pipeline import ensure_dataset
     from pipeline.core.errors import InputError
-    from pipeline.core.fileio import write_text_atomic
 
-    out = Path(out_dir)
-    result = {}
+    sets = {}
     if which in ("example", "both"):
         cfg = example_config()
         if cfg is None:
             raise InputError("the committed example (examples/eye_in_hand/config.yaml) is not here; "
                              "run from a checkout or use --set rendered", field="--set")
-        result["example"] = summarise_fresh(run_pairs(cfg, out / "example", pairs, echo=echo),
-                                            TARGETS["example"])
+        sets["example"] = cfg
     if which in ("rendered", "both"):
-        ds = ensure_dataset(out, n=n)
-        result["rendered"] = summarise_fresh(run_pairs(ds / "config.yaml", out / "rendered", pairs,
-                                                       echo=echo), TARGETS["rendered"])
+        sets["rendered"] = ensure_dataset(Path(out_dir), n=n) / "config.yaml"
+    return sets
+
+
+def run_fresh(out_dir: str | os.PathLike, which: str = "both", pairs: int = 5, n: int = 30,
+              echo=None) -> dict:
+    """The example set and/or the rendered set (n views 1280x720); writes bench_fresh.json."""
+    import json
+
+    from pipeline.core.fileio import write_text_atomic
+
+    out = Path(out_dir)
+    result = {name: summarise_fresh(run_pairs(cfg, out / name, pairs, echo=echo), TARGETS[name])
+              for name, cfg in bench_configs(out, which, n).items()}
     write_text_atomic(out / "bench_fresh.json", json.dumps(result, indent=1, default=float))
     return result

@@ -238,20 +238,10 @@ def run_stages(config: Path, out_dir: Path, runs: int = 3, env: dict | None = No
 
 def run_stages_sets(out_dir: str | Path, which: str = "both", runs: int = 3, n: int = 30) -> dict:
     """The stage summary of the committed example and/or the rendered set (as --set chooses)."""
-    from pipeline.bench.fresh import example_config
-    from pipeline.bench.pipeline import ensure_dataset
-    from pipeline.core.errors import InputError
+    from pipeline.bench.fresh import bench_configs
 
     out = Path(out_dir)
-    sets = {}
-    if which in ("example", "both"):
-        cfg = example_config()
-        if cfg is None:
-            raise InputError("the committed example (examples/eye_in_hand/config.yaml) is not here; "
-                             "run from a checkout or use --set rendered", field="--set")
-        sets["example"] = cfg
-    if which in ("rendered", "both"):
-        sets["rendered"] = ensure_dataset(out, n=n) / "config.yaml"
+    sets = bench_configs(out, which, n)
     res = {}
     for name, cfg in sets.items():
         res[name] = summarise_stages(run_stages(cfg, out / name, runs))
