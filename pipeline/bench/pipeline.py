@@ -162,8 +162,10 @@ _POOL_SCRIPT = ("import os, time; from pipeline.images import detect; t0 = time.
 
 
 def _cli() -> list[str]:
-    exe = shutil.which("handeye")
-    return [exe] if exe else [sys.executable, "-m", "cli.main"]
+    # This checkout's command line, not whichever checkout an installed `handeye` script points at.
+    from pipeline.bench.fresh import handeye_command
+
+    return handeye_command()
 
 
 def fresh_process_seconds(dataset: Path, run_dir: Path, bootstrap: int | None = None) -> dict:
@@ -175,12 +177,15 @@ def fresh_process_seconds(dataset: Path, run_dir: Path, bootstrap: int | None = 
     cmd = _cli() + ["calibrate", str(dataset / "config.yaml"), "-o", str(run_dir), "--no-progress"]
     if bootstrap is not None:
         cmd += ["--bootstrap", str(int(bootstrap))]
+    from pipeline.bench.fresh import child_env
+
+    env = child_env()
     t0 = time.perf_counter()
-    rp = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+    rp = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, check=False)
     pipe = time.perf_counter() - t0
     t0 = time.perf_counter()
     rb = subprocess.run([sys.executable, "-c", _BARE_SCRIPT, str(dataset)], stdout=subprocess.DEVNULL,
-                        stderr=subprocess.DEVNULL, check=False)
+                        stderr=subprocess.DEVNULL, env=env, check=False)
     bare = time.perf_counter() - t0
     r = subprocess.run([sys.executable, "-c", _POOL_SCRIPT], capture_output=True, text=True, check=False)
     try:
@@ -194,11 +199,13 @@ def fresh_process_seconds(dataset: Path, run_dir: Path, bootstrap: int | None = 
 
 def help_seconds(repeats: int = 5) -> list[float]:
     """Wall times of `handeye --help` in fresh interpreters."""
-    cmd = _cli() + ["--help"]
+    from pipeline.bench.fresh import child_env
+
+    cmd, env = _cli() + ["--help"], child_env()
     out = []
     for _ in range(max(1, repeats)):
         t0 = time.perf_counter()
-        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, check=False)
         out.append(time.perf_counter() - t0)
     return out
 
