@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from fixtures.scenes import make_scene, perturbation
+from fixtures.scenes import make_scene
 from pipeline.associate.ambiguity import (Candidates, describe, normalise_turns, report,
                                           resolve_by_chain, resolve_by_invariants)
 from pipeline.core import se3

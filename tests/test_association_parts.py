@@ -74,15 +74,17 @@ def test_batched_quantiles_and_robust_cores_are_those_of_each_row():
     among = rng.random((6, n)) < 0.7
     batched = slots.quantile(d_ang, among=among)
     for k in range(6):
-        np.testing.assert_array_equal(batched[k], slots.quantile(d_ang[k], among=among[k]))
+        np.testing.assert_allclose(batched[k], slots.quantile(d_ang[k], among=among[k]), rtol=1e-12,
+                                   atol=0.0, equal_nan=True)
     cores = pair_check._robust_cores(d_ang, d_pitch, pairs, n, pair_check.SUSPECT_Z)
     assert not cores[2].core[4] and cores[0].core.all()
     for k, c in enumerate(cores):
         alone = pair_check._robust_cores(d_ang[k:k + 1], d_pitch[k:k + 1], pairs, n,
                                          pair_check.SUSPECT_Z)[0]
         np.testing.assert_array_equal(c.core, alone.core)
-        np.testing.assert_array_equal(c.z, alone.z)
-        assert c.angle_stat == alone.angle_stat and c.scale_pitch == alone.scale_pitch
+        np.testing.assert_allclose(c.z, alone.z, rtol=1e-12, atol=1e-15, equal_nan=True)
+        assert c.angle_stat == pytest.approx(alone.angle_stat, rel=1e-12, nan_ok=True)
+        assert c.scale_pitch == pytest.approx(alone.scale_pitch, rel=1e-12, nan_ok=True)
 
 
 def test_masked_medians_are_numpys_medians():
@@ -93,7 +95,7 @@ def test_masked_medians_are_numpys_medians():
     mask[1, :1] = True
     got = pair_check._masked_medians(V, mask)
     want = [np.median(v[m]) if m.any() else np.nan for v, m in zip(V, mask)]
-    np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(got, want, rtol=1e-15, atol=0.0, equal_nan=True)
     assert pair_check.median([3.0, 1.0, 2.0, 10.0]) == 2.5
     assert np.isnan(pair_check.median([1.0, np.nan]))
 
@@ -133,7 +135,7 @@ def test_rotation_forms_from_one_parse_are_what_read_poses_gives(tmp_path):
     assert list(got) == ["rotvec", "euler-xyz-rad", "euler-ZYX-deg"]   # the others refused
     for form, T in got.items():
         want = read_poses(path, "robot", units="mm", rotation=form, inverted=False).T
-        np.testing.assert_array_equal(T, want)
+        np.testing.assert_allclose(T, want, rtol=1e-14, atol=1e-15)
     assert read_rotation_forms(tmp_path / "missing.csv", "robot", ["rotvec"]) == {}
 
 

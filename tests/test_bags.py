@@ -322,6 +322,17 @@ def test_bag_config_keys_are_checked(made, tmp_path):
     assert is_config_file(p)
 
 
+def _assert_truth_and_offset(res: dict, truth) -> None:
+    """The moving arm's X within 0.1 deg / 1 mm of the truth, its camera lateness found to 3 ms
+    and stated in both places of the result."""
+    X = np.asarray(res["transform"]["matrix"])
+    assert se3.rotation_error_deg(truth.X, X) < 0.1
+    assert se3.translation_error_mm(truth.X, X) < 1.0
+    off = res["time_offset"]
+    assert off["estimated"] and abs(off["offset_s"] + truth.late_s) < 0.003
+    assert res["time_offset_s"] == pytest.approx(off["offset_s"])
+
+
 # --------------------------------------------------------------------------- a moving arm
 
 @pytest.mark.slow
@@ -332,12 +343,7 @@ def test_moving_arm_with_late_camera_stamps_calibrates_to_the_truth(tmp_path):
     assert main(["calibrate", str(tmp_path / "moving"), "--board", _board("eye_in_hand"), "-o",
                  str(out), "--no-report", *BOOT]) == 0
     res = _result(out)
-    X = np.asarray(res["transform"]["matrix"])
-    assert se3.rotation_error_deg(truth.X, X) < 0.1
-    assert se3.translation_error_mm(truth.X, X) < 1.0
-    off = res["time_offset"]
-    assert off["estimated"] and abs(off["offset_s"] + truth.late_s) < 0.003
-    assert res["time_offset_s"] == pytest.approx(off["offset_s"])
+    _assert_truth_and_offset(res, truth)
 
 
 def test_bench_bag_refuses_a_size_too_small_to_measure(capsys):
@@ -428,12 +434,7 @@ def test_moving_arm_with_late_camera_pose_stamps_states_the_offset(tmp_path):
     assert main(["calibrate", str(tmp_path / "moving.bag"), "--camera-pose-topic",
                  fb.CAMERA_POSE_TOPIC, "-o", str(out), "--no-report", *BOOT]) == 0
     res = _result(out)
-    X = np.asarray(res["transform"]["matrix"])
-    assert se3.rotation_error_deg(truth.X, X) < 0.1
-    assert se3.translation_error_mm(truth.X, X) < 1.0
-    off = res["time_offset"]
-    assert off["estimated"] and abs(off["offset_s"] + truth.late_s) < 0.003
-    assert res["time_offset_s"] == pytest.approx(off["offset_s"])
+    _assert_truth_and_offset(res, truth)
     assert res["pairing"]["by"] == "time"
 
 

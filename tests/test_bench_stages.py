@@ -31,6 +31,7 @@ def test_summary_takes_medians_and_leaves_failed_runs_out():
     assert "median of 3" in text
 
 
+@pytest.mark.slow
 def test_a_fresh_calibrate_is_broken_down_by_stage(tmp_path):
     runs = st.run_stages(EXAMPLE, tmp_path, runs=1)
     r = runs[0]

@@ -130,7 +130,7 @@ def test_many_samples_use_a_bounded_number_of_motions():
     s = make_scene(150, seed=7, camera_noise_deg=0.1)
     R = s.T_base_tcp.copy()
     R[40] = R[40] @ se3.T_from_rotvec([0, 0, 0], [0, np.radians(60), 0])
-    pairs = outliers._partner_pairs(150, np.random.default_rng(0))
+    pairs = outliers._partner_pairs(150)
     assert len(pairs) <= 150 * outliers.MAX_PARTNERS
     chk = find_gross_outliers(R, s.T_cam_board)
     assert np.flatnonzero(~chk.keep).tolist() == [40]

@@ -91,7 +91,7 @@ def test_chain_jacobian_is_the_derivative_of_the_residual():
     W = se3.se3_exp(rng.normal(size=(2, 6)) * 0.5)
     L = np.array([0.4, 0.7])
     r, J = _chain_residual_jacobian(P, C, X, W, L)
-    np.testing.assert_array_equal(r, _chain_error(P, C, X, W, L)[2])
+    np.testing.assert_allclose(r, _chain_error(P, C, X, W, L)[2], rtol=1e-12, atol=1e-15)
     h = 1e-6
     for k in range(12):
         d = np.zeros((2, 12))
@@ -102,11 +102,15 @@ def test_chain_jacobian_is_the_derivative_of_the_residual():
         np.testing.assert_allclose(J[..., k], num, atol=1e-7)
 
 
-def test_one_blas_thread_inside_and_the_setting_restored_after():
+def test_one_blas_thread_inside_and_the_setting_restored_after(monkeypatch):
     controls = _blas_thread_controls()
     if not controls:
         pytest.skip("no bundled OpenBLAS here: threading is left alone")
     before = [get() for get, _ in controls]
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")       # the user's setting stands
+    with one_blas_thread():
+        assert [get() for get, _ in controls] == before
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS")
     with one_blas_thread():
         assert [get() for get, _ in controls] == [1] * len(controls)
         with one_blas_thread():

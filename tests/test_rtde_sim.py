@@ -76,7 +76,7 @@ def _read_pkg(sock):
 
 
 def test_wire_handshake_and_data_packages_follow_the_script():
-    with SimProcess("127.0.0.21", version="e-series") as sim:
+    with SimProcess("127.0.0.21", version="e-series"):
         with socket.create_connection(("127.0.0.21", 30004), timeout=5) as s:
             s.sendall(pack(ord("V"), struct.pack(">H", 2)))
             assert _read_pkg(s) == (ord("V"), b"\x01")

@@ -17,7 +17,12 @@ NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "email", "multi
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
-    code = ("import json, sys\nfrom cli.main import main\n"
+    # On one core (as the pool choice sees it) so that a slow, loaded machine cannot make the
+    # detection start its process pool: what is asserted is the imports, not that choice.
+    code = ("import json, os, sys\n"
+            "if hasattr(os, 'sched_setaffinity'):\n"
+            "    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})\n"
+            "from cli.main import main\n"
             "rc = main(['calibrate', 'examples/eye_in_hand/config.yaml', '-o', sys.argv[1], "
             "'--no-progress'])\n"
             f"print(json.dumps([rc, [m for m in {list(NOT_IMPORTED)!r} if m in sys.modules]]))\n")

@@ -236,7 +236,7 @@ def sample_steps(names, influence, chain_px, reprojection_px, good_reprojection_
     inf = [r for r in (influence or []) if r.get("translation_mm") is not None]
     if len(inf) >= 3:
         top = max(inf, key=lambda r: r["translation_mm"])
-        med = float(np.median([r["translation_mm"] for r in inf]))
+        med = float(median([r["translation_mm"] for r in inf]))
         out.append(_step("influence", f"check view {top['image']}: leaving it out moves X by "
                          f"{top['translation_mm']:.3g} mm and {top.get('rotation_deg') or 0:.3g} deg "
                          f"(median view {med:.3g} mm); retake it if its photo or pose is doubtful",

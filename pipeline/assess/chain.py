@@ -109,8 +109,13 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
             _, J = cv2.projectPoints(obj, rv0[i], tv0[i], K0, dist)
             Jp, Jk = J[:, :6], J[:, 6:10]                    # rvec, tvec | fx, fy, cx, cy
             JpJp[i], JpJk[i] = Jp.T @ Jp, Jp.T @ Jk
-        # The least squares of every view at once, by its normal equations.
-        return FirstOrderPoses(sig, -np.linalg.solve(JpJp, JpJk), rv0, tv0)
+        # The least squares of every view at once, by its normal equations (a view whose pose the
+        # corners do not determine gets the minimum-norm solution instead of failing them all).
+        try:
+            G = np.linalg.solve(JpJp, JpJk)
+        except np.linalg.LinAlgError:
+            G = np.linalg.pinv(JpJp) @ JpJk
+        return FirstOrderPoses(sig, -G, rv0, tv0)
 
     def draw(rng, idx):
         d = rng.normal(0.0, 1.0, 4) * sig

@@ -181,12 +181,12 @@ class _Subsets:
         batched = hook is not None and hasattr(hook, "sample") and hasattr(hook, "poses")
         idxs, drawn = [], []
         for _ in range(count):
-            idxs.append(self.rng.choice(self.n, size=self.m, replace=False))    # as `draw`, sorted below
+            idxs.append(self.draw())
             if batched:
                 drawn.append(hook.sample(self.rng))
             elif hook is not None:
-                drawn.append(hook(self.rng, np.sort(idxs[-1])))
-        idx = np.sort(np.asarray(idxs, dtype=int).reshape(count, self.m), axis=1)
+                drawn.append(hook(self.rng, idxs[-1]))
+        idx = np.asarray(idxs, dtype=int).reshape(count, self.m)
         if hook is None:
             return idx, self.T_cam_board[idx]
         if batched:

@@ -31,8 +31,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipeline.core import se3
 from pipeline.core.motion import relative_motions
 from pipeline.core.reasons import Reason
+from pipeline.core.stats import median, nanmedian
 from pipeline.associate.pair_check import per_sample_quantile
 
 SPREAD_FACTOR = 20.0
@@ -58,9 +60,7 @@ class OutlierCheck:
 
 def _spread_outliers(t: np.ndarray, side: str) -> dict[int, str]:
     """{index: why} of translations far outside the spread of the others (`t` (n, 3))."""
-    from pipeline.core.stats import median
-
-    centre = np.array([median(c) for c in t.T])
+    centre = median(t, axis=0)
     d = np.linalg.norm(t - centre, axis=1)
     scale = max(median(d), 0.1 * median(np.linalg.norm(t, axis=1)))
     if not scale > 0:
@@ -70,13 +70,13 @@ def _spread_outliers(t: np.ndarray, side: str) -> dict[int, str]:
                     f"{d[i] / scale:.3g} times the typical distance {scale:.3g}" for i in far}
 
 
-def _partner_pairs(n: int, seed: int = 0) -> np.ndarray:
+def _partner_pairs(n: int) -> np.ndarray:
     """(k, 2) rows (i, j), i > j: every pair, or for large n each sample with MAX_PARTNERS others
     (drawn with the seeded generator)."""
     if n - 1 <= MAX_PARTNERS:
         i, j = np.tril_indices(n, -1)
         return np.stack([i, j], axis=1)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(0)
     others = np.array([rng.choice(np.delete(np.arange(n), i), MAX_PARTNERS, replace=False)
                        for i in range(n)], dtype=np.int64)                 # (n, MAX_PARTNERS)
     i = np.repeat(np.arange(n, dtype=np.int64), MAX_PARTNERS)
@@ -87,8 +87,6 @@ def _partner_pairs(n: int, seed: int = 0) -> np.ndarray:
 def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Per sample, the median over its motions to the other samples (those in `ok`) of
     |angle(A) - angle(B)| in degrees; NaN outside `ok`."""
-    from pipeline.core import se3
-
     idx = np.flatnonzero(ok)
     pairs = _partner_pairs(len(idx))
     A, B = relative_motions(T_base_tcp[idx], T_cam_board[idx], pairs)
@@ -101,8 +99,6 @@ def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarra
 
 def find_gross_outliers(T_base_tcp, T_cam_board) -> OutlierCheck:
     """The samples wrong under every reading of the files (module docstring), or none."""
-    from pipeline.core.stats import median
-
     R = np.asarray(T_base_tcp, dtype=float)
     C = np.asarray(T_cam_board, dtype=float)
     n = len(R)
@@ -116,7 +112,7 @@ def find_gross_outliers(T_base_tcp, T_cam_board) -> OutlierCheck:
     ok = np.ones(n, dtype=bool)
     ok[list(why)] = False
     scores = _angle_scores(R, C, ok) if ok.sum() >= MIN_SAMPLES else np.full(n, np.nan)
-    typical = median(scores[~np.isnan(scores)]) if np.isfinite(scores).any() else float("nan")
+    typical = nanmedian(scores) if np.isfinite(scores).any() else float("nan")
     limit = max(ANGLE_FACTOR * typical, MIN_ANGLE_DEG) if np.isfinite(typical) else np.inf
     for i in np.flatnonzero(np.nan_to_num(scores, nan=-1.0) > limit):
         why[int(i)] = (f"its motions to the other samples turn the robot and the camera by angles "

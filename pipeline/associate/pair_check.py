@@ -239,8 +239,8 @@ class _Slots:
         if not self.rows:
             if values.ndim == 1:
                 return self._sorted_quantile(values, among, q)
-            return np.array([self._sorted_quantile(v, None if among is None else a, q)
-                             for v, a in zip(values, among if among is not None else values)])
+            return np.array([self._sorted_quantile(v, None if among is None else among[r], q)
+                             for r, v in enumerate(values)])
         V = values[..., self.motion]
         ok = self.valid & np.isfinite(V)
         if among is not None:

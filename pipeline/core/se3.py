@@ -59,6 +59,16 @@ def so3_exp(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
+def _cos_anti_angle(R: np.ndarray):
+    """(cos theta, anti = vee(R - R^T) = 2 sin(theta) n, theta in [0, pi]) of rotations (..., 3, 3).
+
+    atan2 of sine and cosine, not arccos: near pi arccos loses half the digits (its slope is
+    infinite there), while |anti| / 2 carries sin(theta) to full absolute precision."""
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    anti = vee_so3(R - np.swapaxes(R, -1, -2))
+    return cos, anti, np.arctan2(0.5 * np.linalg.norm(anti, axis=-1), cos)
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation matrix (..., 3, 3) -> rotation vector (..., 3), angle in [0, pi].
 
@@ -67,11 +77,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     antisymmetric part.
     """
     R = np.asarray(R, dtype=float)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    anti = vee_so3(R - np.swapaxes(R, -1, -2))  # = 2 sin(theta) n
-    # atan2 of sine and cosine, not arccos: near pi arccos loses half the digits (its slope is
-    # infinite there), while |anti| / 2 carries sin(theta) to full absolute precision.
-    theta = np.arctan2(0.5 * np.linalg.norm(anti, axis=-1), cos)
+    cos, anti, theta = _cos_anti_angle(R)
     small = theta < _SMALL
     near_pi = theta > np.pi - _NEAR_PI
     sin = np.sin(theta)
@@ -159,10 +165,6 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     xi = np.asarray(xi, dtype=float)
     if xi.shape == (6,):
         return _se3_exp_one(xi)
-    if xi.shape[-1:] == (6,) and 0 < xi.size <= 12:
-        # one or two twists (a Gauss-Newton step of X and of W): the single path, each
-        flat = xi.reshape(-1, 6)
-        return np.stack([_se3_exp_one(x) for x in flat]).reshape(xi.shape[:-1] + (4, 4))
     omega, v = xi[..., :3], xi[..., 3:]
     return make_T(so3_exp(omega), np.einsum("...ij,...j->...i", left_jacobian(omega), v))
 
@@ -229,13 +231,9 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------- error metrics
 
 def rotation_angle_rad(R: np.ndarray) -> np.ndarray:
-    """Geodesic angle of rotation matrices (..., 3, 3), robust near 0 and pi: the angle of
-    `so3_log` (atan2 of sine and cosine), without building the axis."""
-    R = np.asarray(R, dtype=float)
-    cos = np.clip(0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0), -1.0, 1.0)
-    s2 = (R[..., 2, 1] - R[..., 1, 2]) ** 2 + (R[..., 0, 2] - R[..., 2, 0]) ** 2 + \
-        (R[..., 1, 0] - R[..., 0, 1]) ** 2
-    return np.arctan2(0.5 * np.sqrt(s2), cos)
+    """Geodesic angle of rotation matrices (..., 3, 3), robust near 0 and pi: the angle `so3_log`
+    computes (`_cos_anti_angle`), without building the axis."""
+    return _cos_anti_angle(np.asarray(R, dtype=float))[2]
 
 
 def rotation_error_deg(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:

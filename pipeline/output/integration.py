@@ -66,19 +66,8 @@ def _num(v: float) -> str:
 
 
 def _xyz_q(X: np.ndarray) -> tuple[list[str], list[str]]:
-    # Every form of one X prints the same numbers: worked out once per matrix.
     X = np.asarray(X, float)
-    key = (X.shape, X.tobytes())
-    hit = _XYZ_Q.get(key)
-    if hit is None:
-        if len(_XYZ_Q) >= 8:
-            _XYZ_Q.clear()
-        hit = _XYZ_Q[key] = (tuple(_num(v) for v in X[:3, 3]),
-                             tuple(_num(v) for v in se3.quat_xyzw_from_T(X)))
-    return list(hit[0]), list(hit[1])
-
-
-_XYZ_Q: dict = {}
+    return [_num(v) for v in X[:3, 3]], [_num(v) for v in se3.quat_xyzw_from_T(X)]
 
 
 # ------------------------------------------------------------------------------------ the forms

@@ -296,7 +296,7 @@ class _Options:
     (what cheirality and the column names suggest, or None); `robot_units_read`,
     `camera_units_read` (str); `robot_units`, `camera_units` (tuples of unit candidates, one
     entry = fixed); `units_prior` (dict); `ambiguity_ratio`, `contradiction_ratio` (float);
-    `camera_scale_free` (bool, default False).  Positional, in that order.  A plain class: a
+    `camera_scale_free` (bool, default False).  A plain class: a
     dataclass of 16 fields costs a millisecond to define at every start."""
 
     __slots__ = ("setup", "robot_inverted", "camera_inverted", "robot_rotation",
@@ -305,13 +305,18 @@ class _Options:
                  "camera_units", "units_prior", "ambiguity_ratio", "contradiction_ratio",
                  "camera_scale_free")
 
-    def __init__(self, *values):
-        if len(values) == len(self.__slots__) - 1:
-            values += (False,)
-        if len(values) != len(self.__slots__):
-            raise TypeError(f"_Options takes {len(self.__slots__)} values, got {len(values)}")
-        for name, value in zip(self.__slots__, values):
-            setattr(self, name, value)
+    def __init__(self, setup, robot_inverted, camera_inverted, robot_rotation, camera_rotation,
+                 camera_inverted_prior, robot_rotation_prior, camera_rotation_prior,
+                 robot_units_read, camera_units_read, robot_units, camera_units, units_prior,
+                 ambiguity_ratio, contradiction_ratio, camera_scale_free=False):
+        self.setup, self.robot_inverted, self.camera_inverted = setup, robot_inverted, camera_inverted
+        self.robot_rotation, self.camera_rotation = robot_rotation, camera_rotation
+        self.camera_inverted_prior = camera_inverted_prior
+        self.robot_rotation_prior, self.camera_rotation_prior = robot_rotation_prior, camera_rotation_prior
+        self.robot_units_read, self.camera_units_read = robot_units_read, camera_units_read
+        self.robot_units, self.camera_units, self.units_prior = robot_units, camera_units, units_prior
+        self.ambiguity_ratio, self.contradiction_ratio = ambiguity_ratio, contradiction_ratio
+        self.camera_scale_free = camera_scale_free
 
     @property
     def eye_to_hand(self) -> bool | None:

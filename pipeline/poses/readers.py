@@ -947,10 +947,10 @@ def _validate_rotations(R, raw: _Raw, path):
 
 def guess_units(pos: np.ndarray) -> tuple[str, float, str]:
     """(units, median translation norm, strength 'clear'|'weak') from translation magnitudes."""
-    # np.median's value by one sort: np.median itself imports numpy.ma on its first call
-    d = np.sort(np.linalg.norm(pos, axis=1))
-    k = len(d) // 2
-    med = 0.0 if not len(d) else float(d[k]) if len(d) % 2 else float(0.5 * (d[k - 1] + d[k]))
+    from pipeline.core.stats import median
+
+    d = np.linalg.norm(pos, axis=1)
+    med = median(d) if len(d) else 0.0
     if med > _MM_ABOVE:
         return "mm", med, "clear"
     if med < _M_BELOW:

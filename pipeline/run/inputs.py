@@ -167,20 +167,6 @@ def image_files(folder: Path) -> list[Path]:
     return files
 
 
-def image_hash(path: Path) -> str:
-    """sha256 of an image file; for an entry that is no readable regular file (never opened: a
-    FIFO would block), the reason it is not, so the stage key still changes with it."""
-    from pipeline.images.detect import entry_reason
-
-    why = entry_reason(path)
-    if why is None:
-        try:
-            return sha256_file(path)
-        except OSError as exc:
-            return f"unreadable: {exc.strerror or exc}"
-    return str(why)
-
-
 def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     from pipeline import __version__
     from pipeline.images import detect as det
@@ -190,8 +176,8 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     # Hashed once: the stage key's hashes are the ones detection records (det.known_hash).
     # Their bytes are kept (within det.KEEP_BYTES) so that detection does not read them again.
     known = det.known_hashes(files)
-    hashes = {n: k.sha256 if isinstance(k, det.KnownHash) else image_hash(cfg.images / n)
-              for n, k in known.items()}
+    # An entry that is no readable file has its Reason instead, so the key still changes with it.
+    hashes = {n: k.sha256 if isinstance(k, det.KnownHash) else str(k) for n, k in known.items()}
     settings = det.DetectorSettings().to_dict()
 
     def compute():

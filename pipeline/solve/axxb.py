@@ -135,7 +135,14 @@ def _blas_thread_controls() -> list:
 @contextlib.contextmanager
 def one_blas_thread():
     """BLAS on one thread inside (numpy's and OpenCV's OpenBLAS), the previous setting after
-    (_find_blas_thread_controls says why); the solve stage runs inside one."""
+    (_find_blas_thread_controls says why); the solve stage runs inside one.  Where
+    OPENBLAS_NUM_THREADS is set (by the user, or by the command line's default) that setting
+    stands and nothing is changed."""
+    import os
+
+    if os.environ.get("OPENBLAS_NUM_THREADS"):
+        yield
+        return
     try:
         controls = _blas_thread_controls()
     except Exception:  # pragma: no cover - any other BLAS build: leave threading alone

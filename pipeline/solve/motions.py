@@ -424,7 +424,7 @@ def pitch_ratio(A, B) -> float:
         th = np.linalg.norm(w, axis=1)
         ok = th > np.radians(1.0)
         d = np.abs(np.einsum("ni,ni->n", w[ok], T[ok, :3, 3])) / th[ok]
-        out.append(float(np.median(d)) if d.size else float("nan"))
+        out.append(float(median(d)) if d.size else float("nan"))
     return out[0] / out[1] if out[1] > 0 else float("inf")
 
 

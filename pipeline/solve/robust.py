@@ -435,7 +435,7 @@ def robust_polish(P, C, X0, W0, iterations: int = POLISH_ITERATIONS):
     for it in range(iterations):
         r, J = _chain_residual_jacobian(P, C, X, W, L)
         norm = np.linalg.norm(r[0], axis=1)
-        c = HUBER_K * max(float(np.median(norm)), 1e-9)
+        c = HUBER_K * max(float(median(norm)), 1e-9)
         w = np.where(norm <= c, 1.0, c / np.maximum(norm, 1e-300))
         H = np.einsum("m,mki,mkj->ij", w, J[0], J[0])
         g = np.einsum("m,mki,mk->i", w, J[0], r[0])
