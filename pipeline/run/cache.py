@@ -47,12 +47,17 @@ def yaml_product(filename: str, to_doc: Callable, from_doc: Callable) -> Product
 
 class StageRunner:
     """Runs the stages of one calibration; see the module docstring.  `events` says, per stage,
-    "computed" or "reused"; `seconds` how long each computed stage took."""
+    "computed" or "reused"; `seconds` how long each computed stage took (wall clock) and
+    `cpu_seconds` the process CPU it took; `stages.json` in the work folder keeps both, and
+    `on_stage(name, event, seconds, cpu_seconds)`, when given, is called as each stage ends."""
 
-    def __init__(self, work_dir: Path | None):
+    def __init__(self, work_dir: Path | None,
+                 on_stage: Callable[[str, str, float, float], None] | None = None):
         self.work_dir = None if work_dir is None else Path(work_dir)
+        self.on_stage = on_stage
         self.events: dict[str, str] = {}
         self.seconds: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}
         self.keys: dict[str, str] = {}
         self._log = {"stages": {}}
         if self.work_dir is not None:
@@ -77,11 +82,13 @@ class StageRunner:
             if out is not None:
                 self.events[name] = "reused"
                 self._save()
+                if self.on_stage is not None:
+                    self.on_stage(name, "reused", 0.0, 0.0)
                 return out
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = compute()
         files = product.save(out, self.work_dir) if product is not None and self.work_dir else []
-        self._done(name, key, files, time.perf_counter() - t0)
+        self._done(name, key, files, time.perf_counter() - t0, time.process_time() - c0)
         return out
 
     def _valid(self, name: str, key: str) -> bool:
@@ -96,14 +103,17 @@ class StageRunner:
                 return False
         return True
 
-    def _done(self, name: str, key: str, files: list, seconds: float):
+    def _done(self, name: str, key: str, files: list, seconds: float, cpu_seconds: float):
         self.events[name] = "computed"
         self.seconds[name] = float(seconds)
+        self.cpu_seconds[name] = float(cpu_seconds)
+        if self.on_stage is not None:
+            self.on_stage(name, "computed", float(seconds), float(cpu_seconds))
         if self.work_dir is None:
             return
         self._log["stages"][name] = {
             "key": key, "products": {rel: sha256_file(self.work_dir / rel) for rel in files},
-            "seconds": round(float(seconds), 4),
+            "seconds": round(float(seconds), 4), "cpu_seconds": round(float(cpu_seconds), 4),
             "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         self._save()
 
