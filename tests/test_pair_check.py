@@ -7,7 +7,8 @@ import pytest
 
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
-from pipeline.associate.pair_check import check_pairing, screw_invariants
+from pipeline.associate.pair_check import check_pairing
+from pipeline.core.motion import screw_invariants
 from pipeline.sim.simulate import perturb, simulate_poses
 from pipeline.sim.streams import simulate_streams
 from pipeline.associate.timesync import pair_at_offset

@@ -13,7 +13,8 @@ from pipeline.core.setup import robot_side
 from pipeline.sim.simulate import perturb, simulate_poses, pose_csv_text
 from pipeline.solve.motions import solve_poses
 from pipeline.solve.robust import consensus, solve_with_consensus
-from pipeline.solve.scale import estimate_camera_scale, scaled
+from pipeline.solve.robust import estimate_camera_scale
+from pipeline.solve.scale import scaled
 
 
 def _noisy(seed, setup="eye-in-hand", n=30, cam=(0.2, 1.0), robot=(0.05, 0.3)):

@@ -435,7 +435,8 @@ def test_nearest_rotation_one_svd_matches_spec_formula():
 def test_tx_normal_equations_equal_the_9_equation_least_squares():
     """_tx_solve's closed-form normal equations against numpy's lstsq on the explicit 9 x 3 system
     (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R, for four candidates at once."""
-    from pipeline.solve.axxb import _SKEW_BASIS, _tx_solve
+    from pipeline.solve.axxb import _tx_solve
+    _SKEW_BASIS = se3.skew(np.eye(3))          # K_k = skew(e_k)
     rng = np.random.default_rng(22)
     L = rng.normal(size=(6, 6))
     S_A, S_B = L @ L.T, rng.normal(size=(6, 6))

@@ -43,7 +43,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
-from pipeline.core.motion import camera_motions, robot_motions
+from pipeline.core.motion import camera_motions, robot_motions, screw_invariants
 from pipeline.core.reasons import Reason
 from pipeline.core.setup import SETUPS
 from pipeline.core.stats import median, nanmedian
@@ -114,15 +114,6 @@ class PairCheck:
                 f"deg, {f.get('noise_pitch_mm') or 0:.2g} mm); "
                 f"{100 * self.suspicion[i]:.0f} % of its motions beyond {f.get('suspect_z')} x"))
         return keep, reasons
-
-
-def screw_invariants(T_motion: np.ndarray):
-    """Rotation angle (rad), unit axis and translation along the axis (m) of motions (k, 4, 4)."""
-    w = se3.so3_log(T_motion[:, :3, :3])
-    ang = np.linalg.norm(w, axis=-1)
-    axis = w / np.maximum(ang, 1e-12)[:, None]
-    pitch = np.einsum("ki,ki->k", axis, T_motion[:, :3, 3])
-    return ang, axis, pitch
 
 
 class _Invariants:

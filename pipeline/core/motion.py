@@ -106,6 +106,15 @@ def camera_motions(C, pairs):
     return C[pairs[:, 1]] @ se3.inv(C[pairs[:, 0]])
 
 
+def screw_invariants(T_motion: np.ndarray):
+    """Rotation angle (rad), unit axis and translation along the axis (m) of motions (k, 4, 4)."""
+    w = se3.so3_log(T_motion[:, :3, :3])
+    ang = np.linalg.norm(w, axis=-1)
+    axis = w / np.maximum(ang, 1e-12)[:, None]
+    pitch = np.einsum("ki,ki->k", axis, T_motion[:, :3, 3])
+    return ang, axis, pitch
+
+
 def lag_pairs(t_s: np.ndarray, lags_s=(0.5, 1.0), tol_s: float | None = None,
               mask: np.ndarray | None = None) -> np.ndarray:
     """Index pairs (i, j) of samples about `lag` apart, for each lag: (k, 2) int.

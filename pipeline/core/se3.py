@@ -114,11 +114,19 @@ def left_jacobian(omega: np.ndarray) -> np.ndarray:
 def left_jacobian_inv(omega: np.ndarray) -> np.ndarray:
     """J_l(omega)^-1 = I - K/2 + (1/t^2 - (1 + cos t)/(2 t sin t)) K^2; singular at t = 2 pi."""
     omega = np.asarray(omega, dtype=float)
-    theta, theta2, small, safe = _angle_and_axis_terms(omega)
-    c = np.where(small, 1.0 / 12.0 + theta2 / 720.0 + theta2**2 / 30240.0,
-                 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
+    c = left_jacobian_inv_coeff(np.einsum("...i,...i->...", omega, omega))
     K = skew(omega)
     return np.eye(3) - 0.5 * K + c[..., None, None] * (K @ K)
+
+
+def left_jacobian_inv_coeff(theta2: np.ndarray) -> np.ndarray:
+    """c(theta) = 1/t^2 - (1 + cos t)/(2 t sin t) of left_jacobian_inv from theta^2, with its
+    series below _SMALL."""
+    theta = np.sqrt(theta2)
+    small = theta < _SMALL
+    safe = np.where(small, 1.0, theta)
+    return np.where(small, 1.0 / 12.0 + theta2 / 720.0 + theta2**2 / 30240.0,
+                    1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
 
 
 def project_to_so3(M: np.ndarray) -> np.ndarray:
@@ -163,41 +171,8 @@ def compose(*Ts: np.ndarray) -> np.ndarray:
 def se3_exp(xi: np.ndarray) -> np.ndarray:
     """Twist (..., 6) ordered [omega; v] -> (..., 4, 4)."""
     xi = np.asarray(xi, dtype=float)
-    if xi.shape == (6,):
-        return _se3_exp_one(xi)
     omega, v = xi[..., :3], xi[..., 3:]
     return make_T(so3_exp(omega), np.einsum("...ij,...j->...i", left_jacobian(omega), v))
-
-
-def _se3_exp_one(xi: np.ndarray) -> np.ndarray:
-    """se3_exp of one twist in plain float arithmetic: the same closed forms (and series below
-    _SMALL) as so3_exp and left_jacobian, without their per-call array overhead (the stacked path
-    measured 35-60 us per single twist, and the Batch iterations call it once per step)."""
-    import math
-
-    wx, wy, wz, vx, vy, vz = xi.tolist()
-    theta2 = wx * wx + wy * wy + wz * wz
-    theta = math.sqrt(theta2)
-    if theta < _SMALL:
-        a = 1.0 - theta2 / 6.0 + theta2 ** 2 / 120.0
-        b = 0.5 - theta2 / 24.0 + theta2 ** 2 / 720.0
-        c = 1.0 / 6.0 - theta2 / 120.0 + theta2 ** 2 / 5040.0
-    else:
-        s, co = math.sin(theta), math.cos(theta)
-        a, b, c = s / theta, (1.0 - co) / theta2, (theta - s) / (theta2 * theta)
-    # K = skew(w); K @ K = w w^T - theta^2 I
-    xx, yy, zz, xy, xz, yz = wx * wx, wy * wy, wz * wz, wx * wy, wx * wz, wy * wz
-    k2 = ((-yy - zz, xy, xz), (xy, -xx - zz, yz), (xz, yz, -xx - yy))
-    k1 = ((0.0, -wz, wy), (wz, 0.0, -wx), (-wy, wx, 0.0))
-    T = np.empty((4, 4))
-    R = [[(1.0 if i == j else 0.0) + a * k1[i][j] + b * k2[i][j] for j in range(3)]
-         for i in range(3)]
-    J = [[(1.0 if i == j else 0.0) + b * k1[i][j] + c * k2[i][j] for j in range(3)]
-         for i in range(3)]
-    T[:3, :3] = R
-    T[:3, 3] = [J[i][0] * vx + J[i][1] * vy + J[i][2] * vz for i in range(3)]
-    T[3] = (0.0, 0.0, 0.0, 1.0)
-    return T
 
 
 def se3_log(T: np.ndarray) -> np.ndarray:
@@ -234,6 +209,12 @@ def rotation_angle_rad(R: np.ndarray) -> np.ndarray:
     """Geodesic angle of rotation matrices (..., 3, 3), robust near 0 and pi: the angle `so3_log`
     computes (`_cos_anti_angle`), without building the axis."""
     return _cos_anti_angle(np.asarray(R, dtype=float))[2]
+
+
+def rotation_angle_from_frobenius(D: np.ndarray) -> np.ndarray:
+    """Angle between rotations P, Q from D = ||P - Q||_F = 2 sqrt(2) sin(theta / 2): the
+    difference itself, so small angles keep their digits."""
+    return 2.0 * np.arcsin(np.clip(D / (2.0 * np.sqrt(2.0)), 0.0, 1.0))
 
 
 def rotation_error_deg(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:

@@ -88,7 +88,7 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
     """The solve stage: every solver on the used samples; the answer is the named method's, or on
     the default path the new mean polished on the pose chains, starting from Kronecker where the
     new mean cannot determine X (the result says so)."""
-    from pipeline.solve.axxb import one_blas_thread
+    from threadpoolctl import threadpool_limits
     from pipeline.solve.motions import solve_poses
 
     s = assoc.samples
@@ -109,7 +109,7 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
                            others=True, refine=cfg.polish_closed_form,
                            fallback=FALLBACK_METHOD if cfg.default_method_path else None, **opts)
 
-    with one_blas_thread():     # idle BLAS threads would spin through the stage (solve.axxb)
+    with threadpool_limits(limits=1, user_api="blas"):   # idle BLAS threads would spin
         if cfg.default_method_path:
             # The robust solve: a consensus over samples, gross outliers dropped (solve.robust).
             from pipeline.solve.robust import solve_with_consensus

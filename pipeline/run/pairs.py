@@ -268,7 +268,8 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
     (pipeline.solve.scale); (cam_c, None) when the camera is metric."""
     if cfg.camera_scale != "free":
         return cam_c, None
-    from pipeline.solve.scale import estimate_camera_scale, scaled
+    from pipeline.solve.robust import estimate_camera_scale
+    from pipeline.solve.scale import scaled
 
     p = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg, series=cam_c)
     if len(p) < MIN_SAMPLES + 1:

@@ -25,11 +25,11 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
 from pipeline.core.setup import Setup, robot_side
-from pipeline.core.stats import median, percentile
 from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS,
-                                 OPENCV_METHODS, converged_mean, new_mean, opencv_hand_eye,
-                                 pair_residuals, rotation_axis_scatter, solve_axxb,
+                                 OPENCV_METHODS, pair_residuals, rotation_axis_scatter, solve_axxb,
                                  third_moment_mismatch)
+from pipeline.solve.means import converged_mean, new_mean
+from pipeline.solve.opencv import opencv_hand_eye
 
 ROBOT_WORLD_METHODS = ("shah", "li")
 # cv2.calibrateHandEye forms all pairs of the poses it is given (O(n^2) in C++ with a matrix
@@ -92,7 +92,7 @@ def rotation_figures(A, frame: str | None = None, omega=None) -> dict:
     u = vec[:, 0] * (1.0 if vec[np.argmax(np.abs(vec[:, 0])), 0] >= 0 else -1.0)
     k = int(np.argmax(np.abs(u)))
     off = float(np.degrees(np.arccos(min(1.0, abs(u[k])))))
-    return {"rotation_deg_p90": float(percentile(ang, 90)) if len(ang) else 0.0,
+    return {"rotation_deg_p90": float(np.percentile(ang, 90)) if len(ang) else 0.0,
             "rotation_about_deg": [float(np.degrees(np.sqrt(max(x, 0.0)))) for x in lam],
             "weakest_rotation_axis": [float(x) for x in u],
             "weakest_rotation_axis_name": f"{_AXIS_NAMES[k]} ({off:.0f} deg off)",
@@ -424,7 +424,7 @@ def pitch_ratio(A, B) -> float:
         th = np.linalg.norm(w, axis=1)
         ok = th > np.radians(1.0)
         d = np.abs(np.einsum("ni,ni->n", w[ok], T[ok, :3, 3])) / th[ok]
-        out.append(float(median(d)) if d.size else float("nan"))
+        out.append(float(np.median(d)) if d.size else float("nan"))
     return out[0] / out[1] if out[1] > 0 else float("inf")
 
 
@@ -498,7 +498,7 @@ def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
     keep = np.arange(n) if n <= max_samples else np.unique(
         np.linspace(0, n - 1, max_samples).round().astype(int))
     Pk, Ck = np.asarray(P, float)[keep][None], np.asarray(C, float)[keep][None]
-    L = float(max(median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
+    L = float(max(np.median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
     r0 = _chain_error(Pk, Ck, np.asarray(X0, float)[None], np.asarray(W0, float)[None],
                       np.array([L]))[2]
     X, W, ok = refine_chain_many(Pk, Ck, X0, W0, iterations=REFINE_ITERATIONS)
@@ -576,7 +576,7 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
     P = np.asarray(P, float)
     C = np.asarray(C, float)
     B, m = P.shape[:2]
-    L = np.maximum(median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
+    L = np.maximum(np.median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
     Ad_C_inv = se3.adjoint(se3.inv(C))
     X = np.broadcast_to(np.asarray(X0, float), (B, 4, 4)).copy()
     W = np.broadcast_to(np.asarray(W0, float), (B, 4, 4)).copy()

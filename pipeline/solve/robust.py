@@ -38,9 +38,11 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
+from pipeline.core.motion import camera_motions, motions_from_poses, robot_motions, screw_invariants
 from pipeline.core.reasons import Reason
-from pipeline.core.setup import robot_side
-from pipeline.core.stats import median, percentile, quantile
+from pipeline.core.setup import Setup, robot_side
+from pipeline.solve.motions import _chain_residual_jacobian, _solution, refine_chain_many
+from pipeline.solve.scale import fit_scale
 
 HYPOTHESES = 400            # draws of 3 samples (about 50 suffice at 50 % outliers for 99.9 %)
 SCORE_SAMPLES = 600         # samples scored per hypothesis (an even subset above this)
@@ -127,78 +129,9 @@ def closed_form_many(A, B, scale_free: bool = False, logs=None):
     return X, S[:, 1], (x[:, 3] if scale_free else np.ones(K))
 
 
-def _nearest_rotations(M):
-    """se3.project_to_so3 of a stack M (K, 3, 3) of near-rotations (the means of a draw's three
-    chains): where det(M) > 0 and M is not near singular, the nearest rotation U V^T is M's
-    orthogonal polar factor, which Newton's iteration X <- (g X + X^-T / g) / 2 (g = det(X)^(-1/3),
-    X^-T from the cofactors) reaches in 3-5 vectorised steps from a near-rotation (quadratic
-    convergence, within ~1e-15 of the SVD's answer); the other rows (det <= 0, nearly singular,
-    not converged) go through se3.project_to_so3.
-
-    Why: LAPACK's SVD costs ~2.6 us per 3 x 3 matrix, 1 ms for the consensus's ~380 means; these
-    steps about half of that."""
-    K = len(M)
-    R = np.empty((K, 3, 3))
-    cof, det = _cofactors(M)
-    ok = det > POLAR_MIN_DET * np.einsum("kij,kij->k", M, M) ** 1.5
-    X, cof, det = M[ok], cof[ok], det[ok]
-    for _ in range(POLAR_STEPS):
-        g = det ** (-1.0 / 3.0)
-        Xn = 0.5 * (g[:, None, None] * X + cof / (g * det)[:, None, None])
-        step = np.abs(Xn - X).max() if len(X) else 0.0
-        X = Xn
-        if step < 1e-14:
-            break
-        cof, det = _cofactors(X)
-    idx = np.flatnonzero(ok)
-    ortho = np.abs(np.einsum("kji,kjl->kil", X, X) - np.eye(3)).max(axis=(1, 2)) < 1e-12
-    ok[idx[~ortho]] = False
-    R[idx[ortho]] = X[ortho]
-    if not ok.all():
-        R[~ok] = se3.project_to_so3(M[~ok])
-    return R
-
-
-POLAR_STEPS = 20            # Newton steps at most (converged rows stop the loop far earlier)
-POLAR_MIN_DET = 1e-9        # det(M) / ||M||_F^3 below this: the SVD decides
-
-
-def _cofactors(X):
-    """(cofactor matrices, determinants) of a stack of 3 x 3 (X^-T = cofactors / det)."""
-    cof = np.cross(X[:, [1, 2, 0]], X[:, [2, 0, 1]])
-    return cof, np.einsum("kj,kj->k", X[:, 0], cof[:, 0])
-
-
 def _draws(n: int, count: int, rng) -> np.ndarray:
-    """(count, 3) sample triples, distinct within a draw: the triples of `count` successive
-    `rng.choice(n, 3, replace=False)` calls, computed in one vectorised pass.
-
-    Why not the loop: 400 calls cost ~3.5 ms, the whole consensus should cost about that.
-    numpy's Generator.choice without replacement (n <= 10,000 or a sample this small: Floyd's
-    algorithm, then a Fisher-Yates shuffle of the 3) takes 5 bounded integers per draw, each
-    Lemire's multiply-shift of one 32-bit output of the generator, in the bounds n-3, n-2, n-1
-    (Floyd), 2, 1 (shuffle).  Where a multiply-shift would reject (probability ~n / 2^32 per
-    integer) the generator is rewound and the loop runs instead; tests compare with the loop."""
-    if n < 4:
-        return np.stack([rng.choice(n, 3, replace=False) for _ in range(count)])
-    state = rng.bit_generator.state
-    bound = np.array([n - 3, n - 2, n - 1, 2, 1], dtype=np.uint64)
-    m = rng.integers(0, 2**32, size=(count, 5), dtype=np.uint32).astype(np.uint64) * (bound + 1)
-    if np.any((m & np.uint64(0xFFFFFFFF)) < (np.uint64(0xFFFFFFFF) - bound) % (bound + 1)):
-        rng.bit_generator.state = state
-        return np.stack([rng.choice(n, 3, replace=False) for _ in range(count)])
-    v = (m >> np.uint64(32)).astype(np.int64)
-    d = np.empty((count, 3), dtype=np.int64)
-    d[:, 0] = v[:, 0]                                       # Floyd: a value already taken -> j
-    d[:, 1] = np.where(v[:, 1] == d[:, 0], n - 2, v[:, 1])
-    d[:, 2] = np.where((v[:, 2] == d[:, 0]) | (v[:, 2] == d[:, 1]), n - 1, v[:, 2])
-    rows = np.arange(count)
-    for pos, col in ((2, 3), (1, 4)):                       # the shuffle: swap d[pos] and d[k]
-        k = v[:, col]
-        held = d[rows, k]
-        d[rows, k] = d[:, pos]
-        d[:, pos] = held
-    return d
+    """(count, 3) sample triples, distinct within a draw."""
+    return np.stack([rng.choice(n, 3, replace=False) for _ in range(count)])
 
 
 def _pretest(P, C, draws, scale_free: bool = False):
@@ -209,9 +142,6 @@ def _pretest(P, C, draws, scale_free: bool = False):
 
     The motions are formed once per distinct (ordered) pair of samples the draws use and then
     indexed (16 samples: at most 240 pairs instead of 1200 motions)."""
-    from pipeline.associate.pair_check import screw_invariants
-    from pipeline.core.motion import camera_motions, robot_motions
-
     n = len(P)
     i, j = draws[:, [1, 2, 2]], draws[:, [0, 0, 1]]
     keys, where = np.unique((i * n + j).reshape(-1), return_inverse=True)
@@ -221,12 +151,12 @@ def _pretest(P, C, draws, scale_free: bool = False):
     aB, _, pB = (x[where] for x in screw_invariants(B_u))
     d_ang = np.degrees(np.abs(aA - aB)).reshape(-1, 3)
     d_pit = 1000 * np.abs(pA - pB).reshape(-1, 3)
-    tol_ang = max(PRETEST_DEG, PRETEST_FACTOR * float(percentile(d_ang, 20)))
-    tol_pit = max(PRETEST_MM, PRETEST_FACTOR * float(percentile(d_pit, 20)))
+    tol_ang = max(PRETEST_DEG, PRETEST_FACTOR * float(np.percentile(d_ang, 20)))
+    tol_pit = max(PRETEST_MM, PRETEST_FACTOR * float(np.percentile(d_pit, 20)))
     # Every motion of a draw must turn: three samples close together (a stretch of a continuous
     # stream) fit their neighbours whatever X is.
     ang = np.degrees(np.minimum(aA, aB)).reshape(-1, 3)
-    turning = ang >= max(1.0, 0.3 * float(median(ang)))
+    turning = ang >= max(1.0, 0.3 * float(np.median(ang)))
     pitch_ok = np.ones(len(draws), bool) if scale_free else np.all(d_pit <= tol_pit, axis=1)
     ok = np.all(d_ang <= tol_ang, axis=1) & pitch_ok & np.all(turning, axis=1)
     where = where.reshape(-1, 3)
@@ -273,7 +203,7 @@ def _best_hypothesis(P, C, L, rng, scale_free: bool = False):
     sub = np.arange(n) if n <= SCORE_SAMPLES else np.unique(
         np.linspace(0, n - 1, SCORE_SAMPLES).round().astype(int))
     d = _chain_costs(P[sub], C[sub], X, W, L, sc if scale_free else None)
-    cost = quantile(d, _quantile(len(sub)), axis=1)
+    cost = np.quantile(d, _quantile(len(sub)), axis=1)
     k = int(np.argmin(cost))
     return X[k], W[k], float(sc[k]), {"hypotheses": int(HYPOTHESES),
                                       "passed_pretest": int(ok.sum()),
@@ -308,21 +238,21 @@ def _chain_costs(P, C, X, W, L, s=None):
     y[:, 22:31] = W[:, :3, :3].reshape(K, 9)
     y[:, 31:] = W[:, :3, 3]
     D = (y @ M.reshape(n * 12, 34).T).reshape(K, n, 12)
-    fro = np.sqrt(np.einsum("kni,kni->kn", D[..., :9], D[..., :9]))
-    angle = 2.0 * np.arcsin(np.minimum(fro / (2.0 * np.sqrt(2.0)), 1.0))
+    angle = se3.rotation_angle_from_frobenius(np.sqrt(np.einsum("kni,kni->kn", D[..., :9],
+                                                                 D[..., :9])))
     return L * angle + np.sqrt(np.einsum("kni,kni->kn", D[..., 9:], D[..., 9:]))
 
 
 def _mean_chain(E):
     """The mean of chains (K, m, 4, 4): rotations averaged then projected, translations averaged."""
     M = E.mean(axis=1)
-    M[:, :3, :3] = _nearest_rotations(M[:, :3, :3])
+    M[:, :3, :3] = se3.project_to_so3(M[:, :3, :3])
     M[:, 3] = [0.0, 0.0, 0.0, 1.0]
     return M
 
 
 def _working_distance(C) -> float:
-    return float(max(median(np.linalg.norm(C[:, :3, 3], axis=-1)), 1e-3))
+    return float(max(np.median(np.linalg.norm(C[:, :3, 3], axis=-1)), 1e-3))
 
 
 # ------------------------------------------------------------------------------- consensus
@@ -341,7 +271,7 @@ def _core(rot, tr, L):
     outlier."""
     d = L * np.radians(rot) + tr / 1000.0
     floor = L * np.radians(FLOOR_DEG) + FLOOR_MM / 1000.0
-    return d <= CORE_FACTOR * max(float(quantile(d, _quantile(len(d)))), floor)
+    return d <= CORE_FACTOR * max(float(np.quantile(d, _quantile(len(d)))), floor)
 
 
 def _classify(rot, tr, inl):
@@ -350,8 +280,8 @@ def _classify(rot, tr, inl):
     for _ in range(30):
         if not inl.any():
             return inl, FLOOR_DEG, FLOOR_MM
-        s_deg = max(float(median(rot[inl])), FLOOR_DEG)
-        s_mm = max(float(median(tr[inl])), FLOOR_MM)
+        s_deg = max(float(np.median(rot[inl])), FLOOR_DEG)
+        s_mm = max(float(np.median(tr[inl])), FLOOR_MM)
         new = (rot <= K_OUTLIER * s_deg) & (tr <= K_OUTLIER * s_mm)
         if np.array_equal(new, inl):
             break
@@ -402,15 +332,11 @@ def consensus(P, C, *, seed: int = 0, scale_free: bool = False) -> Consensus:
 def _inlier_fit(P, C, X, W, scale_free):
     """(X, W, scale) of the chain least squares on the inliers (an even subset of SCORE_SAMPLES
     above that many), from (X, W)."""
-    from pipeline.solve.motions import refine_chain_many
-
     if len(P) > SCORE_SAMPLES:
         sub = np.unique(np.linspace(0, len(P) - 1, SCORE_SAMPLES).round().astype(int))
         P, C = P[sub], C[sub]
 
     if scale_free:
-        from pipeline.solve.scale import fit_scale
-
         X, W, sc, _ = fit_scale(P, C, X)
         return X, W, sc
     Xr, Wr, ok = refine_chain_many(P[None], C[None], X, W, iterations=20)
@@ -425,8 +351,6 @@ def robust_polish(P, C, X0, W0, iterations: int = POLISH_ITERATIONS):
     """Huber-weighted least squares of (X, W) on the chains `P[i] @ X @ C[i] == W`: the residual
     and exact Jacobian of `refine_chain`, reweighted each Gauss-Newton step with the Huber
     threshold at HUBER_K x the median residual norm.  Returns (X, W, figures)."""
-    from pipeline.solve.motions import _chain_residual_jacobian
-
     P = np.asarray(P, float)[None]
     C = np.asarray(C, float)[None]
     L = np.array([_working_distance(C[0])])
@@ -435,7 +359,7 @@ def robust_polish(P, C, X0, W0, iterations: int = POLISH_ITERATIONS):
     for it in range(iterations):
         r, J = _chain_residual_jacobian(P, C, X, W, L)
         norm = np.linalg.norm(r[0], axis=1)
-        c = HUBER_K * max(float(median(norm)), 1e-9)
+        c = HUBER_K * max(float(np.median(norm)), 1e-9)
         w = np.where(norm <= c, 1.0, c / np.maximum(norm, 1e-300))
         H = np.einsum("m,mki,mkj->ij", w, J[0], J[0])
         g = np.einsum("m,mki,mk->i", w, J[0], r[0])
@@ -461,7 +385,7 @@ def robust_polish(P, C, X0, W0, iterations: int = POLISH_ITERATIONS):
 
 # ------------------------------------------------------------------------------- the step
 
-def solve_with_consensus(T_base_tcp, T_cam_board, setup: str, solve, *, seed: int = 0):
+def solve_with_consensus(T_base_tcp, T_cam_board, setup: Setup, solve, *, seed: int = 0):
     """The robust solve around `solve(T_base_tcp, T_cam_board, keep) -> HandEyeSolution`, where
     `keep` is None (every sample) or the boolean mask of the samples given (the inliers).
 
@@ -470,9 +394,6 @@ def solve_with_consensus(T_base_tcp, T_cam_board, setup: str, solve, *, seed: in
     Huber polish starts from its answer and becomes X (`answers["refined"]`), and
     `diagnostics["consensus"]["dropped"]` lists the outliers (indices into the samples given)
     with their Reason details, which `drop_outliers` applies to the samples."""
-    from pipeline.core.motion import motions_from_poses
-    from pipeline.solve.motions import _solution
-
     P0 = np.asarray(T_base_tcp, float)
     C = np.asarray(T_cam_board, float)
     P = robot_side(P0, setup)
@@ -518,3 +439,17 @@ def drop_outliers(samples, solution):
         keep[i] = False
         reasons[i] = Reason("consensus-outlier", detail)
     return samples.drop(keep, reasons)
+
+
+def estimate_camera_scale(T_base_tcp, T_cam_board, setup: Setup, *, seed: int = 0) -> dict:
+    """The camera scale of paired poses, robust to gross outliers: the consensus over samples
+    with the scale free, then `fit_scale` on its inliers (solve.scale).  -> {scale, scale_std,
+    n_samples, n_inliers, meaning}."""
+    P = robot_side(np.asarray(T_base_tcp, float), setup)
+    C = np.asarray(T_cam_board, float)
+    cons = consensus(P, C, seed=seed, scale_free=True)
+    X, W, s, fig = fit_scale(P[cons.inliers], C[cons.inliers], cons.X)
+    return {"mode": "free", "scale": s, "scale_std": fig["scale_std"],
+            "n_samples": int(len(P)), "n_inliers": int(cons.inliers.sum()),
+            "meaning": "metres per unit of the camera file's translations (camera translations "
+                       "x scale = metres); estimated jointly with X by least squares"}

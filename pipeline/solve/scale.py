@@ -22,6 +22,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
+from pipeline.solve.motions import refine_chain
 
 ROUNDS = 8
 
@@ -54,8 +55,6 @@ def fit_scale(P, C, X0):
     """Joint least squares of (X, W, s) on the chains P[i] X (s C[i]) = W (module docstring).
     Returns (X, W, s, figures); SolveError where the scale is not positive (the camera barely
     translates, or the data do not fit).  `X0` gives the rotation of X (the consensus's answer)."""
-    from pipeline.solve.motions import refine_chain
-
     P = np.asarray(P, float)
     C = np.asarray(C, float)
     R_X = np.asarray(X0, float)[:3, :3]
@@ -76,20 +75,3 @@ def fit_scale(P, C, X0):
             break
     X, W, _ = refine_chain(P, scaled(C, s), X, W)
     return X, W, s, {"scale": s, "scale_std": s_std, "n_samples": int(len(P))}
-
-
-def estimate_camera_scale(T_base_tcp, T_cam_board, setup: str, *, seed: int = 0) -> dict:
-    """The camera scale of paired poses, robust to gross outliers: the consensus over samples
-    with the scale free (solve.robust), then `fit_scale` on its inliers.  -> {scale, scale_std,
-    n_samples, n_inliers, meaning}."""
-    from pipeline.core.setup import robot_side
-    from pipeline.solve.robust import consensus
-
-    P = robot_side(np.asarray(T_base_tcp, float), setup)
-    C = np.asarray(T_cam_board, float)
-    cons = consensus(P, C, seed=seed, scale_free=True)
-    X, W, s, fig = fit_scale(P[cons.inliers], C[cons.inliers], cons.X)
-    return {"mode": "free", "scale": s, "scale_std": fig["scale_std"],
-            "n_samples": int(len(P)), "n_inliers": int(cons.inliers.sum()),
-            "meaning": "metres per unit of the camera file's translations (camera translations "
-                       "x scale = metres); estimated jointly with X by least squares"}
