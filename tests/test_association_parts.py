@@ -87,19 +87,6 @@ def test_batched_quantiles_and_robust_cores_are_those_of_each_row():
         assert c.scale_pitch == pytest.approx(alone.scale_pitch, rel=1e-12, nan_ok=True)
 
 
-def test_masked_medians_are_numpys_medians():
-    rng = np.random.default_rng(4)
-    V = rng.normal(size=(7, 20))
-    mask = rng.random(V.shape) < 0.5
-    mask[0] = True
-    mask[1, :1] = True
-    got = pair_check._masked_medians(V, mask)
-    want = [np.median(v[m]) if m.any() else np.nan for v, m in zip(V, mask)]
-    np.testing.assert_allclose(got, want, rtol=1e-15, atol=0.0, equal_nan=True)
-    assert pair_check.median([3.0, 1.0, 2.0, 10.0]) == 2.5
-    assert np.isnan(pair_check.median([1.0, np.nan]))
-
-
 def test_invariant_tables_give_the_invariants_of_any_pairing():
     rng = np.random.default_rng(5)
     Tr, Tc = _poses(12, rng), _poses(12, rng)

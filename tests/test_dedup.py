@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from pipeline.core import se3
-from pipeline.core.reasons import Reason
-from pipeline.associate.dedup import (combine, count_reasons, identical_images, moving_fast,
+from pipeline.core.reasons import Reason, count_reasons
+from pipeline.associate.dedup import (combine, identical_images, moving_fast,
                             near_identical_poses, repeated_timestamps, robot_speed)
 
 

@@ -12,9 +12,9 @@ import pytest
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 from pipeline.core.setup import SETUPS
-from pipeline.solve.motions import (HandEyeSolution, check_observable, motion_pairs,
-                              motions_from_poses, observability, solve_poses, solve_robot_world,
-                              unknown_name, world_name)
+from pipeline.core.motion import motion_pairs, motions_from_poses
+from pipeline.solve.motions import (HandEyeSolution, check_observable, observability, solve_poses,
+                                    solve_robot_world, unknown_name, world_name)
 from pipeline.solve.axxb import METHODS
 
 X_TRUE = se3.se3_exp(np.array([0.1, -0.2, 0.3, 0.03, 0.05, 0.08]))

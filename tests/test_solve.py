@@ -13,8 +13,9 @@ from hypothesis import strategies as st
 
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
-from pipeline.solve.axxb import (METHODS, OPENCV_METHODS, AXXBResult, batch_mean,
-                            chain_poses_from_motions, new_mean, se3_covariance, solve_axxb)
+from pipeline.solve.axxb import METHODS, OPENCV_METHODS, AXXBResult, solve_axxb
+from pipeline.solve.means import batch_mean, new_mean, se3_covariance
+from pipeline.solve.opencv import chain_poses_from_motions
 
 X_TRUE = se3.se3_exp(np.array([0.3, -0.5, 1.2, 0.05, -0.02, 0.1]))
 B0 = se3.se3_exp(np.array([0.2, 0.1, 0.3, 0.05, 0.0, 0.02]))
@@ -398,26 +399,7 @@ def test_result_is_frozen_and_checked():
 
 # ------------------------------------------------- fast-path helpers against their references
 
-def test_closed_form_3x3_helpers_equal_numpy():
-    from pipeline.solve.axxb import _det3, _solve3
-    rng = np.random.default_rng(20)
-    for _ in range(200):
-        M = rng.normal(size=(3, 3))
-        y = rng.normal(size=3)
-        assert _det3(M) == pytest.approx(np.linalg.det(M), rel=1e-12, abs=1e-12)
-        np.testing.assert_allclose(_solve3(M, y), np.linalg.solve(M, y),
-                                   rtol=1e-9, atol=1e-9 * np.linalg.cond(M))
-    # the new mean's matrix 3I - R_hat R_M^T (eigenvalues in [2, 4]): agreement to rounding
-    T = _poses(rng.uniform(-1.2, 1.2, size=(10, 6)))
-    R_hat = T[:, :3, :3].mean(axis=0)
-    Mm = 3 * np.eye(3) - R_hat @ new_mean(T)[:3, :3].T
-    np.testing.assert_allclose(_solve3(Mm, y), np.linalg.solve(Mm, y), rtol=1e-13, atol=1e-15)
-    with pytest.raises(np.linalg.LinAlgError):
-        _solve3(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]]), y)
-
-
 def test_nearest_rotation_one_svd_matches_spec_formula():
-    from pipeline.solve.axxb import _nearest_rotation
     rng = np.random.default_rng(21)
     flipped = 0
     for _ in range(100):
@@ -426,7 +408,7 @@ def test_nearest_rotation_one_svd_matches_spec_formula():
         d = np.linalg.det(U @ Vt)
         flipped += d < 0
         ref = U @ np.diag([1.0, 1.0, d]) @ Vt
-        R = _nearest_rotation(M)
+        R = se3.project_to_so3(M)
         np.testing.assert_allclose(R, ref, atol=1e-12)
         assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
     assert 10 < flipped < 90  # both branches were exercised
@@ -479,10 +461,10 @@ def test_vectorised_candidate_costs_equal_their_definitions():
 
 
 def test_fused_covariance_pass_equals_se3_covariance():
-    from pipeline.solve.axxb import _covariance_and_mean_twist
+    from pipeline.solve.means import covariance_and_mean_twist
     A, _ = cloud(300, seed=24)
     M = new_mean(A)
-    S, mt = _covariance_and_mean_twist(A, M)
+    S, mt = covariance_and_mean_twist(A, M)
     np.testing.assert_allclose(S, se3_covariance(A, M), atol=1e-13)
     assert np.array_equal(S, S.T)
     np.testing.assert_allclose(mt, se3.se3_log(se3.inv(M) @ A).mean(axis=0), atol=1e-13)

@@ -43,6 +43,7 @@ from pipeline.core import se3
 from pipeline.core.errors import HandEyeError
 from pipeline.core.motion import motion_pairs, relative_motions, robot_motions
 from pipeline.core.setup import Setup
+from pipeline.solve.axxb import solve_axxb
 
 SWITCH_RATIO = 3.0        # leave the image rule's candidate only when it costs this much more
 MOTION_FRACTION = 0.15    # stage 1 is kept when its total angle cost is no more than before and
@@ -286,8 +287,6 @@ def _rotation_consensus(R: np.ndarray) -> np.ndarray:
 def resolve_by_chain(T_base_tcp, cands: Candidates, setup, labels=None,
                      solver: str = "kronecker") -> Resolution:
     """Stage 2 of the module docstring, from `labels` (default the image rule's)."""
-    from pipeline.solve.axxb import solve_axxb
-
     setup = Setup.parse(setup)
     n, K = cands.valid.shape
     labels = np.zeros(n, int) if labels is None else np.asarray(labels, int).copy()

@@ -19,8 +19,9 @@ from typing import Sequence
 
 import numpy as np
 
+from pipeline.associate.interpolate import interpolate_poses
 from pipeline.core import se3
-from pipeline.core.reasons import Reason, count_reasons  # noqa: F401  (re-exported)
+from pipeline.core.reasons import Reason
 
 def _label(i: int, names: Sequence[str] | None) -> str:
     return f"'{names[i]}'" if names is not None else f"sample {i}"
@@ -130,23 +131,22 @@ def _pose_distances(T):
     return rot, trans
 
 
-def robot_speed(robot_T, robot_t_s, t_s, half_window_s: float | None = None):
+def robot_speed(T_base_tcp, robot_t_s, t_s, half_window_s: float | None = None):
     """Linear (m/s) and angular (rad/s) TCP speed at times `t_s` on the robot clock.
 
     Central difference of the interpolated stream over `t +- half_window_s` (default one robot
     interval, at least 5 ms).  Returns `(linear (m,), angular (m,), valid (m,))`; `valid` is False
     where the window leaves the log (never extrapolated).
     """
-    from pipeline.associate.interpolate import interpolate_poses
 
-    robot_T = np.asarray(robot_T, dtype=float)
+    T_base_tcp = np.asarray(T_base_tcp, dtype=float)
     robot_t_s = np.asarray(robot_t_s, dtype=float)
     t_s = np.asarray(t_s, dtype=float)
     if half_window_s is None:
         half_window_s = max(float(np.median(np.diff(robot_t_s))), 0.005)
-    i0 = interpolate_poses(robot_T, robot_t_s, t_s - half_window_s)
+    i0 = interpolate_poses(T_base_tcp, robot_t_s, t_s - half_window_s)
     T0, v0 = i0.T, i0.keep
-    i1 = interpolate_poses(robot_T, robot_t_s, t_s + half_window_s)
+    i1 = interpolate_poses(T_base_tcp, robot_t_s, t_s + half_window_s)
     T1, v1 = i1.T, i1.keep
     lin = np.linalg.norm(T1[:, :3, 3] - T0[:, :3, 3], axis=-1) / (2 * half_window_s)
     dR = np.swapaxes(T0[:, :3, :3], -1, -2) @ T1[:, :3, :3]
@@ -154,7 +154,7 @@ def robot_speed(robot_T, robot_t_s, t_s, half_window_s: float | None = None):
     return lin, ang, v0 & v1
 
 
-def moving_fast(robot_T, robot_t_s, sample_t_s, max_linear_m_s: float = 0.05,
+def moving_fast(T_base_tcp, robot_t_s, sample_t_s, max_linear_m_s: float = 0.05,
                 max_angular_deg_s: float = 5.0, half_window_s: float | None = None,
                 names: Sequence[str] | None = None):
     """Drop samples taken while the robot moved faster than either threshold (motion blur).
@@ -166,7 +166,7 @@ def moving_fast(robot_T, robot_t_s, sample_t_s, max_linear_m_s: float = 0.05,
     t = np.asarray(sample_t_s, dtype=float)
     n = len(t)
     _check_names(names, n)
-    lin, ang, valid = robot_speed(robot_T, robot_t_s, t, half_window_s)
+    lin, ang, valid = robot_speed(T_base_tcp, robot_t_s, t, half_window_s)
     ang_deg = np.degrees(ang)
     keep = np.ones(n, dtype=bool)
     reasons: list = [None] * n

@@ -34,7 +34,6 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.motion import relative_motions
 from pipeline.core.reasons import Reason
-from pipeline.core.stats import median, nanmedian
 from pipeline.associate.pair_check import per_sample_quantile
 
 SPREAD_FACTOR = 20.0
@@ -60,9 +59,9 @@ class OutlierCheck:
 
 def _spread_outliers(t: np.ndarray, side: str) -> dict[int, str]:
     """{index: why} of translations far outside the spread of the others (`t` (n, 3))."""
-    centre = median(t, axis=0)
+    centre = np.median(t, axis=0)
     d = np.linalg.norm(t - centre, axis=1)
-    scale = max(median(d), 0.1 * median(np.linalg.norm(t, axis=1)))
+    scale = max(np.median(d), 0.1 * np.median(np.linalg.norm(t, axis=1)))
     if not scale > 0:
         return {}
     far = np.flatnonzero(d > SPREAD_FACTOR * scale)
@@ -112,7 +111,7 @@ def find_gross_outliers(T_base_tcp, T_cam_board) -> OutlierCheck:
     ok = np.ones(n, dtype=bool)
     ok[list(why)] = False
     scores = _angle_scores(R, C, ok) if ok.sum() >= MIN_SAMPLES else np.full(n, np.nan)
-    typical = nanmedian(scores) if np.isfinite(scores).any() else float("nan")
+    typical = np.nanmedian(scores) if np.isfinite(scores).any() else float("nan")
     limit = max(ANGLE_FACTOR * typical, MIN_ANGLE_DEG) if np.isfinite(typical) else np.inf
     for i in np.flatnonzero(np.nan_to_num(scores, nan=-1.0) > limit):
         why[int(i)] = (f"its motions to the other samples turn the robot and the camera by angles "

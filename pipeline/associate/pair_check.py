@@ -37,16 +37,15 @@ Pure core: no I/O.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.core import se3
 from pipeline.core.errors import SyncError
 from pipeline.core.motion import camera_motions, robot_motions, screw_invariants
 from pipeline.core.reasons import Reason
-from pipeline.core.setup import SETUPS
-from pipeline.core.stats import median, nanmedian
+from pipeline.core.setup import SETUPS, Setup
 
 VERDICTS = ("ok", "suspect", "wrong")
 
@@ -167,18 +166,21 @@ def _default_pairs(n: int, max_pairs: int, rng) -> np.ndarray:
     return pairs
 
 
+@dataclass(frozen=True)
 class _Core:
     """The consistent core of one pairing: `core` (n,) mask, per motion `u` (disagreement in
     noise scales) and `bad`, per sample `z` (median u to the core) and `suspicion`, the noise
     scales `scale_ang` (rad) and `scale_pitch` (m or None), and `angle_stat` (median angle
-    difference over the core's motions, rad).  A plain class: a dataclass costs a millisecond
-    to define at every start."""
+    difference over the core's motions, rad)."""
 
-    __slots__ = ("core", "u", "bad", "z", "suspicion", "scale_ang", "scale_pitch", "angle_stat")
-
-    def __init__(self, core, u, bad, z, suspicion, scale_ang, scale_pitch, angle_stat):
-        self.core, self.u, self.bad, self.z, self.suspicion = core, u, bad, z, suspicion
-        self.scale_ang, self.scale_pitch, self.angle_stat = scale_ang, scale_pitch, angle_stat
+    core: np.ndarray
+    u: np.ndarray
+    bad: np.ndarray
+    z: np.ndarray
+    suspicion: np.ndarray
+    scale_ang: float
+    scale_pitch: float | None
+    angle_stat: float
 
 
 def _diffs(inv_A, inv_B):
@@ -272,16 +274,10 @@ class _Slots:
 
 
 def _masked_medians(V, mask) -> np.ndarray:
-    """Per row of V (K, m), the median of its values where `mask` (the same as median() of them;
-    NaN for a row without any)."""
-    W = np.where(mask, V, np.nan)
-    W.sort(axis=1)                                   # NaN last
-    c = mask.sum(axis=1)
-    k = c // 2
-    r = np.arange(len(W))
-    hi = W[r, np.minimum(k, W.shape[1] - 1)]
-    out = np.where(c % 2 == 1, hi, 0.5 * (W[r, np.maximum(k - 1, 0)] + hi))
-    return np.where(c > 0, out, np.nan)
+    """Per row of V (K, m), the median of its values where `mask`; NaN for a row without any."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)         # a row without any: NaN
+        return np.nanmedian(np.where(mask, V, np.nan), axis=1)
 
 
 def _robust_cores(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> list:
@@ -333,7 +329,7 @@ def _given_and_null(inv: _Invariants, inv_A, d_ang, d_pitch, pairs, n, rng, n_nu
                                   for _ in range(n_null)]
     cores = _robust_cores(np.array([d[0] for d in diffs]), np.array([d[1] for d in diffs]),
                           pairs, n, suspect_z)
-    null = median([c.angle_stat for c in cores[1:]]) if n_null >= 1 else float("nan")
+    null = np.median([c.angle_stat for c in cores[1:]]) if n_null >= 1 else float("nan")
     return cores[0], null
 
 
@@ -372,13 +368,13 @@ def _pitch_scale_ratio(pitch_A, pitch_B, d_pitch, core: _Core, pairs) -> float |
     a, b = np.abs(pitch_A[inner]), np.abs(pitch_B[inner])
     if len(b) < 10:
         return None
-    big = b >= median(b)
-    if big.sum() < 5 or median(b[big]) < MIN_SCALE_M:
+    big = b >= np.median(b)
+    if big.sum() < 5 or np.median(b[big]) < MIN_SCALE_M:
         return None
-    return float(median(a[big] / b[big]))
+    return float(np.median(a[big] / b[big]))
 
 
-def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=None, *,
+def check_pairing(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, pairs=None, *,
                   refuse_ratio: float = REFUSE_RATIO, suspect_z: float = SUSPECT_Z,
                   n_null: int = NULL_PERMUTATIONS, max_pairs: int = 20000, seed: int = 0,
                   on_fail: str = "raise") -> PairCheck:
@@ -433,8 +429,8 @@ def _figures(n, pairs, d_ang, d_pitch, core: _Core, null, ratio, shift, shift_st
     return dict(
         n_samples=n, n_motions=int(len(pairs)), bad_fraction=float(core.bad.mean()),
         consistent_samples=int(core.core.sum()),
-        median_angle_diff_deg=float(np.degrees(median(d_ang))),
-        median_pitch_diff_mm=float(1000 * nanmedian(d_pitch)) if big.any() else None,
+        median_angle_diff_deg=float(np.degrees(np.median(d_ang))),
+        median_pitch_diff_mm=float(1000 * np.nanmedian(d_pitch)) if big.any() else None,
         core_angle_diff_deg=float(np.degrees(core.angle_stat)),
         random_pairing_angle_diff_deg=float(np.degrees(null)),
         explained_ratio=float(ratio), refuse_ratio=float(refuse_ratio),

@@ -71,7 +71,7 @@ NEW_MEAN_VARIANTS = ("second-order", "first-order", "exact-log")
 CORRESPONDENCE_FREE = ("new-mean", "batch")
 OPENCV_LABELS = ("tsai", "park", "horaud", "andreff", "daniilidis")
 OPENCV_NOTE = ("OpenCV's methods are fed absolute poses chained from the motions "
-               "(pipeline.solve.axxb.chain_poses_from_motions); with independently drawn motions the "
+               "(pipeline.solve.opencv.chain_poses_from_motions); with independently drawn motions the "
                "chain wanders metres and the noise accumulates along it, so their errors here "
                "measure that adapter on motion data, not OpenCV on a real pose sequence")
 

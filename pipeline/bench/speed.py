@@ -155,7 +155,7 @@ def run_speed(cfg: SpeedConfig = SpeedConfig(), solve: SolveFn | None = None,
     solve = solve or default_solver()
     load_start = machine_load()
     if means is None:
-        from pipeline.solve.axxb import batch_mean, new_mean
+        from pipeline.solve.means import batch_mean, new_mean
         means = {"new_mean": new_mean, "batch_mean": batch_mean}
     rows = []
     for i, n in enumerate(cfg.ns):

@@ -23,7 +23,8 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
-from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
+from pipeline.core.fileio import plain
+from pipeline.core.motion import camera_motions, motion_pairs, motions_from_poses, robot_motions
 from pipeline.core.setup import Setup, robot_side
 from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS,
                                  OPENCV_METHODS, pair_residuals, rotation_axis_scatter, solve_axxb,
@@ -179,8 +180,6 @@ class HandEyeSolution:
 
     def as_dict(self) -> dict:
         """Plain builtins (the solve stage's stored product); `from_dict` reads it back."""
-        from pipeline.core.fileio import plain
-
         return {f: plain(getattr(self, f)) for f in _SOLUTION_FIELDS}
 
     @classmethod
@@ -208,7 +207,7 @@ def _subsample_for_opencv(n: int, limit: int) -> np.ndarray:
     return np.arange(n) if n <= limit else np.unique(np.linspace(0, n - 1, limit).round().astype(int))
 
 
-def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str = "new-mean",
+def solve_poses(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, method: str = "new-mean",
                 pair_scheme: str = "all", others: bool = True, *, t_s=None, lag_s: float = 1.0,
                 min_rot_deg: float = 5.0, max_pairs: int | None = None, rng=None,
                 opencv_max_poses: int = OPENCV_MAX_POSES, refine: bool = True,
@@ -356,8 +355,6 @@ def station_motions(P, C):
     From `P[i] @ X @ C[i] = W` and the mean's equivariance, `M_P = W @ inv(M_C) @ inv(X)`, so
     `A_i = X @ B_i @ inv(X)` station by station: the two sets are conjugate as sets, whatever
     the order of either file, and the Batch family solves them without pairs."""
-    from pipeline.core.motion import camera_motions, robot_motions
-
     def to_mean(n):          # rows (i + 1, 0): from the mean (row 0) to station i
         return np.stack([np.arange(1, n + 1), np.zeros(n, np.int64)], axis=1)
 
@@ -367,7 +364,7 @@ def station_motions(P, C):
     return A, B, M_P, M_C
 
 
-def solve_unpaired(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str = "new-mean",
+def solve_unpaired(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, method: str = "new-mean",
                    others: bool = True, **kw) -> HandEyeSolution:
     """Hand-eye from two pose sets of the same stations in unknown order (`pair_by: none`).
 
@@ -655,7 +652,7 @@ class RobotWorldResult:
 
 
 def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
-                      setup: str = "eye-in-hand") -> RobotWorldResult:
+                      setup: Setup = Setup.EYE_IN_HAND) -> RobotWorldResult:
     """Hand-eye X and the constant board pose together, by cv2.calibrateRobotWorldHandEye (Shah, Li).
 
     OpenCV solves T_cam_world[i] = T_cam_gripper @ T_gripper_base[i] @ T_base_world in its a2b names
