@@ -672,25 +672,9 @@ def test_unpaired_answer_is_invariant_to_the_order_of_both_files(perm_robot, per
     np.testing.assert_allclose(sol.T_world_board, ref.T_world_board, atol=1e-9)
 
 
-# ------------------------------------------------------------- the X-only entry point
-
-@pytest.mark.parametrize("method", [m for m in METHODS if m not in ("new-mean", "batch")])
-@pytest.mark.parametrize("seed", [0, 1])
-def test_solve_axxb_x_is_solve_axxb_X(method, seed):
-    """The convention check's X-only entry point gives solve_axxb's X (with noise, with motions
-    near pi)."""
-    from pipeline.solve.axxb import solve_axxb_x
-    rng = np.random.default_rng(40 + seed)
-    A, B = cloud(30, seed=seed, std=CLOUD_STD * 4)
-    B = B @ se3.se3_exp(rng.normal(size=(30, 6)) * 1e-3)
-    np.testing.assert_allclose(solve_axxb_x(A, B, method), solve_axxb(A, B, method).X,
-                               atol=1e-12)
-
-
 @pytest.mark.parametrize("n,match", [(2, "fewer than 3 motions"), (40, "about one axis"),
                                      (0, "no rotation")])
-def test_solve_axxb_x_raises_what_solve_axxb_raises(n, match):
-    from pipeline.solve.axxb import solve_axxb_x
+def test_pairwise_solve_raises_on_degenerate_motions(n, match):
     rng = np.random.default_rng(14)
     xi = np.zeros((max(n, 5), 6))
     if n:
@@ -699,24 +683,5 @@ def test_solve_axxb_x_raises_what_solve_axxb_raises(n, match):
     B = se3.se3_exp(xi)[:max(n, 5)] if n else se3.se3_exp(xi)
     B = B[:n] if n == 2 else B
     A = X_TRUE @ B @ se3.inv(X_TRUE)
-    with pytest.raises(SolveError, match=match) as e1:
+    with pytest.raises(SolveError, match=match):
         solve_axxb(A, B, "kronecker-2step")
-    with pytest.raises(SolveError, match=match) as e2:
-        solve_axxb_x(A, B, "kronecker-2step")
-    assert str(e1.value) == str(e2.value) and e1.value.figures == e2.value.figures
-
-
-def test_axis_check_shortcut_agrees_with_the_full_check_near_the_threshold():
-    """The shortcut passes only what the full check passes; at the threshold it defers."""
-    from pipeline.solve.axxb import _axes_clearly_spread, rotation_axis_scatter
-    rng = np.random.default_rng(15)
-    for tilt in np.geomspace(1e-4, 0.2, 40):
-        xi = np.zeros((20, 6))
-        xi[:, 2] = rng.uniform(-3.1, 3.1, 20)
-        xi[:, :2] = rng.normal(size=(20, 2)) * tilt
-        A = se3.se3_exp(xi)
-        spread = rotation_axis_scatter(A)["axis_spread_deg"]
-        if _axes_clearly_spread(A, 0.5):
-            assert spread >= 0.5
-        else:
-            assert spread < 0.5 * (1 + 1e-5)

@@ -137,8 +137,8 @@ def _pairs(n: int, rng) -> np.ndarray:
 
 
 def _default_solver(A, B, method):
-    from pipeline.solve.axxb import solve_axxb_x
-    return solve_axxb_x(A, B, method=method)
+    from pipeline.solve.axxb import solve_axxb
+    return solve_axxb(A, B, method=method).X
 
 
 class _RobotSide:

@@ -30,7 +30,7 @@ from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN
                                  OPENCV_METHODS, pair_residuals, rotation_axis_scatter, solve_axxb,
                                  third_moment_mismatch)
 from pipeline.solve.means import converged_mean, new_mean
-from pipeline.solve.opencv import opencv_hand_eye
+from pipeline.solve.opencv import opencv_hand_eye, opencv_robot_world
 
 ROBOT_WORLD_METHODS = ("shah", "li")
 # cv2.calibrateHandEye forms all pairs of the poses it is given (O(n^2) in C++ with a matrix
@@ -290,7 +290,7 @@ def _solve_with(m, P0, P, C, A, B, setup, opencv_max_poses, kw):
     if m in ROBOT_WORLD_METHODS:
         if n < MIN_MOTIONS:
             raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve", {"n": n})
-        X, W = _robot_world(P, C, m)
+        X, W = opencv_robot_world(P, C, m)
         return X, {"n_poses": n, "T_world_board": W.tolist()}
     res = solve_axxb(A, B, m, **kw)
     return res.X, res.diagnostics
@@ -672,34 +672,8 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
         raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
                          {"n": int(len(P0))})
     P = robot_side(P0, setup)
-    X, W = _robot_world(P, C, method)
+    X, W = opencv_robot_world(P, C, method)
     chains = P @ X @ C
     return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,
                             name=unknown_name(setup), board_rot_deg=se3.rotation_error_deg(W, chains),
                             board_trans_mm=se3.translation_error_mm(W, chains))
-
-
-def _robot_world(P, C, method: str):
-    """(X, T_world_board) of cv2.calibrateRobotWorldHandEye on validated poses, P the robot side:
-    OpenCV's "world2cam" = C, "base2gripper" = inv(P); X = inv(gripper2cam), W = inv(base2world)
-    (solve_robot_world's names).  solve_poses calls this directly: its poses are checked already,
-    and it reads only X and W."""
-    import cv2
-
-    flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
-    world2cam = C
-    base2gripper = se3.inv(P)
-    try:
-        R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
-            list(world2cam[:, :3, :3]), list(world2cam[:, :3, 3:4]),
-            list(base2gripper[:, :3, :3]), list(base2gripper[:, :3, 3:4]), method=flag[method])
-    except cv2.error as exc:
-        raise SolveError(f"OpenCV {method} failed: {str(exc).strip().splitlines()[-1]}",
-                         {"n": int(len(P))}) from None
-    base2world = se3.make_T(se3.project_to_so3(np.asarray(R_b2w, dtype=float)),
-                            np.asarray(t_b2w, dtype=float).reshape(3))
-    gripper2cam = se3.make_T(se3.project_to_so3(np.asarray(R_g2c, dtype=float)),
-                             np.asarray(t_g2c, dtype=float).reshape(3))
-    if not (np.all(np.isfinite(base2world)) and np.all(np.isfinite(gripper2cam))):
-        raise SolveError(f"OpenCV {method} returned no finite answer", {"n": int(len(P))})
-    return se3.inv(gripper2cam), se3.inv(base2world)

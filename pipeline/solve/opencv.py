@@ -1,8 +1,9 @@
-"""OpenCV's hand-eye methods (cv2.calibrateHandEye) on this project's frames.
+"""OpenCV's hand-eye methods (cv2.calibrateHandEye, cv2.calibrateRobotWorldHandEye) in this
+project's frames.
 
 Frames (docs/conventions.md): `T_base_tcp`, `T_cam_board` absolute poses (n, 4, 4); the answer is
-X = T_tcp_cam in the eye-in-hand meaning.  OpenCV's own names appear only inside
-`opencv_hand_eye`.  Units: those of the input (metres in, metres out).
+X = T_tcp_cam in the eye-in-hand meaning (P = inv(T_base_tcp) for eye-to-hand).  OpenCV's own
+names appear only inside the two wrappers.  Units: those of the input (metres in, metres out).
 """
 
 from __future__ import annotations
@@ -60,3 +61,27 @@ def opencv_hand_eye(T_base_tcp, T_cam_board, method: str) -> np.ndarray:
         raise SolveError(f"OpenCV {method} returned no finite answer", {"n_poses": len(gripper2base)})
     return se3.make_T(se3.project_to_so3(R), t)
 
+
+def opencv_robot_world(P, C, method: str):
+    """(X, T_world_board) of cv2.calibrateRobotWorldHandEye on validated poses, P the robot side:
+    OpenCV's "world2cam" = C, "base2gripper" = inv(P); X = inv(gripper2cam), W = inv(base2world)
+    (pipeline.solve.motions.solve_robot_world's names)."""
+    import cv2
+
+    flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
+    world2cam = C
+    base2gripper = se3.inv(P)
+    try:
+        R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
+            list(world2cam[:, :3, :3]), list(world2cam[:, :3, 3:4]),
+            list(base2gripper[:, :3, :3]), list(base2gripper[:, :3, 3:4]), method=flag[method])
+    except cv2.error as exc:
+        raise SolveError(f"OpenCV {method} failed: {str(exc).strip().splitlines()[-1]}",
+                         {"n": int(len(P))}) from None
+    base2world = se3.make_T(se3.project_to_so3(np.asarray(R_b2w, dtype=float)),
+                            np.asarray(t_b2w, dtype=float).reshape(3))
+    gripper2cam = se3.make_T(se3.project_to_so3(np.asarray(R_g2c, dtype=float)),
+                             np.asarray(t_g2c, dtype=float).reshape(3))
+    if not (np.all(np.isfinite(base2world)) and np.all(np.isfinite(gripper2cam))):
+        raise SolveError(f"OpenCV {method} returned no finite answer", {"n": int(len(P))})
+    return se3.inv(gripper2cam), se3.inv(base2world)
