@@ -507,27 +507,16 @@ _TRACE = np.zeros(16)
 _TRACE[[0, 5, 10]] = 1.0
 
 
-def _pair_angle_ratio(A, B) -> float:
-    """median |c(A_k) - c(B_k)| / median |c(A_k) - c(B_(k + n/2))| with c = trace of the rotation
-    (a monotone function of the angle, invariant under conjugation by X): about 0 for corresponding
-    motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
-    # Every k-th motion (at most PAIR_SAMPLE) is plenty for a median (and keeps this O(1)).
-    return _pair_angle_ratio_traces(_stack_samples(A)[0], _stack_samples(B)[0])
-
-
-def _pair_angle_ratio_traces(a, b) -> float:
-    """_pair_angle_ratio from the traces of equally strided samples of A and B."""
-    n = len(a)
+def _pair_angle_ratio(a, b) -> float:
+    """median |c(A_k) - c(B_k)| / median |c(A_k) - c(B_(k + n/2))| from the rotation traces
+    c (a monotone function of the angle, invariant under conjugation by X) of equally strided
+    samples of A and B (_stack_samples: at most PAIR_SAMPLE, plenty for a median): about 0 for
+    corresponding motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
     d_pair = np.median(np.abs(a - b))
-    # a - roll(b, n // 2), without the rolled copy
-    h = n // 2
-    d = np.empty(n)
-    np.subtract(a[:h], b[n - h:], out=d[:h])
-    np.subtract(a[h:], b[:n - h], out=d[h:])
-    d_shift = np.median(np.abs(d, out=d))
+    d_shift = np.median(np.abs(a - np.roll(b, len(b) // 2)))
     if d_shift < 1e-12:   # every motion turns by the same angle: the test cannot tell, trust the order
         return 0.0
-    return d_pair / d_shift
+    return float(d_pair / d_shift)
 
 
 def _solve_pairwise(A, B, method, diag, opencv_max_motions):
@@ -598,7 +587,7 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     stats_B, samples_B = _stack_pass(B, "B", nm, mean_variant, converge, info)
     _check_motions(A, B)
     same = len(A) == len(B)
-    pair_ratio = _pair_angle_ratio_traces(samples_A[0], samples_B[0]) if same else None
+    pair_ratio = _pair_angle_ratio(samples_A[0], samples_B[0]) if same else None
     if paired is None:
         # Pairs are "meaningful" when each A[k] turns by about the angle of B[k] (the angle is
         # invariant under conjugation by X, so this needs no X): compared with B shifted by n/2.
