@@ -11,10 +11,10 @@ import pytest
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
-from pipeline.core.setup import SETUPS
+from pipeline.core.setup import SETUPS, Setup
 from pipeline.core.motion import motion_pairs, motions_from_poses
 from pipeline.solve.motions import (HandEyeSolution, check_observable, observability, solve_poses,
-                                    solve_robot_world, unknown_name, world_name)
+                                    solve_robot_world)
 from pipeline.solve.axxb import METHODS
 
 X_TRUE = se3.se3_exp(np.array([0.1, -0.2, 0.3, 0.03, 0.05, 0.08]))
@@ -47,10 +47,10 @@ def trans_err(a, b):
 # ------------------------------------------------------------------------------- names, pairs
 
 def test_names():
-    assert unknown_name("eye-in-hand") == "T_tcp_cam" and unknown_name("eye-to-hand") == "T_base_cam"
-    assert world_name("eye-in-hand") == "T_base_board" and world_name("eye-to-hand") == "T_tcp_board"
+    assert Setup.EYE_IN_HAND.unknown_name == "T_tcp_cam" and Setup.EYE_TO_HAND.unknown_name == "T_base_cam"
+    assert Setup.EYE_IN_HAND.world_name == "T_base_board" and Setup.EYE_TO_HAND.world_name == "T_tcp_board"
     with pytest.raises(InputError, match="setup"):
-        unknown_name("eye-on-hand")
+        Setup.parse("eye-on-hand").unknown_name
 
 
 def test_pair_schemes_all_and_consecutive():
@@ -156,7 +156,7 @@ def test_solve_poses_noise_free_both_setups(setup):
     T_base_tcp, T_cam_board = scene(setup)
     sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, method="batch")
     assert isinstance(sol, HandEyeSolution)
-    assert sol.name == unknown_name(setup) and sol.setup == setup and sol.method == "batch"
+    assert sol.name == Setup.parse(setup).unknown_name and sol.setup == setup and sol.method == "batch"
     assert sol.diagnostics["failures"] == {}
     assert set(sol.answers) == set(METHODS) | {"shah", "li", "refined"}
     for m, Xm in sol.answers.items():
@@ -244,7 +244,7 @@ def test_solve_robot_world_recovers_X_and_board(setup, method):
     T_base_tcp, T_cam_board = scene(setup, n=15)
     res = solve_robot_world(T_base_tcp, T_cam_board, method=method, setup=setup)
     X, W = res
-    assert res.name == unknown_name(setup)
+    assert res.name == Setup.parse(setup).unknown_name
     assert rot_err(X_TRUE, X) < 1e-8 and trans_err(X_TRUE, X) < 1e-8
     assert rot_err(W_TRUE, W) < 1e-8 and trans_err(W_TRUE, W) < 1e-8
     assert res.board_trans_mm.max() < 1e-8

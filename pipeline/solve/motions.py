@@ -38,20 +38,6 @@ ROBOT_WORLD_METHODS = ("shah", "li")
 OPENCV_MAX_POSES = 200
 
 
-def unknown_name(setup: str) -> str:
-    """"T_tcp_cam" (eye-in-hand) or "T_base_cam" (eye-to-hand)."""
-    return Setup.parse(setup).unknown_name
-
-
-def world_name(setup: str) -> str:
-    """The constant pose the chain closes on: "T_base_board" or "T_tcp_board"."""
-    return Setup.parse(setup).world_name
-
-
-def _check_setup(setup: str):
-    Setup.parse(setup)
-
-
 # ------------------------------------------------------------------------------- observability
 
 def observability(A, frame: str | None = None) -> dict:
@@ -100,7 +86,7 @@ def rotation_figures(A, frame: str | None = None, omega=None) -> dict:
             "rotation_axes_frame": frame or "the robot motions' frame"}
 
 
-def motion_frame(setup: str) -> str:
+def motion_frame(setup: Setup) -> str:
     """The frame the robot motions A are expressed in: the tool (eye-in-hand), the base
     (eye-to-hand)."""
     return "tool" if Setup.parse(setup) is Setup.EYE_IN_HAND else "base"
@@ -157,10 +143,11 @@ class HandEyeSolution:
     diagnostics: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        _check_setup(self.setup)
-        if self.name != unknown_name(self.setup):
-            raise ValueError(f"HandEyeSolution.name: expected {unknown_name(self.setup)} for "
-                             f"{self.setup}, got {self.name}")
+        setup = Setup.parse(self.setup)
+        object.__setattr__(self, "setup", setup.value)
+        if self.name != setup.unknown_name:
+            raise ValueError(f"HandEyeSolution.name: expected {setup.unknown_name} for "
+                             f"{setup}, got {self.name}")
         for f in ("X", "T_world_board"):
             v = np.asarray(getattr(self, f), dtype=float)
             if v.shape != (4, 4) or not np.all(np.isfinite(v)):
@@ -176,7 +163,7 @@ class HandEyeSolution:
 
     @property
     def world_name(self) -> str:
-        return world_name(self.setup)
+        return Setup.parse(self.setup).world_name
 
     def as_dict(self) -> dict:
         """Plain builtins (the solve stage's stored product); `from_dict` reads it back."""
@@ -242,7 +229,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, metho
     P0, C = P0.reshape(-1, 4, 4), C.reshape(-1, 4, 4)
     if len(P0) != len(C):
         raise InputError(f"expected as many camera poses as robot poses, got {len(C)} and {len(P0)}")
-    _check_setup(setup)
+    setup = Setup.parse(setup)
     kw.setdefault("converge", True)
     if method == "all":
         method, others = "new-mean", True
@@ -330,7 +317,7 @@ def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) ->
     chains = P @ X @ C
     W = new_mean(chains)
     return HandEyeSolution(
-        setup=setup, name=unknown_name(setup), X=X, method=method, answers=answers,
+        setup=setup, name=Setup.parse(setup).unknown_name, X=X, method=method, answers=answers,
         distances=distances, pairs=pairs, residual_rot_deg=rot, residual_trans_mm=tr,
         T_world_board=W, board_rot_deg=se3.rotation_error_deg(W, chains),
         board_trans_mm=se3.translation_error_mm(W, chains), observability=obs,
@@ -378,7 +365,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, me
     """
     P0 = se3.check_transform(T_base_tcp, "T_base_tcp").reshape(-1, 4, 4)
     C = se3.check_transform(T_cam_board, "T_cam_board").reshape(-1, 4, 4)
-    _check_setup(setup)
+    setup = Setup.parse(setup)
     if method not in BATCH_FAMILY:
         raise InputError(f"method {method} needs pairs; without correspondence (pair-by none) "
                          f"only {' and '.join(BATCH_FAMILY)} can run", field="method")
@@ -405,7 +392,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, me
                        pitch_ratio=pitch_ratio(A, B))
     empty = np.zeros(0)
     return HandEyeSolution(
-        setup=setup, name=unknown_name(setup), X=X, method=method, answers=answers,
+        setup=setup, name=Setup.parse(setup).unknown_name, X=X, method=method, answers=answers,
         distances=distances, pairs=np.zeros((0, 2), np.int64), residual_rot_deg=empty,
         residual_trans_mm=empty, T_world_board=M_P @ X @ M_C, board_rot_deg=empty,
         board_trans_mm=empty, observability=obs, diagnostics=diagnostics)
@@ -675,5 +662,5 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
     X, W = opencv_robot_world(P, C, method)
     chains = P @ X @ C
     return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,
-                            name=unknown_name(setup), board_rot_deg=se3.rotation_error_deg(W, chains),
+                            name=Setup.parse(setup).unknown_name, board_rot_deg=se3.rotation_error_deg(W, chains),
                             board_trans_mm=se3.translation_error_mm(W, chains))
