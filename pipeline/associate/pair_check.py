@@ -199,6 +199,7 @@ def per_sample_quantile(values, pairs, n, among=None, q=50.0):
     return _Slots(pairs, n).quantile(values, among, q)
 
 
+# By hand: np.nanpercentile along an axis loops over rows in Python, seconds on a 1600-sample stream.
 class _Slots:
     """The motions of each sample as one row: (n, width) indices into the motions (`valid` where
     a sample has fewer) and the sample at each motion's other end.  Per-sample quantiles of many
