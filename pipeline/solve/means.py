@@ -83,6 +83,7 @@ def _pick_matrix() -> np.ndarray:
 _PICK = _pick_matrix()
 _PICK4 = _PICK.reshape(4, 28)          # rows a of [4a + b, k], for log_relative's picks
 
+# By hand: ~7x faster than se3.se3_log of the products, seconds over a converged mean at 100,000.
 def log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | None = None
                   ) -> np.ndarray:
     """Twists vee(log(inv(M) @ T_i)) of a stack, component-major: (n,4,4) -> (6, n) [omega; v].
