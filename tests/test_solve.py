@@ -13,8 +13,9 @@ from hypothesis import strategies as st
 
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
-from pipeline.solve.axxb import (METHODS, OPENCV_METHODS, AXXBResult, batch_mean,
-                            chain_poses_from_motions, new_mean, se3_covariance, solve_axxb)
+from pipeline.solve.axxb import METHODS, OPENCV_METHODS, AXXBResult, solve_axxb
+from pipeline.solve.means import batch_mean, new_mean, se3_covariance
+from pipeline.solve.opencv import chain_poses_from_motions
 
 X_TRUE = se3.se3_exp(np.array([0.3, -0.5, 1.2, 0.05, -0.02, 0.1]))
 B0 = se3.se3_exp(np.array([0.2, 0.1, 0.3, 0.05, 0.0, 0.02]))
@@ -398,26 +399,7 @@ def test_result_is_frozen_and_checked():
 
 # ------------------------------------------------- fast-path helpers against their references
 
-def test_closed_form_3x3_helpers_equal_numpy():
-    from pipeline.solve.axxb import _det3, _solve3
-    rng = np.random.default_rng(20)
-    for _ in range(200):
-        M = rng.normal(size=(3, 3))
-        y = rng.normal(size=3)
-        assert _det3(M) == pytest.approx(np.linalg.det(M), rel=1e-12, abs=1e-12)
-        np.testing.assert_allclose(_solve3(M, y), np.linalg.solve(M, y),
-                                   rtol=1e-9, atol=1e-9 * np.linalg.cond(M))
-    # the new mean's matrix 3I - R_hat R_M^T (eigenvalues in [2, 4]): agreement to rounding
-    T = _poses(rng.uniform(-1.2, 1.2, size=(10, 6)))
-    R_hat = T[:, :3, :3].mean(axis=0)
-    Mm = 3 * np.eye(3) - R_hat @ new_mean(T)[:3, :3].T
-    np.testing.assert_allclose(_solve3(Mm, y), np.linalg.solve(Mm, y), rtol=1e-13, atol=1e-15)
-    with pytest.raises(np.linalg.LinAlgError):
-        _solve3(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]]), y)
-
-
 def test_nearest_rotation_one_svd_matches_spec_formula():
-    from pipeline.solve.axxb import _nearest_rotation
     rng = np.random.default_rng(21)
     flipped = 0
     for _ in range(100):
@@ -426,7 +408,7 @@ def test_nearest_rotation_one_svd_matches_spec_formula():
         d = np.linalg.det(U @ Vt)
         flipped += d < 0
         ref = U @ np.diag([1.0, 1.0, d]) @ Vt
-        R = _nearest_rotation(M)
+        R = se3.project_to_so3(M)
         np.testing.assert_allclose(R, ref, atol=1e-12)
         assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
     assert 10 < flipped < 90  # both branches were exercised
@@ -435,7 +417,8 @@ def test_nearest_rotation_one_svd_matches_spec_formula():
 def test_tx_normal_equations_equal_the_9_equation_least_squares():
     """_tx_solve's closed-form normal equations against numpy's lstsq on the explicit 9 x 3 system
     (R^T S_A11 R) skew(y) = S_B12 - R^T S_A12 R, for four candidates at once."""
-    from pipeline.solve.axxb import _SKEW_BASIS, _tx_solve
+    from pipeline.solve.axxb import _tx_solve
+    _SKEW_BASIS = se3.skew(np.eye(3))          # K_k = skew(e_k)
     rng = np.random.default_rng(22)
     L = rng.normal(size=(6, 6))
     S_A, S_B = L @ L.T, rng.normal(size=(6, 6))
@@ -478,10 +461,10 @@ def test_vectorised_candidate_costs_equal_their_definitions():
 
 
 def test_fused_covariance_pass_equals_se3_covariance():
-    from pipeline.solve.axxb import _covariance_and_mean_twist
+    from pipeline.solve.means import covariance_and_mean_twist
     A, _ = cloud(300, seed=24)
     M = new_mean(A)
-    S, mt = _covariance_and_mean_twist(A, M)
+    S, mt = covariance_and_mean_twist(A, M)
     np.testing.assert_allclose(S, se3_covariance(A, M), atol=1e-13)
     assert np.array_equal(S, S.T)
     np.testing.assert_allclose(mt, se3.se3_log(se3.inv(M) @ A).mean(axis=0), atol=1e-13)
@@ -689,25 +672,9 @@ def test_unpaired_answer_is_invariant_to_the_order_of_both_files(perm_robot, per
     np.testing.assert_allclose(sol.T_world_board, ref.T_world_board, atol=1e-9)
 
 
-# ------------------------------------------------------------- the X-only entry point
-
-@pytest.mark.parametrize("method", [m for m in METHODS if m not in ("new-mean", "batch")])
-@pytest.mark.parametrize("seed", [0, 1])
-def test_solve_axxb_x_is_solve_axxb_X(method, seed):
-    """The convention check's X-only entry point gives solve_axxb's X (with noise, with motions
-    near pi)."""
-    from pipeline.solve.axxb import solve_axxb_x
-    rng = np.random.default_rng(40 + seed)
-    A, B = cloud(30, seed=seed, std=CLOUD_STD * 4)
-    B = B @ se3.se3_exp(rng.normal(size=(30, 6)) * 1e-3)
-    np.testing.assert_allclose(solve_axxb_x(A, B, method), solve_axxb(A, B, method).X,
-                               atol=1e-12)
-
-
 @pytest.mark.parametrize("n,match", [(2, "fewer than 3 motions"), (40, "about one axis"),
                                      (0, "no rotation")])
-def test_solve_axxb_x_raises_what_solve_axxb_raises(n, match):
-    from pipeline.solve.axxb import solve_axxb_x
+def test_pairwise_solve_raises_on_degenerate_motions(n, match):
     rng = np.random.default_rng(14)
     xi = np.zeros((max(n, 5), 6))
     if n:
@@ -716,24 +683,5 @@ def test_solve_axxb_x_raises_what_solve_axxb_raises(n, match):
     B = se3.se3_exp(xi)[:max(n, 5)] if n else se3.se3_exp(xi)
     B = B[:n] if n == 2 else B
     A = X_TRUE @ B @ se3.inv(X_TRUE)
-    with pytest.raises(SolveError, match=match) as e1:
+    with pytest.raises(SolveError, match=match):
         solve_axxb(A, B, "kronecker-2step")
-    with pytest.raises(SolveError, match=match) as e2:
-        solve_axxb_x(A, B, "kronecker-2step")
-    assert str(e1.value) == str(e2.value) and e1.value.figures == e2.value.figures
-
-
-def test_axis_check_shortcut_agrees_with_the_full_check_near_the_threshold():
-    """The shortcut passes only what the full check passes; at the threshold it defers."""
-    from pipeline.solve.axxb import _axes_clearly_spread, rotation_axis_scatter
-    rng = np.random.default_rng(15)
-    for tilt in np.geomspace(1e-4, 0.2, 40):
-        xi = np.zeros((20, 6))
-        xi[:, 2] = rng.uniform(-3.1, 3.1, 20)
-        xi[:, :2] = rng.normal(size=(20, 2)) * tilt
-        A = se3.se3_exp(xi)
-        spread = rotation_axis_scatter(A)["axis_spread_deg"]
-        if _axes_clearly_spread(A, 0.5):
-            assert spread >= 0.5
-        else:
-            assert spread < 0.5 * (1 + 1e-5)

@@ -23,32 +23,19 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
-from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
+from pipeline.core.fileio import plain
+from pipeline.core.motion import camera_motions, motion_pairs, motions_from_poses, robot_motions
 from pipeline.core.setup import Setup, robot_side
-from pipeline.core.stats import median, percentile
 from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS,
-                                 OPENCV_METHODS, converged_mean, new_mean, opencv_hand_eye,
-                                 pair_residuals, rotation_axis_scatter, solve_axxb,
+                                 OPENCV_METHODS, pair_residuals, rotation_axis_scatter, solve_axxb,
                                  third_moment_mismatch)
+from pipeline.solve.means import converged_mean, new_mean
+from pipeline.solve.opencv import opencv_hand_eye, opencv_robot_world
 
 ROBOT_WORLD_METHODS = ("shah", "li")
 # cv2.calibrateHandEye forms all pairs of the poses it is given (O(n^2) in C++ with a matrix
 # allocation per pair); beyond this many poses solve_poses feeds it an evenly spaced subset.
 OPENCV_MAX_POSES = 200
-
-
-def unknown_name(setup: str) -> str:
-    """"T_tcp_cam" (eye-in-hand) or "T_base_cam" (eye-to-hand)."""
-    return Setup.parse(setup).unknown_name
-
-
-def world_name(setup: str) -> str:
-    """The constant pose the chain closes on: "T_base_board" or "T_tcp_board"."""
-    return Setup.parse(setup).world_name
-
-
-def _check_setup(setup: str):
-    Setup.parse(setup)
 
 
 # ------------------------------------------------------------------------------- observability
@@ -92,14 +79,14 @@ def rotation_figures(A, frame: str | None = None, omega=None) -> dict:
     u = vec[:, 0] * (1.0 if vec[np.argmax(np.abs(vec[:, 0])), 0] >= 0 else -1.0)
     k = int(np.argmax(np.abs(u)))
     off = float(np.degrees(np.arccos(min(1.0, abs(u[k])))))
-    return {"rotation_deg_p90": float(percentile(ang, 90)) if len(ang) else 0.0,
+    return {"rotation_deg_p90": float(np.percentile(ang, 90)) if len(ang) else 0.0,
             "rotation_about_deg": [float(np.degrees(np.sqrt(max(x, 0.0)))) for x in lam],
             "weakest_rotation_axis": [float(x) for x in u],
             "weakest_rotation_axis_name": f"{_AXIS_NAMES[k]} ({off:.0f} deg off)",
             "rotation_axes_frame": frame or "the robot motions' frame"}
 
 
-def motion_frame(setup: str) -> str:
+def motion_frame(setup: Setup) -> str:
     """The frame the robot motions A are expressed in: the tool (eye-in-hand), the base
     (eye-to-hand)."""
     return "tool" if Setup.parse(setup) is Setup.EYE_IN_HAND else "base"
@@ -156,10 +143,11 @@ class HandEyeSolution:
     diagnostics: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        _check_setup(self.setup)
-        if self.name != unknown_name(self.setup):
-            raise ValueError(f"HandEyeSolution.name: expected {unknown_name(self.setup)} for "
-                             f"{self.setup}, got {self.name}")
+        setup = Setup.parse(self.setup)
+        object.__setattr__(self, "setup", setup.value)
+        if self.name != setup.unknown_name:
+            raise ValueError(f"HandEyeSolution.name: expected {setup.unknown_name} for "
+                             f"{setup}, got {self.name}")
         for f in ("X", "T_world_board"):
             v = np.asarray(getattr(self, f), dtype=float)
             if v.shape != (4, 4) or not np.all(np.isfinite(v)):
@@ -175,12 +163,10 @@ class HandEyeSolution:
 
     @property
     def world_name(self) -> str:
-        return world_name(self.setup)
+        return Setup.parse(self.setup).world_name
 
     def as_dict(self) -> dict:
         """Plain builtins (the solve stage's stored product); `from_dict` reads it back."""
-        from pipeline.core.fileio import plain
-
         return {f: plain(getattr(self, f)) for f in _SOLUTION_FIELDS}
 
     @classmethod
@@ -208,7 +194,7 @@ def _subsample_for_opencv(n: int, limit: int) -> np.ndarray:
     return np.arange(n) if n <= limit else np.unique(np.linspace(0, n - 1, limit).round().astype(int))
 
 
-def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str = "new-mean",
+def solve_poses(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, method: str = "new-mean",
                 pair_scheme: str = "all", others: bool = True, *, t_s=None, lag_s: float = 1.0,
                 min_rot_deg: float = 5.0, max_pairs: int | None = None, rng=None,
                 opencv_max_poses: int = OPENCV_MAX_POSES, refine: bool = True,
@@ -243,7 +229,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     P0, C = P0.reshape(-1, 4, 4), C.reshape(-1, 4, 4)
     if len(P0) != len(C):
         raise InputError(f"expected as many camera poses as robot poses, got {len(C)} and {len(P0)}")
-    _check_setup(setup)
+    setup = Setup.parse(setup)
     kw.setdefault("converge", True)
     if method == "all":
         method, others = "new-mean", True
@@ -291,7 +277,7 @@ def _solve_with(m, P0, P, C, A, B, setup, opencv_max_poses, kw):
     if m in ROBOT_WORLD_METHODS:
         if n < MIN_MOTIONS:
             raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve", {"n": n})
-        X, W = _robot_world(P, C, m)
+        X, W = opencv_robot_world(P, C, m)
         return X, {"n_poses": n, "T_world_board": W.tolist()}
     res = solve_axxb(A, B, m, **kw)
     return res.X, res.diagnostics
@@ -331,7 +317,7 @@ def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) ->
     chains = P @ X @ C
     W = new_mean(chains)
     return HandEyeSolution(
-        setup=setup, name=unknown_name(setup), X=X, method=method, answers=answers,
+        setup=setup, name=Setup.parse(setup).unknown_name, X=X, method=method, answers=answers,
         distances=distances, pairs=pairs, residual_rot_deg=rot, residual_trans_mm=tr,
         T_world_board=W, board_rot_deg=se3.rotation_error_deg(W, chains),
         board_trans_mm=se3.translation_error_mm(W, chains), observability=obs,
@@ -356,8 +342,6 @@ def station_motions(P, C):
     From `P[i] @ X @ C[i] = W` and the mean's equivariance, `M_P = W @ inv(M_C) @ inv(X)`, so
     `A_i = X @ B_i @ inv(X)` station by station: the two sets are conjugate as sets, whatever
     the order of either file, and the Batch family solves them without pairs."""
-    from pipeline.core.motion import camera_motions, robot_motions
-
     def to_mean(n):          # rows (i + 1, 0): from the mean (row 0) to station i
         return np.stack([np.arange(1, n + 1), np.zeros(n, np.int64)], axis=1)
 
@@ -367,7 +351,7 @@ def station_motions(P, C):
     return A, B, M_P, M_C
 
 
-def solve_unpaired(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str = "new-mean",
+def solve_unpaired(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, method: str = "new-mean",
                    others: bool = True, **kw) -> HandEyeSolution:
     """Hand-eye from two pose sets of the same stations in unknown order (`pair_by: none`).
 
@@ -381,7 +365,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: 
     """
     P0 = se3.check_transform(T_base_tcp, "T_base_tcp").reshape(-1, 4, 4)
     C = se3.check_transform(T_cam_board, "T_cam_board").reshape(-1, 4, 4)
-    _check_setup(setup)
+    setup = Setup.parse(setup)
     if method not in BATCH_FAMILY:
         raise InputError(f"method {method} needs pairs; without correspondence (pair-by none) "
                          f"only {' and '.join(BATCH_FAMILY)} can run", field="method")
@@ -408,7 +392,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: 
                        pitch_ratio=pitch_ratio(A, B))
     empty = np.zeros(0)
     return HandEyeSolution(
-        setup=setup, name=unknown_name(setup), X=X, method=method, answers=answers,
+        setup=setup, name=Setup.parse(setup).unknown_name, X=X, method=method, answers=answers,
         distances=distances, pairs=np.zeros((0, 2), np.int64), residual_rot_deg=empty,
         residual_trans_mm=empty, T_world_board=M_P @ X @ M_C, board_rot_deg=empty,
         board_trans_mm=empty, observability=obs, diagnostics=diagnostics)
@@ -424,7 +408,7 @@ def pitch_ratio(A, B) -> float:
         th = np.linalg.norm(w, axis=1)
         ok = th > np.radians(1.0)
         d = np.abs(np.einsum("ni,ni->n", w[ok], T[ok, :3, 3])) / th[ok]
-        out.append(float(median(d)) if d.size else float("nan"))
+        out.append(float(np.median(d)) if d.size else float("nan"))
     return out[0] / out[1] if out[1] > 0 else float("inf")
 
 
@@ -498,7 +482,7 @@ def refine_chain(P, C, X0, W0, max_samples: int = REFINE_MAX_SAMPLES):
     keep = np.arange(n) if n <= max_samples else np.unique(
         np.linspace(0, n - 1, max_samples).round().astype(int))
     Pk, Ck = np.asarray(P, float)[keep][None], np.asarray(C, float)[keep][None]
-    L = float(max(median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
+    L = float(max(np.median(np.linalg.norm(Ck[0, :, :3, 3], axis=-1)), 1e-3))
     r0 = _chain_error(Pk, Ck, np.asarray(X0, float)[None], np.asarray(W0, float)[None],
                       np.array([L]))[2]
     X, W, ok = refine_chain_many(Pk, Ck, X0, W0, iterations=REFINE_ITERATIONS)
@@ -576,7 +560,7 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
     P = np.asarray(P, float)
     C = np.asarray(C, float)
     B, m = P.shape[:2]
-    L = np.maximum(median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
+    L = np.maximum(np.median(np.linalg.norm(C[..., :3, 3], axis=-1), axis=1), 1e-3)
     Ad_C_inv = se3.adjoint(se3.inv(C))
     X = np.broadcast_to(np.asarray(X0, float), (B, 4, 4)).copy()
     W = np.broadcast_to(np.asarray(W0, float), (B, 4, 4)).copy()
@@ -655,7 +639,7 @@ class RobotWorldResult:
 
 
 def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
-                      setup: str = "eye-in-hand") -> RobotWorldResult:
+                      setup: Setup = Setup.EYE_IN_HAND) -> RobotWorldResult:
     """Hand-eye X and the constant board pose together, by cv2.calibrateRobotWorldHandEye (Shah, Li).
 
     OpenCV solves T_cam_world[i] = T_cam_gripper @ T_gripper_base[i] @ T_base_world in its a2b names
@@ -675,34 +659,8 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
         raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
                          {"n": int(len(P0))})
     P = robot_side(P0, setup)
-    X, W = _robot_world(P, C, method)
+    X, W = opencv_robot_world(P, C, method)
     chains = P @ X @ C
     return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,
-                            name=unknown_name(setup), board_rot_deg=se3.rotation_error_deg(W, chains),
+                            name=Setup.parse(setup).unknown_name, board_rot_deg=se3.rotation_error_deg(W, chains),
                             board_trans_mm=se3.translation_error_mm(W, chains))
-
-
-def _robot_world(P, C, method: str):
-    """(X, T_world_board) of cv2.calibrateRobotWorldHandEye on validated poses, P the robot side:
-    OpenCV's "world2cam" = C, "base2gripper" = inv(P); X = inv(gripper2cam), W = inv(base2world)
-    (solve_robot_world's names).  solve_poses calls this directly: its poses are checked already,
-    and it reads only X and W."""
-    import cv2
-
-    flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
-    world2cam = C
-    base2gripper = se3.inv(P)
-    try:
-        R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
-            list(world2cam[:, :3, :3]), list(world2cam[:, :3, 3:4]),
-            list(base2gripper[:, :3, :3]), list(base2gripper[:, :3, 3:4]), method=flag[method])
-    except cv2.error as exc:
-        raise SolveError(f"OpenCV {method} failed: {str(exc).strip().splitlines()[-1]}",
-                         {"n": int(len(P))}) from None
-    base2world = se3.make_T(se3.project_to_so3(np.asarray(R_b2w, dtype=float)),
-                            np.asarray(t_b2w, dtype=float).reshape(3))
-    gripper2cam = se3.make_T(se3.project_to_so3(np.asarray(R_g2c, dtype=float)),
-                             np.asarray(t_g2c, dtype=float).reshape(3))
-    if not (np.all(np.isfinite(base2world)) and np.all(np.isfinite(gripper2cam))):
-        raise SolveError(f"OpenCV {method} returned no finite answer", {"n": int(len(P))})
-    return se3.inv(gripper2cam), se3.inv(base2world)
