@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from fixtures.scenes import make_scene
+from scipy.optimize import least_squares
+
 from pipeline.assess.chain import (FirstOrderPoses, _projection_with_jacobian, chain_reprojection,
-                                   refine_reprojection, robust_least_squares)
+                                   refine_reprojection)
 from pipeline.assess.uncertainty import bootstrap, chain_solver_many
 from pipeline.core import se3
 from pipeline.core.setup import robot_side
@@ -88,8 +90,8 @@ def _image_chain(seed, n=8, noise_px=0.3, gross=True):
 
 
 def test_analytic_refinement_reaches_the_finite_difference_minimum():
-    """The refinement with the projection's own Jacobian ends where Levenberg-Marquardt with
-    forward differences on the same objective ends, in fewer evaluations."""
+    """The refinement with the projection's own Jacobian ends where least squares with forward
+    differences on the same objective ends, in fewer evaluations."""
     T_bt, corners, X_true, W_true = _image_chain(5)
     X0 = X_true @ se3.T_from_rotvec([0.002, 0, -0.001], [0, 0.003, 0.001])
     r = refine_reprojection(PINHOLE, [BOARD] * 8, corners, T_bt, X0, W_true, "eye-in-hand")
@@ -97,7 +99,10 @@ def test_analytic_refinement_reaches_the_finite_difference_minimum():
     T_r_inv = se3.inv(T_bt)
     uv_all = np.concatenate(corners)
 
+    calls = []
+
     def residual(p):                                        # the same objective, image by image
+        calls.append(1)
         X = X0 @ se3.se3_exp(p[:6])
         W = W_true @ se3.se3_exp(p[6:])
         return np.concatenate([PINHOLE.project(BOARD @ T[:3, :3].T + T[:3, 3])
@@ -106,7 +111,10 @@ def test_analytic_refinement_reaches_the_finite_difference_minimum():
     def cost(res):                                          # soft-L1 at 1 px, what both minimise
         return float(np.sum(2.0 * (np.sqrt(1.0 + res ** 2) - 1.0)))
 
-    fd = robust_least_squares(residual, np.zeros(12), max_iter=100)
+    fun0 = residual(np.zeros(12))
+    fd = least_squares(residual, np.zeros(12), loss="soft_l1", max_nfev=100, ftol=1e-10, xtol=1e-10,
+                       gtol=1e-10)
+    fd = {"x": fd.x, "fun": residual(fd.x), "fun0": fun0, "nfev": len(calls), "converged": fd.success}
     X_fd = X0 @ se3.se3_exp(fd["x"][:6])
     assert r["message"] == "converged" and fd["converged"]
     p = np.r_[se3.se3_log(se3.inv(X0) @ r["X"]), se3.se3_log(se3.inv(W_true) @ r["T_world_board"])]

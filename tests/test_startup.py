@@ -43,16 +43,3 @@ def test_pool_start_estimate_without_a_forkserver_imported():
             "'multiprocessing' in sys.modules)\n")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert p.stdout.split() == ["True", "False"], p.stdout + p.stderr
-
-
-def test_the_yaml_escape_class_is_the_complement_of_what_yaml_allows():
-    """fileio's class of characters to escape is written as the ranges outside YAML's printable
-    set (compiling the negated class took ~6 ms at import); both spellings agree everywhere."""
-    import re
-
-    from pipeline.core.fileio import _UNSAFE_CHAR
-
-    allowed = re.compile("[\x20-\x7e\u00a0-\u2027\u202a-\ud7ff\ue000-\ufefe\uff00-\ufffd]")
-    differ = [hex(c) for c in range(0x110000)
-              if bool(_UNSAFE_CHAR.match(chr(c))) == bool(allowed.match(chr(c)))]
-    assert differ == []

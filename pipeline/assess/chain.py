@@ -134,60 +134,6 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
     return draw
 
 
-def robust_least_squares(residual, x0, f_scale: float = 1.0, max_iter: int = 50,
-                         tol: float = 1e-10, jacobian: bool = False) -> dict:
-    """Minimise sum(soft_l1(residual(x) / f_scale)) by Levenberg-Marquardt on iteratively
-    reweighted residuals.
-
-    The soft-L1 loss (rho(z) = 2 (sqrt(1 + z) - 1), z = (r / f_scale)^2) weighs each residual by
-    1 / sqrt(1 + z) at every step, so a corner far off counts like its distance, not its square.
-    With `jacobian`, `residual(x)` returns (r, dr/dx) and every evaluation, a trial step's too,
-    brings its Jacobian; without, the Jacobian is taken by forward differences.
-    Written here in numpy rather than taken from scipy.optimize because importing that costs a
-    fresh `handeye calibrate` more CPU than the whole refinement.  Returns x, the residual at x
-    and at x0, the number of residual evaluations and whether the step test converged."""
-    x = np.asarray(x0, float).copy()
-
-    def evaluate(at):
-        return residual(at) if jacobian else (residual(at), None)
-
-    r, J = evaluate(x)
-    r0, nfev, lam, converged = r, 1, 1e-3, False
-    h = 1e-7
-
-    def cost(res):
-        return float(np.sum(2.0 * (np.sqrt(1.0 + (res / f_scale) ** 2) - 1.0)))
-
-    c = cost(r)
-    for _ in range(max_iter):
-        if not jacobian:
-            J = np.empty((len(r), len(x)))
-            for k in range(len(x)):
-                step = np.zeros_like(x)
-                step[k] = h * max(1.0, abs(x[k]))
-                J[:, k] = (residual(x + step) - r) / step[k]
-            nfev += len(x)
-        JtW = J.T * (1.0 / np.sqrt(1.0 + (r / f_scale) ** 2))
-        A, g = JtW @ J, JtW @ r
-        for _ in range(12):              # raise the damping until the step lowers the cost
-            dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            r_new, J_new = evaluate(x + dx)
-            nfev += 1
-            c_new = cost(r_new)
-            if c_new <= c:
-                break
-            lam *= 10.0
-        else:                            # no step lowers the cost: x is the minimum
-            converged = True
-            break
-        x, r, J, drop, c = x + dx, r_new, J_new, c - c_new, c_new
-        lam = max(lam / 10.0, 1e-12)
-        if drop <= tol * max(c, 1e-300) or np.linalg.norm(dx) < tol:
-            converged = True
-            break
-    return {"x": x, "fun": r, "fun0": r0, "nfev": nfev, "converged": converged}
-
-
 def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_world_board0, setup,
                         f_scale_px: float = 1.0):
     """Least squares over X and the board pose minimising corner reprojection error (robust).
@@ -197,8 +143,11 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     the camera-frame point, which cv2.projectPoints returns with every projection, times the
     point's derivative in the perturbations X exp(dx), W exp(dw) of the current X and W (first
     order in the step: the minimum reached is the same as with an exact or finite-difference
-    Jacobian, only the steps towards it differ).
+    Jacobian, only the steps towards it differ).  Solved by scipy's least_squares with its
+    soft-L1 loss at `f_scale_px`.
     """
+    from scipy.optimize import least_squares     # heavy: only the refinement needs it
+
     T_r_inv = se3.inv(robot_side(T_base_tcp, setup))
     obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
     # Every image's corners in one array (with the image each came from), projected in one call
@@ -223,15 +172,27 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
         J = np.concatenate([D @ se3.skew(pc), -D, -(DR @ skew_obj), DR], axis=-1)
         return (uv - uv_all).ravel(), J.reshape(-1, 12)
 
-    sol = robust_least_squares(residual, np.zeros(12), f_scale=f_scale_px, max_iter=100,
-                               jacobian=True)
-    r0, r1 = sol["fun0"], sol["fun"]
-    X = X0 @ se3.se3_exp(sol["x"][:6])
-    return {"X": X, "T_world_board": T_world_board0 @ se3.se3_exp(sol["x"][6:]),
+    # least_squares asks for the residual and the Jacobian at a point separately (and scales
+    # what it gets in place): one evaluation gives both, kept for the point last evaluated.
+    last: dict = {}
+
+    def evaluate(p):
+        if last.get("p") is None or not np.array_equal(last["p"], p):
+            last.update(p=p.copy(), value=residual(p), count=last.get("count", 0) + 1)
+        return last["value"]
+
+    r0 = evaluate(np.zeros(12))[0]
+    sol = least_squares(lambda p: evaluate(p)[0].copy(), np.zeros(12),
+                        jac=lambda p: evaluate(p)[1].copy(),
+                        loss="soft_l1", f_scale=f_scale_px, max_nfev=100,
+                        ftol=1e-10, xtol=1e-10, gtol=1e-10)
+    r1 = evaluate(sol.x)[0]
+    return {"X": X0 @ se3.se3_exp(sol.x[:6]),
+            "T_world_board": T_world_board0 @ se3.se3_exp(sol.x[6:]),
             "rms_before_px": float(np.sqrt(np.mean(r0 ** 2) * 2)),
             "rms_after_px": float(np.sqrt(np.mean(r1 ** 2) * 2)),
-            "evaluations": int(sol["nfev"]), "status": int(sol["converged"]),
-            "message": "converged" if sol["converged"] else "stopped at the iteration limit"}
+            "evaluations": last["count"],
+            "message": "converged" if sol.success else "stopped at the iteration limit"}
 
 
 def _projection_with_jacobian(camera):

@@ -14,7 +14,6 @@ import dataclasses
 import enum
 import errno
 import hashlib
-import json
 import math
 import os
 import re
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from pipeline.core.errors import OutputError
+from pipeline.core.errors import InputError, OutputError
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = True) -> Path:
@@ -136,20 +135,6 @@ def write_text_atomic(path: str | os.PathLike, text: str, *, fsync: bool = True)
 
 def plain(obj: Any) -> Any:
     """Numpy arrays/scalars, tuples, paths and dataclasses -> YAML-safe builtins, recursively."""
-    # Exact builtin types first (most of a result's values): the same answers as the general
-    # checks below, without their isinstance chain.
-    t = type(obj)
-    if t is float:
-        return obj if math.isfinite(obj) else None
-    if t is str or t is bool or t is int or obj is None:
-        return obj
-    if t is list or t is tuple:
-        return [plain(v) for v in obj]
-    if t is dict:
-        return {str(k): plain(v) for k, v in obj.items()}
-    if t is np.ndarray and obj.dtype.kind in "iub" or (
-            t is np.ndarray and obj.dtype.kind == "f" and bool(np.isfinite(obj).all())):
-        return obj.tolist()     # builtins all the way down (no NaN or inf to turn into null)
     if isinstance(obj, enum.Enum):
         return plain(obj.value)
     if obj is None or isinstance(obj, (bool, str)):
@@ -164,8 +149,6 @@ def plain(obj: Any) -> Any:
         return v if math.isfinite(v) else None
     if isinstance(obj, np.ndarray):
         return plain(obj.tolist())
-    if isinstance(obj, enum.Enum):
-        return plain(obj.value)
     if isinstance(obj, Path):
         return str(obj)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
@@ -179,131 +162,35 @@ def plain(obj: Any) -> Any:
     return str(obj)
 
 
-# libyaml where present: a result with per-image report data is ~10x faster to read.
+# libyaml where present: a result with per-image report data is several times faster to read.
 SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
-def dump_yaml(data: dict) -> str:
-    return _dump_plain(plain(data))
+class Dumper(getattr(yaml, "CSafeDumper", yaml.SafeDumper)):
+    """PyYAML's safe dumper laid out for reading: block style, with a list of numbers (a matrix
+    row, a quaternion) on one line."""
 
 
-def _dump_plain(data: dict) -> str:
-    """dump_yaml of data that is already plain (skips a second walk over a large document).
-
-    Emitted here rather than through PyYAML's representer, whose per-node dispatch made writing
-    a run's files a tenth of a fresh `handeye calibrate`; the layout is PyYAML's block style with
-    number lists on one line, and `yaml.load` reads back exactly the data written (floats by their
-    repr, strings quoted wherever a plain scalar could read as something else)."""
-    lines: list[str] = []
-    if isinstance(data, dict):
-        _emit_map(data, 0, lines)
-    elif isinstance(data, list):
-        _emit_seq(data, 0, lines)
-    else:
-        lines.append(_scalar(data))
-    return "\n".join(lines) + "\n" if lines else "{}\n"
+def _represent_list(dumper: Dumper, items: list):
+    numbers = bool(items) and all(type(x) in (int, float, bool) or x is None for x in items)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", items, flow_style=numbers)
 
 
-_PLAIN_TEXT = re.compile(r"[A-Za-z_][A-Za-z0-9_.+/()-]*(?: [A-Za-z0-9_.+/()-]+)*")
-_YAML_WORDS = frozenset({"y", "n", "yes", "no", "on", "off", "true", "false", "null"})
+def _represent_str(dumper: Dumper, text: str):
+    # Double quotes where a quote or a line break is in the text: "view's", not 'view''s'.
+    style = '"' if any(c in text for c in "'\n\x85\u2028\u2029") else None
+    return dumper.represent_scalar("tag:yaml.org,2002:str", text, style=style)
 
 
-def _text(v: str) -> str:
-    # Keys repeat through a document and from one file to the next: each string is judged once.
-    out = _TEXTS.get(v)
-    if out is None:
-        out = _judged_text(v)
-        if len(v) <= 64:
-            if len(_TEXTS) >= 8192:
-                _TEXTS.clear()
-            _TEXTS[v] = out
-    return out
+Dumper.add_representer(list, _represent_list)
+Dumper.add_representer(str, _represent_str)
 
 
-_TEXTS: dict = {}
-
-
-def _judged_text(v: str) -> str:
-    if _PLAIN_TEXT.fullmatch(v) and v.lower() not in _YAML_WORDS:
-        return v
-    # JSON's double-quoted strings are YAML's; characters YAML may not hold raw are escaped.
-    return _UNSAFE_CHAR.sub(_escape_char, json.dumps(v, ensure_ascii=False))
-
-
-# Outside these YAML wants an escape: controls, line separators, BOM, and (for libyaml) planes
-# beyond the first (the allowed ranges \x20-\x7e \u00a0-\u2027 \u202a-\ud7ff \ue000-\ufefe
-# \uff00-\ufffd, written as what lies outside them: the negated class costs ~6 ms to compile).
-_UNSAFE_CHAR = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029\ud800-\udfff\ufeff\ufffe\uffff"
-                          "\U00010000-\U0010ffff]")
-
-
-def _escape_char(m) -> str:
-    c = ord(m.group())
-    return f"\\U{c:08x}" if c > 0xFFFF else f"\\u{c:04x}"
-
-
-def _scalar(v) -> str:
-    t = type(v)
-    if t is str:
-        return _text(v)
-    if t is bool:
-        return "true" if v else "false"
-    if v is None:
-        return "null"
-    if t is float:
-        text = repr(v)
-        if "e" in text and "." not in text:
-            mant, exp = text.split("e")
-            text = f"{mant}.0e{exp}"
-        return text
-    if t is int:
-        return str(v)
-    raise TypeError(f"not plain data: {t.__name__}")
-
-
-def _flow(v) -> bool:
-    return type(v) is list and bool(v) and all(type(x) in (int, float, bool) or x is None for x in v)
-
-
-def _inline(v) -> str | None:
-    """The one-line form of a value, or None where it needs a block of its own."""
-    if type(v) is dict:
-        return None if v else "{}"
-    if type(v) is list:
-        if not v:
-            return "[]"
-        return "[" + ", ".join(_scalar(x) for x in v) + "]" if _flow(v) else None
-    return _scalar(v)
-
-
-def _emit_map(d: dict, indent: int, lines: list[str]) -> None:
-    pad = " " * indent
-    for k, v in d.items():
-        key = _text(k)
-        one = _inline(v)
-        if one is not None:
-            lines.append(f"{pad}{key}: {one}")
-        elif type(v) is dict:
-            lines.append(f"{pad}{key}:")
-            _emit_map(v, indent + 2, lines)
-        else:
-            lines.append(f"{pad}{key}:")
-            _emit_seq(v, indent, lines)
-
-
-def _emit_seq(items: list, indent: int, lines: list[str]) -> None:
-    pad = " " * indent
-    for v in items:
-        one = _inline(v)
-        if one is not None:
-            lines.append(f"{pad}- {one}")
-            continue
-        start = len(lines)
-        if type(v) is dict:
-            _emit_map(v, indent + 2, lines)
-        else:
-            _emit_seq(v, indent + 2, lines)
-        lines[start] = f"{pad}- " + lines[start][indent + 2:]
+def dump_yaml(data) -> str:
+    """`plain(data)` as YAML text, keys in the order given; `yaml.load` reads back exactly the data
+    written (PyYAML writes floats by their repr)."""
+    return yaml.dump(plain(data), Dumper=Dumper, sort_keys=False, default_flow_style=False,
+                     allow_unicode=True, width=1 << 30)    # a line per entry: no wrapping
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -364,8 +251,6 @@ def yaml_expanded_size(node, limit: int) -> tuple[int, int]:
 
 def _flow_depth(text: str) -> int:
     """The deepest nesting of [ and { in `text` (quotes not parsed: an upper bound), cheaply."""
-    import re
-
     depth = top = 0
     for c in re.sub(r"[^\[\]{}]+", "", text):
         depth = depth + 1 if c in "[{" else max(depth - 1, 0)
@@ -377,8 +262,6 @@ def load_yaml_bounded(text: str, path: str | os.PathLike | None = None):
     """`text` parsed with the safe loader, refusing (InputError naming `path`) a document whose
     aliases would expand it far beyond its own size (an anchor bomb: nine lines can stand for 9^9
     values) or that nests deeper than MAX_YAML_DEPTH.  Parser errors propagate as yaml.YAMLError."""
-    from pipeline.core.errors import InputError
-
     where = None if path is None else str(path)
     deep = InputError(f"expected YAML nested at most {MAX_YAML_DEPTH} levels deep", path=where)
     if _flow_depth(text) > MAX_YAML_DEPTH:

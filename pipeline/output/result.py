@@ -19,32 +19,34 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import hashlib
+import importlib.metadata
+import json
 import os
 import platform
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from pipeline import __version__
 from pipeline.core import se3
 from pipeline.core.errors import InputError
+from pipeline.core.fileio import SafeLoader, dump_yaml, plain, write_text_atomic
 from pipeline.core.setup import Setup
-from pipeline.core.fileio import SafeLoader, _dump_plain, plain, write_text_atomic
-from pipeline.core.stats import median
 
 SCHEMA = 1
 
 FIXED_KEYS = ("schema", "setup", "name", "transform", "uncertainty", "time_offset_s")
 TRANSFORM_KEYS = ("matrix", "translation_m", "quat_xyzw", "rotvec_rad", "ur_pose")
 
+# setup -> (name of X, name of its inverse, X described in words).
 _MEANING = {
-    "eye-in-hand": ("T_tcp_cam", "T_cam_tcp",
+    Setup.EYE_IN_HAND: ("T_tcp_cam", "T_cam_tcp",
                     "X = T_tcp_cam: the camera optical frame (OpenCV: x right, y down, z forward) "
                     "expressed in the robot's TCP frame; p_tcp = X @ p_cam. The camera rides on the "
                     "robot: T_base_board = T_base_tcp[i] @ X @ T_cam_board[i] for every image i."),
-    "eye-to-hand": ("T_base_cam", "T_cam_base",
+    Setup.EYE_TO_HAND: ("T_base_cam", "T_cam_base",
                     "X = T_base_cam: the fixed camera's optical frame (OpenCV: x right, y down, z "
                     "forward) expressed in the robot base frame; p_base = X @ p_cam. The board rides "
                     "on the robot: T_tcp_board = inv(T_base_tcp[i]) @ X @ T_cam_board[i] for every "
@@ -55,45 +57,22 @@ _MEANING = {
 # ------------------------------------------------------------------------------------ plain data
 
 def software_versions() -> dict:
-    """Versions of what computed the answer, so a result can be replayed with the same tools."""
-    from pipeline import __version__
-
+    """Versions of what computed the answer, so a result can be replayed with the same tools (from
+    the installed distributions' metadata: no package is imported for its version)."""
     out = {"handeye": __version__, "python": platform.python_version(), "numpy": np.__version__}
-    for mod in ("scipy", "cv2", "yaml", "matplotlib"):
-        m = sys.modules.get(mod)
-        if m is None and mod == "scipy":
-            # Its version file, where a run never needed scipy itself (importing the package
-            # for one string was a third of writing the result).
-            v = _scipy_version_unimported()
-            if v is not None:
-                out["scipy"] = v
-                continue
-        if m is None and mod in ("scipy", "cv2"):
+    for key, names in (("scipy", ("scipy",)), ("opencv", OPENCV_DISTRIBUTIONS), ("pyyaml", ("PyYAML",))):
+        for name in names:
             try:
-                m = __import__(mod)
-            except ImportError:  # pragma: no cover
-                m = None
-        if m is not None:
-            out["opencv" if mod == "cv2" else ("pyyaml" if mod == "yaml" else mod)] = \
-                getattr(m, "__version__", "unknown")
+                out[key] = importlib.metadata.version(name)
+                break
+            except importlib.metadata.PackageNotFoundError:
+                pass
     return out
 
 
-def _scipy_version_unimported() -> str | None:
-    """`scipy.__version__` read from the installed package's `version.py` without importing
-    scipy (which sets `__version__` from that file's `version`), or None where it cannot be read."""
-    import importlib.util
-    import re
-
-    try:
-        spec = importlib.util.find_spec("scipy")
-        if spec is None or not spec.origin:
-            return None
-        text = (Path(spec.origin).parent / "version.py").read_text(encoding="utf-8")
-    except (ImportError, OSError, ValueError):
-        return None
-    m = re.search(r"^version\s*=\s*['\"]([^'\"]+)['\"]\s*$", text, re.M)
-    return m.group(1) if m else None
+# The distributions OpenCV's `cv2` module comes in.
+OPENCV_DISTRIBUTIONS = ("opencv-contrib-python-headless", "opencv-contrib-python",
+                        "opencv-python-headless", "opencv-python")
 
 
 # ------------------------------------------------------------------------------------ the blocks
@@ -111,20 +90,12 @@ def transform_block(T: np.ndarray) -> dict:
     }
 
 
-def meaning_of(setup: str) -> tuple[str, str, str]:
-    """setup -> (name of X, name of its inverse, X described in words)."""
-    if setup not in _MEANING:
-        raise InputError(f"expected setup 'eye-in-hand' or 'eye-to-hand', got '{setup}'",
-                         field="setup")
-    return _MEANING[setup]
-
-
 def _stats(values) -> dict | None:
     v = np.asarray(values if values is not None else [], dtype=float).ravel()
     v = v[np.isfinite(v)]
     if v.size == 0:
         return None
-    return {"rms": float(np.sqrt(np.mean(v ** 2))), "median": float(median(v)),
+    return {"rms": float(np.sqrt(np.mean(v ** 2))), "median": float(np.median(v)),
             "max": float(v.max()), "count": int(v.size)}
 
 
@@ -145,8 +116,8 @@ def build_result(solution, **context) -> dict:
     Unknown keys are kept under their own name.
     """
     ctx = dict(context)
-    setup = _get(solution, "setup")
-    name, inv_name, words = meaning_of(setup)
+    setup = Setup.parse(_get(solution, "setup"))
+    name, inv_name, words = _MEANING[setup]
     sol_name = _get(solution, "name") or name
     if sol_name != name:
         raise InputError(f"solution names its unknown '{sol_name}' but setup '{setup}' means {name}")
@@ -183,7 +154,7 @@ def build_result(solution, **context) -> dict:
     return plain(out)
 
 
-def _fixed_keys(setup, name: str, X: np.ndarray, ctx: dict) -> dict:
+def _fixed_keys(setup: Setup, name: str, X: np.ndarray, ctx: dict) -> dict:
     """The contract keys, in their order; pops `uncertainty` and `time_offset_s` from `ctx`."""
     unc = dict(ctx.pop("uncertainty", None) or {})
     uncertainty = {"rotation_deg": unc.pop("rotation_deg", None),
@@ -215,13 +186,13 @@ def _solvers_block(solution, X: np.ndarray) -> dict:
     return solvers
 
 
-def _residuals_block(solution, setup, reprojection_px) -> dict:
+def _residuals_block(solution, setup: Setup, reprojection_px) -> dict:
     T_wb = _get(solution, "T_world_board")
     out = {
         "axxb_rotation_deg": _stats(_get(solution, "residual_rot_deg")),
         "axxb_translation_mm": _stats(_get(solution, "residual_trans_mm")),
         "board_constancy": {
-            "name": Setup.parse(setup).world_name,
+            "name": setup.world_name,
             "matrix": None if T_wb is None else np.asarray(T_wb, dtype=float).tolist(),
             "rotation_deg": _stats(_get(solution, "board_rot_deg")),
             "translation_mm": _stats(_get(solution, "board_trans_mm")),
@@ -303,10 +274,8 @@ def write_result(path: str | os.PathLike, solution, **context) -> Path:
     if rd is not None:
         doc["report_data"] = _write_report_data(Path(path), rd)
     text = ("# handeye result: see 'meaning'. Fixed keys: schema, setup, name, transform, uncertainty,"
-            " time_offset_s.\n") + _dump_plain(doc)
-    out = write_text_atomic(path, text)
-    _remember(text, doc)
-    return out
+            " time_offset_s.\n") + dump_yaml(doc)
+    return write_text_atomic(path, text)
 
 
 REPORT_DATA_SUFFIX = ".report_data.json"
@@ -319,8 +288,6 @@ def report_data_path(result_path: Path) -> Path:
 
 def _write_report_data(result_path: Path, rd: dict) -> dict:
     """The report's bulk data into its own file beside the result; the reference the result keeps."""
-    import json
-
     text = json.dumps(rd, separators=(",", ":"), allow_nan=False, default=str)
     target = report_data_path(result_path)
     write_text_atomic(target, text)
@@ -332,8 +299,6 @@ def _write_report_data(result_path: Path, rd: dict) -> dict:
 def load_report_data(data: dict, result_path: Path | None) -> dict | None:
     """The result's report data: read from the file its `report_data` names (beside the result),
     or given inline (results written before the split); None when there is none to be found."""
-    import json
-
     rd = data.get("report_data")
     if not isinstance(rd, dict) or "file" not in rd:
         return rd
@@ -347,54 +312,17 @@ def load_report_data(data: dict, result_path: Path | None) -> dict | None:
         return None
 
 
-# Parsed result files by the sha256 of their text.  A run writes its result and then reads it
-# back twice (the run's summary, the report); parsing the YAML of a result with per-image report
-# data is most of that.  The dump is exact (floats by repr, plain builtins, strings quoted where
-# they would read as another type), so the document written is what parsing the text gives; a
-# file changed on disk has another hash and is parsed as usual.
-_PARSED: dict = {}
-_PARSED_MAX = 4
-
-
-def _text_key(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-def _remember(text: str, doc: dict) -> None:
-    import json
-
-    _PARSED[_text_key(text)] = json.dumps(doc)
-    while len(_PARSED) > _PARSED_MAX:
-        _PARSED.pop(next(iter(_PARSED)))
-
-
-def _recall(text: str):
-    import json
-
-    hit = _PARSED.get(_text_key(text))
-    return None if hit is None else json.loads(hit)   # a fresh copy every time
-
-
 # ------------------------------------------------------------------------------------ reading back
 
 def read_result(path: str | os.PathLike) -> dict:
     """The result file as a mapping, after checking its schema and fixed keys."""
-    return _read_result(path)[0]
-
-
-def _read_result(path: str | os.PathLike) -> tuple[dict, bool]:
-    """(read_result's mapping, whether it is a document this process wrote: its text is the one
-    `write_result` serialised, so its transform forms came from one matrix)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise InputError(f"cannot read result file: {exc.strerror}", path=str(path)) from None
     try:
-        data = _recall(text)
-        written = data is not None
-        if data is None:
-            data = yaml.load(text, Loader=SafeLoader)
+        data = yaml.load(text, Loader=SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         raise InputError(f"expected YAML, got a syntax error ({getattr(exc, 'problem', exc)})",
@@ -411,7 +339,7 @@ def _read_result(path: str | os.PathLike) -> tuple[dict, bool]:
     for k in TRANSFORM_KEYS:
         if not isinstance(tr, dict) or k not in tr:
             raise InputError("expected a transform form", path=str(path), field=f"transform.{k}")
-    return data, written
+    return data
 
 
 @dataclass(frozen=True)
@@ -481,11 +409,9 @@ def check_consistency(data: dict, tol_m: float = 1e-8, tol_rad: float = 1e-7) ->
 
 
 def load_result(path: str | os.PathLike, check: bool = True) -> HandEyeResult:
-    """Read `handeye.yaml` back into a `HandEyeResult` (matrix forms cross-checked when `check`,
-    unless the file holds the very text this process wrote: `transform_block` made those forms
-    from one matrix, so checking them again would only re-derive what was just written)."""
-    data, written = _read_result(path)
-    if check and not written:
+    """Read `handeye.yaml` back into a `HandEyeResult` (matrix forms cross-checked when `check`)."""
+    data = read_result(path)
+    if check:
         check_consistency(data)
     return result_from_dict(data, source=str(path))
 
