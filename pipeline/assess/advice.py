@@ -30,8 +30,7 @@ import numpy as np
 from pipeline.assess.uncertainty import error_at_distance_mm
 from pipeline.core import se3
 from pipeline.core.motion import motion_pairs, robot_motions
-from pipeline.core.setup import robot_side
-from pipeline.core.stats import median
+from pipeline.core.setup import Setup
 
 MODEL_NOTE = ("linearised chain model, noise taken from the residuals; robot-pose errors and "
               "errors common to every view are not modelled")
@@ -43,10 +42,11 @@ AXIS_NAMES = ("x", "y", "z")
 
 # ------------------------------------------------------------------------------------ rotation axes
 
-def rotation_coverage(T_base_tcp, setup: str) -> dict:
+def rotation_coverage(T_base_tcp, setup: Setup | str) -> dict:
     """The robot motions' rotation-axis scatter: eigenvalues (ascending, sum 1), the principal
     directions (rows, in the motion frame), the missing axis and the motion angles (deg)."""
-    P = robot_side(np.asarray(T_base_tcp, float), setup)
+    setup = Setup.parse(setup)
+    P = setup.robot_side(T_base_tcp)
     if len(P) > MAX_AXIS_SAMPLES:
         P = P[np.linspace(0, len(P) - 1, MAX_AXIS_SAMPLES).round().astype(int)]
     A = robot_motions(P, motion_pairs(len(P)))
@@ -57,12 +57,12 @@ def rotation_coverage(T_base_tcp, setup: str) -> dict:
     weight = np.sin(ang[keep] / 2.0) ** 2
     S = np.einsum("k,ki,kj->ij", weight, axes, axes) / max(float(weight.sum()), 1e-300)
     lam, vec = np.linalg.eigh(S)
-    frame = "TCP" if setup == "eye-in-hand" else "base"
+    frame = "TCP" if setup is Setup.EYE_IN_HAND else "base"
     missing = vec[:, 0] * np.sign(vec[np.argmax(np.abs(vec[:, 0])), 0])
     return {"frame": frame, "eigenvalues": lam.tolist(), "directions": vec.T.tolist(),
             "missing_axis": missing.tolist(), "missing_axis_name": axis_name(missing, frame),
             "missing_share": float(lam[0]),
-            "rotation_deg_median": float(np.degrees(median(ang))) if ang.size else 0.0,
+            "rotation_deg_median": float(np.degrees(np.median(ang))) if ang.size else 0.0,
             "rotation_deg_max": float(np.degrees(ang.max())) if ang.size else 0.0}
 
 
@@ -116,15 +116,16 @@ def spread(J, sigma_r, sigma_t) -> tuple[float, float]:
     return float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))), float(np.sqrt(max(np.trace(cov[3:6, 3:6]), 0.0)))
 
 
-def proposed_views(T_base_tcp, X, W, setup: str, axis, tilt_deg: float = TILT_DEG,
+def proposed_views(T_base_tcp, X, W, setup: Setup | str, axis, tilt_deg: float = TILT_DEG,
                    stations: int = REFERENCE_VIEWS) -> tuple[np.ndarray, np.ndarray]:
     """(T_base_tcp, T_cam_board) of views tilted +-tilt about `axis` (in the motion frame) about the
     board, from `stations` evenly spaced existing views: what the camera would see there."""
+    setup = Setup.parse(setup)
     P = np.asarray(T_base_tcp, float)
     Pn = []
     for i in np.linspace(0, len(P) - 1, min(stations, len(P))).round().astype(int):
         ref = P[i]
-        if setup == "eye-in-hand":
+        if setup is Setup.EYE_IN_HAND:
             u, c = ref[:3, :3] @ np.asarray(axis, float), W[:3, 3]
         else:
             u, c = np.asarray(axis, float), (ref @ W)[:3, 3]
@@ -133,7 +134,7 @@ def proposed_views(T_base_tcp, X, W, setup: str, axis, tilt_deg: float = TILT_DE
             M = se3.make_T(R, c - R @ c)
             Pn.append(M @ ref)
     Pn = np.asarray(Pn)
-    Cn = se3.inv(X) @ se3.inv(robot_side(Pn, setup)) @ W
+    Cn = se3.inv(X) @ se3.inv(setup.robot_side(Pn)) @ W
     return Pn, Cn
 
 
@@ -179,7 +180,8 @@ def axis_steps(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, 
     """Views tilted about each principal direction of the rotation axes, best first: what the
     model predicts for the error at the working distance after adding them."""
     P, C, X = np.asarray(T_base_tcp, float), np.asarray(T_cam_board, float), np.asarray(X, float)
-    Q = robot_side(P, setup)
+    setup = Setup.parse(setup)
+    Q = setup.robot_side(P)
     W = _world(Q, X, C)
     sr, st = noise_of(Q, X, C, W)
     r0, t0 = spread(_jacobian(Q, X, C, W), sr, st)
@@ -187,7 +189,7 @@ def axis_steps(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, 
     out = []
     for k, axis in enumerate(np.asarray(coverage["directions"])):
         Pn, Cn = proposed_views(P, X, W, setup, axis)
-        J = _jacobian(np.concatenate([Q, robot_side(Pn, setup)]), X, np.concatenate([C, Cn]), W)
+        J = _jacobian(np.concatenate([Q, setup.robot_side(Pn)]), X, np.concatenate([C, Cn]), W)
         r1, t1 = spread(J, sr, st)
         rot, tr = rotation_deg * r1 / r0, translation_mm * t1 / t0
         name = axis_name(axis, coverage["frame"])
@@ -212,7 +214,7 @@ def min_view_distance_m(board_extent_m: float, fx_px: float, width_px: float,
 def distance_step(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, distance_m,
                   target_mm, low_m: float = 0.1) -> dict:
     P, C, X = np.asarray(T_base_tcp, float), np.asarray(T_cam_board, float), np.asarray(X, float)
-    Q = robot_side(P, setup)
+    Q = Setup.parse(setup).robot_side(P)
     W = _world(Q, X, C)
     sr, st = noise_of(Q, X, C, W)
     d = distance_for_target(_jacobian(Q, X, C, W), sr, st, rotation_deg, translation_mm, distance_m,
@@ -236,7 +238,7 @@ def sample_steps(names, influence, chain_px, reprojection_px, good_reprojection_
     inf = [r for r in (influence or []) if r.get("translation_mm") is not None]
     if len(inf) >= 3:
         top = max(inf, key=lambda r: r["translation_mm"])
-        med = float(median([r["translation_mm"] for r in inf]))
+        med = float(np.median([r["translation_mm"] for r in inf]))
         out.append(_step("influence", f"check view {top['image']}: leaving it out moves X by "
                          f"{top['translation_mm']:.3g} mm and {top.get('rotation_deg') or 0:.3g} deg "
                          f"(median view {med:.3g} mm); retake it if its photo or pose is doubtful",
@@ -252,7 +254,7 @@ def sample_steps(names, influence, chain_px, reprojection_px, good_reprojection_
     return out
 
 
-def next_steps(T_base_tcp, T_cam_board, X, setup: str, *, uncertainty: dict, working_distance_m,
+def next_steps(T_base_tcp, T_cam_board, X, setup: Setup | str, *, uncertainty: dict, working_distance_m,
                thresholds: dict, level: str, names=None, influence=None, chain_px=None,
                reprojection_px=None, samples_used=None, setup_source: str | None = None,
                min_distance_m: float | None = None) -> dict:
@@ -282,9 +284,10 @@ def next_steps(T_base_tcp, T_cam_board, X, setup: str, *, uncertainty: dict, wor
     steps += sample_steps(list(names or []), influence, chain_px, reprojection_px,
                           float(thresholds.get("good_reprojection_px", 1.0)))
     if level == "unreliable" and setup_source and str(setup_source).startswith("data"):
-        other = "eye-to-hand" if setup == "eye-in-hand" else "eye-in-hand"
+        setup = Setup.parse(setup)
+        other = Setup.EYE_TO_HAND if setup is Setup.EYE_IN_HAND else Setup.EYE_IN_HAND
         steps.append(_step("setup", f"the setup ({setup}) was inferred from the data, not stated: if "
-                           f"the camera is {'fixed' if other == 'eye-to-hand' else 'on the robot'}, "
+                           f"the camera is {'fixed' if other is Setup.EYE_TO_HAND else 'on the robot'}, "
                            f"rerun with --setup {other} and compare the uncertainty",
                            "uncertainty (rotation)", rot, None, "deg", "setup not stated"))
     out["steps"] = steps

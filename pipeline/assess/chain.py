@@ -4,7 +4,7 @@ world pose, the refinement of X on that reprojection, and intrinsics draws for t
 Frames and units (docs/conventions.md): `T_base_tcp` robot poses, `X` the setup's unknown
 (`T_tcp_cam` or `T_base_cam`), `T_world_board` the constant pose the chain closes on
 (`T_base_board` eye-in-hand, `T_tcp_board` eye-to-hand); the chain predicts
-`T_cam_board = inv(X) @ inv(P) @ T_world_board` with `P = robot_side(T_base_tcp, setup)`.  Board
+`T_cam_board = inv(X) @ inv(P) @ T_world_board` with `P = setup.robot_side(T_base_tcp)`.  Board
 corners in metres (board frame), image points in pixels.
 
 Pure cores: arrays in, arrays out.
@@ -12,15 +12,19 @@ Pure cores: arrays in, arrays out.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import cv2
 import numpy as np
 
 from pipeline.core import se3
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
+from pipeline.images.board_pose import estimate_board_pose
 
 
 def predicted_T_cam_board(T_base_tcp, X, T_world_board, setup):
-    """`T_cam_board` the chain predicts: inv(X) @ inv(T_r) @ T_world_board, T_r = robot_side(T_base_tcp, setup)."""
-    return se3.inv(X) @ se3.inv(robot_side(T_base_tcp, setup)) @ T_world_board
+    """`T_cam_board` the chain predicts: inv(X) @ inv(P) @ T_world_board, P the setup's robot side."""
+    return se3.inv(X) @ se3.inv(Setup.parse(setup).robot_side(T_base_tcp)) @ T_world_board
 
 
 def chain_reprojection(camera, object_points, corners_px, T_base_tcp, X, T_world_board, setup):
@@ -88,9 +92,6 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
     update agrees with a full re-run of PnP to second order in dk/f.  Fisheye models, whose
     projection OpenCV differentiates elsewhere, re-run PnP per draw.
     """
-    from dataclasses import replace as dc_replace
-    from pipeline.images.board_pose import estimate_board_pose
-
     sig = np.array([float((std or {}).get(k) or 0.0) for k in ("fx", "fy", "cx", "cy")])
     if not np.any(sig > 0):
         return None
@@ -98,8 +99,6 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
     T_cam_board = np.asarray(T_cam_board, float)
 
     if getattr(camera, "model", None) != "fisheye":
-        import cv2
-
         rv0 = se3.rotvec_from_T(T_cam_board)                 # (n, 3)
         tv0 = T_cam_board[:, :3, 3]
         JpJp, JpJk = np.zeros((len(detections), 6, 6)), np.zeros((len(detections), 6, 4))
@@ -124,7 +123,7 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
         K[1, 1] += d[1]
         K[0, 2] += d[2]
         K[1, 2] += d[3]
-        cam = dc_replace(camera, K=K)
+        cam = replace(camera, K=K)
         out = np.empty((len(idx), 4, 4))
         for j, i in enumerate(idx):
             p = estimate_board_pose(detections[i], cam)
@@ -148,7 +147,7 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     """
     from scipy.optimize import least_squares     # heavy: only the refinement needs it
 
-    T_r_inv = se3.inv(robot_side(T_base_tcp, setup))
+    T_r_inv = se3.inv(Setup.parse(setup).robot_side(T_base_tcp))
     obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
     # Every image's corners in one array (with the image each came from), projected in one call
     # per evaluation: the same residual, image by image, as a loop over the images would give.
@@ -200,8 +199,6 @@ def _projection_with_jacobian(camera):
     (CameraModel.project's cv2 call) and the derivative it computes alongside, read from the
     translation columns of its Jacobian (the points are given in the camera frame, so a shift of
     the translation is a shift of the point)."""
-    import cv2
-
     K, dist, zero = np.asarray(camera.K, float), np.asarray(camera.dist, float), np.zeros(3)
     fisheye = getattr(camera, "model", None) == "fisheye"
     cols = slice(11, 14) if fisheye else slice(3, 6)     # [f, c, k, rvec, tvec, alpha] | [rvec, tvec, ...]

@@ -36,9 +36,8 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, SolveError
-from pipeline.core.setup import SETUPS, robot_side
-from pipeline.core.stats import median, nanmedian, quantile
-from pipeline.solve.motions import refine_chain_many  # noqa: F401  (the one chain least squares; re-exported)
+from pipeline.core.setup import Setup
+from pipeline.solve.motions import refine_chain_many, solve_poses
 
 Solve = Callable[[np.ndarray, np.ndarray], np.ndarray]
 # solve_many(T_base_tcp (B,m,4,4), T_cam_board (B,m,4,4)) -> X (B,4,4), NaN where a re-solve failed:
@@ -144,8 +143,8 @@ def bootstrap(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, so
     # Spread about zero (the chosen X), not about the bootstrap mean: a subset bias counts too.
     cov = D.T @ D / len(D)
     return Uncertainty(
-        rotation_deg=float(quantile(rot_norm, level)),
-        translation_mm=float(quantile(trans_norm, level)),
+        rotation_deg=float(np.quantile(rot_norm, level)),
+        translation_mm=float(np.quantile(trans_norm, level)),
         level=level, count=len(devs), failed=failed, subsample=m, seed=seed, scale=scale,
         rotation_std_deg=tuple(np.sqrt(np.diag(cov)[:3])),
         translation_std_mm=tuple(np.sqrt(np.diag(cov)[3:])),
@@ -278,8 +277,8 @@ def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray
         if progress is not None:
             progress()
     # Combine the two units by their own medians so neither dominates by its unit alone.
-    r_s = rot / (nanmedian(rot) if np.any(np.isfinite(rot)) and nanmedian(rot) > 0 else 1.0)
-    t_s = trans / (nanmedian(trans) if np.any(np.isfinite(trans)) and nanmedian(trans) > 0 else 1.0)
+    r_s = rot / (np.nanmedian(rot) if np.any(np.isfinite(rot)) and np.nanmedian(rot) > 0 else 1.0)
+    t_s = trans / (np.nanmedian(trans) if np.any(np.isfinite(trans)) and np.nanmedian(trans) > 0 else 1.0)
     score = np.nan_to_num(np.maximum(r_s, t_s), nan=np.inf)
     return Influence(rotation_deg=rot, translation_mm=trans, names=names,
                      order=np.argsort(-score, kind="stable"))
@@ -287,7 +286,7 @@ def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray
 
 def working_distance_m(T_cam_board: np.ndarray) -> float:
     """Median camera-to-board distance: where a rotation error turns into millimetres."""
-    return float(median(np.linalg.norm(np.asarray(T_cam_board)[:, :3, 3], axis=1)))
+    return float(np.median(np.linalg.norm(np.asarray(T_cam_board)[:, :3, 3], axis=1)))
 
 
 def error_at_distance_mm(rotation_deg: float, translation_mm: float, distance_m: float) -> float:
@@ -295,11 +294,9 @@ def error_at_distance_mm(rotation_deg: float, translation_mm: float, distance_m:
     return float(translation_mm + 1000.0 * distance_m * np.radians(rotation_deg))
 
 
-def default_solver(setup: str, method: str = "new-mean", pair_scheme: str | None = None) -> Solve:
+def default_solver(setup: Setup | str, method: str = "new-mean", pair_scheme: str | None = None) -> Solve:
     """solve(T_base_tcp, T_cam_board) -> X through pipeline.solve.motions.solve_poses, one method
     only."""
-    from pipeline.solve.motions import solve_poses
-
     def solve(T_base_tcp, T_cam_board):
         kw = {} if pair_scheme is None else {"pair_scheme": pair_scheme}
         return solve_poses(T_base_tcp, T_cam_board, setup=setup, method=method, others=False,
@@ -310,7 +307,7 @@ def default_solver(setup: str, method: str = "new-mean", pair_scheme: str | None
 
 # ------------------------------------------------------------------- the chain estimator, batched
 
-def chain_solver_many(setup: str, X0: np.ndarray, W0: np.ndarray) -> SolveMany:
+def chain_solver_many(setup: Setup | str, X0: np.ndarray, W0: np.ndarray) -> SolveMany:
     """solve_many(T_base_tcp (B,m,4,4), T_cam_board (B,m,4,4)) -> X (B,4,4) by the chain least
     squares (`refine_chain_many`) started at the full-sample (X0, W0); NaN where it did not converge.
 
@@ -318,11 +315,10 @@ def chain_solver_many(setup: str, X0: np.ndarray, W0: np.ndarray) -> SolveMany:
     re-solving with it spreads exactly what the reported X is; the closed-form start of each subset
     changes only where the iteration starts, not the minimum it reaches.
     """
-    if setup not in SETUPS:
-        raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
+    setup = Setup.parse(setup)
 
     def solve_many(T_base_tcp, T_cam_board):
-        P = robot_side(np.asarray(T_base_tcp, float), setup)
+        P = setup.robot_side(T_base_tcp)
         X, _, ok = refine_chain_many(P, T_cam_board, X0, W0)
         X[~ok] = np.nan
         return X

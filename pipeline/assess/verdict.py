@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from pipeline.assess.uncertainty import error_at_distance_mm
-from pipeline.core.stats import median
+from pipeline.core.errors import InputError
 
 LEVELS = ("good", "usable", "unreliable")
 
@@ -51,8 +51,6 @@ class Thresholds:
 
     @classmethod
     def from_mapping(cls, data: dict | None) -> "Thresholds":
-        from pipeline.core.errors import InputError
-
         data = dict(data or {})
         known = set(cls.__dataclass_fields__)
         bad = sorted(set(data) - known)
@@ -182,8 +180,8 @@ def _consensus_check(solver_distances, th: Thresholds):
     if not pairs:
         return [], {}
     # The median solver, not the worst: one known-fragile method must not condemn a good set.
-    r_med = float(median([p[0] for p in pairs]))
-    t_med = float(median([p[1] for p in pairs]))
+    r_med = float(np.median([p[0] for p in pairs]))
+    t_med = float(np.median([p[1] for p in pairs]))
     worst = max(pairs, key=lambda p: p[0] / th.good_solver_spread_deg
                 + p[1] / th.good_solver_spread_mm)
     text = (f"solvers agree within {r_med:.3g} deg, {t_med:.3g} mm (median distance from the "
