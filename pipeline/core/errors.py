@@ -78,14 +78,8 @@ def format_figures(figures: dict) -> str:
             return f"{v:.4g}"
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(fmt(x) for x in v) + "]"
-        try:
-            import numpy as np
-            if isinstance(v, np.ndarray):
-                return fmt(v.tolist())
-            if isinstance(v, np.floating):
-                return f"{float(v):.4g}"
-        except ImportError:  # pragma: no cover
-            pass
+        if hasattr(v, "tolist"):        # numpy arrays and scalars, without importing numpy here
+            return fmt(v.tolist())
         return str(v)
     return ", ".join(f"{k}={fmt(v)}" for k, v in figures.items())
 

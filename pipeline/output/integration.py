@@ -19,13 +19,17 @@ Numbers are printed with 12 decimals, so each form parses back to X within 1e-9 
 from __future__ import annotations
 
 import re
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError
+from pipeline.core.fileio import write_text_atomic
+from pipeline.core.setup import Setup
 
 DIGITS = 12
 FRAME_PATTERN = r"[A-Za-z_][A-Za-z0-9_/]{0,99}"
@@ -51,9 +55,9 @@ class Frames:
         d = {k: v for k, v in (data or {}).items() if v is not None}
         return cls(**d)
 
-    def parent_child(self, setup: str) -> tuple[str, str]:
+    def parent_child(self, setup: Setup | str) -> tuple[str, str]:
         """(parent, child) of X in the tf tree."""
-        return (self.tool if setup == "eye-in-hand" else self.base), self.camera
+        return (self.tool if Setup.parse(setup) is Setup.EYE_IN_HAND else self.base), self.camera
 
     def as_dict(self) -> dict:
         return {"base": self.base, "tool": self.tool, "camera": self.camera}
@@ -72,7 +76,7 @@ def _xyz_q(X: np.ndarray) -> tuple[list[str], list[str]]:
 
 # ------------------------------------------------------------------------------------ the forms
 
-def ros2_static_transform(X, setup: str, frames: Frames) -> str:
+def ros2_static_transform(X, setup: Setup | str, frames: Frames) -> str:
     """The whole `ros2 run tf2_ros static_transform_publisher ...` command line (named options)."""
     parent, child = frames.parent_child(setup)
     t, q = _xyz_q(X)
@@ -81,7 +85,7 @@ def ros2_static_transform(X, setup: str, frames: Frames) -> str:
             + f" --frame-id {parent} --child-frame-id {child}")
 
 
-def ros2_launch(X, setup: str, frames: Frames, name: str) -> str:
+def ros2_launch(X, setup: Setup | str, frames: Frames, name: str) -> str:
     """A ROS 2 Python launch file publishing X as a static transform."""
     parent, child = frames.parent_child(setup)
     t, q = _xyz_q(X)
@@ -104,7 +108,7 @@ def ros2_launch(X, setup: str, frames: Frames, name: str) -> str:
     return "\n".join(lines)
 
 
-def moveit_launch(X, setup: str, frames: Frames) -> str:
+def moveit_launch(X, setup: Setup | str, frames: Frames) -> str:
     """The launch file MoveIt's calibration plugin exports: one static_transform_publisher with
     `args="x y z qx qy qz qw parent child"`, and the URDF xyz / rpy in a comment."""
     parent, child = frames.parent_child(setup)
@@ -120,10 +124,10 @@ def moveit_launch(X, setup: str, frames: Frames) -> str:
         "</launch>", ""])
 
 
-def easy_handeye_yaml(X, setup: str, frames: Frames) -> str:
+def easy_handeye_yaml(X, setup: Setup | str, frames: Frames) -> str:
     """The calibration file easy_handeye saves and its publisher reads."""
     t, q = _xyz_q(X)
-    eih = setup == "eye-in-hand"
+    eih = Setup.parse(setup) is Setup.EYE_IN_HAND
     lines = [f"# {_what(setup, *frames.parent_child(setup))}",
              f"eye_on_hand: {'true' if eih else 'false'}",
              f"robot_base_frame: {frames.base}"]
@@ -139,18 +143,18 @@ def ur_pose_literal(X) -> str:
     return "p[" + ", ".join(_num(v) for v in se3.ur_pose_from_T(X)) + "]"
 
 
-def urscript_line(X, setup: str) -> str:
+def urscript_line(X, setup: Setup | str) -> str:
     """The one URScript line pinned in the result: `set_tcp(p[...])` eye-in-hand; eye-to-hand the
     camera pose in the base frame, named, as `pose_trans` takes it."""
-    if setup == "eye-in-hand":
+    if Setup.parse(setup) is Setup.EYE_IN_HAND:
         return f"set_tcp({ur_pose_literal(X)})"
     return f"T_base_cam = {ur_pose_literal(X)}"
 
 
-def urscript(X, setup: str, frames: Frames) -> str:
+def urscript(X, setup: Setup | str, frames: Frames) -> str:
     """A short URScript file around the pinned line, with what it assumes."""
     line = urscript_line(X, setup)
-    if setup == "eye-in-hand":
+    if Setup.parse(setup) is Setup.EYE_IN_HAND:
         body = ["# X = T_tcp_cam: the camera optical frame in the tool frame the robot reported.",
                 "# set_tcp takes it relative to the flange: this is right when the poses were",
                 "# logged with a zero TCP (tool0). With a TCP offset T_flange_tcp configured, use",
@@ -165,9 +169,9 @@ def urscript(X, setup: str, frames: Frames) -> str:
     return "\n".join(body) + "\n"
 
 
-def _what(setup: str, parent: str, child: str) -> str:
-    name = "T_tcp_cam" if setup == "eye-in-hand" else "T_base_cam"
-    return f"handeye {setup}: X = {name}, published as {parent} -> {child}"
+def _what(setup: Setup | str, parent: str, child: str) -> str:
+    setup = Setup.parse(setup)
+    return f"handeye {setup}: X = {setup.unknown_name}, published as {parent} -> {child}"
 
 
 # ------------------------------------------------------------------------------------ all of them
@@ -177,7 +181,7 @@ FILES = {"ros2_static_transform": "ros2_static_transform.sh", "ros2_launch": "la
          "urscript": "urscript.script"}
 
 
-def integration_texts(X, setup: str, frames: Frames, name: str) -> dict:
+def integration_texts(X, setup: Setup | str, frames: Frames, name: str) -> dict:
     """{form: text} of every ready-to-use form."""
     return {"ros2_static_transform": ros2_static_transform(X, setup, frames) + "\n",
             "ros2_launch": ros2_launch(X, setup, frames, name),
@@ -186,7 +190,7 @@ def integration_texts(X, setup: str, frames: Frames, name: str) -> dict:
             "urscript": urscript(X, setup, frames)}
 
 
-def integration_block(X, setup: str, frames: Frames, result_path: Path) -> dict:
+def integration_block(X, setup: Setup | str, frames: Frames, result_path: Path) -> dict:
     """The result's `integration` block: the two pinned lines, the frames, the files' names."""
     parent, child = frames.parent_child(setup)
     return {"ros2_static_transform": ros2_static_transform(X, setup, frames),
@@ -200,10 +204,8 @@ def file_name(result_path: Path, form: str) -> str:
     return f"{Path(result_path).stem}.{FILES[form]}"
 
 
-def write_integration(X, setup: str, frames: Frames, name: str, result_path: Path) -> list[Path]:
+def write_integration(X, setup: Setup | str, frames: Frames, name: str, result_path: Path) -> list[Path]:
     """Every form into its file beside the result (atomically); returns the paths."""
-    from pipeline.core.fileio import write_text_atomic
-
     out = []
     for form, text in integration_texts(X, setup, frames, name).items():
         out.append(write_text_atomic(Path(result_path).parent / file_name(result_path, form), text,
@@ -230,16 +232,12 @@ def parse_ros2_launch(text: str) -> tuple[np.ndarray, str, str]:
 
 
 def parse_moveit_launch(text: str) -> tuple[np.ndarray, str, str]:
-    import xml.etree.ElementTree as ET
-
     node = ET.fromstring(text).find("node")
     a = node.get("args").split()
     return _T(a[0:3], a[3:7]), a[7], a[8]
 
 
 def parse_easy_handeye(text: str) -> tuple[np.ndarray, dict]:
-    import yaml
-
     d = yaml.safe_load(text)
     tr = d["transformation"]
     return _T([tr[k] for k in "xyz"], [tr[k] for k in ("qx", "qy", "qz", "qw")]), d

@@ -22,14 +22,18 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.core import se3
-from pipeline.output import svg
 from pipeline.core.fileio import write_text_atomic
+from pipeline.output import svg
+from pipeline.output.integration import (FILES, Frames, integration_texts, ros2_static_transform,
+                                         urscript_line)
 from pipeline.output.result import load_result
 
 _CSS = """
@@ -150,8 +154,6 @@ def _shrink(img: np.ndarray, width: int = THUMB_WIDTH):
 def _load_thumbnails(rd: dict, result_path: Path) -> dict:
     """{image name: JPEG bytes} of the thumbnails the detector made (`report_data.thumbnails`,
     looked for beside the result first), or {} when there are none to be found."""
-    import json
-
     d = (rd or {}).get("thumbnails") or {}
     for cand in (d.get("relative_to_result") and result_path.parent / d["relative_to_result"],
                  d.get("absolute")):
@@ -396,16 +398,12 @@ def _next_steps(res) -> list[str]:
 
 
 def _frames_of(res):
-    from pipeline.output.integration import Frames
-
     fr = ((res.raw.get("integration") or {}).get("frames")) or {}
     return Frames.from_mapping({k: fr.get(k) for k in ("base", "tool", "camera")})
 
 
 def _paste(res, level: str) -> list[str]:
     """The two lines people paste (the result's pinned `integration`), on the first screen."""
-    from pipeline.output.integration import ros2_static_transform, urscript_line
-
     frames = _frames_of(res)
     parent, child = frames.parent_child(res.setup)
     integ = res.raw.get("integration") or {}
@@ -644,14 +642,10 @@ def _thumbnails(rows: list, folder: Path | None, made: dict) -> list:
         # The detector's thumbnails: embedded as they are, no pool needed.
         return [_thumbnail_html(r, folder, made[r["image"]]) for r in rows]
     # Decoding the photos is most of the report's time; OpenCV releases the GIL, so threads share it.
-    from concurrent.futures import ThreadPoolExecutor
-
     with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
         return list(ex.map(lambda r: _thumbnail_html(r, folder, made.get(r["image"]))
                            if (r.get("image_size") or folder or r["image"] in made)
                            else None, rows))
-
-
 
 
 def _intrinsics_section(res, rows: list) -> list[str]:
@@ -712,8 +706,6 @@ def _time_section(res, rd: dict, rows: list) -> list[str]:
 
 
 def _integration_section(res, title: str) -> list[str]:
-    from pipeline.output.integration import FILES, integration_texts
-
     integ = res.raw.get("integration") or {}
     files = integ.get("files") or {}
     texts = integration_texts(res.X, res.setup, _frames_of(res), title)

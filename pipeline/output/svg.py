@@ -13,6 +13,8 @@ import html
 
 import numpy as np
 
+from pipeline.core.setup import Setup
+
 BLUE, RED, GREEN, BROWN, GREY, BLACK = "#4472c4", "#b3261e", "#2a8a3a", "#7f6000", "#777", "#222"
 AXIS_COLOURS = ("#d62728", "#2ca02c", "#1f5fd6")      # x, y, z
 FONT = 12
@@ -243,13 +245,13 @@ def _time_plot(ts, ang, marks, xlabel, title) -> str:
 
 # ------------------------------------------------------------------------------------ the rig
 
-def rig_geometry(setup: str, P, C, X) -> dict:
+def rig_geometry(setup: Setup | str, P, C, X) -> dict:
     """Frames to draw, in the robot base frame (metres): base, TCPs, cameras, boards."""
     P = np.asarray(P, float)
     X = np.asarray(X, float)
     out = {"tcp": P}
     C = None if C is None or len(C) != len(P) else np.asarray(C, float)
-    if setup == "eye-in-hand":
+    if Setup.parse(setup) is Setup.EYE_IN_HAND:
         out["camera"] = P @ X
         if C is not None:
             out["board"] = (P @ X @ C)[:1]
@@ -283,7 +285,7 @@ def _triad(c, proj, T, L, width, label=None, letters=False, above=False, names=T
                weight="600", anchor="start" if fits else "end")
 
 
-def rig_oblique(setup: str, P, C, X, frames: dict, width: int = 500, height: int = 430) -> str:
+def rig_oblique(setup: Setup | str, P, C, X, frames: dict, width: int = 500, height: int = 430) -> str:
     """An oblique view of the rig in the base frame, with a floor grid and a scale bar."""
     g = rig_geometry(setup, P, C, X)
     V = _view()
@@ -322,6 +324,7 @@ def rig_oblique(setup: str, P, C, X, frames: dict, width: int = 500, height: int
 
 
 def _rig_frames(c, proj, g, setup, frames, L, legend=True, names=True):
+    eih = Setup.parse(setup) is Setup.EYE_IN_HAND
     for T in g["tcp"]:
         _triad(c, proj, T, 0.45 * L, 0.8)
         o = proj(T[:3, 3])
@@ -329,7 +332,7 @@ def _rig_frames(c, proj, g, setup, frames, L, legend=True, names=True):
     for T in g["camera"]:
         o = proj(T[:3, 3])
         c.circle(o[0], o[1], 2.6, "#a0a")
-    if setup == "eye-in-hand":
+    if eih:
         a, b = proj(g["tcp"][0][:3, 3]), proj(g["camera"][0][:3, 3])
         c.line(a[0], a[1], b[0], b[1], "#a0a", 1.2, "3 2")
         _triad(c, proj, g["camera"][0], 0.8 * L, 1.8, frames.get("camera", "camera"), names=names)
@@ -346,16 +349,17 @@ def _rig_frames(c, proj, g, setup, frames, L, legend=True, names=True):
     _triad(c, proj, np.eye(4), 1.4 * L, 2.4, frames.get("base", "base"), True)
     y = 50
     for colour, what in (() if not legend else ((BLACK, "TCP poses (small triads)"), ("#a0a", "camera positions"),
-                         ("#b8860b", "board positions" if setup != "eye-in-hand" else None))):
+                         ("#b8860b", "board positions" if not eih else None))):
         if what:
             c.circle(14, y - 4, 3, colour)
             c.text(22, y, what, size=11)
             y += 15
 
 
-def rig_top(setup: str, P, C, X, frames: dict, width: int = 500, height: int = 430) -> str:
+def rig_top(setup: Setup | str, P, C, X, frames: dict, width: int = 500, height: int = 430) -> str:
     """The rig seen from above (base x right, y up), with metre ticks."""
     g = rig_geometry(setup, P, C, X)
+    eih = Setup.parse(setup) is Setup.EYE_IN_HAND
     pts = g["points"][:, :2]
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     half = max(float((hi - lo).max()) / 2 * 1.12, 0.05)
@@ -367,13 +371,13 @@ def rig_top(setup: str, P, C, X, frames: dict, width: int = 500, height: int = 4
     c.text(left, 15, "Top view: base x [m] right, y [m] up", weight="600")
     x = left
     for colour, what in ((BLACK, "TCP"), ("#a0a", "camera"),
-                         ("#b8860b" if setup != "eye-in-hand" else None, "board")):
+                         ("#b8860b" if not eih else None, "board")):
         if colour:
             c.circle(x + 3, 27, 3, colour)
             c.text(x + 10, 31, what, size=11)
             x += 22 + text_width(what, 11)
     c.text(x, 31, "thick triads: " + ("tool and camera of the first sample, the board"
-                                       if setup == "eye-in-hand" else "the camera (X)"),
+                                       if eih else "the camera (X)"),
            size=11, colour=GREY)
     side = min(side, height - 90)
     ax = Axes(c, (left, 40, left + side, 40 + side), xlim, ylim, xlabel="base x [m]",
