@@ -346,7 +346,7 @@ def read_result(path: str | os.PathLike) -> dict:
 class HandEyeResult:
     """What a result file says, typed: enough to print a summary and rebuild the report."""
 
-    setup: str
+    setup: Setup
     name: str
     X: np.ndarray
     method: str | None
@@ -368,6 +368,7 @@ class HandEyeResult:
         X = np.array(self.X, dtype=float)
         se3.check_transform(X, self.name)   # validates; the stored digits are kept as written
         object.__setattr__(self, "X", X)
+        object.__setattr__(self, "setup", Setup.parse(self.setup))
 
     @property
     def X_inv(self) -> np.ndarray:
