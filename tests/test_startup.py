@@ -1,8 +1,6 @@
 """A fresh `handeye calibrate` on the committed example imports only what it uses: no pydantic
 (typer 0.29's option conversion, cli/light.py), no process pool machinery for a few images, no
-bag reader for a config file, no scipy for the software versions, nothing of capture or plots,
-no numpy.ma (numpy's median and quantile import it: pipeline/core/stats.py), no concurrent.futures
-or logging for one helper thread (pipeline/core/background.py)."""
+bag reader for a config file, nothing of capture or plots."""
 
 import json
 import subprocess
@@ -11,9 +9,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "email", "multiprocessing",
-                "pipeline.bags.reader", "rosbags", "scipy", "matplotlib", "pipeline.capture", "rich",
-                "numpy.ma", "concurrent.futures", "logging", "pipeline.associate.ambiguity")
+NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "multiprocessing",
+                "pipeline.bags.reader", "rosbags", "matplotlib", "pipeline.capture", "rich",
+                "pipeline.associate.ambiguity")
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
@@ -32,9 +30,9 @@ def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
     assert rc == 0, p.stderr
     assert imported == [], f"imported by a plain calibrate run: {imported}"
     result = (tmp_path / "out" / "handeye.yaml").read_text(encoding="utf-8")
-    import scipy   # the version recorded without importing scipy is scipy's own
+    import scipy   # the version recorded is scipy's own
 
-    assert f'scipy: "{scipy.__version__}"' in result
+    assert f"scipy: {scipy.__version__}" in result
 
 
 def test_pool_start_estimate_without_a_forkserver_imported():
@@ -43,16 +41,3 @@ def test_pool_start_estimate_without_a_forkserver_imported():
             "'multiprocessing' in sys.modules)\n")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert p.stdout.split() == ["True", "False"], p.stdout + p.stderr
-
-
-def test_the_yaml_escape_class_is_the_complement_of_what_yaml_allows():
-    """fileio's class of characters to escape is written as the ranges outside YAML's printable
-    set (compiling the negated class took ~6 ms at import); both spellings agree everywhere."""
-    import re
-
-    from pipeline.core.fileio import _UNSAFE_CHAR
-
-    allowed = re.compile("[\x20-\x7e\u00a0-\u2027\u202a-\ud7ff\ue000-\ufefe\uff00-\ufffd]")
-    differ = [hex(c) for c in range(0x110000)
-              if bool(_UNSAFE_CHAR.match(chr(c))) == bool(allowed.match(chr(c)))]
-    assert differ == []

@@ -4,7 +4,7 @@ world pose, the refinement of X on that reprojection, and intrinsics draws for t
 Frames and units (docs/conventions.md): `T_base_tcp` robot poses, `X` the setup's unknown
 (`T_tcp_cam` or `T_base_cam`), `T_world_board` the constant pose the chain closes on
 (`T_base_board` eye-in-hand, `T_tcp_board` eye-to-hand); the chain predicts
-`T_cam_board = inv(X) @ inv(P) @ T_world_board` with `P = robot_side(T_base_tcp, setup)`.  Board
+`T_cam_board = inv(X) @ inv(P) @ T_world_board` with `P = setup.robot_side(T_base_tcp)`.  Board
 corners in metres (board frame), image points in pixels.
 
 Pure cores: arrays in, arrays out.
@@ -12,15 +12,19 @@ Pure cores: arrays in, arrays out.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import cv2
 import numpy as np
 
 from pipeline.core import se3
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
+from pipeline.images.board_pose import estimate_board_pose
 
 
 def predicted_T_cam_board(T_base_tcp, X, T_world_board, setup):
-    """`T_cam_board` the chain predicts: inv(X) @ inv(T_r) @ T_world_board, T_r = robot_side(T_base_tcp, setup)."""
-    return se3.inv(X) @ se3.inv(robot_side(T_base_tcp, setup)) @ T_world_board
+    """`T_cam_board` the chain predicts: inv(X) @ inv(P) @ T_world_board, P the setup's robot side."""
+    return se3.inv(X) @ se3.inv(Setup.parse(setup).robot_side(T_base_tcp)) @ T_world_board
 
 
 def chain_reprojection(camera, object_points, corners_px, T_base_tcp, X, T_world_board, setup):
@@ -88,9 +92,6 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
     update agrees with a full re-run of PnP to second order in dk/f.  Fisheye models, whose
     projection OpenCV differentiates elsewhere, re-run PnP per draw.
     """
-    from dataclasses import replace as dc_replace
-    from pipeline.images.board_pose import estimate_board_pose
-
     sig = np.array([float((std or {}).get(k) or 0.0) for k in ("fx", "fy", "cx", "cy")])
     if not np.any(sig > 0):
         return None
@@ -98,8 +99,6 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
     T_cam_board = np.asarray(T_cam_board, float)
 
     if getattr(camera, "model", None) != "fisheye":
-        import cv2
-
         rv0 = se3.rotvec_from_T(T_cam_board)                 # (n, 3)
         tv0 = T_cam_board[:, :3, 3]
         JpJp, JpJk = np.zeros((len(detections), 6, 6)), np.zeros((len(detections), 6, 4))
@@ -124,7 +123,7 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
         K[1, 1] += d[1]
         K[0, 2] += d[2]
         K[1, 2] += d[3]
-        cam = dc_replace(camera, K=K)
+        cam = replace(camera, K=K)
         out = np.empty((len(idx), 4, 4))
         for j, i in enumerate(idx):
             p = estimate_board_pose(detections[i], cam)
@@ -132,60 +131,6 @@ def intrinsics_draws(camera, std: dict, detections: list, T_cam_board: np.ndarra
         return out
 
     return draw
-
-
-def robust_least_squares(residual, x0, f_scale: float = 1.0, max_iter: int = 50,
-                         tol: float = 1e-10, jacobian: bool = False) -> dict:
-    """Minimise sum(soft_l1(residual(x) / f_scale)) by Levenberg-Marquardt on iteratively
-    reweighted residuals.
-
-    The soft-L1 loss (rho(z) = 2 (sqrt(1 + z) - 1), z = (r / f_scale)^2) weighs each residual by
-    1 / sqrt(1 + z) at every step, so a corner far off counts like its distance, not its square.
-    With `jacobian`, `residual(x)` returns (r, dr/dx) and every evaluation, a trial step's too,
-    brings its Jacobian; without, the Jacobian is taken by forward differences.
-    Written here in numpy rather than taken from scipy.optimize because importing that costs a
-    fresh `handeye calibrate` more CPU than the whole refinement.  Returns x, the residual at x
-    and at x0, the number of residual evaluations and whether the step test converged."""
-    x = np.asarray(x0, float).copy()
-
-    def evaluate(at):
-        return residual(at) if jacobian else (residual(at), None)
-
-    r, J = evaluate(x)
-    r0, nfev, lam, converged = r, 1, 1e-3, False
-    h = 1e-7
-
-    def cost(res):
-        return float(np.sum(2.0 * (np.sqrt(1.0 + (res / f_scale) ** 2) - 1.0)))
-
-    c = cost(r)
-    for _ in range(max_iter):
-        if not jacobian:
-            J = np.empty((len(r), len(x)))
-            for k in range(len(x)):
-                step = np.zeros_like(x)
-                step[k] = h * max(1.0, abs(x[k]))
-                J[:, k] = (residual(x + step) - r) / step[k]
-            nfev += len(x)
-        JtW = J.T * (1.0 / np.sqrt(1.0 + (r / f_scale) ** 2))
-        A, g = JtW @ J, JtW @ r
-        for _ in range(12):              # raise the damping until the step lowers the cost
-            dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            r_new, J_new = evaluate(x + dx)
-            nfev += 1
-            c_new = cost(r_new)
-            if c_new <= c:
-                break
-            lam *= 10.0
-        else:                            # no step lowers the cost: x is the minimum
-            converged = True
-            break
-        x, r, J, drop, c = x + dx, r_new, J_new, c - c_new, c_new
-        lam = max(lam / 10.0, 1e-12)
-        if drop <= tol * max(c, 1e-300) or np.linalg.norm(dx) < tol:
-            converged = True
-            break
-    return {"x": x, "fun": r, "fun0": r0, "nfev": nfev, "converged": converged}
 
 
 def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_world_board0, setup,
@@ -197,9 +142,12 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     the camera-frame point, which cv2.projectPoints returns with every projection, times the
     point's derivative in the perturbations X exp(dx), W exp(dw) of the current X and W (first
     order in the step: the minimum reached is the same as with an exact or finite-difference
-    Jacobian, only the steps towards it differ).
+    Jacobian, only the steps towards it differ).  Solved by scipy's least_squares with its
+    soft-L1 loss at `f_scale_px`.
     """
-    T_r_inv = se3.inv(robot_side(T_base_tcp, setup))
+    from scipy.optimize import least_squares     # heavy: only the refinement needs it
+
+    T_r_inv = se3.inv(Setup.parse(setup).robot_side(T_base_tcp))
     obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
     # Every image's corners in one array (with the image each came from), projected in one call
     # per evaluation: the same residual, image by image, as a loop over the images would give.
@@ -223,15 +171,27 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
         J = np.concatenate([D @ se3.skew(pc), -D, -(DR @ skew_obj), DR], axis=-1)
         return (uv - uv_all).ravel(), J.reshape(-1, 12)
 
-    sol = robust_least_squares(residual, np.zeros(12), f_scale=f_scale_px, max_iter=100,
-                               jacobian=True)
-    r0, r1 = sol["fun0"], sol["fun"]
-    X = X0 @ se3.se3_exp(sol["x"][:6])
-    return {"X": X, "T_world_board": T_world_board0 @ se3.se3_exp(sol["x"][6:]),
+    # least_squares asks for the residual and the Jacobian at a point separately (and scales
+    # what it gets in place): one evaluation gives both, kept for the point last evaluated.
+    last: dict = {}
+
+    def evaluate(p):
+        if last.get("p") is None or not np.array_equal(last["p"], p):
+            last.update(p=p.copy(), value=residual(p), count=last.get("count", 0) + 1)
+        return last["value"]
+
+    r0 = evaluate(np.zeros(12))[0]
+    sol = least_squares(lambda p: evaluate(p)[0].copy(), np.zeros(12),
+                        jac=lambda p: evaluate(p)[1].copy(),
+                        loss="soft_l1", f_scale=f_scale_px, max_nfev=100,
+                        ftol=1e-10, xtol=1e-10, gtol=1e-10)
+    r1 = evaluate(sol.x)[0]
+    return {"X": X0 @ se3.se3_exp(sol.x[:6]),
+            "T_world_board": T_world_board0 @ se3.se3_exp(sol.x[6:]),
             "rms_before_px": float(np.sqrt(np.mean(r0 ** 2) * 2)),
             "rms_after_px": float(np.sqrt(np.mean(r1 ** 2) * 2)),
-            "evaluations": int(sol["nfev"]), "status": int(sol["converged"]),
-            "message": "converged" if sol["converged"] else "stopped at the iteration limit"}
+            "evaluations": last["count"],
+            "message": "converged" if sol.success else "stopped at the iteration limit"}
 
 
 def _projection_with_jacobian(camera):
@@ -239,8 +199,6 @@ def _projection_with_jacobian(camera):
     (CameraModel.project's cv2 call) and the derivative it computes alongside, read from the
     translation columns of its Jacobian (the points are given in the camera frame, so a shift of
     the translation is a shift of the point)."""
-    import cv2
-
     K, dist, zero = np.asarray(camera.K, float), np.asarray(camera.dist, float), np.zeros(3)
     fisheye = getattr(camera, "model", None) == "fisheye"
     cols = slice(11, 14) if fisheye else slice(3, 6)     # [f, c, k, rvec, tvec, alpha] | [rvec, tvec, ...]
