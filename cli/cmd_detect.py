@@ -34,8 +34,13 @@ def detect_cmd(
     from rich.table import Table
 
     from pipeline.images.board import describe_board, load_board
-    from pipeline.images.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, read_image,
-                                 require_usable, summarize_reasons, write_detections)
+    from pipeline.images.detect import draw_overlay
+    from pipeline.images.detect_folder import FolderStats, detect_folder
+    from pipeline.images.detect_hints import require_usable, summarize_reasons
+    from pipeline.images.detection import DetectorSettings
+    from pipeline.images.detections_file import write_detections
+    from pipeline.images.imagefile import list_images, read_image
+    from pipeline.run.cache import Progress
     from pipeline.core.errors import InputError
     from pipeline.core.fileio import make_dirs
 
@@ -44,8 +49,10 @@ def detect_cmd(
     spec = load_board(board)
     settings = DetectorSettings(min_corners=min_corners, inpaint_overlays=inpaint_overlays)
     stats = FolderStats()
-    dets = detect_folder(images_dir, spec, workers=workers, cache_dir=False if no_cache else cache_dir,
-                         progress=True, stats=stats, settings=settings)
+    with Progress(True) as bars:
+        dets = detect_folder(images_dir, spec, workers=workers, cache_dir=False if no_cache else cache_dir,
+                             on_image=bars.task("detecting", len(list_images(images_dir)[0])),
+                             stats=stats, settings=settings)
     con = Console()
     if not quiet and dets:
         t = Table(title=escape(f"{images_dir} — {describe_board(spec)}"), show_lines=False)

@@ -30,7 +30,9 @@ def intrinsics_cmd(
 ) -> int:
     """Estimate the camera intrinsics from board photos; per-view RMS, rejected views, coverage."""
     from pipeline.images.board import load_board
-    from pipeline.images.detect import detect_folder
+    from pipeline.images.detect_folder import detect_folder
+    from pipeline.images.imagefile import list_images
+    from pipeline.run.cache import Progress
     from pipeline.core.errors import InputError
     from pipeline.images.intrinsics import MODELS, calibrate_intrinsics, write_camera
 
@@ -39,8 +41,9 @@ def intrinsics_cmd(
     if form not in ("opencv", "ros"):
         raise InputError(f"expected opencv or ros, got {form!r}", field="--form")
     spec = load_board(board)
-    dets = detect_folder(images_dir, spec, workers=workers, cache_dir=False if no_cache else None,
-                         progress=True)
+    with Progress(True) as bars:
+        dets = detect_folder(images_dir, spec, workers=workers, cache_dir=False if no_cache else None,
+                             on_image=bars.task("detecting", len(list_images(images_dir)[0])))
     res = calibrate_intrinsics(dets, model=model, fix_aspect=fix_aspect,
                                zero_tangential=zero_tangential,
                                reject_sigma=reject_sigma if reject_sigma > 0 else None)

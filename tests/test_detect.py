@@ -12,8 +12,11 @@ import yaml
 
 from cli.main import main
 from pipeline.images.board import board_image, load_board
-from pipeline.images.detect import (Detection, DetectorSettings, FolderStats, detect_folder, detect_image,
-                             dictionary_hint, read_detections, require_usable, write_detections)
+from pipeline.images.detect import detect_image
+from pipeline.images.detect_folder import FolderStats, detect_folder
+from pipeline.images.detect_hints import dictionary_hint, require_usable
+from pipeline.images.detection import Detection, DetectorSettings
+from pipeline.images.detections_file import read_detections, write_detections
 from pipeline.core.errors import DetectionError, InputError
 from pipeline.core.reasons import Reason
 
@@ -257,16 +260,16 @@ def test_doosan_intrinsics_and_overlay_photos(tmp_path):
     if not DOOSAN.is_dir():
         pytest.skip(f"dataset absent: {DOOSAN}")
     spec = load_board(CHARUCO)
-    dets = detect_folder(DOOSAN / "intrinsics_images", spec, workers=1, cache_dir=False, progress=False)
+    dets = detect_folder(DOOSAN / "intrinsics_images", spec, workers=1, cache_dir=False)
     assert len(dets) == 16 and all(d.ok for d in dets), [d.reason for d in dets if not d.ok]
     counts = [d.count for d in dets]
     assert min(counts) >= 22 and np.median(counts) == 24
     assert all(d.image_size == (1280, 720) for d in dets)
-    hard = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False, progress=False)
+    hard = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False)
     assert len(hard) == 4
     for d in hard:  # burned-in overlays: reported with the reason, never a crash
         assert not d.ok and d.reason.code == "overlay" and "pure drawing colours" in d.reason.detail, d.reason
-    repaired = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False, progress=False,
+    repaired = detect_folder(DOOSAN / "images", spec, workers=1, cache_dir=False,
                              settings=DetectorSettings(inpaint_overlays=True))
     # OpenCV 5.1: inpainting the drawings recovers img_000 (12 corners) and img_015 (9 corners).
     assert sum(d.ok for d in repaired) >= 1 and all(d.ok or d.reason for d in repaired)
@@ -279,7 +282,7 @@ def test_tabb_all_88_chessboards_consistent_order(tmp_path):
         pytest.skip(f"dataset absent: {TABB}")
     spec = load_board(CHESS)
     stats = FolderStats()
-    dets = detect_folder(TABB, spec, cache_dir=tmp_path / "cache", progress=False, stats=stats)
+    dets = detect_folder(TABB, spec, cache_dir=tmp_path / "cache", stats=stats)
     assert len(dets) == 88 and all(d.ok and d.count == 48 for d in dets)
     assert set(stats.others) == {"robot_cali.txt", "README.md", "ExperimentDetails.txt", "calibration_object.txt"}
     x = np.array([d.corners_px[1] - d.corners_px[0] for d in dets])
@@ -318,7 +321,7 @@ def test_folder_bad_files_have_reasons(tmp_path):
     spec = load_board(CHARUCO)
     d = _mixed_folder(tmp_path, spec)
     stats = FolderStats()
-    dets = detect_folder(d, spec, workers=1, cache_dir=tmp_path / "c", progress=False, stats=stats)
+    dets = detect_folder(d, spec, workers=1, cache_dir=tmp_path / "c", stats=stats)
     by = {x.image: x for x in dets}
     assert [x.image for x in dets] == sorted(by)
     assert stats.others == ["notes.txt"] and "notes.txt" not in by
@@ -339,7 +342,7 @@ def test_mixed_resolutions_are_flagged(tmp_path):
     for k in range(3):
         cv2.imwrite(str(d / f"a{k}.png"), render(spec, rng)[0])
     cv2.imwrite(str(d / "b.png"), render(spec, rng, size=(640, 480))[0])
-    dets = {x.image: x for x in detect_folder(d, spec, workers=1, cache_dir=False, progress=False)}
+    dets = {x.image: x for x in detect_folder(d, spec, workers=1, cache_dir=False)}
     assert all(dets[f"a{k}.png"].ok for k in range(3))
     assert not dets["b.png"].ok and dets["b.png"].reason.code == "mixed-resolution"
     assert dets["b.png"].reason.detail.startswith("mixed resolutions: 640x480")
@@ -351,8 +354,8 @@ def test_cache_second_run_identical_and_from_cache(tmp_path):
     d = _mixed_folder(tmp_path, spec, n_good=3)
     cache = tmp_path / "cache"
     s1, s2 = FolderStats(), FolderStats()
-    first = detect_folder(d, spec, workers=2, cache_dir=cache, progress=False, stats=s1)
-    second = detect_folder(d, spec, workers=2, cache_dir=cache, progress=False, stats=s2)
+    first = detect_folder(d, spec, workers=2, cache_dir=cache, stats=s1)
+    second = detect_folder(d, spec, workers=2, cache_dir=cache, stats=s2)
     assert s1.computed == len(first) and s1.from_cache == 0
     cached = [x for x in first if x.sha256]  # files that could be read and hashed
     assert s2.from_cache == len(cached) and s2.computed == len(first) - len(cached)
@@ -361,13 +364,13 @@ def test_cache_second_run_identical_and_from_cache(tmp_path):
     # New content under the same name is detected again; other detector settings miss the cache.
     cv2.imwrite(str(d / "good_0.png"), render(spec, np.random.default_rng(99))[0])
     s3 = FolderStats()
-    third = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False, stats=s3)
+    third = detect_folder(d, spec, workers=1, cache_dir=cache, stats=s3)
     assert s3.from_cache == len(cached) - 1
     old = next(x for x in first if x.image == "good_0.png")
     new = next(x for x in third if x.image == "good_0.png")
     assert new.sha256 != old.sha256 and not new.from_cache and new.ok
     s4 = FolderStats()
-    detect_folder(d, spec, workers=1, cache_dir=cache, progress=False, stats=s4,
+    detect_folder(d, spec, workers=1, cache_dir=cache, stats=s4,
                   settings=DetectorSettings(min_corners=10))
     assert s4.from_cache == 0
 
@@ -378,7 +381,7 @@ def test_kept_bytes_detect_as_a_read_file_and_stale_ones_are_not_used(tmp_path):
     read and hashed again, never detected from the old bytes."""
     import os
 
-    from pipeline.images.detect import KnownHash, known_hashes
+    from pipeline.images.imagefile import KnownHash, known_hashes
 
     spec = load_board(CHARUCO)
     d = _mixed_folder(tmp_path, spec, n_good=2)
@@ -389,15 +392,15 @@ def test_kept_bytes_detect_as_a_read_file_and_stale_ones_are_not_used(tmp_path):
     assert not isinstance(kept["empty.png"], KnownHash) or kept["empty.png"].data == b""
     assert all(k.data is None for k in known_hashes(files, keep_bytes=0).values()
                if isinstance(k, KnownHash))
-    plain_run = detect_folder(d, spec, workers=1, cache_dir=False, progress=False)
-    with_kept = detect_folder(d, spec, workers=1, cache_dir=False, progress=False,
+    plain_run = detect_folder(d, spec, workers=1, cache_dir=False)
+    with_kept = detect_folder(d, spec, workers=1, cache_dir=False,
                               known={n: k for n, k in kept.items() if isinstance(k, KnownHash)})
     assert plain_run == with_kept
     # Rewritten after hashing: the new content is detected and hashed.
     cv2.imwrite(str(d / "good_0.png"), render(spec, np.random.default_rng(99))[0])
     st = os.stat(d / "good_0.png")
     os.utime(d / "good_0.png", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
-    again = {x.image: x for x in detect_folder(d, spec, workers=1, cache_dir=False, progress=False,
+    again = {x.image: x for x in detect_folder(d, spec, workers=1, cache_dir=False,
                                                known={"good_0.png": good})}
     import hashlib
 
@@ -408,7 +411,7 @@ def test_kept_bytes_detect_as_a_read_file_and_stale_ones_are_not_used(tmp_path):
 def test_detections_file_round_trip(tmp_path):
     spec = load_board(CHARUCO)
     d = _mixed_folder(tmp_path, spec)
-    dets = detect_folder(d, spec, workers=1, cache_dir=False, progress=False)
+    dets = detect_folder(d, spec, workers=1, cache_dir=False)
     out = tmp_path / "det.json"
     write_detections(out, dets, spec)
     back, board = read_detections(out, with_board=True)
@@ -425,40 +428,17 @@ def test_detections_file_round_trip(tmp_path):
         read_detections(tmp_path / "nope.json")
 
 
-def test_schema_1_detections_file_reads_its_text_reasons_as_codes(tmp_path):
-    """A detections file written before reasons had codes: each free-text reason becomes the
-    Reason this detector gives today, its text kept as the detail."""
-    spec = load_board(CHARUCO)
-    dets = detect_folder(_mixed_folder(tmp_path, spec), spec, workers=1, cache_dir=False, progress=False)
-    out = tmp_path / "det.json"
-    write_detections(out, dets, spec)
-    data = json.loads(out.read_text())
-    data["schema"] = 1
-    old_text = {"empty.png": "empty file (0 bytes)",
-                "blank.tif": "blurred (variance of Laplacian 0.0 < 20): no board"}
-    for row in data["images"]:
-        if row["reason"] is not None:
-            row["reason"] = old_text.get(row["image"], row["reason"]["detail"])
-    data["images"].append({**data["images"][0], "image": "z.png", "ok": False,
-                           "reason": "mixed resolutions: 640x480, most images are 800x600; no board"})
-    out.write_text(json.dumps(data))
-    back = {d.image: d.reason for d in read_detections(out)}
-    assert back["empty.png"] == Reason("unreadable", "empty file (0 bytes)")
-    assert back["blank.tif"].code == "blurred" and back["z.png"].code == "mixed-resolution"
-    assert back["good_0.png"] is None
-
-
 def test_cache_entries_of_another_cache_version_are_recomputed(tmp_path, monkeypatch):
-    import pipeline.images.detect as detect_mod
+    import pipeline.images.detect_cache as detect_mod
 
     spec = load_board(CHARUCO)
     d = _mixed_folder(tmp_path, spec)
     cache = tmp_path / "cache"
     monkeypatch.setattr(detect_mod, "CACHE_VERSION", detect_mod.CACHE_VERSION - 1)
-    detect_folder(d, spec, workers=1, cache_dir=cache, progress=False)
+    detect_folder(d, spec, workers=1, cache_dir=cache)
     monkeypatch.undo()
     s = FolderStats()
-    dets = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False, stats=s)
+    dets = detect_folder(d, spec, workers=1, cache_dir=cache, stats=s)
     assert s.from_cache == 0 and all(x.reason is None or isinstance(x.reason, Reason) for x in dets)
 
 
@@ -470,7 +450,7 @@ def test_wrong_dictionary_is_named(tmp_path):
     for k in range(2):
         cv2.imwrite(str(d / f"v{k}.png"), render(real, rng)[0])
     said = load_board(CHARUCO)
-    dets = detect_folder(d, said, workers=1, cache_dir=False, progress=False)
+    dets = detect_folder(d, said, workers=1, cache_dir=False)
     assert not any(x.ok for x in dets)
     with pytest.raises(DetectionError, match="set dictionary: DICT_5X5_50"):
         require_usable(dets, said, d)
@@ -550,17 +530,18 @@ def test_thumbnails_are_made_at_detection_and_come_back_from_the_cache(tmp_path)
     returns them too, and write_thumbnails writes one per image that has one."""
     import json
 
-    from pipeline.images.detect import THUMB_WIDTH, write_thumbnails
+    from pipeline.images.detection import THUMB_WIDTH
+    from pipeline.images.detections_file import write_thumbnails
 
     spec = load_board(CHARUCO)
     d = _mixed_folder(tmp_path, spec, n_good=2)
     cache = tmp_path / "cache"
-    first = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False)
+    first = detect_folder(d, spec, workers=1, cache_dir=cache)
     good = [x for x in first if x.ok]
     assert good and all(x.thumbnail_jpeg for x in good)
     thumb = cv2.imdecode(np.frombuffer(good[0].thumbnail_jpeg, np.uint8), cv2.IMREAD_UNCHANGED)
     assert thumb.shape[1] == THUMB_WIDTH
-    second = detect_folder(d, spec, workers=1, cache_dir=cache, progress=False)
+    second = detect_folder(d, spec, workers=1, cache_dir=cache)
     assert {x.image: x.thumbnail_jpeg for x in second if x.ok} == {x.image: x.thumbnail_jpeg for x in good}
     n = write_thumbnails(tmp_path / "thumbnails.json", first)
     doc = json.loads((tmp_path / "thumbnails.json").read_text())

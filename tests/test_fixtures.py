@@ -340,7 +340,7 @@ EXAMPLE = REPO / "examples" / "eye_in_hand"
 
 @pytest.mark.parametrize("case", IMAGES["cases"], ids=[c["file"] for c in IMAGES["cases"]])
 def test_bad_image_gets_its_reason_without_decoding(case):
-    from pipeline.images.detect import read_image
+    from pipeline.images.imagefile import read_image
 
     img, why = read_image(BAD / IMAGES["folder"] / case["file"])
     assert img is None and why.code == case["reason"] and case["expect"] in why.detail, why

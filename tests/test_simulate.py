@@ -121,7 +121,7 @@ def test_views_diverse_and_board_in_image(setup):
 
 def test_rendered_set_detects_and_is_deterministic(tmp_path):
     from pipeline.images.board import load_board
-    from pipeline.images.detect import detect_folder
+    from pipeline.images.detect_folder import detect_folder
     from pipeline.images.board_pose import estimate_board_poses
     a = simulate_dataset(tmp_path / "a", seed=4, n=4, render=True, camera=SMALL_CAMERA, supersample=2)
     simulate_dataset(tmp_path / "b", seed=4, n=4, render=True, camera=SMALL_CAMERA, supersample=2)
@@ -134,7 +134,7 @@ def test_rendered_set_detects_and_is_deterministic(tmp_path):
                                   "inverted": False, "time_column": None}
     assert cfg["ground_truth"] == "ground_truth.yaml" and cfg["camera"] == "camera.yaml"
     spec = load_board(tmp_path / "a" / "board.yaml")
-    dets = detect_folder(tmp_path / "a" / "images", spec, workers=1, cache_dir=False, progress=False)
+    dets = detect_folder(tmp_path / "a" / "images", spec, workers=1, cache_dir=False)
     assert all(d.ok for d in dets) and all(d.count >= 0.8 * spec.max_points for d in dets)
     poses = estimate_board_poses(dets, read_camera(tmp_path / "a" / "camera.yaml"))
     names = list(a.truth.names)

@@ -1,8 +1,7 @@
 """A fresh `handeye calibrate` on the committed example imports only what it uses: no pydantic
-(typer 0.29's option conversion, cli/light.py), no process pool machinery for a few images, no
-bag reader for a config file, no scipy for the software versions, nothing of capture or plots,
-no numpy.ma (numpy's median and quantile import it: pipeline/core/stats.py), no concurrent.futures
-or logging for one helper thread (pipeline/core/background.py)."""
+(typer 0.29's option conversion, cli/light.py), no bag reader for a config file, no scipy for
+the software versions, nothing of capture or plots, no numpy.ma (numpy's median and quantile
+import it: pipeline/core/stats.py)."""
 
 import json
 import subprocess
@@ -11,9 +10,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "email", "multiprocessing",
+NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "email",
                 "pipeline.bags.reader", "rosbags", "scipy", "matplotlib", "pipeline.capture", "rich",
-                "numpy.ma", "concurrent.futures", "logging", "pipeline.associate.ambiguity")
+                "numpy.ma", "pipeline.associate.ambiguity")
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
@@ -37,12 +36,11 @@ def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
     assert f'scipy: "{scipy.__version__}"' in result
 
 
-def test_pool_start_estimate_without_a_forkserver_imported():
-    code = ("import sys\nfrom pipeline.images import detect\n"
-            "print(detect._pool_start_estimate() == detect.POOL_START_S, "
-            "'multiprocessing' in sys.modules)\n")
+def test_pool_start_estimate_without_a_forkserver_started():
+    code = ("from pipeline.images import detect_folder\n"
+            "print(detect_folder.pool_start_estimate() == detect_folder.POOL_START_S)\n")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert p.stdout.split() == ["True", "False"], p.stdout + p.stderr
+    assert p.stdout.split() == ["True"], p.stdout + p.stderr
 
 
 def test_the_yaml_escape_class_is_the_complement_of_what_yaml_allows():

@@ -50,7 +50,7 @@ def _raw(msg, topic: str):
 
 
 def _compressed(msg, topic: str):
-    from pipeline.images.detect import decode_image
+    from pipeline.images.imagefile import decode_image
 
     fmt = str(msg.format).lower()
     if "compresseddepth" in fmt:

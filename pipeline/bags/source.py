@@ -310,21 +310,22 @@ def _detect_one(arr, why, board, name: str, sha: str, settings):
     import cv2
 
     from pipeline.core.reasons import Reason
-    from pipeline.images import detect as det
+    from pipeline.images.detect import detect_image, thumbnail_jpeg_of
+    from pipeline.images.detection import Detection
 
     if arr is None:
-        return det.Detection.failure(name, why, sha256=sha)
+        return Detection.failure(name, why, sha256=sha)
     h, w = arr.shape[:2]
     try:
-        d = det.detect_image(arr, board, name, settings, sha)
+        d = detect_image(arr, board, name, settings, sha)
     except InputError as exc:
-        return det.Detection.failure(name, Reason("unreadable", f"unusable image ({exc.message})"),
-                                     sha256=sha, image_size=(w, h))
+        return Detection.failure(name, Reason("unreadable", f"unusable image ({exc.message})"),
+                                 sha256=sha, image_size=(w, h))
     except cv2.error as exc:
         msg = str(exc).strip().splitlines()[-1][:160]
-        return det.Detection.failure(name, Reason("no-board", f"OpenCV failed on this image ({msg})"),
-                                     sha256=sha, image_size=(w, h))
-    thumb = det.thumbnail_jpeg_of(arr)
+        return Detection.failure(name, Reason("no-board", f"OpenCV failed on this image ({msg})"),
+                                 sha256=sha, image_size=(w, h))
+    thumb = thumbnail_jpeg_of(arr)
     return d if thumb is None else d.replace(thumbnail_jpeg=thumb)
 
 
@@ -332,7 +333,7 @@ def detect_frames(s: BagScan, board, progress: bool = False):
     """[(Detection, t_s)] of every frame on the image topic, in bag order: each frame decoded,
     hashed and detected as it is read, then let go (pipeline.images.detect on the array)."""
     from pipeline.bags.images import image_array
-    from pipeline.images.detect import DetectorSettings
+    from pipeline.images.detection import DetectorSettings
     from pipeline.run.cache import Progress
 
     settings = DetectorSettings()

@@ -23,7 +23,9 @@ import time
 from pathlib import Path
 
 from pipeline.images.board import BoardSpec, build_board, describe_board, load_board
-from pipeline.images.detect import DetectorSettings, detect_file, detect_folder, list_images, usable_cores
+from pipeline.images.detect_folder import detect_file, detect_folder, usable_cores
+from pipeline.images.detection import DetectorSettings
+from pipeline.images.imagefile import list_images
 
 DOOSAN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "doosan-charuco" / "data" / "intrinsics_images"
 DOOSAN_BOARD = {"type": "charuco", "dictionary": "DICT_4X4_50", "squares_x": 7, "squares_y": 5,
@@ -126,11 +128,11 @@ def run_detect_bench(images_dir=None, board=None, repeats: int = 3, workers: int
         settings = DetectorSettings()
         workers = workers or usable_cores()  # explicit: the pool even for a handful of images
         # Untimed pass: file-system cache, lazy imports and OpenCV objects are warm for every side.
-        dets = detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
+        dets = detect_folder(folder, spec, workers=1, cache_dir=False, settings=settings)
         bare_opencv(paths, spec)
         # The first pooled call also starts the worker processes (once per process): timed apart.
         first_pool = _timed(lambda: detect_folder(folder, spec, workers=workers, cache_dir=False,
-                                                  progress=False, settings=settings))
+                                                  settings=settings))
         t = _timed_rounds(folder, paths, spec, settings, workers, repeats, Path(tmp.name))
         med = {k: statistics.median(v) for k, v in t.items()}
         ratios = {
@@ -172,7 +174,7 @@ def _timed_rounds(folder, paths, spec, settings, workers: int, repeats: int, tmp
     threads = cv2.getNumThreads()
 
     def ours_single():
-        detect_folder(folder, spec, workers=1, cache_dir=False, progress=False, settings=settings)
+        detect_folder(folder, spec, workers=1, cache_dir=False, settings=settings)
 
     def bare():
         bare_opencv(paths, spec)
@@ -185,7 +187,7 @@ def _timed_rounds(folder, paths, spec, settings, workers: int, repeats: int, tmp
             cv2.setNumThreads(threads)
 
     def pool():
-        detect_folder(folder, spec, workers=workers, cache_dir=False, progress=False, settings=settings)
+        detect_folder(folder, spec, workers=workers, cache_dir=False, settings=settings)
 
     t = {k: [] for k in ("bare", "single", "one_thread", "pool", "cold", "warm", "paired_ours", "paired_bare")}
 
@@ -196,7 +198,7 @@ def _timed_rounds(folder, paths, spec, settings, workers: int, repeats: int, tmp
 
     def cold_warm(r):
         cache = tmp / f"cache{r}"
-        run = lambda: detect_folder(folder, spec, workers=workers, cache_dir=cache, progress=False,  # noqa: E731
+        run = lambda: detect_folder(folder, spec, workers=workers, cache_dir=cache,  # noqa: E731
                                     settings=settings)
         t["cold"].append(_timed(run))
         t["warm"].append(_timed(run))

@@ -108,18 +108,18 @@ def bare_opencv(dataset: Path, grey: bool = False) -> dict:
 
 def stop_detection_pool() -> None:
     """Stop the detection pool kept alive between calls, so the next run pays its start-up."""
-    from pipeline.images import detect
+    from pipeline.images.detect_folder import shutdown_pools
 
-    detect._drop_all_pools()
+    shutdown_pools()
 
 
 def pool_startup_s() -> float:
     """Seconds to start the detection pool and get one trivial job back through it."""
-    from pipeline.images import detect
+    from pipeline.images.detect_folder import detection_pool, usable_cores
 
     stop_detection_pool()
     t0 = time.perf_counter()
-    pool = detect._get_pool(max(2, min(detect.usable_cores(), 8)))
+    pool = detection_pool(max(2, min(usable_cores(), 8)))
     pool.submit(os.getpid).result()
     dt = time.perf_counter() - t0
     stop_detection_pool()
@@ -156,8 +156,9 @@ def pipeline_run(dataset: Path, run_dir: Path, bootstrap: int | None = None,
 _BARE_SCRIPT = ("import sys, time; t0 = time.perf_counter(); from pathlib import Path; "
                 "from pipeline.bench.pipeline import bare_opencv; bare_opencv(Path(sys.argv[1])); "
                 "print(time.perf_counter() - t0)")
-_POOL_SCRIPT = ("import os, time; from pipeline.images import detect; t0 = time.perf_counter(); "
-                "p = detect._get_pool(max(2, min(detect.usable_cores(), 8))); p.submit(os.getpid).result(); "
+_POOL_SCRIPT = ("import os, time; from pipeline.images.detect_folder import detection_pool, usable_cores; "
+                "t0 = time.perf_counter(); "
+                "p = detection_pool(max(2, min(usable_cores(), 8))); p.submit(os.getpid).result(); "
                 "print(time.perf_counter() - t0)")
 
 

@@ -14,7 +14,7 @@ from typing import Iterable, Mapping
 
 # code -> what it means; docs/result.md lists these for users.
 CODES: Mapping[str, str] = {
-    # reading and decoding an image (images.detect)
+    # reading and decoding an image (images.imagefile)
     "unreadable": "the file cannot be read or decoded as an image",
     "not-a-file": "named like an image, but a folder, FIFO, device, or a dangling or looping link",
     "too-large": "the image file or the pixel count its header declares is over the limit",

@@ -120,7 +120,7 @@ THUMB_WIDTH = 230
 def _read_photo(path: Path):
     """The photo as 8-bit (grey stays one channel: decoding it as colour costs half again as
     much), or None when it cannot be read (not a file, too large, undecodable)."""
-    from pipeline.images.detect import read_image   # first: it sets OpenCV's pixel limit
+    from pipeline.images.imagefile import read_image   # first: it sets OpenCV's pixel limit
 
     import cv2
 
@@ -192,7 +192,7 @@ def _overlaid(row: dict, jpeg: bytes | None, width: int = THUMB_WIDTH) -> str | 
     as SVG dots (the colours and 2 px radius of `_thumbnail`'s), or None when the JPEG is not a
     whole one `width` px wide for this row.  Decoding, drawing and re-encoding every thumbnail
     was a third of the report's time."""
-    from pipeline.images.detect import header_size
+    from pipeline.images.imagefile import header_size
 
     size = row.get("image_size")
     if not jpeg or not size or int(size[0]) <= 0 or not jpeg.startswith(b"\xff\xd8\xff") \

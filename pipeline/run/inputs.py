@@ -22,7 +22,7 @@ from pipeline.core.fileio import read_yaml, sha256_file, sha256_path, write_yaml
 from pipeline.core.reasons import Reason, count_reasons, describe_counts
 from pipeline.core.samples import Sample, Samples
 from pipeline.poses.readers import PoseSeries, read_poses
-from pipeline.run.cache import Product, StageRunner, stage_key, yaml_product
+from pipeline.run.cache import Product, Progress, StageRunner, stage_key, yaml_product
 from pipeline.run.config import CalibrationConfig
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -155,9 +155,9 @@ def camera_from_series(cfg: CalibrationConfig, cam: PoseSeries, key: str, inputs
 # ------------------------------------------------------------------------------------ images
 
 def image_files(folder: Path) -> list[Path]:
-    """Every entry of the folder named like an image (pipeline.images.detect.list_images: also
+    """Every entry of the folder named like an image (pipeline.images.imagefile.list_images: also
     those that are no regular file, which detection lists with their Reason)."""
-    from pipeline.images.detect import list_images
+    from pipeline.images.imagefile import list_images
 
     if not folder.is_dir():
         raise InputError("expected a folder of images", path=str(folder))
@@ -169,34 +169,39 @@ def image_files(folder: Path) -> list[Path]:
 
 def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     from pipeline import __version__
-    from pipeline.images import detect as det
     from pipeline.images.board import board_key
+    from pipeline.images.detect_cache import CACHE_VERSION
+    from pipeline.images.detect_folder import detect_folder
+    from pipeline.images.detection import DetectorSettings
+    from pipeline.images.detections_file import SCHEMA, read_detections, write_detections, write_thumbnails
+    from pipeline.images.imagefile import KnownHash, known_hashes
 
     files = image_files(cfg.images)
-    # Hashed once: the stage key's hashes are the ones detection records (det.known_hash).
-    # Their bytes are kept (within det.KEEP_BYTES) so that detection does not read them again.
-    known = det.known_hashes(files)
+    # Hashed once: the stage key's hashes are the ones detection records (imagefile.known_hash).
+    # Their bytes are kept (within imagefile.KEEP_BYTES) so that detection does not read them again.
+    known = known_hashes(files)
     # An entry that is no readable file has its Reason instead, so the key still changes with it.
-    hashes = {n: k.sha256 if isinstance(k, det.KnownHash) else str(k) for n, k in known.items()}
-    settings = det.DetectorSettings().to_dict()
+    hashes = {n: k.sha256 if isinstance(k, KnownHash) else str(k) for n, k in known.items()}
+    settings = DetectorSettings().to_dict()
 
     def compute():
         cache = None if runner.work_dir is None else runner.work_dir / "cache"
-        return list(det.detect_folder(cfg.images, board, cache_dir=cache if cache else False,
-                                      progress=progress,
+        with Progress(progress) as bars:
+            return list(detect_folder(cfg.images, board, cache_dir=cache if cache else False,
+                                      on_image=bars.task("detecting", len(files)),
                                       known={n: k for n, k in known.items()
-                                             if isinstance(k, det.KnownHash)}))
+                                             if isinstance(k, KnownHash)}))
 
     def save(dets, folder):
         # Stage products: not fsynced (pipeline.run.cache; only the result and the report are).
-        det.write_detections(folder / "detections.json", dets, board, fsync=False)
+        write_detections(folder / "detections.json", dets, board, fsync=False)
         # The report's thumbnails, made by the detector from the pixels it decoded.
-        det.write_thumbnails(folder / THUMBNAILS, dets)
+        write_thumbnails(folder / THUMBNAILS, dets)
         return ["detections.json", THUMBNAILS]
 
-    dets = runner.run("detect", (board_key(board), hashes, __version__, settings, det.SCHEMA,
-                                 det.CACHE_VERSION), compute,
-                      Product(save, lambda folder: list(det.read_detections(folder / "detections.json"))))
+    dets = runner.run("detect", (board_key(board), hashes, __version__, settings, SCHEMA,
+                                 CACHE_VERSION), compute,
+                      Product(save, lambda folder: list(read_detections(folder / "detections.json"))))
     return dets, hashes
 
 
@@ -314,21 +319,23 @@ def _detect_bag(runner: StageRunner, scan, board, progress: bool):
     and detected as they stream (pipeline.bags.source.detect_frames); kept like a folder's."""
     from pipeline import __version__
     from pipeline.bags.source import detect_frames
-    from pipeline.images import detect as det
     from pipeline.images.board import board_key
+    from pipeline.images.detect_cache import CACHE_VERSION
+    from pipeline.images.detection import DetectorSettings
+    from pipeline.images.detections_file import SCHEMA, read_detections, write_detections, write_thumbnails
 
     def save(items, folder):
-        det.write_detections(folder / "detections.json", [d for d, _ in items], board, fsync=False)
-        det.write_thumbnails(folder / THUMBNAILS, [d for d, _ in items])
+        write_detections(folder / "detections.json", [d for d, _ in items], board, fsync=False)
+        write_thumbnails(folder / THUMBNAILS, [d for d, _ in items])
         write_yaml(folder / "frame_times.yaml", {"t_s": [float(t) for _, t in items]})
         return ["detections.json", THUMBNAILS, "frame_times.yaml"]
 
     def load(folder):
-        dets = list(det.read_detections(folder / "detections.json"))
+        dets = list(read_detections(folder / "detections.json"))
         return list(zip(dets, read_yaml(folder / "frame_times.yaml")["t_s"]))
 
     return runner.run("detect", (board_key(board), scan.sha256, scan.image_topic, __version__,
-                                 det.DetectorSettings().to_dict(), det.SCHEMA, det.CACHE_VERSION),
+                                 DetectorSettings().to_dict(), SCHEMA, CACHE_VERSION),
                       lambda: detect_frames(scan, board, progress), Product(save, load))
 
 

@@ -364,7 +364,7 @@ def relabel_detections(camera: CameraSide, views: dict | None) -> CameraSide:
     refinement, report)."""
     from pipeline.images.board import load_board
     from pipeline.images.board_pose import board_symmetries
-    from pipeline.images.detect import relabel_chessboard
+    from pipeline.images.detection import relabel_chessboard
 
     turned = [v for v in (views or {}).get("relabelled", []) if v.get("turn_deg")]
     if not turned or not camera.detections:
