@@ -1,7 +1,6 @@
 """A fresh `handeye calibrate` on the committed example imports only what it uses: no pydantic
 (typer 0.29's option conversion, cli/light.py), no bag reader for a config file, no scipy for
-the software versions, nothing of capture or plots, no numpy.ma (numpy's median and quantile
-import it: pipeline/core/stats.py)."""
+the software versions, nothing of capture or plots."""
 
 import json
 import subprocess
@@ -12,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "email",
                 "pipeline.bags.reader", "rosbags", "scipy", "matplotlib", "pipeline.capture", "rich",
-                "numpy.ma", "pipeline.associate.ambiguity")
+                "pipeline.associate.ambiguity")
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):

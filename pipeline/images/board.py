@@ -35,6 +35,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
+import cv2
+import numpy as np
+import yaml
+
 from pipeline.core.errors import InputError
 from pipeline.core.fileio import write_bytes_atomic
 
@@ -212,8 +216,6 @@ def _object_points(spec: BoardSpec):
 
 
 def _compute_object_points(spec: BoardSpec):
-    import numpy as np
-
     t = spec.type
     if t in ("charuco", "chessboard"):
         nx, ny = spec.inner_corners
@@ -237,8 +239,6 @@ def _compute_object_points(spec: BoardSpec):
 
 def marker_object_points(spec: BoardSpec, marker_id: int):
     """(4,3) object points of one marker's corners, board frame (single marker: its own frame)."""
-    import numpy as np
-
     L = spec.marker_length_m
     local = np.array([[0, 0, 0], [L, 0, 0], [L, L, 0], [0, L, 0]], dtype=np.float64)
     if spec.type == "aruco":
@@ -265,8 +265,6 @@ def load_board(path_or_mapping, *, base_dir: str | os.PathLike | None = None) ->
     elif isinstance(path_or_mapping, BoardSpec):
         return path_or_mapping
     else:
-        import yaml
-
         src = Path(path_or_mapping)
         if not src.is_file():
             raise InputError("board file not found (expected a board YAML)", path=str(src))
@@ -355,8 +353,6 @@ def describe_board(spec: BoardSpec) -> str:
 
 def read_custom_dictionary(path: str | os.PathLike):
     """An OpenCV `cv2.aruco.Dictionary` from a FileStorage YAML (tutorial_dict.yml form)."""
-    import cv2
-
     p = Path(path)
     if not p.is_file():
         raise InputError("custom dictionary file not found (expected an OpenCV dictionary YAML "
@@ -385,8 +381,6 @@ def read_custom_dictionary(path: str | os.PathLike):
 @functools.lru_cache(maxsize=64)
 def get_dictionary(name: str):
     """The `cv2.aruco.Dictionary` for a predefined name or a custom dictionary path (cached)."""
-    import cv2
-
     canon = canonical_dictionary_name(name)
     if canon is not None:
         return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, canon))
@@ -403,8 +397,6 @@ def build_board(spec: BoardSpec):
     """The OpenCV object: `CharucoBoard`, `GridBoard`, a `Dictionary` (single marker) or, for a
     chessboard, the pattern size `(columns, rows)` of inner corners that findChessboardCornersSB takes.
     """
-    import cv2
-
     if spec.type == "chessboard":
         return spec.inner_corners
     d = get_dictionary(spec.dictionary)
@@ -434,9 +426,6 @@ def board_image(spec: BoardSpec, dpi: float | None = 300.0, px_per_m: float | No
     Returns (image uint8 grey (h, w), info dict with px_per_m, dpi, the pattern and page size in
     metres and pixels).  Either `dpi` or `px_per_m` sets the scale (px_per_m wins when both given).
     """
-    import cv2
-    import numpy as np
-
     if px_per_m is None:
         if dpi is None or not _is_num(dpi) or dpi <= 0:
             raise InputError("expected a positive dots-per-inch", field="dpi")
@@ -488,8 +477,6 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
 
 def png_with_metadata(img, px_per_m: float, text: Mapping[str, str]) -> bytes:
     """PNG bytes with a pHYs chunk (so a viewer prints at scale) and tEXt chunks after IHDR."""
-    import cv2
-
     ok, buf = cv2.imencode(".png", img)
     if not ok:  # pragma: no cover
         raise RuntimeError("PNG encoding failed")
@@ -506,8 +493,6 @@ def write_board_image(path: str | os.PathLike, spec: BoardSpec, dpi: float | Non
                       px_per_m: float | None = None, margin_m: float = 0.01) -> dict:
     """Write the printable board (PNG with scale metadata; other extensions via cv2.imwrite) and a
     `<path>.json` sidecar with the physical size. Returns the info dict."""
-    import cv2
-
     img, info = board_image(spec, dpi=dpi, px_per_m=px_per_m, margin_m=margin_m)
     p = Path(path)
     text = {

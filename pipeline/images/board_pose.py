@@ -30,9 +30,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from pipeline.core.reasons import Reason
+from pipeline.core.se3 import T_from_rotvec, make_T, rotation_error_deg
 from pipeline.images.intrinsics import CameraModel
 
 AMBIGUITY_RATIO = 2.0
@@ -86,7 +88,6 @@ class BoardPose:
 
 
 def _rms(obj, img, rvec, tvec, camera: CameraModel) -> float:
-    import cv2
     if camera.model == "fisheye":
         p, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, camera.K, camera.dist)
     else:
@@ -95,7 +96,6 @@ def _rms(obj, img, rvec, tvec, camera: CameraModel) -> float:
 
 
 def _T(rvec, tvec):
-    from pipeline.core.se3 import T_from_rotvec
     return T_from_rotvec(np.asarray(tvec, float).reshape(3), np.asarray(rvec, float).reshape(3))
 
 
@@ -120,7 +120,6 @@ def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFA
     BoardSpec) adds its symmetries to the candidates (module docstring).
 
     Long because it walks the one PnP recipe step by step (checks, IPPE, LM, candidates)."""
-    import cv2
     name = getattr(detection, "image", "") or ""
     if not getattr(detection, "ok", True):
         return BoardPose(name, None, None, False, False, _detector_reason(detection))
@@ -182,7 +181,6 @@ def estimate_board_pose(detection, camera: CameraModel, max_rms_px: float = DEFA
 
 def _refined(obj, img, pts, K, D, r0, t0, camera: CameraModel, crit):
     """(T, RMS px) of a PnP solution refined by Levenberg-Marquardt, or None if it fails."""
-    import cv2
     try:
         r, t = cv2.solvePnPRefineLM(obj, pts, K, D, r0.copy(), t0.copy(), criteria=crit)
     except cv2.error:
@@ -193,7 +191,6 @@ def _refined(obj, img, pts, K, D, r0, t0, camera: CameraModel, crit):
 
 
 def _same_pose(T1, T2, tol_deg: float = 0.5) -> bool:
-    from pipeline.core.se3 import rotation_error_deg
     return bool(rotation_error_deg(T1, T2) < tol_deg)
 
 
@@ -202,7 +199,6 @@ def board_symmetries(board) -> list:
     itself where the corners carry no identity (a chessboard: 180 deg, and 90 / 270 deg for a
     square grid); S (4x4) maps board-frame points to the turned points.  Found from the board's
     own object points (pipeline.images.board), so it follows the board frame; [] otherwise."""
-    from pipeline.core.se3 import make_T
     if getattr(board, "type", None) != "chessboard":
         return []
     _, pts = board.object_points()

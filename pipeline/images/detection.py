@@ -8,7 +8,7 @@ docs/conventions.md).  Corner ids are the board's ids (see docs/boards.md): ChAr
 `marker_id * 4 + corner` for ArUco, and the row-major inner-corner index for a chessboard.
 
 Every unusable view carries a `Reason` (pipeline.core.reasons): one code, and the whole sentence
-with its figures as the detail.  No OpenCV here: reading a detections file needs none.
+with its figures as the detail.
 """
 
 from __future__ import annotations

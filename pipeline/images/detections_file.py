@@ -14,6 +14,8 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+import cv2
+
 from pipeline.core.errors import InputError
 from pipeline.core.fileio import write_text_atomic
 from pipeline.core.reasons import count_reasons
@@ -31,8 +33,6 @@ def write_detections(path: str | os.PathLike, detections: Sequence[Detection], b
     """Write a readable JSON detections file atomically (one image per line inside `images`);
     `fsync=False` for a stage product in the work folder (pipeline.run.cache: only the result
     and the report are fsynced)."""
-    import cv2   # for its version only: reading a detections file needs no OpenCV
-
     settings = settings or DetectorSettings()
     head = {"schema": SCHEMA, "kind": "handeye-detections", "board": board_to_dict(board),
             "detector": settings.to_dict(), "opencv": cv2.__version__, "source": source,

@@ -23,7 +23,6 @@ import numpy as np
 
 from pipeline.core.errors import DetectionError, InputError, SolveError
 from pipeline.core.fileio import write_text_atomic
-from pipeline.core.stats import median
 
 MODELS = ("radtan5", "rational", "fisheye")
 # Number of distortion coefficients accepted per model name.
@@ -404,8 +403,8 @@ def _solve_rejecting(views, image_size, model: str, flags: int, reject_sigma, ma
         if reject_sigma is None or rounds > max_rounds:
             break
         per_view = solved[5]
-        med = float(median(per_view))
-        mad = float(median(np.abs(per_view - med))) * 1.4826
+        med = float(np.median(per_view))
+        mad = float(np.median(np.abs(per_view - med))) * 1.4826
         thr = max(med + reject_sigma * mad, 2.0 * med, floor_px)
         bad = [k for k, e in enumerate(per_view) if e > thr]
         if not bad or len(used) - len(bad) < min_views:
