@@ -34,7 +34,8 @@ def intrinsics_cmd(
     from pipeline.images.imagefile import list_images
     from pipeline.run.cache import Progress
     from pipeline.core.errors import InputError
-    from pipeline.images.intrinsics import MODELS, calibrate_intrinsics, write_camera
+    from pipeline.images.camera import MODELS, write_camera
+    from pipeline.images.intrinsics import calibrate_intrinsics
 
     if model not in MODELS:
         raise InputError(f"expected one of {', '.join(MODELS)}, got {model!r}", field="--model")
@@ -92,7 +93,7 @@ def simulate_cmd(
 ) -> int:
     """Write a synthetic hand-eye data set with ground truth (poses; photos with --render)."""
     from pipeline.core.errors import InputError
-    from pipeline.images.intrinsics import read_camera
+    from pipeline.images.camera import read_camera
     from pipeline.core.setup import SETUPS
     from pipeline.sim.simulate import default_camera, simulate_dataset
 

@@ -145,7 +145,7 @@ def rendered_set(out: Path, seed: int, setup: str, board: dict, n: int, roll_deg
     import cv2
 
     from pipeline.images.board import board_to_dict, load_board
-    from pipeline.images.intrinsics import write_camera
+    from pipeline.images.camera import write_camera
     from pipeline.sim.simulate import (_ground_truth_doc, default_camera, pose_csv_text,
                                        render_views, simulate_poses)
 

@@ -206,7 +206,7 @@ def test_unknown_encoding_is_refused_naming_the_topic():
 @pytest.mark.parametrize("kind", ["ros1", "sqlite3"])
 def test_camera_info_is_the_camera_file(kind):
     from pipeline.bags.images import camera_model
-    from pipeline.images.intrinsics import read_camera
+    from pipeline.images.camera import read_camera
 
     cam = read_camera(ROOT / "examples" / "eye_in_hand" / "camera.yaml")
     got = camera_model(fb.BagWriter("/nonexistent", kind).camera_info(0, cam), "/c/camera_info")

@@ -12,7 +12,7 @@ from pipeline.core import se3
 from pipeline.core.reasons import Reason
 from pipeline.images.board_pose import (AMBIGUITY_RATIO, BoardPose, estimate_board_pose, estimate_board_poses,
                                  keep_mask)
-from pipeline.images.intrinsics import CameraModel
+from pipeline.images.camera import CameraModel
 
 BOARD = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
          "square_length_m": 0.03, "marker_length_m": 0.022}

@@ -227,7 +227,7 @@ def test_images_dir_needs_board(tmp_path):
 
 def test_chain_reprojection_and_refinement_core():
     """Noise-free chain: zero reprojection; a perturbed X is pulled back by the refinement."""
-    from pipeline.images.intrinsics import CameraModel
+    from pipeline.images.camera import CameraModel
 
     cam = CameraModel(np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]), np.zeros(5), 640, 480)
     rng = np.random.default_rng(0)

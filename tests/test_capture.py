@@ -692,7 +692,7 @@ def test_capture_then_calibrate_with_rendered_frames(tmp_path):
     recovers T_tcp_cam within 1 mm and 0.1 deg."""
     import cv2
 
-    from pipeline.images.intrinsics import write_camera
+    from pipeline.images.camera import write_camera
     from pipeline.sim.simulate import DEFAULT_BOARD, default_camera, render_views, simulate_poses
     n = 10
     cam = default_camera()

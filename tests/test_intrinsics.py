@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.core.errors import DetectionError, InputError
-from pipeline.images.intrinsics import (CameraModel, IntrinsicsResult, calibrate_intrinsics, camera_text,
-                                 corner_coverage, read_camera, write_camera)
+from pipeline.images.camera import CameraModel, camera_text, read_camera, write_camera
+from pipeline.images.intrinsics import IntrinsicsResult, calibrate_intrinsics, corner_coverage
 
 from fixtures.datasets import DATASETS
 TUTORIAL = DATASETS / "opencv-aruco-tutorial"

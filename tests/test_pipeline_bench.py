@@ -108,7 +108,7 @@ def test_first_order_board_poses_match_pnp():
     from pipeline.core import se3
     from pipeline.images.board_pose import estimate_board_pose
     from pipeline.assess.chain import intrinsics_draws
-    from pipeline.images.intrinsics import CameraModel
+    from pipeline.images.camera import CameraModel
 
     cam = CameraModel(np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]),
                       np.array([-0.1, 0.08, 0.0005, -0.0004, -0.02]), 1280, 720)

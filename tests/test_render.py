@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.core import se3
-from pipeline.images.intrinsics import CameraModel
+from pipeline.images.camera import CameraModel
 from pipeline.sim.render import BoardTexture, Renderer, board_texture, project_board_points
 
 CHESS = {"type": "chessboard", "squares_x": 8, "squares_y": 6, "square_length_m": 0.03}

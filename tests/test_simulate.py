@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from pipeline.core import se3
-from pipeline.images.intrinsics import CameraModel, read_camera
+from pipeline.images.camera import CameraModel, read_camera
 from pipeline.core.setup import SETUPS
 from pipeline.sim.simulate import default_camera, simulate_dataset, simulate_poses
 

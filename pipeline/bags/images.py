@@ -78,7 +78,7 @@ _MODELS = {"plumb_bob": "radtan5", "": "radtan5", "rational_polynomial": "ration
 def camera_model(msg, topic: str):
     """CameraInfo (ROS 1 `K`/`D` or ROS 2 `k`/`d`) -> CameraModel, or InputError naming the topic
     (an uncalibrated camera publishes K = 0)."""
-    from pipeline.images.intrinsics import CameraModel
+    from pipeline.images.camera import CameraModel
 
     K = np.asarray(getattr(msg, "k", getattr(msg, "K", None)), float).reshape(-1)
     D = np.asarray(getattr(msg, "d", getattr(msg, "D", [])), float).reshape(-1)

@@ -51,7 +51,7 @@ class BagBenchConfig:
 
 
 def _camera(cfg: BagBenchConfig):
-    from pipeline.images.intrinsics import CameraModel
+    from pipeline.images.camera import CameraModel
 
     W, H = cfg.width, cfg.height
     return CameraModel.from_params(1.1 * W, 1.1 * W, W / 2 - 0.5, H / 2 - 0.5,

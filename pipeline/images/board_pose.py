@@ -35,7 +35,7 @@ import numpy as np
 
 from pipeline.core.reasons import Reason
 from pipeline.core.se3 import T_from_rotvec, make_T, rotation_error_deg
-from pipeline.images.intrinsics import CameraModel
+from pipeline.images.camera import CameraModel
 
 AMBIGUITY_RATIO = 2.0
 DEFAULT_MAX_RMS_PX = 2.0

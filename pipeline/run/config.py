@@ -129,7 +129,7 @@ def _pairing_fields() -> dict:
 
 
 def _solve_fields() -> dict:
-    from pipeline.images.intrinsics import MODELS
+    from pipeline.images.camera import MODELS
     from pipeline.solve.axxb import METHODS
     from pipeline.solve.motions import ROBOT_WORLD_METHODS
 

@@ -206,7 +206,8 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
 
 
 def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
-    from pipeline.images.intrinsics import CameraModel, calibrate_intrinsics, read_camera, write_camera
+    from pipeline.images.camera import CameraModel, read_camera, write_camera
+    from pipeline.images.intrinsics import calibrate_intrinsics
     from pipeline.output.result import intrinsics_block
 
     if cfg.camera is not None:

@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 
-from pipeline.images.intrinsics import CameraModel
+from pipeline.images.camera import CameraModel
 
 # Reflectance of ink and paper: real prints never reach 0 or 1, and a margin keeps noise unclipped.
 INK, PAPER = 0.07, 0.90

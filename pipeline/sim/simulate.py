@@ -30,7 +30,7 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.fileio import write_bytes_atomic, write_text_atomic
 from pipeline.core.setup import SETUPS, Setup, robot_side  # noqa: F401 - SETUPS: for callers
-from pipeline.images.intrinsics import CameraModel, write_camera
+from pipeline.images.camera import CameraModel, write_camera
 
 DEFAULT_BOARD = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
                  "square_length_m": 0.03, "marker_length_m": 0.022}
