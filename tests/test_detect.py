@@ -375,10 +375,9 @@ def test_cache_second_run_identical_and_from_cache(tmp_path):
     assert s4.from_cache == 0
 
 
-def test_kept_bytes_detect_as_a_read_file_and_stale_ones_are_not_used(tmp_path):
-    """known_hashes keeps the hashed bytes (within its budget) so detection does not read the
-    file again; the detection is the one of the file read, and a file changed after hashing is
-    read and hashed again, never detected from the old bytes."""
+def test_known_hashes_detect_as_a_read_file_and_stale_ones_are_not_used(tmp_path):
+    """Detection given the caller's hashes is the one of the file read, and a file changed after
+    hashing is hashed again, never recorded with the old hash."""
     import os
 
     from pipeline.images.imagefile import KnownHash, known_hashes
@@ -388,10 +387,7 @@ def test_kept_bytes_detect_as_a_read_file_and_stale_ones_are_not_used(tmp_path):
     files = sorted(d.iterdir())
     kept = known_hashes(files)
     good = kept["good_0.png"]
-    assert isinstance(good, KnownHash) and good.data == (d / "good_0.png").read_bytes()
-    assert not isinstance(kept["empty.png"], KnownHash) or kept["empty.png"].data == b""
-    assert all(k.data is None for k in known_hashes(files, keep_bytes=0).values()
-               if isinstance(k, KnownHash))
+    assert isinstance(good, KnownHash)
     plain_run = detect_folder(d, spec, workers=1, cache_dir=False)
     with_kept = detect_folder(d, spec, workers=1, cache_dir=False,
                               known={n: k for n, k in kept.items() if isinstance(k, KnownHash)})

@@ -39,24 +39,11 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
                 known: KnownHash | None = None) -> Detection:
     """Read, hash, decode and detect one file; failures come back as reasons, never exceptions.
     `known`: the file's sha256 as the caller hashed it, taken instead of hashing again when the
-    file read here still has the size and modification time it had then; with the bytes it
-    hashed (`known_hashes`), those are decoded instead of reading the file again while the file
-    still has that size and modification time."""
+    file read here still has the size and modification time it had then."""
     p = Path(path)
-    data = st = None
-    if known is not None and known.data is not None:
-        try:
-            st = os.stat(p)
-        except OSError:
-            st = None
-        if known.matches(st):           # the bytes it hashed are still the file's: not read again
-            data = known.data
-        else:
-            st = None
+    data, why, st = read_file_and_stat(p)
     if data is None:
-        data, why, st = read_file_and_stat(p)
-        if data is None:
-            return Detection.failure(p.name, why)
+        return Detection.failure(p.name, why)
     sha = known.sha256 if known is not None and known.matches(st) else sha256_hex(data)
     # Colour decode + cvtColor, as a user's own OpenCV code would do: the decoder's direct grey
     # output differs by one grey level in a third of the pixels and moves marginal corners.
@@ -264,12 +251,6 @@ def _job(p: Path, board: BoardSpec, settings: DetectorSettings, known: dict) -> 
     return str(p), board, settings, known.get(p.name)
 
 
-def _for_worker(job: tuple) -> tuple:
-    """A job without the kept file bytes: a worker reads the file itself (cheaper than sending it)."""
-    known = job[3]
-    return job if known is None or known.data is None else job[:3] + (known._replace(data=None),)
-
-
 def _first_then_choose(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: int):
     """Automatic choice of workers: (workers, the files still to do).  Starting the workers costs
     about `pool_start_estimate()` seconds once per process; the first two images are detected
@@ -289,7 +270,7 @@ def _first_then_choose(todo, job: Callable[[Path], tuple], sink: _Collector, nwo
 
 def _run_pool(todo, job: Callable[[Path], tuple], sink: _Collector, nworkers: int):
     ex = detection_pool(nworkers)
-    futs = {ex.submit(_work, _for_worker(job(p))): (p, st) for p, st in todo}
+    futs = {ex.submit(_work, job(p)): (p, st) for p, st in todo}
     try:
         for fut in as_completed(futs):
             p, st = futs[fut]

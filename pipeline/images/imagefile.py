@@ -146,30 +146,26 @@ def sha256_hex(data: bytes) -> str:
 
 class KnownHash(NamedTuple):
     """A file's sha256 as a caller hashed it, with the size and modification time it had then
-    (`known_hash`): detection takes the hash instead of computing it again while both still hold.
-    `data`: the bytes that were hashed, kept by `known_hashes` within its memory budget so that
-    detection in this process does not read the file a second time (never sent to a worker)."""
+    (`known_hash`): detection takes the hash instead of computing it again while both still hold,
+    so the hash a stage key was made from is the one detection records."""
 
     sha256: str
     size: int
     mtime_ns: int
-    data: bytes | None = None
 
     def matches(self, st: os.stat_result | None) -> bool:
         return st is not None and st.st_size == self.size and st.st_mtime_ns == self.mtime_ns
 
 
-def known_hash(path: str | os.PathLike, keep: bool = False) -> "KnownHash | Reason":
+def known_hash(path: str | os.PathLike) -> "KnownHash | Reason":
     """The sha256 of a regular image file with the stat it was taken under, or the Reason the
     entry is no readable image file (never opened when it is not a regular file: a FIFO would
     block).  The stat is taken before the bytes are read and checked again after: a file that
-    changed meanwhile is hashed again.  `keep`: the bytes read are kept in the KnownHash."""
+    changed meanwhile is hashed again."""
     why = entry_reason(path)
     if why is not None:
         return why
     try:
-        if keep:
-            return _read_and_hash(path)
         for _ in range(3):
             st = os.stat(path)
             sha = sha256_file(path)
@@ -181,35 +177,9 @@ def known_hash(path: str | os.PathLike, keep: bool = False) -> "KnownHash | Reas
         return unreadable_reason(exc)
 
 
-# Bytes `known_hashes` keeps in memory for detection (beyond it files are read again).
-KEEP_BYTES = 128 << 20
-
-
-def known_hashes(paths: Iterable[Path], keep_bytes: int = KEEP_BYTES) -> dict:
-    """{file name: `known_hash`} of every path; the files' bytes are kept in the KnownHash while
-    their total stays within `keep_bytes`, so that `detect_file` decodes them without reading
-    the files again (it checks the size and modification time first)."""
-    out, left = {}, keep_bytes
-    for p in paths:
-        k = out[p.name] = known_hash(p, keep=left > 0)
-        if isinstance(k, KnownHash) and k.data is not None:
-            left -= len(k.data)
-            if left < 0:       # over the budget with this one: keep the hash only
-                out[p.name] = k._replace(data=None)
-    return out
-
-
-def _read_and_hash(path) -> "KnownHash | Reason":
-    """known_hash reading the whole file once: its bytes, their hash and the stat of the open
-    file, checked again after the read."""
-    for _ in range(3):
-        data, why, st = read_file_and_stat(path)
-        if data is None:
-            return why
-        again = os.stat(path)
-        if (again.st_size, again.st_mtime_ns) == (st.st_size, st.st_mtime_ns):
-            return KnownHash(sha256_hex(data), st.st_size, st.st_mtime_ns, data)
-    return KnownHash(sha256_hex(data), -1, -1)      # still changing: detection reads it again
+def known_hashes(paths: Iterable[Path]) -> dict:
+    """{file name: `known_hash`} of every path."""
+    return {p.name: known_hash(p) for p in paths}
 
 
 def unreadable_reason(exc: OSError) -> Reason:

@@ -178,7 +178,6 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
 
     files = image_files(cfg.images)
     # Hashed once: the stage key's hashes are the ones detection records (imagefile.known_hash).
-    # Their bytes are kept (within imagefile.KEEP_BYTES) so that detection does not read them again.
     known = known_hashes(files)
     # An entry that is no readable file has its Reason instead, so the key still changes with it.
     hashes = {n: k.sha256 if isinstance(k, KnownHash) else str(k) for n, k in known.items()}

@@ -19,8 +19,11 @@ randomness comes from the `rng` passed in.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import cv2
 import numpy as np
 
+from pipeline.images.board import BoardSpec, board_image, load_board
 from pipeline.images.camera import CameraModel
 
 # Reflectance of ink and paper: real prints never reach 0 or 1, and a margin keeps noise unclipped.
@@ -49,13 +52,12 @@ class BoardTexture:
 
 def _spec(board):
     """A BoardSpec from a BoardSpec, a board-YAML mapping or a board YAML path."""
-    from pipeline.images.board import BoardSpec, load_board
     return board if isinstance(board, BoardSpec) else load_board(board)
 
 
 def pattern_origin_m(board) -> tuple[float, float]:
     """Board-frame (x, y) in metres of the printed pattern's top-left corner, derived from the
-    board's own object points (so it follows `pipeline.board`'s frame): for square boards one
+    board's own object points (so it follows `pipeline.images.board`'s frame): for square boards one
     square before the first inner corner, for marker boards the first marker's corner."""
     spec = _spec(board)
     _, pts = spec.object_points()
@@ -71,8 +73,6 @@ def board_texture(board, px_per_m: float = 6000.0, margin_m: float | None = None
     texels per metre, with a white paper margin (default: half a square or one marker length,
     enough for the detector's quiet zone).  `px_per_m` is adjusted so a square (or marker) spans a
     whole number of texels: the pattern edges then fall exactly on texel edges."""
-    import cv2
-    from pipeline.images.board import board_image
     spec = _spec(board)
     unit = spec.square_length_m if spec.square_length_m is not None else spec.marker_length_m
     ppm = max(1, int(round(unit * px_per_m))) / unit
@@ -150,7 +150,6 @@ class Renderer:
         """One 8-bit grey image (height, width).  `light` is the depth of the uneven-light gain
         field (0: uniform), `noise_sigma` the sensor noise in grey levels, `blur_sigma_px` the optical
         blur; `background` an optional float image (height, width) in [0, 1] replacing the clutter."""
-        import cv2
         cam, S = self.camera, self.S
         W, H = cam.width, cam.height
         X, Y, front, lam = self.board_coordinates(T_cam_board)
@@ -214,7 +213,6 @@ def light_field(W: int, H: int, rng: np.random.Generator, depth: float = 0.25) -
 def make_clutter(W: int, H: int, rng: np.random.Generator, n_shapes: int = 40) -> np.ndarray:
     """A busy but board-free background (reflectance in [0, 1]): smooth shading, ellipses, bars and
     lines of random grey levels."""
-    import cv2
     low = rng.uniform(0.2, 0.7, (4, 6)).astype(np.float32)
     bg = cv2.resize(low, (W, H), interpolation=cv2.INTER_CUBIC)
     for _ in range(n_shapes):

@@ -25,12 +25,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
 
 from pipeline.core import se3
 from pipeline.core.fileio import write_bytes_atomic, write_text_atomic
-from pipeline.core.setup import SETUPS, Setup, robot_side  # noqa: F401 - SETUPS: for callers
+from pipeline.core.setup import Setup
+from pipeline.images.board import board_to_dict, load_board
 from pipeline.images.camera import CameraModel, write_camera
+from pipeline.sim.render import Renderer, board_texture, pattern_origin_m
 
 DEFAULT_BOARD = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
                  "square_length_m": 0.03, "marker_length_m": 0.022}
@@ -50,7 +55,7 @@ class SimulatedPoses:
     (eye-to-hand); `T_fixed` is T_base_board or T_tcp_board respectively; `T_base_tcp` and
     `T_cam_board` are (n, 4, 4) true poses; `names` the image file names."""
 
-    setup: str
+    setup: Setup
     X: np.ndarray
     T_fixed: np.ndarray
     T_base_tcp: np.ndarray
@@ -59,36 +64,33 @@ class SimulatedPoses:
     seed: int
 
     def __post_init__(self):
-        # Stored as the plain string, so the ground truth reads and writes as before.
-        object.__setattr__(self, "setup", Setup.parse(self.setup).value)
+        object.__setattr__(self, "setup", Setup.parse(self.setup))
         n = len(self.names)
         if self.T_base_tcp.shape != (n, 4, 4) or self.T_cam_board.shape != (n, 4, 4):
             raise ValueError("T_base_tcp and T_cam_board must be (n, 4, 4) with n = len(names)")
 
     @property
     def name(self) -> str:
-        return Setup(self.setup).unknown_name
+        return self.setup.unknown_name
 
     @property
     def fixed_name(self) -> str:
-        return Setup(self.setup).world_name
+        return self.setup.world_name
 
     def chain_residual(self) -> tuple[float, float]:
         """Largest (rotation deg, translation mm) departure of the per-view fixed transform from
         `T_fixed`: zero up to rounding for the true poses."""
-        fixed = robot_side(self.T_base_tcp, self.setup) @ self.X @ self.T_cam_board
+        fixed = self.setup.robot_side(self.T_base_tcp) @ self.X @ self.T_cam_board
         return (float(np.max(se3.rotation_error_deg(self.T_fixed, fixed))),
                 float(np.max(se3.translation_error_mm(self.T_fixed, fixed))))
 
 
 def _rot(axis: str, deg: float) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
     return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
 
 
 def _board_extent(spec):
     """Corners (4, 3) of the printed pattern in the board frame, and its centre."""
-    from pipeline.sim.render import pattern_origin_m
     w, h = spec.size_m
     x0, y0 = pattern_origin_m(spec)
     corners = np.array([[x0, y0, 0], [x0 + w, y0, 0], [x0 + w, y0 + h, 0], [x0, y0 + h, 0]])
@@ -174,11 +176,10 @@ def _eye_to_hand_rig(rng: np.random.Generator, centre: np.ndarray):
 _RIGS = {Setup.EYE_IN_HAND: _eye_in_hand_rig, Setup.EYE_TO_HAND: _eye_to_hand_rig}
 
 
-def simulate_poses(seed: int = 0, setup: str = "eye-in-hand", n: int = 20, board=None,
+def simulate_poses(seed: int = 0, setup: Setup | str = Setup.EYE_IN_HAND, n: int = 20, board=None,
                    camera: CameraModel | None = None, rng: np.random.Generator | None = None,
                    ext: str = "png", **view_kwargs) -> SimulatedPoses:
     """True poses of a data set (core, no I/O)."""
-    from pipeline.images.board import load_board
     setup = Setup.parse(setup)
     spec = load_board(board if board is not None else DEFAULT_BOARD)
     camera = camera or default_camera()
@@ -190,7 +191,7 @@ def simulate_poses(seed: int = 0, setup: str = "eye-in-hand", n: int = 20, board
     # P @ X @ T_cam_board = T_fixed gives the robot side P; robot_side is its own inverse.
     T_base_tcp = setup.robot_side(T_fixed @ se3.inv(T_cam_board) @ se3.inv(X))
     names = tuple(f"img_{i:03d}.{ext}" for i in range(n))
-    return SimulatedPoses(setup.value, X, T_fixed, T_base_tcp, T_cam_board, names, int(seed))
+    return SimulatedPoses(setup, X, T_fixed, T_base_tcp, T_cam_board, names, int(seed))
 
 
 def perturb(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_mm: float) -> np.ndarray:
@@ -205,8 +206,6 @@ def perturb(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_mm: f
 
 # ------------------------------------------------------------------------------------ shell
 
-
-
 def pose_csv_text(names, T) -> str:
     """`image,x,y,z,rx,ry,rz` lines (m, UR rotation vector rad) of poses (n, 4, 4)."""
     rows = ["image,x,y,z,rx,ry,rz"]
@@ -216,7 +215,6 @@ def pose_csv_text(names, T) -> str:
 
 
 def _yaml(doc) -> str:
-    import yaml
     return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120)
 
 
@@ -237,7 +235,7 @@ class SimulatedDataset:
     T_cam_board_written: np.ndarray
 
 
-def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int = 20,
+def simulate_dataset(out_dir, seed: int = 0, setup: Setup | str = Setup.EYE_IN_HAND, n: int = 20,
                      render: bool = True, board=None, camera: CameraModel | None = None,
                      robot_noise=(0.0, 0.0), camera_noise=(0.0, 0.0), supersample: int = 3,
                      image_options: dict | None = None, config_camera: bool = True,
@@ -250,7 +248,6 @@ def simulate_dataset(out_dir, seed: int = 0, setup: str = "eye-in-hand", n: int 
     names camera.yaml (true intrinsics) or leaves the intrinsics to be estimated.  `progress`: an
     optional callable(i, n) after each image.
     """
-    from pipeline.images.board import board_to_dict, load_board
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     spec = load_board(board if board is not None else DEFAULT_BOARD)
@@ -287,7 +284,7 @@ def _ground_truth_doc(truth: SimulatedPoses, camera: CameraModel, board_doc: dic
                       camera_noise, render: bool) -> dict:
     """ground_truth.yaml: X and the fixed transform by name, the true camera and board, the seed
     and the noise written into the pose files (none on the camera poses when rendering)."""
-    return {"setup": truth.setup, "name": truth.name, "matrix": _mat(truth.X),
+    return {"setup": truth.setup.value, "name": truth.name, "matrix": _mat(truth.X),
             truth.fixed_name: _mat(truth.T_fixed), "camera": camera.to_dict(),
             "seed": int(truth.seed), "n": len(truth.names), "board": board_doc,
             "noise": {"robot_rot_deg": float(robot_noise[0]), "robot_trans_mm": float(robot_noise[1]),
@@ -300,7 +297,6 @@ def _write_images(img_dir: Path, truth: SimulatedPoses, spec, camera: CameraMode
                   rng: np.random.Generator, supersample: int, image_options: dict | None,
                   image_format: str, progress) -> Path:
     """Render every view into `img_dir`, each file complete as it appears; returns the folder."""
-    import cv2
     img_dir.mkdir(exist_ok=True)
     views = render_views(truth.T_cam_board, spec, camera, rng, supersample, image_options)
     params = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_format == "jpg" else []
@@ -312,11 +308,11 @@ def _write_images(img_dir: Path, truth: SimulatedPoses, spec, camera: CameraMode
     return img_dir
 
 
-def _config_doc(setup: str, config_camera: bool) -> dict:
+def _config_doc(setup: Setup, config_camera: bool) -> dict:
     """config.yaml of a rendered set: images and robot.csv paired by name, the ground truth named
     so the result is compared with it; camera.yaml only when `config_camera`; no method named (the
     default solver path)."""
-    cfg = {"setup": setup, "images": "images/", "board": "board.yaml"}
+    cfg = {"setup": setup.value, "images": "images/", "board": "board.yaml"}
     if config_camera:
         cfg["camera"] = "camera.yaml"
     cfg.update({"robot_poses": {"path": "robot.csv", "units": "m", "rotation": "rotvec",
@@ -330,8 +326,6 @@ def render_views(T_cam_board, board, camera: CameraModel, rng: np.random.Generat
     """Yield one 8-bit grey image per pose of `T_cam_board` (n, 4, 4), with per-view random blur
     (0.35-0.9 px), noise (0.8-2.5 grey levels), uneven light and exposure, and background clutter;
     `image_options` overrides any of `Renderer.render`'s keywords for every view."""
-    from pipeline.images.board import load_board
-    from pipeline.sim.render import Renderer, board_texture
     spec = load_board(board)
     T_cam_board = np.asarray(T_cam_board, dtype=float).reshape(-1, 4, 4)
     tex = board_texture(spec, px_per_m=_texture_density(camera, T_cam_board, supersample))
