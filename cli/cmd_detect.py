@@ -96,7 +96,8 @@ def board_cmd(
     margin_mm: float = typer.Option(10.0, "--margin-mm", help="White margin around the pattern, mm."),
 ) -> int:
     """Write a printable board image; its physical size is printed and stored in the PNG."""
-    from pipeline.images.board import load_board, write_board_image
+    from pipeline.images.board import load_board
+    from pipeline.images.board_image import write_board_image
 
     spec = load_board(board)
     info = write_board_image(output, spec, dpi=dpi, margin_m=margin_mm / 1000.0)

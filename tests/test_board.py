@@ -12,7 +12,8 @@ import pytest
 import yaml
 
 from cli.main import main
-from pipeline.images.board import BoardSpec, board_image, board_key, board_to_dict, build_board, load_board
+from pipeline.images.board import BoardSpec, board_key, board_to_dict, build_board, load_board
+from pipeline.images.board_image import board_image
 from pipeline.images.detect import detect_image
 from pipeline.core.errors import InputError
 

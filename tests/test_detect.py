@@ -11,7 +11,8 @@ import pytest
 import yaml
 
 from cli.main import main
-from pipeline.images.board import board_image, load_board
+from pipeline.images.board import load_board
+from pipeline.images.board_image import board_image
 from pipeline.images.detect import detect_image
 from pipeline.images.detect_folder import FolderStats, detect_folder
 from pipeline.images.detect_hints import dictionary_hint, require_usable

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.images.board import BoardSpec, board_image, load_board
+from pipeline.images.board import BoardSpec, load_board
+from pipeline.images.board_image import board_image
 from pipeline.images.camera import CameraModel
 
 # Reflectance of ink and paper: real prints never reach 0 or 1, and a margin keeps noise unclipped.
