@@ -12,8 +12,9 @@ import errno
 import hashlib
 import os
 import stat
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, NamedTuple
+from typing import Iterable
 
 import numpy as np
 
@@ -144,17 +145,18 @@ def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-class KnownHash(NamedTuple):
+@dataclass(frozen=True)
+class KnownHash:
     """A file's sha256 as a caller hashed it, with the size and modification time it had then
     (`known_hash`): detection takes the hash instead of computing it again while both still hold,
     so the hash a stage key was made from is the one detection records."""
 
     sha256: str
-    size: int
+    size_bytes: int
     mtime_ns: int
 
     def matches(self, st: os.stat_result | None) -> bool:
-        return st is not None and st.st_size == self.size and st.st_mtime_ns == self.mtime_ns
+        return st is not None and st.st_size == self.size_bytes and st.st_mtime_ns == self.mtime_ns
 
 
 def known_hash(path: str | os.PathLike) -> "KnownHash | Reason":
