@@ -2,7 +2,7 @@
 
     python examples/make_examples.py            # writes examples/eye_in_hand and examples/eye_to_hand
 
-Each example is a `handeye simulate --render` data set (pipeline.simulate.simulate_dataset) kept
+Each example is a `handeye simulate --render` data set (pipeline.sim.simulate.simulate_dataset) kept
 small for the repository: 16 views at 800x500, re-encoded as high-quality JPEG (quality 95), the
 intrinsics left to be estimated from the photos (camera.yaml holds the true ones for comparison),
 with ground_truth.yaml and config.yaml beside them.  `examples/real/` holds hand-written configs
