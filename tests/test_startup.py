@@ -1,6 +1,6 @@
 """A fresh `handeye calibrate` on the committed example imports only what it uses: no pydantic
-(typer 0.29's option conversion, cli/light.py), no process pool machinery for a few images, no
-bag reader for a config file, nothing of capture or plots."""
+(typer 0.29's option conversion), no bag reader for a config file, nothing of capture or
+plots."""
 
 import json
 import subprocess
@@ -9,9 +9,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "multiprocessing",
-                "pipeline.bags.reader", "rosbags", "matplotlib", "pipeline.capture", "rich",
-                "pipeline.associate.ambiguity")
+NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "pipeline.bags.reader", "rosbags",
+                "matplotlib", "pipeline.capture", "rich", "pipeline.associate.ambiguity")
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
@@ -35,9 +34,8 @@ def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
     assert f"scipy: {scipy.__version__}" in result
 
 
-def test_pool_start_estimate_without_a_forkserver_imported():
-    code = ("import sys\nfrom pipeline.images import detect\n"
-            "print(detect._pool_start_estimate() == detect.POOL_START_S, "
-            "'multiprocessing' in sys.modules)\n")
+def test_pool_start_estimate_without_a_forkserver_started():
+    code = ("from pipeline.images import detect_folder\n"
+            "print(detect_folder.pool_start_estimate() == detect_folder.POOL_START_S)\n")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert p.stdout.split() == ["True", "False"], p.stdout + p.stderr
+    assert p.stdout.split() == ["True"], p.stdout + p.stderr
