@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.bags.reader import COMPRESSED, IMAGE
 from pipeline.core.errors import InputError
 from pipeline.core.reasons import Reason
 
@@ -62,8 +63,6 @@ def _compressed(msg, topic: str):
 def image_array(msg, msgtype: str, topic: str):
     """(array, None) or (None, Reason) for one image message; InputError for a topic whose
     encoding handeye does not read."""
-    from pipeline.bags.reader import COMPRESSED, IMAGE
-
     if msgtype == IMAGE:
         return _raw(msg, topic)
     if msgtype == COMPRESSED:

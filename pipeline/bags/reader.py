@@ -16,7 +16,8 @@ import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.bags.paths import bag_path, is_bag  # noqa: F401 (here for the bag's readers)
+from pipeline.bags.paths import bag_path
+from pipeline.bags.tf import TfBuffer
 from pipeline.core.errors import InputError
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -143,12 +144,6 @@ class Bag:
             raise
 
 
-def stamp_ns(msg) -> int:
-    """The header stamp of a message (ROS 1 and ROS 2 stamps alike), ns."""
-    s = msg.header.stamp
-    return int(s.sec) * 1_000_000_000 + int(getattr(s, "nanosec", getattr(s, "nsec", 0)))
-
-
 # ------------------------------------------------------------------------------ what a bag holds
 
 @dataclass(frozen=True)
@@ -167,7 +162,7 @@ class BagSummary:
     ros: str                       # "ROS 1" | "ROS 2 (sqlite3)" | "ROS 2 (mcap)"
     duration_s: float
     topics: list
-    tf: object                     # a TfBuffer
+    tf: TfBuffer
 
     def text(self) -> str:
         """The topics table and the tf tree, as `handeye bag` prints them."""
@@ -193,8 +188,6 @@ def _storage(path: Path) -> str:
 def summarize(path, progress=None) -> BagSummary:
     """Topics (type, count, rate over the receive times), duration and the tf tree of a bag; one
     pass over the bag, deserializing only /tf and /tf_static. `progress()` is called per message."""
-    from pipeline.bags.tf import TfBuffer
-
     tf = TfBuffer()
     first, last = {}, {}
     with Bag(path) as bag:

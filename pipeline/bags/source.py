@@ -22,11 +22,20 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from pipeline.bags import reader as rd
+from pipeline.bags.images import camera_model, image_array
+from pipeline.bags.paths import bag_path
+from pipeline.bags.tf import TfBuffer, pose_row, rows_to_T, stamp_ns, transform_row
+from pipeline.core import se3
 from pipeline.core.errors import InputError
+from pipeline.core.fileio import sha256_path
+from pipeline.core.reasons import Reason
+from pipeline.poses.conventions import camera_direction_prior
+from pipeline.poses.readers import PoseSeries
 
 # How a pose series read from a bag reads to the convention check: fixed by the format.
 def _robot_form(what: str) -> dict:
@@ -52,7 +61,7 @@ class BagScan:
     sha256: str
     image_topic: str | None
     image_count: int
-    tf: object
+    tf: TfBuffer | None
     info_topic: str | None = None
     camera: object = None
     robot_frames: tuple | None = None
@@ -105,9 +114,7 @@ _SCANS: dict = {}
 def scan(cfg) -> BagScan:
     """The bag's choices and small topics (memoised per bag file state and options: the robot
     and camera sides of one run share one pass)."""
-    from pipeline.core.fileio import sha256_path
-
-    path = rd.bag_path(cfg.bag)
+    path = bag_path(cfg.bag)
     stat = [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in
             ([path] if path.is_file() else sorted(path.iterdir()))]
     memo = (str(path), tuple(stat), cfg.image_topic, cfg.robot_frames, cfg.robot_pose_topic,
@@ -119,8 +126,6 @@ def scan(cfg) -> BagScan:
 
 
 def _scan(path: Path, sha: str, cfg) -> BagScan:
-    from pipeline.bags.tf import TfBuffer
-
     with rd.Bag(path) as bag:
         topics = bag.topics
         s = BagScan(path, sha, None, 0, None)
@@ -198,11 +203,9 @@ def _choose_robot(bag, s: BagScan, cfg):
 
 def _read_pose_topic(bag, topic: str, role: str):
     """(header stamps s (n,), poses (n, 4, 4), stamps ns (n,)) of a pose topic, in bag order."""
-    from pipeline.bags.tf import pose_row, rows_to_T, transform_row
-
     t, rows = [], []
     for _, mtype, _, msg in bag.messages([topic]):
-        t.append(rd.stamp_ns(msg))
+        t.append(stamp_ns(msg))
         rows.append(pose_row(msg.pose) if mtype == rd.POSE_STAMPED else transform_row(msg.transform))
     if len(t) < 2:
         raise InputError(f"pose topic '{topic}' holds {len(t)} messages; expected a stream",
@@ -216,9 +219,6 @@ def _camera_poses(bag, topic: str):
     pipeline drops repeated stamps with their reason).  The pose is the board in the header's
     (camera) frame; read inverted only where cheirality is decisive the other way round
     (pipeline.poses.conventions.camera_direction_prior)."""
-    from pipeline.core import se3
-    from pipeline.poses.conventions import camera_direction_prior
-
     t_s, T, t_ns = _read_pose_topic(bag, topic, "camera_pose_topic")
     names, seen = [], {}
     for n in t_ns:
@@ -234,8 +234,6 @@ def _camera_poses(bag, topic: str):
 
 
 def _read_camera_info(bag, s: BagScan):
-    from pipeline.bags.images import camera_model
-
     infos = bag.topics_of(rd.CAMERA_INFO)
     topic = info_topic_for(s.image_topic, infos)
     if topic is None:
@@ -258,8 +256,6 @@ def _read_camera_info(bag, s: BagScan):
 def robot_series(s: BagScan):
     """The robot poses T_base_tcp as a PoseSeries: the tf chain evaluated at its own stamps
     (every stamp of a dynamic edge on it), or the pose topic's poses."""
-    from pipeline.poses.readers import PoseSeries
-
     if s.robot_pose is not None:
         T, t = s.robot_pose
     else:
@@ -277,26 +273,10 @@ def robot_series(s: BagScan):
 def camera_series(s: BagScan):
     """The camera pose topic's T_cam_board as a PoseSeries (named after topic and stamp, timed by
     the header stamps), for pipeline.run.inputs.camera_from_series."""
-    from pipeline.poses.readers import PoseSeries
-
     T, t, names, notes = s.camera_pose
     return PoseSeries(T, t, names, str(s.path),
                       _pose_form(f"pose topic {s.camera_pose_topic}", "camera", "T_cam_board", notes),
                       "camera")
-
-
-def robot_side(cfg):
-    """pipeline.run.inputs.RobotSide of a bag's robot poses."""
-    from pipeline.run.cache import stage_key
-    from pipeline.run.inputs import RobotSide
-
-    s = scan(cfg)
-    series = robot_series(s)
-    return RobotSide(series, stage_key("robot-bag", s.key),
-                     {"bag": {"path": str(s.path), "sha256": s.sha256, "robot": s.robot_what,
-                              "image_topic": s.image_topic, "camera_info_topic": s.info_topic,
-                              "camera_pose_topic": s.camera_pose_topic,
-                              "notes": list(s.notes) + s.camera_notes}})
 
 
 # ------------------------------------------------------------------------------- camera frames
@@ -309,7 +289,6 @@ def frame_name(topic: str, t_ns: int) -> str:
 def _detect_one(arr, why, board, name: str, sha: str, settings):
     import cv2
 
-    from pipeline.core.reasons import Reason
     from pipeline.images import detect as det
 
     if arr is None:
@@ -328,19 +307,17 @@ def _detect_one(arr, why, board, name: str, sha: str, settings):
     return d if thumb is None else d.replace(thumbnail_jpeg=thumb)
 
 
-def detect_frames(s: BagScan, board, progress: bool = False):
+def detect_frames(s: BagScan, board, tick: Callable[[], None] = lambda: None):
     """[(Detection, t_s)] of every frame on the image topic, in bag order: each frame decoded,
-    hashed and detected as it is read, then let go (pipeline.images.detect on the array)."""
-    from pipeline.bags.images import image_array
+    hashed and detected as it is read, then let go (pipeline.images.detect on the array);
+    `tick()` after each frame."""
     from pipeline.images.detect import DetectorSettings
-    from pipeline.run.cache import Progress
 
     settings = DetectorSettings()
     out, seen = [], {}
-    with Progress(progress) as prog, rd.Bag(s.path) as bag:
-        tick = prog.task("reading bag", s.image_count)
+    with rd.Bag(s.path) as bag:
         for topic, mtype, t_ns, msg in bag.messages([s.image_topic]):
-            stamp = rd.stamp_ns(msg) or t_ns          # an unstamped frame: its receive time
+            stamp = stamp_ns(msg) or t_ns          # an unstamped frame: its receive time
             name = frame_name(topic, stamp)
             seen[name] = seen.get(name, 0) + 1
             if seen[name] > 1:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.associate.interpolate import interpolate_poses
 from pipeline.core import se3
 from pipeline.core.errors import InputError
 
@@ -28,6 +29,12 @@ def pose_row(pose) -> list:
     """geometry_msgs/Pose -> [x, y, z, qx, qy, qz, qw]."""
     p, q = pose.position, pose.orientation
     return [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
+
+
+def stamp_ns(msg) -> int:
+    """The header stamp of a message (ROS 1 and ROS 2 stamps alike), ns."""
+    s = msg.header.stamp
+    return int(s.sec) * 1_000_000_000 + int(getattr(s, "nanosec", getattr(s, "nsec", 0)))
 
 
 def rows_to_T(rows, what: str) -> np.ndarray:
@@ -72,8 +79,6 @@ class TfBuffer:
         self.edges: dict[str, _Edge] = {}          # child -> its edge (a tree: one parent each)
 
     def add(self, msg, static: bool):
-        from pipeline.bags.reader import stamp_ns
-
         for ts in msg.transforms:
             parent, child = _strip(ts.header.frame_id), _strip(ts.child_frame_id)
             e = self.edges.get(child)
@@ -140,8 +145,6 @@ class TfBuffer:
 
     def lookup(self, a: str, b: str, t_s, max_gap_s: float | None = None):
         """(T_a_b (m, 4, 4), keep (m,), reasons {index: why}) at the times `t_s` (seconds)."""
-        from pipeline.associate.interpolate import interpolate_poses
-
         t = np.atleast_1d(np.asarray(t_s, float))
         up, down = self.path(a, b)
         T = np.broadcast_to(np.eye(4), (len(t), 4, 4)).copy()

@@ -10,21 +10,16 @@ stage finishes, so a killed run loses at most the stage it was in.  Without a wo
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TypeVar
 
-from pipeline.core.fileio import make_dirs, plain, read_yaml, sha256_file, write_text_atomic, write_yaml
+from pipeline.core.fileio import make_dirs, read_yaml, sha256_file, write_text_atomic, write_yaml
+from pipeline.core.keys import stage_key
 
 T = TypeVar("T")
-
-
-def stage_key(*parts) -> str:
-    """sha256 of the parts (any plain data: hashes, options, earlier stages' keys)."""
-    return hashlib.sha256(json.dumps(plain(list(parts)), sort_keys=True).encode()).hexdigest()
 
 
 @dataclass(frozen=True)

@@ -12,17 +12,22 @@ pairing by index still lines the i-th image up with the i-th robot row.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from pipeline import __version__
+from pipeline.associate import pairing
+from pipeline.bags import source as bags
 from pipeline.core.errors import DetectionError, InputError
-from pipeline.core.fileio import read_yaml, sha256_file, sha256_path, write_yaml
+from pipeline.core.fileio import plain, read_yaml, sha256_file, sha256_path, write_yaml
+from pipeline.core.keys import stage_key
 from pipeline.core.reasons import Reason, count_reasons, describe_counts
 from pipeline.core.samples import Sample, Samples
+from pipeline.output.result import intrinsics_block
 from pipeline.poses.readers import PoseSeries, read_poses
-from pipeline.run.cache import Product, StageRunner, stage_key, yaml_product
+from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
 from pipeline.run.config import CalibrationConfig
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -69,9 +74,7 @@ class CameraSide:
 
 def read_robot(cfg: CalibrationConfig) -> RobotSide:
     if cfg.bag is not None:
-        from pipeline.bags.source import robot_side
-
-        return robot_side(cfg)      # tf chain or pose topic (pipeline.bags)
+        return robot_from_bag(cfg)
     spec = cfg.robot_poses
     series = read_poses(spec.path, "robot", **spec.read_options())
     h = sha256_path(spec.path)
@@ -79,13 +82,21 @@ def read_robot(cfg: CalibrationConfig) -> RobotSide:
                      {"robot_poses": {"path": str(spec.path), "sha256": h, "form": series.form}})
 
 
+def robot_from_bag(cfg: CalibrationConfig) -> RobotSide:
+    """A bag's robot poses: the tf chain or the pose topic (pipeline.bags.source)."""
+    s = bags.scan(cfg)
+    return RobotSide(bags.robot_series(s), stage_key("robot-bag", s.key),
+                     {"bag": {"path": str(s.path), "sha256": s.sha256, "robot": s.robot_what,
+                              "image_topic": s.image_topic, "camera_info_topic": s.info_topic,
+                              "camera_pose_topic": s.camera_pose_topic,
+                              "notes": list(s.notes) + s.camera_notes}})
+
+
 # ------------------------------------------------------------------------------ camera times
 
 def camera_times(cfg: CalibrationConfig, names: list[str] | None, own_t_s) -> tuple:
     """(times on the camera clock or None, where they came from): the image-times sidecar CSV (or
     a folder of images timed by EXIF), a pattern over the sample names, or the pose file's own."""
-    from pipeline.associate import pairing
-
     if cfg.image_times is None and cfg.image_time_pattern is None:
         return (None, None) if own_t_s is None else (np.asarray(own_t_s, float), "camera file times")
     if names is None:
@@ -107,8 +118,6 @@ def camera_times(cfg: CalibrationConfig, names: list[str] | None, own_t_s) -> tu
 def _with_times(samples: list[Sample], t_s) -> list[Sample]:
     if t_s is None:
         return samples
-    from dataclasses import replace
-
     return [replace(s, t_s=float(t)) for s, t in zip(samples, t_s)]
 
 
@@ -168,7 +177,6 @@ def image_files(folder: Path) -> list[Path]:
 
 
 def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
-    from pipeline import __version__
     from pipeline.images import detect as det
     from pipeline.images.board import board_key
 
@@ -202,7 +210,6 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
 
 def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
     from pipeline.images.intrinsics import CameraModel, calibrate_intrinsics, read_camera, write_camera
-    from pipeline.output.result import intrinsics_block
 
     if cfg.camera is not None:
         cam = read_camera(cfg.camera)
@@ -240,8 +247,6 @@ def _board_poses(runner: StageRunner, dets, camera, camera_key, board=None):
 
 
 def board_pose_as_dict(p) -> dict:
-    from pipeline.core.fileio import plain
-
     d = {f: plain(getattr(p, f)) for f in ("image", "T_cam_board", "rms_px", "ambiguous", "ok",
                                            "rms_alt_px", "n_points", "T_cam_board_alt",
                                            "candidates")}
@@ -312,8 +317,6 @@ def _view_samples(poses, by_name: dict) -> list[Sample]:
 def _detect_bag(runner: StageRunner, scan, board, progress: bool):
     """The detect stage over a bag's image topic: [(Detection, header stamp s)], frames decoded
     and detected as they stream (pipeline.bags.source.detect_frames); kept like a folder's."""
-    from pipeline import __version__
-    from pipeline.bags.source import detect_frames
     from pipeline.images import detect as det
     from pipeline.images.board import board_key
 
@@ -329,7 +332,12 @@ def _detect_bag(runner: StageRunner, scan, board, progress: bool):
 
     return runner.run("detect", (board_key(board), scan.sha256, scan.image_topic, __version__,
                                  det.DetectorSettings().to_dict(), det.SCHEMA, det.CACHE_VERSION),
-                      lambda: detect_frames(scan, board, progress), Product(save, load))
+                      lambda: _detect_frames(scan, board, progress), Product(save, load))
+
+
+def _detect_frames(scan, board, progress: bool):
+    with Progress(progress) as prog:
+        return bags.detect_frames(scan, board, prog.task("reading bag", scan.image_count))
 
 
 def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
@@ -337,13 +345,11 @@ def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool)
     camera_info, a camera file, or estimated) -> board poses; one Sample per frame, timed by its
     header stamp.  A camera pose topic instead: its poses, as a camera pose file's
     (camera_from_series)."""
-    from pipeline.bags.source import camera_series, scan as scan_bag
     from pipeline.images.board import board_to_dict, load_board
-    from pipeline.output.result import intrinsics_block
 
-    scan = scan_bag(cfg)
+    scan = bags.scan(cfg)
     if scan.camera_pose_topic is not None:       # T_cam_board from a pose topic: no images
-        return camera_from_series(cfg, camera_series(scan), stage_key("camera-bag", scan.key), {},
+        return camera_from_series(cfg, bags.camera_series(scan), stage_key("camera-bag", scan.key), {},
                                   times_source=f"header stamps of {scan.camera_pose_topic}")
     if cfg.board is None:
         raise InputError(f"expected a board (--board BOARD.yaml) to detect in the frames on "
