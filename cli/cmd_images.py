@@ -90,11 +90,10 @@ def simulate_cmd(
     """Write a synthetic hand-eye data set with ground truth (poses; photos with --render)."""
     from pipeline.core.errors import InputError
     from pipeline.images.intrinsics import read_camera
-    from pipeline.core.setup import SETUPS
+    from pipeline.core.setup import Setup
     from pipeline.sim.simulate import default_camera, simulate_dataset
 
-    if setup not in SETUPS:
-        raise InputError(f"expected one of {', '.join(SETUPS)}, got {setup!r}", field="--setup")
+    Setup.parse(setup, field="--setup")
     if n < 3:
         raise InputError(f"expected at least 3 views, got {n}", field="--n")
     if min(robot_noise_deg, robot_noise_mm, camera_noise_deg, camera_noise_mm) < 0:

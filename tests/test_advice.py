@@ -11,7 +11,7 @@ import pytest
 from fixtures.scenes import make_scene
 from pipeline.assess import advice as adv
 from pipeline.core import se3
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
 
 
 def _flat_scene(seed=0, setup="eye-in-hand", n=12):
@@ -25,7 +25,7 @@ def _flat_scene(seed=0, setup="eye-in-hand", n=12):
         w = np.r_[rng.uniform(-0.35, 0.35, 2), 0.0]
         P.append(P0 @ se3.make_T(se3.so3_exp(w), rng.normal(0, 0.02, 3)))
     P = np.asarray(P)
-    C = se3.inv(s.X) @ se3.inv(robot_side(P, setup)) @ s.W
+    C = se3.inv(s.X) @ se3.inv(Setup(setup).robot_side(P)) @ s.W
     return P, C, s.X
 
 
@@ -46,7 +46,7 @@ def test_model_spread_matches_the_chain_least_squares():
 
     deg, mm = 0.05, 0.3
     s0 = make_scene(n=12, seed=5)
-    Q = robot_side(s0.T_base_tcp, "eye-in-hand")
+    Q = Setup("eye-in-hand").robot_side(s0.T_base_tcp)
     J = adv._jacobian(Q, s0.X, s0.T_cam_board, s0.W)
     r_pred, t_pred = adv.spread(J, np.radians(deg), mm / 1000.0)
     dr, dt = [], []
@@ -75,9 +75,9 @@ def test_views_about_the_missing_axis_help_most():
     assert "z axis" in steps[0]["action"]                      # best first: the missing one
     assert steps[0]["predicted"] < steps[-1]["predicted"] < steps[0]["now"] + 1e-9
     # The proposed views close the chain with the truth (the camera sees the same board).
-    W = adv._world(robot_side(P, "eye-in-hand"), X, C)
+    W = adv._world(Setup("eye-in-hand").robot_side(P), X, C)
     Pn, Cn = adv.proposed_views(P, X, W, "eye-in-hand", cov["missing_axis"])
-    assert np.allclose(robot_side(Pn, "eye-in-hand") @ X @ Cn, W, atol=1e-9)
+    assert np.allclose(Setup("eye-in-hand").robot_side(Pn) @ X @ Cn, W, atol=1e-9)
     # Turning about the board keeps its origin where it was in the camera's view depth.
     assert np.allclose(np.linalg.norm(Cn[:, :3, 3], axis=1)[:2],
                        np.linalg.norm(C[0, :3, 3]), rtol=1e-9)
@@ -85,7 +85,7 @@ def test_views_about_the_missing_axis_help_most():
 
 def test_distance_model_and_view_limit():
     s = make_scene(n=10, seed=2, camera_noise_deg=0.02, camera_noise_mm=0.2)
-    Q = robot_side(s.T_base_tcp, "eye-in-hand")
+    Q = Setup("eye-in-hand").robot_side(s.T_base_tcp)
     J = adv._jacobian(Q, s.X, s.T_cam_board, s.W)
     near = adv.distance_for_target(J, 1e-3, 1e-3, 0.5, 5.0, 1.0, target_mm=3.0, low_m=0.1)
     assert near["distance_m"] is not None and near["distance_m"] < 1.0

@@ -13,7 +13,7 @@ from pipeline.assess.chain import (FirstOrderPoses, _projection_with_jacobian, c
                                    refine_reprojection, robust_least_squares)
 from pipeline.assess.uncertainty import bootstrap, chain_solver_many
 from pipeline.core import se3
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
 from pipeline.images.intrinsics import CameraModel
 from pipeline.solve.motions import (_chain_normal_equations, _chain_residual_jacobian,
                                     refine_chain_many)
@@ -45,7 +45,7 @@ def test_batched_chain_least_squares_recovers_the_truth():
     """Noise-free chains from a start a few degrees and centimetres off: every problem lands on
     the true X and W."""
     s = make_scene(12, 4, "eye-in-hand", depth_m=(0.4, 0.6))
-    P = robot_side(s.T_base_tcp, "eye-in-hand")
+    P = Setup("eye-in-hand").robot_side(s.T_base_tcp)
     W_true = P[0] @ s.X @ s.T_cam_board[0]
     idx = np.array([np.arange(12), np.r_[0:6, 7:12, 6], np.arange(11, -1, -1)])
     start = se3.T_from_rotvec([0.01, -0.02, 0.015], [0.03, -0.02, 0.04])
@@ -158,7 +158,7 @@ def test_batched_board_pose_draws_give_the_one_at_a_time_bootstrap():
     bootstrap's figures are the same, and the shared tilt widens them."""
     s = make_scene(14, 2, "eye-in-hand", depth_m=(0.4, 0.6), camera_noise_deg=0.03, camera_noise_mm=0.2)
     Tb, Tc = s.T_base_tcp, s.T_cam_board
-    P = robot_side(Tb, "eye-in-hand")
+    P = Setup("eye-in-hand").robot_side(Tb)
     X, W, _ = refine_chain_many(P[None], Tc[None], s.X, P[0] @ s.X @ Tc[0], iterations=50)
     many = chain_solver_many("eye-in-hand", X[0], W[0])
     hook = _Tilt(Tc, np.radians(0.05))

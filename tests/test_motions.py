@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
-from pipeline.core.setup import SETUPS
+from pipeline.core.setup import Setup
 from pipeline.solve.motions import (HandEyeSolution, check_observable, motion_pairs,
                               motions_from_poses, observability, solve_poses, solve_robot_world,
                               unknown_name, world_name)
@@ -96,7 +96,7 @@ def test_max_pairs_is_a_seeded_subset_in_order():
     assert idx == sorted(idx)
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_motions_satisfy_AX_XB(setup):
     T_base_tcp, T_cam_board = scene(setup)
     A, B = motions_from_poses(T_base_tcp, T_cam_board, setup, motion_pairs(20))
@@ -151,7 +151,7 @@ def test_solve_poses_refuses_one_axis_robot_motion():
 
 # ------------------------------------------------------------------------------- solve_poses
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_solve_poses_noise_free_both_setups(setup):
     T_base_tcp, T_cam_board = scene(setup)
     sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, method="batch")
@@ -176,7 +176,7 @@ def test_solve_poses_noise_free_both_setups(setup):
     assert sol.board_rot_deg.shape == (20,) and sol.board_trans_mm.max() < 1e-8
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_solve_poses_default_new_mean_recovers_X(setup):
     T_base_tcp, T_cam_board = scene(setup, n=12)
     sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, pair_scheme="consecutive",
@@ -195,7 +195,7 @@ POSE_NOISE_BOUNDS = {m: (0.1, 1.5) for m in ("kronecker", "kronecker-2step", "ts
 POSE_NOISE_BOUNDS.update({"batch": (0.6, 4.0), "new-mean": (0.6, 12.0)})
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_solve_poses_with_noise(setup):
     T_base_tcp, T_cam_board = scene(setup, n=25, seed=8, noise=(np.radians(0.05), 5e-4))
     sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, method="kronecker", refine=False)
@@ -238,7 +238,7 @@ def test_solve_poses_input_errors():
 
 # ------------------------------------------------------------------------------- robot-world
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 @pytest.mark.parametrize("method", ["shah", "li"])
 def test_solve_robot_world_recovers_X_and_board(setup, method):
     T_base_tcp, T_cam_board = scene(setup, n=15)
@@ -328,7 +328,7 @@ def test_solve_poses_lag_pairs_on_a_stream():
     assert sol.diagnostics["n_motions"] == 50 and sol.diagnostics["pair_scheme"] == "lag"
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_refinement_removes_the_new_mean_translation_bias(setup):
     """The pose-level solve polishes its new mean on the chains: noise-free, the paper's closed
     form alone (converge=False) is millimetres off and the polish lands on X exactly; the default
@@ -347,7 +347,7 @@ def test_refinement_removes_the_new_mean_translation_bias(setup):
     assert ref["rms_after_mm"] < 1e-8 < ref["rms_before_mm"]
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_refinement_with_pose_noise_beats_the_closed_form(setup):
     T_base_tcp, T_cam_board = scene(setup, n=25, seed=8, noise=(np.radians(0.05), 5e-4))
     sol = solve_poses(T_base_tcp, T_cam_board, setup=setup, others=False, converge=False)

@@ -9,7 +9,7 @@ import pytest
 from pipeline.assess.verdict import judge
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
 from pipeline.sim.simulate import perturb, simulate_poses, pose_csv_text
 from pipeline.solve.motions import solve_poses
 from pipeline.solve.robust import consensus, solve_with_consensus
@@ -73,7 +73,7 @@ def test_no_consensus_is_refused_with_figures():
     sp, P, C, rng = _noisy(3, n=20)
     Cg, _ = _gross(C, rng, 0.75)
     with pytest.raises(SolveError, match="no consensus") as e:
-        consensus(robot_side(P, "eye-in-hand"), Cg)
+        consensus(Setup("eye-in-hand").robot_side(P), Cg)
     assert e.value.figures["n_samples"] == 20
 
 

@@ -12,7 +12,7 @@ import yaml
 
 from pipeline.core import se3
 from pipeline.images.intrinsics import CameraModel, read_camera
-from pipeline.core.setup import SETUPS
+from pipeline.core.setup import Setup
 from pipeline.sim.simulate import default_camera, simulate_dataset, simulate_poses
 
 SMALL_CAMERA = CameraModel.from_params(400.0, 399.0, 241.2, 148.7, [-0.1, 0.07, 0.0004, -0.0003, 0.0],
@@ -32,7 +32,7 @@ def _read_pose_csv(path: Path):
     return names, se3.T_from_ur_pose(vals)
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_chain_exact_in_memory_and_in_files(tmp_path, setup):
     ds = simulate_dataset(tmp_path, seed=3, setup=setup, n=15, render=False)
     t = ds.truth
@@ -92,7 +92,7 @@ def test_pose_noise_levels(tmp_path):
     assert gt["noise"]["robot_trans_mm"] == 1.0
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_views_diverse_and_board_in_image(setup):
     from pipeline.images.board import load_board
     from pipeline.sim.simulate import DEFAULT_BOARD

@@ -30,7 +30,7 @@ import numpy as np
 from pipeline.assess.uncertainty import error_at_distance_mm
 from pipeline.core import se3
 from pipeline.core.motion import motion_pairs, robot_motions
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
 from pipeline.core.stats import median
 
 MODEL_NOTE = ("linearised chain model, noise taken from the residuals; robot-pose errors and "
@@ -46,7 +46,7 @@ AXIS_NAMES = ("x", "y", "z")
 def rotation_coverage(T_base_tcp, setup: str) -> dict:
     """The robot motions' rotation-axis scatter: eigenvalues (ascending, sum 1), the principal
     directions (rows, in the motion frame), the missing axis and the motion angles (deg)."""
-    P = robot_side(np.asarray(T_base_tcp, float), setup)
+    P = Setup(setup).robot_side(np.asarray(T_base_tcp, float))
     if len(P) > MAX_AXIS_SAMPLES:
         P = P[np.linspace(0, len(P) - 1, MAX_AXIS_SAMPLES).round().astype(int)]
     A = robot_motions(P, motion_pairs(len(P)))
@@ -133,7 +133,7 @@ def proposed_views(T_base_tcp, X, W, setup: str, axis, tilt_deg: float = TILT_DE
             M = se3.make_T(R, c - R @ c)
             Pn.append(M @ ref)
     Pn = np.asarray(Pn)
-    Cn = se3.inv(X) @ se3.inv(robot_side(Pn, setup)) @ W
+    Cn = se3.inv(X) @ se3.inv(Setup(setup).robot_side(Pn)) @ W
     return Pn, Cn
 
 
@@ -179,7 +179,7 @@ def axis_steps(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, 
     """Views tilted about each principal direction of the rotation axes, best first: what the
     model predicts for the error at the working distance after adding them."""
     P, C, X = np.asarray(T_base_tcp, float), np.asarray(T_cam_board, float), np.asarray(X, float)
-    Q = robot_side(P, setup)
+    Q = Setup(setup).robot_side(P)
     W = _world(Q, X, C)
     sr, st = noise_of(Q, X, C, W)
     r0, t0 = spread(_jacobian(Q, X, C, W), sr, st)
@@ -187,7 +187,7 @@ def axis_steps(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, 
     out = []
     for k, axis in enumerate(np.asarray(coverage["directions"])):
         Pn, Cn = proposed_views(P, X, W, setup, axis)
-        J = _jacobian(np.concatenate([Q, robot_side(Pn, setup)]), X, np.concatenate([C, Cn]), W)
+        J = _jacobian(np.concatenate([Q, Setup(setup).robot_side(Pn)]), X, np.concatenate([C, Cn]), W)
         r1, t1 = spread(J, sr, st)
         rot, tr = rotation_deg * r1 / r0, translation_mm * t1 / t0
         name = axis_name(axis, coverage["frame"])
@@ -212,7 +212,7 @@ def min_view_distance_m(board_extent_m: float, fx_px: float, width_px: float,
 def distance_step(T_base_tcp, T_cam_board, X, setup, rotation_deg, translation_mm, distance_m,
                   target_mm, low_m: float = 0.1) -> dict:
     P, C, X = np.asarray(T_base_tcp, float), np.asarray(T_cam_board, float), np.asarray(X, float)
-    Q = robot_side(P, setup)
+    Q = Setup(setup).robot_side(P)
     W = _world(Q, X, C)
     sr, st = noise_of(Q, X, C, W)
     d = distance_for_target(_jacobian(Q, X, C, W), sr, st, rotation_deg, translation_mm, distance_m,

@@ -4,7 +4,7 @@ world pose, the refinement of X on that reprojection, and intrinsics draws for t
 Frames and units (docs/conventions.md): `T_base_tcp` robot poses, `X` the setup's unknown
 (`T_tcp_cam` or `T_base_cam`), `T_world_board` the constant pose the chain closes on
 (`T_base_board` eye-in-hand, `T_tcp_board` eye-to-hand); the chain predicts
-`T_cam_board = inv(X) @ inv(P) @ T_world_board` with `P = robot_side(T_base_tcp, setup)`.  Board
+`T_cam_board = inv(X) @ inv(P) @ T_world_board` with `P = Setup(setup).robot_side(T_base_tcp)`.  Board
 corners in metres (board frame), image points in pixels.
 
 Pure cores: arrays in, arrays out.
@@ -15,12 +15,12 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.core import se3
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
 
 
 def predicted_T_cam_board(T_base_tcp, X, T_world_board, setup):
-    """`T_cam_board` the chain predicts: inv(X) @ inv(T_r) @ T_world_board, T_r = robot_side(T_base_tcp, setup)."""
-    return se3.inv(X) @ se3.inv(robot_side(T_base_tcp, setup)) @ T_world_board
+    """`T_cam_board` the chain predicts: inv(X) @ inv(T_r) @ T_world_board, T_r = Setup(setup).robot_side(T_base_tcp)."""
+    return se3.inv(X) @ se3.inv(Setup(setup).robot_side(T_base_tcp)) @ T_world_board
 
 
 def chain_reprojection(camera, object_points, corners_px, T_base_tcp, X, T_world_board, setup):
@@ -199,7 +199,7 @@ def refine_reprojection(camera, object_points, corners_px, T_base_tcp, X0, T_wor
     order in the step: the minimum reached is the same as with an exact or finite-difference
     Jacobian, only the steps towards it differ).
     """
-    T_r_inv = se3.inv(robot_side(T_base_tcp, setup))
+    T_r_inv = se3.inv(Setup(setup).robot_side(T_base_tcp))
     obj = [np.asarray(o, float).reshape(-1, 3) for o in object_points]
     # Every image's corners in one array (with the image each came from), projected in one call
     # per evaluation: the same residual, image by image, as a loop over the images would give.

@@ -36,7 +36,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, SolveError
-from pipeline.core.setup import SETUPS, robot_side
+from pipeline.core.setup import Setup
 from pipeline.core.stats import median, nanmedian, quantile
 from pipeline.solve.motions import refine_chain_many  # noqa: F401  (the one chain least squares; re-exported)
 
@@ -318,11 +318,11 @@ def chain_solver_many(setup: str, X0: np.ndarray, W0: np.ndarray) -> SolveMany:
     re-solving with it spreads exactly what the reported X is; the closed-form start of each subset
     changes only where the iteration starts, not the minimum it reaches.
     """
-    if setup not in SETUPS:
+    if setup not in tuple(Setup):
         raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
 
     def solve_many(T_base_tcp, T_cam_board):
-        P = robot_side(np.asarray(T_base_tcp, float), setup)
+        P = Setup(setup).robot_side(np.asarray(T_base_tcp, float))
         X, _, ok = refine_chain_many(P, T_cam_board, X0, W0)
         X[~ok] = np.nan
         return X

@@ -45,7 +45,7 @@ from pipeline.core import se3
 from pipeline.core.errors import SyncError
 from pipeline.core.motion import camera_motions, robot_motions
 from pipeline.core.reasons import Reason
-from pipeline.core.setup import SETUPS
+from pipeline.core.setup import Setup
 from pipeline.core.stats import median, nanmedian
 
 VERDICTS = ("ok", "suspect", "wrong")
@@ -401,7 +401,7 @@ def check_pairing(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", pairs=Non
     """
     if on_fail not in ("raise", "return"):
         raise ValueError(f"on_fail must be 'raise' or 'return', got {on_fail!r}")
-    if setup not in SETUPS:
+    if setup not in tuple(Setup):
         raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
     Tr, Tc = _paired_stacks(T_base_tcp, T_cam_board)
     n = len(Tr)

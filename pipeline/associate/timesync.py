@@ -44,7 +44,7 @@ from pipeline.associate.pair_check import screw_invariants
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
 from pipeline.core.motion import camera_motions, lag_pairs, robot_motions
-from pipeline.core.setup import SETUPS, robot_side
+from pipeline.core.setup import Setup
 from pipeline.solve.axxb import solve_axxb
 from pipeline.solve.motions import observability
 
@@ -73,8 +73,8 @@ class OffsetEstimate:
     diagnostics: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.setup not in SETUPS:
-            raise ValueError(f"setup must be one of {SETUPS}, got {self.setup!r}")
+        if self.setup not in tuple(Setup):
+            raise ValueError(f"setup must be one of {', '.join(Setup)}, got {self.setup!r}")
         if not np.isfinite(self.offset_s) or not np.isfinite(self.coarse_offset_s):
             raise ValueError("offsets must be finite")
         lo, hi = self.ci_s
@@ -390,7 +390,7 @@ class _LagProblem:
     def A_at(self, o: float) -> np.ndarray:
         Tr = np.broadcast_to(np.eye(4), (len(self.cam_t_s), 4, 4)).copy()
         Tr[self.used], _ = pair_at_offset(self.robot_T, self.robot_t_s, self.cam_t_s[self.used], o)
-        return robot_motions(robot_side(Tr, self.setup), self.pairs)
+        return robot_motions(Setup(self.setup).robot_side(Tr), self.pairs)
 
     def consistent(self, o: float, cut: float = 5.0) -> np.ndarray:
         """Pairs whose rotation angle and screw pitch agree between robot and camera (X-free)."""
@@ -725,8 +725,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     inside the search window or the motion cannot determine the offset (also where the joint fit
     still ends on its window's edge after moving the window twice).
     """
-    if setup not in SETUPS:
-        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
+    if setup not in tuple(Setup):
+        raise ValueError(f"setup must be one of {', '.join(Setup)}, got {setup!r}")
     if coarse is None:
         coarse = coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s,
                                lags_s=lags_s, refine_window_s=refine_window_s,

@@ -92,7 +92,7 @@ def _gross(rng, C, share):
 
 def _stations(rng, seed, setup, behind):
     """(X, T_base_tcp true, T_cam_board true) of still views; `behind` share seen from the back."""
-    from pipeline.core.setup import robot_side
+    from pipeline.core.setup import Setup
     from pipeline.sim.simulate import simulate_poses
 
     n = int(rng.integers(12, 41))
@@ -105,7 +105,7 @@ def _stations(rng, seed, setup, behind):
         for i in rng.choice(n, k, replace=False):
             C[i] = C[i] @ flip
         # the views change, the rig does not: the robot poses follow the chain
-        P = robot_side(sp.T_fixed @ se3.inv(C) @ se3.inv(sp.X), setup)
+        P = Setup(setup).robot_side(sp.T_fixed @ se3.inv(C) @ se3.inv(sp.X))
     else:
         P = sp.T_base_tcp
     return sp.X, P, C, None, None

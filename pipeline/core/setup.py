@@ -5,7 +5,7 @@ Frames (docs/conventions.md): a robot pose is `T_base_tcp`, a board pose `T_cam_
   `T_base_board = T_base_tcp[i] @ X @ T_cam_board[i]` for every sample i.
 - Eye-to-hand, camera fixed, board on the robot, unknown `X = T_base_cam`:
   `T_tcp_board = inv(T_base_tcp[i]) @ X @ T_cam_board[i]`.
-Both read `P[i] @ X @ T_cam_board[i] = W` with `P = robot_side(T_base_tcp)`: `T_base_tcp` itself
+Both read `P[i] @ X @ T_cam_board[i] = W` with `P = setup.robot_side(T_base_tcp)`: `T_base_tcp` itself
 (eye-in-hand) or its inverse `T_tcp_base` (eye-to-hand), and `W` the constant "world board" pose.
 """
 
@@ -55,10 +55,3 @@ class Setup(str, Enum):
         T = np.asarray(T_base_tcp, dtype=float)
         return T if self is Setup.EYE_IN_HAND else se3.inv(T)
 
-
-SETUPS = tuple(s.value for s in Setup)
-
-
-def robot_side(T_base_tcp: np.ndarray, setup) -> np.ndarray:
-    """`Setup.parse(setup).robot_side(T_base_tcp)` for callers holding the setup as a string."""
-    return Setup.parse(setup).robot_side(T_base_tcp)

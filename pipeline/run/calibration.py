@@ -78,7 +78,7 @@ class CalibrationRun:
 
 def association_key(cfg: CalibrationConfig) -> tuple:
     """Every option the association stages read."""
-    return (None if cfg.setup is None else cfg.setup.value, cfg.pair_by, cfg.offset_s, cfg.max_gap_s,
+    return (cfg.setup, cfg.pair_by, cfg.offset_s, cfg.max_gap_s,
             cfg.check_conventions, cfg.pair_check, cfg.dedup, cfg.robot_poses.read_options(),
             None if cfg.camera_poses is None else cfg.camera_poses.read_options(),
             cfg.camera_scale)
@@ -99,13 +99,13 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
         if cfg.polish:
             raise InputError("pair-by none: the least-squares polish needs pairs; leave it off",
                              field="polish")
-        return solve_unpaired(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value,
+        return solve_unpaired(s.T_base_tcp, s.T_cam_board, setup=assoc.setup,
                               method=cfg.solve_method)
     stream = stream_options(assoc)
 
     def solve(P, C, keep=None):
         opts = stream if keep is None or not stream else {**stream, "t_s": stream["t_s"][keep]}
-        return solve_poses(P, C, setup=assoc.setup.value, method=cfg.solve_method,
+        return solve_poses(P, C, setup=assoc.setup, method=cfg.solve_method,
                            others=True, refine=cfg.polish_closed_form,
                            fallback=FALLBACK_METHOD if cfg.default_method_path else None, **opts)
 
@@ -113,7 +113,7 @@ def solve_samples(cfg: CalibrationConfig, assoc: Association):
         if cfg.default_method_path:
             # The robust solve: a consensus over samples, gross outliers dropped (solve.robust).
             from pipeline.solve.robust import solve_with_consensus
-            return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup.value, solve)
+            return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup, solve)
         return solve(s.T_base_tcp, s.T_cam_board)
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from pipeline.core.errors import InputError
-from pipeline.core.setup import SETUPS, Setup
+from pipeline.core.setup import Setup
 from pipeline.run.schema import Bool, Either, Field, Map, Number, Optional_, Spec, Str
 
 PAIR_BY = ("index", "name", "time", "none")
@@ -65,7 +65,7 @@ def _input_fields() -> dict:
                       "the calibration's name; null: the config's folder or file name"),
         "description": Field(Optional_(Str()), None, "free text, kept in the result"),
         "notes": Field(Optional_(Str()), None, "free text, ignored"),
-        "setup": Field(Optional_(Str(SETUPS)), None, "null: inferred from the data"),
+        "setup": Field(Optional_(Str(tuple(Setup))), None, "null: inferred from the data"),
         "robot_poses": Field(Optional_(_pose_file_spec("robot")), None,
                              "robot poses, T_base_tcp unless `inverted`; needed unless `bag`"),
         "camera_poses": Field(Optional_(_pose_file_spec("camera")), None,

@@ -85,7 +85,7 @@ def integration_of(cfg, sol, assoc, result_path: Path) -> dict:
     """The result's `integration` block (pipeline.output.integration) for the config's frames."""
     from pipeline.output.integration import integration_block
 
-    return integration_block(sol.X, assoc.setup.value, frames_of(cfg), result_path)
+    return integration_block(sol.X, assoc.setup, frames_of(cfg), result_path)
 
 
 def frames_of(cfg):

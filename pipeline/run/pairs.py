@@ -166,7 +166,7 @@ def _explicit(cfg: CalibrationConfig) -> dict:
             "camera_units": None if c is None else c.units,
             "camera_rotation": None if c is None else c.rotation,
             "camera_inverted": None if c is None else c.inverted,
-            "setup": None if cfg.setup is None else cfg.setup.value}
+            "setup": cfg.setup}
 
 
 # The conventions are decided on at most this many pairs, evenly spaced (a 600-frame stream's
@@ -233,10 +233,10 @@ def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
     c_mine, c_other = min(mine), min(other)
     if c_mine > SETUP_CONTRADICTION * max(c_other, 1e-12):
         alt = Setup.EYE_IN_HAND if cfg.setup == Setup.EYE_TO_HAND else Setup.EYE_TO_HAND
-        raise SolveError(f"the stated setup {cfg.setup.value} is contradicted by the data: with the "
-                         f"stated file directions it costs {c_mine:.3g} and {alt.value} "
+        raise SolveError(f"the stated setup {cfg.setup} is contradicted by the data: with the "
+                         f"stated file directions it costs {c_mine:.3g} and {alt} "
                          f"{c_other:.3g}, {c_mine / max(c_other, 1e-12):.3g}x less; check setup",
-                         {f"cost_{cfg.setup.value}": c_mine, f"cost_{alt.value}": c_other})
+                         {f"cost_{cfg.setup}": c_mine, f"cost_{alt}": c_other})
 
 
 def _reread(series: PoseSeries, kind: str, units, rotation, inverted, time_column) -> PoseSeries:
@@ -273,7 +273,7 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
     p = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg, series=cam_c)
     if len(p) < MIN_SAMPLES + 1:
         raise too_few(paired_samples(camera, p), "with a free camera scale")
-    est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup.value, seed=cfg.seed)
+    est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup, seed=cfg.seed)
     return replace(cam_c, T=scaled(cam_c.T, est["scale"])), est
 
 
@@ -286,7 +286,7 @@ def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
     from pipeline.associate.timesync import estimate_offset
 
     cam_T, cam_t = _camera_stream(camera, cam_series)
-    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup.value, coarse=coarse)
+    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup, coarse=coarse)
     return {"offset_s": est.offset_s, "estimated": True, "std_s": est.std_s,
             "ci_s": list(est.ci_s), "coarse_offset_s": est.coarse_offset_s, "gap_s": est.gap_s,
             "method": est.method, "diagnostics": plain(est.diagnostics)}
@@ -417,7 +417,7 @@ def check_pairs(cfg, samples: Samples, setup: Setup) -> tuple[Samples, dict | No
 
     if not cfg.pair_check or len(samples.used) < MIN_SAMPLES:
         return samples, None
-    pc = check_pairing(samples.T_base_tcp, samples.T_cam_board, setup.value, on_fail="return")
+    pc = check_pairing(samples.T_base_tcp, samples.T_cam_board, setup, on_fail="return")
     doc = {"verdict": pc.verdict, "message": pc.message, "figures": plain(pc.figures)}
     if pc.verdict == "wrong":
         raise wrong_pairs(pc)
@@ -512,7 +512,7 @@ def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
         raise too_few(paired_samples(camera, p), "(pair-by none)")
     p, direction = _unpaired_camera_direction(cfg, p)
     setup, evidence = decide_setup_unpaired(p.T_base_tcp, p.T_cam_board,
-                                            None if cfg.setup is None else cfg.setup.value)
+                                            cfg.setup)
     samples = paired_samples(camera, p)
     pairing = {**plain(p.summary()), "by": "none", "why": why, "robot_samples": len(robot),
                "camera_samples": len(camera.samples), "robot_form": plain(robot.form),

@@ -42,12 +42,12 @@ def _solvers(cfg: CalibrationConfig, setup, sol):
     """(solve, solve_many): the estimator that produced X, one resample at a time and batched."""
     from pipeline.assess import uncertainty as unc
 
-    solve = unc.default_solver(setup.value, sol.method)
+    solve = unc.default_solver(setup, sol.method)
     many = None
     if (sol.diagnostics or {}).get("refinement", {}).get("applied"):
         # X is the chain least squares (the closed form polished): re-solve that same estimator on
         # every resample at once, started at the full-sample answer.
-        many = unc.chain_solver_many(setup.value, sol.X, np.asarray(sol.T_world_board, float))
+        many = unc.chain_solver_many(setup, sol.X, np.asarray(sol.T_world_board, float))
     return solve, many
 
 
@@ -113,7 +113,7 @@ def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera
     uv = [np.asarray(dets[n].corners_px, float) for n in names]
     P = assoc.samples.T_base_tcp
     W = np.asarray(sol.T_world_board, float)
-    chain = chain_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup.value)
+    chain = chain_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup)
     summary = None
     if np.any(np.isfinite(chain)):
         summary = {"what": "board corners reprojected through robot pose, X and the board's world "
@@ -123,7 +123,7 @@ def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera
     refinement = None
     if cfg.refine:
         def compute():
-            r = refine_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup.value)
+            r = refine_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup)
             return plain({
                 "what": "least squares over X and the board pose minimising corner reprojection "
                         "error through the whole chain (robot poses and intrinsics fixed, soft-L1 "
@@ -150,9 +150,9 @@ def ground_truth(cfg: CalibrationConfig, X: np.ndarray, setup, uncertainty: dict
     if not isinstance(gt, dict) or "matrix" not in gt:
         raise InputError("expected a ground-truth mapping with 'matrix'", path=str(cfg.ground_truth),
                          field="matrix")
-    if gt.get("setup") not in (None, setup.value):
+    if gt.get("setup") not in (None, setup):
         raise InputError(f"ground truth is for setup '{gt.get('setup')}', the data say "
-                         f"'{setup.value}'", path=str(cfg.ground_truth), field="setup")
+                         f"'{setup}'", path=str(cfg.ground_truth), field="setup")
     T = se3.check_transform(gt["matrix"], "ground_truth.matrix")
     out = {"path": str(cfg.ground_truth), "kind": str(gt.get("kind") or "ground truth"),
            "matrix": T.tolist(), "rotation_deg": float(se3.rotation_error_deg(T, X)),
@@ -239,7 +239,7 @@ def _next_steps(assoc, sol, uncertainty, working_distance_m, verdict, influence,
 
     s = assoc.samples
     return plain(next_steps(
-        s.T_base_tcp, s.T_cam_board, sol.X, assoc.setup.value, uncertainty=uncertainty,
+        s.T_base_tcp, s.T_cam_board, sol.X, assoc.setup, uncertainty=uncertainty,
         working_distance_m=working_distance_m, thresholds=dict(vars(verdict.thresholds)),
         level=verdict.level,
         names=s.names, influence=influence, chain_px=chain_px,

@@ -29,7 +29,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.fileio import write_bytes_atomic, write_text_atomic
-from pipeline.core.setup import SETUPS, Setup, robot_side  # noqa: F401 - SETUPS: for callers
+from pipeline.core.setup import Setup
 from pipeline.images.intrinsics import CameraModel, write_camera
 
 DEFAULT_BOARD = {"type": "charuco", "dictionary": "DICT_5X5_100", "squares_x": 8, "squares_y": 6,
@@ -76,7 +76,7 @@ class SimulatedPoses:
     def chain_residual(self) -> tuple[float, float]:
         """Largest (rotation deg, translation mm) departure of the per-view fixed transform from
         `T_fixed`: zero up to rounding for the true poses."""
-        fixed = robot_side(self.T_base_tcp, self.setup) @ self.X @ self.T_cam_board
+        fixed = Setup(self.setup).robot_side(self.T_base_tcp) @ self.X @ self.T_cam_board
         return (float(np.max(se3.rotation_error_deg(self.T_fixed, fixed))),
                 float(np.max(se3.translation_error_mm(self.T_fixed, fixed))))
 

@@ -24,7 +24,7 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 from pipeline.core.motion import PAIR_SCHEMES, motion_pairs, motions_from_poses  # noqa: F401
-from pipeline.core.setup import Setup, robot_side
+from pipeline.core.setup import Setup
 from pipeline.core.stats import median, percentile
 from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS,
                                  OPENCV_METHODS, converged_mean, new_mean, opencv_hand_eye,
@@ -256,7 +256,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: str
     A, B = motions_from_poses(P0, C, setup, pairs)
     obs = check_observable(A, frame=motion_frame(setup))
     kw.setdefault("axis_scatter", obs)      # solve_axxb's axis check reads these figures of A
-    P = robot_side(P0, setup)
+    P = Setup(setup).robot_side(P0)
     if fallback is not None and fallback not in known:
         raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
     todo = [method] + ([m for m in known if m != method] if others else
@@ -385,7 +385,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: str = "eye-in-hand", method: 
     if method not in BATCH_FAMILY:
         raise InputError(f"method {method} needs pairs; without correspondence (pair-by none) "
                          f"only {' and '.join(BATCH_FAMILY)} can run", field="method")
-    P = robot_side(P0, setup)
+    P = Setup(setup).robot_side(P0)
     A, B, M_P, M_C = station_motions(P, C)
     obs = check_observable(A)
     kw.update(paired=False, converge=True)
@@ -674,7 +674,7 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
     if len(P0) < MIN_MOTIONS:
         raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
                          {"n": int(len(P0))})
-    P = robot_side(P0, setup)
+    P = Setup(setup).robot_side(P0)
     X, W = _robot_world(P, C, method)
     chains = P @ X @ C
     return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,

@@ -39,7 +39,7 @@ import numpy as np
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
 from pipeline.core.reasons import Reason
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
 from pipeline.core.stats import median, percentile, quantile
 
 HYPOTHESES = 400            # draws of 3 samples (about 50 suffice at 50 % outliers for 99.9 %)
@@ -475,7 +475,7 @@ def solve_with_consensus(T_base_tcp, T_cam_board, setup: str, solve, *, seed: in
 
     P0 = np.asarray(T_base_tcp, float)
     C = np.asarray(T_cam_board, float)
-    P = robot_side(P0, setup)
+    P = Setup(setup).robot_side(P0)
     try:
         cons = consensus(P, C, seed=seed)
     except SolveError as exc:

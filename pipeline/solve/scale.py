@@ -82,10 +82,10 @@ def estimate_camera_scale(T_base_tcp, T_cam_board, setup: str, *, seed: int = 0)
     """The camera scale of paired poses, robust to gross outliers: the consensus over samples
     with the scale free (solve.robust), then `fit_scale` on its inliers.  -> {scale, scale_std,
     n_samples, n_inliers, meaning}."""
-    from pipeline.core.setup import robot_side
+    from pipeline.core.setup import Setup
     from pipeline.solve.robust import consensus
 
-    P = robot_side(np.asarray(T_base_tcp, float), setup)
+    P = Setup(setup).robot_side(np.asarray(T_base_tcp, float))
     C = np.asarray(T_cam_board, float)
     cons = consensus(P, C, seed=seed, scale_free=True)
     X, W, s, fig = fit_scale(P[cons.inliers], C[cons.inliers], cons.X)
