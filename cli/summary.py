@@ -25,10 +25,10 @@ def _pairing_line(run) -> str:
             f"{p.get('robot_samples')} robot, {p.get('camera_samples')} camera samples")
     off = run.association.time_offset
     if off is not None:
-        std = off.get("std_s")
-        line += (f"; clock offset {1000 * off['offset_s']:.1f} ms"
+        std = off.std_s
+        line += (f"; clock offset {1000 * off.offset_s:.1f} ms"
                  + (f" +- {1000 * 1.96 * std:.1f} ms (95 %)" if std is not None else "")
-                 + f" [{off.get('method')}]")
+                 + f" [{off.method}]")
     cs = p.get("camera_scale")
     if cs:
         line += (f"; camera scale {cs['scale']:.6g} +- {1.96 * cs.get('scale_std', 0.0):.2g} "

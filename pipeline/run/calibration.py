@@ -141,7 +141,8 @@ def stream_options(assoc: Association) -> dict:
     import numpy as np
 
     used = assoc.samples.used
-    if not (assoc.time_offset or {}).get("estimated") or len(used) < STREAM_MIN_SAMPLES:
+    if assoc.time_offset is None or not assoc.time_offset.estimated or \
+            len(used) < STREAM_MIN_SAMPLES:
         return {}
     t = np.array([np.nan if u.t_robot_s is None else u.t_robot_s for u in used], dtype=float)
     if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):

@@ -42,6 +42,44 @@ MIN_SAMPLES = 3
 
 
 @dataclass(frozen=True)
+class Offset:
+    """The clock offset `t_robot = t_cam + offset_s` (seconds) and how it was found: given, taken
+    as 0 where it cannot be observed (`method` says why), or estimated; an estimate refined
+    jointly with X carries its figures (`std_s`, `ci_s`, ...), a coarse one its X-free
+    estimate (`coarse`, pipeline.associate.timesync.coarse_offset)."""
+
+    offset_s: float
+    estimated: bool
+    method: str
+    std_s: float | None = None
+    ci_s: tuple | None = None
+    coarse_offset_s: float | None = None
+    gap_s: float | None = None
+    diagnostics: dict | None = None
+    coarse: dict | None = None
+
+    @classmethod
+    def zero(cls, method: str) -> "Offset":
+        """Not estimated, taken as 0 (`method` says why)."""
+        return cls(0.0, False, method)
+
+    def as_dict(self) -> dict:
+        """The result's `time_offset` block."""
+        if self.ci_s is None:
+            return {"offset_s": self.offset_s, "estimated": self.estimated, "method": self.method}
+        return {"offset_s": self.offset_s, "estimated": self.estimated, "std_s": self.std_s,
+                "ci_s": list(self.ci_s), "coarse_offset_s": self.coarse_offset_s,
+                "gap_s": self.gap_s, "method": self.method, "diagnostics": self.diagnostics}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Offset":
+        ci = d.get("ci_s")
+        return cls(d["offset_s"], bool(d["estimated"]), d["method"], d.get("std_s"),
+                   None if ci is None else tuple(ci), d.get("coarse_offset_s"), d.get("gap_s"),
+                   d.get("diagnostics"), d.get("coarse"))
+
+
+@dataclass(frozen=True)
 class Association:
     """What the association stages decided: the samples (all of them; the used ones paired and
     in canonical frames), the setup, and the evidence for each decision."""
@@ -49,7 +87,7 @@ class Association:
     samples: Samples
     setup: Setup
     pairing: dict
-    time_offset: dict | None = None
+    time_offset: Offset | None = None         # None: not paired by time
     conventions: dict | None = None
     pair_check: dict | None = None
     speed_trace: dict | None = None
@@ -59,19 +97,22 @@ class Association:
 
     @property
     def time_offset_s(self) -> float | None:
-        return None if self.time_offset is None else self.time_offset["offset_s"]
+        return None if self.time_offset is None else self.time_offset.offset_s
 
     def as_doc(self) -> dict:
+        offset = None if self.time_offset is None else self.time_offset.as_dict()
         return plain({**self.samples.as_doc(), "setup": self.setup.value, "pairing": self.pairing,
-                      "time_offset": self.time_offset, "conventions": self.conventions,
+                      "time_offset": offset, "conventions": self.conventions,
                       "pair_check": self.pair_check, "speed_trace": self.speed_trace,
                       "notes": self.notes, "warnings": self.warnings,
                       "view_ambiguities": self.view_ambiguities})
 
     @classmethod
     def from_doc(cls, doc: dict) -> "Association":
-        return cls(Samples.from_doc(doc), Setup(doc["setup"]), doc["pairing"], doc.get("time_offset"),
-                   doc.get("conventions"), doc.get("pair_check"), doc.get("speed_trace"),
+        offset = doc.get("time_offset")
+        return cls(Samples.from_doc(doc), Setup(doc["setup"]), doc["pairing"],
+                   None if offset is None else Offset.from_dict(offset), doc.get("conventions"),
+                   doc.get("pair_check"), doc.get("speed_trace"),
                    list(doc.get("notes") or []), list(doc.get("warnings") or []),
                    doc.get("view_ambiguities"))
 
@@ -126,7 +167,7 @@ STILL_FRACTION = 0.5
 MIN_STREAM_FRAMES = 10
 
 
-def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> dict:
+def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> Offset:
     """The offset to pair at before the setup is known: given; 0 for stills (the robot at rest at
     most camera times: the offset changes no pair of a frame at rest and cannot be observed,
     and frames taken while it moved are dropped as moving-fast); else the X-free coarse
@@ -134,27 +175,24 @@ def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) 
     from pipeline.associate.timesync import coarse_offset, robot_at_rest
 
     if cfg.offset_s is not None:
-        return {"offset_s": float(cfg.offset_s), "estimated": False, "method": "given"}
+        return Offset(float(cfg.offset_s), False, "given")
     if robot.t_s is None or camera.series.t_s is None:
         raise InputError("pairing by time needs times on both sides (a timestamp column, an "
                          "image-times file or a name pattern)", field="pair_by")
     cam_T, cam_t = _camera_stream(camera)
     if len(robot) <= 2 * len(cam_t) or len(cam_t) < MIN_STREAM_FRAMES:
-        return {"offset_s": 0.0, "estimated": False,
-                "method": f"not estimated: {len(robot)} robot samples beside {len(cam_t)} camera "
+        return Offset.zero(f"not estimated: {len(robot)} robot samples beside {len(cam_t)} camera "
                           f"samples are not two continuous streams (needed: at least "
                           f"{MIN_STREAM_FRAMES} camera samples and a robot log over twice as "
-                          "dense), so the offset cannot be observed; taken as 0"}
+                           "dense), so the offset cannot be observed; taken as 0")
     inside = (cam_t >= robot.t_s[0]) & (cam_t <= robot.t_s[-1])
     rest = robot_at_rest(robot.T, robot.t_s, cam_t[inside]) if inside.any() else np.zeros(0, bool)
     if rest.size and rest.mean() >= STILL_FRACTION:
-        return {"offset_s": 0.0, "estimated": False,
-                "method": f"not estimated: stills (the robot is at rest at {int(rest.sum())} of "
+        return Offset.zero(f"not estimated: stills (the robot is at rest at {int(rest.sum())} of "
                           f"{rest.size} camera times, where the offset changes no pair and cannot "
-                          "be observed); taken as 0"}
+                           "be observed); taken as 0")
     c = coarse_offset(robot.T, robot.t_s, cam_T, cam_t)
-    return {"offset_s": float(c["offset_s"]), "estimated": True, "method": "coarse (X-free)",
-            "coarse": plain(c)}
+    return Offset(float(c["offset_s"]), True, "coarse (X-free)", coarse=plain(c))
 
 
 # ------------------------------------------------------------------------------ 2. conventions
@@ -262,7 +300,7 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
 
 
 def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSeries, by: str,
-                  offset: dict | None, setup: Setup):
+                  offset: Offset, setup: Setup):
     """With `camera_scale: free`: (the camera series with its translations scaled to metres, the
     scale's figures), the scale estimated with X on the pairs under the decided reading
     (pipeline.solve.scale); (cam_c, None) when the camera is metric."""
@@ -270,7 +308,7 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
         return cam_c, None
     from pipeline.solve.scale import estimate_camera_scale, scaled
 
-    p = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg, series=cam_c)
+    p = _pair(robot_c, camera, by, offset.offset_s, cfg, series=cam_c)
     if len(p) < MIN_SAMPLES + 1:
         raise too_few(paired_samples(camera, p), "with a free camera scale")
     est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup, seed=cfg.seed)
@@ -280,16 +318,15 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
 # --------------------------------------------------------------------------------- 3. time
 
 def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
-                  setup: Setup, coarse: dict | None = None) -> dict:
+                  setup: Setup, coarse: dict | None = None) -> Offset:
     """The offset refined jointly with X under the decided reading (pipeline.associate.timesync).
     `coarse`: first_offset's X-free estimate, reused where the reading left the poses unchanged."""
     from pipeline.associate.timesync import estimate_offset
 
     cam_T, cam_t = _camera_stream(camera, cam_series)
     est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup, coarse=coarse)
-    return {"offset_s": est.offset_s, "estimated": True, "std_s": est.std_s,
-            "ci_s": list(est.ci_s), "coarse_offset_s": est.coarse_offset_s, "gap_s": est.gap_s,
-            "method": est.method, "diagnostics": plain(est.diagnostics)}
+    return Offset(est.offset_s, True, est.method, est.std_s, tuple(est.ci_s), est.coarse_offset_s,
+                  est.gap_s, plain(est.diagnostics))
 
 
 # --------------------------------------------------------------------------------- samples
@@ -386,7 +423,7 @@ def _labels_of(cands, T_cam_board) -> np.ndarray:
 # ------------------------------------------------------------------------------- 4. filters
 
 def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeries,
-                      by: str, offset: dict | None) -> Samples:
+                      by: str, offset: Offset) -> Samples:
     """Identical images, repeated time stamps, near-identical poses, and (images paired by time
     from a dense robot log at a given or irrelevant offset) images taken while the robot moved fast."""
     from pipeline.associate import dedup
@@ -403,7 +440,7 @@ def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeri
     checks.append(dedup.near_identical_poses(samples.T_base_tcp, min_rot_deg=cfg.dedup.min_rot_deg,
                                              min_trans_m=cfg.dedup.min_trans_m, names=names))
     if camera.from_images and by == "time" and robot.t_s is not None and \
-            len(robot) > 2 * len(camera.samples) and not (offset or {}).get("estimated"):
+            len(robot) > 2 * len(camera.samples) and not offset.estimated:
         checks.append(dedup.moving_fast(robot.T, robot.t_s, [s.t_robot_s for s in used],
                                         max_linear_m_s=cfg.dedup.max_linear_m_s,
                                         max_angular_deg_s=cfg.dedup.max_angular_deg_s, names=names))
@@ -454,25 +491,24 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     by, why = choose_pair_by(cfg, robot, camera)
     if by == "none":
         return associate_unpaired(cfg, robot, camera, why)
-    offset = first_offset(cfg, robot, camera) if by == "time" else None
-    p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
+    offset = first_offset(cfg, robot, camera) if by == "time" else Offset.zero("not paired by time")
+    p_used = _pair(robot, camera, by, offset.offset_s, cfg)
     if len(p_used) < MIN_SAMPLES:
         raise too_few(paired_samples(camera, p_used), "(after pairing)")
     camera, views = resolve_views_by_motion(camera, p_used)
     if views is not None and len(views.changed()):
-        p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
+        p_used = _pair(robot, camera, by, offset.offset_s, cfg)
     camera, p_used = drop_gross_outliers(camera, p_used)     # before anything votes on the reading
     rep = decide_conventions(cfg, robot, camera, _spaced(p_used, CONVENTION_MAX_PAIRS))
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     cam_c, scale = metric_camera(cfg, robot_c, camera, cam_c, by, offset, setup)
-    if offset is not None and offset["estimated"]:
+    if offset.estimated:
         # The coarse figures still hold where the decided reading left the poses as read.
         same = np.array_equal(robot_c.T, robot.T) and np.array_equal(cam_c.T, camera.series.T)
         offset = refine_offset(robot_c, camera, cam_c, setup,
-                               offset.get("coarse") if same else None)
-    p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
-                    series=cam_c)
+                               offset.coarse if same else None)
+    p_used = _pair(robot_c, camera, by, offset.offset_s, cfg, series=cam_c)
     samples = paired_samples(camera, p_used)
     samples, views = resolve_views_on_chain(camera, samples, setup, views)
     samples = filter_duplicates(cfg, samples, camera, robot_c, by, offset)
@@ -486,7 +522,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     pairing["notes"] = [f"pair-by {by} ({why})"] + [n for n in pairing.get("notes", [])
                                                      if not n.startswith("pair-by ")]
     return Association(
-        samples=samples, setup=setup, pairing=pairing, time_offset=offset,
+        samples=samples, setup=setup, pairing=pairing, time_offset=offset if by == "time" else None,
         conventions=None if rep is None else plain(rep.summary()), pair_check=pc,
         speed_trace=speed_trace(robot_c, samples) if by == "time" else None,
         notes=[] if rep is None else [rep.describe(), *rep.notes],
