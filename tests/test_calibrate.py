@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import json
 import shutil
 from pathlib import Path
@@ -14,7 +16,8 @@ from pipeline.core import se3
 from pipeline.assess.chain import chain_reprojection, refine_reprojection
 from pipeline.run.cache import StageRunner, yaml_product
 from pipeline.run.calibration import run_calibration
-from pipeline.run.config import config_from_mapping, find_configs, load_config
+from pipeline.run.config import (CalibrationConfig, StageOptions, config_from_mapping, find_configs,
+                                 load_config)
 from pipeline.core.errors import InputError
 from pipeline.output.result import load_result
 
@@ -134,6 +137,57 @@ def test_pose_pairs_run_recovers_truth_and_reuses_stages(tmp_path):
     (out / "samples.yaml").write_text((out / "samples.yaml").read_text() + "# edited\n")
     fourth = run_calibration(cfg, out)
     assert fourth.stages["pairs"] == "computed" and fourth.stages["solve"] == "reused"
+
+
+def _other(value):
+    """A value of the same kind as `value` that differs from it."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, enum.Enum):
+        return next(m for m in type(value) if m is not value)
+    if isinstance(value, (int, float)):
+        return value + 1
+    if isinstance(value, str):
+        return value + "-other"
+    if isinstance(value, Path):
+        return value / "other"
+    if isinstance(value, dict):
+        return {**value, "other": 1}
+    if dataclasses.is_dataclass(value):
+        first = dataclasses.fields(value)[0].name
+        return dataclasses.replace(value, **{first: _other(getattr(value, first))})
+    assert value is None, value
+    return "other"
+
+
+@pytest.mark.parametrize("stage", [f.name for f in dataclasses.fields(StageOptions)])
+def test_every_option_of_a_stage_changes_its_key(stage):
+    options = getattr(StageOptions.of(load_config(EXAMPLE / "config.yaml")), stage)
+
+    def key(opts):
+        runner = StageRunner(None)
+        runner.run(stage, ("input hashes", "earlier keys", opts), lambda: None)
+        return runner.keys[stage]
+
+    base = key(options)
+    for f in dataclasses.fields(options):
+        changed = dataclasses.replace(options, **{f.name: _other(getattr(options, f.name))})
+        assert key(changed) != base, f"{stage}.{f.name} is not in the stage key"
+
+
+# Config fields no stage's options hold: the inputs, which enter the keys as their hashes (or, for a
+# bag, as the topics and frames chosen in it), and `refine`, which decides whether that stage runs.
+INPUT_FIELDS = {"images", "board", "camera", "image_times", "image_time_pattern", "bag",
+                "image_topic", "robot_pose_topic", "camera_pose_topic", "use_camera_info", "source",
+                "refine"}
+
+
+def test_every_config_field_reaches_a_stage_key_or_an_input_hash():
+    stages = StageOptions.of(load_config(EXAMPLE / "config.yaml"))
+    sliced = {f.name for stage in dataclasses.fields(stages)
+              for f in dataclasses.fields(getattr(stages, stage.name))}
+    missing = {f.name for f in dataclasses.fields(CalibrationConfig)} - sliced - INPUT_FIELDS
+    assert not missing, f"config fields in no stage's options: {sorted(missing)}"
 
 
 def test_killed_run_loses_nothing(tmp_path, monkeypatch):

@@ -21,7 +21,7 @@ from typing import Callable
 
 from pipeline.core.fileio import check_output_file
 from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.config import CalibrationConfig, SolveOptions, StageOptions
 from pipeline.run.inputs import read_camera_side, read_robot
 from pipeline.run.pairs import Association, associate, relabel_detections
 
@@ -76,15 +76,7 @@ class CalibrationRun:
         return self.result.get("ground_truth")
 
 
-def association_key(cfg: CalibrationConfig) -> tuple:
-    """Every option the association stages read."""
-    return (cfg.setup, cfg.pair_by, cfg.offset_s, cfg.max_gap_s,
-            cfg.check_conventions, cfg.pair_check, cfg.dedup, cfg.robot_poses.read_options(),
-            None if cfg.camera_poses is None else cfg.camera_poses.read_options(),
-            cfg.camera_scale)
-
-
-def solve_samples(cfg: CalibrationConfig, assoc: Association):
+def solve_samples(cfg: SolveOptions, assoc: Association):
     """The solve stage: every solver on the used samples; the answer is the named method's, or on
     the default path the new mean polished on the pose chains, starting from Kronecker where the
     new mean cannot determine X (the result says so)."""
@@ -176,32 +168,32 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
         outputs = Outputs.folder(outputs, report=report)
     check_output_file(outputs.result)       # a folder or file in the way: exit 2 before the work
     runner = StageRunner(outputs.work_dir)
+    opts = StageOptions.of(cfg)
     say = echo or (lambda s: None)
     with Progress(progress) as prog:
         robot = read_robot(cfg)
         if cfg.images is not None or (cfg.bag is not None and cfg.camera_pose_topic is None):
             say("detecting the board in the images")
-        camera = read_camera_side(cfg, runner, progress)
-        assoc = runner.run("pairs", (robot.key, camera.key, association_key(cfg)),
-                           lambda: associate(cfg, robot, camera),
+        camera = read_camera_side(cfg, opts.intrinsics, runner, progress)
+        assoc = runner.run("pairs", (robot.key, camera.key, opts.association),
+                           lambda: associate(opts.association, robot, camera),
                            yaml_product("samples.yaml", Association.as_doc, Association.from_doc))
         camera = relabel_detections(camera, assoc.view_ambiguities)
         for w in assoc.warnings:
             say(f"warning: {w}")
-        sol = runner.run("solve", (runner.keys["pairs"], cfg.solve_method, cfg.polish_closed_form,
-                                   cfg.default_method_path), lambda: solve_samples(cfg, assoc),
+        sol = runner.run("solve", (runner.keys["pairs"], opts.solve),
+                         lambda: solve_samples(opts.solve, assoc),
                          yaml_product("solution.yaml", HandEyeSolution.as_dict,
                                       HandEyeSolution.from_dict))
         assoc = _without_outliers(assoc, sol)
         fb = (sol.diagnostics or {}).get("method_fallback")
         if fb:
             say(f"{fb['requested']} could not determine X ({fb['reason']}); using {fb['used']}")
-        trust = assess(cfg, runner, assoc, sol, camera, prog)
+        trust = assess(cfg, opts.uncertainty, runner, assoc, sol, camera, prog)
         result_dir = outputs.result.parent
         ctx = result_context(cfg, robot, camera, assoc, sol, trust, result_dir, outputs.result)
         doc = runner.run("result", (runner.keys["uncertainty"], runner.keys.get("refine"),
-                                    cfg.thresholds, cfg.name, str(cfg.ground_truth), ctx["inputs"],
-                                    cfg.frames),
+                                    opts.result, ctx["inputs"]),
                          lambda: _write(outputs.result, sol, ctx, cfg),
                          _result_product(outputs.result) if outputs.work_dir else None)
         if outputs.report is not None:

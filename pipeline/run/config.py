@@ -334,6 +334,44 @@ class CalibrationConfig:
     def base_dir(self) -> Path | None:
         return None if self.source is None else self.source.parent
 
+
+# ------------------------------------------------------------------------- each stage's options
+# A stage reads only its own slice of the config and is keyed on the whole slice
+# (pipeline.run.cache), so no option it reads can be left out of its key.  The inputs (files,
+# images, a bag) enter the keys as hashes instead; `StageOptions.of` is the one place a config
+# is sliced.
+
+@dataclass(frozen=True)
+class IntrinsicsOptions:
+    """The intrinsics stage (pipeline.run.inputs): the lens model to estimate."""
+
+    intrinsics_model: str = "radtan5"
+
+
+@dataclass(frozen=True)
+class AssociationOptions:
+    """The association stages (pipeline.run.pairs): pairing, conventions, offset, filters."""
+
+    setup: Setup | None
+    robot_poses: PoseFile
+    camera_poses: PoseFile | None = None
+    pair_by: str | None = None
+    offset_s: float | None = None
+    max_gap_s: float | None = None
+    check_conventions: bool = True
+    pair_check: bool = True
+    dedup: Dedup = field(default_factory=Dedup)
+    camera_scale: str = "metric"
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """The solve stage (pipeline.run.calibration.solve_samples)."""
+
+    method: str | None = None
+    polish: bool | None = None
+
     @property
     def default_method_path(self) -> bool:
         """No method named: the new mean, polished, with Kronecker where it cannot answer."""
@@ -346,6 +384,51 @@ class CalibrationConfig:
     @property
     def polish_closed_form(self) -> bool:
         return self.default_method_path if self.polish is None else self.polish
+
+
+@dataclass(frozen=True)
+class UncertaintyOptions:
+    """The uncertainty stage (pipeline.run.trust): bootstrap re-solves and their seed."""
+
+    bootstrap_count: int = 200
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ResultOptions:
+    """The result stage (pipeline.run.outputs): what the result file says beside the figures."""
+
+    name: str
+    description: str | None = None
+    ground_truth: Path | None = None
+    thresholds: dict = field(default_factory=dict)
+    frames: dict = field(default_factory=dict)
+    robot_frames: str | None = None
+
+
+@dataclass(frozen=True)
+class StageOptions:
+    """The config sliced by the stage that reads it."""
+
+    intrinsics: IntrinsicsOptions
+    association: AssociationOptions
+    solve: SolveOptions
+    uncertainty: UncertaintyOptions
+    result: ResultOptions
+
+    @classmethod
+    def of(cls, cfg: CalibrationConfig) -> "StageOptions":
+        return cls(
+            IntrinsicsOptions(cfg.intrinsics_model),
+            AssociationOptions(setup=cfg.setup, robot_poses=cfg.robot_poses,
+                               camera_poses=cfg.camera_poses, pair_by=cfg.pair_by,
+                               offset_s=cfg.offset_s, max_gap_s=cfg.max_gap_s,
+                               check_conventions=cfg.check_conventions, pair_check=cfg.pair_check,
+                               dedup=cfg.dedup, camera_scale=cfg.camera_scale, seed=cfg.seed),
+            SolveOptions(cfg.method, cfg.polish),
+            UncertaintyOptions(cfg.bootstrap_count, cfg.seed),
+            ResultOptions(cfg.name, cfg.description, cfg.ground_truth, cfg.thresholds, cfg.frames,
+                          cfg.robot_frames))
 
 
 def _resolve(value, base: Path, src, key, *, kind: str = "any") -> Path | None:

@@ -28,7 +28,7 @@ from pipeline.core.samples import Sample, Samples
 from pipeline.output.result import intrinsics_block
 from pipeline.poses.readers import PoseSeries, read_poses
 from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.config import CalibrationConfig, IntrinsicsOptions
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 THUMBNAILS = "thumbnails.json"   # in the work folder, beside the result: the report's thumbnails
@@ -208,7 +208,7 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     return dets, hashes
 
 
-def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
+def _intrinsics(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner, dets):
     from pipeline.images.intrinsics import CameraModel, calibrate_intrinsics, read_camera, write_camera
 
     if cfg.camera is not None:
@@ -216,7 +216,7 @@ def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
         return cam, {**intrinsics_block(cam), "source": str(cfg.camera)}
 
     def compute():
-        res = calibrate_intrinsics(dets, model=cfg.intrinsics_model)
+        res = calibrate_intrinsics(dets, model=options.intrinsics_model)
         return res.camera, {**intrinsics_block(res), "source": "estimated from the detections"}
 
     def save(product, folder):
@@ -229,7 +229,7 @@ def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
         return CameraModel(np.asarray(b["K"], float), np.asarray(b["dist"], float), b.get("width"),
                            b.get("height"), b.get("model") or "radtan5", b.get("rms_px")), b
 
-    return runner.run("intrinsics", (runner.keys["detect"], cfg.intrinsics_model), compute,
+    return runner.run("intrinsics", (runner.keys["detect"], options), compute,
                       Product(save, load))
 
 
@@ -240,16 +240,20 @@ def _board_poses(runner: StageRunner, dets, camera, camera_key, board=None):
         return {"frames": "T_cam_board: board frame into camera optical frame, metres",
                 "poses": [board_pose_as_dict(p) for p in poses]}
 
-    return runner.run("board_poses", (runner.keys["detect"], camera_key, "candidates-1"),
+    return runner.run("board_poses", (runner.keys["detect"], camera_key, BOARD_POSE_FIELDS),
                       lambda: estimate_board_poses(dets, camera, board=board),
                       yaml_product("board_poses.yaml", to_doc,
                                    lambda doc: [board_pose_from_dict(d) for d in doc["poses"]]))
 
 
+# What board_poses.yaml keeps of each BoardPose (and its Reason): in the stage key, so that a
+# product of another layout is recomputed.
+BOARD_POSE_FIELDS = ("image", "T_cam_board", "rms_px", "ambiguous", "ok", "rms_alt_px", "n_points",
+                     "T_cam_board_alt", "candidates")
+
+
 def board_pose_as_dict(p) -> dict:
-    d = {f: plain(getattr(p, f)) for f in ("image", "T_cam_board", "rms_px", "ambiguous", "ok",
-                                           "rms_alt_px", "n_points", "T_cam_board_alt",
-                                           "candidates")}
+    d = {f: plain(getattr(p, f)) for f in BOARD_POSE_FIELDS}
     d["reason"] = None if p.reason is None else Reason.from_dict(p.reason).as_dict() \
         if isinstance(p.reason, (Reason, dict)) else str(p.reason)
     return d
@@ -267,7 +271,8 @@ def board_pose_from_dict(d: dict):
                      candidates=tuple(d.get("candidates") or ()))
 
 
-def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+def camera_from_images(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner,
+                       progress: bool) -> CameraSide:
     """Detect -> intrinsics -> board poses, each a cached stage; one Sample per image."""
     from pipeline.images.board import board_to_dict, load_board
 
@@ -280,7 +285,7 @@ def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bo
     if not any(d.ok for d in dets):
         raise DetectionError(f"{cfg.images}: the board was found in none of {len(dets)} images "
                              f"({describe_counts(count_reasons(d.reason for d in dets))})")
-    camera, intr = _intrinsics(cfg, runner, dets)
+    camera, intr = _intrinsics(cfg, options, runner, dets)
     cam_key = stage_key("camera", sha256_file(cfg.camera)) if cfg.camera else runner.keys["intrinsics"]
     if cfg.camera is not None:
         inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
@@ -340,7 +345,8 @@ def _detect_frames(scan, board, progress: bool):
         return bags.detect_frames(scan, board, prog.task("reading bag", scan.image_count))
 
 
-def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+def camera_from_bag(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner,
+                    progress: bool) -> CameraSide:
     """A bag's image topic as the camera side: detect (streamed) -> intrinsics (the topic's
     camera_info, a camera file, or estimated) -> board poses; one Sample per frame, timed by its
     header stamp.  A camera pose topic instead: its poses, as a camera pose file's
@@ -368,7 +374,7 @@ def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool)
         intr = {**intrinsics_block(camera), "source": f"camera_info on {scan.info_topic} ({scan.path})"}
         cam_key = stage_key("camera_info", intr)
     else:
-        camera, intr = _intrinsics(cfg, runner, dets)
+        camera, intr = _intrinsics(cfg, options, runner, dets)
         cam_key = stage_key("camera", sha256_file(cfg.camera)) if cfg.camera else runner.keys["intrinsics"]
         if cfg.camera is not None:
             inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
@@ -383,8 +389,9 @@ def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool)
                       board=board_to_dict(board), notes=list(scan.notes))
 
 
-def read_camera_side(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+def read_camera_side(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner,
+                     progress: bool) -> CameraSide:
     if cfg.bag is not None:
-        return camera_from_bag(cfg, runner, progress)
-    return camera_from_images(cfg, runner, progress) if cfg.images is not None else \
+        return camera_from_bag(cfg, options, runner, progress)
+    return camera_from_images(cfg, options, runner, progress) if cfg.images is not None else \
         camera_from_pose_file(cfg)

@@ -35,7 +35,7 @@ from pipeline.core.reasons import Reason
 from pipeline.core.samples import Samples
 from pipeline.core.setup import Setup
 from pipeline.poses.readers import PoseSeries, read_poses
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.config import AssociationOptions
 from pipeline.run.inputs import CameraSide, RobotSide
 
 MIN_SAMPLES = 3
@@ -129,7 +129,7 @@ def _usable(camera: CameraSide) -> np.ndarray:
     return np.asarray([s.used for s in camera.samples], dtype=bool)
 
 
-def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: CalibrationConfig,
+def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: AssociationOptions,
           series: PoseSeries | None = None):
     """pipeline.associate.pairing.pair over every camera sample (failed views keep their place, so
     that pairing by index lines up), restricted afterwards to the usable ones."""
@@ -140,7 +140,7 @@ def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: 
     return p.subset(_usable(camera)[p.camera_index])
 
 
-def choose_pair_by(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
+def choose_pair_by(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
     """The rule and why: stated, else by name where both sides name samples, else by time where
     both carry times, else by index."""
     from pipeline.associate.pairing import default_pair_by
@@ -167,7 +167,7 @@ STILL_FRACTION = 0.5
 MIN_STREAM_FRAMES = 10
 
 
-def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> Offset:
+def first_offset(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide) -> Offset:
     """The offset to pair at before the setup is known: given; 0 for stills (the robot at rest at
     most camera times: the offset changes no pair of a frame at rest and cannot be observed,
     and frames taken while it moved are dropped as moving-fast); else the X-free coarse
@@ -197,7 +197,7 @@ def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) 
 
 # ------------------------------------------------------------------------------ 2. conventions
 
-def _explicit(cfg: CalibrationConfig) -> dict:
+def _explicit(cfg: AssociationOptions) -> dict:
     r = cfg.robot_poses
     c = cfg.camera_poses
     return {"units": r.units, "rotation": r.rotation, "inverted": r.inverted,
@@ -221,7 +221,7 @@ def _spaced(p, k: int):
     return p.subset(keep)
 
 
-def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide, p_used):
+def decide_conventions(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide, p_used):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
     check's invariants ignore direction and setup, so they are asked (exit 3 with figures when the
@@ -254,7 +254,7 @@ def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
 SETUP_CONTRADICTION = 10.0
 
 
-def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
+def refuse_contradicted_setup(cfg: AssociationOptions, rep) -> None:
     """SolveError (exit 3, both costs) when the stated setup, with the stated robot direction (and
     camera direction where stated), fits the pairs SETUP_CONTRADICTION times worse than the other
     setup.  With the robot direction free nothing is contradicted: reading the robot file inverted
@@ -484,7 +484,7 @@ def speed_trace(robot: PoseSeries, samples: Samples) -> dict | None:
 
 # ------------------------------------------------------------------------------- the stage
 
-def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide) -> Association:
+def associate(cfg: AssociationOptions, robot_side: RobotSide, camera: CameraSide) -> Association:
     """Steps 1-4 of the module docstring; raises SolveError/SyncError (exit 3) with figures where
     the data cannot be associated, InputError (exit 2) for contradictory or ambiguous files."""
     robot = robot_side.series
@@ -530,7 +530,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
 
 
 
-def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide,
+def associate_unpaired(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide,
                        why: str) -> Association:
     """`pair_by: none`: the two pose files hold the same stations in an unknown order.  Nothing
     that needs pairs runs (the conventions check, the offset, the filters, the pair check): the
@@ -564,7 +564,7 @@ def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
     return Association(samples=samples, setup=Setup(setup), pairing=pairing, notes=notes)
 
 
-def _unpaired_camera_direction(cfg: CalibrationConfig, p):
+def _unpaired_camera_direction(cfg: AssociationOptions, p):
     """(pairing, note): the camera file's direction by cheirality, a per-pose (order-free) test --
     the board must be in front of the camera.  Unstated and clearly the other way round (the
     board behind the camera in most poses read as T_cam_board, in front in 90 % read inverted):

@@ -19,7 +19,7 @@ from pipeline.core.errors import SolveError
 from pipeline.core.fileio import plain
 from pipeline.core.stats import nanmedian
 from pipeline.run.cache import Progress, StageRunner, yaml_product
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.config import CalibrationConfig, UncertaintyOptions
 
 MAX_SLOW_INFLUENCE = 200     # leave-one-out one re-solve at a time only up to this many samples
 
@@ -38,7 +38,7 @@ class Assessment:
     advice: dict | None = None    # next steps computed from the data (pipeline.assess.advice)
 
 
-def _solvers(cfg: CalibrationConfig, setup, sol):
+def _solvers(setup, sol):
     """(solve, solve_many): the estimator that produced X, one resample at a time and batched."""
     from pipeline.assess import uncertainty as unc
 
@@ -66,7 +66,7 @@ def _draws(camera_side, samples):
     return draw, note
 
 
-def estimate_uncertainty(cfg: CalibrationConfig, assoc, sol, camera_side, prog: Progress) -> dict:
+def estimate_uncertainty(cfg: UncertaintyOptions, assoc, sol, camera_side, prog: Progress) -> dict:
     """Bootstrap and leave-one-out; the `uncertainty` block says how (or why not)."""
     from pipeline.assess import uncertainty as unc
 
@@ -79,7 +79,7 @@ def estimate_uncertainty(cfg: CalibrationConfig, assoc, sol, camera_side, prog: 
     if cfg.bootstrap_count == 0 or len(names) < 4:
         return {"uncertainty": {"rotation_deg": None, "translation_mm": None,
                                 "method": "not estimated (bootstrap count 0 or fewer than 4 samples)"}}
-    solve, many = _solvers(cfg, assoc.setup, sol)
+    solve, many = _solvers(assoc.setup, sol)
     draw, note = _draws(camera_side, samples)
     out = {}
     try:
@@ -167,15 +167,14 @@ def ground_truth(cfg: CalibrationConfig, X: np.ndarray, setup, uncertainty: dict
     return out
 
 
-def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
-           prog: Progress) -> Assessment:
+def assess(cfg: CalibrationConfig, options: UncertaintyOptions, runner: StageRunner, assoc, sol,
+           camera_side, prog: Progress) -> Assessment:
     """Uncertainty (a cached stage), the chain in pixels, the verdict and the ground truth."""
     from pipeline.assess.uncertainty import working_distance_m
     from pipeline.assess.verdict import Thresholds, judge
 
-    unc_doc = runner.run("uncertainty", (runner.keys["solve"], cfg.bootstrap_count, cfg.seed,
-                                         camera_side.key),
-                         lambda: estimate_uncertainty(cfg, assoc, sol, camera_side, prog),
+    unc_doc = runner.run("uncertainty", (runner.keys["solve"], options, camera_side.key),
+                         lambda: estimate_uncertainty(options, assoc, sol, camera_side, prog),
                          yaml_product("uncertainty.yaml", lambda d: d, lambda d: d))
     chain, summary, refinement = reprojection(cfg, runner, assoc, sol, camera_side)
     u = dict(unc_doc["uncertainty"])
