@@ -194,12 +194,12 @@ def test_killed_run_loses_nothing(tmp_path, monkeypatch):
     cfg_path, _ = _pose_set(tmp_path, seed=4)
     cfg = load_config(cfg_path)
     out = tmp_path / "out"
-    import pipeline.output.report as report_mod
+    import pipeline.run.calibration as calibration
 
     def killed(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(report_mod, "write_report", killed)
+    monkeypatch.setattr(calibration, "write_report", killed)
     with pytest.raises(KeyboardInterrupt):
         run_calibration(cfg, out)
     monkeypatch.undo()

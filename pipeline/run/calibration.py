@@ -15,15 +15,25 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from pipeline.core.fileio import check_output_file
+import numpy as np
+
+from pipeline.core.errors import InputError
+from pipeline.core.fileio import check_output_file, sha256_file
+from pipeline.output.report import write_report
+from pipeline.output.result import read_result
 from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
 from pipeline.run.config import CalibrationConfig, SolveOptions, StageOptions
 from pipeline.run.inputs import read_camera_side, read_robot
+from pipeline.run.outputs import result_context, side_files, write_outputs
 from pipeline.run.pairs import Association, associate, relabel_detections
+from pipeline.run.trust import assess
+from pipeline.solve.axxb import one_blas_thread
+from pipeline.solve.motions import HandEyeSolution, solve_poses, solve_unpaired
+from pipeline.solve.robust import drop_outliers, solve_with_consensus
 
 # Used where the default solver (the new mean) cannot determine X but the motions do.
 FALLBACK_METHOD = "kronecker"
@@ -80,14 +90,8 @@ def solve_samples(cfg: SolveOptions, assoc: Association):
     """The solve stage: every solver on the used samples; the answer is the named method's, or on
     the default path the new mean polished on the pose chains, starting from Kronecker where the
     new mean cannot determine X (the result says so)."""
-    from pipeline.solve.axxb import one_blas_thread
-    from pipeline.solve.motions import solve_poses
-
     s = assoc.samples
     if assoc.pairing.get("by") == "none":
-        from pipeline.core.errors import InputError
-        from pipeline.solve.motions import solve_unpaired
-
         if cfg.polish:
             raise InputError("pair-by none: the least-squares polish needs pairs; leave it off",
                              field="polish")
@@ -104,17 +108,12 @@ def solve_samples(cfg: SolveOptions, assoc: Association):
     with one_blas_thread():     # idle BLAS threads would spin through the stage (solve.axxb)
         if cfg.default_method_path:
             # The robust solve: a consensus over samples, gross outliers dropped (solve.robust).
-            from pipeline.solve.robust import solve_with_consensus
             return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup, solve)
         return solve(s.T_base_tcp, s.T_cam_board)
 
 
 def _without_outliers(assoc: Association, sol) -> Association:
     """The association with the robust solve's gross outliers dropped (their Reasons kept)."""
-    from dataclasses import replace
-
-    from pipeline.solve.robust import drop_outliers
-
     samples = drop_outliers(assoc.samples, sol)
     return assoc if samples is assoc.samples else replace(assoc, samples=samples)
 
@@ -130,8 +129,6 @@ STREAM_OPENCV_POSES = 60
 
 def stream_options(assoc: Association) -> dict:
     """solve_poses' motion options for the association's samples: lag pairs on a stream, else {}."""
-    import numpy as np
-
     used = assoc.samples.used
     if assoc.time_offset is None or not assoc.time_offset.estimated or \
             len(used) < STREAM_MIN_SAMPLES:
@@ -144,11 +141,7 @@ def stream_options(assoc: Association) -> dict:
 
 
 def _result_product(path: Path) -> Product:
-    from pipeline.output.result import read_result
-
     def save(doc, folder):
-        from pipeline.run.outputs import side_files
-
         # written by write_outputs already: the result and the files beside it
         return [os.path.relpath(p, folder) for p in [path] + side_files(path)]
 
@@ -159,10 +152,6 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
                     progress: bool = False, echo: Callable[[str], None] | None = None,
                     report: bool = True) -> CalibrationRun:
     """Run (or resume) one calibration; `outputs` an Outputs, or a folder (the calibrate layout)."""
-    from pipeline.run.outputs import result_context
-    from pipeline.run.trust import assess
-    from pipeline.solve.motions import HandEyeSolution
-
     t_start = time.perf_counter()
     if not isinstance(outputs, Outputs):
         outputs = Outputs.folder(outputs, report=report)
@@ -203,17 +192,11 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
 
 
 def _write(path: Path, sol, ctx: dict, cfg: CalibrationConfig) -> dict:
-    from pipeline.output.result import read_result
-    from pipeline.run.outputs import write_outputs
-
     write_outputs(path, sol, ctx, cfg)
     return read_result(path)
 
 
 def _report(runner: StageRunner, outputs: Outputs):
-    from pipeline.core.fileio import sha256_file
-    from pipeline.output.report import write_report
-
     def compute():
         write_report(outputs.result, outputs.report)
         return True

@@ -14,12 +14,21 @@ from __future__ import annotations
 
 import functools
 import os
+import re
+import stat
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+import yaml
+
+from pipeline.assess.verdict import Thresholds
 from pipeline.core.errors import InputError
+from pipeline.core.fileio import load_yaml_bounded
 from pipeline.core.setup import Setup
+from pipeline.output.integration import FRAME_PATTERN, Frames
 from pipeline.run.schema import Bool, Either, Field, Map, Number, Optional_, Spec, Str
+from pipeline.solve.axxb import METHODS
+from pipeline.solve.motions import ROBOT_WORLD_METHODS
 
 PAIR_BY = ("index", "name", "time", "none")
 MAX_CONFIG_BYTES = 1 << 20            # a config is a page of settings, not data
@@ -129,9 +138,7 @@ def _pairing_fields() -> dict:
 
 
 def _solve_fields() -> dict:
-    from pipeline.images.intrinsics import MODELS
-    from pipeline.solve.axxb import METHODS
-    from pipeline.solve.motions import ROBOT_WORLD_METHODS
+    from pipeline.images.intrinsics import MODELS    # cv2's package: not for pose pairs
 
     return {
         "intrinsics_model": Field(Str(MODELS), "radtan5", "lens model when estimating"),
@@ -149,8 +156,6 @@ def _solve_fields() -> dict:
 
 
 def _assess_fields() -> dict:
-    from pipeline.assess.verdict import Thresholds
-
     base = Thresholds()
     thresholds = Map({f.name: Field(Number(integer=isinstance(getattr(base, f.name), int), low=0.0),
                                     getattr(base, f.name), THRESHOLD_DOCS.get(f.name, ""))
@@ -170,8 +175,6 @@ def _assess_fields() -> dict:
 
 
 def _output_fields() -> dict:
-    from pipeline.output.integration import FRAME_PATTERN, Frames
-
     base = Frames()
     what = "a frame name (letters, digits, _ and /)"
     frames = Map({
@@ -460,8 +463,6 @@ def _pose_file(value, base: Path, src, key) -> PoseFile | None:
 
 def plain_name(text: str) -> str:
     """`text` made a valid `name` (letters, digits, . _ -), e.g. from a folder or file name."""
-    import re
-
     return (re.sub(r"[^A-Za-z0-9._-]+", "-", str(text)).strip("-._") or "calibration")[:100]
 
 
@@ -494,8 +495,6 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
     board = d["board"]
     if isinstance(board, str):
         board = _resolve(board, base, src, "board", kind="file")
-    from pipeline.assess.verdict import Thresholds
-
     try:
         Thresholds(**d["thresholds"])
     except ValueError as exc:
@@ -537,12 +536,6 @@ def _merge(old, new):
 
 def read_config_mapping(path: Path):
     """The config file's mapping (bounded in size), or InputError naming the file and line."""
-    import stat
-
-    import yaml
-
-    from pipeline.core.fileio import load_yaml_bounded
-
     try:
         st = path.stat()
         size = st.st_size

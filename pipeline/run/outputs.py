@@ -13,6 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.core.fileio import sha256_file
+from pipeline.output.integration import FILES, Frames, file_name, integration_block, write_integration
+from pipeline.output.result import report_data_path, write_result
 from pipeline.run.inputs import THUMBNAILS
 
 
@@ -83,16 +86,12 @@ def report_data(cfg, assoc, sol, trust, camera_side, result_dir: Path) -> dict:
 
 def integration_of(cfg, sol, assoc, result_path: Path) -> dict:
     """The result's `integration` block (pipeline.output.integration) for the config's frames."""
-    from pipeline.output.integration import integration_block
-
     return integration_block(sol.X, assoc.setup, frames_of(cfg), result_path)
 
 
 def frames_of(cfg):
     """The frame names of the integrator outputs: the config's `frames`; where it leaves the robot
     frames open and the robot pose is the tf chain `robot_frames: BASE:TOOL` of a bag, those."""
-    from pipeline.output.integration import Frames
-
     frames = {k: v for k, v in (cfg.frames or {}).items() if v is not None}
     if getattr(cfg, "robot_frames", None) and ":" in cfg.robot_frames:
         base, tool = cfg.robot_frames.split(":", 1)
@@ -102,18 +101,12 @@ def frames_of(cfg):
 
 def write_outputs(path: Path, sol, ctx: dict, cfg) -> None:
     """The result file (with its report data beside it) and the ready-to-use integration files."""
-    from pipeline.output.integration import write_integration
-    from pipeline.output.result import write_result
-
     write_result(path, sol, **ctx)
     write_integration(sol.X, sol.setup, frames_of(cfg), cfg.name, path)
 
 
 def side_files(path: Path) -> list[Path]:
     """The files written beside the result (report data, integration outputs) that exist."""
-    from pipeline.output.integration import FILES, file_name
-    from pipeline.output.result import report_data_path
-
     cands = [report_data_path(path)] + [path.parent / file_name(path, f) for f in FILES]
     return [c for c in cands if c.is_file()]
 
@@ -124,12 +117,8 @@ def result_context(cfg, robot, camera_side, assoc, sol, trust, result_dir: Path,
     result_path = result_path if result_path is not None else result_dir / "handeye.yaml"
     inputs = {**robot.inputs, **camera_side.inputs}
     if cfg.source is not None:
-        from pipeline.core.fileio import sha256_file
-
         inputs["config"] = {"path": str(cfg.source), "sha256": sha256_file(cfg.source)}
     if cfg.ground_truth is not None:
-        from pipeline.core.fileio import sha256_file
-
         inputs["ground_truth"] = {"path": str(cfg.ground_truth), "sha256": sha256_file(cfg.ground_truth)}
     ctx = dict(uncertainty=trust.uncertainty, time_offset_s=assoc.time_offset_s,
                verdict=trust.verdict, samples=samples_block(assoc.samples),

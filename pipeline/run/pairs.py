@@ -28,15 +28,24 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipeline.associate import dedup
+from pipeline.associate.ambiguity import Candidates, report, resolve_by_chain, resolve_by_invariants
 from pipeline.associate.outliers import drop_gross_outliers
+from pipeline.associate.pair_check import check_pairing
+from pipeline.associate.pairing import default_pair_by, pair
+from pipeline.associate.timesync import coarse_offset, estimate_offset, robot_at_rest
+from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError, SyncError
 from pipeline.core.fileio import plain
 from pipeline.core.reasons import Reason
 from pipeline.core.samples import Samples
 from pipeline.core.setup import Setup
+from pipeline.poses.conventions import check_series
 from pipeline.poses.readers import PoseSeries, read_poses
 from pipeline.run.config import AssociationOptions
 from pipeline.run.inputs import CameraSide, RobotSide
+from pipeline.solve.motions import decide_setup_unpaired
+from pipeline.solve.scale import estimate_camera_scale, scaled
 
 MIN_SAMPLES = 3
 
@@ -133,8 +142,6 @@ def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: 
           series: PoseSeries | None = None):
     """pipeline.associate.pairing.pair over every camera sample (failed views keep their place, so
     that pairing by index lines up), restricted afterwards to the usable ones."""
-    from pipeline.associate.pairing import pair
-
     p = pair(robot, series or camera.series, pair_by=by, camera_t_s=camera.series.t_s,
              times_source=camera.times_source, offset_s=offset_s, max_gap_s=cfg.max_gap_s)
     return p.subset(_usable(camera)[p.camera_index])
@@ -143,8 +150,6 @@ def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: 
 def choose_pair_by(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
     """The rule and why: stated, else by name where both sides name samples, else by time where
     both carry times, else by index."""
-    from pipeline.associate.pairing import default_pair_by
-
     if cfg.pair_by is not None:
         return cfg.pair_by, "stated"
     names = camera.series if camera.has_names else replace(camera.series, names=None)
@@ -172,8 +177,6 @@ def first_offset(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide)
     most camera times: the offset changes no pair of a frame at rest and cannot be observed,
     and frames taken while it moved are dropped as moving-fast); else the X-free coarse
     estimate, refined once the conventions are decided."""
-    from pipeline.associate.timesync import coarse_offset, robot_at_rest
-
     if cfg.offset_s is not None:
         return Offset(float(cfg.offset_s), False, "given")
     if robot.t_s is None or camera.series.t_s is None:
@@ -226,9 +229,6 @@ def decide_conventions(cfg: AssociationOptions, robot: PoseSeries, camera: Camer
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
     check's invariants ignore direction and setup, so they are asked (exit 3 with figures when the
     pairing is wrong as a whole; with a few mis-paired samples, decided again without them)."""
-    from pipeline.associate.pair_check import check_pairing
-    from pipeline.poses.conventions import check_series
-
     if not cfg.check_conventions:
         return None
     try:
@@ -306,8 +306,6 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
     (pipeline.solve.scale); (cam_c, None) when the camera is metric."""
     if cfg.camera_scale != "free":
         return cam_c, None
-    from pipeline.solve.scale import estimate_camera_scale, scaled
-
     p = _pair(robot_c, camera, by, offset.offset_s, cfg, series=cam_c)
     if len(p) < MIN_SAMPLES + 1:
         raise too_few(paired_samples(camera, p), "with a free camera scale")
@@ -321,8 +319,6 @@ def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
                   setup: Setup, coarse: dict | None = None) -> Offset:
     """The offset refined jointly with X under the decided reading (pipeline.associate.timesync).
     `coarse`: first_offset's X-free estimate, reused where the reading left the poses unchanged."""
-    from pipeline.associate.timesync import estimate_offset
-
     cam_T, cam_t = _camera_stream(camera, cam_series)
     est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup, coarse=coarse)
     return Offset(est.offset_s, True, est.method, est.std_s, tuple(est.ci_s), est.coarse_offset_s,
@@ -358,8 +354,6 @@ def resolve_views_by_motion(camera: CameraSide, p_used):
     (None without candidates)."""
     if not camera.candidates or len(p_used) < MIN_SAMPLES:
         return camera, None
-    from pipeline.associate.ambiguity import Candidates, resolve_by_invariants
-
     idx = np.asarray(p_used.camera_index, int)
     names = [camera.samples.items[i].name for i in idx]
     cands = Candidates.of(p_used.T_cam_board, [camera.candidates.get(n) for n in names])
@@ -379,8 +373,6 @@ def resolve_views_on_chain(camera: CameraSide, samples: Samples, setup: Setup, f
     view's pose chosen, and the result's `view_ambiguities` block (None without candidates)."""
     if not camera.candidates or len(samples.used) < MIN_SAMPLES:
         return samples, None
-    from pipeline.associate.ambiguity import Candidates, report, resolve_by_chain
-
     used = samples.used
     names = [s.name for s in used]
     # Candidate 0 is the image rule's pose; stage 1's choice is where stage 2 starts.
@@ -426,8 +418,6 @@ def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeri
                       by: str, offset: Offset) -> Samples:
     """Identical images, repeated time stamps, near-identical poses, and (images paired by time
     from a dense robot log at a given or irrelevant offset) images taken while the robot moved fast."""
-    from pipeline.associate import dedup
-
     used = samples.used
     if not used:
         return samples
@@ -450,8 +440,6 @@ def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeri
 def check_pairs(cfg, samples: Samples, setup: Setup) -> tuple[Samples, dict | None]:
     """The pair-integrity check (pipeline.associate.pair_check): evidently wrong pairs stop the
     run (SyncError, exit 3, with figures); a few mispaired samples are dropped with a Reason."""
-    from pipeline.associate.pair_check import check_pairing
-
     if not cfg.pair_check or len(samples.used) < MIN_SAMPLES:
         return samples, None
     pc = check_pairing(samples.T_base_tcp, samples.T_cam_board, setup, on_fail="return")
@@ -471,12 +459,10 @@ def wrong_pairs(pc) -> SyncError:
 
 def speed_trace(robot: PoseSeries, samples: Samples) -> dict | None:
     """The robot's speed over its log, thinned for the report's time-alignment plot."""
-    from pipeline.associate.dedup import robot_speed
-
     if robot.t_s is None or len(robot) <= 10:
         return None
     t_grid = np.linspace(robot.t_s[0], robot.t_s[-1], min(1500, len(robot)))
-    lin, ang, ok = robot_speed(robot.T, robot.t_s, t_grid)
+    lin, ang, ok = dedup.robot_speed(robot.T, robot.t_s, t_grid)
     return plain({"t_s": t_grid[ok], "linear_m_s": lin[ok], "angular_deg_s": np.degrees(ang[ok]),
                   "image_t_robot_s": [s.t_robot_s for s in samples],
                   "images": [s.name for s in samples]})
@@ -537,9 +523,6 @@ def associate_unpaired(cfg: AssociationOptions, robot: PoseSeries, camera: Camer
     files are read as stated (or as their readers decide), the setup is stated or decided from
     the rotations' third moments (pipeline.solve.motions.decide_setup_unpaired), and the samples
     carry the two sets row by row for the correspondence-free solvers only."""
-    from pipeline.associate.pairing import pair
-    from pipeline.solve.motions import decide_setup_unpaired
-
     if camera.from_images:
         raise InputError("pair-by none works on two pose files (the same stations in unknown "
                          "order); with images, pair by name or time", field="pair_by")
@@ -569,8 +552,6 @@ def _unpaired_camera_direction(cfg: AssociationOptions, p):
     the board must be in front of the camera.  Unstated and clearly the other way round (the
     board behind the camera in most poses read as T_cam_board, in front in 90 % read inverted):
     the camera poses are inverted, with a note; otherwise as read (note None)."""
-    from pipeline.core import se3
-
     stated = None if cfg.camera_poses is None else cfg.camera_poses.inverted
     C = p.T_cam_board
     as_read, inverted = float(np.mean(C[:, 2, 3] > 0)), float(np.mean(se3.inv(C)[:, 2, 3] > 0))

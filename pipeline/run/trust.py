@@ -14,10 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.assess import uncertainty as unc
+from pipeline.assess.advice import min_view_distance_m, next_steps
+from pipeline.assess.verdict import Thresholds, judge
 from pipeline.core import se3
-from pipeline.core.errors import SolveError
-from pipeline.core.fileio import plain
-from pipeline.core.stats import nanmedian
+from pipeline.core.errors import InputError, SolveError
+from pipeline.core.fileio import plain, read_yaml
 from pipeline.run.cache import Progress, StageRunner, yaml_product
 from pipeline.run.config import CalibrationConfig, UncertaintyOptions
 
@@ -40,8 +42,6 @@ class Assessment:
 
 def _solvers(setup, sol):
     """(solve, solve_many): the estimator that produced X, one resample at a time and batched."""
-    from pipeline.assess import uncertainty as unc
-
     solve = unc.default_solver(setup, sol.method)
     many = None
     if (sol.diagnostics or {}).get("refinement", {}).get("applied"):
@@ -68,8 +68,6 @@ def _draws(camera_side, samples):
 
 def estimate_uncertainty(cfg: UncertaintyOptions, assoc, sol, camera_side, prog: Progress) -> dict:
     """Bootstrap and leave-one-out; the `uncertainty` block says how (or why not)."""
-    from pipeline.assess import uncertainty as unc
-
     samples = assoc.samples
     names = samples.names
     P, C = samples.T_base_tcp, samples.T_cam_board
@@ -119,7 +117,7 @@ def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera
         summary = {"what": "board corners reprojected through robot pose, X and the board's world "
                            "pose, per used image (RMS px)",
                    "rms": float(np.sqrt(np.nanmean(chain ** 2))),
-                   "median": float(nanmedian(chain)), "max": float(np.nanmax(chain))}
+                   "median": float(np.nanmedian(chain)), "max": float(np.nanmax(chain))}
     refinement = None
     if cfg.refine:
         def compute():
@@ -141,9 +139,6 @@ def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera
 def ground_truth(cfg: CalibrationConfig, X: np.ndarray, setup, uncertainty: dict,
                  refinement: dict | None) -> dict | None:
     """The answer's distance from the config's ground truth (or published reference)."""
-    from pipeline.core.errors import InputError
-    from pipeline.core.fileio import read_yaml
-
     if cfg.ground_truth is None:
         return None
     gt = read_yaml(cfg.ground_truth)
@@ -170,15 +165,12 @@ def ground_truth(cfg: CalibrationConfig, X: np.ndarray, setup, uncertainty: dict
 def assess(cfg: CalibrationConfig, options: UncertaintyOptions, runner: StageRunner, assoc, sol,
            camera_side, prog: Progress) -> Assessment:
     """Uncertainty (a cached stage), the chain in pixels, the verdict and the ground truth."""
-    from pipeline.assess.uncertainty import working_distance_m
-    from pipeline.assess.verdict import Thresholds, judge
-
     unc_doc = runner.run("uncertainty", (runner.keys["solve"], options, camera_side.key),
                          lambda: estimate_uncertainty(options, assoc, sol, camera_side, prog),
                          yaml_product("uncertainty.yaml", lambda d: d, lambda d: d))
     chain, summary, refinement = reprojection(cfg, runner, assoc, sol, camera_side)
     u = dict(unc_doc["uncertainty"])
-    wd = working_distance_m(assoc.samples.T_cam_board)
+    wd = unc.working_distance_m(assoc.samples.T_cam_board)
     chosen = "refined" if "refined" in (sol.answers or {}) else sol.method
     distances = {m: d for m, d in (sol.distances or {}).items() if m != chosen}
     verdict = judge(rotation_deg=u.get("rotation_deg"), translation_mm=u.get("translation_mm"),
@@ -202,8 +194,6 @@ def assess(cfg: CalibrationConfig, options: UncertaintyOptions, runner: StageRun
 
 def _closest_view_m(camera_side, names) -> float | None:
     """With photos: the distance at which the board would just fill the view (pinhole)."""
-    from pipeline.assess.advice import min_view_distance_m
-
     if not camera_side.from_images or camera_side.camera is None:
         return None
     det = next((camera_side.detections[n] for n in names
@@ -234,8 +224,6 @@ def advise(assoc, sol, uncertainty: dict, working_distance_m, verdict, influence
 
 def _next_steps(assoc, sol, uncertainty, working_distance_m, verdict, influence, chain_px,
                 reprojection, camera_side):
-    from pipeline.assess.advice import next_steps
-
     s = assoc.samples
     return plain(next_steps(
         s.T_base_tcp, s.T_cam_board, sol.X, assoc.setup, uncertainty=uncertainty,
