@@ -13,6 +13,7 @@ from hypothesis import given, settings, strategies as st
 
 from cli.main import main
 from fixtures import bags as fb
+from pipeline.bags.writer import T0_NS, T_FLANGE_TOOL, T_WORLD_BASE, BagWriter
 from pipeline.core import se3
 from pipeline.core.errors import InputError
 
@@ -122,12 +123,12 @@ def _tf_buffer(P, t_s):
     """world -> base [static] -> link [moving] -> tool [static], chain base -> tool = P(t)."""
     from pipeline.bags.tf import TfBuffer
 
-    w = fb.BagWriter("/nonexistent", "sqlite3")      # builders only; nothing is written
+    w = BagWriter("/nonexistent", "sqlite3")      # builders only; nothing is written
     buf = TfBuffer()
     t_ns = (np.asarray(t_s) * 1e9).astype(np.int64)
-    buf.add(w.tf([w.transform(int(t_ns[0]), "world", "base", fb.T_WORLD_BASE),
-                  w.transform(int(t_ns[0]), "link", "tool", fb.T_FLANGE_TOOL)]), static=True)
-    for t, T in zip(t_ns, P @ se3.inv(fb.T_FLANGE_TOOL)):
+    buf.add(w.tf([w.transform(int(t_ns[0]), "world", "base", T_WORLD_BASE),
+                  w.transform(int(t_ns[0]), "link", "tool", T_FLANGE_TOOL)]), static=True)
+    for t, T in zip(t_ns, P @ se3.inv(T_FLANGE_TOOL)):
         buf.add(w.tf([w.transform(int(t), "base", "link", T)]), static=False)
     return buf.finish()
 
@@ -143,10 +144,10 @@ def test_tf_chain_is_the_interpolated_edge_between_static_ones(seed):
     buf = _tf_buffer(P, t)
     tq = np.sort(rng.uniform(t[0], t[-1], 30))
     T, keep, _ = buf.lookup("base", "tool", tq)
-    want = interpolate_poses(P @ se3.inv(fb.T_FLANGE_TOOL), t, tq).T @ fb.T_FLANGE_TOOL
+    want = interpolate_poses(P @ se3.inv(T_FLANGE_TOOL), t, tq).T @ T_FLANGE_TOOL
     assert keep.all() and np.abs(T - want).max() < 1e-9
     T_back, _, _ = buf.lookup("tool", "world", tq)      # up through the static root edge
-    assert np.abs(T_back - se3.inv(fb.T_WORLD_BASE @ want)).max() < 1e-9
+    assert np.abs(T_back - se3.inv(T_WORLD_BASE @ want)).max() < 1e-9
     assert np.abs(buf.lookup("base", "tool", t)[0] - P).max() < 1e-9     # knots exactly
     _, keep_out, why = buf.lookup("base", "tool", [t[0] - 1.0])
     assert not keep_out[0] and "before" in why[0]
@@ -156,7 +157,7 @@ def test_tf_chain_is_the_interpolated_edge_between_static_ones(seed):
 def test_tf_frame_never_connected_is_named():
     from pipeline.bags.tf import TfBuffer
 
-    w = fb.BagWriter("/nonexistent", "ros1")
+    w = BagWriter("/nonexistent", "ros1")
     buf = TfBuffer()
     buf.add(w.tf([w.transform(0, "map", "odom", np.eye(4)),
                   w.transform(0, "base", "tool", np.eye(4))]), static=True)
@@ -176,7 +177,7 @@ def test_every_encoding_decodes_to_the_same_grey_pixels(kind, encoding):
     from pipeline.images.detect import to_gray8
 
     grey = np.random.default_rng(1).integers(0, 256, (7, 9), dtype=np.uint8)
-    w = fb.BagWriter("/nonexistent", kind)
+    w = BagWriter("/nonexistent", kind)
     arr, why = image_array(w.image(0, *fb._encoded(grey, encoding)), "sensor_msgs/msg/Image", "/c")
     assert why is None and np.array_equal(to_gray8(arr), grey)
 
@@ -187,7 +188,7 @@ def test_compressed_images_decode_as_the_file_does():
     from pipeline.bags.images import image_array
 
     f = sorted((ROOT / "examples" / "eye_in_hand" / "images").iterdir())[0]
-    w = fb.BagWriter("/nonexistent", "sqlite3")
+    w = BagWriter("/nonexistent", "sqlite3")
     arr, why = image_array(w.compressed(0, f.read_bytes()), "sensor_msgs/msg/CompressedImage", "/c")
     assert why is None and np.array_equal(arr, cv2.imread(str(f), cv2.IMREAD_UNCHANGED))
     bad, why = image_array(w.compressed(0, f.read_bytes()[:500]), "sensor_msgs/msg/CompressedImage", "/c")
@@ -197,7 +198,7 @@ def test_compressed_images_decode_as_the_file_does():
 def test_unknown_encoding_is_refused_naming_the_topic():
     from pipeline.bags.images import image_array
 
-    w = fb.BagWriter("/nonexistent", "mcap")
+    w = BagWriter("/nonexistent", "mcap")
     msg = w.image(0, np.zeros((4, 4), np.uint8), "bayer_rggb8")
     with pytest.raises(InputError, match="topic '/cam/image': image encoding 'bayer_rggb8'"):
         image_array(msg, "sensor_msgs/msg/Image", "/cam/image")
@@ -209,7 +210,7 @@ def test_camera_info_is_the_camera_file(kind):
     from pipeline.images.intrinsics import read_camera
 
     cam = read_camera(ROOT / "examples" / "eye_in_hand" / "camera.yaml")
-    got = camera_model(fb.BagWriter("/nonexistent", kind).camera_info(0, cam), "/c/camera_info")
+    got = camera_model(BagWriter("/nonexistent", kind).camera_info(0, cam), "/c/camera_info")
     assert np.array_equal(got.K, cam.K) and np.array_equal(got.dist, cam.dist)
     assert (got.width, got.height, got.model) == (cam.width, cam.height, cam.model)
 
@@ -235,9 +236,9 @@ def _custom_topic(w):
 
     w.ts.register(get_types_from_msg("uint32 width\nuint8[] pixels", "acme_msgs/msg/Frame"))
     Frame = w.ts.types["acme_msgs/msg/Frame"]
-    w.write("/camera/acme", "acme_msgs/msg/Frame", fb.T0_NS, Frame(width=1, pixels=np.zeros(1, np.uint8)))
-    w.write("/tf_static", "tf2_msgs/msg/TFMessage", fb.T0_NS,
-            w.tf([w.transform(fb.T0_NS, "map", "odom", np.eye(4))]))
+    w.write("/camera/acme", "acme_msgs/msg/Frame", T0_NS, Frame(width=1, pixels=np.zeros(1, np.uint8)))
+    w.write("/tf_static", "tf2_msgs/msg/TFMessage", T0_NS,
+            w.tf([w.transform(T0_NS, "map", "odom", np.eye(4))]))
 
 
 @pytest.fixture(scope="module")
