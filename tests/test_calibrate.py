@@ -19,6 +19,7 @@ from pipeline.run.calibration import run_calibration
 from pipeline.run.config import (CalibrationConfig, StageOptions, config_from_mapping, find_configs,
                                  load_config)
 from pipeline.core.errors import InputError
+from pipeline.core.setup import Setup
 from pipeline.output.result import load_result
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -295,10 +296,10 @@ def test_chain_reprojection_and_refinement_core():
         T_cb = se3.inv(T_board_cam)
         corners.append(cam.project(obj @ T_cb[:3, :3].T + T_cb[:3, 3]))
     T_bt = np.asarray(T_bt)
-    px = chain_reprojection(cam, [obj] * 8, corners, T_bt, X, W, "eye-in-hand")
+    px = chain_reprojection(cam, [obj] * 8, corners, T_bt, X, W, Setup.EYE_IN_HAND)
     assert np.all(px < 1e-6)
     X0 = X @ se3.T_from_rotvec([0.002, 0, 0], [0, 0.003, 0])
-    r = refine_reprojection(cam, [obj] * 8, corners, T_bt, X0, W, "eye-in-hand")
+    r = refine_reprojection(cam, [obj] * 8, corners, T_bt, X0, W, Setup.EYE_IN_HAND)
     assert r["rms_before_px"] > 1.0 and r["rms_after_px"] < 1e-3
     assert se3.rotation_error_deg(X, r["X"]) < 1e-4 and se3.translation_error_mm(X, r["X"]) < 1e-3
 

@@ -12,6 +12,7 @@ import yaml
 
 from cli.main import main
 from fixtures.scenes import make_scene
+from pipeline.core.setup import Setup
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,7 +118,7 @@ def _write_stream_csv(path: Path, T, t_s):
     path.write_text("\n".join(rows) + "\n")
 
 
-@pytest.mark.parametrize("setup", ["eye-in-hand", "eye-to-hand"])
+@pytest.mark.parametrize("setup", list(Setup))
 def test_pairing_by_time_estimates_the_clock_offset(tmp_path, setup, capsys):
     """Continuous asynchronous streams (robot 125 Hz, camera 30 Hz, camera stamps 60 ms early):
     both commands estimate the offset instead of pairing at 0, and state it in the result."""
