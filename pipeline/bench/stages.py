@@ -34,11 +34,11 @@ STAGES = (
     ("board poses", "pipeline.run.inputs:_board_poses", 2),
     ("associate", "pipeline.run.calibration:associate", 1),
     ("solve", "pipeline.run.calibration:solve_samples", 1),
-    ("assess", "pipeline.run.trust:assess", 1),
+    ("assess", "pipeline.run.calibration:assess", 1),
     ("uncertainty", "pipeline.run.trust:estimate_uncertainty", 2),
     ("reprojection", "pipeline.run.trust:reprojection", 2),
     ("advice", "pipeline.run.trust:advise", 2),
-    ("result context", "pipeline.run.outputs:result_context", 1),
+    ("result context", "pipeline.run.calibration:result_context", 1),
     ("write result", "pipeline.run.calibration:_write", 1),
     ("report", "pipeline.run.calibration:_report", 1),
 )
