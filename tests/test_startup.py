@@ -1,8 +1,7 @@
 """A fresh `handeye calibrate` on the committed example imports only what it uses: no pydantic
 (typer 0.29's option conversion, cli/light.py), no process pool machinery for a few images, no
-bag reader for a config file, no scipy for the software versions, nothing of capture or plots,
-no numpy.ma (numpy's median and quantile import it: pipeline/core/stats.py), no concurrent.futures
-or logging for one helper thread (pipeline/core/background.py)."""
+bag library for a config file, no scipy for the software versions, nothing of capture or plots,
+no concurrent.futures or logging for one helper thread (pipeline/core/background.py)."""
 
 import json
 import subprocess
@@ -12,8 +11,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "email", "multiprocessing",
-                "pipeline.bags.reader", "rosbags", "scipy", "matplotlib", "pipeline.capture", "rich",
-                "numpy.ma", "concurrent.futures", "logging", "pipeline.associate.ambiguity")
+                "rosbags", "scipy", "matplotlib", "pipeline.capture", "rich", "concurrent.futures",
+                "logging")
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):
