@@ -32,7 +32,7 @@ def _read_pose_csv(path: Path):
     return names, se3.T_from_ur_pose(vals)
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_chain_exact_in_memory_and_in_files(tmp_path, setup):
     ds = simulate_dataset(tmp_path, seed=3, setup=setup, n=15, render=False)
     t = ds.truth
@@ -92,7 +92,7 @@ def test_pose_noise_levels(tmp_path):
     assert gt["noise"]["robot_trans_mm"] == 1.0
 
 
-@pytest.mark.parametrize("setup", SETUPS)
+@pytest.mark.parametrize("setup", list(Setup))
 def test_views_diverse_and_board_in_image(setup):
     from pipeline.images.board import load_board
     from pipeline.sim.simulate import DEFAULT_BOARD

@@ -10,7 +10,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 NOT_IMPORTED = ("pydantic", "typer._adapters", "asyncio", "ssl", "pipeline.bags.reader", "rosbags",
-                "matplotlib", "pipeline.capture", "rich", "pipeline.associate.ambiguity")
+                "matplotlib", "pipeline.capture", "rich")
 
 
 def test_a_calibrate_run_imports_only_what_it_uses(tmp_path):

@@ -389,7 +389,7 @@ def check_pairing(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, pai
     """
     if on_fail not in ("raise", "return"):
         raise ValueError(f"on_fail must be 'raise' or 'return', got {on_fail!r}")
-    if setup not in SETUPS:
+    if setup not in tuple(Setup):
         raise ValueError(f"setup must be eye-in-hand or eye-to-hand, got {setup!r}")
     Tr, Tc = _paired_stacks(T_base_tcp, T_cam_board)
     n = len(Tr)

@@ -15,15 +15,25 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from pipeline.core.fileio import check_output_file
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from pipeline.core.errors import InputError
+from pipeline.core.fileio import check_output_file, sha256_file
+from pipeline.output.report import write_report
+from pipeline.output.result import read_result
 from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.config import CalibrationConfig, SolveOptions, StageOptions
 from pipeline.run.inputs import read_camera_side, read_robot
+from pipeline.run.outputs import result_context, side_files, write_outputs
 from pipeline.run.pairs import Association, associate, relabel_detections
+from pipeline.run.trust import assess
+from pipeline.solve.motions import HandEyeSolution, solve_poses, solve_unpaired
+from pipeline.solve.robust import drop_outliers, solve_with_consensus
 
 # Used where the default solver (the new mean) cannot determine X but the motions do.
 FALLBACK_METHOD = "kronecker"
@@ -76,53 +86,34 @@ class CalibrationRun:
         return self.result.get("ground_truth")
 
 
-def association_key(cfg: CalibrationConfig) -> tuple:
-    """Every option the association stages read."""
-    return (None if cfg.setup is None else cfg.setup.value, cfg.pair_by, cfg.offset_s, cfg.max_gap_s,
-            cfg.check_conventions, cfg.pair_check, cfg.dedup, cfg.robot_poses.read_options(),
-            None if cfg.camera_poses is None else cfg.camera_poses.read_options(),
-            cfg.camera_scale)
-
-
-def solve_samples(cfg: CalibrationConfig, assoc: Association):
+def solve_samples(cfg: SolveOptions, assoc: Association):
     """The solve stage: every solver on the used samples; the answer is the named method's, or on
     the default path the new mean polished on the pose chains, starting from Kronecker where the
     new mean cannot determine X (the result says so)."""
-    from threadpoolctl import threadpool_limits
-    from pipeline.solve.motions import solve_poses
-
     s = assoc.samples
     if assoc.pairing.get("by") == "none":
-        from pipeline.core.errors import InputError
-        from pipeline.solve.motions import solve_unpaired
-
         if cfg.polish:
             raise InputError("pair-by none: the least-squares polish needs pairs; leave it off",
                              field="polish")
-        return solve_unpaired(s.T_base_tcp, s.T_cam_board, setup=assoc.setup.value,
+        return solve_unpaired(s.T_base_tcp, s.T_cam_board, setup=assoc.setup,
                               method=cfg.solve_method)
     stream = stream_options(assoc)
 
     def solve(P, C, keep=None):
         opts = stream if keep is None or not stream else {**stream, "t_s": stream["t_s"][keep]}
-        return solve_poses(P, C, setup=assoc.setup.value, method=cfg.solve_method,
+        return solve_poses(P, C, setup=assoc.setup, method=cfg.solve_method,
                            others=True, refine=cfg.polish_closed_form,
                            fallback=FALLBACK_METHOD if cfg.default_method_path else None, **opts)
 
     with threadpool_limits(limits=1, user_api="blas"):   # idle BLAS threads would spin
         if cfg.default_method_path:
             # The robust solve: a consensus over samples, gross outliers dropped (solve.robust).
-            from pipeline.solve.robust import solve_with_consensus
-            return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup.value, solve)
+            return solve_with_consensus(s.T_base_tcp, s.T_cam_board, assoc.setup, solve)
         return solve(s.T_base_tcp, s.T_cam_board)
 
 
 def _without_outliers(assoc: Association, sol) -> Association:
     """The association with the robust solve's gross outliers dropped (their Reasons kept)."""
-    from dataclasses import replace
-
-    from pipeline.solve.robust import drop_outliers
-
     samples = drop_outliers(assoc.samples, sol)
     return assoc if samples is assoc.samples else replace(assoc, samples=samples)
 
@@ -138,10 +129,9 @@ STREAM_OPENCV_POSES = 60
 
 def stream_options(assoc: Association) -> dict:
     """solve_poses' motion options for the association's samples: lag pairs on a stream, else {}."""
-    import numpy as np
-
     used = assoc.samples.used
-    if not (assoc.time_offset or {}).get("estimated") or len(used) < STREAM_MIN_SAMPLES:
+    if assoc.time_offset is None or not assoc.time_offset.estimated or \
+            len(used) < STREAM_MIN_SAMPLES:
         return {}
     t = np.array([np.nan if u.t_robot_s is None else u.t_robot_s for u in used], dtype=float)
     if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
@@ -151,11 +141,7 @@ def stream_options(assoc: Association) -> dict:
 
 
 def _result_product(path: Path) -> Product:
-    from pipeline.output.result import read_result
-
     def save(doc, folder):
-        from pipeline.run.outputs import side_files
-
         # written by write_outputs already: the result and the files beside it
         return [os.path.relpath(p, folder) for p in [path] + side_files(path)]
 
@@ -166,41 +152,37 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
                     progress: bool = False, echo: Callable[[str], None] | None = None,
                     report: bool = True) -> CalibrationRun:
     """Run (or resume) one calibration; `outputs` an Outputs, or a folder (the calibrate layout)."""
-    from pipeline.run.outputs import result_context
-    from pipeline.run.trust import assess
-    from pipeline.solve.motions import HandEyeSolution
-
     t_start = time.perf_counter()
     if not isinstance(outputs, Outputs):
         outputs = Outputs.folder(outputs, report=report)
     check_output_file(outputs.result)       # a folder or file in the way: exit 2 before the work
     runner = StageRunner(outputs.work_dir)
+    opts = StageOptions.of(cfg)
     say = echo or (lambda s: None)
     with Progress(progress) as prog:
         robot = read_robot(cfg)
         if cfg.images is not None or (cfg.bag is not None and cfg.camera_pose_topic is None):
             say("detecting the board in the images")
-        camera = read_camera_side(cfg, runner, progress)
-        assoc = runner.run("pairs", (robot.key, camera.key, association_key(cfg)),
-                           lambda: associate(cfg, robot, camera),
+        camera = read_camera_side(cfg, opts.intrinsics, runner, progress)
+        assoc = runner.run("pairs", (robot.key, camera.key, opts.association),
+                           lambda: associate(opts.association, robot, camera),
                            yaml_product("samples.yaml", Association.as_doc, Association.from_doc))
         camera = relabel_detections(camera, assoc.view_ambiguities)
         for w in assoc.warnings:
             say(f"warning: {w}")
-        sol = runner.run("solve", (runner.keys["pairs"], cfg.solve_method, cfg.polish_closed_form,
-                                   cfg.default_method_path), lambda: solve_samples(cfg, assoc),
+        sol = runner.run("solve", (runner.keys["pairs"], opts.solve),
+                         lambda: solve_samples(opts.solve, assoc),
                          yaml_product("solution.yaml", HandEyeSolution.as_dict,
                                       HandEyeSolution.from_dict))
         assoc = _without_outliers(assoc, sol)
         fb = (sol.diagnostics or {}).get("method_fallback")
         if fb:
             say(f"{fb['requested']} could not determine X ({fb['reason']}); using {fb['used']}")
-        trust = assess(cfg, runner, assoc, sol, camera, prog)
+        trust = assess(cfg, opts.uncertainty, runner, assoc, sol, camera, prog)
         result_dir = outputs.result.parent
         ctx = result_context(cfg, robot, camera, assoc, sol, trust, result_dir, outputs.result)
         doc = runner.run("result", (runner.keys["uncertainty"], runner.keys.get("refine"),
-                                    cfg.thresholds, cfg.name, str(cfg.ground_truth), ctx["inputs"],
-                                    cfg.frames),
+                                    opts.result, ctx["inputs"]),
                          lambda: _write(outputs.result, sol, ctx, cfg),
                          _result_product(outputs.result) if outputs.work_dir else None)
         if outputs.report is not None:
@@ -210,17 +192,11 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
 
 
 def _write(path: Path, sol, ctx: dict, cfg: CalibrationConfig) -> dict:
-    from pipeline.output.result import read_result
-    from pipeline.run.outputs import write_outputs
-
     write_outputs(path, sol, ctx, cfg)
     return read_result(path)
 
 
 def _report(runner: StageRunner, outputs: Outputs):
-    from pipeline.core.fileio import sha256_file
-    from pipeline.output.report import write_report
-
     def compute():
         write_report(outputs.result, outputs.report)
         return True

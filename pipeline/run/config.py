@@ -14,12 +14,21 @@ from __future__ import annotations
 
 import functools
 import os
+import re
+import stat
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+import yaml
+
+from pipeline.assess.verdict import Thresholds
 from pipeline.core.errors import InputError
-from pipeline.core.setup import SETUPS, Setup
+from pipeline.core.fileio import load_yaml_bounded
+from pipeline.core.setup import Setup
+from pipeline.output.integration import FRAME_PATTERN, Frames
 from pipeline.run.schema import Bool, Either, Field, Map, Number, Optional_, Spec, Str
+from pipeline.solve.axxb import METHODS
+from pipeline.solve.motions import ROBOT_WORLD_METHODS
 
 PAIR_BY = ("index", "name", "time", "none")
 MAX_CONFIG_BYTES = 1 << 20            # a config is a page of settings, not data
@@ -65,7 +74,7 @@ def _input_fields() -> dict:
                       "the calibration's name; null: the config's folder or file name"),
         "description": Field(Optional_(Str()), None, "free text, kept in the result"),
         "notes": Field(Optional_(Str()), None, "free text, ignored"),
-        "setup": Field(Optional_(Str(SETUPS)), None, "null: inferred from the data"),
+        "setup": Field(Optional_(Str(tuple(Setup))), None, "null: inferred from the data"),
         "robot_poses": Field(Optional_(_pose_file_spec("robot")), None,
                              "robot poses, T_base_tcp unless `inverted`; needed unless `bag`"),
         "camera_poses": Field(Optional_(_pose_file_spec("camera")), None,
@@ -130,8 +139,6 @@ def _pairing_fields() -> dict:
 
 def _solve_fields() -> dict:
     from pipeline.images.camera import MODELS
-    from pipeline.solve.axxb import METHODS
-    from pipeline.solve.motions import ROBOT_WORLD_METHODS
 
     return {
         "intrinsics_model": Field(Str(MODELS), "radtan5", "lens model when estimating"),
@@ -149,8 +156,6 @@ def _solve_fields() -> dict:
 
 
 def _assess_fields() -> dict:
-    from pipeline.assess.verdict import Thresholds
-
     base = Thresholds()
     thresholds = Map({f.name: Field(Number(integer=isinstance(getattr(base, f.name), int), low=0.0),
                                     getattr(base, f.name), THRESHOLD_DOCS.get(f.name, ""))
@@ -170,8 +175,6 @@ def _assess_fields() -> dict:
 
 
 def _output_fields() -> dict:
-    from pipeline.output.integration import FRAME_PATTERN, Frames
-
     base = Frames()
     what = "a frame name (letters, digits, _ and /)"
     frames = Map({
@@ -334,6 +337,44 @@ class CalibrationConfig:
     def base_dir(self) -> Path | None:
         return None if self.source is None else self.source.parent
 
+
+# ------------------------------------------------------------------------- each stage's options
+# A stage reads only its own slice of the config and is keyed on the whole slice
+# (pipeline.run.cache), so no option it reads can be left out of its key.  The inputs (files,
+# images, a bag) enter the keys as hashes instead; `StageOptions.of` is the one place a config
+# is sliced.
+
+@dataclass(frozen=True)
+class IntrinsicsOptions:
+    """The intrinsics stage (pipeline.run.inputs): the lens model to estimate."""
+
+    intrinsics_model: str = "radtan5"
+
+
+@dataclass(frozen=True)
+class AssociationOptions:
+    """The association stages (pipeline.run.pairs): pairing, conventions, offset, filters."""
+
+    setup: Setup | None
+    robot_poses: PoseFile
+    camera_poses: PoseFile | None = None
+    pair_by: str | None = None
+    offset_s: float | None = None
+    max_gap_s: float | None = None
+    check_conventions: bool = True
+    pair_check: bool = True
+    dedup: Dedup = field(default_factory=Dedup)
+    camera_scale: str = "metric"
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """The solve stage (pipeline.run.calibration.solve_samples)."""
+
+    method: str | None = None
+    polish: bool | None = None
+
     @property
     def default_method_path(self) -> bool:
         """No method named: the new mean, polished, with Kronecker where it cannot answer."""
@@ -346,6 +387,51 @@ class CalibrationConfig:
     @property
     def polish_closed_form(self) -> bool:
         return self.default_method_path if self.polish is None else self.polish
+
+
+@dataclass(frozen=True)
+class UncertaintyOptions:
+    """The uncertainty stage (pipeline.run.trust): bootstrap re-solves and their seed."""
+
+    bootstrap_count: int = 200
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ResultOptions:
+    """The result stage (pipeline.run.outputs): what the result file says beside the figures."""
+
+    name: str
+    description: str | None = None
+    ground_truth: Path | None = None
+    thresholds: dict = field(default_factory=dict)
+    frames: dict = field(default_factory=dict)
+    robot_frames: str | None = None
+
+
+@dataclass(frozen=True)
+class StageOptions:
+    """The config sliced by the stage that reads it."""
+
+    intrinsics: IntrinsicsOptions
+    association: AssociationOptions
+    solve: SolveOptions
+    uncertainty: UncertaintyOptions
+    result: ResultOptions
+
+    @classmethod
+    def of(cls, cfg: CalibrationConfig) -> "StageOptions":
+        return cls(
+            IntrinsicsOptions(cfg.intrinsics_model),
+            AssociationOptions(setup=cfg.setup, robot_poses=cfg.robot_poses,
+                               camera_poses=cfg.camera_poses, pair_by=cfg.pair_by,
+                               offset_s=cfg.offset_s, max_gap_s=cfg.max_gap_s,
+                               check_conventions=cfg.check_conventions, pair_check=cfg.pair_check,
+                               dedup=cfg.dedup, camera_scale=cfg.camera_scale, seed=cfg.seed),
+            SolveOptions(cfg.method, cfg.polish),
+            UncertaintyOptions(cfg.bootstrap_count, cfg.seed),
+            ResultOptions(cfg.name, cfg.description, cfg.ground_truth, cfg.thresholds, cfg.frames,
+                          cfg.robot_frames))
 
 
 def _resolve(value, base: Path, src, key, *, kind: str = "any") -> Path | None:
@@ -377,8 +463,6 @@ def _pose_file(value, base: Path, src, key) -> PoseFile | None:
 
 def plain_name(text: str) -> str:
     """`text` made a valid `name` (letters, digits, . _ -), e.g. from a folder or file name."""
-    import re
-
     return (re.sub(r"[^A-Za-z0-9._-]+", "-", str(text)).strip("-._") or "calibration")[:100]
 
 
@@ -411,8 +495,6 @@ def config_from_mapping(data, base_dir: str | os.PathLike, source: str | os.Path
     board = d["board"]
     if isinstance(board, str):
         board = _resolve(board, base, src, "board", kind="file")
-    from pipeline.assess.verdict import Thresholds
-
     try:
         Thresholds(**d["thresholds"])
     except ValueError as exc:
@@ -454,12 +536,6 @@ def _merge(old, new):
 
 def read_config_mapping(path: Path):
     """The config file's mapping (bounded in size), or InputError naming the file and line."""
-    import stat
-
-    import yaml
-
-    from pipeline.core.fileio import load_yaml_bounded
-
     try:
         st = path.stat()
         size = st.st_size

@@ -12,18 +12,23 @@ pairing by index still lines the i-th image up with the i-th robot row.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from pipeline import __version__
+from pipeline.associate import pairing
+from pipeline.bags import source as bags
 from pipeline.core.errors import DetectionError, InputError
-from pipeline.core.fileio import read_yaml, sha256_file, sha256_path, write_yaml
+from pipeline.core.fileio import plain, read_yaml, sha256_file, sha256_path, write_yaml
+from pipeline.core.keys import stage_key
 from pipeline.core.reasons import Reason, count_reasons, describe_counts
 from pipeline.core.samples import Sample, Samples
+from pipeline.output.result import intrinsics_block
 from pipeline.poses.readers import PoseSeries, read_poses
-from pipeline.run.cache import Product, Progress, StageRunner, stage_key, yaml_product
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.cache import Product, Progress, StageRunner, yaml_product
+from pipeline.run.config import CalibrationConfig, IntrinsicsOptions
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 THUMBNAILS = "thumbnails.json"   # in the work folder, beside the result: the report's thumbnails
@@ -69,9 +74,7 @@ class CameraSide:
 
 def read_robot(cfg: CalibrationConfig) -> RobotSide:
     if cfg.bag is not None:
-        from pipeline.bags.source import robot_side
-
-        return robot_side(cfg)      # tf chain or pose topic (pipeline.bags)
+        return robot_from_bag(cfg)
     spec = cfg.robot_poses
     series = read_poses(spec.path, "robot", **spec.read_options())
     h = sha256_path(spec.path)
@@ -79,13 +82,21 @@ def read_robot(cfg: CalibrationConfig) -> RobotSide:
                      {"robot_poses": {"path": str(spec.path), "sha256": h, "form": series.form}})
 
 
+def robot_from_bag(cfg: CalibrationConfig) -> RobotSide:
+    """A bag's robot poses: the tf chain or the pose topic (pipeline.bags.source)."""
+    s = bags.scan(cfg)
+    return RobotSide(bags.robot_series(s), stage_key("robot-bag", s.key),
+                     {"bag": {"path": str(s.path), "sha256": s.sha256, "robot": s.robot_what,
+                              "image_topic": s.image_topic, "camera_info_topic": s.info_topic,
+                              "camera_pose_topic": s.camera_pose_topic,
+                              "notes": list(s.notes) + s.camera_notes}})
+
+
 # ------------------------------------------------------------------------------ camera times
 
 def camera_times(cfg: CalibrationConfig, names: list[str] | None, own_t_s) -> tuple:
     """(times on the camera clock or None, where they came from): the image-times sidecar CSV (or
     a folder of images timed by EXIF), a pattern over the sample names, or the pose file's own."""
-    from pipeline.associate import pairing
-
     if cfg.image_times is None and cfg.image_time_pattern is None:
         return (None, None) if own_t_s is None else (np.asarray(own_t_s, float), "camera file times")
     if names is None:
@@ -107,8 +118,6 @@ def camera_times(cfg: CalibrationConfig, names: list[str] | None, own_t_s) -> tu
 def _with_times(samples: list[Sample], t_s) -> list[Sample]:
     if t_s is None:
         return samples
-    from dataclasses import replace
-
     return [replace(s, t_s=float(t)) for s, t in zip(samples, t_s)]
 
 
@@ -168,7 +177,6 @@ def image_files(folder: Path) -> list[Path]:
 
 
 def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
-    from pipeline import __version__
     from pipeline.images.board import board_key
     from pipeline.images.detect_cache import CACHE_VERSION
     from pipeline.images.detect_folder import detect_folder
@@ -204,17 +212,16 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     return dets, hashes
 
 
-def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
+def _intrinsics(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner, dets):
     from pipeline.images.camera import CameraModel, read_camera, write_camera
     from pipeline.images.intrinsics import calibrate_intrinsics
-    from pipeline.output.result import intrinsics_block
 
     if cfg.camera is not None:
         cam = read_camera(cfg.camera)
         return cam, {**intrinsics_block(cam), "source": str(cfg.camera)}
 
     def compute():
-        res = calibrate_intrinsics(dets, model=cfg.intrinsics_model)
+        res = calibrate_intrinsics(dets, model=options.intrinsics_model)
         return res.camera, {**intrinsics_block(res), "source": "estimated from the detections"}
 
     def save(product, folder):
@@ -227,7 +234,7 @@ def _intrinsics(cfg: CalibrationConfig, runner: StageRunner, dets):
         return CameraModel(np.asarray(b["K"], float), np.asarray(b["dist"], float), b.get("width"),
                            b.get("height"), b.get("model") or "radtan5", b.get("rms_px")), b
 
-    return runner.run("intrinsics", (runner.keys["detect"], cfg.intrinsics_model), compute,
+    return runner.run("intrinsics", (runner.keys["detect"], options), compute,
                       Product(save, load))
 
 
@@ -238,18 +245,20 @@ def _board_poses(runner: StageRunner, dets, camera, camera_key, board=None):
         return {"frames": "T_cam_board: board frame into camera optical frame, metres",
                 "poses": [board_pose_as_dict(p) for p in poses]}
 
-    return runner.run("board_poses", (runner.keys["detect"], camera_key, "candidates-1"),
+    return runner.run("board_poses", (runner.keys["detect"], camera_key, BOARD_POSE_FIELDS),
                       lambda: estimate_board_poses(dets, camera, board=board),
                       yaml_product("board_poses.yaml", to_doc,
                                    lambda doc: [board_pose_from_dict(d) for d in doc["poses"]]))
 
 
-def board_pose_as_dict(p) -> dict:
-    from pipeline.core.fileio import plain
+# What board_poses.yaml keeps of each BoardPose (and its Reason): in the stage key, so that a
+# product of another layout is recomputed.
+BOARD_POSE_FIELDS = ("image", "T_cam_board", "rms_px", "ambiguous", "ok", "rms_alt_px", "n_points",
+                     "T_cam_board_alt", "candidates")
 
-    d = {f: plain(getattr(p, f)) for f in ("image", "T_cam_board", "rms_px", "ambiguous", "ok",
-                                           "rms_alt_px", "n_points", "T_cam_board_alt",
-                                           "candidates")}
+
+def board_pose_as_dict(p) -> dict:
+    d = {f: plain(getattr(p, f)) for f in BOARD_POSE_FIELDS}
     d["reason"] = None if p.reason is None else Reason.from_dict(p.reason).as_dict() \
         if isinstance(p.reason, (Reason, dict)) else str(p.reason)
     return d
@@ -267,7 +276,8 @@ def board_pose_from_dict(d: dict):
                      candidates=tuple(d.get("candidates") or ()))
 
 
-def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+def camera_from_images(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner,
+                       progress: bool) -> CameraSide:
     """Detect -> intrinsics -> board poses, each a cached stage; one Sample per image."""
     from pipeline.images.board import board_to_dict, load_board
 
@@ -280,7 +290,7 @@ def camera_from_images(cfg: CalibrationConfig, runner: StageRunner, progress: bo
     if not any(d.ok for d in dets):
         raise DetectionError(f"{cfg.images}: the board was found in none of {len(dets)} images "
                              f"({describe_counts(count_reasons(d.reason for d in dets))})")
-    camera, intr = _intrinsics(cfg, runner, dets)
+    camera, intr = _intrinsics(cfg, options, runner, dets)
     cam_key = stage_key("camera", sha256_file(cfg.camera)) if cfg.camera else runner.keys["intrinsics"]
     if cfg.camera is not None:
         inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
@@ -317,8 +327,6 @@ def _view_samples(poses, by_name: dict) -> list[Sample]:
 def _detect_bag(runner: StageRunner, scan, board, progress: bool):
     """The detect stage over a bag's image topic: [(Detection, header stamp s)], frames decoded
     and detected as they stream (pipeline.bags.source.detect_frames); kept like a folder's."""
-    from pipeline import __version__
-    from pipeline.bags.source import detect_frames
     from pipeline.images.board import board_key
     from pipeline.images.detect_cache import CACHE_VERSION
     from pipeline.images.detection import DetectorSettings
@@ -336,21 +344,25 @@ def _detect_bag(runner: StageRunner, scan, board, progress: bool):
 
     return runner.run("detect", (board_key(board), scan.sha256, scan.image_topic, __version__,
                                  DetectorSettings().to_dict(), SCHEMA, CACHE_VERSION),
-                      lambda: detect_frames(scan, board, progress), Product(save, load))
+                      lambda: _detect_frames(scan, board, progress), Product(save, load))
 
 
-def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+def _detect_frames(scan, board, progress: bool):
+    with Progress(progress) as prog:
+        return bags.detect_frames(scan, board, prog.task("reading bag", scan.image_count))
+
+
+def camera_from_bag(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner,
+                    progress: bool) -> CameraSide:
     """A bag's image topic as the camera side: detect (streamed) -> intrinsics (the topic's
     camera_info, a camera file, or estimated) -> board poses; one Sample per frame, timed by its
     header stamp.  A camera pose topic instead: its poses, as a camera pose file's
     (camera_from_series)."""
-    from pipeline.bags.source import camera_series, scan as scan_bag
     from pipeline.images.board import board_to_dict, load_board
-    from pipeline.output.result import intrinsics_block
 
-    scan = scan_bag(cfg)
+    scan = bags.scan(cfg)
     if scan.camera_pose_topic is not None:       # T_cam_board from a pose topic: no images
-        return camera_from_series(cfg, camera_series(scan), stage_key("camera-bag", scan.key), {},
+        return camera_from_series(cfg, bags.camera_series(scan), stage_key("camera-bag", scan.key), {},
                                   times_source=f"header stamps of {scan.camera_pose_topic}")
     if cfg.board is None:
         raise InputError(f"expected a board (--board BOARD.yaml) to detect in the frames on "
@@ -369,7 +381,7 @@ def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool)
         intr = {**intrinsics_block(camera), "source": f"camera_info on {scan.info_topic} ({scan.path})"}
         cam_key = stage_key("camera_info", intr)
     else:
-        camera, intr = _intrinsics(cfg, runner, dets)
+        camera, intr = _intrinsics(cfg, options, runner, dets)
         cam_key = stage_key("camera", sha256_file(cfg.camera)) if cfg.camera else runner.keys["intrinsics"]
         if cfg.camera is not None:
             inputs["camera"] = {"path": str(cfg.camera), "sha256": sha256_file(cfg.camera)}
@@ -384,8 +396,9 @@ def camera_from_bag(cfg: CalibrationConfig, runner: StageRunner, progress: bool)
                       board=board_to_dict(board), notes=list(scan.notes))
 
 
-def read_camera_side(cfg: CalibrationConfig, runner: StageRunner, progress: bool) -> CameraSide:
+def read_camera_side(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner,
+                     progress: bool) -> CameraSide:
     if cfg.bag is not None:
-        return camera_from_bag(cfg, runner, progress)
-    return camera_from_images(cfg, runner, progress) if cfg.images is not None else \
+        return camera_from_bag(cfg, options, runner, progress)
+    return camera_from_images(cfg, options, runner, progress) if cfg.images is not None else \
         camera_from_pose_file(cfg)

@@ -28,17 +28,65 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipeline.associate import dedup
+from pipeline.associate.ambiguity import Candidates, report, resolve_by_chain, resolve_by_invariants
 from pipeline.associate.outliers import drop_gross_outliers
+from pipeline.associate.pair_check import check_pairing
+from pipeline.associate.pairing import default_pair_by, pair
+from pipeline.associate.timesync import coarse_offset, estimate_offset, robot_at_rest
+from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError, SyncError
 from pipeline.core.fileio import plain
 from pipeline.core.reasons import Reason
 from pipeline.core.samples import Samples
 from pipeline.core.setup import Setup
+from pipeline.poses.conventions import check_series
 from pipeline.poses.readers import PoseSeries, read_poses
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.config import AssociationOptions
 from pipeline.run.inputs import CameraSide, RobotSide
+from pipeline.solve.motions import decide_setup_unpaired
+from pipeline.solve.robust import estimate_camera_scale
+from pipeline.solve.scale import scaled
 
 MIN_SAMPLES = 3
+
+
+@dataclass(frozen=True)
+class Offset:
+    """The clock offset `t_robot = t_cam + offset_s` (seconds) and how it was found: given, taken
+    as 0 where it cannot be observed (`method` says why), or estimated; an estimate refined
+    jointly with X carries its figures (`std_s`, `ci_s`, ...), a coarse one its X-free
+    estimate (`coarse`, pipeline.associate.timesync.coarse_offset)."""
+
+    offset_s: float
+    estimated: bool
+    method: str
+    std_s: float | None = None
+    ci_s: tuple | None = None
+    coarse_offset_s: float | None = None
+    gap_s: float | None = None
+    diagnostics: dict | None = None
+    coarse: dict | None = None
+
+    @classmethod
+    def zero(cls, method: str) -> "Offset":
+        """Not estimated, taken as 0 (`method` says why)."""
+        return cls(0.0, False, method)
+
+    def as_dict(self) -> dict:
+        """The result's `time_offset` block."""
+        if self.ci_s is None:
+            return {"offset_s": self.offset_s, "estimated": self.estimated, "method": self.method}
+        return {"offset_s": self.offset_s, "estimated": self.estimated, "std_s": self.std_s,
+                "ci_s": list(self.ci_s), "coarse_offset_s": self.coarse_offset_s,
+                "gap_s": self.gap_s, "method": self.method, "diagnostics": self.diagnostics}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Offset":
+        ci = d.get("ci_s")
+        return cls(d["offset_s"], bool(d["estimated"]), d["method"], d.get("std_s"),
+                   None if ci is None else tuple(ci), d.get("coarse_offset_s"), d.get("gap_s"),
+                   d.get("diagnostics"), d.get("coarse"))
 
 
 @dataclass(frozen=True)
@@ -49,7 +97,7 @@ class Association:
     samples: Samples
     setup: Setup
     pairing: dict
-    time_offset: dict | None = None
+    time_offset: Offset | None = None         # None: not paired by time
     conventions: dict | None = None
     pair_check: dict | None = None
     speed_trace: dict | None = None
@@ -59,19 +107,22 @@ class Association:
 
     @property
     def time_offset_s(self) -> float | None:
-        return None if self.time_offset is None else self.time_offset["offset_s"]
+        return None if self.time_offset is None else self.time_offset.offset_s
 
     def as_doc(self) -> dict:
+        offset = None if self.time_offset is None else self.time_offset.as_dict()
         return plain({**self.samples.as_doc(), "setup": self.setup.value, "pairing": self.pairing,
-                      "time_offset": self.time_offset, "conventions": self.conventions,
+                      "time_offset": offset, "conventions": self.conventions,
                       "pair_check": self.pair_check, "speed_trace": self.speed_trace,
                       "notes": self.notes, "warnings": self.warnings,
                       "view_ambiguities": self.view_ambiguities})
 
     @classmethod
     def from_doc(cls, doc: dict) -> "Association":
-        return cls(Samples.from_doc(doc), Setup(doc["setup"]), doc["pairing"], doc.get("time_offset"),
-                   doc.get("conventions"), doc.get("pair_check"), doc.get("speed_trace"),
+        offset = doc.get("time_offset")
+        return cls(Samples.from_doc(doc), Setup(doc["setup"]), doc["pairing"],
+                   None if offset is None else Offset.from_dict(offset), doc.get("conventions"),
+                   doc.get("pair_check"), doc.get("speed_trace"),
                    list(doc.get("notes") or []), list(doc.get("warnings") or []),
                    doc.get("view_ambiguities"))
 
@@ -88,22 +139,18 @@ def _usable(camera: CameraSide) -> np.ndarray:
     return np.asarray([s.used for s in camera.samples], dtype=bool)
 
 
-def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: CalibrationConfig,
+def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: AssociationOptions,
           series: PoseSeries | None = None):
     """pipeline.associate.pairing.pair over every camera sample (failed views keep their place, so
     that pairing by index lines up), restricted afterwards to the usable ones."""
-    from pipeline.associate.pairing import pair
-
     p = pair(robot, series or camera.series, pair_by=by, camera_t_s=camera.series.t_s,
              times_source=camera.times_source, offset_s=offset_s, max_gap_s=cfg.max_gap_s)
     return p.subset(_usable(camera)[p.camera_index])
 
 
-def choose_pair_by(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
+def choose_pair_by(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
     """The rule and why: stated, else by name where both sides name samples, else by time where
     both carry times, else by index."""
-    from pipeline.associate.pairing import default_pair_by
-
     if cfg.pair_by is not None:
         return cfg.pair_by, "stated"
     names = camera.series if camera.has_names else replace(camera.series, names=None)
@@ -126,47 +173,42 @@ STILL_FRACTION = 0.5
 MIN_STREAM_FRAMES = 10
 
 
-def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> dict:
+def first_offset(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide) -> Offset:
     """The offset to pair at before the setup is known: given; 0 for stills (the robot at rest at
     most camera times: the offset changes no pair of a frame at rest and cannot be observed,
     and frames taken while it moved are dropped as moving-fast); else the X-free coarse
     estimate, refined once the conventions are decided."""
-    from pipeline.associate.timesync import coarse_offset, robot_at_rest
-
     if cfg.offset_s is not None:
-        return {"offset_s": float(cfg.offset_s), "estimated": False, "method": "given"}
+        return Offset(float(cfg.offset_s), False, "given")
     if robot.t_s is None or camera.series.t_s is None:
         raise InputError("pairing by time needs times on both sides (a timestamp column, an "
                          "image-times file or a name pattern)", field="pair_by")
     cam_T, cam_t = _camera_stream(camera)
     if len(robot) <= 2 * len(cam_t) or len(cam_t) < MIN_STREAM_FRAMES:
-        return {"offset_s": 0.0, "estimated": False,
-                "method": f"not estimated: {len(robot)} robot samples beside {len(cam_t)} camera "
+        return Offset.zero(f"not estimated: {len(robot)} robot samples beside {len(cam_t)} camera "
                           f"samples are not two continuous streams (needed: at least "
                           f"{MIN_STREAM_FRAMES} camera samples and a robot log over twice as "
-                          "dense), so the offset cannot be observed; taken as 0"}
+                           "dense), so the offset cannot be observed; taken as 0")
     inside = (cam_t >= robot.t_s[0]) & (cam_t <= robot.t_s[-1])
     rest = robot_at_rest(robot.T, robot.t_s, cam_t[inside]) if inside.any() else np.zeros(0, bool)
     if rest.size and rest.mean() >= STILL_FRACTION:
-        return {"offset_s": 0.0, "estimated": False,
-                "method": f"not estimated: stills (the robot is at rest at {int(rest.sum())} of "
+        return Offset.zero(f"not estimated: stills (the robot is at rest at {int(rest.sum())} of "
                           f"{rest.size} camera times, where the offset changes no pair and cannot "
-                          "be observed); taken as 0"}
+                           "be observed); taken as 0")
     c = coarse_offset(robot.T, robot.t_s, cam_T, cam_t)
-    return {"offset_s": float(c["offset_s"]), "estimated": True, "method": "coarse (X-free)",
-            "coarse": plain(c)}
+    return Offset(float(c["offset_s"]), True, "coarse (X-free)", coarse=plain(c))
 
 
 # ------------------------------------------------------------------------------ 2. conventions
 
-def _explicit(cfg: CalibrationConfig) -> dict:
+def _explicit(cfg: AssociationOptions) -> dict:
     r = cfg.robot_poses
     c = cfg.camera_poses
     return {"units": r.units, "rotation": r.rotation, "inverted": r.inverted,
             "camera_units": None if c is None else c.units,
             "camera_rotation": None if c is None else c.rotation,
             "camera_inverted": None if c is None else c.inverted,
-            "setup": None if cfg.setup is None else cfg.setup.value}
+            "setup": cfg.setup}
 
 
 # The conventions are decided on at most this many pairs, evenly spaced (a 600-frame stream's
@@ -183,14 +225,11 @@ def _spaced(p, k: int):
     return p.subset(keep)
 
 
-def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide, p_used):
+def decide_conventions(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide, p_used):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
     check's invariants ignore direction and setup, so they are asked (exit 3 with figures when the
     pairing is wrong as a whole; with a few mis-paired samples, decided again without them)."""
-    from pipeline.associate.pair_check import check_pairing
-    from pipeline.poses.conventions import check_series
-
     if not cfg.check_conventions:
         return None
     try:
@@ -216,7 +255,7 @@ def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
 SETUP_CONTRADICTION = 10.0
 
 
-def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
+def refuse_contradicted_setup(cfg: AssociationOptions, rep) -> None:
     """SolveError (exit 3, both costs) when the stated setup, with the stated robot direction (and
     camera direction where stated), fits the pairs SETUP_CONTRADICTION times worse than the other
     setup.  With the robot direction free nothing is contradicted: reading the robot file inverted
@@ -233,10 +272,10 @@ def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
     c_mine, c_other = min(mine), min(other)
     if c_mine > SETUP_CONTRADICTION * max(c_other, 1e-12):
         alt = Setup.EYE_IN_HAND if cfg.setup == Setup.EYE_TO_HAND else Setup.EYE_TO_HAND
-        raise SolveError(f"the stated setup {cfg.setup.value} is contradicted by the data: with the "
-                         f"stated file directions it costs {c_mine:.3g} and {alt.value} "
+        raise SolveError(f"the stated setup {cfg.setup} is contradicted by the data: with the "
+                         f"stated file directions it costs {c_mine:.3g} and {alt} "
                          f"{c_other:.3g}, {c_mine / max(c_other, 1e-12):.3g}x less; check setup",
-                         {f"cost_{cfg.setup.value}": c_mine, f"cost_{alt.value}": c_other})
+                         {f"cost_{cfg.setup}": c_mine, f"cost_{alt}": c_other})
 
 
 def _reread(series: PoseSeries, kind: str, units, rotation, inverted, time_column) -> PoseSeries:
@@ -262,35 +301,29 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
 
 
 def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSeries, by: str,
-                  offset: dict | None, setup: Setup):
+                  offset: Offset, setup: Setup):
     """With `camera_scale: free`: (the camera series with its translations scaled to metres, the
     scale's figures), the scale estimated with X on the pairs under the decided reading
     (pipeline.solve.scale); (cam_c, None) when the camera is metric."""
     if cfg.camera_scale != "free":
         return cam_c, None
-    from pipeline.solve.robust import estimate_camera_scale
-    from pipeline.solve.scale import scaled
-
-    p = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg, series=cam_c)
+    p = _pair(robot_c, camera, by, offset.offset_s, cfg, series=cam_c)
     if len(p) < MIN_SAMPLES + 1:
         raise too_few(paired_samples(camera, p), "with a free camera scale")
-    est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup.value, seed=cfg.seed)
+    est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup, seed=cfg.seed)
     return replace(cam_c, T=scaled(cam_c.T, est["scale"])), est
 
 
 # --------------------------------------------------------------------------------- 3. time
 
 def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
-                  setup: Setup, coarse: dict | None = None) -> dict:
+                  setup: Setup, coarse: dict | None = None) -> Offset:
     """The offset refined jointly with X under the decided reading (pipeline.associate.timesync).
     `coarse`: first_offset's X-free estimate, reused where the reading left the poses unchanged."""
-    from pipeline.associate.timesync import estimate_offset
-
     cam_T, cam_t = _camera_stream(camera, cam_series)
-    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup.value, coarse=coarse)
-    return {"offset_s": est.offset_s, "estimated": True, "std_s": est.std_s,
-            "ci_s": list(est.ci_s), "coarse_offset_s": est.coarse_offset_s, "gap_s": est.gap_s,
-            "method": est.method, "diagnostics": plain(est.diagnostics)}
+    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup, coarse=coarse)
+    return Offset(est.offset_s, True, est.method, est.std_s, tuple(est.ci_s), est.coarse_offset_s,
+                  est.gap_s, plain(est.diagnostics))
 
 
 # --------------------------------------------------------------------------------- samples
@@ -322,8 +355,6 @@ def resolve_views_by_motion(camera: CameraSide, p_used):
     (None without candidates)."""
     if not camera.candidates or len(p_used) < MIN_SAMPLES:
         return camera, None
-    from pipeline.associate.ambiguity import Candidates, resolve_by_invariants
-
     idx = np.asarray(p_used.camera_index, int)
     names = [camera.samples.items[i].name for i in idx]
     cands = Candidates.of(p_used.T_cam_board, [camera.candidates.get(n) for n in names])
@@ -343,8 +374,6 @@ def resolve_views_on_chain(camera: CameraSide, samples: Samples, setup: Setup, f
     view's pose chosen, and the result's `view_ambiguities` block (None without candidates)."""
     if not camera.candidates or len(samples.used) < MIN_SAMPLES:
         return samples, None
-    from pipeline.associate.ambiguity import Candidates, report, resolve_by_chain
-
     used = samples.used
     names = [s.name for s in used]
     # Candidate 0 is the image rule's pose; stage 1's choice is where stage 2 starts.
@@ -387,11 +416,9 @@ def _labels_of(cands, T_cam_board) -> np.ndarray:
 # ------------------------------------------------------------------------------- 4. filters
 
 def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeries,
-                      by: str, offset: dict | None) -> Samples:
+                      by: str, offset: Offset) -> Samples:
     """Identical images, repeated time stamps, near-identical poses, and (images paired by time
     from a dense robot log at a given or irrelevant offset) images taken while the robot moved fast."""
-    from pipeline.associate import dedup
-
     used = samples.used
     if not used:
         return samples
@@ -404,7 +431,7 @@ def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeri
     checks.append(dedup.near_identical_poses(samples.T_base_tcp, min_rot_deg=cfg.dedup.min_rot_deg,
                                              min_trans_m=cfg.dedup.min_trans_m, names=names))
     if camera.from_images and by == "time" and robot.t_s is not None and \
-            len(robot) > 2 * len(camera.samples) and not (offset or {}).get("estimated"):
+            len(robot) > 2 * len(camera.samples) and not offset.estimated:
         checks.append(dedup.moving_fast(robot.T, robot.t_s, [s.t_robot_s for s in used],
                                         max_linear_m_s=cfg.dedup.max_linear_m_s,
                                         max_angular_deg_s=cfg.dedup.max_angular_deg_s, names=names))
@@ -414,11 +441,9 @@ def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeri
 def check_pairs(cfg, samples: Samples, setup: Setup) -> tuple[Samples, dict | None]:
     """The pair-integrity check (pipeline.associate.pair_check): evidently wrong pairs stop the
     run (SyncError, exit 3, with figures); a few mispaired samples are dropped with a Reason."""
-    from pipeline.associate.pair_check import check_pairing
-
     if not cfg.pair_check or len(samples.used) < MIN_SAMPLES:
         return samples, None
-    pc = check_pairing(samples.T_base_tcp, samples.T_cam_board, setup.value, on_fail="return")
+    pc = check_pairing(samples.T_base_tcp, samples.T_cam_board, setup, on_fail="return")
     doc = {"verdict": pc.verdict, "message": pc.message, "figures": plain(pc.figures)}
     if pc.verdict == "wrong":
         raise wrong_pairs(pc)
@@ -435,12 +460,10 @@ def wrong_pairs(pc) -> SyncError:
 
 def speed_trace(robot: PoseSeries, samples: Samples) -> dict | None:
     """The robot's speed over its log, thinned for the report's time-alignment plot."""
-    from pipeline.associate.dedup import robot_speed
-
     if robot.t_s is None or len(robot) <= 10:
         return None
     t_grid = np.linspace(robot.t_s[0], robot.t_s[-1], min(1500, len(robot)))
-    lin, ang, ok = robot_speed(robot.T, robot.t_s, t_grid)
+    lin, ang, ok = dedup.robot_speed(robot.T, robot.t_s, t_grid)
     return plain({"t_s": t_grid[ok], "linear_m_s": lin[ok], "angular_deg_s": np.degrees(ang[ok]),
                   "image_t_robot_s": [s.t_robot_s for s in samples],
                   "images": [s.name for s in samples]})
@@ -448,32 +471,31 @@ def speed_trace(robot: PoseSeries, samples: Samples) -> dict | None:
 
 # ------------------------------------------------------------------------------- the stage
 
-def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide) -> Association:
+def associate(cfg: AssociationOptions, robot_side: RobotSide, camera: CameraSide) -> Association:
     """Steps 1-4 of the module docstring; raises SolveError/SyncError (exit 3) with figures where
     the data cannot be associated, InputError (exit 2) for contradictory or ambiguous files."""
     robot = robot_side.series
     by, why = choose_pair_by(cfg, robot, camera)
     if by == "none":
         return associate_unpaired(cfg, robot, camera, why)
-    offset = first_offset(cfg, robot, camera) if by == "time" else None
-    p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
+    offset = first_offset(cfg, robot, camera) if by == "time" else Offset.zero("not paired by time")
+    p_used = _pair(robot, camera, by, offset.offset_s, cfg)
     if len(p_used) < MIN_SAMPLES:
         raise too_few(paired_samples(camera, p_used), "(after pairing)")
     camera, views = resolve_views_by_motion(camera, p_used)
     if views is not None and len(views.changed()):
-        p_used = _pair(robot, camera, by, 0.0 if offset is None else offset["offset_s"], cfg)
+        p_used = _pair(robot, camera, by, offset.offset_s, cfg)
     camera, p_used = drop_gross_outliers(camera, p_used)     # before anything votes on the reading
     rep = decide_conventions(cfg, robot, camera, _spaced(p_used, CONVENTION_MAX_PAIRS))
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     cam_c, scale = metric_camera(cfg, robot_c, camera, cam_c, by, offset, setup)
-    if offset is not None and offset["estimated"]:
+    if offset.estimated:
         # The coarse figures still hold where the decided reading left the poses as read.
         same = np.array_equal(robot_c.T, robot.T) and np.array_equal(cam_c.T, camera.series.T)
         offset = refine_offset(robot_c, camera, cam_c, setup,
-                               offset.get("coarse") if same else None)
-    p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
-                    series=cam_c)
+                               offset.coarse if same else None)
+    p_used = _pair(robot_c, camera, by, offset.offset_s, cfg, series=cam_c)
     samples = paired_samples(camera, p_used)
     samples, views = resolve_views_on_chain(camera, samples, setup, views)
     samples = filter_duplicates(cfg, samples, camera, robot_c, by, offset)
@@ -487,7 +509,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     pairing["notes"] = [f"pair-by {by} ({why})"] + [n for n in pairing.get("notes", [])
                                                      if not n.startswith("pair-by ")]
     return Association(
-        samples=samples, setup=setup, pairing=pairing, time_offset=offset,
+        samples=samples, setup=setup, pairing=pairing, time_offset=offset if by == "time" else None,
         conventions=None if rep is None else plain(rep.summary()), pair_check=pc,
         speed_trace=speed_trace(robot_c, samples) if by == "time" else None,
         notes=[] if rep is None else [rep.describe(), *rep.notes],
@@ -495,16 +517,13 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
 
 
 
-def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide,
+def associate_unpaired(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide,
                        why: str) -> Association:
     """`pair_by: none`: the two pose files hold the same stations in an unknown order.  Nothing
     that needs pairs runs (the conventions check, the offset, the filters, the pair check): the
     files are read as stated (or as their readers decide), the setup is stated or decided from
     the rotations' third moments (pipeline.solve.motions.decide_setup_unpaired), and the samples
     carry the two sets row by row for the correspondence-free solvers only."""
-    from pipeline.associate.pairing import pair
-    from pipeline.solve.motions import decide_setup_unpaired
-
     if camera.from_images:
         raise InputError("pair-by none works on two pose files (the same stations in unknown "
                          "order); with images, pair by name or time", field="pair_by")
@@ -513,7 +532,7 @@ def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
         raise too_few(paired_samples(camera, p), "(pair-by none)")
     p, direction = _unpaired_camera_direction(cfg, p)
     setup, evidence = decide_setup_unpaired(p.T_base_tcp, p.T_cam_board,
-                                            None if cfg.setup is None else cfg.setup.value)
+                                            cfg.setup)
     samples = paired_samples(camera, p)
     pairing = {**plain(p.summary()), "by": "none", "why": why, "robot_samples": len(robot),
                "camera_samples": len(camera.samples), "robot_form": plain(robot.form),
@@ -529,13 +548,11 @@ def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
     return Association(samples=samples, setup=Setup(setup), pairing=pairing, notes=notes)
 
 
-def _unpaired_camera_direction(cfg: CalibrationConfig, p):
+def _unpaired_camera_direction(cfg: AssociationOptions, p):
     """(pairing, note): the camera file's direction by cheirality, a per-pose (order-free) test --
     the board must be in front of the camera.  Unstated and clearly the other way round (the
     board behind the camera in most poses read as T_cam_board, in front in 90 % read inverted):
     the camera poses are inverted, with a note; otherwise as read (note None)."""
-    from pipeline.core import se3
-
     stated = None if cfg.camera_poses is None else cfg.camera_poses.inverted
     C = p.T_cam_board
     as_read, inverted = float(np.mean(C[:, 2, 3] > 0)), float(np.mean(se3.inv(C)[:, 2, 3] > 0))

@@ -14,12 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.assess import uncertainty as unc
+from pipeline.assess.advice import min_view_distance_m, next_steps
+from pipeline.assess.verdict import Thresholds, judge
 from pipeline.core import se3
-from pipeline.core.errors import SolveError
-from pipeline.core.fileio import plain
-from pipeline.core.stats import nanmedian
+from pipeline.core.errors import InputError, SolveError
+from pipeline.core.fileio import plain, read_yaml
 from pipeline.run.cache import Progress, StageRunner, yaml_product
-from pipeline.run.config import CalibrationConfig
+from pipeline.run.config import CalibrationConfig, UncertaintyOptions
 
 MAX_SLOW_INFLUENCE = 200     # leave-one-out one re-solve at a time only up to this many samples
 
@@ -38,16 +40,14 @@ class Assessment:
     advice: dict | None = None    # next steps computed from the data (pipeline.assess.advice)
 
 
-def _solvers(cfg: CalibrationConfig, setup, sol):
+def _solvers(setup, sol):
     """(solve, solve_many): the estimator that produced X, one resample at a time and batched."""
-    from pipeline.assess import uncertainty as unc
-
-    solve = unc.default_solver(setup.value, sol.method)
+    solve = unc.default_solver(setup, sol.method)
     many = None
     if (sol.diagnostics or {}).get("refinement", {}).get("applied"):
         # X is the chain least squares (the closed form polished): re-solve that same estimator on
         # every resample at once, started at the full-sample answer.
-        many = unc.chain_solver_many(setup.value, sol.X, np.asarray(sol.T_world_board, float))
+        many = unc.chain_solver_many(setup, sol.X, np.asarray(sol.T_world_board, float))
     return solve, many
 
 
@@ -66,10 +66,8 @@ def _draws(camera_side, samples):
     return draw, note
 
 
-def estimate_uncertainty(cfg: CalibrationConfig, assoc, sol, camera_side, prog: Progress) -> dict:
+def estimate_uncertainty(cfg: UncertaintyOptions, assoc, sol, camera_side, prog: Progress) -> dict:
     """Bootstrap and leave-one-out; the `uncertainty` block says how (or why not)."""
-    from pipeline.assess import uncertainty as unc
-
     samples = assoc.samples
     names = samples.names
     P, C = samples.T_base_tcp, samples.T_cam_board
@@ -79,7 +77,7 @@ def estimate_uncertainty(cfg: CalibrationConfig, assoc, sol, camera_side, prog: 
     if cfg.bootstrap_count == 0 or len(names) < 4:
         return {"uncertainty": {"rotation_deg": None, "translation_mm": None,
                                 "method": "not estimated (bootstrap count 0 or fewer than 4 samples)"}}
-    solve, many = _solvers(cfg, assoc.setup, sol)
+    solve, many = _solvers(assoc.setup, sol)
     draw, note = _draws(camera_side, samples)
     out = {}
     try:
@@ -113,17 +111,17 @@ def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera
     uv = [np.asarray(dets[n].corners_px, float) for n in names]
     P = assoc.samples.T_base_tcp
     W = np.asarray(sol.T_world_board, float)
-    chain = chain_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup.value)
+    chain = chain_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup)
     summary = None
     if np.any(np.isfinite(chain)):
         summary = {"what": "board corners reprojected through robot pose, X and the board's world "
                            "pose, per used image (RMS px)",
                    "rms": float(np.sqrt(np.nanmean(chain ** 2))),
-                   "median": float(nanmedian(chain)), "max": float(np.nanmax(chain))}
+                   "median": float(np.nanmedian(chain)), "max": float(np.nanmax(chain))}
     refinement = None
     if cfg.refine:
         def compute():
-            r = refine_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup.value)
+            r = refine_reprojection(camera_side.camera, obj, uv, P, sol.X, W, assoc.setup)
             return plain({
                 "what": "least squares over X and the board pose minimising corner reprojection "
                         "error through the whole chain (robot poses and intrinsics fixed, soft-L1 "
@@ -141,18 +139,15 @@ def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera
 def ground_truth(cfg: CalibrationConfig, X: np.ndarray, setup, uncertainty: dict,
                  refinement: dict | None) -> dict | None:
     """The answer's distance from the config's ground truth (or published reference)."""
-    from pipeline.core.errors import InputError
-    from pipeline.core.fileio import read_yaml
-
     if cfg.ground_truth is None:
         return None
     gt = read_yaml(cfg.ground_truth)
     if not isinstance(gt, dict) or "matrix" not in gt:
         raise InputError("expected a ground-truth mapping with 'matrix'", path=str(cfg.ground_truth),
                          field="matrix")
-    if gt.get("setup") not in (None, setup.value):
+    if gt.get("setup") not in (None, setup):
         raise InputError(f"ground truth is for setup '{gt.get('setup')}', the data say "
-                         f"'{setup.value}'", path=str(cfg.ground_truth), field="setup")
+                         f"'{setup}'", path=str(cfg.ground_truth), field="setup")
     T = se3.check_transform(gt["matrix"], "ground_truth.matrix")
     out = {"path": str(cfg.ground_truth), "kind": str(gt.get("kind") or "ground truth"),
            "matrix": T.tolist(), "rotation_deg": float(se3.rotation_error_deg(T, X)),
@@ -167,19 +162,15 @@ def ground_truth(cfg: CalibrationConfig, X: np.ndarray, setup, uncertainty: dict
     return out
 
 
-def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
-           prog: Progress) -> Assessment:
+def assess(cfg: CalibrationConfig, options: UncertaintyOptions, runner: StageRunner, assoc, sol,
+           camera_side, prog: Progress) -> Assessment:
     """Uncertainty (a cached stage), the chain in pixels, the verdict and the ground truth."""
-    from pipeline.assess.uncertainty import working_distance_m
-    from pipeline.assess.verdict import Thresholds, judge
-
-    unc_doc = runner.run("uncertainty", (runner.keys["solve"], cfg.bootstrap_count, cfg.seed,
-                                         camera_side.key),
-                         lambda: estimate_uncertainty(cfg, assoc, sol, camera_side, prog),
+    unc_doc = runner.run("uncertainty", (runner.keys["solve"], options, camera_side.key),
+                         lambda: estimate_uncertainty(options, assoc, sol, camera_side, prog),
                          yaml_product("uncertainty.yaml", lambda d: d, lambda d: d))
     chain, summary, refinement = reprojection(cfg, runner, assoc, sol, camera_side)
     u = dict(unc_doc["uncertainty"])
-    wd = working_distance_m(assoc.samples.T_cam_board)
+    wd = unc.working_distance_m(assoc.samples.T_cam_board)
     chosen = "refined" if "refined" in (sol.answers or {}) else sol.method
     distances = {m: d for m, d in (sol.distances or {}).items() if m != chosen}
     verdict = judge(rotation_deg=u.get("rotation_deg"), translation_mm=u.get("translation_mm"),
@@ -203,8 +194,6 @@ def assess(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side,
 
 def _closest_view_m(camera_side, names) -> float | None:
     """With photos: the distance at which the board would just fill the view (pinhole)."""
-    from pipeline.assess.advice import min_view_distance_m
-
     if not camera_side.from_images or camera_side.camera is None:
         return None
     det = next((camera_side.detections[n] for n in names
@@ -235,11 +224,9 @@ def advise(assoc, sol, uncertainty: dict, working_distance_m, verdict, influence
 
 def _next_steps(assoc, sol, uncertainty, working_distance_m, verdict, influence, chain_px,
                 reprojection, camera_side):
-    from pipeline.assess.advice import next_steps
-
     s = assoc.samples
     return plain(next_steps(
-        s.T_base_tcp, s.T_cam_board, sol.X, assoc.setup.value, uncertainty=uncertainty,
+        s.T_base_tcp, s.T_cam_board, sol.X, assoc.setup, uncertainty=uncertainty,
         working_distance_m=working_distance_m, thresholds=dict(vars(verdict.thresholds)),
         level=verdict.level,
         names=s.names, influence=influence, chain_px=chain_px,

@@ -242,7 +242,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, metho
     A, B = motions_from_poses(P0, C, setup, pairs)
     obs = check_observable(A, frame=motion_frame(setup))
     kw.setdefault("axis_scatter", obs)      # solve_axxb's axis check reads these figures of A
-    P = robot_side(P0, setup)
+    P = Setup(setup).robot_side(P0)
     if fallback is not None and fallback not in known:
         raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
     todo = [method] + ([m for m in known if m != method] if others else
@@ -369,7 +369,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, me
     if method not in BATCH_FAMILY:
         raise InputError(f"method {method} needs pairs; without correspondence (pair-by none) "
                          f"only {' and '.join(BATCH_FAMILY)} can run", field="method")
-    P = robot_side(P0, setup)
+    P = Setup(setup).robot_side(P0)
     A, B, M_P, M_C = station_motions(P, C)
     obs = check_observable(A)
     kw.update(paired=False, converge=True)

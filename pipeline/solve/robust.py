@@ -396,7 +396,7 @@ def solve_with_consensus(T_base_tcp, T_cam_board, setup: Setup, solve, *, seed: 
     with their Reason details, which `drop_outliers` applies to the samples."""
     P0 = np.asarray(T_base_tcp, float)
     C = np.asarray(T_cam_board, float)
-    P = robot_side(P0, setup)
+    P = Setup(setup).robot_side(P0)
     try:
         cons = consensus(P, C, seed=seed)
     except SolveError as exc:
