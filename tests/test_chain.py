@@ -15,7 +15,7 @@ from pipeline.assess.chain import (FirstOrderPoses, _projection_with_jacobian, c
                                    refine_reprojection)
 from pipeline.assess.uncertainty import bootstrap, chain_solver_many
 from pipeline.core import se3
-from pipeline.core.setup import robot_side
+from pipeline.core.setup import Setup
 from pipeline.images.camera import CameraModel
 from pipeline.solve.motions import (_chain_normal_equations, _chain_residual_jacobian,
                                     refine_chain_many)

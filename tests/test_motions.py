@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
-from pipeline.core.setup import SETUPS, Setup
+from pipeline.core.setup import Setup
 from pipeline.core.motion import motion_pairs, motions_from_poses
 from pipeline.solve.motions import (HandEyeSolution, check_observable, observability, solve_poses,
                                     solve_robot_world)

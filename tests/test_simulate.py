@@ -12,7 +12,7 @@ import yaml
 
 from pipeline.core import se3
 from pipeline.images.camera import CameraModel, read_camera
-from pipeline.core.setup import SETUPS
+from pipeline.core.setup import Setup
 from pipeline.sim.simulate import default_camera, simulate_dataset, simulate_poses
 
 SMALL_CAMERA = CameraModel.from_params(400.0, 399.0, 241.2, 148.7, [-0.1, 0.07, 0.0004, -0.0003, 0.0],

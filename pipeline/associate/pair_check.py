@@ -45,7 +45,7 @@ import numpy as np
 from pipeline.core.errors import SyncError
 from pipeline.core.motion import camera_motions, robot_motions, screw_invariants
 from pipeline.core.reasons import Reason
-from pipeline.core.setup import SETUPS, Setup
+from pipeline.core.setup import Setup
 
 VERDICTS = ("ok", "suspect", "wrong")
 

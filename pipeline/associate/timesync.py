@@ -42,13 +42,8 @@ from pipeline.associate.dedup import robot_speed
 from pipeline.associate.interpolate import default_max_gap_s, interpolate_poses
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
-<<<<<<< HEAD
 from pipeline.core.motion import camera_motions, lag_pairs, robot_motions, screw_invariants
-from pipeline.core.setup import SETUPS, robot_side
-=======
-from pipeline.core.motion import camera_motions, lag_pairs, robot_motions
 from pipeline.core.setup import Setup
->>>>>>> run
 from pipeline.solve.axxb import solve_axxb
 from pipeline.solve.motions import observability
 

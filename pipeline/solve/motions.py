@@ -25,7 +25,7 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 from pipeline.core.fileio import plain
 from pipeline.core.motion import camera_motions, motion_pairs, motions_from_poses, robot_motions
-from pipeline.core.setup import Setup, robot_side
+from pipeline.core.setup import Setup
 from pipeline.solve.axxb import (BATCH_FAMILY, METHODS, MIN_AXIS_SPREAD_DEG, MIN_MOTIONS,
                                  OPENCV_METHODS, pair_residuals, rotation_axis_scatter, solve_axxb,
                                  third_moment_mismatch)
@@ -658,7 +658,7 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
     if len(P0) < MIN_MOTIONS:
         raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
                          {"n": int(len(P0))})
-    P = robot_side(P0, setup)
+    P = Setup.parse(setup).robot_side(P0)
     X, W = opencv_robot_world(P, C, method)
     chains = P @ X @ C
     return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,

@@ -40,7 +40,7 @@ from pipeline.core import se3
 from pipeline.core.errors import SolveError
 from pipeline.core.motion import camera_motions, motions_from_poses, robot_motions, screw_invariants
 from pipeline.core.reasons import Reason
-from pipeline.core.setup import Setup, robot_side
+from pipeline.core.setup import Setup
 from pipeline.solve.motions import _chain_residual_jacobian, _solution, refine_chain_many
 from pipeline.solve.scale import fit_scale
 
@@ -445,7 +445,7 @@ def estimate_camera_scale(T_base_tcp, T_cam_board, setup: Setup, *, seed: int = 
     """The camera scale of paired poses, robust to gross outliers: the consensus over samples
     with the scale free, then `fit_scale` on its inliers (solve.scale).  -> {scale, scale_std,
     n_samples, n_inliers, meaning}."""
-    P = robot_side(np.asarray(T_base_tcp, float), setup)
+    P = Setup.parse(setup).robot_side(T_base_tcp)
     C = np.asarray(T_cam_board, float)
     cons = consensus(P, C, seed=seed, scale_free=True)
     X, W, s, fig = fit_scale(P[cons.inliers], C[cons.inliers], cons.X)
