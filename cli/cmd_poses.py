@@ -39,11 +39,11 @@ def poses(
         import json
 
         from pipeline.output.result import plain
-        typer.echo(json.dumps({"source": s.source, "kind": s.kind, "form": plain(s.form)},
+        typer.echo(json.dumps({"source": s.source, "kind": s.kind, "form": plain(s.form.as_dict())},
                               indent=2))
         return
     typer.echo(describe(s))
     with np.printoptions(precision=6, suppress=True):
         for i in range(min(max(show, 0), len(s))):
             label = s.names[i] if s.names else str(i)
-            typer.echo(f"  {s.name}[{label}] = {se3.ur_pose_string_from_T(s.T[i])}")
+            typer.echo(f"  {s.name}[{label}] = {se3.ur_pose_string_from_T(getattr(s, s.name)[i])}")

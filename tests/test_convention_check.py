@@ -4,6 +4,7 @@ option is contradicted."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from fixtures.scenes import make_scene
 from pipeline.core import se3
 from pipeline.poses.conventions import camera_direction_prior, check_conventions, check_series
 from pipeline.core.errors import InputError
+from pipeline.core.setup import Setup
 from pipeline.associate.pairing import pair
 from pipeline.poses.readers import read_poses
 
@@ -203,7 +205,7 @@ def test_tabb_robot_file_found_inverted_and_mm():
     poses synthesised from Tabb's published X and Z (world<-base, camera<-gripper)."""
     p = _need(DATA / "tabb-usda-ds1" / "datasets" / "1" / "robot_cali.txt")
     r = read_poses(p, "robot")                         # read as if it held T_base_tcp
-    T_tcp_base = r.T                                   # it really holds gripper<-base
+    T_tcp_base = r.T_base_tcp                          # it really holds gripper<-base
     Xw = np.array([[0.00471733, 0.00619057, 0.99997, -382.141e-3],
                    [-0.038563, 0.999238, -0.00600412, 44.7342e-3],
                    [-0.999245, -0.0385335, 0.00495246, -2201.57e-3], [0, 0, 0, 1]])
@@ -220,7 +222,7 @@ def test_tabb_robot_file_found_inverted_and_mm():
     # read_poses gave inv(file) as "T_base_tcp" is what we passed as the file direction, so the
     # data must ask for the inverse of that: the file itself
     assert rep.robot_inverted and rep.robot_units == "mm"
-    assert r.form["units"] == "mm"
+    assert r.form.units == "mm"
 
 
 def test_explicit_rotation_form_contradicted_warns(tmp_path):
@@ -321,8 +323,11 @@ def test_near_tie_of_directions_under_a_given_setup_keeps_the_defaults():
 
     rows = [row(False, False, 1.1), row(True, True, 1.1), row(True, False, 1.0),
             row(False, True, 1.0)]
-    opts = _Options("eye-in-hand", None, None, None, None, None, None, None, "m", "m", ("m",),
-                    ("m",), {}, 1.5, 2.0)
+    opts = _Options(setup=Setup.EYE_IN_HAND, robot_inverted=None, camera_inverted=None,
+                    robot_rotation=None, camera_rotation=None, camera_inverted_prior=None,
+                    robot_rotation_prior=None, camera_rotation_prior=None, robot_units_read="m",
+                    camera_units_read="m", robot_units=("m",), camera_units=("m",),
+                    units_prior={}, ambiguity_ratio=1.5, contradiction_ratio=2.0)
     ties, notes, warnings = [], [], []
     best, margin = _choose_interpretation(rows, rows, {"rotvec": None}, {"rotvec": None}, opts,
                                           warnings, notes, ties)
@@ -332,7 +337,6 @@ def test_near_tie_of_directions_under_a_given_setup_keeps_the_defaults():
     assert {r["class"] for r in rows if not r["robot_side_inverse"] and not r["camera_inverted"]} \
         == {"chosen"}
     # without a setup the same near-tie is a setup question: refused
-    opts2 = _Options(None, None, None, None, None, None, None, None, "m", "m", ("m",), ("m",), {},
-                     1.5, 2.0)
+    opts2 = replace(opts, setup=None)
     with pytest.raises(InputError, match="ambiguous"):
         _choose_interpretation(rows, rows, {"rotvec": None}, {"rotvec": None}, opts2, [], [], [])

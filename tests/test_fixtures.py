@@ -47,9 +47,10 @@ def _form_matches(expected, actual) -> bool:
 def test_pose_fixture_reads_back_as_the_truth(name, k, spec):
     s = read_poses(POSES / name, spec["kind"], **spec["options"])
     T = np.array(TRUTH[spec["truth"]])
-    assert s.T.shape == T.shape
-    assert np.max(se3.rotation_error_deg(T, s.T)) <= spec["tol_deg"]
-    assert np.max(se3.translation_error_mm(T, s.T)) <= spec["tol_mm"]
+    poses = getattr(s, s.name)
+    assert poses.shape == T.shape
+    assert np.max(se3.rotation_error_deg(T, poses)) <= spec["tol_deg"]
+    assert np.max(se3.translation_error_mm(T, poses)) <= spec["tol_mm"]
     if spec["times"]:
         np.testing.assert_allclose(s.t_s, TRUTH[spec["times"]], rtol=0, atol=1e-6)
     else:
@@ -57,27 +58,28 @@ def test_pose_fixture_reads_back_as_the_truth(name, k, spec):
     assert (s.names is not None) == spec["names"]
     if spec["names"] and s.names[0].startswith("img_"):
         assert s.names == TRUTH["names"]
-    wrong = {key: (want, s.form.get(key)) for key, want in spec["form"].items()
-             if not _form_matches(want, s.form.get(key))}
+    form = s.form.as_dict()
+    wrong = {key: (want, form.get(key)) for key, want in spec["form"].items()
+             if not _form_matches(want, form.get(key))}
     assert not wrong, f"form entries (expected, got): {wrong}"
     for cand in spec.get("rotation_candidates_include", []):
-        assert cand in s.form["rotation_candidates"], s.form["rotation_candidates"]
+        assert cand in s.form.rotation_candidates, s.form.rotation_candidates
 
 
 def test_what_the_file_leaves_open_is_left_to_the_convention_check():
     """An assumed rotation form keeps its alternatives; a stated one (format or option) does not."""
     assumed = read_poses(POSES / "rows6_ur.txt")
-    assert assumed.form["rotation_source"] == "assumed"
-    assert len(assumed.form["rotation_candidates"]) > 1
+    assert assumed.form.rotation_source == "assumed"
+    assert len(assumed.form.rotation_candidates) > 1
     stated = read_poses(POSES / "ur_rtde_recording.csv")
-    assert stated.form["rotation_candidates"] == ["rotvec"]
-    assert stated.form["units_candidates"] == ["m"]
+    assert list(stated.form.rotation_candidates) == ["rotvec"]
+    assert list(stated.form.units_candidates) == ["m"]
 
 
 def test_manifest_lists_every_file_and_every_format():
     on_disk = {p.name for p in POSES.iterdir()} - {"manifest.yaml", MANIFEST["truth"]}
     assert on_disk == {e["file"] for e in MANIFEST["files"]}
-    formats = {read_poses(POSES / f, r["kind"], **r["options"]).form["format"] for f, _, r in READS}
+    formats = {read_poses(POSES / f, r["kind"], **r["options"]).form.format for f, _, r in READS}
     must = {"csv", "ur_rtde-csv", "tum", "rows-6", "rows-7", "rows-12", "rows-16",
             "matrix-4x4-text", "tabb-count-4x4", "ur-literal", "json-matrices",
             "yaml:poses-matrices", "json-records", "yaml-records", "json-pairs", "yaml-pairs",

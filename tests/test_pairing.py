@@ -11,7 +11,7 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError, SyncError
 from pipeline.associate.pairing import (default_pair_by, image_times_from_names, interpolate_poses, pair,
                               pair_by_index, pair_by_name, pair_by_time, read_image_times)
-from pipeline.poses.readers import PoseSeries
+from pipeline.poses.records import PoseForm, pose_series
 
 
 def screw_motion(t):
@@ -26,7 +26,7 @@ def screw_motion(t):
 
 
 def series(T, t=None, names=None, kind="robot"):
-    return PoseSeries(T, t, names, "mem", {}, kind)
+    return pose_series(kind, T, t_s=t, names=names, source="mem", form=PoseForm.fixed("mem", kind))
 
 
 def test_interpolation_is_exact_on_a_screw_motion():
@@ -40,7 +40,7 @@ def test_interpolation_is_exact_on_a_screw_motion():
     assert np.max(se3.translation_error_mm(truth, it.T)) < 1e-9
     # exact hits return the sample itself
     it2 = interpolate_poses(rob, t[[0, 10, -1]])
-    assert it2.keep.all() and np.allclose(it2.T, rob.T[[0, 10, -1]])
+    assert it2.keep.all() and np.allclose(it2.T, rob.T_base_tcp[[0, 10, -1]])
 
 
 def test_no_extrapolation_and_gaps_refused():
@@ -51,11 +51,11 @@ def test_no_extrapolation_and_gaps_refused():
     assert "before the robot log" in it.reasons[0] and "no extrapolation" in it.reasons[0]
     assert "apart" in it.reasons[2] and "after the robot log" in it.reasons[4]
     # refused rows hold the nearest sample, never an interpolation across the gap
-    assert np.allclose(it.T[0], rob.T[0]) and np.allclose(it.T[4], rob.T[-1])
+    assert np.allclose(it.T[0], rob.T_base_tcp[0]) and np.allclose(it.T[4], rob.T_base_tcp[-1])
     # default max gap: 3x the median interval also refuses the hole
     assert not interpolate_poses(rob, [1.2]).keep[0]
     with pytest.raises(SyncError):
-        interpolate_poses(series(rob.T[:1], t[:1]), [0.0])
+        interpolate_poses(series(rob.T_base_tcp[:1], t[:1]), [0.0])
 
 
 def test_pair_by_time_with_offset():
@@ -74,7 +74,7 @@ def test_pair_by_time_with_offset():
     assert all("after the robot log" in r for r in p.reasons.values())
     assert set(p.reasons) == {cam.names[i] for i in np.flatnonzero(~ok)}
     # another reading of the same robot samples (e.g. inverted) re-interpolates at the same times
-    again = p.robot_poses(se3.inv(rob.T), rob.t_s)
+    again = p.robot_poses(se3.inv(rob.T_base_tcp), rob.t_s)
     assert np.max(se3.rotation_error_deg(se3.inv(truth[ok]), again)) < 1e-9
 
 

@@ -17,7 +17,9 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.core import se3
 from pipeline.core.errors import InputError
-from pipeline.poses.readers import PoseSeries, describe, guess_units, read_poses
+from pipeline.poses.interpret import guess_units
+from pipeline.poses.readers import describe, read_poses
+from pipeline.poses.records import PoseForm, RobotPoses
 
 from fixtures.datasets import need_dataset
 
@@ -51,12 +53,12 @@ def test_csv_rotvec_with_image_and_timestamp(tmp_path):
         lines.append(f"img_{i:03d}.png,{0.1 * i:.3f}," + ",".join(f"{v:.17g}" for v in
                                                                [*T[i, :3, 3], *rv[i]]))
     s = read_poses(_write(tmp_path, "robot.csv", "\n".join(lines)), "robot")
-    _close(s.T, T)
+    _close(s.T_base_tcp, T)
     assert s.names == [f"img_{i:03d}" for i in range(len(T))]
     assert np.allclose(s.t_s, 0.1 * np.arange(len(T)))
-    assert s.form["units"] == "m" and s.form["units_source"].startswith("guess")
-    assert s.form["rotation"] == "rotvec" and s.form["rotation_source"] == "columns"
-    assert s.form["holds"] == "T_base_tcp" and s.form["inverted_source"] == "default"
+    assert s.form.units == "m" and s.form.units_source.startswith("guess")
+    assert s.form.rotation == "rotvec" and s.form.rotation_source == "columns"
+    assert s.form.holds == "T_base_tcp" and s.form.inverted_source == "default"
 
 
 @pytest.mark.parametrize("order", ["qx,qy,qz,qw", "qw,qx,qy,qz"])
@@ -70,8 +72,8 @@ def test_csv_quaternion_columns_by_name_mm(tmp_path, order):
         lines.append(";".join(f"{v:.17g}" for v in [*(1000 * T[i, :3, 3]),
                                                      *(q[i, qi[c]] for c in cols)]))
     s = read_poses(_write(tmp_path, "p.csv", "\n".join(lines)), "robot")
-    assert s.form["units"] == "mm"          # guessed from magnitudes: median |t| ~ 500
-    _close(s.T, T)
+    assert s.form.units == "mm"          # guessed from magnitudes: median |t| ~ 500
+    _close(s.T_base_tcp, T)
 
 
 def test_csv_euler_with_stated_order(tmp_path):
@@ -81,12 +83,12 @@ def test_csv_euler_with_stated_order(tmp_path):
                                         for i in range(len(T))]
     p = _write(tmp_path, "rpy.csv", "\n".join(lines))
     s = read_poses(p, "robot", rotation="euler-xyz-deg")
-    _close(s.T, T)
-    assert s.form["rotation_source"] == "option"
+    _close(s.T_base_tcp, T)
+    assert s.form.rotation_source == "option"
     # Without the order the reader assumes and lists the alternatives for the convention check.
     s2 = read_poses(p, "robot")
-    assert s2.form["rotation_source"] == "assumed"
-    assert "euler-xyz-deg" in s2.form["rotation_candidates"]
+    assert s2.form.rotation_source == "assumed"
+    assert "euler-xyz-deg" in s2.form.rotation_candidates
 
 
 def test_csv_16_matrix_entries_and_inverted(tmp_path):
@@ -95,8 +97,8 @@ def test_csv_16_matrix_entries_and_inverted(tmp_path):
     names = [f"m{i}{j}" for i in range(4) for j in range(4)]
     lines = [",".join(names)] + [",".join(f"{v:.17g}" for v in Ti[k].ravel()) for k in range(len(T))]
     s = read_poses(_write(tmp_path, "m.csv", "\n".join(lines)), "robot", inverted=True)
-    _close(s.T, T)
-    assert s.form["holds"] == "T_tcp_base"
+    _close(s.T_base_tcp, T)
+    assert s.form.holds == "T_tcp_base"
 
 
 def test_tum_lines(tmp_path):
@@ -105,8 +107,8 @@ def test_tum_lines(tmp_path):
     lines = ["# timestamp tx ty tz qx qy qz qw"] + [
         " ".join(f"{v:.17g}" for v in [1.5 + i, *T[i, :3, 3], *q[i]]) for i in range(len(T))]
     s = read_poses(_write(tmp_path, "traj.txt", "\n".join(lines)), "camera")
-    _close(s.T, T)
-    assert s.form["format"] == "tum" and np.allclose(s.t_s, 1.5 + np.arange(len(T)))
+    _close(s.T_cam_board, T)
+    assert s.form.format == "tum" and np.allclose(s.t_s, 1.5 + np.arange(len(T)))
 
 
 def test_ur_rtde_recording_with_host_time(tmp_path):
@@ -118,32 +120,32 @@ def test_ur_rtde_recording_with_host_time(tmp_path):
         f"{v:.17g}" for v in ur[i]) + ",0.1" for i in range(len(T))]
     p = _write(tmp_path, "robot.csv", "\n".join(lines))
     s = read_poses(p, "robot")
-    _close(s.T, T)
-    assert s.form["format"] == "ur_rtde-csv" and s.form["units_source"] == "format"
-    assert s.form["rotation_source"] == "format" and s.t_s[1] == pytest.approx(0.008)
+    _close(s.T_base_tcp, T)
+    assert s.form.format == "ur_rtde-csv" and s.form.units_source == "format"
+    assert s.form.rotation_source == "format" and s.t_s[1] == pytest.approx(0.008)
     s2 = read_poses(p, "robot", time_column="host_time")
-    assert s2.t_s[0] == pytest.approx(100.0) and s2.form["time_field"] == "host_time"
+    assert s2.t_s[0] == pytest.approx(100.0) and s2.form.time_field == "host_time"
 
 
 def test_json_yaml_matrices_records_and_pairs(tmp_path):
     T = _truth(seed=6)
     C = _truth(seed=7)
     p = _write(tmp_path, "m.json", json.dumps(T.tolist()))
-    _close(read_poses(p).T, T)
+    _close(read_poses(p).T_base_tcp, T)
     p = _write(tmp_path, "m.yaml", yaml.safe_dump({"poses": T.tolist()}))
-    _close(read_poses(p).T, T)
+    _close(read_poses(p).T_base_tcp, T)
     recs = [{"image": f"a{i}.png", "t": float(i), "T_base_tcp": T[i].tolist()} for i in range(len(T))]
     s = read_poses(_write(tmp_path, "r.json", json.dumps(recs)))
-    _close(s.T, T)
+    _close(s.T_base_tcp, T)
     assert s.names[2] == "a2" and s.t_s[3] == 3.0
     flat = [{"x": float(T[i, 0, 3]), "y": float(T[i, 1, 3]), "z": float(T[i, 2, 3]),
              "qx": q[0], "qy": q[1], "qz": q[2], "qw": q[3]}
             for i, q in enumerate(se3.quat_xyzw_from_T(T).tolist())]
-    _close(read_poses(_write(tmp_path, "f.yaml", yaml.safe_dump(flat))).T, T)
+    _close(read_poses(_write(tmp_path, "f.yaml", yaml.safe_dump(flat))).T_base_tcp, T)
     pairs = [[T[i].tolist(), C[i].tolist()] for i in range(len(T))]
     p = _write(tmp_path, "pairs.json", json.dumps(pairs))
-    _close(read_poses(p, "robot").T, T)
-    _close(read_poses(p, "camera").T, C)
+    _close(read_poses(p, "robot").T_base_tcp, T)
+    _close(read_poses(p, "camera").T_cam_board, C)
 
 
 def test_text_matrices_tabb_form_and_folder(tmp_path):
@@ -152,11 +154,11 @@ def test_text_matrices_tabb_form_and_folder(tmp_path):
     mm[:, :3, 3] *= 1000
     block = "\n\n".join("\n".join(" ".join(f"{v:.12f}" for v in row) for row in M) for M in mm)
     s = read_poses(_write(tmp_path, "stack.txt", block))
-    _close(s.T, T, 1e-9)
-    assert s.form["units"] == "mm"
+    _close(s.T_base_tcp, T, 1e-9)
+    assert s.form.units == "mm"
     s = read_poses(_write(tmp_path, "robot_cali.txt", f"{len(T)}\n" + block))
-    assert s.form["format"] == "tabb-count-4x4"
-    _close(s.T, T)
+    assert s.form.format == "tabb-count-4x4"
+    _close(s.T_base_tcp, T)
     folder = tmp_path / "poses"
     folder.mkdir()
     C = _truth(seed=9, scale=0.1)
@@ -167,10 +169,10 @@ def test_text_matrices_tabb_form_and_folder(tmp_path):
                  tvec=C[i, :3, 3].reshape(3, 1))
     r = read_poses(folder, "robot")
     c = read_poses(folder, "camera")
-    _close(r.T, T)
-    _close(c.T, C)
+    _close(r.T_base_tcp, T)
+    _close(c.T_cam_board, C)
     assert r.names[0] == "pose_000" and c.names[-1] == f"boardpose_{len(T) - 1:03d}"
-    assert "folder" in r.form["format"] and c.form["rotation_source"] == "format"
+    assert "folder" in r.form.format and c.form.rotation_source == "format"
 
 
 def test_headerless_rows_and_ur_literals(tmp_path):
@@ -178,11 +180,11 @@ def test_headerless_rows_and_ur_literals(tmp_path):
     ur = se3.ur_pose_from_T(T)
     s = read_poses(_write(tmp_path, "six.txt", "\n".join(" ".join(f"{v:.17g}" for v in r)
                                                           for r in ur)))
-    _close(s.T, T)
-    assert s.form["rotation_source"] == "assumed"
+    _close(s.T_base_tcp, T)
+    assert s.form.rotation_source == "assumed"
     s = read_poses(_write(tmp_path, "lit.txt", "\n".join(se3.ur_pose_string_from_T(M, 12)
                                                           for M in T)))
-    _close(s.T, T, 1e-8)
+    _close(s.T_base_tcp, T, 1e-8)
 
 
 def test_rotation_drift_repaired_with_a_note(tmp_path):
@@ -190,8 +192,8 @@ def test_rotation_drift_repaired_with_a_note(tmp_path):
     Tb = T.copy()
     Tb[:, :3, :3] *= 1.001            # 0.1 % scale drift: repairable
     s = read_poses(_write(tmp_path, "d.json", json.dumps(Tb.tolist())))
-    _close(s.T, T, 1e-6)
-    assert any("re-orthonormalised" in n for n in s.form["notes"])
+    _close(s.T_base_tcp, T, 1e-6)
+    assert any("re-orthonormalised" in n for n in s.form.notes)
 
 
 def test_guess_units():
@@ -239,9 +241,10 @@ def test_bad_options_and_missing_file(tmp_path):
 
 def test_pose_series_invariants():
     with pytest.raises(InputError):
-        PoseSeries(np.zeros((2, 3, 3)), None, None, "x")
+        RobotPoses(T_base_tcp=np.zeros((2, 3, 3)), source="x", form=PoseForm.fixed("x", "robot"))
     with pytest.raises(InputError):
-        PoseSeries(np.tile(np.eye(4), (2, 1, 1)), np.zeros(3), None, "x")
+        RobotPoses(T_base_tcp=np.tile(np.eye(4), (2, 1, 1)), t_s=np.zeros(3), source="x",
+                   form=PoseForm.fixed("x", "robot"))
 
 
 # ------------------------------------------------------------------------------- fuzzing
@@ -258,7 +261,7 @@ def _only_input_errors(data: bytes, suffix: str, kind: str = "robot"):
         except InputError as exc:
             assert str(exc)
             return
-        assert np.all(np.isfinite(s.T)) and len(s) >= 1
+        assert np.all(np.isfinite(getattr(s, s.name))) and len(s) >= 1
 
 
 # HANDEYE_FUZZ_EXAMPLES raises the count for a long local run; CI keeps the fast default.
@@ -344,27 +347,27 @@ def test_moveit_pose_samples():
     p = need_dataset("moveit-calibration", "pose_samples.json")
     r, c = read_poses(p, "robot"), read_poses(p, "camera")
     assert len(r) == len(c) == 50
-    assert r.T[0, 0, 3] == pytest.approx(0.263275187959874)
-    assert c.T[0, 2, 3] == pytest.approx(0.9215995861113058)
-    assert r.form["units"] == "m" and c.form["units"] == "m"
+    assert r.T_base_tcp[0, 0, 3] == pytest.approx(0.263275187959874)
+    assert c.T_cam_board[0, 2, 3] == pytest.approx(0.9215995861113058)
+    assert r.form.units == "m" and c.form.units == "m"
 
 
 def test_doosan_folder_mm_robot_m_board():
     folder = need_dataset("doosan-charuco", "data", "poses")
     r, c = read_poses(folder, "robot"), read_poses(folder, "camera")
     assert len(r) == len(c) == 31
-    assert r.form["units"] == "mm" and c.form["units"] == "m"
+    assert r.form.units == "mm" and c.form.units == "m"
     # pose_000.txt: translation (447.000044, -0.000004, 395.499861) mm
-    assert np.allclose(r.T[0, :3, 3], [0.447000044, -4e-9, 0.395499861])
-    assert c.T[0, 2, 3] == pytest.approx(0.41052578, abs=1e-8)
+    assert np.allclose(r.T_base_tcp[0, :3, 3], [0.447000044, -4e-9, 0.395499861])
+    assert c.T_cam_board[0, 2, 3] == pytest.approx(0.41052578, abs=1e-8)
     assert "31 robot poses" in describe(r)
 
 
 def test_tabb_robot_cali():
     p = need_dataset("tabb-usda-ds1", "datasets", "1", "robot_cali.txt")
     s = read_poses(p, "robot", inverted=True)
-    assert len(s) == 88 and s.form["format"] == "tabb-count-4x4" and s.form["units"] == "mm"
-    F = se3.inv(s.T[0])
+    assert len(s) == 88 and s.form.format == "tabb-count-4x4" and s.form.units == "mm"
+    F = se3.inv(s.T_base_tcp[0])
     assert np.allclose(F[:3, 3], [-0.525397105, 0.907647285, -0.011588263])
 
 
@@ -374,16 +377,16 @@ def test_vendor_angle_and_numbered_quaternion_columns(tmp_path):
     lines = ["x,y,z,a,b,c"] + [",".join(f"{v:.17g}" for v in [*(1000 * T[i, :3, 3]), *abc[i]])
                                for i in range(len(T))]
     s = read_poses(_write(tmp_path, "kuka.csv", "\n".join(lines)))
-    _close(s.T, T)
-    assert s.form["rotation"] == "euler-ZYX-deg" and s.form["rotation_source"] == "assumed"
-    assert len(s.form["rotation_candidates"]) > 1
+    _close(s.T_base_tcp, T)
+    assert s.form.rotation == "euler-ZYX-deg" and s.form.rotation_source == "assumed"
+    assert len(s.form.rotation_candidates) > 1
     wpr = Rotation.from_matrix(T[:, :3, :3]).as_euler("xyz", degrees=True)      # FANUC W,P,R
     lines = ["x,y,z,w,p,r"] + [",".join(f"{v:.17g}" for v in [*(1000 * T[i, :3, 3]), *wpr[i]])
                                for i in range(len(T))]
-    _close(read_poses(_write(tmp_path, "fanuc.csv", "\n".join(lines))).T, T)
+    _close(read_poses(_write(tmp_path, "fanuc.csv", "\n".join(lines))).T_base_tcp, T)
     q = se3.quat_wxyz_from_T(T)                                                 # ABB q1..q4
     lines = ["x,y,z,q1,q2,q3,q4"] + [",".join(f"{v:.17g}" for v in [*(1000 * T[i, :3, 3]), *q[i]])
                                      for i in range(len(T))]
     s = read_poses(_write(tmp_path, "abb.csv", "\n".join(lines)))
-    _close(s.T, T)
-    assert s.form["rotation_candidates"] == ["quat-wxyz", "quat-xyzw"]
+    _close(s.T_base_tcp, T)
+    assert list(s.form.rotation_candidates) == ["quat-wxyz", "quat-xyzw"]

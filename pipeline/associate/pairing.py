@@ -15,27 +15,28 @@ camera samples and a reason per dropped sample.
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import math
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
 from pipeline.associate.interpolate import Interpolated
 from pipeline.associate.interpolate import interpolate_poses as _interpolate
 from pipeline.core.errors import InputError, SyncError
-from pipeline.poses.readers import PoseSeries
+from pipeline.poses.records import CameraPoses, RobotPoses
 
 PAIR_BY = ("index", "name", "time", "none")
 
 
-def interpolate_poses(series: PoseSeries | tuple, t_query, max_gap_s: float | None = None
+def interpolate_poses(series: RobotPoses | tuple, t_query, max_gap_s: float | None = None
                       ) -> Interpolated:
-    """Poses of a timed series at `t_query` (same clock as `series.t_s`): `series` is a
-    `PoseSeries` with times or a tuple `(T (n,4,4), t_s (n,))`; see
+    """Poses of a timed series at `t_query` (same clock as `series.t_s`): `series` is
+    `RobotPoses` with times or a tuple `(T_base_tcp (n,4,4), t_s (n,))`; see
     pipeline.associate.interpolate for the rules."""
-    T, t_s = (series.T, series.t_s) if isinstance(series, PoseSeries) else series
+    T, t_s = (series.T_base_tcp, series.t_s) if isinstance(series, RobotPoses) else series
     if t_s is None:
         raise SyncError("cannot interpolate a pose series without times")
     return _interpolate(T, t_s, t_query, max_gap_s)
@@ -103,7 +104,7 @@ class Pairing:
                 "offset_s": self.offset_s, "max_gap_s": self.max_gap_s, "notes": list(self.notes)}
 
 
-def default_pair_by(robot: PoseSeries, camera: PoseSeries, camera_times=None) -> tuple[str, str]:
+def default_pair_by(robot: RobotPoses, camera: CameraPoses, camera_times=None) -> tuple[str, str]:
     """product.md's rule: by name where the robot file names images, else by time where both sides
     carry times, else by index.  Returns (rule, why)."""
     if robot.names is not None and camera.names is not None:
@@ -114,17 +115,17 @@ def default_pair_by(robot: PoseSeries, camera: PoseSeries, camera_times=None) ->
     return "index", "no names or times on both sides"
 
 
-def pair_by_index(robot: PoseSeries, camera: PoseSeries) -> Pairing:
+def pair_by_index(robot: RobotPoses, camera: CameraPoses) -> Pairing:
     if len(robot) != len(camera):
         raise InputError(f"pairing by index needs as many robot as camera poses, got {len(robot)} "
                          f"robot and {len(camera)} camera poses (use --pair-by name or time)",
                          path=robot.source, field="pair-by")
     idx = np.arange(len(camera))
-    return Pairing("index", idx, idx.copy(), None, robot.T.copy(), camera.T.copy(), camera.names,
+    return Pairing("index", idx, idx.copy(), None, robot.T_base_tcp.copy(), camera.T_cam_board.copy(), camera.names,
                    np.ones(len(camera), bool), {}, "index: sample order of both files")
 
 
-def pair_unordered(robot: PoseSeries, camera: PoseSeries) -> Pairing:
+def pair_unordered(robot: RobotPoses, camera: CameraPoses) -> Pairing:
     """`pair_by: none`: the two files hold the same stations in an unknown order.  The rows are
     kept side by side only to carry the two sets; they are not pairs (robot_index is None), and
     only the correspondence-free solvers may read them (pipeline.solve.motions.solve_unpaired)."""
@@ -133,18 +134,14 @@ def pair_unordered(robot: PoseSeries, camera: PoseSeries) -> Pairing:
                          f"robot and {len(camera)} camera poses", path=robot.source,
                          field="pair-by")
     idx = np.arange(len(camera))
-    return Pairing("none", idx, None, None, robot.T.copy(), camera.T.copy(), camera.names,
+    return Pairing("none", idx, None, None, robot.T_base_tcp.copy(), camera.T_cam_board.copy(), camera.names,
                    np.ones(len(camera), bool), {},
                    "none: the same stations in unknown order (rows are not pairs)")
 
 
 def name_key(name: str) -> str:
-    """The case-folded stem of a sample name: `Path(name).stem`, by string operations (a Path
-    per name cost more than the rest of pairing by name)."""
-    parts = [p for p in str(name).replace("\\", "/").split("/") if p and p != "."]
-    last = parts[-1] if parts else ""
-    i = last.rfind(".")
-    return (last[:i] if 0 < i < len(last) - 1 else last).strip().lower()
+    """The case-folded stem of a sample name (either slash separates folders)."""
+    return PurePosixPath(str(name).replace("\\", "/")).stem.strip().lower()
 
 
 _TRAILING_NUMBER = re.compile(r"(\d+)(?!.*\d)")
@@ -165,7 +162,7 @@ def _unique(keys, series, what):
     return seen
 
 
-def pair_by_name(robot: PoseSeries, camera: PoseSeries) -> Pairing:
+def pair_by_name(robot: RobotPoses, camera: CameraPoses) -> Pairing:
     """Match by file stem (case-insensitive); where no stem matches at all (pose_003 vs
     boardpose_003) fall back to the trailing number of the stems."""
     if robot.names is None or camera.names is None:
@@ -196,11 +193,11 @@ def pair_by_name(robot: PoseSeries, camera: PoseSeries) -> Pairing:
     unused = len(robot) - len(set(ridx.tolist()))
     if unused:
         notes.append(f"{unused} robot poses have no camera sample of the same name")
-    return Pairing("name", cidx, ridx, None, robot.T[ridx], camera.T[cidx],
+    return Pairing("name", cidx, ridx, None, robot.T_base_tcp[ridx], camera.T_cam_board[cidx],
                    [camera.names[i] for i in cidx], keep, reasons, how, notes=notes)
 
 
-def pair_by_time(robot: PoseSeries, camera: PoseSeries, camera_t_s=None, offset_s: float = 0.0,
+def pair_by_time(robot: RobotPoses, camera: CameraPoses, camera_t_s=None, offset_s: float = 0.0,
                  max_gap_s: float | None = None, source: str | None = None) -> Pairing:
     """Robot stream interpolated at `t_cam + offset_s` for every camera sample."""
     if robot.t_s is None:
@@ -208,7 +205,7 @@ def pair_by_time(robot: PoseSeries, camera: PoseSeries, camera_t_s=None, offset_
                          field="timestamp")
     if camera_t_s is None:
         camera_t_s = camera.t_s
-        source = source or f"time: camera file '{camera.form.get('time_field')}'"
+        source = source or f"time: camera file '{camera.form.time_field}'"
     if camera_t_s is None:
         raise InputError("pairing by time needs camera/image times (a timestamp column, a sidecar "
                          "image,host_time CSV, or a file-name pattern)", path=camera.source,
@@ -222,12 +219,12 @@ def pair_by_time(robot: PoseSeries, camera: PoseSeries, camera_t_s=None, offset_
     reasons = {(camera.names[i] if camera.names else i): r for i, r in it.reasons.items()}
     cidx = np.flatnonzero(keep)
     gap = it.max_gap_s
-    return Pairing("time", cidx, None, tq[cidx], it.T[cidx], camera.T[cidx],
+    return Pairing("time", cidx, None, tq[cidx], it.T[cidx], camera.T_cam_board[cidx],
                    None if camera.names is None else [camera.names[i] for i in cidx], keep, reasons,
                    source or "time", float(offset_s), gap)
 
 
-def pair(robot: PoseSeries, camera: PoseSeries, pair_by: str | None = None, camera_t_s=None,
+def pair(robot: RobotPoses, camera: CameraPoses, pair_by: str | None = None, camera_t_s=None,
          times_source: str | None = None, offset_s: float = 0.0,
          max_gap_s: float | None = None) -> Pairing:
     """Pair by the named rule, or by product.md's default rule when `pair_by` is None."""
@@ -339,8 +336,6 @@ def image_times_from_exif(paths) -> tuple[np.ndarray, str]:
     OffsetTimeOriginal), falling back to DateTime.  Without an offset tag the clock is taken as UTC
     (said in the source string): only differences matter once the offset to the robot is known.
     EXIF stores whole seconds plus an optional sub-second string, so this is the coarsest source."""
-    import datetime as dt
-
     from PIL import Image, UnidentifiedImageError
 
     out, naive = [], False

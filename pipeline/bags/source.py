@@ -27,18 +27,7 @@ import numpy as np
 
 from pipeline.bags import reader as rd
 from pipeline.core.errors import InputError
-
-# How a pose series read from a bag reads to the convention check: fixed by the format.
-def _robot_form(what: str) -> dict:
-    return _pose_form(what, "robot", "T_base_tcp")
-
-
-def _pose_form(what: str, kind: str, holds: str, notes=()) -> dict:
-    return {"format": f"ROS bag ({what})", "kind": kind, "holds": holds, "units": "m",
-            "units_source": "format", "units_guess_strength": "clear", "units_candidates": ["m"],
-            "rotation": "matrix", "rotation_source": "format", "rotation_candidates": ["matrix"],
-            "rotation_alternatives": [], "inverted": False, "inverted_source": "format",
-            "names": False, "notes": list(notes)}
+from pipeline.poses.records import CameraPoses, PoseForm, RobotPoses
 
 
 @dataclass
@@ -256,12 +245,10 @@ def _read_camera_info(bag, s: BagScan):
 # -------------------------------------------------------------------------------- robot side
 
 def robot_series(s: BagScan):
-    """The robot poses T_base_tcp as a PoseSeries: the tf chain evaluated at its own stamps
+    """The robot poses T_base_tcp as RobotPoses: the tf chain evaluated at its own stamps
     (every stamp of a dynamic edge on it), or the pose topic's poses."""
-    from pipeline.poses.readers import PoseSeries
-
     if s.robot_pose is not None:
-        T, t = s.robot_pose
+        T_base_tcp, t = s.robot_pose
     else:
         base, tool = s.robot_frames
         t = s.tf.stamps(base, tool)
@@ -269,20 +256,19 @@ def robot_series(s: BagScan):
             raise InputError(f"the tf chain {base} -> {tool} has no moving (dynamic /tf) edge with "
                              "two transforms or more; expected the robot's base and tool frames",
                              path=str(s.path), field="robot_frames")
-        T, keep, _ = s.tf.lookup(base, tool, t)
-        T, t = T[keep], t[keep]
-    return PoseSeries(T, t, None, str(s.path), _robot_form(s.robot_what), "robot")
+        T_base_tcp, keep, _ = s.tf.lookup(base, tool, t)
+        T_base_tcp, t = T_base_tcp[keep], t[keep]
+    return RobotPoses(T_base_tcp=T_base_tcp, t_s=t, source=str(s.path),
+                      form=PoseForm.fixed(f"ROS bag ({s.robot_what})", "robot"))
 
 
 def camera_series(s: BagScan):
-    """The camera pose topic's T_cam_board as a PoseSeries (named after topic and stamp, timed by
+    """The camera pose topic's T_cam_board as CameraPoses (named after topic and stamp, timed by
     the header stamps), for pipeline.run.inputs.camera_from_series."""
-    from pipeline.poses.readers import PoseSeries
-
-    T, t, names, notes = s.camera_pose
-    return PoseSeries(T, t, names, str(s.path),
-                      _pose_form(f"pose topic {s.camera_pose_topic}", "camera", "T_cam_board", notes),
-                      "camera")
+    T_cam_board, t, names, notes = s.camera_pose
+    return CameraPoses(T_cam_board=T_cam_board, t_s=t, names=names, source=str(s.path),
+                       form=PoseForm.fixed(f"ROS bag (pose topic {s.camera_pose_topic})", "camera",
+                                           notes=notes))
 
 
 def robot_side(cfg):

@@ -48,8 +48,11 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import HandEyeError, InputError, SolveError
-from pipeline.core.stats import median
-from pipeline.poses.readers import UNITS, PoseSeries
+from pipeline.core.motion import camera_motions, robot_motions
+from pipeline.core.setup import Setup
+from pipeline.poses.readers import read_rotation_forms
+from pipeline.poses.records import UNITS, PoseSeries
+from pipeline.solve.axxb import solve_axxb_x
 
 AMBIGUITY_RATIO = 1.5
 REL_FLOOR = 0.002
@@ -67,7 +70,7 @@ class ConventionReport:
     contradicted), `notes` informative (an assumption was overruled or confirmed by the data).
     """
 
-    setup: str
+    setup: Setup
     robot_inverted: bool
     camera_inverted: bool
     robot_rotation: str
@@ -93,7 +96,7 @@ class ConventionReport:
                    [float(t.get("margin", 1.0)) for t in self.ties])
 
     def summary(self) -> dict:
-        return {"setup": self.setup, "setup_source": self.setup_source,
+        return {"setup": self.setup.value, "setup_source": self.setup_source,
                 "robot": {"holds": "T_tcp_base" if self.robot_inverted else "T_base_tcp",
                           "rotation": self.robot_rotation, "units": self.robot_units},
                 "camera": {"holds": "T_board_cam" if self.camera_inverted else "T_cam_board",
@@ -137,43 +140,58 @@ def _pairs(n: int, rng) -> np.ndarray:
 
 
 def _default_solver(A, B, method):
-    from pipeline.solve.axxb import solve_axxb_x
     return solve_axxb_x(A, B, method=method)
 
 
+@dataclass(frozen=True)
 class _RobotSide:
-    """The robot side P of the candidates, computed once for every candidate that uses it: the
-    motions A over the scoring pairs, their angles (rad) and which rotate enough to be used
-    (`use`), and the parts of the translation figures that do not depend on the camera side
+    """The robot side P of the candidates, computed once for every candidate that uses it
+    (`of`): the motions A over the scoring pairs, their angles (rad) and which rotate enough to be
+    used (`use`), and the parts of the translation figures that do not depend on the camera side
     (the least-squares t_X of (I - R_A) t = t_A - R t_B is linear in its right-hand side:
-    t = t1 - t2 with t1 from t_A alone)."""
+    t = t1 - t2 with t1 from t_A alone): `L_pinv` the pseudo-inverse of the stacked I - R_A,
+    `a` the residual's robot part, `U` the board position's robot part (centred), `msq_tA` the
+    mean square robot motion translation."""
 
-    def __init__(self, F, inverse: bool, pairs):
-        from pipeline.core.motion import robot_motions
+    P: np.ndarray
+    use: np.ndarray
+    A: np.ndarray
+    ang: np.ndarray
+    L_pinv: np.ndarray
+    a: np.ndarray
+    U: np.ndarray
+    msq_tA: float
 
-        self.P = P = se3.inv(F) if inverse else F
+    @property
+    def RA(self) -> np.ndarray:
+        return self.A[:, :3, :3]
+
+    @property
+    def tA(self) -> np.ndarray:
+        return self.A[:, :3, 3]
+
+    @classmethod
+    def of(cls, F, inverse: bool, pairs) -> "_RobotSide":
+        P = se3.inv(F) if inverse else F
         A = robot_motions(P, pairs)
         ang = se3.rotation_angle_rad(A[:, :3, :3])
         # Motions that hardly rotate carry no rotation information and blur the figures.
-        self.use = use = ang > 0.05 * median(ang)
+        use = ang > 0.05 * np.median(ang)
         if use.sum() < 3:
-            self.use = use = np.ones(len(A), bool)
-        self.A, self.ang = A[use], ang[use]
-        self.RA, self.tA = self.A[:, :3, :3], self.A[:, :3, 3]
-        L = (np.eye(3)[None] - self.RA).reshape(-1, 3)
+            use = np.ones(len(A), bool)
+        A, ang = A[use], ang[use]
+        RA, tA = A[:, :3, :3], A[:, :3, 3]
+        L = (np.eye(3)[None] - RA).reshape(-1, 3)
         # the pseudo-inverse with lstsq's default cut-off, so that L+ b is lstsq(L, b)
-        self.L_pinv = np.linalg.pinv(L, rcond=np.finfo(float).eps * max(L.shape))
-        t1 = self.L_pinv @ self.tA.reshape(-1)
-        self.a = self.tA + self.RA @ t1 - t1          # the residual's robot part
-        U = P[:, :3, :3] @ t1 + P[:, :3, 3]            # the board position's robot part
-        self.U = U - U.mean(axis=0)
-        self.msq_tA = float(np.mean(np.sum(self.tA ** 2, 1)))
+        L_pinv = np.linalg.pinv(L, rcond=np.finfo(float).eps * max(L.shape))
+        t1 = L_pinv @ tA.reshape(-1)
+        U = P[:, :3, :3] @ t1 + P[:, :3, 3]
+        return cls(P, use, A, ang, L_pinv, tA + RA @ t1 - t1, U - U.mean(axis=0),
+                   float(np.mean(np.sum(tA ** 2, 1))))
 
 
 def _camera_side(F, inverse: bool, pairs):
     """(C, its motions B over the scoring pairs)."""
-    from pipeline.core.motion import camera_motions
-
     C = se3.inv(F) if inverse else F
     return C, camera_motions(C, pairs)
 
@@ -200,7 +218,7 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
             figs[k] = {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
     if not solved:
         return figs
-    scale_rot = float(np.degrees(median(robot.ang)))
+    scale_rot = float(np.degrees(np.median(robot.ang)))
     if not scale_rot > 0:
         for k, _ in solved:
             figs[k] = {"error": "the robot does not rotate", "cost": float("inf"), "units": {}}
@@ -215,7 +233,7 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
     W = PR @ Rk @ C[..., :3, :3]
     Wm = se3.project_to_so3(W.sum(axis=1))
     brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[:, None] @ W))
-    rot_med, brot_med = median(rot, axis=1), median(brot, axis=1)
+    rot_med, brot_med = np.median(rot, axis=1), np.median(brot, axis=1)
     units = _unit_figures(robot, C, B[..., :3, 3], R, unit_factors, scale_free)
     for j, k in enumerate(idx):
         f = {"rot_deg": float(rot_med[j]), "board_rot_deg": float(brot_med[j]),
@@ -255,8 +273,8 @@ def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) 
     sc = np.sqrt(np.sqrt(fr[None] ** 2 * robot.msq_tA) * np.sqrt(fc ** 2 * msq_tB[:, None]))
     ok = np.isfinite(sc) & (sc > 0)
     u = len(keys)
-    m_res = median(res.reshape(K * u, -1), axis=1).reshape(K, u)
-    m_bt = median(bt.reshape(K * u, -1), axis=1).reshape(K, u)
+    m_res = np.median(res.reshape(K * u, -1), axis=1).reshape(K, u)
+    m_bt = np.median(bt.reshape(K * u, -1), axis=1).reshape(K, u)
     out = []
     for j in range(K):
         units = {}
@@ -289,38 +307,33 @@ def _scale(T, factor):
 
 # -------------------------------------------------------------------------------- pure core
 
+@dataclass(frozen=True)
 class _Options:
-    """What the caller of `check_conventions` fixed (not None) or suggested, for its steps:
-    `setup`, `robot_inverted`, `camera_inverted`, `robot_rotation`, `camera_rotation` (str or
-    bool, None = free); `camera_inverted_prior`, `robot_rotation_prior`, `camera_rotation_prior`
-    (what cheirality and the column names suggest, or None); `robot_units_read`,
-    `camera_units_read` (str); `robot_units`, `camera_units` (tuples of unit candidates, one
-    entry = fixed); `units_prior` (dict); `ambiguity_ratio`, `contradiction_ratio` (float);
-    `camera_scale_free` (bool, default False).  A plain class: a
-    dataclass of 16 fields costs a millisecond to define at every start."""
+    """What the caller of `check_conventions` fixed (not None) or suggested, for its steps: the
+    fixed dimensions (None = free), what cheirality and the column names suggest (`*_prior`, or
+    None), the units as read and the unit candidates (one entry = fixed), the magnitude guesses
+    (`units_prior`), the decision ratios."""
 
-    __slots__ = ("setup", "robot_inverted", "camera_inverted", "robot_rotation",
-                 "camera_rotation", "camera_inverted_prior", "robot_rotation_prior",
-                 "camera_rotation_prior", "robot_units_read", "camera_units_read", "robot_units",
-                 "camera_units", "units_prior", "ambiguity_ratio", "contradiction_ratio",
-                 "camera_scale_free")
-
-    def __init__(self, setup, robot_inverted, camera_inverted, robot_rotation, camera_rotation,
-                 camera_inverted_prior, robot_rotation_prior, camera_rotation_prior,
-                 robot_units_read, camera_units_read, robot_units, camera_units, units_prior,
-                 ambiguity_ratio, contradiction_ratio, camera_scale_free=False):
-        self.setup, self.robot_inverted, self.camera_inverted = setup, robot_inverted, camera_inverted
-        self.robot_rotation, self.camera_rotation = robot_rotation, camera_rotation
-        self.camera_inverted_prior = camera_inverted_prior
-        self.robot_rotation_prior, self.camera_rotation_prior = robot_rotation_prior, camera_rotation_prior
-        self.robot_units_read, self.camera_units_read = robot_units_read, camera_units_read
-        self.robot_units, self.camera_units, self.units_prior = robot_units, camera_units, units_prior
-        self.ambiguity_ratio, self.contradiction_ratio = ambiguity_ratio, contradiction_ratio
-        self.camera_scale_free = camera_scale_free
+    setup: Setup | None
+    robot_inverted: bool | None
+    camera_inverted: bool | None
+    robot_rotation: str | None
+    camera_rotation: str | None
+    camera_inverted_prior: bool | None
+    robot_rotation_prior: str | None
+    camera_rotation_prior: str | None
+    robot_units_read: str
+    camera_units_read: str
+    robot_units: tuple
+    camera_units: tuple
+    units_prior: dict
+    ambiguity_ratio: float = AMBIGUITY_RATIO
+    contradiction_ratio: float = CONTRADICTION_RATIO
+    camera_scale_free: bool = False
 
     @property
     def eye_to_hand(self) -> bool | None:
-        return None if self.setup is None else (self.setup == "eye-to-hand")
+        return None if self.setup is None else (self.setup == Setup.EYE_TO_HAND)
 
     @property
     def want_camera_inverted(self) -> bool:
@@ -359,7 +372,7 @@ class _Options:
         return rival_cost < self.ambiguity_ratio * best_cost + REL_FLOOR
 
 
-def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | None = None,
+def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: Setup | str | None = None,
                       robot_inverted: bool | None = None, camera_inverted: bool | None = None,
                       robot_rotation: str | None = None, camera_rotation: str | None = None,
                       camera_inverted_prior: bool | None = None, robot_rotation_prior: str | None = None,
@@ -391,12 +404,16 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: str | Non
     """
     solver = solver or _default_solver
     explicit = set(explicit or ())
-    opts = _Options(setup, robot_inverted, camera_inverted, robot_rotation, camera_rotation,
-                    camera_inverted_prior, robot_rotation_prior, camera_rotation_prior,
-                    robot_units_read, camera_units_read,
-                    tuple(robot_units or [robot_units_read]),
-                    tuple(camera_units or [camera_units_read]), dict(units_prior or {}),
-                    ambiguity_ratio, contradiction_ratio, camera_scale_free)
+    opts = _Options(
+        setup=None if setup is None else Setup.parse(setup), robot_inverted=robot_inverted,
+        camera_inverted=camera_inverted, robot_rotation=robot_rotation,
+        camera_rotation=camera_rotation, camera_inverted_prior=camera_inverted_prior,
+        robot_rotation_prior=robot_rotation_prior, camera_rotation_prior=camera_rotation_prior,
+        robot_units_read=robot_units_read, camera_units_read=camera_units_read,
+        robot_units=tuple(robot_units or [robot_units_read]),
+        camera_units=tuple(camera_units or [camera_units_read]),
+        units_prior=dict(units_prior or {}), ambiguity_ratio=ambiguity_ratio,
+        contradiction_ratio=contradiction_ratio, camera_scale_free=camera_scale_free)
     rng = np.random.default_rng(seed)
     n = len(robot_forms[next(iter(robot_forms))])
     if n < 3:
@@ -441,7 +458,7 @@ def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Opt
     """One scored row per (robot form, camera form, robot-side direction, camera direction)."""
     combos = _unit_combos(opts)
     # Each side's poses and motions are shared by the candidates that use them.
-    robot = {(rf, e): _RobotSide(F, e, pairs) for rf, F in robot_forms.items()
+    robot = {(rf, e): _RobotSide.of(F, e, pairs) for rf, F in robot_forms.items()
              for e in (False, True)}
     camera = {(cf, e): _camera_side(F, e, pairs) for cf, F in camera_forms.items()
               for e in (False, True)}
@@ -652,14 +669,14 @@ def _resolve_setup(best, opts: _Options, notes):
     if eth_given is not None:
         r_inv = e_r != eth_given
         if opts.robot_inverted is None and r_inv:
-            other = "eye-in-hand" if eth_given else "eye-to-hand"
+            other = Setup.EYE_IN_HAND if eth_given else Setup.EYE_TO_HAND
             notes.append(f"the robot poses fit {opts.setup} only as T_tcp_base (inverted); reading "
                          f"them inverted. The data cannot tell this from a {other} setup with "
                          "T_base_tcp poses: the numbers of X are the same, only its meaning "
                          "differs")
         return opts.setup, r_inv, "option"
     r_inv = bool(opts.robot_inverted) if opts.robot_inverted is not None else False
-    final_setup = "eye-to-hand" if (e_r != r_inv) else "eye-in-hand"
+    final_setup = Setup.EYE_TO_HAND if (e_r != r_inv) else Setup.EYE_IN_HAND
     holds = "T_tcp_base" if r_inv else "T_base_tcp"
     notes.append(f"setup {final_setup} inferred from the data, assuming the robot file holds "
                  f"{holds}")
@@ -764,23 +781,22 @@ def _fmt_row(r):
 # -------------------------------------------------------------------------------------- shell
 
 def _file_direction(series: PoseSeries) -> np.ndarray:
-    return se3.inv(series.T) if series.form.get("inverted") else series.T
+    poses = getattr(series, series.name)
+    return se3.inv(poses) if series.form.inverted else poses
 
 
 def _forms(series: PoseSeries, alternatives: list):
     """{rotation form: T in the file's direction (all rows)}: the form read first, then the
     alternatives re-read from the file (those that parse)."""
-    from pipeline.poses.readers import read_rotation_forms
-
-    first = series.form.get("rotation", "matrix")
+    first = series.form.rotation
     out = {first: _file_direction(series)}
     rest = [c for c in dict.fromkeys(alternatives) if c not in out]
     if not rest:
         return out
     read = read_rotation_forms(series.source, series.kind, rest,
-                               units=series.form.get("units", "m"),
-                               time_column=series.form.get("time_field")
-                               if str(series.form.get("format", "")).endswith("csv") else None)
+                               units=series.form.units,
+                               time_column=series.form.time_field
+                               if series.form.format.endswith("csv") else None)
     for cand in rest:
         if cand in read and len(read[cand]) == len(series):
             out[cand] = read[cand]
@@ -794,7 +810,7 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str |
 
     `explicit`: the options the user stated, e.g. {"units": "mm", "rotation": None, "inverted":
     None, "camera_units": ..., "camera_rotation": ..., "camera_inverted": ..., "setup": ...}; None
-    values are free.  What the format fixes (form["*_source"] == "format") is fixed too.
+    values are free.  What the format fixes (form.*_source == "format") is fixed too.
     """
     ex = {k: v for k, v in (explicit or {}).items() if v is not None}
     if setup is not None:
@@ -810,11 +826,11 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str |
         camera_rotation=_fixed_rotation(camera, "camera_rotation", ex),
         robot_rotation_prior=_column_rotation(robot),
         camera_rotation_prior=_column_rotation(camera),
-        camera_inverted_prior=c_prior, robot_units_read=robot.form.get("units", "m"),
-        camera_units_read=camera.form.get("units", "m"),
-        robot_units=[robot.form.get("units", "m")] if camera_scale_free else
+        camera_inverted_prior=c_prior, robot_units_read=robot.form.units,
+        camera_units_read=camera.form.units,
+        robot_units=[robot.form.units] if camera_scale_free else
         _unit_candidates(robot, "units", ex),
-        camera_units=[camera.form.get("units", "m")] if camera_scale_free else
+        camera_units=[camera.form.units] if camera_scale_free else
         _unit_candidates(camera, "camera_units", ex),
         units_prior=_units_guesses(robot, camera), explicit={k for k in ex}, method=method,
         solver=solver, seed=seed, camera_scale_free=camera_scale_free)
@@ -830,44 +846,43 @@ _OPEN_ROTATION_SOURCES = ("assumed", "columns")
 
 def _rotation_alternatives(series: PoseSeries, opt: str, ex: dict) -> list:
     """The rotation forms to re-read the file under, besides the one read first."""
-    src = series.form.get("rotation_source")
+    src = series.form.rotation_source
     if src in _OPEN_ROTATION_SOURCES and opt not in ex:
-        return list(series.form.get("rotation_candidates", []))
+        return list(series.form.rotation_candidates)
     if src == "option" or opt in ex:
         # evaluated only to warn when the stated form is contradicted
-        return list(series.form.get("rotation_alternatives", []))
+        return list(series.form.rotation_alternatives)
     return []
 
 
 def _fixed_rotation(series: PoseSeries, opt: str, ex: dict) -> str | None:
     """The rotation form the options or the format fix, None where the data may choose."""
-    src = series.form.get("rotation_source")
-    return None if (src in _OPEN_ROTATION_SOURCES and opt not in ex) else \
-        series.form.get("rotation", "matrix")
+    src = series.form.rotation_source
+    return None if (src in _OPEN_ROTATION_SOURCES and opt not in ex) else series.form.rotation
 
 
 def _column_rotation(series: PoseSeries) -> str | None:
     """The rotation form the column names suggest (settles near-ties), else None."""
-    return series.form.get("rotation") if series.form.get("rotation_source") == "columns" else None
+    return series.form.rotation if series.form.rotation_source == "columns" else None
 
 
 def _unit_candidates(series: PoseSeries, opt: str, ex: dict) -> list:
     """The units the data may choose among for one file."""
     # A clear magnitude guess is physics (a board 0.4 mm from the camera is no pose), so only
     # weak guesses leave both units open.
-    if opt in ex or series.form.get("units_source") in ("format", None) or \
-            series.form.get("units_guess_strength") == "clear":
-        return [series.form.get("units", "m")]
+    if opt in ex or series.form.units_source == "format" or \
+            series.form.units_guess_strength == "clear":
+        return [series.form.units]
     return ["m", "mm"]
 
 
 def _units_guesses(robot: PoseSeries, camera: PoseSeries) -> dict:
     """{"robot": ..., "camera": ...} the magnitude guesses of the files whose units were guessed."""
     prior = {}
-    if robot.form.get("units_source", "").startswith("guess"):
-        prior["robot"] = robot.form.get("units_guess", "m")
-    if camera.form.get("units_source", "").startswith("guess"):
-        prior["camera"] = camera.form.get("units_guess", "m")
+    if robot.form.units_source.startswith("guess"):
+        prior["robot"] = robot.form.units_guess
+    if camera.form.units_source.startswith("guess"):
+        prior["camera"] = camera.form.units_guess
     return prior
 
 
@@ -875,11 +890,11 @@ def _fixed_directions(robot: PoseSeries, camera: PoseSeries, ex: dict):
     """(robot inverted, camera inverted, camera prior, why): each direction fixed by the options
     or the format (else None), and the cheirality prior (None where not decisive)."""
     r_inv = ex.get("inverted")
-    if r_inv is None and robot.form.get("inverted_source") == "format":
-        r_inv = robot.form["inverted"]
+    if r_inv is None and robot.form.inverted_source == "format":
+        r_inv = robot.form.inverted
     c_inv = ex.get("camera_inverted")
-    if c_inv is None and camera.form.get("inverted_source") == "format":
-        c_inv = camera.form["inverted"]
+    if c_inv is None and camera.form.inverted_source == "format":
+        c_inv = camera.form.inverted
     # Cheirality is a prior only: it picks between readings that fit exactly alike, never
     # against the data.
     c_prior, c_why = camera_direction_prior(_file_direction(camera))

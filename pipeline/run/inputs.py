@@ -12,7 +12,7 @@ pairing by index still lines the i-th image up with the i-th robot row.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,8 @@ from pipeline.core.errors import DetectionError, InputError
 from pipeline.core.fileio import read_yaml, sha256_file, sha256_path, write_yaml
 from pipeline.core.reasons import Reason, count_reasons, describe_counts
 from pipeline.core.samples import Sample, Samples
-from pipeline.poses.readers import PoseSeries, read_poses
+from pipeline.poses.readers import read_poses
+from pipeline.poses.records import CameraPoses, PoseForm, RobotPoses
 from pipeline.run.cache import Product, StageRunner, stage_key, yaml_product
 from pipeline.run.config import CalibrationConfig
 
@@ -29,16 +30,12 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 THUMBNAILS = "thumbnails.json"   # in the work folder, beside the result: the report's thumbnails
 
 # How a camera series built from board poses reads to the convention check: fixed by the format.
-_PNP_FORM = {"format": "board poses (PnP)", "kind": "camera", "holds": "T_cam_board",
-             "units": "m", "units_source": "format", "units_guess_strength": "clear",
-             "units_candidates": ["m"], "rotation": "matrix", "rotation_source": "format",
-             "rotation_candidates": ["matrix"], "rotation_alternatives": [], "inverted": False,
-             "inverted_source": "format", "names": True, "notes": []}
+_PNP_FORM = PoseForm.fixed("board poses (PnP)", "camera", names=True)
 
 
 @dataclass(frozen=True)
 class RobotSide:
-    series: PoseSeries
+    series: RobotPoses
     key: str
     inputs: dict
 
@@ -46,11 +43,11 @@ class RobotSide:
 @dataclass(frozen=True)
 class CameraSide:
     """The camera samples before pairing (`samples`, T_base_tcp not yet set; failed views carry
-    their Reason), the same as a PoseSeries for pairing and the convention check (`series`:
+    their Reason), as CameraPoses for pairing and the convention check (`series`:
     every sample, an identity placeholder where no board pose exists), and what produced them."""
 
     samples: Samples
-    series: PoseSeries
+    series: CameraPoses
     key: str
     inputs: dict
     times_source: str | None = None
@@ -76,7 +73,7 @@ def read_robot(cfg: CalibrationConfig) -> RobotSide:
     series = read_poses(spec.path, "robot", **spec.read_options())
     h = sha256_path(spec.path)
     return RobotSide(series, stage_key("robot", h, spec.read_options()),
-                     {"robot_poses": {"path": str(spec.path), "sha256": h, "form": series.form}})
+                     {"robot_poses": {"path": str(spec.path), "sha256": h, "form": series.form.as_dict()}})
 
 
 # ------------------------------------------------------------------------------ camera times
@@ -107,15 +104,14 @@ def camera_times(cfg: CalibrationConfig, names: list[str] | None, own_t_s) -> tu
 def _with_times(samples: list[Sample], t_s) -> list[Sample]:
     if t_s is None:
         return samples
-    from dataclasses import replace
-
     return [replace(s, t_s=float(t)) for s, t in zip(samples, t_s)]
 
 
-def _series(samples: list[Sample], t_s, names, source: str, form: dict) -> PoseSeries:
-    T = np.asarray([np.eye(4) if s.T_cam_board is None else s.T_cam_board for s in samples], float)
-    return PoseSeries(T, None if t_s is None else np.asarray(t_s, float), names, source, form,
-                      "camera")
+def _series(samples: list[Sample], t_s, names, source: str, form: PoseForm) -> CameraPoses:
+    T_cam_board = np.asarray([np.eye(4) if s.T_cam_board is None else s.T_cam_board
+                              for s in samples], float)
+    return CameraPoses(T_cam_board=T_cam_board, t_s=None if t_s is None else np.asarray(t_s, float),
+                       names=names, source=source, form=form)
 
 
 # ------------------------------------------------------------------------- camera pose file
@@ -124,28 +120,28 @@ def camera_from_pose_file(cfg: CalibrationConfig) -> CameraSide:
     spec = cfg.camera_poses
     cam = read_poses(spec.path, "camera", **spec.read_options())
     if spec.path == cfg.robot_poses.path and spec.path.is_file() and \
-            not str(cam.form.get("format", "")).endswith("-pairs"):
+            not cam.form.format.endswith("-pairs"):
         raise InputError("expected a camera pose file (camera_poses, --camera-poses): the robot "
                          "file holds no [robot, camera] pairs", path=str(spec.path),
                          field="camera_poses")
     h = sha256_path(spec.path)
     key = stage_key("camera_poses", h, spec.read_options(), cfg.image_time_pattern,
                     None if cfg.image_times is None else sha256_path(cfg.image_times))
-    inputs = {"camera_poses": {"path": str(spec.path), "sha256": h, "form": cam.form}}
+    inputs = {"camera_poses": {"path": str(spec.path), "sha256": h, "form": cam.form.as_dict()}}
     if cfg.image_times is not None:
         inputs["image_times"] = {"path": str(cfg.image_times), "sha256": sha256_path(cfg.image_times)}
     return camera_from_series(cfg, cam, key, inputs)
 
 
-def camera_from_series(cfg: CalibrationConfig, cam: PoseSeries, key: str, inputs: dict,
+def camera_from_series(cfg: CalibrationConfig, cam: CameraPoses, key: str, inputs: dict,
                        times_source: str | None = None) -> CameraSide:
     """The camera side of read camera poses (a pose file, or a bag's camera pose topic): one
     Sample per pose, timed by the image times the config names, else the series' own
     (`times_source` then says where those came from)."""
     names = cam.names if cam.names is not None else [f"sample_{i:04d}" for i in range(len(cam))]
     t_s, src = camera_times(cfg, cam.names, cam.t_s)
-    samples = _with_times([Sample(n, T_cam_board=T) for n, T in zip(names, cam.T)], t_s)
-    series = PoseSeries(cam.T, t_s, cam.names, cam.source, cam.form, "camera")
+    samples = _with_times([Sample(n, T_cam_board=T) for n, T in zip(names, cam.T_cam_board)], t_s)
+    series = replace(cam, t_s=t_s)
     if times_source is not None and src == "camera file times":
         src = times_source
     return CameraSide(Samples(samples), series, key, inputs, times_source=src,

@@ -34,7 +34,8 @@ from pipeline.core.fileio import plain
 from pipeline.core.reasons import Reason
 from pipeline.core.samples import Samples
 from pipeline.core.setup import Setup
-from pipeline.poses.readers import PoseSeries, read_poses
+from pipeline.poses.readers import read_poses
+from pipeline.poses.records import CameraPoses, RobotPoses
 from pipeline.run.config import CalibrationConfig
 from pipeline.run.inputs import CameraSide, RobotSide
 
@@ -88,8 +89,8 @@ def _usable(camera: CameraSide) -> np.ndarray:
     return np.asarray([s.used for s in camera.samples], dtype=bool)
 
 
-def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: CalibrationConfig,
-          series: PoseSeries | None = None):
+def _pair(robot: RobotPoses, camera: CameraSide, by: str, offset_s: float, cfg: CalibrationConfig,
+          series: CameraPoses | None = None):
     """pipeline.associate.pairing.pair over every camera sample (failed views keep their place, so
     that pairing by index lines up), restricted afterwards to the usable ones."""
     from pipeline.associate.pairing import pair
@@ -99,7 +100,7 @@ def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: 
     return p.subset(_usable(camera)[p.camera_index])
 
 
-def choose_pair_by(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
+def choose_pair_by(cfg: CalibrationConfig, robot: RobotPoses, camera: CameraSide) -> tuple[str, str]:
     """The rule and why: stated, else by name where both sides name samples, else by time where
     both carry times, else by index."""
     from pipeline.associate.pairing import default_pair_by
@@ -110,14 +111,14 @@ def choose_pair_by(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide
     return default_pair_by(robot, names, camera.series.t_s)
 
 
-def _camera_stream(camera: CameraSide, series: PoseSeries | None = None):
+def _camera_stream(camera: CameraSide, series: CameraPoses | None = None):
     """(T_cam_board, t_s) of the usable camera samples with finite times, in time order (the
     estimators want a stream; names need not sort by time)."""
     series = series or camera.series
     t = series.t_s
     m = _usable(camera) & np.isfinite(t)
     order = np.argsort(t[m], kind="stable")
-    return series.T[m][order], t[m][order]
+    return series.T_cam_board[m][order], t[m][order]
 
 
 # Where the robot rests at most camera times the set is stills (the robot stops for each frame)
@@ -126,7 +127,7 @@ STILL_FRACTION = 0.5
 MIN_STREAM_FRAMES = 10
 
 
-def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) -> dict:
+def first_offset(cfg: CalibrationConfig, robot: RobotPoses, camera: CameraSide) -> dict:
     """The offset to pair at before the setup is known: given; 0 for stills (the robot at rest at
     most camera times: the offset changes no pair of a frame at rest and cannot be observed,
     and frames taken while it moved are dropped as moving-fast); else the X-free coarse
@@ -138,7 +139,7 @@ def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) 
     if robot.t_s is None or camera.series.t_s is None:
         raise InputError("pairing by time needs times on both sides (a timestamp column, an "
                          "image-times file or a name pattern)", field="pair_by")
-    cam_T, cam_t = _camera_stream(camera)
+    T_cam_board, cam_t = _camera_stream(camera)
     if len(robot) <= 2 * len(cam_t) or len(cam_t) < MIN_STREAM_FRAMES:
         return {"offset_s": 0.0, "estimated": False,
                 "method": f"not estimated: {len(robot)} robot samples beside {len(cam_t)} camera "
@@ -146,13 +147,14 @@ def first_offset(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide) 
                           f"{MIN_STREAM_FRAMES} camera samples and a robot log over twice as "
                           "dense), so the offset cannot be observed; taken as 0"}
     inside = (cam_t >= robot.t_s[0]) & (cam_t <= robot.t_s[-1])
-    rest = robot_at_rest(robot.T, robot.t_s, cam_t[inside]) if inside.any() else np.zeros(0, bool)
+    rest = robot_at_rest(robot.T_base_tcp, robot.t_s, cam_t[inside]) if inside.any() else \
+        np.zeros(0, bool)
     if rest.size and rest.mean() >= STILL_FRACTION:
         return {"offset_s": 0.0, "estimated": False,
                 "method": f"not estimated: stills (the robot is at rest at {int(rest.sum())} of "
                           f"{rest.size} camera times, where the offset changes no pair and cannot "
                           "be observed); taken as 0"}
-    c = coarse_offset(robot.T, robot.t_s, cam_T, cam_t)
+    c = coarse_offset(robot.T_base_tcp, robot.t_s, T_cam_board, cam_t)
     return {"offset_s": float(c["offset_s"]), "estimated": True, "method": "coarse (X-free)",
             "coarse": plain(c)}
 
@@ -183,7 +185,7 @@ def _spaced(p, k: int):
     return p.subset(keep)
 
 
-def decide_conventions(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide, p_used):
+def decide_conventions(cfg: CalibrationConfig, robot: RobotPoses, camera: CameraSide, p_used):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
     check's invariants ignore direction and setup, so they are asked (exit 3 with figures when the
@@ -239,15 +241,16 @@ def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
                          {f"cost_{cfg.setup.value}": c_mine, f"cost_{alt.value}": c_other})
 
 
-def _reread(series: PoseSeries, kind: str, units, rotation, inverted, time_column) -> PoseSeries:
+def _reread(series, kind: str, units, rotation, inverted, time_column):
     f = series.form
-    if (f.get("units"), f.get("rotation"), bool(f.get("inverted"))) == (units, rotation, bool(inverted)):
+    if (f.units, f.rotation, bool(f.inverted)) == (units, rotation, bool(inverted)):
         return series
     return read_poses(series.source, kind, units=units, rotation=rotation, inverted=inverted,
                       time_column=time_column)
 
 
-def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[PoseSeries, PoseSeries]:
+def canonical_series(cfg, robot: RobotPoses, camera: CameraSide, rep
+                     ) -> tuple[RobotPoses, CameraPoses]:
     """The robot and camera series re-read the way the convention check found consistent."""
     if rep is None:
         return robot, camera.series
@@ -257,11 +260,10 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
         return robot2, camera.series
     cam2 = _reread(camera.series, "camera", rep.camera_units, rep.camera_rotation,
                    rep.camera_inverted, cfg.camera_poses.time_column)
-    return robot2, PoseSeries(cam2.T, camera.series.t_s, camera.series.names, cam2.source, cam2.form,
-                              "camera")
+    return robot2, replace(cam2, t_s=camera.series.t_s, names=camera.series.names)
 
 
-def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSeries, by: str,
+def metric_camera(cfg, robot_c: RobotPoses, camera: CameraSide, cam_c: CameraPoses, by: str,
                   offset: dict | None, setup: Setup):
     """With `camera_scale: free`: (the camera series with its translations scaled to metres, the
     scale's figures), the scale estimated with X on the pairs under the decided reading
@@ -274,19 +276,19 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
     if len(p) < MIN_SAMPLES + 1:
         raise too_few(paired_samples(camera, p), "with a free camera scale")
     est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup.value, seed=cfg.seed)
-    return replace(cam_c, T=scaled(cam_c.T, est["scale"])), est
+    return replace(cam_c, T_cam_board=scaled(cam_c.T_cam_board, est["scale"])), est
 
 
 # --------------------------------------------------------------------------------- 3. time
 
-def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
+def refine_offset(robot: RobotPoses, camera: CameraSide, cam_series: CameraPoses,
                   setup: Setup, coarse: dict | None = None) -> dict:
     """The offset refined jointly with X under the decided reading (pipeline.associate.timesync).
     `coarse`: first_offset's X-free estimate, reused where the reading left the poses unchanged."""
     from pipeline.associate.timesync import estimate_offset
 
-    cam_T, cam_t = _camera_stream(camera, cam_series)
-    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup.value, coarse=coarse)
+    T_cam_board, cam_t = _camera_stream(camera, cam_series)
+    est = estimate_offset(robot.T_base_tcp, robot.t_s, T_cam_board, cam_t, setup=setup.value, coarse=coarse)
     return {"offset_s": est.offset_s, "estimated": True, "std_s": est.std_s,
             "ci_s": list(est.ci_s), "coarse_offset_s": est.coarse_offset_s, "gap_s": est.gap_s,
             "method": est.method, "diagnostics": plain(est.diagnostics)}
@@ -329,7 +331,7 @@ def resolve_views_by_motion(camera: CameraSide, p_used):
     res = resolve_by_invariants(p_used.T_base_tcp, cands)
     if not len(res.changed()):
         return camera, res
-    T = np.array(camera.series.T, dtype=float)
+    T = np.array(camera.series.T_cam_board, dtype=float)
     T[idx] = res.T_cam_board
     items = list(camera.samples.items)
     for k, i in enumerate(idx):
@@ -385,7 +387,7 @@ def _labels_of(cands, T_cam_board) -> np.ndarray:
 
 # ------------------------------------------------------------------------------- 4. filters
 
-def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeries,
+def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: RobotPoses,
                       by: str, offset: dict | None) -> Samples:
     """Identical images, repeated time stamps, near-identical poses, and (images paired by time
     from a dense robot log at a given or irrelevant offset) images taken while the robot moved fast."""
@@ -404,7 +406,7 @@ def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeri
                                              min_trans_m=cfg.dedup.min_trans_m, names=names))
     if camera.from_images and by == "time" and robot.t_s is not None and \
             len(robot) > 2 * len(camera.samples) and not (offset or {}).get("estimated"):
-        checks.append(dedup.moving_fast(robot.T, robot.t_s, [s.t_robot_s for s in used],
+        checks.append(dedup.moving_fast(robot.T_base_tcp, robot.t_s, [s.t_robot_s for s in used],
                                         max_linear_m_s=cfg.dedup.max_linear_m_s,
                                         max_angular_deg_s=cfg.dedup.max_angular_deg_s, names=names))
     return samples.drop(*dedup.combine(*checks))
@@ -432,14 +434,14 @@ def wrong_pairs(pc) -> SyncError:
                      "and the order, names or times of the poses", pc.figures)
 
 
-def speed_trace(robot: PoseSeries, samples: Samples) -> dict | None:
+def speed_trace(robot: RobotPoses, samples: Samples) -> dict | None:
     """The robot's speed over its log, thinned for the report's time-alignment plot."""
     from pipeline.associate.dedup import robot_speed
 
     if robot.t_s is None or len(robot) <= 10:
         return None
     t_grid = np.linspace(robot.t_s[0], robot.t_s[-1], min(1500, len(robot)))
-    lin, ang, ok = robot_speed(robot.T, robot.t_s, t_grid)
+    lin, ang, ok = robot_speed(robot.T_base_tcp, robot.t_s, t_grid)
     return plain({"t_s": t_grid[ok], "linear_m_s": lin[ok], "angular_deg_s": np.degrees(ang[ok]),
                   "image_t_robot_s": [s.t_robot_s for s in samples],
                   "images": [s.name for s in samples]})
@@ -468,7 +470,8 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     cam_c, scale = metric_camera(cfg, robot_c, camera, cam_c, by, offset, setup)
     if offset is not None and offset["estimated"]:
         # The coarse figures still hold where the decided reading left the poses as read.
-        same = np.array_equal(robot_c.T, robot.T) and np.array_equal(cam_c.T, camera.series.T)
+        same = np.array_equal(robot_c.T_base_tcp, robot.T_base_tcp) and \
+            np.array_equal(cam_c.T_cam_board, camera.series.T_cam_board)
         offset = refine_offset(robot_c, camera, cam_c, setup,
                                offset.get("coarse") if same else None)
     p_used = _pair(robot_c, camera, by, 0.0 if offset is None else offset["offset_s"], cfg,
@@ -480,7 +483,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
     if len(samples.used) < MIN_SAMPLES:
         raise too_few(samples, "(after the filters)")
     pairing = {**plain(p_used.summary()), "by": by, "why": why, "robot_samples": len(robot),
-               "camera_samples": len(camera.samples), "robot_form": plain(robot_c.form)}
+               "camera_samples": len(camera.samples), "robot_form": plain(robot_c.form.as_dict())}
     if scale is not None:
         pairing["camera_scale"] = plain(scale)
     pairing["notes"] = [f"pair-by {by} ({why})"] + [n for n in pairing.get("notes", [])
@@ -494,7 +497,7 @@ def associate(cfg: CalibrationConfig, robot_side: RobotSide, camera: CameraSide)
 
 
 
-def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: CameraSide,
+def associate_unpaired(cfg: CalibrationConfig, robot: RobotPoses, camera: CameraSide,
                        why: str) -> Association:
     """`pair_by: none`: the two pose files hold the same stations in an unknown order.  Nothing
     that needs pairs runs (the conventions check, the offset, the filters, the pair check): the
@@ -515,7 +518,7 @@ def associate_unpaired(cfg: CalibrationConfig, robot: PoseSeries, camera: Camera
                                             None if cfg.setup is None else cfg.setup.value)
     samples = paired_samples(camera, p)
     pairing = {**plain(p.summary()), "by": "none", "why": why, "robot_samples": len(robot),
-               "camera_samples": len(camera.samples), "robot_form": plain(robot.form),
+               "camera_samples": len(camera.samples), "robot_form": plain(robot.form.as_dict()),
                "setup_evidence": plain(evidence)}
     notes = [f"pair-by none ({why}): two sets of the same stations in unknown order; only the "
              f"correspondence-free solvers run, the files are read as stated",

@@ -1,0 +1,272 @@
+"""From what a parser found to the typed series: the guessing and the choices a file leaves open.
+
+Units (metres or millimetres) are guessed from the translation magnitudes unless an option or the
+format states them; the rotation form is the option's, the format's, the one the column names
+suggest, or an assumed default; the direction is the option's, the format's, or T_base_tcp /
+T_cam_board.  `build_series` records each choice and its source in the `PoseForm`, with the
+candidates the file leaves open (`units_candidates`, `rotation_candidates`), so that the
+convention check (pipeline.poses.conventions) can try the alternatives.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.core import se3
+from pipeline.poses.raw import RawPoses, fail, finite_array
+from pipeline.poses.records import CANONICAL, INVERSE_NAME, UNITS, PoseForm, PoseSeries, pose_series
+
+# Median translation norm (file units) above which a file is taken to be in millimetres: a robot's
+# reach and a board's distance are 0.05-5 m, i.e. 50-5000 mm.  Between the two limits the guess is
+# weak and says so.
+_MM_ABOVE = 20.0
+_M_BELOW = 5.0
+# Rotation drift (Frobenius |R^T R - I|) repaired silently below the first figure (files with six
+# decimals sit near 1e-6), repaired with a warning below the second, rejected above it.
+_DRIFT_SILENT = 1e-4
+_DRIFT_REPAIR = 5e-2
+_QUAT_SILENT = 1e-4
+_QUAT_REPAIR = 1e-2
+# Magnitudes no pose file means (file units): a translation beyond a kilometre in millimetres, or a
+# rotation angle beyond 1e4 (degrees or radians) is a corrupt field, and float precision would turn
+# it into an arbitrary pose without an error.
+_POS_LIMIT = 1e6
+_ANGLE_LIMIT = 1e4
+_ROTATION_RE = re.compile(r"^(rotvec|matrix|quat-xyzw|quat-wxyz|euler-([xyzXYZ]{3})-(deg|rad))$")
+
+
+def parse_rotation_option(rotation: str | None, path) -> tuple[str, str | None, str | None]:
+    if rotation is None:
+        return None, None, None
+    m = _ROTATION_RE.match(str(rotation).strip())
+    if not m:
+        fail(f"expected --rotation rotvec, quat-xyzw, quat-wxyz, euler-<order>-deg|rad (e.g. "
+             f"euler-xyz-deg, euler-ZYX-rad) or matrix, got '{rotation}'", path, None, "rotation")
+    order = m.group(2)
+    if order and order.islower() == order.isupper():
+        fail(f"expected an Euler order all lower (extrinsic) or all upper (intrinsic) case, got "
+             f"'{order}'", path, None, "rotation")
+    return m.group(1), order, m.group(3)
+
+
+def rotation_candidates(raw_kind: str, values: np.ndarray) -> list[str]:
+    """Rotation forms a file with this rotation field could plausibly hold, most likely first."""
+    if raw_kind == "matrix":
+        return ["matrix"]
+    if raw_kind == "quat":
+        return ["quat-xyzw", "quat-wxyz"]
+    mx = float(np.abs(values).max(initial=0.0))
+    norm = float(np.linalg.norm(values, axis=-1).max(initial=0.0))
+    out = []
+    if norm <= 2 * math.pi + 1e-6:
+        out.append("rotvec")
+    if mx <= 2 * math.pi + 1e-6:
+        out += ["euler-xyz-rad", "euler-XYZ-rad"]
+    # Degrees stay candidates even when radians fit: the convention check decides from the data.
+    out += ["euler-xyz-deg", "euler-XYZ-deg"]
+    return out
+
+
+def _rotations(raw: RawPoses, form: str, order, unit, path) -> np.ndarray:
+    """(n, 3, 3) rotation matrices from the raw field under `form`, validated."""
+    n = len(raw.pos)
+    if raw.rot_kind == "matrix":
+        if form not in ("matrix", None):
+            fail(f"the file holds rotation matrices, the option says '{form}'", path, None,
+                 "rotation")
+        return np.asarray(raw.rot, dtype=float).reshape(n, 3, 3)
+    if raw.rot_kind == "quat":
+        if form not in ("quat-xyzw", "quat-wxyz"):
+            fail(f"the file holds quaternions, expected --rotation quat-xyzw or quat-wxyz, got "
+                 f"'{form}'", path, None, "rotation")
+        q = np.asarray(raw.rot, dtype=float)
+        if form == "quat-wxyz":
+            q = np.concatenate([q[:, 1:], q[:, :1]], axis=1)
+        nrm = np.linalg.norm(q, axis=1)
+        dev = np.abs(nrm - 1.0)
+        if np.any(dev > _QUAT_REPAIR):
+            i = int(np.argmax(dev > _QUAT_REPAIR))
+            fail(f"expected a unit quaternion, got norm {nrm[i]:.6g}", path, raw.lines[i],
+                 ",".join(raw.rot_fields))
+        if np.any(dev > _QUAT_SILENT):
+            raw.notes.append(f"{int(np.sum(dev > _QUAT_SILENT))} quaternions renormalised (largest "
+                             f"norm error {dev.max():.2g})")
+        return se3.so3_from_quat_xyzw(q / nrm[:, None])
+    # three angles
+    if form == "rotvec":
+        return se3.so3_exp(np.asarray(raw.rot, dtype=float))
+    if form == "euler":
+        a = np.asarray(raw.rot, dtype=float)
+        return se3.so3_from_euler(order, np.radians(a) if unit == "deg" else a)
+    fail(f"the file holds three rotation angles, expected --rotation rotvec or "
+         f"euler-<order>-deg|rad, got '{form}'", path, None, "rotation")
+
+
+def _validate_rotations(R, raw: RawPoses, path):
+    ortho = np.linalg.norm(np.swapaxes(R, -1, -2) @ R - np.eye(3), axis=(-2, -1))
+    det = np.linalg.det(R)
+    bad = (ortho > _DRIFT_REPAIR) | (det <= 0)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        fail(f"expected a rotation matrix (orthonormal, det +1), got |R^T R - I| = {ortho[i]:.3g}, "
+             f"det = {det[i]:.4g}", path, raw.lines[i] if raw.lines else None,
+             ",".join(raw.rot_fields) or None)
+    if np.any(ortho > _DRIFT_SILENT):
+        raw.notes.append(f"{int(np.sum(ortho > _DRIFT_SILENT))} rotation matrices re-orthonormalised "
+                         f"(largest |R^T R - I| = {ortho.max():.2g})")
+    return se3.project_to_so3(R), float(ortho.max(initial=0.0))
+
+
+def guess_units(pos: np.ndarray) -> tuple[str, float, str]:
+    """(units, median translation norm, strength 'clear'|'weak') from translation magnitudes."""
+    d = np.linalg.norm(pos, axis=1)
+    med = float(np.median(d)) if len(d) else 0.0
+    if med > _MM_ABOVE:
+        return "mm", med, "clear"
+    if med < _M_BELOW:
+        return "m", med, "clear"
+    return ("mm" if med > math.sqrt(_MM_ABOVE * _M_BELOW) else "m"), med, "weak"
+
+
+def _rotation_choice(raw: RawPoses, n: int, rot_form, rotation):
+    """(form name, its source, candidates): the option's form, else the format's, the columns' or
+    the assumed default (replaced by the first candidate where the values rule it out)."""
+    cands = rotation_candidates(raw.rot_kind, np.asarray(raw.rot).reshape(n, -1))
+    if rot_form is not None:
+        return rotation, "option", cands
+    if raw.rot_stated == "columns":
+        return raw.rot_default, "columns", cands
+    if raw.rot_stated:
+        return raw.rot_default, "format", cands
+    form_name = raw.rot_default
+    if form_name not in cands:
+        plausible = not form_name.endswith("-rad") or \
+            np.abs(np.asarray(raw.rot)).max(initial=0.0) <= 2 * math.pi + 1e-6
+        if plausible:
+            cands = [form_name] + cands
+        else:
+            form_name = cands[0]
+    return form_name, "assumed", cands
+
+
+def units_choice(pos: np.ndarray, units, raw: RawPoses):
+    """(units, source, (guessed units, median |t| in file units, guess strength))."""
+    guess = guess_units(pos)
+    g_units, med, strength = guess
+    if units is not None:
+        return units, "option", guess
+    if raw.units is not None:
+        return raw.units, "format", guess
+    return g_units, f"guess ({strength}: median |t| = {med:.4g} in file units)", guess
+
+
+def _direction_choice(inverted, raw: RawPoses):
+    """(the file holds the inverse, source): the option, else the format, else not inverted."""
+    if inverted is not None:
+        return bool(inverted), "option"
+    if raw.inverted is not None:
+        return raw.inverted, "format"
+    return False, "default"
+
+
+def checked_times(raw: RawPoses, p: Path):
+    """(times or None, count of repeated times); decreasing times are an InputError."""
+    if raw.t is None:
+        return None, 0
+    t = finite_array(raw.t, p, raw.lines, "time")
+    d = np.diff(t)
+    if np.any(d < 0):
+        i = int(np.argmax(d < 0)) + 1
+        fail(f"expected increasing timestamps, got {t[i]:.9g} after {t[i - 1]:.9g}", p,
+             raw.lines[i] if raw.lines else None, raw.t_field)
+    n_repeat = int(np.sum(d == 0))
+    if n_repeat:
+        raw.notes.append(f"{n_repeat} repeated timestamps (left for deduplication)")
+    return t, n_repeat
+
+
+def _form_record(raw: RawPoses, kind: str, n: int, units, rotation, direction, t, n_repeat,
+                 drift) -> PoseForm:
+    """What was read, what was assumed, and the candidates the file leaves open.  `units`,
+    `rotation`, `direction` are what the `*_choice` helpers returned."""
+    u, u_source, (g_units, med, strength) = units
+    form_name, rot_source, cands = rotation
+    inv_flag, inv_source = direction
+    return PoseForm(
+        format=raw.fmt, kind=kind, holds=INVERSE_NAME[kind] if inv_flag else CANONICAL[kind],
+        count=n, units=u, units_source=u_source, units_guess=g_units,
+        units_guess_strength=strength, median_translation_file_units=med,
+        units_candidates=(u,) if u_source in ("option", "format") or strength == "clear"
+        else ("m", "mm"),
+        rotation=form_name, rotation_source=rot_source, rotation_fields=tuple(raw.rot_fields),
+        rotation_candidates=(form_name,) if rot_source in ("option", "format") else
+        (form_name, *(c for c in cands if c != form_name)),
+        rotation_alternatives=tuple(cands), inverted=inv_flag, inverted_source=inv_source,
+        time_field=raw.t_field, times=t is not None, repeated_timestamps=n_repeat,
+        names=raw.names is not None, max_rotation_drift=drift, notes=tuple(raw.notes),
+        **{k: tuple(v) for k, v in raw.extra.items()})
+
+
+def _check_magnitudes(pos: np.ndarray, raw: RawPoses, p: Path):
+    """Finite but absurd numbers (1e300 in a position, 1e30 as an angle) are InputError, naming the
+    sample's line."""
+    big = np.abs(pos).max(axis=1) > _POS_LIMIT
+    if np.any(big):
+        i = int(np.argmax(big))
+        fail(f"expected a translation within +-{_POS_LIMIT:g} (file units), got "
+             f"{np.abs(pos[i]).max():.4g}", p, raw.lines[i] if raw.lines else None)
+    if raw.rot_kind == "angles":
+        rot = np.abs(np.asarray(raw.rot, dtype=float)).reshape(len(pos), -1).max(axis=1)
+        if np.any(rot > _ANGLE_LIMIT):
+            i = int(np.argmax(rot > _ANGLE_LIMIT))
+            fail(f"expected rotation angles within +-{_ANGLE_LIMIT:g}, got {rot[i]:.4g}", p,
+                 raw.lines[i] if raw.lines else None, ",".join(raw.rot_fields) or None)
+
+
+def build_series(raw: RawPoses, p: Path, kind, units, rot_form, order, unit, rotation,
+                 inverted) -> PoseSeries:
+    """The typed series of `kind` from what a parser found, under the options (None: free)."""
+    n = len(raw.pos)
+    pos = checked_positions(raw, p)
+    rot_choice = _rotation_choice(raw, n, rot_form, rotation)
+    R, drift = rotation_matrices(raw, rot_choice[0], p)
+    unit_choice = units_choice(pos, units, raw)
+    T = pose_matrices(R, pos * UNITS[unit_choice[0]])
+    direction = _direction_choice(inverted, raw)
+    if direction[0]:
+        T = se3.inv(T)
+    t, n_repeat = checked_times(raw, p)
+    form = _form_record(raw, kind, n, unit_choice, rot_choice, direction, t, n_repeat, drift)
+    return pose_series(kind, T, t_s=t, names=raw.names, source=str(p), form=form)
+
+
+def checked_positions(raw: RawPoses, p: Path) -> np.ndarray:
+    """The positions (n, 3) in file units, once they and the rotation field are finite and sane."""
+    if len(raw.pos) == 0:
+        fail("expected at least one pose, found none", p)
+    pos = finite_array(raw.pos, p, raw.lines, "position")
+    if raw.rot_kind != "matrix":
+        finite_array(raw.rot, p, raw.lines, "rotation")
+    _check_magnitudes(pos, raw, p)
+    return pos
+
+
+def rotation_matrices(raw: RawPoses, form_name: str, p: Path):
+    """(rotations (n, 3, 3), largest drift repaired) of the raw field read as `form_name`."""
+    mm = _ROTATION_RE.match(form_name)
+    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
+    return _validate_rotations(R, raw, p)
+
+
+def pose_matrices(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.zeros((len(R), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = t
+    T[:, 3, 3] = 1.0
+    return T
+
+
