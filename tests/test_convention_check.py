@@ -170,8 +170,8 @@ def test_with_a_stand_in_solver():
 
     rep = check_conventions({"matrix": T}, {"matrix": C}, setup="eye-in-hand", solver=oracle)
     assert seen and not rep.robot_inverted
-    best = [r for r in rep.candidates if r["class"] == "chosen"]
-    assert min(r["cost"] for r in best) < 1e-6
+    best = [r for r in rep.candidates if r.as_dict()["class"] == "chosen"]
+    assert min(r.cost for r in best) < 1e-6
 
 
 # ---------------------------------------------------------------------------------- datasets
@@ -309,17 +309,16 @@ def test_chosen_label_follows_the_column_name_tie_break():
                             setup="eye-in-hand", robot_units=["m"], camera_units=["m"],
                             robot_rotation_prior="euler-XYZ-deg")
     assert rep.robot_rotation == "euler-XYZ-deg"
-    chosen = {r["robot_rotation"] for r in rep.candidates if r["class"] == "chosen"}
+    chosen = {r.robot_rotation for r in rep.candidates if r.as_dict()["class"] == "chosen"}
     assert chosen == {"euler-XYZ-deg"}
 
 
 def test_near_tie_of_directions_under_a_given_setup_keeps_the_defaults():
-    from pipeline.poses.conventions import _choose_interpretation, _Options
+    from pipeline.poses.conventions import Candidate, _choose_interpretation, _Options, mark_chosen
 
     def row(e_r, c, cost):
-        return {"robot_rotation": "rotvec", "camera_rotation": "rotvec", "robot_side_inverse": e_r,
-                "camera_inverted": c, "cost": cost, "cost_any_units": cost, "rot_deg": 0.1,
-                "board_rot_deg": 0.1, "motion_deg": 30.0, "trans_rel_best": 0.01}
+        return Candidate("rotvec", "rotvec", e_r, c, cost=cost, cost_any_units=cost, rot_deg=0.1,
+                         board_rot_deg=0.1, motion_deg=30.0, rot_rel=0.2, trans_rel_best=0.01)
 
     rows = [row(False, False, 1.1), row(True, True, 1.1), row(True, False, 1.0),
             row(False, True, 1.0)]
@@ -331,11 +330,12 @@ def test_near_tie_of_directions_under_a_given_setup_keeps_the_defaults():
     ties, notes, warnings = [], [], []
     best, margin = _choose_interpretation(rows, rows, {"rotvec": None}, {"rotvec": None}, opts,
                                           warnings, notes, ties)
-    assert (best["robot_side_inverse"], best["camera_inverted"]) == (False, False)
+    assert (best.robot_side_inverse, best.camera_inverted) == (False, False)
     assert ties and ties[0]["margin"] == pytest.approx(1.0 / 1.1)
     assert margin == pytest.approx(1.0 / 1.1)            # honest: below 1, not a wide margin
-    assert {r["class"] for r in rows if not r["robot_side_inverse"] and not r["camera_inverted"]} \
-        == {"chosen"}
+    rows = mark_chosen(rows, best)
+    assert {r.as_dict()["class"] for r in rows
+            if not r.robot_side_inverse and not r.camera_inverted} == {"chosen"}
     # without a setup the same near-tie is a setup question: refused
     opts2 = replace(opts, setup=None)
     with pytest.raises(InputError, match="ambiguous"):

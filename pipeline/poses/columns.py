@@ -38,6 +38,7 @@ _VENDOR_SETS = ((("a", "b", "c"), "euler-ZYX-deg"), (("w", "p", "r"), "euler-xyz
 # Numbered quaternions: ABB's q1..q4 put the scalar first; the order is an assumption.
 _QNUM_SETS = ((("q1", "q2", "q3", "q4"), "quat-wxyz"), (("q0", "q1", "q2", "q3"), "quat-wxyz"))
 
+
 def norm_header(h: str) -> str:
     return re.sub(r"[\s\-]+", "_", str(h).strip().strip('"').strip("'").lower())
 
@@ -253,7 +254,6 @@ def records_to_raw(path, cols, data, fmt, header_no=None, time_column=None) -> R
     if "host_time" in c.idx:
         raw.extra["time_columns_available"] = [n for n in ("timestamp", "host_time") if n in c.idx]
     return raw
-
 
 
 def reparse_csv_time(path, text, time_column) -> RawPoses:

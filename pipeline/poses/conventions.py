@@ -42,7 +42,7 @@ files under the alternative rotation forms).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -58,15 +58,76 @@ AMBIGUITY_RATIO = 1.5
 REL_FLOOR = 0.002
 CONTRADICTION_RATIO = 2.0
 MAX_MOTIONS = 1500
+_INF = float("inf")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One stage-1 interpretation (rotation form of each file, whether P is the robot file's
+    inverse, whether the camera file holds T_board_cam) and its scale-free figures: `rot_deg`,
+    `board_rot_deg` (medians, degrees) over robot motions of `motion_deg`, `rot_rel` their sum
+    over it, `units` {"robot/camera" units: {trans_rel, board_trans_rel, cost}}, `trans_rel_best`
+    the best allowed one, `cost` (allowed units) and `cost_any_units`; `error` where X was not
+    found; `chosen` whether it is in the class the check kept (None before the choice)."""
+
+    robot_rotation: str
+    camera_rotation: str
+    robot_side_inverse: bool
+    camera_inverted: bool
+    cost: float = _INF
+    cost_any_units: float = _INF
+    units: dict = field(default_factory=dict)
+    rot_deg: float | None = None
+    board_rot_deg: float | None = None
+    motion_deg: float | None = None
+    rot_rel: float | None = None
+    trans_rel_best: float | None = None
+    error: str | None = None
+    chosen: bool | None = None
+
+    def as_dict(self) -> dict:
+        """The result file's row (keys in the order it has always had)."""
+        out = {"robot_rotation": self.robot_rotation, "camera_rotation": self.camera_rotation,
+               "robot_side_inverse": self.robot_side_inverse,
+               "camera_inverted": self.camera_inverted}
+        if self.rot_rel is None:
+            out.update(error=self.error, cost=self.cost, units=self.units)
+        else:
+            out.update(rot_deg=self.rot_deg, board_rot_deg=self.board_rot_deg,
+                       motion_deg=self.motion_deg, rot_rel=self.rot_rel, units=self.units)
+            if self.trans_rel_best is not None:
+                out["trans_rel_best"] = self.trans_rel_best
+            out["cost"] = self.cost
+        out["cost_any_units"] = self.cost_any_units
+        if self.chosen is not None:
+            out["class"] = "chosen" if self.chosen else "other"
+        return out
+
+
+@dataclass(frozen=True)
+class UnitsCandidate:
+    """One stage-2 reading of the two files' units under the chosen interpretation: `allowed` by
+    the options, its relative translation figures and `cost`."""
+
+    robot_units: str
+    camera_units: str
+    allowed: bool
+    trans_rel: float
+    board_trans_rel: float
+    cost: float
+
+    def as_dict(self) -> dict:
+        return {"robot_units": self.robot_units, "camera_units": self.camera_units,
+                "allowed": self.allowed, "trans_rel": self.trans_rel,
+                "board_trans_rel": self.board_trans_rel, "cost": self.cost}
 
 
 @dataclass(frozen=True)
 class ConventionReport:
     """The interpretation kept, the paired poses under it, and the evidence.
 
-    `T_base_tcp`, `T_cam_board` (m, 4, 4) metres in canonical direction; `candidates` one dict per
-    stage-1 candidate (forms, directions, `rot_deg`, `board_rot_deg`, `cost`), `units_candidates`
-    one per stage-2 candidate (`trans_rel`, `cost`); `warnings` loud (an explicit option is
+    `T_base_tcp`, `T_cam_board` (m, 4, 4) metres in canonical direction; `candidates` every
+    stage-1 `Candidate`, `units_candidates` every stage-2 `UnitsCandidate`; `warnings` loud (an explicit option is
     contradicted), `notes` informative (an assumption was overruled or confirmed by the data).
     """
 
@@ -104,7 +165,8 @@ class ConventionReport:
                 "margin_rotation": self.margin_rotation, "margin_units": self.margin_units,
                 "margin": self.margin, "ties": [dict(t) for t in self.ties],
                 "camera_direction_source": self.camera_direction_source,
-                "candidates": self.candidates, "units_candidates": self.units_candidates,
+                "candidates": [c.as_dict() for c in self.candidates],
+                "units_candidates": [u.as_dict() for u in self.units_candidates],
                 "warnings": list(self.warnings), "notes": list(self.notes)}
 
     def describe(self) -> str:
@@ -343,14 +405,14 @@ class _Options:
 
     def allowed(self, r) -> bool:
         """Does stage-1 row `r` agree with every dimension the caller fixed?"""
-        if self.robot_rotation is not None and r["robot_rotation"] != self.robot_rotation:
+        if self.robot_rotation is not None and r.robot_rotation != self.robot_rotation:
             return False
-        if self.camera_rotation is not None and r["camera_rotation"] != self.camera_rotation:
+        if self.camera_rotation is not None and r.camera_rotation != self.camera_rotation:
             return False
-        if self.camera_inverted is not None and r["camera_inverted"] != self.camera_inverted:
+        if self.camera_inverted is not None and r.camera_inverted != self.camera_inverted:
             return False
         if self.eye_to_hand is not None and self.robot_inverted is not None:
-            if r["robot_side_inverse"] != (self.robot_inverted != self.eye_to_hand):
+            if r.robot_side_inverse != (self.robot_inverted != self.eye_to_hand):
                 return False
         return True
 
@@ -362,9 +424,9 @@ class _Options:
     def is_prior(self, r) -> bool:
         """Does row `r` use the rotation forms the column names suggest (where they suggest one)?"""
         robot_ok = (self.robot_rotation_prior is None
-                    or r["robot_rotation"] == self.robot_rotation_prior)
+                    or r.robot_rotation == self.robot_rotation_prior)
         camera_ok = (self.camera_rotation_prior is None
-                     or r["camera_rotation"] == self.camera_rotation_prior)
+                     or r.camera_rotation == self.camera_rotation_prior)
         return robot_ok and camera_ok
 
     def close_call(self, rival_cost: float, best_cost: float) -> bool:
@@ -422,25 +484,26 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: Setup | s
     warnings, notes, ties = [], [], []
 
     # stage 1: rotation forms and directions; then what they mean for the setup
-    rows = _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts)
-    ok = _solvable(rows, opts)
+    rows, errors = _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts)
+    ok = _solvable(rows, errors, opts)
     best, margin = _choose_interpretation(rows, ok, robot_forms, camera_forms, opts, warnings,
                                           notes, ties)
+    rows = mark_chosen(rows, best)
     c_source = _direction_tie(best, ok, opts, explicit, warnings, ties)
     final_setup, r_inv, setup_source = _resolve_setup(best, opts, notes)
     _reading_notes(best, robot_forms, camera_forms, opts, notes)
     # stage 2: units, from the chosen interpretation's figures
     bu, urows, margin_u = _choose_units(best, opts, warnings, notes)
 
-    c_inv = best["camera_inverted"]
-    Fs = _scale(robot_forms[best["robot_rotation"]],
-                UNITS[bu["robot_units"]] / UNITS[robot_units_read])
-    Cs = _scale(camera_forms[best["camera_rotation"]],
-                UNITS[bu["camera_units"]] / UNITS[camera_units_read])
+    c_inv = best.camera_inverted
+    Fs = _scale(robot_forms[best.robot_rotation],
+                UNITS[bu.robot_units] / UNITS[robot_units_read])
+    Cs = _scale(camera_forms[best.camera_rotation],
+                UNITS[bu.camera_units] / UNITS[camera_units_read])
     T_base_tcp = se3.inv(Fs) if r_inv else Fs
     T_cam_board = se3.inv(Cs) if c_inv else Cs
-    return ConventionReport(final_setup, bool(r_inv), bool(c_inv), best["robot_rotation"],
-                            best["camera_rotation"], bu["robot_units"], bu["camera_units"],
+    return ConventionReport(final_setup, bool(r_inv), bool(c_inv), best.robot_rotation,
+                            best.camera_rotation, bu.robot_units, bu.camera_units,
                             T_base_tcp, T_cam_board, rows, urows, margin, margin_u, warnings, notes,
                             setup_source, ties, c_source)
 
@@ -454,8 +517,9 @@ def _unit_combos(opts: _Options) -> dict:
             for ru in ("m", "mm") for cu in ("m", "mm")}
 
 
-def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Options) -> list:
-    """One scored row per (robot form, camera form, robot-side direction, camera direction)."""
+def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Options):
+    """(one scored Candidate per (robot form, camera form, robot-side direction, camera
+    direction), the solver errors met)."""
     combos = _unit_combos(opts)
     # Each side's poses and motions are shared by the candidates that use them.
     robot = {(rf, e): _RobotSide.of(F, e, pairs) for rf, F in robot_forms.items()
@@ -467,50 +531,49 @@ def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Opt
         for ck, fig in zip(camera, _scores(side, list(camera.values()), solver, method, combos,
                                            opts.camera_scale_free)):
             figs[key, ck] = fig
-    return [_candidate_row(rf, cf, e_r, c_inv, figs[(rf, e_r), (cf, c_inv)], opts)
+    rows = [_candidate_row(rf, cf, e_r, c_inv, figs[(rf, e_r), (cf, c_inv)], opts)
             for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
                                                         [False, True])]
+    return rows, [f["_exc"] for f in figs.values() if "_exc" in f]
 
 
-def _candidate_row(rf, cf, e_r, c_inv, fig, opts: _Options) -> dict:
-    """The row of one candidate: its figures, `cost` (allowed units) and `cost_any_units`."""
-    row = {"robot_rotation": rf, "camera_rotation": cf, "robot_side_inverse": e_r,
-           "camera_inverted": c_inv, **fig}
+def _candidate_row(rf, cf, e_r, c_inv, fig, opts: _Options) -> Candidate:
+    """The Candidate of one interpretation: its figures, `cost` (allowed units) and
+    `cost_any_units`."""
+    if "rot_rel" not in fig:
+        return Candidate(rf, cf, e_r, c_inv, units=fig["units"], error=fig["error"])
     # Rotation and translation together: a mis-ordered quaternion is a constant times the
     # inverse rotation, which rotation residuals alone cannot tell from an inverted pose.
     allowed_u = [v["cost"] for k, v in fig["units"].items()
                  if opts.units_allowed(k) and np.isfinite(v["cost"])]
     any_u = [v["cost"] for v in fig["units"].values() if np.isfinite(v["cost"])]
-    if "rot_rel" in fig and allowed_u:
-        row["trans_rel_best"] = float(min(allowed_u))
-        row["cost"] = fig["rot_rel"] + row["trans_rel_best"]
-    else:
-        row["cost"] = float("inf")
-    # the same with any units: what the data would say if the units were free
-    row["cost_any_units"] = fig["rot_rel"] + float(min(any_u)) if "rot_rel" in fig and any_u \
-        else float("inf")
-    return row
+    best_u = float(min(allowed_u)) if allowed_u else None
+    return Candidate(
+        rf, cf, e_r, c_inv, cost=_INF if best_u is None else fig["rot_rel"] + best_u,
+        # the same with any units: what the data would say if the units were free
+        cost_any_units=fig["rot_rel"] + float(min(any_u)) if any_u else _INF,
+        units=fig["units"], rot_deg=fig["rot_deg"], board_rot_deg=fig["board_rot_deg"],
+        motion_deg=fig["motion_deg"], rot_rel=fig["rot_rel"], trans_rel_best=best_u)
 
 
-def _solvable(rows, opts: _Options) -> list:
+def _solvable(rows, errors, opts: _Options) -> list:
     """The allowed rows with a finite cost; the solver's SolveError (degenerate motion under every
     interpretation, exit 3) or an InputError when there is none."""
-    ok = [r for r in rows if opts.allowed(r) and np.isfinite(r["cost"])]
-    excs = [r.pop("_exc") for r in rows if "_exc" in r]
+    ok = [r for r in rows if opts.allowed(r) and np.isfinite(r.cost)]
     if not ok:
-        solve_errs = [e for e in excs if isinstance(e, SolveError)]
+        solve_errs = [e for e in errors if isinstance(e, SolveError)]
         if solve_errs:
             # Degenerate motion under every interpretation: the data cannot decide (exit 3).
             raise solve_errs[0]
-        errs = "; ".join(sorted({r.get("error", "?") for r in rows}))
+        errs = "; ".join(sorted({r.error or "?" for r in rows}))
         raise InputError(f"no interpretation of the pose files could be solved ({errs})")
     return ok
 
 
-def _member(members, opts: _Options) -> dict:
+def _member(members, opts: _Options) -> Candidate:
     """The member of a class the camera prior picks (cheapest among equals)."""
-    return min(members, key=lambda r: (r["camera_inverted"] != opts.want_camera_inverted,
-                                       r["cost"]))
+    return min(members, key=lambda r: (r.camera_inverted != opts.want_camera_inverted,
+                                       r.cost))
 
 
 def _choose_interpretation(rows, ok, robot_forms, camera_forms, opts: _Options, warnings,
@@ -519,43 +582,45 @@ def _choose_interpretation(rows, ok, robot_forms, camera_forms, opts: _Options, 
 
     Warns when the options are contradicted; settles a near-tie of rotation forms by the column
     names, and a near-tie of directions by the default directions (a tie, in `ties`); refuses
-    (InputError) what stays a tie.  Then marks every row's "class" (chosen / other) by the final
-    pick, and the margin is the cheapest other class over the chosen one (below 1 where a
-    default or the column names kept a reading that fits slightly worse).
+    (InputError) what stays a tie.  The margin is the cheapest other class over the chosen one
+    (below 1 where a default or the column names kept a reading that fits slightly worse).
     """
     # P X C = W  <=>  inv(P) W inv(C) = X: inverting both sides only swaps X with the board's world
     # pose, so the data see classes {(P, C), (inv P, inv C)}; the camera prior picks the member.
     classes = {}
     for r in ok:
         classes.setdefault(_class_key(r), []).append(r)
-    ranked = sorted(classes.values(), key=lambda m: min(r["cost"] for r in m))
+    ranked = sorted(classes.values(), key=lambda m: min(r.cost for r in m))
     best = _member(ranked[0], opts)
-    best_cost = min(r["cost"] for r in ranked[0])
-    overall = min(rows, key=lambda r: r["cost_any_units"])
-    rivals = [min(m, key=lambda r: r["cost"]) for m in ranked[1:]]
-    contradicted = overall["cost_any_units"] * opts.contradiction_ratio + REL_FLOOR < best_cost
+    best_cost = min(r.cost for r in ranked[0])
+    overall = min(rows, key=lambda r: r.cost_any_units)
+    rivals = [min(m, key=lambda r: r.cost) for m in ranked[1:]]
+    contradicted = overall.cost_any_units * opts.contradiction_ratio + REL_FLOOR < best_cost
     if contradicted:
         best, best_cost = _obey_contradicted_options(ok, best, best_cost, overall, robot_forms,
                                                      camera_forms, opts, warnings)
         rivals = []
-    if rivals and opts.close_call(rivals[0]["cost"], best_cost):
+    if rivals and opts.close_call(rivals[0].cost, best_cost):
         best, best_cost, rivals = _settle_by_column_names(best, best_cost, rivals, classes, opts,
                                                           notes)
-    if rivals and opts.close_call(rivals[0]["cost"], best_cost):
+    if rivals and opts.close_call(rivals[0].cost, best_cost):
         best, best_cost, rivals = _settle_by_default_directions(best, best_cost, rivals, classes,
                                                                 opts, ties)
-    if rivals and opts.close_call(rivals[0]["cost"], best_cost):
+    if rivals and opts.close_call(rivals[0].cost, best_cost):
         raise InputError(
             "the pose files are ambiguous: two interpretations fit about equally ("
             + _fmt_row(best) + " vs " + _fmt_row(rivals[0]) + "); state the convention with "
             "--setup, --inverted/--camera-inverted, --rotation/--camera-rotation")
-    for r in rows:
-        r["class"] = "chosen" if _class_key(r) == _class_key(best) else "other"
-    others = [min(r["cost"] for r in m) for k, m in classes.items() if k != _class_key(best)]
-    chosen_cost = min(r["cost"] for r in classes.get(_class_key(best), [best]))
+    others = [min(r.cost for r in m) for k, m in classes.items() if k != _class_key(best)]
+    chosen_cost = min(r.cost for r in classes.get(_class_key(best), [best]))
     margin = float(min(others) / max(chosen_cost, 1e-12)) if others and not contradicted \
         else float("inf")
     return best, margin
+
+
+def mark_chosen(rows, best) -> list:
+    """The rows, each marked whether it is in the class of `best` (the class the check kept)."""
+    return [replace(r, chosen=_class_key(r) == _class_key(best)) for r in rows]
 
 
 def _default_directions(r, opts: _Options) -> bool:
@@ -566,8 +631,8 @@ def _default_directions(r, opts: _Options) -> bool:
         return None
     want_r = bool(opts.robot_inverted) if opts.robot_inverted is not None else False
     want_c = bool(opts.camera_inverted) if opts.camera_inverted is not None else False
-    return (r["robot_side_inverse"] != opts.eye_to_hand) == want_r and \
-        r["camera_inverted"] == want_c
+    return (r.robot_side_inverse != opts.eye_to_hand) == want_r and \
+        r.camera_inverted == want_c
 
 
 def _settle_by_default_directions(best, best_cost, rivals, classes, opts: _Options, ties):
@@ -575,8 +640,8 @@ def _settle_by_default_directions(best, best_cost, rivals, classes, opts: _Optio
     given setup: the class holding the default directions is kept and the tie recorded with its
     honest margin.  -> (best, best cost, rivals left open)."""
     rv = rivals[0]
-    if (rv["robot_rotation"], rv["camera_rotation"]) != (best["robot_rotation"],
-                                                         best["camera_rotation"]):
+    if (rv.robot_rotation, rv.camera_rotation) != (best.robot_rotation,
+                                                         best.camera_rotation):
         return best, best_cost, rivals
     pick = None
     for key in (_class_key(best), _class_key(rv)):
@@ -586,8 +651,8 @@ def _settle_by_default_directions(best, best_cost, rivals, classes, opts: _Optio
     if pick is None:
         return best, best_cost, rivals
     key, row = pick
-    cost = min(r["cost"] for r in classes[key])
-    other = min(r["cost"] for k, m in classes.items() if k != key for r in m)
+    cost = min(r.cost for r in classes[key])
+    other = min(r.cost for k, m in classes.items() if k != key for r in m)
     ties.append({"what": "directions", "margin": float(other / max(cost, 1e-12)),
                  "text": "two readings of the file directions fit about equally ("
                          + _fmt_row(row) + " vs the runner-up at "
@@ -601,13 +666,13 @@ def _direction_tie(best, ok, opts: _Options, explicit: set, warnings, ties) -> s
     (only one member allowed), decisive cheirality, or the default T_cam_board -- a tie the
     data cannot decide (inverting both files fits exactly as well), recorded in `ties`."""
     members = [r for r in ok if _class_key(r) == _class_key(best)]
-    if len({r["camera_inverted"] for r in members}) < 2:
+    if len({r.camera_inverted for r in members}) < 2:
         prior = opts.camera_inverted_prior
-        if prior is not None and best["camera_inverted"] != prior and \
+        if prior is not None and best.camera_inverted != prior and \
                 "camera_inverted" not in explicit:
             warnings.append("WARNING: the stated options are contradicted by the data: they make "
                             "the camera poses fit only as "
-                            + ("T_board_cam" if best["camera_inverted"] else "T_cam_board")
+                            + ("T_board_cam" if best.camera_inverted else "T_cam_board")
                             + ", where cheirality says the opposite; best allowed "
                             + _fmt_row(best))
         if "camera_inverted" in explicit:
@@ -617,10 +682,10 @@ def _direction_tie(best, ok, opts: _Options, explicit: set, warnings, ties) -> s
         return "format" if opts.camera_inverted is not None else "option"
     if opts.camera_inverted_prior is not None:
         return "cheirality (the two readings fit exactly alike)"
-    other = [r for r in members if r["camera_inverted"] != best["camera_inverted"]][0]
+    other = [r for r in members if r.camera_inverted != best.camera_inverted][0]
     ties.append({"what": "camera direction", "margin": 1.0,
                  "text": "reading both pose files inverted fits exactly as well ("
-                         + ("P=inv(robot file)" if other["robot_side_inverse"] else "P=robot file")
+                         + ("P=inv(robot file)" if other.robot_side_inverse else "P=robot file")
                          + ", camera file T_board_cam); the board is not decisively in front of "
                          "the camera in either reading, so the default camera T_cam_board is "
                          "taken"})
@@ -634,12 +699,12 @@ def _obey_contradicted_options(ok, best, best_cost, overall, robot_forms, camera
     warnings.append("WARNING: the stated options are contradicted by the data: best allowed "
                     + _fmt_row(best) + ", but " + _fmt_row(overall) + " with units "
                     + _best_units(overall) + " fits "
-                    f"{best_cost / max(overall['cost_any_units'], 1e-12):.1f}x better")
+                    f"{best_cost / max(overall.cost_any_units, 1e-12):.1f}x better")
     rf0, cf0 = next(iter(robot_forms)), next(iter(camera_forms))
-    pick = [r for r in ok if r["robot_rotation"] == rf0 and r["camera_rotation"] == cf0]
+    pick = [r for r in ok if r.robot_rotation == rf0 and r.camera_rotation == cf0]
     if pick:
         best = _member(pick, opts)
-        best_cost = best["cost"]
+        best_cost = best.cost
     return best, best_cost
 
 
@@ -656,7 +721,7 @@ def _settle_by_column_names(best, best_cost, rivals, classes, opts: _Options, no
         notes.append("rotation form kept from the column names: " + _fmt_row(best) +
                      " fits only slightly better")
         members = classes[_class_key(rv)]
-        return _member(members, opts), min(r["cost"] for r in members), []
+        return _member(members, opts), min(r.cost for r in members), []
     return best, best_cost, rivals
 
 
@@ -664,7 +729,7 @@ def _resolve_setup(best, opts: _Options, notes):
     """(setup, robot file inverted?, where the setup came from) for the chosen row: the data fix
     only whether P is the robot file or its inverse; the stated setup, or else the default robot
     direction (T_base_tcp), fixes the rest."""
-    e_r = best["robot_side_inverse"]
+    e_r = best.robot_side_inverse
     eth_given = opts.eye_to_hand
     if eth_given is not None:
         r_inv = e_r != eth_given
@@ -685,14 +750,14 @@ def _resolve_setup(best, opts: _Options, notes):
 
 def _reading_notes(best, robot_forms, camera_forms, opts: _Options, notes):
     """Notes for each free reading the data changed: camera direction, rotation forms."""
-    if opts.camera_inverted is None and best["camera_inverted"]:
+    if opts.camera_inverted is None and best.camera_inverted:
         notes.append("the camera poses fit only as T_board_cam (inverted); reading them inverted")
     rf0 = next(iter(robot_forms))
-    if opts.robot_rotation is None and best["robot_rotation"] != rf0:
-        notes.append(f"robot rotation read as {best['robot_rotation']} (not {rf0}): it fits better")
+    if opts.robot_rotation is None and best.robot_rotation != rf0:
+        notes.append(f"robot rotation read as {best.robot_rotation} (not {rf0}): it fits better")
     cf0 = next(iter(camera_forms))
-    if opts.camera_rotation is None and best["camera_rotation"] != cf0:
-        notes.append(f"camera rotation read as {best['camera_rotation']} (not {cf0}): it fits "
+    if opts.camera_rotation is None and best.camera_rotation != cf0:
+        notes.append(f"camera rotation read as {best.camera_rotation} (not {cf0}): it fits "
                      "better")
 
 
@@ -704,27 +769,26 @@ def _choose_units(best, opts: _Options, warnings, notes):
     The data fix only the ratio of the two files' units; among equal ratios the magnitude guesses
     decide.  Refuses (InputError) a near-tie of ratios; warns when the allowed units are
     contradicted."""
-    urows = [{"robot_units": k.split("/")[0], "camera_units": k.split("/")[1],
-              "allowed": opts.units_allowed(k), **v}
-             for k, v in best["units"].items()]
-    ok_u = sorted([r for r in urows if r["allowed"] and np.isfinite(r["cost"])],
-                  key=lambda r: r["cost"])
+    urows = [UnitsCandidate(*k.split("/"), opts.units_allowed(k), v["trans_rel"],
+                            v["board_trans_rel"], v["cost"]) for k, v in best.units.items()]
+    ok_u = sorted([r for r in urows if r.allowed and np.isfinite(r.cost)],
+                  key=lambda r: r.cost)
     if not ok_u:
         raise InputError("no unit interpretation of the pose files could be solved")
     bu = ok_u[0]
     # (m, m) and (mm, mm) score the same: among equal ratios the magnitudes decide.
     same_ratio = [r for r in ok_u if _ratio(r) == _ratio(bu)]
-    bu = max(same_ratio, key=lambda r: (_units_prior_score(r, opts), -r["cost"]))
+    bu = max(same_ratio, key=lambda r: (_units_prior_score(r, opts), -r.cost))
     other = [r for r in ok_u if _ratio(r) != _ratio(bu)]
     # Evidence for the units: the best other unit ratio, stated or not, against the chosen one.
-    other_any = sorted([r for r in urows if _ratio(r) != _ratio(bu) and np.isfinite(r["cost"])],
-                       key=lambda r: r["cost"])
-    margin_u = float(other_any[0]["cost"] / max(bu["cost"], 1e-12)) if other_any else float("inf")
-    if other and opts.close_call(other[0]["cost"], bu["cost"]):
+    other_any = sorted([r for r in urows if _ratio(r) != _ratio(bu) and np.isfinite(r.cost)],
+                       key=lambda r: r.cost)
+    margin_u = float(other_any[0].cost / max(bu.cost, 1e-12)) if other_any else float("inf")
+    if other and opts.close_call(other[0].cost, bu.cost):
         raise InputError("the units of the pose files are ambiguous: robot "
-                         f"{bu['robot_units']} / camera {bu['camera_units']} (cost "
-                         f"{bu['cost']:.4g}) fits about as well as robot {other[0]['robot_units']} "
-                         f"/ camera {other[0]['camera_units']} (cost {other[0]['cost']:.4g}); "
+                         f"{bu.robot_units} / camera {bu.camera_units} (cost "
+                         f"{bu.cost:.4g}) fits about as well as robot {other[0].robot_units} "
+                         f"/ camera {other[0].camera_units} (cost {other[0].cost:.4g}); "
                          "state --units and --camera-units")
     _units_warnings_and_notes(bu, urows, opts, warnings, notes)
     return bu, urows, margin_u
@@ -733,49 +797,49 @@ def _choose_units(best, opts: _Options, warnings, notes):
 def _units_prior_score(r, opts: _Options) -> int:
     """How many of the two files' units in row `r` match their magnitude guess (or as read)."""
     prior = opts.units_prior
-    return (r["robot_units"] == prior.get("robot", opts.robot_units_read)) + \
-           (r["camera_units"] == prior.get("camera", opts.camera_units_read))
+    return (r.robot_units == prior.get("robot", opts.robot_units_read)) + \
+           (r.camera_units == prior.get("camera", opts.camera_units_read))
 
 
 def _units_warnings_and_notes(bu, urows, opts: _Options, warnings, notes):
     """Warn when free units would fit far better than the chosen ones; note overruled guesses."""
-    best_any = min((r for r in urows if np.isfinite(r["cost"])), key=lambda r: r["cost"])
+    best_any = min((r for r in urows if np.isfinite(r.cost)), key=lambda r: r.cost)
     if _ratio(best_any) != _ratio(bu) and \
-            best_any["cost"] * opts.contradiction_ratio + REL_FLOOR < bu["cost"]:
+            best_any.cost * opts.contradiction_ratio + REL_FLOOR < bu.cost:
         warnings.append("WARNING: the units given contradict the data: robot "
-                        f"{bu['robot_units']} / camera {bu['camera_units']} leaves a relative "
-                        f"translation residual of {bu['cost']:.3g}, robot {best_any['robot_units']} / camera "
-                        f"{best_any['camera_units']} only {best_any['cost']:.3g}")
+                        f"{bu.robot_units} / camera {bu.camera_units} leaves a relative "
+                        f"translation residual of {bu.cost:.3g}, robot {best_any.robot_units} / camera "
+                        f"{best_any.camera_units} only {best_any.cost:.3g}")
     prior = opts.units_prior
-    for side, key in (("robot", "robot_units"), ("camera", "camera_units")):
-        if side in prior and bu[key] != prior[side]:
-            notes.append(f"{side} units read as {bu[key]}, not the {prior[side]} their magnitudes "
+    for side, units in (("robot", bu.robot_units), ("camera", bu.camera_units)):
+        if side in prior and units != prior[side]:
+            notes.append(f"{side} units read as {units}, not the {prior[side]} their magnitudes "
                          "suggest: only that fits the other file")
 
 
 # ------------------------------------------------------------------------------- row helpers
 
 def _best_units(r):
-    k = min(r["units"], key=lambda k: r["units"][k]["cost"]).split("/")
+    k = min(r.units, key=lambda k: r.units[k]["cost"]).split("/")
     return f"robot {k[0]} / camera {k[1]}"
 
 
 def _ratio(r):
-    return round(np.log10(UNITS[r["robot_units"]] / UNITS[r["camera_units"]]))
+    return round(np.log10(UNITS[r.robot_units] / UNITS[r.camera_units]))
 
 
 def _class_key(r):
-    return (r["robot_rotation"], r["camera_rotation"], r["robot_side_inverse"] != r["camera_inverted"])
+    return (r.robot_rotation, r.camera_rotation, r.robot_side_inverse != r.camera_inverted)
 
 
 def _fmt_row(r):
-    side = "P=inv(robot file)" if r["robot_side_inverse"] else "P=robot file"
-    cam = "camera inverted" if r["camera_inverted"] else "camera as T_cam_board"
-    figs = (f"AX=XB rotation {r['rot_deg']:.3g} deg, board spread {r['board_rot_deg']:.3g} deg "
-            f"over motions of {r['motion_deg']:.3g} deg, relative translation residual "
-            f"{r.get('trans_rel_best', float('nan')):.3g}, cost {r['cost']:.3g}"
-            if "rot_deg" in r else r.get("error", "failed"))
-    return f"[{side}, {cam}, robot {r['robot_rotation']}, camera {r['camera_rotation']}: {figs}]"
+    side = "P=inv(robot file)" if r.robot_side_inverse else "P=robot file"
+    cam = "camera inverted" if r.camera_inverted else "camera as T_cam_board"
+    trans = float("nan") if r.trans_rel_best is None else r.trans_rel_best
+    figs = (f"AX=XB rotation {r.rot_deg:.3g} deg, board spread {r.board_rot_deg:.3g} deg "
+            f"over motions of {r.motion_deg:.3g} deg, relative translation residual "
+            f"{trans:.3g}, cost {r.cost:.3g}" if r.rot_deg is not None else r.error or "failed")
+    return f"[{side}, {cam}, robot {r.robot_rotation}, camera {r.camera_rotation}: {figs}]"
 
 
 # -------------------------------------------------------------------------------------- shell

@@ -12,10 +12,9 @@ import numpy as np
 from pipeline.poses.raw import (MAX_POSE_FILE_BYTES, RawPoses, check_last_row, check_size, fail,
                                 finite_array, item_places)
 
+
 def _npz_unpacked_bytes(path: Path) -> int:
     """The archive's members' sizes unpacked, from its directory (0 if it is no zip: np.load says)."""
-    import zipfile
-
     try:
         with zipfile.ZipFile(path) as z:
             return sum(i.file_size for i in z.infolist())

@@ -78,7 +78,6 @@ def finite_array(values, path, lines, what):
     return a
 
 
-
 def check_size(path: Path, size: int, limit: int, what: str = "a pose file") -> None:
     if size > limit:
         fail(f"expected {what} of at most {limit >> 20} MiB, got {size / 2**20:.0f} MiB", path)

@@ -41,7 +41,6 @@ def _load_document(path: Path, text: str, loader: str):
     try:
         if loader == "json":
             return json.loads(text)
-        from pipeline.core.fileio import load_yaml_bounded
         return load_yaml_bounded(text, path)
     except InputError:
         raise

@@ -126,7 +126,6 @@ def _matrices_from_rows(path, rows, fmt) -> RawPoses:
     return RawPoses(fmt, M[:, :3, 3], M[:, :3, :3], "matrix", nos, ("matrix",), "matrix", True)
 
 
-
 def _parse_ur_literals(path, lines) -> RawPoses:
     vals, nos = [], []
     for no, s in lines:

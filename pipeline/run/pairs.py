@@ -227,9 +227,9 @@ def refuse_contradicted_setup(cfg: CalibrationConfig, rep) -> None:
         return
     want = bool(cfg.robot_poses.inverted) != (cfg.setup == Setup.EYE_TO_HAND)
     cam = None if cfg.camera_poses is None else cfg.camera_poses.inverted
-    rows = [r for r in rep.candidates if cam is None or r["camera_inverted"] == cam]
-    mine = [r["cost"] for r in rows if r["robot_side_inverse"] == want]
-    other = [r["cost"] for r in rows if r["robot_side_inverse"] != want]
+    rows = [r for r in rep.candidates if cam is None or r.camera_inverted == cam]
+    mine = [r.cost for r in rows if r.robot_side_inverse == want]
+    other = [r.cost for r in rows if r.robot_side_inverse != want]
     if not mine or not other:
         return
     c_mine, c_other = min(mine), min(other)
