@@ -134,7 +134,7 @@ def test_rotation_forms_from_one_parse_are_what_read_poses_gives(tmp_path):
     got = read_rotation_forms(path, "robot", forms, units="mm")
     assert list(got) == ["rotvec", "euler-xyz-rad", "euler-ZYX-deg"]   # the others refused
     for form, T in got.items():
-        want = read_poses(path, "robot", units="mm", rotation=form, inverted=False).T
+        want = read_poses(path, "robot", units="mm", rotation=form, inverted=False).T_base_tcp
         np.testing.assert_allclose(T, want, rtol=1e-14, atol=1e-15)
     assert read_rotation_forms(tmp_path / "missing.csv", "robot", ["rotvec"]) == {}
 

@@ -318,7 +318,7 @@ def _session(tmp_path):
     rate, dwell, move = 125.0, 1.0, 1.0
     rows, img_rows = [], []
     t = 0.0
-    T = robot.T
+    T = robot.T_base_tcp
     t0_host = 1000.0
     for k in range(len(T)):
         for _ in range(int(dwell * rate)):

@@ -619,7 +619,7 @@ def test_a_capture_killed_at_any_moment_leaves_readable_files(tmp_path):
         assert rows[-1] == "" and rows[0].split(",") == ROBOT_HEADER
         if len(rows) > 2:
             robot = read_poses(st / "robot.csv", kind="robot", time_column="host_time")
-            assert len(robot.T) == len(rows) - 2
+            assert len(robot.T_base_tcp) == len(rows) - 2
         names = sorted(p.name for p in (st / "images").iterdir() if not p.name.startswith("."))
         times, _ = read_image_times(st / "images.csv", names)
         assert len(times) == len(names)

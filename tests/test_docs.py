@@ -132,9 +132,9 @@ def test_docs_pose_example_reads(block, tmp_path):
 
 
 def test_docs_pose_examples_cover_every_reader_form(tmp_path):
-    """The page shows each family of forms the reader knows (module docstring of readers.py)."""
+    """The page shows each family of forms the readers know (module docstring of readers.py)."""
     _materialise(POSE_PAGE, tmp_path)
-    formats = {_read(b, tmp_path).form["format"] for b in POSE_BLOCKS}
+    formats = {_read(b, tmp_path).form.format for b in POSE_BLOCKS}
     exact = {"csv", "ur_rtde-csv", "tum", "rows-6", "rows-7", "rows-12", "rows-16",
              "matrix-4x4-text", "tabb-count-4x4", "ur-literal", "npz-rvec-tvec"}
     assert exact <= formats, sorted(exact - formats)
@@ -149,7 +149,7 @@ def test_docs_pose_examples_say_what_they_hold(tmp_path):
     for b in POSE_BLOCKS:
         s = _read(b, tmp_path)
         want = "T_cam_board" if b.opts.get("kind") == "camera" else "T_base_tcp"
-        assert s.form["holds"] == want, b.label
+        assert s.form.holds == want, b.label
 
 
 # -------------------------------------------------------------------------------------- index

@@ -377,8 +377,8 @@ def test_fallback_takes_over_where_the_closed_form_cannot_determine_X():
     from pipeline.poses.readers import read_poses
 
     ex = Path(__file__).resolve().parents[1] / "examples" / "eye_in_hand"  # the committed example
-    P = read_poses(ex / "robot.csv", kind="robot").T
-    C = read_poses(ex / "camera_poses.csv", kind="camera").T
+    P = read_poses(ex / "robot.csv", kind="robot").T_base_tcp
+    C = read_poses(ex / "camera_poses.csv", kind="camera").T_cam_board
     X = np.array(yaml.safe_load((ex / "ground_truth.yaml").read_text())["matrix"], dtype=float)
     with pytest.raises(SolveError, match="nearly equal eigenvalues"):
         solve_poses(P, C, others=False)

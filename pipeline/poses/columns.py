@@ -103,17 +103,6 @@ class _Columns:
 
     def values(self, name, conv_float=True) -> list:
         k = self.idx[name]
-        if conv_float:
-            # Every field a plain finite number (the usual file): one pass; anything else takes
-            # the checked pass below, which names the first bad row.
-            try:
-                col = [r[k] for _, r in self.data]
-                if all(type(v) is str for v in col):
-                    out = [float(v) for v in col]
-                    if all(map(math.isfinite, out)):
-                        return out
-            except (IndexError, ValueError, OverflowError):
-                pass
         out = []
         for no, r in self.data:
             if k >= len(r):

@@ -59,7 +59,7 @@ def _pose_list(path: Path, doc, kind: str, loader: str):
     if isinstance(doc, dict):
         sided = _CAMERA_KEYS if kind == "camera" else _ROBOT_KEYS
         key = next((k for k in doc if str(k).lower() in sided + tuple(
-            s + "pose_matrices" for s in sided) and isinstance(doc[k], list)), None)
+            s + "_poses" for s in sided) and isinstance(doc[k], list)), None)
         key = key or next((k for k in doc if str(k).lower() in _LIST_KEYS
                            and isinstance(doc[k], list)), None)
         if key is None:
