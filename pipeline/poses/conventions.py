@@ -42,7 +42,7 @@ files under the alternative rotation forms).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -117,9 +117,7 @@ class UnitsCandidate:
     cost: float
 
     def as_dict(self) -> dict:
-        return {"robot_units": self.robot_units, "camera_units": self.camera_units,
-                "allowed": self.allowed, "trans_rel": self.trans_rel,
-                "board_trans_rel": self.board_trans_rel, "cost": self.cost}
+        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -127,8 +125,9 @@ class ConventionReport:
     """The interpretation kept, the paired poses under it, and the evidence.
 
     `T_base_tcp`, `T_cam_board` (m, 4, 4) metres in canonical direction; `candidates` every
-    stage-1 `Candidate`, `units_candidates` every stage-2 `UnitsCandidate`; `warnings` loud (an explicit option is
-    contradicted), `notes` informative (an assumption was overruled or confirmed by the data).
+    stage-1 `Candidate`, `units_candidates` every stage-2 `UnitsCandidate`; `warnings` loud (an
+    explicit option is contradicted), `notes` informative (an assumption was overruled or
+    confirmed by the data).
     """
 
     setup: Setup
@@ -867,7 +866,7 @@ def _forms(series: PoseSeries, alternatives: list):
     return out
 
 
-def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: str | None = None,
+def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: Setup | None = None,
                  explicit: dict | None = None, method: str = "kronecker-2step", solver=None,
                  seed: int = 0, camera_scale_free: bool = False) -> ConventionReport:
     """The check on two read files and their pairing (pipeline.associate.pairing.Pairing).

@@ -22,9 +22,10 @@ MAX_POSE_FILE_BYTES = 128 << 20
 MAX_DOCUMENT_BYTES = 16 << 20
 
 
-@dataclass
+@dataclass(frozen=True)
 class RawPoses:
-    """What a format parser found, still in file units and file direction."""
+    """What a format parser found, still in file units and file direction (`notes` collects what
+    the reading repaired or assumed on the way)."""
 
     fmt: str
     pos: np.ndarray                       # (n, 3) file units

@@ -7,6 +7,7 @@ Each returns a `RawPoses` in file units and file direction.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -178,10 +179,9 @@ def _records(path, doc, kind, fmt, time_column) -> RawPoses:
                            (str(mkey),), "rotvec", False)
         else:
             fail(f"expected every '{mkey}' to be a 4x4 matrix or 6 numbers", path, None, str(mkey))
-        raw.t = np.array(times) if tkey is not None else None
-        raw.t_field = str(tkey) if tkey is not None else None
-        raw.names = names if ikey is not None else None
-        return raw
+        return replace(raw, t=np.array(times) if tkey is not None else None,
+                       t_field=str(tkey) if tkey is not None else None,
+                       names=names if ikey is not None else None)
     # flat records: the CSV column logic on the keys
     cols = [norm_header(k) for k in doc[0]]
     orig = list(doc[0])
