@@ -247,6 +247,32 @@ def test_pose_series_invariants():
                    form=PoseForm.fixed("x", "robot"))
 
 
+def test_pose_form_records_keep_the_result_file_keys(tmp_path):
+    """`as_dict()` is what the result file and the stage products carry: a form the format fixes
+    (PnP board poses, a bag) has the 15 keys it always had, a read file the full record."""
+    fixed = PoseForm.fixed("board poses (PnP)", "camera", names=True).as_dict()
+    assert fixed == {"format": "board poses (PnP)", "kind": "camera", "holds": "T_cam_board",
+                     "units": "m", "units_source": "format", "units_guess_strength": "clear",
+                     "units_candidates": ["m"], "rotation": "matrix", "rotation_source": "format",
+                     "rotation_candidates": ["matrix"], "rotation_alternatives": [],
+                     "inverted": False, "inverted_source": "format", "names": True, "notes": []}
+    assert list(fixed) == ["format", "kind", "holds", "units", "units_source",
+                           "units_guess_strength", "units_candidates", "rotation",
+                           "rotation_source", "rotation_candidates", "rotation_alternatives",
+                           "inverted", "inverted_source", "names", "notes"]
+    T = _truth()
+    lines = ["x,y,z,rx,ry,rz"] + [",".join(f"{v:.17g}" for v in [*T[i, :3, 3], *r])
+                                  for i, r in enumerate(se3.rotvec_from_T(T))]
+    form = read_poses(_write(tmp_path, "r.csv", "\n".join(lines))).form.as_dict()
+    assert list(form) == ["format", "kind", "holds", "count", "units", "units_source",
+                          "units_guess", "units_guess_strength", "median_translation_file_units",
+                          "units_candidates", "rotation", "rotation_source", "rotation_fields",
+                          "rotation_candidates", "rotation_alternatives", "inverted",
+                          "inverted_source", "time_field", "times", "repeated_timestamps", "names",
+                          "max_rotation_drift", "notes", "columns"]
+    assert form["time_field"] is None and form["columns"] == ["x", "y", "z", "rx", "ry", "rz"]
+
+
 # ------------------------------------------------------------------------------- fuzzing
 
 _SUFFIXES = [".csv", ".txt", ".json", ".yaml", ".npz", ""]
