@@ -331,12 +331,13 @@ def resolve_views_by_motion(camera: CameraSide, p_used):
     res = resolve_by_invariants(p_used.T_base_tcp, cands)
     if not len(res.changed()):
         return camera, res
-    T = np.array(camera.series.T_cam_board, dtype=float)
-    T[idx] = res.T_cam_board
+    T_cam_board = np.array(camera.series.T_cam_board, dtype=float)
+    T_cam_board[idx] = res.T_cam_board
     items = list(camera.samples.items)
     for k, i in enumerate(idx):
         items[i] = replace(items[i], T_cam_board=res.T_cam_board[k])
-    return replace(camera, samples=Samples(items), series=replace(camera.series, T=T)), res
+    return replace(camera, samples=Samples(items),
+                   series=replace(camera.series, T_cam_board=T_cam_board)), res
 
 
 def resolve_views_on_chain(camera: CameraSide, samples: Samples, setup: Setup, first):
