@@ -50,8 +50,9 @@ def _sniff_delimiter(header_line: str) -> str:
     return " "
 
 
-def parse_csv(path: Path, text: str) -> RawPoses:
-    # Comment lines before the header (TUM-style '# timestamp tx ...') are skipped.
+def parse_csv(path: Path, text: str, time_column: str | None = None) -> RawPoses:
+    """A text file with a header line; times from `time_column` (by the option) or the first
+    column named like a time.  Comment lines (TUM-style '# timestamp tx ...') are skipped."""
     body_lines = text.splitlines()
     start = 0
     while start < len(body_lines) and (not body_lines[start].strip()
@@ -80,7 +81,7 @@ def parse_csv(path: Path, text: str) -> RawPoses:
     data = rows[1:]
     if not data:
         fail("expected data lines after the header, found none", path, header_no)
-    return records_to_raw(path, cols, data, "csv", header_no)
+    return records_to_raw(path, cols, data, "csv", header_no, time_column)
 
 
 def _find_set(cols, sets):
@@ -243,23 +244,3 @@ def records_to_raw(path, cols, data, fmt, header_no=None, time_column=None) -> R
     if "host_time" in c.idx:
         raw.extra["time_columns_available"] = [n for n in ("timestamp", "host_time") if n in c.idx]
     return raw
-
-
-def reparse_csv_time(path, text, time_column) -> RawPoses:
-    lines = text.splitlines()
-    start = 0
-    while start < len(lines) and (not lines[start].strip()
-                                  or lines[start].lstrip().startswith(("#", "%", "//"))):
-        start += 1
-    delim = _sniff_delimiter(lines[start])
-    if delim == " ":
-        rows = [(start + i + 1, [c for c in re.split(r"\s+", ln.strip()) if c])
-                for i, ln in enumerate(lines[start:])]
-    else:
-        reader = csv.reader(io.StringIO("\n".join(lines[start:])), delimiter=delim)
-        rows = [(start + reader.line_num, rec) for rec in reader]
-    rows = [(no, [c.strip() for c in r]) for no, r in rows if r and any(c.strip() for c in r)]
-    cols = [norm_header(h) for h in rows[0][1]]
-    return records_to_raw(path, cols, rows[1:], "csv", rows[0][0], time_column)
-
-

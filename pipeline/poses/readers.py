@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core.errors import InputError
-from pipeline.poses.columns import norm_header, reparse_csv_time
+from pipeline.poses.columns import norm_header, parse_csv
 from pipeline.poses.interpret import (build_series, checked_positions, checked_times,
                                       parse_rotation_option, pose_matrices, rotation_matrices,
                                       units_choice)
@@ -96,7 +96,7 @@ def _parse_file(path: Path, kind: str, time_column) -> RawPoses:
     raw = parse_text(path, text)
     if time_column and raw.t_field != norm_header(time_column):
         if raw.fmt in ("csv", "ur_rtde-csv"):
-            raw = reparse_csv_time(path, text, time_column)
+            raw = parse_csv(path, text, time_column)
         else:
             fail(f"the option names the time column '{time_column}' but this {raw.fmt} file has "
                  "no named columns", path, None, time_column)
