@@ -41,7 +41,8 @@ from pipeline.core.reasons import Reason
 from pipeline.core.samples import Samples
 from pipeline.core.setup import Setup
 from pipeline.poses.conventions import check_series
-from pipeline.poses.readers import PoseSeries, read_poses
+from pipeline.poses.readers import read_poses
+from pipeline.poses.records import CameraPoses, RobotPoses
 from pipeline.run.config import AssociationOptions
 from pipeline.run.inputs import CameraSide, RobotSide
 from pipeline.solve.motions import decide_setup_unpaired
@@ -139,8 +140,8 @@ def _usable(camera: CameraSide) -> np.ndarray:
     return np.asarray([s.used for s in camera.samples], dtype=bool)
 
 
-def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: AssociationOptions,
-          series: PoseSeries | None = None):
+def _pair(robot: RobotPoses, camera: CameraSide, by: str, offset_s: float, cfg: AssociationOptions,
+          series: CameraPoses | None = None):
     """pipeline.associate.pairing.pair over every camera sample (failed views keep their place, so
     that pairing by index lines up), restricted afterwards to the usable ones."""
     p = pair(robot, series or camera.series, pair_by=by, camera_t_s=camera.series.t_s,
@@ -148,7 +149,7 @@ def _pair(robot: PoseSeries, camera: CameraSide, by: str, offset_s: float, cfg: 
     return p.subset(_usable(camera)[p.camera_index])
 
 
-def choose_pair_by(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide) -> tuple[str, str]:
+def choose_pair_by(cfg: AssociationOptions, robot: RobotPoses, camera: CameraSide) -> tuple[str, str]:
     """The rule and why: stated, else by name where both sides name samples, else by time where
     both carry times, else by index."""
     if cfg.pair_by is not None:
@@ -157,14 +158,14 @@ def choose_pair_by(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSid
     return default_pair_by(robot, names, camera.series.t_s)
 
 
-def _camera_stream(camera: CameraSide, series: PoseSeries | None = None):
+def _camera_stream(camera: CameraSide, series: CameraPoses | None = None):
     """(T_cam_board, t_s) of the usable camera samples with finite times, in time order (the
     estimators want a stream; names need not sort by time)."""
     series = series or camera.series
     t = series.t_s
     m = _usable(camera) & np.isfinite(t)
     order = np.argsort(t[m], kind="stable")
-    return series.T[m][order], t[m][order]
+    return series.T_cam_board[m][order], t[m][order]
 
 
 # Where the robot rests at most camera times the set is stills (the robot stops for each frame)
@@ -173,7 +174,7 @@ STILL_FRACTION = 0.5
 MIN_STREAM_FRAMES = 10
 
 
-def first_offset(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide) -> Offset:
+def first_offset(cfg: AssociationOptions, robot: RobotPoses, camera: CameraSide) -> Offset:
     """The offset to pair at before the setup is known: given; 0 for stills (the robot at rest at
     most camera times: the offset changes no pair of a frame at rest and cannot be observed,
     and frames taken while it moved are dropped as moving-fast); else the X-free coarse
@@ -183,19 +184,20 @@ def first_offset(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide)
     if robot.t_s is None or camera.series.t_s is None:
         raise InputError("pairing by time needs times on both sides (a timestamp column, an "
                          "image-times file or a name pattern)", field="pair_by")
-    cam_T, cam_t = _camera_stream(camera)
+    T_cam_board, cam_t = _camera_stream(camera)
     if len(robot) <= 2 * len(cam_t) or len(cam_t) < MIN_STREAM_FRAMES:
         return Offset.zero(f"not estimated: {len(robot)} robot samples beside {len(cam_t)} camera "
                           f"samples are not two continuous streams (needed: at least "
                           f"{MIN_STREAM_FRAMES} camera samples and a robot log over twice as "
                            "dense), so the offset cannot be observed; taken as 0")
     inside = (cam_t >= robot.t_s[0]) & (cam_t <= robot.t_s[-1])
-    rest = robot_at_rest(robot.T, robot.t_s, cam_t[inside]) if inside.any() else np.zeros(0, bool)
+    rest = robot_at_rest(robot.T_base_tcp, robot.t_s, cam_t[inside]) if inside.any() else \
+        np.zeros(0, bool)
     if rest.size and rest.mean() >= STILL_FRACTION:
         return Offset.zero(f"not estimated: stills (the robot is at rest at {int(rest.sum())} of "
                           f"{rest.size} camera times, where the offset changes no pair and cannot "
-                           "be observed); taken as 0")
-    c = coarse_offset(robot.T, robot.t_s, cam_T, cam_t)
+                          "be observed); taken as 0")
+    c = coarse_offset(robot.T_base_tcp, robot.t_s, T_cam_board, cam_t)
     return Offset(float(c["offset_s"]), True, "coarse (X-free)", coarse=plain(c))
 
 
@@ -225,7 +227,7 @@ def _spaced(p, k: int):
     return p.subset(keep)
 
 
-def decide_conventions(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide, p_used):
+def decide_conventions(cfg: AssociationOptions, robot: RobotPoses, camera: CameraSide, p_used):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
     when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
     check's invariants ignore direction and setup, so they are asked (exit 3 with figures when the
@@ -264,9 +266,9 @@ def refuse_contradicted_setup(cfg: AssociationOptions, rep) -> None:
         return
     want = bool(cfg.robot_poses.inverted) != (cfg.setup == Setup.EYE_TO_HAND)
     cam = None if cfg.camera_poses is None else cfg.camera_poses.inverted
-    rows = [r for r in rep.candidates if cam is None or r["camera_inverted"] == cam]
-    mine = [r["cost"] for r in rows if r["robot_side_inverse"] == want]
-    other = [r["cost"] for r in rows if r["robot_side_inverse"] != want]
+    rows = [r for r in rep.candidates if cam is None or r.camera_inverted == cam]
+    mine = [r.cost for r in rows if r.robot_side_inverse == want]
+    other = [r.cost for r in rows if r.robot_side_inverse != want]
     if not mine or not other:
         return
     c_mine, c_other = min(mine), min(other)
@@ -278,15 +280,16 @@ def refuse_contradicted_setup(cfg: AssociationOptions, rep) -> None:
                          {f"cost_{cfg.setup}": c_mine, f"cost_{alt}": c_other})
 
 
-def _reread(series: PoseSeries, kind: str, units, rotation, inverted, time_column) -> PoseSeries:
+def _reread(series, kind: str, units, rotation, inverted, time_column):
     f = series.form
-    if (f.get("units"), f.get("rotation"), bool(f.get("inverted"))) == (units, rotation, bool(inverted)):
+    if (f.units, f.rotation, bool(f.inverted)) == (units, rotation, bool(inverted)):
         return series
     return read_poses(series.source, kind, units=units, rotation=rotation, inverted=inverted,
                       time_column=time_column)
 
 
-def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[PoseSeries, PoseSeries]:
+def canonical_series(cfg, robot: RobotPoses, camera: CameraSide, rep
+                     ) -> tuple[RobotPoses, CameraPoses]:
     """The robot and camera series re-read the way the convention check found consistent."""
     if rep is None:
         return robot, camera.series
@@ -296,11 +299,10 @@ def canonical_series(cfg, robot: PoseSeries, camera: CameraSide, rep) -> tuple[P
         return robot2, camera.series
     cam2 = _reread(camera.series, "camera", rep.camera_units, rep.camera_rotation,
                    rep.camera_inverted, cfg.camera_poses.time_column)
-    return robot2, PoseSeries(cam2.T, camera.series.t_s, camera.series.names, cam2.source, cam2.form,
-                              "camera")
+    return robot2, replace(cam2, t_s=camera.series.t_s, names=camera.series.names)
 
 
-def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSeries, by: str,
+def metric_camera(cfg, robot_c: RobotPoses, camera: CameraSide, cam_c: CameraPoses, by: str,
                   offset: Offset, setup: Setup):
     """With `camera_scale: free`: (the camera series with its translations scaled to metres, the
     scale's figures), the scale estimated with X on the pairs under the decided reading
@@ -311,17 +313,17 @@ def metric_camera(cfg, robot_c: PoseSeries, camera: CameraSide, cam_c: PoseSerie
     if len(p) < MIN_SAMPLES + 1:
         raise too_few(paired_samples(camera, p), "with a free camera scale")
     est = estimate_camera_scale(p.T_base_tcp, p.T_cam_board, setup, seed=cfg.seed)
-    return replace(cam_c, T=scaled(cam_c.T, est["scale"])), est
+    return replace(cam_c, T_cam_board=scaled(cam_c.T_cam_board, est["scale"])), est
 
 
 # --------------------------------------------------------------------------------- 3. time
 
-def refine_offset(robot: PoseSeries, camera: CameraSide, cam_series: PoseSeries,
+def refine_offset(robot: RobotPoses, camera: CameraSide, cam_series: CameraPoses,
                   setup: Setup, coarse: dict | None = None) -> Offset:
     """The offset refined jointly with X under the decided reading (pipeline.associate.timesync).
     `coarse`: first_offset's X-free estimate, reused where the reading left the poses unchanged."""
-    cam_T, cam_t = _camera_stream(camera, cam_series)
-    est = estimate_offset(robot.T, robot.t_s, cam_T, cam_t, setup=setup, coarse=coarse)
+    T_cam_board, cam_t = _camera_stream(camera, cam_series)
+    est = estimate_offset(robot.T_base_tcp, robot.t_s, T_cam_board, cam_t, setup=setup, coarse=coarse)
     return Offset(est.offset_s, True, est.method, est.std_s, tuple(est.ci_s), est.coarse_offset_s,
                   est.gap_s, plain(est.diagnostics))
 
@@ -361,12 +363,13 @@ def resolve_views_by_motion(camera: CameraSide, p_used):
     res = resolve_by_invariants(p_used.T_base_tcp, cands)
     if not len(res.changed()):
         return camera, res
-    T = np.array(camera.series.T, dtype=float)
-    T[idx] = res.T_cam_board
+    T_cam_board = np.array(camera.series.T_cam_board, dtype=float)
+    T_cam_board[idx] = res.T_cam_board
     items = list(camera.samples.items)
     for k, i in enumerate(idx):
         items[i] = replace(items[i], T_cam_board=res.T_cam_board[k])
-    return replace(camera, samples=Samples(items), series=replace(camera.series, T=T)), res
+    return replace(camera, samples=Samples(items),
+                   series=replace(camera.series, T_cam_board=T_cam_board)), res
 
 
 def resolve_views_on_chain(camera: CameraSide, samples: Samples, setup: Setup, first):
@@ -415,7 +418,7 @@ def _labels_of(cands, T_cam_board) -> np.ndarray:
 
 # ------------------------------------------------------------------------------- 4. filters
 
-def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeries,
+def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: RobotPoses,
                       by: str, offset: Offset) -> Samples:
     """Identical images, repeated time stamps, near-identical poses, and (images paired by time
     from a dense robot log at a given or irrelevant offset) images taken while the robot moved fast."""
@@ -432,7 +435,7 @@ def filter_duplicates(cfg, samples: Samples, camera: CameraSide, robot: PoseSeri
                                              min_trans_m=cfg.dedup.min_trans_m, names=names))
     if camera.from_images and by == "time" and robot.t_s is not None and \
             len(robot) > 2 * len(camera.samples) and not offset.estimated:
-        checks.append(dedup.moving_fast(robot.T, robot.t_s, [s.t_robot_s for s in used],
+        checks.append(dedup.moving_fast(robot.T_base_tcp, robot.t_s, [s.t_robot_s for s in used],
                                         max_linear_m_s=cfg.dedup.max_linear_m_s,
                                         max_angular_deg_s=cfg.dedup.max_angular_deg_s, names=names))
     return samples.drop(*dedup.combine(*checks))
@@ -458,12 +461,12 @@ def wrong_pairs(pc) -> SyncError:
                      "and the order, names or times of the poses", pc.figures)
 
 
-def speed_trace(robot: PoseSeries, samples: Samples) -> dict | None:
+def speed_trace(robot: RobotPoses, samples: Samples) -> dict | None:
     """The robot's speed over its log, thinned for the report's time-alignment plot."""
     if robot.t_s is None or len(robot) <= 10:
         return None
     t_grid = np.linspace(robot.t_s[0], robot.t_s[-1], min(1500, len(robot)))
-    lin, ang, ok = dedup.robot_speed(robot.T, robot.t_s, t_grid)
+    lin, ang, ok = dedup.robot_speed(robot.T_base_tcp, robot.t_s, t_grid)
     return plain({"t_s": t_grid[ok], "linear_m_s": lin[ok], "angular_deg_s": np.degrees(ang[ok]),
                   "image_t_robot_s": [s.t_robot_s for s in samples],
                   "images": [s.name for s in samples]})
@@ -492,7 +495,8 @@ def associate(cfg: AssociationOptions, robot_side: RobotSide, camera: CameraSide
     cam_c, scale = metric_camera(cfg, robot_c, camera, cam_c, by, offset, setup)
     if offset.estimated:
         # The coarse figures still hold where the decided reading left the poses as read.
-        same = np.array_equal(robot_c.T, robot.T) and np.array_equal(cam_c.T, camera.series.T)
+        same = np.array_equal(robot_c.T_base_tcp, robot.T_base_tcp) and \
+            np.array_equal(cam_c.T_cam_board, camera.series.T_cam_board)
         offset = refine_offset(robot_c, camera, cam_c, setup,
                                offset.coarse if same else None)
     p_used = _pair(robot_c, camera, by, offset.offset_s, cfg, series=cam_c)
@@ -503,7 +507,7 @@ def associate(cfg: AssociationOptions, robot_side: RobotSide, camera: CameraSide
     if len(samples.used) < MIN_SAMPLES:
         raise too_few(samples, "(after the filters)")
     pairing = {**plain(p_used.summary()), "by": by, "why": why, "robot_samples": len(robot),
-               "camera_samples": len(camera.samples), "robot_form": plain(robot_c.form)}
+               "camera_samples": len(camera.samples), "robot_form": plain(robot_c.form.as_dict())}
     if scale is not None:
         pairing["camera_scale"] = plain(scale)
     pairing["notes"] = [f"pair-by {by} ({why})"] + [n for n in pairing.get("notes", [])
@@ -517,7 +521,7 @@ def associate(cfg: AssociationOptions, robot_side: RobotSide, camera: CameraSide
 
 
 
-def associate_unpaired(cfg: AssociationOptions, robot: PoseSeries, camera: CameraSide,
+def associate_unpaired(cfg: AssociationOptions, robot: RobotPoses, camera: CameraSide,
                        why: str) -> Association:
     """`pair_by: none`: the two pose files hold the same stations in an unknown order.  Nothing
     that needs pairs runs (the conventions check, the offset, the filters, the pair check): the
@@ -535,7 +539,7 @@ def associate_unpaired(cfg: AssociationOptions, robot: PoseSeries, camera: Camer
                                             cfg.setup)
     samples = paired_samples(camera, p)
     pairing = {**plain(p.summary()), "by": "none", "why": why, "robot_samples": len(robot),
-               "camera_samples": len(camera.samples), "robot_form": plain(robot.form),
+               "camera_samples": len(camera.samples), "robot_form": plain(robot.form.as_dict()),
                "setup_evidence": plain(evidence)}
     notes = [f"pair-by none ({why}): two sets of the same stations in unknown order; only the "
              f"correspondence-free solvers run, the files are read as stated",
