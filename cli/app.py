@@ -1,7 +1,5 @@
-"""The Typer application objects. Kept free of heavy imports so `handeye --help` is instant:
-command modules import numpy, OpenCV and ur_rtde inside the command bodies only."""
-
-from typing import Annotated, Optional
+"""The Typer application objects. Kept free of heavy imports so that `handeye --help` parses and
+prints without numpy or OpenCV: command modules import those inside the command bodies only."""
 
 import typer
 
@@ -12,24 +10,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
-    rich_markup_mode=None,  # plain click help: rich's help formatter costs ~0.2 s of imports
+    rich_markup_mode=None,  # plain click help: the rich formatter would load rich for every --help
 )
 
 bench_app = typer.Typer(help="Benchmarks: print tables, write CSV and PNG plots.", no_args_is_help=True,
                         rich_markup_mode=None)
 app.add_typer(bench_app, name="bench")
-
-
-# The frame names of the integrator outputs, shared by `calibrate` and `solve` (config `frames`).
-FrameBase = Annotated[Optional[str], typer.Option(
-    "--frame-base", help="Robot base frame name in the ROS/MoveIt outputs (default base_link).")]
-FrameTool = Annotated[Optional[str], typer.Option(
-    "--frame-tool", help="Robot tool frame name (default tool0).")]
-FrameCamera = Annotated[Optional[str], typer.Option(
-    "--frame-camera", help="Camera optical frame name (default camera_color_optical_frame).")]
-
-
-def frames_option(base, tool, camera) -> dict | None:
-    """The --frame-* options as the `frames` override (None: none given)."""
-    d = {k: v for k, v in (("base", base), ("tool", tool), ("camera", camera)) if v is not None}
-    return d or None

@@ -6,6 +6,7 @@ Options and printing only; no numpy/cv2/rosbags at import time (`handeye --help`
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import typer
@@ -19,8 +20,6 @@ def bag_cmd(
 ):
     """Topics, counts, rates and the tf tree of a ROS bag, and the choices `handeye calibrate BAG`
     would make from them."""
-    import sys
-
     from pipeline.bags.reader import IMAGE_TYPES, POSE_TYPES, summarize
 
     s = summarize(bag)

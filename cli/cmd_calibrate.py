@@ -7,30 +7,27 @@ No numpy/cv2 at import time (`handeye --help` stays instant).
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from .app import FrameBase, FrameCamera, FrameTool, app, frames_option
+from pipeline.bags.paths import bag_path, is_bag
+from pipeline.core.errors import InputError
+
+from .app import app
+from .options import (BootstrapOpt, FrameBaseOpt, FrameCameraOpt, FrameToolOpt, InvertedOpt, MethodOpt,
+                      OffsetSOpt, PairByOpt, PolishOpt, RotationOpt, SeedOpt, SetupOpt, StrictOpt,
+                      UnitsOpt, bootstrap_override, frames_override, given)
 
 
 def _say(msg: str) -> None:
     typer.echo(msg, err=True)
 
 
-def _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed, no_refine,
-               offset_s, units, rotation, inverted, frames=None, bag_options=None) -> dict:
-    robot = {k: v for k, v in (("units", units), ("rotation", rotation), ("inverted", inverted),
-                               ("path", None if robot_poses is None else str(robot_poses.resolve())))
-             if v is not None}
-    return {"setup": setup, "method": method, "pair_by": pair_by,
-            "camera": None if camera is None else str(camera.resolve()),
-            "board": None if board is None else str(board.resolve()),
-            "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None} or None,
-            "refine": False if no_refine else None, "offset_s": offset_s,
-            "robot_poses": robot or None, "frames": frames_option(*(frames or (None,) * 3)),
-            **(bag_options or {})}
+def _resolved(p: Path | None) -> str | None:
+    return None if p is None else str(p.resolve())
 
 
 def _bag_mapping(p: Path, board) -> dict:
@@ -38,8 +35,7 @@ def _bag_mapping(p: Path, board) -> dict:
     side is a pose topic needs none)."""
     from pipeline.run.config import plain_name
 
-    return {"bag": str(p.resolve()), "board": None if board is None else str(board.resolve()),
-            "name": plain_name(p.resolve().stem)}
+    return {"bag": str(p.resolve()), "board": _resolved(board), "name": plain_name(p.resolve().stem)}
 
 
 def _images_dir_mapping(p: Path, board: Path, robot_poses: Path) -> dict:
@@ -50,7 +46,6 @@ def _images_dir_mapping(p: Path, board: Path, robot_poses: Path) -> dict:
 
 
 def _configs_of(inputs: List[Path]) -> list:
-    from pipeline.core.errors import InputError
     from pipeline.run.config import find_configs, is_config_file
 
     configs = []
@@ -70,15 +65,12 @@ def _configs_of(inputs: List[Path]) -> list:
 def _single_config(p: Path, board, robot_poses, overrides: dict):
     """The one config `p` names (a config file, a session folder or an images folder), or None
     when `p` is a folder of configs (batch)."""
-    from pipeline.core.errors import InputError
     from pipeline.run.config import config_from_mapping, load_config
     from pipeline.run.inputs import IMAGE_EXTS
 
     if not p.exists():
         raise InputError("expected a config YAML, an images folder, a session folder or a folder "
                          "of configs; nothing is there", path=str(p))
-    from pipeline.bags.paths import bag_path, is_bag
-
     if is_bag(p):
         return config_from_mapping(_bag_mapping(bag_path(p), board), Path.cwd(), overrides=overrides)
     if not p.is_dir() or (p / "config.yaml").is_file():     # a file (a FIFO is refused unread)
@@ -107,32 +99,25 @@ def calibrate_cmd(
                                                "with IMAGES_DIR; replaces a config's)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="Camera intrinsics YAML (else "
                                           "estimated from the images)."),
-    setup: Optional[str] = typer.Option(None, "--setup", help="eye-in-hand | eye-to-hand "
-                                        "(default: from the config, else from the data)."),
-    method: Optional[str] = typer.Option(None, "--method", help="Solver name, or 'all' (default: "
-                                         "the new mean polished on the pose chains)."),
-    pair_by: Optional[str] = typer.Option(
-        None, "--pair-by", help="index | name | time | none (none: the same stations in unknown "
-                                "order; only the correspondence-free solvers run)."),
-    offset_s: Optional[float] = typer.Option(None, "--offset-s", help="t_robot = t_cam + offset_s "
-                                             "(default: estimated where pairing is by time)."),
-    units: Optional[str] = typer.Option(None, "--units", help="Robot file units m | mm."),
-    rotation: Optional[str] = typer.Option(None, "--rotation", help="Robot file rotation form."),
-    inverted: Optional[bool] = typer.Option(None, "--inverted/--not-inverted",
-                                            help="The robot file holds T_tcp_base."),
-    bootstrap: Optional[int] = typer.Option(None, "--bootstrap", help="Bootstrap re-solves "
-                                            "(default 200; 0 = none)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Bootstrap seed."),
-    strict: bool = typer.Option(False, "--strict", help="Exit 3 when the verdict is unreliable "
-                                "(always so in batch mode)."),
+    setup: SetupOpt = None,
+    method: MethodOpt = None,
+    pair_by: PairByOpt = None,
+    offset_s: OffsetSOpt = None,
+    units: UnitsOpt = None,
+    rotation: RotationOpt = None,
+    inverted: InvertedOpt = None,
+    bootstrap: BootstrapOpt = None,
+    seed: SeedOpt = None,
+    strict: StrictOpt = False,
     no_report: bool = typer.Option(False, "--no-report", help="Skip report.html."),
     no_refine: bool = typer.Option(False, "--no-refine", help="Skip the reprojection refinement "
                                    "over X and the board pose (reported beside the answer)."),
+    polish: PolishOpt = None,
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="Progress bars (default: when stderr is a terminal)."),
-    frame_base: FrameBase = None,
-    frame_tool: FrameTool = None,
-    frame_camera: FrameCamera = None,
+    frame_base: FrameBaseOpt = None,
+    frame_tool: FrameToolOpt = None,
+    frame_camera: FrameCameraOpt = None,
     image_topic: Optional[str] = typer.Option(None, "--image-topic", help="Bag: the image topic "
                                               "(default: the only one)."),
     robot_frames: Optional[str] = typer.Option(None, "--robot-frames", help="Bag: tf frames "
@@ -149,20 +134,22 @@ def calibrate_cmd(
                                                "camera_info (default), or estimate them."),
 ):
     """Run the whole pipeline: detect -> intrinsics -> board poses -> pair -> solve -> result+report."""
-    import sys
-
     from pipeline.run.calibration import Outputs, run_calibration
 
     from .summary import summary_text, warnings_of
 
     if progress is None:
         progress = sys.stderr.isatty()
-    overrides = _overrides(setup, method, pair_by, camera, board, robot_poses, bootstrap, seed,
-                           no_refine, offset_s, units, rotation, inverted,
-                           (frame_base, frame_tool, frame_camera),
-                           {"image_topic": image_topic, "robot_frames": robot_frames,
-                            "robot_pose_topic": robot_pose_topic,
-                            "camera_pose_topic": camera_pose_topic, "use_camera_info": camera_info})
+    overrides = {
+        "setup": setup, "method": method, "pair_by": pair_by, "camera": _resolved(camera),
+        "board": _resolved(board), "bootstrap": bootstrap_override(bootstrap, seed),
+        "refine": False if no_refine else None, "polish": polish, "offset_s": offset_s,
+        "robot_poses": given(units=units, rotation=rotation, inverted=inverted,
+                             path=_resolved(robot_poses)),
+        "frames": frames_override(frame_base, frame_tool, frame_camera),
+        "image_topic": image_topic, "robot_frames": robot_frames,
+        "robot_pose_topic": robot_pose_topic, "camera_pose_topic": camera_pose_topic,
+        "use_camera_info": camera_info}
     single = _single_config(inputs[0], board, robot_poses, overrides) if len(inputs) == 1 else None
     if single is not None:
         out_dir = out if out is not None else Path.cwd() / "out" / single.name

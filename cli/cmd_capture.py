@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from .app import app
+from .options import WrittenSetupOpt
 
 
 @app.command("capture")
@@ -28,7 +29,7 @@ def capture(
     intrinsics: Optional[Path] = typer.Option(
         None, "--intrinsics", help="camera intrinsics (OpenCV or ROS YAML), copied into the session"),
     resume: bool = typer.Option(False, "--resume", help="append to an existing session"),
-    setup: str = typer.Option("eye-in-hand", "--setup", help="eye-in-hand | eye-to-hand"),
+    setup: WrittenSetupOpt = "eye-in-hand",
     method: Optional[str] = typer.Option(
         None, "--method", help="solver written into the session config; default: none named, so "
                                "calibrate takes its default solver path"),

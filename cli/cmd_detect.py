@@ -6,23 +6,26 @@ Heavy modules (numpy, cv2, the pipeline) are imported inside the commands so `--
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
 
+from pipeline.core.errors import InputError
+
 from .app import app, bench_app
+from .options import BoardOpt, NoCacheOpt, WorkersOpt
 
 
 @app.command("detect")
 def detect_cmd(
-    images_dir: Path = typer.Argument(..., help="Folder of board photos (png, jpg, tif, bmp)."),
-    board: Path = typer.Option(..., "--board", "-b", help="Board YAML."),
+    images_dir: Annotated[Path, typer.Argument(help="Folder of board photos (png, jpg, tif, bmp).")],
+    board: BoardOpt,
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Detections JSON to write."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Processes (default: all cores)."),
+    workers: WorkersOpt = None,
     overlays: Optional[Path] = typer.Option(None, "--overlays", help="Write an overlay image per view here."),
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Detection cache folder (default: $XDG_CACHE_HOME or ~/.cache, "
                                                     "then handeye/detect)."),
-    no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the cache."),
+    no_cache: NoCacheOpt = False,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Summary only, no per-image table."),
     inpaint_overlays: bool = typer.Option(False, "--inpaint-overlays",
                                           help="Retry failed colour views with burned-in drawings removed."),
@@ -34,10 +37,9 @@ def detect_cmd(
     from rich.table import Table
 
     from pipeline.images.board import describe_board, load_board
+    from pipeline.core.fileio import make_dirs
     from pipeline.images.detect import (DetectorSettings, FolderStats, detect_folder, draw_overlay, read_image,
                                  require_usable, summarize_reasons, write_detections)
-    from pipeline.core.errors import InputError
-    from pipeline.core.fileio import make_dirs
 
     if workers is not None and workers < 1:
         raise InputError("expected a positive number of worker processes", field="--workers")
@@ -112,7 +114,6 @@ def bench_detect_cmd(
 ) -> int:
     """Detection speed, side by side: vs bare OpenCV, pool vs one thread, warm vs cold cache."""
     from pipeline.bench.detect import format_bench, run_detect_bench
-    from pipeline.core.errors import InputError
 
     if (images_dir is None) != (board is None):
         raise InputError("give both IMAGES_DIR and --board, or neither (default image set)", field="--board")

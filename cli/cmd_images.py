@@ -6,17 +6,20 @@ Heavy modules (numpy, cv2, the pipeline) are imported inside the commands so `--
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
 
+from pipeline.core.errors import InputError
+
 from .app import app
+from .options import BoardOpt, NoCacheOpt, WorkersOpt, WrittenSetupOpt
 
 
 @app.command("intrinsics")
 def intrinsics_cmd(
-    images_dir: Path = typer.Argument(..., help="Folder of board photos from one camera."),
-    board: Path = typer.Option(..., "--board", "-b", help="Board YAML."),
+    images_dir: Annotated[Path, typer.Argument(help="Folder of board photos from one camera.")],
+    board: BoardOpt,
     output: Path = typer.Option(..., "-o", "--output", help="Camera YAML to write."),
     model: str = typer.Option("radtan5", "--model", help="radtan5 | rational | fisheye."),
     fix_aspect: bool = typer.Option(False, "--fix-aspect", help="Keep fx/fy = 1."),
@@ -25,13 +28,12 @@ def intrinsics_cmd(
                                        help="Outlier views: RMS above median + this many robust sigmas "
                                             "(0 disables)."),
     form: str = typer.Option("opencv", "--form", help="Output form: opencv (FileStorage YAML) | ros."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Detection processes."),
-    no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the detection cache."),
+    workers: WorkersOpt = None,
+    no_cache: NoCacheOpt = False,
 ) -> int:
     """Estimate the camera intrinsics from board photos; per-view RMS, rejected views, coverage."""
     from pipeline.images.board import load_board
     from pipeline.images.detect import detect_folder
-    from pipeline.core.errors import InputError
     from pipeline.images.intrinsics import MODELS, calibrate_intrinsics, write_camera
 
     if model not in MODELS:
@@ -71,7 +73,7 @@ def simulate_cmd(
     output: Path = typer.Option(..., "-o", "--output", help="Folder to write the data set into."),
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same files)."),
     render: bool = typer.Option(False, "--render/--no-render", help="Render the board photos too."),
-    setup: str = typer.Option("eye-in-hand", "--setup", help="eye-in-hand | eye-to-hand."),
+    setup: WrittenSetupOpt = "eye-in-hand",
     n: int = typer.Option(20, "--n", help="Number of views."),
     board: Optional[Path] = typer.Option(None, "--board", "-b", help="Board YAML (default: ChArUco "
                                                                      "8x6, 30/22 mm, DICT_5X5_100)."),
@@ -88,13 +90,11 @@ def simulate_cmd(
     image_format: str = typer.Option("png", "--format", help="png | jpg (quality 95, ~4x smaller)."),
 ) -> int:
     """Write a synthetic hand-eye data set with ground truth (poses; photos with --render)."""
-    from pipeline.core.errors import InputError
+    from pipeline.core.setup import Setup
     from pipeline.images.intrinsics import read_camera
-    from pipeline.core.setup import SETUPS
     from pipeline.sim.simulate import default_camera, simulate_dataset
 
-    if setup not in SETUPS:
-        raise InputError(f"expected one of {', '.join(SETUPS)}, got {setup!r}", field="--setup")
+    setup = Setup.parse(setup, field="--setup")
     if n < 3:
         raise InputError(f"expected at least 3 views, got {n}", field="--n")
     if min(robot_noise_deg, robot_noise_mm, camera_noise_deg, camera_noise_mm) < 0:

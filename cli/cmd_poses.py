@@ -5,6 +5,7 @@ each, and fixtures/bad/poses.yaml the one-line error each malformed file gives (
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Optional
 
@@ -36,9 +37,8 @@ def poses(
     s = read_poses(file, kind=kind, units=units, rotation=rotation, inverted=inverted,
                    time_column=time_column)
     if as_json:
-        import json
-
         from pipeline.output.result import plain
+
         typer.echo(json.dumps({"source": s.source, "kind": s.kind, "form": plain(s.form)},
                               indent=2))
         return

@@ -12,7 +12,10 @@ from typing import Optional
 
 import typer
 
-from .app import FrameBase, FrameCamera, FrameTool, app, frames_option
+from .app import app
+from .options import (BootstrapOpt, FrameBaseOpt, FrameCameraOpt, FrameToolOpt, InvertedOpt, MethodOpt,
+                      OffsetSOpt, PairByOpt, PolishOpt, RotationOpt, SeedOpt, SetupOpt, StrictOpt,
+                      UnitsOpt, bootstrap_override, frames_override)
 
 
 def _pose_file(path: Path, units, rotation, inverted, time_column=None) -> dict:
@@ -26,22 +29,13 @@ def solve(
     camera_poses: Optional[Path] = typer.Option(
         None, "--camera-poses", help="Camera/board pose file (T_cam_board); may be omitted for a "
                                      "file of [robot, camera] pairs."),
-    setup: Optional[str] = typer.Option(
-        None, "--setup", help="eye-in-hand | eye-to-hand (default: from the data, assuming the "
-                              "robot file holds T_base_tcp)."),
-    method: Optional[str] = typer.Option(
-        None, "--method", help="Solver name, or 'all' (default: new-mean, polished on the pairs)."),
-    refine: Optional[bool] = typer.Option(
-        None, "--refine/--no-refine",
-        help="Polish the closed-form answer by least squares over all samples' chains (default: on "
-             "when --method is not given, so a named method gives exactly that method's answer)."),
-    pair_by: Optional[str] = typer.Option(
-        None, "--pair-by", help="index | name | time | none (none: the same stations in unknown "
-                                "order; only the correspondence-free solvers run)."),
-    units: Optional[str] = typer.Option(None, "--units", help="Robot file units: m | mm."),
-    rotation: Optional[str] = typer.Option(None, "--rotation", help="Robot file rotation form."),
-    inverted: Optional[bool] = typer.Option(None, "--inverted/--not-inverted",
-                                            help="The robot file holds T_tcp_base."),
+    setup: SetupOpt = None,
+    method: MethodOpt = None,
+    polish: PolishOpt = None,
+    pair_by: PairByOpt = None,
+    units: UnitsOpt = None,
+    rotation: RotationOpt = None,
+    inverted: InvertedOpt = None,
     time_column: Optional[str] = typer.Option(None, "--time-column", help="Robot time column."),
     camera_units: Optional[str] = typer.Option(None, "--camera-units", help="m | mm."),
     camera_rotation: Optional[str] = typer.Option(None, "--camera-rotation"),
@@ -53,9 +47,7 @@ def solve(
     image_time_pattern: Optional[str] = typer.Option(
         None, "--image-time-pattern", help="Times from the camera sample names: a regex with a "
                                            "group 't', or 'last-number'."),
-    offset_s: Optional[float] = typer.Option(
-        None, "--offset-s", help="t_robot = t_cam + offset_s (default: estimated where pairing is "
-                                 "by time)."),
+    offset_s: OffsetSOpt = None,
     max_gap_s: Optional[float] = typer.Option(None, "--max-gap-s"),
     camera_scale: Optional[str] = typer.Option(
         None, "--camera-scale", help="metric | free: the camera poses' translations known only up "
@@ -63,14 +55,13 @@ def solve(
                                      "scale is estimated with X (default metric)."),
     check: bool = typer.Option(True, "--check/--no-check",
                                help="Check the conventions against the data (default on)."),
-    bootstrap: Optional[int] = typer.Option(None, "--bootstrap", help="Bootstrap re-solves "
-                                            "(default 200; 0 = none)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Bootstrap seed."),
-    strict: bool = typer.Option(False, "--strict", help="Exit 3 when the verdict is unreliable."),
+    bootstrap: BootstrapOpt = None,
+    seed: SeedOpt = None,
+    strict: StrictOpt = False,
     output: Path = typer.Option(Path("handeye.yaml"), "-o", "--output", help="Result YAML."),
-    frame_base: FrameBase = None,
-    frame_tool: FrameTool = None,
-    frame_camera: FrameCamera = None,
+    frame_base: FrameBaseOpt = None,
+    frame_tool: FrameToolOpt = None,
+    frame_camera: FrameCameraOpt = None,
 ) -> int:
     """Solve the hand-eye transform from pose pairs and write RESULT.yaml."""
     from pipeline.run.calibration import Outputs, run_calibration
@@ -83,12 +74,12 @@ def solve(
         "robot_poses": _pose_file(robot_poses, units, rotation, inverted, time_column),
         "camera_poses": _pose_file(camera_poses if camera_poses is not None else robot_poses,
                                    camera_units, camera_rotation, camera_inverted),
-        "setup": setup, "method": method, "polish": refine, "pair_by": pair_by,
+        "setup": setup, "method": method, "polish": polish, "pair_by": pair_by,
         "image_times": None if image_times is None else str(image_times.resolve()),
         "image_time_pattern": image_time_pattern, "offset_s": offset_s, "max_gap_s": max_gap_s,
         "check_conventions": check, "camera_scale": camera_scale,
-        "bootstrap": {k: v for k, v in (("count", bootstrap), ("seed", seed)) if v is not None},
-        "frames": frames_option(frame_base, frame_tool, frame_camera),
+        "bootstrap": bootstrap_override(bootstrap, seed),
+        "frames": frames_override(frame_base, frame_tool, frame_camera),
     }
     cfg = config_from_mapping({}, Path.cwd(), overrides=data)     # every value from the command line
     run = run_calibration(cfg, Outputs(result=output.resolve()))

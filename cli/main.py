@@ -8,9 +8,8 @@ import os
 import sys
 
 # One BLAS thread unless the user asks for more, set before numpy or OpenCV loads their OpenBLAS:
-# every matrix here is small, and idle OpenBLAS threads spin after each call, which cost a
-# calibrate 10-50 ms of CPU (up to half the solve) for no gain in wall time. OpenCV's own
-# parallel detection does not use BLAS threads and keeps its cores.
+# every matrix here is small, and idle OpenBLAS threads spin after each call, CPU spent for no
+# gain in wall time. OpenCV's own parallel detection does not use BLAS threads and keeps its cores.
 # The marker lets `handeye bench` run its baseline scripts in the environment a user has.
 if "OPENBLAS_NUM_THREADS" not in os.environ:
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
@@ -18,9 +17,11 @@ if "OPENBLAS_NUM_THREADS" not in os.environ:
 
 import typer  # noqa: E402
 
-from .app import app
+from pipeline.core.errors import HandEyeError  # noqa: E402
+
+from .app import app  # noqa: E402
 # Each module registers its commands on import; none imports numpy or cv2 at module level.
-from . import cmd_solve, cmd_bench, cmd_detect, cmd_images, cmd_poses, cmd_calibrate, cmd_capture, cmd_bench_pipeline, cmd_bag  # noqa: F401,E402
+from . import cmd_bag, cmd_bench, cmd_bench_pipeline, cmd_calibrate, cmd_capture, cmd_detect, cmd_images, cmd_poses, cmd_solve  # noqa: F401,E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,12 +34,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(application: typer.Typer, argv: list[str] | None) -> int:
     """Run a Typer application behind the error boundary and return its exit code."""
-    from pipeline.core.errors import HandEyeError
-
-    from .light import light_command
-
-    try:  # the invoked command alone, its plain options converted without pydantic (cli/light.py)
-        command = light_command(application, sys.argv[1:] if argv is None else argv)
+    command = typer.main.get_command(application)
+    try:
         rv = command(args=argv, standalone_mode=False, prog_name="handeye")
     except HandEyeError as exc:
         print(f"handeye: error: {exc}", file=sys.stderr)

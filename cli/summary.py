@@ -3,6 +3,10 @@ run's result document and association record (pipeline.run.calibration.Calibrati
 
 from __future__ import annotations
 
+import numpy as np
+
+from pipeline.associate.ambiguity import describe as describe_views
+
 
 def _solver_spread(r: dict) -> str | None:
     chosen = "refined" if "refined" in (r.get("solvers") or {}) else r.get("method")
@@ -73,11 +77,7 @@ def summary_text(run) -> str:
     lines.append(_pairing_line(run))
     for k, note in enumerate(run.association.notes):
         lines.append(f"  {note}" if k == 0 else f"    {note}")
-    views = None
-    if run.association.view_ambiguities:      # None without candidate views: no import then
-        from pipeline.associate.ambiguity import describe as describe_views
-
-        views = describe_views(run.association.view_ambiguities)
+    views = describe_views(run.association.view_ambiguities)
     if views:
         lines.append(f"  views         {views}")
     pc = run.association.pair_check
@@ -132,8 +132,6 @@ def mean_disagreement(r: dict) -> str | None:
     solvers while they agree with one another (seen on real pairs: ~95 mm)."""
     if r.get("method") not in ("new-mean", "batch") or "refined" in (r.get("solvers") or {}):
         return None
-    import numpy as np
-
     t = [np.asarray(s["matrix"], float)[:3, 3] for m, s in (r.get("solvers") or {}).items()
          if s.get("matrix") is not None and m not in ("new-mean", "batch")]
     if len(t) < 2:
