@@ -65,3 +65,42 @@ def test_help_does_not_import_heavy_modules():
             "print('HEAVY', heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "HEAVY []" in out
+
+
+def _commands(command, path=()):
+    yield path, command
+    for name, sub in (getattr(command, "commands", None) or {}).items():
+        yield from _commands(sub, path + (name,))
+
+
+def _number_options():
+    """(command path, option, its positional arguments as dummies) of every int/float option, as
+    each command's help shows them (`--bootstrap <int>`)."""
+    import contextlib
+    import io
+    import re
+
+    from cli.main import app
+
+    for path, cmd in _commands(typer.main.get_command(app)):
+        if getattr(cmd, "commands", None):
+            continue
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            assert main([*path, "--help"]) == 0
+        args = ["x"] * sum(p.param_type_name == "argument" for p in cmd.params)
+        for opt in re.findall(r"(--[\w-]+) <(?:int|float)>", out.getvalue()):
+            yield pytest.param(path, opt, args, id=" ".join(path + (opt,)))
+
+
+@pytest.mark.parametrize("path, opt, args", list(_number_options()))
+def test_a_bad_number_is_one_usage_error_naming_the_option(path, opt, args, capsys):
+    assert main([*path, *args, opt, "twelve"]) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("Error:")]
+    assert len(lines) == 1 and f"'{opt}'" in lines[0] and "Traceback" not in err, err
+
+
+def test_help_of_a_command_still_works(capsys):
+    assert main(["calibrate", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "--bootstrap" in out and "--offset-s" in out
