@@ -357,3 +357,33 @@ def test_default_falls_back_where_the_new_mean_cannot_determine_X_but_a_named_me
     assert se3.translation_error_mm(X_true, X) < 1e-3
     assert main(args + ["--method", "new-mean", "-o", str(tmp_path / "b.yaml")]) == 3
     assert "nearly equal eigenvalues" in capsys.readouterr().err
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("args, polish, refine", [
+    (["solve", "--robot-poses", "fixtures/poses/pairs.json"], None, True),
+    (["solve", "--robot-poses", "fixtures/poses/pairs.json", "--no-polish"], False, True),
+    (["solve", "--robot-poses", "fixtures/poses/pairs.json", "--polish"], True, True),
+    (["calibrate", "examples/eye_in_hand/config.yaml"], None, True),
+    (["calibrate", "examples/eye_in_hand/config.yaml", "--no-refine"], None, False),
+    (["calibrate", "examples/eye_in_hand/config.yaml", "--no-polish"], False, True),
+    (["calibrate", "examples/eye_in_hand/config.yaml", "--polish", "--no-refine"], True, False)])
+def test_each_flag_means_one_thing_in_every_command(args, polish, refine, monkeypatch):
+    """--no-refine is the reprojection refinement (config `refine`), --polish/--no-polish the chain
+    polish (config `polish`), in `handeye calibrate` and `handeye solve` alike."""
+    import pipeline.run.calibration as calibration
+
+    seen = []
+
+    def stop(cfg, *a, **k):
+        seen.append(cfg)
+        raise SystemExit
+
+    monkeypatch.chdir(ROOT)
+    monkeypatch.setattr(calibration, "run_calibration", stop)
+    with pytest.raises(SystemExit):
+        main(args)
+    (cfg,) = seen
+    assert (cfg.polish, cfg.refine) == (polish, refine)
