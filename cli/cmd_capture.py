@@ -78,10 +78,10 @@ def summary_line(s) -> str:
     else:
         window = f"{s.duration_s:.2f} s recorded" + (
             "" if s.requested_s is None else f" of the {s.requested_s:g} s requested")
-    gaps = sorted(s.gaps, key=lambda g: -g["gap_s"])
-    text = ", ".join(f"{g['kind']} {g['gap_s']:.2f}s" for g in gaps[:5]) or "none"
+    gaps = sorted(s.gaps, key=lambda g: -g.gap_s)
+    text = ", ".join(f"{g.kind} {g.gap_s:.2f}s" for g in gaps[:5]) or "none"
     if len(gaps) > 5:
-        text += f" and {len(gaps) - 5} more ({sum(g['gap_s'] for g in gaps):.2f}s in all)"
+        text += f" and {len(gaps) - 5} more ({sum(g.gap_s for g in gaps):.2f}s in all)"
     return (f"session {s.session}: {s.samples} samples written, covering {s.span_s:.2f} s of controller "
             f"time at {s.rate_hz:.0f} Hz ({share} of the {s.expected_ticks} controller ticks in the "
             f"{window}), {s.frames} frames, {s.segments} segment(s), gaps: {text}, safety stops: "

@@ -123,20 +123,20 @@ def test_pose_diversity_points_at_the_missing_rotation_axis():
     one_axis = np.array([T0 @ se3.make_T(se3.so3_exp([0, 0, a]), [0.01 * a, 0, 0])
                          for a in np.radians([0, 20, 40, 60])])
     d = pose_diversity(one_axis)
-    assert d["n"] == 4 and abs(d["rot_span_deg"] - 60) < 1e-6
-    assert "share one axis" in d["suggestion"] and "tool z" not in d["suggestion"]
+    assert d.n == 4 and abs(d.rot_span_deg - 60) < 1e-6
+    assert "share one axis" in d.suggestion and "tool z" not in d.suggestion
     rng = np.random.default_rng(3)
     varied = np.array([T0 @ se3.make_T(se3.so3_exp(rng.normal(0, 0.4, 3)), rng.normal(0, 0.05, 3))
                        for _ in range(12)])
     d = pose_diversity(varied)
-    assert d["suggestion"] == "enough poses for a calibration"
-    assert min(d["axis_strength_deg"]) > 5
-    assert "first" in pose_diversity(np.zeros((0, 4, 4)))["suggestion"]
+    assert d.suggestion == "enough poses for a calibration"
+    assert min(d.axis_strength_deg) > 5
+    assert "first" in pose_diversity(np.zeros((0, 4, 4))).suggestion
 
 
 def test_status_line_names_the_figures():
-    from pipeline.capture.status import CaptureStatus, format_status
-    d = {"rot_span_deg": 42.0, "trans_span_mm": 120.0, "suggestion": "tilt about the tool x axis"}
+    from pipeline.capture.status import CaptureStatus, PoseDiversity, format_status
+    d = PoseDiversity(5, "tilt about the tool x axis", rot_span_deg=42.0, trans_span_mm=120.0)
     line = format_status(CaptureStatus(3.0, 1500, 4, "ok", "normal", 500.0, 0.4, d, 0))
     for part in ("1500", "frames   4", "500 Hz", "42.0 deg", "120 mm", "tilt about the tool x axis"):
         assert part in line
@@ -352,7 +352,7 @@ def test_the_summary_counts_a_short_stream_against_the_requested_duration(tmp_pa
     assert s.expected_ticks == 2500 and s.samples == 1320
     assert s.fraction_present == pytest.approx(1320 / 2500) and s.span_s == pytest.approx(2.64)
     (gap,) = s.gaps
-    assert gap["kind"] == "stall" and gap["gap_s"] == pytest.approx(2.36, abs=0.003)
+    assert gap.kind == "stall" and gap.gap_s == pytest.approx(2.36, abs=0.003)
     line = summary_line(s)
     assert "1320 samples written" in line and "52.8 % of the 2500 controller ticks" in line
     assert "stall 2.36s" in line and "gaps: none" not in line
@@ -430,7 +430,7 @@ def test_a_controller_restart_is_survived_in_a_new_segment(tmp_path):
     kinds = [e[1] for e in _events(sess)]
     assert kinds.index("link_lost") < kinds.index("reconnected") < kinds.index("resumed")
     (gap,) = s.gaps
-    assert gap["kind"] == "link" and 0.8 <= gap["gap_s"] < 1.3 and s.segments == 2
+    assert gap.kind == "link" and 0.8 <= gap.gap_s < 1.3 and s.segments == 2
 
 
 def test_stall_and_protective_stop_are_detected_and_pause_captures(tmp_path):
@@ -455,7 +455,7 @@ def test_stall_and_protective_stop_are_detected_and_pause_captures(tmp_path):
     assert any(e[1] == "safety" and "protective_stop" in e[3] for e in ev)
     assert s.stalls == 1 and s.safety_stops == 1 and s.segments == 2
     (gap,) = s.gaps
-    assert gap["kind"] == "stall+link" and gap["gap_s"] == pytest.approx(st1 - st0, abs=0.005)
+    assert gap.kind == "stall+link" and gap.gap_s == pytest.approx(st1 - st0, abs=0.005)
     # No frame while stopped or stalled.
     t_img = np.array([float(r[1]) for r in _image_rows(sess)])
     assert len(t_img) >= 20

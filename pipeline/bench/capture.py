@@ -25,7 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -143,19 +143,19 @@ def run_capture_bench(cfg: CaptureBenchConfig) -> CaptureBenchResult:
     ts, seg = d["timestamp"], d["segment"]
     runs = tick_figures(ts, seg, s.rate_hz)
     kept = len(ts) / s.expected_ticks if s.expected_ticks else float("nan")
-    gaps = sorted(s.gaps, key=lambda g: -g["gap_s"])
+    gaps = sorted(s.gaps, key=lambda g: -g.gap_s)
     figures = {
         "samples written": (len(ts), ""), "controller ticks in the window": (s.expected_ticks, ""),
         "kept-tick ratio": (kept, ""), "rate": (s.rate_hz, "Hz"), "window": (s.duration_s, "s"),
         "controller time covered": (s.span_s, "s"), "ticks lost": (runs["lost"], ""),
         **{f"runs of {k} lost ticks": (runs[k], "") for k in (_bin_name(b) for b in RUN_BINS)},
         "gaps over 50 ms": (len(gaps), ""),
-        "largest gap": (gaps[0]["gap_s"] * 1e3 if gaps else 0.0, "ms"),
+        "largest gap": (gaps[0].gap_s * 1e3 if gaps else 0.0, "ms"),
         "segments": (s.segments, ""),
         "latency median": (s.clock["segments"][-1]["latency_median_ms"] if s.clock["segments"]
                            else float("nan"), "ms"),
     }
-    gaps = [dict(g, start_s=g["start_host_time"] - s.window_start) for g in gaps]
+    gaps = [dict(asdict(g), start_s=g.start_host_time - s.window_start) for g in gaps]
     return CaptureBenchResult(cfg, figures, gaps, load)
 
 

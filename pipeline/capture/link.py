@@ -14,6 +14,8 @@ import errno
 import os
 import pickle
 import queue
+import select
+import socket
 import struct
 import subprocess
 import sys
@@ -43,8 +45,6 @@ class ProcessTransport:
     def probe(self, timeout_s: float, stop=None) -> None:
         """Raises OSError (socket.timeout after `timeout_s`) unless a TCP connection to the
         controller's RTDE port succeeds; returns early, quietly, once `stop()` is true."""
-        import select
-        import socket
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
             sock.setblocking(False)
             err = sock.connect_ex((self.host, PORT))
@@ -141,7 +141,6 @@ class RobotLink:
         """First connection: True once the controller streams, False as soon as `stop()` turns true
         (Ctrl-C while connecting); RobotLinkError within `timeout_s` when the host cannot be
         reached, refuses, or accepts without answering the RTDE handshake."""
-        import socket
         stopped = stop or (lambda: False)
         try:
             self.transport.probe(min(2.0, timeout_s), stopped)

@@ -32,6 +32,8 @@ else nice -10.
 
 from __future__ import annotations
 
+import argparse
+import ctypes
 import os
 import pickle
 import signal
@@ -83,7 +85,6 @@ def _detach():
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # the parent ends the capture, not Ctrl-C
     try:
         # Die with the parent even while the client's constructor blocks holding the GIL.
-        import ctypes
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))   # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
@@ -206,7 +207,6 @@ def worker_main(host: str, frequency: float, poll_s: float, retry: bool, rt_prio
 
 
 def main(argv=None) -> int:
-    import argparse
     ap = argparse.ArgumentParser(prog="python -m pipeline.capture.link_worker")
     ap.add_argument("--link-worker", required=True, metavar="HOST")
     ap.add_argument("--frequency", type=float, default=-1.0)

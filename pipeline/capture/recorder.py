@@ -31,14 +31,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from pipeline.capture.clock import CLOCK_MODEL, SYSTEM_CLOCK, ClockMapper, SampleFilter
 from pipeline.capture.frames import Frame, open_frame_source
 from pipeline.capture.link import PORT, RobotLink
 from pipeline.capture.session import ROBOT_HEADER, DiskFullError, SessionWriter, remove_empty_session
-from pipeline.capture.status import CaptureStatus, pose_diversity, safety_state
+from pipeline.capture.status import CaptureStatus, PoseDiversity, pose_diversity, safety_state
 from pipeline.capture.triggers import StillDetector, Trigger
 from pipeline.core.errors import InputError, RobotLinkError
+from pipeline.core.fileio import read_yaml, write_bytes_atomic
+from pipeline.core.se3 import T_from_ur_pose
 from pipeline.core.setup import Setup
 
 
@@ -49,28 +52,37 @@ CLOCK_CHECKPOINT_S = 2.0  # clock.yaml is rewritten this often, so a killed capt
 
 
 @dataclass(frozen=True)
+class Gap:
+    """A stretch without robot rows, in host UNIX seconds, longer than GAP_MIN_S. `kind`: the link
+    state then (stall, link, stall+link), or where it lies (start / end of the window, missing)."""
+
+    start_host_time: float
+    end_host_time: float
+    gap_s: float
+    kind: str
+
+
+@dataclass(frozen=True)
 class CaptureSummary:
     """What a capture wrote, counted from the rows themselves. The window is the recorded stretch
     of host time, from the first connection to the stop (`duration_s` long when the duration
     ended it); `expected_ticks` the controller ticks in that window at `rate_hz`, and
     `fraction_present` = samples / expected_ticks. `span_s`: controller seconds the rows cover
     (per segment, first to last timestamp plus one tick). `gaps`: every stretch of the window
-    longer than GAP_MIN_S without a row, the start and the end of the window included, as
-    {start_host_time, end_host_time, gap_s, kind}; kind is the link state then (stall, link,
-    stall+link), or start / end / missing."""
+    longer than GAP_MIN_S without a row, the start and the end of the window included (`Gap`)."""
 
     session: str
     samples: int          # robot.csv lines written by this run
     frames: int           # images (and images.csv lines) written by this run
     segments: int
-    gaps: list
+    gaps: list[Gap]
     stalls: int
     safety_stops: int
     duration_s: float     # the window's length, host seconds
     rate_hz: float
     fraction_present: float
     clock: dict
-    diversity: dict
+    diversity: PoseDiversity
     ended_by: str         # duration | stop | ctrl-c | sigterm | camera-ended | link-lost
     expected_ticks: int = 0
     span_s: float = 0.0
@@ -118,7 +130,7 @@ class _Recorder:
         self.still = StillDetector()
         self.frames_T: list[np.ndarray] = []
         self.samples = self.frames = self.stalls = self.safety_stops = 0
-        self.link_gaps: list[dict] = []         # stretches the link was stalled or lost (events)
+        self.link_gaps: list[Gap] = []          # stretches the link was stalled or lost (events)
         self.data_gaps: list[list] = []         # [start, end] host times of stretches without rows
         self.seg_stats: dict[int, list] = {}    # segment -> [first ts, last ts, count]
         self.dt_min = math.inf
@@ -181,8 +193,7 @@ class _Recorder:
             self.w.event(recv, "clock_restart", seg, f"timestamp {ts!r}")
         if self.gap_start is not None:
             gap = recv - self.gap_start
-            self.link_gaps.append({"start_host_time": self.gap_start, "end_host_time": recv,
-                                   "gap_s": gap, "kind": self.gap_kind})
+            self.link_gaps.append(Gap(self.gap_start, recv, gap, self.gap_kind))
             self.w.event(recv, "resumed", seg, f"{self.gap_kind} gap {gap:.3f} s; first timestamp {ts!r}")
             self.gap_start = self.gap_kind = None
         st = safety_state(bits)
@@ -239,7 +250,6 @@ class _Recorder:
     def _keep_frame(self, fr: Frame):
         name = self.w.save_frame(fr, fr.host_time)
         self.frames += 1
-        from pipeline.core.se3 import T_from_ur_pose
         self.frames_T.append(T_from_ur_pose(np.asarray(self.last_pose)))
         self.w.event(fr.host_time, "frame", self.filt.segment, name)
 
@@ -268,7 +278,7 @@ class _Recorder:
         return True
 
     # --- figures
-    def diversity(self) -> dict:
+    def diversity(self) -> PoseDiversity:
         return pose_diversity(np.array(self.frames_T) if self.frames_T else np.zeros((0, 4, 4)))
 
     def status(self, elapsed_s: float) -> CaptureStatus:
@@ -282,7 +292,7 @@ class _Recorder:
             return 1.0 / self.dt_min
         return self.frequency if self.frequency > 0 else 0.0
 
-    def gaps(self, t_end: float) -> list[dict]:
+    def gaps(self, t_end: float) -> list[Gap]:
         """Every stretch of the window [t_begin, t_end] without a row, longer than GAP_MIN_S,
         named by the link state then (or start / end / missing)."""
         spans = [list(g) for g in self.data_gaps]
@@ -291,12 +301,12 @@ class _Recorder:
             spans.append([last, t_end])
         out = []
         for a, b in spans:
-            kinds = [g["kind"] for g in self.link_gaps if g["start_host_time"] < b and g["end_host_time"] > a]
+            kinds = [g.kind for g in self.link_gaps if g.start_host_time < b and g.end_host_time > a]
             if self.gap_start is not None and self.gap_start < b:
                 kinds.append(self.gap_kind)
             kind = "+".join(dict.fromkeys(kinds)) if kinds else (
                 "start" if a == self.t_begin else "end" if b == t_end else "missing")
-            out.append({"start_host_time": a, "end_host_time": b, "gap_s": b - a, "kind": kind})
+            out.append(Gap(a, b, b - a, kind))
         return out
 
     def close_window(self, cutoff: float):
@@ -346,7 +356,7 @@ class _Recorder:
 def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, trigger: str = "still",
                 interval_s: float = 1.0, still_s: float = 1.0, duration_s: float | None = None,
                 board: str | os.PathLike | None = None, intrinsics: str | os.PathLike | None = None,
-                resume: bool = False, setup: str = "eye-in-hand", method: str | None = None,
+                resume: bool = False, setup: Setup | str = Setup.EYE_IN_HAND, method: str | None = None,
                 frequency: float = -1.0, connect_timeout_s: float = 5.0, stall_s: float = 0.5,
                 on_status=None, status_every_s: float = 0.5, stop_event: threading.Event | None = None,
                 keys_from_stdin: bool | None = None, rt_priority: int = 20, hang_s: float = 3.0,
@@ -459,9 +469,6 @@ def _read_board(board) -> dict | None:
     missing or not YAML. Its content is checked where it is used (handeye calibrate)."""
     if board is None:
         return None
-    import yaml
-
-    from pipeline.core.fileio import read_yaml
     bp = Path(board)
     if not bp.is_file():
         raise InputError("board file not found", path=str(bp))
@@ -474,8 +481,6 @@ def _read_board(board) -> dict | None:
 def _copy_inputs(writer: SessionWriter, board_data, intrinsics) -> tuple[str | None, str | None]:
     """Copy the board and the intrinsics into the session; returns the names config.yaml uses
     (a resumed session keeps the copies it has)."""
-    from pipeline.core.fileio import write_bytes_atomic
-
     if board_data is not None:
         writer.write_yaml("board.yaml", board_data)
     if intrinsics is not None:
@@ -488,9 +493,6 @@ def _prior_clock(writer: SessionWriter) -> list:
     """The clock segments of the session being resumed: those clock.yaml holds, and a fit from
     robot.csv's own timestamp / recv_time columns for every segment it lacks (a run killed before
     it wrote its map)."""
-    import yaml
-
-    from pipeline.core.fileio import read_yaml
     path = writer.dir / "clock.yaml"
     known = []
     if path.exists():

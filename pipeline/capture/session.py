@@ -24,8 +24,10 @@ images.csv line, then renamed into place (an image never lacks its time).
 
 from __future__ import annotations
 
+import csv
 import errno
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -178,7 +180,6 @@ class SessionWriter:
     def save_frame(self, frame: Frame, host_time: float) -> str:
         """The frame's file (under a hidden name), then its images.csv line, then the rename into
         images/: killed at any point, no image lacks its time. Returns the image's name."""
-        import shutil
         if frame.path is not None:
             name = frame.path.name
             if (self.images_dir / name).exists():
@@ -258,8 +259,8 @@ def remove_empty_session(writer: SessionWriter):
 
 
 def read_robot_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The session's robot.csv as columns (for tests and tools; the pipeline uses poses_io)."""
-    import csv
+    """The session's robot.csv as columns (for tests and tools; the pipeline reads it with
+    pipeline.poses)."""
     with open(path, encoding="utf-8", newline="") as fh:
         rows = list(csv.reader(fh))
     head, body = rows[0], rows[1:]

@@ -5,8 +5,8 @@ Frames and units (docs/conventions.md): poses are `T_base_tcp` (4x4, metres); re
 `inv(T_base_tcp[j]) @ T_base_tcp[i]` are in the tcp frame; angles in the results are degrees,
 spans in millimetres, rates in Hz, times in seconds.
 
-Pure core, no I/O: `safety_state`, `pose_diversity`, `CaptureStatus` + `format_status`,
-`fraction_present`.
+Pure core, no I/O: `safety_state`, `pose_diversity` (a `PoseDiversity`), `CaptureStatus` +
+`format_status`, `fraction_present`.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.core.motion import robot_motions
+from pipeline.core.se3 import so3_log
 
 # safety_status_bits (UR RTDE guide): which bits pause the capture.
 _SAFETY_BITS = [(5, "emergency_stop"), (6, "emergency_stop"), (7, "emergency_stop"),
@@ -34,43 +35,53 @@ def safety_state(bits: int) -> str:
 _TOOL_AXES = {"x": np.array([1.0, 0, 0]), "y": np.array([0, 1.0, 0]), "z": np.array([0, 0, 1.0])}
 
 
-def pose_diversity(T_base_tcp: np.ndarray) -> dict:
+@dataclass(frozen=True)
+class PoseDiversity:
+    """The spread of the poses taken so far: `n` poses, the largest relative rotation (deg) and
+    translation extent (mm), how strongly each rotation direction is excited (deg, strongest
+    first), and what to add next."""
+
+    n: int
+    suggestion: str
+    rot_span_deg: float = 0.0
+    trans_span_mm: float = 0.0
+    axis_strength_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def pose_diversity(T_base_tcp: np.ndarray) -> PoseDiversity:
     """Spread of the captured poses and what to add next so AX=XB becomes well determined.
 
     Rotation axes of all relative motions (tcp frame) build `M = sum angle^2 axis axis^T`; its
     eigenvalues say how well each rotation direction is excited. Two independent axes determine X;
     the weakest direction is what to rotate about next."""
-    from pipeline.core.se3 import so3_log
     T = np.asarray(T_base_tcp, dtype=float).reshape(-1, 4, 4)
     n = len(T)
-    out = {"n": n, "rot_span_deg": 0.0, "trans_span_mm": 0.0, "axis_strength_deg": [0.0, 0.0, 0.0],
-           "suggestion": "take a first frame" if n == 0 else "move to a new pose, rotated >= 20 deg"}
     if n < 2:
-        return out
+        return PoseDiversity(n, "take a first frame" if n == 0 else
+                             "move to a new pose, rotated >= 20 deg")
     A = robot_motions(T, np.stack(np.triu_indices(n, 1), axis=1))    # inv(T[j]) @ T[i], i < j
     r = so3_log(A[:, :3, :3])
     ang = np.linalg.norm(r, axis=1)
     M = np.einsum("ki,kj->ij", r, r) / len(r)
     w, V = np.linalg.eigh(M)
     pos = T[:, :3, 3]
-    out["rot_span_deg"] = float(np.degrees(ang.max()))
-    out["trans_span_mm"] = float(np.ptp(pos, axis=0).max() * 1e3)
-    out["axis_strength_deg"] = [float(np.degrees(np.sqrt(max(x, 0.0)))) for x in w[::-1]]
+    rot_span_deg = float(np.degrees(ang.max()))
     strong = np.degrees(np.sqrt(np.maximum(w, 0.0)))
-    if out["rot_span_deg"] < 10.0:
-        out["suggestion"] = "rotate the tool more: all poses within 10 deg of each other"
+    if rot_span_deg < 10.0:
+        suggestion = "rotate the tool more: all poses within 10 deg of each other"
     elif strong[1] < 0.2 * strong[2]:
         # Rotations so far share one axis: turn about the tool axis most perpendicular to it.
         name = min(_TOOL_AXES, key=lambda k: abs(float(V[:, 2] @ _TOOL_AXES[k])))
-        out["suggestion"] = f"tilt about the tool {name} axis (rotations so far share one axis)"
+        suggestion = f"tilt about the tool {name} axis (rotations so far share one axis)"
     elif strong[0] < 0.2 * strong[2]:
         name = max(_TOOL_AXES, key=lambda k: abs(float(V[:, 0] @ _TOOL_AXES[k])))
-        out["suggestion"] = f"add a rotation about the tool {name} axis"
+        suggestion = f"add a rotation about the tool {name} axis"
     elif n < 10:
-        out["suggestion"] = f"good spread; {10 - n} more poses recommended"
+        suggestion = f"good spread; {10 - n} more poses recommended"
     else:
-        out["suggestion"] = "enough poses for a calibration"
-    return out
+        suggestion = "enough poses for a calibration"
+    return PoseDiversity(n, suggestion, rot_span_deg, float(np.ptp(pos, axis=0).max() * 1e3),
+                         tuple(float(np.degrees(np.sqrt(max(x, 0.0)))) for x in w[::-1]))
 
 
 @dataclass(frozen=True)
@@ -84,7 +95,7 @@ class CaptureStatus:
     safety: str
     rate_hz: float
     still_for_s: float
-    diversity: dict
+    diversity: PoseDiversity
     segment: int
 
 
@@ -92,8 +103,8 @@ def format_status(s: CaptureStatus) -> str:
     d = s.diversity
     return (f"[{s.elapsed_s:6.1f}s] link {s.link:<7} {s.rate_hz:5.0f} Hz  samples {s.samples:>7}  "
             f"frames {s.frames:>3}  safety {s.safety}  still {s.still_for_s:4.1f}s  "
-            f"rot span {d.get('rot_span_deg', 0):5.1f} deg  trans span {d.get('trans_span_mm', 0):5.0f} mm"
-            f"  next: {d.get('suggestion', '')}")
+            f"rot span {d.rot_span_deg:5.1f} deg  trans span {d.trans_span_mm:5.0f} mm"
+            f"  next: {d.suggestion}")
 
 
 def fraction_present(timestamps, rate_hz: float) -> float:

@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from pipeline.core.errors import InputError
+from pipeline.core.se3 import so3_exp, so3_log
 
 
 class StillDetector:
@@ -36,7 +37,6 @@ class StillDetector:
     def update(self, t: float, pose, speed=None) -> float:
         p = np.asarray(pose, dtype=float)
         if self.anchor is None or self._moving(speed) or self._moved(p):
-            from pipeline.core.se3 import so3_exp
             self.anchor, self.t_anchor = p, t
             self.R_anchor_T = so3_exp(p[3:]).T
         return t - self.t_anchor
@@ -52,7 +52,6 @@ class StillDetector:
             return True
         if np.array_equal(p[3:], self.anchor[3:]):
             return False                      # at rest the controller repeats the same pose
-        from pipeline.core.se3 import so3_exp, so3_log
         R = self.R_anchor_T @ so3_exp(p[3:])
         return float(np.linalg.norm(so3_log(R))) > self.tol_rad
 
