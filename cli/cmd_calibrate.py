@@ -136,7 +136,7 @@ def calibrate_cmd(
     """Run the whole pipeline: detect -> intrinsics -> board poses -> pair -> solve -> result+report."""
     from pipeline.run.calibration import Outputs, run_calibration
 
-    from .summary import summary_text, warnings_of
+    from .summary import print_run
 
     if progress is None:
         progress = sys.stderr.isatty()
@@ -153,12 +153,9 @@ def calibrate_cmd(
     single = _single_config(inputs[0], board, robot_poses, overrides) if len(inputs) == 1 else None
     if single is not None:
         out_dir = out if out is not None else Path.cwd() / "out" / single.name
-        run = run_calibration(single, Outputs.folder(out_dir, report=not no_report),
-                              progress=progress, echo=_say if progress else None)
-        for w in warnings_of(run):
-            _say(w)
-        typer.echo(summary_text(run))
-        return 3 if strict and run.verdict.get("level") == "unreliable" else 0
+        return print_run(run_calibration(single, Outputs.folder(out_dir, report=not no_report),
+                                         progress=progress, echo=_say if progress else None),
+                         strict)
     return _batch(_configs_of(inputs), out if out is not None else Path.cwd() / "out", overrides,
                   progress, not no_report)
 

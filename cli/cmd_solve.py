@@ -67,7 +67,7 @@ def solve(
     from pipeline.run.calibration import Outputs, run_calibration
     from pipeline.run.config import config_from_mapping, plain_name
 
-    from .summary import summary_text, warnings_of
+    from .summary import print_run
 
     data = {
         "name": plain_name(output.stem if output.stem != "handeye" else robot_poses.resolve().stem),
@@ -82,8 +82,4 @@ def solve(
         "frames": frames_override(frame_base, frame_tool, frame_camera),
     }
     cfg = config_from_mapping({}, Path.cwd(), overrides=data)     # every value from the command line
-    run = run_calibration(cfg, Outputs(result=output.resolve()))
-    for w in warnings_of(run):
-        typer.echo(w, err=True)
-    typer.echo(summary_text(run))
-    return 3 if strict and run.verdict.get("level") == "unreliable" else 0
+    return print_run(run_calibration(cfg, Outputs(result=output.resolve())), strict)

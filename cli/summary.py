@@ -1,11 +1,21 @@
-"""What `handeye calibrate` and `handeye solve` print at the end of a run: formatting only, from the
-run's result document and association record (pipeline.run.calibration.CalibrationRun)."""
+"""What `handeye calibrate` and `handeye solve` print at the end of a run, from the run's result
+document and association record (pipeline.run.calibration.CalibrationRun)."""
 
 from __future__ import annotations
 
 import numpy as np
+import typer
 
 from pipeline.associate.ambiguity import describe as describe_views
+
+
+def print_run(run, strict: bool) -> int:
+    """The warnings (stderr) and the summary (stdout) of one run; returns the exit code: 3 when
+    `strict` and the verdict is unreliable, else 0."""
+    for w in warnings_of(run):
+        typer.echo(w, err=True)
+    typer.echo(summary_text(run))
+    return 3 if strict and run.verdict.get("level") == "unreliable" else 0
 
 
 def _solver_spread(r: dict) -> str | None:
