@@ -218,7 +218,7 @@ def test_full_disk_keeps_earlier_lines_and_resume_repairs_the_cut_line(tmp_path)
     with pytest.raises(InputError, match="--resume"):
         SessionWriter(tmp_path / "s")
     w2 = SessionWriter(tmp_path / "s", resume=True)
-    assert w2.resume_info["lines_before"] == 3 and w2.last_segment == 0
+    assert w2.resumed.lines_before == 3 and w2.last_segment == 0
     w2.robot_row(2.0, 9.0, [0.2] * 6, [0.0] * 6, 1, False, 9.0, 1)
     w2.close()
     d = read_robot_csv(tmp_path / "s" / "robot.csv")

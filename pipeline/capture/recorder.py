@@ -27,7 +27,7 @@ import os
 import signal
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -393,18 +393,19 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
         sess_board, sess_camera = _copy_inputs(writer, board_data, intrinsics)
         writer.open_files()
         writer.write_config(sess_board, setup, sess_camera, method)   # last: what it names exists
-        prior_clock = _prior_clock(writer) if writer.resume_info["resumed"] else []
+        prior_clock = _prior_clock(writer) if writer.resumed is not None else []
         rec = _Recorder(writer, trig, source, stall_s, frequency, clock)
-        writer.event(clock.time(), "resume" if writer.resume_info["resumed"] else "start",
-                     rec.filt.segment, f"robot={robot} camera={camera} trigger={trigger} "
-                                       f"{writer.resume_info}")
+        resumed = {"resumed": False} if writer.resumed is None else \
+            {"resumed": True, **asdict(writer.resumed)}
+        writer.event(clock.time(), "start" if writer.resumed is None else "resume",
+                     rec.filt.segment, f"robot={robot} camera={camera} trigger={trigger} {resumed}")
         if link.connect(connect_timeout_s, stop=stop):
             rec.link_up(robot)
             ended_by = _record(link, rec, duration_s, stop, on_status, status_every_s,
                                link_timeout_s, prior_clock)
         else:
             ended_by = stop() or "stop"
-            error = None if writer.resume_info["resumed"] else KeyboardInterrupt()
+            error = None if writer.resumed is not None else KeyboardInterrupt()
     except DiskFullError as exc:
         ended_by = "disk-full"
         error = InputError(f"disk full ({exc.strerror}); stopped after {writer.robot_lines} robot lines, "
@@ -420,7 +421,7 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
         fits = _close_session(writer, rec, prior_clock, ended_by, error, t_end)
         _signals_restore(old_handlers)     # after the close: a second Ctrl-C cannot cut it short
     if error is not None:
-        if isinstance(error, (RobotLinkError, KeyboardInterrupt)) and not writer.resume_info["resumed"] \
+        if isinstance(error, (RobotLinkError, KeyboardInterrupt)) and writer.resumed is None \
                 and (rec is None or rec.samples == 0):
             # Nothing was recorded: leave no half session behind that would block a retry.
             remove_empty_session(writer)

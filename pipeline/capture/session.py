@@ -28,6 +28,7 @@ import csv
 import errno
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,16 @@ ROBOT_HEADER = (["timestamp", "host_time"] + POSE_COLUMNS + SPEED_COLUMNS
                 + ["safety_status_bits", "stopped", "recv_time", "segment"])
 IMAGES_HEADER = ["image", "host_time"]
 EVENTS_HEADER = ["host_time", "event", "segment", "detail"]
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """What `--resume` found in the session: robot.csv's sample lines before this run, the last
+    segment they belong to, and the bytes of lines cut short that were removed, per file name."""
+
+    lines_before: int
+    last_segment: int
+    partial_bytes_removed: dict[str, int]
 
 
 class DiskFullError(OSError):
@@ -93,7 +104,7 @@ class SessionWriter:
         self.images_dir = self.dir / "images"
         self.opener, self.clock = opener, clock
         self.robot = self.images = self.events = None
-        self.resume_info: dict = {"resumed": False}
+        self.resumed: Resumed | None = None     # set when appending to an existing session
         if self.robot_path.exists() and not resume:
             raise InputError("a capture session is already here; pass --resume to append to it or "
                              "choose another -o folder", path=str(self.dir))
@@ -138,8 +149,7 @@ class SessionWriter:
             except (ValueError, IndexError):
                 raise InputError("cannot resume: last line is not a robot sample",
                                  path=str(self.robot_path), line=self.robot_lines + 1) from None
-        self.resume_info = {"resumed": True, "lines_before": self.robot_lines,
-                            "last_segment": self.last_segment, "partial_bytes_removed": removed}
+        self.resumed = Resumed(self.robot_lines, self.last_segment, removed)
 
     def _open(self, path: Path, header: list[str]):
         new = not path.exists() or path.stat().st_size == 0
