@@ -46,13 +46,11 @@ def run(application: typer.Typer, argv: list[str] | None) -> int:
     except (typer.Abort, KeyboardInterrupt):
         print("handeye: aborted", file=sys.stderr)
         code = 130
-    except typer.Exit as exc:
-        code = exc.exit_code
     except typer.TyperException as exc:  # usage errors: unknown command, bad option value
         show = getattr(exc, "show", None)
         show() if show else print(f"handeye: error: {exc}", file=sys.stderr)
         code = 2
-    else:
+    else:  # typer.Exit (and Ctrl-C inside a command, 130) arrive here as a returned exit code
         code = rv if isinstance(rv, int) else 0
     return code
 
