@@ -19,7 +19,7 @@ from pipeline.core.errors import InputError
 from .app import app
 from .options import (BootstrapOpt, FrameBaseOpt, FrameCameraOpt, FrameToolOpt, InvertedOpt, MethodOpt,
                       OffsetSOpt, PairByOpt, PolishOpt, RotationOpt, SeedOpt, SetupOpt, StrictOpt,
-                      UnitsOpt, bootstrap_override, frames_override, given)
+                      UnitsOpt, given)
 
 
 def _say(msg: str) -> None:
@@ -142,11 +142,11 @@ def calibrate_cmd(
         progress = sys.stderr.isatty()
     overrides = {
         "setup": setup, "method": method, "pair_by": pair_by, "camera": _resolved(camera),
-        "board": _resolved(board), "bootstrap": bootstrap_override(bootstrap, seed),
+        "board": _resolved(board), "bootstrap": given(count=bootstrap, seed=seed),
         "refine": False if no_refine else None, "polish": polish, "offset_s": offset_s,
         "robot_poses": given(units=units, rotation=rotation, inverted=inverted,
                              path=_resolved(robot_poses)),
-        "frames": frames_override(frame_base, frame_tool, frame_camera),
+        "frames": given(base=frame_base, tool=frame_tool, camera=frame_camera),
         "image_topic": image_topic, "robot_frames": robot_frames,
         "robot_pose_topic": robot_pose_topic, "camera_pose_topic": camera_pose_topic,
         "use_camera_info": camera_info}

@@ -15,7 +15,7 @@ import typer
 from .app import app
 from .options import (BootstrapOpt, FrameBaseOpt, FrameCameraOpt, FrameToolOpt, InvertedOpt, MethodOpt,
                       OffsetSOpt, PairByOpt, PolishOpt, RotationOpt, SeedOpt, SetupOpt, StrictOpt,
-                      UnitsOpt, bootstrap_override, frames_override)
+                      UnitsOpt, given)
 
 
 def _pose_file(path: Path, units, rotation, inverted, time_column=None) -> dict:
@@ -78,8 +78,8 @@ def solve(
         "image_times": None if image_times is None else str(image_times.resolve()),
         "image_time_pattern": image_time_pattern, "offset_s": offset_s, "max_gap_s": max_gap_s,
         "check_conventions": check, "camera_scale": camera_scale,
-        "bootstrap": bootstrap_override(bootstrap, seed),
-        "frames": frames_override(frame_base, frame_tool, frame_camera),
+        "bootstrap": given(count=bootstrap, seed=seed),
+        "frames": given(base=frame_base, tool=frame_tool, camera=frame_camera),
     }
     cfg = config_from_mapping({}, Path.cwd(), overrides=data)     # every value from the command line
     return print_run(run_calibration(cfg, Outputs(result=output.resolve())), strict)

@@ -1,7 +1,7 @@
 """The options several commands share, each declared once (an `Annotated` type a command uses as a
-parameter's annotation), and the config overrides made of them. Each flag means one thing in every
-command: `--no-refine` skips the reprojection refinement (config `refine`), `--polish/--no-polish`
-switches the least-squares polish on the pose chains (config `polish`)."""
+parameter's annotation), and `given`, which makes config overrides of them. Each flag means one
+thing in every command: `--no-refine` skips the reprojection refinement (config `refine`),
+`--polish/--no-polish` switches the least-squares polish on the pose chains (config `polish`)."""
 
 from pathlib import Path
 from typing import Annotated, Optional
@@ -23,13 +23,13 @@ OffsetSOpt = Annotated[Optional[float], typer.Option(
     "--offset-s", help="t_robot = t_cam + offset_s (default: estimated where pairing is by time).")]
 UnitsOpt = Annotated[Optional[str], typer.Option("--units", help="Robot file units: m | mm.")]
 RotationOpt = Annotated[Optional[str], typer.Option("--rotation", help="Robot file rotation form.")]
-InvertedOpt = Annotated[Optional[bool], typer.Option("--inverted/--not-inverted",
-                                                  help="The robot file holds T_tcp_base.")]
+InvertedOpt = Annotated[Optional[bool], typer.Option(
+    "--inverted/--not-inverted", help="The robot file holds T_tcp_base.")]
 BootstrapOpt = Annotated[Optional[int], typer.Option(
     "--bootstrap", help="Bootstrap re-solves (default 200; 0 = none).")]
 SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="Bootstrap seed.")]
-StrictOpt = Annotated[bool, typer.Option("--strict", help="Exit 3 when the verdict is unreliable "
-                                      "(always so in batch mode).")]
+StrictOpt = Annotated[bool, typer.Option(
+    "--strict", help="Exit 3 when the verdict is unreliable (always so in batch mode).")]
 
 # The setup of the data a command writes (`handeye capture`, `handeye simulate`).
 WrittenSetupOpt = Annotated[str, typer.Option("--setup", help="eye-in-hand | eye-to-hand.")]
@@ -44,22 +44,12 @@ FrameCameraOpt = Annotated[Optional[str], typer.Option(
 
 # Board photos: `handeye detect` and `handeye intrinsics`.
 BoardOpt = Annotated[Path, typer.Option("--board", "-b", help="Board YAML.")]
-WorkersOpt = Annotated[Optional[int], typer.Option("--workers", "-j",
-                                                help="Detection processes (default: all cores).")]
-NoCacheOpt = Annotated[bool, typer.Option("--no-cache",
-                                       help="Neither read nor write the detection cache.")]
+WorkersOpt = Annotated[Optional[int], typer.Option(
+    "--workers", "-j", help="Detection processes (default: all cores).")]
+NoCacheOpt = Annotated[bool, typer.Option(
+    "--no-cache", help="Neither read nor write the detection cache.")]
 
 
 def given(**values) -> dict | None:
     """The options given (not None) as a config mapping; None when none was given."""
     return {k: v for k, v in values.items() if v is not None} or None
-
-
-def bootstrap_override(count: int | None, seed: int | None) -> dict | None:
-    """--bootstrap and --seed as the `bootstrap` override."""
-    return given(count=count, seed=seed)
-
-
-def frames_override(base: str | None, tool: str | None, camera: str | None) -> dict | None:
-    """The --frame-* options as the `frames` override."""
-    return given(base=base, tool=tool, camera=camera)
