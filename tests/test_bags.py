@@ -522,15 +522,28 @@ def test_report_of_a_bag_run_shows_the_detectors_thumbnails(made, tmp_path):
         assert a.shape == b.shape and np.median(np.abs(a.astype(int) - b)) < 5
 
 
-def test_no_camera_info_on_the_command_line_is_the_config_key(tmp_path):
+def test_no_camera_info_on_the_command_line_is_the_config_key(tmp_path, monkeypatch):
     """`--no-camera-info` reaches the config as `use_camera_info: false` (intrinsics estimated)."""
-    from cli.cmd_calibrate import _single_config, _overrides
+    import pipeline.run.calibration as calibration
+    from cli.main import main
     from fixtures.bags import example_bag
 
     bag = example_bag(tmp_path / "b.bag", kind="ros1")
-    args = [None] * 13
     board = Path(__file__).resolve().parents[1] / "examples" / "eye_in_hand" / "board.yaml"
-    cfg = _single_config(bag, board, None, _overrides(*args, bag_options={"use_camera_info": False}))
+
+    def config_of(*options):
+        seen = []
+
+        def stop(cfg, *a, **k):
+            seen.append(cfg)
+            raise SystemExit
+
+        monkeypatch.setattr(calibration, "run_calibration", stop)
+        with pytest.raises(SystemExit):
+            main(["calibrate", str(bag), "--board", str(board), *options])
+        return seen[0]
+
+    cfg = config_of("--no-camera-info")
     assert cfg.use_camera_info is False
-    cfg = _single_config(bag, board, None, _overrides(*args, bag_options={"use_camera_info": None}))
+    cfg = config_of()
     assert cfg.use_camera_info is True
