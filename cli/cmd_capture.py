@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from .app import app
+from .options import WrittenSetupOpt
 
 
 @app.command("capture")
@@ -28,7 +29,7 @@ def capture(
     intrinsics: Optional[Path] = typer.Option(
         None, "--intrinsics", help="camera intrinsics (OpenCV or ROS YAML), copied into the session"),
     resume: bool = typer.Option(False, "--resume", help="append to an existing session"),
-    setup: str = typer.Option("eye-in-hand", "--setup", help="eye-in-hand | eye-to-hand"),
+    setup: WrittenSetupOpt = "eye-in-hand",
     method: Optional[str] = typer.Option(
         None, "--method", help="solver written into the session config; default: none named, so "
                                "calibrate takes its default solver path"),
@@ -77,10 +78,10 @@ def summary_line(s) -> str:
     else:
         window = f"{s.duration_s:.2f} s recorded" + (
             "" if s.requested_s is None else f" of the {s.requested_s:g} s requested")
-    gaps = sorted(s.gaps, key=lambda g: -g["gap_s"])
-    text = ", ".join(f"{g['kind']} {g['gap_s']:.2f}s" for g in gaps[:5]) or "none"
+    gaps = sorted(s.gaps, key=lambda g: -g.gap_s)
+    text = ", ".join(f"{g.kind} {g.gap_s:.2f}s" for g in gaps[:5]) or "none"
     if len(gaps) > 5:
-        text += f" and {len(gaps) - 5} more ({sum(g['gap_s'] for g in gaps):.2f}s in all)"
+        text += f" and {len(gaps) - 5} more ({sum(g.gap_s for g in gaps):.2f}s in all)"
     return (f"session {s.session}: {s.samples} samples written, covering {s.span_s:.2f} s of controller "
             f"time at {s.rate_hz:.0f} Hz ({share} of the {s.expected_ticks} controller ticks in the "
             f"{window}), {s.frames} frames, {s.segments} segment(s), gaps: {text}, safety stops: "

@@ -24,8 +24,11 @@ images.csv line, then renamed into place (an image never lacks its time).
 
 from __future__ import annotations
 
+import csv
 import errno
 import os
+import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +45,16 @@ ROBOT_HEADER = (["timestamp", "host_time"] + POSE_COLUMNS + SPEED_COLUMNS
                 + ["safety_status_bits", "stopped", "recv_time", "segment"])
 IMAGES_HEADER = ["image", "host_time"]
 EVENTS_HEADER = ["host_time", "event", "segment", "detail"]
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """What `--resume` found in the session: robot.csv's sample lines before this run, the last
+    segment they belong to, and the bytes of lines cut short that were removed, per file name."""
+
+    lines_before: int
+    last_segment: int
+    partial_bytes_removed: dict[str, int]
 
 
 class DiskFullError(OSError):
@@ -91,7 +104,7 @@ class SessionWriter:
         self.images_dir = self.dir / "images"
         self.opener, self.clock = opener, clock
         self.robot = self.images = self.events = None
-        self.resume_info: dict = {"resumed": False}
+        self.resumed: Resumed | None = None     # set when appending to an existing session
         if self.robot_path.exists() and not resume:
             raise InputError("a capture session is already here; pass --resume to append to it or "
                              "choose another -o folder", path=str(self.dir))
@@ -136,8 +149,7 @@ class SessionWriter:
             except (ValueError, IndexError):
                 raise InputError("cannot resume: last line is not a robot sample",
                                  path=str(self.robot_path), line=self.robot_lines + 1) from None
-        self.resume_info = {"resumed": True, "lines_before": self.robot_lines,
-                            "last_segment": self.last_segment, "partial_bytes_removed": removed}
+        self.resumed = Resumed(self.robot_lines, self.last_segment, removed)
 
     def _open(self, path: Path, header: list[str]):
         new = not path.exists() or path.stat().st_size == 0
@@ -178,7 +190,6 @@ class SessionWriter:
     def save_frame(self, frame: Frame, host_time: float) -> str:
         """The frame's file (under a hidden name), then its images.csv line, then the rename into
         images/: killed at any point, no image lacks its time. Returns the image's name."""
-        import shutil
         if frame.path is not None:
             name = frame.path.name
             if (self.images_dir / name).exists():
@@ -258,8 +269,8 @@ def remove_empty_session(writer: SessionWriter):
 
 
 def read_robot_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The session's robot.csv as columns (for tests and tools; the pipeline uses poses_io)."""
-    import csv
+    """The session's robot.csv as columns (for tests and tools; the pipeline reads it with
+    pipeline.poses)."""
     with open(path, encoding="utf-8", newline="") as fh:
         rows = list(csv.reader(fh))
     head, body = rows[0], rows[1:]
