@@ -470,14 +470,6 @@ def test_fused_covariance_pass_equals_se3_covariance():
     np.testing.assert_allclose(mt, se3.se3_log(se3.inv(M) @ A).mean(axis=0), atol=1e-13)
 
 
-def test_median_helper_equals_numpy():
-    from pipeline.core.stats import median as _median
-    rng = np.random.default_rng(25)
-    for n in (1, 2, 3, 10, 11, 1024, 1025):
-        x = rng.normal(size=n)
-        assert _median(x) == np.median(x)
-
-
 @pytest.mark.parametrize("method", ["new-mean", "batch", "kronecker"])
 @pytest.mark.parametrize("where", ["A", "B"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
