@@ -1,7 +1,7 @@
 """`handeye bench paper|association|speed|capture`: run a benchmark, print its tables, write CSV + PNG.
 
 Wiring only: the benchmarks live in pipeline/bench/ (pure cores + file shells). numpy, matplotlib
-and OpenCV are imported inside the command bodies so `handeye --help` stays instant.
+(optional: the `bench` extra) and OpenCV are imported inside the command bodies so `handeye --help` stays instant.
 """
 
 from __future__ import annotations
@@ -102,6 +102,8 @@ def _style(cell: str) -> str:
 def _written(w) -> None:
     for p in (*w.csv, *w.png):
         typer.echo(f"wrote {p}")
+    for note in w.notes:
+        typer.echo(note)
 
 
 def _progress(label: str):

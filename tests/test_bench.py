@@ -6,17 +6,20 @@ from __future__ import annotations
 
 import csv
 import math
+import sys
 from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from pipeline.bench import Table, call_solver, errors_of, split_label
+from pipeline.bench import PLOTS_SKIPPED, Table, call_solver, errors_of, pyplot, split_label
 from pipeline.bench.data import PaperDataConfig, make_paper_data, sample_twists, trial_rng
 from pipeline.core.se3 import rotation_error_deg, translation_error_mm
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# matplotlib is the optional `bench` extra: without it the plots are skipped with a note.
+HAVE_MATPLOTLIB = pyplot() is not None
 
 
 def _csv_header(path):
@@ -140,6 +143,7 @@ def test_paper_core_and_files(tmp_path):
     assert all(math.isfinite(float(r["time_ms"])) for r in rows)
     for p in w.png:
         assert p.read_bytes()[:8] == PNG_MAGIC
+    assert bool(w.png) == HAVE_MATPLOTLIB and bool(w.notes) != HAVE_MATPLOTLIB
     assert not list((tmp_path / "p").glob("*.tmp"))
 
 
@@ -272,7 +276,8 @@ def test_speed_core(tmp_path):
     write_speed(res, tmp_path)
     assert _csv_header(tmp_path / "speed.csv") == list(CSV_COLUMNS)
     assert _csv_header(tmp_path / "speed_targets.csv") == list(TARGET_COLUMNS)
-    assert (tmp_path / "speed.png").read_bytes()[:8] == PNG_MAGIC
+    if HAVE_MATPLOTLIB:
+        assert (tmp_path / "speed.png").read_bytes()[:8] == PNG_MAGIC
 
 
 # ---------------------------------------------------------------------------------------- CLI
@@ -287,9 +292,23 @@ def test_cli_paper_quick(tmp_path):
                                  "new-mean,batch,kronecker", "-o", str(out)])
     assert r.exit_code == 0, r.output
     assert "paper" in r.output and "5.61" in r.output
-    assert (out / "paper.csv").exists() and (out / "paper.png").exists()
+    assert (out / "paper.csv").exists() and (out / "paper.png").exists() == HAVE_MATPLOTLIB
     assert {row["method"] for row in _csv_rows(out / "paper.csv")} == {"new-mean", "batch",
                                                                         "kronecker"}
+
+
+def test_without_matplotlib_the_tables_and_csv_come_and_one_line_says_so(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)       # import matplotlib -> ImportError
+    out = tmp_path / "paper"
+    r = CliRunner().invoke(app, ["bench", "paper", "--quick", "--trials", "1", "--methods",
+                                 "new-mean,kronecker", "--plain", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "paper experiment" in r.output and PLOTS_SKIPPED in r.output
+    assert (out / "paper.csv").exists() and not (out / "paper.png").exists()
 
 
 def test_cli_association_and_speed_quick(tmp_path):

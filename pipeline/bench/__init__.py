@@ -17,7 +17,7 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -185,28 +185,41 @@ def write_csv(path: Path | str, rows: Sequence[dict], columns: Sequence[str]) ->
     return path
 
 
-def save_figure(fig, path: Path | str) -> Path:
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    tmp = _atomic_target(path)
-    try:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
+PLOTS_SKIPPED = "plots skipped: matplotlib is not installed (pip install 'handeye[bench]')"
 
 
 def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display needed)."""
-    import matplotlib
+    """matplotlib.pyplot on the Agg backend (no display needed); None where matplotlib is missing
+    (it is the optional `bench` extra)."""
+    try:
+        import matplotlib
+    except ImportError:
+        return None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
+
+
+def save_plots(*plots: tuple[Callable, Path]) -> tuple[tuple[Path, ...], tuple[str, ...]]:
+    """Draw each `(draw(plt) -> figure, path)` and save it as PNG atomically: `(paths, notes)`;
+    no paths and the note PLOTS_SKIPPED where matplotlib is not installed."""
+    plt = pyplot()
+    if plt is None:
+        return (), (PLOTS_SKIPPED,)
+    paths = []
+    for draw, path in plots:
+        fig = draw(plt)
+        path = Path(path)
+        tmp = _atomic_target(path)
+        try:
+            fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+            os.replace(tmp, path)
+        finally:
+            plt.close(fig)
+            if tmp.exists():
+                tmp.unlink()
+        paths.append(path)
+    return tuple(paths), ()
 
 
 @dataclass(frozen=True)
@@ -215,4 +228,4 @@ class Written:
 
     csv: tuple[Path, ...] = ()
     png: tuple[Path, ...] = ()
-    extra: dict = field(default_factory=dict)
+    notes: tuple[str, ...] = ()

@@ -26,11 +26,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import partial
+from pathlib import Path
 
 import numpy as np
 
 from . import (OPENCV_LABELS, OPENCV_NOTE, SolveFn, Table, Written, available_methods, call_solver, default_solver, errors_of,
-               fmt, is_correspondence_free, nanmedian, pyplot, save_figure, write_csv)
+               fmt, is_correspondence_free, nanmedian, save_plots, write_csv)
 from .data import PaperDataConfig, make_paper_data, trial_rng
 
 PERTURBATIONS = ("shuffle", "shift", "drop")
@@ -378,7 +380,6 @@ def _stream_solve_note(r: dict) -> str:
 def write_stream_csv(folder, s) -> tuple:
     """robot.csv and camera.csv (`timestamp,x,y,z,rx,ry,rz`, metres, rotation vectors, each on its
     own clock) of a pipeline.sim.streams StreamSet in `folder` -> (robot path, camera path)."""
-    from pathlib import Path
 
     from scipy.spatial.transform import Rotation
 
@@ -407,7 +408,6 @@ def time_stream_solve(seed: int = 0, robot_hz: float = 500.0, cam_hz: float = 60
     import sys
     import tempfile
     import time
-    from pathlib import Path
 
     import yaml
 
@@ -566,8 +566,7 @@ def _async_notes(res: AssociationResult, s: dict) -> list[str]:
     ]
 
 
-def plot_association(res: AssociationResult):
-    plt = pyplot()
+def plot_association(res: AssociationResult, plt):
     cfg = res.config
     fig, axes = plt.subplots(3, 2, figsize=(12, 12), layout="constrained")
     for i, pert in enumerate(PERTURBATIONS):
@@ -590,8 +589,7 @@ def plot_association(res: AssociationResult):
     return fig
 
 
-def plot_async(res: AssociationResult):
-    plt = pyplot()
+def plot_async(res: AssociationResult, plt):
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), layout="constrained")
     rs = [r for r in res.async_rows if r["status"] == "ok"]
     for ch in sorted({r["camera_hz"] for r in rs}):
@@ -615,13 +613,12 @@ def plot_async(res: AssociationResult):
 
 
 def write_association(res: AssociationResult, out_dir) -> Written:
-    from pathlib import Path
-
     out = Path(out_dir)
     csvs = [write_csv(out / "association.csv", res.rows, CSV_COLUMNS)]
-    pngs = [save_figure(plot_association(res), out / "association.png")]
+    plots = [(partial(plot_association, res), out / "association.png")]
     if res.async_rows is not None:
         csvs.append(write_csv(out / "association_async.csv", res.async_rows, ASYNC_COLUMNS))
         if any(r["status"] == "ok" for r in res.async_rows):
-            pngs.append(save_figure(plot_async(res), out / "association_async.png"))
-    return Written(csv=tuple(csvs), png=tuple(pngs))
+            plots.append((partial(plot_async, res), out / "association_async.png"))
+    png, notes = save_plots(*plots)
+    return Written(csv=tuple(csvs), png=png, notes=notes)

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, partial
+from pathlib import Path
 
 import numpy as np
 
 from . import (OPENCV_LABELS, OPENCV_NOTE, SolveFn, Table, Written, call_solver, default_solver, errors_of, fmt,
-               machine_load, nanmedian, pyplot, save_figure, write_csv)
+               machine_load, nanmedian, save_plots, write_csv)
 from .data import DISTRIBUTIONS, PaperDataConfig, make_paper_data, trial_rng
 
 DEFAULT_FRACTIONS = (0.01, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
@@ -270,10 +271,9 @@ def verdicts(res: PaperResult, dist: str, frac: float, nm: str) -> list[str]:
     return out
 
 
-def plot_paper(res: PaperResult):
+def plot_paper(res: PaperResult, plt):
     """Figure: rows = distributions, columns = rotation error, translation error, time; medians
     with the 25-75% band, versus the share of the samples."""
-    plt = pyplot()
     cfg = res.config
     nd = len(cfg.distributions)
     fig, axes = plt.subplots(nd, 3, figsize=(15, 4.2 * nd), squeeze=False, layout="constrained")
@@ -307,10 +307,8 @@ def plot_paper(res: PaperResult):
 
 
 def write_paper(res: PaperResult, out_dir) -> Written:
-    from pathlib import Path
-
     out = Path(out_dir)
     c1 = write_csv(out / "paper.csv", res.rows, CSV_COLUMNS)
     c2 = write_csv(out / "paper_summary.csv", res.summary(), SUMMARY_COLUMNS)
-    p1 = save_figure(plot_paper(res), out / "paper.png")
-    return Written(csv=(c1, c2), png=(p1,))
+    png, notes = save_plots((partial(plot_paper, res), out / "paper.png"))
+    return Written(csv=(c1, c2), png=png, notes=notes)

@@ -16,11 +16,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
 
 import numpy as np
 
 from . import (SolveFn, Table, Written, available_methods, call_solver, default_solver, fmt,
-               machine_load, pyplot, save_figure, write_csv)
+               machine_load, save_plots, write_csv)
 from .data import PaperDataConfig, make_paper_data, trial_rng
 
 OPENCV_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
@@ -261,8 +263,7 @@ def speed_tables(res: SpeedResult) -> list[Table]:
     return [t1, t2, t3]
 
 
-def plot_speed(res: SpeedResult):
-    plt = pyplot()
+def plot_speed(res: SpeedResult, plt):
     fig, axes = plt.subplots(1, 2, figsize=(13, 5), layout="constrained")
     for kind, ax, title in (("solve", axes[0], "solve_axxb"), ("mean", axes[1], "means alone")):
         methods = sorted({s["method"] for s in res.summary() if s["kind"] == kind},
@@ -286,11 +287,9 @@ def plot_speed(res: SpeedResult):
 
 
 def write_speed(res: SpeedResult, out_dir) -> Written:
-    from pathlib import Path
-
     out = Path(out_dir)
     c1 = write_csv(out / "speed.csv", res.rows, CSV_COLUMNS)
     c2 = write_csv(out / "speed_summary.csv", res.summary(), SUMMARY_COLUMNS)
     c3 = write_csv(out / "speed_targets.csv", res.targets, TARGET_COLUMNS)
-    p = save_figure(plot_speed(res), out / "speed.png")
-    return Written(csv=(c1, c2, c3), png=(p,))
+    png, notes = save_plots((partial(plot_speed, res), out / "speed.png"))
+    return Written(csv=(c1, c2, c3), png=png, notes=notes)
