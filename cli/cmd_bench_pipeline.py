@@ -1,6 +1,7 @@
 """`handeye bench pipeline`: the whole `handeye calibrate` against the bare OpenCV calls it needs.
 
-Wiring and formatting only: the benchmark is pipeline.pipeline_bench.  No numpy/cv2 at import time
+Wiring and formatting only: the benchmarks are pipeline.bench.pipeline, pipeline.bench.fresh
+and pipeline.bench.stages.  No numpy/cv2 at import time
 (`handeye --help` stays instant).
 """
 

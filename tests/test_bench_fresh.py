@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from pipeline.bench import fresh
+from pipeline.bench.children import child_env
 
 
 def _run(h, b, b1, code=0):
@@ -38,9 +39,9 @@ def test_a_failed_run_fails_the_target():
 def test_the_bare_script_gets_the_users_blas_setting(monkeypatch):
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
     monkeypatch.setenv("HANDEYE_OPENBLAS_DEFAULTED", "1")      # set by handeye, not the user
-    assert "OPENBLAS_NUM_THREADS" not in fresh.child_env()
+    assert "OPENBLAS_NUM_THREADS" not in child_env()
     monkeypatch.delenv("HANDEYE_OPENBLAS_DEFAULTED")
-    assert fresh.child_env()["OPENBLAS_NUM_THREADS"] == "1"    # the user's own choice is kept
+    assert child_env()["OPENBLAS_NUM_THREADS"] == "1"    # the user's own choice is kept
 
 
 @pytest.mark.parametrize("given, expected", [(None, "1 1"), ("3", "3 None")])

@@ -8,6 +8,7 @@ import json
 import numpy as np
 
 from pipeline.bench import pipeline as pb
+from pipeline.bench.data import ensure_dataset
 
 
 def test_bench_core_reports_every_part(tmp_path):
@@ -16,7 +17,7 @@ def test_bench_core_reports_every_part(tmp_path):
     ds = tmp_path / "dataset"
     assert len(list((ds / "images").glob("*.png"))) == 6
     mtime = (ds / "images" / sorted(p.name for p in (ds / "images").glob("*.png"))[0]).stat().st_mtime
-    assert pb.ensure_dataset(tmp_path, n=6, size=(640, 400)) == ds
+    assert ensure_dataset(tmp_path, n=6, size=(640, 400)) == ds
     assert (ds / "images" / sorted(p.name for p in (ds / "images").glob("*.png"))[0]).stat().st_mtime == mtime
     # (a) the bare calls found the board in every view.
     b = s["bare_s"]
@@ -30,7 +31,7 @@ def test_bench_core_reports_every_part(tmp_path):
     assert s["pipeline_s"] >= sum(s["stages_s"].values()) - 1e-6 and s["other_s"] >= -1e-6
     assert np.isclose(s["ratio"], s["pipeline_s"] / b["total_s"])
     assert s["pass_ratio"] == (s["ratio"] <= 1.5)
-    assert s["ratio_without_pool_startup"] <= s["ratio"] and s["pool_startup_s"] > 0
+    assert s["ratio"] <= s["ratio_with_pool_startup"] and s["pool_startup_s"] > 0
     # The warm rerun repeated no stage.
     assert set(s["warm_events"].values()) == {"reused"} and s["cold_vs_warm"] > 0
     assert s["help_s"] > 0 and s["pass_help"] == (s["help_s"] < 0.3)
@@ -60,7 +61,7 @@ def test_summary_is_pure_and_takes_medians():
     assert s["bare_s"]["total_s"] == 2.11 and s["pipeline_s"] == 4.0
     assert s["stages_s"] == {"detect": 2.0, "solve": 1.0} and s["other_s"] == 1.0
     assert np.isclose(s["ratio"], 4.0 / 2.11) and not s["pass_ratio"]
-    assert np.isclose(s["ratio_without_pool_startup"], 3.5 / 2.11)
+    assert np.isclose(s["ratio_with_pool_startup"], 4.5 / 2.11)
     assert s["help_s"] == 0.25 and s["pass_help"] and np.isclose(s["cold_vs_warm"], 40.0)
 
 

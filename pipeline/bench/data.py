@@ -20,16 +20,27 @@ Paper cloud (`PaperDataConfig`, `make_paper_data`):
 
 Asynchronous robot/camera streams come from pipeline.sim.streams (the association benchmark's
 time-offset section).
+
+Image sets for `handeye bench pipeline` (`bench_configs`): the committed eye-in-hand example and a
+set rendered by pipeline.sim.simulate (`ensure_dataset`, made once and kept in the output folder).
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import shutil
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from pipeline.core.errors import InputError
+from pipeline.core.fileio import write_text_atomic
 from pipeline.core.se3 import inv, make_T, se3_exp, so3_exp
+from pipeline.core.setup import Setup
+from pipeline.sim.simulate import default_camera, simulate_dataset
 
 DISTRIBUTIONS = ("normal", "uniform")
 
@@ -176,3 +187,46 @@ def trial_rng(seed: int, *keys: int) -> np.random.Generator:
     """An independent, reproducible generator for one (seed, key...) combination."""
     return np.random.default_rng([int(seed)] + [int(k) for k in keys])
 
+
+
+# ------------------------------------------------------------------------------ image sets
+
+def ensure_dataset(out_dir: str | os.PathLike, n: int = 30, size: tuple[int, int] = (1280, 720),
+                   seed: int = 0) -> Path:
+    """The rendered set in `out_dir/dataset` (made once; remade when n, size or seed differ)."""
+    d = Path(out_dir) / "dataset"
+    meta = {"n": int(n), "size": [int(size[0]), int(size[1])], "seed": int(seed)}
+    mp = d / "bench_meta.json"
+    try:
+        ok = (json.loads(mp.read_text()) == meta and (d / "config.yaml").is_file()
+              and len(list((d / "images").glob("*.png"))) == n)
+    except (OSError, ValueError):
+        ok = False
+    if not ok:
+        if d.exists():
+            shutil.rmtree(d)
+        simulate_dataset(d, seed=seed, setup=Setup.EYE_IN_HAND, n=n, render=True,
+                         camera=default_camera(int(size[0]), int(size[1])), config_camera=False)
+        write_text_atomic(mp, json.dumps(meta))
+    return d
+
+
+def example_config() -> Path | None:
+    """The committed eye-in-hand example's config, where the repository is at hand."""
+    p = Path(__file__).resolve().parents[2] / "examples" / "eye_in_hand" / "config.yaml"
+    return p if p.is_file() else None
+
+
+def bench_configs(out_dir: str | os.PathLike, which: str = "both", n: int = 30) -> dict:
+    """{set name: config path} of the sets `--set` chooses: the committed example and/or the
+    rendered set (n views 1280x720, rendered into out_dir once and reused)."""
+    sets = {}
+    if which in ("example", "both"):
+        cfg = example_config()
+        if cfg is None:
+            raise InputError("the committed example (examples/eye_in_hand/config.yaml) is not here; "
+                             "run from a checkout or use --set rendered", field="--set")
+        sets["example"] = cfg
+    if which in ("rendered", "both"):
+        sets["rendered"] = ensure_dataset(Path(out_dir), n=n) / "config.yaml"
+    return sets

@@ -13,8 +13,7 @@ runs its own OpenBLAS on one thread, which a user's plain script does not), repo
 ratio; the target is judged against the bare script as a user runs it.
 
 Before the pairs, one discarded run of each warms the page cache and writes the byte-code caches
-(with `PYTHONDONTWRITEBYTECODE` unset for the children: a pip install compiles byte code when it
-installs, so a user never pays compilation after the first run).
+(pipeline.bench.children runs the children).
 
 The pure parts (`summarise_fresh`, `format_fresh`) take and return plain data; `run_fresh` is the
 shell.
@@ -22,78 +21,26 @@ shell.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import statistics
-import subprocess
 import sys
-import time
 from pathlib import Path
+
+from pipeline.bench.children import become_subreaper, child_env, handeye_command, timed
+from pipeline.bench.data import bench_configs
+from pipeline.core.fileio import write_text_atomic
 
 BARE_SCRIPT = Path(__file__).with_name("bare_script.py")
 TARGETS = {"example": 1.5, "rendered": 1.3, "help_cpu_s": 0.15}
-
-
-def _become_subreaper() -> bool:
-    """Make orphaned descendants (pool workers, forkservers) this process's children, so their
-    CPU time is collected by `wait` and shows in RUSAGE_CHILDREN (Linux only)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(36, 1, 0, 0, 0) == 0          # PR_SET_CHILD_SUBREAPER
-    except (OSError, AttributeError):
-        return False
-
-
-def _reap_all() -> None:
-    while True:
-        try:
-            pid, _ = os.waitpid(-1, 0)
-        except ChildProcessError:
-            return
-        if pid == 0:
-            return
-
-
-def timed(cmd: list[str], env: dict) -> dict:
-    """CPU and wall seconds of one fresh process tree running `cmd`, and its exit code."""
-    import resource
-
-    _reap_all()
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, check=False)
-    wall = time.perf_counter() - t0
-    _reap_all()
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    return {"cpu_s": cpu, "wall_s": wall, "returncode": p.returncode}
-
-
-def handeye_command() -> list[str]:
-    """What the `handeye` console script runs, for the code this module belongs to (an installed
-    script may point at another checkout; a launcher shim would add its own start-up)."""
-    return [sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main())"]
-
-
-def child_env() -> dict:
-    """The environment of the timed children: the user's own (the command line's one-BLAS-thread
-    default, which handeye sets for itself, is not handed to the bare script)."""
-    env = dict(os.environ)
-    env.pop("PYTHONDONTWRITEBYTECODE", None)
-    if env.pop("HANDEYE_OPENBLAS_DEFAULTED", None):
-        env.pop("OPENBLAS_NUM_THREADS", None)
-    root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return env
 
 
 def run_pairs(config: Path, out_dir: Path, pairs: int = 5, help_runs: int = 5, echo=None) -> dict:
     """`pairs` interleaved (handeye calibrate, bare script) runs on `config`, plus `--help` runs;
     the raw figures."""
     say = echo or (lambda m: None)
-    subreaper = _become_subreaper()
+    subreaper = become_subreaper()
     env = child_env()
     out_dir.mkdir(parents=True, exist_ok=True)
 
@@ -169,37 +116,9 @@ def format_fresh(s: dict) -> str:
     return "\n".join(L)
 
 
-def example_config() -> Path | None:
-    """The committed eye-in-hand example's config, where the repository is at hand."""
-    p = Path(__file__).resolve().parents[2] / "examples" / "eye_in_hand" / "config.yaml"
-    return p if p.is_file() else None
-
-
-def bench_configs(out_dir: str | os.PathLike, which: str = "both", n: int = 30) -> dict:
-    """{set name: config path} of the sets `--set` chooses: the committed example and/or the
-    rendered set (n views 1280x720, rendered into out_dir once and reused)."""
-    from pipeline.bench.pipeline import ensure_dataset
-    from pipeline.core.errors import InputError
-
-    sets = {}
-    if which in ("example", "both"):
-        cfg = example_config()
-        if cfg is None:
-            raise InputError("the committed example (examples/eye_in_hand/config.yaml) is not here; "
-                             "run from a checkout or use --set rendered", field="--set")
-        sets["example"] = cfg
-    if which in ("rendered", "both"):
-        sets["rendered"] = ensure_dataset(Path(out_dir), n=n) / "config.yaml"
-    return sets
-
-
 def run_fresh(out_dir: str | os.PathLike, which: str = "both", pairs: int = 5, n: int = 30,
               echo=None) -> dict:
     """The example set and/or the rendered set (n views 1280x720); writes bench_fresh.json."""
-    import json
-
-    from pipeline.core.fileio import write_text_atomic
-
     out = Path(out_dir)
     result = {name: summarise_fresh(run_pairs(cfg, out / name, pairs, echo=echo), TARGETS[name])
               for name, cfg in bench_configs(out, which, n).items()}
