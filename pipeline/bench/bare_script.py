@@ -6,17 +6,21 @@ images folder and robot pose file (CSV with a header: image, x, y, z, rx, ry, rz
 radians, as the rendered sets write them), decodes every image, detects the ChArUco board, calibrates
 the camera, solves PnP per view, runs `cv2.calibrateHandEye` (Park) and writes the answer as YAML.
 It imports only cv2, numpy and yaml (this module imports nothing else from the project), so its
-process cost is the floor that `handeye calibrate` is measured against.
+process cost is the floor that `handeye calibrate` is measured against.  With `--times` it prints
+the CPU seconds of its own steps as JSON (`handeye bench pipeline --fresh-process --stages`).
 """
 
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-import yaml
+T_START = time.process_time()           # the interpreter's own start-up
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
+T_IMPORTS = time.process_time() - T_START
 
 
 def _board(spec: dict):
@@ -33,8 +37,11 @@ def _robot_poses(path: Path) -> dict[str, np.ndarray]:
     return {Path(r[0]).stem: np.array([float(v) for v in r[1:7]]) for r in rows}
 
 
-def main(config_path: str, out_path: str) -> None:
-    """Decode, detect, calibrate, PnP, hand-eye, write: the bare job."""
+def main(config_path: str, out_path: str) -> dict:
+    """Decode, detect, calibrate, PnP, hand-eye, write: the bare job.  Returns the CPU seconds of
+    each OpenCV call it makes (`calls`, summed over the images) and of the whole (`main`)."""
+    calls = dict.fromkeys(("imread", "calibrateCamera", "solvePnP", "calibrateHandEye"), 0.0)
+    t_main = time.process_time()
     cfg_file = Path(config_path)
     cfg = yaml.safe_load(cfg_file.read_text())
     base = cfg_file.parent
@@ -46,7 +53,9 @@ def main(config_path: str, out_path: str) -> None:
     robot = _robot_poses(base / robot_file)
     names, objs, imgs, size = [], [], [], None
     for p in sorted((base / cfg["images"]).iterdir()):
+        c0 = time.process_time()
         img = cv2.imread(str(p))
+        calls["imread"] += time.process_time() - c0
         if img is None:
             continue
         size = (img.shape[1], img.shape[0])
@@ -55,21 +64,36 @@ def main(config_path: str, out_path: str) -> None:
             names.append(p.stem)
             objs.append(corners3d[ci.ravel()])
             imgs.append(cc.reshape(-1, 1, 2).astype(np.float32))
+    c0 = time.process_time()
     rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None)
+    calls["calibrateCamera"] = time.process_time() - c0
     R_t2b, t_t2b, R_b2c, t_b2c = [], [], [], []
     for name, o, i in zip(names, objs, imgs):
+        c0 = time.process_time()
         _, rvec, tvec = cv2.solvePnP(o, i, K, dist)
+        calls["solvePnP"] += time.process_time() - c0
         R_b2c.append(cv2.Rodrigues(rvec)[0])
         t_b2c.append(tvec)
         pose = robot[name]
         R_t2b.append(cv2.Rodrigues(pose[3:6])[0])
         t_t2b.append(pose[:3].reshape(3, 1))
+    c0 = time.process_time()
     R, t = cv2.calibrateHandEye(R_t2b, t_t2b, R_b2c, t_b2c, method=cv2.CALIB_HAND_EYE_PARK)
+    calls["calibrateHandEye"] = time.process_time() - c0
     X = np.eye(4)
     X[:3, :3], X[:3, 3] = R, t.ravel()
     Path(out_path).write_text(yaml.safe_dump({"T_tcp_cam": X.tolist(), "rms_px": float(rms),
                                               "K": K.tolist(), "views": len(names)}))
+    spent = time.process_time() - t_main
+    return {"calls": calls, "main": spent, "detect_and_rest": spent - sum(calls.values())}
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    times = main(sys.argv[1], sys.argv[2])
+    if "--times" in sys.argv[3:]:
+        import json
+        import resource
+
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        print(json.dumps({"interpreter": T_START, "imports": T_IMPORTS, **times,
+                          "process_cpu": ru.ru_utime + ru.ru_stime}))
