@@ -10,7 +10,7 @@ from pipeline.core.errors import SyncError
 from pipeline.associate.pair_check import check_pairing, screw_invariants
 from pipeline.sim.simulate import perturb, simulate_poses
 from pipeline.sim.streams import simulate_streams
-from pipeline.associate.timesync import pair_at_offset
+from pipeline.associate.at_offset import pair_at_offset
 
 from fixtures.datasets import DATASETS
 

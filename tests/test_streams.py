@@ -5,7 +5,7 @@ import pytest
 
 from pipeline.core import se3
 from pipeline.sim.streams import StreamSet, simulate_streams, ur_forward
-from pipeline.associate.timesync import pair_at_offset
+from pipeline.associate.at_offset import pair_at_offset
 
 
 def test_ur5_zero_configuration_matches_published_kinematics():

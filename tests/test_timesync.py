@@ -6,10 +6,12 @@ import pytest
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
 from pipeline.sim.streams import simulate_streams
+from pipeline.associate.at_offset import motion_residuals, pair_at_offset, smooth_poses
+from pipeline.associate.interpolate import interpolate_poses
 from pipeline.associate.timesync import (OffsetEstimate, angular_speed, coarse_offset,
-                                         estimate_offset, evaluate_on_streams, interpolate_poses,
-                                         lag_pairs, motion_residuals, pair_at_offset,
-                                         robot_at_rest, smooth_poses)
+                                         estimate_offset, robot_at_rest)
+from pipeline.bench.association import evaluate_on_streams
+from pipeline.core.motion import lag_pairs
 
 # The acceptance set: (seed, robot_hz, cam_hz, offset_s, jitter_s, setup, trajectory).  Rates,
 # offsets 0-200 ms, jitter up to 5 ms and 10 % dropped frames as issue 4 asks.

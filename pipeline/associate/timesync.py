@@ -1,8 +1,9 @@
 """Clock offset between a robot pose stream and a camera board-pose stream, and X with it.
 
 Convention (docs/solvers.md, section 9): `t_robot = t_cam + offset_s`; the robot stream is sampled
-at camera stamps plus the offset.  Frames and units (docs/conventions.md): `robot_T` holds
-`T_base_tcp`, `cam_T` holds `T_cam_board`, metres, radians, seconds.  Eye-in-hand `X = T_tcp_cam`,
+at camera stamps plus the offset (pipeline.associate.at_offset).  Frames and units
+(docs/conventions.md): robot poses `T_base_tcp`, board poses `T_cam_board`, metres, radians,
+seconds.  Eye-in-hand `X = T_tcp_cam`,
 `A_ij = inv(T_base_tcp[j]) @ T_base_tcp[i]`, `B_ij = T_cam_board[j] @ inv(T_cam_board[i])`,
 `A X = X B`; eye-to-hand `X = T_base_cam`, the same with `T_base_tcp` replaced by its inverse.
 
@@ -25,9 +26,9 @@ otherwise enter through the slope of the interpolation.  The correspondence-free
 as a cross-check of X that does not rely on the estimate.  Images taken while the robot stands
 still need no offset at all (`robot_at_rest`).
 
-Measured on seeded streams (see the tests and `evaluate_on_streams`, which `handeye bench
-association` runs): the acceptance tests pin median offset error <= 1 ms and hand-eye error
-within 1.2x of the same data paired with the true offset.
+Measured on seeded streams (the tests, through pipeline.bench.association.evaluate_on_streams,
+and `handeye bench association`): the acceptance tests pin median offset error <= 1 ms and
+hand-eye error within 1.2x of the same data paired with the true offset.
 
 Pure core: no I/O, no printing.
 """
@@ -37,15 +38,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import least_squares
 
+from pipeline.associate.at_offset import (LagProblem, motion_residuals, pair_at_offset,
+                                          robust_sigma,
+                                          smooth_poses, solve_at_offset, window_mask)
 from pipeline.associate.dedup import robot_speed
-from pipeline.associate.interpolate import default_max_gap_s, interpolate_poses
-from pipeline.associate.pair_check import screw_invariants
 from pipeline.core import se3
 from pipeline.core.errors import SyncError
 from pipeline.core.motion import camera_motions, lag_pairs, robot_motions
-from pipeline.core.setup import SETUPS, robot_side
-from pipeline.solve.axxb import solve_axxb
+from pipeline.core.setup import Setup
 from pipeline.solve.motions import observability
 
 
@@ -68,13 +70,13 @@ class OffsetEstimate:
     refined_offset_s: float
     gap_s: float
     X: np.ndarray
-    setup: str
+    setup: Setup
     method: str
     diagnostics: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.setup not in SETUPS:
-            raise ValueError(f"setup must be one of {SETUPS}, got {self.setup!r}")
+        if not isinstance(self.setup, Setup):
+            raise ValueError(f"setup must be a Setup, got {self.setup!r}")
         if not np.isfinite(self.offset_s) or not np.isfinite(self.coarse_offset_s):
             raise ValueError("offsets must be finite")
         lo, hi = self.ci_s
@@ -87,66 +89,6 @@ class OffsetEstimate:
 def _sync_error(message: str, **figures) -> SyncError:
     """SyncError carrying the figures that show why (appended to its one line)."""
     return SyncError(message, figures)
-
-
-# ------------------------------------------------------------------------------- interpolation
-
-def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.ndarray:
-    """Symmetric moving average of a high-rate pose stream over +-half_window_s (no time shift).
-
-    Rotations are averaged in the tangent space of each centre sample, translations linearly; near
-    the ends the window shrinks symmetrically, so no sample is moved in time.  Encoder noise of the
-    robot would otherwise enter the offset through the slope of the interpolation.
-    """
-    T = np.asarray(T, dtype=float)
-    t_s = np.asarray(t_s, dtype=float)
-    n = len(T)
-    if half_window_s <= 0 or n < 3:
-        return T.copy()
-    w = int(np.floor(half_window_s / float(np.median(np.diff(t_s)))))
-    if w < 1:
-        return T.copy()
-    idx = np.arange(n)
-    R = T[:, :3, :3]
-    acc_w = np.zeros((n, 3))
-    acc_t = T[:, :3, 3].copy()
-    cnt = np.ones(n)
-    alive = np.ones(n, dtype=bool)
-    tol = 1.01 * half_window_s
-    for k in range(1, w + 1):
-        # Samples k before and k after enter together, and only while both lie within the time
-        # window (a gap in the log stops the window on both sides), so the average stays centred.
-        lo, hi = np.clip(idx - k, 0, n - 1), np.clip(idx + k, 0, n - 1)
-        alive &= (idx - k >= 0) & (idx + k <= n - 1) & (t_s[hi] - t_s <= tol) & (t_s - t_s[lo] <= tol)
-        a = alive[:, None]
-        Rt = np.swapaxes(R, -1, -2)
-        acc_w += np.where(a, se3.so3_log(Rt @ R[lo]) + se3.so3_log(Rt @ R[hi]), 0.0)
-        acc_t += np.where(a, T[lo, :3, 3] + T[hi, :3, 3], 0.0)
-        cnt += 2.0 * alive
-    return se3.make_T(R @ se3.so3_exp(acc_w / cnt[:, None]), acc_t / cnt[:, None])
-
-
-def pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s: float, max_gap_s: float | None = None):
-    """Robot poses `T_base_tcp` at camera stamps + offset: `(T (m, 4, 4), valid (m,))`."""
-    it = interpolate_poses(robot_T, robot_t_s, np.asarray(cam_t_s, float) + offset_s, max_gap_s)
-    return it.T, it.keep
-
-
-# ---------------------------------------------------------------------------------- motions
-
-def motion_residuals(X: np.ndarray, A: np.ndarray, B: np.ndarray):
-    """AX = XB residuals per motion: rotation `log(R_A R_X R_B^T R_X^T)` (rad) and translation
-    `R_A t_X + t_A - R_X t_B - t_X` (m), each (k, 3)."""
-    RX, tX = X[:3, :3], X[:3, 3]
-    RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, :3], B[:, :3, 3]
-    rot = se3.so3_log(RA @ RX @ np.swapaxes(RB, -1, -2) @ RX.T)
-    trans = RA @ tX + tA - tB @ RX.T - tX
-    return rot, trans
-
-
-def _robust_sigma(x: np.ndarray, floor: float) -> float:
-    x = np.asarray(x, dtype=float).ravel()
-    return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), floor)
 
 
 # ---------------------------------------------------------------------------- coarse offsets
@@ -168,7 +110,8 @@ def angular_speed(T: np.ndarray, t_s: np.ndarray, stride: int = 1, max_dt_s: flo
     return 0.5 * (t_s[stride:] + t_s[:-stride])[ok], ang[ok] / dt[ok]
 
 
-def xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s=(-0.5, 0.5), step_s: float = 0.002,
+def xcorr_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, search_s=(-0.5, 0.5),
+                 step_s: float = 0.002,
                  speed_window_s: float = 0.1):
     """Offset maximising the correlation of angular speeds, with a parabolic peak: dict of figures.
 
@@ -183,8 +126,8 @@ def xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s=(-0.5, 0.5), step_
     dt_rob = float(np.median(np.diff(robot_t_s)))
     cam_stride = max(1, int(round(speed_window_s / dt_cam)))
     span = cam_stride * dt_cam
-    tr, wr = angular_speed(robot_T, robot_t_s, max(1, int(round(span / dt_rob))))
-    tc, wc = angular_speed(cam_T, cam_t_s, cam_stride, max_dt_s=span + 2.5 * dt_cam)
+    tr, wr = angular_speed(T_base_tcp, robot_t_s, max(1, int(round(span / dt_rob))))
+    tc, wc = angular_speed(T_cam_board, cam_t_s, cam_stride, max_dt_s=span + 2.5 * dt_cam)
     # A camera rigidly tied to the robot cannot turn faster than the robot does: such speeds come
     # from outlier board poses (flipped PnP solutions) and would dominate the correlation.
     plausible = wc <= 1.5 * float(np.max(wr)) + np.radians(5.0)
@@ -219,21 +162,8 @@ def xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s=(-0.5, 0.5), step_
                 n_cam_speeds=int(len(tc)), cam_speed_std_rad_s=float(np.std(wc)))
 
 
-def _window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None):
-    """Camera samples whose robot-time stays inside the log, and clear of gaps in it (bracketing
-    samples more than `max_gap_s` apart, default 3x the median interval), for every offset in
-    [lo_s, hi_s]."""
-    inside = (cam_t_s + lo_s >= robot_t_s[0]) & (cam_t_s + hi_s <= robot_t_s[-1])
-    dt = np.diff(robot_t_s)
-    if max_gap_s is None:
-        max_gap_s = default_max_gap_s(robot_t_s)      # the interpolation's own rule
-    for k in np.flatnonzero(dt > max_gap_s):
-        # [t + lo, t + hi] touches the open gap (t_k, t_k+1)
-        inside &= ~((cam_t_s + hi_s > robot_t_s[k]) & (cam_t_s + lo_s < robot_t_s[k + 1]))
-    return inside
-
-
-def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window_s: float = 0.05,
+def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: float,
+                     window_s: float = 0.05,
                      lags_s=(0.5, 1.0), grid_step_s: float = 0.002, keep=None):
     """X-free offset from the rotation angles of camera lag pairs, near `centre_s`: dict of figures.
 
@@ -242,24 +172,22 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
     Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
     Gauss-Newton (scipy least_squares) from the best grid point.
     """
-    from scipy.optimize import least_squares
-
     cam_t_s = np.asarray(cam_t_s, float)
     robot_t_s = np.asarray(robot_t_s, float)
-    mask = _window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
+    mask = window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
     if keep is not None:
         mask &= np.asarray(keep, bool)
     pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
     if len(pairs) < 10:
         raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
                           lag_pairs=len(pairs), lags_s=list(lags_s))
-    ang_B = se3.rotation_angle_rad(camera_motions(cam_T, pairs)[:, :3, :3])
+    ang_B = se3.rotation_angle_rad(camera_motions(T_cam_board, pairs)[:, :3, :3])
     used = np.unique(pairs)
 
     def residual(o):
         o = float(np.atleast_1d(o)[0])
         Tr = np.broadcast_to(np.eye(4), (len(cam_t_s), 4, 4)).copy()
-        Tr[used], _ = pair_at_offset(robot_T, robot_t_s, cam_t_s[used], o)
+        Tr[used], _ = pair_at_offset(T_base_tcp, robot_t_s, cam_t_s[used], o)
         # T_base_tcp as it is, no robot side: the angle is the same under either setup.
         ang_A = se3.rotation_angle_rad(robot_motions(Tr, pairs)[:, :3, :3])
         return ang_A - ang_B
@@ -271,7 +199,7 @@ def angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre_s: float, window
     g = int(np.argmin(cost))
     lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, len(grid) - 1)]
     x0 = np.clip(grid[g], lo + 1e-9, hi - 1e-9) if hi > lo else grid[g]
-    sigma = _robust_sigma(residual(grid[g]), 1e-6)
+    sigma = robust_sigma(residual(grid[g]), 1e-6)
     sol = least_squares(lambda o: residual(o) / sigma, [x0],
                         bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
                         x_scale=[1e-3], method="trf", loss="soft_l1", f_scale=3.0)
@@ -294,7 +222,7 @@ SCREEN_FLOOR_DEG = 2.0
 SCREEN_MAX_SHARE = 0.6              # screen out at most this share (more: the test says nothing)
 
 
-def screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float) -> dict:
+def screen_gross(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, offset_s: float) -> dict:
     """Camera samples that are gross outliers under every X and setup: `{"keep": (m,) bool,
     "scores_deg": (m,), "threshold_deg", "screened_out"}`.
 
@@ -311,8 +239,8 @@ def screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float) -> dict:
     ones, which the fit then merely lacks), a gross one scores about its own error."""
     cam_t_s = np.asarray(cam_t_s, float)
     m = len(cam_t_s)
-    Tr, valid = pair_at_offset(robot_T, robot_t_s, cam_t_s, offset_s)
-    Rr, Rc = Tr[:, :3, :3], np.asarray(cam_T, float)[:, :3, :3]
+    Tr, valid = pair_at_offset(T_base_tcp, robot_t_s, cam_t_s, offset_s)
+    Rr, Rc = Tr[:, :3, :3], np.asarray(T_cam_board, float)[:, :3, :3]
     d = np.full((m, 2 * len(SCREEN_STEPS)), np.inf)
     for k, step in enumerate(SCREEN_STEPS):
         i, j = np.arange(m - step), np.arange(step, m)
@@ -338,7 +266,7 @@ MIN_SCREEN_SAMPLES = 10
 JUMP_FLOOR_DEG = 5.0
 
 
-def camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s) -> np.ndarray:
+def camera_jumps(T_base_tcp, robot_t_s, T_cam_board, cam_t_s) -> np.ndarray:
     """(m,) bool: camera samples that turn away from every neighbour (up to 3 frames on either
     side) faster than the robot ever turns -- 1.5 times its top angular speed, plus
     JUMP_FLOOR_DEG for the pose noise.  Needs neither X nor the offset (the speed-correlation
@@ -346,10 +274,10 @@ def camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s) -> np.ndarray:
     `screen_gross` follows at the correlation's peak."""
     cam_t_s = np.asarray(cam_t_s, float)
     m = len(cam_t_s)
-    _, wr = angular_speed(robot_T, robot_t_s, max(1, int(round(0.05 / float(
+    _, wr = angular_speed(T_base_tcp, robot_t_s, max(1, int(round(0.05 / float(
         np.median(np.diff(robot_t_s)))))))
     w_top = 1.5 * float(np.max(wr)) if len(wr) else np.inf
-    R = np.asarray(cam_T, float)[:, :3, :3]
+    R = np.asarray(T_cam_board, float)[:, :3, :3]
     excess = np.full(m, np.inf)
     for step in SCREEN_STEPS:
         i, j = np.arange(m - step), np.arange(step, m)
@@ -361,198 +289,21 @@ def camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s) -> np.ndarray:
     return jump if jump.sum() <= SCREEN_MAX_SHARE * m else np.zeros(m, bool)
 
 
-# ------------------------------------------------------------------------------- solve helpers
-
-class _LagProblem:
-    """AX = XB on camera-defined lag pairs over a fixed sample set, the robot sampled at stamps + o.
-
-    The sample set is fixed for every offset in [lo_s, hi_s] (all inside the log, clear of gaps),
-    so the cost is a smooth function of the offset rather than one whose terms come and go.
-    Outlier motions (flipped board poses, stray samples) are screened before the linear start by
-    the X-free invariants (rotation angle, screw pitch) and after each fit by their residuals.
-    """
-
-    def __init__(self, robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, lo_s, hi_s, keep=None):
-        self.robot_T, self.robot_t_s = robot_T, robot_t_s
-        self.cam_t_s, self.setup = cam_t_s, setup
-        mask = _window_mask(cam_t_s, robot_t_s, lo_s, hi_s)
-        if keep is not None:                # the samples left by screen_gross
-            mask &= np.asarray(keep, bool)
-        self.pairs = lag_pairs(cam_t_s, lags_s, mask=mask)
-        if len(self.pairs) < 10:
-            raise _sync_error("too few camera lag pairs inside the robot log to align the clocks",
-                              lag_pairs=len(self.pairs), lags_s=list(lags_s),
-                              samples_inside_log=int(mask.sum()))
-        self.used = np.unique(self.pairs)
-        self.B = camera_motions(cam_T, self.pairs)
-        self.lo_s, self.hi_s = lo_s, hi_s
-
-    def A_at(self, o: float) -> np.ndarray:
-        Tr = np.broadcast_to(np.eye(4), (len(self.cam_t_s), 4, 4)).copy()
-        Tr[self.used], _ = pair_at_offset(self.robot_T, self.robot_t_s, self.cam_t_s[self.used], o)
-        return robot_motions(robot_side(Tr, self.setup), self.pairs)
-
-    def consistent(self, o: float, cut: float = 5.0) -> np.ndarray:
-        """Pairs whose rotation angle and screw pitch agree between robot and camera (X-free)."""
-        ang_A, _, pitch_A = screw_invariants(self.A_at(o))
-        ang_B, _, pitch_B = screw_invariants(self.B)
-        d_ang = ang_A - ang_B
-        ok = np.abs(d_ang - np.median(d_ang)) <= cut * _robust_sigma(d_ang, 1e-5)
-        big = np.minimum(ang_A, ang_B) > np.radians(5.0)
-        if big.sum() >= 10:
-            d_p = (pitch_A - pitch_B)[big]
-            ok[big] &= np.abs(d_p - np.median(d_p)) <= cut * _robust_sigma(d_p, 1e-6)
-        return ok if ok.sum() >= 10 else np.ones(len(ok), bool)
-
-    def kronecker(self, o: float):
-        """Linear start: Kronecker on the invariant-consistent pairs."""
-        ok = self.consistent(o)
-        return solve_axxb(self.A_at(o)[ok], self.B[ok], method="kronecker").X, ok
-
-    def _unpack(self, q, X0, o0, free_offset):
-        X = se3.make_T(se3.so3_exp(q[:3]) @ X0[:3, :3], X0[:3, 3] + q[3:6])
-        return X, (float(np.clip(o0 + q[6], self.lo_s, self.hi_s)) if free_offset else o0)
-
-    def _normalised(self, X, o, sig, rows, A=None):
-        r, t = motion_residuals(X, self.A_at(o)[rows] if A is None else A[rows], self.B[rows])
-        return np.concatenate([(r / sig[0]).ravel(), (t / sig[1]).ravel()])
-
-    def fit(self, X0: np.ndarray, o0: float, free_offset: bool = True, inliers=None,
-            passes: int = 2, cut: float = 5.0):
-        """Least squares over X (and the offset, bounded to [lo_s, hi_s]) from (X0, o0).
-
-        Rotation and translation residuals are each divided by their robust noise level; a soft-L1
-        loss tempers stray motions, and after each pass motions whose residual norm exceeds `cut`
-        noise levels are set aside.  Returns `(X, offset, inliers, (sigma_rot, sigma_trans))`.
-        """
-        from scipy.optimize import least_squares
-
-        A_fixed = None if free_offset else self.A_at(o0)
-        rows = np.ones(len(self.pairs), bool) if inliers is None else np.asarray(inliers, bool)
-        n_par = 7 if free_offset else 6
-        lb, ub = np.full(n_par, -np.inf), np.full(n_par, np.inf)
-        if free_offset:
-            lb[6], ub[6] = self.lo_s - o0, self.hi_s - o0
-        q = np.zeros(n_par)
-        X, o = X0, o0
-        for _ in range(passes):
-            rr, tt = motion_residuals(X, self.A_at(o)[rows], self.B[rows])
-            sig = (_robust_sigma(rr, 1e-6), _robust_sigma(tt, 1e-7))
-
-            def residual(p, rows=rows, sig=sig):
-                Xp, op = self._unpack(p, X0, o0, free_offset)
-                return self._normalised(Xp, op, sig, rows, A_fixed)
-
-            sol = least_squares(residual, q, bounds=(lb, ub), method="trf", loss="soft_l1",
-                                f_scale=3.0, x_scale=np.full(n_par, 1e-3))
-            q = sol.x
-            X, o = self._unpack(q, X0, o0, free_offset)
-            rr, tt = motion_residuals(X, self.A_at(o), self.B)
-            sig = (_robust_sigma(rr[rows], 1e-6), _robust_sigma(tt[rows], 1e-7))
-            # chi(3) exceeds 5 with probability ~1e-4: what lies beyond is not noise.
-            keep = ((np.linalg.norm(rr, axis=1) / sig[0] <= cut)
-                    & (np.linalg.norm(tt, axis=1) / sig[1] <= cut))
-            if keep.sum() >= 10:
-                rows = keep
-        return X, o, rows, sig
-
-    def offset_spread(self, X, o, rows, sig, bootstrap: int, block_s: float, seed: int):
-        """Standard deviation of the offset: Jacobian, sample-clustered sandwich, block bootstrap.
-
-        The Jacobian (7 parameters, central differences) is taken on the inlier motions with
-        linear residuals.  Lag pairs share samples and trajectory errors are smooth in time, so the
-        bootstrap resamples whole time blocks of motions and applies one Gauss-Newton step each.
-        Returns `(std_jacobian, std_sandwich, std_bootstrap, n_blocks, n_draws)`.
-        """
-        steps = np.r_[np.full(3, 1e-5), np.full(3, 1e-6), 1e-5]
-        r0 = self._normalised(X, o, sig, rows)
-        J = np.empty((len(r0), 7))
-        for k in range(7):
-            dq = np.zeros(7)
-            dq[k] = steps[k]
-            # Offset steps unclipped (a derivative, not a move), hence free_offset=False here.
-            Xp, _ = self._unpack(dq, X, o, False)
-            Xm, _ = self._unpack(-dq, X, o, False)
-            J[:, k] = (self._normalised(Xp, o + dq[6], sig, rows)
-                       - self._normalised(Xm, o - dq[6], sig, rows)) / (2 * steps[k])
-        dof = max(len(r0) - 7, 1)
-        s2 = float(r0 @ r0) / dof
-        try:
-            std_jac = float(np.sqrt(max(s2 * np.linalg.inv(J.T @ J)[6, 6], 0.0)))
-        except np.linalg.LinAlgError:
-            std_jac = float("inf")
-        t_pair = self.cam_t_s[self.pairs[rows, 0]]
-        blk = np.floor((t_pair - t_pair.min()) / block_s).astype(int)
-        n_blk = int(blk.max()) + 1
-        # Residual rows: 3 rotation per pair (pair-major), then 3 translation per pair.
-        row_blk = np.concatenate([np.repeat(blk, 3), np.repeat(blk, 3)])
-        rng = np.random.default_rng(seed)
-        deltas = []
-        if bootstrap > 0 and n_blk >= 3:
-            for _ in range(bootstrap):
-                counts = np.bincount(rng.integers(0, n_blk, n_blk), minlength=n_blk).astype(float)
-                JW = J * counts[row_blk][:, None]
-                try:
-                    deltas.append(np.linalg.solve(JW.T @ J, -(JW.T @ r0))[6])
-                except np.linalg.LinAlgError:
-                    continue
-        std_bs = float(np.std(deltas)) if len(deltas) >= 10 else float("nan")
-        # Sandwich with camera samples as clusters: each motion's score counts for both of its
-        # samples, so motions sharing a sample (and its pose noise and stamp jitter) correlate.
-        k = int(rows.sum())
-        P = self.pairs[rows]
-        Jr = J * r0[:, None]
-        u = Jr[:3 * k].reshape(k, 3, 7).sum(1) + Jr[3 * k:].reshape(k, 3, 7).sum(1)  # per motion
-        G = np.zeros((len(self.cam_t_s), 7))
-        np.add.at(G, P[:, 0], u)
-        np.add.at(G, P[:, 1], u)
-        # G^T G counts each motion's own term twice and each sharing couple once: subtract one.
-        meat = G.T @ G - u.T @ u
-        try:
-            Hinv = np.linalg.inv(J.T @ J)
-            V = Hinv @ meat @ Hinv
-            std_sw = float(np.sqrt(max(V[6, 6], 0.0)))
-        except np.linalg.LinAlgError:
-            std_sw = float("nan")
-        return std_jac, std_sw, std_bs, n_blk, len(deltas)
-
-
-def solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, offset_s: float, setup: str = "eye-in-hand",
-                    lags_s=(0.5, 1.0), method: str = "lsq", robot_smooth_s: float = 0.01):
-    """Hand-eye X from camera lag pairs with the robot sampled at camera stamps + `offset_s`.
-
-    `method` is "lsq" (Kronecker start, then the same robust least squares over X as
-    `estimate_offset` uses, with the offset held fixed) or any `pipeline.solve.METHODS` name.
-    `robot_smooth_s` as in `estimate_offset`.  Returns `(X, pairs)`.  "Paired with the true
-    offset" comparisons call this with the truth.
-    """
-    robot_t_s = np.asarray(robot_t_s, float)
-    robot_T = smooth_poses(np.asarray(robot_T, float), robot_t_s, robot_smooth_s)
-    cam_T = np.asarray(cam_T, float)
-    cam_t_s = np.asarray(cam_t_s, float)
-    prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, offset_s, offset_s)
-    if method == "lsq":
-        X0, ok = prob.kronecker(offset_s)
-        X, _, _, _ = prob.fit(X0, offset_s, free_offset=False, inliers=ok)
-        return X, prob.pairs
-    return solve_axxb(prob.A_at(offset_s), prob.B, method=method).X, prob.pairs
-
-
 def _angle_between_deg(X1, X2) -> float:
     return float(se3.rotation_error_deg(X1, X2))
 
 
 # ------------------------------------------------------------------------------ the estimator
 
-def _checked_streams(robot_T, robot_t_s, cam_T_cam_board, cam_t_s):
+def _checked_streams(T_base_tcp, robot_t_s, T_cam_board, cam_t_s):
     """The two streams as float arrays, refused when they cannot be aligned at all: ValueError for
     mismatched shapes, SyncError (with figures) for fewer than 2 samples or stamps that do not
     increase strictly."""
-    robot_T = np.asarray(robot_T, float)
+    T_base_tcp = np.asarray(T_base_tcp, float)
     robot_t_s = np.asarray(robot_t_s, float)
-    cam_T = np.asarray(cam_T_cam_board, float)
+    T_cam_board = np.asarray(T_cam_board, float)
     cam_t_s = np.asarray(cam_t_s, float)
-    if robot_T.shape != (len(robot_t_s), 4, 4) or cam_T.shape != (len(cam_t_s), 4, 4):
+    if T_base_tcp.shape != (len(robot_t_s), 4, 4) or T_cam_board.shape != (len(cam_t_s), 4, 4):
         raise ValueError("pose stacks must be (n, 4, 4) and match their time stamps")
     if len(robot_t_s) < 2 or len(cam_t_s) < 2:
         raise _sync_error("each stream needs at least 2 samples", robot_samples=len(robot_t_s),
@@ -561,7 +312,7 @@ def _checked_streams(robot_T, robot_t_s, cam_T_cam_board, cam_t_s):
         raise _sync_error("time stamps must increase strictly",
                           robot_nonincreasing=int(np.sum(np.diff(robot_t_s) <= 0)),
                           cam_nonincreasing=int(np.sum(np.diff(cam_t_s) <= 0)))
-    return robot_T, robot_t_s, cam_T, cam_t_s
+    return T_base_tcp, robot_t_s, T_cam_board, cam_t_s
 
 
 def _search_window(search_s) -> tuple:
@@ -571,7 +322,7 @@ def _search_window(search_s) -> tuple:
     return lo_s, hi_s
 
 
-def _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
+def _check_overlap_and_motion(robot_t_s, T_cam_board, cam_t_s, lo_s, hi_s, lags_s,
                               min_motion_deg) -> float:
     """SyncError unless the streams overlap for two lags within the window and the camera turns
     at least `min_motion_deg` over a lag (median); returns that median lag angle (deg)."""
@@ -581,7 +332,7 @@ def _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
                           overlap_s=float(overlap),
                           robot_t_s=[float(robot_t_s[0]), float(robot_t_s[-1])],
                           cam_t_s=[float(cam_t_s[0]), float(cam_t_s[-1])], search_s=[lo_s, hi_s])
-    lag_motion = _lag_angles_deg(cam_T, cam_t_s, lags_s)
+    lag_motion = _lag_angles_deg(T_cam_board, cam_t_s, lags_s)
     if lag_motion < min_motion_deg:
         raise _sync_error("the camera barely rotates: the motion is too small to determine the "
                           "clock offset", median_lag_angle_deg=lag_motion,
@@ -589,32 +340,33 @@ def _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
     return lag_motion
 
 
-def _xcorr_or_none(robot_T, robot_t_s, cam_T, cam_t_s, search_s, step_s):
+def _xcorr_or_none(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, search_s, step_s):
     """xcorr_offset's figures, or None where it refuses."""
     try:
-        return xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, search_s, step_s)
+        return xcorr_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, search_s, step_s)
     except SyncError:
         return None
 
 
-def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
+def _coarse(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
             xcorr_step_s, min_corr, min_motion_deg) -> dict:
     """`coarse_offset` on checked streams, the robot stream already smoothed."""
-    lag_motion = _check_overlap_and_motion(robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
+    lag_motion = _check_overlap_and_motion(robot_t_s, T_cam_board, cam_t_s, lo_s, hi_s, lags_s,
                                            min_motion_deg)
     # 1a. Angular-speed cross-correlation over the whole window: of every frame, and of the
     # frames without the camera's jumps, the higher peak (sparse noisy speeds can lose more
     # than the jumps cost).
-    ok = ~camera_jumps(robot_T, robot_t_s, cam_T, cam_t_s)
-    xc = _xcorr_or_none(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+    ok = ~camera_jumps(T_base_tcp, robot_t_s, T_cam_board, cam_t_s)
+    xc = _xcorr_or_none(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, (lo_s, hi_s), xcorr_step_s)
     if not ok.all():
-        xj = _xcorr_or_none(robot_T, robot_t_s, cam_T[ok], cam_t_s[ok], (lo_s, hi_s), xcorr_step_s)
+        xj = _xcorr_or_none(T_base_tcp, robot_t_s, T_cam_board[ok], cam_t_s[ok], (lo_s, hi_s),
+                            xcorr_step_s)
         if xj is not None and (xc is None or xj["peak_corr"] > xc["peak_corr"]):
             xc = xj
         else:
             ok = np.ones(len(ok), bool)
     if xc is None:              # the same refusal, with its figures
-        xc = xcorr_offset(robot_T, robot_t_s, cam_T, cam_t_s, (lo_s, hi_s), xcorr_step_s)
+        xc = xcorr_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, (lo_s, hi_s), xcorr_step_s)
     if not xc["peak_corr"] >= min_corr:
         raise _sync_error("angular speeds of the robot and the camera do not correlate at any "
                           "offset in the search window", peak_corr=xc["peak_corr"],
@@ -622,15 +374,16 @@ def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_windo
                           cam_speed_std_deg_s=float(np.degrees(xc["cam_speed_std_rad_s"])))
     # 1b. Gross outliers screened out at the peak (X-free), then angle least squares near it.
     centre = float(np.clip(xc["offset_s"], lo_s, hi_s))
-    sc = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, centre)
-    al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s, lags_s,
+    sc = screen_gross(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre)
+    al = angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre, refine_window_s,
+                          lags_s,
                           keep=sc["keep"])
-    moved = _angle_cost_elsewhere(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s,
+    moved = _angle_cost_elsewhere(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, lo_s, hi_s, lags_s,
                                   sc["keep"], al, refine_window_s)
     if moved is not None:
         centre = moved
-        sc = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, centre)
-        al = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, centre, refine_window_s,
+        sc = screen_gross(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre)
+        al = angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre, refine_window_s,
                               lags_s, keep=sc["keep"])
     return dict(offset_s=al["offset_s"], xcorr_offset_s=xc["offset_s"],
                 screened_out=sc["screened_out"], screen_threshold_deg=sc["threshold_deg"],
@@ -646,13 +399,13 @@ def _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_windo
 ELSEWHERE_FACTOR = 0.5
 
 
-def _angle_cost_elsewhere(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, keep, al,
+def _angle_cost_elsewhere(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, lo_s, hi_s, lags_s, keep, al,
                           refine_window_s):
     """The offset of the least angle cost over the whole search window (5 ms grid, the screened
     samples), where it lies outside the local search and costs under ELSEWHERE_FACTOR times
     the local minimum; else None.  One more grid, no loop."""
     try:
-        full = angle_lsq_offset(robot_T, robot_t_s, cam_T, cam_t_s, 0.5 * (lo_s + hi_s),
+        full = angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, 0.5 * (lo_s + hi_s),
                                 0.5 * (hi_s - lo_s), lags_s, grid_step_s=0.005, keep=keep)
     except SyncError:
         return None             # too few pairs stay inside the log for every offset
@@ -665,7 +418,7 @@ def _angle_cost_elsewhere(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s
     return o
 
 
-def coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s=(-0.5, 0.5), *,
+def coarse_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, search_s=(-0.5, 0.5), *,
                   lags_s=(0.5, 1.0), refine_window_s: float = 0.05, xcorr_step_s: float = 0.002,
                   min_corr: float = 0.3, min_motion_deg: float = 2.0,
                   robot_smooth_s: float = 0.01) -> dict:
@@ -685,16 +438,17 @@ def coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s=(-0.5, 
     inside the search window, the camera turns too little, or the angular speeds do not correlate
     (peak below `min_corr`); ValueError for malformed arguments.
     """
-    robot_T, robot_t_s, cam_T, cam_t_s = _checked_streams(robot_T, robot_t_s, cam_T_cam_board,
-                                                          cam_t_s)
-    robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
+    T_base_tcp, robot_t_s, T_cam_board, cam_t_s = _checked_streams(T_base_tcp, robot_t_s,
+                                                                   T_cam_board, cam_t_s)
+    T_base_tcp = smooth_poses(T_base_tcp, robot_t_s, robot_smooth_s)
     lo_s, hi_s = _search_window(search_s)
-    return _coarse(robot_T, robot_t_s, cam_T, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
+    return _coarse(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, lo_s, hi_s, lags_s, refine_window_s,
                    xcorr_step_s, min_corr, min_motion_deg)
 
 
-def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "eye-in-hand",
-                    search_s=(-0.5, 0.5), *, lags_s=(0.5, 1.0), refine_window_s: float = 0.05,
+def estimate_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s,
+                    setup: Setup = Setup.EYE_IN_HAND, search_s=(-0.5, 0.5), *,
+                    lags_s=(0.5, 1.0), refine_window_s: float = 0.05,
                     xcorr_step_s: float = 0.002, min_corr: float = 0.3,
                     min_motion_deg: float = 2.0, bootstrap: int = 200, block_s: float | None = None,
                     seed: int = 0, cross_check: bool = True,
@@ -703,8 +457,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
 
     Parameters
     ----------
-    robot_T : (n, 4, 4) `T_base_tcp` on the robot clock, at `robot_t_s` (n,) increasing seconds.
-    cam_T_cam_board : (m, 4, 4) board poses in the camera, at `cam_t_s` (m,) on the camera clock.
+    T_base_tcp : (n, 4, 4) `T_base_tcp` on the robot clock, at `robot_t_s` (n,) increasing seconds.
+    T_cam_board : (m, 4, 4) board poses in the camera, at `cam_t_s` (m,) on the camera clock.
     setup : "eye-in-hand" (X = T_tcp_cam) or "eye-to-hand" (X = T_base_cam).
     search_s : (low, high) range of offsets searched by the coarse cross-correlation.
     lags_s : time lags (s) of the camera-defined motion pairs (0.5-2 s measured best).
@@ -725,22 +479,21 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
     inside the search window or the motion cannot determine the offset (also where the joint fit
     still ends on its window's edge after moving the window twice).
     """
-    if setup not in SETUPS:
-        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
+    setup = Setup(setup)                # ValueError for anything but the two setups' names
     if coarse is None:
-        coarse = coarse_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, search_s,
+        coarse = coarse_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, search_s,
                                lags_s=lags_s, refine_window_s=refine_window_s,
                                xcorr_step_s=xcorr_step_s, min_corr=min_corr,
                                min_motion_deg=min_motion_deg, robot_smooth_s=robot_smooth_s)
-    robot_T, robot_t_s, cam_T, cam_t_s = _checked_streams(robot_T, robot_t_s, cam_T_cam_board,
-                                                          cam_t_s)
-    robot_T = smooth_poses(robot_T, robot_t_s, robot_smooth_s)
+    T_base_tcp, robot_t_s, T_cam_board, cam_t_s = _checked_streams(T_base_tcp, robot_t_s,
+                                                                   T_cam_board, cam_t_s)
+    T_base_tcp = smooth_poses(T_base_tcp, robot_t_s, robot_smooth_s)
     # 2. X at the coarse offset, 3. joint least squares over (X, offset) near it.
     # The gross outliers screened out again at the coarse offset (the caller's coarse figures
     # may come from a stream that held more samples), then steps 2-3 on the rest.
-    screen = screen_gross(robot_T, robot_t_s, cam_T, cam_t_s, coarse["offset_s"])
+    screen = screen_gross(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, coarse["offset_s"])
     keep = screen["keep"]
-    fit = _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse["offset_s"],
+    fit = _joint_fit(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup, lags_s, coarse["offset_s"],
                      refine_window_s, keep)
     if fit.at_bound:
         # Still on the window's edge after moving it: the minimum was never enclosed, and an
@@ -760,8 +513,8 @@ def estimate_offset(robot_T, robot_t_s, cam_T_cam_board, cam_t_s, setup: str = "
                 moved_from_xcorr=coarse.get("moved_from_xcorr"))
     if cross_check:
         lo_s, hi_s = coarse["search_s"]
-        diag.update(_new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
-                                          0.5 * (lo_s + hi_s), fit.offset_s, fit.X))
+        diag.update(_new_mean_cross_check(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup,
+                                          lags_s, 0.5 * (lo_s + hi_s), fit.offset_s, fit.X))
     diag["observability"] = observability(fit.A)
     refined, std, ci = fit.offset_s, spread["std_s"], spread["ci_s"]
     return OffsetEstimate(offset_s=float(refined), ci_s=(float(ci[0]), float(ci[1])),
@@ -779,7 +532,7 @@ class _JointFit:
     inlier motions and noise levels, the robot motions A at that offset, and whether the window
     had to be moved."""
 
-    prob: _LagProblem
+    prob: LagProblem
     X0: np.ndarray
     consistent: np.ndarray
     X: np.ndarray
@@ -791,14 +544,14 @@ class _JointFit:
     recentred: int
 
 
-def _joint_fit(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, coarse_s,
+def _joint_fit(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup, lags_s, coarse_s,
                refine_window_s, keep=None) -> _JointFit:
     """X at the coarse offset (Kronecker on camera-defined lag pairs, a fixed sample set: the
     samples `keep` that screen_gross left), then joint least squares over (X, offset) within
     +-refine_window_s of it."""
     start, recentred = coarse_s, 0
     while True:
-        prob = _LagProblem(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s,
+        prob = LagProblem(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup, lags_s,
                            start - refine_window_s, start + refine_window_s, keep)
         X0, consistent = prob.kronecker(start)
         X_ref, refined, inliers, sig = prob.fit(X0, start, free_offset=True, inliers=consistent)
@@ -850,17 +603,17 @@ def _diagnostics(coarse: dict, fit: _JointFit, spread: dict, lags_s) -> dict:
     )
 
 
-def _lag_angles_deg(cam_T, cam_t_s, lags_s) -> float:
+def _lag_angles_deg(T_cam_board, cam_t_s, lags_s) -> float:
     pairs = lag_pairs(cam_t_s, lags_s)
     if len(pairs) == 0:
         return 0.0
-    ang = se3.rotation_angle_rad(camera_motions(cam_T, pairs)[:, :3, :3])
+    ang = se3.rotation_angle_rad(camera_motions(T_cam_board, pairs)[:, :3, :3])
     return float(np.degrees(np.median(ang)))
 
 
 # ------------------------------------------------------------------------------ stills
 
-def robot_at_rest(robot_T, robot_t_s, t_s, max_linear_m_s: float = 0.005,
+def robot_at_rest(T_base_tcp, robot_t_s, t_s, max_linear_m_s: float = 0.005,
                   max_angular_deg_s: float = 0.5, *,
                   half_window_s: float | None = None) -> np.ndarray:
     """Is the robot at rest at the robot-clock times `t_s`?  (m,) bool.
@@ -872,12 +625,13 @@ def robot_at_rest(robot_T, robot_t_s, t_s, max_linear_m_s: float = 0.005,
     is irrelevant (the pose is the same a little earlier or later) and unobservable (no motion to
     correlate), so such samples need no `coarse_offset` / `estimate_offset`.
     """
-    lin, ang, valid = robot_speed(robot_T, robot_t_s, np.atleast_1d(np.asarray(t_s, float)),
+    lin, ang, valid = robot_speed(T_base_tcp, robot_t_s, np.atleast_1d(np.asarray(t_s, float)),
                                   half_window_s)
     return valid & (lin <= max_linear_m_s) & (np.degrees(ang) <= max_angular_deg_s)
 
 
-def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, prior_s, refined_s,
+def _new_mean_cross_check(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup, lags_s, prior_s,
+                          refined_s,
                           X_ref) -> dict:
     """Correspondence-free new-mean X from lag-pair motion sets; its distance to the refined X.
 
@@ -887,7 +641,7 @@ def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, pri
     out = {}
     for key, o in (("prior", prior_s), ("refined", refined_s)):
         try:
-            X_nm, _ = solve_at_offset(robot_T, robot_t_s, cam_T, cam_t_s, o, setup, lags_s,
+            X_nm, _ = solve_at_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, o, setup, lags_s,
                                       method="new-mean", robot_smooth_s=0.0)
             out[f"new_mean_{key}_rot_deg"] = _angle_between_deg(X_nm, X_ref)
             out[f"new_mean_{key}_trans_mm"] = float(se3.translation_error_mm(X_nm, X_ref))
@@ -895,36 +649,3 @@ def _new_mean_cross_check(robot_T, robot_t_s, cam_T, cam_t_s, setup, lags_s, pri
             out[f"new_mean_{key}_error"] = f"{type(exc).__name__}: {exc}"
     return out
 
-
-# ------------------------------------------------------------------------ benchmark support
-
-def evaluate_on_streams(streams, search_s=(-0.5, 0.5), **estimate_kwargs) -> dict:
-    """Run `estimate_offset` on a simulated `pipeline.sim.streams.StreamSet` and score it: plain
-    floats.
-
-    Keys: offset_true_s, offset_est_s, offset_error_ms (signed), coarse_error_ms, xcorr_error_ms,
-    std_ms, ci_covers (bool), X errors (rot deg / trans mm) of the joint X, of the least-squares X
-    at the estimated offset and at the true offset ("the same data paired with the true offset"),
-    and their ratios.  For `handeye bench association`.
-    """
-    s = streams
-    est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
-                          setup=s.setup, search_s=search_s, **estimate_kwargs)
-    lags = estimate_kwargs.get("lags_s", (0.5, 1.0))
-    smooth = estimate_kwargs.get("robot_smooth_s", 0.01)
-    X_true_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
-                                    s.offset_s, s.setup, lags, robot_smooth_s=smooth)
-    X_est_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
-                                   est.offset_s, s.setup, lags, robot_smooth_s=smooth)
-    out = dict(offset_true_s=float(s.offset_s), offset_est_s=est.offset_s,
-               offset_error_ms=1000 * (est.offset_s - s.offset_s),
-               coarse_error_ms=1000 * (est.coarse_offset_s - s.offset_s),
-               xcorr_error_ms=1000 * (est.diagnostics["xcorr_offset_s"] - s.offset_s),
-               std_ms=1000 * est.std_s, ci_covers=bool(est.ci_s[0] <= s.offset_s <= est.ci_s[1]))
-    for key, X in (("joint", est.X), ("est_offset", X_est_off), ("true_offset", X_true_off)):
-        out[f"rot_deg_{key}"] = float(se3.rotation_error_deg(s.X, X))
-        out[f"trans_mm_{key}"] = float(se3.translation_error_mm(s.X, X))
-    for q in ("rot_deg", "trans_mm"):
-        floor = max(out[f"{q}_true_offset"], 1e-12)
-        out[f"{q}_ratio"] = out[f"{q}_est_offset"] / floor
-    return out

@@ -25,15 +25,27 @@ Units: rotation deg, translation mm, time ms, offsets ms in tables (s in configs
 from __future__ import annotations
 
 import math
+import resource
+import subprocess
+import tempfile
+import time
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
 import numpy as np
+import yaml
 
-from . import (OPENCV_LABELS, OPENCV_NOTE, SolveFn, Table, Written, available_methods, call_solver, default_solver, errors_of,
-               fmt, is_correspondence_free, nanmedian, save_plots, write_csv)
-from .data import PaperDataConfig, make_paper_data, trial_rng
+from pipeline.associate.at_offset import solve_at_offset
+from pipeline.associate.timesync import estimate_offset
+from pipeline.bench import (OPENCV_LABELS, OPENCV_NOTE, SolveFn, Table, Written, available_methods,
+                            call_solver, default_solver, errors_of, fmt, is_correspondence_free,
+                            nanmedian, save_plots, write_csv)
+from pipeline.bench.children import child_env, handeye_command
+from pipeline.bench.data import PaperDataConfig, make_paper_data, trial_rng
+from pipeline.core import se3
+from pipeline.core.errors import HandEyeError
+from pipeline.sim.streams import simulate_streams
 
 PERTURBATIONS = ("shuffle", "shift", "drop")
 CSV_COLUMNS = ("perturbation", "level", "trial", "method", "correspondence_free", "n_A", "n_B",
@@ -302,9 +314,8 @@ def run_association(cfg: AssociationConfig = AssociationConfig(), solve: SolveFn
 # ---------------------------------------------------------------------- asynchronous streams
 
 def _simulate(c: dict, acfg: AsyncConfig, seed: int):
-    """(robot_T, robot_t, cam_T, cam_t, X) of one recording simulated by pipeline.sim.streams."""
-    from pipeline.sim.streams import simulate_streams
-
+    """(T_base_tcp, robot_t, T_cam_board, cam_t, X) of one recording simulated by
+    pipeline.sim.streams."""
     s = simulate_streams(seed, setup=c["setup"], robot_hz=c["robot_hz"], cam_hz=c["camera_hz"],
                          offset_s=c["offset_s"], jitter_s=c["jitter_s"],
                          drop_fraction=c["drop_fraction"], duration_s=acfg.duration_s)
@@ -314,30 +325,25 @@ def _simulate(c: dict, acfg: AsyncConfig, seed: int):
 def run_async(acfg: AsyncConfig, seed: int = 0):
     """(rows, note) of the asynchronous-stream section; the note names the stream simulator (None
     when no combination ran)."""
-    import time
-
-    from pipeline.associate.timesync import estimate_offset, solve_at_offset
-    from pipeline.core.errors import HandEyeError
-
     rows = []
     for ci, c in enumerate(acfg.combos(seed)):
         off, setup = c["offset_s"], c["setup"]
         for trial in range(acfg.trials):
             s_seed = int(np.random.SeedSequence([seed, 20, ci, trial]).generate_state(1)[0])
-            robot_T, robot_t, cam_T, cam_t, X = _simulate(c, acfg, s_seed)
+            T_base_tcp, robot_t, T_cam_board, cam_t, X = _simulate(c, acfg, s_seed)
             row = dict(robot_hz=c["robot_hz"], camera_hz=c["camera_hz"], offset_true_ms=1e3 * off,
                        jitter_ms=1e3 * c["jitter_s"], drop_fraction=c["drop_fraction"],
                        setup=setup, trial=trial, n_robot=len(robot_t), n_cam=len(cam_t),
                        status="ok")
             try:
-                X0, _ = solve_at_offset(robot_T, robot_t, cam_T, cam_t, off, setup=setup)
+                X0, _ = solve_at_offset(T_base_tcp, robot_t, T_cam_board, cam_t, off, setup=setup)
                 r0, t0 = errors_of(X, X0)
             except HandEyeError as exc:
                 r0 = t0 = math.nan
                 row["status"] = f"true-offset solve refused: {exc}"
             t_start = time.perf_counter()
             try:
-                est = estimate_offset(robot_T, robot_t, cam_T, cam_t, setup=setup,
+                est = estimate_offset(T_base_tcp, robot_t, T_cam_board, cam_t, setup=setup,
                                       search_s=acfg.search_s, seed=s_seed % (2 ** 31))
             except HandEyeError as exc:
                 est = None
@@ -357,6 +363,38 @@ def run_async(acfg: AsyncConfig, seed: int = 0):
             row.update(rotation_deg_true_offset=r0, translation_mm_true_offset=t0, time_ms=ms)
             rows.append(row)
     return rows, (STREAMS_NOTE if rows else None)
+
+
+def evaluate_on_streams(streams, search_s=(-0.5, 0.5), **estimate_kwargs) -> dict:
+    """Run `estimate_offset` on a simulated `pipeline.sim.streams.StreamSet` and score it: plain
+    floats.
+
+    Keys: offset_true_s, offset_est_s, offset_error_ms (signed), coarse_error_ms, xcorr_error_ms,
+    std_ms, ci_covers (bool), X errors (rot deg / trans mm) of the joint X, of the least-squares X
+    at the estimated offset and at the true offset ("the same data paired with the true offset"),
+    and their ratios: what the offset estimator's acceptance tests check.
+    """
+    s = streams
+    est = estimate_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                          setup=s.setup, search_s=search_s, **estimate_kwargs)
+    lags = estimate_kwargs.get("lags_s", (0.5, 1.0))
+    smooth = estimate_kwargs.get("robot_smooth_s", 0.01)
+    X_true_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                                    s.offset_s, s.setup, lags, robot_smooth_s=smooth)
+    X_est_off, _ = solve_at_offset(s.robot_T_base_tcp, s.robot_t_s, s.cam_T_cam_board, s.cam_t_s,
+                                   est.offset_s, s.setup, lags, robot_smooth_s=smooth)
+    out = dict(offset_true_s=float(s.offset_s), offset_est_s=est.offset_s,
+               offset_error_ms=1000 * (est.offset_s - s.offset_s),
+               coarse_error_ms=1000 * (est.coarse_offset_s - s.offset_s),
+               xcorr_error_ms=1000 * (est.diagnostics["xcorr_offset_s"] - s.offset_s),
+               std_ms=1000 * est.std_s, ci_covers=bool(est.ci_s[0] <= s.offset_s <= est.ci_s[1]))
+    for key, X in (("joint", est.X), ("est_offset", X_est_off), ("true_offset", X_true_off)):
+        out[f"rot_deg_{key}"] = float(se3.rotation_error_deg(s.X, X))
+        out[f"trans_mm_{key}"] = float(se3.translation_error_mm(s.X, X))
+    for q in ("rot_deg", "trans_mm"):
+        floor = max(out[f"{q}_true_offset"], 1e-12)
+        out[f"{q}_ratio"] = out[f"{q}_est_offset"] / floor
+    return out
 
 
 # --------------------------------------------------------- one stream through `handeye solve`
@@ -402,31 +440,17 @@ def time_stream_solve(seed: int = 0, robot_hz: float = 500.0, cam_hz: float = 60
     `handeye solve --pair-by time` (offset estimated) in a fresh process.  Wall and CPU seconds of
     that process (CPU = user + system of the child: on a loaded machine wall time includes the
     wait for a core), the offset found and the hand-eye error against the truth."""
-    import os
-    import resource
-    import subprocess
-    import sys
-    import tempfile
-    import time
-
-    import yaml
-
-    from pipeline.core import se3
-    from pipeline.sim.streams import simulate_streams
-
     s = simulate_streams(seed, robot_hz=robot_hz, cam_hz=cam_hz, offset_s=offset_s,
                          duration_s=duration_s, margin_s=0.0, drop_fraction=0.0)
-    root = Path(__file__).resolve().parents[2]
     with tempfile.TemporaryDirectory() as tmp:
         robot, camera = write_stream_csv(tmp, s)
         out = Path(tmp) / "result.yaml"
-        env = {**os.environ, "PYTHONPATH": str(root)}
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-m", "cli.main", "solve", "--robot-poses",
-                               str(robot), "--camera-poses", str(camera), "--pair-by", "time",
-                               "--bootstrap", "0", "-o", str(out)], cwd=root, env=env,
-                              capture_output=True, text=True)
+        proc = subprocess.run(handeye_command() + ["solve", "--robot-poses", str(robot),
+                                                   "--camera-poses", str(camera), "--pair-by",
+                                                   "time", "--bootstrap", "0", "-o", str(out)],
+                              env=child_env(), capture_output=True, text=True)
         wall = time.perf_counter() - t0
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         row = dict(n_robot=len(s.robot_t_s), n_cam=len(s.cam_t_s), wall_s=wall,
