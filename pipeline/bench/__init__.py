@@ -7,7 +7,8 @@ no printing), a summary into plain `Table`s (the CLI renders them with rich), an
 Units everywhere in results: rotation errors in degrees, translation errors in millimetres, times in
 milliseconds, offsets in milliseconds. Ground truth and solver inputs are metres and radians.
 
-This module holds only the helpers the three benchmarks share; it imports numpy only.
+This module holds only the helpers the benchmarks share (matplotlib, the optional `bench` extra,
+only where a plot is drawn).
 """
 
 from __future__ import annotations
@@ -22,6 +23,10 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
+
+from pipeline.core.errors import HandEyeError
+from pipeline.core.se3 import rotation_error_deg, translation_error_mm
+from pipeline.solve.axxb import METHODS, solve_axxb
 
 # The solver signature the benchmarks call: solve(A, B, method=..., **options) -> object with .X.
 SolveFn = Callable[..., object]
@@ -54,14 +59,12 @@ class Table:
 
 
 def default_solver() -> SolveFn:
-    """The project's `pipeline.solve.axxb.solve_axxb` (imported late: it pulls in OpenCV)."""
-    from pipeline.solve.axxb import solve_axxb
+    """The project's `pipeline.solve.axxb.solve_axxb`."""
     return solve_axxb
 
 
 def available_methods() -> tuple[str, ...]:
     """The solver names of `pipeline.solve.axxb.METHODS`."""
-    from pipeline.solve.axxb import METHODS
     return tuple(METHODS)
 
 
@@ -94,8 +97,6 @@ def call_solver(solve: SolveFn, label: str, A: np.ndarray, B: np.ndarray):
     A solver that refuses the data (any HandEyeError, e.g. a degenerate cloud) is a result, not a
     crash: status carries its message and X is None. Bugs (other exceptions) propagate.
     """
-    from pipeline.core.errors import HandEyeError
-
     method, opts = split_label(label)
     t0 = time.perf_counter()
     try:
@@ -111,8 +112,6 @@ def call_solver(solve: SolveFn, label: str, A: np.ndarray, B: np.ndarray):
 
 def errors_of(X_true: np.ndarray, X_est: np.ndarray | None) -> tuple[float, float]:
     """(rotation error deg, translation error mm); NaN when there is no answer."""
-    from pipeline.core.se3 import rotation_error_deg, translation_error_mm
-
     if X_est is None:
         return math.nan, math.nan
     return float(rotation_error_deg(X_true, X_est)), float(translation_error_mm(X_true, X_est))

@@ -30,7 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import Table, Written, fmt, machine_load, write_csv
+from pipeline.bench import Table, Written, fmt, machine_load, write_csv
+from pipeline.capture.recorder import run_capture
+from pipeline.capture.session import read_robot_csv
+from pipeline.core.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[2]
 SIM_MODULE = "fixtures.rtde_sim"
@@ -100,7 +103,6 @@ def _bin_name(b) -> str:
 
 def _start_simulator(cfg: CaptureBenchConfig, clock_start: float):
     """The simulator as a child process; returns it once it listens."""
-    from pipeline.core.errors import InputError
     if not (ROOT / "fixtures" / "rtde_sim.py").is_file():
         raise InputError("the capture benchmark runs the simulated controller of a source checkout "
                          "(fixtures/rtde_sim.py), which this installation lacks", path=str(ROOT))
@@ -130,8 +132,6 @@ def _stop(proc):
 
 def run_capture_bench(cfg: CaptureBenchConfig) -> CaptureBenchResult:
     """Start the simulator, record `cfg.duration_s` on the real clock, read the session back."""
-    from pipeline.capture.recorder import run_capture
-    from pipeline.capture.session import read_robot_csv
     load = machine_load()
     proc = _start_simulator(cfg, time.time() - 1000.0)
     try:

@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import (SolveFn, Table, Written, available_methods, call_solver, default_solver, fmt,
-               machine_load, save_plots, write_csv)
-from .data import PaperDataConfig, make_paper_data, trial_rng
+from pipeline.bench import (SolveFn, Table, Written, available_methods, call_solver, default_solver,
+                            fmt, machine_load, save_plots, write_csv)
+from pipeline.bench.data import PaperDataConfig, make_paper_data, trial_rng
+from pipeline.solve.axxb import batch_mean, new_mean
 
 OPENCV_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
 CSV_COLUMNS = ("kind", "method", "n", "repeat", "time_ms", "status")
@@ -157,7 +158,6 @@ def run_speed(cfg: SpeedConfig = SpeedConfig(), solve: SolveFn | None = None,
     solve = solve or default_solver()
     load_start = machine_load()
     if means is None:
-        from pipeline.solve.axxb import batch_mean, new_mean
         means = {"new_mean": new_mean, "batch_mean": batch_mean}
     rows = []
     for i, n in enumerate(cfg.ns):

@@ -30,14 +30,29 @@ Units: degrees, millimetres; seeds from `seed` upward.  Pure core `run_sweep` (r
 
 from __future__ import annotations
 
+import csv
+import io
+import re
 import tempfile
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.associate.interpolate import slerp_poses
+from pipeline.bench import Table
 from pipeline.core import se3
-from pipeline.sim.simulate import perturb
+from pipeline.core.errors import HandEyeError, InputError, SolveError, SyncError
+from pipeline.core.fileio import write_text_atomic
+from pipeline.core.motion import motion_pairs, motions_from_poses
+from pipeline.core.setup import robot_side
+from pipeline.run.calibration import Outputs, run_calibration
+from pipeline.run.config import config_from_mapping
+from pipeline.sim.simulate import perturb, pose_csv_text, simulate_poses
+from pipeline.sim.streams import simulate_streams
+from pipeline.solve.axxb import pair_residuals, solve_axxb
+from pipeline.solve.motions import solve_poses
 
 WRONG_FACTOR = 5.0
 OUTLIER_SHARES = (0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
@@ -92,9 +107,6 @@ def _gross(rng, C, share):
 
 def _stations(rng, seed, setup, behind):
     """(X, T_base_tcp true, T_cam_board true) of still views; `behind` share seen from the back."""
-    from pipeline.core.setup import robot_side
-    from pipeline.sim.simulate import simulate_poses
-
     n = int(rng.integers(12, 41))
     sp = simulate_poses(seed=seed, setup=setup, n=n)
     C = sp.T_cam_board.copy()
@@ -112,8 +124,6 @@ def _stations(rng, seed, setup, behind):
 
 
 def _continuous(rng, seed, setup):
-    from pipeline.sim.streams import simulate_streams
-
     s = simulate_streams(seed, setup=setup, offset_s=float(rng.uniform(-0.1, 0.1)),
                          duration_s=float(rng.uniform(10, 16)), cam_hz=float(rng.uniform(10, 20)),
                          cam_rot_noise_deg=0.0, cam_trans_noise_m=0.0,
@@ -122,8 +132,6 @@ def _continuous(rng, seed, setup):
 
 
 def _write_named(path, names, T):
-    from pipeline.sim.simulate import pose_csv_text
-
     Path(path).write_text(pose_csv_text(names, T))
 
 
@@ -137,8 +145,6 @@ def _write_timed(path, T, t_s):
 
 def make_sequence(seed: int, folder: Path) -> Sequence:
     """Draw and write one sequence (module docstring) into `folder`."""
-    from pipeline.associate.interpolate import slerp_poses
-
     rng = np.random.default_rng([seed, 15])
     setup = str(rng.choice(["eye-in-hand", "eye-to-hand"]))
     kind = "stations" if rng.random() < 0.5 else "continuous"
@@ -176,10 +182,6 @@ def make_sequence(seed: int, folder: Path) -> Sequence:
 def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) -> dict:
     """The pipeline on one sequence, in this process: exit status, verdict, error, uncertainty.
     `pair_check` False leaves the pair check out (to measure the robust solve on its own)."""
-    from pipeline.core.errors import InputError, SolveError, SyncError
-    from pipeline.run.calibration import Outputs, run_calibration
-    from pipeline.run.config import config_from_mapping
-
     o = seq.options
     data = {"name": f"sweep{seq.seed}",
             "robot_poses": {"path": str(seq.robot_file)},
@@ -215,9 +217,6 @@ def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) 
 def _inlier_only(seq: Sequence) -> dict:
     """The default solve (new mean, Kronecker fallback, chain polish) on the truly paired
     samples without the gross outliers: what a perfect rejection would give."""
-    from pipeline.core.errors import HandEyeError
-    from pipeline.solve.motions import solve_poses
-
     keep = np.setdiff1d(np.arange(len(seq.C_pairs)), seq.outlier_index)
     try:
         X = solve_poses(seq.P_true_pairs[keep], seq.C_pairs[keep], setup=seq.setup, others=False,
@@ -231,10 +230,6 @@ def _inlier_only(seq: Sequence) -> dict:
 def baselines(seq: Sequence, seed: int = 0) -> dict:
     """Kronecker on every truly paired sample, a plain RANSAC, and the inlier-only solve, against
     the truth."""
-    from pipeline.core.motion import motion_pairs, motions_from_poses
-    from pipeline.core.errors import HandEyeError
-    from pipeline.solve.axxb import pair_residuals, solve_axxb
-
     P, C = seq.P_true_pairs, seq.C_pairs
     pairs = motion_pairs(len(P), "all", max_pairs=3000)
     A, B = motions_from_poses(P, C, seq.setup, pairs)
@@ -288,8 +283,6 @@ def sweep_tables(res: SweepResult):
     """The summary: counts (confident wrong, refusals by exit status, verdicts), the refusals by
     reason, median errors of the pipeline, Kronecker and RANSAC on the same sequences, overall
     and by outlier share, and by kind and outlier share against the inlier-only solve."""
-    from pipeline.bench import Table
-
     rows = res.rows
     ok = [r for r in rows if r["exit"] == 0]
     cw = [r for r in ok if r["confident_wrong"]]
@@ -330,18 +323,12 @@ def sweep_tables(res: SweepResult):
 def _reason_key(message: str) -> str:
     """A refusal's message without its figures: the words before the first parenthesis, colon
     or semicolon, digits dropped (one row per kind of refusal)."""
-    import re
-
     head = re.split(r"[(:;]", str(message), maxsplit=1)[0]
     return re.sub(r"\s+", " ", re.sub(r"[-+]?\d[\d.e%-]*", "#", head)).strip()[:90]
 
 
 def refusal_table(rows):
     """The refused sequences (exit 2 and 3) counted by reason, with their kinds and shares."""
-    from collections import defaultdict
-
-    from pipeline.bench import Table
-
     groups = defaultdict(list)
     for r in rows:
         if r["exit"] != 0:
@@ -359,8 +346,6 @@ def refusal_table(rows):
 def inlier_ratio_table(rows):
     """By kind and outlier share: the pipeline's median error against the inlier-only solve's
     on the answered sequences (ratio of the medians and median of the per-sequence ratios)."""
-    from pipeline.bench import Table
-
     out = []
     for kind in ("stations", "continuous"):
         for share in sorted(set(OUTLIER_SHARES)):
@@ -388,8 +373,6 @@ def _med(rows, key) -> str:
 
 def read_sweep(path: Path) -> SweepResult:
     """The rows of a `sweep.csv` written by `write_sweep` (numbers and flags parsed back)."""
-    import csv
-
     def value(k, v):
         if v == "":
             return None
@@ -409,11 +392,6 @@ def read_sweep(path: Path) -> SweepResult:
 
 def write_sweep(res: SweepResult, out: Path) -> Path:
     """The raw rows as CSV (atomically)."""
-    import csv
-    import io
-
-    from pipeline.core.fileio import write_text_atomic
-
     keys = sorted({k for r in res.rows for k in r})
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys)

@@ -49,7 +49,7 @@ class StreamSet:
     `T_tcp_board`).  `offset_s`: `t_robot = t_cam + offset_s`.
     """
 
-    setup: str
+    setup: Setup
     robot_T_base_tcp: np.ndarray
     robot_t_s: np.ndarray
     cam_T_cam_board: np.ndarray
@@ -93,7 +93,7 @@ def ur_forward(q: np.ndarray, robot: str = "ur5") -> np.ndarray:
     return T
 
 
-def default_X(setup: str, rng) -> np.ndarray:
+def default_X(setup: Setup | str, rng) -> np.ndarray:
     """A plausible unknown: a camera a few cm off the flange (eye-in-hand) or 1 m from the base."""
     if Setup.parse(setup) is Setup.EYE_IN_HAND:
         t = np.array([0.04, -0.06, 0.09]) + rng.normal(0, 0.01, 3)
@@ -106,7 +106,7 @@ def default_X(setup: str, rng) -> np.ndarray:
     return se3.make_T(R, t)
 
 
-def simulate_streams(seed: int = 0, *, setup: str = "eye-in-hand", robot_hz: float = 125.0,
+def simulate_streams(seed: int = 0, *, setup: Setup | str = Setup.EYE_IN_HAND, robot_hz: float = 125.0,
                      cam_hz: float = 30.0, offset_s: float = 0.1, duration_s: float = 12.0,
                      jitter_s: float = 0.002, drop_fraction: float = 0.1,
                      trajectory: str = "joint", robot: str | None = None,
@@ -156,7 +156,7 @@ def simulate_streams(seed: int = 0, *, setup: str = "eye-in-hand", robot_hz: flo
                   robot=robot, cam_rot_noise_deg=cam_rot_noise_deg,
                   cam_trans_noise_m=cam_trans_noise_m, robot_rot_noise_deg=robot_rot_noise_deg,
                   robot_trans_noise_m=robot_trans_noise_m, margin_s=margin_s)
-    return StreamSet(setup=setup.value, robot_T_base_tcp=T_robot, robot_t_s=robot_t,
+    return StreamSet(setup=setup, robot_T_base_tcp=T_robot, robot_t_s=robot_t,
                      cam_T_cam_board=T_cam_board[ok], cam_t_s=stamps[ok],
                      cam_t_true_s=cam_t_true[ok], X=X, T_fixed=T_fixed, offset_s=float(offset_s),
                      params=params)
