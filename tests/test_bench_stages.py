@@ -50,7 +50,7 @@ def test_a_fresh_calibrate_is_broken_down_by_stage(tmp_path):
     # The start-up, the stages and what lies outside them add up to the process's CPU.
     assert r["interpreter"] + sum(r["stages"].values()) + r["outside_stages"] == pytest.approx(
         r["process_cpu"], rel=1e-6)
-    assert 0 < r["imports_total"] < r["process_cpu"] + r["children_cpu"]
+    assert 0 < r["imports_total"] < r["wall_s"]         # -X importtime measures wall time
     assert (tmp_path / "stages-run" / "handeye.yaml").is_file()
     bare = st.run_bare(EXAMPLE, tmp_path, runs=1)
     assert bare["runs"] == 1 and bare["calls"]["calibrateCamera"] > 0

@@ -8,6 +8,8 @@ the camera, solves PnP per view, runs `cv2.calibrateHandEye` (Park) and writes t
 It imports only cv2, numpy and yaml (this module imports nothing else from the project), so its
 process cost is the floor that `handeye calibrate` is measured against.  With `--times` it prints
 the CPU seconds of its own steps as JSON (`handeye bench pipeline --fresh-process --stages`).
+`bare_script.py --calls DATASET` makes only the calls `handeye bench pipeline` compares against
+(`bare_calls`: detection, calibrateCamera, solvePnP; no hand-eye, no file written).
 """
 
 from __future__ import annotations
@@ -35,6 +37,37 @@ def _board(spec: dict):
 def _robot_poses(path: Path) -> dict[str, np.ndarray]:
     rows = [line.split(",") for line in path.read_text().splitlines()[1:] if line.strip()]
     return {Path(r[0]).stem: np.array([float(v) for v in r[1:7]]) for r in rows}
+
+
+def bare_calls(dataset: Path, grey: bool = False) -> dict:
+    """Wall seconds of the bare OpenCV calls on a rendered set (`dataset/board.yaml`,
+    `dataset/images/*.png`): detection (imread + detectBoard per image), calibrateCamera on the
+    detections, solvePnP per image.
+
+    `cv2.imread(path)` as a user writes it (colour decode, as pipeline.bench.detect's bare calls and
+    the pipeline's own detector do: decoding straight to grey is faster but moves marginal
+    corners); `grey` decodes with IMREAD_GRAYSCALE instead, the cheapest possible reading."""
+    board = _board(yaml.safe_load((dataset / "board.yaml").read_text()))
+    det = cv2.aruco.CharucoDetector(board)
+    corners3d = np.asarray(board.getChessboardCorners(), np.float32)
+    files = sorted((dataset / "images").glob("*.png"))
+    t0 = time.perf_counter()
+    objs, imgs, size = [], [], None
+    for p in files:
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if grey else cv2.imread(str(p))
+        size = (img.shape[1], img.shape[0])
+        cc, ci = det.detectBoard(img)[:2]
+        if ci is not None and len(ci) >= 6:
+            objs.append(corners3d[ci.ravel()])
+            imgs.append(cc.reshape(-1, 1, 2).astype(np.float32))
+    t1 = time.perf_counter()
+    rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None)
+    t2 = time.perf_counter()
+    for o, i in zip(objs, imgs):
+        cv2.solvePnP(o, i, K, dist)
+    t3 = time.perf_counter()
+    return {"detect_s": t1 - t0, "calibrate_s": t2 - t1, "pnp_s": t3 - t2, "total_s": t3 - t0,
+            "views": len(objs), "images": len(files), "rms_px": float(rms)}
 
 
 def main(config_path: str, out_path: str) -> dict:
@@ -89,6 +122,9 @@ def main(config_path: str, out_path: str) -> dict:
 
 
 if __name__ == "__main__":
+    if sys.argv[1] == "--calls":
+        bare_calls(Path(sys.argv[2]))
+        sys.exit()
     times = main(sys.argv[1], sys.argv[2])
     if "--times" in sys.argv[3:]:
         import json

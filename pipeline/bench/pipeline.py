@@ -4,8 +4,9 @@ On one rendered eye-in-hand set (default 30 views of 1280x720, made once by
 `pipeline.bench.data.ensure_dataset` and kept in the output folder) it measures side by side, in
 one process, each repeated and reported as medians:
 
-(a) the bare OpenCV calls the pipeline needs: per image `cv2.imread` + `CharucoDetector.detectBoard`,
-    then one `cv2.calibrateCamera` on those detections, then `cv2.solvePnP` per image;
+(a) the bare OpenCV calls the pipeline needs (pipeline.bench.bare_script.bare_calls): per image
+    `cv2.imread` + `CharucoDetector.detectBoard`, then one `cv2.calibrateCamera` on those
+    detections, then `cv2.solvePnP` per image;
 (b) the full `handeye calibrate` (pipeline.run.calibration.run_calibration) on the same data, cold: a fresh
     OUT_DIR, so no detection cache and no stage to reuse; the detection pool, started by an untimed
     first run, stays up (as in any process that detects twice), and its first start is measured
@@ -37,53 +38,19 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from pipeline.bench.bare_script import bare_calls
 from pipeline.bench.children import child_env, handeye_command
 from pipeline.bench.data import ensure_dataset
 from pipeline.core.fileio import write_text_atomic
-from pipeline.images.board import build_board, load_board
+from pipeline.images.board import load_board
 from pipeline.images.detect import detect_folder, usable_cores
 from pipeline.run.calibration import run_calibration
 from pipeline.run.config import load_config
 
 TARGETS = {"pipeline_vs_bare": 1.5, "help_s": 0.3}
+BARE_SCRIPT = Path(__file__).with_name("bare_script.py")
 STAGE_ORDER = ("detect", "intrinsics", "board_poses", "pairs", "solve", "uncertainty", "refine",
                "result", "report")
-
-
-# ------------------------------------------------------------------------------------ (a) bare
-
-def bare_opencv(dataset: Path, grey: bool = False) -> dict:
-    """Seconds of the bare OpenCV calls on the set: detection (imread + detectBoard per image),
-    calibrateCamera on the detections, solvePnP per image.
-
-    `cv2.imread(path)` as a user writes it (colour decode, as pipeline.bench.detect's bare calls and
-    the pipeline's own detector do: decoding straight to grey is faster but moves marginal
-    corners); `grey` decodes with IMREAD_GRAYSCALE instead, the cheapest possible reading."""
-    import cv2
-    import numpy as np
-
-    spec = load_board(dataset / "board.yaml")
-    board = build_board(spec)
-    det = cv2.aruco.CharucoDetector(board)
-    corners3d = np.asarray(board.getChessboardCorners(), np.float32)
-    files = sorted((dataset / "images").glob("*.png"))
-    t0 = time.perf_counter()
-    objs, imgs, size = [], [], None
-    for p in files:
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if grey else cv2.imread(str(p))
-        size = (img.shape[1], img.shape[0])
-        cc, ci = det.detectBoard(img)[:2]
-        if ci is not None and len(ci) >= 6:
-            objs.append(corners3d[ci.ravel()])
-            imgs.append(cc.reshape(-1, 1, 2).astype(np.float32))
-    t1 = time.perf_counter()
-    rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None)
-    t2 = time.perf_counter()
-    for o, i in zip(objs, imgs):
-        cv2.solvePnP(o, i, K, dist)
-    t3 = time.perf_counter()
-    return {"detect_s": t1 - t0, "calibrate_s": t2 - t1, "pnp_s": t3 - t2, "total_s": t3 - t0,
-            "views": len(objs), "images": len(files), "rms_px": float(rms)}
 
 
 # ------------------------------------------------------------------------------------ (b) pipeline
@@ -126,9 +93,6 @@ def pipeline_run(dataset: Path, run_dir: Path, bootstrap: int | None = None,
             "covered": gt.get("covered_by_uncertainty")}
 
 
-_BARE_SCRIPT = ("import sys, time; t0 = time.perf_counter(); from pathlib import Path; "
-                "from pipeline.bench.pipeline import bare_opencv; bare_opencv(Path(sys.argv[1])); "
-                "print(time.perf_counter() - t0)")
 _POOL_SCRIPT = ("import sys; from pathlib import Path; "
                 "from pipeline.bench.pipeline import pool_first_start_s; "
                 "print(pool_first_start_s(Path(sys.argv[1])))")
@@ -158,8 +122,8 @@ def fresh_process_seconds(dataset: Path, run_dir: Path, bootstrap: int | None = 
     rp = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, check=False)
     pipe = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rb = subprocess.run([sys.executable, "-c", _BARE_SCRIPT, str(dataset)], stdout=subprocess.DEVNULL,
-                        stderr=subprocess.DEVNULL, env=env, check=False)
+    rb = subprocess.run([sys.executable, str(BARE_SCRIPT), "--calls", str(dataset)],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, check=False)
     bare = time.perf_counter() - t0
     pool = _pool_first_start_in_a_new_process(dataset)
     # A run that failed timed nothing worth comparing: say so rather than print a ratio.
@@ -284,15 +248,15 @@ def run_bench(out_dir: str | os.PathLike, n: int = 30, size: tuple[int, int] = (
     say(f"data set: {n} images {size[0]}x{size[1]} (rendered once, kept in {out / 'dataset'})")
     ds = ensure_dataset(out, n=n, size=size, seed=seed)
     bare_runs, pipe_runs, warm_runs, pool_s, fresh_runs, bare_grey = [], [], [], [], [], []
-    bare_opencv(ds)                                    # page the images and OpenCV in once
+    bare_calls(ds)                                    # page the images and OpenCV in once
     pipeline_run(ds, out / "run", bootstrap=bootstrap)  # and start the detection pool, untimed
     for k in range(max(1, repeats)):
         say(f"round {k + 1}/{repeats}")
         order = ("bare", "pipe") if k % 2 == 0 else ("pipe", "bare")
         for what in order:
             if what == "bare":
-                bare_runs.append(bare_opencv(ds))
-                bare_grey.append(bare_opencv(ds, grey=True)["total_s"])
+                bare_runs.append(bare_calls(ds))
+                bare_grey.append(bare_calls(ds, grey=True)["total_s"])
             else:
                 pipe_runs.append(pipeline_run(ds, out / "run", bootstrap=bootstrap, fresh=True))
         warm_runs.append(pipeline_run(ds, out / "run", bootstrap=bootstrap, fresh=False))

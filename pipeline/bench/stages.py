@@ -26,6 +26,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from pipeline.bench.children import become_subreaper, child_env, handeye_command, reap_all
@@ -57,19 +58,22 @@ def parse_importtime(stderr: str) -> dict[str, float]:
     return out
 
 
-def _run_child(cmd: list[str], env: dict, stderr_path: Path) -> tuple[int, float, float]:
-    """(exit code, the process's own CPU, its descendants' CPU) of one child running `cmd`."""
+def _run_child(cmd: list[str], env: dict, stderr_path: Path) -> tuple[int, float, float, float]:
+    """(exit code, the process's own CPU, its descendants' CPU, wall seconds) of one child
+    running `cmd`."""
     reap_all()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
     with open(stderr_path, "w") as err:
         p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
         _, status, own = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t0
     p.returncode = os.waitstatus_to_exitcode(status)
     reap_all()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     total = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     own_cpu = own.ru_utime + own.ru_stime
-    return p.returncode, own_cpu, max(total - own_cpu, 0.0)
+    return p.returncode, own_cpu, max(total - own_cpu, 0.0), wall
 
 
 def start_up_s(env: dict) -> float:
@@ -87,7 +91,7 @@ def child(config: Path, run: Path, env: dict) -> dict:
     stderr_path = run.with_name(run.name + ".stderr")
     cmd = ([sys.executable, "-X", "importtime"] + handeye_command()[1:]
            + ["calibrate", str(config), "-o", str(run), "--no-progress"])
-    code, own, children = _run_child(cmd, env, stderr_path)
+    code, own, children, wall = _run_child(cmd, env, stderr_path)
     stderr = stderr_path.read_text()
     if code != 0:
         lines = [ln for ln in stderr.splitlines() if not ln.startswith("import time:")]
@@ -99,7 +103,7 @@ def child(config: Path, run: Path, env: dict) -> dict:
     return {"code": code, "interpreter": interpreter, "stages": stages,
             "outside_stages": own - interpreter - sum(stages.values()),
             "imports": imports, "imports_total": sum(imports.values()),
-            "process_cpu": own, "children_cpu": children,
+            "process_cpu": own, "children_cpu": children, "wall_s": wall,
             "missing": [name for name in STAGES if name not in stages]}
 
 
