@@ -31,7 +31,7 @@ def bench_pipeline_cmd(
                               "eye-in-hand set), rendered (--n views 1280x720) or both."),
     pairs: int = typer.Option(5, "--pairs", help="With --fresh-process: interleaved pairs."),
     stages: bool = typer.Option(False, "--stages", help="With --fresh-process: instead of the "
-                                "pairs, CPU seconds by stage (and the imports each triggers) over "
+                                "pairs, CPU seconds by stage (and the imports by package) over "
                                 "--pairs fresh `handeye calibrate` processes."),
 ):
     """End-to-end time of `handeye calibrate` vs bare OpenCV (detection, calibrateCamera, PnP),

@@ -47,25 +47,39 @@ def become_subreaper() -> bool:
         return False
 
 
-def reap_all() -> None:
-    """Wait for every finished child (and orphan handed to this subreaper)."""
-    while True:
+def children() -> set[int]:
+    """Process ids of this process's live children (Linux: /proc; elsewhere none are known)."""
+    out: set[int] = set()
+    for task in Path("/proc/self/task").glob("*/children"):
         try:
-            pid, _ = os.waitpid(-1, 0)
-        except ChildProcessError:
+            out.update(int(pid) for pid in task.read_text().split())
+        except OSError:
+            continue
+    return out
+
+
+def reap_all(keep: set[int] = frozenset()) -> None:
+    """Wait for every child but `keep` (this process's own long-lived ones, a detection pool's
+    forkserver): the timed child's orphans handed to this subreaper, until they have exited."""
+    while True:
+        waiting = children() - set(keep)
+        if not waiting:
             return
-        if pid == 0:
-            return
+        for pid in waiting:
+            try:
+                os.waitpid(pid, 0)
+            except ChildProcessError:
+                pass
 
 
 def timed(cmd: list[str], env: dict) -> dict:
     """CPU and wall seconds of one fresh process tree running `cmd`, and its exit code."""
-    reap_all()
+    keep = children()
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, check=False)
     wall = time.perf_counter() - t0
-    reap_all()
+    reap_all(keep)
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     return {"cpu_s": cpu, "wall_s": wall, "returncode": p.returncode}

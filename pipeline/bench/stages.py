@@ -29,7 +29,8 @@ import sys
 import time
 from pathlib import Path
 
-from pipeline.bench.children import become_subreaper, child_env, handeye_command, reap_all
+from pipeline.bench.children import (become_subreaper, child_env, children, handeye_command,
+                                     reap_all)
 from pipeline.bench.data import bench_configs
 
 # The StageRunner stages of a calibration, in the order they run.
@@ -61,7 +62,7 @@ def parse_importtime(stderr: str) -> dict[str, float]:
 def _run_child(cmd: list[str], env: dict, stderr_path: Path) -> tuple[int, float, float, float]:
     """(exit code, the process's own CPU, its descendants' CPU, wall seconds) of one child
     running `cmd`."""
-    reap_all()
+    keep = children()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     with open(stderr_path, "w") as err:
@@ -69,7 +70,7 @@ def _run_child(cmd: list[str], env: dict, stderr_path: Path) -> tuple[int, float
         _, status, own = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
     p.returncode = os.waitstatus_to_exitcode(status)
-    reap_all()
+    reap_all(keep)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     total = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     own_cpu = own.ru_utime + own.ru_stime
