@@ -1,6 +1,7 @@
 """`handeye bench pipeline`: the whole `handeye calibrate` against the bare OpenCV calls it needs.
 
-Wiring and formatting only: the benchmark is pipeline.pipeline_bench.  No numpy/cv2 at import time
+Wiring and formatting only: the benchmarks are pipeline.bench.pipeline, pipeline.bench.fresh
+and pipeline.bench.stages.  No numpy/cv2 at import time
 (`handeye --help` stays instant).
 """
 
@@ -30,7 +31,7 @@ def bench_pipeline_cmd(
                               "eye-in-hand set), rendered (--n views 1280x720) or both."),
     pairs: int = typer.Option(5, "--pairs", help="With --fresh-process: interleaved pairs."),
     stages: bool = typer.Option(False, "--stages", help="With --fresh-process: instead of the "
-                                "pairs, CPU seconds by stage (and the imports each triggers) over "
+                                "pairs, CPU seconds by stage (and the imports by package) over "
                                 "--pairs fresh `handeye calibrate` processes."),
 ):
     """End-to-end time of `handeye calibrate` vs bare OpenCV (detection, calibrateCamera, PnP),

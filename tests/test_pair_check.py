@@ -11,7 +11,7 @@ from pipeline.associate.pair_check import check_pairing
 from pipeline.core.motion import screw_invariants
 from pipeline.sim.simulate import perturb, simulate_poses
 from pipeline.sim.streams import simulate_streams
-from pipeline.associate.timesync import pair_at_offset
+from pipeline.associate.at_offset import pair_at_offset
 
 from fixtures.datasets import DATASETS
 

@@ -7,7 +7,8 @@ no printing), a summary into plain `Table`s (the CLI renders them with rich), an
 Units everywhere in results: rotation errors in degrees, translation errors in millimetres, times in
 milliseconds, offsets in milliseconds. Ground truth and solver inputs are metres and radians.
 
-This module holds only the helpers the three benchmarks share; it imports numpy only.
+This module holds only the helpers the benchmarks share (matplotlib, the optional `bench` extra,
+only where a plot is drawn).
 """
 
 from __future__ import annotations
@@ -17,11 +18,15 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
+
+from pipeline.core.errors import HandEyeError
+from pipeline.core.se3 import rotation_error_deg, translation_error_mm
+from pipeline.solve.axxb import METHODS, solve_axxb
 
 # The solver signature the benchmarks call: solve(A, B, method=..., **options) -> object with .X.
 SolveFn = Callable[..., object]
@@ -54,14 +59,12 @@ class Table:
 
 
 def default_solver() -> SolveFn:
-    """The project's `pipeline.solve.axxb.solve_axxb` (imported late: it pulls in OpenCV)."""
-    from pipeline.solve.axxb import solve_axxb
+    """The project's `pipeline.solve.axxb.solve_axxb`."""
     return solve_axxb
 
 
 def available_methods() -> tuple[str, ...]:
     """The solver names of `pipeline.solve.axxb.METHODS`."""
-    from pipeline.solve.axxb import METHODS
     return tuple(METHODS)
 
 
@@ -94,8 +97,6 @@ def call_solver(solve: SolveFn, label: str, A: np.ndarray, B: np.ndarray):
     A solver that refuses the data (any HandEyeError, e.g. a degenerate cloud) is a result, not a
     crash: status carries its message and X is None. Bugs (other exceptions) propagate.
     """
-    from pipeline.core.errors import HandEyeError
-
     method, opts = split_label(label)
     t0 = time.perf_counter()
     try:
@@ -111,8 +112,6 @@ def call_solver(solve: SolveFn, label: str, A: np.ndarray, B: np.ndarray):
 
 def errors_of(X_true: np.ndarray, X_est: np.ndarray | None) -> tuple[float, float]:
     """(rotation error deg, translation error mm); NaN when there is no answer."""
-    from pipeline.core.se3 import rotation_error_deg, translation_error_mm
-
     if X_est is None:
         return math.nan, math.nan
     return float(rotation_error_deg(X_true, X_est)), float(translation_error_mm(X_true, X_est))
@@ -185,28 +184,41 @@ def write_csv(path: Path | str, rows: Sequence[dict], columns: Sequence[str]) ->
     return path
 
 
-def save_figure(fig, path: Path | str) -> Path:
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    tmp = _atomic_target(path)
-    try:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
+PLOTS_SKIPPED = "plots skipped: matplotlib is not installed (pip install 'handeye[bench]')"
 
 
 def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display needed)."""
-    import matplotlib
+    """matplotlib.pyplot on the Agg backend (no display needed); None where matplotlib is missing
+    (it is the optional `bench` extra)."""
+    try:
+        import matplotlib
+    except ImportError:
+        return None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
+
+
+def save_plots(*plots: tuple[Callable, Path]) -> tuple[tuple[Path, ...], tuple[str, ...]]:
+    """Draw each `(draw(plt) -> figure, path)` and save it as PNG atomically: `(paths, notes)`;
+    no paths and the note PLOTS_SKIPPED where matplotlib is not installed."""
+    plt = pyplot()
+    if plt is None:
+        return (), (PLOTS_SKIPPED,)
+    paths = []
+    for draw, path in plots:
+        fig = draw(plt)
+        path = Path(path)
+        tmp = _atomic_target(path)
+        try:
+            fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+            os.replace(tmp, path)
+        finally:
+            plt.close(fig)
+            if tmp.exists():
+                tmp.unlink()
+        paths.append(path)
+    return tuple(paths), ()
 
 
 @dataclass(frozen=True)
@@ -215,4 +227,4 @@ class Written:
 
     csv: tuple[Path, ...] = ()
     png: tuple[Path, ...] = ()
-    extra: dict = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
