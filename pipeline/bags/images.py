@@ -15,6 +15,8 @@ import numpy as np
 from pipeline.bags.reader import COMPRESSED, IMAGE
 from pipeline.core.errors import InputError
 from pipeline.core.reasons import Reason
+from pipeline.images.camera import CameraModel
+from pipeline.images.imagefile import decode_image
 
 # encoding -> (channels, dtype, channel order to BGR: None keeps, else a cv2 conversion name)
 _ENCODINGS = {
@@ -51,7 +53,6 @@ def _raw(msg, topic: str):
 
 
 def _compressed(msg, topic: str):
-    from pipeline.images.imagefile import decode_image
 
     fmt = str(msg.format).lower()
     if "compresseddepth" in fmt:
@@ -77,7 +78,6 @@ _MODELS = {"plumb_bob": "radtan5", "": "radtan5", "rational_polynomial": "ration
 def camera_model(msg, topic: str):
     """CameraInfo (ROS 1 `K`/`D` or ROS 2 `k`/`d`) -> CameraModel, or InputError naming the topic
     (an uncalibrated camera publishes K = 0)."""
-    from pipeline.images.camera import CameraModel
 
     K = np.asarray(getattr(msg, "k", getattr(msg, "K", None)), float).reshape(-1)
     D = np.asarray(getattr(msg, "d", getattr(msg, "D", [])), float).reshape(-1)

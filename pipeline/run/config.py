@@ -25,6 +25,7 @@ from pipeline.assess.verdict import Thresholds
 from pipeline.core.errors import InputError
 from pipeline.core.fileio import load_yaml_bounded
 from pipeline.core.setup import Setup
+from pipeline.images.camera import MODELS
 from pipeline.output.integration import FRAME_PATTERN, Frames
 from pipeline.run.schema import Bool, Either, Field, Map, Number, Optional_, Spec, Str
 from pipeline.solve.axxb import METHODS
@@ -138,7 +139,6 @@ def _pairing_fields() -> dict:
 
 
 def _solve_fields() -> dict:
-    from pipeline.images.camera import MODELS
 
     return {
         "intrinsics_model": Field(Str(MODELS), "radtan5", "lens model when estimating"),

@@ -25,6 +25,8 @@ from pipeline.core.fileio import plain, read_yaml, sha256_file, sha256_path, wri
 from pipeline.core.keys import stage_key
 from pipeline.core.reasons import Reason, count_reasons, describe_counts
 from pipeline.core.samples import Sample, Samples
+from pipeline.images.camera import CameraModel, read_camera, write_camera
+from pipeline.images.imagefile import KnownHash, known_hashes, list_images
 from pipeline.output.result import intrinsics_block
 from pipeline.poses.readers import read_poses
 from pipeline.poses.records import CameraPoses, PoseForm, RobotPoses
@@ -164,8 +166,6 @@ def camera_from_series(cfg: CalibrationConfig, cam: CameraPoses, key: str, input
 def image_files(folder: Path) -> list[Path]:
     """Every entry of the folder named like an image (pipeline.images.imagefile.list_images: also
     those that are no regular file, which detection lists with their Reason)."""
-    from pipeline.images.imagefile import list_images
-
     if not folder.is_dir():
         raise InputError("expected a folder of images", path=str(folder))
     files = list_images(folder)[0]
@@ -180,7 +180,6 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
     from pipeline.images.detect_folder import detect_folder
     from pipeline.images.detection import DetectorSettings
     from pipeline.images.detections_file import SCHEMA, read_detections, write_detections, write_thumbnails
-    from pipeline.images.imagefile import KnownHash, known_hashes
 
     files = image_files(cfg.images)
     # Hashed once: the stage key's hashes are the ones detection records (imagefile.known_hash).
@@ -211,7 +210,6 @@ def _detect(cfg: CalibrationConfig, runner: StageRunner, board, progress: bool):
 
 
 def _intrinsics(cfg: CalibrationConfig, options: IntrinsicsOptions, runner: StageRunner, dets):
-    from pipeline.images.camera import CameraModel, read_camera, write_camera
     from pipeline.images.intrinsics import calibrate_intrinsics
 
     if cfg.camera is not None:
