@@ -14,7 +14,6 @@ Pure core: no I/O, no printing.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from pipeline.associate.interpolate import default_max_gap_s, interpolate_poses
 from pipeline.core import se3
@@ -164,6 +163,8 @@ class LagProblem:
         loss tempers stray motions, and after each pass motions whose residual norm exceeds `cut`
         noise levels are set aside.  Returns `(X, offset, inliers, (sigma_rot, sigma_trans))`.
         """
+        from scipy.optimize import least_squares   # heavy: only runs paired by time reach it
+
         A_fixed = None if free_offset else self.A_at(o0)
         rows = np.ones(len(self.pairs), bool) if inliers is None else np.asarray(inliers, bool)
         n_par = 7 if free_offset else 6

@@ -38,7 +38,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from pipeline.associate.at_offset import (LagProblem, motion_residuals, pair_at_offset,
                                           robust_sigma,
@@ -172,6 +171,8 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
     Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
     Gauss-Newton (scipy least_squares) from the best grid point.
     """
+    from scipy.optimize import least_squares   # heavy: only runs paired by time reach it
+
     cam_t_s = np.asarray(cam_t_s, float)
     robot_t_s = np.asarray(robot_t_s, float)
     mask = window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
