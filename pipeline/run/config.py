@@ -421,17 +421,12 @@ class StageOptions:
 
     @classmethod
     def of(cls, cfg: CalibrationConfig) -> "StageOptions":
-        return cls(
-            IntrinsicsOptions(cfg.intrinsics_model),
-            AssociationOptions(setup=cfg.setup, robot_poses=cfg.robot_poses,
-                               camera_poses=cfg.camera_poses, pair_by=cfg.pair_by,
-                               offset_s=cfg.offset_s, max_gap_s=cfg.max_gap_s,
-                               check_conventions=cfg.check_conventions, pair_check=cfg.pair_check,
-                               dedup=cfg.dedup, camera_scale=cfg.camera_scale, seed=cfg.seed),
-            SolveOptions(cfg.method, cfg.polish),
-            UncertaintyOptions(cfg.bootstrap_count, cfg.seed),
-            ResultOptions(cfg.name, cfg.description, cfg.ground_truth, cfg.thresholds, cfg.frames,
-                          cfg.robot_frames))
+        """Each stage's options: the config's fields of the same names."""
+        def sliced(options):
+            return options(**{f.name: getattr(cfg, f.name) for f in fields(options)})
+
+        return cls(*(sliced(options) for options in (IntrinsicsOptions, AssociationOptions,
+                                                     SolveOptions, UncertaintyOptions, ResultOptions)))
 
 
 def _resolve(value, base: Path, src, key, *, kind: str = "any") -> Path | None:
