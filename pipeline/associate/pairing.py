@@ -5,7 +5,7 @@ Frames and units: robot poses `T_base_tcp`, camera poses `T_cam_board` (float64 
 in seconds.  Clocks relate by `t_robot = t_cam + offset_s` (time-alignment.md); by-time pairing
 interpolates the robot stream at `t_cam + offset_s` (slerp on rotation, linear on translation),
 never extrapolates past the log, and refuses samples whose bracketing robot samples are more than
-`max_gap_s` apart.  Estimating the offset belongs to pipeline/timesync.py; this module takes it.
+`max_gap_s` apart.  Estimating the offset belongs to pipeline.associate.timesync; this module takes it.
 
 Pure core (`interpolate_poses`, `pair_*`, `image_times_from_names`) + a thin shell
 (`read_image_times` for the `image,host_time` sidecar CSV).  Filters return a keep mask over the

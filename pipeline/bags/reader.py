@@ -13,6 +13,8 @@ seconds where the pipeline takes them).
 from __future__ import annotations
 
 import contextlib
+import sqlite3
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,9 +35,6 @@ TF_TOPICS = ("/tf", "/tf_static")
 
 def _library_errors() -> tuple:
     """The exceptions rosbags and its storage back ends raise for damaged files."""
-    import sqlite3
-    import struct
-
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag1 import ReaderError as Reader1Error
     from rosbags.rosbag2 import ReaderError as Reader2Error

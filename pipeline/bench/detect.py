@@ -22,6 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 from pipeline.images.board import BoardSpec, build_board, describe_board, load_board
 from pipeline.images.detect_folder import detect_file, detect_folder, usable_cores
 from pipeline.images.detection import DetectorSettings
@@ -37,9 +40,6 @@ TARGETS = {"single_vs_bare": 1.1, "pool_vs_one_thread": 1.6, "cold_vs_warm": 20.
 def generate_images(out_dir: str | os.PathLike, n: int = 16, seed: int = 0,
                     size: tuple[int, int] = (1280, 720)) -> tuple[Path, BoardSpec]:
     """Write `n` synthetic ChArUco views (random homographies, noise) as PNGs; return (folder, board)."""
-    import cv2
-    import numpy as np
-
     rng = np.random.default_rng(seed)
     spec = load_board(DOOSAN_BOARD)
     flat = build_board(spec).generateImage((700, 500), marginSize=20, borderBits=1)
@@ -63,8 +63,6 @@ def generate_images(out_dir: str | os.PathLike, n: int = 16, seed: int = 0,
 
 def make_bare(spec: BoardSpec):
     """The plain OpenCV calls a user would write for one image path (detector built once)."""
-    import cv2
-
     aruco = cv2.aruco
     if spec.type == "chessboard":
         size = spec.inner_corners
@@ -169,8 +167,6 @@ def _bench_images(images_dir, board, tmp: Path):
 
 def _timed_rounds(folder, paths, spec, settings, workers: int, repeats: int, tmp: Path) -> dict:
     """{measure: [seconds per repeat]} of every side of the three comparisons."""
-    import cv2
-
     threads = cv2.getNumThreads()
 
     def ours_single():
