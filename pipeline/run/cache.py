@@ -43,13 +43,11 @@ def yaml_product(filename: str, to_doc: Callable, from_doc: Callable) -> Product
 class StageRunner:
     """Runs the stages of one calibration; see the module docstring.  `events` says, per stage,
     "computed" or "reused"; `seconds` how long each computed stage took (wall clock) and
-    `cpu_seconds` the process CPU it took; `stages.json` in the work folder keeps both, and
-    `on_stage(name, event, seconds, cpu_seconds)`, when given, is called as each stage ends."""
+    `cpu_seconds` the process CPU it took (every thread); `stages.json` in the work folder keeps
+    both, which is where `handeye bench pipeline --fresh-process --stages` reads them."""
 
-    def __init__(self, work_dir: Path | None,
-                 on_stage: Callable[[str, str, float, float], None] | None = None):
+    def __init__(self, work_dir: Path | None):
         self.work_dir = None if work_dir is None else Path(work_dir)
-        self.on_stage = on_stage
         self.events: dict[str, str] = {}
         self.seconds: dict[str, float] = {}
         self.cpu_seconds: dict[str, float] = {}
@@ -77,8 +75,6 @@ class StageRunner:
             if out is not None:
                 self.events[name] = "reused"
                 self._save()
-                if self.on_stage is not None:
-                    self.on_stage(name, "reused", 0.0, 0.0)
                 return out
         t0, c0 = time.perf_counter(), time.process_time()
         out = compute()
@@ -102,8 +98,6 @@ class StageRunner:
         self.events[name] = "computed"
         self.seconds[name] = float(seconds)
         self.cpu_seconds[name] = float(cpu_seconds)
-        if self.on_stage is not None:
-            self.on_stage(name, "computed", float(seconds), float(cpu_seconds))
         if self.work_dir is None:
             return
         self._log["stages"][name] = {
