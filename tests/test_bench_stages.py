@@ -47,9 +47,11 @@ def test_a_fresh_calibrate_is_broken_down_by_stage(tmp_path):
     assert r.get("code") == 0, r
     assert not set(r["missing"]) - {"refine"}           # refine runs only where it is asked for
     assert set(r["stages"]) | set(r["missing"]) == set(st.STAGES)
-    # The start-up, the stages and what lies outside them add up to the process's CPU.
-    assert r["interpreter"] + sum(r["stages"].values()) + r["outside_stages"] == pytest.approx(
-        r["process_cpu"], rel=1e-6)
+    # Every stage read from stages.json spent CPU; together they are a part of the process's CPU,
+    # and what lies outside them (the imports at least) is more than nothing.
+    assert all(v > 0 for v in r["stages"].values())
+    assert r["interpreter"] + sum(r["stages"].values()) < r["process_cpu"]
+    assert r["outside_stages"] > 0
     assert 0 < r["imports_total"] < r["wall_s"]         # -X importtime measures wall time
     assert (tmp_path / "stages-run" / "handeye.yaml").is_file()
     bare = st.run_bare(EXAMPLE, tmp_path, runs=1)

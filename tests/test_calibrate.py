@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 import yaml
 
+from cli.main import main
 from pipeline.core import se3
 from pipeline.assess.chain import chain_reprojection, refine_reprojection
 from pipeline.run.cache import StageRunner, yaml_product
 from pipeline.run.calibration import run_calibration
-from pipeline.run.config import (CalibrationConfig, StageOptions, config_from_mapping, find_configs,
-                                 load_config)
+from pipeline.run.config import (CalibrationConfig, StageOptions, config_from_mapping, PoseFile,
+                                 find_configs, load_config)
 from pipeline.core.errors import InputError
 from pipeline.core.setup import Setup
 from pipeline.output.result import load_result
@@ -154,11 +155,19 @@ def _other(value):
         return value / "other"
     if isinstance(value, dict):
         return {**value, "other": 1}
-    if dataclasses.is_dataclass(value):
-        first = dataclasses.fields(value)[0].name
-        return dataclasses.replace(value, **{first: _other(getattr(value, first))})
+    if dataclasses.is_dataclass(value):      # its last field: a pose file's path comes first
+        last = dataclasses.fields(value)[-1].name
+        return dataclasses.replace(value, **{last: _other(getattr(value, last))})
     assert value is None, value
     return "other"
+
+
+def _other_field(options, f):
+    """`options` with field `f` changed (an absent pose file becomes one)."""
+    value = getattr(options, f.name)
+    if value is None and f.name.endswith("_poses"):
+        return dataclasses.replace(options, **{f.name: PoseFile(Path("other.csv"))})
+    return dataclasses.replace(options, **{f.name: _other(value)})
 
 
 @pytest.mark.parametrize("stage", [f.name for f in dataclasses.fields(StageOptions)])
@@ -167,13 +176,28 @@ def test_every_option_of_a_stage_changes_its_key(stage):
 
     def key(opts):
         runner = StageRunner(None)
-        runner.run(stage, ("input hashes", "earlier keys", opts), lambda: None)
+        # As pipeline.run.calibration keys the stage: by the options' key() where they have one.
+        runner.run(stage, ("input hashes", "earlier keys", opts.key() if hasattr(opts, "key") else opts),
+                   lambda: None)
         return runner.keys[stage]
 
     base = key(options)
     for f in dataclasses.fields(options):
-        changed = dataclasses.replace(options, **{f.name: _other(getattr(options, f.name))})
+        changed = _other_field(options, f)
         assert key(changed) != base, f"{stage}.{f.name} is not in the stage key"
+
+
+def test_a_moved_data_folder_reuses_every_stage(tmp_path):
+    """The pose files enter the keys by their contents and read options, not by their paths: only
+    the result, which names the input paths, is made again."""
+    src = tmp_path / "a"
+    shutil.copytree(EXAMPLE, src)
+    out = tmp_path / "out"
+    assert main(["calibrate", str(src / "config.yaml"), "-o", str(out), "--no-report"]) == 0
+    src.rename(tmp_path / "b")
+    assert main(["calibrate", str(tmp_path / "b" / "config.yaml"), "-o", str(out), "--no-report"]) == 0
+    last = json.loads((out / "stages.json").read_text())["last_run"]
+    assert {k for k, v in last.items() if v != "reused"} == {"result"}, last
 
 
 # Config fields no stage's options hold: the inputs, which enter the keys as their hashes (or, for a

@@ -291,22 +291,3 @@ def test_fisheye_rendered_views():
     assert res.camera.model == "fisheye" and res.camera.dist.shape == (4,)
     assert abs(res.camera.fx / cam.fx - 1) < 0.002 and abs(res.camera.fy / cam.fy - 1) < 0.002
     assert res.camera.rms_px < 0.2
-
-
-def test_own_spread_figures_equal_opencvs_extended_calibration(rendered):
-    """The default path runs plain calibrateCamera and computes per-view RMS and the intrinsics'
-    standard deviations itself (`_spread`); they must be OpenCV's own figures."""
-    import cv2
-
-    from pipeline.images.intrinsics import _spread
-
-    _, _, _, dets = rendered
-    obj = [d.object_points_m.astype(np.float32) for d in dets]
-    img = [d.corners_px.astype(np.float32) for d in dets]
-    size = tuple(dets[0].image_size)
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rms, K, D, rv, tv, std_in, _, per_view = cv2.calibrateCameraExtended(
-        obj, img, size, np.eye(3), np.zeros(5), flags=0, criteria=crit)
-    mine_view, mine_std = _spread(obj, img, K, np.asarray(D).reshape(-1)[:5], rv, tv)
-    np.testing.assert_allclose(mine_view, np.asarray(per_view).reshape(-1), rtol=1e-4)
-    np.testing.assert_allclose(mine_std, np.asarray(std_in).reshape(-1)[:9], rtol=1e-3)

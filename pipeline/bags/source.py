@@ -33,7 +33,6 @@ from pipeline.bags.tf import TfBuffer, pose_row, rows_to_T, stamp_ns, transform_
 from pipeline.core import se3
 from pipeline.core.errors import InputError
 from pipeline.core.fileio import sha256_path
-from pipeline.core.reasons import Reason
 from pipeline.poses.conventions import camera_direction_prior
 from pipeline.poses.records import CameraPoses, PoseForm, RobotPoses
 
@@ -276,25 +275,12 @@ def frame_name(topic: str, t_ns: int) -> str:
 
 
 def _detect_one(arr, why, board, name: str, sha: str, settings):
-    import cv2
-
-    from pipeline.images.detect import detect_image, thumbnail_jpeg_of
+    from pipeline.images.detect_folder import detect_decoded
     from pipeline.images.detection import Detection
 
     if arr is None:
         return Detection.failure(name, why, sha256=sha)
-    h, w = arr.shape[:2]
-    try:
-        d = detect_image(arr, board, name, settings, sha)
-    except InputError as exc:
-        return Detection.failure(name, Reason("unreadable", f"unusable image ({exc.message})"),
-                                 sha256=sha, image_size=(w, h))
-    except cv2.error as exc:
-        msg = str(exc).strip().splitlines()[-1][:160]
-        return Detection.failure(name, Reason("no-board", f"OpenCV failed on this image ({msg})"),
-                                 sha256=sha, image_size=(w, h))
-    thumb = thumbnail_jpeg_of(arr)
-    return d if thumb is None else d.replace(thumbnail_jpeg=thumb)
+    return detect_decoded(arr, board, name, settings, sha)
 
 
 def detect_frames(s: BagScan, board, tick: Callable[[], None] = lambda: None):

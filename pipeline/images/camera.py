@@ -267,8 +267,6 @@ def _make(K, D, w, h, model, rms, path):
         except ValueError:
             raise InputError(f"{D.size} distortion coefficients fit no camera model (4, 5, 8, 12, 14)",
                              path=path, field="distortion_coefficients") from None
-    if model != "fisheye" and D.size == 4:
-        pass  # (k1, k2, p1, p2): padded with k3 = 0 by CameraModel
     try:
         return CameraModel(K, D, None if w is None else int(w), None if h is None else int(h), model,
                            None if rms is None else float(rms))

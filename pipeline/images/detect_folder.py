@@ -50,17 +50,24 @@ def detect_file(path: str | os.PathLike, board: BoardSpec, settings: DetectorSet
     img, why = decode_image(data, p.name)
     if img is None:
         return Detection.failure(p.name, why, sha256=sha)
+    return detect_decoded(img, board, p.name, settings, sha)
+
+
+def detect_decoded(img, board: BoardSpec, name: str, settings: DetectorSettings,
+                   sha: str | None) -> Detection:
+    """`detect_image` on decoded pixels (a photo, a bag frame), with the report's thumbnail made
+    from the same pixels; an image OpenCV or the detector cannot use is a failed Detection with
+    its Reason, never an exception: one odd image must not end a run over a thousand."""
     h, w = img.shape[:2]
     try:
-        det = detect_image(img, board, p.name, settings, sha)
+        det = detect_image(img, board, name, settings, sha)
     except InputError as exc:
-        det = Detection.failure(p.name, Reason("unreadable", f"unusable image ({exc})"), sha256=sha,
+        det = Detection.failure(name, Reason("unreadable", f"unusable image ({exc})"), sha256=sha,
                                 image_size=(w, h))
-    except cv2.error as exc:  # one odd image must not end a run over a thousand
+    except cv2.error as exc:
         msg = str(exc).strip().splitlines()[-1][:160]
-        det = Detection.failure(p.name, Reason("no-board", f"OpenCV failed on this image ({msg})"),
+        det = Detection.failure(name, Reason("no-board", f"OpenCV failed on this image ({msg})"),
                                 sha256=sha, image_size=(w, h))
-    # The report's thumbnail from the pixels decoded here, so the report need not decode the photo.
     thumb = thumbnail_jpeg_of(img)
     return det if thumb is None else det.replace(thumbnail_jpeg=thumb)
 
@@ -166,7 +173,7 @@ def detect_folder(folder: str | os.PathLike, board: BoardSpec, workers: int | No
     on_image: called once per image entry (`list_images`) as its detection is known, from the
     cache or computed (a progress bar's tick).
     """
-    board = load_board(board) if not isinstance(board, BoardSpec) else board
+    board = load_board(board)
     settings = settings or DetectorSettings()
     stats = stats if stats is not None else FolderStats()
     tick = on_image or (lambda: None)

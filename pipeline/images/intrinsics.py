@@ -23,7 +23,6 @@ from pipeline.images.camera import MODELS, CameraModel
 # Names of calibrateCameraExtended's stdDeviationsIntrinsics entries, in its order.
 _STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
               "s1", "s2", "s3", "s4", "taux", "tauy")
-_FISHEYE_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
 
 
 @dataclass(frozen=True)
@@ -84,14 +83,13 @@ def _flags(model: str, fix_aspect: bool, zero_tangential: bool):
     return flags
 
 
-def _solve(obj, img, image_size, model, flags, K0=None, dist0=None):
+def _solve(obj, img, image_size, model, flags):
     """One calibration: returns (rms, K, dist, rvecs, tvecs, per_view_rms, std_dict)."""
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     if model == "fisheye":
         objf = [o.reshape(-1, 1, 3) for o in obj]
         imgf = [i.reshape(-1, 1, 2) for i in img]
-        K = np.eye(3) if K0 is None else K0.copy()
-        D = np.zeros((4, 1)) if dist0 is None else dist0.reshape(4, 1).copy()
+        K, D = np.eye(3), np.zeros((4, 1))
         rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(objf, imgf, tuple(image_size), K, D,
                                                         flags=flags, criteria=crit)
         per_view = []
@@ -100,22 +98,9 @@ def _solve(obj, img, image_size, model, flags, K0=None, dist0=None):
             per_view.append(float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - i.reshape(-1, 2)) ** 2,
                                                              axis=1)))))
         return float(rms), K, D.reshape(-1), rvecs, tvecs, np.array(per_view), {}
-    K = np.eye(3) if K0 is None else K0.copy()  # FIX_ASPECT_RATIO keeps fx/fy of the input: 1
+    K = np.eye(3)  # FIX_ASPECT_RATIO keeps fx/fy of the input: 1
     ndist = 8 if flags & cv2.CALIB_RATIONAL_MODEL else 5
     D = np.zeros(ndist)
-    if flags == 0:
-        # calibrateCameraExtended takes twice calibrateCamera's time for the same solve; its
-        # per-view errors and intrinsic standard deviations are computed here from the same
-        # solution (`_spread`), equal to OpenCV's to ~1e-6 relative.
-        rms, K, D, rvecs, tvecs = cv2.calibrateCamera(obj, img, tuple(image_size), K, D,
-                                                      flags=flags, criteria=crit)
-        D = np.asarray(D, float).reshape(-1)[:ndist]
-        spread = _spread(obj, img, K, D, rvecs, tvecs)
-        if spread is not None:
-            per_view, std_in = spread
-            std = {n: float(v) for n, v in zip(_STD_NAMES[: 4 + ndist], std_in)}
-            return float(rms), K, D, rvecs, tvecs, per_view, std
-        D = np.zeros(ndist)
     rms, K, D, rvecs, tvecs, std_in, _std_ex, per_view = cv2.calibrateCameraExtended(
         obj, img, tuple(image_size), K, D, flags=flags, criteria=crit)
     D = np.asarray(D).reshape(-1)[:ndist]
@@ -123,39 +108,6 @@ def _solve(obj, img, image_size, model, flags, K0=None, dist0=None):
     names = _STD_NAMES[: 4 + ndist]
     std = {n: float(s) for n, s in zip(names, std_in[: len(names)])}
     return float(rms), K, D, rvecs, tvecs, np.asarray(per_view).reshape(-1), std
-
-
-def _spread(obj, img, K, dist, rvecs, tvecs):
-    """(per-view RMS px, one standard deviation of fx, fy, cx, cy, k1, k2, p1, p2, k3) of a
-    radtan5 calibration with every one of those parameters free, as calibrateCameraExtended
-    defines them: sqrt(diag((J^T J)^-1) * sigma^2) over the intrinsics and every view's pose, with
-    sigma^2 = sum of squared residuals / (2 * corners - parameters).  The intrinsic block of the
-    inverse comes from the Schur complement of the per-view pose blocks.  None when the normal
-    matrix is singular or there are no degrees of freedom left (the caller asks OpenCV instead)."""
-    ni = 4 + len(dist)
-    A = np.zeros((ni, ni))
-    e2, n_pts, per_view = 0.0, 0, []
-    try:
-        for o, u, r, t in zip(obj, img, rvecs, tvecs):
-            o = np.asarray(o, np.float64).reshape(-1, 3)
-            p, J = cv2.projectPoints(o, r, t, K, dist)
-            e = p.reshape(-1, 2) - np.asarray(u, np.float64).reshape(-1, 2)
-            se = float(np.sum(e ** 2))
-            per_view.append(np.sqrt(se / len(o)))
-            e2 += se
-            n_pts += len(o)
-            Je, Ji = J[:, :6], J[:, 6:6 + ni]        # view pose | fx fy cx cy, distortion
-            B = Ji.T @ Je
-            A += Ji.T @ Ji - B @ np.linalg.solve(Je.T @ Je, B.T)
-        dof = 2 * n_pts - (ni + 6 * len(obj))
-        if dof <= 0:
-            return None
-        var = np.diag(np.linalg.inv(A)) * (e2 / dof)
-    except (np.linalg.LinAlgError, cv2.error):
-        return None
-    if not np.all(np.isfinite(var)) or np.any(var < 0):
-        return None
-    return np.asarray(per_view), np.sqrt(var)
 
 
 def calibrate_intrinsics(detections, image_size=None, model: str = "radtan5", fix_aspect: bool = False,

@@ -227,15 +227,14 @@ def _check_magnitudes(pos: np.ndarray, raw: RawPoses, p: Path):
                  raw.lines[i] if raw.lines else None, ",".join(raw.rot_fields) or None)
 
 
-def build_series(raw: RawPoses, p: Path, kind, units, rot_form, order, unit, rotation,
-                 inverted) -> PoseSeries:
+def build_series(raw: RawPoses, p: Path, kind, units, rot_form, rotation, inverted) -> PoseSeries:
     """The typed series of `kind` from what a parser found, under the options (None: free)."""
     n = len(raw.pos)
     pos = checked_positions(raw, p)
     rot_choice = _rotation_choice(raw, n, rot_form, rotation)
     R, drift = rotation_matrices(raw, rot_choice[0], p)
     unit_choice = units_choice(pos, units, raw)
-    T = pose_matrices(R, pos * UNITS[unit_choice[0]])
+    T = se3.make_T(R, pos * UNITS[unit_choice[0]])
     direction = _direction_choice(inverted, raw)
     if direction[0]:
         T = se3.inv(T)
@@ -260,13 +259,3 @@ def rotation_matrices(raw: RawPoses, form_name: str, p: Path):
     mm = _ROTATION_RE.match(form_name)
     R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
     return _validate_rotations(R, raw, p)
-
-
-def pose_matrices(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.zeros((len(R), 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = t
-    T[:, 3, 3] = 1.0
-    return T
-
-

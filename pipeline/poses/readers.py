@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.core import se3
 from pipeline.core.errors import InputError
 from pipeline.poses.columns import norm_header, parse_csv
 from pipeline.poses.interpret import (build_series, checked_positions, checked_times,
-                                      parse_rotation_option, pose_matrices, rotation_matrices,
-                                      units_choice)
+                                      parse_rotation_option, rotation_matrices, units_choice)
 from pipeline.poses.npz import parse_npz
 from pipeline.poses.raw import RawPoses, fail
 from pipeline.poses.records import KINDS, UNITS, PoseSeries
@@ -122,7 +122,7 @@ def read_poses(path, kind: str = "robot", units: str | None = None, rotation: st
     if units is not None and units not in UNITS:
         raise InputError(f"expected units 'm' or 'mm', got '{units}'", path=str(path), field="units")
     p = Path(path)
-    rot_form, order, unit = parse_rotation_option(rotation, p)
+    rot_form, _, _ = parse_rotation_option(rotation, p)
     try:
         if p.is_dir():
             raw = _parse_folder(p, kind, time_column)
@@ -133,7 +133,7 @@ def read_poses(path, kind: str = "robot", units: str | None = None, rotation: st
                              "device", path=str(p))
         else:
             raise InputError("expected an existing pose file or folder, found nothing", path=str(p))
-        return build_series(raw, p, kind, units, rot_form, order, unit, rotation, inverted)
+        return build_series(raw, p, kind, units, rot_form, rotation, inverted)
     except InputError:
         raise
     except _PARSE_ERRORS as exc:
@@ -164,7 +164,7 @@ def read_rotation_forms(path, kind: str, forms, units: str | None = None,
     for form in forms:
         try:
             parse_rotation_option(form, p)
-            T = pose_matrices(rotation_matrices(raw, form, p)[0], pos * scale)
+            T = se3.make_T(rotation_matrices(raw, form, p)[0], pos * scale)
         except (InputError, *_PARSE_ERRORS):
             continue
         if np.all(np.isfinite(T)):

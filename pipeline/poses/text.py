@@ -111,13 +111,6 @@ def parse_text(path: Path, text: str) -> RawPoses:
          f"or 16 numbers, or a header line, got {w} numbers", path, first_no)
 
 
-def check_last_row(path, M, nos):
-    dev = np.abs(M[:, 3, :] - [0, 0, 0, 1]).max(axis=1)
-    if np.any(dev > 1e-6):
-        i = int(np.argmax(dev > 1e-6))
-        fail(f"expected the last matrix row 0 0 0 1, got {M[i, 3].tolist()}", path, nos[i])
-
-
 def _matrices_from_rows(path, rows, fmt) -> RawPoses:
     M = np.array([r for _, r in rows], dtype=float).reshape(-1, 4, 4)
     nos = [rows[4 * k][0] for k in range(len(M))]

@@ -164,7 +164,7 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
         if cfg.images is not None or (cfg.bag is not None and cfg.camera_pose_topic is None):
             say("detecting the board in the images")
         camera = read_camera_side(cfg, opts.intrinsics, runner, progress)
-        assoc = runner.run("pairs", (robot.key, camera.key, opts.association),
+        assoc = runner.run("pairs", (robot.key, camera.key, opts.association.key()),
                            lambda: associate(opts.association, robot, camera),
                            yaml_product("samples.yaml", Association.as_doc, Association.from_doc))
         camera = relabel_detections(camera, assoc.view_ambiguities)

@@ -23,7 +23,7 @@ import yaml
 
 from pipeline.assess.verdict import Thresholds
 from pipeline.core.errors import InputError
-from pipeline.core.fileio import load_yaml_bounded
+from pipeline.core.fileio import load_yaml_bounded, plain
 from pipeline.core.setup import Setup
 from pipeline.images.camera import MODELS
 from pipeline.output.integration import FRAME_PATTERN, Frames
@@ -366,6 +366,13 @@ class AssociationOptions:
     dedup: Dedup = field(default_factory=Dedup)
     camera_scale: str = "metric"
     seed: int = 0
+
+    def key(self) -> dict:
+        """These options as the pairs stage is keyed: the pose files by what they are read with,
+        not where they lie (their contents enter the key by hash), so a moved data folder keeps
+        its products."""
+        return {**plain(self), "robot_poses": self.robot_poses.read_options(),
+                "camera_poses": None if self.camera_poses is None else self.camera_poses.read_options()}
 
 
 @dataclass(frozen=True)

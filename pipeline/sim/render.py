@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.images.board import BoardSpec, load_board
+from pipeline.images.board import load_board
 from pipeline.images.board_image import board_image
 from pipeline.images.camera import CameraModel
 
@@ -51,16 +51,11 @@ class BoardTexture:
                 raise ValueError("BoardTexture levels must be 2D images with px_per_m > 0")
 
 
-def _spec(board):
-    """A BoardSpec from a BoardSpec, a board-YAML mapping or a board YAML path."""
-    return board if isinstance(board, BoardSpec) else load_board(board)
-
-
 def pattern_origin_m(board) -> tuple[float, float]:
     """Board-frame (x, y) in metres of the printed pattern's top-left corner, derived from the
     board's own object points (so it follows `pipeline.images.board`'s frame): for square boards one
     square before the first inner corner, for marker boards the first marker's corner."""
-    spec = _spec(board)
+    spec = load_board(board)
     _, pts = spec.object_points()
     x, y = float(pts[:, 0].min()), float(pts[:, 1].min())
     if spec.type in ("charuco", "chessboard"):
@@ -74,7 +69,7 @@ def board_texture(board, px_per_m: float = 6000.0, margin_m: float | None = None
     texels per metre, with a white paper margin (default: half a square or one marker length,
     enough for the detector's quiet zone).  `px_per_m` is adjusted so a square (or marker) spans a
     whole number of texels: the pattern edges then fall exactly on texel edges."""
-    spec = _spec(board)
+    spec = load_board(board)
     unit = spec.square_length_m if spec.square_length_m is not None else spec.marker_length_m
     ppm = max(1, int(round(unit * px_per_m))) / unit
     if spec.type == "aruco-grid":

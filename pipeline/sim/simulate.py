@@ -5,8 +5,8 @@ Eye-in-hand: unknown `X = T_tcp_cam`, fixed `T_base_board`, and for every view
 `T_base_board == T_base_tcp[i] @ X @ T_cam_board[i]` exactly (up to float rounding).
 Eye-to-hand: unknown `X = T_base_cam`, fixed `T_tcp_board`, and
 `T_tcp_board == inv(T_base_tcp[i]) @ X @ T_cam_board[i]`.
-Both are `P[i] @ X @ T_cam_board[i] == T_fixed` with `P = robot_side(T_base_tcp)`
-(pipeline.core.setup), which is how the robot poses are made from the drawn views.
+Both are `P[i] @ X @ T_cam_board[i] == T_fixed` with `P = setup.robot_side(T_base_tcp)`
+(pipeline.core.setup.Setup), which is how the robot poses are made from the drawn views.
 
 Views are drawn around the board: the camera looks at a point near the board centre from 0.3-0.7 m
 (scaled with the board), tilted 10-40 degrees off the board normal in spread-out azimuths, rolled

@@ -11,7 +11,7 @@ Frames and units (docs/conventions.md): `T_a_b` maps points of frame b into fram
 seconds.  Eye-in-hand: the unknown `X = T_tcp_cam` and the board is fixed in the base,
 `T_base_board = T_base_tcp(t) @ X @ T_cam_board(t)`.  Eye-to-hand: `X = T_base_cam` and the board is
 fixed on the tool, `T_tcp_board = inv(T_base_tcp(t)) @ X @ T_cam_board(t)`.  Both read
-`P(t) @ X @ T_cam_board(t) = T_fixed` with `P = robot_side(T_base_tcp)` (pipeline.core.setup).
+`P(t) @ X @ T_cam_board(t) = T_fixed` with `P = setup.robot_side(T_base_tcp)` (pipeline.core.setup.Setup).
 
 Pure core: no I/O.  All randomness comes from `np.random.default_rng(seed)`.
 """
@@ -61,8 +61,7 @@ class StreamSet:
     params: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        # Stored as the plain string, as it always was.
-        object.__setattr__(self, "setup", Setup.parse(self.setup).value)
+        object.__setattr__(self, "setup", Setup.parse(self.setup))
         n, m = len(self.robot_t_s), len(self.cam_t_s)
         if self.robot_T_base_tcp.shape != (n, 4, 4) or self.cam_T_cam_board.shape != (m, 4, 4):
             raise ValueError("pose stacks and time stamps disagree in length")
@@ -73,7 +72,7 @@ class StreamSet:
 
     @property
     def name(self) -> str:
-        return Setup(self.setup).unknown_name
+        return self.setup.unknown_name
 
 
 def ur_forward(q: np.ndarray, robot: str = "ur5") -> np.ndarray:
