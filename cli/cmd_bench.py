@@ -6,10 +6,16 @@ Wiring only: the benchmarks live in pipeline/bench/ (pure cores + file shells). 
 
 from __future__ import annotations
 
+import json
+import math
+import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+from pipeline.core.errors import InputError
 
 from .app import bench_app
 
@@ -25,8 +31,6 @@ MethodsOpt = Annotated[Optional[str], typer.Option(
 
 def _list(text: str | None, kind, field: str):
     """'a,b,c' -> tuple of kind; InputError naming the option on bad input."""
-    from pipeline.core.errors import InputError
-
     if text is None:
         return None
     try:
@@ -41,11 +45,10 @@ def _list(text: str | None, kind, field: str):
 
 def _methods(text: str | None):
     from pipeline.bench import NEW_MEAN_VARIANTS, available_methods
-    from pipeline.core.errors import InputError
 
     if text is not None and text.strip() == "all":
-        from pipeline.bench.speed import _default_methods
-        return _default_methods()
+        from pipeline.bench.speed import all_method_variants
+        return all_method_variants()
     ms = _list(text, str, "--methods")
     if ms is None:
         return None
@@ -60,8 +63,6 @@ def _methods(text: str | None):
 
 def _config(factory, **kw):
     """Build a frozen config; its validation errors become InputError (exit 2)."""
-    from pipeline.core.errors import InputError
-
     try:
         return factory(**kw)
     except (ValueError, TypeError) as exc:
@@ -108,8 +109,6 @@ def _written(w) -> None:
 
 def _progress(label: str):
     """A one-line counter on stderr when it is a terminal (silent in pipes and tests)."""
-    import sys
-
     if not sys.stderr.isatty():
         return None
 
@@ -120,8 +119,6 @@ def _progress(label: str):
 
 
 def _data_kw(samples, noise_rot_deg, noise_trans_mm, base):
-    import math
-    from dataclasses import replace
 
     kw = {}
     if samples is not None:
@@ -133,7 +130,6 @@ def _data_kw(samples, noise_rot_deg, noise_trans_mm, base):
     try:
         return replace(base, **kw)
     except ValueError as exc:
-        from pipeline.core.errors import InputError
         raise InputError(str(exc), field="options") from None
 
 
@@ -200,7 +196,6 @@ def bench_association(
 ):
     """Shuffled, shifted and dropped pairs: where the correspondence-free solvers keep working and the
     pairwise ones fail; plus time offsets of simulated asynchronous streams."""
-    from dataclasses import replace
 
     from pipeline.bench.association import (AssociationConfig, association_tables,
                                             run_association, write_association)
@@ -291,8 +286,6 @@ def bench_bag(
     out: OutOpt = None,
 ):
     """Peak memory of `handeye calibrate BAG` on a large bag (and on one an eighth of its size)."""
-    import json
-
     from pipeline.bench.bag import BagBenchConfig, format_report, run_bag_bench
 
     cfg = _config(BagBenchConfig, size_bytes=int(size_mb * 1e6), kind=kind, width=width,
@@ -319,7 +312,6 @@ def bench_sweep(
     behind, 0-50 % gross outliers) through the solve pipeline: confident wrong answers, refusals,
     median errors against Kronecker and a RANSAC baseline."""
     from pipeline.bench.sweep import run_sweep, sweep_tables, write_sweep
-    from pipeline.core.errors import InputError
 
     if count < 1 or bootstrap < 0:
         raise InputError(f"expected --count >= 1 and --bootstrap >= 0, got {count}, {bootstrap}",

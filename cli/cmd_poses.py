@@ -37,7 +37,7 @@ def poses(
     s = read_poses(file, kind=kind, units=units, rotation=rotation, inverted=inverted,
                    time_column=time_column)
     if as_json:
-        from pipeline.output.result import plain
+        from pipeline.core.fileio import plain
 
         typer.echo(json.dumps({"source": s.source, "kind": s.kind, "form": plain(s.form.as_dict())},
                               indent=2))

@@ -261,7 +261,7 @@ def test_rendered_small_tag_far_away_re_chooses_the_flipped_views():
              for img in render_views(truth.T_cam_board, spec, cam, image_rng, supersample=2)]
     assert all(p.ok for p in poses)
     cands = Candidates.of([p.T_cam_board for p in poses], [p.candidates for p in poses])
-    err = np.array([[se3.rotation_error_deg(truth.T_cam_board[i], cands.T[i, k]) for k in (0, 1)]
+    err = np.array([[se3.rotation_error_deg(truth.T_cam_board[i], cands.T_cam_board[i, k]) for k in (0, 1)]
                     for i in range(12)])
     assert cands.second[:, 1].sum() >= 6                  # most views offer the second solution
     first = resolve_by_invariants(truth.T_base_tcp, cands)

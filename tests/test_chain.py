@@ -17,7 +17,7 @@ from pipeline.assess.uncertainty import bootstrap, chain_solver_many
 from pipeline.core import se3
 from pipeline.core.setup import Setup
 from pipeline.images.camera import CameraModel
-from pipeline.solve.motions import (_chain_normal_equations, _chain_residual_jacobian,
+from pipeline.solve.motions import (_chain_normal_equations, chain_residual_jacobian,
                                     refine_chain_many)
 
 PINHOLE = CameraModel(np.array([[900.0, 0, 640], [0, 905.0, 360], [0, 0, 1]]),
@@ -29,7 +29,7 @@ BOARD = np.array([[x, y, 0.0] for x in np.linspace(0, 0.21, 8) for y in np.linsp
 
 def test_normal_equations_are_those_of_the_chain_jacobian():
     """_chain_normal_equations (C's adjoints once, D Ad(inv E) in closed form) equals J^T J and
-    J^T r of _chain_residual_jacobian, away from the minimum too."""
+    J^T r of chain_residual_jacobian, away from the minimum too."""
     rng = np.random.default_rng(3)
     B, m = 4, 7
     P = se3.T_from_rotvec(rng.normal(0, 0.3, (B, m, 3)), rng.normal(0, 0.5, (B, m, 3)))
@@ -37,7 +37,7 @@ def test_normal_equations_are_those_of_the_chain_jacobian():
     X = se3.T_from_rotvec(rng.normal(0, 0.05, (B, 3)), rng.normal(0, 0.5, (B, 3)))
     W = se3.T_from_rotvec(rng.normal(0, 0.5, (B, 3)), rng.normal(0, 0.5, (B, 3)))
     L = rng.uniform(0.3, 0.8, B)
-    r, J = _chain_residual_jacobian(P, C, X, W, L)
+    r, J = chain_residual_jacobian(P, C, X, W, L)
     H, g = _chain_normal_equations(P, C, X, W, L, se3.adjoint(se3.inv(C)))
     np.testing.assert_allclose(H, np.einsum("bmki,bmkj->bij", J, J), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(g, np.einsum("bmki,bmk->bi", J, r), rtol=1e-10, atol=1e-12)

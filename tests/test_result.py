@@ -17,7 +17,7 @@ from pipeline.output.result import (FIXED_KEYS, TRANSFORM_KEYS, check_consistenc
                              read_result, write_result)
 
 
-def _solution(setup="eye-in-hand", seed=3):
+def solution_of(setup="eye-in-hand", seed=3):
     rng = np.random.default_rng(seed)
     X = se3.T_from_rotvec(rng.normal(0, 0.1, 3), rng.normal(0, 1.0, 3))
     other = X @ se3.T_from_rotvec([1e-3, 0, 0], [0, 1e-3, 0])
@@ -38,7 +38,7 @@ def _solution(setup="eye-in-hand", seed=3):
 
 
 def test_fixed_keys_and_forms_agree(tmp_path):
-    sol = _solution()
+    sol = solution_of()
     p = write_result(tmp_path / "handeye.yaml", sol,
                      uncertainty={"rotation_deg": 0.05, "translation_mm": 0.4, "method": "bootstrap",
                                   "count": 200, "seed": 0},
@@ -73,7 +73,7 @@ def test_fixed_keys_and_forms_agree(tmp_path):
 
 
 def test_round_trip_bit_exact(tmp_path):
-    sol = _solution("eye-to-hand", seed=9)
+    sol = solution_of("eye-to-hand", seed=9)
     rd = {"samples": [{"image": "a.png", "T_base_tcp": np.eye(4)}], "note": "x"}
     p = write_result(tmp_path / "r.yaml", sol, time_offset_s=0.0123,
                      uncertainty={"rotation_deg": 0.1, "translation_mm": 1.0, "method": "bootstrap"},
@@ -99,7 +99,7 @@ def test_round_trip_bit_exact(tmp_path):
 
 
 def test_inconsistent_forms_are_caught(tmp_path):
-    p = write_result(tmp_path / "r.yaml", _solution())
+    p = write_result(tmp_path / "r.yaml", solution_of())
     data = read_result(p)
     data["transform"]["rotvec_rad"][0] += 0.01
     with pytest.raises(InputError, match="rotvec_rad"):
@@ -111,7 +111,7 @@ def test_inconsistent_forms_are_caught(tmp_path):
 
 
 def test_atomic_write_leaves_old_file_on_error(tmp_path):
-    p = write_result(tmp_path / "handeye.yaml", _solution())
+    p = write_result(tmp_path / "handeye.yaml", solution_of())
     before = p.read_bytes()
 
     class Boom:
@@ -119,18 +119,18 @@ def test_atomic_write_leaves_old_file_on_error(tmp_path):
             raise RuntimeError("boom")
 
     with pytest.raises(RuntimeError):
-        write_result(p, _solution(seed=5), report_data={"x": Boom()})
+        write_result(p, solution_of(seed=5), report_data={"x": Boom()})
     assert p.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["handeye.yaml"]
     # No file at all when the first write fails.
     q = tmp_path / "new.yaml"
     with pytest.raises(RuntimeError):
-        write_result(q, _solution(), report_data={"x": Boom()})
+        write_result(q, solution_of(), report_data={"x": Boom()})
     assert not q.exists() and sorted(os.listdir(tmp_path)) == ["handeye.yaml"]
 
 
 def test_atomic_write_failure_during_write_removes_temp(tmp_path, monkeypatch):
-    p = write_result(tmp_path / "handeye.yaml", _solution())
+    p = write_result(tmp_path / "handeye.yaml", solution_of())
     before = p.read_bytes()
 
     def bad_replace(src, dst):
@@ -138,7 +138,7 @@ def test_atomic_write_failure_during_write_removes_temp(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", bad_replace)
     with pytest.raises(OSError):
-        write_result(p, _solution(seed=7))
+        write_result(p, solution_of(seed=7))
     monkeypatch.undo()
     assert p.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["handeye.yaml"]
@@ -154,7 +154,7 @@ def test_read_rejects_bad_files(tmp_path):
         read_result(p)
     with pytest.raises(InputError):
         read_result(tmp_path / "missing.yaml")
-    ok = write_result(tmp_path / "ok.yaml", _solution())
+    ok = write_result(tmp_path / "ok.yaml", solution_of())
     data = yaml.safe_load(ok.read_text())
     data["schema"] = 2
     p.write_text(yaml.safe_dump(data))
@@ -165,7 +165,7 @@ def test_read_rejects_bad_files(tmp_path):
 def test_wrong_setup_name_rejected(tmp_path):
     # HandEyeSolution refuses this itself; the writer also takes plain records (a solution read
     # back from solution.yaml), so it checks again.
-    good = _solution()
+    good = solution_of()
     sol = SimpleNamespace(**{f.name: getattr(good, f.name) for f in dataclasses.fields(good)})
     sol.name = "T_base_cam"
     with pytest.raises(InputError):
@@ -177,7 +177,7 @@ def test_pinned_blocks_sit_after_the_verdict_and_the_refinements_are_named_apart
     """`integration` (and `advice`) follow the verdict as product.md pins them; the reprojection
     refinement is `reprojection_refinement`, never a second `refinement` beside `solvers.refined`;
     the report's bulk data is a reference to the file beside the result."""
-    sol = _solution(seed=4)
+    sol = solution_of(seed=4)
     integ = {"ros2_static_transform": "ros2 run tf2_ros static_transform_publisher --x 0 ...",
              "urscript": "set_tcp(p[0, 0, 0, 0, 0, 0])"}
     p = write_result(tmp_path / "handeye.yaml", sol, verdict={"level": "good", "reasons": []},

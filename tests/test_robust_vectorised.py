@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.core import se3
 from pipeline.solve import robust
-from pipeline.solve.motions import _chain_error, _chain_residual_jacobian
+from pipeline.solve.motions import _chain_error, chain_residual_jacobian
 
 
 @pytest.mark.parametrize("scale_free", [False, True])
@@ -35,7 +35,7 @@ def test_chain_jacobian_is_the_derivative_of_the_residual():
     X = se3.se3_exp(rng.normal(size=(2, 6)) * 0.5)
     W = se3.se3_exp(rng.normal(size=(2, 6)) * 0.5)
     L = np.array([0.4, 0.7])
-    r, J = _chain_residual_jacobian(P, C, X, W, L)
+    r, J = chain_residual_jacobian(P, C, X, W, L)
     np.testing.assert_allclose(r, _chain_error(P, C, X, W, L)[2], rtol=1e-12, atol=1e-15)
     h = 1e-6
     for k in range(12):

@@ -57,11 +57,11 @@ CHAIN_ITERATIONS = 5
 
 @dataclass(frozen=True)
 class Candidates:
-    """Every view's candidate poses, padded to a common count K: `T` (n, K, 4, 4) (padding
+    """Every view's candidate poses, padded to a common count K: `T_cam_board` (n, K, 4, 4) (padding
     repeats candidate 0), `valid` (n, K), `turn_deg` (n, K) the board symmetry of each, `second`
     (n, K) whether it is the second PnP solution."""
 
-    T: np.ndarray
+    T_cam_board: np.ndarray
     valid: np.ndarray
     turn_deg: np.ndarray
     second: np.ndarray
@@ -88,14 +88,14 @@ class Candidates:
         return cls(T, valid, turn, second)
 
     def __len__(self) -> int:
-        return len(self.T)
+        return len(self.T_cam_board)
 
     @property
     def ambiguous(self) -> np.ndarray:
         return self.valid.sum(axis=1) > 1
 
     def pick(self, labels) -> np.ndarray:
-        return self.T[np.arange(len(self)), np.asarray(labels, int)]
+        return self.T_cam_board[np.arange(len(self)), np.asarray(labels, int)]
 
     def describe(self, i: int, k: int) -> str:
         parts = ([f"board turned {self.turn_deg[i, k]} deg"] if self.turn_deg[i, k] else []) + \
@@ -130,7 +130,7 @@ def _angle_errors(T_robot, cands: Candidates, pairs) -> np.ndarray:
     """(k, K, K): |robot motion angle - camera motion angle| (rad) for each pair (i, j) and each
     candidate a of view i and b of view j (inf for padding)."""
     ang_A = se3.rotation_angle_rad(robot_motions(T_robot, pairs)[:, :3, :3])
-    R = cands.T[..., :3, :3]
+    R = cands.T_cam_board[..., :3, :3]
     tr = np.einsum("pakl,pbkl->pab", R[pairs[:, 0]], R[pairs[:, 1]])
     ang_B = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
     e = np.abs(ang_A[:, None, None] - ang_B)
@@ -293,7 +293,7 @@ def resolve_by_chain(T_base_tcp, cands: Candidates, setup, labels=None,
     if n < 3 or not cands.ambiguous.any():
         return Resolution(labels, cands.pick(labels), np.zeros((n, K)), "none")
     P = setup.robot_side(T_base_tcp)
-    L = max(float(np.median(np.linalg.norm(cands.T[:, 0, :3, 3], axis=1))), 1e-6)
+    L = max(float(np.median(np.linalg.norm(cands.T_cam_board[:, 0, :3, 3], axis=1))), 1e-6)
     inliers = _invariant_inliers(T_base_tcp, cands, labels)
     costs = np.zeros((n, K))
     figures: dict = {}
@@ -336,7 +336,7 @@ def _costs_from_consensus(P, X, cands: Candidates, labels, inliers, L):
     """(costs (n, K), W): every candidate's distance from the consensus W of the inlier views at
     their labels, rotation (rad) + translation / L."""
     n = len(labels)
-    W = P[:, None] @ X @ cands.T                                   # (n, K, 4, 4)
+    W = P[:, None] @ X @ cands.T_cam_board                                   # (n, K, 4, 4)
     cur = W[np.arange(n), labels][inliers]
     W0 = se3.make_T(_rotation_consensus(cur[:, :3, :3]), np.median(cur[:, :3, 3], axis=0))
     rot = np.arccos(np.clip((np.einsum("kl,nakl->na", W0[:3, :3], W[..., :3, :3]) - 1) / 2, -1, 1))

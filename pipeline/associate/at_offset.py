@@ -83,6 +83,7 @@ def robust_sigma(x: np.ndarray, floor: float) -> float:
     x = np.asarray(x, dtype=float).ravel()
     return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), floor)
 
+
 def window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None):
     """Camera samples whose robot-time stays inside the log, and clear of gaps in it (bracketing
     samples more than `max_gap_s` apart, default 3x the median interval), for every offset in

@@ -138,7 +138,6 @@ def robot_speed(T_base_tcp, robot_t_s, t_s, half_window_s: float | None = None):
     interval, at least 5 ms).  Returns `(linear (m,), angular (m,), valid (m,))`; `valid` is False
     where the window leaves the log (never extrapolated).
     """
-
     T_base_tcp = np.asarray(T_base_tcp, dtype=float)
     robot_t_s = np.asarray(robot_t_s, dtype=float)
     t_s = np.asarray(t_s, dtype=float)

@@ -26,17 +26,17 @@ import numpy as np
 from pipeline.associate.interpolate import Interpolated
 from pipeline.associate.interpolate import interpolate_poses as _interpolate
 from pipeline.core.errors import InputError, SyncError
-from pipeline.poses.records import CameraPoses, RobotPoses
+from pipeline.poses.records import CameraPoses, PoseSeries, RobotPoses
 
 PAIR_BY = ("index", "name", "time", "none")
 
 
-def interpolate_poses(series: RobotPoses | tuple, t_query, max_gap_s: float | None = None
+def interpolate_poses(series: PoseSeries | tuple, t_query, max_gap_s: float | None = None
                       ) -> Interpolated:
-    """Poses of a timed series at `t_query` (same clock as `series.t_s`): `series` is
-    `RobotPoses` with times or a tuple `(T_base_tcp (n,4,4), t_s (n,))`; see
+    """Poses of a timed series at `t_query` (same clock as `series.t_s`): `series` is a
+    `RobotPoses` or `CameraPoses` with times, or a tuple `(T (n,4,4), t_s (n,))`; see
     pipeline.associate.interpolate for the rules."""
-    T, t_s = (series.T_base_tcp, series.t_s) if isinstance(series, RobotPoses) else series
+    T, t_s = (getattr(series, series.name), series.t_s) if isinstance(series, PoseSeries) else series
     if t_s is None:
         raise SyncError("cannot interpolate a pose series without times")
     return _interpolate(T, t_s, t_query, max_gap_s)

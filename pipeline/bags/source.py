@@ -33,6 +33,7 @@ from pipeline.bags.tf import TfBuffer, pose_row, rows_to_T, stamp_ns, transform_
 from pipeline.core import se3
 from pipeline.core.errors import InputError
 from pipeline.core.fileio import sha256_path
+from pipeline.images.camera import CameraModel
 from pipeline.poses.conventions import camera_direction_prior
 from pipeline.poses.records import CameraPoses, PoseForm, RobotPoses
 
@@ -50,10 +51,10 @@ class BagScan:
     image_count: int
     tf: TfBuffer | None
     info_topic: str | None = None
-    camera: object = None
+    camera: CameraModel | None = None
     robot_frames: tuple | None = None
     robot_pose_topic: str | None = None
-    robot_pose: tuple | None = None           # (T (n,4,4), t_s (n,)) of the pose topic
+    robot_pose: tuple | None = None           # (T_base_tcp (n,4,4) metres, t_s (n,)) of the topic
     camera_pose_topic: str | None = None
     camera_pose: tuple | None = None          # (T_cam_board (n,4,4), t_s (n,), names, notes)
     notes: list = field(default_factory=list)
@@ -182,10 +183,10 @@ def _choose_robot(bag, s: BagScan, cfg):
             s.robot_frames = tuple(pick.split(":"))
         s.notes.append(f"robot poses: {pick} (the only candidate in the bag)")
     if s.robot_pose_topic is not None:
-        t, T, _ = _read_pose_topic(bag, s.robot_pose_topic, "robot_pose_topic")
+        t, T_base_tcp, _ = _read_pose_topic(bag, s.robot_pose_topic, "robot_pose_topic")
         order = np.argsort(t, kind="stable")
         keep = np.r_[True, np.diff(t[order]) > 0]
-        s.robot_pose = T[order][keep], t[order][keep]
+        s.robot_pose = T_base_tcp[order][keep], t[order][keep]
 
 
 def _read_pose_topic(bag, topic: str, role: str):

@@ -123,18 +123,6 @@ def nanmedian(values: Iterable[float]) -> float:
     return float(np.median(v)) if v.size else math.nan
 
 
-def time_median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    """Median wall time (perf_counter) of `repeats` calls after `warmup` untimed calls."""
-    for _ in range(max(0, warmup)):
-        fn()
-    ts = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(ts))
-
-
 def machine_load() -> str:
     """'load 2.31 on 2 cores' (1-minute load average): context for every wall-time figure."""
     try:

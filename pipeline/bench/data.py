@@ -40,7 +40,6 @@ from pipeline.core.errors import InputError
 from pipeline.core.fileio import write_text_atomic
 from pipeline.core.se3 import inv, make_T, se3_exp, so3_exp
 from pipeline.core.setup import Setup
-from pipeline.sim.simulate import default_camera, simulate_dataset
 
 DISTRIBUTIONS = ("normal", "uniform")
 
@@ -203,6 +202,9 @@ def ensure_dataset(out_dir: str | os.PathLike, n: int = 30, size: tuple[int, int
     except (OSError, ValueError):
         ok = False
     if not ok:
+        # cv2 and scipy: only a set still to render needs the simulator.
+        from pipeline.sim.simulate import default_camera, simulate_dataset
+
         if d.exists():
             shutil.rmtree(d)
         simulate_dataset(d, seed=seed, setup=Setup.EYE_IN_HAND, n=n, render=True,

@@ -32,7 +32,7 @@ SUMMARY_COLUMNS = ("kind", "method", "n", "repeats", "time_ms_median", "time_ms_
 TARGET_COLUMNS = ("target", "measured", "limit", "unit", "passed")
 
 
-def _default_methods() -> tuple[str, ...]:
+def all_method_variants() -> tuple[str, ...]:
     """Every method of pipeline.solve, the new mean in its three variants."""
     out = []
     for m in available_methods():
@@ -67,7 +67,7 @@ class SpeedConfig:
     """
 
     ns: tuple[int, ...] = (100, 1_000, 10_000, 100_000)
-    methods: tuple[str, ...] = field(default_factory=_default_methods)
+    methods: tuple[str, ...] = field(default_factory=all_method_variants)
     caps: dict = field(default_factory=_default_caps)
     repeats: int = 5
     warmup: int = 1

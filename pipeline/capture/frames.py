@@ -21,8 +21,7 @@ import numpy as np
 
 from pipeline.capture.clock import SYSTEM_CLOCK
 from pipeline.core.errors import InputError
-
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+from pipeline.images.imagefile import IMAGE_EXTENSIONS
 
 
 @dataclass

@@ -83,7 +83,7 @@ def motions_from_poses(T_base_tcp, T_cam_board, setup, pairs):
     """(A, B) for rows (i, j) of `pairs`: `A = inv(P[j]) @ P[i]`,
     `B = T_cam_board[j] @ inv(T_cam_board[i])`, P = T_base_tcp (eye-in-hand) or inv(T_base_tcp)
     (eye-to-hand); `A[k] X = X B[k]`."""
-    return relative_motions(Setup(setup).robot_side(T_base_tcp), T_cam_board, pairs)
+    return relative_motions(Setup.parse(setup).robot_side(T_base_tcp), T_cam_board, pairs)
 
 
 def relative_motions(P, C, pairs):

@@ -31,6 +31,7 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.fileio import write_text_atomic
+from pipeline.images.imagefile import header_size, read_image
 from pipeline.output import svg
 from pipeline.output.integration import (FILES, Frames, integration_texts, ros2_static_transform,
                                          urscript_line)
@@ -124,8 +125,6 @@ THUMB_WIDTH = 230
 def _read_photo(path: Path):
     """The photo as 8-bit (grey stays one channel: decoding it as colour costs half again as
     much), or None when it cannot be read (not a file, too large, undecodable)."""
-    from pipeline.images.imagefile import read_image   # first: it sets OpenCV's pixel limit
-
     import cv2
 
     # The detector's reader: no FIFO waited on, no header of 100000 x 100000 pixels decoded.
@@ -194,8 +193,6 @@ def _overlaid(row: dict, jpeg: bytes | None, width: int = THUMB_WIDTH) -> str | 
     as SVG dots (the colours and 2 px radius of `_thumbnail`'s), or None when the JPEG is not a
     whole one `width` px wide for this row.  Decoding, drawing and re-encoding every thumbnail
     was a third of the report's time."""
-    from pipeline.images.imagefile import header_size
-
     size = row.get("image_size")
     if not jpeg or not size or int(size[0]) <= 0 or not jpeg.startswith(b"\xff\xd8\xff") \
             or b"\xff\xd9" not in jpeg[-64:]:

@@ -530,10 +530,11 @@ def _candidate_rows(robot_forms, camera_forms, pairs, solver, method, opts: _Opt
         for ck, fig in zip(camera, _scores(side, list(camera.values()), solver, method, combos,
                                            opts.camera_scale_free)):
             figs[key, ck] = fig
-    rows = [_candidate_row(rf, cf, e_r, c_inv, figs[(rf, e_r), (cf, c_inv)], opts)
-            for rf, cf, e_r, c_inv in itertools.product(robot_forms, camera_forms, [False, True],
-                                                        [False, True])]
-    return rows, [f["_exc"] for f in figs.values() if "_exc" in f]
+    keys = [((rf, e_r), (cf, c_inv)) for rf, cf, e_r, c_inv in
+            itertools.product(robot_forms, camera_forms, [False, True], [False, True])]
+    rows = [_candidate_row(rk[0], ck[0], rk[1], ck[1], figs[rk, ck], opts) for rk, ck in keys]
+    # The errors in the rows' order: the first one met is the one a refusal reports.
+    return rows, [figs[k]["_exc"] for k in keys if "_exc" in figs[k]]
 
 
 def _candidate_row(rf, cf, e_r, c_inv, fig, opts: _Options) -> Candidate:

@@ -132,10 +132,6 @@ class Progress:
                                    MofNCompleteColumn(), TimeElapsedColumn(),
                                    console=Console(stderr=True), transient=True)
 
-    @property
-    def enabled(self) -> bool:
-        return self._p is not None
-
     def __enter__(self):
         return self
 

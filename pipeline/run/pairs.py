@@ -306,7 +306,7 @@ def metric_camera(cfg, robot_c: RobotPoses, camera: CameraSide, cam_c: CameraPos
                   offset: Offset, setup: Setup):
     """With `camera_scale: free`: (the camera series with its translations scaled to metres, the
     scale's figures), the scale estimated with X on the pairs under the decided reading
-    (pipeline.solve.scale); (cam_c, None) when the camera is metric."""
+    (pipeline.solve.robust.estimate_camera_scale); (cam_c, None) when the camera is metric."""
     if cfg.camera_scale != "free":
         return cam_c, None
     p = _pair(robot_c, camera, by, offset.offset_s, cfg, series=cam_c)
@@ -395,13 +395,13 @@ def relabel_detections(camera: CameraSide, views: dict | None) -> CameraSide:
     """The camera side with each view the chain re-chose as a turned chessboard labelling read in
     that labelling (its corners reproject through the chosen pose: chain reprojection,
     refinement, report)."""
-    from pipeline.images.board import load_board
-    from pipeline.images.board_pose import board_symmetries
-    from pipeline.images.detection import relabel_chessboard
-
     turned = [v for v in (views or {}).get("relabelled", []) if v.get("turn_deg")]
     if not turned or not camera.detections:
         return camera
+    from pipeline.images.board import load_board       # cv2: only views to relabel need it
+    from pipeline.images.board_pose import board_symmetries
+    from pipeline.images.detection import relabel_chessboard
+
     spec = load_board(camera.board)
     S = dict(board_symmetries(spec))
     dets = dict(camera.detections)
@@ -412,7 +412,8 @@ def relabel_detections(camera: CameraSide, views: dict | None) -> CameraSide:
 
 def _labels_of(cands, T_cam_board) -> np.ndarray:
     """The candidate index of each pose (the nearest candidate)."""
-    d = np.abs(cands.T - np.asarray(T_cam_board)[:, None]).reshape(len(cands), cands.T.shape[1], -1)
+    d = np.abs(cands.T_cam_board - np.asarray(T_cam_board)[:, None])
+    d = d.reshape(len(cands), cands.T_cam_board.shape[1], -1)
     return np.argmin(d.max(axis=-1), axis=1)
 
 

@@ -101,10 +101,10 @@ def estimate_uncertainty(cfg: UncertaintyOptions, assoc, sol, camera_side, prog:
 
 def reprojection(cfg: CalibrationConfig, runner: StageRunner, assoc, sol, camera_side):
     """(per-sample chain RMS px, summary, refinement block) with images; (None, None, None) without."""
-    from pipeline.assess.chain import chain_reprojection, refine_reprojection
-
     if not camera_side.from_images:
         return None, None, None
+    from pipeline.assess.chain import chain_reprojection, refine_reprojection   # cv2: images only
+
     names = assoc.samples.names
     dets = camera_side.detections
     obj = [np.asarray(dets[n].object_points_m, float) for n in names]

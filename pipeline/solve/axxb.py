@@ -42,7 +42,7 @@ PAIR_SAMPLE = 1024          # the pair test, the paired guard costs and the resi
                             # at most this many (evenly strided) pairs, the same ones for all three:
                             # candidates' costs differ by orders of magnitude, and RMS residuals
                             # over 1024 pairs are within a few % of those over all
-GUARD_SAMPLE = PAIR_SAMPLE
+
 CENTRED_MEAN_DEG = 1e-4     # both means turn less than this: clouds centred on their mean
 _RATIO_CAP = 1e12           # cost ratios are capped so diagnostics stay finite plain floats
 
@@ -68,7 +68,6 @@ class AXXBResult:
 _BLOCK_MASKS = np.zeros((16, 2))
 _BLOCK_MASKS[[0, 1, 2, 4, 5, 6, 8, 9, 10], 0] = 1.0
 _BLOCK_MASKS[[3, 7, 11], 1] = 1.0
-
 
 
 # --------------------------------------------------------------------------- degeneracy checks
@@ -403,7 +402,7 @@ def _guard_costs(A, B, Rs, cov_costs, paired, sample):
         return cov_costs.tolist(), ("covariance: M_A X = X M_B rotation + "
                                     "Sigma_A = Ad(X) Sigma_B Ad(X)^T")
     # The four candidates differ by 180-degree turns, so their pair costs differ by orders of
-    # magnitude: an evenly strided sample of at most GUARD_SAMPLE pairs decides as well as all.
+    # magnitude: an evenly strided sample of at most PAIR_SAMPLE pairs decides as well as all.
     # One moment H4 of the sample scores every candidate.
     FA, FB = _pair_sample(A, B) if sample is None else sample
     costs = _paired_rotation_costs(Rs, _kron_moment_flat(FA, FB), len(FA)).tolist()
@@ -486,12 +485,9 @@ def _pair_residuals_flat(FA, FB, X):
     return rot, 1000.0 * np.sqrt(sq[:, 1])
 
 
-RESIDUAL_SAMPLE = PAIR_SAMPLE   # solve_axxb's residual figures use at most this many motions
-
-
 def _residual_summary(sample, X) -> dict:
     """RMS and max AX = XB residuals over every motion, or over the evenly strided sample of at most
-    RESIDUAL_SAMPLE of them from _pair_sample (`residual_n` says how many): these are diagnostics,
+    PAIR_SAMPLE of them from _pair_sample (`residual_n` says how many): these are diagnostics,
     and at 10,000 motions and more the full pass cost as much as the new mean itself.  Per-motion
     residuals of all motions: pair_residuals (solve_poses reports them)."""
     rot, tr = _pair_residuals_flat(*sample, X)
@@ -560,7 +556,7 @@ def solve_axxb(A, B, method: str = "new-mean", tx: str = "least-squares",
     The diagnostics keep every candidate's cost, the rule's and the chosen index, `cost_gap_ratio`
     (second-best / best cost: small means an ambiguous answer), the eigenvalues of S_A11, S_B11 with
     their relative gaps, how far each mean is from the Batch condition (`mean_condition_*`), and
-    (paired) AX = XB residual RMS / max (`residual_*`, over at most RESIDUAL_SAMPLE motions).
+    (paired) AX = XB residual RMS / max (`residual_*`, over at most PAIR_SAMPLE motions).
 
     Pairwise methods need len(A) == len(B) with A[k] corresponding to B[k].  OpenCV's methods get the
     absolute poses chained from the motions (chain_poses_from_motions) and form all O(n^2) pairs of

@@ -127,7 +127,7 @@ class HandEyeSolution:
     ...}.
     """
 
-    setup: str
+    setup: Setup
     name: str
     X: np.ndarray
     method: str
@@ -144,7 +144,7 @@ class HandEyeSolution:
 
     def __post_init__(self):
         setup = Setup.parse(self.setup)
-        object.__setattr__(self, "setup", setup.value)
+        object.__setattr__(self, "setup", setup)
         if self.name != setup.unknown_name:
             raise ValueError(f"HandEyeSolution.name: expected {setup.unknown_name} for "
                              f"{setup}, got {self.name}")
@@ -163,7 +163,7 @@ class HandEyeSolution:
 
     @property
     def world_name(self) -> str:
-        return Setup.parse(self.setup).world_name
+        return self.setup.world_name
 
     def as_dict(self) -> dict:
         """Plain builtins (the solve stage's stored product); `from_dict` reads it back."""
@@ -242,7 +242,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, metho
     A, B = motions_from_poses(P0, C, setup, pairs)
     obs = check_observable(A, frame=motion_frame(setup))
     kw.setdefault("axis_scatter", obs)      # solve_axxb's axis check reads these figures of A
-    P = Setup(setup).robot_side(P0)
+    P = setup.robot_side(P0)
     if fallback is not None and fallback not in known:
         raise InputError(f"fallback: expected one of {', '.join(known)}, got '{fallback}'")
     todo = [method] + ([m for m in known if m != method] if others else
@@ -262,7 +262,7 @@ def solve_poses(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, metho
     if refine:
         X, diagnostics["refinement"] = _refined(P, C, X, method)
         answers["refined"] = X
-    return _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics)
+    return solution_of(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics)
 
 
 def _solve_with(m, P0, P, C, A, B, setup, opencv_max_poses, kw):
@@ -305,9 +305,10 @@ def _method_or_fallback(method, fallback, answers, failures, diagnostics) -> str
     return fallback
 
 
-def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) -> HandEyeSolution:
+def solution_of(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) -> HandEyeSolution:
     """The HandEyeSolution of X: every answer's distance from it, the AX = XB residuals of the
     motions, and the constant board pose with each sample's deviation from it."""
+    setup = Setup.parse(setup)
     names = list(answers)
     Xs = np.stack([answers[m] for m in names])      # every answer's distance in one pass
     d_rot, d_tr = se3.rotation_error_deg(X, Xs), se3.translation_error_mm(X, Xs)
@@ -317,7 +318,7 @@ def _solution(setup, X, method, answers, pairs, A, B, P, C, obs, diagnostics) ->
     chains = P @ X @ C
     W = new_mean(chains)
     return HandEyeSolution(
-        setup=setup, name=Setup.parse(setup).unknown_name, X=X, method=method, answers=answers,
+        setup=setup, name=setup.unknown_name, X=X, method=method, answers=answers,
         distances=distances, pairs=pairs, residual_rot_deg=rot, residual_trans_mm=tr,
         T_world_board=W, board_rot_deg=se3.rotation_error_deg(W, chains),
         board_trans_mm=se3.translation_error_mm(W, chains), observability=obs,
@@ -369,7 +370,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, me
     if method not in BATCH_FAMILY:
         raise InputError(f"method {method} needs pairs; without correspondence (pair-by none) "
                          f"only {' and '.join(BATCH_FAMILY)} can run", field="method")
-    P = Setup(setup).robot_side(P0)
+    P = setup.robot_side(P0)
     A, B, M_P, M_C = station_motions(P, C)
     obs = check_observable(A)
     kw.update(paired=False, converge=True)
@@ -392,7 +393,7 @@ def solve_unpaired(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, me
                        pitch_ratio=pitch_ratio(A, B))
     empty = np.zeros(0)
     return HandEyeSolution(
-        setup=setup, name=Setup.parse(setup).unknown_name, X=X, method=method, answers=answers,
+        setup=setup, name=setup.unknown_name, X=X, method=method, answers=answers,
         distances=distances, pairs=np.zeros((0, 2), np.int64), residual_rot_deg=empty,
         residual_trans_mm=empty, T_world_board=M_P @ X @ M_C, board_rot_deg=empty,
         board_trans_mm=empty, observability=obs, diagnostics=diagnostics)
@@ -511,7 +512,7 @@ def _refined(P, C, X, method):
     return X, figures
 
 
-def _chain_residual_jacobian(P, C, X, W, L):
+def chain_residual_jacobian(P, C, X, W, L):
     """Residual (B, m, 6) of refine_chain for B problems at once (P, C (B,m,4,4);
     X, W (B,4,4)): per sample the error of E = inv(W) P X C as [L * log(R_E), t_E] (metres), and
     its exact Jacobian (B, m, 6, 12) in the right perturbations X exp(dx), W exp(dw).
@@ -540,7 +541,7 @@ def _chain_residual_jacobian(P, C, X, W, L):
 
 
 def _chain_error(P, C, X, W, L):
-    """(E, log(R_E), residual) of _chain_residual_jacobian, without the Jacobian (refine_chain's
+    """(E, log(R_E), residual) of chain_residual_jacobian, without the Jacobian (refine_chain's
     RMS figures before and after need only the residual)."""
     E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
     w = se3.so3_log(E[..., :3, :3])
@@ -553,7 +554,7 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
     The objective of refine_chain (the polish solve_poses applies to its chosen closed form, so
     the answer the pipeline reports), minimised by Gauss-Newton from a common start (X0, W0; for
     the bootstrap the full-sample answer, which is near every subset's minimum) with the exact
-    Jacobian of `_chain_residual_jacobian`, all B problems vectorised; the normal equations come
+    Jacobian of `chain_residual_jacobian`, all B problems vectorised; the normal equations come
     from `_chain_normal_equations`, which computes C's part of the Jacobian once.  Returns
     (X (B,4,4), W (B,4,4), ok (B,) bool: finite).
     """
@@ -593,7 +594,7 @@ def refine_chain_many(P, C, X0, W0, iterations: int = 10, tol: float = 1e-12):
 
 
 def _chain_normal_equations(P, C, X, W, L, Ad_C_inv):
-    """(J^T J (B,12,12), J^T r (B,12)) of `_chain_residual_jacobian`'s residual and Jacobian, built
+    """(J^T J (B,12,12), J^T r (B,12)) of `chain_residual_jacobian`'s residual and Jacobian, built
     without its per-call inverse and adjoints: `Ad_C_inv` = Ad(inv C) (B,m,6,6) is fixed while X
     and W move, and D Ad(inv E) = [L J_r^-1 R_E^T, 0; -skew(t_E), I] in closed form."""
     E = se3.inv(W)[:, None] @ P @ X[:, None] @ C
@@ -629,7 +630,7 @@ class RobotWorldResult:
     X: np.ndarray
     T_world_board: np.ndarray
     method: str
-    setup: str
+    setup: Setup
     name: str
     board_rot_deg: np.ndarray
     board_trans_mm: np.ndarray
@@ -658,9 +659,10 @@ def solve_robot_world(T_base_tcp, T_cam_board, method: str = "shah",
     if len(P0) < MIN_MOTIONS:
         raise SolveError(f"fewer than {MIN_MOTIONS} poses for the robot-world solve",
                          {"n": int(len(P0))})
-    P = Setup.parse(setup).robot_side(P0)
+    setup = Setup.parse(setup)
+    P = setup.robot_side(P0)
     X, W = opencv_robot_world(P, C, method)
     chains = P @ X @ C
-    return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup,
-                            name=Setup.parse(setup).unknown_name, board_rot_deg=se3.rotation_error_deg(W, chains),
+    return RobotWorldResult(X=X, T_world_board=W, method=method, setup=setup, name=setup.unknown_name,
+                            board_rot_deg=se3.rotation_error_deg(W, chains),
                             board_trans_mm=se3.translation_error_mm(W, chains))

@@ -6,8 +6,8 @@ them the answer is wrong while every solver agrees with it.  Between "drop a few
 and "refuse all" sits this step:
 
 1. **hypotheses**: seeded draws of 3 samples (2 independent motions and a third for the
-   translation); the pair check's conjugation invariants (`screw_invariants`: rotation angle and
-   screw pitch agree whatever X is) reject contaminated draws before any solve; X from a closed
+   translation); the conjugation invariants (`pipeline.core.motion.screw_invariants`: rotation
+   angle and screw pitch agree whatever X is) reject contaminated draws before any solve; X from a closed
    form on the 3 motions (rotation by aligning the rotation vectors, translation by least
    squares on `(R_A - I) t_X = R_X t_B - t_A`);
 2. **score**: every sample's pose chain `P[i] @ X @ C[i]` against the draw's board pose, as the
@@ -41,7 +41,7 @@ from pipeline.core.errors import SolveError
 from pipeline.core.motion import camera_motions, motions_from_poses, robot_motions, screw_invariants
 from pipeline.core.reasons import Reason
 from pipeline.core.setup import Setup
-from pipeline.solve.motions import _chain_residual_jacobian, _solution, refine_chain_many
+from pipeline.solve.motions import chain_residual_jacobian, solution_of, refine_chain_many
 from pipeline.solve.scale import fit_scale
 
 HYPOTHESES = 400            # draws of 3 samples (about 50 suffice at 50 % outliers for 99.9 %)
@@ -357,7 +357,7 @@ def robust_polish(P, C, X0, W0, iterations: int = POLISH_ITERATIONS):
     X, W = np.asarray(X0, float)[None].copy(), np.asarray(W0, float)[None].copy()
     c = None
     for it in range(iterations):
-        r, J = _chain_residual_jacobian(P, C, X, W, L)
+        r, J = chain_residual_jacobian(P, C, X, W, L)
         norm = np.linalg.norm(r[0], axis=1)
         c = HUBER_K * max(float(np.median(norm)), 1e-9)
         w = np.where(norm <= c, 1.0, c / np.maximum(norm, 1e-300))
@@ -396,7 +396,7 @@ def solve_with_consensus(T_base_tcp, T_cam_board, setup: Setup, solve, *, seed: 
     with their Reason details, which `drop_outliers` applies to the samples."""
     P0 = np.asarray(T_base_tcp, float)
     C = np.asarray(T_cam_board, float)
-    P = Setup(setup).robot_side(P0)
+    P = Setup.parse(setup).robot_side(P0)
     try:
         cons = consensus(P, C, seed=seed)
     except SolveError as exc:
@@ -421,7 +421,7 @@ def solve_with_consensus(T_base_tcp, T_cam_board, setup: Setup, solve, *, seed: 
     diag["consensus"] = {**cons.figures, "dropped": [int(i) for i in np.flatnonzero(~keep)],
                          "details": [reasons[i].detail for i in np.flatnonzero(~keep)]}
     A, B = motions_from_poses(P0[keep], C[keep], setup, sol.pairs)
-    return _solution(setup, X, sol.method, answers, sol.pairs, A, B, P[keep], C[keep],
+    return solution_of(setup, X, sol.method, answers, sol.pairs, A, B, P[keep], C[keep],
                      sol.observability, diag)
 
 
