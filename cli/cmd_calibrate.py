@@ -175,12 +175,24 @@ def calibrate_cmd(
 
 def _batch(configs, out_dir: Path, overrides: dict, progress: bool, report: bool, jobs: int = 1,
            shard=None) -> int:
-    from pipeline.run.batch import run_batch
+    from pipeline.run.batch import run_batch, share_of
+    from pipeline.run.cache import Progress
 
-    from .summary import batch_text
+    from .summary import batch_text, failed_line
 
-    rows = run_batch(configs, out_dir, progress=progress and jobs == 1, overrides=overrides,
-                     report=report, jobs=jobs, shard=shard)
+    # One job: each config draws its stages' bars, and a failure is said as it happens.  More:
+    # workers draw nothing (their bars would tear one another), this process draws one bar over
+    # the configs and says each failure above it as its row comes in.
+    with Progress(progress) as bars:
+        tick = bars.task("configs", len(share_of(configs, shard))) if jobs > 1 else (lambda: None)
+
+        def on_row(row, done, total):
+            if not row.passed:
+                bars.say(failed_line(row))
+            tick()
+
+        rows = run_batch(configs, out_dir, progress=progress and jobs == 1, overrides=overrides,
+                         report=report, jobs=jobs, shard=shard, on_row=on_row)
     typer.echo(batch_text(rows, out_dir))
     n_bad = sum(not r.passed for r in rows)
     return 3 if n_bad else 0

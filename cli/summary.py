@@ -199,7 +199,8 @@ def warnings_of(run) -> list[str]:
     """Lines for stderr: contradicted options and a correspondence-free mean far from the pairwise
     solvers when those agree with one another (a fallback of the default path is the summary's
     note, said there once)."""
-    out = [f"handeye: WARNING: {w}" for w in run.association.warnings]
+    # The convention check words its own "WARNING: ..."; one "WARNING:" on the line.
+    out = [f"handeye: WARNING: {w.removeprefix('WARNING: ')}" for w in run.association.warnings]
     far = mean_disagreement(run.result)
     return out + ([far] if far else [])
 
@@ -220,6 +221,13 @@ def mean_disagreement(r: dict) -> str | None:
         return (f"handeye: WARNING: {r['method']} lies {off:.1f} mm from the median of the {len(t)} "
                 f"pairwise solvers, which agree within {among:.1f} mm; compare --method park")
     return None
+
+
+def failed_line(row) -> str:
+    """A batch row that did not pass, said as it comes in (the table at the end has them all)."""
+    why = (f"failed (exit {row.exit_code}): {row.error}" if row.status == "failed"
+           else f"verdict {row.status}")
+    return f"handeye: config {row.index + 1} {row.name} ({row.config}) {why}"
 
 
 def batch_text(rows, out_dir) -> str:

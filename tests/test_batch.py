@@ -4,6 +4,9 @@ rows of one sequential run, and `handeye summary` merges the shards' summaries i
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +14,8 @@ import yaml
 
 from pipeline.core.errors import InputError
 from pipeline.run.batch import merge_summaries, parse_shard, run_batch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _batch_folder(tmp_path) -> Path:
@@ -94,6 +99,37 @@ def test_shards_merged_equal_one_run_and_jobs_equal_one_job(tmp_path):
         merge_summaries([tmp_path / "shard1"])
     with pytest.raises(InputError, match="only shards"):
         merge_summaries([tmp_path / "shard1", tmp_path / "whole"])
+
+
+def test_rows_come_in_as_each_config_ends_with_jobs(tmp_path):
+    folder = _batch_folder(tmp_path)
+    seen = []
+    rows = run_batch(sorted(folder.glob("c*.yaml")), tmp_path / "o", report=False, jobs=2,
+                     on_row=lambda row, done, total: seen.append((row.index, done, total)))
+    assert [d for _, d, _ in seen] == [1, 2, 3, 4, 5] and {t for _, _, t in seen} == {5}
+    assert sorted(i for i, _, _ in seen) == [r.index for r in rows] == [0, 1, 2, 3, 4]
+    shard = []
+    run_batch(sorted(folder.glob("c*.yaml")), tmp_path / "s", report=False, jobs=2,
+              shard=(2, 2), on_row=lambda row, done, total: shard.append((row.index, total)))
+    assert sorted(shard) == [(1, 2), (3, 2)]
+
+
+def test_jobs_draw_one_bar_over_the_configs_and_say_each_failure_once(tmp_path):
+    """Through the CLI on a terminal (rich's TTY_COMPATIBLE / TTY_INTERACTIVE stand for one):
+    one bar over the configs, no stage bars from the workers, each failure said once."""
+    folder = _batch_folder(tmp_path)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TTY_COMPATIBLE="1", TTY_INTERACTIVE="1")
+    done = subprocess.run([sys.executable, "-m", "cli.main", "calibrate", str(folder), "--jobs",
+                           "2", "--progress", "--no-report", "-o", str(tmp_path / "o")],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 3, done.stderr
+    assert "configs" in done.stderr and "5/5" in done.stderr
+    for stage in ("bootstrap", "leave-one-out", "detecting"):
+        assert stage not in done.stderr
+    assert done.stderr.count("handeye: config 4 cell3 (") == 1       # its data are eye-to-hand
+    assert done.stderr.count("handeye: config 5 c4 (") == 1     # its pose file is not there
+    assert "nowhere.csv" in done.stderr and done.stderr.count("handeye: config") == 2
+    assert "5 calibrations, 3 passed, 2 failed" in done.stdout
 
 
 @pytest.mark.parametrize("text", ["0/2", "3/2", "1", "a/b", "1/0", "-1/2"])

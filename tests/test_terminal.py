@@ -117,3 +117,27 @@ def test_calibrate_summary_says_the_conventions_once(tmp_path, capsys):
     said = capsys.readouterr()
     assert said.err == ""
     assert said.out.count("Setup eye-in-hand") == 1 and "runner-up" not in said.out
+
+
+@pytest.mark.parametrize("progress", ["--progress", "--no-progress"])
+def test_a_warning_is_one_line_with_or_without_progress(tmp_path, capsys, progress):
+    """A stated robot direction the data contradict (simulated, seeded): the convention check's
+    warning reaches stderr once, with one "WARNING:", bars or not."""
+    import yaml
+
+    from pipeline.sim.simulate import simulate_dataset
+
+    ds = simulate_dataset(tmp_path / "set", seed=7, setup="eye-in-hand", n=12, render=False,
+                          camera_noise=(0.02, 0.2))
+    cfg = {"name": "w", "setup": "eye-in-hand", "pair_by": "name", "method": "park",
+           "robot_poses": {"path": str(ds.out_dir / "robot.csv"), "units": "m",
+                           "rotation": "rotvec", "inverted": True},
+           "camera_poses": {"path": str(ds.out_dir / "camera_poses.csv"), "units": "m",
+                            "rotation": "rotvec"},
+           "bootstrap": {"count": 10, "seed": 1}}
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    assert main(["calibrate", str(tmp_path / "c.yaml"), "-o", str(tmp_path / "o"), "--no-report",
+                 progress]) == 0
+    err = capsys.readouterr().err
+    assert err.count("contradicted") == 1 and err.count("WARNING") == 1, err
+    assert "handeye: WARNING: the stated options are contradicted by the data" in err

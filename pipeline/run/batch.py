@@ -14,9 +14,10 @@ import csv
 import io
 import json
 import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Callable
 
 from pipeline.core.errors import HandEyeError, InputError
 from pipeline.core.fileio import make_dirs, plain, write_text_atomic
@@ -79,6 +80,14 @@ def parse_shard(text: str) -> tuple[int, int]:
     return k_i, n_i
 
 
+def share_of(items: list, shard: tuple[int, int] | None) -> list:
+    """The items shard (k, n) runs: the k-th, (k+n)-th, ... (1-based); all of them for None."""
+    if shard is None:
+        return list(items)
+    k, n = shard
+    return list(items[k - 1::n])
+
+
 def _planned(configs: list[Path], overrides) -> list[tuple]:
     """(index, config path, subfolder or None, the error loading it) of every config: names are
     made unique over the whole batch, so a shard's subfolders are the whole run's."""
@@ -122,26 +131,33 @@ def _run_one_in_worker(*args) -> BatchRow:
 
 def run_batch(configs: list[Path], out_dir: Path, progress: bool = False, echo=None,
               overrides: dict | None = None, report: bool = True, jobs: int = 1,
-              shard: tuple[int, int] | None = None) -> list[BatchRow]:
+              shard: tuple[int, int] | None = None,
+              on_row: Callable[[BatchRow, int, int], None] | None = None) -> list[BatchRow]:
     """Every config into its own subfolder of `out_dir` (named after the config's `name`, made
     unique); one row each, failures included, in the configs' order.  `overrides` apply to every
-    config.  `jobs` > 1: that many worker processes, each running one config at a time (progress
-    bars only with one job).  `shard=(k, n)`: only the configs k, k+n, k+2n, ... (1-based)."""
-    plan = _planned(configs, overrides)
-    if shard is not None:
-        k, n = shard
-        plan = plan[k - 1::n]
+    config.  `jobs` > 1: that many worker processes, each running one config at a time (the
+    stages' progress bars only with one job: workers draw none).  `shard=(k, n)`: only the
+    configs k, k+n, k+2n, ... (1-based).  `on_row(row, done, total)` is called in this process
+    as each config's row comes in (in the order they finish), a batch progress bar's tick."""
+    plan = share_of(_planned(configs, overrides), shard)
     rows: list[BatchRow] = []
+
+    def arrived(row: BatchRow):
+        rows.append(row)
+        if on_row is not None:
+            on_row(row, len(rows), len(plan))
+
     todo = []
     for index, cpath, sub, err in plan:
         if err is not None:
-            rows.append(BatchRow(name=cpath.stem, config=str(cpath), status="failed",
-                                 error=str(err), exit_code=err.exit_code, index=index))
+            arrived(BatchRow(name=cpath.stem, config=str(cpath), status="failed",
+                             error=str(err), exit_code=err.exit_code, index=index))
         else:
             todo.append((index, cpath, sub))
     jobs = max(1, min(int(jobs), len(todo)))
     if jobs == 1:
-        rows += [_run_one(i, c, s, out_dir, overrides, report, progress, echo) for i, c, s in todo]
+        for i, c, s in todo:
+            arrived(_run_one(i, c, s, out_dir, overrides, report, progress, echo))
     else:
         # Workers forked from a forkserver that imported the spine (numpy, scipy, the stages)
         # once: neither a re-import per worker (spawn) nor a fork of this process's threads.
@@ -155,7 +171,8 @@ def run_batch(configs: list[Path], out_dir: Path, progress: bool = False, echo=N
                                  initargs=(max(1, usable_cores() // jobs),)) as pool:
             futures = [pool.submit(_run_one_in_worker, i, c, s, out_dir, overrides, report)
                        for i, c, s in todo]
-            rows += [f.result() for f in futures]      # a bug in a worker raises here
+            for f in as_completed(futures):
+                arrived(f.result())                     # a bug in a worker raises here
     rows.sort(key=lambda r: r.index)
     write_batch_summary(rows, out_dir, shard=shard, total=len(configs))
     return rows

@@ -144,6 +144,12 @@ class Progress:
             self._p.stop()
             self._live = False
 
+    def say(self, line: str) -> None:
+        """One line on stderr above the bars (a bar redrawn under it, not torn by it); nothing
+        when disabled."""
+        if self._p is not None:
+            self._p.console.print(line, markup=False, highlight=False, soft_wrap=True)
+
     def task(self, description: str, total: int) -> Callable[[], None]:
         if self._p is None:
             return lambda: None

@@ -172,8 +172,8 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
                            lambda: associate(opts.association, robot, camera),
                            yaml_product("samples.yaml", Association.as_doc, Association.from_doc))
         camera = relabel_detections(camera, assoc.view_ambiguities)
-        for w in assoc.warnings:
-            say(f"warning: {w}")
+        # The association's warnings are said once, after the bars, by the summary
+        # (cli/summary.warnings_of): they are in `assoc.warnings` for every caller.
         sol = runner.run("solve", (runner.keys["pairs"], opts.solve),
                          lambda: solve_samples(opts.solve, assoc, camera.from_images),
                          yaml_product("solution.yaml", HandEyeSolution.as_dict,
