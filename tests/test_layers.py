@@ -36,6 +36,15 @@ def test_no_private_name_of_a_library_is_imported():
     assert not bad, bad
 
 
+def test_no_module_imports_another_modules_private_name():
+    """What one module needs from another is that module's public, documented name (a leading
+    underscore means "this module's own"; dunders such as __version__ are public)."""
+    private = re.compile(r"^(pipeline|cli)(\.\w+)*\._(?!_)")
+    bad = [f"{p.relative_to(ROOT)}: {name}" for p in SOURCES for name in _imported_names(p)
+           if private.match(name)]
+    assert not bad, bad
+
+
 def test_blas_threads_go_through_threadpoolctl():
     bad = [str(p.relative_to(ROOT)) for p in SOURCES
            if "ctypes" in set(_imported_names(p)) and "num_threads" in p.read_text(encoding="utf-8")]

@@ -15,7 +15,8 @@ with `handeye calibrate SESSION_DIR`. The modules, from the wire to the folder:
 - `session`: the session folder's layout and `SessionWriter`, its only writer (robot.csv,
   images.csv, events.csv, clock.yaml, config.yaml).
 - `status`: `safety_state`, `pose_diversity`, the status line, `fraction_present`.
-- `recorder`: the loop's state (`_Recorder`) and `run_capture`.
+- `recorder`: the loop's state (`Recorder`), `run_capture`, and the session's steps the guided
+  capture shares (`open_session`, `begin_session`, `close_session`, `stop_on_signals`).
 
 The guided capture (`handeye capture --plan`, docs/capture.md) adds:
 

@@ -31,8 +31,9 @@ from pipeline.capture.clock import SYSTEM_CLOCK
 from pipeline.capture.link import RobotLink
 from pipeline.capture.motion.drive import Driver, MoveRefused, ScriptPort, plan_move
 from pipeline.capture.planner import Limits, Planner
-from pipeline.capture.recorder import (_close_session, _copy_inputs, _open, _prior_clock, _read_board,
-                                       _Recorder, _signals_restore, _signals_set, _StopRequest)
+from pipeline.capture.recorder import (Recorder, StopRequest, begin_session, close_session,
+                                       open_session, read_board_file, restore_signals,
+                                       stop_on_signals)
 from pipeline.capture.triggers import Trigger
 from pipeline.core import se3
 from pipeline.core.errors import InputError, RobotLinkError
@@ -73,7 +74,7 @@ def _detect(image_path: Path, board_spec, camera):
 class _Loop:
     """The loop's state: link, recorder, driver, planner, the session's plan file."""
 
-    def __init__(self, rec: _Recorder, link: RobotLink, driver: Driver, source, stop: _StopRequest,
+    def __init__(self, rec: Recorder, link: RobotLink, driver: Driver, source, stop: StopRequest,
                  still_s: float, board_spec, camera, say, clock):
         self.rec, self.link, self.driver, self.source, self.stop = rec, link, driver, source, stop
         self.still_s, self.board_spec, self.camera, self.say, self.clock = \
@@ -296,7 +297,7 @@ def _planning_inputs(board, intrinsics):
     if cam.width is None or cam.height is None:
         raise InputError("the intrinsics need the image size (width, height) for planning",
                          path=str(intrinsics))
-    return _read_board(board), load_board(board), cam
+    return read_board_file(board), load_board(board), cam
 
 
 def run_guided(robot: str, camera_spec: str, out_dir, *, board, intrinsics, limits: Limits,
@@ -315,7 +316,7 @@ def run_guided(robot: str, camera_spec: str, out_dir, *, board, intrinsics, limi
     if not auto and confirm is None:
         raise InputError("without --auto a confirm callback is needed", field="--confirm")
     board_data, board_spec, cam = _planning_inputs(board, intrinsics)
-    source, writer = _open(camera_spec, out_dir, resume, open, clock)
+    source, writer = open_session(camera_spec, out_dir, resume, open, clock)
     if source is None:
         raise InputError("--plan needs a --camera", field="--camera")
     plan_path = writer.dir / PLAN_FILE
@@ -325,16 +326,13 @@ def run_guided(robot: str, camera_spec: str, out_dir, *, board, intrinsics, limi
     link = RobotLink(robot, -1.0, log_path=writer.dir / "link.log", clock=clock, transport=transport)
     port = script_port if script_port is not None else ScriptPort(robot)
     driver = Driver(port, limits)
-    stop = _StopRequest()
-    old_handlers = _signals_set(stop)
+    stop = StopRequest()
+    old_handlers = stop_on_signals(stop)
     rec, ended_by, why, error, loop = None, "error", "", None, None
     prior_clock = []
     try:
-        sess_board, sess_camera = _copy_inputs(writer, board_data, intrinsics)
-        writer.open_files()
-        writer.write_config(sess_board, setup, sess_camera, method)
-        prior_clock = _prior_clock(writer) if writer.resumed is not None else []
-        rec = _Recorder(writer, Trigger("still", still_s=still_s), None, 0.5, -1.0, clock)
+        prior_clock = begin_session(writer, board_data, intrinsics, setup, method)
+        rec = Recorder(writer, Trigger("still", still_s=still_s), None, 0.5, -1.0, clock)
         writer.event(clock.time(), "resume" if prior else "start", rec.filt.segment,
                      f"robot={robot} camera={camera_spec} plan: poses={max_poses} "
                      f"max_speed={limits.max_speed_m_s} m/s auto={auto}")
@@ -372,8 +370,8 @@ def run_guided(robot: str, camera_spec: str, out_dir, *, board, intrinsics, limi
             port.close()
         except Exception:  # noqa: BLE001
             pass
-        _close_session(writer, rec, prior_clock, ended_by, error, clock.time())
-        _signals_restore(old_handlers)
+        close_session(writer, rec, prior_clock, ended_by, error, clock.time())
+        restore_signals(old_handlers)
     if error is not None:
         raise error
     n = len(loop.planner.P) if loop is not None and loop.planner is not None else 0

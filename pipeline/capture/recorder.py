@@ -7,7 +7,7 @@ map; `recv_time` the raw host time the sample was first seen. Images carry `host
 A row's host_time uses the map as estimated when the row was written (it settles within the first
 second: the minimum-latency envelope); clock.yaml holds the final fit, and recv_time allows a re-map.
 
-`_Recorder` is the loop's state: what each link message, camera frame and tick does to the session
+`Recorder` is the loop's state: what each link message, camera frame and tick does to the session
 (segments, gaps, stalls, safety stops, frames taken or skipped). `run_capture` checks the inputs,
 opens the session (pipeline.capture.session), connects (pipeline.capture.link), runs the loop until
 the duration, a stop event, Ctrl-C, SIGTERM, the end of a file camera source or a link down for
@@ -18,6 +18,10 @@ counts the rows written against the controller ticks of the recorded window.
 Every time is read from an injected `clock` (pipeline.capture.clock.SystemClock by default): tests
 step a virtual clock in lock-step with the simulated controller (fixtures/rtde_sim.py), so what
 they assert does not depend on the machine's load.
+
+The guided capture (pipeline.capture.guided) writes the same session through the same steps:
+`read_board_file`, `open_session`, `begin_session`, a `Recorder`, a `StopRequest` that
+`stop_on_signals` / `restore_signals` hand Ctrl-C and SIGTERM to, and `close_session`.
 """
 
 from __future__ import annotations
@@ -90,7 +94,7 @@ class CaptureSummary:
     window_start: float | None = None     # host time the window opened
 
 
-class _StopRequest:
+class StopRequest:
     """Set by a signal handler (Ctrl-C, SIGTERM) or a caller's event: why the capture should end."""
 
     def __init__(self, event: threading.Event | None = None):
@@ -117,7 +121,7 @@ class _StdinKeys:
             self.trigger.key()
 
 
-class _Recorder:
+class Recorder:
     """The capture loop's state: what each link message, camera frame and tick does to the session.
     Every time comes from `clock` (pipeline.capture.clock), the host clock or a virtual one."""
 
@@ -378,23 +382,20 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
     """
     trig = Trigger(trigger, interval_s, still_s)
     setup = Setup.parse(setup, field="--setup")
-    board_data = _read_board(board)
+    board_data = read_board_file(board)
     if intrinsics is not None and not Path(intrinsics).is_file():
         raise InputError("camera intrinsics file not found", path=str(intrinsics))
-    source, writer = _open(camera, out_dir, resume, opener, clock)
+    source, writer = open_session(camera, out_dir, resume, opener, clock)
     link = RobotLink(robot, frequency, log_path=writer.dir / "link.log", rt_priority=rt_priority,
                      hang_s=hang_s, clock=clock, transport=transport)
-    stop = _StopRequest(stop_event)
-    old_handlers = _signals_set(stop)
+    stop = StopRequest(stop_event)
+    old_handlers = stop_on_signals(stop)
     if keys_from_stdin if keys_from_stdin is not None else trigger == "key":
         _StdinKeys(trig)
     rec, ended_by, error, prior_clock = None, "stop", None, []
     try:
-        sess_board, sess_camera = _copy_inputs(writer, board_data, intrinsics)
-        writer.open_files()
-        writer.write_config(sess_board, setup, sess_camera, method)   # last: what it names exists
-        prior_clock = _prior_clock(writer) if writer.resumed is not None else []
-        rec = _Recorder(writer, trig, source, stall_s, frequency, clock)
+        prior_clock = begin_session(writer, board_data, intrinsics, setup, method)
+        rec = Recorder(writer, trig, source, stall_s, frequency, clock)
         resumed = {"resumed": False} if writer.resumed is None else \
             {"resumed": True, **asdict(writer.resumed)}
         writer.event(clock.time(), "start" if writer.resumed is None else "resume",
@@ -418,8 +419,8 @@ def run_capture(robot: str, camera: str | None, out_dir: str | os.PathLike, *, t
         if source is not None:
             source.close()
         t_end = _window_end(rec, clock)
-        fits = _close_session(writer, rec, prior_clock, ended_by, error, t_end)
-        _signals_restore(old_handlers)     # after the close: a second Ctrl-C cannot cut it short
+        fits = close_session(writer, rec, prior_clock, ended_by, error, t_end)
+        restore_signals(old_handlers)     # after the close: a second Ctrl-C cannot cut it short
     if error is not None:
         if isinstance(error, (RobotLinkError, KeyboardInterrupt)) and writer.resumed is None \
                 and (rec is None or rec.samples == 0):
@@ -436,9 +437,9 @@ def _window_end(rec, clock) -> float:
     return clock.time()
 
 
-def _open(camera, out_dir, resume: bool, opener, clock):
-    """(frame source or None, SessionWriter with its CSV files not yet created); the source is
-    closed again if the session cannot be opened."""
+def open_session(camera, out_dir, resume: bool, opener, clock):
+    """(frame source or None, SessionWriter with its CSV files not yet created: `begin_session`
+    creates them); the source is closed again if the session cannot be opened."""
     source = open_frame_source(camera, clock)
     try:
         return source, SessionWriter(out_dir, resume=resume, opener=opener, clock=clock,
@@ -449,7 +450,7 @@ def _open(camera, out_dir, resume: bool, opener, clock):
         raise
 
 
-def _signals_set(stop: _StopRequest):
+def stop_on_signals(stop: StopRequest):
     """In the main thread, make Ctrl-C and SIGTERM only set `stop` (the loop then ends between two
     lines, with everything flushed and the end written); returns the handlers to restore."""
     if threading.current_thread() is not threading.main_thread():
@@ -460,12 +461,13 @@ def _signals_set(stop: _StopRequest):
     return old
 
 
-def _signals_restore(old: dict):
+def restore_signals(old: dict):
+    """Put back the handlers `stop_on_signals` replaced."""
     for sig, handler in old.items():
         signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
-def _read_board(board) -> dict | None:
+def read_board_file(board) -> dict | None:
     """The board YAML given with --board, read (None when none was given); InputError if it is
     missing or not YAML. Its content is checked where it is used (handeye calibrate)."""
     if board is None:
@@ -477,6 +479,18 @@ def _read_board(board) -> dict | None:
         return read_yaml(bp)
     except yaml.YAMLError as exc:
         raise InputError(f"not a YAML board description: {exc}", path=str(bp)) from None
+
+
+def begin_session(writer: SessionWriter, board_data, intrinsics, setup: Setup,
+                  method: str | None) -> list:
+    """Fill a session opened by `open_session`: the board and the intrinsics copied in, the CSV
+    files created (or reopened on resume), config.yaml written last (what it names exists).
+    Returns the clock segments of the session being resumed (none for a new one), which
+    `close_session` writes back with this run's."""
+    sess_board, sess_camera = _copy_inputs(writer, board_data, intrinsics)
+    writer.open_files()
+    writer.write_config(sess_board, setup, sess_camera, method)
+    return _prior_clock(writer) if writer.resumed is not None else []
 
 
 def _copy_inputs(writer: SessionWriter, board_data, intrinsics) -> tuple[str | None, str | None]:
@@ -528,7 +542,7 @@ def _clock_doc(prior_clock: list, rec) -> tuple[dict, list]:
              "segments": sorted(segs, key=lambda s: s["segment"])}, fits)
 
 
-def _stop_reason(rec: _Recorder, stop: _StopRequest, t0_mono: float, duration_s,
+def _stop_reason(rec: Recorder, stop: StopRequest, t0_mono: float, duration_s,
                  link_timeout_s) -> str | None:
     """Why the loop should stop now, or None."""
     why = stop()
@@ -542,7 +556,7 @@ def _stop_reason(rec: _Recorder, stop: _StopRequest, t0_mono: float, duration_s,
     return None
 
 
-def _record(link: RobotLink, rec: _Recorder, duration_s, stop: _StopRequest, on_status,
+def _record(link: RobotLink, rec: Recorder, duration_s, stop: StopRequest, on_status,
             status_every_s: float, link_timeout_s, prior_clock: list) -> str:
     """The loop: link messages, stall watch, camera, status line, clock checkpoints; then the
     drain (rows up to the stop time still in the pipe). Returns what ended it."""
@@ -573,7 +587,7 @@ def _record(link: RobotLink, rec: _Recorder, duration_s, stop: _StopRequest, on_
     return why
 
 
-def _drain(link: RobotLink, rec: _Recorder):
+def _drain(link: RobotLink, rec: Recorder):
     """After the stop: read what the worker already has, until a sample from after the cutoff
     arrives (all before it is in) or DRAIN_S passes; only a live link is waited for."""
     deadline = rec.clock.monotonic() + DRAIN_S
@@ -584,7 +598,7 @@ def _drain(link: RobotLink, rec: _Recorder):
                 return
 
 
-def _close_session(writer: SessionWriter, rec, prior_clock: list, ended_by: str,
+def close_session(writer: SessionWriter, rec, prior_clock: list, ended_by: str,
                    error: BaseException | None, t_end: float) -> list:
     """Write clock.yaml (every segment of the session) and the end event, close the files;
     returns this run's clock fits."""
