@@ -248,3 +248,91 @@ def test_commanded_arm_runs_movel_in_its_time_and_stopl_decelerates_along_the_pa
     e = arm.execute(prog, 20.5)
     assert e[0]["accepted"] is False
     assert np.allclose(arm.state_at(25.0).pose, arm.state_at(19.9).pose)
+
+
+_EXIT_PATHS = r'''
+import json, os, signal, socket, sys
+from pathlib import Path
+from fixtures.rtde_sim import main
+
+host, folder = sys.argv[1], Path(sys.argv[2])
+real_stdout = sys.stdout
+
+
+class Listening:
+    """stdout that sends this process `sig` once the simulator says it is listening (its handlers
+    are installed by then): a stop at a known point of the run, not after a delay."""
+
+    def __init__(self, sig):
+        self.sig = sig
+
+    def write(self, text):
+        if text.startswith("listening") and self.sig is not None:
+            os.kill(os.getpid(), self.sig)
+        return len(text)
+
+    def flush(self):
+        pass
+
+
+def run(name, sig=None, taken_port=None, faults="[]"):
+    log = folder / f"{name}.jsonl"
+    script = folder / f"{name}.yaml"
+    script.write_text("faults: " + faults + "\n")
+    held = None
+    if taken_port is not None:
+        held = socket.socket()
+        held.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        held.bind((host, taken_port))
+        held.listen(1)
+    sys.stdout = Listening(sig)
+    try:
+        rc = main(["--host", host, "--no-rt", "--start-pose", "0.4,0,0.4,3.1,0,0", "--script",
+                   str(script), "--command-log", str(log)])
+    except BaseException as exc:
+        rc = type(exc).__name__
+    finally:
+        sys.stdout = real_stdout
+        if held is not None:
+            held.close()
+    return {"rc": rc, "log_open": str(log) in open_files()}
+
+
+def open_files():
+    out = []
+    for f in os.listdir("/proc/self/fd"):
+        try:
+            out.append(os.readlink(f"/proc/self/fd/{f}"))
+        except FileNotFoundError:
+            pass            # the listing's own descriptor, closed by now
+    return out
+
+
+out = {"script exit": run("exit", faults="[{kind: exit, at_s: 0.0}]"),
+       "sigterm": run("term", sig=signal.SIGTERM),
+       "ctrl-c": run("int", sig=signal.SIGINT),
+       "rtde port in use": run("rtde", taken_port=30004),
+       "script port in use": run("script", taken_port=30002)}
+print(json.dumps(out))
+'''
+
+
+def test_the_command_log_is_closed_on_every_way_out(tmp_path):
+    """main() of the commanded simulator, in a child process that then lists its own open files:
+    a script's exit, SIGTERM and Ctrl-C (each sent once the simulator listens), and either port
+    already taken (exit 1, one line) all leave the --command-log file closed."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-c", _EXIT_PATHS, "127.0.0.26", str(tmp_path)],
+                          capture_output=True, text=True, cwd=root, timeout=120)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert {k: v["rc"] for k, v in out.items()} == {
+        "script exit": 0, "sigterm": 0, "ctrl-c": 0, "rtde port in use": 1,
+        "script port in use": 1}
+    assert not [k for k, v in out.items() if v["log_open"]], out
+    assert done.stderr.count("rtde_sim: ") == 2 and "Traceback" not in done.stderr
