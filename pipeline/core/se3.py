@@ -21,6 +21,10 @@ from pipeline.core.errors import InputError
 _SMALL = 1e-4
 # Above pi minus this angle the rotation log switches to the symmetric-part formula.
 _NEAR_PI = 1e-3
+# Rows per block of the stacked closed forms (Rodrigues, the rotation defects): a block's dozen
+# temporaries stay in cache instead of each streaming through memory (half the time or less on a
+# 1M-row robot log).
+_BLOCK = 4096
 
 
 # ----------------------------------------------------------------------------------------- SO(3)
@@ -52,22 +56,37 @@ def _angle_and_axis_terms(omega: np.ndarray):
 def so3_exp(omega: np.ndarray) -> np.ndarray:
     """Rotation vector (..., 3) -> rotation matrix (..., 3, 3) (Rodrigues)."""
     omega = np.asarray(omega, dtype=float)
-    theta, theta2, small, safe = _angle_and_axis_terms(omega)
-    a = np.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - np.cos(safe)) / safe**2)
-    # I + a K + b K^2 entry by entry (K^2 = w w^T - theta^2 I): stacked 3x3 matmuls cost over a
-    # second more on a long robot log's rotation vectors.
-    x, y, z = omega[..., 0], omega[..., 1], omega[..., 2]
-    bx, by, bz = b * x, b * y, b * z
-    ax, ay, az = a * x, a * y, a * z
     R = np.empty(omega.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1.0 - (by * y + bz * z)
-    R[..., 1, 1] = 1.0 - (bx * x + bz * z)
-    R[..., 2, 2] = 1.0 - (bx * x + by * y)
-    R[..., 0, 1], R[..., 1, 0] = bx * y - az, bx * y + az
-    R[..., 0, 2], R[..., 2, 0] = bx * z + ay, bx * z - ay
-    R[..., 1, 2], R[..., 2, 1] = by * z - ax, by * z + ax
+    _exp_into(omega.reshape(-1, 3), R.reshape(-1, 3, 3))
     return R
+
+
+def _exp_into(omega: np.ndarray, R: np.ndarray) -> None:
+    """so3_exp of rotation vectors (n, 3) written into R (n, 3, 3), which may be a view (the
+    rotation block of (n, 4, 4) poses), block by block."""
+    for lo in range(0, len(omega), _BLOCK):
+        w, Rb = omega[lo:lo + _BLOCK], R[lo:lo + _BLOCK]
+        theta2 = np.einsum("...i,...i->...", w, w)
+        theta = np.sqrt(theta2)
+        small = theta < _SMALL
+        if small.any():
+            safe = np.where(small, 1.0, theta)
+            a = np.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, np.sin(safe) / safe)
+            b = np.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0,
+                         (1.0 - np.cos(safe)) / safe**2)
+        else:
+            a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta**2
+        # I + a K + b K^2 entry by entry (K^2 = w w^T - theta^2 I): stacked 3x3 matmuls cost
+        # over a second more on a long robot log's rotation vectors.
+        x, y, z = w[:, 0], w[:, 1], w[:, 2]
+        bx, by, bz = b * x, b * y, b * z
+        ax, ay, az = a * x, a * y, a * z
+        Rb[:, 0, 0] = 1.0 - (by * y + bz * z)
+        Rb[:, 1, 1] = 1.0 - (bx * x + bz * z)
+        Rb[:, 2, 2] = 1.0 - (bx * x + by * y)
+        Rb[:, 0, 1], Rb[:, 1, 0] = bx * y - az, bx * y + az
+        Rb[:, 0, 2], Rb[:, 2, 0] = bx * z + ay, bx * z - ay
+        Rb[:, 1, 2], Rb[:, 2, 1] = by * z - ax, by * z + ax
 
 
 def _cos_anti_angle(R: np.ndarray):
@@ -141,10 +160,30 @@ def left_jacobian_inv_coeff(theta2: np.ndarray) -> np.ndarray:
 
 
 def rotation_defects(M: np.ndarray):
-    """(|M^T M - I|_F, det M) of each (..., 3, 3) matrix: how far it is from a rotation."""
+    """(|M^T M - I|_F, det M) of each (..., 3, 3) matrix: how far it is from a rotation.
+
+    From the columns' dot products and triple product, block by block: numpy's stacked matmul
+    and det take four times as long (a quarter second on a 1M-row robot log)."""
     M = np.asarray(M, dtype=float)
-    ortho = np.linalg.norm(np.swapaxes(M, -1, -2) @ M - np.eye(3), axis=(-2, -1))
-    return ortho, np.linalg.det(M)
+    flat = M.reshape(-1, 3, 3)
+    ortho, det = np.empty(len(flat)), np.empty(len(flat))
+    for lo in range(0, len(flat), _BLOCK):
+        Mb = flat[lo:lo + _BLOCK]
+        c0, c1, c2 = Mb[:, :, 0], Mb[:, :, 1], Mb[:, :, 2]
+        g = [np.einsum("ni,ni->n", a, b) for a, b in ((c0, c0), (c1, c1), (c2, c2),
+                                                       (c0, c1), (c0, c2), (c1, c2))]
+        g[0] -= 1.0
+        g[1] -= 1.0
+        g[2] -= 1.0
+        # |G - I|_F^2 with G = M^T M symmetric: the off-diagonal entries count twice
+        ortho[lo:lo + _BLOCK] = np.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+                                        + 2.0 * (g[3] * g[3] + g[4] * g[4] + g[5] * g[5]))
+        det[lo:lo + _BLOCK] = np.einsum("ni,ni->n", c0, np.cross(c1, c2))
+    return ortho.reshape(M.shape[:-2]), det.reshape(M.shape[:-2])
+
+
+# A matrix this close to a rotation (what so3_exp and quaternions give) is its own nearest rotation.
+_ROTATION_TO_ROUNDING = 1e-14
 
 
 def project_to_so3(M: np.ndarray) -> np.ndarray:
@@ -154,21 +193,26 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
     quaternions give) are their own nearest rotation and are returned as they are; the SVD, seconds
     on a long robot log, runs only on the others."""
     M = np.asarray(M, dtype=float)
-    flat = M.reshape(-1, 3, 3)
-    if len(flat) <= 16:             # a few matrices: the SVD costs less than the test
-        fix = np.ones(len(flat), bool)
+    out = M.reshape(-1, 3, 3).copy()
+    project_to_so3_in_place(out)
+    return out.reshape(M.shape)
+
+
+def project_to_so3_in_place(R: np.ndarray, defects=None) -> None:
+    """project_to_so3 of a writable (n, 3, 3) stack (a view too: the rotation block of poses),
+    in place.  `defects`: its `rotation_defects`, where the caller has them already."""
+    if len(R) <= 16:                # a few matrices: the SVD costs less than the test
+        fix = np.ones(len(R), bool)
     else:
-        ortho, det = rotation_defects(flat)
-        fix = ~((ortho <= 1e-14) & (det > 0))
-    out = flat.copy()
+        ortho, det = rotation_defects(R) if defects is None else defects
+        fix = ~((ortho <= _ROTATION_TO_ROUNDING) & (det > 0))
     if fix.any():
-        U, _, Vt = np.linalg.svd(flat[fix])
+        U, _, Vt = np.linalg.svd(R[fix])
         d = np.sign(np.linalg.det(U @ Vt))
         d = np.where(d == 0, 1.0, d)
         D = np.ones(U.shape[:-1])
         D[..., -1] = d
-        out[fix] = (U * D[..., None, :]) @ Vt
-    return out.reshape(M.shape)
+        R[fix] = (U * D[..., None, :]) @ Vt
 
 
 # ----------------------------------------------------------------------------------------- SE(3)
@@ -300,8 +344,18 @@ def check_transform(T, name: str = "transform", tol: float = 1e-6, repair_tol: f
 # ------------------------------------------------------------------------------ edge conversions
 
 def T_from_rotvec(t, rotvec) -> np.ndarray:
-    """Translation (..., 3) m and rotation vector (..., 3) rad -> (..., 4, 4)."""
-    return make_T(so3_exp(rotvec), t)
+    """Translation (..., 3) m and rotation vector (..., 3) rad -> (..., 4, 4).  make_T(so3_exp(
+    rotvec), t) to the bit, the rotations written in place (no stack of them to copy)."""
+    t = np.asarray(t, dtype=float)
+    rotvec = np.asarray(rotvec, dtype=float)
+    shape = np.broadcast_shapes(t.shape[:-1], rotvec.shape[:-1])
+    T = np.empty(shape + (4, 4))
+    flat = T.reshape(-1, 4, 4)
+    _exp_into(np.broadcast_to(rotvec, shape + (3,)).reshape(-1, 3), flat[:, :3, :3])
+    T[..., :3, 3] = t
+    T[..., 3, :3] = 0.0
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def rotvec_from_T(T) -> np.ndarray:

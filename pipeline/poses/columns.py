@@ -54,14 +54,15 @@ def _sniff_delimiter(header_line: str) -> str:
 
 
 def parse_csv(path: Path, text: str, time_column: str | None = None,
-              whole_columns: bool = True) -> RawPoses:
+              whole_columns: bool = True, data: bytes | None = None) -> RawPoses:
     """A text file with a header line; times from `time_column` (by the option) or the first
     column named like a time.  Comment lines (TUM-style '# timestamp tx ...') are skipped.
 
     Whole columns first (`pipeline.poses.raw.numeric_rows`: a file of plain numeric rows, read
-    in one call); any file that path does not take whole goes row by row, which names the first
-    bad line and field (alone with `whole_columns=False`)."""
-    fast = _parse_csv_columns(path, text, time_column) if whole_columns else None
+    in one call, from the file's bytes `data` where they are the text's); any file that path does
+    not take whole goes row by row, which names the first bad line and field (alone with
+    `whole_columns=False`)."""
+    fast = _parse_csv_columns(path, text, time_column, data) if whole_columns else None
     if fast is not None:
         return fast
     body_lines = text.splitlines()
@@ -94,7 +95,8 @@ def parse_csv(path: Path, text: str, time_column: str | None = None,
     return records_to_raw(path, cols, data, "csv", header_no, time_column)
 
 
-def _parse_csv_columns(path: Path, text: str, time_column) -> RawPoses | None:
+def _parse_csv_columns(path: Path, text: str, time_column, data: bytes | None
+                       ) -> RawPoses | None:
     """`parse_csv` on whole columns, or None where the row-by-row reader must decide: a header
     of plain names (no quotes, each once), no image-name column (its names are strings), and
     data `numeric_rows` reads whole, each row as wide as the header."""
@@ -107,7 +109,7 @@ def _parse_csv_columns(path: Path, text: str, time_column) -> RawPoses | None:
     cols = [norm_header(h) for h in cells]
     if not cols or len(set(cols)) != len(cols) or any(n in cols for n in IMAGE_NAMES):
         return None
-    table = numeric_rows(text, body_at, None if delim == " " else delim, len(cols))
+    table = numeric_rows(text, body_at, None if delim == " " else delim, len(cols), data)
     if table is None:
         return None
     c = _TableColumns(path, cols, table, header_no + 1)
@@ -156,7 +158,7 @@ class _TableColumns(_Columns):
     def __init__(self, path, cols, table: np.ndarray, first_line: int):
         self.path, self.cols, self.table = path, cols, table
         self.idx = {c: k for k, c in enumerate(cols)}
-        self.nos = list(range(first_line, first_line + len(table)))
+        self.nos = range(first_line, first_line + len(table))
 
     def values(self, name, conv_float=True) -> np.ndarray:
         if not conv_float:      # parse_csv leaves files with a name column to the row reader
@@ -164,7 +166,12 @@ class _TableColumns(_Columns):
         return self.table[:, self.idx[name]]
 
     def floats(self, names) -> np.ndarray:
-        return self.table[:, [self.idx[c] for c in names]]
+        """The named columns; a view of the table where they are side by side (x,y,z, rx,ry,rz
+        mostly are), else a copy."""
+        ks = [self.idx[c] for c in names]
+        if ks == list(range(ks[0], ks[0] + len(ks))):
+            return self.table[:, ks[0]:ks[0] + len(ks)]
+        return self.table[:, ks]
 
 
 @dataclass(frozen=True)

@@ -60,8 +60,8 @@ def rotation_candidates(raw_kind: str, values: np.ndarray) -> list[str]:
         return ["matrix"]
     if raw_kind == "quat":
         return ["quat-xyzw", "quat-wxyz"]
-    mx = float(np.abs(values).max(initial=0.0))
-    norm = float(np.linalg.norm(values, axis=-1).max(initial=0.0))
+    mx = largest_magnitude(values)
+    norm = math.sqrt(float(np.einsum("...i,...i->...", values, values).max(initial=0.0)))
     out = []
     if norm <= 2 * math.pi + 1e-6:
         out.append("rotvec")
@@ -72,14 +72,15 @@ def rotation_candidates(raw_kind: str, values: np.ndarray) -> list[str]:
     return out
 
 
-def _rotations(raw: RawPoses, form: str, order, unit, path) -> np.ndarray:
-    """(n, 3, 3) rotation matrices from the raw field under `form`, validated."""
+def _poses(raw: RawPoses, form: str, order, unit, pos: np.ndarray, path) -> np.ndarray:
+    """(n, 4, 4) poses in file direction from the raw field under `form` and the positions, the
+    rotations not yet validated."""
     n = len(raw.pos)
     if raw.rot_kind == "matrix":
         if form not in ("matrix", None):
             fail(f"the file holds rotation matrices, the option says '{form}'", path, None,
                  "rotation")
-        return np.asarray(raw.rot, dtype=float).reshape(n, 3, 3)
+        return se3.make_T(np.asarray(raw.rot, dtype=float).reshape(n, 3, 3), pos)
     if raw.rot_kind == "quat":
         if form not in ("quat-xyzw", "quat-wxyz"):
             fail(f"the file holds quaternions, expected --rotation quat-xyzw or quat-wxyz, got "
@@ -96,18 +97,20 @@ def _rotations(raw: RawPoses, form: str, order, unit, path) -> np.ndarray:
         if np.any(dev > _QUAT_SILENT):
             raw.notes.append(f"{int(np.sum(dev > _QUAT_SILENT))} quaternions renormalised (largest "
                              f"norm error {dev.max():.2g})")
-        return se3.so3_from_quat_xyzw(q / nrm[:, None])
+        return se3.make_T(se3.so3_from_quat_xyzw(q / nrm[:, None]), pos)
     # three angles
     if form == "rotvec":
-        return se3.so3_exp(np.asarray(raw.rot, dtype=float))
+        return se3.T_from_rotvec(pos, raw.rot)
     if form == "euler":
         a = np.asarray(raw.rot, dtype=float)
-        return se3.so3_from_euler(order, np.radians(a) if unit == "deg" else a)
+        return se3.make_T(se3.so3_from_euler(order, np.radians(a) if unit == "deg" else a), pos)
     fail(f"the file holds three rotation angles, expected --rotation rotvec or "
          f"euler-<order>-deg|rad, got '{form}'", path, None, "rotation")
 
 
-def _validate_rotations(R, raw: RawPoses, path):
+def _validate_rotations(R, raw: RawPoses, path) -> float:
+    """Reject what is no rotation, re-orthonormalise the drift of the others: R (n, 3, 3), in
+    place (the rotation block of the poses).  Returns the largest drift repaired."""
     ortho, det = se3.rotation_defects(R)
     bad = (ortho > _DRIFT_REPAIR) | (det <= 0)
     if np.any(bad):
@@ -118,12 +121,13 @@ def _validate_rotations(R, raw: RawPoses, path):
     if np.any(ortho > _DRIFT_SILENT):
         raw.notes.append(f"{int(np.sum(ortho > _DRIFT_SILENT))} rotation matrices re-orthonormalised "
                          f"(largest |R^T R - I| = {ortho.max():.2g})")
-    return se3.project_to_so3(R), float(ortho.max(initial=0.0))
+    se3.project_to_so3_in_place(R, (ortho, det))
+    return float(ortho.max(initial=0.0))
 
 
 def guess_units(pos: np.ndarray) -> tuple[str, float, str]:
     """(units, median translation norm, strength 'clear'|'weak') from translation magnitudes."""
-    d = np.linalg.norm(pos, axis=1)
+    d = np.sqrt(np.einsum("ni,ni->n", pos, pos))
     med = float(np.median(d)) if len(d) else 0.0
     if med > _MM_ABOVE:
         return "mm", med, "clear"
@@ -145,7 +149,7 @@ def _rotation_choice(raw: RawPoses, n: int, rot_form, rotation):
     form_name = raw.rot_default
     if form_name not in cands:
         plausible = not form_name.endswith("-rad") or \
-            np.abs(np.asarray(raw.rot)).max(initial=0.0) <= 2 * math.pi + 1e-6
+            largest_magnitude(np.asarray(raw.rot)) <= 2 * math.pi + 1e-6
         if plausible:
             cands = [form_name] + cands
         else:
@@ -246,20 +250,33 @@ def _form_record(raw: RawPoses, kind: str, n: int, units, rotation, direction, t
         **{k: tuple(v) for k, v in raw.extra.items()})
 
 
+def largest_magnitude(a: np.ndarray) -> float:
+    """max |a| (0 for no entries), from the extremes: no array of magnitudes is made."""
+    return max(float(a.max(initial=0.0)), -float(a.min(initial=0.0)))
+
+
+def _first_row_beyond(a: np.ndarray, limit: float):
+    """The first row of a (n, k) holding an entry beyond +-limit, or None.  The rows' maxima are
+    taken only when the extremes say there is one."""
+    if largest_magnitude(a) <= limit:
+        return None
+    return int(np.argmax(np.abs(a).max(axis=1) > limit))
+
+
 def _check_magnitudes(pos: np.ndarray, raw: RawPoses, p: Path):
     """Finite but absurd numbers (1e300 in a position, 1e30 as an angle) are InputError, naming the
     sample's line."""
-    big = np.abs(pos).max(axis=1) > _POS_LIMIT
-    if np.any(big):
-        i = int(np.argmax(big))
+    i = _first_row_beyond(pos, _POS_LIMIT)
+    if i is not None:
         fail(f"expected a translation within +-{_POS_LIMIT:g} (file units), got "
              f"{np.abs(pos[i]).max():.4g}", p, raw.lines[i] if raw.lines else None)
     if raw.rot_kind == "angles":
-        rot = np.abs(np.asarray(raw.rot, dtype=float)).reshape(len(pos), -1).max(axis=1)
-        if np.any(rot > _ANGLE_LIMIT):
-            i = int(np.argmax(rot > _ANGLE_LIMIT))
-            fail(f"expected rotation angles within +-{_ANGLE_LIMIT:g}, got {rot[i]:.4g}", p,
-                 raw.lines[i] if raw.lines else None, ",".join(raw.rot_fields) or None)
+        rot = np.asarray(raw.rot, dtype=float).reshape(len(pos), -1)
+        i = _first_row_beyond(rot, _ANGLE_LIMIT)
+        if i is not None:
+            fail(f"expected rotation angles within +-{_ANGLE_LIMIT:g}, got "
+                 f"{np.abs(rot[i]).max():.4g}", p, raw.lines[i] if raw.lines else None,
+                 ",".join(raw.rot_fields) or None)
 
 
 def build_series(raw: RawPoses, p: Path, kind, units, rot_form, rotation, inverted) -> PoseSeries:
@@ -267,9 +284,8 @@ def build_series(raw: RawPoses, p: Path, kind, units, rot_form, rotation, invert
     n = len(raw.pos)
     pos = checked_positions(raw, p)
     rot_choice = _rotation_choice(raw, n, rot_form, rotation)
-    R, drift = rotation_matrices(raw, rot_choice[0], p)
     unit_choice = units_choice(pos, units, raw)
-    T = se3.make_T(R, pos * UNITS[unit_choice[0]])
+    T, drift = pose_matrices(raw, rot_choice[0], pos, UNITS[unit_choice[0]], p)
     direction = _direction_choice(inverted, raw)
     if direction[0]:
         T = se3.inv(T)
@@ -290,8 +306,12 @@ def checked_positions(raw: RawPoses, p: Path) -> np.ndarray:
     return pos
 
 
-def rotation_matrices(raw: RawPoses, form_name: str, p: Path):
-    """(rotations (n, 3, 3), largest drift repaired) of the raw field read as `form_name`."""
+def pose_matrices(raw: RawPoses, form_name: str, pos: np.ndarray, scale: float, p: Path):
+    """(poses (n, 4, 4) in file direction, largest rotation drift repaired) of the raw field read
+    as `form_name` and the positions `pos` (file units) times `scale`: rotations validated."""
     mm = _ROTATION_RE.match(form_name)
-    R = _rotations(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), p)
-    return _validate_rotations(R, raw, p)
+    T = _poses(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), pos, p)
+    drift = _validate_rotations(T[:, :3, :3], raw, p)
+    if scale != 1.0:
+        T[:, :3, 3] *= scale
+    return T, drift

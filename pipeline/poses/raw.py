@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,7 +33,7 @@ class RawPoses:
     pos: np.ndarray                       # (n, 3) file units
     rot: np.ndarray                       # (n, 3) angles, (n, 4) quaternion, or (n, 3, 3) matrix
     rot_kind: str                         # 'matrix' | 'angles' | 'quat'
-    lines: list                           # each sample's file line, or "item k" (for messages)
+    lines: Sequence                       # each sample's file line, or "item k" (for messages)
     rot_fields: tuple = ()                # column names holding the rotation
     rot_default: str | None = None        # form taken when no option says otherwise
     rot_stated: bool | str = False        # True: the format fixes it; "columns": names suggest it
@@ -70,7 +71,7 @@ def to_float(text, path, line, fld):
 
 def finite_array(values, path, lines, what):
     try:
-        a = np.array(values, dtype=float)
+        a = np.asarray(values, dtype=float)
     except (TypeError, ValueError, OverflowError):
         fail(f"expected numbers for {what}", path)
     if a.size and not np.all(np.isfinite(a)):
@@ -124,7 +125,8 @@ def first_content_line(text: str):
     return None
 
 
-def numeric_rows(text: str, start: int, delimiter: str | None, width: int | None = None):
+def numeric_rows(text: str, start: int, delimiter: str | None, width: int | None = None,
+                 data: bytes | None = None):
     """The whole-column reader: every line of `text[start:]` parsed as `width` numbers (any
     width when None) split by `delimiter` (None: runs of whitespace), by numpy's C reader in one
     call; `(n, width)` float array, or None when any line is not such a row of finite numbers.
@@ -133,7 +135,9 @@ def numeric_rows(text: str, start: int, delimiter: str | None, width: int | None
     its own words: this path only takes files it can read whole, with each row on its own line
     (a blank, comment or quoted line, or a row of another width, sends the file there: loadtxt
     fails on it or its row count differs), so its rows are the row-by-row reader's, line for
-    line.  A 100 MB ur_rtde log parses in ~0.6 s here against ~8 s row by row (`handeye bench io`).
+    line.  A 100 MB ur_rtde log parses in ~0.4 s here against ~10 s row by row (`handeye bench
+    io`).  `data`: the bytes `text` was decoded from, parsed instead of encoding the text again
+    where they are the same characters (an ASCII file: as many bytes as characters).
     """
     end = len(text)
     while end > start and text[end - 1].isspace():
@@ -142,10 +146,11 @@ def numeric_rows(text: str, start: int, delimiter: str | None, width: int | None
         return None
     if "\r" in text and text.count("\r") != text.count("\r\n"):
         return None
-    try:
-        data = text.encode("ascii")     # a non-ASCII character is never part of a number
-    except UnicodeEncodeError:
-        return None
+    if data is None or len(data) != len(text):
+        try:
+            data = text.encode("ascii")     # a non-ASCII character is never part of a number
+        except UnicodeEncodeError:
+            return None
     n_lines = data.count(b"\n", start, end) + 1
     src = io.BytesIO(data)
     src.seek(start)

@@ -24,16 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core import se3
 from pipeline.core.errors import InputError
 from pipeline.poses.columns import norm_header, parse_csv
 from pipeline.poses.interpret import (build_series, checked_positions, checked_times,
-                                      parse_rotation_option, rotation_matrices, units_choice)
+                                      parse_rotation_option, pose_matrices, units_choice)
 from pipeline.poses.npz import parse_npz
 from pipeline.poses.raw import RawPoses, fail
 from pipeline.poses.records import KINDS, UNITS, PoseSeries
 from pipeline.poses.structured import parse_structured
-from pipeline.poses.text import parse_text, read_text
+from pipeline.poses.text import parse_text, read_text_and_bytes
 
 # ---------------------------------------------------------------------------------- folder form
 
@@ -87,13 +86,13 @@ def _parse_file(path: Path, kind: str, time_column) -> RawPoses:
     suf = path.suffix.lower()
     if suf == ".npz":
         return parse_npz(path)
-    text = read_text(path)
+    text, data = read_text_and_bytes(path)
     head = re.sub(r"\s+", "", text[:64])
     if suf == ".json" or (suf not in (".yaml", ".yml") and head.startswith(("{", "[[", "[{"))):
         return parse_structured(path, text, kind, "json", time_column)
     if suf in (".yaml", ".yml"):
         return parse_structured(path, text, kind, "yaml", time_column)
-    raw = parse_text(path, text)
+    raw = parse_text(path, text, data=data)
     if time_column and raw.t_field != norm_header(time_column):
         if raw.fmt in ("csv", "ur_rtde-csv"):
             raw = parse_csv(path, text, time_column)
@@ -164,7 +163,7 @@ def read_rotation_forms(path, kind: str, forms, units: str | None = None,
     for form in forms:
         try:
             parse_rotation_option(form, p)
-            T = se3.make_T(rotation_matrices(raw, form, p)[0], pos * scale)
+            T = pose_matrices(raw, form, pos, scale, p)[0]
         except (InputError, *_PARSE_ERRORS):
             continue
         if np.all(np.isfinite(T)):

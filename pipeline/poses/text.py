@@ -18,6 +18,12 @@ from pipeline.poses.raw import (MAX_POSE_FILE_BYTES, RawPoses, check_last_row, c
 
 
 def read_text(path: Path) -> str:
+    return read_text_and_bytes(path)[0]
+
+
+def read_text_and_bytes(path: Path) -> tuple[str, bytes]:
+    """(the text of a pose file, its bytes): the whole-column reader parses the bytes, so an
+    ASCII file is not encoded again (pipeline.poses.raw.numeric_rows)."""
     try:
         check_size(path, path.stat().st_size, MAX_POSE_FILE_BYTES)
         data = path.read_bytes()
@@ -26,7 +32,7 @@ def read_text(path: Path) -> str:
     if b"\x00" in data:
         fail("expected a text file, found binary data (NUL bytes)", path)
     try:
-        return data.decode("utf-8-sig")
+        return data.decode("utf-8-sig"), data
     except UnicodeDecodeError as exc:
         fail(f"expected UTF-8 text, got an undecodable byte at offset {exc.start}", path)
 
@@ -54,10 +60,12 @@ def _split_numbers(s: str):
     return [tok for tok in re.split(r"[,;\s]+", s.strip().strip("[]")) if tok]
 
 
-def parse_text(path: Path, text: str, whole_columns: bool = True) -> RawPoses:
+def parse_text(path: Path, text: str, whole_columns: bool = True,
+               data: bytes | None = None) -> RawPoses:
     """A headerless text file (or, by its first line, one with a header: `parse_csv`).
     `whole_columns=False` reads it row by row only (the reader every file falls back on; the
-    tests and `handeye bench io` compare the two)."""
+    tests and `handeye bench io` compare the two).  `data`: the file's bytes (read_text_and_bytes),
+    which the whole-column reader parses where they are the text's."""
     first = first_content_line(text) if whole_columns else None
     if first is not None:
         # Decided on the first line alone, without splitting the whole text into lines: a header
@@ -65,12 +73,12 @@ def parse_text(path: Path, text: str, whole_columns: bool = True) -> RawPoses:
         first_no, line, at, _ = first
         s = line.strip()
         if not s.lower().startswith("p[") and not all(_is_number(t) for t in _split_numbers(s)):
-            return parse_csv(path, text)
+            return parse_csv(path, text, data=data)
         if "[" not in text and "]" not in text:
             delim = "," if "," in s else ";" if ";" in s else None
-            A = numeric_rows(text, at, delim)
+            A = numeric_rows(text, at, delim, data=data)
             if A is not None:
-                return _rows_to_raw(path, A, list(range(first_no, first_no + len(A))))
+                return _rows_to_raw(path, A, range(first_no, first_no + len(A)))
     lines = _content_lines(text)
     if not lines:
         fail("expected pose data, found an empty file", path)
