@@ -73,24 +73,37 @@ def _wsum_cols(Z: np.ndarray, w) -> np.ndarray:
 
 
 def _pick_matrix() -> np.ndarray:
-    """(16, 7): from vec16(Y) to [trace(R), vee(R - R^T) = 2 sin(theta) n, t] of Y."""
+    """(16, 7): from vec16(Y) to [trace(R) / 2, vee(R - R^T) / 2 = sin(theta) n, t] of Y (the
+    halves are exact: cos(theta) is the first less 1/2)."""
     P = np.zeros((16, 7))
-    P[[0, 5, 10], 0] = 1.0
+    P[[0, 5, 10], 0] = 0.5
     for k, ((a1, b1), (a2, b2)) in enumerate([((2, 1), (1, 2)), ((0, 2), (2, 0)),
                                                ((1, 0), (0, 1))]):
-        P[4 * a1 + b1, 1 + k], P[4 * a2 + b2, 1 + k] = 1.0, -1.0
+        P[4 * a1 + b1, 1 + k], P[4 * a2 + b2, 1 + k] = 0.5, -0.5
     P[[3, 7, 11], [4, 5, 6]] = 1.0
     return P
 
 
 _PICK = _pick_matrix()
-_PICK4 = _PICK.reshape(4, 28)          # rows a of [4a + b, k], for log_relative's picks
+_PICK4 = _PICK.reshape(4, 28)          # rows a of [4a + b, k], for relative_picks
+
+
+def relative_picks(M: np.ndarray | None) -> np.ndarray:
+    """(16, 7): the picks of `_pick_matrix` of inv(M) @ Y from vec16(Y), for `log_relative`.
+
+    vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c], so the picks
+    L @ _PICK are [4c + b, k] = sum_a Minv[a, c] _PICK[4a + b, k]: one (4 x 4)(4 x 28) product."""
+    if M is None:
+        return _PICK
+    return (se3.inv(np.asarray(M, dtype=float)).T @ _PICK4).reshape(16, 7)
+
 
 # By hand: ~7x faster than se3.se3_log of the products, seconds over a converged mean at 100,000.
-def log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | None = None
-                  ) -> np.ndarray:
+def log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | None = None,
+                 picks: np.ndarray | None = None) -> np.ndarray:
     """Twists vee(log(inv(M) @ T_i)) of a stack, component-major: (n,4,4) -> (6, n) [omega; v].
-    With `out` ((k >= 6, n)), rows 0-5 of it receive the twists and `out` is returned (no copy).
+    With `out` ((k >= 6, n)), rows 0-5 of it receive the twists and `out` is returned (no copy);
+    `picks`: relative_picks(M), where the caller takes the logs of many blocks about one M.
 
     The closed form of pipeline.core.se3.se3_log, evaluated without forming the n products: the seven
     numbers it needs per sample (trace and antisymmetric part of the rotation, the translation) are
@@ -98,39 +111,43 @@ def log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | N
     from atan2(sin, cos) of those numbers, accurate at every angle, and they also give J_l^-1's
     coefficient without further trigonometry; samples within 1e-3 rad of pi take se3.so3_log's
     symmetric-part branch for the axis.  J_l^-1 is applied as vectors,
-    `v = t - w x t / 2 + c (w (w.t) - |w|^2 t)`, `c = 1/theta^2 - (1 + cos) / (2 theta sin)`.
+    `v = (1 - c theta^2) t + c (w.t) w - w x t / 2`, `c = 1/theta^2 - (1 + cos) / (2 theta sin)`,
+    with `1 - c theta^2 = (1 + cos) theta / (2 sin)` taken first.
     """
     n = len(T)
-    # vec16(inv(M) T_i) = vec16(T_i) @ L with L[4c + b, 4a + b] = Minv[a, c], so the picks
-    # L @ _PICK are [4c + b, k] = sum_a Minv[a, c] _PICK[4a + b, k]: one (4 x 4)(4 x 28) product.
-    LP = _PICK if M is None else \
-        (se3.inv(np.asarray(M, dtype=float)).T @ _PICK4).reshape(16, 7)
+    LP = relative_picks(M) if picks is None else picks
     # (7 x 16)(16 x n) lands component-major directly, with no transposed copy of an (n x 7) result.
     Z = LP.T @ T.reshape(n, 16).T
-    cos, anti, t = 0.5 * (Z[0] - 1.0), Z[1:4], Z[4:7]
-    sin = 0.5 * np.sqrt(np.einsum("in,in->n", anti, anti))
+    cos, h, t = Z[0] - 0.5, Z[1:4], Z[4:7]          # h = sin(theta) n
+    sin = np.sqrt(np.einsum("in,in->n", h, h))
     theta = np.arctan2(sin, cos)
     theta2 = theta * theta
-    small = theta < 1e-4
-    near_pi = theta > np.pi - 1e-3
-    any_small, any_pi = bool(small.any()), bool(near_pi.any())
+    # Masks only where the extremes say a sample needs its own branch (mostly none does).
+    any_small, any_pi = bool(theta.min(initial=np.inf) < 1e-4), \
+        bool(theta.max(initial=0.0) > np.pi - 1e-3)
+    small = theta < 1e-4 if any_small else None
+    near_pi = theta > np.pi - 1e-3 if any_pi else None
     if any_small or any_pi:
+        small = np.zeros(n, bool) if small is None else small
         # Safe divisors; the rows they stand in for are overwritten below (series near 0; near pi
         # the axis comes from the symmetric branch and c from the tangent form).
         s_safe = np.where(small | (sin <= 0.0), 1.0, sin)
         t_safe = np.where(small, 1.0, theta)
+        t2_safe = t_safe * t_safe
     else:
-        s_safe, t_safe = sin, theta
-    inv_s = 1.0 / s_safe
-    scale = (0.5 * t_safe) * inv_s
-    c = 1.0 / (t_safe * t_safe) - (0.5 * (1.0 + cos)) * inv_s / t_safe
+        s_safe, t_safe, t2_safe = sin, theta, theta2
+    k = t_safe / s_safe                             # theta / sin: omega = k h
+    # a = 1 - c theta^2 = (1 + cos) theta / (2 sin), without the cancellation of c's two terms
+    a = (1.0 + cos) * (0.5 * k)
+    c = (1.0 - a) / t2_safe
     if any_small:
         ts2 = theta2[small]
-        scale[small] = 0.5 + ts2 * (1.0 / 12.0) + ts2 * ts2 * (7.0 / 720.0)
+        k[small] = 1.0 + ts2 * (1.0 / 6.0) + ts2 * ts2 * (7.0 / 360.0)
         c[small] = 1.0 / 12.0 + ts2 * (1.0 / 720.0) + ts2 * ts2 * (1.0 / 30240.0)
+        a[small] = 1.0 - c[small] * ts2
     if out is None:
         out = np.empty((6, n))
-    omega = np.multiply(anti, scale, out=out[:3])
+    omega = np.multiply(h, k, out=out[:3])
     if any_pi:
         Y = (np.eye(4) if M is None else se3.inv(np.asarray(M, dtype=float))) @ T[near_pi]
         omega[:, near_pi] = se3.so3_log(Y[:, :3, :3]).T
@@ -138,15 +155,15 @@ def log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | N
         # itself is accurate, so use (1 + cos) / sin = 1 / tan(theta / 2).
         tp = theta[near_pi]
         c[near_pi] = 1.0 / (tp * tp) - 1.0 / (2.0 * tp * np.tan(0.5 * tp))
-    wx, wy, wz = omega
+        a[near_pi] = 1.0 - c[near_pi] * (tp * tp)
+    # v = J_l^-1 t = t - w x t / 2 + c (w (w.t) - theta^2 t) = a t + c (w.t) w - (w / 2) x t
+    v = np.multiply(t, a, out=out[3:6])
+    v += omega * (c * np.einsum("in,in->n", omega, t))
+    wx, wy, wz = 0.5 * omega
     tx_, ty, tz = t
-    v = np.multiply(omega, np.einsum("in,in->n", omega, t), out=out[3:6])
-    v -= theta2 * t
-    v *= c
-    v += t
-    v[0] -= 0.5 * (wy * tz - wz * ty)
-    v[1] -= 0.5 * (wz * tx_ - wx * tz)
-    v[2] -= 0.5 * (wx * ty - wy * tx_)
+    v[0] -= wy * tz - wz * ty
+    v[1] -= wz * tx_ - wx * tz
+    v[2] -= wx * ty - wy * tx_
     return out
 
 
@@ -300,10 +317,11 @@ def covariance_and_mean_twist(T, M):
     xi = np.empty((7, min(n, BLOCK)))
     xi[6] = 1.0
     P = np.zeros((6, 7))
+    picks = relative_picks(M)
     for lo in range(0, n, BLOCK):
         Tb = T[lo:lo + BLOCK]
         xb = xi[:, :len(Tb)]
-        log_relative(Tb, M, out=xb)
+        log_relative(Tb, M, out=xb, picks=picks)
         P += xb[:6] @ xb.T
     P /= n
     S = P[:, :6]
