@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.poses.raw import (RawPoses, check_last_row, fail, first_content_line,
+from pipeline.poses.raw import (RawPoses, as_text, check_last_row, fail, first_content_line,
                                 numeric_rows, skipped_line, to_float)
 
 TIME_NAMES = ("timestamp", "t", "time", "stamp", "t_s", "time_s", "sec", "secs", "seconds")
@@ -53,18 +53,19 @@ def _sniff_delimiter(header_line: str) -> str:
     return " "
 
 
-def parse_csv(path: Path, text: str, time_column: str | None = None,
-              whole_columns: bool = True, data: bytes | None = None) -> RawPoses:
-    """A text file with a header line; times from `time_column` (by the option) or the first
-    column named like a time.  Comment lines (TUM-style '# timestamp tx ...') are skipped.
+def parse_csv(path: Path, text: str | bytes, time_column: str | None = None,
+              whole_columns: bool = True) -> RawPoses:
+    """A text file with a header line (`text`: its text, or its ASCII bytes); times from
+    `time_column` (by the option) or the first column named like a time.  Comment lines
+    (TUM-style '# timestamp tx ...') are skipped.
 
     Whole columns first (`pipeline.poses.raw.numeric_rows`: a file of plain numeric rows, read
-    in one call, from the file's bytes `data` where they are the text's); any file that path does
-    not take whole goes row by row, which names the first bad line and field (alone with
-    `whole_columns=False`)."""
-    fast = _parse_csv_columns(path, text, time_column, data) if whole_columns else None
+    in one call); any file that path does not take whole goes row by row, which names the first
+    bad line and field (alone with `whole_columns=False`)."""
+    fast = _parse_csv_columns(path, text, time_column) if whole_columns else None
     if fast is not None:
         return fast
+    text = as_text(text)
     body_lines = text.splitlines()
     start = 0
     while start < len(body_lines) and skipped_line(body_lines[start]):
@@ -95,8 +96,7 @@ def parse_csv(path: Path, text: str, time_column: str | None = None,
     return records_to_raw(path, cols, data, "csv", header_no, time_column)
 
 
-def _parse_csv_columns(path: Path, text: str, time_column, data: bytes | None
-                       ) -> RawPoses | None:
+def _parse_csv_columns(path: Path, text: str | bytes, time_column) -> RawPoses | None:
     """`parse_csv` on whole columns, or None where the row-by-row reader must decide: a header
     of plain names (no quotes, each once), no image-name column (its names are strings), and
     data `numeric_rows` reads whole, each row as wide as the header."""
@@ -109,7 +109,7 @@ def _parse_csv_columns(path: Path, text: str, time_column, data: bytes | None
     cols = [norm_header(h) for h in cells]
     if not cols or len(set(cols)) != len(cols) or any(n in cols for n in IMAGE_NAMES):
         return None
-    table = numeric_rows(text, body_at, None if delim == " " else delim, len(cols), data)
+    table = numeric_rows(text, body_at, None if delim == " " else delim, len(cols))
     if table is None:
         return None
     c = _TableColumns(path, cols, table, header_no + 1)

@@ -311,7 +311,10 @@ def pose_matrices(raw: RawPoses, form_name: str, pos: np.ndarray, scale: float, 
     as `form_name` and the positions `pos` (file units) times `scale`: rotations validated."""
     mm = _ROTATION_RE.match(form_name)
     T = _poses(raw, mm.group(1) if not mm.group(2) else "euler", mm.group(2), mm.group(3), pos, p)
-    drift = _validate_rotations(T[:, :3, :3], raw, p)
+    # Only matrices read from the file can drift: rotation vectors, angles and unit quaternions
+    # go through closed forms that give rotations to rounding (|R^T R - I| ~ 1e-15), which no
+    # threshold of the check (nor project_to_so3's 1e-14) reaches.
+    drift = _validate_rotations(T[:, :3, :3], raw, p) if raw.rot_kind == "matrix" else 0.0
     if scale != 1.0:
         T[:, :3, 3] *= scale
     return T, drift

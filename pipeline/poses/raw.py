@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,11 +75,19 @@ def finite_array(values, path, lines, what):
         a = np.asarray(values, dtype=float)
     except (TypeError, ValueError, OverflowError):
         fail(f"expected numbers for {what}", path)
-    if a.size and not np.all(np.isfinite(a)):
+    if a.size and not all_finite(a):
         bad = np.argwhere(~np.isfinite(a.reshape(a.shape[0], -1)))[0][0] if a.ndim else 0
         fail(f"expected finite numbers for {what}, got NaN or infinity", path,
              lines[int(bad)] if lines and bad < len(lines) else None)
     return a
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """Every entry finite.  A sum is finite exactly when every entry is, short of overflow, which
+    the full test then settles: no mask as large as the array (a long log's poses hold 16M)."""
+    with np.errstate(over="ignore", invalid="ignore"):      # the sum's own overflow or inf - inf
+        total = a.sum()
+    return bool(np.isfinite(total) or np.isfinite(a).all())
 
 
 def check_size(path: Path, size: int, limit: int, what: str = "a pose file") -> None:
@@ -105,15 +114,28 @@ def skipped_line(line: str) -> bool:
     return not s or s.startswith(("#", "%", "//"))
 
 
-def first_content_line(text: str):
-    """`(line number, line, its offset, the next line's offset)` of the first line of `text` that
-    is not `skipped_line`, the last offset None where it is the last line; None for a text of skipped
-    lines only.  Found without splitting the whole text, and None too where the lines before it
-    break on anything but "\\n" (the row readers then decide, on `str.splitlines`' lines)."""
+def as_text(text: str | bytes) -> str:
+    """A file's contents as text: given as its text, or as its bytes where they are ASCII
+    (pipeline.poses.text.read_pose_source), decoded here."""
+    return text if isinstance(text, str) else text.decode("ascii")
+
+
+def holds(text: str | bytes, chars: str) -> bool:
+    """`chars in text` for a file's text or its ASCII bytes."""
+    return (chars if isinstance(text, str) else chars.encode("ascii")) in text
+
+
+def first_content_line(text: str | bytes):
+    """`(line number, line, its offset, the next line's offset)` of the first line of `text` (or
+    of its ASCII bytes) that is not `skipped_line`, the last offset None where it is the last line;
+    None for a text of skipped lines only.  Found without splitting the whole text, and None too
+    where the lines before it break on anything but "\n" (the row readers then decide, on
+    `str.splitlines`' lines)."""
+    newline = "\n" if isinstance(text, str) else b"\n"
     pos, no = 0, 0
     while pos <= len(text):
-        end = text.find("\n", pos)
-        line = text[pos:] if end < 0 else text[pos:end]
+        end = text.find(newline, pos)
+        line = as_text(text[pos:] if end < 0 else text[pos:end])
         no += 1
         if "\r" in line.rstrip("\r") or any(c in line for c in OTHER_LINE_BREAKS):
             return None
@@ -125,42 +147,49 @@ def first_content_line(text: str):
     return None
 
 
-def numeric_rows(text: str, start: int, delimiter: str | None, width: int | None = None,
-                 data: bytes | None = None):
+def numeric_rows(text: str | bytes, start: int, delimiter: str | None, width: int | None = None):
     """The whole-column reader: every line of `text[start:]` parsed as `width` numbers (any
     width when None) split by `delimiter` (None: runs of whitespace), by numpy's C reader in one
     call; `(n, width)` float array, or None when any line is not such a row of finite numbers.
+    `text`: a file's text, or its bytes where they are ASCII (parsed as they are: no text made,
+    and none encoded again).
 
     None hands the text to the row-by-row reader, which names the first bad line and field in
     its own words: this path only takes files it can read whole, with each row on its own line
     (a blank, comment or quoted line, or a row of another width, sends the file there: loadtxt
     fails on it or its row count differs), so its rows are the row-by-row reader's, line for
     line.  A 100 MB ur_rtde log parses in ~0.4 s here against ~10 s row by row (`handeye bench
-    io`).  `data`: the bytes `text` was decoded from, parsed instead of encoding the text again
-    where they are the same characters (an ASCII file: as many bytes as characters).
+    io`).
     """
-    end = len(text)
-    while end > start and text[end - 1].isspace():
-        end -= 1
-    if end <= start or any(c in text for c in OTHER_LINE_BREAKS):
-        return None
-    if "\r" in text and text.count("\r") != text.count("\r\n"):
-        return None
-    if data is None or len(data) != len(text):
+    if isinstance(text, bytes):
+        data = text
+    else:
         try:
             data = text.encode("ascii")     # a non-ASCII character is never part of a number
         except UnicodeEncodeError:
             return None
+    end = len(data)
+    while end > start and chr(data[end - 1]).isspace():
+        end -= 1
+    if end <= start or any(c.encode("ascii") in data for c in OTHER_LINE_BREAKS):
+        return None
+    if b"\r" in data and data.count(b"\r") != data.count(b"\r\n"):
+        return None
     n_lines = data.count(b"\n", start, end) + 1
     src = io.BytesIO(data)
     src.seek(start)
     try:
-        A = np.loadtxt(src, delimiter=delimiter, dtype=float, comments=None, ndmin=2)
+        with warnings.catch_warnings():
+            # the blank line it warns of sends the file to the row reader (the row count below)
+            warnings.filterwarnings("ignore", "Input line", UserWarning)
+            # max_rows: the table is allocated once at its size instead of grown row by row
+            A = np.loadtxt(src, delimiter=delimiter, dtype=float, comments=None, ndmin=2,
+                           max_rows=n_lines)
     except ValueError:      # a field that is not a number, or rows of different widths
         return None
     # loadtxt skips blank lines: then its rows are not the file's lines one for one.
     if A.shape[0] != n_lines or (width is not None and A.shape[1] != width):
         return None
-    if not np.isfinite(A).all():
+    if not all_finite(A):
         return None
     return A

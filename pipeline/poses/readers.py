@@ -29,10 +29,10 @@ from pipeline.poses.columns import norm_header, parse_csv
 from pipeline.poses.interpret import (build_series, checked_positions, checked_times,
                                       parse_rotation_option, pose_matrices, units_choice)
 from pipeline.poses.npz import parse_npz
-from pipeline.poses.raw import RawPoses, fail
+from pipeline.poses.raw import RawPoses, as_text, fail
 from pipeline.poses.records import KINDS, UNITS, PoseSeries
 from pipeline.poses.structured import parse_structured
-from pipeline.poses.text import parse_text, read_text_and_bytes
+from pipeline.poses.text import parse_text, read_pose_source
 
 # ---------------------------------------------------------------------------------- folder form
 
@@ -86,13 +86,13 @@ def _parse_file(path: Path, kind: str, time_column) -> RawPoses:
     suf = path.suffix.lower()
     if suf == ".npz":
         return parse_npz(path)
-    text, data = read_text_and_bytes(path)
-    head = re.sub(r"\s+", "", text[:64])
+    text = read_pose_source(path)          # an ASCII file's bytes, else its text
+    head = re.sub(r"\s+", "", as_text(text[:64]))
     if suf == ".json" or (suf not in (".yaml", ".yml") and head.startswith(("{", "[[", "[{"))):
-        return parse_structured(path, text, kind, "json", time_column)
+        return parse_structured(path, as_text(text), kind, "json", time_column)
     if suf in (".yaml", ".yml"):
-        return parse_structured(path, text, kind, "yaml", time_column)
-    raw = parse_text(path, text, data=data)
+        return parse_structured(path, as_text(text), kind, "yaml", time_column)
+    raw = parse_text(path, text)
     if time_column and raw.t_field != norm_header(time_column):
         if raw.fmt in ("csv", "ur_rtde-csv"):
             raw = parse_csv(path, text, time_column)

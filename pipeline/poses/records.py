@@ -14,6 +14,7 @@ from typing import ClassVar
 import numpy as np
 
 from pipeline.core.errors import InputError
+from pipeline.poses.raw import all_finite
 
 KINDS = ("robot", "camera")
 CANONICAL = {"robot": "T_base_tcp", "camera": "T_cam_board"}
@@ -103,7 +104,7 @@ class PoseSeries:
         T = np.asarray(getattr(self, self.name), dtype=float)
         if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 1:
             raise InputError(f"expected (n, 4, 4) poses, got shape {T.shape}", path=self.source)
-        if not np.all(np.isfinite(T)):
+        if not all_finite(T):
             raise InputError("expected finite poses", path=self.source)
         object.__setattr__(self, self.name, T)
         if self.t_s is not None:

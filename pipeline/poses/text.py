@@ -13,17 +13,19 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.poses.columns import parse_csv
-from pipeline.poses.raw import (MAX_POSE_FILE_BYTES, RawPoses, check_last_row, check_size, fail,
-                                first_content_line, numeric_rows, to_float)
+from pipeline.poses.raw import (MAX_POSE_FILE_BYTES, RawPoses, as_text, check_last_row,
+                                check_size, fail, first_content_line, holds, numeric_rows,
+                                to_float)
 
 
 def read_text(path: Path) -> str:
-    return read_text_and_bytes(path)[0]
+    return as_text(read_pose_source(path))
 
 
-def read_text_and_bytes(path: Path) -> tuple[str, bytes]:
-    """(the text of a pose file, its bytes): the whole-column reader parses the bytes, so an
-    ASCII file is not encoded again (pipeline.poses.raw.numeric_rows)."""
+def read_pose_source(path: Path) -> str | bytes:
+    """A text pose file's contents: its bytes where they are ASCII (a robot log mostly is: the
+    parsers read them as they are and make the text, as large again, only to read row by row),
+    else its text."""
     try:
         check_size(path, path.stat().st_size, MAX_POSE_FILE_BYTES)
         data = path.read_bytes()
@@ -31,8 +33,10 @@ def read_text_and_bytes(path: Path) -> tuple[str, bytes]:
         fail(f"cannot read the file ({exc.strerror or exc})", path)
     if b"\x00" in data:
         fail("expected a text file, found binary data (NUL bytes)", path)
+    if data.isascii():
+        return data
     try:
-        return data.decode("utf-8-sig"), data
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         fail(f"expected UTF-8 text, got an undecodable byte at offset {exc.start}", path)
 
@@ -60,12 +64,10 @@ def _split_numbers(s: str):
     return [tok for tok in re.split(r"[,;\s]+", s.strip().strip("[]")) if tok]
 
 
-def parse_text(path: Path, text: str, whole_columns: bool = True,
-               data: bytes | None = None) -> RawPoses:
-    """A headerless text file (or, by its first line, one with a header: `parse_csv`).
-    `whole_columns=False` reads it row by row only (the reader every file falls back on; the
-    tests and `handeye bench io` compare the two).  `data`: the file's bytes (read_text_and_bytes),
-    which the whole-column reader parses where they are the text's."""
+def parse_text(path: Path, text: str | bytes, whole_columns: bool = True) -> RawPoses:
+    """A headerless text file (or, by its first line, one with a header: `parse_csv`); `text` is
+    its text or its ASCII bytes (`read_pose_source`).  `whole_columns=False` reads it row by row
+    only (the reader every file falls back on; the tests and `handeye bench io` compare the two)."""
     first = first_content_line(text) if whole_columns else None
     if first is not None:
         # Decided on the first line alone, without splitting the whole text into lines: a header
@@ -73,12 +75,13 @@ def parse_text(path: Path, text: str, whole_columns: bool = True,
         first_no, line, at, _ = first
         s = line.strip()
         if not s.lower().startswith("p[") and not all(_is_number(t) for t in _split_numbers(s)):
-            return parse_csv(path, text, data=data)
-        if "[" not in text and "]" not in text:
+            return parse_csv(path, text)
+        if not holds(text, "[") and not holds(text, "]"):
             delim = "," if "," in s else ";" if ";" in s else None
-            A = numeric_rows(text, at, delim, data=data)
+            A = numeric_rows(text, at, delim)
             if A is not None:
                 return _rows_to_raw(path, A, range(first_no, first_no + len(A)))
+    text = as_text(text)
     lines = _content_lines(text)
     if not lines:
         fail("expected pose data, found an empty file", path)
