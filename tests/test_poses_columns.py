@@ -111,6 +111,8 @@ def test_whole_columns_decide_as_row_by_row(kind, tmp_path):
         text = "\n".join(head + lines) + "\n"
         whole, by_row = _outcome(path, text, True), _outcome(path, text, False)
         assert whole == by_row, (kind, how)
+        if text.isascii():      # read_pose_source hands an ASCII file over as its bytes
+            assert _outcome(path, text.encode("ascii"), True) == whole, (kind, how)
     assert len(seen) > 8
 
 
@@ -139,3 +141,33 @@ def test_numeric_rows_refuses_what_it_cannot_read_whole():
                  "1,2\n3,\u00e94", "", "  \n"):
         assert numeric_rows(text, 0, ",") is None, repr(text)
     assert numeric_rows("1,2\n3,4", 0, ",", width=3) is None
+
+
+def test_numeric_rows_reads_ascii_bytes_as_the_text(recwarn):
+    """The bytes of an ASCII file give the text's table or its refusal, without a warning (a
+    blank line, which loadtxt warns of under max_rows, is a refusal)."""
+    for text in ("1,2\n3,4\n", "1,2\r\n3,4\r\n  \n", "1,2\n\n3,4", "1,2\n3,x", "1,2\r3,4",
+                 "1,2\x0c3,4", "  \n", "1,2\n3,4\x1f"):
+        a, b = numeric_rows(text, 0, ","), numeric_rows(text.encode("ascii"), 0, ",")
+        assert (a is None and b is None) or np.array_equal(a, b), repr(text)
+    assert not recwarn.list
+
+
+def test_pose_source_is_the_bytes_of_an_ascii_file(tmp_path):
+    from pipeline.poses.text import read_pose_source, read_text
+
+    ascii_file, utf8_file = tmp_path / "a.csv", tmp_path / "b.csv"
+    ascii_file.write_bytes(b"x,y,z,rx,ry,rz\n1,2,3,0,0,0\n")
+    utf8_file.write_bytes("\ufeffx,y,z,rx,ry,rz # \u00e9\n1,2,3,0,0,0\n".encode("utf-8"))
+    assert read_pose_source(ascii_file) == ascii_file.read_bytes()
+    assert read_text(ascii_file) == ascii_file.read_text()
+    assert read_pose_source(utf8_file) == read_text(utf8_file) == \
+        "x,y,z,rx,ry,rz # \u00e9\n1,2,3,0,0,0\n"
+
+
+def test_finiteness_from_the_sum_settles_overflow_without_warnings(recwarn):
+    from pipeline.poses.raw import all_finite
+
+    assert all_finite(np.array([1e308, 1e308])) and all_finite(np.zeros((0, 3)))
+    assert not all_finite(np.array([np.inf, -np.inf])) and not all_finite(np.array([1.0, np.nan]))
+    assert not recwarn.list

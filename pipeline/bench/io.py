@@ -6,8 +6,8 @@ one run, the median CPU seconds (`time.process_time`, this process) of: the bare
 UTF-8 decoded), `numpy.loadtxt` on the same file, `read_poses` (pipeline.poses.readers, what
 `handeye poses` and every stage use: the whole-column reader, the checks, the series built), the
 row-by-row reader on the same text (parse only: the path every file falls back on), and the whole
-`handeye poses FILE` process as a user runs it (pipeline.bench.children).  Throughput in MB/s
-(10^6 bytes) of the file.
+`handeye poses FILE` process as a user runs it (pipeline.bench.children) beside a bare
+`python -c "numpy.loadtxt(FILE)"` process.  Throughput in MB/s (10^6 bytes) of the file.
 
 The bad pose files of fixtures/bad/poses.yaml are then read and each message compared with the
 one the manifest records (fragment, line, field), and the big log's poses, times and form read
@@ -20,6 +20,7 @@ Pure core (`run_io` returns rows; the log is written to a temporary folder) and 
 from __future__ import annotations
 
 import statistics
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -127,6 +128,7 @@ def run_io(cfg: IoConfig = IoConfig()) -> dict:
     from pipeline.poses.readers import read_poses
     from pipeline.poses.text import parse_text, read_text
 
+    load_start = machine_load()
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "robot_log.csv"
         n_rows = write_robot_log(log, int(cfg.size_mb * 1e6), cfg.seed)
@@ -150,16 +152,24 @@ def run_io(cfg: IoConfig = IoConfig()) -> dict:
             rr, by_row = _cpu(lambda: parse_text(log, text, whole_columns=False), cfg.row_repeats)
             add("row by row (the fallback reader; parse only)", rr)
             same = _same_raw(whole, by_row)
-        runs = [timed(handeye_command() + ["poses", str(log)], child_env())
-                for _ in range(cfg.repeats)]
-        cpu = statistics.median(r["cpu_s"] for r in runs)
-        add("`handeye poses FILE` (whole process)", cpu,
-            f"exit {runs[-1]['returncode']}, wall {fmt(statistics.median(r['wall_s'] for r in runs))} s")
+        # The two whole processes interleaved, so a change of load hits both alike.
+        bare_script = [sys.executable, "-c", "import numpy; numpy.loadtxt("
+                       f"{str(log)!r}, delimiter=',', skiprows=1)"]
+        runs, bare_runs = [], []
+        for _ in range(cfg.repeats):
+            runs.append(timed(handeye_command() + ["poses", str(log)], child_env()))
+            bare_runs.append(timed(bare_script, child_env()))
+        for name, rs in (("`handeye poses FILE` (whole process)", runs),
+                         ("`python -c \"numpy.loadtxt(FILE)\"` (whole process)", bare_runs)):
+            add(name, statistics.median(r["cpu_s"] for r in rs),
+                f"exit {rs[-1]['returncode']}, wall "
+                f"{fmt(statistics.median(r['wall_s'] for r in rs))} s")
     for r in rows:
         r["x_bare"] = r["cpu_s"] / bare if bare > 0 else float("nan")
     bad = check_bad_files(cfg.bad_manifest) if Path(cfg.bad_manifest).is_file() else []
     return dict(rows=rows, bad=bad, same_as_rows=same, size_mb=mb, n_rows=n_rows,
-                load=machine_load(), read_poses_mb_s=mb / rp if rp > 0 else float("inf"))
+                load=f"{load_start} at the start, {machine_load()} at the end",
+                read_poses_mb_s=mb / rp if rp > 0 else float("inf"))
 
 
 def io_tables(res: dict) -> list[Table]:
@@ -169,6 +179,11 @@ def io_tables(res: dict) -> list[Table]:
     notes = [f"{'PASS' if ok else 'FAIL'}: read_poses at {fmt(res['read_poses_mb_s'])} MB/s CPU "
              f"(target >= {fmt(TARGET_MB_S)} MB/s) on a {fmt(res['size_mb'])} MB ur_rtde log "
              f"({res['n_rows']} rows)", f"machine load: {res['load']}"]
+    procs = {r["reader"]: r["cpu_s"] for r in res["rows"] if "whole process" in r["reader"]}
+    if len(procs) == 2:
+        cli, bare = procs.values()
+        notes.append(f"`handeye poses FILE` takes {fmt(cli / bare)}x the CPU of the bare loadtxt "
+                     "process")
     if res["same_as_rows"] is not None:
         notes.append(("PASS" if res["same_as_rows"] else "FAIL") + ": the log read whole holds the "
                      "row-by-row reader's poses, times, lines and form")
