@@ -1,5 +1,5 @@
-"""The stacked closed forms of pipeline.core.se3 that a long robot log goes through, block by block:
-Rodrigues written into poses (T_from_rotvec), the rotation defects, the projection in place; and
+"""The stacked forms of pipeline.core.se3 that a long robot log goes through: Rodrigues block by
+block, written into the poses (T_from_rotvec), the rotation defects, the projection in place; and
 the property the pose reader relies on to check only matrices read from a file: rotations built
 from rotation vectors, unit quaternions or Euler angles are rotations to rounding."""
 

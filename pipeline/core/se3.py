@@ -21,9 +21,8 @@ from pipeline.core.errors import InputError
 _SMALL = 1e-4
 # Above pi minus this angle the rotation log switches to the symmetric-part formula.
 _NEAR_PI = 1e-3
-# Rows per block of the stacked closed forms (Rodrigues, the rotation defects): a block's dozen
-# temporaries stay in cache instead of each streaming through memory (half the time or less on a
-# 1M-row robot log).
+# Rows per block of Rodrigues' stacked closed form: a block's dozen temporaries stay in cache
+# instead of each streaming through memory (half the time or less on a 1M-row robot log).
 _BLOCK = 4096
 
 
@@ -160,26 +159,10 @@ def left_jacobian_inv_coeff(theta2: np.ndarray) -> np.ndarray:
 
 
 def rotation_defects(M: np.ndarray):
-    """(|M^T M - I|_F, det M) of each (..., 3, 3) matrix: how far it is from a rotation.
-
-    From the columns' dot products and triple product, block by block: numpy's stacked matmul
-    and det take four times as long (a quarter second on a 1M-row robot log)."""
+    """(|M^T M - I|_F, det M) of each (..., 3, 3) matrix: how far it is from a rotation."""
     M = np.asarray(M, dtype=float)
-    flat = M.reshape(-1, 3, 3)
-    ortho, det = np.empty(len(flat)), np.empty(len(flat))
-    for lo in range(0, len(flat), _BLOCK):
-        Mb = flat[lo:lo + _BLOCK]
-        c0, c1, c2 = Mb[:, :, 0], Mb[:, :, 1], Mb[:, :, 2]
-        g = [np.einsum("ni,ni->n", a, b) for a, b in ((c0, c0), (c1, c1), (c2, c2),
-                                                       (c0, c1), (c0, c2), (c1, c2))]
-        g[0] -= 1.0
-        g[1] -= 1.0
-        g[2] -= 1.0
-        # |G - I|_F^2 with G = M^T M symmetric: the off-diagonal entries count twice
-        ortho[lo:lo + _BLOCK] = np.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
-                                        + 2.0 * (g[3] * g[3] + g[4] * g[4] + g[5] * g[5]))
-        det[lo:lo + _BLOCK] = np.einsum("ni,ni->n", c0, np.cross(c1, c2))
-    return ortho.reshape(M.shape[:-2]), det.reshape(M.shape[:-2])
+    ortho = np.linalg.norm(np.swapaxes(M, -1, -2) @ M - np.eye(3), axis=(-2, -1))
+    return ortho, np.linalg.det(M)
 
 
 # A matrix this close to a rotation (what so3_exp and quaternions give) is its own nearest rotation.
