@@ -122,13 +122,10 @@ def log_relative(T: np.ndarray, M: np.ndarray | None = None, out: np.ndarray | N
     sin = np.sqrt(np.einsum("in,in->n", h, h))
     theta = np.arctan2(sin, cos)
     theta2 = theta * theta
-    # Masks only where the extremes say a sample needs its own branch (mostly none does).
-    any_small, any_pi = bool(theta.min(initial=np.inf) < 1e-4), \
-        bool(theta.max(initial=0.0) > np.pi - 1e-3)
-    small = theta < 1e-4 if any_small else None
-    near_pi = theta > np.pi - 1e-3 if any_pi else None
+    small = theta < 1e-4
+    near_pi = theta > np.pi - 1e-3
+    any_small, any_pi = bool(small.any()), bool(near_pi.any())
     if any_small or any_pi:
-        small = np.zeros(n, bool) if small is None else small
         # Safe divisors; the rows they stand in for are overwritten below (series near 0; near pi
         # the axis comes from the symmetric branch and c from the tangent form).
         s_safe = np.where(small | (sin <= 0.0), 1.0, sin)
