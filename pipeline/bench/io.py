@@ -126,7 +126,7 @@ def run_io(cfg: IoConfig = IoConfig()) -> dict:
     """The timings (rows of reader, median CPU s, MB/s, x bare read), the bad-file checks, and
     whether the log read whole equals the row-by-row reading."""
     from pipeline.poses.readers import read_poses
-    from pipeline.poses.text import parse_text, read_text
+    from pipeline.poses.text import parse_text, read_pose_source, read_text
 
     load_start = machine_load()
     with tempfile.TemporaryDirectory() as tmp:
@@ -146,7 +146,7 @@ def run_io(cfg: IoConfig = IoConfig()) -> dict:
         rp, series = _cpu(lambda: read_poses(log, kind="robot"), cfg.repeats)
         add("read_poses (whole columns; `handeye poses`)", rp, f"{len(series)} poses")
         text = read_text(log)
-        whole = parse_text(log, text)
+        whole = parse_text(log, read_pose_source(log))      # as read_poses reads it
         same = None
         if cfg.row_repeats:
             rr, by_row = _cpu(lambda: parse_text(log, text, whole_columns=False), cfg.row_repeats)
