@@ -129,7 +129,7 @@ def first_content_line(text: str | bytes):
     """`(line number, line, its offset, the next line's offset)` of the first line of `text` (or
     of its ASCII bytes) that is not `skipped_line`, the last offset None where it is the last line;
     None for a text of skipped lines only.  Found without splitting the whole text, and None too
-    where the lines before it break on anything but "\n" (the row readers then decide, on
+    where the lines before it break on anything but "\\n" (the row readers then decide, on
     `str.splitlines`' lines)."""
     newline = "\n" if isinstance(text, str) else b"\n"
     pos, no = 0, 0

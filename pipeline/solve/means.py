@@ -73,8 +73,8 @@ def _wsum_cols(Z: np.ndarray, w) -> np.ndarray:
 
 
 def _pick_matrix() -> np.ndarray:
-    """(16, 7): from vec16(Y) to [trace(R) / 2, vee(R - R^T) / 2 = sin(theta) n, t] of Y (the
-    halves are exact: cos(theta) is the first less 1/2)."""
+    """(16, 7): from vec16(Y) to [trace(R) / 2, vee(R - R^T) / 2 = sin(theta) n, t] of Y, so that
+    cos(theta) is the first pick less 1/2 (halving is exact in floating point)."""
     P = np.zeros((16, 7))
     P[[0, 5, 10], 0] = 0.5
     for k, ((a1, b1), (a2, b2)) in enumerate([((2, 1), (1, 2)), ((0, 2), (2, 0)),
