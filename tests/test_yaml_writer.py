@@ -3,11 +3,13 @@ exactly (floats bit for bit, strings that look like numbers, booleans or nulls k
 
 import math
 
+import numpy as np
 import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
-from pipeline.core.fileio import SafeLoader, dump_yaml
+from pipeline.core.fileio import SafeLoader, dump_yaml, plain
 
 _scalars = (st.none() | st.booleans() | st.integers(-10**12, 10**12)
             | st.floats(allow_nan=False, allow_infinity=False)
@@ -41,3 +43,27 @@ def test_layout_is_block_style_with_number_rows_on_one_line():
     text = dump_yaml({"T": [[1.0, 0.0], [0.0, 1.0]], "name": "run", "count": 3, "list": [{"a": 1}]})
     assert text == "T:\n- [1.0, 0.0]\n- [0.0, 1.0]\nname: run\ncount: 3\nlist:\n- a: 1\n"
     assert "1.0e-05" in dump_yaml({"x": 1e-05})
+
+
+def _element_wise(a):
+    """`plain`'s rule spelled out element by element: builtins, non-finite floats as None."""
+    if isinstance(a, list):
+        return [_element_wise(x) for x in a]
+    if isinstance(a, float):
+        return a if math.isfinite(a) else None
+    return a
+
+
+_arrays = st.sampled_from(["f8", "f4", "i8", "u1", "?"]).flatmap(
+    lambda dt: hnp.arrays(np.dtype(dt), hnp.array_shapes(min_dims=0, max_dims=3, max_side=4)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(_arrays)
+def test_plain_converts_arrays_whole_as_element_by_element(a):
+    got = plain(a)
+    assert _same(got, _element_wise(a.tolist()))
+    flat = got if isinstance(got, list) else [got]
+    while flat and isinstance(flat[0], list):
+        flat = [x for row in flat for x in row]
+    assert all(x is None or type(x) in (bool, int, float) for x in flat)

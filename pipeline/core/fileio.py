@@ -148,7 +148,7 @@ def plain(obj: Any) -> Any:
         # YAML has .nan/.inf but many readers choke on them; null says "not available" plainly.
         return v if math.isfinite(v) else None
     if isinstance(obj, np.ndarray):
-        return plain(obj.tolist())
+        return _plain_array(obj)
     if isinstance(obj, Path):
         return str(obj)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
@@ -160,6 +160,17 @@ def plain(obj: Any) -> Any:
     if hasattr(obj, "tolist"):
         return plain(obj.tolist())
     return str(obj)
+
+
+def _plain_array(a: np.ndarray) -> Any:
+    """`plain` of an array: numbers converted whole by numpy's `tolist` (a result's per-sample
+    poses are tens of thousands of them), non-finite floats as None; other dtypes element-wise."""
+    if a.dtype.kind in "biu":
+        return a.tolist()
+    if a.dtype.kind == "f":
+        finite = np.isfinite(a)
+        return a.tolist() if finite.all() else np.where(finite, a.astype(object), None).tolist()
+    return plain(a.tolist())
 
 
 # libyaml where present: a result with per-image report data is several times faster to read.
