@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.associate.at_offset import (LagProblem, motion_residuals, pair_at_offset,
-                                          robust_sigma,
-                                          smooth_poses, solve_at_offset, window_mask)
+                                          robust_gauss_newton, robust_sigma, smooth_poses,
+                                          solve_at_offset, window_mask)
 from pipeline.associate.interpolate import PoseTable
 from pipeline.associate.dedup import robot_speed
 from pipeline.core import se3
@@ -171,14 +171,13 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
     Angles are invariant under conjugation by X and under inversion of the robot poses, so neither X
     nor the setup enters.  `keep` (m,) bool: the camera samples to use (`screen_gross`).
     Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
-    Gauss-Newton (scipy least_squares) from the best grid point.  `table`: the robot stream's
+    soft-L1 Gauss-Newton (pipeline.associate.at_offset.robust_gauss_newton) between the best grid
+    point's neighbours.  `table`: the robot stream's
     `PoseTable`, where the caller has it (built here otherwise).  `grid_pairs`: the grid's cost on
     at most that many pairs, evenly spread over the recording (a coarse search whose cost does not
     grow with the recording); the costs at the best grid point and its neighbours, and the least
     squares, on all of them.
     """
-    from scipy.optimize import least_squares   # heavy: only runs paired by time reach it
-
     cam_t_s = np.asarray(cam_t_s, float)
     robot_t_s = np.asarray(robot_t_s, float)
     mask = window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
@@ -191,58 +190,84 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
     ang_B = se3.rotation_angle_rad(camera_motions(T_cam_board, pairs)[:, :3, :3])
     if table is None:
         table = PoseTable(T_base_tcp, robot_t_s)
-    residual = _angle_residuals(table, cam_t_s, pairs, ang_B)
+    residual = _AngleResiduals(table, cam_t_s, pairs, ang_B)
 
     # Grid on a robust cost (median absolute residual: outlier poses must not pick the minimum),
     # then a soft-L1 Gauss-Newton step scaled by the residuals' robust spread.
     grid = np.arange(centre_s - window_s, centre_s + window_s + 0.5 * grid_step_s, grid_step_s)
     if grid_pairs is not None and len(pairs) > grid_pairs:
         sub = np.linspace(0, len(pairs) - 1, grid_pairs).round().astype(int)
-        coarse_res = _angle_residuals(table, cam_t_s, pairs[sub], ang_B[sub])
-        cost = np.array([np.median(np.abs(coarse_res(o))) for o in grid])
+        cost = _AngleResiduals(table, cam_t_s, pairs[sub], ang_B[sub]).median_abs(grid)
         g0 = int(np.argmin(cost))
         near = np.arange(max(g0 - 2, 0), min(g0 + 3, len(grid)))
-        cost[near] = [np.median(np.abs(residual(grid[k]))) for k in near]
+        cost[near] = residual.median_abs(grid[near])
         g = int(near[np.argmin(cost[near])])
     else:
-        cost = np.array([np.median(np.abs(residual(o))) for o in grid])
+        cost = residual.median_abs(grid)
         g = int(np.argmin(cost))
     lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, len(grid) - 1)]
     x0 = np.clip(grid[g], lo + 1e-9, hi - 1e-9) if hi > lo else grid[g]
     sigma = robust_sigma(residual(grid[g]), 1e-6)
-    sol = least_squares(lambda o: residual(o) / sigma, [x0],
-                        bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
-                        x_scale=[1e-3], method="trf", loss="soft_l1", f_scale=3.0)
-    r = residual(sol.x)
-    return dict(offset_s=float(sol.x[0]), rms_angle_deg=float(np.degrees(np.sqrt(np.mean(r ** 2)))),
+    bounds = ([lo], [hi]) if hi > lo else ([-np.inf], [np.inf])
+    o = robust_gauss_newton(lambda x: residual(x) / sigma, [x0], *bounds, [ANGLE_LSQ_STEP_S])
+    r = residual(o)
+    return dict(offset_s=float(o[0]), rms_angle_deg=float(np.degrees(np.sqrt(np.mean(r ** 2)))),
                 n_pairs=int(len(pairs)), grid_s=grid, cost=cost,
                 median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
 
 
+ANGLE_LSQ_STEP_S = 1e-5     # the angle fit's central-difference step in the offset
+
+
 def relative_angle_rad(R_j: np.ndarray, R_i: np.ndarray) -> np.ndarray:
-    """The angle of `R_j^T R_i` for stacks (k, 3, 3), from its trace and antisymmetric part
-    summed over the rows (`sum_k R_i[k] x R_j[k]`), without the k matrix products: the grids
-    of the offset search take it a few hundred times on every lag pair.  atan2 as in
+    """The angle of `R_j^T R_i` for stacks (..., 3, 3), from its trace and antisymmetric part
+    summed over the rows (`sum_k R_i[k] x R_j[k]`), without the matrix products: the grids of
+    the offset search take it a few hundred times on every lag pair.  atan2 as in
     se3.rotation_angle_rad (exact near 0 and pi)."""
-    cos = np.clip((np.einsum("kab,kab->k", R_j, R_i) - 1.0) / 2.0, -1.0, 1.0)
-    anti = np.cross(R_i, R_j).sum(axis=-2)
-    return np.arctan2(0.5 * np.sqrt(np.einsum("ka,ka->k", anti, anti)), cos)
+    cos = np.clip((np.einsum("...ab,...ab->...", R_j, R_i) - 1.0) / 2.0, -1.0, 1.0)
+    # The cross products by components: np.cross moves axes and copies its stacks, three times
+    # the cost on a grid's (offsets, pairs) rotations.
+    (x1, y1, z1), (x2, y2, z2) = np.moveaxis(R_i, -1, 0), np.moveaxis(R_j, -1, 0)
+    ax = (y1 * z2 - z1 * y2).sum(axis=-1)
+    ay = (z1 * x2 - x1 * z2).sum(axis=-1)
+    az = (x1 * y2 - y1 * x2).sum(axis=-1)
+    return np.arctan2(0.5 * np.sqrt(ax * ax + ay * ay + az * az), cos)
 
 
-def _angle_residuals(table: PoseTable, cam_t_s, pairs, ang_B):
-    """offset -> angle(A_k(offset)) - angle(B_k) of the lag pairs, the robot's rotations
-    interpolated at the pairs' camera stamps + offset (only the samples the pairs use)."""
-    used = np.unique(pairs)
-    # The pairs' ends as rows of the used samples: only those are interpolated per offset.
-    i_used, j_used = np.searchsorted(used, pairs[:, 0]), np.searchsorted(used, pairs[:, 1])
-    t_used = cam_t_s[used]
+# Offsets of a grid evaluated together: (offsets x samples) rotations at once, in blocks of this
+# many interpolated rotations (about 10 MB of them).
+GRID_BLOCK_ROTATIONS = 150_000
 
-    def residual(o):
-        o = float(np.atleast_1d(o)[0])
-        R = table.interpolate(t_used + o).T[:, :3, :3]
+
+class _AngleResiduals:
+    """angle(A_k(offset)) - angle(B_k) of the lag pairs, the robot's rotations interpolated at the
+    pairs' camera stamps + offset (only the samples the pairs use, from the stream's PoseTable;
+    the pairs lie inside the log and clear of its gaps for every offset searched
+    (`window_mask`), where the table's rotations are the checked interpolation's)."""
+
+    def __init__(self, table: PoseTable, cam_t_s, pairs, ang_B):
+        used = np.unique(pairs)
+        # The pairs' ends as rows of the used samples: only those are interpolated per offset.
+        self.i, self.j = np.searchsorted(used, pairs[:, 0]), np.searchsorted(used, pairs[:, 1])
+        self.t_used, self.table, self.ang_B = cam_t_s[used], table, ang_B
+
+    def at_offsets(self, offsets) -> np.ndarray:
+        """(len(offsets), pairs) residuals."""
+        offsets = np.atleast_1d(np.asarray(offsets, float))
+        R = self.table.rotations((offsets[:, None] + self.t_used).ravel())
+        R = R.reshape(len(offsets), len(self.t_used), 3, 3)
         # T_base_tcp as it is, no robot side: the angle is the same under either setup.
-        return relative_angle_rad(R[j_used], R[i_used]) - ang_B
-    return residual
+        return relative_angle_rad(R[:, self.j], R[:, self.i]) - self.ang_B
+
+    def __call__(self, o) -> np.ndarray:
+        return self.at_offsets(np.atleast_1d(o)[:1])[0]
+
+    def median_abs(self, offsets) -> np.ndarray:
+        """The grid's robust cost: median |residual| at each offset."""
+        offsets = np.asarray(offsets, float)
+        per = max(1, GRID_BLOCK_ROTATIONS // max(len(self.t_used), 1))
+        return np.concatenate([np.median(np.abs(self.at_offsets(offsets[a:a + per])), axis=1)
+                               for a in range(0, len(offsets), per)])
 
 
 # ------------------------------------------------------------------------ gross outliers
