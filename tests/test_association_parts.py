@@ -101,15 +101,39 @@ def test_invariant_tables_give_the_invariants_of_any_pairing():
         np.testing.assert_allclose(a[1], b[1], rtol=1e-9, atol=1e-12)
 
 
-def test_near_identical_poses_from_the_table_as_pose_by_pose(monkeypatch):
-    rng = np.random.default_rng(6)
-    T = se3.make_T(se3.so3_exp(rng.normal(size=(40, 3)) * 0.01), rng.normal(size=(40, 3)) * 2e-3)
-    keep, reasons = dedup.near_identical_poses(T, 0.5, 0.002)
-    monkeypatch.setattr(dedup, "NEAR_TABLE_MAX", 0)
-    keep2, reasons2 = dedup.near_identical_poses(T, 0.5, 0.002)
-    assert 0 < keep.sum() < len(T)
-    np.testing.assert_array_equal(keep, keep2)
-    assert [str(r) for r in reasons] == [str(r) for r in reasons2]
+def _near_identical_every_kept_pose(T, min_rot_deg, min_trans_m):
+    """near_identical_poses' rule as stated: each pose against every pose kept before it."""
+    keep, kept = np.ones(len(T), bool), []
+    for i in range(len(T)):
+        rot, trans = dedup._distances_to(T[kept], T[i]) if kept else (np.zeros(0), np.zeros(0))
+        close = (rot < min_rot_deg) & (trans < min_trans_m)
+        if close.any():
+            keep[i] = False
+            continue
+        kept.append(i)
+    return keep
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 300),
+       min_trans_m=st.sampled_from([0.0, 1e-4, 0.002, 0.01, np.inf]))
+def test_near_identical_poses_looked_up_by_cell_as_against_every_kept_pose(seed, n, min_trans_m):
+    # A slow stream (steps of a fraction of the thresholds) that comes back to where it was.
+    rng = np.random.default_rng(seed)
+    w = np.cumsum(rng.normal(size=(n, 3)) * 0.004, axis=0)
+    p = np.cumsum(rng.normal(size=(n, 3)) * 6e-4, axis=0)
+    p[n // 2:] = p[: n - n // 2] + rng.normal(size=(n - n // 2, 3)) * 5e-4
+    T = se3.make_T(se3.so3_exp(w), p)
+    keep, reasons = dedup.near_identical_poses(T, 0.5, min_trans_m)
+    np.testing.assert_array_equal(keep, _near_identical_every_kept_pose(T, 0.5, min_trans_m))
+    assert all((r is None) == k for r, k in zip(reasons, keep))
+
+
+def test_near_identical_poses_name_the_closest_kept_pose():
+    T = se3.make_T(se3.so3_exp(np.radians([[0, 0, 0], [0, 0, 0.3], [0, 0, 0.1]])), np.zeros((3, 3)))
+    keep, reasons = dedup.near_identical_poses(T, 1.0, 0.002, names=["a", "b", "c"])
+    assert keep.tolist() == [True, False, False]
+    assert "from kept 'a'" in str(reasons[2]) and "0.100 deg" in str(reasons[2])
 
 
 def test_rotation_forms_from_one_parse_are_what_read_poses_gives(tmp_path):

@@ -154,12 +154,26 @@ def plain(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, dict):
-        return {str(k): plain(v) for k, v in obj.items()}
+        return {str(k): _plain_item(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple, set)):
-        return [plain(v) for v in obj]
+        return [_plain_item(v) for v in obj]
     if hasattr(obj, "tolist"):
         return plain(obj.tolist())
     return str(obj)
+
+
+_LEAVES = frozenset((str, int, bool, type(None)))
+
+
+def _plain_item(v: Any) -> Any:
+    """`plain` of a container's item, builtin leaves without the full dispatch (a result's
+    per-sample rows and speed traces are thousands of them)."""
+    t = type(v)
+    if t in _LEAVES:
+        return v
+    if t is float:
+        return v if math.isfinite(v) else None
+    return plain(v)
 
 
 def _plain_array(a: np.ndarray) -> Any:
