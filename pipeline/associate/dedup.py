@@ -85,20 +85,19 @@ def near_identical_poses(T, min_rot_deg: float = 1.0, min_trans_m: float = 0.002
     """Drop a pose that is within BOTH `min_rot_deg` and `min_trans_m` of a previously kept pose.
 
     Such a sample adds no motion, only weight on one configuration.  `T` (n, 4, 4), e.g. T_base_tcp.
+    The kept poses are looked up by their positions' cells of `min_trans_m` (a pose closer than
+    that lies in one of the 27 cells around), so a long stream costs n small comparisons, not n^2.
     """
     T = np.asarray(T, dtype=float)
     n = len(T)
     _check_names(names, n)
     keep = np.ones(n, dtype=bool)
     reasons: list = [None] * n
-    kept: list = []
-    table = _pose_distances(T) if n <= NEAR_TABLE_MAX else None
+    near = _NearKept(T, min_trans_m)
     for i in range(n):
+        kept = near.candidates(i)
         if kept:
-            if table is not None:
-                rot, trans = table[0][i, kept], table[1][i, kept]
-            else:
-                rot, trans = _distances_to(T[kept], T[i])
+            rot, trans = _distances_to(T[kept], T[i])
             close = (rot < min_rot_deg) & (trans < min_trans_m)
             if np.any(close):
                 k = int(np.flatnonzero(close)[np.argmin(rot[close])])
@@ -107,12 +106,36 @@ def near_identical_poses(T, min_rot_deg: float = 1.0, min_trans_m: float = 0.002
                               f"from kept {_label(kept[k], names)} (< {min_rot_deg:g} deg and "
                               f"< {min_trans_m * 1000:g} mm)")
                 continue
-        kept.append(i)
+        near.add(i)
     return keep, reasons
 
 
-# Up to this many poses near_identical_poses takes every pair's distances at once.
-NEAR_TABLE_MAX = 400
+class _NearKept:
+    """The kept poses by the cell of side `cell_m` their position falls in: `candidates(i)` the
+    kept ones in the 27 cells around pose i's, in the order they were kept (every kept pose
+    within `cell_m` of it is among them)."""
+
+    _AROUND = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+
+    def __init__(self, T: np.ndarray, cell_m: float):
+        p = T[:, :3, 3]
+        # No pose is within 0 m of another; within an infinite distance all are (one cell).
+        ok = np.all(np.isfinite(p), axis=1) & (cell_m > 0)
+        cells = np.floor(p / cell_m) if 0 < cell_m < np.inf else np.zeros_like(p)
+        self.cell = [tuple(c) if o else None for c, o in zip(cells.tolist(), ok)]
+        self.kept: dict = {}
+
+    def candidates(self, i: int) -> list:
+        c = self.cell[i]
+        if c is None:
+            return []
+        x, y, z = c
+        found = [k for a, b, d in self._AROUND for k in self.kept.get((x + a, y + b, z + d), ())]
+        return sorted(found)
+
+    def add(self, i: int) -> None:
+        if self.cell[i] is not None:
+            self.kept.setdefault(self.cell[i], []).append(i)
 
 
 def _distances_to(K, Ti):
@@ -120,15 +143,6 @@ def _distances_to(K, Ti):
     dR = np.swapaxes(K[..., :3, :3], -1, -2) @ Ti[..., :3, :3]
     return (np.degrees(se3.rotation_angle_rad(dR)),
             np.linalg.norm(K[..., :3, 3] - Ti[..., :3, 3], axis=-1))
-
-
-def _pose_distances(T):
-    """_distances_to of pose i from each earlier pose k as (n, n) tables [i, k] (k < i)."""
-    n = len(T)
-    i, k = np.tril_indices(n, -1)
-    rot, trans = np.zeros((n, n)), np.zeros((n, n))
-    rot[i, k], trans[i, k] = _distances_to(T[k], T[i])
-    return rot, trans
 
 
 def robot_speed(T_base_tcp, robot_t_s, t_s, half_window_s: float | None = None):
