@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline.core import se3
 from pipeline.core.reasons import Reason, count_reasons
@@ -28,6 +30,37 @@ def test_repeated_timestamps_with_tolerance():
     keep, reasons = repeated_timestamps(t, tol_s=1e-6)
     assert keep.tolist() == [True, True, False, True, False, True]
     assert "sample 3" in str(reasons[4])
+
+
+def _repeats_of_every_kept_stamp(t, tol_s):
+    """repeated_timestamps' rule as stated: each stamp against every kept one, the nearest (the
+    earliest kept on a tie) named."""
+    keep, named, kept = [], [], []
+    for i, ti in enumerate(t):
+        d = [abs(t[k] - ti) for k in kept]
+        k = min(range(len(kept)), key=lambda m: (d[m], kept[m])) if kept else None
+        if k is not None and d[k] <= tol_s:
+            keep.append(False)
+            named.append(kept[k])
+            continue
+        keep.append(True)
+        named.append(None)
+        kept.append(i)
+    return keep, named
+
+
+@settings(max_examples=100, deadline=None)
+@given(t=st.lists(st.sampled_from([0.0, 0.1, 0.1000004, 0.2, 0.3, 0.2999995, 1.0, -0.5]) |
+                  st.floats(-2.0, 2.0), max_size=60),
+       tol_s=st.sampled_from([0.0, 1e-6, 0.05, 0.15]))
+def test_repeated_timestamps_as_against_every_kept_stamp(t, tol_s):
+    keep, reasons = repeated_timestamps(t, tol_s=tol_s)
+    want, named = _repeats_of_every_kept_stamp(t, tol_s)
+    assert keep.tolist() == want
+    for r, k in zip(reasons, named):
+        assert (r is None) == (k is None)
+        if k is not None:
+            assert f"equals sample {k} (" in str(r)
 
 
 def _pose(deg_about_z, x_m):

@@ -15,6 +15,7 @@ Pure core: no I/O.
 
 from __future__ import annotations
 
+import bisect
 from typing import Sequence
 
 import numpy as np
@@ -56,27 +57,33 @@ def identical_images(sha256: Sequence[str], names: Sequence[str] | None = None):
 def repeated_timestamps(t_s, tol_s: float = 0.0, names: Sequence[str] | None = None):
     """Drop samples whose time stamp repeats a kept one's (within `tol_s`; first one stays).
 
-    Stamps need not be sorted: each is compared with every kept stamp.
+    Stamps need not be sorted: each is compared with the nearest kept stamps on either side
+    (the kept stamps held sorted), the earlier kept one on a tie.  A stamp that is not a number
+    repeats none.
     """
     t = np.asarray(t_s, dtype=float)
     n = len(t)
     _check_names(names, n)
     keep = np.ones(n, dtype=bool)
     reasons: list = [None] * n
-    kept_t: list = []
-    kept_i: list = []
-    for i in range(n):
-        if kept_t:
-            d = np.abs(np.asarray(kept_t) - t[i])
-            k = int(np.argmin(d))
-            if d[k] <= tol_s:
+    kept_t: list = []           # sorted
+    kept_i: list = []           # the sample of each, in the same order
+    for i, ti in enumerate(t.tolist()):
+        if ti != ti:
+            continue
+        at = bisect.bisect_left(kept_t, ti)
+        near = [k for k in (at - 1, at) if 0 <= k < len(kept_t)]
+        if near:
+            k = min(near, key=lambda k: (abs(kept_t[k] - ti), kept_i[k]))
+            d = abs(kept_t[k] - ti)
+            if d <= tol_s:
                 keep[i] = False
-                reasons[i] = Reason("repeated-timestamp", f"t={t[i]:.6f} s equals "
+                reasons[i] = Reason("repeated-timestamp", f"t={ti:.6f} s equals "
                               f"{_label(kept_i[k], names)}"
-                              f" (|dt| = {d[k] * 1000:.3f} ms <= {tol_s * 1000:.3f} ms)")
+                              f" (|dt| = {d * 1000:.3f} ms <= {tol_s * 1000:.3f} ms)")
                 continue
-        kept_t.append(t[i])
-        kept_i.append(i)
+        kept_t.insert(at, ti)
+        kept_i.insert(at, i)
     return keep, reasons
 
 
