@@ -152,7 +152,7 @@ def robust_gauss_newton(residual, x0, lower, upper, step, f_scale: float = SOFT_
         moved = float(np.max(np.abs(x_new - x) / step))
         fell = cost - c_new
         x, r, cost = x_new, r_new, c_new
-        if moved < X_TOL or fell <= F_TOL * cost:
+        if moved < X_TOL or fell <= F_TOL * cost and moved < 1.0:
             break
     return x
 
