@@ -405,15 +405,18 @@ def evaluate_on_streams(streams, search_s=(-0.5, 0.5), **estimate_kwargs) -> dic
 # recording of this many seconds at 500 Hz / 60 Hz (issue 25: 5000 poses and 600 frames, and
 # 30000 poses and 3600 frames).
 STREAM_SOLVE_LIMITS_S = {10.0: 1.0, 60.0: 4.0}
+STREAM_SOLVE_REPEATS = 5    # fresh processes per recording: the median is what a target is held to
 
 
 def _stream_solve_note(r: dict) -> str:
     head = (f"{r['n_robot']} robot poses and {r['n_cam']} frames ({r['duration_s']:g} s) through "
-            f"`handeye solve --pair-by time` in a fresh process: ")
+            f"`handeye solve --pair-by time` in fresh processes: ")
     if r["exit_code"] != 0:
         return f"FAIL: {head}exit {r['exit_code']} ({' '.join(r.get('error') or [])})"
     verdict = "PASS" if r["cpu_s"] <= r["limit_s"] else "FAIL"
-    return (f"{verdict}: {head}{fmt(r['cpu_s'])} s CPU (target <= {fmt(r['limit_s'])} s), "
+    runs = r.get("cpu_runs_s") or [r["cpu_s"]]
+    return (f"{verdict}: {head}{fmt(r['cpu_s'])} s CPU (median of {len(runs)}: "
+            f"{', '.join(fmt(c) for c in runs)}; target <= {fmt(r['limit_s'])} s), "
             f"{fmt(r['wall_s'])} s wall ({r['load']}); offset error {fmt(r['offset_err_ms'])} ms "
             f"(std {fmt(r['offset_std_ms'])} ms), hand-eye {fmt(r['rotation_deg'])} deg / "
             f"{fmt(r['translation_mm'])} mm")
@@ -439,27 +442,33 @@ def write_stream_csv(folder, s) -> tuple:
 
 
 def time_stream_solve(seed: int = 0, robot_hz: float = 500.0, cam_hz: float = 60.0,
-                      duration_s: float = 10.0, offset_s: float = 0.1) -> dict:
+                      duration_s: float = 10.0, offset_s: float = 0.1,
+                      repeats: int = STREAM_SOLVE_REPEATS) -> dict:
     """The stream speed targets (issue 25): a 10 s stream of 5000 robot poses and 600 frames (or
-    a 60 s one, 30000 and 3600) solved by `handeye solve --pair-by time` (offset estimated) in a
-    fresh process.  Wall and CPU seconds of that process (CPU = user + system of the child: on a
-    loaded machine wall time includes the wait for a core), the offset found and the hand-eye
-    error against the truth."""
+    a 60 s one, 30000 and 3600) solved by `handeye solve --pair-by time` (offset estimated) in
+    `repeats` fresh processes.  The median wall and CPU seconds of those processes (CPU = user +
+    system of the child: on a loaded machine wall time includes the wait for a core), every run's
+    CPU, the offset found and the hand-eye error against the truth."""
     s = simulate_streams(seed, robot_hz=robot_hz, cam_hz=cam_hz, offset_s=offset_s,
                          duration_s=duration_s, margin_s=0.0, drop_fraction=0.0)
     with tempfile.TemporaryDirectory() as tmp:
         robot, camera = write_stream_csv(tmp, s)
         out = Path(tmp) / "result.yaml"
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        proc = subprocess.run(handeye_command() + ["solve", "--robot-poses", str(robot),
-                                                   "--camera-poses", str(camera), "--pair-by",
-                                                   "time", "--bootstrap", "0", "-o", str(out)],
-                              env=child_env(), capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        row = dict(n_robot=len(s.robot_t_s), n_cam=len(s.cam_t_s), wall_s=wall,
-                   cpu_s=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+        cpu, wall = [], []
+        for _ in range(max(1, repeats)):
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            proc = subprocess.run(handeye_command() + ["solve", "--robot-poses", str(robot),
+                                                       "--camera-poses", str(camera), "--pair-by",
+                                                       "time", "--bootstrap", "0", "-o", str(out)],
+                                  env=child_env(), capture_output=True, text=True)
+            wall.append(time.perf_counter() - t0)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu.append((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+            if proc.returncode != 0:
+                break
+        row = dict(n_robot=len(s.robot_t_s), n_cam=len(s.cam_t_s), wall_s=float(np.median(wall)),
+                   cpu_s=float(np.median(cpu)), cpu_runs_s=[round(c, 3) for c in cpu],
                    exit_code=proc.returncode, duration_s=duration_s, load=machine_load(),
                    limit_s=STREAM_SOLVE_LIMITS_S.get(duration_s, 4.0 * duration_s / 60.0))
         if proc.returncode == 0:
