@@ -54,7 +54,7 @@ from pipeline.core.motion import camera_motions, robot_motions
 from pipeline.core.setup import Setup
 from pipeline.poses.readers import read_rotation_forms
 from pipeline.poses.records import UNITS, PoseSeries
-from pipeline.solve.axxb import solve_axxb
+from pipeline.solve.axxb import rotation_axis_scatter, solve_axxb
 
 AMBIGUITY_RATIO = 1.5
 REL_FLOOR = 0.002
@@ -202,8 +202,8 @@ def _pairs(n: int, rng) -> np.ndarray:
     return np.concatenate([cons, a])
 
 
-def _default_solver(A, B, method):
-    return solve_axxb(A, B, method=method).X
+def _default_solver(A, B, method, axis_scatter=None):
+    return solve_axxb(A, B, method=method, axis_scatter=axis_scatter).X
 
 
 @dataclass(frozen=True)
@@ -224,6 +224,7 @@ class _RobotSide:
     a: np.ndarray
     U: np.ndarray
     msq_tA: float
+    axis_scatter: dict
 
     @property
     def RA(self) -> np.ndarray:
@@ -250,7 +251,7 @@ class _RobotSide:
         t1 = L_pinv @ tA.reshape(-1)
         U = P[:, :3, :3] @ t1 + P[:, :3, 3]
         return cls(P, use, A, ang, L_pinv, tA + RA @ t1 - t1, U - U.mean(axis=0),
-                   float(np.mean(np.sum(tA ** 2, 1))))
+                   float(np.mean(np.sum(tA ** 2, 1))), rotation_axis_scatter(A))
 
 
 def _camera_side(F, inverse: bool, pairs):
@@ -274,9 +275,11 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
     known up to one factor) the camera factor is refitted with t_X.
     """
     figs, solved = [None] * len(cameras), []
+    # The robot motions' axis figures once for every camera side (the default solver's check).
+    kw = {"axis_scatter": robot.axis_scatter} if solver is _default_solver else {}
     for k, (C, B) in enumerate(cameras):
         try:
-            solved.append((k, solver(robot.A, B[robot.use], method)))
+            solved.append((k, solver(robot.A, B[robot.use], method, **kw)))
         except HandEyeError as exc:
             figs[k] = {"error": str(exc)[:160], "cost": float("inf"), "units": {}, "_exc": exc}
     if not solved:
