@@ -63,6 +63,10 @@ MIN_SCALE_RAD = np.radians(0.005)   # noise-free data: scale floors, so exact pa
 MIN_SCALE_M = 5e-5
 SHIFTS = (-2, -1, 1, 2)
 SHIFT_MAX_PAIRS = 5000
+# Up to this many sample pairs the invariants of all of them are tabled once (robot and camera:
+# twice this many motions), fewer than the given, random and shifted pairings draw of at most
+# max_pairs (20000 by default) each.
+TABLE_MAX_PAIRS = 100_000
 
 
 @dataclass(frozen=True)
@@ -428,8 +432,9 @@ def check_pairing(T_base_tcp, T_cam_board, setup: Setup = Setup.EYE_IN_HAND, pai
     rng = np.random.default_rng(seed)
     given_pairs = pairs is not None
     pairs = _default_pairs(n, max_pairs, rng) if pairs is None else np.asarray(pairs, dtype=int)
-    # the tables hold every pair only where the default pairing is every pair
-    inv = _Invariants(Tr, Tc, 0 if given_pairs else max_pairs)
+    # The tables hold every pair of samples (not for given pairs) where that is no more motions
+    # than the pairings tried draw: the given, the random re-pairings' and the shifts' together.
+    inv = _Invariants(Tr, Tc, 0 if given_pairs else max(max_pairs, TABLE_MAX_PAIRS))
     inv_A = inv.robot(pairs)
     d_ang, d_pitch, pitch_B = _diffs(inv_A, inv.camera(pairs))
     core, null = _given_and_null(inv, inv_A, d_ang, d_pitch, pairs, n, rng, n_null, suspect_z)
