@@ -176,3 +176,20 @@ def test_name_key_is_the_case_folded_path_stem(name):
     from pipeline.associate.pairing import name_key
 
     assert name_key(name) == Path(name.replace("\\", "/")).stem.strip().lower()
+
+
+@pytest.mark.parametrize("n", [3, 65, 66, 300])
+def test_outlier_partner_draws_as_drawn_from_the_others_themselves(n):
+    from pipeline.associate.outliers import MAX_PARTNERS, _partner_pairs
+
+    if n - 1 <= MAX_PARTNERS:
+        i, j = np.tril_indices(n, -1)
+        want = np.stack([i, j], axis=1)
+    else:
+        rng = np.random.default_rng(0)
+        others = np.array([rng.choice(np.delete(np.arange(n), i), MAX_PARTNERS, replace=False)
+                           for i in range(n)])
+        i = np.repeat(np.arange(n), MAX_PARTNERS)
+        j = others.reshape(-1)
+        want = np.unique(np.stack([np.maximum(i, j), np.minimum(i, j)], axis=1), axis=0)
+    np.testing.assert_array_equal(_partner_pairs(n), want)

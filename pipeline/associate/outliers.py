@@ -75,11 +75,15 @@ def _partner_pairs(n: int) -> np.ndarray:
         i, j = np.tril_indices(n, -1)
         return np.stack([i, j], axis=1)
     rng = np.random.default_rng(0)
-    others = np.array([rng.choice(np.delete(np.arange(n), i), MAX_PARTNERS, replace=False)
-                       for i in range(n)], dtype=np.int64)                 # (n, MAX_PARTNERS)
+    # Drawn among the n - 1 others by position (the k-th other of i is k, or k + 1 from i on).
+    k = np.array([rng.choice(n - 1, MAX_PARTNERS, replace=False) for _ in range(n)],
+                 dtype=np.int64)                                           # (n, MAX_PARTNERS)
+    others = k + (k >= np.arange(n)[:, None])
     i = np.repeat(np.arange(n, dtype=np.int64), MAX_PARTNERS)
     j = others.reshape(-1)
-    return np.unique(np.stack([np.maximum(i, j), np.minimum(i, j)], axis=1), axis=0)
+    # The distinct rows (i > j) in np.unique(..., axis=0)'s order, from one integer key each.
+    key = np.unique(np.maximum(i, j) * n + np.minimum(i, j))
+    return np.stack([key // n, key % n], axis=1)
 
 
 def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarray) -> np.ndarray:
