@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from pipeline.associate.at_offset import LagProblem
 from pipeline.associate.interpolate import PoseTable, interpolate_poses, slerp_poses
-from pipeline.associate.timesync import relative_angle_rad
+from pipeline.associate.timesync import relative_angle_quat_rad, relative_angle_rad
 from pipeline.core import se3
 from pipeline.sim.streams import simulate_streams
 
@@ -51,6 +51,26 @@ def test_relative_angle_is_the_products_angle(seed, scale):
     plain = se3.rotation_angle_rad(np.swapaxes(R2, -1, -2) @ R1)
     assert np.allclose(relative_angle_rad(R2, R1), plain, rtol=1e-9, atol=1e-12)
     assert np.allclose(relative_angle_rad(R2, R1), np.minimum(scale, np.pi), rtol=1e-6, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 300),
+       step=st.sampled_from([1e-9, 1e-5, 0.01, 0.3, 3.0]))
+def test_the_tables_quaternions_are_its_rotations(seed, n, step):
+    rng = np.random.default_rng(seed)
+    R = se3.so3_exp(np.cumsum(rng.normal(size=(n, 3)) * step, axis=0))
+    t = np.cumsum(rng.uniform(0.001, 0.003, n))
+    table = PoseTable(se3.make_T(R, rng.normal(size=(n, 3))), t)
+    tq = rng.uniform(t[0], t[-1], 200)
+    tq[:5] = t[rng.integers(0, n, 5)]
+    q = table.rotation_quats(tq)
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    assert np.allclose(se3.so3_from_quat_xyzw(q), table.rotations(tq), atol=1e-12)
+    i, j = rng.integers(0, len(tq), 100), rng.integers(0, len(tq), 100)
+    flip = np.where(rng.random((100, 1)) < 0.5, -1.0, 1.0)      # either sign is the rotation
+    Rq = table.rotations(tq)
+    assert np.allclose(relative_angle_quat_rad(q[j] * flip, q[i]),
+                       relative_angle_rad(Rq[j], Rq[i]), atol=1e-12)
 
 
 def test_lag_problem_motions_kept_per_offset_are_fresh_ones():

@@ -66,11 +66,32 @@ class PoseTable:
         self.max_gap_s = default_max_gap_s(self.t_s)
         self.R, self.p = self.T[:, :3, :3], self.T[:, :3, 3]
         self.log_step = se3.so3_log(np.swapaxes(self.R[:-1], -1, -2) @ self.R[1:])
+        self._quat = None           # the samples' quaternions, at the first rotation_quats
 
     def rotations(self, t_query) -> np.ndarray:
         """(m, 3, 3) rotations at the queries (as `slerp_poses` returns them)."""
         k, u, _ = _brackets(self.t_s, np.asarray(t_query, dtype=float))
         return self.R[k] @ se3.so3_exp(u[:, None] * self.log_step[k])
+
+    def rotation_quats(self, t_query) -> np.ndarray:
+        """(m, 4) the rotations of `rotations` as unit quaternions [qx, qy, qz, qw] (either sign):
+        the sample's quaternion times that of the interval's rotation scaled by the fraction.
+        A quarter of the arithmetic of the matrices, for the offset grids' rotation angles."""
+        if self._quat is None:
+            self._quat = se3.quat_xyzw_from_so3(self.R)
+        k, u, _ = _brackets(self.t_s, np.asarray(t_query, dtype=float))
+        w = u[:, None] * self.log_step[k]
+        half = 0.5 * np.sqrt(np.einsum("ka,ka->k", w, w))
+        # sin(half) / (2 half), its series below 1e-4 rad (exact to double precision there)
+        small = half < 1e-4
+        s = np.where(small, 0.5 - half * half / 12.0,
+                     np.sin(half) / (2.0 * np.where(small, 1.0, half)))
+        ex, ey, ez, ew = w[:, 0] * s, w[:, 1] * s, w[:, 2] * s, np.cos(half)
+        x, y, z, qw = self._quat[k].T
+        return np.stack([qw * ex + x * ew + y * ez - z * ey,
+                         qw * ey - x * ez + y * ew + z * ex,
+                         qw * ez + x * ey - y * ex + z * ew,
+                         qw * ew - x * ex - y * ey - z * ez], axis=-1)
 
     def poses(self, t_query):
         """`slerp_poses(T, t_s, t_query)`: `(T_q (m, 4, 4), span_s (m,))`."""

@@ -234,14 +234,26 @@ def relative_angle_rad(R_j: np.ndarray, R_i: np.ndarray) -> np.ndarray:
     return np.arctan2(0.5 * np.sqrt(ax * ax + ay * ay + az * az), cos)
 
 
+def relative_angle_quat_rad(q_j: np.ndarray, q_i: np.ndarray) -> np.ndarray:
+    """`relative_angle_rad` of rotations given as quaternions [qx, qy, qz, qw] (..., 4), either
+    sign: 2 atan2(|v|, |w|) of conj(q_j) q_i."""
+    (xj, yj, zj, wj), (xi, yi, zi, wi) = np.moveaxis(q_j, -1, 0), np.moveaxis(q_i, -1, 0)
+    w = wj * wi + xj * xi + yj * yi + zj * zi
+    vx = wj * xi - xj * wi - yj * zi + zj * yi
+    vy = wj * yi + xj * zi - yj * wi - zj * xi
+    vz = wj * zi - xj * yi + yj * xi - zj * wi
+    return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), np.abs(w))
+
+
 # Offsets of a grid evaluated together: (offsets x samples) rotations at once, in blocks of this
-# many interpolated rotations (about 10 MB of them).
+# many interpolated rotations (a few MB of quaternions).
 GRID_BLOCK_ROTATIONS = 150_000
 
 
 class _AngleResiduals:
     """angle(A_k(offset)) - angle(B_k) of the lag pairs, the robot's rotations interpolated at the
-    pairs' camera stamps + offset (only the samples the pairs use, from the stream's PoseTable;
+    pairs' camera stamps + offset (only the samples the pairs use, as quaternions from the
+    stream's PoseTable;
     the pairs lie inside the log and clear of its gaps for every offset searched
     (`window_mask`), where the table's rotations are the checked interpolation's)."""
 
@@ -254,10 +266,10 @@ class _AngleResiduals:
     def at_offsets(self, offsets) -> np.ndarray:
         """(len(offsets), pairs) residuals."""
         offsets = np.atleast_1d(np.asarray(offsets, float))
-        R = self.table.rotations((offsets[:, None] + self.t_used).ravel())
-        R = R.reshape(len(offsets), len(self.t_used), 3, 3)
+        q = self.table.rotation_quats((offsets[:, None] + self.t_used).ravel())
+        q = q.reshape(len(offsets), len(self.t_used), 4)
         # T_base_tcp as it is, no robot side: the angle is the same under either setup.
-        return relative_angle_rad(R[:, self.j], R[:, self.i]) - self.ang_B
+        return relative_angle_quat_rad(q[:, self.j], q[:, self.i]) - self.ang_B
 
     def __call__(self, o) -> np.ndarray:
         return self.at_offsets(np.atleast_1d(o)[:1])[0]
