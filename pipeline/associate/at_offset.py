@@ -317,11 +317,17 @@ class LagProblem:
         rng = np.random.default_rng(seed)
         deltas = []
         if bootstrap > 0 and n_blk >= 3:
+            # A draw weights whole blocks, so its normal equations are sums of the blocks' own
+            # (J_b^T J_b, J_b^T r_b), each taken once instead of over every residual per draw.
+            H_blk = np.zeros((n_blk, 7, 7))
+            g_blk = np.zeros((n_blk, 7))
+            np.add.at(H_blk, row_blk, J[:, :, None] * J[:, None, :])
+            np.add.at(g_blk, row_blk, J * r0[:, None])
             for _ in range(bootstrap):
                 counts = np.bincount(rng.integers(0, n_blk, n_blk), minlength=n_blk).astype(float)
-                JW = J * counts[row_blk][:, None]
                 try:
-                    deltas.append(np.linalg.solve(JW.T @ J, -(JW.T @ r0))[6])
+                    deltas.append(np.linalg.solve(np.tensordot(counts, H_blk, 1),
+                                                  -(counts @ g_blk))[6])
                 except np.linalg.LinAlgError:
                     continue
         std_bs = float(np.std(deltas)) if len(deltas) >= 10 else float("nan")
