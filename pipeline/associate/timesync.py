@@ -221,12 +221,13 @@ ANGLE_LSQ_STEP_S = 1e-5     # the angle fit's central-difference step in the off
 
 def relative_angle_rad(R_j: np.ndarray, R_i: np.ndarray) -> np.ndarray:
     """The angle of `R_j^T R_i` for stacks (..., 3, 3), from its trace and antisymmetric part
-    summed over the rows (`sum_k R_i[k] x R_j[k]`), without the matrix products: the grids of
-    the offset search take it a few hundred times on every lag pair.  atan2 as in
-    se3.rotation_angle_rad (exact near 0 and pi)."""
+    summed over the rows (`sum_k R_i[k] x R_j[k]`), without the matrix products (the gross-
+    outlier scores take it on every sample's partners; the offset grids take the same angle of
+    quaternions, `relative_angle_quat_rad`).  atan2 as in se3.rotation_angle_rad (exact near 0
+    and pi)."""
     cos = np.clip((np.einsum("...ab,...ab->...", R_j, R_i) - 1.0) / 2.0, -1.0, 1.0)
     # The cross products by components: np.cross moves axes and copies its stacks, three times
-    # the cost on a grid's (offsets, pairs) rotations.
+    # the cost on the tens of thousands of pairs the gross-outlier scores take.
     (x1, y1, z1), (x2, y2, z2) = np.moveaxis(R_i, -1, 0), np.moveaxis(R_j, -1, 0)
     ax = (y1 * z2 - z1 * y2).sum(axis=-1)
     ay = (z1 * x2 - x1 * z2).sum(axis=-1)
