@@ -47,14 +47,20 @@ def smooth_poses(T: np.ndarray, t_s: np.ndarray, half_window_s: float) -> np.nda
     cnt = np.ones(n)
     alive = np.ones(n, dtype=bool)
     tol = 1.01 * half_window_s
+    Rt = np.swapaxes(R, -1, -2)
     for k in range(1, w + 1):
         # Samples k before and k after enter together, and only while both lie within the time
         # window (a gap in the log stops the window on both sides), so the average stays centred.
         lo, hi = np.clip(idx - k, 0, n - 1), np.clip(idx + k, 0, n - 1)
         alive &= (idx - k >= 0) & (idx + k <= n - 1) & (t_s[hi] - t_s <= tol) & (t_s - t_s[lo] <= tol)
         a = alive[:, None]
-        Rt = np.swapaxes(R, -1, -2)
-        acc_w += np.where(a, se3.so3_log(Rt @ R[lo]) + se3.so3_log(Rt @ R[hi]), 0.0)
+        # log(R_i^T R_i-k) = -log(R_i-k^T R_i): the step back is the step ahead of sample i - k,
+        # so one log per sample and lag.
+        ahead = np.zeros((n, 3))
+        ahead[:n - k] = se3.so3_log(Rt[:n - k] @ R[k:])
+        back = np.zeros((n, 3))
+        back[k:] = -ahead[:n - k]
+        acc_w += np.where(a, back + ahead, 0.0)
         acc_t += np.where(a, T[lo, :3, 3] + T[hi, :3, 3], 0.0)
         cnt += 2.0 * alive
     return se3.make_T(R @ se3.so3_exp(acc_w / cnt[:, None]), acc_t / cnt[:, None])
