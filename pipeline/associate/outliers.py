@@ -31,10 +31,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pipeline.core import se3
-from pipeline.core.motion import relative_motions
 from pipeline.core.reasons import Reason
 from pipeline.associate.pair_check import per_sample_quantile
+from pipeline.associate.timesync import relative_angle_rad
 
 SPREAD_FACTOR = 20.0
 ANGLE_FACTOR = 10.0
@@ -76,11 +75,15 @@ def _partner_pairs(n: int) -> np.ndarray:
         i, j = np.tril_indices(n, -1)
         return np.stack([i, j], axis=1)
     rng = np.random.default_rng(0)
-    others = np.array([rng.choice(np.delete(np.arange(n), i), MAX_PARTNERS, replace=False)
-                       for i in range(n)], dtype=np.int64)                 # (n, MAX_PARTNERS)
+    # Drawn among the n - 1 others by position (the k-th other of i is k, or k + 1 from i on).
+    k = np.array([rng.choice(n - 1, MAX_PARTNERS, replace=False) for _ in range(n)],
+                 dtype=np.int64)                                           # (n, MAX_PARTNERS)
+    others = k + (k >= np.arange(n)[:, None])
     i = np.repeat(np.arange(n, dtype=np.int64), MAX_PARTNERS)
     j = others.reshape(-1)
-    return np.unique(np.stack([np.maximum(i, j), np.minimum(i, j)], axis=1), axis=0)
+    # The distinct rows (i > j) in np.unique(..., axis=0)'s order, from one integer key each.
+    key = np.unique(np.maximum(i, j) * n + np.minimum(i, j))
+    return np.stack([key // n, key % n], axis=1)
 
 
 def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -88,9 +91,11 @@ def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarra
     |angle(A) - angle(B)| in degrees; NaN outside `ok`."""
     idx = np.flatnonzero(ok)
     pairs = _partner_pairs(len(idx))
-    A, B = relative_motions(T_base_tcp[idx], T_cam_board[idx], pairs)
-    diff = np.degrees(np.abs(se3.rotation_angle_rad(A[:, :3, :3]) -
-                             se3.rotation_angle_rad(B[:, :3, :3])))
+    # The angles of A = inv(P_j) P_i and B = C_j inv(C_i) from the rotations alone (the angle of
+    # R_j^T R_i without the motions' products: every sample has up to MAX_PARTNERS of them).
+    P, C = T_base_tcp[idx, :3, :3], T_cam_board[idx, :3, :3]
+    i, j = pairs[:, 0], pairs[:, 1]
+    diff = np.degrees(np.abs(relative_angle_rad(P[j], P[i]) - relative_angle_rad(C[j], C[i])))
     scores = np.full(len(T_base_tcp), np.nan)
     scores[idx] = per_sample_quantile(diff, pairs, len(idx))
     return scores

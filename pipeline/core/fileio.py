@@ -148,18 +148,43 @@ def plain(obj: Any) -> Any:
         # YAML has .nan/.inf but many readers choke on them; null says "not available" plainly.
         return v if math.isfinite(v) else None
     if isinstance(obj, np.ndarray):
-        return plain(obj.tolist())
+        return _plain_array(obj)
     if isinstance(obj, Path):
         return str(obj)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, dict):
-        return {str(k): plain(v) for k, v in obj.items()}
+        return {str(k): _plain_item(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple, set)):
-        return [plain(v) for v in obj]
+        return [_plain_item(v) for v in obj]
     if hasattr(obj, "tolist"):
         return plain(obj.tolist())
     return str(obj)
+
+
+_LEAVES = frozenset((str, int, bool, type(None)))
+
+
+def _plain_item(v: Any) -> Any:
+    """`plain` of a container's item, builtin leaves without the full dispatch (a result's
+    per-sample rows and speed traces are thousands of them)."""
+    t = type(v)
+    if t in _LEAVES:
+        return v
+    if t is float:
+        return v if math.isfinite(v) else None
+    return plain(v)
+
+
+def _plain_array(a: np.ndarray) -> Any:
+    """`plain` of an array: numbers converted whole by numpy's `tolist` (a result's per-sample
+    poses are tens of thousands of them), non-finite floats as None; other dtypes element-wise."""
+    if a.dtype.kind in "biu":
+        return a.tolist()
+    if a.dtype.kind == "f":
+        finite = np.isfinite(a)
+        return a.tolist() if finite.all() else np.where(finite, a.astype(object), None).tolist()
+    return plain(a.tolist())
 
 
 # libyaml where present: a result with per-image report data is several times faster to read.
