@@ -45,29 +45,3 @@ def test_pool_start_estimate_without_a_forkserver_started():
             "print(detect_folder.pool_start_estimate() == detect_folder.POOL_START_S)\n")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert p.stdout.split() == ["True"], p.stdout + p.stderr
-
-
-def test_a_stream_solve_paired_by_time_does_not_import_scipy(tmp_path):
-    # The offset search fits by numpy's least squares (pipeline.associate.at_offset): scipy's
-    # optimizers alone take a third of a second to import, a third of a short stream's budget.
-    code = ("import json, sys\n"
-            "from pipeline.bench.association import write_stream_csv\n"
-            "from pipeline.sim.streams import simulate_streams\n"
-            "s = simulate_streams(0, robot_hz=250, cam_hz=30, offset_s=0.05, duration_s=8,\n"
-            "                     margin_s=0.0, drop_fraction=0.0)\n"
-            "robot, camera = write_stream_csv(sys.argv[1], s)\n"
-            "before = set(sys.modules)\n"
-            "from cli.main import main\n"
-            "rc = main(['solve', '--robot-poses', str(robot), '--camera-poses', str(camera),\n"
-            "           '--pair-by', 'time', '--bootstrap', '0', '-o', sys.argv[1] + '/r.yaml'])\n"
-            "print(json.dumps([rc, sorted(m for m in set(sys.modules) - before\n"
-            "                             if m.split('.')[0] == 'scipy')]))\n")
-    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=ROOT, capture_output=True,
-                       text=True)
-    rc, imported = json.loads(p.stdout.strip().splitlines()[-1])
-    assert rc == 0, p.stderr
-    assert imported == [], f"imported by a stream solve: {imported[:5]}"
-    import yaml
-
-    doc = yaml.safe_load((tmp_path / "r.yaml").read_text(encoding="utf-8"))
-    assert abs(doc["time_offset_s"] - 0.05) < 0.002        # the simulated offset, found

@@ -94,75 +94,6 @@ def robust_sigma(x: np.ndarray, floor: float) -> float:
     return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), floor)
 
 
-# The robust fits of this path by Gauss-Newton on numpy's lstsq, not scipy's least_squares: the
-# problems are small (1 or 7 parameters) and start next to their minimum, and importing
-# scipy.optimize alone is a third of the CPU second `handeye solve` spends on a 10 s stream.
-SOFT_L1_SCALE = 3.0         # residuals in noise levels: beyond about 3 the loss grows linearly
-
-
-X_TOL = 1e-2               # of a parameter's difference step: 0.1 microseconds of offset
-F_TOL = 1e-8               # relative fall of the cost (scipy least_squares' default ftol)
-
-
-def soft_l1_cost(r: np.ndarray, f_scale: float = SOFT_L1_SCALE) -> float:
-    """sum_k f^2 (sqrt(1 + (r_k / f)^2) - 1): scipy's `soft_l1` cost (half its rho) at f_scale f."""
-    z = (np.asarray(r, float) / f_scale) ** 2
-    return float(f_scale ** 2 * np.sum(np.sqrt(1.0 + z) - 1.0))
-
-
-def robust_gauss_newton(residual, x0, lower, upper, step, f_scale: float = SOFT_L1_SCALE,
-                        max_iter: int = 50) -> np.ndarray:
-    """The x in the box [lower, upper] that minimises `soft_l1_cost(residual(x))`, from x0.
-
-    Gauss-Newton on reweighted residuals: each step is numpy's lstsq on the residuals and their
-    Jacobian (forward differences of `step`, one per parameter) weighted by the loss's
-    sqrt(rho') = (1 + (r / f)^2)^(-1/4) (a stationary point of these weighted squares is one of
-    the robust cost); a parameter on a bound that its step would push out is held there, and a
-    step that does not lower the cost is halved.  Stops when no parameter moves by more than
-    X_TOL of its `step`, the cost falls by less than F_TOL of itself, or it no longer falls.
-    Returns x (n,).
-    """
-    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
-    step = np.asarray(step, float)
-    x = np.clip(np.asarray(x0, float), lower, upper)
-    r = residual(x)
-    cost = soft_l1_cost(r, f_scale)
-    n = len(x)
-    for _ in range(max_iter):
-        J = np.empty((len(r), n))
-        for k in range(n):
-            # Forward differences (scipy's default "2-point"), away from an upper bound.
-            h = -step[k] if x[k] + step[k] > upper[k] else step[k]
-            d = np.zeros(n)
-            d[k] = h
-            J[:, k] = (residual(x + d) - r) / h
-        sw = (1.0 + (r / f_scale) ** 2) ** -0.25
-        free = np.ones(n, bool)
-        while free.any():
-            dx = np.zeros(n)
-            dx[free] = np.linalg.lstsq(J[:, free] * sw[:, None], -r * sw, rcond=None)[0]
-            pushed_out = free & (((x <= lower) & (dx < 0)) | ((x >= upper) & (dx > 0)))
-            if not pushed_out.any():
-                break
-            free &= ~pushed_out
-        t = 1.0
-        while True:
-            x_new = np.clip(x + t * dx, lower, upper)
-            r_new = residual(x_new)
-            c_new = soft_l1_cost(r_new, f_scale)
-            if c_new <= cost or t < 1e-3:
-                break
-            t *= 0.5
-        if not c_new <= cost:
-            break               # no descent left at the differences' precision
-        moved = float(np.max(np.abs(x_new - x) / step))
-        fell = cost - c_new
-        x, r, cost = x_new, r_new, c_new
-        if moved < X_TOL or fell <= F_TOL * cost and moved < 1.0:
-            break
-    return x
-
-
 def window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None):
     """Camera samples whose robot-time stays inside the log, and clear of gaps in it (bracketing
     samples more than `max_gap_s` apart, default 3x the median interval), for every offset in
@@ -258,9 +189,11 @@ class LagProblem:
         """Least squares over X (and the offset, bounded to [lo_s, hi_s]) from (X0, o0).
 
         Rotation and translation residuals are each divided by their robust noise level; a soft-L1
-        loss tempers stray motions (`robust_gauss_newton`), and after each pass motions whose residual norm exceeds `cut`
+        loss tempers stray motions, and after each pass motions whose residual norm exceeds `cut`
         noise levels are set aside.  Returns `(X, offset, inliers, (sigma_rot, sigma_trans))`.
         """
+        from scipy.optimize import least_squares   # heavy: only runs paired by time reach it
+
         A_fixed = None if free_offset else self.A_at(o0)
         rows = np.ones(len(self.pairs), bool) if inliers is None else np.asarray(inliers, bool)
         n_par = 7 if free_offset else 6
@@ -274,12 +207,11 @@ class LagProblem:
             sig = (robust_sigma(rr, 1e-6), robust_sigma(tt, 1e-7))
 
             def residual(p, rows=rows, sig=sig):
-                # Unclipped: the fit keeps the offset in its bounds, and a difference across
-                # a bound must not be halved by a clip.
-                Xp, _ = self._unpack(p, X0, o0, False)
-                return self._normalised(Xp, o0 + p[6] if free_offset else o0, sig, rows, A_fixed)
+                Xp, op = self._unpack(p, X0, o0, free_offset)
+                return self._normalised(Xp, op, sig, rows, A_fixed)
 
-            q = robust_gauss_newton(residual, q, lb, ub, FIT_STEPS[:n_par])
+            q = least_squares(residual, q, bounds=(lb, ub), method="trf", loss="soft_l1",
+                              f_scale=3.0, x_scale=np.full(n_par, 1e-3)).x
             X, o = self._unpack(q, X0, o0, free_offset)
             rr, tt = motion_residuals(X, self.A_at(o), self.B)
             sig = (robust_sigma(rr[rows], 1e-6), robust_sigma(tt[rows], 1e-7))

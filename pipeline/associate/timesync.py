@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.associate.at_offset import (LagProblem, motion_residuals, pair_at_offset,
-                                          robust_gauss_newton, robust_sigma, smooth_poses,
+                                          robust_sigma, smooth_poses,
                                           solve_at_offset, window_mask)
 from pipeline.associate.interpolate import PoseTable
 from pipeline.associate.dedup import robot_speed
@@ -171,13 +171,14 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
     Angles are invariant under conjugation by X and under inversion of the robot poses, so neither X
     nor the setup enters.  `keep` (m,) bool: the camera samples to use (`screen_gross`).
     Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
-    soft-L1 Gauss-Newton (pipeline.associate.at_offset.robust_gauss_newton) between the best grid
-    point's neighbours.  `table`: the robot stream's
-    `PoseTable`, where the caller has it (built here otherwise).  `grid_pairs`: the grid's cost on
+    soft-L1 least squares (scipy's least_squares) between the best grid point's neighbours.
+    `table`: the robot stream's `PoseTable`, where the caller has it (built here otherwise).  `grid_pairs`: the grid's cost on
     at most that many pairs, evenly spread over the recording (a coarse search whose cost does not
     grow with the recording); the costs at the best grid point and its neighbours, and the least
     squares, on all of them.
     """
+    from scipy.optimize import least_squares   # heavy: only runs paired by time reach it
+
     cam_t_s = np.asarray(cam_t_s, float)
     robot_t_s = np.asarray(robot_t_s, float)
     mask = window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
@@ -208,15 +209,13 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
     lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, len(grid) - 1)]
     x0 = np.clip(grid[g], lo + 1e-9, hi - 1e-9) if hi > lo else grid[g]
     sigma = robust_sigma(residual(grid[g]), 1e-6)
-    bounds = ([lo], [hi]) if hi > lo else ([-np.inf], [np.inf])
-    o = robust_gauss_newton(lambda x: residual(x) / sigma, [x0], *bounds, [ANGLE_LSQ_STEP_S])
+    o = least_squares(lambda x: residual(x) / sigma, [x0],
+                      bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
+                      x_scale=[1e-3], method="trf", loss="soft_l1", f_scale=3.0).x
     r = residual(o)
     return dict(offset_s=float(o[0]), rms_angle_deg=float(np.degrees(np.sqrt(np.mean(r ** 2)))),
                 n_pairs=int(len(pairs)), grid_s=grid, cost=cost,
                 median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
-
-
-ANGLE_LSQ_STEP_S = 1e-5     # the angle fit's central-difference step in the offset
 
 
 def relative_angle_rad(R_j: np.ndarray, R_i: np.ndarray) -> np.ndarray:
