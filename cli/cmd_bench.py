@@ -309,6 +309,10 @@ def bench_sweep(
         "--systematic", help="The systematic conditions instead: robot kinematic error, board "
                              "scale, camera trajectories of unknown scale, camera noise, mixed "
                              "(95 % coverage, confident wrong answers, best classic solver).")] = False,
+    only: Annotated[Optional[str], typer.Option(
+        "--only", help="With --systematic: only these conditions, comma-separated (noise, "
+                       "kinematic, board-scale, unknown-scale, mixed); --count sequences of them, "
+                       "the same ones the full sweep solves.")] = None,
     seed: SeedOpt = 0,
     out: OutOpt = None,
     plain: PlainOpt = False,
@@ -330,10 +334,18 @@ def bench_sweep(
     if unknown:
         raise InputError(f"expected conditions among {', '.join(CONDITIONS)}, got "
                          f"{', '.join(unknown)}", field="--condition")
+    if only is not None and not systematic:
+        raise InputError("expected --only with --systematic", field="--only")
     if systematic:
-        from pipeline.bench.sweep import run_systematic_sweep, systematic_tables
+        from pipeline.bench.sweep import (SYSTEMATIC_CONDITIONS, run_systematic_sweep,
+                                          systematic_tables)
 
-        res = run_systematic_sweep(count, seed=seed, bootstrap=bootstrap,
+        chosen = None if only is None else [c.strip() for c in only.split(",") if c.strip()]
+        wrong = [c for c in chosen or () if c not in SYSTEMATIC_CONDITIONS]
+        if chosen is not None and (wrong or not chosen):
+            raise InputError(f"expected --only among {', '.join(SYSTEMATIC_CONDITIONS)}, got "
+                             f"{only!r}", field="--only")
+        res = run_systematic_sweep(count, seed=seed, bootstrap=bootstrap, only=chosen,
                                    progress=_progress("bench sweep: sequences"))
         path = write_sweep(res, out or Path("bench-out") / "sweep-systematic")
         _print_tables(systematic_tables(res), plain)

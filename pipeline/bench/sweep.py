@@ -575,21 +575,37 @@ def classic_errors(seq: Sequence) -> dict:
     return out
 
 
+def systematic_seeds(count: int, seed: int = 0, only=None) -> list:
+    """The first `count` seeds from `seed` upward whose condition (`SYSTEMATIC_CONDITIONS[seed %
+    5]`) is among `only` (None: every condition): a run of chosen conditions solves the same
+    sequences as the full sweep does for them."""
+    if only is not None and not set(only) & set(SYSTEMATIC_CONDITIONS):
+        return []
+    out, k = [], seed
+    while len(out) < count:
+        if only is None or SYSTEMATIC_CONDITIONS[k % len(SYSTEMATIC_CONDITIONS)] in only:
+            out.append(k)
+        k += 1
+    return out
+
+
 def run_systematic_sweep(count: int = 500, seed: int = 0, bootstrap: int = 50,
-                         progress=None) -> SweepResult:
-    """`count` sequences of the systematic conditions from seed `seed` upward, each written to a
-    temporary folder and solved by the spine `handeye solve` runs."""
+                         progress=None, only=None) -> SweepResult:
+    """`count` sequences of the systematic conditions (`only`: of those named) from seed `seed`
+    upward (`systematic_seeds`), each written to a temporary folder and solved by the spine
+    `handeye solve` runs."""
     res = SweepResult()
+    seeds = systematic_seeds(count, seed, only)
     with tempfile.TemporaryDirectory(prefix="handeye-sweep-sys-") as tmp:
-        for k in range(count):
-            ss = make_systematic_sequence(seed + k, Path(tmp) / f"s{seed + k}")
+        for k, sd in enumerate(seeds):
+            ss = make_systematic_sequence(sd, Path(tmp) / f"s{sd}")
             row = solve_sequence(ss.seq, bootstrap=bootstrap)
             row.update(condition=ss.condition, scale_true=ss.scale_true,
                        joint_offset_deg=ss.joint_offset_deg, link_mm=ss.link_mm)
             row.update(classic_errors(ss.seq))
             res.rows.append(row)
             if progress:
-                progress(k + 1, count)
+                progress(k + 1, len(seeds))
     return res
 
 
@@ -615,8 +631,10 @@ def _best_classic(rows) -> tuple:
 def systematic_tables(res: SweepResult):
     """Per condition (and by kind and setup): answered, 95 % coverage of rotation and
     translation, confident wrong answers, the median error of the default path against the best
-    classic solver, and the scale: found within 0.5 % (board-scale), never answered as metric
-    (unknown-scale)."""
+    classic solver, and the scale: of the 2-5 % errors (board-scale, mixed) found within 0.5 %,
+    within their stated 95 %, not determined to 0.5 % and stated so (the 95 % figure above 0.5 %
+    and covering the truth), missed; findings where the truth is 1 (noise, kinematic); never
+    answered as metric (unknown-scale)."""
     rows = res.rows
     out, notes = [], []
     groups = [(c, None, None) for c in SYSTEMATIC_CONDITIONS] + \
@@ -639,11 +657,19 @@ def systematic_tables(res: SweepResult):
                      abs(r["scale_found"] / r["scale_true"] - 1) <= 0.005]
             stated = [r for r in big if r.get("scale_applied") and
                       abs(r["scale_found"] - r["scale_true"]) <= r.get("scale_half_95", 0.0)]
+            # Not found, but the stated 95 % figure says the data do not fix the scale to 0.5 %
+            # and covers the truth: an honest answer the data allow no better.
+            loose = [r for r in big if r not in found and "scale_found" in r
+                     and r["scale_half_95"] > 0.005 * r["scale_true"]
+                     and abs(r["scale_found"] - r["scale_true"]) <= r["scale_half_95"]]
             scale_txt = (f"{len(found)}/{len(big)} of 2-5 % found within 0.5 %, "
-                         f"{len(stated)} within their stated 95 %")
+                         f"{len(stated)} within their stated 95 %; {len(loose)} not determined "
+                         f"to 0.5 % and stated so, {len(big) - len(found) - len(loose)} missed")
         elif cond == "unknown-scale":
             metric = [r for r in ok if not r.get("scale_applied")]
             scale_txt = f"{len(metric)} answered as metric"
+        elif cond in ("noise", "kinematic"):
+            scale_txt = f"{sum(bool(r.get('scale_applied')) for r in ok)} scale findings (truth 1)"
         label = cond if kind is None else f"  {cond} {kind} {setup}"
         out.append((label, str(len(sel)), str(len(ok)), f"{cov_r:.0%}" if ok else "-",
                     f"{cov_t:.0%}" if ok else "-", str(len(cw)), _med(ok, "err_mm"),

@@ -42,9 +42,9 @@ from pipeline.core.motion import camera_motions, motions_from_poses, robot_motio
 from pipeline.core.reasons import Reason
 from pipeline.core.setup import Setup
 from pipeline.solve.groups import workspace_groups
-from pipeline.solve.motions import (chain_residual_jacobian, refine_chain_many,
-                                    solution_of)
-from pipeline.solve.scale import fit_scale, scaled
+from pipeline.solve.motions import (PoseNoise, chain_residual_jacobian, chain_weights,
+                                    refine_chain_many, solution_of)
+from pipeline.solve.scale import SCALE_FLOOR, fit_scale, joint_fit, scaled
 
 HYPOTHESES = 400            # draws of 3 samples (about 50 suffice at 50 % outliers for 99.9 %)
 SCORE_SAMPLES = 600         # samples scored per hypothesis (an even subset above this)
@@ -498,30 +498,33 @@ def estimate_camera_scale(T_base_tcp, T_cam_board, setup: Setup, *, seed: int = 
 #
 # The robot's motion is metric; the camera's translations are metric only if the board is the size
 # its file says (or a pose file's unit is what it says).  The joint fit of (X, W, s) measures the
-# scale on every run; its uncertainty is the larger of the linear fit's and the delete-a-group
-# jackknife's over workspace neighbourhoods (solve.groups), so a kinematic error that pulls the
-# scale in one part of the workspace is not read as a board-size finding.
+# scale on every run (solve.scale.fit_scale, maximum likelihood in the camera's unit); its
+# uncertainty is the larger of that fit's and the delete-a-group jackknife's over workspace
+# neighbourhoods (solve.groups), so a kinematic error that pulls the scale in one part of the
+# workspace is not read as a board-size finding.
 
 SCALE_MIN_FINDING = 0.01        # a scale finding needs |s - 1| above this and above its 95 % figure
 SCALE_DETERMINED = 0.05         # 95 % relative half-width at most this: the scale is determined
 Z95 = 1.959963984540054
 
 
-def _scale_spread(P, C, X, labels) -> float | None:
-    """The delete-a-group jackknife's standard deviation of the fitted scale (None: too few)."""
-    n = len(P)
-    s_all, terms = None, []
-    for j in np.unique(labels):
-        keep = labels != j
-        try:
-            _, _, s_j, _ = fit_scale(P[keep], C[keep], X)
-        except SolveError:
-            continue
-        terms.append((n / max(int((~keep).sum()), 1) - 1.0, s_j))
-    if len(terms) < 3:
+def _scale_spread(P, C, X, W, s: float, labels, weights) -> float | None:
+    """The delete-a-group jackknife's standard deviation of the fitted scale (None: fewer than 3
+    groups fit): each workspace group left out in turn, the joint fit of the full sample
+    (solve.scale.joint_fit, its weights) re-run from its answer, every group at once."""
+    groups = np.unique(labels)
+    if len(groups) < 3:
         return None
-    s_all = fit_scale(P, C, X)[2]
-    return float(np.sqrt(sum(h * (s_j - s_all) ** 2 for h, s_j in terms) / len(terms)))
+    G, n = len(groups), len(P)
+    keep = labels[None, :] != groups[:, None]
+    _, _, s_g, _, ok = joint_fit(P, C, np.repeat(X[None], G, axis=0),
+                                 np.repeat(W[None], G, axis=0), np.full(G, s),
+                                 weights=weights, mask=keep)
+    ok &= s_g > SCALE_FLOOR
+    if ok.sum() < 3:
+        return None
+    h = n / np.maximum((~keep).sum(axis=1), 1) - 1.0
+    return float(np.sqrt(np.sum(h[ok] * (s_g[ok] - s) ** 2) / ok.sum()))
 
 
 def measure_scale(P, C, X, W, *, board: bool, mode: str = "measured", labels=None):
@@ -532,9 +535,9 @@ def measure_scale(P, C, X, W, *, board: bool, mode: str = "measured", labels=Non
     ones; figures).  `mode` "metric": measured and reported, never applied.  "measured": where
     |s - 1| exceeds both its 95 % figure and SCALE_MIN_FINDING it is `applied` (`_with_scale`
     then runs every solver again at that scale, and their answer is X), with a board as a
-    board-size finding, with a pose file as a camera scale; a pose file whose fitted scale is off 1 by more than its standard
-    deviation and SCALE_MIN_FINDING but not determined (95 % relative figure above
-    SCALE_DETERMINED) is SolveError naming `--camera-scale free`.
+    board-size finding, with a pose file as a camera scale; a pose file whose fitted scale is
+    off 1 by more than its 95 % figure and SCALE_MIN_FINDING but not determined (95 % relative
+    figure above SCALE_DETERMINED) is SolveError naming `--camera-scale free`.
     `figures["deviation_term"]`: the 6-vector [rot_deg, trans_mm] X could be off by through the
     scale (its 1-sigma at the fitted scale when applied; the distance to the fitted-scale answer
     when not), for the stated covariance."""
@@ -545,8 +548,10 @@ def measure_scale(P, C, X, W, *, board: bool, mode: str = "measured", labels=Non
     except SolveError as exc:
         return X, W, {"mode": mode, "measured": False, "why": str(exc)}
     std = float(fig["scale_std"])
-    # The groups' spread of the scale, where enough groups make it a figure (5 or more).
-    group_std = _scale_spread(P, C, X, labels) if labels is not None else None
+    noise = PoseNoise(*fig["noise_model"]) if fig.get("noise_model") else None
+    # The groups' spread of the scale: the same fit (its weights) without each group in turn.
+    group_std = None if labels is None else _scale_spread(
+        P, C, Xs, Ws, s, labels, None if noise is None else chain_weights(C, scaled(Xs, 1 / s), noise))
     if group_std is not None:
         std = max(std, group_std)
     half = Z95 * std
@@ -561,11 +566,11 @@ def measure_scale(P, C, X, W, *, board: bool, mode: str = "measured", labels=Non
                "meaning": "metres per unit of the camera poses' translations, fitted with X and "
                           "the board's world pose (the robot's motion is the metric reference)"}
     apply = mode == "measured" and differs
-    # A pose file whose fitted scale is too loose to apply but off 1 by more than one standard
-    # deviation (and SCALE_MIN_FINDING) is no metric answer either; within it, metric stands,
-    # with the scale's term in the stated covariance.
-    if mode == "measured" and not board and not determined and \
-            abs(s - 1.0) > max(std, SCALE_MIN_FINDING):
+    # A pose file whose fitted scale is too loose to determine but off 1 by more than its 95 %
+    # figure (and SCALE_MIN_FINDING) is no metric answer either; within it, metric stands, with
+    # the scale's term in the stated covariance.  (At one standard deviation a third of the
+    # metric files whose scale the data barely fix would be refused.)
+    if mode == "measured" and not board and not determined and differs:
         raise SolveError(
             f"the camera poses do not fit at their stated scale (fitted scale {s:.4g} +- "
             f"{half:.2g}, 95 %) and the data do not determine it: state --camera-scale free for "
@@ -588,28 +593,27 @@ def measure_scale(P, C, X, W, *, board: bool, mode: str = "measured", labels=Non
     # What the scale can move X by: at the fitted scale its 1-sigma; kept at 1, also the distance
     # to the answer at the fitted scale -- both by one estimator (the chain polish, weighted by
     # the noise model where there are samples enough), so only the scale differs between them.
-    at = _answer_at_scale(P, C, Xs, Ws, s)
-    dev = _deviation6(at(s), at(s + std))
-    if not apply and mode == "measured":
-        dev = np.sqrt(dev ** 2 + _deviation6(at(1.0), at(s)) ** 2)
-    figures["deviation_term"] = [float(v) for v in dev] if mode == "measured" else None
+    metric_noise = None if noise is None else PoseNoise(noise.robot_rot_rad, noise.camera_rot_rad,
+                                                        noise.trans_m * s)
+    figures["deviation_term"] = None
+    if mode == "measured":
+        at = _answers_at_scales(P, C, Xs, Ws, (s, s + std) if apply else (s, s + std, 1.0),
+                                metric_noise)
+        dev = _deviation6(at[0], at[1])
+        if not apply:
+            dev = np.sqrt(dev ** 2 + _deviation6(at[2], at[0]) ** 2)
+        figures["deviation_term"] = [float(v) for v in dev]
     return X_out, W_out, figures
 
 
-def _answer_at_scale(P, C, X0, W0, s0: float):
-    """k -> X of the chain polish on the camera poses at scale k, started from (X0, W0), weighted
-    by the noise model estimated at s0 (unweighted below ML_MIN_SAMPLES samples)."""
-    from pipeline.solve.motions import ML_MIN_SAMPLES, chain_weights, estimate_pose_noise
-
-    noise = estimate_pose_noise(P, scaled(C, s0), X0, W0) if len(P) >= ML_MIN_SAMPLES else None
-
-    def at(k: float) -> np.ndarray:
-        Ck = scaled(C, k)
-        w = None if noise is None else chain_weights(Ck, X0, noise)[None]
-        Xk, _, ok = refine_chain_many(P[None], Ck[None], X0, W0, iterations=50, weights=w)
-        return Xk[0] if ok[0] else X0
-
-    return at
+def _answers_at_scales(P, C, X0, W0, scales, noise):
+    """X (len(scales), 4, 4) of the chain polish on the camera poses at each scale, started from
+    (X0, W0), all at once; weighted by the noise model `noise` (metres; None: unweighted)."""
+    Ck = np.stack([scaled(C, k) for k in scales])
+    Pb = np.broadcast_to(P, Ck.shape)
+    w = None if noise is None else chain_weights(Ck, X0, noise)
+    Xk, _, ok = refine_chain_many(Pb, Ck, X0, W0, iterations=50, weights=w)
+    return np.where(ok[:, None, None], Xk, X0)
 
 
 def _deviation6(X, Y):

@@ -1,17 +1,32 @@
-"""Camera poses known up to one scale factor (`camera_scale: free`): estimate it with X.
+"""Camera poses known up to one scale factor (`camera_scale: free`, and the scale measured on
+every run): estimate it with X.
 
-A camera trajectory from monocular SLAM or visual odometry has its translations in an unknown
-unit: `t_cam_metric = s * t_cam`.  Rotations are unaffected, so the rotation of X comes from the
-rotations alone; the translations then obey, per sample i of the chain `P[i] X C[i] = W`,
+A camera trajectory from monocular SLAM or visual odometry, or board poses from a board printed at
+the wrong size, has its translations in an unknown unit: `t_cam_metric = s * t_cam`.  Rotations
+are unaffected.  The fit runs in the camera's unit, with k = 1 / s: scaling every metric
+translation by k turns the chains `P[i] X (s C[i]) = W` into
 
-    R_P[i] t_X - t_W + s * R_P[i] R_X t_C[i] = -t_P[i]
+    P_k[i] X_k C[i] = W_k,    P_k, X_k, W_k: P, X, W with their translations times k,
 
-linear in (t_X, t_W, s) once R_X is known.  `fit_scale` alternates that linear least squares with
-the chain polish of (X, W) on the rescaled poses (`refine_chain`), so the answer is the joint
-least squares over (X, W, s), its scale corrected for the camera translations' own noise
-(regression dilution, below); with `ml` it ends on the maximum-likelihood joint fit, both noise
-sources weighted (`ml_joint_scale`).  The start: R_X by aligning the motions' rotation vectors
-(`closed_form_many`, scale-aware translation), which needs no metric translation.
+so the residual of a sample is the camera's own error in the camera's unit, and k enters only
+through the robot's translations, which carry (almost) no noise.  Fitted the other way round
+(s times the camera translations, the residual in metres) the camera's noise sits in the
+regressor and the residual grows with s, and least squares shrinks s towards 0 by the share of
+the camera translations' variance their noise makes up (regression dilution): several per cent
+where the board moves a few centimetres in the camera under millimetres of noise.
+
+1. `_linear_step`: with R_X fixed, `R_X t_C[i] = R_P[i]^T a - b - k R_P[i]^T t_P[i]`
+   (a = k t_W, b = k t_X) is linear least squares in (a, b, k) with the camera's noise in the
+   response only; R_X from the start (the consensus's X, or a closed form that needs no metric
+   translation: `pipeline.solve.robust.closed_form_many` with `scale_free`).
+2. `joint_fit`: Gauss-Newton on (X_k, W_k, k) together, the chain residual of
+   `pipeline.solve.motions.chain_residual_jacobian` with one column more for k (d t_E / d k =
+   R_W^T t_P), unweighted (rotation at the working distance), or weighted by the two-source noise
+   model (`estimate_pose_noise`, `chain_weights`: maximum likelihood, both noise sources), and
+   batched over problems that differ by which samples count (the delete-a-group jackknife of
+   `pipeline.solve.robust.measure_scale`).
+3. `fit_scale`: step 1, then step 2 unweighted, then with `ml` and enough samples weighted, the
+   noise re-estimated on its own residuals once.
 
 Frames and units (docs/conventions.md): P the robot side (T_base_tcp eye-in-hand, T_tcp_base
 eye-to-hand), C = T_cam_board in the file's unit, (n, 4, 4); X, W metres; `s` metres per file
@@ -24,11 +39,10 @@ import numpy as np
 
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
-from pipeline.solve.motions import (ML_MIN_SAMPLES, chain_residual_jacobian, chain_weights,
-                                    estimate_pose_noise, refine_chain, refine_chain_many)
+from pipeline.solve.motions import (ML_MIN_SAMPLES, ML_ROUNDS, chain_residual_jacobian,
+                                    chain_weights, estimate_pose_noise)
 
-ROUNDS = 8
-MAX_DILUTION = 0.2          # beyond this share of noise the scale is not determined anyway
+JOINT_ITERATIONS = 30
 
 
 def scaled(C, s: float) -> np.ndarray:
@@ -38,33 +52,122 @@ def scaled(C, s: float) -> np.ndarray:
     return C
 
 
-def _linear_step(P, C, R_X):
-    """(t_X, t_W, s, std of s) of the linear least squares with R_X fixed."""
-    n = len(P)
-    RP = P[:, :3, :3]
-    M = np.zeros((n, 3, 7))
-    M[:, :, :3] = RP
-    M[:, :, 3:6] = -np.eye(3)
-    M[:, :, 6] = np.einsum("nij,jk,nk->ni", RP, R_X, C[:, :3, 3])
-    rhs = -P[:, :3, 3]
-    M2, r2 = M.reshape(-1, 7), rhs.reshape(-1)
-    x, *_ = np.linalg.lstsq(M2, r2, rcond=None)
-    res = r2 - M2 @ x
-    dof = max(len(r2) - 7, 1)
-    cov = np.linalg.pinv(M2.T @ M2) * float(res @ res) / dof
-    return x[:3], x[3:6], float(x[6]), float(np.sqrt(max(cov[6, 6], 0.0)))
-
-
 # A fitted scale below this is the fit's degenerate end, not a unit: where the robot barely
 # translates (wrist-only motions) X's translation and the scale trade off, and both shrink to 0
 # with the chains still fitting.  (Units a factor 1000 off are the pair check's finding.)
 SCALE_FLOOR = 1e-3
 
 
+def _linear_step(P, C, R_X):
+    """(t_X, t_W, s, std of s) of the linear least squares with R_X fixed (module docstring,
+    step 1): R_X t_C[i] = R_P[i]^T a - b - k R_P[i]^T t_P[i] in the camera's unit."""
+    n = len(P)
+    RPt = np.swapaxes(P[:, :3, :3], 1, 2)
+    M = np.zeros((n, 3, 7))
+    M[:, :, :3] = RPt
+    M[:, :, 3:6] = -np.eye(3)
+    M[:, :, 6] = -np.einsum("nij,nj->ni", RPt, P[:, :3, 3])
+    y = C[:, :3, 3] @ np.asarray(R_X, float).T
+    M2, y2 = M.reshape(-1, 7), y.reshape(-1)
+    x, *_ = np.linalg.lstsq(M2, y2, rcond=None)
+    res = y2 - M2 @ x
+    cov = np.linalg.pinv(M2.T @ M2) * float(res @ res) / max(len(y2) - 7, 1)
+    k = float(x[6])
+    if k == 0.0:
+        return np.zeros(3), np.zeros(3), float("inf"), float("inf")
+    k_std = float(np.sqrt(max(cov[6, 6], 0.0)))
+    return x[3:6] / k, x[:3] / k, 1.0 / k, k_std / k ** 2
+
+
+def joint_fit(P, C, X, W, s, weights=None, mask=None, iterations: int = JOINT_ITERATIONS):
+    """Gauss-Newton on (X, W, s) for B problems at once (module docstring, step 2), each started
+    at its X, W (B, 4, 4) and s (B,), on the samples P, C (n, 4, 4).  `mask` (B, n) bool: the
+    samples each problem counts (None: all).  `weights` (n, 6, 6) or (B, n, 6, 6): the inverse
+    covariances of the residuals [rotation rad, translation in the camera's unit]
+    (`chain_weights` at X_k); None: unweighted, a rotation counted as the displacement it causes
+    at the working distance.
+
+    Returns (X, W, s, std of s, ok), all (B, ...): the standard deviation from the inverse
+    information times the reduced chi-square where above 1 (weighted), or the sandwich
+    covariance with each residual component's variance (rotation, translation) from the
+    residuals (unweighted); ok: finite, s positive."""
+    P, C = np.asarray(P, float), np.asarray(C, float)
+    B, n = len(X), len(P)
+    k = 1.0 / np.asarray(s, float)
+    Xk, Wk = scaled(X, 1.0), scaled(W, 1.0)
+    Xk[:, :3, 3] *= k[:, None]
+    Wk[:, :3, 3] *= k[:, None]
+    m = np.ones((B, n)) if mask is None else np.asarray(mask, float)
+    Cb = np.broadcast_to(C, (B,) + C.shape)
+    L = np.full(B, 1.0) if weights is not None else \
+        np.full(B, max(float(np.median(np.linalg.norm(C[:, :3, 3], axis=-1))), 1e-9))
+    Wt = None if weights is None else np.broadcast_to(np.asarray(weights, float), (B, n, 6, 6))
+    ok = np.ones(B, bool)
+
+    def system(Xk, Wk, k):
+        Pk = np.broadcast_to(P, (B,) + P.shape).copy()
+        Pk[..., :3, 3] *= k[:, None, None]
+        r, J = chain_residual_jacobian(Pk, Cb, Xk, Wk, L)
+        jk = np.zeros(r.shape)
+        jk[..., 3:] = np.einsum("bji,nj->bni", Wk[:, :3, :3], P[:, :3, 3])   # R_W^T t_P
+        Jm = np.concatenate([J, jk[..., None]], axis=-1)                     # (B, n, 6, 13)
+        WJ = Jm if Wt is None else Wt @ Jm
+        H = np.einsum("bn,bnki,bnkj->bij", m, Jm, WJ)
+        g = np.einsum("bn,bnki,bnk->bi", m, WJ, r)
+        return r, Jm, H, g
+
+    for _ in range(iterations):
+        r, Jm, H, g = system(Xk, Wk, k)
+        lam = 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(13)
+        try:
+            delta = -np.linalg.solve(H + lam, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return X, W, np.asarray(s, float), np.full(B, np.inf), np.zeros(B, bool)
+        delta[~np.all(np.isfinite(delta), axis=1)] = 0.0
+        step = se3.se3_exp(delta[:, :12].reshape(B, 2, 6))
+        Xk, Wk, k = Xk @ step[:, 0], Wk @ step[:, 1], k + delta[:, 12]
+        if np.max(np.abs(delta)) < 1e-12:
+            break
+    r, Jm, H, g = system(Xk, Wk, k)
+    dof = np.maximum(6 * m.sum(axis=1) - 13, 1)
+    lam = 1e-15 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(13)
+    try:
+        Hi = np.linalg.inv(H + lam)
+    except np.linalg.LinAlgError:
+        Hi = np.full(H.shape, np.inf)
+    if Wt is not None:
+        chi2 = np.einsum("bn,bnk,bnkl,bnl->b", m, r, Wt, r) / dof
+        var_k = Hi[:, 12, 12] * np.maximum(chi2, 1.0)
+    else:
+        frac = 6 * m.sum(axis=1) / dof
+        v_rot = np.einsum("bn,bnk->b", m, r[..., :3] ** 2) / np.maximum(3 * m.sum(axis=1), 1)
+        v_tr = np.einsum("bn,bnk->b", m, r[..., 3:] ** 2) / np.maximum(3 * m.sum(axis=1), 1)
+        var = np.stack([v_rot] * 3 + [v_tr] * 3, axis=1) * frac[:, None]
+        Bm = np.einsum("bn,bnki,bk,bnkj->bij", m, Jm, var, Jm)
+        var_k = np.einsum("bi,bij,bj->b", Hi[:, 12], Bm, Hi[:, 12])
+    ok = np.isfinite(k) & (k > 0) & np.all(np.isfinite(Xk.reshape(B, -1)), axis=1)
+    k_safe = np.where(ok, k, 1.0)
+    Xk[:, :3, :3] = se3.project_to_so3(Xk[:, :3, :3])
+    Xk[:, :3, 3] /= k_safe[:, None]
+    Wk[:, :3, 3] /= k_safe[:, None]
+    std = np.sqrt(np.maximum(var_k, 0.0)) / k_safe ** 2
+    return Xk, Wk, 1.0 / k_safe, np.where(ok, std, np.inf), ok
+
+
+def camera_unit_noise(P, C, X, W, s: float):
+    """The two-source noise model (pipeline.solve.motions.PoseNoise) of the chains at scale s,
+    its translation in the camera's unit (the unit `joint_fit`'s weights are in)."""
+    k = 1.0 / s
+    return estimate_pose_noise(scaled(P, k), C, scaled(X, k), scaled(W, k))
+
+
 def fit_scale(P, C, X0, ml: bool = False):
-    """Joint least squares of (X, W, s) on the chains P[i] X (s C[i]) = W (module docstring).
+    """The joint fit of (X, W, s) on the chains P[i] X (s C[i]) = W (module docstring, step 3).
     Returns (X, W, s, figures); SolveError where the scale is not above SCALE_FLOOR (the camera
-    or the robot barely translates, or the data do not fit).  `X0` gives the rotation of X (the consensus's answer)."""
+    or the robot barely translates, or the data do not fit).  `X0` gives the rotation of X to
+    start from (the consensus's answer).  With `ml` (and ML_MIN_SAMPLES samples or more) the
+    answer is the maximum-likelihood fit, `figures["noise_model"]` its noise (PoseNoise's
+    figures, translation in the camera's unit) for `joint_fit`'s weights."""
     P = np.asarray(P, float)
     C = np.asarray(C, float)
     R_X = np.asarray(X0, float)[:3, :3]
@@ -74,101 +177,27 @@ def fit_scale(P, C, X0, ml: bool = False):
                          "determine it", {"scale": s, "n_samples": int(len(P))})
     X = se3.make_T(R_X, t_X)
     W = se3.make_T(se3.project_to_so3(np.mean(P[:, :3, :3] @ R_X @ C[:, :3, :3], axis=0)), t_W)
-    for _ in range(ROUNDS):
-        X, W, _ = refine_chain(P, scaled(C, s), X, W)
-        t_X, t_W, s_new, s_std = _linear_step(P, C, X[:3, :3])
-        if not s_new > SCALE_FLOOR:
-            raise SolveError(f"the camera scale came out at {s_new:.3g}: the camera translations "
-                             "do not determine it", {"scale": s_new})
-        done = abs(s_new / s - 1.0) < 1e-10
-        s = s_new
-        if done:
-            break
-    # Errors in the regressor: the camera translations' own noise shrinks a least-squares scale
-    # towards 0 by the share of its column's variance that noise makes up (regression dilution).
-    # Where the residual is that noise, the share is rows * (s_std / s)^2; the scale is divided
-    # by (1 - share) to first order, and half the correction is kept as uncertainty.
-    dilution = min(3 * len(P) * (s_std / s) ** 2, MAX_DILUTION)
-    if dilution > 1e-4:
-        s = s / (1.0 - dilution)
-        s_std = float(np.hypot(s_std, 0.5 * dilution * s))
-    X, W, _ = refine_chain(P, scaled(C, s), X, W)
-    joint = joint_scale_std(P, C, X, W, s)
-    figures = {"scale": s, "scale_std": max(s_std, joint), "scale_std_linear": s_std,
-               "scale_std_joint": joint, "n_samples": int(len(P)),
-               "dilution_correction": float(dilution)}
-    if ml and len(P) >= ML_MIN_SAMPLES:
-        found = ml_joint_scale(P, C, X, W, s * (1.0 - dilution))
-        if found is not None:
-            X, W, s_ml, std_ml, noise = found
-            s = s_ml / (1.0 - dilution)
-            Xn, Wn, ok = refine_chain_many(P[None], scaled(C, s)[None], X, W,
-                                           weights=chain_weights(scaled(C, s), X, noise)[None])
-            if ok[0]:
-                X, W = Xn[0], Wn[0]
-            figures.update(scale=s, scale_std=float(np.hypot(std_ml, 0.5 * dilution * s)),
-                           scale_std_ml=std_ml, fit="maximum likelihood, both noise sources")
+    Xj, Wj, sj, std, ok = joint_fit(P, C, X[None], W[None], np.array([s]))
+    if not (ok[0] and sj[0] > SCALE_FLOOR):
+        raise SolveError(f"the camera scale came out at {sj[0]:.3g}: the camera translations "
+                         "do not determine it", {"scale": float(sj[0]), "n_samples": int(len(P))})
+    X, W, s = Xj[0], Wj[0], float(sj[0])
+    figures = {"scale": s, "scale_std": float(max(std[0], s_std)), "scale_std_linear": s_std,
+               "scale_std_joint": float(std[0]), "n_samples": int(len(P)),
+               "fit": "least squares in the camera's unit"}
+    if not (ml and len(P) >= ML_MIN_SAMPLES):
+        return X, W, s, figures
+    # Maximum likelihood: the noise of both sources from the fit's residuals, the weighted fit,
+    # the noise again from its residuals (ML_ROUNDS in all, as the chain polish does).
+    for _ in range(ML_ROUNDS):
+        noise = camera_unit_noise(P, C, X, W, s)
+        weights = chain_weights(C, scaled(X, 1.0 / s), noise)
+        Xm, Wm, sm, std_m, ok = joint_fit(P, C, X[None], W[None], np.array([s]), weights=weights)
+        if not (ok[0] and sm[0] > SCALE_FLOOR):
+            return X, W, s, figures
+        X, W, s = Xm[0], Wm[0], float(sm[0])
+    figures.update(scale=s, scale_std=float(std_m[0]), scale_std_ml=float(std_m[0]),
+                   fit="maximum likelihood, both noise sources, in the camera's unit",
+                   noise_model=[float(noise.robot_rot_rad), float(noise.camera_rot_rad),
+                                float(noise.trans_m)])
     return X, W, s, figures
-
-
-def ml_joint_scale(P, C, X, W, s: float, iterations: int = 15):
-    """The maximum-likelihood joint fit of (X, W, s): Gauss-Newton on the chain residuals weighted
-    by the two-source noise model (pipeline.solve.motions.estimate_pose_noise, chain_weights,
-    estimated at the start), s entering the translations (d t_E / d s = R of inv(W) P X times
-    t_C).  Returns (X, W, s, std of s from the inverse information times the reduced chi-square
-    where above 1, the noise) or None where it does not converge to a positive scale."""
-    m = len(P)
-    noise = estimate_pose_noise(P, scaled(C, s), X, W)
-    X, W = np.array(X, float), np.array(W, float)
-    for _ in range(iterations):
-        Cs = scaled(C, s)
-        r, J = chain_residual_jacobian(P[None], Cs[None], X[None], W[None], np.ones(1))
-        M = se3.inv(W) @ P @ X
-        js = np.zeros((m, 6, 1))
-        js[:, 3:, 0] = np.einsum("nij,nj->ni", M[:, :3, :3], C[:, :3, 3])
-        Jm = np.concatenate([J[0], js], axis=-1)
-        Wt = chain_weights(Cs, X, noise)
-        WJ = Wt @ Jm
-        H = np.einsum("nki,nkj->ij", Jm, WJ)
-        g = np.einsum("nki,nk->i", WJ, r[0])
-        try:
-            delta = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(13), g)
-        except np.linalg.LinAlgError:
-            return None
-        if not np.all(np.isfinite(delta)):
-            return None
-        step = se3.se3_exp(delta[:12].reshape(2, 6))
-        X, W, s = X @ step[0], W @ step[1], s + float(delta[12])
-        if not s > 0:
-            return None
-        if np.max(np.abs(delta)) < 1e-12:
-            break
-    chi2 = float(np.einsum("nk,nkl,nl->", r[0], Wt, r[0])) / max(6 * m - 13, 1)
-    X[:3, :3] = se3.project_to_so3(X[:3, :3])
-    std = float(np.sqrt(max(np.linalg.inv(H)[12, 12], 0.0) * max(chi2, 1.0)))
-    return X, W, s, std, noise
-
-
-def joint_scale_std(P, C, X, W, s: float) -> float:
-    """The standard deviation of s in the joint least squares over (X, W, s): the chain residual's
-    Jacobian (pipeline.solve.motions.chain_residual_jacobian) with a column for s (by a central
-    difference), and the sandwich covariance A^-1 B A^-1 of that unweighted least squares with
-    each residual component's variance (rotation, translation) from the residuals themselves.
-    The linear step holds R_X fixed; here its error, which trades against s where the camera
-    sees the board from far, counts too."""
-    n = len(P)
-    L = float(max(np.median(np.linalg.norm(C[:, :3, 3], axis=-1)) * s, 1e-3))
-    h = 1e-6 * max(abs(s), 1e-3)
-    r, J = chain_residual_jacobian(P[None], scaled(C, s)[None], X[None], W[None], np.array([L]))
-    rp, _ = chain_residual_jacobian(P[None], scaled(C, s + h)[None], X[None], W[None], np.array([L]))
-    rm, _ = chain_residual_jacobian(P[None], scaled(C, s - h)[None], X[None], W[None], np.array([L]))
-    Jm = np.concatenate([J[0], ((rp[0] - rm[0]) / (2 * h))[..., None]], axis=-1)   # (n, 6, 13)
-    dof = max(6 * n - 13, 1) / (6 * n)
-    var = np.r_[np.full(3, np.mean(r[0, :, :3] ** 2)), np.full(3, np.mean(r[0, :, 3:] ** 2))] / dof
-    A = np.einsum("nki,nkj->ij", Jm, Jm)
-    B = np.einsum("nki,k,nkj->ij", Jm, var, Jm)
-    try:
-        Ai = np.linalg.inv(A + 1e-15 * np.trace(A) * np.eye(13))
-    except np.linalg.LinAlgError:
-        return float("inf")
-    return float(np.sqrt(max((Ai @ B @ Ai)[12, 12], 0.0)))
