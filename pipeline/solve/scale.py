@@ -17,8 +17,9 @@ where the board moves a few centimetres in the camera under millimetres of noise
 
 1. `_linear_step`: with R_X fixed, `R_X t_C[i] = R_P[i]^T a - b - k R_P[i]^T t_P[i]`
    (a = k t_W, b = k t_X) is linear least squares in (a, b, k) with the camera's noise in the
-   response only; R_X from the start (the consensus's X, or a closed form that needs no metric
-   translation: `pipeline.solve.robust.closed_form_many` with `scale_free`).
+   response only; R_X from the start given (the solve's X, or with the scale free the
+   consensus's, whose draws use `pipeline.solve.robust.closed_form_many` with `scale_free`: no
+   metric translation needed).
 2. `joint_fit`: Gauss-Newton on (X_k, W_k, k) together, the chain residual of
    `pipeline.solve.motions.chain_residual_jacobian` with one column more for k (d t_E / d k =
    R_W^T t_P), unweighted (rotation at the working distance), or weighted by the two-source noise
