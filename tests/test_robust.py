@@ -246,3 +246,17 @@ def test_cheirality_stays_decisive_with_a_few_gross_outliers_behind_the_camera()
     assert camera_direction_prior(se3.inv(C))[0] is True
     C[:17, 2, 3] = -np.abs(C[:17, 2, 3])
     assert camera_direction_prior(C)[0] is None
+
+
+def test_a_flipped_setup_is_scored_against_the_truth_not_as_a_placeholder(tmp_path):
+    # Seed 31 (continuous, 20 % outliers, camera file inverted and not stated): the board is off
+    # the camera axis in half the rows, so cheirality cannot decide the direction; the tied
+    # reading is the other setup.  Its answer must be measured against the truth (the sweep
+    # scored a flip as 180 deg / 10 m, a "confident wrong" 7.7x over a stated 1.29 m) and called
+    # unreliable, within the stated figure.
+    from pipeline.bench.sweep import make_sequence, solve_sequence
+    row = solve_sequence(make_sequence(31, tmp_path), bootstrap=20)
+    assert row["exit"] == 0
+    assert row["setup_flipped"] and row["verdict"] == "unreliable"
+    assert row["err_mm"] < 5000 and row["err_mm"] <= row["unc_mm"]
+    assert not row["confident_wrong"]

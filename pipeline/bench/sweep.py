@@ -204,11 +204,14 @@ def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) 
     doc = run.result
     Xe = np.asarray(doc["transform"]["matrix"], float)
     u = doc.get("uncertainty") or {}
+    # A flipped setup is measured against the truth like any answer (its X is the tied reading's
+    # W); it is also wrong outright unless the verdict says the answer cannot be trusted.
     setup_ok = doc.get("setup") == seq.setup
-    err_r = float(se3.rotation_error_deg(seq.X, Xe)) if setup_ok else 180.0
-    err_t = float(se3.translation_error_mm(seq.X, Xe)) if setup_ok else 1e4
+    err_r = float(se3.rotation_error_deg(seq.X, Xe))
+    err_t = float(se3.translation_error_mm(seq.X, Xe))
     ur, ut = u.get("rotation_deg") or 0.0, u.get("translation_mm") or 0.0
-    wrong = err_r > WRONG_FACTOR * ur or err_t > WRONG_FACTOR * ut
+    wrong = (err_r > WRONG_FACTOR * ur or err_t > WRONG_FACTOR * ut
+             or (not setup_ok and doc["verdict"]["level"] != "unreliable"))
     if "true_offset_s" in o and doc.get("time_offset_s") is not None:
         row["offset_err_ms"] = 1000 * abs(doc["time_offset_s"] - o["true_offset_s"])
     cs = (doc.get("diagnostics") or {}).get("camera_scale") or \
@@ -222,7 +225,8 @@ def solve_sequence(seq: Sequence, bootstrap: int = 50, pair_check: bool = True) 
         row["unexplained_ratio"] = float(sysd["unexplained_ratio"])
     return {**row, "exit": 0, "verdict": doc["verdict"]["level"], "setup_found": doc.get("setup"),
             "err_deg": err_r, "err_mm": err_t, "unc_deg": ur, "unc_mm": ut,
-            "confident_wrong": bool(wrong), "n_dropped": int(doc["samples"]["count_dropped"])}
+            "confident_wrong": bool(wrong), "setup_flipped": not setup_ok,
+            "n_dropped": int(doc["samples"]["count_dropped"])}
 
 
 def _inlier_only(seq: Sequence) -> dict:
@@ -302,6 +306,9 @@ def sweep_tables(res: SweepResult):
         ("sequences", len(rows)), ("exit 0", len(ok)),
         ("confident wrong (exit 0, > 5x the stated 95 % uncertainty)", len(cw)),
         ("  of those not flagged unreliable", len(cw_flag)),
+        ("setup flipped (exit 0)", sum(bool(r.get("setup_flipped")) for r in ok)),
+        ("  of those not flagged unreliable",
+         sum(bool(r.get("setup_flipped")) and r["verdict"] != "unreliable" for r in ok)),
         ("refused, exit 2", sum(r["exit"] == 2 for r in rows)),
         ("refused, exit 3", sum(r["exit"] == 3 for r in rows)),
         ("verdict good", sum(r.get("verdict") == "good" for r in ok)),
