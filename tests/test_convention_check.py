@@ -262,6 +262,13 @@ def test_tie_takes_the_default_directions_and_says_so(tmp_path):
     line = rep.describe()
     assert "TIE (1x)" in line and "runner-up costs" not in line      # no wide margin printed
     assert_X(rep, X, "eye-in-hand")
+    assert "other setup" not in rep.ties[0]["text"]      # the setup was stated
+
+
+def test_a_tie_with_the_setup_open_says_the_setup_is_tied_too(tmp_path):
+    X, T, C = _facing_scene(21)
+    rep = run(tmp_path, T, C)
+    assert rep.ties and "the other reading is the other setup" in rep.ties[0]["text"]
 
 
 def test_tie_default_is_wrong_for_an_inverted_file_but_lowers_the_verdict(tmp_path):

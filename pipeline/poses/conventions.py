@@ -741,7 +741,10 @@ def _direction_tie(best, ok, opts: _Options, explicit: set, warnings, ties) -> s
                          + ", camera file T_board_cam); cheirality does not tell the two apart "
                          "(the board in view in both readings, or in neither: a trajectory whose "
                          "origin is not the board, or the target out of view in most rows), so "
-                         "the default camera T_cam_board is taken"})
+                         "the default camera T_cam_board is taken"
+                         + ("" if opts.eye_to_hand is not None else
+                            "; with the setup not stated, the other reading is the other setup "
+                            "(rerun with --setup to decide)")})
     return "default (tie)"
 
 
