@@ -132,6 +132,20 @@ def test_jobs_draw_one_bar_over_the_configs_and_say_each_failure_once(tmp_path):
     assert "5 calibrations, 3 passed, 2 failed" in done.stdout
 
 
+def test_without_bars_each_failure_is_still_said_as_it_ends(tmp_path):
+    """A CI log (stderr not a terminal, --no-progress): no bars, the same failure lines."""
+    folder = _batch_folder(tmp_path)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    done = subprocess.run([sys.executable, "-m", "cli.main", "calibrate", str(folder), "--jobs",
+                           "2", "--no-progress", "--no-report", "-o", str(tmp_path / "o")],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 3, done.stderr
+    assert "5/5" not in done.stderr
+    assert done.stderr.count("handeye: config 4 cell3 (") == 1
+    assert done.stderr.count("handeye: config 5 c4 (") == 1
+    assert done.stderr.count("handeye: config") == 2
+
+
 @pytest.mark.parametrize("text", ["0/2", "3/2", "1", "a/b", "1/0", "-1/2"])
 def test_bad_shard_is_one_input_error(text):
     with pytest.raises(InputError, match="--shard"):

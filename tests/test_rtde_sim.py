@@ -336,3 +336,5 @@ def test_the_command_log_is_closed_on_every_way_out(tmp_path):
         "script port in use": 1}
     assert not [k for k, v in out.items() if v["log_open"]], out
     assert done.stderr.count("rtde_sim: ") == 2 and "Traceback" not in done.stderr
+    assert "RTDE port 127.0.0.26:30004: " in done.stderr          # which port, of the two
+    assert "script port 127.0.0.26:30002: " in done.stderr

@@ -13,7 +13,8 @@ those).  The pose files are written to a folder and solved in this process by
 Per sequence: the exit status the command would give (0, 2 for InputError, 3 for
 SolveError/SyncError), the verdict, the error against the truth, and the stated 95 % uncertainty.
 A *confident wrong answer* is an exit-0 answer more than `WRONG_FACTOR` times its stated
-uncertainty from the truth (rotation or translation; no stated uncertainty counts as zero).  On the
+uncertainty from the truth (rotation or translation; no stated uncertainty counts as zero), or one
+whose setup is the other one and is not called unreliable.  On the
 same paired data (the truth's pairing: index for stations, the true exposure times for streams)
 two baselines: the Kronecker closed form on every sample, and a plain RANSAC (minimal draws, the
 Kronecker solve on the largest set whose AX = XB residuals stay within a fixed 2 deg / 20 mm);

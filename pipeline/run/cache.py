@@ -11,6 +11,7 @@ stage finishes, so a killed run loses at most the stage it was in.  Without a wo
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,10 +146,12 @@ class Progress:
             self._live = False
 
     def say(self, line: str) -> None:
-        """One line on stderr above the bars (a bar redrawn under it, not torn by it); nothing
-        when disabled."""
+        """One line on stderr above the bars (a bar redrawn under it, not torn by it); a plain
+        line on stderr when the bars are off (a CI log shows it as it happens)."""
         if self._p is not None:
             self._p.console.print(line, markup=False, highlight=False, soft_wrap=True)
+        else:
+            print(line, file=sys.stderr, flush=True)
 
     def task(self, description: str, total: int) -> Callable[[], None]:
         if self._p is None:
