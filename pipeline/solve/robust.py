@@ -550,10 +550,11 @@ def measure_scale(P, C, X, W, *, board: bool, mode: str = "measured", labels=Non
     std = float(fig["scale_std"])
     noise = PoseNoise(*fig["noise_model"]) if fig.get("noise_model") else None
     # The groups' spread of the scale: the same fit (its weights) without each group in turn.
-    # Below the workspace groups' 20 samples, each sample is its own group (the delete-one
-    # jackknife): no smooth error shows in it, but a few samples that pull the scale do.
-    group_std = _scale_spread(P, C, Xs, Ws, s, np.arange(len(P)) if labels is None else labels,
-                              None if noise is None else chain_weights(C, scaled(Xs, 1 / s), noise))
+    # Below the workspace groups' 20 samples there is none: a delete-one jackknife of a few
+    # samples is too noisy a figure to take the larger of (it doubled the stated scale figure of
+    # exact 10-view captures and kept them from a good verdict).
+    group_std = None if labels is None else _scale_spread(
+        P, C, Xs, Ws, s, labels, None if noise is None else chain_weights(C, scaled(Xs, 1 / s), noise))
     if group_std is not None:
         std = max(std, group_std)
     half = Z95 * std
