@@ -19,9 +19,11 @@ from pipeline.core import se3
 from pipeline.core.errors import InputError, SolveError
 
 MEAN_VARIANTS = ("second-order", "first-order", "exact-log")
-# Samples per block of the one-pass sums: a block's per-sample temporaries (some twenty rows of
-# it) stay in the L2 cache, instead of each streaming the whole set through memory.
-BLOCK = 4096
+# Samples per block of the one-pass sums.  A block bounds the temporaries (some twenty rows of it,
+# instead of each streaming the whole set through memory); below about ten thousand samples the
+# per-call cost of the block's thirty-odd numpy operations outweighs what smaller rows save in
+# cache, so a 10,000-motion solve takes its logs in one block and longer stacks in few.
+BLOCK = 16384
 
 
 def as_stack(T, name: str, finite: bool = True) -> np.ndarray:
