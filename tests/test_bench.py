@@ -271,8 +271,12 @@ def test_speed_core(tmp_path):
         assert math.isfinite(t["measured"]) and t["measured"] > 0
         assert t["passed"] == (t["measured"] >= t["limit"] if "least" in t["unit"]
                                else t["measured"] <= t["limit"])
+    # The ratio is judged in CPU time; its wall-time figure is printed beside, not judged.
+    ratio = res.targets[1]
+    assert "CPU" in ratio["unit"] and "wall time" in ratio["note"]
     text = "\n".join(t.plain() for t in speed_tables(res))
     assert "capped at n=50" in text and ("PASS" in text or "FAIL" in text)
+    assert ratio["note"] in text
     write_speed(res, tmp_path)
     assert _csv_header(tmp_path / "speed.csv") == list(CSV_COLUMNS)
     assert _csv_header(tmp_path / "speed_targets.csv") == list(TARGET_COLUMNS)

@@ -3,12 +3,15 @@
 Wall time by `time.perf_counter`, median of `repeats` timed calls after `warmup` untimed ones, on the
 paper's data (pipeline.bench.data, normal). Slow methods can be capped at a smaller n (the cap is
 printed; OpenCV's methods by default, as they build absolute poses per motion). Ratios are measured
-side by side in the same process, so a loaded machine slows both sides alike.
+side by side in the same process, the targets' in CPU time: a loaded machine's waits for a core
+fall unevenly on a long and a short call, so wall-time ratios move with the load.
 
 Targets (issue 2), checked and printed PASS/FAIL with the measured figure:
   new-mean solve of 100,000 motions within 150 ms;
-  at 10,000 motions the new-mean solve at least 5x faster than the converged Batch solve;
-  `new_mean` alone on 100,000 poses within 20 ms.
+  at 10,000 motions the new-mean solve at least 5x faster than the converged Batch solve, in CPU
+  time (the wall-time ratio, printed beside, grows with the machine's load);
+  `new_mean` alone on 100,000 poses within 20 ms;
+  the new mean's means and logs of A and B within 10x one read pass over them (CPU time).
 """
 
 from __future__ import annotations
@@ -203,17 +206,29 @@ def check_targets(cfg: SpeedConfig, solve: SolveFn, means: dict) -> list[dict]:
     out.append(dict(target=f"new-mean solve, {n_big:,} motions", measured=ms, limit=150.0,
                     unit="ms", passed=bool(ms <= 150.0)))
     d_ratio = _data(n_ratio, cfg.seed)
-    # Interleaved calls, so a load change on the shared machine hits both sides of the ratio.
-    tn, tb = [], []
+    # Interleaved calls, so a load change on the shared machine hits both sides of the ratio, and
+    # CPU time of this process as in stats_over_read: the waits for a core fall far more often on
+    # the long Batch call than on the short new-mean one, so the wall ratio grows with the load
+    # and would pass on a busy machine what fails on an idle one (it is printed beside).
+    cpu_n, cpu_b, wall_n, wall_b = [], [], [], []
     for k in range(reps + 1):
+        c0 = time.process_time()
         a = call_solver(solve, "new-mean:second-order", d_ratio.A, d_ratio.B)[1]
+        c1 = time.process_time()
         b = call_solver(solve, "batch", d_ratio.A, d_ratio.B)[1]
+        c2 = time.process_time()
         if k:                                  # the first round is the warm-up
-            tn.append(a)
-            tb.append(b)
-    ratio = float(np.median(tb) / np.median(tn))
+            cpu_n.append(c1 - c0)
+            cpu_b.append(c2 - c1)
+            wall_n.append(a)
+            wall_b.append(b)
+    ratio = float(np.median(cpu_b) / np.median(cpu_n))
+    wall = float(np.median(wall_b) / np.median(wall_n))
     out.append(dict(target=f"batch / new-mean solve time, {n_ratio:,} motions", measured=ratio,
-                    limit=5.0, unit="x (at least)", passed=bool(ratio >= 5.0)))
+                    limit=5.0, unit="x (at least; CPU time)", passed=bool(ratio >= 5.0),
+                    note=f"batch / new-mean at {n_ratio:,} motions in wall time: {fmt(wall)}x "
+                         f"(medians {fmt(float(np.median(wall_b)))} / "
+                         f"{fmt(float(np.median(wall_n)))} ms; it grows with the load)"))
     tm = _time_fn(lambda: means["new_mean"](d_big.B, variant="second-order"), reps, 1)
     ms = float(np.median(tm))
     out.append(dict(target=f"new_mean alone, {n_big:,} poses", measured=ms, limit=20.0,
@@ -295,6 +310,7 @@ def speed_tables(res: SpeedResult) -> list[Table]:
                                                                         "limit", "result"),
                rows=trows, notes=(f"wall time on a shared machine: {res.load[0]} at the start, "
                                   f"{res.load[1]} at the end of the run",)
+               + tuple(t["note"] for t in res.targets if t.get("note"))
                + (() if cfg.target_sizes == (100_000, 10_000) else
                   ("target sizes differ from the issue's (100,000 / 10,000): a harness check only",)))
     return [t1, t2, t3]
