@@ -236,11 +236,12 @@ def _stack_samples(T):
     return rows @ _TRACE, rows
 
 
-def _axis(R):
-    """Unit rotation axis (zero vector for the identity) and angle (deg) of one rotation."""
+def _axes(R):
+    """Unit rotation axes (zero vectors for the identity) and angles (deg, a list) of rotations
+    (k, 3, 3), from one so3_log call (most of its cost is per call, not per rotation)."""
     w = se3.so3_log(R)
-    theta = float(np.linalg.norm(w))
-    return (w / theta if theta > 0 else w), math.degrees(theta)
+    theta = np.linalg.norm(w, axis=1)
+    return w / np.where(theta > 0, theta, 1.0)[:, None], np.degrees(theta).tolist()
 
 
 def _norm(v) -> float:
@@ -365,8 +366,7 @@ def _guarded_candidate(A, B, M_A, M_B, S_A, S_B, Q_A, Q_B, tx, paired, guard_rat
     unless the guard's consistency cost says another is `guard_ratio` times better.
     -> (X, figures of the choice)."""
     R_MA, R_MB = M_A[:3, :3], M_B[:3, :3]
-    n_A, ang_A = _axis(R_MA)
-    n_B, ang_B = _axis(R_MB)
+    (n_A, n_B), (ang_A, ang_B) = _axes(np.stack([R_MA, R_MB]))
     sdet = 1.0 if np.linalg.det(Q_A) * np.linalg.det(Q_B) >= 0 else -1.0
     # All four candidates at once: R_k = Q_A D_k Q_B^T, their translations, residuals and costs.
     Rs = (Q_A * (_FLIPS * sdet)[:, None, :]) @ Q_B.T
@@ -509,8 +509,8 @@ def _pair_angle_ratio(a, b) -> float:
     c (a monotone function of the angle, invariant under conjugation by X) of equally strided
     samples of A and B (_stack_samples: at most PAIR_SAMPLE, plenty for a median): about 0 for
     corresponding motions (noise only), about 1 for unrelated (shuffled, misaligned) ones."""
-    d_pair = np.median(np.abs(a - b))
-    d_shift = np.median(np.abs(a - np.roll(b, len(b) // 2)))
+    # Both medians from one call (its cost is per call at these sizes).
+    d_pair, d_shift = np.median(np.abs(a - np.stack([b, np.roll(b, len(b) // 2)])), axis=1)
     if d_shift < 1e-12:   # every motion turns by the same angle: the test cannot tell, trust the order
         return 0.0
     return float(d_pair / d_shift)
