@@ -596,17 +596,23 @@ def measure_scale(P, C, X, W, *, board: bool, mode: str = "measured", labels=Non
     # What the scale can move X by: at the fitted scale its 1-sigma; kept at 1, also the distance
     # to the answer at the fitted scale -- both by one estimator (the chain polish, weighted by
     # the noise model where there are samples enough), so only the scale differs between them.
+    figures["deviation_term"] = (_scale_deviation(P, C, Xs, Ws, s, std, apply, noise)
+                                 if mode == "measured" else None)
+    return X_out, W_out, figures
+
+
+def _scale_deviation(P, C, Xs, Ws, s, std, applied: bool, noise) -> list:
+    """The 6-vector [rot_deg, trans_mm] X could be off by through the scale: at the fitted scale
+    s its 1-sigma (X at s + std against X at s); kept at 1, also the distance to the answer at
+    s.  `noise`: the fit's PoseNoise (translations in the camera's unit) or None."""
     metric_noise = None if noise is None else PoseNoise(noise.robot_rot_rad, noise.camera_rot_rad,
                                                         noise.trans_m * s)
-    figures["deviation_term"] = None
-    if mode == "measured":
-        at = _answers_at_scales(P, C, Xs, Ws, (s, s + std) if apply else (s, s + std, 1.0),
-                                metric_noise)
-        dev = _deviation6(at[0], at[1])
-        if not apply:
-            dev = np.sqrt(dev ** 2 + _deviation6(at[2], at[0]) ** 2)
-        figures["deviation_term"] = [float(v) for v in dev]
-    return X_out, W_out, figures
+    at = _answers_at_scales(P, C, Xs, Ws, (s, s + std) if applied else (s, s + std, 1.0),
+                            metric_noise)
+    dev = _deviation6(at[0], at[1])
+    if not applied:
+        dev = np.sqrt(dev ** 2 + _deviation6(at[2], at[0]) ** 2)
+    return [float(v) for v in dev]
 
 
 def _answers_at_scales(P, C, X0, W0, scales, noise):

@@ -91,7 +91,10 @@ def joint_fit(P, C, X, W, s, weights=None, mask=None, iterations: int = JOINT_IT
     Returns (X, W, s, std of s, ok), all (B, ...): the standard deviation from the inverse
     information times the reduced chi-square where above 1 (weighted), or the sandwich
     covariance with each residual component's variance (rotation, translation) from the
-    residuals (unweighted); ok: finite, s positive."""
+    residuals (unweighted); ok: finite, s positive.
+
+    Long because the batched steps, their Jacobian in k and the covariance share one set of
+    stacked residuals: split, each part would rebuild them for all B problems."""
     P, C = np.asarray(P, float), np.asarray(C, float)
     B, n = len(X), len(P)
     k = 1.0 / np.asarray(s, float)
