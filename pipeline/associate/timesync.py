@@ -170,15 +170,37 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
 
     Angles are invariant under conjugation by X and under inversion of the robot poses, so neither X
     nor the setup enters.  `keep` (m,) bool: the camera samples to use (`screen_gross`).
-    Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid, then
-    soft-L1 least squares (scipy's least_squares) between the best grid point's neighbours.
-    `table`: the robot stream's `PoseTable`, where the caller has it (built here otherwise).  `grid_pairs`: the grid's cost on
-    at most that many pairs, evenly spread over the recording (a coarse search whose cost does not
-    grow with the recording); the costs at the best grid point and its neighbours, and the least
-    squares, on all of them.
+    Minimises sum_k (angle(A_k(offset)) - angle(B_k))^2 over offset in centre +- window: grid
+    (`angle_grid`), then soft-L1 least squares (scipy's least_squares) between the best grid
+    point's neighbours.  `table`, `grid_pairs`: as in `angle_grid`.
     """
     from scipy.optimize import least_squares   # heavy: only runs paired by time reach it
 
+    gr = angle_grid(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s, window_s, lags_s,
+                    grid_step_s, keep, table, grid_pairs)
+    grid, g, residual = gr["grid_s"], gr["best"], gr["residual"]
+    lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, len(grid) - 1)]
+    x0 = np.clip(grid[g], lo + 1e-9, hi - 1e-9) if hi > lo else grid[g]
+    sigma = robust_sigma(residual(grid[g]), 1e-6)
+    o = least_squares(lambda x: residual(x) / sigma, [x0],
+                      bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
+                      x_scale=[1e-3], method="trf", loss="soft_l1", f_scale=3.0).x
+    r = residual(o)
+    return dict(offset_s=float(o[0]), rms_angle_deg=float(np.degrees(np.sqrt(np.mean(r ** 2)))),
+                n_pairs=gr["n_pairs"], grid_s=grid, cost=gr["cost"],
+                median_pair_angle_deg=gr["median_pair_angle_deg"])
+
+
+def angle_grid(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: float,
+               window_s: float = 0.05, lags_s=(0.5, 1.0), grid_step_s: float = 0.002, keep=None,
+               table: PoseTable | None = None, grid_pairs: int | None = None) -> dict:
+    """`angle_lsq_offset`'s grid: the robust cost (median |angle residual|) of the camera lag
+    pairs at offsets `centre_s +- window_s` every `grid_step_s`.  -> {grid_s, cost, best (index
+    of the least cost), residual (the residuals at one offset, all pairs), n_pairs,
+    median_pair_angle_deg}.  `table`: the robot stream's `PoseTable`, where the caller has it
+    (built here otherwise).  `grid_pairs`: the cost on at most that many pairs, evenly spread over
+    the recording (a coarse search whose cost does not grow with the recording); the costs at the
+    best grid point and its neighbours on all of them."""
     cam_t_s = np.asarray(cam_t_s, float)
     robot_t_s = np.asarray(robot_t_s, float)
     mask = window_mask(cam_t_s, robot_t_s, centre_s - window_s, centre_s + window_s)
@@ -192,9 +214,7 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
     if table is None:
         table = PoseTable(T_base_tcp, robot_t_s)
     residual = _AngleResiduals(table, cam_t_s, pairs, ang_B)
-
-    # Grid on a robust cost (median absolute residual: outlier poses must not pick the minimum),
-    # then a soft-L1 Gauss-Newton step scaled by the residuals' robust spread.
+    # A robust cost (median absolute residual): outlier poses must not pick the minimum.
     grid = np.arange(centre_s - window_s, centre_s + window_s + 0.5 * grid_step_s, grid_step_s)
     if grid_pairs is not None and len(pairs) > grid_pairs:
         sub = np.linspace(0, len(pairs) - 1, grid_pairs).round().astype(int)
@@ -206,15 +226,7 @@ def angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: floa
     else:
         cost = residual.median_abs(grid)
         g = int(np.argmin(cost))
-    lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, len(grid) - 1)]
-    x0 = np.clip(grid[g], lo + 1e-9, hi - 1e-9) if hi > lo else grid[g]
-    sigma = robust_sigma(residual(grid[g]), 1e-6)
-    o = least_squares(lambda x: residual(x) / sigma, [x0],
-                      bounds=([lo], [hi]) if hi > lo else (-np.inf, np.inf),
-                      x_scale=[1e-3], method="trf", loss="soft_l1", f_scale=3.0).x
-    r = residual(o)
-    return dict(offset_s=float(o[0]), rms_angle_deg=float(np.degrees(np.sqrt(np.mean(r ** 2)))),
-                n_pairs=int(len(pairs)), grid_s=grid, cost=cost,
+    return dict(grid_s=grid, cost=cost, best=g, residual=residual, n_pairs=int(len(pairs)),
                 median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
 
 
@@ -481,11 +493,12 @@ def _angle_cost_elsewhere(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, lo_s, hi_
                           refine_window_s, table=None):
     """The offset of the least angle cost over the whole search window (5 ms grid, the screened
     samples), where it lies outside the local search and costs under ELSEWHERE_FACTOR times
-    the local minimum; else None.  One more grid, no loop."""
+    the local minimum; else None.  One more grid (only the grid: its least squares would be
+    discarded), no loop."""
     try:
-        full = angle_lsq_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, 0.5 * (lo_s + hi_s),
-                                0.5 * (hi_s - lo_s), lags_s, grid_step_s=0.005, keep=keep,
-                                table=table, grid_pairs=ELSEWHERE_GRID_PAIRS)
+        full = angle_grid(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, 0.5 * (lo_s + hi_s),
+                          0.5 * (hi_s - lo_s), lags_s, grid_step_s=0.005, keep=keep,
+                          table=table, grid_pairs=ELSEWHERE_GRID_PAIRS)
     except SyncError:
         return None             # too few pairs stay inside the log for every offset
     g = int(np.argmin(full["cost"]))

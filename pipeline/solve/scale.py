@@ -113,7 +113,9 @@ def joint_fit(P, C, X, W, s, weights=None, mask=None, iterations: int = JOINT_IT
         jk[..., 3:] = np.einsum("bji,nj->bni", Wk[:, :3, :3], P[:, :3, 3])   # R_W^T t_P
         Jm = np.concatenate([J, jk[..., None]], axis=-1)                     # (B, n, 6, 13)
         WJ = Jm if Wt is None else Wt @ Jm
-        H = np.einsum("bn,bnki,bnkj->bij", m, Jm, WJ)
+        # H as one matrix product per problem: the three-operand einsum does not reach BLAS and
+        # took 4x as long on the jackknife's problems (8 x 500 samples).
+        H = np.swapaxes((Jm * m[..., None, None]).reshape(B, -1, 13), 1, 2) @ WJ.reshape(B, -1, 13)
         g = np.einsum("bn,bnki,bnk->bi", m, WJ, r)
         return r, Jm, H, g
 
@@ -144,7 +146,8 @@ def joint_fit(P, C, X, W, s, weights=None, mask=None, iterations: int = JOINT_IT
         v_rot = np.einsum("bn,bnk->b", m, r[..., :3] ** 2) / np.maximum(3 * m.sum(axis=1), 1)
         v_tr = np.einsum("bn,bnk->b", m, r[..., 3:] ** 2) / np.maximum(3 * m.sum(axis=1), 1)
         var = np.stack([v_rot] * 3 + [v_tr] * 3, axis=1) * frac[:, None]
-        Bm = np.einsum("bn,bnki,bk,bnkj->bij", m, Jm, var, Jm)
+        mJ = Jm * m[..., None, None]
+        Bm = np.swapaxes(mJ.reshape(B, -1, 13), 1, 2) @ (Jm * var[:, None, :, None]).reshape(B, -1, 13)
         var_k = np.einsum("bi,bij,bj->b", Hi[:, 12], Bm, Hi[:, 12])
     ok = np.isfinite(k) & (k > 0) & np.all(np.isfinite(Xk.reshape(B, -1)), axis=1)
     k_safe = np.where(ok, k, 1.0)
