@@ -40,7 +40,6 @@ Pure core: no I/O.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +57,11 @@ SHIFT_RATIO = 3.0           # a shifted pairing fitting this much better refuses
 UNITS_RATIO = 10.0          # robot / camera screw-pitch scale outside [1/10, 10]: units differ
 PITCH_MIN_ANGLE_DEG = 10.0  # motions turning less have too uncertain an axis for the pitch
 NULL_PERMUTATIONS = 8
+# The random re-pairings' figure on at most this many of the given pairing's motions, evenly
+# spread: a median of random-pairing disagreements (degrees where the given pairing's are
+# hundredths), against which the given one must be 2x better; all 20000 of a stream's cost
+# 8x the given pairing's own check.
+NULL_MAX_PAIRS = 5000
 FIRST_QUANTILE = 0.3        # the first pass's per-sample quantile
 MIN_SCALE_RAD = np.radians(0.005)   # noise-free data: scale floors, so exact pairs are not z=inf
 MIN_SCALE_M = 5e-5
@@ -282,10 +286,14 @@ class _Slots:
 
 
 def _masked_medians(V, mask) -> np.ndarray:
-    """Per row of V (K, m), the median of its values where `mask`; NaN for a row without any."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)         # a row without any: NaN
-        return np.nanmedian(np.where(mask, V, np.nan), axis=1)
+    """Per row of V (K, m), the median of its non-NaN values where `mask`; NaN for a row without
+    any (np.nanmedian's figures; row by row, it copied and scanned each row twice more)."""
+    out = np.full(len(V), np.nan)
+    for k, (v, keep) in enumerate(zip(V, np.broadcast_to(mask, V.shape))):
+        v = v[keep & ~np.isnan(v)]
+        if v.size:
+            out[k] = np.median(v)
+    return out
 
 
 def _robust_cores(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> list:
@@ -332,13 +340,19 @@ def _robust_cores(d_ang, d_pitch, pairs, n, suspect_z, iterations: int = 3) -> l
 
 def _given_and_null(inv: _Invariants, inv_A, d_ang, d_pitch, pairs, n, rng, n_null, suspect_z):
     """Steps 1 and 2: (the given pairing's _Core, the core angle figure under random re-pairings:
-    the median over `n_null` of them), their cores found in one batched pass."""
-    diffs = [(d_ang, d_pitch)] + [_diffs(inv_A, inv.camera(pairs, rng.permutation(n)))[:2]
-                                  for _ in range(n_null)]
+    the median over `n_null` of them, each on at most NULL_MAX_PAIRS of the pairs, evenly
+    spread), the random ones' cores found in one batched pass."""
+    given = _robust_cores(d_ang[None], d_pitch[None], pairs, n, suspect_z)[0]
+    if n_null < 1:
+        return given, float("nan")
+    sub = np.arange(len(pairs))
+    if len(pairs) > NULL_MAX_PAIRS:
+        sub = np.unique(np.linspace(0, len(pairs) - 1, NULL_MAX_PAIRS).round().astype(int))
+    p_null, A_null = pairs[sub], (inv_A[0][sub], inv_A[1][sub])
+    diffs = [_diffs(A_null, inv.camera(p_null, rng.permutation(n)))[:2] for _ in range(n_null)]
     cores = _robust_cores(np.array([d[0] for d in diffs]), np.array([d[1] for d in diffs]),
-                          pairs, n, suspect_z)
-    null = np.median([c.angle_stat for c in cores[1:]]) if n_null >= 1 else float("nan")
-    return cores[0], null
+                          p_null, n, suspect_z)
+    return given, float(np.median([c.angle_stat for c in cores]))
 
 
 def _best_shift(inv: _Invariants, given_stat, rng, suspect_z):
