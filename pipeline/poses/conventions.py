@@ -214,7 +214,7 @@ class _RobotSide:
     (the least-squares t_X of (I - R_A) t = t_A - R t_B is linear in its right-hand side:
     t = t1 - t2 with t1 from t_A alone): `L_pinv` the pseudo-inverse of the stacked I - R_A,
     `a` the residual's robot part, `U` the board position's robot part (centred), `msq_tA` the
-    mean square robot motion translation."""
+    mean square robot motion translation, `qA` the motions' rotations as quaternions."""
 
     P: np.ndarray
     use: np.ndarray
@@ -225,6 +225,7 @@ class _RobotSide:
     U: np.ndarray
     msq_tA: float
     axis_scatter: dict
+    qA: np.ndarray
 
     @property
     def RA(self) -> np.ndarray:
@@ -251,20 +252,22 @@ class _RobotSide:
         t1 = L_pinv @ tA.reshape(-1)
         U = P[:, :3, :3] @ t1 + P[:, :3, 3]
         return cls(P, use, A, ang, L_pinv, tA + RA @ t1 - t1, U - U.mean(axis=0),
-                   float(np.mean(np.sum(tA ** 2, 1))), rotation_axis_scatter(A))
+                   float(np.mean(np.sum(tA ** 2, 1))), rotation_axis_scatter(A),
+                   se3.quat_xyzw_from_so3(RA))
 
 
 def _camera_side(F, inverse: bool, pairs):
-    """(C, its motions B over the scoring pairs)."""
+    """(C, its motions B over the scoring pairs, their rotations as quaternions)."""
     C = se3.inv(F) if inverse else F
-    return C, camera_motions(C, pairs)
+    B = camera_motions(C, pairs)
+    return C, B, se3.quat_xyzw_from_so3(B[:, :3, :3])
 
 
 def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
             scale_free: bool = False) -> list:
     """Scale-free consistency figures of the interpretations of one robot side P with each camera
-    side (C, B) of `cameras`, one dict each (the figures of the ones X is found for computed
-    together).
+    side (C, B, B's rotations as quaternions) of `cameras`, one dict each (the figures of the
+    ones X is found for computed together).
 
     Rotation: median AX=XB rotation residual and median spread of the board's world orientation,
     each divided by the median robot motion angle (radians read as degrees shrink every rotation,
@@ -277,7 +280,7 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
     figs, solved = [None] * len(cameras), []
     # The robot motions' axis figures once for every camera side (the default solver's check).
     kw = {"axis_scatter": robot.axis_scatter} if solver is _default_solver else {}
-    for k, (C, B) in enumerate(cameras):
+    for k, (C, B, _) in enumerate(cameras):
         try:
             solved.append((k, solver(robot.A, B[robot.use], method, **kw)))
         except HandEyeError as exc:
@@ -293,9 +296,9 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
     R = np.array([X[:3, :3] for _, X in solved])                          # (K, 3, 3)
     C = np.array([cameras[k][0] for k in idx])                            # (K, n, 4, 4)
     B = np.array([cameras[k][1][robot.use] for k in idx])                 # (K, m, 4, 4)
-    RA, RB, PR = robot.RA[None], B[..., :3, :3], robot.P[None, :, :3, :3]
-    Rk = R[:, None]
-    rot = np.degrees(se3.rotation_angle_rad(np.swapaxes(RA @ Rk, -1, -2) @ (Rk @ RB)))
+    qB = np.array([cameras[k][2][robot.use] for k in idx])                # (K, m, 4)
+    PR, Rk = robot.P[None, :, :3, :3], R[:, None]
+    rot = np.degrees(_residual_angles(robot.qA, qB, R))
     W = PR @ Rk @ C[..., :3, :3]
     Wm = se3.project_to_so3(W.sum(axis=1))
     brot = np.degrees(se3.rotation_angle_rad(np.swapaxes(Wm, -1, -2)[:, None] @ W))
@@ -308,6 +311,19 @@ def _scores(robot: _RobotSide, cameras: list, solver, method, unit_factors,
         f["units"] = units[j]
         figs[k] = f
     return figs
+
+
+def _residual_angles(qA, qB, R):
+    """(K, m) angles (rad) of the AX = XB rotation residuals R_A R_X R_B^T R_X^T of motions with
+    unit quaternions qA (m, 4) and qB (K, m, 4) [qx, qy, qz, qw] under K rotations R (K, 3, 3) of
+    X: the angle between R_X^T R_A R_X (qA's vector part turned by R_X^T) and R_B, 2 atan2(|v|,
+    |w|) of their relative quaternion (exact near 0).  A quarter of the arithmetic of the three
+    stacked matrix products it replaces, on each interpretation's 1500 motions."""
+    wA, vA = qA[:, 3], qA[:, :3] @ R                       # (m,), (K, m, 3): R_X^T v_A
+    wB, vB = qB[..., 3], qB[..., :3]
+    w = wB * wA + np.einsum("kmi,kmi->km", vB, vA)
+    v = wB[..., None] * vA - wA[:, None] * vB - np.cross(vB, vA)
+    return 2.0 * np.arctan2(np.linalg.norm(v, axis=-1), np.abs(w))
 
 
 def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) -> list:
@@ -538,7 +554,7 @@ def _chain_cheirality(row: Candidate, robot_forms, camera_forms, pairs, solver, 
     keep = np.ones(len(F), bool)
     try:
         robot = _RobotSide.of(robot_forms[row.robot_rotation], row.robot_side_inverse, pairs)
-        C, B = _camera_side(F, row.camera_inverted, pairs)
+        C, B, _ = _camera_side(F, row.camera_inverted, pairs)
         X = solver(robot.A, B[robot.use], method)
         W = robot.P @ X @ C
         Wm = se3.project_to_so3(W[:, :3, :3].sum(axis=0))
