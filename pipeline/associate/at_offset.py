@@ -83,8 +83,12 @@ def motion_residuals(X: np.ndarray, A: np.ndarray, B: np.ndarray):
     `R_A t_X + t_A - R_X t_B - t_X` (m), each (k, 3)."""
     RX, tX = X[:3, :3], X[:3, 3]
     RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, :3], B[:, :3, 3]
-    rot = se3.so3_log(RA @ RX @ np.swapaxes(RB, -1, -2) @ RX.T)
-    trans = RA @ tX + tA - tB @ RX.T - tX
+    k = len(RA)
+    # The products with R_X as single (3k, 3) @ (3, 3) matrix products: a stack times one matrix
+    # broadcasts to k small products, twice as slow on a fit's thousand motions per evaluation.
+    Q = np.swapaxes((RB.reshape(-1, 3) @ RX.T).reshape(k, 3, 3), -1, -2)     # R_X R_B^T
+    rot = se3.so3_log(RA @ (Q.reshape(-1, 3) @ RX.T).reshape(k, 3, 3))
+    trans = (RA.reshape(-1, 3) @ tX).reshape(k, 3) + tA - tB @ RX.T - tX
     return rot, trans
 
 
