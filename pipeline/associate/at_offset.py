@@ -295,20 +295,23 @@ class LagProblem:
 
 def solve_at_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, offset_s: float,
                     setup: Setup = Setup.EYE_IN_HAND, lags_s=(0.5, 1.0), method: str = "lsq",
-                    robot_smooth_s: float = 0.01):
+                    robot_smooth_s: float = 0.01, table: PoseTable | None = None):
     """Hand-eye X from camera lag pairs with the robot sampled at camera stamps + `offset_s`.
 
     `method` is "lsq" (Kronecker start, then the same robust least squares over X as
     `estimate_offset` uses, with the offset held fixed) or any `pipeline.solve.METHODS` name.
-    `robot_smooth_s` as in `estimate_offset`.  Returns `(X, pairs)`.  "Paired with the true
-    offset" comparisons call this with the truth.
+    `robot_smooth_s` as in `estimate_offset`.  `table`: the `PoseTable` of `T_base_tcp` as given,
+    where the caller has it (only with `robot_smooth_s` 0: the poses are then used as given).
+    Returns `(X, pairs)`.  "Paired with the true offset" comparisons call this with the truth.
     """
+    if table is not None and robot_smooth_s > 0:
+        raise ValueError("a PoseTable is of the poses as given: pass robot_smooth_s=0 with it")
     robot_t_s = np.asarray(robot_t_s, float)
     T_base_tcp = smooth_poses(np.asarray(T_base_tcp, float), robot_t_s, robot_smooth_s)
     T_cam_board = np.asarray(T_cam_board, float)
     cam_t_s = np.asarray(cam_t_s, float)
     prob = LagProblem(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup, lags_s, offset_s,
-                      offset_s)
+                      offset_s, table=table)
     if method == "lsq":
         X0, ok = prob.kronecker(offset_s)
         X, _, _, _ = prob.fit(X0, offset_s, free_offset=False, inliers=ok)

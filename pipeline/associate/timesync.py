@@ -607,7 +607,8 @@ def estimate_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s,
     if cross_check:
         lo_s, hi_s = coarse["search_s"]
         diag.update(_new_mean_cross_check(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup,
-                                          lags_s, 0.5 * (lo_s + hi_s), fit.offset_s, fit.X))
+                                          lags_s, 0.5 * (lo_s + hi_s), fit.offset_s, fit.X,
+                                          table))
     diag["observability"] = observability(fit.A)
     refined, std, ci = fit.offset_s, spread["std_s"], spread["ci_s"]
     return OffsetEstimate(offset_s=float(refined), ci_s=(float(ci[0]), float(ci[1])),
@@ -724,18 +725,17 @@ def robot_at_rest(T_base_tcp, robot_t_s, t_s, max_linear_m_s: float = 0.005,
 
 
 def _new_mean_cross_check(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, setup, lags_s, prior_s,
-                          refined_s,
-                          X_ref) -> dict:
+                          refined_s, X_ref, table=None) -> dict:
     """Correspondence-free new-mean X from lag-pair motion sets; its distance to the refined X.
 
     At the prior offset (the centre of the search window) it is independent of the estimate; at the
-    refined offset it checks the joint solution's X.
+    refined offset it checks the joint solution's X.  `table`: the PoseTable of T_base_tcp.
     """
     out = {}
     for key, o in (("prior", prior_s), ("refined", refined_s)):
         try:
             X_nm, _ = solve_at_offset(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, o, setup, lags_s,
-                                      method="new-mean", robot_smooth_s=0.0)
+                                      method="new-mean", robot_smooth_s=0.0, table=table)
             out[f"new_mean_{key}_rot_deg"] = _angle_between_deg(X_nm, X_ref)
             out[f"new_mean_{key}_trans_mm"] = float(se3.translation_error_mm(X_nm, X_ref))
         except Exception as exc:  # noqa: BLE001 - a cross-check reports, it never blocks

@@ -269,13 +269,22 @@ def write_result(path: str | os.PathLike, solution, **context) -> Path:
     The whole document is serialised before the file is opened, so a failure while building it
     leaves the previous file (or no file) untouched.  Returns the path written.
     """
+    path = Path(path)
+    write_result_document(path, solution, **context)
+    return path
+
+
+def write_result_document(path: str | os.PathLike, solution, **context) -> dict:
+    """`write_result`, returning the document as written: what `read_result` reads back from
+    the file (plain data round-trip YAML exactly), without parsing it again."""
     doc = build_result(solution, **context)     # plain already
     rd = doc.pop("report_data", None)
     if rd is not None:
         doc["report_data"] = _write_report_data(Path(path), rd)
     text = ("# handeye result: see 'meaning'. Fixed keys: schema, setup, name, transform, uncertainty,"
             " time_offset_s.\n") + dump_yaml(doc)
-    return write_text_atomic(path, text)
+    write_text_atomic(path, text)
+    return doc
 
 
 REPORT_DATA_SUFFIX = ".report_data.json"

@@ -194,8 +194,7 @@ def run_calibration(cfg: CalibrationConfig, outputs: Outputs | str | os.PathLike
 
 
 def _write(path: Path, sol, ctx: dict, cfg: CalibrationConfig) -> dict:
-    write_outputs(path, sol, ctx, cfg)
-    return read_result(path)
+    return write_outputs(path, sol, ctx, cfg)
 
 
 def _report(runner: StageRunner, outputs: Outputs):

@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.core.fileio import sha256_file
 from pipeline.output.integration import (FILES, OTHER_SOURCE, UR_CONTROLLER, Frames, file_name,
                                          integration_block, write_integration)
-from pipeline.output.result import report_data_path, write_result
+from pipeline.output.result import report_data_path, write_result_document
 from pipeline.poses.columns import UR_RTDE_FORMAT
 from pipeline.run.inputs import THUMBNAILS
 
@@ -113,11 +113,13 @@ def frames_of(cfg, robot_format: str | None = None):
     return Frames.from_mapping(frames)
 
 
-def write_outputs(path: Path, sol, ctx: dict, cfg) -> None:
-    """The result file (with its report data beside it) and the ready-to-use integration files."""
-    write_result(path, sol, **ctx)
+def write_outputs(path: Path, sol, ctx: dict, cfg) -> dict:
+    """The result file (with its report data beside it) and the ready-to-use integration files;
+    the result document as written."""
+    doc = write_result_document(path, sol, **ctx)
     write_integration(sol.X, sol.setup, frames_of(cfg, robot_format(ctx.get("inputs"))), cfg.name,
                       path)
+    return doc
 
 
 def side_files(path: Path) -> list[Path]:
