@@ -191,12 +191,14 @@ def _margin(m: float) -> str:
 
 # ---------------------------------------------------------------------------------- scoring
 
-def _pairs(n: int, rng) -> np.ndarray:
-    if n * (n - 1) // 2 <= MAX_MOTIONS:
+def _pairs(n: int, rng, max_motions: int = MAX_MOTIONS) -> np.ndarray:
+    """The scoring pairs: all of them up to `max_motions`, else the consecutive ones and random
+    others (seeded), `max_motions` in all."""
+    if n * (n - 1) // 2 <= max_motions:
         i, j = np.triu_indices(n, k=1)
         return np.stack([j, i], axis=1)
     cons = np.stack([np.arange(1, n), np.arange(n - 1)], axis=1)
-    k = max(0, MAX_MOTIONS - len(cons))
+    k = max(0, max_motions - len(cons))
     a = rng.integers(0, n, size=(k, 2))
     a = a[a[:, 0] != a[:, 1]]
     return np.concatenate([cons, a])
@@ -466,7 +468,8 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: Setup | s
                       ambiguity_ratio: float = AMBIGUITY_RATIO,
                       contradiction_ratio: float = CONTRADICTION_RATIO,
                       camera_scale_free: bool = False,
-                      cheirality: bool = False) -> ConventionReport:
+                      cheirality: bool = False,
+                      max_motions: int = MAX_MOTIONS) -> ConventionReport:
     """Score the interpretations and keep the consistent one.
 
     `robot_forms` / `camera_forms`: {rotation form: (m, 4, 4) paired poses in the *file's* direction,
@@ -484,6 +487,8 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: Setup | s
     contradicting them warns instead of silently overruling).  `solver(A, B, method) -> X`.
     `camera_scale_free`: the camera translations are known up to one factor (refitted per
     candidate; the units then cannot be told from the data and stay as read).
+    `max_motions`: the candidates are scored on at most this many motions (all pairs of rows
+    below it; else the consecutive ones and seeded random others).
     `cheirality`: `camera_inverted_prior` comes from the camera rows themselves
     (`camera_direction_prior` on the rows the cheapest reading's chain fits: gross outliers are no
     observations of the board), with a note saying why, unless `camera_inverted` is explicit.
@@ -506,7 +511,7 @@ def check_conventions(robot_forms: dict, camera_forms: dict, *, setup: Setup | s
     n = len(robot_forms[next(iter(robot_forms))])
     if n < 3:
         raise InputError(f"the convention check needs at least 3 pose pairs, got {n}")
-    pairs = _pairs(n, rng)
+    pairs = _pairs(n, rng, max_motions)
     warnings, notes, ties = [], [], []
 
     # stage 1: rotation forms and directions; then what they mean for the setup
@@ -941,7 +946,8 @@ def _forms(series: PoseSeries, alternatives: list):
 
 def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: Setup | None = None,
                  explicit: dict | None = None, method: str = "kronecker-2step", solver=None,
-                 seed: int = 0, camera_scale_free: bool = False) -> ConventionReport:
+                 seed: int = 0, camera_scale_free: bool = False,
+                 max_motions: int = MAX_MOTIONS) -> ConventionReport:
     """The check on two read files and their pairing (pipeline.associate.pairing.Pairing).
 
     `explicit`: the options the user stated, e.g. {"units": "mm", "rotation": None, "inverted":
@@ -969,7 +975,7 @@ def check_series(robot: PoseSeries, camera: PoseSeries, pairing, *, setup: Setup
         camera_units=[camera.form.units] if camera_scale_free else
         _unit_candidates(camera, "camera_units", ex),
         units_prior=_units_guesses(robot, camera), explicit={k for k in ex}, method=method,
-        solver=solver, seed=seed, camera_scale_free=camera_scale_free)
+        solver=solver, seed=seed, camera_scale_free=camera_scale_free, max_motions=max_motions)
     return rep
 
 

@@ -214,8 +214,12 @@ def _explicit(cfg: AssociationOptions) -> dict:
 
 
 # The conventions are decided on at most this many pairs, evenly spaced (a 600-frame stream's
-# readings differ by orders of magnitude in cost on any 150 of them; all of them cost seconds).
+# readings differ by orders of magnitude in cost on any 150 of them; all of them cost seconds),
+# and on CONVENTION_STREAM_MOTIONS of their motions (consecutive and random ones) where they were
+# thinned: the costs are medians, and 1000 motions against the check's 1500 move a 10 s stream's
+# margins by 2 % (12.6x -> 12.3x) for a third less time.
 CONVENTION_MAX_PAIRS = 150
+CONVENTION_STREAM_MOTIONS = 1000
 
 
 def _spaced(p, k: int):
@@ -227,16 +231,19 @@ def _spaced(p, k: int):
     return p.subset(keep)
 
 
-def decide_conventions(cfg: AssociationOptions, robot: RobotPoses, camera: CameraSide, p_used):
+def decide_conventions(cfg: AssociationOptions, robot: RobotPoses, camera: CameraSide, p_used,
+                       thinned: bool = False):
     """ConventionReport of pipeline.poses.conventions.check_series on the usable pairs, or None
-    when the check is off.  Where no reading fits, broken pairs are the likelier cause: the pair
+    when the check is off (`thinned`: the pairs are a stream's, evenly spaced: scored on
+    CONVENTION_STREAM_MOTIONS motions).  Where no reading fits, broken pairs are the likelier cause: the pair
     check's invariants ignore direction and setup, so they are asked (exit 3 with figures when the
     pairing is wrong as a whole; with a few mis-paired samples, decided again without them)."""
     if not cfg.check_conventions:
         return None
+    motions = {"max_motions": CONVENTION_STREAM_MOTIONS} if thinned else {}
     try:
         rep = check_series(robot, camera.series, p_used, setup=cfg.setup, explicit=_explicit(cfg),
-                           camera_scale_free=cfg.camera_scale == "free")
+                           camera_scale_free=cfg.camera_scale == "free", **motions)
         refuse_contradicted_setup(cfg, rep)
         return rep
     except InputError:
@@ -249,7 +256,7 @@ def decide_conventions(cfg: AssociationOptions, robot: RobotPoses, camera: Camer
         # pair check drops the others later).
         keep = ~np.isin(np.arange(len(p_used)), pc.suspects)
         return check_series(robot, camera.series, p_used.subset(keep), setup=cfg.setup,
-                            explicit=_explicit(cfg))
+                            explicit=_explicit(cfg), **motions)
 
 
 # A stated setup (with the robot file's direction stated too) is refused when the other setup's
@@ -490,7 +497,8 @@ def associate(cfg: AssociationOptions, robot_side: RobotSide, camera: CameraSide
     if views is not None and len(views.changed()):
         p_used = _pair(robot, camera, by, offset.offset_s, cfg)
     camera, p_used = drop_gross_outliers(camera, p_used)     # before anything votes on the reading
-    rep = decide_conventions(cfg, robot, camera, _spaced(p_used, CONVENTION_MAX_PAIRS))
+    rep = decide_conventions(cfg, robot, camera, _spaced(p_used, CONVENTION_MAX_PAIRS),
+                             thinned=len(p_used) > CONVENTION_MAX_PAIRS)
     setup = Setup(rep.setup) if rep is not None else (cfg.setup or Setup.EYE_IN_HAND)
     robot_c, cam_c = canonical_series(cfg, robot, camera, rep)
     cam_c, scale = metric_camera(cfg, robot_c, camera, cam_c, by, offset, setup)
