@@ -115,8 +115,10 @@ def joint_fit(P, C, X, W, s, weights=None, mask=None, iterations: int = JOINT_IT
         WJ = Jm if Wt is None else Wt @ Jm
         # H as one matrix product per problem: the three-operand einsum does not reach BLAS and
         # took 4x as long on the jackknife's problems (8 x 500 samples).
-        H = np.swapaxes((Jm * m[..., None, None]).reshape(B, -1, 13), 1, 2) @ WJ.reshape(B, -1, 13)
-        g = np.einsum("bn,bnki,bnk->bi", m, WJ, r)
+        mJt = np.swapaxes((Jm * m[..., None, None]).reshape(B, -1, 13), 1, 2)
+        H = mJt @ WJ.reshape(B, -1, 13)
+        g = (np.swapaxes((WJ * m[..., None, None]).reshape(B, -1, 13), 1, 2)
+             @ r.reshape(B, -1, 1))[..., 0]
         return r, Jm, H, g
 
     for _ in range(iterations):
@@ -139,7 +141,7 @@ def joint_fit(P, C, X, W, s, weights=None, mask=None, iterations: int = JOINT_IT
     except np.linalg.LinAlgError:
         Hi = np.full(H.shape, np.inf)
     if Wt is not None:
-        chi2 = np.einsum("bn,bnk,bnkl,bnl->b", m, r, Wt, r) / dof
+        chi2 = np.einsum("bn,bn->b", m, np.einsum("bnk,bnk->bn", r, (Wt @ r[..., None])[..., 0])) / dof
         var_k = Hi[:, 12, 12] * np.maximum(chi2, 1.0)
     else:
         frac = 6 * m.sum(axis=1) / dof
