@@ -53,7 +53,9 @@ def _image_rows(assoc, sol, trust, camera_side) -> list:
                "rms_px": s.rms_px, "chain_rms_px": None if chain is None or i is None else chain[i],
                "board_rot_deg": None if i is None else float(sol.board_rot_deg[i]),
                "board_trans_mm": None if i is None else float(sol.board_trans_mm[i]),
-               "T_base_tcp": s.T_base_tcp, "T_cam_board": s.T_cam_board, "t_s": s.t_s}
+               # the report draws the used samples' poses only (a stream drops hundreds)
+               "T_base_tcp": s.T_base_tcp if s.used else None,
+               "T_cam_board": s.T_cam_board if s.used else None, "t_s": s.t_s}
         d = (camera_side.detections or {}).get(s.name)
         if d is not None:
             row["detected"] = bool(d.ok)
