@@ -215,11 +215,12 @@ def _explicit(cfg: AssociationOptions) -> dict:
 
 # The conventions are decided on at most this many pairs, evenly spaced (a 600-frame stream's
 # readings differ by orders of magnitude in cost on any 150 of them; all of them cost seconds),
-# and on CONVENTION_STREAM_MOTIONS of their motions (consecutive and random ones) where they were
-# thinned: the costs are medians, and 1000 motions against the check's 1500 move a 10 s stream's
-# margins by 2 % (12.6x -> 12.3x) for a third less time.
+# and on CONVENTION_STREAM_MOTIONS of their motions (the consecutive ones and random others)
+# where they were thinned: the costs are medians, which a few hundred motions fix; 600 against the
+# check's 1500 move a 10 s stream's margins by 7 % (12.6x -> 11.7x, 2119x -> 1970x) for 60 % less
+# time.
 CONVENTION_MAX_PAIRS = 150
-CONVENTION_STREAM_MOTIONS = 1000
+CONVENTION_STREAM_MOTIONS = 600
 
 
 def _spaced(p, k: int):
