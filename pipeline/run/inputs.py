@@ -153,7 +153,8 @@ def camera_from_series(cfg: CalibrationConfig, cam: CameraPoses, key: str, input
     (`times_source` then says where those came from)."""
     names = cam.names if cam.names is not None else [f"sample_{i:04d}" for i in range(len(cam))]
     t_s, src = camera_times(cfg, cam.names, cam.t_s)
-    samples = _with_times([Sample(n, T_cam_board=T) for n, T in zip(names, cam.T_cam_board)], t_s)
+    times = [None] * len(names) if t_s is None else [float(t) for t in t_s]
+    samples = [Sample(n, T_cam_board=T, t_s=t) for n, T, t in zip(names, cam.T_cam_board, times)]
     series = replace(cam, t_s=t_s)
     if times_source is not None and src == "camera file times":
         src = times_source
