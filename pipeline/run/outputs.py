@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.core.fileio import sha256_file
 from pipeline.output.integration import (FILES, OTHER_SOURCE, UR_CONTROLLER, Frames, file_name,
                                          integration_block, write_integration)
-from pipeline.output.result import report_data_path, write_result
+from pipeline.output.result import report_data_path, write_result_document
 from pipeline.poses.columns import UR_RTDE_FORMAT
 from pipeline.run.inputs import THUMBNAILS
 
@@ -53,7 +53,9 @@ def _image_rows(assoc, sol, trust, camera_side) -> list:
                "rms_px": s.rms_px, "chain_rms_px": None if chain is None or i is None else chain[i],
                "board_rot_deg": None if i is None else float(sol.board_rot_deg[i]),
                "board_trans_mm": None if i is None else float(sol.board_trans_mm[i]),
-               "T_base_tcp": s.T_base_tcp, "T_cam_board": s.T_cam_board, "t_s": s.t_s}
+               # the report draws the used samples' poses only (a stream drops hundreds)
+               "T_base_tcp": s.T_base_tcp if s.used else None,
+               "T_cam_board": s.T_cam_board if s.used else None, "t_s": s.t_s}
         d = (camera_side.detections or {}).get(s.name)
         if d is not None:
             row["detected"] = bool(d.ok)
@@ -113,11 +115,13 @@ def frames_of(cfg, robot_format: str | None = None):
     return Frames.from_mapping(frames)
 
 
-def write_outputs(path: Path, sol, ctx: dict, cfg) -> None:
-    """The result file (with its report data beside it) and the ready-to-use integration files."""
-    write_result(path, sol, **ctx)
+def write_outputs(path: Path, sol, ctx: dict, cfg) -> dict:
+    """The result file (with its report data beside it) and the ready-to-use integration files;
+    the result document as written."""
+    doc = write_result_document(path, sol, **ctx)
     write_integration(sol.X, sol.setup, frames_of(cfg, robot_format(ctx.get("inputs"))), cfg.name,
                       path)
+    return doc
 
 
 def side_files(path: Path) -> list[Path]:
