@@ -141,3 +141,8 @@ def test_filters_never_shorten_and_reasons_align():
     assert len(keep) == len(reasons) == n
     assert all((r is None) == k for k, r in zip(keep, reasons))
     assert keep[0] and 0 < keep.sum() < n
+
+
+def test_a_stamp_that_is_not_a_number_repeats_none_and_hides_no_later_repeat():
+    keep, _ = repeated_timestamps([0.0, float("nan"), 0.0, 1.0, 1.0])
+    assert keep.tolist() == [True, True, False, True, False]

@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 from pipeline.associate.at_offset import LagProblem
 from pipeline.associate.interpolate import PoseTable, interpolate_poses, slerp_poses
-from pipeline.associate.timesync import relative_angle_quat_rad, relative_angle_rad
 from pipeline.core import se3
 from pipeline.sim.streams import simulate_streams
 
@@ -49,8 +48,8 @@ def test_relative_angle_is_the_products_angle(seed, scale):
     w *= scale / np.linalg.norm(w, axis=1, keepdims=True)
     R2 = R1 @ se3.so3_exp(w)
     plain = se3.rotation_angle_rad(np.swapaxes(R2, -1, -2) @ R1)
-    assert np.allclose(relative_angle_rad(R2, R1), plain, rtol=1e-9, atol=1e-12)
-    assert np.allclose(relative_angle_rad(R2, R1), np.minimum(scale, np.pi), rtol=1e-6, atol=1e-9)
+    assert np.allclose(se3.relative_angle_rad(R2, R1), plain, rtol=1e-9, atol=1e-12)
+    assert np.allclose(se3.relative_angle_rad(R2, R1), np.minimum(scale, np.pi), rtol=1e-6, atol=1e-9)
 
 
 @settings(max_examples=30, deadline=None)
@@ -69,8 +68,8 @@ def test_the_tables_quaternions_are_its_rotations(seed, n, step):
     i, j = rng.integers(0, len(tq), 100), rng.integers(0, len(tq), 100)
     flip = np.where(rng.random((100, 1)) < 0.5, -1.0, 1.0)      # either sign is the rotation
     Rq = table.rotations(tq)
-    assert np.allclose(relative_angle_quat_rad(q[j] * flip, q[i]),
-                       relative_angle_rad(Rq[j], Rq[i]), atol=1e-12)
+    assert np.allclose(se3.relative_angle_quat_rad(q[j] * flip, q[i]),
+                       se3.relative_angle_rad(Rq[j], Rq[i]), atol=1e-12)
 
 
 def test_lag_problem_motions_kept_per_offset_are_fresh_ones():

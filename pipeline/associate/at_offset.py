@@ -114,10 +114,6 @@ def window_mask(cam_t_s, robot_t_s, lo_s, hi_s, max_gap_s: float | None = None):
 
 # ------------------------------------------------------------------------------- solve helpers
 
-# Central-difference steps of the lag problem's parameters: rotation (rad), translation (m), offset
-# (s); its fit and its Jacobian for the spread take the same.
-FIT_STEPS = np.r_[np.full(3, 1e-5), np.full(3, 1e-6), 1e-5]
-
 
 class LagProblem:
     """AX = XB on camera-defined lag pairs over a fixed sample set, the robot sampled at stamps + o.
@@ -234,7 +230,7 @@ class LagProblem:
         bootstrap resamples whole time blocks of motions and applies one Gauss-Newton step each.
         Returns `(std_jacobian, std_sandwich, std_bootstrap, n_blocks, n_draws)`.
         """
-        steps = FIT_STEPS
+        steps = np.r_[np.full(3, 1e-5), np.full(3, 1e-6), 1e-5]   # rad, m, s
         r0 = self._normalised(X, o, sig, rows)
         J = np.empty((len(r0), 7))
         for k in range(7):

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipeline.core import se3
 from pipeline.core.reasons import Reason
 from pipeline.associate.pair_check import per_sample_quantile
-from pipeline.associate.timesync import relative_angle_rad
 
 SPREAD_FACTOR = 20.0
 ANGLE_FACTOR = 10.0
@@ -95,7 +95,8 @@ def _angle_scores(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, ok: np.ndarra
     # R_j^T R_i without the motions' products: every sample has up to MAX_PARTNERS of them).
     P, C = T_base_tcp[idx, :3, :3], T_cam_board[idx, :3, :3]
     i, j = pairs[:, 0], pairs[:, 1]
-    diff = np.degrees(np.abs(relative_angle_rad(P[j], P[i]) - relative_angle_rad(C[j], C[i])))
+    diff = np.degrees(np.abs(se3.relative_angle_rad(P[j], P[i])
+                             - se3.relative_angle_rad(C[j], C[i])))
     scores = np.full(len(T_base_tcp), np.nan)
     scores[idx] = per_sample_quantile(diff, pairs, len(idx))
     return scores

@@ -230,33 +230,6 @@ def angle_grid(T_base_tcp, robot_t_s, T_cam_board, cam_t_s, centre_s: float,
                 median_pair_angle_deg=float(np.degrees(np.median(ang_B))))
 
 
-def relative_angle_rad(R_j: np.ndarray, R_i: np.ndarray) -> np.ndarray:
-    """The angle of `R_j^T R_i` for stacks (..., 3, 3), from its trace and antisymmetric part
-    summed over the rows (`sum_k R_i[k] x R_j[k]`), without the matrix products (the gross-
-    outlier scores take it on every sample's partners; the offset grids take the same angle of
-    quaternions, `relative_angle_quat_rad`).  atan2 as in se3.rotation_angle_rad (exact near 0
-    and pi)."""
-    cos = np.clip((np.einsum("...ab,...ab->...", R_j, R_i) - 1.0) / 2.0, -1.0, 1.0)
-    # The cross products by components: np.cross moves axes and copies its stacks, three times
-    # the cost on the tens of thousands of pairs the gross-outlier scores take.
-    (x1, y1, z1), (x2, y2, z2) = np.moveaxis(R_i, -1, 0), np.moveaxis(R_j, -1, 0)
-    ax = (y1 * z2 - z1 * y2).sum(axis=-1)
-    ay = (z1 * x2 - x1 * z2).sum(axis=-1)
-    az = (x1 * y2 - y1 * x2).sum(axis=-1)
-    return np.arctan2(0.5 * np.sqrt(ax * ax + ay * ay + az * az), cos)
-
-
-def relative_angle_quat_rad(q_j: np.ndarray, q_i: np.ndarray) -> np.ndarray:
-    """`relative_angle_rad` of rotations given as quaternions [qx, qy, qz, qw] (..., 4), either
-    sign: 2 atan2(|v|, |w|) of conj(q_j) q_i."""
-    (xj, yj, zj, wj), (xi, yi, zi, wi) = np.moveaxis(q_j, -1, 0), np.moveaxis(q_i, -1, 0)
-    w = wj * wi + xj * xi + yj * yi + zj * zi
-    vx = wj * xi - xj * wi - yj * zi + zj * yi
-    vy = wj * yi + xj * zi - yj * wi - zj * xi
-    vz = wj * zi - xj * yi + yj * xi - zj * wi
-    return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), np.abs(w))
-
-
 # Offsets of a grid evaluated together: (offsets x samples) rotations at once, in blocks of this
 # many interpolated rotations (a few MB of quaternions).
 GRID_BLOCK_ROTATIONS = 150_000
@@ -281,7 +254,7 @@ class _AngleResiduals:
         q = self.table.rotation_quats((offsets[:, None] + self.t_used).ravel())
         q = q.reshape(len(offsets), len(self.t_used), 4)
         # T_base_tcp as it is, no robot side: the angle is the same under either setup.
-        return relative_angle_quat_rad(q[:, self.j], q[:, self.i]) - self.ang_B
+        return se3.relative_angle_quat_rad(q[:, self.j], q[:, self.i]) - self.ang_B
 
     def __call__(self, o) -> np.ndarray:
         return self.at_offsets(np.atleast_1d(o)[:1])[0]

@@ -270,6 +270,33 @@ def rotation_angle_rad(R: np.ndarray) -> np.ndarray:
     return _cos_anti_angle(np.asarray(R, dtype=float))[2]
 
 
+def relative_angle_rad(R_j: np.ndarray, R_i: np.ndarray) -> np.ndarray:
+    """The angle of `R_j^T R_i` for stacks (..., 3, 3), from its trace and antisymmetric part
+    summed over the rows (`sum_k R_i[k] x R_j[k]`), without the matrix products (the gross-
+    outlier scores take it on every sample's partners; the offset grids take the same angle of
+    quaternions, `relative_angle_quat_rad`).  atan2 as in rotation_angle_rad (exact near 0
+    and pi)."""
+    cos = np.clip((np.einsum("...ab,...ab->...", R_j, R_i) - 1.0) / 2.0, -1.0, 1.0)
+    # The cross products by components: np.cross moves axes and copies its stacks, three times
+    # the cost on the tens of thousands of pairs the gross-outlier scores take.
+    (x1, y1, z1), (x2, y2, z2) = np.moveaxis(R_i, -1, 0), np.moveaxis(R_j, -1, 0)
+    ax = (y1 * z2 - z1 * y2).sum(axis=-1)
+    ay = (z1 * x2 - x1 * z2).sum(axis=-1)
+    az = (x1 * y2 - y1 * x2).sum(axis=-1)
+    return np.arctan2(0.5 * np.sqrt(ax * ax + ay * ay + az * az), cos)
+
+
+def relative_angle_quat_rad(q_j: np.ndarray, q_i: np.ndarray) -> np.ndarray:
+    """`relative_angle_rad` of rotations given as quaternions [qx, qy, qz, qw] (..., 4), either
+    sign: 2 atan2(|v|, |w|) of conj(q_j) q_i."""
+    (xj, yj, zj, wj), (xi, yi, zi, wi) = np.moveaxis(q_j, -1, 0), np.moveaxis(q_i, -1, 0)
+    w = wj * wi + xj * xi + yj * yi + zj * zi
+    vx = wj * xi - xj * wi - yj * zi + zj * yi
+    vy = wj * yi + xj * zi - yj * wi - zj * xi
+    vz = wj * zi - xj * yi + yj * xi - zj * wi
+    return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), np.abs(w))
+
+
 def rotation_angle_from_frobenius(D: np.ndarray) -> np.ndarray:
     """Angle between rotations P, Q from D = ||P - Q||_F = 2 sqrt(2) sin(theta / 2): the
     difference itself, so small angles keep their digits."""

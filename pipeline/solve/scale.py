@@ -203,10 +203,10 @@ def fit_scale(P, C, X0, ml: bool = False):
         weights = chain_weights(C, scaled(X, 1.0 / s), noise)
         Xm, Wm, sm, std_m, ok = joint_fit(P, C, X[None], W[None], np.array([s]), weights=weights)
         if not (ok[0] and sm[0] > SCALE_FLOOR):
-            return X, W, s, figures
+            break               # the last accepted fit stands, with its own figures
         X, W, s = Xm[0], Wm[0], float(sm[0])
-    figures.update(scale=s, scale_std=float(std_m[0]), scale_std_ml=float(std_m[0]),
-                   fit="maximum likelihood, both noise sources, in the camera's unit",
-                   noise_model=[float(noise.robot_rot_rad), float(noise.camera_rot_rad),
-                                float(noise.trans_m)])
+        figures.update(scale=s, scale_std=float(std_m[0]), scale_std_ml=float(std_m[0]),
+                       fit="maximum likelihood, both noise sources, in the camera's unit",
+                       noise_model=[float(noise.robot_rot_rad), float(noise.camera_rot_rad),
+                                    float(noise.trans_m)])
     return X, W, s, figures
