@@ -162,7 +162,10 @@ def rotation_defects(M: np.ndarray):
     """(|M^T M - I|_F, det M) of each (..., 3, 3) matrix: how far it is from a rotation."""
     M = np.asarray(M, dtype=float)
     ortho = np.linalg.norm(np.swapaxes(M, -1, -2) @ M - np.eye(3), axis=(-2, -1))
-    return ortho, np.linalg.det(M)
+    # A singular matrix (a zero row in a pose file) has det 0, not a warning: LAPACK's LU of it
+    # divides by its zero pivot on the way.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return ortho, np.linalg.det(M)
 
 
 # A matrix this close to a rotation (what so3_exp and quaternions give) is its own nearest rotation.
