@@ -23,16 +23,21 @@ def _rotvecs(rng, n):
                           size=(n, 1))
 
 
+def _same(a, b):
+    # To rounding, not to the bit: a stack's SIMD body and its tail may round apart by an ulp.
+    np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-15)
+
+
 @pytest.mark.parametrize("n", [1, 7, 4096, 4097, 10_000])
-def test_t_from_rotvec_is_make_t_of_so3_exp_to_the_bit(n):
+def test_t_from_rotvec_is_make_t_of_so3_exp(n):
     rng = np.random.default_rng(n)
     w, t = _rotvecs(rng, n), rng.normal(size=(n, 3))
     R = se3.so3_exp(w)
-    assert np.array_equal(se3.T_from_rotvec(t, w), se3.make_T(R, t))
+    _same(se3.T_from_rotvec(t, w), se3.make_T(R, t))
     # one vector, a stack with two leading axes, and a broadcast translation
-    assert np.array_equal(se3.so3_exp(w[0]), R[0])
-    assert np.array_equal(se3.so3_exp(w.reshape(-1, 1, 3)), R.reshape(-1, 1, 3, 3))
-    assert np.array_equal(se3.T_from_rotvec(t[0], w), se3.make_T(R, t[0]))
+    _same(se3.so3_exp(w[0]), R[0])
+    _same(se3.so3_exp(w.reshape(-1, 1, 3)), R.reshape(-1, 1, 3, 3))
+    _same(se3.T_from_rotvec(t[0], w), se3.make_T(R, t[0]))
 
 
 @steady
@@ -66,9 +71,9 @@ def test_projection_in_place_is_project_to_so3():
         out = np.zeros((500, 4, 4))
         out[:, :3, :3] = M
         se3.project_to_so3_in_place(out[:, :3, :3], defects)    # a view into poses
-        assert np.array_equal(out[:, :3, :3], expected)
+        _same(out[:, :3, :3], expected)
     untouched = np.setdiff1d(np.arange(500), np.r_[np.arange(0, 500, 7), 3])
-    assert np.array_equal(expected[untouched], R[untouched])
+    assert np.array_equal(expected[untouched], R[untouched])     # left as they are: copies
 
 
 @steady
