@@ -43,8 +43,8 @@ def capture(
                                                     "there (URScript on port 30002; docs/capture.md)"),
     plan_only: bool = typer.Option(False, "--plan-only",
                                    help="write the planned poses (poses.csv, plan.script) without moving"),
-    poses: int = typer.Option(20, "--poses", help="at most this many views (--plan)"),
-    max_speed: float = typer.Option(0.1, "--max-speed", help="TCP speed cap, m/s"),
+    poses: int = typer.Option(20, "--poses", min=1, help="at most this many views (--plan)"),
+    max_speed: float = typer.Option(0.1, "--max-speed", help="TCP speed cap, m/s (at most 0.5)"),
     max_rot_speed: float = typer.Option(0.3, "--max-rot-speed", help="TCP rotation speed cap, rad/s"),
     max_accel: float = typer.Option(0.3, "--max-accel", help="TCP acceleration cap, m/s^2"),
     max_tilt_deg: float = typer.Option(35.0, "--max-tilt-deg",
@@ -60,7 +60,7 @@ def capture(
     start_pose: Optional[str] = typer.Option(
         None, "--start-pose", help="--plan-only: the current TCP pose x,y,z,rx,ry,rz (m, rotation "
                                    "vector); default: read over RTDE"),
-    distance_m: float = typer.Option(0.35, "--distance-m",
+    distance_m: float = typer.Option(0.35, "--distance-m", min=0.05,
                                      help="--plan-only: camera-to-board distance to plan for"),
 ):
     """Record robot poses (every controller sample) and camera frames; Ctrl-C ends it cleanly.
@@ -130,19 +130,9 @@ def _limits(workspace, arm, max_speed, max_rot_speed, max_accel, max_tilt_deg):
 
 
 def _read_start_pose(robot: str, start_pose):
-    import numpy as np
-
     from pipeline.core import se3
-    from pipeline.core.errors import InputError
     if start_pose is not None:
-        try:
-            v = [float(x) for x in start_pose.replace("p[", "").replace("]", "").split(",")]
-        except ValueError:
-            v = []
-        if len(v) != 6 or not all(np.isfinite(v)):
-            raise InputError(f"expected six numbers x,y,z,rx,ry,rz, got {start_pose!r}",
-                             field="--start-pose")
-        return se3.T_from_ur_pose(np.array(v))
+        return se3.T_from_ur_pose_string(start_pose, field="--start-pose")
     from pipeline.capture.motion.drive import read_tcp_pose
     return read_tcp_pose(robot)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -154,3 +155,13 @@ def test_bad_shard_is_one_input_error(text):
 
 def test_shard_option_parsed():
     assert parse_shard("2/3") == (2, 3)
+
+
+@pytest.mark.parametrize("text,names", [('{"calibrations": [{"name": 1, "bogus": 2}]}',
+                                         "calibrations[0] lacks config, status"),
+                                        ("[1, 2]", "a 'calibrations' list"),
+                                        ('{"calibrations": [3]}', "calibrations[0] lacks name")])
+def test_a_summary_of_another_shape_names_what_it_lacks(tmp_path, text, names):
+    (tmp_path / "summary.json").write_text(text)
+    with pytest.raises(InputError, match=re.escape(names)):
+        merge_summaries([tmp_path])

@@ -33,10 +33,13 @@ def test_pose_table_is_interpolate_poses(seed, n):
     tq[5] = np.nan
     table = PoseTable(T, t)
     a, b = interpolate_poses(T, t, tq), table.interpolate(tq)
-    assert np.array_equal(a.T, b.T) and np.array_equal(a.keep, b.keep) and a.reasons == b.reasons
+    # To rounding: the table's whole-interval stack and a per-query stack may round apart.
+    same = dict(rtol=0, atol=1e-15, equal_nan=True)
+    assert np.allclose(a.T, b.T, **same) and np.array_equal(a.keep, b.keep)
+    assert a.reasons == b.reasons
     ok = np.isfinite(tq)
-    assert np.array_equal(slerp_poses(T, t, tq[ok])[0], table.poses(tq[ok])[0])
-    assert np.array_equal(table.rotations(tq[ok]), table.poses(tq[ok])[0][:, :3, :3])
+    assert np.allclose(slerp_poses(T, t, tq[ok])[0], table.poses(tq[ok])[0], **same)
+    assert np.allclose(table.rotations(tq[ok]), table.poses(tq[ok])[0][:, :3, :3], **same)
 
 
 @settings(max_examples=30, deadline=None)

@@ -8,8 +8,8 @@ import pytest
 from fixtures.scenes import make_scene
 from pipeline.core import se3
 from pipeline.core.errors import SolveError
-from pipeline.assess.uncertainty import (bootstrap, deviation, error_at_distance_mm, leave_one_out,
-                                  working_distance_m)
+from pipeline.assess.uncertainty import (bootstrap, error_at_distance_mm, leave_one_out,
+                                         working_distance_m)
 
 
 def _park(T_base_tcp, T_cam_board):
@@ -38,7 +38,7 @@ def test_deviation_signs_and_units():
     X = se3.T_from_rotvec([0.1, 0.2, 0.3], [0.1, 0.2, 0.3])
     Xb = X @ se3.T_from_rotvec([0, 0, 0], [0, 0, np.radians(1.0)])
     Xb[:3, 3] += [0.001, 0, 0]
-    d = deviation(X, Xb)
+    d = se3.deviation_deg_mm(X, Xb)
     np.testing.assert_allclose(d, [0, 0, 1.0, 1.0, 0, 0], atol=1e-9)
 
 

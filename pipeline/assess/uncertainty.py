@@ -91,15 +91,6 @@ class Uncertainty:
         }
 
 
-def deviation(X: np.ndarray, X_b: np.ndarray) -> np.ndarray:
-    """(..., 6): rotation log(R_X^T R_b) in degrees, then t_b - t_X in mm, in X's frame."""
-    R = np.asarray(X)[..., :3, :3]
-    Rb = np.asarray(X_b)[..., :3, :3]
-    rot = np.degrees(se3.so3_log(np.swapaxes(R, -1, -2) @ Rb))
-    trans = 1000.0 * (np.asarray(X_b)[..., :3, 3] - np.asarray(X)[..., :3, 3])
-    return np.concatenate([rot, trans], axis=-1)
-
-
 def bootstrap(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray, solve: Solve,
               count: int = 200, rng: np.random.Generator | None = None, seed: int | None = None,
               level: float = 0.95, subsample: int | None = None, progress=None,
@@ -204,7 +195,7 @@ def _resolve_together(T_base_tcp, X, draws: _Subsets, count: int, solve_many: So
     if progress is not None:
         for _ in range(count):
             progress()
-    return deviation(X, Xs[ok]), int(np.count_nonzero(~ok))
+    return se3.deviation_deg_mm(X, Xs[ok]), int(np.count_nonzero(~ok))
 
 
 def _resolve_each(T_base_tcp, X, draws: _Subsets, count: int, solve: Solve, progress):
@@ -217,7 +208,7 @@ def _resolve_each(T_base_tcp, X, draws: _Subsets, count: int, solve: Solve, prog
             X_b = solve(T_base_tcp[idx], draws.board_poses(idx))
             if X_b is None or not np.all(np.isfinite(X_b)):
                 raise SolveError("non-finite answer")
-            devs.append(deviation(X, X_b))
+            devs.append(se3.deviation_deg_mm(X, X_b))
         except (HandEyeError, np.linalg.LinAlgError, ValueError):
             # A subset can be degenerate where the whole set is not: count it, do not stop.
             failed += 1
@@ -262,7 +253,7 @@ def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray
         idx = np.broadcast_to(np.arange(n), (n, n))[~np.eye(n, dtype=bool)].reshape(n, n - 1)
         Xs = np.asarray(solve_many(np.asarray(T_base_tcp, float)[idx], np.asarray(T_cam_board, float)[idx]))
         ok = np.all(np.isfinite(Xs.reshape(n, -1)), axis=1)
-        d = deviation(X, Xs[ok])
+        d = se3.deviation_deg_mm(X, Xs[ok])
         rot[ok], trans[ok] = np.linalg.norm(d[:, :3], axis=1), np.linalg.norm(d[:, 3:], axis=1)
         for _ in range(n if progress is not None else 0):
             progress()
@@ -270,7 +261,7 @@ def leave_one_out(T_base_tcp: np.ndarray, T_cam_board: np.ndarray, X: np.ndarray
         keep[:] = True
         keep[i] = False
         try:
-            d = deviation(X, solve(np.asarray(T_base_tcp)[keep], np.asarray(T_cam_board)[keep]))
+            d = se3.deviation_deg_mm(X, solve(np.asarray(T_base_tcp)[keep], np.asarray(T_cam_board)[keep]))
             rot[i], trans[i] = np.linalg.norm(d[:3]), np.linalg.norm(d[3:])
         except (HandEyeError, np.linalg.LinAlgError, ValueError):
             pass
@@ -391,7 +382,7 @@ def group_spread(T_base_tcp, T_cam_board, X, labels, solve: Solve,
             failed += 1
             continue
         nj = int((~keep).sum())
-        d = deviation(X, Xj)
+        d = se3.deviation_deg_mm(X, Xj)
         terms.append((n / nj - 1.0) * np.outer(d, d))
         sizes.append(nj)
     if len(terms) < 3:
@@ -418,7 +409,7 @@ def link_length_covariance(sigma_mm: float = ROBOT_LINK_MM) -> np.ndarray:
 
 def norm_quantile(cov3: np.ndarray, level: float, seed: int = 0) -> float:
     """The `level` quantile of |v| for v ~ N(0, cov3) (3x3), by seeded draws."""
-    w, V = np.linalg.eigh(0.5 * (cov3 + cov3.T))
+    w = np.linalg.eigvalsh(0.5 * (cov3 + cov3.T))
     z = np.random.default_rng(seed).normal(size=(_NORM_DRAWS, 3)) * np.sqrt(np.clip(w, 0, None))
     return float(np.quantile(np.linalg.norm(z, axis=1), level))
 

@@ -116,11 +116,20 @@ class Limits:
     margin_px: float = 25.0             # board outline to the image border
 
     def __post_init__(self):
-        for name in ("max_speed_m_s", "max_rot_speed_rad_s", "max_accel_m_s2",
-                     "max_rot_accel_rad_s2", "max_tilt_deg"):
+        for name, (option, ceiling) in LIMIT_CEILINGS.items():
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise InputError(f"{name} must be a positive number, got {v!r}", field=name)
+            if not (math.isfinite(v) and 0 < v <= ceiling):
+                raise InputError(f"{option} ({name}) must be a number above 0 and at most "
+                                 f"{ceiling:g}, got {v!r}", field=option)
+
+
+# The command-line option of each limit, and its ceiling: the views are taken at rest, so a cap
+# above these is a typo (50 for 0.05 m/s), not a faster calibration.
+LIMIT_CEILINGS = {"max_speed_m_s": ("--max-speed", 0.5),
+                  "max_rot_speed_rad_s": ("--max-rot-speed", 1.5),
+                  "max_accel_m_s2": ("--max-accel", 1.5),
+                  "max_rot_accel_rad_s2": ("max_rot_accel_rad_s2", 4.5),
+                  "max_tilt_deg": ("--max-tilt-deg", 90.0)}
 
 
 @dataclass(frozen=True)

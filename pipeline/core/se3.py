@@ -11,6 +11,7 @@ Conversions at the edges are named `<to>_from_<from>`; quaternions always carry 
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -300,6 +301,16 @@ def relative_angle_quat_rad(q_j: np.ndarray, q_i: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), np.abs(w))
 
 
+def deviation_deg_mm(X: np.ndarray, X_b: np.ndarray) -> np.ndarray:
+    """(..., 6) how far pose X_b is from X, in X's frame: the rotation log(R_X^T R_b) in degrees,
+    then t_b - t_X in millimetres (the stated uncertainty's coordinates)."""
+    R = np.asarray(X)[..., :3, :3]
+    Rb = np.asarray(X_b)[..., :3, :3]
+    rot = np.degrees(so3_log(np.swapaxes(R, -1, -2) @ Rb))
+    trans = 1000.0 * (np.asarray(X_b)[..., :3, 3] - np.asarray(X)[..., :3, 3])
+    return np.concatenate([rot, trans], axis=-1)
+
+
 def rotation_angle_from_frobenius(D: np.ndarray) -> np.ndarray:
     """Angle between rotations P, Q from D = ||P - Q||_F = 2 sqrt(2) sin(theta / 2): the
     difference itself, so small angles keep their digits."""
@@ -514,16 +525,20 @@ def ur_pose_string_from_T(T, digits: int = 6) -> str:
     return "p[" + ", ".join(f"{v:.{digits}f}" for v in ur_pose_from_T(T)) + "]"
 
 
-_UR_LITERAL = re.compile(r"^\s*p?\s*\[(.*)\]\s*$")
+# "p[x, y, z, rx, ry, rz]", or the six numbers without the brackets (both brackets or none).
+_UR_LITERAL = re.compile(r"^\s*(?:p?\s*\[([^\[\]]*)\]|([^\[\]]*))\s*$")
 
 
-def T_from_ur_pose_string(text: str) -> np.ndarray:
-    """URScript literal "p[x, y, z, rx, ry, rz]" -> (4, 4)."""
+def T_from_ur_pose_string(text: str, field: str | None = None) -> np.ndarray:
+    """URScript literal "p[x, y, z, rx, ry, rz]" (metres, rotation vector; or the six numbers
+    alone) -> T (4, 4).  InputError, naming `field` where given, for anything else."""
     m = _UR_LITERAL.match(text)
     try:
-        values = [float(v) for v in m.group(1).split(",")] if m else []
+        values = [float(v) for v in (m.group(1) if m.group(1) is not None else m.group(2)).split(",")] \
+            if m else []
     except ValueError:
         values = []
-    if len(values) != 6:
-        raise InputError(f"expected a UR pose 'p[x, y, z, rx, ry, rz]', got '{text}'")
+    if len(values) != 6 or not all(math.isfinite(v) for v in values):
+        raise InputError(f"expected a UR pose 'p[x, y, z, rx, ry, rz]' (or x,y,z,rx,ry,rz), got "
+                         f"'{text}'", field=field)
     return T_from_ur_pose(values)

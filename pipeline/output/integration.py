@@ -307,8 +307,9 @@ def urscript_line(X, setup: Setup | str) -> str:
 
 
 def urscript(X, setup: Setup | str, frames: Frames, name: str) -> str:
-    """A URScript program (`def ... end`, to send to the controller or load in a Script node as a
-    file) around the pinned line, with what it assumes and the line to paste instead."""
+    """A URScript program (`def ... end`, to send to the controller's script port; a Script node
+    of type File would only define it) around the pinned line, with what it assumes and the line
+    to paste into a Script node (type Line) instead."""
     line = urscript_line(X, setup)
     prog = ros_name(f"handeye_{name}").lower()
     if Setup.parse(setup) is Setup.EYE_IN_HAND:

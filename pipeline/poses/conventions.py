@@ -321,11 +321,9 @@ def _residual_angles(qA, qB, R):
     X: the angle between R_X^T R_A R_X (qA's vector part turned by R_X^T) and R_B, 2 atan2(|v|,
     |w|) of their relative quaternion (exact near 0).  A quarter of the arithmetic of the three
     stacked matrix products it replaces, on each interpretation's 1500 motions."""
-    wA, vA = qA[:, 3], qA[:, :3] @ R                       # (m,), (K, m, 3): R_X^T v_A
-    wB, vB = qB[..., 3], qB[..., :3]
-    w = wB * wA + np.einsum("kmi,kmi->km", vB, vA)
-    v = wB[..., None] * vA - wA[:, None] * vB - np.cross(vB, vA)
-    return 2.0 * np.arctan2(np.linalg.norm(v, axis=-1), np.abs(w))
+    vA = qA[:, :3] @ R                                      # (K, m, 3): R_X^T v_A
+    qA_turned = np.concatenate([vA, np.broadcast_to(qA[:, 3:], vA.shape[:-1] + (1,))], axis=-1)
+    return se3.relative_angle_quat_rad(qB, qA_turned)
 
 
 def _unit_figures(robot: _RobotSide, C, tB0, R, unit_factors, scale_free: bool) -> list:

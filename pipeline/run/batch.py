@@ -15,7 +15,7 @@ import io
 import json
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Callable
 
@@ -201,15 +201,26 @@ def read_batch_summary(folder: Path) -> dict:
     path = Path(folder) / "summary.json"
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
-        known = {f.name for f in fields(BatchRow)}
-        rows = [BatchRow(**{k: v for k, v in r.items() if k in known})
-                for r in doc["calibrations"]]
     except FileNotFoundError:
         raise InputError("expected a batch output folder with summary.json (written by "
                          "`handeye calibrate FOLDER`), found none", path=str(path)) from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"expected a batch summary, could not read it ({type(exc).__name__}: "
-                         f"{str(exc)[:80]})", path=str(path)) from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"expected a batch summary (JSON), could not read it ({exc})",
+                         path=str(path)) from None
+    calibrations = doc.get("calibrations") if isinstance(doc, dict) else None
+    if not isinstance(calibrations, list):
+        raise InputError("expected a batch summary: an object with a 'calibrations' list",
+                         path=str(path), field="calibrations")
+    known = {f.name for f in fields(BatchRow)}
+    needed = [f.name for f in fields(BatchRow) if f.default is MISSING]
+    rows = []
+    for i, r in enumerate(calibrations):
+        lacking = [k for k in needed if not isinstance(r, dict) or k not in r]
+        if lacking:
+            raise InputError(f"expected each calibration to have {', '.join(needed)}; "
+                             f"calibrations[{i}] lacks {', '.join(lacking)}", path=str(path),
+                             field=f"calibrations[{i}]")
+        rows.append(BatchRow(**{k: v for k, v in r.items() if k in known}))
     return {"rows": rows, "shard": doc.get("shard"), "configs_total": doc.get("configs_total")}
 
 

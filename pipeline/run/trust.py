@@ -22,6 +22,10 @@ from pipeline.core.errors import InputError, SolveError
 from pipeline.core.fileio import plain, read_yaml
 from pipeline.run.cache import Progress, StageRunner, yaml_product
 from pipeline.run.config import CalibrationConfig, UncertaintyOptions
+from pipeline.solve.groups import workspace_groups
+from pipeline.solve.motions import PoseNoise
+from pipeline.solve.robust import chain_residuals
+from pipeline.solve.scale import scaled
 
 MAX_SLOW_INFLUENCE = 200     # leave-one-out one re-solve at a time only up to this many samples
 
@@ -49,8 +53,6 @@ def _solvers(setup, sol):
         # X is the chain least squares (the closed form polished; maximum likelihood with the
         # noise model it estimated): re-solve that same estimator on every resample at once,
         # started at the full-sample answer.
-        from pipeline.solve.motions import PoseNoise
-
         noise = PoseNoise(*ref["noise_model"]) if ref.get("noise_model") else None
         many = unc.chain_solver_many(setup, sol.X, np.asarray(sol.T_world_board, float), noise)
     return solve, many
@@ -99,7 +101,7 @@ def _tie_terms(assoc, sol) -> dict:
     if not any(isinstance(t, dict) and t.get("what") == "camera direction" for t in ties):
         return {}
     return {"the camera direction left to the default (the other reading's answer, both files "
-            "inverted)": unc.deviation(sol.X, np.asarray(sol.T_world_board, float))}
+            "inverted)": se3.deviation_deg_mm(sol.X, np.asarray(sol.T_world_board, float))}
 
 
 def _chain_noise(assoc, sol, camera_side, C) -> dict:
@@ -108,7 +110,6 @@ def _chain_noise(assoc, sol, camera_side, C) -> dict:
     if not camera_side.from_images or camera_side.camera is None:
         return {}
     from pipeline.assess.chain import chain_against_noise, pnp_pose_noise
-    from pipeline.solve.robust import chain_residuals
 
     s = assoc.samples
     dets = [camera_side.detections[n] for n in s.names]
@@ -122,8 +123,6 @@ def _chain_noise(assoc, sol, camera_side, C) -> dict:
 def estimate_uncertainty(cfg: UncertaintyOptions, assoc, sol, camera_side, prog: Progress) -> dict:
     """Bootstrap, the workspace groups' spread and leave-one-out; the `uncertainty` block says
     how (or why not)."""
-    from pipeline.solve.groups import workspace_groups
-    from pipeline.solve.scale import scaled
 
     samples = assoc.samples
     names = samples.names

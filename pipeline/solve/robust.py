@@ -609,9 +609,9 @@ def _scale_deviation(P, C, Xs, Ws, s, std, applied: bool, noise) -> list:
                                                         noise.trans_m * s)
     at = _answers_at_scales(P, C, Xs, Ws, (s, s + std) if applied else (s, s + std, 1.0),
                             metric_noise)
-    dev = _deviation6(at[0], at[1])
+    dev = se3.deviation_deg_mm(at[0], at[1])
     if not applied:
-        dev = np.sqrt(dev ** 2 + _deviation6(at[2], at[0]) ** 2)
+        dev = np.sqrt(dev ** 2 + se3.deviation_deg_mm(at[2], at[0]) ** 2)
     return [float(v) for v in dev]
 
 
@@ -623,9 +623,3 @@ def _answers_at_scales(P, C, X0, W0, scales, noise):
     w = None if noise is None else chain_weights(Ck, X0, noise)
     Xk, _, ok = refine_chain_many(Pb, Ck, X0, W0, iterations=50, weights=w)
     return np.where(ok[:, None, None], Xk, X0)
-
-
-def _deviation6(X, Y):
-    """[rotation log(R_X^T R_Y) deg, t_Y - t_X mm] (6,)."""
-    rot = np.degrees(se3.so3_log(X[:3, :3].T @ Y[:3, :3]))
-    return np.concatenate([rot, 1000.0 * (Y[:3, 3] - X[:3, 3])])

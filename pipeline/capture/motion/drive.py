@@ -89,7 +89,9 @@ def pendant_program(T_base_tcps, limits, T_from, name: str = "handeye_plan") -> 
     popup at each (the operator takes the frame, then continues)."""
     lines = [f"def {name}():",
              f"  # {len(T_base_tcps)} poses planned by handeye capture --plan-only; speeds capped at "
-             f"{limits.max_speed_m_s:g} m/s and {limits.max_rot_speed_rad_s:g} rad/s"]
+             f"{limits.max_speed_m_s:g} m/s and {limits.max_rot_speed_rad_s:g} rad/s",
+             f"  # In a Script node (File) this only defines {name}: add a Script node (Line) "
+             f"{name}() after it"]
     prev = np.asarray(T_from, float)
     for i, T in enumerate(T_base_tcps, start=1):
         mv = plan_move(prev, T, limits)
