@@ -46,7 +46,9 @@ def test_rotation_defects_are_the_definition(M):
     ortho, det = se3.rotation_defects(M)
     ref_ortho = np.linalg.norm(M.T @ M - np.eye(3))
     assert ortho == pytest.approx(ref_ortho, rel=1e-12, abs=1e-13)
-    assert det == pytest.approx(np.linalg.det(M), rel=1e-12, abs=1e-13)
+    with np.errstate(divide="ignore", invalid="ignore"):     # a singular M's LU: no warning
+        ref_det = np.linalg.det(M)
+    assert det == pytest.approx(ref_det, rel=1e-12, abs=1e-13)
 
 
 def test_rotation_defects_of_a_stack_equal_one_by_one():
